@@ -1,0 +1,16 @@
+# The engine library: Vulkan runtime, graph and scheduler, model building,
+# solver and metrics (engine/), and one unit per op with its Eigen reference and
+# its Vulkan dispatch (kernels/).
+file(GLOB ENGINE_SOURCES CONFIGURE_DEPENDS
+     ${CMAKE_SOURCE_DIR}/engine/*.cpp
+     ${CMAKE_SOURCE_DIR}/kernels/*.cpp)
+
+add_library(scalehp_engine STATIC ${ENGINE_SOURCES})
+target_include_directories(scalehp_engine PUBLIC ${CMAKE_SOURCE_DIR}/engine ${CMAKE_SOURCE_DIR}/kernels
+                           ${CMAKE_SOURCE_DIR} ${STB_INCLUDE_DIR})
+target_link_libraries(scalehp_engine
+  PUBLIC Vulkan::Vulkan Eigen3::Eigen nlohmann_json::nlohmann_json ${OpenCV_LIBS} Threads::Threads
+  PRIVATE scalehp_shaders)
+target_include_directories(scalehp_engine SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
+target_compile_definitions(scalehp_engine PUBLIC SCALEHP_VERSION="${PROJECT_VERSION}"
+                           SCALEHP_SOURCE_DIR="${CMAKE_SOURCE_DIR}")

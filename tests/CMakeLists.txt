@@ -1,0 +1,29 @@
+# GoogleTest suite (one binary, every tests/*.cpp) and the Python reference's
+# pytest suite, both under ctest.
+include(GoogleTest)
+file(GLOB TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cpp)
+add_executable(scalehp_tests ${TEST_SOURCES})
+target_link_libraries(scalehp_tests PRIVATE scalehp_engine GTest::gtest GTest::gtest_main)
+target_compile_definitions(scalehp_tests PRIVATE SCALEHP_TEST_DATA="${CMAKE_CURRENT_SOURCE_DIR}/data"
+                           SCALEHP_CLI="$<TARGET_FILE:scalehp>")
+add_dependencies(scalehp_tests scalehp)
+gtest_discover_tests(scalehp_tests
+  PROPERTIES ENVIRONMENT "SCALEHP_VALIDATION=1;XDG_RUNTIME_DIR=/tmp"
+  DISCOVERY_TIMEOUT 60)
+
+# Python tests: tools/python and tools/synth carry their own tests/ folders.
+file(GLOB_RECURSE PY_TESTS CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/tools/*/tests/test_*.py)
+if(PY_TESTS)
+  find_program(SYSTEM_PYTHON /usr/bin/python3 NO_DEFAULT_PATH)
+  foreach(t IN LISTS PY_TESTS)
+    get_filename_component(stem ${t} NAME_WE)
+    get_filename_component(dir ${t} DIRECTORY)
+    get_filename_component(pkg ${dir} DIRECTORY)
+    get_filename_component(pkgname ${pkg} NAME)
+    add_test(NAME py.${pkgname}.${stem}
+             COMMAND /usr/bin/python3 -m pytest -q -p no:cacheprovider ${t}
+             WORKING_DIRECTORY ${CMAKE_SOURCE_DIR})
+    set_tests_properties(py.${pkgname}.${stem} PROPERTIES
+      ENVIRONMENT "SCALEHP_CLI=$<TARGET_FILE:scalehp>;PYTHONDONTWRITEBYTECODE=1;OMP_NUM_THREADS=2")
+  endforeach()
+endif()

@@ -1,0 +1,31 @@
+#pragma once
+// Subcommands of the `scalehp` tool. A cmd_*.cpp file defines
+//
+//   static int run_solve(const std::vector<std::string>& args) { ... }
+//   SCALEHP_COMMAND(solve, "solve FILE.json", "least-squares metric solve", run_solve);
+//
+// `args` are the words after the subcommand's name. A command returns its exit
+// code; it may throw scalehp::InputError (exit 2, one line naming the problem)
+// or any other exception (exit 1).
+#include <string>
+#include <vector>
+
+namespace scalehp::cli {
+
+using CommandFn = int (*)(const std::vector<std::string>& args);
+
+struct Command {
+  const char* name;
+  const char* usage;    // one line: "NAME ARGS..."
+  const char* summary;  // one line: what it does
+  CommandFn run;
+};
+
+bool register_command(const Command& command);
+const std::vector<Command>& commands();
+
+}  // namespace scalehp::cli
+
+#define SCALEHP_COMMAND(name, usage, summary, fn)              \
+  static const bool scalehp_registered_##name =                \
+      ::scalehp::cli::register_command({#name, usage, summary, fn})
