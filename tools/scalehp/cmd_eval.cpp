@@ -1,0 +1,108 @@
+// `scalehp eval`: the FreiHAND evaluation protocol (SPEC §7).
+//
+//   scalehp eval --gt-xyz GT.json --pred-xyz PRED.json [--gt-K K.json]
+//                [--gt-boxes B.json --pred-boxes P.json] [--json]
+//
+// compares prediction files with ground-truth files. Every mode of this command
+// (this one, or one that runs a model over a dataset) only feeds samples to a
+// MetricAccumulator (engine/metrics.h) and prints its summary with report().
+#include <cstdio>
+#include <string>
+#include <vector>
+
+#include "command.h"
+#include "error.h"
+#include "hand_json.h"
+#include "metrics.h"
+
+namespace scalehp::cli {
+namespace {
+
+const char kEvalHelp[] =
+    "usage: scalehp eval --gt-xyz GT.json --pred-xyz PRED.json [--gt-K K.json]\n"
+    "                    [--gt-boxes B.json --pred-boxes P.json] [--json]\n\n"
+    "FreiHAND-protocol metrics (CS-, R-, PA-MPJPE, root errors, AUC over 0-50 mm, scale L1 of\n"
+    "the IMR bone length; with --gt-K the 2D error in pixels; with boxes the detection recall\n"
+    "at IoU 0.5). GT.json and PRED.json are lists of 21x3 joints in metres, one per sample;\n"
+    "PRED.json may also be FreiHAND's [xyz_list, verts_list] submission. K.json is a list of\n"
+    "3x3 intrinsics, box files a list per sample of [x0, y0, x1, y1] boxes.\n"
+    "Prints a table, or with --json one JSON object.\n";
+
+struct EvalOptions {
+  std::string gt_xyz, pred_xyz, gt_K, gt_boxes, pred_boxes;
+  bool json = false;
+};
+
+EvalOptions parse_options(const std::vector<std::string>& args) {
+  EvalOptions o;
+  for (std::size_t i = 0; i < args.size(); ++i) {
+    const std::string& a = args[i];
+    auto value = [&](std::string& into) {
+      if (i + 1 >= args.size()) throw InputError(a + " needs a file argument");
+      into = args[++i];
+    };
+    if (a == "--json") o.json = true;
+    else if (a == "--gt-xyz") value(o.gt_xyz);
+    else if (a == "--pred-xyz") value(o.pred_xyz);
+    else if (a == "--gt-K") value(o.gt_K);
+    else if (a == "--gt-boxes") value(o.gt_boxes);
+    else if (a == "--pred-boxes") value(o.pred_boxes);
+    else throw InputError("unknown argument '" + a + "' (see scalehp eval --help)");
+  }
+  if (o.gt_xyz.empty() || o.pred_xyz.empty()) throw InputError("needs --gt-xyz GT.json and --pred-xyz PRED.json");
+  if (o.gt_boxes.empty() != o.pred_boxes.empty()) throw InputError("--gt-boxes and --pred-boxes go together");
+  return o;
+}
+
+void require_count(std::size_t got, std::size_t want, const std::string& file, const std::string& gt_file) {
+  if (got != want)
+    throw InputError(file + ": has " + std::to_string(got) + " samples but " + gt_file + " has " +
+                     std::to_string(want));
+}
+
+// Prediction files against ground-truth files.
+void eval_prediction_files(const EvalOptions& o, MetricAccumulator& acc) {
+  const std::vector<Joints3d> gt = json_io::load_xyz_list(o.gt_xyz, /*allow_submission=*/false);
+  const std::vector<Joints3d> pred = json_io::load_xyz_list(o.pred_xyz, /*allow_submission=*/true);
+  require_count(pred.size(), gt.size(), o.pred_xyz, o.gt_xyz);
+  std::vector<Intrinsics<double>> Ks;
+  if (!o.gt_K.empty()) {
+    Ks = json_io::load_K_list(o.gt_K);
+    require_count(Ks.size(), gt.size(), o.gt_K, o.gt_xyz);
+  }
+  for (std::size_t i = 0; i < gt.size(); ++i) {
+    acc.add_pose(gt[i], pred[i]);
+    acc.add_scale(imr_scale(gt[i]), imr_scale(pred[i]));
+    if (!Ks.empty()) acc.add_projection(Ks[i], gt[i], pred[i]);
+  }
+  if (!o.gt_boxes.empty()) {
+    const auto gt_boxes = json_io::load_box_lists(o.gt_boxes);
+    const auto pred_boxes = json_io::load_box_lists(o.pred_boxes);
+    require_count(pred_boxes.size(), gt_boxes.size(), o.pred_boxes, o.gt_boxes);
+    for (std::size_t i = 0; i < gt_boxes.size(); ++i) acc.add_detections(gt_boxes[i], pred_boxes[i]);
+  }
+}
+
+void report(const MetricSummary& s, bool json) {
+  if (json) std::printf("%s\n", summary_json(s).dump().c_str());
+  else std::fputs(summary_table(s).c_str(), stdout);
+}
+
+int run_eval(const std::vector<std::string>& args) {
+  if (args.size() == 1 && (args[0] == "--help" || args[0] == "-h")) {
+    std::fputs(kEvalHelp, stdout);
+    return 0;
+  }
+  const EvalOptions o = parse_options(args);
+  MetricAccumulator acc;
+  eval_prediction_files(o, acc);
+  report(acc.summary(), o.json);
+  return 0;
+}
+
+}  // namespace
+}  // namespace scalehp::cli
+
+SCALEHP_COMMAND(eval, "eval --gt-xyz GT.json --pred-xyz PRED.json [--gt-K K.json] [--json]",
+                "FreiHAND-protocol metrics of predicted against ground-truth joints",
+                scalehp::cli::run_eval);
