@@ -59,8 +59,9 @@ nlohmann::json load_file(const std::string& path) {
   text << in.rdbuf();
   try {
     return nlohmann::json::parse(text.str());
-  } catch (const nlohmann::json::parse_error& e) {
-    // nlohmann's message starts with "[json.exception.parse_error.101] parse error at ...".
+  } catch (const nlohmann::json::exception& e) {
+    // Parse errors and number overflow ("1e999"); nlohmann's message starts
+    // with "[json.exception.parse_error.101] ".
     std::string msg = e.what();
     const auto pos = msg.find("] ");
     if (pos != std::string::npos) msg = msg.substr(pos + 2);

@@ -239,7 +239,7 @@ std::string summary_table(const MetricSummary& s) {
   std::string out;
   char line[160];
   auto row = [&](const char* name, double value, const char* unit) {
-    std::snprintf(line, sizeof line, "  %-26s %10.3f %s\n", name, value, unit);
+    std::snprintf(line, sizeof line, *unit ? "  %-26s %10.3f %s\n" : "  %-26s %10.3f%s\n", name, value, unit);
     out += line;
   };
   std::snprintf(line, sizeof line, "FreiHAND-protocol evaluation, %zu samples\n", s.count);

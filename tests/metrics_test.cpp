@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <fstream>
 #include <random>
 
 #include <Eigen/Eigenvalues>
@@ -244,6 +245,43 @@ TEST(Metrics, SummaryJsonHasTheDocumentedKeys) {
   EXPECT_NEAR(j["root_abs_y_mm"].get<double>(), 2.0, 1e-12);
   EXPECT_EQ(j["count"], 1);
   EXPECT_NE(summary_table(acc.summary()).find("CS-MPJPE"), std::string::npos);
+}
+
+// tests/data/metrics_cases.json holds metrics computed with scipy exactly as
+// FreiHAND's eval.py does (tests/data/gen_metrics_cases.py): an exact
+// similarity, a mirrored hand, a pure translation and noisy predictions.
+// Bound 1e-12 m: both sides are float64; only the SVD routine differs.
+TEST(Metrics, MatchesFreihandsEvalPyOnSharedCases) {
+  std::ifstream f(SCALEHP_TEST_DATA "/metrics_cases.json");
+  ASSERT_TRUE(f) << "missing tests/data/metrics_cases.json";
+  const nlohmann::json doc = nlohmann::json::parse(f);
+  ASSERT_EQ(doc["format"], "scalehp.metrics_cases.v1");
+  auto joints = [](const nlohmann::json& j) {
+    Joints3d m;
+    for (int r = 0; r < kNumJoints; ++r)
+      for (int c = 0; c < 3; ++c) m(r, c) = j[r][c].get<double>();
+    return m;
+  };
+  const auto& e = doc["expected"];
+  MetricAccumulator acc;
+  for (std::size_t i = 0; i < doc["gt"].size(); ++i) {
+    const Joints3d gt = joints(doc["gt"][i]), pred = joints(doc["pred"][i]);
+    EXPECT_NEAR(pose_errors(gt, pred).pa_mpjpe, e["pa_per_sample"][i].get<double>(), 1e-12) << "sample " << i;
+    acc.add_pose(gt, pred);
+  }
+  const MetricSummary s = acc.summary();
+  EXPECT_NEAR(s.cs_mpjpe, e["cs_mpjpe"].get<double>(), 1e-12);
+  EXPECT_NEAR(s.r_mpjpe, e["r_mpjpe"].get<double>(), 1e-12);
+  EXPECT_NEAR(s.pa_mpjpe, e["pa_mpjpe"].get<double>(), 1e-12);
+  EXPECT_NEAR(s.root_l2, e["root_l2"].get<double>(), 1e-12);
+  for (int k = 0; k < 3; ++k) EXPECT_NEAR(s.root_abs[k], e["root_abs"][k].get<double>(), 1e-12);
+  EXPECT_NEAR(s.auc_cs, e["auc_cs"].get<double>(), 1e-12);
+  EXPECT_NEAR(s.auc_r, e["auc_r"].get<double>(), 1e-12);
+  EXPECT_NEAR(s.auc_pa, e["auc_pa"].get<double>(), 1e-12);
+  for (int k = 0; k < kPckSteps; ++k) {
+    EXPECT_NEAR(s.pck_cs[k], e["pck_cs"][k].get<double>(), 1e-12) << k;
+    EXPECT_NEAR(s.pck_pa[k], e["pck_pa"][k].get<double>(), 1e-12) << k;
+  }
 }
 
 }  // namespace

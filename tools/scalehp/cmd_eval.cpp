@@ -103,6 +103,6 @@ int run_eval(const std::vector<std::string>& args) {
 }  // namespace
 }  // namespace scalehp::cli
 
-SCALEHP_COMMAND(eval, "eval --gt-xyz GT.json --pred-xyz PRED.json [--gt-K K.json] [--json]",
+SCALEHP_COMMAND(eval, "eval --gt-xyz GT --pred-xyz PRED [--gt-K K] [--json] ...",
                 "FreiHAND-protocol metrics of predicted against ground-truth joints",
                 scalehp::cli::run_eval);
