@@ -39,7 +39,7 @@ Joints3d procrustes_align(const Joints3d& gt, const Joints3d& pred) {
   b /= norm_pred;
   // scipy.linalg.orthogonal_procrustes(a, b): R = U V^T with U S V^T = a^T b,
   // scale = sum(S); R may be a reflection (eval.py does not fix it).
-  const Eigen::Matrix3d m = a.transpose() * b;
+  const Eigen::Matrix3d m = a.transpose().lazyProduct(b);  // small: no blocked GEMM
   Eigen::JacobiSVD<Eigen::Matrix3d> svd(m, Eigen::ComputeFullU | Eigen::ComputeFullV);
   const Eigen::Matrix3d R = svd.matrixU() * svd.matrixV().transpose();
   const double scale = svd.singularValues().sum();

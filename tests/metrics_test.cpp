@@ -29,7 +29,7 @@ Joints3d procrustes_by_polar(const Joints3d& gt, const Joints3d& pred) {
   const double na = a.norm() + 1e-8, nb = b.norm() + 1e-8;
   a /= na;
   b /= nb;
-  const Eigen::Matrix3d M = a.transpose() * b;
+  const Eigen::Matrix3d M = a.transpose().lazyProduct(b);
   Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> es(M.transpose() * M);
   const Eigen::Matrix3d R = M * es.operatorInverseSqrt();
   const double scale = es.operatorSqrt().trace();
@@ -134,7 +134,7 @@ TEST(Metrics, ReflectionIsNotFixedAsInFreihand) {
   EXPECT_GT(pose_errors(gt, mirrored).r_mpjpe, 1e-3);
   // A rotation-only fit (det +1) could not do that for a non-planar hand.
   const Eigen::RowVector3d mg = gt.colwise().mean(), mp = mirrored.colwise().mean();
-  const Eigen::Matrix3d M = (gt.rowwise() - mg).transpose() * (mirrored.rowwise() - mp);
+  const Eigen::Matrix3d M = (gt.rowwise() - mg).transpose().lazyProduct(mirrored.rowwise() - mp);
   Eigen::JacobiSVD<Eigen::Matrix3d> svd(M, Eigen::ComputeFullU | Eigen::ComputeFullV);
   EXPECT_LT((svd.matrixU() * svd.matrixV().transpose()).determinant(), 0.0);
 }

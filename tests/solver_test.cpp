@@ -278,8 +278,12 @@ TEST(Solver, ReproducesTheSharedTestVectors) {
     degenerate += out.degenerate;
     auto close = [&](const Eigen::MatrixXd& got, const Eigen::MatrixXd& want, const char* what) {
       ASSERT_EQ(got.size(), want.size()) << name << " " << what;
-      const double tol = 1e-9 * std::max(1.0, want.cwiseAbs().maxCoeff());
-      EXPECT_LE((got - want).cwiseAbs().maxCoeff(), tol) << name << " " << what;
+      double magnitude = 1.0, err = 0.0;
+      for (Eigen::Index i = 0; i < want.size(); ++i) {
+        magnitude = std::max(magnitude, std::abs(want.data()[i]));
+        err = std::max(err, std::abs(got.data()[i] - want.data()[i]));
+      }
+      EXPECT_LE(err, 1e-9 * magnitude) << name << " " << what;
     };
     close(out.t_norm.transpose(), mat(nlohmann::json::array({e["t_norm"]})), "t_norm");
     close(out.root_cam.transpose(), mat(nlohmann::json::array({e["root_cam"]})), "root_cam");
