@@ -119,6 +119,8 @@ void MetricAccumulator::add_pose(const Joints3d& gt, const Joints3d& pred) {
   require_finite(gt, "ground-truth");
   require_finite(pred, "predicted");
   const PoseErrors e = pose_errors(gt, pred);
+  if (!std::isfinite(e.cs_mpjpe) || !std::isfinite(e.r_mpjpe) || !std::isfinite(e.pa_mpjpe))
+    throw InputError("joint coordinates too large to evaluate (errors overflow)");
   ++count_;
   cs_ += e.cs_mpjpe;
   r_ += e.r_mpjpe;
@@ -155,8 +157,10 @@ void MetricAccumulator::add_2d(const Intrinsics<double>& K, const Joints3d& gt, 
     ++skipped_2d_;
     return;
   }
+  const double err = (pred_2d - project(K, gt)).rowwise().norm().mean();
+  if (!std::isfinite(err)) throw InputError("2D error overflows (joints too large or too close to z = 0)");
   ++count_2d_;
-  err_2d_ += (pred_2d - project(K, gt)).rowwise().norm().mean();
+  err_2d_ += err;
 }
 
 void MetricAccumulator::add_detections(const std::vector<Box>& gt, const std::vector<Box>& pred) {

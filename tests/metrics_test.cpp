@@ -229,6 +229,7 @@ TEST(Metrics, NonFiniteJointsAreAnInputError) {
   EXPECT_THROW(acc.add_pose(bad, gt), InputError);
   EXPECT_THROW(acc.add_scale(0.04, std::numeric_limits<double>::infinity()), InputError);
   EXPECT_THROW(acc.add_projection({-1.0, 500, 320, 240}, gt, gt), InputError);
+  EXPECT_THROW(acc.add_pose(gt, (gt * 1e300).eval()), InputError);  // finite, but errors overflow
   EXPECT_EQ(acc.summary().count, 0u);
 }
 
