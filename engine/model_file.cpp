@@ -1,0 +1,249 @@
+#include "model_file.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <fstream>
+#include <limits>
+#include <nlohmann/json.hpp>
+
+#include "error.h"
+
+namespace scalehp {
+namespace {
+
+// A header larger than this is not a model file of ours (the gdino-swint header
+// is about 100 KiB); refusing it early keeps a corrupt length from allocating.
+constexpr uint64_t kMaxHeaderBytes = 64ull << 20;
+
+[[noreturn]] void fail(const std::string& label, const std::string& what) {
+  throw InputError(label + ": " + what);
+}
+
+DType parse_dtype(const std::string& label, const std::string& name, const std::string& s) {
+  if (s == "F32") return DType::F32;
+  if (s == "F16") return DType::F16;
+  if (s == "BF16") return DType::BF16;
+  if (s == "I32") return DType::I32;
+  if (s == "I64") return DType::I64;
+  fail(label, "tensor " + name + " has dtype " + s + ", expected one of F32, F16, BF16, I32, I64");
+}
+
+uint64_t read_u64le(const uint8_t* p) {
+  uint64_t v = 0;
+  for (int i = 7; i >= 0; --i) v = (v << 8) | p[i];
+  return v;
+}
+
+}  // namespace
+
+const char* dtype_name(DType dtype) {
+  switch (dtype) {
+    case DType::F32: return "F32";
+    case DType::F16: return "F16";
+    case DType::BF16: return "BF16";
+    case DType::I32: return "I32";
+    case DType::I64: return "I64";
+  }
+  return "?";
+}
+
+size_t dtype_size(DType dtype) {
+  switch (dtype) {
+    case DType::F16:
+    case DType::BF16: return 2;
+    case DType::F32:
+    case DType::I32: return 4;
+    case DType::I64: return 8;
+  }
+  return 0;
+}
+
+int64_t TensorInfo::numel() const {
+  int64_t n = 1;
+  for (int64_t d : shape) n *= d;
+  return n;
+}
+
+std::string shape_string(const std::vector<int64_t>& shape) {
+  std::string s = "[";
+  for (size_t i = 0; i < shape.size(); ++i) s += (i ? "," : "") + std::to_string(shape[i]);
+  return s + "]";
+}
+
+float half_to_float(uint16_t h) {
+  const uint32_t sign = uint32_t(h >> 15) << 31;
+  const uint32_t exp = (h >> 10) & 0x1f;
+  const uint32_t mant = h & 0x3ff;
+  float f;
+  if (exp == 0) {
+    f = std::ldexp(float(mant), -24);  // zero and subnormals
+    return sign ? -f : f;
+  }
+  uint32_t bits = exp == 31 ? (sign | 0x7f800000u | (mant << 13))
+                            : (sign | ((exp + 112) << 23) | (mant << 13));
+  std::memcpy(&f, &bits, 4);
+  return f;
+}
+
+float bf16_to_float(uint16_t b) {
+  uint32_t bits = uint32_t(b) << 16;
+  float f;
+  std::memcpy(&f, &bits, 4);
+  return f;
+}
+
+ModelFile ModelFile::open(const std::string& path) {
+  std::ifstream in(path, std::ios::binary | std::ios::ate);
+  if (!in) throw InputError(path + ": cannot open the model file");
+  const std::streamoff size = in.tellg();
+  if (size < 0) throw InputError(path + ": cannot read the model file");
+  std::vector<uint8_t> bytes(static_cast<size_t>(size));
+  in.seekg(0);
+  if (size > 0 && !in.read(reinterpret_cast<char*>(bytes.data()), size))
+    throw InputError(path + ": cannot read the model file");
+  return parse(std::move(bytes), path);
+}
+
+ModelFile ModelFile::parse(std::vector<uint8_t> bytes, const std::string& label) {
+  ModelFile m;
+  m.label_ = label;
+  if (bytes.size() < 8)
+    fail(label, "not a model file: " + std::to_string(bytes.size()) +
+                    " bytes, shorter than the 8-byte header length (truncated or empty?)");
+  const uint64_t header_len = read_u64le(bytes.data());
+  if (header_len < 2 || header_len > kMaxHeaderBytes || header_len > bytes.size() - 8)
+    fail(label, "corrupt or truncated model file: header length " + std::to_string(header_len) +
+                    " does not fit a file of " + std::to_string(bytes.size()) + " bytes");
+  const char* header_begin = reinterpret_cast<const char*>(bytes.data() + 8);
+  nlohmann::json header;
+  try {
+    header = nlohmann::json::parse(header_begin, header_begin + header_len);
+  } catch (const nlohmann::json::exception& e) {
+    fail(label, std::string("corrupt model file: the header is not valid JSON (") + e.what() + ")");
+  }
+  if (!header.is_object()) fail(label, "corrupt model file: the header is not a JSON object");
+  m.data_start_ = 8 + header_len;
+  const size_t data_size = bytes.size() - m.data_start_;
+
+  for (auto it = header.begin(); it != header.end(); ++it) {
+    const std::string& name = it.key();
+    const nlohmann::json& entry = it.value();
+    if (name == "__metadata__") {
+      if (!entry.is_object()) fail(label, "__metadata__ is not a JSON object");
+      for (auto kv = entry.begin(); kv != entry.end(); ++kv) {
+        if (!kv.value().is_string()) fail(label, "metadata " + kv.key() + " is not a string");
+        m.metadata_[kv.key()] = kv.value().get<std::string>();
+      }
+      continue;
+    }
+    if (!entry.is_object() || !entry.contains("dtype") || !entry.contains("shape") ||
+        !entry.contains("data_offsets") || !entry["dtype"].is_string() || !entry["shape"].is_array() ||
+        !entry["data_offsets"].is_array() || entry["data_offsets"].size() != 2)
+      fail(label, "tensor " + name + ": header entry needs dtype, shape and data_offsets [begin, end]");
+    TensorInfo t;
+    t.name = name;
+    t.dtype = parse_dtype(label, name, entry["dtype"].get<std::string>());
+    uint64_t numel = 1;
+    for (const auto& d : entry["shape"]) {
+      if (!d.is_number_unsigned()) fail(label, "tensor " + name + ": shape holds a non-integer or negative size");
+      const uint64_t v = d.get<uint64_t>();
+      if (v != 0 && numel > (uint64_t(1) << 40) / v) fail(label, "tensor " + name + ": shape is absurdly large");
+      numel *= v;
+      t.shape.push_back(static_cast<int64_t>(v));
+    }
+    for (const auto& o : entry["data_offsets"])
+      if (!o.is_number_unsigned()) fail(label, "tensor " + name + ": data_offsets are not non-negative integers");
+    const uint64_t begin = entry["data_offsets"][0].get<uint64_t>();
+    const uint64_t end = entry["data_offsets"][1].get<uint64_t>();
+    if (begin > end || end > data_size)
+      fail(label, "tensor " + name + ": data_offsets [" + std::to_string(begin) + ", " + std::to_string(end) +
+                      "] lie outside the " + std::to_string(data_size) + "-byte data section (truncated file?)");
+    if (end - begin != numel * dtype_size(t.dtype))
+      fail(label, "tensor " + name + ": " + std::to_string(end - begin) + " bytes for shape " +
+                      shape_string(t.shape) + " of " + dtype_name(t.dtype) + ", expected " +
+                      std::to_string(numel * dtype_size(t.dtype)));
+    t.begin = begin;
+    t.end = end;
+    m.tensors_.emplace(name, std::move(t));
+  }
+
+  // Tensors must not overlap (two names aliasing the same bytes is a corrupt file).
+  std::vector<const TensorInfo*> by_offset;
+  for (const auto& kv : m.tensors_) by_offset.push_back(&kv.second);
+  std::sort(by_offset.begin(), by_offset.end(),
+            [](const TensorInfo* a, const TensorInfo* b) { return a->begin < b->begin; });
+  for (size_t i = 1; i < by_offset.size(); ++i)
+    if (by_offset[i]->begin < by_offset[i - 1]->end)
+      fail(label, "tensors " + by_offset[i - 1]->name + " and " + by_offset[i]->name + " overlap");
+  m.bytes_ = std::move(bytes);
+  return m;
+}
+
+const std::string& ModelFile::metadata(const std::string& key) const {
+  auto it = metadata_.find(key);
+  if (it == metadata_.end()) fail(label_, "metadata " + key + " is missing");
+  return it->second;
+}
+
+std::vector<std::string> ModelFile::names() const {
+  std::vector<std::string> out;
+  for (const auto& kv : tensors_) out.push_back(kv.first);
+  return out;
+}
+
+const TensorInfo& ModelFile::info(const std::string& name) const {
+  auto it = tensors_.find(name);
+  if (it == tensors_.end()) fail(label_, "tensor " + name + " is missing");
+  return it->second;
+}
+
+void ModelFile::expect_shape(const TensorInfo& t, const std::vector<int64_t>& shape) const {
+  if (t.shape != shape)
+    fail(label_, "tensor " + t.name + " has shape " + shape_string(t.shape) + ", expected " + shape_string(shape));
+}
+
+std::vector<float> ModelFile::floats(const std::string& name, const std::vector<int64_t>& shape) const {
+  const TensorInfo& t = info(name);
+  expect_shape(t, shape);
+  const size_t n = static_cast<size_t>(t.numel());
+  std::vector<float> out(n);
+  const uint8_t* p = data(t);
+  switch (t.dtype) {
+    case DType::F32: std::memcpy(out.data(), p, n * 4); break;
+    case DType::F16:
+    case DType::BF16:
+      for (size_t i = 0; i < n; ++i) {
+        const uint16_t v = uint16_t(p[2 * i] | (p[2 * i + 1] << 8));
+        out[i] = t.dtype == DType::F16 ? half_to_float(v) : bf16_to_float(v);
+      }
+      break;
+    default: fail(label_, "tensor " + name + " has dtype " + dtype_name(t.dtype) + ", expected a float type");
+  }
+  for (size_t i = 0; i < n; ++i)
+    if (!std::isfinite(out[i]))
+      fail(label_, "tensor " + name + " holds a non-finite value at flat index " + std::to_string(i));
+  return out;
+}
+
+std::vector<int64_t> ModelFile::ints(const std::string& name, const std::vector<int64_t>& shape) const {
+  const TensorInfo& t = info(name);
+  expect_shape(t, shape);
+  const size_t n = static_cast<size_t>(t.numel());
+  std::vector<int64_t> out(n);
+  const uint8_t* p = data(t);
+  if (t.dtype == DType::I64) {
+    std::memcpy(out.data(), p, n * 8);
+  } else if (t.dtype == DType::I32) {
+    for (size_t i = 0; i < n; ++i) {
+      int32_t v;
+      std::memcpy(&v, p + 4 * i, 4);
+      out[i] = v;
+    }
+  } else {
+    fail(label_, "tensor " + name + " has dtype " + dtype_name(t.dtype) + ", expected I32 or I64");
+  }
+  return out;
+}
+
+}  // namespace scalehp

@@ -1,0 +1,67 @@
+#pragma once
+// Reading a model file: the safetensors layout of SPEC §8 (8-byte little-endian
+// header length, JSON header, raw little-endian data). The file is untrusted
+// input: the header length, every entry's dtype, shape and data offsets are
+// checked against the file before anything is used, and a tensor that is
+// missing, has another shape, or holds a NaN or infinity is an InputError that
+// names the file and the tensor.
+#include <cstdint>
+#include <map>
+#include <string>
+#include <vector>
+
+namespace scalehp {
+
+enum class DType { F32, F16, BF16, I32, I64 };
+
+const char* dtype_name(DType dtype);
+size_t dtype_size(DType dtype);
+
+struct TensorInfo {
+  std::string name;
+  DType dtype = DType::F32;
+  std::vector<int64_t> shape;
+  size_t begin = 0;  // byte offsets into the data section
+  size_t end = 0;
+  int64_t numel() const;
+};
+
+std::string shape_string(const std::vector<int64_t>& shape);  // "[256,2048]"
+
+class ModelFile {
+ public:
+  // Reads and checks a whole file. `label` names it in errors (usually the path).
+  static ModelFile open(const std::string& path);
+  static ModelFile parse(std::vector<uint8_t> bytes, const std::string& label);
+
+  const std::string& label() const { return label_; }
+  const std::map<std::string, std::string>& metadata() const { return metadata_; }
+  // Metadata value, or an InputError naming the key when it is absent.
+  const std::string& metadata(const std::string& key) const;
+
+  bool has(const std::string& name) const { return tensors_.count(name) != 0; }
+  std::vector<std::string> names() const;
+  const TensorInfo& info(const std::string& name) const;
+
+  // The tensor as float32 (F16 and BF16 are widened), checked to have exactly
+  // `shape` and only finite values.
+  std::vector<float> floats(const std::string& name, const std::vector<int64_t>& shape) const;
+  // The tensor as int64 (I32 and I64 accepted), checked to have exactly `shape`.
+  std::vector<int64_t> ints(const std::string& name, const std::vector<int64_t>& shape) const;
+
+ private:
+  const uint8_t* data(const TensorInfo& t) const { return bytes_.data() + data_start_ + t.begin; }
+  void expect_shape(const TensorInfo& t, const std::vector<int64_t>& shape) const;
+
+  std::string label_;
+  std::vector<uint8_t> bytes_;
+  size_t data_start_ = 0;
+  std::map<std::string, TensorInfo> tensors_;
+  std::map<std::string, std::string> metadata_;
+};
+
+// IEEE half and bfloat16 to float.
+float half_to_float(uint16_t h);
+float bf16_to_float(uint16_t b);
+
+}  // namespace scalehp

@@ -1,0 +1,156 @@
+// The model-file reader against well-formed and damaged files built in memory.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstring>
+#include <nlohmann/json.hpp>
+#include <random>
+
+#include "error.h"
+#include "model_file.h"
+
+namespace {
+
+using scalehp::InputError;
+using scalehp::ModelFile;
+
+struct Entry {
+  std::string name, dtype;
+  std::vector<int64_t> shape;
+  std::vector<uint8_t> bytes;
+};
+
+std::vector<uint8_t> floats_bytes(const std::vector<float>& v) {
+  std::vector<uint8_t> b(v.size() * 4);
+  std::memcpy(b.data(), v.data(), b.size());
+  return b;
+}
+
+// Writes entries back to back in the safetensors layout.
+std::vector<uint8_t> build(const std::vector<Entry>& entries, nlohmann::json metadata = {{"scalehp.format", "1"}}) {
+  nlohmann::json header;
+  header["__metadata__"] = metadata;
+  size_t off = 0;
+  for (const Entry& e : entries) {
+    header[e.name] = {{"dtype", e.dtype}, {"shape", e.shape}, {"data_offsets", {off, off + e.bytes.size()}}};
+    off += e.bytes.size();
+  }
+  const std::string h = header.dump();
+  std::vector<uint8_t> out(8);
+  for (int i = 0; i < 8; ++i) out[i] = uint8_t((uint64_t(h.size()) >> (8 * i)) & 0xff);
+  out.insert(out.end(), h.begin(), h.end());
+  for (const Entry& e : entries) out.insert(out.end(), e.bytes.begin(), e.bytes.end());
+  return out;
+}
+
+std::string error_of(const std::vector<uint8_t>& bytes, const std::string& name = "",
+                     std::vector<int64_t> shape = {}) {
+  try {
+    ModelFile m = ModelFile::parse(bytes, "m.safetensors");
+    if (!name.empty()) m.floats(name, shape);
+  } catch (const InputError& e) {
+    return e.what();
+  }
+  return "";
+}
+
+std::vector<float> random_floats(size_t n, unsigned seed) {
+  std::mt19937 rng(seed);
+  std::uniform_real_distribution<float> u(-2.f, 2.f);
+  std::vector<float> v(n);
+  for (float& x : v) x = u(rng);
+  return v;
+}
+
+TEST(ModelFile, ReadsF32F16AndIntsWithMetadata) {
+  const auto w = random_floats(6 * 5, 1);
+  // 1.0, -2.0, 0.5, 65504 (largest half), 2^-24 (smallest subnormal) as IEEE halves.
+  const uint16_t halves[] = {0x3c00, 0xc000, 0x3800, 0x7bff, 0x0001};
+  std::vector<uint8_t> hb(sizeof(halves));
+  std::memcpy(hb.data(), halves, sizeof(halves));
+  std::vector<uint8_t> ib(3 * 8);
+  const int64_t ints[] = {101, 2192, -7};
+  std::memcpy(ib.data(), ints, sizeof(ints));
+  const auto bytes = build({{"a.weight", "F32", {6, 5}, floats_bytes(w)},
+                            {"h", "F16", {5}, hb},
+                            {"ids", "I64", {3}, ib}},
+                           {{"scalehp.format", "1"}, {"scalehp.config", "{\"hidden\": 64}"}});
+  ModelFile m = ModelFile::parse(bytes, "m.safetensors");
+  EXPECT_EQ(m.metadata("scalehp.format"), "1");
+  EXPECT_EQ(m.names().size(), 3u);
+  EXPECT_EQ(m.floats("a.weight", {6, 5}), w);
+  const auto h = m.floats("h", {5});
+  EXPECT_EQ(h[0], 1.0f);
+  EXPECT_EQ(h[1], -2.0f);
+  EXPECT_EQ(h[2], 0.5f);
+  EXPECT_EQ(h[3], 65504.0f);
+  EXPECT_EQ(h[4], std::ldexp(1.0f, -24));
+  EXPECT_EQ(m.ints("ids", {3}), std::vector<int64_t>({101, 2192, -7}));
+}
+
+TEST(ModelFile, NamesTheTensorOnWrongShapeMissingOrNaN) {
+  auto w = random_floats(4 * 3, 2);
+  const auto good = build({{"transformer.level_embed", "F32", {4, 3}, floats_bytes(w)}});
+  EXPECT_EQ(error_of(good, "transformer.level_embed", {3, 4}),
+            "m.safetensors: tensor transformer.level_embed has shape [4,3], expected [3,4]");
+  EXPECT_EQ(error_of(good, "transformer.tgt_embed", {4}), "m.safetensors: tensor transformer.tgt_embed is missing");
+  w[7] = std::nanf("");
+  EXPECT_NE(error_of(build({{"x", "F32", {12}, floats_bytes(w)}}), "x", {12}).find("non-finite value at flat index 7"),
+            std::string::npos);
+  EXPECT_EQ(error_of(good), "");
+  EXPECT_THROW(ModelFile::parse(good, "m").metadata("scalehp.config"), InputError);
+}
+
+TEST(ModelFile, RefusesEveryKindOfDamage) {
+  const auto w = floats_bytes(random_floats(8, 3));
+  const auto good = build({{"a", "F32", {2, 4}, w}, {"b", "F32", {8}, w}});
+  ASSERT_EQ(error_of(good), "");
+
+  // Empty, shorter than the length field, and every truncation of the file.
+  EXPECT_NE(error_of({}).find("shorter than the 8-byte header length"), std::string::npos);
+  for (size_t cut = 0; cut < good.size(); cut += 7) {
+    std::vector<uint8_t> t(good.begin(), good.begin() + cut);
+    EXPECT_NE(error_of(t), "") << "truncated to " << cut << " bytes";
+  }
+  // A header length that points past the end.
+  auto bad_len = good;
+  bad_len[5] = 0x7f;
+  EXPECT_NE(error_of(bad_len).find("header length"), std::string::npos);
+  // A header that is not JSON.
+  auto not_json = good;
+  not_json[8] = '#';
+  EXPECT_NE(error_of(not_json).find("not valid JSON"), std::string::npos);
+  // Unknown dtype, size mismatch, overlapping tensors, negative shape.
+  EXPECT_NE(error_of(build({{"a", "F64", {2}, w}})).find("dtype F64"), std::string::npos);
+  EXPECT_NE(error_of(build({{"a", "F32", {3, 4}, w}})).find("expected 48"), std::string::npos);
+  {
+    nlohmann::json header = {{"a", {{"dtype", "F32"}, {"shape", {4}}, {"data_offsets", {0, 16}}}},
+                             {"b", {{"dtype", "F32"}, {"shape", {4}}, {"data_offsets", {8, 24}}}}};
+    const std::string h = header.dump();
+    std::vector<uint8_t> bytes(8, 0);
+    bytes[0] = uint8_t(h.size());
+    bytes.insert(bytes.end(), h.begin(), h.end());
+    bytes.insert(bytes.end(), 32, 0);
+    EXPECT_NE(error_of(bytes).find("overlap"), std::string::npos);
+  }
+  {
+    nlohmann::json header = {{"a", {{"dtype", "F32"}, {"shape", {-1}}, {"data_offsets", {0, 4}}}}};
+    const std::string h = header.dump();
+    std::vector<uint8_t> bytes(8, 0);
+    bytes[0] = uint8_t(h.size());
+    bytes.insert(bytes.end(), h.begin(), h.end());
+    bytes.insert(bytes.end(), 4, 0);
+    EXPECT_NE(error_of(bytes).find("negative"), std::string::npos);
+  }
+}
+
+TEST(ModelFile, OpenReportsMissingFile) {
+  try {
+    ModelFile::open("/nonexistent/model.safetensors");
+    FAIL() << "expected an InputError";
+  } catch (const InputError& e) {
+    EXPECT_STREQ(e.what(), "/nonexistent/model.safetensors: cannot open the model file");
+  }
+}
+
+}  // namespace
