@@ -1,0 +1,167 @@
+#include "image.h"
+
+#include <algorithm>
+#include <cmath>
+#include <fstream>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "error.h"
+
+namespace scalehp {
+namespace {
+
+const float kMean[3] = {0.485f, 0.456f, 0.406f};
+const float kStd[3] = {0.229f, 0.224f, 0.225f};
+
+bool is_jpeg(const std::vector<uint8_t>& b) { return b.size() >= 3 && b[0] == 0xff && b[1] == 0xd8 && b[2] == 0xff; }
+
+// libjpeg decodes a truncated file into a grey-filled image with only a warning;
+// a JPEG must end with its EOI marker (trailing padding after it is tolerated).
+bool jpeg_has_end_marker(const std::vector<uint8_t>& b) {
+  const size_t from = b.size() > 4096 ? b.size() - 4096 : 2;
+  for (size_t i = b.size() - 1; i > from; --i)
+    if (b[i - 1] == 0xff && b[i] == 0xd9) return true;
+  return false;
+}
+
+}  // namespace
+
+RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& label, DecodeNotes* notes) {
+  if (bytes.empty()) throw InputError(label + ": the image file is empty");
+  if (is_jpeg(bytes) && !jpeg_has_end_marker(bytes))
+    throw InputError(label + ": truncated JPEG (no end-of-image marker)");
+  // Read the size first so that a huge image is refused before it is decoded.
+  cv::Mat raw(1, static_cast<int>(bytes.size()), CV_8UC1, const_cast<uint8_t*>(bytes.data()));
+  cv::Mat img;
+  try {
+    img = cv::imdecode(raw, cv::IMREAD_UNCHANGED);
+  } catch (const cv::Exception& e) {
+    throw InputError(label + ": cannot decode the image (" + e.msg + ")");
+  }
+  if (img.empty()) throw InputError(label + ": not an image OpenCV can decode, or a corrupt/truncated one");
+  if (int64_t(img.cols) * img.rows > kMaxImagePixels)
+    throw InputError(label + ": " + std::to_string(img.cols) + "x" + std::to_string(img.rows) +
+                     " pixels is more than the " + std::to_string(kMaxImagePixels) + " this tool accepts");
+  if (img.dims != 2 || img.cols < 1 || img.rows < 1) throw InputError(label + ": the image has no pixels");
+  auto note = [&](const std::string& s) {
+    if (notes) notes->conversions.push_back(s);
+  };
+  if (img.depth() == CV_16U) {
+    img.convertTo(img, CV_8U, 1.0 / 257.0);
+    note("16-bit samples scaled to 8 bits");
+  } else if (img.depth() == CV_32F) {
+    img.convertTo(img, CV_8U, 255.0);
+    note("floating-point samples scaled to 8 bits");
+  } else if (img.depth() != CV_8U) {
+    throw InputError(label + ": unsupported sample type (only 8-bit, 16-bit and float images)");
+  }
+  cv::Mat rgb;
+  switch (img.channels()) {
+    case 1:
+      cv::cvtColor(img, rgb, cv::COLOR_GRAY2RGB);
+      note("grayscale replicated to RGB");
+      break;
+    case 3: cv::cvtColor(img, rgb, cv::COLOR_BGR2RGB); break;
+    case 4:
+      cv::cvtColor(img, rgb, cv::COLOR_BGRA2RGB);
+      note("alpha channel dropped");
+      break;
+    default: throw InputError(label + ": " + std::to_string(img.channels()) + "-channel images are not supported");
+  }
+  RgbImage out;
+  out.width = rgb.cols;
+  out.height = rgb.rows;
+  out.rgb.resize(size_t(out.width) * out.height * 3);
+  for (int y = 0; y < rgb.rows; ++y)
+    std::copy(rgb.ptr<uint8_t>(y), rgb.ptr<uint8_t>(y) + size_t(rgb.cols) * 3, out.rgb.data() + size_t(y) * rgb.cols * 3);
+  return out;
+}
+
+RgbImage load_image(const std::string& path, DecodeNotes* notes) {
+  std::ifstream in(path, std::ios::binary | std::ios::ate);
+  if (!in) throw InputError(path + ": cannot open the image file");
+  const std::streamoff size = in.tellg();
+  if (size < 0) throw InputError(path + ": cannot read the image file");
+  std::vector<uint8_t> bytes(static_cast<size_t>(size));
+  in.seekg(0);
+  if (size > 0 && !in.read(reinterpret_cast<char*>(bytes.data()), size))
+    throw InputError(path + ": cannot read the image file");
+  return decode_image(bytes, path, notes);
+}
+
+void check_intrinsics(const Intrinsics& K, int width, int height, const std::string& label) {
+  auto bad = [&](const std::string& what) { throw InputError(label + ": " + what); };
+  if (!std::isfinite(K.fx) || !std::isfinite(K.fy) || !std::isfinite(K.cx) || !std::isfinite(K.cy))
+    bad("intrinsics must be finite numbers");
+  if (K.fx <= 0 || K.fy <= 0) bad("focal lengths fx, fy must be positive");
+  if (K.cx < -width || K.cx > 2.0 * width || K.cy < -height || K.cy > 2.0 * height)
+    bad("principal point (" + std::to_string(K.cx) + ", " + std::to_string(K.cy) + ") lies far outside the " +
+        std::to_string(width) + "x" + std::to_string(height) + " image");
+}
+
+void resized_size(int width, int height, int long_edge, int* out_width, int* out_height) {
+  if (long_edge < 1) throw InputError("input long edge must be positive");
+  const int long_side = std::max(width, height);
+  const double r = double(long_edge) / long_side;
+  const int w = width >= height ? long_edge : std::max(1, int(std::lround(width * r)));
+  const int h = height > width ? long_edge : std::max(1, int(std::lround(height * r)));
+  *out_width = w;
+  *out_height = h;
+}
+
+NetworkInput preprocess(const RgbImage& image, int long_edge) {
+  NetworkInput out;
+  resized_size(image.width, image.height, long_edge, &out.width, &out.height);
+  out.scale_x = double(out.width) / image.width;
+  out.scale_y = double(out.height) / image.height;
+  // Source coordinate of each destination pixel centre: (d + 0.5) · in/out − 0.5,
+  // clamped to the first pixel below (the align_corners=False convention).
+  auto taps = [](int in, int outn, std::vector<int>& i0, std::vector<int>& i1, std::vector<float>& w1) {
+    const float ratio = float(in) / float(outn);
+    i0.resize(outn), i1.resize(outn), w1.resize(outn);
+    for (int d = 0; d < outn; ++d) {
+      float s = std::max((d + 0.5f) * ratio - 0.5f, 0.0f);
+      int a = std::min(int(s), in - 1);
+      i0[d] = a;
+      i1[d] = std::min(a + 1, in - 1);
+      w1[d] = s - a;
+    }
+  };
+  std::vector<int> x0, x1, y0, y1;
+  std::vector<float> wx, wy;
+  taps(image.width, out.width, x0, x1, wx);
+  taps(image.height, out.height, y0, y1, wy);
+  const size_t plane = size_t(out.width) * out.height;
+  out.chw.resize(3 * plane);
+  const uint8_t* src = image.rgb.data();
+  const size_t stride = size_t(image.width) * 3;
+  for (int y = 0; y < out.height; ++y) {
+    const uint8_t* r0 = src + y0[y] * stride;
+    const uint8_t* r1 = src + y1[y] * stride;
+    const float b = wy[y];
+    for (int x = 0; x < out.width; ++x) {
+      const float a = wx[x];
+      for (int c = 0; c < 3; ++c) {
+        const float p00 = r0[x0[x] * 3 + c] / 255.0f, p01 = r0[x1[x] * 3 + c] / 255.0f;
+        const float p10 = r1[x0[x] * 3 + c] / 255.0f, p11 = r1[x1[x] * 3 + c] / 255.0f;
+        const float top = p00 + a * (p01 - p00);
+        const float bottom = p10 + a * (p11 - p10);
+        const float v = top + b * (bottom - top);
+        out.chw[c * plane + size_t(y) * out.width + x] = (v - kMean[c]) / kStd[c];
+      }
+    }
+  }
+  return out;
+}
+
+Intrinsics resize_intrinsics(const Intrinsics& K, double sx, double sy) {
+  return {K.fx * sx, K.fy * sy, (K.cx + 0.5) * sx - 0.5, (K.cy + 0.5) * sy - 0.5};
+}
+
+void to_original_pixels(double sx, double sy, double* u, double* v) {
+  *u = (*u + 0.5) / sx - 0.5;
+  *v = (*v + 0.5) / sy - 0.5;
+}
+
+}  // namespace scalehp

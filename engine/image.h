@@ -1,0 +1,63 @@
+#pragma once
+// Images in, network input out (SPEC §2): decoding with every kind of bad file
+// refused by name, the long-edge resize, ImageNet normalization, and the
+// intrinsics of the resized image under the pixel-centre convention.
+#include <cstdint>
+#include <string>
+#include <vector>
+
+namespace scalehp {
+
+// 8-bit RGB, row-major, interleaved.
+struct RgbImage {
+  int width = 0;
+  int height = 0;
+  std::vector<uint8_t> rgb;  // width * height * 3
+};
+
+// Images with more pixels than this are refused: the network never needs them
+// (it resizes to a long edge of at most a few thousand pixels) and decoding one
+// would take gigabytes.
+constexpr int64_t kMaxImagePixels = 100'000'000;
+
+struct DecodeNotes {
+  std::vector<std::string> conversions;  // e.g. "16-bit samples scaled to 8 bits"
+};
+
+// Decodes JPEG, PNG, BMP, ... with OpenCV. Grayscale is replicated to RGB, an
+// alpha channel is dropped and 16-bit samples are scaled to 8 bits (each said in
+// `notes`). Missing, empty, corrupt or truncated files and images over
+// kMaxImagePixels throw InputError naming `label`.
+RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& label, DecodeNotes* notes = nullptr);
+RgbImage load_image(const std::string& path, DecodeNotes* notes = nullptr);
+
+struct Intrinsics {
+  double fx = 0, fy = 0, cx = 0, cy = 0;
+};
+
+// Refuses non-finite or non-positive focal lengths and a principal point that
+// is not finite or lies absurdly far outside the image (more than one image size
+// beyond its border), naming `label`.
+void check_intrinsics(const Intrinsics& K, int width, int height, const std::string& label);
+
+// The network input: CHW float32, ImageNet-normalized, resized so that the long
+// edge is `long_edge` (bilinear, half-pixel centres, no antialiasing, computed
+// in float from the 8-bit values divided by 255).
+struct NetworkInput {
+  int width = 0;
+  int height = 0;
+  std::vector<float> chw;  // 3 * height * width
+  double scale_x = 1, scale_y = 1;  // resized / original size per axis
+};
+
+// Size of the resized image: the long edge becomes `long_edge`, the short edge
+// keeps the aspect ratio (rounded to the nearest pixel, at least 1).
+void resized_size(int width, int height, int long_edge, int* out_width, int* out_height);
+NetworkInput preprocess(const RgbImage& image, int long_edge);
+
+// Intrinsics after resizing by (sx, sy): u' = (u + 0.5)·sx − 0.5.
+Intrinsics resize_intrinsics(const Intrinsics& K, double sx, double sy);
+// Pixel coordinates of the resized image back to the original image.
+void to_original_pixels(double sx, double sy, double* u, double* v);
+
+}  // namespace scalehp
