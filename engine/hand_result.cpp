@@ -1,0 +1,31 @@
+#include "hand_result.h"
+
+#include <nlohmann/json.hpp>
+
+namespace scalehp {
+
+const std::array<std::array<int, 2>, 20> kBones = {{{0, 1}, {1, 2}, {2, 3}, {3, 4},
+                                                    {0, 5}, {5, 6}, {6, 7}, {7, 8},
+                                                    {0, 9}, {9, 10}, {10, 11}, {11, 12},
+                                                    {0, 13}, {13, 14}, {14, 15}, {15, 16},
+                                                    {0, 17}, {17, 18}, {18, 19}, {19, 20}}};
+
+nlohmann::json to_json(const HandResult& h) {
+  nlohmann::json j;
+  j["score"] = h.score;
+  j["box"] = h.box;
+  j["joints_2d"] = h.joints_2d;
+  j["joints_rel"] = h.joints_rel;
+  j["scale"] = h.scale;
+  j["degenerate"] = h.degenerate;
+  if (h.degenerate) {
+    j["root_cam"] = nullptr;
+    j["joints_cam"] = nullptr;
+  } else {
+    j["root_cam"] = h.root_cam;
+    j["joints_cam"] = h.joints_cam;
+  }
+  return j;
+}
+
+}  // namespace scalehp

@@ -1,0 +1,29 @@
+#pragma once
+// What the engine returns for every hand in an image (SPEC §1).
+#include <array>
+#include <nlohmann/json_fwd.hpp>
+#include <vector>
+
+namespace scalehp {
+
+constexpr int kNumJoints = 21;
+
+// FreiHAND's bones, each (parent, child): thumb 1-4, index 5-8, middle 9-12,
+// ring 13-16, little 17-20, every finger from the wrist (joint 0) out.
+extern const std::array<std::array<int, 2>, 20> kBones;
+
+struct HandResult {
+  float score = 0;                                  // detector confidence in [0, 1]
+  std::array<double, 4> box{};                      // x0, y0, x1, y1, original-image pixels
+  std::array<std::array<double, 2>, kNumJoints> joints_2d{};   // original-image pixels
+  std::array<std::array<double, 3>, kNumJoints> joints_rel{};  // unit scale, root-relative
+  double scale = 0;                                 // metres (mean IMR bone length)
+  std::array<double, 3> root_cam{};                 // metres, camera frame
+  std::array<std::array<double, 3>, kNumJoints> joints_cam{};  // metres, camera frame
+  bool degenerate = false;                          // the metric solve had no unique answer
+};
+
+// SPEC §1's JSON object for one hand; a degenerate hand's metric fields are null.
+nlohmann::json to_json(const HandResult& hand);
+
+}  // namespace scalehp

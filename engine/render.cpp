@@ -1,0 +1,121 @@
+#include "render.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <opencv2/imgproc.hpp>
+
+namespace scalehp {
+namespace {
+
+// Per finger (thumb, index, middle, ring, little), BGR.
+const cv::Scalar kFingerColours[5] = {{60, 60, 230}, {40, 200, 240}, {60, 200, 60}, {230, 160, 40}, {200, 60, 200}};
+
+cv::Scalar bone_colour(int bone) { return kFingerColours[bone / 4]; }
+
+void put_label(cv::Mat& img, const std::string& text, cv::Point at, double size) {
+  int base = 0;
+  const cv::Size ts = cv::getTextSize(text, cv::FONT_HERSHEY_SIMPLEX, size, 1, &base);
+  at.x = std::clamp(at.x, 0, std::max(0, img.cols - ts.width));
+  at.y = std::clamp(at.y, ts.height + 2, std::max(ts.height + 2, img.rows - 2));
+  cv::rectangle(img, {at.x, at.y - ts.height - 2}, {at.x + ts.width, at.y + base}, {0, 0, 0}, cv::FILLED);
+  cv::putText(img, text, at, cv::FONT_HERSHEY_SIMPLEX, size, {255, 255, 255}, 1, cv::LINE_AA);
+}
+
+}  // namespace
+
+cv::Mat draw_overlay(const RgbImage& image, const std::vector<HandResult>& hands) {
+  cv::Mat rgb(image.height, image.width, CV_8UC3, const_cast<uint8_t*>(image.rgb.data()));
+  cv::Mat out;
+  cv::cvtColor(rgb, out, cv::COLOR_RGB2BGR);
+  const double unit = std::max(1.0, std::max(image.width, image.height) / 400.0);
+  const int thick = std::max(1, int(std::lround(unit)));
+  for (const HandResult& h : hands) {
+    cv::rectangle(out, cv::Point2d(h.box[0], h.box[1]), cv::Point2d(h.box[2], h.box[3]), {255, 255, 255}, thick,
+                  cv::LINE_AA);
+    for (int b = 0; b < int(kBones.size()); ++b) {
+      const auto& p = h.joints_2d[kBones[b][0]];
+      const auto& q = h.joints_2d[kBones[b][1]];
+      cv::line(out, cv::Point2d(p[0], p[1]), cv::Point2d(q[0], q[1]), bone_colour(b), thick + 1, cv::LINE_AA);
+    }
+    for (const auto& j : h.joints_2d)
+      cv::circle(out, cv::Point2d(j[0], j[1]), thick + 1, {255, 255, 255}, cv::FILLED, cv::LINE_AA);
+    char text[160];
+    if (h.degenerate)
+      std::snprintf(text, sizeof text, "%.2f  s=%.1fmm  depth unknown", h.score, h.scale * 1e3);
+    else
+      std::snprintf(text, sizeof text, "%.2f  s=%.1fmm  z=%.0fmm", h.score, h.scale * 1e3, h.root_cam[2] * 1e3);
+    put_label(out, text, cv::Point(int(h.box[0]), int(h.box[1]) - 3), 0.4 * unit);
+  }
+  return out;
+}
+
+cv::Mat draw_metric_views(const std::vector<HandResult>& hands) {
+  constexpr int kPanel = 360, kMargin = 40;
+  cv::Mat out(kPanel + 2 * kMargin, 3 * kPanel + 4 * kMargin, CV_8UC3, cv::Scalar(255, 255, 255));
+  // Each view: which camera axes go right and down, and its title.
+  struct View {
+    int right, down;
+    const char* title;
+  };
+  const View views[3] = {{0, 1, "front (x right, y down)"}, {2, 1, "side (z right, y down)"}, {0, 2, "top (x right, z down)"}};
+
+  std::vector<const HandResult*> shown;
+  for (const HandResult& h : hands)
+    if (!h.degenerate) shown.push_back(&h);
+  for (int v = 0; v < 3; ++v) {
+    const cv::Rect panel(kMargin + v * (kPanel + kMargin), kMargin, kPanel, kPanel);
+    cv::rectangle(out, panel, {180, 180, 180}, 1);
+    cv::putText(out, views[v].title, {panel.x, panel.y - 10}, cv::FONT_HERSHEY_SIMPLEX, 0.45, {0, 0, 0}, 1, cv::LINE_AA);
+    if (shown.empty()) {
+      cv::putText(out, "no hand with a metric pose", {panel.x + 60, panel.y + kPanel / 2}, cv::FONT_HERSHEY_SIMPLEX, 0.45,
+                  {0, 0, 0}, 1, cv::LINE_AA);
+      continue;
+    }
+    // A square window in millimetres around all shown joints, rounded up to a 50 mm grid.
+    double lo[2] = {1e300, 1e300}, hi[2] = {-1e300, -1e300};
+    for (const HandResult* h : shown)
+      for (const auto& j : h->joints_cam)
+        for (int a = 0; a < 2; ++a) {
+          const double mm = j[a == 0 ? views[v].right : views[v].down] * 1e3;
+          lo[a] = std::min(lo[a], mm);
+          hi[a] = std::max(hi[a], mm);
+        }
+    const double span = std::max({hi[0] - lo[0], hi[1] - lo[1], 100.0}) * 1.15;
+    const double grid = span > 600 ? 200 : span > 300 ? 100 : 50;
+    const double c0 = 0.5 * (lo[0] + hi[0]), c1 = 0.5 * (lo[1] + hi[1]);
+    const double px_per_mm = kPanel / span;
+    auto to_px = [&](double a, double b) {
+      return cv::Point2d(panel.x + (a - c0) * px_per_mm + kPanel / 2.0, panel.y + (b - c1) * px_per_mm + kPanel / 2.0);
+    };
+    for (double g = std::floor((c0 - span / 2) / grid) * grid; g <= c0 + span / 2; g += grid) {
+      const int x = int(to_px(g, c1).x);
+      if (x < panel.x || x > panel.x + kPanel) continue;
+      cv::line(out, {x, panel.y}, {x, panel.y + kPanel}, {225, 225, 225}, 1);
+      cv::putText(out, std::to_string(int(g)), {x - 12, panel.y + kPanel + 14}, cv::FONT_HERSHEY_SIMPLEX, 0.33,
+                  {90, 90, 90}, 1, cv::LINE_AA);
+    }
+    for (double g = std::floor((c1 - span / 2) / grid) * grid; g <= c1 + span / 2; g += grid) {
+      const int y = int(to_px(c0, g).y);
+      if (y < panel.y || y > panel.y + kPanel) continue;
+      cv::line(out, {panel.x, y}, {panel.x + kPanel, y}, {225, 225, 225}, 1);
+      cv::putText(out, std::to_string(int(g)), {panel.x - 36, y + 4}, cv::FONT_HERSHEY_SIMPLEX, 0.33, {90, 90, 90}, 1,
+                  cv::LINE_AA);
+    }
+    for (const HandResult* h : shown) {
+      for (int b = 0; b < int(kBones.size()); ++b) {
+        const auto& p = h->joints_cam[kBones[b][0]];
+        const auto& q = h->joints_cam[kBones[b][1]];
+        cv::line(out, to_px(p[views[v].right] * 1e3, p[views[v].down] * 1e3),
+                 to_px(q[views[v].right] * 1e3, q[views[v].down] * 1e3), bone_colour(b), 2, cv::LINE_AA);
+      }
+      for (const auto& j : h->joints_cam)
+        cv::circle(out, to_px(j[views[v].right] * 1e3, j[views[v].down] * 1e3), 2, {40, 40, 40}, cv::FILLED, cv::LINE_AA);
+    }
+  }
+  cv::putText(out, "camera frame, millimetres", {kMargin, out.rows - 8}, cv::FONT_HERSHEY_SIMPLEX, 0.4, {90, 90, 90}, 1,
+              cv::LINE_AA);
+  return out;
+}
+
+}  // namespace scalehp
