@@ -1,0 +1,27 @@
+#pragma once
+// A one-line progress bar on stderr for long work: "label  [#####.....]  12/40
+// 3.1 it/s  ETA 9s". Redrawn at most ten times a second; when stderr is not a
+// terminal it prints a line at every tenth of the work instead.
+#include <chrono>
+#include <cstdio>
+#include <string>
+
+namespace scalehp {
+
+class Progress {
+ public:
+  Progress(std::string label, long total, std::string unit = "it");
+  ~Progress();
+  void step(long n = 1);
+  void finish();
+
+ private:
+  void draw(bool final);
+  std::string label_, unit_;
+  long total_, done_ = 0;
+  int last_decile_ = -1;
+  bool tty_, finished_ = false;
+  std::chrono::steady_clock::time_point start_, last_draw_;
+};
+
+}  // namespace scalehp
