@@ -20,12 +20,12 @@ constexpr uint64_t kMaxHeaderBytes = 64ull << 20;
   throw InputError(label + ": " + what);
 }
 
-DType parse_dtype(const std::string& label, const std::string& name, const std::string& s) {
-  if (s == "F32") return DType::F32;
-  if (s == "F16") return DType::F16;
-  if (s == "BF16") return DType::BF16;
-  if (s == "I32") return DType::I32;
-  if (s == "I64") return DType::I64;
+StoredDType parse_dtype(const std::string& label, const std::string& name, const std::string& s) {
+  if (s == "F32") return StoredDType::F32;
+  if (s == "F16") return StoredDType::F16;
+  if (s == "BF16") return StoredDType::BF16;
+  if (s == "I32") return StoredDType::I32;
+  if (s == "I64") return StoredDType::I64;
   fail(label, "tensor " + name + " has dtype " + s + ", expected one of F32, F16, BF16, I32, I64");
 }
 
@@ -37,24 +37,24 @@ uint64_t read_u64le(const uint8_t* p) {
 
 }  // namespace
 
-const char* dtype_name(DType dtype) {
+const char* stored_dtype_name(StoredDType dtype) {
   switch (dtype) {
-    case DType::F32: return "F32";
-    case DType::F16: return "F16";
-    case DType::BF16: return "BF16";
-    case DType::I32: return "I32";
-    case DType::I64: return "I64";
+    case StoredDType::F32: return "F32";
+    case StoredDType::F16: return "F16";
+    case StoredDType::BF16: return "BF16";
+    case StoredDType::I32: return "I32";
+    case StoredDType::I64: return "I64";
   }
   return "?";
 }
 
-size_t dtype_size(DType dtype) {
+size_t stored_dtype_size(StoredDType dtype) {
   switch (dtype) {
-    case DType::F16:
-    case DType::BF16: return 2;
-    case DType::F32:
-    case DType::I32: return 4;
-    case DType::I64: return 8;
+    case StoredDType::F16:
+    case StoredDType::BF16: return 2;
+    case StoredDType::F32:
+    case StoredDType::I32: return 4;
+    case StoredDType::I64: return 8;
   }
   return 0;
 }
@@ -159,10 +159,10 @@ ModelFile ModelFile::parse(std::vector<uint8_t> bytes, const std::string& label)
     if (begin > end || end > data_size)
       fail(label, "tensor " + name + ": data_offsets [" + std::to_string(begin) + ", " + std::to_string(end) +
                       "] lie outside the " + std::to_string(data_size) + "-byte data section (truncated file?)");
-    if (end - begin != numel * dtype_size(t.dtype))
+    if (end - begin != numel * stored_dtype_size(t.dtype))
       fail(label, "tensor " + name + ": " + std::to_string(end - begin) + " bytes for shape " +
-                      shape_string(t.shape) + " of " + dtype_name(t.dtype) + ", expected " +
-                      std::to_string(numel * dtype_size(t.dtype)));
+                      shape_string(t.shape) + " of " + stored_dtype_name(t.dtype) + ", expected " +
+                      std::to_string(numel * stored_dtype_size(t.dtype)));
     t.begin = begin;
     t.end = end;
     m.tensors_.emplace(name, std::move(t));
@@ -210,15 +210,15 @@ std::vector<float> ModelFile::floats(const std::string& name, const std::vector<
   std::vector<float> out(n);
   const uint8_t* p = data(t);
   switch (t.dtype) {
-    case DType::F32: std::memcpy(out.data(), p, n * 4); break;
-    case DType::F16:
-    case DType::BF16:
+    case StoredDType::F32: std::memcpy(out.data(), p, n * 4); break;
+    case StoredDType::F16:
+    case StoredDType::BF16:
       for (size_t i = 0; i < n; ++i) {
         const uint16_t v = uint16_t(p[2 * i] | (p[2 * i + 1] << 8));
-        out[i] = t.dtype == DType::F16 ? half_to_float(v) : bf16_to_float(v);
+        out[i] = t.dtype == StoredDType::F16 ? half_to_float(v) : bf16_to_float(v);
       }
       break;
-    default: fail(label_, "tensor " + name + " has dtype " + dtype_name(t.dtype) + ", expected a float type");
+    default: fail(label_, "tensor " + name + " has dtype " + stored_dtype_name(t.dtype) + ", expected a float type");
   }
   for (size_t i = 0; i < n; ++i)
     if (!std::isfinite(out[i]))
@@ -232,16 +232,16 @@ std::vector<int64_t> ModelFile::ints(const std::string& name, const std::vector<
   const size_t n = static_cast<size_t>(t.numel());
   std::vector<int64_t> out(n);
   const uint8_t* p = data(t);
-  if (t.dtype == DType::I64) {
+  if (t.dtype == StoredDType::I64) {
     std::memcpy(out.data(), p, n * 8);
-  } else if (t.dtype == DType::I32) {
+  } else if (t.dtype == StoredDType::I32) {
     for (size_t i = 0; i < n; ++i) {
       int32_t v;
       std::memcpy(&v, p + 4 * i, 4);
       out[i] = v;
     }
   } else {
-    fail(label_, "tensor " + name + " has dtype " + dtype_name(t.dtype) + ", expected I32 or I64");
+    fail(label_, "tensor " + name + " has dtype " + stored_dtype_name(t.dtype) + ", expected I32 or I64");
   }
   return out;
 }

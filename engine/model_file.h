@@ -12,14 +12,14 @@
 
 namespace scalehp {
 
-enum class DType { F32, F16, BF16, I32, I64 };
+enum class StoredDType { F32, F16, BF16, I32, I64 };
 
-const char* dtype_name(DType dtype);
-size_t dtype_size(DType dtype);
+const char* stored_dtype_name(StoredDType dtype);
+size_t stored_dtype_size(StoredDType dtype);
 
 struct TensorInfo {
   std::string name;
-  DType dtype = DType::F32;
+  StoredDType dtype = StoredDType::F32;
   std::vector<int64_t> shape;
   size_t begin = 0;  // byte offsets into the data section
   size_t end = 0;
