@@ -1,0 +1,1 @@
+"""Synthetic metric-hand dataset generator (FreiHAND layout); see docs/SYNTH.md."""

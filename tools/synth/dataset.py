@@ -1,0 +1,172 @@
+"""Writing a dataset: per-image generation from (seed, index), files, contact sheet."""
+import json
+import os
+import sys
+import time
+
+import cv2
+import numpy as np
+
+from . import appearance, camera, scene
+
+VERSION = "1.0"
+
+
+def image_rng(seed, index):
+    """Independent generator of image `index`: the same (seed, index) gives the same image."""
+    return np.random.default_rng([int(seed), int(index), 0x5CA1E])
+
+
+def generate_one(seed, index, long_edge=None, square=False, hands=(0, 3)):
+    """JPEG bytes, K (3x3 list), hand annotations and (width, height) of image `index`."""
+    rng = image_rng(seed, index)
+    w, h = camera.sample_size(rng, long_edge, square)
+    K = camera.sample_intrinsics(rng, w, h)
+    n = scene.sample_hand_count(rng, *hands)
+    for _ in range(20):  # redraw when a requested hand ended up hidden or outside the view
+        img, ann, _, _ = scene.make_sample(rng, w, h, K, n)
+        if len(ann) >= hands[0]:
+            break
+    jpg, _ = appearance.encode_jpeg(rng, img)
+    return jpg, K.tolist(), ann, (w, h)
+
+
+def _dump(path, obj):
+    with open(path, "w") as f:
+        json.dump(obj, f, separators=(",", ":"))
+        f.write("\n")
+
+
+class Progress:
+    """A one-line progress bar with images per second on stderr."""
+
+    def __init__(self, total, stream=sys.stderr):
+        self.total, self.stream = total, stream
+        self.t0 = time.monotonic()
+        self.last = -1.0
+
+    def update(self, done, force=False):
+        now = time.monotonic()
+        if not force and now - self.last < 0.2 and done < self.total:
+            return
+        self.last = now
+        el = max(now - self.t0, 1e-9)
+        rate = done / el
+        width = 30
+        fill = int(width * done / max(self.total, 1))
+        eta = (self.total - done) / rate if rate > 0 else 0.0
+        self.stream.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {done}/{self.total} "
+                          f"{rate:6.1f} img/s  eta {eta:5.0f}s")
+        if done >= self.total:
+            self.stream.write(f"\n{done} images in {el:.2f}s ({rate:.1f} img/s)\n")
+        self.stream.flush()
+        return rate
+
+
+def _work(args):
+    return generate_one(*args)
+
+
+def parameters():
+    """The distribution constants, recorded in meta.json."""
+    from . import hand
+    return {
+        "scale": {"adult_mean_m": hand.SCALE_ADULT_MEAN, "adult_std_m": hand.SCALE_ADULT_STD,
+                  "adult_range_m": list(hand.SCALE_ADULT_RANGE),
+                  "small_prob": hand.SCALE_SMALL_PROB, "small_range_m": list(hand.SCALE_SMALL_RANGE),
+                  "bone_jitter_std": hand.BONE_JITTER_STD},
+        "pose_classes": dict(zip(hand.POSE_CLASSES, hand.POSE_PROBS)),
+        "camera": {"long_edge_px": list(camera.LONG_EDGE_RANGE), "aspects": list(camera.ASPECTS),
+                   "fov_long_edge_deg": list(camera.FOV_RANGE_DEG),
+                   "principal_std": camera.PRINCIPAL_STD, "depth_m": list(camera.DEPTH_RANGE),
+                   "min_hand_px": camera.MIN_HAND_PX},
+        "scene": {"hand_count_probs": list(scene.HAND_COUNT_PROBS),
+                  "truncated_prob": scene.TRUNCATED_PROB, "overlap_prob": scene.OVERLAP_PROB,
+                  "arm_prob": scene.ARM_PROB, "occluder_prob": scene.OCCLUDER_PROB,
+                  "clutter_mean": scene.CLUTTER_MEAN, "min_hand_pixels": scene.MIN_HAND_PIXELS,
+                  "visibility_tolerance": scene.VIS_TOLERANCE},
+    }
+
+
+def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), jobs=1,
+                  preview=None, progress=True):
+    """Generate `count` images into directory `out`; returns the measured images per second."""
+    os.makedirs(os.path.join(out, "rgb"), exist_ok=True)
+    Ks, xyz, anns, sizes = [], [], [], []
+    bar = Progress(count) if progress else None
+    tasks = [(seed, i, long_edge, square, hands) for i in range(count)]
+    t0 = time.monotonic()
+    pool = None
+    if jobs > 1:
+        import multiprocessing as mp
+        pool = mp.get_context("fork").Pool(jobs, initializer=cv2.setNumThreads, initargs=(1,))
+        results = pool.imap(_work, tasks, chunksize=4)
+    else:
+        results = map(_work, tasks)
+    try:
+        for i, (jpg, K, ann, size) in enumerate(results):
+            with open(os.path.join(out, "rgb", f"{i:08d}.jpg"), "wb") as f:
+                f.write(jpg)
+            Ks.append(K)
+            anns.append(ann)
+            xyz.append(ann[0]["xyz"] if ann else None)
+            sizes.append(list(size))
+            if bar:
+                bar.update(i + 1)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    rate = count / max(time.monotonic() - t0, 1e-9)
+    _dump(os.path.join(out, "K.json"), Ks)
+    _dump(os.path.join(out, "xyz.json"), xyz)
+    _dump(os.path.join(out, "hands.json"), anns)
+    meta = {"generator": "scalehp-synth", "version": VERSION, "seed": seed, "count": count,
+            "long_edge": long_edge, "square": square, "hands_per_image": list(hands),
+            "image_sizes": sizes, "parameters": parameters()}
+    _dump(os.path.join(out, "meta.json"), meta)
+    if preview:
+        contact_sheet(out, preview)
+    return rate
+
+
+FINGER_COLOURS = [(255, 255, 255), (255, 80, 80), (80, 255, 80), (80, 160, 255),
+                  (255, 220, 60), (230, 90, 255)]  # wrist, thumb, index, middle, ring, little
+
+
+def draw_skeleton(img_bgr, ann, scale=1.0):
+    """Draw one hand annotation (bones, joints: filled visible, hollow hidden, box)."""
+    from .hand import BONES
+    uv = (np.asarray(ann["uv"]) + 0.5) * scale - 0.5   # pixel centres of the resized image
+    p = lambda j: (int(round(uv[j, 0] * 16)), int(round(uv[j, 1] * 16)))
+    for a, b in BONES:
+        c = FINGER_COLOURS[1 + (b - 1) // 4][::-1]
+        cv2.line(img_bgr, p(a), p(b), c, 1, cv2.LINE_AA, shift=4)
+    for j in range(21):
+        c = FINGER_COLOURS[0 if j == 0 else 1 + (j - 1) // 4][::-1]
+        cv2.circle(img_bgr, p(j), 2 * 16, c, -1 if ann["visible"][j] else 1, cv2.LINE_AA, shift=4)
+    x0, y0, x1, y1 = [(v + 0.5) * scale - 0.5 for v in ann["box"]]
+    cv2.rectangle(img_bgr, (int(x0), int(y0)), (int(x1), int(y1)), (0, 255, 255), 1)
+
+
+def contact_sheet(out, path, max_images=36, tile=192):
+    """PNG grid of the first images of dataset `out` with their skeletons drawn."""
+    with open(os.path.join(out, "hands.json")) as f:
+        anns = json.load(f)
+    n = min(len(anns), max_images)
+    if n == 0:
+        raise ValueError("no images to preview")
+    cols = int(np.ceil(np.sqrt(n)))
+    rows = int(np.ceil(n / cols))
+    sheet = np.full((rows * tile, cols * tile, 3), 40, np.uint8)
+    for i in range(n):
+        img = cv2.imread(os.path.join(out, "rgb", f"{i:08d}.jpg"))
+        s = tile / max(img.shape[:2])
+        img = cv2.resize(img, (int(round(img.shape[1] * s)), int(round(img.shape[0] * s))),
+                         interpolation=cv2.INTER_AREA)
+        for a in anns[i]:
+            draw_skeleton(img, a, s)
+        r, c = divmod(i, cols)
+        sheet[r * tile:r * tile + img.shape[0], c * tile:c * tile + img.shape[1]] = img
+    if not cv2.imwrite(path, sheet):
+        raise ValueError(f"cannot write preview {path}")

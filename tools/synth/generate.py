@@ -1,0 +1,87 @@
+#!/usr/bin/python3
+"""Generate a synthetic metric-hand dataset in FreiHAND's layout.
+
+  /usr/bin/python3 tools/synth/generate.py --out DIR --count N --seed S [--size PX] [--square]
+      [--hands MIN-MAX] [--jobs J] [--preview FILE.png]
+
+Writes DIR/rgb/%08d.jpg, DIR/K.json, DIR/xyz.json, DIR/hands.json and DIR/meta.json
+(docs/SYNTH.md describes them). The same arguments give byte-identical files.
+"""
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import cv2  # noqa: E402
+
+from synth import dataset  # noqa: E402
+
+
+class ArgError(Exception):
+    pass
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise ArgError(message)
+
+
+def _hands(text):
+    try:
+        lo, hi = (int(t) for t in text.split("-")) if "-" in text else (int(text), int(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--hands wants MIN-MAX (e.g. 1-3), got '{text}'")
+    if not 0 <= lo <= hi <= 3:
+        raise argparse.ArgumentTypeError(f"--hands range must satisfy 0 <= MIN <= MAX <= 3, got '{text}'")
+    return lo, hi
+
+
+def parse(argv):
+    p = Parser(prog="generate.py", description=__doc__.split("\n")[1])
+    p.add_argument("--out", required=True, help="output directory (created; files overwritten)")
+    p.add_argument("--count", required=True, type=int, help="number of images")
+    p.add_argument("--seed", required=True, type=int, help="random seed (non-negative)")
+    p.add_argument("--size", type=int, default=None,
+                   help="fix the long image edge to PX pixels (default: random in 224-640); "
+                        "the aspect ratio still varies unless --square")
+    p.add_argument("--square", action="store_true", help="square images (PX x PX with --size)")
+    p.add_argument("--hands", type=_hands, default=(0, 3),
+                   help="hands per image, MIN-MAX within 0-3 (default 0-3)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--preview", default=None, help="write a contact sheet PNG with the skeletons")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    a = p.parse_args(argv)
+    if a.count < 1:
+        raise ArgError(f"--count must be at least 1, got {a.count}")
+    if a.seed < 0:
+        raise ArgError(f"--seed must be non-negative, got {a.seed}")
+    if a.size is not None and not 32 <= a.size <= 4096:
+        raise ArgError(f"--size must be within 32-4096 pixels, got {a.size}")
+    if a.jobs < 1:
+        raise ArgError(f"--jobs must be at least 1, got {a.jobs}")
+    if a.preview is not None and not a.preview.lower().endswith(".png"):
+        raise ArgError(f"--preview must name a .png file, got '{a.preview}'")
+    if os.path.exists(a.out) and not os.path.isdir(a.out):
+        raise ArgError(f"--out '{a.out}' exists and is not a directory")
+    return a
+
+
+def main(argv=None):
+    try:
+        a = parse(sys.argv[1:] if argv is None else argv)
+    except ArgError as e:
+        sys.stderr.write(f"generate.py: error: {e}\n")
+        return 2
+    cv2.setNumThreads(1)
+    try:
+        dataset.write_dataset(a.out, a.count, a.seed, a.size, a.square, a.hands, a.jobs,
+                              a.preview, progress=not a.quiet)
+    except (OSError, ValueError) as e:
+        sys.stderr.write(f"generate.py: error: {e}\n")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,123 @@
+"""The written dataset and the command line: layout, projection, determinism, errors."""
+import hashlib
+import json
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import run_generate
+from synth import camera
+
+
+def _load(d, name):
+    with open(os.path.join(d, name)) as f:
+        return json.load(f)
+
+
+def test_layout_and_projection_consistency(small_dataset):
+    d = small_dataset
+    Ks, xyz, hands, meta = (_load(d, n) for n in ("K.json", "xyz.json", "hands.json", "meta.json"))
+    assert len(Ks) == len(xyz) == len(hands) == meta["count"] == 16
+    assert meta["seed"] == 7 and meta["version"]
+    n_hands = 0
+    for i in range(16):
+        img = cv2.imread(os.path.join(d, "rgb", f"{i:08d}.jpg"))
+        assert img is not None
+        h, w = img.shape[:2]
+        assert meta["image_sizes"][i] == [w, h]
+        assert 224 <= max(w, h) <= 640
+        K = np.asarray(Ks[i])
+        assert K.shape == (3, 3) and K[2].tolist() == [0, 0, 1] and K[0, 1] == K[1, 0] == 0
+        assert 0.1 * w < K[0, 2] < 0.9 * w and 0.1 * h < K[1, 2] < 0.9 * h
+        if hands[i]:
+            assert xyz[i] == hands[i][0]["xyz"]        # xyz.json holds the first hand
+        else:
+            assert xyz[i] is None
+        for a in hands[i]:
+            n_hands += 1
+            P = np.asarray(a["xyz"])
+            assert P.shape == (21, 3) and (P[:, 2] > 0.05).all()
+            uv = np.asarray(a["uv"])
+            assert uv.shape == (21, 2)
+            # u = fx x / z + cx with integer u at pixel centres (SPEC section 2)
+            assert np.abs(uv - camera.project(P, K)).max() < 1e-4
+            assert a["side"] in ("left", "right") and len(a["visible"]) == 21
+            bones = [(0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10), (10, 11), (11, 12),
+                     (0, 13), (13, 14), (14, 15), (15, 16)]
+            s = np.mean([np.linalg.norm(P[i] - P[j]) for i, j in bones])
+            assert abs(s - a["scale"]) < 1e-6 and 0.025 < s < 0.045
+            x0, y0, x1, y1 = a["box"]
+            assert -0.5 <= x0 < x1 <= w - 0.5 and -0.5 <= y0 < y1 <= h - 0.5
+            # hands sit between 0.25 and 1.2 m (the wrist, give or take the slide in front)
+            assert 0.2 < P[0, 2] < 1.25
+    assert n_hands >= 10
+
+
+def _digest(d):
+    out = {}
+    for root, _, files in os.walk(d):
+        for f in files:
+            p = os.path.join(root, f)
+            with open(p, "rb") as fh:
+                out[os.path.relpath(p, d)] = hashlib.sha256(fh.read()).hexdigest()
+    return out
+
+
+def test_same_seed_gives_identical_files(tmp_path):
+    args = ["--count", 6, "--size", 224, "--quiet"]
+    for name, seed in (("a", 3), ("b", 3), ("c", 4)):
+        r = run_generate("--out", tmp_path / name, "--seed", seed, *args)
+        assert r.returncode == 0, r.stderr
+    a, b, c = (_digest(tmp_path / n) for n in "abc")
+    assert len(a) == 6 + 4 and a == b
+    assert a["rgb/00000000.jpg"] != c["rgb/00000000.jpg"] and a["hands.json"] != c["hands.json"]
+
+
+def test_parallel_jobs_give_the_same_files(tmp_path):
+    r1 = run_generate("--out", tmp_path / "a", "--seed", 5, "--count", 8, "--size", 224, "--quiet")
+    r2 = run_generate("--out", tmp_path / "b", "--seed", 5, "--count", 8, "--size", 224, "--quiet",
+                      "--jobs", 2)
+    assert r1.returncode == 0 and r2.returncode == 0, r1.stderr + r2.stderr
+    assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
+
+
+def test_size_square_hands_progress_and_preview(tmp_path):
+    out, prev = tmp_path / "d", tmp_path / "sheet.png"
+    r = run_generate("--out", out, "--seed", 1, "--count", 5, "--size", 300, "--square",
+                     "--hands", "1-2", "--preview", prev)
+    assert r.returncode == 0, r.stderr
+    assert "img/s" in r.stderr and "5/5" in r.stderr
+    meta = _load(out, "meta.json")
+    assert all(s == [300, 300] for s in meta["image_sizes"])
+    hands = _load(out, "hands.json")
+    assert all(1 <= len(h) <= 2 for h in hands)
+    sheet = cv2.imread(str(prev))
+    assert sheet is not None and sheet.shape[0] >= 192
+
+
+@pytest.mark.parametrize("args,needle", [
+    ([], "--out"),
+    (["--out", "X", "--count", "0", "--seed", "1"], "--count"),
+    (["--out", "X", "--count", "abc", "--seed", "1"], "--count"),
+    (["--out", "X", "--count", "2", "--seed", "-4"], "--seed"),
+    (["--out", "X", "--count", "2", "--seed", "1", "--size", "8"], "--size"),
+    (["--out", "X", "--count", "2", "--seed", "1", "--hands", "3-1"], "--hands"),
+    (["--out", "X", "--count", "2", "--seed", "1", "--hands", "1-5"], "--hands"),
+    (["--out", "X", "--count", "2", "--seed", "1", "--preview", "p.jpg"], "--preview"),
+    (["--out", "X", "--count", "2", "--seed", "1", "--bogus"], "--bogus"),
+])
+def test_bad_arguments_give_a_clear_error(tmp_path, args, needle):
+    args = [str(tmp_path / "o") if a == "X" else a for a in args]
+    r = run_generate(*args)
+    assert r.returncode == 2
+    assert "error" in r.stderr and needle in r.stderr and "Traceback" not in r.stderr
+    assert not os.path.exists(tmp_path / "o")
+
+
+def test_output_path_that_is_a_file_is_an_error(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    r = run_generate("--out", f, "--count", 1, "--seed", 1)
+    assert r.returncode == 2 and "not a directory" in r.stderr
