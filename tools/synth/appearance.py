@@ -21,6 +21,20 @@ def skin_colour(rng):
     return c, palm
 
 
+GLOVE_PROB = 0.04
+
+
+def hand_material(rng):
+    """(albedo, palm albedo, nail albedo, specular strength) of one hand: skin, or a glove."""
+    if rng.random() < GLOVE_PROB:
+        c = random_colour(rng)
+        return c, c, c, float(rng.uniform(0.0, 0.5))
+    back, palm = skin_colour(rng)
+    nail = np.clip(back + rng.uniform(0.25, 0.5) * (np.array([0.95, 0.8, 0.8], np.float32) - back),
+                   0.0, 1.0).astype(np.float32)
+    return back, palm, nail, float(rng.uniform(0.1, 0.35))
+
+
 def random_colour(rng):
     """A random colour, evenly spread over hue, with varied saturation and value."""
     hsv = np.uint8([[[rng.integers(0, 180), rng.integers(0, 256), rng.integers(30, 256)]]])
@@ -154,6 +168,23 @@ def lighting(rng):
     light = tint * rng.uniform(0.55, 1.05)
     ambient = np.array([1.0, 1.0, 1.0], dtype=np.float32) * rng.uniform(0.15, 0.45)
     return d / np.linalg.norm(d), light.astype(np.float32), ambient
+
+
+SHADOW_PROB = 0.5
+
+
+def cast_shadow(rng, bg, mask, light_dir):
+    """Darken the background with a soft, offset copy of the foreground's silhouette."""
+    if rng.random() >= SHADOW_PROB:
+        return bg
+    h, w = mask.shape
+    size = max(h, w)
+    d = np.asarray(light_dir[:2], dtype=np.float64)
+    shift = -d / max(np.linalg.norm(d), 1e-6) * rng.uniform(0.01, 0.06) * size
+    M = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
+    sh = cv2.warpAffine(mask.astype(np.float32), M, (w, h), flags=cv2.INTER_LINEAR)
+    sh = cv2.GaussianBlur(sh, (0, 0), float(rng.uniform(0.005, 0.025) * size))
+    return bg * (1.0 - float(rng.uniform(0.2, 0.55)) * sh)[..., None]
 
 
 def composite(bg, fg, mask):

@@ -82,6 +82,7 @@ def parameters():
                    "min_hand_px": camera.MIN_HAND_PX},
         "scene": {"hand_count_probs": list(scene.HAND_COUNT_PROBS),
                   "truncated_prob": scene.TRUNCATED_PROB, "overlap_prob": scene.OVERLAP_PROB,
+                  "other_side_prob": scene.OTHER_SIDE_PROB,
                   "arm_prob": scene.ARM_PROB, "occluder_prob": scene.OCCLUDER_PROB,
                   "clutter_mean": scene.CLUTTER_MEAN, "min_hand_pixels": scene.MIN_HAND_PIXELS,
                   "visibility_tolerance": scene.VIS_TOLERANCE},

@@ -82,11 +82,12 @@ class Renderer:
 
     # -------------------------------------------------------------- primitives
     def capsule(self, a, b, radius, albedo, owner=-1, part="object", shine=0.1,
-                palm_normal=None, palm_albedo=None):
-        """Swept sphere of the given radius along segment a-b.
+                palm_normal=None, palm_albedo=None, nail=None):
+        """Capsule of the given radius around segment a-b (a cylinder with spherical ends).
 
         With palm_normal, the albedo blends towards palm_albedo where the surface faces the
-        palmar side (palms and finger pads are lighter than the back of the hand).
+        palmar side (palms and finger pads are lighter than the back of the hand); with nail
+        (a colour), the back of the capsule's far half gets a nail.
         """
         a = np.asarray(a, dtype=np.float64)
         b = np.asarray(b, dtype=np.float64)
@@ -123,12 +124,17 @@ class Renderer:
         hit = np.isfinite(t)
         t = np.where(hit, t, 0.0)
         px, py, pz = t * dx - a[0], t * dy - a[1], t - a[2]  # hit point relative to a
-        k = np.clip((px * ba[0] + py * ba[1] + pz * ba[2]) / max(baba, 1e-30), 0.0, 1.0)
-        n = np.stack([px - k * ba[0], py - k * ba[1], pz - k * ba[2]], axis=-1) * (1.0 / radius)
+        axial = np.clip((px * ba[0] + py * ba[1] + pz * ba[2]) / max(baba, 1e-30), 0.0, 1.0)
+        n = np.stack([px - axial * ba[0], py - axial * ba[1], pz - axial * ba[2]], axis=-1)
+        n *= 1.0 / radius
         alb = np.asarray(albedo, dtype=np.float32)
         if palm_normal is not None:
-            k = np.clip(n @ np.asarray(palm_normal, dtype=np.float64), 0.0, 1.0)[..., None]
+            pn = n @ np.asarray(palm_normal, dtype=np.float64)
+            k = np.clip(pn, 0.0, 1.0)[..., None]
             alb = (1.0 - k) * alb + k * np.asarray(palm_albedo, dtype=np.float32)
+            if nail is not None:
+                m = ((pn < -0.55) & (axial > 0.45)).astype(np.float32)[..., None] * 0.75
+                alb = (1.0 - m) * alb + m * np.asarray(nail, dtype=np.float32)
         self._compose(box, hit, t, n.astype(np.float32), alb, pid)
         return pid
 

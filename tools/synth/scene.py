@@ -21,6 +21,7 @@ OVERLAP_PROB = 0.35       # a further hand is placed over an earlier one
 ARM_PROB = 0.75
 SLEEVE_PROB = 0.5
 OCCLUDER_PROB = 0.2       # per hand, an object between the camera and the hand
+OTHER_SIDE_PROB = 0.7     # a further hand is the other side of the first (a person's two hands)
 CLUTTER_MEAN = 2.0
 MIN_HAND_PIXELS = 24      # hands with fewer visible pixels are not annotated
 VIS_TOLERANCE = 1.5
@@ -33,7 +34,7 @@ THUMB_RADII = (0.42, 0.34, 0.30, 0.27)     # wrist->CMC, metacarpal, proximal, d
 KNUCKLE_RADIUS = 0.26
 WRIST_RADIUS = 0.42
 PALM_HALF_THICKNESS = 0.34
-ARM_RADIUS = 0.72
+ARM_RADIUS = 0.66
 
 
 def sample_hand_count(rng, lo=0, hi=3):
@@ -52,7 +53,9 @@ class PlacedHand:
         s = self.scale * h.thickness
         self.s = s
         r = np.zeros(21)
-        r[0] = WRIST_RADIUS * s
+        # The wrist joint sits inside the wrist and the start of the forearm, whose rounded
+        # end reaches (0.15 + ARM_RADIUS) s in front of it.
+        r[0] = max(WRIST_RADIUS, (0.15 + ARM_RADIUS) / VIS_TOLERANCE + 0.05) * s
         r[1:5] = np.array(THUMB_RADII) * s
         for name, j in FINGER_BASE.items():
             rp = FINGER_RADIUS * FINGER_FACTOR[name] * s
@@ -96,9 +99,10 @@ def place_hand(rng, h, K, width, height, anchor=None):
     return R, T
 
 
-def _skin_capsule(r, ph, a, b, rad, skin, part="hand"):
-    return r.capsule(a, b, rad, skin[0], owner=ph.index, part=part, shine=0.25,
-                     palm_normal=ph.palm_normal, palm_albedo=skin[1])
+def _skin_capsule(r, ph, a, b, rad, skin, part="hand", nail=False):
+    return r.capsule(a, b, rad, skin[0], owner=ph.index, part=part, shine=skin[3],
+                     palm_normal=ph.palm_normal, palm_albedo=skin[1],
+                     nail=skin[2] if nail else None)
 
 
 def draw_hand(r, ph, rng, skin, arm=True):
@@ -108,12 +112,12 @@ def draw_hand(r, ph, rng, skin, arm=True):
         rad = ph.radius
         _skin_capsule(r, ph, J[j], J[j + 1], rad[j + 1], skin)
         _skin_capsule(r, ph, J[j + 1], J[j + 2], rad[j + 2], skin)
-        _skin_capsule(r, ph, J[j + 2], ph.tip_centre(j + 3), rad[j + 3], skin)
+        _skin_capsule(r, ph, J[j + 2], ph.tip_centre(j + 3), rad[j + 3], skin, nail=True)
     rad = ph.radius
     _skin_capsule(r, ph, J[0] + 0.25 * (J[1] - J[0]), J[1], rad[1], skin)
     _skin_capsule(r, ph, J[1], J[2], rad[2], skin)
     _skin_capsule(r, ph, J[2], J[3], rad[3], skin)
-    _skin_capsule(r, ph, J[3], ph.tip_centre(4), rad[4], skin)
+    _skin_capsule(r, ph, J[3], ph.tip_centre(4), rad[4], skin, nail=True)
     for a, b in ((5, 9), (9, 13), (13, 17)):
         _skin_capsule(r, ph, J[a], J[b], KNUCKLE_RADIUS * s, skin)
     # Palm: an ellipsoid from the wrist to the knuckles, as wide as the knuckle row.
@@ -128,7 +132,7 @@ def draw_hand(r, ph, rng, skin, arm=True):
     axes = np.stack([along / np.linalg.norm(along) * half_len,
                      across / np.linalg.norm(across) * half_wid,
                      normal * PALM_HALF_THICKNESS * s])
-    r.ellipsoid(J[0] + 0.52 * along, axes, skin[0], owner=ph.index, part="hand", shine=0.25,
+    r.ellipsoid(J[0] + 0.52 * along, axes, skin[0], owner=ph.index, part="hand", shine=skin[3],
                 palm_normal=ph.palm_normal, palm_albedo=skin[1])
     radial = across / np.linalg.norm(across)
     _skin_capsule(r, ph, J[0] - 0.5 * s * radial, J[0] + 0.5 * s * radial, WRIST_RADIUS * s, skin)
@@ -225,7 +229,7 @@ def render_scene(rng, width, height, K, placed, skins=None, clutter=True, occlud
     r = Renderer(width, height, K)
     for i, ph in enumerate(placed):
         ph.index = i
-        skin = skins[i] if skins is not None else appearance.skin_colour(rng)
+        skin = skins[i] if skins is not None else appearance.hand_material(rng)
         draw_hand(r, ph, rng, skin, arms)
     if clutter:
         for _ in range(min(int(rng.poisson(CLUTTER_MEAN)), 6)):
@@ -270,7 +274,10 @@ def make_sample(rng, width, height, K, n_hands):
     """(float RGB image, hand annotations, background, renderer) for one image."""
     placed = []
     for k in range(n_hands):
-        h = handmod.Hand(rng)
+        side = None
+        if placed and rng.random() < OTHER_SIDE_PROB:
+            side = "left" if placed[0].hand.side == "right" else "right"
+        h = handmod.Hand(rng, side=side)
         anchor = None
         if placed and rng.random() < OVERLAP_PROB:
             prev = placed[int(rng.integers(len(placed)))]
@@ -283,9 +290,13 @@ def make_sample(rng, width, height, K, n_hands):
     bg = appearance.background(rng, height, width)
     r = render_scene(rng, width, height, K, placed)
     light = appearance.lighting(rng)
+    # The scene's light also tints the background (normalized to keep its brightness).
+    tint = light[1] / light[1].mean()
+    bg = bg * tint[None, None, :]
     fg = r.shade(*light)
     # Fine skin and surface texture: multiplicative low-amplitude noise.
     fg *= 1.0 + np.float32(rng.uniform(0.0, 0.06)) * rng.standard_normal(fg.shape[:2], dtype=np.float32)[..., None]
+    bg = appearance.cast_shadow(rng, bg, r.pid >= 0, light[0])
     img = appearance.composite(bg, fg, r.pid >= 0)
     img = appearance.camera_effects(rng, img)
     return img, annotate(r, placed, width, height), bg, r
