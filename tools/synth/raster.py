@@ -124,13 +124,14 @@ class Renderer:
         hit = np.isfinite(t)
         t = np.where(hit, t, 0.0)
         px, py, pz = t * dx - a[0], t * dy - a[1], t - a[2]  # hit point relative to a
-        axial = np.clip((px * ba[0] + py * ba[1] + pz * ba[2]) / max(baba, 1e-30), 0.0, 1.0)
+        axial = np.minimum(np.maximum((px * ba[0] + py * ba[1] + pz * ba[2]) / max(baba, 1e-30),
+                                      0.0), 1.0)
         n = np.stack([px - axial * ba[0], py - axial * ba[1], pz - axial * ba[2]], axis=-1)
         n *= 1.0 / radius
         alb = np.asarray(albedo, dtype=np.float32)
         if palm_normal is not None:
             pn = n @ np.asarray(palm_normal, dtype=np.float64)
-            k = np.clip(pn, 0.0, 1.0)[..., None]
+            k = np.maximum(pn, 0.0)[..., None]       # pn <= 1: n and palm_normal are unit
             alb = (1.0 - k) * alb + k * np.asarray(palm_albedo, dtype=np.float32)
             if nail is not None:
                 m = ((pn < -0.55) & (axial > 0.45)).astype(np.float32)[..., None] * 0.75
@@ -166,7 +167,7 @@ class Renderer:
         n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
         alb = np.asarray(albedo, dtype=np.float32)
         if palm_normal is not None:
-            k = np.clip(n @ np.asarray(palm_normal, dtype=np.float64), 0.0, 1.0)[..., None]
+            k = np.maximum(n @ np.asarray(palm_normal, dtype=np.float64), 0.0)[..., None]
             alb = (1.0 - k) * alb + k * np.asarray(palm_albedo, dtype=np.float32)
         self._compose(box, hit, t, n.astype(np.float32), alb, pid)
         return pid
@@ -213,16 +214,21 @@ class Renderer:
         return is_part[self.pid]
 
     def shade(self, light_dir, light_rgb, ambient_rgb, wrap=0.3, shininess=24.0):
-        """Lit colour (float32, 0..1 range before clipping) of every covered pixel."""
+        """Lit colour (float32 H x W x 3, may exceed 1) of every covered pixel, 0 elsewhere.
+
+        Wrapped Lambert diffuse plus ambient plus a Blinn-Phong highlight.
+        """
         L = np.asarray(light_dir, dtype=np.float32)
         L = L / np.linalg.norm(L)
         H = L + np.array([0.0, 0.0, -1.0], dtype=np.float32)   # towards the camera is -z
         H = H / np.linalg.norm(H)
-        n = self.normal
-        ndl = n @ L
-        dif = np.clip((ndl + wrap) / (1.0 + wrap), 0.0, 1.0)[..., None]
-        spec = np.clip(n @ H, 0.0, 1.0) ** shininess
-        shine = np.asarray(self.shine + [0.0], dtype=np.float32)[self.pid]
-        col = self.albedo * (np.asarray(ambient_rgb, np.float32) + dif * np.asarray(light_rgb, np.float32))
-        col += (shine * spec)[..., None] * np.asarray(light_rgb, np.float32)
+        cov = self.pid >= 0
+        n = self.normal[cov]
+        dif = np.minimum(np.maximum((n @ L + wrap) / (1.0 + wrap), 0.0), 1.0)[:, None]
+        spec = np.maximum(n @ H, 0.0) ** shininess
+        shine = np.asarray(self.shine, dtype=np.float32)[self.pid[cov]] if self.shine else 0.0
+        light = np.asarray(light_rgb, np.float32)
+        col = np.zeros((self.h, self.w, 3), np.float32)
+        col[cov] = (self.albedo[cov] * (np.asarray(ambient_rgb, np.float32) + dif * light)
+                    + (shine * spec)[:, None] * light)
         return col

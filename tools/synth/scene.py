@@ -72,14 +72,19 @@ class PlacedHand:
 
 
 def place_hand(rng, h, K, width, height, anchor=None):
-    """Rotation and translation for hand h; anchor=(u, v, z) of an earlier hand to overlap."""
+    """Rotation and translation for hand h.
+
+    anchor = (u, v, z, size in px) of an earlier hand to overlap: the new hand is centred near
+    it, in front of or behind it (not at the same depth, where the two would interpenetrate).
+    """
     R = handmod.random_rotation(rng)
     lo, hi = camera.depth_range(K, width, height, h.scale)
     if anchor is not None:
         u0, v0, z0, size = anchor
         u = u0 + rng.normal(0.0, 0.4 * size)
         v = v0 + rng.normal(0.0, 0.4 * size)
-        z = float(np.clip(z0 * rng.uniform(0.75, 1.35), lo, hi))
+        f = rng.uniform(0.6, 0.85) if rng.random() < 0.5 else rng.uniform(1.2, 1.6)
+        z = float(np.clip(z0 * f, lo, hi))
     else:
         if rng.random() < TRUNCATED_PROB:
             u, v = rng.uniform(-0.05, 1.05) * width, rng.uniform(-0.05, 1.05) * height
@@ -295,8 +300,10 @@ def make_sample(rng, width, height, K, n_hands):
     bg = bg * tint[None, None, :]
     fg = r.shade(*light)
     # Fine skin and surface texture: multiplicative low-amplitude noise.
-    fg *= 1.0 + np.float32(rng.uniform(0.0, 0.06)) * rng.standard_normal(fg.shape[:2], dtype=np.float32)[..., None]
-    bg = appearance.cast_shadow(rng, bg, r.pid >= 0, light[0])
-    img = appearance.composite(bg, fg, r.pid >= 0)
+    cov = r.pid >= 0
+    amp = np.float32(rng.uniform(0.0, 0.06))
+    fg[cov] *= 1.0 + amp * rng.standard_normal(int(cov.sum()), dtype=np.float32)[:, None]
+    bg = appearance.cast_shadow(rng, bg, cov, light[0])
+    img = appearance.composite(bg, fg, cov)
     img = appearance.camera_effects(rng, img)
     return img, annotate(r, placed, width, height), bg, r
