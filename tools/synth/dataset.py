@@ -9,7 +9,7 @@ import numpy as np
 
 from . import appearance, camera, scene
 
-VERSION = "1.0"
+VERSION = "1.1"
 
 
 def image_rng(seed, index):

@@ -34,6 +34,7 @@ THUMB_RADII = (0.42, 0.34, 0.30, 0.27)     # wrist->CMC, metacarpal, proximal, d
 KNUCKLE_RADIUS = 0.26
 WRIST_RADIUS = 0.42
 PALM_HALF_THICKNESS = 0.34
+THENAR_HALF_THICKNESS = 0.3
 ARM_RADIUS = 0.66
 
 
@@ -139,8 +140,23 @@ def draw_hand(r, ph, rng, skin, arm=True):
                      normal * PALM_HALF_THICKNESS * s])
     r.ellipsoid(J[0] + 0.52 * along, axes, skin[0], owner=ph.index, part="hand", shine=skin[3],
                 palm_normal=ph.palm_normal, palm_albedo=skin[1])
+    # Thenar eminence: the muscle between the thumb's metacarpal and the palm.
+    palm_c = J[0] + 0.52 * along
+    c = 0.2 * J[0] + 0.35 * J[1] + 0.2 * J[2] + 0.25 * palm_c
+    a1 = 0.5 * (J[2] - J[0]) * 0.85
+    a2 = palm_c - c
+    a2 = a2 - a1 * (a2 @ a1) / (a1 @ a1)
+    a2 = a2 / max(np.linalg.norm(a2), 1e-12) * 0.45 * s
+    a3 = np.cross(a1, a2)
+    a3 = a3 / np.linalg.norm(a3) * THENAR_HALF_THICKNESS * s
+    r.ellipsoid(c, np.stack([a1, a2, a3]), skin[0], owner=ph.index, part="hand", shine=skin[3],
+                palm_normal=ph.palm_normal, palm_albedo=skin[1])
     radial = across / np.linalg.norm(across)
-    _skin_capsule(r, ph, J[0] - 0.5 * s * radial, J[0] + 0.5 * s * radial, WRIST_RADIUS * s, skin)
+    # Wrist: a flattened ellipsoid across the joint, wider than thick.
+    wrist_axes = np.stack([radial * 0.75 * s, along / np.linalg.norm(along) * 0.45 * s,
+                           normal * WRIST_RADIUS * s])
+    r.ellipsoid(J[0], wrist_axes, skin[0], owner=ph.index, part="hand", shine=skin[3],
+                palm_normal=ph.palm_normal, palm_albedo=skin[1])
     if rng.random() < ARM_PROB and arm:
         _draw_arm(r, ph, rng, skin, along / np.linalg.norm(along), radial)
 
