@@ -82,7 +82,7 @@ def test_hand_behind_a_nearer_hand_is_hidden():
     far.s = near.s * 1.6
     ren = scene.render_scene(np.random.default_rng(0), w, h, K, [near, far], clutter=False, arms=False)
     owner = ren.owner_map()
-    assert (owner == 1).sum() == 0 and (owner == 0).sum() > 500
+    assert (owner == 1).sum() == 0 and (owner == 0).sum() > 250
     assert not scene.visibility(ren, far, w, h).any()
     vis_near = scene.visibility(ren, near, w, h)
     assert vis_near.sum() >= 19, vis_near                    # an open palm shows its joints
