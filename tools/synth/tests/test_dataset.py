@@ -121,3 +121,20 @@ def test_output_path_that_is_a_file_is_an_error(tmp_path):
     f.write_text("x")
     r = run_generate("--out", f, "--count", 1, "--seed", 1)
     assert r.returncode == 2 and "not a directory" in r.stderr
+
+
+@pytest.mark.parametrize("name,count", [("one_hand", 1), ("two_hands", 2), ("three_hands", 3)])
+def test_bundled_samples_are_consistent(name, count):
+    d = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(
+        os.path.abspath(__file__))))), "models", "samples")
+    img = cv2.imread(os.path.join(d, name + ".jpg"))
+    assert img is not None
+    h, w = img.shape[:2]
+    K = np.asarray(_load(d, name + "_K.json"))
+    hands = _load(d, name + "_hands.json")
+    assert K.shape == (3, 3) and len(hands) == count
+    for a in hands:
+        assert np.abs(np.asarray(a["uv"]) - camera.project(np.asarray(a["xyz"]), K)).max() < 1e-4
+        x0, y0, x1, y1 = a["box"]
+        assert -0.5 <= x0 < x1 <= w - 0.5 and -0.5 <= y0 < y1 <= h - 0.5
+        assert sum(a["visible"]) >= 8
