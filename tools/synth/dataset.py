@@ -92,7 +92,13 @@ def parameters():
 def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), jobs=1,
                   preview=None, progress=True):
     """Generate `count` images into directory `out`; returns the measured images per second."""
-    os.makedirs(os.path.join(out, "rgb"), exist_ok=True)
+    rgb = os.path.join(out, "rgb")
+    os.makedirs(rgb, exist_ok=True)
+    # Images of an earlier, longer run into the same directory would not match the new lists.
+    for f in os.listdir(rgb):
+        stem, ext = os.path.splitext(f)
+        if ext == ".jpg" and len(stem) == 8 and stem.isdigit() and int(stem) >= count:
+            os.remove(os.path.join(rgb, f))
     Ks, xyz, anns, sizes = [], [], [], []
     bar = Progress(count) if progress else None
     tasks = [(seed, i, long_edge, square, hands) for i in range(count)]

@@ -39,7 +39,7 @@ def _hands(text):
 
 def parse(argv):
     p = Parser(prog="generate.py", description=__doc__.split("\n")[1])
-    p.add_argument("--out", required=True, help="output directory (created; files overwritten)")
+    p.add_argument("--out", required=True, help="output directory (created; an earlier dataset there is replaced)")
     p.add_argument("--count", required=True, type=int, help="number of images")
     p.add_argument("--seed", required=True, type=int, help="random seed (non-negative)")
     p.add_argument("--size", type=int, default=None,

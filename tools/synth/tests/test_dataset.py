@@ -138,3 +138,11 @@ def test_bundled_samples_are_consistent(name, count):
         x0, y0, x1, y1 = a["box"]
         assert -0.5 <= x0 < x1 <= w - 0.5 and -0.5 <= y0 < y1 <= h - 0.5
         assert sum(a["visible"]) >= 8
+
+
+def test_rerun_into_the_same_directory_replaces_the_dataset(tmp_path):
+    out = tmp_path / "d"
+    assert run_generate("--out", out, "--seed", 2, "--count", 5, "--size", 224, "--quiet").returncode == 0
+    assert run_generate("--out", out, "--seed", 2, "--count", 3, "--size", 224, "--quiet").returncode == 0
+    assert sorted(os.listdir(out / "rgb")) == [f"{i:08d}.jpg" for i in range(3)]
+    assert len(_load(out, "K.json")) == 3
