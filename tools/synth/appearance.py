@@ -98,7 +98,30 @@ def _grain(rng, h, w):
     return _blend(t, random_colour(rng), random_colour(rng))
 
 
-BASES = (_gradient, _smooth_noise, _stripes, _checker, _grain)
+def _fractal(rng, h, w):
+    """Multi-octave value noise in two or three colours: cloud, stone, foliage-like texture."""
+    g = int(rng.integers(2, 6))
+    hs, ws = max(h // 2, 1), max(w // 2, 1)           # built at half size, then enlarged
+    t = np.zeros((hs, ws), np.float32)
+    amp, total = 1.0, 0.0
+    gain = float(rng.uniform(0.4, 0.7))
+    while g <= max(hs, ws) // 2:
+        t += amp * cv2.resize(rng.random((g, g)).astype(np.float32), (ws, hs),
+                              interpolation=cv2.INTER_CUBIC)
+        total += amp
+        amp *= gain
+        g *= 2
+    t = cv2.resize(np.clip(t / max(total, 1e-6), 0.0, 1.0), (w, h), interpolation=cv2.INTER_LINEAR)
+    t = (t - t.min()) / max(float(t.max() - t.min()), 1e-6)
+    img = _blend(t, random_colour(rng), random_colour(rng))
+    if rng.random() < 0.5:
+        c = random_colour(rng)
+        m = (t > rng.uniform(0.55, 0.8)).astype(np.float32)[..., None]
+        img = img * (1 - m) + c[None, None, :] * m
+    return img
+
+
+BASES = (_gradient, _smooth_noise, _stripes, _checker, _grain, _fractal)
 
 
 def _shapes(rng, img, n):

@@ -9,7 +9,7 @@ import numpy as np
 
 from . import appearance, camera, scene
 
-VERSION = "1.1"
+VERSION = "1.2"
 
 
 def image_rng(seed, index):
@@ -92,6 +92,7 @@ def parameters():
 def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), jobs=1,
                   preview=None, progress=True):
     """Generate `count` images into directory `out`; returns the measured images per second."""
+    cv2.setNumThreads(1)      # OpenCV's own threads could reorder float sums between runs
     rgb = os.path.join(out, "rgb")
     os.makedirs(rgb, exist_ok=True)
     # Images of an earlier, longer run into the same directory would not match the new lists.
