@@ -83,61 +83,131 @@ class Renderer:
     # -------------------------------------------------------------- primitives
     def capsule(self, a, b, radius, albedo, owner=-1, part="object", shine=0.1,
                 palm_normal=None, palm_albedo=None, nail=None):
-        """Capsule of the given radius around segment a-b (a cylinder with spherical ends).
+        """One capsule (see capsules); returns its primitive id."""
+        return self.capsules([a], [b], [radius], albedo, owner, part, shine, palm_normal,
+                             palm_albedo, nail, None if nail is None else [True])[0]
 
-        With palm_normal, the albedo blends towards palm_albedo where the surface faces the
-        palmar side (palms and finger pads are lighter than the back of the hand); with nail
-        (a colour), the back of the capsule's far half gets a nail.
+    def _capsule_boxes(self, A, B, rad):
+        """Vectorized _bbox of n segments grown by their radii: (c0, c1, r0, r1) int arrays."""
+        z = np.stack([A[:, 2], B[:, 2]], axis=1)
+        zmin = z.min(axis=1) - rad
+        zmax = z.max(axis=1) + rad
+        behind = zmax <= 1e-3
+        near = (zmin <= 1e-3) & ~behind
+        zs = np.where(z > 1e-9, z, 1e-9)
+        dx = np.stack([A[:, 0], B[:, 0]], axis=1) / zs
+        dy = np.stack([A[:, 1], B[:, 1]], axis=1) / zs
+        u = self.fx * dx + self.cx
+        v = self.fy * dy + self.cy
+        # A sphere of radius r whose centre is seen along d = (x/z, y/z) projects within
+        # r*sqrt(1+|d|^2)/(z-r) of that direction; |d|^2 along a segment peaks at an end.
+        grow = rad / np.where(near | behind, 1.0, zmin) * (1.0 + (dx * dx + dy * dy).max(axis=1))
+        c0 = np.floor(u.min(axis=1) - self.fx * grow).astype(np.int64) - 1
+        c1 = np.ceil(u.max(axis=1) + self.fx * grow).astype(np.int64) + 2
+        r0 = np.floor(v.min(axis=1) - self.fy * grow).astype(np.int64) - 1
+        r1 = np.ceil(v.max(axis=1) + self.fy * grow).astype(np.int64) + 2
+        c0 = np.where(near, 0, np.clip(c0, 0, self.w))
+        c1 = np.where(near, self.w, np.clip(c1, 0, self.w))
+        r0 = np.where(near, 0, np.clip(r0, 0, self.h))
+        r1 = np.where(near, self.h, np.clip(r1, 0, self.h))
+        empty = behind | (c0 >= c1) | (r0 >= r1)
+        c1 = np.where(empty, c0, c1)
+        r1 = np.where(empty, r0, r1)
+        return c0, c1, r0, r1
+
+    def capsules(self, A, B, radius, albedo, owner=-1, part="object", shine=0.1,
+                 palm_normal=None, palm_albedo=None, nail=None, nail_mask=None):
+        """n capsules around segments A[i]-B[i] (cylinders with spherical ends), drawn at once.
+
+        albedo is one colour or one per capsule. With palm_normal, the albedo blends towards
+        palm_albedo where the surface faces the palmar side (palms and finger pads are lighter
+        than the back of the hand); capsules with nail_mask set get a nail of colour nail on
+        the back of their far half. Returns the primitive ids.
         """
-        a = np.asarray(a, dtype=np.float64)
-        b = np.asarray(b, dtype=np.float64)
-        pid = self._register(owner, part, shine)
-        box = self._bbox(np.stack([a, b]), radius)
-        if box is None:
-            return pid
-        dx, dy = self._rays(box)
-        # Exact ray-capsule intersection: the cylinder body where the entry point lies between
-        # the ends, else the nearer of the two end spheres. Rays start at the camera centre.
-        ba = b - a
-        baba = float(ba @ ba)
-        rr = radius * radius
+        A = np.asarray(A, dtype=np.float64).reshape(-1, 3)
+        B = np.asarray(B, dtype=np.float64).reshape(-1, 3)
+        n_caps = len(A)
+        rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n_caps,))
+        alb_in = np.broadcast_to(np.asarray(albedo, dtype=np.float32), (n_caps, 3))
+        pids = np.array([self._register(owner, part, shine) for _ in range(n_caps)])
+        c0, c1, r0, r1 = self._capsule_boxes(A, B, rad)
+        bw = c1 - c0
+        sizes = bw * (r1 - r0)
+        total = int(sizes.sum())
+        if total == 0:
+            return pids
+        # Every (capsule, pixel) pair of the capsules' boxes, flattened.
+        k = np.repeat(np.arange(n_caps), sizes)
+        off = np.arange(total) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+        bwk = bw[k]
+        row = r0[k] + off // bwk
+        col = c0[k] + off % bwk
+        dx, dy = self.dx[col], self.dy[row]
+        ax, ay, az = A[k, 0], A[k, 1], A[k, 2]
+        ba = B - A
+        bx, by, bz = ba[k, 0], ba[k, 1], ba[k, 2]
+        rr = (rad * rad)[k]
+        # Exact ray-capsule intersection (rays start at the camera centre, direction
+        # (dx, dy, 1), so t is depth): the cylinder body where its entry point lies between
+        # the ends, else the nearer of the two end spheres.
+        baba = (ba * ba).sum(axis=1)[k]
+        baoa = -(ba * A).sum(axis=1)[k]
+        aa = (A * A).sum(axis=1)[k]
         rdrd = dx * dx + dy * dy + 1.0
-        bard = dx * ba[0] + dy * ba[1] + ba[2]
-        rda = dx * a[0] + dy * a[1] + a[2]               # rd . a  (oa = -a)
-        baoa = -float(ba @ a)
-        t = np.full(rdrd.shape, np.inf)
-        if baba > 1e-18:
-            qa = baba * rdrd - bard * bard
-            qb = -baba * rda - baoa * bard
-            qc = baba * float(a @ a) - baoa * baoa - rr * baba
-            h = qb * qb - qa * qc
-            ok = (h >= 0.0) & (qa > 1e-12 * baba * rdrd)
-            tb = (-qb - np.sqrt(np.maximum(h, 0.0))) / np.where(ok, qa, 1.0)
-            y = baoa + tb * bard
-            ok &= (y > 0.0) & (y < baba)
-            t = np.where(ok, tb, t)
-        for c in (a, b) if baba > 1e-18 else (a,):
-            rdc = dx * c[0] + dy * c[1] + c[2]
-            h = rdc * rdc - rdrd * (float(c @ c) - rr)
-            tc = (rdc - np.sqrt(np.maximum(h, 0.0))) / rdrd
-            t = np.where((h >= 0.0) & (tc < t), tc, t)
-        hit = np.isfinite(t)
-        t = np.where(hit, t, 0.0)
-        px, py, pz = t * dx - a[0], t * dy - a[1], t - a[2]  # hit point relative to a
-        axial = np.minimum(np.maximum((px * ba[0] + py * ba[1] + pz * ba[2]) / max(baba, 1e-30),
-                                      0.0), 1.0)
-        n = np.stack([px - axial * ba[0], py - axial * ba[1], pz - axial * ba[2]], axis=-1)
-        n *= 1.0 / radius
-        alb = np.asarray(albedo, dtype=np.float32)
+        bard = dx * bx + dy * by + bz
+        rda = dx * ax + dy * ay + az
+        qa = baba * rdrd - bard * bard
+        qb = -baba * rda - baoa * bard
+        qc = baba * aa - baoa * baoa - rr * baba
+        h = qb * qb - qa * qc
+        ok = (h >= 0.0) & (qa > 1e-12 * baba * rdrd) & (baba > 1e-18)
+        tb = (-qb - np.sqrt(np.maximum(h, 0.0))) / np.where(ok, qa, 1.0)
+        y = baoa + tb * bard
+        t = np.where(ok & (y > 0.0) & (y < baba), tb, np.inf)
+        h = rda * rda - rdrd * (aa - rr)                       # end sphere at A
+        tc = (rda - np.sqrt(np.maximum(h, 0.0))) / rdrd
+        t = np.where((h >= 0.0) & (tc < t), tc, t)
+        bb = (B * B).sum(axis=1)[k]
+        rdb = dx * B[k, 0] + dy * B[k, 1] + B[k, 2]
+        h = rdb * rdb - rdrd * (bb - rr)                       # end sphere at B
+        tc = (rdb - np.sqrt(np.maximum(h, 0.0))) / rdrd
+        t = np.where((h >= 0.0) & (tc < t), tc, t)
+        hit = np.nonzero(np.isfinite(t) & (t > 1e-4))[0]
+        if len(hit) == 0:
+            return pids
+        pix = row[hit] * self.w + col[hit]
+        th = t[hit]
+        # Nearest capsule per pixel (ties: the earlier capsule), then the z-buffer test.
+        order = np.lexsort((th, pix))
+        ps = pix[order]
+        first = np.ones(len(ps), dtype=bool)
+        first[1:] = ps[1:] != ps[:-1]
+        win = order[first]
+        zflat = self.zbuf.reshape(-1)
+        win = win[th[win] < zflat[pix[win]]]
+        if len(win) == 0:
+            return pids
+        e = hit[win]
+        p, te, ke = pix[win], th[win], k[e]
+        px, py, pz = te * dx[e] - ax[e], te * dy[e] - ay[e], te - az[e]   # hit point - A
+        axial = (px * bx[e] + py * by[e] + pz * bz[e]) / np.maximum(baba[e], 1e-30)
+        axial = np.minimum(np.maximum(axial, 0.0), 1.0)
+        nrm = np.stack([px - axial * bx[e], py - axial * by[e], pz - axial * bz[e]], axis=1)
+        nrm /= rad[ke][:, None]
+        alb = alb_in[ke]
         if palm_normal is not None:
-            pn = n @ np.asarray(palm_normal, dtype=np.float64)
-            k = np.maximum(pn, 0.0)[..., None]       # pn <= 1: n and palm_normal are unit
-            alb = (1.0 - k) * alb + k * np.asarray(palm_albedo, dtype=np.float32)
-            if nail is not None:
-                m = ((pn < -0.55) & (axial > 0.45)).astype(np.float32)[..., None] * 0.75
+            pn = nrm @ np.asarray(palm_normal, dtype=np.float64)
+            m = np.maximum(pn, 0.0)[:, None]          # pn <= 1: both are unit vectors
+            alb = (1.0 - m) * alb + m * np.asarray(palm_albedo, dtype=np.float32)
+            if nail is not None and nail_mask is not None:
+                on = np.asarray(nail_mask, dtype=bool)[ke] & (pn < -0.55) & (axial > 0.45)
+                m = on.astype(np.float32)[:, None] * 0.75
                 alb = (1.0 - m) * alb + m * np.asarray(nail, dtype=np.float32)
-        self._compose(box, hit, t, n.astype(np.float32), alb, pid)
-        return pid
+        zflat[p] = te
+        self.normal.reshape(-1, 3)[p] = nrm
+        self.albedo.reshape(-1, 3)[p] = alb
+        self.pid.reshape(-1)[p] = pids[ke]
+        return pids
 
     def ellipsoid(self, centre, axes, albedo, owner=-1, part="object", shine=0.1,
                   palm_normal=None, palm_albedo=None):

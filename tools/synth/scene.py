@@ -113,19 +113,17 @@ def _skin_capsule(r, ph, a, b, rad, skin, part="hand", nail=False):
 
 def draw_hand(r, ph, rng, skin, arm=True):
     """Primitives of one hand: phalanges, thumb, palm, knuckles, wrist and maybe a forearm."""
-    J, s = ph.xyz, ph.s
+    J, s, rad = ph.xyz, ph.s, ph.radius
+    seg = []   # (start, end, radius, nail)
     for name, j in FINGER_BASE.items():
-        rad = ph.radius
-        _skin_capsule(r, ph, J[j], J[j + 1], rad[j + 1], skin)
-        _skin_capsule(r, ph, J[j + 1], J[j + 2], rad[j + 2], skin)
-        _skin_capsule(r, ph, J[j + 2], ph.tip_centre(j + 3), rad[j + 3], skin, nail=True)
-    rad = ph.radius
-    _skin_capsule(r, ph, J[0] + 0.25 * (J[1] - J[0]), J[1], rad[1], skin)
-    _skin_capsule(r, ph, J[1], J[2], rad[2], skin)
-    _skin_capsule(r, ph, J[2], J[3], rad[3], skin)
-    _skin_capsule(r, ph, J[3], ph.tip_centre(4), rad[4], skin, nail=True)
-    for a, b in ((5, 9), (9, 13), (13, 17)):
-        _skin_capsule(r, ph, J[a], J[b], KNUCKLE_RADIUS * s, skin)
+        seg += [(J[j], J[j + 1], rad[j + 1], False), (J[j + 1], J[j + 2], rad[j + 2], False),
+                (J[j + 2], ph.tip_centre(j + 3), rad[j + 3], True)]
+    seg += [(J[0] + 0.25 * (J[1] - J[0]), J[1], rad[1], False), (J[1], J[2], rad[2], False),
+            (J[2], J[3], rad[3], False), (J[3], ph.tip_centre(4), rad[4], True)]
+    seg += [(J[a], J[b], KNUCKLE_RADIUS * s, False) for a, b in ((5, 9), (9, 13), (13, 17))]
+    r.capsules([q[0] for q in seg], [q[1] for q in seg], [q[2] for q in seg], skin[0],
+               owner=ph.index, part="hand", shine=skin[3], palm_normal=ph.palm_normal,
+               palm_albedo=skin[1], nail=skin[2], nail_mask=[q[3] for q in seg])
     # Palm: an ellipsoid from the wrist to the knuckles, as wide as the knuckle row.
     knuckles = J[[5, 9, 13, 17]].mean(axis=0)
     along = knuckles - J[0]

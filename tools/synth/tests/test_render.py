@@ -153,3 +153,27 @@ def test_rendered_hands_show_in_the_pixels_and_boxes_are_tight():
             assert diff > 0.02, diff
             shown += 1
     assert shown >= 12
+
+
+def test_capsules_drawn_at_once_match_capsules_drawn_one_by_one():
+    rng = np.random.default_rng(31)
+    w, h = 73, 51
+    K = _K(w, h, 60.0, cx=40.3, cy=22.9)
+    n = 9
+    A = np.column_stack([rng.uniform(-0.2, 0.2, n), rng.uniform(-0.15, 0.15, n), rng.uniform(0.3, 0.8, n)])
+    B = A + rng.normal(0, 0.08, (n, 3))
+    B[3] = A[3]                                   # a sphere among them
+    rad = rng.uniform(0.01, 0.05, n)
+    col = rng.uniform(0, 1, (n, 3))
+    one = Renderer(w, h, K)
+    one.card((0.0, 0.0, 0.6), (0.1, 0.02, 0.0), (0.0, 0.1, 0.05), (0.5, 0.5, 0.5))
+    for i in range(n):
+        one.capsule(A[i], B[i], rad[i], col[i])
+    many = Renderer(w, h, K)
+    many.card((0.0, 0.0, 0.6), (0.1, 0.02, 0.0), (0.0, 0.1, 0.05), (0.5, 0.5, 0.5))
+    many.capsules(A, B, rad, col)
+    assert (one.pid >= 1).sum() > 200 and (one.pid == 0).sum() > 50
+    assert np.array_equal(one.pid, many.pid)
+    assert np.allclose(one.zbuf[one.pid >= 0], many.zbuf[many.pid >= 0], rtol=0, atol=1e-12)
+    assert np.allclose(one.normal, many.normal, atol=1e-6)
+    assert np.allclose(one.albedo, many.albedo, atol=1e-6)
