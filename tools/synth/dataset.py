@@ -40,9 +40,10 @@ def _dump(path, obj):
 class Progress:
     """A one-line progress bar with images per second on stderr."""
 
-    def __init__(self, total, stream=sys.stderr):
+    def __init__(self, total, stream=sys.stderr, cpu=True):
         self.total, self.stream = total, stream
         self.t0 = time.monotonic()
+        self.c0 = time.process_time() if cpu else None
         self.last = -1.0
 
     def update(self, done, force=False):
@@ -58,7 +59,10 @@ class Progress:
         self.stream.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {done}/{self.total} "
                           f"{rate:6.1f} img/s  eta {eta:5.0f}s")
         if done >= self.total:
-            self.stream.write(f"\n{done} images in {el:.2f}s ({rate:.1f} img/s)\n")
+            cpu = ""
+            if self.c0 is not None:  # this process's own CPU time: the rate on one free core
+                cpu = f", {done / max(time.process_time() - self.c0, 1e-9):.1f} img/s of CPU time"
+            self.stream.write(f"\n{done} images in {el:.2f}s ({rate:.1f} img/s{cpu})\n")
         self.stream.flush()
         return rate
 
@@ -101,7 +105,7 @@ def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), 
         if ext == ".jpg" and len(stem) == 8 and stem.isdigit() and int(stem) >= count:
             os.remove(os.path.join(rgb, f))
     Ks, xyz, anns, sizes = [], [], [], []
-    bar = Progress(count) if progress else None
+    bar = Progress(count, cpu=jobs == 1) if progress else None
     tasks = [(seed, i, long_edge, square, hands) for i in range(count)]
     t0 = time.monotonic()
     pool = None
