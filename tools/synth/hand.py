@@ -240,7 +240,3 @@ class Hand:
             j[:, 0] = -j[:, 0]
         self.local = j
         self.thickness = float(1.0 + np.clip(rng.normal(0.0, 0.06), -0.15, 0.15))
-
-    def axes_sign(self):
-        """+1 for a right hand, -1 for a left hand (sign of the mirrored x axis)."""
-        return 1.0 if self.side == "right" else -1.0

@@ -34,7 +34,7 @@ def test_sphere_depth_and_silhouette_match_the_analytic_sphere(w, h, f, c, r):
         p = d[hit] * t[hit][:, None]
         n = (p - c) / r
         assert np.allclose(rr.normal[hit], n, atol=1e-4)
-        assert (rr.normal[hit][:, 2] <= 1e-6).all() or True
+        assert ((rr.normal[hit] * p).sum(-1) <= 1e-6).all()      # seen from the front
 
 
 def test_capsule_and_card_depth():
@@ -45,9 +45,8 @@ def test_capsule_and_card_depth():
     ren.capsule((-0.1, 0.0, 0.5), (0.1, 0.0, 0.5), 0.02, (1, 1, 1))
     row = int(round(K[1, 2]))
     for col in range(int(K[0, 2]) - 10, int(K[0, 2]) + 10):
-        dx = (col - K[0, 2]) / K[0, 0]
         dy = (row - K[1, 2]) / K[1, 1]
-        # exact distance along the ray to the cylinder y^2 + (z - 0.5)^2 = r^2
+        # exact depth of the ray's hit on the cylinder y^2 + (z - 0.5)^2 = r^2 (any x)
         qa = dy * dy + 1
         qb = 0.5
         t = (qb - np.sqrt(qb * qb - qa * (0.25 - 0.02 ** 2))) / qa
