@@ -9,7 +9,7 @@ import numpy as np
 
 from . import appearance, camera, scene
 
-VERSION = "1.2"
+VERSION = "1.3"
 
 
 def image_rng(seed, index):

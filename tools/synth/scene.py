@@ -193,7 +193,7 @@ def _random_object(r, rng, K, w, h, centre=None, size=None):
     if centre is None:
         z = float(np.exp(rng.uniform(np.log(0.2), np.log(2.5))))
         centre = camera.backproject(rng.uniform(-0.1, 1.1) * w, rng.uniform(-0.1, 1.1) * h, z, K)
-        size = rng.uniform(0.05, 0.4) * min(w, h) * z / K[0, 0]
+        size = float(np.exp(rng.uniform(np.log(0.03), np.log(0.3)))) * min(w, h) * z / K[0, 0]
     col = appearance.clutter_colour(rng)
     kind = rng.integers(0, 4)
     shine = float(rng.uniform(0.0, 0.6))
