@@ -1,0 +1,206 @@
+#include "backend_vulkan.h"
+
+#include <algorithm>
+
+#include "backend_cpu.h"
+#include "error.h"
+
+namespace scalehp {
+
+namespace {
+struct Block {
+  int id;  // TensorId, or -(node+2) for a node's scratch
+  uint64_t bytes;
+  int first, last;  // node indices, inclusive
+  uint64_t offset = 0;
+};
+
+uint64_t tensor_bytes(const GraphTensor& t) { return uint64_t(numel(t.shape)) * dtype_size(t.dtype); }
+}  // namespace
+
+VulkanBackend::VulkanBackend(Context& ctx, const Graph& graph, VulkanOptions options)
+    : ctx_(ctx), graph_(graph), options_(options) {
+  uint64_t a = ctx.alignment(), total = 0;
+  for (const GraphTensor& t : graph.tensors())
+    if (t.kind == GraphTensor::Weight) total += align_up(std::max<uint64_t>(tensor_bytes(t), 16), a);
+  weights_ = std::make_unique<Arena>(ctx, total, "weights");
+  ranges_.resize(graph.tensors().size());
+  for (size_t i = 0; i < graph.tensors().size(); ++i) {
+    const GraphTensor& t = graph.tensors()[i];
+    if (t.kind != GraphTensor::Weight) continue;
+    ranges_[i] = weights_->allocate(tensor_bytes(t), t.name);
+    upload(ranges_[i], t.value.bytes.data(), t.value.nbytes());
+  }
+}
+
+VulkanBackend::~VulkanBackend() = default;
+
+void VulkanBackend::plan() {
+  const auto& tensors = graph_.tensors();
+  const auto& nodes = graph_.nodes();
+  const int end = int(nodes.size());
+  const uint64_t a = ctx_.alignment();
+  seq_.reset();
+  ranges_.resize(tensors.size());
+  readable_.assign(tensors.size(), true);
+  input_set_.assign(tensors.size(), false);
+
+  // Inputs: their own host-visible arena.
+  uint64_t in_bytes = 0;
+  for (const GraphTensor& t : tensors)
+    if (t.kind == GraphTensor::Input) in_bytes += align_up(std::max<uint64_t>(tensor_bytes(t), 16), a);
+  inputs_ = std::make_unique<Arena>(ctx_, in_bytes, "inputs", true);
+  for (size_t i = 0; i < tensors.size(); ++i)
+    if (tensors[i].kind == GraphTensor::Input) ranges_[i] = inputs_->allocate(tensor_bytes(tensors[i]), tensors[i].name);
+
+  // Lifetimes of intermediates and scratch.
+  std::vector<Block> blocks;
+  std::vector<int> block_of(tensors.size(), -1);
+  for (size_t i = 0; i < tensors.size(); ++i) {
+    const GraphTensor& t = tensors[i];
+    if (t.kind != GraphTensor::Intermediate) continue;
+    int last = (t.kept || options_.keep_all) ? end : t.producer;
+    block_of[i] = int(blocks.size());
+    blocks.push_back({int(i), align_up(std::max<uint64_t>(tensor_bytes(t), 16), a), t.producer, last});
+  }
+  for (int n = 0; n < end; ++n)
+    for (TensorId t : nodes[size_t(n)].inputs)
+      if (t != kNoTensor && block_of[size_t(t)] >= 0) {
+        Block& b = blocks[size_t(block_of[size_t(t)])];
+        b.last = std::max(b.last, n);
+      }
+  scratch_.assign(nodes.size(), BufferRange{});
+  for (int n = 0; n < end; ++n) {
+    const GraphNode& node = nodes[size_t(n)];
+    if (!node.op->scratch_bytes) continue;
+    std::vector<Shape> shapes;
+    for (TensorId t : node.inputs) shapes.push_back(t == kNoTensor ? Shape{} : tensors[size_t(t)].shape);
+    uint64_t s = node.op->scratch_bytes(shapes, node.attrs);
+    if (s) blocks.push_back({-(n + 2), align_up(s, a), n, options_.keep_all ? end : n});
+  }
+
+  // Greedy by size: each block at the lowest offset that does not collide
+  // with an already placed block whose lifetime intersects its own.
+  std::vector<size_t> order(blocks.size());
+  for (size_t i = 0; i < order.size(); ++i) order[i] = i;
+  std::stable_sort(order.begin(), order.end(), [&](size_t x, size_t y) { return blocks[x].bytes > blocks[y].bytes; });
+  std::vector<size_t> placed;
+  peak_ = total_ = 0;
+  for (size_t bi : order) {
+    Block& b = blocks[bi];
+    total_ += b.bytes;
+    std::vector<std::pair<uint64_t, uint64_t>> busy;
+    for (size_t pi : placed) {
+      const Block& p = blocks[pi];
+      if (p.first <= b.last && b.first <= p.last) busy.push_back({p.offset, p.offset + p.bytes});
+    }
+    std::sort(busy.begin(), busy.end());
+    uint64_t off = 0;
+    for (auto& [s, e] : busy) {
+      if (off + b.bytes <= s) break;
+      off = std::max(off, e);
+    }
+    b.offset = off;
+    placed.push_back(bi);
+    peak_ = std::max(peak_, off + b.bytes);
+  }
+  // A tensor stays readable after the run unless a later block reuses its bytes.
+  for (const Block& b : blocks) {
+    if (b.id < 0) continue;
+    for (const Block& o : blocks)
+      if (o.first > b.last && o.offset < b.offset + b.bytes && b.offset < o.offset + o.bytes) {
+        readable_[size_t(b.id)] = false;
+        break;
+      }
+  }
+
+  activations_ = std::make_unique<Arena>(ctx_, peak_, "activations");
+  for (const Block& b : blocks) {
+    if (b.id >= 0)
+      ranges_[size_t(b.id)] = activations_->at(b.offset, tensor_bytes(tensors[size_t(b.id)]));
+    else
+      scratch_[size_t(-b.id - 2)] = activations_->at(b.offset, b.bytes);
+  }
+  planned_version_ = graph_.version();
+}
+
+void VulkanBackend::record() {
+  const auto& tensors = graph_.tensors();
+  seq_ = std::make_unique<Sequence>(ctx_, options_.timestamps);
+  for (size_t n = 0; n < graph_.nodes().size(); ++n) {
+    const GraphNode& node = graph_.nodes()[n];
+    auto dev = [&](TensorId t) {
+      DeviceTensor d;
+      if (t == kNoTensor) return d;
+      d.shape = tensors[size_t(t)].shape;
+      d.dtype = tensors[size_t(t)].dtype;
+      d.range = ranges_[size_t(t)];
+      return d;
+    };
+    std::vector<DeviceTensor> in, out;
+    for (TensorId t : node.inputs) in.push_back(dev(t));
+    for (TensorId t : node.outputs) out.push_back(dev(t));
+    VulkanArgs args{ctx_, *seq_, in, out, scratch_[n], node.attrs, node.name};
+    try {
+      node.op->vulkan(args);
+    } catch (const InputError& e) {
+      throw InputError("node " + node.name + " (" + node.op->name + "): " + e.what());
+    } catch (const Error& e) {
+      throw Error("node " + node.name + " (" + node.op->name + "): " + e.what());
+    }
+  }
+  ++recordings_;
+}
+
+void VulkanBackend::prepare() {
+  if (planned_version_ != graph_.version() || !activations_) {
+    plan();
+  }
+  if (!seq_) record();
+}
+
+void VulkanBackend::set_input(const std::string& name, const HostTensor& value) {
+  TensorId id = graph_.find(name);
+  check_input(graph_.tensor(id), value);
+  if (planned_version_ != graph_.version() || !inputs_) plan();
+  upload(ranges_[size_t(id)], value.bytes.data(), value.nbytes());
+  input_set_[size_t(id)] = true;
+}
+
+void VulkanBackend::run() {
+  prepare();
+  for (size_t i = 0; i < graph_.tensors().size(); ++i)
+    if (graph_.tensors()[i].kind == GraphTensor::Input && !input_set_[i])
+      throw InputError("input " + graph_.tensors()[i].name + " " + shape_str(graph_.tensors()[i].shape) +
+                       " is not set");
+  seq_->submit();
+}
+
+HostTensor VulkanBackend::read(const std::string& name) {
+  TensorId id = graph_.find(name);
+  const GraphTensor& t = graph_.tensor(id);
+  if (t.kind == GraphTensor::Weight) return t.value;
+  if (!activations_ || planned_version_ != graph_.version())
+    throw Error("tensor '" + name + "' has no value yet (run the graph first)");
+  if (!readable_[size_t(id)])
+    throw Error("tensor '" + name + "' was overwritten: its memory is reused later in the graph (mark it with "
+                "Graph::keep or run with VulkanOptions::keep_all)");
+  HostTensor h(t.shape, t.dtype);
+  download(ranges_[size_t(id)], h.bytes.data(), h.nbytes());
+  return h;
+}
+
+void VulkanBackend::poison(uint32_t pattern) {
+  prepare();
+  fill_pattern(BufferRange{activations_.get(), 0, activations_->size()}, pattern);
+}
+
+std::vector<std::pair<std::string, double>> VulkanBackend::timings() const {
+  std::vector<std::pair<std::string, double>> r;
+  if (!seq_) return r;
+  auto ms = seq_->dispatch_ms();
+  for (size_t i = 0; i < ms.size() && i < seq_->labels().size(); ++i) r.push_back({seq_->labels()[i], ms[i]});
+  return r;
+}
+
+}  // namespace scalehp

@@ -1,0 +1,165 @@
+#include "op.h"
+
+#include <algorithm>
+#include <cstdio>
+#include <memory>
+
+#include "error.h"
+#include "vk_context.h"
+
+namespace scalehp {
+
+Attrs& Attrs::set(const std::string& key, const std::string& value) {
+  kv_[key] = value;
+  return *this;
+}
+Attrs& Attrs::set(const std::string& key, double value) {
+  char buf[32];
+  std::snprintf(buf, sizeof buf, "%.9g", value);
+  return set(key, std::string(buf));
+}
+Attrs& Attrs::set(const std::string& key, int64_t value) { return set(key, std::to_string(value)); }
+
+const std::string& Attrs::str(const std::string& key) const {
+  auto it = kv_.find(key);
+  if (it == kv_.end()) throw InputError("attribute '" + key + "' is not set");
+  return it->second;
+}
+
+int64_t Attrs::i(const std::string& key) const {
+  const std::string& s = str(key);
+  size_t used = 0;
+  int64_t v = 0;
+  try {
+    v = std::stoll(s, &used);
+  } catch (...) {
+    used = 0;
+  }
+  if (used == 0 || used != s.size()) throw InputError("attribute " + key + "=" + s + " is not an integer");
+  return v;
+}
+
+double Attrs::f(const std::string& key) const {
+  const std::string& s = str(key);
+  size_t used = 0;
+  double v = 0;
+  try {
+    v = std::stod(s, &used);
+  } catch (...) {
+    used = 0;
+  }
+  if (used == 0 || used != s.size()) throw InputError("attribute " + key + "=" + s + " is not a number");
+  return v;
+}
+
+std::string Attrs::to_string() const {
+  std::string r;
+  for (const auto& [k, v] : kv_) r += (r.empty() ? "" : " ") + k + "=" + v;
+  return r;
+}
+
+static std::map<std::string, std::unique_ptr<OpDef>>& registry() {
+  static std::map<std::string, std::unique_ptr<OpDef>> ops;
+  return ops;
+}
+
+bool register_op(OpDef def) {
+  std::string name = def.name;
+  if (name.empty() || !def.infer || !def.cpu || !def.vulkan) {
+    std::fprintf(stderr, "scalehp: op '%s' is registered without name, infer, cpu or vulkan\n", name.c_str());
+    std::abort();  // a programming error at static-initialization time
+  }
+  if (registry().count(name)) {
+    std::fprintf(stderr, "scalehp: op '%s' is registered twice\n", name.c_str());
+    std::abort();
+  }
+  registry()[name] = std::make_unique<OpDef>(std::move(def));
+  return true;
+}
+
+const OpDef* find_op(const std::string& name) {
+  auto it = registry().find(name);
+  return it == registry().end() ? nullptr : it->second.get();
+}
+
+const OpDef& get_op(const std::string& name) {
+  if (const OpDef* d = find_op(name)) return *d;
+  std::string known;
+  for (const auto& [n, d] : registry()) known += (known.empty() ? "" : ", ") + n;
+  throw InputError("unknown op '" + name + "' (known: " + known + ")");
+}
+
+std::vector<const OpDef*> all_ops() {
+  std::vector<const OpDef*> r;
+  for (const auto& [n, d] : registry()) r.push_back(d.get());
+  return r;
+}
+
+Attrs resolve_attrs(const OpDef& def, const Attrs& given) {
+  Attrs r;
+  for (const auto& [k, v] : given.all()) {
+    bool known = std::any_of(def.attrs.begin(), def.attrs.end(), [&](const AttrSpec& a) { return a.name == k; });
+    if (!known) {
+      std::string names;
+      for (const AttrSpec& a : def.attrs) names += (names.empty() ? "" : ", ") + a.name;
+      throw InputError(def.name + ": unknown attribute '" + k + "' (attributes: " + (names.empty() ? "none" : names) +
+                       ")");
+    }
+  }
+  for (const AttrSpec& a : def.attrs) {
+    if (given.has(a.name))
+      r.set(a.name, given.str(a.name));
+    else if (!a.default_value.empty())
+      r.set(a.name, a.default_value);
+    else
+      throw InputError(def.name + ": attribute '" + a.name + "' is required (" + a.doc + ")");
+  }
+  return r;
+}
+
+void shape_error(const OpDef& def, size_t input, const Shape& got, const std::string& expected) {
+  std::string in = input < def.inputs.size() ? def.inputs[input].name : std::to_string(input);
+  throw InputError(def.name + ": input " + in + " has shape " + shape_str(got) + ", expected " + expected);
+}
+
+std::vector<Shape> infer_shapes(const OpDef& def, const std::vector<Shape>& in, const std::vector<DType>& dtypes,
+                                const Attrs& attrs) {
+  if (in.size() > def.inputs.size())
+    throw InputError(def.name + ": " + std::to_string(in.size()) + " inputs given, the op takes " +
+                     std::to_string(def.inputs.size()));
+  std::vector<Shape> shapes = in;
+  shapes.resize(def.inputs.size());
+  for (size_t i = 0; i < in.size(); ++i) {
+    const InputSpec& s = def.inputs[i];
+    if (shapes[i].empty() && s.optional) continue;  // absent optional input
+    if (i < dtypes.size() && dtypes[i] != s.dtype)
+      throw InputError(def.name + ": input " + s.name + " is " + dtype_name(dtypes[i]) + ", expected " +
+                       dtype_name(s.dtype));
+  }
+  for (size_t i = 0; i < def.inputs.size(); ++i)
+    if (!def.inputs[i].optional && (i >= in.size()))
+      throw InputError(def.name + ": input " + def.inputs[i].name + " [" + def.inputs[i].shape + "] is missing");
+  return def.infer(shapes, attrs);
+}
+
+DeviceTensor row_slice(const DeviceTensor& t, int64_t r0, int64_t n) {
+  int64_t row = t.shape.empty() ? 1 : numel(t.shape) / std::max<int64_t>(t.shape[0], 1);
+  DeviceTensor s = t;
+  s.shape[0] = n;
+  uint64_t bytes_per_row = uint64_t(row) * dtype_size(t.dtype);
+  s.range.offset = t.range.offset + uint64_t(r0) * bytes_per_row;
+  s.range.size = uint64_t(n) * bytes_per_row;
+  return s;
+}
+
+int64_t rows_per_binding(const Context& ctx, int64_t row_bytes, int64_t multiple) {
+  int64_t rows = int64_t(ctx.info().max_storage_buffer_range / uint64_t(std::max<int64_t>(row_bytes, 1)));
+  // Slices start at multiples of `multiple` rows; that keeps offsets aligned
+  // when multiple * row_bytes is a multiple of the binding alignment.
+  while (multiple > 1 && (multiple * row_bytes) % int64_t(ctx.alignment())) multiple *= 2;
+  rows = rows / multiple * multiple;
+  if (rows <= 0) throw Error("a single row of " + std::to_string(row_bytes) + " bytes exceeds maxStorageBufferRange");
+  return rows;
+}
+
+}  // namespace scalehp

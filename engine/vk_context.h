@@ -1,0 +1,130 @@
+#pragma once
+// The Vulkan runtime's first noun: a Context owns the instance (with the
+// Khronos validation layer when asked), one device and its compute queue, a
+// command pool, the pipeline cache (persisted per user) and the cache of
+// compiled kernels. Everything else (Arena, Kernel, Sequence) borrows it.
+//
+//   scalehp::Context ctx;                       // SCALEHP_DEVICE / SCALEHP_VALIDATION
+//   ContextOptions o; o.device = "llvmpipe"; scalehp::Context ctx(o);
+#include <vulkan/vulkan.h>
+
+#include <functional>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <vector>
+
+namespace scalehp {
+
+class Kernel;
+struct KernelDesc;
+
+// Throws scalehp::Error naming the call and the VkResult when r is an error.
+void vk_check(VkResult r, const char* what);
+
+struct DeviceInfo {
+  uint32_t index = 0;
+  std::string name;
+  std::string type;  // "discrete", "integrated", "virtual", "cpu", "other"
+  std::string driver;  // driver name and info, e.g. "llvmpipe (Mesa 22.3.6 (LLVM 15.0.6))"
+  uint32_t api_version = 0;
+  uint32_t driver_version = 0;
+  uint32_t vendor_id = 0, device_id = 0;
+  uint8_t uuid[VK_UUID_SIZE] = {};
+  uint32_t subgroup_size = 0;
+  bool subgroup_size_control = false;  // VK_EXT_subgroup_size_control / Vulkan 1.3
+  uint32_t max_shared_memory = 0;
+  uint32_t max_workgroup_invocations = 0;
+  uint32_t max_workgroup_count[3] = {};
+  uint64_t max_storage_buffer_range = 0;
+  uint64_t max_texel_buffer_elements = 0;
+  uint64_t max_memory_allocation = 0;
+  uint64_t min_storage_offset_alignment = 0;
+  uint64_t min_texel_offset_alignment = 0;
+  uint32_t max_push_constants = 0;
+  uint64_t device_memory = 0;     // size of the largest device-local heap
+  bool host_visible_device_local = false;  // zero-copy memory exists
+  bool timestamps = false;
+  float timestamp_period_ns = 0;
+};
+
+std::string api_version_str(uint32_t v);
+
+struct ContextOptions {
+  // Device index ("0") or a case-insensitive substring of its name. Empty:
+  // $SCALEHP_DEVICE, else the first discrete GPU, else the first device.
+  std::string device;
+  // Khronos validation layer: -1 follows $SCALEHP_VALIDATION (on when "1").
+  int validation = -1;
+};
+
+// Every device the loader reports (an instance without validation).
+std::vector<DeviceInfo> list_devices();
+
+// Validation messages are reported here as well as recorded in the Context, so
+// that a test harness can turn each one into a failure of the running test.
+using ValidationHook = std::function<void(const std::string& message)>;
+void set_validation_hook(ValidationHook hook);
+
+class Context {
+ public:
+  explicit Context(const ContextOptions& options = {});
+  ~Context();
+  Context(const Context&) = delete;
+  Context& operator=(const Context&) = delete;
+
+  const DeviceInfo& info() const { return info_; }
+  bool validation() const { return validation_; }
+  // Every validation warning or error since creation (or the last clear).
+  std::vector<std::string> validation_messages() const;
+  void clear_validation_messages();
+
+  VkInstance instance() const { return instance_; }
+  VkPhysicalDevice physical() const { return physical_; }
+  VkDevice device() const { return device_; }
+  VkQueue queue() const { return queue_; }
+  uint32_t queue_family() const { return queue_family_; }
+  VkCommandPool command_pool() const { return command_pool_; }
+  VkPipelineCache pipeline_cache() const { return pipeline_cache_; }
+
+  // Offset alignment that satisfies storage and texel bindings (and 16 bytes,
+  // so that any tensor can be read as RGBA32F).
+  uint64_t alignment() const { return alignment_; }
+  // A memory type with all of `want` (and the bits of `type_bits`), or -1.
+  int memory_type(uint32_t type_bits, VkMemoryPropertyFlags want) const;
+
+  // The kernel for this description, created once and cached (pipelines are
+  // created through the persisted VkPipelineCache).
+  Kernel& kernel(const KernelDesc& desc);
+  // Writes the pipeline cache file now (also done on destruction).
+  void save_pipeline_cache();
+  std::string pipeline_cache_path() const { return cache_path_; }
+
+  // Runs `record` into a one-time command buffer, submits it and waits.
+  void run_once(const std::function<void(VkCommandBuffer)>& record);
+
+  void record_message(const std::string& m);
+
+ private:
+  void release();
+
+  DeviceInfo info_;
+  bool validation_ = false;
+  VkInstance instance_ = VK_NULL_HANDLE;
+  VkDebugUtilsMessengerEXT messenger_ = VK_NULL_HANDLE;
+  VkPhysicalDevice physical_ = VK_NULL_HANDLE;
+  VkDevice device_ = VK_NULL_HANDLE;
+  VkQueue queue_ = VK_NULL_HANDLE;
+  uint32_t queue_family_ = 0;
+  VkCommandPool command_pool_ = VK_NULL_HANDLE;
+  VkPipelineCache pipeline_cache_ = VK_NULL_HANDLE;
+  std::string cache_path_;
+  uint64_t alignment_ = 16;
+  VkPhysicalDeviceMemoryProperties memory_{};
+  mutable std::mutex messages_mutex_;
+  std::vector<std::string> messages_;
+  std::map<std::string, std::unique_ptr<Kernel>> kernels_;
+};
+
+}  // namespace scalehp

@@ -1,0 +1,130 @@
+#include "vk_memory.h"
+
+#include <cstring>
+#include <memory>
+#include <vector>
+
+#include "error.h"
+#include "vk_context.h"
+
+namespace scalehp {
+
+uint64_t align_up(uint64_t v, uint64_t a) { return (v + a - 1) / a * a; }
+
+VkBuffer BufferRange::buffer() const { return arena ? arena->buffer() : VK_NULL_HANDLE; }
+void* BufferRange::mapped() const {
+  return arena && arena->mapped() ? static_cast<char*>(arena->mapped()) + offset : nullptr;
+}
+
+static std::string mib(uint64_t b) { return std::to_string((b + (1 << 20) - 1) >> 20) + " MiB"; }
+
+Arena::Arena(Context& ctx, uint64_t bytes, std::string name, bool host_access)
+    : ctx_(ctx), name_(std::move(name)) {
+  size_ = align_up(std::max<uint64_t>(bytes, 16), ctx.alignment());
+  const DeviceInfo& info = ctx.info();
+  if (info.max_memory_allocation && size_ > info.max_memory_allocation)
+    throw Error("arena '" + name_ + "' needs " + mib(size_) + " in one allocation; " + info.name +
+                " allows at most " + mib(info.max_memory_allocation) + " (maxMemoryAllocationSize)");
+  VkBufferCreateInfo bci{VK_STRUCTURE_TYPE_BUFFER_CREATE_INFO};
+  bci.size = size_;
+  bci.usage = VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | VK_BUFFER_USAGE_UNIFORM_TEXEL_BUFFER_BIT |
+              VK_BUFFER_USAGE_STORAGE_TEXEL_BUFFER_BIT | VK_BUFFER_USAGE_TRANSFER_SRC_BIT |
+              VK_BUFFER_USAGE_TRANSFER_DST_BIT;
+  bci.sharingMode = VK_SHARING_MODE_EXCLUSIVE;
+  VkDevice dev = ctx.device();
+  vk_check(vkCreateBuffer(dev, &bci, nullptr, &buffer_), "vkCreateBuffer");
+  VkMemoryRequirements req;
+  vkGetBufferMemoryRequirements(dev, buffer_, &req);
+  const VkMemoryPropertyFlags host = VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
+  const VkMemoryPropertyFlags local = VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT;
+  int type = ctx.memory_type(req.memoryTypeBits, local | host);  // zero-copy first
+  if (type < 0) type = ctx.memory_type(req.memoryTypeBits, host_access ? host : local);
+  if (type < 0) type = ctx.memory_type(req.memoryTypeBits, 0);
+  if (type < 0) {
+    vkDestroyBuffer(dev, buffer_, nullptr);
+    throw Error("arena '" + name_ + "': no memory type fits the buffer");
+  }
+  VkMemoryAllocateInfo mai{VK_STRUCTURE_TYPE_MEMORY_ALLOCATE_INFO};
+  mai.allocationSize = req.size;
+  mai.memoryTypeIndex = uint32_t(type);
+  VkResult r = vkAllocateMemory(dev, &mai, nullptr, &memory_);
+  if (r != VK_SUCCESS) {
+    vkDestroyBuffer(dev, buffer_, nullptr);
+    throw Error("arena '" + name_ + "': allocating " + mib(req.size) + " of device memory failed (VkResult " +
+                std::to_string(int(r)) + ")");
+  }
+  vk_check(vkBindBufferMemory(dev, buffer_, memory_, 0), "vkBindBufferMemory");
+  if (ctx.memory_type(1u << type, host) == type)
+    vk_check(vkMapMemory(dev, memory_, 0, VK_WHOLE_SIZE, 0, &mapped_), "vkMapMemory");
+}
+
+Arena::~Arena() {
+  VkDevice dev = ctx_.device();
+  if (mapped_) vkUnmapMemory(dev, memory_);
+  vkDestroyBuffer(dev, buffer_, nullptr);
+  vkFreeMemory(dev, memory_, nullptr);
+}
+
+BufferRange Arena::allocate(uint64_t bytes, const std::string& what) {
+  uint64_t need = align_up(std::max<uint64_t>(bytes, 16), ctx_.alignment());
+  if (used_ + need > size_)
+    throw Error("arena '" + name_ + "' is full: " + what + " needs " + std::to_string(need) + " bytes, " +
+                std::to_string(size_ - used_) + " of " + std::to_string(size_) + " are left");
+  BufferRange r{this, used_, bytes};
+  used_ += need;
+  return r;
+}
+
+BufferRange Arena::at(uint64_t offset, uint64_t bytes) {
+  if (offset % ctx_.alignment() || offset + bytes > size_)
+    throw Error("arena '" + name_ + "': range at " + std::to_string(offset) + " of " + std::to_string(bytes) +
+                " bytes is misaligned or outside the arena");
+  return BufferRange{this, offset, bytes};
+}
+
+static void staged_copy(const BufferRange& r, void* host, uint64_t bytes, bool to_device) {
+  Context& ctx = r.arena->context();
+  Arena staging(ctx, bytes, "staging", true);
+  if (!staging.mapped()) throw Error("no host-visible memory for a staging buffer");
+  if (to_device) std::memcpy(staging.mapped(), host, bytes);
+  VkBufferCopy region{to_device ? 0 : r.offset, to_device ? r.offset : 0, bytes};
+  ctx.run_once([&](VkCommandBuffer cb) {
+    if (to_device)
+      vkCmdCopyBuffer(cb, staging.buffer(), r.buffer(), 1, &region);
+    else
+      vkCmdCopyBuffer(cb, r.buffer(), staging.buffer(), 1, &region);
+  });
+  if (!to_device) std::memcpy(host, staging.mapped(), bytes);
+}
+
+void upload(const BufferRange& dst, const void* src, uint64_t bytes) {
+  if (bytes > dst.size) throw Error("upload of " + std::to_string(bytes) + " bytes into a smaller range");
+  if (bytes == 0) return;
+  if (void* p = dst.mapped())
+    std::memcpy(p, src, bytes);
+  else
+    staged_copy(dst, const_cast<void*>(src), bytes, true);
+}
+
+void download(const BufferRange& src, void* dst, uint64_t bytes) {
+  if (bytes > src.size) throw Error("readback of " + std::to_string(bytes) + " bytes from a smaller range");
+  if (bytes == 0) return;
+  if (const void* p = src.mapped())
+    std::memcpy(dst, p, bytes);
+  else
+    staged_copy(src, dst, bytes, false);
+}
+
+void fill_pattern(const BufferRange& dst, uint32_t pattern) {
+  uint64_t n = align_up(dst.size, 4);
+  if (n == 0) return;
+  if (void* p = dst.mapped()) {
+    auto* w = static_cast<uint32_t*>(p);
+    for (uint64_t i = 0; i < dst.size / 4; ++i) w[i] = pattern;
+    return;
+  }
+  dst.arena->context().run_once(
+      [&](VkCommandBuffer cb) { vkCmdFillBuffer(cb, dst.buffer(), dst.offset, n, pattern); });
+}
+
+}  // namespace scalehp

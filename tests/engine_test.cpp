@@ -1,0 +1,207 @@
+// The Vulkan runtime, the graph, the scheduler and the two backends.
+#include <gtest/gtest.h>
+
+#include <chrono>
+
+#include "backend_cpu.h"
+#include "backend_vulkan.h"
+#include "op_harness.h"
+#include "vk_kernel.h"
+#include "vk_sequence.h"
+
+using namespace scalehp;
+using scalehp::test::context;
+
+namespace {
+
+// A deliberately wrong relu: it leaves the last element unwritten, which the
+// harness must catch through the NaN poison.
+struct WrongPush {
+  uint32_t n, nb, b0, op;
+  float eps;
+};
+OpDef wrong_relu() {
+  OpDef d;  // borrows relu's reference (looked up late: registration order is unspecified)
+  d.name = "test_relu_skipping_last";
+  d.inputs = {{"x", "any"}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs&) { return std::vector<Shape>{in[0]}; };
+  d.cpu = [](CpuArgs& a) { get_op("relu").cpu(a); };
+  d.vulkan = [](VulkanArgs& a) {
+    Kernel& k = a.ctx.kernel(
+        {"elementwise", {Binding::texel_float(), Binding::texel_float(), Binding::storage_out()}, sizeof(WrongPush), {64}});
+    WrongPush p{uint32_t(a.in[0].numel() - 1), 1, 0, 4, 0.f};
+    a.seq.dispatch(k, {a.in[0].range, a.in[0].range, a.out[0].range}, p, 1, 1, 1, a.label);
+  };
+  return d;
+}
+SCALEHP_REGISTER_OP(test_relu_skipping_last, wrong_relu());
+
+HostTensor filled(Shape s, float v) {
+  HostTensor t(std::move(s));
+  t.fill(v);
+  return t;
+}
+
+}  // namespace
+
+TEST(Context, ValidationIsOnInTestsAndRecordsMessages) {
+  Context& ctx = context();
+  ASSERT_TRUE(ctx.validation()) << "ctest sets SCALEHP_VALIDATION=1";
+  // A misaligned texel view is a validation error; catch it with a local hook.
+  std::vector<std::string> seen;
+  set_validation_hook([&](const std::string& m) { seen.push_back(m); });
+  Arena arena(ctx, 4096, "t");
+  VkBufferViewCreateInfo vci{VK_STRUCTURE_TYPE_BUFFER_VIEW_CREATE_INFO};
+  vci.buffer = arena.buffer();
+  vci.format = VK_FORMAT_R32_SFLOAT;
+  vci.offset = 3;  // not a multiple of minTexelBufferOffsetAlignment
+  vci.range = 64;
+  VkBufferView view = VK_NULL_HANDLE;
+  vkCreateBufferView(ctx.device(), &vci, nullptr, &view);
+  if (view) vkDestroyBufferView(ctx.device(), view, nullptr);
+  set_validation_hook([](const std::string& m) { ADD_FAILURE() << "Vulkan validation " << m; });
+  EXPECT_FALSE(seen.empty());
+  EXPECT_FALSE(ctx.validation_messages().empty());
+  ctx.clear_validation_messages();
+}
+
+TEST(Context, DeviceChoiceByIndexAndName) {
+  auto devices = list_devices();
+  ASSERT_FALSE(devices.empty());
+  EXPECT_GT(devices[0].subgroup_size, 0u);
+  EXPECT_GT(devices[0].max_storage_buffer_range, 0u);
+  EXPECT_THROW(Context(ContextOptions{"no-such-gpu-name", 0}), InputError);
+  EXPECT_THROW(Context(ContextOptions{"99", 0}), InputError);
+  Context by_name(ContextOptions{devices[0].name.substr(0, 4), 0});
+  EXPECT_EQ(by_name.info().name, devices[0].name);
+}
+
+TEST(Arena, AlignsRangesAndRefusesOverflow) {
+  Context& ctx = context();
+  Arena a(ctx, 1000, "small");
+  BufferRange r1 = a.allocate(5, "t1"), r2 = a.allocate(40, "t2");
+  EXPECT_EQ(r2.offset % ctx.alignment(), 0u);
+  EXPECT_GE(r2.offset, r1.offset + 5);
+  EXPECT_THROW(a.allocate(4096, "too_big"), Error);
+  EXPECT_THROW(Arena(ctx, ctx.info().max_memory_allocation + 1, "huge"), Error);
+}
+
+TEST(Harness, CatchesAnOutputElementLeftUnwritten) {
+  auto r = scalehp::test::parity("test_relu_skipping_last", {{{43}}}, 1e-6);
+  EXPECT_FALSE(r);
+  EXPECT_NE(std::string(r.message()).find("[43]"), std::string::npos) << r.message();
+}
+
+// A chain a -> relu -> exp -> sigmoid -> ... : each intermediate dies after
+// its consumer, so the arena needs two slots, not n.
+TEST(Scheduler, ReusesActivationMemoryByLifetime) {
+  Graph g;
+  TensorId x = g.input("x", {300, 256});
+  TensorId t = x;
+  const char* ops[] = {"relu", "exp", "sigmoid", "gelu"};
+  for (int i = 0; i < 12; ++i) t = g.add1(ops[i % 4], {t}, {}, "h" + std::to_string(i));
+  g.keep(t);
+  VulkanBackend vk(context(), g);
+  vk.prepare();
+  const uint64_t one = 300 * 256 * 4;
+  EXPECT_EQ(vk.total_activation_bytes(), 12 * one);
+  EXPECT_EQ(vk.peak_activation_bytes(), 2 * one);
+  // Neighbours in the chain never share bytes; h0 and h2 do.
+  EXPECT_FALSE(vk.range(g.find("h0")).overlaps(vk.range(g.find("h1"))));
+  EXPECT_TRUE(vk.range(g.find("h0")).overlaps(vk.range(g.find("h2"))));
+  // A chain of dependent nodes needs a barrier before every node but the first.
+  EXPECT_EQ(vk.sequence().barrier_count(), 11u);
+}
+
+// Independent nodes share one barrier-free stretch; the join needs one.
+TEST(Scheduler, BarriersOnlyOnRealDependencies) {
+  Graph g;
+  TensorId x = g.input("x", {43, 7}), y = g.input("y", {43, 7});
+  TensorId a = g.add1("relu", {x}, {}, "a");
+  TensorId b = g.add1("exp", {y}, {}, "b");
+  TensorId c = g.add1("sigmoid", {x}, {}, "c");
+  TensorId s = g.add1("add", {a, b}, {}, "s");
+  TensorId m = g.add1("mul", {s, c}, {}, "m");
+  g.keep(m);
+  VulkanBackend vk(context(), g, {true, false});
+  vk.prepare();
+  EXPECT_EQ(vk.sequence().dispatch_count(), 5u);
+  // a, b, c read only inputs: no barrier; s reads a and b: barrier; m reads s.
+  EXPECT_EQ(vk.sequence().barrier_before(), (std::vector<size_t>{3, 4}));
+}
+
+TEST(Backends, IntermediatesReadBackByNameOnBoth) {
+  Graph g;
+  TensorId x = g.input("x", {7, 43});
+  TensorId e = g.add1("exp", {x}, {}, "e");
+  TensorId r = g.add1("relu", {e}, {}, "r");
+  TensorId s = g.add1("add", {r, x}, {}, "s");
+  g.keep(s);
+  std::mt19937 rng(7);
+  HostTensor xv = scalehp::test::random_tensor({7, 43}, rng);
+  CpuBackend cpu(g);
+  VulkanBackend keep_all(context(), g, {true, false});
+  VulkanBackend reuse(context(), g);
+  for (Backend* b : {(Backend*)&cpu, (Backend*)&keep_all, (Backend*)&reuse}) {
+    b->set_input("x", xv);
+    b->run();
+  }
+  for (const char* name : {"x", "e", "r", "s"}) {
+    HostTensor want = cpu.read(name), got = keep_all.read(name);
+    EXPECT_LE(scalehp::test::max_rel_error(got, want), 1e-5) << name;
+  }
+  // e's bytes are reused by s in the lifetime plan: reading it is an error, not garbage.
+  EXPECT_LE(scalehp::test::max_rel_error(reuse.read("s"), cpu.read("s")), 1e-5);
+  EXPECT_THROW(reuse.read("nonexistent"), Error);
+  EXPECT_THROW(cpu.read("nonexistent"), Error);
+}
+
+TEST(Backends, WrongInputShapeIsAnInputErrorAndReshapeReplans) {
+  Graph g;
+  TensorId x = g.input("x", {5, 8});
+  g.keep(g.add1("sigmoid", {x}, {}, "y"));
+  VulkanBackend vk(context(), g);
+  EXPECT_THROW(vk.set_input("x", filled({5, 9}, 1.f)), InputError);
+  vk.set_input("x", filled({5, 8}, 0.f));
+  vk.run();
+  EXPECT_NEAR(vk.read("y").f32()[39], 0.5f, 1e-7);
+  g.reshape_input("x", {3, 2});
+  vk.set_input("x", filled({3, 2}, 100.f));
+  vk.run();
+  HostTensor y = vk.read("y");
+  EXPECT_EQ(y.shape, (Shape{3, 2}));
+  EXPECT_NEAR(y.f32()[5], 1.f, 1e-7);
+  EXPECT_EQ(vk.recordings(), 2u);
+}
+
+// >= 100 dispatches in one command buffer, one submit; run again without
+// re-recording, and compare with the CPU backend.
+TEST(Scheduler, HundredsOfDispatchesInOneSubmitAndRerun) {
+  Graph g;
+  TensorId x = g.input("x", {43, 256});
+  TensorId bias = g.input("bias", {256});
+  TensorId t = x;
+  for (int i = 0; i < 120; ++i) t = g.add1(i % 2 ? "sigmoid" : "add", i % 2 ? std::vector<TensorId>{t} : std::vector<TensorId>{t, bias}, {}, "n" + std::to_string(i));
+  g.keep(t);
+  std::mt19937 rng(3);
+  HostTensor xv = scalehp::test::random_tensor({43, 256}, rng), bv = scalehp::test::random_tensor({256}, rng);
+  CpuBackend cpu(g);
+  cpu.set_input("x", xv);
+  cpu.set_input("bias", bv);
+  cpu.run();
+  VulkanBackend vk(context(), g, {false, true});
+  vk.set_input("x", xv);
+  vk.set_input("bias", bv);
+  vk.run();
+  EXPECT_EQ(vk.sequence().dispatch_count(), 120u);
+  EXPECT_LE(scalehp::test::max_rel_error(vk.read("n119"), cpu.read("n119")), 1e-5);
+  EXPECT_EQ(vk.timings().size(), 120u);
+  vk.poison();
+  HostTensor x2 = scalehp::test::random_tensor({43, 256}, rng);
+  vk.set_input("x", x2);
+  cpu.set_input("x", x2);
+  vk.run();
+  cpu.run();
+  EXPECT_EQ(vk.recordings(), 1u);
+  EXPECT_LE(scalehp::test::max_rel_error(vk.read("n119"), cpu.read("n119")), 1e-5);
+}

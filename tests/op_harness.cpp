@@ -1,0 +1,167 @@
+#include "op_harness.h"
+
+#include <cmath>
+#include <memory>
+#include <sstream>
+
+#include "backend_cpu.h"
+#include "backend_vulkan.h"
+
+namespace scalehp::test {
+
+// Every validation message fails the test that is running when it arrives.
+static const bool hook_installed = [] {
+  set_validation_hook([](const std::string& m) { ADD_FAILURE() << "Vulkan validation " << m; });
+  return true;
+}();
+
+Context& context() {
+  static std::unique_ptr<Context> ctx = std::make_unique<Context>();
+  return *ctx;
+}
+
+std::string describe(const std::string& op, const Case& c) {
+  std::ostringstream s;
+  s << op << "(";
+  for (size_t i = 0; i < c.inputs.size(); ++i) s << (i ? ", " : "") << shape_str(c.inputs[i]);
+  s << ")";
+  if (!c.attrs.all().empty()) s << " " << c.attrs.to_string();
+  return s.str();
+}
+
+HostTensor random_tensor(const Shape& shape, std::mt19937& rng, float lo, float hi) {
+  HostTensor t(shape);
+  std::uniform_real_distribution<float> u(lo, hi);
+  for (int64_t i = 0; i < t.numel(); ++i) t.f32()[i] = u(rng);
+  return t;
+}
+
+std::vector<HostTensor> random_inputs(const OpDef& def, const Case& c, std::mt19937& rng) {
+  std::vector<HostTensor> in;
+  for (size_t i = 0; i < c.inputs.size(); ++i) {
+    DType t = i < def.inputs.size() ? def.inputs[i].dtype : DType::F32;
+    if (t == DType::F32) {
+      in.push_back(random_tensor(c.inputs[i], rng));
+    } else {
+      HostTensor h(c.inputs[i], t);
+      std::uniform_int_distribution<int> u(0, 9);
+      for (int64_t k = 0; k < h.numel(); ++k) h.i32()[k] = u(rng);
+      in.push_back(h);
+    }
+  }
+  if (def.randomize) def.randomize(in, resolve_attrs(def, c.attrs), rng);
+  return in;
+}
+
+double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* worst) {
+  double max_err = 0, max_ref = 0;
+  int64_t at = -1;
+  for (int64_t i = 0; i < want.numel(); ++i) {
+    double w = want.dtype == DType::F32 ? want.f32()[i] : want.i32()[i];
+    double g = got.dtype == DType::F32 ? got.f32()[i] : got.i32()[i];
+    if (std::isfinite(w)) max_ref = std::max(max_ref, std::abs(w));
+    double e = std::isfinite(w) ? (std::isfinite(g) ? std::abs(g - w) : INFINITY) : (g == w ? 0 : INFINITY);
+    if (e > max_err || at < 0) max_err = e, at = i;
+  }
+  if (worst) *worst = at;
+  return max_ref > 0 ? max_err / max_ref : max_err;
+}
+
+static Graph build(const OpDef& def, const Case& c, const std::vector<HostTensor>& in) {
+  Graph g;
+  std::vector<TensorId> ids;
+  for (size_t i = 0; i < in.size(); ++i) {
+    const std::string& name = def.inputs[i].name;
+    if (in[i].shape.empty() && def.inputs[i].optional) {
+      ids.push_back(kNoTensor);
+      continue;
+    }
+    bool w = std::find(c.weights.begin(), c.weights.end(), name) != c.weights.end();
+    ids.push_back(w ? g.weight(name, in[i]) : g.input(name, in[i].shape, in[i].dtype));
+  }
+  for (TensorId t : g.add(def.name, ids, c.attrs, "out")) g.keep(t);
+  return g;
+}
+
+static std::vector<std::string> output_names(const OpDef& def) {
+  std::vector<std::string> names;
+  for (const std::string& o : def.outputs) names.push_back(def.outputs.size() == 1 ? "out" : "out." + o);
+  return names;
+}
+
+static void set_inputs(Backend& b, const Graph& g, const std::vector<HostTensor>& in) {
+  for (const GraphTensor& t : g.tensors())
+    if (t.kind == GraphTensor::Input)
+      for (size_t i = 0; i < in.size(); ++i)
+        if (g.find(t.name) == TensorId(i)) b.set_input(t.name, in[i]);
+}
+
+::testing::AssertionResult parity(const std::string& op, const Case& c, double rel_bound, uint32_t seed) {
+  const OpDef& def = get_op(op);
+  std::mt19937 rng(seed);
+  std::vector<HostTensor> in = random_inputs(def, c, rng);
+  Graph g = build(def, c, in);
+  CpuBackend cpu(g);
+  set_inputs(cpu, g, in);
+  cpu.run();
+  Context& ctx = context();
+  size_t messages = ctx.validation_messages().size();
+  VulkanBackend vk(ctx, g);
+  set_inputs(vk, g, in);
+  std::ostringstream fail;
+  for (int pass = 0; pass < 2; ++pass) {
+    vk.poison();
+    vk.run();
+    for (const std::string& name : output_names(def)) {
+      HostTensor want = cpu.read(name), got = vk.read(name);
+      int64_t worst = -1;
+      double err = max_rel_error(got, want, &worst);
+      if (!(err <= rel_bound)) {
+        fail << describe(op, c) << ": output " << name << " " << shape_str(want.shape) << " differs on "
+             << (pass ? "re-submit" : "first submit") << ": max-norm relative error " << err << " > bound "
+             << rel_bound;
+        if (worst >= 0 && want.dtype == DType::F32)
+          fail << "; worst element " << worst << ": vulkan " << got.f32()[worst] << ", reference "
+               << want.f32()[worst];
+        return ::testing::AssertionFailure() << fail.str();
+      }
+    }
+  }
+  if (vk.recordings() != 1)
+    return ::testing::AssertionFailure() << describe(op, c) << ": recorded " << vk.recordings() << " times";
+  if (ctx.validation_messages().size() != messages)
+    return ::testing::AssertionFailure() << describe(op, c) << ": " << ctx.validation_messages().size() - messages
+                                         << " validation messages, first: "
+                                         << ctx.validation_messages()[messages];
+  return ::testing::AssertionSuccess();
+}
+
+static std::vector<HostTensor> run_on(Backend& b, const OpDef& def, const Graph& g,
+                                      const std::vector<HostTensor>& in) {
+  set_inputs(b, g, in);
+  b.run();
+  std::vector<HostTensor> out;
+  for (const std::string& name : output_names(def)) out.push_back(b.read(name));
+  return out;
+}
+
+std::vector<HostTensor> reference(const std::string& op, const std::vector<HostTensor>& inputs, const Attrs& attrs) {
+  const OpDef& def = get_op(op);
+  Case c{{}, attrs, {}};
+  for (const HostTensor& t : inputs) c.inputs.push_back(t.shape);
+  Graph g = build(def, c, inputs);
+  CpuBackend cpu(g);
+  return run_on(cpu, def, g, inputs);
+}
+
+std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostTensor>& inputs, const Attrs& attrs) {
+  const OpDef& def = get_op(op);
+  Case c{{}, attrs, {}};
+  for (const HostTensor& t : inputs) c.inputs.push_back(t.shape);
+  Graph g = build(def, c, inputs);
+  VulkanBackend vk(context(), g);
+  vk.poison();
+  return run_on(vk, def, g, inputs);
+}
+
+}  // namespace scalehp::test

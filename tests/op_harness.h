@@ -1,0 +1,56 @@
+#pragma once
+// The parity harness every op test uses: run one op on the Vulkan backend and
+// on the CPU backend (the Eigen reference) on fresh random inputs, with the
+// Vulkan outputs poisoned (NaN) before each run, and compare.
+//
+//   TEST(Softmax, MatchesReference) {
+//     for (auto& c : std::vector<scalehp::test::Case>{{{{7, 43}}}, {{{300, 1000}}}})
+//       EXPECT_TRUE(scalehp::test::parity("softmax", c, 1e-5));
+//   }
+//
+// The error measure is the max-norm relative error max|v - c| / max|c| over
+// each output; NaN or Inf where the reference is finite is always a failure.
+// Any Vulkan validation message during a test fails that test (the hook is
+// installed by op_harness.cpp for the whole test binary).
+#include <gtest/gtest.h>
+
+#include <random>
+#include <string>
+#include <vector>
+
+#include "error.h"
+#include "graph.h"
+#include "op.h"
+#include "vk_context.h"
+
+namespace scalehp::test {
+
+// One Context per test process (creating one costs ~100 ms with validation).
+Context& context();
+
+struct Case {
+  std::vector<Shape> inputs;  // empty shape: leave an optional input out
+  Attrs attrs;
+  std::vector<std::string> weights;  // inputs placed as graph weights (constants)
+};
+
+std::string describe(const std::string& op, const Case& c);
+
+HostTensor random_tensor(const Shape& shape, std::mt19937& rng, float lo = -1.f, float hi = 1.f);
+// Uniform [-1,1] noise (ints in [0,10) for int inputs), then OpDef::randomize.
+std::vector<HostTensor> random_inputs(const OpDef& def, const Case& c, std::mt19937& rng);
+
+// max|got - want| / max|want|; +inf when got has a NaN/Inf where want is finite.
+double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* worst = nullptr);
+
+// Runs `op` on both backends (Vulkan twice: first submit and re-submit) and
+// checks every output within `rel_bound`. Failure messages name the op,
+// shapes, attributes, output, worst element and error.
+::testing::AssertionResult parity(const std::string& op, const Case& c, double rel_bound, uint32_t seed = 1234);
+
+// Runs the CPU reference alone on given inputs (hand-computed cases).
+std::vector<HostTensor> reference(const std::string& op, const std::vector<HostTensor>& inputs, const Attrs& attrs);
+// Runs the Vulkan implementation alone on given inputs.
+std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostTensor>& inputs, const Attrs& attrs);
+
+}  // namespace scalehp::test
