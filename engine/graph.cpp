@@ -72,6 +72,7 @@ std::vector<TensorId> Graph::add(const std::string& op, const std::vector<Tensor
     if (t != kNoTensor && (t < 0 || size_t(t) >= tensors_.size()))
       throw Error("node " + n.name + ": input tensor id " + std::to_string(t) + " is not in the graph");
   n.inputs = inputs;
+  if (n.inputs.size() < n.op->inputs.size()) n.inputs.resize(n.op->inputs.size(), kNoTensor);  // absent optionals
   n.attrs = resolve_attrs(*n.op, attrs);
   infer_node(n);
   nodes_.push_back(std::move(n));

@@ -51,7 +51,8 @@ TEST(Context, ValidationIsOnInTestsAndRecordsMessages) {
   std::vector<std::string> seen;
   set_validation_hook([&](const std::string& m) { seen.push_back(m); });
   Arena arena(ctx, 4096, "t");
-  VkBufferViewCreateInfo vci{VK_STRUCTURE_TYPE_BUFFER_VIEW_CREATE_INFO};
+  VkBufferViewCreateInfo vci{};
+  vci.sType = VK_STRUCTURE_TYPE_BUFFER_VIEW_CREATE_INFO;
   vci.buffer = arena.buffer();
   vci.format = VK_FORMAT_R32_SFLOAT;
   vci.offset = 3;  // not a multiple of minTexelBufferOffsetAlignment

@@ -1,6 +1,8 @@
 #include "op_harness.h"
 
 #include <cmath>
+#include <cstdio>
+#include <cstdlib>
 #include <memory>
 #include <sstream>
 
@@ -89,11 +91,11 @@ static std::vector<std::string> output_names(const OpDef& def) {
   return names;
 }
 
-static void set_inputs(Backend& b, const Graph& g, const std::vector<HostTensor>& in) {
-  for (const GraphTensor& t : g.tensors())
-    if (t.kind == GraphTensor::Input)
-      for (size_t i = 0; i < in.size(); ++i)
-        if (g.find(t.name) == TensorId(i)) b.set_input(t.name, in[i]);
+static void set_inputs(Backend& b, const Graph& g, const OpDef& def, const std::vector<HostTensor>& in) {
+  for (size_t i = 0; i < in.size(); ++i) {
+    const std::string& name = def.inputs[i].name;
+    if (g.has(name) && g.tensor(g.find(name)).kind == GraphTensor::Input) b.set_input(name, in[i]);
+  }
 }
 
 ::testing::AssertionResult parity(const std::string& op, const Case& c, double rel_bound, uint32_t seed) {
@@ -102,12 +104,12 @@ static void set_inputs(Backend& b, const Graph& g, const std::vector<HostTensor>
   std::vector<HostTensor> in = random_inputs(def, c, rng);
   Graph g = build(def, c, in);
   CpuBackend cpu(g);
-  set_inputs(cpu, g, in);
+  set_inputs(cpu, g, def, in);
   cpu.run();
   Context& ctx = context();
   size_t messages = ctx.validation_messages().size();
   VulkanBackend vk(ctx, g);
-  set_inputs(vk, g, in);
+  set_inputs(vk, g, def, in);
   std::ostringstream fail;
   for (int pass = 0; pass < 2; ++pass) {
     vk.poison();
@@ -116,6 +118,8 @@ static void set_inputs(Backend& b, const Graph& g, const std::vector<HostTensor>
       HostTensor want = cpu.read(name), got = vk.read(name);
       int64_t worst = -1;
       double err = max_rel_error(got, want, &worst);
+      if (pass == 0 && std::getenv("SCALEHP_PARITY_LOG"))
+        std::printf("parity %s: %s error %.3g (bound %.3g)\n", describe(op, c).c_str(), name.c_str(), err, rel_bound);
       if (!(err <= rel_bound)) {
         fail << describe(op, c) << ": output " << name << " " << shape_str(want.shape) << " differs on "
              << (pass ? "re-submit" : "first submit") << ": max-norm relative error " << err << " > bound "
@@ -138,7 +142,7 @@ static void set_inputs(Backend& b, const Graph& g, const std::vector<HostTensor>
 
 static std::vector<HostTensor> run_on(Backend& b, const OpDef& def, const Graph& g,
                                       const std::vector<HostTensor>& in) {
-  set_inputs(b, g, in);
+  set_inputs(b, g, def, in);
   b.run();
   std::vector<HostTensor> out;
   for (const std::string& name : output_names(def)) out.push_back(b.read(name));

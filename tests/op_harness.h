@@ -30,8 +30,8 @@ Context& context();
 
 struct Case {
   std::vector<Shape> inputs;  // empty shape: leave an optional input out
-  Attrs attrs;
-  std::vector<std::string> weights;  // inputs placed as graph weights (constants)
+  Attrs attrs = {};
+  std::vector<std::string> weights = {};  // inputs placed as graph weights (constants)
 };
 
 std::string describe(const std::string& op, const Case& c);
