@@ -1,0 +1,93 @@
+// layernorm over the last dimension, with an optional fused residual add:
+// y = LayerNorm(x + residual) · gamma + beta (the post-norm "add & norm").
+#include <Eigen/Core>
+
+#include "error.h"
+#include "op.h"
+#include "rowwise.h"
+#include "vk_kernel.h"
+#include "vk_sequence.h"
+
+namespace scalehp {
+namespace {
+
+using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+
+std::vector<Shape> infer(const std::vector<Shape>& in, const Attrs& attrs) {
+  const OpDef& d = *find_op("layernorm");
+  const Shape &x = in[0], &g = in[1], &b = in[2], &r = in[3];
+  if (x.empty()) shape_error(d, 0, x, "[...,C]");
+  const Shape c = {x.back()};
+  if (g != c) shape_error(d, 1, g, shape_str(c));
+  if (b != c) shape_error(d, 2, b, shape_str(c));
+  if (!r.empty() && r != x) shape_error(d, 3, r, shape_str(x));
+  if (!(attrs.f("eps") > 0)) throw InputError("layernorm: eps must be positive");
+  return {x};
+}
+
+void reference(CpuArgs& a) {
+  const HostTensor& x = *a.in[0];
+  const int64_t C = x.dim(-1), M = x.numel() / C;
+  RowMat v = Eigen::Map<const RowMat>(x.f32(), M, C);
+  if (a.in[3]) v += Eigen::Map<const RowMat>(a.in[3]->f32(), M, C);
+  const float eps = float(a.attrs.f("eps"));
+  Eigen::Map<const Eigen::RowVectorXf> gamma(a.in[1]->f32(), C), beta(a.in[2]->f32(), C);
+  Eigen::Map<RowMat> y(a.out[0]->f32(), M, C);
+  for (int64_t m = 0; m < M; ++m) {
+    Eigen::RowVectorXf row = v.row(m);
+    const float mean = row.mean();
+    row.array() -= mean;
+    const float var = row.squaredNorm() / float(C);
+    y.row(m) = (row / std::sqrt(var + eps)).cwiseProduct(gamma) + beta;
+  }
+}
+
+struct Push {
+  int32_t M, C, residual;
+  float eps;
+};
+
+void record(VulkanArgs& a) {
+  const DeviceTensor &x = a.in[0], &r = a.in[3];
+  const int64_t C = x.dim(-1), M = x.numel() / C;
+  const uint32_t wg = subgroup_width(a.ctx);
+  KernelDesc kd{"layernorm",
+                {Binding::texel_float(), Binding::texel_float(), Binding::texel_float(), Binding::texel_float(),
+                 Binding::storage_out()},
+                sizeof(Push),
+                {wg}};
+  kd.one_subgroup = true;
+  Kernel& k = a.ctx.kernel(kd);
+  DeviceTensor x2{{M, C}, x.dtype, x.range}, y2{{M, C}, DType::F32, a.out[0].range};
+  DeviceTensor r2 = r.present() ? DeviceTensor{{M, C}, DType::F32, r.range} : x2;
+  const int64_t chunk = rows_per_binding(a.ctx, C * 4, 64);
+  for (int64_t r0 = 0; r0 < M; r0 += chunk) {
+    const int64_t m = std::min(chunk, M - r0);
+    Push p{int32_t(m), int32_t(C), r.present() ? 1 : 0, float(a.attrs.f("eps"))};
+    RowGrid g = row_grid(a.ctx, m);
+    a.seq.dispatch(k,
+                   {row_slice(x2, r0, m).range, a.in[1].range, a.in[2].range, row_slice(r2, r0, m).range,
+                    row_slice(y2, r0, m).range},
+                   p, g.x, g.y, 1, a.label);
+  }
+}
+
+OpDef make_layernorm() {
+  OpDef d;
+  d.name = "layernorm";
+  d.summary = "LayerNorm over the last dimension of x (+ residual), then · gamma + beta";
+  d.inputs = {{"x", "...,C"}, {"gamma", "C"}, {"beta", "C"}, {"residual", "same as x", DType::F32, true}};
+  d.attrs = {{"eps", "1e-5", "added to the variance"}};
+  d.infer = infer;
+  d.cpu = reference;
+  d.vulkan = record;
+  for (int64_t m : {20000, 1000, 900, 172})
+    d.bench.push_back({std::to_string(m) + " tokens +res", {{m, 256}, {256}, {256}, {m, 256}}, {}});
+  return d;
+}
+
+}  // namespace
+
+SCALEHP_REGISTER_OP(layernorm, make_layernorm());
+
+}  // namespace scalehp
