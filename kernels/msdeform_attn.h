@@ -1,0 +1,59 @@
+#pragma once
+// msdeform_attn: multi-scale deformable attention (SPEC §4, Deformable DETR).
+//
+// Core: value[S, M, D] (S = tokens of all levels, level-major; stored as
+// [S, M·D]), level shapes (H_l, W_l), sampling locations [Lq, M, L, P, 2] as
+// normalized (x, y), attention weights [Lq, M, L, P] → output [Lq, M·D],
+// head-major. Bilinear sampling with zero padding and align_corners=False:
+// h = y·H_l − 0.5, w = x·W_l − 0.5; a sample counts only when h > −1, w > −1,
+// h < H_l, w < W_l; corners outside the map contribute 0.
+//
+// Module: value_proj, sampling_offsets, attention_weights (softmax over the
+// L·P samples of each head) and output_proj around the core, with 2-d
+// reference points (ref + offset / (W_l, H_l)) or 4-d reference boxes
+// (ref_xy + offset / P · ref_wh · 0.5).
+#include <vector>
+
+#include "eigen_types.h"
+
+namespace scalehp {
+
+struct LevelShape {
+  int H, W;
+};
+
+struct MsDeformShape {
+  int S, M, D, L, P, Lq;
+  std::vector<LevelShape> levels;
+  std::vector<int> level_start;  // first token of each level in value
+};
+
+// Checks value [S, M·D] against the level shapes (Σ H·W = S) and the
+// location/weight widths; throws InputError naming the mismatch.
+MsDeformShape msdeform_shape(const RowMatrix& value, const std::vector<LevelShape>& levels, int heads,
+                             int points, const RowMatrix& loc, const RowMatrix& weights);
+
+// loc: [Lq, M·L·P·2]; weights: [Lq, M·L·P]. Returns [Lq, M·D].
+RowMatrix msdeform_attn_reference(const RowMatrix& value, const std::vector<LevelShape>& levels, int heads,
+                                  int points, const RowMatrix& loc, const RowMatrix& weights);
+
+struct MsDeformWeights {
+  RowMatrix value_proj_w, sampling_offsets_w, attention_weights_w, output_proj_w;  // PyTorch [out, in]
+  Vector value_proj_b, sampling_offsets_b, attention_weights_b, output_proj_b;
+};
+
+// Sampling locations [Lq, M·L·P·2] from raw offsets [Lq, M·L·P·2] and the
+// references [Lq, L·ref_dim] (ref_dim 2: (x, y) per level; 4: (cx, cy, w, h)).
+RowMatrix msdeform_locations_reference(const RowMatrix& offsets, const RowMatrix& reference, int ref_dim,
+                                       const std::vector<LevelShape>& levels, int heads, int points);
+
+// Softmax over each group of L·P consecutive logits: [Lq, M·L·P] → same.
+RowMatrix msdeform_softmax_reference(const RowMatrix& logits, int group);
+
+// The whole module: query [Lq, d], reference [Lq, L·ref_dim], input [S, d]
+// (the flattened multi-level feature map) → [Lq, d].
+RowMatrix msdeform_module_reference(const RowMatrix& query, const RowMatrix& reference, int ref_dim,
+                                    const RowMatrix& input, const std::vector<LevelShape>& levels, int heads,
+                                    int points, const MsDeformWeights& w);
+
+}  // namespace scalehp

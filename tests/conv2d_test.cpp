@@ -1,0 +1,92 @@
+// conv2d: the Eigen reference against a direct 7-loop convolution in double,
+// and (below) the Vulkan shader against the reference.
+#include <gtest/gtest.h>
+
+#include <string>
+
+#include "conv2d.h"
+#include "error.h"
+#include "ops_random.h"
+
+namespace scalehp {
+namespace {
+
+using testing::random_matrix;
+using testing::random_vector;
+
+struct ConvCase {
+  int C, H, W, O, kh, kw;
+  Conv2dParams p;
+  std::string name() const {
+    return "C" + std::to_string(C) + " H" + std::to_string(H) + " W" + std::to_string(W) + " O" +
+           std::to_string(O) + " k" + std::to_string(kh) + "x" + std::to_string(kw) + " s" +
+           std::to_string(p.stride_y) + "," + std::to_string(p.stride_x) + " pad t" + std::to_string(p.pad_top) +
+           " l" + std::to_string(p.pad_left) + " b" + std::to_string(p.pad_bottom) + " r" +
+           std::to_string(p.pad_right);
+  }
+};
+
+Conv2dParams stride_pad(int s, int pad) { return {s, s, pad, pad, pad, pad}; }
+// Swin's patch embedding: stride 4, zero pad at the right/bottom to a multiple of 4.
+Conv2dParams swin_patch(int H, int W) { return {4, 4, 0, 0, (4 - H % 4) % 4, (4 - W % 4) % 4}; }
+
+const ConvCase kCases[] = {
+    {7, 5, 9, 3, 1, 1, stride_pad(1, 0)},     // 1×1, input projection
+    {43, 7, 7, 9, 1, 1, stride_pad(1, 0)},    //
+    {5, 9, 11, 7, 3, 3, stride_pad(2, 1)},    // 3×3 stride 2, the 4th level
+    {3, 8, 7, 4, 3, 3, stride_pad(2, 1)},     //
+    {3, 13, 10, 6, 4, 4, swin_patch(13, 10)}, // patch embed with right/bottom pad
+    {3, 16, 12, 5, 4, 4, swin_patch(16, 12)}, // no pad needed
+    {2, 6, 8, 3, 2, 3, {1, 2, 1, 0, 0, 2}},   // asymmetric everything
+    {1, 1, 1, 1, 1, 1, stride_pad(1, 0)},     // smallest
+};
+
+RowMatrix direct_conv(const RowMatrix& x, int H, int W, const RowMatrix& w, int kh, int kw, const Vector& b,
+                      const Conv2dParams& p) {
+  const Conv2dShape s = conv2d_shape(int(x.rows()), H, W, int(w.rows()), kh, kw, p);
+  RowMatrix y(s.O, Eigen::Index(s.Ho) * s.Wo);
+  for (int o = 0; o < s.O; ++o)
+    for (int oy = 0; oy < s.Ho; ++oy)
+      for (int ox = 0; ox < s.Wo; ++ox) {
+        double acc = b[o];
+        for (int c = 0; c < s.C; ++c)
+          for (int ky = 0; ky < kh; ++ky)
+            for (int kx = 0; kx < kw; ++kx) {
+              const int iy = oy * p.stride_y - p.pad_top + ky, ix = ox * p.stride_x - p.pad_left + kx;
+              if (iy < 0 || iy >= H || ix < 0 || ix >= W) continue;
+              acc += double(w(o, (c * kh + ky) * kw + kx)) * x(c, iy * W + ix);
+            }
+        y(o, oy * s.Wo + ox) = float(acc);
+      }
+  return y;
+}
+
+TEST(Conv2dReference, MatchesDirectConvolution) {
+  for (const ConvCase& c : kCases) {
+    SCOPED_TRACE(c.name() + " seed " + std::to_string(testing::test_seed()));
+    const RowMatrix x = random_matrix(c.C, c.H * c.W);
+    const RowMatrix w = random_matrix(c.O, c.C * c.kh * c.kw);
+    const Vector b = random_vector(c.O);
+    const RowMatrix ref = conv2d_reference(x, c.H, c.W, w, c.kh, c.kw, b, c.p);
+    // Same sums in a different order: fp32 rounding only.
+    EXPECT_LT(testing::max_rel_error(ref, direct_conv(x, c.H, c.W, w, c.kh, c.kw, b, c.p)), 1e-5);
+  }
+}
+
+TEST(Conv2dReference, OutputSizes) {
+  // Swin-T patch embedding of a 1280×960 image: 320×240.
+  const Conv2dShape s = conv2d_shape(3, 960, 1280, 96, 4, 4, swin_patch(960, 1280));
+  EXPECT_EQ(s.Ho, 240);
+  EXPECT_EQ(s.Wo, 320);
+  const Conv2dShape odd = conv2d_shape(3, 13, 10, 96, 4, 4, swin_patch(13, 10));
+  EXPECT_EQ(odd.Ho, 4);
+  EXPECT_EQ(odd.Wo, 3);
+  const Conv2dShape s2 = conv2d_shape(768, 15, 20, 256, 3, 3, stride_pad(2, 1));
+  EXPECT_EQ(s2.Ho, 8);
+  EXPECT_EQ(s2.Wo, 10);
+  EXPECT_THROW(conv2d_shape(3, 2, 2, 4, 3, 3, stride_pad(1, 0)), InputError);
+  EXPECT_THROW(conv2d_shape(3, 8, 8, 4, 3, 3, stride_pad(0, 1)), InputError);
+}
+
+}  // namespace
+}  // namespace scalehp

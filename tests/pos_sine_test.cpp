@@ -1,0 +1,57 @@
+// Sine position embeddings: hand-computed values of the Eigen references, and
+// (below) the Vulkan shaders against them.
+#include <gtest/gtest.h>
+
+#include <cmath>
+
+#include "error.h"
+#include "ops_random.h"
+#include "pos_sine.h"
+
+namespace scalehp {
+namespace {
+
+constexpr double kTwoPi = 6.283185307179586;
+
+TEST(PosSineReference, FeatureMapValues) {
+  const int H = 3, W = 5;
+  const RowMatrix pos = pos_sine2d_reference(H, W);  // 128 per axis, temperature 20
+  ASSERT_EQ(pos.rows(), H * W);
+  ASSERT_EQ(pos.cols(), 256);
+  // Token (1, 3): y = 2/(3+1e-6)·2π, x = 4/(5+1e-6)·2π.
+  const double y = 2 / (3 + 1e-6) * kTwoPi, x = 4 / (5 + 1e-6) * kTwoPi;
+  const int t = 1 * W + 3;
+  EXPECT_NEAR(pos(t, 0), std::sin(y), 1e-6);          // pos_y first, sin at even
+  EXPECT_NEAR(pos(t, 1), std::cos(y), 1e-6);          // cos at odd, same frequency
+  EXPECT_NEAR(pos(t, 10), std::sin(y / std::pow(20.0, 10 / 128.0)), 1e-6);
+  EXPECT_NEAR(pos(t, 11), std::cos(y / std::pow(20.0, 10 / 128.0)), 1e-6);
+  EXPECT_NEAR(pos(t, 128), std::sin(x), 1e-6);        // then pos_x
+  EXPECT_NEAR(pos(t, 255), std::cos(x / std::pow(20.0, 126 / 128.0)), 1e-6);
+  // The last row/column sit just below 2π (normalized cumsum): sin ≈ 0, cos ≈ 1.
+  EXPECT_NEAR(pos(H * W - 1, 0), 0.0, 1e-5);
+  EXPECT_NEAR(pos(H * W - 1, 129), 1.0, 1e-6);
+}
+
+TEST(PosSineReference, BoxValuesInYXWHOrder) {
+  RowMatrix boxes(2, 4);
+  boxes << 0.1f, 0.2f, 0.3f, 0.4f, 0.9f, 0.5f, 0.05f, 0.7f;
+  const RowMatrix pos = pos_sine_boxes_reference(boxes);  // temperature 10000
+  ASSERT_EQ(pos.cols(), 512);
+  const int order[4] = {1, 0, 2, 3};
+  for (int n = 0; n < 2; ++n)
+    for (int c = 0; c < 4; ++c)
+      for (int k : {0, 2, 64, 126}) {
+        const double a = double(boxes(n, order[c])) * kTwoPi / std::pow(10000.0, k / 128.0);
+        EXPECT_NEAR(pos(n, c * 128 + k), std::sin(a), 1e-6);
+        EXPECT_NEAR(pos(n, c * 128 + k + 1), std::cos(a), 1e-6);
+      }
+  // 2-d references: (y, x).
+  const RowMatrix pos2 = pos_sine_boxes_reference(boxes.leftCols(2));
+  ASSERT_EQ(pos2.cols(), 256);
+  EXPECT_NEAR(pos2(0, 0), std::sin(0.2 * kTwoPi), 1e-6);
+  EXPECT_NEAR(pos2(0, 128), std::sin(0.1 * kTwoPi), 1e-6);
+  EXPECT_THROW(pos_sine_boxes_reference(RowMatrix::Zero(2, 3)), InputError);
+}
+
+}  // namespace
+}  // namespace scalehp

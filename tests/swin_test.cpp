@@ -1,0 +1,124 @@
+// Swin helpers: hand-checked index conventions of the Eigen references, and
+// (below) the Vulkan shaders against them.
+#include <gtest/gtest.h>
+
+#include <string>
+
+#include "attention.h"
+#include "error.h"
+#include "ops_random.h"
+#include "swin.h"
+
+namespace scalehp {
+namespace {
+
+using testing::random_matrix;
+
+// x[i·W + j] = (100·i + j) in one channel.
+RowMatrix coordinate_map(int H, int W) {
+  RowMatrix x(H * W, 1);
+  for (int i = 0; i < H; ++i)
+    for (int j = 0; j < W; ++j) x(i * W + j, 0) = float(100 * i + j);
+  return x;
+}
+
+TEST(SwinReference, PartitionPadsShiftsAndOrdersWindows) {
+  // 3×5 map, window 2 → padded 4×6, 2×3 windows; shift 1.
+  const RowMatrix x = coordinate_map(3, 5);
+  const RowMatrix w0 = swin_window_partition_reference(x, 3, 5, 2, 0);
+  ASSERT_EQ(w0.rows(), 6 * 4);
+  // Window 1 (row 0, column 1) holds (0,2) (0,3) (1,2) (1,3).
+  EXPECT_EQ(w0(4, 0), 2);
+  EXPECT_EQ(w0(5, 0), 3);
+  EXPECT_EQ(w0(6, 0), 102);
+  EXPECT_EQ(w0(7, 0), 103);
+  // Window 5 (row 1, column 2): (2,4) (2,5)=pad (3,4)=pad (3,5)=pad.
+  EXPECT_EQ(w0(20, 0), 204);
+  EXPECT_EQ(w0(21, 0), 0);
+  EXPECT_EQ(w0(22, 0), 0);
+  // Shift 1 = roll by −1: window 0 holds padded-map (1,1) (1,2) (2,1) (2,2).
+  const RowMatrix w1 = swin_window_partition_reference(x, 3, 5, 2, 1);
+  EXPECT_EQ(w1(0, 0), 101);
+  EXPECT_EQ(w1(3, 0), 202);
+  // Last window wraps around: (3,5)=pad (3,0)=pad (0,5)=pad (0,0).
+  EXPECT_EQ(w1(23, 0), 0);
+  EXPECT_EQ(w1(20, 0), 0);
+  // Window 2 (row 0, column 2): (1,5)=pad (1,0) (2,5)=pad (2,0).
+  EXPECT_EQ(w1(9, 0), 100);
+  EXPECT_EQ(w1(11, 0), 200);
+}
+
+TEST(SwinReference, ReverseUndoesPartition) {
+  for (int shift : {0, 3}) {
+    const int H = 9, W = 16;
+    const RowMatrix x = random_matrix(H * W, 5);
+    const RowMatrix win = swin_window_partition_reference(x, H, W, 7, shift);
+    EXPECT_EQ(win.rows(), 2 * 3 * 49);
+    EXPECT_EQ(swin_window_reverse_reference(win, H, W, 7, shift), x);
+  }
+}
+
+TEST(SwinReference, RelativeBiasIndex) {
+  // table[idx, h] = idx + 1000·h, so the bias reveals the index.
+  RowMatrix table(169, 2);
+  for (int i = 0; i < 169; ++i) table.row(i) << float(i), float(1000 + i);
+  const RowMatrix bias = swin_relative_bias_reference(table, 7);
+  ASSERT_EQ(bias.rows(), 2 * 49);
+  // query (0,0), key (0,0): dy = dx = 0 → (6)·13 + 6 = 84
+  EXPECT_EQ(bias(0, 0), 84);
+  // query (2,5) = 19, key (4,1) = 29: dy = −2, dx = 4 → 4·13 + 10 = 62
+  EXPECT_EQ(bias(19, 29), 62);
+  // query (6,6) = 48, key (0,0): dy = dx = 6 → 12·13 + 12 = 168; head 1
+  EXPECT_EQ(bias(49 + 48, 0), 1168);
+  EXPECT_EQ(bias(0, 48), 0);
+}
+
+TEST(SwinReference, ShiftMaskRegions) {
+  // 14×14 padded map, window 7, shift 3: 4 windows.
+  const RowMatrix mask = swin_shift_mask_reference(14, 14, 7, 3);
+  ASSERT_EQ(mask.rows(), 4 * 49);
+  // Window 0 lies in region 0 entirely: no mask.
+  EXPECT_EQ(mask.topRows(49).cwiseAbs().maxCoeff(), 0.f);
+  // Window 3 (bottom right): rows 7..13 split into [7,11) and [11,14), same for columns.
+  // token (0,0) vs (0,3): same regions (columns 7 and 10) → 0; vs (0,4) (column 11) → −100.
+  EXPECT_EQ(mask(3 * 49 + 0, 3), 0.f);
+  EXPECT_EQ(mask(3 * 49 + 0, 4), -100.f);
+  EXPECT_EQ(mask(3 * 49 + 0, 4 * 7), -100.f);
+  EXPECT_EQ(mask(3 * 49 + 4 * 7 + 4, 6 * 7 + 6), 0.f);
+  // No shift, no mask.
+  EXPECT_EQ(swin_shift_mask_reference(14, 14, 7, 0).cwiseAbs().maxCoeff(), 0.f);
+}
+
+TEST(SwinReference, WindowAttentionIsAttentionWithBiasAndMask) {
+  const int H = 10, W = 8, ws = 7, heads = 3, D = 4, C = heads * D;
+  const SwinWindows s = swin_windows(H, W, ws);
+  const RowMatrix qkv = random_matrix(s.count() * 49, 3 * C), table = random_matrix(169, heads);
+  const RowMatrix out = swin_window_attention_reference(qkv, table, heads, H, W, ws, 3);
+  const RowMatrix bias = swin_relative_bias_reference(table, ws);
+  const RowMatrix mask = swin_shift_mask_reference(s.Hp, s.Wp, ws, 3);
+  for (int w = 0; w < s.count(); ++w) {
+    const RowMatrix rows = qkv.middleRows(w * 49, 49);
+    RowMatrix m(heads * 49, 49);
+    for (int h = 0; h < heads; ++h) m.middleRows(h * 49, 49) = bias.middleRows(h * 49, 49) + mask.middleRows(w * 49, 49);
+    const RowMatrix expect = attention_reference(rows.leftCols(C), rows.middleCols(C, C), rows.rightCols(C), heads, &m);
+    EXPECT_LT(testing::max_rel_error(out.middleRows(w * 49, 49), expect), 1e-5);
+  }
+}
+
+TEST(SwinReference, PatchMergePhaseOrder) {
+  const RowMatrix x = coordinate_map(3, 5);
+  const RowMatrix y = swin_patch_merge_reference(x, 3, 5);
+  ASSERT_EQ(y.rows(), 2 * 3);
+  ASSERT_EQ(y.cols(), 4);
+  // Output (0,1): phases (0,0)=(0,2), (1,0)=(1,2), (0,1)=(0,3), (1,1)=(1,3).
+  EXPECT_EQ(y(1, 0), 2);
+  EXPECT_EQ(y(1, 1), 102);
+  EXPECT_EQ(y(1, 2), 3);
+  EXPECT_EQ(y(1, 3), 103);
+  // Output (1,2): (2,4), (3,4)=pad, (2,5)=pad, (3,5)=pad.
+  EXPECT_EQ(y(5, 0), 204);
+  EXPECT_EQ(y.row(5).tail(3).cwiseAbs().maxCoeff(), 0.f);
+}
+
+}  // namespace
+}  // namespace scalehp

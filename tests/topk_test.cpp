@@ -1,0 +1,38 @@
+// topk and gather_rows: the CPU selection and (below) the Vulkan gather.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+
+#include "error.h"
+#include "ops_random.h"
+#include "topk.h"
+
+namespace scalehp {
+namespace {
+
+TEST(TopkReference, BestFirstTiesByIndex) {
+  const float s[] = {0.5f, 2.f, -1.f, 2.f, 0.7f, 3.f};
+  EXPECT_EQ(topk_indices(s, 6, 4), (std::vector<int>{5, 1, 3, 4}));
+  EXPECT_EQ(topk_indices(s, 6, 0), std::vector<int>{});
+  EXPECT_THROW(topk_indices(s, 6, 7), InputError);
+}
+
+TEST(TopkReference, MatchesFullSort) {
+  const RowMatrix s = testing::random_matrix(1, 3000);
+  const std::vector<int> top = topk_indices(s.data(), 3000, 900);
+  std::vector<float> sorted(s.data(), s.data() + 3000);
+  std::sort(sorted.begin(), sorted.end(), std::greater<float>());
+  for (int i = 0; i < 900; ++i) ASSERT_EQ(s(0, top[i]), sorted[i]);
+}
+
+TEST(GatherRowsReference, CopiesRowsAndChecksIndices) {
+  const RowMatrix x = testing::random_matrix(7, 3);
+  const RowMatrix y = gather_rows_reference(x, {6, 0, 6});
+  EXPECT_EQ(y.row(0), x.row(6));
+  EXPECT_EQ(y.row(1), x.row(0));
+  EXPECT_EQ(y.row(2), x.row(6));
+  EXPECT_THROW(gather_rows_reference(x, {7}), InputError);
+}
+
+}  // namespace
+}  // namespace scalehp
