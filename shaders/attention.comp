@@ -1,0 +1,99 @@
+#version 450
+// Fused multi-head attention: out = softmax(Q·Kᵀ·scale + mask)·V per head.
+//
+// Each invocation owns QPI consecutive queries of one head and streams every
+// key once with an online softmax (running max m, running sum l, running
+// output acc), KB keys at a time so that the rescale by exp(m_old − m_new)
+// is paid once per block. The 8 lanes of a workgroup take neighbouring query
+// blocks of the same head and so read the same K/V texels. Q, K, V are read
+// as RGBA32F texel buffers (faster than storage buffers on lavapipe, see
+// PERF_NOTES.md); the output is written as vec4.
+//
+// Layouts: Q [Lq, H·D], K and V [Lk, H·D], head h in columns h·D…h·D+D−1;
+// mask (R32F) [Lq, Lk] (mask_mode 1) or [H·Lq, Lk] (mask_mode 2).
+// A query whose every score is −∞ gets zeros.
+layout(local_size_x_id = 0) in;
+layout(constant_id = 1) const int HEAD_DIM = 32;  // multiple of 4
+layout(constant_id = 2) const int QPI = 8;        // queries per invocation
+const int D4 = HEAD_DIM / 4;
+const int KB = 4;  // keys per online-softmax block
+
+layout(set = 0, binding = 0) uniform samplerBuffer Q;
+layout(set = 0, binding = 1) uniform samplerBuffer K;
+layout(set = 0, binding = 2) uniform samplerBuffer V;
+layout(set = 0, binding = 3) uniform samplerBuffer MASK;
+layout(set = 0, binding = 4) writeonly buffer Out { vec4 out4[]; };
+
+layout(push_constant) uniform Params {
+  int Lq, Lk, heads, mask_mode;
+  float scale;
+} pc;
+
+#define NEG_INF uintBitsToFloat(0xff800000u)
+
+void main() {
+  const int head = int(gl_GlobalInvocationID.y);
+  const int q0 = int(gl_GlobalInvocationID.x) * QPI;
+  if (q0 >= pc.Lq || head >= pc.heads) return;
+  const int row4 = pc.heads * D4;  // texels per token row
+  const int col4 = head * D4;
+
+  vec4 q[QPI][D4];
+  vec4 acc[QPI][D4];
+  float m[QPI], l[QPI];
+  for (int i = 0; i < QPI; ++i) {
+    const int qi = min(q0 + i, pc.Lq - 1);  // tail rows recompute the last query, never stored
+    for (int t = 0; t < D4; ++t) {
+      q[i][t] = texelFetch(Q, qi * row4 + col4 + t) * pc.scale;
+      acc[i][t] = vec4(0);
+    }
+    m[i] = NEG_INF;
+    l[i] = 0.0;
+  }
+
+  for (int j0 = 0; j0 < pc.Lk; j0 += KB) {
+    const int nk = min(KB, pc.Lk - j0);
+    float s[QPI][KB];
+    for (int jj = 0; jj < KB; ++jj) {
+      const int j = min(j0 + jj, pc.Lk - 1);
+      vec4 k[D4];
+      for (int t = 0; t < D4; ++t) k[t] = texelFetch(K, j * row4 + col4 + t);
+      for (int i = 0; i < QPI; ++i) {
+        float d = 0.0;
+        for (int t = 0; t < D4; ++t) d += dot(q[i][t], k[t]);
+        if (pc.mask_mode != 0) {
+          const int qi = min(q0 + i, pc.Lq - 1);
+          const int mrow = pc.mask_mode == 2 ? head * pc.Lq + qi : qi;
+          d += texelFetch(MASK, mrow * pc.Lk + j).x;
+        }
+        s[i][jj] = jj < nk ? d : NEG_INF;
+      }
+    }
+    for (int i = 0; i < QPI; ++i) {
+      float mb = m[i];
+      for (int jj = 0; jj < KB; ++jj) mb = max(mb, s[i][jj]);
+      const float base = mb == NEG_INF ? 0.0 : mb;  // keeps exp(−∞ − −∞) out
+      const float c = exp(m[i] - base);
+      m[i] = mb;
+      l[i] *= c;
+      for (int t = 0; t < D4; ++t) acc[i][t] *= c;
+      for (int jj = 0; jj < KB; ++jj) s[i][jj] = exp(s[i][jj] - base);
+    }
+    for (int jj = 0; jj < KB; ++jj) {
+      const int j = min(j0 + jj, pc.Lk - 1);
+      vec4 v[D4];
+      for (int t = 0; t < D4; ++t) v[t] = texelFetch(V, j * row4 + col4 + t);
+      for (int i = 0; i < QPI; ++i) {
+        const float p = s[i][jj];
+        l[i] += p;
+        for (int t = 0; t < D4; ++t) acc[i][t] += p * v[t];
+      }
+    }
+  }
+
+  for (int i = 0; i < QPI; ++i) {
+    if (q0 + i >= pc.Lq) break;
+    const float inv = l[i] > 0.0 ? 1.0 / l[i] : 0.0;
+    for (int t = 0; t < D4; ++t) out4[(q0 + i) * row4 + col4 + t] = acc[i][t] * inv;
+  }
+}
