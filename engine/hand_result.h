@@ -4,9 +4,9 @@
 #include <nlohmann/json_fwd.hpp>
 #include <vector>
 
-namespace scalehp {
+#include "solver.h"  // kNumJoints
 
-constexpr int kNumJoints = 21;
+namespace scalehp {
 
 // FreiHAND's bones, each (parent, child): thumb 1-4, index 5-8, middle 9-12,
 // ring 13-16, little 17-20, every finger from the wrist (joint 0) out.

@@ -90,7 +90,7 @@ RgbImage load_image(const std::string& path, DecodeNotes* notes) {
   return decode_image(bytes, path, notes);
 }
 
-void check_intrinsics(const Intrinsics& K, int width, int height, const std::string& label) {
+void check_intrinsics(const Intrinsics<double>& K, int width, int height, const std::string& label) {
   auto bad = [&](const std::string& what) { throw InputError(label + ": " + what); };
   if (!std::isfinite(K.fx) || !std::isfinite(K.fy) || !std::isfinite(K.cx) || !std::isfinite(K.cy))
     bad("intrinsics must be finite numbers");
@@ -104,8 +104,8 @@ void resized_size(int width, int height, int long_edge, int* out_width, int* out
   if (long_edge < 1) throw InputError("input long edge must be positive");
   const int long_side = std::max(width, height);
   const double r = double(long_edge) / long_side;
-  const int w = width >= height ? long_edge : std::max(1, int(std::lround(width * r)));
-  const int h = height > width ? long_edge : std::max(1, int(std::lround(height * r)));
+  const int w = width >= height ? long_edge : std::max(1, int(std::nearbyint(width * r)));
+  const int h = height > width ? long_edge : std::max(1, int(std::nearbyint(height * r)));
   *out_width = w;
   *out_height = h;
 }
@@ -115,47 +115,25 @@ NetworkInput preprocess(const RgbImage& image, int long_edge) {
   resized_size(image.width, image.height, long_edge, &out.width, &out.height);
   out.scale_x = double(out.width) / image.width;
   out.scale_y = double(out.height) / image.height;
-  // Source coordinate of each destination pixel centre: (d + 0.5) · in/out − 0.5,
-  // clamped to the first pixel below (the align_corners=False convention).
-  auto taps = [](int in, int outn, std::vector<int>& i0, std::vector<int>& i1, std::vector<float>& w1) {
-    const float ratio = float(in) / float(outn);
-    i0.resize(outn), i1.resize(outn), w1.resize(outn);
-    for (int d = 0; d < outn; ++d) {
-      float s = std::max((d + 0.5f) * ratio - 0.5f, 0.0f);
-      int a = std::min(int(s), in - 1);
-      i0[d] = a;
-      i1[d] = std::min(a + 1, in - 1);
-      w1[d] = s - a;
-    }
-  };
-  std::vector<int> x0, x1, y0, y1;
-  std::vector<float> wx, wy;
-  taps(image.width, out.width, x0, x1, wx);
-  taps(image.height, out.height, y0, y1, wy);
+  // OpenCV's bilinear resize of the 8-bit image (half-pixel centres, fixed-point
+  // weights, rounded back to 8 bits): exactly what the Python reference does, so
+  // that both see the same network input bit for bit.
+  const cv::Mat src(image.height, image.width, CV_8UC3, const_cast<uint8_t*>(image.rgb.data()));
+  cv::Mat resized = src;
+  if (out.width != image.width || out.height != image.height)
+    cv::resize(src, resized, cv::Size(out.width, out.height), 0, 0, cv::INTER_LINEAR);
   const size_t plane = size_t(out.width) * out.height;
   out.chw.resize(3 * plane);
-  const uint8_t* src = image.rgb.data();
-  const size_t stride = size_t(image.width) * 3;
   for (int y = 0; y < out.height; ++y) {
-    const uint8_t* r0 = src + y0[y] * stride;
-    const uint8_t* r1 = src + y1[y] * stride;
-    const float b = wy[y];
-    for (int x = 0; x < out.width; ++x) {
-      const float a = wx[x];
-      for (int c = 0; c < 3; ++c) {
-        const float p00 = r0[x0[x] * 3 + c] / 255.0f, p01 = r0[x1[x] * 3 + c] / 255.0f;
-        const float p10 = r1[x0[x] * 3 + c] / 255.0f, p11 = r1[x1[x] * 3 + c] / 255.0f;
-        const float top = p00 + a * (p01 - p00);
-        const float bottom = p10 + a * (p11 - p10);
-        const float v = top + b * (bottom - top);
-        out.chw[c * plane + size_t(y) * out.width + x] = (v - kMean[c]) / kStd[c];
-      }
-    }
+    const uint8_t* row = resized.ptr<uint8_t>(y);
+    for (int x = 0; x < out.width; ++x)
+      for (int c = 0; c < 3; ++c)
+        out.chw[c * plane + size_t(y) * out.width + x] = (float(row[x * 3 + c]) / 255.0f - kMean[c]) / kStd[c];
   }
   return out;
 }
 
-Intrinsics resize_intrinsics(const Intrinsics& K, double sx, double sy) {
+Intrinsics<double> resize_intrinsics(const Intrinsics<double>& K, double sx, double sy) {
   return {K.fx * sx, K.fy * sy, (K.cx + 0.5) * sx - 0.5, (K.cy + 0.5) * sy - 0.5};
 }
 

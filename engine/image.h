@@ -6,6 +6,8 @@
 #include <string>
 #include <vector>
 
+#include "solver.h"  // Intrinsics<T>
+
 namespace scalehp {
 
 // 8-bit RGB, row-major, interleaved.
@@ -31,18 +33,15 @@ struct DecodeNotes {
 RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& label, DecodeNotes* notes = nullptr);
 RgbImage load_image(const std::string& path, DecodeNotes* notes = nullptr);
 
-struct Intrinsics {
-  double fx = 0, fy = 0, cx = 0, cy = 0;
-};
 
 // Refuses non-finite or non-positive focal lengths and a principal point that
 // is not finite or lies absurdly far outside the image (more than one image size
 // beyond its border), naming `label`.
-void check_intrinsics(const Intrinsics& K, int width, int height, const std::string& label);
+void check_intrinsics(const Intrinsics<double>& K, int width, int height, const std::string& label);
 
 // The network input: CHW float32, ImageNet-normalized, resized so that the long
-// edge is `long_edge` (bilinear, half-pixel centres, no antialiasing, computed
-// in float from the 8-bit values divided by 255).
+// edge is `long_edge` (OpenCV's INTER_LINEAR on the 8-bit image, as the Python
+// reference does, then the 8-bit values divided by 255 and normalized in float).
 struct NetworkInput {
   int width = 0;
   int height = 0;
@@ -56,7 +55,7 @@ void resized_size(int width, int height, int long_edge, int* out_width, int* out
 NetworkInput preprocess(const RgbImage& image, int long_edge);
 
 // Intrinsics after resizing by (sx, sy): u' = (u + 0.5)·sx − 0.5.
-Intrinsics resize_intrinsics(const Intrinsics& K, double sx, double sy);
+Intrinsics<double> resize_intrinsics(const Intrinsics<double>& K, double sx, double sy);
 // Pixel coordinates of the resized image back to the original image.
 void to_original_pixels(double sx, double sy, double* u, double* v);
 

@@ -26,7 +26,8 @@ StoredDType parse_dtype(const std::string& label, const std::string& name, const
   if (s == "BF16") return StoredDType::BF16;
   if (s == "I32") return StoredDType::I32;
   if (s == "I64") return StoredDType::I64;
-  fail(label, "tensor " + name + " has dtype " + s + ", expected one of F32, F16, BF16, I32, I64");
+  if (s == "BOOL") return StoredDType::BOOL;
+  fail(label, "tensor " + name + " has dtype " + s + ", expected one of F32, F16, BF16, I32, I64, BOOL");
 }
 
 uint64_t read_u64le(const uint8_t* p) {
@@ -44,6 +45,7 @@ const char* stored_dtype_name(StoredDType dtype) {
     case StoredDType::BF16: return "BF16";
     case StoredDType::I32: return "I32";
     case StoredDType::I64: return "I64";
+    case StoredDType::BOOL: return "BOOL";
   }
   return "?";
 }
@@ -55,6 +57,7 @@ size_t stored_dtype_size(StoredDType dtype) {
     case StoredDType::F32:
     case StoredDType::I32: return 4;
     case StoredDType::I64: return 8;
+    case StoredDType::BOOL: return 1;
   }
   return 0;
 }
@@ -240,8 +243,13 @@ std::vector<int64_t> ModelFile::ints(const std::string& name, const std::vector<
       std::memcpy(&v, p + 4 * i, 4);
       out[i] = v;
     }
+  } else if (t.dtype == StoredDType::BOOL) {
+    for (size_t i = 0; i < n; ++i) {
+      if (p[i] > 1) fail(label_, "tensor " + name + " holds a BOOL byte other than 0 or 1 at flat index " + std::to_string(i));
+      out[i] = p[i];
+    }
   } else {
-    fail(label_, "tensor " + name + " has dtype " + stored_dtype_name(t.dtype) + ", expected I32 or I64");
+    fail(label_, "tensor " + name + " has dtype " + stored_dtype_name(t.dtype) + ", expected I32, I64 or BOOL");
   }
   return out;
 }

@@ -12,7 +12,7 @@
 
 namespace scalehp {
 
-enum class StoredDType { F32, F16, BF16, I32, I64 };
+enum class StoredDType { F32, F16, BF16, I32, I64, BOOL };
 
 const char* stored_dtype_name(StoredDType dtype);
 size_t stored_dtype_size(StoredDType dtype);
@@ -46,7 +46,7 @@ class ModelFile {
   // The tensor as float32 (F16 and BF16 are widened), checked to have exactly
   // `shape` and only finite values.
   std::vector<float> floats(const std::string& name, const std::vector<int64_t>& shape) const;
-  // The tensor as int64 (I32 and I64 accepted), checked to have exactly `shape`.
+  // The tensor as int64 (I32, I64 and BOOL accepted), checked to have exactly `shape`.
   std::vector<int64_t> ints(const std::string& name, const std::vector<int64_t>& shape) const;
 
  private:

@@ -70,35 +70,33 @@ TEST(Image, RefusesEmptyCorruptTruncatedAndMissing) {
   EXPECT_THROW(scalehp::load_image("/nonexistent.jpg"), InputError);
 }
 
-TEST(Image, ResizeMatchesOpenCvFloatBilinear) {
+TEST(Image, ResizeMatchesTheReferencesOpenCvResize) {
+  // The Python reference resizes the 8-bit RGB image with cv2.resize(INTER_LINEAR)
+  // and normalizes in float32; the engine must produce the same input exactly.
   for (auto [w, h, L] : std::vector<std::array<int, 3>>{{37, 23, 16}, {23, 37, 50}, {640, 480, 256}, {1, 1, 7}, {300, 7, 64}}) {
     const cv::Mat bgr = random_bgr(w, h, CV_8UC3, 7);
     scalehp::RgbImage im = scalehp::decode_image(encode(bgr, ".png"), "x.png");
     scalehp::NetworkInput in = scalehp::preprocess(im, L);
     ASSERT_EQ(std::max(in.width, in.height), L);
-    cv::Mat rgbf;
-    cv::cvtColor(bgr, rgbf, cv::COLOR_BGR2RGB);
-    rgbf.convertTo(rgbf, CV_32FC3, 1.0 / 255.0);
-    cv::Mat ref;
-    cv::resize(rgbf, ref, cv::Size(in.width, in.height), 0, 0, cv::INTER_LINEAR);
+    cv::Mat rgb, ref;
+    cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+    cv::resize(rgb, ref, cv::Size(in.width, in.height), 0, 0, cv::INTER_LINEAR);
     const float mean[3] = {0.485f, 0.456f, 0.406f}, stdv[3] = {0.229f, 0.224f, 0.225f};
     double worst = 0;
     for (int y = 0; y < in.height; ++y)
       for (int x = 0; x < in.width; ++x)
         for (int c = 0; c < 3; ++c) {
-          const float want = (ref.at<cv::Vec3f>(y, x)[c] - mean[c]) / stdv[c];
+          const float want = (float(ref.at<cv::Vec3b>(y, x)[c]) / 255.0f - mean[c]) / stdv[c];
           worst = std::max(worst, double(std::abs(in.chw[(c * in.height + y) * in.width + x] - want)));
         }
-    // Both compute the same two-tap blend in float; OpenCV's weights are rounded
-    // differently, so allow a few ulps of the normalized range (|v| < 2.7).
-    EXPECT_LT(worst, 2e-5) << w << "x" << h << " -> long edge " << L;
+    EXPECT_EQ(worst, 0.0) << w << "x" << h << " -> long edge " << L;
   }
 }
 
 TEST(Image, IntrinsicsFollowThePixelCentreConvention) {
-  const scalehp::Intrinsics K{500, 480, 320.5, 241};
+  const scalehp::Intrinsics<double> K{500, 480, 320.5, 241};
   const double sx = 256.0 / 640, sy = 192.0 / 480;
-  const scalehp::Intrinsics k = scalehp::resize_intrinsics(K, sx, sy);
+  const scalehp::Intrinsics<double> k = scalehp::resize_intrinsics(K, sx, sy);
   // A 3D point projects to the same place before and after resizing.
   const double X = 0.03, Y = -0.02, Z = 0.4;
   double u = K.fx * X / Z + K.cx, v = K.fy * Y / Z + K.cy;

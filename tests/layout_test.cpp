@@ -1,0 +1,52 @@
+// Layout ops (kernels/layout.cpp): Vulkan against the plain copy, and the
+// definitions pinned by small hand-made cases. The copies are exact, so the
+// bound is 0.
+#include <gtest/gtest.h>
+
+#include "op_harness.h"
+
+namespace scalehp::test {
+namespace {
+
+HostTensor iota(Shape s) {
+  HostTensor t(s);
+  for (int64_t i = 0; i < t.numel(); ++i) t.f32()[i] = float(i);
+  return t;
+}
+
+std::vector<float> values(const HostTensor& t) { return {t.f32(), t.f32() + t.numel()}; }
+
+TEST(Layout, TransposeMatchesReference) {
+  for (Shape s : {Shape{1, 7}, Shape{43, 5}, Shape{97, 130}, Shape{300, 1}})
+    EXPECT_TRUE(parity("transpose", {{s}}, 0.0));
+  const auto y = reference("transpose", {iota({2, 3})}, {});
+  EXPECT_EQ(y[0].shape, (Shape{3, 2}));
+  EXPECT_EQ(values(y[0]), (std::vector<float>{0, 3, 1, 4, 2, 5}));
+}
+
+TEST(Layout, SliceMatchesReference) {
+  EXPECT_TRUE(parity("slice", {{{43, 9}}, {{"axis", "0"}, {"start", "1"}, {"length", "21"}}}, 0.0));
+  EXPECT_TRUE(parity("slice", {{{43, 9}}, {{"axis", "1"}, {"start", "3"}, {"length", "5"}}}, 0.0));
+  EXPECT_TRUE(parity("slice", {{{7, 300}}, {{"axis", "1"}, {"start", "0"}, {"length", "299"}}}, 0.0));
+  const auto y = reference("slice", {iota({3, 4})}, {{"axis", "1"}, {"start", "1"}, {"length", "2"}});
+  EXPECT_EQ(values(y[0]), (std::vector<float>{1, 2, 5, 6, 9, 10}));
+  EXPECT_THROW(reference("slice", {iota({3, 4})}, {{"axis", "0"}, {"start", "2"}, {"length", "2"}}), InputError);
+}
+
+TEST(Layout, ConcatMatchesReference) {
+  EXPECT_TRUE(parity("concat", {{{3, 5}, {21, 5}, {21, 5}}, {{"axis", "0"}}}, 0.0));
+  EXPECT_TRUE(parity("concat", {{{43, 2}, {43, 2}}, {{"axis", "1"}}}, 0.0));
+  EXPECT_TRUE(parity("concat", {{{6, 7}, {6, 1}, {6, 3}, {6, 9}}, {{"axis", "1"}}}, 0.0));
+  const auto y = reference("concat", {iota({2, 1}), iota({2, 2})}, {{"axis", "1"}});
+  EXPECT_EQ(values(y[0]), (std::vector<float>{0, 0, 1, 1, 2, 3}));
+  EXPECT_THROW(reference("concat", {iota({2, 1}), iota({3, 2})}, {{"axis", "1"}}), InputError);
+}
+
+TEST(Layout, ReshapeMatchesReference) {
+  EXPECT_TRUE(parity("reshape", {{{12, 35}}, {{"shape", "420,1"}}}, 0.0));
+  EXPECT_TRUE(parity("reshape", {{{5000, 3}}, {{"shape", "3,5000"}}}, 0.0));
+  EXPECT_THROW(reference("reshape", {iota({2, 3})}, {{"shape", "4,2"}}), InputError);
+}
+
+}  // namespace
+}  // namespace scalehp::test
