@@ -1,0 +1,141 @@
+#include "npy.h"
+
+#include <cstring>
+#include <fstream>
+#include <limits>
+#include <vector>
+
+#include "error.h"
+
+namespace scalehp {
+
+namespace {
+
+std::string field(const std::string& header, const std::string& key, const std::string& where) {
+  size_t k = header.find("'" + key + "'");
+  if (k == std::string::npos) throw InputError(where + ": .npy header has no '" + key + "'");
+  size_t colon = header.find(':', k);
+  if (colon == std::string::npos) throw InputError(where + ": malformed .npy header");
+  size_t b = header.find_first_not_of(' ', colon + 1);
+  if (b == std::string::npos) throw InputError(where + ": malformed .npy header");
+  size_t e;
+  if (header[b] == '(') {
+    e = header.find(')', b);
+    if (e == std::string::npos) throw InputError(where + ": malformed shape in .npy header");
+    return header.substr(b, e - b + 1);
+  }
+  if (header[b] == '\'') {
+    e = header.find('\'', b + 1);
+    if (e == std::string::npos) throw InputError(where + ": malformed .npy header");
+    return header.substr(b + 1, e - b - 1);
+  }
+  e = header.find_first_of(",}", b);
+  return header.substr(b, e - b);
+}
+
+Shape parse_shape(const std::string& s, const std::string& where) {
+  Shape shape;
+  size_t i = 1;
+  while (i < s.size()) {
+    while (i < s.size() && (s[i] == ' ' || s[i] == ',')) ++i;
+    if (i >= s.size() || s[i] == ')') break;
+    size_t used = 0;
+    long long d = -1;
+    try {
+      d = std::stoll(s.substr(i), &used);
+    } catch (...) {
+      used = 0;
+    }
+    if (!used || d < 0) throw InputError(where + ": bad shape " + s + " in .npy header");
+    shape.push_back(d);
+    i += used;
+  }
+  return shape;
+}
+
+}  // namespace
+
+HostTensor read_npy(const std::string& path, const std::string& what) {
+  const std::string where = what.empty() ? path : what + " (" + path + ")";
+  std::ifstream f(path, std::ios::binary);
+  if (!f) throw InputError(where + ": cannot open the file");
+  char magic[8];
+  if (!f.read(magic, 8) || std::memcmp(magic, "\x93NUMPY", 6) != 0)
+    throw InputError(where + ": not a .npy file (bad magic)");
+  const int major = static_cast<unsigned char>(magic[6]);
+  uint32_t hlen = 0;
+  if (major == 1) {
+    unsigned char b[2];
+    if (!f.read(reinterpret_cast<char*>(b), 2)) throw InputError(where + ": truncated .npy header");
+    hlen = b[0] | (b[1] << 8);
+  } else if (major == 2 || major == 3) {
+    unsigned char b[4];
+    if (!f.read(reinterpret_cast<char*>(b), 4)) throw InputError(where + ": truncated .npy header");
+    hlen = b[0] | (b[1] << 8) | (b[2] << 16) | (uint32_t(b[3]) << 24);
+  } else {
+    throw InputError(where + ": unsupported .npy version " + std::to_string(major));
+  }
+  if (hlen > (1u << 20)) throw InputError(where + ": .npy header is implausibly long");
+  std::string header(hlen, '\0');
+  if (!f.read(header.data(), hlen)) throw InputError(where + ": truncated .npy header");
+  const std::string descr = field(header, "descr", where);
+  const std::string order = field(header, "fortran_order", where);
+  const Shape shape = parse_shape(field(header, "shape", where), where);
+  if (order.find("True") != std::string::npos)
+    throw InputError(where + ": Fortran-order arrays are not supported (save with np.ascontiguousarray)");
+  int64_t n = 1;
+  for (int64_t d : shape) {
+    if (d > 0 && n > std::numeric_limits<int32_t>::max() / d) throw InputError(where + ": array is too large");
+    n *= d;
+  }
+  int elem = 0;
+  DType dtype = DType::F32;
+  if (descr == "<f4" || descr == "=f4") {
+    elem = 4;
+  } else if (descr == "<i4" || descr == "=i4") {
+    elem = 4, dtype = DType::I32;
+  } else if (descr == "<i8" || descr == "=i8") {
+    elem = 8, dtype = DType::I32;
+  } else {
+    throw InputError(where + ": dtype '" + descr + "' is not supported; expected float32 (<f4) or int32/int64");
+  }
+  std::vector<uint8_t> raw(size_t(n) * elem);
+  if (!f.read(reinterpret_cast<char*>(raw.data()), std::streamsize(raw.size())))
+    throw InputError(where + ": file is shorter than its shape " + shape_str(shape) + " needs");
+  HostTensor t(shape, dtype);
+  if (elem == 4) {
+    std::memcpy(t.bytes.data(), raw.data(), raw.size());
+  } else {
+    for (int64_t i = 0; i < n; ++i) {
+      int64_t v;
+      std::memcpy(&v, raw.data() + 8 * i, 8);
+      if (v < std::numeric_limits<int32_t>::min() || v > std::numeric_limits<int32_t>::max())
+        throw InputError(where + ": int64 value " + std::to_string(v) + " does not fit in int32");
+      t.i32()[i] = int32_t(v);
+    }
+  }
+  return t;
+}
+
+void write_npy(const std::string& path, const HostTensor& t) {
+  std::string shape = "(";
+  for (size_t i = 0; i < t.shape.size(); ++i) shape += std::to_string(t.shape[i]) + (t.shape.size() == 1 ? "," : i + 1 < t.shape.size() ? ", " : "");
+  shape += ")";
+  std::string header = std::string("{'descr': '") + (t.dtype == DType::F32 ? "<f4" : "<i4") +
+                       "', 'fortran_order': False, 'shape': " + shape + ", }";
+  // Pad so that the data starts at a multiple of 64 bytes; end with '\n'.
+  size_t total = 10 + header.size() + 1;
+  header.append((64 - total % 64) % 64, ' ');
+  header += '\n';
+  std::ofstream f(path, std::ios::binary);
+  if (!f) throw InputError(path + ": cannot write the file");
+  f.write("\x93NUMPY\x01\x00", 8);
+  const uint16_t hlen = uint16_t(header.size());
+  const char len[2] = {char(hlen & 0xff), char(hlen >> 8)};
+  f.write(len, 2);
+  f.write(header.data(), std::streamsize(header.size()));
+  f.write(reinterpret_cast<const char*>(t.bytes.data()), std::streamsize(t.bytes.size()));
+  if (!f) throw InputError(path + ": writing failed");
+}
+
+}  // namespace scalehp

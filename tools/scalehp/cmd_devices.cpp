@@ -1,0 +1,57 @@
+// `scalehp devices`: every Vulkan device and the limits the engine cares about.
+#include <cstdio>
+
+#include "command.h"
+#include "error.h"
+#include "vk_context.h"
+
+namespace {
+
+std::string mib(uint64_t b) {
+  char s[32];
+  std::snprintf(s, sizeof s, b >= (1ull << 30) ? "%.1f GiB" : "%.0f MiB",
+                b >= (1ull << 30) ? double(b) / (1ull << 30) : double(b) / (1 << 20));
+  return s;
+}
+
+int run_devices(const std::vector<std::string>& args) {
+  for (const std::string& a : args)
+    if (a == "--help" || a == "-h") {
+      std::printf("usage: scalehp devices\n\nLists every Vulkan device; '*' marks the one used by default "
+                  "(SCALEHP_DEVICE=index or name substring overrides).\n");
+      return 0;
+    } else {
+      throw scalehp::InputError("unexpected argument '" + a + "'");
+    }
+  auto devices = scalehp::list_devices();
+  if (devices.empty()) throw scalehp::Error("no Vulkan device found");
+  scalehp::Context ctx;  // the device the engine would pick
+  for (const auto& d : devices) {
+    const bool chosen = d.name == ctx.info().name && d.index == ctx.info().index;
+    std::printf("%s%u: %s\n", chosen ? "*" : " ", d.index, d.name.c_str());
+    std::printf("    type                      %s\n", d.type.c_str());
+    std::printf("    driver                    %s\n", d.driver.c_str());
+    std::printf("    Vulkan API                %s\n", scalehp::api_version_str(d.api_version).c_str());
+    std::printf("    vendor / device id        0x%04x / 0x%04x\n", d.vendor_id, d.device_id);
+    std::printf("    subgroup size             %u%s\n", d.subgroup_size,
+                d.subgroup_size_control ? " (size control supported)" : "");
+    std::printf("    shared memory             %u KiB\n", d.max_shared_memory / 1024);
+    std::printf("    max workgroup invocations %u\n", d.max_workgroup_invocations);
+    std::printf("    max workgroup count       %u x %u x %u\n", d.max_workgroup_count[0], d.max_workgroup_count[1],
+                d.max_workgroup_count[2]);
+    std::printf("    max storage buffer range  %s\n", mib(d.max_storage_buffer_range).c_str());
+    std::printf("    max texel buffer elements %llu\n", (unsigned long long)d.max_texel_buffer_elements);
+    std::printf("    max memory allocation     %s\n", mib(d.max_memory_allocation).c_str());
+    std::printf("    device-local memory       %s%s\n", mib(d.device_memory).c_str(),
+                d.host_visible_device_local ? " (host-visible: zero-copy)" : "");
+    std::printf("    offset alignment          storage %llu, texel %llu\n",
+                (unsigned long long)d.min_storage_offset_alignment, (unsigned long long)d.min_texel_offset_alignment);
+    std::printf("    push constants            %u bytes\n", d.max_push_constants);
+    std::printf("    timestamps                %s\n", d.timestamps ? "yes" : "no");
+  }
+  return 0;
+}
+
+}  // namespace
+
+SCALEHP_COMMAND(devices, "devices", "list Vulkan devices with their limits", run_devices);

@@ -1,0 +1,142 @@
+// `scalehp op`: runs one registered op on .npy inputs, on Vulkan or the CPU
+// reference, and writes the output(s) as .npy.
+#include <cstdio>
+#include <map>
+#include <memory>
+
+#include "backend_cpu.h"
+#include "backend_vulkan.h"
+#include "command.h"
+#include "error.h"
+#include "npy.h"
+#include "op.h"
+
+namespace {
+
+using namespace scalehp;
+
+void print_list() {
+  for (const OpDef* d : all_ops()) {
+    std::printf("%s: %s\n", d->name.c_str(), d->summary.c_str());
+    for (const InputSpec& in : d->inputs)
+      std::printf("    in   %-10s [%s] %s%s\n", in.name.c_str(), in.shape.c_str(), dtype_name(in.dtype),
+                  in.optional ? " (optional)" : "");
+    for (const AttrSpec& a : d->attrs)
+      std::printf("    attr %-10s %s%s%s\n", a.name.c_str(), a.doc.c_str(), a.default_value.empty() ? "" : ", default ",
+                  a.default_value.c_str());
+    for (size_t i = 0; i < d->outputs.size(); ++i) std::printf("    out  %s\n", d->outputs[i].c_str());
+  }
+}
+
+std::pair<std::string, std::string> key_value(const std::string& s, const char* flag) {
+  size_t eq = s.find('=');
+  if (eq == std::string::npos || eq == 0) throw InputError(std::string(flag) + " expects KEY=VALUE, got '" + s + "'");
+  return {s.substr(0, eq), s.substr(eq + 1)};
+}
+
+const char* kUsage =
+    "usage: scalehp op NAME [--backend vulkan|cpu] --in KEY=FILE.npy ... [--attr KEY=VALUE ...] --out FILE.npy\n"
+    "       scalehp op --list\n\n"
+    "Runs one op on .npy inputs (float32; int32/int64 where an input is an index or shape) and writes\n"
+    "its output. Ops with several outputs take --out NAME=FILE.npy per output. --device picks the\n"
+    "Vulkan device (index or name substring).\n";
+
+int run_op(const std::vector<std::string>& args) {
+  if (args.empty()) throw InputError("missing op name (scalehp op --list shows them)");
+  if (args[0] == "--help" || args[0] == "-h") {
+    std::printf("%s", kUsage);
+    return 0;
+  }
+  if (args[0] == "--list") {
+    print_list();
+    return 0;
+  }
+  const OpDef& def = get_op(args[0]);
+  std::string backend = "vulkan", device;
+  std::map<std::string, std::string> ins, outs;
+  Attrs attrs;
+  for (size_t i = 1; i < args.size(); ++i) {
+    const std::string& a = args[i];
+    auto value = [&]() -> const std::string& {
+      if (i + 1 >= args.size()) throw InputError(a + " needs a value");
+      return args[++i];
+    };
+    if (a == "--backend") {
+      backend = value();
+    } else if (a == "--device") {
+      device = value();
+    } else if (a == "--in") {
+      auto [k, v] = key_value(value(), "--in");
+      ins[k] = v;
+    } else if (a == "--attr") {
+      auto [k, v] = key_value(value(), "--attr");
+      attrs.set(k, v);
+    } else if (a == "--out") {
+      const std::string& v = value();
+      size_t eq = v.find('=');
+      if (eq != std::string::npos && def.outputs.size() > 1)
+        outs[v.substr(0, eq)] = v.substr(eq + 1);
+      else
+        outs[def.outputs[0]] = v;
+    } else {
+      throw InputError("unexpected argument '" + a + "'\n" + kUsage);
+    }
+  }
+  if (backend != "vulkan" && backend != "cpu") throw InputError("--backend must be vulkan or cpu, not '" + backend + "'");
+  for (const auto& [k, v] : ins) {
+    bool known = false;
+    for (const InputSpec& s : def.inputs) known = known || s.name == k;
+    if (!known) throw InputError(def.name + " has no input named '" + k + "' (scalehp op --list)");
+  }
+  if (outs.empty()) throw InputError("--out FILE.npy is required");
+  for (const auto& [k, v] : outs) {
+    bool known = false;
+    for (const std::string& o : def.outputs) known = known || o == k;
+    if (!known) throw InputError(def.name + " has no output named '" + k + "'");
+  }
+
+  Graph g;
+  std::vector<TensorId> ids;
+  std::map<std::string, HostTensor> values;
+  for (const InputSpec& s : def.inputs) {
+    auto it = ins.find(s.name);
+    if (it == ins.end()) {
+      if (!s.optional) throw InputError(def.name + ": input " + s.name + " [" + s.shape + "] is missing (--in " + s.name + "=FILE.npy)");
+      ids.push_back(kNoTensor);
+      continue;
+    }
+    HostTensor t = read_npy(it->second, "input " + s.name);
+    ids.push_back(g.input(s.name, t.shape, t.dtype));
+    values[s.name] = std::move(t);
+  }
+  std::vector<TensorId> out_ids = g.add(def.name, ids, attrs, "out");
+  for (TensorId t : out_ids) g.keep(t);
+
+  std::unique_ptr<Context> ctx;
+  std::unique_ptr<Backend> b;
+  if (backend == "cpu") {
+    b = std::make_unique<CpuBackend>(g);
+  } else {
+    ContextOptions o;
+    o.device = device;
+    ctx = std::make_unique<Context>(o);
+    b = std::make_unique<VulkanBackend>(*ctx, g);
+  }
+  for (auto& [k, v] : values) b->set_input(k, v);
+  b->run();
+  for (size_t i = 0; i < def.outputs.size(); ++i) {
+    auto it = outs.find(def.outputs[i]);
+    if (it == outs.end()) continue;
+    write_npy(it->second, b->read(g.tensor(out_ids[i]).name));
+  }
+  if (ctx && !ctx->validation_messages().empty()) {
+    for (const std::string& m : ctx->validation_messages()) std::fprintf(stderr, "validation %s\n", m.c_str());
+    return 1;
+  }
+  return 0;
+}
+
+}  // namespace
+
+SCALEHP_COMMAND(op, "op NAME --backend vulkan|cpu --in KEY=FILE.npy ... --out FILE.npy",
+                "run one op on .npy inputs (op --list: every op)", run_op);
