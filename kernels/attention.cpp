@@ -2,10 +2,16 @@
 #include "attention.h"
 
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <string>
 
+#include "dispatch_grid.h"
 #include "error.h"
+#include "op.h"
+#include "vk_context.h"
+#include "vk_kernel.h"
+#include "vk_sequence.h"
 
 namespace scalehp {
 
@@ -56,5 +62,119 @@ RowMatrix attention_reference(const RowMatrix& q, const RowMatrix& k, const RowM
   }
   return out;
 }
+
+namespace {
+
+// Shapes of one attention node: batch B of independent sequences,
+// q [B·Lq, H·D], k and v [B·Lk, H·D], mask [Lq, Lk] or [H, Lq, Lk] (shared by the batch).
+struct Dims {
+  int64_t B, Lq, Lk, H, D;
+  int mask_mode;  // 0 none, 1 shared by the heads, 2 per head
+};
+
+Dims dims_of(const OpDef& def, const std::vector<Shape>& in, const Attrs& attrs) {
+  const int64_t H = attrs.i("heads"), B = attrs.i("batch");
+  if (H <= 0) throw InputError("attention: heads must be positive");
+  if (B <= 0) throw InputError("attention: batch must be positive");
+  for (size_t i = 0; i < 3; ++i)
+    if (in[i].size() != 2 || in[i][1] != in[0][1] || in[i][0] % B != 0 || in[i][0] == 0)
+      shape_error(def, i, in[i], "[B*L, H*D] with the same H*D for q, k and v (B=" + std::to_string(B) + ")");
+  if (in[0][1] % H != 0) shape_error(def, 0, in[0], "[B*Lq, H*D] with H*D a multiple of heads=" + std::to_string(H));
+  if (in[2][0] != in[1][0]) shape_error(def, 2, in[2], "[B*Lk, H*D] like k " + shape_str(in[1]));
+  Dims d{B, in[0][0] / B, in[1][0] / B, H, in[0][1] / H, 0};
+  const Shape& m = in[3];
+  if (!m.empty()) {
+    if (m == Shape{d.Lq, d.Lk})
+      d.mask_mode = 1;
+    else if (m == Shape{H, d.Lq, d.Lk})
+      d.mask_mode = 2;
+    else
+      shape_error(def, 3, m, "[Lq, Lk] = [" + std::to_string(d.Lq) + "," + std::to_string(d.Lk) + "] or [H, Lq, Lk]");
+  }
+  return d;
+}
+
+void attention_cpu(CpuArgs& a) {
+  const OpDef& def = get_op("attention");
+  std::vector<Shape> shapes;
+  for (const HostTensor* t : a.in) shapes.push_back(t ? t->shape : Shape{});
+  const Dims d = dims_of(def, shapes, a.attrs);
+  const int64_t HD = d.H * d.D;
+  RowMatrix mask;
+  if (d.mask_mode) mask = as_matrix(*a.in[3], d.mask_mode == 2 ? d.H * d.Lq : d.Lq, d.Lk);
+  for (int64_t b = 0; b < d.B; ++b) {
+    const RowMatrix q = as_matrix(*a.in[0], d.B * d.Lq, HD).middleRows(b * d.Lq, d.Lq);
+    const RowMatrix k = as_matrix(*a.in[1], d.B * d.Lk, HD).middleRows(b * d.Lk, d.Lk);
+    const RowMatrix v = as_matrix(*a.in[2], d.B * d.Lk, HD).middleRows(b * d.Lk, d.Lk);
+    const RowMatrix o = attention_reference(q, k, v, int(d.H), d.mask_mode ? &mask : nullptr);
+    std::memcpy(a.out[0]->f32() + b * d.Lq * HD, o.data(), size_t(o.size()) * sizeof(float));
+  }
+}
+
+struct AttentionPush {
+  int32_t Lq, Lk, heads;
+  float scale;
+};
+
+// Queries per invocation: 8 amortizes each K/V texel over 8 queries (the
+// design measured in PERF_NOTES.md); short sequences use fewer so that the
+// work still spreads over the device's threads.
+constexpr int kQueriesPerInvocation = 8;
+
+void attention_vulkan(VulkanArgs& a) {
+  const OpDef& def = get_op("attention");
+  std::vector<Shape> shapes;
+  for (const DeviceTensor& t : a.in) shapes.push_back(t.present() ? t.shape : Shape{});
+  const Dims d = dims_of(def, shapes, a.attrs);
+  if (d.D % 4 != 0 || d.D > 256)
+    throw InputError("attention: the Vulkan kernel needs a head dim that is a multiple of 4 and at most 256, got " +
+                     std::to_string(d.D));
+  const uint32_t wg = 8;
+  Kernel& k = a.ctx.kernel({"attention",
+                            {Binding::texel_vec4(), Binding::texel_vec4(), Binding::texel_vec4(),
+                             Binding::texel_float(), Binding::storage_out()},
+                            sizeof(AttentionPush),
+                            {wg, uint32_t(d.D), uint32_t(kQueriesPerInvocation), uint32_t(d.mask_mode), 4u}});
+  // Scores are kept in base 2: scale = log2(e)/√D, the mask is multiplied by log2(e) in the shader.
+  AttentionPush p{int32_t(d.Lq), int32_t(d.Lk), int32_t(d.H), float(1.4426950408889634 / std::sqrt(double(d.D)))};
+  const BufferRange mask = d.mask_mode ? a.in[3].range : a.in[0].range;  // bound but unread without a mask
+  a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.in[2].range, mask, a.out[0].range}, p,
+                 ceil_div(ceil_div(d.Lq, kQueriesPerInvocation), wg), uint32_t(d.H), uint32_t(d.B), a.label);
+}
+
+OpDef make_attention() {
+  OpDef d;
+  d.name = "attention";
+  d.summary = "fused multi-head attention softmax(q k^T/sqrt(D) + mask) v, per head, batch of sequences";
+  d.inputs = {{"q", "B*Lq,H*D"}, {"k", "B*Lk,H*D"}, {"v", "B*Lk,H*D"}, {"mask", "Lq,Lk or H,Lq,Lk", DType::F32, true}};
+  d.attrs = {{"heads", "8", "number of heads H"}, {"batch", "1", "independent sequences B stacked along rows"}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
+    dims_of(get_op("attention"), in, attrs);
+    return {in[0]};
+  };
+  d.cpu = attention_cpu;
+  d.vulkan = attention_vulkan;
+  d.flops = [](const std::vector<Shape>& in, const Attrs& attrs) {
+    const Dims x = dims_of(get_op("attention"), in, attrs);
+    return 4.0 * double(x.B * x.Lq * x.Lk * x.H * x.D);
+  };
+  // Masks hold 0 or large negative values, as the model's masks do.
+  d.randomize = [](std::vector<HostTensor>& in, const Attrs&, std::mt19937& rng) {
+    if (in.size() < 4 || in[3].shape.empty()) return;
+    std::uniform_real_distribution<float> u(0.f, 1.f);
+    for (int64_t i = 0; i < in[3].numel(); ++i) in[3].f32()[i] = u(rng) < 0.2f ? -100.f : -u(rng);
+  };
+  d.bench = {
+      {"sequence 1000, 8 heads x 32", {{1000, 256}, {1000, 256}, {1000, 256}, {}}, {{"heads", "8"}}},
+      {"900 decoder queries, self-attention", {{900, 256}, {900, 256}, {900, 256}, {}}, {{"heads", "8"}}},
+      {"43 hand tokens x K=4 hands", {{172, 256}, {172, 256}, {172, 256}, {}}, {{"heads", "8"}, {"batch", "4"}}},
+      {"900 queries x 4 text tokens", {{900, 256}, {4, 256}, {4, 256}, {900, 4}}, {{"heads", "8"}}},
+  };
+  return d;
+}
+
+}  // namespace
+
+SCALEHP_REGISTER_OP(attention, make_attention());
 
 }  // namespace scalehp

@@ -9,14 +9,16 @@
 // as RGBA32F texel buffers (faster than storage buffers on lavapipe, see
 // PERF_NOTES.md); the output is written as vec4.
 //
-// Layouts: Q [Lq, H·D], K and V [Lk, H·D], head h in columns h·D…h·D+D−1;
-// mask (R32F) [Lq, Lk] (mask_mode 1) or [H·Lq, Lk] (mask_mode 2).
+// Layouts: Q [B·Lq, H·D], K and V [B·Lk, H·D] (B independent sequences, one
+// per z of the dispatch), head h in columns h·D…h·D+D−1; mask (R32F), shared
+// by the batch, [Lq, Lk] (MASK_MODE 1) or [H, Lq, Lk] (MASK_MODE 2).
 // A query whose every score is −∞ gets zeros.
 layout(local_size_x_id = 0) in;
 layout(constant_id = 1) const int HEAD_DIM = 32;  // multiple of 4
 layout(constant_id = 2) const int QPI = 8;        // queries per invocation
+layout(constant_id = 3) const int MASK_MODE = 0;  // 0 none, 1 [Lq, Lk], 2 [H·Lq, Lk]
+layout(constant_id = 4) const int KB = 4;         // keys per online-softmax block
 const int D4 = HEAD_DIM / 4;
-const int KB = 4;  // keys per online-softmax block
 
 layout(set = 0, binding = 0) uniform samplerBuffer Q;
 layout(set = 0, binding = 1) uniform samplerBuffer K;
@@ -25,18 +27,21 @@ layout(set = 0, binding = 3) uniform samplerBuffer MASK;
 layout(set = 0, binding = 4) writeonly buffer Out { vec4 out4[]; };
 
 layout(push_constant) uniform Params {
-  int Lq, Lk, heads, mask_mode;
-  float scale;
+  int Lq, Lk, heads;
+  float scale;  // log2(e)/√D: scores are kept in base 2 (exp2 is cheaper than exp)
 } pc;
 
 #define NEG_INF uintBitsToFloat(0xff800000u)
+const float LOG2E = 1.4426950408889634;
 
 void main() {
   const int head = int(gl_GlobalInvocationID.y);
   const int q0 = int(gl_GlobalInvocationID.x) * QPI;
   if (q0 >= pc.Lq || head >= pc.heads) return;
   const int row4 = pc.heads * D4;  // texels per token row
-  const int col4 = head * D4;
+  const int batch = int(gl_GlobalInvocationID.z);
+  const int qbase = batch * pc.Lq * row4 + head * D4;  // texel of (query 0, head) in this sequence
+  const int kbase = batch * pc.Lk * row4 + head * D4;
 
   vec4 q[QPI][D4];
   vec4 acc[QPI][D4];
@@ -44,7 +49,7 @@ void main() {
   for (int i = 0; i < QPI; ++i) {
     const int qi = min(q0 + i, pc.Lq - 1);  // tail rows recompute the last query, never stored
     for (int t = 0; t < D4; ++t) {
-      q[i][t] = texelFetch(Q, qi * row4 + col4 + t) * pc.scale;
+      q[i][t] = texelFetch(Q, qbase + qi * row4 + t) * pc.scale;
       acc[i][t] = vec4(0);
     }
     m[i] = NEG_INF;
@@ -57,14 +62,14 @@ void main() {
     for (int jj = 0; jj < KB; ++jj) {
       const int j = min(j0 + jj, pc.Lk - 1);
       vec4 k[D4];
-      for (int t = 0; t < D4; ++t) k[t] = texelFetch(K, j * row4 + col4 + t);
+      for (int t = 0; t < D4; ++t) k[t] = texelFetch(K, kbase + j * row4 + t);
       for (int i = 0; i < QPI; ++i) {
         float d = 0.0;
         for (int t = 0; t < D4; ++t) d += dot(q[i][t], k[t]);
-        if (pc.mask_mode != 0) {
+        if (MASK_MODE != 0) {
           const int qi = min(q0 + i, pc.Lq - 1);
-          const int mrow = pc.mask_mode == 2 ? head * pc.Lq + qi : qi;
-          d += texelFetch(MASK, mrow * pc.Lk + j).x;
+          const int mrow = MASK_MODE == 2 ? head * pc.Lq + qi : qi;
+          d += LOG2E * texelFetch(MASK, mrow * pc.Lk + j).x;
         }
         s[i][jj] = jj < nk ? d : NEG_INF;
       }
@@ -73,16 +78,16 @@ void main() {
       float mb = m[i];
       for (int jj = 0; jj < KB; ++jj) mb = max(mb, s[i][jj]);
       const float base = mb == NEG_INF ? 0.0 : mb;  // keeps exp(−∞ − −∞) out
-      const float c = exp(m[i] - base);
+      const float c = exp2(m[i] - base);
       m[i] = mb;
       l[i] *= c;
       for (int t = 0; t < D4; ++t) acc[i][t] *= c;
-      for (int jj = 0; jj < KB; ++jj) s[i][jj] = exp(s[i][jj] - base);
+      for (int jj = 0; jj < KB; ++jj) s[i][jj] = exp2(s[i][jj] - base);
     }
     for (int jj = 0; jj < KB; ++jj) {
       const int j = min(j0 + jj, pc.Lk - 1);
       vec4 v[D4];
-      for (int t = 0; t < D4; ++t) v[t] = texelFetch(V, j * row4 + col4 + t);
+      for (int t = 0; t < D4; ++t) v[t] = texelFetch(V, kbase + j * row4 + t);
       for (int i = 0; i < QPI; ++i) {
         const float p = s[i][jj];
         l[i] += p;
@@ -94,6 +99,6 @@ void main() {
   for (int i = 0; i < QPI; ++i) {
     if (q0 + i >= pc.Lq) break;
     const float inv = l[i] > 0.0 ? 1.0 / l[i] : 0.0;
-    for (int t = 0; t < D4; ++t) out4[(q0 + i) * row4 + col4 + t] = acc[i][t] * inv;
+    for (int t = 0; t < D4; ++t) out4[qbase + (q0 + i) * row4 + t] = acc[i][t] * inv;
   }
 }

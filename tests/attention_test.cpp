@@ -72,3 +72,54 @@ TEST(AttentionReference, FullyMaskedRowIsZeroAndShapesAreChecked) {
 
 }  // namespace
 }  // namespace scalehp
+
+// ---- Vulkan vs the Eigen reference, through the parity harness ----
+#include "op_harness.h"
+
+namespace scalehp {
+namespace {
+
+using test::Case;
+
+// Bound 1e-4: every output is a softmax-weighted sum over Lk keys of D-long
+// dot products, a reduction; the shader sums in another order (online
+// softmax, base-2 exponent, 4 keys per rescale) than Eigen's GEMM. Measured
+// errors are ~1e-6.
+constexpr double kBound = 1e-4;
+
+TEST(Attention, MatchesReference) {
+  const std::vector<Case> cases = {
+      {{{1, 32}, {1, 32}, {1, 32}, {}}, {{"heads", "1"}}},
+      {{{7, 256}, {43, 256}, {43, 256}, {7, 43}}, {{"heads", "8"}}},
+      {{{43, 128}, {7, 128}, {7, 128}, {2, 43, 7}}, {{"heads", "2"}}},            // per-head mask, D 64
+      {{{300, 256}, {1000, 256}, {1000, 256}, {}}, {{"heads", "8"}}},
+      {{{13, 32}, {300, 32}, {300, 32}, {13, 300}}, {{"heads", "4"}}},             // D 8
+      {{{4 * 43, 256}, {4 * 43, 256}, {4 * 43, 256}, {}}, {{"heads", "8"}, {"batch", "4"}}},  // hands
+      {{{3 * 9, 96}, {3 * 5, 96}, {3 * 5, 96}, {9, 5}}, {{"heads", "3"}, {"batch", "3"}}},
+  };
+  for (const Case& c : cases) EXPECT_TRUE(test::parity("attention", c, kBound, testing::test_seed()));
+}
+
+TEST(Attention, FullyMaskedRowsAreZeroOnBothBackends) {
+  std::mt19937 rng(testing::test_seed());
+  std::vector<HostTensor> in = {test::random_tensor({5, 64}, rng), test::random_tensor({9, 64}, rng),
+                                test::random_tensor({9, 64}, rng), HostTensor({5, 9})};
+  for (int64_t i = 0; i < 45; ++i) in[3].f32()[i] = (i / 9 == 2 || i % 9 == 4) ? -INFINITY : 0.f;
+  const Attrs attrs{{"heads", "2"}};
+  const HostTensor cpu = test::reference("attention", in, attrs)[0];
+  const HostTensor vk = test::on_vulkan("attention", in, attrs)[0];
+  for (int c = 0; c < 64; ++c) EXPECT_EQ(vk.f32()[2 * 64 + c], 0.f);
+  EXPECT_LT(test::max_rel_error(vk, cpu), kBound);
+}
+
+TEST(Attention, BadShapesAreInputErrors) {
+  EXPECT_THROW(test::parity("attention", Case{{{7, 256}, {43, 128}, {43, 128}, {}}, {{"heads", "8"}}}, kBound),
+               InputError);
+  EXPECT_THROW(test::parity("attention", Case{{{7, 256}, {43, 256}, {43, 256}, {43, 7}}, {{"heads", "8"}}}, kBound),
+               InputError);
+  EXPECT_THROW(test::parity("attention", Case{{{7, 250}, {43, 250}, {43, 250}, {}}, {{"heads", "8"}}}, kBound),
+               InputError);
+}
+
+}  // namespace
+}  // namespace scalehp
