@@ -2,9 +2,16 @@
 #include "msdeform_attn.h"
 
 #include <cmath>
+#include <cstring>
 #include <string>
 
+#include "dispatch_grid.h"
 #include "error.h"
+#include "graph.h"
+#include "op.h"
+#include "vk_context.h"
+#include "vk_kernel.h"
+#include "vk_sequence.h"
 
 namespace scalehp {
 
@@ -129,6 +136,208 @@ RowMatrix msdeform_module_reference(const RowMatrix& query, const RowMatrix& ref
   const RowMatrix attn = msdeform_softmax_reference(logits, L * points);
   const RowMatrix core = msdeform_attn_reference(value, levels, heads, points, loc, attn);
   return linear(core, w.output_proj_w, w.output_proj_b);
+}
+
+namespace {
+
+// ---- op msdeform_attn: the core, SPEC §4's tensors ----
+// value [S, M, D], shapes [L, 2] int32 (H, W), loc [Lq, M, L, P, 2], weights [Lq, M, L, P].
+struct CoreDims {
+  int64_t S, M, D, L, P, Lq;
+};
+
+CoreDims core_dims(const OpDef& def, const std::vector<Shape>& in) {
+  if (in[0].size() != 3 || in[0][0] == 0) shape_error(def, 0, in[0], "[S, M, D]");
+  if (in[1].size() != 2 || in[1][1] != 2 || in[1][0] == 0) shape_error(def, 1, in[1], "[L, 2]");
+  CoreDims d{in[0][0], in[0][1], in[0][2], in[1][0], 0, 0};
+  const Shape& loc = in[2];
+  if (loc.size() != 5 || loc[1] != d.M || loc[2] != d.L || loc[4] != 2 || loc[0] == 0 || loc[3] == 0)
+    shape_error(def, 2, loc, "[Lq, M, L, P, 2] with M=" + std::to_string(d.M) + ", L=" + std::to_string(d.L));
+  d.Lq = loc[0];
+  d.P = loc[3];
+  if (in[3] != Shape{d.Lq, d.M, d.L, d.P}) shape_error(def, 3, in[3], "[Lq, M, L, P] like loc");
+  return d;
+}
+
+std::vector<LevelShape> levels_of(const HostTensor& shapes) {
+  if (shapes.dtype != DType::I32) throw InputError("msdeform_attn: shapes must be int32");
+  std::vector<LevelShape> levels;
+  for (int64_t l = 0; l < shapes.dim(0); ++l) levels.push_back({shapes.i32()[2 * l], shapes.i32()[2 * l + 1]});
+  return levels;
+}
+
+// Valid level shapes whose H·W sum to S, with awkward sizes: level l takes
+// about half of what is left, the last one the rest; H is the largest divisor
+// of the level's count not above its square root (1 for a prime count).
+void random_levels(HostTensor& shapes, int64_t S, std::mt19937& rng) {
+  const int64_t L = shapes.dim(0);
+  if (S < L) throw InputError("msdeform_attn: S must be at least L to split into levels");
+  int64_t left = S;
+  for (int64_t l = 0; l < L; ++l) {
+    int64_t n = l + 1 == L ? left : std::max<int64_t>(1, std::min(left - (L - l - 1), left / 2 + int64_t(rng() % 3)));
+    int64_t h = 1;
+    for (int64_t c = 1; c * c <= n; ++c)
+      if (n % c == 0) h = c;
+    shapes.i32()[2 * l] = int32_t(h);
+    shapes.i32()[2 * l + 1] = int32_t(n / h);
+    left -= n;
+  }
+}
+
+struct MsDeformPush {
+  int32_t Lq, M, L, P, S, ref_levels;
+};
+
+Kernel& sampling_kernel(VulkanArgs& a, int64_t D, int mode) {
+  if (D % 4 != 0)
+    throw InputError("msdeform_attn: the Vulkan kernel needs a head dim D that is a multiple of 4, got " +
+                     std::to_string(D));
+  return a.ctx.kernel({"msdeform_attn",
+                       {Binding::texel_vec4(), Binding::storage_in(), Binding::storage_in(), Binding::storage_in(),
+                        Binding::storage_in(), Binding::storage_out()},
+                       sizeof(MsDeformPush),
+                       {8u, uint32_t(D), uint32_t(mode)}});
+}
+
+OpDef make_msdeform_attn() {
+  OpDef d;
+  d.name = "msdeform_attn";
+  d.summary = "multi-scale deformable attention core (SPEC 4): bilinear samples of value, weighted, head-major";
+  d.inputs = {{"value", "S,M,D"}, {"shapes", "L,2 (H,W)", DType::I32}, {"loc", "Lq,M,L,P,2"}, {"weights", "Lq,M,L,P"}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs&) -> std::vector<Shape> {
+    const CoreDims x = core_dims(get_op("msdeform_attn"), in);
+    return {{x.Lq, x.M * x.D}};
+  };
+  d.cpu = [](CpuArgs& a) {
+    const CoreDims x = core_dims(get_op("msdeform_attn"), {a.in[0]->shape, a.in[1]->shape, a.in[2]->shape, a.in[3]->shape});
+    const RowMatrix out = msdeform_attn_reference(as_matrix(*a.in[0], x.S, x.M * x.D), levels_of(*a.in[1]), int(x.M),
+                                                  int(x.P), as_matrix(*a.in[2], x.Lq, x.M * x.L * x.P * 2),
+                                                  as_matrix(*a.in[3], x.Lq, x.M * x.L * x.P));
+    store(*a.out[0], out);
+  };
+  d.vulkan = [](VulkanArgs& a) {
+    const CoreDims x = core_dims(get_op("msdeform_attn"), {a.in[0].shape, a.in[1].shape, a.in[2].shape, a.in[3].shape});
+    Kernel& k = sampling_kernel(a, x.D, 0);
+    MsDeformPush p{int32_t(x.Lq), int32_t(x.M), int32_t(x.L), int32_t(x.P), int32_t(x.S), 1};
+    const Grid g = flat_grid(x.Lq * x.M, 8);
+    a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.in[2].range, a.in[3].range, a.in[2].range, a.out[0].range}, p,
+                   g.x, g.y, 1, a.label);
+  };
+  d.flops = [](const std::vector<Shape>& in, const Attrs&) {
+    const CoreDims x = core_dims(get_op("msdeform_attn"), in);
+    return 8.0 * double(x.Lq * x.M * x.L * x.P * x.D);  // 4 corners, a multiply-add each
+  };
+  // Valid level shapes; locations over [-0.1, 1.1] so that some samples fall
+  // outside the map or on its border; weights in [0, 1].
+  d.randomize = [](std::vector<HostTensor>& in, const Attrs&, std::mt19937& rng) {
+    random_levels(in[1], in[0].dim(0), rng);
+    std::uniform_real_distribution<float> u(-0.1f, 1.1f), w(0.f, 1.f);
+    for (int64_t i = 0; i < in[2].numel(); ++i) in[2].f32()[i] = u(rng);
+    for (int64_t i = 0; i < in[3].numel(); ++i) in[3].f32()[i] = w(rng);
+  };
+  return d;
+}
+
+// ---- op msdeform_sample: the module's fused softmax + locations + sampling ----
+// value [S, M·D] (value_proj's output), shapes [L, 2], offsets [Lq, M·L·P·2],
+// logits [Lq, M·L·P], reference [Lq, R, 2|4] with R = 1 or L.
+struct SampleDims {
+  int64_t S, M, D, L, P, Lq, R, ref_dim;
+};
+
+SampleDims sample_dims(const OpDef& def, const std::vector<Shape>& in, const Attrs& attrs) {
+  const int64_t M = attrs.i("heads"), P = attrs.i("points");
+  if (M <= 0 || P <= 0) throw InputError("msdeform_sample: heads and points must be positive");
+  if (in[0].size() != 2 || in[0][1] % M != 0 || in[0][0] == 0)
+    shape_error(def, 0, in[0], "[S, M*D] with M=" + std::to_string(M));
+  if (in[1].size() != 2 || in[1][1] != 2 || in[1][0] == 0) shape_error(def, 1, in[1], "[L, 2]");
+  const int64_t L = in[1][0];
+  const Shape& ref = in[4];
+  if (ref.size() != 3 || (ref[1] != 1 && ref[1] != L) || (ref[2] != 2 && ref[2] != 4) || ref[0] == 0)
+    shape_error(def, 4, ref, "[Lq, L or 1, 2 or 4]");
+  SampleDims d{in[0][0], M, in[0][1] / M, L, P, ref[0], ref[1], ref[2]};
+  if (in[2] != Shape{d.Lq, M * L * P * 2}) shape_error(def, 2, in[2], "[Lq, M*L*P*2]");
+  if (in[3] != Shape{d.Lq, M * L * P}) shape_error(def, 3, in[3], "[Lq, M*L*P]");
+  return d;
+}
+
+OpDef make_msdeform_sample() {
+  OpDef d;
+  d.name = "msdeform_sample";
+  d.summary = "deformable attention inside the module: softmax over L*P, sampling locations from 2-d/4-d references, core";
+  d.inputs = {{"value", "S,M*D"},
+              {"shapes", "L,2 (H,W)", DType::I32},
+              {"offsets", "Lq,M*L*P*2"},
+              {"logits", "Lq,M*L*P"},
+              {"reference", "Lq,L|1,2|4"}};
+  d.attrs = {{"heads", "8", "M"}, {"points", "4", "P"}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
+    const SampleDims x = sample_dims(get_op("msdeform_sample"), in, attrs);
+    return {{x.Lq, x.M * x.D}};
+  };
+  d.cpu = [](CpuArgs& a) {
+    std::vector<Shape> shapes;
+    for (const HostTensor* t : a.in) shapes.push_back(t->shape);
+    const SampleDims x = sample_dims(get_op("msdeform_sample"), shapes, a.attrs);
+    const std::vector<LevelShape> levels = levels_of(*a.in[1]);
+    // References per level (broadcast when one is given for all levels).
+    RowMatrix ref(x.Lq, x.L * x.ref_dim);
+    const auto given = as_matrix(*a.in[4], x.Lq, x.R * x.ref_dim);
+    for (int64_t l = 0; l < x.L; ++l)
+      ref.middleCols(l * x.ref_dim, x.ref_dim) = given.middleCols((x.R == 1 ? 0 : l) * x.ref_dim, x.ref_dim);
+    const RowMatrix loc = msdeform_locations_reference(as_matrix(*a.in[2], x.Lq, x.M * x.L * x.P * 2), ref,
+                                                       int(x.ref_dim), levels, int(x.M), int(x.P));
+    const RowMatrix w = msdeform_softmax_reference(as_matrix(*a.in[3], x.Lq, x.M * x.L * x.P), int(x.L * x.P));
+    store(*a.out[0], msdeform_attn_reference(as_matrix(*a.in[0], x.S, x.M * x.D), levels, int(x.M), int(x.P), loc, w));
+  };
+  d.vulkan = [](VulkanArgs& a) {
+    std::vector<Shape> shapes;
+    for (const DeviceTensor& t : a.in) shapes.push_back(t.shape);
+    const SampleDims x = sample_dims(get_op("msdeform_sample"), shapes, a.attrs);
+    Kernel& k = sampling_kernel(a, x.D, x.ref_dim == 2 ? 1 : 2);
+    MsDeformPush p{int32_t(x.Lq), int32_t(x.M), int32_t(x.L), int32_t(x.P), int32_t(x.S), int32_t(x.R)};
+    const Grid g = flat_grid(x.Lq * x.M, 8);
+    a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.in[2].range, a.in[3].range, a.in[4].range, a.out[0].range}, p,
+                   g.x, g.y, 1, a.label);
+  };
+  d.flops = [](const std::vector<Shape>& in, const Attrs& attrs) {
+    const SampleDims x = sample_dims(get_op("msdeform_sample"), in, attrs);
+    return 8.0 * double(x.Lq * x.M * x.L * x.P * x.D);
+  };
+  // Valid levels; offsets of a few pixels / box fractions; references inside the image.
+  d.randomize = [](std::vector<HostTensor>& in, const Attrs&, std::mt19937& rng) {
+    random_levels(in[1], in[0].dim(0), rng);
+    std::uniform_real_distribution<float> off(-3.f, 3.f), logit(-3.f, 3.f), pos(0.05f, 0.95f);
+    for (int64_t i = 0; i < in[2].numel(); ++i) in[2].f32()[i] = off(rng);
+    for (int64_t i = 0; i < in[3].numel(); ++i) in[3].f32()[i] = logit(rng);
+    for (int64_t i = 0; i < in[4].numel(); ++i) in[4].f32()[i] = pos(rng) * (i % in[4].dim(2) >= 2 ? 0.5f : 1.f);
+  };
+  // ScaleHP's shapes: d=256, 8 heads, 4 levels, 4 points. 1280×960 image: levels 120×160, 60×80, 30×40, 15×20.
+  const Shape s1280 = {19200 + 4800 + 1200 + 300, 256};
+  d.bench = {
+      {"encoder, 1280px tokens", {s1280, {4, 2}, {25500, 256}, {25500, 128}, {25500, 4, 2}}, {}},
+      {"detector decoder, 900 queries", {s1280, {4, 2}, {900, 256}, {900, 128}, {900, 1, 4}}, {}},
+      {"hand decoder, 43 tokens x K=4", {s1280, {4, 2}, {172, 256}, {172, 128}, {172, 1, 4}}, {}},
+  };
+  return d;
+}
+
+}  // namespace
+
+SCALEHP_REGISTER_OP(msdeform_attn, make_msdeform_attn());
+SCALEHP_REGISTER_OP(msdeform_sample, make_msdeform_sample());
+
+TensorId add_msdeform_module(Graph& g, TensorId query, TensorId reference, TensorId input, TensorId shapes,
+                             const std::string& prefix, int heads, int points) {
+  auto w = [&](const char* name) { return g.find(prefix + "." + name); };
+  const TensorId value = g.add1("linear", {input, w("value_proj.weight"), w("value_proj.bias")}, {}, prefix + ".value");
+  const TensorId offsets = g.add1("linear", {query, w("sampling_offsets.weight"), w("sampling_offsets.bias")}, {},
+                                  prefix + ".offsets");
+  const TensorId logits = g.add1("linear", {query, w("attention_weights.weight"), w("attention_weights.bias")}, {},
+                                 prefix + ".logits");
+  const TensorId core = g.add1("msdeform_sample", {value, shapes, offsets, logits, reference},
+                               {{"heads", std::to_string(heads)}, {"points", std::to_string(points)}}, prefix + ".core");
+  return g.add1("linear", {core, w("output_proj.weight"), w("output_proj.bias")}, {}, prefix + ".out");
 }
 
 }  // namespace scalehp

@@ -12,9 +12,11 @@
 // L·P samples of each head) and output_proj around the core, with 2-d
 // reference points (ref + offset / (W_l, H_l)) or 4-d reference boxes
 // (ref_xy + offset / P · ref_wh · 0.5).
+#include <string>
 #include <vector>
 
 #include "eigen_types.h"
+#include "graph.h"
 
 namespace scalehp {
 
@@ -55,5 +57,13 @@ RowMatrix msdeform_softmax_reference(const RowMatrix& logits, int group);
 RowMatrix msdeform_module_reference(const RowMatrix& query, const RowMatrix& reference, int ref_dim,
                                     const RowMatrix& input, const std::vector<LevelShape>& levels, int heads,
                                     int points, const MsDeformWeights& w);
+
+// The module as graph nodes: three linears, the fused msdeform_sample op and
+// output_proj. Weights are found by their checkpoint names under `prefix`
+// (e.g. "transformer.encoder.layers.0.self_attn"): value_proj, sampling_offsets,
+// attention_weights, output_proj (.weight [out, in], .bias). query [Lq, d],
+// reference [Lq, L|1, 2|4], input [S, d], shapes [L, 2] int32. Returns [Lq, d].
+TensorId add_msdeform_module(Graph& g, TensorId query, TensorId reference, TensorId input, TensorId shapes,
+                             const std::string& prefix, int heads = 8, int points = 4);
 
 }  // namespace scalehp

@@ -7,28 +7,31 @@
 // h = y·H − 0.5, w = x·W − 0.5, a sample counts when h > −1, w > −1, h < H,
 // w < W, and corners outside the map add nothing.
 //
-// mode 0 (the core op): loc [Lq, M·L·P·2] normalized (x, y) and weights
+// MODE 0 (op msdeform_attn): loc [Lq, M·L·P·2] normalized (x, y) and weights
 //   [Lq, M·L·P] are given.
-// mode 1 / 2 (inside the module): raw sampling offsets [Lq, M·L·P·2], raw
-//   attention logits [Lq, M·L·P] (softmax over each head's L·P here) and the
-//   references [Lq, L·2] (mode 1: ref + offset/(W, H)) or [Lq, L·4]
-//   (mode 2: ref_xy + offset/P · ref_wh · 0.5).
+// MODE 1 / 2 (op msdeform_sample, inside the module): raw sampling offsets
+//   [Lq, M·L·P·2], raw attention logits [Lq, M·L·P] (softmax over each head's
+//   L·P here) and the references [Lq, R, 2] (MODE 1: ref + offset/(W, H)) or
+//   [Lq, R, 4] (MODE 2: ref_xy + offset/P · ref_wh · 0.5), R = L (one per
+//   level) or 1 (the same for every level).
+// The level shapes (H, W) are read from the device ([L, 2] int32), level l
+// starting at token Σ_{k<l} H_k·W_k; a level that would end past S is skipped
+// (the host checks the shapes where it can, the shader never reads outside).
 layout(local_size_x_id = 0) in;
 layout(constant_id = 1) const int HEAD_DIM = 32;  // multiple of 4
+layout(constant_id = 2) const int MODE = 0;
 const int D4 = HEAD_DIM / 4;
-const int MAX_LEVELS = 6;
 
 layout(set = 0, binding = 0) uniform samplerBuffer VALUE;
-layout(set = 0, binding = 1) readonly buffer Loc { float loc[]; };      // loc or offsets
-layout(set = 0, binding = 2) readonly buffer Weight { float weight[]; }; // weights or logits
-layout(set = 0, binding = 3) readonly buffer Ref { float ref_pts[]; };   // modes 1, 2
-layout(set = 0, binding = 4) writeonly buffer Out { vec4 out4[]; };
+layout(set = 0, binding = 1) readonly buffer Shapes { int shapes[]; };   // [L, 2] as (H, W)
+layout(set = 0, binding = 2) readonly buffer Loc { float loc[]; };       // loc or offsets
+layout(set = 0, binding = 3) readonly buffer Weight { float weight[]; }; // weights or logits
+layout(set = 0, binding = 4) readonly buffer Ref { float ref_pts[]; };   // MODE 1, 2
+layout(set = 0, binding = 5) writeonly buffer Out { vec4 out4[]; };
 
 layout(push_constant) uniform Params {
-  int Lq, M, L, P, mode;
-  int H[MAX_LEVELS];
-  int W[MAX_LEVELS];
-  int start[MAX_LEVELS];
+  int Lq, M, L, P, S;
+  int ref_levels;  // R: 1 or L
 } pc;
 
 void main() {
@@ -41,7 +44,7 @@ void main() {
 
   // Softmax over the head's L·P logits (modes 1, 2).
   float wmax = 0.0, winv = 1.0;
-  if (pc.mode != 0) {
+  if (MODE != 0) {
     wmax = weight[base];
     for (int k = 1; k < LP; ++k) wmax = max(wmax, weight[base + k]);
     float sum = 0.0;
@@ -52,30 +55,35 @@ void main() {
   vec4 acc[D4];
   for (int t = 0; t < D4; ++t) acc[t] = vec4(0);
 
+  int start = 0;
   for (int l = 0; l < pc.L; ++l) {
-    const int Hl = pc.H[l], Wl = pc.W[l];
+    const int Hl = shapes[2 * l], Wl = shapes[2 * l + 1];
+    const int level_start = start;
+    start += Hl * Wl;
+    if (Hl <= 0 || Wl <= 0 || start > pc.S) continue;
     float rx = 0.0, ry = 0.0, rw = 0.0, rh = 0.0;
-    if (pc.mode == 1) {
-      rx = ref_pts[(q * pc.L + l) * 2];
-      ry = ref_pts[(q * pc.L + l) * 2 + 1];
-    } else if (pc.mode == 2) {
-      rx = ref_pts[(q * pc.L + l) * 4];
-      ry = ref_pts[(q * pc.L + l) * 4 + 1];
-      rw = ref_pts[(q * pc.L + l) * 4 + 2];
-      rh = ref_pts[(q * pc.L + l) * 4 + 3];
+    const int r = q * pc.ref_levels + (pc.ref_levels == 1 ? 0 : l);
+    if (MODE == 1) {
+      rx = ref_pts[r * 2];
+      ry = ref_pts[r * 2 + 1];
+    } else if (MODE == 2) {
+      rx = ref_pts[r * 4];
+      ry = ref_pts[r * 4 + 1];
+      rw = ref_pts[r * 4 + 2];
+      rh = ref_pts[r * 4 + 3];
     }
     for (int p = 0; p < pc.P; ++p) {
       const int k = l * pc.P + p;
       float x = loc[2 * (base + k)], y = loc[2 * (base + k) + 1];
       float a = weight[base + k];
-      if (pc.mode == 1) {
+      if (MODE == 1) {
         x = rx + x / float(Wl);
         y = ry + y / float(Hl);
-      } else if (pc.mode == 2) {
+      } else if (MODE == 2) {
         x = rx + x / float(pc.P) * rw * 0.5;
         y = ry + y / float(pc.P) * rh * 0.5;
       }
-      if (pc.mode != 0) a = exp(a - wmax) * winv;
+      if (MODE != 0) a = exp(a - wmax) * winv;
       const float h = y * float(Hl) - 0.5, w = x * float(Wl) - 0.5;
       if (!(h > -1.0 && w > -1.0 && h < float(Hl) && w < float(Wl))) continue;
       const int h0 = int(floor(h)), w0 = int(floor(w));
@@ -88,7 +96,7 @@ void main() {
           const int xx = w0 + dx;
           if (xx < 0 || xx >= Wl) continue;
           const float c = a * wy * (dx == 0 ? 1.0 - lw : lw);
-          const int texel = (pc.start[l] + yy * Wl + xx) * row4 + m * D4;
+          const int texel = (level_start + yy * Wl + xx) * row4 + m * D4;
           for (int t = 0; t < D4; ++t) acc[t] += c * texelFetch(VALUE, texel + t);
         }
       }
