@@ -235,6 +235,11 @@ OpDef make_msdeform_attn() {
     for (int64_t i = 0; i < in[2].numel(); ++i) in[2].f32()[i] = u(rng);
     for (int64_t i = 0; i < in[3].numel(); ++i) in[3].f32()[i] = w(rng);
   };
+  // 1280×960 image: 4 levels, 25500 tokens; 8 heads × 32, 4 points.
+  d.bench = {
+      {"detector decoder, 900 queries", {{25500, 8, 32}, {4, 2}, {900, 8, 4, 4, 2}, {900, 8, 4, 4}}, {}},
+      {"hand decoder, 43 tokens x K=4", {{25500, 8, 32}, {4, 2}, {172, 8, 4, 4, 2}, {172, 8, 4, 4}}, {}},
+  };
   return d;
 }
 

@@ -2,6 +2,7 @@
 // the module, and (below) the Vulkan shaders against the Eigen reference.
 #include <gtest/gtest.h>
 
+#include <cstring>
 #include <string>
 
 #include "error.h"
@@ -90,6 +91,146 @@ TEST(MsDeformAttnReference, SoftmaxOverEachHeadsSamples) {
       // ratios follow exp of logit differences
       EXPECT_NEAR(p(q, m * 16 + 1) / p(q, m * 16), std::exp(logits(q, m * 16 + 1) - logits(q, m * 16)), 1e-4);
     }
+}
+
+}  // namespace
+}  // namespace scalehp
+
+// ---- Vulkan vs the Eigen reference ----
+#include "backend_cpu.h"
+#include "backend_vulkan.h"
+#include "op_harness.h"
+
+namespace scalehp {
+namespace {
+
+using test::Case;
+
+// Bound 1e-4: each output is a weighted sum of 4·L·P bilinear taps (a
+// reduction); the shader may contract y·H − 0.5 and the location formulas
+// into fused multiply-adds, which moves a tap weight by ~1 ulp of the pixel
+// coordinate. Measured errors are below 1e-6.
+constexpr double kBound = 1e-4;
+
+HostTensor tensor(Shape s, const RowMatrix& m) {
+  HostTensor t(std::move(s));
+  std::memcpy(t.f32(), m.data(), size_t(m.size()) * 4);
+  return t;
+}
+
+TEST(MsDeformAttn, HandComputedCaseOnBothBackends) {
+  HandCase c;
+  HostTensor shapes({2, 2}, DType::I32);
+  const int32_t hw[4] = {2, 3, 1, 1};
+  std::memcpy(shapes.i32(), hw, sizeof hw);
+  // The Vulkan kernel reads D/4 vec4 texels: widen value to D = 4 with
+  // columns (v, 10v, 100v, −v) for v = t+1.
+  RowMatrix value(7, 4);
+  value << c.value, 10 * c.value.col(1), -c.value.col(0);
+  const std::vector<HostTensor> in = {tensor({7, 1, 4}, value), shapes, tensor({1, 1, 2, 4, 2}, c.loc),
+                                      tensor({1, 1, 2, 4}, c.weights)};
+  for (const HostTensor& out : {test::reference("msdeform_attn", in, {})[0], test::on_vulkan("msdeform_attn", in, {})[0]}) {
+    ASSERT_EQ(out.shape, (Shape{1, 4}));
+    EXPECT_NEAR(out.f32()[0], 7.05f, 1e-5);
+    EXPECT_NEAR(out.f32()[1], 70.5f, 1e-4);
+    EXPECT_NEAR(out.f32()[2], 705.f, 1e-3);
+    EXPECT_NEAR(out.f32()[3], -7.05f, 1e-5);
+  }
+}
+
+TEST(MsDeformAttn, MatchesReference) {
+  // (Lq, M, D, L, P, S): single pixel levels, odd splits, ScaleHP's decoder shape.
+  struct Dims { int64_t Lq, M, D, L, P, S; };
+  for (const Dims& d : {Dims{1, 1, 4, 1, 1, 1}, Dims{7, 2, 8, 3, 3, 43}, Dims{43, 8, 32, 4, 4, 1000},
+                        Dims{300, 8, 32, 4, 4, 1343}, Dims{13, 3, 12, 2, 5, 7}}) {
+    const Case c{{{d.S, d.M, d.D}, {d.L, 2}, {d.Lq, d.M, d.L, d.P, 2}, {d.Lq, d.M, d.L, d.P}}, {}};
+    EXPECT_TRUE(test::parity("msdeform_attn", c, kBound, testing::test_seed()));
+  }
+}
+
+TEST(MsDeformSample, MatchesReference) {
+  // (Lq, M, D, L, P, S, R, ref_dim)
+  struct Dims { int64_t Lq, M, D, L, P, S, R, r; };
+  for (const Dims& d : {Dims{1, 1, 4, 1, 1, 1, 1, 2}, Dims{43, 8, 32, 4, 4, 1000, 4, 2}, Dims{300, 8, 32, 4, 4, 1343, 1, 4},
+                        Dims{7, 2, 8, 3, 3, 43, 3, 4}, Dims{172, 8, 32, 4, 4, 500, 1, 4}}) {
+    const Case c{{{d.S, d.M * d.D}, {d.L, 2}, {d.Lq, d.M * d.L * d.P * 2}, {d.Lq, d.M * d.L * d.P}, {d.Lq, d.R, d.r}},
+                 {{"heads", std::to_string(d.M)}, {"points", std::to_string(d.P)}}};
+    EXPECT_TRUE(test::parity("msdeform_sample", c, kBound, testing::test_seed()));
+  }
+}
+
+TEST(MsDeformAttn, BadShapesAreInputErrors) {
+  EXPECT_THROW(test::parity("msdeform_attn", Case{{{10, 2, 4}, {2, 2}, {3, 2, 3, 4, 2}, {3, 2, 3, 4}}}, kBound),
+               InputError);
+  EXPECT_THROW(test::parity("msdeform_attn", Case{{{10, 2, 4}, {2, 2}, {3, 2, 2, 4, 2}, {3, 2, 2, 5}}}, kBound),
+               InputError);
+  // Level shapes that do not cover S: the CPU reference refuses them.
+  HandCase c;
+  HostTensor shapes({2, 2}, DType::I32);
+  const int32_t hw[4] = {2, 3, 2, 2};
+  std::memcpy(shapes.i32(), hw, sizeof hw);
+  EXPECT_THROW(test::reference("msdeform_attn", {tensor({7, 1, 2}, c.value), shapes, tensor({1, 1, 2, 4, 2}, c.loc),
+                                                 tensor({1, 1, 2, 4}, c.weights)}, {}),
+               InputError);
+}
+
+// The whole module built as graph nodes (linears + msdeform_sample) on both
+// backends against msdeform_module_reference, 2-d and 4-d references.
+TEST(MsDeformModule, GraphMatchesReference) {
+  const int d = 64, M = 4, P = 3;
+  const std::vector<LevelShape> levels{{5, 7}, {3, 4}, {1, 2}};
+  const int L = int(levels.size()), S = 35 + 12 + 2, Lq = 19;
+  for (int ref_dim : {2, 4}) {
+    SCOPED_TRACE("ref_dim " + std::to_string(ref_dim));
+    MsDeformWeights w;
+    w.value_proj_w = testing::random_matrix(d, d, -0.2f, 0.2f);
+    w.sampling_offsets_w = testing::random_matrix(M * L * P * 2, d, -0.2f, 0.2f);
+    w.attention_weights_w = testing::random_matrix(M * L * P, d, -0.5f, 0.5f);
+    w.output_proj_w = testing::random_matrix(d, d, -0.2f, 0.2f);
+    w.value_proj_b = testing::random_vector(d);
+    w.sampling_offsets_b = testing::random_vector(M * L * P * 2, -2.f, 2.f);
+    w.attention_weights_b = testing::random_vector(M * L * P);
+    w.output_proj_b = testing::random_vector(d);
+    const RowMatrix query = testing::random_matrix(Lq, d), input = testing::random_matrix(S, d);
+    const RowMatrix ref1 = testing::random_matrix(Lq, ref_dim, 0.1f, 0.9f);
+    RowMatrix ref_all(Lq, L * ref_dim);
+    for (int l = 0; l < L; ++l) ref_all.middleCols(l * ref_dim, ref_dim) = ref1;
+    const RowMatrix want = msdeform_module_reference(query, ref_all, ref_dim, input, levels, M, P, w);
+
+    Graph g;
+    const std::string pre = "transformer.encoder.layers.0.self_attn";
+    auto weight = [&](const std::string& n, const RowMatrix& m) { g.weight(pre + "." + n, tensor({m.rows(), m.cols()}, m)); };
+    auto bias = [&](const std::string& n, const Vector& v) { g.weight(pre + "." + n, tensor({v.size()}, v.transpose())); };
+    weight("value_proj.weight", w.value_proj_w);
+    bias("value_proj.bias", w.value_proj_b);
+    weight("sampling_offsets.weight", w.sampling_offsets_w);
+    bias("sampling_offsets.bias", w.sampling_offsets_b);
+    weight("attention_weights.weight", w.attention_weights_w);
+    bias("attention_weights.bias", w.attention_weights_b);
+    weight("output_proj.weight", w.output_proj_w);
+    bias("output_proj.bias", w.output_proj_b);
+    const TensorId q = g.input("query", {Lq, d}), r = g.input("reference", {Lq, 1, ref_dim});
+    const TensorId x = g.input("input", {S, d}), s = g.input("shapes", {L, 2}, DType::I32);
+    g.keep(add_msdeform_module(g, q, r, x, s, pre, M, P));
+    HostTensor shapes({L, 2}, DType::I32);
+    for (int l = 0; l < L; ++l) shapes.i32()[2 * l] = levels[l].H, shapes.i32()[2 * l + 1] = levels[l].W;
+    CpuBackend cpu(g);
+    VulkanBackend vk(test::context(), g);
+    for (Backend* b : {static_cast<Backend*>(&cpu), static_cast<Backend*>(&vk)}) {
+      b->set_input("query", tensor({Lq, d}, query));
+      b->set_input("reference", tensor({Lq, 1, ref_dim}, ref1));
+      b->set_input("input", tensor({S, d}, input));
+      b->set_input("shapes", shapes);
+    }
+    vk.poison();
+    cpu.run();
+    vk.run();
+    const HostTensor c = cpu.read(pre + ".out"), v = vk.read(pre + ".out");
+    // CPU graph = reference composition, up to GEMM summation order: 1e-5.
+    EXPECT_LT(testing::max_rel_error(Eigen::Map<const RowMatrix>(c.f32(), Lq, d), want), 1e-5);
+    // Vulkan: four GEMMs and the sampling, reductions: 1e-4.
+    EXPECT_LT(testing::max_rel_error(Eigen::Map<const RowMatrix>(v.f32(), Lq, d), want), kBound);
+  }
 }
 
 }  // namespace
