@@ -90,3 +90,39 @@ TEST(Conv2dReference, OutputSizes) {
 
 }  // namespace
 }  // namespace scalehp
+
+// ---- Vulkan vs the Eigen reference ----
+#include "op_harness.h"
+
+namespace scalehp {
+namespace {
+
+// Bound 1e-4: each output is a dot product of length C·kh·kw (GEMM-like), summed
+// in another order than Eigen's GEMM. Measured errors are ~1e-7.
+constexpr double kBound = 1e-4;
+
+TEST(Conv2d, MatchesReference) {
+  using test::Case;
+  const std::vector<Case> cases = {
+      {{{7, 5, 9}, {3, 7, 1, 1}, {3}}, {}},                                          // 1×1
+      {{{43, 7, 13}, {9, 43, 1, 1}, {9}}, {}},                                       //
+      {{{5, 9, 11}, {7, 5, 3, 3}, {7}}, {{"stride", "2"}, {"pad", "1"}}},             // 3×3/2, the 4th level
+      {{{3, 43, 30}, {17, 3, 3, 3}, {17}}, {{"stride", "2"}, {"pad", "1"}}},          //
+      {{{3, 13, 10}, {6, 3, 4, 4}, {6}}, {{"stride", "4"}, {"pad_to_stride", "1"}}},  // patch embed, padded
+      {{{3, 16, 12}, {96, 3, 4, 4}, {96}}, {{"stride", "4"}, {"pad_to_stride", "1"}}},
+      {{{2, 6, 8}, {3, 2, 2, 3}, {3}}, {{"pad", "2"}}},                               // odd kernel, wide pad
+      {{{1, 1, 1}, {1, 1, 1, 1}, {1}}, {}},
+  };
+  for (const Case& c : cases) EXPECT_TRUE(test::parity("conv2d", c, kBound, testing::test_seed()));
+}
+
+TEST(Conv2d, BadShapesAreInputErrors) {
+  using test::Case;
+  EXPECT_THROW(test::parity("conv2d", Case{{{3, 8, 8}, {4, 2, 3, 3}, {4}}}, kBound), InputError);  // C mismatch
+  EXPECT_THROW(test::parity("conv2d", Case{{{3, 2, 2}, {4, 3, 3, 3}, {4}}}, kBound), InputError);  // kernel too big
+  EXPECT_THROW(test::parity("conv2d", Case{{{3, 8, 8}, {4, 3, 3, 3}, {5}}}, kBound), InputError);  // bias
+  EXPECT_THROW(test::parity("conv2d", Case{{{3, 8, 8}, {4, 3, 3, 3}, {4}}, {{"stride", "0"}}}, kBound), InputError);
+}
+
+}  // namespace
+}  // namespace scalehp
