@@ -4,7 +4,12 @@
 #include <cmath>
 #include <string>
 
+#include "dispatch_grid.h"
 #include "error.h"
+#include "op.h"
+#include "vk_context.h"
+#include "vk_kernel.h"
+#include "vk_sequence.h"
 
 namespace scalehp {
 namespace {
@@ -53,5 +58,97 @@ RowMatrix pos_sine_boxes_reference(const RowMatrix& boxes, int feats, float temp
             temperature);
   return out;
 }
+
+namespace {
+
+// Inverse frequencies T^(-2k/F) = hi[k/8]·lo[k%8] for k < F/2 ≤ 64, in double.
+void frequency_tables(int64_t feats, double temperature, float lo[8], float hi[8]) {
+  if (feats <= 0 || feats % 2 != 0 || feats > 128)
+    throw InputError("pos_sine: the Vulkan kernel needs an even feats <= 128, got " + std::to_string(feats));
+  for (int i = 0; i < 8; ++i) {
+    lo[i] = float(std::pow(temperature, -2.0 * i / double(feats)));
+    hi[i] = float(std::pow(temperature, -16.0 * i / double(feats)));
+  }
+}
+
+struct MapPush {
+  int32_t H, W, F;
+  float scale_y, scale_x;
+  float lo[8], hi[8];
+};
+
+struct BoxPush {
+  int32_t N, dims, F;
+  float lo[8], hi[8];
+};
+
+OpDef make_pos_sine2d() {
+  OpDef d;
+  d.name = "pos_sine2d";
+  d.summary = "2-D sine position embedding of a feature map (normalized, [pos_y, pos_x], sin/cos interleaved)";
+  d.inputs = {{"x", "C,H,W (only its shape is used)"}};
+  d.attrs = {{"feats", "128", "values per axis F"}, {"temperature", "20", "T"}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
+    if (in[0].size() != 3 || numel(in[0]) == 0) shape_error(get_op("pos_sine2d"), 0, in[0], "[C, H, W]");
+    const int64_t F = attrs.i("feats");
+    if (F <= 0 || F % 2) throw InputError("pos_sine2d: feats must be a positive even number");
+    return {{in[0][1] * in[0][2], 2 * F}};
+  };
+  d.cpu = [](CpuArgs& a) {
+    store(*a.out[0], pos_sine2d_reference(int(a.in[0]->dim(1)), int(a.in[0]->dim(2)), int(a.attrs.i("feats")),
+                                          float(a.attrs.f("temperature"))));
+  };
+  d.vulkan = [](VulkanArgs& a) {
+    const int64_t H = a.in[0].dim(1), W = a.in[0].dim(2), F = a.attrs.i("feats");
+    MapPush p{int32_t(H), int32_t(W), int32_t(F), float(6.283185307179586 / (double(H) + 1e-6)),
+              float(6.283185307179586 / (double(W) + 1e-6)), {}, {}};
+    frequency_tables(F, a.attrs.f("temperature"), p.lo, p.hi);
+    Kernel& k = a.ctx.kernel({"pos_sine2d", {Binding::storage_out()}, sizeof(MapPush), {64u}});
+    const Grid g = flat_grid(H * W * F, 64);
+    a.seq.dispatch(k, {a.out[0].range}, p, g.x, g.y, 1, a.label);
+  };
+  d.bench = {{"stride-8 level, 1280px", {{256, 120, 160}}, {}}};
+  return d;
+}
+
+OpDef make_pos_sine_boxes() {
+  OpDef d;
+  d.name = "pos_sine_boxes";
+  d.summary = "sine embedding of 2-d (x,y) / 4-d (cx,cy,w,h) references, output order y,x[,w,h]";
+  d.inputs = {{"boxes", "N,2 or N,4"}};
+  d.attrs = {{"feats", "128", "values per coordinate F"}, {"temperature", "10000", "T"}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
+    if (in[0].size() != 2 || (in[0][1] != 2 && in[0][1] != 4) || in[0][0] == 0)
+      shape_error(get_op("pos_sine_boxes"), 0, in[0], "[N, 2] or [N, 4]");
+    const int64_t F = attrs.i("feats");
+    if (F <= 0 || F % 2) throw InputError("pos_sine_boxes: feats must be a positive even number");
+    return {{in[0][0], in[0][1] * F}};
+  };
+  d.cpu = [](CpuArgs& a) {
+    const HostTensor& b = *a.in[0];
+    store(*a.out[0], pos_sine_boxes_reference(as_matrix(b, b.dim(0), b.dim(1)), int(a.attrs.i("feats")),
+                                              float(a.attrs.f("temperature"))));
+  };
+  d.vulkan = [](VulkanArgs& a) {
+    const int64_t N = a.in[0].dim(0), dims = a.in[0].dim(1), F = a.attrs.i("feats");
+    BoxPush p{int32_t(N), int32_t(dims), int32_t(F), {}, {}};
+    frequency_tables(F, a.attrs.f("temperature"), p.lo, p.hi);
+    Kernel& k = a.ctx.kernel({"pos_sine_boxes", {Binding::storage_in(), Binding::storage_out()}, sizeof(BoxPush), {64u}});
+    const Grid g = flat_grid(N * dims * F / 2, 64);
+    a.seq.dispatch(k, {a.in[0].range, a.out[0].range}, p, g.x, g.y, 1, a.label);
+  };
+  // Reference boxes are sigmoids: coordinates in [0, 1].
+  d.randomize = [](std::vector<HostTensor>& in, const Attrs&, std::mt19937& rng) {
+    std::uniform_real_distribution<float> u(0.f, 1.f);
+    for (int64_t i = 0; i < in[0].numel(); ++i) in[0].f32()[i] = u(rng);
+  };
+  d.bench = {{"900 decoder queries", {{900, 4}}, {}}, {"43 hand tokens x K=4", {{172, 4}}, {}}};
+  return d;
+}
+
+}  // namespace
+
+SCALEHP_REGISTER_OP(pos_sine2d, make_pos_sine2d());
+SCALEHP_REGISTER_OP(pos_sine_boxes, make_pos_sine_boxes());
 
 }  // namespace scalehp

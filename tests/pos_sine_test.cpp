@@ -55,3 +55,37 @@ TEST(PosSineReference, BoxValuesInYXWHOrder) {
 
 }  // namespace
 }  // namespace scalehp
+
+// ---- Vulkan vs the Eigen reference ----
+#include "op_harness.h"
+
+namespace scalehp {
+namespace {
+
+// Bound 2e-6 (values are in [-1, 1], so relative = absolute): the shader
+// rounds the angle v·f to fp32 (≤ 2π: 4.8e-7) and its own sin/cos adds a
+// few ulp; the reference works in double. PyTorch's fp32 version carries the
+// same angle rounding.
+constexpr double kBound = 2e-6;
+
+TEST(PosSine2d, MatchesReference) {
+  using test::Case;
+  for (const Case& c : std::vector<Case>{{{{1, 1, 1}}, {}},
+                                         {{{3, 7, 43}}, {}},
+                                         {{{256, 15, 20}}, {}},
+                                         {{{2, 30, 1}}, {{"feats", "64"}, {"temperature", "10000"}}}})
+    EXPECT_TRUE(test::parity("pos_sine2d", c, kBound, testing::test_seed()));
+}
+
+TEST(PosSineBoxes, MatchesReference) {
+  using test::Case;
+  for (const Case& c : std::vector<Case>{{{{1, 2}}, {}},
+                                         {{{43, 4}}, {}},
+                                         {{{900, 4}}, {}},
+                                         {{{7, 2}}, {{"feats", "32"}, {"temperature", "20"}}}})
+    EXPECT_TRUE(test::parity("pos_sine_boxes", c, kBound, testing::test_seed()));
+  EXPECT_THROW(test::parity("pos_sine_boxes", Case{{{5, 3}}}, kBound), InputError);
+}
+
+}  // namespace
+}  // namespace scalehp
