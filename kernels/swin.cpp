@@ -5,7 +5,12 @@
 #include <string>
 
 #include "attention.h"
+#include "dispatch_grid.h"
 #include "error.h"
+#include "op.h"
+#include "vk_context.h"
+#include "vk_kernel.h"
+#include "vk_sequence.h"
 
 namespace scalehp {
 
@@ -138,5 +143,188 @@ RowMatrix swin_patch_merge_reference(const RowMatrix& x, int H, int W) {
       }
   return out;
 }
+
+namespace {
+
+// Common attributes: the map's H and W (tensors are token-major [H·W, C]),
+// the window size and the cyclic shift.
+struct MapAttrs {
+  int H, W, window, shift;
+};
+
+MapAttrs map_attrs(const Attrs& a) {
+  MapAttrs m{int(a.i("H")), int(a.i("W")), int(a.i("window")), int(a.i("shift"))};
+  swin_windows(m.H, m.W, m.window);  // validates
+  check_shift(m.shift, m.window);
+  return m;
+}
+
+std::vector<AttrSpec> window_attrs() {
+  return {{"H", "", "map height"}, {"W", "", "map width"}, {"window", "7", "window size ws"},
+          {"shift", "0", "cyclic shift (0 or ws/2)"}};
+}
+
+void need_vec4(const std::string& op, int64_t C) {
+  if (C % 4 != 0)
+    throw InputError(op + ": the Vulkan kernel needs a channel count that is a multiple of 4, got " + std::to_string(C));
+}
+
+struct WindowPush {
+  int32_t H, W, C4, ws, shift, Hp, Wp;
+};
+
+void window_gather(VulkanArgs& a, const char* shader, int64_t out_rows) {
+  const MapAttrs m = map_attrs(a.attrs);
+  const SwinWindows s = swin_windows(m.H, m.W, m.window);
+  const int64_t C = a.in[0].dim(1);
+  need_vec4(shader, C);
+  Kernel& k = a.ctx.kernel({shader, {Binding::storage_in(), Binding::storage_out()}, sizeof(WindowPush), {64u}});
+  WindowPush p{m.H, m.W, int32_t(C / 4), m.window, m.shift, s.Hp, s.Wp};
+  const Grid g = flat_grid(out_rows * C / 4, 64);
+  a.seq.dispatch(k, {a.in[0].range, a.out[0].range}, p, g.x, g.y, 1, a.label);
+}
+
+OpDef make_partition() {
+  OpDef d;
+  d.name = "swin_window_partition";
+  d.summary = "Swin: zero-pad to whole windows, roll by -shift, cut into ws x ws windows (row-major)";
+  d.inputs = {{"x", "H*W,C"}};
+  d.attrs = window_attrs();
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
+    const MapAttrs m = map_attrs(attrs);
+    if (in[0].size() != 2 || in[0][0] != int64_t(m.H) * m.W)
+      shape_error(get_op("swin_window_partition"), 0, in[0], "[H*W, C] = [" + std::to_string(int64_t(m.H) * m.W) + ", C]");
+    const SwinWindows s = swin_windows(m.H, m.W, m.window);
+    return {{int64_t(s.count()) * m.window * m.window, in[0][1]}};
+  };
+  d.cpu = [](CpuArgs& a) {
+    const MapAttrs m = map_attrs(a.attrs);
+    const HostTensor& x = *a.in[0];
+    store(*a.out[0], swin_window_partition_reference(as_matrix(x, x.dim(0), x.dim(1)), m.H, m.W, m.window, m.shift));
+  };
+  d.vulkan = [](VulkanArgs& a) { window_gather(a, "swin_window_partition", a.out[0].dim(0)); };
+  d.bench = {{"stage 1, 1280px (240x320x96)", {{240 * 320, 96}}, {{"H", "240"}, {"W", "320"}, {"shift", "3"}}}};
+  return d;
+}
+
+OpDef make_reverse() {
+  OpDef d;
+  d.name = "swin_window_reverse";
+  d.summary = "Swin: paste ws x ws windows back, roll by +shift, crop the padding";
+  d.inputs = {{"windows", "nW*ws*ws,C"}};
+  d.attrs = window_attrs();
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
+    const MapAttrs m = map_attrs(attrs);
+    const SwinWindows s = swin_windows(m.H, m.W, m.window);
+    const int64_t rows = int64_t(s.count()) * m.window * m.window;
+    if (in[0].size() != 2 || in[0][0] != rows)
+      shape_error(get_op("swin_window_reverse"), 0, in[0], "[nW*ws*ws, C] = [" + std::to_string(rows) + ", C]");
+    return {{int64_t(m.H) * m.W, in[0][1]}};
+  };
+  d.cpu = [](CpuArgs& a) {
+    const MapAttrs m = map_attrs(a.attrs);
+    const HostTensor& x = *a.in[0];
+    store(*a.out[0], swin_window_reverse_reference(as_matrix(x, x.dim(0), x.dim(1)), m.H, m.W, m.window, m.shift));
+  };
+  d.vulkan = [](VulkanArgs& a) { window_gather(a, "swin_window_reverse", a.out[0].dim(0)); };
+  d.bench = {{"stage 1, 1280px (240x320x96)", {{35 * 46 * 49, 96}}, {{"H", "240"}, {"W", "320"}, {"shift", "3"}}}};
+  return d;
+}
+
+struct WindowAttentionPush {
+  int32_t windows, heads, ws, shift, Hp, Wp;
+  float scale;
+};
+
+OpDef make_window_attention() {
+  OpDef d;
+  d.name = "swin_window_attention";
+  d.summary = "Swin window attention on qkv: scale, relative position bias, -100 shift mask, softmax, v";
+  d.inputs = {{"qkv", "nW*ws*ws,3*C"}, {"table", "(2ws-1)^2,heads"}};
+  d.attrs = window_attrs();
+  d.attrs.push_back({"heads", "", "number of heads"});
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
+    const OpDef& def = get_op("swin_window_attention");
+    const MapAttrs m = map_attrs(attrs);
+    const int64_t heads = attrs.i("heads");
+    const SwinWindows s = swin_windows(m.H, m.W, m.window);
+    const int64_t rows = int64_t(s.count()) * m.window * m.window, side = 2 * m.window - 1;
+    if (heads <= 0) throw InputError("swin_window_attention: heads must be positive");
+    if (in[0].size() != 2 || in[0][0] != rows || in[0][1] % (3 * heads) != 0)
+      shape_error(def, 0, in[0], "[nW*ws*ws, 3*C] = [" + std::to_string(rows) + ", 3*C], C a multiple of heads");
+    if (in[1] != Shape{side * side, heads}) shape_error(def, 1, in[1], "[(2ws-1)^2, heads]");
+    return {{rows, in[0][1] / 3}};
+  };
+  d.cpu = [](CpuArgs& a) {
+    const MapAttrs m = map_attrs(a.attrs);
+    const HostTensor &qkv = *a.in[0], &table = *a.in[1];
+    store(*a.out[0], swin_window_attention_reference(as_matrix(qkv, qkv.dim(0), qkv.dim(1)),
+                                                     as_matrix(table, table.dim(0), table.dim(1)),
+                                                     int(a.attrs.i("heads")), m.H, m.W, m.window, m.shift));
+  };
+  d.vulkan = [](VulkanArgs& a) {
+    const MapAttrs m = map_attrs(a.attrs);
+    const SwinWindows s = swin_windows(m.H, m.W, m.window);
+    const int64_t heads = a.attrs.i("heads"), C = a.in[0].dim(1) / 3, D = C / heads;
+    if (D % 4 != 0)
+      throw InputError("swin_window_attention: the Vulkan kernel needs a head dim that is a multiple of 4, got " +
+                       std::to_string(D));
+    // 7 queries per invocation: a 7×7 window is 7 invocations per (window, head).
+    const int qpi = 7, N = m.window * m.window, blocks = (N + qpi - 1) / qpi;
+    Kernel& k = a.ctx.kernel({"swin_window_attention",
+                              {Binding::texel_vec4(), Binding::texel_float(), Binding::storage_out()},
+                              sizeof(WindowAttentionPush),
+                              {8u, uint32_t(D), uint32_t(qpi)}});
+    WindowAttentionPush p{s.count(), int32_t(heads), m.window, m.shift, s.Hp, s.Wp, float(1.0 / std::sqrt(double(D)))};
+    a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.out[0].range}, p, ceil_div(int64_t(s.count()) * blocks, 8),
+                   uint32_t(heads), 1, a.label);
+  };
+  d.flops = [](const std::vector<Shape>& in, const Attrs& attrs) {
+    const int64_t ws = attrs.i("window");
+    return 4.0 * double(in[0][0]) * double(ws * ws) * double(in[0][1] / 3);
+  };
+  d.bench = {{"stage 1, 1280px: 35x46 windows, 3 heads", {{35 * 46 * 49, 288}, {169, 3}},
+              {{"H", "240"}, {"W", "320"}, {"shift", "3"}, {"heads", "3"}}}};
+  return d;
+}
+
+OpDef make_patch_merge() {
+  OpDef d;
+  d.name = "swin_patch_merge";
+  d.summary = "Swin patch merging gather: concat of the 2x2 phases (0,0),(1,0),(0,1),(1,1), odd sizes zero-padded";
+  d.inputs = {{"x", "H*W,C"}};
+  d.attrs = {{"H", "", "map height"}, {"W", "", "map width"}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
+    const int64_t H = attrs.i("H"), W = attrs.i("W");
+    if (H <= 0 || W <= 0) throw InputError("swin_patch_merge: H and W must be positive");
+    if (in[0].size() != 2 || in[0][0] != H * W)
+      shape_error(get_op("swin_patch_merge"), 0, in[0], "[H*W, C] = [" + std::to_string(H * W) + ", C]");
+    return {{((H + 1) / 2) * ((W + 1) / 2), 4 * in[0][1]}};
+  };
+  d.cpu = [](CpuArgs& a) {
+    const HostTensor& x = *a.in[0];
+    store(*a.out[0], swin_patch_merge_reference(as_matrix(x, x.dim(0), x.dim(1)), int(a.attrs.i("H")),
+                                                int(a.attrs.i("W"))));
+  };
+  d.vulkan = [](VulkanArgs& a) {
+    const int64_t C = a.in[0].dim(1);
+    need_vec4("swin_patch_merge", C);
+    struct Push {
+      int32_t H, W, C4;
+    } p{int32_t(a.attrs.i("H")), int32_t(a.attrs.i("W")), int32_t(C / 4)};
+    Kernel& k = a.ctx.kernel({"swin_patch_merge", {Binding::storage_in(), Binding::storage_out()}, sizeof(Push), {64u}});
+    const Grid g = flat_grid(a.out[0].numel() / 4, 64);
+    a.seq.dispatch(k, {a.in[0].range, a.out[0].range}, p, g.x, g.y, 1, a.label);
+  };
+  d.bench = {{"stage 1 -> 2, 1280px", {{240 * 320, 96}}, {{"H", "240"}, {"W", "320"}}}};
+  return d;
+}
+
+}  // namespace
+
+SCALEHP_REGISTER_OP(swin_window_partition, make_partition());
+SCALEHP_REGISTER_OP(swin_window_reverse, make_reverse());
+SCALEHP_REGISTER_OP(swin_window_attention, make_window_attention());
+SCALEHP_REGISTER_OP(swin_patch_merge, make_patch_merge());
 
 }  // namespace scalehp

@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 
 #include <string>
+#include <tuple>
 
 #include "attention.h"
 #include "error.h"
@@ -118,6 +119,66 @@ TEST(SwinReference, PatchMergePhaseOrder) {
   // Output (1,2): (2,4), (3,4)=pad, (2,5)=pad, (3,5)=pad.
   EXPECT_EQ(y(5, 0), 204);
   EXPECT_EQ(y.row(5).tail(3).cwiseAbs().maxCoeff(), 0.f);
+}
+
+}  // namespace
+}  // namespace scalehp
+
+// ---- Vulkan vs the Eigen reference ----
+#include "op_harness.h"
+
+namespace scalehp {
+namespace {
+
+using test::Case;
+
+Attrs map(int H, int W, int shift, int window = 7) {
+  return {{"H", std::to_string(H)}, {"W", std::to_string(W)}, {"shift", std::to_string(shift)},
+          {"window", std::to_string(window)}};
+}
+
+int64_t window_rows(int H, int W, int ws = 7) { return int64_t(swin_windows(H, W, ws).count()) * ws * ws; }
+
+// Gathers copy values: the bound is 0.
+TEST(SwinWindowPartition, MatchesReference) {
+  for (auto [H, W, C, shift] : {std::tuple{1, 1, 4, 0}, {7, 7, 8, 3}, {10, 8, 12, 3}, {43, 30, 96, 3}, {9, 16, 4, 0}})
+    EXPECT_TRUE(test::parity("swin_window_partition", Case{{{H * W, C}}, map(H, W, shift)}, 0.0, testing::test_seed()));
+}
+
+TEST(SwinWindowReverse, MatchesReference) {
+  for (auto [H, W, C, shift] : {std::tuple{1, 1, 4, 0}, {10, 8, 12, 3}, {43, 30, 96, 3}, {6, 13, 8, 2}})
+    EXPECT_TRUE(test::parity("swin_window_reverse", Case{{{window_rows(H, W), C}}, map(H, W, shift)}, 0.0,
+                             testing::test_seed()));
+  // 4×4 windows, shift 2.
+  EXPECT_TRUE(test::parity("swin_window_reverse", Case{{{window_rows(9, 6, 4), 8}}, map(9, 6, 2, 4)}, 0.0,
+                           testing::test_seed()));
+}
+
+TEST(SwinPatchMerge, MatchesReference) {
+  for (auto [H, W, C] : {std::tuple{1, 1, 4}, {7, 43, 8}, {8, 6, 96}, {13, 1, 12}})
+    EXPECT_TRUE(test::parity("swin_patch_merge", Case{{{H * W, C}}, {{"H", std::to_string(H)}, {"W", std::to_string(W)}}},
+                             0.0, testing::test_seed()));
+}
+
+// Bound 1e-4: a softmax-weighted sum over the 49 keys of a window (reduction),
+// summed in another order than Eigen's GEMMs. Measured ~1e-6.
+TEST(SwinWindowAttention, MatchesReference) {
+  for (auto [H, W, heads, D, shift] : {std::tuple{7, 7, 1, 4, 0}, {10, 8, 3, 4, 3}, {15, 15, 3, 32, 3}, {9, 16, 2, 8, 0},
+                                      {20, 13, 6, 32, 3}}) {
+    Attrs a = map(H, W, shift);
+    a.set("heads", heads);
+    EXPECT_TRUE(test::parity("swin_window_attention",
+                             Case{{{window_rows(H, W), 3 * heads * D}, {169, heads}}, a}, 1e-4, testing::test_seed()));
+  }
+}
+
+TEST(Swin, BadShapesAreInputErrors) {
+  EXPECT_THROW(test::parity("swin_window_partition", Case{{{50, 4}}, map(7, 7, 0)}, 0.0), InputError);
+  EXPECT_THROW(test::parity("swin_window_partition", Case{{{49, 4}}, map(7, 7, 7)}, 0.0), InputError);
+  Attrs a = map(7, 7, 3);
+  a.set("heads", 3);
+  EXPECT_THROW(test::parity("swin_window_attention", Case{{{49, 36}, {168, 3}}, a}, 1e-4), InputError);
+  EXPECT_THROW(test::parity("swin_window_partition", Case{{{49, 6}}, map(7, 7, 0)}, 0.0), InputError);  // C % 4 on Vulkan
 }
 
 }  // namespace
