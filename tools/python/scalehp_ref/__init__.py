@@ -1,0 +1,1 @@
+"""PyTorch reference implementation of ScaleHP (detector, hand decoder, solver, training)."""

@@ -1,0 +1,119 @@
+"""Architecture configurations. The config dict is stored verbatim in the model file."""
+import copy
+
+GDINO_SWINT = {
+    "name": "gdino-swint",
+    "backbone": {"kind": "swin", "embed_dim": 96, "depths": [2, 2, 6, 2],
+                 "num_heads": [3, 6, 12, 24], "window_size": 7, "mlp_ratio": 4.0,
+                 "patch_size": 4, "out_indices": [1, 2, 3]},
+    "hidden_dim": 256,
+    "num_heads": 8,
+    "enc_layers": 6,
+    "dec_layers": 6,
+    "dim_feedforward": 2048,
+    "num_feature_levels": 4,
+    "enc_n_points": 4,
+    "dec_n_points": 4,
+    "num_queries": 900,
+    "text": {"num_tokens": 4, "max_text_len": 256, "text_heads": 4, "text_ffn": 1024,
+             "fusion_embed_dim": 1024, "fusion_heads": 4, "fusion_init": 1e-4},
+    "hand": {"layers": 6, "num_heads": 8, "dim_feedforward": 2048, "n_points": 4,
+             "num_joints": 21, "scale_token": "bidirectional", "scale_prior_m": 0.03},
+    "input": {"long_edge": 1280},
+    "box_threshold": 0.3,
+    "nms_iou": 0.5,
+    "max_hands": 10,
+}
+
+SMALL = {
+    "name": "small",
+    "backbone": {"kind": "swin", "embed_dim": 32, "depths": [1, 1, 2, 1],
+                 "num_heads": [1, 2, 4, 8], "window_size": 7, "mlp_ratio": 4.0,
+                 "patch_size": 4, "out_indices": [1, 2, 3]},
+    "hidden_dim": 64,
+    "num_heads": 4,
+    "enc_layers": 1,
+    "dec_layers": 2,
+    "dim_feedforward": 128,
+    "num_feature_levels": 4,
+    "enc_n_points": 4,
+    "dec_n_points": 4,
+    "num_queries": 30,
+    "text": {"num_tokens": 4, "max_text_len": 256, "text_heads": 4, "text_ffn": 128,
+             "fusion_embed_dim": 64, "fusion_heads": 4, "fusion_init": 1e-4},
+    "hand": {"layers": 2, "num_heads": 4, "dim_feedforward": 128, "n_points": 4,
+             "num_joints": 21, "scale_token": "bidirectional", "scale_prior_m": 0.03},
+    "input": {"long_edge": 256},
+    "box_threshold": 0.3,
+    "nms_iou": 0.5,
+    "max_hands": 10,
+}
+
+# A very small configuration for unit tests and golden files.
+TINY = copy.deepcopy(SMALL)
+TINY.update({"name": "tiny", "hidden_dim": 32, "num_heads": 2, "dim_feedforward": 48,
+             "num_queries": 12})
+TINY["backbone"].update({"embed_dim": 16, "depths": [1, 1, 2, 1], "num_heads": [1, 2, 2, 4]})
+TINY["text"].update({"text_heads": 2, "text_ffn": 40, "fusion_embed_dim": 32, "fusion_heads": 2})
+TINY["hand"].update({"layers": 3, "num_heads": 2, "dim_feedforward": 40})
+TINY["input"] = {"long_edge": 96}
+
+CONFIGS = {"gdino-swint": GDINO_SWINT, "small": SMALL, "tiny": TINY}
+SCALE_TOKEN_VARIANTS = ("none", "independent", "scale_sees_joints", "joints_see_scale",
+                        "bidirectional")
+
+
+def get_config(name):
+    if name not in CONFIGS:
+        raise ValueError(f"unknown config '{name}' (known: {', '.join(CONFIGS)})")
+    return copy.deepcopy(CONFIGS[name])
+
+
+def validate_config(cfg):
+    """Checks the fields the model needs; raises ValueError naming the bad field."""
+    def need(d, key, typ, where):
+        if key not in d:
+            raise ValueError(f"config: missing '{where}{key}'")
+        v = d[key]
+        if typ is int and (not isinstance(v, int) or isinstance(v, bool) or v <= 0):
+            raise ValueError(f"config: '{where}{key}' must be a positive integer, got {v!r}")
+        if typ is float and (not isinstance(v, (int, float)) or isinstance(v, bool)):
+            raise ValueError(f"config: '{where}{key}' must be a number, got {v!r}")
+        if typ is list and not isinstance(v, list):
+            raise ValueError(f"config: '{where}{key}' must be a list, got {v!r}")
+        if typ is dict and not isinstance(v, dict):
+            raise ValueError(f"config: '{where}{key}' must be an object")
+        return v
+    for k in ("hidden_dim", "num_heads", "enc_layers", "dec_layers", "dim_feedforward",
+              "num_feature_levels", "enc_n_points", "dec_n_points", "num_queries", "max_hands"):
+        need(cfg, k, int, "")
+    for k in ("box_threshold", "nms_iou"):
+        need(cfg, k, float, "")
+    bb = need(cfg, "backbone", dict, "")
+    if bb.get("kind") != "swin":
+        raise ValueError(f"config: backbone.kind must be 'swin', got {bb.get('kind')!r}")
+    for k in ("embed_dim", "window_size", "patch_size"):
+        need(bb, k, int, "backbone.")
+    need(bb, "mlp_ratio", float, "backbone.")
+    for k in ("depths", "num_heads", "out_indices"):
+        need(bb, k, list, "backbone.")
+    if len(bb["depths"]) != len(bb["num_heads"]):
+        raise ValueError("config: backbone.depths and backbone.num_heads differ in length")
+    if cfg["num_feature_levels"] != len(bb["out_indices"]) + 1:
+        raise ValueError("config: num_feature_levels must be len(backbone.out_indices) + 1")
+    tx = need(cfg, "text", dict, "")
+    for k in ("num_tokens", "max_text_len", "text_heads", "text_ffn", "fusion_embed_dim",
+              "fusion_heads"):
+        need(tx, k, int, "text.")
+    hd = need(cfg, "hand", dict, "")
+    for k in ("layers", "num_heads", "dim_feedforward", "n_points", "num_joints"):
+        need(hd, k, int, "hand.")
+    need(hd, "scale_prior_m", float, "hand.")
+    if hd.get("scale_token") not in SCALE_TOKEN_VARIANTS:
+        raise ValueError(f"config: hand.scale_token must be one of {SCALE_TOKEN_VARIANTS}, "
+                         f"got {hd.get('scale_token')!r}")
+    inp = need(cfg, "input", dict, "")
+    need(inp, "long_edge", int, "input.")
+    if cfg["hidden_dim"] % cfg["num_heads"] or cfg["hidden_dim"] % hd["num_heads"]:
+        raise ValueError("config: hidden_dim must be divisible by the head counts")
+    return cfg

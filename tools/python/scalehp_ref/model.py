@@ -1,0 +1,90 @@
+"""The whole ScaleHP model: detector + hand decoder + solver, and single-image inference."""
+import numpy as np
+import torch
+import torch.nn as nn
+
+from .config import validate_config
+from .detector import Detector, box_cxcywh_to_xyxy, filter_detections
+from .hand_decoder import HandDecoder
+from .preprocess import preprocess
+from .solver import solve
+
+
+class ScaleHP(nn.Module):
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = validate_config(cfg)
+        self.detector = Detector(cfg)
+        self.hand_decoder = HandDecoder(cfg)
+
+    def state_dict_for_export(self):
+        """Flat name -> tensor with the public names (detector names at top level)."""
+        out = {}
+        for k, v in self.detector.state_dict().items():
+            if k == "text_tokens":
+                k = "text.tokens"
+            elif k == "text_position_ids":
+                k = "text.position_ids"
+            elif k == "text_self_attention_mask":
+                k = "text.self_attention_mask"
+            out[k] = v
+        for k, v in self.hand_decoder.state_dict().items():
+            out["hand_decoder." + k] = v
+        return out
+
+    def load_exported(self, tensors):
+        det, hand = {}, {}
+        rename = {"text.tokens": "text_tokens", "text.position_ids": "text_position_ids",
+                  "text.self_attention_mask": "text_self_attention_mask"}
+        for k, v in tensors.items():
+            if k.startswith("hand_decoder."):
+                hand[k[len("hand_decoder."):]] = v
+            else:
+                det[rename.get(k, k)] = v
+        self.detector.load_state_dict(det, strict=True)
+        self.hand_decoder.load_state_dict(hand, strict=True)
+
+    @torch.no_grad()
+    def predict(self, rgb, K, capture=None):
+        """rgb uint8 [H,W,3]; K 3x3 of the original image -> list of hand dicts (SPEC 1)."""
+        h0, w0 = rgb.shape[:2]
+        x, (rx, ry) = preprocess(rgb, self.cfg["input"]["long_edge"])
+        if capture is not None:
+            capture["input"] = x[None]
+        det = self.detector(x[None], capture)
+        kept, scores = filter_detections(det, self.cfg)
+        if capture is not None:
+            capture["kept_indices"] = torch.tensor(kept, dtype=torch.int64)
+        if not kept:
+            return []
+        idx = torch.tensor(kept)
+        q = det["hs"][-1][0, idx]
+        ref = det["boxes"][-1][0, idx]
+        mem = det["memory"].expand(len(kept), -1, -1)
+        outs = self.hand_decoder(q, ref, mem, det["shapes"], capture)
+        last = outs[-1]
+        j2d = last["j2d"].clone()
+        j2d[..., 0] = j2d[..., 0] * w0 - 0.5
+        j2d[..., 1] = j2d[..., 1] * h0 - 0.5
+        Kt = torch.tensor(np.asarray(K, dtype=np.float64))[None].expand(len(kept), 3, 3)
+        sol = solve(Kt, j2d.double(), last["j3d"].double(), last["scale"].double())
+        if capture is not None:
+            capture["joints_2d_px"] = j2d
+            capture["t_norm"] = sol["t_norm"]
+            capture["joints_cam"] = sol["joints_cam"]
+        boxes = box_cxcywh_to_xyxy(ref)
+        hands = []
+        for n, qi in enumerate(kept):
+            b = boxes[n]
+            hands.append({
+                "score": float(scores[qi]),
+                "box": [float(b[0] * w0 - 0.5), float(b[1] * h0 - 0.5),
+                        float(b[2] * w0 - 0.5), float(b[3] * h0 - 0.5)],
+                "joints_2d": j2d[n].tolist(),
+                "joints_rel": last["j3d"][n].tolist(),
+                "scale": float(last["scale"][n]),
+                "root_cam": sol["root_cam"][n].tolist(),
+                "joints_cam": sol["joints_cam"][n].tolist(),
+                "degenerate": bool(sol["degenerate"][n]),
+            })
+        return hands

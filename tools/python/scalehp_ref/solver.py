@@ -1,0 +1,56 @@
+"""Analytic metric transfer (SPEC section 6), batched and differentiable."""
+import torch
+
+IMR_BONES = [(0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10), (10, 11), (11, 12),
+             (0, 13), (13, 14), (14, 15), (15, 16)]
+BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10),
+         (10, 11), (11, 12), (0, 13), (13, 14), (14, 15), (15, 16), (0, 17), (17, 18),
+         (18, 19), (19, 20)]
+DEGENERATE_ATA = 1e-9
+
+
+def imr_scale(joints):
+    """Mean of the 12 IMR bone lengths of metric joints [..., 21, 3]."""
+    a = torch.tensor([i for i, _ in IMR_BONES], device=joints.device)
+    b = torch.tensor([j for _, j in IMR_BONES], device=joints.device)
+    return (joints[..., b, :] - joints[..., a, :]).norm(dim=-1).mean(-1)
+
+
+def solve_translation(K, j2d, j3d, weights=None, root=0):
+    """K [B,3,3]; j2d [B,J,2] pixels; j3d [B,J,3] unit-scale root-relative; weights [B,J] or None.
+    Returns t_norm [B,3] and a degenerate flag [B] (A^T A ~ 0 or t_z <= 0)."""
+    fx, fy, cx, cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
+    u, v = j2d[..., 0], j2d[..., 1]
+    x, y, z = j3d[..., 0], j3d[..., 1], j3d[..., 2]
+    up, vp = u[:, root:root + 1], v[:, root:root + 1]
+    au, av = u - up, v - vp
+    bu = fx[:, None] * x - (u - cx[:, None]) * z
+    bv = fy[:, None] * y - (v - cy[:, None]) * z
+    w = torch.ones_like(u) if weights is None else weights.to(u.dtype)
+    w = w.clone()
+    w[:, root] = 0
+    ata = (w * (au * au + av * av)).sum(-1)
+    atb = (w * (au * bu + av * bv)).sum(-1)
+    ok = ata > DEGENERATE_ATA
+    tz = atb / torch.where(ok, ata, torch.ones_like(ata))
+    tz = torch.where(ok, tz, torch.zeros_like(tz))
+    tx = (up[:, 0] - cx) / fx * tz
+    ty = (vp[:, 0] - cy) / fy * tz
+    degenerate = (~ok) | (tz <= 0)
+    return torch.stack([tx, ty, tz], -1), degenerate
+
+
+def solve(K, j2d, j3d, scale, weights=None):
+    """Full metric transfer -> dict t_norm, root_cam, joints_cam, degenerate."""
+    t, deg = solve_translation(K, j2d, j3d, weights)
+    s = scale[:, None]
+    return {"t_norm": t, "root_cam": s * t, "joints_cam": s[..., None] * (j3d + t[:, None]),
+            "degenerate": deg}
+
+
+def project(K, pts):
+    """Pinhole projection of [B,J,3] points -> [B,J,2] pixels (z clamped away from 0)."""
+    z = pts[..., 2].clamp(min=1e-4)
+    u = K[:, None, 0, 0] * pts[..., 0] / z + K[:, None, 0, 2]
+    v = K[:, None, 1, 1] * pts[..., 1] / z + K[:, None, 1, 2]
+    return torch.stack([u, v], -1)
