@@ -27,7 +27,7 @@ GDINO_SWINT = {
 
 SMALL = {
     "name": "small",
-    "backbone": {"kind": "swin", "embed_dim": 32, "depths": [1, 1, 2, 1],
+    "backbone": {"kind": "swin", "embed_dim": 24, "depths": [1, 1, 1, 1],
                  "num_heads": [1, 2, 4, 8], "window_size": 7, "mlp_ratio": 4.0,
                  "patch_size": 4, "out_indices": [1, 2, 3]},
     "hidden_dim": 64,
@@ -41,9 +41,9 @@ SMALL = {
     "num_queries": 30,
     "text": {"num_tokens": 4, "max_text_len": 256, "text_heads": 4, "text_ffn": 128,
              "fusion_embed_dim": 64, "fusion_heads": 4, "fusion_init": 1e-4},
-    "hand": {"layers": 2, "num_heads": 4, "dim_feedforward": 128, "n_points": 4,
-             "num_joints": 21, "scale_token": "bidirectional", "scale_prior_m": 0.03},
-    "input": {"long_edge": 256},
+    "hand": {"layers": 3, "num_heads": 4, "dim_feedforward": 128, "n_points": 4,
+             "num_joints": 21, "scale_token": "bidirectional", "scale_prior_m": 0.038},
+    "input": {"long_edge": 192},
     "box_threshold": 0.3,
     "nms_iou": 0.5,
     "max_hands": 10,
@@ -54,6 +54,7 @@ TINY = copy.deepcopy(SMALL)
 TINY.update({"name": "tiny", "hidden_dim": 32, "num_heads": 2, "dim_feedforward": 48,
              "num_queries": 12})
 TINY["backbone"].update({"embed_dim": 16, "depths": [1, 1, 2, 1], "num_heads": [1, 2, 2, 4]})
+TINY["hand"]["scale_prior_m"] = 0.03
 TINY["text"].update({"text_heads": 2, "text_ffn": 40, "fusion_embed_dim": 32, "fusion_heads": 2})
 TINY["hand"].update({"layers": 3, "num_heads": 2, "dim_feedforward": 40})
 TINY["input"] = {"long_edge": 96}

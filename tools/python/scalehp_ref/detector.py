@@ -196,7 +196,7 @@ class Detector(nn.Module):
             self.bbox_embed.append(box)  # one box head shared across decoder layers
         nt = cfg["text"]["num_tokens"]
         # Baked text side: tokens after BERT + feat_map for "hand ." (learned here), ids, mask.
-        self.text_tokens = nn.Parameter(torch.randn(nt, d) * 0.5)
+        self.text_tokens = nn.Parameter(torch.randn(nt, d) * 0.1)
         self.register_buffer("text_position_ids", torch.tensor([0, 0, 1, 0][:nt], dtype=torch.int64))
         blocks = torch.zeros(nt, nt, dtype=torch.bool)
         for grp in ([0], [1, 2], [3]):

@@ -122,7 +122,6 @@ class MSDeformAttn(nn.Module):
         """query [N, Q, d]; reference_points [N, Q, L, 2 or 4]; value_in [N, S, d]."""
         n, q, _ = query.shape
         m, lv, p = self.n_heads, self.n_levels, self.n_points
-        value = self.value_proj(value_in).view(n, value_in.shape[1], m, self.d_model // m)
         off = self.sampling_offsets(query).view(n, q, m, lv, p, 2)
         aw = self.attention_weights(query).view(n, q, m, lv * p).softmax(-1).view(n, q, m, lv, p)
         if reference_points.shape[-1] == 2:
@@ -131,8 +130,30 @@ class MSDeformAttn(nn.Module):
         else:
             loc = (reference_points[:, :, None, :, None, :2]
                    + off / p * reference_points[:, :, None, :, None, 2:] * 0.5)
-        out = ms_deform_attn_sample(value, shapes, loc, aw)
+        if q * m * 2 < value_in.shape[1]:
+            out = self._sample_then_project(value_in, shapes, loc, aw)
+        else:
+            value = self.value_proj(value_in).view(n, value_in.shape[1], m, self.d_model // m)
+            out = ms_deform_attn_sample(value, shapes, loc, aw)
         return self.output_proj(out)
+
+    def _sample_then_project(self, value_in, shapes, loc, aw):
+        """Same result as projecting the value first: bilinear sampling is linear, so the
+        input (with a ones channel that carries the bias through the zero padding) is sampled
+        and each head's slice of value_proj applied afterwards. Cheaper when few queries
+        sample a large memory."""
+        n, s, d = value_in.shape
+        _, q, m, lv, p, _ = loc.shape
+        dh = self.d_model // m
+        ones = torch.ones(n, s, 1, dtype=value_in.dtype, device=value_in.device)
+        v = torch.cat([value_in, ones], -1)[:, :, None, :]  # one "head" of d+1 channels
+        loc1 = loc.reshape(n, q * m, 1, lv, p, 2)
+        aw1 = aw.reshape(n, q * m, 1, lv, p)
+        samp = ms_deform_attn_sample(v, shapes, loc1, aw1).view(n, q, m, d + 1)
+        w = self.value_proj.weight.view(m, dh, d)
+        b = self.value_proj.bias.view(m, dh)
+        out = torch.einsum("nqmc,mkc->nqmk", samp[..., :d], w) + samp[..., d:] * b
+        return out.reshape(n, q, m * dh)
 
 
 def mha(module, q, k, v, attn_mask=None):

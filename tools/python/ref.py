@@ -1,0 +1,180 @@
+#!/usr/bin/python3
+"""ScaleHP PyTorch reference: train, export, eval, infer, golden."""
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def parse_K(s):
+    try:
+        fx, fy, cx, cy = (float(v) for v in s.split(","))
+    except ValueError:
+        raise SystemExit(f"error: --K must be fx,fy,cx,cy (got '{s}')")
+    if not (fx > 0 and fy > 0):
+        raise SystemExit("error: --K focal lengths must be positive")
+    return [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
+
+
+def load(path):
+    from scalehp_ref.model_io import ModelFileError, load_model
+    try:
+        return load_model(path)
+    except (ModelFileError, OSError) as e:
+        raise SystemExit(f"error: {e}")
+
+
+def cmd_train(a):
+    from scalehp_ref.train import run
+    run(a)
+
+
+def cmd_export(a):
+    import torch
+    from scalehp_ref.model import ScaleHP
+    from scalehp_ref.model_io import export_model
+    state = torch.load(a.checkpoint)
+    m = ScaleHP(state["cfg"])
+    m.load_state_dict(state["model"])
+    export_model(m, a.out, fp16=a.fp16)
+    print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes)")
+
+
+def evaluate(model, data_dir, limit=None, progress=False):
+    import numpy as np
+    import torch
+    from scalehp_ref.data import HandDataset
+    from scalehp_ref.metrics import iou_xyxy, pose_errors, summarize
+    from scalehp_ref.solver import imr_scale
+    ds = HandDataset(data_dir, limit)
+    records, n_gt, n_found = [], 0, 0
+    t0 = time.time()
+    for i in range(len(ds)):
+        s = ds.sample(i)
+        hands = model.predict(s["rgb"], s["K"])
+        used = set()
+        for gt in s["hands"]:
+            n_gt += 1
+            best, bi = 0.0, -1
+            for j, h in enumerate(hands):
+                if j not in used:
+                    v = iou_xyxy(gt["box"], h["box"])
+                    if v > best:
+                        best, bi = v, j
+            if bi < 0 or best < 0.5:
+                continue
+            used.add(bi)
+            n_found += 1
+            h = hands[bi]
+            pred = np.array(h["joints_cam"])
+            e = pose_errors(gt["xyz"], pred)
+            je = np.linalg.norm(gt["xyz"] - pred, axis=-1)
+            s_gt = float(imr_scale(torch.tensor(gt["xyz"])[None])[0])
+            e2d = np.linalg.norm(np.array(h["joints_2d"]) - gt["uv"], axis=-1).mean()
+            records.append((e, je, abs(h["scale"] - s_gt), e2d))
+        if progress and (i + 1) % 100 == 0:
+            print(f"  {i + 1}/{len(ds)} images, {(i + 1) / (time.time() - t0):.1f} img/s",
+                  file=sys.stderr)
+    return summarize(records, n_gt, n_found)
+
+
+def cmd_eval(a):
+    import torch
+    torch.set_num_threads(a.threads)
+    m = load(a.model)
+    if a.box_threshold is not None:
+        m.cfg["box_threshold"] = a.box_threshold
+    try:
+        res = evaluate(m, a.data, a.limit, progress=not a.json)
+    except (ValueError, OSError) as e:
+        raise SystemExit(f"error: {e}")
+    if a.json:
+        print(json.dumps(res, indent=1, sort_keys=True))
+    else:
+        for k in sorted(res):
+            print(f"{k:16s} {res[k]:.4f}" if isinstance(res[k], float) else f"{k:16s} {res[k]}")
+
+
+def cmd_infer(a):
+    import torch
+    from scalehp_ref.preprocess import load_rgb
+    torch.set_num_threads(a.threads)
+    m = load(a.model)
+    K = parse_K(a.K)
+    try:
+        rgb = load_rgb(a.image)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}")
+    print(json.dumps({"hands": m.predict(rgb, K)}, indent=1))
+
+
+def cmd_golden(a):
+    from scalehp_ref.golden import write_golden
+    write_golden(a.out, a.config, a.seed, a.image, a.K, a.model)
+    print(f"wrote golden files to {a.out}")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="ref.py", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train", help="train (resumable) the detector, then the hand decoder")
+    t.add_argument("--data", required=True)
+    t.add_argument("--out", required=True, help="run directory (checkpoint last.pt)")
+    t.add_argument("--config", default="small")
+    t.add_argument("--scale-token", default=None)
+    t.add_argument("--scale-prior", type=float, default=None)
+    t.add_argument("--long-edge", type=int, default=None)
+    t.add_argument("--det-steps", type=int, default=2000)
+    t.add_argument("--hand-steps", type=int, default=2000)
+    t.add_argument("--det-minutes", type=float, default=None,
+                   help="wall-time budget of the detector stage (ends at steps or minutes)")
+    t.add_argument("--hand-minutes", type=float, default=None)
+    t.add_argument("--hand-cache-images", type=int, default=None,
+                   help="images whose frozen-detector outputs feed the hand stage (default all)")
+    t.add_argument("--batch", type=int, default=8)
+    t.add_argument("--hand-batch", type=int, default=32)
+    t.add_argument("--lr", type=float, default=2e-4)
+    t.add_argument("--hand-lr", type=float, default=3e-4)
+    t.add_argument("--limit", type=int, default=None)
+    t.add_argument("--threads", type=int, default=1)
+    t.add_argument("--seed", type=int, default=21)
+    t.add_argument("--init-detector", default=None, help="checkpoint whose detector to reuse")
+    t.add_argument("--export", default=None, help="write the model file at the end")
+    t.add_argument("--fp16", action="store_true")
+    t.set_defaults(fn=cmd_train)
+    e = sub.add_parser("export", help="checkpoint -> model file")
+    e.add_argument("--checkpoint", required=True)
+    e.add_argument("--out", required=True)
+    e.add_argument("--fp16", action="store_true")
+    e.set_defaults(fn=cmd_export)
+    v = sub.add_parser("eval", help="metrics on a dataset")
+    v.add_argument("--model", required=True)
+    v.add_argument("--data", required=True)
+    v.add_argument("--json", action="store_true")
+    v.add_argument("--limit", type=int, default=None)
+    v.add_argument("--box-threshold", type=float, default=None)
+    v.add_argument("--threads", type=int, default=1)
+    v.set_defaults(fn=cmd_eval)
+    i = sub.add_parser("infer", help="hands of one image as JSON")
+    i.add_argument("--model", required=True)
+    i.add_argument("--image", required=True)
+    i.add_argument("--K", required=True, help="fx,fy,cx,cy")
+    i.add_argument("--threads", type=int, default=1)
+    i.set_defaults(fn=cmd_infer)
+    g = sub.add_parser("golden", help="inputs, intermediates and outputs (.npy) of one forward")
+    g.add_argument("--out", required=True)
+    g.add_argument("--config", default="tiny")
+    g.add_argument("--seed", type=int, default=5)
+    g.add_argument("--model", default=None, help="model file (default: random weights)")
+    g.add_argument("--image", default=None, help="image (default: a seeded random image)")
+    g.add_argument("--K", default=None, help="fx,fy,cx,cy (default from the image size)")
+    g.set_defaults(fn=cmd_golden)
+    a = p.parse_args(argv)
+    a.fn(a)
+
+
+if __name__ == "__main__":
+    main()

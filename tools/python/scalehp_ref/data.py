@@ -1,0 +1,92 @@
+"""Dataset reading: the FreiHAND layout (rgb/%08d.jpg, K.json, xyz.json) plus the project's
+hands.json (per image a list of hands with xyz, uv, box, scale, side, visible)."""
+import json
+import os
+
+import numpy as np
+
+from .preprocess import load_rgb, preprocess
+
+
+def _load_json(path):
+    with open(path) as f:
+        return json.load(f)
+
+
+def _find(d, names):
+    for n in names:
+        p = os.path.join(d, n)
+        if os.path.exists(p):
+            return p
+    return None
+
+
+def project_np(K, xyz):
+    K = np.asarray(K, dtype=np.float64)
+    xyz = np.asarray(xyz, dtype=np.float64)
+    return np.stack([K[0, 0] * xyz[:, 0] / xyz[:, 2] + K[0, 2],
+                     K[1, 1] * xyz[:, 1] / xyz[:, 2] + K[1, 2]], -1)
+
+
+class HandDataset:
+    """Lists samples: image path, K (3x3), hands (list of dict xyz [21,3], uv [21,2], box)."""
+
+    def __init__(self, root, limit=None):
+        self.root = root
+        kp = _find(root, ["K.json", "training_K.json", "evaluation_K.json"])
+        if kp is None:
+            raise ValueError(f"{root}: no K.json")
+        self.K = _load_json(kp)
+        hp = os.path.join(root, "hands.json")
+        if os.path.exists(hp):
+            self.hands = _load_json(hp)
+        else:
+            xp = _find(root, ["xyz.json", "training_xyz.json", "evaluation_xyz.json"])
+            if xp is None:
+                raise ValueError(f"{root}: neither hands.json nor xyz.json")
+            xyz = _load_json(xp)
+            self.hands = []
+            for K, x in zip(self.K, xyz):
+                uv = project_np(K, x)
+                lo, hi = uv.min(0), uv.max(0)
+                m = 0.15 * (hi - lo).max()
+                self.hands.append([{"xyz": x, "uv": uv.tolist(),
+                                    "box": [lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m]}])
+        if len(self.hands) != len(self.K):
+            raise ValueError(f"{root}: {len(self.K)} intrinsics but {len(self.hands)} annotations")
+        self.n = len(self.K) if limit is None else min(limit, len(self.K))
+
+    def __len__(self):
+        return self.n
+
+    def image_path(self, i):
+        return os.path.join(self.root, "rgb", f"{i:08d}.jpg")
+
+    def sample(self, i):
+        hands = []
+        for h in self.hands[i]:
+            if h.get("visible", True) is False:
+                continue
+            hands.append({"xyz": np.asarray(h["xyz"], dtype=np.float64),
+                          "uv": np.asarray(h["uv"], dtype=np.float64),
+                          "box": np.asarray(h["box"], dtype=np.float64)})
+        return {"rgb": load_rgb(self.image_path(i)), "K": np.asarray(self.K[i], dtype=np.float64),
+                "hands": hands}
+
+
+def prepare_sample(s, long_edge):
+    """Network input and normalized targets of one sample."""
+    h, w = s["rgb"].shape[:2]
+    x, _ = preprocess(s["rgb"], long_edge)
+    tg = []
+    for hd in s["hands"]:
+        b = hd["box"]
+        x0, y0, x1, y1 = (b[0] + 0.5) / w, (b[1] + 0.5) / h, (b[2] + 0.5) / w, (b[3] + 0.5) / h
+        x0, x1 = np.clip([x0, x1], 0, 1)
+        y0, y1 = np.clip([y0, y1], 0, 1)
+        if x1 - x0 < 1e-3 or y1 - y0 < 1e-3:
+            continue
+        tg.append({"box": np.array([(x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0]),
+                   "uv_n": (hd["uv"] + 0.5) / np.array([w, h]),
+                   "xyz": hd["xyz"]})
+    return {"x": x, "K": s["K"], "size": (w, h), "targets": tg}

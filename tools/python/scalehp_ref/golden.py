@@ -1,0 +1,60 @@
+"""Golden tensors for the engine's parity tests: a model file, the input image, K, and every
+stage's intermediates and outputs as .npy, plus an index (golden.json)."""
+import json
+import os
+
+import cv2
+import numpy as np
+import torch
+
+from .config import get_config
+from .model import ScaleHP
+from .model_io import export_model, load_model
+from .preprocess import load_rgb
+
+
+def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None):
+    os.makedirs(out, exist_ok=True)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    if model_path:
+        model = load_model(model_path)
+    else:
+        cfg = get_config(config)
+        cfg["box_threshold"] = 0.0  # random weights: keep hands so the hand decoder runs
+        cfg["max_hands"] = 3
+        model = ScaleHP(cfg).eval()
+        # Random weights everywhere (zero-initialised heads would make stages trivial).
+        with torch.no_grad():
+            for name, p in model.named_parameters():
+                if p.dim() >= 1 and float(p.abs().max()) == 0.0:
+                    p.copy_(torch.randn_like(p) * 0.05)
+    model_file = os.path.join(out, "model.safetensors")
+    export_model(model, model_file)
+    model = load_model(model_file)
+    if image:
+        rgb = load_rgb(image)
+    else:
+        h, w = 75, 118  # awkward sizes: padding in patch embed, windows and merging
+        base = rng.random((h // 8 + 1, w // 8 + 1, 3))
+        rgb = (cv2.resize(base, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1) * 255).astype(np.uint8)
+        cv2.imwrite(os.path.join(out, "image.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    hh, ww = rgb.shape[:2]
+    if K:
+        fx, fy, cx, cy = (float(v) for v in K.split(","))
+    else:
+        fx, fy, cx, cy = 1.1 * ww, 1.1 * ww, ww / 2 - 0.5, hh / 2 - 0.5
+    Kmat = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    cap = {}
+    hands = model.predict(rgb, Kmat, capture=cap)
+    index = {"config": model.cfg, "K": Kmat.tolist(), "image_size": [ww, hh], "tensors": {}}
+    np.save(os.path.join(out, "image_rgb.npy"), rgb)
+    for k, v in cap.items():
+        arr = v.detach().cpu().numpy()
+        arr = arr.astype(np.float32) if arr.dtype.kind == "f" else arr
+        np.save(os.path.join(out, f"{k}.npy"), arr)
+        index["tensors"][k] = list(arr.shape)
+    index["hands"] = hands
+    with open(os.path.join(out, "golden.json"), "w") as f:
+        json.dump(index, f, indent=1)
+    return cap, hands

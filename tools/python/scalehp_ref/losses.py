@@ -1,0 +1,117 @@
+"""Training objectives: Hungarian-matched detection losses and the hand losses of SPEC 9."""
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+
+from .detector import box_cxcywh_to_xyxy
+from .solver import BONES, imr_scale, project, solve_translation
+
+HAND_TOKEN = 1  # "hand" in [CLS] hand . [SEP]
+OKS_KAPPA = 0.05
+
+
+def generalized_iou(a, b):
+    """a [N,4], b [M,4] xyxy -> [N,M]."""
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    lt = torch.max(a[:, None, :2], b[None, :, :2])
+    rb = torch.min(a[:, None, 2:], b[None, :, 2:])
+    inter = (rb - lt).clamp(min=0).prod(-1)
+    union = area_a[:, None] + area_b[None] - inter
+    iou = inter / union.clamp(min=1e-9)
+    lt2 = torch.min(a[:, None, :2], b[None, :, :2])
+    rb2 = torch.max(a[:, None, 2:], b[None, :, 2:])
+    encl = (rb2 - lt2).clamp(min=0).prod(-1)
+    return iou - (encl - union) / encl.clamp(min=1e-9)
+
+
+@torch.no_grad()
+def hungarian_match(logits, boxes, gt_boxes):
+    """logits [Q,T], boxes [Q,4] cxcywh, gt_boxes [G,4] -> (query idx, gt idx)."""
+    if gt_boxes.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long)
+    p = logits[:, HAND_TOKEN].sigmoid()
+    alpha, gamma = 0.25, 2.0
+    neg = (1 - alpha) * p ** gamma * (-(1 - p + 1e-8).log())
+    pos = alpha * (1 - p) ** gamma * (-(p + 1e-8).log())
+    c_cls = (pos - neg)[:, None]
+    c_l1 = torch.cdist(boxes, gt_boxes, p=1)
+    c_giou = -generalized_iou(box_cxcywh_to_xyxy(boxes), box_cxcywh_to_xyxy(gt_boxes))
+    c = 2.0 * c_cls + 5.0 * c_l1 + 2.0 * c_giou
+    qi, gi = linear_sum_assignment(c.cpu().numpy())
+    return torch.as_tensor(qi, dtype=torch.long), torch.as_tensor(gi, dtype=torch.long)
+
+
+def sigmoid_focal(logits, targets, alpha=0.25, gamma=2.0):
+    p = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    pt = p * targets + (1 - p) * (1 - targets)
+    loss = ce * (1 - pt) ** gamma
+    return (alpha * targets + (1 - alpha) * (1 - targets)) * loss
+
+
+def detection_loss(det, gt_boxes_list):
+    """Sum over decoder layers and the encoder output of focal + 5 L1 + 2 GIoU."""
+    nb = max(1, sum(len(g) for g in gt_boxes_list))
+    terms = {"det_cls": 0.0, "det_l1": 0.0, "det_giou": 0.0}
+    outs = list(zip(det["logits"], det["boxes"])) + [(det["enc_logits"], det["enc_boxes"])]
+    for logits, boxes in outs:
+        for b, gt in enumerate(gt_boxes_list):
+            qi, gi = hungarian_match(logits[b].detach(), boxes[b].detach(), gt)
+            tgt = torch.zeros_like(logits[b])
+            tgt[qi, HAND_TOKEN] = 1.0
+            terms["det_cls"] = terms["det_cls"] + sigmoid_focal(logits[b], tgt).sum() / nb
+            if len(qi):
+                pb, tb = boxes[b][qi], gt[gi]
+                terms["det_l1"] = terms["det_l1"] + (pb - tb).abs().sum() / nb
+                giou = torch.diag(generalized_iou(box_cxcywh_to_xyxy(pb), box_cxcywh_to_xyxy(tb)))
+                terms["det_giou"] = terms["det_giou"] + (1 - giou).sum() / nb
+    total = 2.0 * terms["det_cls"] + 5.0 * terms["det_l1"] + 2.0 * terms["det_giou"]
+    return total, {k: float(v) for k, v in terms.items()}
+
+
+def oks_loss(pred, gt, area):
+    """1 - OKS; pred, gt [K,21,2] normalized; area [K] normalized box area."""
+    d2 = ((pred - gt) ** 2).sum(-1)
+    return (1 - torch.exp(-d2 / (2 * area[:, None].clamp(min=1e-6) * OKS_KAPPA ** 2))).mean()
+
+
+def hand_targets(uv_n, xyz):
+    """uv_n [K,21,2], xyz [K,21,3] metric -> j2d target, j3d unit-scale target, s*."""
+    s = imr_scale(xyz)
+    j3d = (xyz - xyz[:, :1]) / s[:, None, None]
+    return uv_n, j3d, s
+
+
+def hand_loss(outs, uv_n, xyz, K, size, box_area, scale_prior, loss_3d_from):
+    """outs: list over layers of dicts (j2d normalized, j3d, scale). K [K,3,3] of the image whose
+    pixel size is size [K,2] (w,h). Weights of SPEC section 9."""
+    j2d_t, j3d_t, s_t = hand_targets(uv_n, xyz)
+    wh = size[:, None, :]
+    total = 0.0
+    terms = {}
+
+    def add(name, v, w):
+        nonlocal total
+        total = total + w * v
+        terms[name] = terms.get(name, 0.0) + float(v)
+    for li, o in enumerate(outs):
+        add("j2d_l1", (o["j2d"] - j2d_t).abs().mean(), 10.0)
+        add("j2d_oks", oks_loss(o["j2d"], j2d_t, box_area), 4.0)
+        if li < loss_3d_from:
+            continue
+        add("scale_mse", (((o["scale"] - s_t) / scale_prior) ** 2).mean(), 20.0)
+        px = o["j2d"] * wh - 0.5
+        t, _ = solve_translation(K, px, o["j3d"])
+        t = torch.stack([t[:, 0], t[:, 1], t[:, 2].clamp(min=1.0)], -1)
+        proj = (project(K, o["j3d"] + t[:, None]) + 0.5) / wh
+        proj = proj.clamp(-1.0, 2.0)
+        add("proj_l1", (proj - j2d_t).abs().mean(), 10.0)
+        add("proj_oks", oks_loss(proj, j2d_t, box_area), 4.0)
+        add("j3d_l1", (o["j3d"] - j3d_t).abs().mean(), 10.0)
+        a = torch.tensor([i for i, _ in BONES])
+        b = torch.tensor([j for _, j in BONES])
+        lp = (o["j3d"][:, b] - o["j3d"][:, a]).norm(dim=-1)
+        lt = (j3d_t[:, b] - j3d_t[:, a]).norm(dim=-1)
+        add("edge", ((lp - lt).abs() / lt.clamp(min=1e-6)).mean(), 5.0)
+    return total, terms

@@ -1,0 +1,56 @@
+"""Evaluation metrics (SPEC section 7, FreiHAND protocol)."""
+import numpy as np
+
+
+def procrustes_freihand(gt, pred):
+    """Similarity Procrustes as FreiHAND's eval.py: centre, Frobenius-normalize, R = U V^T of
+    svd(gt^T pred), scale = sum of singular values, no reflection fix."""
+    mg, mp = gt.mean(0), pred.mean(0)
+    g, p = gt - mg, pred - mp
+    ng, npn = np.linalg.norm(g), np.linalg.norm(p)
+    g, p = g / ng, p / npn
+    u, s, vt = np.linalg.svd(g.T @ p)
+    r = u @ vt
+    return (p @ r.T) * s.sum() * ng + mg
+
+
+def pose_errors(gt, pred):
+    """gt, pred [21,3] metres -> dict of per-sample errors (metres)."""
+    cs = np.linalg.norm(gt - pred, axis=-1).mean()
+    r = np.linalg.norm((gt - gt[0]) - (pred - pred[0]), axis=-1).mean()
+    pa = np.linalg.norm(gt - procrustes_freihand(gt, pred), axis=-1).mean()
+    d = np.abs(gt[0] - pred[0])
+    return {"cs": cs, "r": r, "pa": pa, "root": np.linalg.norm(gt[0] - pred[0]),
+            "ax": d[0], "ay": d[1], "az": d[2]}
+
+
+def auc(errors_m, lo=0.0, hi=0.05, steps=100):
+    """Area under the PCK curve over thresholds lo..hi (metres), normalized to [0,1]."""
+    if len(errors_m) == 0:
+        return 0.0
+    e = np.asarray(errors_m)
+    th = np.linspace(lo, hi, steps)
+    pck = np.array([(e <= t).mean() for t in th])
+    return float(np.trapz(pck, th) / (hi - lo))
+
+
+def iou_xyxy(a, b):
+    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
+    x1, y1 = min(a[2], b[2]), min(a[3], b[3])
+    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
+    ua = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / ua if ua > 0 else 0.0
+
+
+def summarize(records, n_gt, n_found):
+    """records: list of (errors dict, joint errors [21], scale abs err)."""
+    out = {"count": len(records), "det_recall": n_found / n_gt if n_gt else 0.0}
+    keys = {"cs_mpjpe_mm": "cs", "r_mpjpe_mm": "r", "pa_mpjpe_mm": "pa", "root_l2_mm": "root",
+            "root_abs_x_mm": "ax", "root_abs_y_mm": "ay", "root_abs_z_mm": "az"}
+    for k, v in keys.items():
+        out[k] = float(np.mean([r[0][v] for r in records]) * 1000) if records else float("nan")
+    joint_err = np.concatenate([r[1] for r in records]) if records else np.zeros(0)
+    out["auc_0_50mm"] = auc(joint_err)
+    out["scale_l1_mm"] = float(np.mean([r[2] for r in records]) * 1000) if records else float("nan")
+    out["j2d_px"] = float(np.mean([r[3] for r in records])) if records else float("nan")
+    return out

@@ -1,0 +1,273 @@
+"""Two-stage trainer: stage 'det' trains the detector, stage 'hand' trains the hand decoder on
+a frozen detector (its outputs are computed once per image and cached). Resumable."""
+import math
+import os
+import random
+import time
+
+import cv2
+import numpy as np
+import torch
+
+from .data import HandDataset, prepare_sample
+from .losses import detection_loss, hand_loss, hungarian_match
+from .preprocess import MEAN, STD
+
+
+def log(msg, fh=None):
+    print(msg, flush=True)
+
+
+class Prepared:
+    """Images resized to the model input (uint8) and targets, held in memory."""
+
+    def __init__(self, root, long_edge, limit=None):
+        ds = HandDataset(root, limit)
+        self.items = []
+        for i in range(len(ds)):
+            s = ds.sample(i)
+            p = prepare_sample(s, long_edge)
+            h, w = s["rgb"].shape[:2]
+            r = long_edge / max(h, w)
+            small = cv2.resize(s["rgb"], (max(1, round(w * r)), max(1, round(h * r))),
+                               interpolation=cv2.INTER_LINEAR) if r != 1 else s["rgb"]
+            p["rgb_small"] = torch.from_numpy(np.ascontiguousarray(small))
+            del p["x"]
+            self.items.append(p)
+        self.buckets = {}
+        for i, it in enumerate(self.items):
+            self.buckets.setdefault(tuple(it["rgb_small"].shape), []).append(i)
+
+    def batch_indices(self, bs, rng):
+        keys = list(self.buckets)
+        weights = [len(self.buckets[k]) for k in keys]
+        key = rng.choices(keys, weights)[0]
+        pool = self.buckets[key]
+        return [pool[rng.randrange(len(pool))] for _ in range(bs)]
+
+    def images(self, idx):
+        x = torch.stack([self.items[i]["rgb_small"] for i in idx]).float() / 255.0
+        x = (x - torch.from_numpy(MEAN)) / torch.from_numpy(STD)
+        return x.permute(0, 3, 1, 2).contiguous()
+
+    def gt_boxes(self, idx):
+        return [torch.tensor(np.array([t["box"] for t in self.items[i]["targets"]]).reshape(-1, 4),
+                             dtype=torch.float32) for i in idx]
+
+
+def cosine_lr(base, step, progress, warmup=50, floor=0.05):
+    """Linear warm-up over `warmup` steps, then cosine decay over progress in [0, 1]."""
+    if step < warmup:
+        return base * (step + 1) / warmup
+    return base * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+
+
+class Budget:
+    """Training progress by steps or by wall time (whichever ends first); resumable."""
+
+    def __init__(self, steps, minutes, elapsed=0.0):
+        self.steps, self.seconds = steps, (minutes * 60 if minutes else None)
+        self.elapsed0, self.t0 = elapsed, time.time()
+
+    def elapsed(self):
+        return self.elapsed0 + time.time() - self.t0
+
+    def progress(self, step):
+        p = step / max(1, self.steps)
+        if self.seconds:
+            p = max(p, self.elapsed() / self.seconds)
+        return p
+
+    def eta(self, step):
+        el = time.time() - self.t0
+        if step <= 0 or el <= 0:
+            return float("nan")
+        p = self.progress(step)
+        rate = (p - self.progress0) / el if hasattr(self, "progress0") else None
+        return (1 - p) / rate if rate else float("nan")
+
+
+def save_ckpt(path, model, opt, stage, step, extra=None):
+    """Atomic checkpoint (written next to the target, then renamed)."""
+    tmp = path + ".tmp"
+    torch.save({"model": model.state_dict(), "opt": opt.state_dict() if opt else None,
+                "stage": stage, "step": step, "cfg": model.cfg, "extra": extra or {}}, tmp)
+    os.replace(tmp, path)
+
+
+def loss_3d_from(cfg):
+    return min(2, cfg["hand"]["layers"] - 1)
+
+
+def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, log_every=10,
+                   ckpt_every=50, rng=None, minutes=None, elapsed=0.0):
+    det = model.detector
+    det.train()
+    opt = torch.optim.AdamW(det.parameters(), lr=lr, weight_decay=1e-4)
+    if opt_state:
+        opt.load_state_dict(opt_state)
+    t0, seen, hist = time.time(), 0, []
+    budget = Budget(steps, minutes, elapsed)
+    budget.progress0 = budget.progress(start)
+    step = start
+    while budget.progress(step) < 1.0:
+        for g in opt.param_groups:
+            g["lr"] = cosine_lr(lr, step, budget.progress(step))
+        idx = data.batch_indices(bs, rng)
+        out = det(data.images(idx))
+        loss, terms = detection_loss(out, data.gt_boxes(idx))
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(det.parameters(), 0.1)
+        opt.step()
+        seen += bs
+        hist.append(float(loss))
+        step += 1
+        done = budget.progress(step) >= 1.0
+        if step % log_every == 0 or done:
+            ips = seen / (time.time() - t0)
+            eta = budget.eta(step)
+            log(f"[det] step {step} ({100 * min(1, budget.progress(step)):.1f}%) loss {np.mean(hist[-log_every:]):.4f} "
+                + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
+                + f" lr {opt.param_groups[0]['lr']:.2e} {ips:.1f} img/s ETA {eta / 60:.1f} min")
+        if ckpt and (step % ckpt_every == 0 or done):
+            save_ckpt(ckpt, model, opt, "det", step, {"elapsed": budget.elapsed()})
+    return hist
+
+
+@torch.no_grad()
+def build_hand_cache(model, data, bs=8, limit=None):
+    """Runs the frozen detector once per image; matches its last-layer queries to the ground
+    truth (Hungarian) and keeps, per hand, the instance state, its box and the targets."""
+    det = model.detector
+    det.eval()
+    mem, inst = [], []
+    n = len(data.items) if limit is None else min(limit, len(data.items))
+    for start in range(0, n, bs):
+        idx = list(range(start, min(n, start + bs)))
+        shapes_ok = len({tuple(data.items[i]["rgb_small"].shape) for i in idx}) == 1
+        groups = [idx] if shapes_ok else [[i] for i in idx]
+        for g in groups:
+            out = det(data.images(g))
+            gtb = data.gt_boxes(g)
+            for b, i in enumerate(g):
+                mem.append((out["memory"][b].half(), out["shapes"]))
+                qi, gi = hungarian_match(out["logits"][-1][b], out["boxes"][-1][b], gtb[b])
+                for q, gidx in zip(qi.tolist(), gi.tolist()):
+                    t = data.items[i]["targets"][gidx]
+                    inst.append({"mem": len(mem) - 1, "q": out["hs"][-1][b, q].clone(),
+                                 "ref": out["boxes"][-1][b, q].clone(), "uv_n": t["uv_n"],
+                                 "xyz": t["xyz"], "K": data.items[i]["K"],
+                                 "size": data.items[i]["size"], "box": t["box"]})
+    return mem, inst
+
+
+def hand_batch(mem, inst, idx):
+    items = [inst[i] for i in idx]
+    groups = {}
+    for n, it in enumerate(items):
+        groups.setdefault(tuple(mem[it["mem"]][1]), []).append(n)
+    shapes = max(groups, key=lambda k: len(groups[k]))
+    items = [items[n] for n in groups[shapes]]
+    t = lambda k, dt=torch.float32: torch.tensor(np.array([it[k] for it in items]), dtype=dt)
+    return {"mem": torch.stack([mem[it["mem"]][0] for it in items]).float(),
+            "shapes": [tuple(s) for s in shapes],
+            "q": torch.stack([it["q"] for it in items]), "ref": torch.stack([it["ref"] for it in items]),
+            "uv_n": t("uv_n"), "xyz": t("xyz"), "K": t("K"), "size": t("size"),
+            "area": t("box")[:, 2] * t("box")[:, 3]}
+
+
+def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, log_every=10,
+               ckpt_every=100, rng=None, minutes=None, elapsed=0.0):
+    hd = model.hand_decoder
+    hd.train()
+    for p in model.detector.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.AdamW(hd.parameters(), lr=lr, weight_decay=1e-4)
+    if opt_state:
+        opt.load_state_dict(opt_state)
+    t0, seen, hist = time.time(), 0, []
+    l3 = loss_3d_from(model.cfg)
+    prior = model.cfg["hand"]["scale_prior_m"]
+    budget = Budget(steps, minutes, elapsed)
+    budget.progress0 = budget.progress(start)
+    step = start
+    while budget.progress(step) < 1.0:
+        for g in opt.param_groups:
+            g["lr"] = cosine_lr(lr, step, budget.progress(step))
+        b = hand_batch(mem, inst, [rng.randrange(len(inst)) for _ in range(bs)])
+        outs = hd(b["q"], b["ref"], b["mem"], b["shapes"])
+        loss, terms = hand_loss(outs, b["uv_n"], b["xyz"], b["K"], b["size"], b["area"], prior, l3)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(hd.parameters(), 1.0)
+        opt.step()
+        seen += b["q"].shape[0]
+        hist.append(float(loss))
+        step += 1
+        done = budget.progress(step) >= 1.0
+        if step % log_every == 0 or done:
+            ips = seen / (time.time() - t0)
+            eta = budget.eta(step)
+            log(f"[hand] step {step} ({100 * min(1, budget.progress(step)):.1f}%) loss {np.mean(hist[-log_every:]):.4f} "
+                + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
+                + f" lr {opt.param_groups[0]['lr']:.2e} {ips:.1f} hands/s ETA {eta / 60:.1f} min")
+        if ckpt and (step % ckpt_every == 0 or done):
+            save_ckpt(ckpt, model, opt, "hand", step, {"elapsed": budget.elapsed()})
+    return hist
+
+
+def run(args):
+    from .config import get_config
+    from .model import ScaleHP
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    rng = random.Random(args.seed)
+    os.makedirs(args.out, exist_ok=True)
+    ckpt = os.path.join(args.out, "last.pt")
+    state = torch.load(ckpt) if os.path.exists(ckpt) else None
+    cfg = state["cfg"] if state else get_config(args.config)
+    if not state:
+        if args.scale_token:
+            cfg["hand"]["scale_token"] = args.scale_token
+        if args.scale_prior is not None:
+            cfg["hand"]["scale_prior_m"] = args.scale_prior
+        if args.long_edge:
+            cfg["input"]["long_edge"] = args.long_edge
+    model = ScaleHP(cfg)
+    stage, step = "det", 0
+    if state:
+        model.load_state_dict(state["model"])
+        stage, step = state["stage"], state["step"]
+        log(f"resuming from {ckpt}: stage {stage} step {step}")
+    if args.init_detector and not state:
+        src = torch.load(args.init_detector)["model"]
+        det_only = {k[len("detector."):]: v for k, v in src.items() if k.startswith("detector.")}
+        model.detector.load_state_dict(det_only)
+        stage, step = "hand", 0
+        log(f"detector initialised from {args.init_detector}")
+    t_load = time.time()
+    data = Prepared(args.data, cfg["input"]["long_edge"], args.limit)
+    log(f"loaded {len(data.items)} images from {args.data} in {time.time() - t_load:.0f} s")
+    opt_state = state["opt"] if state else None
+    elapsed = state["extra"].get("elapsed", 0.0) if state else 0.0
+    det_done = stage != "det" or Budget(args.det_steps, args.det_minutes, elapsed).progress(step) >= 1
+    if not det_done:
+        train_detector(model, data, args.det_steps, args.batch, args.lr, ckpt, step, opt_state,
+                       rng=rng, minutes=args.det_minutes, elapsed=elapsed)
+    if stage == "det":
+        stage, step, opt_state, elapsed = "hand", 0, None, 0.0
+        if ckpt:
+            save_ckpt(ckpt, model, None, "hand", 0, {"elapsed": 0.0})
+    if Budget(args.hand_steps, args.hand_minutes, elapsed).progress(step) < 1:
+        t_c = time.time()
+        mem, inst = build_hand_cache(model, data, limit=args.hand_cache_images)
+        log(f"hand cache: {len(inst)} hands from {len(mem)} images in {time.time() - t_c:.0f} s")
+        train_hand(model, mem, inst, args.hand_steps, args.hand_batch, args.hand_lr, ckpt, step,
+                   opt_state, rng=rng, minutes=args.hand_minutes, elapsed=elapsed)
+    if args.export:
+        from .model_io import export_model
+        model.eval()
+        export_model(model, args.export, fp16=args.fp16)
+        log(f"exported {args.export}")
+    return model
