@@ -7,7 +7,7 @@ def procrustes_freihand(gt, pred):
     svd(gt^T pred), scale = sum of singular values, no reflection fix."""
     mg, mp = gt.mean(0), pred.mean(0)
     g, p = gt - mg, pred - mp
-    ng, npn = np.linalg.norm(g), np.linalg.norm(p)
+    ng, npn = np.linalg.norm(g) + 1e-8, np.linalg.norm(p) + 1e-8
     g, p = g / ng, p / npn
     u, s, vt = np.linalg.svd(g.T @ p)
     r = u @ vt
@@ -25,7 +25,7 @@ def pose_errors(gt, pred):
 
 
 def auc(errors_m, lo=0.0, hi=0.05, steps=100):
-    """Area under the PCK curve over thresholds lo..hi (metres), normalized to [0,1]."""
+    """Area under the PCK curve (error <= t) over linspace(lo, hi, steps) metres, / (hi - lo)."""
     if len(errors_m) == 0:
         return 0.0
     e = np.asarray(errors_m)
