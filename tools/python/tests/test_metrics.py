@@ -1,0 +1,25 @@
+"""The reference metrics against the shared FreiHAND-protocol vectors."""
+import json
+import os
+
+import numpy as np
+
+from scalehp_ref.metrics import auc, pose_errors
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
+
+def test_shared_metric_vectors():
+    with open(os.path.join(ROOT, "tests", "data", "metrics_cases.json")) as f:
+        d = json.load(f)
+    assert d["format"] == "scalehp.metrics_cases.v1"
+    gt, pred, exp = np.array(d["gt"]), np.array(d["pred"]), d["expected"]
+    errs = [pose_errors(g, p) for g, p in zip(gt, pred)]
+    np.testing.assert_allclose(np.mean([e["cs"] for e in errs]), exp["cs_mpjpe"], rtol=1e-9)
+    np.testing.assert_allclose(np.mean([e["r"] for e in errs]), exp["r_mpjpe"], rtol=1e-9)
+    np.testing.assert_allclose([e["pa"] for e in errs], exp["pa_per_sample"], rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(np.mean([e["root"] for e in errs]), exp["root_l2"], rtol=1e-9)
+    np.testing.assert_allclose([np.mean([e[k] for e in errs]) for k in ("ax", "ay", "az")],
+                               exp["root_abs"], rtol=1e-9)
+    cs_joint = np.concatenate([np.linalg.norm(g - p, axis=-1) for g, p in zip(gt, pred)])
+    np.testing.assert_allclose(auc(cs_joint), exp["auc_cs"], rtol=1e-9)

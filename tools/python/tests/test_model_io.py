@@ -1,0 +1,127 @@
+"""Model file: round trip, F16 storage, and strict errors on bad files."""
+import json
+import struct
+
+import numpy as np
+import pytest
+import torch
+
+from scalehp_ref.config import get_config
+from scalehp_ref.model import ScaleHP
+from scalehp_ref.model_io import ModelFileError, export_model, load_model, read_model, write_model
+
+
+def random_model(seed=0):
+    torch.manual_seed(seed)
+    cfg = get_config("tiny")
+    cfg["box_threshold"] = 0.0
+    m = ScaleHP(cfg).eval()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(torch.randn_like(p) * 0.02)
+    return m
+
+
+def image(seed):
+    rng = np.random.default_rng(seed)
+    return (rng.random((61, 83, 3)) * 255).astype(np.uint8)
+
+
+K = np.array([[90.0, 0, 41.0], [0, 92.0, 30.0], [0, 0, 1]])
+
+
+def test_round_trip_gives_identical_outputs(tmp_path):
+    m = random_model()
+    path = tmp_path / "m.safetensors"
+    export_model(m, path)
+    m2 = load_model(path)
+    assert m2.cfg == m.cfg
+    sd1, sd2 = m.state_dict_for_export(), m2.state_dict_for_export()
+    assert sd1.keys() == sd2.keys()
+    for k in sd1:
+        assert torch.equal(sd1[k], sd2[k]), k
+    h1, h2 = m.predict(image(1), K), m2.predict(image(1), K)
+    assert len(h1) == len(h2) > 0
+    np.testing.assert_array_equal(h1[0]["joints_2d"], h2[0]["joints_2d"])
+
+
+def test_public_detector_names_are_used(tmp_path):
+    names = set(random_model().state_dict_for_export())
+    for n in ("backbone.0.patch_embed.proj.weight", "backbone.0.layers.0.blocks.0.attn.qkv.weight",
+              "backbone.0.layers.0.blocks.0.attn.relative_position_bias_table",
+              "backbone.0.layers.0.downsample.reduction.weight", "backbone.0.norm1.weight",
+              "input_proj.3.0.weight", "input_proj.0.1.weight", "transformer.level_embed",
+              "transformer.tgt_embed.weight", "transformer.enc_output.weight",
+              "transformer.enc_output_norm.weight", "transformer.enc_out_bbox_embed.layers.2.bias",
+              "transformer.encoder.layers.0.self_attn.sampling_offsets.weight",
+              "transformer.encoder.fusion_layers.0.attn.v_proj.weight",
+              "transformer.encoder.fusion_layers.0.gamma_v",
+              "transformer.encoder.text_layers.0.self_attn.in_proj_weight",
+              "transformer.decoder.layers.1.ca_text.out_proj.weight",
+              "transformer.decoder.layers.0.cross_attn.value_proj.weight",
+              "transformer.decoder.ref_point_head.layers.1.weight", "transformer.decoder.norm.weight",
+              "bbox_embed.1.layers.0.weight", "text.tokens", "text.position_ids",
+              "text.self_attention_mask", "hand_decoder.embed_2d",
+              "hand_decoder.layers.0.cross_attn_s.sampling_offsets.weight", "hand_decoder.head_s.layers.2.weight"):
+        assert n in names, n
+
+
+def test_f16_storage_loads_within_half_precision(tmp_path):
+    m = random_model(2)
+    path = tmp_path / "h.safetensors"
+    export_model(m, path, fp16=True)
+    tensors, _ = read_model(path)
+    sd = m.state_dict_for_export()
+    for k, v in sd.items():
+        if v.dtype.is_floating_point:
+            torch.testing.assert_close(tensors[k], v.half().float())
+    assert load_model(path).cfg == m.cfg
+
+
+def test_truncated_file_is_a_clear_error(tmp_path):
+    path = tmp_path / "m.safetensors"
+    export_model(random_model(), path)
+    data = path.read_bytes()
+    (tmp_path / "t.safetensors").write_bytes(data[: len(data) - 100])
+    with pytest.raises(ModelFileError, match="truncated"):
+        read_model(tmp_path / "t.safetensors")
+    (tmp_path / "s.safetensors").write_bytes(data[:5])
+    with pytest.raises(ModelFileError, match="too short"):
+        read_model(tmp_path / "s.safetensors")
+
+
+def test_wrong_shape_names_the_tensor(tmp_path):
+    m = random_model()
+    sd = m.state_dict_for_export()
+    sd["transformer.decoder.layers.0.linear1.weight"] = torch.zeros(3, 5)
+    path = tmp_path / "w.safetensors"
+    write_model(path, sd, m.cfg)
+    with pytest.raises(ModelFileError, match=r"transformer\.decoder\.layers\.0\.linear1\.weight"):
+        load_model(path)
+
+
+def test_missing_tensor_and_bad_offsets_are_named(tmp_path):
+    m = random_model()
+    sd = m.state_dict_for_export()
+    del sd["hand_decoder.embed_3d"]
+    write_model(tmp_path / "a.safetensors", sd, m.cfg)
+    with pytest.raises(ModelFileError, match="missing tensor 'hand_decoder.embed_3d'"):
+        load_model(tmp_path / "a.safetensors")
+    export_model(m, tmp_path / "b.safetensors")
+    data = (tmp_path / "b.safetensors").read_bytes()
+    (hlen,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8:8 + hlen])
+    header["text.tokens"]["data_offsets"][1] += 4
+    hj = json.dumps(header).encode()
+    (tmp_path / "c.safetensors").write_bytes(struct.pack("<Q", len(hj)) + hj + data[8 + hlen:])
+    with pytest.raises(ModelFileError, match="text.tokens"):
+        read_model(tmp_path / "c.safetensors")
+
+
+def test_bad_config_is_rejected(tmp_path):
+    m = random_model()
+    cfg = dict(m.cfg)
+    cfg["hand"] = dict(cfg["hand"], scale_token="sideways")
+    write_model(tmp_path / "c.safetensors", m.state_dict_for_export(), cfg)
+    with pytest.raises(ModelFileError, match="scale_token"):
+        load_model(tmp_path / "c.safetensors")

@@ -1,0 +1,68 @@
+"""A few training steps reduce the losses on a tiny set (detector, then the hand decoder)."""
+import random
+
+import numpy as np
+import torch
+
+from scalehp_ref import train as T
+from scalehp_ref.config import get_config
+from scalehp_ref.losses import detection_loss, hand_loss, hungarian_match
+from scalehp_ref.model import ScaleHP
+from scalehp_ref.stickdata import write_dataset
+
+
+def test_hungarian_match_pairs_nearest_boxes():
+    boxes = torch.tensor([[0.2, 0.2, 0.1, 0.1], [0.7, 0.7, 0.2, 0.2], [0.5, 0.5, 0.3, 0.3]])
+    logits = torch.zeros(3, 4)
+    gt = torch.tensor([[0.71, 0.69, 0.2, 0.2], [0.21, 0.2, 0.1, 0.12]])
+    qi, gi = hungarian_match(logits, boxes, gt)
+    assert dict(zip(gi.tolist(), qi.tolist())) == {0: 1, 1: 0}
+
+
+def test_hand_loss_is_zero_at_the_ground_truth():
+    rng = np.random.default_rng(0)
+    from scalehp_ref.stickdata import random_hand
+    xyz = torch.tensor(random_hand(rng, 1.0) + np.array([0.01, -0.02, 0.5]))[None]
+    K = torch.tensor([[[300.0, 0, 63.5], [0, 300.0, 47.5], [0, 0, 1]]], dtype=torch.float64)
+    size = torch.tensor([[128.0, 96.0]], dtype=torch.float64)
+    from scalehp_ref.solver import imr_scale, project
+    uv_n = (project(K, xyz) + 0.5) / size[:, None]
+    s = imr_scale(xyz)
+    out = [{"j2d": uv_n, "j3d": (xyz - xyz[:, :1]) / s, "scale": s}] * 3
+    total, terms = hand_loss(out, uv_n, xyz, K, size, torch.tensor([0.1]), 0.03, 1)
+    assert float(total) < 1e-8, terms
+    out2 = [{"j2d": uv_n + 0.01, "j3d": (xyz - xyz[:, :1]) / s * 1.1, "scale": s * 1.2}] * 3
+    total2, terms2 = hand_loss(out2, uv_n, xyz, K, size, torch.tensor([0.1]), 0.03, 1)
+    assert all(v > 0 for v in terms2.values()), terms2
+
+
+def test_few_steps_reduce_detection_and_hand_losses(tmp_path):
+    write_dataset(str(tmp_path / "d"), 8, seed=11, size=(112, 84))
+    torch.manual_seed(0)
+    cfg = get_config("tiny")
+    model = ScaleHP(cfg)
+    data = T.Prepared(str(tmp_path / "d"), cfg["input"]["long_edge"])
+    idx = list(range(8))
+
+    def det_loss():
+        with torch.no_grad():
+            return float(detection_loss(model.detector(data.images(idx)), data.gt_boxes(idx))[0])
+    before = det_loss()
+    T.train_detector(model, data, 40, 4, 1e-3, None, log_every=1000, rng=random.Random(0))
+    after = det_loss()
+    assert after < 0.7 * before, (before, after)
+
+    mem, inst = T.build_hand_cache(model, data)
+    assert len(inst) == 8
+    b = T.hand_batch(mem, inst, list(range(8)))
+    l3 = T.loss_3d_from(cfg)
+
+    def h_loss():
+        with torch.no_grad():
+            outs = model.hand_decoder(b["q"], b["ref"], b["mem"], b["shapes"])
+            return float(hand_loss(outs, b["uv_n"], b["xyz"], b["K"], b["size"], b["area"],
+                                   cfg["hand"]["scale_prior_m"], l3)[0])
+    before = h_loss()
+    T.train_hand(model, mem, inst, 40, 8, 1e-3, None, log_every=1000, rng=random.Random(1))
+    after = h_loss()
+    assert after < 0.9 * before, (before, after)
