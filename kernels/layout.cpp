@@ -2,7 +2,8 @@
 // slice, concat and reshape of row-major tensors. Each is a strided 2-D copy
 // (shaders/copy2d.comp); the CPU reference is the same copy written plainly.
 //
-//   transpose  x[R,C] -> [C,R]
+//   transpose  x[R, ...] seen as [R,C] -> [C,R], or that result in `shape`
+//              (tokens [H·W, C] <-> maps [C, H, W] in one op)
 //   slice      x[R,C], axis 0: rows [start, start+length); axis 1: columns
 //   concat     a, b (, c, d) along axis 0 (rows) or 1 (columns) of 2-D tensors
 //   reshape    x -> shape (same element count), a copy
@@ -54,19 +55,47 @@ void as_2d(const Shape& s, int64_t* rows, int64_t* cols) {
 
 // ---- transpose
 
+Shape parse_shape(const std::string& text) {
+  Shape s;
+  std::stringstream in(text);
+  std::string part;
+  while (std::getline(in, part, ',')) {
+    size_t used = 0;
+    int64_t v = -1;
+    try {
+      v = std::stoll(part, &used);
+    } catch (...) {
+      used = 0;
+    }
+    if (used == 0 || used != part.size() || v < 0) throw InputError("reshape: shape=" + text + " is not a list of sizes");
+    s.push_back(v);
+  }
+  if (s.empty()) throw InputError("reshape: shape is empty");
+  return s;
+}
+
+
 Copy2d transpose_copy(const Shape& x) {
-  const int64_t R = x[0], C = x[1];
+  const int64_t R = x[0], C = numel(x) / x[0];
   return {C, R, 0, 1, C, 0, R};  // y[c, r] = x[r, c]
 }
 
 OpDef make_transpose() {
   OpDef d;
   d.name = "transpose";
-  d.summary = "y[c,r] = x[r,c] of a 2-D tensor";
-  d.inputs = {{"x", "R,C"}};
-  d.infer = [](const std::vector<Shape>& in, const Attrs&) {
-    if (in[0].size() != 2) shape_error(*find_op("transpose"), 0, in[0], "[R,C]");
-    return std::vector<Shape>{{in[0][1], in[0][0]}};
+  d.summary = "y[c,r] = x[r,c] of x seen as [R, C] (C = the product of the trailing dims)";
+  d.inputs = {{"x", "R,..."}};
+  d.attrs = {{"shape", "auto", "output shape, or auto for [C,R]; same element count"}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs& at) {
+    const OpDef& def = *find_op("transpose");
+    if (in[0].size() < 2 || in[0][0] == 0) shape_error(def, 0, in[0], "[R, ...] with R > 0");
+    Shape y = {numel(in[0]) / in[0][0], in[0][0]};
+    if (at.str("shape") != "auto") {
+      Shape want = parse_shape(at.str("shape"));
+      if (numel(want) != numel(y)) shape_error(def, 0, in[0], "as many elements as " + shape_str(want));
+      y = want;
+    }
+    return std::vector<Shape>{y};
   };
   d.cpu = [](CpuArgs& a) { copy_cpu(transpose_copy(a.in[0]->shape), a.in[0]->f32(), a.out[0]->f32()); };
   d.vulkan = [](VulkanArgs& a) { copy_vulkan(a, transpose_copy(a.in[0].shape), a.in[0], a.out[0]); };
@@ -161,25 +190,6 @@ OpDef make_concat() {
 }
 
 // ---- reshape
-
-Shape parse_shape(const std::string& text) {
-  Shape s;
-  std::stringstream in(text);
-  std::string part;
-  while (std::getline(in, part, ',')) {
-    size_t used = 0;
-    int64_t v = -1;
-    try {
-      v = std::stoll(part, &used);
-    } catch (...) {
-      used = 0;
-    }
-    if (used == 0 || used != part.size() || v < 0) throw InputError("reshape: shape=" + text + " is not a list of sizes");
-    s.push_back(v);
-  }
-  if (s.empty()) throw InputError("reshape: shape is empty");
-  return s;
-}
 
 OpDef make_reshape() {
   OpDef d;

@@ -22,6 +22,11 @@ TEST(Layout, TransposeMatchesReference) {
   const auto y = reference("transpose", {iota({2, 3})}, {});
   EXPECT_EQ(y[0].shape, (Shape{3, 2}));
   EXPECT_EQ(values(y[0]), (std::vector<float>{0, 3, 1, 4, 2, 5}));
+  // Tokens [H·W, C] to a map [C, H, W] and back.
+  EXPECT_TRUE(parity("transpose", {{{35, 6}}, {{"shape", "6,5,7"}}}, 0.0));
+  EXPECT_TRUE(parity("transpose", {{{6, 5, 7}}}, 0.0));
+  const auto m = reference("transpose", {iota({2, 1, 3})}, {{"shape", "3,2"}});
+  EXPECT_EQ(values(m[0]), (std::vector<float>{0, 3, 1, 4, 2, 5}));
 }
 
 TEST(Layout, SliceMatchesReference) {
