@@ -1,0 +1,50 @@
+#pragma once
+// The detector of SPEC §3 as graphs, in the order of the SPEC:
+//
+//   encoder graph:  image -> swin_stage × 4 -> input_projection -> encoder_layer × N
+//                   -> the query-selection heads (enc_output, contrastive logits,
+//                      proposal boxes) for every image token
+//   (CPU)           top-num_queries over the tokens' best text logit
+//   decoder graph:  the selected reference boxes -> decoder_layer × N, each with
+//                   its box refinement and contrastive logits
+//   (CPU)           score filter + NMS (engine/detection_filter.h)
+//
+// Top-k and the filter run on the CPU between graph runs: they produce index
+// lists that decide the shape of what follows (which tokens, how many hands),
+// their inputs are a few kilobytes, and a sort over ≤ 30k scores costs well under
+// a millisecond, far less than one more submit-and-wait on the device.
+#include <array>
+#include <vector>
+
+#include "graph.h"
+#include "model.h"
+
+namespace scalehp {
+
+// Sizes of the feature maps for one input size.
+struct DetectorLevels {
+  int input_h = 0, input_w = 0;                    // network input
+  std::vector<std::array<int, 2>> stage_hw;        // Swin stages (H, W)
+  std::vector<std::array<int, 2>> hw;              // the feature levels (H, W)
+  int tokens() const;                              // S = Σ H·W
+};
+
+DetectorLevels detector_levels(const ModelConfig& c, int input_h, int input_w);
+
+// Inputs: "input" [3, H, W]. Kept outputs: "memory" [S, d], "text" [T, d],
+// "enc_logits" [S, T], "enc_coord_unsig" [S, 4] (proposal + box head, logit
+// space). Intermediates carry the golden-file names (enc_src, enc_layer0_memory, ...).
+Graph build_encoder_graph(const Model& m, const DetectorLevels& levels);
+
+// The number of queries for this input (num_queries, or all tokens if fewer).
+int decoder_queries(const ModelConfig& c, const DetectorLevels& levels);
+
+// Inputs: "memory" [S, d], "text" [T, d], "reference" [Q, 4] (sigmoid of the
+// selected boxes). Kept outputs per layer i: dec_layer{i}_hidden [Q, d],
+// dec_layer{i}_boxes [Q, 4], dec_layer{i}_logits [Q, T].
+Graph build_decoder_graph(const Model& m, const DetectorLevels& levels);
+
+// The level shapes as the int32 [L, 2] tensor msdeform_sample reads.
+HostTensor level_shapes_tensor(const DetectorLevels& levels);
+
+}  // namespace scalehp

@@ -1,0 +1,174 @@
+// The hand decoder graph (SPEC §5), layer by layer as the SPEC states it.
+#include "hand_decoder.h"
+
+#include <cstring>
+
+#include "error.h"
+#include "model_builder.h"
+
+namespace scalehp {
+namespace {
+
+const std::string kHand = "hand_decoder";
+
+struct Stream {
+  std::string tag;  // "s", "2d", "3d": the weight-name suffix
+  int first, rows;  // row block in the token layout
+};
+
+std::vector<Stream> streams(const HandTokenLayout& t) {
+  std::vector<Stream> s;
+  if (t.scale_token) s.push_back({"s", 0, t.K});
+  s.push_back({"2d", t.joint2d_row(0, 0), t.K * t.joints});
+  s.push_back({"3d", t.joint3d_row(0, 0), t.K * t.joints});
+  return s;
+}
+
+// Self-attention mask: tokens of different hands never see each other; the
+// one-way variants block the scale token's row or column inside a hand.
+HostTensor self_attention_mask(const HandTokenLayout& t, ScaleToken variant) {
+  const int R = t.rows();
+  std::vector<int> hand(static_cast<size_t>(R), 0), is_scale(static_cast<size_t>(R), 0);
+  for (int k = 0; k < t.K; ++k) {
+    if (t.scale_token) hand[size_t(t.scale_row(k))] = k, is_scale[size_t(t.scale_row(k))] = 1;
+    for (int j = 0; j < t.joints; ++j) hand[size_t(t.joint2d_row(k, j))] = hand[size_t(t.joint3d_row(k, j))] = k;
+  }
+  HostTensor m({R, R});
+  for (int q = 0; q < R; ++q)
+    for (int k = 0; k < R; ++k) {
+      bool blocked = hand[size_t(q)] != hand[size_t(k)];
+      // scale_sees_joints: joints do not attend to the scale token.
+      if (variant == ScaleToken::scale_sees_joints && !is_scale[size_t(q)] && is_scale[size_t(k)]) blocked = true;
+      // joints_see_scale: the scale token attends only to itself.
+      if (variant == ScaleToken::joints_see_scale && is_scale[size_t(q)] && q != k) blocked = true;
+      m.f32()[int64_t(q) * R + k] = blocked ? kBlocked : 0.f;
+    }
+  return m;
+}
+
+// One hand-decoder layer: positional embedding of every token's 4-d reference,
+// global self-attention, then per stream deformable cross-attention, FFN and
+// the refinement of the reference centre.
+void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref_xy, TensorId ref_wh, TensorId memory,
+                        TensorId shapes, TensorId mask, const std::string& p, const HandTokenLayout& t,
+                        const ModelConfig& c, const std::string& out) {
+  const int d = c.hidden_dim, heads = c.hand.num_heads;
+  const TensorId ref4 = b.concat({ref_xy, ref_wh}, 1, p + ".reference");
+  const TensorId sine =
+      b.op("pos_sine_boxes", {ref4}, {{"feats", std::to_string(d / 2)}, {"temperature", "10000"}}, p + ".sine");
+  const TensorId pos = b.mlp(sine, kHand + ".ref_point_head", 2 * d, d, d, 2);
+  const TensorId q = b.add(x, pos, p + ".query");
+  x = b.layernorm(b.mha(q, q, x, p + ".self_attn", d, heads, mask), p + ".norm_sa", d, x);
+  std::vector<TensorId> tokens, refs;
+  for (const Stream& s : streams(t)) {
+    const std::string sp = p + "." + s.tag;
+    const TensorId xs = b.rows(x, s.first, s.rows, sp + ".tokens");
+    const TensorId qs = b.add(xs, b.rows(pos, s.first, s.rows, sp + ".pos"), sp + ".query");
+    const TensorId r4 = b.op("reshape", {b.rows(ref4, s.first, s.rows, sp + ".ref4")},
+                             {{"shape", std::to_string(s.rows) + ",1,4"}}, sp + ".reference");
+    const TensorId ca = b.msdeform(qs, r4, memory, shapes, p + ".cross_attn_" + s.tag, d, c.num_feature_levels,
+                                   heads, c.hand.n_points);
+    TensorId y = b.layernorm(ca, p + ".norm_ca_" + s.tag, d, xs);
+    const std::string f = p + ".ffn_" + s.tag;
+    y = b.ffn(y, f + ".linear1", f + ".linear2", f + ".norm", d, c.hand.dim_feedforward);
+    // xy <- sigmoid(inverse_sigmoid(xy) + FFN_R(Q)); w, h stay those of R̃.
+    const TensorId inv = b.op("inverse_sigmoid", {b.rows(ref_xy, s.first, s.rows, sp + ".ref_xy")}, {}, sp + ".ref_logit");
+    const TensorId step = b.mlp(y, p + ".ref_" + s.tag, d, d, 2, 2);
+    refs.push_back(b.op("sigmoid", {b.add(inv, step, sp + ".new_ref_logit")}, {}, sp + ".new_ref"));
+    tokens.push_back(y);
+  }
+  x = b.concat(tokens, 0, out + "_tokens");
+  ref_xy = b.concat(refs, 0, out + "_ref_xy");
+  b.g.keep(x);
+  b.g.keep(ref_xy);
+}
+
+// The heads of the last layer: J2D relative to the refined 2D references, J3D
+// per joint, and the metric scale s = s0 · exp(FFN_s(q_s)).
+void hand_heads(ModelBuilder& b, TensorId x, TensorId ref_xy, TensorId instances, const HandTokenLayout& t,
+                const ModelConfig& c) {
+  const int d = c.hidden_dim, n = t.K * t.joints;
+  const TensorId q2d = b.rows(x, t.joint2d_row(0, 0), n, "hand_q2d");
+  const TensorId q3d = b.rows(x, t.joint3d_row(0, 0), n, "hand_q3d");
+  const TensorId inv = b.op("inverse_sigmoid", {b.rows(ref_xy, t.joint2d_row(0, 0), n, "hand_ref2d")}, {},
+                            "hand_ref2d_logit");
+  const TensorId j2d = b.op("sigmoid", {b.add(inv, b.mlp(q2d, kHand + ".head_2d", d, d, 2, 3), "hand_j2d_logit")}, {},
+                            "hand_j2d");
+  const TensorId j3d = b.mlp(q3d, kHand + ".head_3d", d, d, 3, 3, "hand_j3d");
+  b.g.keep(j2d);
+  b.g.keep(j3d);
+  if (c.hand.scale_token == ScaleToken::none) return;
+  TensorId feature = kNoTensor;
+  if (t.scale_token) feature = b.rows(x, t.scale_row(0), t.K, "hand_qs");
+  else feature = b.mlp(instances, kHand + ".scale_mlp", d, d, d, 2);  // independent: an MLP on Q̃
+  const TensorId e = b.op("exp", {b.mlp(feature, kHand + ".head_s", d, d, 1, 3)}, {}, "hand_scale_ratio");
+  const TensorId s0 = b.constant("scale_prior", host_tensor({1}, {float(c.hand.scale_prior_m)}));
+  b.g.keep(b.op("mul", {e, s0}, {}, "hand_scale"));
+}
+
+}  // namespace
+
+HandTokenLayout hand_token_layout(const ModelConfig& c, int K) {
+  HandTokenLayout t;
+  t.K = K;
+  t.scale_token = c.hand.has_scale_token();
+  t.joints = c.hand.num_joints;
+  return t;
+}
+
+Graph build_hand_decoder_graph(const Model& m, const DetectorLevels& lv, int K) {
+  if (K <= 0) throw Error("hand decoder: needs at least one hand");
+  const ModelConfig& c = m.config();
+  const int d = c.hidden_dim;
+  const HandTokenLayout t = hand_token_layout(c, K);
+  Graph g;
+  ModelBuilder b(g, m);
+  const TensorId memory = g.input("memory", {lv.tokens(), d});
+  TensorId x = g.input("tokens", {t.rows(), d});
+  TensorId ref_xy = g.input("ref_xy", {t.rows(), 2});
+  const TensorId ref_wh = g.input("ref_wh", {t.rows(), 2});
+  const TensorId instances =
+      c.hand.scale_token == ScaleToken::independent ? g.input("instances", {K, d}) : kNoTensor;
+  const TensorId shapes = b.constant("level_shapes", level_shapes_tensor(lv));
+  const TensorId mask = b.constant("hand_attention_mask", self_attention_mask(t, c.hand.scale_token));
+  // The joint embeddings are part of the architecture; the tokens they build
+  // arrive as the "tokens" input (hand_decoder_inputs).
+  m.weight(kHand + ".embed_2d", {t.joints, d});
+  m.weight(kHand + ".embed_3d", {t.joints, d});
+  for (int i = 0; i < c.hand.layers; ++i)
+    hand_decoder_layer(b, x, ref_xy, ref_wh, memory, shapes, mask, kHand + ".layers." + std::to_string(i), t, c,
+                       "hand_layer" + std::to_string(i));
+  hand_heads(b, x, ref_xy, instances, t, c);
+  return g;
+}
+
+HandDecoderInputs hand_decoder_inputs(const Model& m, const HostTensor& instances, const HostTensor& boxes) {
+  const ModelConfig& c = m.config();
+  const int d = c.hidden_dim, K = int(instances.dim(0));
+  const HandTokenLayout t = hand_token_layout(c, K);
+  const HostTensor e2d = m.weight(kHand + ".embed_2d", {t.joints, d});
+  const HostTensor e3d = m.weight(kHand + ".embed_3d", {t.joints, d});
+  HandDecoderInputs in;
+  in.tokens = HostTensor({t.rows(), d});
+  in.ref_xy = HostTensor({t.rows(), 2});
+  in.ref_wh = HostTensor({t.rows(), 2});
+  in.instances = instances;
+  auto put = [&](int row, int k, const float* embed) {
+    for (int j = 0; j < d; ++j)
+      in.tokens.f32()[int64_t(row) * d + j] = instances.f32()[int64_t(k) * d + j] + (embed ? embed[j] : 0.f);
+    for (int j = 0; j < 2; ++j) {
+      in.ref_xy.f32()[row * 2 + j] = boxes.f32()[k * 4 + j];
+      in.ref_wh.f32()[row * 2 + j] = boxes.f32()[k * 4 + 2 + j];
+    }
+  };
+  for (int k = 0; k < K; ++k) {
+    if (t.scale_token) put(t.scale_row(k), k, nullptr);
+    for (int j = 0; j < t.joints; ++j) {
+      put(t.joint2d_row(k, j), k, e2d.f32() + int64_t(j) * d);
+      put(t.joint3d_row(k, j), k, e3d.f32() + int64_t(j) * d);
+    }
+  }
+  return in;
+}
+
+}  // namespace scalehp

@@ -1,0 +1,70 @@
+#pragma once
+// The vocabulary the model graphs are written in: weights by checkpoint name,
+// and the layers of the public Grounding DINO / ScaleHP code (Linear, LayerNorm,
+// an MLP, nn.MultiheadAttention, MSDeformAttn, the post-norm FFN) as graph nodes.
+// Every tensor is 2-D row-major [tokens, channels] unless said otherwise.
+#include <map>
+#include <string>
+#include <vector>
+
+#include "graph.h"
+#include "model.h"
+
+namespace scalehp {
+
+class ModelBuilder {
+ public:
+  ModelBuilder(Graph& g, const Model& m) : g(g), m(m) {}
+
+  Graph& g;
+  const Model& m;
+
+  // The weight `name` of the model file with this shape, added once.
+  TensorId w(const std::string& name, const Shape& shape);
+  // A tensor computed on the host at build time (positions, masks, slices of
+  // weights), added once under `name`.
+  TensorId constant(const std::string& name, HostTensor value);
+
+  // A node named `name`; a name used before gets "#2", "#3", ... (a head
+  // shared across layers appears once per use).
+  TensorId op(const std::string& op, const std::vector<TensorId>& in, const Attrs& attrs, const std::string& name);
+  TensorId add(TensorId a, TensorId b, const std::string& name) { return op("add", {a, b}, {}, name); }
+
+  // nn.Linear `prefix` (in -> out); `act` none|relu|gelu; `residual` added after.
+  TensorId linear(TensorId x, const std::string& prefix, int in, int out, const std::string& act = "none",
+                  TensorId residual = kNoTensor, bool bias = true, const std::string& name = "");
+  // nn.LayerNorm `prefix` over `dim` of x (+ residual first).
+  TensorId layernorm(TensorId x, const std::string& prefix, int dim, TensorId residual = kNoTensor,
+                     const std::string& name = "");
+  // The MLP of Grounding DINO: `layers` linears `prefix`.layers.N with ReLU between.
+  TensorId mlp(TensorId x, const std::string& prefix, int in, int hidden, int out, int layers,
+               const std::string& name = "");
+  // nn.MultiheadAttention `prefix` (packed in_proj_weight split into q, k, v).
+  // `mask` [Lq, Lk] is additive (0 or -1e9), or kNoTensor.
+  TensorId mha(TensorId q, TensorId k, TensorId v, const std::string& prefix, int d, int heads,
+               TensorId mask = kNoTensor);
+  // MSDeformAttn `prefix`: query [Lq, d], reference [Lq, 1 or L, 2 or 4],
+  // value input [S, d], level shapes [L, 2] int32.
+  TensorId msdeform(TensorId query, TensorId reference, TensorId input, TensorId shapes, const std::string& prefix,
+                    int d, int levels, int heads, int points);
+  // Post-norm FFN: norm(x + linear2(relu(linear1(x)))).
+  TensorId ffn(TensorId x, const std::string& linear1, const std::string& linear2, const std::string& norm, int d,
+               int hidden, const std::string& name = "");
+  // Rows [start, start+length) of a 2-D tensor.
+  TensorId rows(TensorId x, int64_t start, int64_t length, const std::string& name);
+  // 2-D tensors stacked along rows (axis 0) or columns (axis 1).
+  TensorId concat(const std::vector<TensorId>& parts, int axis, const std::string& name);
+
+ private:
+  std::map<std::string, int> uses_;
+};
+
+// Float tensors made on the host.
+HostTensor host_tensor(const Shape& shape, const std::vector<float>& values);
+// Rows [r0, r0+n) of a 2-D float tensor.
+HostTensor host_rows(const HostTensor& t, int64_t r0, int64_t n);
+
+// Additive masks hold this for "blocked" (PyTorch uses -inf; exp() of either is 0).
+constexpr float kBlocked = -1e9f;
+
+}  // namespace scalehp

@@ -1,0 +1,333 @@
+#include "scalehp.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstring>
+
+#include "backend_cpu.h"
+#include "backend_vulkan.h"
+#include "detection_filter.h"
+#include "error.h"
+#include "hand_decoder.h"
+#include "solver.h"
+#include "topk.h"
+#include "vk_context.h"
+
+namespace scalehp {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+double ms_since(Clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+}
+
+float sigmoid(float x) { return 1.f / (1.f + std::exp(-x)); }
+
+bool is_backbone_node(const std::string& name) {
+  return name.rfind("backbone", 0) == 0 || name.rfind("input_proj", 0) == 0 || name.rfind("enc_src", 0) == 0;
+}
+
+}  // namespace
+
+std::string choose_backend(const std::string& backend, const std::string& device, std::string* reason) {
+  if (backend == "cpu") {
+    *reason = "asked for";
+    return "";
+  }
+  if (backend != "vulkan" && backend != "auto")
+    throw InputError("--backend must be vulkan, cpu or auto, got '" + backend + "'");
+  std::vector<DeviceInfo> devices;
+  std::string failure;
+  try {
+    devices = list_devices();
+  } catch (const std::exception& e) {
+    failure = e.what();
+  }
+  if (devices.empty()) {
+    const std::string why = "no Vulkan device" + (failure.empty() ? std::string() : " (" + failure + ")");
+    if (backend == "vulkan") throw InputError(why + "; run with --backend cpu");
+    *reason = why + ", using the CPU backend";
+    return "";
+  }
+  if (backend == "vulkan") {
+    *reason = "asked for";
+    return device;
+  }
+  if (!device.empty()) {
+    *reason = "device '" + device + "' asked for";
+    return device;
+  }
+  for (const DeviceInfo& d : devices)
+    if (d.type != "cpu") {
+      *reason = "auto: a " + d.type + " GPU";
+      return std::to_string(d.index);
+    }
+  *reason = "auto: the only Vulkan device (" + devices[0].name +
+            ") is a CPU implementation, and the CPU backend is faster there";
+  return "";
+}
+
+struct Engine::Stage {
+  Graph graph;
+  std::unique_ptr<Backend> backend;
+  CpuBackend* cpu = nullptr;
+  VulkanBackend* vulkan = nullptr;
+};
+
+Engine::Engine(std::shared_ptr<const Model> model, const EngineOptions& options)
+    : model_(std::move(model)), options_(options) {
+  std::string reason;
+  const bool vulkan_device =
+      options.backend != "cpu" && (options.backend == "vulkan" || !choose_backend(options.backend, options.device,
+                                                                                   &reason).empty());
+  if (options.backend == "vulkan") choose_backend("vulkan", options.device, &reason);
+  if (vulkan_device) {
+    ContextOptions co;
+    co.device = options.backend == "auto" ? choose_backend("auto", options.device, &reason) : options.device;
+    ctx_ = std::make_unique<Context>(co);
+    description_ = "vulkan (" + ctx_->info().name + ", " + ctx_->info().driver + "; " + reason + ")";
+  } else {
+    description_ = "cpu (Eigen; " + reason + ")";
+  }
+}
+
+Engine::~Engine() = default;
+
+Engine::Stage& Engine::stage(std::unique_ptr<Stage>& slot, Graph graph) {
+  slot = std::make_unique<Stage>();
+  slot->graph = std::move(graph);
+  if (ctx_) {
+    VulkanOptions vo;
+    vo.keep_all = options_.keep_all;
+    vo.timestamps = options_.timestamps;
+    auto vb = std::make_unique<VulkanBackend>(*ctx_, slot->graph, vo);
+    slot->vulkan = vb.get();
+    slot->backend = std::move(vb);
+  } else {
+    auto cb = std::make_unique<CpuBackend>(slot->graph);
+    slot->cpu = cb.get();
+    slot->backend = std::move(cb);
+  }
+  return *slot;
+}
+
+void Engine::prepare(int h, int w) {
+  if (encoder_ && levels_.input_h == h && levels_.input_w == w) return;
+  levels_ = detector_levels(model_->config(), h, w);
+  hands_.clear();
+  encoder_.reset();
+  decoder_.reset();
+  stage(encoder_, build_encoder_graph(*model_, levels_));
+  stage(decoder_, build_decoder_graph(*model_, levels_));
+}
+
+Engine::Stage& Engine::hand_stage(int K) {
+  std::unique_ptr<Stage>& slot = hands_[K];
+  if (!slot) stage(slot, build_hand_decoder_graph(*model_, levels_, K));
+  return *slot;
+}
+
+std::vector<HandResult> Engine::run(const RgbImage& image, const Intrinsics<double>& K) {
+  check_intrinsics(K, image.width, image.height, "--K");
+  const auto t0 = Clock::now();
+  const NetworkInput in = preprocess(image, model_->config().long_edge);
+  const double pre = ms_since(t0);
+  std::vector<HandResult> hands = run(in, image.width, image.height, K);
+  times_.preprocess = pre;
+  return hands;
+}
+
+std::vector<HandResult> Engine::run(const NetworkInput& in, int width, int height,
+                                    const Intrinsics<double>& intrinsics) {
+  check_intrinsics(intrinsics, width, height, "--K");
+  const ModelConfig& c = model_->config();
+  const int d = c.hidden_dim, T = c.text.num_tokens;
+  times_ = {};
+  host_.clear();
+  prepare(in.height, in.width);
+  const std::string last_enc = std::to_string(c.enc_layers - 1), last_dec = std::to_string(c.dec_layers - 1);
+
+  // Encoder graph: backbone, input projection, encoder layers, selection heads.
+  auto t = Clock::now();
+  HostTensor image({3, in.height, in.width});
+  std::memcpy(image.f32(), in.chw.data(), in.chw.size() * sizeof(float));
+  encoder_->backend->set_input("input", image);
+  encoder_->backend->run();
+  const HostTensor memory = encoder_->backend->read("enc_layer" + last_enc + "_memory");
+  const HostTensor text = encoder_->backend->read("enc_layer" + last_enc + "_text");
+  const HostTensor logits = encoder_->backend->read("enc_logits");
+  const HostTensor coord = encoder_->backend->read("enc_coord_unsig");
+  times_.encoder_graph = ms_since(t);
+  if (encoder_->cpu) {
+    for (size_t i = 0; i < encoder_->graph.nodes().size(); ++i)
+      if (is_backbone_node(encoder_->graph.nodes()[i].name)) times_.backbone += encoder_->cpu->node_ms()[i];
+  } else if (options_.timestamps) {
+    for (const auto& [label, ms] : encoder_->vulkan->timings())
+      if (is_backbone_node(label)) times_.backbone += ms;
+  }
+
+  // Query selection (CPU): the tokens whose best text logit is highest.
+  t = Clock::now();
+  const int S = levels_.tokens(), Q = decoder_queries(c, levels_);
+  std::vector<float> best(static_cast<size_t>(S));
+  for (int s = 0; s < S; ++s) best[size_t(s)] = *std::max_element(logits.f32() + s * T, logits.f32() + (s + 1) * T);
+  const std::vector<int> top = topk_indices(best.data(), S, Q);
+  HostTensor reference({Q, 4}), top_t({Q}, DType::I32);
+  for (int q = 0; q < Q; ++q) {
+    top_t.i32()[q] = top[size_t(q)];
+    for (int j = 0; j < 4; ++j) reference.f32()[q * 4 + j] = sigmoid(coord.f32()[top[size_t(q)] * 4 + j]);
+  }
+  host_["topk_indices"] = top_t;
+  host_["dec_reference"] = reference;
+  times_.query_selection = ms_since(t);
+
+  // Decoder graph.
+  t = Clock::now();
+  decoder_->backend->set_input("memory", memory);
+  decoder_->backend->set_input("text", text);
+  decoder_->backend->set_input("reference", reference);
+  decoder_->backend->run();
+  const HostTensor hidden = decoder_->backend->read("dec_layer" + last_dec + "_hidden");
+  const HostTensor boxes = decoder_->backend->read("dec_layer" + last_dec + "_boxes");
+  const HostTensor dec_logits = decoder_->backend->read("dec_layer" + last_dec + "_logits");
+  times_.decoder = ms_since(t);
+
+  // Score filter + NMS (CPU).
+  t = Clock::now();
+  std::vector<float> scores(static_cast<size_t>(Q));
+  std::vector<BoxXYXY> xyxy(static_cast<size_t>(Q));
+  for (int q = 0; q < Q; ++q) {
+    float s = 0;
+    for (int j = 0; j < T; ++j) s = std::max(s, sigmoid(dec_logits.f32()[q * T + j]));
+    scores[size_t(q)] = s;
+    const float* b = boxes.f32() + q * 4;
+    xyxy[size_t(q)] = cxcywh_to_xyxy({b[0], b[1], b[2], b[3]});
+  }
+  const std::vector<int> kept =
+      filter_detections(scores, xyxy, float(c.box_threshold), float(c.nms_iou), c.max_hands);
+  HostTensor kept_t({int64_t(kept.size())}, DType::I32);
+  for (size_t i = 0; i < kept.size(); ++i) kept_t.i32()[i] = kept[i];
+  host_["kept_indices"] = kept_t;
+  times_.filter = ms_since(t);
+  last_K_ = int(kept.size());
+  if (kept.empty()) return {};
+
+  // Hand decoder graph, batched over the K kept hands.
+  t = Clock::now();
+  const int K = int(kept.size()), J = c.hand.num_joints;
+  HostTensor instances({K, d}), kept_boxes({K, 4});
+  for (int k = 0; k < K; ++k) {
+    std::memcpy(instances.f32() + k * d, hidden.f32() + int64_t(kept[size_t(k)]) * d, size_t(d) * 4);
+    std::memcpy(kept_boxes.f32() + k * 4, boxes.f32() + kept[size_t(k)] * 4, 16);
+  }
+  const HandDecoderInputs hin = hand_decoder_inputs(*model_, instances, kept_boxes);
+  Stage& hs = hand_stage(K);
+  hs.backend->set_input("memory", memory);
+  hs.backend->set_input("tokens", hin.tokens);
+  hs.backend->set_input("ref_xy", hin.ref_xy);
+  hs.backend->set_input("ref_wh", hin.ref_wh);
+  if (hs.graph.has("instances") && hs.graph.tensor(hs.graph.find("instances")).kind == GraphTensor::Input)
+    hs.backend->set_input("instances", hin.instances);
+  hs.backend->run();
+  const HostTensor j2d = hs.backend->read("hand_j2d");
+  const HostTensor j3d = hs.backend->read("hand_j3d");
+  HostTensor scale({K, 1});
+  if (hs.graph.has("hand_scale")) scale = hs.backend->read("hand_scale");
+  else scale.fill(float(c.hand.scale_prior_m));  // variant `none`: the prior
+  times_.hand_decoder = ms_since(t);
+
+  // Metric solver (CPU, double), per hand.
+  t = Clock::now();
+  std::vector<SolverInput<double>> inputs(static_cast<size_t>(K));
+  std::vector<HandResult> hands(static_cast<size_t>(K));
+  for (int k = 0; k < K; ++k) {
+    SolverInput<double>& si = inputs[size_t(k)];
+    HandResult& h = hands[size_t(k)];
+    const float* j3 = j3d.f32() + int64_t(k) * J * 3;
+    for (int j = 0; j < J; ++j) {
+      // Normalized coordinates span pixel edges: u = x·W − 0.5 in the original image.
+      const float* j2 = j2d.f32() + (int64_t(k) * J + j) * 2;
+      si.joints_2d(j, 0) = h.joints_2d[size_t(j)][0] = double(j2[0] * float(width) - 0.5f);
+      si.joints_2d(j, 1) = h.joints_2d[size_t(j)][1] = double(j2[1] * float(height) - 0.5f);
+      for (int a = 0; a < 3; ++a)  // root-subtracted so that joint 0 is exactly 0
+        si.joints_rel(j, a) = h.joints_rel[size_t(j)][size_t(a)] = double(j3[j * 3 + a] - j3[a]);
+    }
+    si.scale = h.scale = double(scale.f32()[k]);
+    h.score = scores[size_t(kept[size_t(k)])];
+    const BoxXYXY& b = xyxy[size_t(kept[size_t(k)])];
+    h.box = {double(b[0]) * width - 0.5, double(b[1]) * height - 0.5, double(b[2]) * width - 0.5,
+             double(b[3]) * height - 0.5};
+  }
+  const std::vector<SolverOutput<double>> solved = solve_hands(intrinsics, inputs);
+  for (int k = 0; k < K; ++k) {
+    const SolverOutput<double>& o = solved[size_t(k)];
+    HandResult& h = hands[size_t(k)];
+    h.degenerate = o.degenerate;
+    for (int a = 0; a < 3; ++a) h.root_cam[size_t(a)] = o.root_cam[a];
+    for (int j = 0; j < J; ++j)
+      for (int a = 0; a < 3; ++a) h.joints_cam[size_t(j)][size_t(a)] = o.joints_cam(j, a);
+  }
+  times_.solver = ms_since(t);
+  return hands;
+}
+
+bool Engine::has_tensor(const std::string& name) const {
+  if (host_.count(name)) return true;
+  for (const Stage* s : {encoder_.get(), decoder_.get()})
+    if (s && s->graph.has(name)) return true;
+  auto it = hands_.find(last_K_);
+  return it != hands_.end() && it->second->graph.has(name);
+}
+
+HostTensor Engine::tensor(const std::string& name) {
+  if (auto it = host_.find(name); it != host_.end()) return it->second;
+  for (Stage* s : {encoder_.get(), decoder_.get()})
+    if (s && s->graph.has(name)) return s->backend->read(name);
+  auto it = hands_.find(last_K_);
+  if (it != hands_.end() && it->second->graph.has(name)) return it->second->backend->read(name);
+  throw Error("no tensor '" + name + "' in the last run");
+}
+
+std::vector<std::string> Engine::stage_tensor_names() const {
+  const ModelConfig& c = model_->config();
+  std::vector<std::string> n = {"input"};
+  for (size_t k = 0; k < c.backbone.out_indices.size(); ++k) n.push_back("backbone_out" + std::to_string(k));
+  n.push_back("enc_src");
+  for (int i = 0; i < c.enc_layers; ++i) {
+    n.push_back("enc_layer" + std::to_string(i) + "_text");
+    n.push_back("enc_layer" + std::to_string(i) + "_memory");
+  }
+  for (const char* s : {"enc_output_memory", "enc_logits", "enc_coord_unsig", "topk_indices"}) n.push_back(s);
+  for (int i = 0; i < c.dec_layers; ++i)
+    for (const char* s : {"_hidden", "_boxes", "_logits"}) n.push_back("dec_layer" + std::to_string(i) + s);
+  n.push_back("kept_indices");
+  if (last_K_ > 0) {
+    for (int i = 0; i < c.hand.layers; ++i)
+      for (const char* s : {"_tokens", "_ref_xy"}) n.push_back("hand_layer" + std::to_string(i) + s);
+    n.push_back("hand_j2d");
+    n.push_back("hand_j3d");
+    if (c.hand.scale_token != ScaleToken::none) n.push_back("hand_scale");
+  }
+  return n;
+}
+
+uint64_t Engine::device_weight_bytes() const {
+  uint64_t n = 0;
+  for (const Stage* s : {encoder_.get(), decoder_.get()})
+    if (s && s->vulkan) n += s->vulkan->weight_bytes();
+  for (const auto& [k, s] : hands_)
+    if (s->vulkan) n += s->vulkan->weight_bytes();
+  return n;
+}
+
+uint64_t Engine::device_activation_bytes() const {
+  uint64_t n = 0;
+  for (const Stage* s : {encoder_.get(), decoder_.get()})
+    if (s && s->vulkan) n += s->vulkan->peak_activation_bytes();
+  for (const auto& [k, s] : hands_)
+    if (s->vulkan) n += s->vulkan->peak_activation_bytes();
+  return n;
+}
+
+}  // namespace scalehp

@@ -1,0 +1,105 @@
+#pragma once
+// The embeddable ScaleHP engine: load a model once, run many images.
+//
+//   #include "scalehp.h"
+//   auto model = scalehp::Model::load("models/scalehp-small.safetensors");
+//   scalehp::Engine engine(model, {"auto"});            // or "vulkan", "cpu"
+//   scalehp::RgbImage image = scalehp::load_image("hand.jpg");
+//   std::vector<scalehp::HandResult> hands = engine.run(image, {fx, fy, cx, cy});
+//
+// The pipeline of SPEC §1: preprocess → encoder graph → top-k (CPU) →
+// decoder graph → score filter + NMS (CPU) → hand-decoder graph batched over
+// the K kept hands → the analytic metric solver (CPU, Eigen, double).
+// Graphs are built per input size and per K and reused while those repeat.
+// An Engine is not thread-safe; use one per thread (they can share a Model).
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "detector.h"
+#include "hand_result.h"
+#include "image.h"
+#include "model.h"
+
+namespace scalehp {
+
+class Context;
+class Backend;
+
+struct EngineOptions {
+  // "vulkan", "cpu", or "auto": a Vulkan GPU when there is one, else the CPU
+  // backend (also when the only Vulkan device is a CPU implementation such as
+  // llvmpipe, which the CPU backend outruns).
+  std::string backend = "auto";
+  std::string device;        // Vulkan device index or name substring (default: $SCALEHP_DEVICE, else best)
+  bool keep_all = false;     // Vulkan: no activation reuse, so every tensor can be read (parity)
+  bool timestamps = false;   // Vulkan: time every dispatch (bench)
+};
+
+// Milliseconds of the stages of the last run. The backbone/encoder split and
+// the per-node times come from the backends' own timers.
+struct StageTimes {
+  double preprocess = 0, encoder_graph = 0, query_selection = 0, decoder = 0, filter = 0, hand_decoder = 0,
+         solver = 0;
+  double backbone = 0;  // the part of encoder_graph spent in the backbone and input projection
+  double total() const {
+    return preprocess + encoder_graph + query_selection + decoder + filter + hand_decoder + solver;
+  }
+};
+
+class Engine {
+ public:
+  explicit Engine(std::shared_ptr<const Model> model, const EngineOptions& options = {});
+  ~Engine();
+  Engine(const Engine&) = delete;
+  Engine& operator=(const Engine&) = delete;
+
+  // SPEC §1 for one image: every detected hand, best score first (empty when
+  // there is none). Throws InputError for bad intrinsics.
+  std::vector<HandResult> run(const RgbImage& image, const Intrinsics<double>& K);
+  // The same from an already preprocessed input of an image of `width`×`height`.
+  std::vector<HandResult> run(const NetworkInput& input, int width, int height, const Intrinsics<double>& K);
+
+  const Model& model() const { return *model_; }
+  bool on_vulkan() const { return ctx_ != nullptr; }
+  // "cpu (Eigen, N threads)" or "vulkan (device name, driver)", with the reason auto chose it.
+  const std::string& description() const { return description_; }
+  Context* context() { return ctx_.get(); }
+
+  const StageTimes& times() const { return times_; }
+  // Every tensor of the last run by name (golden-file names for the stage
+  // outputs); "topk_indices" and "kept_indices" are the CPU steps' results.
+  HostTensor tensor(const std::string& name);
+  bool has_tensor(const std::string& name) const;
+  // The names of the last run's stage outputs along the pipeline, in order.
+  std::vector<std::string> stage_tensor_names() const;
+  // Device memory of the last run's graphs (Vulkan only): weights uploaded and
+  // the activation arenas' peak; and the largest single graph's activation peak.
+  uint64_t device_weight_bytes() const;
+  uint64_t device_activation_bytes() const;
+
+ private:
+  struct Stage;
+  Stage& stage(std::unique_ptr<Stage>& slot, Graph graph);
+  void prepare(int h, int w);
+  Stage& hand_stage(int K);
+
+  std::shared_ptr<const Model> model_;
+  EngineOptions options_;
+  std::unique_ptr<Context> ctx_;
+  std::string description_;
+  DetectorLevels levels_;
+  std::unique_ptr<Stage> encoder_, decoder_;
+  std::map<int, std::unique_ptr<Stage>> hands_;
+  int last_K_ = 0;
+  std::map<std::string, HostTensor> host_;  // results of the CPU steps
+  StageTimes times_;
+};
+
+// Resolves "auto" (and checks "vulkan") without building anything: the device
+// to use, or "" for the CPU backend, with a one-line reason. Throws InputError
+// when "vulkan" is asked for and no Vulkan device exists.
+std::string choose_backend(const std::string& backend, const std::string& device, std::string* reason);
+
+}  // namespace scalehp
