@@ -186,3 +186,40 @@ TEST(ModelLoad, ChecksEveryTensorAndTheConfig) {
 
 }  // namespace
 }  // namespace scalehp
+
+namespace scalehp {
+namespace {
+
+// The Vulkan backend against the CPU backend on the same golden image, every
+// stage output. Bound 1e-4 relative: the shaders use the same fp32 math in
+// another order (fused attention with online softmax, register-tiled GEMMs).
+TEST(GoldenTinyVulkan, EveryStageMatchesTheCpuBackend) {
+  std::shared_ptr<Model> model = Model::load(kDir + "model.safetensors");
+  std::ifstream f(kDir + "golden.json");
+  const nlohmann::json index = nlohmann::json::parse(f);
+  const auto& K = index["K"];
+  const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+  const RgbImage image = load_image(kDir + "image.png");
+  Engine cpu(model, {"cpu"});
+  EngineOptions vo;
+  vo.backend = "vulkan";
+  vo.keep_all = true;
+  Engine vk(model, vo);
+  const std::vector<HandResult> a = cpu.run(image, intr), b = vk.run(image, intr);
+  for (const std::string& name : cpu.stage_tensor_names()) {
+    const HostTensor x = cpu.tensor(name), y = vk.tensor(name);
+    if (x.dtype == DType::I32) {
+      EXPECT_EQ(ints(x), ints(y)) << name;
+      continue;
+    }
+    EXPECT_LE(rel_error(y, x), 1e-4) << name;
+    if (std::getenv("SCALEHP_GOLDEN_PRINT")) std::printf("%-24s rel %.2e\n", name.c_str(), rel_error(y, x));
+  }
+  ASSERT_EQ(a.size(), b.size());
+  for (size_t k = 0; k < a.size(); ++k)
+    for (int j = 0; j < 21; ++j)
+      for (int ax = 0; ax < 3; ++ax) EXPECT_NEAR(a[k].joints_cam[size_t(j)][size_t(ax)], b[k].joints_cam[size_t(j)][size_t(ax)], 1e-5);
+}
+
+}  // namespace
+}  // namespace scalehp
