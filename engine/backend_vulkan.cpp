@@ -23,7 +23,26 @@ VulkanBackend::VulkanBackend(Context& ctx, const Graph& graph, VulkanOptions opt
   uint64_t a = ctx.alignment(), total = 0;
   for (const GraphTensor& t : graph.tensors())
     if (t.kind == GraphTensor::Weight) total += align_up(std::max<uint64_t>(tensor_bytes(t), 16), a);
+  // Weights an op wants in its own layout (OpDef::pack), once per consumer.
+  std::map<std::pair<size_t, size_t>, HostTensor> packed;
+  for (size_t n = 0; n < graph.nodes().size(); ++n) {
+    const GraphNode& node = graph.nodes()[n];
+    if (!node.op->pack) continue;
+    for (size_t i = 0; i < node.inputs.size(); ++i) {
+      TensorId t = node.inputs[i];
+      if (t == kNoTensor || graph.tensor(t).kind != GraphTensor::Weight) continue;
+      HostTensor p = node.op->pack(ctx, i, graph.tensor(t).value, node.attrs);
+      if (p.bytes.empty()) continue;
+      total += align_up(std::max<uint64_t>(p.nbytes(), 16), a);
+      packed[{n, i}] = std::move(p);
+    }
+  }
   weights_ = std::make_unique<Arena>(ctx, total, "weights");
+  for (auto& [key, p] : packed) {
+    BufferRange r = weights_->allocate(p.nbytes(), graph.nodes()[key.first].name + " packed weight");
+    upload(r, p.bytes.data(), p.nbytes());
+    packed_[key] = r;
+  }
   ranges_.resize(graph.tensors().size());
   for (size_t i = 0; i < graph.tensors().size(); ++i) {
     const GraphTensor& t = graph.tensors()[i];
@@ -139,6 +158,10 @@ void VulkanBackend::record() {
     };
     std::vector<DeviceTensor> in, out;
     for (TensorId t : node.inputs) in.push_back(dev(t));
+    for (size_t i = 0; i < in.size(); ++i) {
+      auto p = packed_.find({n, i});
+      if (p != packed_.end()) in[i].range = p->second, in[i].packed = true;
+    }
     for (TensorId t : node.outputs) out.push_back(dev(t));
     VulkanArgs args{ctx_, *seq_, in, out, scratch_[n], node.attrs, node.name};
     try {

@@ -9,6 +9,7 @@
 // - The whole graph is recorded into one Sequence (one command buffer, one
 //   submit, barriers only on real dependencies); run() re-submits it, and
 //   re-plans only when the graph's shapes changed.
+#include <map>
 #include <memory>
 #include <vector>
 
@@ -61,6 +62,7 @@ class VulkanBackend : public Backend {
   std::unique_ptr<Arena> weights_, inputs_, activations_;
   std::vector<BufferRange> ranges_;   // by TensorId
   std::vector<BufferRange> scratch_;  // by node
+  std::map<std::pair<size_t, size_t>, BufferRange> packed_;  // (node, input) -> packed weight
   std::vector<bool> readable_;        // by TensorId
   std::vector<bool> input_set_;
   std::unique_ptr<Sequence> seq_;

@@ -142,6 +142,26 @@ std::vector<Shape> infer_shapes(const OpDef& def, const std::vector<Shape>& in, 
   return def.infer(shapes, attrs);
 }
 
+std::vector<HostTensor> random_inputs(const OpDef& def, const std::vector<Shape>& shapes, const Attrs& attrs,
+                                      std::mt19937& rng) {
+  std::vector<HostTensor> in;
+  for (size_t i = 0; i < shapes.size(); ++i) {
+    DType t = i < def.inputs.size() ? def.inputs[i].dtype : DType::F32;
+    HostTensor h(shapes[i], t);
+    if (shapes[i].empty() && i < def.inputs.size() && def.inputs[i].optional) h = HostTensor();
+    if (t == DType::F32) {
+      std::uniform_real_distribution<float> u(-1.f, 1.f);
+      for (int64_t k = 0; k < h.numel() && !h.bytes.empty(); ++k) h.f32()[k] = u(rng);
+    } else {
+      std::uniform_int_distribution<int> u(0, 9);
+      for (int64_t k = 0; k < h.numel() && !h.bytes.empty(); ++k) h.i32()[k] = u(rng);
+    }
+    in.push_back(std::move(h));
+  }
+  if (def.randomize) def.randomize(in, resolve_attrs(def, attrs), rng);
+  return in;
+}
+
 DeviceTensor row_slice(const DeviceTensor& t, int64_t r0, int64_t n) {
   int64_t row = t.shape.empty() ? 1 : numel(t.shape) / std::max<int64_t>(t.shape[0], 1);
   DeviceTensor s = t;

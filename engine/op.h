@@ -63,6 +63,7 @@ struct DeviceTensor {
   Shape shape;
   DType dtype = DType::F32;
   BufferRange range;  // invalid for an absent optional input
+  bool packed = false;  // a weight in the layout OpDef::pack produced
   bool present() const { return range.valid(); }
   int64_t numel() const { return scalehp::numel(shape); }
   int64_t dim(int i) const { return shape[i < 0 ? shape.size() + i : i]; }
@@ -89,6 +90,7 @@ struct BenchCase {
   std::string label;  // "1280px encoder tokens"
   std::vector<Shape> inputs;  // empty shape: leave the optional input out
   Attrs attrs;
+  std::vector<std::string> weights;  // inputs that are model weights (constants)
 };
 
 struct OpDef {
@@ -110,6 +112,11 @@ struct OpDef {
   // probabilities, level shapes, ...). Inputs arrive filled with that noise.
   std::function<void(std::vector<HostTensor>& in, const Attrs& attrs, std::mt19937& rng)> randomize;
   std::vector<BenchCase> bench;
+  // Rewrites a weight input once, at load time, into a layout that is faster
+  // for the Vulkan implementation (e.g. transposed column panels), which then
+  // sees DeviceTensor::packed for it. An empty result keeps the weight as is.
+  // Inputs that are not weights arrive unpacked: the op must handle both.
+  std::function<HostTensor(const Context& ctx, size_t input, const HostTensor& value, const Attrs& attrs)> pack;
 };
 
 bool register_op(OpDef def);
@@ -125,6 +132,11 @@ std::vector<Shape> infer_shapes(const OpDef& def, const std::vector<Shape>& in, 
                                 const Attrs& attrs);
 // "linear: input w has shape [3,4], expected [N,K] = [5,4]"-style errors.
 [[noreturn]] void shape_error(const OpDef& def, size_t input, const Shape& got, const std::string& expected);
+
+// Uniform [-1,1] noise for float inputs (ints in [0,10)), then
+// def.randomize; an empty shape of an optional input stays empty.
+std::vector<HostTensor> random_inputs(const OpDef& def, const std::vector<Shape>& shapes, const Attrs& attrs,
+                                      std::mt19937& rng);
 
 // A row-block of a [rows, ...] device tensor: rows [r0, r0+n).
 DeviceTensor row_slice(const DeviceTensor& t, int64_t r0, int64_t n);

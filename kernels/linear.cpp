@@ -6,6 +6,7 @@
 
 #include "error.h"
 #include "op.h"
+#include "parallel.h"
 #include "vk_context.h"
 #include "vk_kernel.h"
 #include "vk_sequence.h"
@@ -38,46 +39,81 @@ std::vector<Shape> infer(const OpDef& d, const std::vector<Shape>& in, const Att
 void reference(CpuArgs& a) {
   const HostTensor &x = *a.in[0], &w = *a.in[1];
   const int64_t M = x.dim(0), K = x.dim(1), N = w.dim(0);
-  CMap X(x.f32(), M, K), W(w.f32(), N, K);
-  Map Y(a.out[0]->f32(), M, N);
-  Y.noalias() = X * W.transpose();
-  if (a.in[2]) Y.rowwise() += Eigen::Map<const Eigen::RowVectorXf>(a.in[2]->f32(), N);
   const int act = act_code(a.attrs.str("act"));
-  if (act == 1) Y = Y.cwiseMax(0.f);
-  if (act == 2) Y = Y.unaryExpr([](float v) { return 0.5f * v * std::erfc(-v / std::sqrt(2.f)); });
-  if (a.in[3]) Y += CMap(a.in[3]->f32(), M, N);
+  // Row blocks on every core; each block is a plain Eigen GEMM.
+  parallel_for(M, 2.0 * M * N * K, [&](int64_t r0, int64_t r1) {
+    const int64_t m = r1 - r0;
+    CMap X(x.f32() + r0 * K, m, K), W(w.f32(), N, K);
+    Map Y(a.out[0]->f32() + r0 * N, m, N);
+    Y.noalias() = X * W.transpose();
+    if (a.in[2]) Y.rowwise() += Eigen::Map<const Eigen::RowVectorXf>(a.in[2]->f32(), N);
+    if (act == 1) Y = Y.cwiseMax(0.f);
+    if (act == 2) Y = Y.unaryExpr([](float v) { return 0.5f * v * std::erfc(-v / std::sqrt(2.f)); });
+    if (a.in[3]) Y += CMap(a.in[3]->f32() + r0 * N, m, N);
+  });
 }
 
 struct Push {
   int32_t M, N, K, act, flags;
 };
+struct PackedPush {
+  int32_t M, N, K, Np4, act, flags;
+};
 
-// Register tile per invocation (rows x columns). Measured on lavapipe:
-// see the report of `scalehp bench ops`.
-constexpr int kTileM = 8, kTileN = 8;
+// Register tiles, rows x columns per invocation, measured with
+// `scalehp bench ops` on lavapipe (docs/DECISIONS.md has the figures).
+constexpr int kTileM = 8, kTileN = 8;         // unpacked w (a runtime tensor)
+constexpr int kPackM = 16, kPackN4 = 4;       // packed w: 16 x 16 outputs
+
+uint32_t lanes(const Context& ctx) { return ctx.info().subgroup_size ? ctx.info().subgroup_size : 8; }
+int64_t packed_columns(const Context& ctx, int64_t N) {
+  const int64_t span = int64_t(lanes(ctx)) * kPackN4 * 4;
+  return (N + span - 1) / span * span;
+}
+
+// w [N,K] -> wp [K,Np] (transposed, zero-padded columns); only when K % 4 == 0,
+// the vec4 path. Other K keep w as is and take the scalar shader.
+HostTensor pack(const Context& ctx, size_t input, const HostTensor& w, const Attrs&) {
+  if (input != 1 || w.rank() != 2 || w.dim(1) % 4 != 0) return {};
+  const int64_t N = w.dim(0), K = w.dim(1), Np = packed_columns(ctx, N);
+  HostTensor p({K, Np});
+  p.fill(0.f);
+  for (int64_t n = 0; n < N; ++n)
+    for (int64_t k = 0; k < K; ++k) p.f32()[k * Np + n] = w.f32()[n * K + k];
+  return p;
+}
 
 void record(VulkanArgs& a) {
   const DeviceTensor &x = a.in[0], &w = a.in[1], &b = a.in[2], &r = a.in[3], &y = a.out[0];
   const int64_t M = x.dim(0), K = x.dim(1), N = w.dim(0);
+  const uint32_t wg = lanes(a.ctx);
+  const int act = act_code(a.attrs.str("act"));
+  const int flags = (b.present() ? 1 : 0) | (r.present() ? 2 : 0);
   const bool vec4 = K % 4 == 0;
   const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
-  const uint32_t wg = a.ctx.info().subgroup_size ? a.ctx.info().subgroup_size : 8;
-  Kernel& k = a.ctx.kernel({"linear",
-                            {t, t, Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},
-                            sizeof(Push),
-                            {wg, uint32_t(kTileM), uint32_t(kTileN), vec4 ? 1u : 0u}});
-  const int flags = (b.present() ? 1 : 0) | (r.present() ? 2 : 0);
-  const int64_t cols_per_group = int64_t(wg) * kTileN;
+  const Binding f = Binding::texel_float(), out = Binding::storage_out();
+  Kernel& k = w.packed ? a.ctx.kernel({"linear_packed", {t, t, f, f, out}, sizeof(PackedPush),
+                                       {wg, uint32_t(kPackM), uint32_t(kPackN4)}})
+                       : a.ctx.kernel({"linear", {t, t, f, f, out}, sizeof(Push),
+                                       {wg, uint32_t(kTileM), uint32_t(kTileN), vec4 ? 1u : 0u}});
+  const int64_t cols = w.packed ? int64_t(wg) * kPackN4 * 4 : int64_t(wg) * kTileN;
+  const int64_t rows = w.packed ? kPackM : kTileM;
+  const uint32_t gx = uint32_t((N + cols - 1) / cols);
   // Row chunks keep the output (and x) bindings within maxStorageBufferRange.
   const int64_t chunk = rows_per_binding(a.ctx, std::max(N, K) * 4, 64);
   for (int64_t r0 = 0; r0 < M; r0 += chunk) {
     const int64_t m = std::min(chunk, M - r0);
     DeviceTensor xs = row_slice(x, r0, m), ys = row_slice(y, r0, m);
     DeviceTensor rs = r.present() ? row_slice(r, r0, m) : xs;
-    Push p{int32_t(m), int32_t(N), int32_t(K), act_code(a.attrs.str("act")), flags};
-    a.seq.dispatch(k, {xs.range, w.range, b.present() ? b.range : w.range, rs.range, ys.range}, p,
-                   uint32_t((N + cols_per_group - 1) / cols_per_group), uint32_t((m + kTileM - 1) / kTileM), 1,
-                   a.label);
+    std::vector<BufferRange> bind = {xs.range, w.range, b.present() ? b.range : w.range, rs.range, ys.range};
+    const uint32_t gy = uint32_t((m + rows - 1) / rows);
+    if (w.packed) {
+      PackedPush p{int32_t(m), int32_t(N), int32_t(K), int32_t(packed_columns(a.ctx, N) / 4), act, flags};
+      a.seq.dispatch(k, bind, p, gx, gy, 1, a.label);
+    } else {
+      Push p{int32_t(m), int32_t(N), int32_t(K), act, flags};
+      a.seq.dispatch(k, bind, p, gx, gy, 1, a.label);
+    }
   }
 }
 
@@ -90,14 +126,16 @@ OpDef make_linear() {
   d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) { return infer(*find_op("linear"), in, attrs); };
   d.cpu = reference;
   d.vulkan = record;
+  d.pack = pack;
   d.flops = [](const std::vector<Shape>& in, const Attrs&) { return 2.0 * in[0][0] * in[0][1] * in[1][0]; };
-  // d = 256, FFN 2048; token counts: a 1280-px image (~20k encoder tokens),
-  // a small default model (~1.3k), 900 queries, 43 tokens x K = 4 hands.
-  for (int64_t m : {20000, 5000, 1000, 900, 172}) {
+  // d = 256, FFN 2048. Encoder tokens of a 1280x960 image (strides 8..64:
+  // 19200+4800+1200+300) and of a 640x480 one (small model), 900 queries,
+  // 43 hand tokens x K = 4 hands.
+  for (int64_t m : {25500, 6375, 900, 172}) {
     const std::string tag = std::to_string(m) + " tokens";
-    d.bench.push_back({tag + " d->d", {{m, 256}, {256, 256}, {256}}, {}});
-    d.bench.push_back({tag + " d->ffn relu", {{m, 256}, {2048, 256}, {2048}}, {{"act", "relu"}}});
-    d.bench.push_back({tag + " ffn->d +res", {{m, 2048}, {256, 2048}, {256}, {m, 256}}, {}});
+    d.bench.push_back({tag + " d->d", {{m, 256}, {256, 256}, {256}}, {}, {"w", "b"}});
+    d.bench.push_back({tag + " d->ffn relu", {{m, 256}, {2048, 256}, {2048}}, {{"act", "relu"}}, {"w", "b"}});
+    d.bench.push_back({tag + " ffn->d +res", {{m, 2048}, {256, 2048}, {256}, {m, 256}}, {}, {"w", "b"}});
   }
   return d;
 }

@@ -1,5 +1,6 @@
 #version 450
 #extension GL_GOOGLE_include_directive : require
+#extension GL_EXT_control_flow_attributes : require
 // y[m,n] = act(sum_k x[m,k] * w[n,k] + b[n]) + r[m,n]   (w in PyTorch [out,in] layout)
 //
 // Designed after what is fast on lavapipe (docs/PERF_NOTES): no shared memory,
@@ -35,23 +36,23 @@ void main() {
 
   int xrow[TM];
   int wrow[TN];
-  for (int i = 0; i < TM; ++i) xrow[i] = min(m0 + i, p.M - 1);
-  for (int j = 0; j < TN; ++j) wrow[j] = min(n0 + j * WG, p.N - 1);
+  [[unroll]] for (int i = 0; i < TM; ++i) xrow[i] = min(m0 + i, p.M - 1);
+  [[unroll]] for (int j = 0; j < TN; ++j) wrow[j] = min(n0 + j * WG, p.N - 1);
 
   float acc[TM][TN];
-  for (int i = 0; i < TM; ++i)
-    for (int j = 0; j < TN; ++j) acc[i][j] = 0.0;
+  [[unroll]] for (int i = 0; i < TM; ++i)
+    [[unroll]] for (int j = 0; j < TN; ++j) acc[i][j] = 0.0;
 
   if (VEC4) {
     const int K4 = p.K / 4;
-    for (int i = 0; i < TM; ++i) xrow[i] *= K4;
-    for (int j = 0; j < TN; ++j) wrow[j] *= K4;
+    [[unroll]] for (int i = 0; i < TM; ++i) xrow[i] *= K4;
+    [[unroll]] for (int j = 0; j < TN; ++j) wrow[j] *= K4;
     for (int k = 0; k < K4; ++k) {
       vec4 a[TM];
-      for (int i = 0; i < TM; ++i) a[i] = texelFetch(X, xrow[i] + k);
-      for (int j = 0; j < TN; ++j) {
+      [[unroll]] for (int i = 0; i < TM; ++i) a[i] = texelFetch(X, xrow[i] + k);
+      [[unroll]] for (int j = 0; j < TN; ++j) {
         vec4 w = texelFetch(W, wrow[j] + k);
-        for (int i = 0; i < TM; ++i) {
+        [[unroll]] for (int i = 0; i < TM; ++i) {
           float s = acc[i][j];
           s = fma(a[i].x, w.x, s);
           s = fma(a[i].y, w.y, s);
@@ -62,23 +63,23 @@ void main() {
       }
     }
   } else {
-    for (int i = 0; i < TM; ++i) xrow[i] *= p.K;
-    for (int j = 0; j < TN; ++j) wrow[j] *= p.K;
+    [[unroll]] for (int i = 0; i < TM; ++i) xrow[i] *= p.K;
+    [[unroll]] for (int j = 0; j < TN; ++j) wrow[j] *= p.K;
     for (int k = 0; k < p.K; ++k) {
       float a[TM];
-      for (int i = 0; i < TM; ++i) a[i] = texelFetch(X, xrow[i] + k).x;
-      for (int j = 0; j < TN; ++j) {
+      [[unroll]] for (int i = 0; i < TM; ++i) a[i] = texelFetch(X, xrow[i] + k).x;
+      [[unroll]] for (int j = 0; j < TN; ++j) {
         float w = texelFetch(W, wrow[j] + k).x;
-        for (int i = 0; i < TM; ++i) acc[i][j] = fma(a[i], w, acc[i][j]);
+        [[unroll]] for (int i = 0; i < TM; ++i) acc[i][j] = fma(a[i], w, acc[i][j]);
       }
     }
   }
 
-  for (int j = 0; j < TN; ++j) {
+  [[unroll]] for (int j = 0; j < TN; ++j) {
     const int n = n0 + j * WG;
     if (n >= p.N) break;
     const float b = (p.flags & 1) != 0 ? texelFetch(Bias, n).x : 0.0;
-    for (int i = 0; i < TM; ++i) {
+    [[unroll]] for (int i = 0; i < TM; ++i) {
       const int m = m0 + i;
       if (m >= p.M) break;
       float v = acc[i][j] + b;

@@ -1,5 +1,6 @@
 #include "op_harness.h"
 
+#include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -39,20 +40,7 @@ HostTensor random_tensor(const Shape& shape, std::mt19937& rng, float lo, float 
 }
 
 std::vector<HostTensor> random_inputs(const OpDef& def, const Case& c, std::mt19937& rng) {
-  std::vector<HostTensor> in;
-  for (size_t i = 0; i < c.inputs.size(); ++i) {
-    DType t = i < def.inputs.size() ? def.inputs[i].dtype : DType::F32;
-    if (t == DType::F32) {
-      in.push_back(random_tensor(c.inputs[i], rng));
-    } else {
-      HostTensor h(c.inputs[i], t);
-      std::uniform_int_distribution<int> u(0, 9);
-      for (int64_t k = 0; k < h.numel(); ++k) h.i32()[k] = u(rng);
-      in.push_back(h);
-    }
-  }
-  if (def.randomize) def.randomize(in, resolve_attrs(def, c.attrs), rng);
-  return in;
+  return scalehp::random_inputs(def, c.inputs, c.attrs, rng);
 }
 
 double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* worst) {
@@ -100,6 +88,7 @@ static void set_inputs(Backend& b, const Graph& g, const OpDef& def, const std::
 
 ::testing::AssertionResult parity(const std::string& op, const Case& c, double rel_bound, uint32_t seed) {
   const OpDef& def = get_op(op);
+  const auto t0 = std::chrono::steady_clock::now();
   std::mt19937 rng(seed);
   std::vector<HostTensor> in = random_inputs(def, c, rng);
   Graph g = build(def, c, in);
@@ -119,7 +108,8 @@ static void set_inputs(Backend& b, const Graph& g, const OpDef& def, const std::
       int64_t worst = -1;
       double err = max_rel_error(got, want, &worst);
       if (pass == 0 && std::getenv("SCALEHP_PARITY_LOG"))
-        std::printf("parity %s: %s error %.3g (bound %.3g)\n", describe(op, c).c_str(), name.c_str(), err, rel_bound);
+        std::printf("parity %s: %s error %.3g (bound %.3g), %.0f ms\n", describe(op, c).c_str(), name.c_str(), err,
+                    rel_bound, std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
       if (!(err <= rel_bound)) {
         fail << describe(op, c) << ": output " << name << " " << shape_str(want.shape) << " differs on "
              << (pass ? "re-submit" : "first submit") << ": max-norm relative error " << err << " > bound "

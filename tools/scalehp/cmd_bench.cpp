@@ -1,0 +1,255 @@
+// `scalehp bench ops`: every registered op at ScaleHP's shapes on Vulkan and on
+// the CPU backend in the same run; the GEMM table against Eigen's GEMM; the
+// per-dispatch overhead of a long graph in one submit.
+#include <Eigen/Core>
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <memory>
+#include <unistd.h>
+
+#include "backend_cpu.h"
+#include "backend_vulkan.h"
+#include "command.h"
+#include "error.h"
+#include "op.h"
+#include "parallel.h"
+
+namespace {
+
+using namespace scalehp;
+using Clock = std::chrono::steady_clock;
+
+double ms_since(Clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+}
+
+double median(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  return v.size() % 2 ? v[v.size() / 2] : 0.5 * (v[v.size() / 2 - 1] + v[v.size() / 2]);
+}
+
+struct Options {
+  std::string filter, device, only;  // only: ops | gemm | overhead
+  int max_reps = 10;
+  double budget_ms = 400;  // per measurement, after the warm-up run
+};
+
+// Runs f until it has max_reps samples or spent the budget (at least 3).
+template <class F>
+std::vector<double> repeat(const Options& o, F f) {
+  std::vector<double> t;
+  double spent = 0;
+  while (int(t.size()) < o.max_reps && (t.size() < 3 || spent < o.budget_ms)) {
+    t.push_back(f());
+    spent += t.back();
+  }
+  return t;
+}
+
+bool tty() { return isatty(2); }
+
+void progress(const std::string& s) {
+  if (tty())
+    std::fprintf(stderr, "\r\033[K%s", s.c_str());
+  else
+    std::fprintf(stderr, "%s\n", s.c_str());
+}
+
+struct Row {
+  double vk_gpu, vk_wall, cpu, gflop;
+};
+
+Row bench_case(Context& ctx, const OpDef& def, const BenchCase& bc, const Options& o) {
+  std::mt19937 rng(42);
+  std::vector<HostTensor> in = random_inputs(def, bc.inputs, bc.attrs, rng);
+  Graph g;
+  std::vector<TensorId> ids;
+  for (size_t i = 0; i < in.size(); ++i) {
+    const std::string& name = def.inputs[i].name;
+    if (in[i].empty()) {
+      ids.push_back(kNoTensor);
+      continue;
+    }
+    bool w = std::find(bc.weights.begin(), bc.weights.end(), name) != bc.weights.end();
+    ids.push_back(w ? g.weight(name, in[i]) : g.input(name, in[i].shape, in[i].dtype));
+  }
+  for (TensorId t : g.add(def.name, ids, bc.attrs, "out")) g.keep(t);
+  auto set = [&](Backend& b) {
+    for (size_t i = 0; i < in.size(); ++i)
+      if (!in[i].empty() && g.tensor(g.find(def.inputs[i].name)).kind == GraphTensor::Input)
+        b.set_input(def.inputs[i].name, in[i]);
+  };
+  Row r{};
+  {
+    VulkanOptions vo;
+    vo.timestamps = true;
+    VulkanBackend vk(ctx, g, vo);
+    set(vk);
+    vk.run();  // warm-up: lavapipe compiles the pipeline at its first dispatch
+    std::vector<double> gpu;
+    auto wall = repeat(o, [&] {
+      auto t0 = Clock::now();
+      vk.run();
+      double ms = ms_since(t0);
+      gpu.push_back(vk.sequence().gpu_ms());
+      return ms;
+    });
+    r.vk_wall = median(wall);
+    r.vk_gpu = median(gpu);
+  }
+  {
+    CpuBackend cpu(g);
+    set(cpu);
+    cpu.run();
+    r.cpu = median(repeat(o, [&] {
+      auto t0 = Clock::now();
+      cpu.run();
+      return ms_since(t0);
+    }));
+  }
+  std::vector<Shape> shapes;
+  for (const HostTensor& t : in) shapes.push_back(t.empty() ? Shape{} : t.shape);
+  r.gflop = def.flops ? def.flops(shapes, resolve_attrs(def, bc.attrs)) * 1e-9 : 0;
+  return r;
+}
+
+void bench_ops(Context& ctx, const Options& o) {
+  std::vector<std::pair<const OpDef*, const BenchCase*>> todo;
+  for (const OpDef* d : all_ops())
+    if (o.filter.empty() || d->name.find(o.filter) != std::string::npos)
+      for (const BenchCase& c : d->bench) todo.push_back({d, &c});
+  std::printf("## ops (median; Vulkan GPU time from timestamps, wall time includes submit and wait)\n");
+  std::printf("%-16s %-42s %10s %10s %10s %9s %9s %8s\n", "op", "case", "vk gpu ms", "vk wall ms", "cpu ms",
+              "vk GF/s", "cpu GF/s", "cpu/vk");
+  std::fflush(stdout);
+  for (size_t i = 0; i < todo.size(); ++i) {
+    const OpDef& d = *todo[i].first;
+    const BenchCase& c = *todo[i].second;
+    progress("[" + std::to_string(i + 1) + "/" + std::to_string(todo.size()) + "] " + d.name + " " + c.label);
+    Row r = bench_case(ctx, d, c, o);
+    if (tty()) std::fprintf(stderr, "\r\033[K");
+    char vg[16] = "-", cg[16] = "-";
+    if (r.gflop > 0) {
+      std::snprintf(vg, sizeof vg, "%.1f", r.gflop / (r.vk_gpu * 1e-3));
+      std::snprintf(cg, sizeof cg, "%.1f", r.gflop / (r.cpu * 1e-3));
+    }
+    std::printf("%-16s %-42s %10.3f %10.3f %10.3f %9s %9s %8.2f\n", d.name.c_str(), c.label.c_str(), r.vk_gpu,
+                r.vk_wall, r.cpu, vg, cg, r.cpu / r.vk_wall);
+    std::fflush(stdout);
+  }
+}
+
+// linear without bias against a bare Eigen GEMM (row-major X · Wᵀ), as in the
+// CPU backend, at the shapes of the performance target.
+void bench_gemm(Context& ctx, const Options& o) {
+  const OpDef& lin = get_op("linear");
+  std::printf("\n## GEMM: linear on Vulkan vs Eigen GEMM (%u threads), GFLOP/s\n", cpu_threads());
+  std::printf("%-22s %10s %10s %10s %10s %8s\n", "M x K x N", "vk ms", "vk GF/s", "eigen ms", "eigen GF/s",
+              "vk/eigen");
+  const int64_t shapes[][3] = {{1000, 256, 256}, {5000, 256, 256}, {20000, 256, 256},
+                               {1000, 256, 2048}, {5000, 256, 2048}, {20000, 256, 2048}};
+  int i = 0;
+  for (auto& s : shapes) {
+    const int64_t M = s[0], K = s[1], N = s[2];
+    progress("[gemm " + std::to_string(++i) + "/6] " + std::to_string(M) + "x" + std::to_string(K) + "x" +
+             std::to_string(N));
+    BenchCase bc{"", {{M, K}, {N, K}}, {}, {"w"}};
+    Row r = bench_case(ctx, lin, bc, o);
+    using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+    RowMat X = RowMat::Random(M, K), W = RowMat::Random(N, K), Y(M, N);
+    auto gemm = [&] {  // one Eigen GEMM per core on a block of rows
+      parallel_for(M, 2.0 * M * N * K, [&](int64_t r0, int64_t r1) {
+        Y.middleRows(r0, r1 - r0).noalias() = X.middleRows(r0, r1 - r0) * W.transpose();
+      });
+    };
+    gemm();
+    double eig = median(repeat(o, [&] {
+      auto t0 = Clock::now();
+      gemm();
+      return ms_since(t0);
+    }));
+    if (tty()) std::fprintf(stderr, "\r\033[K");
+    double gf = 2.0 * M * N * K * 1e-9;
+    char label[64];
+    std::snprintf(label, sizeof label, "%lld x %lld x %lld", (long long)M, (long long)K, (long long)N);
+    std::printf("%-22s %10.3f %10.1f %10.3f %10.1f %8.2f\n", label, r.vk_gpu, gf / (r.vk_gpu * 1e-3), eig,
+                gf / (eig * 1e-3), eig / r.vk_gpu);
+    std::fflush(stdout);
+  }
+}
+
+// A chain of n tiny dispatches in one command buffer, one submit.
+void bench_overhead(Context& ctx, const Options& o) {
+  const int n = 200;
+  Graph g;
+  TensorId x = g.input("x", {64});
+  TensorId t = x;
+  for (int i = 0; i < n; ++i) t = g.add1(i % 2 ? "relu" : "add", i % 2 ? std::vector<TensorId>{t} : std::vector<TensorId>{t, x}, {}, "n" + std::to_string(i));
+  g.keep(t);
+  HostTensor xv({64});
+  xv.fill(0.5f);
+  VulkanOptions vo;
+  vo.timestamps = true;
+  VulkanBackend vk(ctx, g, vo);
+  vk.set_input("x", xv);
+  progress("[overhead] " + std::to_string(n) + " dispatches in one submit");
+  vk.run();
+  std::vector<double> gpu;
+  auto wall = repeat(o, [&] {
+    auto t0 = Clock::now();
+    vk.run();
+    double ms = ms_since(t0);
+    gpu.push_back(vk.sequence().gpu_ms());
+    return ms;
+  });
+  if (tty()) std::fprintf(stderr, "\r\033[K");
+  std::printf("\n## per-dispatch overhead: %d dispatches (64 elements each), one command buffer, one submit\n", n);
+  std::printf("submit-to-done %.3f ms (median), GPU span %.3f ms: %.1f us per dispatch (wall), %.1f us (GPU)\n",
+              median(wall), median(gpu), 1e3 * median(wall) / n, 1e3 * median(gpu) / n);
+}
+
+int run_bench(const std::vector<std::string>& args) {
+  if (args.empty() || args[0] == "--help" || args[0] == "-h") {
+    std::printf("usage: scalehp bench ops [--filter OP] [--only ops|gemm|overhead] [--reps N] [--device D]\n\n"
+                "Times every registered op at ScaleHP's shapes on Vulkan and on the CPU backend, linear\n"
+                "against Eigen's GEMM, and the per-dispatch overhead of a 200-dispatch submit.\n");
+    if (args.empty()) throw InputError("missing what to benchmark: scalehp bench ops");
+    return 0;
+  }
+  if (args[0] != "ops") throw InputError("unknown benchmark '" + args[0] + "' (known: ops)");
+  Options o;
+  for (size_t i = 1; i < args.size(); ++i) {
+    auto value = [&]() -> const std::string& {
+      if (i + 1 >= args.size()) throw InputError(args[i] + " needs a value");
+      return args[++i];
+    };
+    if (args[i] == "--filter")
+      o.filter = value();
+    else if (args[i] == "--reps")
+      o.max_reps = std::max(3, std::atoi(value().c_str()));
+    else if (args[i] == "--only")
+      o.only = value();
+    else if (args[i] == "--device")
+      o.device = value();
+    else
+      throw InputError("unexpected argument '" + args[i] + "'");
+  }
+  ContextOptions co;
+  co.device = o.device;
+  Context ctx(co);
+  std::printf("# scalehp bench ops on %s (%s)\n", ctx.info().name.c_str(), ctx.info().driver.c_str());
+  auto t0 = Clock::now();
+  if (o.only.empty() || o.only == "ops") bench_ops(ctx, o);
+  if ((o.only.empty() && (o.filter.empty() || std::string("linear").find(o.filter) != std::string::npos)) ||
+      o.only == "gemm")
+    bench_gemm(ctx, o);
+  if (o.only.empty() || o.only == "overhead") bench_overhead(ctx, o);
+  std::printf("\ntotal %.1f s\n", ms_since(t0) * 1e-3);
+  return 0;
+}
+
+}  // namespace
+
+SCALEHP_COMMAND(bench, "bench ops [--filter OP]", "time every op on Vulkan and the CPU backend", run_bench);
