@@ -1,0 +1,202 @@
+// `scalehp infer`: SPEC §1 on images, directories of images and video files.
+#include <algorithm>
+#include <cstdio>
+#include <filesystem>
+#include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/videoio.hpp>
+
+#include "command.h"
+#include "error.h"
+#include "model_cli.h"
+#include "progress.h"
+#include "render.h"
+
+namespace scalehp::cli {
+namespace {
+
+namespace fs = std::filesystem;
+
+const char kHelp[] =
+    "usage: scalehp infer IMAGE|DIR|VIDEO... (--K fx,fy,cx,cy | --K-json FILE) [--model FILE]\n"
+    "                     [--out DIR] [--backend vulkan|cpu|auto] [--device D] [--json]\n\n"
+    "Detects every hand and prints its SPEC §1 result: score, box, joints_2d (pixels), joints_rel\n"
+    "(unit scale), scale (m), root_cam and joints_cam (m, camera frame), degenerate. K is the\n"
+    "camera's intrinsics in the image's pixels; --K-json takes a 3x3 matrix or a list of them (one\n"
+    "per image). Directories are read in name order; video files (OpenCV) frame by frame, with K\n"
+    "for every frame. --out DIR also writes per image NAME_overlay.png (boxes, skeletons, scale\n"
+    "and depth), NAME_metric.png (front, side and top views in millimetres) and NAME.json.\n"
+    "Without --model the bundled model is used. --backend auto (default) takes a GPU when there\n"
+    "is one, else the CPU backend. Bad inputs are reported and skipped; the exit code is then 2.\n";
+
+bool has_ext(const fs::path& p, std::initializer_list<const char*> exts) {
+  std::string e = p.extension().string();
+  std::transform(e.begin(), e.end(), e.begin(), [](unsigned char c) { return char(std::tolower(c)); });
+  for (const char* x : exts)
+    if (e == x) return true;
+  return false;
+}
+bool is_image(const fs::path& p) {
+  return has_ext(p, {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"});
+}
+bool is_video(const fs::path& p) { return has_ext(p, {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg"}); }
+
+struct Item {
+  std::string path;  // image file, or the video
+  int frame = -1;    // video frame index
+};
+
+std::vector<Item> expand(const std::vector<std::string>& inputs) {
+  std::vector<Item> items;
+  for (const std::string& in : inputs) {
+    std::error_code ec;
+    if (fs::is_directory(in, ec)) {
+      std::vector<std::string> files;
+      for (const auto& e : fs::directory_iterator(in, ec))
+        if (e.is_regular_file() && is_image(e.path())) files.push_back(e.path().string());
+      std::sort(files.begin(), files.end());
+      if (files.empty()) throw InputError(in + ": directory holds no images");
+      for (auto& f : files) items.push_back({f, -1});
+    } else if (is_video(in)) {
+      cv::VideoCapture cap(in);
+      if (!cap.isOpened()) throw InputError(in + ": cannot open the video");
+      const long n = long(cap.get(cv::CAP_PROP_FRAME_COUNT));
+      for (long f = 0; f < std::max(n, 0L); ++f) items.push_back({in, int(f)});
+      if (n <= 0) throw InputError(in + ": the video has no frames");
+    } else {
+      items.push_back({in, -1});
+    }
+  }
+  return items;
+}
+
+std::string stem_of(const Item& it) {
+  std::string s = fs::path(it.path).stem().string();
+  if (it.frame >= 0) {
+    char b[16];
+    std::snprintf(b, sizeof b, "_%06d", it.frame);
+    s += b;
+  }
+  return s;
+}
+
+// Frames of one video, read in order (seeking is slow and inexact).
+class VideoReader {
+ public:
+  RgbImage frame(const Item& it) {
+    if (it.path != path_ || it.frame != next_) {
+      cap_.open(it.path);
+      path_ = it.path;
+      next_ = 0;
+      if (!cap_.isOpened()) throw InputError(it.path + ": cannot open the video");
+    }
+    cv::Mat bgr;
+    while (next_ <= it.frame) {
+      if (!cap_.read(bgr)) throw InputError(it.path + ": frame " + std::to_string(it.frame) + " cannot be decoded");
+      ++next_;
+    }
+    RgbImage img;
+    img.width = bgr.cols;
+    img.height = bgr.rows;
+    cv::Mat rgb;
+    cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+    img.rgb.assign(rgb.data, rgb.data + size_t(rgb.total()) * 3);
+    return img;
+  }
+
+ private:
+  cv::VideoCapture cap_;
+  std::string path_;
+  int next_ = 0;
+};
+
+void print_table(const std::string& name, const RgbImage& img, const std::vector<HandResult>& hands) {
+  std::printf("%s (%dx%d): %zu hand%s\n", name.c_str(), img.width, img.height, hands.size(),
+              hands.size() == 1 ? "" : "s");
+  for (size_t k = 0; k < hands.size(); ++k) {
+    const HandResult& h = hands[k];
+    std::printf("  hand %zu  score %.3f  box [%.1f %.1f %.1f %.1f]  scale %.1f mm", k, h.score, h.box[0], h.box[1],
+                h.box[2], h.box[3], h.scale * 1e3);
+    if (h.degenerate) std::printf("  metric pose: degenerate (no unique solve)\n");
+    else
+      std::printf("  root (%.1f, %.1f, %.1f) mm\n", h.root_cam[0] * 1e3, h.root_cam[1] * 1e3, h.root_cam[2] * 1e3);
+  }
+}
+
+int run_infer(const std::vector<std::string>& args) {
+  if (!args.empty() && (args[0] == "--help" || args[0] == "-h")) {
+    std::fputs(kHelp, stdout);
+    return 0;
+  }
+  const ParsedArgs a =
+      parse_args(args, {"--model", "--K", "--K-json", "--out", "--backend", "--device"}, {"--json"}, "infer");
+  if (a.positional.empty()) throw InputError("needs at least one IMAGE, DIR or VIDEO (see scalehp infer --help)");
+  if (a.has("--K") == a.has("--K-json")) throw InputError("needs exactly one of --K fx,fy,cx,cy and --K-json FILE");
+  const std::vector<Item> items = expand(a.positional);
+  std::vector<Intrinsics<double>> Ks =
+      a.has("--K") ? std::vector<Intrinsics<double>>{parse_K(a.get("--K"))} : read_K_json(a.get("--K-json"));
+  if (Ks.size() != 1 && Ks.size() != items.size())
+    throw InputError(a.get("--K-json") + ": holds " + std::to_string(Ks.size()) + " intrinsics for " +
+                     std::to_string(items.size()) + " images (give one, or one per image)");
+  const std::string out = a.get("--out");
+  if (!out.empty()) {
+    std::error_code ec;
+    fs::create_directories(out, ec);
+    if (ec || !fs::is_directory(out)) throw InputError("--out " + out + ": cannot create the directory");
+  }
+  EngineOptions eo;
+  eo.backend = a.get("--backend", "auto");
+  eo.device = a.get("--device");
+  auto engine = make_engine(open_model(a.get("--model")), eo);
+
+  const bool json = a.on("--json");
+  nlohmann::json results = nlohmann::json::array();
+  int failures = 0;
+  VideoReader video;
+  std::unique_ptr<Progress> bar;
+  if (items.size() > 1) bar = std::make_unique<Progress>("infer", long(items.size()), "img");
+  for (size_t i = 0; i < items.size(); ++i) {
+    const Item& it = items[i];
+    const std::string name = it.frame >= 0 ? it.path + "#" + std::to_string(it.frame) : it.path;
+    try {
+      DecodeNotes notes;
+      const RgbImage img = it.frame >= 0 ? video.frame(it) : load_image(it.path, &notes);
+      for (const std::string& n : notes.conversions) std::fprintf(stderr, "note: %s: %s\n", name.c_str(), n.c_str());
+      const std::vector<HandResult> hands = engine->run(img, Ks.size() == 1 ? Ks[0] : Ks[i]);
+      nlohmann::json r = {{"image", name}, {"width", img.width}, {"height", img.height}};
+      r["hands"] = nlohmann::json::array();
+      for (const HandResult& h : hands) r["hands"].push_back(to_json(h));
+      if (!out.empty()) {
+        const std::string base = (fs::path(out) / stem_of(it)).string();
+        if (!cv::imwrite(base + "_overlay.png", draw_overlay(img, hands)) ||
+            !cv::imwrite(base + "_metric.png", draw_metric_views(hands)))
+          throw Error("cannot write " + base + "_*.png");
+        std::FILE* f = std::fopen((base + ".json").c_str(), "w");
+        if (!f) throw Error("cannot write " + base + ".json");
+        std::fprintf(f, "%s\n", r.dump(1).c_str());
+        std::fclose(f);
+      }
+      if (json) results.push_back(r);
+      else {
+        if (bar) std::fflush(stderr);
+        print_table(name, img, hands);
+      }
+    } catch (const InputError& e) {
+      ++failures;
+      std::fprintf(stderr, "error: %s\n", e.what());
+    }
+    if (bar) bar->step();
+  }
+  if (bar) bar->finish();
+  if (json && !(failures && items.size() == 1)) std::printf("%s\n", (results.size() == 1 && items.size() == 1 ? results[0] : nlohmann::json{{"images", results}}).dump(1).c_str());
+  if (failures && items.size() == 1) return 2;
+  if (failures) std::fprintf(stderr, "%d of %zu inputs failed\n", failures, items.size());
+  return failures ? 2 : 0;
+}
+
+}  // namespace
+}  // namespace scalehp::cli
+
+SCALEHP_COMMAND(infer, "infer IMAGE... (--K fx,fy,cx,cy | --K-json FILE) [--model FILE] [--out DIR] [--json]",
+                "detect hands and recover their metric 3D joints", scalehp::cli::run_infer);

@@ -1,0 +1,83 @@
+#include "model_cli.h"
+
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <fstream>
+#include <nlohmann/json.hpp>
+
+#include "error.h"
+#include "hand_json.h"
+
+namespace scalehp::cli {
+
+std::string default_model_path() {
+  if (const char* env = std::getenv("SCALEHP_MODEL"); env && *env) return env;
+  return std::string(SCALEHP_MODELS_DIR) + "/scalehp-small.safetensors";
+}
+
+std::shared_ptr<Model> open_model(const std::string& path) {
+  const std::string p = path.empty() ? default_model_path() : path;
+  if (path.empty() && !std::ifstream(p))
+    throw InputError("the bundled model " + p + " is missing; pass --model FILE (or set SCALEHP_MODEL)");
+  return Model::load(p);
+}
+
+Intrinsics<double> parse_K(const std::string& text) {
+  std::vector<double> v;
+  size_t pos = 0;
+  while (pos <= text.size()) {
+    const size_t comma = text.find(',', pos);
+    const std::string part = text.substr(pos, comma == std::string::npos ? std::string::npos : comma - pos);
+    char* end = nullptr;
+    const double x = std::strtod(part.c_str(), &end);
+    if (part.empty() || end != part.c_str() + part.size())
+      throw InputError("--K must be fx,fy,cx,cy (four numbers), got '" + text + "'");
+    v.push_back(x);
+    if (comma == std::string::npos) break;
+    pos = comma + 1;
+  }
+  if (v.size() != 4) throw InputError("--K must be fx,fy,cx,cy (four numbers), got '" + text + "'");
+  for (double x : v)
+    if (!std::isfinite(x)) throw InputError("--K must hold finite numbers, got '" + text + "'");
+  return {v[0], v[1], v[2], v[3]};
+}
+
+std::vector<Intrinsics<double>> read_K_json(const std::string& path) {
+  const nlohmann::json doc = json_io::load_file(path);
+  const bool single = doc.is_array() && doc.size() == 3 && doc[0].is_array() && !doc[0].empty() && doc[0][0].is_number();
+  if (single) return {json_io::intrinsics(doc, path, "")};
+  return json_io::load_K_list(path);
+}
+
+std::unique_ptr<Engine> make_engine(std::shared_ptr<Model> model, const EngineOptions& options, bool quiet) {
+  auto e = std::make_unique<Engine>(std::move(model), options);
+  if (!quiet) std::fprintf(stderr, "backend: %s\n", e->description().c_str());
+  return e;
+}
+
+ParsedArgs parse_args(const std::vector<std::string>& args, const std::vector<std::string>& value_flags,
+                      const std::vector<std::string>& switches, const std::string& command) {
+  ParsedArgs p;
+  auto is = [](const std::vector<std::string>& list, const std::string& s) {
+    for (const auto& x : list)
+      if (x == s) return true;
+    return false;
+  };
+  for (size_t i = 0; i < args.size(); ++i) {
+    const std::string& a = args[i];
+    if (is(value_flags, a)) {
+      if (i + 1 >= args.size()) throw InputError(a + " needs a value");
+      p.values[a] = args[++i];
+    } else if (is(switches, a)) {
+      p.switches[a] = true;
+    } else if (a.size() > 1 && a[0] == '-' && !(a.size() > 1 && (std::isdigit(a[1]) || a[1] == '.'))) {
+      throw InputError("unknown option '" + a + "' (see scalehp " + command + " --help)");
+    } else {
+      p.positional.push_back(a);
+    }
+  }
+  return p;
+}
+
+}  // namespace scalehp::cli

@@ -1,0 +1,46 @@
+#pragma once
+// What the commands that run the model share: the default model, intrinsics
+// from the command line, the backend choice (said on stderr), and the options
+// parser they all use.
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "scalehp.h"
+
+namespace scalehp::cli {
+
+// $SCALEHP_MODEL, else the bundled models/scalehp-small.safetensors.
+std::string default_model_path();
+// Loads `path` (or the default when empty); a missing default says how to pass one.
+std::shared_ptr<Model> open_model(const std::string& path);
+
+// "fx,fy,cx,cy" (four finite numbers).
+Intrinsics<double> parse_K(const std::string& text);
+// A 3×3 matrix, or a list of them (one per image, in input order).
+std::vector<Intrinsics<double>> read_K_json(const std::string& path);
+
+// Builds the engine and says on stderr which backend runs (and why).
+std::unique_ptr<Engine> make_engine(std::shared_ptr<Model> model, const EngineOptions& options, bool quiet = false);
+
+// --flag VALUE / --switch parsing: `value_flags` take a value, `switches` do
+// not; everything else is positional. Unknown flags are InputErrors.
+struct ParsedArgs {
+  std::map<std::string, std::string> values;
+  std::map<std::string, bool> switches;
+  std::vector<std::string> positional;
+  bool has(const std::string& f) const { return values.count(f) != 0; }
+  std::string get(const std::string& f, const std::string& fallback = "") const {
+    auto it = values.find(f);
+    return it == values.end() ? fallback : it->second;
+  }
+  bool on(const std::string& s) const { return switches.count(s) != 0; }
+};
+ParsedArgs parse_args(const std::vector<std::string>& args, const std::vector<std::string>& value_flags,
+                      const std::vector<std::string>& switches, const std::string& command);
+
+// `scalehp bench --model FILE --image IMG` (tools/scalehp/bench_model.cpp).
+int bench_model(const std::vector<std::string>& args);
+
+}  // namespace scalehp::cli
