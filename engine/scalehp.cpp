@@ -205,7 +205,8 @@ std::vector<HandResult> Engine::run(const NetworkInput& in, int width, int heigh
     xyxy[size_t(q)] = cxcywh_to_xyxy({b[0], b[1], b[2], b[3]});
   }
   const std::vector<int> kept =
-      filter_detections(scores, xyxy, float(c.box_threshold), float(c.nms_iou), c.max_hands);
+      filter_detections(scores, xyxy, float(options_.box_threshold >= 0 ? options_.box_threshold : c.box_threshold),
+                        float(c.nms_iou), c.max_hands);
   HostTensor kept_t({int64_t(kept.size())}, DType::I32);
   for (size_t i = 0; i < kept.size(); ++i) kept_t.i32()[i] = kept[i];
   host_["kept_indices"] = kept_t;

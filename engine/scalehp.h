@@ -35,6 +35,7 @@ struct EngineOptions {
   std::string device;        // Vulkan device index or name substring (default: $SCALEHP_DEVICE, else best)
   bool keep_all = false;     // Vulkan: no activation reuse, so every tensor can be read (parity)
   bool timestamps = false;   // Vulkan: time every dispatch (bench)
+  double box_threshold = -1;  // score threshold of the filter; < 0: the model's box_threshold
 };
 
 // Milliseconds of the stages of the last run. The backbone/encoder split and

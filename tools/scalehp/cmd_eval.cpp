@@ -7,12 +7,14 @@
 // (this one, or one that runs a model over a dataset) only feeds samples to a
 // MetricAccumulator (engine/metrics.h) and prints its summary with report().
 #include <cstdio>
+#include <cstdlib>
 #include <string>
 #include <vector>
 
 #include "command.h"
 #include "error.h"
 #include "hand_json.h"
+#include "eval_model.h"
 #include "metrics.h"
 
 namespace scalehp::cli {
@@ -20,7 +22,13 @@ namespace {
 
 const char kEvalHelp[] =
     "usage: scalehp eval --gt-xyz GT.json --pred-xyz PRED.json [--gt-K K.json]\n"
-    "                    [--gt-boxes B.json --pred-boxes P.json] [--json]\n\n"
+    "                    [--gt-boxes B.json --pred-boxes P.json] [--json]\n"
+    "       scalehp eval --model FILE --data DIR [--limit N] [--box-threshold T]\n"
+    "                    [--backend vulkan|cpu|auto] [--device D] [--json]\n\n"
+    "The second form runs the model over a dataset in the FreiHAND / synthetic layout (DIR/K.json,\n"
+    "DIR/hands.json or DIR/xyz.json, DIR/rgb/%08d.jpg), matches each ground-truth hand to the\n"
+    "unused prediction of highest IoU (found at IoU >= 0.5) and adds det_recall and j2d_px, with\n"
+    "the keys of the Python reference's `ref.py eval`.\n\n"
     "FreiHAND-protocol metrics (CS-, R-, PA-MPJPE, root errors, AUC over 0-50 mm, scale L1 of\n"
     "the IMR bone length; with --gt-K the 2D error in pixels; with boxes the detection recall\n"
     "at IoU 0.5). GT.json and PRED.json are lists of 21x3 joints in metres, one per sample;\n"
@@ -88,11 +96,50 @@ void report(const MetricSummary& s, bool json) {
   else std::fputs(summary_table(s).c_str(), stdout);
 }
 
+int run_model_eval(const std::vector<std::string>& args) {
+  ModelEvalOptions o;
+  bool json = false;
+  for (std::size_t i = 0; i < args.size(); ++i) {
+    const std::string& a = args[i];
+    auto value = [&]() -> const std::string& {
+      if (i + 1 >= args.size()) throw InputError(a + " needs a value");
+      return args[++i];
+    };
+    auto number = [&](const std::string& v) {
+      char* end = nullptr;
+      const double x = std::strtod(v.c_str(), &end);
+      if (v.empty() || *end) throw InputError(a + " needs a number, got '" + v + "'");
+      return x;
+    };
+    if (a == "--json") json = true;
+    else if (a == "--model") o.model = value();
+    else if (a == "--data") o.data = value();
+    else if (a == "--backend") o.backend = value();
+    else if (a == "--device") o.device = value();
+    else if (a == "--limit") o.limit = long(number(value()));
+    else if (a == "--box-threshold") o.box_threshold = number(value());
+    else throw InputError("unknown argument '" + a + "' (see scalehp eval --help)");
+  }
+  if (o.model.empty() || o.data.empty()) throw InputError("needs --model FILE and --data DIR");
+  o.quiet = json;
+  MetricAccumulator acc;
+  const nlohmann::json j = eval_model(o, acc);
+  if (json) std::printf("%s\n", j.dump(1).c_str());
+  else {
+    std::fputs(summary_table(acc.summary()).c_str(), stdout);
+    std::printf("det_recall %.4f (%d of %d hands), j2d_px %s\n", j["det_recall"].get<double>(),
+                j["found_hands"].get<int>(), j["gt_hands"].get<int>(), j["j2d_px"].dump().c_str());
+  }
+  return 0;
+}
+
 int run_eval(const std::vector<std::string>& args) {
   if (args.size() == 1 && (args[0] == "--help" || args[0] == "-h")) {
     std::fputs(kEvalHelp, stdout);
     return 0;
   }
+  for (const std::string& a : args)
+    if (a == "--model" || a == "--data") return run_model_eval(args);
   const EvalOptions o = parse_options(args);
   MetricAccumulator acc;
   eval_prediction_files(o, acc);

@@ -1,0 +1,153 @@
+// `scalehp eval --model FILE --data DIR`: the model over a dataset in the
+// FreiHAND / synthetic layout, with the Python reference's matching and keys
+// (tools/python/ref.py eval): each ground-truth hand takes the unused
+// prediction of highest IoU; at IoU >= 0.5 it is found and its pose errors
+// count, otherwise it counts against det_recall only.
+#include "eval_model.h"
+
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+
+#include "error.h"
+#include "hand_json.h"
+#include "model_cli.h"
+#include "progress.h"
+
+namespace scalehp::cli {
+namespace {
+
+namespace fs = std::filesystem;
+
+struct GtHand {
+  Joints3d xyz;
+  Joints2d uv;
+  Box box;
+};
+
+std::string find_file(const std::string& dir, std::initializer_list<const char*> names) {
+  for (const char* n : names)
+    if (fs::exists(fs::path(dir) / n)) return (fs::path(dir) / n).string();
+  return "";
+}
+
+// Per image the visible ground-truth hands: hands.json (the project's
+// datasets), or FreiHAND's xyz.json with the box of the projected joints
+// grown by 15% of its longer side (as the reference does).
+std::vector<std::vector<GtHand>> load_hands(const std::string& dir, const std::vector<Intrinsics<double>>& Ks) {
+  std::vector<std::vector<GtHand>> out;
+  const std::string hp = (fs::path(dir) / "hands.json").string();
+  if (fs::exists(hp)) {
+    const nlohmann::json doc = json_io::load_file(hp);
+    if (!doc.is_array()) throw InputError(hp + ": expected a list (one entry per image)");
+    for (size_t i = 0; i < doc.size(); ++i) {
+      std::vector<GtHand> hands;
+      if (!doc[i].is_array()) throw InputError(hp + ": [" + std::to_string(i) + "]: expected a list of hands");
+      for (size_t k = 0; k < doc[i].size(); ++k) {
+        const nlohmann::json& h = doc[i][k];
+        const std::string at = "[" + std::to_string(i) + "][" + std::to_string(k) + "]";
+        if (!h.is_object()) throw InputError(hp + ": " + at + ": expected an object");
+        if (h.contains("visible") && h["visible"].is_boolean() && !h["visible"].get<bool>()) continue;
+        for (const char* key : {"xyz", "uv", "box"})
+          if (!h.contains(key)) throw InputError(hp + ": " + at + ": missing '" + key + "'");
+        GtHand g;
+        g.xyz = json_io::joints3(h["xyz"], hp, at + ".xyz");
+        g.uv = json_io::joints2(h["uv"], hp, at + ".uv");
+        const Eigen::VectorXd b = json_io::vector(h["box"], 4, hp, at + ".box");
+        g.box = {b[0], b[1], b[2], b[3]};
+        hands.push_back(g);
+      }
+      out.push_back(hands);
+    }
+    return out;
+  }
+  const std::string xp = find_file(dir, {"xyz.json", "training_xyz.json", "evaluation_xyz.json"});
+  if (xp.empty()) throw InputError(dir + ": neither hands.json nor xyz.json");
+  const std::vector<Joints3d> xyz = json_io::load_xyz_list(xp, false);
+  for (size_t i = 0; i < xyz.size() && i < Ks.size(); ++i) {
+    GtHand g;
+    g.xyz = xyz[i];
+    g.uv = project(Ks[i], xyz[i]);
+    const Eigen::Vector2d lo = g.uv.colwise().minCoeff(), hi = g.uv.colwise().maxCoeff();
+    const double m = 0.15 * (hi - lo).maxCoeff();
+    g.box = {lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m};
+    out.push_back({g});
+  }
+  if (xyz.size() != Ks.size())
+    throw InputError(xp + ": " + std::to_string(xyz.size()) + " poses but " + std::to_string(Ks.size()) + " intrinsics");
+  return out;
+}
+
+// IoU as the reference's iou_xyxy (no clamping of the areas).
+double iou_xyxy(const Box& a, const Box& b) {
+  const double x0 = std::max(a[0], b[0]), y0 = std::max(a[1], b[1]);
+  const double x1 = std::min(a[2], b[2]), y1 = std::min(a[3], b[3]);
+  const double inter = std::max(0.0, x1 - x0) * std::max(0.0, y1 - y0);
+  const double u = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter;
+  return u > 0 ? inter / u : 0.0;
+}
+
+}  // namespace
+
+nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
+  const std::string kp = find_file(o.data, {"K.json", "training_K.json", "evaluation_K.json"});
+  if (kp.empty()) throw InputError(o.data + ": no K.json");
+  const std::vector<Intrinsics<double>> Ks = json_io::load_K_list(kp);
+  const std::vector<std::vector<GtHand>> gt = load_hands(o.data, Ks);
+  if (gt.size() != Ks.size())
+    throw InputError(o.data + ": " + std::to_string(Ks.size()) + " intrinsics but " + std::to_string(gt.size()) +
+                     " annotations");
+  size_t n = Ks.size();
+  if (o.limit >= 0) n = std::min(n, size_t(o.limit));
+  EngineOptions eo;
+  eo.backend = o.backend;
+  eo.device = o.device;
+  eo.box_threshold = o.box_threshold;
+  auto engine = make_engine(open_model(o.model), eo, o.quiet);
+  size_t n_gt = 0, n_found = 0;
+  double e2d_sum = 0;
+  Progress bar("eval", long(n), "img");
+  for (size_t i = 0; i < n; ++i) {
+    char name[32];
+    std::snprintf(name, sizeof name, "rgb/%08zu.jpg", i);
+    const RgbImage img = load_image((fs::path(o.data) / name).string());
+    const std::vector<HandResult> hands = engine->run(img, Ks[i]);
+    std::vector<bool> used(hands.size(), false);
+    for (const GtHand& g : gt[i]) {
+      ++n_gt;
+      double best = 0;
+      int bi = -1;
+      for (size_t j = 0; j < hands.size(); ++j) {
+        if (used[j]) continue;
+        const double v = iou_xyxy(g.box, {hands[j].box[0], hands[j].box[1], hands[j].box[2], hands[j].box[3]});
+        if (v > best) best = v, bi = int(j);
+      }
+      if (bi < 0 || best < 0.5) continue;
+      used[size_t(bi)] = true;
+      ++n_found;
+      const HandResult& h = hands[size_t(bi)];
+      Joints3d pred;
+      Joints2d p2;
+      for (int j = 0; j < kNumJoints; ++j) {
+        for (int a = 0; a < 3; ++a) pred(j, a) = h.joints_cam[size_t(j)][size_t(a)];
+        for (int a = 0; a < 2; ++a) p2(j, a) = h.joints_2d[size_t(j)][size_t(a)];
+      }
+      acc.add_pose(g.xyz, pred);
+      acc.add_scale(imr_scale(g.xyz), h.scale);
+      e2d_sum += (p2 - g.uv).rowwise().norm().mean();
+    }
+    bar.step();
+  }
+  bar.finish();
+  const MetricSummary s = acc.summary();
+  nlohmann::json j = summary_json(s);
+  // The reference's keys beside the metrics' own.
+  j["det_recall"] = n_gt ? double(n_found) / double(n_gt) : 0.0;
+  j["j2d_px"] = s.count ? nlohmann::json(e2d_sum / double(s.count)) : nlohmann::json(nullptr);
+  j["gt_hands"] = n_gt;
+  j["found_hands"] = n_found;
+  j["images"] = n;
+  return j;
+}
+
+}  // namespace scalehp::cli
