@@ -77,7 +77,7 @@ struct Engine::Stage {
 
 Engine::Engine(std::shared_ptr<const Model> model, const EngineOptions& options)
     : model_(std::move(model)), options_(options) {
-  std::string reason;
+  std::string reason = "asked for";
   const bool vulkan_device =
       options.backend != "cpu" && (options.backend == "vulkan" || !choose_backend(options.backend, options.device,
                                                                                    &reason).empty());
@@ -328,6 +328,15 @@ uint64_t Engine::device_activation_bytes() const {
     if (s && s->vulkan) n += s->vulkan->peak_activation_bytes();
   for (const auto& [k, s] : hands_)
     if (s->vulkan) n += s->vulkan->peak_activation_bytes();
+  return n;
+}
+
+uint64_t Engine::largest_stage_activation_bytes() const {
+  uint64_t n = 0;
+  for (const Stage* s : {encoder_.get(), decoder_.get()})
+    if (s && s->vulkan) n = std::max(n, s->vulkan->peak_activation_bytes());
+  for (const auto& [k, s] : hands_)
+    if (s->vulkan) n = std::max(n, s->vulkan->peak_activation_bytes());
   return n;
 }
 

@@ -79,6 +79,7 @@ class Engine {
   // the activation arenas' peak; and the largest single graph's activation peak.
   uint64_t device_weight_bytes() const;
   uint64_t device_activation_bytes() const;
+  uint64_t largest_stage_activation_bytes() const;
 
  private:
   struct Stage;

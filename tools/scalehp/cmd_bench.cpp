@@ -11,6 +11,7 @@
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
 #include "command.h"
+#include "model_cli.h"
 #include "error.h"
 #include "op.h"
 #include "parallel.h"
@@ -212,13 +213,15 @@ void bench_overhead(Context& ctx, const Options& o) {
 
 int run_bench(const std::vector<std::string>& args) {
   if (args.empty() || args[0] == "--help" || args[0] == "-h") {
-    std::printf("usage: scalehp bench ops [--filter OP] [--only ops|gemm|overhead] [--reps N] [--device D]\n\n"
+    std::printf("usage: scalehp bench ops [--filter OP] [--only ops|gemm|overhead] [--reps N] [--device D]\n"
+                "       scalehp bench --image IMG [--model FILE] ... (the whole pipeline; --image --help)\n\n"
                 "Times every registered op at ScaleHP's shapes on Vulkan and on the CPU backend, linear\n"
                 "against Eigen's GEMM, and the per-dispatch overhead of a 200-dispatch submit.\n");
     if (args.empty()) throw InputError("missing what to benchmark: scalehp bench ops");
     return 0;
   }
-  if (args[0] != "ops") throw InputError("unknown benchmark '" + args[0] + "' (known: ops)");
+  if (args[0] == "--model" || args[0] == "--image") return scalehp::cli::bench_model(args);
+  if (args[0] != "ops") throw InputError("unknown benchmark '" + args[0] + "' (known: ops, --image IMG)");
   Options o;
   for (size_t i = 1; i < args.size(); ++i) {
     auto value = [&]() -> const std::string& {

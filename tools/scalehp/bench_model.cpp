@@ -1,0 +1,187 @@
+// `scalehp bench --model FILE --image IMG`: the whole pipeline per stage on the
+// CPU backend and on Vulkan, and the PyTorch reference on the same image and
+// thread count in the same run (tools/python/ref_timing.py), so that the
+// ratios come from one machine state. First (cold) runs are reported apart.
+#include <algorithm>
+#include <array>
+#include <cstdio>
+#include <nlohmann/json.hpp>
+#include <thread>
+
+#include "error.h"
+#include "model_cli.h"
+#include "vk_context.h"
+
+namespace scalehp::cli {
+namespace {
+
+const char kHelp[] =
+    "usage: scalehp bench --image IMG [--model FILE] [--K fx,fy,cx,cy] [--reps N]\n"
+    "                     [--backends cpu,vulkan,torch] [--box-threshold T] [--json]\n\n"
+    "Median latency per stage (preprocess, backbone, encoder, query selection, decoder, filter,\n"
+    "hand decoder, solver) of the whole pipeline on the CPU backend, on Vulkan and for the\n"
+    "PyTorch reference (same image, same thread count), first runs apart; peak device memory\n"
+    "against the weights plus 1.5x the largest stage's activations.\n";
+
+const std::vector<std::string> kStages = {"preprocess", "backbone", "encoder", "query_selection", "decoder",
+                                          "filter", "hand_decoder", "solver", "total"};
+
+std::map<std::string, double> stages(const StageTimes& t) {
+  return {{"preprocess", t.preprocess},     {"backbone", t.backbone},   {"encoder", t.encoder_graph - t.backbone},
+          {"query_selection", t.query_selection}, {"decoder", t.decoder}, {"filter", t.filter},
+          {"hand_decoder", t.hand_decoder}, {"solver", t.solver},       {"total", t.total()}};
+}
+
+double median(std::vector<double> v) {
+  std::sort(v.begin(), v.end());
+  return v.empty() ? 0 : v.size() % 2 ? v[v.size() / 2] : 0.5 * (v[v.size() / 2 - 1] + v[v.size() / 2]);
+}
+
+struct Result {
+  std::string name;
+  std::map<std::string, double> first, med;
+  size_t hands = 0;
+  nlohmann::json extra;
+};
+
+Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, const RgbImage& img,
+                    const Intrinsics<double>& K, int reps, double box_threshold) {
+  EngineOptions o;
+  o.backend = backend;
+  o.timestamps = backend == "vulkan";
+  o.box_threshold = box_threshold;
+  auto e = make_engine(model, o);
+  Result r;
+  r.name = backend == "vulkan" ? "vulkan" : "cpu";
+  r.hands = e->run(img, K).size();
+  r.first = stages(e->times());
+  std::map<std::string, std::vector<double>> all;
+  for (int i = 0; i < reps; ++i) {
+    e->run(img, K);
+    for (const auto& [k, v] : stages(e->times())) all[k].push_back(v);
+  }
+  for (const auto& [k, v] : all) r.med[k] = median(v);
+  if (e->on_vulkan()) {
+    r.extra["device"] = e->context()->info().name;
+    r.extra["weights_bytes"] = e->device_weight_bytes();
+    r.extra["activation_bytes"] = e->device_activation_bytes();
+    r.extra["largest_stage_activation_bytes"] = e->largest_stage_activation_bytes();
+  }
+  return r;
+}
+
+Result bench_torch(const std::string& model, const std::string& image, const Intrinsics<double>& K, int reps,
+                   double box_threshold) {
+  char k[160];
+  std::snprintf(k, sizeof k, "%.17g,%.17g,%.17g,%.17g", K.fx, K.fy, K.cx, K.cy);
+  std::string cmd = "/usr/bin/python3 '" + std::string(SCALEHP_SOURCE_DIR) + "/tools/python/ref_timing.py' --model '" +
+                    model + "' --image '" + image + "' --K " + k + " --reps " + std::to_string(reps) +
+                    " --threads " + std::to_string(std::max(1u, std::thread::hardware_concurrency()));
+  if (box_threshold >= 0) cmd += " --box-threshold " + std::to_string(box_threshold);
+  std::FILE* p = popen(cmd.c_str(), "r");
+  if (!p) throw Error("cannot run the PyTorch reference: " + cmd);
+  std::string out;
+  std::array<char, 4096> buf;
+  while (size_t n = std::fread(buf.data(), 1, buf.size(), p)) out.append(buf.data(), n);
+  if (pclose(p) != 0) throw Error("the PyTorch reference failed: " + cmd);
+  const nlohmann::json j = nlohmann::json::parse(out);
+  Result r;
+  r.name = "torch";
+  r.hands = j["hands"].get<size_t>();
+  auto conv = [](const nlohmann::json& m) {
+    // The reference's detector is one forward: reported under "encoder" with
+    // the decoder and query selection inside it.
+    return std::map<std::string, double>{{"preprocess", m["preprocess"]}, {"encoder", m["detector"]},
+                                         {"filter", m["filter"]},         {"hand_decoder", m["hand_decoder"]},
+                                         {"solver", m["solver"]},         {"total", m["total"]}};
+  };
+  r.first = conv(j["first_ms"]);
+  r.med = conv(j["median_ms"]);
+  r.extra["torch"] = j["torch"];
+  r.extra["threads"] = j["threads"];
+  return r;
+}
+
+}  // namespace
+
+int bench_model(const std::vector<std::string>& args) {
+  if (!args.empty() && (args[0] == "--help" || args[0] == "-h")) {
+    std::fputs(kHelp, stdout);
+    return 0;
+  }
+  const ParsedArgs a =
+      parse_args(args, {"--model", "--image", "--K", "--reps", "--backends", "--box-threshold"}, {"--json"}, "bench");
+  if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp bench --help)");
+  const int reps = std::max(1, std::atoi(a.get("--reps", "5").c_str()));
+  const double thr = a.has("--box-threshold") ? std::atof(a.get("--box-threshold").c_str()) : -1;
+  const RgbImage img = load_image(a.get("--image"));
+  const int L = std::max(img.width, img.height);
+  const Intrinsics<double> K = a.has("--K") ? parse_K(a.get("--K"))
+                                            : Intrinsics<double>{double(L), double(L), (img.width - 1) / 2.0,
+                                                                 (img.height - 1) / 2.0};
+  const std::string model_path = a.get("--model").empty() ? default_model_path() : a.get("--model");
+  std::shared_ptr<Model> model = open_model(a.get("--model"));
+  std::string which = a.get("--backends", "cpu,vulkan,torch");
+  std::vector<Result> results;
+  for (const char* b : {"cpu", "vulkan", "torch"}) {
+    if (which.find(b) == std::string::npos) continue;
+    std::fprintf(stderr, "bench: %s ...\n", b);
+    if (std::string(b) == "torch") results.push_back(bench_torch(model_path, a.get("--image"), K, reps, thr));
+    else results.push_back(bench_engine(model, b, img, K, reps, thr));
+  }
+  nlohmann::json j;
+  j["image"] = a.get("--image");
+  j["size"] = {img.width, img.height};
+  j["reps"] = reps;
+  j["threads"] = std::max(1u, std::thread::hardware_concurrency());
+  for (const Result& r : results) j[r.name] = {{"first_ms", r.first}, {"median_ms", r.med}, {"hands", r.hands},
+                                              {"info", r.extra}};
+  if (a.on("--json")) {
+    std::printf("%s\n", j.dump(1).c_str());
+    return 0;
+  }
+  std::printf("%s (%dx%d), median of %d runs after a first (cold) run, ms; %u CPU threads\n", a.get("--image").c_str(),
+              img.width, img.height, reps, std::max(1u, std::thread::hardware_concurrency()));
+  std::printf("%-16s", "stage");
+  for (const Result& r : results) std::printf(" %12s", r.name.c_str());
+  std::printf("\n");
+  for (const std::string& s : kStages) {
+    std::printf("%-16s", s.c_str());
+    for (const Result& r : results) {
+      auto it = r.med.find(s);
+      if (it == r.med.end()) std::printf(" %12s", "(in encoder)");
+      else std::printf(" %12.2f", it->second);
+    }
+    std::printf("\n");
+  }
+  std::printf("%-16s", "first run");
+  for (const Result& r : results) std::printf(" %12.2f", r.first.at("total"));
+  std::printf("\n%-16s", "hands");
+  for (const Result& r : results) std::printf(" %12zu", r.hands);
+  std::printf("\n");
+  const Result* torch = nullptr;
+  for (const Result& r : results)
+    if (r.name == "torch") torch = &r;
+  for (const Result& r : results) {
+    if (r.name == "torch") continue;
+    std::string dominant;
+    double most = -1;
+    for (const std::string& s : kStages)
+      if (s != "total" && r.med.count(s) && r.med.at(s) > most) most = r.med.at(s), dominant = s;
+    std::printf("%s: dominant stage %s (%.0f%% of the total)", r.name.c_str(), dominant.c_str(),
+                100 * most / std::max(1e-9, r.med.at("total")));
+    if (torch) std::printf("; %.2fx the PyTorch reference's speed", torch->med.at("total") / r.med.at("total"));
+    std::printf("\n");
+    if (r.extra.contains("weights_bytes")) {
+      const double W = r.extra["weights_bytes"].get<double>(), A = r.extra["activation_bytes"].get<double>();
+      const double big = r.extra["largest_stage_activation_bytes"].get<double>();
+      std::printf("  device memory: weights %.2f MiB + activation arenas %.2f MiB = %.2f MiB; bound weights + "
+                  "1.5 x largest stage (%.2f MiB) = %.2f MiB: %s\n",
+                  W / 1048576, A / 1048576, (W + A) / 1048576, big / 1048576, (W + 1.5 * big) / 1048576,
+                  W + A <= W + 1.5 * big ? "within" : "ABOVE");
+    }
+  }
+  return 0;
+}
+
+}  // namespace scalehp::cli
