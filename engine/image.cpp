@@ -25,6 +25,37 @@ bool jpeg_has_end_marker(const std::vector<uint8_t>& b) {
   return false;
 }
 
+// Width and height from a PNG's IHDR or a JPEG's SOF marker without decoding
+// (false when the header is not one of those or is cut short).
+bool peek_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
+  static const uint8_t png[8] = {0x89, 'P', 'N', 'G', 0x0d, 0x0a, 0x1a, 0x0a};
+  auto be32 = [&](size_t i) { return (int64_t(b[i]) << 24) | (int64_t(b[i + 1]) << 16) | (b[i + 2] << 8) | b[i + 3]; };
+  if (b.size() >= 24 && std::equal(png, png + 8, b.begin())) {
+    *w = be32(16), *h = be32(20);
+    return true;
+  }
+  if (!is_jpeg(b)) return false;
+  for (size_t i = 2; i + 9 < b.size();) {
+    if (b[i] != 0xff) return false;
+    const uint8_t m = b[i + 1];
+    if (m == 0xff) { ++i; continue; }
+    const size_t len = (size_t(b[i + 2]) << 8) | b[i + 3];
+    if (m >= 0xc0 && m <= 0xcf && m != 0xc4 && m != 0xc8 && m != 0xcc) {
+      *h = (int64_t(b[i + 5]) << 8) | b[i + 6];
+      *w = (int64_t(b[i + 7]) << 8) | b[i + 8];
+      return true;
+    }
+    i += 2 + len;
+  }
+  return false;
+}
+
+void refuse_huge(int64_t w, int64_t h, const std::string& label) {
+  if (w * h > kMaxImagePixels)
+    throw InputError(label + ": " + std::to_string(w) + "x" + std::to_string(h) + " pixels is more than the " +
+                     std::to_string(kMaxImagePixels) + " this tool accepts (downscale it first)");
+}
+
 }  // namespace
 
 RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& label, DecodeNotes* notes) {
@@ -32,6 +63,8 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   if (is_jpeg(bytes) && !jpeg_has_end_marker(bytes))
     throw InputError(label + ": truncated JPEG (no end-of-image marker)");
   // Read the size first so that a huge image is refused before it is decoded.
+  int64_t pw = 0, ph = 0;
+  if (peek_size(bytes, &pw, &ph)) refuse_huge(pw, ph, label);
   cv::Mat raw(1, static_cast<int>(bytes.size()), CV_8UC1, const_cast<uint8_t*>(bytes.data()));
   cv::Mat img;
   try {
@@ -40,9 +73,7 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
     throw InputError(label + ": cannot decode the image (" + e.msg + ")");
   }
   if (img.empty()) throw InputError(label + ": not an image OpenCV can decode, or a corrupt/truncated one");
-  if (int64_t(img.cols) * img.rows > kMaxImagePixels)
-    throw InputError(label + ": " + std::to_string(img.cols) + "x" + std::to_string(img.rows) +
-                     " pixels is more than the " + std::to_string(kMaxImagePixels) + " this tool accepts");
+  refuse_huge(img.cols, img.rows, label);
   if (img.dims != 2 || img.cols < 1 || img.rows < 1) throw InputError(label + ": the image has no pixels");
   auto note = [&](const std::string& s) {
     if (notes) notes->conversions.push_back(s);

@@ -1,0 +1,254 @@
+// `scalehp infer` (and the model loader under it) as a user runs it, on the
+// tiny golden model: good inputs give SPEC §1 JSON; every kind of bad input
+// gives a message and exit code 2 — never a crash, a hang or a NaN.
+#include <gtest/gtest.h>
+#include <unistd.h>
+
+#include <cmath>
+#include <cstring>
+#include <functional>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <random>
+#include <sstream>
+
+#include "error.h"
+#include "model.h"
+#include "scalehp.h"
+#include "vk_context.h"
+
+namespace scalehp {
+namespace {
+
+namespace fs = std::filesystem;
+
+const std::string kGolden = std::string(SCALEHP_TEST_DATA) + "/golden/tiny/";
+const std::string kModel = kGolden + "model.safetensors";
+const std::string kImage = kGolden + "image.png";
+const std::string kK = "--K 129.8,129.8,58.5,37";
+
+struct CliRun {
+  int rc;
+  std::string out, err;
+};
+
+std::string slurp(const fs::path& p) {
+  std::ifstream f(p, std::ios::binary);
+  std::stringstream s;
+  s << f.rdbuf();
+  return s.str();
+}
+
+std::vector<uint8_t> bytes_of(const std::string& p) {
+  const std::string s = slurp(p);
+  return {s.begin(), s.end()};
+}
+
+// A copy of the model file with its header edited and some tensors' bytes zeroed.
+void rewrite_model(const std::string& src, const std::string& dst, const std::function<void(nlohmann::json&)>& edit,
+                   const std::vector<std::string>& zero = {}) {
+  std::vector<uint8_t> b = bytes_of(src);
+  uint64_t n = 0;
+  std::memcpy(&n, b.data(), 8);
+  nlohmann::json header = nlohmann::json::parse(b.begin() + 8, b.begin() + 8 + long(n));
+  std::vector<uint8_t> data(b.begin() + 8 + long(n), b.end());
+  for (const std::string& t : zero) {
+    const auto& off = header.at(t).at("data_offsets");
+    std::fill(data.begin() + off[0].get<long>(), data.begin() + off[1].get<long>(), 0);
+  }
+  edit(header);
+  std::string h = header.dump();
+  while (h.size() % 8) h += ' ';
+  const uint64_t len = h.size();
+  std::ofstream f(dst, std::ios::binary);
+  f.write(reinterpret_cast<const char*>(&len), 8);
+  f.write(h.data(), long(h.size()));
+  f.write(reinterpret_cast<const char*>(data.data()), long(data.size()));
+}
+
+void edit_config(nlohmann::json& header, const std::function<void(nlohmann::json&)>& edit) {
+  nlohmann::json cfg = nlohmann::json::parse(header["__metadata__"]["scalehp.config"].get<std::string>());
+  edit(cfg);
+  header["__metadata__"]["scalehp.config"] = cfg.dump();
+}
+
+class InferCli : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    const auto* info = ::testing::UnitTest::GetInstance()->current_test_info();
+    dir_ = fs::path(::testing::TempDir()) / ("scalehp_infer_" + std::string(info->name()) + "_" +
+                                             std::to_string(::getpid()));
+    fs::create_directories(dir_);
+  }
+  void TearDown() override { fs::remove_all(dir_); }
+  std::string path(const std::string& name) const { return (dir_ / name).string(); }
+  std::string write(const std::string& name, const std::vector<uint8_t>& b) {
+    std::ofstream(path(name), std::ios::binary).write(reinterpret_cast<const char*>(b.data()), long(b.size()));
+    return path(name);
+  }
+  std::string write_image(const std::string& name, const cv::Mat& m) {
+    EXPECT_TRUE(cv::imwrite(path(name), m));
+    return path(name);
+  }
+  // Runs build/scalehp on the CPU backend unless the arguments say otherwise.
+  CliRun run(const std::string& args, const std::string& env = "") {
+    const std::string out = path("stdout"), err = path("stderr");
+    const std::string cmd = env + " " + std::string(SCALEHP_CLI) + " " + args + " > " + out + " 2> " + err;
+    const int status = std::system(cmd.c_str());
+    return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, slurp(out), slurp(err)};
+  }
+  CliRun infer(const std::string& image, const std::string& extra = "", const std::string& model = kModel) {
+    return run("infer '" + image + "' --model '" + model + "' " + kK + " --backend cpu --json " + extra);
+  }
+  // A bad-input run: exit 2, one "error"/"scalehp" line that mentions `what`.
+  void expect_refused(const CliRun& r, const std::string& what) {
+    EXPECT_EQ(r.rc, 2) << r.err;
+    EXPECT_NE(r.err.find(what), std::string::npos) << "stderr: " << r.err;
+    EXPECT_EQ(r.out.find("nan"), std::string::npos);
+  }
+  fs::path dir_;
+};
+
+TEST_F(InferCli, GoodImageGivesSpecJson) {
+  const CliRun r = infer(kImage, "--out '" + path("out") + "'");
+  ASSERT_EQ(r.rc, 0) << r.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  ASSERT_EQ(j["hands"].size(), 3u);
+  for (const auto& h : j["hands"])
+    for (const char* k : {"score", "box", "joints_2d", "joints_rel", "scale", "root_cam", "joints_cam", "degenerate"})
+      EXPECT_TRUE(h.contains(k)) << k;
+  EXPECT_EQ(j["hands"][0]["joints_2d"].size(), 21u);
+  EXPECT_TRUE(fs::exists(path("out/image_overlay.png")));
+  EXPECT_TRUE(fs::exists(path("out/image_metric.png")));
+  EXPECT_TRUE(fs::exists(path("out/image.json")));
+}
+
+TEST_F(InferCli, DirectoriesAreReadInOrderWithOneResultPerImage) {
+  fs::create_directories(path("dir"));
+  fs::copy_file(kImage, path("dir/b.png"));
+  fs::copy_file(kImage, path("dir/a.png"));
+  const CliRun r = infer(path("dir"));
+  ASSERT_EQ(r.rc, 0) << r.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  ASSERT_EQ(j["images"].size(), 2u);
+  EXPECT_NE(j["images"][0]["image"].get<std::string>().find("a.png"), std::string::npos);
+  EXPECT_EQ(j["images"][0]["hands"], j["images"][1]["hands"]);
+}
+
+TEST_F(InferCli, MissingEmptyCorruptAndTruncatedImagesAreRefused) {
+  expect_refused(infer(path("missing.jpg")), "missing.jpg");
+  expect_refused(infer(write("empty.png", {})), "empty");
+  std::mt19937 rng(3);
+  std::vector<uint8_t> noise(3000);
+  for (auto& v : noise) v = uint8_t(rng());
+  expect_refused(infer(write("noise.jpg", noise)), "noise.jpg");
+  std::vector<uint8_t> jpg;
+  cv::imencode(".jpg", cv::imread(kImage), jpg);
+  expect_refused(infer(write("cut.jpg", {jpg.begin(), jpg.begin() + long(jpg.size() / 2)})), "truncated");
+  const std::vector<uint8_t> png = bytes_of(kImage);
+  expect_refused(infer(write("cut.png", {png.begin(), png.begin() + long(png.size() / 2)})), "cut.png");
+}
+
+TEST_F(InferCli, SixteenBitGrayAndRgbaImagesAreConvertedAndSaid) {
+  const cv::Mat bgr = cv::imread(kImage);
+  cv::Mat gray, rgba, deep;
+  cv::cvtColor(bgr, gray, cv::COLOR_BGR2GRAY);
+  cv::cvtColor(bgr, rgba, cv::COLOR_BGR2BGRA);
+  bgr.convertTo(deep, CV_16UC3, 257.0);
+  const CliRun r16 = infer(write_image("deep.png", deep));
+  ASSERT_EQ(r16.rc, 0) << r16.err;
+  EXPECT_NE(r16.err.find("16-bit"), std::string::npos) << r16.err;
+  // 16-bit samples v·257 scale back to the 8-bit image: the same hands (to
+  // float rounding of the conversion).
+  const nlohmann::json a = nlohmann::json::parse(r16.out)["hands"], b = nlohmann::json::parse(infer(kImage).out)["hands"];
+  ASSERT_EQ(a.size(), b.size());
+  for (size_t k = 0; k < a.size(); ++k)
+    for (int j = 0; j < 21; ++j)
+      for (int x = 0; x < 2; ++x)
+        EXPECT_NEAR(a[k]["joints_2d"][j][x].get<double>(), b[k]["joints_2d"][j][x].get<double>(), 0.01);
+  for (const auto& [name, m] : {std::pair<std::string, cv::Mat>{"gray.png", gray}, {"rgba.png", rgba}}) {
+    const CliRun r = infer(write_image(name, m));
+    ASSERT_EQ(r.rc, 0) << name << ": " << r.err;
+    EXPECT_NE(r.err.find("note:"), std::string::npos) << r.err;
+    EXPECT_EQ(nlohmann::json::parse(r.out)["hands"].size(), 3u) << name;
+  }
+}
+
+TEST_F(InferCli, HugeImagesAreRefusedBeforeDecoding) {
+  // A PNG header that claims 20000 x 20000 pixels (a real one would be 1.2 GB decoded).
+  std::vector<uint8_t> png = bytes_of(kImage);
+  for (int i : {16, 20}) png[size_t(i)] = 0, png[size_t(i + 1)] = 0, png[size_t(i + 2)] = 0x4e, png[size_t(i + 3)] = 0x20;
+  expect_refused(infer(write("huge.png", png)), "20000x20000");
+}
+
+TEST_F(InferCli, AbsurdIntrinsicsAreRefused) {
+  for (const char* K : {"0,129.8,58.5,37", "-5,129.8,58.5,37", "nan,129.8,58.5,37", "129.8,129.8,inf,37",
+                        "129.8,129.8,58.5", "a,b,c,d", "129.8,129.8,1e9,37"}) {
+    const CliRun r = run("infer '" + kImage + "' --model '" + kModel + "' --K " + K + " --backend cpu --json");
+    EXPECT_EQ(r.rc, 2) << K << ": " << r.err;
+    EXPECT_NE(r.err.find("K"), std::string::npos) << K << ": " << r.err;
+  }
+  std::ofstream(path("K.json")) << "[[0,0,1],[0,1,1],[0,0,1]]";
+  const CliRun r = run("infer '" + kImage + "' --model '" + kModel + "' --K-json '" + path("K.json") + "' --backend cpu");
+  expect_refused(r, "K.json");
+}
+
+TEST_F(InferCli, CorruptTruncatedAndMismatchedModelsAreRefusedByName) {
+  const std::vector<uint8_t> m = bytes_of(kModel);
+  expect_refused(infer(kImage, "", write("cut.safetensors", {m.begin(), m.begin() + long(m.size() - 100)})),
+                 "cut.safetensors");
+  expect_refused(infer(kImage, "", write("zero.safetensors", {})), "zero.safetensors");
+  std::vector<uint8_t> garbage = m;
+  for (size_t i = 8; i < 40; ++i) garbage[i] = '#';
+  expect_refused(infer(kImage, "", write("garbage.safetensors", garbage)), "garbage.safetensors");
+  // Mismatched config: a hidden size the tensors do not have.
+  rewrite_model(kModel, path("wide.safetensors"), [](nlohmann::json& h) {
+    edit_config(h, [](nlohmann::json& c) { c["hidden_dim"] = 64; });
+  });
+  expect_refused(infer(kImage, "", path("wide.safetensors")), "has shape");
+  // A missing tensor, named.
+  rewrite_model(kModel, path("less.safetensors"), [](nlohmann::json& h) { h.erase("transformer.decoder.norm.bias"); });
+  expect_refused(infer(kImage, "", path("less.safetensors")), "transformer.decoder.norm.bias");
+  // A config field out of range, named.
+  rewrite_model(kModel, path("badcfg.safetensors"), [](nlohmann::json& h) {
+    edit_config(h, [](nlohmann::json& c) { c["hand"]["scale_token"] = "sideways"; });
+  });
+  expect_refused(infer(kImage, "", path("badcfg.safetensors")), "hand.scale_token");
+}
+
+TEST_F(InferCli, NoHandsIsAnEmptyListAndExitZero) {
+  // Zeroing the decoder's final norm makes every query's logits 0 (score 0.5),
+  // below a 0.6 threshold: a model that sees no hands anywhere.
+  rewrite_model(kModel, path("blind.safetensors"),
+                [](nlohmann::json& h) { edit_config(h, [](nlohmann::json& c) { c["box_threshold"] = 0.6; }); },
+                {"transformer.decoder.norm.weight", "transformer.decoder.norm.bias"});
+  const CliRun r = infer(kImage, "", path("blind.safetensors"));
+  ASSERT_EQ(r.rc, 0) << r.err;
+  EXPECT_EQ(nlohmann::json::parse(r.out)["hands"], nlohmann::json::array());
+}
+
+TEST_F(InferCli, NoVulkanDeviceFallsBackOrSaysSo) {
+  // No ICD: the loader finds no Vulkan device at all.
+  const std::string env = "VK_ICD_FILENAMES=/nonexistent.json VK_DRIVER_FILES=/nonexistent.json";
+  const std::string args = "infer '" + kImage + "' --model '" + kModel + "' " + kK + " --json";
+  const CliRun a = run(args + " --backend auto", env);
+  ASSERT_EQ(a.rc, 0) << a.err;
+  EXPECT_NE(a.err.find("no Vulkan device"), std::string::npos) << a.err;
+  EXPECT_NE(a.err.find("cpu"), std::string::npos) << a.err;
+  expect_refused(run(args + " --backend vulkan", env), "no Vulkan device");
+}
+
+TEST_F(InferCli, AutoTakesTheCpuBackendOverLlvmpipe) {
+  const CliRun r = run("infer '" + kImage + "' --model '" + kModel + "' " + kK + " --json --backend auto");
+  ASSERT_EQ(r.rc, 0) << r.err;
+  bool gpu = false;
+  for (const DeviceInfo& d : list_devices()) gpu = gpu || d.type != "cpu";
+  EXPECT_NE(r.err.find(gpu ? "backend: vulkan" : "backend: cpu"), std::string::npos) << r.err;
+}
+
+}  // namespace
+}  // namespace scalehp
