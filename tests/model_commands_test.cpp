@@ -1,0 +1,111 @@
+// `scalehp eval --model --data`, `scalehp parity` and `scalehp bench --image`
+// on the tiny golden model, run as a user runs them.
+#include <gtest/gtest.h>
+#include <unistd.h>
+
+#include <cmath>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <sstream>
+
+namespace {
+
+namespace fs = std::filesystem;
+
+const std::string kGolden = std::string(SCALEHP_TEST_DATA) + "/golden/tiny/";
+const std::string kModel = kGolden + "model.safetensors";
+
+std::string slurp(const fs::path& p) {
+  std::ifstream f(p);
+  std::stringstream s;
+  s << f.rdbuf();
+  return s.str();
+}
+
+struct CliRun {
+  int rc;
+  std::string out, err;
+};
+
+class ModelCommands : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    const auto* info = ::testing::UnitTest::GetInstance()->current_test_info();
+    dir_ = fs::path(::testing::TempDir()) / ("scalehp_cmds_" + std::string(info->name()) + "_" +
+                                             std::to_string(::getpid()));
+    fs::create_directories(dir_);
+  }
+  void TearDown() override { fs::remove_all(dir_); }
+  CliRun run(const std::string& args) {
+    const std::string out = (dir_ / "stdout").string(), err = (dir_ / "stderr").string();
+    const int status = std::system((std::string(SCALEHP_CLI) + " " + args + " > " + out + " 2> " + err).c_str());
+    return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, slurp(out), slurp(err)};
+  }
+  fs::path dir_;
+};
+
+// A one-image dataset whose ground truth is the engine's own answer for the
+// hand it solves: every error is 0 and the hand is found; the hands whose
+// solve is degenerate are left out of the ground truth.
+TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
+  const fs::path data = dir_ / "set";
+  fs::create_directories(data / "rgb");
+  const std::string img = (data / "rgb" / "00000000.jpg").string();
+  ASSERT_TRUE(cv::imwrite(img, cv::imread(kGolden + "image.png")));
+  const nlohmann::json K = {{129.8, 0, 58.5}, {0, 129.8, 37}, {0, 0, 1}};
+  std::ofstream(data / "K.json") << nlohmann::json::array({K}).dump();
+  const CliRun inf = run("infer '" + img + "' --model '" + kModel + "' --K-json '" + (data / "K.json").string() +
+                         "' --backend cpu --json");
+  ASSERT_EQ(inf.rc, 0) << inf.err;
+  nlohmann::json hands = nlohmann::json::array();
+  for (const auto& h : nlohmann::json::parse(inf.out)["images"].empty() ? nlohmann::json::parse(inf.out)["hands"]
+                                                                        : nlohmann::json())
+    if (!h["degenerate"].get<bool>()) hands.push_back({{"xyz", h["joints_cam"]}, {"uv", h["joints_2d"]}, {"box", h["box"]}});
+  ASSERT_GE(hands.size(), 1u);
+  std::ofstream(data / "hands.json") << nlohmann::json::array({hands}).dump();
+  const CliRun ev = run("eval --model '" + kModel + "' --data '" + data.string() + "' --backend cpu --json");
+  ASSERT_EQ(ev.rc, 0) << ev.err;
+  const nlohmann::json j = nlohmann::json::parse(ev.out);
+  EXPECT_EQ(j["count"].get<size_t>(), hands.size());
+  EXPECT_DOUBLE_EQ(j["det_recall"].get<double>(), 1.0);
+  // Up to the JSON round trip and the metrics' own arithmetic: well under a micrometre.
+  for (const char* k : {"cs_mpjpe_mm", "r_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm"})
+    EXPECT_LT(std::abs(j[k].get<double>()), 1e-3) << k;
+  EXPECT_LT(j["j2d_px"].get<double>(), 1e-4);
+  // The scale error is |s - s*(joints_cam)|: the untrained model's J_rel is not
+  // IMR-normalized, so it is not 0, but it must be a finite number of millimetres.
+  EXPECT_TRUE(std::isfinite(j["scale_l1_mm"].get<double>()));
+  // Bad datasets are input errors.
+  EXPECT_EQ(run("eval --model '" + kModel + "' --data '" + (dir_ / "nothing").string() + "'").rc, 2);
+}
+
+TEST_F(ModelCommands, ParityOfVulkanAndCpuIsWithinBounds) {
+  const CliRun r = run("parity --model '" + kModel + "' --image '" + kGolden + "image.png' --K 129.8,129.8,58.5,37");
+  ASSERT_EQ(r.rc, 0) << r.out << r.err;
+  EXPECT_NE(r.out.find("hand_j2d"), std::string::npos);
+  EXPECT_NE(r.out.find("parity: ok"), std::string::npos);
+  // An impossible bound is reported as exceeded with a non-zero exit.
+  const CliRun tight =
+      run("parity --model '" + kModel + "' --image '" + kGolden + "image.png' --K 129.8,129.8,58.5,37 --bound 1e-12");
+  EXPECT_EQ(tight.rc, 1) << tight.out;
+  EXPECT_NE(tight.out.find("EXCEEDED"), std::string::npos);
+}
+
+TEST_F(ModelCommands, BenchReportsEveryStage) {
+  const CliRun r =
+      run("bench --model '" + kModel + "' --image '" + kGolden + "image.png' --reps 2 --backends cpu,vulkan --json");
+  ASSERT_EQ(r.rc, 0) << r.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  for (const char* b : {"cpu", "vulkan"})
+    for (const char* s : {"preprocess", "backbone", "encoder", "query_selection", "decoder", "filter", "hand_decoder",
+                          "solver", "total"}) {
+      ASSERT_TRUE(j[b]["median_ms"].contains(s)) << b << " " << s;
+      EXPECT_GE(j[b]["median_ms"][s].get<double>(), 0) << b << " " << s;
+    }
+  EXPECT_GT(j["vulkan"]["info"]["weights_bytes"].get<double>(), 0);
+}
+
+}  // namespace
