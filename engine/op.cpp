@@ -6,6 +6,7 @@
 
 #include "error.h"
 #include "vk_context.h"
+#include "vk_memory.h"
 
 namespace scalehp {
 
@@ -169,6 +170,9 @@ DeviceTensor row_slice(const DeviceTensor& t, int64_t r0, int64_t n) {
   uint64_t bytes_per_row = uint64_t(row) * dtype_size(t.dtype);
   s.range.offset = t.range.offset + uint64_t(r0) * bytes_per_row;
   s.range.size = uint64_t(n) * bytes_per_row;
+  if (t.range.arena && s.range.offset % t.range.arena->context().alignment())
+    throw Error("row slice at row " + std::to_string(r0) + " of a " + shape_str(t.shape) +
+                " tensor is not aligned for binding");
   return s;
 }
 
@@ -177,9 +181,10 @@ int64_t rows_per_binding(const Context& ctx, int64_t row_bytes, int64_t multiple
   // Slices start at multiples of `multiple` rows; that keeps offsets aligned
   // when multiple * row_bytes is a multiple of the binding alignment.
   while (multiple > 1 && (multiple * row_bytes) % int64_t(ctx.alignment())) multiple *= 2;
-  rows = rows / multiple * multiple;
   if (rows <= 0) throw Error("a single row of " + std::to_string(row_bytes) + " bytes exceeds maxStorageBufferRange");
-  return rows;
+  // Fewer than `multiple` rows fit: fine when the tensor needs one chunk;
+  // otherwise row_slice refuses the misaligned second chunk.
+  return rows >= multiple ? rows / multiple * multiple : rows;
 }
 
 }  // namespace scalehp

@@ -16,33 +16,42 @@ namespace {
 enum Code : uint32_t { kAdd = 0, kMul, kSigmoid, kInverseSigmoid, kRelu, kGelu, kExp };
 
 struct Push {
-  uint32_t n, nb, b0, op;
+  uint32_t cols, rows, n, op;
   float eps;
+  uint32_t bfull;
 };
 
 using Arr = Eigen::Map<const Eigen::ArrayXf>;
 using ArrOut = Eigen::Map<Eigen::ArrayXf>;
 
+constexpr uint32_t kGroup = 64, kRows = 16;  // invocations, rows per workgroup
+
 void record(VulkanArgs& a, Code code) {
   const bool binary = code == kAdd || code == kMul;
-  Kernel& k = a.ctx.kernel({"elementwise",
-                            {Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},
-                            sizeof(Push),
-                            {64}});
   const DeviceTensor& x = a.in[0];
-  const DeviceTensor& b = binary ? a.in[1] : a.in[0];
-  const int64_t n = x.numel(), nb = binary ? b.numel() : 1;
+  const int64_t n = x.numel();
+  // Broadcast: rows of b's length. Otherwise any row length; 16384 keeps the grid small.
+  const bool bfull = binary && a.in[1].numel() == n;
+  const int64_t cols = binary && !bfull ? a.in[1].numel() : std::min<int64_t>((n + 3) / 4 * 4, 16384);
+  const int64_t rows = (n + cols - 1) / cols;
+  const bool vec4 = cols % 4 == 0;
+  const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
+  Kernel& k = a.ctx.kernel({"elementwise", {t, t, Binding::storage_out()}, sizeof(Push), {kGroup, vec4 ? 1u : 0u, kRows}});
   const float eps = code == kInverseSigmoid ? float(a.attrs.f("eps")) : 0.f;
-  // Chunks keep every output binding within maxStorageBufferRange.
-  const int64_t chunk = rows_per_binding(a.ctx, 4, 64);
-  for (int64_t i0 = 0; i0 < n; i0 += chunk) {
-    int64_t m = std::min(chunk, n - i0);
-    DeviceTensor xs{{n}, x.dtype, x.range}, ys{{n}, DType::F32, a.out[0].range};
-    xs = row_slice(xs, i0, m);
-    ys = row_slice(ys, i0, m);
-    Push p{uint32_t(m), uint32_t(nb), uint32_t(i0 % nb), code, eps};
-    uint32_t groups = uint32_t(std::min<int64_t>((m + 63) / 64, 4096));
-    a.seq.dispatch(k, {xs.range, binary ? b.range : xs.range, ys.range}, p, groups, 1, 1, a.label);
+  const uint32_t gx = uint32_t((cols + kGroup * (vec4 ? 4 : 1) - 1) / (kGroup * (vec4 ? 4 : 1)));
+  // Row chunks: within maxStorageBufferRange and the grid's y limit.
+  const int64_t chunk = std::min<int64_t>(rows_per_binding(a.ctx, cols * 4, 64),
+                                          int64_t(a.ctx.info().max_workgroup_count[1]) * kRows / 64 * 64);
+  DeviceTensor x2{{rows, cols}, x.dtype, x.range}, y2{{rows, cols}, DType::F32, a.out[0].range};
+  DeviceTensor b2 = bfull ? DeviceTensor{{rows, cols}, DType::F32, a.in[1].range} : x2;
+  for (int64_t r0 = 0; r0 < rows; r0 += chunk) {
+    const int64_t m = std::min(chunk, rows - r0);
+    DeviceTensor xs = row_slice(x2, r0, m), ys = row_slice(y2, r0, m);
+    const int64_t elems = std::min(m * cols, n - r0 * cols);
+    DeviceTensor bs = bfull ? row_slice(b2, r0, m) : xs;
+    xs.range.size = ys.range.size = bs.range.size = uint64_t(elems) * 4;  // the last row may be partial
+    Push p{uint32_t(cols), uint32_t(m), uint32_t(elems), code, eps, bfull ? 1u : 0u};
+    a.seq.dispatch(k, {xs.range, !binary ? xs.range : bfull ? bs.range : a.in[1].range, ys.range}, p, gx, uint32_t((m + kRows - 1) / kRows), 1, a.label);
   }
 }
 

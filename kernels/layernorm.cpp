@@ -55,7 +55,7 @@ void record(VulkanArgs& a) {
                 {Binding::texel_float(), Binding::texel_float(), Binding::texel_float(), Binding::texel_float(),
                  Binding::storage_out()},
                 sizeof(Push),
-                {wg}};
+                {wg, uint32_t(kRowsPerGroup)}};
   kd.one_subgroup = true;
   Kernel& k = a.ctx.kernel(kd);
   DeviceTensor x2{{M, C}, x.dtype, x.range}, y2{{M, C}, DType::F32, a.out[0].range};
@@ -64,7 +64,7 @@ void record(VulkanArgs& a) {
   for (int64_t r0 = 0; r0 < M; r0 += chunk) {
     const int64_t m = std::min(chunk, M - r0);
     Push p{int32_t(m), int32_t(C), r.present() ? 1 : 0, float(a.attrs.f("eps"))};
-    RowGrid g = row_grid(a.ctx, m);
+    RowGrid g = row_grid(a.ctx, (m + kRowsPerGroup - 1) / kRowsPerGroup);
     a.seq.dispatch(k,
                    {row_slice(x2, r0, m).range, a.in[1].range, a.in[2].range, row_slice(r2, r0, m).range,
                     row_slice(y2, r0, m).range},

@@ -8,6 +8,9 @@
 
 namespace scalehp {
 
+// Rows each workgroup loops over (lavapipe pays ~1 us per workgroup).
+constexpr int kRowsPerGroup = 8;
+
 struct RowGrid {
   uint32_t x, y;
 };

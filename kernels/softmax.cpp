@@ -47,7 +47,7 @@ void record(VulkanArgs& a) {
   const DeviceTensor &x = a.in[0], &mask = a.in[1];
   const int64_t N = x.dim(-1), M = x.numel() / N;
   KernelDesc kd{"softmax", {Binding::texel_float(), Binding::texel_float(), Binding::storage_out()}, sizeof(Push),
-                {subgroup_width(a.ctx)}};
+                {subgroup_width(a.ctx), uint32_t(kRowsPerGroup)}};
   kd.one_subgroup = true;
   Kernel& k = a.ctx.kernel(kd);
   const int mode = !mask.present() ? 0 : mask.numel() == N && M != 1 ? 2 : 1;
@@ -57,7 +57,7 @@ void record(VulkanArgs& a) {
   for (int64_t r0 = 0; r0 < M; r0 += chunk) {
     const int64_t m = std::min(chunk, M - r0);
     Push p{int32_t(m), int32_t(N), mode};
-    RowGrid g = row_grid(a.ctx, m);
+    RowGrid g = row_grid(a.ctx, (m + kRowsPerGroup - 1) / kRowsPerGroup);
     BufferRange mr = mode == 1 ? row_slice(m2, r0, m).range : mode == 2 ? mask.range : x2.range;
     a.seq.dispatch(k, {row_slice(x2, r0, m).range, mr, row_slice(y2, r0, m).range}, p, g.x, g.y, 1, a.label);
   }

@@ -5,6 +5,8 @@
 // (KernelDesc::one_subgroup); two passes (mean, then the variance of the
 // centred values) for fp32 accuracy on rows with a large mean.
 layout(local_size_x_id = 0) in;
+// Rows per workgroup: lavapipe pays ~1 us per workgroup, so each one loops.
+layout(constant_id = 1) const int ROWS = 8;
 
 layout(binding = 0) uniform samplerBuffer X;      // [M,C]
 layout(binding = 1) uniform samplerBuffer Gamma;  // [C]
@@ -20,9 +22,7 @@ layout(push_constant) uniform Push {
 
 float v(int i) { return p.residual != 0 ? texelFetch(X, i).x + texelFetch(R, i).x : texelFetch(X, i).x; }
 
-void main() {
-  const int row = int(gl_WorkGroupID.x + gl_WorkGroupID.y * gl_NumWorkGroups.x);
-  if (row >= p.M) return;  // uniform across the workgroup
+void do_row(const int row) {
   const int lane = int(gl_SubgroupInvocationID), step = int(gl_SubgroupSize);
   const int base = row * p.C;
   float s = 0.0;
@@ -36,4 +36,9 @@ void main() {
   const float inv = 1.0 / sqrt(subgroupAdd(q) / float(p.C) + p.eps);
   for (int c = lane; c < p.C; c += step)
     y[base + c] = (v(base + c) - mean) * inv * texelFetch(Gamma, c).x + texelFetch(Beta, c).x;
+}
+
+void main() {
+  const int first = int(gl_WorkGroupID.x + gl_WorkGroupID.y * gl_NumWorkGroups.x) * ROWS;
+  for (int row = first; row < min(first + ROWS, p.M); ++row) do_row(row);  // uniform across the workgroup
 }

@@ -5,6 +5,8 @@
 // exponentials, then the normalized write. A row whose every entry is -inf
 // (fully masked) gives zeros, not NaN (docs/DECISIONS.md).
 layout(local_size_x_id = 0) in;
+// Rows per workgroup: lavapipe pays ~1 us per workgroup, so each one loops.
+layout(constant_id = 1) const int ROWS = 8;
 
 layout(binding = 0) uniform samplerBuffer X;     // [M,N]
 layout(binding = 1) uniform samplerBuffer Mask;  // [M,N] or [N]
@@ -22,9 +24,7 @@ float v(int row, int c) {
   return x;
 }
 
-void main() {
-  const int row = int(gl_WorkGroupID.x + gl_WorkGroupID.y * gl_NumWorkGroups.x);
-  if (row >= p.M) return;
+void do_row(const int row) {
   const int lane = int(gl_SubgroupInvocationID), step = int(gl_SubgroupSize);
   float m = -1.0 / 0.0;
   for (int c = lane; c < p.N; c += step) m = max(m, v(row, c));
@@ -38,4 +38,9 @@ void main() {
   for (int c = lane; c < p.N; c += step) s += exp(v(row, c) - m);
   const float inv = 1.0 / subgroupAdd(s);
   for (int c = lane; c < p.N; c += step) y[base + c] = exp(v(row, c) - m) * inv;
+}
+
+void main() {
+  const int first = int(gl_WorkGroupID.x + gl_WorkGroupID.y * gl_NumWorkGroups.x) * ROWS;
+  for (int row = first; row < min(first + ROWS, p.M); ++row) do_row(row);  // uniform across the workgroup
 }

@@ -14,12 +14,8 @@ using scalehp::test::context;
 
 namespace {
 
-// A deliberately wrong relu: it leaves the last element unwritten, which the
-// harness must catch through the NaN poison.
-struct WrongPush {
-  uint32_t n, nb, b0, op;
-  float eps;
-};
+// A deliberately wrong relu: it runs the real relu on all but the last
+// element, which the harness must catch through the NaN poison.
 OpDef wrong_relu() {
   OpDef d;  // borrows relu's reference (looked up late: registration order is unspecified)
   d.name = "test_relu_skipping_last";
@@ -27,10 +23,11 @@ OpDef wrong_relu() {
   d.infer = [](const std::vector<Shape>& in, const Attrs&) { return std::vector<Shape>{in[0]}; };
   d.cpu = [](CpuArgs& a) { get_op("relu").cpu(a); };
   d.vulkan = [](VulkanArgs& a) {
-    Kernel& k = a.ctx.kernel(
-        {"elementwise", {Binding::texel_float(), Binding::texel_float(), Binding::storage_out()}, sizeof(WrongPush), {64}});
-    WrongPush p{uint32_t(a.in[0].numel() - 1), 1, 0, 4, 0.f};
-    a.seq.dispatch(k, {a.in[0].range, a.in[0].range, a.out[0].range}, p, 1, 1, 1, a.label);
+    const int64_t n = a.in[0].numel() - 1;
+    DeviceTensor x{{n}, DType::F32, a.in[0].range}, y{{n}, DType::F32, a.out[0].range};
+    x.range.size = y.range.size = uint64_t(n) * 4;
+    VulkanArgs shorter{a.ctx, a.seq, {x}, {y}, a.scratch, a.attrs, a.label};
+    get_op("relu").vulkan(shorter);
   };
   return d;
 }
