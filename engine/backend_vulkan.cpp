@@ -182,6 +182,11 @@ void VulkanBackend::prepare() {
   if (!seq_) record();
 }
 
+void VulkanBackend::warm() {
+  prepare();
+  seq_->submit();
+}
+
 void VulkanBackend::set_input(const std::string& name, const HostTensor& value) {
   TensorId id = graph_.find(name);
   check_input(graph_.tensor(id), value);

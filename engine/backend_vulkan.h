@@ -38,6 +38,9 @@ class VulkanBackend : public Backend {
 
   // Plans and records now (run() does it when needed).
   void prepare();
+  // prepare(), then one submit whatever the inputs hold: lavapipe compiles
+  // each pipeline at its first dispatch, so this moves that cost to load time.
+  void warm();
   // Fills the activation arena with a 32-bit pattern (default: quiet NaN).
   void poison(uint32_t pattern = 0x7fc00000u);
 

@@ -251,6 +251,8 @@ Context::Context(const ContextOptions& options) {
     uint32_t pick = choose(infos, want);
     physical_ = all[pick];
     info_ = infos[pick];
+    if (options.storage_range_limit)
+      info_.max_storage_buffer_range = std::min(info_.max_storage_buffer_range, options.storage_range_limit);
     vkGetPhysicalDeviceMemoryProperties(physical_, &memory_);
     alignment_ = std::max<uint64_t>({16, info_.min_storage_offset_alignment, info_.min_texel_offset_alignment});
 

@@ -57,6 +57,9 @@ struct ContextOptions {
   std::string device;
   // Khronos validation layer: -1 follows $SCALEHP_VALIDATION (on when "1").
   int validation = -1;
+  // Lowers maxStorageBufferRange below the device's (0: the device's), so
+  // that tests exercise the row-splitting paths on small tensors.
+  uint64_t storage_range_limit = 0;
 };
 
 // Every device the loader reports (an instance without validation).

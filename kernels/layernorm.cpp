@@ -51,11 +51,10 @@ void record(VulkanArgs& a) {
   const DeviceTensor &x = a.in[0], &r = a.in[3];
   const int64_t C = x.dim(-1), M = x.numel() / C;
   const uint32_t wg = subgroup_width(a.ctx);
-  KernelDesc kd{"layernorm",
-                {Binding::texel_float(), Binding::texel_float(), Binding::texel_float(), Binding::texel_float(),
-                 Binding::storage_out()},
-                sizeof(Push),
-                {wg, uint32_t(kRowsPerGroup)}};
+  const bool vec4 = C % 4 == 0;
+  const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
+  KernelDesc kd{"layernorm", {t, t, t, t, Binding::storage_out()}, sizeof(Push),
+                {wg, uint32_t(kRowsPerGroup), vec4 ? 1u : 0u}};
   kd.one_subgroup = true;
   Kernel& k = a.ctx.kernel(kd);
   DeviceTensor x2{{M, C}, x.dtype, x.range}, y2{{M, C}, DType::F32, a.out[0].range};

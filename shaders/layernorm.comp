@@ -1,12 +1,14 @@
 #version 450
 #extension GL_KHR_shader_subgroup_arithmetic : require
 // y = (v - mean(v)) / sqrt(var(v) + eps) * gamma + beta, v = x (+ residual),
-// over the last dimension. One row per workgroup of exactly one subgroup
-// (KernelDesc::one_subgroup); two passes (mean, then the variance of the
-// centred values) for fp32 accuracy on rows with a large mean.
+// over the last dimension. One row at a time per workgroup of exactly one
+// subgroup (KernelDesc::one_subgroup), ROWS rows per workgroup; two passes
+// (mean, then the variance of the centred values) for fp32 accuracy on rows
+// with a large mean. VEC4 (C % 4 == 0): every binding is read as RGBA32F.
 layout(local_size_x_id = 0) in;
 // Rows per workgroup: lavapipe pays ~1 us per workgroup, so each one loops.
 layout(constant_id = 1) const int ROWS = 8;
+layout(constant_id = 2) const bool VEC4 = true;
 
 layout(binding = 0) uniform samplerBuffer X;      // [M,C]
 layout(binding = 1) uniform samplerBuffer Gamma;  // [C]
@@ -20,22 +22,37 @@ layout(push_constant) uniform Push {
   float eps;
 } p;
 
-float v(int i) { return p.residual != 0 ? texelFetch(X, i).x + texelFetch(R, i).x : texelFetch(X, i).x; }
+// Element (VEC4: group of four) i of the flattened input.
+vec4 v(int i) {
+  vec4 a = VEC4 ? texelFetch(X, i) : vec4(texelFetch(X, i).x, 0.0, 0.0, 0.0);
+  if (p.residual != 0) a += VEC4 ? texelFetch(R, i) : vec4(texelFetch(R, i).x, 0.0, 0.0, 0.0);
+  return a;
+}
 
 void do_row(const int row) {
   const int lane = int(gl_SubgroupInvocationID), step = int(gl_SubgroupSize);
-  const int base = row * p.C;
-  float s = 0.0;
-  for (int c = lane; c < p.C; c += step) s += v(base + c);
-  const float mean = subgroupAdd(s) / float(p.C);
-  float q = 0.0;
-  for (int c = lane; c < p.C; c += step) {
-    float d = v(base + c) - mean;
+  const int W = VEC4 ? 4 : 1, n = p.C / W, base = row * n;
+  vec4 s = vec4(0.0);
+  for (int c = lane; c < n; c += step) s += v(base + c);
+  const float mean = subgroupAdd(s.x + s.y + s.z + s.w) / float(p.C);
+  const vec4 mask = VEC4 ? vec4(1.0) : vec4(1.0, 0.0, 0.0, 0.0);
+  vec4 q = vec4(0.0);
+  for (int c = lane; c < n; c += step) {
+    vec4 d = (v(base + c) - mean) * mask;
     q += d * d;
   }
-  const float inv = 1.0 / sqrt(subgroupAdd(q) / float(p.C) + p.eps);
-  for (int c = lane; c < p.C; c += step)
-    y[base + c] = (v(base + c) - mean) * inv * texelFetch(Gamma, c).x + texelFetch(Beta, c).x;
+  const float inv = 1.0 / sqrt(subgroupAdd(q.x + q.y + q.z + q.w) / float(p.C) + p.eps);
+  for (int c = lane; c < n; c += step) {
+    vec4 o = (v(base + c) - mean) * inv * texelFetch(Gamma, c) + texelFetch(Beta, c);
+    if (VEC4) {
+      y[4 * (base + c)] = o.x;
+      y[4 * (base + c) + 1] = o.y;
+      y[4 * (base + c) + 2] = o.z;
+      y[4 * (base + c) + 3] = o.w;
+    } else {
+      y[base + c] = o.x;
+    }
+  }
 }
 
 void main() {

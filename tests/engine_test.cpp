@@ -2,6 +2,9 @@
 #include <gtest/gtest.h>
 
 #include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <unistd.h>
 
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
@@ -202,4 +205,60 @@ TEST(Scheduler, HundredsOfDispatchesInOneSubmitAndRerun) {
   cpu.run();
   EXPECT_EQ(vk.recordings(), 1u);
   EXPECT_LE(scalehp::test::max_rel_error(vk.read("n119"), cpu.read("n119")), 1e-5);
+}
+
+// Tensors larger than maxStorageBufferRange are split along rows by the ops;
+// a lowered limit exercises that on small shapes, against the CPU backend.
+TEST(Scheduler, OpsSplitBindingsAboveMaxStorageBufferRange) {
+  ContextOptions o;
+  o.storage_range_limit = 64 * 1024;  // 64 KiB: a [300,256] float tensor needs 5 bindings
+  Context ctx(o);
+  Graph g;
+  std::mt19937 rng(11);
+  TensorId x = g.input("x", {300, 256});
+  TensorId w = g.weight("w", scalehp::test::random_tensor({256, 256}, rng));
+  TensorId gamma = g.weight("gamma", scalehp::test::random_tensor({256}, rng));
+  TensorId h = g.add1("linear", {x, w, kNoTensor, x}, {{"act", "gelu"}}, "h");
+  TensorId n = g.add1("layernorm", {h, gamma, gamma}, {}, "n");
+  TensorId s = g.add1("softmax", {n}, {}, "s");
+  TensorId e = g.add1("add", {s, h}, {}, "e");
+  g.keep(e);
+  HostTensor xv = scalehp::test::random_tensor({300, 256}, rng);
+  CpuBackend cpu(g);
+  VulkanBackend vk(ctx, g, {true, false});
+  for (Backend* b : {(Backend*)&cpu, (Backend*)&vk}) {
+    b->set_input("x", xv);
+    b->run();
+  }
+  EXPECT_GT(vk.sequence().dispatch_count(), 4u * 4u);
+  for (const char* t : {"h", "n", "s", "e"})
+    EXPECT_LE(scalehp::test::max_rel_error(vk.read(t), cpu.read(t)), 1e-4) << t;
+  EXPECT_TRUE(ctx.validation_messages().empty());
+}
+
+TEST(Context, PipelineCacheIsWrittenPerUser) {
+  std::string dir = "/tmp/scalehp_cache_test_" + std::to_string(::getpid());
+  const char* old = std::getenv("XDG_CACHE_HOME");
+  std::string saved = old ? old : "";
+  setenv("XDG_CACHE_HOME", dir.c_str(), 1);
+  std::string path;
+  {
+    Context ctx(ContextOptions{"", 0});
+    path = ctx.pipeline_cache_path();
+    Graph g;
+    g.keep(g.add1("relu", {g.input("x", {7})}, {}, "y"));
+    VulkanBackend vk(ctx, g);
+    vk.warm();
+  }
+  if (old)
+    setenv("XDG_CACHE_HOME", saved.c_str(), 1);
+  else
+    unsetenv("XDG_CACHE_HOME");
+  EXPECT_EQ(path.rfind(dir + "/scalehp/pipelines-", 0), 0u) << path;
+  FILE* f = std::fopen(path.c_str(), "rb");
+  ASSERT_NE(f, nullptr) << path;
+  std::fseek(f, 0, SEEK_END);
+  EXPECT_GT(std::ftell(f), 16);  // at least the Vulkan cache header
+  std::fclose(f);
+  std::system(("rm -rf " + dir).c_str());
 }

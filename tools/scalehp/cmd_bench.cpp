@@ -36,12 +36,13 @@ struct Options {
   double budget_ms = 400;  // per measurement, after the warm-up run
 };
 
-// Runs f until it has max_reps samples or spent the budget (at least 3).
+// Runs f until it has max_reps samples or spent the budget (at least 3
+// samples, or 2 when they took more than 1.5 s together).
 template <class F>
 std::vector<double> repeat(const Options& o, F f) {
   std::vector<double> t;
   double spent = 0;
-  while (int(t.size()) < o.max_reps && (t.size() < 3 || spent < o.budget_ms)) {
+  while (int(t.size()) < o.max_reps && (t.size() < 3 || spent < o.budget_ms) && !(t.size() >= 2 && spent > 1500)) {
     t.push_back(f());
     spent += t.back();
   }
