@@ -226,7 +226,7 @@ static std::vector<char> read_file(const std::string& path) {
   return std::vector<char>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
 }
 
-Context::Context(const ContextOptions& options) {
+Context::Context(const ContextOptions& options) : force_staging_(options.force_staging) {
   const char* env_val = std::getenv("SCALEHP_VALIDATION");
   validation_ = options.validation >= 0 ? options.validation == 1 : (env_val && std::string(env_val) == "1");
   VkDebugUtilsMessengerCreateInfoEXT mci{VK_STRUCTURE_TYPE_DEBUG_UTILS_MESSENGER_CREATE_INFO_EXT};

@@ -60,6 +60,9 @@ struct ContextOptions {
   // Lowers maxStorageBufferRange below the device's (0: the device's), so
   // that tests exercise the row-splitting paths on small tensors.
   uint64_t storage_range_limit = 0;
+  // Never map device arenas: uploads and readbacks go through staging copies
+  // as on a discrete GPU (tests exercise that path on lavapipe).
+  bool force_staging = false;
 };
 
 // Every device the loader reports (an instance without validation).
@@ -78,6 +81,7 @@ class Context {
   Context& operator=(const Context&) = delete;
 
   const DeviceInfo& info() const { return info_; }
+  bool force_staging() const { return force_staging_; }
   bool validation() const { return validation_; }
   // Every validation warning or error since creation (or the last clear).
   std::vector<std::string> validation_messages() const;
@@ -114,6 +118,7 @@ class Context {
 
   DeviceInfo info_;
   bool validation_ = false;
+  bool force_staging_ = false;
   VkInstance instance_ = VK_NULL_HANDLE;
   VkDebugUtilsMessengerEXT messenger_ = VK_NULL_HANDLE;
   VkPhysicalDevice physical_ = VK_NULL_HANDLE;

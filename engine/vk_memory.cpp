@@ -54,7 +54,7 @@ Arena::Arena(Context& ctx, uint64_t bytes, std::string name, bool host_access)
                 std::to_string(int(r)) + ")");
   }
   vk_check(vkBindBufferMemory(dev, buffer_, memory_, 0), "vkBindBufferMemory");
-  if (ctx.memory_type(1u << type, host) == type)
+  if (ctx.memory_type(1u << type, host) == type && (host_access || !ctx.force_staging()))
     vk_check(vkMapMemory(dev, memory_, 0, VK_WHOLE_SIZE, 0, &mapped_), "vkMapMemory");
 }
 

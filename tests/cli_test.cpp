@@ -113,6 +113,9 @@ TEST(Cli, OpRunsOnBothBackendsAndMatchesTheReference) {
 }
 
 TEST(Cli, BadInputsExitWithCode2AndNameTheInput) {
+  std::mt19937 rng(10);
+  scalehp::write_npy(tmp("x.npy"), scalehp::test::random_tensor({7, 12}, rng));
+  scalehp::write_npy(tmp("w.npy"), scalehp::test::random_tensor({5, 12}, rng));
   std::ofstream(tmp("bad.npy")) << "garbage";
   std::string out;
   EXPECT_EQ(run("op linear --in x=" + tmp("bad.npy") + " --in w=" + tmp("w.npy") + " --out " + tmp("o.npy"), &out), 2);

@@ -262,3 +262,26 @@ TEST(Context, PipelineCacheIsWrittenPerUser) {
   std::fclose(f);
   std::system(("rm -rf " + dir).c_str());
 }
+
+// Discrete GPUs have no zero-copy memory: weights, readbacks and poisoning go
+// through staging copies. force_staging takes that path on lavapipe too.
+TEST(Backends, StagingPathMatchesZeroCopy) {
+  ContextOptions o;
+  o.force_staging = true;
+  Context ctx(o);
+  Graph g;
+  std::mt19937 rng(13);
+  TensorId x = g.input("x", {43, 20});
+  TensorId w = g.weight("w", scalehp::test::random_tensor({7, 20}, rng));
+  g.keep(g.add1("linear", {x, w}, {{"act", "relu"}}, "y"));
+  HostTensor xv = scalehp::test::random_tensor({43, 20}, rng);
+  VulkanBackend vk(ctx, g);
+  vk.poison();
+  vk.set_input("x", xv);
+  vk.run();
+  CpuBackend cpu(g);
+  cpu.set_input("x", xv);
+  cpu.run();
+  EXPECT_LE(scalehp::test::max_rel_error(vk.read("y"), cpu.read("y")), 1e-5);
+  EXPECT_TRUE(ctx.validation_messages().empty());
+}
