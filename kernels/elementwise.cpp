@@ -50,6 +50,7 @@ void record(VulkanArgs& a, Code code) {
     const int64_t elems = std::min(m * cols, n - r0 * cols);
     DeviceTensor bs = bfull ? row_slice(b2, r0, m) : xs;
     xs.range.size = ys.range.size = bs.range.size = uint64_t(elems) * 4;  // the last row may be partial
+    if (vec4) ys.range.size = align_up(ys.range.size, 16);  // whole vec4 stores into the padding
     Push p{uint32_t(cols), uint32_t(m), uint32_t(elems), code, eps, bfull ? 1u : 0u};
     a.seq.dispatch(k, {xs.range, !binary ? xs.range : bfull ? bs.range : a.in[1].range, ys.range}, p, gx, uint32_t((m + kRows - 1) / kRows), 1, a.label);
   }

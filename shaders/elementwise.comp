@@ -13,7 +13,10 @@ layout(constant_id = 2) const uint ROWS = 16u;
 
 layout(binding = 0) uniform samplerBuffer A;
 layout(binding = 1) uniform samplerBuffer B;
-layout(binding = 2) writeonly buffer Y { float y[]; };
+// Output as vec4 (VEC4) or float. A partial last vec4 writes into the
+// tensor's padding: allocations are rounded up to 16 bytes.
+layout(binding = 2) writeonly buffer Y { vec4 y4[]; };
+layout(binding = 2) writeonly buffer Y1 { float y[]; };
 
 layout(push_constant) uniform Push {
   uint cols, rows, n;  // n: elements of a in this dispatch (the last row may be partial)
@@ -46,11 +49,9 @@ void main() {
     vec4 a = VEC4 ? texelFetch(A, int(i / 4u)) : vec4(texelFetch(A, int(i)).x);
     if (p.bfull != 0u) b = VEC4 ? texelFetch(B, int(i / 4u)) : vec4(texelFetch(B, int(i)).x);
     vec4 r = p.op == 0u ? a + b : p.op == 1u ? a * b : unary(a);
-    y[i] = r.x;
-    if (VEC4) {
-      if (i + 1u < p.n) y[i + 1u] = r.y;
-      if (i + 2u < p.n) y[i + 2u] = r.z;
-      if (i + 3u < p.n) y[i + 3u] = r.w;
-    }
+    if (VEC4)
+      y4[i / 4u] = r;
+    else
+      y[i] = r.x;
   }
 }

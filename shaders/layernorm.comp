@@ -15,6 +15,7 @@ layout(binding = 1) uniform samplerBuffer Gamma;  // [C]
 layout(binding = 2) uniform samplerBuffer Beta;   // [C]
 layout(binding = 3) uniform samplerBuffer R;      // [M,C] residual
 layout(binding = 4) writeonly buffer Y { float y[]; };
+layout(binding = 4) writeonly buffer Y4 { vec4 y4[]; };  // VEC4: rows are whole vec4s
 
 layout(push_constant) uniform Push {
   int M, C;
@@ -44,14 +45,10 @@ void do_row(const int row) {
   const float inv = 1.0 / sqrt(subgroupAdd(q.x + q.y + q.z + q.w) / float(p.C) + p.eps);
   for (int c = lane; c < n; c += step) {
     vec4 o = (v(base + c) - mean) * inv * texelFetch(Gamma, c) + texelFetch(Beta, c);
-    if (VEC4) {
-      y[4 * (base + c)] = o.x;
-      y[4 * (base + c) + 1] = o.y;
-      y[4 * (base + c) + 2] = o.z;
-      y[4 * (base + c) + 3] = o.w;
-    } else {
+    if (VEC4)
+      y4[base + c] = o;
+    else
       y[base + c] = o.x;
-    }
   }
 }
 

@@ -17,8 +17,9 @@ using scalehp::test::context;
 
 namespace {
 
-// A deliberately wrong relu: it runs the real relu on all but the last
-// element, which the harness must catch through the NaN poison.
+// A deliberately wrong relu: it runs the real relu on all but the last four
+// elements (relu writes whole vec4s), which the harness must catch through
+// the NaN poison.
 OpDef wrong_relu() {
   OpDef d;  // borrows relu's reference (looked up late: registration order is unspecified)
   d.name = "test_relu_skipping_last";
@@ -26,7 +27,7 @@ OpDef wrong_relu() {
   d.infer = [](const std::vector<Shape>& in, const Attrs&) { return std::vector<Shape>{in[0]}; };
   d.cpu = [](CpuArgs& a) { get_op("relu").cpu(a); };
   d.vulkan = [](VulkanArgs& a) {
-    const int64_t n = a.in[0].numel() - 1;
+    const int64_t n = a.in[0].numel() - 4;
     DeviceTensor x{{n}, DType::F32, a.in[0].range}, y{{n}, DType::F32, a.out[0].range};
     x.range.size = y.range.size = uint64_t(n) * 4;
     VulkanArgs shorter{a.ctx, a.seq, {x}, {y}, a.scratch, a.attrs, a.label};
