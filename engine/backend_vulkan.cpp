@@ -210,6 +210,8 @@ HostTensor VulkanBackend::read(const std::string& name) {
   if (t.kind == GraphTensor::Weight) return t.value;
   if (!activations_ || planned_version_ != graph_.version())
     throw Error("tensor '" + name + "' has no value yet (run the graph first)");
+  if (t.kind == GraphTensor::Input && !input_set_[size_t(id)])
+    throw Error("input '" + name + "' has not been set");
   if (!readable_[size_t(id)])
     throw Error("tensor '" + name + "' was overwritten: its memory is reused later in the graph (mark it with "
                 "Graph::keep or run with VulkanOptions::keep_all)");

@@ -181,9 +181,11 @@ void bench_gemm(Context& ctx, const Options& o) {
   }
 }
 
-// A chain of n tiny dispatches in one command buffer, one submit.
-void bench_overhead(Context& ctx, const Options& o) {
-  const int n = 200;
+// Median wall time of one submit of a chain of n tiny dispatches.
+struct Chain {
+  double wall_ms, gpu_ms;
+};
+Chain time_chain(Context& ctx, const Options& o, int n) {
   Graph g;
   TensorId x = g.input("x", {64});
   TensorId t = x;
@@ -195,7 +197,6 @@ void bench_overhead(Context& ctx, const Options& o) {
   vo.timestamps = true;
   VulkanBackend vk(ctx, g, vo);
   vk.set_input("x", xv);
-  progress("[overhead] " + std::to_string(n) + " dispatches in one submit");
   vk.run();
   std::vector<double> gpu;
   auto wall = repeat(o, [&] {
@@ -205,10 +206,21 @@ void bench_overhead(Context& ctx, const Options& o) {
     gpu.push_back(vk.sequence().gpu_ms());
     return ms;
   });
+  return {median(wall), median(gpu)};
+}
+
+// The cost of a dispatch in a recorded command buffer: a 200-dispatch chain
+// in one submit against a 1-dispatch submit.
+void bench_overhead(Context& ctx, const Options& o) {
+  const int n = 200;
+  progress("[overhead] " + std::to_string(n) + " dispatches in one submit");
+  Chain one = time_chain(ctx, o, 1), many = time_chain(ctx, o, n);
   if (tty()) std::fprintf(stderr, "\r\033[K");
   std::printf("\n## per-dispatch overhead: %d dispatches (64 elements each), one command buffer, one submit\n", n);
-  std::printf("submit-to-done %.3f ms (median), GPU span %.3f ms: %.1f us per dispatch (wall), %.1f us (GPU)\n",
-              median(wall), median(gpu), 1e3 * median(wall) / n, 1e3 * median(gpu) / n);
+  std::printf("submit-to-done %.3f ms (GPU span %.3f ms); a 1-dispatch submit %.3f ms\n", many.wall_ms, many.gpu_ms,
+              one.wall_ms);
+  std::printf("per dispatch: %.1f us ((%d-dispatch - 1-dispatch) / %d), %.1f us GPU span / %d\n",
+              1e3 * (many.wall_ms - one.wall_ms) / (n - 1), n, n - 1, 1e3 * many.gpu_ms / n, n);
 }
 
 int run_bench(const std::vector<std::string>& args) {
