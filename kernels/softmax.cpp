@@ -46,8 +46,10 @@ struct Push {
 void record(VulkanArgs& a) {
   const DeviceTensor &x = a.in[0], &mask = a.in[1];
   const int64_t N = x.dim(-1), M = x.numel() / N;
-  KernelDesc kd{"softmax", {Binding::texel_float(), Binding::texel_float(), Binding::storage_out()}, sizeof(Push),
-                {subgroup_width(a.ctx), uint32_t(kRowsPerGroup)}};
+  const bool vec4 = N % 4 == 0;
+  const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
+  KernelDesc kd{"softmax", {t, t, Binding::storage_out()}, sizeof(Push),
+                {subgroup_width(a.ctx), uint32_t(kRowsPerGroup), vec4 ? 1u : 0u}};
   kd.one_subgroup = true;
   Kernel& k = a.ctx.kernel(kd);
   const int mode = !mask.present() ? 0 : mask.numel() == N && M != 1 ? 2 : 1;

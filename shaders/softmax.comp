@@ -1,43 +1,55 @@
 #version 450
 #extension GL_KHR_shader_subgroup_arithmetic : require
-// Row softmax of x (+ additive mask) over the last dimension. One row per
-// workgroup of exactly one subgroup: subgroupMax, then subgroupAdd of the
-// exponentials, then the normalized write. A row whose every entry is -inf
-// (fully masked) gives zeros, not NaN (docs/DECISIONS.md).
+// Row softmax of x (+ additive mask) over the last dimension. One row at a
+// time per workgroup of exactly one subgroup, ROWS rows per workgroup:
+// subgroupMax, then subgroupAdd of the exponentials, then the normalized
+// write. A row whose every entry is -inf (fully masked) gives zeros, not NaN
+// (docs/DECISIONS.md). VEC4 (N % 4 == 0): reads and writes whole vec4s.
 layout(local_size_x_id = 0) in;
 // Rows per workgroup: lavapipe pays ~1 us per workgroup, so each one loops.
 layout(constant_id = 1) const int ROWS = 8;
+layout(constant_id = 2) const bool VEC4 = true;
 
 layout(binding = 0) uniform samplerBuffer X;     // [M,N]
 layout(binding = 1) uniform samplerBuffer Mask;  // [M,N] or [N]
 layout(binding = 2) writeonly buffer Y { float y[]; };
+layout(binding = 2) writeonly buffer Y4 { vec4 y4[]; };
 
 layout(push_constant) uniform Push {
   int M, N;
   int mask;  // 0 none, 1 per row [M,N], 2 broadcast [N]
 } p;
 
-float v(int row, int c) {
-  float x = texelFetch(X, row * p.N + c).x;
-  if (p.mask == 1) x += texelFetch(Mask, row * p.N + c).x;
-  else if (p.mask == 2) x += texelFetch(Mask, c).x;
+const float NEG_INF = -1.0 / 0.0;
+
+// Group c (four elements with VEC4) of row `row`; padding lanes are -inf.
+vec4 v(int row, int c, int n) {
+  vec4 x = VEC4 ? texelFetch(X, row * n + c) : vec4(texelFetch(X, row * n + c).x, NEG_INF, NEG_INF, NEG_INF);
+  if (p.mask != 0) {
+    int i = p.mask == 1 ? row * n + c : c;
+    x += VEC4 ? texelFetch(Mask, i) : vec4(texelFetch(Mask, i).x, 0.0, 0.0, 0.0);
+  }
   return x;
 }
 
 void do_row(const int row) {
   const int lane = int(gl_SubgroupInvocationID), step = int(gl_SubgroupSize);
-  float m = -1.0 / 0.0;
-  for (int c = lane; c < p.N; c += step) m = max(m, v(row, c));
-  m = subgroupMax(m);
-  const int base = row * p.N;
+  const int n = VEC4 ? p.N / 4 : p.N;
+  vec4 m4 = vec4(NEG_INF);
+  for (int c = lane; c < n; c += step) m4 = max(m4, v(row, c, n));
+  const float m = subgroupMax(max(max(m4.x, m4.y), max(m4.z, m4.w)));
   if (isinf(m) && m < 0.0) {
-    for (int c = lane; c < p.N; c += step) y[base + c] = 0.0;
+    for (int c = lane; c < n; c += step)
+      if (VEC4) y4[row * n + c] = vec4(0.0); else y[row * n + c] = 0.0;
     return;
   }
-  float s = 0.0;
-  for (int c = lane; c < p.N; c += step) s += exp(v(row, c) - m);
-  const float inv = 1.0 / subgroupAdd(s);
-  for (int c = lane; c < p.N; c += step) y[base + c] = exp(v(row, c) - m) * inv;
+  vec4 s4 = vec4(0.0);
+  for (int c = lane; c < n; c += step) s4 += exp(v(row, c, n) - m);
+  const float inv = 1.0 / subgroupAdd(s4.x + s4.y + s4.z + s4.w);
+  for (int c = lane; c < n; c += step) {
+    vec4 e = exp(v(row, c, n) - m) * inv;
+    if (VEC4) y4[row * n + c] = e; else y[row * n + c] = e.x;
+  }
 }
 
 void main() {

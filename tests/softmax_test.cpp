@@ -19,19 +19,22 @@ TEST(Softmax, AdditiveMaskPerRowAndBroadcast) {
   EXPECT_TRUE(parity("softmax", Case{{{43, 300}, {43, 300}}}, 1e-5));
   EXPECT_TRUE(parity("softmax", Case{{{300, 43}, {43}}}, 1e-5));
   EXPECT_TRUE(parity("softmax", Case{{{1, 7}, {7}}}, 1e-5));
+  EXPECT_TRUE(parity("softmax", Case{{{43, 8}, {8}}}, 1e-5));  // vec4 path, broadcast mask
 }
 
 TEST(Softmax, FullyMaskedRowsGiveZerosOnBothBackends) {
-  scalehp::HostTensor x({3, 5}), mask({3, 5});
-  for (int i = 0; i < 15; ++i) x.f32()[i] = 0.1f * i;
-  for (int i = 0; i < 15; ++i) mask.f32()[i] = i < 5 ? -INFINITY : (i % 5 == 0 ? -100.f : 0.f);
-  for (auto& y : {scalehp::test::reference("softmax", {x, mask}, {})[0],
-                  scalehp::test::on_vulkan("softmax", {x, mask}, {})[0]}) {
-    for (int i = 0; i < 5; ++i) EXPECT_EQ(y.f32()[i], 0.f);
-    float sum = 0;
-    for (int i = 5; i < 10; ++i) sum += y.f32()[i];
-    EXPECT_NEAR(sum, 1.f, 1e-6);
-    EXPECT_LT(y.f32()[5], 1e-40f);  // -100 mask
+  for (int64_t n : {5, 8}) {  // the scalar and the vec4 shader paths
+    scalehp::HostTensor x({3, n}), mask({3, n});
+    for (int64_t i = 0; i < 3 * n; ++i) x.f32()[i] = 0.1f * float(i);
+    for (int64_t i = 0; i < 3 * n; ++i) mask.f32()[i] = i < n ? -INFINITY : (i % n == 0 ? -100.f : 0.f);
+    for (auto& y : {scalehp::test::reference("softmax", {x, mask}, {})[0],
+                    scalehp::test::on_vulkan("softmax", {x, mask}, {})[0]}) {
+      for (int64_t i = 0; i < n; ++i) EXPECT_EQ(y.f32()[i], 0.f) << "n=" << n;
+      float sum = 0;
+      for (int64_t i = n; i < 2 * n; ++i) sum += y.f32()[i];
+      EXPECT_NEAR(sum, 1.f, 1e-6) << "n=" << n;
+      EXPECT_LT(y.f32()[n], 1e-40f);  // -100 mask
+    }
   }
 }
 
