@@ -22,7 +22,8 @@ CpuBackend::CpuBackend(const Graph& graph) : graph_(graph) {}
 void CpuBackend::set_input(const std::string& name, const HostTensor& value) {
   TensorId id = graph_.find(name);
   check_input(graph_.tensor(id), value);
-  if (values_.size() < graph_.tensors().size()) values_.resize(graph_.tensors().size()), set_.resize(values_.size());
+  if (values_.size() < graph_.tensors().size())
+    values_.resize(graph_.tensors().size()), set_.resize(values_.size());
   values_[size_t(id)] = value;
   set_[size_t(id)] = true;
 }
@@ -42,7 +43,8 @@ void CpuBackend::run() {
       if (t == kNoTensor)
         in.push_back(nullptr);
       else
-        in.push_back(tensors[size_t(t)].kind == GraphTensor::Weight ? &tensors[size_t(t)].value : &values_[size_t(t)]);
+        in.push_back(tensors[size_t(t)].kind == GraphTensor::Weight ? &tensors[size_t(t)].value
+                                                                    : &values_[size_t(t)]);
     }
     std::vector<HostTensor*> out;
     for (TensorId t : n.outputs) {
@@ -55,7 +57,8 @@ void CpuBackend::run() {
     }
     CpuArgs args{in, out, n.attrs};
     n.op->cpu(args);
-    node_ms_.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+    node_ms_.push_back(
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
   }
   ran_ = true;
 }

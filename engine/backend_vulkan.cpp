@@ -70,7 +70,8 @@ void VulkanBackend::plan() {
     if (t.kind == GraphTensor::Input) in_bytes += align_up(std::max<uint64_t>(tensor_bytes(t), 16), a);
   inputs_ = std::make_unique<Arena>(ctx_, in_bytes, "inputs", true);
   for (size_t i = 0; i < tensors.size(); ++i)
-    if (tensors[i].kind == GraphTensor::Input) ranges_[i] = inputs_->allocate(tensor_bytes(tensors[i]), tensors[i].name);
+    if (tensors[i].kind == GraphTensor::Input)
+      ranges_[i] = inputs_->allocate(tensor_bytes(tensors[i]), tensors[i].name);
 
   // Lifetimes of intermediates and scratch.
   std::vector<Block> blocks;
@@ -102,7 +103,8 @@ void VulkanBackend::plan() {
   // with an already placed block whose lifetime intersects its own.
   std::vector<size_t> order(blocks.size());
   for (size_t i = 0; i < order.size(); ++i) order[i] = i;
-  std::stable_sort(order.begin(), order.end(), [&](size_t x, size_t y) { return blocks[x].bytes > blocks[y].bytes; });
+  std::stable_sort(order.begin(), order.end(),
+                   [&](size_t x, size_t y) { return blocks[x].bytes > blocks[y].bytes; });
   std::vector<size_t> placed;
   peak_ = total_ = 0;
   for (size_t bi : order) {
@@ -213,7 +215,8 @@ HostTensor VulkanBackend::read(const std::string& name) {
   if (t.kind == GraphTensor::Input && !input_set_[size_t(id)])
     throw Error("input '" + name + "' has not been set");
   if (!readable_[size_t(id)])
-    throw Error("tensor '" + name + "' was overwritten: its memory is reused later in the graph (mark it with "
+    throw Error("tensor '" + name +
+                "' was overwritten: its memory is reused later in the graph (mark it with "
                 "Graph::keep or run with VulkanOptions::keep_all)");
   HostTensor h(t.shape, t.dtype);
   download(ranges_[size_t(id)], h.bytes.data(), h.nbytes());

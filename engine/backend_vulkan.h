@@ -63,10 +63,10 @@ class VulkanBackend : public Backend {
   const Graph& graph_;
   VulkanOptions options_;
   std::unique_ptr<Arena> weights_, inputs_, activations_;
-  std::vector<BufferRange> ranges_;   // by TensorId
-  std::vector<BufferRange> scratch_;  // by node
+  std::vector<BufferRange> ranges_;                          // by TensorId
+  std::vector<BufferRange> scratch_;                         // by node
   std::map<std::pair<size_t, size_t>, BufferRange> packed_;  // (node, input) -> packed weight
-  std::vector<bool> readable_;        // by TensorId
+  std::vector<bool> readable_;                               // by TensorId
   std::vector<bool> input_set_;
   std::unique_ptr<Sequence> seq_;
   uint64_t peak_ = 0, total_ = 0;

@@ -63,8 +63,8 @@ void Graph::infer_node(GraphNode& n) {
   for (size_t i = 0; i < out.size(); ++i) tensors_[size_t(n.outputs[i])].shape = out[i];
 }
 
-std::vector<TensorId> Graph::add(const std::string& op, const std::vector<TensorId>& inputs, const Attrs& attrs,
-                                 const std::string& name) {
+std::vector<TensorId> Graph::add(const std::string& op, const std::vector<TensorId>& inputs,
+                                 const Attrs& attrs, const std::string& name) {
   GraphNode n;
   n.op = &get_op(op);
   n.name = name.empty() ? op + "_" + std::to_string(nodes_.size()) : name;
@@ -72,7 +72,8 @@ std::vector<TensorId> Graph::add(const std::string& op, const std::vector<Tensor
     if (t != kNoTensor && (t < 0 || size_t(t) >= tensors_.size()))
       throw Error("node " + n.name + ": input tensor id " + std::to_string(t) + " is not in the graph");
   n.inputs = inputs;
-  if (n.inputs.size() < n.op->inputs.size()) n.inputs.resize(n.op->inputs.size(), kNoTensor);  // absent optionals
+  if (n.inputs.size() < n.op->inputs.size())
+    n.inputs.resize(n.op->inputs.size(), kNoTensor);  // absent optionals
   n.attrs = resolve_attrs(*n.op, attrs);
   infer_node(n);
   nodes_.push_back(std::move(n));
@@ -82,7 +83,8 @@ std::vector<TensorId> Graph::add(const std::string& op, const std::vector<Tensor
 TensorId Graph::add1(const std::string& op, const std::vector<TensorId>& inputs, const Attrs& attrs,
                      const std::string& name) {
   auto out = add(op, inputs, attrs, name);
-  if (out.size() != 1) throw Error("op " + op + " has " + std::to_string(out.size()) + " outputs; use Graph::add");
+  if (out.size() != 1)
+    throw Error("op " + op + " has " + std::to_string(out.size()) + " outputs; use Graph::add");
   return out[0];
 }
 
@@ -90,7 +92,8 @@ void Graph::keep(TensorId t) { tensors_.at(size_t(t)).kept = true; }
 
 void Graph::reshape_input(const std::string& name, Shape shape) {
   TensorId id = find(name);
-  if (tensors_[size_t(id)].kind != GraphTensor::Input) throw Error("tensor '" + name + "' is not a graph input");
+  if (tensors_[size_t(id)].kind != GraphTensor::Input)
+    throw Error("tensor '" + name + "' is not a graph input");
   if (tensors_[size_t(id)].shape == shape) return;
   tensors_[size_t(id)].shape = std::move(shape);
   for (GraphNode& n : nodes_) infer_node(n);

@@ -45,8 +45,8 @@ class Graph {
   TensorId weight(const std::string& name, HostTensor value);
   // Adds a node of op `op`. Its outputs are named `name` (one output) or
   // `name.<output>`; the default name is "<op>_<index>".
-  std::vector<TensorId> add(const std::string& op, const std::vector<TensorId>& inputs, const Attrs& attrs = {},
-                            const std::string& name = "");
+  std::vector<TensorId> add(const std::string& op, const std::vector<TensorId>& inputs,
+                            const Attrs& attrs = {}, const std::string& name = "");
   TensorId add1(const std::string& op, const std::vector<TensorId>& inputs, const Attrs& attrs = {},
                 const std::string& name = "");
   void keep(TensorId t);

@@ -85,7 +85,8 @@ HostTensor read_npy(const std::string& path, const std::string& what) {
     throw InputError(where + ": Fortran-order arrays are not supported (save with np.ascontiguousarray)");
   int64_t n = 1;
   for (int64_t d : shape) {
-    if (d > 0 && n > std::numeric_limits<int32_t>::max() / d) throw InputError(where + ": array is too large");
+    if (d > 0 && n > std::numeric_limits<int32_t>::max() / d)
+      throw InputError(where + ": array is too large");
     n *= d;
   }
   int elem = 0;
@@ -97,7 +98,8 @@ HostTensor read_npy(const std::string& path, const std::string& what) {
   } else if (descr == "<i8" || descr == "=i8") {
     elem = 8, dtype = DType::I32;
   } else {
-    throw InputError(where + ": dtype '" + descr + "' is not supported; expected float32 (<f4) or int32/int64");
+    throw InputError(where + ": dtype '" + descr +
+                     "' is not supported; expected float32 (<f4) or int32/int64");
   }
   std::vector<uint8_t> raw(size_t(n) * elem);
   if (!f.read(reinterpret_cast<char*>(raw.data()), std::streamsize(raw.size())))
@@ -119,7 +121,8 @@ HostTensor read_npy(const std::string& path, const std::string& what) {
 
 void write_npy(const std::string& path, const HostTensor& t) {
   std::string shape = "(";
-  for (size_t i = 0; i < t.shape.size(); ++i) shape += std::to_string(t.shape[i]) + (t.shape.size() == 1 ? "," : i + 1 < t.shape.size() ? ", " : "");
+  for (size_t i = 0; i < t.shape.size(); ++i)
+    shape += std::to_string(t.shape[i]) + (t.shape.size() == 1 ? "," : i + 1 < t.shape.size() ? ", " : "");
   shape += ")";
   std::string header = std::string("{'descr': '") + (t.dtype == DType::F32 ? "<f4" : "<i4") +
                        "', 'fortran_order': False, 'shape': " + shape + ", }";

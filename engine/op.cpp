@@ -99,12 +99,13 @@ std::vector<const OpDef*> all_ops() {
 Attrs resolve_attrs(const OpDef& def, const Attrs& given) {
   Attrs r;
   for (const auto& [k, v] : given.all()) {
-    bool known = std::any_of(def.attrs.begin(), def.attrs.end(), [&](const AttrSpec& a) { return a.name == k; });
+    bool known =
+        std::any_of(def.attrs.begin(), def.attrs.end(), [&](const AttrSpec& a) { return a.name == k; });
     if (!known) {
       std::string names;
       for (const AttrSpec& a : def.attrs) names += (names.empty() ? "" : ", ") + a.name;
-      throw InputError(def.name + ": unknown attribute '" + k + "' (attributes: " + (names.empty() ? "none" : names) +
-                       ")");
+      throw InputError(def.name + ": unknown attribute '" + k +
+                       "' (attributes: " + (names.empty() ? "none" : names) + ")");
     }
   }
   for (const AttrSpec& a : def.attrs) {
@@ -123,8 +124,8 @@ void shape_error(const OpDef& def, size_t input, const Shape& got, const std::st
   throw InputError(def.name + ": input " + in + " has shape " + shape_str(got) + ", expected " + expected);
 }
 
-std::vector<Shape> infer_shapes(const OpDef& def, const std::vector<Shape>& in, const std::vector<DType>& dtypes,
-                                const Attrs& attrs) {
+std::vector<Shape> infer_shapes(const OpDef& def, const std::vector<Shape>& in,
+                                const std::vector<DType>& dtypes, const Attrs& attrs) {
   if (in.size() > def.inputs.size())
     throw InputError(def.name + ": " + std::to_string(in.size()) + " inputs given, the op takes " +
                      std::to_string(def.inputs.size()));
@@ -139,7 +140,8 @@ std::vector<Shape> infer_shapes(const OpDef& def, const std::vector<Shape>& in, 
   }
   for (size_t i = 0; i < def.inputs.size(); ++i)
     if (!def.inputs[i].optional && (i >= in.size()))
-      throw InputError(def.name + ": input " + def.inputs[i].name + " [" + def.inputs[i].shape + "] is missing");
+      throw InputError(def.name + ": input " + def.inputs[i].name + " [" + def.inputs[i].shape +
+                       "] is missing");
   return def.infer(shapes, attrs);
 }
 
@@ -181,7 +183,8 @@ int64_t rows_per_binding(const Context& ctx, int64_t row_bytes, int64_t multiple
   // Slices start at multiples of `multiple` rows; that keeps offsets aligned
   // when multiple * row_bytes is a multiple of the binding alignment.
   while (multiple > 1 && (multiple * row_bytes) % int64_t(ctx.alignment())) multiple *= 2;
-  if (rows <= 0) throw Error("a single row of " + std::to_string(row_bytes) + " bytes exceeds maxStorageBufferRange");
+  if (rows <= 0)
+    throw Error("a single row of " + std::to_string(row_bytes) + " bytes exceeds maxStorageBufferRange");
   // Fewer than `multiple` rows fit: fine when the tensor needs one chunk;
   // otherwise row_slice refuses the misaligned second chunk.
   return rows >= multiple ? rows / multiple * multiple : rows;

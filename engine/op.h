@@ -62,7 +62,7 @@ struct AttrSpec {
 struct DeviceTensor {
   Shape shape;
   DType dtype = DType::F32;
-  BufferRange range;  // invalid for an absent optional input
+  BufferRange range;    // invalid for an absent optional input
   bool packed = false;  // a weight in the layout OpDef::pack produced
   bool present() const { return range.valid(); }
   int64_t numel() const { return scalehp::numel(shape); }
@@ -87,7 +87,7 @@ struct CpuArgs {
 
 // A shape set at which `scalehp bench ops` times the op.
 struct BenchCase {
-  std::string label;  // "1280px encoder tokens"
+  std::string label;          // "1280px encoder tokens"
   std::vector<Shape> inputs;  // empty shape: leave the optional input out
   Attrs attrs;
   std::vector<std::string> weights;  // inputs that are model weights (constants)
@@ -116,7 +116,8 @@ struct OpDef {
   // for the Vulkan implementation (e.g. transposed column panels), which then
   // sees DeviceTensor::packed for it. An empty result keeps the weight as is.
   // Inputs that are not weights arrive unpacked: the op must handle both.
-  std::function<HostTensor(const Context& ctx, size_t input, const HostTensor& value, const Attrs& attrs)> pack;
+  std::function<HostTensor(const Context& ctx, size_t input, const HostTensor& value, const Attrs& attrs)>
+      pack;
 };
 
 bool register_op(OpDef def);
@@ -128,8 +129,8 @@ std::vector<const OpDef*> all_ops();  // sorted by name
 // Fills defaults, rejects unknown or missing attributes (InputError).
 Attrs resolve_attrs(const OpDef& def, const Attrs& given);
 // Checks the number of inputs, required inputs and dtypes, then infers.
-std::vector<Shape> infer_shapes(const OpDef& def, const std::vector<Shape>& in, const std::vector<DType>& dtypes,
-                                const Attrs& attrs);
+std::vector<Shape> infer_shapes(const OpDef& def, const std::vector<Shape>& in,
+                                const std::vector<DType>& dtypes, const Attrs& attrs);
 // "linear: input w has shape [3,4], expected [N,K] = [5,4]"-style errors.
 [[noreturn]] void shape_error(const OpDef& def, size_t input, const Shape& got, const std::string& expected);
 

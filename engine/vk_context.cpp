@@ -1,13 +1,14 @@
 #include "vk_context.h"
 
+#include <sys/stat.h>
+#include <unistd.h>
+
 #include <algorithm>
 #include <cctype>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <fstream>
-#include <sys/stat.h>
-#include <unistd.h>
 
 #include "error.h"
 #include "vk_kernel.h"
@@ -32,7 +33,8 @@ void set_validation_hook(ValidationHook hook) { validation_hook() = std::move(ho
 
 static VKAPI_ATTR VkBool32 VKAPI_CALL on_message(VkDebugUtilsMessageSeverityFlagBitsEXT severity,
                                                  VkDebugUtilsMessageTypeFlagsEXT,
-                                                 const VkDebugUtilsMessengerCallbackDataEXT* data, void* user) {
+                                                 const VkDebugUtilsMessengerCallbackDataEXT* data,
+                                                 void* user) {
   std::string m = (severity & VK_DEBUG_UTILS_MESSAGE_SEVERITY_ERROR_BIT_EXT) ? "error: " : "warning: ";
   m += data->pMessage ? data->pMessage : "(no message)";
   static_cast<Context*>(user)->record_message(m);
@@ -81,8 +83,9 @@ static VkInstance make_instance(bool validation, VkDebugUtilsMessengerCreateInfo
   ci.pApplicationInfo = &app;
   if (validation) {
     if (!has_layer(layer))
-      throw Error("validation was requested (SCALEHP_VALIDATION=1) but VK_LAYER_KHRONOS_validation is not "
-                  "installed: install the Debian package 'vulkan-validationlayers'");
+      throw Error(
+          "validation was requested (SCALEHP_VALIDATION=1) but VK_LAYER_KHRONOS_validation is not "
+          "installed: install the Debian package 'vulkan-validationlayers'");
     ci.enabledLayerCount = 1;
     ci.ppEnabledLayerNames = &layer;
     ci.enabledExtensionCount = 1;
@@ -99,11 +102,16 @@ static VkInstance make_instance(bool validation, VkDebugUtilsMessengerCreateInfo
 
 static const char* type_name(VkPhysicalDeviceType t) {
   switch (t) {
-    case VK_PHYSICAL_DEVICE_TYPE_DISCRETE_GPU: return "discrete";
-    case VK_PHYSICAL_DEVICE_TYPE_INTEGRATED_GPU: return "integrated";
-    case VK_PHYSICAL_DEVICE_TYPE_VIRTUAL_GPU: return "virtual";
-    case VK_PHYSICAL_DEVICE_TYPE_CPU: return "cpu";
-    default: return "other";
+    case VK_PHYSICAL_DEVICE_TYPE_DISCRETE_GPU:
+      return "discrete";
+    case VK_PHYSICAL_DEVICE_TYPE_INTEGRATED_GPU:
+      return "integrated";
+    case VK_PHYSICAL_DEVICE_TYPE_VIRTUAL_GPU:
+      return "virtual";
+    case VK_PHYSICAL_DEVICE_TYPE_CPU:
+      return "cpu";
+    default:
+      return "other";
   }
 }
 
@@ -156,7 +164,8 @@ static DeviceInfo describe(VkPhysicalDevice pd, uint32_t index) {
   for (uint32_t i = 0; i < mem.memoryHeapCount; ++i)
     if (mem.memoryHeaps[i].flags & VK_MEMORY_HEAP_DEVICE_LOCAL_BIT)
       d.device_memory = std::max<uint64_t>(d.device_memory, mem.memoryHeaps[i].size);
-  const VkMemoryPropertyFlags zero_copy = VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT | VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT |
+  const VkMemoryPropertyFlags zero_copy = VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT |
+                                          VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT |
                                           VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
   for (uint32_t i = 0; i < mem.memoryTypeCount; ++i)
     if ((mem.memoryTypes[i].propertyFlags & zero_copy) == zero_copy) d.host_visible_device_local = true;
@@ -191,9 +200,11 @@ static std::string lower(std::string s) {
 }
 
 static uint32_t choose(const std::vector<DeviceInfo>& infos, const std::string& want) {
-  if (infos.empty()) throw Error("no Vulkan device found: install 'mesa-vulkan-drivers' (lavapipe) or a GPU driver");
+  if (infos.empty())
+    throw Error("no Vulkan device found: install 'mesa-vulkan-drivers' (lavapipe) or a GPU driver");
   if (!want.empty()) {
-    bool digits = std::all_of(want.begin(), want.end(), [](char c) { return std::isdigit((unsigned char)c); });
+    bool digits =
+        std::all_of(want.begin(), want.end(), [](char c) { return std::isdigit((unsigned char)c); });
     if (digits) {
       unsigned long i = std::stoul(want);
       if (i >= infos.size())
@@ -230,8 +241,10 @@ Context::Context(const ContextOptions& options) : force_staging_(options.force_s
   const char* env_val = std::getenv("SCALEHP_VALIDATION");
   validation_ = options.validation >= 0 ? options.validation == 1 : (env_val && std::string(env_val) == "1");
   VkDebugUtilsMessengerCreateInfoEXT mci{VK_STRUCTURE_TYPE_DEBUG_UTILS_MESSENGER_CREATE_INFO_EXT};
-  mci.messageSeverity = VK_DEBUG_UTILS_MESSAGE_SEVERITY_WARNING_BIT_EXT | VK_DEBUG_UTILS_MESSAGE_SEVERITY_ERROR_BIT_EXT;
-  mci.messageType = VK_DEBUG_UTILS_MESSAGE_TYPE_GENERAL_BIT_EXT | VK_DEBUG_UTILS_MESSAGE_TYPE_VALIDATION_BIT_EXT |
+  mci.messageSeverity =
+      VK_DEBUG_UTILS_MESSAGE_SEVERITY_WARNING_BIT_EXT | VK_DEBUG_UTILS_MESSAGE_SEVERITY_ERROR_BIT_EXT;
+  mci.messageType = VK_DEBUG_UTILS_MESSAGE_TYPE_GENERAL_BIT_EXT |
+                    VK_DEBUG_UTILS_MESSAGE_TYPE_VALIDATION_BIT_EXT |
                     VK_DEBUG_UTILS_MESSAGE_TYPE_PERFORMANCE_BIT_EXT;
   mci.pfnUserCallback = on_message;
   mci.pUserData = this;
@@ -254,7 +267,8 @@ Context::Context(const ContextOptions& options) : force_staging_(options.force_s
     if (options.storage_range_limit)
       info_.max_storage_buffer_range = std::min(info_.max_storage_buffer_range, options.storage_range_limit);
     vkGetPhysicalDeviceMemoryProperties(physical_, &memory_);
-    alignment_ = std::max<uint64_t>({16, info_.min_storage_offset_alignment, info_.min_texel_offset_alignment});
+    alignment_ =
+        std::max<uint64_t>({16, info_.min_storage_offset_alignment, info_.min_texel_offset_alignment});
 
     uint32_t nq = 0;
     vkGetPhysicalDeviceQueueFamilyProperties(physical_, &nq, nullptr);
@@ -262,8 +276,8 @@ Context::Context(const ContextOptions& options) : force_staging_(options.force_s
     vkGetPhysicalDeviceQueueFamilyProperties(physical_, &nq, families.data());
     int family = -1;
     for (uint32_t i = 0; i < nq && family < 0; ++i)  // prefer a compute-only queue
-      if ((families[i].queueFlags & VK_QUEUE_COMPUTE_BIT) && !(families[i].queueFlags & VK_QUEUE_GRAPHICS_BIT) &&
-          families[i].timestampValidBits)
+      if ((families[i].queueFlags & VK_QUEUE_COMPUTE_BIT) &&
+          !(families[i].queueFlags & VK_QUEUE_GRAPHICS_BIT) && families[i].timestampValidBits)
         family = int(i);
     for (uint32_t i = 0; i < nq && family < 0; ++i)
       if (families[i].queueFlags & VK_QUEUE_COMPUTE_BIT) family = int(i);

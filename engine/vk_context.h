@@ -26,7 +26,7 @@ void vk_check(VkResult r, const char* what);
 struct DeviceInfo {
   uint32_t index = 0;
   std::string name;
-  std::string type;  // "discrete", "integrated", "virtual", "cpu", "other"
+  std::string type;    // "discrete", "integrated", "virtual", "cpu", "other"
   std::string driver;  // driver name and info, e.g. "llvmpipe (Mesa 22.3.6 (LLVM 15.0.6))"
   uint32_t api_version = 0;
   uint32_t driver_version = 0;
@@ -43,7 +43,7 @@ struct DeviceInfo {
   uint64_t min_storage_offset_alignment = 0;
   uint64_t min_texel_offset_alignment = 0;
   uint32_t max_push_constants = 0;
-  uint64_t device_memory = 0;     // size of the largest device-local heap
+  uint64_t device_memory = 0;              // size of the largest device-local heap
   bool host_visible_device_local = false;  // zero-copy memory exists
   bool timestamps = false;
   float timestamp_period_ns = 0;

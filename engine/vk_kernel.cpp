@@ -16,7 +16,8 @@ uint32_t spec_float(float f) {
 
 std::string KernelDesc::key() const {
   std::string k = shader + "|";
-  for (const Binding& b : bindings) k += std::to_string(int(b.type)) + ":" + std::to_string(int(b.texel_format)) + ",";
+  for (const Binding& b : bindings)
+    k += std::to_string(int(b.type)) + ":" + std::to_string(int(b.texel_format)) + ",";
   k += "|" + std::to_string(push_size) + "|";
   for (uint32_t s : spec) k += std::to_string(s) + ",";
   return k + (one_subgroup ? "|1" : "|0");

@@ -26,8 +26,12 @@ struct Binding {
   Access access = Access::Read;
 
   // `buffer` of any type, read or written by the shader.
-  static Binding storage_in() { return {VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, VK_FORMAT_UNDEFINED, Access::Read}; }
-  static Binding storage_out() { return {VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, VK_FORMAT_UNDEFINED, Access::Write}; }
+  static Binding storage_in() {
+    return {VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, VK_FORMAT_UNDEFINED, Access::Read};
+  }
+  static Binding storage_out() {
+    return {VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, VK_FORMAT_UNDEFINED, Access::Write};
+  }
   static Binding storage_inout() {
     return {VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, VK_FORMAT_UNDEFINED, Access::ReadWrite};
   }

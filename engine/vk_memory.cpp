@@ -35,7 +35,8 @@ Arena::Arena(Context& ctx, uint64_t bytes, std::string name, bool host_access)
   vk_check(vkCreateBuffer(dev, &bci, nullptr, &buffer_), "vkCreateBuffer");
   VkMemoryRequirements req;
   vkGetBufferMemoryRequirements(dev, buffer_, &req);
-  const VkMemoryPropertyFlags host = VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
+  const VkMemoryPropertyFlags host =
+      VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
   const VkMemoryPropertyFlags local = VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT;
   int type = ctx.memory_type(req.memoryTypeBits, local | host);  // zero-copy first
   if (type < 0) type = ctx.memory_type(req.memoryTypeBits, host_access ? host : local);

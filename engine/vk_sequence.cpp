@@ -9,7 +9,8 @@ namespace scalehp {
 static constexpr uint32_t kQueriesPerPool = 256;
 static constexpr uint32_t kSetsPerPool = 64;
 
-Sequence::Sequence(Context& ctx, bool timestamps) : ctx_(ctx), timestamps_(timestamps && ctx.info().timestamps) {
+Sequence::Sequence(Context& ctx, bool timestamps)
+    : ctx_(ctx), timestamps_(timestamps && ctx.info().timestamps) {
   VkCommandBufferAllocateInfo ai{VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO};
   ai.commandPool = ctx.command_pool();
   ai.level = VK_COMMAND_BUFFER_LEVEL_PRIMARY;
@@ -41,7 +42,8 @@ void Sequence::write_timestamp() {
     queries_.push_back(pool);
     vkCmdResetQueryPool(cb_, pool, 0, kQueriesPerPool);  // on every submit of this recording
   }
-  vkCmdWriteTimestamp(cb_, VK_PIPELINE_STAGE_BOTTOM_OF_PIPE_BIT, queries_.back(), query_count_ % kQueriesPerPool);
+  vkCmdWriteTimestamp(cb_, VK_PIPELINE_STAGE_BOTTOM_OF_PIPE_BIT, queries_.back(),
+                      query_count_ % kQueriesPerPool);
   ++query_count_;
 }
 
@@ -77,13 +79,14 @@ bool Sequence::overlaps(const std::vector<Access>& set, const Access& a) {
 static uint32_t texel_size(VkFormat f) { return f == VK_FORMAT_R32G32B32A32_SFLOAT ? 16 : 4; }
 
 void Sequence::dispatch(const Kernel& kernel, const std::vector<BufferRange>& args, const void* push,
-                        uint32_t push_bytes, uint32_t gx, uint32_t gy, uint32_t gz, const std::string& label) {
+                        uint32_t push_bytes, uint32_t gx, uint32_t gy, uint32_t gz,
+                        const std::string& label) {
   if (ended_) throw Error("Sequence: dispatch after submit (record a new Sequence)");
   const KernelDesc& kd = kernel.desc();
   const std::string who = "kernel " + kd.shader + (label.empty() ? "" : " (" + label + ")");
   if (args.size() != kd.bindings.size())
-    throw Error(who + ": " + std::to_string(args.size()) + " buffers for " + std::to_string(kd.bindings.size()) +
-                " bindings");
+    throw Error(who + ": " + std::to_string(args.size()) + " buffers for " +
+                std::to_string(kd.bindings.size()) + " bindings");
   if (push_bytes != kd.push_size)
     throw Error(who + ": push constants of " + std::to_string(push_bytes) + " bytes, the kernel declares " +
                 std::to_string(kd.push_size));
@@ -92,8 +95,8 @@ void Sequence::dispatch(const Kernel& kernel, const std::vector<BufferRange>& ar
   for (int d = 0; d < 3; ++d)
     if (groups[d] > info.max_workgroup_count[d])
       throw Error(who + ": " + std::to_string(groups[d]) + " workgroups along axis " + std::to_string(d) +
-                  " exceed the device's maxComputeWorkGroupCount (" + std::to_string(info.max_workgroup_count[d]) +
-                  ")");
+                  " exceed the device's maxComputeWorkGroupCount (" +
+                  std::to_string(info.max_workgroup_count[d]) + ")");
   if (gx == 0 || gy == 0 || gz == 0) return;  // nothing to do: record nothing
 
   VkDescriptorSet set = allocate_set(kernel.set_layout());
@@ -143,13 +146,14 @@ void Sequence::dispatch(const Kernel& kernel, const std::vector<BufferRange>& ar
 
   bool hazard = false;
   for (const Access& r : reads) hazard = hazard || overlaps(pending_writes_, r);
-  for (const Access& w : written) hazard = hazard || overlaps(pending_writes_, w) || overlaps(pending_reads_, w);
+  for (const Access& w : written)
+    hazard = hazard || overlaps(pending_writes_, w) || overlaps(pending_reads_, w);
   if (hazard) {
     VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
     mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT;
     mb.dstAccessMask = VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_SHADER_WRITE_BIT;
-    vkCmdPipelineBarrier(cb_, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT, 0, 1, &mb,
-                         0, nullptr, 0, nullptr);
+    vkCmdPipelineBarrier(cb_, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT, 0,
+                         1, &mb, 0, nullptr, 0, nullptr);
     barrier_before_.push_back(labels_.size());
     pending_reads_.clear();
     pending_writes_.clear();
@@ -172,8 +176,8 @@ void Sequence::submit() {
     mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT;
     mb.dstAccessMask = VK_ACCESS_HOST_READ_BIT | VK_ACCESS_TRANSFER_READ_BIT;
     vkCmdPipelineBarrier(cb_, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT,
-                         VK_PIPELINE_STAGE_HOST_BIT | VK_PIPELINE_STAGE_TRANSFER_BIT, 0, 1, &mb, 0, nullptr, 0,
-                         nullptr);
+                         VK_PIPELINE_STAGE_HOST_BIT | VK_PIPELINE_STAGE_TRANSFER_BIT, 0, 1, &mb, 0, nullptr,
+                         0, nullptr);
     vk_check(vkEndCommandBuffer(cb_), "vkEndCommandBuffer");
     ended_ = true;
   }
@@ -187,9 +191,10 @@ void Sequence::submit() {
     stamps_.assign(query_count_, 0);
     for (uint32_t p = 0; p < queries_.size(); ++p) {
       uint32_t n = std::min(kQueriesPerPool, query_count_ - p * kQueriesPerPool);
-      vk_check(vkGetQueryPoolResults(ctx_.device(), queries_[p], 0, n, n * 8, stamps_.data() + p * kQueriesPerPool, 8,
-                                     VK_QUERY_RESULT_64_BIT | VK_QUERY_RESULT_WAIT_BIT),
-               "vkGetQueryPoolResults");
+      vk_check(
+          vkGetQueryPoolResults(ctx_.device(), queries_[p], 0, n, n * 8, stamps_.data() + p * kQueriesPerPool,
+                                8, VK_QUERY_RESULT_64_BIT | VK_QUERY_RESULT_WAIT_BIT),
+          "vkGetQueryPoolResults");
     }
   }
 }

@@ -29,8 +29,9 @@ class Sequence {
   Sequence& operator=(const Sequence&) = delete;
 
   // Records one dispatch; args[i] is bound to binding i of the kernel.
-  void dispatch(const Kernel& kernel, const std::vector<BufferRange>& args, const void* push, uint32_t push_bytes,
-                uint32_t gx, uint32_t gy = 1, uint32_t gz = 1, const std::string& label = "");
+  void dispatch(const Kernel& kernel, const std::vector<BufferRange>& args, const void* push,
+                uint32_t push_bytes, uint32_t gx, uint32_t gy = 1, uint32_t gz = 1,
+                const std::string& label = "");
   template <class P>
   void dispatch(const Kernel& kernel, const std::vector<BufferRange>& args, const P& push, uint32_t gx,
                 uint32_t gy = 1, uint32_t gz = 1, const std::string& label = "") {

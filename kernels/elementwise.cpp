@@ -36,7 +36,8 @@ void record(VulkanArgs& a, Code code) {
   const int64_t rows = (n + cols - 1) / cols;
   const bool vec4 = cols % 4 == 0;
   const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
-  Kernel& k = a.ctx.kernel({"elementwise", {t, t, Binding::storage_out()}, sizeof(Push), {kGroup, vec4 ? 1u : 0u, kRows}});
+  Kernel& k = a.ctx.kernel(
+      {"elementwise", {t, t, Binding::storage_out()}, sizeof(Push), {kGroup, vec4 ? 1u : 0u, kRows}});
   const float eps = code == kInverseSigmoid ? float(a.attrs.f("eps")) : 0.f;
   const uint32_t gx = uint32_t((cols + kGroup * (vec4 ? 4 : 1) - 1) / (kGroup * (vec4 ? 4 : 1)));
   // Row chunks: within maxStorageBufferRange and the grid's y limit.
@@ -52,7 +53,13 @@ void record(VulkanArgs& a, Code code) {
     xs.range.size = ys.range.size = bs.range.size = uint64_t(elems) * 4;  // the last row may be partial
     if (vec4) ys.range.size = align_up(ys.range.size, 16);  // whole vec4 stores into the padding
     Push p{uint32_t(cols), uint32_t(m), uint32_t(elems), code, eps, bfull ? 1u : 0u};
-    a.seq.dispatch(k, {xs.range, !binary ? xs.range : bfull ? bs.range : a.in[1].range, ys.range}, p, gx, uint32_t((m + kRows - 1) / kRows), 1, a.label);
+    a.seq.dispatch(k,
+                   {xs.range,
+                    !binary ? xs.range
+                    : bfull ? bs.range
+                            : a.in[1].range,
+                    ys.range},
+                   p, gx, uint32_t((m + kRows - 1) / kRows), 1, a.label);
   }
 }
 
@@ -75,18 +82,24 @@ void reference(CpuArgs& a, Code code) {
     return;
   }
   switch (code) {
-    case kSigmoid: Y = 1.f / (1.f + (-X).exp()); break;
+    case kSigmoid:
+      Y = 1.f / (1.f + (-X).exp());
+      break;
     case kInverseSigmoid: {
       const float eps = float(a.attrs.f("eps"));
       Eigen::ArrayXf c = X.max(0.f).min(1.f);
       Y = (c.max(eps) / (1.f - c).max(eps)).log();
       break;
     }
-    case kRelu: Y = X.max(0.f); break;
+    case kRelu:
+      Y = X.max(0.f);
+      break;
     case kGelu:
       for (int64_t i = 0; i < n; ++i) Y[i] = 0.5f * X[i] * std::erfc(-X[i] / std::sqrt(2.f));
       break;
-    default: Y = X.exp(); break;
+    default:
+      Y = X.exp();
+      break;
   }
 }
 
@@ -100,7 +113,8 @@ OpDef unary(const char* name, Code code, const char* summary) {
   d.infer = same_shape;
   d.cpu = [code](CpuArgs& a) { reference(a, code); };
   d.vulkan = [code](VulkanArgs& a) { record(a, code); };
-  d.bench = {{"1280px encoder tokens x d", {{20000, 256}}, {}}, {"43 tokens x K=4 hands x d", {{172, 256}}, {}}};
+  d.bench = {{"1280px encoder tokens x d", {{20000, 256}}, {}},
+             {"43 tokens x K=4 hands x d", {{172, 256}}, {}}};
   return d;
 }
 
@@ -113,8 +127,8 @@ OpDef binary(const char* name, Code code, const char* summary) {
     const Shape &a = in[0], &b = in[1];
     bool trailing = b.size() <= a.size() && std::equal(b.rbegin(), b.rend(), a.rbegin());
     if (!trailing || numel(b) == 0) {
-      throw InputError(std::string("input b has shape ") + shape_str(b) + ", expected the trailing dimensions of a " +
-                       shape_str(a));
+      throw InputError(std::string("input b has shape ") + shape_str(b) +
+                       ", expected the trailing dimensions of a " + shape_str(a));
     }
     return {a};
   };

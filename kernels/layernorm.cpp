@@ -53,7 +53,9 @@ void record(VulkanArgs& a) {
   const uint32_t wg = subgroup_width(a.ctx);
   const bool vec4 = C % 4 == 0;
   const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
-  KernelDesc kd{"layernorm", {t, t, t, t, Binding::storage_out()}, sizeof(Push),
+  KernelDesc kd{"layernorm",
+                {t, t, t, t, Binding::storage_out()},
+                sizeof(Push),
                 {wg, uint32_t(kRowsPerGroup), vec4 ? 1u : 0u}};
   kd.one_subgroup = true;
   Kernel& k = a.ctx.kernel(kd);

@@ -30,7 +30,8 @@ std::vector<Shape> infer(const OpDef& d, const std::vector<Shape>& in, const Att
   const Shape &x = in[0], &w = in[1], &b = in[2], &r = in[3];
   if (x.size() != 2) shape_error(d, 0, x, "[M,K]");
   if (w.size() != 2 || w[1] != x[1]) shape_error(d, 1, w, "[N,K] with K=" + std::to_string(x[1]));
-  if (!b.empty() && (b.size() != 1 || b[0] != w[0])) shape_error(d, 2, b, "[N] = [" + std::to_string(w[0]) + "]");
+  if (!b.empty() && (b.size() != 1 || b[0] != w[0]))
+    shape_error(d, 2, b, "[N] = [" + std::to_string(w[0]) + "]");
   Shape y = {x[0], w[0]};
   if (!r.empty() && r != y) shape_error(d, 3, r, shape_str(y));
   return {y};
@@ -62,8 +63,8 @@ struct PackedPush {
 
 // Register tiles, rows x columns per invocation, measured with
 // `scalehp bench ops` on lavapipe (docs/DECISIONS.md has the figures).
-constexpr int kTileM = 8, kTileN = 8;         // unpacked w (a runtime tensor)
-constexpr int kPackM = 16, kPackN4 = 4;       // packed w: 16 x 16 outputs
+constexpr int kTileM = 8, kTileN = 8;    // unpacked w (a runtime tensor)
+constexpr int kPackM = 16, kPackN4 = 4;  // packed w: 16 x 16 outputs
 
 uint32_t lanes(const Context& ctx) { return ctx.info().subgroup_size ? ctx.info().subgroup_size : 8; }
 int64_t packed_columns(const Context& ctx, int64_t N) {
@@ -92,9 +93,13 @@ void record(VulkanArgs& a) {
   const bool vec4 = K % 4 == 0;
   const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
   const Binding f = Binding::texel_float(), out = Binding::storage_out();
-  Kernel& k = w.packed ? a.ctx.kernel({"linear_packed", {t, t, f, f, out}, sizeof(PackedPush),
+  Kernel& k = w.packed ? a.ctx.kernel({"linear_packed",
+                                       {t, t, f, f, out},
+                                       sizeof(PackedPush),
                                        {wg, uint32_t(kPackM), uint32_t(kPackN4)}})
-                       : a.ctx.kernel({"linear", {t, t, f, f, out}, sizeof(Push),
+                       : a.ctx.kernel({"linear",
+                                       {t, t, f, f, out},
+                                       sizeof(Push),
                                        {wg, uint32_t(kTileM), uint32_t(kTileN), vec4 ? 1u : 0u}});
   const int64_t cols = w.packed ? int64_t(wg) * kPackN4 * 4 : int64_t(wg) * kTileN;
   const int64_t rows = w.packed ? kPackM : kTileM;
@@ -121,9 +126,12 @@ OpDef make_linear() {
   OpDef d;
   d.name = "linear";
   d.summary = "y = act(x·wᵀ + b) + residual (w in PyTorch [out,in] layout)";
-  d.inputs = {{"x", "M,K"}, {"w", "N,K"}, {"b", "N", DType::F32, true}, {"residual", "M,N", DType::F32, true}};
+  d.inputs = {
+      {"x", "M,K"}, {"w", "N,K"}, {"b", "N", DType::F32, true}, {"residual", "M,N", DType::F32, true}};
   d.attrs = {{"act", "none", "none|relu|gelu (exact erf)"}};
-  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) { return infer(*find_op("linear"), in, attrs); };
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) {
+    return infer(*find_op("linear"), in, attrs);
+  };
   d.cpu = reference;
   d.vulkan = record;
   d.pack = pack;

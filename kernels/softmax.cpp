@@ -48,7 +48,9 @@ void record(VulkanArgs& a) {
   const int64_t N = x.dim(-1), M = x.numel() / N;
   const bool vec4 = N % 4 == 0;
   const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
-  KernelDesc kd{"softmax", {t, t, Binding::storage_out()}, sizeof(Push),
+  KernelDesc kd{"softmax",
+                {t, t, Binding::storage_out()},
+                sizeof(Push),
                 {subgroup_width(a.ctx), uint32_t(kRowsPerGroup), vec4 ? 1u : 0u}};
   kd.one_subgroup = true;
   Kernel& k = a.ctx.kernel(kd);

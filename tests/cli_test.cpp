@@ -1,12 +1,12 @@
 // The `scalehp` tool's op, devices subcommands and the .npy reader/writer.
 #include <gtest/gtest.h>
+#include <unistd.h>
 
 #include <cstdio>
 #include <cstdlib>
 #include <fstream>
 #include <random>
 #include <string>
-#include <unistd.h>
 
 #include "error.h"
 #include "npy.h"
@@ -88,8 +88,8 @@ TEST(Npy, BadFilesAreInputErrorsNamingTheInput) {
 TEST(Cli, OpListShowsEveryOpWithInputsAndAttributes) {
   std::string out;
   ASSERT_EQ(run("op --list", &out), 0);
-  for (const char* s : {"linear:", "layernorm:", "softmax:", "add:", "mul:", "sigmoid:", "inverse_sigmoid:", "relu:",
-                        "gelu:", "exp:", "attr act", "in   w"})
+  for (const char* s : {"linear:", "layernorm:", "softmax:", "add:", "mul:", "sigmoid:", "inverse_sigmoid:",
+                        "relu:", "gelu:", "exp:", "attr act", "in   w"})
     EXPECT_NE(out.find(s), std::string::npos) << s;
 }
 
@@ -101,8 +101,8 @@ TEST(Cli, OpRunsOnBothBackendsAndMatchesTheReference) {
   HostTensor want = scalehp::test::reference("linear", {x, w}, {{"act", "gelu"}})[0];
   for (const char* backend : {"cpu", "vulkan"}) {
     std::string out;
-    ASSERT_EQ(run(std::string("op linear --backend ") + backend + " --in x=" + tmp("x.npy") + " --in w=" +
-                      tmp("w.npy") + " --attr act=gelu --out " + tmp("y.npy"),
+    ASSERT_EQ(run(std::string("op linear --backend ") + backend + " --in x=" + tmp("x.npy") +
+                      " --in w=" + tmp("w.npy") + " --attr act=gelu --out " + tmp("y.npy"),
                   &out),
               0)
         << out;
@@ -118,18 +118,25 @@ TEST(Cli, BadInputsExitWithCode2AndNameTheInput) {
   scalehp::write_npy(tmp("w.npy"), scalehp::test::random_tensor({5, 12}, rng));
   std::ofstream(tmp("bad.npy")) << "garbage";
   std::string out;
-  EXPECT_EQ(run("op linear --in x=" + tmp("bad.npy") + " --in w=" + tmp("w.npy") + " --out " + tmp("o.npy"), &out), 2);
+  EXPECT_EQ(
+      run("op linear --in x=" + tmp("bad.npy") + " --in w=" + tmp("w.npy") + " --out " + tmp("o.npy"), &out),
+      2);
   EXPECT_NE(out.find("input x"), std::string::npos) << out;
-  EXPECT_EQ(run("op linear --in x=" + tmp("x.npy") + " --in w=" + tmp("x.npy") + " --out " + tmp("o.npy"), &out), 0)
+  EXPECT_EQ(
+      run("op linear --in x=" + tmp("x.npy") + " --in w=" + tmp("x.npy") + " --out " + tmp("o.npy"), &out), 0)
       << "x[7,12] as w[7,12] is a valid shape";
   HostTensor w3({5, 3});
   w3.fill(1.f);
   scalehp::write_npy(tmp("w3.npy"), w3);
-  EXPECT_EQ(run("op linear --in x=" + tmp("x.npy") + " --in w=" + tmp("w3.npy") + " --out " + tmp("o.npy"), &out), 2);
+  EXPECT_EQ(
+      run("op linear --in x=" + tmp("x.npy") + " --in w=" + tmp("w3.npy") + " --out " + tmp("o.npy"), &out),
+      2);
   EXPECT_NE(out.find("input w has shape [5,3]"), std::string::npos) << out;
   HostTensor xi({7, 12}, scalehp::DType::I32);
   scalehp::write_npy(tmp("xi.npy"), xi);
-  EXPECT_EQ(run("op linear --in x=" + tmp("xi.npy") + " --in w=" + tmp("w.npy") + " --out " + tmp("o.npy"), &out), 2);
+  EXPECT_EQ(
+      run("op linear --in x=" + tmp("xi.npy") + " --in w=" + tmp("w.npy") + " --out " + tmp("o.npy"), &out),
+      2);
   EXPECT_NE(out.find("input x is int32"), std::string::npos) << out;
   EXPECT_EQ(run("op linear --in x=" + tmp("x.npy") + " --out " + tmp("o.npy"), &out), 2);
   EXPECT_NE(out.find("input w"), std::string::npos) << out;

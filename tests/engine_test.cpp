@@ -1,10 +1,10 @@
 // The Vulkan runtime, the graph, the scheduler and the two backends.
 #include <gtest/gtest.h>
+#include <unistd.h>
 
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
-#include <unistd.h>
 
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
@@ -183,7 +183,9 @@ TEST(Scheduler, HundredsOfDispatchesInOneSubmitAndRerun) {
   TensorId x = g.input("x", {43, 256});
   TensorId bias = g.input("bias", {256});
   TensorId t = x;
-  for (int i = 0; i < 120; ++i) t = g.add1(i % 2 ? "sigmoid" : "add", i % 2 ? std::vector<TensorId>{t} : std::vector<TensorId>{t, bias}, {}, "n" + std::to_string(i));
+  for (int i = 0; i < 120; ++i)
+    t = g.add1(i % 2 ? "sigmoid" : "add", i % 2 ? std::vector<TensorId>{t} : std::vector<TensorId>{t, bias},
+               {}, "n" + std::to_string(i));
   g.keep(t);
   std::mt19937 rng(3);
   HostTensor xv = scalehp::test::random_tensor({43, 256}, rng), bv = scalehp::test::random_tensor({256}, rng);

@@ -9,7 +9,8 @@ using scalehp::test::Case;
 using scalehp::test::parity;
 
 TEST(Layernorm, MatchesReference) {
-  for (Shape s : {Shape{1, 1}, Shape{1, 7}, Shape{43, 256}, Shape{300, 43}, Shape{1000, 96}, Shape{3, 7, 384}}) {
+  for (Shape s :
+       {Shape{1, 1}, Shape{1, 7}, Shape{43, 256}, Shape{300, 43}, Shape{1000, 96}, Shape{3, 7, 384}}) {
     const int64_t C = s.back();
     EXPECT_TRUE(parity("layernorm", Case{{s, {C}, {C}}, {}, {"gamma", "beta"}}, 1e-5));
   }

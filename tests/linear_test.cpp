@@ -11,7 +11,8 @@ using scalehp::test::parity;
 
 TEST(Linear, MatchesReferenceOnAwkwardShapes) {
   // M, K, N: none a multiple of the 8x8 tile or the 8-lane workgroup; K = 7, 43 take the scalar path.
-  const int64_t cases[][3] = {{1, 4, 1}, {7, 7, 43}, {43, 256, 7}, {300, 43, 257}, {1000, 256, 256}, {13, 2048, 300}};
+  const int64_t cases[][3] = {{1, 4, 1},      {7, 7, 43},       {43, 256, 7},
+                              {300, 43, 257}, {1000, 256, 256}, {13, 2048, 300}};
   for (auto& c : cases) {
     const int64_t M = c[0], K = c[1], N = c[2];
     EXPECT_TRUE(parity("linear", Case{{{M, K}, {N, K}, {N}}, {}, {"w", "b"}}, 1e-4));

@@ -108,8 +108,9 @@ static void set_inputs(Backend& b, const Graph& g, const OpDef& def, const std::
       int64_t worst = -1;
       double err = max_rel_error(got, want, &worst);
       if (pass == 0 && std::getenv("SCALEHP_PARITY_LOG"))
-        std::printf("parity %s: %s error %.3g (bound %.3g), %.0f ms\n", describe(op, c).c_str(), name.c_str(), err,
-                    rel_bound, std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+        std::printf("parity %s: %s error %.3g (bound %.3g), %.0f ms\n", describe(op, c).c_str(), name.c_str(),
+                    err, rel_bound,
+                    std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
       if (!(err <= rel_bound)) {
         fail << describe(op, c) << ": output " << name << " " << shape_str(want.shape) << " differs on "
              << (pass ? "re-submit" : "first submit") << ": max-norm relative error " << err << " > bound "
@@ -124,9 +125,9 @@ static void set_inputs(Backend& b, const Graph& g, const OpDef& def, const std::
   if (vk.recordings() != 1)
     return ::testing::AssertionFailure() << describe(op, c) << ": recorded " << vk.recordings() << " times";
   if (ctx.validation_messages().size() != messages)
-    return ::testing::AssertionFailure() << describe(op, c) << ": " << ctx.validation_messages().size() - messages
-                                         << " validation messages, first: "
-                                         << ctx.validation_messages()[messages];
+    return ::testing::AssertionFailure()
+           << describe(op, c) << ": " << ctx.validation_messages().size() - messages
+           << " validation messages, first: " << ctx.validation_messages()[messages];
   return ::testing::AssertionSuccess();
 }
 
@@ -139,7 +140,8 @@ static std::vector<HostTensor> run_on(Backend& b, const OpDef& def, const Graph&
   return out;
 }
 
-std::vector<HostTensor> reference(const std::string& op, const std::vector<HostTensor>& inputs, const Attrs& attrs) {
+std::vector<HostTensor> reference(const std::string& op, const std::vector<HostTensor>& inputs,
+                                  const Attrs& attrs) {
   const OpDef& def = get_op(op);
   Case c{{}, attrs, {}};
   for (const HostTensor& t : inputs) c.inputs.push_back(t.shape);
@@ -148,7 +150,8 @@ std::vector<HostTensor> reference(const std::string& op, const std::vector<HostT
   return run_on(cpu, def, g, inputs);
 }
 
-std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostTensor>& inputs, const Attrs& attrs) {
+std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostTensor>& inputs,
+                                  const Attrs& attrs) {
   const OpDef& def = get_op(op);
   Case c{{}, attrs, {}};
   for (const HostTensor& t : inputs) c.inputs.push_back(t.shape);

@@ -46,11 +46,14 @@ double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* wor
 // Runs `op` on both backends (Vulkan twice: first submit and re-submit) and
 // checks every output within `rel_bound`. Failure messages name the op,
 // shapes, attributes, output, worst element and error.
-::testing::AssertionResult parity(const std::string& op, const Case& c, double rel_bound, uint32_t seed = 1234);
+::testing::AssertionResult parity(const std::string& op, const Case& c, double rel_bound,
+                                  uint32_t seed = 1234);
 
 // Runs the CPU reference alone on given inputs (hand-computed cases).
-std::vector<HostTensor> reference(const std::string& op, const std::vector<HostTensor>& inputs, const Attrs& attrs);
+std::vector<HostTensor> reference(const std::string& op, const std::vector<HostTensor>& inputs,
+                                  const Attrs& attrs);
 // Runs the Vulkan implementation alone on given inputs.
-std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostTensor>& inputs, const Attrs& attrs);
+std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostTensor>& inputs,
+                                  const Attrs& attrs);
 
 }  // namespace scalehp::test

@@ -1,12 +1,13 @@
 // `scalehp bench ops`: every registered op at ScaleHP's shapes on Vulkan and on
 // the CPU backend in the same run; the GEMM table against Eigen's GEMM; the
 // per-dispatch overhead of a long graph in one submit.
+#include <unistd.h>
+
 #include <Eigen/Core>
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <memory>
-#include <unistd.h>
 
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
@@ -42,7 +43,8 @@ template <class F>
 std::vector<double> repeat(const Options& o, F f) {
   std::vector<double> t;
   double spent = 0;
-  while (int(t.size()) < o.max_reps && (t.size() < 3 || spent < o.budget_ms) && !(t.size() >= 2 && spent > 1500)) {
+  while (int(t.size()) < o.max_reps && (t.size() < 3 || spent < o.budget_ms) &&
+         !(t.size() >= 2 && spent > 1500)) {
     t.push_back(f());
     spent += t.back();
   }
@@ -149,7 +151,7 @@ void bench_gemm(Context& ctx, const Options& o) {
   std::printf("\n## GEMM: linear on Vulkan vs Eigen GEMM (%u threads), GFLOP/s\n", cpu_threads());
   std::printf("%-22s %10s %10s %10s %10s %8s\n", "M x K x N", "vk ms", "vk GF/s", "eigen ms", "eigen GF/s",
               "vk/eigen");
-  const int64_t shapes[][3] = {{1000, 256, 256}, {5000, 256, 256}, {20000, 256, 256},
+  const int64_t shapes[][3] = {{1000, 256, 256},  {5000, 256, 256},  {20000, 256, 256},
                                {1000, 256, 2048}, {5000, 256, 2048}, {20000, 256, 2048}};
   int i = 0;
   for (auto& s : shapes) {
@@ -189,7 +191,9 @@ Chain time_chain(Context& ctx, const Options& o, int n) {
   Graph g;
   TensorId x = g.input("x", {64});
   TensorId t = x;
-  for (int i = 0; i < n; ++i) t = g.add1(i % 2 ? "relu" : "add", i % 2 ? std::vector<TensorId>{t} : std::vector<TensorId>{t, x}, {}, "n" + std::to_string(i));
+  for (int i = 0; i < n; ++i)
+    t = g.add1(i % 2 ? "relu" : "add", i % 2 ? std::vector<TensorId>{t} : std::vector<TensorId>{t, x}, {},
+               "n" + std::to_string(i));
   g.keep(t);
   HostTensor xv({64});
   xv.fill(0.5f);
@@ -216,18 +220,20 @@ void bench_overhead(Context& ctx, const Options& o) {
   progress("[overhead] " + std::to_string(n) + " dispatches in one submit");
   Chain one = time_chain(ctx, o, 1), many = time_chain(ctx, o, n);
   if (tty()) std::fprintf(stderr, "\r\033[K");
-  std::printf("\n## per-dispatch overhead: %d dispatches (64 elements each), one command buffer, one submit\n", n);
-  std::printf("submit-to-done %.3f ms (GPU span %.3f ms); a 1-dispatch submit %.3f ms\n", many.wall_ms, many.gpu_ms,
-              one.wall_ms);
+  std::printf(
+      "\n## per-dispatch overhead: %d dispatches (64 elements each), one command buffer, one submit\n", n);
+  std::printf("submit-to-done %.3f ms (GPU span %.3f ms); a 1-dispatch submit %.3f ms\n", many.wall_ms,
+              many.gpu_ms, one.wall_ms);
   std::printf("per dispatch: %.1f us ((%d-dispatch - 1-dispatch) / %d), %.1f us GPU span / %d\n",
               1e3 * (many.wall_ms - one.wall_ms) / (n - 1), n, n - 1, 1e3 * many.gpu_ms / n, n);
 }
 
 int run_bench(const std::vector<std::string>& args) {
   if (args.empty() || args[0] == "--help" || args[0] == "-h") {
-    std::printf("usage: scalehp bench ops [--filter OP] [--only ops|gemm|overhead] [--reps N] [--device D]\n\n"
-                "Times every registered op at ScaleHP's shapes on Vulkan and on the CPU backend, linear\n"
-                "against Eigen's GEMM, and the per-dispatch overhead of a 200-dispatch submit.\n");
+    std::printf(
+        "usage: scalehp bench ops [--filter OP] [--only ops|gemm|overhead] [--reps N] [--device D]\n\n"
+        "Times every registered op at ScaleHP's shapes on Vulkan and on the CPU backend, linear\n"
+        "against Eigen's GEMM, and the per-dispatch overhead of a 200-dispatch submit.\n");
     if (args.empty()) throw InputError("missing what to benchmark: scalehp bench ops");
     return 0;
   }

@@ -17,8 +17,9 @@ std::string mib(uint64_t b) {
 int run_devices(const std::vector<std::string>& args) {
   for (const std::string& a : args)
     if (a == "--help" || a == "-h") {
-      std::printf("usage: scalehp devices\n\nLists every Vulkan device; '*' marks the one used by default "
-                  "(SCALEHP_DEVICE=index or name substring overrides).\n");
+      std::printf(
+          "usage: scalehp devices\n\nLists every Vulkan device; '*' marks the one used by default "
+          "(SCALEHP_DEVICE=index or name substring overrides).\n");
       return 0;
     } else {
       throw scalehp::InputError("unexpected argument '" + a + "'");
@@ -37,15 +38,16 @@ int run_devices(const std::vector<std::string>& args) {
                 d.subgroup_size_control ? " (size control supported)" : "");
     std::printf("    shared memory             %u KiB\n", d.max_shared_memory / 1024);
     std::printf("    max workgroup invocations %u\n", d.max_workgroup_invocations);
-    std::printf("    max workgroup count       %u x %u x %u\n", d.max_workgroup_count[0], d.max_workgroup_count[1],
-                d.max_workgroup_count[2]);
+    std::printf("    max workgroup count       %u x %u x %u\n", d.max_workgroup_count[0],
+                d.max_workgroup_count[1], d.max_workgroup_count[2]);
     std::printf("    max storage buffer range  %s\n", mib(d.max_storage_buffer_range).c_str());
     std::printf("    max texel buffer elements %llu\n", (unsigned long long)d.max_texel_buffer_elements);
     std::printf("    max memory allocation     %s\n", mib(d.max_memory_allocation).c_str());
     std::printf("    device-local memory       %s%s\n", mib(d.device_memory).c_str(),
                 d.host_visible_device_local ? " (host-visible: zero-copy)" : "");
     std::printf("    offset alignment          storage %llu, texel %llu\n",
-                (unsigned long long)d.min_storage_offset_alignment, (unsigned long long)d.min_texel_offset_alignment);
+                (unsigned long long)d.min_storage_offset_alignment,
+                (unsigned long long)d.min_texel_offset_alignment);
     std::printf("    push constants            %u bytes\n", d.max_push_constants);
     std::printf("    timestamps                %s\n", d.timestamps ? "yes" : "no");
   }

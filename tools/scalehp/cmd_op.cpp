@@ -22,20 +22,22 @@ void print_list() {
       std::printf("    in   %-10s [%s] %s%s\n", in.name.c_str(), in.shape.c_str(), dtype_name(in.dtype),
                   in.optional ? " (optional)" : "");
     for (const AttrSpec& a : d->attrs)
-      std::printf("    attr %-10s %s%s%s\n", a.name.c_str(), a.doc.c_str(), a.default_value.empty() ? "" : ", default ",
-                  a.default_value.c_str());
+      std::printf("    attr %-10s %s%s%s\n", a.name.c_str(), a.doc.c_str(),
+                  a.default_value.empty() ? "" : ", default ", a.default_value.c_str());
     for (size_t i = 0; i < d->outputs.size(); ++i) std::printf("    out  %s\n", d->outputs[i].c_str());
   }
 }
 
 std::pair<std::string, std::string> key_value(const std::string& s, const char* flag) {
   size_t eq = s.find('=');
-  if (eq == std::string::npos || eq == 0) throw InputError(std::string(flag) + " expects KEY=VALUE, got '" + s + "'");
+  if (eq == std::string::npos || eq == 0)
+    throw InputError(std::string(flag) + " expects KEY=VALUE, got '" + s + "'");
   return {s.substr(0, eq), s.substr(eq + 1)};
 }
 
 const char* kUsage =
-    "usage: scalehp op NAME [--backend vulkan|cpu] --in KEY=FILE.npy ... [--attr KEY=VALUE ...] --out FILE.npy\n"
+    "usage: scalehp op NAME [--backend vulkan|cpu] --in KEY=FILE.npy ... [--attr KEY=VALUE ...] --out "
+    "FILE.npy\n"
     "       scalehp op --list\n\n"
     "Runs one op on .npy inputs (float32; int32/int64 where an input is an index or shape) and writes\n"
     "its output. Ops with several outputs take --out NAME=FILE.npy per output. --device picks the\n"
@@ -82,7 +84,8 @@ int run_op(const std::vector<std::string>& args) {
       throw InputError("unexpected argument '" + a + "'\n" + kUsage);
     }
   }
-  if (backend != "vulkan" && backend != "cpu") throw InputError("--backend must be vulkan or cpu, not '" + backend + "'");
+  if (backend != "vulkan" && backend != "cpu")
+    throw InputError("--backend must be vulkan or cpu, not '" + backend + "'");
   for (const auto& [k, v] : ins) {
     bool known = false;
     for (const InputSpec& s : def.inputs) known = known || s.name == k;
@@ -101,7 +104,9 @@ int run_op(const std::vector<std::string>& args) {
   for (const InputSpec& s : def.inputs) {
     auto it = ins.find(s.name);
     if (it == ins.end()) {
-      if (!s.optional) throw InputError(def.name + ": input " + s.name + " [" + s.shape + "] is missing (--in " + s.name + "=FILE.npy)");
+      if (!s.optional)
+        throw InputError(def.name + ": input " + s.name + " [" + s.shape + "] is missing (--in " + s.name +
+                         "=FILE.npy)");
       ids.push_back(kNoTensor);
       continue;
     }
@@ -130,7 +135,8 @@ int run_op(const std::vector<std::string>& args) {
     write_npy(it->second, b->read(g.tensor(out_ids[i]).name));
   }
   if (ctx && !ctx->validation_messages().empty()) {
-    for (const std::string& m : ctx->validation_messages()) std::fprintf(stderr, "validation %s\n", m.c_str());
+    for (const std::string& m : ctx->validation_messages())
+      std::fprintf(stderr, "validation %s\n", m.c_str());
     return 1;
   }
   return 0;
