@@ -38,6 +38,9 @@ class VulkanBackend : public Backend {
 
   // Plans and records now (run() does it when needed).
   void prepare();
+  // prepare(), then one submit whatever the inputs hold: lavapipe compiles
+  // each pipeline at its first dispatch, so this moves that cost to load time.
+  void warm();
   // Fills the activation arena with a 32-bit pattern (default: quiet NaN).
   void poison(uint32_t pattern = 0x7fc00000u);
 
@@ -60,10 +63,10 @@ class VulkanBackend : public Backend {
   const Graph& graph_;
   VulkanOptions options_;
   std::unique_ptr<Arena> weights_, inputs_, activations_;
-  std::vector<BufferRange> ranges_;   // by TensorId
-  std::vector<BufferRange> scratch_;  // by node
+  std::vector<BufferRange> ranges_;                          // by TensorId
+  std::vector<BufferRange> scratch_;                         // by node
   std::map<std::pair<size_t, size_t>, BufferRange> packed_;  // (node, input) -> packed weight
-  std::vector<bool> readable_;        // by TensorId
+  std::vector<bool> readable_;                               // by TensorId
   std::vector<bool> input_set_;
   std::unique_ptr<Sequence> seq_;
   uint64_t peak_ = 0, total_ = 0;

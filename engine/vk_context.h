@@ -26,7 +26,7 @@ void vk_check(VkResult r, const char* what);
 struct DeviceInfo {
   uint32_t index = 0;
   std::string name;
-  std::string type;  // "discrete", "integrated", "virtual", "cpu", "other"
+  std::string type;    // "discrete", "integrated", "virtual", "cpu", "other"
   std::string driver;  // driver name and info, e.g. "llvmpipe (Mesa 22.3.6 (LLVM 15.0.6))"
   uint32_t api_version = 0;
   uint32_t driver_version = 0;
@@ -43,7 +43,7 @@ struct DeviceInfo {
   uint64_t min_storage_offset_alignment = 0;
   uint64_t min_texel_offset_alignment = 0;
   uint32_t max_push_constants = 0;
-  uint64_t device_memory = 0;     // size of the largest device-local heap
+  uint64_t device_memory = 0;              // size of the largest device-local heap
   bool host_visible_device_local = false;  // zero-copy memory exists
   bool timestamps = false;
   float timestamp_period_ns = 0;
@@ -57,6 +57,12 @@ struct ContextOptions {
   std::string device;
   // Khronos validation layer: -1 follows $SCALEHP_VALIDATION (on when "1").
   int validation = -1;
+  // Lowers maxStorageBufferRange below the device's (0: the device's), so
+  // that tests exercise the row-splitting paths on small tensors.
+  uint64_t storage_range_limit = 0;
+  // Never map device arenas: uploads and readbacks go through staging copies
+  // as on a discrete GPU (tests exercise that path on lavapipe).
+  bool force_staging = false;
 };
 
 // Every device the loader reports (an instance without validation).
@@ -75,6 +81,7 @@ class Context {
   Context& operator=(const Context&) = delete;
 
   const DeviceInfo& info() const { return info_; }
+  bool force_staging() const { return force_staging_; }
   bool validation() const { return validation_; }
   // Every validation warning or error since creation (or the last clear).
   std::vector<std::string> validation_messages() const;
@@ -111,6 +118,7 @@ class Context {
 
   DeviceInfo info_;
   bool validation_ = false;
+  bool force_staging_ = false;
   VkInstance instance_ = VK_NULL_HANDLE;
   VkDebugUtilsMessengerEXT messenger_ = VK_NULL_HANDLE;
   VkPhysicalDevice physical_ = VK_NULL_HANDLE;

@@ -35,7 +35,8 @@ Arena::Arena(Context& ctx, uint64_t bytes, std::string name, bool host_access)
   vk_check(vkCreateBuffer(dev, &bci, nullptr, &buffer_), "vkCreateBuffer");
   VkMemoryRequirements req;
   vkGetBufferMemoryRequirements(dev, buffer_, &req);
-  const VkMemoryPropertyFlags host = VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
+  const VkMemoryPropertyFlags host =
+      VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
   const VkMemoryPropertyFlags local = VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT;
   int type = ctx.memory_type(req.memoryTypeBits, local | host);  // zero-copy first
   if (type < 0) type = ctx.memory_type(req.memoryTypeBits, host_access ? host : local);
@@ -54,7 +55,7 @@ Arena::Arena(Context& ctx, uint64_t bytes, std::string name, bool host_access)
                 std::to_string(int(r)) + ")");
   }
   vk_check(vkBindBufferMemory(dev, buffer_, memory_, 0), "vkBindBufferMemory");
-  if (ctx.memory_type(1u << type, host) == type)
+  if (ctx.memory_type(1u << type, host) == type && (host_access || !ctx.force_staging()))
     vk_check(vkMapMemory(dev, memory_, 0, VK_WHOLE_SIZE, 0, &mapped_), "vkMapMemory");
 }
 
