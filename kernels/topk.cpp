@@ -1,11 +1,26 @@
 // topk (CPU) and gather_rows: reference and Vulkan dispatch.
+//
+// Why top-k runs on the CPU in both backends: selecting the 900 best of the
+// 25 500 encoder scores of a 1280×960 image takes 0.17–0.35 ms here
+// (topk_indices, median of 51 runs on a loaded 2-core machine, 25 500 and
+// 34 000 scores), and the scores are a memcpy away on lavapipe (host-visible
+// device memory). A GPU sort would be a bitonic network over 32 768 padded
+// scores: 120 dependent dispatches, about 3 ms at the 27 µs per-dispatch floor
+// measured in PERF_NOTES.md, before any work. The model ends the encoder
+// stage's submit at the scores, selects here, and gathers with gather_rows
+// on the device.
 #include "topk.h"
 
 #include <algorithm>
 #include <numeric>
 #include <string>
 
+#include "dispatch_grid.h"
 #include "error.h"
+#include "op.h"
+#include "vk_context.h"
+#include "vk_kernel.h"
+#include "vk_sequence.h"
 
 namespace scalehp {
 
@@ -15,8 +30,11 @@ std::vector<int> topk_indices(const float* scores, int n, int k) {
   std::vector<int> idx(static_cast<size_t>(n));
   std::iota(idx.begin(), idx.end(), 0);
   auto better = [scores](int a, int b) { return scores[a] > scores[b] || (scores[a] == scores[b] && a < b); };
-  std::partial_sort(idx.begin(), idx.begin() + k, idx.end(), better);
+  // nth_element + sort of the k best: O(S + k log k). `better` is a strict
+  // total order (ties by index), so the result is exactly the sorted prefix.
+  if (k < n) std::nth_element(idx.begin(), idx.begin() + k, idx.end(), better);
   idx.resize(size_t(k));
+  std::sort(idx.begin(), idx.end(), better);
   return idx;
 }
 
@@ -30,5 +48,44 @@ RowMatrix gather_rows_reference(const RowMatrix& x, const std::vector<int>& idx)
   }
   return out;
 }
+
+namespace {
+
+OpDef make_gather_rows() {
+  OpDef d;
+  d.name = "gather_rows";
+  d.summary = "out[i] = x[idx[i]]: rows of a token matrix picked by index (query selection)";
+  d.inputs = {{"x", "S,C"}, {"idx", "K", DType::I32}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs&) -> std::vector<Shape> {
+    if (in[0].size() != 2 || in[0][0] == 0) shape_error(get_op("gather_rows"), 0, in[0], "[S, C]");
+    if (in[1].size() != 1 || in[1][0] == 0) shape_error(get_op("gather_rows"), 1, in[1], "[K]");
+    return {{in[1][0], in[0][1]}};
+  };
+  d.cpu = [](CpuArgs& a) {
+    const HostTensor &x = *a.in[0], &idx = *a.in[1];
+    std::vector<int> rows(idx.i32(), idx.i32() + idx.numel());
+    store(*a.out[0], gather_rows_reference(as_matrix(x, x.dim(0), x.dim(1)), rows));
+  };
+  d.vulkan = [](VulkanArgs& a) {
+    struct Push {
+      int32_t K, C, S;
+    } p{int32_t(a.in[1].dim(0)), int32_t(a.in[0].dim(1)), int32_t(a.in[0].dim(0))};
+    Kernel& k = a.ctx.kernel({"gather_rows", {Binding::storage_in(), Binding::storage_in(), Binding::storage_out()},
+                              sizeof(Push), {64u}});
+    const Grid g = flat_grid(int64_t(p.K) * p.C, 64);
+    a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.out[0].range}, p, g.x, g.y, 1, a.label);
+  };
+  // Indices in range, with repeats (top-k never repeats, the op allows it).
+  d.randomize = [](std::vector<HostTensor>& in, const Attrs&, std::mt19937& rng) {
+    std::uniform_int_distribution<int32_t> u(0, int32_t(in[0].dim(0) - 1));
+    for (int64_t i = 0; i < in[1].numel(); ++i) in[1].i32()[i] = u(rng);
+  };
+  d.bench = {{"900 of the 1280px encoder tokens", {{25500, 256}, {900}}, {}}};
+  return d;
+}
+
+}  // namespace
+
+SCALEHP_REGISTER_OP(gather_rows, make_gather_rows());
 
 }  // namespace scalehp

@@ -36,3 +36,19 @@ TEST(GatherRowsReference, CopiesRowsAndChecksIndices) {
 
 }  // namespace
 }  // namespace scalehp
+
+// ---- Vulkan vs the Eigen reference ----
+#include "op_harness.h"
+
+namespace scalehp {
+namespace {
+
+// A copy: the bound is 0.
+TEST(GatherRows, MatchesReference) {
+  using test::Case;
+  for (const Case& c : std::vector<Case>{{{{1, 1}, {1}}}, {{{43, 7}, {300}}}, {{{1000, 256}, {900}}}, {{{7, 3}, {43}}}})
+    EXPECT_TRUE(test::parity("gather_rows", c, 0.0, testing::test_seed()));
+}
+
+}  // namespace
+}  // namespace scalehp
