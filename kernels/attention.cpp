@@ -19,8 +19,8 @@ AttentionShape attention_shape(const RowMatrix& q, const RowMatrix& k, const Row
                                const RowMatrix* mask) {
   if (heads <= 0) throw InputError("attention: heads must be positive");
   if (q.cols() % heads != 0)
-    throw InputError("attention: q has " + std::to_string(q.cols()) + " columns, not a multiple of heads=" +
-                     std::to_string(heads));
+    throw InputError("attention: q has " + std::to_string(q.cols()) +
+                     " columns, not a multiple of heads=" + std::to_string(heads));
   if (k.cols() != q.cols() || v.cols() != q.cols())
     throw InputError("attention: q, k and v must have the same number of columns (H*D)");
   if (k.rows() != v.rows()) throw InputError("attention: k and v must have the same number of rows (Lk)");
@@ -79,7 +79,8 @@ Dims dims_of(const OpDef& def, const std::vector<Shape>& in, const Attrs& attrs)
   for (size_t i = 0; i < 3; ++i)
     if (in[i].size() != 2 || in[i][1] != in[0][1] || in[i][0] % B != 0 || in[i][0] == 0)
       shape_error(def, i, in[i], "[B*L, H*D] with the same H*D for q, k and v (B=" + std::to_string(B) + ")");
-  if (in[0][1] % H != 0) shape_error(def, 0, in[0], "[B*Lq, H*D] with H*D a multiple of heads=" + std::to_string(H));
+  if (in[0][1] % H != 0)
+    shape_error(def, 0, in[0], "[B*Lq, H*D] with H*D a multiple of heads=" + std::to_string(H));
   if (in[2][0] != in[1][0]) shape_error(def, 2, in[2], "[B*Lk, H*D] like k " + shape_str(in[1]));
   Dims d{B, in[0][0] / B, in[1][0] / B, H, in[0][1] / H, 0};
   const Shape& m = in[3];
@@ -89,7 +90,8 @@ Dims dims_of(const OpDef& def, const std::vector<Shape>& in, const Attrs& attrs)
     else if (m == Shape{H, d.Lq, d.Lk})
       d.mask_mode = 2;
     else
-      shape_error(def, 3, m, "[Lq, Lk] = [" + std::to_string(d.Lq) + "," + std::to_string(d.Lk) + "] or [H, Lq, Lk]");
+      shape_error(def, 3, m,
+                  "[Lq, Lk] = [" + std::to_string(d.Lq) + "," + std::to_string(d.Lk) + "] or [H, Lq, Lk]");
   }
   return d;
 }
@@ -127,8 +129,9 @@ void attention_vulkan(VulkanArgs& a) {
   for (const DeviceTensor& t : a.in) shapes.push_back(t.present() ? t.shape : Shape{});
   const Dims d = dims_of(def, shapes, a.attrs);
   if (d.D % 4 != 0 || d.D > 256)
-    throw InputError("attention: the Vulkan kernel needs a head dim that is a multiple of 4 and at most 256, got " +
-                     std::to_string(d.D));
+    throw InputError(
+        "attention: the Vulkan kernel needs a head dim that is a multiple of 4 and at most 256, got " +
+        std::to_string(d.D));
   const uint32_t wg = 8;
   Kernel& k = a.ctx.kernel({"attention",
                             {Binding::texel_vec4(), Binding::texel_vec4(), Binding::texel_vec4(),
@@ -136,7 +139,8 @@ void attention_vulkan(VulkanArgs& a) {
                             sizeof(AttentionPush),
                             {wg, uint32_t(d.D), uint32_t(kQueriesPerInvocation), uint32_t(d.mask_mode), 4u}});
   // Scores are kept in base 2: scale = log2(e)/√D, the mask is multiplied by log2(e) in the shader.
-  AttentionPush p{int32_t(d.Lq), int32_t(d.Lk), int32_t(d.H), float(1.4426950408889634 / std::sqrt(double(d.D)))};
+  AttentionPush p{int32_t(d.Lq), int32_t(d.Lk), int32_t(d.H),
+                  float(1.4426950408889634 / std::sqrt(double(d.D)))};
   const BufferRange mask = d.mask_mode ? a.in[3].range : a.in[0].range;  // bound but unread without a mask
   a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.in[2].range, mask, a.out[0].range}, p,
                  ceil_div(ceil_div(d.Lq, kQueriesPerInvocation), wg), uint32_t(d.H), uint32_t(d.B), a.label);
@@ -146,8 +150,12 @@ OpDef make_attention() {
   OpDef d;
   d.name = "attention";
   d.summary = "fused multi-head attention softmax(q k^T/sqrt(D) + mask) v, per head, batch of sequences";
-  d.inputs = {{"q", "B*Lq,H*D"}, {"k", "B*Lk,H*D"}, {"v", "B*Lk,H*D"}, {"mask", "Lq,Lk or H,Lq,Lk", DType::F32, true}};
-  d.attrs = {{"heads", "8", "number of heads H"}, {"batch", "1", "independent sequences B stacked along rows"}};
+  d.inputs = {{"q", "B*Lq,H*D"},
+              {"k", "B*Lk,H*D"},
+              {"v", "B*Lk,H*D"},
+              {"mask", "Lq,Lk or H,Lq,Lk", DType::F32, true}};
+  d.attrs = {{"heads", "8", "number of heads H"},
+             {"batch", "1", "independent sequences B stacked along rows"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
     dims_of(get_op("attention"), in, attrs);
     return {in[0]};
@@ -167,7 +175,9 @@ OpDef make_attention() {
   d.bench = {
       {"sequence 1000, 8 heads x 32", {{1000, 256}, {1000, 256}, {1000, 256}, {}}, {{"heads", "8"}}},
       {"900 decoder queries, self-attention", {{900, 256}, {900, 256}, {900, 256}, {}}, {{"heads", "8"}}},
-      {"43 hand tokens x K=4 hands", {{172, 256}, {172, 256}, {172, 256}, {}}, {{"heads", "8"}, {"batch", "4"}}},
+      {"43 hand tokens x K=4 hands",
+       {{172, 256}, {172, 256}, {172, 256}, {}},
+       {{"heads", "8"}, {"batch", "4"}}},
       {"900 queries x 4 text tokens", {{900, 256}, {4, 256}, {4, 256}, {900, 4}}, {{"heads", "8"}}},
   };
   return d;

@@ -14,17 +14,16 @@ namespace scalehp {
 
 Conv2dShape conv2d_shape(int C, int H, int W, int O, int kh, int kw, const Conv2dParams& p) {
   if (C <= 0 || H <= 0 || W <= 0 || O <= 0 || kh <= 0 || kw <= 0)
-    throw InputError("conv2d: sizes must be positive (C=" + std::to_string(C) + " H=" +
-                     std::to_string(H) + " W=" + std::to_string(W) + " O=" + std::to_string(O) +
-                     " kernel " + std::to_string(kh) + "x" + std::to_string(kw) + ")");
+    throw InputError("conv2d: sizes must be positive (C=" + std::to_string(C) + " H=" + std::to_string(H) +
+                     " W=" + std::to_string(W) + " O=" + std::to_string(O) + " kernel " + std::to_string(kh) +
+                     "x" + std::to_string(kw) + ")");
   if (p.stride_y <= 0 || p.stride_x <= 0) throw InputError("conv2d: stride must be positive");
   if (p.pad_top < 0 || p.pad_left < 0 || p.pad_bottom < 0 || p.pad_right < 0)
     throw InputError("conv2d: padding must not be negative");
   const int hp = H + p.pad_top + p.pad_bottom, wp = W + p.pad_left + p.pad_right;
   if (hp < kh || wp < kw)
     throw InputError("conv2d: kernel " + std::to_string(kh) + "x" + std::to_string(kw) +
-                     " is larger than the padded input " + std::to_string(hp) + "x" +
-                     std::to_string(wp));
+                     " is larger than the padded input " + std::to_string(hp) + "x" + std::to_string(wp));
   return {C, H, W, O, kh, kw, (hp - kh) / p.stride_y + 1, (wp - kw) / p.stride_x + 1};
 }
 
@@ -72,10 +71,11 @@ Conv2dParams params_of(const Attrs& attrs, int64_t H, int64_t W) {
 
 Conv2dShape shape_of(const OpDef& def, const std::vector<Shape>& in, const Attrs& attrs) {
   if (in[0].size() != 3) shape_error(def, 0, in[0], "[C, H, W]");
-  if (in[1].size() != 4 || in[1][1] != in[0][0]) shape_error(def, 1, in[1], "[O, C, kh, kw] with C=" + std::to_string(in[0][0]));
+  if (in[1].size() != 4 || in[1][1] != in[0][0])
+    shape_error(def, 1, in[1], "[O, C, kh, kw] with C=" + std::to_string(in[0][0]));
   if (in[2] != Shape{in[1][0]}) shape_error(def, 2, in[2], "[O] = [" + std::to_string(in[1][0]) + "]");
-  return conv2d_shape(int(in[0][0]), int(in[0][1]), int(in[0][2]), int(in[1][0]), int(in[1][2]), int(in[1][3]),
-                      params_of(attrs, in[0][1], in[0][2]));
+  return conv2d_shape(int(in[0][0]), int(in[0][1]), int(in[0][2]), int(in[1][0]), int(in[1][2]),
+                      int(in[1][3]), params_of(attrs, in[0][1], in[0][2]));
 }
 
 struct ConvPush {
@@ -89,7 +89,8 @@ constexpr int kChannelsPerInvocation = 8, kPixelsPerInvocation = 8;
 OpDef make_conv2d() {
   OpDef d;
   d.name = "conv2d";
-  d.summary = "2-D convolution of one image, any kernel/stride, zero padding (pad, or pad_to_stride at bottom/right)";
+  d.summary =
+      "2-D convolution of one image, any kernel/stride, zero padding (pad, or pad_to_stride at bottom/right)";
   d.inputs = {{"x", "C,H,W"}, {"w", "O,C,kh,kw"}, {"b", "O"}};
   d.attrs = {{"stride", "1", "stride in both directions"},
              {"pad", "0", "zero padding on every side"},
@@ -102,24 +103,25 @@ OpDef make_conv2d() {
     const HostTensor &x = *a.in[0], &w = *a.in[1];
     const Conv2dShape s = shape_of(get_op("conv2d"), {x.shape, w.shape, a.in[2]->shape}, a.attrs);
     store(*a.out[0], conv2d_reference(as_matrix(x, s.C, int64_t(s.H) * s.W), s.H, s.W,
-                                      as_matrix(w, s.O, int64_t(s.C) * s.kh * s.kw), s.kh, s.kw, as_vector(*a.in[2]),
-                                      params_of(a.attrs, s.H, s.W)));
+                                      as_matrix(w, s.O, int64_t(s.C) * s.kh * s.kw), s.kh, s.kw,
+                                      as_vector(*a.in[2]), params_of(a.attrs, s.H, s.W)));
   };
   d.vulkan = [](VulkanArgs& a) {
     const Conv2dShape s = shape_of(get_op("conv2d"), {a.in[0].shape, a.in[1].shape, a.in[2].shape}, a.attrs);
     const Conv2dParams p = params_of(a.attrs, s.H, s.W);
-    Kernel& k = a.ctx.kernel({"conv2d",
-                              {Binding::texel_float(), Binding::texel_float(), Binding::texel_float(),
-                               Binding::storage_out()},
-                              sizeof(ConvPush),
-                              {8u, uint32_t(kChannelsPerInvocation), uint32_t(kPixelsPerInvocation)}});
+    Kernel& k = a.ctx.kernel(
+        {"conv2d",
+         {Binding::texel_float(), Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},
+         sizeof(ConvPush),
+         {8u, uint32_t(kChannelsPerInvocation), uint32_t(kPixelsPerInvocation)}});
     ConvPush push{s.C, s.H, s.W, s.O, s.kh, s.kw, p.stride_y, p.stride_x, p.pad_top, p.pad_left, s.Ho, s.Wo};
     const uint32_t gx = ceil_div(ceil_div(int64_t(s.Ho) * s.Wo, kPixelsPerInvocation), 8);
     const uint32_t gy = ceil_div(s.O, kChannelsPerInvocation);
     if (gx > a.ctx.info().max_workgroup_count[0] || gy > a.ctx.info().max_workgroup_count[1])
       throw InputError("conv2d: output " + std::to_string(s.O) + "x" + std::to_string(s.Ho) + "x" +
                        std::to_string(s.Wo) + " needs more workgroups than the device allows");
-    a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.in[2].range, a.out[0].range}, push, gx, gy, 1, a.label);
+    a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.in[2].range, a.out[0].range}, push, gx, gy, 1,
+                   a.label);
   };
   d.flops = [](const std::vector<Shape>& in, const Attrs& attrs) {
     const Conv2dShape s = shape_of(get_op("conv2d"), in, attrs);
@@ -127,9 +129,13 @@ OpDef make_conv2d() {
   };
   // ScaleHP's convolutions on a 1280×960 image.
   d.bench = {
-      {"Swin patch embed 4x4/4, 1280px", {{3, 960, 1280}, {96, 3, 4, 4}, {96}}, {{"stride", "4"}, {"pad_to_stride", "1"}}},
+      {"Swin patch embed 4x4/4, 1280px",
+       {{3, 960, 1280}, {96, 3, 4, 4}, {96}},
+       {{"stride", "4"}, {"pad_to_stride", "1"}}},
       {"input_proj 1x1, stride-8 level", {{192, 120, 160}, {256, 192, 1, 1}, {256}}, {}},
-      {"input_proj 3x3/2, 4th level", {{768, 30, 40}, {256, 768, 3, 3}, {256}}, {{"stride", "2"}, {"pad", "1"}}},
+      {"input_proj 3x3/2, 4th level",
+       {{768, 30, 40}, {256, 768, 3, 3}, {256}},
+       {{"stride", "2"}, {"pad", "1"}}},
   };
   return d;
 }

@@ -43,8 +43,8 @@ void check_shapes(const OpDef& def, const std::vector<Shape>& in, int64_t groups
   if (in[1] != Shape{C}) shape_error(def, 1, in[1], "[C] = [" + std::to_string(C) + "]");
   if (in[2] != Shape{C}) shape_error(def, 2, in[2], "[C] = [" + std::to_string(C) + "]");
   if (groups <= 0 || C % groups != 0)
-    throw InputError("groupnorm: " + std::to_string(C) + " channels cannot be split into groups=" +
-                     std::to_string(groups));
+    throw InputError("groupnorm: " + std::to_string(C) +
+                     " channels cannot be split into groups=" + std::to_string(groups));
 }
 
 struct GroupnormPush {
@@ -65,21 +65,24 @@ OpDef make_groupnorm() {
   d.cpu = [](CpuArgs& a) {
     const HostTensor& x = *a.in[0];
     check_shapes(get_op("groupnorm"), {x.shape, a.in[1]->shape, a.in[2]->shape}, a.attrs.i("groups"));
-    store(*a.out[0], groupnorm_reference(as_matrix(x, x.dim(0), x.dim(1) * x.dim(2)), as_vector(*a.in[1]),
-                                         as_vector(*a.in[2]), int(a.attrs.i("groups")), float(a.attrs.f("eps"))));
+    store(*a.out[0],
+          groupnorm_reference(as_matrix(x, x.dim(0), x.dim(1) * x.dim(2)), as_vector(*a.in[1]),
+                              as_vector(*a.in[2]), int(a.attrs.i("groups")), float(a.attrs.f("eps"))));
   };
   d.vulkan = [](VulkanArgs& a) {
     const DeviceTensor& x = a.in[0];
     const int64_t groups = a.attrs.i("groups");
     check_shapes(get_op("groupnorm"), {x.shape, a.in[1].shape, a.in[2].shape}, groups);
-    Kernel& k = a.ctx.kernel({"groupnorm",
-                              {Binding::texel_float(), Binding::storage_in(), Binding::storage_in(),
-                               Binding::storage_out()},
-                              sizeof(GroupnormPush),
-                              {a.ctx.info().subgroup_size},
-                              /*one_subgroup=*/true});
-    GroupnormPush p{int32_t(x.dim(0)), int32_t(x.dim(1) * x.dim(2)), int32_t(groups), float(a.attrs.f("eps"))};
-    a.seq.dispatch(k, {x.range, a.in[1].range, a.in[2].range, a.out[0].range}, p, uint32_t(groups), 1, 1, a.label);
+    Kernel& k = a.ctx.kernel(
+        {"groupnorm",
+         {Binding::texel_float(), Binding::storage_in(), Binding::storage_in(), Binding::storage_out()},
+         sizeof(GroupnormPush),
+         {a.ctx.info().subgroup_size},
+         /*one_subgroup=*/true});
+    GroupnormPush p{int32_t(x.dim(0)), int32_t(x.dim(1) * x.dim(2)), int32_t(groups),
+                    float(a.attrs.f("eps"))};
+    a.seq.dispatch(k, {x.range, a.in[1].range, a.in[2].range, a.out[0].range}, p, uint32_t(groups), 1, 1,
+                   a.label);
   };
   // Input projection of ScaleHP's detector at 1280×960: 256 channels, 32 groups, strides 8 and 64.
   d.bench = {{"input_proj level 0, 1280px", {{256, 120, 160}, {256}, {256}}, {}},

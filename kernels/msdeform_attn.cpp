@@ -162,7 +162,8 @@ CoreDims core_dims(const OpDef& def, const std::vector<Shape>& in) {
 std::vector<LevelShape> levels_of(const HostTensor& shapes) {
   if (shapes.dtype != DType::I32) throw InputError("msdeform_attn: shapes must be int32");
   std::vector<LevelShape> levels;
-  for (int64_t l = 0; l < shapes.dim(0); ++l) levels.push_back({shapes.i32()[2 * l], shapes.i32()[2 * l + 1]});
+  for (int64_t l = 0; l < shapes.dim(0); ++l)
+    levels.push_back({shapes.i32()[2 * l], shapes.i32()[2 * l + 1]});
   return levels;
 }
 
@@ -174,7 +175,8 @@ void random_levels(HostTensor& shapes, int64_t S, std::mt19937& rng) {
   if (S < L) throw InputError("msdeform_attn: S must be at least L to split into levels");
   int64_t left = S;
   for (int64_t l = 0; l < L; ++l) {
-    int64_t n = l + 1 == L ? left : std::max<int64_t>(1, std::min(left - (L - l - 1), left / 2 + int64_t(rng() % 3)));
+    int64_t n =
+        l + 1 == L ? left : std::max<int64_t>(1, std::min(left - (L - l - 1), left / 2 + int64_t(rng() % 3)));
     int64_t h = 1;
     for (int64_t c = 1; c * c <= n; ++c)
       if (n % c == 0) h = c;
@@ -193,8 +195,8 @@ Kernel& sampling_kernel(VulkanArgs& a, int64_t D, int mode) {
     throw InputError("msdeform_attn: the Vulkan kernel needs a head dim D that is a multiple of 4, got " +
                      std::to_string(D));
   return a.ctx.kernel({"msdeform_attn",
-                       {Binding::texel_vec4(), Binding::storage_in(), Binding::storage_in(), Binding::storage_in(),
-                        Binding::storage_in(), Binding::storage_out()},
+                       {Binding::texel_vec4(), Binding::storage_in(), Binding::storage_in(),
+                        Binding::storage_in(), Binding::storage_in(), Binding::storage_out()},
                        sizeof(MsDeformPush),
                        {8u, uint32_t(D), uint32_t(mode)}});
 }
@@ -202,26 +204,33 @@ Kernel& sampling_kernel(VulkanArgs& a, int64_t D, int mode) {
 OpDef make_msdeform_attn() {
   OpDef d;
   d.name = "msdeform_attn";
-  d.summary = "multi-scale deformable attention core (SPEC 4): bilinear samples of value, weighted, head-major";
-  d.inputs = {{"value", "S,M,D"}, {"shapes", "L,2 (H,W)", DType::I32}, {"loc", "Lq,M,L,P,2"}, {"weights", "Lq,M,L,P"}};
+  d.summary =
+      "multi-scale deformable attention core (SPEC 4): bilinear samples of value, weighted, head-major";
+  d.inputs = {{"value", "S,M,D"},
+              {"shapes", "L,2 (H,W)", DType::I32},
+              {"loc", "Lq,M,L,P,2"},
+              {"weights", "Lq,M,L,P"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs&) -> std::vector<Shape> {
     const CoreDims x = core_dims(get_op("msdeform_attn"), in);
     return {{x.Lq, x.M * x.D}};
   };
   d.cpu = [](CpuArgs& a) {
-    const CoreDims x = core_dims(get_op("msdeform_attn"), {a.in[0]->shape, a.in[1]->shape, a.in[2]->shape, a.in[3]->shape});
-    const RowMatrix out = msdeform_attn_reference(as_matrix(*a.in[0], x.S, x.M * x.D), levels_of(*a.in[1]), int(x.M),
-                                                  int(x.P), as_matrix(*a.in[2], x.Lq, x.M * x.L * x.P * 2),
-                                                  as_matrix(*a.in[3], x.Lq, x.M * x.L * x.P));
+    const CoreDims x =
+        core_dims(get_op("msdeform_attn"), {a.in[0]->shape, a.in[1]->shape, a.in[2]->shape, a.in[3]->shape});
+    const RowMatrix out = msdeform_attn_reference(
+        as_matrix(*a.in[0], x.S, x.M * x.D), levels_of(*a.in[1]), int(x.M), int(x.P),
+        as_matrix(*a.in[2], x.Lq, x.M * x.L * x.P * 2), as_matrix(*a.in[3], x.Lq, x.M * x.L * x.P));
     store(*a.out[0], out);
   };
   d.vulkan = [](VulkanArgs& a) {
-    const CoreDims x = core_dims(get_op("msdeform_attn"), {a.in[0].shape, a.in[1].shape, a.in[2].shape, a.in[3].shape});
+    const CoreDims x =
+        core_dims(get_op("msdeform_attn"), {a.in[0].shape, a.in[1].shape, a.in[2].shape, a.in[3].shape});
     Kernel& k = sampling_kernel(a, x.D, 0);
     MsDeformPush p{int32_t(x.Lq), int32_t(x.M), int32_t(x.L), int32_t(x.P), int32_t(x.S), 1};
     const Grid g = flat_grid(x.Lq * x.M, 8);
-    a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.in[2].range, a.in[3].range, a.in[2].range, a.out[0].range}, p,
-                   g.x, g.y, 1, a.label);
+    a.seq.dispatch(
+        k, {a.in[0].range, a.in[1].range, a.in[2].range, a.in[3].range, a.in[2].range, a.out[0].range}, p,
+        g.x, g.y, 1, a.label);
   };
   d.flops = [](const std::vector<Shape>& in, const Attrs&) {
     const CoreDims x = core_dims(get_op("msdeform_attn"), in);
@@ -269,7 +278,9 @@ SampleDims sample_dims(const OpDef& def, const std::vector<Shape>& in, const Att
 OpDef make_msdeform_sample() {
   OpDef d;
   d.name = "msdeform_sample";
-  d.summary = "deformable attention inside the module: softmax over L*P, sampling locations from 2-d/4-d references, core";
+  d.summary =
+      "deformable attention inside the module: softmax over L*P, sampling locations from 2-d/4-d references, "
+      "core";
   d.inputs = {{"value", "S,M*D"},
               {"shapes", "L,2 (H,W)", DType::I32},
               {"offsets", "Lq,M*L*P*2"},
@@ -292,8 +303,10 @@ OpDef make_msdeform_sample() {
       ref.middleCols(l * x.ref_dim, x.ref_dim) = given.middleCols((x.R == 1 ? 0 : l) * x.ref_dim, x.ref_dim);
     const RowMatrix loc = msdeform_locations_reference(as_matrix(*a.in[2], x.Lq, x.M * x.L * x.P * 2), ref,
                                                        int(x.ref_dim), levels, int(x.M), int(x.P));
-    const RowMatrix w = msdeform_softmax_reference(as_matrix(*a.in[3], x.Lq, x.M * x.L * x.P), int(x.L * x.P));
-    store(*a.out[0], msdeform_attn_reference(as_matrix(*a.in[0], x.S, x.M * x.D), levels, int(x.M), int(x.P), loc, w));
+    const RowMatrix w =
+        msdeform_softmax_reference(as_matrix(*a.in[3], x.Lq, x.M * x.L * x.P), int(x.L * x.P));
+    store(*a.out[0],
+          msdeform_attn_reference(as_matrix(*a.in[0], x.S, x.M * x.D), levels, int(x.M), int(x.P), loc, w));
   };
   d.vulkan = [](VulkanArgs& a) {
     std::vector<Shape> shapes;
@@ -302,8 +315,9 @@ OpDef make_msdeform_sample() {
     Kernel& k = sampling_kernel(a, x.D, x.ref_dim == 2 ? 1 : 2);
     MsDeformPush p{int32_t(x.Lq), int32_t(x.M), int32_t(x.L), int32_t(x.P), int32_t(x.S), int32_t(x.R)};
     const Grid g = flat_grid(x.Lq * x.M, 8);
-    a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.in[2].range, a.in[3].range, a.in[4].range, a.out[0].range}, p,
-                   g.x, g.y, 1, a.label);
+    a.seq.dispatch(
+        k, {a.in[0].range, a.in[1].range, a.in[2].range, a.in[3].range, a.in[4].range, a.out[0].range}, p,
+        g.x, g.y, 1, a.label);
   };
   d.flops = [](const std::vector<Shape>& in, const Attrs& attrs) {
     const SampleDims x = sample_dims(get_op("msdeform_sample"), in, attrs);
@@ -315,9 +329,11 @@ OpDef make_msdeform_sample() {
     std::uniform_real_distribution<float> off(-3.f, 3.f), logit(-3.f, 3.f), pos(0.05f, 0.95f);
     for (int64_t i = 0; i < in[2].numel(); ++i) in[2].f32()[i] = off(rng);
     for (int64_t i = 0; i < in[3].numel(); ++i) in[3].f32()[i] = logit(rng);
-    for (int64_t i = 0; i < in[4].numel(); ++i) in[4].f32()[i] = pos(rng) * (i % in[4].dim(2) >= 2 ? 0.5f : 1.f);
+    for (int64_t i = 0; i < in[4].numel(); ++i)
+      in[4].f32()[i] = pos(rng) * (i % in[4].dim(2) >= 2 ? 0.5f : 1.f);
   };
-  // ScaleHP's shapes: d=256, 8 heads, 4 levels, 4 points. 1280×960 image: levels 120×160, 60×80, 30×40, 15×20.
+  // ScaleHP's shapes: d=256, 8 heads, 4 levels, 4 points. 1280×960 image: levels 120×160, 60×80, 30×40,
+  // 15×20.
   const Shape s1280 = {19200 + 4800 + 1200 + 300, 256};
   d.bench = {
       {"encoder, 1280px tokens", {s1280, {4, 2}, {25500, 256}, {25500, 128}, {25500, 4, 2}}, {}},
@@ -335,13 +351,15 @@ SCALEHP_REGISTER_OP(msdeform_sample, make_msdeform_sample());
 TensorId add_msdeform_module(Graph& g, TensorId query, TensorId reference, TensorId input, TensorId shapes,
                              const std::string& prefix, int heads, int points) {
   auto w = [&](const char* name) { return g.find(prefix + "." + name); };
-  const TensorId value = g.add1("linear", {input, w("value_proj.weight"), w("value_proj.bias")}, {}, prefix + ".value");
-  const TensorId offsets = g.add1("linear", {query, w("sampling_offsets.weight"), w("sampling_offsets.bias")}, {},
-                                  prefix + ".offsets");
-  const TensorId logits = g.add1("linear", {query, w("attention_weights.weight"), w("attention_weights.bias")}, {},
-                                 prefix + ".logits");
-  const TensorId core = g.add1("msdeform_sample", {value, shapes, offsets, logits, reference},
-                               {{"heads", std::to_string(heads)}, {"points", std::to_string(points)}}, prefix + ".core");
+  const TensorId value =
+      g.add1("linear", {input, w("value_proj.weight"), w("value_proj.bias")}, {}, prefix + ".value");
+  const TensorId offsets = g.add1("linear", {query, w("sampling_offsets.weight"), w("sampling_offsets.bias")},
+                                  {}, prefix + ".offsets");
+  const TensorId logits = g.add1(
+      "linear", {query, w("attention_weights.weight"), w("attention_weights.bias")}, {}, prefix + ".logits");
+  const TensorId core =
+      g.add1("msdeform_sample", {value, shapes, offsets, logits, reference},
+             {{"heads", std::to_string(heads)}, {"points", std::to_string(points)}}, prefix + ".core");
   return g.add1("linear", {core, w("output_proj.weight"), w("output_proj.bias")}, {}, prefix + ".out");
 }
 

@@ -85,7 +85,8 @@ struct BoxPush {
 OpDef make_pos_sine2d() {
   OpDef d;
   d.name = "pos_sine2d";
-  d.summary = "2-D sine position embedding of a feature map (normalized, [pos_y, pos_x], sin/cos interleaved)";
+  d.summary =
+      "2-D sine position embedding of a feature map (normalized, [pos_y, pos_x], sin/cos interleaved)";
   d.inputs = {{"x", "C,H,W (only its shape is used)"}};
   d.attrs = {{"feats", "128", "values per axis F"}, {"temperature", "20", "T"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
@@ -100,8 +101,13 @@ OpDef make_pos_sine2d() {
   };
   d.vulkan = [](VulkanArgs& a) {
     const int64_t H = a.in[0].dim(1), W = a.in[0].dim(2), F = a.attrs.i("feats");
-    MapPush p{int32_t(H), int32_t(W), int32_t(F), float(6.283185307179586 / (double(H) + 1e-6)),
-              float(6.283185307179586 / (double(W) + 1e-6)), {}, {}};
+    MapPush p{int32_t(H),
+              int32_t(W),
+              int32_t(F),
+              float(6.283185307179586 / (double(H) + 1e-6)),
+              float(6.283185307179586 / (double(W) + 1e-6)),
+              {},
+              {}};
     frequency_tables(F, a.attrs.f("temperature"), p.lo, p.hi);
     Kernel& k = a.ctx.kernel({"pos_sine2d", {Binding::storage_out()}, sizeof(MapPush), {64u}});
     const Grid g = flat_grid(H * W * F, 64);
@@ -133,7 +139,8 @@ OpDef make_pos_sine_boxes() {
     const int64_t N = a.in[0].dim(0), dims = a.in[0].dim(1), F = a.attrs.i("feats");
     BoxPush p{int32_t(N), int32_t(dims), int32_t(F), {}, {}};
     frequency_tables(F, a.attrs.f("temperature"), p.lo, p.hi);
-    Kernel& k = a.ctx.kernel({"pos_sine_boxes", {Binding::storage_in(), Binding::storage_out()}, sizeof(BoxPush), {64u}});
+    Kernel& k = a.ctx.kernel(
+        {"pos_sine_boxes", {Binding::storage_in(), Binding::storage_out()}, sizeof(BoxPush), {64u}});
     const Grid g = flat_grid(N * dims * F / 2, 64);
     a.seq.dispatch(k, {a.in[0].range, a.out[0].range}, p, g.x, g.y, 1, a.label);
   };

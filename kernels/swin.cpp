@@ -24,8 +24,8 @@ namespace {
 
 void check_map(const RowMatrix& x, int H, int W, const char* what) {
   if (x.rows() != Eigen::Index(H) * W)
-    throw InputError(std::string(what) + ": x has " + std::to_string(x.rows()) + " tokens, expected H*W=" +
-                     std::to_string(long(H) * W));
+    throw InputError(std::string(what) + ": x has " + std::to_string(x.rows()) +
+                     " tokens, expected H*W=" + std::to_string(long(H) * W));
 }
 
 void check_shift(int shift, int window) {
@@ -62,7 +62,8 @@ RowMatrix swin_window_reverse_reference(const RowMatrix& windows, int H, int W, 
   const SwinWindows s = swin_windows(H, W, window);
   const int N = window * window;
   if (windows.rows() != Eigen::Index(s.count()) * N)
-    throw InputError("swin_window_reverse: expected " + std::to_string(long(s.count()) * N) + " window tokens");
+    throw InputError("swin_window_reverse: expected " + std::to_string(long(s.count()) * N) +
+                     " window tokens");
   RowMatrix out(Eigen::Index(H) * W, windows.cols());
   for (int w = 0; w < s.count(); ++w)
     for (int t = 0; t < N; ++t) {
@@ -111,8 +112,10 @@ RowMatrix swin_window_attention_reference(const RowMatrix& qkv, const RowMatrix&
   if (heads <= 0 || qkv.cols() % (3 * heads) != 0)
     throw InputError("swin_window_attention: qkv must be [nW*N, 3*C] with C a multiple of heads");
   if (qkv.rows() != Eigen::Index(s.count()) * N)
-    throw InputError("swin_window_attention: qkv must have nW*N=" + std::to_string(long(s.count()) * N) + " rows");
-  if (table.cols() != heads) throw InputError("swin_window_attention: the bias table must have one column per head");
+    throw InputError("swin_window_attention: qkv must have nW*N=" + std::to_string(long(s.count()) * N) +
+                     " rows");
+  if (table.cols() != heads)
+    throw InputError("swin_window_attention: the bias table must have one column per head");
   const Eigen::Index C = qkv.cols() / 3, D = C / heads;
   const float scale = 1.0f / std::sqrt(float(D));
   const RowMatrix bias = swin_relative_bias_reference(table, window);
@@ -139,7 +142,8 @@ RowMatrix swin_patch_merge_reference(const RowMatrix& x, int H, int W) {
     for (int j = 0; j < Wo; ++j)
       for (int k = 0; k < 4; ++k) {
         const int si = 2 * i + kPhase[k][0], sj = 2 * j + kPhase[k][1];
-        if (si < H && sj < W) out.block(Eigen::Index(i) * Wo + j, k * C, 1, C) = x.row(Eigen::Index(si) * W + sj);
+        if (si < H && sj < W)
+          out.block(Eigen::Index(i) * Wo + j, k * C, 1, C) = x.row(Eigen::Index(si) * W + sj);
       }
   return out;
 }
@@ -160,13 +164,16 @@ MapAttrs map_attrs(const Attrs& a) {
 }
 
 std::vector<AttrSpec> window_attrs() {
-  return {{"H", "", "map height"}, {"W", "", "map width"}, {"window", "7", "window size ws"},
+  return {{"H", "", "map height"},
+          {"W", "", "map width"},
+          {"window", "7", "window size ws"},
           {"shift", "0", "cyclic shift (0 or ws/2)"}};
 }
 
 void need_vec4(const std::string& op, int64_t C) {
   if (C % 4 != 0)
-    throw InputError(op + ": the Vulkan kernel needs a channel count that is a multiple of 4, got " + std::to_string(C));
+    throw InputError(op + ": the Vulkan kernel needs a channel count that is a multiple of 4, got " +
+                     std::to_string(C));
 }
 
 struct WindowPush {
@@ -178,7 +185,8 @@ void window_gather(VulkanArgs& a, const char* shader, int64_t out_rows) {
   const SwinWindows s = swin_windows(m.H, m.W, m.window);
   const int64_t C = a.in[0].dim(1);
   need_vec4(shader, C);
-  Kernel& k = a.ctx.kernel({shader, {Binding::storage_in(), Binding::storage_out()}, sizeof(WindowPush), {64u}});
+  Kernel& k =
+      a.ctx.kernel({shader, {Binding::storage_in(), Binding::storage_out()}, sizeof(WindowPush), {64u}});
   WindowPush p{m.H, m.W, int32_t(C / 4), m.window, m.shift, s.Hp, s.Wp};
   const Grid g = flat_grid(out_rows * C / 4, 64);
   a.seq.dispatch(k, {a.in[0].range, a.out[0].range}, p, g.x, g.y, 1, a.label);
@@ -193,17 +201,20 @@ OpDef make_partition() {
   d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
     const MapAttrs m = map_attrs(attrs);
     if (in[0].size() != 2 || in[0][0] != int64_t(m.H) * m.W)
-      shape_error(get_op("swin_window_partition"), 0, in[0], "[H*W, C] = [" + std::to_string(int64_t(m.H) * m.W) + ", C]");
+      shape_error(get_op("swin_window_partition"), 0, in[0],
+                  "[H*W, C] = [" + std::to_string(int64_t(m.H) * m.W) + ", C]");
     const SwinWindows s = swin_windows(m.H, m.W, m.window);
     return {{int64_t(s.count()) * m.window * m.window, in[0][1]}};
   };
   d.cpu = [](CpuArgs& a) {
     const MapAttrs m = map_attrs(a.attrs);
     const HostTensor& x = *a.in[0];
-    store(*a.out[0], swin_window_partition_reference(as_matrix(x, x.dim(0), x.dim(1)), m.H, m.W, m.window, m.shift));
+    store(*a.out[0],
+          swin_window_partition_reference(as_matrix(x, x.dim(0), x.dim(1)), m.H, m.W, m.window, m.shift));
   };
   d.vulkan = [](VulkanArgs& a) { window_gather(a, "swin_window_partition", a.out[0].dim(0)); };
-  d.bench = {{"stage 1, 1280px (240x320x96)", {{240 * 320, 96}}, {{"H", "240"}, {"W", "320"}, {"shift", "3"}}}};
+  d.bench = {
+      {"stage 1, 1280px (240x320x96)", {{240 * 320, 96}}, {{"H", "240"}, {"W", "320"}, {"shift", "3"}}}};
   return d;
 }
 
@@ -218,16 +229,19 @@ OpDef make_reverse() {
     const SwinWindows s = swin_windows(m.H, m.W, m.window);
     const int64_t rows = int64_t(s.count()) * m.window * m.window;
     if (in[0].size() != 2 || in[0][0] != rows)
-      shape_error(get_op("swin_window_reverse"), 0, in[0], "[nW*ws*ws, C] = [" + std::to_string(rows) + ", C]");
+      shape_error(get_op("swin_window_reverse"), 0, in[0],
+                  "[nW*ws*ws, C] = [" + std::to_string(rows) + ", C]");
     return {{int64_t(m.H) * m.W, in[0][1]}};
   };
   d.cpu = [](CpuArgs& a) {
     const MapAttrs m = map_attrs(a.attrs);
     const HostTensor& x = *a.in[0];
-    store(*a.out[0], swin_window_reverse_reference(as_matrix(x, x.dim(0), x.dim(1)), m.H, m.W, m.window, m.shift));
+    store(*a.out[0],
+          swin_window_reverse_reference(as_matrix(x, x.dim(0), x.dim(1)), m.H, m.W, m.window, m.shift));
   };
   d.vulkan = [](VulkanArgs& a) { window_gather(a, "swin_window_reverse", a.out[0].dim(0)); };
-  d.bench = {{"stage 1, 1280px (240x320x96)", {{35 * 46 * 49, 96}}, {{"H", "240"}, {"W", "320"}, {"shift", "3"}}}};
+  d.bench = {
+      {"stage 1, 1280px (240x320x96)", {{35 * 46 * 49, 96}}, {{"H", "240"}, {"W", "320"}, {"shift", "3"}}}};
   return d;
 }
 
@@ -251,7 +265,8 @@ OpDef make_window_attention() {
     const int64_t rows = int64_t(s.count()) * m.window * m.window, side = 2 * m.window - 1;
     if (heads <= 0) throw InputError("swin_window_attention: heads must be positive");
     if (in[0].size() != 2 || in[0][0] != rows || in[0][1] % (3 * heads) != 0)
-      shape_error(def, 0, in[0], "[nW*ws*ws, 3*C] = [" + std::to_string(rows) + ", 3*C], C a multiple of heads");
+      shape_error(def, 0, in[0],
+                  "[nW*ws*ws, 3*C] = [" + std::to_string(rows) + ", 3*C], C a multiple of heads");
     if (in[1] != Shape{side * side, heads}) shape_error(def, 1, in[1], "[(2ws-1)^2, heads]");
     return {{rows, in[0][1] / 3}};
   };
@@ -267,23 +282,26 @@ OpDef make_window_attention() {
     const SwinWindows s = swin_windows(m.H, m.W, m.window);
     const int64_t heads = a.attrs.i("heads"), C = a.in[0].dim(1) / 3, D = C / heads;
     if (D % 4 != 0)
-      throw InputError("swin_window_attention: the Vulkan kernel needs a head dim that is a multiple of 4, got " +
-                       std::to_string(D));
+      throw InputError(
+          "swin_window_attention: the Vulkan kernel needs a head dim that is a multiple of 4, got " +
+          std::to_string(D));
     // 7 queries per invocation: a 7×7 window is 7 invocations per (window, head).
     const int qpi = 7, N = m.window * m.window, blocks = (N + qpi - 1) / qpi;
     Kernel& k = a.ctx.kernel({"swin_window_attention",
                               {Binding::texel_vec4(), Binding::texel_float(), Binding::storage_out()},
                               sizeof(WindowAttentionPush),
                               {8u, uint32_t(D), uint32_t(qpi)}});
-    WindowAttentionPush p{s.count(), int32_t(heads), m.window, m.shift, s.Hp, s.Wp, float(1.0 / std::sqrt(double(D)))};
-    a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.out[0].range}, p, ceil_div(int64_t(s.count()) * blocks, 8),
-                   uint32_t(heads), 1, a.label);
+    WindowAttentionPush p{
+        s.count(), int32_t(heads), m.window, m.shift, s.Hp, s.Wp, float(1.0 / std::sqrt(double(D)))};
+    a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.out[0].range}, p,
+                   ceil_div(int64_t(s.count()) * blocks, 8), uint32_t(heads), 1, a.label);
   };
   d.flops = [](const std::vector<Shape>& in, const Attrs& attrs) {
     const int64_t ws = attrs.i("window");
     return 4.0 * double(in[0][0]) * double(ws * ws) * double(in[0][1] / 3);
   };
-  d.bench = {{"stage 1, 1280px: 35x46 windows, 3 heads", {{35 * 46 * 49, 288}, {169, 3}},
+  d.bench = {{"stage 1, 1280px: 35x46 windows, 3 heads",
+              {{35 * 46 * 49, 288}, {169, 3}},
               {{"H", "240"}, {"W", "320"}, {"shift", "3"}, {"heads", "3"}}}};
   return d;
 }
@@ -291,7 +309,8 @@ OpDef make_window_attention() {
 OpDef make_patch_merge() {
   OpDef d;
   d.name = "swin_patch_merge";
-  d.summary = "Swin patch merging gather: concat of the 2x2 phases (0,0),(1,0),(0,1),(1,1), odd sizes zero-padded";
+  d.summary =
+      "Swin patch merging gather: concat of the 2x2 phases (0,0),(1,0),(0,1),(1,1), odd sizes zero-padded";
   d.inputs = {{"x", "H*W,C"}};
   d.attrs = {{"H", "", "map height"}, {"W", "", "map width"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
@@ -312,7 +331,8 @@ OpDef make_patch_merge() {
     struct Push {
       int32_t H, W, C4;
     } p{int32_t(a.attrs.i("H")), int32_t(a.attrs.i("W")), int32_t(C / 4)};
-    Kernel& k = a.ctx.kernel({"swin_patch_merge", {Binding::storage_in(), Binding::storage_out()}, sizeof(Push), {64u}});
+    Kernel& k = a.ctx.kernel(
+        {"swin_patch_merge", {Binding::storage_in(), Binding::storage_out()}, sizeof(Push), {64u}});
     const Grid g = flat_grid(a.out[0].numel() / 4, 64);
     a.seq.dispatch(k, {a.in[0].range, a.out[0].range}, p, g.x, g.y, 1, a.label);
   };

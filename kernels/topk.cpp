@@ -70,8 +70,10 @@ OpDef make_gather_rows() {
     struct Push {
       int32_t K, C, S;
     } p{int32_t(a.in[1].dim(0)), int32_t(a.in[0].dim(1)), int32_t(a.in[0].dim(0))};
-    Kernel& k = a.ctx.kernel({"gather_rows", {Binding::storage_in(), Binding::storage_in(), Binding::storage_out()},
-                              sizeof(Push), {64u}});
+    Kernel& k = a.ctx.kernel({"gather_rows",
+                              {Binding::storage_in(), Binding::storage_in(), Binding::storage_out()},
+                              sizeof(Push),
+                              {64u}});
     const Grid g = flat_grid(int64_t(p.K) * p.C, 64);
     a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.out[0].range}, p, g.x, g.y, 1, a.label);
   };

@@ -1,13 +1,15 @@
 // attention: the Eigen reference against a per-element loop in double, and
 // (below) the fused Vulkan shader against the reference.
+#include "attention.h"
+
 #include <gtest/gtest.h>
 
 #include <cmath>
 #include <limits>
 #include <string>
 
-#include "attention.h"
 #include "error.h"
+#include "op_harness.h"
 #include "ops_random.h"
 
 namespace scalehp {
@@ -42,16 +44,19 @@ RowMatrix naive_attention(const RowMatrix& q, const RowMatrix& k, const RowMatri
 }
 
 TEST(AttentionReference, MatchesNaiveLoop) {
-  struct Case { int Lq, Lk, heads, D; int mask; } cases[] = {
-      {1, 1, 1, 32, 0}, {7, 43, 8, 32, 1}, {43, 7, 2, 64, 2}, {13, 300, 4, 8, 1}, {5, 5, 3, 4, 2}};
+  struct Case {
+    int Lq, Lk, heads, D;
+    int mask;
+  } cases[] = {{1, 1, 1, 32, 0}, {7, 43, 8, 32, 1}, {43, 7, 2, 64, 2}, {13, 300, 4, 8, 1}, {5, 5, 3, 4, 2}};
   for (const Case& c : cases) {
-    SCOPED_TRACE("Lq " + std::to_string(c.Lq) + " Lk " + std::to_string(c.Lk) + " heads " + std::to_string(c.heads) +
-                 " D " + std::to_string(c.D) + " mask " + std::to_string(c.mask));
-    const RowMatrix q = random_matrix(c.Lq, c.heads * c.D, -2, 2), k = random_matrix(c.Lk, c.heads * c.D, -2, 2),
-                    v = random_matrix(c.Lk, c.heads * c.D);
+    SCOPED_TRACE("Lq " + std::to_string(c.Lq) + " Lk " + std::to_string(c.Lk) + " heads " +
+                 std::to_string(c.heads) + " D " + std::to_string(c.D) + " mask " + std::to_string(c.mask));
+    const RowMatrix q = random_matrix(c.Lq, c.heads * c.D, -2, 2),
+                    k = random_matrix(c.Lk, c.heads * c.D, -2, 2), v = random_matrix(c.Lk, c.heads * c.D);
     const RowMatrix mask = random_matrix(c.mask == 2 ? c.heads * c.Lq : c.Lq, c.Lk, -3, 0);
     const RowMatrix* m = c.mask ? &mask : nullptr;
-    EXPECT_LT(testing::max_rel_error(attention_reference(q, k, v, c.heads, m), naive_attention(q, k, v, c.heads, m)),
+    EXPECT_LT(testing::max_rel_error(attention_reference(q, k, v, c.heads, m),
+                                     naive_attention(q, k, v, c.heads, m)),
               1e-5);
   }
 }
@@ -70,14 +75,7 @@ TEST(AttentionReference, FullyMaskedRowIsZeroAndShapesAreChecked) {
   EXPECT_THROW(attention_reference(q, k, v, 2, &bad_mask), InputError);
 }
 
-}  // namespace
-}  // namespace scalehp
-
 // ---- Vulkan vs the Eigen reference, through the parity harness ----
-#include "op_harness.h"
-
-namespace scalehp {
-namespace {
 
 using test::Case;
 
@@ -91,9 +89,9 @@ TEST(Attention, MatchesReference) {
   const std::vector<Case> cases = {
       {{{1, 32}, {1, 32}, {1, 32}, {}}, {{"heads", "1"}}},
       {{{7, 256}, {43, 256}, {43, 256}, {7, 43}}, {{"heads", "8"}}},
-      {{{43, 128}, {7, 128}, {7, 128}, {2, 43, 7}}, {{"heads", "2"}}},            // per-head mask, D 64
+      {{{43, 128}, {7, 128}, {7, 128}, {2, 43, 7}}, {{"heads", "2"}}},  // per-head mask, D 64
       {{{300, 256}, {1000, 256}, {1000, 256}, {}}, {{"heads", "8"}}},
-      {{{13, 32}, {300, 32}, {300, 32}, {13, 300}}, {{"heads", "4"}}},             // D 8
+      {{{13, 32}, {300, 32}, {300, 32}, {13, 300}}, {{"heads", "4"}}},                        // D 8
       {{{4 * 43, 256}, {4 * 43, 256}, {4 * 43, 256}, {}}, {{"heads", "8"}, {"batch", "4"}}},  // hands
       {{{3 * 9, 96}, {3 * 5, 96}, {3 * 5, 96}, {9, 5}}, {{"heads", "3"}, {"batch", "3"}}},
   };
@@ -113,12 +111,15 @@ TEST(Attention, FullyMaskedRowsAreZeroOnBothBackends) {
 }
 
 TEST(Attention, BadShapesAreInputErrors) {
-  EXPECT_THROW(test::parity("attention", Case{{{7, 256}, {43, 128}, {43, 128}, {}}, {{"heads", "8"}}}, kBound),
-               InputError);
-  EXPECT_THROW(test::parity("attention", Case{{{7, 256}, {43, 256}, {43, 256}, {43, 7}}, {{"heads", "8"}}}, kBound),
-               InputError);
-  EXPECT_THROW(test::parity("attention", Case{{{7, 250}, {43, 250}, {43, 250}, {}}, {{"heads", "8"}}}, kBound),
-               InputError);
+  EXPECT_THROW(
+      test::parity("attention", Case{{{7, 256}, {43, 128}, {43, 128}, {}}, {{"heads", "8"}}}, kBound),
+      InputError);
+  EXPECT_THROW(
+      test::parity("attention", Case{{{7, 256}, {43, 256}, {43, 256}, {43, 7}}, {{"heads", "8"}}}, kBound),
+      InputError);
+  EXPECT_THROW(
+      test::parity("attention", Case{{{7, 250}, {43, 250}, {43, 250}, {}}, {{"heads", "8"}}}, kBound),
+      InputError);
 }
 
 }  // namespace

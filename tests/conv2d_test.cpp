@@ -1,11 +1,13 @@
 // conv2d: the Eigen reference against a direct 7-loop convolution in double,
 // and (below) the Vulkan shader against the reference.
+#include "conv2d.h"
+
 #include <gtest/gtest.h>
 
 #include <string>
 
-#include "conv2d.h"
 #include "error.h"
+#include "op_harness.h"
 #include "ops_random.h"
 
 namespace scalehp {
@@ -20,9 +22,9 @@ struct ConvCase {
   std::string name() const {
     return "C" + std::to_string(C) + " H" + std::to_string(H) + " W" + std::to_string(W) + " O" +
            std::to_string(O) + " k" + std::to_string(kh) + "x" + std::to_string(kw) + " s" +
-           std::to_string(p.stride_y) + "," + std::to_string(p.stride_x) + " pad t" + std::to_string(p.pad_top) +
-           " l" + std::to_string(p.pad_left) + " b" + std::to_string(p.pad_bottom) + " r" +
-           std::to_string(p.pad_right);
+           std::to_string(p.stride_y) + "," + std::to_string(p.stride_x) + " pad t" +
+           std::to_string(p.pad_top) + " l" + std::to_string(p.pad_left) + " b" +
+           std::to_string(p.pad_bottom) + " r" + std::to_string(p.pad_right);
   }
 };
 
@@ -31,14 +33,14 @@ Conv2dParams stride_pad(int s, int pad) { return {s, s, pad, pad, pad, pad}; }
 Conv2dParams swin_patch(int H, int W) { return {4, 4, 0, 0, (4 - H % 4) % 4, (4 - W % 4) % 4}; }
 
 const ConvCase kCases[] = {
-    {7, 5, 9, 3, 1, 1, stride_pad(1, 0)},     // 1×1, input projection
-    {43, 7, 7, 9, 1, 1, stride_pad(1, 0)},    //
-    {5, 9, 11, 7, 3, 3, stride_pad(2, 1)},    // 3×3 stride 2, the 4th level
-    {3, 8, 7, 4, 3, 3, stride_pad(2, 1)},     //
-    {3, 13, 10, 6, 4, 4, swin_patch(13, 10)}, // patch embed with right/bottom pad
-    {3, 16, 12, 5, 4, 4, swin_patch(16, 12)}, // no pad needed
-    {2, 6, 8, 3, 2, 3, {1, 2, 1, 0, 0, 2}},   // asymmetric everything
-    {1, 1, 1, 1, 1, 1, stride_pad(1, 0)},     // smallest
+    {7, 5, 9, 3, 1, 1, stride_pad(1, 0)},      // 1×1, input projection
+    {43, 7, 7, 9, 1, 1, stride_pad(1, 0)},     //
+    {5, 9, 11, 7, 3, 3, stride_pad(2, 1)},     // 3×3 stride 2, the 4th level
+    {3, 8, 7, 4, 3, 3, stride_pad(2, 1)},      //
+    {3, 13, 10, 6, 4, 4, swin_patch(13, 10)},  // patch embed with right/bottom pad
+    {3, 16, 12, 5, 4, 4, swin_patch(16, 12)},  // no pad needed
+    {2, 6, 8, 3, 2, 3, {1, 2, 1, 0, 0, 2}},    // asymmetric everything
+    {1, 1, 1, 1, 1, 1, stride_pad(1, 0)},      // smallest
 };
 
 RowMatrix direct_conv(const RowMatrix& x, int H, int W, const RowMatrix& w, int kh, int kw, const Vector& b,
@@ -88,14 +90,7 @@ TEST(Conv2dReference, OutputSizes) {
   EXPECT_THROW(conv2d_shape(3, 8, 8, 4, 3, 3, stride_pad(0, 1)), InputError);
 }
 
-}  // namespace
-}  // namespace scalehp
-
 // ---- Vulkan vs the Eigen reference ----
-#include "op_harness.h"
-
-namespace scalehp {
-namespace {
 
 // Bound 1e-4: each output is a dot product of length C·kh·kw (GEMM-like), summed
 // in another order than Eigen's GEMM. Measured errors are ~1e-7.
@@ -104,13 +99,13 @@ constexpr double kBound = 1e-4;
 TEST(Conv2d, MatchesReference) {
   using test::Case;
   const std::vector<Case> cases = {
-      {{{7, 5, 9}, {3, 7, 1, 1}, {3}}, {}},                                          // 1×1
-      {{{43, 7, 13}, {9, 43, 1, 1}, {9}}, {}},                                       //
+      {{{7, 5, 9}, {3, 7, 1, 1}, {3}}, {}},                                           // 1×1
+      {{{43, 7, 13}, {9, 43, 1, 1}, {9}}, {}},                                        //
       {{{5, 9, 11}, {7, 5, 3, 3}, {7}}, {{"stride", "2"}, {"pad", "1"}}},             // 3×3/2, the 4th level
       {{{3, 43, 30}, {17, 3, 3, 3}, {17}}, {{"stride", "2"}, {"pad", "1"}}},          //
       {{{3, 13, 10}, {6, 3, 4, 4}, {6}}, {{"stride", "4"}, {"pad_to_stride", "1"}}},  // patch embed, padded
       {{{3, 16, 12}, {96, 3, 4, 4}, {96}}, {{"stride", "4"}, {"pad_to_stride", "1"}}},
-      {{{2, 6, 8}, {3, 2, 2, 3}, {3}}, {{"pad", "2"}}},                               // odd kernel, wide pad
+      {{{2, 6, 8}, {3, 2, 2, 3}, {3}}, {{"pad", "2"}}},  // odd kernel, wide pad
       {{{1, 1, 1}, {1, 1, 1, 1}, {1}}, {}},
   };
   for (const Case& c : cases) EXPECT_TRUE(test::parity("conv2d", c, kBound, testing::test_seed()));
@@ -118,10 +113,13 @@ TEST(Conv2d, MatchesReference) {
 
 TEST(Conv2d, BadShapesAreInputErrors) {
   using test::Case;
-  EXPECT_THROW(test::parity("conv2d", Case{{{3, 8, 8}, {4, 2, 3, 3}, {4}}}, kBound), InputError);  // C mismatch
-  EXPECT_THROW(test::parity("conv2d", Case{{{3, 2, 2}, {4, 3, 3, 3}, {4}}}, kBound), InputError);  // kernel too big
+  EXPECT_THROW(test::parity("conv2d", Case{{{3, 8, 8}, {4, 2, 3, 3}, {4}}}, kBound),
+               InputError);  // C mismatch
+  EXPECT_THROW(test::parity("conv2d", Case{{{3, 2, 2}, {4, 3, 3, 3}, {4}}}, kBound),
+               InputError);  // kernel too big
   EXPECT_THROW(test::parity("conv2d", Case{{{3, 8, 8}, {4, 3, 3, 3}, {5}}}, kBound), InputError);  // bias
-  EXPECT_THROW(test::parity("conv2d", Case{{{3, 8, 8}, {4, 3, 3, 3}, {4}}, {{"stride", "0"}}}, kBound), InputError);
+  EXPECT_THROW(test::parity("conv2d", Case{{{3, 8, 8}, {4, 3, 3, 3}, {4}}, {{"stride", "0"}}}, kBound),
+               InputError);
 }
 
 }  // namespace

@@ -1,11 +1,13 @@
 // groupnorm: properties of the Eigen reference, and (below) the Vulkan shader
 // against it.
+#include "groupnorm.h"
+
 #include <gtest/gtest.h>
 
 #include <string>
 
 #include "error.h"
-#include "groupnorm.h"
+#include "op_harness.h"
 #include "ops_random.h"
 
 namespace scalehp {
@@ -42,14 +44,7 @@ TEST(GroupnormReference, AffinePerChannelAndErrors) {
   EXPECT_THROW(groupnorm_reference(x, Vector::Ones(C + 1), beta, 3, 1e-5f), InputError);
 }
 
-}  // namespace
-}  // namespace scalehp
-
 // ---- Vulkan vs the Eigen reference ----
-#include "op_harness.h"
-
-namespace scalehp {
-namespace {
 
 // Bound 1e-5: a normalization. The shader's statistics are fp32 Kahan sums
 // (the reference uses double), so the mean and variance carry ~1 ulp each and
@@ -61,7 +56,7 @@ TEST(Groupnorm, MatchesReference) {
   const std::vector<Case> cases = {
       {{{6, 1, 1}, {6}, {6}}, {{"groups", "3"}}},
       {{{12, 7, 43}, {12}, {12}}, {{"groups", "4"}}},
-      {{{256, 15, 20}, {256}, {256}}, {{"groups", "32"}}},       // ScaleHP's 4th level
+      {{{256, 15, 20}, {256}, {256}}, {{"groups", "32"}}},  // ScaleHP's 4th level
       {{{64, 43, 30}, {64}, {64}}, {{"groups", "32"}, {"eps", "1e-6"}}},
       {{{7, 13, 1}, {7}, {7}}, {{"groups", "1"}}},
   };
@@ -74,14 +69,17 @@ TEST(Groupnorm, OffsetInputsKeepTheirPrecision) {
   HostTensor x = test::random_tensor({32, 9, 11}, rng, 49.f, 51.f);
   const std::vector<HostTensor> in = {x, test::random_tensor({32}, rng), test::random_tensor({32}, rng)};
   const Attrs attrs{{"groups", "8"}};
-  EXPECT_LT(test::max_rel_error(test::on_vulkan("groupnorm", in, attrs)[0], test::reference("groupnorm", in, attrs)[0]),
+  EXPECT_LT(test::max_rel_error(test::on_vulkan("groupnorm", in, attrs)[0],
+                                test::reference("groupnorm", in, attrs)[0]),
             kBound);
 }
 
 TEST(Groupnorm, BadShapesAreInputErrors) {
   using test::Case;
-  EXPECT_THROW(test::parity("groupnorm", Case{{{12, 4, 4}, {12}, {12}}, {{"groups", "5"}}}, kBound), InputError);
-  EXPECT_THROW(test::parity("groupnorm", Case{{{12, 4, 4}, {11}, {12}}, {{"groups", "4"}}}, kBound), InputError);
+  EXPECT_THROW(test::parity("groupnorm", Case{{{12, 4, 4}, {12}, {12}}, {{"groups", "5"}}}, kBound),
+               InputError);
+  EXPECT_THROW(test::parity("groupnorm", Case{{{12, 4, 4}, {11}, {12}}, {{"groups", "4"}}}, kBound),
+               InputError);
 }
 
 }  // namespace

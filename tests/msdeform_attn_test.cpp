@@ -1,12 +1,16 @@
 // msdeform_attn: a hand-computed case for the core, the location formulas of
 // the module, and (below) the Vulkan shaders against the Eigen reference.
+#include "msdeform_attn.h"
+
 #include <gtest/gtest.h>
 
 #include <cstring>
 #include <string>
 
+#include "backend_cpu.h"
+#include "backend_vulkan.h"
 #include "error.h"
-#include "msdeform_attn.h"
+#include "op_harness.h"
 #include "ops_random.h"
 
 namespace scalehp {
@@ -19,6 +23,7 @@ struct HandCase {
   RowMatrix value, loc, weights;
   HandCase() : value(7, 2), loc(1, 2 * 4 * 2), weights(1, 2 * 4) {
     for (int t = 0; t < 7; ++t) value.row(t) << float(t + 1), 10.f * (t + 1);
+    // clang-format off
     loc << /* level 0 */
         2.5f / 3, 0.75f,  // on the centre of pixel (1, 2): exactly token 5
         1.2f, 0.5f,       // outside the map (w = 3.1 ≥ W): nothing
@@ -29,6 +34,7 @@ struct HandCase {
         0.75f, 0.5f,    // w = 0.25: ¾ of the pixel, the right neighbour is outside
         -0.6f, 0.5f,    // w = −1.1 ≤ −1: not sampled
         0.5f, 1.f;      // h = 0.5: ½ of the pixel
+    // clang-format on
     weights << 0.5f, 0.3f, 0.2f, 0.4f, 0.1f, 0.2f, 0.9f, 0.3f;
   }
 };
@@ -93,16 +99,7 @@ TEST(MsDeformAttnReference, SoftmaxOverEachHeadsSamples) {
     }
 }
 
-}  // namespace
-}  // namespace scalehp
-
 // ---- Vulkan vs the Eigen reference ----
-#include "backend_cpu.h"
-#include "backend_vulkan.h"
-#include "op_harness.h"
-
-namespace scalehp {
-namespace {
 
 using test::Case;
 
@@ -129,7 +126,8 @@ TEST(MsDeformAttn, HandComputedCaseOnBothBackends) {
   value << c.value, 10 * c.value.col(1), -c.value.col(0);
   const std::vector<HostTensor> in = {tensor({7, 1, 4}, value), shapes, tensor({1, 1, 2, 4, 2}, c.loc),
                                       tensor({1, 1, 2, 4}, c.weights)};
-  for (const HostTensor& out : {test::reference("msdeform_attn", in, {})[0], test::on_vulkan("msdeform_attn", in, {})[0]}) {
+  for (const HostTensor& out :
+       {test::reference("msdeform_attn", in, {})[0], test::on_vulkan("msdeform_attn", in, {})[0]}) {
     ASSERT_EQ(out.shape, (Shape{1, 4}));
     EXPECT_NEAR(out.f32()[0], 7.05f, 1e-5);
     EXPECT_NEAR(out.f32()[1], 70.5f, 1e-4);
@@ -140,7 +138,9 @@ TEST(MsDeformAttn, HandComputedCaseOnBothBackends) {
 
 TEST(MsDeformAttn, MatchesReference) {
   // (Lq, M, D, L, P, S): single pixel levels, odd splits, ScaleHP's decoder shape.
-  struct Dims { int64_t Lq, M, D, L, P, S; };
+  struct Dims {
+    int64_t Lq, M, D, L, P, S;
+  };
   for (const Dims& d : {Dims{1, 1, 4, 1, 1, 1}, Dims{7, 2, 8, 3, 3, 43}, Dims{43, 8, 32, 4, 4, 1000},
                         Dims{300, 8, 32, 4, 4, 1343}, Dims{13, 3, 12, 2, 5, 7}}) {
     const Case c{{{d.S, d.M, d.D}, {d.L, 2}, {d.Lq, d.M, d.L, d.P, 2}, {d.Lq, d.M, d.L, d.P}}, {}};
@@ -150,27 +150,35 @@ TEST(MsDeformAttn, MatchesReference) {
 
 TEST(MsDeformSample, MatchesReference) {
   // (Lq, M, D, L, P, S, R, ref_dim)
-  struct Dims { int64_t Lq, M, D, L, P, S, R, r; };
-  for (const Dims& d : {Dims{1, 1, 4, 1, 1, 1, 1, 2}, Dims{43, 8, 32, 4, 4, 1000, 4, 2}, Dims{300, 8, 32, 4, 4, 1343, 1, 4},
-                        Dims{7, 2, 8, 3, 3, 43, 3, 4}, Dims{172, 8, 32, 4, 4, 500, 1, 4}}) {
-    const Case c{{{d.S, d.M * d.D}, {d.L, 2}, {d.Lq, d.M * d.L * d.P * 2}, {d.Lq, d.M * d.L * d.P}, {d.Lq, d.R, d.r}},
-                 {{"heads", std::to_string(d.M)}, {"points", std::to_string(d.P)}}};
+  struct Dims {
+    int64_t Lq, M, D, L, P, S, R, r;
+  };
+  for (const Dims& d :
+       {Dims{1, 1, 4, 1, 1, 1, 1, 2}, Dims{43, 8, 32, 4, 4, 1000, 4, 2}, Dims{300, 8, 32, 4, 4, 1343, 1, 4},
+        Dims{7, 2, 8, 3, 3, 43, 3, 4}, Dims{172, 8, 32, 4, 4, 500, 1, 4}}) {
+    const Case c{
+        {{d.S, d.M * d.D}, {d.L, 2}, {d.Lq, d.M * d.L * d.P * 2}, {d.Lq, d.M * d.L * d.P}, {d.Lq, d.R, d.r}},
+        {{"heads", std::to_string(d.M)}, {"points", std::to_string(d.P)}}};
     EXPECT_TRUE(test::parity("msdeform_sample", c, kBound, testing::test_seed()));
   }
 }
 
 TEST(MsDeformAttn, BadShapesAreInputErrors) {
-  EXPECT_THROW(test::parity("msdeform_attn", Case{{{10, 2, 4}, {2, 2}, {3, 2, 3, 4, 2}, {3, 2, 3, 4}}}, kBound),
-               InputError);
-  EXPECT_THROW(test::parity("msdeform_attn", Case{{{10, 2, 4}, {2, 2}, {3, 2, 2, 4, 2}, {3, 2, 2, 5}}}, kBound),
-               InputError);
+  EXPECT_THROW(
+      test::parity("msdeform_attn", Case{{{10, 2, 4}, {2, 2}, {3, 2, 3, 4, 2}, {3, 2, 3, 4}}}, kBound),
+      InputError);
+  EXPECT_THROW(
+      test::parity("msdeform_attn", Case{{{10, 2, 4}, {2, 2}, {3, 2, 2, 4, 2}, {3, 2, 2, 5}}}, kBound),
+      InputError);
   // Level shapes that do not cover S: the CPU reference refuses them.
   HandCase c;
   HostTensor shapes({2, 2}, DType::I32);
   const int32_t hw[4] = {2, 3, 2, 2};
   std::memcpy(shapes.i32(), hw, sizeof hw);
-  EXPECT_THROW(test::reference("msdeform_attn", {tensor({7, 1, 2}, c.value), shapes, tensor({1, 1, 2, 4, 2}, c.loc),
-                                                 tensor({1, 1, 2, 4}, c.weights)}, {}),
+  EXPECT_THROW(test::reference("msdeform_attn",
+                               {tensor({7, 1, 2}, c.value), shapes, tensor({1, 1, 2, 4, 2}, c.loc),
+                                tensor({1, 1, 2, 4}, c.weights)},
+                               {}),
                InputError);
 }
 
@@ -199,8 +207,12 @@ TEST(MsDeformModule, GraphMatchesReference) {
 
     Graph g;
     const std::string pre = "transformer.encoder.layers.0.self_attn";
-    auto weight = [&](const std::string& n, const RowMatrix& m) { g.weight(pre + "." + n, tensor({m.rows(), m.cols()}, m)); };
-    auto bias = [&](const std::string& n, const Vector& v) { g.weight(pre + "." + n, tensor({v.size()}, v.transpose())); };
+    auto weight = [&](const std::string& n, const RowMatrix& m) {
+      g.weight(pre + "." + n, tensor({m.rows(), m.cols()}, m));
+    };
+    auto bias = [&](const std::string& n, const Vector& v) {
+      g.weight(pre + "." + n, tensor({v.size()}, v.transpose()));
+    };
     weight("value_proj.weight", w.value_proj_w);
     bias("value_proj.bias", w.value_proj_b);
     weight("sampling_offsets.weight", w.sampling_offsets_w);

@@ -1,12 +1,14 @@
 // Sine position embeddings: hand-computed values of the Eigen references, and
 // (below) the Vulkan shaders against them.
+#include "pos_sine.h"
+
 #include <gtest/gtest.h>
 
 #include <cmath>
 
 #include "error.h"
+#include "op_harness.h"
 #include "ops_random.h"
-#include "pos_sine.h"
 
 namespace scalehp {
 namespace {
@@ -21,11 +23,11 @@ TEST(PosSineReference, FeatureMapValues) {
   // Token (1, 3): y = 2/(3+1e-6)·2π, x = 4/(5+1e-6)·2π.
   const double y = 2 / (3 + 1e-6) * kTwoPi, x = 4 / (5 + 1e-6) * kTwoPi;
   const int t = 1 * W + 3;
-  EXPECT_NEAR(pos(t, 0), std::sin(y), 1e-6);          // pos_y first, sin at even
-  EXPECT_NEAR(pos(t, 1), std::cos(y), 1e-6);          // cos at odd, same frequency
+  EXPECT_NEAR(pos(t, 0), std::sin(y), 1e-6);  // pos_y first, sin at even
+  EXPECT_NEAR(pos(t, 1), std::cos(y), 1e-6);  // cos at odd, same frequency
   EXPECT_NEAR(pos(t, 10), std::sin(y / std::pow(20.0, 10 / 128.0)), 1e-6);
   EXPECT_NEAR(pos(t, 11), std::cos(y / std::pow(20.0, 10 / 128.0)), 1e-6);
-  EXPECT_NEAR(pos(t, 128), std::sin(x), 1e-6);        // then pos_x
+  EXPECT_NEAR(pos(t, 128), std::sin(x), 1e-6);  // then pos_x
   EXPECT_NEAR(pos(t, 255), std::cos(x / std::pow(20.0, 126 / 128.0)), 1e-6);
   // The last row/column sit just below 2π (normalized cumsum): sin ≈ 0, cos ≈ 1.
   EXPECT_NEAR(pos(H * W - 1, 0), 0.0, 1e-5);
@@ -53,14 +55,7 @@ TEST(PosSineReference, BoxValuesInYXWHOrder) {
   EXPECT_THROW(pos_sine_boxes_reference(RowMatrix::Zero(2, 3)), InputError);
 }
 
-}  // namespace
-}  // namespace scalehp
-
 // ---- Vulkan vs the Eigen reference ----
-#include "op_harness.h"
-
-namespace scalehp {
-namespace {
 
 // Bound 2e-6 (values are in [-1, 1], so relative = absolute): the shader
 // rounds the angle v·f to fp32 (≤ 2π: 4.8e-7) and its own sin/cos adds a

@@ -1,5 +1,7 @@
 // Swin helpers: hand-checked index conventions of the Eigen references, and
 // (below) the Vulkan shaders against them.
+#include "swin.h"
+
 #include <gtest/gtest.h>
 
 #include <string>
@@ -7,8 +9,8 @@
 
 #include "attention.h"
 #include "error.h"
+#include "op_harness.h"
 #include "ops_random.h"
-#include "swin.h"
 
 namespace scalehp {
 namespace {
@@ -100,8 +102,10 @@ TEST(SwinReference, WindowAttentionIsAttentionWithBiasAndMask) {
   for (int w = 0; w < s.count(); ++w) {
     const RowMatrix rows = qkv.middleRows(w * 49, 49);
     RowMatrix m(heads * 49, 49);
-    for (int h = 0; h < heads; ++h) m.middleRows(h * 49, 49) = bias.middleRows(h * 49, 49) + mask.middleRows(w * 49, 49);
-    const RowMatrix expect = attention_reference(rows.leftCols(C), rows.middleCols(C, C), rows.rightCols(C), heads, &m);
+    for (int h = 0; h < heads; ++h)
+      m.middleRows(h * 49, 49) = bias.middleRows(h * 49, 49) + mask.middleRows(w * 49, 49);
+    const RowMatrix expect =
+        attention_reference(rows.leftCols(C), rows.middleCols(C, C), rows.rightCols(C), heads, &m);
     EXPECT_LT(testing::max_rel_error(out.middleRows(w * 49, 49), expect), 1e-5);
   }
 }
@@ -121,19 +125,14 @@ TEST(SwinReference, PatchMergePhaseOrder) {
   EXPECT_EQ(y.row(5).tail(3).cwiseAbs().maxCoeff(), 0.f);
 }
 
-}  // namespace
-}  // namespace scalehp
-
 // ---- Vulkan vs the Eigen reference ----
-#include "op_harness.h"
-
-namespace scalehp {
-namespace {
 
 using test::Case;
 
 Attrs map(int H, int W, int shift, int window = 7) {
-  return {{"H", std::to_string(H)}, {"W", std::to_string(W)}, {"shift", std::to_string(shift)},
+  return {{"H", std::to_string(H)},
+          {"W", std::to_string(W)},
+          {"shift", std::to_string(shift)},
           {"window", std::to_string(window)}};
 }
 
@@ -141,8 +140,10 @@ int64_t window_rows(int H, int W, int ws = 7) { return int64_t(swin_windows(H, W
 
 // Gathers copy values: the bound is 0.
 TEST(SwinWindowPartition, MatchesReference) {
-  for (auto [H, W, C, shift] : {std::tuple{1, 1, 4, 0}, {7, 7, 8, 3}, {10, 8, 12, 3}, {43, 30, 96, 3}, {9, 16, 4, 0}})
-    EXPECT_TRUE(test::parity("swin_window_partition", Case{{{H * W, C}}, map(H, W, shift)}, 0.0, testing::test_seed()));
+  for (auto [H, W, C, shift] :
+       {std::tuple{1, 1, 4, 0}, {7, 7, 8, 3}, {10, 8, 12, 3}, {43, 30, 96, 3}, {9, 16, 4, 0}})
+    EXPECT_TRUE(test::parity("swin_window_partition", Case{{{H * W, C}}, map(H, W, shift)}, 0.0,
+                             testing::test_seed()));
 }
 
 TEST(SwinWindowReverse, MatchesReference) {
@@ -156,19 +157,24 @@ TEST(SwinWindowReverse, MatchesReference) {
 
 TEST(SwinPatchMerge, MatchesReference) {
   for (auto [H, W, C] : {std::tuple{1, 1, 4}, {7, 43, 8}, {8, 6, 96}, {13, 1, 12}})
-    EXPECT_TRUE(test::parity("swin_patch_merge", Case{{{H * W, C}}, {{"H", std::to_string(H)}, {"W", std::to_string(W)}}},
-                             0.0, testing::test_seed()));
+    EXPECT_TRUE(test::parity("swin_patch_merge",
+                             Case{{{H * W, C}}, {{"H", std::to_string(H)}, {"W", std::to_string(W)}}}, 0.0,
+                             testing::test_seed()));
 }
 
 // Bound 1e-4: a softmax-weighted sum over the 49 keys of a window (reduction),
 // summed in another order than Eigen's GEMMs. Measured ~1e-6.
 TEST(SwinWindowAttention, MatchesReference) {
-  for (auto [H, W, heads, D, shift] : {std::tuple{7, 7, 1, 4, 0}, {10, 8, 3, 4, 3}, {15, 15, 3, 32, 3}, {9, 16, 2, 8, 0},
-                                      {20, 13, 6, 32, 3}}) {
+  for (auto [H, W, heads, D, shift] : {std::tuple{7, 7, 1, 4, 0},
+                                       {10, 8, 3, 4, 3},
+                                       {15, 15, 3, 32, 3},
+                                       {9, 16, 2, 8, 0},
+                                       {20, 13, 6, 32, 3}}) {
     Attrs a = map(H, W, shift);
     a.set("heads", heads);
     EXPECT_TRUE(test::parity("swin_window_attention",
-                             Case{{{window_rows(H, W), 3 * heads * D}, {169, heads}}, a}, 1e-4, testing::test_seed()));
+                             Case{{{window_rows(H, W), 3 * heads * D}, {169, heads}}, a}, 1e-4,
+                             testing::test_seed()));
   }
 }
 
@@ -178,7 +184,8 @@ TEST(Swin, BadShapesAreInputErrors) {
   Attrs a = map(7, 7, 3);
   a.set("heads", 3);
   EXPECT_THROW(test::parity("swin_window_attention", Case{{{49, 36}, {168, 3}}, a}, 1e-4), InputError);
-  EXPECT_THROW(test::parity("swin_window_partition", Case{{{49, 6}}, map(7, 7, 0)}, 0.0), InputError);  // C % 4 on Vulkan
+  EXPECT_THROW(test::parity("swin_window_partition", Case{{{49, 6}}, map(7, 7, 0)}, 0.0),
+               InputError);  // C % 4 on Vulkan
 }
 
 }  // namespace

@@ -1,11 +1,13 @@
 // topk and gather_rows: the CPU selection and (below) the Vulkan gather.
+#include "topk.h"
+
 #include <gtest/gtest.h>
 
 #include <algorithm>
 
 #include "error.h"
+#include "op_harness.h"
 #include "ops_random.h"
-#include "topk.h"
 
 namespace scalehp {
 namespace {
@@ -34,19 +36,13 @@ TEST(GatherRowsReference, CopiesRowsAndChecksIndices) {
   EXPECT_THROW(gather_rows_reference(x, {7}), InputError);
 }
 
-}  // namespace
-}  // namespace scalehp
-
 // ---- Vulkan vs the Eigen reference ----
-#include "op_harness.h"
-
-namespace scalehp {
-namespace {
 
 // A copy: the bound is 0.
 TEST(GatherRows, MatchesReference) {
   using test::Case;
-  for (const Case& c : std::vector<Case>{{{{1, 1}, {1}}}, {{{43, 7}, {300}}}, {{{1000, 256}, {900}}}, {{{7, 3}, {43}}}})
+  for (const Case& c :
+       std::vector<Case>{{{{1, 1}, {1}}}, {{{43, 7}, {300}}}, {{{1000, 256}, {900}}}, {{{7, 3}, {43}}}})
     EXPECT_TRUE(test::parity("gather_rows", c, 0.0, testing::test_seed()));
 }
 
