@@ -204,3 +204,16 @@ def test_bad_input_exits_2():
                               capture_output=True, text=True, env=ENV)
         assert proc.returncode == 2
         assert "gamma" in proc.stderr
+
+
+@pytest.mark.parametrize("N,r", [(900, 4), (43, 2)])
+def test_box_refine(N, r):
+    ref = rand(N, 4, lo=-0.05, hi=1.05)
+    ref[::13, 0] = 0.0
+    ref[1::13, 1] = 1.0
+    delta = rand(N, r, lo=-3, hi=3)
+    x = torch.from_numpy(ref).clamp(0, 1)
+    inv = torch.log(x.clamp(min=1e-3) / (1 - x).clamp(min=1e-3))  # Grounding DINO's inverse_sigmoid
+    want = torch.from_numpy(ref).clone()
+    want[:, :r] = (torch.from_numpy(delta) + inv[:, :r]).sigmoid()
+    check("box_refine", {"delta": delta, "ref": ref}, {}, want, 1e-5)
