@@ -294,7 +294,7 @@ OpDef make_window_attention() {
     WindowAttentionPush p{
         s.count(), int32_t(heads), m.window, m.shift, s.Hp, s.Wp, float(1.0 / std::sqrt(double(D)))};
     a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.out[0].range}, p,
-                   ceil_div(int64_t(s.count()) * blocks, 8), uint32_t(heads), 1, a.label);
+                   uint32_t(s.count()) * ceil_div(blocks, 8), uint32_t(heads), 1, a.label);
   };
   d.flops = [](const std::vector<Shape>& in, const Attrs& attrs) {
     const int64_t ws = attrs.i("window");

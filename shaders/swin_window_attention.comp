@@ -10,7 +10,9 @@
 // mask is computed here, never stored.
 //
 // Same scheme as attention.comp: each invocation owns QPI queries of one
-// (window, head) and streams the window's N keys with an online softmax.
+// (window, head) and streams the window's N keys with an online softmax. A
+// workgroup never straddles two windows (7 of its 8 lanes work for a 7×7
+// window with QPI 7), so every lane reads the same K/V texels.
 layout(local_size_x_id = 0) in;
 layout(constant_id = 1) const int HEAD_DIM = 32;  // multiple of 4
 layout(constant_id = 2) const int QPI = 7;
@@ -33,10 +35,13 @@ int region(int v, int size) { return v < size - pc.ws ? 0 : (v < size - pc.shift
 void main() {
   const int N = pc.ws * pc.ws;
   const int blocks = (N + QPI - 1) / QPI;
-  const int head = int(gl_GlobalInvocationID.y);
-  const int win = int(gl_GlobalInvocationID.x) / blocks;
-  const int a0 = (int(gl_GlobalInvocationID.x) % blocks) * QPI;
-  if (win >= pc.windows || head >= pc.heads) return;
+  const int lanes = int(gl_WorkGroupSize.x);
+  const int groups_per_window = (blocks + lanes - 1) / lanes;
+  const int head = int(gl_WorkGroupID.y);
+  const int win = int(gl_WorkGroupID.x) / groups_per_window;
+  const int block = (int(gl_WorkGroupID.x) % groups_per_window) * lanes + int(gl_LocalInvocationID.x);
+  const int a0 = block * QPI;
+  if (win >= pc.windows || head >= pc.heads || block >= blocks) return;
   const int C4 = pc.heads * D4;
   const int row4 = 3 * C4;
   const int first = win * N;
