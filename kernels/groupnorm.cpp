@@ -3,6 +3,7 @@
 
 #include <cmath>
 #include <string>
+#include <utility>
 
 #include "error.h"
 #include "op.h"
@@ -37,14 +38,19 @@ RowMatrix groupnorm_reference(const RowMatrix& x, const Vector& gamma, const Vec
 
 namespace {
 
-void check_shapes(const OpDef& def, const std::vector<Shape>& in, int64_t groups) {
-  if (in[0].size() != 3 || numel(in[0]) == 0) shape_error(def, 0, in[0], "[C, H, W]");
-  const int64_t C = in[0][0];
+// x is one image [C, H, W] or a token-major map [H·W, C] (rank 2, the
+// backbone's layout). Returns (C, H·W).
+std::pair<int64_t, int64_t> check_shapes(const OpDef& def, const std::vector<Shape>& in, int64_t groups) {
+  if ((in[0].size() != 3 && in[0].size() != 2) || numel(in[0]) == 0)
+    shape_error(def, 0, in[0], "[C, H, W] or token-major [H*W, C]");
+  const bool tokens = in[0].size() == 2;
+  const int64_t C = tokens ? in[0][1] : in[0][0], HW = tokens ? in[0][0] : in[0][1] * in[0][2];
   if (in[1] != Shape{C}) shape_error(def, 1, in[1], "[C] = [" + std::to_string(C) + "]");
   if (in[2] != Shape{C}) shape_error(def, 2, in[2], "[C] = [" + std::to_string(C) + "]");
   if (groups <= 0 || C % groups != 0)
-    throw InputError("groupnorm: " + std::to_string(C) +
-                     " channels cannot be split into groups=" + std::to_string(groups));
+    throw InputError("groupnorm: " + std::to_string(C) + " channels cannot be split into groups=" +
+                     std::to_string(groups));
+  return {C, HW};
 }
 
 struct GroupnormPush {
@@ -56,7 +62,7 @@ OpDef make_groupnorm() {
   OpDef d;
   d.name = "groupnorm";
   d.summary = "GroupNorm of one image: per group mean and biased variance over (C/G)*H*W, then gamma, beta";
-  d.inputs = {{"x", "C,H,W"}, {"gamma", "C"}, {"beta", "C"}};
+  d.inputs = {{"x", "C,H,W or H*W,C"}, {"gamma", "C"}, {"beta", "C"}};
   d.attrs = {{"groups", "32", "number of groups G (C % G == 0)"}, {"eps", "1e-5", "added to the variance"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
     check_shapes(get_op("groupnorm"), in, attrs.i("groups"));
@@ -64,28 +70,34 @@ OpDef make_groupnorm() {
   };
   d.cpu = [](CpuArgs& a) {
     const HostTensor& x = *a.in[0];
-    check_shapes(get_op("groupnorm"), {x.shape, a.in[1]->shape, a.in[2]->shape}, a.attrs.i("groups"));
-    store(*a.out[0],
-          groupnorm_reference(as_matrix(x, x.dim(0), x.dim(1) * x.dim(2)), as_vector(*a.in[1]),
-                              as_vector(*a.in[2]), int(a.attrs.i("groups")), float(a.attrs.f("eps"))));
+    const auto [C, HW] = check_shapes(get_op("groupnorm"), {x.shape, a.in[1]->shape, a.in[2]->shape},
+                                      a.attrs.i("groups"));
+    const int groups = int(a.attrs.i("groups"));
+    const float eps = float(a.attrs.f("eps"));
+    if (x.rank() == 3) {
+      store(*a.out[0], groupnorm_reference(as_matrix(x, C, HW), as_vector(*a.in[1]), as_vector(*a.in[2]), groups, eps));
+    } else {  // token-major: the same statistics on the transposed map
+      const RowMatrix y = groupnorm_reference(as_matrix(x, HW, C).transpose(), as_vector(*a.in[1]),
+                                              as_vector(*a.in[2]), groups, eps);
+      store(*a.out[0], y.transpose());
+    }
   };
   d.vulkan = [](VulkanArgs& a) {
     const DeviceTensor& x = a.in[0];
     const int64_t groups = a.attrs.i("groups");
-    check_shapes(get_op("groupnorm"), {x.shape, a.in[1].shape, a.in[2].shape}, groups);
-    Kernel& k = a.ctx.kernel(
-        {"groupnorm",
-         {Binding::texel_float(), Binding::storage_in(), Binding::storage_in(), Binding::storage_out()},
-         sizeof(GroupnormPush),
-         {a.ctx.info().subgroup_size},
-         /*one_subgroup=*/true});
-    GroupnormPush p{int32_t(x.dim(0)), int32_t(x.dim(1) * x.dim(2)), int32_t(groups),
-                    float(a.attrs.f("eps"))};
-    a.seq.dispatch(k, {x.range, a.in[1].range, a.in[2].range, a.out[0].range}, p, uint32_t(groups), 1, 1,
-                   a.label);
+    const auto [C, HW] = check_shapes(get_op("groupnorm"), {x.shape, a.in[1].shape, a.in[2].shape}, groups);
+    Kernel& k = a.ctx.kernel({"groupnorm",
+                              {Binding::texel_float(), Binding::storage_in(), Binding::storage_in(),
+                               Binding::storage_out()},
+                              sizeof(GroupnormPush),
+                              {a.ctx.info().subgroup_size, x.shape.size() == 2 ? 1u : 0u},
+                              /*one_subgroup=*/true});
+    GroupnormPush p{int32_t(C), int32_t(HW), int32_t(groups), float(a.attrs.f("eps"))};
+    a.seq.dispatch(k, {x.range, a.in[1].range, a.in[2].range, a.out[0].range}, p, uint32_t(groups), 1, 1, a.label);
   };
   // Input projection of ScaleHP's detector at 1280×960: 256 channels, 32 groups, strides 8 and 64.
   d.bench = {{"input_proj level 0, 1280px", {{256, 120, 160}, {256}, {256}}, {}},
+             {"input_proj level 0, 1280px, token-major", {{19200, 256}, {256}, {256}}, {}},
              {"input_proj level 3, 1280px", {{256, 15, 20}, {256}, {256}}, {}}};
   return d;
 }

@@ -1,10 +1,13 @@
 #version 450
 #extension GL_KHR_shader_subgroup_arithmetic : require
-// GroupNorm of one image x[C, H·W]: one workgroup (one subgroup) per group.
+// GroupNorm of one image, x[C, H·W] (LAYOUT 0) or token-major x[H·W, C]
+// (LAYOUT 1, the layout of the backbone's outputs): one workgroup (one
+// subgroup) per group of C/G consecutive channels.
 // Two passes over the group's (C/G)·H·W values (the mean, then the mean
 // squared deviation, which does not cancel as E[x²] − E[x]² would), each lane
 // summing with Kahan compensation before subgroupAdd; then the affine write.
 layout(local_size_x_id = 0) in;  // one subgroup
+layout(constant_id = 1) const int LAYOUT = 0;
 const uint WG = gl_WorkGroupSize.x;
 
 layout(set = 0, binding = 0) uniform samplerBuffer X;  // R32F
@@ -17,16 +20,24 @@ layout(push_constant) uniform Params {
   float eps;
 } pc;
 
+int per_group;  // channels per group
+
+// Address and channel of the i-th value of group g.
+int addr(int g, int i) {
+  if (LAYOUT == 0) return g * per_group * pc.HW + i;
+  return (i / per_group) * pc.C + g * per_group + i % per_group;
+}
+int channel(int g, int i) { return LAYOUT == 0 ? g * per_group + i / pc.HW : g * per_group + i % per_group; }
+
 void main() {
   const int g = int(gl_WorkGroupID.x);
-  const int per = pc.C / pc.groups;
-  const int n = per * pc.HW;
-  const int first = g * n;  // channels of a group are consecutive rows
+  per_group = pc.C / pc.groups;
+  const int n = per_group * pc.HW;
   const int lane = int(gl_LocalInvocationID.x);
 
   precise float s = 0.0, comp = 0.0;
   for (int i = lane; i < n; i += int(WG)) {
-    precise float yv = texelFetch(X, first + i).x - comp;
+    precise float yv = texelFetch(X, addr(g, i)).x - comp;
     precise float t = s + yv;
     comp = (t - s) - yv;
     s = t;
@@ -36,7 +47,7 @@ void main() {
   s = 0.0;
   comp = 0.0;
   for (int i = lane; i < n; i += int(WG)) {
-    const float d = texelFetch(X, first + i).x - mean;
+    const float d = texelFetch(X, addr(g, i)).x - mean;
     precise float yv = d * d - comp;
     precise float t = s + yv;
     comp = (t - s) - yv;
@@ -46,7 +57,7 @@ void main() {
   const float inv = inversesqrt(var + pc.eps);
 
   for (int i = lane; i < n; i += int(WG)) {
-    const int c = g * per + i / pc.HW;
-    y[first + i] = (texelFetch(X, first + i).x - mean) * inv * gamma[c] + beta[c];
+    const int c = channel(g, i);
+    y[addr(g, i)] = (texelFetch(X, addr(g, i)).x - mean) * inv * gamma[c] + beta[c];
   }
 }

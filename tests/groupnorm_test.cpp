@@ -59,6 +59,9 @@ TEST(Groupnorm, MatchesReference) {
       {{{256, 15, 20}, {256}, {256}}, {{"groups", "32"}}},  // ScaleHP's 4th level
       {{{64, 43, 30}, {64}, {64}}, {{"groups", "32"}, {"eps", "1e-6"}}},
       {{{7, 13, 1}, {7}, {7}}, {{"groups", "1"}}},
+      {{{43, 12}, {12}, {12}}, {{"groups", "4"}}},  // token-major [H*W, C]
+      {{{300, 256}, {256}, {256}}, {{"groups", "32"}}},
+      {{{1, 6}, {6}, {6}}, {{"groups", "6"}}},
   };
   for (const Case& c : cases) EXPECT_TRUE(test::parity("groupnorm", c, kBound, testing::test_seed()));
 }
@@ -72,6 +75,22 @@ TEST(Groupnorm, OffsetInputsKeepTheirPrecision) {
   EXPECT_LT(test::max_rel_error(test::on_vulkan("groupnorm", in, attrs)[0],
                                 test::reference("groupnorm", in, attrs)[0]),
             kBound);
+}
+
+TEST(Groupnorm, TokenMajorEqualsChannelMajor) {
+  // The same map as [C, H, W] and as [H*W, C] must normalize identically.
+  std::mt19937 rng(testing::test_seed());
+  const HostTensor chw = test::random_tensor({8, 5, 7}, rng), g = test::random_tensor({8}, rng),
+                   b = test::random_tensor({8}, rng);
+  HostTensor hwc({35, 8});
+  for (int c = 0; c < 8; ++c)
+    for (int t = 0; t < 35; ++t) hwc.f32()[t * 8 + c] = chw.f32()[c * 35 + t];
+  const Attrs attrs{{"groups", "2"}};
+  const HostTensor want = test::reference("groupnorm", {chw, g, b}, attrs)[0];
+  for (const HostTensor& got : {test::reference("groupnorm", {hwc, g, b}, attrs)[0],
+                                test::on_vulkan("groupnorm", {hwc, g, b}, attrs)[0]})
+    for (int c = 0; c < 8; ++c)
+      for (int t = 0; t < 35; ++t) EXPECT_NEAR(got.f32()[t * 8 + c], want.f32()[c * 35 + t], 1e-5);
 }
 
 TEST(Groupnorm, BadShapesAreInputErrors) {
