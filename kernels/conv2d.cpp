@@ -69,13 +69,28 @@ Conv2dParams params_of(const Attrs& attrs, int64_t H, int64_t W) {
   return p;
 }
 
+// x is one image [C, H, W] or a token-major map [H·W, C] with the attributes
+// H and W (the backbone's layout); the output has the same layout.
+bool token_major(const Shape& x) { return x.size() == 2; }
+
 Conv2dShape shape_of(const OpDef& def, const std::vector<Shape>& in, const Attrs& attrs) {
-  if (in[0].size() != 3) shape_error(def, 0, in[0], "[C, H, W]");
-  if (in[1].size() != 4 || in[1][1] != in[0][0])
-    shape_error(def, 1, in[1], "[O, C, kh, kw] with C=" + std::to_string(in[0][0]));
+  int64_t C, H, W;
+  if (token_major(in[0])) {
+    H = attrs.i("H"), W = attrs.i("W");
+    if (H <= 0 || W <= 0 || in[0][0] != H * W)
+      shape_error(
+          def, 0, in[0],
+          "[H*W, C] with the attributes H, W (H=" + std::to_string(H) + " W=" + std::to_string(W) + ")");
+    C = in[0][1];
+  } else {
+    if (in[0].size() != 3) shape_error(def, 0, in[0], "[C, H, W] or token-major [H*W, C]");
+    C = in[0][0], H = in[0][1], W = in[0][2];
+  }
+  if (in[1].size() != 4 || in[1][1] != C)
+    shape_error(def, 1, in[1], "[O, C, kh, kw] with C=" + std::to_string(C));
   if (in[2] != Shape{in[1][0]}) shape_error(def, 2, in[2], "[O] = [" + std::to_string(in[1][0]) + "]");
-  return conv2d_shape(int(in[0][0]), int(in[0][1]), int(in[0][2]), int(in[1][0]), int(in[1][2]),
-                      int(in[1][3]), params_of(attrs, in[0][1], in[0][2]));
+  return conv2d_shape(int(C), int(H), int(W), int(in[1][0]), int(in[1][2]), int(in[1][3]),
+                      params_of(attrs, H, W));
 }
 
 struct ConvPush {
@@ -91,29 +106,39 @@ OpDef make_conv2d() {
   d.name = "conv2d";
   d.summary =
       "2-D convolution of one image, any kernel/stride, zero padding (pad, or pad_to_stride at bottom/right)";
-  d.inputs = {{"x", "C,H,W"}, {"w", "O,C,kh,kw"}, {"b", "O"}};
+  d.inputs = {{"x", "C,H,W or H*W,C"}, {"w", "O,C,kh,kw"}, {"b", "O"}};
   d.attrs = {{"stride", "1", "stride in both directions"},
              {"pad", "0", "zero padding on every side"},
-             {"pad_to_stride", "0", "1: also pad bottom/right so that H, W become multiples of the stride"}};
+             {"pad_to_stride", "0", "1: also pad bottom/right so that H, W become multiples of the stride"},
+             {"H", "0", "map height when x is token-major [H*W, C]"},
+             {"W", "0", "map width when x is token-major [H*W, C]"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
     const Conv2dShape s = shape_of(get_op("conv2d"), in, attrs);
+    if (token_major(in[0])) return {{int64_t(s.Ho) * s.Wo, s.O}};
     return {{s.O, s.Ho, s.Wo}};
   };
   d.cpu = [](CpuArgs& a) {
     const HostTensor &x = *a.in[0], &w = *a.in[1];
     const Conv2dShape s = shape_of(get_op("conv2d"), {x.shape, w.shape, a.in[2]->shape}, a.attrs);
-    store(*a.out[0], conv2d_reference(as_matrix(x, s.C, int64_t(s.H) * s.W), s.H, s.W,
-                                      as_matrix(w, s.O, int64_t(s.C) * s.kh * s.kw), s.kh, s.kw,
-                                      as_vector(*a.in[2]), params_of(a.attrs, s.H, s.W)));
+    const int64_t HW = int64_t(s.H) * s.W;
+    const RowMatrix xm = token_major(x.shape) ? RowMatrix(as_matrix(x, HW, s.C).transpose())
+                                              : RowMatrix(as_matrix(x, s.C, HW));
+    const RowMatrix y = conv2d_reference(xm, s.H, s.W, as_matrix(w, s.O, int64_t(s.C) * s.kh * s.kw), s.kh,
+                                         s.kw, as_vector(*a.in[2]), params_of(a.attrs, s.H, s.W));
+    store(*a.out[0], token_major(x.shape) ? RowMatrix(y.transpose()) : y);
   };
   d.vulkan = [](VulkanArgs& a) {
     const Conv2dShape s = shape_of(get_op("conv2d"), {a.in[0].shape, a.in[1].shape, a.in[2].shape}, a.attrs);
     const Conv2dParams p = params_of(a.attrs, s.H, s.W);
-    Kernel& k = a.ctx.kernel(
-        {"conv2d",
-         {Binding::texel_float(), Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},
-         sizeof(ConvPush),
-         {8u, uint32_t(kChannelsPerInvocation), uint32_t(kPixelsPerInvocation)}});
+    const bool tokens = token_major(a.in[0].shape);
+    if (tokens && s.C % 4 != 0)
+      throw InputError("conv2d: the Vulkan kernel for token-major maps needs C % 4 == 0, got C=" +
+                       std::to_string(s.C));
+    Kernel& k = a.ctx.kernel({tokens ? "conv2d_tokens" : "conv2d",
+                              {tokens ? Binding::texel_vec4() : Binding::texel_float(),
+                               Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},
+                              sizeof(ConvPush),
+                              {8u, uint32_t(kChannelsPerInvocation), uint32_t(kPixelsPerInvocation)}});
     ConvPush push{s.C, s.H, s.W, s.O, s.kh, s.kw, p.stride_y, p.stride_x, p.pad_top, p.pad_left, s.Ho, s.Wo};
     const uint32_t gx = ceil_div(ceil_div(int64_t(s.Ho) * s.Wo, kPixelsPerInvocation), 8);
     const uint32_t gy = ceil_div(s.O, kChannelsPerInvocation);
@@ -136,6 +161,12 @@ OpDef make_conv2d() {
       {"input_proj 3x3/2, 4th level",
        {{768, 30, 40}, {256, 768, 3, 3}, {256}},
        {{"stride", "2"}, {"pad", "1"}}},
+      {"input_proj 3x3/2, 4th level, token-major",
+       {{1200, 768}, {256, 768, 3, 3}, {256}},
+       {{"stride", "2"}, {"pad", "1"}, {"H", "30"}, {"W", "40"}}},
+      {"input_proj 1x1, stride-8 level, token-major",
+       {{19200, 192}, {256, 192, 1, 1}, {256}},
+       {{"H", "120"}, {"W", "160"}}},
   };
   return d;
 }

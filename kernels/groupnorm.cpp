@@ -48,8 +48,8 @@ std::pair<int64_t, int64_t> check_shapes(const OpDef& def, const std::vector<Sha
   if (in[1] != Shape{C}) shape_error(def, 1, in[1], "[C] = [" + std::to_string(C) + "]");
   if (in[2] != Shape{C}) shape_error(def, 2, in[2], "[C] = [" + std::to_string(C) + "]");
   if (groups <= 0 || C % groups != 0)
-    throw InputError("groupnorm: " + std::to_string(C) + " channels cannot be split into groups=" +
-                     std::to_string(groups));
+    throw InputError("groupnorm: " + std::to_string(C) +
+                     " channels cannot be split into groups=" + std::to_string(groups));
   return {C, HW};
 }
 
@@ -70,12 +70,13 @@ OpDef make_groupnorm() {
   };
   d.cpu = [](CpuArgs& a) {
     const HostTensor& x = *a.in[0];
-    const auto [C, HW] = check_shapes(get_op("groupnorm"), {x.shape, a.in[1]->shape, a.in[2]->shape},
-                                      a.attrs.i("groups"));
+    const auto [C, HW] =
+        check_shapes(get_op("groupnorm"), {x.shape, a.in[1]->shape, a.in[2]->shape}, a.attrs.i("groups"));
     const int groups = int(a.attrs.i("groups"));
     const float eps = float(a.attrs.f("eps"));
     if (x.rank() == 3) {
-      store(*a.out[0], groupnorm_reference(as_matrix(x, C, HW), as_vector(*a.in[1]), as_vector(*a.in[2]), groups, eps));
+      store(*a.out[0],
+            groupnorm_reference(as_matrix(x, C, HW), as_vector(*a.in[1]), as_vector(*a.in[2]), groups, eps));
     } else {  // token-major: the same statistics on the transposed map
       const RowMatrix y = groupnorm_reference(as_matrix(x, HW, C).transpose(), as_vector(*a.in[1]),
                                               as_vector(*a.in[2]), groups, eps);
@@ -86,14 +87,15 @@ OpDef make_groupnorm() {
     const DeviceTensor& x = a.in[0];
     const int64_t groups = a.attrs.i("groups");
     const auto [C, HW] = check_shapes(get_op("groupnorm"), {x.shape, a.in[1].shape, a.in[2].shape}, groups);
-    Kernel& k = a.ctx.kernel({"groupnorm",
-                              {Binding::texel_float(), Binding::storage_in(), Binding::storage_in(),
-                               Binding::storage_out()},
-                              sizeof(GroupnormPush),
-                              {a.ctx.info().subgroup_size, x.shape.size() == 2 ? 1u : 0u},
-                              /*one_subgroup=*/true});
+    Kernel& k = a.ctx.kernel(
+        {"groupnorm",
+         {Binding::texel_float(), Binding::storage_in(), Binding::storage_in(), Binding::storage_out()},
+         sizeof(GroupnormPush),
+         {a.ctx.info().subgroup_size, x.shape.size() == 2 ? 1u : 0u},
+         /*one_subgroup=*/true});
     GroupnormPush p{int32_t(C), int32_t(HW), int32_t(groups), float(a.attrs.f("eps"))};
-    a.seq.dispatch(k, {x.range, a.in[1].range, a.in[2].range, a.out[0].range}, p, uint32_t(groups), 1, 1, a.label);
+    a.seq.dispatch(k, {x.range, a.in[1].range, a.in[2].range, a.out[0].range}, p, uint32_t(groups), 1, 1,
+                   a.label);
   };
   // Input projection of ScaleHP's detector at 1280×960: 256 channels, 32 groups, strides 8 and 64.
   d.bench = {{"input_proj level 0, 1280px", {{256, 120, 160}, {256}, {256}}, {}},

@@ -107,6 +107,12 @@ TEST(Conv2d, MatchesReference) {
       {{{3, 16, 12}, {96, 3, 4, 4}, {96}}, {{"stride", "4"}, {"pad_to_stride", "1"}}},
       {{{2, 6, 8}, {3, 2, 2, 3}, {3}}, {{"pad", "2"}}},  // odd kernel, wide pad
       {{{1, 1, 1}, {1, 1, 1, 1}, {1}}, {}},
+      // Token-major maps [H*W, C] (the backbone's layout), H and W as attributes.
+      {{{43 * 7, 12}, {9, 12, 3, 3}, {9}}, {{"stride", "2"}, {"pad", "1"}, {"H", "43"}, {"W", "7"}}},
+      {{{15 * 20, 64}, {17, 64, 3, 3}, {17}}, {{"stride", "2"}, {"pad", "1"}, {"H", "15"}, {"W", "20"}}},
+      {{{5 * 9, 8}, {7, 8, 1, 1}, {7}}, {{"H", "5"}, {"W", "9"}}},
+      {{{13 * 10, 4}, {6, 4, 4, 4}, {6}},
+       {{"stride", "4"}, {"pad_to_stride", "1"}, {"H", "13"}, {"W", "10"}}},
   };
   for (const Case& c : cases) EXPECT_TRUE(test::parity("conv2d", c, kBound, testing::test_seed()));
 }
