@@ -217,3 +217,19 @@ def test_box_refine(N, r):
     want = torch.from_numpy(ref).clone()
     want[:, :r] = (torch.from_numpy(delta) + inv[:, :r]).sigmoid()
     check("box_refine", {"delta": delta, "ref": ref}, {}, want, 1e-5)
+
+
+@pytest.mark.parametrize("C,H,W,O,k,stride,pad", [(12, 15, 20, 9, 3, 2, 1), (8, 5, 9, 7, 1, 1, 0)])
+def test_conv2d_token_major(C, H, W, O, k, stride, pad):
+    x, w, b = rand(H * W, C), rand(O, C, k, k), rand(O)
+    t = torch.from_numpy(x).t().reshape(1, C, H, W)
+    want = F.conv2d(t, torch.from_numpy(w), torch.from_numpy(b), stride=stride, padding=pad)[0]
+    want = want.reshape(O, -1).t()
+    check("conv2d", {"x": x, "w": w, "b": b}, {"stride": stride, "pad": pad, "H": H, "W": W}, want, 1e-5)
+
+
+def test_groupnorm_token_major():
+    x, g, b = rand(300, 256, lo=-1, hi=3), rand(256), rand(256)
+    t = torch.from_numpy(x).t().reshape(1, 256, 300, 1)
+    want = F.group_norm(t, 32, torch.from_numpy(g), torch.from_numpy(b), eps=1e-5)[0].reshape(256, 300).t()
+    check("groupnorm", {"x": x, "gamma": g, "beta": b}, {"groups": 32}, want, 1e-5)
