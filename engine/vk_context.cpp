@@ -226,7 +226,7 @@ static std::vector<char> read_file(const std::string& path) {
   return std::vector<char>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
 }
 
-Context::Context(const ContextOptions& options) {
+Context::Context(const ContextOptions& options) : force_staging_(options.force_staging) {
   const char* env_val = std::getenv("SCALEHP_VALIDATION");
   validation_ = options.validation >= 0 ? options.validation == 1 : (env_val && std::string(env_val) == "1");
   VkDebugUtilsMessengerCreateInfoEXT mci{VK_STRUCTURE_TYPE_DEBUG_UTILS_MESSENGER_CREATE_INFO_EXT};
@@ -251,6 +251,8 @@ Context::Context(const ContextOptions& options) {
     uint32_t pick = choose(infos, want);
     physical_ = all[pick];
     info_ = infos[pick];
+    if (options.storage_range_limit)
+      info_.max_storage_buffer_range = std::min(info_.max_storage_buffer_range, options.storage_range_limit);
     vkGetPhysicalDeviceMemoryProperties(physical_, &memory_);
     alignment_ = std::max<uint64_t>({16, info_.min_storage_offset_alignment, info_.min_texel_offset_alignment});
 

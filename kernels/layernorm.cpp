@@ -51,11 +51,10 @@ void record(VulkanArgs& a) {
   const DeviceTensor &x = a.in[0], &r = a.in[3];
   const int64_t C = x.dim(-1), M = x.numel() / C;
   const uint32_t wg = subgroup_width(a.ctx);
-  KernelDesc kd{"layernorm",
-                {Binding::texel_float(), Binding::texel_float(), Binding::texel_float(), Binding::texel_float(),
-                 Binding::storage_out()},
-                sizeof(Push),
-                {wg}};
+  const bool vec4 = C % 4 == 0;
+  const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
+  KernelDesc kd{"layernorm", {t, t, t, t, Binding::storage_out()}, sizeof(Push),
+                {wg, uint32_t(kRowsPerGroup), vec4 ? 1u : 0u}};
   kd.one_subgroup = true;
   Kernel& k = a.ctx.kernel(kd);
   DeviceTensor x2{{M, C}, x.dtype, x.range}, y2{{M, C}, DType::F32, a.out[0].range};
@@ -64,7 +63,7 @@ void record(VulkanArgs& a) {
   for (int64_t r0 = 0; r0 < M; r0 += chunk) {
     const int64_t m = std::min(chunk, M - r0);
     Push p{int32_t(m), int32_t(C), r.present() ? 1 : 0, float(a.attrs.f("eps"))};
-    RowGrid g = row_grid(a.ctx, m);
+    RowGrid g = row_grid(a.ctx, (m + kRowsPerGroup - 1) / kRowsPerGroup);
     a.seq.dispatch(k,
                    {row_slice(x2, r0, m).range, a.in[1].range, a.in[2].range, row_slice(r2, r0, m).range,
                     row_slice(y2, r0, m).range},

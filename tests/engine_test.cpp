@@ -2,6 +2,9 @@
 #include <gtest/gtest.h>
 
 #include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <unistd.h>
 
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
@@ -14,12 +17,9 @@ using scalehp::test::context;
 
 namespace {
 
-// A deliberately wrong relu: it leaves the last element unwritten, which the
-// harness must catch through the NaN poison.
-struct WrongPush {
-  uint32_t n, nb, b0, op;
-  float eps;
-};
+// A deliberately wrong relu: it runs the real relu on all but the last four
+// elements (relu writes whole vec4s), which the harness must catch through
+// the NaN poison.
 OpDef wrong_relu() {
   OpDef d;  // borrows relu's reference (looked up late: registration order is unspecified)
   d.name = "test_relu_skipping_last";
@@ -27,10 +27,11 @@ OpDef wrong_relu() {
   d.infer = [](const std::vector<Shape>& in, const Attrs&) { return std::vector<Shape>{in[0]}; };
   d.cpu = [](CpuArgs& a) { get_op("relu").cpu(a); };
   d.vulkan = [](VulkanArgs& a) {
-    Kernel& k = a.ctx.kernel(
-        {"elementwise", {Binding::texel_float(), Binding::texel_float(), Binding::storage_out()}, sizeof(WrongPush), {64}});
-    WrongPush p{uint32_t(a.in[0].numel() - 1), 1, 0, 4, 0.f};
-    a.seq.dispatch(k, {a.in[0].range, a.in[0].range, a.out[0].range}, p, 1, 1, 1, a.label);
+    const int64_t n = a.in[0].numel() - 4;
+    DeviceTensor x{{n}, DType::F32, a.in[0].range}, y{{n}, DType::F32, a.out[0].range};
+    x.range.size = y.range.size = uint64_t(n) * 4;
+    VulkanArgs shorter{a.ctx, a.seq, {x}, {y}, a.scratch, a.attrs, a.label};
+    get_op("relu").vulkan(shorter);
   };
   return d;
 }
@@ -205,4 +206,83 @@ TEST(Scheduler, HundredsOfDispatchesInOneSubmitAndRerun) {
   cpu.run();
   EXPECT_EQ(vk.recordings(), 1u);
   EXPECT_LE(scalehp::test::max_rel_error(vk.read("n119"), cpu.read("n119")), 1e-5);
+}
+
+// Tensors larger than maxStorageBufferRange are split along rows by the ops;
+// a lowered limit exercises that on small shapes, against the CPU backend.
+TEST(Scheduler, OpsSplitBindingsAboveMaxStorageBufferRange) {
+  ContextOptions o;
+  o.storage_range_limit = 64 * 1024;  // 64 KiB: a [300,256] float tensor needs 5 bindings
+  Context ctx(o);
+  Graph g;
+  std::mt19937 rng(11);
+  TensorId x = g.input("x", {300, 256});
+  TensorId w = g.weight("w", scalehp::test::random_tensor({256, 256}, rng));
+  TensorId gamma = g.weight("gamma", scalehp::test::random_tensor({256}, rng));
+  TensorId h = g.add1("linear", {x, w, kNoTensor, x}, {{"act", "gelu"}}, "h");
+  TensorId n = g.add1("layernorm", {h, gamma, gamma}, {}, "n");
+  TensorId s = g.add1("softmax", {n}, {}, "s");
+  TensorId e = g.add1("add", {s, h}, {}, "e");
+  g.keep(e);
+  HostTensor xv = scalehp::test::random_tensor({300, 256}, rng);
+  CpuBackend cpu(g);
+  VulkanBackend vk(ctx, g, {true, false});
+  for (Backend* b : {(Backend*)&cpu, (Backend*)&vk}) {
+    b->set_input("x", xv);
+    b->run();
+  }
+  EXPECT_GT(vk.sequence().dispatch_count(), 4u * 4u);
+  for (const char* t : {"h", "n", "s", "e"})
+    EXPECT_LE(scalehp::test::max_rel_error(vk.read(t), cpu.read(t)), 1e-4) << t;
+  EXPECT_TRUE(ctx.validation_messages().empty());
+}
+
+TEST(Context, PipelineCacheIsWrittenPerUser) {
+  std::string dir = "/tmp/scalehp_cache_test_" + std::to_string(::getpid());
+  const char* old = std::getenv("XDG_CACHE_HOME");
+  std::string saved = old ? old : "";
+  setenv("XDG_CACHE_HOME", dir.c_str(), 1);
+  std::string path;
+  {
+    Context ctx(ContextOptions{"", 0});
+    path = ctx.pipeline_cache_path();
+    Graph g;
+    g.keep(g.add1("relu", {g.input("x", {7})}, {}, "y"));
+    VulkanBackend vk(ctx, g);
+    vk.warm();
+  }
+  if (old)
+    setenv("XDG_CACHE_HOME", saved.c_str(), 1);
+  else
+    unsetenv("XDG_CACHE_HOME");
+  EXPECT_EQ(path.rfind(dir + "/scalehp/pipelines-", 0), 0u) << path;
+  FILE* f = std::fopen(path.c_str(), "rb");
+  ASSERT_NE(f, nullptr) << path;
+  std::fseek(f, 0, SEEK_END);
+  EXPECT_GT(std::ftell(f), 16);  // at least the Vulkan cache header
+  std::fclose(f);
+  std::system(("rm -rf " + dir).c_str());
+}
+
+// Discrete GPUs have no zero-copy memory: weights, readbacks and poisoning go
+// through staging copies. force_staging takes that path on lavapipe too.
+TEST(Backends, StagingPathMatchesZeroCopy) {
+  ContextOptions o;
+  o.force_staging = true;
+  Context ctx(o);
+  Graph g;
+  std::mt19937 rng(13);
+  TensorId x = g.input("x", {43, 20});
+  TensorId w = g.weight("w", scalehp::test::random_tensor({7, 20}, rng));
+  g.keep(g.add1("linear", {x, w}, {{"act", "relu"}}, "y"));
+  HostTensor xv = scalehp::test::random_tensor({43, 20}, rng);
+  VulkanBackend vk(ctx, g);
+  vk.poison();
+  vk.set_input("x", xv);
+  vk.run();
+  CpuBackend cpu(g);
+  cpu.set_input("x", xv);
+  cpu.run();
+  EXPECT_LE(scalehp::test::max_rel_error(vk.read("y"), cpu.read("y")), 1e-5);
+  EXPECT_TRUE(ctx.validation_messages().empty());
 }
