@@ -119,11 +119,11 @@ struct AttentionPush {
 };
 
 // Queries per invocation: 8 amortizes each K/V texel over 8 queries (the
-// design measured in PERF_NOTES.md). Measured at sequence 1000 on lavapipe:
-// 16 per invocation was 1.3x slower (register spills), 4 was 1.3-1.6x slower,
-// and splitting the keys over the subgroup's lanes (a subgroupAdd merge at the
-// end, 8x fewer K/V fetches) was 1.4-1.8x slower: the kernel is bound by the
-// multiply-adds and spills, not by the texel fetches.
+// design measured in PERF_NOTES.md). Measured at sequence 1000 on lavapipe,
+// alternating variants in one process: 16 per invocation was 1.3x slower, 4
+// was 1.2-1.4x slower, and splitting the keys over the subgroup's lanes (a
+// subgroupAdd merge at the end, 8x fewer K/V fetches) was 1.4-1.8x slower:
+// the kernel is bound by its arithmetic, not by the texel fetches.
 constexpr int kQueriesPerInvocation = 8;
 
 void attention_vulkan(VulkanArgs& a) {
