@@ -327,14 +327,31 @@ OpDef make_msdeform_sample() {
     const SampleDims x = sample_dims(get_op("msdeform_sample"), in, attrs);
     return 8.0 * double(x.Lq * x.M * x.L * x.P * x.D);
   };
-  // Valid levels; offsets of a few pixels / box fractions; references inside the image.
+  // Valid levels; offsets of a few pixels / box fractions; random references
+  // inside the image, except for encoder self-attention (2-d references, one
+  // query per value token), where query q's reference is its own pixel centre
+  // on every level as in the encoder, so that timings see its memory locality.
   d.randomize = [](std::vector<HostTensor>& in, const Attrs&, std::mt19937& rng) {
     random_levels(in[1], in[0].dim(0), rng);
     std::uniform_real_distribution<float> off(-3.f, 3.f), logit(-3.f, 3.f), pos(0.05f, 0.95f);
     for (int64_t i = 0; i < in[2].numel(); ++i) in[2].f32()[i] = off(rng);
     for (int64_t i = 0; i < in[3].numel(); ++i) in[3].f32()[i] = logit(rng);
-    for (int64_t i = 0; i < in[4].numel(); ++i)
-      in[4].f32()[i] = pos(rng) * (i % in[4].dim(2) >= 2 ? 0.5f : 1.f);
+    HostTensor& ref = in[4];
+    const int64_t Lq = ref.dim(0), R = ref.dim(1), r = ref.dim(2);
+    if (r == 2 && Lq == in[0].dim(0)) {
+      int64_t q = 0;
+      for (int64_t l = 0; l < in[1].dim(0); ++l) {
+        const int32_t H = in[1].i32()[2 * l], W = in[1].i32()[2 * l + 1];
+        for (int32_t y = 0; y < H; ++y)
+          for (int32_t x = 0; x < W; ++x, ++q)
+            for (int64_t k = 0; k < R; ++k) {
+              ref.f32()[(q * R + k) * 2] = (x + 0.5f) / W;
+              ref.f32()[(q * R + k) * 2 + 1] = (y + 0.5f) / H;
+            }
+      }
+      return;
+    }
+    for (int64_t i = 0; i < ref.numel(); ++i) ref.f32()[i] = pos(rng) * (i % r >= 2 ? 0.5f : 1.f);
   };
   // ScaleHP's shapes: d=256, 8 heads, 4 levels, 4 points. 1280×960 image: levels 120×160, 60×80, 30×40,
   // 15×20.

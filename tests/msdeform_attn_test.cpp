@@ -155,7 +155,8 @@ TEST(MsDeformSample, MatchesReference) {
   };
   for (const Dims& d :
        {Dims{1, 1, 4, 1, 1, 1, 1, 2}, Dims{43, 8, 32, 4, 4, 1000, 4, 2}, Dims{300, 8, 32, 4, 4, 1343, 1, 4},
-        Dims{7, 2, 8, 3, 3, 43, 3, 4}, Dims{172, 8, 32, 4, 4, 500, 1, 4}}) {
+        Dims{7, 2, 8, 3, 3, 43, 3, 4}, Dims{172, 8, 32, 4, 4, 500, 1, 4},
+        Dims{343, 8, 32, 4, 4, 343, 4, 2}}) {  // encoder: one query per token
     const Case c{
         {{d.S, d.M * d.D}, {d.L, 2}, {d.Lq, d.M * d.L * d.P * 2}, {d.Lq, d.M * d.L * d.P}, {d.Lq, d.R, d.r}},
         {{"heads", std::to_string(d.M)}, {"points", std::to_string(d.P)}}};
