@@ -1,11 +1,13 @@
 // topk and gather_rows: the CPU selection and (below) the Vulkan gather.
+#include "topk.h"
+
 #include <gtest/gtest.h>
 
 #include <algorithm>
 
 #include "error.h"
+#include "op_harness.h"
 #include "ops_random.h"
-#include "topk.h"
 
 namespace scalehp {
 namespace {
@@ -32,6 +34,16 @@ TEST(GatherRowsReference, CopiesRowsAndChecksIndices) {
   EXPECT_EQ(y.row(1), x.row(0));
   EXPECT_EQ(y.row(2), x.row(6));
   EXPECT_THROW(gather_rows_reference(x, {7}), InputError);
+}
+
+// ---- Vulkan vs the Eigen reference ----
+
+// A copy: the bound is 0.
+TEST(GatherRows, MatchesReference) {
+  using test::Case;
+  for (const Case& c :
+       std::vector<Case>{{{{1, 1}, {1}}}, {{{43, 7}, {300}}}, {{{1000, 256}, {900}}}, {{{7, 3}, {43}}}})
+    EXPECT_TRUE(test::parity("gather_rows", c, 0.0, testing::test_seed()));
 }
 
 }  // namespace
