@@ -1,0 +1,73 @@
+"""ref.py subcommands end to end: golden, infer, eval, train (resume) and export."""
+import json
+import os
+import subprocess
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REF = os.path.join(os.path.dirname(HERE), "ref.py")
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(HERE)))
+GOLDEN = os.path.join(ROOT, "tests", "data", "golden")
+ENV = dict(os.environ, OMP_NUM_THREADS="1")
+
+
+def run(*args, check=True):
+    p = subprocess.run(["/usr/bin/python3", REF, *args], capture_output=True, text=True, env=ENV,
+                       timeout=240)
+    if check:
+        assert p.returncode == 0, p.stderr
+    return p
+
+
+def test_committed_golden_matches_the_reference(tmp_path):
+    run("golden", "--out", str(tmp_path / "g"))
+    with open(os.path.join(GOLDEN, "golden.json")) as f:
+        committed = json.load(f)
+    with open(tmp_path / "g" / "golden.json") as f:
+        fresh = json.load(f)
+    assert committed["tensors"] == fresh["tensors"]
+    assert len(committed["hands"]) == len(fresh["hands"]) > 0
+    for name in committed["tensors"]:
+        a = np.load(os.path.join(GOLDEN, f"{name}.npy"))
+        b = np.load(tmp_path / "g" / f"{name}.npy")
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5, err_msg=name)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def test_infer_prints_spec_fields_and_rejects_bad_input(tmp_path):
+    model = os.path.join(GOLDEN, "model.safetensors")
+    img = os.path.join(GOLDEN, "image.png")
+    out = json.loads(run("infer", "--model", model, "--image", img, "--K", "130,130,58.5,37").stdout)
+    assert out["hands"]
+    h = out["hands"][0]
+    for k, n in (("box", 4), ("joints_2d", 21), ("joints_rel", 21), ("root_cam", 3), ("joints_cam", 21)):
+        assert len(h[k]) == n
+    assert 0 <= h["score"] <= 1 and isinstance(h["degenerate"], bool)
+    bad = run("infer", "--model", model, "--image", img, "--K", "1,2,3", check=False)
+    assert bad.returncode != 0 and "fx,fy,cx,cy" in bad.stderr
+    (tmp_path / "x.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{}")
+    bad = run("infer", "--model", str(tmp_path / "x.safetensors"), "--image", img, "--K", "1,1,1,1",
+              check=False)
+    assert bad.returncode != 0 and "error:" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_train_resumes_exports_and_evaluates(tmp_path):
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 6, seed=2, size=(96, 72))
+    args = ["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "run"), "--config", "tiny",
+            "--batch", "2", "--hand-batch", "4"]
+    run(*args, "--det-steps", "2", "--hand-steps", "0")
+    p = run(*args, "--det-steps", "3", "--hand-steps", "2", "--export", str(tmp_path / "m.safetensors"))
+    assert "resuming" in p.stdout and "[hand] step 2" in p.stdout
+    p = run("export", "--checkpoint", str(tmp_path / "run" / "last.pt"), "--out", str(tmp_path / "e.safetensors"),
+            "--fp16")
+    assert os.path.getsize(tmp_path / "e.safetensors") < os.path.getsize(tmp_path / "m.safetensors")
+    res = json.loads(run("eval", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
+                         "--json", "--box-threshold", "0").stdout)
+    for k in ("cs_mpjpe_mm", "r_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm", "root_abs_x_mm", "root_abs_y_mm",
+              "root_abs_z_mm", "auc_0_50mm", "count", "det_recall", "scale_l1_mm"):
+        assert k in res
+    assert 0 <= res["det_recall"] <= 1
