@@ -37,7 +37,10 @@ def cmd_export(a):
     from scalehp_ref.model import ScaleHP
     from scalehp_ref.model_io import export_model
     state = torch.load(a.checkpoint)
-    m = ScaleHP(state["cfg"])
+    cfg = state["cfg"]
+    if a.box_threshold is not None:
+        cfg["box_threshold"] = a.box_threshold
+    m = ScaleHP(cfg)
     m.load_state_dict(state["model"])
     export_model(m, a.out, fp16=a.fp16)
     print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes)")
@@ -111,6 +114,51 @@ def cmd_infer(a):
     print(json.dumps({"hands": m.predict(rgb, K)}, indent=1))
 
 
+def cmd_calibrate(a):
+    import numpy as np
+    import torch
+    from scalehp_ref.data import HandDataset
+    from scalehp_ref.detector import box_cxcywh_to_xyxy, nms
+    from scalehp_ref.metrics import iou_xyxy
+    from scalehp_ref.preprocess import preprocess
+    torch.set_num_threads(a.threads)
+    m = load(a.model)
+    ds = HandDataset(a.data, a.limit)
+    ths = [0.05 * k for k in range(1, 13)]
+    tp, npred, ngt = np.zeros(len(ths)), np.zeros(len(ths)), 0
+    for i in range(len(ds)):
+        s = ds.sample(i)
+        h, w = s["rgb"].shape[:2]
+        x, _ = preprocess(s["rgb"], m.cfg["input"]["long_edge"])
+        with torch.no_grad():
+            det = m.detector(x[None])
+        sc = det["logits"][-1][0].sigmoid().max(-1)[0]
+        bx = box_cxcywh_to_xyxy(det["boxes"][-1][0])
+        ngt += len(s["hands"])
+        for k, t in enumerate(ths):
+            cand = [j for j in range(len(sc)) if float(sc[j]) >= t]
+            keep = [cand[j] for j in nms(bx[cand], sc[cand], m.cfg["nms_iou"])] if cand else []
+            keep = keep[: m.cfg["max_hands"]]
+            boxes = [(bx[j].numpy() * np.array([w, h, w, h]) - 0.5) for j in keep]
+            npred[k] += len(boxes)
+            used = set()
+            for gt in s["hands"]:
+                best, bi = 0.0, -1
+                for j, b in enumerate(boxes):
+                    v = iou_xyxy(gt["box"], b)
+                    if j not in used and v > best:
+                        best, bi = v, j
+                if best >= 0.5:
+                    used.add(bi)
+                    tp[k] += 1
+    rec = tp / max(ngt, 1)
+    prec = tp / np.maximum(npred, 1)
+    f1 = 2 * prec * rec / np.maximum(prec + rec, 1e-9)
+    for k, t in enumerate(ths):
+        print(f"threshold {t:.2f} recall {rec[k]:.3f} precision {prec[k]:.3f} f1 {f1[k]:.3f}")
+    print(f"best_f1_threshold {ths[int(np.argmax(f1))]:.2f}")
+
+
 def cmd_golden(a):
     from scalehp_ref.golden import write_golden
     write_golden(a.out, a.config, a.seed, a.image, a.K, a.model)
@@ -149,6 +197,7 @@ def main(argv=None):
     e.add_argument("--checkpoint", required=True)
     e.add_argument("--out", required=True)
     e.add_argument("--fp16", action="store_true")
+    e.add_argument("--box-threshold", type=float, default=None, help="override the score threshold")
     e.set_defaults(fn=cmd_export)
     v = sub.add_parser("eval", help="metrics on a dataset")
     v.add_argument("--model", required=True)
@@ -158,6 +207,12 @@ def main(argv=None):
     v.add_argument("--box-threshold", type=float, default=None)
     v.add_argument("--threads", type=int, default=1)
     v.set_defaults(fn=cmd_eval)
+    c = sub.add_parser("calibrate", help="detection recall/precision over score thresholds")
+    c.add_argument("--model", required=True)
+    c.add_argument("--data", required=True)
+    c.add_argument("--limit", type=int, default=200)
+    c.add_argument("--threads", type=int, default=1)
+    c.set_defaults(fn=cmd_calibrate)
     i = sub.add_parser("infer", help="hands of one image as JSON")
     i.add_argument("--model", required=True)
     i.add_argument("--image", required=True)

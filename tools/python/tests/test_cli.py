@@ -71,3 +71,6 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
               "root_abs_z_mm", "auc_0_50mm", "count", "det_recall", "scale_l1_mm"):
         assert k in res
     assert 0 <= res["det_recall"] <= 1
+    cal = run("calibrate", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
+              "--limit", "3").stdout
+    assert "best_f1_threshold" in cal and cal.count("threshold 0.") == 12
