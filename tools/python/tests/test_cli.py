@@ -73,4 +73,4 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
     assert 0 <= res["det_recall"] <= 1
     cal = run("calibrate", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
               "--limit", "3").stdout
-    assert "best_f1_threshold" in cal and cal.count("threshold 0.") == 12
+    assert "best_f1_threshold" in cal and sum(ln.startswith("threshold ") for ln in cal.splitlines()) == 12
