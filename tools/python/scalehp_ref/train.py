@@ -10,7 +10,8 @@ import numpy as np
 import torch
 
 from .data import HandDataset, prepare_sample
-from .losses import detection_loss, hand_loss, hungarian_match
+from .detector import box_cxcywh_to_xyxy, box_iou
+from .losses import detection_loss, hand_loss
 from .preprocess import MEAN, STD
 
 
@@ -135,10 +136,21 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
     return hist
 
 
+def best_iou_queries(boxes, gt, min_iou):
+    """For every ground-truth box the query whose final box overlaps it most (IoU >= min_iou)."""
+    if gt.shape[0] == 0:
+        return [], []
+    iou = box_iou(box_cxcywh_to_xyxy(boxes), box_cxcywh_to_xyxy(gt))[0]  # [Q, G]
+    best, q = iou.max(0)
+    keep = [g for g in range(gt.shape[0]) if float(best[g]) >= min_iou]
+    return [int(q[g]) for g in keep], keep
+
+
 @torch.no_grad()
-def build_hand_cache(model, data, bs=8, limit=None):
-    """Runs the frozen detector once per image; matches its last-layer queries to the ground
-    truth (Hungarian) and keeps, per hand, the instance state, its box and the targets."""
+def build_hand_cache(model, data, bs=8, limit=None, min_iou=0.1):
+    """Runs the frozen detector once per image; gives every ground-truth hand the query whose
+    box overlaps it most (as the kept detection would at inference) and keeps the instance
+    state, its box and the targets. Hands no query overlaps by min_iou are skipped."""
     det = model.detector
     det.eval()
     mem, inst = [], []
@@ -152,8 +164,8 @@ def build_hand_cache(model, data, bs=8, limit=None):
             gtb = data.gt_boxes(g)
             for b, i in enumerate(g):
                 mem.append((out["memory"][b].half(), out["shapes"]))
-                qi, gi = hungarian_match(out["logits"][-1][b], out["boxes"][-1][b], gtb[b])
-                for q, gidx in zip(qi.tolist(), gi.tolist()):
+                qi, gi = best_iou_queries(out["boxes"][-1][b], gtb[b], min_iou)
+                for q, gidx in zip(qi, gi):
                     t = data.items[i]["targets"][gidx]
                     inst.append({"mem": len(mem) - 1, "q": out["hs"][-1][b, q].clone(),
                                  "ref": out["boxes"][-1][b, q].clone(), "uv_n": t["uv_n"],

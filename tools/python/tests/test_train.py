@@ -53,8 +53,8 @@ def test_few_steps_reduce_detection_and_hand_losses(tmp_path):
     assert after < 0.7 * before, (before, after)
 
     mem, inst = T.build_hand_cache(model, data)
-    assert len(inst) == 8
-    b = T.hand_batch(mem, inst, list(range(8)))
+    assert 0 < len(inst) <= 8
+    b = T.hand_batch(mem, inst, list(range(len(inst))))
     l3 = T.loss_3d_from(cfg)
 
     def h_loss():
