@@ -34,6 +34,7 @@ THUMB_RADII = (0.42, 0.34, 0.30, 0.27)     # wrist->CMC, metacarpal, proximal, d
 KNUCKLE_RADIUS = 0.26
 WRIST_RADIUS = 0.42
 PALM_HALF_THICKNESS = 0.34
+THENAR_HALF_THICKNESS = 0.3
 ARM_RADIUS = 0.66
 
 
@@ -72,14 +73,19 @@ class PlacedHand:
 
 
 def place_hand(rng, h, K, width, height, anchor=None):
-    """Rotation and translation for hand h; anchor=(u, v, z) of an earlier hand to overlap."""
+    """Rotation and translation for hand h.
+
+    anchor = (u, v, z, size in px) of an earlier hand to overlap: the new hand is centred near
+    it, in front of or behind it (not at the same depth, where the two would interpenetrate).
+    """
     R = handmod.random_rotation(rng)
     lo, hi = camera.depth_range(K, width, height, h.scale)
     if anchor is not None:
         u0, v0, z0, size = anchor
         u = u0 + rng.normal(0.0, 0.4 * size)
         v = v0 + rng.normal(0.0, 0.4 * size)
-        z = float(np.clip(z0 * rng.uniform(0.75, 1.35), lo, hi))
+        f = rng.uniform(0.6, 0.85) if rng.random() < 0.5 else rng.uniform(1.2, 1.6)
+        z = float(np.clip(z0 * f, lo, hi))
     else:
         if rng.random() < TRUNCATED_PROB:
             u, v = rng.uniform(-0.05, 1.05) * width, rng.uniform(-0.05, 1.05) * height
@@ -107,19 +113,17 @@ def _skin_capsule(r, ph, a, b, rad, skin, part="hand", nail=False):
 
 def draw_hand(r, ph, rng, skin, arm=True):
     """Primitives of one hand: phalanges, thumb, palm, knuckles, wrist and maybe a forearm."""
-    J, s = ph.xyz, ph.s
+    J, s, rad = ph.xyz, ph.s, ph.radius
+    seg = []   # (start, end, radius, nail)
     for name, j in FINGER_BASE.items():
-        rad = ph.radius
-        _skin_capsule(r, ph, J[j], J[j + 1], rad[j + 1], skin)
-        _skin_capsule(r, ph, J[j + 1], J[j + 2], rad[j + 2], skin)
-        _skin_capsule(r, ph, J[j + 2], ph.tip_centre(j + 3), rad[j + 3], skin, nail=True)
-    rad = ph.radius
-    _skin_capsule(r, ph, J[0] + 0.25 * (J[1] - J[0]), J[1], rad[1], skin)
-    _skin_capsule(r, ph, J[1], J[2], rad[2], skin)
-    _skin_capsule(r, ph, J[2], J[3], rad[3], skin)
-    _skin_capsule(r, ph, J[3], ph.tip_centre(4), rad[4], skin, nail=True)
-    for a, b in ((5, 9), (9, 13), (13, 17)):
-        _skin_capsule(r, ph, J[a], J[b], KNUCKLE_RADIUS * s, skin)
+        seg += [(J[j], J[j + 1], rad[j + 1], False), (J[j + 1], J[j + 2], rad[j + 2], False),
+                (J[j + 2], ph.tip_centre(j + 3), rad[j + 3], True)]
+    seg += [(J[0] + 0.25 * (J[1] - J[0]), J[1], rad[1], False), (J[1], J[2], rad[2], False),
+            (J[2], J[3], rad[3], False), (J[3], ph.tip_centre(4), rad[4], True)]
+    seg += [(J[a], J[b], KNUCKLE_RADIUS * s, False) for a, b in ((5, 9), (9, 13), (13, 17))]
+    r.capsules([q[0] for q in seg], [q[1] for q in seg], [q[2] for q in seg], skin[0],
+               owner=ph.index, part="hand", shine=skin[3], palm_normal=ph.palm_normal,
+               palm_albedo=skin[1], nail=skin[2], nail_mask=[q[3] for q in seg])
     # Palm: an ellipsoid from the wrist to the knuckles, as wide as the knuckle row.
     knuckles = J[[5, 9, 13, 17]].mean(axis=0)
     along = knuckles - J[0]
@@ -134,8 +138,23 @@ def draw_hand(r, ph, rng, skin, arm=True):
                      normal * PALM_HALF_THICKNESS * s])
     r.ellipsoid(J[0] + 0.52 * along, axes, skin[0], owner=ph.index, part="hand", shine=skin[3],
                 palm_normal=ph.palm_normal, palm_albedo=skin[1])
+    # Thenar eminence: the muscle between the thumb's metacarpal and the palm.
+    palm_c = J[0] + 0.52 * along
+    c = 0.2 * J[0] + 0.35 * J[1] + 0.2 * J[2] + 0.25 * palm_c
+    a1 = 0.5 * (J[2] - J[0]) * 0.85
+    a2 = palm_c - c
+    a2 = a2 - a1 * (a2 @ a1) / (a1 @ a1)
+    a2 = a2 / max(np.linalg.norm(a2), 1e-12) * 0.45 * s
+    a3 = np.cross(a1, a2)
+    a3 = a3 / np.linalg.norm(a3) * THENAR_HALF_THICKNESS * s
+    r.ellipsoid(c, np.stack([a1, a2, a3]), skin[0], owner=ph.index, part="hand", shine=skin[3],
+                palm_normal=ph.palm_normal, palm_albedo=skin[1])
     radial = across / np.linalg.norm(across)
-    _skin_capsule(r, ph, J[0] - 0.5 * s * radial, J[0] + 0.5 * s * radial, WRIST_RADIUS * s, skin)
+    # Wrist: a flattened ellipsoid across the joint, wider than thick.
+    wrist_axes = np.stack([radial * 0.75 * s, along / np.linalg.norm(along) * 0.45 * s,
+                           normal * WRIST_RADIUS * s])
+    r.ellipsoid(J[0], wrist_axes, skin[0], owner=ph.index, part="hand", shine=skin[3],
+                palm_normal=ph.palm_normal, palm_albedo=skin[1])
     if rng.random() < ARM_PROB and arm:
         _draw_arm(r, ph, rng, skin, along / np.linalg.norm(along), radial)
 
@@ -174,7 +193,7 @@ def _random_object(r, rng, K, w, h, centre=None, size=None):
     if centre is None:
         z = float(np.exp(rng.uniform(np.log(0.2), np.log(2.5))))
         centre = camera.backproject(rng.uniform(-0.1, 1.1) * w, rng.uniform(-0.1, 1.1) * h, z, K)
-        size = rng.uniform(0.05, 0.4) * min(w, h) * z / K[0, 0]
+        size = float(np.exp(rng.uniform(np.log(0.03), np.log(0.3)))) * min(w, h) * z / K[0, 0]
     col = appearance.clutter_colour(rng)
     kind = rng.integers(0, 4)
     shine = float(rng.uniform(0.0, 0.6))
@@ -295,8 +314,10 @@ def make_sample(rng, width, height, K, n_hands):
     bg = bg * tint[None, None, :]
     fg = r.shade(*light)
     # Fine skin and surface texture: multiplicative low-amplitude noise.
-    fg *= 1.0 + np.float32(rng.uniform(0.0, 0.06)) * rng.standard_normal(fg.shape[:2], dtype=np.float32)[..., None]
-    bg = appearance.cast_shadow(rng, bg, r.pid >= 0, light[0])
-    img = appearance.composite(bg, fg, r.pid >= 0)
+    cov = r.pid >= 0
+    amp = np.float32(rng.uniform(0.0, 0.06))
+    fg[cov] *= 1.0 + amp * rng.standard_normal(int(cov.sum()), dtype=np.float32)[:, None]
+    bg = appearance.cast_shadow(rng, bg, cov, light[0])
+    img = appearance.composite(bg, fg, cov)
     img = appearance.camera_effects(rng, img)
     return img, annotate(r, placed, width, height), bg, r

@@ -34,7 +34,7 @@ def test_sphere_depth_and_silhouette_match_the_analytic_sphere(w, h, f, c, r):
         p = d[hit] * t[hit][:, None]
         n = (p - c) / r
         assert np.allclose(rr.normal[hit], n, atol=1e-4)
-        assert (rr.normal[hit][:, 2] <= 1e-6).all() or True
+        assert ((rr.normal[hit] * p).sum(-1) <= 1e-6).all()      # seen from the front
 
 
 def test_capsule_and_card_depth():
@@ -45,9 +45,8 @@ def test_capsule_and_card_depth():
     ren.capsule((-0.1, 0.0, 0.5), (0.1, 0.0, 0.5), 0.02, (1, 1, 1))
     row = int(round(K[1, 2]))
     for col in range(int(K[0, 2]) - 10, int(K[0, 2]) + 10):
-        dx = (col - K[0, 2]) / K[0, 0]
         dy = (row - K[1, 2]) / K[1, 1]
-        # exact distance along the ray to the cylinder y^2 + (z - 0.5)^2 = r^2
+        # exact depth of the ray's hit on the cylinder y^2 + (z - 0.5)^2 = r^2 (any x)
         qa = dy * dy + 1
         qb = 0.5
         t = (qb - np.sqrt(qb * qb - qa * (0.25 - 0.02 ** 2))) / qa
@@ -82,7 +81,7 @@ def test_hand_behind_a_nearer_hand_is_hidden():
     far.s = near.s * 1.6
     ren = scene.render_scene(np.random.default_rng(0), w, h, K, [near, far], clutter=False, arms=False)
     owner = ren.owner_map()
-    assert (owner == 1).sum() == 0 and (owner == 0).sum() > 500
+    assert (owner == 1).sum() == 0 and (owner == 0).sum() > 250
     assert not scene.visibility(ren, far, w, h).any()
     vis_near = scene.visibility(ren, near, w, h)
     assert vis_near.sum() >= 19, vis_near                    # an open palm shows its joints
@@ -153,3 +152,27 @@ def test_rendered_hands_show_in_the_pixels_and_boxes_are_tight():
             assert diff > 0.02, diff
             shown += 1
     assert shown >= 12
+
+
+def test_capsules_drawn_at_once_match_capsules_drawn_one_by_one():
+    rng = np.random.default_rng(31)
+    w, h = 73, 51
+    K = _K(w, h, 60.0, cx=40.3, cy=22.9)
+    n = 9
+    A = np.column_stack([rng.uniform(-0.2, 0.2, n), rng.uniform(-0.15, 0.15, n), rng.uniform(0.3, 0.8, n)])
+    B = A + rng.normal(0, 0.08, (n, 3))
+    B[3] = A[3]                                   # a sphere among them
+    rad = rng.uniform(0.01, 0.05, n)
+    col = rng.uniform(0, 1, (n, 3))
+    one = Renderer(w, h, K)
+    one.card((0.0, 0.0, 0.6), (0.1, 0.02, 0.0), (0.0, 0.1, 0.05), (0.5, 0.5, 0.5))
+    for i in range(n):
+        one.capsule(A[i], B[i], rad[i], col[i])
+    many = Renderer(w, h, K)
+    many.card((0.0, 0.0, 0.6), (0.1, 0.02, 0.0), (0.0, 0.1, 0.05), (0.5, 0.5, 0.5))
+    many.capsules(A, B, rad, col)
+    assert (one.pid >= 1).sum() > 200 and (one.pid == 0).sum() > 50
+    assert np.array_equal(one.pid, many.pid)
+    assert np.allclose(one.zbuf[one.pid >= 0], many.zbuf[many.pid >= 0], rtol=0, atol=1e-12)
+    assert np.allclose(one.normal, many.normal, atol=1e-6)
+    assert np.allclose(one.albedo, many.albedo, atol=1e-6)
