@@ -1,0 +1,77 @@
+"""`scalehp infer` (CPU backend) against the PyTorch reference end to end, for every
+scale-token variant of SPEC section 5 and for images of other sizes and aspects: tiny
+random-weight models written to a temporary directory, the same image, the same K."""
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+sys.path.insert(0, os.path.join(ROOT, "tools", "python"))
+
+from scalehp_ref.config import SCALE_TOKEN_VARIANTS, get_config  # noqa: E402
+from scalehp_ref.model import ScaleHP  # noqa: E402
+from scalehp_ref.model_io import export_model, load_model  # noqa: E402
+from scalehp_ref.preprocess import load_rgb  # noqa: E402
+
+CLI = os.environ.get("SCALEHP_CLI", os.path.join(ROOT, "build", "scalehp"))
+
+
+def random_model(path, variant, seed):
+    torch.manual_seed(seed)
+    cfg = get_config("tiny")
+    cfg["hand"]["scale_token"] = variant
+    cfg["box_threshold"] = 0.0  # random weights: keep hands so that the hand decoder runs
+    cfg["max_hands"] = 3
+    model = ScaleHP(cfg).eval()
+    with torch.no_grad():
+        for _, p in model.named_parameters():
+            if p.dim() >= 1 and float(p.abs().max()) == 0.0:
+                p.copy_(torch.randn_like(p) * 0.05)
+    export_model(model, path)
+    return load_model(path)
+
+
+def image(path, w, h, seed):
+    rng = np.random.default_rng(seed)
+    base = rng.random((h // 8 + 1, w // 8 + 1, 3))
+    rgb = (cv2.resize(base, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1) * 255).astype(np.uint8)
+    cv2.imwrite(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    return load_rgb(path)
+
+
+def compare(tmp_path, variant, w, h, seed):
+    mpath, ipath = str(tmp_path / "m.safetensors"), str(tmp_path / "i.png")
+    model = random_model(mpath, variant, seed)
+    rgb = image(ipath, w, h, seed)
+    fx, fy, cx, cy = 1.1 * w, 1.1 * w, w / 2 - 0.5, h / 2 - 0.5
+    ref = model.predict(rgb, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+    out = subprocess.run([CLI, "infer", ipath, "--model", mpath, "--K", f"{fx},{fy},{cx},{cy}",
+                          "--backend", "cpu", "--json"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)["hands"]
+    assert len(got) == len(ref) == 3
+    for g, r in zip(got, ref):
+        assert g["degenerate"] == r["degenerate"]
+        assert abs(g["score"] - r["score"]) < 1e-5
+        assert abs(g["scale"] - r["scale"]) < 1e-6
+        np.testing.assert_allclose(g["box"], r["box"], atol=1e-3)
+        np.testing.assert_allclose(g["joints_2d"], r["joints_2d"], atol=1e-3)
+        np.testing.assert_allclose(g["joints_rel"], r["joints_rel"], atol=1e-5)
+        if not r["degenerate"]:  # 0.01 mm
+            np.testing.assert_allclose(g["joints_cam"], r["joints_cam"], atol=1e-5)
+
+
+@pytest.mark.parametrize("variant", SCALE_TOKEN_VARIANTS)
+def test_every_scale_token_variant_matches_the_reference(tmp_path, variant):
+    compare(tmp_path, variant, 118, 75, seed=11)
+
+
+@pytest.mark.parametrize("w,h", [(53, 140), (200, 31)])
+def test_other_sizes_and_aspects_match_the_reference(tmp_path, w, h):
+    compare(tmp_path, "bidirectional", w, h, seed=12)
