@@ -6,6 +6,7 @@
 #include <array>
 #include <cstdio>
 #include <nlohmann/json.hpp>
+#include <sched.h>
 #include <thread>
 
 #include "error.h"
@@ -14,6 +15,14 @@
 
 namespace scalehp::cli {
 namespace {
+
+// CPUs this process may run on (taskset/cgroups), the thread count the
+// reference gets so that both use the same cores.
+unsigned usable_cpus() {
+  cpu_set_t set;
+  if (sched_getaffinity(0, sizeof set, &set) == 0) return std::max(1, CPU_COUNT(&set));
+  return std::max(1u, std::thread::hardware_concurrency());
+}
 
 const char kHelp[] =
     "usage: scalehp bench --image IMG [--model FILE] [--K fx,fy,cx,cy] [--reps N]\n"
@@ -64,6 +73,7 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
   if (e->on_vulkan()) {
     r.extra["device"] = e->context()->info().name;
     r.extra["weights_bytes"] = e->device_weight_bytes();
+    r.extra["model_weight_bytes"] = model->weight_bytes();
     r.extra["activation_bytes"] = e->device_activation_bytes();
     r.extra["largest_stage_activation_bytes"] = e->largest_stage_activation_bytes();
   }
@@ -76,7 +86,7 @@ Result bench_torch(const std::string& model, const std::string& image, const Int
   std::snprintf(k, sizeof k, "%.17g,%.17g,%.17g,%.17g", K.fx, K.fy, K.cx, K.cy);
   std::string cmd = "/usr/bin/python3 '" + std::string(SCALEHP_SOURCE_DIR) + "/tools/python/ref_timing.py' --model '" +
                     model + "' --image '" + image + "' --K " + k + " --reps " + std::to_string(reps) +
-                    " --threads " + std::to_string(std::max(1u, std::thread::hardware_concurrency()));
+                    " --threads " + std::to_string(usable_cpus());
   if (box_threshold >= 0) cmd += " --box-threshold " + std::to_string(box_threshold);
   std::FILE* p = popen(cmd.c_str(), "r");
   if (!p) throw Error("cannot run the PyTorch reference: " + cmd);
@@ -133,15 +143,15 @@ int bench_model(const std::vector<std::string>& args) {
   j["image"] = a.get("--image");
   j["size"] = {img.width, img.height};
   j["reps"] = reps;
-  j["threads"] = std::max(1u, std::thread::hardware_concurrency());
+  j["threads"] = usable_cpus();
   for (const Result& r : results) j[r.name] = {{"first_ms", r.first}, {"median_ms", r.med}, {"hands", r.hands},
                                               {"info", r.extra}};
   if (a.on("--json")) {
     std::printf("%s\n", j.dump(1).c_str());
     return 0;
   }
-  std::printf("%s (%dx%d), median of %d runs after a first (cold) run, ms; %u CPU threads\n", a.get("--image").c_str(),
-              img.width, img.height, reps, std::max(1u, std::thread::hardware_concurrency()));
+  std::printf("%s (%dx%d), median of %d runs after a first (cold) run, ms; %u usable CPUs (the reference runs that "
+              "many threads)\n", a.get("--image").c_str(), img.width, img.height, reps, usable_cpus());
   std::printf("%-16s", "stage");
   for (const Result& r : results) std::printf(" %12s", r.name.c_str());
   std::printf("\n");
@@ -174,11 +184,13 @@ int bench_model(const std::vector<std::string>& args) {
     std::printf("\n");
     if (r.extra.contains("weights_bytes")) {
       const double W = r.extra["weights_bytes"].get<double>(), A = r.extra["activation_bytes"].get<double>();
+      const double M = r.extra["model_weight_bytes"].get<double>();
       const double big = r.extra["largest_stage_activation_bytes"].get<double>();
-      std::printf("  device memory: weights %.2f MiB + activation arenas %.2f MiB = %.2f MiB; bound weights + "
-                  "1.5 x largest stage (%.2f MiB) = %.2f MiB: %s\n",
-                  W / 1048576, A / 1048576, (W + A) / 1048576, big / 1048576, (W + 1.5 * big) / 1048576,
-                  W + A <= W + 1.5 * big ? "within" : "ABOVE");
+      std::printf("  device memory: weight arenas %.2f MiB (the model's weights are %.2f MiB; the rest is packed\n"
+                  "  copies and per-graph constants) + activation arenas %.2f MiB = %.2f MiB; bound: weights + 1.5 x\n"
+                  "  the largest stage's activations (%.2f MiB) = %.2f MiB: %s\n",
+                  W / 1048576, M / 1048576, A / 1048576, (W + A) / 1048576, big / 1048576, (M + 1.5 * big) / 1048576,
+                  W + A <= M + 1.5 * big ? "within" : "ABOVE");
     }
   }
   return 0;
