@@ -123,6 +123,10 @@ void Engine::prepare(int h, int w) {
 }
 
 Engine::Stage& Engine::hand_stage(int K) {
+  // One graph per hand count K; each holds its own copy of the hand-decoder
+  // weights on the device, so only a few counts are kept (the smallest goes first).
+  constexpr size_t kKeptHandGraphs = 3;
+  if (!hands_.count(K) && hands_.size() >= kKeptHandGraphs) hands_.erase(hands_.begin());
   std::unique_ptr<Stage>& slot = hands_[K];
   if (!slot) stage(slot, build_hand_decoder_graph(*model_, levels_, K));
   return *slot;
