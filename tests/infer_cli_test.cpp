@@ -13,6 +13,7 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <opencv2/videoio.hpp>
 #include <random>
 #include <sstream>
 
@@ -137,6 +138,21 @@ TEST_F(InferCli, DirectoriesAreReadInOrderWithOneResultPerImage) {
   ASSERT_EQ(j["images"].size(), 2u);
   EXPECT_NE(j["images"][0]["image"].get<std::string>().find("a.png"), std::string::npos);
   EXPECT_EQ(j["images"][0]["hands"], j["images"][1]["hands"]);
+}
+
+TEST_F(InferCli, VideoFilesGiveOneResultPerFrame) {
+  const cv::Mat frame = cv::imread(kImage);
+  cv::VideoWriter w(path("clip.avi"), cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10, frame.size());
+  ASSERT_TRUE(w.isOpened());
+  for (int i = 0; i < 3; ++i) w.write(frame);
+  w.release();
+  const CliRun r = infer(path("clip.avi"), "--out '" + path("frames") + "'");
+  ASSERT_EQ(r.rc, 0) << r.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  ASSERT_EQ(j["images"].size(), 3u);
+  EXPECT_NE(j["images"][2]["image"].get<std::string>().find("clip.avi#2"), std::string::npos);
+  EXPECT_TRUE(fs::exists(path("frames/clip_000002_overlay.png")));
+  for (const auto& im : j["images"]) EXPECT_EQ(im["hands"].size(), 3u);
 }
 
 TEST_F(InferCli, MissingEmptyCorruptAndTruncatedImagesAreRefused) {
