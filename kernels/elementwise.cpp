@@ -4,6 +4,7 @@
 #include <Eigen/Core>
 #include <cmath>
 
+#include "bench_shapes.h"
 #include "error.h"
 #include "op.h"
 #include "vk_context.h"
@@ -134,8 +135,10 @@ OpDef binary(const char* name, Code code, const char* summary) {
   };
   d.cpu = [code](CpuArgs& a) { reference(a, code); };
   d.vulkan = [code](VulkanArgs& a) { record(a, code); };
-  d.bench = {{"1280px encoder tokens x d", {{20000, 256}, {20000, 256}}, {}},
-             {"43 tokens x K=4 hands x d", {{172, 256}, {172, 256}}, {}}};
+  using namespace bench;  // kernels/bench_shapes.h
+  d.bench = {{"1280px encoder tokens x d", {{kTokens1280, kDim}, {kTokens1280, kDim}}, {}},
+             {"1280px tokens x d + bias", {{kTokens1280, kDim}, {kDim}}, {}},
+             {"43 tokens x K=4 hands x d", {{kHandTokens, kDim}, {kHandTokens, kDim}}, {}}};
   return d;
 }
 

@@ -2,6 +2,7 @@
 // y = LayerNorm(x + residual) · gamma + beta (the post-norm "add & norm").
 #include <Eigen/Core>
 
+#include "bench_shapes.h"
 #include "error.h"
 #include "op.h"
 #include "rowwise.h"
@@ -82,8 +83,10 @@ OpDef make_layernorm() {
   d.infer = infer;
   d.cpu = reference;
   d.vulkan = record;
-  for (int64_t m : {20000, 1000, 900, 172})
-    d.bench.push_back({std::to_string(m) + " tokens +res", {{m, 256}, {256}, {256}, {m, 256}}, {}});
+  using namespace bench;  // kernels/bench_shapes.h
+  for (int64_t m : {kTokens1280, kTokensSmall, kQueries, kHandTokens})
+    d.bench.push_back(
+        {std::to_string(m) + " tokens +res", {{m, kDim}, {kDim}, {kDim}, {m, kDim}}, {}, {"gamma", "beta"}});
   return d;
 }
 

@@ -4,6 +4,7 @@
 #include <Eigen/Core>
 #include <cmath>
 
+#include "bench_shapes.h"
 #include "error.h"
 #include "op.h"
 #include "parallel.h"
@@ -136,14 +137,13 @@ OpDef make_linear() {
   d.vulkan = record;
   d.pack = pack;
   d.flops = [](const std::vector<Shape>& in, const Attrs&) { return 2.0 * in[0][0] * in[0][1] * in[1][0]; };
-  // d = 256, FFN 2048. Encoder tokens of a 1280x960 image (strides 8..64:
-  // 19200+4800+1200+300) and of a 640x480 one (small model), 900 queries,
-  // 43 hand tokens x K = 4 hands.
-  for (int64_t m : {25500, 6375, 900, 172}) {
+  using namespace bench;  // kernels/bench_shapes.h
+  for (int64_t m : {kTokens1280, kTokensSmall, kQueries, kHandTokens}) {
     const std::string tag = std::to_string(m) + " tokens";
-    d.bench.push_back({tag + " d->d", {{m, 256}, {256, 256}, {256}}, {}, {"w", "b"}});
-    d.bench.push_back({tag + " d->ffn relu", {{m, 256}, {2048, 256}, {2048}}, {{"act", "relu"}}, {"w", "b"}});
-    d.bench.push_back({tag + " ffn->d +res", {{m, 2048}, {256, 2048}, {256}, {m, 256}}, {}, {"w", "b"}});
+    d.bench.push_back({tag + " d->d", {{m, kDim}, {kDim, kDim}, {kDim}}, {}, {"w", "b"}});
+    d.bench.push_back(
+        {tag + " d->ffn relu", {{m, kDim}, {kFfn, kDim}, {kFfn}}, {{"act", "relu"}}, {"w", "b"}});
+    d.bench.push_back({tag + " ffn->d +res", {{m, kFfn}, {kDim, kFfn}, {kDim}, {m, kDim}}, {}, {"w", "b"}});
   }
   return d;
 }

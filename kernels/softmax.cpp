@@ -3,6 +3,7 @@
 #include <Eigen/Core>
 #include <cmath>
 
+#include "bench_shapes.h"
 #include "error.h"
 #include "op.h"
 #include "rowwise.h"
@@ -76,9 +77,10 @@ OpDef make_softmax() {
   d.cpu = reference;
   d.vulkan = record;
   // Attention-shaped rows: 8 heads x queries x keys.
-  d.bench = {{"8 heads x 900 x 900 (decoder self-attn)", {{7200, 900}}, {}},
-             {"8 heads x 172 x 43 (hand tokens)", {{1376, 43}}, {}},
-             {"8 heads x 1000 x 1000 +mask", {{8000, 1000}, {1000}}, {}}};
+  using namespace bench;  // kernels/bench_shapes.h
+  d.bench = {{"8 heads x 900 x 900 (decoder self-attn)", {{kHeads * kQueries, kQueries}}, {}},
+             {"8 heads x 43 x 43 x K=4 (hand self-attn)", {{kHeads * kHandTokens, 43}}, {}},
+             {"8 heads x 1000 x 1000 +mask", {{kHeads * 1000, 1000}, {1000}}, {}}};
   return d;
 }
 
