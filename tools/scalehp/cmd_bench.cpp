@@ -186,6 +186,7 @@ void bench_gemm(Context& ctx, const Options& o) {
 // Median wall time of one submit of a chain of n tiny dispatches.
 struct Chain {
   double wall_ms, gpu_ms;
+  uint64_t peak_bytes, total_bytes;  // activation arena vs the sum of intermediates
 };
 Chain time_chain(Context& ctx, const Options& o, int n) {
   Graph g;
@@ -210,7 +211,7 @@ Chain time_chain(Context& ctx, const Options& o, int n) {
     gpu.push_back(vk.sequence().gpu_ms());
     return ms;
   });
-  return {median(wall), median(gpu)};
+  return {median(wall), median(gpu), vk.peak_activation_bytes(), vk.total_activation_bytes()};
 }
 
 // The cost of a dispatch in a recorded command buffer: a 200-dispatch chain
@@ -226,6 +227,8 @@ void bench_overhead(Context& ctx, const Options& o) {
               many.gpu_ms, one.wall_ms);
   std::printf("per dispatch: %.1f us ((%d-dispatch - 1-dispatch) / %d), %.1f us GPU span / %d\n",
               1e3 * (many.wall_ms - one.wall_ms) / (n - 1), n, n - 1, 1e3 * many.gpu_ms / n, n);
+  std::printf("activation arena: peak %llu bytes for %llu bytes of intermediates (lifetime reuse)\n",
+              (unsigned long long)many.peak_bytes, (unsigned long long)many.total_bytes);
 }
 
 int run_bench(const std::vector<std::string>& args) {
