@@ -288,3 +288,30 @@ TEST(Backends, StagingPathMatchesZeroCopy) {
   EXPECT_LE(scalehp::test::max_rel_error(vk.read("y"), cpu.read("y")), 1e-5);
   EXPECT_TRUE(ctx.validation_messages().empty());
 }
+
+// Memory reuse creates write-after-read hazards without any data dependency:
+// c may take a's bytes once a is dead, but b still reads a in the same
+// barrier-free stretch, so the scheduler must put a barrier before c.
+TEST(Scheduler, BarrierBeforeReusingBytesAnEarlierNodeReads) {
+  Graph g;
+  TensorId x = g.input("x", {43, 8});
+  TensorId a = g.add1("relu", {x}, {}, "a");
+  TensorId b = g.add1("exp", {a}, {}, "b");
+  TensorId c = g.add1("sigmoid", {x}, {}, "c");
+  g.keep(b);
+  g.keep(c);
+  std::mt19937 rng(17);
+  HostTensor xv = scalehp::test::random_tensor({43, 8}, rng);
+  VulkanBackend reuse(context(), g), keep_all(context(), g, {true, false});
+  CpuBackend cpu(g);
+  for (Backend* be : {(Backend*)&reuse, (Backend*)&keep_all, (Backend*)&cpu}) {
+    be->set_input("x", xv);
+    be->run();
+  }
+  ASSERT_TRUE(reuse.range(c).overlaps(reuse.range(a)));
+  EXPECT_EQ(reuse.sequence().barrier_before(), (std::vector<size_t>{1, 2}));  // RAW before b, WAR before c
+  EXPECT_EQ(keep_all.sequence().barrier_before(), (std::vector<size_t>{1}));  // no reuse: only RAW
+  for (const char* t : {"b", "c"})
+    EXPECT_LE(scalehp::test::max_rel_error(reuse.read(t), cpu.read(t)), 1e-6) << t;
+  EXPECT_THROW(reuse.read("a"), Error);  // overwritten by c
+}
