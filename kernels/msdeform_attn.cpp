@@ -193,7 +193,8 @@ struct MsDeformPush {
 // One invocation per (query, head) covering all D channels. Measured on
 // lavapipe at decoder and encoder shapes: one invocation per (query, head,
 // 4 channels), which makes the corner reads contiguous across lanes, was 2-5x
-// slower, because every lane then repeats the location and weight arithmetic.
+// slower, because every lane then repeats the location and weight arithmetic;
+// reading value as a storage buffer instead of RGBA32F texels was 2x slower.
 Kernel& sampling_kernel(VulkanArgs& a, int64_t D, int mode) {
   if (D % 4 != 0)
     throw InputError("msdeform_attn: the Vulkan kernel needs a head dim D that is a multiple of 4, got " +
