@@ -281,6 +281,9 @@ OpDef make_window_attention() {
     const MapAttrs m = map_attrs(a.attrs);
     const SwinWindows s = swin_windows(m.H, m.W, m.window);
     const int64_t heads = a.attrs.i("heads"), C = a.in[0].dim(1) / 3, D = C / heads;
+    if (m.window > 7)
+      throw InputError("swin_window_attention: the Vulkan kernel supports windows up to 7, got " +
+                       std::to_string(m.window));
     if (D % 4 != 0)
       throw InputError(
           "swin_window_attention: the Vulkan kernel needs a head dim that is a multiple of 4, got " +

@@ -184,6 +184,14 @@ TEST(Swin, BadShapesAreInputErrors) {
   Attrs a = map(7, 7, 3);
   a.set("heads", 3);
   EXPECT_THROW(test::parity("swin_window_attention", Case{{{49, 36}, {168, 3}}, a}, 1e-4), InputError);
+  Attrs big = map(8, 8, 0, 8);  // windows above 7 are refused by the Vulkan kernel
+  big.set("heads", 3);
+  EXPECT_THROW(test::parity("swin_window_attention", Case{{{64, 36}, {225, 3}}, big}, 1e-4), InputError);
+  // Smaller windows work: 4×4 with shift 2.
+  Attrs small = map(9, 6, 2, 4);
+  small.set("heads", 2);
+  EXPECT_TRUE(test::parity("swin_window_attention", Case{{{window_rows(9, 6, 4), 24}, {49, 2}}, small}, 1e-4,
+                           testing::test_seed()));
   EXPECT_THROW(test::parity("swin_window_partition", Case{{{49, 6}}, map(7, 7, 0)}, 0.0),
                InputError);  // C % 4 on Vulkan
 }
