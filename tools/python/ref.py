@@ -46,7 +46,7 @@ def cmd_export(a):
     print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes)")
 
 
-def evaluate(model, data_dir, limit=None, progress=False):
+def evaluate(model, data_dir, limit=None, progress=False, oracle=False):
     import numpy as np
     import torch
     from scalehp_ref.data import HandDataset
@@ -57,7 +57,8 @@ def evaluate(model, data_dir, limit=None, progress=False):
     t0 = time.time()
     for i in range(len(ds)):
         s = ds.sample(i)
-        hands = model.predict(s["rgb"], s["K"])
+        oracle_boxes = [g["box"] for g in s["hands"]] if oracle else None
+        hands = model.predict(s["rgb"], s["K"], oracle_boxes=oracle_boxes) if s["hands"] or not oracle else []
         used = set()
         for gt in s["hands"]:
             n_gt += 1
@@ -67,6 +68,8 @@ def evaluate(model, data_dir, limit=None, progress=False):
                     v = iou_xyxy(gt["box"], h["box"])
                     if v > best:
                         best, bi = v, j
+            if oracle:
+                bi, best = len(used), 1.0  # the hand decoded for this box
             if bi < 0 or best < 0.5:
                 continue
             used.add(bi)
@@ -91,7 +94,7 @@ def cmd_eval(a):
     if a.box_threshold is not None:
         m.cfg["box_threshold"] = a.box_threshold
     try:
-        res = evaluate(m, a.data, a.limit, progress=not a.json)
+        res = evaluate(m, a.data, a.limit, progress=not a.json, oracle=a.oracle_boxes)
     except (ValueError, OSError) as e:
         raise SystemExit(f"error: {e}")
     if a.json:
@@ -205,6 +208,9 @@ def main(argv=None):
     v.add_argument("--json", action="store_true")
     v.add_argument("--limit", type=int, default=None)
     v.add_argument("--box-threshold", type=float, default=None)
+    v.add_argument("--oracle-boxes", action="store_true",
+                   help="decode every ground-truth hand from the query overlapping its box most "
+                        "(isolates the hand decoder; det_recall is then 1 by construction)")
     v.add_argument("--threads", type=int, default=1)
     v.set_defaults(fn=cmd_eval)
     c = sub.add_parser("calibrate", help="detection recall/precision over score thresholds")

@@ -4,7 +4,7 @@ import torch
 import torch.nn as nn
 
 from .config import validate_config
-from .detector import Detector, box_cxcywh_to_xyxy, filter_detections
+from .detector import Detector, box_cxcywh_to_xyxy, box_iou, filter_detections
 from .hand_decoder import HandDecoder
 from .preprocess import preprocess
 from .solver import solve
@@ -45,14 +45,23 @@ class ScaleHP(nn.Module):
         self.hand_decoder.load_state_dict(hand, strict=True)
 
     @torch.no_grad()
-    def predict(self, rgb, K, capture=None):
-        """rgb uint8 [H,W,3]; K 3x3 of the original image -> list of hand dicts (SPEC 1)."""
+    def predict(self, rgb, K, capture=None, oracle_boxes=None):
+        """rgb uint8 [H,W,3]; K 3x3 of the original image -> list of hand dicts (SPEC 1).
+        oracle_boxes (evaluation only): [x0,y0,x1,y1] pixel boxes; instead of filter + NMS,
+        each takes the query whose final box overlaps it most (one hand per box, same order)."""
         h0, w0 = rgb.shape[:2]
         x, (rx, ry) = preprocess(rgb, self.cfg["input"]["long_edge"])
         if capture is not None:
             capture["input"] = x[None]
         det = self.detector(x[None], capture)
-        kept, scores = filter_detections(det, self.cfg)
+        if oracle_boxes is None:
+            kept, scores = filter_detections(det, self.cfg)
+        else:
+            scores = det["logits"][-1][0].sigmoid().max(-1)[0]
+            pb = box_cxcywh_to_xyxy(det["boxes"][-1][0])
+            gb = torch.tensor(np.asarray(oracle_boxes, dtype=np.float32).reshape(-1, 4))
+            gb = (gb + 0.5) / torch.tensor([w0, h0, w0, h0], dtype=torch.float32)
+            kept = [int(box_iou(pb, gb)[0][:, g].argmax()) for g in range(gb.shape[0])]
         if capture is not None:
             capture["kept_indices"] = torch.tensor(kept, dtype=torch.int64)
         if not kept:

@@ -71,6 +71,9 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
               "root_abs_z_mm", "auc_0_50mm", "count", "det_recall", "scale_l1_mm"):
         assert k in res
     assert 0 <= res["det_recall"] <= 1
+    orc = json.loads(run("eval", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
+                         "--json", "--oracle-boxes").stdout)
+    assert orc["det_recall"] == 1.0 and orc["count"] == 6  # one hand per stick image
     cal = run("calibrate", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
               "--limit", "3").stdout
     assert "best_f1_threshold" in cal and sum(ln.startswith("threshold ") for ln in cal.splitlines()) == 12
