@@ -141,6 +141,11 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
   bar.finish();
   const MetricSummary s = acc.summary();
   nlohmann::json j = summary_json(s);
+  // No hand found: the errors are undefined (the reference prints NaN), not 0.
+  if (s.count == 0)
+    for (const char* k : {"cs_mpjpe_mm", "r_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm", "root_abs_x_mm", "root_abs_y_mm",
+                          "root_abs_z_mm", "scale_l1_mm"})
+      j[k] = nullptr;
   // The reference's keys beside the metrics' own.
   j["det_recall"] = n_gt ? double(n_found) / double(n_gt) : 0.0;
   j["j2d_px"] = s.count ? nlohmann::json(e2d_sum / double(s.count)) : nlohmann::json(nullptr);
