@@ -77,14 +77,12 @@ struct Engine::Stage {
 
 Engine::Engine(std::shared_ptr<const Model> model, const EngineOptions& options)
     : model_(std::move(model)), options_(options) {
-  std::string reason = "asked for";
-  const bool vulkan_device =
-      options.backend != "cpu" && (options.backend == "vulkan" || !choose_backend(options.backend, options.device,
-                                                                                   &reason).empty());
-  if (options.backend == "vulkan") choose_backend("vulkan", options.device, &reason);
-  if (vulkan_device) {
+  std::string reason;
+  // "" selects the CPU backend under auto; under vulkan it means the default device.
+  const std::string device = choose_backend(options.backend, options.device, &reason);
+  if (options.backend == "vulkan" || !device.empty()) {
     ContextOptions co;
-    co.device = options.backend == "auto" ? choose_backend("auto", options.device, &reason) : options.device;
+    co.device = device;
     ctx_ = std::make_unique<Context>(co);
     description_ = "vulkan (" + ctx_->info().name + ", " + ctx_->info().driver + "; " + reason + ")";
   } else {
