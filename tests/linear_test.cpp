@@ -19,13 +19,18 @@ TEST(Linear, MatchesReferenceOnAwkwardShapes) {
   }
 }
 
-TEST(Linear, FusedActivationsAndResidual) {
-  for (const char* act : {"relu", "gelu"}) {
-    EXPECT_TRUE(parity("linear", Case{{{43, 256}, {300, 256}, {300}}, {{"act", act}}}, 1e-4));
-    EXPECT_TRUE(parity("linear", Case{{{7, 20}, {9, 20}, {}, {7, 9}}, {{"act", act}}}, 1e-4));
+// Every case twice: w as a graph weight (packed at load time, linear_packed.comp
+// when K % 4 == 0) and w as a runtime input (linear.comp).
+TEST(Linear, FusedActivationsAndResidualPackedAndUnpacked) {
+  for (std::vector<std::string> weights : {std::vector<std::string>{"w", "b"}, std::vector<std::string>{}}) {
+    for (const char* act : {"relu", "gelu"}) {
+      EXPECT_TRUE(parity("linear", Case{{{43, 256}, {300, 256}, {300}}, {{"act", act}}, weights}, 1e-4));
+      EXPECT_TRUE(parity("linear", Case{{{7, 20}, {9, 20}, {}, {7, 9}}, {{"act", act}}, weights}, 1e-4));
+    }
+    EXPECT_TRUE(parity("linear", Case{{{300, 2048}, {256, 2048}, {256}, {300, 256}}, {}, weights}, 1e-4));
+    EXPECT_TRUE(parity("linear", Case{{{1, 8}, {3, 8}}, {}, weights}, 1e-4));  // no bias, no residual
+    EXPECT_TRUE(parity("linear", Case{{{7, 43}, {1, 43}, {1}, {7, 1}}, {{"act", "gelu"}}, weights}, 1e-4));
   }
-  EXPECT_TRUE(parity("linear", Case{{{300, 2048}, {256, 2048}, {256}, {300, 256}}}, 1e-4));
-  EXPECT_TRUE(parity("linear", Case{{{1, 8}, {3, 8}}}, 1e-4));  // no bias, no residual
 }
 
 TEST(Linear, ReferenceHandValues) {
