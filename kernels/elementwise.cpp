@@ -31,6 +31,7 @@ void record(VulkanArgs& a, Code code) {
   const bool binary = code == kAdd || code == kMul;
   const DeviceTensor& x = a.in[0];
   const int64_t n = x.numel();
+  if (n == 0) return;
   // Broadcast: rows of b's length. Otherwise any row length; 16384 keeps the grid small.
   const bool bfull = binary && a.in[1].numel() == n;
   const int64_t cols = binary && !bfull ? a.in[1].numel() : std::min<int64_t>((n + 3) / 4 * 4, 16384);

@@ -17,7 +17,7 @@ using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMa
 std::vector<Shape> infer(const std::vector<Shape>& in, const Attrs& attrs) {
   const OpDef& d = *find_op("layernorm");
   const Shape &x = in[0], &g = in[1], &b = in[2], &r = in[3];
-  if (x.empty()) shape_error(d, 0, x, "[...,C]");
+  if (x.empty() || x.back() == 0) shape_error(d, 0, x, "[...,C] with C > 0");
   const Shape c = {x.back()};
   if (g != c) shape_error(d, 1, g, shape_str(c));
   if (b != c) shape_error(d, 2, b, shape_str(c));

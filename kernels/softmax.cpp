@@ -16,7 +16,7 @@ namespace {
 std::vector<Shape> infer(const std::vector<Shape>& in, const Attrs&) {
   const OpDef& d = *find_op("softmax");
   const Shape &x = in[0], &mask = in[1];
-  if (x.empty()) shape_error(d, 0, x, "[...,N]");
+  if (x.empty() || x.back() == 0) shape_error(d, 0, x, "[...,N] with N > 0");
   if (!mask.empty() && mask != x && mask != Shape{x.back()})
     shape_error(d, 1, mask, shape_str(x) + " or [" + std::to_string(x.back()) + "]");
   return {x};

@@ -315,3 +315,29 @@ TEST(Scheduler, BarrierBeforeReusingBytesAnEarlierNodeReads) {
     EXPECT_LE(scalehp::test::max_rel_error(reuse.read(t), cpu.read(t)), 1e-6) << t;
   EXPECT_THROW(reuse.read("a"), Error);  // overwritten by c
 }
+
+// No hands detected means tensors with a zero dimension: every op of this
+// library accepts them on both backends and writes nothing.
+TEST(Backends, ZeroRowTensorsRunOnBothBackends) {
+  Graph g;
+  std::mt19937 rng(19);
+  TensorId x = g.input("x", {0, 256});
+  TensorId w = g.weight("w", scalehp::test::random_tensor({64, 256}, rng));
+  TensorId g1 = g.weight("g1", scalehp::test::random_tensor({64}, rng));
+  TensorId h = g.add1("linear", {x, w, g1}, {{"act", "gelu"}}, "h");
+  TensorId n = g.add1("layernorm", {h, g1, g1}, {}, "n");
+  TensorId s = g.add1("softmax", {n}, {}, "s");
+  TensorId e = g.add1("add", {g.add1("sigmoid", {s}, {}, "sg"), g1}, {}, "e");
+  g.keep(e);
+  for (bool vulkan : {false, true}) {
+    std::unique_ptr<Backend> b;
+    if (vulkan)
+      b = std::make_unique<VulkanBackend>(context(), g);
+    else
+      b = std::make_unique<CpuBackend>(g);
+    b->set_input("x", HostTensor({0, 256}));
+    b->run();
+    EXPECT_EQ(b->read("e").shape, (Shape{0, 64}));
+  }
+  EXPECT_THROW(scalehp::test::parity("layernorm", {{{3, 0}, {0}, {0}}}, 1e-5), InputError);
+}
