@@ -33,6 +33,7 @@ double median(std::vector<double> v) {
 
 struct Options {
   std::string filter, device, only;  // only: ops | gemm | overhead
+  bool validation = false;
   int max_reps = 10;
   double budget_ms = 400;  // per measurement, after the warm-up run
 };
@@ -234,7 +235,8 @@ void bench_overhead(Context& ctx, const Options& o) {
 int run_bench(const std::vector<std::string>& args) {
   if (args.empty() || args[0] == "--help" || args[0] == "-h") {
     std::printf(
-        "usage: scalehp bench ops [--filter OP] [--only ops|gemm|overhead] [--reps N] [--device D]\n\n"
+        "usage: scalehp bench ops [--filter OP] [--only ops|gemm|overhead] [--reps N] [--device D] "
+        "[--validation]\n\n"
         "Times every registered op at ScaleHP's shapes on Vulkan and on the CPU backend, linear\n"
         "against Eigen's GEMM, and the per-dispatch overhead of a 200-dispatch submit.\n");
     if (args.empty()) throw InputError("missing what to benchmark: scalehp bench ops");
@@ -255,11 +257,14 @@ int run_bench(const std::vector<std::string>& args) {
       o.only = value();
     else if (args[i] == "--device")
       o.device = value();
+    else if (args[i] == "--validation")
+      o.validation = true;
     else
       throw InputError("unexpected argument '" + args[i] + "'");
   }
   ContextOptions co;
   co.device = o.device;
+  if (o.validation) co.validation = 1;
   Context ctx(co);
   std::printf("# scalehp bench ops on %s (%s)\n", ctx.info().name.c_str(), ctx.info().driver.c_str());
   auto t0 = Clock::now();
@@ -269,7 +274,8 @@ int run_bench(const std::vector<std::string>& args) {
     bench_gemm(ctx, o);
   if (o.only.empty() || o.only == "overhead") bench_overhead(ctx, o);
   std::printf("\ntotal %.1f s\n", ms_since(t0) * 1e-3);
-  return 0;
+  for (const std::string& m : ctx.validation_messages()) std::fprintf(stderr, "validation %s\n", m.c_str());
+  return ctx.validation_messages().empty() ? 0 : 1;
 }
 
 }  // namespace

@@ -41,7 +41,8 @@ const char* kUsage =
     "       scalehp op --list\n\n"
     "Runs one op on .npy inputs (float32; int32/int64 where an input is an index or shape) and writes\n"
     "its output. Ops with several outputs take --out NAME=FILE.npy per output. --device picks the\n"
-    "Vulkan device (index or name substring).\n";
+    "Vulkan device (index or name substring); --validation turns the Khronos validation layer on\n"
+    "(as SCALEHP_VALIDATION=1 does) and fails on any message.\n";
 
 int run_op(const std::vector<std::string>& args) {
   if (args.empty()) throw InputError("missing op name (scalehp op --list shows them)");
@@ -55,6 +56,7 @@ int run_op(const std::vector<std::string>& args) {
   }
   const OpDef& def = get_op(args[0]);
   std::string backend = "vulkan", device;
+  bool validation = false;
   std::map<std::string, std::string> ins, outs;
   Attrs attrs;
   for (size_t i = 1; i < args.size(); ++i) {
@@ -67,6 +69,8 @@ int run_op(const std::vector<std::string>& args) {
       backend = value();
     } else if (a == "--device") {
       device = value();
+    } else if (a == "--validation") {
+      validation = true;
     } else if (a == "--in") {
       auto [k, v] = key_value(value(), "--in");
       ins[k] = v;
@@ -124,6 +128,7 @@ int run_op(const std::vector<std::string>& args) {
   } else {
     ContextOptions o;
     o.device = device;
+    if (validation) o.validation = 1;
     ctx = std::make_unique<Context>(o);
     b = std::make_unique<VulkanBackend>(*ctx, g);
   }
