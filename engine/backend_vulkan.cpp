@@ -1,6 +1,7 @@
 #include "backend_vulkan.h"
 
 #include <algorithm>
+#include <cstring>
 
 #include "backend_cpu.h"
 #include "error.h"
@@ -38,9 +39,22 @@ VulkanBackend::VulkanBackend(Context& ctx, const Graph& graph, VulkanOptions opt
     }
   }
   weights_ = std::make_unique<Arena>(ctx, total, "weights");
+  // Unmapped weights (a discrete GPU) go up through one staging arena and one
+  // command buffer of copies; mapped ones are a memcpy in place.
+  std::unique_ptr<Arena> staging;
+  if (!weights_->mapped()) {
+    staging = std::make_unique<Arena>(ctx, total, "weight staging", true);
+    if (!staging->mapped()) throw Error("no host-visible memory for staging the weights");
+  }
+  std::vector<VkBufferCopy> copies;
+  auto put = [&](const BufferRange& r, const HostTensor& v) {
+    if (!staging) return upload(r, v.bytes.data(), v.nbytes());
+    std::memcpy(static_cast<char*>(staging->mapped()) + r.offset, v.bytes.data(), v.nbytes());
+    if (v.nbytes()) copies.push_back({r.offset, r.offset, v.nbytes()});
+  };
   for (auto& [key, p] : packed) {
     BufferRange r = weights_->allocate(p.nbytes(), graph.nodes()[key.first].name + " packed weight");
-    upload(r, p.bytes.data(), p.nbytes());
+    put(r, p);
     packed_[key] = r;
   }
   ranges_.resize(graph.tensors().size());
@@ -48,8 +62,12 @@ VulkanBackend::VulkanBackend(Context& ctx, const Graph& graph, VulkanOptions opt
     const GraphTensor& t = graph.tensors()[i];
     if (t.kind != GraphTensor::Weight) continue;
     ranges_[i] = weights_->allocate(tensor_bytes(t), t.name);
-    upload(ranges_[i], t.value.bytes.data(), t.value.nbytes());
+    put(ranges_[i], t.value);
   }
+  if (staging && !copies.empty())
+    ctx.run_once([&](VkCommandBuffer cb) {
+      vkCmdCopyBuffer(cb, staging->buffer(), weights_->buffer(), uint32_t(copies.size()), copies.data());
+    });
 }
 
 VulkanBackend::~VulkanBackend() = default;
