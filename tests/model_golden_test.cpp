@@ -223,3 +223,41 @@ TEST(GoldenTinyVulkan, EveryStageMatchesTheCpuBackend) {
 
 }  // namespace
 }  // namespace scalehp
+
+namespace scalehp {
+namespace {
+
+// The bundled model (models/scalehp-small.safetensors) on the bundled sample
+// images: Vulkan against the CPU backend, every stage and the final joints.
+// Runs once the bundled model is in the tree.
+TEST(BundledModel, VulkanMatchesCpuOnTheSampleImages) {
+  const std::string models = std::string(SCALEHP_SOURCE_DIR) + "/models/";
+  if (!std::ifstream(models + "scalehp-small.safetensors")) GTEST_SKIP() << "no bundled model yet";
+  std::shared_ptr<Model> model = Model::load(models + "scalehp-small.safetensors");
+  EngineOptions vo;
+  vo.backend = "vulkan";
+  vo.keep_all = true;
+  Engine cpu(model, {"cpu"}), vk(model, vo);
+  for (const char* name : {"one_hand", "two_hands", "three_hands"}) {
+    const std::string base = models + "samples/" + name;
+    if (!std::ifstream(base + ".jpg")) continue;
+    std::ifstream kf(base + "_K.json");
+    const nlohmann::json K = nlohmann::json::parse(kf);
+    const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+    const RgbImage image = load_image(base + ".jpg");
+    const std::vector<HandResult> a = cpu.run(image, intr), b = vk.run(image, intr);
+    for (const std::string& t : cpu.stage_tensor_names()) {
+      const HostTensor x = cpu.tensor(t), y = vk.tensor(t);
+      if (x.dtype == DType::I32) EXPECT_EQ(ints(x), ints(y)) << name << " " << t;
+      else EXPECT_LE(rel_error(y, x), 1e-4) << name << " " << t;
+    }
+    ASSERT_EQ(a.size(), b.size()) << name;
+    for (size_t k = 0; k < a.size(); ++k)
+      for (int j = 0; j < 21; ++j)
+        for (int ax = 0; ax < 3; ++ax)
+          EXPECT_NEAR(a[k].joints_cam[size_t(j)][size_t(ax)], b[k].joints_cam[size_t(j)][size_t(ax)], 1e-5) << name;
+  }
+}
+
+}  // namespace
+}  // namespace scalehp
