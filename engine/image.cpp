@@ -25,6 +25,37 @@ bool jpeg_has_end_marker(const std::vector<uint8_t>& b) {
   return false;
 }
 
+// Width and height from a PNG's IHDR or a JPEG's SOF marker without decoding
+// (false when the header is not one of those or is cut short).
+bool peek_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
+  static const uint8_t png[8] = {0x89, 'P', 'N', 'G', 0x0d, 0x0a, 0x1a, 0x0a};
+  auto be32 = [&](size_t i) { return (int64_t(b[i]) << 24) | (int64_t(b[i + 1]) << 16) | (b[i + 2] << 8) | b[i + 3]; };
+  if (b.size() >= 24 && std::equal(png, png + 8, b.begin())) {
+    *w = be32(16), *h = be32(20);
+    return true;
+  }
+  if (!is_jpeg(b)) return false;
+  for (size_t i = 2; i + 9 < b.size();) {
+    if (b[i] != 0xff) return false;
+    const uint8_t m = b[i + 1];
+    if (m == 0xff) { ++i; continue; }
+    const size_t len = (size_t(b[i + 2]) << 8) | b[i + 3];
+    if (m >= 0xc0 && m <= 0xcf && m != 0xc4 && m != 0xc8 && m != 0xcc) {
+      *h = (int64_t(b[i + 5]) << 8) | b[i + 6];
+      *w = (int64_t(b[i + 7]) << 8) | b[i + 8];
+      return true;
+    }
+    i += 2 + len;
+  }
+  return false;
+}
+
+void refuse_huge(int64_t w, int64_t h, const std::string& label) {
+  if (w * h > kMaxImagePixels)
+    throw InputError(label + ": " + std::to_string(w) + "x" + std::to_string(h) + " pixels is more than the " +
+                     std::to_string(kMaxImagePixels) + " this tool accepts (downscale it first)");
+}
+
 }  // namespace
 
 RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& label, DecodeNotes* notes) {
@@ -32,6 +63,8 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   if (is_jpeg(bytes) && !jpeg_has_end_marker(bytes))
     throw InputError(label + ": truncated JPEG (no end-of-image marker)");
   // Read the size first so that a huge image is refused before it is decoded.
+  int64_t pw = 0, ph = 0;
+  if (peek_size(bytes, &pw, &ph)) refuse_huge(pw, ph, label);
   cv::Mat raw(1, static_cast<int>(bytes.size()), CV_8UC1, const_cast<uint8_t*>(bytes.data()));
   cv::Mat img;
   try {
@@ -40,9 +73,7 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
     throw InputError(label + ": cannot decode the image (" + e.msg + ")");
   }
   if (img.empty()) throw InputError(label + ": not an image OpenCV can decode, or a corrupt/truncated one");
-  if (int64_t(img.cols) * img.rows > kMaxImagePixels)
-    throw InputError(label + ": " + std::to_string(img.cols) + "x" + std::to_string(img.rows) +
-                     " pixels is more than the " + std::to_string(kMaxImagePixels) + " this tool accepts");
+  refuse_huge(img.cols, img.rows, label);
   if (img.dims != 2 || img.cols < 1 || img.rows < 1) throw InputError(label + ": the image has no pixels");
   auto note = [&](const std::string& s) {
     if (notes) notes->conversions.push_back(s);
@@ -90,7 +121,7 @@ RgbImage load_image(const std::string& path, DecodeNotes* notes) {
   return decode_image(bytes, path, notes);
 }
 
-void check_intrinsics(const Intrinsics& K, int width, int height, const std::string& label) {
+void check_intrinsics(const Intrinsics<double>& K, int width, int height, const std::string& label) {
   auto bad = [&](const std::string& what) { throw InputError(label + ": " + what); };
   if (!std::isfinite(K.fx) || !std::isfinite(K.fy) || !std::isfinite(K.cx) || !std::isfinite(K.cy))
     bad("intrinsics must be finite numbers");
@@ -104,8 +135,8 @@ void resized_size(int width, int height, int long_edge, int* out_width, int* out
   if (long_edge < 1) throw InputError("input long edge must be positive");
   const int long_side = std::max(width, height);
   const double r = double(long_edge) / long_side;
-  const int w = width >= height ? long_edge : std::max(1, int(std::lround(width * r)));
-  const int h = height > width ? long_edge : std::max(1, int(std::lround(height * r)));
+  const int w = width >= height ? long_edge : std::max(1, int(std::nearbyint(width * r)));
+  const int h = height > width ? long_edge : std::max(1, int(std::nearbyint(height * r)));
   *out_width = w;
   *out_height = h;
 }
@@ -115,47 +146,25 @@ NetworkInput preprocess(const RgbImage& image, int long_edge) {
   resized_size(image.width, image.height, long_edge, &out.width, &out.height);
   out.scale_x = double(out.width) / image.width;
   out.scale_y = double(out.height) / image.height;
-  // Source coordinate of each destination pixel centre: (d + 0.5) · in/out − 0.5,
-  // clamped to the first pixel below (the align_corners=False convention).
-  auto taps = [](int in, int outn, std::vector<int>& i0, std::vector<int>& i1, std::vector<float>& w1) {
-    const float ratio = float(in) / float(outn);
-    i0.resize(outn), i1.resize(outn), w1.resize(outn);
-    for (int d = 0; d < outn; ++d) {
-      float s = std::max((d + 0.5f) * ratio - 0.5f, 0.0f);
-      int a = std::min(int(s), in - 1);
-      i0[d] = a;
-      i1[d] = std::min(a + 1, in - 1);
-      w1[d] = s - a;
-    }
-  };
-  std::vector<int> x0, x1, y0, y1;
-  std::vector<float> wx, wy;
-  taps(image.width, out.width, x0, x1, wx);
-  taps(image.height, out.height, y0, y1, wy);
+  // OpenCV's bilinear resize of the 8-bit image (half-pixel centres, fixed-point
+  // weights, rounded back to 8 bits): exactly what the Python reference does, so
+  // that both see the same network input bit for bit.
+  const cv::Mat src(image.height, image.width, CV_8UC3, const_cast<uint8_t*>(image.rgb.data()));
+  cv::Mat resized = src;
+  if (out.width != image.width || out.height != image.height)
+    cv::resize(src, resized, cv::Size(out.width, out.height), 0, 0, cv::INTER_LINEAR);
   const size_t plane = size_t(out.width) * out.height;
   out.chw.resize(3 * plane);
-  const uint8_t* src = image.rgb.data();
-  const size_t stride = size_t(image.width) * 3;
   for (int y = 0; y < out.height; ++y) {
-    const uint8_t* r0 = src + y0[y] * stride;
-    const uint8_t* r1 = src + y1[y] * stride;
-    const float b = wy[y];
-    for (int x = 0; x < out.width; ++x) {
-      const float a = wx[x];
-      for (int c = 0; c < 3; ++c) {
-        const float p00 = r0[x0[x] * 3 + c] / 255.0f, p01 = r0[x1[x] * 3 + c] / 255.0f;
-        const float p10 = r1[x0[x] * 3 + c] / 255.0f, p11 = r1[x1[x] * 3 + c] / 255.0f;
-        const float top = p00 + a * (p01 - p00);
-        const float bottom = p10 + a * (p11 - p10);
-        const float v = top + b * (bottom - top);
-        out.chw[c * plane + size_t(y) * out.width + x] = (v - kMean[c]) / kStd[c];
-      }
-    }
+    const uint8_t* row = resized.ptr<uint8_t>(y);
+    for (int x = 0; x < out.width; ++x)
+      for (int c = 0; c < 3; ++c)
+        out.chw[c * plane + size_t(y) * out.width + x] = (float(row[x * 3 + c]) / 255.0f - kMean[c]) / kStd[c];
   }
   return out;
 }
 
-Intrinsics resize_intrinsics(const Intrinsics& K, double sx, double sy) {
+Intrinsics<double> resize_intrinsics(const Intrinsics<double>& K, double sx, double sy) {
   return {K.fx * sx, K.fy * sy, (K.cx + 0.5) * sx - 0.5, (K.cy + 0.5) * sy - 0.5};
 }
 

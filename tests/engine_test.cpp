@@ -1,0 +1,343 @@
+// The Vulkan runtime, the graph, the scheduler and the two backends.
+#include <gtest/gtest.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+
+#include "backend_cpu.h"
+#include "backend_vulkan.h"
+#include "op_harness.h"
+#include "vk_kernel.h"
+#include "vk_sequence.h"
+
+using namespace scalehp;
+using scalehp::test::context;
+
+namespace {
+
+// A deliberately wrong relu: it runs the real relu on all but the last four
+// elements (relu writes whole vec4s), which the harness must catch through
+// the NaN poison.
+OpDef wrong_relu() {
+  OpDef d;  // borrows relu's reference (looked up late: registration order is unspecified)
+  d.name = "test_relu_skipping_last";
+  d.inputs = {{"x", "any"}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs&) { return std::vector<Shape>{in[0]}; };
+  d.cpu = [](CpuArgs& a) { get_op("relu").cpu(a); };
+  d.vulkan = [](VulkanArgs& a) {
+    const int64_t n = a.in[0].numel() - 4;
+    DeviceTensor x{{n}, DType::F32, a.in[0].range}, y{{n}, DType::F32, a.out[0].range};
+    x.range.size = y.range.size = uint64_t(n) * 4;
+    VulkanArgs shorter{a.ctx, a.seq, {x}, {y}, a.scratch, a.attrs, a.label};
+    get_op("relu").vulkan(shorter);
+  };
+  return d;
+}
+SCALEHP_REGISTER_OP(test_relu_skipping_last, wrong_relu());
+
+HostTensor filled(Shape s, float v) {
+  HostTensor t(std::move(s));
+  t.fill(v);
+  return t;
+}
+
+}  // namespace
+
+TEST(Context, ValidationIsOnInTestsAndRecordsMessages) {
+  Context& ctx = context();
+  ASSERT_TRUE(ctx.validation()) << "ctest sets SCALEHP_VALIDATION=1";
+  // A misaligned texel view is a validation error; catch it with a local hook.
+  std::vector<std::string> seen;
+  set_validation_hook([&](const std::string& m) { seen.push_back(m); });
+  Arena arena(ctx, 4096, "t");
+  VkBufferViewCreateInfo vci{};
+  vci.sType = VK_STRUCTURE_TYPE_BUFFER_VIEW_CREATE_INFO;
+  vci.buffer = arena.buffer();
+  vci.format = VK_FORMAT_R32_SFLOAT;
+  vci.offset = 3;  // not a multiple of minTexelBufferOffsetAlignment
+  vci.range = 64;
+  VkBufferView view = VK_NULL_HANDLE;
+  vkCreateBufferView(ctx.device(), &vci, nullptr, &view);
+  if (view) vkDestroyBufferView(ctx.device(), view, nullptr);
+  set_validation_hook([](const std::string& m) { ADD_FAILURE() << "Vulkan validation " << m; });
+  EXPECT_FALSE(seen.empty());
+  EXPECT_FALSE(ctx.validation_messages().empty());
+  ctx.clear_validation_messages();
+}
+
+TEST(Context, DeviceChoiceByIndexAndName) {
+  auto devices = list_devices();
+  ASSERT_FALSE(devices.empty());
+  EXPECT_GT(devices[0].subgroup_size, 0u);
+  EXPECT_GT(devices[0].max_storage_buffer_range, 0u);
+  EXPECT_THROW(Context(ContextOptions{"no-such-gpu-name", 0}), InputError);
+  EXPECT_THROW(Context(ContextOptions{"99", 0}), InputError);
+  Context by_name(ContextOptions{devices[0].name.substr(0, 4), 0});
+  EXPECT_EQ(by_name.info().name, devices[0].name);
+}
+
+TEST(Arena, AlignsRangesAndRefusesOverflow) {
+  Context& ctx = context();
+  Arena a(ctx, 1000, "small");
+  BufferRange r1 = a.allocate(5, "t1"), r2 = a.allocate(40, "t2");
+  EXPECT_EQ(r2.offset % ctx.alignment(), 0u);
+  EXPECT_GE(r2.offset, r1.offset + 5);
+  EXPECT_THROW(a.allocate(4096, "too_big"), Error);
+  EXPECT_THROW(Arena(ctx, ctx.info().max_memory_allocation + 1, "huge"), Error);
+}
+
+TEST(Harness, CatchesAnOutputElementLeftUnwritten) {
+  auto r = scalehp::test::parity("test_relu_skipping_last", {{{43}}}, 1e-6);
+  EXPECT_FALSE(r);
+  EXPECT_NE(std::string(r.message()).find("[43]"), std::string::npos) << r.message();
+}
+
+// A chain a -> relu -> exp -> sigmoid -> ... : each intermediate dies after
+// its consumer, so the arena needs two slots, not n.
+TEST(Scheduler, ReusesActivationMemoryByLifetime) {
+  Graph g;
+  TensorId x = g.input("x", {300, 256});
+  TensorId t = x;
+  const char* ops[] = {"relu", "exp", "sigmoid", "gelu"};
+  for (int i = 0; i < 12; ++i) t = g.add1(ops[i % 4], {t}, {}, "h" + std::to_string(i));
+  g.keep(t);
+  VulkanBackend vk(context(), g);
+  vk.prepare();
+  const uint64_t one = 300 * 256 * 4;
+  EXPECT_EQ(vk.total_activation_bytes(), 12 * one);
+  EXPECT_EQ(vk.peak_activation_bytes(), 2 * one);
+  // Neighbours in the chain never share bytes; h0 and h2 do.
+  EXPECT_FALSE(vk.range(g.find("h0")).overlaps(vk.range(g.find("h1"))));
+  EXPECT_TRUE(vk.range(g.find("h0")).overlaps(vk.range(g.find("h2"))));
+  // A chain of dependent nodes needs a barrier before every node but the first.
+  EXPECT_EQ(vk.sequence().barrier_count(), 11u);
+}
+
+// Independent nodes share one barrier-free stretch; the join needs one.
+TEST(Scheduler, BarriersOnlyOnRealDependencies) {
+  Graph g;
+  TensorId x = g.input("x", {43, 7}), y = g.input("y", {43, 7});
+  TensorId a = g.add1("relu", {x}, {}, "a");
+  TensorId b = g.add1("exp", {y}, {}, "b");
+  TensorId c = g.add1("sigmoid", {x}, {}, "c");
+  TensorId s = g.add1("add", {a, b}, {}, "s");
+  TensorId m = g.add1("mul", {s, c}, {}, "m");
+  g.keep(m);
+  VulkanBackend vk(context(), g, {true, false});
+  vk.prepare();
+  EXPECT_EQ(vk.sequence().dispatch_count(), 5u);
+  // a, b, c read only inputs: no barrier; s reads a and b: barrier; m reads s.
+  EXPECT_EQ(vk.sequence().barrier_before(), (std::vector<size_t>{3, 4}));
+}
+
+TEST(Backends, IntermediatesReadBackByNameOnBoth) {
+  Graph g;
+  TensorId x = g.input("x", {7, 43});
+  TensorId e = g.add1("exp", {x}, {}, "e");
+  TensorId r = g.add1("relu", {e}, {}, "r");
+  TensorId s = g.add1("add", {r, x}, {}, "s");
+  g.keep(s);
+  std::mt19937 rng(7);
+  HostTensor xv = scalehp::test::random_tensor({7, 43}, rng);
+  CpuBackend cpu(g);
+  VulkanBackend keep_all(context(), g, {true, false});
+  VulkanBackend reuse(context(), g);
+  for (Backend* b : {(Backend*)&cpu, (Backend*)&keep_all, (Backend*)&reuse}) {
+    b->set_input("x", xv);
+    b->run();
+  }
+  for (const char* name : {"x", "e", "r", "s"}) {
+    HostTensor want = cpu.read(name), got = keep_all.read(name);
+    EXPECT_LE(scalehp::test::max_rel_error(got, want), 1e-5) << name;
+  }
+  // e's bytes are reused by s in the lifetime plan: reading it is an error, not garbage.
+  EXPECT_LE(scalehp::test::max_rel_error(reuse.read("s"), cpu.read("s")), 1e-5);
+  EXPECT_THROW(reuse.read("nonexistent"), Error);
+  EXPECT_THROW(cpu.read("nonexistent"), Error);
+}
+
+TEST(Backends, WrongInputShapeIsAnInputErrorAndReshapeReplans) {
+  Graph g;
+  TensorId x = g.input("x", {5, 8});
+  g.keep(g.add1("sigmoid", {x}, {}, "y"));
+  VulkanBackend vk(context(), g);
+  EXPECT_THROW(vk.set_input("x", filled({5, 9}, 1.f)), InputError);
+  vk.set_input("x", filled({5, 8}, 0.f));
+  vk.run();
+  EXPECT_NEAR(vk.read("y").f32()[39], 0.5f, 1e-7);
+  g.reshape_input("x", {3, 2});
+  vk.set_input("x", filled({3, 2}, 100.f));
+  vk.run();
+  HostTensor y = vk.read("y");
+  EXPECT_EQ(y.shape, (Shape{3, 2}));
+  EXPECT_NEAR(y.f32()[5], 1.f, 1e-7);
+  EXPECT_EQ(vk.recordings(), 2u);
+}
+
+// >= 100 dispatches in one command buffer, one submit; run again without
+// re-recording, and compare with the CPU backend.
+TEST(Scheduler, HundredsOfDispatchesInOneSubmitAndRerun) {
+  Graph g;
+  TensorId x = g.input("x", {43, 256});
+  TensorId bias = g.input("bias", {256});
+  TensorId t = x;
+  for (int i = 0; i < 120; ++i)
+    t = g.add1(i % 2 ? "sigmoid" : "add", i % 2 ? std::vector<TensorId>{t} : std::vector<TensorId>{t, bias},
+               {}, "n" + std::to_string(i));
+  g.keep(t);
+  std::mt19937 rng(3);
+  HostTensor xv = scalehp::test::random_tensor({43, 256}, rng), bv = scalehp::test::random_tensor({256}, rng);
+  CpuBackend cpu(g);
+  cpu.set_input("x", xv);
+  cpu.set_input("bias", bv);
+  cpu.run();
+  VulkanBackend vk(context(), g, {false, true});
+  vk.set_input("x", xv);
+  vk.set_input("bias", bv);
+  vk.run();
+  EXPECT_EQ(vk.sequence().dispatch_count(), 120u);
+  EXPECT_LE(scalehp::test::max_rel_error(vk.read("n119"), cpu.read("n119")), 1e-5);
+  EXPECT_EQ(vk.timings().size(), 120u);
+  vk.poison();
+  HostTensor x2 = scalehp::test::random_tensor({43, 256}, rng);
+  vk.set_input("x", x2);
+  cpu.set_input("x", x2);
+  vk.run();
+  cpu.run();
+  EXPECT_EQ(vk.recordings(), 1u);
+  EXPECT_LE(scalehp::test::max_rel_error(vk.read("n119"), cpu.read("n119")), 1e-5);
+}
+
+// Tensors larger than maxStorageBufferRange are split along rows by the ops;
+// a lowered limit exercises that on small shapes, against the CPU backend.
+TEST(Scheduler, OpsSplitBindingsAboveMaxStorageBufferRange) {
+  ContextOptions o;
+  o.storage_range_limit = 64 * 1024;  // 64 KiB: a [300,256] float tensor needs 5 bindings
+  Context ctx(o);
+  Graph g;
+  std::mt19937 rng(11);
+  TensorId x = g.input("x", {300, 256});
+  TensorId w = g.weight("w", scalehp::test::random_tensor({256, 256}, rng));
+  TensorId gamma = g.weight("gamma", scalehp::test::random_tensor({256}, rng));
+  TensorId h = g.add1("linear", {x, w, kNoTensor, x}, {{"act", "gelu"}}, "h");
+  TensorId n = g.add1("layernorm", {h, gamma, gamma}, {}, "n");
+  TensorId s = g.add1("softmax", {n}, {}, "s");
+  TensorId e = g.add1("add", {s, h}, {}, "e");
+  g.keep(e);
+  HostTensor xv = scalehp::test::random_tensor({300, 256}, rng);
+  CpuBackend cpu(g);
+  VulkanBackend vk(ctx, g, {true, false});
+  for (Backend* b : {(Backend*)&cpu, (Backend*)&vk}) {
+    b->set_input("x", xv);
+    b->run();
+  }
+  EXPECT_GT(vk.sequence().dispatch_count(), 4u * 4u);
+  for (const char* t : {"h", "n", "s", "e"})
+    EXPECT_LE(scalehp::test::max_rel_error(vk.read(t), cpu.read(t)), 1e-4) << t;
+  EXPECT_TRUE(ctx.validation_messages().empty());
+}
+
+TEST(Context, PipelineCacheIsWrittenPerUser) {
+  std::string dir = "/tmp/scalehp_cache_test_" + std::to_string(::getpid());
+  const char* old = std::getenv("XDG_CACHE_HOME");
+  std::string saved = old ? old : "";
+  setenv("XDG_CACHE_HOME", dir.c_str(), 1);
+  std::string path;
+  {
+    Context ctx(ContextOptions{"", 0});
+    path = ctx.pipeline_cache_path();
+    Graph g;
+    g.keep(g.add1("relu", {g.input("x", {7})}, {}, "y"));
+    VulkanBackend vk(ctx, g);
+    vk.warm();
+  }
+  if (old)
+    setenv("XDG_CACHE_HOME", saved.c_str(), 1);
+  else
+    unsetenv("XDG_CACHE_HOME");
+  EXPECT_EQ(path.rfind(dir + "/scalehp/pipelines-", 0), 0u) << path;
+  FILE* f = std::fopen(path.c_str(), "rb");
+  ASSERT_NE(f, nullptr) << path;
+  std::fseek(f, 0, SEEK_END);
+  EXPECT_GT(std::ftell(f), 16);  // at least the Vulkan cache header
+  std::fclose(f);
+  std::system(("rm -rf " + dir).c_str());
+}
+
+// Discrete GPUs have no zero-copy memory: weights, readbacks and poisoning go
+// through staging copies. force_staging takes that path on lavapipe too.
+TEST(Backends, StagingPathMatchesZeroCopy) {
+  ContextOptions o;
+  o.force_staging = true;
+  Context ctx(o);
+  Graph g;
+  std::mt19937 rng(13);
+  TensorId x = g.input("x", {43, 20});
+  TensorId w = g.weight("w", scalehp::test::random_tensor({7, 20}, rng));
+  g.keep(g.add1("linear", {x, w}, {{"act", "relu"}}, "y"));
+  HostTensor xv = scalehp::test::random_tensor({43, 20}, rng);
+  VulkanBackend vk(ctx, g);
+  vk.poison();
+  vk.set_input("x", xv);
+  vk.run();
+  CpuBackend cpu(g);
+  cpu.set_input("x", xv);
+  cpu.run();
+  EXPECT_LE(scalehp::test::max_rel_error(vk.read("y"), cpu.read("y")), 1e-5);
+  EXPECT_TRUE(ctx.validation_messages().empty());
+}
+
+// Memory reuse creates write-after-read hazards without any data dependency:
+// c may take a's bytes once a is dead, but b still reads a in the same
+// barrier-free stretch, so the scheduler must put a barrier before c.
+TEST(Scheduler, BarrierBeforeReusingBytesAnEarlierNodeReads) {
+  Graph g;
+  TensorId x = g.input("x", {43, 8});
+  TensorId a = g.add1("relu", {x}, {}, "a");
+  TensorId b = g.add1("exp", {a}, {}, "b");
+  TensorId c = g.add1("sigmoid", {x}, {}, "c");
+  g.keep(b);
+  g.keep(c);
+  std::mt19937 rng(17);
+  HostTensor xv = scalehp::test::random_tensor({43, 8}, rng);
+  VulkanBackend reuse(context(), g), keep_all(context(), g, {true, false});
+  CpuBackend cpu(g);
+  for (Backend* be : {(Backend*)&reuse, (Backend*)&keep_all, (Backend*)&cpu}) {
+    be->set_input("x", xv);
+    be->run();
+  }
+  ASSERT_TRUE(reuse.range(c).overlaps(reuse.range(a)));
+  EXPECT_EQ(reuse.sequence().barrier_before(), (std::vector<size_t>{1, 2}));  // RAW before b, WAR before c
+  EXPECT_EQ(keep_all.sequence().barrier_before(), (std::vector<size_t>{1}));  // no reuse: only RAW
+  for (const char* t : {"b", "c"})
+    EXPECT_LE(scalehp::test::max_rel_error(reuse.read(t), cpu.read(t)), 1e-6) << t;
+  EXPECT_THROW(reuse.read("a"), Error);  // overwritten by c
+}
+
+// No hands detected means tensors with a zero dimension: every op of this
+// library accepts them on both backends and writes nothing.
+TEST(Backends, ZeroRowTensorsRunOnBothBackends) {
+  Graph g;
+  std::mt19937 rng(19);
+  TensorId x = g.input("x", {0, 256});
+  TensorId w = g.weight("w", scalehp::test::random_tensor({64, 256}, rng));
+  TensorId g1 = g.weight("g1", scalehp::test::random_tensor({64}, rng));
+  TensorId h = g.add1("linear", {x, w, g1}, {{"act", "gelu"}}, "h");
+  TensorId n = g.add1("layernorm", {h, g1, g1}, {}, "n");
+  TensorId s = g.add1("softmax", {n}, {}, "s");
+  TensorId e = g.add1("add", {g.add1("sigmoid", {s}, {}, "sg"), g1}, {}, "e");
+  g.keep(e);
+  for (bool vulkan : {false, true}) {
+    std::unique_ptr<Backend> b;
+    if (vulkan)
+      b = std::make_unique<VulkanBackend>(context(), g);
+    else
+      b = std::make_unique<CpuBackend>(g);
+    b->set_input("x", HostTensor({0, 256}));
+    b->run();
+    EXPECT_EQ(b->read("e").shape, (Shape{0, 64}));
+  }
+  EXPECT_THROW(scalehp::test::parity("layernorm", {{{3, 0}, {0}, {0}}}, 1e-5), InputError);
+}

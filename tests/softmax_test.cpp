@@ -1,0 +1,43 @@
+// softmax, Vulkan vs Eigen. Bound 1e-5 (max-norm relative): the row sum of N
+// exponentials is accumulated in a different order (lane partials + subgroup
+// tree vs Eigen), and exp differs by a few ulp between libm and the driver.
+#include <cmath>
+
+#include "op_harness.h"
+
+using scalehp::Shape;
+using scalehp::test::Case;
+using scalehp::test::parity;
+
+TEST(Softmax, MatchesReference) {
+  for (Shape s : {Shape{1, 1}, Shape{7, 1}, Shape{1, 43}, Shape{43, 7}, Shape{300, 300}, Shape{8, 1000},
+                  Shape{2, 3, 257}})
+    EXPECT_TRUE(parity("softmax", Case{{s}}, 1e-5));
+}
+
+TEST(Softmax, AdditiveMaskPerRowAndBroadcast) {
+  EXPECT_TRUE(parity("softmax", Case{{{43, 300}, {43, 300}}}, 1e-5));
+  EXPECT_TRUE(parity("softmax", Case{{{300, 43}, {43}}}, 1e-5));
+  EXPECT_TRUE(parity("softmax", Case{{{1, 7}, {7}}}, 1e-5));
+  EXPECT_TRUE(parity("softmax", Case{{{43, 8}, {8}}}, 1e-5));  // vec4 path, broadcast mask
+}
+
+TEST(Softmax, FullyMaskedRowsGiveZerosOnBothBackends) {
+  for (int64_t n : {5, 8}) {  // the scalar and the vec4 shader paths
+    scalehp::HostTensor x({3, n}), mask({3, n});
+    for (int64_t i = 0; i < 3 * n; ++i) x.f32()[i] = 0.1f * float(i);
+    for (int64_t i = 0; i < 3 * n; ++i) mask.f32()[i] = i < n ? -INFINITY : (i % n == 0 ? -100.f : 0.f);
+    for (auto& y : {scalehp::test::reference("softmax", {x, mask}, {})[0],
+                    scalehp::test::on_vulkan("softmax", {x, mask}, {})[0]}) {
+      for (int64_t i = 0; i < n; ++i) EXPECT_EQ(y.f32()[i], 0.f) << "n=" << n;
+      float sum = 0;
+      for (int64_t i = n; i < 2 * n; ++i) sum += y.f32()[i];
+      EXPECT_NEAR(sum, 1.f, 1e-6) << "n=" << n;
+      EXPECT_LT(y.f32()[n], 1e-40f);  // -100 mask
+    }
+  }
+}
+
+TEST(Softmax, BadMaskShapeIsAnInputError) {
+  EXPECT_THROW(parity("softmax", Case{{{4, 5}, {4}}}, 1e-5), scalehp::InputError);
+}

@@ -1,0 +1,241 @@
+#!/usr/bin/python3
+"""ScaleHP PyTorch reference: train, export, eval, infer, golden."""
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def parse_K(s):
+    try:
+        fx, fy, cx, cy = (float(v) for v in s.split(","))
+    except ValueError:
+        raise SystemExit(f"error: --K must be fx,fy,cx,cy (got '{s}')")
+    if not (fx > 0 and fy > 0):
+        raise SystemExit("error: --K focal lengths must be positive")
+    return [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
+
+
+def load(path):
+    from scalehp_ref.model_io import ModelFileError, load_model
+    try:
+        return load_model(path)
+    except (ModelFileError, OSError) as e:
+        raise SystemExit(f"error: {e}")
+
+
+def cmd_train(a):
+    from scalehp_ref.train import run
+    run(a)
+
+
+def cmd_export(a):
+    import torch
+    from scalehp_ref.model import ScaleHP
+    from scalehp_ref.model_io import export_model
+    state = torch.load(a.checkpoint)
+    cfg = state["cfg"]
+    if a.box_threshold is not None:
+        cfg["box_threshold"] = a.box_threshold
+    m = ScaleHP(cfg)
+    m.load_state_dict(state["model"])
+    export_model(m, a.out, fp16=a.fp16)
+    print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes)")
+
+
+def evaluate(model, data_dir, limit=None, progress=False, oracle=False):
+    import numpy as np
+    import torch
+    from scalehp_ref.data import HandDataset
+    from scalehp_ref.metrics import iou_xyxy, pose_errors, summarize
+    from scalehp_ref.solver import imr_scale
+    ds = HandDataset(data_dir, limit)
+    records, n_gt, n_found = [], 0, 0
+    t0 = time.time()
+    for i in range(len(ds)):
+        s = ds.sample(i)
+        oracle_boxes = [g["box"] for g in s["hands"]] if oracle else None
+        hands = model.predict(s["rgb"], s["K"], oracle_boxes=oracle_boxes) if s["hands"] or not oracle else []
+        used = set()
+        for gt in s["hands"]:
+            n_gt += 1
+            best, bi = 0.0, -1
+            for j, h in enumerate(hands):
+                if j not in used:
+                    v = iou_xyxy(gt["box"], h["box"])
+                    if v > best:
+                        best, bi = v, j
+            if oracle:
+                bi, best = len(used), 1.0  # the hand decoded for this box
+            if bi < 0 or best < 0.5:
+                continue
+            used.add(bi)
+            n_found += 1
+            h = hands[bi]
+            pred = np.array(h["joints_cam"])
+            e = pose_errors(gt["xyz"], pred)
+            je = np.linalg.norm(gt["xyz"] - pred, axis=-1)
+            s_gt = float(imr_scale(torch.tensor(gt["xyz"])[None])[0])
+            e2d = np.linalg.norm(np.array(h["joints_2d"]) - gt["uv"], axis=-1).mean()
+            records.append((e, je, abs(h["scale"] - s_gt), e2d))
+        if progress and (i + 1) % 100 == 0:
+            print(f"  {i + 1}/{len(ds)} images, {(i + 1) / (time.time() - t0):.1f} img/s",
+                  file=sys.stderr)
+    return summarize(records, n_gt, n_found)
+
+
+def cmd_eval(a):
+    import torch
+    torch.set_num_threads(a.threads)
+    m = load(a.model)
+    if a.box_threshold is not None:
+        m.cfg["box_threshold"] = a.box_threshold
+    try:
+        res = evaluate(m, a.data, a.limit, progress=not a.json, oracle=a.oracle_boxes)
+    except (ValueError, OSError) as e:
+        raise SystemExit(f"error: {e}")
+    if a.json:
+        print(json.dumps(res, indent=1, sort_keys=True))
+    else:
+        for k in sorted(res):
+            print(f"{k:16s} {res[k]:.4f}" if isinstance(res[k], float) else f"{k:16s} {res[k]}")
+
+
+def cmd_infer(a):
+    import torch
+    from scalehp_ref.preprocess import load_rgb
+    torch.set_num_threads(a.threads)
+    m = load(a.model)
+    K = parse_K(a.K)
+    try:
+        rgb = load_rgb(a.image)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}")
+    print(json.dumps({"hands": m.predict(rgb, K)}, indent=1))
+
+
+def cmd_calibrate(a):
+    import numpy as np
+    import torch
+    from scalehp_ref.data import HandDataset
+    from scalehp_ref.detector import box_cxcywh_to_xyxy, nms
+    from scalehp_ref.metrics import iou_xyxy
+    from scalehp_ref.preprocess import preprocess
+    torch.set_num_threads(a.threads)
+    m = load(a.model)
+    ds = HandDataset(a.data, a.limit)
+    ths = [0.05 * k for k in range(1, 13)]
+    tp, npred, ngt = np.zeros(len(ths)), np.zeros(len(ths)), 0
+    for i in range(len(ds)):
+        s = ds.sample(i)
+        h, w = s["rgb"].shape[:2]
+        x, _ = preprocess(s["rgb"], m.cfg["input"]["long_edge"])
+        with torch.no_grad():
+            det = m.detector(x[None])
+        sc = det["logits"][-1][0].sigmoid().max(-1)[0]
+        bx = box_cxcywh_to_xyxy(det["boxes"][-1][0])
+        ngt += len(s["hands"])
+        for k, t in enumerate(ths):
+            cand = [j for j in range(len(sc)) if float(sc[j]) >= t]
+            keep = [cand[j] for j in nms(bx[cand], sc[cand], m.cfg["nms_iou"])] if cand else []
+            keep = keep[: m.cfg["max_hands"]]
+            boxes = [(bx[j].numpy() * np.array([w, h, w, h]) - 0.5) for j in keep]
+            npred[k] += len(boxes)
+            used = set()
+            for gt in s["hands"]:
+                best, bi = 0.0, -1
+                for j, b in enumerate(boxes):
+                    v = iou_xyxy(gt["box"], b)
+                    if j not in used and v > best:
+                        best, bi = v, j
+                if best >= 0.5:
+                    used.add(bi)
+                    tp[k] += 1
+    rec = tp / max(ngt, 1)
+    prec = tp / np.maximum(npred, 1)
+    f1 = 2 * prec * rec / np.maximum(prec + rec, 1e-9)
+    for k, t in enumerate(ths):
+        print(f"threshold {t:.2f} recall {rec[k]:.3f} precision {prec[k]:.3f} f1 {f1[k]:.3f}")
+    print(f"best_f1_threshold {ths[int(np.argmax(f1))]:.2f}")
+
+
+def cmd_golden(a):
+    from scalehp_ref.golden import write_golden
+    write_golden(a.out, a.config, a.seed, a.image, a.K, a.model)
+    print(f"wrote golden files to {a.out}")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="ref.py", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train", help="train (resumable) the detector, then the hand decoder")
+    t.add_argument("--data", required=True)
+    t.add_argument("--out", required=True, help="run directory (checkpoint last.pt)")
+    t.add_argument("--config", default="small")
+    t.add_argument("--scale-token", default=None)
+    t.add_argument("--scale-prior", type=float, default=None)
+    t.add_argument("--long-edge", type=int, default=None)
+    t.add_argument("--det-steps", type=int, default=2000)
+    t.add_argument("--hand-steps", type=int, default=2000)
+    t.add_argument("--det-minutes", type=float, default=None,
+                   help="wall-time budget of the detector stage (ends at steps or minutes)")
+    t.add_argument("--hand-minutes", type=float, default=None)
+    t.add_argument("--hand-cache-images", type=int, default=None,
+                   help="images whose frozen-detector outputs feed the hand stage (default all)")
+    t.add_argument("--batch", type=int, default=8)
+    t.add_argument("--hand-batch", type=int, default=32)
+    t.add_argument("--lr", type=float, default=2e-4)
+    t.add_argument("--hand-lr", type=float, default=3e-4)
+    t.add_argument("--limit", type=int, default=None)
+    t.add_argument("--threads", type=int, default=1)
+    t.add_argument("--seed", type=int, default=21)
+    t.add_argument("--init-detector", default=None, help="checkpoint whose detector to reuse")
+    t.add_argument("--export", default=None, help="write the model file at the end")
+    t.add_argument("--fp16", action="store_true")
+    t.set_defaults(fn=cmd_train)
+    e = sub.add_parser("export", help="checkpoint -> model file")
+    e.add_argument("--checkpoint", required=True)
+    e.add_argument("--out", required=True)
+    e.add_argument("--fp16", action="store_true")
+    e.add_argument("--box-threshold", type=float, default=None, help="override the score threshold")
+    e.set_defaults(fn=cmd_export)
+    v = sub.add_parser("eval", help="metrics on a dataset")
+    v.add_argument("--model", required=True)
+    v.add_argument("--data", required=True)
+    v.add_argument("--json", action="store_true")
+    v.add_argument("--limit", type=int, default=None)
+    v.add_argument("--box-threshold", type=float, default=None)
+    v.add_argument("--oracle-boxes", action="store_true",
+                   help="decode every ground-truth hand from the query overlapping its box most "
+                        "(isolates the hand decoder; det_recall is then 1 by construction)")
+    v.add_argument("--threads", type=int, default=1)
+    v.set_defaults(fn=cmd_eval)
+    c = sub.add_parser("calibrate", help="detection recall/precision over score thresholds")
+    c.add_argument("--model", required=True)
+    c.add_argument("--data", required=True)
+    c.add_argument("--limit", type=int, default=200)
+    c.add_argument("--threads", type=int, default=1)
+    c.set_defaults(fn=cmd_calibrate)
+    i = sub.add_parser("infer", help="hands of one image as JSON")
+    i.add_argument("--model", required=True)
+    i.add_argument("--image", required=True)
+    i.add_argument("--K", required=True, help="fx,fy,cx,cy")
+    i.add_argument("--threads", type=int, default=1)
+    i.set_defaults(fn=cmd_infer)
+    g = sub.add_parser("golden", help="inputs, intermediates and outputs (.npy) of one forward")
+    g.add_argument("--out", required=True)
+    g.add_argument("--config", default="tiny")
+    g.add_argument("--seed", type=int, default=5)
+    g.add_argument("--model", default=None, help="model file (default: random weights)")
+    g.add_argument("--image", default=None, help="image (default: a seeded random image)")
+    g.add_argument("--K", default=None, help="fx,fy,cx,cy (default from the image size)")
+    g.set_defaults(fn=cmd_golden)
+    a = p.parse_args(argv)
+    a.fn(a)
+
+
+if __name__ == "__main__":
+    main()
