@@ -19,25 +19,66 @@ struct Block {
 uint64_t tensor_bytes(const GraphTensor& t) { return uint64_t(numel(t.shape)) * dtype_size(t.dtype); }
 }  // namespace
 
+Arena& SharedActivations::reserve(uint64_t bytes) {
+  if (arena_ && arena_->size() >= bytes) return *arena_;
+  // Recordings hold descriptors and buffer views of the old arena: drop them
+  // before freeing it, so that the old and the new arena never coexist.
+  for (auto& [b, u] : users_) {
+    b->drop_recording();
+    u.overwritten_below = ~uint64_t(0);  // the reallocation lost everything
+  }
+  arena_.reset();
+  arena_ = std::make_unique<Arena>(ctx_, bytes, name_);
+  ++generation_;
+  return *arena_;
+}
+
+void SharedActivations::use(VulkanBackend* who, uint64_t bytes) {
+  for (auto& [b, u] : users_)
+    if (b == who) u.overwritten_below = 0;
+    else u.overwritten_below = std::max(u.overwritten_below, bytes);
+}
+
 VulkanBackend::VulkanBackend(Context& ctx, const Graph& graph, VulkanOptions options)
     : ctx_(ctx), graph_(graph), options_(options) {
-  uint64_t a = ctx.alignment(), total = 0;
-  for (const GraphTensor& t : graph.tensors())
-    if (t.kind == GraphTensor::Weight) total += align_up(std::max<uint64_t>(tensor_bytes(t), 16), a);
-  // Weights an op wants in its own layout (OpDef::pack), once per consumer.
-  std::map<std::pair<size_t, size_t>, HostTensor> packed;
+  if (options_.shared && !options_.keep_all) {
+    shared_ = options_.shared;
+    shared_->attach(this);
+  }
+  const auto& tensors = graph.tensors();
+  const uint64_t a = ctx.alignment();
+  auto footprint = [&](uint64_t bytes) { return align_up(std::max<uint64_t>(bytes, 16), a); };
+  // A weight goes up as it is only when some node reads it unpacked (an op
+  // without OpDef::pack, or one whose pack declines); every node that packs
+  // it gets a packed copy, shared by the nodes whose packed bytes are equal.
+  struct Packed {
+    TensorId tensor;
+    HostTensor value;
+    std::vector<std::pair<size_t, size_t>> users;  // (node, input)
+  };
+  std::vector<Packed> packed;
+  std::vector<bool> raw(tensors.size(), false);
   for (size_t n = 0; n < graph.nodes().size(); ++n) {
     const GraphNode& node = graph.nodes()[n];
-    if (!node.op->pack) continue;
     for (size_t i = 0; i < node.inputs.size(); ++i) {
       TensorId t = node.inputs[i];
-      if (t == kNoTensor || graph.tensor(t).kind != GraphTensor::Weight) continue;
-      HostTensor p = node.op->pack(ctx, i, graph.tensor(t).value, node.attrs);
-      if (p.bytes.empty()) continue;
-      total += align_up(std::max<uint64_t>(p.nbytes(), 16), a);
-      packed[{n, i}] = std::move(p);
+      if (t == kNoTensor || tensors[size_t(t)].kind != GraphTensor::Weight) continue;
+      HostTensor p = node.op->pack ? node.op->pack(ctx, i, tensors[size_t(t)].value, node.attrs) : HostTensor{};
+      if (p.bytes.empty()) {
+        raw[size_t(t)] = true;
+        continue;
+      }
+      auto same = std::find_if(packed.begin(), packed.end(), [&](const Packed& q) {
+        return q.tensor == t && q.value.shape == p.shape && q.value.dtype == p.dtype && q.value.bytes == p.bytes;
+      });
+      if (same != packed.end()) same->users.push_back({n, i});
+      else packed.push_back({t, std::move(p), {{n, i}}});
     }
   }
+  uint64_t total = 0;
+  for (size_t i = 0; i < tensors.size(); ++i)
+    if (raw[i]) total += footprint(tensor_bytes(tensors[i]));
+  for (const Packed& p : packed) total += footprint(p.value.nbytes());
   weights_ = std::make_unique<Arena>(ctx, total, "weights");
   // Unmapped weights (a discrete GPU) go up through one staging arena and one
   // command buffer of copies; mapped ones are a memcpy in place.
@@ -52,17 +93,16 @@ VulkanBackend::VulkanBackend(Context& ctx, const Graph& graph, VulkanOptions opt
     std::memcpy(static_cast<char*>(staging->mapped()) + r.offset, v.bytes.data(), v.nbytes());
     if (v.nbytes()) copies.push_back({r.offset, r.offset, v.nbytes()});
   };
-  for (auto& [key, p] : packed) {
-    BufferRange r = weights_->allocate(p.nbytes(), graph.nodes()[key.first].name + " packed weight");
-    put(r, p);
-    packed_[key] = r;
+  for (const Packed& p : packed) {
+    BufferRange r = weights_->allocate(p.value.nbytes(), tensors[size_t(p.tensor)].name + " (packed)");
+    put(r, p.value);
+    for (const auto& key : p.users) packed_[key] = r;
   }
-  ranges_.resize(graph.tensors().size());
-  for (size_t i = 0; i < graph.tensors().size(); ++i) {
-    const GraphTensor& t = graph.tensors()[i];
-    if (t.kind != GraphTensor::Weight) continue;
-    ranges_[i] = weights_->allocate(tensor_bytes(t), t.name);
-    put(ranges_[i], t.value);
+  ranges_.resize(tensors.size());
+  for (size_t i = 0; i < tensors.size(); ++i) {
+    if (!raw[i]) continue;
+    ranges_[i] = weights_->allocate(tensor_bytes(tensors[i]), tensors[i].name);
+    put(ranges_[i], tensors[i].value);
   }
   if (staging && !copies.empty())
     ctx.run_once([&](VkCommandBuffer cb) {
@@ -70,7 +110,14 @@ VulkanBackend::VulkanBackend(Context& ctx, const Graph& graph, VulkanOptions opt
     });
 }
 
-VulkanBackend::~VulkanBackend() = default;
+VulkanBackend::~VulkanBackend() {
+  if (shared_) shared_->detach(this);
+}
+
+BufferRange VulkanBackend::packed_range(size_t node, size_t input) const {
+  auto p = packed_.find({node, input});
+  return p == packed_.end() ? BufferRange{} : p->second;
+}
 
 void VulkanBackend::plan() {
   const auto& tensors = graph_.tensors();
@@ -153,14 +200,30 @@ void VulkanBackend::plan() {
       }
   }
 
-  activations_ = std::make_unique<Arena>(ctx_, peak_, "activations");
-  for (const Block& b : blocks) {
-    if (b.id >= 0)
-      ranges_[size_t(b.id)] = activations_->at(b.offset, tensor_bytes(tensors[size_t(b.id)]));
-    else
-      scratch_[size_t(-b.id - 2)] = activations_->at(b.offset, b.bytes);
+  placement_.clear();
+  for (const Block& b : blocks) placement_.push_back({b.id, b.offset, b.bytes});
+  if (shared_) {
+    activations_.reset();
+  } else {
+    activations_ = std::make_unique<Arena>(ctx_, peak_, "activations");
   }
+  act_ = nullptr;
   planned_version_ = graph_.version();
+  bind();
+}
+
+void VulkanBackend::bind() {
+  const auto& tensors = graph_.tensors();
+  if (shared_) {
+    act_ = &shared_->reserve(peak_);
+    bound_generation_ = shared_->generation();
+  } else {
+    act_ = activations_.get();
+  }
+  for (const Placed& p : placement_) {
+    if (p.id >= 0) ranges_[size_t(p.id)] = act_->at(p.offset, tensor_bytes(tensors[size_t(p.id)]));
+    else scratch_[size_t(-p.id - 2)] = act_->at(p.offset, p.bytes);
+  }
 }
 
 void VulkanBackend::record() {
@@ -196,15 +259,23 @@ void VulkanBackend::record() {
 }
 
 void VulkanBackend::prepare() {
-  if (planned_version_ != graph_.version() || !activations_) {
-    plan();
+  if (planned_version_ != graph_.version() || !act_) plan();
+  if (shared_ && bound_generation_ != shared_->generation()) {
+    // Another graph grew the shared arena since this one was recorded.
+    bind();
+    seq_.reset();
   }
   if (!seq_) record();
 }
 
+void VulkanBackend::submit() {
+  if (shared_) shared_->use(this, peak_);
+  seq_->submit();
+}
+
 void VulkanBackend::warm() {
   prepare();
-  seq_->submit();
+  submit();
 }
 
 void VulkanBackend::set_input(const std::string& name, const HostTensor& value) {
@@ -221,14 +292,14 @@ void VulkanBackend::run() {
     if (graph_.tensors()[i].kind == GraphTensor::Input && !input_set_[i])
       throw InputError("input " + graph_.tensors()[i].name + " " + shape_str(graph_.tensors()[i].shape) +
                        " is not set");
-  seq_->submit();
+  submit();
 }
 
 HostTensor VulkanBackend::read(const std::string& name) {
   TensorId id = graph_.find(name);
   const GraphTensor& t = graph_.tensor(id);
   if (t.kind == GraphTensor::Weight) return t.value;
-  if (!activations_ || planned_version_ != graph_.version())
+  if (!act_ || planned_version_ != graph_.version())
     throw Error("tensor '" + name + "' has no value yet (run the graph first)");
   if (t.kind == GraphTensor::Input && !input_set_[size_t(id)])
     throw Error("input '" + name + "' has not been set");
@@ -236,6 +307,10 @@ HostTensor VulkanBackend::read(const std::string& name) {
     throw Error("tensor '" + name +
                 "' was overwritten: its memory is reused later in the graph (mark it with "
                 "Graph::keep or run with VulkanOptions::keep_all)");
+  if (shared_ && t.kind == GraphTensor::Intermediate && ranges_[size_t(id)].offset < shared_->overwritten_below(this))
+    throw Error("tensor '" + name +
+                "' was overwritten: another graph that shares the activation arena ran after this one (read "
+                "it before running the other graph, or run with VulkanOptions::keep_all)");
   HostTensor h(t.shape, t.dtype);
   download(ranges_[size_t(id)], h.bytes.data(), h.nbytes());
   return h;
@@ -243,7 +318,8 @@ HostTensor VulkanBackend::read(const std::string& name) {
 
 void VulkanBackend::poison(uint32_t pattern) {
   prepare();
-  fill_pattern(BufferRange{activations_.get(), 0, activations_->size()}, pattern);
+  if (shared_) shared_->use(this, peak_);
+  fill_pattern(BufferRange{act_, 0, peak_}, pattern);
 }
 
 std::vector<std::pair<std::string, double>> VulkanBackend::timings() const {

@@ -84,6 +84,7 @@ Engine::Engine(std::shared_ptr<const Model> model, const EngineOptions& options)
     ContextOptions co;
     co.device = device;
     ctx_ = std::make_unique<Context>(co);
+    if (!options.keep_all) shared_ = std::make_shared<SharedActivations>(*ctx_);
     description_ = "vulkan (" + ctx_->info().name + ", " + ctx_->info().driver + "; " + reason + ")";
   } else {
     description_ = "cpu (Eigen; " + reason + ")";
@@ -99,6 +100,7 @@ Engine::Stage& Engine::stage(std::unique_ptr<Stage>& slot, Graph graph) {
     VulkanOptions vo;
     vo.keep_all = options_.keep_all;
     vo.timestamps = options_.timestamps;
+    vo.shared = shared_;  // the stages run one after another
     auto vb = std::make_unique<VulkanBackend>(*ctx_, slot->graph, vo);
     slot->vulkan = vb.get();
     slot->backend = std::move(vb);
@@ -156,10 +158,15 @@ std::vector<HandResult> Engine::run(const NetworkInput& in, int width, int heigh
   std::memcpy(image.f32(), in.chw.data(), in.chw.size() * sizeof(float));
   encoder_->backend->set_input("input", image);
   encoder_->backend->run();
-  const HostTensor memory = encoder_->backend->read("enc_layer" + last_enc + "_memory");
-  const HostTensor text = encoder_->backend->read("enc_layer" + last_enc + "_text");
-  const HostTensor logits = encoder_->backend->read("enc_logits");
-  const HostTensor coord = encoder_->backend->read("enc_coord_unsig");
+  // Stage outputs are kept on the host: the next stage's graph may reuse the
+  // device memory they were in (a shared activation arena).
+  auto keep = [&](Stage& s, const std::string& name) -> const HostTensor& {
+    return host_[name] = s.backend->read(name);
+  };
+  const HostTensor& memory = keep(*encoder_, "enc_layer" + last_enc + "_memory");
+  const HostTensor& text = keep(*encoder_, "enc_layer" + last_enc + "_text");
+  const HostTensor& logits = keep(*encoder_, "enc_logits");
+  const HostTensor& coord = keep(*encoder_, "enc_coord_unsig");
   times_.encoder_graph = ms_since(t);
   if (encoder_->cpu) {
     for (size_t i = 0; i < encoder_->graph.nodes().size(); ++i)
@@ -190,9 +197,9 @@ std::vector<HandResult> Engine::run(const NetworkInput& in, int width, int heigh
   decoder_->backend->set_input("text", text);
   decoder_->backend->set_input("reference", reference);
   decoder_->backend->run();
-  const HostTensor hidden = decoder_->backend->read("dec_layer" + last_dec + "_hidden");
-  const HostTensor boxes = decoder_->backend->read("dec_layer" + last_dec + "_boxes");
-  const HostTensor dec_logits = decoder_->backend->read("dec_layer" + last_dec + "_logits");
+  const HostTensor& hidden = keep(*decoder_, "dec_layer" + last_dec + "_hidden");
+  const HostTensor& boxes = keep(*decoder_, "dec_layer" + last_dec + "_boxes");
+  const HostTensor& dec_logits = keep(*decoder_, "dec_layer" + last_dec + "_logits");
   times_.decoder = ms_since(t);
 
   // Score filter + NMS (CPU).
@@ -233,10 +240,10 @@ std::vector<HandResult> Engine::run(const NetworkInput& in, int width, int heigh
   if (hs.graph.has("instances") && hs.graph.tensor(hs.graph.find("instances")).kind == GraphTensor::Input)
     hs.backend->set_input("instances", hin.instances);
   hs.backend->run();
-  const HostTensor j2d = hs.backend->read("hand_j2d");
-  const HostTensor j3d = hs.backend->read("hand_j3d");
+  const HostTensor& j2d = keep(hs, "hand_j2d");
+  const HostTensor& j3d = keep(hs, "hand_j3d");
   HostTensor scale({K, 1});
-  if (hs.graph.has("hand_scale")) scale = hs.backend->read("hand_scale");
+  if (hs.graph.has("hand_scale")) scale = keep(hs, "hand_scale");
   else scale.fill(float(c.hand.scale_prior_m));  // variant `none`: the prior
   times_.hand_decoder = ms_since(t);
 
@@ -315,30 +322,45 @@ std::vector<std::string> Engine::stage_tensor_names() const {
   return n;
 }
 
+std::vector<std::pair<std::string, const Engine::Stage*>> Engine::stages() const {
+  std::vector<std::pair<std::string, const Stage*>> r;
+  if (encoder_) r.push_back({"encoder", encoder_.get()});
+  if (decoder_) r.push_back({"decoder", decoder_.get()});
+  for (const auto& [k, s] : hands_) r.push_back({"hand_decoder K=" + std::to_string(k), s.get()});
+  return r;
+}
+
 uint64_t Engine::device_weight_bytes() const {
   uint64_t n = 0;
-  for (const Stage* s : {encoder_.get(), decoder_.get()})
-    if (s && s->vulkan) n += s->vulkan->weight_bytes();
-  for (const auto& [k, s] : hands_)
+  for (const auto& [name, s] : stages())
     if (s->vulkan) n += s->vulkan->weight_bytes();
   return n;
 }
 
 uint64_t Engine::device_activation_bytes() const {
-  uint64_t n = 0;
-  for (const Stage* s : {encoder_.get(), decoder_.get()})
-    if (s && s->vulkan) n += s->vulkan->peak_activation_bytes();
-  for (const auto& [k, s] : hands_)
-    if (s->vulkan) n += s->vulkan->peak_activation_bytes();
+  uint64_t n = shared_ ? shared_->size() : 0;
+  for (const auto& [name, s] : stages())
+    if (s->vulkan && !s->vulkan->shares_activations()) n += s->vulkan->peak_activation_bytes();
   return n;
+}
+
+uint64_t Engine::device_input_bytes() const {
+  uint64_t n = 0;
+  for (const auto& [name, s] : stages())
+    if (s->vulkan) n += s->vulkan->input_bytes();
+  return n;
+}
+
+std::vector<std::pair<std::string, uint64_t>> Engine::stage_activation_bytes() const {
+  std::vector<std::pair<std::string, uint64_t>> r;
+  for (const auto& [name, s] : stages())
+    if (s->vulkan) r.push_back({name, s->vulkan->peak_activation_bytes()});
+  return r;
 }
 
 uint64_t Engine::largest_stage_activation_bytes() const {
   uint64_t n = 0;
-  for (const Stage* s : {encoder_.get(), decoder_.get()})
-    if (s && s->vulkan) n = std::max(n, s->vulkan->peak_activation_bytes());
-  for (const auto& [k, s] : hands_)
-    if (s->vulkan) n = std::max(n, s->vulkan->peak_activation_bytes());
+  for (const auto& [name, bytes] : stage_activation_bytes()) n = std::max(n, bytes);
   return n;
 }
 

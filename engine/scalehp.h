@@ -26,6 +26,7 @@ namespace scalehp {
 
 class Context;
 class Backend;
+class SharedActivations;
 
 struct EngineOptions {
   // "vulkan", "cpu", or "auto": a Vulkan GPU when there is one, else the CPU
@@ -33,7 +34,10 @@ struct EngineOptions {
   // llvmpipe, which the CPU backend outruns).
   std::string backend = "auto";
   std::string device;        // Vulkan device index or name substring (default: $SCALEHP_DEVICE, else best)
-  bool keep_all = false;     // Vulkan: no activation reuse, so every tensor can be read (parity)
+  // Vulkan: no activation reuse, so every tensor can be read (parity). Without
+  // it the stages' graphs share one activation arena, and tensor() serves the
+  // earlier stages' outputs from the host copies the pipeline took of them.
+  bool keep_all = false;
   bool timestamps = false;   // Vulkan: time every dispatch (bench)
   double box_threshold = -1;  // score threshold of the filter; < 0: the model's box_threshold
 };
@@ -75,10 +79,14 @@ class Engine {
   bool has_tensor(const std::string& name) const;
   // The names of the last run's stage outputs along the pipeline, in order.
   std::vector<std::string> stage_tensor_names() const;
-  // Device memory of the last run's graphs (Vulkan only): weights uploaded and
-  // the activation arenas' peak; and the largest single graph's activation peak.
+  // Device memory of the built graphs (Vulkan only): the weights uploaded
+  // (packed copies included), the activation arenas (one shared arena, or one
+  // per graph with keep_all), the graph inputs' arenas; and each stage
+  // graph's own activation peak ("encoder", "decoder", "hand_decoder K=3").
   uint64_t device_weight_bytes() const;
   uint64_t device_activation_bytes() const;
+  uint64_t device_input_bytes() const;
+  std::vector<std::pair<std::string, uint64_t>> stage_activation_bytes() const;
   uint64_t largest_stage_activation_bytes() const;
 
  private:
@@ -86,10 +94,12 @@ class Engine {
   Stage& stage(std::unique_ptr<Stage>& slot, Graph graph);
   void prepare(int h, int w);
   Stage& hand_stage(int K);
+  std::vector<std::pair<std::string, const Stage*>> stages() const;
 
   std::shared_ptr<const Model> model_;
   EngineOptions options_;
   std::unique_ptr<Context> ctx_;
+  std::shared_ptr<SharedActivations> shared_;  // the stages' activation arena (Vulkan, no keep_all)
   std::string description_;
   DetectorLevels levels_;
   std::unique_ptr<Stage> encoder_, decoder_;

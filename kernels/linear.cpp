@@ -68,16 +68,15 @@ constexpr int kTileM = 8, kTileN = 8;    // unpacked w (a runtime tensor)
 constexpr int kPackM = 16, kPackN4 = 4;  // packed w: 16 x 16 outputs
 
 uint32_t lanes(const Context& ctx) { return ctx.info().subgroup_size ? ctx.info().subgroup_size : 8; }
-int64_t packed_columns(const Context& ctx, int64_t N) {
-  const int64_t span = int64_t(lanes(ctx)) * kPackN4 * 4;
-  return (N + span - 1) / span * span;
-}
+// Columns of the packed weight: N rounded up to whole vec4 texels (the shader
+// clamps the lanes past the end, so no padding to the workgroup's span).
+int64_t packed_columns(int64_t N) { return (N + 3) / 4 * 4; }
 
 // w [N,K] -> wp [K,Np] (transposed, zero-padded columns); only when K % 4 == 0,
 // the vec4 path. Other K keep w as is and take the scalar shader.
-HostTensor pack(const Context& ctx, size_t input, const HostTensor& w, const Attrs&) {
+HostTensor pack(const Context&, size_t input, const HostTensor& w, const Attrs&) {
   if (input != 1 || w.rank() != 2 || w.dim(1) % 4 != 0) return {};
-  const int64_t N = w.dim(0), K = w.dim(1), Np = packed_columns(ctx, N);
+  const int64_t N = w.dim(0), K = w.dim(1), Np = packed_columns(N);
   HostTensor p({K, Np});
   p.fill(0.f);
   for (int64_t n = 0; n < N; ++n)
@@ -114,7 +113,7 @@ void record(VulkanArgs& a) {
     std::vector<BufferRange> bind = {xs.range, w.range, b.present() ? b.range : w.range, rs.range, ys.range};
     const uint32_t gy = uint32_t((m + rows - 1) / rows);
     if (w.packed) {
-      PackedPush p{int32_t(m), int32_t(N), int32_t(K), int32_t(packed_columns(a.ctx, N) / 4), act, flags};
+      PackedPush p{int32_t(m), int32_t(N), int32_t(K), int32_t(packed_columns(N) / 4), act, flags};
       a.seq.dispatch(k, bind, p, gx, gy, 1, a.label);
     } else {
       Push p{int32_t(m), int32_t(N), int32_t(K), act, flags};

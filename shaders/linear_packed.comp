@@ -2,10 +2,13 @@
 #extension GL_GOOGLE_include_directive : require
 #extension GL_EXT_control_flow_attributes : require
 // linear with the weight pre-packed at load time (OpDef::pack) into
-// wp[k, n] = w[n, k], n padded with zeros to a multiple of the workgroup's
-// column span (WG * TN4 * 4). Lanes run along n and read consecutive vec4
-// texels of wp, x is read as vec4 along k (the same address in every lane),
-// and each invocation keeps a TM x (4 * TN4) register tile. No shared memory.
+// wp[k, n] = w[n, k], n padded with zeros to a multiple of 4 only (the packed
+// copy is the weight's only copy on the device, so it stays as small as the
+// weight). Lanes run along n and read consecutive vec4 texels of wp; lanes
+// past the last column read the last one again (clamped once, outside the k
+// loop) and store nothing. x is read as vec4 along k (the same address in
+// every lane), and each invocation keeps a TM x (4 * TN4) register tile. No
+// shared memory.
 #include "gelu.glsl"
 
 layout(local_size_x_id = 0) in;
@@ -38,13 +41,16 @@ void main() {
   [[unroll]] for (int i = 0; i < TM; ++i)
     [[unroll]] for (int j = 0; j < TN4; ++j) acc[i][j] = vec4(0.0);
 
-  int wk = c0;  // texel of wp at (k, c0)
+  int col[TN4];  // vec4 column of wp per tile column, clamped into the matrix
+  [[unroll]] for (int j = 0; j < TN4; ++j) col[j] = min(c0 + j * WG, p.Np4 - 1);
+
+  int wk = 0;  // first texel of row k of wp
   for (int k4 = 0; k4 < K4; ++k4) {
     vec4 a[TM];
     [[unroll]] for (int i = 0; i < TM; ++i) a[i] = texelFetch(X, xrow[i] + k4);
     [[unroll]] for (int kk = 0; kk < 4; ++kk) {
       [[unroll]] for (int j = 0; j < TN4; ++j) {
-        vec4 b = texelFetch(Wp, wk + j * WG);
+        vec4 b = texelFetch(Wp, wk + col[j]);
         [[unroll]] for (int i = 0; i < TM; ++i) acc[i][j] = fma(vec4(a[i][kk]), b, acc[i][j]);
       }
       wk += p.Np4;

@@ -75,7 +75,18 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
     r.extra["weights_bytes"] = e->device_weight_bytes();
     r.extra["model_weight_bytes"] = model->weight_bytes();
     r.extra["activation_bytes"] = e->device_activation_bytes();
+    r.extra["input_bytes"] = e->device_input_bytes();
     r.extra["largest_stage_activation_bytes"] = e->largest_stage_activation_bytes();
+    nlohmann::json per_stage = nlohmann::json::object();
+    for (const auto& [stage, bytes] : e->stage_activation_bytes()) per_stage[stage] = bytes;
+    r.extra["stage_activation_bytes"] = per_stage;
+    // Peak device memory of weights and activations (all arenas are alive at
+    // once); the graph inputs' arenas are reported beside it.
+    const uint64_t peak = e->device_weight_bytes() + e->device_activation_bytes();
+    const double bound = double(model->weight_bytes()) + 1.5 * double(e->largest_stage_activation_bytes());
+    r.extra["peak_bytes"] = peak;
+    r.extra["bound_bytes"] = bound;
+    r.extra["memory_within_bound"] = double(peak) <= bound;
   }
   return r;
 }
@@ -183,14 +194,21 @@ int bench_model(const std::vector<std::string>& args) {
     if (torch) std::printf("; %.2fx the PyTorch reference's speed", torch->med.at("total") / r.med.at("total"));
     std::printf("\n");
     if (r.extra.contains("weights_bytes")) {
-      const double W = r.extra["weights_bytes"].get<double>(), A = r.extra["activation_bytes"].get<double>();
-      const double M = r.extra["model_weight_bytes"].get<double>();
-      const double big = r.extra["largest_stage_activation_bytes"].get<double>();
-      std::printf("  device memory: weight arenas %.2f MiB (the model's weights are %.2f MiB; the rest is packed\n"
-                  "  copies and per-graph constants) + activation arenas %.2f MiB = %.2f MiB; bound: weights + 1.5 x\n"
-                  "  the largest stage's activations (%.2f MiB) = %.2f MiB: %s\n",
-                  W / 1048576, M / 1048576, A / 1048576, (W + A) / 1048576, big / 1048576, (M + 1.5 * big) / 1048576,
-                  W + A <= M + 1.5 * big ? "within" : "ABOVE");
+      const nlohmann::json& x = r.extra;
+      auto mib = [](const nlohmann::json& v) { return v.get<double>() / 1048576; };
+      std::printf("  device memory (MiB):\n");
+      std::printf("    %-34s %8.2f\n", "model weights (float32)", mib(x["model_weight_bytes"]));
+      std::printf("    %-34s %8.2f\n", "weight arenas (as uploaded)", mib(x["weights_bytes"]));
+      for (const auto& [stage, bytes] : x["stage_activation_bytes"].items())
+        std::printf("    %-34s %8.2f\n", ("activations: " + stage).c_str(), mib(bytes));
+      std::printf("    %-34s %8.2f\n", "activation arenas (allocated)", mib(x["activation_bytes"]));
+      std::printf("    %-34s %8.2f\n", "peak (weight + activation arenas)", mib(x["peak_bytes"]));
+      std::printf("    %-34s %8.2f  (model weights + 1.5 x largest stage %.2f)\n", "bound", mib(x["bound_bytes"]),
+                  mib(x["largest_stage_activation_bytes"]));
+      std::printf("    memory: %s\n", x["memory_within_bound"].get<bool>() ? "PASS (peak within the bound)"
+                                                                           : "FAIL (peak above the bound)");
+      std::printf("    %-34s %8.2f  (peak with them: %.2f)\n", "graph input arenas (host-visible)",
+                  mib(x["input_bytes"]), mib(x["peak_bytes"]) + mib(x["input_bytes"]));
     }
   }
   return 0;
