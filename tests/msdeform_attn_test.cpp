@@ -94,8 +94,10 @@ TEST(MsDeformAttnReference, SoftmaxOverEachHeadsSamples) {
   for (int q = 0; q < 3; ++q)
     for (int m = 0; m < 2; ++m) {
       EXPECT_NEAR(p.block(q, m * 16, 1, 16).sum(), 1.0, 1e-6);
-      // ratios follow exp of logit differences
-      EXPECT_NEAR(p(q, m * 16 + 1) / p(q, m * 16), std::exp(logits(q, m * 16 + 1) - logits(q, m * 16)), 1e-4);
+      // Ratios follow exp of logit differences. The ratio reaches e^8 for
+      // logits in [-4, 4], so the bound is relative: a few float ulps (1e-5).
+      const double want = std::exp(logits(q, m * 16 + 1) - logits(q, m * 16));
+      EXPECT_NEAR(p(q, m * 16 + 1) / p(q, m * 16), want, 1e-5 * want);
     }
 }
 
