@@ -125,3 +125,15 @@ def test_bad_config_is_rejected(tmp_path):
     write_model(tmp_path / "c.safetensors", m.state_dict_for_export(), cfg)
     with pytest.raises(ModelFileError, match="scale_token"):
         load_model(tmp_path / "c.safetensors")
+
+
+def test_bundled_model_loads_and_runs():
+    import os
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    path = os.path.join(root, "models", "scalehp-small.safetensors")
+    assert os.path.getsize(path) <= 30 * 1024 * 1024
+    m = load_model(path)
+    assert m.cfg["name"] == "small" and m.cfg["hand"]["scale_token"] == "bidirectional"
+    hands = m.predict(image(3), K)
+    for h in hands:
+        assert np.isfinite(h["joints_cam"]).all() and 0 <= h["score"] <= 1
