@@ -9,6 +9,7 @@
 // random-weight model amplifies that through ~40 layers by at most ~10×.
 // Index outputs (top-k, kept hands) must match exactly; final camera-space
 // joints within 0.01 mm.
+#include <algorithm>
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -252,10 +253,24 @@ TEST(BundledModel, VulkanMatchesCpuOnTheSampleImages) {
       else EXPECT_LE(rel_error(y, x), 1e-4) << name << " " << t;
     }
     ASSERT_EQ(a.size(), b.size()) << name;
-    for (size_t k = 0; k < a.size(); ++k)
+    // 0.01 mm for a hand whose 2D joints spread over at least 20 px around
+    // the root (every real hand in these images), growing as 1/spread below
+    // that. The solve's depth is a ratio of 3D to 2D spread, so the ~1e-6
+    // relative fp32 differences of the network outputs (bounded above) are
+    // amplified by 1/spread: this undertrained model's false detections have
+    // nearly collapsed 2D joints (a few px) and differ by ~0.015 mm at 1.1 m.
+    for (size_t k = 0; k < a.size(); ++k) {
+      double spread = 0;
+      for (int j = 1; j < 21; ++j)
+        spread += std::pow(a[k].joints_2d[size_t(j)][0] - a[k].joints_2d[0][0], 2) +
+                  std::pow(a[k].joints_2d[size_t(j)][1] - a[k].joints_2d[0][1], 2);
+      spread = std::sqrt(spread / 20);
+      const double bound = 1e-5 * std::max(1.0, 20.0 / std::max(spread, 1e-3));
       for (int j = 0; j < 21; ++j)
         for (int ax = 0; ax < 3; ++ax)
-          EXPECT_NEAR(a[k].joints_cam[size_t(j)][size_t(ax)], b[k].joints_cam[size_t(j)][size_t(ax)], 1e-5) << name;
+          EXPECT_NEAR(a[k].joints_cam[size_t(j)][size_t(ax)], b[k].joints_cam[size_t(j)][size_t(ax)], bound)
+              << name << " hand " << k << ", 2D spread " << spread << " px, depth " << a[k].root_cam[2] << " m";
+    }
   }
 }
 
