@@ -2,11 +2,11 @@
 
 #include <algorithm>
 #include <cmath>
-#include <fstream>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
 #include "error.h"
+#include "file_bytes.h"
 
 namespace scalehp {
 namespace {
@@ -110,15 +110,7 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
 }
 
 RgbImage load_image(const std::string& path, DecodeNotes* notes) {
-  std::ifstream in(path, std::ios::binary | std::ios::ate);
-  if (!in) throw InputError(path + ": cannot open the image file");
-  const std::streamoff size = in.tellg();
-  if (size < 0) throw InputError(path + ": cannot read the image file");
-  std::vector<uint8_t> bytes(static_cast<size_t>(size));
-  in.seekg(0);
-  if (size > 0 && !in.read(reinterpret_cast<char*>(bytes.data()), size))
-    throw InputError(path + ": cannot read the image file");
-  return decode_image(bytes, path, notes);
+  return decode_image(read_file_bytes(path, "image file"), path, notes);
 }
 
 void check_intrinsics(const Intrinsics<double>& K, int width, int height, const std::string& label) {

@@ -3,11 +3,11 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
-#include <fstream>
 #include <limits>
 #include <nlohmann/json.hpp>
 
 #include "error.h"
+#include "file_bytes.h"
 
 namespace scalehp {
 namespace {
@@ -97,15 +97,7 @@ float bf16_to_float(uint16_t b) {
 }
 
 ModelFile ModelFile::open(const std::string& path) {
-  std::ifstream in(path, std::ios::binary | std::ios::ate);
-  if (!in) throw InputError(path + ": cannot open the model file");
-  const std::streamoff size = in.tellg();
-  if (size < 0) throw InputError(path + ": cannot read the model file");
-  std::vector<uint8_t> bytes(static_cast<size_t>(size));
-  in.seekg(0);
-  if (size > 0 && !in.read(reinterpret_cast<char*>(bytes.data()), size))
-    throw InputError(path + ": cannot read the model file");
-  return parse(std::move(bytes), path);
+  return parse(read_file_bytes(path, "model file"), path);
 }
 
 ModelFile ModelFile::parse(std::vector<uint8_t> bytes, const std::string& label) {
