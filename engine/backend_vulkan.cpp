@@ -2,6 +2,8 @@
 
 #include <algorithm>
 #include <cstring>
+#include <set>
+#include <tuple>
 
 #include "backend_cpu.h"
 #include "error.h"
@@ -39,6 +41,94 @@ void SharedActivations::use(VulkanBackend* who, uint64_t bytes) {
     else u.overwritten_below = std::max(u.overwritten_below, bytes);
 }
 
+bool SharedWeights::Key::operator<(const Key& o) const {
+  return std::tie(name, packed, shape, dtype, nbytes, hash) < std::tie(o.name, o.packed, o.shape, o.dtype, o.nbytes, o.hash);
+}
+
+SharedWeights::Key SharedWeights::key(const std::string& name, bool packed, const HostTensor& value) {
+  uint64_t h = 14695981039346656037ull;  // FNV-1a, 64 bits
+  for (uint8_t b : value.bytes) h = (h ^ b) * 1099511628211ull;
+  return Key{name, packed, value.shape, value.dtype, value.nbytes(), h};
+}
+
+uint64_t SharedWeights::bytes() const {
+  uint64_t n = 0;
+  for (const auto& [k, e] : entries_) n += e.footprint;
+  return n;
+}
+
+std::vector<SharedWeights::Entry> SharedWeights::acquire(const std::vector<Key>& keys,
+                                                         const std::vector<const HostTensor*>& values,
+                                                         std::vector<size_t>* user_chunks) {
+  const uint64_t a = ctx_.alignment();
+  auto footprint = [&](uint64_t bytes) { return align_up(std::max<uint64_t>(bytes, 16), a); };
+  // The weights not on the device yet (each once) go up in one new chunk.
+  std::vector<size_t> fresh;
+  std::map<Key, size_t> pending;
+  uint64_t total = 0;
+  for (size_t i = 0; i < keys.size(); ++i)
+    if (!entries_.count(keys[i]) && pending.emplace(keys[i], i).second) {
+      fresh.push_back(i);
+      total += footprint(values[i]->nbytes());
+    }
+  if (!fresh.empty()) {
+    const size_t id = next_chunk_;
+    Chunk chunk;
+    chunk.arena = std::make_unique<Arena>(ctx_, total, name_);
+    // Unmapped weights (a discrete GPU) go up through one staging arena and
+    // one command buffer of copies; mapped ones are a memcpy in place.
+    std::unique_ptr<Arena> staging;
+    if (!chunk.arena->mapped()) {
+      staging = std::make_unique<Arena>(ctx_, total, name_ + " staging", true);
+      if (!staging->mapped()) throw Error("no host-visible memory for staging the weights");
+    }
+    std::vector<VkBufferCopy> copies;
+    std::vector<std::pair<Key, Entry>> added;
+    for (size_t i : fresh) {
+      const HostTensor& v = *values[i];
+      BufferRange r = chunk.arena->allocate(v.nbytes(), keys[i].name + (keys[i].packed ? " (packed)" : ""));
+      if (!staging) {
+        upload(r, v.bytes.data(), v.nbytes());
+      } else {
+        std::memcpy(static_cast<char*>(staging->mapped()) + r.offset, v.bytes.data(), v.nbytes());
+        if (v.nbytes()) copies.push_back({r.offset, r.offset, v.nbytes()});
+      }
+      added.push_back({keys[i], Entry{id, r, footprint(v.nbytes())}});
+    }
+    if (staging && !copies.empty())
+      ctx_.run_once([&](VkCommandBuffer cb) {
+        vkCmdCopyBuffer(cb, staging->buffer(), chunk.arena->buffer(), uint32_t(copies.size()), copies.data());
+      });
+    for (auto& [k, e] : added) {
+      entries_.emplace(k, e);
+      chunk.keys.push_back(k);
+    }
+    uploads_ += added.size();
+    chunks_.emplace(id, std::move(chunk));
+    ++next_chunk_;
+  }
+  std::vector<Entry> r;
+  std::set<size_t> held;
+  for (const Key& k : keys) {
+    r.push_back(entries_.at(k));
+    held.insert(r.back().chunk);
+  }
+  for (size_t c : held) {
+    ++chunks_.at(c).users;
+    user_chunks->push_back(c);
+  }
+  return r;
+}
+
+void SharedWeights::release(const std::vector<size_t>& chunks) {
+  for (size_t c : chunks) {
+    auto it = chunks_.find(c);
+    if (it == chunks_.end() || --it->second.users > 0) continue;
+    for (const Key& k : it->second.keys) entries_.erase(k);
+    chunks_.erase(it);
+  }
+}
+
 VulkanBackend::VulkanBackend(Context& ctx, const Graph& graph, VulkanOptions options)
     : ctx_(ctx), graph_(graph), options_(options) {
   if (options_.shared && !options_.keep_all) {
@@ -46,8 +136,6 @@ VulkanBackend::VulkanBackend(Context& ctx, const Graph& graph, VulkanOptions opt
     shared_->attach(this);
   }
   const auto& tensors = graph.tensors();
-  const uint64_t a = ctx.alignment();
-  auto footprint = [&](uint64_t bytes) { return align_up(std::max<uint64_t>(bytes, 16), a); };
   // A weight goes up as it is only when some node reads it unpacked (an op
   // without OpDef::pack, or one whose pack declines); every node that packs
   // it gets a packed copy, shared by the nodes whose packed bytes are equal.
@@ -75,43 +163,35 @@ VulkanBackend::VulkanBackend(Context& ctx, const Graph& graph, VulkanOptions opt
       else packed.push_back({t, std::move(p), {{n, i}}});
     }
   }
-  uint64_t total = 0;
-  for (size_t i = 0; i < tensors.size(); ++i)
-    if (raw[i]) total += footprint(tensor_bytes(tensors[i]));
-  for (const Packed& p : packed) total += footprint(p.value.nbytes());
-  weights_ = std::make_unique<Arena>(ctx, total, "weights");
-  // Unmapped weights (a discrete GPU) go up through one staging arena and one
-  // command buffer of copies; mapped ones are a memcpy in place.
-  std::unique_ptr<Arena> staging;
-  if (!weights_->mapped()) {
-    staging = std::make_unique<Arena>(ctx, total, "weight staging", true);
-    if (!staging->mapped()) throw Error("no host-visible memory for staging the weights");
-  }
-  std::vector<VkBufferCopy> copies;
-  auto put = [&](const BufferRange& r, const HostTensor& v) {
-    if (!staging) return upload(r, v.bytes.data(), v.nbytes());
-    std::memcpy(static_cast<char*>(staging->mapped()) + r.offset, v.bytes.data(), v.nbytes());
-    if (v.nbytes()) copies.push_back({r.offset, r.offset, v.nbytes()});
-  };
+  std::vector<SharedWeights::Key> keys;
+  std::vector<const HostTensor*> values;
   for (const Packed& p : packed) {
-    BufferRange r = weights_->allocate(p.value.nbytes(), tensors[size_t(p.tensor)].name + " (packed)");
-    put(r, p.value);
-    for (const auto& key : p.users) packed_[key] = r;
+    keys.push_back(SharedWeights::key(tensors[size_t(p.tensor)].name, true, p.value));
+    values.push_back(&p.value);
+  }
+  for (size_t i = 0; i < tensors.size(); ++i)
+    if (raw[i]) {
+      keys.push_back(SharedWeights::key(tensors[i].name, false, tensors[i].value));
+      values.push_back(&tensors[i].value);
+    }
+  weights_ = options_.weights ? options_.weights : std::make_shared<SharedWeights>(ctx);
+  const uint64_t before = weights_->bytes();
+  const std::vector<SharedWeights::Entry> got = weights_->acquire(keys, values, &weight_chunks_);
+  uploaded_weight_bytes_ = weights_->bytes() - before;
+  for (const SharedWeights::Entry& e : got) weight_bytes_ += e.footprint;
+  size_t k = 0;
+  for (const Packed& p : packed) {
+    for (const auto& key : p.users) packed_[key] = got[k].range;
+    ++k;
   }
   ranges_.resize(tensors.size());
-  for (size_t i = 0; i < tensors.size(); ++i) {
-    if (!raw[i]) continue;
-    ranges_[i] = weights_->allocate(tensor_bytes(tensors[i]), tensors[i].name);
-    put(ranges_[i], tensors[i].value);
-  }
-  if (staging && !copies.empty())
-    ctx.run_once([&](VkCommandBuffer cb) {
-      vkCmdCopyBuffer(cb, staging->buffer(), weights_->buffer(), uint32_t(copies.size()), copies.data());
-    });
+  for (size_t i = 0; i < tensors.size(); ++i)
+    if (raw[i]) ranges_[i] = got[k++].range;
 }
 
 VulkanBackend::~VulkanBackend() {
   if (shared_) shared_->detach(this);
+  weights_->release(weight_chunks_);
 }
 
 BufferRange VulkanBackend::packed_range(size_t node, size_t input) const {

@@ -1,12 +1,15 @@
 #pragma once
 // The Vulkan backend: plans a Graph's memory and records it once.
 //
-// - Weights are uploaded once into a weights arena. A weight that an op
+// - Weights are uploaded once into a weight store. A weight that an op
 //   rewrites at load time (OpDef::pack) is uploaded only in that layout when
 //   every node that reads it takes the packed form (identical packed copies
 //   are shared); the original goes up only for a node that reads it as is.
 //   read() of a weight returns the host copy. Graph inputs live in a
 //   host-visible input arena.
+// - Graphs built from one model (the stages of a pipeline, one graph per
+//   batch size) can share one weight store (SharedWeights): a weight that
+//   several of them read is on the device once.
 // - Intermediates (and per-node scratch) are placed in one activation arena by
 //   lifetime: two tensors share bytes only when their lifetimes (producer to
 //   last consumer) do not intersect. Greedy by size, lowest fitting offset.
@@ -68,12 +71,71 @@ class SharedActivations {
   std::map<VulkanBackend*, User> users_;
 };
 
+// Device weights for several graphs: a weight goes up once however many graphs
+// read it. A weight is known by its name, its layout (as is, or the packed form
+// an op made of it) and its bytes (shape, dtype and a 64-bit FNV-1a hash of
+// them), so two graphs that read the same model weight find one copy, and a
+// different tensor under the same name gets its own. The weights a graph adds
+// go up together in one arena of their own (a chunk); a chunk is freed when the
+// last graph that reads any weight in it is destroyed. Backends keep the store
+// alive (shared_ptr); weights never move, so no recording is ever invalidated.
+class SharedWeights {
+ public:
+  explicit SharedWeights(Context& ctx, std::string name = "weights") : ctx_(ctx), name_(std::move(name)) {}
+  SharedWeights(const SharedWeights&) = delete;
+  SharedWeights& operator=(const SharedWeights&) = delete;
+
+  // Device bytes of the weights on the device now (aligned, packed copies included).
+  uint64_t bytes() const;
+  // Distinct weights (originals and packed copies) on the device now.
+  size_t count() const { return entries_.size(); }
+  // Weights uploaded since the store was made (a re-upload after a free counts again).
+  size_t uploads() const { return uploads_; }
+
+ private:
+  friend class VulkanBackend;
+  struct Key {
+    std::string name;
+    bool packed;
+    Shape shape;
+    DType dtype;
+    uint64_t nbytes, hash;
+    bool operator<(const Key& o) const;
+  };
+  struct Entry {
+    size_t chunk;
+    BufferRange range;
+    uint64_t footprint;
+  };
+  struct Chunk {
+    std::unique_ptr<Arena> arena;
+    size_t users = 0;  // backends that read a weight in it
+    std::vector<Key> keys;
+  };
+  static Key key(const std::string& name, bool packed, const HostTensor& value);
+  // The device ranges of `values` (keys[i] names values[i]); the ones not on
+  // the device yet go up now in one new chunk. `user_chunks` gets the chunks
+  // the caller now holds (release them with release()).
+  std::vector<Entry> acquire(const std::vector<Key>& keys, const std::vector<const HostTensor*>& values,
+                             std::vector<size_t>* user_chunks);
+  void release(const std::vector<size_t>& chunks);
+
+  Context& ctx_;
+  std::string name_;
+  std::map<Key, Entry> entries_;
+  std::map<size_t, Chunk> chunks_;
+  size_t next_chunk_ = 0, uploads_ = 0;
+};
+
 struct VulkanOptions {
   bool keep_all = false;    // no memory reuse: every tensor stays readable
   bool timestamps = false;  // a timestamp after every dispatch
   // Place the activations in this arena instead of one of the graph's own
   // (ignored with keep_all, whose point is that everything stays readable).
   std::shared_ptr<SharedActivations> shared;
+  // Take the weights from this store (uploading only those it lacks) instead
+  // of a store of the graph's own.
+  std::shared_ptr<SharedWeights> weights;
 };
 
 class VulkanBackend : public Backend {
@@ -99,8 +161,12 @@ class VulkanBackend : public Backend {
   uint64_t peak_activation_bytes() const { return peak_; }
   // Sum of the intermediates' sizes: what the arena would need without reuse.
   uint64_t total_activation_bytes() const { return total_; }
-  // Device bytes of the weights arena (packed copies included, aligned).
-  uint64_t weight_bytes() const { return weights_ ? weights_->used() : 0; }
+  // Device bytes of the weights this graph reads (packed copies included,
+  // aligned), whether it uploaded them or found them in a shared store.
+  uint64_t weight_bytes() const { return weight_bytes_; }
+  // The part of weight_bytes() this graph uploaded (the rest was on the device).
+  uint64_t uploaded_weight_bytes() const { return uploaded_weight_bytes_; }
+  const SharedWeights& weight_store() const { return *weights_; }
   // Device bytes of the graph inputs' arena.
   uint64_t input_bytes() const { return inputs_ ? inputs_->size() : 0; }
   bool shares_activations() const { return shared_ != nullptr; }
@@ -127,7 +193,10 @@ class VulkanBackend : public Backend {
   Context& ctx_;
   const Graph& graph_;
   VulkanOptions options_;
-  std::unique_ptr<Arena> weights_, inputs_, activations_;  // activations_: unless shared
+  std::shared_ptr<SharedWeights> weights_;                 // shared, or the graph's own
+  std::vector<size_t> weight_chunks_;                      // the chunks of weights_ it holds
+  uint64_t weight_bytes_ = 0, uploaded_weight_bytes_ = 0;
+  std::unique_ptr<Arena> inputs_, activations_;            // activations_: unless shared
   std::shared_ptr<SharedActivations> shared_;
   Arena* act_ = nullptr;                                     // where the activations are
   uint64_t bound_generation_ = 0;                            // of shared_ when bound

@@ -85,6 +85,7 @@ Engine::Engine(std::shared_ptr<const Model> model, const EngineOptions& options)
     co.device = device;
     ctx_ = std::make_unique<Context>(co);
     if (!options.keep_all) shared_ = std::make_shared<SharedActivations>(*ctx_);
+    weights_ = std::make_shared<SharedWeights>(*ctx_);
     description_ = "vulkan (" + ctx_->info().name + ", " + ctx_->info().driver + "; " + reason + ")";
   } else {
     description_ = "cpu (Eigen; " + reason + ")";
@@ -100,7 +101,8 @@ Engine::Stage& Engine::stage(std::unique_ptr<Stage>& slot, Graph graph) {
     VulkanOptions vo;
     vo.keep_all = options_.keep_all;
     vo.timestamps = options_.timestamps;
-    vo.shared = shared_;  // the stages run one after another
+    vo.shared = shared_;    // the stages run one after another
+    vo.weights = weights_;  // a weight read by several graphs goes up once
     auto vb = std::make_unique<VulkanBackend>(*ctx_, slot->graph, vo);
     slot->vulkan = vb.get();
     slot->backend = std::move(vb);
@@ -123,13 +125,22 @@ void Engine::prepare(int h, int w) {
 }
 
 Engine::Stage& Engine::hand_stage(int K) {
-  // One graph per hand count K; each holds its own copy of the hand-decoder
-  // weights on the device, so only a few counts are kept (the smallest goes first).
+  // One graph per hand count K. They share the hand-decoder weights (one
+  // weight store) and the activation arena, but each holds its own recording
+  // and input arena, so only a few counts are kept (the smallest goes first).
   constexpr size_t kKeptHandGraphs = 3;
   if (!hands_.count(K) && hands_.size() >= kKeptHandGraphs) hands_.erase(hands_.begin());
   std::unique_ptr<Stage>& slot = hands_[K];
   if (!slot) stage(slot, build_hand_decoder_graph(*model_, levels_, K));
   return *slot;
+}
+
+void Engine::build_graphs(int input_h, int input_w, int K) {
+  if (input_h < 1 || input_w < 1 || K < 1)
+    throw InputError("build_graphs: input " + std::to_string(input_h) + "x" + std::to_string(input_w) + " and K " +
+                     std::to_string(K) + " must all be positive");
+  prepare(input_h, input_w);
+  hand_stage(K);
 }
 
 std::vector<HandResult> Engine::run(const RgbImage& image, const Intrinsics<double>& K) {
@@ -330,12 +341,7 @@ std::vector<std::pair<std::string, const Engine::Stage*>> Engine::stages() const
   return r;
 }
 
-uint64_t Engine::device_weight_bytes() const {
-  uint64_t n = 0;
-  for (const auto& [name, s] : stages())
-    if (s->vulkan) n += s->vulkan->weight_bytes();
-  return n;
-}
+uint64_t Engine::device_weight_bytes() const { return weights_ ? weights_->bytes() : 0; }
 
 uint64_t Engine::device_activation_bytes() const {
   uint64_t n = shared_ ? shared_->size() : 0;
@@ -355,6 +361,20 @@ std::vector<std::pair<std::string, uint64_t>> Engine::stage_activation_bytes() c
   std::vector<std::pair<std::string, uint64_t>> r;
   for (const auto& [name, s] : stages())
     if (s->vulkan) r.push_back({name, s->vulkan->peak_activation_bytes()});
+  return r;
+}
+
+std::vector<std::pair<std::string, uint64_t>> Engine::stage_weight_bytes() const {
+  std::vector<std::pair<std::string, uint64_t>> r;
+  for (const auto& [name, s] : stages())
+    if (s->vulkan) r.push_back({name, s->vulkan->weight_bytes()});
+  return r;
+}
+
+std::vector<std::pair<std::string, uint64_t>> Engine::stage_uploaded_weight_bytes() const {
+  std::vector<std::pair<std::string, uint64_t>> r;
+  for (const auto& [name, s] : stages())
+    if (s->vulkan) r.push_back({name, s->vulkan->uploaded_weight_bytes()});
   return r;
 }
 

@@ -27,6 +27,7 @@ namespace scalehp {
 class Context;
 class Backend;
 class SharedActivations;
+class SharedWeights;
 
 struct EngineOptions {
   // "vulkan", "cpu", or "auto": a Vulkan GPU when there is one, else the CPU
@@ -66,6 +67,10 @@ class Engine {
   // The same from an already preprocessed input of an image of `width`×`height`.
   std::vector<HandResult> run(const NetworkInput& input, int width, int height, const Intrinsics<double>& K);
 
+  // Builds the graphs for a network input of `input_h`×`input_w` and a hand
+  // decoder batched over K hands now (run() builds them when first needed).
+  void build_graphs(int input_h, int input_w, int K);
+
   const Model& model() const { return *model_; }
   bool on_vulkan() const { return ctx_ != nullptr; }
   // "cpu (Eigen, N threads)" or "vulkan (device name, driver)", with the reason auto chose it.
@@ -79,14 +84,18 @@ class Engine {
   bool has_tensor(const std::string& name) const;
   // The names of the last run's stage outputs along the pipeline, in order.
   std::vector<std::string> stage_tensor_names() const;
-  // Device memory of the built graphs (Vulkan only): the weights uploaded
-  // (packed copies included), the activation arenas (one shared arena, or one
+  // Device memory of the built graphs (Vulkan only): the weights on the device
+  // (each once, however many graphs read it; packed copies included), the activation arenas (one shared arena, or one
   // per graph with keep_all), the graph inputs' arenas; and each stage
   // graph's own activation peak ("encoder", "decoder", "hand_decoder K=3").
   uint64_t device_weight_bytes() const;
   uint64_t device_activation_bytes() const;
   uint64_t device_input_bytes() const;
   std::vector<std::pair<std::string, uint64_t>> stage_activation_bytes() const;
+  // Per stage graph: the device bytes of the weights it reads, and the part of
+  // them it uploaded (the rest was already on the device for another graph).
+  std::vector<std::pair<std::string, uint64_t>> stage_weight_bytes() const;
+  std::vector<std::pair<std::string, uint64_t>> stage_uploaded_weight_bytes() const;
   uint64_t largest_stage_activation_bytes() const;
 
  private:
@@ -100,6 +109,7 @@ class Engine {
   EngineOptions options_;
   std::unique_ptr<Context> ctx_;
   std::shared_ptr<SharedActivations> shared_;  // the stages' activation arena (Vulkan, no keep_all)
+  std::shared_ptr<SharedWeights> weights_;     // the stages' weights, each on the device once (Vulkan)
   std::string description_;
   DetectorLevels levels_;
   std::unique_ptr<Stage> encoder_, decoder_;

@@ -8,6 +8,8 @@
 
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
+#include "detector.h"
+#include "hand_decoder.h"
 #include "op_harness.h"
 #include "scalehp.h"
 
@@ -210,4 +212,138 @@ TEST(SharedActivations, EngineStagesShareOneArena) {
   EXPECT_EQ(separate.device_activation_bytes(), sum(separate)) << "keep_all: one arena per graph";
   for (const char* name : {"enc_logits", "enc_layer0_memory", "dec_layer1_boxes", "hand_j3d"})
     EXPECT_LE(max_rel_error(shared.tensor(name), separate.tensor(name)), 0) << name;
+}
+
+namespace {
+
+// x [M,64] -> linear(w1, b1, gelu) -> "h"; x2 [M,70] -> linear(w2, b2) -> "y".
+// linear packs w1 (K = 64) and reads w2 (K = 70) as is.
+Graph two_linears(int64_t M, const std::map<std::string, HostTensor>& w) {
+  Graph g;
+  TensorId x = g.input("x", {M, 64}), x2 = g.input("x2", {M, 70});
+  g.keep(g.add1("linear", {x, g.weight("w1", w.at("w1")), g.weight("b1", w.at("b1"))}, {{"act", "gelu"}}, "h"));
+  g.keep(g.add1("linear", {x2, g.weight("w2", w.at("w2")), g.weight("b2", w.at("b2"))}, {}, "y"));
+  return g;
+}
+
+void expect_matches_cpu(VulkanBackend& vk, const Graph& g, int64_t M, std::mt19937& rng) {
+  const HostTensor xv = random_tensor({M, 64}, rng), x2v = random_tensor({M, 70}, rng);
+  vk.set_input("x", xv);
+  vk.set_input("x2", x2v);
+  vk.run();
+  for (const char* out : {"h", "y"})  // fp32, another summation order
+    EXPECT_LE(max_rel_error(vk.read(out), run_cpu(g, {{"x", xv}, {"x2", x2v}}, out)), 1e-5) << out << ", M " << M;
+}
+
+}  // namespace
+
+// Two graphs of other shapes over the same weights, with one weight store:
+// the second uploads only the weight the first lacks; a weight of the same
+// name but other bytes is not mistaken for the stored one; a graph's weights
+// leave the device with the last graph that reads them.
+TEST(SharedWeights, GraphsOverTheSameWeightsUploadThemOnce) {
+  std::mt19937 rng(35);
+  std::map<std::string, HostTensor> w{{"w1", random_tensor({72, 64}, rng)}, {"b1", random_tensor({72}, rng)},
+                                      {"w2", random_tensor({29, 70}, rng)}, {"b2", random_tensor({29}, rng)}};
+  const HostTensor w3 = random_tensor({44, 64}, rng);
+  Graph ga = two_linears(37, w), gb = two_linears(5, w);
+  TensorId x = gb.find("x");
+  gb.keep(gb.add1("linear", {x, gb.weight("w3", w3)}, {}, "z"));  // only in B
+  auto store = std::make_shared<SharedWeights>(context());
+  VulkanOptions so;
+  so.weights = store;
+  auto a = std::make_unique<VulkanBackend>(context(), ga, so);
+  const uint64_t a_bytes = footprint(packed(w.at("w1")).nbytes()) + footprint(w.at("b1").nbytes()) +
+                           footprint(w.at("w2").nbytes()) + footprint(w.at("b2").nbytes());
+  EXPECT_EQ(a->weight_bytes(), a_bytes);
+  EXPECT_EQ(a->uploaded_weight_bytes(), a_bytes);
+  EXPECT_EQ(store->bytes(), a_bytes);
+  EXPECT_EQ(store->uploads(), 4u);
+  {
+    VulkanBackend b(context(), gb, so);
+    EXPECT_EQ(b.weight_bytes(), a_bytes + footprint(packed(w3).nbytes()));
+    EXPECT_EQ(b.uploaded_weight_bytes(), footprint(packed(w3).nbytes())) << "only w3 goes up";
+    EXPECT_EQ(store->bytes(), a_bytes + footprint(packed(w3).nbytes()));
+    EXPECT_EQ(store->uploads(), 5u);
+    EXPECT_EQ(b.packed_range(0, 1).arena, a->packed_range(0, 1).arena) << "one packed w1 for both graphs";
+    EXPECT_EQ(b.packed_range(0, 1).offset, a->packed_range(0, 1).offset);
+    EXPECT_EQ(b.range(gb.find("w2")).arena, a->range(ga.find("w2")).arena);
+    EXPECT_EQ(b.range(gb.find("w2")).offset, a->range(ga.find("w2")).offset);
+    EXPECT_FALSE(b.range(gb.find("w1")).valid()) << "every consumer packs w1: no original";
+    for (int rep = 0; rep < 2; ++rep) {
+      expect_matches_cpu(*a, ga, 37, rng);
+      expect_matches_cpu(b, gb, 5, rng);
+    }
+    EXPECT_EQ(b.read("w1").bytes, w.at("w1").bytes) << "a weight read by name comes from the host copy";
+  }
+  EXPECT_EQ(store->bytes(), a_bytes) << "w3 left with the only graph that read it";
+
+  // Same names, other values of w2: C gets its own w2 and shares the rest.
+  std::map<std::string, HostTensor> w_other = w;
+  w_other["w2"] = random_tensor({29, 70}, rng);
+  Graph gc = two_linears(11, w_other);
+  VulkanBackend c(context(), gc, so);
+  EXPECT_EQ(c.uploaded_weight_bytes(), footprint(w_other.at("w2").nbytes()));
+  const BufferRange c_w2 = c.range(gc.find("w2")), a_w2 = a->range(ga.find("w2"));
+  EXPECT_FALSE(c_w2.arena == a_w2.arena && c_w2.offset == a_w2.offset) << "another w2 is another weight";
+  expect_matches_cpu(c, gc, 11, rng);
+
+  // A reads w1 packed; D reads it as is too (add): D adds the original only.
+  Graph gd = two_linears(72, w);  // M = 72: x [72,64] adds to w1 [72,64]
+  gd.keep(gd.add1("add", {gd.find("x"), gd.find("w1")}, {}, "s"));
+  VulkanBackend d(context(), gd, so);
+  EXPECT_EQ(d.uploaded_weight_bytes(), footprint(w.at("w1").nbytes()));
+  EXPECT_TRUE(d.range(gd.find("w1")).valid());
+  expect_matches_cpu(d, gd, 72, rng);
+
+  a.reset();  // C and D still hold what A uploaded
+  EXPECT_EQ(store->bytes(), a_bytes + footprint(w_other.at("w2").nbytes()) + footprint(w.at("w1").nbytes()));
+  expect_matches_cpu(c, gc, 11, rng);
+  expect_matches_cpu(d, gd, 72, rng);
+}
+
+// The engine's hand-decoder graphs for K = 1 and K = 3 read the same weights:
+// the second uploads only its attention mask (a constant over the K hands'
+// tokens, so another tensor for each K), and the engine's weight total counts
+// each weight once.
+TEST(SharedWeights, EngineHandDecodersShareWeights) {
+  const std::string dir = std::string(SCALEHP_SOURCE_DIR) + "/tests/data/golden/tiny/";
+  std::shared_ptr<Model> model = Model::load(dir + "model.safetensors");
+  const RgbImage image = load_image(dir + "image.png");
+  const NetworkInput in = preprocess(image, model->config().long_edge);
+  const Intrinsics<double> K{130, 130, 58.5, 37};
+  EngineOptions o;
+  o.backend = "vulkan";
+  Engine engine(model, o);
+  engine.build_graphs(in.height, in.width, 1);
+  const uint64_t with_k1 = engine.device_weight_bytes();
+  engine.build_graphs(in.height, in.width, 3);
+  auto mask_bytes = [&](int k) {
+    const Graph g = build_hand_decoder_graph(*model, detector_levels(model->config(), in.height, in.width), k);
+    return footprint(g.tensor(g.find("hand_attention_mask")).value.nbytes());
+  };
+  EXPECT_EQ(engine.device_weight_bytes(), with_k1 + mask_bytes(3)) << "K = 3 finds every other weight on the device";
+  std::map<std::string, uint64_t> reads, uploaded;
+  for (const auto& [stage, bytes] : engine.stage_weight_bytes()) reads[stage] = bytes;
+  for (const auto& [stage, bytes] : engine.stage_uploaded_weight_bytes()) uploaded[stage] = bytes;
+  ASSERT_EQ(reads.size(), 4u);  // encoder, decoder, hand decoder K=1 and K=3
+  EXPECT_GT(reads.at("hand_decoder K=3"), 0u);
+  EXPECT_EQ(reads.at("hand_decoder K=3") - mask_bytes(3), reads.at("hand_decoder K=1") - mask_bytes(1));
+  EXPECT_EQ(uploaded.at("hand_decoder K=3"), mask_bytes(3));
+  uint64_t sum_uploaded = 0, sum_reads = 0;
+  for (const auto& [stage, bytes] : uploaded) sum_uploaded += bytes;
+  for (const auto& [stage, bytes] : reads) sum_reads += bytes;
+  EXPECT_EQ(engine.device_weight_bytes(), sum_uploaded);
+  EXPECT_LT(engine.device_weight_bytes(), sum_reads);
+  // The K = 3 graph the golden image needs is the prebuilt one, and its
+  // results match the CPU backend's.
+  EngineOptions co;
+  co.backend = "cpu";
+  Engine cpu(model, co);
+  const std::vector<HandResult> got = engine.run(image, K), want = cpu.run(image, K);
+  ASSERT_EQ(got.size(), 3u) << "the golden model keeps three hands";
+  ASSERT_EQ(want.size(), 3u);
+  EXPECT_EQ(engine.stage_weight_bytes().size(), 4u) << "no graph was built again";
+  EXPECT_LE(max_rel_error(engine.tensor("hand_j3d"), cpu.tensor("hand_j3d")), 1e-4);
+  EXPECT_LE(max_rel_error(engine.tensor("hand_j2d"), cpu.tensor("hand_j2d")), 1e-4);
 }
