@@ -24,33 +24,59 @@ std::vector<Stream> streams(const HandTokenLayout& t) {
   return s;
 }
 
-// Self-attention mask: tokens of different hands never see each other; the
-// one-way variants block the scale token's row or column inside a hand.
-HostTensor self_attention_mask(const HandTokenLayout& t, ScaleToken variant) {
-  const int R = t.rows();
-  std::vector<int> hand(static_cast<size_t>(R), 0), is_scale(static_cast<size_t>(R), 0);
+// Self-attention runs hand by hand: the rows are gathered from the
+// stream-major layout into hand-major order (per hand: its scale token, its 21
+// 2D tokens, its 21 3D tokens), attended as K independent sequences of
+// tokens_per_hand() rows, and scattered back. Tokens of different hands never
+// see each other, so this equals one attention over all rows with a
+// block-diagonal mask, at 1/K of its work and without a K²-sized mask.
+int tokens_per_hand(const HandTokenLayout& t) { return (t.scale_token ? 1 : 0) + 2 * t.joints; }
+
+// Row of the stream-major layout for every hand-major position, and back.
+HostTensor hand_major_rows(const HandTokenLayout& t, bool inverse) {
+  HostTensor idx({t.rows()}, DType::I32);
+  int n = 0;
   for (int k = 0; k < t.K; ++k) {
-    if (t.scale_token) hand[size_t(t.scale_row(k))] = k, is_scale[size_t(t.scale_row(k))] = 1;
-    for (int j = 0; j < t.joints; ++j) hand[size_t(t.joint2d_row(k, j))] = hand[size_t(t.joint3d_row(k, j))] = k;
+    std::vector<int> rows;
+    if (t.scale_token) rows.push_back(t.scale_row(k));
+    for (int j = 0; j < t.joints; ++j) rows.push_back(t.joint2d_row(k, j));
+    for (int j = 0; j < t.joints; ++j) rows.push_back(t.joint3d_row(k, j));
+    for (int r : rows) {
+      if (inverse) idx.i32()[r] = n;
+      else idx.i32()[n] = r;
+      ++n;
+    }
   }
-  HostTensor m({R, R});
-  for (int q = 0; q < R; ++q)
-    for (int k = 0; k < R; ++k) {
-      bool blocked = hand[size_t(q)] != hand[size_t(k)];
+  return idx;
+}
+
+// The mask inside one hand (hand-major order): the one-way variants block
+// the scale token's row or column; the others attend everywhere.
+HostTensor self_attention_mask(const HandTokenLayout& t, ScaleToken variant) {
+  const int T = tokens_per_hand(t);
+  HostTensor m({T, T});
+  for (int q = 0; q < T; ++q)
+    for (int k = 0; k < T; ++k) {
+      const bool q_scale = t.scale_token && q == 0, k_scale = t.scale_token && k == 0;
+      bool blocked = false;
       // scale_sees_joints: joints do not attend to the scale token.
-      if (variant == ScaleToken::scale_sees_joints && !is_scale[size_t(q)] && is_scale[size_t(k)]) blocked = true;
+      if (variant == ScaleToken::scale_sees_joints && !q_scale && k_scale) blocked = true;
       // joints_see_scale: the scale token attends only to itself.
-      if (variant == ScaleToken::joints_see_scale && is_scale[size_t(q)] && q != k) blocked = true;
-      m.f32()[int64_t(q) * R + k] = blocked ? kBlocked : 0.f;
+      if (variant == ScaleToken::joints_see_scale && q_scale && q != k) blocked = true;
+      m.f32()[int64_t(q) * T + k] = blocked ? kBlocked : 0.f;
     }
   return m;
 }
+
+struct HandMajor {
+  TensorId gather, scatter, mask;
+};
 
 // One hand-decoder layer: positional embedding of every token's 4-d reference,
 // global self-attention, then per stream deformable cross-attention, FFN and
 // the refinement of the reference centre.
 void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref_xy, TensorId ref_wh, TensorId memory,
-                        TensorId shapes, TensorId mask, const std::string& p, const HandTokenLayout& t,
+                        TensorId shapes, const HandMajor& hm, const std::string& p, const HandTokenLayout& t,
                         const ModelConfig& c, const std::string& out) {
   const int d = c.hidden_dim, heads = c.hand.num_heads;
   const TensorId ref4 = b.concat({ref_xy, ref_wh}, 1, p + ".reference");
@@ -58,7 +84,10 @@ void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref_xy, TensorId
       b.op("pos_sine_boxes", {ref4}, {{"feats", std::to_string(d / 2)}, {"temperature", "10000"}}, p + ".sine");
   const TensorId pos = b.mlp(sine, kHand + ".ref_point_head", 2 * d, d, d, 2);
   const TensorId q = b.add(x, pos, p + ".query");
-  x = b.layernorm(b.mha(q, q, x, p + ".self_attn", d, heads, mask), p + ".norm_sa", d, x);
+  const TensorId qh = b.op("gather_rows", {q, hm.gather}, {}, p + ".query_by_hand");
+  const TensorId xh = b.op("gather_rows", {x, hm.gather}, {}, p + ".tokens_by_hand");
+  const TensorId sa = b.mha(qh, qh, xh, p + ".self_attn", d, heads, hm.mask, t.K);
+  x = b.layernorm(b.op("gather_rows", {sa, hm.scatter}, {}, p + ".self_attn_by_stream"), p + ".norm_sa", d, x);
   std::vector<TensorId> tokens, refs;
   for (const Stream& s : streams(t)) {
     const std::string sp = p + "." + s.tag;
@@ -130,13 +159,15 @@ Graph build_hand_decoder_graph(const Model& m, const DetectorLevels& lv, int K) 
   const TensorId instances =
       c.hand.scale_token == ScaleToken::independent ? g.input("instances", {K, d}) : kNoTensor;
   const TensorId shapes = b.constant("level_shapes", level_shapes_tensor(lv));
-  const TensorId mask = b.constant("hand_attention_mask", self_attention_mask(t, c.hand.scale_token));
+  const HandMajor hm{b.constant("hand_major_rows", hand_major_rows(t, false)),
+                     b.constant("stream_major_rows", hand_major_rows(t, true)),
+                     b.constant("hand_attention_mask", self_attention_mask(t, c.hand.scale_token))};
   // The joint embeddings are part of the architecture; the tokens they build
   // arrive as the "tokens" input (hand_decoder_inputs).
   m.weight(kHand + ".embed_2d", {t.joints, d});
   m.weight(kHand + ".embed_3d", {t.joints, d});
   for (int i = 0; i < c.hand.layers; ++i)
-    hand_decoder_layer(b, x, ref_xy, ref_wh, memory, shapes, mask, kHand + ".layers." + std::to_string(i), t, c,
+    hand_decoder_layer(b, x, ref_xy, ref_wh, memory, shapes, hm, kHand + ".layers." + std::to_string(i), t, c,
                        "hand_layer" + std::to_string(i));
   hand_heads(b, x, ref_xy, instances, t, c);
   return g;

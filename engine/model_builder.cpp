@@ -99,7 +99,7 @@ TensorId ModelBuilder::mlp(TensorId x, const std::string& prefix, int in, int hi
 }
 
 TensorId ModelBuilder::mha(TensorId q, TensorId k, TensorId v, const std::string& prefix, int d, int heads,
-                           TensorId mask) {
+                           TensorId mask, int batch) {
   // nn.MultiheadAttention packs the three input projections as rows
   // [q; k; v] of in_proj_weight [3d, d]; the engine's linear takes them apart.
   const HostTensor packed_w = m.weight(prefix + ".in_proj_weight", {3 * d, d});
@@ -111,7 +111,8 @@ TensorId ModelBuilder::mha(TensorId q, TensorId k, TensorId v, const std::string
     return op("linear", {x, wt, b, kNoTensor}, {{"act", "none"}}, p + ".out");
   };
   const TensorId Q = proj(q, 0, "q_proj"), K = proj(k, 1, "k_proj"), V = proj(v, 2, "v_proj");
-  const TensorId o = op("attention", {Q, K, V, mask}, {{"heads", std::to_string(heads)}}, prefix + ".attn");
+  const TensorId o = op("attention", {Q, K, V, mask},
+                        {{"heads", std::to_string(heads)}, {"batch", std::to_string(batch)}}, prefix + ".attn");
   return linear(o, prefix + ".out_proj", d, d);
 }
 

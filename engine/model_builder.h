@@ -41,8 +41,10 @@ class ModelBuilder {
                const std::string& name = "");
   // nn.MultiheadAttention `prefix` (packed in_proj_weight split into q, k, v).
   // `mask` [Lq, Lk] is additive (0 or -1e9), or kNoTensor.
+  // `batch` independent sequences stacked along the rows of q, k and v share
+  // one mask [Lq, Lk].
   TensorId mha(TensorId q, TensorId k, TensorId v, const std::string& prefix, int d, int heads,
-               TensorId mask = kNoTensor);
+               TensorId mask = kNoTensor, int batch = 1);
   // MSDeformAttn `prefix`: query [Lq, d], reference [Lq, 1 or L, 2 or 4],
   // value input [S, d], level shapes [L, 2] int32.
   TensorId msdeform(TensorId query, TensorId reference, TensorId input, TensorId shapes, const std::string& prefix,

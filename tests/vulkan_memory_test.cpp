@@ -302,10 +302,10 @@ TEST(SharedWeights, GraphsOverTheSameWeightsUploadThemOnce) {
   expect_matches_cpu(d, gd, 72, rng);
 }
 
-// The engine's hand-decoder graphs for K = 1 and K = 3 read the same weights:
-// the second uploads only its attention mask (a constant over the K hands'
-// tokens, so another tensor for each K), and the engine's weight total counts
-// each weight once.
+// The engine's hand-decoder graphs for K = 1 and K = 3 read the same weights
+// and the same per-hand attention mask: the second uploads only its two row
+// permutations (stream-major <-> hand-major over its K hands' tokens, so other
+// tensors for each K), and the engine's weight total counts each weight once.
 TEST(SharedWeights, EngineHandDecodersShareWeights) {
   const std::string dir = std::string(SCALEHP_SOURCE_DIR) + "/tests/data/golden/tiny/";
   std::shared_ptr<Model> model = Model::load(dir + "model.safetensors");
@@ -318,18 +318,19 @@ TEST(SharedWeights, EngineHandDecodersShareWeights) {
   engine.build_graphs(in.height, in.width, 1);
   const uint64_t with_k1 = engine.device_weight_bytes();
   engine.build_graphs(in.height, in.width, 3);
-  auto mask_bytes = [&](int k) {
+  auto per_k_bytes = [&](int k) {
     const Graph g = build_hand_decoder_graph(*model, detector_levels(model->config(), in.height, in.width), k);
-    return footprint(g.tensor(g.find("hand_attention_mask")).value.nbytes());
+    return footprint(g.tensor(g.find("hand_major_rows")).value.nbytes()) +
+           footprint(g.tensor(g.find("stream_major_rows")).value.nbytes());
   };
-  EXPECT_EQ(engine.device_weight_bytes(), with_k1 + mask_bytes(3)) << "K = 3 finds every other weight on the device";
+  EXPECT_EQ(engine.device_weight_bytes(), with_k1 + per_k_bytes(3)) << "K = 3 finds every other weight on the device";
   std::map<std::string, uint64_t> reads, uploaded;
   for (const auto& [stage, bytes] : engine.stage_weight_bytes()) reads[stage] = bytes;
   for (const auto& [stage, bytes] : engine.stage_uploaded_weight_bytes()) uploaded[stage] = bytes;
   ASSERT_EQ(reads.size(), 4u);  // encoder, decoder, hand decoder K=1 and K=3
   EXPECT_GT(reads.at("hand_decoder K=3"), 0u);
-  EXPECT_EQ(reads.at("hand_decoder K=3") - mask_bytes(3), reads.at("hand_decoder K=1") - mask_bytes(1));
-  EXPECT_EQ(uploaded.at("hand_decoder K=3"), mask_bytes(3));
+  EXPECT_EQ(reads.at("hand_decoder K=3") - per_k_bytes(3), reads.at("hand_decoder K=1") - per_k_bytes(1));
+  EXPECT_EQ(uploaded.at("hand_decoder K=3"), per_k_bytes(3));
   uint64_t sum_uploaded = 0, sum_reads = 0;
   for (const auto& [stage, bytes] : uploaded) sum_uploaded += bytes;
   for (const auto& [stage, bytes] : reads) sum_reads += bytes;
