@@ -65,7 +65,7 @@ struct PackedPush {
 // Register tiles, rows x columns per invocation, measured with
 // `scalehp bench ops` on lavapipe (docs/DECISIONS.md has the figures).
 constexpr int kTileM = 8, kTileN = 8;    // unpacked w (a runtime tensor)
-constexpr int kPackM = 16, kPackN4 = 4;  // packed w: 16 x 16 outputs
+constexpr int kPackM = 20, kPackN4 = 4;  // packed w: 20 x 16 outputs
 
 uint32_t lanes(const Context& ctx) { return ctx.info().subgroup_size ? ctx.info().subgroup_size : 8; }
 // Columns of the packed weight: N rounded up to whole vec4 texels (the shader
