@@ -62,6 +62,25 @@ void progress(const std::string& s) {
     std::fprintf(stderr, "%s\n", s.c_str());
 }
 
+struct VulkanTiming {
+  double wall_ms, gpu_ms;  // medians: submit-and-wait, and the timestamps' span
+};
+
+// One warm-up run (lavapipe compiles pipelines at their first dispatch), then
+// the medians of the repeated runs.
+VulkanTiming time_vulkan(VulkanBackend& vk, const Options& o) {
+  vk.run();
+  std::vector<double> gpu;
+  const std::vector<double> wall = repeat(o, [&] {
+    auto t0 = Clock::now();
+    vk.run();
+    double ms = ms_since(t0);
+    gpu.push_back(vk.sequence().gpu_ms());
+    return ms;
+  });
+  return {median(wall), median(gpu)};
+}
+
 struct Row {
   double vk_gpu, vk_wall, cpu, gflop;
 };
@@ -92,17 +111,9 @@ Row bench_case(Context& ctx, const OpDef& def, const BenchCase& bc, const Option
     vo.timestamps = true;
     VulkanBackend vk(ctx, g, vo);
     set(vk);
-    vk.run();  // warm-up: lavapipe compiles the pipeline at its first dispatch
-    std::vector<double> gpu;
-    auto wall = repeat(o, [&] {
-      auto t0 = Clock::now();
-      vk.run();
-      double ms = ms_since(t0);
-      gpu.push_back(vk.sequence().gpu_ms());
-      return ms;
-    });
-    r.vk_wall = median(wall);
-    r.vk_gpu = median(gpu);
+    const VulkanTiming t = time_vulkan(vk, o);
+    r.vk_wall = t.wall_ms;
+    r.vk_gpu = t.gpu_ms;
   }
   {
     CpuBackend cpu(g);
@@ -204,16 +215,8 @@ Chain time_chain(Context& ctx, const Options& o, int n) {
   vo.timestamps = true;
   VulkanBackend vk(ctx, g, vo);
   vk.set_input("x", xv);
-  vk.run();
-  std::vector<double> gpu;
-  auto wall = repeat(o, [&] {
-    auto t0 = Clock::now();
-    vk.run();
-    double ms = ms_since(t0);
-    gpu.push_back(vk.sequence().gpu_ms());
-    return ms;
-  });
-  return {median(wall), median(gpu), vk.peak_activation_bytes(), vk.total_activation_bytes()};
+  const VulkanTiming timing = time_vulkan(vk, o);
+  return {timing.wall_ms, timing.gpu_ms, vk.peak_activation_bytes(), vk.total_activation_bytes()};
 }
 
 // The cost of a dispatch in a recorded command buffer: a 200-dispatch chain

@@ -96,6 +96,13 @@ def save_ckpt(path, model, opt, stage, step, extra=None):
     os.replace(tmp, path)
 
 
+def log_step(stage, step, budget, loss, terms, opt, rate, unit, eta):
+    """One progress line of a training stage: loss terms, learning rate, rate and ETA."""
+    log(f"[{stage}] step {step} ({100 * min(1, budget.progress(step)):.1f}%) loss {loss:.4f} "
+        + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
+        + f" lr {opt.param_groups[0]['lr']:.2e} {rate:.1f} {unit}/s ETA {eta / 60:.1f} min")
+
+
 def loss_3d_from(cfg):
     return min(2, cfg["hand"]["layers"] - 1)
 
@@ -128,9 +135,7 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
         if step % log_every == 0 or done:
             ips = seen / (time.time() - t0)
             eta = budget.eta(step)
-            log(f"[det] step {step} ({100 * min(1, budget.progress(step)):.1f}%) loss {np.mean(hist[-log_every:]):.4f} "
-                + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
-                + f" lr {opt.param_groups[0]['lr']:.2e} {ips:.1f} img/s ETA {eta / 60:.1f} min")
+            log_step("det", step, budget, np.mean(hist[-log_every:]), terms, opt, ips, "img", eta)
         if ckpt and (step % ckpt_every == 0 or done):
             save_ckpt(ckpt, model, opt, "det", step, {"elapsed": budget.elapsed()})
     return hist
@@ -221,9 +226,7 @@ def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, l
         if step % log_every == 0 or done:
             ips = seen / (time.time() - t0)
             eta = budget.eta(step)
-            log(f"[hand] step {step} ({100 * min(1, budget.progress(step)):.1f}%) loss {np.mean(hist[-log_every:]):.4f} "
-                + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
-                + f" lr {opt.param_groups[0]['lr']:.2e} {ips:.1f} hands/s ETA {eta / 60:.1f} min")
+            log_step("hand", step, budget, np.mean(hist[-log_every:]), terms, opt, ips, "hands", eta)
         if ckpt and (step % ckpt_every == 0 or done):
             save_ckpt(ckpt, model, opt, "hand", step, {"elapsed": budget.elapsed()})
     return hist
