@@ -6,6 +6,12 @@ import os
 import sys
 import time
 
+# Debian's torch does its matrix products through libblas.so.3; with OpenBLAS behind it
+# (libopenblas0-pthread, installed by tools/setup.sh) training runs ~4x faster than with the
+# reference BLAS. One BLAS thread: --threads sets torch's own pool, and a second pool of
+# OpenBLAS threads competing with it was slower on 2 cores. Read when the library loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -192,6 +198,8 @@ def main(argv=None):
     t.add_argument("--limit", type=int, default=None)
     t.add_argument("--threads", type=int, default=1)
     t.add_argument("--seed", type=int, default=21)
+    t.add_argument("--joint", type=float, default=0.0,
+                   help="weight of the hand loss trained jointly in the detector stage (0: off)")
     t.add_argument("--init-detector", default=None, help="checkpoint whose detector to reuse")
     t.add_argument("--export", default=None, help="write the model file at the end")
     t.add_argument("--fp16", action="store_true")

@@ -50,14 +50,17 @@ def sigmoid_focal(logits, targets, alpha=0.25, gamma=2.0):
     return (alpha * targets + (1 - alpha) * (1 - targets)) * loss
 
 
-def detection_loss(det, gt_boxes_list):
-    """Sum over decoder layers and the encoder output of focal + 5 L1 + 2 GIoU."""
+def detection_loss(det, gt_boxes_list, matches=None):
+    """Sum over decoder layers and the encoder output of focal + 5 L1 + 2 GIoU. When `matches`
+    is a list, it receives the (query idx, gt idx) pairs of the last decoder layer per image."""
     nb = max(1, sum(len(g) for g in gt_boxes_list))
     terms = {"det_cls": 0.0, "det_l1": 0.0, "det_giou": 0.0}
     outs = list(zip(det["logits"], det["boxes"])) + [(det["enc_logits"], det["enc_boxes"])]
-    for logits, boxes in outs:
+    for layer, (logits, boxes) in enumerate(outs):
         for b, gt in enumerate(gt_boxes_list):
             qi, gi = hungarian_match(logits[b].detach(), boxes[b].detach(), gt)
+            if matches is not None and layer == len(det["logits"]) - 1:
+                matches.append((qi, gi))
             tgt = torch.zeros_like(logits[b])
             tgt[qi, HAND_TOKEN] = 1.0
             terms["det_cls"] = terms["det_cls"] + sigmoid_focal(logits[b], tgt).sum() / nb

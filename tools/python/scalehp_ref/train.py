@@ -107,11 +107,42 @@ def loss_3d_from(cfg):
     return min(2, cfg["hand"]["layers"] - 1)
 
 
+def joint_hand_loss(model, out, data, idx, matches):
+    """Hand loss of the queries the last decoder layer matched to ground-truth hands, with the
+    hand decoder on the live detector outputs (gradients reach the detector). None when the
+    batch has no matched hand."""
+    rows, qs, tgts = [], [], []
+    for b, (qi, gi) in enumerate(matches):
+        for q, g in zip(qi.tolist(), gi.tolist()):
+            rows.append(b)
+            qs.append(q)
+            tgts.append((data.items[idx[b]], data.items[idx[b]]["targets"][g]))
+    if not rows:
+        return None, {}
+    rows_t, qs_t = torch.tensor(rows), torch.tensor(qs)
+    q = out["hs"][-1][rows_t, qs_t]
+    ref = out["boxes"][-1][rows_t, qs_t].detach()
+    mem = out["memory"][rows_t]
+    t = lambda f: torch.tensor(np.array([f(it, tg) for it, tg in tgts]), dtype=torch.float32)
+    box = t(lambda it, tg: tg["box"])
+    outs = model.hand_decoder(q, ref, mem, out["shapes"])
+    return hand_loss(outs, t(lambda it, tg: tg["uv_n"]), t(lambda it, tg: tg["xyz"]),
+                     t(lambda it, tg: it["K"]), t(lambda it, tg: it["size"]),
+                     box[:, 2] * box[:, 3], model.cfg["hand"]["scale_prior_m"],
+                     loss_3d_from(model.cfg))
+
+
 def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, log_every=10,
-                   ckpt_every=50, rng=None, minutes=None, elapsed=0.0):
+                   ckpt_every=50, rng=None, minutes=None, elapsed=0.0, joint=0.0):
+    """Stage 'det'. With joint > 0 the hand decoder trains with it on the matched queries, its
+    loss weighted by `joint`, so the backbone and encoder also learn what the joints need."""
     det = model.detector
     det.train()
-    opt = torch.optim.AdamW(det.parameters(), lr=lr, weight_decay=1e-4)
+    params = list(det.parameters())
+    if joint > 0:
+        model.hand_decoder.train()
+        params += list(model.hand_decoder.parameters())
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     if opt_state:
         opt.load_state_dict(opt_state)
     t0, seen, hist = time.time(), 0, []
@@ -123,10 +154,16 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
             g["lr"] = cosine_lr(lr, step, budget.progress(step))
         idx = data.batch_indices(bs, rng)
         out = det(data.images(idx))
-        loss, terms = detection_loss(out, data.gt_boxes(idx))
+        matches = [] if joint > 0 else None
+        loss, terms = detection_loss(out, data.gt_boxes(idx), matches)
+        if joint > 0:
+            hl, hterms = joint_hand_loss(model, out, data, idx, matches)
+            if hl is not None:
+                loss = loss + joint * hl
+                terms.update(hterms)
         opt.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(det.parameters(), 0.1)
+        torch.nn.utils.clip_grad_norm_(params, 0.1)
         opt.step()
         seen += bs
         hist.append(float(loss))
@@ -269,7 +306,7 @@ def run(args):
     det_done = stage != "det" or Budget(args.det_steps, args.det_minutes, elapsed).progress(step) >= 1
     if not det_done:
         train_detector(model, data, args.det_steps, args.batch, args.lr, ckpt, step, opt_state,
-                       rng=rng, minutes=args.det_minutes, elapsed=elapsed)
+                       rng=rng, minutes=args.det_minutes, elapsed=elapsed, joint=args.joint)
     if stage == "det":
         stage, step, opt_state, elapsed = "hand", 0, None, 0.0
         if ckpt:

@@ -66,3 +66,38 @@ def test_few_steps_reduce_detection_and_hand_losses(tmp_path):
     T.train_hand(model, mem, inst, 40, 8, 1e-3, None, log_every=1000, rng=random.Random(1))
     after = h_loss()
     assert after < 0.9 * before, (before, after)
+
+
+def test_joint_stage_trains_the_hand_decoder_through_the_detector(tmp_path):
+    write_dataset(str(tmp_path / "d"), 8, seed=12, size=(112, 84))
+    torch.manual_seed(0)
+    cfg = get_config("tiny")
+    model = ScaleHP(cfg)
+    data = T.Prepared(str(tmp_path / "d"), cfg["input"]["long_edge"])
+    idx = list(range(4))
+
+    # The hand loss of the matched queries reaches the backbone (the joint stage's point).
+    out = model.detector(data.images(idx))
+    matches = []
+    detection_loss(out, data.gt_boxes(idx), matches)
+    assert len(matches) == len(idx)
+    hl, terms = T.joint_hand_loss(model, out, data, idx, matches)
+    assert hl is not None and "j3d_l1" in terms
+    hl.backward()
+    g = [p.grad for p in model.detector.backbone.parameters() if p.grad is not None]
+    assert g and sum(float(x.abs().sum()) for x in g) > 0
+    model.zero_grad()
+
+    def losses():
+        with torch.no_grad():
+            o = model.detector(data.images(idx))
+            m = []
+            d = float(detection_loss(o, data.gt_boxes(idx), m)[0])
+            return d, float(T.joint_hand_loss(model, o, data, idx, m)[0])
+    before = losses()
+    before_w = model.hand_decoder.head_3d.layers[-1].weight.clone()
+    T.train_detector(model, data, 40, 4, 1e-3, None, log_every=1000, rng=random.Random(0),
+                     joint=1.0)
+    after = losses()
+    assert not torch.equal(before_w, model.hand_decoder.head_3d.layers[-1].weight)
+    assert after[0] < 0.7 * before[0] and after[1] < before[1], (before, after)
