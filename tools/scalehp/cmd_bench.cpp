@@ -196,44 +196,71 @@ void bench_gemm(Context& ctx, const Options& o) {
   }
 }
 
-// Median wall time of one submit of a chain of n tiny dispatches.
+// Median wall time of one submit of n tiny dispatches: a chain (each reads
+// what the one before wrote, so a barrier before every dispatch) or n
+// independent ones (each reads the input, writes its own output: no barrier).
 struct Chain {
   double wall_ms, gpu_ms;
   uint64_t peak_bytes, total_bytes;  // activation arena vs the sum of intermediates
+  int barriers;
 };
-Chain time_chain(Context& ctx, const Options& o, int n) {
+Chain time_chain(Context& ctx, const Options& o, int n, bool timestamps, bool independent) {
   Graph g;
   TensorId x = g.input("x", {64});
   TensorId t = x;
-  for (int i = 0; i < n; ++i)
-    t = g.add1(i % 2 ? "relu" : "add", i % 2 ? std::vector<TensorId>{t} : std::vector<TensorId>{t, x}, {},
-               "n" + std::to_string(i));
-  g.keep(t);
+  for (int i = 0; i < n; ++i) {
+    const std::string name = "n" + std::to_string(i);
+    if (independent) {
+      g.keep(g.add1("relu", {x}, {}, name));
+      continue;
+    }
+    t = g.add1(i % 2 ? "relu" : "add", i % 2 ? std::vector<TensorId>{t} : std::vector<TensorId>{t, x}, {}, name);
+  }
+  if (!independent) g.keep(t);
   HostTensor xv({64});
   xv.fill(0.5f);
   VulkanOptions vo;
-  vo.timestamps = true;
+  vo.timestamps = timestamps;
   VulkanBackend vk(ctx, g, vo);
   vk.set_input("x", xv);
   const VulkanTiming timing = time_vulkan(vk, o);
-  return {timing.wall_ms, timing.gpu_ms, vk.peak_activation_bytes(), vk.total_activation_bytes()};
+  return {timing.wall_ms, timestamps ? timing.gpu_ms : 0.0, vk.peak_activation_bytes(),
+          vk.total_activation_bytes(), int(vk.sequence().barrier_count())};
 }
 
-// The cost of a dispatch in a recorded command buffer: a 200-dispatch chain
-// in one submit against a 1-dispatch submit.
+// The cost of a dispatch in a recorded command buffer: an n-dispatch submit
+// against a 1-dispatch submit, with and without timestamp queries and
+// barriers, so the overhead can be told apart from what profiling adds.
 void bench_overhead(Context& ctx, const Options& o) {
   const int n = 200;
-  progress("[overhead] " + std::to_string(n) + " dispatches in one submit");
-  Chain one = time_chain(ctx, o, 1), many = time_chain(ctx, o, n);
-  if (tty()) std::fprintf(stderr, "\r\033[K");
-  std::printf(
-      "\n## per-dispatch overhead: %d dispatches (64 elements each), one command buffer, one submit\n", n);
-  std::printf("submit-to-done %.3f ms (GPU span %.3f ms); a 1-dispatch submit %.3f ms\n", many.wall_ms,
-              many.gpu_ms, one.wall_ms);
-  std::printf("per dispatch: %.1f us ((%d-dispatch - 1-dispatch) / %d), %.1f us GPU span / %d\n",
-              1e3 * (many.wall_ms - one.wall_ms) / (n - 1), n, n - 1, 1e3 * many.gpu_ms / n, n);
-  std::printf("activation arena: peak %llu bytes for %llu bytes of intermediates (lifetime reuse)\n",
-              (unsigned long long)many.peak_bytes, (unsigned long long)many.total_bytes);
+  const char* lp = std::getenv("LP_NUM_THREADS");
+  std::printf("\n## per-dispatch overhead: %d dispatches (64 elements each), one command buffer, one submit\n", n);
+  std::printf("(LP_NUM_THREADS=%s; per dispatch = (%d-dispatch submit - 1-dispatch submit) / %d)\n",
+              lp ? lp : "unset", n, n - 1);
+  std::printf("%-34s %10s %10s %9s %13s\n", "graph", "submit ms", "1-disp ms", "barriers", "us/dispatch");
+  struct Variant {
+    const char* name;
+    bool timestamps, independent;
+  };
+  const Variant variants[] = {{"chain, timestamps per dispatch", true, false},
+                              {"chain, no timestamps", false, false},
+                              {"independent, no timestamps", false, true},
+                              {"independent, timestamps", true, true}};
+  Chain last{};
+  int done = 0;
+  for (const Variant& v : variants) {
+    progress("[overhead " + std::to_string(++done) + "/4] " + v.name);
+    Chain one = time_chain(ctx, o, 1, v.timestamps, v.independent);
+    Chain many = time_chain(ctx, o, n, v.timestamps, v.independent);
+    if (tty()) std::fprintf(stderr, "\r\033[K");
+    std::printf("%-34s %10.3f %10.3f %9d %13.1f\n", v.name, many.wall_ms, one.wall_ms, many.barriers,
+                1e3 * (many.wall_ms - one.wall_ms) / (n - 1));
+    std::fflush(stdout);
+    if (!v.independent && v.timestamps) last = many;
+  }
+  std::printf("GPU span of the timed chain: %.3f ms (%.1f us per dispatch)\n", last.gpu_ms, 1e3 * last.gpu_ms / n);
+  std::printf("activation arena of the chain: peak %llu bytes for %llu bytes of intermediates (lifetime reuse)\n",
+              (unsigned long long)last.peak_bytes, (unsigned long long)last.total_bytes);
 }
 
 int run_bench(const std::vector<std::string>& args) {
