@@ -3,8 +3,6 @@
 // activation (the FFN's second linear carries the residual, the first the act).
 #include <Eigen/Core>
 #include <cmath>
-#include <cstdio>
-#include <cstdlib>
 
 #include "bench_shapes.h"
 #include "error.h"
@@ -69,27 +67,6 @@ struct PackedPush {
 constexpr int kTileM = 8, kTileN = 8;    // unpacked w (a runtime tensor)
 constexpr int kPackM = 20, kPackN4 = 4;  // packed w: 20 x 16 outputs
 
-// EXPERIMENT (temporary): $SCALEHP_LINEAR picks the packed variant:
-// "base[:V4]" (linear_packed, V4 = 1 for vec4 epilogue) or
-// "ksplit:TM:TN:TILES:RED:SPLIT" (linear_ksplit).
-struct Variant {
-  bool ksplit = false;
-  int tm = 8, tn = 8, tiles = 16, red = 0, split = 0, v4 = 0;
-};
-Variant variant() {
-  Variant v;
-  const char* e = std::getenv("SCALEHP_LINEAR");
-  if (!e) return v;
-  std::string s = e;
-  if (s.rfind("ksplit", 0) == 0) {
-    v.ksplit = true;
-    std::sscanf(s.c_str(), "ksplit:%d:%d:%d:%d:%d", &v.tm, &v.tn, &v.tiles, &v.red, &v.split);
-  } else {
-    std::sscanf(s.c_str(), "base:%d", &v.v4);
-  }
-  return v;
-}
-
 uint32_t lanes(const Context& ctx) { return ctx.info().subgroup_size ? ctx.info().subgroup_size : 8; }
 // Columns of the packed weight: N rounded up to whole vec4 texels (the shader
 // clamps the lanes past the end, so no padding to the workgroup's span).
@@ -99,11 +76,6 @@ int64_t packed_columns(int64_t N) { return (N + 3) / 4 * 4; }
 // the vec4 path. Other K keep w as is and take the scalar shader.
 HostTensor pack(const Context&, size_t input, const HostTensor& w, const Attrs&) {
   if (input != 1 || w.rank() != 2 || w.dim(1) % 4 != 0) return {};
-  if (variant().ksplit) {  // [N,K] as is
-    HostTensor c(w.shape);
-    std::copy(w.f32(), w.f32() + w.numel(), c.f32());
-    return c;
-  }
   const int64_t N = w.dim(0), K = w.dim(1), Np = packed_columns(N);
   HostTensor p({K, Np});
   p.fill(0.f);
@@ -121,33 +93,10 @@ void record(VulkanArgs& a) {
   const bool vec4 = K % 4 == 0;
   const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
   const Binding f = Binding::texel_float(), out = Binding::storage_out();
-  const Variant var = variant();
-  if (w.packed && var.ksplit) {
-    Kernel& kk = a.ctx.kernel({"linear_ksplit",
-                               {t, t, f, f, out},
-                               sizeof(PackedPush),
-                               {8u, uint32_t(var.tm), uint32_t(var.tn), uint32_t(var.tiles), uint32_t(var.red),
-                                uint32_t(var.split)},
-                               /*one_subgroup=*/true});
-    const uint32_t gx = uint32_t((N + var.tn - 1) / var.tn);
-    const int64_t rows = int64_t(var.tm) * var.tiles;
-    const int64_t chunk = rows_per_binding(a.ctx, std::max(N, K) * 4, 64);
-    for (int64_t r0 = 0; r0 < M; r0 += chunk) {
-      const int64_t m = std::min(chunk, M - r0);
-      DeviceTensor xs = row_slice(x, r0, m), ys = row_slice(y, r0, m);
-      DeviceTensor rs = r.present() ? row_slice(r, r0, m) : xs;
-      std::vector<BufferRange> bind = {xs.range, w.range, b.present() ? b.range : w.range, rs.range, ys.range};
-      PackedPush p{int32_t(m), int32_t(N), int32_t(K), 0, act, flags};
-      a.seq.dispatch(kk, bind, p, gx, uint32_t((m + rows - 1) / rows), 1, a.label);
-    }
-    return;
-  }
-  const bool v4out = w.packed && var.v4 && N % 4 == 0;
-  const Binding t4 = Binding::texel_vec4();
   Kernel& k = w.packed ? a.ctx.kernel({"linear_packed",
-                                       {t, t, v4out ? t4 : f, v4out ? t4 : f, out},
+                                       {t, t, f, f, out},
                                        sizeof(PackedPush),
-                                       {wg, uint32_t(kPackM), uint32_t(kPackN4), v4out ? 1u : 0u}})
+                                       {wg, uint32_t(kPackM), uint32_t(kPackN4)}})
                        : a.ctx.kernel({"linear",
                                        {t, t, f, f, out},
                                        sizeof(Push),

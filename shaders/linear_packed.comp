@@ -14,15 +14,12 @@
 layout(local_size_x_id = 0) in;
 layout(constant_id = 1) const int TM = 8;
 layout(constant_id = 2) const int TN4 = 2;
-// N % 4 == 0: Bias and R are bound as vec4 texels and y is written as whole vec4s.
-layout(constant_id = 3) const bool VEC4OUT = false;
 
 layout(binding = 0) uniform samplerBuffer X;     // [M,K], K % 4 == 0, RGBA32F
 layout(binding = 1) uniform samplerBuffer Wp;    // [K,Np], RGBA32F
 layout(binding = 2) uniform samplerBuffer Bias;  // [N]
 layout(binding = 3) uniform samplerBuffer R;     // [M,N] residual
 layout(binding = 4) writeonly buffer Y { float y[]; };
-layout(binding = 4) writeonly buffer Y4 { vec4 y4[]; };
 
 layout(push_constant) uniform Push {
   int M, N, K, Np4;
@@ -60,25 +57,6 @@ void main() {
     }
   }
 
-  if (VEC4OUT) {
-    const int N4 = p.N / 4;
-    [[unroll]] for (int j = 0; j < TN4; ++j) {
-      const int c = c0 + j * WG;
-      if (c >= N4) break;
-      const vec4 b = (p.flags & 1) != 0 ? texelFetch(Bias, c) : vec4(0.0);
-      [[unroll]] for (int i = 0; i < TM; ++i) {
-        const int m = m0 + i;
-        if (m >= p.M) break;
-        vec4 v = acc[i][j] + b;
-        if (p.act == 1) v = max(v, vec4(0.0));
-        else if (p.act == 2)
-          v = vec4(scalehp_gelu(v.x), scalehp_gelu(v.y), scalehp_gelu(v.z), scalehp_gelu(v.w));
-        if ((p.flags & 2) != 0) v += texelFetch(R, m * N4 + c);
-        y4[m * N4 + c] = v;
-      }
-    }
-    return;
-  }
   [[unroll]] for (int j = 0; j < TN4; ++j) {
     const int nb = (c0 + j * WG) * 4;
     [[unroll]] for (int c = 0; c < 4; ++c) {

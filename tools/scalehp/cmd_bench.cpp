@@ -7,7 +7,6 @@
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
-#include <cstdlib>
 #include <memory>
 
 #include "backend_cpu.h"
@@ -86,7 +85,7 @@ struct Row {
   double vk_gpu, vk_wall, cpu, gflop;
 };
 
-Row bench_case(Context& ctx, const OpDef& def, const BenchCase& bc, const Options& o, bool with_cpu = true) {
+Row bench_case(Context& ctx, const OpDef& def, const BenchCase& bc, const Options& o) {
   std::mt19937 rng(42);
   std::vector<HostTensor> in = random_inputs(def, bc.inputs, bc.attrs, rng);
   Graph g;
@@ -116,7 +115,7 @@ Row bench_case(Context& ctx, const OpDef& def, const BenchCase& bc, const Option
     r.vk_wall = t.wall_ms;
     r.vk_gpu = t.gpu_ms;
   }
-  if (with_cpu) {
+  {
     CpuBackend cpu(g);
     set(cpu);
     cpu.run();
@@ -173,33 +172,6 @@ void bench_gemm(Context& ctx, const Options& o) {
     progress("[gemm " + std::to_string(++i) + "/6] " + std::to_string(M) + "x" + std::to_string(K) + "x" +
              std::to_string(N));
     BenchCase bc{"", {{M, K}, {N, K}}, {}, {"w"}};
-    // EXPERIMENT (temporary): $SCALEHP_BENCH_VARIANTS="v0,v1,..." times each
-    // $SCALEHP_LINEAR variant, alternating, 3 rounds; ratios against v0.
-    if (const char* vs = std::getenv("SCALEHP_BENCH_VARIANTS")) {
-      std::vector<std::string> names;
-      for (std::string s = vs; !s.empty();) {
-        size_t c = s.find(',');
-        names.push_back(s.substr(0, c));
-        s = c == std::string::npos ? "" : s.substr(c + 1);
-      }
-      const int rounds = std::getenv("SCALEHP_BENCH_ROUNDS") ? std::atoi(std::getenv("SCALEHP_BENCH_ROUNDS")) : 3;
-      std::vector<std::vector<double>> t(names.size()), ratio(names.size());
-      for (int k = 0; k < rounds; ++k)
-        for (size_t v = 0; v < names.size(); ++v) {
-          setenv("SCALEHP_LINEAR", names[v].c_str(), 1);
-          t[v].push_back(bench_case(ctx, lin, bc, o, false).vk_gpu);
-          ratio[v].push_back(t[0].back() / t[v].back());
-        }
-      unsetenv("SCALEHP_LINEAR");
-      for (size_t v = 0; v < names.size(); ++v) {
-        std::printf("variant %lldx%lldx%lld %-28s median %8.3f ms %6.1f GF/s  speed vs v0: median %.3f (",
-                    (long long)M, (long long)K, (long long)N, names[v].c_str(), median(t[v]),
-                    2.0 * M * N * K * 1e-9 / (median(t[v]) * 1e-3), median(ratio[v]));
-        for (double x : ratio[v]) std::printf(" %.3f", x);
-        std::printf(" )\n");
-      }
-      std::fflush(stdout);
-    }
     Row r = bench_case(ctx, lin, bc, o);
     using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
     RowMat X = RowMat::Random(M, K), W = RowMat::Random(N, K), Y(M, N);
