@@ -47,7 +47,8 @@ def cmd_export(a):
     if a.box_threshold is not None:
         cfg["box_threshold"] = a.box_threshold
     m = ScaleHP(cfg)
-    m.load_state_dict(state["model"])
+    # Training-only heads (the auxiliary joint heatmap) are not part of the model file.
+    m.load_state_dict({k: v for k, v in state["model"].items() if not k.startswith("aux_")})
     export_model(m, a.out, fp16=a.fp16)
     print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes)")
 
@@ -200,6 +201,9 @@ def main(argv=None):
     t.add_argument("--seed", type=int, default=21)
     t.add_argument("--joint", type=float, default=0.0,
                    help="weight of the hand loss trained jointly in the detector stage (0: off)")
+    t.add_argument("--heatmap", type=float, default=0.0,
+                   help="weight of an auxiliary per-joint heatmap loss on the stride-8 memory in "
+                        "the detector stage (a training-only head, not exported; 0: off)")
     t.add_argument("--init-detector", default=None, help="checkpoint whose detector to reuse")
     t.add_argument("--export", default=None, help="write the model file at the end")
     t.add_argument("--fp16", action="store_true")

@@ -118,3 +118,37 @@ def hand_loss(outs, uv_n, xyz, K, size, box_area, scale_prior, loss_3d_from):
         lt = (j3d_t[:, b] - j3d_t[:, a]).norm(dim=-1)
         add("edge", ((lp - lt).abs() / lt.clamp(min=1e-6)).mean(), 5.0)
     return total, terms
+
+
+def joint_heatmap_loss(logits, shape, uv_n_list):
+    """Auxiliary training loss (not part of the model file): penalty-reduced focal loss
+    (CornerNet/CenterNet) of per-joint heatmap logits [B, h*w, J] read from the stride-8
+    memory level against Gaussians at every hand's joints (sigma one cell, peak 1 at the
+    nearest cell), normalised by the number of joints."""
+    h, w = shape
+    b, _, nj = logits.shape
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
+                            indexing="ij")
+    grid = torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)  # [hw, 2] cell coordinates
+    target = torch.zeros(b, h * w, nj)
+    npos = 0
+    for i, uv in enumerate(uv_n_list):
+        if uv.shape[0] == 0:
+            continue
+        c = uv.float() * torch.tensor([w, h], dtype=torch.float32) - 0.5  # [H, J, 2] in cells
+        d2 = ((grid[None, :, None] - c[:, None]) ** 2).sum(-1)  # [H, hw, J]
+        g = torch.exp(-d2 / 2.0)
+        inside = ((c[..., 0] > -0.5) & (c[..., 0] < w - 0.5) & (c[..., 1] > -0.5) & (c[..., 1] < h - 0.5))
+        g = g * inside[:, None].float()
+        peak = d2.argmin(1)  # [H, J]
+        for hh in range(c.shape[0]):
+            for j in range(nj):
+                if inside[hh, j]:
+                    g[hh, peak[hh, j], j] = 1.0
+                    npos += 1
+        target[i] = g.max(0)[0]
+    p = logits.sigmoid().clamp(1e-4, 1 - 1e-4)
+    pos = target >= 1.0
+    lpos = -((1 - p) ** 2 * p.log())[pos].sum()
+    lneg = -((1 - target) ** 4 * p ** 2 * (1 - p).log())[~pos].sum()
+    return (lpos + lneg) / max(1, npos)

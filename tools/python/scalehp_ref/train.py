@@ -11,7 +11,8 @@ import torch
 
 from .data import HandDataset, prepare_sample
 from .detector import box_cxcywh_to_xyxy, box_iou
-from .losses import detection_loss, hand_loss
+from .losses import detection_loss, hand_loss, joint_heatmap_loss
+from .layers import MLP
 from .preprocess import MEAN, STD
 
 
@@ -132,8 +133,26 @@ def joint_hand_loss(model, out, data, idx, matches):
                      loss_3d_from(model.cfg))
 
 
+def attach_heatmap_head(model):
+    """Training-only head on the detector memory (kept in checkpoints, never exported):
+    per-joint heatmap logits from each stride-8 memory token."""
+    d, nj = model.cfg["hidden_dim"], model.cfg["hand"]["num_joints"]
+    model.aux_heatmap = MLP(d, d, nj, 2)
+    nn_init = torch.nn.init
+    nn_init.constant_(model.aux_heatmap.layers[-1].bias, -4.0)  # start near "no joint here"
+    return model.aux_heatmap
+
+
+def heatmap_term(model, out, data, idx):
+    h, w = out["shapes"][0]
+    logits = model.aux_heatmap(out["memory"][:, :h * w])
+    uv = [torch.tensor(np.array([t["uv_n"] for t in data.items[i]["targets"]]).reshape(-1, 21, 2))
+          for i in idx]
+    return joint_heatmap_loss(logits, (h, w), uv)
+
+
 def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, log_every=10,
-                   ckpt_every=50, rng=None, minutes=None, elapsed=0.0, joint=0.0):
+                   ckpt_every=50, rng=None, minutes=None, elapsed=0.0, joint=0.0, heatmap=0.0):
     """Stage 'det'. With joint > 0 the hand decoder trains with it on the matched queries, its
     loss weighted by `joint`, so the backbone and encoder also learn what the joints need."""
     det = model.detector
@@ -142,6 +161,8 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
     if joint > 0:
         model.hand_decoder.train()
         params += list(model.hand_decoder.parameters())
+    if heatmap > 0:
+        params += list(model.aux_heatmap.parameters())
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     if opt_state:
         opt.load_state_dict(opt_state)
@@ -161,6 +182,10 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
             if hl is not None:
                 loss = loss + joint * hl
                 terms.update(hterms)
+        if heatmap > 0:
+            hm = heatmap_term(model, out, data, idx)
+            loss = loss + heatmap * hm
+            terms["heatmap"] = float(hm)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 0.1)
@@ -287,6 +312,8 @@ def run(args):
         if args.long_edge:
             cfg["input"]["long_edge"] = args.long_edge
     model = ScaleHP(cfg)
+    if args.heatmap > 0:
+        attach_heatmap_head(model)
     stage, step = "det", 0
     if state:
         model.load_state_dict(state["model"])
@@ -306,7 +333,8 @@ def run(args):
     det_done = stage != "det" or Budget(args.det_steps, args.det_minutes, elapsed).progress(step) >= 1
     if not det_done:
         train_detector(model, data, args.det_steps, args.batch, args.lr, ckpt, step, opt_state,
-                       rng=rng, minutes=args.det_minutes, elapsed=elapsed, joint=args.joint)
+                       rng=rng, minutes=args.det_minutes, elapsed=elapsed, joint=args.joint,
+                       heatmap=args.heatmap)
     if stage == "det":
         stage, step, opt_state, elapsed = "hand", 0, None, 0.0
         if ckpt:

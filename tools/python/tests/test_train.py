@@ -101,3 +101,35 @@ def test_joint_stage_trains_the_hand_decoder_through_the_detector(tmp_path):
     after = losses()
     assert not torch.equal(before_w, model.hand_decoder.head_3d.layers[-1].weight)
     assert after[0] < 0.7 * before[0] and after[1] < before[1], (before, after)
+
+
+def test_joint_heatmap_loss_is_lowest_at_the_joints():
+    from scalehp_ref.losses import joint_heatmap_loss
+    h, w = 6, 8
+    uv = torch.tensor([[[0.3, 0.4]] * 21])  # one hand, every joint at one point
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    cx, cy = 0.3 * w - 0.5, 0.4 * h - 0.5
+    d2 = ((xs - cx) ** 2 + (ys - cy) ** 2).float().reshape(1, -1, 1).expand(1, -1, 21)
+    good = torch.where(d2 == d2.min(), 6.0, -6.0)
+    bad = torch.where(d2 == d2.max(), 6.0, -6.0)
+    assert float(joint_heatmap_loss(good, (h, w), [uv])) < 0.05
+    assert float(joint_heatmap_loss(bad, (h, w), [uv])) > 1.0
+    assert float(joint_heatmap_loss(bad, (h, w), [torch.zeros(0, 21, 2)])) > 0  # negatives only
+
+
+def test_heatmap_head_trains_and_stays_out_of_the_model_file(tmp_path):
+    write_dataset(str(tmp_path / "d"), 4, seed=13, size=(112, 84))
+    torch.manual_seed(0)
+    model = ScaleHP(get_config("tiny"))
+    T.attach_heatmap_head(model)
+    data = T.Prepared(str(tmp_path / "d"), model.cfg["input"]["long_edge"])
+    idx = list(range(4))
+    with torch.no_grad():
+        before = float(T.heatmap_term(model, model.detector(data.images(idx)), data, idx))
+    T.train_detector(model, data, 30, 4, 1e-3, None, log_every=1000, rng=random.Random(0),
+                     heatmap=1.0)
+    with torch.no_grad():
+        after = float(T.heatmap_term(model, model.detector(data.images(idx)), data, idx))
+    assert after < before, (before, after)
+    assert "aux_heatmap.layers.0.weight" in model.state_dict()
+    assert not any(k.startswith("aux_") for k in model.state_dict_for_export())
