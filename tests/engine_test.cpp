@@ -17,6 +17,13 @@ using scalehp::test::context;
 
 namespace {
 
+VulkanOptions options(bool keep_all, bool timestamps) {
+  VulkanOptions o;
+  o.keep_all = keep_all;
+  o.timestamps = timestamps;
+  return o;
+}
+
 // A deliberately wrong relu: it runs the real relu on all but the last four
 // elements (relu writes whole vec4s), which the harness must catch through
 // the NaN poison.
@@ -125,7 +132,7 @@ TEST(Scheduler, BarriersOnlyOnRealDependencies) {
   TensorId s = g.add1("add", {a, b}, {}, "s");
   TensorId m = g.add1("mul", {s, c}, {}, "m");
   g.keep(m);
-  VulkanBackend vk(context(), g, {true, false, {}});
+  VulkanBackend vk(context(), g, options(true, false));
   vk.prepare();
   EXPECT_EQ(vk.sequence().dispatch_count(), 5u);
   // a, b, c read only inputs: no barrier; s reads a and b: barrier; m reads s.
@@ -142,7 +149,7 @@ TEST(Backends, IntermediatesReadBackByNameOnBoth) {
   std::mt19937 rng(7);
   HostTensor xv = scalehp::test::random_tensor({7, 43}, rng);
   CpuBackend cpu(g);
-  VulkanBackend keep_all(context(), g, {true, false, {}});
+  VulkanBackend keep_all(context(), g, options(true, false));
   VulkanBackend reuse(context(), g);
   for (Backend* b : {(Backend*)&cpu, (Backend*)&keep_all, (Backend*)&reuse}) {
     b->set_input("x", xv);
@@ -193,7 +200,7 @@ TEST(Scheduler, HundredsOfDispatchesInOneSubmitAndRerun) {
   cpu.set_input("x", xv);
   cpu.set_input("bias", bv);
   cpu.run();
-  VulkanBackend vk(context(), g, {false, true, {}});
+  VulkanBackend vk(context(), g, options(false, true));
   vk.set_input("x", xv);
   vk.set_input("bias", bv);
   vk.run();
@@ -228,7 +235,7 @@ TEST(Scheduler, OpsSplitBindingsAboveMaxStorageBufferRange) {
   g.keep(e);
   HostTensor xv = scalehp::test::random_tensor({300, 256}, rng);
   CpuBackend cpu(g);
-  VulkanBackend vk(ctx, g, {true, false, {}});
+  VulkanBackend vk(ctx, g, options(true, false));
   for (Backend* b : {(Backend*)&cpu, (Backend*)&vk}) {
     b->set_input("x", xv);
     b->run();
@@ -302,7 +309,7 @@ TEST(Scheduler, BarrierBeforeReusingBytesAnEarlierNodeReads) {
   g.keep(c);
   std::mt19937 rng(17);
   HostTensor xv = scalehp::test::random_tensor({43, 8}, rng);
-  VulkanBackend reuse(context(), g), keep_all(context(), g, {true, false, {}});
+  VulkanBackend reuse(context(), g), keep_all(context(), g, options(true, false));
   CpuBackend cpu(g);
   for (Backend* be : {(Backend*)&reuse, (Backend*)&keep_all, (Backend*)&cpu}) {
     be->set_input("x", xv);
