@@ -36,9 +36,9 @@ std::vector<uint8_t> build(const std::vector<Entry>& entries, nlohmann::json met
     off += e.bytes.size();
   }
   const std::string h = header.dump();
-  std::vector<uint8_t> out(8);
-  for (int i = 0; i < 8; ++i) out[i] = uint8_t((uint64_t(h.size()) >> (8 * i)) & 0xff);
-  out.insert(out.end(), h.begin(), h.end());
+  std::vector<uint8_t> out(8 + h.size());
+  for (int i = 0; i < 8; ++i) out[size_t(i)] = uint8_t((uint64_t(h.size()) >> (8 * i)) & 0xff);
+  std::memcpy(out.data() + 8, h.data(), h.size());
   for (const Entry& e : entries) out.insert(out.end(), e.bytes.begin(), e.bytes.end());
   return out;
 }

@@ -24,6 +24,12 @@
 namespace scalehp {
 namespace {
 
+EngineOptions on_backend(const char* backend) {
+  EngineOptions o;
+  o.backend = backend;
+  return o;
+}
+
 const std::string kDir = std::string(SCALEHP_TEST_DATA) + "/golden/tiny/";
 
 HostTensor golden(const std::string& name) { return read_npy(kDir + name + ".npy", name); }
@@ -73,7 +79,7 @@ class GoldenTiny : public ::testing::Test {
     std::ifstream f(kDir + "golden.json");
     index_ = new nlohmann::json(nlohmann::json::parse(f));
     model_ = Model::load(kDir + "model.safetensors");
-    engine_ = new Engine(model_, {"cpu"});
+    engine_ = new Engine(model_, on_backend("cpu"));
     const auto& K = (*index_)["K"];
     const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
     image_ = new RgbImage(load_image(kDir + "image.png"));
@@ -201,7 +207,7 @@ TEST(GoldenTinyVulkan, EveryStageMatchesTheCpuBackend) {
   const auto& K = index["K"];
   const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
   const RgbImage image = load_image(kDir + "image.png");
-  Engine cpu(model, {"cpu"});
+  Engine cpu(model, on_backend("cpu"));
   EngineOptions vo;
   vo.backend = "vulkan";
   vo.keep_all = true;
@@ -238,7 +244,7 @@ TEST(BundledModel, VulkanMatchesCpuOnTheSampleImages) {
   EngineOptions vo;
   vo.backend = "vulkan";
   vo.keep_all = true;
-  Engine cpu(model, {"cpu"}), vk(model, vo);
+  Engine cpu(model, on_backend("cpu")), vk(model, vo);
   for (const char* name : {"one_hand", "two_hands", "three_hands"}) {
     const std::string base = models + "samples/" + name;
     if (!std::ifstream(base + ".jpg")) continue;
