@@ -12,6 +12,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "cli_fixture.h"
 #include "hand_fixtures.h"
 #include "metrics.h"
 #include "solver.h"
@@ -21,40 +22,16 @@ namespace {
 
 namespace fs = std::filesystem;
 
-struct CliRun {
-  int rc;
-  std::string out, err;
-};
+using test::CliRun;
 
-class CliSolveEval : public ::testing::Test {
+class CliSolveEval : public test::CliTest {
  protected:
-  void SetUp() override {
-    const auto* info = ::testing::UnitTest::GetInstance()->current_test_info();
-    dir_ = fs::path(::testing::TempDir()) / ("scalehp_cli_" + std::string(info->name()) + "_" +
-                                             std::to_string(::getpid()));
-    fs::create_directories(dir_);
-  }
-  void TearDown() override { fs::remove_all(dir_); }
-
   std::string write(const std::string& name, const std::string& text) {
     const fs::path p = dir_ / name;
     std::ofstream(p) << text;
     return p.string();
   }
   std::string write(const std::string& name, const nlohmann::json& j) { return write(name, j.dump()); }
-
-  CliRun run(const std::string& args) {
-    const std::string out = (dir_ / "stdout").string(), err = (dir_ / "stderr").string();
-    const int status = std::system((std::string(SCALEHP_CLI) + " " + args + " > " + out + " 2> " + err).c_str());
-    CliRun r{WIFEXITED(status) ? WEXITSTATUS(status) : -1, slurp(out), slurp(err)};
-    return r;
-  }
-  static std::string slurp(const std::string& path) {
-    std::ifstream in(path);
-    std::stringstream s;
-    s << in.rdbuf();
-    return s.str();
-  }
 
   // A bad input: exit 2, nothing on stdout, one line that names what it must.
   void expect_rejected(const std::string& args, const std::vector<std::string>& needles) {
@@ -65,8 +42,6 @@ class CliSolveEval : public ::testing::Test {
     EXPECT_EQ(r.err.find('\n'), r.err.size() - 1) << "one line expected: " << r.err;
     for (const std::string& n : needles) EXPECT_NE(r.err.find(n), std::string::npos) << "'" << n << "' not in: " << r.err;
   }
-
-  fs::path dir_;
 };
 
 nlohmann::json rows(const Eigen::MatrixXd& m) {

@@ -17,6 +17,7 @@
 #include <random>
 #include <sstream>
 
+#include "cli_fixture.h"
 #include "error.h"
 #include "model.h"
 #include "scalehp.h"
@@ -32,17 +33,8 @@ const std::string kModel = kGolden + "model.safetensors";
 const std::string kImage = kGolden + "image.png";
 const std::string kK = "--K 129.8,129.8,58.5,37";
 
-struct CliRun {
-  int rc;
-  std::string out, err;
-};
-
-std::string slurp(const fs::path& p) {
-  std::ifstream f(p, std::ios::binary);
-  std::stringstream s;
-  s << f.rdbuf();
-  return s.str();
-}
+using test::CliRun;
+using test::slurp;
 
 std::vector<uint8_t> bytes_of(const std::string& p) {
   const std::string s = slurp(p);
@@ -77,16 +69,8 @@ void edit_config(nlohmann::json& header, const std::function<void(nlohmann::json
   header["__metadata__"]["scalehp.config"] = cfg.dump();
 }
 
-class InferCli : public ::testing::Test {
+class InferCli : public test::CliTest {
  protected:
-  void SetUp() override {
-    const auto* info = ::testing::UnitTest::GetInstance()->current_test_info();
-    dir_ = fs::path(::testing::TempDir()) / ("scalehp_infer_" + std::string(info->name()) + "_" +
-                                             std::to_string(::getpid()));
-    fs::create_directories(dir_);
-  }
-  void TearDown() override { fs::remove_all(dir_); }
-  std::string path(const std::string& name) const { return (dir_ / name).string(); }
   std::string write(const std::string& name, const std::vector<uint8_t>& b) {
     std::ofstream(path(name), std::ios::binary).write(reinterpret_cast<const char*>(b.data()), long(b.size()));
     return path(name);
@@ -95,13 +79,7 @@ class InferCli : public ::testing::Test {
     EXPECT_TRUE(cv::imwrite(path(name), m));
     return path(name);
   }
-  // Runs build/scalehp on the CPU backend unless the arguments say otherwise.
-  CliRun run(const std::string& args, const std::string& env = "") {
-    const std::string out = path("stdout"), err = path("stderr");
-    const std::string cmd = env + " " + std::string(SCALEHP_CLI) + " " + args + " > " + out + " 2> " + err;
-    const int status = std::system(cmd.c_str());
-    return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, slurp(out), slurp(err)};
-  }
+  // build/scalehp infer on the CPU backend unless `extra` says otherwise.
   CliRun infer(const std::string& image, const std::string& extra = "", const std::string& model = kModel) {
     return run("infer '" + image + "' --model '" + model + "' " + kK + " --backend cpu --json " + extra);
   }
@@ -111,7 +89,6 @@ class InferCli : public ::testing::Test {
     EXPECT_NE(r.err.find(what), std::string::npos) << "stderr: " << r.err;
     EXPECT_EQ(r.out.find("nan"), std::string::npos);
   }
-  fs::path dir_;
 };
 
 TEST_F(InferCli, GoodImageGivesSpecJson) {

@@ -11,6 +11,8 @@
 #include <opencv2/imgcodecs.hpp>
 #include <sstream>
 
+#include "cli_fixture.h"
+
 namespace {
 
 namespace fs = std::filesystem;
@@ -18,34 +20,10 @@ namespace fs = std::filesystem;
 const std::string kGolden = std::string(SCALEHP_TEST_DATA) + "/golden/tiny/";
 const std::string kModel = kGolden + "model.safetensors";
 
-std::string slurp(const fs::path& p) {
-  std::ifstream f(p);
-  std::stringstream s;
-  s << f.rdbuf();
-  return s.str();
-}
+using scalehp::test::CliRun;
+using scalehp::test::slurp;
 
-struct CliRun {
-  int rc;
-  std::string out, err;
-};
-
-class ModelCommands : public ::testing::Test {
- protected:
-  void SetUp() override {
-    const auto* info = ::testing::UnitTest::GetInstance()->current_test_info();
-    dir_ = fs::path(::testing::TempDir()) / ("scalehp_cmds_" + std::string(info->name()) + "_" +
-                                             std::to_string(::getpid()));
-    fs::create_directories(dir_);
-  }
-  void TearDown() override { fs::remove_all(dir_); }
-  CliRun run(const std::string& args) {
-    const std::string out = (dir_ / "stdout").string(), err = (dir_ / "stderr").string();
-    const int status = std::system((std::string(SCALEHP_CLI) + " " + args + " > " + out + " 2> " + err).c_str());
-    return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, slurp(out), slurp(err)};
-  }
-  fs::path dir_;
-};
+class ModelCommands : public scalehp::test::CliTest {};
 
 // A one-image dataset whose ground truth is the engine's own answer for the
 // hand it solves: every error is 0 and the hand is found; the hands whose
