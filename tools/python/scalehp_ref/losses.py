@@ -140,12 +140,9 @@ def joint_heatmap_loss(logits, shape, uv_n_list):
         g = torch.exp(-d2 / 2.0)
         inside = ((c[..., 0] > -0.5) & (c[..., 0] < w - 0.5) & (c[..., 1] > -0.5) & (c[..., 1] < h - 0.5))
         g = g * inside[:, None].float()
-        peak = d2.argmin(1)  # [H, J]
-        for hh in range(c.shape[0]):
-            for j in range(nj):
-                if inside[hh, j]:
-                    g[hh, peak[hh, j], j] = 1.0
-                    npos += 1
+        hi, ji = inside.nonzero(as_tuple=True)
+        g[hi, d2.argmin(1)[hi, ji], ji] = 1.0  # the cell nearest each joint inside the map
+        npos += len(hi)
         target[i] = g.max(0)[0]
     p = logits.sigmoid().clamp(1e-4, 1 - 1e-4)
     pos = target >= 1.0

@@ -112,25 +112,22 @@ def joint_hand_loss(model, out, data, idx, matches):
     """Hand loss of the queries the last decoder layer matched to ground-truth hands, with the
     hand decoder on the live detector outputs (gradients reach the detector). None when the
     batch has no matched hand."""
-    rows, qs, tgts = [], [], []
+    rows, qs, hands = [], [], []
     for b, (qi, gi) in enumerate(matches):
+        item = data.items[idx[b]]
         for q, g in zip(qi.tolist(), gi.tolist()):
             rows.append(b)
             qs.append(q)
-            tgts.append((data.items[idx[b]], data.items[idx[b]]["targets"][g]))
+            hands.append(hand_record(item, item["targets"][g]))
     if not rows:
         return None, {}
     rows_t, qs_t = torch.tensor(rows), torch.tensor(qs)
     q = out["hs"][-1][rows_t, qs_t]
     ref = out["boxes"][-1][rows_t, qs_t].detach()
-    mem = out["memory"][rows_t]
-    t = lambda f: torch.tensor(np.array([f(it, tg) for it, tg in tgts]), dtype=torch.float32)
-    box = t(lambda it, tg: tg["box"])
-    outs = model.hand_decoder(q, ref, mem, out["shapes"])
-    return hand_loss(outs, t(lambda it, tg: tg["uv_n"]), t(lambda it, tg: tg["xyz"]),
-                     t(lambda it, tg: it["K"]), t(lambda it, tg: it["size"]),
-                     box[:, 2] * box[:, 3], model.cfg["hand"]["scale_prior_m"],
-                     loss_3d_from(model.cfg))
+    t = hand_target_tensors(hands)
+    outs = model.hand_decoder(q, ref, out["memory"][rows_t], out["shapes"])
+    return hand_loss(outs, t["uv_n"], t["xyz"], t["K"], t["size"], t["area"],
+                     model.cfg["hand"]["scale_prior_m"], loss_3d_from(model.cfg))
 
 
 def attach_heatmap_head(model):
@@ -138,15 +135,15 @@ def attach_heatmap_head(model):
     per-joint heatmap logits from each stride-8 memory token."""
     d, nj = model.cfg["hidden_dim"], model.cfg["hand"]["num_joints"]
     model.aux_heatmap = MLP(d, d, nj, 2)
-    nn_init = torch.nn.init
-    nn_init.constant_(model.aux_heatmap.layers[-1].bias, -4.0)  # start near "no joint here"
+    torch.nn.init.constant_(model.aux_heatmap.layers[-1].bias, -4.0)  # start near "no joint here"
     return model.aux_heatmap
 
 
 def heatmap_term(model, out, data, idx):
     h, w = out["shapes"][0]
     logits = model.aux_heatmap(out["memory"][:, :h * w])
-    uv = [torch.tensor(np.array([t["uv_n"] for t in data.items[i]["targets"]]).reshape(-1, 21, 2))
+    nj = model.cfg["hand"]["num_joints"]
+    uv = [torch.tensor(np.array([t["uv_n"] for t in data.items[i]["targets"]]).reshape(-1, nj, 2))
           for i in idx]
     return joint_heatmap_loss(logits, (h, w), uv)
 
@@ -235,10 +232,23 @@ def build_hand_cache(model, data, bs=8, limit=None, min_iou=0.1):
                 for q, gidx in zip(qi, gi):
                     t = data.items[i]["targets"][gidx]
                     inst.append({"mem": len(mem) - 1, "q": out["hs"][-1][b, q].clone(),
-                                 "ref": out["boxes"][-1][b, q].clone(), "uv_n": t["uv_n"],
-                                 "xyz": t["xyz"], "K": data.items[i]["K"],
-                                 "size": data.items[i]["size"], "box": t["box"]})
+                                 "ref": out["boxes"][-1][b, q].clone(),
+                                 **hand_record(data.items[i], t)})
     return mem, inst
+
+
+def hand_record(item, target):
+    """What the hand loss needs of one ground-truth hand of a prepared image."""
+    return {"uv_n": target["uv_n"], "xyz": target["xyz"], "K": item["K"], "size": item["size"],
+            "box": target["box"]}
+
+
+def hand_target_tensors(hands):
+    """hand_record dicts -> the batched float32 targets of hand_loss (area: normalized box area)."""
+    t = lambda k: torch.tensor(np.array([h[k] for h in hands]), dtype=torch.float32)
+    box = t("box")
+    return {"uv_n": t("uv_n"), "xyz": t("xyz"), "K": t("K"), "size": t("size"),
+            "area": box[:, 2] * box[:, 3]}
 
 
 def hand_batch(mem, inst, idx):
@@ -248,12 +258,10 @@ def hand_batch(mem, inst, idx):
         groups.setdefault(tuple(mem[it["mem"]][1]), []).append(n)
     shapes = max(groups, key=lambda k: len(groups[k]))
     items = [items[n] for n in groups[shapes]]
-    t = lambda k, dt=torch.float32: torch.tensor(np.array([it[k] for it in items]), dtype=dt)
     return {"mem": torch.stack([mem[it["mem"]][0] for it in items]).float(),
             "shapes": [tuple(s) for s in shapes],
             "q": torch.stack([it["q"] for it in items]), "ref": torch.stack([it["ref"] for it in items]),
-            "uv_n": t("uv_n"), "xyz": t("xyz"), "K": t("K"), "size": t("size"),
-            "area": t("box")[:, 2] * t("box")[:, 3]}
+            **hand_target_tensors(items)}
 
 
 def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, log_every=10,

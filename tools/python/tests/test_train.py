@@ -11,6 +11,14 @@ from scalehp_ref.model import ScaleHP
 from scalehp_ref.stickdata import write_dataset
 
 
+def tiny_model_and_data(tmp_path, n, seed):
+    """A random `tiny` model and n prepared stick-figure images (112 x 84)."""
+    write_dataset(str(tmp_path / "d"), n, seed=seed, size=(112, 84))
+    torch.manual_seed(0)
+    cfg = get_config("tiny")
+    return cfg, ScaleHP(cfg), T.Prepared(str(tmp_path / "d"), cfg["input"]["long_edge"])
+
+
 def test_hungarian_match_pairs_nearest_boxes():
     boxes = torch.tensor([[0.2, 0.2, 0.1, 0.1], [0.7, 0.7, 0.2, 0.2], [0.5, 0.5, 0.3, 0.3]])
     logits = torch.zeros(3, 4)
@@ -37,11 +45,7 @@ def test_hand_loss_is_zero_at_the_ground_truth():
 
 
 def test_few_steps_reduce_detection_and_hand_losses(tmp_path):
-    write_dataset(str(tmp_path / "d"), 8, seed=11, size=(112, 84))
-    torch.manual_seed(0)
-    cfg = get_config("tiny")
-    model = ScaleHP(cfg)
-    data = T.Prepared(str(tmp_path / "d"), cfg["input"]["long_edge"])
+    cfg, model, data = tiny_model_and_data(tmp_path, 8, 11)
     idx = list(range(8))
 
     def det_loss():
@@ -69,11 +73,7 @@ def test_few_steps_reduce_detection_and_hand_losses(tmp_path):
 
 
 def test_joint_stage_trains_the_hand_decoder_through_the_detector(tmp_path):
-    write_dataset(str(tmp_path / "d"), 8, seed=12, size=(112, 84))
-    torch.manual_seed(0)
-    cfg = get_config("tiny")
-    model = ScaleHP(cfg)
-    data = T.Prepared(str(tmp_path / "d"), cfg["input"]["long_edge"])
+    cfg, model, data = tiny_model_and_data(tmp_path, 8, 12)
     idx = list(range(4))
 
     # The hand loss of the matched queries reaches the backbone (the joint stage's point).
@@ -118,11 +118,8 @@ def test_joint_heatmap_loss_is_lowest_at_the_joints():
 
 
 def test_heatmap_head_trains_and_stays_out_of_the_model_file(tmp_path):
-    write_dataset(str(tmp_path / "d"), 4, seed=13, size=(112, 84))
-    torch.manual_seed(0)
-    model = ScaleHP(get_config("tiny"))
+    _, model, data = tiny_model_and_data(tmp_path, 4, 13)
     T.attach_heatmap_head(model)
-    data = T.Prepared(str(tmp_path / "d"), model.cfg["input"]["long_edge"])
     idx = list(range(4))
     with torch.no_grad():
         before = float(T.heatmap_term(model, model.detector(data.images(idx)), data, idx))
