@@ -8,6 +8,7 @@
 #include <random>
 #include <string>
 
+#include "cli_fixture.h"
 #include "error.h"
 #include "npy.h"
 #include "op_harness.h"
@@ -16,43 +17,37 @@ using scalehp::HostTensor;
 
 namespace {
 
-std::string tmp(const std::string& name) {
-  static const std::string dir = [] {
-    std::string d = "/tmp/scalehp_cli_test_" + std::to_string(::getpid());
-    std::system(("mkdir -p " + d).c_str());
-    return d;
-  }();
-  return dir + "/" + name;
-}
+// The .npy tests only need the per-test directory.
+class Npy : public scalehp::test::CliTest {};
 
-int run(const std::string& args, std::string* out = nullptr) {
-  std::string log = tmp("stdout.txt");
-  int rc = std::system((std::string(SCALEHP_CLI) + " " + args + " > " + log + " 2>&1").c_str());
-  if (out) {
-    std::ifstream f(log);
-    *out = std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+class Cli : public scalehp::test::CliTest {
+ protected:
+  // The exit code of build/scalehp `args`; `out` gets its stdout, then its stderr.
+  int run(const std::string& args, std::string* out = nullptr) const {
+    const scalehp::test::CliRun r = CliTest::run(args);
+    if (out) *out = r.out + r.err;
+    return r.rc;
   }
-  return WIFEXITED(rc) ? WEXITSTATUS(rc) : -1;
-}
+};
 
 }  // namespace
 
-TEST(Npy, RoundTripsFloatAndIntAndReadsInt64) {
+TEST_F(Npy, RoundTripsFloatAndIntAndReadsInt64) {
   std::mt19937 rng(5);
   HostTensor a = scalehp::test::random_tensor({3, 1, 7}, rng);
-  scalehp::write_npy(tmp("a.npy"), a);
-  HostTensor b = scalehp::read_npy(tmp("a.npy"));
+  scalehp::write_npy(path("a.npy"), a);
+  HostTensor b = scalehp::read_npy(path("a.npy"));
   EXPECT_EQ(b.shape, a.shape);
   EXPECT_EQ(b.bytes, a.bytes);
   HostTensor i({4}, scalehp::DType::I32);
   for (int k = 0; k < 4; ++k) i.i32()[k] = k * 1000 - 7;
-  scalehp::write_npy(tmp("i.npy"), i);
-  EXPECT_EQ(scalehp::read_npy(tmp("i.npy")).bytes, i.bytes);
+  scalehp::write_npy(path("i.npy"), i);
+  EXPECT_EQ(scalehp::read_npy(path("i.npy")).bytes, i.bytes);
   // An int64 file as NumPy writes it (np.arange(3) on Linux).
   std::string header = "{'descr': '<i8', 'fortran_order': False, 'shape': (3,), }";
   header.append(128 - 10 - header.size() - 1, ' ');
   header += '\n';
-  std::ofstream f(tmp("l.npy"), std::ios::binary);
+  std::ofstream f(path("l.npy"), std::ios::binary);
   f.write("\x93NUMPY\x01\x00", 8);
   char len[2] = {char(header.size()), 0};
   f.write(len, 2);
@@ -60,32 +55,32 @@ TEST(Npy, RoundTripsFloatAndIntAndReadsInt64) {
   int64_t v[3] = {0, 1, 2147483647};
   f.write(reinterpret_cast<char*>(v), sizeof v);
   f.close();
-  HostTensor l = scalehp::read_npy(tmp("l.npy"));
+  HostTensor l = scalehp::read_npy(path("l.npy"));
   EXPECT_EQ(l.dtype, scalehp::DType::I32);
   EXPECT_EQ(l.i32()[2], 2147483647);
 }
 
-TEST(Npy, BadFilesAreInputErrorsNamingTheInput) {
-  std::ofstream(tmp("junk.npy")) << "not numpy";
+TEST_F(Npy, BadFilesAreInputErrorsNamingTheInput) {
+  std::ofstream(path("junk.npy")) << "not numpy";
   try {
-    scalehp::read_npy(tmp("junk.npy"), "input x");
+    scalehp::read_npy(path("junk.npy"), "input x");
     FAIL();
   } catch (const scalehp::InputError& e) {
     EXPECT_NE(std::string(e.what()).find("input x"), std::string::npos);
   }
   HostTensor a({10});
-  scalehp::write_npy(tmp("trunc.npy"), a);
+  scalehp::write_npy(path("trunc.npy"), a);
   std::string s;
   {
-    std::ifstream f(tmp("trunc.npy"), std::ios::binary);
+    std::ifstream f(path("trunc.npy"), std::ios::binary);
     s.assign((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
   }
-  std::ofstream(tmp("trunc.npy"), std::ios::binary) << s.substr(0, s.size() - 8);
-  EXPECT_THROW(scalehp::read_npy(tmp("trunc.npy")), scalehp::InputError);
-  EXPECT_THROW(scalehp::read_npy(tmp("does_not_exist.npy")), scalehp::InputError);
+  std::ofstream(path("trunc.npy"), std::ios::binary) << s.substr(0, s.size() - 8);
+  EXPECT_THROW(scalehp::read_npy(path("trunc.npy")), scalehp::InputError);
+  EXPECT_THROW(scalehp::read_npy(path("does_not_exist.npy")), scalehp::InputError);
 }
 
-TEST(Cli, OpListShowsEveryOpWithInputsAndAttributes) {
+TEST_F(Cli, OpListShowsEveryOpWithInputsAndAttributes) {
   std::string out;
   ASSERT_EQ(run("op --list", &out), 0);
   for (const char* s : {"linear:", "layernorm:", "softmax:", "add:", "mul:", "sigmoid:", "inverse_sigmoid:",
@@ -93,58 +88,58 @@ TEST(Cli, OpListShowsEveryOpWithInputsAndAttributes) {
     EXPECT_NE(out.find(s), std::string::npos) << s;
 }
 
-TEST(Cli, OpRunsOnBothBackendsAndMatchesTheReference) {
+TEST_F(Cli, OpRunsOnBothBackendsAndMatchesTheReference) {
   std::mt19937 rng(9);
   HostTensor x = scalehp::test::random_tensor({7, 12}, rng), w = scalehp::test::random_tensor({5, 12}, rng);
-  scalehp::write_npy(tmp("x.npy"), x);
-  scalehp::write_npy(tmp("w.npy"), w);
+  scalehp::write_npy(path("x.npy"), x);
+  scalehp::write_npy(path("w.npy"), w);
   HostTensor want = scalehp::test::reference("linear", {x, w}, {{"act", "gelu"}})[0];
   for (const char* backend : {"cpu", "vulkan"}) {
     std::string out;
-    ASSERT_EQ(run(std::string("op linear --backend ") + backend + " --in x=" + tmp("x.npy") +
-                      " --in w=" + tmp("w.npy") + " --attr act=gelu --out " + tmp("y.npy"),
+    ASSERT_EQ(run(std::string("op linear --backend ") + backend + " --in x=" + path("x.npy") +
+                      " --in w=" + path("w.npy") + " --attr act=gelu --out " + path("y.npy"),
                   &out),
               0)
         << out;
-    HostTensor y = scalehp::read_npy(tmp("y.npy"));
+    HostTensor y = scalehp::read_npy(path("y.npy"));
     EXPECT_EQ(y.shape, want.shape);
     EXPECT_LE(scalehp::test::max_rel_error(y, want), 1e-5) << backend;
   }
 }
 
-TEST(Cli, BadInputsExitWithCode2AndNameTheInput) {
+TEST_F(Cli, BadInputsExitWithCode2AndNameTheInput) {
   std::mt19937 rng(10);
-  scalehp::write_npy(tmp("x.npy"), scalehp::test::random_tensor({7, 12}, rng));
-  scalehp::write_npy(tmp("w.npy"), scalehp::test::random_tensor({5, 12}, rng));
-  std::ofstream(tmp("bad.npy")) << "garbage";
+  scalehp::write_npy(path("x.npy"), scalehp::test::random_tensor({7, 12}, rng));
+  scalehp::write_npy(path("w.npy"), scalehp::test::random_tensor({5, 12}, rng));
+  std::ofstream(path("bad.npy")) << "garbage";
   std::string out;
   EXPECT_EQ(
-      run("op linear --in x=" + tmp("bad.npy") + " --in w=" + tmp("w.npy") + " --out " + tmp("o.npy"), &out),
+      run("op linear --in x=" + path("bad.npy") + " --in w=" + path("w.npy") + " --out " + path("o.npy"), &out),
       2);
   EXPECT_NE(out.find("input x"), std::string::npos) << out;
   EXPECT_EQ(
-      run("op linear --in x=" + tmp("x.npy") + " --in w=" + tmp("x.npy") + " --out " + tmp("o.npy"), &out), 0)
+      run("op linear --in x=" + path("x.npy") + " --in w=" + path("x.npy") + " --out " + path("o.npy"), &out), 0)
       << "x[7,12] as w[7,12] is a valid shape";
   HostTensor w3({5, 3});
   w3.fill(1.f);
-  scalehp::write_npy(tmp("w3.npy"), w3);
+  scalehp::write_npy(path("w3.npy"), w3);
   EXPECT_EQ(
-      run("op linear --in x=" + tmp("x.npy") + " --in w=" + tmp("w3.npy") + " --out " + tmp("o.npy"), &out),
+      run("op linear --in x=" + path("x.npy") + " --in w=" + path("w3.npy") + " --out " + path("o.npy"), &out),
       2);
   EXPECT_NE(out.find("input w has shape [5,3]"), std::string::npos) << out;
   HostTensor xi({7, 12}, scalehp::DType::I32);
-  scalehp::write_npy(tmp("xi.npy"), xi);
+  scalehp::write_npy(path("xi.npy"), xi);
   EXPECT_EQ(
-      run("op linear --in x=" + tmp("xi.npy") + " --in w=" + tmp("w.npy") + " --out " + tmp("o.npy"), &out),
+      run("op linear --in x=" + path("xi.npy") + " --in w=" + path("w.npy") + " --out " + path("o.npy"), &out),
       2);
   EXPECT_NE(out.find("input x is int32"), std::string::npos) << out;
-  EXPECT_EQ(run("op linear --in x=" + tmp("x.npy") + " --out " + tmp("o.npy"), &out), 2);
+  EXPECT_EQ(run("op linear --in x=" + path("x.npy") + " --out " + path("o.npy"), &out), 2);
   EXPECT_NE(out.find("input w"), std::string::npos) << out;
   EXPECT_EQ(run("op no_such_op", &out), 2);
-  EXPECT_EQ(run("op linear --in q=" + tmp("x.npy") + " --out " + tmp("o.npy"), &out), 2);
+  EXPECT_EQ(run("op linear --in q=" + path("x.npy") + " --out " + path("o.npy"), &out), 2);
 }
 
-TEST(Cli, DevicesListsTheLimits) {
+TEST_F(Cli, DevicesListsTheLimits) {
   std::string out;
   ASSERT_EQ(run("devices", &out), 0) << out;
   for (const char* s : {"subgroup size", "shared memory", "max storage buffer range", "driver", "Vulkan API"})
