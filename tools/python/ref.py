@@ -185,6 +185,9 @@ def main(argv=None):
     t.add_argument("--scale-token", default=None)
     t.add_argument("--scale-prior", type=float, default=None)
     t.add_argument("--long-edge", type=int, default=None)
+    t.add_argument("--out-indices", default=None,
+                   help="backbone stages that feed the encoder, e.g. 0,1,2 for a stride-4 level "
+                        "(the extra level is added on top)")
     t.add_argument("--det-steps", type=int, default=2000)
     t.add_argument("--hand-steps", type=int, default=2000)
     t.add_argument("--det-minutes", type=float, default=None,

@@ -100,6 +100,11 @@ def validate_config(cfg):
         need(bb, k, list, "backbone.")
     if len(bb["depths"]) != len(bb["num_heads"]):
         raise ValueError("config: backbone.depths and backbone.num_heads differ in length")
+    oi = bb["out_indices"]
+    if not oi or any(not isinstance(o, int) or o < 0 or o >= len(bb["depths"]) for o in oi) \
+            or any(b <= a for a, b in zip(oi, oi[1:])):
+        raise ValueError(f"config: backbone.out_indices must be increasing stage indices below "
+                         f"{len(bb['depths'])}, got {oi!r}")
     if cfg["num_feature_levels"] != len(bb["out_indices"]) + 1:
         raise ValueError("config: num_feature_levels must be len(backbone.out_indices) + 1")
     tx = need(cfg, "text", dict, "")

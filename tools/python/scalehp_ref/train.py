@@ -302,6 +302,27 @@ def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, l
     return hist
 
 
+def config_from_args(cfg, args):
+    """The named configuration with the command line's overrides applied (a fresh run only: a
+    resumed run keeps its checkpoint's configuration)."""
+    from .config import validate_config
+    if getattr(args, "scale_token", None):
+        cfg["hand"]["scale_token"] = args.scale_token
+    if getattr(args, "scale_prior", None) is not None:
+        cfg["hand"]["scale_prior_m"] = args.scale_prior
+    if getattr(args, "long_edge", None):
+        cfg["input"]["long_edge"] = args.long_edge
+    if getattr(args, "out_indices", None):
+        try:
+            idx = [int(v) for v in args.out_indices.split(",")]
+        except ValueError:
+            raise ValueError(f"--out-indices: expected comma-separated stage indices, got "
+                             f"{args.out_indices!r}") from None
+        cfg["backbone"]["out_indices"] = idx
+        cfg["num_feature_levels"] = len(idx) + 1
+    return validate_config(cfg)
+
+
 def run(args):
     from .config import get_config
     from .model import ScaleHP
@@ -311,14 +332,7 @@ def run(args):
     os.makedirs(args.out, exist_ok=True)
     ckpt = os.path.join(args.out, "last.pt")
     state = torch.load(ckpt) if os.path.exists(ckpt) else None
-    cfg = state["cfg"] if state else get_config(args.config)
-    if not state:
-        if args.scale_token:
-            cfg["hand"]["scale_token"] = args.scale_token
-        if args.scale_prior is not None:
-            cfg["hand"]["scale_prior_m"] = args.scale_prior
-        if args.long_edge:
-            cfg["input"]["long_edge"] = args.long_edge
+    cfg = state["cfg"] if state else config_from_args(get_config(args.config), args)
     model = ScaleHP(cfg)
     if args.heatmap > 0:
         attach_heatmap_head(model)

@@ -2,6 +2,7 @@
 import random
 
 import numpy as np
+import pytest
 import torch
 
 from scalehp_ref import train as T
@@ -130,3 +131,22 @@ def test_heatmap_head_trains_and_stays_out_of_the_model_file(tmp_path):
     assert after < before, (before, after)
     assert "aux_heatmap.layers.0.weight" in model.state_dict()
     assert not any(k.startswith("aux_") for k in model.state_dict_for_export())
+
+
+def test_out_indices_override_adds_a_stride_4_level():
+    import argparse
+    args = argparse.Namespace(scale_token=None, scale_prior=None, long_edge=None,
+                              out_indices="0,1,2")
+    cfg = T.config_from_args(get_config("tiny"), args)
+    assert cfg["backbone"]["out_indices"] == [0, 1, 2] and cfg["num_feature_levels"] == 4
+    torch.manual_seed(0)
+    model = ScaleHP(cfg).eval()
+    cap = {}
+    with torch.no_grad():
+        model.detector(torch.randn(1, 3, 96, 72), capture=cap)
+    assert tuple(cap["backbone_out0"].shape[2:]) == (24, 18)   # stride 4
+    assert tuple(cap["backbone_out2"].shape[2:]) == (6, 5)     # stride 16 (padded)
+    for bad in ("2,1", "0,9", "a,b"):
+        args.out_indices = bad
+        with pytest.raises(ValueError, match="out_indices|out-indices"):
+            T.config_from_args(get_config("tiny"), args)
