@@ -102,10 +102,14 @@ class Renderer:
         # A sphere of radius r whose centre is seen along d = (x/z, y/z) projects within
         # r*sqrt(1+|d|^2)/(z-r) of that direction; |d|^2 along a segment peaks at an end.
         grow = rad / np.where(near | behind, 1.0, zmin) * (1.0 + (dx * dx + dy * dy).max(axis=1))
-        c0 = np.floor(u.min(axis=1) - self.fx * grow).astype(np.int64) - 1
-        c1 = np.ceil(u.max(axis=1) + self.fx * grow).astype(np.int64) + 2
-        r0 = np.floor(v.min(axis=1) - self.fy * grow).astype(np.int64) - 1
-        r1 = np.ceil(v.max(axis=1) + self.fy * grow).astype(np.int64) + 2
+        # Segments behind or through the camera plane have far-off bounds (replaced below);
+        # clamp them in floating point first so the integer cast never overflows.
+        def edge(x, lim):
+            return np.clip(x, -4.0, lim + 4.0).astype(np.int64)
+        c0 = edge(np.floor(u.min(axis=1) - self.fx * grow), self.w) - 1
+        c1 = edge(np.ceil(u.max(axis=1) + self.fx * grow), self.w) + 2
+        r0 = edge(np.floor(v.min(axis=1) - self.fy * grow), self.h) - 1
+        r1 = edge(np.ceil(v.max(axis=1) + self.fy * grow), self.h) + 2
         c0 = np.where(near, 0, np.clip(c0, 0, self.w))
         c1 = np.where(near, self.w, np.clip(c1, 0, self.w))
         r0 = np.where(near, 0, np.clip(r0, 0, self.h))

@@ -1,4 +1,6 @@
 """The renderer and the scene rules: depths, visibility, boxes, pixels that show the hand."""
+import warnings
+
 import numpy as np
 import pytest
 
@@ -176,3 +178,17 @@ def test_capsules_drawn_at_once_match_capsules_drawn_one_by_one():
     assert np.allclose(one.zbuf[one.pid >= 0], many.zbuf[many.pid >= 0], rtol=0, atol=1e-12)
     assert np.allclose(one.normal, many.normal, atol=1e-6)
     assert np.allclose(one.albedo, many.albedo, atol=1e-6)
+
+
+def test_capsule_bounds_of_segments_through_the_camera_plane_do_not_overflow():
+    # far off-axis segments that end behind or on the camera plane once overflowed the
+    # integer cast of their screen bounds (numpy "invalid value encountered in cast")
+    ren = Renderer(256, 256, _K(256, 256, 300.0))
+    A = np.array([[3.0, 2.0, -0.5], [0.01, 0.0, 0.0005], [0.0, 0.0, 0.5]])
+    B = np.array([[3.0, 2.0, -0.2], [0.02, 0.0, 0.3], [0.01, 0.0, 0.5]])
+    with np.errstate(all="raise"), warnings.catch_warnings():
+        warnings.simplefilter("error")
+        c0, c1, r0, r1 = ren._capsule_boxes(A, B, np.full(3, 0.01))
+    assert (c0[0], c1[0]) == (c0[0], c0[0])                     # behind: empty
+    assert (c0[1], c1[1], r0[1], r1[1]) == (0, 256, 0, 256)     # through the plane: whole image
+    assert 0 < c0[2] < 128 < c1[2] < 256 and 0 < r0[2] <= 128 < r1[2] < 256
