@@ -1,5 +1,6 @@
 """Two-stage trainer: stage 'det' trains the detector, stage 'hand' trains the hand decoder on
 a frozen detector (its outputs are computed once per image and cached). Resumable."""
+import copy
 import math
 import os
 import random
@@ -329,10 +330,20 @@ def run(args):
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
-    os.makedirs(args.out, exist_ok=True)
     ckpt = os.path.join(args.out, "last.pt")
     state = torch.load(ckpt) if os.path.exists(ckpt) else None
-    cfg = state["cfg"] if state else config_from_args(get_config(args.config), args)
+    src = torch.load(args.init_detector) if args.init_detector and not state else None
+    if state:
+        cfg = state["cfg"]
+    else:
+        # a reused detector brings its own configuration (input size, levels); the command
+        # line's overrides still apply on top of it
+        try:
+            cfg = config_from_args(copy.deepcopy(src["cfg"]) if src else get_config(args.config),
+                                   args)
+        except ValueError as e:
+            raise SystemExit(f"error: {e}")
+    os.makedirs(args.out, exist_ok=True)
     model = ScaleHP(cfg)
     if args.heatmap > 0:
         attach_heatmap_head(model)
@@ -341,9 +352,9 @@ def run(args):
         model.load_state_dict(state["model"])
         stage, step = state["stage"], state["step"]
         log(f"resuming from {ckpt}: stage {stage} step {step}")
-    if args.init_detector and not state:
-        src = torch.load(args.init_detector)["model"]
-        det_only = {k[len("detector."):]: v for k, v in src.items() if k.startswith("detector.")}
+    if src:
+        det_only = {k[len("detector."):]: v for k, v in src["model"].items()
+                    if k.startswith("detector.")}
         model.detector.load_state_dict(det_only)
         stage, step = "hand", 0
         log(f"detector initialised from {args.init_detector}")

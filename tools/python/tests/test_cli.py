@@ -77,3 +77,21 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
     cal = run("calibrate", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
               "--limit", "3").stdout
     assert "best_f1_threshold" in cal and sum(ln.startswith("threshold ") for ln in cal.splitlines()) == 12
+
+
+def test_init_detector_brings_its_configuration(tmp_path):
+    from scalehp_ref.model_io import load_model
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 4, seed=5, size=(96, 72))
+    common = ["--data", str(tmp_path / "d"), "--config", "tiny", "--batch", "2", "--hand-batch", "4"]
+    run("train", *common, "--out", str(tmp_path / "det"), "--det-steps", "1", "--hand-steps", "0",
+        "--out-indices", "0,1,2", "--long-edge", "80")
+    p = run("train", *common, "--out", str(tmp_path / "abl"), "--init-detector",
+            str(tmp_path / "det" / "last.pt"), "--scale-token", "none", "--hand-steps", "1",
+            "--export", str(tmp_path / "abl.safetensors"))
+    assert "detector initialised" in p.stdout
+    cfg = load_model(str(tmp_path / "abl.safetensors")).cfg
+    assert cfg["backbone"]["out_indices"] == [0, 1, 2] and cfg["input"]["long_edge"] == 80
+    assert cfg["hand"]["scale_token"] == "none"
+    bad = run("train", *common, "--out", str(tmp_path / "bad"), "--out-indices", "3,1", check=False)
+    assert bad.returncode != 0 and "out_indices" in bad.stderr
