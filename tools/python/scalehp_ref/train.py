@@ -76,7 +76,9 @@ class Budget:
         return self.elapsed0 + time.time() - self.t0
 
     def progress(self, step):
-        p = step / max(1, self.steps)
+        if self.steps <= 0:
+            return 1.0  # a stage of zero steps has nothing to do (no hand cache is built)
+        p = step / self.steps
         if self.seconds:
             p = max(p, self.elapsed() / self.seconds)
         return p

@@ -150,3 +150,9 @@ def test_out_indices_override_adds_a_stride_4_level():
         args.out_indices = bad
         with pytest.raises(ValueError, match="out_indices|out-indices"):
             T.config_from_args(get_config("tiny"), args)
+
+
+def test_a_stage_of_zero_steps_is_already_done():
+    assert T.Budget(0, None).progress(0) >= 1.0
+    assert T.Budget(0, 30.0).progress(0) >= 1.0
+    assert T.Budget(10, None).progress(5) == 0.5
