@@ -102,18 +102,14 @@ class Renderer:
         # A sphere of radius r whose centre is seen along d = (x/z, y/z) projects within
         # r*sqrt(1+|d|^2)/(z-r) of that direction; |d|^2 along a segment peaks at an end.
         grow = rad / np.where(near | behind, 1.0, zmin) * (1.0 + (dx * dx + dy * dy).max(axis=1))
-        # Segments behind or through the camera plane have far-off bounds (replaced below);
-        # clamp them in floating point first so the integer cast never overflows.
+        # Clamped to the image in floating point, before the integer cast: segments behind or
+        # through the camera plane have far-off bounds that would overflow int64.
         def edge(x, lim):
-            return np.clip(x, -4.0, lim + 4.0).astype(np.int64)
-        c0 = edge(np.floor(u.min(axis=1) - self.fx * grow), self.w) - 1
-        c1 = edge(np.ceil(u.max(axis=1) + self.fx * grow), self.w) + 2
-        r0 = edge(np.floor(v.min(axis=1) - self.fy * grow), self.h) - 1
-        r1 = edge(np.ceil(v.max(axis=1) + self.fy * grow), self.h) + 2
-        c0 = np.where(near, 0, np.clip(c0, 0, self.w))
-        c1 = np.where(near, self.w, np.clip(c1, 0, self.w))
-        r0 = np.where(near, 0, np.clip(r0, 0, self.h))
-        r1 = np.where(near, self.h, np.clip(r1, 0, self.h))
+            return np.clip(x, 0, lim).astype(np.int64)
+        c0 = np.where(near, 0, edge(np.floor(u.min(axis=1) - self.fx * grow) - 1, self.w))
+        c1 = np.where(near, self.w, edge(np.ceil(u.max(axis=1) + self.fx * grow) + 2, self.w))
+        r0 = np.where(near, 0, edge(np.floor(v.min(axis=1) - self.fy * grow) - 1, self.h))
+        r1 = np.where(near, self.h, edge(np.ceil(v.max(axis=1) + self.fy * grow) + 2, self.h))
         empty = behind | (c0 >= c1) | (r0 >= r1)
         c1 = np.where(empty, c0, c1)
         r1 = np.where(empty, r0, r1)

@@ -189,6 +189,6 @@ def test_capsule_bounds_of_segments_through_the_camera_plane_do_not_overflow():
     with np.errstate(all="raise"), warnings.catch_warnings():
         warnings.simplefilter("error")
         c0, c1, r0, r1 = ren._capsule_boxes(A, B, np.full(3, 0.01))
-    assert (c0[0], c1[0]) == (c0[0], c0[0])                     # behind: empty
+    assert c1[0] == c0[0]                                       # behind: empty
     assert (c0[1], c1[1], r0[1], r1[1]) == (0, 256, 0, 256)     # through the plane: whole image
     assert 0 < c0[2] < 128 < c1[2] < 256 and 0 < r0[2] <= 128 < r1[2] < 256
