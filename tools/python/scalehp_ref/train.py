@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import torch
 
+from .config import get_config, validate_config
 from .data import HandDataset, prepare_sample
 from .detector import box_cxcywh_to_xyxy, box_iou
 from .losses import detection_loss, hand_loss, joint_heatmap_loss
@@ -308,14 +309,13 @@ def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, l
 def config_from_args(cfg, args):
     """The named configuration with the command line's overrides applied (a fresh run only: a
     resumed run keeps its checkpoint's configuration)."""
-    from .config import validate_config
-    if getattr(args, "scale_token", None):
+    if args.scale_token:
         cfg["hand"]["scale_token"] = args.scale_token
-    if getattr(args, "scale_prior", None) is not None:
+    if args.scale_prior is not None:
         cfg["hand"]["scale_prior_m"] = args.scale_prior
-    if getattr(args, "long_edge", None):
+    if args.long_edge:
         cfg["input"]["long_edge"] = args.long_edge
-    if getattr(args, "out_indices", None):
+    if args.out_indices:
         try:
             idx = [int(v) for v in args.out_indices.split(",")]
         except ValueError:
@@ -327,7 +327,6 @@ def config_from_args(cfg, args):
 
 
 def run(args):
-    from .config import get_config
     from .model import ScaleHP
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
