@@ -59,7 +59,7 @@ struct Push {
   int32_t M, N, K, act, flags;
 };
 struct PackedPush {
-  int32_t M, N, K, Np4, act, flags;
+  int32_t M, N, K, Np4;
 };
 
 // Register tiles, rows x columns per invocation, measured with
@@ -71,16 +71,25 @@ uint32_t lanes(const Context& ctx) { return ctx.info().subgroup_size ? ctx.info(
 // Columns of the packed weight: N rounded up to whole vec4 texels (the shader
 // clamps the lanes past the end, so no padding to the workgroup's span).
 int64_t packed_columns(int64_t N) { return (N + 3) / 4 * 4; }
+// Columns one workgroup of the packed shader covers: one panel of wp.
+int64_t panel_columns(const Context& ctx) { return int64_t(lanes(ctx)) * kPackN4 * 4; }
 
-// w [N,K] -> wp [K,Np] (transposed, zero-padded columns); only when K % 4 == 0,
-// the vec4 path. Other K keep w as is and take the scalar shader.
-HostTensor pack(const Context&, size_t input, const HostTensor& w, const Attrs&) {
+// w [N,K] -> wp: w transposed into panels of panel_columns(ctx) columns, each
+// panel stored k-major ([K, width], the last panel as wide as what is left
+// of the Np = packed_columns(N) columns, zero-padded), one after the other.
+// A workgroup then streams one contiguous block instead of a strided column
+// band of a [K, Np] matrix. Only when K % 4 == 0 (the vec4 path); other K keep
+// w as is and take the scalar shader.
+HostTensor pack(const Context& ctx, size_t input, const HostTensor& w, const Attrs&) {
   if (input != 1 || w.rank() != 2 || w.dim(1) % 4 != 0) return {};
-  const int64_t N = w.dim(0), K = w.dim(1), Np = packed_columns(N);
+  const int64_t N = w.dim(0), K = w.dim(1), Np = packed_columns(N), P = panel_columns(ctx);
   HostTensor p({K, Np});
   p.fill(0.f);
-  for (int64_t n = 0; n < N; ++n)
-    for (int64_t k = 0; k < K; ++k) p.f32()[k * Np + n] = w.f32()[n * K + k];
+  for (int64_t n = 0; n < N; ++n) {
+    const int64_t panel = n / P, width = std::min(P, Np - panel * P);
+    float* dst = p.f32() + panel * P * K + n % P;
+    for (int64_t k = 0; k < K; ++k) dst[k * width] = w.f32()[n * K + k];
+  }
   return p;
 }
 
@@ -93,15 +102,16 @@ void record(VulkanArgs& a) {
   const bool vec4 = K % 4 == 0;
   const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
   const Binding f = Binding::texel_float(), out = Binding::storage_out();
-  Kernel& k = w.packed ? a.ctx.kernel({"linear_packed",
-                                       {t, t, f, f, out},
-                                       sizeof(PackedPush),
-                                       {wg, uint32_t(kPackM), uint32_t(kPackN4)}})
-                       : a.ctx.kernel({"linear",
-                                       {t, t, f, f, out},
-                                       sizeof(Push),
-                                       {wg, uint32_t(kTileM), uint32_t(kTileN), vec4 ? 1u : 0u}});
-  const int64_t cols = w.packed ? int64_t(wg) * kPackN4 * 4 : int64_t(wg) * kTileN;
+  Kernel& k = w.packed
+                  ? a.ctx.kernel({"linear_packed",
+                                  {t, t, f, f, out},
+                                  sizeof(PackedPush),
+                                  {wg, uint32_t(kPackM), uint32_t(kPackN4), uint32_t(act), uint32_t(flags)}})
+                  : a.ctx.kernel({"linear",
+                                  {t, t, f, f, out},
+                                  sizeof(Push),
+                                  {wg, uint32_t(kTileM), uint32_t(kTileN), vec4 ? 1u : 0u}});
+  const int64_t cols = w.packed ? panel_columns(a.ctx) : int64_t(wg) * kTileN;
   const int64_t rows = w.packed ? kPackM : kTileM;
   const uint32_t gx = uint32_t((N + cols - 1) / cols);
   // Row chunks keep the output (and x) bindings within maxStorageBufferRange.
@@ -113,7 +123,7 @@ void record(VulkanArgs& a) {
     std::vector<BufferRange> bind = {xs.range, w.range, b.present() ? b.range : w.range, rs.range, ys.range};
     const uint32_t gy = uint32_t((m + rows - 1) / rows);
     if (w.packed) {
-      PackedPush p{int32_t(m), int32_t(N), int32_t(K), int32_t(packed_columns(N) / 4), act, flags};
+      PackedPush p{int32_t(m), int32_t(N), int32_t(K), int32_t(packed_columns(N) / 4)};
       a.seq.dispatch(k, bind, p, gx, gy, 1, a.label);
     } else {
       Push p{int32_t(m), int32_t(N), int32_t(K), act, flags};

@@ -1,30 +1,40 @@
 #version 450
 #extension GL_GOOGLE_include_directive : require
 #extension GL_EXT_control_flow_attributes : require
-// linear with the weight pre-packed at load time (OpDef::pack) into
-// wp[k, n] = w[n, k], n padded with zeros to a multiple of 4 only (the packed
-// copy is the weight's only copy on the device, so it stays as small as the
-// weight). Lanes run along n and read consecutive vec4 texels of wp; lanes
-// past the last column read the last one again (clamped once, outside the k
-// loop) and store nothing. x is read as vec4 along k (the same address in
-// every lane), and each invocation keeps a TM x (4 * TN4) register tile. No
-// shared memory.
+// linear with the weight pre-packed at load time (OpDef::pack in
+// kernels/linear.cpp): w transposed and cut into panels of WG * TN4 vec4
+// columns, one per workgroup, each stored k-major ([K, width] texels, the last
+// panel only as wide as what is left of the Np4 = ceil(N / 4) texel columns),
+// so that a workgroup streams one contiguous block. The packed copy is as
+// small as the weight (N padded to a multiple of 4 only). Lanes run along n
+// and read consecutive vec4 texels of their panel; lanes past the last column
+// read the last one again (clamped once, outside the k loop) and store
+// nothing. x is read as vec4 along k (the same address in every lane), and
+// each invocation keeps a TM x (4 * TN4) register tile. No shared memory. The
+// activation and the bias/residual flags are specialization constants: the
+// epilogue of an unused one costs nothing.
 #include "gelu.glsl"
 
 layout(local_size_x_id = 0) in;
 layout(constant_id = 1) const int TM = 8;
 layout(constant_id = 2) const int TN4 = 2;
+layout(constant_id = 3) const int ACT = 0;    // 0 none, 1 relu, 2 gelu
+layout(constant_id = 4) const int FLAGS = 0;  // 1: bias, 2: residual
 
 layout(binding = 0) uniform samplerBuffer X;     // [M,K], K % 4 == 0, RGBA32F
-layout(binding = 1) uniform samplerBuffer Wp;    // [K,Np], RGBA32F
+layout(binding = 1) uniform samplerBuffer Wp;    // panels (see above), RGBA32F
 layout(binding = 2) uniform samplerBuffer Bias;  // [N]
 layout(binding = 3) uniform samplerBuffer R;     // [M,N] residual
 layout(binding = 4) writeonly buffer Y { float y[]; };
 
+float activate(float v) {
+  if (ACT == 1) return max(v, 0.0);
+  if (ACT == 2) return scalehp_gelu(v);
+  return v;
+}
+
 layout(push_constant) uniform Push {
   int M, N, K, Np4;
-  int act;    // 0 none, 1 relu, 2 gelu
-  int flags;  // 1: bias, 2: residual
 } p;
 
 void main() {
@@ -41,20 +51,32 @@ void main() {
   [[unroll]] for (int i = 0; i < TM; ++i)
     [[unroll]] for (int j = 0; j < TN4; ++j) acc[i][j] = vec4(0.0);
 
-  int col[TN4];  // vec4 column of wp per tile column, clamped into the matrix
-  [[unroll]] for (int j = 0; j < TN4; ++j) col[j] = min(c0 + j * WG, p.Np4 - 1);
+  const int P4 = WG * TN4;                      // texel columns of a full panel
+  const int panel = int(gl_WorkGroupID.x);
+  const int width = min(P4, p.Np4 - panel * P4);  // texel columns of this panel
+  int col[TN4];  // texel of wp per tile column in row 0 of the panel, clamped into it
+  [[unroll]] for (int j = 0; j < TN4; ++j) col[j] = panel * P4 * p.K + min(lane + j * WG, width - 1);
 
-  int wk = 0;  // first texel of row k of wp
+  // Loop order, for llvmpipe: the TM x TN4 accumulators never fit in
+  // registers (they live on the stack), so each tile column j takes its four
+  // k-steps of w first (16 lanes-wide values, kept in registers) and then
+  // updates every accumulator four times in a row: one stack load and store
+  // per four multiply-adds instead of one per multiply-add (1.3x faster than
+  // k-step outer, docs/DECISIONS.md). The summation order over k is unchanged.
+  int wk = 0;  // first texel of row k of the panel
   for (int k4 = 0; k4 < K4; ++k4) {
     vec4 a[TM];
     [[unroll]] for (int i = 0; i < TM; ++i) a[i] = texelFetch(X, xrow[i] + k4);
-    [[unroll]] for (int kk = 0; kk < 4; ++kk) {
-      [[unroll]] for (int j = 0; j < TN4; ++j) {
-        vec4 b = texelFetch(Wp, wk + col[j]);
-        [[unroll]] for (int i = 0; i < TM; ++i) acc[i][j] = fma(vec4(a[i][kk]), b, acc[i][j]);
+    [[unroll]] for (int j = 0; j < TN4; ++j) {
+      vec4 b[4];
+      [[unroll]] for (int kk = 0; kk < 4; ++kk) b[kk] = texelFetch(Wp, wk + kk * width + col[j]);
+      [[unroll]] for (int i = 0; i < TM; ++i) {
+        vec4 s = acc[i][j];
+        [[unroll]] for (int kk = 0; kk < 4; ++kk) s = fma(vec4(a[i][kk]), b[kk], s);
+        acc[i][j] = s;
       }
-      wk += p.Np4;
     }
+    wk += 4 * width;
   }
 
   [[unroll]] for (int j = 0; j < TN4; ++j) {
@@ -62,14 +84,12 @@ void main() {
     [[unroll]] for (int c = 0; c < 4; ++c) {
       const int n = nb + c;
       if (n >= p.N) break;
-      const float b = (p.flags & 1) != 0 ? texelFetch(Bias, n).x : 0.0;
+      const float b = (FLAGS & 1) != 0 ? texelFetch(Bias, n).x : 0.0;
       [[unroll]] for (int i = 0; i < TM; ++i) {
         const int m = m0 + i;
         if (m >= p.M) break;
-        float v = acc[i][j][c] + b;
-        if (p.act == 1) v = max(v, 0.0);
-        else if (p.act == 2) v = scalehp_gelu(v);
-        if ((p.flags & 2) != 0) v += texelFetch(R, m * p.N + n).x;
+        float v = activate(acc[i][j][c] + b);
+        if ((FLAGS & 2) != 0) v += texelFetch(R, m * p.N + n).x;
         y[m * p.N + n] = v;
       }
     }

@@ -11,9 +11,11 @@ using scalehp::test::parity;
 
 TEST(Linear, MatchesReferenceOnAwkwardShapes) {
   // M, K, N: none a multiple of the 8x8 tile or the 8-lane workgroup; K = 7, 43 take the scalar path,
-  // K = 4, 12, 36 the packed path with k not a multiple of 32.
-  const int64_t cases[][3] = {{1, 4, 1},       {7, 7, 43},     {43, 256, 7},      {300, 43, 257},
-                              {1000, 256, 256}, {13, 2048, 300}, {21, 12, 19}, {45, 36, 66}};
+  // K = 4, 12, 36 the packed path with k not a multiple of 32. The packed weight is cut into panels of
+  // 128 columns (8 lanes): N = 300 ends in a 44-column panel, N = 130 in a one-texel panel (2
+  // columns and 2 of zero padding), N = 19 is a single narrow panel.
+  const int64_t cases[][3] = {{1, 4, 1},       {7, 7, 43},   {43, 256, 7}, {300, 43, 257}, {1000, 256, 256},
+                              {13, 2048, 300}, {21, 12, 19}, {45, 36, 66}, {37, 256, 130}};
   for (auto& c : cases) {
     const int64_t M = c[0], K = c[1], N = c[2];
     EXPECT_TRUE(parity("linear", Case{{{M, K}, {N, K}, {N}}, {}, {"w", "b"}}, 1e-4));
