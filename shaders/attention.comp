@@ -58,40 +58,52 @@ void main() {
 
   for (int j0 = 0; j0 < pc.Lk; j0 += KB) {
     const int nk = min(KB, pc.Lk - j0);
+    int krow[KB];  // first texel of each key's head slice (the tail repeats the last key)
+    for (int jj = 0; jj < KB; ++jj) krow[jj] = kbase + min(j0 + jj, pc.Lk - 1) * row4;
+    // Scores, one head texel at a time: the KB key texels stay in registers
+    // while every query's partial dot products take them (the q and partial
+    // score arrays live on the stack on llvmpipe, so this ordering pays one
+    // load per q texel per KB keys instead of one per key).
     float s[QPI][KB];
-    for (int jj = 0; jj < KB; ++jj) {
-      const int j = min(j0 + jj, pc.Lk - 1);
-      vec4 k[D4];
-      for (int t = 0; t < D4; ++t) k[t] = texelFetch(K, kbase + j * row4 + t);
-      for (int i = 0; i < QPI; ++i) {
-        float d = 0.0;
-        for (int t = 0; t < D4; ++t) d += dot(q[i][t], k[t]);
+    for (int i = 0; i < QPI; ++i)
+      for (int jj = 0; jj < KB; ++jj) s[i][jj] = 0.0;
+    for (int t = 0; t < D4; ++t) {
+      vec4 k[KB];
+      for (int jj = 0; jj < KB; ++jj) k[jj] = texelFetch(K, krow[jj] + t);
+      for (int i = 0; i < QPI; ++i)
+        for (int jj = 0; jj < KB; ++jj) s[i][jj] += dot(q[i][t], k[jj]);
+    }
+    float c[QPI];  // rescale of the running output
+    for (int i = 0; i < QPI; ++i) {
+      for (int jj = 0; jj < KB; ++jj) {
         if (MASK_MODE != 0) {
           const int qi = min(q0 + i, pc.Lq - 1);
           const int mrow = MASK_MODE == 2 ? head * pc.Lq + qi : qi;
-          d += LOG2E * texelFetch(MASK, mrow * pc.Lk + j).x;
+          s[i][jj] += LOG2E * texelFetch(MASK, mrow * pc.Lk + min(j0 + jj, pc.Lk - 1)).x;
         }
-        s[i][jj] = jj < nk ? d : NEG_INF;
+        if (jj >= nk) s[i][jj] = NEG_INF;
       }
-    }
-    for (int i = 0; i < QPI; ++i) {
       float mb = m[i];
       for (int jj = 0; jj < KB; ++jj) mb = max(mb, s[i][jj]);
       const float base = mb == NEG_INF ? 0.0 : mb;  // keeps exp(−∞ − −∞) out
-      const float c = exp2(m[i] - base);
+      c[i] = exp2(m[i] - base);
       m[i] = mb;
-      l[i] *= c;
-      for (int t = 0; t < D4; ++t) acc[i][t] *= c;
-      for (int jj = 0; jj < KB; ++jj) s[i][jj] = exp2(s[i][jj] - base);
+      l[i] *= c[i];
+      for (int jj = 0; jj < KB; ++jj) {
+        s[i][jj] = exp2(s[i][jj] - base);
+        l[i] += s[i][jj];
+      }
     }
-    for (int jj = 0; jj < KB; ++jj) {
-      const int j = min(j0 + jj, pc.Lk - 1);
-      vec4 v[D4];
-      for (int t = 0; t < D4; ++t) v[t] = texelFetch(V, kbase + j * row4 + t);
+    // Output, one head texel at a time, the same way: KB value texels in
+    // registers, each accumulator texel loaded, rescaled, updated KB times and
+    // stored once.
+    for (int t = 0; t < D4; ++t) {
+      vec4 v[KB];
+      for (int jj = 0; jj < KB; ++jj) v[jj] = texelFetch(V, krow[jj] + t);
       for (int i = 0; i < QPI; ++i) {
-        const float p = s[i][jj];
-        l[i] += p;
-        for (int t = 0; t < D4; ++t) acc[i][t] += p * v[t];
+        vec4 a = acc[i][t] * c[i];
+        for (int jj = 0; jj < KB; ++jj) a += s[i][jj] * v[jj];
+        acc[i][t] = a;
       }
     }
   }
