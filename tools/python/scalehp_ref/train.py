@@ -333,7 +333,10 @@ def run(args):
     rng = random.Random(args.seed)
     ckpt = os.path.join(args.out, "last.pt")
     state = torch.load(ckpt) if os.path.exists(ckpt) else None
-    src = torch.load(args.init_detector) if args.init_detector and not state else None
+    if args.init_detector and args.init_from:
+        raise SystemExit("error: --init-detector and --init-from are exclusive")
+    init = args.init_detector or args.init_from
+    src = torch.load(init) if init and not state else None
     if state:
         cfg = state["cfg"]
     else:
@@ -353,7 +356,11 @@ def run(args):
         model.load_state_dict(state["model"])
         stage, step = state["stage"], state["step"]
         log(f"resuming from {ckpt}: stage {stage} step {step}")
-    if src:
+    if src and args.init_from:
+        # the whole model, trained further from stage 1 with a fresh optimizer and schedule
+        model.load_state_dict(src["model"], strict=args.heatmap <= 0)
+        log(f"model initialised from {args.init_from}")
+    elif src:
         det_only = {k[len("detector."):]: v for k, v in src["model"].items()
                     if k.startswith("detector.")}
         model.detector.load_state_dict(det_only)

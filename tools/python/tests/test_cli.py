@@ -95,3 +95,25 @@ def test_init_detector_brings_its_configuration(tmp_path):
     assert cfg["hand"]["scale_token"] == "none"
     bad = run("train", *common, "--out", str(tmp_path / "bad"), "--out-indices", "3,1", check=False)
     assert bad.returncode != 0 and "out_indices" in bad.stderr
+
+
+def test_init_from_trains_the_whole_model_further(tmp_path):
+    import torch
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 4, seed=6, size=(96, 72))
+    common = ["--data", str(tmp_path / "d"), "--config", "tiny", "--batch", "2", "--hand-batch", "4",
+              "--long-edge", "80"]
+    run("train", *common, "--out", str(tmp_path / "a"), "--det-steps", "1", "--hand-steps", "1")
+    src = torch.load(str(tmp_path / "a" / "last.pt"))
+    # zero steps in both stages: the new run's checkpoint is the source model, unchanged
+    p = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "b"), "--init-from",
+            str(tmp_path / "a" / "last.pt"), "--det-steps", "0", "--hand-steps", "0")
+    assert "model initialised" in p.stdout
+    got = torch.load(str(tmp_path / "b" / "last.pt"))
+    assert got["cfg"]["input"]["long_edge"] == 80
+    hand = [k for k in src["model"] if k.startswith("hand_decoder.")]
+    assert hand and all(torch.equal(got["model"][k], src["model"][k]) for k in src["model"])
+    bad = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "c"), "--init-from",
+              str(tmp_path / "a" / "last.pt"), "--init-detector", str(tmp_path / "a" / "last.pt"),
+              check=False)
+    assert bad.returncode != 0 and "exclusive" in bad.stderr
