@@ -73,39 +73,51 @@ void main() {
     l[i] = 0.0;
   }
 
+  // Loop order as in attention.comp: per head texel, the block's KB key
+  // (value) texels stay in registers while every query takes them, so the
+  // stack-resident q, partial scores and outputs are loaded once per block.
   for (int b0 = 0; b0 < N; b0 += KB) {
+    int krow[KB];  // first texel of each key's qkv row (the tail repeats the last key)
+    for (int bb = 0; bb < KB; ++bb) krow[bb] = (first + min(b0 + bb, N - 1)) * row4 + head * D4;
     float s[QPI][KB];
+    for (int i = 0; i < QPI; ++i)
+      for (int bb = 0; bb < KB; ++bb) s[i][bb] = 0.0;
+    for (int t = 0; t < D4; ++t) {
+      vec4 k[KB];
+      for (int bb = 0; bb < KB; ++bb) k[bb] = texelFetch(QKV, krow[bb] + C4 + t);
+      for (int i = 0; i < QPI; ++i)
+        for (int bb = 0; bb < KB; ++bb) s[i][bb] += dot(q[i][t], k[bb]);
+    }
+    float c[QPI];  // rescale of the running output
     for (int bb = 0; bb < KB; ++bb) {
       const int b = min(b0 + bb, N - 1);
-      vec4 k[D4];
-      for (int t = 0; t < D4; ++t) k[t] = texelFetch(QKV, (first + b) * row4 + C4 + head * D4 + t);
       const int by = b / pc.ws, bx = b % pc.ws;
       const int br = region(wy + by, pc.Hp) * 3 + region(wx + bx, pc.Wp);
       for (int i = 0; i < QPI; ++i) {
-        float d = 0.0;
-        for (int t = 0; t < D4; ++t) d += dot(q[i][t], k[t]);
         const int idx = (qy[i] - by + pc.ws - 1) * side + (qx[i] - bx + pc.ws - 1);
-        d += tab[idx];
-        if (pc.shift > 0 && qr[i] != br) d += -100.0;
-        s[i][bb] = b0 + bb < N ? d : NEG_INF;
+        s[i][bb] += tab[idx];
+        if (pc.shift > 0 && qr[i] != br) s[i][bb] += -100.0;
+        if (b0 + bb >= N) s[i][bb] = NEG_INF;
       }
     }
     for (int i = 0; i < QPI; ++i) {
       float mb = m[i];
       for (int bb = 0; bb < KB; ++bb) mb = max(mb, s[i][bb]);
-      const float c = exp(m[i] - mb);
+      c[i] = exp(m[i] - mb);
       m[i] = mb;
-      l[i] *= c;
-      for (int t = 0; t < D4; ++t) acc[i][t] *= c;
-      for (int bb = 0; bb < KB; ++bb) s[i][bb] = exp(s[i][bb] - mb);
-    }
-    for (int bb = 0; bb < KB; ++bb) {
-      const int b = min(b0 + bb, N - 1);
-      vec4 v[D4];
-      for (int t = 0; t < D4; ++t) v[t] = texelFetch(QKV, (first + b) * row4 + 2 * C4 + head * D4 + t);
-      for (int i = 0; i < QPI; ++i) {
+      l[i] *= c[i];
+      for (int bb = 0; bb < KB; ++bb) {
+        s[i][bb] = exp(s[i][bb] - mb);
         l[i] += s[i][bb];
-        for (int t = 0; t < D4; ++t) acc[i][t] += s[i][bb] * v[t];
+      }
+    }
+    for (int t = 0; t < D4; ++t) {
+      vec4 v[KB];
+      for (int bb = 0; bb < KB; ++bb) v[bb] = texelFetch(QKV, krow[bb] + 2 * C4 + t);
+      for (int i = 0; i < QPI; ++i) {
+        vec4 o = acc[i][t] * c[i];
+        for (int bb = 0; bb < KB; ++bb) o += s[i][bb] * v[bb];
+        acc[i][t] = o;
       }
     }
   }
