@@ -208,6 +208,9 @@ def main(argv=None):
                    help="weight of an auxiliary per-joint heatmap loss on the stride-8 memory in "
                         "the detector stage (a training-only head, not exported; 0: off)")
     t.add_argument("--init-detector", default=None, help="checkpoint whose detector (and configuration) to reuse")
+    t.add_argument("--init-stage", type=int, choices=(1, 2), default=2,
+                   help="with --init-detector: the stage to start from (1: train the reused detector "
+                        "further, with a fresh hand decoder when --joint is set)")
     t.add_argument("--init-from", default=None,
                    help="checkpoint whose whole model (and configuration) to train further, from stage 1")
     t.add_argument("--export", default=None, help="write the model file at the end")

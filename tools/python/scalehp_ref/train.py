@@ -335,6 +335,8 @@ def run(args):
     state = torch.load(ckpt) if os.path.exists(ckpt) else None
     if args.init_detector and args.init_from:
         raise SystemExit("error: --init-detector and --init-from are exclusive")
+    if args.init_stage != 2 and not args.init_detector:
+        raise SystemExit("error: --init-stage goes with --init-detector")
     init = args.init_detector or args.init_from
     src = torch.load(init) if init and not state else None
     if state:
@@ -364,8 +366,8 @@ def run(args):
         det_only = {k[len("detector."):]: v for k, v in src["model"].items()
                     if k.startswith("detector.")}
         model.detector.load_state_dict(det_only)
-        stage, step = "hand", 0
-        log(f"detector initialised from {args.init_detector}")
+        stage, step = ("det" if args.init_stage == 1 else "hand"), 0
+        log(f"detector initialised from {args.init_detector} (training from stage {args.init_stage})")
     t_load = time.time()
     data = Prepared(args.data, cfg["input"]["long_edge"], args.limit)
     log(f"loaded {len(data.items)} images from {args.data} in {time.time() - t_load:.0f} s")

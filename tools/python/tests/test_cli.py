@@ -89,12 +89,19 @@ def test_init_detector_brings_its_configuration(tmp_path):
     p = run("train", *common, "--out", str(tmp_path / "abl"), "--init-detector",
             str(tmp_path / "det" / "last.pt"), "--scale-token", "none", "--hand-steps", "1",
             "--export", str(tmp_path / "abl.safetensors"))
-    assert "detector initialised" in p.stdout
+    assert "detector initialised" in p.stdout and "[det]" not in p.stdout
     cfg = load_model(str(tmp_path / "abl.safetensors")).cfg
     assert cfg["backbone"]["out_indices"] == [0, 1, 2] and cfg["input"]["long_edge"] == 80
     assert cfg["hand"]["scale_token"] == "none"
     bad = run("train", *common, "--out", str(tmp_path / "bad"), "--out-indices", "3,1", check=False)
     assert bad.returncode != 0 and "out_indices" in bad.stderr
+    # --init-stage 1: the reused detector trains further in stage 1 first
+    p = run("train", *common, "--out", str(tmp_path / "s1"), "--init-detector",
+            str(tmp_path / "det" / "last.pt"), "--init-stage", "1", "--det-steps", "1",
+            "--hand-steps", "1", "--joint", "0.5")
+    assert "training from stage 1" in p.stdout and "[det] step 1 " in p.stdout
+    bad = run("train", *common, "--out", str(tmp_path / "bad2"), "--init-stage", "1", check=False)
+    assert bad.returncode != 0 and "--init-stage" in bad.stderr
 
 
 def test_init_from_trains_the_whole_model_further(tmp_path):
