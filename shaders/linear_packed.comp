@@ -40,7 +40,9 @@ layout(push_constant) uniform Push {
 void main() {
   const int WG = int(gl_WorkGroupSize.x);
   const int lane = int(gl_LocalInvocationID.x);
-  const int c0 = int(gl_WorkGroupID.x) * WG * TN4 + lane;  // first vec4 column of this lane
+  const int P4 = WG * TN4;                        // texel columns of a full panel
+  const int panel = int(gl_WorkGroupID.x);        // one panel of wp per workgroup column
+  const int c0 = panel * P4 + lane;               // first texel column of y of this lane
   const int m0 = int(gl_WorkGroupID.y) * TM;
   const int K4 = p.K / 4;
 
@@ -51,8 +53,6 @@ void main() {
   [[unroll]] for (int i = 0; i < TM; ++i)
     [[unroll]] for (int j = 0; j < TN4; ++j) acc[i][j] = vec4(0.0);
 
-  const int P4 = WG * TN4;                      // texel columns of a full panel
-  const int panel = int(gl_WorkGroupID.x);
   const int width = min(P4, p.Np4 - panel * P4);  // texel columns of this panel
   int col[TN4];  // texel of wp per tile column in row 0 of the panel, clamped into it
   [[unroll]] for (int j = 0; j < TN4; ++j) col[j] = panel * P4 * p.K + min(lane + j * WG, width - 1);
