@@ -91,8 +91,8 @@ def main():
         capture_output=True, text=True).stdout.split()]
 
     funcs = []  # (start, end, lines of disassembly)
-    for line in open(maps):
-        lo, hi = (int(v, 16) for v in line.split())
+    ranges = [tuple(int(v, 16) for v in line.split()) for line in open(maps)]
+    for lo, hi in ranges:
         s_path = os.path.join(a.out, "jit_%x.s" % lo)
         with open(s_path, "w") as f:
             subprocess.run(["objdump", "-D", "-b", "binary", "-m", "i386:x86-64", "--no-show-raw-insn",
@@ -109,7 +109,7 @@ def main():
                 funcs.append((start, addr, body))
                 body, start = [], addr + 1
     starts = [f[0] for f in funcs]
-    in_jit = [ip for ip in ips if funcs and funcs[0][0] <= ip <= funcs[-1][1]]
+    in_jit = [ip for ip in ips if any(lo <= ip < hi for lo, hi in ranges)]
     print(f"{len(ips)} samples, {len(in_jit)} in JIT code ({100 * len(in_jit) / max(1, len(ips)):.0f}%), "
           f"{len(funcs)} functions; disassembly in {a.out}/")
     per = collections.Counter()
