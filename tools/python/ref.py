@@ -53,7 +53,37 @@ def cmd_export(a):
     print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes)")
 
 
-def evaluate(model, data_dir, limit=None, progress=False, oracle=False):
+GT_PARTS = ("2d", "3d", "scale")
+
+
+def parse_gt_parts(s):
+    parts = [v for v in (s or "").split(",") if v]
+    bad = [v for v in parts if v not in GT_PARTS]
+    if bad:
+        raise SystemExit(f"error: --gt-parts: unknown part {bad[0]!r} (choose from {', '.join(GT_PARTS)})")
+    return set(parts)
+
+
+def substitute_gt(hand, gt, K, parts):
+    """The hand's camera-space joints re-solved (SPEC 6) with the ground truth's 2D joints,
+    unit-scale relative 3D joints and/or scale in place of the predicted ones."""
+    import numpy as np
+    import torch
+    from scalehp_ref.solver import imr_scale, solve
+    xyz = torch.tensor(gt["xyz"], dtype=torch.float64)[None]
+    s_gt = imr_scale(xyz)
+    j2d = torch.tensor(gt["uv"] if "2d" in parts else hand["joints_2d"], dtype=torch.float64)
+    j3d = ((xyz - xyz[:, :1]) / s_gt[:, None, None])[0] if "3d" in parts else \
+        torch.tensor(hand["joints_rel"], dtype=torch.float64)
+    scale = s_gt if "scale" in parts else torch.tensor([hand["scale"]], dtype=torch.float64)
+    sol = solve(torch.tensor(np.asarray(K), dtype=torch.float64)[None], j2d[None], j3d[None], scale)
+    return {**hand, "joints_2d": j2d.tolist(), "joints_rel": j3d.tolist(), "scale": float(scale[0]),
+            "joints_cam": sol["joints_cam"][0].tolist(), "degenerate": bool(sol["degenerate"][0])}
+
+
+def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts=()):
+    """Metrics over a dataset. gt_parts (a diagnosis, never a result): the parts of every matched
+    hand replaced by the ground truth's before the solve, to show which stream limits CS-MPJPE."""
     import numpy as np
     import torch
     from scalehp_ref.data import HandDataset
@@ -82,6 +112,8 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False):
             used.add(bi)
             n_found += 1
             h = hands[bi]
+            if gt_parts:
+                h = substitute_gt(h, gt, s["K"], gt_parts)
             pred = np.array(h["joints_cam"])
             e = pose_errors(gt["xyz"], pred)
             je = np.linalg.norm(gt["xyz"] - pred, axis=-1)
@@ -100,8 +132,9 @@ def cmd_eval(a):
     m = load(a.model)
     if a.box_threshold is not None:
         m.cfg["box_threshold"] = a.box_threshold
+    parts = parse_gt_parts(a.gt_parts)
     try:
-        res = evaluate(m, a.data, a.limit, progress=not a.json, oracle=a.oracle_boxes)
+        res = evaluate(m, a.data, a.limit, progress=not a.json, oracle=a.oracle_boxes, gt_parts=parts)
     except (ValueError, OSError) as e:
         raise SystemExit(f"error: {e}")
     if a.json:
@@ -231,6 +264,10 @@ def main(argv=None):
     v.add_argument("--oracle-boxes", action="store_true",
                    help="decode every ground-truth hand from the query overlapping its box most "
                         "(isolates the hand decoder; det_recall is then 1 by construction)")
+    v.add_argument("--gt-parts", default=None, metavar="PARTS",
+                   help="diagnosis: comma-separated parts of 2d,3d,scale of every matched hand "
+                        "replaced by the ground truth's before the solve (which stream limits "
+                        "CS-MPJPE)")
     v.add_argument("--threads", type=int, default=1)
     v.set_defaults(fn=cmd_eval)
     c = sub.add_parser("calibrate", help="detection recall/precision over score thresholds")

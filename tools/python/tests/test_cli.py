@@ -74,6 +74,17 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
     orc = json.loads(run("eval", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
                          "--json", "--oracle-boxes").stdout)
     assert orc["det_recall"] == 1.0 and orc["count"] == 6  # one hand per stick image
+    # --gt-parts: the ground truth's parts in place of the predicted ones before the solve
+    ev = ["eval", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"), "--json",
+          "--oracle-boxes", "--gt-parts"]
+    allgt = json.loads(run(*ev, "2d,3d,scale").stdout)
+    assert allgt["cs_mpjpe_mm"] < 0.05 and allgt["scale_l1_mm"] == 0 and allgt["j2d_px"] == 0
+    layout = json.loads(run(*ev, "2d,3d").stdout)  # only the scale is the model's
+    assert layout["pa_mpjpe_mm"] < 0.05 and layout["cs_mpjpe_mm"] > 0.05
+    assert abs(layout["scale_l1_mm"] - orc["scale_l1_mm"]) < 1e-6
+    assert orc["cs_mpjpe_mm"] > 1.0  # the untrained model's own parts are far off
+    bad = run(*ev, "2d,pose", check=False)
+    assert bad.returncode != 0 and "unknown part 'pose'" in bad.stderr
     cal = run("calibrate", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
               "--limit", "3").stdout
     assert "best_f1_threshold" in cal and sum(ln.startswith("threshold ") for ln in cal.splitlines()) == 12
