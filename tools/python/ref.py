@@ -20,8 +20,6 @@ def parse_K(s):
         fx, fy, cx, cy = (float(v) for v in s.split(","))
     except ValueError:
         raise SystemExit(f"error: --K must be fx,fy,cx,cy (got '{s}')")
-    if not (fx > 0 and fy > 0):
-        raise SystemExit("error: --K focal lengths must be positive")
     return [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
 
 
@@ -88,12 +86,17 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
     import torch
     from scalehp_ref.data import HandDataset
     from scalehp_ref.metrics import iou_xyxy, pose_errors, summarize
+    from scalehp_ref.preprocess import check_intrinsics
     from scalehp_ref.solver import imr_scale
     ds = HandDataset(data_dir, limit)
     records, n_gt, n_found = [], 0, 0
     t0 = time.time()
     for i in range(len(ds)):
         s = ds.sample(i)
+        try:
+            check_intrinsics(s["K"], s["rgb"].shape[1], s["rgb"].shape[0])
+        except ValueError as e:
+            raise ValueError(f"{ds.image_path(i)}: {e}") from None
         oracle_boxes = [g["box"] for g in s["hands"]] if oracle else None
         hands = model.predict(s["rgb"], s["K"], oracle_boxes=oracle_boxes) if s["hands"] or not oracle else []
         used = set()
@@ -146,12 +149,13 @@ def cmd_eval(a):
 
 def cmd_infer(a):
     import torch
-    from scalehp_ref.preprocess import load_rgb
+    from scalehp_ref.preprocess import check_intrinsics, load_rgb
     torch.set_num_threads(a.threads)
     m = load(a.model)
     K = parse_K(a.K)
     try:
         rgb = load_rgb(a.image)
+        check_intrinsics(K, rgb.shape[1], rgb.shape[0])
     except ValueError as e:
         raise SystemExit(f"error: {e}")
     print(json.dumps({"hands": m.predict(rgb, K)}, indent=1))

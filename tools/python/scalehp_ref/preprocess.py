@@ -8,10 +8,32 @@ STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
 
 def load_rgb(path):
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    """RGB uint8 [H,W,3]. Refuses what the engine refuses (docs/DECISIONS.md): an empty file and
+    a JPEG without its end-of-image marker, which OpenCV would fill with grey and only warn."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise ValueError(f"cannot read image '{path}': {e.strerror}") from None
+    if not data:
+        raise ValueError(f"{path}: the image file is empty")
+    if data[:3] == b"\xff\xd8\xff" and b"\xff\xd9" not in data[-4096:]:
+        raise ValueError(f"{path}: truncated JPEG (no end-of-image marker)")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
-        raise ValueError(f"cannot read image '{path}'")
+        raise ValueError(f"{path}: not an image OpenCV can decode, or a corrupt/truncated one")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def check_intrinsics(K, width, height):
+    """The engine's test of usable intrinsics for a width x height image (ValueError if not)."""
+    fx, fy, cx, cy = float(K[0][0]), float(K[1][1]), float(K[0][2]), float(K[1][2])
+    if not all(np.isfinite([fx, fy, cx, cy])):
+        raise ValueError("intrinsics must be finite numbers")
+    if fx <= 0 or fy <= 0:
+        raise ValueError("focal lengths fx, fy must be positive")
+    if not (-width <= cx <= 2.0 * width and -height <= cy <= 2.0 * height):
+        raise ValueError(f"principal point ({cx:g}, {cy:g}) lies far outside the {width}x{height} image")
 
 
 def resize_ratio(h, w, long_edge):

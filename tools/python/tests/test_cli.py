@@ -52,6 +52,19 @@ def test_infer_prints_spec_fields_and_rejects_bad_input(tmp_path):
     bad = run("infer", "--model", str(tmp_path / "x.safetensors"), "--image", img, "--K", "1,1,1,1",
               check=False)
     assert bad.returncode != 0 and "error:" in bad.stderr and "Traceback" not in bad.stderr
+    # what the engine refuses, the reference refuses too: absurd intrinsics, bad images
+    for K, msg in (("130,130,nan,37", "finite"), ("0,130,58.5,37", "positive"),
+                   ("130,130,5000,37", "principal point")):
+        bad = run("infer", "--model", model, "--image", img, "--K", K, check=False)
+        assert bad.returncode != 0 and msg in bad.stderr and "Traceback" not in bad.stderr, K
+    import cv2
+    jpg = cv2.imencode(".jpg", cv2.imread(img))[1].tobytes()
+    for name, data, msg in (("cut.jpg", jpg[:len(jpg) // 2], "truncated JPEG"), ("empty.png", b"", "empty"),
+                            ("noise.png", bytes(range(256)) * 4, "OpenCV can decode")):
+        (tmp_path / name).write_bytes(data)
+        bad = run("infer", "--model", model, "--image", str(tmp_path / name), "--K", "130,130,58.5,37",
+                  check=False)
+        assert bad.returncode != 0 and msg in bad.stderr and "Traceback" not in bad.stderr, name
 
 
 def test_train_resumes_exports_and_evaluates(tmp_path):
