@@ -67,12 +67,12 @@ def substitute_gt(hand, gt, K, parts):
     unit-scale relative 3D joints and/or scale in place of the predicted ones."""
     import numpy as np
     import torch
-    from scalehp_ref.solver import imr_scale, solve
-    xyz = torch.tensor(gt["xyz"], dtype=torch.float64)[None]
-    s_gt = imr_scale(xyz)
-    j2d = torch.tensor(gt["uv"] if "2d" in parts else hand["joints_2d"], dtype=torch.float64)
-    j3d = ((xyz - xyz[:, :1]) / s_gt[:, None, None])[0] if "3d" in parts else \
-        torch.tensor(hand["joints_rel"], dtype=torch.float64)
+    from scalehp_ref.losses import hand_targets
+    from scalehp_ref.solver import solve
+    uv, j3d_gt, s_gt = hand_targets(torch.tensor(gt["uv"], dtype=torch.float64),
+                                    torch.tensor(gt["xyz"], dtype=torch.float64)[None])
+    j2d = uv if "2d" in parts else torch.tensor(hand["joints_2d"], dtype=torch.float64)
+    j3d = j3d_gt[0] if "3d" in parts else torch.tensor(hand["joints_rel"], dtype=torch.float64)
     scale = s_gt if "scale" in parts else torch.tensor([hand["scale"]], dtype=torch.float64)
     sol = solve(torch.tensor(np.asarray(K), dtype=torch.float64)[None], j2d[None], j3d[None], scale)
     return {**hand, "joints_2d": j2d.tolist(), "joints_rel": j3d.tolist(), "scale": float(scale[0]),
