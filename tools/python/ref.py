@@ -245,11 +245,14 @@ def main(argv=None):
                    help="weight of an auxiliary per-joint heatmap loss on the stride-8 memory in "
                         "the detector stage (a training-only head, not exported; 0: off)")
     t.add_argument("--init-detector", default=None, help="checkpoint whose detector (and configuration) to reuse")
-    t.add_argument("--init-stage", type=int, choices=(1, 2), default=2,
-                   help="with --init-detector: the stage to start from (1: train the reused detector "
-                        "further, with a fresh hand decoder when --joint is set)")
+    t.add_argument("--init-stage", type=int, choices=(1, 2), default=None,
+                   help="the stage to start from. With --init-detector (default 2): 1 trains the "
+                        "reused detector further, with a fresh hand decoder when --joint is set. "
+                        "With --init-from (default 1): 2 keeps the detector frozen and trains the "
+                        "reused hand decoder further")
     t.add_argument("--init-from", default=None,
-                   help="checkpoint whose whole model (and configuration) to train further, from stage 1")
+                   help="checkpoint whose whole model (and configuration) to train further, from "
+                        "stage 1 (or 2, see --init-stage)")
     t.add_argument("--export", default=None, help="write the model file at the end")
     t.add_argument("--fp16", action="store_true")
     t.set_defaults(fn=cmd_train)

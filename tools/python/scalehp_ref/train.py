@@ -335,8 +335,9 @@ def run(args):
     state = torch.load(ckpt) if os.path.exists(ckpt) else None
     if args.init_detector and args.init_from:
         raise SystemExit("error: --init-detector and --init-from are exclusive")
-    if args.init_stage != 2 and not args.init_detector:
-        raise SystemExit("error: --init-stage goes with --init-detector")
+    if args.init_stage is not None and not (args.init_detector or args.init_from):
+        raise SystemExit("error: --init-stage goes with --init-detector or --init-from")
+    init_stage = args.init_stage or (1 if args.init_from else 2)
     init = args.init_detector or args.init_from
     src = torch.load(init) if init and not state else None
     if state:
@@ -359,15 +360,17 @@ def run(args):
         stage, step = state["stage"], state["step"]
         log(f"resuming from {ckpt}: stage {stage} step {step}")
     if src and args.init_from:
-        # the whole model, trained further from stage 1 with a fresh optimizer and schedule
+        # the whole model, trained further from the chosen stage with a fresh optimizer and
+        # schedule
         model.load_state_dict(src["model"], strict=args.heatmap <= 0)
-        log(f"model initialised from {args.init_from}")
+        stage = "det" if init_stage == 1 else "hand"
+        log(f"model initialised from {args.init_from} (training from stage {init_stage})")
     elif src:
         det_only = {k[len("detector."):]: v for k, v in src["model"].items()
                     if k.startswith("detector.")}
         model.detector.load_state_dict(det_only)
-        stage, step = ("det" if args.init_stage == 1 else "hand"), 0
-        log(f"detector initialised from {args.init_detector} (training from stage {args.init_stage})")
+        stage, step = ("det" if init_stage == 1 else "hand"), 0
+        log(f"detector initialised from {args.init_detector} (training from stage {init_stage})")
     t_load = time.time()
     data = Prepared(args.data, cfg["input"]["long_edge"], args.limit)
     log(f"loaded {len(data.items)} images from {args.data} in {time.time() - t_load:.0f} s")

@@ -148,3 +148,12 @@ def test_init_from_trains_the_whole_model_further(tmp_path):
               str(tmp_path / "a" / "last.pt"), "--init-detector", str(tmp_path / "a" / "last.pt"),
               check=False)
     assert bad.returncode != 0 and "exclusive" in bad.stderr
+    # --init-stage 2: the detector stays as it was, the reused hand decoder trains further
+    p = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "h"), "--init-from",
+            str(tmp_path / "a" / "last.pt"), "--init-stage", "2", "--det-steps", "5",
+            "--hand-steps", "2", "--hand-batch", "4")
+    assert "training from stage 2" in p.stdout and "[det]" not in p.stdout and "[hand] step 2 " in p.stdout
+    got = torch.load(str(tmp_path / "h" / "last.pt"))
+    det = [k for k in src["model"] if k.startswith("detector.")]
+    assert det and all(torch.equal(got["model"][k], src["model"][k]) for k in det)
+    assert any(not torch.equal(got["model"][k], src["model"][k]) for k in hand)
