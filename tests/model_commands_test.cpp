@@ -9,7 +9,9 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
+#include <set>
 #include <sstream>
+#include <string>
 
 #include "cli_fixture.h"
 
@@ -56,6 +58,27 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
   // The scale error is |s - s*(joints_cam)|: the untrained model's J_rel is not
   // IMR-normalized, so it is not 0, but it must be a finite number of millimetres.
   EXPECT_TRUE(std::isfinite(j["scale_l1_mm"].get<double>()));
+  // Recall by COCO box-area class: 1 for every class that has hands, null for the others.
+  auto size_class = [](const nlohmann::json& b) {
+    const double area = (b[2].get<double>() - b[0].get<double>()) * (b[3].get<double>() - b[1].get<double>());
+    return area < 32 * 32 ? "small" : area < 96 * 96 ? "medium" : "large";
+  };
+  std::multiset<std::string> present;
+  for (const auto& h : hands) present.insert(size_class(h["box"]));
+  for (const char* c : {"small", "medium", "large"}) {
+    const nlohmann::json& r = j[std::string("det_recall_") + c];
+    if (present.count(c)) EXPECT_DOUBLE_EQ(r.get<double>(), 1.0) << c;
+    else EXPECT_TRUE(r.is_null()) << c;
+  }
+  // A large hand outside the image that nothing can match: missed, in its class.
+  hands.push_back({{"xyz", hands[0]["xyz"]}, {"uv", hands[0]["uv"]}, {"box", {200, 200, 320, 300}}});
+  std::ofstream(data / "hands.json") << nlohmann::json::array({hands}).dump();
+  const CliRun miss = run("eval --model '" + kModel + "' --data '" + data.string() + "' --backend cpu --json");
+  ASSERT_EQ(miss.rc, 0) << miss.err;
+  const nlohmann::json m = nlohmann::json::parse(miss.out);
+  EXPECT_DOUBLE_EQ(m["det_recall"].get<double>(), double(hands.size() - 1) / double(hands.size()));
+  const double large = double(present.count("large"));
+  EXPECT_DOUBLE_EQ(m["det_recall_large"].get<double>(), large / (large + 1));
   // Bad datasets are input errors.
   EXPECT_EQ(run("eval --model '" + kModel + "' --data '" + (dir_ / "nothing").string() + "'").rc, 2);
 }

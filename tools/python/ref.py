@@ -85,11 +85,12 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
     import numpy as np
     import torch
     from scalehp_ref.data import HandDataset
-    from scalehp_ref.metrics import iou_xyxy, pose_errors, summarize
+    from scalehp_ref.metrics import SIZE_CLASSES, iou_xyxy, pose_errors, size_class, summarize
     from scalehp_ref.preprocess import check_intrinsics
     from scalehp_ref.solver import imr_scale
     ds = HandDataset(data_dir, limit)
     records, n_gt, n_found = [], 0, 0
+    by_size = {c: [0, 0] for c in SIZE_CLASSES}  # ground-truth hands, found hands
     t0 = time.time()
     for i in range(len(ds)):
         s = ds.sample(i)
@@ -102,6 +103,8 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
         used = set()
         for gt in s["hands"]:
             n_gt += 1
+            size = by_size[size_class(gt["box"])]
+            size[0] += 1
             best, bi = 0.0, -1
             for j, h in enumerate(hands):
                 if j not in used:
@@ -114,6 +117,7 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
                 continue
             used.add(bi)
             n_found += 1
+            size[1] += 1
             h = hands[bi]
             if gt_parts:
                 h = substitute_gt(h, gt, s["K"], gt_parts)
@@ -126,7 +130,7 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
         if progress and (i + 1) % 100 == 0:
             print(f"  {i + 1}/{len(ds)} images, {(i + 1) / (time.time() - t0):.1f} img/s",
                   file=sys.stderr)
-    return summarize(records, n_gt, n_found)
+    return summarize(records, n_gt, n_found, by_size)
 
 
 def cmd_eval(a):

@@ -27,8 +27,9 @@ const char kEvalHelp[] =
     "                    [--backend vulkan|cpu|auto] [--device D] [--json]\n\n"
     "The second form runs the model over a dataset in the FreiHAND / synthetic layout (DIR/K.json,\n"
     "DIR/hands.json or DIR/xyz.json, DIR/rgb/%08d.jpg), matches each ground-truth hand to the\n"
-    "unused prediction of highest IoU (found at IoU >= 0.5) and adds det_recall and j2d_px, with\n"
-    "the keys of the Python reference's `ref.py eval`.\n\n"
+    "unused prediction of highest IoU (found at IoU >= 0.5) and adds det_recall (also split by\n"
+    "COCO's box areas: det_recall_small below 32^2 px, _medium, _large from 96^2) and j2d_px,\n"
+    "with the keys of the Python reference's `ref.py eval`.\n\n"
     "FreiHAND-protocol metrics (CS-, R-, PA-MPJPE, root errors, AUC over 0-50 mm, scale L1 of\n"
     "the IMR bone length; with --gt-K the 2D error in pixels; with boxes the detection recall\n"
     "at IoU 0.5). GT.json and PRED.json are lists of 21x3 joints in metres, one per sample;\n"
@@ -127,8 +128,16 @@ int run_model_eval(const std::vector<std::string>& args) {
   if (json) std::printf("%s\n", j.dump(1).c_str());
   else {
     std::fputs(summary_table(acc.summary()).c_str(), stdout);
-    std::printf("det_recall %.4f (%d of %d hands), j2d_px %s\n", j["det_recall"].get<double>(),
-                j["found_hands"].get<int>(), j["gt_hands"].get<int>(), j["j2d_px"].dump().c_str());
+    auto fixed = [&](const char* key, int digits) {
+      if (j[key].is_null()) return std::string("n/a");
+      char buf[32];
+      std::snprintf(buf, sizeof buf, "%.*f", digits, j[key].get<double>());
+      return std::string(buf);
+    };
+    std::printf("det_recall %.4f (%d of %d hands; small %s, medium %s, large %s), j2d_px %s\n",
+                j["det_recall"].get<double>(), j["found_hands"].get<int>(), j["gt_hands"].get<int>(),
+                fixed("det_recall_small", 4).c_str(), fixed("det_recall_medium", 4).c_str(),
+                fixed("det_recall_large", 4).c_str(), fixed("j2d_px", 3).c_str());
   }
   return 0;
 }

@@ -2,9 +2,11 @@
 // FreiHAND / synthetic layout, with the Python reference's matching and keys
 // (tools/python/ref.py eval): each ground-truth hand takes the unused
 // prediction of highest IoU; at IoU >= 0.5 it is found and its pose errors
-// count, otherwise it counts against det_recall only.
+// count, otherwise it counts against det_recall only. det_recall_small,
+// _medium and _large split it by COCO's box-area classes.
 #include "eval_model.h"
 
+#include <algorithm>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -87,6 +89,15 @@ double iou_xyxy(const Box& a, const Box& b) {
   return u > 0 ? inter / u : 0.0;
 }
 
+// COCO's object sizes by the ground-truth box's area in image pixels (the
+// reference's metrics.size_class): small below 32^2, large from 96^2.
+constexpr const char* kSizeClasses[] = {"small", "medium", "large"};
+
+int size_class(const Box& b) {
+  const double area = std::max(0.0, b[2] - b[0]) * std::max(0.0, b[3] - b[1]);
+  return area < 32.0 * 32.0 ? 0 : area < 96.0 * 96.0 ? 1 : 2;
+}
+
 }  // namespace
 
 nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
@@ -105,6 +116,7 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
   eo.box_threshold = o.box_threshold;
   auto engine = make_engine(open_model(o.model), eo, o.quiet);
   size_t n_gt = 0, n_found = 0;
+  size_t gt_by_size[3] = {0, 0, 0}, found_by_size[3] = {0, 0, 0};
   double e2d_sum = 0;
   Progress bar("eval", long(n), "img");
   for (size_t i = 0; i < n; ++i) {
@@ -115,6 +127,8 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
     std::vector<bool> used(hands.size(), false);
     for (const GtHand& g : gt[i]) {
       ++n_gt;
+      const int size = size_class(g.box);
+      ++gt_by_size[size];
       double best = 0;
       int bi = -1;
       for (size_t j = 0; j < hands.size(); ++j) {
@@ -125,6 +139,7 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
       if (bi < 0 || best < 0.5) continue;
       used[size_t(bi)] = true;
       ++n_found;
+      ++found_by_size[size];
       const HandResult& h = hands[size_t(bi)];
       Joints3d pred;
       Joints2d p2;
@@ -148,6 +163,9 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
       j[k] = nullptr;
   // The reference's keys beside the metrics' own.
   j["det_recall"] = n_gt ? double(n_found) / double(n_gt) : 0.0;
+  for (int c = 0; c < 3; ++c)
+    j[std::string("det_recall_") + kSizeClasses[c]] =
+        gt_by_size[c] ? nlohmann::json(double(found_by_size[c]) / double(gt_by_size[c])) : nlohmann::json(nullptr);
   j["j2d_px"] = s.count ? nlohmann::json(e2d_sum / double(s.count)) : nlohmann::json(nullptr);
   j["gt_hands"] = n_gt;
   j["found_hands"] = n_found;

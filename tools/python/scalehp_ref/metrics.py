@@ -42,9 +42,23 @@ def iou_xyxy(a, b):
     return inter / ua if ua > 0 else 0.0
 
 
-def summarize(records, n_gt, n_found):
-    """records: list of (errors dict, joint errors [21], scale abs err)."""
+SIZE_CLASSES = ("small", "medium", "large")
+
+
+def size_class(box):
+    """COCO's object sizes by the ground-truth box's area in image pixels: small below 32^2,
+    large from 96^2."""
+    area = max(0.0, box[2] - box[0]) * max(0.0, box[3] - box[1])
+    return "small" if area < 32 ** 2 else "medium" if area < 96 ** 2 else "large"
+
+
+def summarize(records, n_gt, n_found, by_size=None):
+    """records: list of (errors dict, joint errors [21], scale abs err). by_size: size class ->
+    (ground-truth hands, found hands), reported as det_recall_<class> (NaN for a class without
+    hands)."""
     out = {"count": len(records), "det_recall": n_found / n_gt if n_gt else 0.0}
+    for c, (g, f) in (by_size or {}).items():
+        out[f"det_recall_{c}"] = f / g if g else float("nan")
     keys = {"cs_mpjpe_mm": "cs", "r_mpjpe_mm": "r", "pa_mpjpe_mm": "pa", "root_l2_mm": "root",
             "root_abs_x_mm": "ax", "root_abs_y_mm": "ay", "root_abs_z_mm": "az"}
     for k, v in keys.items():

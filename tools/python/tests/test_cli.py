@@ -1,5 +1,6 @@
 """ref.py subcommands end to end: golden, infer, eval, train (resume) and export."""
 import json
+import math
 import os
 import subprocess
 
@@ -87,6 +88,8 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
     orc = json.loads(run("eval", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
                          "--json", "--oracle-boxes").stdout)
     assert orc["det_recall"] == 1.0 and orc["count"] == 6  # one hand per stick image
+    by_size = [orc[f"det_recall_{c}"] for c in ("small", "medium", "large")]
+    assert any(r == 1.0 for r in by_size) and all(r == 1.0 or math.isnan(r) for r in by_size)
     # --gt-parts: the ground truth's parts in place of the predicted ones before the solve
     ev = ["eval", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"), "--json",
           "--oracle-boxes", "--gt-parts"]

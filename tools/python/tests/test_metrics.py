@@ -4,7 +4,7 @@ import os
 
 import numpy as np
 
-from scalehp_ref.metrics import auc, pose_errors
+from scalehp_ref.metrics import auc, pose_errors, size_class, summarize
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
@@ -23,3 +23,13 @@ def test_shared_metric_vectors():
                                exp["root_abs"], rtol=1e-9)
     cs_joint = np.concatenate([np.linalg.norm(g - p, axis=-1) for g, p in zip(gt, pred)])
     np.testing.assert_allclose(auc(cs_joint), exp["auc_cs"], rtol=1e-9)
+
+
+def test_size_classes_and_recall_by_size():
+    # COCO's area classes: small below 32^2 px, large from 96^2
+    assert size_class([0, 0, 31.9, 32]) == "small" and size_class([5, 5, 37, 37]) == "medium"
+    assert size_class([0, 0, 95.9, 96]) == "medium" and size_class([0, 0, 96, 96]) == "large"
+    assert size_class([10, 10, 5, 5]) == "small"  # an inverted box has no area
+    out = summarize([], 4, 1, {"small": (3, 0), "medium": (1, 1), "large": (0, 0)})
+    assert out["det_recall"] == 0.25 and out["det_recall_small"] == 0.0
+    assert out["det_recall_medium"] == 1.0 and np.isnan(out["det_recall_large"])
