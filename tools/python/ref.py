@@ -257,6 +257,9 @@ def main(argv=None):
     t.add_argument("--init-from", default=None,
                    help="checkpoint whose whole model (and configuration) to train further, from "
                         "stage 1 (or 2, see --init-stage)")
+    t.add_argument("--box-threshold", type=float, default=None,
+                   help="score threshold kept in the run's configuration, and so in --export's file "
+                        "(the configuration's own otherwise; it does not change training)")
     t.add_argument("--export", default=None, help="write the model file at the end")
     t.add_argument("--fp16", action="store_true")
     t.set_defaults(fn=cmd_train)

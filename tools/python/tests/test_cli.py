@@ -160,3 +160,11 @@ def test_init_from_trains_the_whole_model_further(tmp_path):
     det = [k for k in src["model"] if k.startswith("detector.")]
     assert det and all(torch.equal(got["model"][k], src["model"][k]) for k in det)
     assert any(not torch.equal(got["model"][k], src["model"][k]) for k in hand)
+    # --box-threshold goes into the exported file, also when the run resumes finished
+    from scalehp_ref.model_io import load_model
+    run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "h"), "--hand-steps", "2",
+        "--box-threshold", "0.2", "--export", str(tmp_path / "h.safetensors"))
+    assert load_model(str(tmp_path / "h.safetensors")).cfg["box_threshold"] == 0.2
+    bad = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "h"), "--box-threshold", "1.5",
+              check=False)
+    assert bad.returncode != 0 and "--box-threshold" in bad.stderr
