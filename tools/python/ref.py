@@ -23,6 +23,17 @@ def parse_K(s):
     return [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
 
 
+def score_threshold(s):
+    """argparse type of every --box-threshold: a score in [0, 1)."""
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {s}")
+    return v
+
+
 def load(path):
     from scalehp_ref.model_io import ModelFileError, load_model
     try:
@@ -89,7 +100,7 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
     from scalehp_ref.preprocess import check_intrinsics
     from scalehp_ref.solver import imr_scale
     ds = HandDataset(data_dir, limit)
-    records, n_gt, n_found = [], 0, 0
+    records = []
     by_size = {c: [0, 0] for c in SIZE_CLASSES}  # ground-truth hands, found hands
     t0 = time.time()
     for i in range(len(ds)):
@@ -102,7 +113,6 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
         hands = model.predict(s["rgb"], s["K"], oracle_boxes=oracle_boxes) if s["hands"] or not oracle else []
         used = set()
         for gt in s["hands"]:
-            n_gt += 1
             size = by_size[size_class(gt["box"])]
             size[0] += 1
             best, bi = 0.0, -1
@@ -116,7 +126,6 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
             if bi < 0 or best < 0.5:
                 continue
             used.add(bi)
-            n_found += 1
             size[1] += 1
             h = hands[bi]
             if gt_parts:
@@ -130,7 +139,7 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
         if progress and (i + 1) % 100 == 0:
             print(f"  {i + 1}/{len(ds)} images, {(i + 1) / (time.time() - t0):.1f} img/s",
                   file=sys.stderr)
-    return summarize(records, n_gt, n_found, by_size)
+    return summarize(records, by_size)
 
 
 def cmd_eval(a):
@@ -257,7 +266,7 @@ def main(argv=None):
     t.add_argument("--init-from", default=None,
                    help="checkpoint whose whole model (and configuration) to train further, from "
                         "stage 1 (or 2, see --init-stage)")
-    t.add_argument("--box-threshold", type=float, default=None,
+    t.add_argument("--box-threshold", type=score_threshold, default=None,
                    help="score threshold kept in the run's configuration, and so in --export's file "
                         "(the configuration's own otherwise; it does not change training)")
     t.add_argument("--export", default=None, help="write the model file at the end")
@@ -267,14 +276,14 @@ def main(argv=None):
     e.add_argument("--checkpoint", required=True)
     e.add_argument("--out", required=True)
     e.add_argument("--fp16", action="store_true")
-    e.add_argument("--box-threshold", type=float, default=None, help="override the score threshold")
+    e.add_argument("--box-threshold", type=score_threshold, default=None, help="override the score threshold")
     e.set_defaults(fn=cmd_export)
     v = sub.add_parser("eval", help="metrics on a dataset")
     v.add_argument("--model", required=True)
     v.add_argument("--data", required=True)
     v.add_argument("--json", action="store_true")
     v.add_argument("--limit", type=int, default=None)
-    v.add_argument("--box-threshold", type=float, default=None)
+    v.add_argument("--box-threshold", type=score_threshold, default=None)
     v.add_argument("--oracle-boxes", action="store_true",
                    help="decode every ground-truth hand from the query overlapping its box most "
                         "(isolates the hand decoder; det_recall is then 1 by construction)")

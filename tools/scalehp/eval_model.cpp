@@ -10,6 +10,8 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
+#include <numeric>
 
 #include "error.h"
 #include "hand_json.h"
@@ -115,8 +117,7 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
   eo.device = o.device;
   eo.box_threshold = o.box_threshold;
   auto engine = make_engine(open_model(o.model), eo, o.quiet);
-  size_t n_gt = 0, n_found = 0;
-  size_t gt_by_size[3] = {0, 0, 0}, found_by_size[3] = {0, 0, 0};
+  size_t gt_by_size[3] = {0, 0, 0}, found_by_size[3] = {0, 0, 0};  // per kSizeClasses
   double e2d_sum = 0;
   Progress bar("eval", long(n), "img");
   for (size_t i = 0; i < n; ++i) {
@@ -126,7 +127,6 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
     const std::vector<HandResult> hands = engine->run(img, Ks[i]);
     std::vector<bool> used(hands.size(), false);
     for (const GtHand& g : gt[i]) {
-      ++n_gt;
       const int size = size_class(g.box);
       ++gt_by_size[size];
       double best = 0;
@@ -138,7 +138,6 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
       }
       if (bi < 0 || best < 0.5) continue;
       used[size_t(bi)] = true;
-      ++n_found;
       ++found_by_size[size];
       const HandResult& h = hands[size_t(bi)];
       Joints3d pred;
@@ -162,6 +161,8 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
                           "root_abs_z_mm", "scale_l1_mm"})
       j[k] = nullptr;
   // The reference's keys beside the metrics' own.
+  const size_t n_gt = std::accumulate(std::begin(gt_by_size), std::end(gt_by_size), size_t(0));
+  const size_t n_found = std::accumulate(std::begin(found_by_size), std::end(found_by_size), size_t(0));
   j["det_recall"] = n_gt ? double(n_found) / double(n_gt) : 0.0;
   for (int c = 0; c < 3; ++c)
     j[std::string("det_recall_") + kSizeClasses[c]] =

@@ -52,12 +52,14 @@ def size_class(box):
     return "small" if area < 32 ** 2 else "medium" if area < 96 ** 2 else "large"
 
 
-def summarize(records, n_gt, n_found, by_size=None):
+def summarize(records, by_size):
     """records: list of (errors dict, joint errors [21], scale abs err). by_size: size class ->
-    (ground-truth hands, found hands), reported as det_recall_<class> (NaN for a class without
-    hands)."""
+    (ground-truth hands, found hands); det_recall over all of them, det_recall_<class> per
+    class (NaN for a class without hands)."""
+    n_gt = sum(g for g, _ in by_size.values())
+    n_found = sum(f for _, f in by_size.values())
     out = {"count": len(records), "det_recall": n_found / n_gt if n_gt else 0.0}
-    for c, (g, f) in (by_size or {}).items():
+    for c, (g, f) in by_size.items():
         out[f"det_recall_{c}"] = f / g if g else float("nan")
     keys = {"cs_mpjpe_mm": "cs", "r_mpjpe_mm": "r", "pa_mpjpe_mm": "pa", "root_l2_mm": "root",
             "root_abs_x_mm": "ax", "root_abs_y_mm": "ay", "root_abs_z_mm": "az"}

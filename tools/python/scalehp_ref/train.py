@@ -352,9 +352,7 @@ def run(args):
             raise SystemExit(f"error: {e}")
     if args.box_threshold is not None:
         # inference only, so it may change on a resumed run too
-        if not 0.0 <= args.box_threshold < 1.0:
-            raise SystemExit(f"error: --box-threshold must be in [0, 1), got {args.box_threshold}")
-        cfg["box_threshold"] = float(args.box_threshold)
+        cfg["box_threshold"] = args.box_threshold
     os.makedirs(args.out, exist_ok=True)
     model = ScaleHP(cfg)
     if args.heatmap > 0:

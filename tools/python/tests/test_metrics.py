@@ -30,6 +30,6 @@ def test_size_classes_and_recall_by_size():
     assert size_class([0, 0, 31.9, 32]) == "small" and size_class([5, 5, 37, 37]) == "medium"
     assert size_class([0, 0, 95.9, 96]) == "medium" and size_class([0, 0, 96, 96]) == "large"
     assert size_class([10, 10, 5, 5]) == "small"  # an inverted box has no area
-    out = summarize([], 4, 1, {"small": (3, 0), "medium": (1, 1), "large": (0, 0)})
+    out = summarize([], {"small": (3, 0), "medium": (1, 1), "large": (0, 0)})
     assert out["det_recall"] == 0.25 and out["det_recall_small"] == 0.0
     assert out["det_recall_medium"] == 1.0 and np.isnan(out["det_recall_large"])
