@@ -1,8 +1,10 @@
 #pragma once
 // Host-side tensors: a shape, a dtype and the bytes, row-major. Both backends
 // and the .npy reader speak this type; the CPU references map it with Eigen.
+#include <cstddef>
 #include <cstdint>
 #include <cstring>
+#include <new>
 #include <string>
 #include <vector>
 
@@ -19,10 +21,33 @@ int64_t numel(const Shape& s);
 // "[300,256]"
 std::string shape_str(const Shape& s);
 
+// Every tensor's storage starts on a 64-byte boundary (an AVX-512 vector, a
+// cache line). Eigen's vectorized reductions peel the unaligned head of an
+// array one scalar at a time, so their summation order, and with it the last
+// bit of a mean or a norm, follows the address: with malloc's 16-byte
+// alignment the CPU backend gave different results from run to run.
+inline constexpr size_t kTensorAlignment = 64;
+
+template <class T>
+struct TensorAllocator {
+  using value_type = T;
+  TensorAllocator() = default;
+  template <class U>
+  TensorAllocator(const TensorAllocator<U>&) {}
+  T* allocate(size_t n) {
+    return static_cast<T*>(::operator new(n * sizeof(T), std::align_val_t(kTensorAlignment)));
+  }
+  void deallocate(T* p, size_t) { ::operator delete(p, std::align_val_t(kTensorAlignment)); }
+  friend bool operator==(const TensorAllocator&, const TensorAllocator&) { return true; }
+  friend bool operator!=(const TensorAllocator&, const TensorAllocator&) { return false; }
+};
+
+using TensorBytes = std::vector<uint8_t, TensorAllocator<uint8_t>>;
+
 struct HostTensor {
   Shape shape;
   DType dtype = DType::F32;
-  std::vector<uint8_t> bytes;
+  TensorBytes bytes;
 
   HostTensor() = default;
   HostTensor(Shape s, DType t = DType::F32);

@@ -15,6 +15,7 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <fstream>
 #include <nlohmann/json.hpp>
 
@@ -277,6 +278,59 @@ TEST(BundledModel, VulkanMatchesCpuOnTheSampleImages) {
           EXPECT_NEAR(a[k].joints_cam[size_t(j)][size_t(ax)], b[k].joints_cam[size_t(j)][size_t(ax)], bound)
               << name << " hand " << k << ", 2D spread " << spread << " px, depth " << a[k].root_cam[2] << " m";
     }
+  }
+}
+
+}  // namespace
+}  // namespace scalehp
+
+namespace scalehp {
+namespace {
+
+// Every tensor's storage is 64-byte aligned, whatever its size: Eigen's
+// vectorized reductions sum an unaligned head one scalar at a time, so with
+// malloc's 16-byte alignment a mean's last bit followed the heap layout.
+TEST(HostTensorStorage, IsAlignedFor512BitVectors) {
+  std::vector<HostTensor> keep;
+  for (int64_t n : {1, 3, 5, 17, 255, 4097, 1 << 20}) {
+    std::vector<char> skew(size_t(n % 7 + 1) * 16);  // a different heap layout per size
+    keep.emplace_back(Shape{n});
+    EXPECT_EQ(reinterpret_cast<uintptr_t>(keep.back().bytes.data()) % kTensorAlignment, 0u) << n;
+    HostTensor copy = keep.back();
+    EXPECT_EQ(reinterpret_cast<uintptr_t>(copy.bytes.data()) % kTensorAlignment, 0u) << n;
+  }
+}
+
+// The CPU backend gives the same bits on every run: two engines of the
+// bundled model, the second created after the heap was skewed by odd-sized
+// blocks, agree on every stage tensor and every output to the last bit.
+TEST(BundledModel, CpuBackendIsBitIdenticalRunToRun) {
+  const std::string models = std::string(SCALEHP_SOURCE_DIR) + "/models/";
+  if (!std::ifstream(models + "scalehp-small.safetensors")) GTEST_SKIP() << "no bundled model yet";
+  std::shared_ptr<Model> model = Model::load(models + "scalehp-small.safetensors");
+  std::ifstream kf(models + "samples/two_hands_K.json");
+  const nlohmann::json K = nlohmann::json::parse(kf);
+  const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+  const RgbImage image = load_image(models + "samples/two_hands.jpg");
+  EngineOptions o = on_backend("cpu");
+  o.keep_all = true;
+  Engine first(model, o);
+  const std::vector<HandResult> a = first.run(image, intr);
+  std::vector<std::vector<char>> skew;
+  for (size_t s : {24, 40, 8, 56, 88}) skew.emplace_back(s);
+  Engine second(model, o);
+  const std::vector<HandResult> b = second.run(image, intr);
+  ASSERT_FALSE(a.empty());
+  for (const std::string& t : first.stage_tensor_names()) {
+    const HostTensor x = first.tensor(t), y = second.tensor(t);
+    ASSERT_EQ(x.bytes.size(), y.bytes.size()) << t;
+    EXPECT_EQ(std::memcmp(x.bytes.data(), y.bytes.data(), x.bytes.size()), 0) << t;
+  }
+  ASSERT_EQ(a.size(), b.size());
+  for (size_t k = 0; k < a.size(); ++k) {
+    EXPECT_EQ(a[k].score, b[k].score);
+    for (int j = 0; j < 21; ++j)
+      for (int ax = 0; ax < 3; ++ax) EXPECT_EQ(a[k].joints_cam[size_t(j)][size_t(ax)], b[k].joints_cam[size_t(j)][size_t(ax)]);
   }
 }
 
