@@ -1,5 +1,6 @@
 """Architecture configurations. The config dict is stored verbatim in the model file."""
 import copy
+import math
 
 GDINO_SWINT = {
     "name": "gdino-swint",
@@ -71,55 +72,83 @@ def get_config(name):
 
 
 def validate_config(cfg):
-    """Checks the fields the model needs; raises ValueError naming the bad field."""
-    def need(d, key, typ, where):
+    """Checks the fields the model needs, with the engine's limits (engine/model_config.cpp), so
+    that every file `export` writes is one the engine loads; raises ValueError naming the bad
+    field."""
+    def need(d, key, typ, where, hi=None, lo=None):
         if key not in d:
             raise ValueError(f"config: missing '{where}{key}'")
         v = d[key]
-        if typ is int and (not isinstance(v, int) or isinstance(v, bool) or v <= 0):
-            raise ValueError(f"config: '{where}{key}' must be a positive integer, got {v!r}")
-        if typ is float and (not isinstance(v, (int, float)) or isinstance(v, bool)):
-            raise ValueError(f"config: '{where}{key}' must be a number, got {v!r}")
+        if typ is int:
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                raise ValueError(f"config: '{where}{key}' must be a positive integer, got {v!r}")
+            if hi is not None and v > hi:
+                raise ValueError(f"config: '{where}{key}' must be at most {hi}, got {v!r}")
+        if typ is float:
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise ValueError(f"config: '{where}{key}' must be a number, got {v!r}")
+            if not lo <= v <= hi:
+                raise ValueError(f"config: '{where}{key}' must lie in [{lo:g}, {hi:g}], got {v!r}")
         if typ is list and not isinstance(v, list):
             raise ValueError(f"config: '{where}{key}' must be a list, got {v!r}")
         if typ is dict and not isinstance(v, dict):
             raise ValueError(f"config: '{where}{key}' must be an object")
         return v
-    for k in ("hidden_dim", "num_heads", "enc_layers", "dec_layers", "dim_feedforward",
-              "num_feature_levels", "enc_n_points", "dec_n_points", "num_queries", "max_hands"):
-        need(cfg, k, int, "")
+    for k, hi in (("hidden_dim", 4096), ("num_heads", 256), ("enc_layers", 64), ("dec_layers", 64),
+                  ("dim_feedforward", 65536), ("num_feature_levels", 6), ("enc_n_points", 32),
+                  ("dec_n_points", 32), ("num_queries", 10000), ("max_hands", 100)):
+        need(cfg, k, int, "", hi)
     for k in ("box_threshold", "nms_iou"):
-        need(cfg, k, float, "")
+        need(cfg, k, float, "", 1.0, 0.0)
     bb = need(cfg, "backbone", dict, "")
     if bb.get("kind") != "swin":
         raise ValueError(f"config: backbone.kind must be 'swin', got {bb.get('kind')!r}")
     for k in ("embed_dim", "window_size", "patch_size"):
-        need(bb, k, int, "backbone.")
-    need(bb, "mlp_ratio", float, "backbone.")
-    for k in ("depths", "num_heads", "out_indices"):
-        need(bb, k, list, "backbone.")
+        need(bb, k, int, "backbone.", 4096 if k == "embed_dim" else 64)
+    need(bb, "mlp_ratio", float, "backbone.", 16.0, 0.25)
+    for k, hi in (("depths", 64), ("num_heads", 256), ("out_indices", None)):
+        v = need(bb, k, list, "backbone.")
+        if hi is not None and (not v or any(not isinstance(x, int) or isinstance(x, bool)
+                                            or not 0 < x <= hi for x in v)):
+            raise ValueError(f"config: backbone.{k} must be a non-empty list of integers in "
+                             f"[1, {hi}], got {v!r}")
     if len(bb["depths"]) != len(bb["num_heads"]):
         raise ValueError("config: backbone.depths and backbone.num_heads differ in length")
+    for i, h in enumerate(bb["num_heads"]):
+        if (bb["embed_dim"] << i) % h:
+            raise ValueError(f"config: backbone.num_heads must divide each stage's width "
+                             f"(stage {i}: {bb['embed_dim'] << i})")
     oi = bb["out_indices"]
-    if not oi or any(not isinstance(o, int) or o < 0 or o >= len(bb["depths"]) for o in oi) \
+    if not oi or any(not isinstance(o, int) or isinstance(o, bool) or o < 0
+                                     or o >= len(bb["depths"]) for o in oi) \
             or any(b <= a for a, b in zip(oi, oi[1:])):
         raise ValueError(f"config: backbone.out_indices must be increasing stage indices below "
                          f"{len(bb['depths'])}, got {oi!r}")
     if cfg["num_feature_levels"] != len(bb["out_indices"]) + 1:
         raise ValueError("config: num_feature_levels must be len(backbone.out_indices) + 1")
+    if cfg["hidden_dim"] % 8:
+        raise ValueError("config: hidden_dim must be a multiple of 8 (GroupNorm, sine embeddings)")
     tx = need(cfg, "text", dict, "")
-    for k in ("num_tokens", "max_text_len", "text_heads", "text_ffn", "fusion_embed_dim",
-              "fusion_heads"):
-        need(tx, k, int, "text.")
+    for k, hi in (("num_tokens", 256), ("max_text_len", 4096), ("text_heads", 256),
+                  ("text_ffn", 65536), ("fusion_embed_dim", 65536), ("fusion_heads", 256)):
+        need(tx, k, int, "text.", hi)
+    if tx["num_tokens"] > tx["max_text_len"]:
+        raise ValueError("config: text.num_tokens must not exceed text.max_text_len")
+    if cfg["hidden_dim"] % tx["text_heads"] or tx["fusion_embed_dim"] % tx["fusion_heads"]:
+        raise ValueError("config: text.text_heads must divide hidden_dim and text.fusion_heads "
+                         "text.fusion_embed_dim")
     hd = need(cfg, "hand", dict, "")
-    for k in ("layers", "num_heads", "dim_feedforward", "n_points", "num_joints"):
-        need(hd, k, int, "hand.")
-    need(hd, "scale_prior_m", float, "hand.")
+    for k, hi in (("layers", 64), ("num_heads", 256), ("dim_feedforward", 65536), ("n_points", 32),
+                  ("num_joints", 64)):
+        need(hd, k, int, "hand.", hi)
+    if hd["num_joints"] != 21:
+        raise ValueError("config: hand.num_joints must be 21 (the FreiHAND joints)")
+    need(hd, "scale_prior_m", float, "hand.", 10.0, 1e-4)
     if hd.get("scale_token") not in SCALE_TOKEN_VARIANTS:
         raise ValueError(f"config: hand.scale_token must be one of {SCALE_TOKEN_VARIANTS}, "
                          f"got {hd.get('scale_token')!r}")
     inp = need(cfg, "input", dict, "")
-    need(inp, "long_edge", int, "input.")
+    need(inp, "long_edge", int, "input.", 8192)
     if cfg["hidden_dim"] % cfg["num_heads"] or cfg["hidden_dim"] % hd["num_heads"]:
         raise ValueError("config: hidden_dim must be divisible by the head counts")
     return cfg

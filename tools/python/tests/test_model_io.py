@@ -137,3 +137,30 @@ def test_bundled_model_loads_and_runs():
     hands = m.predict(image(3), K)
     for h in hands:
         assert np.isfinite(h["joints_cam"]).all() and 0 <= h["score"] <= 1
+
+
+@pytest.mark.parametrize("edit,field", [
+    (lambda c: c.update(box_threshold=1.5), "box_threshold"),
+    (lambda c: c.update(nms_iou=-0.1), "nms_iou"),
+    (lambda c: c.update(box_threshold=float("nan")), "box_threshold"),
+    (lambda c: c.update(max_hands=101), "max_hands"),
+    (lambda c: c.update(num_feature_levels=7), "num_feature_levels"),
+    (lambda c: c["backbone"].update(depths=[1, 0, 1, 1]), "depths"),
+    (lambda c: c["backbone"].update(num_heads=[1, 2, 5, 8]), "num_heads"),
+    (lambda c: c["backbone"].update(mlp_ratio=0.1), "mlp_ratio"),
+    (lambda c: c["text"].update(num_tokens=5000), "num_tokens"),
+    (lambda c: c["hand"].update(num_joints=20), "num_joints"),
+    (lambda c: c["hand"].update(scale_prior_m=0.0), "scale_prior_m"),
+    (lambda c: c["input"].update(long_edge=10000), "long_edge"),
+])
+def test_config_limits_are_the_engines(edit, field):
+    """validate_config holds a configuration to the limits engine/model_config.cpp loads, so no
+    file export writes is one the engine refuses."""
+    import copy
+    from scalehp_ref.config import CONFIGS, validate_config
+    for name in CONFIGS:
+        validate_config(copy.deepcopy(CONFIGS[name]))
+    cfg = copy.deepcopy(CONFIGS["tiny"])
+    edit(cfg)
+    with pytest.raises(ValueError, match=field):
+        validate_config(cfg)
