@@ -257,15 +257,16 @@ def main(argv=None):
     t.add_argument("--heatmap", type=float, default=0.0,
                    help="weight of an auxiliary per-joint heatmap loss on the stride-8 memory in "
                         "the detector stage (a training-only head, not exported; 0: off)")
-    t.add_argument("--init-detector", default=None, help="checkpoint whose detector (and configuration) to reuse")
+    t.add_argument("--init-detector", default=None, help="checkpoint or model file whose detector (and configuration) to reuse")
     t.add_argument("--init-stage", type=int, choices=(1, 2), default=None,
                    help="the stage to start from. With --init-detector (default 2): 1 trains the "
                         "reused detector further, with a fresh hand decoder when --joint is set. "
                         "With --init-from (default 1): 2 keeps the detector frozen and trains the "
                         "reused hand decoder further")
     t.add_argument("--init-from", default=None,
-                   help="checkpoint whose whole model (and configuration) to train further, from "
-                        "stage 1 (or 2, see --init-stage)")
+                   help="checkpoint or model file (e.g. models/scalehp-small.safetensors) whose whole "
+                        "model (and configuration) to train further, from stage 1 (or 2, see "
+                        "--init-stage)")
     t.add_argument("--box-threshold", type=score_threshold, default=None,
                    help="score threshold kept in the run's configuration, and so in --export's file "
                         "(the configuration's own otherwise; it does not change training)")

@@ -326,6 +326,32 @@ def config_from_args(cfg, args):
     return validate_config(cfg)
 
 
+def load_source(path):
+    """The model a run starts from (--init-from, --init-detector): a training checkpoint or a
+    model file (SPEC 8), as {"cfg", "model"} with the training module's parameter names. A model
+    file holds what the engine runs (F32 or F16 tensors, no optimizer), so a shipped model can be
+    trained further."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: {path}: no such file")
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+    if path.endswith(".safetensors") or (len(head) == 8 and head[:2] != b"PK"):
+        from .model_io import ModelFileError, load_model
+        try:
+            model = load_model(path)
+        except ModelFileError as e:
+            raise SystemExit(f"error: {e}")
+        return {"cfg": copy.deepcopy(model.cfg),
+                "model": {k: v.float() for k, v in model.state_dict().items()}}
+    try:
+        src = torch.load(path)
+    except Exception as e:  # noqa: BLE001 - pickle, zip and I/O errors alike
+        raise SystemExit(f"error: {path}: not a training checkpoint or model file ({e})")
+    if not isinstance(src, dict) or "cfg" not in src or "model" not in src:
+        raise SystemExit(f"error: {path}: not a training checkpoint (no cfg/model)")
+    return src
+
+
 def run(args):
     from .model import ScaleHP
     torch.set_num_threads(args.threads)
@@ -339,7 +365,7 @@ def run(args):
         raise SystemExit("error: --init-stage goes with --init-detector or --init-from")
     init_stage = args.init_stage or (1 if args.init_from else 2)
     init = args.init_detector or args.init_from
-    src = torch.load(init) if init and not state else None
+    src = load_source(init) if init and not state else None
     if state:
         cfg = state["cfg"]
     else:

@@ -151,6 +151,20 @@ def test_init_from_trains_the_whole_model_further(tmp_path):
               str(tmp_path / "a" / "last.pt"), "--init-detector", str(tmp_path / "a" / "last.pt"),
               check=False)
     assert bad.returncode != 0 and "exclusive" in bad.stderr
+    # a model file (a shipped model) starts a run as well: same weights, same configuration
+    run("export", "--checkpoint", str(tmp_path / "a" / "last.pt"), "--out", str(tmp_path / "a.safetensors"))
+    p = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "f"), "--init-from",
+            str(tmp_path / "a.safetensors"), "--det-steps", "0", "--hand-steps", "0")
+    assert "model initialised" in p.stdout
+    got = torch.load(str(tmp_path / "f" / "last.pt"))
+    assert got["cfg"] == src["cfg"] and set(got["model"]) == set(src["model"])
+    assert all(torch.equal(got["model"][k], src["model"][k]) for k in src["model"])
+    (tmp_path / "junk.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{bad")
+    (tmp_path / "junk.pt").write_bytes(b"PK\x03\x04 not a zip")
+    for junk in ("junk.safetensors", "junk.pt", "missing.pt"):
+        bad = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "j"), "--init-from",
+                  str(tmp_path / junk), check=False)
+        assert bad.returncode != 0 and junk in bad.stderr and "Traceback" not in bad.stderr
     # --init-stage 2: the detector stays as it was, the reused hand decoder trains further
     p = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "h"), "--init-from",
             str(tmp_path / "a" / "last.pt"), "--init-stage", "2", "--det-steps", "5",
