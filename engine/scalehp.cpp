@@ -153,8 +153,28 @@ std::vector<HandResult> Engine::run(const RgbImage& image, const Intrinsics<doub
   return hands;
 }
 
+std::vector<HandResult> Engine::run_with_boxes(const RgbImage& image, const Intrinsics<double>& K,
+                                               const std::vector<std::array<double, 4>>& boxes) {
+  check_intrinsics(K, image.width, image.height, "--K");
+  for (const auto& b : boxes)
+    for (double v : b)
+      if (!std::isfinite(v)) throw InputError("run_with_boxes: a box holds a non-finite coordinate");
+  const auto t0 = Clock::now();
+  const NetworkInput in = preprocess(image, model_->config().long_edge);
+  const double pre = ms_since(t0);
+  std::vector<HandResult> hands = run_pipeline(in, image.width, image.height, K, &boxes);
+  times_.preprocess = pre;
+  return hands;
+}
+
 std::vector<HandResult> Engine::run(const NetworkInput& in, int width, int height,
                                     const Intrinsics<double>& intrinsics) {
+  return run_pipeline(in, width, height, intrinsics, nullptr);
+}
+
+std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, int height,
+                                             const Intrinsics<double>& intrinsics,
+                                             const std::vector<std::array<double, 4>>* oracle_boxes) {
   check_intrinsics(intrinsics, width, height, "--K");
   const ModelConfig& c = model_->config();
   const int d = c.hidden_dim, T = c.text.num_tokens;
@@ -224,9 +244,26 @@ std::vector<HandResult> Engine::run(const NetworkInput& in, int width, int heigh
     const float* b = boxes.f32() + q * 4;
     xyxy[size_t(q)] = cxcywh_to_xyxy({b[0], b[1], b[2], b[3]});
   }
-  const std::vector<int> kept =
-      filter_detections(scores, xyxy, float(options_.box_threshold >= 0 ? options_.box_threshold : c.box_threshold),
-                        float(c.nms_iou), c.max_hands);
+  std::vector<int> kept;
+  if (!oracle_boxes) {
+    kept = filter_detections(scores, xyxy, float(options_.box_threshold >= 0 ? options_.box_threshold : c.box_threshold),
+                             float(c.nms_iou), c.max_hands);
+  } else {
+    // As the reference: the pixel box in normalized coordinates ((x + 0.5) / W,
+    // in float), the IoU with every query's final box, the first of equal maxima.
+    for (const auto& b : *oracle_boxes) {
+      const float w = float(width), h = float(height);
+      const BoxXYXY g = {(float(b[0]) + 0.5f) / w, (float(b[1]) + 0.5f) / h, (float(b[2]) + 0.5f) / w,
+                         (float(b[3]) + 0.5f) / h};
+      int bi = 0;
+      float best = -1;
+      for (int q = 0; q < Q; ++q) {
+        const float v = box_iou(xyxy[size_t(q)], g);
+        if (v > best) best = v, bi = q;
+      }
+      kept.push_back(bi);
+    }
+  }
   HostTensor kept_t({int64_t(kept.size())}, DType::I32);
   for (size_t i = 0; i < kept.size(); ++i) kept_t.i32()[i] = kept[i];
   host_["kept_indices"] = kept_t;

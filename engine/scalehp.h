@@ -12,6 +12,7 @@
 // the K kept hands → the analytic metric solver (CPU, Eigen, double).
 // Graphs are built per input size and per K and reused while those repeat.
 // An Engine is not thread-safe; use one per thread (they can share a Model).
+#include <array>
 #include <map>
 #include <memory>
 #include <string>
@@ -66,6 +67,13 @@ class Engine {
   std::vector<HandResult> run(const RgbImage& image, const Intrinsics<double>& K);
   // The same from an already preprocessed input of an image of `width`×`height`.
   std::vector<HandResult> run(const NetworkInput& input, int width, int height, const Intrinsics<double>& K);
+  // Evaluation only (`scalehp eval --oracle-boxes`, the reference's oracle_boxes):
+  // in place of the score filter and NMS, each box (x0, y0, x1, y1 in the
+  // image's pixels) takes the query whose final box overlaps it most, so the
+  // result holds one hand per box, in the boxes' order (two boxes may take the
+  // same query). It isolates the hand decoder from the detector's misses.
+  std::vector<HandResult> run_with_boxes(const RgbImage& image, const Intrinsics<double>& K,
+                                         const std::vector<std::array<double, 4>>& boxes);
 
   // Builds the graphs for a network input of `input_h`×`input_w` and a hand
   // decoder batched over K hands now (run() builds them when first needed).
@@ -103,6 +111,8 @@ class Engine {
   Stage& stage(std::unique_ptr<Stage>& slot, Graph graph);
   void prepare(int h, int w);
   Stage& hand_stage(int K);
+  std::vector<HandResult> run_pipeline(const NetworkInput& input, int width, int height, const Intrinsics<double>& K,
+                                       const std::vector<std::array<double, 4>>* oracle_boxes);
   std::vector<std::pair<std::string, const Stage*>> stages() const;
 
   std::shared_ptr<const Model> model_;

@@ -83,6 +83,68 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
   EXPECT_EQ(run("eval --model '" + kModel + "' --data '" + (dir_ / "nothing").string() + "'").rc, 2);
 }
 
+// --oracle-boxes and --gt-parts on a ground truth that is the engine's own
+// answer moved by a known offset (25.1 cm, re-projected for the 2D joints):
+// the oracle box (the hand's own box) takes the same query, so CS-MPJPE is
+// the offset; with every part from the ground truth the solve is exact.
+TEST_F(ModelCommands, OracleBoxesAndGroundTruthParts) {
+  const fs::path data = dir_ / "shifted";
+  fs::create_directories(data / "rgb");
+  const std::string img = (data / "rgb" / "00000000.jpg").string();
+  ASSERT_TRUE(cv::imwrite(img, cv::imread(kGolden + "image.png")));
+  const double fx = 129.8, cx = 58.5, cy = 37;
+  const nlohmann::json K = {{fx, 0, cx}, {0, fx, cy}, {0, 0, 1}};
+  std::ofstream(data / "K.json") << nlohmann::json::array({K}).dump();
+  const CliRun inf = run("infer '" + img + "' --model '" + kModel + "' --K-json '" + (data / "K.json").string() +
+                         "' --backend cpu --json");
+  ASSERT_EQ(inf.rc, 0) << inf.err;
+  const double shift[3] = {0.02, -0.01, 0.25};
+  nlohmann::json hands = nlohmann::json::array();
+  const nlohmann::json answer = nlohmann::json::parse(inf.out);
+  for (const auto& h : answer["hands"]) {
+    if (h["degenerate"].get<bool>()) continue;
+    nlohmann::json xyz = nlohmann::json::array(), uv = nlohmann::json::array();
+    for (const auto& j : h["joints_cam"]) {
+      const double x = j[0].get<double>() + shift[0], y = j[1].get<double>() + shift[1], z = j[2].get<double>() + shift[2];
+      xyz.push_back({x, y, z});
+      uv.push_back({fx * x / z + cx, fx * y / z + cy});
+    }
+    hands.push_back({{"xyz", xyz}, {"uv", uv}, {"box", h["box"]}});
+  }
+  ASSERT_GE(hands.size(), 1u);
+  std::ofstream(data / "hands.json") << nlohmann::json::array({hands}).dump();
+  auto eval = [&](const std::string& extra) {
+    const CliRun ev = run("eval --model '" + kModel + "' --data '" + data.string() + "' --backend cpu --json " + extra);
+    EXPECT_EQ(ev.rc, 0) << extra << ": " << ev.err;
+    return ev.rc == 0 ? nlohmann::json::parse(ev.out) : nlohmann::json::object();
+  };
+  const double offset_mm = 1000 * std::sqrt(shift[0] * shift[0] + shift[1] * shift[1] + shift[2] * shift[2]);
+  const nlohmann::json orc = eval("--oracle-boxes");
+  ASSERT_FALSE(orc.empty());
+  EXPECT_EQ(orc["count"].get<size_t>(), hands.size());
+  EXPECT_DOUBLE_EQ(orc["det_recall"].get<double>(), 1.0);
+  EXPECT_NEAR(orc["cs_mpjpe_mm"].get<double>(), offset_mm, 1e-3);
+  EXPECT_LT(orc["pa_mpjpe_mm"].get<double>(), 1.0);  // the same pose, seen from a little further off
+  const nlohmann::json all = eval("--oracle-boxes --gt-parts 2d,3d,scale");
+  ASSERT_FALSE(all.empty());
+  for (const char* k : {"cs_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm", "j2d_px", "scale_l1_mm"})
+    EXPECT_LT(std::abs(all[k].get<double>()), 1e-3) << k;
+  // The model's own 2D joints with the true shape and scale: the solve puts the
+  // hand back where the model saw it, far from the moved ground truth.
+  const nlohmann::json shape = eval("--oracle-boxes --gt-parts 3d,scale");
+  ASSERT_FALSE(shape.empty());
+  EXPECT_GT(shape["cs_mpjpe_mm"].get<double>(), 100.0);
+  EXPECT_LT(std::abs(shape["scale_l1_mm"].get<double>()), 1e-6);
+  // Without --oracle-boxes the parts apply to the detected hands that match.
+  const nlohmann::json det = eval("--gt-parts 2d,3d,scale");
+  ASSERT_FALSE(det.empty());
+  EXPECT_EQ(det["count"].get<size_t>(), hands.size());
+  EXPECT_LT(std::abs(det["cs_mpjpe_mm"].get<double>()), 1e-3);
+  const CliRun bad = run("eval --model '" + kModel + "' --data '" + data.string() + "' --gt-parts 2d,pose");
+  EXPECT_EQ(bad.rc, 2);
+  EXPECT_NE(bad.err.find("unknown part 'pose'"), std::string::npos) << bad.err;
+}
+
 TEST_F(ModelCommands, ParityOfVulkanAndCpuIsWithinBounds) {
   const CliRun r = run("parity --model '" + kModel + "' --image '" + kGolden + "image.png' --K 129.8,129.8,58.5,37");
   ASSERT_EQ(r.rc, 0) << r.out << r.err;

@@ -24,12 +24,17 @@ const char kEvalHelp[] =
     "usage: scalehp eval --gt-xyz GT.json --pred-xyz PRED.json [--gt-K K.json]\n"
     "                    [--gt-boxes B.json --pred-boxes P.json] [--json]\n"
     "       scalehp eval --model FILE --data DIR [--limit N] [--box-threshold T]\n"
+    "                    [--oracle-boxes] [--gt-parts 2d,3d,scale]\n"
     "                    [--backend vulkan|cpu|auto] [--device D] [--json]\n\n"
     "The second form runs the model over a dataset in the FreiHAND / synthetic layout (DIR/K.json,\n"
     "DIR/hands.json or DIR/xyz.json, DIR/rgb/%08d.jpg), matches each ground-truth hand to the\n"
     "unused prediction of highest IoU (found at IoU >= 0.5) and adds det_recall (also split by\n"
     "COCO's box areas: det_recall_small below 32^2 px, _medium, _large from 96^2) and j2d_px,\n"
-    "with the keys of the Python reference's `ref.py eval`.\n\n"
+    "with the keys of the Python reference's `ref.py eval`. Two diagnoses, as in the reference:\n"
+    "--oracle-boxes decodes every ground-truth hand from the query whose box overlaps its box\n"
+    "most (isolates the hand decoder; det_recall is then 1 by construction); --gt-parts replaces\n"
+    "the named parts of every matched hand (2D joints, unit-scale 3D joints, scale) by the\n"
+    "ground truth's before the solve, to show which stream limits CS-MPJPE.\n\n"
     "FreiHAND-protocol metrics (CS-, R-, PA-MPJPE, root errors, AUC over 0-50 mm, scale L1 of\n"
     "the IMR bone length; with --gt-K the 2D error in pixels; with boxes the detection recall\n"
     "at IoU 0.5). GT.json and PRED.json are lists of 21x3 joints in metres, one per sample;\n"
@@ -119,6 +124,8 @@ int run_model_eval(const std::vector<std::string>& args) {
     else if (a == "--device") o.device = value();
     else if (a == "--limit") o.limit = long(number(value()));
     else if (a == "--box-threshold") o.box_threshold = number(value());
+    else if (a == "--oracle-boxes") o.oracle_boxes = true;
+    else if (a == "--gt-parts") parse_gt_parts(value(), o);
     else throw InputError("unknown argument '" + a + "' (see scalehp eval --help)");
   }
   if (o.model.empty() || o.data.empty()) throw InputError("needs --model FILE and --data DIR");

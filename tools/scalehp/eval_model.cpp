@@ -3,7 +3,8 @@
 // (tools/python/ref.py eval): each ground-truth hand takes the unused
 // prediction of highest IoU; at IoU >= 0.5 it is found and its pose errors
 // count, otherwise it counts against det_recall only. det_recall_small,
-// _medium and _large split it by COCO's box-area classes.
+// _medium and _large split it by COCO's box-area classes. --oracle-boxes and
+// --gt-parts are the reference's diagnoses (see eval_model.h).
 #include "eval_model.h"
 
 #include <algorithm>
@@ -17,6 +18,7 @@
 #include "hand_json.h"
 #include "model_cli.h"
 #include "progress.h"
+#include "solver.h"
 
 namespace scalehp::cli {
 namespace {
@@ -100,7 +102,48 @@ int size_class(const Box& b) {
   return area < 32.0 * 32.0 ? 0 : area < 96.0 * 96.0 ? 1 : 2;
 }
 
+// The hand re-solved (SPEC §6) with the ground truth's parts in place of the
+// chosen predicted ones, as the reference's substitute_gt: 2D joints in
+// pixels, the root-relative joints over the IMR scale, the IMR scale.
+HandResult substitute_gt(const HandResult& h, const GtHand& g, const Intrinsics<double>& K,
+                         const ModelEvalOptions& o) {
+  const double s_gt = imr_scale(g.xyz);
+  SolverInput<double> in;
+  for (int j = 0; j < kNumJoints; ++j) {
+    for (int a = 0; a < 2; ++a) in.joints_2d(j, a) = o.gt_2d ? g.uv(j, a) : h.joints_2d[size_t(j)][size_t(a)];
+    for (int a = 0; a < 3; ++a)
+      in.joints_rel(j, a) = o.gt_3d ? (g.xyz(j, a) - g.xyz(0, a)) / s_gt : h.joints_rel[size_t(j)][size_t(a)];
+  }
+  in.scale = o.gt_scale ? s_gt : h.scale;
+  const SolverOutput<double> sol = solve_hands(K, {in})[0];
+  HandResult r = h;
+  r.scale = in.scale;
+  r.degenerate = sol.degenerate;
+  for (int a = 0; a < 3; ++a) r.root_cam[size_t(a)] = sol.root_cam[a];
+  for (int j = 0; j < kNumJoints; ++j) {
+    for (int a = 0; a < 2; ++a) r.joints_2d[size_t(j)][size_t(a)] = in.joints_2d(j, a);
+    for (int a = 0; a < 3; ++a) {
+      r.joints_rel[size_t(j)][size_t(a)] = in.joints_rel(j, a);
+      r.joints_cam[size_t(j)][size_t(a)] = sol.joints_cam(j, a);
+    }
+  }
+  return r;
+}
+
 }  // namespace
+
+void parse_gt_parts(const std::string& parts, ModelEvalOptions& o) {
+  size_t at = 0;
+  while (at <= parts.size()) {
+    const size_t end = std::min(parts.find(',', at), parts.size());
+    const std::string p = parts.substr(at, end - at);
+    if (p == "2d") o.gt_2d = true;
+    else if (p == "3d") o.gt_3d = true;
+    else if (p == "scale") o.gt_scale = true;
+    else if (!p.empty()) throw InputError("--gt-parts: unknown part '" + p + "' (choose from 2d, 3d, scale)");
+    at = end + 1;
+  }
+}
 
 nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
   const std::string kp = find_file(o.data, {"K.json", "training_K.json", "evaluation_K.json"});
@@ -124,22 +167,35 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
     char name[32];
     std::snprintf(name, sizeof name, "rgb/%08zu.jpg", i);
     const RgbImage img = load_image((fs::path(o.data) / name).string());
-    const std::vector<HandResult> hands = engine->run(img, Ks[i]);
+    std::vector<HandResult> hands;
+    if (!o.oracle_boxes) {
+      hands = engine->run(img, Ks[i]);
+    } else if (!gt[i].empty()) {
+      std::vector<std::array<double, 4>> boxes;
+      for (const GtHand& g : gt[i]) boxes.push_back({g.box[0], g.box[1], g.box[2], g.box[3]});
+      hands = engine->run_with_boxes(img, Ks[i], boxes);
+    }
     std::vector<bool> used(hands.size(), false);
-    for (const GtHand& g : gt[i]) {
+    for (size_t gi = 0; gi < gt[i].size(); ++gi) {
+      const GtHand& g = gt[i][gi];
       const int size = size_class(g.box);
       ++gt_by_size[size];
       double best = 0;
       int bi = -1;
-      for (size_t j = 0; j < hands.size(); ++j) {
-        if (used[j]) continue;
-        const double v = iou_xyxy(g.box, {hands[j].box[0], hands[j].box[1], hands[j].box[2], hands[j].box[3]});
-        if (v > best) best = v, bi = int(j);
+      if (o.oracle_boxes) {
+        bi = int(gi), best = 1.0;  // the hand decoded for this box
+      } else {
+        for (size_t j = 0; j < hands.size(); ++j) {
+          if (used[j]) continue;
+          const double v = iou_xyxy(g.box, {hands[j].box[0], hands[j].box[1], hands[j].box[2], hands[j].box[3]});
+          if (v > best) best = v, bi = int(j);
+        }
       }
       if (bi < 0 || best < 0.5) continue;
       used[size_t(bi)] = true;
       ++found_by_size[size];
-      const HandResult& h = hands[size_t(bi)];
+      const HandResult h = (o.gt_2d || o.gt_3d || o.gt_scale) ? substitute_gt(hands[size_t(bi)], g, Ks[i], o)
+                                                              : hands[size_t(bi)];
       Joints3d pred;
       Joints2d p2;
       for (int j = 0; j < kNumJoints; ++j) {
