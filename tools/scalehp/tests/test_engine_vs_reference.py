@@ -75,3 +75,32 @@ def test_every_scale_token_variant_matches_the_reference(tmp_path, variant):
 @pytest.mark.parametrize("w,h", [(53, 140), (200, 31)])
 def test_other_sizes_and_aspects_match_the_reference(tmp_path, w, h):
     compare(tmp_path, "bidirectional", w, h, seed=12)
+
+
+@pytest.mark.parametrize("mode", [[], ["--oracle-boxes"], ["--oracle-boxes", "--gt-parts", "2d"],
+                                  ["--gt-parts", "3d,scale"]])
+def test_eval_of_the_bundled_model_matches_the_reference(tmp_path, mode):
+    """`scalehp eval` against `ref.py eval` on twelve synthetic images (generator tools/synth,
+    seed 4242, long edge 256) with the bundled model: the same hands found, the same metrics."""
+    sys.path.insert(0, os.path.join(ROOT, "tools"))
+    from synth.dataset import write_dataset
+    data = str(tmp_path / "d")
+    write_dataset(data, 12, 4242, long_edge=256, progress=False)
+    model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
+    ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval",
+                          "--model", model, "--data", data, "--json", *mode],
+                         capture_output=True, text=True, timeout=300)
+    assert ref.returncode == 0, ref.stderr
+    got = subprocess.run([CLI, "eval", "--model", model, "--data", data, "--backend", "cpu", "--json",
+                          *mode], capture_output=True, text=True, timeout=300)
+    assert got.returncode == 0, got.stderr
+    r, g = json.loads(ref.stdout), json.loads(got.stdout)
+    assert g["gt_hands"] > 5 and r["count"] == g["count"] == g["found_hands"] > 0
+    for k in ("det_recall", "det_recall_small", "det_recall_medium", "det_recall_large"):
+        # a size class without hands: NaN in the reference, null in the engine
+        assert r[k] == g[k] or (np.isnan(r[k]) and g[k] is None), (k, r[k], g[k])
+    # fp32 network outputs a few ulps apart, amplified by the solve's depth (a ratio of the 3D
+    # to the 2D spread): a micrometre, or 1e-5 of the error, whichever is larger
+    for k in ("cs_mpjpe_mm", "r_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm", "scale_l1_mm"):
+        assert abs(r[k] - g[k]) < 1e-3 + 1e-5 * abs(r[k]), (k, r[k], g[k])
+    assert abs(r["j2d_px"] - g["j2d_px"]) < 1e-3
