@@ -251,8 +251,8 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
   } else {
     // As the reference: the pixel box in normalized coordinates ((x + 0.5) / W,
     // in float), the IoU with every query's final box, the first of equal maxima.
+    const float w = float(width), h = float(height);
     for (const auto& b : *oracle_boxes) {
-      const float w = float(width), h = float(height);
       const BoxXYXY g = {(float(b[0]) + 0.5f) / w, (float(b[1]) + 0.5f) / h, (float(b[2]) + 0.5f) / w,
                          (float(b[3]) + 0.5f) / h};
       int bi = 0;
