@@ -341,8 +341,8 @@ def load_source(path):
             model = load_model(path)
         except ModelFileError as e:
             raise SystemExit(f"error: {e}")
-        return {"cfg": copy.deepcopy(model.cfg),
-                "model": {k: v.float() for k, v in model.state_dict().items()}}
+        # load_model has cast an F16 file's tensors to the parameters' own dtypes
+        return {"cfg": copy.deepcopy(model.cfg), "model": dict(model.state_dict())}
     try:
         src = torch.load(path)
     except Exception as e:  # noqa: BLE001 - pickle, zip and I/O errors alike
