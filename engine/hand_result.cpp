@@ -10,6 +10,13 @@ const std::array<std::array<int, 2>, 20> kBones = {{{0, 1}, {1, 2}, {2, 3}, {3, 
                                                     {0, 13}, {13, 14}, {14, 15}, {15, 16},
                                                     {0, 17}, {17, 18}, {18, 19}, {19, 20}}};
 
+void set_solution(HandResult& h, const SolverOutput<double>& o) {
+  h.degenerate = o.degenerate;
+  for (int a = 0; a < 3; ++a) h.root_cam[size_t(a)] = o.root_cam[a];
+  for (int j = 0; j < kNumJoints; ++j)
+    for (int a = 0; a < 3; ++a) h.joints_cam[size_t(j)][size_t(a)] = o.joints_cam(j, a);
+}
+
 nlohmann::json to_json(const HandResult& h) {
   nlohmann::json j;
   j["score"] = h.score;

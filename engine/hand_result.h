@@ -23,6 +23,9 @@ struct HandResult {
   bool degenerate = false;                          // the metric solve had no unique answer
 };
 
+// The metric solve's answer (degenerate, root_cam, joints_cam) into the hand.
+void set_solution(HandResult& hand, const SolverOutput<double>& solution);
+
 // SPEC §1's JSON object for one hand; a degenerate hand's metric fields are null.
 nlohmann::json to_json(const HandResult& hand);
 

@@ -144,25 +144,24 @@ void Engine::build_graphs(int input_h, int input_w, int K) {
 }
 
 std::vector<HandResult> Engine::run(const RgbImage& image, const Intrinsics<double>& K) {
-  check_intrinsics(K, image.width, image.height, "--K");
-  const auto t0 = Clock::now();
-  const NetworkInput in = preprocess(image, model_->config().long_edge);
-  const double pre = ms_since(t0);
-  std::vector<HandResult> hands = run(in, image.width, image.height, K);
-  times_.preprocess = pre;
-  return hands;
+  return run_image(image, K, nullptr);
 }
 
 std::vector<HandResult> Engine::run_with_boxes(const RgbImage& image, const Intrinsics<double>& K,
                                                const std::vector<std::array<double, 4>>& boxes) {
-  check_intrinsics(K, image.width, image.height, "--K");
   for (const auto& b : boxes)
     for (double v : b)
       if (!std::isfinite(v)) throw InputError("run_with_boxes: a box holds a non-finite coordinate");
+  return run_image(image, K, &boxes);
+}
+
+std::vector<HandResult> Engine::run_image(const RgbImage& image, const Intrinsics<double>& K,
+                                          const std::vector<std::array<double, 4>>* oracle_boxes) {
+  check_intrinsics(K, image.width, image.height, "--K");
   const auto t0 = Clock::now();
   const NetworkInput in = preprocess(image, model_->config().long_edge);
   const double pre = ms_since(t0);
-  std::vector<HandResult> hands = run_pipeline(in, image.width, image.height, K, &boxes);
+  std::vector<HandResult> hands = run_pipeline(in, image.width, image.height, K, oracle_boxes);
   times_.preprocess = pre;
   return hands;
 }
@@ -318,14 +317,7 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
              double(b[3]) * height - 0.5};
   }
   const std::vector<SolverOutput<double>> solved = solve_hands(intrinsics, inputs);
-  for (int k = 0; k < K; ++k) {
-    const SolverOutput<double>& o = solved[size_t(k)];
-    HandResult& h = hands[size_t(k)];
-    h.degenerate = o.degenerate;
-    for (int a = 0; a < 3; ++a) h.root_cam[size_t(a)] = o.root_cam[a];
-    for (int j = 0; j < J; ++j)
-      for (int a = 0; a < 3; ++a) h.joints_cam[size_t(j)][size_t(a)] = o.joints_cam(j, a);
-  }
+  for (int k = 0; k < K; ++k) set_solution(hands[size_t(k)], solved[size_t(k)]);
   times_.solver = ms_since(t);
   return hands;
 }

@@ -111,6 +111,8 @@ class Engine {
   Stage& stage(std::unique_ptr<Stage>& slot, Graph graph);
   void prepare(int h, int w);
   Stage& hand_stage(int K);
+  std::vector<HandResult> run_image(const RgbImage& image, const Intrinsics<double>& K,
+                                    const std::vector<std::array<double, 4>>* oracle_boxes);
   std::vector<HandResult> run_pipeline(const NetworkInput& input, int width, int height, const Intrinsics<double>& K,
                                        const std::vector<std::array<double, 4>>* oracle_boxes);
   std::vector<std::pair<std::string, const Stage*>> stages() const;

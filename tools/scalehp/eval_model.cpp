@@ -115,18 +115,13 @@ HandResult substitute_gt(const HandResult& h, const GtHand& g, const Intrinsics<
       in.joints_rel(j, a) = o.gt_3d ? (g.xyz(j, a) - g.xyz(0, a)) / s_gt : h.joints_rel[size_t(j)][size_t(a)];
   }
   in.scale = o.gt_scale ? s_gt : h.scale;
-  const SolverOutput<double> sol = solve_hands(K, {in})[0];
   HandResult r = h;
   r.scale = in.scale;
-  r.degenerate = sol.degenerate;
-  for (int a = 0; a < 3; ++a) r.root_cam[size_t(a)] = sol.root_cam[a];
   for (int j = 0; j < kNumJoints; ++j) {
     for (int a = 0; a < 2; ++a) r.joints_2d[size_t(j)][size_t(a)] = in.joints_2d(j, a);
-    for (int a = 0; a < 3; ++a) {
-      r.joints_rel[size_t(j)][size_t(a)] = in.joints_rel(j, a);
-      r.joints_cam[size_t(j)][size_t(a)] = sol.joints_cam(j, a);
-    }
+    for (int a = 0; a < 3; ++a) r.joints_rel[size_t(j)][size_t(a)] = in.joints_rel(j, a);
   }
+  set_solution(r, solve_hands(K, {in})[0]);
   return r;
 }
 
