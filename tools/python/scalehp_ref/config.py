@@ -103,15 +103,15 @@ def validate_config(cfg):
     bb = need(cfg, "backbone", dict, "")
     if bb.get("kind") != "swin":
         raise ValueError(f"config: backbone.kind must be 'swin', got {bb.get('kind')!r}")
-    for k in ("embed_dim", "window_size", "patch_size"):
-        need(bb, k, int, "backbone.", 4096 if k == "embed_dim" else 64)
+    for k, hi in (("embed_dim", 4096), ("window_size", 64), ("patch_size", 64)):
+        need(bb, k, int, "backbone.", hi)
     need(bb, "mlp_ratio", float, "backbone.", 16.0, 0.25)
-    for k, hi in (("depths", 64), ("num_heads", 256), ("out_indices", None)):
+    for k, hi in (("depths", 64), ("num_heads", 256)):
         v = need(bb, k, list, "backbone.")
-        if hi is not None and (not v or any(not isinstance(x, int) or isinstance(x, bool)
-                                            or not 0 < x <= hi for x in v)):
+        if not v or any(not isinstance(x, int) or isinstance(x, bool) or not 0 < x <= hi for x in v):
             raise ValueError(f"config: backbone.{k} must be a non-empty list of integers in "
                              f"[1, {hi}], got {v!r}")
+    need(bb, "out_indices", list, "backbone.")
     if len(bb["depths"]) != len(bb["num_heads"]):
         raise ValueError("config: backbone.depths and backbone.num_heads differ in length")
     for i, h in enumerate(bb["num_heads"]):
