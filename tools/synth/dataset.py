@@ -38,31 +38,44 @@ def _dump(path, obj):
 
 
 class Progress:
-    """A one-line progress bar with images per second on stderr."""
+    """Progress with images per second on stderr: a bar redrawn in place on a terminal; one
+    line per tenth of the work otherwise, so a log file stays readable (as the engine's
+    engine/progress.cpp does)."""
 
     def __init__(self, total, stream=sys.stderr, cpu=True):
         self.total, self.stream = total, stream
         self.t0 = time.monotonic()
         self.c0 = time.process_time() if cpu else None
         self.last = -1.0
+        self.tty = hasattr(stream, "isatty") and stream.isatty()
+        self.last_tenth = 0
 
     def update(self, done, force=False):
         now = time.monotonic()
-        if not force and now - self.last < 0.2 and done < self.total:
-            return
+        if self.tty:
+            if not force and now - self.last < 0.2 and done < self.total:
+                return
+        else:
+            tenth = 10 * done // max(self.total, 1)
+            if not force and tenth == self.last_tenth and done < self.total:
+                return
+            self.last_tenth = tenth
         self.last = now
         el = max(now - self.t0, 1e-9)
         rate = done / el
         width = 30
         fill = int(width * done / max(self.total, 1))
         eta = (self.total - done) / rate if rate > 0 else 0.0
-        self.stream.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {done}/{self.total} "
-                          f"{rate:6.1f} img/s  eta {eta:5.0f}s")
+        start, end = ("\r", "") if self.tty else ("", "\n")
+        if self.tty or done < self.total:
+            self.stream.write(f"{start}[{'#' * fill}{'.' * (width - fill)}] {done}/{self.total} "
+                              f"{rate:6.1f} img/s  eta {eta:5.0f}s{end}")
         if done >= self.total:
             cpu = ""
             if self.c0 is not None:  # this process's own CPU time: the rate on one free core
                 cpu = f", {done / max(time.process_time() - self.c0, 1e-9):.1f} img/s of CPU time"
-            self.stream.write(f"\n{done} images in {el:.2f}s ({rate:.1f} img/s{cpu})\n")
+            lead = "\n" if self.tty else ""  # ends the bar's line on a terminal
+            self.stream.write(f"{lead}{done} images in {el:.2f}s ({rate:.1f} img/s{cpu})\n")
         self.stream.flush()
         return rate
 

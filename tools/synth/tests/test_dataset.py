@@ -1,5 +1,6 @@
 """The written dataset and the command line: layout, projection, determinism, errors."""
 import hashlib
+import io
 import json
 import os
 
@@ -88,7 +89,7 @@ def test_size_square_hands_progress_and_preview(tmp_path):
     r = run_generate("--out", out, "--seed", 1, "--count", 5, "--size", 300, "--square",
                      "--hands", "1-2", "--preview", prev)
     assert r.returncode == 0, r.stderr
-    assert "img/s" in r.stderr and "5/5" in r.stderr
+    assert "img/s" in r.stderr and "5 images in" in r.stderr
     meta = _load(out, "meta.json")
     assert all(s == [300, 300] for s in meta["image_sizes"])
     hands = _load(out, "hands.json")
@@ -146,3 +147,30 @@ def test_rerun_into_the_same_directory_replaces_the_dataset(tmp_path):
     assert run_generate("--out", out, "--seed", 2, "--count", 3, "--size", 224, "--quiet").returncode == 0
     assert sorted(os.listdir(out / "rgb")) == [f"{i:08d}.jpg" for i in range(3)]
     assert len(_load(out, "K.json")) == 3
+
+
+def test_progress_writes_lines_to_a_log_and_redraws_on_a_terminal():
+    from synth.dataset import Progress
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    log = io.StringIO()
+    bar = Progress(1000, stream=log)
+    for done in range(1, 1001):
+        bar.update(done)
+    text = log.getvalue()
+    assert "\r" not in text
+    lines = text.splitlines()
+    assert len(lines) == 10 and lines[0].startswith("[###") and "100/1000" in lines[0]
+    assert lines[-2].startswith("[") and "900/1000" in lines[-2]
+    assert lines[-1].startswith("1000 images in")
+
+    term = Terminal()
+    bar = Progress(3, stream=term)
+    for done in range(1, 4):
+        bar.update(done, force=True)
+    text = term.getvalue()
+    assert text.count("\r") == 3 and text.endswith("img/s of CPU time)\n")
+    assert text.splitlines()[-1].startswith("3 images in")
