@@ -2,6 +2,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdio>
+#include <utility>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -118,6 +120,25 @@ void check_intrinsics(const Intrinsics<double>& K, int width, int height, const 
   if (!std::isfinite(K.fx) || !std::isfinite(K.fy) || !std::isfinite(K.cx) || !std::isfinite(K.cy))
     bad("intrinsics must be finite numbers");
   if (K.fx <= 0 || K.fy <= 0) bad("focal lengths fx, fy must be positive");
+  // The view across the long edge, 2·atan(long / 2f), from 169° (f = 0.05 long edges) down to
+  // 0.57° (f = 100 long edges): outside that the numbers are in other units or another
+  // image's pixels, and the solve would place the hands absurdly far or near.
+  const double long_edge = std::max(width, height);
+  for (const auto& [name, f] : {std::pair{"fx", K.fx}, std::pair{"fy", K.fy}})
+    if (f < kMinFocalPerLongEdge * long_edge || f > kMaxFocalPerLongEdge * long_edge) {
+      char msg[256];
+      std::snprintf(msg, sizeof msg,
+                    "focal length %s = %g px is absurd for a %dx%d image: it must lie between %g and %g "
+                    "times the long edge (a field of view of 169 to 0.57 degrees)",
+                    name, f, width, height, kMinFocalPerLongEdge, kMaxFocalPerLongEdge);
+      bad(msg);
+    }
+  if (K.fx > kMaxPixelAspect * K.fy || K.fy > kMaxPixelAspect * K.fx) {
+    char msg[160];
+    std::snprintf(msg, sizeof msg, "pixel aspect fx/fy = %g is absurd (it must lie between 1/%g and %g)",
+                  K.fx / K.fy, kMaxPixelAspect, kMaxPixelAspect);
+    bad(msg);
+  }
   if (K.cx < -width || K.cx > 2.0 * width || K.cy < -height || K.cy > 2.0 * height)
     bad("principal point (" + std::to_string(K.cx) + ", " + std::to_string(K.cy) + ") lies far outside the " +
         std::to_string(width) + "x" + std::to_string(height) + " image");

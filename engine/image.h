@@ -34,9 +34,13 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
 RgbImage load_image(const std::string& path, DecodeNotes* notes = nullptr);
 
 
-// Refuses non-finite or non-positive focal lengths and a principal point that
-// is not finite or lies absurdly far outside the image (more than one image size
-// beyond its border), naming `label`.
+// Refuses non-finite or non-positive focal lengths, a focal length outside
+// [kMinFocalPerLongEdge, kMaxFocalPerLongEdge] long edges, a pixel aspect fx/fy
+// beyond kMaxPixelAspect either way, and a principal point that lies absurdly far
+// outside the image (more than one image size beyond its border), naming `label`.
+constexpr double kMinFocalPerLongEdge = 0.05;
+constexpr double kMaxFocalPerLongEdge = 100.0;
+constexpr double kMaxPixelAspect = 4.0;
 void check_intrinsics(const Intrinsics<double>& K, int width, int height, const std::string& label);
 
 // The network input: CHW float32, ImageNet-normalized, resized so that the long

@@ -110,6 +110,24 @@ TEST(Image, IntrinsicsFollowThePixelCentreConvention) {
   EXPECT_THROW(scalehp::check_intrinsics({500, -1, 320, 240}, 640, 480, "K"), InputError);
   EXPECT_THROW(scalehp::check_intrinsics({500, 480, std::nan(""), 240}, 640, 480, "K"), InputError);
   EXPECT_THROW(scalehp::check_intrinsics({500, 480, 1e6, 240}, 640, 480, "K"), InputError);
+  // Focal lengths within [0.05, 100] long edges, pixel aspect within [1/4, 4].
+  scalehp::check_intrinsics({32, 32, 320, 240}, 640, 480, "K");
+  scalehp::check_intrinsics({64000, 64000, 320, 240}, 640, 480, "K");
+  scalehp::check_intrinsics({400, 100, 320, 240}, 640, 480, "K");
+  for (const scalehp::Intrinsics<double> bad :
+       {scalehp::Intrinsics<double>{31.9, 500, 320, 240}, scalehp::Intrinsics<double>{500, 31.9, 320, 240},
+        scalehp::Intrinsics<double>{64001, 64000, 320, 240}, scalehp::Intrinsics<double>{1e30, 1e30, 320, 240},
+        scalehp::Intrinsics<double>{401, 100, 320, 240}, scalehp::Intrinsics<double>{100, 401, 320, 240}}) {
+    try {
+      scalehp::check_intrinsics(bad, 640, 480, "K");
+      ADD_FAILURE() << "accepted fx " << bad.fx << ", fy " << bad.fy;
+    } catch (const InputError& e) {
+      const std::string what = e.what();
+      EXPECT_EQ(what.rfind("K: ", 0), 0u) << what;
+      EXPECT_TRUE(what.find("focal length") != std::string::npos || what.find("pixel aspect") != std::string::npos)
+          << what;
+    }
+  }
 }
 
 }  // namespace

@@ -25,6 +25,9 @@ def load_rgb(path):
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+MIN_FOCAL_PER_LONG_EDGE, MAX_FOCAL_PER_LONG_EDGE, MAX_PIXEL_ASPECT = 0.05, 100.0, 4.0
+
+
 def check_intrinsics(K, width, height):
     """The engine's test of usable intrinsics for a width x height image (ValueError if not)."""
     fx, fy, cx, cy = float(K[0][0]), float(K[1][1]), float(K[0][2]), float(K[1][2])
@@ -32,6 +35,15 @@ def check_intrinsics(K, width, height):
         raise ValueError("intrinsics must be finite numbers")
     if fx <= 0 or fy <= 0:
         raise ValueError("focal lengths fx, fy must be positive")
+    long_edge = max(width, height)  # the engine's bounds, engine/image.h
+    for name, f in (("fx", fx), ("fy", fy)):
+        if not MIN_FOCAL_PER_LONG_EDGE * long_edge <= f <= MAX_FOCAL_PER_LONG_EDGE * long_edge:
+            raise ValueError(f"focal length {name} = {f:g} px is absurd for a {width}x{height} image: it "
+                             f"must lie between {MIN_FOCAL_PER_LONG_EDGE:g} and {MAX_FOCAL_PER_LONG_EDGE:g} "
+                             "times the long edge (a field of view of 169 to 0.57 degrees)")
+    if fx > MAX_PIXEL_ASPECT * fy or fy > MAX_PIXEL_ASPECT * fx:
+        raise ValueError(f"pixel aspect fx/fy = {fx / fy:g} is absurd (it must lie between "
+                         f"1/{MAX_PIXEL_ASPECT:g} and {MAX_PIXEL_ASPECT:g})")
     if not (-width <= cx <= 2.0 * width and -height <= cy <= 2.0 * height):
         raise ValueError(f"principal point ({cx:g}, {cy:g}) lies far outside the {width}x{height} image")
 
