@@ -79,8 +79,15 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
   EXPECT_DOUBLE_EQ(m["det_recall"].get<double>(), double(hands.size() - 1) / double(hands.size()));
   const double large = double(present.count("large"));
   EXPECT_DOUBLE_EQ(m["det_recall_large"].get<double>(), large / (large + 1));
+  // Without --model, eval takes $SCALEHP_MODEL (else the bundled model), as infer does.
+  const CliRun env = run("eval --data '" + data.string() + "' --backend cpu --json", "SCALEHP_MODEL='" + kModel + "'");
+  ASSERT_EQ(env.rc, 0) << env.err;
+  EXPECT_EQ(nlohmann::json::parse(env.out), m);
   // Bad datasets are input errors.
   EXPECT_EQ(run("eval --model '" + kModel + "' --data '" + (dir_ / "nothing").string() + "'").rc, 2);
+  const CliRun no_data = run("eval --model '" + kModel + "'");
+  EXPECT_EQ(no_data.rc, 2);
+  EXPECT_NE(no_data.err.find("needs --data DIR"), std::string::npos) << no_data.err;
 }
 
 // --oracle-boxes and --gt-parts on a ground truth that is the engine's own

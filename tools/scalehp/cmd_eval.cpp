@@ -23,7 +23,7 @@ namespace {
 const char kEvalHelp[] =
     "usage: scalehp eval --gt-xyz GT.json --pred-xyz PRED.json [--gt-K K.json]\n"
     "                    [--gt-boxes B.json --pred-boxes P.json] [--json]\n"
-    "       scalehp eval --model FILE --data DIR [--limit N] [--box-threshold T]\n"
+    "       scalehp eval [--model FILE] --data DIR [--limit N] [--box-threshold T]\n"
     "                    [--oracle-boxes] [--gt-parts 2d,3d,scale]\n"
     "                    [--backend vulkan|cpu|auto] [--device D] [--json]\n\n"
     "The second form runs the model over a dataset in the FreiHAND / synthetic layout (DIR/K.json,\n"
@@ -34,7 +34,8 @@ const char kEvalHelp[] =
     "--oracle-boxes decodes every ground-truth hand from the query whose box overlaps its box\n"
     "most (isolates the hand decoder; det_recall is then 1 by construction); --gt-parts replaces\n"
     "the named parts of every matched hand (2D joints, unit-scale 3D joints, scale) by the\n"
-    "ground truth's before the solve, to show which stream limits CS-MPJPE.\n\n"
+    "ground truth's before the solve, to show which stream limits CS-MPJPE. Without --model it\n"
+    "evaluates $SCALEHP_MODEL, else the bundled model.\n\n"
     "FreiHAND-protocol metrics (CS-, R-, PA-MPJPE, root errors, AUC over 0-50 mm, scale L1 of\n"
     "the IMR bone length; with --gt-K the 2D error in pixels; with boxes the detection recall\n"
     "at IoU 0.5). GT.json and PRED.json are lists of 21x3 joints in metres, one per sample;\n"
@@ -128,7 +129,7 @@ int run_model_eval(const std::vector<std::string>& args) {
     else if (a == "--gt-parts") parse_gt_parts(value(), o);
     else throw InputError("unknown argument '" + a + "' (see scalehp eval --help)");
   }
-  if (o.model.empty() || o.data.empty()) throw InputError("needs --model FILE and --data DIR");
+  if (o.data.empty()) throw InputError("needs --data DIR (and --model FILE, else the bundled model)");
   o.quiet = json;
   MetricAccumulator acc;
   const nlohmann::json j = eval_model(o, acc);
