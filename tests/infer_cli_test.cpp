@@ -4,6 +4,7 @@
 #include <gtest/gtest.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <functional>
@@ -130,6 +131,16 @@ TEST_F(InferCli, VideoFilesGiveOneResultPerFrame) {
   EXPECT_NE(j["images"][2]["image"].get<std::string>().find("clip.avi#2"), std::string::npos);
   EXPECT_TRUE(fs::exists(path("frames/clip_000002_overlay.png")));
   for (const auto& im : j["images"]) EXPECT_EQ(im["hands"].size(), 3u);
+}
+
+// A corrupt video is one line of ours on stderr, not FFmpeg's and GStreamer's messages.
+TEST_F(InferCli, CorruptVideoIsOneLineOfError) {
+  std::mt19937 rng(5);
+  std::vector<uint8_t> noise(5000);
+  for (auto& v : noise) v = uint8_t(rng());
+  const CliRun r = infer(write("noise.mp4", noise));
+  expect_refused(r, "noise.mp4: cannot open the video");
+  EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 1) << r.err;
 }
 
 TEST_F(InferCli, MissingEmptyCorruptAndTruncatedImagesAreRefused) {

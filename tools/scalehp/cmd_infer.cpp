@@ -1,6 +1,7 @@
 // `scalehp infer`: SPEC §1 on images, directories of images and video files.
 #include <algorithm>
 #include <cstdio>
+#include <cstdlib>
 #include <filesystem>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
@@ -47,6 +48,14 @@ struct Item {
   int frame = -1;    // video frame index
 };
 
+// Opens a video through FFmpeg only, with FFmpeg's own log off unless the user set
+// OPENCV_FFMPEG_LOGLEVEL: a file that does not open is then one line of ours, not
+// FFmpeg's messages plus GStreamer's warnings from OpenCV trying its other back ends.
+bool open_video(cv::VideoCapture& cap, const std::string& path) {
+  setenv("OPENCV_FFMPEG_LOGLEVEL", "-8", 0);  // AV_LOG_QUIET
+  return cap.open(path, cv::CAP_FFMPEG) && cap.isOpened();
+}
+
 std::vector<Item> expand(const std::vector<std::string>& inputs) {
   std::vector<Item> items;
   for (const std::string& in : inputs) {
@@ -59,8 +68,8 @@ std::vector<Item> expand(const std::vector<std::string>& inputs) {
       if (files.empty()) throw InputError(in + ": directory holds no images");
       for (auto& f : files) items.push_back({f, -1});
     } else if (is_video(in)) {
-      cv::VideoCapture cap(in);
-      if (!cap.isOpened()) throw InputError(in + ": cannot open the video");
+      cv::VideoCapture cap;
+      if (!open_video(cap, in)) throw InputError(in + ": cannot open the video");
       const long n = long(cap.get(cv::CAP_PROP_FRAME_COUNT));
       for (long f = 0; f < std::max(n, 0L); ++f) items.push_back({in, int(f)});
       if (n <= 0) throw InputError(in + ": the video has no frames");
@@ -86,10 +95,9 @@ class VideoReader {
  public:
   RgbImage frame(const Item& it) {
     if (it.path != path_ || it.frame != next_) {
-      cap_.open(it.path);
       path_ = it.path;
       next_ = 0;
-      if (!cap_.isOpened()) throw InputError(it.path + ": cannot open the video");
+      if (!open_video(cap_, it.path)) throw InputError(it.path + ": cannot open the video");
     }
     cv::Mat bgr;
     while (next_ <= it.frame) {
