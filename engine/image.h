@@ -34,13 +34,15 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
 RgbImage load_image(const std::string& path, DecodeNotes* notes = nullptr);
 
 
-// Refuses non-finite or non-positive focal lengths, a focal length outside
-// [kMinFocalPerLongEdge, kMaxFocalPerLongEdge] long edges, a pixel aspect fx/fy
-// beyond kMaxPixelAspect either way, and a principal point that lies absurdly far
-// outside the image (more than one image size beyond its border), naming `label`.
+// Focal lengths a run accepts, in long edges of its image (a view of 169° to 0.57°
+// across it), and the largest pixel aspect fx/fy either way.
 constexpr double kMinFocalPerLongEdge = 0.05;
 constexpr double kMaxFocalPerLongEdge = 100.0;
 constexpr double kMaxPixelAspect = 4.0;
+
+// Refuses non-finite or non-positive focal lengths, focal lengths or a pixel
+// aspect outside the bounds above, and a principal point that lies absurdly far
+// outside the image (more than one image size beyond its border), naming `label`.
 void check_intrinsics(const Intrinsics<double>& K, int width, int height, const std::string& label);
 
 // The network input: CHW float32, ImageNet-normalized, resized so that the long
