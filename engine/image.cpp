@@ -124,13 +124,15 @@ void check_intrinsics(const Intrinsics<double>& K, int width, int height, const 
   // 0.57° (f = 100 long edges): outside that the numbers are in other units or another
   // image's pixels, and the solve would place the hands absurdly far or near.
   const double long_edge = std::max(width, height);
+  auto view_deg = [](double focal_per_long_edge) { return 2 * std::atan(0.5 / focal_per_long_edge) * 180 / M_PI; };
   for (const auto& [name, f] : {std::pair{"fx", K.fx}, std::pair{"fy", K.fy}})
     if (f < kMinFocalPerLongEdge * long_edge || f > kMaxFocalPerLongEdge * long_edge) {
       char msg[256];
       std::snprintf(msg, sizeof msg,
                     "focal length %s = %g px is absurd for a %dx%d image: it must lie between %g and %g "
-                    "times the long edge (a field of view of 169 to 0.57 degrees)",
-                    name, f, width, height, kMinFocalPerLongEdge, kMaxFocalPerLongEdge);
+                    "times the long edge (a field of view of %.0f to %.2f degrees)",
+                    name, f, width, height, kMinFocalPerLongEdge, kMaxFocalPerLongEdge,
+                    view_deg(kMinFocalPerLongEdge), view_deg(kMaxFocalPerLongEdge));
       bad(msg);
     }
   if (K.fx > kMaxPixelAspect * K.fy || K.fy > kMaxPixelAspect * K.fx) {

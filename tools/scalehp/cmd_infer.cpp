@@ -53,7 +53,7 @@ struct Item {
 // FFmpeg's messages plus GStreamer's warnings from OpenCV trying its other back ends.
 bool open_video(cv::VideoCapture& cap, const std::string& path) {
   setenv("OPENCV_FFMPEG_LOGLEVEL", "-8", 0);  // AV_LOG_QUIET
-  return cap.open(path, cv::CAP_FFMPEG) && cap.isOpened();
+  return cap.open(path, cv::CAP_FFMPEG);
 }
 
 std::vector<Item> expand(const std::vector<std::string>& inputs) {

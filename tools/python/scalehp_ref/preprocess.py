@@ -1,4 +1,6 @@
 """Preprocessing of SPEC section 2."""
+import math
+
 import cv2
 import numpy as np
 import torch
@@ -36,11 +38,16 @@ def check_intrinsics(K, width, height):
     if fx <= 0 or fy <= 0:
         raise ValueError("focal lengths fx, fy must be positive")
     long_edge = max(width, height)  # the engine's bounds, engine/image.h
+
+    def view_deg(focal_per_long_edge):
+        return math.degrees(2 * math.atan(0.5 / focal_per_long_edge))
+
     for name, f in (("fx", fx), ("fy", fy)):
         if not MIN_FOCAL_PER_LONG_EDGE * long_edge <= f <= MAX_FOCAL_PER_LONG_EDGE * long_edge:
             raise ValueError(f"focal length {name} = {f:g} px is absurd for a {width}x{height} image: it "
                              f"must lie between {MIN_FOCAL_PER_LONG_EDGE:g} and {MAX_FOCAL_PER_LONG_EDGE:g} "
-                             "times the long edge (a field of view of 169 to 0.57 degrees)")
+                             f"times the long edge (a field of view of {view_deg(MIN_FOCAL_PER_LONG_EDGE):.0f} "
+                             f"to {view_deg(MAX_FOCAL_PER_LONG_EDGE):.2f} degrees)")
     if fx > MAX_PIXEL_ASPECT * fy or fy > MAX_PIXEL_ASPECT * fx:
         raise ValueError(f"pixel aspect fx/fy = {fx / fy:g} is absurd (it must lie between "
                          f"1/{MAX_PIXEL_ASPECT:g} and {MAX_PIXEL_ASPECT:g})")
