@@ -257,6 +257,12 @@ def main(argv=None):
     t.add_argument("--heatmap", type=float, default=0.0,
                    help="weight of an auxiliary per-joint heatmap loss on the stride-8 memory in "
                         "the detector stage (a training-only head, not exported; 0: off)")
+    t.add_argument("--flip", type=float, default=0.0,
+                   help="detector stage: probability of mirroring a training image (the hand, its "
+                        "3D joints and K with it; 0: off)")
+    t.add_argument("--zoom", default=None, metavar="LO,HI",
+                   help="detector stage: zoom every training image by a factor drawn log-uniformly "
+                        "from [LO, HI] (above 1 a crop, below 1 a mean-colour border; K follows)")
     t.add_argument("--init-detector", default=None, help="checkpoint or model file whose detector (and configuration) to reuse")
     t.add_argument("--init-stage", type=int, choices=(1, 2), default=None,
                    help="the stage to start from. With --init-detector (default 2): 1 trains the "

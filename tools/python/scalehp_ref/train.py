@@ -55,8 +55,110 @@ class Prepared:
         return x.permute(0, 3, 1, 2).contiguous()
 
     def gt_boxes(self, idx):
-        return [torch.tensor(np.array([t["box"] for t in self.items[i]["targets"]]).reshape(-1, 4),
-                             dtype=torch.float32) for i in idx]
+        return boxes_of([self.items[i] for i in idx])
+
+    def batch(self, idx, aug=None, rng=None):
+        """Network input [B,3,H,W] and, per image, what the losses need of it ({"K", "size",
+        "targets"}), augmented by `aug` (an Augment) when it is given and does something."""
+        x = self.images(idx)
+        items = [{"K": self.items[i]["K"], "size": self.items[i]["size"],
+                  "targets": self.items[i]["targets"]} for i in idx]
+        if aug is not None and aug.active():
+            x, items = aug.apply(x, items, rng)
+        return x, items
+
+
+def boxes_of(items):
+    """The ground-truth boxes (normalized cx, cy, w, h) of each image's targets."""
+    return [torch.tensor(np.array([t["box"] for t in it["targets"]]).reshape(-1, 4),
+                         dtype=torch.float32) for it in items]
+
+
+class Augment:
+    """Training-time geometry of a batch: a horizontal flip with probability `flip`, and a zoom
+    by a factor drawn log-uniformly from `zoom` = (lo, hi) about a uniform offset (in: a crop of
+    the image; out: the image inside a mean-colour border), the same factor for both axes. In
+    normalized image coordinates (0..1 across the pixels' edges) each axis maps as n' = a n + c.
+    The image, boxes, 2D joints, 3D joints and intrinsics change together (a flip mirrors the
+    hand, X -> -X, and the principal point), so projecting the new 3D joints through the new K
+    gives the new 2D joints exactly and the hand loss's solve stays consistent."""
+
+    def __init__(self, flip=0.0, zoom=(1.0, 1.0)):
+        lo, hi = zoom
+        if not (0.0 <= flip <= 1.0):
+            raise ValueError(f"flip probability must be in [0, 1], got {flip}")
+        if not (0.1 <= lo <= hi <= 10.0):
+            raise ValueError(f"zoom range must satisfy 0.1 <= lo <= hi <= 10, got {lo}, {hi}")
+        self.flip, self.zoom = flip, (lo, hi)
+
+    def active(self):
+        return self.flip > 0 or self.zoom != (1.0, 1.0)
+
+    def sample(self, rng, item=None):
+        """(ax, cx, ay, cy): one image's map. A zoom in keeps one of the image's hands, drawn at
+        random, wholly in view where it fits (the offset is drawn from the range that does)."""
+        lo, hi = self.zoom
+        z = math.exp(rng.uniform(math.log(lo), math.log(hi)))
+        rx, ry = [min(0.0, 1 - z), max(0.0, 1 - z)], [min(0.0, 1 - z), max(0.0, 1 - z)]
+        if z > 1 and item is not None and item["targets"]:
+            b = item["targets"][rng.randrange(len(item["targets"]))]["box"]
+            for r, (ctr, ext) in ((rx, (b[0], b[2])), (ry, (b[1], b[3]))):
+                keep = [max(r[0], -z * (ctr - ext / 2)), min(r[1], 1 - z * (ctr + ext / 2))]
+                if keep[0] <= keep[1]:
+                    r[:] = keep
+        cx, cy = rng.uniform(*rx), rng.uniform(*ry)
+        ax = z
+        if rng.random() < self.flip:
+            ax, cx = -z, 1 - cx  # n' = 1 - (z n + c)
+        return ax, cx, z, cy
+
+    def apply(self, x, items, rng):
+        maps = [self.sample(rng, it) for it in items]
+        theta = torch.tensor([[[1 / ax, 0.0, (1 - 2 * cx) / ax - 1], [0.0, 1 / ay, (1 - 2 * cy) / ay - 1]]
+                              for ax, cx, ay, cy in maps], dtype=x.dtype)
+        grid = torch.nn.functional.affine_grid(theta, list(x.shape), align_corners=False)
+        # zero padding is the mean colour: x is already normalized
+        x = torch.nn.functional.grid_sample(x, grid, mode="bilinear", padding_mode="zeros",
+                                            align_corners=False)
+        return x, [transform_item(it, *m) for it, m in zip(items, maps)]
+
+
+def transform_item(item, ax, cx, ay, cy, keep_frac=0.5, pose_frac=0.9):
+    """One image's K and targets under the map n' = a n + c per axis (a < 0 on x: a mirror).
+    A hand keeps its detection target while at least keep_frac of its box stays in the image
+    (the box is clipped), and its hand-loss target ("pose") while pose_frac does and no joint
+    in view leaves it."""
+    w, h = item["size"]
+    K = np.array(item["K"], dtype=np.float64)
+    sx = 1.0 if ax > 0 else -1.0
+    K2 = K.copy()
+    # u' + 0.5 = w (a (u + 0.5) / w + c), with X' = sx X
+    K2[0, 0] = abs(ax) * K[0, 0]
+    K2[0, 1] = ax * K[0, 1] * sx
+    K2[0, 2] = ax * (K[0, 2] + 0.5) + cx * w - 0.5
+    K2[1, 1] = ay * K[1, 1]
+    K2[1, 2] = ay * (K[1, 2] + 0.5) + cy * h - 0.5
+    a, c = np.array([ax, ay]), np.array([cx, cy])
+    out = []
+    for t in item["targets"]:
+        b = t["box"]
+        lo = np.array([b[0] - b[2] / 2, b[1] - b[3] / 2]) * a + c
+        hi = np.array([b[0] + b[2] / 2, b[1] + b[3] / 2]) * a + c
+        lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)
+        clo, chi = np.clip(lo, 0, 1), np.clip(hi, 0, 1)
+        size = chi - clo
+        if size.min() < 1e-3:
+            continue
+        frac = size.prod() / max(1e-12, (hi - lo).prod())
+        if frac < keep_frac:
+            continue
+        uv = t["uv_n"] * a + c
+        inside = lambda q: ((q >= 0) & (q <= 1)).all(-1)
+        lost = (inside(t["uv_n"]) & ~inside(uv)).any()  # a joint the map moved out of view
+        out.append({"box": np.concatenate([(clo + chi) / 2, size]), "uv_n": uv,
+                    "xyz": t["xyz"] * np.array([sx, 1.0, 1.0]),
+                    "pose": bool(t.get("pose", True) and frac >= pose_frac and not lost)})
+    return {"K": K2, "size": item["size"], "targets": out}
 
 
 def cosine_lr(base, step, progress, warmup=50, floor=0.05):
@@ -112,14 +214,17 @@ def loss_3d_from(cfg):
     return min(2, cfg["hand"]["layers"] - 1)
 
 
-def joint_hand_loss(model, out, data, idx, matches):
+def joint_hand_loss(model, out, items, matches):
     """Hand loss of the queries the last decoder layer matched to ground-truth hands, with the
-    hand decoder on the live detector outputs (gradients reach the detector). None when the
-    batch has no matched hand."""
+    hand decoder on the live detector outputs (gradients reach the detector). `items` are the
+    batch's images as Prepared.batch gives them; hands an augmentation has cut ("pose" false)
+    are left out. None when the batch has no such matched hand."""
     rows, qs, hands = [], [], []
     for b, (qi, gi) in enumerate(matches):
-        item = data.items[idx[b]]
+        item = items[b]
         for q, g in zip(qi.tolist(), gi.tolist()):
+            if not item["targets"][g].get("pose", True):
+                continue
             rows.append(b)
             qs.append(q)
             hands.append(hand_record(item, item["targets"][g]))
@@ -143,19 +248,21 @@ def attach_heatmap_head(model):
     return model.aux_heatmap
 
 
-def heatmap_term(model, out, data, idx):
+def heatmap_term(model, out, items):
     h, w = out["shapes"][0]
     logits = model.aux_heatmap(out["memory"][:, :h * w])
     nj = model.cfg["hand"]["num_joints"]
-    uv = [torch.tensor(np.array([t["uv_n"] for t in data.items[i]["targets"]]).reshape(-1, nj, 2))
-          for i in idx]
+    uv = [torch.tensor(np.array([t["uv_n"] for t in it["targets"]]).reshape(-1, nj, 2))
+          for it in items]
     return joint_heatmap_loss(logits, (h, w), uv)
 
 
 def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, log_every=10,
-                   ckpt_every=50, rng=None, minutes=None, elapsed=0.0, joint=0.0, heatmap=0.0):
+                   ckpt_every=50, rng=None, minutes=None, elapsed=0.0, joint=0.0, heatmap=0.0,
+                   aug=None):
     """Stage 'det'. With joint > 0 the hand decoder trains with it on the matched queries, its
-    loss weighted by `joint`, so the backbone and encoder also learn what the joints need."""
+    loss weighted by `joint`, so the backbone and encoder also learn what the joints need.
+    `aug` (an Augment) changes every batch's geometry."""
     det = model.detector
     det.train()
     params = list(det.parameters())
@@ -167,6 +274,8 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     if opt_state:
         opt.load_state_dict(opt_state)
+    if aug is not None and aug.active():
+        log(f"augmentation: flip {aug.flip:g}, zoom {aug.zoom[0]:g}-{aug.zoom[1]:g}")
     t0, seen, hist = time.time(), 0, []
     budget = Budget(steps, minutes, elapsed)
     budget.progress0 = budget.progress(start)
@@ -175,16 +284,17 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
         for g in opt.param_groups:
             g["lr"] = cosine_lr(lr, step, budget.progress(step))
         idx = data.batch_indices(bs, rng)
-        out = det(data.images(idx))
+        x, items = data.batch(idx, aug, rng)
+        out = det(x)
         matches = [] if joint > 0 else None
-        loss, terms = detection_loss(out, data.gt_boxes(idx), matches)
+        loss, terms = detection_loss(out, boxes_of(items), matches)
         if joint > 0:
-            hl, hterms = joint_hand_loss(model, out, data, idx, matches)
+            hl, hterms = joint_hand_loss(model, out, items, matches)
             if hl is not None:
                 loss = loss + joint * hl
                 terms.update(hterms)
         if heatmap > 0:
-            hm = heatmap_term(model, out, data, idx)
+            hm = heatmap_term(model, out, items)
             loss = loss + heatmap * hm
             terms["heatmap"] = float(hm)
         opt.zero_grad()
@@ -326,6 +436,21 @@ def config_from_args(cfg, args):
     return validate_config(cfg)
 
 
+def augment_from_args(args):
+    """The detector stage's Augment from --flip and --zoom LO,HI (None when both are off)."""
+    flip = getattr(args, "flip", 0.0) or 0.0
+    zoom = getattr(args, "zoom", None) or "1,1"
+    try:
+        lo, hi = (float(v) for v in zoom.split(","))
+    except ValueError:
+        raise SystemExit(f"error: --zoom: expected LO,HI (e.g. 1,2), got {zoom!r}") from None
+    try:
+        aug = Augment(flip, (lo, hi))
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    return aug if aug.active() else None
+
+
 def load_source(path):
     """The model a run starts from (--init-from, --init-detector): a training checkpoint or a
     model file (SPEC 8), as {"cfg", "model"} with the training module's parameter names. A model
@@ -356,6 +481,7 @@ def run(args):
     from .model import ScaleHP
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
+    aug = augment_from_args(args)  # before the data load, so a bad value fails at once
     rng = random.Random(args.seed)
     ckpt = os.path.join(args.out, "last.pt")
     state = torch.load(ckpt) if os.path.exists(ckpt) else None
@@ -409,7 +535,7 @@ def run(args):
     if not det_done:
         train_detector(model, data, args.det_steps, args.batch, args.lr, ckpt, step, opt_state,
                        rng=rng, minutes=args.det_minutes, elapsed=elapsed, joint=args.joint,
-                       heatmap=args.heatmap)
+                       heatmap=args.heatmap, aug=aug)
     if stage == "det":
         stage, step, opt_state, elapsed = "hand", 0, None, 0.0
         if ckpt:

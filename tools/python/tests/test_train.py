@@ -82,7 +82,7 @@ def test_joint_stage_trains_the_hand_decoder_through_the_detector(tmp_path):
     matches = []
     detection_loss(out, data.gt_boxes(idx), matches)
     assert len(matches) == len(idx)
-    hl, terms = T.joint_hand_loss(model, out, data, idx, matches)
+    hl, terms = T.joint_hand_loss(model, out, data.batch(idx)[1], matches)
     assert hl is not None and "j3d_l1" in terms
     hl.backward()
     g = [p.grad for p in model.detector.backbone.parameters() if p.grad is not None]
@@ -94,7 +94,7 @@ def test_joint_stage_trains_the_hand_decoder_through_the_detector(tmp_path):
             o = model.detector(data.images(idx))
             m = []
             d = float(detection_loss(o, data.gt_boxes(idx), m)[0])
-            return d, float(T.joint_hand_loss(model, o, data, idx, m)[0])
+            return d, float(T.joint_hand_loss(model, o, data.batch(idx)[1], m)[0])
     before = losses()
     before_w = model.hand_decoder.head_3d.layers[-1].weight.clone()
     T.train_detector(model, data, 40, 4, 1e-3, None, log_every=1000, rng=random.Random(0),
@@ -123,11 +123,11 @@ def test_heatmap_head_trains_and_stays_out_of_the_model_file(tmp_path):
     T.attach_heatmap_head(model)
     idx = list(range(4))
     with torch.no_grad():
-        before = float(T.heatmap_term(model, model.detector(data.images(idx)), data, idx))
+        before = float(T.heatmap_term(model, model.detector(data.images(idx)), data.batch(idx)[1]))
     T.train_detector(model, data, 30, 4, 1e-3, None, log_every=1000, rng=random.Random(0),
                      heatmap=1.0)
     with torch.no_grad():
-        after = float(T.heatmap_term(model, model.detector(data.images(idx)), data, idx))
+        after = float(T.heatmap_term(model, model.detector(data.images(idx)), data.batch(idx)[1]))
     assert after < before, (before, after)
     assert "aux_heatmap.layers.0.weight" in model.state_dict()
     assert not any(k.startswith("aux_") for k in model.state_dict_for_export())
@@ -156,3 +156,89 @@ def test_a_stage_of_zero_steps_is_already_done():
     assert T.Budget(0, None).progress(0) >= 1.0
     assert T.Budget(0, 30.0).progress(0) >= 1.0
     assert T.Budget(10, None).progress(5) == 0.5
+
+
+def _project_uv_n(item, t):
+    from scalehp_ref.data import project_np
+    return (project_np(item["K"], t["xyz"]) + 0.5) / np.array(item["size"], dtype=np.float64)
+
+
+def test_augment_keeps_projection_boxes_and_image_together(tmp_path):
+    _, _, data = tiny_model_and_data(tmp_path, 6, 14)
+    idx = list(range(6))
+    x0, items0 = data.batch(idx)
+    for t in (t for it in items0 for t in it["targets"]):
+        assert t.get("pose", True)
+    rng = random.Random(3)
+    for aug in (T.Augment(1.0, (1.6, 1.6)), T.Augment(0.0, (0.7, 0.7)), T.Augment(0.5, (0.6, 2.0))):
+        for _ in range(4):
+            x, items = data.batch(idx, aug, rng)
+            assert x.shape == x0.shape and torch.isfinite(x).all()
+            for it, it0 in zip(items, items0):
+                z = aug.zoom[0]
+                if z > 1 and len(it0["targets"]) == 1 and (it0["targets"][0]["box"][2:] * z < 1).all():
+                    assert it["targets"][0]["pose"]  # a hand that fits is kept in view
+                for t in it["targets"]:
+                    # the new 3D joints through the new K land on the new 2D joints
+                    np.testing.assert_allclose(_project_uv_n(it, t), t["uv_n"], atol=1e-9)
+                    cx, cy, w, h = t["box"]
+                    assert 0 <= cx - w / 2 and cx + w / 2 <= 1 and 0 <= cy - h / 2 and cy + h / 2 <= 1
+                    if t["pose"]:  # an uncut hand's joints stay inside its box (margin 3 px)
+                        m = 4 / np.array(it["size"])
+                        assert (t["uv_n"] >= [cx - w / 2, cy - h / 2] - m).all()
+                        assert (t["uv_n"] <= [cx + w / 2, cy + h / 2] + m).all()
+
+    # the pixels move as the targets do: a bright spot follows its point under each map
+    img = torch.zeros(1, 3, 40, 50)
+    img[0, :, 12, 31] = 10.0  # pixel centre (31, 12) -> normalized ((31.5)/50, (12.5)/40)
+    p = np.array([31.5 / 50, 12.5 / 40])
+    item = {"K": np.eye(3), "size": (50, 40),
+            "targets": [{"box": np.array([p[0], p[1], 0.1, 0.1]), "uv_n": p[None],
+                         "xyz": np.array([[0.0, 0.0, 1.0]])}]}
+
+    class Fixed(T.Augment):
+        def __init__(self, m):
+            super().__init__(0.5, (1.0, 1.0))
+            self.m = m
+
+        def sample(self, rng, item=None):
+            return self.m
+    for m in ((-1.0, 1.0, 1.0, 0.0), (2.0, -0.5, 2.0, -0.2), (-0.8, 0.9, 0.8, 0.1)):
+        y, (it,) = Fixed(m).apply(img, [item], rng)
+        q = it["targets"][0]["uv_n"][0]
+        s = y[0, 0]
+        ys, xs = torch.meshgrid(torch.arange(40.0), torch.arange(50.0), indexing="ij")
+        c = np.array([float((s * (xs + 0.5)).sum() / s.sum()) / 50,
+                      float((s * (ys + 0.5)).sum() / s.sum()) / 40])
+        np.testing.assert_allclose(c, q, atol=0.6 / 40)
+
+
+def test_mirror_twice_is_the_identity(tmp_path):
+    _, _, data = tiny_model_and_data(tmp_path, 2, 15)
+    it = data.batch([0])[1][0]
+    once = T.transform_item(it, -1.0, 1.0, 1.0, 0.0)
+    twice = T.transform_item(once, -1.0, 1.0, 1.0, 0.0)
+    np.testing.assert_allclose(twice["K"], it["K"], atol=1e-12)
+    assert not np.allclose(once["K"], it["K"])
+    for a, b in zip(twice["targets"], it["targets"]):
+        for k in ("box", "uv_n", "xyz"):
+            np.testing.assert_allclose(a[k], b[k], atol=1e-12)
+
+
+def test_augment_rejects_bad_settings_and_trains():
+    import argparse
+    for flip, zoom in ((1.5, (1, 1)), (0.5, (2, 1)), (0.5, (0.0, 1))):
+        with pytest.raises(ValueError):
+            T.Augment(flip, zoom)
+    for zoom in ("a,b", "2", "1,2,3", "2,1"):
+        with pytest.raises(SystemExit):
+            T.augment_from_args(argparse.Namespace(flip=0.5, zoom=zoom))
+    assert T.augment_from_args(argparse.Namespace(flip=0.0, zoom=None)) is None
+    assert T.augment_from_args(argparse.Namespace(flip=0.0, zoom="0.8,1.5")).zoom == (0.8, 1.5)
+
+
+def test_detector_stage_trains_with_augmentation(tmp_path):
+    _, model, data = tiny_model_and_data(tmp_path, 8, 16)
+    hist = T.train_detector(model, data, 30, 4, 1e-3, None, log_every=1000, rng=random.Random(0),
+                            joint=1.0, aug=T.Augment(0.5, (0.7, 1.6)))
+    assert all(np.isfinite(hist)) and np.mean(hist[-5:]) < np.mean(hist[:5]), hist
