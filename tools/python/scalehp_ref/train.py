@@ -132,9 +132,9 @@ def transform_item(item, ax, cx, ay, cy, keep_frac=0.5, pose_frac=0.9):
     K = np.array(item["K"], dtype=np.float64)
     sx = 1.0 if ax > 0 else -1.0
     K2 = K.copy()
-    # u' + 0.5 = w (a (u + 0.5) / w + c), with X' = sx X
+    # u' + 0.5 = w (a (u + 0.5) / w + c), with X' = sx X (so a fx X = |a| fx X')
     K2[0, 0] = abs(ax) * K[0, 0]
-    K2[0, 1] = ax * K[0, 1] * sx
+    K2[0, 1] = ax * K[0, 1]
     K2[0, 2] = ax * (K[0, 2] + 0.5) + cx * w - 0.5
     K2[1, 1] = ay * K[1, 1]
     K2[1, 2] = ay * (K[1, 2] + 0.5) + cy * h - 0.5
