@@ -76,8 +76,9 @@ def boxes_of(items):
 
 class Augment:
     """Training-time geometry of a batch: a horizontal flip with probability `flip`, and a zoom
-    by a factor drawn log-uniformly from `zoom` = (lo, hi) about a uniform offset (in: a crop of
-    the image; out: the image inside a mean-colour border), the same factor for both axes. In
+    by a factor drawn log-uniformly from `zoom` = (lo, hi) at a random offset (in: a crop of the
+    image, see sample; out: the image inside a mean-colour border), the same factor for both
+    axes. In
     normalized image coordinates (0..1 across the pixels' edges) each axis maps as n' = a n + c.
     The image, boxes, 2D joints, 3D joints and intrinsics change together (a flip mirrors the
     hand, X -> -X, and the principal point), so projecting the new 3D joints through the new K
@@ -139,6 +140,8 @@ def transform_item(item, ax, cx, ay, cy, keep_frac=0.5, pose_frac=0.9):
     K2[1, 1] = ay * K[1, 1]
     K2[1, 2] = ay * (K[1, 2] + 0.5) + cy * h - 0.5
     a, c = np.array([ax, ay]), np.array([cx, cy])
+    mirror = np.array([sx, 1.0, 1.0])
+    inside = lambda q: ((q >= 0) & (q <= 1)).all(-1)
     out = []
     for t in item["targets"]:
         b = t["box"]
@@ -153,10 +156,9 @@ def transform_item(item, ax, cx, ay, cy, keep_frac=0.5, pose_frac=0.9):
         if frac < keep_frac:
             continue
         uv = t["uv_n"] * a + c
-        inside = lambda q: ((q >= 0) & (q <= 1)).all(-1)
         lost = (inside(t["uv_n"]) & ~inside(uv)).any()  # a joint the map moved out of view
         out.append({"box": np.concatenate([(clo + chi) / 2, size]), "uv_n": uv,
-                    "xyz": t["xyz"] * np.array([sx, 1.0, 1.0]),
+                    "xyz": t["xyz"] * mirror,
                     "pose": bool(t.get("pose", True) and frac >= pose_frac and not lost)})
     return {"K": K2, "size": item["size"], "targets": out}
 
@@ -438,14 +440,13 @@ def config_from_args(cfg, args):
 
 def augment_from_args(args):
     """The detector stage's Augment from --flip and --zoom LO,HI (None when both are off)."""
-    flip = getattr(args, "flip", 0.0) or 0.0
-    zoom = getattr(args, "zoom", None) or "1,1"
+    zoom = args.zoom or "1,1"
     try:
         lo, hi = (float(v) for v in zoom.split(","))
     except ValueError:
         raise SystemExit(f"error: --zoom: expected LO,HI (e.g. 1,2), got {zoom!r}") from None
     try:
-        aug = Augment(flip, (lo, hi))
+        aug = Augment(args.flip, (lo, hi))
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     return aug if aug.active() else None
