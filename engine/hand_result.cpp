@@ -17,6 +17,13 @@ void set_solution(HandResult& h, const SolverOutput<double>& o) {
     for (int a = 0; a < 3; ++a) h.joints_cam[size_t(j)][size_t(a)] = o.joints_cam(j, a);
 }
 
+int joints_behind_camera(const HandResult& h) {
+  if (h.degenerate) return 0;
+  int n = 0;
+  for (const auto& q : h.joints_cam) n += q[2] <= 0.0 ? 1 : 0;
+  return n;
+}
+
 nlohmann::json to_json(const HandResult& h) {
   nlohmann::json j;
   j["score"] = h.score;

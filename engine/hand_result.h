@@ -26,6 +26,11 @@ struct HandResult {
 // The metric solve's answer (degenerate, root_cam, joints_cam) into the hand.
 void set_solution(HandResult& hand, const SolverOutput<double>& solution);
 
+// How many of a solved hand's joints lie at z <= 0 (0 for a degenerate hand). SPEC §6 flags only
+// t_z <= 0, but a visible hand has every joint in front of the camera: a count above 0 means the
+// 2D and 3D layouts disagree and the depth is implausible.
+int joints_behind_camera(const HandResult& hand);
+
 // SPEC §1's JSON object for one hand; a degenerate hand's metric fields are null.
 nlohmann::json to_json(const HandResult& hand);
 

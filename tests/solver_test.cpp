@@ -11,6 +11,7 @@
 
 #include "error.h"
 #include "hand_fixtures.h"
+#include "hand_result.h"
 #include "solver.h"
 
 namespace scalehp {
@@ -234,6 +235,36 @@ TEST(Solver, DegenerateInputsAreFlaggedNeverNaN) {
   const SolverOutput<double> huge = solve_hand(h.K, in);
   EXPECT_TRUE(huge.degenerate);
   EXPECT_TRUE(huge.t_norm.allFinite() && huge.joints_cam.allFinite());
+}
+
+// A 2D layout far wider than the 3D one pulls the solve close to the camera: t_z > 0 (not
+// degenerate), yet joints end up behind it, which joints_behind_camera counts.
+TEST(Solver, JointsBehindTheCameraAreCounted) {
+  std::mt19937 rng(19);
+  int implausible = 0;
+  for (int trial = 0; trial < 200; ++trial) {
+    const HandScene h = random_scene(rng);
+    HandResult good;
+    set_solution(good, solve_hand(h.K, input_of(h)));
+    ASSERT_FALSE(good.degenerate) << "trial " << trial;
+    EXPECT_EQ(joints_behind_camera(good), 0) << "trial " << trial;
+
+    SolverInput<double> in = input_of(h);
+    const Eigen::RowVector2d root = in.joints_2d.row(0);
+    in.joints_2d = ((in.joints_2d.rowwise() - root) * 40.0).rowwise() + root;
+    const SolverOutput<double> out = solve_hand(h.K, in);
+    if (out.degenerate) continue;
+    HandResult wide;
+    set_solution(wide, out);
+    int want = 0;
+    for (int j = 0; j < kNumJoints; ++j) want += out.joints_cam(j, 2) <= 0.0 ? 1 : 0;
+    EXPECT_EQ(joints_behind_camera(wide), want) << "trial " << trial;
+    EXPECT_LT(joints_behind_camera(wide), kNumJoints) << "trial " << trial;  // the root is in front
+    implausible += want > 0 ? 1 : 0;
+    wide.degenerate = true;
+    EXPECT_EQ(joints_behind_camera(wide), 0) << "trial " << trial;
+  }
+  EXPECT_GT(implausible, 20);  // the case arises, so the counts above were tested
 }
 
 TEST(Solver, BadIntrinsicsAreAnInputError) {

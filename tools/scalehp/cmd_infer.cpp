@@ -127,8 +127,14 @@ void print_table(const std::string& name, const RgbImage& img, const std::vector
     std::printf("  hand %zu  score %.3f  box [%.1f %.1f %.1f %.1f]  scale %.1f mm", k, h.score, h.box[0], h.box[1],
                 h.box[2], h.box[3], h.scale * 1e3);
     if (h.degenerate) std::printf("  metric pose: degenerate (no unique solve)\n");
-    else
-      std::printf("  root (%.1f, %.1f, %.1f) mm\n", h.root_cam[0] * 1e3, h.root_cam[1] * 1e3, h.root_cam[2] * 1e3);
+    else {
+      std::printf("  root (%.1f, %.1f, %.1f) mm", h.root_cam[0] * 1e3, h.root_cam[1] * 1e3, h.root_cam[2] * 1e3);
+      // A solve with t_z > 0 is not degenerate (SPEC §6), but a joint at z <= 0 cannot be in the image:
+      // the model's 2D and 3D layouts disagree, and the depth is not to be trusted.
+      const int behind = joints_behind_camera(h);
+      if (behind > 0) std::printf("  implausible: %d of %d joints behind the camera", behind, kNumJoints);
+      std::printf("\n");
+    }
   }
 }
 
