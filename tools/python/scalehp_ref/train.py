@@ -78,11 +78,10 @@ class Augment:
     """Training-time geometry of a batch: a horizontal flip with probability `flip`, and a zoom
     by a factor drawn log-uniformly from `zoom` = (lo, hi) at a random offset (in: a crop of the
     image, see sample; out: the image inside a mean-colour border), the same factor for both
-    axes. In
-    normalized image coordinates (0..1 across the pixels' edges) each axis maps as n' = a n + c.
-    The image, boxes, 2D joints, 3D joints and intrinsics change together (a flip mirrors the
-    hand, X -> -X, and the principal point), so projecting the new 3D joints through the new K
-    gives the new 2D joints exactly and the hand loss's solve stays consistent."""
+    axes. In normalized image coordinates (0..1 across the pixels' edges) each axis maps as
+    n' = a n + c. The image, boxes, 2D joints, 3D joints and intrinsics change together (a flip
+    mirrors the hand, X -> -X, and the principal point), so projecting the new 3D joints through
+    the new K gives the new 2D joints exactly and the hand loss's solve stays consistent."""
 
     def __init__(self, flip=0.0, zoom=(1.0, 1.0)):
         lo, hi = zoom
