@@ -32,6 +32,7 @@ nlohmann::json to_json(const HandResult& h) {
   j["joints_rel"] = h.joints_rel;
   j["scale"] = h.scale;
   j["degenerate"] = h.degenerate;
+  j["joints_behind_camera"] = joints_behind_camera(h);
   if (h.degenerate) {
     j["root_cam"] = nullptr;
     j["joints_cam"] = nullptr;

@@ -31,7 +31,9 @@ void set_solution(HandResult& hand, const SolverOutput<double>& solution);
 // 2D and 3D layouts disagree and the depth is implausible.
 int joints_behind_camera(const HandResult& hand);
 
-// SPEC §1's JSON object for one hand; a degenerate hand's metric fields are null.
+// SPEC §1's JSON object for one hand; a degenerate hand's metric fields are null. Beside SPEC §1's
+// fields, "joints_behind_camera" carries joints_behind_camera(hand), so that a reader of the JSON
+// can drop implausible solves as `scalehp infer`'s table marks them.
 nlohmann::json to_json(const HandResult& hand);
 
 }  // namespace scalehp

@@ -97,9 +97,15 @@ TEST_F(InferCli, GoodImageGivesSpecJson) {
   ASSERT_EQ(r.rc, 0) << r.err;
   const nlohmann::json j = nlohmann::json::parse(r.out);
   ASSERT_EQ(j["hands"].size(), 3u);
-  for (const auto& h : j["hands"])
-    for (const char* k : {"score", "box", "joints_2d", "joints_rel", "scale", "root_cam", "joints_cam", "degenerate"})
-      EXPECT_TRUE(h.contains(k)) << k;
+  for (const auto& h : j["hands"]) {
+    for (const char* k : {"score", "box", "joints_2d", "joints_rel", "scale", "root_cam", "joints_cam", "degenerate",
+                          "joints_behind_camera"})
+      ASSERT_TRUE(h.contains(k)) << k;
+    int behind = 0;  // the count is the joints' own
+    if (!h["degenerate"].get<bool>())
+      for (const auto& q : h["joints_cam"]) behind += q[2].get<double>() <= 0.0 ? 1 : 0;
+    EXPECT_EQ(h["joints_behind_camera"].get<int>(), behind);
+  }
   EXPECT_EQ(j["hands"][0]["joints_2d"].size(), 21u);
   EXPECT_TRUE(fs::exists(path("out/image_overlay.png")));
   EXPECT_TRUE(fs::exists(path("out/image_metric.png")));

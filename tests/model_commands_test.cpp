@@ -41,9 +41,13 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
                          "' --backend cpu --json");
   ASSERT_EQ(inf.rc, 0) << inf.err;
   nlohmann::json hands = nlohmann::json::array();
+  size_t implausible = 0;
   for (const auto& h : nlohmann::json::parse(inf.out)["images"].empty() ? nlohmann::json::parse(inf.out)["hands"]
                                                                         : nlohmann::json())
-    if (!h["degenerate"].get<bool>()) hands.push_back({{"xyz", h["joints_cam"]}, {"uv", h["joints_2d"]}, {"box", h["box"]}});
+    if (!h["degenerate"].get<bool>()) {
+      hands.push_back({{"xyz", h["joints_cam"]}, {"uv", h["joints_2d"]}, {"box", h["box"]}});
+      implausible += h["joints_behind_camera"].get<int>() > 0 ? 1 : 0;
+    }
   ASSERT_GE(hands.size(), 1u);
   std::ofstream(data / "hands.json") << nlohmann::json::array({hands}).dump();
   const CliRun ev = run("eval --model '" + kModel + "' --data '" + data.string() + "' --backend cpu --json");
@@ -55,6 +59,9 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
   for (const char* k : {"cs_mpjpe_mm", "r_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm"})
     EXPECT_LT(std::abs(j[k].get<double>()), 1e-3) << k;
   EXPECT_LT(j["j2d_px"].get<double>(), 1e-4);
+  // Each hand is matched to its own answer: none degenerate, and the implausible ones counted.
+  EXPECT_EQ(j["degenerate_hands"].get<size_t>(), 0u);
+  EXPECT_EQ(j["implausible_hands"].get<size_t>(), implausible);
   // The scale error is |s - s*(joints_cam)|: the untrained model's J_rel is not
   // IMR-normalized, so it is not 0, but it must be a finite number of millimetres.
   EXPECT_TRUE(std::isfinite(j["scale_l1_mm"].get<double>()));

@@ -259,10 +259,12 @@ TEST(Solver, JointsBehindTheCameraAreCounted) {
     int want = 0;
     for (int j = 0; j < kNumJoints; ++j) want += out.joints_cam(j, 2) <= 0.0 ? 1 : 0;
     EXPECT_EQ(joints_behind_camera(wide), want) << "trial " << trial;
+    EXPECT_EQ(to_json(wide)["joints_behind_camera"].get<int>(), want) << "trial " << trial;
     EXPECT_LT(joints_behind_camera(wide), kNumJoints) << "trial " << trial;  // the root is in front
     implausible += want > 0 ? 1 : 0;
     wide.degenerate = true;
     EXPECT_EQ(joints_behind_camera(wide), 0) << "trial " << trial;
+    EXPECT_EQ(to_json(wide)["joints_behind_camera"].get<int>(), 0) << "trial " << trial;
   }
   EXPECT_GT(implausible, 20);  // the case arises, so the counts above were tested
 }

@@ -79,7 +79,7 @@ def substitute_gt(hand, gt, K, parts):
     import numpy as np
     import torch
     from scalehp_ref.losses import hand_targets
-    from scalehp_ref.solver import solve
+    from scalehp_ref.solver import joints_behind_camera, solve
     uv, j3d_gt, s_gt = hand_targets(torch.tensor(gt["uv"], dtype=torch.float64),
                                     torch.tensor(gt["xyz"], dtype=torch.float64)[None])
     j2d = uv if "2d" in parts else torch.tensor(hand["joints_2d"], dtype=torch.float64)
@@ -87,7 +87,8 @@ def substitute_gt(hand, gt, K, parts):
     scale = s_gt if "scale" in parts else torch.tensor([hand["scale"]], dtype=torch.float64)
     sol = solve(torch.tensor(np.asarray(K), dtype=torch.float64)[None], j2d[None], j3d[None], scale)
     return {**hand, "joints_2d": j2d.tolist(), "joints_rel": j3d.tolist(), "scale": float(scale[0]),
-            "joints_cam": sol["joints_cam"][0].tolist(), "degenerate": bool(sol["degenerate"][0])}
+            "joints_cam": sol["joints_cam"][0].tolist(), "degenerate": bool(sol["degenerate"][0]),
+            "joints_behind_camera": int(joints_behind_camera(sol["joints_cam"], sol["degenerate"])[0])}
 
 
 def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts=()):
@@ -135,7 +136,8 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
             je = np.linalg.norm(gt["xyz"] - pred, axis=-1)
             s_gt = float(imr_scale(torch.tensor(gt["xyz"])[None])[0])
             e2d = np.linalg.norm(np.array(h["joints_2d"]) - gt["uv"], axis=-1).mean()
-            records.append((e, je, abs(h["scale"] - s_gt), e2d))
+            records.append((e, je, abs(h["scale"] - s_gt), e2d, h["degenerate"],
+                            h["joints_behind_camera"] > 0))
         if progress and (i + 1) % 100 == 0:
             print(f"  {i + 1}/{len(ds)} images, {(i + 1) / (time.time() - t0):.1f} img/s",
                   file=sys.stderr)

@@ -29,8 +29,9 @@ const char kEvalHelp[] =
     "The second form runs the model over a dataset in the FreiHAND / synthetic layout (DIR/K.json,\n"
     "DIR/hands.json or DIR/xyz.json, DIR/rgb/%08d.jpg), matches each ground-truth hand to the\n"
     "unused prediction of highest IoU (found at IoU >= 0.5) and adds det_recall (also split by\n"
-    "COCO's box areas: det_recall_small below 32^2 px, _medium, _large from 96^2) and j2d_px,\n"
-    "with the keys of the Python reference's `ref.py eval`. Two diagnoses, as in the reference:\n"
+    "COCO's box areas: det_recall_small below 32^2 px, _medium, _large from 96^2), j2d_px, and\n"
+    "degenerate_hands and implausible_hands (found hands whose solve is degenerate or puts a\n"
+    "joint behind the camera), with the keys of the Python reference's `ref.py eval`. Two diagnoses, as in the reference:\n"
     "--oracle-boxes decodes every ground-truth hand from the query whose box overlaps its box\n"
     "most (isolates the hand decoder; det_recall is then 1 by construction); --gt-parts replaces\n"
     "the named parts of every matched hand (2D joints, unit-scale 3D joints, scale) by the\n"
@@ -146,6 +147,8 @@ int run_model_eval(const std::vector<std::string>& args) {
                 j["det_recall"].get<double>(), j["found_hands"].get<int>(), j["gt_hands"].get<int>(),
                 fixed("det_recall_small", 4).c_str(), fixed("det_recall_medium", 4).c_str(),
                 fixed("det_recall_large", 4).c_str(), fixed("j2d_px", 3).c_str());
+    std::printf("of the found hands: %d degenerate, %d implausible (a joint behind the camera)\n",
+                j["degenerate_hands"].get<int>(), j["implausible_hands"].get<int>());
   }
   return 0;
 }

@@ -4,7 +4,9 @@
 // prediction of highest IoU; at IoU >= 0.5 it is found and its pose errors
 // count, otherwise it counts against det_recall only. det_recall_small,
 // _medium and _large split it by COCO's box-area classes. --oracle-boxes and
-// --gt-parts are the reference's diagnoses (see eval_model.h).
+// --gt-parts are the reference's diagnoses (see eval_model.h). degenerate_hands and
+// implausible_hands count the found hands whose solve is degenerate (SPEC §6) or puts a joint
+// behind the camera (joints_behind_camera).
 #include "eval_model.h"
 
 #include <algorithm>
@@ -16,6 +18,7 @@
 
 #include "error.h"
 #include "hand_json.h"
+#include "hand_result.h"
 #include "model_cli.h"
 #include "progress.h"
 #include "solver.h"
@@ -157,6 +160,7 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
   auto engine = make_engine(open_model(o.model), eo, o.quiet);
   size_t gt_by_size[3] = {0, 0, 0}, found_by_size[3] = {0, 0, 0};  // per kSizeClasses
   double e2d_sum = 0;
+  size_t n_degenerate = 0, n_implausible = 0;  // found hands (SPEC 6; a joint at z <= 0)
   Progress bar("eval", long(n), "img");
   for (size_t i = 0; i < n; ++i) {
     char name[32];
@@ -200,6 +204,8 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
       acc.add_pose(g.xyz, pred);
       acc.add_scale(imr_scale(g.xyz), h.scale);
       e2d_sum += (p2 - g.uv).rowwise().norm().mean();
+      n_degenerate += h.degenerate ? 1 : 0;
+      n_implausible += joints_behind_camera(h) > 0 ? 1 : 0;
     }
     bar.step();
   }
@@ -221,6 +227,8 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
   j["j2d_px"] = s.count ? nlohmann::json(e2d_sum / double(s.count)) : nlohmann::json(nullptr);
   j["gt_hands"] = n_gt;
   j["found_hands"] = n_found;
+  j["degenerate_hands"] = n_degenerate;
+  j["implausible_hands"] = n_implausible;
   j["images"] = n;
   return j;
 }

@@ -53,9 +53,11 @@ def size_class(box):
 
 
 def summarize(records, by_size):
-    """records: list of (errors dict, joint errors [21], scale abs err). by_size: size class ->
+    """records: list of (errors dict, joint errors [21], scale abs err, 2D error px, degenerate,
+    implausible: a joint behind the camera) per found hand. by_size: size class ->
     (ground-truth hands, found hands); det_recall over all of them, det_recall_<class> per
-    class (NaN for a class without hands)."""
+    class (NaN for a class without hands). degenerate_hands and implausible_hands count the
+    found hands whose solve is degenerate (SPEC 6) or puts a joint at z <= 0."""
     n_gt = sum(g for g, _ in by_size.values())
     n_found = sum(f for _, f in by_size.values())
     out = {"count": len(records), "det_recall": n_found / n_gt if n_gt else 0.0}
@@ -69,4 +71,6 @@ def summarize(records, by_size):
     out["auc_0_50mm"] = auc(joint_err)
     out["scale_l1_mm"] = float(np.mean([r[2] for r in records]) * 1000) if records else float("nan")
     out["j2d_px"] = float(np.mean([r[3] for r in records])) if records else float("nan")
+    out["degenerate_hands"] = sum(1 for r in records if r[4])
+    out["implausible_hands"] = sum(1 for r in records if r[5])
     return out

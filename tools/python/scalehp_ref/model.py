@@ -7,7 +7,7 @@ from .config import validate_config
 from .detector import Detector, box_cxcywh_to_xyxy, box_iou, filter_detections
 from .hand_decoder import HandDecoder
 from .preprocess import preprocess
-from .solver import solve
+from .solver import joints_behind_camera, solve
 
 
 class ScaleHP(nn.Module):
@@ -82,6 +82,7 @@ class ScaleHP(nn.Module):
             capture["t_norm"] = sol["t_norm"]
             capture["joints_cam"] = sol["joints_cam"]
         boxes = box_cxcywh_to_xyxy(ref)
+        behind = joints_behind_camera(sol["joints_cam"], sol["degenerate"])
         hands = []
         for n, qi in enumerate(kept):
             b = boxes[n]
@@ -95,5 +96,6 @@ class ScaleHP(nn.Module):
                 "root_cam": sol["root_cam"][n].tolist(),
                 "joints_cam": sol["joints_cam"][n].tolist(),
                 "degenerate": bool(sol["degenerate"][n]),
+                "joints_behind_camera": int(behind[n]),
             })
         return hands

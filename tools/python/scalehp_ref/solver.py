@@ -67,6 +67,14 @@ def solve(K, j2d, j3d, scale, weights=None):
     return {"t_norm": t, "root_cam": s * t, "joints_cam": jc, "degenerate": deg}
 
 
+def joints_behind_camera(joints_cam, degenerate):
+    """[B] count of each hand's joints at z <= 0, 0 for a degenerate hand (engine/hand_result.h).
+    Section 6 flags only t_z <= 0; a count above 0 means the 2D and 3D layouts disagree and the
+    depth is implausible."""
+    n = (joints_cam[..., 2] <= 0).sum(-1)
+    return torch.where(degenerate, torch.zeros_like(n), n)
+
+
 def project(K, pts):
     """Pinhole projection of [B,J,3] points -> [B,J,2] pixels (z clamped away from 0)."""
     z = pts[..., 2].clamp(min=1e-4)

@@ -47,6 +47,9 @@ def test_infer_prints_spec_fields_and_rejects_bad_input(tmp_path):
     for k, n in (("box", 4), ("joints_2d", 21), ("joints_rel", 21), ("root_cam", 3), ("joints_cam", 21)):
         assert len(h[k]) == n
     assert 0 <= h["score"] <= 1 and isinstance(h["degenerate"], bool)
+    for h in out["hands"]:  # the engine's extra field, from the hand's own joints
+        own = 0 if h["degenerate"] else sum(1 for q in h["joints_cam"] if q[2] <= 0)
+        assert h["joints_behind_camera"] == own
     bad = run("infer", "--model", model, "--image", img, "--K", "1,2,3", check=False)
     assert bad.returncode != 0 and "fx,fy,cx,cy" in bad.stderr
     (tmp_path / "x.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{}")

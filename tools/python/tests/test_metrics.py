@@ -33,3 +33,14 @@ def test_size_classes_and_recall_by_size():
     out = summarize([], {"small": (3, 0), "medium": (1, 1), "large": (0, 0)})
     assert out["det_recall"] == 0.25 and out["det_recall_small"] == 0.0
     assert out["det_recall_medium"] == 1.0 and np.isnan(out["det_recall_large"])
+    assert out["degenerate_hands"] == out["implausible_hands"] == 0
+
+
+def test_degenerate_and_implausible_hands_are_counted():
+    rng = np.random.default_rng(6)
+    gt = rng.normal(0, 0.03, (21, 3)) + [0, 0, 0.5]
+    e = pose_errors(gt, gt + 0.01)
+    je = np.full(21, 0.01)
+    flags = [(False, False), (True, False), (False, True), (False, True), (False, False)]
+    out = summarize([(e, je, 0.001, 2.0, d, i) for d, i in flags], {"small": (6, 5)})
+    assert out["count"] == 5 and out["degenerate_hands"] == 1 and out["implausible_hands"] == 2

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from scalehp_ref.solver import imr_scale, project, solve, solve_translation
+from scalehp_ref.solver import imr_scale, joints_behind_camera, project, solve, solve_translation
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 CASES = os.path.join(ROOT, "tests", "data", "solver_cases.json")
@@ -73,6 +73,28 @@ def test_degenerate_flags_and_zeros():
     out = solve(K, uv, j2 / 0.03, torch.full((3,), 0.03, dtype=torch.float64))
     assert out["degenerate"].tolist() == [True, True, True]
     assert (out["joints_cam"] == 0).all() and torch.isfinite(out["t_norm"]).all()
+
+
+def test_joints_behind_the_camera_are_counted():
+    """As the engine's Solver.JointsBehindTheCameraAreCounted: 0 for exact solves, each hand's own
+    count when the 2D layout is widened 40x about the root (the solve pulls the hand towards the
+    camera until joints pass behind it), 0 for degenerate hands."""
+    gen = torch.Generator().manual_seed(19)
+    K, j, t = random_hands(200, gen)
+    metric = j + t[:, None]
+    s = imr_scale(metric)
+    uv = project(K, metric)
+    exact = solve(K, uv, j / s[:, None, None], s)
+    assert not exact["degenerate"].any()
+    assert (joints_behind_camera(exact["joints_cam"], exact["degenerate"]) == 0).all()
+    wide = solve(K, (uv - uv[:, :1]) * 40 + uv[:, :1], j / s[:, None, None], s)
+    got = joints_behind_camera(wide["joints_cam"], wide["degenerate"])
+    own = (wide["joints_cam"][..., 2] <= 0).sum(-1)
+    ok = ~wide["degenerate"]
+    assert (got[ok] == own[ok]).all() and (got[~ok] == 0).all()
+    assert int((got > 0).sum()) > 20  # the case arises, so the counts were tested
+    assert (got < 21).all()  # the root is in front
+    assert (joints_behind_camera(wide["joints_cam"], torch.ones(200, dtype=torch.bool)) == 0).all()
 
 
 def test_gradients_flow_through_solve():

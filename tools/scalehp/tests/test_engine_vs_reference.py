@@ -58,6 +58,7 @@ def compare(tmp_path, variant, w, h, seed):
     assert len(got) == len(ref) == 3
     for g, r in zip(got, ref):
         assert g["degenerate"] == r["degenerate"]
+        assert g["joints_behind_camera"] == r["joints_behind_camera"]
         assert abs(g["score"] - r["score"]) < 1e-5
         assert abs(g["scale"] - r["scale"]) < 1e-6
         np.testing.assert_allclose(g["box"], r["box"], atol=1e-3)
@@ -104,3 +105,5 @@ def test_eval_of_the_bundled_model_matches_the_reference(tmp_path, mode):
     for k in ("cs_mpjpe_mm", "r_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm", "scale_l1_mm"):
         assert abs(r[k] - g[k]) < 1e-3 + 1e-5 * abs(r[k]), (k, r[k], g[k])
     assert abs(r["j2d_px"] - g["j2d_px"]) < 1e-3
+    for k in ("degenerate_hands", "implausible_hands"):
+        assert r[k] == g[k], (k, r[k], g[k])
