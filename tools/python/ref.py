@@ -259,6 +259,9 @@ def main(argv=None):
     t.add_argument("--heatmap", type=float, default=0.0,
                    help="weight of an auxiliary per-joint heatmap loss on the stride-8 memory in "
                         "the detector stage (a training-only head, not exported; 0: off)")
+    t.add_argument("--cam-loss", type=float, default=0.0,
+                   help="weight of a camera-space term in the hand loss, beyond SPEC 9: the solved "
+                        "joints' L1 distance from the true ones over the true root depth (0: off)")
     t.add_argument("--flip", type=float, default=0.0,
                    help="detector stage: probability of mirroring a training image (the hand, its "
                         "3D joints and K with it; 0: off)")

@@ -86,9 +86,14 @@ def hand_targets(uv_n, xyz):
     return uv_n, j3d, s
 
 
-def hand_loss(outs, uv_n, xyz, K, size, box_area, scale_prior, loss_3d_from):
+def hand_loss(outs, uv_n, xyz, K, size, box_area, scale_prior, loss_3d_from, cam_weight=0.0):
     """outs: list over layers of dicts (j2d normalized, j3d, scale). K [K,3,3] of the image whose
-    pixel size is size [K,2] (w,h). Weights of SPEC section 9."""
+    pixel size is size [K,2] (w,h). Weights of SPEC section 9. cam_weight > 0 adds, beyond SPEC 9,
+    a camera-space term on the layers from loss_3d_from on: the L1 distance of the solved joints
+    s (J3D + t) from the true ones, over the true root depth (scale-free; the predicted scale
+    detached, so the scale head keeps its own loss; degenerate solves left out). SPEC 9's
+    projection loss only asks the solve to reproject well, which a wrong depth can do; this
+    term asks for the depth itself."""
     j2d_t, j3d_t, s_t = hand_targets(uv_n, xyz)
     wh = size[:, None, :]
     total = 0.0
@@ -105,8 +110,13 @@ def hand_loss(outs, uv_n, xyz, K, size, box_area, scale_prior, loss_3d_from):
             continue
         add("scale_mse", (((o["scale"] - s_t) / scale_prior) ** 2).mean(), 20.0)
         px = o["j2d"] * wh - 0.5
-        t, _ = solve_translation(K, px, o["j3d"])
+        t, deg = solve_translation(K, px, o["j3d"])
         t = torch.stack([t[:, 0], t[:, 1], t[:, 2].clamp(min=1.0)], -1)
+        if cam_weight > 0:
+            cam = o["scale"].detach()[:, None, None] * (o["j3d"] + t[:, None])
+            rel = (cam - xyz).abs().sum(-1).mean(-1) / xyz[:, 0, 2].abs().clamp(min=1e-3)
+            ok = (~deg).to(rel.dtype)
+            add("cam_l1", (rel * ok).sum() / ok.sum().clamp(min=1.0), cam_weight)
         proj = (project(K, o["j3d"] + t[:, None]) + 0.5) / wh
         proj = proj.clamp(-1.0, 2.0)
         add("proj_l1", (proj - j2d_t).abs().mean(), 10.0)

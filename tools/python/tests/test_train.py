@@ -45,6 +45,42 @@ def test_hand_loss_is_zero_at_the_ground_truth():
     assert all(v > 0 for v in terms2.values()), terms2
 
 
+def test_camera_space_term_measures_the_solved_depth():
+    """--cam-loss: 0 at the ground truth; a 3D layout c times too large solves to c times the
+    depth with exact 2D joints, so the term is (c - 1) sum_j |xyz_j|_1 / (21 z_root); degenerate
+    solves are left out; off (weight 0) it adds nothing."""
+    rng = np.random.default_rng(1)
+    from scalehp_ref.solver import imr_scale, project
+    from scalehp_ref.stickdata import random_hand
+    xyz = torch.stack([torch.tensor(random_hand(rng, 1.0) + np.array(o)) for o in
+                       ([0.01, -0.02, 0.5], [-0.05, 0.03, 0.8])])
+    K = torch.tensor([[300.0, 0, 63.5], [0, 300.0, 47.5], [0, 0, 1]], dtype=torch.float64).expand(2, 3, 3)
+    size = torch.tensor([[128.0, 96.0]] * 2, dtype=torch.float64)
+    uv_n = (project(K, xyz) + 0.5) / size[:, None]
+    s = imr_scale(xyz)
+    j3d = (xyz - xyz[:, :1]) / s[:, None, None]
+    area = torch.tensor([0.1, 0.1])
+    exact = [{"j2d": uv_n, "j3d": j3d, "scale": s}]
+    _, terms = hand_loss(exact, uv_n, xyz, K, size, area, 0.03, 0, cam_weight=1.0)
+    assert terms["cam_l1"] < 1e-9, terms
+    c = 1.25
+    big = [{"j2d": uv_n, "j3d": (j3d * c).requires_grad_(), "scale": s}]
+    total, terms = hand_loss(big, uv_n, xyz, K, size, area, 0.03, 0, cam_weight=1.0)
+    want = float(((c - 1) * xyz.abs().sum(-1).mean(-1) / xyz[:, 0, 2]).mean())
+    assert abs(terms["cam_l1"] - want) < 1e-9, (terms["cam_l1"], want)
+    total.backward()
+    assert float(big[0]["j3d"].grad.abs().sum()) > 0
+    off_total, off_terms = hand_loss(big, uv_n, xyz, K, size, area, 0.03, 0)
+    assert "cam_l1" not in off_terms
+    assert abs(float(total) - float(off_total) - want) < 1e-9
+    flat = uv_n.clone()
+    flat[1] = flat[1, :1]  # every joint on the root: a degenerate solve, left out of the mean
+    one = [{"j2d": flat, "j3d": j3d * c, "scale": s}]
+    _, terms = hand_loss(one, uv_n, xyz, K, size, area, 0.03, 0, cam_weight=1.0)
+    want0 = float((c - 1) * xyz[0].abs().sum(-1).mean() / xyz[0, 0, 2])
+    assert abs(terms["cam_l1"] - want0) < 1e-9, (terms["cam_l1"], want0)
+
+
 def test_few_steps_reduce_detection_and_hand_losses(tmp_path):
     cfg, model, data = tiny_model_and_data(tmp_path, 8, 11)
     idx = list(range(8))
@@ -241,4 +277,11 @@ def test_detector_stage_trains_with_augmentation(tmp_path):
     _, model, data = tiny_model_and_data(tmp_path, 8, 16)
     hist = T.train_detector(model, data, 30, 4, 1e-3, None, log_every=1000, rng=random.Random(0),
                             joint=1.0, aug=T.Augment(0.5, (0.7, 1.6)))
+    assert all(np.isfinite(hist)) and np.mean(hist[-5:]) < np.mean(hist[:5]), hist
+
+
+def test_detector_stage_trains_with_the_camera_space_term(tmp_path):
+    _, model, data = tiny_model_and_data(tmp_path, 8, 17)
+    hist = T.train_detector(model, data, 30, 4, 1e-3, None, log_every=1000, rng=random.Random(0),
+                            joint=1.0, cam=1.0)
     assert all(np.isfinite(hist)) and np.mean(hist[-5:]) < np.mean(hist[:5]), hist
