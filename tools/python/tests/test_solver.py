@@ -50,13 +50,19 @@ def random_hands(n, gen):
     return K, j, t
 
 
+def exact_parts(K, j, t):
+    """The camera-frame hands j + t, their projection, unit-scale layout and IMR scale: the
+    inputs under which the solve is exact."""
+    metric = j + t[:, None]
+    s = imr_scale(metric)
+    return metric, project(K, metric), j / s[:, None, None], s
+
+
 def test_exact_recovery_batched():
     gen = torch.Generator().manual_seed(3)
     K, j, t = random_hands(7, gen)
-    metric = j + t[:, None]
-    s = imr_scale(metric)
-    uv = project(K, metric)
-    out = solve(K, uv, j / s[:, None, None], s)
+    metric, uv, unit, s = exact_parts(K, j, t)
+    out = solve(K, uv, unit, s)
     assert not out["degenerate"].any()
     np.testing.assert_allclose(out["joints_cam"].numpy(), metric.numpy(), atol=1e-9)
     np.testing.assert_allclose(out["root_cam"].numpy(), t.numpy(), atol=1e-9)
@@ -81,13 +87,11 @@ def test_joints_behind_the_camera_are_counted():
     camera until joints pass behind it), 0 for degenerate hands."""
     gen = torch.Generator().manual_seed(19)
     K, j, t = random_hands(200, gen)
-    metric = j + t[:, None]
-    s = imr_scale(metric)
-    uv = project(K, metric)
-    exact = solve(K, uv, j / s[:, None, None], s)
+    _, uv, unit, s = exact_parts(K, j, t)
+    exact = solve(K, uv, unit, s)
     assert not exact["degenerate"].any()
     assert (joints_behind_camera(exact["joints_cam"], exact["degenerate"]) == 0).all()
-    wide = solve(K, (uv - uv[:, :1]) * 40 + uv[:, :1], j / s[:, None, None], s)
+    wide = solve(K, (uv - uv[:, :1]) * 40 + uv[:, :1], unit, s)
     got = joints_behind_camera(wide["joints_cam"], wide["degenerate"])
     own = (wide["joints_cam"][..., 2] <= 0).sum(-1)
     ok = ~wide["degenerate"]
