@@ -327,15 +327,22 @@ def best_iou_queries(boxes, gt, min_iou):
 
 
 @torch.no_grad()
-def build_hand_cache(model, data, bs=8, limit=None, min_iou=0.1):
+def build_hand_cache(model, data, bs=8, limit=None, min_iou=0.1, progress_every=None):
     """Runs the frozen detector once per image; gives every ground-truth hand the query whose
     box overlaps it most (as the kept detection would at inference) and keeps the instance
-    state, its box and the targets. Hands no query overlaps by min_iou are skipped."""
+    state, its box and the targets. Hands no query overlaps by min_iou are skipped. With
+    progress_every, logs the images done, the rate and the ETA every that many images."""
     det = model.detector
     det.eval()
     mem, inst = [], []
     n = len(data.items) if limit is None else min(limit, len(data.items))
+    t0, next_report = time.time(), progress_every
     for start in range(0, n, bs):
+        if next_report and start >= next_report:
+            rate = start / max(time.time() - t0, 1e-9)
+            log(f"[cache] {start}/{n} images ({100 * start / n:.1f}%) {len(inst)} hands "
+                f"{rate:.1f} img/s ETA {(n - start) / rate / 60:.1f} min")
+            next_report += progress_every
         idx = list(range(start, min(n, start + bs)))
         shapes_ok = len({tuple(data.items[i]["rgb_small"].shape) for i in idx}) == 1
         groups = [idx] if shapes_ok else [[i] for i in idx]
@@ -546,7 +553,8 @@ def run(args):
             save_ckpt(ckpt, model, None, "hand", 0, {"elapsed": 0.0})
     if Budget(args.hand_steps, args.hand_minutes, elapsed).progress(step) < 1:
         t_c = time.time()
-        mem, inst = build_hand_cache(model, data, limit=args.hand_cache_images)
+        mem, inst = build_hand_cache(model, data, limit=args.hand_cache_images,
+                                     progress_every=500)
         log(f"hand cache: {len(inst)} hands from {len(mem)} images in {time.time() - t_c:.0f} s")
         train_hand(model, mem, inst, args.hand_steps, args.hand_batch, args.hand_lr, ckpt, step,
                    opt_state, rng=rng, minutes=args.hand_minutes, elapsed=elapsed, cam=args.cam_loss)

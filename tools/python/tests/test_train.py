@@ -81,6 +81,20 @@ def test_camera_space_term_measures_the_solved_depth():
     assert abs(terms["cam_l1"] - want0) < 1e-9, (terms["cam_l1"], want0)
 
 
+def test_hand_cache_reports_progress_and_caches_the_same_hands(tmp_path, capsys):
+    _, model, data = tiny_model_and_data(tmp_path, 8, 11)
+    quiet_mem, quiet = T.build_hand_cache(model, data)
+    assert "[cache]" not in capsys.readouterr().out
+    mem, inst = T.build_hand_cache(model, data, bs=2, progress_every=4)
+    lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("[cache]")]
+    assert [l.split()[1] for l in lines] == ["4/8"], lines
+    assert "(50.0%)" in lines[0] and "ETA" in lines[0]
+    assert len(mem) == len(quiet_mem) == 8 and len(inst) == len(quiet)
+    for a, b in zip(inst, quiet):
+        assert (a["mem"], a["q"].shape) == (b["mem"], b["q"].shape)
+        assert torch.allclose(a["q"], b["q"], atol=1e-5)
+
+
 def test_few_steps_reduce_detection_and_hand_losses(tmp_path):
     cfg, model, data = tiny_model_and_data(tmp_path, 8, 11)
     idx = list(range(8))
