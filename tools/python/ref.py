@@ -249,6 +249,9 @@ def main(argv=None):
                    help="images whose frozen-detector outputs feed the hand stage (default all)")
     t.add_argument("--batch", type=int, default=8)
     t.add_argument("--hand-batch", type=int, default=32)
+    t.add_argument("--hand-sampler", choices=("bucket", "draw"), default="bucket",
+                   help="stage-2 batches: bs hands of one memory shape (bucket), or bs drawn "
+                        "hands of which those of the commonest shape are kept (draw, runs 1-12)")
     t.add_argument("--lr", type=float, default=2e-4)
     t.add_argument("--hand-lr", type=float, default=3e-4)
     t.add_argument("--limit", type=int, default=None)

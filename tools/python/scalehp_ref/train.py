@@ -22,6 +22,23 @@ def log(msg, fh=None):
     print(msg, flush=True)
 
 
+class ShapeBuckets:
+    """Indices grouped by a shape (batches must not mix shapes); draw() picks a group in
+    proportion to its size, then bs of its indices with replacement, so that every index is
+    equally likely and every batch full."""
+
+    def __init__(self, shapes):
+        self.groups = {}
+        for i, shape in enumerate(shapes):
+            self.groups.setdefault(tuple(shape), []).append(i)
+        self.keys = list(self.groups)
+        self.weights = [len(self.groups[k]) for k in self.keys]
+
+    def draw(self, bs, rng):
+        pool = self.groups[rng.choices(self.keys, self.weights)[0]]
+        return [pool[rng.randrange(len(pool))] for _ in range(bs)]
+
+
 class Prepared:
     """Images resized to the model input (uint8) and targets, held in memory."""
 
@@ -38,16 +55,10 @@ class Prepared:
             p["rgb_small"] = torch.from_numpy(np.ascontiguousarray(small))
             del p["x"]
             self.items.append(p)
-        self.buckets = {}
-        for i, it in enumerate(self.items):
-            self.buckets.setdefault(tuple(it["rgb_small"].shape), []).append(i)
+        self.buckets = ShapeBuckets(it["rgb_small"].shape for it in self.items)
 
     def batch_indices(self, bs, rng):
-        keys = list(self.buckets)
-        weights = [len(self.buckets[k]) for k in keys]
-        key = rng.choices(keys, weights)[0]
-        pool = self.buckets[key]
-        return [pool[rng.randrange(len(pool))] for _ in range(bs)]
+        return self.buckets.draw(bs, rng)
 
     def images(self, idx):
         x = torch.stack([self.items[i]["rgb_small"] for i in idx]).float() / 255.0
@@ -327,11 +338,14 @@ def best_iou_queries(boxes, gt, min_iou):
 
 
 @torch.no_grad()
-def build_hand_cache(model, data, bs=8, limit=None, min_iou=0.1, progress_every=None):
+def build_hand_cache(model, data, bs=8, limit=None, min_iou=0.1, progress_every=None,
+                     release=False):
     """Runs the frozen detector once per image; gives every ground-truth hand the query whose
     box overlaps it most (as the kept detection would at inference) and keeps the instance
     state, its box and the targets. Hands no query overlaps by min_iou are skipped. With
-    progress_every, logs the images done, the rate and the ETA every that many images."""
+    progress_every, logs the images done, the rate and the ETA every that many images. With
+    release, drops each image from `data` once it is cached (the hand stage needs only the
+    cache), so that the images and the cache are not both held in memory at their full size."""
     det = model.detector
     det.eval()
     mem, inst = [], []
@@ -357,6 +371,9 @@ def build_hand_cache(model, data, bs=8, limit=None, min_iou=0.1, progress_every=
                     inst.append({"mem": len(mem) - 1, "q": out["hs"][-1][b, q].clone(),
                                  "ref": out["boxes"][-1][b, q].clone(),
                                  **hand_record(data.items[i], t)})
+            if release:
+                for i in g:
+                    data.items[i]["rgb_small"] = None
     return mem, inst
 
 
@@ -387,8 +404,30 @@ def hand_batch(mem, inst, idx):
             **hand_target_tensors(items)}
 
 
+class HandSampler:
+    """Draws the cached hands of a stage-2 batch. The hands of one batch must share a memory
+    shape (the images' aspect ratios differ). "bucket" draws a shape with probability
+    proportional to its hand count, then bs hands of that shape: every batch is full and every
+    hand is equally likely. "draw" (runs 1-12) draws bs hands at random and keeps those of
+    the shape most of them have: with the generator's five aspect ratios a batch of 16 keeps ~5,
+    and hands of the rarer shapes are trained on less often."""
+
+    MODES = ("bucket", "draw")
+
+    def __init__(self, mem, inst, mode="bucket"):
+        if mode not in self.MODES:
+            raise ValueError(f"hand sampler must be one of {', '.join(self.MODES)}, got {mode!r}")
+        self.mode, self.n = mode, len(inst)
+        self.buckets = ShapeBuckets(mem[it["mem"]][1] for it in inst)
+
+    def __call__(self, bs, rng):
+        if self.mode == "draw":
+            return [rng.randrange(self.n) for _ in range(bs)]
+        return self.buckets.draw(bs, rng)
+
+
 def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, log_every=10,
-               ckpt_every=100, rng=None, minutes=None, elapsed=0.0, cam=0.0):
+               ckpt_every=100, rng=None, minutes=None, elapsed=0.0, cam=0.0, sampler="bucket"):
     hd = model.hand_decoder
     hd.train()
     for p in model.detector.parameters():
@@ -402,10 +441,11 @@ def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, l
     budget = Budget(steps, minutes, elapsed)
     budget.progress0 = budget.progress(start)
     step = start
+    draw = HandSampler(mem, inst, sampler)
     while budget.progress(step) < 1.0:
         for g in opt.param_groups:
             g["lr"] = cosine_lr(lr, step, budget.progress(step))
-        b = hand_batch(mem, inst, [rng.randrange(len(inst)) for _ in range(bs)])
+        b = hand_batch(mem, inst, draw(bs, rng))
         outs = hd(b["q"], b["ref"], b["mem"], b["shapes"])
         loss, terms = hand_loss(outs, b["uv_n"], b["xyz"], b["K"], b["size"], b["area"], prior, l3,
                                 cam)
@@ -554,10 +594,11 @@ def run(args):
     if Budget(args.hand_steps, args.hand_minutes, elapsed).progress(step) < 1:
         t_c = time.time()
         mem, inst = build_hand_cache(model, data, limit=args.hand_cache_images,
-                                     progress_every=500)
+                                     progress_every=500, release=True)
         log(f"hand cache: {len(inst)} hands from {len(mem)} images in {time.time() - t_c:.0f} s")
         train_hand(model, mem, inst, args.hand_steps, args.hand_batch, args.hand_lr, ckpt, step,
-                   opt_state, rng=rng, minutes=args.hand_minutes, elapsed=elapsed, cam=args.cam_loss)
+                   opt_state, rng=rng, minutes=args.hand_minutes, elapsed=elapsed, cam=args.cam_loss,
+                   sampler=args.hand_sampler)
     if args.export:
         from .model_io import export_model
         model.eval()

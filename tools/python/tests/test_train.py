@@ -95,6 +95,19 @@ def test_hand_cache_reports_progress_and_caches_the_same_hands(tmp_path, capsys)
         assert torch.allclose(a["q"], b["q"], atol=1e-5)
 
 
+def test_hand_cache_can_release_the_images_it_has_cached(tmp_path):
+    _, model, data = tiny_model_and_data(tmp_path, 8, 11)
+    kept_mem, kept = T.build_hand_cache(model, data, bs=3)
+    assert all(it["rgb_small"] is not None for it in data.items)
+    mem, inst = T.build_hand_cache(model, data, bs=3, limit=7, release=True)
+    assert [it["rgb_small"] is None for it in data.items] == [True] * 7 + [False]
+    assert len(mem) == 7 and len(inst) == sum(1 for it in kept if it["mem"] < 7) > 0
+    for a, b in zip(inst, kept):
+        assert (a["mem"], a["uv_n"].tolist()) == (b["mem"], b["uv_n"].tolist())
+        assert torch.allclose(a["q"], b["q"], atol=1e-5)
+        assert torch.allclose(mem[a["mem"]][0].float(), kept_mem[b["mem"]][0].float(), atol=1e-2)
+
+
 def test_few_steps_reduce_detection_and_hand_losses(tmp_path):
     cfg, model, data = tiny_model_and_data(tmp_path, 8, 11)
     idx = list(range(8))
@@ -299,3 +312,48 @@ def test_detector_stage_trains_with_the_camera_space_term(tmp_path):
     hist = T.train_detector(model, data, 30, 4, 1e-3, None, log_every=1000, rng=random.Random(0),
                             joint=1.0, cam=1.0)
     assert all(np.isfinite(hist)) and np.mean(hist[-5:]) < np.mean(hist[:5]), hist
+
+
+def fake_cache(shape_counts):
+    """A cache with the given number of hands per memory shape (one image per hand)."""
+    mem, inst = [], []
+    for shapes, n in shape_counts:
+        for _ in range(n):
+            mem.append((torch.zeros(1, 4), shapes))
+            inst.append({"mem": len(mem) - 1, "q": torch.zeros(4), "ref": torch.zeros(4),
+                         "uv_n": np.zeros((21, 2)), "xyz": np.zeros((21, 3)), "K": np.eye(3),
+                         "size": np.ones(2), "box": np.ones(4)})
+    return mem, inst
+
+
+def test_bucket_sampler_fills_every_batch_from_one_shape_and_draws_hands_uniformly():
+    shapes = [((32, 32), (16, 16)), ((32, 18), (16, 9)), ((18, 32), (9, 16))]
+    mem, inst = fake_cache(zip(shapes, (60, 7, 33)))
+    sampler = T.HandSampler(mem, inst, "bucket")
+    rng, counts = random.Random(3), np.zeros(len(inst))
+    for _ in range(3000):
+        idx = sampler(16, rng)
+        assert len(idx) == 16 and T.hand_batch(mem, inst, idx)["q"].shape[0] == 16
+        np.add.at(counts, idx, 1)
+    share = np.array([counts[:60].sum(), counts[60:67].sum(), counts[67:].sum()]) / counts.sum()
+    assert np.allclose(share, [0.60, 0.07, 0.33], atol=0.03), share
+    assert counts.min() > 0.5 * counts.mean(), (counts.min(), counts.mean())
+
+
+def test_draw_sampler_keeps_the_old_stream_and_underuses_rare_shapes():
+    shapes = [((32, 32), (16, 16)), ((32, 18), (16, 9))]
+    mem, inst = fake_cache(zip(shapes, (80, 20)))
+    sampler = T.HandSampler(mem, inst, "draw")
+    a, b = random.Random(5), random.Random(5)
+    assert sampler(16, a) == [b.randrange(100) for _ in range(16)]
+    # a batch keeps the hands of the shape most of its draws have: the rare one (20% of the
+    # hands) almost never
+    rng = random.Random(6)
+    kept = [T.hand_batch(mem, inst, sampler(16, rng))["shapes"][0] for _ in range(300)]
+    assert sum(s == (32, 18) for s in kept) < 0.05 * len(kept)
+
+
+def test_hand_sampler_rejects_an_unknown_mode():
+    mem, inst = fake_cache([(((8, 8),), 3)])
+    with pytest.raises(ValueError, match="bucket, draw"):
+        T.HandSampler(mem, inst, "shuffle")
