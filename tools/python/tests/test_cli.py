@@ -192,3 +192,12 @@ def test_train_rejects_a_negative_camera_space_weight(tmp_path):
     bad = run("train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r"), "--cam-loss", "-1",
               check=False)
     assert bad.returncode != 0 and "--cam-loss" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_train_sampler_choices_are_the_samplers_modes():
+    # ref.py imports the trainer lazily, so it spells the choices out; they must stay in step.
+    from scalehp_ref.train import HandSampler
+    out = run("train", "--help").stdout
+    assert "--hand-sampler {" + ",".join(HandSampler.MODES) + "}" in out.replace("\n", " ")
+    p = run("train", "--data", "x", "--out", "y", "--hand-sampler", "shuffle", check=False)
+    assert p.returncode == 2 and "invalid choice: 'shuffle'" in p.stderr
