@@ -198,6 +198,6 @@ def test_train_sampler_choices_are_the_samplers_modes():
     # ref.py imports the trainer lazily, so it spells the choices out; they must stay in step.
     from scalehp_ref.train import HandSampler
     out = run("train", "--help").stdout
-    assert "--hand-sampler {" + ",".join(HandSampler.MODES) + "}" in out.replace("\n", " ")
+    assert "  --hand-sampler {" + ",".join(HandSampler.MODES) + "}" in out  # the options list
     p = run("train", "--data", "x", "--out", "y", "--hand-sampler", "shuffle", check=False)
     assert p.returncode == 2 and "invalid choice: 'shuffle'" in p.stderr
