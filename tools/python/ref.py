@@ -15,6 +15,23 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
+def blas_oversubscription(threads, env=None, cores=None):
+    """The warning for torch's --threads pool beside a multi-threaded OpenBLAS pool that
+    together ask for more threads than there are cores, or None when they fit."""
+    env = os.environ if env is None else env
+    try:
+        blas = int(env.get("OPENBLAS_NUM_THREADS", "1"))
+    except ValueError:
+        return None
+    cores = cores or os.cpu_count() or 1
+    if threads is None or blas <= 1 or threads * blas <= cores:
+        return None
+    return (f"OPENBLAS_NUM_THREADS={blas} beside --threads {threads} asks for {threads * blas} "
+            f"threads on {cores} cores; the two pools compete and run several times slower "
+            f"(the stage-2 hand cache: 7 against 25 img/s with 2 and 2 on 2 cores). "
+            f"Unset it or set it to 1: --threads alone sets the threads")
+
+
 def parse_K(s):
     try:
         fx, fy, cx, cy = (float(v) for v in s.split(","))
@@ -329,6 +346,9 @@ def main(argv=None):
     g.add_argument("--K", default=None, help="fx,fy,cx,cy (default from the image size)")
     g.set_defaults(fn=cmd_golden)
     a = p.parse_args(argv)
+    warning = blas_oversubscription(getattr(a, "threads", None))
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
     a.fn(a)
 
 

@@ -201,3 +201,27 @@ def test_train_sampler_choices_are_the_samplers_modes():
     assert "  --hand-sampler {" + ",".join(HandSampler.MODES) + "}" in out  # the options list
     p = run("train", "--data", "x", "--out", "y", "--hand-sampler", "shuffle", check=False)
     assert p.returncode == 2 and "invalid choice: 'shuffle'" in p.stderr
+
+
+def test_warns_when_blas_threads_oversubscribe_the_cores():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("ref_cli", REF)
+    ref = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ref)
+    f = ref.blas_oversubscription
+    assert f(2, {"OPENBLAS_NUM_THREADS": "2"}, cores=2).startswith("OPENBLAS_NUM_THREADS=2 beside --threads 2")
+    assert f(1, {"OPENBLAS_NUM_THREADS": "2"}, cores=2) is None  # fits the cores
+    assert f(4, {"OPENBLAS_NUM_THREADS": "1"}, cores=2) is None  # one BLAS thread: no second pool
+    assert f(2, {}, cores=2) is None and f(2, {"OPENBLAS_NUM_THREADS": "x"}, cores=2) is None
+    assert f(None, {"OPENBLAS_NUM_THREADS": "8"}, cores=2) is None  # a command without --threads
+    model = os.path.join(GOLDEN, "model.safetensors")
+    img = os.path.join(GOLDEN, "image.png")
+    args = ["/usr/bin/python3", REF, "infer", "--model", model, "--image", img, "--K", "130,130,58.5,37"]
+    cores = os.cpu_count() or 1
+    p = subprocess.run(args + ["--threads", "2"], capture_output=True, text=True, timeout=240,
+                       env=dict(ENV, OPENBLAS_NUM_THREADS=str(cores)))
+    assert p.returncode == 0 and json.loads(p.stdout)["hands"] is not None, p.stderr
+    assert f"warning: OPENBLAS_NUM_THREADS={cores} beside --threads 2" in p.stderr
+    p = subprocess.run(args, capture_output=True, text=True, timeout=240,
+                       env=dict(ENV, OPENBLAS_NUM_THREADS="1"))
+    assert p.returncode == 0 and "warning" not in p.stderr, p.stderr
