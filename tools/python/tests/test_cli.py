@@ -13,9 +13,9 @@ GOLDEN = os.path.join(ROOT, "tests", "data", "golden")
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
 
 
-def run(*args, check=True):
-    p = subprocess.run(["/usr/bin/python3", REF, *args], capture_output=True, text=True, env=ENV,
-                       timeout=240)
+def run(*args, check=True, env=None):
+    p = subprocess.run(["/usr/bin/python3", REF, *args], capture_output=True, text=True,
+                       env=dict(ENV, **(env or {})), timeout=240)
     if check:
         assert p.returncode == 0, p.stderr
     return p
@@ -204,11 +204,7 @@ def test_train_sampler_choices_are_the_samplers_modes():
 
 
 def test_warns_when_blas_threads_oversubscribe_the_cores():
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("ref_cli", REF)
-    ref = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ref)
-    f = ref.blas_oversubscription
+    from ref import blas_oversubscription as f
     assert f(2, {"OPENBLAS_NUM_THREADS": "2"}, cores=2).startswith("OPENBLAS_NUM_THREADS=2 beside --threads 2")
     assert f(1, {"OPENBLAS_NUM_THREADS": "2"}, cores=2) is None  # fits the cores
     assert f(4, {"OPENBLAS_NUM_THREADS": "1"}, cores=2) is None  # one BLAS thread: no second pool
@@ -216,12 +212,10 @@ def test_warns_when_blas_threads_oversubscribe_the_cores():
     assert f(None, {"OPENBLAS_NUM_THREADS": "8"}, cores=2) is None  # a command without --threads
     model = os.path.join(GOLDEN, "model.safetensors")
     img = os.path.join(GOLDEN, "image.png")
-    args = ["/usr/bin/python3", REF, "infer", "--model", model, "--image", img, "--K", "130,130,58.5,37"]
+    args = ("infer", "--model", model, "--image", img, "--K", "130,130,58.5,37")
     cores = os.cpu_count() or 1
-    p = subprocess.run(args + ["--threads", "2"], capture_output=True, text=True, timeout=240,
-                       env=dict(ENV, OPENBLAS_NUM_THREADS=str(cores)))
-    assert p.returncode == 0 and json.loads(p.stdout)["hands"] is not None, p.stderr
+    p = run(*args, "--threads", "2", env={"OPENBLAS_NUM_THREADS": str(cores)})
+    assert json.loads(p.stdout)["hands"] is not None
     assert f"warning: OPENBLAS_NUM_THREADS={cores} beside --threads 2" in p.stderr
-    p = subprocess.run(args, capture_output=True, text=True, timeout=240,
-                       env=dict(ENV, OPENBLAS_NUM_THREADS="1"))
-    assert p.returncode == 0 and "warning" not in p.stderr, p.stderr
+    p = run(*args, env={"OPENBLAS_NUM_THREADS": "1"})
+    assert "warning" not in p.stderr, p.stderr
