@@ -1,5 +1,5 @@
 #!/usr/bin/python3
-"""ScaleHP PyTorch reference: train, export, eval, infer, golden."""
+"""ScaleHP PyTorch reference: train, export, average, eval, infer, golden."""
 import argparse
 import json
 import os
@@ -238,6 +238,16 @@ def cmd_calibrate(a):
     print(f"best_f1_threshold {ths[int(np.argmax(f1))]:.2f}")
 
 
+def cmd_average(a):
+    from scalehp_ref.model_io import ModelFileError, average_models, export_model
+    try:
+        model = average_models(a.models, box_threshold=a.box_threshold)
+    except (ModelFileError, OSError) as e:
+        raise SystemExit(f"error: {e}")
+    export_model(model, a.out, fp16=a.fp16)
+    print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes), the mean of {len(a.models)} model files")
+
+
 def cmd_golden(a):
     from scalehp_ref.golden import write_golden
     write_golden(a.out, a.config, a.seed, a.image, a.K, a.model)
@@ -310,6 +320,14 @@ def main(argv=None):
     e.add_argument("--fp16", action="store_true")
     e.add_argument("--box-threshold", type=score_threshold, default=None, help="override the score threshold")
     e.set_defaults(fn=cmd_export)
+    s = sub.add_parser("average", help="uniform average of model files of one configuration "
+                                       "(runs trained further from one model file)")
+    s.add_argument("models", nargs="+", metavar="MODEL", help="model files (at least two)")
+    s.add_argument("--out", required=True)
+    s.add_argument("--fp16", action="store_true")
+    s.add_argument("--box-threshold", type=score_threshold, default=None,
+                   help="score threshold of the output (default: the inputs' own)")
+    s.set_defaults(fn=cmd_average)
     v = sub.add_parser("eval", help="metrics on a dataset")
     v.add_argument("--model", required=True)
     v.add_argument("--data", required=True)

@@ -138,3 +138,42 @@ def load_model(path):
     model.load_exported(conv)
     model.eval()
     return model
+
+
+def average_models(paths, box_threshold=None):
+    """The uniform average of model files of one configuration (a "model soup"): every
+    floating-point tensor is the mean of the files' (summed in float64), every integer or
+    mask tensor must be the same in all of them. Meant for runs trained further from one
+    model file, which stay close enough in weight space for their mean to be a model (a
+    detector that stage 2 kept frozen averages to itself). Each file is checked as
+    load_model checks it; a file of another configuration is an error that names the
+    first differing field. box_threshold, when given, replaces the configuration's."""
+    if len(paths) < 2:
+        raise ModelFileError(f"averaging needs at least two model files, got {len(paths)}")
+    first = load_model(paths[0])
+    cfg = dict(first.cfg)
+    acc = {}
+    for k, v in first.state_dict_for_export().items():
+        acc[k] = v.double() if v.is_floating_point() else v.clone()
+    for path in paths[1:]:
+        m = load_model(path)
+        if m.cfg != first.cfg:
+            diff = sorted(k for k in set(m.cfg) | set(first.cfg) if m.cfg.get(k) != first.cfg.get(k))
+            raise ModelFileError(f"{path}: configuration differs from {paths[0]}'s in "
+                                 f"'{diff[0]}' ({m.cfg.get(diff[0])!r} against "
+                                 f"{first.cfg.get(diff[0])!r})")
+        for k, v in m.state_dict_for_export().items():
+            if v.is_floating_point():
+                acc[k] += v.double()
+            elif not torch.equal(acc[k], v):
+                raise ModelFileError(f"{path}: tensor '{k}' ({v.dtype}) differs from "
+                                     f"{paths[0]}'s; only floating-point tensors are averaged")
+    n = len(paths)
+    ref = first.state_dict_for_export()
+    mean = {k: (v / n).to(ref[k].dtype) if v.is_floating_point() else v for k, v in acc.items()}
+    if box_threshold is not None:
+        cfg["box_threshold"] = box_threshold
+    from .model import ScaleHP
+    model = ScaleHP(cfg)
+    model.load_exported(mean)
+    return model.eval()

@@ -1,4 +1,4 @@
-"""ref.py subcommands end to end: golden, infer, eval, train (resume) and export."""
+"""ref.py subcommands end to end: golden, infer, eval, train (resume), export and average."""
 import json
 import math
 import os
@@ -219,3 +219,26 @@ def test_warns_when_blas_threads_oversubscribe_the_cores():
     assert f"warning: OPENBLAS_NUM_THREADS={cores} beside --threads 2" in p.stderr
     p = run(*args, env={"OPENBLAS_NUM_THREADS": "1"})
     assert "warning" not in p.stderr, p.stderr
+
+
+def test_average_writes_a_model_file_and_rejects_bad_input(tmp_path):
+    import torch
+    from scalehp_ref.config import get_config
+    from scalehp_ref.model import ScaleHP
+    from scalehp_ref.model_io import export_model, load_model
+    paths = []
+    for seed in (4, 5):
+        torch.manual_seed(seed)
+        paths.append(str(tmp_path / f"m{seed}.safetensors"))
+        export_model(ScaleHP(get_config("tiny")), paths[-1])
+    out = tmp_path / "mean.safetensors"
+    p = run("average", *paths, "--out", str(out), "--box-threshold", "0.25")
+    assert "the mean of 2 model files" in p.stdout
+    m = load_model(out)
+    assert m.cfg["box_threshold"] == 0.25
+    p = run("average", paths[0], "--out", str(tmp_path / "x.safetensors"), check=False)
+    assert p.returncode != 0 and "at least two" in p.stderr
+    p = run("average", paths[0], str(tmp_path / "missing.safetensors"), "--out",
+            str(tmp_path / "x.safetensors"), check=False)
+    assert p.returncode != 0 and "missing.safetensors" in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "x.safetensors").exists()

@@ -8,7 +8,8 @@ import torch
 
 from scalehp_ref.config import get_config
 from scalehp_ref.model import ScaleHP
-from scalehp_ref.model_io import ModelFileError, export_model, load_model, read_model, write_model
+from scalehp_ref.model_io import (ModelFileError, average_models, export_model, load_model,
+                                  read_model, write_model)
 
 
 def random_model(seed=0):
@@ -125,6 +126,60 @@ def test_bad_config_is_rejected(tmp_path):
     write_model(tmp_path / "c.safetensors", m.state_dict_for_export(), cfg)
     with pytest.raises(ModelFileError, match="scale_token"):
         load_model(tmp_path / "c.safetensors")
+
+
+def test_average_is_the_mean_of_every_float_tensor(tmp_path):
+    models = [random_model(seed) for seed in (1, 2, 3)]
+    paths = []
+    for i, m in enumerate(models):
+        paths.append(tmp_path / f"m{i}.safetensors")
+        export_model(m, paths[-1])
+    mean = average_models(paths)
+    assert mean.cfg == models[0].cfg
+    sds = [m.state_dict_for_export() for m in models]
+    out = mean.state_dict_for_export()
+    assert out.keys() == sds[0].keys()
+    moved = 0
+    for k, v in out.items():
+        if v.is_floating_point():
+            want = ((sds[0][k].double() + sds[1][k].double() + sds[2][k].double()) / 3).float()
+            assert torch.equal(v, want), k
+            moved += not torch.equal(v, sds[0][k])
+        else:
+            assert torch.equal(v, sds[0][k]), k
+    assert moved > 0.9 * sum(v.is_floating_point() for v in out.values())
+    # A model averaged with itself is itself, bit for bit; the threshold can be set.
+    same = average_models([paths[0], paths[0]], box_threshold=0.3)
+    assert same.cfg["box_threshold"] == 0.3
+    for k, v in same.state_dict_for_export().items():
+        assert torch.equal(v, sds[0][k]), k
+    hands = mean.predict(image(2), K)
+    for h in hands:
+        assert np.isfinite(h["joints_cam"]).all()
+
+
+def test_average_rejects_one_file_another_configuration_and_a_bad_file(tmp_path):
+    m = random_model()
+    export_model(m, tmp_path / "a.safetensors")
+    with pytest.raises(ModelFileError, match="at least two"):
+        average_models([tmp_path / "a.safetensors"])
+    cfg = dict(m.cfg, nms_iou=0.7)
+    write_model(tmp_path / "b.safetensors", m.state_dict_for_export(), cfg)
+    with pytest.raises(ModelFileError, match="b.safetensors: configuration differs .* 'nms_iou'"):
+        average_models([tmp_path / "a.safetensors", tmp_path / "b.safetensors"])
+    sd = m.state_dict_for_export()
+    ints = [k for k, v in sd.items() if not v.is_floating_point()]
+    assert ints
+    bad = dict(sd)
+    bad[ints[0]] = sd[ints[0]].clone()
+    bad[ints[0]].view(-1)[0] ^= 1
+    write_model(tmp_path / "c.safetensors", bad, m.cfg)
+    with pytest.raises(ModelFileError, match=f"'{ints[0]}'.*only floating-point"):
+        average_models([tmp_path / "a.safetensors", tmp_path / "c.safetensors"])
+    raw = (tmp_path / "a.safetensors").read_bytes()
+    (tmp_path / "t.safetensors").write_bytes(raw[:len(raw) // 2])
+    with pytest.raises(ModelFileError, match="truncated"):
+        average_models([tmp_path / "a.safetensors", tmp_path / "t.safetensors"])
 
 
 def test_bundled_model_loads_and_runs():
