@@ -152,9 +152,8 @@ def average_models(paths, box_threshold=None):
         raise ModelFileError(f"averaging needs at least two model files, got {len(paths)}")
     first = load_model(paths[0])
     cfg = dict(first.cfg)
-    acc = {}
-    for k, v in first.state_dict_for_export().items():
-        acc[k] = v.double() if v.is_floating_point() else v.clone()
+    ref = first.state_dict_for_export()
+    acc = {k: v.double() if v.is_floating_point() else v.clone() for k, v in ref.items()}
     for path in paths[1:]:
         m = load_model(path)
         if m.cfg != first.cfg:
@@ -169,7 +168,6 @@ def average_models(paths, box_threshold=None):
                 raise ModelFileError(f"{path}: tensor '{k}' ({v.dtype}) differs from "
                                      f"{paths[0]}'s; only floating-point tensors are averaged")
     n = len(paths)
-    ref = first.state_dict_for_export()
     mean = {k: (v / n).to(ref[k].dtype) if v.is_floating_point() else v for k, v in acc.items()}
     if box_threshold is not None:
         cfg["box_threshold"] = box_threshold
