@@ -292,6 +292,10 @@ def main(argv=None):
     t.add_argument("--cam-loss", type=float, default=0.0,
                    help="weight of a camera-space term in the hand loss, beyond SPEC 9: the solved "
                         "joints' L1 distance from the true ones over the true root depth (0: off)")
+    t.add_argument("--pa-loss", type=float, default=0.0,
+                   help="weight of a Procrustes term in the hand loss, beyond SPEC 9: the unit-scale "
+                        "3D joints' mean distance from the true ones after similarity alignment "
+                        "(0: off)")
     t.add_argument("--flip", type=float, default=0.0,
                    help="detector stage: probability of mirroring a training image (the hand, its "
                         "3D joints and K with it; 0: off)")

@@ -86,14 +86,35 @@ def hand_targets(uv_n, xyz):
     return uv_n, j3d, s
 
 
-def hand_loss(outs, uv_n, xyz, K, size, box_area, scale_prior, loss_3d_from, cam_weight=0.0):
+def procrustes_l2(pred, gt):
+    """Mean joint distance [K] of pred [K,J,3] from gt after the similarity transform that best
+    maps pred onto gt (PA-MPJPE's alignment). The rotation and scale are found without gradient,
+    so the loss pulls pred's shape towards gt's in the aligned frame; a 3x3 SVD's gradient is
+    unstable where singular values nearly meet, as they do for a blob of joints."""
+    pc = pred - pred.mean(1, keepdim=True)
+    gc = gt - gt.mean(1, keepdim=True)
+    with torch.no_grad():
+        u, sv, vt = torch.linalg.svd(pc.transpose(1, 2) @ gc)
+        d = torch.sign(torch.linalg.det(u @ vt))
+        e = torch.ones_like(sv)
+        e[:, 2] = d
+        r = u @ torch.diag_embed(e) @ vt  # row vectors: pc @ r ~ gc
+        c = (sv * e).sum(-1) / (pc ** 2).sum((1, 2)).clamp(min=1e-12)
+    return (c[:, None, None] * (pc @ r) - gc).norm(dim=-1).mean(-1)
+
+
+def hand_loss(outs, uv_n, xyz, K, size, box_area, scale_prior, loss_3d_from, cam_weight=0.0,
+              pa_weight=0.0):
     """outs: list over layers of dicts (j2d normalized, j3d, scale). K [K,3,3] of the image whose
     pixel size is size [K,2] (w,h). Weights of SPEC section 9. cam_weight > 0 adds, beyond SPEC 9,
     a camera-space term on the layers from loss_3d_from on: the L1 distance of the solved joints
     s (J3D + t) from the true ones, over the true root depth (scale-free; the predicted scale
     detached, so the scale head keeps its own loss; degenerate solves left out). SPEC 9's
     projection loss only asks the solve to reproject well, which a wrong depth can do; this
-    term asks for the depth itself."""
+    term asks for the depth itself. pa_weight > 0 adds, also beyond SPEC 9, the unit-scale 3D
+    joints' mean distance from the true ones after Procrustes alignment (procrustes_l2): the
+    camera-frame L1 alone, on hands whose rotation the model cannot yet tell, is least for a
+    blurred average that is no hand's shape."""
     j2d_t, j3d_t, s_t = hand_targets(uv_n, xyz)
     wh = size[:, None, :]
     total = 0.0
@@ -122,6 +143,8 @@ def hand_loss(outs, uv_n, xyz, K, size, box_area, scale_prior, loss_3d_from, cam
         add("proj_l1", (proj - j2d_t).abs().mean(), 10.0)
         add("proj_oks", oks_loss(proj, j2d_t, box_area), 4.0)
         add("j3d_l1", (o["j3d"] - j3d_t).abs().mean(), 10.0)
+        if pa_weight > 0:
+            add("j3d_pa", procrustes_l2(o["j3d"], j3d_t).mean(), pa_weight)
         a = torch.tensor([i for i, _ in BONES])
         b = torch.tensor([j for _, j in BONES])
         lp = (o["j3d"][:, b] - o["j3d"][:, a]).norm(dim=-1)

@@ -226,11 +226,12 @@ def loss_3d_from(cfg):
     return min(2, cfg["hand"]["layers"] - 1)
 
 
-def joint_hand_loss(model, out, items, matches, cam=0.0):
+def joint_hand_loss(model, out, items, matches, cam=0.0, pa=0.0):
     """Hand loss of the queries the last decoder layer matched to ground-truth hands, with the
     hand decoder on the live detector outputs (gradients reach the detector). `items` are the
     batch's images as Prepared.batch gives them; hands an augmentation has cut ("pose" false)
-    are left out. None when the batch has no such matched hand. `cam`: hand_loss's cam_weight."""
+    are left out. None when the batch has no such matched hand. `cam`, `pa`: hand_loss's
+    cam_weight and pa_weight."""
     rows, qs, hands = [], [], []
     for b, (qi, gi) in enumerate(matches):
         item = items[b]
@@ -248,7 +249,7 @@ def joint_hand_loss(model, out, items, matches, cam=0.0):
     t = hand_target_tensors(hands)
     outs = model.hand_decoder(q, ref, out["memory"][rows_t], out["shapes"])
     return hand_loss(outs, t["uv_n"], t["xyz"], t["K"], t["size"], t["area"],
-                     model.cfg["hand"]["scale_prior_m"], loss_3d_from(model.cfg), cam)
+                     model.cfg["hand"]["scale_prior_m"], loss_3d_from(model.cfg), cam, pa)
 
 
 def attach_heatmap_head(model):
@@ -271,11 +272,11 @@ def heatmap_term(model, out, items):
 
 def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, log_every=10,
                    ckpt_every=50, rng=None, minutes=None, elapsed=0.0, joint=0.0, heatmap=0.0,
-                   aug=None, cam=0.0):
+                   aug=None, cam=0.0, pa=0.0):
     """Stage 'det'. With joint > 0 the hand decoder trains with it on the matched queries, its
     loss weighted by `joint`, so the backbone and encoder also learn what the joints need.
     `aug` (an Augment) changes every batch's geometry; `cam` weights the hand loss's
-    camera-space term (losses.hand_loss)."""
+    camera-space term and `pa` its Procrustes term (losses.hand_loss)."""
     det = model.detector
     det.train()
     params = list(det.parameters())
@@ -302,7 +303,7 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
         matches = [] if joint > 0 else None
         loss, terms = detection_loss(out, boxes_of(items), matches)
         if joint > 0:
-            hl, hterms = joint_hand_loss(model, out, items, matches, cam)
+            hl, hterms = joint_hand_loss(model, out, items, matches, cam, pa)
             if hl is not None:
                 loss = loss + joint * hl
                 terms.update(hterms)
@@ -427,7 +428,8 @@ class HandSampler:
 
 
 def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, log_every=10,
-               ckpt_every=100, rng=None, minutes=None, elapsed=0.0, cam=0.0, sampler="bucket"):
+               ckpt_every=100, rng=None, minutes=None, elapsed=0.0, cam=0.0, sampler="bucket",
+               pa=0.0):
     hd = model.hand_decoder
     hd.train()
     for p in model.detector.parameters():
@@ -448,7 +450,7 @@ def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, l
         b = hand_batch(mem, inst, draw(bs, rng))
         outs = hd(b["q"], b["ref"], b["mem"], b["shapes"])
         loss, terms = hand_loss(outs, b["uv_n"], b["xyz"], b["K"], b["size"], b["area"], prior, l3,
-                                cam)
+                                cam, pa)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(hd.parameters(), 1.0)
@@ -533,6 +535,8 @@ def run(args):
     aug = augment_from_args(args)  # before the data load, so a bad value fails at once
     if not args.cam_loss >= 0:
         raise SystemExit(f"error: --cam-loss must be a non-negative weight, got {args.cam_loss}")
+    if not args.pa_loss >= 0:
+        raise SystemExit(f"error: --pa-loss must be a non-negative weight, got {args.pa_loss}")
     rng = random.Random(args.seed)
     ckpt = os.path.join(args.out, "last.pt")
     state = torch.load(ckpt) if os.path.exists(ckpt) else None
@@ -586,7 +590,7 @@ def run(args):
     if not det_done:
         train_detector(model, data, args.det_steps, args.batch, args.lr, ckpt, step, opt_state,
                        rng=rng, minutes=args.det_minutes, elapsed=elapsed, joint=args.joint,
-                       heatmap=args.heatmap, aug=aug, cam=args.cam_loss)
+                       heatmap=args.heatmap, aug=aug, cam=args.cam_loss, pa=args.pa_loss)
     if stage == "det":
         stage, step, opt_state, elapsed = "hand", 0, None, 0.0
         if ckpt:
@@ -598,7 +602,7 @@ def run(args):
         log(f"hand cache: {len(inst)} hands from {len(mem)} images in {time.time() - t_c:.0f} s")
         train_hand(model, mem, inst, args.hand_steps, args.hand_batch, args.hand_lr, ckpt, step,
                    opt_state, rng=rng, minutes=args.hand_minutes, elapsed=elapsed, cam=args.cam_loss,
-                   sampler=args.hand_sampler)
+                   sampler=args.hand_sampler, pa=args.pa_loss)
     if args.export:
         from .model_io import export_model
         model.eval()

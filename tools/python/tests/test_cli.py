@@ -188,10 +188,11 @@ def test_init_from_trains_the_whole_model_further(tmp_path):
     assert bad.returncode != 0 and "--box-threshold" in bad.stderr
 
 
-def test_train_rejects_a_negative_camera_space_weight(tmp_path):
-    bad = run("train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r"), "--cam-loss", "-1",
-              check=False)
-    assert bad.returncode != 0 and "--cam-loss" in bad.stderr and "Traceback" not in bad.stderr
+def test_train_rejects_a_negative_camera_space_or_procrustes_weight(tmp_path):
+    for flag in ("--cam-loss", "--pa-loss"):
+        bad = run("train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r"), flag, "-1",
+                  check=False)
+        assert bad.returncode != 0 and flag in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_train_sampler_choices_are_the_samplers_modes():

@@ -314,6 +314,50 @@ def test_detector_stage_trains_with_the_camera_space_term(tmp_path):
     assert all(np.isfinite(hist)) and np.mean(hist[-5:]) < np.mean(hist[:5]), hist
 
 
+def test_procrustes_term_ignores_pose_and_size_and_matches_the_metric():
+    """--pa-loss: 0 for the true hand rotated, scaled and moved; on other layouts the PA-MPJPE
+    of metrics (where that does not reflect); its gradient reaches the 3D joints; off it adds
+    nothing."""
+    from scalehp_ref.losses import procrustes_l2
+    from scalehp_ref.metrics import procrustes_freihand
+    from scalehp_ref.solver import imr_scale, project
+    from scalehp_ref.stickdata import random_hand
+    rng = np.random.default_rng(2)
+    xyz = torch.stack([torch.tensor(random_hand(rng, 1.0) + np.array(o)) for o in
+                       ([0.01, -0.02, 0.5], [-0.05, 0.03, 0.8], [0.0, 0.0, 0.4])])
+    s = imr_scale(xyz)
+    j3d = (xyz - xyz[:, :1]) / s[:, None, None]
+    q, _ = torch.linalg.qr(torch.tensor(rng.normal(size=(3, 3, 3))))
+    q = q * torch.sign(torch.linalg.det(q))[:, None, None]
+    moved = torch.tensor([0.7, 1.0, 2.5], dtype=torch.float64)[:, None, None] * (j3d @ q) + 0.3
+    assert float(procrustes_l2(moved, j3d).max()) < 1e-12
+    other = j3d + torch.tensor(rng.normal(scale=0.3, size=j3d.shape))
+    got = procrustes_l2(other, j3d)
+    for i in range(3):
+        g, p = j3d[i].numpy(), other[i].numpy()
+        assert abs(float(got[i]) - np.linalg.norm(g - procrustes_freihand(g, p), axis=1).mean()) < 1e-9
+    K = torch.tensor([[300.0, 0, 63.5], [0, 300.0, 47.5], [0, 0, 1]], dtype=torch.float64).expand(3, 3, 3)
+    size = torch.tensor([[128.0, 96.0]] * 3, dtype=torch.float64)
+    uv_n = (project(K, xyz) + 0.5) / size[:, None]
+    area = torch.tensor([0.1, 0.1, 0.1])
+    out = [{"j2d": uv_n, "j3d": other.clone().requires_grad_(), "scale": s}]
+    total, terms = hand_loss(out, uv_n, xyz, K, size, area, 0.03, 0, pa_weight=2.0)
+    assert abs(terms["j3d_pa"] - float(got.mean())) < 1e-12
+    total.backward()
+    assert float(out[0]["j3d"].grad.abs().sum()) > 0
+    off_total, off_terms = hand_loss(out, uv_n, xyz, K, size, area, 0.03, 0)
+    assert "j3d_pa" not in off_terms
+    assert abs(float(total) - float(off_total) - 2.0 * float(got.mean())) < 1e-9
+
+
+def test_hand_stage_trains_with_the_procrustes_term(tmp_path):
+    _, model, data = tiny_model_and_data(tmp_path, 8, 18)
+    mem, inst = T.build_hand_cache(model, data)
+    hist = T.train_hand(model, mem, inst, 30, 8, 1e-3, None, log_every=1000,
+                        rng=random.Random(0), pa=1.0)
+    assert all(np.isfinite(hist)) and np.mean(hist[-5:]) < np.mean(hist[:5]), hist
+
+
 def fake_cache(shape_counts):
     """A cache with the given number of hands per memory shape (one image per hand)."""
     mem, inst = [], []
