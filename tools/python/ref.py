@@ -254,6 +254,20 @@ def cmd_golden(a):
     print(f"wrote golden files to {a.out}")
 
 
+def join_negative_values(argv):
+    """`--K -5,500,64,48` as `--K=-5,500,64,48`: argparse takes a value that starts with '-'
+    and is not one plain number for an option, and would answer "expected one argument"
+    where the intrinsics check has a clearer message."""
+    out = []
+    for i, arg in enumerate(argv):
+        if i > 0 and argv[i - 1] == "--K" and arg.startswith("-") and len(arg) > 1 \
+                and (arg[1].isdigit() or arg[1] == "."):
+            out[-1] = "--K=" + arg
+        else:
+            out.append(arg)
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="ref.py", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -367,7 +381,7 @@ def main(argv=None):
     g.add_argument("--image", default=None, help="image (default: a seeded random image)")
     g.add_argument("--K", default=None, help="fx,fy,cx,cy (default from the image size)")
     g.set_defaults(fn=cmd_golden)
-    a = p.parse_args(argv)
+    a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     warning = blas_oversubscription(getattr(a, "threads", None))
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
