@@ -10,7 +10,10 @@ from .preprocess import load_rgb, preprocess
 
 def _load_json(path):
     with open(path) as f:
-        return json.load(f)
+        try:
+            return json.load(f)
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{path}: malformed JSON ({e})") from None
 
 
 def _find(d, names):

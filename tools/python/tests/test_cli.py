@@ -111,6 +111,33 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
     assert "best_f1_threshold" in cal and sum(ln.startswith("threshold ") for ln in cal.splitlines()) == 12
 
 
+def test_eval_names_the_bad_file_of_a_broken_dataset(tmp_path):
+    import shutil
+    from scalehp_ref.stickdata import write_dataset
+    model = os.path.join(GOLDEN, "model.safetensors")  # a small random-weight model
+    write_dataset(str(tmp_path / "d"), 3, seed=4, size=(96, 72))
+
+    def broken(name, edit):
+        d = tmp_path / name
+        shutil.copytree(tmp_path / "d", d)
+        edit(d)
+        return run("eval", "--model", model, "--data", str(d), "--json", check=False)
+
+    def cut(f):
+        f.write_text(f.read_text()[:len(f.read_text()) // 2])
+
+    for name, edit, msg in (
+            ("cut_hands", lambda d: cut(d / "hands.json"), "hands.json: malformed JSON"),
+            ("cut_K", lambda d: cut(d / "K.json"), "K.json: malformed JSON"),
+            ("few_K", lambda d: (d / "K.json").write_text(json.dumps(json.loads((d / "K.json").read_text())[:2])),
+             "2 intrinsics but 3 annotations"),
+            ("no_image", lambda d: os.remove(d / "rgb" / "00000001.jpg"), "00000001.jpg"),
+            ("cut_image", lambda d: (d / "rgb" / "00000002.jpg").write_bytes(
+                (d / "rgb" / "00000002.jpg").read_bytes()[:300]), "00000002.jpg")):
+        bad = broken(name, edit)
+        assert bad.returncode != 0 and msg in bad.stderr and "Traceback" not in bad.stderr, (name, bad.stderr)
+
+
 def test_init_detector_brings_its_configuration(tmp_path):
     from scalehp_ref.model_io import load_model
     from scalehp_ref.stickdata import write_dataset
