@@ -582,7 +582,10 @@ def run(args):
         stage, step = ("det" if init_stage == 1 else "hand"), 0
         log(f"detector initialised from {args.init_detector} (training from stage {init_stage})")
     t_load = time.time()
-    data = Prepared(args.data, cfg["input"]["long_edge"], args.limit)
+    try:
+        data = Prepared(args.data, cfg["input"]["long_edge"], args.limit)
+    except (ValueError, OSError) as e:
+        raise SystemExit(f"error: {e}") from None
     log(f"loaded {len(data.items)} images from {args.data} in {time.time() - t_load:.0f} s")
     opt_state = state["opt"] if state else None
     elapsed = state["extra"].get("elapsed", 0.0) if state else 0.0
@@ -600,6 +603,10 @@ def run(args):
         mem, inst = build_hand_cache(model, data, limit=args.hand_cache_images,
                                      progress_every=500, release=True)
         log(f"hand cache: {len(inst)} hands from {len(mem)} images in {time.time() - t_c:.0f} s")
+        if not inst:
+            raise SystemExit(f"error: {args.data}: the detector's memory of {len(mem)} images holds no "
+                             f"training hand for stage 2 (does hands.json list any?); --hand-steps 0 "
+                             f"skips stage 2")
         train_hand(model, mem, inst, args.hand_steps, args.hand_batch, args.hand_lr, ckpt, step,
                    opt_state, rng=rng, minutes=args.hand_minutes, elapsed=elapsed, cam=args.cam_loss,
                    sampler=args.hand_sampler, pa=args.pa_loss)

@@ -136,6 +136,17 @@ def test_eval_names_the_bad_file_of_a_broken_dataset(tmp_path):
                 (d / "rgb" / "00000002.jpg").read_bytes()[:300]), "00000002.jpg")):
         bad = broken(name, edit)
         assert bad.returncode != 0 and msg in bad.stderr and "Traceback" not in bad.stderr, (name, bad.stderr)
+    # train reads the same files: one line, not a traceback
+    train = ("train", "--config", "tiny", "--det-steps", "1", "--batch", "2", "--hand-batch", "2")
+    bad = run(*train, "--data", str(tmp_path / "cut_image"), "--out", str(tmp_path / "r1"), check=False)
+    assert bad.returncode != 0 and "00000002.jpg" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+    # a dataset without a hand trains the detector, and stops with a reason before stage 2
+    nohands = tmp_path / "nohands"
+    shutil.copytree(tmp_path / "d", nohands)
+    (nohands / "hands.json").write_text(json.dumps([[] for _ in range(3)]))
+    bad = run(*train, "--hand-steps", "1", "--data", str(nohands), "--out", str(tmp_path / "r2"), check=False)
+    assert bad.returncode != 0 and "[det] step 1" in bad.stdout and "no training hand" in bad.stderr \
+        and "Traceback" not in bad.stderr, bad.stderr
 
 
 def test_init_detector_brings_its_configuration(tmp_path):
