@@ -2,6 +2,7 @@
 """ScaleHP PyTorch reference: train, export, average, eval, infer, golden."""
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -40,6 +41,19 @@ def parse_K(s):
     return [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
 
 
+def int_at_least(lo):
+    """argparse type of a count or size option: an integer >= lo."""
+    def parse(s):
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
+        return v
+    return parse
+
+
 def score_threshold(s):
     """argparse type of every --box-threshold: a score in [0, 1)."""
     try:
@@ -68,7 +82,12 @@ def cmd_export(a):
     import torch
     from scalehp_ref.model import ScaleHP
     from scalehp_ref.model_io import export_model
-    state = torch.load(a.checkpoint)
+    try:
+        state = torch.load(a.checkpoint)
+    except Exception as e:  # noqa: BLE001 - pickle, zip and I/O errors alike
+        raise SystemExit(f"error: {a.checkpoint}: not a training checkpoint ({e})") from None
+    if not isinstance(state, dict) or "cfg" not in state or "model" not in state:
+        raise SystemExit(f"error: {a.checkpoint}: not a training checkpoint (no cfg/model)")
     cfg = state["cfg"]
     if a.box_threshold is not None:
         cfg["box_threshold"] = a.box_threshold
@@ -172,8 +191,9 @@ def cmd_eval(a):
         res = evaluate(m, a.data, a.limit, progress=not a.json, oracle=a.oracle_boxes, gt_parts=parts)
     except (ValueError, OSError) as e:
         raise SystemExit(f"error: {e}")
-    if a.json:
-        print(json.dumps(res, indent=1, sort_keys=True))
+    if a.json:  # strict JSON, as scalehp eval writes it: a metric without hands is null, not NaN
+        res = {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in res.items()}
+        print(json.dumps(res, indent=1, sort_keys=True, allow_nan=False))
     else:
         for k in sorted(res):
             print(f"{k:16s} {res[k]:.4f}" if isinstance(res[k], float) else f"{k:16s} {res[k]}")
@@ -250,6 +270,8 @@ def cmd_average(a):
 
 def cmd_golden(a):
     from scalehp_ref.golden import write_golden
+    if a.K is not None:
+        parse_K(a.K)
     write_golden(a.out, a.config, a.seed, a.image, a.K, a.model)
     print(f"wrote golden files to {a.out}")
 
@@ -281,22 +303,22 @@ def main(argv=None):
     t.add_argument("--out-indices", default=None,
                    help="backbone stages that feed the encoder, e.g. 0,1,2 for a stride-4 level "
                         "(the extra level is added on top)")
-    t.add_argument("--det-steps", type=int, default=2000)
-    t.add_argument("--hand-steps", type=int, default=2000)
+    t.add_argument("--det-steps", type=int_at_least(0), default=2000)
+    t.add_argument("--hand-steps", type=int_at_least(0), default=2000)
     t.add_argument("--det-minutes", type=float, default=None,
                    help="wall-time budget of the detector stage (ends at steps or minutes)")
     t.add_argument("--hand-minutes", type=float, default=None)
     t.add_argument("--hand-cache-images", type=int, default=None,
                    help="images whose frozen-detector outputs feed the hand stage (default all)")
-    t.add_argument("--batch", type=int, default=8)
-    t.add_argument("--hand-batch", type=int, default=32)
+    t.add_argument("--batch", type=int_at_least(1), default=8)
+    t.add_argument("--hand-batch", type=int_at_least(1), default=32)
     t.add_argument("--hand-sampler", choices=("bucket", "draw"), default="bucket",
                    help="stage-2 batches: bs hands of one memory shape (bucket), or bs drawn "
                         "hands of which those of the commonest shape are kept (draw, runs 1-12)")
     t.add_argument("--lr", type=float, default=2e-4)
     t.add_argument("--hand-lr", type=float, default=3e-4)
-    t.add_argument("--limit", type=int, default=None)
-    t.add_argument("--threads", type=int, default=1)
+    t.add_argument("--limit", type=int_at_least(0), default=None)
+    t.add_argument("--threads", type=int_at_least(1), default=1)
     t.add_argument("--seed", type=int, default=21)
     t.add_argument("--joint", type=float, default=0.0,
                    help="weight of the hand loss trained jointly in the detector stage (0: off)")
@@ -350,7 +372,7 @@ def main(argv=None):
     v.add_argument("--model", required=True)
     v.add_argument("--data", required=True)
     v.add_argument("--json", action="store_true")
-    v.add_argument("--limit", type=int, default=None)
+    v.add_argument("--limit", type=int_at_least(0), default=None)
     v.add_argument("--box-threshold", type=score_threshold, default=None)
     v.add_argument("--oracle-boxes", action="store_true",
                    help="decode every ground-truth hand from the query overlapping its box most "
@@ -359,19 +381,19 @@ def main(argv=None):
                    help="diagnosis: comma-separated parts of 2d,3d,scale of every matched hand "
                         "replaced by the ground truth's before the solve (which stream limits "
                         "CS-MPJPE)")
-    v.add_argument("--threads", type=int, default=1)
+    v.add_argument("--threads", type=int_at_least(1), default=1)
     v.set_defaults(fn=cmd_eval)
     c = sub.add_parser("calibrate", help="detection recall/precision over score thresholds")
     c.add_argument("--model", required=True)
     c.add_argument("--data", required=True)
-    c.add_argument("--limit", type=int, default=200)
-    c.add_argument("--threads", type=int, default=1)
+    c.add_argument("--limit", type=int_at_least(0), default=200)
+    c.add_argument("--threads", type=int_at_least(1), default=1)
     c.set_defaults(fn=cmd_calibrate)
     i = sub.add_parser("infer", help="hands of one image as JSON")
     i.add_argument("--model", required=True)
     i.add_argument("--image", required=True)
     i.add_argument("--K", required=True, help="fx,fy,cx,cy")
-    i.add_argument("--threads", type=int, default=1)
+    i.add_argument("--threads", type=int_at_least(1), default=1)
     i.set_defaults(fn=cmd_infer)
     g = sub.add_parser("golden", help="inputs, intermediates and outputs (.npy) of one forward")
     g.add_argument("--out", required=True)
@@ -385,7 +407,13 @@ def main(argv=None):
     warning = blas_oversubscription(getattr(a, "threads", None))
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
-    a.fn(a)
+    try:
+        a.fn(a)
+    except BrokenPipeError:  # stdout closed early (`| head`): stop quietly, as a filter does
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(1)
+    except (ValueError, OSError) as e:  # bad input a command did not word itself (ModelFileError too)
+        raise SystemExit(f"error: {e}") from None
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ import torch
 from .config import get_config
 from .model import ScaleHP
 from .model_io import export_model, load_model
-from .preprocess import load_rgb
+from .preprocess import check_intrinsics, load_rgb
 
 
 def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None):
@@ -45,6 +45,7 @@ def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None
     else:
         fx, fy, cx, cy = 1.1 * ww, 1.1 * ww, ww / 2 - 0.5, hh / 2 - 0.5
     Kmat = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    check_intrinsics(Kmat, ww, hh)
     cap = {}
     hands = model.predict(rgb, Kmat, capture=cap)
     index = {"config": model.cfg, "K": Kmat.tolist(), "image_size": [ww, hh], "tensors": {}}

@@ -1,10 +1,10 @@
 """ref.py subcommands end to end: golden, infer, eval, train (resume), export and average."""
 import json
-import math
 import os
 import subprocess
 
 import numpy as np
+import pytest
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REF = os.path.join(os.path.dirname(HERE), "ref.py")
@@ -90,11 +90,13 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
               "root_abs_z_mm", "auc_0_50mm", "count", "det_recall", "scale_l1_mm"):
         assert k in res
     assert 0 <= res["det_recall"] <= 1
-    orc = json.loads(run("eval", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
-                         "--json", "--oracle-boxes").stdout)
+    out = run("eval", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
+              "--json", "--oracle-boxes").stdout
+    orc = json.loads(out, parse_constant=lambda c: pytest.fail(f"not strict JSON: {c}"))
     assert orc["det_recall"] == 1.0 and orc["count"] == 6  # one hand per stick image
     by_size = [orc[f"det_recall_{c}"] for c in ("small", "medium", "large")]
-    assert any(r == 1.0 for r in by_size) and all(r == 1.0 or math.isnan(r) for r in by_size)
+    # a size class without hands is null (scalehp eval's JSON), and these images lack some
+    assert any(r == 1.0 for r in by_size) and None in by_size and all(r in (1.0, None) for r in by_size)
     # --gt-parts: the ground truth's parts in place of the predicted ones before the solve
     ev = ["eval", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"), "--json",
           "--oracle-boxes", "--gt-parts"]
@@ -147,6 +149,27 @@ def test_eval_names_the_bad_file_of_a_broken_dataset(tmp_path):
     bad = run(*train, "--hand-steps", "1", "--data", str(nohands), "--out", str(tmp_path / "r2"), check=False)
     assert bad.returncode != 0 and "[det] step 1" in bad.stdout and "no training hand" in bad.stderr \
         and "Traceback" not in bad.stderr, bad.stderr
+
+
+def test_every_subcommand_words_its_bad_input(tmp_path):
+    model = os.path.join(GOLDEN, "model.safetensors")
+    image = os.path.join(GOLDEN, "image.png")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint" * 64)
+    for args, msg in (
+            (("export", "--checkpoint", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "e")),
+             "not a training checkpoint"),
+            (("export", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "e")),
+             "none.pt"),
+            (("golden", "--out", str(tmp_path / "g"), "--K", "1,2"), "fx,fy,cx,cy"),
+            (("golden", "--out", str(tmp_path / "g"), "--model", model, "--image", image, "--K", "1,1,1,1"),
+             "focal length fx"),
+            (("golden", "--out", str(tmp_path / "g"), "--model", str(tmp_path / "junk.pt")), "junk.pt"),
+            (("calibrate", "--model", model, "--data", str(tmp_path / "none")), "no K.json"),
+            (("infer", "--model", model, "--image", image, "--K", "130,130,58,37", "--threads", "0"),
+             "--threads: must be >= 1"),
+            (("eval", "--model", model, "--data", str(tmp_path), "--limit", "-1"), "--limit: must be >= 0")):
+        bad = run(*args, check=False)
+        assert bad.returncode != 0 and msg in bad.stderr and "Traceback" not in bad.stderr, (args, bad.stderr)
 
 
 def test_init_detector_brings_its_configuration(tmp_path):

@@ -98,8 +98,7 @@ def test_eval_of_the_bundled_model_matches_the_reference(tmp_path, mode):
     r, g = json.loads(ref.stdout), json.loads(got.stdout)
     assert g["gt_hands"] > 5 and r["count"] == g["count"] == g["found_hands"] > 0
     for k in ("det_recall", "det_recall_small", "det_recall_medium", "det_recall_large"):
-        # a size class without hands: NaN in the reference, null in the engine
-        assert r[k] == g[k] or (np.isnan(r[k]) and g[k] is None), (k, r[k], g[k])
+        assert r[k] == g[k], (k, r[k], g[k])  # a size class without hands: null in both
     # fp32 network outputs a few ulps apart, amplified by the solve's depth (a ratio of the 3D
     # to the 2D spread): a micrometre, or 1e-5 of the error, whichever is larger
     for k in ("cs_mpjpe_mm", "r_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm", "scale_l1_mm"):
