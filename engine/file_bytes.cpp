@@ -1,5 +1,6 @@
 #include "file_bytes.h"
 
+#include <filesystem>
 #include <fstream>
 
 #include "error.h"
@@ -7,6 +8,9 @@
 namespace scalehp {
 
 std::vector<uint8_t> read_file_bytes(const std::string& path, const std::string& what) {
+  std::error_code ec;
+  if (std::filesystem::is_directory(path, ec))  // opens on Linux, and tellg() is then garbage
+    throw InputError(path + ": is a directory, not a " + what);
   std::ifstream in(path, std::ios::binary | std::ios::ate);
   if (!in) throw InputError(path + ": cannot open the " + what);
   const std::streamoff size = in.tellg();

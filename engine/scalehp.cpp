@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <cstring>
 
 #include "backend_cpu.h"
@@ -77,6 +78,14 @@ struct Engine::Stage {
 
 Engine::Engine(std::shared_ptr<const Model> model, const EngineOptions& options)
     : model_(std::move(model)), options_(options) {
+  // < 0 selects the model's own threshold; a score is a sigmoid, so 1 or more keeps nothing.
+  if (std::isnan(options.box_threshold) || options.box_threshold >= 1)
+  {
+    char got[32];
+    std::snprintf(got, sizeof got, "%g", options.box_threshold);
+    throw InputError(std::string("box threshold must be a score below 1 (or negative for the model's own), got ") +
+                     got);
+  }
   std::string reason;
   // "" selects the CPU backend under auto; under vulkan it means the default device.
   const std::string device = choose_backend(options.backend, options.device, &reason);

@@ -12,6 +12,7 @@
 #include <set>
 #include <sstream>
 #include <string>
+#include <utility>
 
 #include "cli_fixture.h"
 
@@ -169,6 +170,27 @@ TEST_F(ModelCommands, ParityOfVulkanAndCpuIsWithinBounds) {
       run("parity --model '" + kModel + "' --image '" + kGolden + "image.png' --K 129.8,129.8,58.5,37 --bound 1e-12");
   EXPECT_EQ(tight.rc, 1) << tight.out;
   EXPECT_NE(tight.out.find("EXCEEDED"), std::string::npos);
+}
+
+TEST_F(ModelCommands, NumericOptionsAreCheckedAndNamed) {
+  const std::string img = "--model '" + kModel + "' --image '" + kGolden + "image.png' --K 129.8,129.8,58.5,37";
+  const std::string data = "--model '" + kModel + "' --data '" + dir_.string() + "'";
+  const std::pair<std::string, std::string> cases[] = {
+      {"eval " + data + " --limit -1", "--limit needs a whole number >= 0, got '-1'"},
+      {"eval " + data + " --limit 2.5", "--limit needs a whole number >= 0"},
+      {"eval " + data + " --box-threshold 1.5", "--box-threshold needs a score in [0, 1), got '1.5'"},
+      {"eval " + data + " --box-threshold nan", "--box-threshold needs a finite number"},
+      {"parity " + img + " --box-threshold x", "--box-threshold needs a finite number, got 'x'"},
+      {"parity " + img + " --bound abc", "--bound needs a finite number"},
+      {"bench " + img + " --reps 0", "--reps needs a whole number >= 1"},
+      {"bench " + img + " --box-threshold -0.5", "--box-threshold needs a score in [0, 1)"},
+      {"infer '" + kGolden + "image.png' --model '" + dir_.string() + "' --K 129.8,129.8,58.5,37 --backend cpu",
+       "is a directory, not a model file"}};
+  for (const auto& [args, msg] : cases) {
+    const CliRun r = run(args);
+    EXPECT_EQ(r.rc, 2) << args << "\n" << r.err;
+    EXPECT_NE(r.err.find(msg), std::string::npos) << args << "\n" << r.err;
+  }
 }
 
 TEST_F(ModelCommands, BenchReportsEveryStage) {

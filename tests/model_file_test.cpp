@@ -144,6 +144,16 @@ TEST(ModelFile, RefusesEveryKindOfDamage) {
   }
 }
 
+TEST(ModelFile, OpenRefusesADirectory) {
+  const std::string dir = ::testing::TempDir();
+  try {
+    ModelFile::open(dir);
+    FAIL() << "expected an InputError";
+  } catch (const InputError& e) {
+    EXPECT_STREQ(e.what(), (dir + ": is a directory, not a model file").c_str());
+  }
+}
+
 TEST(ModelFile, OpenReportsMissingFile) {
   try {
     ModelFile::open("/nonexistent/model.safetensors");

@@ -19,6 +19,7 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 
+#include "error.h"
 #include "npy.h"
 #include "scalehp.h"
 
@@ -190,6 +191,25 @@ TEST(ModelLoad, ChecksEveryTensorAndTheConfig) {
   // A model file missing one tensor, with one of another shape, or one extra.
   ModelFile good = ModelFile::open(kDir + "model.safetensors");
   EXPECT_NO_THROW(Model::from_file(good));
+}
+
+TEST(EngineOptionsCheck, BoxThresholdMustBeAScoreBelowOne) {
+  const std::shared_ptr<Model> model = Model::load(kDir + "model.safetensors");
+  for (double bad : {1.0, 2.5, double(NAN)}) {
+    EngineOptions o = on_backend("cpu");
+    o.box_threshold = bad;
+    try {
+      Engine e(model, o);
+      ADD_FAILURE() << "box_threshold " << bad << " was accepted";
+    } catch (const InputError& err) {
+      EXPECT_NE(std::string(err.what()).find("box threshold must be a score below 1"), std::string::npos) << err.what();
+    }
+  }
+  for (double good : {-1.0, 0.0, 0.999}) {
+    EngineOptions o = on_backend("cpu");
+    o.box_threshold = good;
+    EXPECT_NO_THROW(Engine(model, o)) << good;
+  }
 }
 
 }  // namespace

@@ -133,8 +133,8 @@ int bench_model(const std::vector<std::string>& args) {
   const ParsedArgs a =
       parse_args(args, {"--model", "--image", "--K", "--reps", "--backends", "--box-threshold"}, {"--json"}, "bench");
   if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp bench --help)");
-  const int reps = std::max(1, std::atoi(a.get("--reps", "5").c_str()));
-  const double thr = a.has("--box-threshold") ? std::atof(a.get("--box-threshold").c_str()) : -1;
+  const int reps = int(parse_count("--reps", a.get("--reps", "5"), 1));
+  const double thr = a.has("--box-threshold") ? parse_score("--box-threshold", a.get("--box-threshold")) : -1;
   const RgbImage img = load_image(a.get("--image"));
   const int L = std::max(img.width, img.height);
   const Intrinsics<double> K = a.has("--K") ? parse_K(a.get("--K"))

@@ -285,7 +285,7 @@ int run_bench(const std::vector<std::string>& args) {
     if (args[i] == "--filter")
       o.filter = value();
     else if (args[i] == "--reps")
-      o.max_reps = std::max(3, std::atoi(value().c_str()));
+      o.max_reps = int(std::max(3L, cli::parse_count("--reps", value(), 1)));
     else if (args[i] == "--only")
       o.only = value();
     else if (args[i] == "--device")

@@ -16,6 +16,7 @@
 #include "hand_json.h"
 #include "eval_model.h"
 #include "metrics.h"
+#include "model_cli.h"
 
 namespace scalehp::cli {
 namespace {
@@ -114,19 +115,13 @@ int run_model_eval(const std::vector<std::string>& args) {
       if (i + 1 >= args.size()) throw InputError(a + " needs a value");
       return args[++i];
     };
-    auto number = [&](const std::string& v) {
-      char* end = nullptr;
-      const double x = std::strtod(v.c_str(), &end);
-      if (v.empty() || *end) throw InputError(a + " needs a number, got '" + v + "'");
-      return x;
-    };
     if (a == "--json") json = true;
     else if (a == "--model") o.model = value();
     else if (a == "--data") o.data = value();
     else if (a == "--backend") o.backend = value();
     else if (a == "--device") o.device = value();
-    else if (a == "--limit") o.limit = long(number(value()));
-    else if (a == "--box-threshold") o.box_threshold = number(value());
+    else if (a == "--limit") o.limit = parse_count(a, value(), 0);
+    else if (a == "--box-threshold") o.box_threshold = parse_score(a, value());
     else if (a == "--oracle-boxes") o.oracle_boxes = true;
     else if (a == "--gt-parts") parse_gt_parts(value(), o);
     else throw InputError("unknown argument '" + a + "' (see scalehp eval --help)");

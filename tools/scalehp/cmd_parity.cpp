@@ -48,7 +48,7 @@ int run_parity(const std::vector<std::string>& args) {
   }
   const ParsedArgs a = parse_args(args, {"--model", "--image", "--K", "--device", "--bound", "--box-threshold"}, {}, "parity");
   if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp parity --help)");
-  const double bound = a.has("--bound") ? std::atof(a.get("--bound").c_str()) : 1e-4;
+  const double bound = a.has("--bound") ? parse_number("--bound", a.get("--bound")) : 1e-4;
   if (!(bound > 0)) throw InputError("--bound must be a positive number");
   const RgbImage img = load_image(a.get("--image"));
   const int L = std::max(img.width, img.height);
@@ -60,7 +60,7 @@ int run_parity(const std::vector<std::string>& args) {
   vo.backend = "vulkan";
   vo.device = a.get("--device");
   vo.keep_all = true;
-  vo.box_threshold = a.has("--box-threshold") ? std::atof(a.get("--box-threshold").c_str()) : -1;
+  vo.box_threshold = a.has("--box-threshold") ? parse_score("--box-threshold", a.get("--box-threshold")) : -1;
   EngineOptions co = vo;
   co.backend = "cpu";
   auto vk = make_engine(model, vo);

@@ -43,6 +43,27 @@ Intrinsics<double> parse_K(const std::string& text) {
   return {v[0], v[1], v[2], v[3]};
 }
 
+double parse_number(const std::string& flag, const std::string& text) {
+  char* end = nullptr;
+  const double x = std::strtod(text.c_str(), &end);
+  if (text.empty() || end != text.c_str() + text.size() || !std::isfinite(x))
+    throw InputError(flag + " needs a finite number, got '" + text + "'");
+  return x;
+}
+
+long parse_count(const std::string& flag, const std::string& text, long least) {
+  const double x = parse_number(flag, text);
+  if (x != std::floor(x) || x < double(least) || x > 1e15)
+    throw InputError(flag + " needs a whole number >= " + std::to_string(least) + ", got '" + text + "'");
+  return long(x);
+}
+
+double parse_score(const std::string& flag, const std::string& text) {
+  const double x = parse_number(flag, text);
+  if (x < 0 || x >= 1) throw InputError(flag + " needs a score in [0, 1), got '" + text + "'");
+  return x;
+}
+
 std::vector<Intrinsics<double>> read_K_json(const std::string& path) {
   const nlohmann::json doc = json_io::load_file(path);
   const bool single = doc.is_array() && doc.size() == 3 && doc[0].is_array() && !doc[0].empty() && doc[0][0].is_number();

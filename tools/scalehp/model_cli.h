@@ -18,6 +18,11 @@ std::shared_ptr<Model> open_model(const std::string& path);
 
 // "fx,fy,cx,cy" (four finite numbers).
 Intrinsics<double> parse_K(const std::string& text);
+// The value of option `flag`: a finite number; a whole number >= `least`; a
+// score threshold in [0, 1). Anything else is an InputError naming the flag.
+double parse_number(const std::string& flag, const std::string& text);
+long parse_count(const std::string& flag, const std::string& text, long least);
+double parse_score(const std::string& flag, const std::string& text);
 // A 3×3 matrix, or a list of them (one per image, in input order).
 std::vector<Intrinsics<double>> read_K_json(const std::string& path);
 
