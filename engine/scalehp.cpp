@@ -79,8 +79,7 @@ struct Engine::Stage {
 Engine::Engine(std::shared_ptr<const Model> model, const EngineOptions& options)
     : model_(std::move(model)), options_(options) {
   // < 0 selects the model's own threshold; a score is a sigmoid, so 1 or more keeps nothing.
-  if (std::isnan(options.box_threshold) || options.box_threshold >= 1)
-  {
+  if (std::isnan(options.box_threshold) || options.box_threshold >= 1) {
     char got[32];
     std::snprintf(got, sizeof got, "%g", options.box_threshold);
     throw InputError(std::string("box threshold must be a score below 1 (or negative for the model's own), got ") +

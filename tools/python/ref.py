@@ -65,14 +65,6 @@ def score_threshold(s):
     return v
 
 
-def load(path):
-    from scalehp_ref.model_io import ModelFileError, load_model
-    try:
-        return load_model(path)
-    except (ModelFileError, OSError) as e:
-        raise SystemExit(f"error: {e}")
-
-
 def cmd_train(a):
     from scalehp_ref.train import run
     run(a)
@@ -182,15 +174,13 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
 
 def cmd_eval(a):
     import torch
+    from scalehp_ref.model_io import load_model
     torch.set_num_threads(a.threads)
-    m = load(a.model)
+    m = load_model(a.model)
     if a.box_threshold is not None:
         m.cfg["box_threshold"] = a.box_threshold
     parts = parse_gt_parts(a.gt_parts)
-    try:
-        res = evaluate(m, a.data, a.limit, progress=not a.json, oracle=a.oracle_boxes, gt_parts=parts)
-    except (ValueError, OSError) as e:
-        raise SystemExit(f"error: {e}")
+    res = evaluate(m, a.data, a.limit, progress=not a.json, oracle=a.oracle_boxes, gt_parts=parts)
     if a.json:  # strict JSON, as scalehp eval writes it: a metric without hands is null, not NaN
         res = {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in res.items()}
         print(json.dumps(res, indent=1, sort_keys=True, allow_nan=False))
@@ -201,15 +191,13 @@ def cmd_eval(a):
 
 def cmd_infer(a):
     import torch
+    from scalehp_ref.model_io import load_model
     from scalehp_ref.preprocess import check_intrinsics, load_rgb
     torch.set_num_threads(a.threads)
-    m = load(a.model)
+    m = load_model(a.model)
     K = parse_K(a.K)
-    try:
-        rgb = load_rgb(a.image)
-        check_intrinsics(K, rgb.shape[1], rgb.shape[0])
-    except ValueError as e:
-        raise SystemExit(f"error: {e}")
+    rgb = load_rgb(a.image)
+    check_intrinsics(K, rgb.shape[1], rgb.shape[0])
     print(json.dumps({"hands": m.predict(rgb, K)}, indent=1))
 
 
@@ -219,9 +207,10 @@ def cmd_calibrate(a):
     from scalehp_ref.data import HandDataset
     from scalehp_ref.detector import box_cxcywh_to_xyxy, nms
     from scalehp_ref.metrics import iou_xyxy
+    from scalehp_ref.model_io import load_model
     from scalehp_ref.preprocess import preprocess
     torch.set_num_threads(a.threads)
-    m = load(a.model)
+    m = load_model(a.model)
     ds = HandDataset(a.data, a.limit)
     ths = [0.05 * k for k in range(1, 13)]
     tp, npred, ngt = np.zeros(len(ths)), np.zeros(len(ths)), 0
@@ -259,11 +248,8 @@ def cmd_calibrate(a):
 
 
 def cmd_average(a):
-    from scalehp_ref.model_io import ModelFileError, average_models, export_model
-    try:
-        model = average_models(a.models, box_threshold=a.box_threshold)
-    except (ModelFileError, OSError) as e:
-        raise SystemExit(f"error: {e}")
+    from scalehp_ref.model_io import average_models, export_model
+    model = average_models(a.models, box_threshold=a.box_threshold)
     export_model(model, a.out, fp16=a.fp16)
     print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes), the mean of {len(a.models)} model files")
 
@@ -412,7 +398,7 @@ def main(argv=None):
     except BrokenPipeError:  # stdout closed early (`| head`): stop quietly, as a filter does
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         sys.exit(1)
-    except (ValueError, OSError) as e:  # bad input a command did not word itself (ModelFileError too)
+    except (ValueError, OSError) as e:  # bad input: a missing or malformed file, ModelFileError too
         raise SystemExit(f"error: {e}") from None
 
 

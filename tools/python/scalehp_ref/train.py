@@ -582,10 +582,7 @@ def run(args):
         stage, step = ("det" if init_stage == 1 else "hand"), 0
         log(f"detector initialised from {args.init_detector} (training from stage {init_stage})")
     t_load = time.time()
-    try:
-        data = Prepared(args.data, cfg["input"]["long_edge"], args.limit)
-    except (ValueError, OSError) as e:
-        raise SystemExit(f"error: {e}") from None
+    data = Prepared(args.data, cfg["input"]["long_edge"], args.limit)
     log(f"loaded {len(data.items)} images from {args.data} in {time.time() - t_load:.0f} s")
     opt_state = state["opt"] if state else None
     elapsed = state["extra"].get("elapsed", 0.0) if state else 0.0
