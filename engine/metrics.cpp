@@ -213,22 +213,25 @@ MetricSummary MetricAccumulator::summary() const {
 nlohmann::json summary_json(const MetricSummary& s) {
   nlohmann::json j;
   j["count"] = s.count;
-  j["cs_mpjpe_mm"] = s.cs_mpjpe * 1e3;
-  j["r_mpjpe_mm"] = s.r_mpjpe * 1e3;
-  j["pa_mpjpe_mm"] = s.pa_mpjpe * 1e3;
-  j["root_l2_mm"] = s.root_l2 * 1e3;
-  j["root_abs_x_mm"] = s.root_abs[0] * 1e3;
-  j["root_abs_y_mm"] = s.root_abs[1] * 1e3;
-  j["root_abs_z_mm"] = s.root_abs[2] * 1e3;
-  j["auc_0_50mm"] = s.auc_cs;
-  j["r_auc_0_50mm"] = s.auc_r;
-  j["pa_auc_0_50mm"] = s.auc_pa;
+  // Without a sample the errors and their AUCs are undefined: null, not 0.
+  auto pose = [&](double v) { return s.count ? nlohmann::json(v) : nlohmann::json(nullptr); };
+  j["cs_mpjpe_mm"] = pose(s.cs_mpjpe * 1e3);
+  j["r_mpjpe_mm"] = pose(s.r_mpjpe * 1e3);
+  j["pa_mpjpe_mm"] = pose(s.pa_mpjpe * 1e3);
+  j["root_l2_mm"] = pose(s.root_l2 * 1e3);
+  j["root_abs_x_mm"] = pose(s.root_abs[0] * 1e3);
+  j["root_abs_y_mm"] = pose(s.root_abs[1] * 1e3);
+  j["root_abs_z_mm"] = pose(s.root_abs[2] * 1e3);
+  j["auc_0_50mm"] = pose(s.auc_cs);
+  j["r_auc_0_50mm"] = pose(s.auc_r);
+  j["pa_auc_0_50mm"] = pose(s.auc_pa);
   std::vector<double> t_mm(s.pck_thresholds.size());
   for (std::size_t k = 0; k < t_mm.size(); ++k) t_mm[k] = s.pck_thresholds[k] * 1e3;
   j["pck_thresholds_mm"] = t_mm;
-  j["pck_cs"] = s.pck_cs;
-  j["pck_r"] = s.pck_r;
-  j["pck_pa"] = s.pck_pa;
+  auto curve = [&](const std::vector<double>& pck) { return s.count ? nlohmann::json(pck) : nlohmann::json(nullptr); };
+  j["pck_cs"] = curve(s.pck_cs);
+  j["pck_r"] = curve(s.pck_r);
+  j["pck_pa"] = curve(s.pck_pa);
   j["scale_count"] = s.scale_count;
   if (s.scale_count) j["scale_l1_mm"] = s.scale_l1 * 1e3;
   j["count_2d"] = s.count_2d;
@@ -242,23 +245,26 @@ nlohmann::json summary_json(const MetricSummary& s) {
 std::string summary_table(const MetricSummary& s) {
   std::string out;
   char line[160];
-  auto row = [&](const char* name, double value, const char* unit) {
-    std::snprintf(line, sizeof line, *unit ? "  %-26s %10.3f %s\n" : "  %-26s %10.3f%s\n", name, value, unit);
+  // A pose row without a sample is undefined: n/a, not 0.
+  auto row = [&](const char* name, double value, const char* unit, bool defined) {
+    if (!defined) std::snprintf(line, sizeof line, "  %-26s %10s\n", name, "n/a");
+    else std::snprintf(line, sizeof line, *unit ? "  %-26s %10.3f %s\n" : "  %-26s %10.3f%s\n", name, value, unit);
     out += line;
   };
   std::snprintf(line, sizeof line, "FreiHAND-protocol evaluation, %zu samples\n", s.count);
   out += line;
-  row("CS-MPJPE", s.cs_mpjpe * 1e3, "mm");
-  row("R-MPJPE", s.r_mpjpe * 1e3, "mm");
-  row("PA-MPJPE", s.pa_mpjpe * 1e3, "mm");
-  row("root L2", s.root_l2 * 1e3, "mm");
-  row("root |dX|", s.root_abs[0] * 1e3, "mm");
-  row("root |dY|", s.root_abs[1] * 1e3, "mm");
-  row("root |dZ|", s.root_abs[2] * 1e3, "mm");
-  row("AUC 0-50 mm (CS)", s.auc_cs, "");
-  row("AUC 0-50 mm (R)", s.auc_r, "");
-  row("AUC 0-50 mm (PA)", s.auc_pa, "");
-  if (s.scale_count) row("scale L1", s.scale_l1 * 1e3, "mm");
+  const bool any = s.count > 0;
+  row("CS-MPJPE", s.cs_mpjpe * 1e3, "mm", any);
+  row("R-MPJPE", s.r_mpjpe * 1e3, "mm", any);
+  row("PA-MPJPE", s.pa_mpjpe * 1e3, "mm", any);
+  row("root L2", s.root_l2 * 1e3, "mm", any);
+  row("root |dX|", s.root_abs[0] * 1e3, "mm", any);
+  row("root |dY|", s.root_abs[1] * 1e3, "mm", any);
+  row("root |dZ|", s.root_abs[2] * 1e3, "mm", any);
+  row("AUC 0-50 mm (CS)", s.auc_cs, "", any);
+  row("AUC 0-50 mm (R)", s.auc_r, "", any);
+  row("AUC 0-50 mm (PA)", s.auc_pa, "", any);
+  if (s.scale_count) row("scale L1", s.scale_l1 * 1e3, "mm", true);
   if (s.count_2d) {
     std::snprintf(line, sizeof line, "  %-26s %10.3f px (%zu samples, %zu skipped: z <= 0)\n", "2D error",
                   s.err_2d_px, s.count_2d, s.skipped_2d);

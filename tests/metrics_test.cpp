@@ -246,6 +246,16 @@ TEST(Metrics, SummaryJsonHasTheDocumentedKeys) {
   EXPECT_NEAR(j["root_abs_y_mm"].get<double>(), 2.0, 1e-12);
   EXPECT_EQ(j["count"], 1);
   EXPECT_NE(summary_table(acc.summary()).find("CS-MPJPE"), std::string::npos);
+  // Without a sample the errors, AUCs and curves are undefined: null and n/a, not 0.
+  const MetricSummary none = MetricAccumulator().summary();
+  const nlohmann::json e = summary_json(none);
+  for (const char* key : {"cs_mpjpe_mm", "r_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm", "root_abs_z_mm", "auc_0_50mm",
+                          "r_auc_0_50mm", "pa_auc_0_50mm", "pck_cs", "pck_r", "pck_pa"})
+    EXPECT_TRUE(e[key].is_null()) << key;
+  EXPECT_EQ(e["count"], 0);
+  const std::string table = summary_table(none);
+  EXPECT_NE(table.find("CS-MPJPE                          n/a"), std::string::npos) << table;
+  EXPECT_EQ(table.find("0.000"), std::string::npos) << table;
 }
 
 // tests/data/metrics_cases.json holds metrics computed with scipy exactly as

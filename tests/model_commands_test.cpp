@@ -98,6 +98,35 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
   EXPECT_NE(no_data.err.find("needs --data DIR"), std::string::npos) << no_data.err;
 }
 
+// Images without ground-truth hands: recall, the errors, their AUCs and PCK
+// curves are undefined, null in the JSON and n/a in the table (recall was 0
+// and the AUCs 0); a dataset without images is an input error.
+TEST_F(ModelCommands, EvalWithoutHandsIsUndefinedNotZero) {
+  const fs::path data = dir_ / "empty";
+  fs::create_directories(data / "rgb");
+  ASSERT_TRUE(cv::imwrite((data / "rgb" / "00000000.jpg").string(), cv::imread(kGolden + "image.png")));
+  const nlohmann::json K = {{129.8, 0, 58.5}, {0, 129.8, 37}, {0, 0, 1}};
+  std::ofstream(data / "K.json") << nlohmann::json::array({K}).dump();
+  std::ofstream(data / "hands.json") << "[[]]";
+  const std::string eval = "eval --model '" + kModel + "' --data '" + data.string() + "' --backend cpu";
+  const CliRun js = run(eval + " --json");
+  ASSERT_EQ(js.rc, 0) << js.err;
+  const nlohmann::json j = nlohmann::json::parse(js.out);
+  EXPECT_EQ(j["gt_hands"].get<int>(), 0);
+  for (const char* k : {"det_recall", "cs_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm", "auc_0_50mm", "pa_auc_0_50mm",
+                        "pck_cs", "scale_l1_mm", "j2d_px"})
+    EXPECT_TRUE(j[k].is_null()) << k << " = " << j[k];
+  const CliRun text = run(eval);
+  ASSERT_EQ(text.rc, 0) << text.err;
+  EXPECT_NE(text.out.find("det_recall n/a (0 of 0 hands"), std::string::npos) << text.out;
+  EXPECT_EQ(text.out.find(" 0.000"), std::string::npos) << text.out;
+  std::ofstream(data / "K.json") << "[]";
+  std::ofstream(data / "hands.json") << "[]";
+  const CliRun none = run(eval);
+  EXPECT_EQ(none.rc, 2);
+  EXPECT_NE(none.err.find("no images to evaluate"), std::string::npos) << none.err;
+}
+
 // --oracle-boxes and --gt-parts on a ground truth that is the engine's own
 // answer moved by a known offset (25.1 cm, re-projected for the 2D joints):
 // the oracle box (the hand's own box) takes the same query, so CS-MPJPE is
@@ -176,8 +205,9 @@ TEST_F(ModelCommands, NumericOptionsAreCheckedAndNamed) {
   const std::string img = "--model '" + kModel + "' --image '" + kGolden + "image.png' --K 129.8,129.8,58.5,37";
   const std::string data = "--model '" + kModel + "' --data '" + dir_.string() + "'";
   const std::pair<std::string, std::string> cases[] = {
-      {"eval " + data + " --limit -1", "--limit needs a whole number >= 0, got '-1'"},
-      {"eval " + data + " --limit 2.5", "--limit needs a whole number >= 0"},
+      {"eval " + data + " --limit -1", "--limit needs a whole number >= 1, got '-1'"},
+      {"eval " + data + " --limit 0", "--limit needs a whole number >= 1, got '0'"},
+      {"eval " + data + " --limit 2.5", "--limit needs a whole number >= 1"},
       {"eval " + data + " --box-threshold 1.5", "--box-threshold needs a score in [0, 1), got '1.5'"},
       {"eval " + data + " --box-threshold nan", "--box-threshold needs a finite number"},
       {"parity " + img + " --box-threshold x", "--box-threshold needs a finite number, got 'x'"},

@@ -44,7 +44,9 @@ const char kEvalHelp[] =
     "at IoU 0.5). GT.json and PRED.json are lists of 21x3 joints in metres, one per sample;\n"
     "PRED.json may also be FreiHAND's [xyz_list, verts_list] submission. K.json is a list of\n"
     "3x3 intrinsics, box files a list per sample of [x0, y0, x1, y1] boxes.\n"
-    "Prints a table, or with --json one JSON object.\n";
+    "Prints a table, or with --json one JSON object. A metric with nothing to measure (no\n"
+    "found hand, no ground-truth hand, a size class without hands) is n/a in the table and\n"
+    "null in the JSON, never 0.\n";
 
 struct EvalOptions {
   std::string gt_xyz, pred_xyz, gt_K, gt_boxes, pred_boxes;
@@ -120,7 +122,7 @@ int run_model_eval(const std::vector<std::string>& args) {
     else if (a == "--data") o.data = value();
     else if (a == "--backend") o.backend = value();
     else if (a == "--device") o.device = value();
-    else if (a == "--limit") o.limit = parse_count(a, value(), 0);
+    else if (a == "--limit") o.limit = parse_count(a, value(), 1);
     else if (a == "--box-threshold") o.box_threshold = parse_score(a, value());
     else if (a == "--oracle-boxes") o.oracle_boxes = true;
     else if (a == "--gt-parts") parse_gt_parts(value(), o);
@@ -139,8 +141,8 @@ int run_model_eval(const std::vector<std::string>& args) {
       std::snprintf(buf, sizeof buf, "%.*f", digits, j[key].get<double>());
       return std::string(buf);
     };
-    std::printf("det_recall %.4f (%d of %d hands; small %s, medium %s, large %s), j2d_px %s\n",
-                j["det_recall"].get<double>(), j["found_hands"].get<int>(), j["gt_hands"].get<int>(),
+    std::printf("det_recall %s (%d of %d hands; small %s, medium %s, large %s), j2d_px %s\n",
+                fixed("det_recall", 4).c_str(), j["found_hands"].get<int>(), j["gt_hands"].get<int>(),
                 fixed("det_recall_small", 4).c_str(), fixed("det_recall_medium", 4).c_str(),
                 fixed("det_recall_large", 4).c_str(), fixed("j2d_px", 3).c_str());
     std::printf("of the found hands: %d degenerate, %d implausible (a joint behind the camera)\n",

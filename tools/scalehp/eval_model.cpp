@@ -153,6 +153,7 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
                      " annotations");
   size_t n = Ks.size();
   if (o.limit >= 0) n = std::min(n, size_t(o.limit));
+  if (n == 0) throw InputError(o.data + ": no images to evaluate (its K.json lists none)");
   EngineOptions eo;
   eo.backend = o.backend;
   eo.device = o.device;
@@ -212,15 +213,13 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
   bar.finish();
   const MetricSummary s = acc.summary();
   nlohmann::json j = summary_json(s);
-  // No hand found: the errors are undefined (the reference prints NaN), not 0.
-  if (s.count == 0)
-    for (const char* k : {"cs_mpjpe_mm", "r_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm", "root_abs_x_mm", "root_abs_y_mm",
-                          "root_abs_z_mm", "scale_l1_mm"})
-      j[k] = nullptr;
+  // No hand found: the scale error is undefined too (the reference prints NaN), not absent.
+  if (s.count == 0) j["scale_l1_mm"] = nullptr;
   // The reference's keys beside the metrics' own.
   const size_t n_gt = std::accumulate(std::begin(gt_by_size), std::end(gt_by_size), size_t(0));
   const size_t n_found = std::accumulate(std::begin(found_by_size), std::end(found_by_size), size_t(0));
-  j["det_recall"] = n_gt ? double(n_found) / double(n_gt) : 0.0;
+  // No ground-truth hand (images of no hands): recall is undefined, as for a size class.
+  j["det_recall"] = n_gt ? nlohmann::json(double(n_found) / double(n_gt)) : nlohmann::json(nullptr);
   for (int c = 0; c < 3; ++c)
     j[std::string("det_recall_") + kSizeClasses[c]] =
         gt_by_size[c] ? nlohmann::json(double(found_by_size[c]) / double(gt_by_size[c])) : nlohmann::json(nullptr);

@@ -25,9 +25,10 @@ def pose_errors(gt, pred):
 
 
 def auc(errors_m, lo=0.0, hi=0.05, steps=100):
-    """Area under the PCK curve (error <= t) over linspace(lo, hi, steps) metres, / (hi - lo)."""
+    """Area under the PCK curve (error <= t) over linspace(lo, hi, steps) metres, / (hi - lo);
+    NaN without errors to measure."""
     if len(errors_m) == 0:
-        return 0.0
+        return float("nan")
     e = np.asarray(errors_m)
     th = np.linspace(lo, hi, steps)
     pck = np.array([(e <= t).mean() for t in th])
@@ -55,12 +56,12 @@ def size_class(box):
 def summarize(records, by_size):
     """records: list of (errors dict, joint errors [21], scale abs err, 2D error px, degenerate,
     implausible: a joint behind the camera) per found hand. by_size: size class ->
-    (ground-truth hands, found hands); det_recall over all of them, det_recall_<class> per
-    class (NaN for a class without hands). degenerate_hands and implausible_hands count the
+    (ground-truth hands, found hands); det_recall over all of them (NaN without ground-truth
+    hands), det_recall_<class> per class (NaN for a class without hands). degenerate_hands and implausible_hands count the
     found hands whose solve is degenerate (SPEC 6) or puts a joint at z <= 0."""
     n_gt = sum(g for g, _ in by_size.values())
     n_found = sum(f for _, f in by_size.values())
-    out = {"count": len(records), "det_recall": n_found / n_gt if n_gt else 0.0}
+    out = {"count": len(records), "det_recall": n_found / n_gt if n_gt else float("nan")}
     for c, (g, f) in by_size.items():
         out[f"det_recall_{c}"] = f / g if g else float("nan")
     keys = {"cs_mpjpe_mm": "cs", "r_mpjpe_mm": "r", "pa_mpjpe_mm": "pa", "root_l2_mm": "root",

@@ -34,6 +34,9 @@ def test_size_classes_and_recall_by_size():
     assert out["det_recall"] == 0.25 and out["det_recall_small"] == 0.0
     assert out["det_recall_medium"] == 1.0 and np.isnan(out["det_recall_large"])
     assert out["degenerate_hands"] == out["implausible_hands"] == 0
+    # nothing to measure: undefined, not 0 (a found hand's errors, no ground-truth hand's recall)
+    assert all(np.isnan(out[k]) for k in ("cs_mpjpe_mm", "auc_0_50mm", "scale_l1_mm", "j2d_px"))
+    assert np.isnan(summarize([], {"small": (0, 0)})["det_recall"]) and np.isnan(auc([]))
 
 
 def test_degenerate_and_implausible_hands_are_counted():
