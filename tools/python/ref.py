@@ -54,12 +54,36 @@ def int_at_least(lo):
     return parse
 
 
-def score_threshold(s):
-    """argparse type of every --box-threshold: a score in [0, 1)."""
+def finite_number(s):
+    """argparse type of a real-valued option: a finite number."""
     try:
         v = float(s)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {s}")
+    return v
+
+
+def loss_weight(s):
+    """argparse type of a loss weight: a finite number >= 0 (0: the term is off)."""
+    v = finite_number(s)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be a weight >= 0, got {s}")
+    return v
+
+
+def positive_number(s):
+    """argparse type of a learning rate or a time budget: a finite number > 0."""
+    v = finite_number(s)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {s}")
+    return v
+
+
+def score_threshold(s):
+    """argparse type of every --box-threshold: a score in [0, 1)."""
+    v = finite_number(s)
     if not 0.0 <= v < 1.0:
         raise argparse.ArgumentTypeError(f"must be in [0, 1), got {s}")
     return v
@@ -119,16 +143,24 @@ def substitute_gt(hand, gt, K, parts):
             "joints_behind_camera": int(joints_behind_camera(sol["joints_cam"], sol["degenerate"])[0])}
 
 
+def images_of(data_dir, limit, purpose):
+    """The dataset at data_dir (its first limit images), refused when it has none."""
+    from scalehp_ref.data import HandDataset
+    ds = HandDataset(data_dir, limit)
+    if len(ds) == 0:
+        raise ValueError(f"{data_dir}: no images to {purpose} (its K.json lists none)")
+    return ds
+
+
 def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts=()):
     """Metrics over a dataset. gt_parts (a diagnosis, never a result): the parts of every matched
     hand replaced by the ground truth's before the solve, to show which stream limits CS-MPJPE."""
     import numpy as np
     import torch
-    from scalehp_ref.data import HandDataset
     from scalehp_ref.metrics import SIZE_CLASSES, iou_xyxy, pose_errors, size_class, summarize
     from scalehp_ref.preprocess import check_intrinsics
     from scalehp_ref.solver import imr_scale
-    ds = HandDataset(data_dir, limit)
+    ds = images_of(data_dir, limit, "evaluate")
     records = []
     by_size = {c: [0, 0] for c in SIZE_CLASSES}  # ground-truth hands, found hands
     t0 = time.time()
@@ -204,14 +236,13 @@ def cmd_infer(a):
 def cmd_calibrate(a):
     import numpy as np
     import torch
-    from scalehp_ref.data import HandDataset
     from scalehp_ref.detector import box_cxcywh_to_xyxy, nms
     from scalehp_ref.metrics import iou_xyxy
     from scalehp_ref.model_io import load_model
     from scalehp_ref.preprocess import preprocess
     torch.set_num_threads(a.threads)
     m = load_model(a.model)
-    ds = HandDataset(a.data, a.limit)
+    ds = images_of(a.data, a.limit, "calibrate on")
     ths = [0.05 * k for k in range(1, 13)]
     tp, npred, ngt = np.zeros(len(ths)), np.zeros(len(ths)), 0
     for i in range(len(ds)):
@@ -239,7 +270,10 @@ def cmd_calibrate(a):
                 if best >= 0.5:
                     used.add(bi)
                     tp[k] += 1
-    rec = tp / max(ngt, 1)
+    if ngt == 0:
+        raise ValueError(f"{a.data}: no ground-truth hand in its first {len(ds)} images, so recall "
+                         "is undefined")
+    rec = tp / ngt
     prec = tp / np.maximum(npred, 1)
     f1 = 2 * prec * rec / np.maximum(prec + rec, 1e-9)
     for k, t in enumerate(ths):
@@ -263,14 +297,16 @@ def cmd_golden(a):
 
 
 def join_negative_values(argv):
-    """`--K -5,500,64,48` as `--K=-5,500,64,48`: argparse takes a value that starts with '-'
-    and is not one plain number for an option, and would answer "expected one argument"
-    where the intrinsics check has a clearer message."""
+    """`--K -5,500,64,48` as `--K=-5,500,64,48`, `--hand-lr -1e-4` as `--hand-lr=-1e-4`:
+    argparse takes a value that starts with '-' and is not one plain decimal number for an
+    option, and would answer "expected one argument" where the option's own check has a
+    clearer message."""
     out = []
     for i, arg in enumerate(argv):
-        if i > 0 and argv[i - 1] == "--K" and arg.startswith("-") and len(arg) > 1 \
+        prev = argv[i - 1] if i > 0 else ""
+        if prev.startswith("--") and "=" not in prev and len(arg) > 1 and arg[0] == "-" \
                 and (arg[1].isdigit() or arg[1] == "."):
-            out[-1] = "--K=" + arg
+            out[-1] = prev + "=" + arg
         else:
             out.append(arg)
     return out
@@ -291,30 +327,30 @@ def main(argv=None):
                         "(the extra level is added on top)")
     t.add_argument("--det-steps", type=int_at_least(0), default=2000)
     t.add_argument("--hand-steps", type=int_at_least(0), default=2000)
-    t.add_argument("--det-minutes", type=float, default=None,
+    t.add_argument("--det-minutes", type=positive_number, default=None,
                    help="wall-time budget of the detector stage (ends at steps or minutes)")
-    t.add_argument("--hand-minutes", type=float, default=None)
-    t.add_argument("--hand-cache-images", type=int, default=None,
+    t.add_argument("--hand-minutes", type=positive_number, default=None)
+    t.add_argument("--hand-cache-images", type=int_at_least(1), default=None,
                    help="images whose frozen-detector outputs feed the hand stage (default all)")
     t.add_argument("--batch", type=int_at_least(1), default=8)
     t.add_argument("--hand-batch", type=int_at_least(1), default=32)
     t.add_argument("--hand-sampler", choices=("bucket", "draw"), default="bucket",
                    help="stage-2 batches: bs hands of one memory shape (bucket), or bs drawn "
                         "hands of which those of the commonest shape are kept (draw, runs 1-12)")
-    t.add_argument("--lr", type=float, default=2e-4)
-    t.add_argument("--hand-lr", type=float, default=3e-4)
-    t.add_argument("--limit", type=int_at_least(0), default=None)
+    t.add_argument("--lr", type=positive_number, default=2e-4)
+    t.add_argument("--hand-lr", type=positive_number, default=3e-4)
+    t.add_argument("--limit", type=int_at_least(1), default=None)
     t.add_argument("--threads", type=int_at_least(1), default=1)
     t.add_argument("--seed", type=int, default=21)
-    t.add_argument("--joint", type=float, default=0.0,
+    t.add_argument("--joint", type=loss_weight, default=0.0,
                    help="weight of the hand loss trained jointly in the detector stage (0: off)")
-    t.add_argument("--heatmap", type=float, default=0.0,
+    t.add_argument("--heatmap", type=loss_weight, default=0.0,
                    help="weight of an auxiliary per-joint heatmap loss on the stride-8 memory in "
                         "the detector stage (a training-only head, not exported; 0: off)")
-    t.add_argument("--cam-loss", type=float, default=0.0,
+    t.add_argument("--cam-loss", type=loss_weight, default=0.0,
                    help="weight of a camera-space term in the hand loss, beyond SPEC 9: the solved "
                         "joints' L1 distance from the true ones over the true root depth (0: off)")
-    t.add_argument("--pa-loss", type=float, default=0.0,
+    t.add_argument("--pa-loss", type=loss_weight, default=0.0,
                    help="weight of a Procrustes term in the hand loss, beyond SPEC 9: the unit-scale "
                         "3D joints' mean distance from the true ones after similarity alignment "
                         "(0: off)")
@@ -358,7 +394,7 @@ def main(argv=None):
     v.add_argument("--model", required=True)
     v.add_argument("--data", required=True)
     v.add_argument("--json", action="store_true")
-    v.add_argument("--limit", type=int_at_least(0), default=None)
+    v.add_argument("--limit", type=int_at_least(1), default=None, help="the first N images only")
     v.add_argument("--box-threshold", type=score_threshold, default=None)
     v.add_argument("--oracle-boxes", action="store_true",
                    help="decode every ground-truth hand from the query overlapping its box most "
@@ -370,9 +406,10 @@ def main(argv=None):
     v.add_argument("--threads", type=int_at_least(1), default=1)
     v.set_defaults(fn=cmd_eval)
     c = sub.add_parser("calibrate", help="detection recall/precision over score thresholds")
-    c.add_argument("--model", required=True)
-    c.add_argument("--data", required=True)
-    c.add_argument("--limit", type=int_at_least(0), default=200)
+    c.add_argument("--model", required=True, help="model file")
+    c.add_argument("--data", required=True, help="dataset directory (K.json, hands.json, rgb/)")
+    c.add_argument("--limit", type=int_at_least(1), default=200,
+                   help="the first N images (default 200)")
     c.add_argument("--threads", type=int_at_least(1), default=1)
     c.set_defaults(fn=cmd_calibrate)
     i = sub.add_parser("infer", help="hands of one image as JSON")

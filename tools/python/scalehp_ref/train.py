@@ -533,10 +533,6 @@ def run(args):
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     aug = augment_from_args(args)  # before the data load, so a bad value fails at once
-    if not args.cam_loss >= 0:
-        raise SystemExit(f"error: --cam-loss must be a non-negative weight, got {args.cam_loss}")
-    if not args.pa_loss >= 0:
-        raise SystemExit(f"error: --pa-loss must be a non-negative weight, got {args.pa_loss}")
     rng = random.Random(args.seed)
     ckpt = os.path.join(args.out, "last.pt")
     state = torch.load(ckpt) if os.path.exists(ckpt) else None
@@ -583,6 +579,8 @@ def run(args):
         log(f"detector initialised from {args.init_detector} (training from stage {init_stage})")
     t_load = time.time()
     data = Prepared(args.data, cfg["input"]["long_edge"], args.limit)
+    if not data.items:
+        raise ValueError(f"{args.data}: no images to train on (its K.json lists none)")
     log(f"loaded {len(data.items)} images from {args.data} in {time.time() - t_load:.0f} s")
     opt_state = state["opt"] if state else None
     elapsed = state["extra"].get("elapsed", 0.0) if state else 0.0

@@ -167,7 +167,8 @@ def test_every_subcommand_words_its_bad_input(tmp_path):
             (("calibrate", "--model", model, "--data", str(tmp_path / "none")), "no K.json"),
             (("infer", "--model", model, "--image", image, "--K", "130,130,58,37", "--threads", "0"),
              "--threads: must be >= 1"),
-            (("eval", "--model", model, "--data", str(tmp_path), "--limit", "-1"), "--limit: must be >= 0")):
+            (("eval", "--model", model, "--data", str(tmp_path), "--limit", "0"), "--limit: must be >= 1"),
+            (("calibrate", "--model", model, "--data", str(tmp_path), "--limit", "0"), "--limit: must be >= 1")):
         bad = run(*args, check=False)
         assert bad.returncode != 0 and msg in bad.stderr and "Traceback" not in bad.stderr, (args, bad.stderr)
 
@@ -250,11 +251,48 @@ def test_init_from_trains_the_whole_model_further(tmp_path):
     assert bad.returncode != 0 and "--box-threshold" in bad.stderr
 
 
-def test_train_rejects_a_negative_camera_space_or_procrustes_weight(tmp_path):
-    for flag in ("--cam-loss", "--pa-loss"):
-        bad = run("train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r"), flag, "-1",
+def test_train_rejects_bad_weights_rates_and_budgets(tmp_path):
+    # Each was accepted before: a negative weight trained the term backwards, a budget of -5
+    # minutes or NaN skipped its stage silently, --hand-lr 0 trained nothing.
+    for flag, value, msg in (("--cam-loss", "-1", "must be a weight >= 0"),
+                             ("--pa-loss", "-1", "must be a weight >= 0"),
+                             ("--joint", "-1", "must be a weight >= 0"),
+                             ("--heatmap", "nan", "expected a finite number"),
+                             ("--lr", "0", "must be > 0"),
+                             ("--hand-lr", "-1e-4", "must be > 0"),
+                             ("--det-minutes", "-5", "must be > 0"),
+                             ("--hand-minutes", "inf", "expected a finite number"),
+                             ("--hand-cache-images", "0", "must be >= 1"),
+                             ("--limit", "0", "must be >= 1")):
+        bad = run("train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r"), flag, value,
                   check=False)
-        assert bad.returncode != 0 and flag in bad.stderr and "Traceback" not in bad.stderr
+        assert bad.returncode == 2 and f"argument {flag}: {msg}" in bad.stderr \
+            and "Traceback" not in bad.stderr, (flag, bad.stderr)
+
+
+def test_eval_of_no_hands_is_undefined_not_zero(tmp_path):
+    # Images without ground-truth hands: recall and every error are null (NaN), not 0 (recall
+    # was 0.0 and the AUC 0.0); no hand to calibrate recall on is an error, and so is a
+    # dataset without images for eval, calibrate and train (train ended in an IndexError).
+    from scalehp_ref.stickdata import write_dataset
+    model = os.path.join(GOLDEN, "model.safetensors")
+    d = tmp_path / "d"
+    write_dataset(str(d), 2, seed=4, size=(96, 72))
+    (d / "hands.json").write_text(json.dumps([[], []]))
+    res = json.loads(run("eval", "--model", model, "--data", str(d), "--json").stdout)
+    for k in ("det_recall", "auc_0_50mm", "cs_mpjpe_mm", "pa_mpjpe_mm", "scale_l1_mm", "j2d_px"):
+        assert res[k] is None, (k, res[k])
+    text = run("eval", "--model", model, "--data", str(d)).stdout
+    assert "det_recall       nan" in text and "auc_0_50mm       nan" in text, text
+    bad = run("calibrate", "--model", model, "--data", str(d), check=False)
+    assert bad.returncode == 1 and "recall is undefined" in bad.stderr, bad.stderr
+    (d / "K.json").write_text("[]")
+    (d / "hands.json").write_text("[]")
+    for args in (("eval", "--model", model), ("calibrate", "--model", model),
+                 ("train", "--config", "tiny", "--out", str(tmp_path / "r"))):
+        bad = run(*args, "--data", str(d), check=False)
+        assert bad.returncode == 1 and "no images to" in bad.stderr and "Traceback" not in bad.stderr, \
+            (args, bad.stderr)
 
 
 def test_train_sampler_choices_are_the_samplers_modes():
