@@ -88,6 +88,17 @@ TEST_F(Cli, OpListShowsEveryOpWithInputsAndAttributes) {
     EXPECT_NE(out.find(s), std::string::npos) << s;
 }
 
+// The command list names every command and the form each is mostly run in
+// (eval's and bench's model forms were missing from it).
+TEST_F(Cli, HelpListsEveryCommandAndItsMainForm) {
+  std::string out;
+  ASSERT_EQ(run("--help", &out), 0);
+  for (const char* s : {"\n  infer IMAGE", "\n  eval --data DIR [--model FILE]", "--gt-xyz GT --pred-xyz PRED",
+                        "\n  bench ops", "bench --image IMG", "\n  parity --image IMG", "\n  devices\n",
+                        "\n  solve FILE.json", "\n  op NAME"})
+    EXPECT_NE(out.find(s), std::string::npos) << s << "\n" << out;
+}
+
 TEST_F(Cli, OpRunsOnBothBackendsAndMatchesTheReference) {
   std::mt19937 rng(9);
   HostTensor x = scalehp::test::random_tensor({7, 12}, rng), w = scalehp::test::random_tensor({5, 12}, rng);

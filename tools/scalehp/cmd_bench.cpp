@@ -313,4 +313,5 @@ int run_bench(const std::vector<std::string>& args) {
 
 }  // namespace
 
-SCALEHP_COMMAND(bench, "bench ops [--filter OP]", "time every op on Vulkan and the CPU backend", run_bench);
+SCALEHP_COMMAND(bench, "bench ops [--filter OP] | bench --image IMG",
+                "time every op, or the whole pipeline on one image, on Vulkan and the CPU backend", run_bench);

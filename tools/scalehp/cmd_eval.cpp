@@ -168,6 +168,6 @@ int run_eval(const std::vector<std::string>& args) {
 }  // namespace
 }  // namespace scalehp::cli
 
-SCALEHP_COMMAND(eval, "eval --gt-xyz GT --pred-xyz PRED [--gt-K K] [--json] ...",
-                "FreiHAND-protocol metrics of predicted against ground-truth joints",
+SCALEHP_COMMAND(eval, "eval --data DIR [--model FILE] | --gt-xyz GT --pred-xyz PRED ...",
+                "a model's metrics on a dataset, or FreiHAND-protocol metrics of prediction files",
                 scalehp::cli::run_eval);

@@ -28,7 +28,7 @@ const std::vector<Command>& commands() { return registry(); }
 static void print_usage(std::FILE* to) {
   std::fprintf(to, "scalehp %s: metric hand pose (ScaleHP) on Vulkan\n\nusage: scalehp COMMAND ...\n\n",
                version());
-  for (const Command& c : commands()) std::fprintf(to, "  %-60s %s\n", c.usage, c.summary);
+  for (const Command& c : commands()) std::fprintf(to, "  %s\n      %s\n", c.usage, c.summary);
   std::fprintf(to, "\n`scalehp COMMAND --help` tells more about one command.\n");
 }
 
