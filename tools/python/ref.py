@@ -143,24 +143,16 @@ def substitute_gt(hand, gt, K, parts):
             "joints_behind_camera": int(joints_behind_camera(sol["joints_cam"], sol["degenerate"])[0])}
 
 
-def images_of(data_dir, limit, purpose):
-    """The dataset at data_dir (its first limit images), refused when it has none."""
-    from scalehp_ref.data import HandDataset
-    ds = HandDataset(data_dir, limit)
-    if len(ds) == 0:
-        raise ValueError(f"{data_dir}: no images to {purpose} (its K.json lists none)")
-    return ds
-
-
 def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts=()):
     """Metrics over a dataset. gt_parts (a diagnosis, never a result): the parts of every matched
     hand replaced by the ground truth's before the solve, to show which stream limits CS-MPJPE."""
     import numpy as np
     import torch
+    from scalehp_ref.data import HandDataset
     from scalehp_ref.metrics import SIZE_CLASSES, iou_xyxy, pose_errors, size_class, summarize
     from scalehp_ref.preprocess import check_intrinsics
     from scalehp_ref.solver import imr_scale
-    ds = images_of(data_dir, limit, "evaluate")
+    ds = HandDataset(data_dir, limit, purpose="evaluate")
     records = []
     by_size = {c: [0, 0] for c in SIZE_CLASSES}  # ground-truth hands, found hands
     t0 = time.time()
@@ -236,13 +228,14 @@ def cmd_infer(a):
 def cmd_calibrate(a):
     import numpy as np
     import torch
+    from scalehp_ref.data import HandDataset
     from scalehp_ref.detector import box_cxcywh_to_xyxy, nms
     from scalehp_ref.metrics import iou_xyxy
     from scalehp_ref.model_io import load_model
     from scalehp_ref.preprocess import preprocess
     torch.set_num_threads(a.threads)
     m = load_model(a.model)
-    ds = images_of(a.data, a.limit, "calibrate on")
+    ds = HandDataset(a.data, a.limit, purpose="calibrate on")
     ths = [0.05 * k for k in range(1, 13)]
     tp, npred, ngt = np.zeros(len(ths)), np.zeros(len(ths)), 0
     for i in range(len(ds)):

@@ -34,7 +34,9 @@ def project_np(K, xyz):
 class HandDataset:
     """Lists samples: image path, K (3x3), hands (list of dict xyz [21,3], uv [21,2], box)."""
 
-    def __init__(self, root, limit=None):
+    def __init__(self, root, limit=None, purpose="read"):
+        """The first limit images of the dataset at root (all without a limit); a dataset
+        without images is refused, the message naming what they were for (purpose)."""
         self.root = root
         kp = _find(root, ["K.json", "training_K.json", "evaluation_K.json"])
         if kp is None:
@@ -58,6 +60,8 @@ class HandDataset:
         if len(self.hands) != len(self.K):
             raise ValueError(f"{root}: {len(self.K)} intrinsics but {len(self.hands)} annotations")
         self.n = len(self.K) if limit is None else min(limit, len(self.K))
+        if self.n == 0:
+            raise ValueError(f"{root}: no images to {purpose} (its K.json lists none)")
 
     def __len__(self):
         return self.n

@@ -43,7 +43,7 @@ class Prepared:
     """Images resized to the model input (uint8) and targets, held in memory."""
 
     def __init__(self, root, long_edge, limit=None):
-        ds = HandDataset(root, limit)
+        ds = HandDataset(root, limit, purpose="train on")
         self.items = []
         for i in range(len(ds)):
             s = ds.sample(i)
@@ -579,8 +579,6 @@ def run(args):
         log(f"detector initialised from {args.init_detector} (training from stage {init_stage})")
     t_load = time.time()
     data = Prepared(args.data, cfg["input"]["long_edge"], args.limit)
-    if not data.items:
-        raise ValueError(f"{args.data}: no images to train on (its K.json lists none)")
     log(f"loaded {len(data.items)} images from {args.data} in {time.time() - t_load:.0f} s")
     opt_state = state["opt"] if state else None
     elapsed = state["extra"].get("elapsed", 0.0) if state else 0.0
