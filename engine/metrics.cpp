@@ -213,8 +213,8 @@ MetricSummary MetricAccumulator::summary() const {
 nlohmann::json summary_json(const MetricSummary& s) {
   nlohmann::json j;
   j["count"] = s.count;
-  // Without a sample the errors and their AUCs are undefined: null, not 0.
-  auto pose = [&](double v) { return s.count ? nlohmann::json(v) : nlohmann::json(nullptr); };
+  // Without a sample the errors, their AUCs and PCK curves are undefined: null, not 0.
+  auto pose = [&](const auto& v) { return s.count ? nlohmann::json(v) : nlohmann::json(nullptr); };
   j["cs_mpjpe_mm"] = pose(s.cs_mpjpe * 1e3);
   j["r_mpjpe_mm"] = pose(s.r_mpjpe * 1e3);
   j["pa_mpjpe_mm"] = pose(s.pa_mpjpe * 1e3);
@@ -228,10 +228,9 @@ nlohmann::json summary_json(const MetricSummary& s) {
   std::vector<double> t_mm(s.pck_thresholds.size());
   for (std::size_t k = 0; k < t_mm.size(); ++k) t_mm[k] = s.pck_thresholds[k] * 1e3;
   j["pck_thresholds_mm"] = t_mm;
-  auto curve = [&](const std::vector<double>& pck) { return s.count ? nlohmann::json(pck) : nlohmann::json(nullptr); };
-  j["pck_cs"] = curve(s.pck_cs);
-  j["pck_r"] = curve(s.pck_r);
-  j["pck_pa"] = curve(s.pck_pa);
+  j["pck_cs"] = pose(s.pck_cs);
+  j["pck_r"] = pose(s.pck_r);
+  j["pck_pa"] = pose(s.pck_pa);
   j["scale_count"] = s.scale_count;
   if (s.scale_count) j["scale_l1_mm"] = s.scale_l1 * 1e3;
   j["count_2d"] = s.count_2d;
