@@ -149,7 +149,7 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
     import numpy as np
     import torch
     from scalehp_ref.data import HandDataset
-    from scalehp_ref.metrics import SIZE_CLASSES, iou_xyxy, pose_errors, size_class, summarize
+    from scalehp_ref.metrics import SIZE_CLASSES, match_boxes, pose_errors, size_class, summarize
     from scalehp_ref.preprocess import check_intrinsics
     from scalehp_ref.solver import imr_scale
     ds = HandDataset(data_dir, limit, purpose="evaluate")
@@ -164,21 +164,14 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
             raise ValueError(f"{ds.image_path(i)}: {e}") from None
         oracle_boxes = [g["box"] for g in s["hands"]] if oracle else None
         hands = model.predict(s["rgb"], s["K"], oracle_boxes=oracle_boxes) if s["hands"] or not oracle else []
-        used = set()
-        for gt in s["hands"]:
+        # with oracle boxes, hand g is the one decoded for ground-truth box g
+        match = (range(len(s["hands"])) if oracle
+                 else match_boxes([g["box"] for g in s["hands"]], [h["box"] for h in hands]))
+        for gt, bi in zip(s["hands"], match):
             size = by_size[size_class(gt["box"])]
             size[0] += 1
-            best, bi = 0.0, -1
-            for j, h in enumerate(hands):
-                if j not in used:
-                    v = iou_xyxy(gt["box"], h["box"])
-                    if v > best:
-                        best, bi = v, j
-            if oracle:
-                bi, best = len(used), 1.0  # the hand decoded for this box
-            if bi < 0 or best < 0.5:
+            if bi < 0:
                 continue
-            used.add(bi)
             size[1] += 1
             h = hands[bi]
             if gt_parts:
@@ -230,7 +223,7 @@ def cmd_calibrate(a):
     import torch
     from scalehp_ref.data import HandDataset
     from scalehp_ref.detector import box_cxcywh_to_xyxy, nms
-    from scalehp_ref.metrics import iou_xyxy
+    from scalehp_ref.metrics import match_boxes
     from scalehp_ref.model_io import load_model
     from scalehp_ref.preprocess import preprocess
     torch.set_num_threads(a.threads)
@@ -253,16 +246,7 @@ def cmd_calibrate(a):
             keep = keep[: m.cfg["max_hands"]]
             boxes = [(bx[j].numpy() * np.array([w, h, w, h]) - 0.5) for j in keep]
             npred[k] += len(boxes)
-            used = set()
-            for gt in s["hands"]:
-                best, bi = 0.0, -1
-                for j, b in enumerate(boxes):
-                    v = iou_xyxy(gt["box"], b)
-                    if j not in used and v > best:
-                        best, bi = v, j
-                if best >= 0.5:
-                    used.add(bi)
-                    tp[k] += 1
+            tp[k] += sum(j >= 0 for j in match_boxes([g["box"] for g in s["hands"]], boxes))
     if ngt == 0:
         raise ValueError(f"{a.data}: no ground-truth hand in its first {len(ds)} images, so recall "
                          "is undefined")

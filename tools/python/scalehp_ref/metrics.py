@@ -43,6 +43,25 @@ def iou_xyxy(a, b):
     return inter / ua if ua > 0 else 0.0
 
 
+def match_boxes(gt_boxes, pred_boxes, min_iou=0.5):
+    """One-to-one greedy matching: for each ground-truth box in order, the index of the unused
+    prediction it overlaps most, or -1 when that overlap is below min_iou (or there is none)."""
+    used, match = set(), []
+    for g in gt_boxes:
+        best, bi = 0.0, -1
+        for j, b in enumerate(pred_boxes):
+            if j not in used:
+                v = iou_xyxy(g, b)
+                if v > best:
+                    best, bi = v, j
+        if bi >= 0 and best >= min_iou:
+            used.add(bi)
+            match.append(bi)
+        else:
+            match.append(-1)
+    return match
+
+
 SIZE_CLASSES = ("small", "medium", "large")
 
 

@@ -4,7 +4,7 @@ import os
 
 import numpy as np
 
-from scalehp_ref.metrics import auc, pose_errors, size_class, summarize
+from scalehp_ref.metrics import auc, match_boxes, pose_errors, size_class, summarize
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
@@ -47,3 +47,14 @@ def test_degenerate_and_implausible_hands_are_counted():
     flags = [(False, False), (True, False), (False, True), (False, True), (False, False)]
     out = summarize([(e, je, 0.001, 2.0, d, i) for d, i in flags], {"small": (6, 5)})
     assert out["count"] == 5 and out["degenerate_hands"] == 1 and out["implausible_hands"] == 2
+
+
+def test_match_boxes_is_one_to_one_greedy_in_ground_truth_order():
+    gt = [[0, 0, 10, 10], [1, 0, 11, 10], [50, 50, 60, 60]]
+    pred = [[1, 0, 11, 10], [30, 30, 40, 40]]
+    # the first box takes the one prediction it overlaps (IoU 0.82); the second, which would
+    # match it exactly, is left without one; the third overlaps nothing
+    assert match_boxes(gt, pred) == [0, -1, -1]
+    assert match_boxes(gt[1:], pred) == [0, -1]
+    assert match_boxes(gt, pred, min_iou=0.9) == [-1, 0, -1]
+    assert match_boxes(gt, []) == [-1, -1, -1] and match_boxes([], pred) == []
