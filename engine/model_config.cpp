@@ -162,6 +162,11 @@ ModelConfig parse_model_config(const std::string& json_text, const std::string& 
            "must be one of none|independent|scale_sees_joints|joints_see_scale|bidirectional, got " + st.dump());
 
   c.long_edge = r.positive(r.object(j, "input", ""), "long_edge", "input.", 8192);
+  // Below one cell of the coarsest stage the image is all padding there: no model runs on it.
+  const int coarsest = c.backbone.patch_size << (stages - 1);
+  if (c.long_edge < coarsest)
+    r.fail("input.long_edge", "must be at least patch_size * 2^(stages - 1) = " + std::to_string(coarsest) +
+                                  " (one cell of the coarsest stage), got " + std::to_string(c.long_edge));
   return c;
 }
 

@@ -68,6 +68,7 @@ TEST(ModelConfig, ErrorsNameTheField) {
       {[](auto& j) { j["hand"]["scale_prior_m"] = 0; }, "'hand.scale_prior_m'"},
       {[](auto& j) { j["text"]["fusion_heads"] = 3; }, "'text.fusion_heads'"},
       {[](auto& j) { j["input"]["long_edge"] = 1e9; }, "'input.long_edge'"},
+      {[](auto& j) { j["input"]["long_edge"] = 31; }, "'input.long_edge' must be at least patch_size * 2^(stages - 1) = 32"},
       {[](auto& j) { j["num_queries"] = 1 << 30; }, "'num_queries'"},
   };
   for (const Case& c : cases) {

@@ -149,6 +149,10 @@ def validate_config(cfg):
                          f"got {hd.get('scale_token')!r}")
     inp = need(cfg, "input", dict, "")
     need(inp, "long_edge", int, "input.", 8192)
+    coarsest = bb["patch_size"] << (len(bb["depths"]) - 1)
+    if inp["long_edge"] < coarsest:
+        raise ValueError(f"config: 'input.long_edge' must be at least patch_size * 2^(stages - 1) = "
+                         f"{coarsest} (one cell of the coarsest stage), got {inp['long_edge']!r}")
     if cfg["hidden_dim"] % cfg["num_heads"] or cfg["hidden_dim"] % hd["num_heads"]:
         raise ValueError("config: hidden_dim must be divisible by the head counts")
     return cfg

@@ -207,6 +207,7 @@ def test_bundled_model_loads_and_runs():
     (lambda c: c["hand"].update(num_joints=20), "num_joints"),
     (lambda c: c["hand"].update(scale_prior_m=0.0), "scale_prior_m"),
     (lambda c: c["input"].update(long_edge=10000), "long_edge"),
+    (lambda c: c["input"].update(long_edge=c["backbone"]["patch_size"] * 8 - 1), "one cell of the coarsest"),
 ])
 def test_config_limits_are_the_engines(edit, field):
     """validate_config holds a configuration to the limits engine/model_config.cpp loads, so no
