@@ -165,7 +165,7 @@ std::vector<HandResult> Engine::run_with_boxes(const RgbImage& image, const Intr
 
 std::vector<HandResult> Engine::run_image(const RgbImage& image, const Intrinsics<double>& K,
                                           const std::vector<std::array<double, 4>>* oracle_boxes) {
-  check_intrinsics(K, image.width, image.height, "--K");
+  check_intrinsics(K, image.width, image.height, "intrinsics");
   const auto t0 = Clock::now();
   const NetworkInput in = preprocess(image, model_->config().long_edge);
   const double pre = ms_since(t0);
@@ -182,7 +182,7 @@ std::vector<HandResult> Engine::run(const NetworkInput& in, int width, int heigh
 std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, int height,
                                              const Intrinsics<double>& intrinsics,
                                              const std::vector<std::array<double, 4>>* oracle_boxes) {
-  check_intrinsics(intrinsics, width, height, "--K");
+  check_intrinsics(intrinsics, width, height, "intrinsics");
   const ModelConfig& c = model_->config();
   const int d = c.hidden_dim, T = c.text.num_tokens;
   times_ = {};

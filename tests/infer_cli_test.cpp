@@ -205,6 +205,12 @@ TEST_F(InferCli, AbsurdIntrinsicsAreRefused) {
   std::ofstream(path("K.json")) << "[[0,0,1],[0,1,1],[0,0,1]]";
   const CliRun r = run("infer '" + kImage + "' --model '" + kModel + "' --K-json '" + path("K.json") + "' --backend cpu");
   expect_refused(r, "K.json");
+  // Well-formed but absurd for the image: the error names the image and the file the K came from.
+  std::ofstream(path("far.json")) << "[[1e6,0,58.5],[0,1e6,37],[0,0,1]]";
+  const CliRun far = run("infer '" + kImage + "' --model '" + kModel + "' --K-json '" + path("far.json") + "' --backend cpu");
+  EXPECT_EQ(far.rc, 2);
+  EXPECT_NE(far.err.find(kImage + ": " + path("far.json") + ": focal length fx = 1e+06 px is absurd"), std::string::npos)
+      << far.err;
 }
 
 TEST_F(InferCli, CorruptTruncatedAndMismatchedModelsAreRefusedByName) {

@@ -127,6 +127,39 @@ TEST_F(ModelCommands, EvalWithoutHandsIsUndefinedNotZero) {
   EXPECT_NE(none.err.find("no images to evaluate"), std::string::npos) << none.err;
 }
 
+// A dataset whose ground truth cannot be in the camera frame, or whose intrinsics do not fit its
+// image, is refused, naming the file, the entry and the image, not measured.
+TEST_F(ModelCommands, EvalRefusesGroundTruthBehindTheCameraAndAbsurdIntrinsics) {
+  const fs::path data = dir_ / "bad_gt";
+  fs::create_directories(data / "rgb");
+  ASSERT_TRUE(cv::imwrite((data / "rgb" / "00000000.jpg").string(), cv::imread(kGolden + "image.png")));
+  nlohmann::json hand = {{"uv", nlohmann::json::array()}, {"box", {10, 10, 60, 60}}};
+  for (int j = 0; j < 21; ++j) {
+    hand["xyz"].push_back({0.01 * j, 0.02, 0.4});
+    hand["uv"].push_back({50.0, 30.0});
+  }
+  hand["xyz"][7][2] = -0.25;  // joint 7 behind the camera
+  std::ofstream(data / "hands.json") << nlohmann::json::array({nlohmann::json::array({hand})}).dump();
+  const nlohmann::json K = {{129.8, 0, 58.5}, {0, 129.8, 37}, {0, 0, 1}};
+  std::ofstream(data / "K.json") << nlohmann::json::array({K}).dump();
+  const std::string eval = "eval --model '" + kModel + "' --data '" + data.string() + "' --backend cpu";
+  const CliRun behind = run(eval);
+  EXPECT_EQ(behind.rc, 2);
+  EXPECT_NE(behind.err.find("hands.json: [0][0].xyz[7]: z = -0.25 m puts a ground-truth joint behind the camera"),
+            std::string::npos)
+      << behind.err;
+
+  hand["xyz"][7][2] = 0.4;
+  std::ofstream(data / "hands.json") << nlohmann::json::array({nlohmann::json::array({hand})}).dump();
+  const nlohmann::json far = {{1e6, 0, 58.5}, {0, 1e6, 37}, {0, 0, 1}};  // a focal length for another image
+  std::ofstream(data / "K.json") << nlohmann::json::array({far}).dump();
+  const CliRun absurd = run(eval);
+  EXPECT_EQ(absurd.rc, 2);
+  EXPECT_NE(absurd.err.find("K.json [0] (rgb/00000000.jpg): focal length fx = 1e+06 px is absurd"), std::string::npos)
+      << absurd.err;
+  EXPECT_EQ(absurd.err.find("--K"), std::string::npos) << absurd.err;  // no --K was given
+}
+
 // --oracle-boxes and --gt-parts on a ground truth that is the engine's own
 // answer moved by a known offset (25.1 cm, re-projected for the 2D joints):
 // the oracle box (the hand's own box) takes the same query, so CS-MPJPE is

@@ -10,6 +10,7 @@
 
 #include "command.h"
 #include "error.h"
+#include "image.h"
 #include "model_cli.h"
 #include "progress.h"
 #include "render.h"
@@ -177,7 +178,13 @@ int run_infer(const std::vector<std::string>& args) {
       DecodeNotes notes;
       const RgbImage img = it.frame >= 0 ? video.frame(it) : load_image(it.path, &notes);
       for (const std::string& n : notes.conversions) std::fprintf(stderr, "note: %s: %s\n", name.c_str(), n.c_str());
-      const std::vector<HandResult> hands = engine->run(img, Ks.size() == 1 ? Ks[0] : Ks[i]);
+      const Intrinsics<double>& K = Ks.size() == 1 ? Ks[0] : Ks[i];
+      // Checked here as well as in the engine, to name the image and where its K came from.
+      const std::string k_from = a.has("--K")   ? std::string("--K")
+                                 : Ks.size() == 1 ? a.get("--K-json")
+                                                  : a.get("--K-json") + " [" + std::to_string(i) + "]";
+      check_intrinsics(K, img.width, img.height, name + ": " + k_from);
+      const std::vector<HandResult> hands = engine->run(img, K);
       nlohmann::json r = {{"image", name}, {"width", img.width}, {"height", img.height}};
       r["hands"] = nlohmann::json::array();
       for (const HandResult& h : hands) r["hands"].push_back(to_json(h));

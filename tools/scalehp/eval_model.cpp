@@ -19,6 +19,7 @@
 #include "error.h"
 #include "hand_json.h"
 #include "hand_result.h"
+#include "image.h"
 #include "model_cli.h"
 #include "progress.h"
 #include "solver.h"
@@ -43,6 +44,18 @@ std::string find_file(const std::string& dir, std::initializer_list<const char*>
 // Per image the visible ground-truth hands: hands.json (the project's
 // datasets), or FreiHAND's xyz.json with the box of the projected joints
 // grown by 15% of its longer side (as the reference does).
+// A ground-truth joint at z <= 0 cannot have been seen by the camera: the file is not in metres
+// in the camera frame (another frame, or the axes flipped), and its metrics would be meaningless.
+void check_in_front(const Joints3d& xyz, const std::string& file, const std::string& at) {
+  for (int j = 0; j < kNumJoints; ++j)
+    if (!(xyz(j, 2) > 0)) {
+      char z[32];
+      std::snprintf(z, sizeof z, "%g", xyz(j, 2));
+      throw InputError(file + ": " + at + "[" + std::to_string(j) + "]: z = " + z +
+                       " m puts a ground-truth joint behind the camera (joints are metres in the camera frame)");
+    }
+}
+
 std::vector<std::vector<GtHand>> load_hands(const std::string& dir, const std::vector<Intrinsics<double>>& Ks) {
   std::vector<std::vector<GtHand>> out;
   const std::string hp = (fs::path(dir) / "hands.json").string();
@@ -61,6 +74,7 @@ std::vector<std::vector<GtHand>> load_hands(const std::string& dir, const std::v
           if (!h.contains(key)) throw InputError(hp + ": " + at + ": missing '" + key + "'");
         GtHand g;
         g.xyz = json_io::joints3(h["xyz"], hp, at + ".xyz");
+        check_in_front(g.xyz, hp, at + ".xyz");
         g.uv = json_io::joints2(h["uv"], hp, at + ".uv");
         const Eigen::VectorXd b = json_io::vector(h["box"], 4, hp, at + ".box");
         g.box = {b[0], b[1], b[2], b[3]};
@@ -76,6 +90,7 @@ std::vector<std::vector<GtHand>> load_hands(const std::string& dir, const std::v
   for (size_t i = 0; i < xyz.size() && i < Ks.size(); ++i) {
     GtHand g;
     g.xyz = xyz[i];
+    check_in_front(g.xyz, xp, "[" + std::to_string(i) + "]");
     g.uv = project(Ks[i], xyz[i]);
     const Eigen::Vector2d lo = g.uv.colwise().minCoeff(), hi = g.uv.colwise().maxCoeff();
     const double m = 0.15 * (hi - lo).maxCoeff();
@@ -167,6 +182,7 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
     char name[32];
     std::snprintf(name, sizeof name, "rgb/%08zu.jpg", i);
     const RgbImage img = load_image((fs::path(o.data) / name).string());
+    check_intrinsics(Ks[i], img.width, img.height, kp + " [" + std::to_string(i) + "] (" + name + ")");
     std::vector<HandResult> hands;
     if (!o.oracle_boxes) {
       hands = engine->run(img, Ks[i]);

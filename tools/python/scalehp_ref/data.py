@@ -71,10 +71,18 @@ class HandDataset:
 
     def sample(self, i):
         hands = []
-        for h in self.hands[i]:
+        for k, h in enumerate(self.hands[i]):
             if h.get("visible", True) is False:
                 continue
-            hands.append({"xyz": np.asarray(h["xyz"], dtype=np.float64),
+            xyz = np.asarray(h["xyz"], dtype=np.float64)
+            at = f"{self.root}: hands [{i}][{k}].xyz"
+            if xyz.shape != (21, 3) or not np.isfinite(xyz).all():
+                raise ValueError(f"{at}: expected 21 rows of 3 finite numbers")
+            if (xyz[:, 2] <= 0).any():
+                j = int(np.argmax(xyz[:, 2] <= 0))
+                raise ValueError(f"{at}[{j}]: z = {xyz[j, 2]:g} m puts a ground-truth joint behind the "
+                                 "camera (joints are metres in the camera frame)")
+            hands.append({"xyz": xyz,
                           "uv": np.asarray(h["uv"], dtype=np.float64),
                           "box": np.asarray(h["box"], dtype=np.float64)})
         return {"rgb": load_rgb(self.image_path(i)), "K": np.asarray(self.K[i], dtype=np.float64),

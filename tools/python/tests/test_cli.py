@@ -343,3 +343,20 @@ def test_average_writes_a_model_file_and_rejects_bad_input(tmp_path):
             str(tmp_path / "x.safetensors"), check=False)
     assert p.returncode != 0 and "missing.safetensors" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "x.safetensors").exists()
+
+
+def test_eval_refuses_ground_truth_behind_the_camera(tmp_path):
+    # A ground-truth joint at z <= 0 cannot be in the camera frame (another frame, flipped axes):
+    # eval names the hand and the joint instead of measuring against it, as `scalehp eval` does.
+    from scalehp_ref.stickdata import write_dataset
+    model = os.path.join(GOLDEN, "model.safetensors")
+    d = tmp_path / "d"
+    write_dataset(str(d), 2, seed=4, size=(96, 72))
+    hands = json.loads((d / "hands.json").read_text())
+    i = next(i for i, h in enumerate(hands) if h)
+    hands[i][0]["xyz"][5][2] = -0.2
+    (d / "hands.json").write_text(json.dumps(hands))
+    bad = run("eval", "--model", model, "--data", str(d), check=False)
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr, bad.stderr
+    assert f"hands [{i}][0].xyz[5]: z = -0.2 m puts a ground-truth joint behind the camera" in bad.stderr, \
+        bad.stderr
