@@ -24,6 +24,43 @@ def _find(d, names):
     return None
 
 
+def _array(v, shape, at):
+    """v as a float64 array of the given shape and finite values, or a ValueError naming at."""
+    what = f"{shape[0]} rows of {shape[1]} numbers" if len(shape) > 1 else f"{shape[0]} numbers"
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):  # ragged, or holding null or strings
+        raise ValueError(f"{at}: expected {what}, got a ragged list or non-numbers") from None
+    if a.shape != shape:
+        got = " x ".join(map(str, a.shape)) if a.ndim else "a single number"
+        raise ValueError(f"{at}: expected {what}, got {got}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{at}: holds a non-finite value")
+    return a
+
+
+def _check_xyz(v, at):
+    """A ground-truth hand's 21 joints; one at z <= 0 cannot be in the camera frame (a file in
+    another frame, or with flipped axes), and metrics against it would mean nothing."""
+    xyz = _array(v, (21, 3), at)
+    if (xyz[:, 2] <= 0).any():
+        j = int(np.argmax(xyz[:, 2] <= 0))
+        raise ValueError(f"{at}[{j}]: z = {xyz[j, 2]:g} m puts a ground-truth joint behind the "
+                         "camera (joints are metres in the camera frame)")
+
+
+def _check_hand(h, at):
+    """One hands.json entry: an object with xyz [21, 3], uv [21, 2] and box [4]."""
+    if not isinstance(h, dict):
+        raise ValueError(f"{at}: expected an object")
+    for key in ("xyz", "uv", "box"):
+        if key not in h:
+            raise ValueError(f"{at}: missing '{key}'")
+    _check_xyz(h["xyz"], f"{at}.xyz")
+    _array(h["uv"], (21, 2), f"{at}.uv")
+    _array(h["box"], (4,), f"{at}.box")
+
+
 def project_np(K, xyz):
     K = np.asarray(K, dtype=np.float64)
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -42,14 +79,27 @@ class HandDataset:
         if kp is None:
             raise ValueError(f"{root}: no K.json")
         self.K = _load_json(kp)
+        if not isinstance(self.K, list):
+            raise ValueError(f"{kp}: expected a list of 3x3 matrices (one per image)")
+        for i, K in enumerate(self.K):
+            _array(K, (3, 3), f"{kp}: [{i}]")
         hp = os.path.join(root, "hands.json")
         if os.path.exists(hp):
             self.hands = _load_json(hp)
+            if not isinstance(self.hands, list) or not all(isinstance(h, list) for h in self.hands):
+                raise ValueError(f"{hp}: expected a list (one list of hands per image)")
+            for i, hands in enumerate(self.hands[:len(self.K) if limit is None else limit]):
+                for k, h in enumerate(hands):
+                    _check_hand(h, f"{hp}: [{i}][{k}]")
         else:
             xp = _find(root, ["xyz.json", "training_xyz.json", "evaluation_xyz.json"])
             if xp is None:
                 raise ValueError(f"{root}: neither hands.json nor xyz.json")
             xyz = _load_json(xp)
+            if not isinstance(xyz, list):
+                raise ValueError(f"{xp}: expected a list (one 21x3 pose per image)")
+            for i, x in enumerate(xyz):
+                _check_xyz(x, f"{xp}: [{i}]")
             self.hands = []
             for K, x in zip(self.K, xyz):
                 uv = project_np(K, x)
@@ -71,18 +121,10 @@ class HandDataset:
 
     def sample(self, i):
         hands = []
-        for k, h in enumerate(self.hands[i]):
+        for h in self.hands[i]:
             if h.get("visible", True) is False:
                 continue
-            xyz = np.asarray(h["xyz"], dtype=np.float64)
-            at = f"{self.root}: hands [{i}][{k}].xyz"
-            if xyz.shape != (21, 3) or not np.isfinite(xyz).all():
-                raise ValueError(f"{at}: expected 21 rows of 3 finite numbers")
-            if (xyz[:, 2] <= 0).any():
-                j = int(np.argmax(xyz[:, 2] <= 0))
-                raise ValueError(f"{at}[{j}]: z = {xyz[j, 2]:g} m puts a ground-truth joint behind the "
-                                 "camera (joints are metres in the camera frame)")
-            hands.append({"xyz": xyz,
+            hands.append({"xyz": np.asarray(h["xyz"], dtype=np.float64),
                           "uv": np.asarray(h["uv"], dtype=np.float64),
                           "box": np.asarray(h["box"], dtype=np.float64)})
         return {"rgb": load_rgb(self.image_path(i)), "K": np.asarray(self.K[i], dtype=np.float64),

@@ -353,10 +353,21 @@ def test_eval_refuses_ground_truth_behind_the_camera(tmp_path):
     d = tmp_path / "d"
     write_dataset(str(d), 2, seed=4, size=(96, 72))
     hands = json.loads((d / "hands.json").read_text())
+    good = json.loads(json.dumps(hands))
     i = next(i for i, h in enumerate(hands) if h)
     hands[i][0]["xyz"][5][2] = -0.2
     (d / "hands.json").write_text(json.dumps(hands))
     bad = run("eval", "--model", model, "--data", str(d), check=False)
     assert bad.returncode == 1 and "Traceback" not in bad.stderr, bad.stderr
-    assert f"hands [{i}][0].xyz[5]: z = -0.2 m puts a ground-truth joint behind the camera" in bad.stderr, \
-        bad.stderr
+    assert f"hands.json: [{i}][0].xyz[5]: z = -0.2 m puts a ground-truth joint behind the camera" \
+        in bad.stderr, bad.stderr
+    # and a malformed entry is named, not a KeyError, IndexError or AttributeError traceback
+    for edit, said in ((lambda h: h.pop("uv"), "missing 'uv'"),
+                       (lambda h: h.update(box=[1, 2, 3]), ".box: expected 4 numbers"),
+                       (lambda h: h.update(uv=h["uv"][:20]), ".uv: expected 21 rows of 2 numbers, got 20 x 2")):
+        hands = json.loads(json.dumps(good))
+        edit(hands[i][0])
+        (d / "hands.json").write_text(json.dumps(hands))
+        bad = run("eval", "--model", model, "--data", str(d), check=False)
+        assert bad.returncode == 1 and "Traceback" not in bad.stderr, bad.stderr
+        assert f"hands.json: [{i}][0]" in bad.stderr and said in bad.stderr, (said, bad.stderr)
