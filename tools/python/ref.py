@@ -38,6 +38,8 @@ def parse_K(s):
         fx, fy, cx, cy = (float(v) for v in s.split(","))
     except ValueError:
         raise SystemExit(f"error: --K must be fx,fy,cx,cy (got '{s}')")
+    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)):
+        raise SystemExit(f"error: --K must hold finite numbers (got '{s}')")
     return [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
 
 

@@ -57,7 +57,7 @@ def test_infer_prints_spec_fields_and_rejects_bad_input(tmp_path):
               check=False)
     assert bad.returncode != 0 and "error:" in bad.stderr and "Traceback" not in bad.stderr
     # what the engine refuses, the reference refuses too: absurd intrinsics, bad images
-    for K, msg in (("130,130,nan,37", "finite"), ("0,130,58.5,37", "positive"),
+    for K, msg in (("130,130,nan,37", "--K must hold finite"), ("0,130,58.5,37", "positive"),
                    ("130,130,5000,37", "principal point"), ("1e30,130,58.5,37", "focal length fx"),
                    ("130,5,58.5,37", "focal length fy"), ("130,30,58.5,37", "pixel aspect"),
                    ("-130,130,58.5,37", "positive"), ("130,130,-500,37", "principal point")):
