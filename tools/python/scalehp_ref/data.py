@@ -27,6 +27,8 @@ def _find(d, names):
 def _array(v, shape, at):
     """v as a float64 array of the given shape and finite values, or a ValueError naming at."""
     what = f"{shape[0]} rows of {shape[1]} numbers" if len(shape) > 1 else f"{shape[0]} numbers"
+    if v is None:
+        raise ValueError(f"{at}: expected {what}, got null")
     try:
         a = np.asarray(v, dtype=np.float64)
     except (TypeError, ValueError):  # ragged, or holding null or strings
