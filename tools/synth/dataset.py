@@ -10,6 +10,7 @@ import numpy as np
 from . import appearance, camera, scene
 
 VERSION = "1.3"
+GENERATOR = "scalehp-synth"  # meta.json "generator": marks a directory this tool may replace
 
 
 def image_rng(seed, index):
@@ -146,7 +147,7 @@ def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), 
     _dump(os.path.join(out, "K.json"), Ks)
     _dump(os.path.join(out, "xyz.json"), xyz)
     _dump(os.path.join(out, "hands.json"), anns)
-    meta = {"generator": "scalehp-synth", "version": VERSION, "seed": seed, "count": count,
+    meta = {"generator": GENERATOR, "version": VERSION, "seed": seed, "count": count,
             "long_edge": long_edge, "square": square, "hands_per_image": list(hands),
             "image_sizes": sizes, "parameters": parameters()}
     _dump(os.path.join(out, "meta.json"), meta)

@@ -8,6 +8,7 @@ Writes DIR/rgb/%08d.jpg, DIR/K.json, DIR/xyz.json, DIR/hands.json and DIR/meta.j
 (docs/SYNTH.md describes them). The same arguments give byte-identical files.
 """
 import argparse
+import json
 import os
 import sys
 
@@ -39,7 +40,9 @@ def _hands(text):
 
 def parse(argv):
     p = Parser(prog="generate.py", description=__doc__.split("\n")[1])
-    p.add_argument("--out", required=True, help="output directory (created; an earlier dataset there is replaced)")
+    p.add_argument("--out", required=True,
+                   help="output directory (created; an earlier dataset there is replaced, a directory "
+                        "of other files refused)")
     p.add_argument("--count", required=True, type=int, help="number of images")
     p.add_argument("--seed", required=True, type=int, help="random seed (non-negative)")
     p.add_argument("--size", type=int, default=None,
@@ -64,7 +67,26 @@ def parse(argv):
         raise ArgError(f"--preview must name a .png file, got '{a.preview}'")
     if os.path.exists(a.out) and not os.path.isdir(a.out):
         raise ArgError(f"--out '{a.out}' exists and is not a directory")
+    if os.path.isdir(a.out) and not _may_replace(a.out):
+        # Writing K.json, hands.json, ... among someone else's files would overwrite theirs.
+        raise ArgError(f"--out '{a.out}' holds files this tool did not write (and no meta.json of "
+                       "an earlier dataset): give a new or empty directory, or one it wrote")
     return a
+
+
+OWN_NAMES = {"rgb", "K.json", "xyz.json", "hands.json", "meta.json"}
+
+
+def _may_replace(d):
+    """Whether directory d may receive a dataset: it holds only what this tool writes (an
+    interrupted run leaves rgb/ alone), or an earlier dataset's meta.json."""
+    if set(os.listdir(d)) <= OWN_NAMES and not os.path.isfile(os.path.join(d, "rgb")):
+        return True
+    try:
+        with open(os.path.join(d, "meta.json")) as f:
+            return json.load(f).get("generator") == dataset.GENERATOR
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def main(argv=None):

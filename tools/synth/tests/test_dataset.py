@@ -124,6 +124,26 @@ def test_output_path_that_is_a_file_is_an_error(tmp_path):
     assert r.returncode == 2 and "not a directory" in r.stderr
 
 
+def test_output_directory_of_other_files_is_refused(tmp_path):
+    # --out / or --out ~ would have written K.json, hands.json, ... among the files there.
+    d = tmp_path / "home"
+    d.mkdir()
+    (d / "notes.txt").write_text("mine")
+    (d / "hands.json").write_text("mine too")
+    r = run_generate("--out", d, "--count", 1, "--seed", 1)
+    assert r.returncode == 2 and "did not write" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert (d / "hands.json").read_text() == "mine too" and not (d / "rgb").exists()
+    # an interrupted run (rgb/ alone) and an earlier dataset, with a file beside it, are replaced
+    (d / "notes.txt").unlink()
+    (d / "hands.json").unlink()
+    (d / "rgb").mkdir()
+    assert run_generate("--out", d, "--count", 1, "--seed", 1).returncode == 0
+    (d / "notes.txt").write_text("mine")
+    r = run_generate("--out", d, "--count", 2, "--seed", 1)
+    assert r.returncode == 0, r.stderr
+    assert len(_load(d, "K.json")) == 2 and (d / "notes.txt").read_text() == "mine"
+
+
 @pytest.mark.parametrize("name,count", [("one_hand", 1), ("two_hands", 2), ("three_hands", 3)])
 def test_bundled_samples_are_consistent(name, count):
     d = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(
