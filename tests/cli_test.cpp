@@ -88,6 +88,16 @@ TEST_F(Cli, OpListShowsEveryOpWithInputsAndAttributes) {
     EXPECT_NE(out.find(s), std::string::npos) << s;
 }
 
+// `op NAME --help` shows that op's entry of the list, not "unexpected argument".
+TEST_F(Cli, OpHelpShowsTheOnesInputs) {
+  std::string out;
+  ASSERT_EQ(run("op gather_rows --help", &out), 0) << out;
+  EXPECT_EQ(out.rfind("gather_rows: ", 0), 0u) << out;
+  for (const char* s : {"    in   x ", "    in   idx ", "usage: scalehp op NAME"})
+    EXPECT_NE(out.find(s), std::string::npos) << s << " in " << out;
+  EXPECT_EQ(out.find("linear:"), std::string::npos) << out;  // only the one op
+}
+
 // The command list names every command and the form each is mostly run in
 // (eval's and bench's model forms were missing from it).
 TEST_F(Cli, HelpListsEveryCommandAndItsMainForm) {

@@ -15,17 +15,19 @@ namespace {
 
 using namespace scalehp;
 
+void print_op(const OpDef* d) {
+  std::printf("%s: %s\n", d->name.c_str(), d->summary.c_str());
+  for (const InputSpec& in : d->inputs)
+    std::printf("    in   %-10s [%s] %s%s\n", in.name.c_str(), in.shape.c_str(), dtype_name(in.dtype),
+                in.optional ? " (optional)" : "");
+  for (const AttrSpec& a : d->attrs)
+    std::printf("    attr %-10s %s%s%s\n", a.name.c_str(), a.doc.c_str(),
+                a.default_value.empty() ? "" : ", default ", a.default_value.c_str());
+  for (size_t i = 0; i < d->outputs.size(); ++i) std::printf("    out  %s\n", d->outputs[i].c_str());
+}
+
 void print_list() {
-  for (const OpDef* d : all_ops()) {
-    std::printf("%s: %s\n", d->name.c_str(), d->summary.c_str());
-    for (const InputSpec& in : d->inputs)
-      std::printf("    in   %-10s [%s] %s%s\n", in.name.c_str(), in.shape.c_str(), dtype_name(in.dtype),
-                  in.optional ? " (optional)" : "");
-    for (const AttrSpec& a : d->attrs)
-      std::printf("    attr %-10s %s%s%s\n", a.name.c_str(), a.doc.c_str(),
-                  a.default_value.empty() ? "" : ", default ", a.default_value.c_str());
-    for (size_t i = 0; i < d->outputs.size(); ++i) std::printf("    out  %s\n", d->outputs[i].c_str());
-  }
+  for (const OpDef* d : all_ops()) print_op(d);
 }
 
 std::pair<std::string, std::string> key_value(const std::string& s, const char* flag) {
@@ -55,6 +57,11 @@ int run_op(const std::vector<std::string>& args) {
     return 0;
   }
   const OpDef& def = get_op(args[0]);
+  if (args.size() == 2 && (args[1] == "--help" || args[1] == "-h")) {  // one op's inputs and attributes
+    print_op(&def);
+    std::printf("\n%s", kUsage);
+    return 0;
+  }
   std::string backend = "vulkan", device;
   bool validation = false;
   std::map<std::string, std::string> ins, outs;
