@@ -145,6 +145,26 @@ def substitute_gt(hand, gt, K, parts):
             "joints_behind_camera": int(joints_behind_camera(sol["joints_cam"], sol["degenerate"])[0])}
 
 
+class ProgressLine:
+    """Progress of a long loop on stderr (stdout may be JSON): done/total, rate and ETA, about
+    every 10 s and at the end."""
+
+    def __init__(self, what, total, every_s=10.0):
+        self.what, self.total, self.every_s = what, total, every_s
+        self.t0 = self.last = time.monotonic()
+
+    def step(self, done):
+        now = time.monotonic()
+        if now - self.last < self.every_s and done < self.total:
+            return
+        self.last = now
+        rate = done / max(now - self.t0, 1e-9)
+        tail = (f"ETA {(self.total - done) / rate / 60:.1f} min" if 0 < done < self.total
+                else f"took {now - self.t0:.0f} s")
+        print(f"{self.what}  {done}/{self.total} images  {rate:.1f} img/s  {tail}", file=sys.stderr,
+              flush=True)
+
+
 def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts=()):
     """Metrics over a dataset. gt_parts (a diagnosis, never a result): the parts of every matched
     hand replaced by the ground truth's before the solve, to show which stream limits CS-MPJPE."""
@@ -157,7 +177,7 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
     ds = HandDataset(data_dir, limit, purpose="evaluate")
     records = []
     by_size = {c: [0, 0] for c in SIZE_CLASSES}  # ground-truth hands, found hands
-    t0 = time.time()
+    bar = ProgressLine("eval", len(ds)) if progress else None
     for i in range(len(ds)):
         s = ds.sample(i)
         try:
@@ -185,9 +205,8 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
             e2d = np.linalg.norm(np.array(h["joints_2d"]) - gt["uv"], axis=-1).mean()
             records.append((e, je, abs(h["scale"] - s_gt), e2d, h["degenerate"],
                             h["joints_behind_camera"] > 0))
-        if progress and (i + 1) % 100 == 0:
-            print(f"  {i + 1}/{len(ds)} images, {(i + 1) / (time.time() - t0):.1f} img/s",
-                  file=sys.stderr)
+        if bar:
+            bar.step(i + 1)
     return summarize(records, by_size)
 
 
@@ -199,7 +218,7 @@ def cmd_eval(a):
     if a.box_threshold is not None:
         m.cfg["box_threshold"] = a.box_threshold
     parts = parse_gt_parts(a.gt_parts)
-    res = evaluate(m, a.data, a.limit, progress=not a.json, oracle=a.oracle_boxes, gt_parts=parts)
+    res = evaluate(m, a.data, a.limit, progress=True, oracle=a.oracle_boxes, gt_parts=parts)
     if a.json:  # strict JSON, as scalehp eval writes it: a metric without hands is null, not NaN
         res = {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in res.items()}
         print(json.dumps(res, indent=1, sort_keys=True, allow_nan=False))
@@ -233,6 +252,7 @@ def cmd_calibrate(a):
     ds = HandDataset(a.data, a.limit, purpose="calibrate on")
     ths = [0.05 * k for k in range(1, 13)]
     tp, npred, ngt = np.zeros(len(ths)), np.zeros(len(ths)), 0
+    bar = ProgressLine("calibrate", len(ds))
     for i in range(len(ds)):
         s = ds.sample(i)
         h, w = s["rgb"].shape[:2]
@@ -249,6 +269,7 @@ def cmd_calibrate(a):
             boxes = [(bx[j].numpy() * np.array([w, h, w, h]) - 0.5) for j in keep]
             npred[k] += len(boxes)
             tp[k] += sum(j >= 0 for j in match_boxes([g["box"] for g in s["hands"]], boxes))
+        bar.step(i + 1)
     if ngt == 0:
         raise ValueError(f"{a.data}: no ground-truth hand in its first {len(ds)} images, so recall "
                          "is undefined")

@@ -371,3 +371,17 @@ def test_eval_refuses_ground_truth_behind_the_camera(tmp_path):
         bad = run("eval", "--model", model, "--data", str(d), check=False)
         assert bad.returncode == 1 and "Traceback" not in bad.stderr, bad.stderr
         assert f"hands.json: [{i}][0]" in bad.stderr and said in bad.stderr, (said, bad.stderr)
+
+
+def test_eval_and_calibrate_report_progress_on_stderr(tmp_path):
+    # Minutes-long evals printed nothing with --json; the progress goes to stderr, so stdout
+    # stays one JSON document.
+    from scalehp_ref.stickdata import write_dataset
+    model = os.path.join(GOLDEN, "model.safetensors")
+    d = tmp_path / "d"
+    write_dataset(str(d), 3, seed=4, size=(96, 72))
+    r = run("eval", "--model", model, "--data", str(d), "--json")
+    assert "det_recall" in json.loads(r.stdout)  # stdout is the JSON alone
+    assert "eval  3/3 images" in r.stderr and "img/s" in r.stderr, r.stderr
+    r = run("calibrate", "--model", model, "--data", str(d))
+    assert "calibrate  3/3 images" in r.stderr and "best_f1_threshold" in r.stdout, r.stderr
