@@ -41,9 +41,6 @@ std::string find_file(const std::string& dir, std::initializer_list<const char*>
   return "";
 }
 
-// Per image the visible ground-truth hands: hands.json (the project's
-// datasets), or FreiHAND's xyz.json with the box of the projected joints
-// grown by 15% of its longer side (as the reference does).
 // A ground-truth joint at z <= 0 cannot have been seen by the camera: the file is not in metres
 // in the camera frame (another frame, or the axes flipped), and its metrics would be meaningless.
 void check_in_front(const Joints3d& xyz, const std::string& file, const std::string& at) {
@@ -56,6 +53,9 @@ void check_in_front(const Joints3d& xyz, const std::string& file, const std::str
     }
 }
 
+// Per image the visible ground-truth hands: hands.json (the project's
+// datasets), or FreiHAND's xyz.json with the box of the projected joints
+// grown by 15% of its longer side (as the reference does).
 std::vector<std::vector<GtHand>> load_hands(const std::string& dir, const std::vector<Intrinsics<double>>& Ks) {
   std::vector<std::vector<GtHand>> out;
   const std::string hp = (fs::path(dir) / "hands.json").string();
