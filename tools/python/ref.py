@@ -145,24 +145,14 @@ def substitute_gt(hand, gt, K, parts):
             "joints_behind_camera": int(joints_behind_camera(sol["joints_cam"], sol["degenerate"])[0])}
 
 
-class ProgressLine:
-    """Progress of a long loop on stderr (stdout may be JSON): done/total, rate and ETA, about
-    every 10 s and at the end."""
-
-    def __init__(self, what, total, every_s=10.0):
-        self.what, self.total, self.every_s = what, total, every_s
-        self.t0 = self.last = time.monotonic()
-
-    def step(self, done):
-        now = time.monotonic()
-        if now - self.last < self.every_s and done < self.total:
-            return
-        self.last = now
-        rate = done / max(now - self.t0, 1e-9)
-        tail = (f"ETA {(self.total - done) / rate / 60:.1f} min" if 0 < done < self.total
-                else f"took {now - self.t0:.0f} s")
-        print(f"{self.what}  {done}/{self.total} images  {rate:.1f} img/s  {tail}", file=sys.stderr,
-              flush=True)
+def progress_bar(what, total):
+    """The generator's progress on stderr (stdout may be JSON): a bar on a terminal, a line per
+    tenth of the images in a log, and the rate at the end."""
+    tools = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if tools not in sys.path:
+        sys.path.append(tools)  # after ref.py's own folder: only `synth` is wanted from here
+    from synth.dataset import Progress
+    return Progress(total, cpu=False, label=what)
 
 
 def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts=()):
@@ -177,7 +167,7 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
     ds = HandDataset(data_dir, limit, purpose="evaluate")
     records = []
     by_size = {c: [0, 0] for c in SIZE_CLASSES}  # ground-truth hands, found hands
-    bar = ProgressLine("eval", len(ds)) if progress else None
+    bar = progress_bar("eval", len(ds)) if progress else None
     for i in range(len(ds)):
         s = ds.sample(i)
         try:
@@ -206,7 +196,7 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
             records.append((e, je, abs(h["scale"] - s_gt), e2d, h["degenerate"],
                             h["joints_behind_camera"] > 0))
         if bar:
-            bar.step(i + 1)
+            bar.update(i + 1)
     return summarize(records, by_size)
 
 
@@ -252,7 +242,7 @@ def cmd_calibrate(a):
     ds = HandDataset(a.data, a.limit, purpose="calibrate on")
     ths = [0.05 * k for k in range(1, 13)]
     tp, npred, ngt = np.zeros(len(ths)), np.zeros(len(ths)), 0
-    bar = ProgressLine("calibrate", len(ds))
+    bar = progress_bar("calibrate", len(ds))
     for i in range(len(ds)):
         s = ds.sample(i)
         h, w = s["rgb"].shape[:2]
@@ -269,7 +259,7 @@ def cmd_calibrate(a):
             boxes = [(bx[j].numpy() * np.array([w, h, w, h]) - 0.5) for j in keep]
             npred[k] += len(boxes)
             tp[k] += sum(j >= 0 for j in match_boxes([g["box"] for g in s["hands"]], boxes))
-        bar.step(i + 1)
+        bar.update(i + 1)
     if ngt == 0:
         raise ValueError(f"{a.data}: no ground-truth hand in its first {len(ds)} images, so recall "
                          "is undefined")

@@ -43,8 +43,9 @@ class Progress:
     line per tenth of the work otherwise, so a log file stays readable (as the engine's
     engine/progress.cpp does)."""
 
-    def __init__(self, total, stream=sys.stderr, cpu=True):
+    def __init__(self, total, stream=sys.stderr, cpu=True, label=""):
         self.total, self.stream = total, stream
+        self.lead = f"{label}  " if label else ""  # names the work when several tools share a log
         self.t0 = time.monotonic()
         self.c0 = time.process_time() if cpu else None
         self.last = -1.0
@@ -69,14 +70,14 @@ class Progress:
         eta = (self.total - done) / rate if rate > 0 else 0.0
         start, end = ("\r", "") if self.tty else ("", "\n")
         if self.tty or done < self.total:
-            self.stream.write(f"{start}[{'#' * fill}{'.' * (width - fill)}] {done}/{self.total} "
+            self.stream.write(f"{start}{self.lead}[{'#' * fill}{'.' * (width - fill)}] {done}/{self.total} "
                               f"{rate:6.1f} img/s  eta {eta:5.0f}s{end}")
         if done >= self.total:
             cpu = ""
             if self.c0 is not None:  # this process's own CPU time: the rate on one free core
                 cpu = f", {done / max(time.process_time() - self.c0, 1e-9):.1f} img/s of CPU time"
             lead = "\n" if self.tty else ""  # ends the bar's line on a terminal
-            self.stream.write(f"{lead}{done} images in {el:.2f}s ({rate:.1f} img/s{cpu})\n")
+            self.stream.write(f"{lead}{self.lead}{done} images in {el:.2f}s ({rate:.1f} img/s{cpu})\n")
         self.stream.flush()
         return rate
 

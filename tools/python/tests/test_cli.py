@@ -382,6 +382,6 @@ def test_eval_and_calibrate_report_progress_on_stderr(tmp_path):
     write_dataset(str(d), 3, seed=4, size=(96, 72))
     r = run("eval", "--model", model, "--data", str(d), "--json")
     assert "det_recall" in json.loads(r.stdout)  # stdout is the JSON alone
-    assert "eval  3/3 images" in r.stderr and "img/s" in r.stderr, r.stderr
+    assert "eval  3 images in" in r.stderr and "img/s" in r.stderr, r.stderr
     r = run("calibrate", "--model", model, "--data", str(d))
-    assert "calibrate  3/3 images" in r.stderr and "best_f1_threshold" in r.stdout, r.stderr
+    assert "calibrate  3 images in" in r.stderr and "best_f1_threshold" in r.stdout, r.stderr
