@@ -5,7 +5,6 @@ import json
 import math
 import os
 import sys
-import time
 
 # Debian's torch does its matrix products through libblas.so.3; with OpenBLAS behind it
 # (libopenblas0-pthread, installed by tools/setup.sh) training runs ~4x faster than with the
