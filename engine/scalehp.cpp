@@ -25,6 +25,23 @@ double ms_since(Clock::time_point t0) {
 
 float sigmoid(float x) { return 1.f / (1.f + std::exp(-x)); }
 
+// Finite weights can still overflow float32 on some input. A NaN score fails
+// every threshold, so an overflowed stage would end in "0 hands" as if the
+// image held none; a NaN joint would end in a degenerate solve. Refused here,
+// at the first stage output that is not finite, with the tensor that shows it.
+// enc_coord_unsig alone holds +inf by design: the proposals outside the image
+// (as the reference marks them), whose box is sigmoid(+inf) = 1.
+void require_finite(const HostTensor& t, const std::string& name) {
+  if (t.dtype != DType::F32) return;
+  const bool inf_marks_invalid = name == "enc_coord_unsig";
+  const float* v = t.f32();
+  for (int64_t i = 0; i < t.numel(); ++i)
+    if (!std::isfinite(v[i]) && !(inf_marks_invalid && v[i] == INFINITY))
+      throw InputError("the model's " + name + " holds " + (std::isnan(v[i]) ? "NaN" : "an infinity") +
+                       " at flat index " + std::to_string(i) +
+                       ": its arithmetic overflows float32 on this input (a corrupt or diverged model file?)");
+}
+
 bool is_backbone_node(const std::string& name) {
   return name.rfind("backbone", 0) == 0 || name.rfind("input_proj", 0) == 0 || name.rfind("enc_src", 0) == 0;
 }
@@ -183,6 +200,12 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
                                              const Intrinsics<double>& intrinsics,
                                              const std::vector<std::array<double, 4>>* oracle_boxes) {
   check_intrinsics(intrinsics, width, height, "intrinsics");
+  if (in.width < 1 || in.height < 1 || in.chw.size() != size_t(3) * size_t(in.width) * size_t(in.height))
+    throw InputError("network input: " + std::to_string(in.chw.size()) + " values for a 3x" +
+                     std::to_string(in.height) + "x" + std::to_string(in.width) + " image");
+  for (size_t i = 0; i < in.chw.size(); ++i)
+    if (!std::isfinite(in.chw[i]))
+      throw InputError("network input holds a non-finite value at flat index " + std::to_string(i));
   const ModelConfig& c = model_->config();
   const int d = c.hidden_dim, T = c.text.num_tokens;
   times_ = {};
@@ -199,7 +222,9 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
   // Stage outputs are kept on the host: the next stage's graph may reuse the
   // device memory they were in (a shared activation arena).
   auto keep = [&](Stage& s, const std::string& name) -> const HostTensor& {
-    return host_[name] = s.backend->read(name);
+    HostTensor& t = host_[name] = s.backend->read(name);
+    require_finite(t, name);
+    return t;
   };
   const HostTensor& memory = keep(*encoder_, "enc_layer" + last_enc + "_memory");
   const HostTensor& text = keep(*encoder_, "enc_layer" + last_enc + "_text");

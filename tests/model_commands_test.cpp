@@ -15,6 +15,7 @@
 #include <utility>
 
 #include "cli_fixture.h"
+#include "model_fixtures.h"
 
 namespace {
 
@@ -158,6 +159,27 @@ TEST_F(ModelCommands, EvalRefusesGroundTruthBehindTheCameraAndAbsurdIntrinsics) 
   EXPECT_NE(absurd.err.find("K.json [0] (rgb/00000000.jpg): focal length fx = 1e+06 px is absurd"), std::string::npos)
       << absurd.err;
   EXPECT_EQ(absurd.err.find("--K"), std::string::npos) << absurd.err;  // no --K was given
+}
+
+// A model whose arithmetic overflows on the image: eval and infer stop with
+// the image and the stage output that shows it, not a table of NaN or no hands.
+TEST_F(ModelCommands, ModelThatOverflowsNamesTheImageAndTheTensor) {
+  const fs::path data = dir_ / "overflow";
+  fs::create_directories(data / "rgb");
+  ASSERT_TRUE(cv::imwrite((data / "rgb" / "00000000.jpg").string(), cv::imread(kGolden + "image.png")));
+  std::ofstream(data / "hands.json") << "[[]]";
+  std::ofstream(data / "K.json") << nlohmann::json::array({{{129.8, 0, 58.5}, {0, 129.8, 37}, {0, 0, 1}}}).dump();
+  const fs::path model = dir_ / "overflow.safetensors";
+  const std::vector<uint8_t> bytes = scalehp::testing::model_that_overflows(kModel);
+  std::ofstream(model, std::ios::binary).write(reinterpret_cast<const char*>(bytes.data()), long(bytes.size()));
+  const std::string tail = ": the model's enc_layer0_memory holds NaN at flat index 0";
+  const CliRun eval = run("eval --model '" + model.string() + "' --data '" + data.string() + "' --backend cpu");
+  EXPECT_EQ(eval.rc, 2);
+  EXPECT_NE(eval.err.find((data / "rgb" / "00000000.jpg").string() + tail), std::string::npos) << eval.err;
+  const CliRun infer = run("infer '" + (data / "rgb" / "00000000.jpg").string() + "' --K 129.8,129.8,58.5,37 --model '" +
+                           model.string() + "' --backend cpu");
+  EXPECT_EQ(infer.rc, 2);
+  EXPECT_NE(infer.err.find((data / "rgb" / "00000000.jpg").string() + tail), std::string::npos) << infer.err;
 }
 
 // --oracle-boxes and --gt-parts on a ground truth that is the engine's own

@@ -20,6 +20,8 @@
 #include <nlohmann/json.hpp>
 
 #include "error.h"
+#include "model_file.h"
+#include "model_fixtures.h"
 #include "npy.h"
 #include "scalehp.h"
 
@@ -210,6 +212,54 @@ TEST(EngineOptionsCheck, BoxThresholdMustBeAScoreBelowOne) {
     o.box_threshold = good;
     EXPECT_NO_THROW(Engine(model, o)) << good;
   }
+}
+
+// Finite weights whose sums overflow float32 (model_fixtures.h): the run is
+// refused, naming the first stage output that shows it, on both backends.
+// Before the check the run returned hands with NaN scores and boxes.
+TEST(EngineRun, ModelThatOverflowsIsRefusedNotReportedAsHands) {
+  const std::shared_ptr<Model> model = Model::from_file(
+      ModelFile::parse(testing::model_that_overflows(kDir + "model.safetensors"), "tiny, overflowing"));
+  std::ifstream f(kDir + "golden.json");
+  const auto K = nlohmann::json::parse(f)["K"];
+  const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+  const RgbImage image = load_image(kDir + "image.png");
+  for (const char* backend : {"cpu", "vulkan"}) {
+    Engine engine(model, on_backend(backend));
+    try {
+      const size_t n = engine.run(image, intr).size();
+      ADD_FAILURE() << backend << ": the run returned " << n << " hands";
+    } catch (const InputError& e) {
+      EXPECT_NE(std::string(e.what()).find("the model's enc_layer0_memory holds NaN at flat index 0"),
+                std::string::npos) << backend << ": " << e.what();
+    }
+  }
+}
+
+// Engine::run on a NetworkInput checks it before copying it to the device.
+TEST(EngineRun, NetworkInputOfTheWrongSizeOrNotFiniteIsRefused) {
+  Engine engine(Model::load(kDir + "model.safetensors"), on_backend("cpu"));
+  const Intrinsics<double> intr{100, 100, 32, 24};
+  auto error_of = [&](const NetworkInput& in) -> std::string {
+    try {
+      engine.run(in, 64, 48, intr);
+    } catch (const InputError& e) {
+      return e.what();
+    }
+    return "accepted";
+  };
+  NetworkInput in;
+  in.width = 64;
+  in.height = 48;
+  in.chw.assign(3 * 48 * 64 - 1, 0.25f);
+  EXPECT_EQ(error_of(in), "network input: 9215 values for a 3x48x64 image");
+  in.chw.push_back(NAN);
+  EXPECT_EQ(error_of(in), "network input holds a non-finite value at flat index 9215");
+  in.chw.back() = 0.25f;
+  in.width = 0;
+  EXPECT_EQ(error_of(in), "network input: 9216 values for a 3x48x0 image");
+  in.width = 64;
+  EXPECT_EQ(error_of(in), "accepted");
 }
 
 }  // namespace

@@ -174,7 +174,11 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
         except ValueError as e:
             raise ValueError(f"{ds.image_path(i)}: {e}") from None
         oracle_boxes = [g["box"] for g in s["hands"]] if oracle else None
-        hands = model.predict(s["rgb"], s["K"], oracle_boxes=oracle_boxes) if s["hands"] or not oracle else []
+        try:  # a model that overflows on this image: say which image
+            hands = (model.predict(s["rgb"], s["K"], oracle_boxes=oracle_boxes)
+                     if s["hands"] or not oracle else [])
+        except ValueError as e:
+            raise ValueError(f"{ds.image_path(i)}: {e}") from None
         # with oracle boxes, hand g is the one decoded for ground-truth box g
         match = (range(len(s["hands"])) if oracle
                  else match_boxes([g["box"] for g in s["hands"]], [h["box"] for h in hands]))

@@ -184,7 +184,12 @@ int run_infer(const std::vector<std::string>& args) {
                                  : Ks.size() == 1 ? a.get("--K-json")
                                                   : a.get("--K-json") + " [" + std::to_string(i) + "]";
       check_intrinsics(K, img.width, img.height, name + ": " + k_from);
-      const std::vector<HandResult> hands = engine->run(img, K);
+      std::vector<HandResult> hands;
+      try {  // a model that overflows on this image: say which image
+        hands = engine->run(img, K);
+      } catch (const InputError& e) {
+        throw InputError(name + ": " + e.what());
+      }
       nlohmann::json r = {{"image", name}, {"width", img.width}, {"height", img.height}};
       r["hands"] = nlohmann::json::array();
       for (const HandResult& h : hands) r["hands"].push_back(to_json(h));

@@ -184,12 +184,16 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
     const RgbImage img = load_image((fs::path(o.data) / name).string());
     check_intrinsics(Ks[i], img.width, img.height, kp + " [" + std::to_string(i) + "] (" + name + ")");
     std::vector<HandResult> hands;
-    if (!o.oracle_boxes) {
-      hands = engine->run(img, Ks[i]);
-    } else if (!gt[i].empty()) {
-      std::vector<std::array<double, 4>> boxes;
-      for (const GtHand& g : gt[i]) boxes.push_back({g.box[0], g.box[1], g.box[2], g.box[3]});
-      hands = engine->run_with_boxes(img, Ks[i], boxes);
+    try {  // a model that overflows on this image: say which image
+      if (!o.oracle_boxes) {
+        hands = engine->run(img, Ks[i]);
+      } else if (!gt[i].empty()) {
+        std::vector<std::array<double, 4>> boxes;
+        for (const GtHand& g : gt[i]) boxes.push_back({g.box[0], g.box[1], g.box[2], g.box[3]});
+        hands = engine->run_with_boxes(img, Ks[i], boxes);
+      }
+    } catch (const InputError& e) {
+      throw InputError((fs::path(o.data) / name).string() + ": " + e.what());
     }
     std::vector<bool> used(hands.size(), false);
     for (size_t gi = 0; gi < gt[i].size(); ++gi) {

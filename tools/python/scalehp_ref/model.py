@@ -10,6 +10,18 @@ from .preprocess import preprocess
 from .solver import joints_behind_camera, solve
 
 
+def require_finite(t, name):
+    """Refuses a stage output that is not finite, as the engine does: finite weights can
+    still overflow float32, and a NaN score fails every threshold, so an overflowed model
+    would report no hands as if the image held none."""
+    bad = ~torch.isfinite(t.reshape(-1))
+    if bool(bad.any()):
+        i = int(bad.nonzero()[0])
+        what = "NaN" if bool(torch.isnan(t.reshape(-1)[i])) else "an infinity"
+        raise ValueError(f"the model's {name} holds {what} at flat index {i}: its arithmetic "
+                         f"overflows float32 on this input (a corrupt or diverged model file?)")
+
+
 class ScaleHP(nn.Module):
     def __init__(self, cfg):
         super().__init__()
@@ -54,6 +66,11 @@ class ScaleHP(nn.Module):
         if capture is not None:
             capture["input"] = x[None]
         det = self.detector(x[None], capture)
+        enc, dec = self.cfg["enc_layers"] - 1, self.cfg["dec_layers"] - 1
+        require_finite(det["memory"], f"enc_layer{enc}_memory")
+        require_finite(det["text"], f"enc_layer{enc}_text")
+        for key, name in (("hs", "hidden"), ("boxes", "boxes"), ("logits", "logits")):
+            require_finite(det[key][-1], f"dec_layer{dec}_{name}")
         if oracle_boxes is None:
             kept, scores = filter_detections(det, self.cfg)
         else:
@@ -72,6 +89,8 @@ class ScaleHP(nn.Module):
         mem = det["memory"].expand(len(kept), -1, -1)
         outs = self.hand_decoder(q, ref, mem, det["shapes"], capture)
         last = outs[-1]
+        for name in ("j2d", "j3d", "scale"):
+            require_finite(last[name], f"hand_{name}")
         j2d = last["j2d"].clone()
         j2d[..., 0] = j2d[..., 0] * w0 - 0.5
         j2d[..., 1] = j2d[..., 1] * h0 - 0.5

@@ -220,3 +220,16 @@ def test_config_limits_are_the_engines(edit, field):
     edit(cfg)
     with pytest.raises(ValueError, match=field):
         validate_config(cfg)
+
+
+def test_a_model_that_overflows_is_refused_not_reported_as_no_hands(tmp_path):
+    # Finite weights whose sums overflow float32 (inf - inf = NaN): predict names the first
+    # stage output that shows it, as the engine does, instead of returning no hands.
+    m = random_model()
+    with torch.no_grad():
+        w = m.detector.input_proj[0][0].weight
+        w.copy_(torch.where(torch.arange(w.numel()).view_as(w) % 2 == 0, 3e38, -3e38))
+    path = tmp_path / "overflow.safetensors"
+    export_model(m, path)
+    with pytest.raises(ValueError, match=r"the model's enc_layer\d+_memory holds NaN at flat index 0"):
+        load_model(path).predict(image(1), K)
