@@ -91,8 +91,11 @@ def score_threshold(s):
 
 
 def cmd_train(a):
-    from scalehp_ref.train import run
-    run(a)
+    from scalehp_ref.train import TrainingDiverged, run
+    try:
+        run(a)
+    except TrainingDiverged as e:
+        raise SystemExit(f"error: {e}") from None
 
 
 def cmd_export(a):

@@ -207,8 +207,58 @@ class Budget:
         return (1 - p) / rate if rate else float("nan")
 
 
+class TrainingDiverged(RuntimeError):
+    """The weights or the loss stopped being finite; the checkpoint on disk is from before."""
+
+
+def kept_checkpoint(ckpt):
+    """What a diverged run leaves to resume from, for its error message."""
+    if not ckpt or not os.path.exists(ckpt):
+        return "No checkpoint was written yet"
+    st = torch.load(ckpt)
+    return f"{ckpt} (stage {st['stage']}, step {st['step']}) is from before and can be resumed"
+
+
+class UpdateGuard:
+    """Skips an update whose loss or gradient norm is not finite (the weights stay as they
+    were) and stops the run after `limit` such steps in a row: one bad batch is survivable,
+    a run of them means the training has diverged."""
+
+    def __init__(self, stage, ckpt=None, limit=5):
+        self.stage, self.ckpt, self.limit, self.in_a_row = stage, ckpt, limit, 0
+
+    def ok(self, step, loss, grad_norm):
+        if math.isfinite(float(loss)) and math.isfinite(float(grad_norm)):
+            self.in_a_row = 0
+            return True
+        self.in_a_row += 1
+        log(f"[{self.stage}] step {step}: loss {float(loss):.4g}, gradient norm "
+            f"{float(grad_norm):.4g}: not finite, update skipped")
+        if self.in_a_row >= self.limit:
+            raise TrainingDiverged(
+                f"stage {self.stage}, step {step}: {self.in_a_row} updates in a row had a loss or "
+                f"gradient that is not finite; the training has diverged (a lower learning rate?). "
+                f"{kept_checkpoint(self.ckpt)}")
+        return False
+
+
+def require_finite_outputs(stage, step, tensors, ckpt=None):
+    """Stops a run whose forward pass is no longer finite: the weights themselves have blown
+    up (finite, but overflowing float32), which no skipped update repairs."""
+    for name, t in tensors.items():
+        if not bool(torch.isfinite(t).all()):
+            raise TrainingDiverged(
+                f"stage {stage}, step {step}: the model's {name} are not finite: its weights have "
+                f"diverged (a lower learning rate?). {kept_checkpoint(ckpt)}")
+
+
 def save_ckpt(path, model, opt, stage, step, extra=None):
-    """Atomic checkpoint (written next to the target, then renamed)."""
+    """Atomic checkpoint (written next to the target, then renamed). Weights that are not
+    finite are refused, so that the checkpoint on disk stays one a run can resume from."""
+    for name, t in model.state_dict().items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise TrainingDiverged(f"stage {stage}, step {step}: {name} holds values that are not "
+                                   f"finite, so it is not saved. {kept_checkpoint(path)}")
     tmp = path + ".tmp"
     torch.save({"model": model.state_dict(), "opt": opt.state_dict() if opt else None,
                 "stage": stage, "step": step, "cfg": model.cfg, "extra": extra or {}}, tmp)
@@ -294,12 +344,17 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
     budget = Budget(steps, minutes, elapsed)
     budget.progress0 = budget.progress(start)
     step = start
+    guard, save_due = UpdateGuard("det", ckpt), False
     while budget.progress(step) < 1.0:
         for g in opt.param_groups:
             g["lr"] = cosine_lr(lr, step, budget.progress(step))
         idx = data.batch_indices(bs, rng)
         x, items = data.batch(idx, aug, rng)
         out = det(x)
+        require_finite_outputs("det", step, {"decoder logits": out["logits"][-1],
+                                             "decoder boxes": out["boxes"][-1]}, ckpt)
+        if save_due:  # saved once the weights have passed a forward pass
+            save_ckpt(ckpt, model, opt, "det", step, {"elapsed": budget.elapsed()})
         matches = [] if joint > 0 else None
         loss, terms = detection_loss(out, boxes_of(items), matches)
         if joint > 0:
@@ -313,18 +368,20 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
             terms["heatmap"] = float(hm)
         opt.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 0.1)
-        opt.step()
+        if guard.ok(step, loss, torch.nn.utils.clip_grad_norm_(params, 0.1)):
+            opt.step()
+            hist.append(float(loss))
         seen += bs
-        hist.append(float(loss))
         step += 1
         done = budget.progress(step) >= 1.0
         if step % log_every == 0 or done:
             ips = seen / (time.time() - t0)
             eta = budget.eta(step)
-            log_step("det", step, budget, np.mean(hist[-log_every:]), terms, opt, ips, "img", eta)
-        if ckpt and (step % ckpt_every == 0 or done):
+            mean = np.mean(hist[-log_every:]) if hist else float("nan")  # all skipped: nan
+            log_step("det", step, budget, mean, terms, opt, ips, "img", eta)
+        if ckpt and done:
             save_ckpt(ckpt, model, opt, "det", step, {"elapsed": budget.elapsed()})
+        save_due = bool(ckpt) and step % ckpt_every == 0 and not done
     return hist
 
 
@@ -444,27 +501,34 @@ def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, l
     budget.progress0 = budget.progress(start)
     step = start
     draw = HandSampler(mem, inst, sampler)
+    guard, save_due = UpdateGuard("hand", ckpt), False
     while budget.progress(step) < 1.0:
         for g in opt.param_groups:
             g["lr"] = cosine_lr(lr, step, budget.progress(step))
         b = hand_batch(mem, inst, draw(bs, rng))
         outs = hd(b["q"], b["ref"], b["mem"], b["shapes"])
+        require_finite_outputs("hand", step, {"2D joints": outs[-1]["j2d"],
+                                              "3D joints": outs[-1]["j3d"]}, ckpt)
+        if save_due:  # saved once the weights have passed a forward pass
+            save_ckpt(ckpt, model, opt, "hand", step, {"elapsed": budget.elapsed()})
         loss, terms = hand_loss(outs, b["uv_n"], b["xyz"], b["K"], b["size"], b["area"], prior, l3,
                                 cam, pa)
         opt.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(hd.parameters(), 1.0)
-        opt.step()
+        if guard.ok(step, loss, torch.nn.utils.clip_grad_norm_(hd.parameters(), 1.0)):
+            opt.step()
+            hist.append(float(loss))
         seen += b["q"].shape[0]
-        hist.append(float(loss))
         step += 1
         done = budget.progress(step) >= 1.0
         if step % log_every == 0 or done:
             ips = seen / (time.time() - t0)
             eta = budget.eta(step)
-            log_step("hand", step, budget, np.mean(hist[-log_every:]), terms, opt, ips, "hands", eta)
-        if ckpt and (step % ckpt_every == 0 or done):
+            mean = np.mean(hist[-log_every:]) if hist else float("nan")  # all skipped: nan
+            log_step("hand", step, budget, mean, terms, opt, ips, "hands", eta)
+        if ckpt and done:
             save_ckpt(ckpt, model, opt, "hand", step, {"elapsed": budget.elapsed()})
+        save_due = bool(ckpt) and step % ckpt_every == 0 and not done
     return hist
 
 

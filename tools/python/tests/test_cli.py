@@ -385,3 +385,13 @@ def test_eval_and_calibrate_report_progress_on_stderr(tmp_path):
     assert "eval  3 images in" in r.stderr and "img/s" in r.stderr, r.stderr
     r = run("calibrate", "--model", model, "--data", str(d))
     assert "calibrate  3 images in" in r.stderr and "best_f1_threshold" in r.stdout, r.stderr
+
+
+def test_a_diverging_train_run_is_one_line_of_error(tmp_path):
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 4, seed=3, size=(96, 72))
+    p = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "run"), "--config", "tiny",
+            "--batch", "2", "--det-steps", "20", "--hand-steps", "0", "--lr", "1e6", check=False)
+    assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
+    assert ("error: stage det, step 1: the model's decoder logits are not finite: its weights have "
+            "diverged (a lower learning rate?). No checkpoint was written yet") in p.stderr, p.stderr

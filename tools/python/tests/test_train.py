@@ -401,3 +401,37 @@ def test_hand_sampler_rejects_an_unknown_mode():
     mem, inst = fake_cache([(((8, 8),), 3)])
     with pytest.raises(ValueError, match="bucket, draw"):
         T.HandSampler(mem, inst, "shuffle")
+
+
+def test_update_guard_skips_a_bad_update_and_stops_a_run_of_them(capsys):
+    g = T.UpdateGuard("det", limit=3)
+    assert g.ok(0, torch.tensor(1.5), torch.tensor(0.2))
+    assert not g.ok(1, torch.tensor(float("nan")), torch.tensor(0.2))
+    assert not g.ok(2, torch.tensor(1.0), torch.tensor(float("inf")))
+    assert g.ok(3, torch.tensor(1.0), torch.tensor(0.3))  # a good step resets the count
+    assert "step 1: loss nan, gradient norm 0.2: not finite, update skipped" in capsys.readouterr().out
+    for step in (4, 5):
+        assert not g.ok(step, torch.tensor(float("nan")), torch.tensor(float("nan")))
+    with pytest.raises(T.TrainingDiverged, match="step 6: 3 updates in a row .* No checkpoint was written yet"):
+        g.ok(6, torch.tensor(float("nan")), torch.tensor(0.1))
+
+
+def test_a_diverging_run_stops_and_leaves_the_last_good_checkpoint(tmp_path):
+    _, model, data = tiny_model_and_data(tmp_path, 8, 18)
+    ckpt = str(tmp_path / "last.pt")
+    T.train_detector(model, data, 10, 4, 1e-3, ckpt, log_every=1000, ckpt_every=5, rng=random.Random(0))
+    # an absurd learning rate: the weights blow up on the first update and the next forward
+    # pass overflows; the run stops there instead of failing inside the matcher
+    with pytest.raises(T.TrainingDiverged,
+                       match=r"the model.s decoder (logits|boxes) are not finite.*last\.pt \(stage det, step 10\)"):
+        T.train_detector(model, data, 20, 4, 1e6, ckpt, start=10, log_every=1000, ckpt_every=1,
+                         rng=random.Random(0))
+    st = torch.load(ckpt)
+    assert st["step"] == 10 and all(torch.isfinite(v).all() for v in st["model"].values()
+                                    if v.is_floating_point())
+    # and weights that are not finite are never written over it
+    with torch.no_grad():
+        next(model.parameters()).fill_(float("nan"))
+    with pytest.raises(T.TrainingDiverged, match="holds values that are not finite, so it is not saved"):
+        T.save_ckpt(ckpt, model, None, "det", 11)
+    assert torch.load(ckpt)["step"] == 10
