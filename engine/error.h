@@ -3,6 +3,7 @@
 // InputError, which the command-line tool turns into one line and exit code 2;
 // anything else that goes wrong (a Vulkan failure, an internal invariant)
 // throws Error and exits with 1.
+#include <cstdio>
 #include <stdexcept>
 #include <string>
 
@@ -15,5 +16,22 @@ struct Error : std::runtime_error {
 struct InputError : Error {
   using Error::Error;
 };
+
+// `text` with every byte outside printable ASCII written as \xNN. For messages
+// that quote a damaged file's bytes (a JSON parser's "last read: ..."), which
+// would otherwise put invalid UTF-8 or control characters on the terminal.
+inline std::string printable(const std::string& text) {
+  std::string out;
+  for (const unsigned char c : text) {
+    if (c >= 0x20 && c < 0x7f) {
+      out += char(c);
+    } else {
+      char hex[5];
+      std::snprintf(hex, sizeof hex, "\\x%02x", c);
+      out += hex;
+    }
+  }
+  return out;
+}
 
 }  // namespace scalehp

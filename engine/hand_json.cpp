@@ -65,7 +65,7 @@ nlohmann::json load_file(const std::string& path) {
     std::string msg = e.what();
     const auto pos = msg.find("] ");
     if (pos != std::string::npos) msg = msg.substr(pos + 2);
-    throw InputError(path + ": malformed JSON: " + msg);
+    throw InputError(path + ": malformed JSON: " + printable(msg));
   }
 }
 

@@ -81,7 +81,7 @@ ModelConfig parse_model_config(const std::string& json_text, const std::string& 
   try {
     j = json::parse(json_text);
   } catch (const json::exception& e) {
-    throw InputError(label + ": scalehp.config is not valid JSON (" + e.what() + ")");
+    throw InputError(label + ": scalehp.config is not valid JSON (" + printable(e.what()) + ")");
   }
   if (!j.is_object()) throw InputError(label + ": scalehp.config is not a JSON object");
   const Reader r(label);

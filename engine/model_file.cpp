@@ -115,7 +115,7 @@ ModelFile ModelFile::parse(std::vector<uint8_t> bytes, const std::string& label)
   try {
     header = nlohmann::json::parse(header_begin, header_begin + header_len);
   } catch (const nlohmann::json::exception& e) {
-    fail(label, std::string("corrupt model file: the header is not valid JSON (") + e.what() + ")");
+    fail(label, std::string("corrupt model file: the header is not valid JSON (") + printable(e.what()) + ")");
   }
   if (!header.is_object()) fail(label, "corrupt model file: the header is not a JSON object");
   m.data_start_ = 8 + header_len;

@@ -114,6 +114,8 @@ TEST_F(CliSolveEval, SolveRejectsBadFiles) {
   const nlohmann::json good = solve_doc(rng, 2, &inputs, &K);
 
   expect_rejected("solve " + write("broken.json", std::string("{\"K\": [[1,0,0],")), {"broken.json", "malformed JSON"});
+  // A byte that is not UTF-8 inside a string: the parser quotes it, the message shows \xfe.
+  expect_rejected("solve " + write("utf8.json", std::string("{\"K\xfe\": 1}")), {"utf8.json", "malformed JSON", "K\\xfe"});
   expect_rejected("solve " + (dir_ / "absent.json").string(), {"absent.json", "cannot open"});
   expect_rejected("solve", {"expected one argument"});
   nlohmann::json j = good;

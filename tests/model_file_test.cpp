@@ -1,6 +1,7 @@
 // The model-file reader against well-formed and damaged files built in memory.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <nlohmann/json.hpp>
@@ -120,6 +121,16 @@ TEST(ModelFile, RefusesEveryKindOfDamage) {
   auto not_json = good;
   not_json[8] = '#';
   EXPECT_NE(error_of(not_json).find("not valid JSON"), std::string::npos);
+  // A flipped byte inside a tensor name: the parser quotes what it read, and the
+  // message shows the byte as \xNN instead of writing invalid UTF-8.
+  auto bad_utf8 = good;
+  const std::vector<uint8_t> key = {'"', 'a', '"'};
+  const auto name_at = std::search(bad_utf8.begin() + 8, bad_utf8.end(), key.begin(), key.end()) - bad_utf8.begin();
+  bad_utf8[size_t(name_at) + 1] = 0xfd;
+  const std::string utf8_error = error_of(bad_utf8);
+  EXPECT_NE(utf8_error.find("not valid JSON"), std::string::npos) << utf8_error;
+  EXPECT_NE(utf8_error.find("\\xfd"), std::string::npos) << utf8_error;
+  for (const unsigned char c : utf8_error) EXPECT_TRUE(c >= 0x20 && c < 0x7f) << int(c) << " in " << utf8_error;
   // Unknown dtype, size mismatch, overlapping tensors, negative shape.
   EXPECT_NE(error_of(build({{"a", "F64", {2}, w}})).find("dtype F64"), std::string::npos);
   EXPECT_NE(error_of(build({{"a", "F32", {3, 4}, w}})).find("expected 48"), std::string::npos);
