@@ -286,7 +286,8 @@ class Detector(nn.Module):
                 capture[f"dec_layer{i}_logits"] = logits[-1]
             refp = new_ref.detach()
         return {"memory": memory, "shapes": shapes, "text": text, "hs": hs, "boxes": boxes,
-                "logits": logits, "enc_logits": enc_sel_logits, "enc_boxes": enc_sel_boxes}
+                "logits": logits, "enc_logits": enc_sel_logits, "enc_boxes": enc_sel_boxes,
+                "enc_logits_all": enc_logits, "enc_coord_unsig": enc_coord_unsig}
 
 
 def box_cxcywh_to_xyxy(b):

@@ -10,14 +10,18 @@ from .preprocess import preprocess
 from .solver import joints_behind_camera, solve
 
 
-def require_finite(t, name):
-    """Refuses a stage output that is not finite, as the engine does: finite weights can
-    still overflow float32, and a NaN score fails every threshold, so an overflowed model
-    would report no hands as if the image held none."""
-    bad = ~torch.isfinite(t.reshape(-1))
+def require_finite(t, name, inf_marks_invalid=False):
+    """Refuses a stage output that is not finite, as the engine does, on the same tensors in
+    the same order: finite weights can still overflow float32, and a NaN score fails every
+    threshold, so an overflowed model would report no hands as if the image held none.
+    With inf_marks_invalid, +inf passes (enc_coord_unsig: the proposals outside the image)."""
+    v = t.reshape(-1)
+    bad = ~torch.isfinite(v)
+    if inf_marks_invalid:
+        bad &= v != float("inf")
     if bool(bad.any()):
         i = int(bad.nonzero()[0])
-        what = "NaN" if bool(torch.isnan(t.reshape(-1)[i])) else "an infinity"
+        what = "NaN" if bool(torch.isnan(v[i])) else "an infinity"
         raise ValueError(f"the model's {name} holds {what} at flat index {i}: its arithmetic "
                          f"overflows float32 on this input (a corrupt or diverged model file?)")
 
@@ -69,6 +73,8 @@ class ScaleHP(nn.Module):
         enc, dec = self.cfg["enc_layers"] - 1, self.cfg["dec_layers"] - 1
         require_finite(det["memory"], f"enc_layer{enc}_memory")
         require_finite(det["text"], f"enc_layer{enc}_text")
+        require_finite(det["enc_logits_all"], "enc_logits")
+        require_finite(det["enc_coord_unsig"], "enc_coord_unsig", inf_marks_invalid=True)
         for key, name in (("hs", "hidden"), ("boxes", "boxes"), ("logits", "logits")):
             require_finite(det[key][-1], f"dec_layer{dec}_{name}")
         if oracle_boxes is None:

@@ -233,3 +233,17 @@ def test_a_model_that_overflows_is_refused_not_reported_as_no_hands(tmp_path):
     export_model(m, path)
     with pytest.raises(ValueError, match=r"the model's enc_layer\d+_memory holds NaN at flat index 0"):
         load_model(path).predict(image(1), K)
+
+
+def test_require_finite_names_the_element_and_lets_invalid_proposals_through():
+    from scalehp_ref.model import require_finite
+    t = torch.tensor([[0.5, float("inf")], [1.0, -2.0]])
+    with pytest.raises(ValueError, match="the model's x holds an infinity at flat index 1"):
+        require_finite(t, "x")
+    require_finite(t, "enc_coord_unsig", inf_marks_invalid=True)  # +inf: outside the image
+    t[1, 1] = float("-inf")
+    with pytest.raises(ValueError, match="holds an infinity at flat index 3"):
+        require_finite(t, "enc_coord_unsig", inf_marks_invalid=True)
+    t[1, 0] = float("nan")
+    with pytest.raises(ValueError, match="holds NaN at flat index 2"):
+        require_finite(t, "enc_coord_unsig", inf_marks_invalid=True)
