@@ -39,7 +39,8 @@ void require_finite(const HostTensor& t, const std::string& name) {
     if (!std::isfinite(v[i]) && !(inf_marks_invalid && v[i] == INFINITY))
       throw InputError("the model's " + name + " holds " + (std::isnan(v[i]) ? "NaN" : "an infinity") +
                        " at flat index " + std::to_string(i) +
-                       ": its arithmetic overflows float32 on this input (a corrupt or diverged model file?)");
+                       ": its arithmetic overflows float32 on this input (a corrupt or diverged model file?"
+                       " `scalehp parity` shows where on each backend)");
 }
 
 bool is_backbone_node(const std::string& name) {
@@ -223,7 +224,7 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
   // device memory they were in (a shared activation arena).
   auto keep = [&](Stage& s, const std::string& name) -> const HostTensor& {
     HostTensor& t = host_[name] = s.backend->read(name);
-    require_finite(t, name);
+    if (options_.check_finite) require_finite(t, name);
     return t;
   };
   const HostTensor& memory = keep(*encoder_, "enc_layer" + last_enc + "_memory");

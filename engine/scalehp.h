@@ -42,6 +42,10 @@ struct EngineOptions {
   bool keep_all = false;
   bool timestamps = false;   // Vulkan: time every dispatch (bench)
   double box_threshold = -1;  // score threshold of the filter; < 0: the model's box_threshold
+  // Refuse a run whose stage outputs are not finite (InputError naming the
+  // tensor). `scalehp parity` turns it off, to show where each backend's
+  // values stop being finite instead of stopping at the first.
+  bool check_finite = true;
 };
 
 // Milliseconds of the stages of the last run. The backbone/encoder split and

@@ -12,6 +12,7 @@
 #include "topk.h"
 
 #include <algorithm>
+#include <cmath>
 #include <numeric>
 #include <string>
 
@@ -29,7 +30,11 @@ std::vector<int> topk_indices(const float* scores, int n, int k) {
     throw InputError("topk: k=" + std::to_string(k) + " must be in [0, " + std::to_string(n) + "]");
   std::vector<int> idx(static_cast<size_t>(n));
   std::iota(idx.begin(), idx.end(), 0);
-  auto better = [scores](int a, int b) { return scores[a] > scores[b] || (scores[a] == scores[b] && a < b); };
+  // NaN ranks below every number (a run with the finite check off, `scalehp
+  // parity`, reaches here with them); a comparison with NaN would break the
+  // strict weak order that nth_element and sort need.
+  auto key = [scores](int i) { return std::isnan(scores[i]) ? -INFINITY : scores[i]; };
+  auto better = [&key](int a, int b) { return key(a) > key(b) || (key(a) == key(b) && a < b); };
   // nth_element + sort of the k best: O(S + k log k). `better` is a strict
   // total order (ties by index), so the result is exactly the sorted prefix.
   if (k < n) std::nth_element(idx.begin(), idx.begin() + k, idx.end(), better);

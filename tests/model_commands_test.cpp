@@ -180,6 +180,13 @@ TEST_F(ModelCommands, ModelThatOverflowsNamesTheImageAndTheTensor) {
                            model.string() + "' --backend cpu");
   EXPECT_EQ(infer.rc, 2);
   EXPECT_NE(infer.err.find((data / "rgb" / "00000000.jpg").string() + tail), std::string::npos) << infer.err;
+  // parity compares the NaN instead of stopping at it, and names where it starts
+  const CliRun parity = run("parity --image '" + (data / "rgb" / "00000000.jpg").string() + "' --model '" +
+                            model.string() + "'");
+  EXPECT_EQ(parity.rc, 1) << parity.err;
+  EXPECT_NE(parity.out.find("backbone_out0"), std::string::npos) << parity.out;
+  EXPECT_NE(parity.out.find("NaN from enc_src on"), std::string::npos) << parity.out;
+  EXPECT_NE(parity.out.find("parity: bounds exceeded"), std::string::npos) << parity.out;
 }
 
 // --oracle-boxes and --gt-parts on a ground truth that is the engine's own

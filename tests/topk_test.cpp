@@ -4,6 +4,7 @@
 #include <gtest/gtest.h>
 
 #include <algorithm>
+#include <cmath>
 
 #include "error.h"
 #include "op_harness.h"
@@ -17,6 +18,24 @@ TEST(TopkReference, BestFirstTiesByIndex) {
   EXPECT_EQ(topk_indices(s, 6, 4), (std::vector<int>{5, 1, 3, 4}));
   EXPECT_EQ(topk_indices(s, 6, 0), std::vector<int>{});
   EXPECT_THROW(topk_indices(s, 6, 7), InputError);
+}
+
+// NaN ranks below every number, ties by index with -inf, and leaves the order
+// of the numbers as it is (a comparison with NaN would break nth_element/sort).
+TEST(TopkReference, NanRanksLast) {
+  const float s[] = {NAN, 0.5f, -INFINITY, NAN, 2.f, -1.f};
+  EXPECT_EQ(topk_indices(s, 6, 6), (std::vector<int>{4, 1, 5, 0, 2, 3}));
+  EXPECT_EQ(topk_indices(s, 6, 3), (std::vector<int>{4, 1, 5}));
+  std::vector<float> many(5000, NAN);
+  for (size_t i = 0; i < many.size(); i += 7) many[i] = float(i % 13);
+  const std::vector<int> top = topk_indices(many.data(), 5000, 900);
+  for (size_t i = 0; i < top.size(); ++i) {
+    if (i >= 715) break;  // the 715 numbers first, best first
+    EXPECT_FALSE(std::isnan(many[size_t(top[i])])) << i;
+    if (i > 0) {
+      EXPECT_GE(many[size_t(top[i - 1])], many[size_t(top[i])]) << i;
+    }
+  }
 }
 
 TEST(TopkReference, MatchesFullSort) {

@@ -18,11 +18,13 @@ const char kHelp[] =
     "per named tensor along the pipeline, the max absolute difference and the max-norm relative\n"
     "difference max|vulkan - cpu| / max|cpu|. Bounds: R (default 1e-4) for float tensors, equality\n"
     "for the top-k and kept-hand indices, and 0.01 mm for the final camera-space joints. Exits 1\n"
-    "when any is exceeded. Without --K, fx = fy = the image's long edge at its centre. A lower\n"
+    "when any is exceeded; a NaN on either side exceeds every bound, and the first tensor that\n"
+    "holds one is named. Without --K, fx = fy = the image's long edge at its centre. A lower\n"
     "--box-threshold keeps more hands, so that the hand decoder is compared too.\n";
 
 struct Diff {
   double abs = 0, rel = 0;
+  int64_t nan_a = 0, nan_b = 0;  // NaN elements on each side: never a match
 };
 
 Diff diff(const HostTensor& a, const HostTensor& b) {
@@ -32,12 +34,16 @@ Diff diff(const HostTensor& a, const HostTensor& b) {
   for (int64_t i = 0; i < a.numel(); ++i) {
     const double x = a.dtype == DType::I32 ? a.i32()[i] : a.f32()[i];
     const double y = b.dtype == DType::I32 ? b.i32()[i] : b.f32()[i];
-    if (std::isfinite(x) != std::isfinite(y)) return {INFINITY, INFINITY};
-    if (!std::isfinite(x)) continue;  // +inf proposals on both sides
+    d.nan_a += std::isnan(x);
+    d.nan_b += std::isnan(y);
+    if (std::isnan(x) || std::isnan(y)) continue;
+    if (x != y && (std::isinf(x) || std::isinf(y))) d.abs = INFINITY;
+    if (!std::isfinite(x)) continue;  // the same infinity on both sides (+inf proposals)
     d.abs = std::max(d.abs, std::abs(x - y));
     den = std::max(den, std::abs(x));
   }
   d.rel = den > 0 ? d.abs / den : d.abs;
+  if (d.nan_a || d.nan_b) d.abs = d.rel = INFINITY;
   return d;
 }
 
@@ -60,6 +66,7 @@ int run_parity(const std::vector<std::string>& args) {
   vo.backend = "vulkan";
   vo.device = a.get("--device");
   vo.keep_all = true;
+  vo.check_finite = false;  // compare every tensor, NaN included, on both backends
   vo.box_threshold = a.has("--box-threshold") ? parse_score("--box-threshold", a.get("--box-threshold")) : -1;
   EngineOptions co = vo;
   co.backend = "cpu";
@@ -67,6 +74,7 @@ int run_parity(const std::vector<std::string>& args) {
   auto cpu = make_engine(model, co);
   const std::vector<HandResult> hv = vk->run(img, K), hc = cpu->run(img, K);
   bool ok = true;
+  std::string first_nan;  // the first tensor along the pipeline with a NaN on either side
   std::printf("%-28s %-14s %12s %12s  %s\n", "tensor", "shape", "max abs", "max rel", "bound");
   for (const std::string& name : cpu->stage_tensor_names()) {
     if (!vk->has_tensor(name)) {
@@ -79,8 +87,13 @@ int run_parity(const std::vector<std::string>& args) {
     const bool exact = c.dtype == DType::I32;
     const bool pass = exact ? d.abs == 0 : d.rel <= bound;
     ok = ok && pass;
-    std::printf("%-28s %-14s %12.3e %12.3e  %s %s\n", name.c_str(), shape_str(c.shape).c_str(), d.abs, d.rel,
+    std::printf("%-28s %-14s %12.3e %12.3e  %s %s", name.c_str(), shape_str(c.shape).c_str(), d.abs, d.rel,
                 exact ? "equal" : "rel", pass ? "ok" : "EXCEEDED");
+    if (d.nan_a || d.nan_b) {
+      std::printf("  NaN: %lld on cpu, %lld on vulkan", (long long)d.nan_a, (long long)d.nan_b);
+      if (first_nan.empty()) first_nan = name;
+    }
+    std::printf("\n");
   }
   double worst_mm = 0;
   if (hv.size() != hc.size()) {
@@ -89,14 +102,18 @@ int run_parity(const std::vector<std::string>& args) {
   } else {
     for (size_t k = 0; k < hc.size(); ++k)
       for (int j = 0; j < kNumJoints; ++j)
-        for (int x = 0; x < 3; ++x)
-          worst_mm = std::max(worst_mm, 1e3 * std::abs(hv[k].joints_cam[size_t(j)][size_t(x)] -
-                                                       hc[k].joints_cam[size_t(j)][size_t(x)]));
+        for (int x = 0; x < 3; ++x) {
+          const double e = 1e3 * std::abs(hv[k].joints_cam[size_t(j)][size_t(x)] - hc[k].joints_cam[size_t(j)][size_t(x)]);
+          worst_mm = std::max(worst_mm, std::isnan(e) ? INFINITY : e);  // NaN is never a match
+        }
     const bool pass = worst_mm <= 0.01;
     ok = ok && pass;
     std::printf("%-28s %-14s %12.3e %12s  mm %s\n", "joints_cam (mm)", ("[" + std::to_string(hc.size()) + ",21,3]").c_str(),
                 worst_mm, "", pass ? "ok" : "EXCEEDED");
   }
+  if (!first_nan.empty())
+    std::printf("NaN from %s on: the model's arithmetic overflows float32 there, or a backend is wrong\n",
+                first_nan.c_str());
   std::printf("%s\n", ok ? "parity: ok" : "parity: bounds exceeded");
   return ok ? 0 : 1;
 }
