@@ -172,12 +172,9 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
     bar = progress_bar("eval", len(ds)) if progress else None
     for i in range(len(ds)):
         s = ds.sample(i)
-        try:
-            check_intrinsics(s["K"], s["rgb"].shape[1], s["rgb"].shape[0])
-        except ValueError as e:
-            raise ValueError(f"{ds.image_path(i)}: {e}") from None
         oracle_boxes = [g["box"] for g in s["hands"]] if oracle else None
-        try:  # a model that overflows on this image: say which image
+        try:  # absurd intrinsics, or a model that overflows on this image: say which image
+            check_intrinsics(s["K"], s["rgb"].shape[1], s["rgb"].shape[0])
             hands = (model.predict(s["rgb"], s["K"], oracle_boxes=oracle_boxes)
                      if s["hands"] or not oracle else [])
         except ValueError as e:

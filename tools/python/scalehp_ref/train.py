@@ -255,12 +255,13 @@ def require_finite_outputs(stage, step, tensors, ckpt=None):
 def save_ckpt(path, model, opt, stage, step, extra=None):
     """Atomic checkpoint (written next to the target, then renamed). Weights that are not
     finite are refused, so that the checkpoint on disk stays one a run can resume from."""
-    for name, t in model.state_dict().items():
+    weights = model.state_dict()
+    for name, t in weights.items():
         if t.is_floating_point() and not bool(torch.isfinite(t).all()):
             raise TrainingDiverged(f"stage {stage}, step {step}: {name} holds values that are not "
                                    f"finite, so it is not saved. {kept_checkpoint(path)}")
     tmp = path + ".tmp"
-    torch.save({"model": model.state_dict(), "opt": opt.state_dict() if opt else None,
+    torch.save({"model": weights, "opt": opt.state_dict() if opt else None,
                 "stage": stage, "step": step, "cfg": model.cfg, "extra": extra or {}}, tmp)
     os.replace(tmp, path)
 
