@@ -29,11 +29,11 @@ float sigmoid(float x) { return 1.f / (1.f + std::exp(-x)); }
 // every threshold, so an overflowed stage would end in "0 hands" as if the
 // image held none; a NaN joint would end in a degenerate solve. Refused here,
 // at the first stage output that is not finite, with the tensor that shows it.
-// enc_coord_unsig alone holds +inf by design: the proposals outside the image
-// (as the reference marks them), whose box is sigmoid(+inf) = 1.
-void require_finite(const HostTensor& t, const std::string& name) {
+// With inf_marks_invalid, +inf passes: enc_coord_unsig holds it by design at
+// the proposals outside the image (as the reference marks them), whose box is
+// sigmoid(+inf) = 1.
+void require_finite(const HostTensor& t, const std::string& name, bool inf_marks_invalid) {
   if (t.dtype != DType::F32) return;
-  const bool inf_marks_invalid = name == "enc_coord_unsig";
   const float* v = t.f32();
   for (int64_t i = 0; i < t.numel(); ++i)
     if (!std::isfinite(v[i]) && !(inf_marks_invalid && v[i] == INFINITY))
@@ -222,15 +222,15 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
   encoder_->backend->run();
   // Stage outputs are kept on the host: the next stage's graph may reuse the
   // device memory they were in (a shared activation arena).
-  auto keep = [&](Stage& s, const std::string& name) -> const HostTensor& {
+  auto keep = [&](Stage& s, const std::string& name, bool inf_marks_invalid = false) -> const HostTensor& {
     HostTensor& t = host_[name] = s.backend->read(name);
-    if (options_.check_finite) require_finite(t, name);
+    if (options_.check_finite) require_finite(t, name, inf_marks_invalid);
     return t;
   };
   const HostTensor& memory = keep(*encoder_, "enc_layer" + last_enc + "_memory");
   const HostTensor& text = keep(*encoder_, "enc_layer" + last_enc + "_text");
   const HostTensor& logits = keep(*encoder_, "enc_logits");
-  const HostTensor& coord = keep(*encoder_, "enc_coord_unsig");
+  const HostTensor& coord = keep(*encoder_, "enc_coord_unsig", /*inf_marks_invalid=*/true);
   times_.encoder_graph = ms_since(t);
   if (encoder_->cpu) {
     for (size_t i = 0; i < encoder_->graph.nodes().size(); ++i)
