@@ -69,6 +69,16 @@ static bool has_layer(const char* name) {
   return false;
 }
 
+static bool layer_has_extension(const char* layer, const char* extension) {
+  uint32_t n = 0;
+  vkEnumerateInstanceExtensionProperties(layer, &n, nullptr);
+  std::vector<VkExtensionProperties> exts(n);
+  vkEnumerateInstanceExtensionProperties(layer, &n, exts.data());
+  for (auto& e : exts)
+    if (!std::strcmp(e.extensionName, extension)) return true;
+  return false;
+}
+
 static VkInstance make_instance(bool validation, VkDebugUtilsMessengerCreateInfoEXT* messenger) {
   VkApplicationInfo app{VK_STRUCTURE_TYPE_APPLICATION_INFO};
   app.pApplicationName = "scalehp";
@@ -78,19 +88,32 @@ static VkInstance make_instance(bool validation, VkDebugUtilsMessengerCreateInfo
   vkEnumerateInstanceVersion(&loader);
   if (loader >= VK_API_VERSION_1_3) app.apiVersion = VK_API_VERSION_1_3;
   const char* layer = "VK_LAYER_KHRONOS_validation";
-  const char* ext = VK_EXT_DEBUG_UTILS_EXTENSION_NAME;
   VkInstanceCreateInfo ci{VK_STRUCTURE_TYPE_INSTANCE_CREATE_INFO};
   ci.pApplicationInfo = &app;
+  // With the layer, synchronization validation too: the core checks see API misuse only, and a
+  // missing barrier between two dispatches (which lavapipe, running them in order, never shows)
+  // is what breaks on a GPU that overlaps them.
+  const char* exts[] = {VK_EXT_DEBUG_UTILS_EXTENSION_NAME, VK_EXT_VALIDATION_FEATURES_EXTENSION_NAME};
+  const VkValidationFeatureEnableEXT enables[] = {
+      VK_VALIDATION_FEATURE_ENABLE_SYNCHRONIZATION_VALIDATION_EXT};
+  VkValidationFeaturesEXT features{VK_STRUCTURE_TYPE_VALIDATION_FEATURES_EXT};
+  features.enabledValidationFeatureCount = 1;
+  features.pEnabledValidationFeatures = enables;
   if (validation) {
     if (!has_layer(layer))
       throw Error(
           "validation was requested (SCALEHP_VALIDATION=1) but VK_LAYER_KHRONOS_validation is not "
           "installed: install the Debian package 'vulkan-validationlayers'");
+    if (!layer_has_extension(layer, VK_EXT_VALIDATION_FEATURES_EXTENSION_NAME))
+      throw Error(std::string("validation was requested (SCALEHP_VALIDATION=1) but this ") + layer +
+                  " lacks " + VK_EXT_VALIDATION_FEATURES_EXTENSION_NAME +
+                  ", which synchronization validation needs: install a newer 'vulkan-validationlayers'");
     ci.enabledLayerCount = 1;
     ci.ppEnabledLayerNames = &layer;
-    ci.enabledExtensionCount = 1;
-    ci.ppEnabledExtensionNames = &ext;
-    ci.pNext = messenger;  // also reports problems of vkCreateInstance itself
+    ci.enabledExtensionCount = 2;
+    ci.ppEnabledExtensionNames = exts;
+    features.pNext = messenger;  // the messenger also reports problems of vkCreateInstance itself
+    ci.pNext = &features;
   }
   VkInstance instance = VK_NULL_HANDLE;
   VkResult r = vkCreateInstance(&ci, nullptr, &instance);

@@ -74,6 +74,43 @@ TEST(Context, ValidationIsOnInTestsAndRecordsMessages) {
   ctx.clear_validation_messages();
 }
 
+// The layer runs synchronization validation too, so every test that records
+// dispatches also checks the barriers between them. Prove it is on: a copy
+// that reads what a fill just wrote, with no barrier between them, is a
+// read-after-write hazard.
+TEST(Context, SynchronizationValidationReportsAMissingBarrier) {
+  Context& ctx = context();
+  std::vector<std::string> seen;
+  set_validation_hook([&](const std::string& m) { seen.push_back(m); });
+  Arena arena(ctx, 4096, "t");
+  VkCommandPoolCreateInfo pci{};
+  pci.sType = VK_STRUCTURE_TYPE_COMMAND_POOL_CREATE_INFO;
+  pci.queueFamilyIndex = ctx.queue_family();
+  VkCommandPool pool = VK_NULL_HANDLE;
+  ASSERT_EQ(vkCreateCommandPool(ctx.device(), &pci, nullptr, &pool), VK_SUCCESS);
+  VkCommandBufferAllocateInfo ai{};
+  ai.sType = VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO;
+  ai.commandPool = pool;
+  ai.level = VK_COMMAND_BUFFER_LEVEL_PRIMARY;
+  ai.commandBufferCount = 1;
+  VkCommandBuffer cb = VK_NULL_HANDLE;
+  ASSERT_EQ(vkAllocateCommandBuffers(ctx.device(), &ai, &cb), VK_SUCCESS);
+  VkCommandBufferBeginInfo bi{};
+  bi.sType = VK_STRUCTURE_TYPE_COMMAND_BUFFER_BEGIN_INFO;
+  ASSERT_EQ(vkBeginCommandBuffer(cb, &bi), VK_SUCCESS);
+  vkCmdFillBuffer(cb, arena.buffer(), 0, 256, 0x3f800000u);
+  VkBufferCopy region{0, 1024, 256};
+  vkCmdCopyBuffer(cb, arena.buffer(), arena.buffer(), 1, &region);
+  vkEndCommandBuffer(cb);
+  vkDestroyCommandPool(ctx.device(), pool, nullptr);
+  set_validation_hook([](const std::string& m) { ADD_FAILURE() << "Vulkan validation " << m; });
+  bool hazard = false;
+  for (const std::string& m : seen)
+    hazard = hazard || m.find("SYNC-HAZARD-READ-AFTER-WRITE") != std::string::npos;
+  EXPECT_TRUE(hazard) << seen.size() << " messages, none a read-after-write hazard";
+  ctx.clear_validation_messages();
+}
+
 TEST(Context, DeviceChoiceByIndexAndName) {
   auto devices = list_devices();
   ASSERT_FALSE(devices.empty());
