@@ -266,5 +266,23 @@ TEST_F(InferCli, AutoTakesTheCpuBackendOverLlvmpipe) {
   EXPECT_NE(r.err.find(gpu ? "backend: vulkan" : "backend: cpu"), std::string::npos) << r.err;
 }
 
+// With the validation layer on, every message is printed as it comes and fails
+// the run. Best-practices checks, turned on through the layer's environment,
+// warn about this program's deliberate choices (one allocation per arena, a
+// debugging extension), which makes a run that the layer has something to say
+// about.
+TEST_F(InferCli, ValidationMessagesArePrintedAndFailTheRun) {
+  const std::string args = "infer '" + kImage + "' --model '" + kModel + "' " + kK + " --json --backend vulkan";
+  const CliRun clean = run(args, "SCALEHP_VALIDATION=1");
+  ASSERT_EQ(clean.rc, 0) << clean.err;
+  EXPECT_EQ(clean.err.find("Vulkan validation"), std::string::npos) << clean.err;
+  const CliRun r =
+      run(args, "SCALEHP_VALIDATION=1 VK_LAYER_ENABLES=VK_VALIDATION_FEATURE_ENABLE_BEST_PRACTICES_EXT");
+  EXPECT_EQ(r.rc, 1) << r.err;
+  EXPECT_NE(r.err.find("scalehp infer: Vulkan validation warning: "), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("scalehp infer: error: the validation layer printed "), std::string::npos) << r.err;
+  EXPECT_FALSE(nlohmann::json::parse(r.out)["hands"].empty()) << "the run itself is done";
+}
+
 }  // namespace
 }  // namespace scalehp

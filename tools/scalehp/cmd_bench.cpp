@@ -307,8 +307,7 @@ int run_bench(const std::vector<std::string>& args) {
     bench_gemm(ctx, o);
   if (o.only.empty() || o.only == "overhead") bench_overhead(ctx, o);
   std::printf("\ntotal %.1f s\n", ms_since(t0) * 1e-3);
-  for (const std::string& m : ctx.validation_messages()) std::fprintf(stderr, "validation %s\n", m.c_str());
-  return ctx.validation_messages().empty() ? 0 : 1;
+  return 0;  // main fails a run whose validation layer printed anything
 }
 
 }  // namespace

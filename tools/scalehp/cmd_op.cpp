@@ -146,12 +146,7 @@ int run_op(const std::vector<std::string>& args) {
     if (it == outs.end()) continue;
     write_npy(it->second, b->read(g.tensor(out_ids[i]).name));
   }
-  if (ctx && !ctx->validation_messages().empty()) {
-    for (const std::string& m : ctx->validation_messages())
-      std::fprintf(stderr, "validation %s\n", m.c_str());
-    return 1;
-  }
-  return 0;
+  return 0;  // main fails a run whose validation layer printed anything
 }
 
 }  // namespace

@@ -1,6 +1,7 @@
 // `scalehp`: the command-line front of the engine. Subcommands live in
 // cmd_*.cpp and register themselves (command.h).
 #include <algorithm>
+#include <atomic>
 #include <cstdio>
 #include <cstring>
 #include <exception>
@@ -8,6 +9,7 @@
 #include "command.h"
 #include "error.h"
 #include "version.h"
+#include "vk_context.h"
 
 namespace scalehp::cli {
 
@@ -48,8 +50,23 @@ int main(int argc, char** argv) {
   for (const Command& c : commands()) {
     if (std::strcmp(c.name, argv[1]) != 0) continue;
     std::vector<std::string> args(argv + 2, argv + argc);
+    // With the validation layer on (SCALEHP_VALIDATION=1 or a command's --validation), every
+    // message is printed as it comes, and a run that printed any fails.
+    // (The count is static and the name a literal: a context torn down at exit may still call.)
+    static std::atomic<int> messages{0};
+    const char* name = c.name;
+    scalehp::set_validation_hook([name](const std::string& m) {
+      ++messages;
+      std::fprintf(stderr, "scalehp %s: Vulkan validation %s\n", name, m.c_str());
+    });
     try {
-      return c.run(args);
+      int rc = c.run(args);
+      if (rc == 0 && messages > 0) {
+        std::fprintf(stderr, "scalehp %s: error: the validation layer printed %d message%s (above)\n", c.name,
+                     messages.load(), messages == 1 ? "" : "s");
+        rc = 1;
+      }
+      return rc;
     } catch (const scalehp::InputError& e) {
       std::fprintf(stderr, "scalehp %s: %s\n", c.name, e.what());
       return 2;
