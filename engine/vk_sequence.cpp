@@ -8,6 +8,7 @@ namespace scalehp {
 
 static constexpr uint32_t kQueriesPerPool = 256;
 static constexpr uint32_t kSetsPerPool = 64;
+static constexpr uint32_t kDescriptorsPerPool = kSetsPerPool * 8;  // of each type
 
 Sequence::Sequence(Context& ctx, bool timestamps)
     : ctx_(ctx), timestamps_(timestamps && ctx.info().timestamps) {
@@ -47,26 +48,35 @@ void Sequence::write_timestamp() {
   ++query_count_;
 }
 
-VkDescriptorSet Sequence::allocate_set(VkDescriptorSetLayout layout) {
+VkDescriptorSet Sequence::allocate_set(VkDescriptorSetLayout layout, const std::vector<Binding>& bindings) {
+  uint32_t storage = 0, texel = 0;
+  for (const Binding& b : bindings) ++(b.type == VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER ? texel : storage);
+  if (storage > kDescriptorsPerPool || texel > kDescriptorsPerPool)
+    throw Error("a kernel with " + std::to_string(bindings.size()) +
+                " bindings needs more descriptors of one type than a pool holds (" +
+                std::to_string(kDescriptorsPerPool) + ")");
+  if (sets_left_ == 0 || storage > storage_left_ || texel > texel_left_) {
+    VkDescriptorPoolSize sizes[] = {{VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, kDescriptorsPerPool},
+                                    {VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER, kDescriptorsPerPool}};
+    VkDescriptorPoolCreateInfo pci{VK_STRUCTURE_TYPE_DESCRIPTOR_POOL_CREATE_INFO};
+    pci.maxSets = kSetsPerPool;
+    pci.poolSizeCount = 2;
+    pci.pPoolSizes = sizes;
+    VkDescriptorPool pool;
+    vk_check(vkCreateDescriptorPool(ctx_.device(), &pci, nullptr, &pool), "vkCreateDescriptorPool");
+    pools_.push_back(pool);
+    sets_left_ = kSetsPerPool;
+    storage_left_ = texel_left_ = kDescriptorsPerPool;
+  }
   VkDescriptorSetAllocateInfo ai{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_ALLOCATE_INFO};
+  ai.descriptorPool = pools_.back();
   ai.descriptorSetCount = 1;
   ai.pSetLayouts = &layout;
   VkDescriptorSet set = VK_NULL_HANDLE;
-  if (!pools_.empty()) {
-    ai.descriptorPool = pools_.back();
-    if (vkAllocateDescriptorSets(ctx_.device(), &ai, &set) == VK_SUCCESS) return set;
-  }
-  VkDescriptorPoolSize sizes[] = {{VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, kSetsPerPool * 8},
-                                  {VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER, kSetsPerPool * 8}};
-  VkDescriptorPoolCreateInfo pci{VK_STRUCTURE_TYPE_DESCRIPTOR_POOL_CREATE_INFO};
-  pci.maxSets = kSetsPerPool;
-  pci.poolSizeCount = 2;
-  pci.pPoolSizes = sizes;
-  VkDescriptorPool pool;
-  vk_check(vkCreateDescriptorPool(ctx_.device(), &pci, nullptr, &pool), "vkCreateDescriptorPool");
-  pools_.push_back(pool);
-  ai.descriptorPool = pool;
   vk_check(vkAllocateDescriptorSets(ctx_.device(), &ai, &set), "vkAllocateDescriptorSets");
+  --sets_left_;
+  storage_left_ -= storage;
+  texel_left_ -= texel;
   return set;
 }
 
@@ -99,7 +109,7 @@ void Sequence::dispatch(const Kernel& kernel, const std::vector<BufferRange>& ar
                   std::to_string(info.max_workgroup_count[d]) + ")");
   if (gx == 0 || gy == 0 || gz == 0) return;  // nothing to do: record nothing
 
-  VkDescriptorSet set = allocate_set(kernel.set_layout());
+  VkDescriptorSet set = allocate_set(kernel.set_layout(), kd.bindings);
   std::vector<VkDescriptorBufferInfo> infos(args.size());
   std::vector<VkBufferView> views(args.size(), VK_NULL_HANDLE);
   std::vector<VkWriteDescriptorSet> writes(args.size());

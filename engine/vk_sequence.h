@@ -20,6 +20,7 @@ namespace scalehp {
 
 class Context;
 class Kernel;
+struct Binding;
 
 class Sequence {
  public:
@@ -59,7 +60,7 @@ class Sequence {
     uint64_t begin, end;
   };
   static bool overlaps(const std::vector<Access>& set, const Access& a);
-  VkDescriptorSet allocate_set(VkDescriptorSetLayout layout);
+  VkDescriptorSet allocate_set(VkDescriptorSetLayout layout, const std::vector<Binding>& bindings);
   void write_timestamp();
 
   Context& ctx_;
@@ -68,6 +69,9 @@ class Sequence {
   VkCommandBuffer cb_ = VK_NULL_HANDLE;
   VkFence fence_ = VK_NULL_HANDLE;
   std::vector<VkDescriptorPool> pools_;
+  // What the newest pool has left; a set that does not fit opens a new pool, so no allocation
+  // is ever tried on a pool that lacks room (Vulkan 1.0 without maintenance1 forbids it).
+  uint32_t sets_left_ = 0, storage_left_ = 0, texel_left_ = 0;
   std::vector<VkBufferView> views_;
   std::vector<VkQueryPool> queries_;  // chunks of kQueriesPerPool
   uint32_t query_count_ = 0;
