@@ -11,6 +11,15 @@ gtest_discover_tests(scalehp_tests
   PROPERTIES ENVIRONMENT "SCALEHP_VALIDATION=1;XDG_RUNTIME_DIR=/tmp"
   DISCOVERY_TIMEOUT 60)
 
+# The Vulkan tests again at lavapipe's other subgroup sizes (4 and 16 lanes).
+foreach(bits 128 512)
+  add_test(NAME vulkan.lavapipe_${bits}_bits
+           COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/at_lavapipe_width.sh ${bits} $<TARGET_FILE:scalehp>
+                   $<TARGET_FILE:scalehp_tests> ${CMAKE_BINARY_DIR}/cache-lavapipe-${bits})
+  set_tests_properties(vulkan.lavapipe_${bits}_bits PROPERTIES
+    ENVIRONMENT "SCALEHP_VALIDATION=1;XDG_RUNTIME_DIR=/tmp" SKIP_RETURN_CODE 77 TIMEOUT 1200)
+endforeach()
+
 # Python tests: tools/python and tools/synth carry their own tests/ folders.
 file(GLOB_RECURSE PY_TESTS CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/tools/*/tests/test_*.py)
 if(PY_TESTS)
