@@ -260,7 +260,25 @@ static std::vector<char> read_file(const std::string& path) {
   return std::vector<char>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
 }
 
+// $SCALEHP_MIN_ALIGNMENT: 0 when unset, else a power of two from 16 to 65536.
+static uint64_t alignment_from_environment() {
+  const char* v = std::getenv("SCALEHP_MIN_ALIGNMENT");
+  if (!v || !*v) return 0;
+  char* end = nullptr;
+  const unsigned long long a = std::strtoull(v, &end, 10);
+  if (*end || a < 16 || a > 65536 || (a & (a - 1)))
+    throw InputError(std::string("SCALEHP_MIN_ALIGNMENT='") + v +
+                     "' is not a power of two from 16 to 65536 (bytes)");
+  return a;
+}
+
 Context::Context(const ContextOptions& options) : force_staging_(options.force_staging) {
+  const char* staging = std::getenv("SCALEHP_FORCE_STAGING");
+  if (staging && std::string(staging) == "1") force_staging_ = true;
+  if (options.min_alignment && (options.min_alignment & (options.min_alignment - 1)))
+    throw Error("ContextOptions::min_alignment " + std::to_string(options.min_alignment) +
+                " is not a power of two");
+  const uint64_t min_alignment = std::max<uint64_t>(options.min_alignment, alignment_from_environment());
   const char* env_val = std::getenv("SCALEHP_VALIDATION");
   validation_ = options.validation >= 0 ? options.validation == 1 : (env_val && std::string(env_val) == "1");
   VkDebugUtilsMessengerCreateInfoEXT mci{VK_STRUCTURE_TYPE_DEBUG_UTILS_MESSENGER_CREATE_INFO_EXT};
@@ -290,8 +308,8 @@ Context::Context(const ContextOptions& options) : force_staging_(options.force_s
     if (options.storage_range_limit)
       info_.max_storage_buffer_range = std::min(info_.max_storage_buffer_range, options.storage_range_limit);
     vkGetPhysicalDeviceMemoryProperties(physical_, &memory_);
-    alignment_ =
-        std::max<uint64_t>({16, info_.min_storage_offset_alignment, info_.min_texel_offset_alignment});
+    alignment_ = std::max<uint64_t>(
+        {16, info_.min_storage_offset_alignment, info_.min_texel_offset_alignment, min_alignment});
 
     uint32_t nq = 0;
     vkGetPhysicalDeviceQueueFamilyProperties(physical_, &nq, nullptr);

@@ -63,6 +63,12 @@ struct ContextOptions {
   // Never map device arenas: uploads and readbacks go through staging copies
   // as on a discrete GPU (tests exercise that path on lavapipe).
   bool force_staging = false;
+  // Raises the offset alignment of every binding to at least this many bytes
+  // (a power of two; 0: the device's), as devices with a 64- or 256-byte
+  // minStorageBufferOffsetAlignment require.
+  uint64_t min_alignment = 0;
+  // $SCALEHP_FORCE_STAGING=1 and $SCALEHP_MIN_ALIGNMENT=BYTES set the two above
+  // for every context of a process, to run a whole suite as such a device.
 };
 
 // Every device the loader reports (an instance without validation).

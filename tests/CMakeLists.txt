@@ -20,6 +20,13 @@ foreach(bits 128 512)
     ENVIRONMENT "SCALEHP_VALIDATION=1;XDG_RUNTIME_DIR=/tmp" SKIP_RETURN_CODE 77 TIMEOUT 1200)
 endforeach()
 
+# The Vulkan tests again as a discrete GPU with a 256-byte offset alignment runs them:
+# every upload and readback through staging copies, every binding 256-byte aligned.
+add_test(NAME vulkan.staging_align256
+         COMMAND scalehp_tests --gtest_brief=1 --gtest_filter=-InferCli.*:CliSolveEval.*:Cli.*:Version.*)
+set_tests_properties(vulkan.staging_align256 PROPERTIES ENVIRONMENT
+  "SCALEHP_VALIDATION=1;XDG_RUNTIME_DIR=/tmp;SCALEHP_FORCE_STAGING=1;SCALEHP_MIN_ALIGNMENT=256" TIMEOUT 1200)
+
 # Python tests: tools/python and tools/synth carry their own tests/ folders.
 file(GLOB_RECURSE PY_TESTS CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/tools/*/tests/test_*.py)
 if(PY_TESTS)

@@ -111,6 +111,43 @@ TEST(Context, SynchronizationValidationReportsAMissingBarrier) {
   ctx.clear_validation_messages();
 }
 
+// The knobs that run a suite as a discrete GPU with a 256-byte offset
+// alignment would (ctest's vulkan.staging_align256), and their checks.
+TEST(Context, StagingAndAlignmentKnobsFromTheEnvironment) {
+  ContextOptions o;
+  o.min_alignment = 256;
+  EXPECT_EQ(Context(o).alignment(), 256u);
+  o.min_alignment = 48;
+  EXPECT_THROW(Context{o}, Error);
+  const char* old_a = std::getenv("SCALEHP_MIN_ALIGNMENT");
+  const char* old_s = std::getenv("SCALEHP_FORCE_STAGING");
+  const std::string saved_a = old_a ? old_a : "", saved_s = old_s ? old_s : "";
+  setenv("SCALEHP_MIN_ALIGNMENT", "512", 1);
+  setenv("SCALEHP_FORCE_STAGING", "1", 1);
+  {
+    Context ctx(ContextOptions{});
+    EXPECT_EQ(ctx.alignment(), 512u);
+    EXPECT_TRUE(ctx.force_staging());
+  }
+  for (const char* bad : {"100", "8", "1M", "131072"}) {
+    setenv("SCALEHP_MIN_ALIGNMENT", bad, 1);
+    try {
+      Context ctx(ContextOptions{});
+      ADD_FAILURE() << bad << " was taken";
+    } catch (const InputError& e) {
+      EXPECT_NE(std::string(e.what()).find("SCALEHP_MIN_ALIGNMENT"), std::string::npos) << e.what();
+    }
+  }
+  if (old_a)
+    setenv("SCALEHP_MIN_ALIGNMENT", saved_a.c_str(), 1);
+  else
+    unsetenv("SCALEHP_MIN_ALIGNMENT");
+  if (old_s)
+    setenv("SCALEHP_FORCE_STAGING", saved_s.c_str(), 1);
+  else
+    unsetenv("SCALEHP_FORCE_STAGING");
+}
+
 TEST(Context, DeviceChoiceByIndexAndName) {
   auto devices = list_devices();
   ASSERT_FALSE(devices.empty());
