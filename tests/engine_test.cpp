@@ -50,14 +50,26 @@ HostTensor filled(Shape s, float v) {
   return t;
 }
 
+// Collects the validation messages of its lifetime instead of failing the
+// test on them, and puts the failing hook back however the test leaves.
+struct CapturedValidation {
+  std::vector<std::string> seen;
+  CapturedValidation() {
+    set_validation_hook([this](const std::string& m) { seen.push_back(m); });
+  }
+  ~CapturedValidation() {
+    set_validation_hook([](const std::string& m) { ADD_FAILURE() << "Vulkan validation " << m; });
+    context().clear_validation_messages();
+  }
+};
+
 }  // namespace
 
 TEST(Context, ValidationIsOnInTestsAndRecordsMessages) {
   Context& ctx = context();
   ASSERT_TRUE(ctx.validation()) << "ctest sets SCALEHP_VALIDATION=1";
   // A misaligned texel view is a validation error; catch it with a local hook.
-  std::vector<std::string> seen;
-  set_validation_hook([&](const std::string& m) { seen.push_back(m); });
+  CapturedValidation captured;
   Arena arena(ctx, 4096, "t");
   VkBufferViewCreateInfo vci{};
   vci.sType = VK_STRUCTURE_TYPE_BUFFER_VIEW_CREATE_INFO;
@@ -68,10 +80,8 @@ TEST(Context, ValidationIsOnInTestsAndRecordsMessages) {
   VkBufferView view = VK_NULL_HANDLE;
   vkCreateBufferView(ctx.device(), &vci, nullptr, &view);
   if (view) vkDestroyBufferView(ctx.device(), view, nullptr);
-  set_validation_hook([](const std::string& m) { ADD_FAILURE() << "Vulkan validation " << m; });
-  EXPECT_FALSE(seen.empty());
+  EXPECT_FALSE(captured.seen.empty());
   EXPECT_FALSE(ctx.validation_messages().empty());
-  ctx.clear_validation_messages();
 }
 
 // The layer runs synchronization validation too, so every test that records
@@ -80,8 +90,7 @@ TEST(Context, ValidationIsOnInTestsAndRecordsMessages) {
 // read-after-write hazard.
 TEST(Context, SynchronizationValidationReportsAMissingBarrier) {
   Context& ctx = context();
-  std::vector<std::string> seen;
-  set_validation_hook([&](const std::string& m) { seen.push_back(m); });
+  CapturedValidation captured;
   Arena arena(ctx, 4096, "t");
   VkCommandPoolCreateInfo pci{};
   pci.sType = VK_STRUCTURE_TYPE_COMMAND_POOL_CREATE_INFO;
@@ -103,12 +112,10 @@ TEST(Context, SynchronizationValidationReportsAMissingBarrier) {
   vkCmdCopyBuffer(cb, arena.buffer(), arena.buffer(), 1, &region);
   vkEndCommandBuffer(cb);
   vkDestroyCommandPool(ctx.device(), pool, nullptr);
-  set_validation_hook([](const std::string& m) { ADD_FAILURE() << "Vulkan validation " << m; });
   bool hazard = false;
-  for (const std::string& m : seen)
+  for (const std::string& m : captured.seen)
     hazard = hazard || m.find("SYNC-HAZARD-READ-AFTER-WRITE") != std::string::npos;
-  EXPECT_TRUE(hazard) << seen.size() << " messages, none a read-after-write hazard";
-  ctx.clear_validation_messages();
+  EXPECT_TRUE(hazard) << captured.seen.size() << " messages, none a read-after-write hazard";
 }
 
 // The knobs that run a suite as a discrete GPU with a 256-byte offset
