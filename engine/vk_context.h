@@ -106,6 +106,7 @@ class Context {
   uint64_t alignment() const { return alignment_; }
   // A memory type with all of `want` (and the bits of `type_bits`), or -1.
   int memory_type(uint32_t type_bits, VkMemoryPropertyFlags want) const;
+  const VkPhysicalDeviceMemoryProperties& memory_properties() const { return memory_; }
 
   // The kernel for this description, created once and cached (pipelines are
   // created through the persisted VkPipelineCache).

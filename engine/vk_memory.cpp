@@ -1,5 +1,6 @@
 #include "vk_memory.h"
 
+#include <algorithm>
 #include <cstring>
 #include <memory>
 #include <vector>
@@ -35,28 +36,62 @@ Arena::Arena(Context& ctx, uint64_t bytes, std::string name, bool host_access)
   vk_check(vkCreateBuffer(dev, &bci, nullptr, &buffer_), "vkCreateBuffer");
   VkMemoryRequirements req;
   vkGetBufferMemoryRequirements(dev, buffer_, &req);
-  const VkMemoryPropertyFlags host =
-      VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
-  const VkMemoryPropertyFlags local = VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT;
-  int type = ctx.memory_type(req.memoryTypeBits, local | host);  // zero-copy first
-  if (type < 0) type = ctx.memory_type(req.memoryTypeBits, host_access ? host : local);
-  if (type < 0) type = ctx.memory_type(req.memoryTypeBits, 0);
-  if (type < 0) {
+  const std::vector<uint32_t> types = arena_memory_types(ctx.memory_properties(), req.memoryTypeBits, host_access);
+  if (types.empty()) {
     vkDestroyBuffer(dev, buffer_, nullptr);
     throw Error("arena '" + name_ + "': no memory type fits the buffer");
   }
-  VkMemoryAllocateInfo mai{VK_STRUCTURE_TYPE_MEMORY_ALLOCATE_INFO};
-  mai.allocationSize = req.size;
-  mai.memoryTypeIndex = uint32_t(type);
-  VkResult r = vkAllocateMemory(dev, &mai, nullptr, &memory_);
+  VkResult r = VK_ERROR_OUT_OF_DEVICE_MEMORY;
+  uint32_t type = types[0];
+  for (uint32_t t : types) {
+    VkMemoryAllocateInfo mai{VK_STRUCTURE_TYPE_MEMORY_ALLOCATE_INFO};
+    mai.allocationSize = req.size;
+    mai.memoryTypeIndex = t;
+    r = vkAllocateMemory(dev, &mai, nullptr, &memory_);
+    type = t;
+    if (r != VK_ERROR_OUT_OF_DEVICE_MEMORY && r != VK_ERROR_OUT_OF_HOST_MEMORY) break;
+  }
   if (r != VK_SUCCESS) {
     vkDestroyBuffer(dev, buffer_, nullptr);
     throw Error("arena '" + name_ + "': allocating " + mib(req.size) + " of device memory failed (VkResult " +
-                std::to_string(int(r)) + ")");
+                std::to_string(int(r)) + (types.size() > 1 ? ", in each of " + std::to_string(types.size()) +
+                                                                 " memory types" : std::string()) + ")");
   }
   vk_check(vkBindBufferMemory(dev, buffer_, memory_, 0), "vkBindBufferMemory");
-  if (ctx.memory_type(1u << type, host) == type && (host_access || !ctx.force_staging()))
+  const VkMemoryPropertyFlags host =
+      VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
+  if (ctx.memory_type(1u << type, host) == int(type) && (host_access || !ctx.force_staging()))
     vk_check(vkMapMemory(dev, memory_, 0, VK_WHOLE_SIZE, 0, &mapped_), "vkMapMemory");
+}
+
+std::vector<uint32_t> arena_memory_types(const VkPhysicalDeviceMemoryProperties& memory, uint32_t type_bits,
+                                         bool host_access) {
+  const VkMemoryPropertyFlags local = VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT;
+  const VkMemoryPropertyFlags host = VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
+  int main_heap = -1;
+  for (uint32_t h = 0; h < memory.memoryHeapCount; ++h)
+    if ((memory.memoryHeaps[h].flags & VK_MEMORY_HEAP_DEVICE_LOCAL_BIT) &&
+        (main_heap < 0 || memory.memoryHeaps[h].size > memory.memoryHeaps[main_heap].size))
+      main_heap = int(h);
+  std::vector<uint32_t> order;
+  auto add = [&](auto&& wanted) {
+    for (uint32_t t = 0; t < memory.memoryTypeCount; ++t) {
+      const VkMemoryType& m = memory.memoryTypes[t];
+      if (!(type_bits & (1u << t)) || !wanted(m.propertyFlags, int(m.heapIndex))) continue;
+      if (std::find(order.begin(), order.end(), t) == order.end()) order.push_back(t);
+    }
+  };
+  auto has = [](VkMemoryPropertyFlags f, VkMemoryPropertyFlags want) { return (f & want) == want; };
+  add([&](VkMemoryPropertyFlags f, int heap) { return has(f, local | host) && heap == main_heap; });
+  if (host_access) {
+    add([&](VkMemoryPropertyFlags f, int) { return has(f, host) && !(f & local); });
+    add([&](VkMemoryPropertyFlags f, int) { return has(f, host); });
+  } else {
+    add([&](VkMemoryPropertyFlags f, int heap) { return has(f, local) && heap == main_heap; });
+    add([&](VkMemoryPropertyFlags f, int) { return has(f, local); });
+  }
+  add([](VkMemoryPropertyFlags, int) { return true; });
+  return order;
 }
 
 Arena::~Arena() {

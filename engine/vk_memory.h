@@ -2,13 +2,14 @@
 // Device memory: an Arena is one VkBuffer on one large allocation; tensors are
 // BufferRanges inside it (weights arena, activation arena, input/staging
 // arena). Offsets are aligned for storage and texel bindings alike. When the
-// device has memory that is both device-local and host-visible (lavapipe, UMA
-// GPUs), arenas are mapped and uploads/readbacks are a memcpy (zero-copy);
-// otherwise they go through a staging buffer.
+// device's main memory is also host-visible (lavapipe, integrated GPUs, a
+// discrete GPU with resizable BAR), arenas are mapped and uploads/readbacks
+// are a memcpy (zero-copy); otherwise they go through a staging buffer.
 #include <vulkan/vulkan.h>
 
 #include <cstdint>
 #include <string>
+#include <vector>
 
 namespace scalehp {
 
@@ -61,6 +62,17 @@ class Arena {
 };
 
 uint64_t align_up(uint64_t v, uint64_t a);
+
+// The memory types an arena tries, best first, among those in `type_bits`:
+// - zero-copy: device-local and host-visible on the device's largest
+//   device-local heap (so not a discrete GPU's 256 MiB BAR window);
+// - host_access (inputs, staging): host-visible system memory, then any
+//   host-visible type (the BAR window);
+//   otherwise: device-local on the largest heap, then any device-local;
+// - then every other type. A type whose allocation fails for lack of memory
+//   gives way to the next.
+std::vector<uint32_t> arena_memory_types(const VkPhysicalDeviceMemoryProperties& memory, uint32_t type_bits,
+                                         bool host_access);
 
 // Host <-> device copies; a memcpy on mapped arenas, a staging copy otherwise.
 void upload(const BufferRange& dst, const void* src, uint64_t bytes);

@@ -176,6 +176,47 @@ TEST(Arena, AlignsRangesAndRefusesOverflow) {
   EXPECT_THROW(Arena(ctx, ctx.info().max_memory_allocation + 1, "huge"), Error);
 }
 
+// Memory properties of a device: heaps {size, device-local?}, types {flags, heap}.
+VkPhysicalDeviceMemoryProperties memory_of(std::vector<std::pair<uint64_t, bool>> heaps,
+                                           std::vector<std::pair<VkMemoryPropertyFlags, uint32_t>> types) {
+  VkPhysicalDeviceMemoryProperties m{};
+  m.memoryHeapCount = uint32_t(heaps.size());
+  for (size_t h = 0; h < heaps.size(); ++h)
+    m.memoryHeaps[h] = {heaps[h].first, heaps[h].second ? VkMemoryHeapFlags(VK_MEMORY_HEAP_DEVICE_LOCAL_BIT) : 0u};
+  m.memoryTypeCount = uint32_t(types.size());
+  for (size_t t = 0; t < types.size(); ++t) m.memoryTypes[t] = {types[t].first, types[t].second};
+  return m;
+}
+
+// Which memory an arena takes on the kinds of device there are: zero-copy only
+// on the device's main heap, never a discrete GPU's BAR window first, and
+// staging in system memory there.
+TEST(Arena, MemoryTypesByKindOfDevice) {
+  const VkMemoryPropertyFlags L = VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT, H = VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT,
+                              C = VK_MEMORY_PROPERTY_HOST_COHERENT_BIT, K = VK_MEMORY_PROPERTY_HOST_CACHED_BIT;
+  const uint64_t GiB = 1ull << 30;
+  using V = std::vector<uint32_t>;
+  // lavapipe: one heap, one type that is everything.
+  const auto cpu = memory_of({{2 * GiB, true}}, {{L | H | C | K, 0}});
+  EXPECT_EQ(arena_memory_types(cpu, 1, false), V({0}));
+  EXPECT_EQ(arena_memory_types(cpu, 1, true), V({0}));
+  // Integrated GPU: a device-local type, then one also host-visible.
+  const auto igpu = memory_of({{8 * GiB, true}}, {{L, 0}, {L | H | C, 0}});
+  EXPECT_EQ(arena_memory_types(igpu, 3, false), V({1, 0}));
+  EXPECT_EQ(arena_memory_types(igpu, 3, true), V({1, 0}));
+  // Discrete GPU without resizable BAR: VRAM, system memory, a 256 MiB BAR heap.
+  const auto dgpu = memory_of({{8 * GiB, true}, {16 * GiB, false}, {256ull << 20, true}},
+                              {{L, 0}, {H | C, 1}, {H | C | K, 1}, {L | H | C, 2}});
+  EXPECT_EQ(arena_memory_types(dgpu, 15, false), V({0, 3, 1, 2}));
+  EXPECT_EQ(arena_memory_types(dgpu, 15, true), V({1, 2, 3, 0}));
+  EXPECT_EQ(arena_memory_types(dgpu, 0b1001, false), V({0, 3}));  // the buffer allows two types
+  // The same with resizable BAR: all of VRAM is host-visible, so zero-copy.
+  const auto rebar = memory_of({{8 * GiB, true}, {16 * GiB, false}}, {{L, 0}, {H | C, 1}, {L | H | C, 0}});
+  EXPECT_EQ(arena_memory_types(rebar, 7, false), V({2, 0, 1}));
+  EXPECT_EQ(arena_memory_types(rebar, 7, true), V({2, 1, 0}));
+  EXPECT_TRUE(arena_memory_types(rebar, 0, false).empty());
+}
+
 TEST(Harness, CatchesAnOutputElementLeftUnwritten) {
   auto r = scalehp::test::parity("test_relu_skipping_last", {{{43}}}, 1e-6);
   EXPECT_FALSE(r);
