@@ -78,9 +78,15 @@ std::string choose_backend(const std::string& backend, const std::string& device
     return device;
   }
   for (const DeviceInfo& d : devices)
-    if (d.type != "cpu") {
+    if (d.type != "cpu" && d.unusable.empty()) {
       *reason = "auto: a " + d.type + " GPU";
       return std::to_string(d.index);
+    }
+  for (const DeviceInfo& d : devices)
+    if (d.type != "cpu") {
+      *reason = "auto: the " + d.type + " GPU " + d.name + " cannot run the engine (" + d.unusable +
+                "), using the CPU backend";
+      return "";
     }
   *reason = "auto: the only Vulkan device (" + devices[0].name +
             ") is a CPU implementation, and the CPU backend is faster there";

@@ -12,6 +12,7 @@
 
 #include "error.h"
 #include "vk_kernel.h"
+#include "vk_memory.h"
 
 namespace scalehp {
 
@@ -160,6 +161,8 @@ static DeviceInfo describe(VkPhysicalDevice pd, uint32_t index) {
   d.device_id = base.deviceID;
   std::memcpy(d.uuid, base.pipelineCacheUUID, VK_UUID_SIZE);
   d.subgroup_size = sub.subgroupSize;
+  d.subgroup_operations = (sub.supportedStages & VK_SHADER_STAGE_COMPUTE_BIT) ? sub.supportedOperations : 0u;
+  d.unusable = device_unusable(base.apiVersion, d.subgroup_operations);
   d.max_shared_memory = L.maxComputeSharedMemorySize;
   d.max_workgroup_invocations = L.maxComputeWorkGroupInvocations;
   for (int i = 0; i < 3; ++i) d.max_workgroup_count[i] = L.maxComputeWorkGroupCount[i];
@@ -190,8 +193,9 @@ static DeviceInfo describe(VkPhysicalDevice pd, uint32_t index) {
   const VkMemoryPropertyFlags zero_copy = VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT |
                                           VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT |
                                           VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
-  for (uint32_t i = 0; i < mem.memoryTypeCount; ++i)
-    if ((mem.memoryTypes[i].propertyFlags & zero_copy) == zero_copy) d.host_visible_device_local = true;
+  const std::vector<uint32_t> order = arena_memory_types(mem, ~0u, false);  // what device arenas take
+  d.host_visible_device_local =
+      !order.empty() && (mem.memoryTypes[order[0]].propertyFlags & zero_copy) == zero_copy;
   return d;
 }
 
@@ -222,7 +226,17 @@ static std::string lower(std::string s) {
   return s;
 }
 
-static uint32_t choose(const std::vector<DeviceInfo>& infos, const std::string& want) {
+std::string device_unusable(uint32_t api_version, uint32_t ops) {
+  if (api_version < VK_API_VERSION_1_1)
+    return "it supports Vulkan " + api_version_str(api_version) + " only, and the shaders need 1.1";
+  const uint32_t need = VK_SUBGROUP_FEATURE_BASIC_BIT | VK_SUBGROUP_FEATURE_ARITHMETIC_BIT;
+  if ((ops & need) != need)
+    return "it has no subgroup arithmetic in compute shaders, which layernorm, groupnorm and softmax "
+           "reduce with (subgroupAdd, subgroupMax)";
+  return "";
+}
+
+uint32_t choose_device(const std::vector<DeviceInfo>& infos, const std::string& want) {
   if (infos.empty())
     throw Error("no Vulkan device found: install 'mesa-vulkan-drivers' (lavapipe) or a GPU driver");
   if (!want.empty()) {
@@ -239,11 +253,10 @@ static uint32_t choose(const std::vector<DeviceInfo>& infos, const std::string& 
       if (lower(d.name).find(lower(want)) != std::string::npos) return d.index;
     throw InputError("no Vulkan device's name contains '" + want + "' (see `scalehp devices`)");
   }
-  for (const auto& d : infos)
-    if (d.type == "discrete") return d.index;
-  for (const auto& d : infos)
-    if (d.type == "integrated") return d.index;
-  return 0;
+  for (const char* type : {"discrete", "integrated", ""})
+    for (const auto& d : infos)
+      if (d.unusable.empty() && (!*type || d.type == type)) return d.index;
+  return 0;  // none can: the Context says why
 }
 
 static std::string cache_dir() {
@@ -302,9 +315,13 @@ Context::Context(const ContextOptions& options) : force_staging_(options.force_s
     for (uint32_t i = 0; i < all.size(); ++i) infos.push_back(describe(all[i], i));
     std::string want = options.device;
     if (want.empty() && std::getenv("SCALEHP_DEVICE")) want = std::getenv("SCALEHP_DEVICE");
-    uint32_t pick = choose(infos, want);
+    uint32_t pick = choose_device(infos, want);
     physical_ = all[pick];
     info_ = infos[pick];
+    if (!info_.unusable.empty())
+      throw Error("Vulkan device " + std::to_string(pick) + " (" + info_.name + ") cannot run the engine: " +
+                  info_.unusable + "; choose another with SCALEHP_DEVICE (`scalehp devices` lists them) or "
+                  "run with --backend cpu");
     if (options.storage_range_limit)
       info_.max_storage_buffer_range = std::min(info_.max_storage_buffer_range, options.storage_range_limit);
     vkGetPhysicalDeviceMemoryProperties(physical_, &memory_);

@@ -44,10 +44,21 @@ struct DeviceInfo {
   uint64_t min_texel_offset_alignment = 0;
   uint32_t max_push_constants = 0;
   uint64_t device_memory = 0;              // size of the largest device-local heap
-  bool host_visible_device_local = false;  // zero-copy memory exists
+  bool host_visible_device_local = false;  // its main heap is host-visible: arenas are zero-copy
   bool timestamps = false;
   float timestamp_period_ns = 0;
+  uint32_t subgroup_operations = 0;  // VkSubgroupFeatureFlags in compute shaders
+  std::string unusable;              // why the engine cannot run on it; empty when it can
 };
+
+// Why a device with this Vulkan version and these subgroup operations in
+// compute shaders cannot run the engine's shaders; empty when it can.
+std::string device_unusable(uint32_t api_version, uint32_t compute_subgroup_operations);
+
+// The device a Context takes: `want` is an index or a name substring (an
+// explicit choice, taken even when unusable); empty prefers a usable discrete
+// GPU, then a usable integrated one, then any usable device.
+uint32_t choose_device(const std::vector<DeviceInfo>& devices, const std::string& want);
 
 std::string api_version_str(uint32_t v);
 

@@ -166,6 +166,35 @@ TEST(Context, DeviceChoiceByIndexAndName) {
   EXPECT_EQ(by_name.info().name, devices[0].name);
 }
 
+// A device without what the shaders need is never picked by default, and an
+// explicit choice of it is refused with the reason (not a pipeline that
+// fails to build or a subgroupAdd that computes nonsense).
+TEST(Context, DevicesTheShadersCannotRunOnAreSaidAndSkipped) {
+  const uint32_t full = VK_SUBGROUP_FEATURE_BASIC_BIT | VK_SUBGROUP_FEATURE_VOTE_BIT |
+                        VK_SUBGROUP_FEATURE_ARITHMETIC_BIT | VK_SUBGROUP_FEATURE_BALLOT_BIT;
+  EXPECT_EQ(device_unusable(VK_API_VERSION_1_3, full), "");
+  EXPECT_NE(device_unusable(VK_API_VERSION_1_3, VK_SUBGROUP_FEATURE_BASIC_BIT).find("subgroup arithmetic"),
+            std::string::npos);
+  EXPECT_NE(device_unusable(VK_API_VERSION_1_0, full).find("Vulkan 1.0.0 only"), std::string::npos);
+  for (const DeviceInfo& d : list_devices()) EXPECT_EQ(d.unusable, "") << d.name;  // lavapipe can
+
+  auto device = [](uint32_t index, const char* type, const char* name, bool usable) {
+    DeviceInfo d;
+    d.index = index;
+    d.type = type;
+    d.name = name;
+    if (!usable) d.unusable = "it has no subgroup arithmetic";
+    return d;
+  };
+  const std::vector<DeviceInfo> three = {device(0, "cpu", "llvmpipe", true),
+                                         device(1, "discrete", "Old GPU", false),
+                                         device(2, "integrated", "iGPU", true)};
+  EXPECT_EQ(choose_device(three, ""), 2u);  // the usable integrated GPU before the unusable discrete one
+  EXPECT_EQ(choose_device(three, "old"), 1u);  // asked for by name: the Context then says why not
+  EXPECT_EQ(choose_device({three[0], three[1]}, ""), 0u);
+  EXPECT_EQ(choose_device({device(0, "cpu", "llvmpipe", true), device(1, "discrete", "GPU", true)}, ""), 1u);
+}
+
 TEST(Arena, AlignsRangesAndRefusesOverflow) {
   Context& ctx = context();
   Arena a(ctx, 1000, "small");

@@ -1,5 +1,7 @@
 // `scalehp devices`: every Vulkan device and the limits the engine cares about.
 #include <cstdio>
+#include <cstdlib>
+#include <utility>
 
 #include "command.h"
 #include "error.h"
@@ -14,6 +16,22 @@ std::string mib(uint64_t b) {
   return s;
 }
 
+std::string subgroup_ops(uint32_t ops) {
+  const std::pair<uint32_t, const char*> names[] = {
+      {VK_SUBGROUP_FEATURE_BASIC_BIT, "basic"},
+      {VK_SUBGROUP_FEATURE_VOTE_BIT, "vote"},
+      {VK_SUBGROUP_FEATURE_ARITHMETIC_BIT, "arithmetic"},
+      {VK_SUBGROUP_FEATURE_BALLOT_BIT, "ballot"},
+      {VK_SUBGROUP_FEATURE_SHUFFLE_BIT, "shuffle"},
+      {VK_SUBGROUP_FEATURE_SHUFFLE_RELATIVE_BIT, "shuffle_relative"},
+      {VK_SUBGROUP_FEATURE_CLUSTERED_BIT, "clustered"},
+      {VK_SUBGROUP_FEATURE_QUAD_BIT, "quad"}};
+  std::string s;
+  for (const auto& [bit, name] : names)
+    if (ops & bit) s += (s.empty() ? "" : ", ") + std::string(name);
+  return s.empty() ? "none" : s;
+}
+
 int run_devices(const std::vector<std::string>& args) {
   for (const std::string& a : args)
     if (a == "--help" || a == "-h") {
@@ -26,16 +44,20 @@ int run_devices(const std::vector<std::string>& args) {
     }
   auto devices = scalehp::list_devices();
   if (devices.empty()) throw scalehp::Error("no Vulkan device found");
-  scalehp::Context ctx;  // the device the engine would pick
+  std::string want;  // the device a Context would pick
+  if (const char* env = std::getenv("SCALEHP_DEVICE")) want = env;
+  const uint32_t pick = scalehp::choose_device(devices, want);
   for (const auto& d : devices) {
-    const bool chosen = d.name == ctx.info().name && d.index == ctx.info().index;
+    const bool chosen = d.index == pick && d.unusable.empty();
     std::printf("%s%u: %s\n", chosen ? "*" : " ", d.index, d.name.c_str());
+    if (!d.unusable.empty()) std::printf("    cannot run the engine:    %s\n", d.unusable.c_str());
     std::printf("    type                      %s\n", d.type.c_str());
     std::printf("    driver                    %s\n", d.driver.c_str());
     std::printf("    Vulkan API                %s\n", scalehp::api_version_str(d.api_version).c_str());
     std::printf("    vendor / device id        0x%04x / 0x%04x\n", d.vendor_id, d.device_id);
     std::printf("    subgroup size             %u%s\n", d.subgroup_size,
                 d.subgroup_size_control ? " (size control supported)" : "");
+    std::printf("    subgroup ops (compute)    %s\n", subgroup_ops(d.subgroup_operations).c_str());
     std::printf("    shared memory             %u KiB\n", d.max_shared_memory / 1024);
     std::printf("    max workgroup invocations %u\n", d.max_workgroup_invocations);
     std::printf("    max workgroup count       %u x %u x %u\n", d.max_workgroup_count[0],
