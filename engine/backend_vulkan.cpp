@@ -98,6 +98,7 @@ std::vector<SharedWeights::Entry> SharedWeights::acquire(const std::vector<Key>&
     if (staging && !copies.empty())
       ctx_.run_once([&](VkCommandBuffer cb) {
         vkCmdCopyBuffer(cb, staging->buffer(), chunk.arena->buffer(), uint32_t(copies.size()), copies.data());
+        transfer_write_barrier(cb);
       });
     for (auto& [k, e] : added) {
       entries_.emplace(k, e);

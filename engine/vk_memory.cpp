@@ -118,6 +118,16 @@ BufferRange Arena::at(uint64_t offset, uint64_t bytes) {
   return BufferRange{this, offset, bytes};
 }
 
+void transfer_write_barrier(VkCommandBuffer cb) {
+  VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+  mb.srcAccessMask = VK_ACCESS_TRANSFER_WRITE_BIT;
+  mb.dstAccessMask = VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_READ_BIT |
+                     VK_ACCESS_TRANSFER_WRITE_BIT;
+  vkCmdPipelineBarrier(cb, VK_PIPELINE_STAGE_TRANSFER_BIT,
+                       VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT | VK_PIPELINE_STAGE_TRANSFER_BIT, 0, 1, &mb, 0,
+                       nullptr, 0, nullptr);
+}
+
 static void staged_copy(const BufferRange& r, void* host, uint64_t bytes, bool to_device) {
   Context& ctx = r.arena->context();
   Arena staging(ctx, bytes, "staging", true);
@@ -125,10 +135,17 @@ static void staged_copy(const BufferRange& r, void* host, uint64_t bytes, bool t
   if (to_device) std::memcpy(staging.mapped(), host, bytes);
   VkBufferCopy region{to_device ? 0 : r.offset, to_device ? r.offset : 0, bytes};
   ctx.run_once([&](VkCommandBuffer cb) {
-    if (to_device)
+    if (to_device) {
       vkCmdCopyBuffer(cb, staging.buffer(), r.buffer(), 1, &region);
-    else
+      transfer_write_barrier(cb);
+    } else {
       vkCmdCopyBuffer(cb, r.buffer(), staging.buffer(), 1, &region);
+      VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};  // the staging bytes, to the host
+      mb.srcAccessMask = VK_ACCESS_TRANSFER_WRITE_BIT;
+      mb.dstAccessMask = VK_ACCESS_HOST_READ_BIT;
+      vkCmdPipelineBarrier(cb, VK_PIPELINE_STAGE_TRANSFER_BIT, VK_PIPELINE_STAGE_HOST_BIT, 0, 1, &mb, 0, nullptr,
+                           0, nullptr);
+    }
   });
   if (!to_device) std::memcpy(host, staging.mapped(), bytes);
 }
@@ -159,8 +176,10 @@ void fill_pattern(const BufferRange& dst, uint32_t pattern) {
     for (uint64_t i = 0; i < dst.size / 4; ++i) w[i] = pattern;
     return;
   }
-  dst.arena->context().run_once(
-      [&](VkCommandBuffer cb) { vkCmdFillBuffer(cb, dst.buffer(), dst.offset, n, pattern); });
+  dst.arena->context().run_once([&](VkCommandBuffer cb) {
+    vkCmdFillBuffer(cb, dst.buffer(), dst.offset, n, pattern);
+    transfer_write_barrier(cb);
+  });
 }
 
 }  // namespace scalehp

@@ -74,6 +74,11 @@ uint64_t align_up(uint64_t v, uint64_t a);
 std::vector<uint32_t> arena_memory_types(const VkPhysicalDeviceMemoryProperties& memory, uint32_t type_bits,
                                          bool host_access);
 
+// Records, after a transfer command that writes device memory, the barrier
+// that makes those writes visible to later dispatches and copies. A fence wait
+// and a later submit make host writes visible to the device, not device writes.
+void transfer_write_barrier(VkCommandBuffer cb);
+
 // Host <-> device copies; a memcpy on mapped arenas, a staging copy otherwise.
 void upload(const BufferRange& dst, const void* src, uint64_t bytes);
 void download(const BufferRange& src, void* dst, uint64_t bytes);

@@ -181,13 +181,20 @@ void Sequence::dispatch(const Kernel& kernel, const std::vector<BufferRange>& ar
 
 void Sequence::submit() {
   if (!ended_) {
-    // Make shader writes visible to the host (mapped arenas) and to copies.
+    // Make shader writes visible to the host (mapped arenas) and to whatever is
+    // submitted after this: copies and fills (readbacks, the next run's poison)
+    // and the dispatches of the next stage's Sequence, which read this one's
+    // outputs on the device. A fence wait in between makes them visible to the
+    // host only, not to later device commands; a barrier's second scope
+    // reaches into later submissions.
     VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
     mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT;
-    mb.dstAccessMask = VK_ACCESS_HOST_READ_BIT | VK_ACCESS_TRANSFER_READ_BIT;
-    vkCmdPipelineBarrier(cb_, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT,
-                         VK_PIPELINE_STAGE_HOST_BIT | VK_PIPELINE_STAGE_TRANSFER_BIT, 0, 1, &mb, 0, nullptr,
-                         0, nullptr);
+    mb.dstAccessMask = VK_ACCESS_HOST_READ_BIT | VK_ACCESS_TRANSFER_READ_BIT | VK_ACCESS_TRANSFER_WRITE_BIT |
+                       VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_SHADER_WRITE_BIT;
+    vkCmdPipelineBarrier(
+        cb_, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT,
+        VK_PIPELINE_STAGE_HOST_BIT | VK_PIPELINE_STAGE_TRANSFER_BIT | VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT, 0,
+        1, &mb, 0, nullptr, 0, nullptr);
     vk_check(vkEndCommandBuffer(cb_), "vkEndCommandBuffer");
     ended_ = true;
   }
