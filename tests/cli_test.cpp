@@ -2,10 +2,12 @@
 #include <gtest/gtest.h>
 #include <unistd.h>
 
+#include <cctype>
 #include <cstdio>
 #include <cstdlib>
 #include <fstream>
 #include <random>
+#include <sstream>
 #include <string>
 
 #include "cli_fixture.h"
@@ -163,6 +165,18 @@ TEST_F(Cli, BadInputsExitWithCode2AndNameTheInput) {
 TEST_F(Cli, DevicesListsTheLimits) {
   std::string out;
   ASSERT_EQ(run("devices", &out), 0) << out;
-  for (const char* s : {"subgroup size", "shared memory", "max storage buffer range", "driver", "Vulkan API"})
+  for (const char* s : {"subgroup size", "shared memory", "max storage buffer range", "driver", "Vulkan API",
+                        "subgroup ops (compute)    basic, vote, arithmetic"})
     EXPECT_NE(out.find(s), std::string::npos) << s;
+  int devices = 0, defaults = 0;  // lines " N: name", and "*N: name" for the device the engine takes
+  std::istringstream lines(out);
+  for (std::string line; std::getline(lines, line);)
+    if (line.size() > 1 && (line[0] == ' ' || line[0] == '*') && std::isdigit((unsigned char)line[1])) {
+      ++devices;
+      defaults += line[0] == '*';
+    }
+  EXPECT_EQ(defaults, 1) << out;
+  if (devices == 1 && out.find("llvmpipe") != std::string::npos) {  // lavapipe has all the shaders use
+    EXPECT_EQ(out.find("cannot run the engine"), std::string::npos) << out;
+  }
 }
