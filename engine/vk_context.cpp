@@ -319,8 +319,9 @@ Context::Context(const ContextOptions& options) : force_staging_(options.force_s
     physical_ = all[pick];
     info_ = infos[pick];
     if (!info_.unusable.empty())
-      throw Error("Vulkan device " + std::to_string(pick) + " (" + info_.name + ") cannot run the engine: " +
-                  info_.unusable + "; choose another with SCALEHP_DEVICE (`scalehp devices` lists them) or "
+      throw Error("Vulkan device " + std::to_string(pick) + " (" + info_.name +
+                  ") cannot run the engine: " + info_.unusable +
+                  "; choose another with SCALEHP_DEVICE (`scalehp devices` lists them) or "
                   "run with --backend cpu");
     if (options.storage_range_limit)
       info_.max_storage_buffer_range = std::min(info_.max_storage_buffer_range, options.storage_range_limit);
@@ -427,12 +428,6 @@ void Context::release() {
   }
   if (instance_) vkDestroyInstance(instance_, nullptr);
   instance_ = VK_NULL_HANDLE;
-}
-
-int Context::memory_type(uint32_t type_bits, VkMemoryPropertyFlags want) const {
-  for (uint32_t i = 0; i < memory_.memoryTypeCount; ++i)
-    if ((type_bits & (1u << i)) && (memory_.memoryTypes[i].propertyFlags & want) == want) return int(i);
-  return -1;
 }
 
 Kernel& Context::kernel(const KernelDesc& desc) {

@@ -115,8 +115,6 @@ class Context {
   // Offset alignment that satisfies storage and texel bindings (and 16 bytes,
   // so that any tensor can be read as RGBA32F).
   uint64_t alignment() const { return alignment_; }
-  // A memory type with all of `want` (and the bits of `type_bits`), or -1.
-  int memory_type(uint32_t type_bits, VkMemoryPropertyFlags want) const;
   const VkPhysicalDeviceMemoryProperties& memory_properties() const { return memory_; }
 
   // The kernel for this description, created once and cached (pipelines are

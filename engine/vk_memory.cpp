@@ -36,7 +36,8 @@ Arena::Arena(Context& ctx, uint64_t bytes, std::string name, bool host_access)
   vk_check(vkCreateBuffer(dev, &bci, nullptr, &buffer_), "vkCreateBuffer");
   VkMemoryRequirements req;
   vkGetBufferMemoryRequirements(dev, buffer_, &req);
-  const std::vector<uint32_t> types = arena_memory_types(ctx.memory_properties(), req.memoryTypeBits, host_access);
+  const std::vector<uint32_t> types =
+      arena_memory_types(ctx.memory_properties(), req.memoryTypeBits, host_access);
   if (types.empty()) {
     vkDestroyBuffer(dev, buffer_, nullptr);
     throw Error("arena '" + name_ + "': no memory type fits the buffer");
@@ -54,20 +55,24 @@ Arena::Arena(Context& ctx, uint64_t bytes, std::string name, bool host_access)
   if (r != VK_SUCCESS) {
     vkDestroyBuffer(dev, buffer_, nullptr);
     throw Error("arena '" + name_ + "': allocating " + mib(req.size) + " of device memory failed (VkResult " +
-                std::to_string(int(r)) + (types.size() > 1 ? ", in each of " + std::to_string(types.size()) +
-                                                                 " memory types" : std::string()) + ")");
+                std::to_string(int(r)) +
+                (types.size() > 1 ? ", in each of " + std::to_string(types.size()) + " memory types"
+                                  : std::string()) +
+                ")");
   }
   vk_check(vkBindBufferMemory(dev, buffer_, memory_, 0), "vkBindBufferMemory");
   const VkMemoryPropertyFlags host =
       VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
-  if (ctx.memory_type(1u << type, host) == int(type) && (host_access || !ctx.force_staging()))
+  const VkMemoryPropertyFlags flags = ctx.memory_properties().memoryTypes[type].propertyFlags;
+  if ((flags & host) == host && (host_access || !ctx.force_staging()))
     vk_check(vkMapMemory(dev, memory_, 0, VK_WHOLE_SIZE, 0, &mapped_), "vkMapMemory");
 }
 
 std::vector<uint32_t> arena_memory_types(const VkPhysicalDeviceMemoryProperties& memory, uint32_t type_bits,
                                          bool host_access) {
   const VkMemoryPropertyFlags local = VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT;
-  const VkMemoryPropertyFlags host = VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
+  const VkMemoryPropertyFlags host =
+      VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
   int main_heap = -1;
   for (uint32_t h = 0; h < memory.memoryHeapCount; ++h)
     if ((memory.memoryHeaps[h].flags & VK_MEMORY_HEAP_DEVICE_LOCAL_BIT) &&
@@ -143,8 +148,8 @@ static void staged_copy(const BufferRange& r, void* host, uint64_t bytes, bool t
       VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};  // the staging bytes, to the host
       mb.srcAccessMask = VK_ACCESS_TRANSFER_WRITE_BIT;
       mb.dstAccessMask = VK_ACCESS_HOST_READ_BIT;
-      vkCmdPipelineBarrier(cb, VK_PIPELINE_STAGE_TRANSFER_BIT, VK_PIPELINE_STAGE_HOST_BIT, 0, 1, &mb, 0, nullptr,
-                           0, nullptr);
+      vkCmdPipelineBarrier(cb, VK_PIPELINE_STAGE_TRANSFER_BIT, VK_PIPELINE_STAGE_HOST_BIT, 0, 1, &mb, 0,
+                           nullptr, 0, nullptr);
     }
   });
   if (!to_device) std::memcpy(host, staging.mapped(), bytes);
