@@ -5,6 +5,8 @@
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
+#include <optional>
+#include <string>
 
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
@@ -49,6 +51,28 @@ HostTensor filled(Shape s, float v) {
   t.fill(v);
   return t;
 }
+
+// Sets an environment variable for its lifetime and puts back what was there
+// (its value, or its absence) however the test leaves.
+class ScopedEnv {
+ public:
+  ScopedEnv(const char* name, const std::string& value) : name_(name) {
+    if (const char* old = std::getenv(name)) old_ = old;
+    setenv(name, value.c_str(), 1);
+  }
+  ~ScopedEnv() {
+    if (old_)
+      setenv(name_, old_->c_str(), 1);
+    else
+      unsetenv(name_);
+  }
+  ScopedEnv(const ScopedEnv&) = delete;
+  ScopedEnv& operator=(const ScopedEnv&) = delete;
+
+ private:
+  const char* name_;
+  std::optional<std::string> old_;
+};
 
 // Collects the validation messages of its lifetime instead of failing the
 // test on them, and puts the failing hook back however the test leaves.
@@ -126,18 +150,14 @@ TEST(Context, StagingAndAlignmentKnobsFromTheEnvironment) {
   EXPECT_EQ(Context(o).alignment(), 256u);
   o.min_alignment = 48;
   EXPECT_THROW(Context{o}, Error);
-  const char* old_a = std::getenv("SCALEHP_MIN_ALIGNMENT");
-  const char* old_s = std::getenv("SCALEHP_FORCE_STAGING");
-  const std::string saved_a = old_a ? old_a : "", saved_s = old_s ? old_s : "";
-  setenv("SCALEHP_MIN_ALIGNMENT", "512", 1);
-  setenv("SCALEHP_FORCE_STAGING", "1", 1);
   {
+    ScopedEnv alignment("SCALEHP_MIN_ALIGNMENT", "512"), staging("SCALEHP_FORCE_STAGING", "1");
     Context ctx(ContextOptions{});
     EXPECT_EQ(ctx.alignment(), 512u);
     EXPECT_TRUE(ctx.force_staging());
   }
   for (const char* bad : {"100", "8", "1M", "131072"}) {
-    setenv("SCALEHP_MIN_ALIGNMENT", bad, 1);
+    ScopedEnv alignment("SCALEHP_MIN_ALIGNMENT", bad);
     try {
       Context ctx(ContextOptions{});
       ADD_FAILURE() << bad << " was taken";
@@ -145,14 +165,6 @@ TEST(Context, StagingAndAlignmentKnobsFromTheEnvironment) {
       EXPECT_NE(std::string(e.what()).find("SCALEHP_MIN_ALIGNMENT"), std::string::npos) << e.what();
     }
   }
-  if (old_a)
-    setenv("SCALEHP_MIN_ALIGNMENT", saved_a.c_str(), 1);
-  else
-    unsetenv("SCALEHP_MIN_ALIGNMENT");
-  if (old_s)
-    setenv("SCALEHP_FORCE_STAGING", saved_s.c_str(), 1);
-  else
-    unsetenv("SCALEHP_FORCE_STAGING");
 }
 
 TEST(Context, DeviceChoiceByIndexAndName) {
@@ -189,7 +201,7 @@ TEST(Context, DevicesTheShadersCannotRunOnAreSaidAndSkipped) {
   const std::vector<DeviceInfo> three = {device(0, "cpu", "llvmpipe", true),
                                          device(1, "discrete", "Old GPU", false),
                                          device(2, "integrated", "iGPU", true)};
-  EXPECT_EQ(choose_device(three, ""), 2u);  // the usable integrated GPU before the unusable discrete one
+  EXPECT_EQ(choose_device(three, ""), 2u);     // the usable integrated GPU before the unusable discrete one
   EXPECT_EQ(choose_device(three, "old"), 1u);  // asked for by name: the Context then says why not
   EXPECT_EQ(choose_device({three[0], three[1]}, ""), 0u);
   EXPECT_EQ(choose_device({device(0, "cpu", "llvmpipe", true), device(1, "discrete", "GPU", true)}, ""), 1u);
@@ -211,7 +223,8 @@ VkPhysicalDeviceMemoryProperties memory_of(std::vector<std::pair<uint64_t, bool>
   VkPhysicalDeviceMemoryProperties m{};
   m.memoryHeapCount = uint32_t(heaps.size());
   for (size_t h = 0; h < heaps.size(); ++h)
-    m.memoryHeaps[h] = {heaps[h].first, heaps[h].second ? VkMemoryHeapFlags(VK_MEMORY_HEAP_DEVICE_LOCAL_BIT) : 0u};
+    m.memoryHeaps[h] = {heaps[h].first,
+                        heaps[h].second ? VkMemoryHeapFlags(VK_MEMORY_HEAP_DEVICE_LOCAL_BIT) : 0u};
   m.memoryTypeCount = uint32_t(types.size());
   for (size_t t = 0; t < types.size(); ++t) m.memoryTypes[t] = {types[t].first, types[t].second};
   return m;
@@ -221,8 +234,10 @@ VkPhysicalDeviceMemoryProperties memory_of(std::vector<std::pair<uint64_t, bool>
 // on the device's main heap, never a discrete GPU's BAR window first, and
 // staging in system memory there.
 TEST(Arena, MemoryTypesByKindOfDevice) {
-  const VkMemoryPropertyFlags L = VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT, H = VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT,
-                              C = VK_MEMORY_PROPERTY_HOST_COHERENT_BIT, K = VK_MEMORY_PROPERTY_HOST_CACHED_BIT;
+  const VkMemoryPropertyFlags L = VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT,
+                              H = VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT,
+                              C = VK_MEMORY_PROPERTY_HOST_COHERENT_BIT,
+                              K = VK_MEMORY_PROPERTY_HOST_CACHED_BIT;
   const uint64_t GiB = 1ull << 30;
   using V = std::vector<uint32_t>;
   // lavapipe: one heap, one type that is everything.
@@ -399,11 +414,9 @@ TEST(Scheduler, OpsSplitBindingsAboveMaxStorageBufferRange) {
 
 TEST(Context, PipelineCacheIsWrittenPerUser) {
   std::string dir = "/tmp/scalehp_cache_test_" + std::to_string(::getpid());
-  const char* old = std::getenv("XDG_CACHE_HOME");
-  std::string saved = old ? old : "";
-  setenv("XDG_CACHE_HOME", dir.c_str(), 1);
   std::string path;
   {
+    ScopedEnv cache("XDG_CACHE_HOME", dir);
     Context ctx(ContextOptions{"", 0});
     path = ctx.pipeline_cache_path();
     Graph g;
@@ -411,10 +424,6 @@ TEST(Context, PipelineCacheIsWrittenPerUser) {
     VulkanBackend vk(ctx, g);
     vk.warm();
   }
-  if (old)
-    setenv("XDG_CACHE_HOME", saved.c_str(), 1);
-  else
-    unsetenv("XDG_CACHE_HOME");
   EXPECT_EQ(path.rfind(dir + "/scalehp/pipelines-", 0), 0u) << path;
   FILE* f = std::fopen(path.c_str(), "rb");
   ASSERT_NE(f, nullptr) << path;
