@@ -11,11 +11,16 @@ gtest_discover_tests(scalehp_tests
   PROPERTIES ENVIRONMENT "SCALEHP_VALIDATION=1;XDG_RUNTIME_DIR=/tmp"
   DISCOVERY_TIMEOUT 60)
 
+# The suite less the CLI tests, which run the CPU backend or repeat what the Vulkan tests
+# check: what the runs below repeat as other devices would.
+set(VULKAN_TESTS_FILTER "-InferCli.*:CliSolveEval.*:Cli.*:Version.*")
+
 # The Vulkan tests again at lavapipe's other subgroup sizes (4 and 16 lanes).
 foreach(bits 128 512)
   add_test(NAME vulkan.lavapipe_${bits}_bits
            COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/at_lavapipe_width.sh ${bits} $<TARGET_FILE:scalehp>
-                   $<TARGET_FILE:scalehp_tests> ${CMAKE_BINARY_DIR}/cache-lavapipe-${bits})
+                   $<TARGET_FILE:scalehp_tests> ${CMAKE_BINARY_DIR}/cache-lavapipe-${bits}
+                   ${VULKAN_TESTS_FILTER})
   set_tests_properties(vulkan.lavapipe_${bits}_bits PROPERTIES
     ENVIRONMENT "SCALEHP_VALIDATION=1;XDG_RUNTIME_DIR=/tmp" SKIP_RETURN_CODE 77 TIMEOUT 1200)
 endforeach()
@@ -23,7 +28,7 @@ endforeach()
 # The Vulkan tests again as a discrete GPU with a 256-byte offset alignment runs them:
 # every upload and readback through staging copies, every binding 256-byte aligned.
 add_test(NAME vulkan.staging_align256
-         COMMAND scalehp_tests --gtest_brief=1 --gtest_filter=-InferCli.*:CliSolveEval.*:Cli.*:Version.*)
+         COMMAND scalehp_tests --gtest_brief=1 --gtest_filter=${VULKAN_TESTS_FILTER})
 set_tests_properties(vulkan.staging_align256 PROPERTIES ENVIRONMENT
   "SCALEHP_VALIDATION=1;XDG_RUNTIME_DIR=/tmp;SCALEHP_FORCE_STAGING=1;SCALEHP_MIN_ALIGNMENT=256" TIMEOUT 1200)
 

@@ -6,9 +6,9 @@
 # lavapipe can run is tested. llvmpipe supports 128 to 512 bits: at 64 it
 # crashes compiling shaders, and at 1024 it runs only 16 lanes of a 32-lane
 # subgroup. Skipped (exit 77) where the default device is not lavapipe.
-#   usage: at_lavapipe_width.sh BITS SCALEHP_CLI SCALEHP_TESTS CACHE_DIR
+#   usage: at_lavapipe_width.sh BITS SCALEHP_CLI SCALEHP_TESTS CACHE_DIR GTEST_FILTER
 set -euo pipefail
-bits=$1 cli=$2 tests=$3 cache=$4
+bits=$1 cli=$2 tests=$3 cache=$4 filter=$5
 export LP_NATIVE_VECTOR_WIDTH=$bits XDG_CACHE_HOME=$cache  # its own shader caches
 devices=$("$cli" devices)
 default=$(printf '%s\n' "$devices" | awk '/^\*/{on=1; print; next} /^ ?[0-9*]+:/{on=0} on')
@@ -23,5 +23,4 @@ if [ "$got" != "$want" ]; then
   exit 1
 fi
 echo "lavapipe at $bits bits: subgroup size $got"
-# The CLI tests run the CPU backend or repeat what the Vulkan tests check.
-exec "$tests" --gtest_brief=1 --gtest_filter='-InferCli.*:CliSolveEval.*:Cli.*:Version.*'
+exec "$tests" --gtest_brief=1 --gtest_filter="$filter"
