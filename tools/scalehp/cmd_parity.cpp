@@ -103,7 +103,8 @@ int run_parity(const std::vector<std::string>& args) {
     for (size_t k = 0; k < hc.size(); ++k)
       for (int j = 0; j < kNumJoints; ++j)
         for (int x = 0; x < 3; ++x) {
-          const double e = 1e3 * std::abs(hv[k].joints_cam[size_t(j)][size_t(x)] - hc[k].joints_cam[size_t(j)][size_t(x)]);
+          const double e =
+              1e3 * std::abs(hv[k].joints_cam[size_t(j)][size_t(x)] - hc[k].joints_cam[size_t(j)][size_t(x)]);
           worst_mm = std::max(worst_mm, std::isnan(e) ? INFINITY : e);  // NaN is never a match
         }
     const bool pass = worst_mm <= 0.01;
