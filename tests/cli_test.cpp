@@ -111,6 +111,29 @@ TEST_F(Cli, HelpListsEveryCommandAndItsMainForm) {
     EXPECT_NE(out.find(s), std::string::npos) << s << "\n" << out;
 }
 
+// --help anywhere after a command prints that command's help and exits 0, as
+// users append it to a command line they are writing (it was "unknown option",
+// and `bench --image --help`, which bench's own help suggests, tried to open an
+// image named --help).
+TEST_F(Cli, HelpAfterOtherArgumentsShowsTheCommandsHelp) {
+  const std::pair<const char*, const char*> cases[] = {
+      {"infer a.jpg --K 1,1,1,1 --help", "usage: scalehp infer IMAGE"},
+      {"eval --data DIR -h", "usage: scalehp eval --gt-xyz"},
+      {"parity --image a.jpg --help", "usage: scalehp parity --image IMG"},
+      {"solve a.json --help", "usage: scalehp solve FILE.json"},
+      {"devices --help", "usage: scalehp devices"},
+      {"op linear --backend cpu --help", "linear: "},
+      {"bench ops --reps 3 --help", "usage: scalehp bench ops"},
+      {"bench --image --help", "usage: scalehp bench --image IMG"},
+      {"bench --image a.jpg --reps 2 -h", "usage: scalehp bench --image IMG"},
+  };
+  for (const auto& [args, usage] : cases) {
+    std::string out;
+    EXPECT_EQ(run(args, &out), 0) << args << "\n" << out;
+    EXPECT_EQ(out.rfind(usage, 0), 0u) << args << "\n" << out;
+  }
+}
+
 TEST_F(Cli, OpRunsOnBothBackendsAndMatchesTheReference) {
   std::mt19937 rng(9);
   HostTensor x = scalehp::test::random_tensor({7, 12}, rng), w = scalehp::test::random_tensor({5, 12}, rng);

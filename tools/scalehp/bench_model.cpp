@@ -9,6 +9,7 @@
 #include <sched.h>
 #include <thread>
 
+#include "command.h"
 #include "error.h"
 #include "model_cli.h"
 #include "vk_context.h"
@@ -126,13 +127,13 @@ Result bench_torch(const std::string& model, const std::string& image, const Int
 }  // namespace
 
 int bench_model(const std::vector<std::string>& args) {
-  if (!args.empty() && (args[0] == "--help" || args[0] == "-h")) {
+  if (wants_help(args)) {
     std::fputs(kHelp, stdout);
     return 0;
   }
   const ParsedArgs a =
       parse_args(args, {"--model", "--image", "--K", "--reps", "--backends", "--box-threshold"}, {"--json"}, "bench");
-  if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp bench --help)");
+  if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp bench --image --help)");
   const int reps = int(parse_count("--reps", a.get("--reps", "5"), 1));
   const double thr = a.has("--box-threshold") ? parse_score("--box-threshold", a.get("--box-threshold")) : -1;
   const RgbImage img = load_image(a.get("--image"));

@@ -264,7 +264,8 @@ void bench_overhead(Context& ctx, const Options& o) {
 }
 
 int run_bench(const std::vector<std::string>& args) {
-  if (args.empty() || args[0] == "--help" || args[0] == "-h") {
+  const bool pipeline = !args.empty() && (args[0] == "--model" || args[0] == "--image");
+  if (args.empty() || (!pipeline && cli::wants_help(args))) {
     std::printf(
         "usage: scalehp bench ops [--filter OP] [--only ops|gemm|overhead] [--reps N] [--device D] "
         "[--validation]\n"
@@ -274,7 +275,7 @@ int run_bench(const std::vector<std::string>& args) {
     if (args.empty()) throw InputError("missing what to benchmark: scalehp bench ops");
     return 0;
   }
-  if (args[0] == "--model" || args[0] == "--image") return scalehp::cli::bench_model(args);
+  if (pipeline) return scalehp::cli::bench_model(args);
   if (args[0] != "ops") throw InputError("unknown benchmark '" + args[0] + "' (known: ops, --image IMG)");
   Options o;
   for (size_t i = 1; i < args.size(); ++i) {

@@ -152,7 +152,7 @@ int run_model_eval(const std::vector<std::string>& args) {
 }
 
 int run_eval(const std::vector<std::string>& args) {
-  if (args.size() == 1 && (args[0] == "--help" || args[0] == "-h")) {
+  if (wants_help(args)) {
     std::fputs(kEvalHelp, stdout);
     return 0;
   }

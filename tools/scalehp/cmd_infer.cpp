@@ -140,7 +140,7 @@ void print_table(const std::string& name, const RgbImage& img, const std::vector
 }
 
 int run_infer(const std::vector<std::string>& args) {
-  if (!args.empty() && (args[0] == "--help" || args[0] == "-h")) {
+  if (wants_help(args)) {
     std::fputs(kHelp, stdout);
     return 0;
   }

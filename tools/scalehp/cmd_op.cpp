@@ -57,7 +57,7 @@ int run_op(const std::vector<std::string>& args) {
     return 0;
   }
   const OpDef& def = get_op(args[0]);
-  if (args.size() == 2 && (args[1] == "--help" || args[1] == "-h")) {  // one op's inputs and attributes
+  if (cli::wants_help(args)) {  // one op's inputs and attributes
     print_op(&def);
     std::printf("\n%s", kUsage);
     return 0;

@@ -48,7 +48,7 @@ Diff diff(const HostTensor& a, const HostTensor& b) {
 }
 
 int run_parity(const std::vector<std::string>& args) {
-  if (!args.empty() && (args[0] == "--help" || args[0] == "-h")) {
+  if (wants_help(args)) {
     std::fputs(kHelp, stdout);
     return 0;
   }

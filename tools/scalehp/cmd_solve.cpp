@@ -49,7 +49,7 @@ nlohmann::json rows(const Eigen::Ref<const Eigen::MatrixXd>& m) {
 }
 
 int run_solve(const std::vector<std::string>& args) {
-  if (args.size() == 1 && (args[0] == "--help" || args[0] == "-h")) {
+  if (wants_help(args)) {
     std::fputs(kSolveHelp, stdout);
     return 0;
   }

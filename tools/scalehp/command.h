@@ -24,6 +24,10 @@ struct Command {
 bool register_command(const Command& command);
 const std::vector<Command>& commands();
 
+// Whether any word is --help or -h: `scalehp infer a.jpg --help` asks for the
+// command's help as `scalehp infer --help` does.
+bool wants_help(const std::vector<std::string>& args);
+
 }  // namespace scalehp::cli
 
 #define SCALEHP_COMMAND(name, usage, summary, fn)              \

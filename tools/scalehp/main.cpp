@@ -27,6 +27,12 @@ bool register_command(const Command& command) {
 
 const std::vector<Command>& commands() { return registry(); }
 
+bool wants_help(const std::vector<std::string>& args) {
+  for (const std::string& a : args)
+    if (a == "--help" || a == "-h") return true;
+  return false;
+}
+
 static void print_usage(std::FILE* to) {
   std::fprintf(to, "scalehp %s: metric hand pose (ScaleHP) on Vulkan\n\nusage: scalehp COMMAND ...\n\n",
                version());
