@@ -414,6 +414,10 @@ void Context::release() {
   if (device_) {
     vkDeviceWaitIdle(device_);
     kernels_.clear();
+    staging_.reset();
+    staging_oversize_.reset();
+    if (once_fence_) vkDestroyFence(device_, once_fence_, nullptr);
+    once_fence_ = VK_NULL_HANDLE;
     save_pipeline_cache();
     if (pipeline_cache_) vkDestroyPipelineCache(device_, pipeline_cache_, nullptr);
     if (command_pool_) vkDestroyCommandPool(device_, command_pool_, nullptr);
@@ -441,33 +445,49 @@ Kernel& Context::kernel(const KernelDesc& desc) {
 }
 
 void Context::run_once(const std::function<void(VkCommandBuffer)>& record) {
-  VkCommandBufferAllocateInfo ai{VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO};
-  ai.commandPool = command_pool_;
-  ai.level = VK_COMMAND_BUFFER_LEVEL_PRIMARY;
-  ai.commandBufferCount = 1;
-  VkCommandBuffer cb;
-  vk_check(vkAllocateCommandBuffers(device_, &ai, &cb), "vkAllocateCommandBuffers");
-  VkFence fence = VK_NULL_HANDLE;
-  try {
-    VkCommandBufferBeginInfo bi{VK_STRUCTURE_TYPE_COMMAND_BUFFER_BEGIN_INFO};
-    bi.flags = VK_COMMAND_BUFFER_USAGE_ONE_TIME_SUBMIT_BIT;
-    vk_check(vkBeginCommandBuffer(cb, &bi), "vkBeginCommandBuffer");
-    record(cb);
-    vk_check(vkEndCommandBuffer(cb), "vkEndCommandBuffer");
+  if (!once_cb_) {
+    VkCommandBufferAllocateInfo ai{VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO};
+    ai.commandPool = command_pool_;
+    ai.level = VK_COMMAND_BUFFER_LEVEL_PRIMARY;
+    ai.commandBufferCount = 1;
+    vk_check(vkAllocateCommandBuffers(device_, &ai, &once_cb_), "vkAllocateCommandBuffers");
+  }
+  if (!once_fence_) {
     VkFenceCreateInfo fci{VK_STRUCTURE_TYPE_FENCE_CREATE_INFO};
-    vk_check(vkCreateFence(device_, &fci, nullptr, &fence), "vkCreateFence");
-    VkSubmitInfo si{VK_STRUCTURE_TYPE_SUBMIT_INFO};
-    si.commandBufferCount = 1;
-    si.pCommandBuffers = &cb;
-    vk_check(vkQueueSubmit(queue_, 1, &si, fence), "vkQueueSubmit");
-    vk_check(vkWaitForFences(device_, 1, &fence, VK_TRUE, UINT64_MAX), "vkWaitForFences");
+    vk_check(vkCreateFence(device_, &fci, nullptr, &once_fence_), "vkCreateFence");
+  }
+  // The pool allows resetting single buffers; vkBeginCommandBuffer resets it.
+  VkCommandBufferBeginInfo bi{VK_STRUCTURE_TYPE_COMMAND_BUFFER_BEGIN_INFO};
+  bi.flags = VK_COMMAND_BUFFER_USAGE_ONE_TIME_SUBMIT_BIT;
+  vk_check(vkBeginCommandBuffer(once_cb_, &bi), "vkBeginCommandBuffer");
+  try {
+    record(once_cb_);
   } catch (...) {
-    if (fence) vkDestroyFence(device_, fence, nullptr);
-    vkFreeCommandBuffers(device_, command_pool_, 1, &cb);
+    vkResetCommandBuffer(once_cb_, 0);  // leave it ready for the next run_once
     throw;
   }
-  vkDestroyFence(device_, fence, nullptr);
-  vkFreeCommandBuffers(device_, command_pool_, 1, &cb);
+  vk_check(vkEndCommandBuffer(once_cb_), "vkEndCommandBuffer");
+  vk_check(vkResetFences(device_, 1, &once_fence_), "vkResetFences");
+  VkSubmitInfo si{VK_STRUCTURE_TYPE_SUBMIT_INFO};
+  si.commandBufferCount = 1;
+  si.pCommandBuffers = &once_cb_;
+  vk_check(vkQueueSubmit(queue_, 1, &si, once_fence_), "vkQueueSubmit");
+  vk_check(vkWaitForFences(device_, 1, &once_fence_, VK_TRUE, UINT64_MAX), "vkWaitForFences");
+}
+
+Arena& Context::staging(uint64_t bytes) {
+  staging_oversize_.reset();
+  if (staging_ && staging_->size() >= bytes) return *staging_;
+  ++staging_allocations_;
+  if (bytes > kMaxKeptStaging) {
+    staging_oversize_ = std::make_unique<Arena>(*this, bytes, "staging", true);
+    return *staging_oversize_;
+  }
+  // Grow geometrically so that a run of slightly larger copies allocates a few times only.
+  const uint64_t size = std::min(kMaxKeptStaging, std::max(bytes, staging_ ? 2 * staging_->size() : bytes));
+  staging_.reset();
+  staging_ = std::make_unique<Arena>(*this, size, "staging", true);
+  return *staging_;
 }
 
 }  // namespace scalehp

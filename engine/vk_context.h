@@ -17,6 +17,7 @@
 
 namespace scalehp {
 
+class Arena;
 class Kernel;
 struct KernelDesc;
 
@@ -124,8 +125,20 @@ class Context {
   void save_pipeline_cache();
   std::string pipeline_cache_path() const { return cache_path_; }
 
-  // Runs `record` into a one-time command buffer, submits it and waits.
+  // Records `record` into the context's one-shot command buffer, submits it
+  // and waits. The command buffer and its fence are made once and reused.
   void run_once(const std::function<void(VkCommandBuffer)>& record);
+
+  // A host-visible arena of at least `bytes` for staged uploads and readbacks
+  // (the device is not zero-copy). It is kept and reused by the next staged
+  // copy, and replaced by a larger one when a copy needs more; a copy above
+  // kMaxKeptStaging gets an arena of its own, freed after it. Not reentrant:
+  // the arena is valid until the next call.
+  Arena& staging(uint64_t bytes);
+  static constexpr uint64_t kMaxKeptStaging = uint64_t(64) << 20;
+  // Staging arenas allocated so far (the cost a staged copy avoids when it
+  // finds the kept one large enough).
+  uint64_t staging_allocations() const { return staging_allocations_; }
 
   void record_message(const std::string& m);
 
@@ -149,6 +162,10 @@ class Context {
   mutable std::mutex messages_mutex_;
   std::vector<std::string> messages_;
   std::map<std::string, std::unique_ptr<Kernel>> kernels_;
+  VkCommandBuffer once_cb_ = VK_NULL_HANDLE;
+  VkFence once_fence_ = VK_NULL_HANDLE;
+  std::unique_ptr<Arena> staging_, staging_oversize_;
+  uint64_t staging_allocations_ = 0;
 };
 
 }  // namespace scalehp

@@ -135,7 +135,7 @@ void transfer_write_barrier(VkCommandBuffer cb) {
 
 static void staged_copy(const BufferRange& r, void* host, uint64_t bytes, bool to_device) {
   Context& ctx = r.arena->context();
-  Arena staging(ctx, bytes, "staging", true);
+  Arena& staging = ctx.staging(bytes);
   if (!staging.mapped()) throw Error("no host-visible memory for a staging buffer");
   if (to_device) std::memcpy(staging.mapped(), host, bytes);
   VkBufferCopy region{to_device ? 0 : r.offset, to_device ? r.offset : 0, bytes};

@@ -456,6 +456,39 @@ TEST(Backends, StagingPathMatchesZeroCopy) {
   EXPECT_TRUE(ctx.validation_messages().empty());
 }
 
+// A staged readback reuses the context's staging arena: after the first reads
+// have grown it to the largest tensor, further runs and reads allocate no
+// device memory, and never hand back a previous copy's bytes.
+TEST(Backends, StagedReadbacksReuseOneStagingArena) {
+  ContextOptions o;
+  o.force_staging = true;
+  Context ctx(o);
+  Graph g;
+  std::mt19937 rng(17);
+  TensorId x = g.input("x", {43, 20});
+  TensorId w = g.weight("w", scalehp::test::random_tensor({7, 20}, rng));
+  g.keep(g.add1("linear", {x, w}, {}, "small"));          // 43x7
+  g.keep(g.add1("mul", {x, x}, {}, "large"));              // 43x20
+  VulkanBackend vk(ctx, g);
+  CpuBackend cpu(g);
+  uint64_t after_first = 0;
+  for (int run = 0; run < 3; ++run) {
+    HostTensor xv = scalehp::test::random_tensor({43, 20}, rng);
+    vk.poison();
+    vk.set_input("x", xv);
+    vk.run();
+    cpu.set_input("x", xv);
+    cpu.run();
+    for (const char* name : {"small", "large", "small"})
+      EXPECT_LE(scalehp::test::max_rel_error(vk.read(name), cpu.read(name)), 1e-5) << name << " run " << run;
+    if (run == 0) after_first = ctx.staging_allocations();
+  }
+  EXPECT_GE(after_first, 1u);
+  EXPECT_LE(after_first, 2u);  // the small tensor's arena, then one that holds the large one
+  EXPECT_EQ(ctx.staging_allocations(), after_first);
+  EXPECT_TRUE(ctx.validation_messages().empty());
+}
+
 // Memory reuse creates write-after-read hazards without any data dependency:
 // c may take a's bytes once a is dead, but b still reads a in the same
 // barrier-free stretch, so the scheduler must put a barrier before c.
