@@ -263,6 +263,29 @@ TEST_F(ModelCommands, ParityOfVulkanAndCpuIsWithinBounds) {
   EXPECT_NE(tight.out.find("EXCEEDED"), std::string::npos);
 }
 
+// parity and bench take --K-json like infer: the same matrix as a file gives
+// the same table as --K; two matrices, or both options, are refused.
+TEST_F(ModelCommands, ParityAndBenchTakeTheIntrinsicsAsJson) {
+  const std::string img = "--model '" + kModel + "' --image '" + kGolden + "image.png'";
+  std::ofstream(path("K.json")) << "[[129.8, 0, 58.5], [0, 129.8, 37], [0, 0, 1]]";
+  std::ofstream(path("K2.json")) << "[[[129.8, 0, 58.5], [0, 129.8, 37], [0, 0, 1]],"
+                                    " [[129.8, 0, 58.5], [0, 129.8, 37], [0, 0, 1]]]";
+  const CliRun flag = run("parity " + img + " --K 129.8,129.8,58.5,37");
+  const CliRun file = run("parity " + img + " --K-json '" + path("K.json") + "'");
+  ASSERT_EQ(file.rc, 0) << file.out << file.err;
+  EXPECT_EQ(file.out, flag.out);
+  const CliRun bench = run("bench " + img + " --K-json '" + path("K.json") + "' --reps 1 --backends cpu --json");
+  EXPECT_EQ(bench.rc, 0) << bench.err;
+  const std::pair<std::string, std::string> bad[] = {
+      {"parity " + img + " --K-json '" + path("K2.json") + "'", "holds 2 intrinsics; this command runs one image"},
+      {"bench " + img + " --K 1,1,1,1 --K-json '" + path("K.json") + "'", "give --K or --K-json, not both"}};
+  for (const auto& [args, msg] : bad) {
+    const CliRun r = run(args);
+    EXPECT_EQ(r.rc, 2) << args << "\n" << r.err;
+    EXPECT_NE(r.err.find(msg), std::string::npos) << args << "\n" << r.err;
+  }
+}
+
 TEST_F(ModelCommands, NumericOptionsAreCheckedAndNamed) {
   const std::string img = "--model '" + kModel + "' --image '" + kGolden + "image.png' --K 129.8,129.8,58.5,37";
   const std::string data = "--model '" + kModel + "' --data '" + dir_.string() + "'";

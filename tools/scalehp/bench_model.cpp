@@ -26,7 +26,7 @@ unsigned usable_cpus() {
 }
 
 const char kHelp[] =
-    "usage: scalehp bench --image IMG [--model FILE] [--K fx,fy,cx,cy] [--reps N]\n"
+    "usage: scalehp bench --image IMG [--model FILE] [--K fx,fy,cx,cy | --K-json FILE] [--reps N]\n"
     "                     [--backends cpu,vulkan,torch] [--box-threshold T] [--json]\n\n"
     "Median latency per stage (preprocess, backbone, encoder, query selection, decoder, filter,\n"
     "hand decoder, solver) of the whole pipeline on the CPU backend, on Vulkan and for the\n"
@@ -132,15 +132,12 @@ int bench_model(const std::vector<std::string>& args) {
     return 0;
   }
   const ParsedArgs a =
-      parse_args(args, {"--model", "--image", "--K", "--reps", "--backends", "--box-threshold"}, {"--json"}, "bench");
+      parse_args(args, {"--model", "--image", "--K", "--K-json", "--reps", "--backends", "--box-threshold"}, {"--json"}, "bench");
   if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp bench --image --help)");
   const int reps = int(parse_count("--reps", a.get("--reps", "5"), 1));
   const double thr = a.has("--box-threshold") ? parse_score("--box-threshold", a.get("--box-threshold")) : -1;
   const RgbImage img = load_image(a.get("--image"));
-  const int L = std::max(img.width, img.height);
-  const Intrinsics<double> K = a.has("--K") ? parse_K(a.get("--K"))
-                                            : Intrinsics<double>{double(L), double(L), (img.width - 1) / 2.0,
-                                                                 (img.height - 1) / 2.0};
+  const Intrinsics<double> K = one_image_K(a, img.width, img.height);
   const std::string model_path = a.get("--model").empty() ? default_model_path() : a.get("--model");
   std::shared_ptr<Model> model = open_model(a.get("--model"));
   std::string which = a.get("--backends", "cpu,vulkan,torch");

@@ -12,14 +12,14 @@ namespace scalehp::cli {
 namespace {
 
 const char kHelp[] =
-    "usage: scalehp parity --image IMG [--model FILE] [--K fx,fy,cx,cy] [--device D] [--bound R]\n"
-    "                      [--box-threshold T]\n\n"
+    "usage: scalehp parity --image IMG [--model FILE] [--K fx,fy,cx,cy | --K-json FILE] [--device D]\n"
+    "                      [--bound R] [--box-threshold T]\n\n"
     "Runs the model on the Vulkan backend (every tensor kept) and on the CPU backend and prints,\n"
     "per named tensor along the pipeline, the max absolute difference and the max-norm relative\n"
     "difference max|vulkan - cpu| / max|cpu|. Bounds: R (default 1e-4) for float tensors, equality\n"
     "for the top-k and kept-hand indices, and 0.01 mm for the final camera-space joints. Exits 1\n"
     "when any is exceeded; a NaN on either side exceeds every bound, and the first tensor that\n"
-    "holds one is named. Without --K, fx = fy = the image's long edge at its centre. A lower\n"
+    "holds one is named. Without intrinsics, fx = fy = the image's long edge at its centre. A lower\n"
     "--box-threshold keeps more hands, so that the hand decoder is compared too.\n";
 
 struct Diff {
@@ -52,15 +52,12 @@ int run_parity(const std::vector<std::string>& args) {
     std::fputs(kHelp, stdout);
     return 0;
   }
-  const ParsedArgs a = parse_args(args, {"--model", "--image", "--K", "--device", "--bound", "--box-threshold"}, {}, "parity");
+  const ParsedArgs a = parse_args(args, {"--model", "--image", "--K", "--K-json", "--device", "--bound", "--box-threshold"}, {}, "parity");
   if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp parity --help)");
   const double bound = a.has("--bound") ? parse_number("--bound", a.get("--bound")) : 1e-4;
   if (!(bound > 0)) throw InputError("--bound must be a positive number");
   const RgbImage img = load_image(a.get("--image"));
-  const int L = std::max(img.width, img.height);
-  const Intrinsics<double> K =
-      a.has("--K") ? parse_K(a.get("--K")) : Intrinsics<double>{double(L), double(L), (img.width - 1) / 2.0,
-                                                                (img.height - 1) / 2.0};
+  const Intrinsics<double> K = one_image_K(a, img.width, img.height);
   std::shared_ptr<Model> model = open_model(a.get("--model"));
   EngineOptions vo;
   vo.backend = "vulkan";

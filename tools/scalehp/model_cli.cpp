@@ -71,6 +71,20 @@ std::vector<Intrinsics<double>> read_K_json(const std::string& path) {
   return json_io::load_K_list(path);
 }
 
+Intrinsics<double> one_image_K(const ParsedArgs& a, int width, int height) {
+  if (a.has("--K") && a.has("--K-json")) throw InputError("give --K or --K-json, not both");
+  if (a.has("--K")) return parse_K(a.get("--K"));
+  if (a.has("--K-json")) {
+    const std::vector<Intrinsics<double>> Ks = read_K_json(a.get("--K-json"));
+    if (Ks.size() != 1)
+      throw InputError(a.get("--K-json") + ": holds " + std::to_string(Ks.size()) +
+                       " intrinsics; this command runs one image");
+    return Ks[0];
+  }
+  const double L = std::max(width, height);
+  return {L, L, (width - 1) / 2.0, (height - 1) / 2.0};
+}
+
 std::unique_ptr<Engine> make_engine(std::shared_ptr<Model> model, const EngineOptions& options, bool quiet) {
   auto e = std::make_unique<Engine>(std::move(model), options);
   if (!quiet) std::fprintf(stderr, "backend: %s\n", e->description().c_str());

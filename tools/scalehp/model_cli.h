@@ -26,6 +26,12 @@ double parse_score(const std::string& flag, const std::string& text);
 // A 3×3 matrix, or a list of them (one per image, in input order).
 std::vector<Intrinsics<double>> read_K_json(const std::string& path);
 
+struct ParsedArgs;
+// The intrinsics of one width x height image, for the commands that run one:
+// --K, else --K-json (one 3×3 matrix), else fx = fy = the long edge with the
+// principal point at the centre. Both options at once is an InputError.
+Intrinsics<double> one_image_K(const ParsedArgs& a, int width, int height);
+
 // Builds the engine and says on stderr which backend runs (and why).
 std::unique_ptr<Engine> make_engine(std::shared_ptr<Model> model, const EngineOptions& options, bool quiet = false);
 
