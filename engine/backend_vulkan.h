@@ -159,6 +159,8 @@ class VulkanBackend : public Backend {
 
   // Bytes of activation memory this graph needs (its part of a shared arena).
   uint64_t peak_activation_bytes() const { return peak_; }
+  // Dispatches in the recording (0 before the first run).
+  size_t dispatch_count() const { return seq_ ? seq_->dispatch_count() : 0; }
   // Sum of the intermediates' sizes: what the arena would need without reuse.
   uint64_t total_activation_bytes() const { return total_; }
   // Device bytes of the weights this graph reads (packed copies included,

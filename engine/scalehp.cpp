@@ -447,6 +447,13 @@ std::vector<std::pair<std::string, uint64_t>> Engine::stage_uploaded_weight_byte
   return r;
 }
 
+std::vector<std::pair<std::string, size_t>> Engine::stage_dispatches() const {
+  std::vector<std::pair<std::string, size_t>> r;
+  for (const auto& [name, s] : stages())
+    if (s->vulkan) r.push_back({name, s->vulkan->dispatch_count()});
+  return r;
+}
+
 uint64_t Engine::largest_stage_activation_bytes() const {
   uint64_t n = 0;
   for (const auto& [name, bytes] : stage_activation_bytes()) n = std::max(n, bytes);

@@ -109,6 +109,9 @@ class Engine {
   std::vector<std::pair<std::string, uint64_t>> stage_weight_bytes() const;
   std::vector<std::pair<std::string, uint64_t>> stage_uploaded_weight_bytes() const;
   uint64_t largest_stage_activation_bytes() const;
+  // Per stage graph on Vulkan: the dispatches of its recording (each stage is one
+  // submit), the figure a per-dispatch cost multiplies.
+  std::vector<std::pair<std::string, size_t>> stage_dispatches() const;
 
  private:
   struct Stage;

@@ -320,6 +320,17 @@ TEST_F(ModelCommands, BenchReportsEveryStage) {
       EXPECT_GE(j[b]["median_ms"][s].get<double>(), 0) << b << " " << s;
     }
   EXPECT_GT(j["vulkan"]["info"]["weights_bytes"].get<double>(), 0);
+  // The timed engine runs without timestamp queries; a second one with them
+  // splits the encoder graph, so the two parts still add up to it.
+  const nlohmann::json& info = j["vulkan"]["info"];
+  const double share = info["backbone_share_of_encoder_graph"].get<double>();
+  EXPECT_GT(share, 0);
+  EXPECT_LT(share, 1);
+  EXPECT_GT(info["total_ms_with_timestamps"].get<double>(), 0);
+  const nlohmann::json& med = j["vulkan"]["median_ms"];
+  EXPECT_NEAR(med["backbone"].get<double>(),
+              share * (med["backbone"].get<double>() + med["encoder"].get<double>()), 1e-9);
+  for (const char* stage : {"encoder", "decoder"}) EXPECT_GT(info["stage_dispatches"][stage].get<int>(), 0) << stage;
 }
 
 }  // namespace

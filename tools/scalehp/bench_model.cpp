@@ -31,7 +31,10 @@ const char kHelp[] =
     "Median latency per stage (preprocess, backbone, encoder, query selection, decoder, filter,\n"
     "hand decoder, solver) of the whole pipeline on the CPU backend, on Vulkan and for the\n"
     "PyTorch reference (same image, same thread count), first runs apart; peak device memory\n"
-    "against the weights plus 1.5x the largest stage's activations.\n";
+    "against the weights plus 1.5x the largest stage's activations, and each stage's dispatches.\n"
+    "The Vulkan times are those of an engine without timestamp queries, the latency `infer`\n"
+    "has; its backbone/encoder split is the share measured by a second engine with a query\n"
+    "after every dispatch, run alternately (its slower total is printed too).\n";
 
 const std::vector<std::string> kStages = {"preprocess", "backbone", "encoder", "query_selection", "decoder",
                                           "filter", "hand_decoder", "solver", "total"};
@@ -58,19 +61,47 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
                     const Intrinsics<double>& K, int reps, double box_threshold) {
   EngineOptions o;
   o.backend = backend;
-  o.timestamps = backend == "vulkan";
   o.box_threshold = box_threshold;
   auto e = make_engine(model, o);
+  // On Vulkan, the backbone's share of the encoder graph is known only from a
+  // timestamp query after every dispatch, which costs lavapipe 10-40 us each
+  // (docs/DECISIONS.md): timed that way, the pipeline is 15-20% slower than an
+  // `infer` runs it. So the times are those of an engine without queries, and
+  // a second engine with them, run alternately, gives the split.
+  std::unique_ptr<Engine> split;
+  if (e->on_vulkan()) {
+    EngineOptions ts = o;
+    ts.timestamps = true;
+    split = make_engine(model, ts, /*quiet=*/true);
+  }
   Result r;
   r.name = backend == "vulkan" ? "vulkan" : "cpu";
   r.hands = e->run(img, K).size();
   r.first = stages(e->times());
+  if (split) split->run(img, K);
   std::map<std::string, std::vector<double>> all;
+  std::vector<double> share, split_total;
   for (int i = 0; i < reps; ++i) {
     e->run(img, K);
     for (const auto& [k, v] : stages(e->times())) all[k].push_back(v);
+    if (!split) continue;
+    split->run(img, K);
+    const StageTimes& t = split->times();
+    share.push_back(t.encoder_graph > 0 ? t.backbone / t.encoder_graph : 0);
+    split_total.push_back(t.total());
   }
   for (const auto& [k, v] : all) r.med[k] = median(v);
+  if (split) {
+    // Without queries the backbone reads 0 and "encoder" is the whole encoder graph.
+    const double f = median(share);
+    for (auto* m : {&r.med, &r.first}) {
+      const double graph = (*m)["encoder"] + (*m)["backbone"];
+      (*m)["backbone"] = f * graph;
+      (*m)["encoder"] = (1 - f) * graph;
+    }
+    r.extra["backbone_share_of_encoder_graph"] = f;
+    r.extra["total_ms_with_timestamps"] = median(split_total);
+  }
   if (e->on_vulkan()) {
     r.extra["device"] = e->context()->info().name;
     r.extra["weights_bytes"] = e->device_weight_bytes();
@@ -81,6 +112,9 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
     nlohmann::json per_stage = nlohmann::json::object();
     for (const auto& [stage, bytes] : e->stage_activation_bytes()) per_stage[stage] = bytes;
     r.extra["stage_activation_bytes"] = per_stage;
+    nlohmann::json dispatches = nlohmann::json::object();
+    for (const auto& [stage, n] : e->stage_dispatches()) dispatches[stage] = n;
+    r.extra["stage_dispatches"] = dispatches;
     // Peak device memory of weights and activations (all arenas are alive at
     // once); the graph inputs' arenas are reported beside it.
     const uint64_t peak = e->device_weight_bytes() + e->device_activation_bytes();
@@ -194,6 +228,14 @@ int bench_model(const std::vector<std::string>& args) {
     if (r.extra.contains("weights_bytes")) {
       const nlohmann::json& x = r.extra;
       auto mib = [](const nlohmann::json& v) { return v.get<double>() / 1048576; };
+      std::string per_stage;
+      for (const auto& [stage, n] : x["stage_dispatches"].items())
+        per_stage += (per_stage.empty() ? "" : ", ") + stage + " " + std::to_string(n.get<size_t>());
+      std::printf("  dispatches (one submit per stage): %s\n", per_stage.c_str());
+      std::printf("  backbone/encoder split from a second engine with a timestamp query after every dispatch\n"
+                  "  (backbone %.0f%% of the encoder graph; that engine's total: %.2f ms)\n",
+                  100 * x["backbone_share_of_encoder_graph"].get<double>(),
+                  x["total_ms_with_timestamps"].get<double>());
       std::printf("  device memory (MiB):\n");
       std::printf("    %-34s %8.2f\n", "model weights (float32)", mib(x["model_weight_bytes"]));
       std::printf("    %-34s %8.2f\n", "weight arenas (as uploaded)", mib(x["weights_bytes"]));
