@@ -219,20 +219,45 @@ void VulkanBackend::plan() {
     if (tensors[i].kind == GraphTensor::Input)
       ranges_[i] = inputs_->allocate(tensor_bytes(tensors[i]), tensors[i].name);
 
-  // Lifetimes of intermediates and scratch.
+  // Views: outputs that name a run of their input's bytes (OpDef::view), at an
+  // offset every binding allows.
+  view_of_.assign(tensors.size(), ViewOf{});
+  view_node_.assign(nodes.size(), false);
+  for (int n = 0; options_.views && n < end; ++n) {
+    const GraphNode& node = nodes[size_t(n)];
+    if (!node.op->view || node.outputs.size() != 1 || node.inputs.empty() || node.inputs[0] == kNoTensor) continue;
+    std::vector<Shape> shapes;
+    for (TensorId t : node.inputs) shapes.push_back(t == kNoTensor ? Shape{} : tensors[size_t(t)].shape);
+    const int64_t first = node.op->view(shapes, node.attrs);
+    const TensorId src = node.inputs[0];
+    if (first < 0) continue;
+    ViewOf v{src, uint64_t(first) * dtype_size(tensors[size_t(src)].dtype)};
+    if (view_of_[size_t(src)].root >= 0) v = {view_of_[size_t(src)].root, view_of_[size_t(src)].offset + v.offset};
+    const GraphTensor::Kind kind = tensors[size_t(v.root)].kind;
+    if ((kind != GraphTensor::Intermediate && kind != GraphTensor::Input) || v.offset % a) continue;
+    view_of_[size_t(node.outputs[0])] = v;
+    view_node_[size_t(n)] = true;
+  }
+  auto root = [&](TensorId t) { return view_of_[size_t(t)].root >= 0 ? view_of_[size_t(t)].root : t; };
+
+  // Lifetimes of intermediates and scratch; a view's readers and a kept view
+  // extend its root's.
   std::vector<Block> blocks;
   std::vector<int> block_of(tensors.size(), -1);
   for (size_t i = 0; i < tensors.size(); ++i) {
     const GraphTensor& t = tensors[i];
-    if (t.kind != GraphTensor::Intermediate) continue;
+    if (t.kind != GraphTensor::Intermediate || view_of_[i].root >= 0) continue;
     int last = (t.kept || options_.keep_all) ? end : t.producer;
     block_of[i] = int(blocks.size());
     blocks.push_back({int(i), align_up(std::max<uint64_t>(tensor_bytes(t), 16), a), t.producer, last});
   }
+  for (size_t i = 0; i < tensors.size(); ++i)
+    if (view_of_[i].root >= 0 && (tensors[i].kept || options_.keep_all) && block_of[size_t(view_of_[i].root)] >= 0)
+      blocks[size_t(block_of[size_t(view_of_[i].root)])].last = end;
   for (int n = 0; n < end; ++n)
     for (TensorId t : nodes[size_t(n)].inputs)
-      if (t != kNoTensor && block_of[size_t(t)] >= 0) {
-        Block& b = blocks[size_t(block_of[size_t(t)])];
+      if (t != kNoTensor && block_of[size_t(root(t))] >= 0) {
+        Block& b = blocks[size_t(block_of[size_t(root(t))])];
         b.last = std::max(b.last, n);
       }
   scratch_.assign(nodes.size(), BufferRange{});
@@ -281,6 +306,9 @@ void VulkanBackend::plan() {
       }
   }
 
+  for (size_t i = 0; i < tensors.size(); ++i)
+    if (view_of_[i].root >= 0) readable_[i] = readable_[size_t(view_of_[i].root)];
+
   placement_.clear();
   for (const Block& b : blocks) placement_.push_back({b.id, b.offset, b.bytes});
   if (shared_) {
@@ -305,6 +333,11 @@ void VulkanBackend::bind() {
     if (p.id >= 0) ranges_[size_t(p.id)] = act_->at(p.offset, tensor_bytes(tensors[size_t(p.id)]));
     else scratch_[size_t(-p.id - 2)] = act_->at(p.offset, p.bytes);
   }
+  for (size_t i = 0; i < tensors.size(); ++i)
+    if (const ViewOf& v = view_of_[i]; v.root >= 0) {
+      const BufferRange& r = ranges_[size_t(v.root)];
+      ranges_[i] = BufferRange{r.arena, r.offset + v.offset, tensor_bytes(tensors[i])};
+    }
 }
 
 void VulkanBackend::record() {
@@ -312,6 +345,7 @@ void VulkanBackend::record() {
   seq_ = std::make_unique<Sequence>(ctx_, options_.timestamps);
   for (size_t n = 0; n < graph_.nodes().size(); ++n) {
     const GraphNode& node = graph_.nodes()[n];
+    if (view_node_[n]) continue;  // its output names its input's bytes
     auto dev = [&](TensorId t) {
       DeviceTensor d;
       if (t == kNoTensor) return d;
@@ -388,7 +422,8 @@ HostTensor VulkanBackend::read(const std::string& name) {
     throw Error("tensor '" + name +
                 "' was overwritten: its memory is reused later in the graph (mark it with "
                 "Graph::keep or run with VulkanOptions::keep_all)");
-  if (shared_ && t.kind == GraphTensor::Intermediate && ranges_[size_t(id)].offset < shared_->overwritten_below(this))
+  if (shared_ && t.kind == GraphTensor::Intermediate && ranges_[size_t(id)].arena == act_ &&
+      ranges_[size_t(id)].offset < shared_->overwritten_below(this))
     throw Error("tensor '" + name +
                 "' was overwritten: another graph that shares the activation arena ran after this one (read "
                 "it before running the other graph, or run with VulkanOptions::keep_all)");

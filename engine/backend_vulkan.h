@@ -10,6 +10,8 @@
 // - Graphs built from one model (the stages of a pipeline, one graph per
 //   batch size) can share one weight store (SharedWeights): a weight that
 //   several of them read is on the device once.
+// - A view op's output (OpDef::view) names its input's bytes: no copy runs,
+//   and the input lives as long as the view's readers.
 // - Intermediates (and per-node scratch) are placed in one activation arena by
 //   lifetime: two tensors share bytes only when their lifetimes (producer to
 //   last consumer) do not intersect. Greedy by size, lowest fitting offset.
@@ -130,6 +132,11 @@ class SharedWeights {
 struct VulkanOptions {
   bool keep_all = false;    // no memory reuse: every tensor stays readable
   bool timestamps = false;  // a timestamp after every dispatch
+  // Bind the output of a view op (OpDef::view: reshape, a slice of rows) to
+  // its input's bytes instead of copying, where the offset keeps the binding
+  // alignment and the input is an intermediate or a graph input. Off: every
+  // op dispatches its own kernel (the op tests check those kernels).
+  bool views = true;
   // Place the activations in this arena instead of one of the graph's own
   // (ignored with keep_all, whose point is that everything stays readable).
   std::shared_ptr<SharedActivations> shared;
@@ -211,6 +218,12 @@ class VulkanBackend : public Backend {
   std::vector<Placed> placement_;  // the plan, to bind again after a reallocation
   std::map<std::pair<size_t, size_t>, BufferRange> packed_;  // (node, input) -> packed weight
   std::vector<bool> readable_;                               // by TensorId
+  struct ViewOf {
+    TensorId root = -1;   // the tensor whose bytes it names (never itself a view)
+    uint64_t offset = 0;  // bytes from the root's start
+  };
+  std::vector<ViewOf> view_of_;                              // by TensorId
+  std::vector<bool> view_node_;                              // by node: records no dispatch
   std::vector<bool> input_set_;
   std::unique_ptr<Sequence> seq_;
   uint64_t peak_ = 0, total_ = 0;

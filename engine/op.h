@@ -118,6 +118,11 @@ struct OpDef {
   // Inputs that are not weights arrive unpacked: the op must handle both.
   std::function<HostTensor(const Context& ctx, size_t input, const HostTensor& value, const Attrs& attrs)>
       pack;
+  // The output is a contiguous run of input 0's elements: the element offset
+  // where it starts, or -1 where it is not for these shapes. The Vulkan
+  // backend then binds the output to those bytes instead of dispatching the
+  // copy (VulkanOptions::views); the CPU backend still copies.
+  std::function<int64_t(const std::vector<Shape>& in, const Attrs& attrs)> view;
 };
 
 bool register_op(OpDef def);

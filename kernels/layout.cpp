@@ -7,6 +7,9 @@
 //   slice      x[R,C], axis 0: rows [start, start+length); axis 1: columns
 //   concat     a, b (, c, d) along axis 0 (rows) or 1 (columns) of 2-D tensors
 //   reshape    x -> shape (same element count), a copy
+//
+// A reshape, and a slice of whole rows (or of one row's columns), are views
+// on the Vulkan backend where the offset allows (OpDef::view): no copy runs.
 #include <algorithm>
 #include <cstring>
 #include <sstream>
@@ -135,6 +138,11 @@ OpDef make_slice() {
   };
   d.cpu = [](CpuArgs& a) { copy_cpu(slice_copy(a.in[0]->shape, a.attrs), a.in[0]->f32(), a.out[0]->f32()); };
   d.vulkan = [](VulkanArgs& a) { copy_vulkan(a, slice_copy(a.in[0].shape, a.attrs), a.in[0], a.out[0]); };
+  // Rows of a row-major matrix are contiguous; columns only of a single row.
+  d.view = [](const std::vector<Shape>& in, const Attrs& at) -> int64_t {
+    if (at.i("axis") == 0) return at.i("start") * in[0][1];
+    return in[0][0] == 1 ? at.i("start") : -1;
+  };
   return d;
 }
 
@@ -212,6 +220,7 @@ OpDef make_reshape() {
     copy_vulkan(a, {full, cols, 0, cols, 1, 0, cols}, a.in[0], a.out[0]);
     copy_vulkan(a, {rest ? 1 : 0, rest, full * cols, 0, 1, full * cols, 0}, a.in[0], a.out[0]);
   };
+  d.view = [](const std::vector<Shape>&, const Attrs&) -> int64_t { return 0; };
   return d;
 }
 

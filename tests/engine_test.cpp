@@ -331,6 +331,64 @@ TEST(Backends, IntermediatesReadBackByNameOnBoth) {
   EXPECT_THROW(cpu.read("nonexistent"), Error);
 }
 
+// Views (VulkanOptions::views): a reshape and a slice of whole rows name
+// their input's bytes instead of copying them, also a view of a view and a
+// view of a graph input; a column slice, or rows at an offset the bindings do
+// not allow, still copy. A root must stay alive for its views' readers: the
+// big tensors made before the last one reads c would otherwise take c's bytes.
+TEST(Backends, ViewsNameTheirInputsBytesAndMatchTheCopies) {
+  std::mt19937 rng(23);
+  Graph g;
+  TensorId x = g.input("x", {9, 12});
+  TensorId w = g.weight("w", scalehp::test::random_tensor({8, 12}, rng));
+  TensorId a = g.add1("linear", {x, w}, {}, "a");                                         // [9,8]
+  // c is read only through views, the last one late: none of them is kept.
+  TensorId c = g.add1("linear", {x, g.weight("w2", scalehp::test::random_tensor({8, 12}, rng))}, {}, "c");
+  TensorId rows = g.add1("slice", {c}, {{"start", "4"}, {"length", "5"}}, "rows");  // c's bytes from 128
+  TensorId flat = g.add1("reshape", {rows}, {{"shape", "40"}}, "flat");                     // a view of a view
+  TensorId odd = g.add1("slice", {a}, {{"start", "1"}, {"length", "3"}}, "odd");          // from 32 bytes
+  TensorId cols = g.add1("slice", {a}, {{"axis", "1"}, {"start", "2"}, {"length", "3"}}, "cols");  // a copy
+  TensorId xrows = g.add1("slice", {x}, {{"start", "4"}, {"length", "2"}}, "xrows");      // in the input arena
+  TensorId big = x;
+  for (int i = 0; i < 4; ++i) big = g.add1(i % 2 ? "mul" : "exp", i % 2 ? std::vector<TensorId>{big, big}
+                                                                       : std::vector<TensorId>{big});
+  TensorId back = g.add1("reshape", {flat}, {{"shape", "5,8"}}, "back");
+  TensorId big5 = g.add1("slice", {big}, {{"start", "0"}, {"length", "5"}}, "big5");  // a view at 0
+  TensorId big58 = g.add1("slice", {big5}, {{"axis", "1"}, {"start", "0"}, {"length", "8"}});
+  TensorId late = g.add1("add", {back, big58}, {}, "late");
+  for (TensorId t : {odd, cols, xrows, late}) g.keep(t);
+  HostTensor xv = scalehp::test::random_tensor({9, 12}, rng);
+  CpuBackend cpu(g);
+  cpu.set_input("x", xv);
+  cpu.run();
+  VulkanOptions copies;
+  copies.views = false;
+  VulkanBackend with(context(), g), without(context(), g, copies);
+  for (VulkanBackend* vk : {&with, &without}) {
+    vk->poison();
+    vk->set_input("x", xv);
+    vk->run();
+    for (const char* name : {"odd", "cols", "xrows", "late"})
+      EXPECT_LE(scalehp::test::max_rel_error(vk->read(name), cpu.read(name)), 1e-5)
+          << name << (vk == &with ? " (views)" : " (copies)");
+  }
+  const uint64_t al = context().alignment();
+  auto bound_at = [&](TensorId t, TensorId root, uint64_t bytes) {
+    return with.range(t).arena == with.range(root).arena && with.range(t).offset == with.range(root).offset + bytes;
+  };
+  EXPECT_TRUE(bound_at(rows, c, 128) || 128 % al) << "alignment " << al;
+  EXPECT_TRUE(bound_at(flat, c, 128) || 128 % al);
+  EXPECT_TRUE(bound_at(xrows, x, 4 * 12 * 4) || 192 % al);
+  EXPECT_EQ(bound_at(odd, a, 32), 32 % al == 0);
+  EXPECT_FALSE(bound_at(cols, a, 8));
+  // Each view is a dispatch fewer: big5, xrows and odd where their offsets
+  // allow; rows where 128 bytes do, and flat and back always (where rows is a
+  // copy, they are views of it at offset 0).
+  const size_t views = 1 + (192 % al == 0) + (32 % al == 0) + (128 % al == 0) + 2;
+  EXPECT_EQ(without.dispatch_count() - with.dispatch_count(), views);
+  EXPECT_TRUE(context().validation_messages().empty());
+}
+
 TEST(Backends, WrongInputShapeIsAnInputErrorAndReshapeReplans) {
   Graph g;
   TensorId x = g.input("x", {5, 8});

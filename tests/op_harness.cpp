@@ -97,7 +97,10 @@ static void set_inputs(Backend& b, const Graph& g, const OpDef& def, const std::
   cpu.run();
   Context& ctx = context();
   size_t messages = ctx.validation_messages().size();
-  VulkanBackend vk(ctx, g);
+  // Views off: a view op's own kernel runs (views are tested on graphs, engine_test.cpp).
+  VulkanOptions no_views;
+  no_views.views = false;
+  VulkanBackend vk(ctx, g, no_views);
   set_inputs(vk, g, def, in);
   std::ostringstream fail;
   for (int pass = 0; pass < 2; ++pass) {
@@ -156,7 +159,9 @@ std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostT
   Case c{{}, attrs, {}};
   for (const HostTensor& t : inputs) c.inputs.push_back(t.shape);
   Graph g = build(def, c, inputs);
-  VulkanBackend vk(context(), g);
+  VulkanOptions no_views;
+  no_views.views = false;
+  VulkanBackend vk(context(), g, no_views);
   vk.poison();
   return run_on(vk, def, g, inputs);
 }

@@ -109,6 +109,7 @@ Row bench_case(Context& ctx, const OpDef& def, const BenchCase& bc, const Option
   {
     VulkanOptions vo;
     vo.timestamps = true;
+    vo.views = false;  // time the op's kernel, also for a view op
     VulkanBackend vk(ctx, g, vo);
     set(vk);
     const VulkanTiming t = time_vulkan(vk, o);

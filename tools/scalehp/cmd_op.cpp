@@ -137,7 +137,9 @@ int run_op(const std::vector<std::string>& args) {
     o.device = device;
     if (validation) o.validation = 1;
     ctx = std::make_unique<Context>(o);
-    b = std::make_unique<VulkanBackend>(*ctx, g);
+    VulkanOptions vo;
+    vo.views = false;  // run the op's kernel, also for a view op (reshape, slice)
+    b = std::make_unique<VulkanBackend>(*ctx, g, vo);
   }
   for (auto& [k, v] : values) b->set_input(k, v);
   b->run();
