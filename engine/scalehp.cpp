@@ -447,6 +447,14 @@ std::vector<std::pair<std::string, uint64_t>> Engine::stage_uploaded_weight_byte
   return r;
 }
 
+std::vector<Engine::DispatchTime> Engine::dispatch_times() const {
+  std::vector<DispatchTime> r;
+  for (const auto& [name, s] : stages())
+    if (s->vulkan)
+      for (const auto& [label, ms] : s->vulkan->timings()) r.push_back({name, label, ms});
+  return r;
+}
+
 std::vector<std::pair<std::string, size_t>> Engine::stage_dispatches() const {
   std::vector<std::pair<std::string, size_t>> r;
   for (const auto& [name, s] : stages())

@@ -90,6 +90,13 @@ class Engine {
   Context* context() { return ctx_.get(); }
 
   const StageTimes& times() const { return times_; }
+  // With EngineOptions::timestamps on Vulkan: every dispatch of the last run,
+  // as {stage, node label, ms from the previous timestamp} (empty otherwise).
+  struct DispatchTime {
+    std::string stage, label;
+    double ms;
+  };
+  std::vector<DispatchTime> dispatch_times() const;
   // Every tensor of the last run by name (golden-file names for the stage
   // outputs); "topk_indices" and "kept_indices" are the CPU steps' results.
   HostTensor tensor(const std::string& name);

@@ -27,14 +27,15 @@ unsigned usable_cpus() {
 
 const char kHelp[] =
     "usage: scalehp bench --image IMG [--model FILE] [--K fx,fy,cx,cy | --K-json FILE] [--reps N]\n"
-    "                     [--backends cpu,vulkan,torch] [--box-threshold T] [--json]\n\n"
+    "                     [--backends cpu,vulkan,torch] [--box-threshold T] [--profile N] [--json]\n\n"
     "Median latency per stage (preprocess, backbone, encoder, query selection, decoder, filter,\n"
     "hand decoder, solver) of the whole pipeline on the CPU backend, on Vulkan and for the\n"
     "PyTorch reference (same image, same thread count), first runs apart; peak device memory\n"
     "against the weights plus 1.5x the largest stage's activations, and each stage's dispatches.\n"
     "The Vulkan times are those of an engine without timestamp queries, the latency `infer`\n"
     "has; its backbone/encoder split is the share measured by a second engine with a query\n"
-    "after every dispatch, run alternately (its slower total is printed too).\n";
+    "after every dispatch, run alternately (its slower total is printed too). --profile N lists\n"
+    "the N costliest Vulkan nodes by those timestamps, each node of every layer as one line.\n";
 
 const std::vector<std::string> kStages = {"preprocess", "backbone", "encoder", "query_selection", "decoder",
                                           "filter", "hand_decoder", "solver", "total"};
@@ -57,8 +58,51 @@ struct Result {
   nlohmann::json extra;
 };
 
+// A node label with its layer and level numbers as '*', so that the same
+// node of every layer is one line of the profile.
+std::string label_pattern(const std::string& label) {
+  std::string out, part;
+  auto flush = [&] {
+    const bool number = !part.empty() && std::all_of(part.begin(), part.end(), ::isdigit);
+    out += number ? "*" : part;
+    part.clear();
+  };
+  for (char ch : label) {
+    if (ch == '.') {
+      flush();
+      out += '.';
+    } else {
+      part += ch;
+    }
+  }
+  flush();
+  return out;
+}
+
+// The `top` costliest node patterns of the timestamped engine's runs (median
+// run time per dispatch, summed over the dispatches of a pattern).
+nlohmann::json profile_of(const std::vector<std::vector<Engine::DispatchTime>>& runs, int top) {
+  std::map<std::pair<std::string, std::string>, std::vector<double>> per;  // (stage, pattern) -> ms per run
+  std::map<std::pair<std::string, std::string>, int> count;
+  for (size_t r = 0; r < runs.size(); ++r)
+    for (const Engine::DispatchTime& d : runs[r]) {
+      auto& v = per[{d.stage, label_pattern(d.label)}];
+      v.resize(runs.size(), 0.0);
+      v[r] += d.ms;
+      if (r == 0) ++count[{d.stage, label_pattern(d.label)}];
+    }
+  std::vector<std::pair<double, nlohmann::json>> rows;
+  for (const auto& [key, v] : per)
+    rows.push_back({median(v), {{"stage", key.first}, {"node", key.second}, {"dispatches", count[key]},
+                                {"ms", median(v)}}});
+  std::stable_sort(rows.begin(), rows.end(), [](const auto& a, const auto& b) { return a.first > b.first; });
+  nlohmann::json out = nlohmann::json::array();
+  for (size_t i = 0; i < rows.size() && int(i) < top; ++i) out.push_back(rows[i].second);
+  return out;
+}
+
 Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, const RgbImage& img,
-                    const Intrinsics<double>& K, int reps, double box_threshold) {
+                    const Intrinsics<double>& K, int reps, double box_threshold, int profile) {
   EngineOptions o;
   o.backend = backend;
   o.box_threshold = box_threshold;
@@ -81,6 +125,7 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
   if (split) split->run(img, K);
   std::map<std::string, std::vector<double>> all;
   std::vector<double> share, split_total;
+  std::vector<std::vector<Engine::DispatchTime>> timed;
   for (int i = 0; i < reps; ++i) {
     e->run(img, K);
     for (const auto& [k, v] : stages(e->times())) all[k].push_back(v);
@@ -89,6 +134,7 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
     const StageTimes& t = split->times();
     share.push_back(t.encoder_graph > 0 ? t.backbone / t.encoder_graph : 0);
     split_total.push_back(t.total());
+    if (profile > 0) timed.push_back(split->dispatch_times());
   }
   for (const auto& [k, v] : all) r.med[k] = median(v);
   if (split) {
@@ -101,6 +147,7 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
     }
     r.extra["backbone_share_of_encoder_graph"] = f;
     r.extra["total_ms_with_timestamps"] = median(split_total);
+    if (profile > 0) r.extra["profile"] = profile_of(timed, profile);
   }
   if (e->on_vulkan()) {
     r.extra["device"] = e->context()->info().name;
@@ -166,9 +213,10 @@ int bench_model(const std::vector<std::string>& args) {
     return 0;
   }
   const ParsedArgs a =
-      parse_args(args, {"--model", "--image", "--K", "--K-json", "--reps", "--backends", "--box-threshold"}, {"--json"}, "bench");
+      parse_args(args, {"--model", "--image", "--K", "--K-json", "--reps", "--backends", "--box-threshold", "--profile"}, {"--json"}, "bench");
   if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp bench --image --help)");
   const int reps = int(parse_count("--reps", a.get("--reps", "5"), 1));
+  const int profile = a.has("--profile") ? int(parse_count("--profile", a.get("--profile"), 1)) : 0;
   const double thr = a.has("--box-threshold") ? parse_score("--box-threshold", a.get("--box-threshold")) : -1;
   const RgbImage img = load_image(a.get("--image"));
   const Intrinsics<double> K = one_image_K(a, img.width, img.height);
@@ -180,7 +228,7 @@ int bench_model(const std::vector<std::string>& args) {
     if (which.find(b) == std::string::npos) continue;
     std::fprintf(stderr, "bench: %s ...\n", b);
     if (std::string(b) == "torch") results.push_back(bench_torch(model_path, a.get("--image"), K, reps, thr));
-    else results.push_back(bench_engine(model, b, img, K, reps, thr));
+    else results.push_back(bench_engine(model, b, img, K, reps, thr, profile));
   }
   nlohmann::json j;
   j["image"] = a.get("--image");
@@ -236,6 +284,13 @@ int bench_model(const std::vector<std::string>& args) {
                   "  (backbone %.0f%% of the encoder graph; that engine's total: %.2f ms)\n",
                   100 * x["backbone_share_of_encoder_graph"].get<double>(),
                   x["total_ms_with_timestamps"].get<double>());
+      if (x.contains("profile")) {
+        std::printf("  costliest nodes (timestamped engine; ms from the previous dispatch's timestamp, summed\n"
+                    "  over a node's dispatches, median of the runs; * = every layer or level):\n");
+        for (const nlohmann::json& p : x["profile"])
+          std::printf("    %8.3f ms  %4d  %-14s %s\n", p["ms"].get<double>(), p["dispatches"].get<int>(),
+                      p["stage"].get<std::string>().c_str(), p["node"].get<std::string>().c_str());
+      }
       std::printf("  device memory (MiB):\n");
       std::printf("    %-34s %8.2f\n", "model weights (float32)", mib(x["model_weight_bytes"]));
       std::printf("    %-34s %8.2f\n", "weight arenas (as uploaded)", mib(x["weights_bytes"]));
