@@ -75,11 +75,15 @@ struct HandMajor {
 // One hand-decoder layer: positional embedding of every token's 4-d reference,
 // global self-attention, then per stream deformable cross-attention, FFN and
 // the refinement of the reference centre.
-void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref_xy, TensorId ref_wh, TensorId memory,
+//
+// The reference travels between layers as [rows, 4] boxes (xy, wh): the
+// refinement xy <- sigmoid(inverse_sigmoid(xy) + FFN_R(Q)) is one box_refine
+// of the first two coordinates, which keeps w and h. Each layer also keeps
+// its xy as hand_layer{i}_ref_xy, the tensor the goldens name.
+void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref4, TensorId& ref_xy, TensorId memory,
                         TensorId shapes, const HandMajor& hm, const std::string& p, const HandTokenLayout& t,
                         const ModelConfig& c, const std::string& out) {
   const int d = c.hidden_dim, heads = c.hand.num_heads;
-  const TensorId ref4 = b.concat({ref_xy, ref_wh}, 1, p + ".reference");
   const TensorId sine =
       b.op("pos_sine_boxes", {ref4}, {{"feats", std::to_string(d / 2)}, {"temperature", "10000"}}, p + ".sine");
   const TensorId pos = b.mlp(sine, kHand + ".ref_point_head", 2 * d, d, d, 2);
@@ -93,7 +97,8 @@ void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref_xy, TensorId
     const std::string sp = p + "." + s.tag;
     const TensorId xs = b.rows(x, s.first, s.rows, sp + ".tokens");
     const TensorId qs = b.add(xs, b.rows(pos, s.first, s.rows, sp + ".pos"), sp + ".query");
-    const TensorId r4 = b.op("reshape", {b.rows(ref4, s.first, s.rows, sp + ".ref4")},
+    const TensorId ref4s = b.rows(ref4, s.first, s.rows, sp + ".ref4");
+    const TensorId r4 = b.op("reshape", {ref4s},
                              {{"shape", std::to_string(s.rows) + ",1,4"}}, sp + ".reference");
     const TensorId ca = b.msdeform(qs, r4, memory, shapes, p + ".cross_attn_" + s.tag, d, c.num_feature_levels,
                                    heads, c.hand.n_points);
@@ -101,13 +106,13 @@ void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref_xy, TensorId
     const std::string f = p + ".ffn_" + s.tag;
     y = b.ffn(y, f + ".linear1", f + ".linear2", f + ".norm", d, c.hand.dim_feedforward);
     // xy <- sigmoid(inverse_sigmoid(xy) + FFN_R(Q)); w, h stay those of R̃.
-    const TensorId inv = b.op("inverse_sigmoid", {b.rows(ref_xy, s.first, s.rows, sp + ".ref_xy")}, {}, sp + ".ref_logit");
     const TensorId step = b.mlp(y, p + ".ref_" + s.tag, d, d, 2, 2);
-    refs.push_back(b.op("sigmoid", {b.add(inv, step, sp + ".new_ref_logit")}, {}, sp + ".new_ref"));
+    refs.push_back(b.op("box_refine", {step, ref4s}, {}, sp + ".new_ref"));
     tokens.push_back(y);
   }
   x = b.concat(tokens, 0, out + "_tokens");
-  ref_xy = b.concat(refs, 0, out + "_ref_xy");
+  ref4 = b.concat(refs, 0, out + "_ref4");
+  ref_xy = b.op("slice", {ref4}, {{"axis", "1"}, {"start", "0"}, {"length", "2"}}, out + "_ref_xy");
   b.g.keep(x);
   b.g.keep(ref_xy);
 }
@@ -166,8 +171,9 @@ Graph build_hand_decoder_graph(const Model& m, const DetectorLevels& lv, int K) 
   // arrive as the "tokens" input (hand_decoder_inputs).
   m.weight(kHand + ".embed_2d", {t.joints, d});
   m.weight(kHand + ".embed_3d", {t.joints, d});
+  TensorId ref4 = b.concat({ref_xy, ref_wh}, 1, "hand_reference");
   for (int i = 0; i < c.hand.layers; ++i)
-    hand_decoder_layer(b, x, ref_xy, ref_wh, memory, shapes, hm, kHand + ".layers." + std::to_string(i), t, c,
+    hand_decoder_layer(b, x, ref4, ref_xy, memory, shapes, hm, kHand + ".layers." + std::to_string(i), t, c,
                        "hand_layer" + std::to_string(i));
   hand_heads(b, x, ref_xy, instances, t, c);
   return g;
