@@ -219,25 +219,64 @@ void VulkanBackend::plan() {
     if (tensors[i].kind == GraphTensor::Input)
       ranges_[i] = inputs_->allocate(tensor_bytes(tensors[i]), tensors[i].name);
 
-  // Views: outputs that name a run of their input's bytes (OpDef::view), at an
-  // offset every binding allows.
-  view_of_.assign(tensors.size(), ViewOf{});
+  // Aliases (VulkanOptions::views), at offsets every binding allows. First
+  // joins: a concat whose parts are all intermediates made for it has each
+  // part written in place in its output. Then views: an output that names a
+  // run of its input's bytes (OpDef::view), unless it is such a part (then
+  // its copy writes into the concat). parent[t]: the tensor whose bytes t is
+  // part of, and where; view_of_ resolves the chains to their roots.
+  struct Parent {
+    TensorId of = -1;
+    uint64_t offset = 0;
+  };
+  std::vector<Parent> parent(tensors.size());
   view_node_.assign(nodes.size(), false);
+  std::vector<std::vector<Shape>> in_shapes(nodes.size());
+  for (int n = 0; n < end; ++n)
+    for (TensorId t : nodes[size_t(n)].inputs)
+      in_shapes[size_t(n)].push_back(t == kNoTensor ? Shape{} : tensors[size_t(t)].shape);
+  for (int n = 0; options_.views && n < end; ++n) {
+    const GraphNode& node = nodes[size_t(n)];
+    if (!node.op->joins || node.outputs.size() != 1) continue;
+    const std::vector<int64_t> at = node.op->joins(in_shapes[size_t(n)], node.attrs);
+    bool ok = at.size() == node.inputs.size();
+    for (size_t i = 0; ok && i < node.inputs.size(); ++i) {
+      const TensorId t = node.inputs[i];
+      if (t == kNoTensor) continue;
+      const uint64_t bytes = uint64_t(std::max<int64_t>(at[i], 0)) * dtype_size(tensors[size_t(t)].dtype);
+      ok = at[i] >= 0 && bytes % a == 0 && tensors[size_t(t)].kind == GraphTensor::Intermediate &&
+           parent[size_t(t)].of < 0 &&
+           std::count(node.inputs.begin(), node.inputs.end(), t) == 1;
+    }
+    if (!ok) continue;
+    for (size_t i = 0; i < node.inputs.size(); ++i)
+      if (node.inputs[i] != kNoTensor)
+        parent[size_t(node.inputs[i])] = {node.outputs[0], uint64_t(at[i]) * dtype_size(tensors[size_t(node.inputs[i])].dtype)};
+    view_node_[size_t(n)] = true;
+  }
+  auto resolve = [&](TensorId t) {
+    ViewOf v{t, 0};
+    while (parent[size_t(v.root)].of >= 0) {
+      v.offset += parent[size_t(v.root)].offset;
+      v.root = parent[size_t(v.root)].of;
+    }
+    return v;
+  };
   for (int n = 0; options_.views && n < end; ++n) {
     const GraphNode& node = nodes[size_t(n)];
     if (!node.op->view || node.outputs.size() != 1 || node.inputs.empty() || node.inputs[0] == kNoTensor) continue;
-    std::vector<Shape> shapes;
-    for (TensorId t : node.inputs) shapes.push_back(t == kNoTensor ? Shape{} : tensors[size_t(t)].shape);
-    const int64_t first = node.op->view(shapes, node.attrs);
-    const TensorId src = node.inputs[0];
-    if (first < 0) continue;
-    ViewOf v{src, uint64_t(first) * dtype_size(tensors[size_t(src)].dtype)};
-    if (view_of_[size_t(src)].root >= 0) v = {view_of_[size_t(src)].root, view_of_[size_t(src)].offset + v.offset};
-    const GraphTensor::Kind kind = tensors[size_t(v.root)].kind;
-    if ((kind != GraphTensor::Intermediate && kind != GraphTensor::Input) || v.offset % a) continue;
-    view_of_[size_t(node.outputs[0])] = v;
+    const TensorId src = node.inputs[0], out = node.outputs[0];
+    const int64_t first = node.op->view(in_shapes[size_t(n)], node.attrs);
+    if (first < 0 || parent[size_t(out)].of >= 0) continue;
+    const uint64_t bytes = uint64_t(first) * dtype_size(tensors[size_t(src)].dtype);
+    const GraphTensor::Kind kind = tensors[size_t(resolve(src).root)].kind;
+    if ((kind != GraphTensor::Intermediate && kind != GraphTensor::Input) || bytes % a) continue;
+    parent[size_t(out)] = {src, bytes};
     view_node_[size_t(n)] = true;
   }
+  view_of_.assign(tensors.size(), ViewOf{});
+  for (size_t i = 0; i < tensors.size(); ++i)
+    if (parent[i].of >= 0) view_of_[i] = resolve(TensorId(i));
   auto root = [&](TensorId t) { return view_of_[size_t(t)].root >= 0 ? view_of_[size_t(t)].root : t; };
 
   // Lifetimes of intermediates and scratch; a view's readers and a kept view
@@ -251,9 +290,14 @@ void VulkanBackend::plan() {
     block_of[i] = int(blocks.size());
     blocks.push_back({int(i), align_up(std::max<uint64_t>(tensor_bytes(t), 16), a), t.producer, last});
   }
-  for (size_t i = 0; i < tensors.size(); ++i)
-    if (view_of_[i].root >= 0 && (tensors[i].kept || options_.keep_all) && block_of[size_t(view_of_[i].root)] >= 0)
-      blocks[size_t(block_of[size_t(view_of_[i].root)])].last = end;
+  // A part of a concat is written before its root exists as a tensor: the
+  // root's bytes are live from the first part's producer on.
+  for (size_t i = 0; i < tensors.size(); ++i) {
+    if (view_of_[i].root < 0 || block_of[size_t(view_of_[i].root)] < 0) continue;
+    Block& b = blocks[size_t(block_of[size_t(view_of_[i].root)])];
+    if (tensors[i].kept || options_.keep_all) b.last = end;
+    if (tensors[i].producer >= 0) b.first = std::min(b.first, tensors[i].producer);
+  }
   for (int n = 0; n < end; ++n)
     for (TensorId t : nodes[size_t(n)].inputs)
       if (t != kNoTensor && block_of[size_t(root(t))] >= 0) {

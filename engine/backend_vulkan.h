@@ -10,8 +10,9 @@
 // - Graphs built from one model (the stages of a pipeline, one graph per
 //   batch size) can share one weight store (SharedWeights): a weight that
 //   several of them read is on the device once.
-// - A view op's output (OpDef::view) names its input's bytes: no copy runs,
-//   and the input lives as long as the view's readers.
+// - A view op's output (OpDef::view) names its input's bytes, and the parts of
+//   a concat (OpDef::joins) are written in place in its output: no copy runs,
+//   and the bytes live from the first writer to the last reader of any alias.
 // - Intermediates (and per-node scratch) are placed in one activation arena by
 //   lifetime: two tensors share bytes only when their lifetimes (producer to
 //   last consumer) do not intersect. Greedy by size, lowest fitting offset.
@@ -134,8 +135,10 @@ struct VulkanOptions {
   bool timestamps = false;  // a timestamp after every dispatch
   // Bind the output of a view op (OpDef::view: reshape, a slice of rows) to
   // its input's bytes instead of copying, where the offset keeps the binding
-  // alignment and the input is an intermediate or a graph input. Off: every
-  // op dispatches its own kernel (the op tests check those kernels).
+  // alignment and the input is an intermediate or a graph input; and place the
+  // parts of a concat of rows (OpDef::joins) in its output, where every part
+  // is an intermediate at an aligned offset, so that it copies nothing. Off:
+  // every op dispatches its own kernel (the op tests check those kernels).
   bool views = true;
   // Place the activations in this arena instead of one of the graph's own
   // (ignored with keep_all, whose point is that everything stays readable).
@@ -219,11 +222,11 @@ class VulkanBackend : public Backend {
   std::map<std::pair<size_t, size_t>, BufferRange> packed_;  // (node, input) -> packed weight
   std::vector<bool> readable_;                               // by TensorId
   struct ViewOf {
-    TensorId root = -1;   // the tensor whose bytes it names (never itself a view)
+    TensorId root = -1;   // the tensor whose bytes it names (itself no alias)
     uint64_t offset = 0;  // bytes from the root's start
   };
-  std::vector<ViewOf> view_of_;                              // by TensorId
-  std::vector<bool> view_node_;                              // by node: records no dispatch
+  std::vector<ViewOf> view_of_;  // by TensorId: views and concat parts
+  std::vector<bool> view_node_;  // by node: records no dispatch (a view, or a concat of parts in place)
   std::vector<bool> input_set_;
   std::unique_ptr<Sequence> seq_;
   uint64_t peak_ = 0, total_ = 0;

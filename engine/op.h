@@ -123,6 +123,12 @@ struct OpDef {
   // backend then binds the output to those bytes instead of dispatching the
   // copy (VulkanOptions::views); the CPU backend still copies.
   std::function<int64_t(const std::vector<Shape>& in, const Attrs& attrs)> view;
+  // The output is its inputs laid end to end (a concat of rows): per input,
+  // the element offset where it lies in the output (-1: it does not; an absent
+  // optional input's entry is ignored). The Vulkan backend then has each
+  // input's producer write into the output's bytes and dispatches nothing,
+  // where every input allows it (VulkanOptions::views).
+  std::function<std::vector<int64_t>(const std::vector<Shape>& in, const Attrs& attrs)> joins;
 };
 
 bool register_op(OpDef def);

@@ -9,7 +9,8 @@
 //   reshape    x -> shape (same element count), a copy
 //
 // A reshape, and a slice of whole rows (or of one row's columns), are views
-// on the Vulkan backend where the offset allows (OpDef::view): no copy runs.
+// on the Vulkan backend where the offset allows (OpDef::view), and a concat of
+// rows has its parts written in place (OpDef::joins): no copy runs.
 #include <algorithm>
 #include <cstring>
 #include <sstream>
@@ -175,6 +176,17 @@ OpDef make_concat() {
       y[size_t(axis)] += in[i][size_t(axis)];
     }
     return std::vector<Shape>{y};
+  };
+  // Rows joined are back to back; columns only when every part is one row.
+  d.joins = [](const std::vector<Shape>& in, const Attrs& at) {
+    const int64_t axis = at.i("axis");
+    std::vector<int64_t> at_element;
+    int64_t off = 0;
+    for (const Shape& s : in) {
+      at_element.push_back(axis == 0 || s.empty() || s[0] == 1 ? off : -1);
+      if (!s.empty()) off += numel(s);
+    }
+    return at_element;
   };
   d.cpu = [](CpuArgs& a) {
     const int64_t axis = a.attrs.i("axis");

@@ -389,6 +389,74 @@ TEST(Backends, ViewsNameTheirInputsBytesAndMatchTheCopies) {
   EXPECT_TRUE(context().validation_messages().empty());
 }
 
+// Joins (OpDef::joins, with VulkanOptions::views): a concat whose parts are
+// all intermediates has each part's producer write into its output, also
+// inside a concat of concats and for one-row column joins; a concat with a
+// graph input among its parts, a part given twice, a part another concat
+// already holds and a multi-row column join copy. A part read after the
+// concat, and slices that become parts (each copies into the concat instead
+// of being a view), come out right too.
+TEST(Backends, ConcatPartsAreWrittenInPlaceAndMatchTheCopies) {
+  std::mt19937 rng(29);
+  Graph g;
+  TensorId x = g.input("x", {8, 12});
+  auto lin = [&](const char* name, int rows_out) {
+    return g.add1("linear", {x, g.weight(std::string(name) + ".w", scalehp::test::random_tensor({rows_out, 12}, rng))},
+                  {}, name);
+  };
+  // big is the largest tensor and dead once q is made: unless pqr's bytes are
+  // live from p's producer on, big may share them, and writing p there
+  // would corrupt it before q reads it.
+  TensorId big = lin("big", 48);
+  TensorId p = lin("p", 4);
+  TensorId q = g.add1("linear", {big, g.weight("q.w", scalehp::test::random_tensor({4, 48}, rng))}, {}, "q");
+  TensorId r = lin("r", 4), s = lin("s", 4);  // [8,4] each
+  TensorId pq = g.add1("concat", {p, q}, {}, "pq");                               // in place
+  TensorId pqr = g.add1("concat", {pq, r}, {}, "pqr");                            // in place, pq inside it
+  TensorId x4 = g.input("x4", {8, 4});
+  TensorId sx = g.add1("concat", {s, x4}, {}, "sx");                              // copies: x4 is an input
+  TensorId ss = g.add1("concat", {s, s}, {}, "ss");                               // copies: s twice
+  TensorId again = g.add1("concat", {r, s}, {}, "again");                         // copies: r is pqr's
+  TensorId row1 = g.add1("slice", {p}, {{"start", "0"}, {"length", "1"}});
+  TensorId row2 = g.add1("slice", {q}, {{"start", "2"}, {"length", "1"}});
+  TensorId wide = g.add1("concat", {row1, row2}, {{"axis", "1"}}, "wide");        // [1,8], in place
+  TensorId tall = g.add1("concat", {s, r}, {{"axis", "1"}}, "tall");              // [8,8], copies
+  TensorId late = g.add1("mul", {p, q}, {}, "late");                               // p, q read after pq
+  for (TensorId t : {pqr, sx, ss, again, wide, tall, late}) g.keep(t);
+  HostTensor xv = scalehp::test::random_tensor({8, 12}, rng), x4v = scalehp::test::random_tensor({8, 4}, rng);
+  CpuBackend cpu(g);
+  cpu.set_input("x", xv);
+  cpu.set_input("x4", x4v);
+  cpu.run();
+  VulkanOptions copies;
+  copies.views = false;
+  VulkanBackend with(context(), g), without(context(), g, copies);
+  for (VulkanBackend* vk : {&with, &without}) {
+    vk->poison();
+    vk->set_input("x", xv);
+    vk->set_input("x4", x4v);
+    vk->run();
+    for (const char* name : {"pqr", "sx", "ss", "again", "wide", "tall", "late"})
+      EXPECT_LE(scalehp::test::max_rel_error(vk->read(name), cpu.read(name)), 1e-5)
+          << name << (vk == &with ? " (in place)" : " (copies)");
+  }
+  auto inside = [&](TensorId part, TensorId whole, uint64_t at) {
+    return with.range(part).arena == with.range(whole).arena &&
+           with.range(part).offset == with.range(whole).offset + at;
+  };
+  const uint64_t al = context().alignment();
+  const bool rows_aligned = (8 * 4 * 4) % al == 0;  // a part of 8 rows of 4 floats
+  EXPECT_EQ(inside(p, pqr, 0) && inside(q, pqr, 128) && inside(pq, pqr, 0) && inside(r, pqr, 256), rows_aligned);
+  EXPECT_FALSE(inside(s, sx, 0));
+  EXPECT_FALSE(inside(s, ss, 0));
+  EXPECT_FALSE(inside(r, again, 128));
+  EXPECT_FALSE(inside(s, tall, 0));
+  // The one-row parts are copies of p's and q's rows (q's row 2 at 32 bytes).
+  EXPECT_EQ(inside(row1, wide, 0) && inside(row2, wide, 16), 16 % al == 0);
+  EXPECT_LT(with.dispatch_count(), without.dispatch_count());
+  EXPECT_TRUE(context().validation_messages().empty());
+}
+
 TEST(Backends, WrongInputShapeIsAnInputErrorAndReshapeReplans) {
   Graph g;
   TensorId x = g.input("x", {5, 8});
