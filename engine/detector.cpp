@@ -71,12 +71,10 @@ std::vector<TensorId> swin_backbone(ModelBuilder& b, TensorId image, const Model
 }
 
 // GroupNorm needs the map layout: tokens [h·w, d] -> [d, h, w] -> norm -> tokens.
-TensorId group_norm_tokens(ModelBuilder& b, TensorId tokens, const std::string& p, int d, int h, int w, int groups) {
-  const TensorId map = b.op("transpose", {tokens}, {{"shape", std::to_string(d) + "," + std::to_string(h) + "," +
-                                                                 std::to_string(w)}}, p + ".map");
-  const TensorId n = b.op("groupnorm", {map, b.w(p + ".weight", {d}), b.w(p + ".bias", {d})},
-                          {{"groups", std::to_string(groups)}}, p + ".out");
-  return b.op("transpose", {n}, {}, p + ".tokens");
+TensorId group_norm_tokens(ModelBuilder& b, TensorId tokens, const std::string& p, int d, int groups) {
+  // groupnorm takes the token-major map as it is: the same statistics, no transposes.
+  return b.op("groupnorm", {tokens, b.w(p + ".weight", {d}), b.w(p + ".bias", {d})},
+              {{"groups", std::to_string(groups)}}, p + ".out");
 }
 
 // Input projection: per level 1×1 conv (a linear on tokens) + GroupNorm, and
@@ -94,20 +92,27 @@ TensorId input_projection(ModelBuilder& b, const std::vector<TensorId>& feats, c
     conv.shape = {d, C};  // a 1×1 conv is a linear on tokens
     const TensorId y = b.op("linear", {feats[k], b.constant(p + ".0.weight", conv), b.w(p + ".0.bias", {d}), kNoTensor},
                             {{"act", "none"}}, p + ".0.out");
-    levels.push_back(group_norm_tokens(b, y, p + ".1", d, lv.hw[k][0], lv.hw[k][1], G));
+    levels.push_back(group_norm_tokens(b, y, p + ".1", d, G));
     last_C = C;
   }
   const int k = int(feats.size());
   const std::string p = idx("input_proj", k);
   const auto& src_hw = lv.hw[size_t(k - 1)];
-  const TensorId map = b.op("transpose", {feats.back()}, {{"shape", std::to_string(last_C) + "," +
-                                                                     std::to_string(src_hw[0]) + "," +
-                                                                     std::to_string(src_hw[1])}},
-                            p + ".input");
-  const TensorId conv = b.op("conv2d", {map, b.w(p + ".0.weight", {d, last_C, 3, 3}), b.w(p + ".0.bias", {d})},
-                             {{"stride", "2"}, {"pad", "1"}}, p + ".0.out");
-  const TensorId tokens = b.op("transpose", {conv}, {}, p + ".0.tokens");
-  levels.push_back(group_norm_tokens(b, tokens, p + ".1", d, lv.hw[size_t(k)][0], lv.hw[size_t(k)][1], G));
+  const TensorId weight = b.w(p + ".0.weight", {d, last_C, 3, 3}), bias = b.w(p + ".0.bias", {d});
+  TensorId tokens;
+  if (last_C % 4 == 0) {  // the token-major conv reads 4 channels per fetch
+    tokens = b.op("conv2d", {feats.back(), weight, bias},
+                  {{"stride", "2"}, {"pad", "1"}, {"H", std::to_string(src_hw[0])}, {"W", std::to_string(src_hw[1])}},
+                  p + ".0.out");
+  } else {
+    const TensorId map = b.op("transpose", {feats.back()}, {{"shape", std::to_string(last_C) + "," +
+                                                                       std::to_string(src_hw[0]) + "," +
+                                                                       std::to_string(src_hw[1])}},
+                              p + ".input");
+    tokens = b.op("transpose", {b.op("conv2d", {map, weight, bias}, {{"stride", "2"}, {"pad", "1"}}, p + ".0.map")},
+                  {}, p + ".0.out");
+  }
+  levels.push_back(group_norm_tokens(b, tokens, p + ".1", d, G));
   return b.concat(levels, 0, "enc_src");
 }
 
