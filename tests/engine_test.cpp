@@ -5,8 +5,11 @@
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
+#include <map>
+#include <memory>
 #include <optional>
 #include <string>
+#include <vector>
 
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
@@ -331,6 +334,33 @@ TEST(Backends, IntermediatesReadBackByNameOnBoth) {
   EXPECT_THROW(cpu.read("nonexistent"), Error);
 }
 
+// Runs `g` on the CPU backend and, poisoned first, on Vulkan with and without
+// views, and checks the named outputs of both against the CPU's. Returns the
+// backend with views (for placement checks); `copies_dispatches` gets the
+// dispatch count without them.
+static std::unique_ptr<VulkanBackend> run_with_and_without_views(const Graph& g,
+                                                          const std::map<std::string, HostTensor>& inputs,
+                                                          const std::vector<std::string>& outputs,
+                                                          size_t* copies_dispatches) {
+  CpuBackend cpu(g);
+  for (const auto& [name, value] : inputs) cpu.set_input(name, value);
+  cpu.run();
+  VulkanOptions copies;
+  copies.views = false;
+  auto with = std::make_unique<VulkanBackend>(context(), g);
+  VulkanBackend without(context(), g, copies);
+  for (VulkanBackend* vk : {with.get(), &without}) {
+    vk->poison();
+    for (const auto& [name, value] : inputs) vk->set_input(name, value);
+    vk->run();
+    for (const std::string& name : outputs)
+      EXPECT_LE(scalehp::test::max_rel_error(vk->read(name), cpu.read(name)), 1e-5)
+          << name << (vk == with.get() ? " (views)" : " (copies)");
+  }
+  *copies_dispatches = without.dispatch_count();
+  return with;
+}
+
 // Views (VulkanOptions::views): a reshape and a slice of whole rows name
 // their input's bytes instead of copying them, also a view of a view and a
 // view of a graph input; a column slice, or rows at an offset the bindings do
@@ -357,21 +387,10 @@ TEST(Backends, ViewsNameTheirInputsBytesAndMatchTheCopies) {
   TensorId big58 = g.add1("slice", {big5}, {{"axis", "1"}, {"start", "0"}, {"length", "8"}});
   TensorId late = g.add1("add", {back, big58}, {}, "late");
   for (TensorId t : {odd, cols, xrows, late}) g.keep(t);
-  HostTensor xv = scalehp::test::random_tensor({9, 12}, rng);
-  CpuBackend cpu(g);
-  cpu.set_input("x", xv);
-  cpu.run();
-  VulkanOptions copies;
-  copies.views = false;
-  VulkanBackend with(context(), g), without(context(), g, copies);
-  for (VulkanBackend* vk : {&with, &without}) {
-    vk->poison();
-    vk->set_input("x", xv);
-    vk->run();
-    for (const char* name : {"odd", "cols", "xrows", "late"})
-      EXPECT_LE(scalehp::test::max_rel_error(vk->read(name), cpu.read(name)), 1e-5)
-          << name << (vk == &with ? " (views)" : " (copies)");
-  }
+  size_t copies = 0;
+  const auto vk = run_with_and_without_views(g, {{"x", scalehp::test::random_tensor({9, 12}, rng)}},
+                                             {"odd", "cols", "xrows", "late"}, &copies);
+  const VulkanBackend& with = *vk;
   const uint64_t al = context().alignment();
   auto bound_at = [&](TensorId t, TensorId root, uint64_t bytes) {
     return with.range(t).arena == with.range(root).arena && with.range(t).offset == with.range(root).offset + bytes;
@@ -385,7 +404,7 @@ TEST(Backends, ViewsNameTheirInputsBytesAndMatchTheCopies) {
   // allow; rows where 128 bytes do, and flat and back always (where rows is a
   // copy, they are views of it at offset 0).
   const size_t views = 1 + (192 % al == 0) + (32 % al == 0) + (128 % al == 0) + 2;
-  EXPECT_EQ(without.dispatch_count() - with.dispatch_count(), views);
+  EXPECT_EQ(copies - with.dispatch_count(), views);
   EXPECT_TRUE(context().validation_messages().empty());
 }
 
@@ -423,23 +442,11 @@ TEST(Backends, ConcatPartsAreWrittenInPlaceAndMatchTheCopies) {
   TensorId tall = g.add1("concat", {s, r}, {{"axis", "1"}}, "tall");              // [8,8], copies
   TensorId late = g.add1("mul", {p, q}, {}, "late");                               // p, q read after pq
   for (TensorId t : {pqr, sx, ss, again, wide, tall, late}) g.keep(t);
-  HostTensor xv = scalehp::test::random_tensor({8, 12}, rng), x4v = scalehp::test::random_tensor({8, 4}, rng);
-  CpuBackend cpu(g);
-  cpu.set_input("x", xv);
-  cpu.set_input("x4", x4v);
-  cpu.run();
-  VulkanOptions copies;
-  copies.views = false;
-  VulkanBackend with(context(), g), without(context(), g, copies);
-  for (VulkanBackend* vk : {&with, &without}) {
-    vk->poison();
-    vk->set_input("x", xv);
-    vk->set_input("x4", x4v);
-    vk->run();
-    for (const char* name : {"pqr", "sx", "ss", "again", "wide", "tall", "late"})
-      EXPECT_LE(scalehp::test::max_rel_error(vk->read(name), cpu.read(name)), 1e-5)
-          << name << (vk == &with ? " (in place)" : " (copies)");
-  }
+  size_t copies = 0;
+  const auto vk = run_with_and_without_views(
+      g, {{"x", scalehp::test::random_tensor({8, 12}, rng)}, {"x4", scalehp::test::random_tensor({8, 4}, rng)}},
+      {"pqr", "sx", "ss", "again", "wide", "tall", "late"}, &copies);
+  const VulkanBackend& with = *vk;
   auto inside = [&](TensorId part, TensorId whole, uint64_t at) {
     return with.range(part).arena == with.range(whole).arena &&
            with.range(part).offset == with.range(whole).offset + at;
@@ -453,7 +460,7 @@ TEST(Backends, ConcatPartsAreWrittenInPlaceAndMatchTheCopies) {
   EXPECT_FALSE(inside(s, tall, 0));
   // The one-row parts are copies of p's and q's rows (q's row 2 at 32 bytes).
   EXPECT_EQ(inside(row1, wide, 0) && inside(row2, wide, 16), 16 % al == 0);
-  EXPECT_LT(with.dispatch_count(), without.dispatch_count());
+  EXPECT_LT(with.dispatch_count(), copies);
   EXPECT_TRUE(context().validation_messages().empty());
 }
 
