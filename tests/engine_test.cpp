@@ -567,32 +567,11 @@ TEST(Context, PipelineCacheIsWrittenPerUser) {
 }
 
 // Discrete GPUs have no zero-copy memory: weights, readbacks and poisoning go
-// through staging copies. force_staging takes that path on lavapipe too.
-TEST(Backends, StagingPathMatchesZeroCopy) {
-  ContextOptions o;
-  o.force_staging = true;
-  Context ctx(o);
-  Graph g;
-  std::mt19937 rng(13);
-  TensorId x = g.input("x", {43, 20});
-  TensorId w = g.weight("w", scalehp::test::random_tensor({7, 20}, rng));
-  g.keep(g.add1("linear", {x, w}, {{"act", "relu"}}, "y"));
-  HostTensor xv = scalehp::test::random_tensor({43, 20}, rng);
-  VulkanBackend vk(ctx, g);
-  vk.poison();
-  vk.set_input("x", xv);
-  vk.run();
-  CpuBackend cpu(g);
-  cpu.set_input("x", xv);
-  cpu.run();
-  EXPECT_LE(scalehp::test::max_rel_error(vk.read("y"), cpu.read("y")), 1e-5);
-  EXPECT_TRUE(ctx.validation_messages().empty());
-}
-
-// A staged readback reuses the context's staging arena: after the first reads
+// through staging copies; force_staging takes that path on lavapipe too. A
+// staged readback reuses the context's staging arena: after the first reads
 // have grown it to the largest tensor, further runs and reads allocate no
 // device memory, and never hand back a previous copy's bytes.
-TEST(Backends, StagedReadbacksReuseOneStagingArena) {
+TEST(Backends, StagingPathMatchesZeroCopyAndReusesOneArena) {
   ContextOptions o;
   o.force_staging = true;
   Context ctx(o);
@@ -600,7 +579,7 @@ TEST(Backends, StagedReadbacksReuseOneStagingArena) {
   std::mt19937 rng(17);
   TensorId x = g.input("x", {43, 20});
   TensorId w = g.weight("w", scalehp::test::random_tensor({7, 20}, rng));
-  g.keep(g.add1("linear", {x, w}, {}, "small"));          // 43x7
+  g.keep(g.add1("linear", {x, w}, {{"act", "relu"}}, "small"));  // 43x7
   g.keep(g.add1("mul", {x, x}, {}, "large"));              // 43x20
   VulkanBackend vk(ctx, g);
   CpuBackend cpu(g);
