@@ -447,11 +447,15 @@ std::vector<std::pair<std::string, uint64_t>> Engine::stage_uploaded_weight_byte
   return r;
 }
 
-std::vector<Engine::DispatchTime> Engine::dispatch_times() const {
-  std::vector<DispatchTime> r;
-  for (const auto& [name, s] : stages())
+std::vector<Engine::NodeTime> Engine::node_times() const {
+  std::vector<NodeTime> r;
+  for (const auto& [name, s] : stages()) {
     if (s->vulkan)
       for (const auto& [label, ms] : s->vulkan->timings()) r.push_back({name, label, ms});
+    if (s->cpu)
+      for (size_t i = 0; i < s->cpu->node_ms().size() && i < s->graph.nodes().size(); ++i)
+        r.push_back({name, s->graph.nodes()[i].name, s->cpu->node_ms()[i]});
+  }
   return r;
 }
 

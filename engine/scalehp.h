@@ -90,13 +90,14 @@ class Engine {
   Context* context() { return ctx_.get(); }
 
   const StageTimes& times() const { return times_; }
-  // With EngineOptions::timestamps on Vulkan: every dispatch of the last run,
-  // as {stage, node label, ms from the previous timestamp} (empty otherwise).
-  struct DispatchTime {
+  // Where the last run spent its time, as {stage, node label, ms}: on the CPU
+  // backend every node (its wall time); on Vulkan with EngineOptions::
+  // timestamps every dispatch (ms from the previous timestamp), else nothing.
+  struct NodeTime {
     std::string stage, label;
     double ms;
   };
-  std::vector<DispatchTime> dispatch_times() const;
+  std::vector<NodeTime> node_times() const;
   // Every tensor of the last run by name (golden-file names for the stage
   // outputs); "topk_indices" and "kept_indices" are the CPU steps' results.
   HostTensor tensor(const std::string& name);

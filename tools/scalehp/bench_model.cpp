@@ -35,7 +35,8 @@ const char kHelp[] =
     "The Vulkan times are those of an engine without timestamp queries, the latency `infer`\n"
     "has; its backbone/encoder split is the share measured by a second engine with a query\n"
     "after every dispatch, run alternately (its slower total is printed too). --profile N lists\n"
-    "the N costliest Vulkan nodes by those timestamps, each node of every layer as one line.\n";
+    "the N costliest nodes, each node of every layer as one line: on Vulkan by those timestamps,\n"
+    "on the CPU backend by each node's time in as many more runs as --reps.\n";
 
 const std::vector<std::string> kStages = {"preprocess", "backbone", "encoder", "query_selection", "decoder",
                                           "filter", "hand_decoder", "solver", "total"};
@@ -79,13 +80,13 @@ std::string label_pattern(const std::string& label) {
   return out;
 }
 
-// The `top` costliest node patterns of the timestamped engine's runs (median
-// run time per dispatch, summed over the dispatches of a pattern).
-nlohmann::json profile_of(const std::vector<std::vector<Engine::DispatchTime>>& runs, int top) {
+// The `top` costliest node patterns of the runs (per pattern, the median over
+// the runs of its dispatches' or nodes' summed milliseconds).
+nlohmann::json profile_of(const std::vector<std::vector<Engine::NodeTime>>& runs, int top) {
   std::map<std::pair<std::string, std::string>, std::vector<double>> per;  // (stage, pattern) -> ms per run
   std::map<std::pair<std::string, std::string>, int> count;
   for (size_t r = 0; r < runs.size(); ++r)
-    for (const Engine::DispatchTime& d : runs[r]) {
+    for (const Engine::NodeTime& d : runs[r]) {
       auto& v = per[{d.stage, label_pattern(d.label)}];
       v.resize(runs.size(), 0.0);
       v[r] += d.ms;
@@ -125,7 +126,7 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
   if (split) split->run(img, K);
   std::map<std::string, std::vector<double>> all;
   std::vector<double> share, split_total;
-  std::vector<std::vector<Engine::DispatchTime>> timed;
+  std::vector<std::vector<Engine::NodeTime>> timed;
   for (int i = 0; i < reps; ++i) {
     e->run(img, K);
     for (const auto& [k, v] : stages(e->times())) all[k].push_back(v);
@@ -134,7 +135,14 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
     const StageTimes& t = split->times();
     share.push_back(t.encoder_graph > 0 ? t.backbone / t.encoder_graph : 0);
     split_total.push_back(t.total());
-    if (profile > 0) timed.push_back(split->dispatch_times());
+    if (profile > 0) timed.push_back(split->node_times());
+  }
+  if (!split && profile > 0) {  // the CPU backend times every node as it runs
+    for (int i = 0; i < reps; ++i) {
+      e->run(img, K);
+      timed.push_back(e->node_times());
+    }
+    r.extra["profile"] = profile_of(timed, profile);
   }
   for (const auto& [k, v] : all) r.med[k] = median(v);
   if (split) {
@@ -273,6 +281,17 @@ int bench_model(const std::vector<std::string>& args) {
                 100 * most / std::max(1e-9, r.med.at("total")));
     if (torch) std::printf("; %.2fx the PyTorch reference's speed", torch->med.at("total") / r.med.at("total"));
     std::printf("\n");
+    if (r.extra.contains("profile")) {
+      std::printf(r.extra.contains("weights_bytes")
+                      ? "  costliest nodes (timestamped engine; ms from the previous dispatch's timestamp,\n"
+                        "  summed over a node's dispatches, median of the runs; * = every layer or level):\n"
+                      : "  costliest nodes (ms of each node, summed over a pattern's nodes, median of %d more\n"
+                        "  runs; * = every layer or level):\n",
+                  reps);
+      for (const nlohmann::json& p : r.extra["profile"])
+        std::printf("    %8.3f ms  %4d  %-16s %s\n", p["ms"].get<double>(), p["dispatches"].get<int>(),
+                    p["stage"].get<std::string>().c_str(), p["node"].get<std::string>().c_str());
+    }
     if (r.extra.contains("weights_bytes")) {
       const nlohmann::json& x = r.extra;
       auto mib = [](const nlohmann::json& v) { return v.get<double>() / 1048576; };
@@ -284,13 +303,6 @@ int bench_model(const std::vector<std::string>& args) {
                   "  (backbone %.0f%% of the encoder graph; that engine's total: %.2f ms)\n",
                   100 * x["backbone_share_of_encoder_graph"].get<double>(),
                   x["total_ms_with_timestamps"].get<double>());
-      if (x.contains("profile")) {
-        std::printf("  costliest nodes (timestamped engine; ms from the previous dispatch's timestamp, summed\n"
-                    "  over a node's dispatches, median of the runs; * = every layer or level):\n");
-        for (const nlohmann::json& p : x["profile"])
-          std::printf("    %8.3f ms  %4d  %-14s %s\n", p["ms"].get<double>(), p["dispatches"].get<int>(),
-                      p["stage"].get<std::string>().c_str(), p["node"].get<std::string>().c_str());
-      }
       std::printf("  device memory (MiB):\n");
       std::printf("    %-34s %8.2f\n", "model weights (float32)", mib(x["model_weight_bytes"]));
       std::printf("    %-34s %8.2f\n", "weight arenas (as uploaded)", mib(x["weights_bytes"]));
