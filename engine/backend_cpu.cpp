@@ -2,10 +2,22 @@
 
 #include <chrono>
 #include <cmath>
+#if defined(__GLIBC__)
+#include <malloc.h>
+#endif
 
 #include "error.h"
 
 namespace scalehp {
+
+bool keep_freed_memory_for_reuse() {
+#if defined(__GLIBC__)
+  // Setting either turns off glibc's dynamic thresholds, so set both.
+  return mallopt(M_MMAP_THRESHOLD, 32 << 20) == 1 && mallopt(M_TRIM_THRESHOLD, 64 << 20) == 1;
+#else
+  return false;
+#endif
+}
 
 void check_input(const GraphTensor& t, const HostTensor& value) {
   if (t.kind != GraphTensor::Input) throw InputError("tensor '" + t.name + "' is not a graph input");

@@ -27,4 +27,13 @@ class CpuBackend : public Backend {
 // Throws InputError unless `value` fits graph input `t`.
 void check_input(const GraphTensor& t, const HostTensor& value);
 
+// glibc gives freed blocks of a few hundred KiB and more back to the system
+// and faults them in again at the next allocation; the op references'
+// temporaries pay that every run (a quarter of an inference of the bundled
+// model on a 2-core VM, where page faults are dear). This keeps such blocks
+// in the process for reuse (mmap threshold 32 MiB, trim threshold 64 MiB),
+// for the whole process. `scalehp` calls it at start; an application that
+// embeds the CPU backend may. Returns false (and changes nothing) without glibc.
+bool keep_freed_memory_for_reuse();
+
 }  // namespace scalehp

@@ -6,6 +6,7 @@
 #include <cstring>
 #include <exception>
 
+#include "backend_cpu.h"
 #include "command.h"
 #include "error.h"
 #include "version.h"
@@ -44,6 +45,7 @@ static void print_usage(std::FILE* to) {
 
 int main(int argc, char** argv) {
   using namespace scalehp::cli;
+  scalehp::keep_freed_memory_for_reuse();  // the CPU backend's temporaries (backend_cpu.h)
   if (argc < 2 || !std::strcmp(argv[1], "--help") || !std::strcmp(argv[1], "-h") ||
       !std::strcmp(argv[1], "help")) {
     print_usage(argc < 2 ? stderr : stdout);
