@@ -245,13 +245,13 @@ void VulkanBackend::plan() {
       if (t == kNoTensor) continue;
       const uint64_t bytes = uint64_t(std::max<int64_t>(at[i], 0)) * dtype_size(tensors[size_t(t)].dtype);
       ok = at[i] >= 0 && bytes % a == 0 && tensors[size_t(t)].kind == GraphTensor::Intermediate &&
-           parent[size_t(t)].of < 0 &&
-           std::count(node.inputs.begin(), node.inputs.end(), t) == 1;
+           parent[size_t(t)].of < 0 && std::count(node.inputs.begin(), node.inputs.end(), t) == 1;
     }
     if (!ok) continue;
     for (size_t i = 0; i < node.inputs.size(); ++i)
       if (node.inputs[i] != kNoTensor)
-        parent[size_t(node.inputs[i])] = {node.outputs[0], uint64_t(at[i]) * dtype_size(tensors[size_t(node.inputs[i])].dtype)};
+        parent[size_t(node.inputs[i])] = {
+            node.outputs[0], uint64_t(at[i]) * dtype_size(tensors[size_t(node.inputs[i])].dtype)};
     view_node_[size_t(n)] = true;
   }
   auto resolve = [&](TensorId t) {
@@ -264,7 +264,8 @@ void VulkanBackend::plan() {
   };
   for (int n = 0; options_.views && n < end; ++n) {
     const GraphNode& node = nodes[size_t(n)];
-    if (!node.op->view || node.outputs.size() != 1 || node.inputs.empty() || node.inputs[0] == kNoTensor) continue;
+    if (!node.op->view || node.outputs.size() != 1 || node.inputs.empty() || node.inputs[0] == kNoTensor)
+      continue;
     const TensorId src = node.inputs[0], out = node.outputs[0];
     const int64_t first = node.op->view(in_shapes[size_t(n)], node.attrs);
     if (first < 0 || parent[size_t(out)].of >= 0) continue;

@@ -101,16 +101,18 @@ TensorId input_projection(ModelBuilder& b, const std::vector<TensorId>& feats, c
   const TensorId weight = b.w(p + ".0.weight", {d, last_C, 3, 3}), bias = b.w(p + ".0.bias", {d});
   TensorId tokens;
   if (last_C % 4 == 0) {  // the token-major conv reads 4 channels per fetch
-    tokens = b.op("conv2d", {feats.back(), weight, bias},
-                  {{"stride", "2"}, {"pad", "1"}, {"H", std::to_string(src_hw[0])}, {"W", std::to_string(src_hw[1])}},
-                  p + ".0.out");
+    tokens = b.op(
+        "conv2d", {feats.back(), weight, bias},
+        {{"stride", "2"}, {"pad", "1"}, {"H", std::to_string(src_hw[0])}, {"W", std::to_string(src_hw[1])}},
+        p + ".0.out");
   } else {
-    const TensorId map = b.op("transpose", {feats.back()}, {{"shape", std::to_string(last_C) + "," +
-                                                                       std::to_string(src_hw[0]) + "," +
-                                                                       std::to_string(src_hw[1])}},
+    const TensorId map = b.op("transpose", {feats.back()},
+                              {{"shape", std::to_string(last_C) + "," + std::to_string(src_hw[0]) + "," +
+                                             std::to_string(src_hw[1])}},
                               p + ".input");
-    tokens = b.op("transpose", {b.op("conv2d", {map, weight, bias}, {{"stride", "2"}, {"pad", "1"}}, p + ".0.map")},
-                  {}, p + ".0.out");
+    tokens = b.op("transpose",
+                  {b.op("conv2d", {map, weight, bias}, {{"stride", "2"}, {"pad", "1"}}, p + ".0.map")}, {},
+                  p + ".0.out");
   }
   levels.push_back(group_norm_tokens(b, tokens, p + ".1", d, G));
   return b.concat(levels, 0, "enc_src");

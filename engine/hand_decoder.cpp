@@ -98,8 +98,8 @@ void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref4, TensorId& 
     const TensorId xs = b.rows(x, s.first, s.rows, sp + ".tokens");
     const TensorId qs = b.add(xs, b.rows(pos, s.first, s.rows, sp + ".pos"), sp + ".query");
     const TensorId ref4s = b.rows(ref4, s.first, s.rows, sp + ".ref4");
-    const TensorId r4 = b.op("reshape", {ref4s},
-                             {{"shape", std::to_string(s.rows) + ",1,4"}}, sp + ".reference");
+    const TensorId r4 =
+        b.op("reshape", {ref4s}, {{"shape", std::to_string(s.rows) + ",1,4"}}, sp + ".reference");
     const TensorId ca = b.msdeform(qs, r4, memory, shapes, p + ".cross_attn_" + s.tag, d, c.num_feature_levels,
                                    heads, c.hand.n_points);
     TensorId y = b.layernorm(ca, p + ".norm_ca_" + s.tag, d, xs);

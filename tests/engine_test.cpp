@@ -338,10 +338,9 @@ TEST(Backends, IntermediatesReadBackByNameOnBoth) {
 // views, and checks the named outputs of both against the CPU's. Returns the
 // backend with views (for placement checks); `copies_dispatches` gets the
 // dispatch count without them.
-static std::unique_ptr<VulkanBackend> run_with_and_without_views(const Graph& g,
-                                                          const std::map<std::string, HostTensor>& inputs,
-                                                          const std::vector<std::string>& outputs,
-                                                          size_t* copies_dispatches) {
+static std::unique_ptr<VulkanBackend> run_with_and_without_views(
+    const Graph& g, const std::map<std::string, HostTensor>& inputs, const std::vector<std::string>& outputs,
+    size_t* copies_dispatches) {
   CpuBackend cpu(g);
   for (const auto& [name, value] : inputs) cpu.set_input(name, value);
   cpu.run();
@@ -371,17 +370,17 @@ TEST(Backends, ViewsNameTheirInputsBytesAndMatchTheCopies) {
   Graph g;
   TensorId x = g.input("x", {9, 12});
   TensorId w = g.weight("w", scalehp::test::random_tensor({8, 12}, rng));
-  TensorId a = g.add1("linear", {x, w}, {}, "a");                                         // [9,8]
+  TensorId a = g.add1("linear", {x, w}, {}, "a");  // [9,8]
   // c is read only through views, the last one late: none of them is kept.
   TensorId c = g.add1("linear", {x, g.weight("w2", scalehp::test::random_tensor({8, 12}, rng))}, {}, "c");
   TensorId rows = g.add1("slice", {c}, {{"start", "4"}, {"length", "5"}}, "rows");  // c's bytes from 128
-  TensorId flat = g.add1("reshape", {rows}, {{"shape", "40"}}, "flat");                     // a view of a view
-  TensorId odd = g.add1("slice", {a}, {{"start", "1"}, {"length", "3"}}, "odd");          // from 32 bytes
+  TensorId flat = g.add1("reshape", {rows}, {{"shape", "40"}}, "flat");             // a view of a view
+  TensorId odd = g.add1("slice", {a}, {{"start", "1"}, {"length", "3"}}, "odd");    // from 32 bytes
   TensorId cols = g.add1("slice", {a}, {{"axis", "1"}, {"start", "2"}, {"length", "3"}}, "cols");  // a copy
-  TensorId xrows = g.add1("slice", {x}, {{"start", "4"}, {"length", "2"}}, "xrows");      // in the input arena
+  TensorId xrows = g.add1("slice", {x}, {{"start", "4"}, {"length", "2"}}, "xrows");  // in the input arena
   TensorId big = x;
-  for (int i = 0; i < 4; ++i) big = g.add1(i % 2 ? "mul" : "exp", i % 2 ? std::vector<TensorId>{big, big}
-                                                                       : std::vector<TensorId>{big});
+  for (int i = 0; i < 4; ++i)
+    big = g.add1(i % 2 ? "mul" : "exp", i % 2 ? std::vector<TensorId>{big, big} : std::vector<TensorId>{big});
   TensorId back = g.add1("reshape", {flat}, {{"shape", "5,8"}}, "back");
   TensorId big5 = g.add1("slice", {big}, {{"start", "0"}, {"length", "5"}}, "big5");  // a view at 0
   TensorId big58 = g.add1("slice", {big5}, {{"axis", "1"}, {"start", "0"}, {"length", "8"}});
@@ -393,7 +392,8 @@ TEST(Backends, ViewsNameTheirInputsBytesAndMatchTheCopies) {
   const VulkanBackend& with = *vk;
   const uint64_t al = context().alignment();
   auto bound_at = [&](TensorId t, TensorId root, uint64_t bytes) {
-    return with.range(t).arena == with.range(root).arena && with.range(t).offset == with.range(root).offset + bytes;
+    return with.range(t).arena == with.range(root).arena &&
+           with.range(t).offset == with.range(root).offset + bytes;
   };
   EXPECT_TRUE(bound_at(rows, c, 128) || 128 % al) << "alignment " << al;
   EXPECT_TRUE(bound_at(flat, c, 128) || 128 % al);
@@ -420,7 +420,8 @@ TEST(Backends, ConcatPartsAreWrittenInPlaceAndMatchTheCopies) {
   Graph g;
   TensorId x = g.input("x", {8, 12});
   auto lin = [&](const char* name, int rows_out) {
-    return g.add1("linear", {x, g.weight(std::string(name) + ".w", scalehp::test::random_tensor({rows_out, 12}, rng))},
+    return g.add1("linear",
+                  {x, g.weight(std::string(name) + ".w", scalehp::test::random_tensor({rows_out, 12}, rng))},
                   {}, name);
   };
   // big is the largest tensor and dead once q is made: unless pqr's bytes are
@@ -429,22 +430,23 @@ TEST(Backends, ConcatPartsAreWrittenInPlaceAndMatchTheCopies) {
   TensorId big = lin("big", 48);
   TensorId p = lin("p", 4);
   TensorId q = g.add1("linear", {big, g.weight("q.w", scalehp::test::random_tensor({4, 48}, rng))}, {}, "q");
-  TensorId r = lin("r", 4), s = lin("s", 4);  // [8,4] each
-  TensorId pq = g.add1("concat", {p, q}, {}, "pq");                               // in place
-  TensorId pqr = g.add1("concat", {pq, r}, {}, "pqr");                            // in place, pq inside it
+  TensorId r = lin("r", 4), s = lin("s", 4);            // [8,4] each
+  TensorId pq = g.add1("concat", {p, q}, {}, "pq");     // in place
+  TensorId pqr = g.add1("concat", {pq, r}, {}, "pqr");  // in place, pq inside it
   TensorId x4 = g.input("x4", {8, 4});
-  TensorId sx = g.add1("concat", {s, x4}, {}, "sx");                              // copies: x4 is an input
-  TensorId ss = g.add1("concat", {s, s}, {}, "ss");                               // copies: s twice
-  TensorId again = g.add1("concat", {r, s}, {}, "again");                         // copies: r is pqr's
+  TensorId sx = g.add1("concat", {s, x4}, {}, "sx");       // copies: x4 is an input
+  TensorId ss = g.add1("concat", {s, s}, {}, "ss");        // copies: s twice
+  TensorId again = g.add1("concat", {r, s}, {}, "again");  // copies: r is pqr's
   TensorId row1 = g.add1("slice", {p}, {{"start", "0"}, {"length", "1"}});
   TensorId row2 = g.add1("slice", {q}, {{"start", "2"}, {"length", "1"}});
-  TensorId wide = g.add1("concat", {row1, row2}, {{"axis", "1"}}, "wide");        // [1,8], in place
-  TensorId tall = g.add1("concat", {s, r}, {{"axis", "1"}}, "tall");              // [8,8], copies
-  TensorId late = g.add1("mul", {p, q}, {}, "late");                               // p, q read after pq
+  TensorId wide = g.add1("concat", {row1, row2}, {{"axis", "1"}}, "wide");  // [1,8], in place
+  TensorId tall = g.add1("concat", {s, r}, {{"axis", "1"}}, "tall");        // [8,8], copies
+  TensorId late = g.add1("mul", {p, q}, {}, "late");                        // p, q read after pq
   for (TensorId t : {pqr, sx, ss, again, wide, tall, late}) g.keep(t);
   size_t copies = 0;
   const auto vk = run_with_and_without_views(
-      g, {{"x", scalehp::test::random_tensor({8, 12}, rng)}, {"x4", scalehp::test::random_tensor({8, 4}, rng)}},
+      g,
+      {{"x", scalehp::test::random_tensor({8, 12}, rng)}, {"x4", scalehp::test::random_tensor({8, 4}, rng)}},
       {"pqr", "sx", "ss", "again", "wide", "tall", "late"}, &copies);
   const VulkanBackend& with = *vk;
   auto inside = [&](TensorId part, TensorId whole, uint64_t at) {
@@ -453,7 +455,8 @@ TEST(Backends, ConcatPartsAreWrittenInPlaceAndMatchTheCopies) {
   };
   const uint64_t al = context().alignment();
   const bool rows_aligned = (8 * 4 * 4) % al == 0;  // a part of 8 rows of 4 floats
-  EXPECT_EQ(inside(p, pqr, 0) && inside(q, pqr, 128) && inside(pq, pqr, 0) && inside(r, pqr, 256), rows_aligned);
+  EXPECT_EQ(inside(p, pqr, 0) && inside(q, pqr, 128) && inside(pq, pqr, 0) && inside(r, pqr, 256),
+            rows_aligned);
   EXPECT_FALSE(inside(s, sx, 0));
   EXPECT_FALSE(inside(s, ss, 0));
   EXPECT_FALSE(inside(r, again, 128));
@@ -580,7 +583,7 @@ TEST(Backends, StagingPathMatchesZeroCopyAndReusesOneArena) {
   TensorId x = g.input("x", {43, 20});
   TensorId w = g.weight("w", scalehp::test::random_tensor({7, 20}, rng));
   g.keep(g.add1("linear", {x, w}, {{"act", "relu"}}, "small"));  // 43x7
-  g.keep(g.add1("mul", {x, x}, {}, "large"));              // 43x20
+  g.keep(g.add1("mul", {x, x}, {}, "large"));                    // 43x20
   VulkanBackend vk(ctx, g);
   CpuBackend cpu(g);
   uint64_t after_first = 0;

@@ -274,10 +274,12 @@ TEST_F(ModelCommands, ParityAndBenchTakeTheIntrinsicsAsJson) {
   const CliRun file = run("parity " + img + " --K-json '" + path("K.json") + "'");
   ASSERT_EQ(file.rc, 0) << file.out << file.err;
   EXPECT_EQ(file.out, flag.out);
-  const CliRun bench = run("bench " + img + " --K-json '" + path("K.json") + "' --reps 1 --backends cpu --json");
+  const CliRun bench =
+      run("bench " + img + " --K-json '" + path("K.json") + "' --reps 1 --backends cpu --json");
   EXPECT_EQ(bench.rc, 0) << bench.err;
   const std::pair<std::string, std::string> bad[] = {
-      {"parity " + img + " --K-json '" + path("K2.json") + "'", "holds 2 intrinsics; this command runs one image"},
+      {"parity " + img + " --K-json '" + path("K2.json") + "'",
+       "holds 2 intrinsics; this command runs one image"},
       {"bench " + img + " --K 1,1,1,1 --K-json '" + path("K.json") + "'", "give --K or --K-json, not both"}};
   for (const auto& [args, msg] : bad) {
     const CliRun r = run(args);
@@ -309,9 +311,8 @@ TEST_F(ModelCommands, NumericOptionsAreCheckedAndNamed) {
 }
 
 TEST_F(ModelCommands, BenchReportsEveryStage) {
-  const CliRun r =
-      run("bench --model '" + kModel + "' --image '" + kGolden +
-          "image.png' --reps 2 --backends cpu,vulkan --profile 5 --json");
+  const CliRun r = run("bench --model '" + kModel + "' --image '" + kGolden +
+                       "image.png' --reps 2 --backends cpu,vulkan --profile 5 --json");
   ASSERT_EQ(r.rc, 0) << r.err;
   const nlohmann::json j = nlohmann::json::parse(r.out);
   for (const char* b : {"cpu", "vulkan"})
@@ -331,7 +332,8 @@ TEST_F(ModelCommands, BenchReportsEveryStage) {
   const nlohmann::json& med = j["vulkan"]["median_ms"];
   EXPECT_NEAR(med["backbone"].get<double>(),
               share * (med["backbone"].get<double>() + med["encoder"].get<double>()), 1e-9);
-  for (const char* stage : {"encoder", "decoder"}) EXPECT_GT(info["stage_dispatches"][stage].get<int>(), 0) << stage;
+  for (const char* stage : {"encoder", "decoder"})
+    EXPECT_GT(info["stage_dispatches"][stage].get<int>(), 0) << stage;
   // --profile 5: the five costliest node patterns, costliest first, layer numbers as '*'.
   const nlohmann::json& profile = info["profile"];
   ASSERT_EQ(profile.size(), 5u) << info.dump();

@@ -2,14 +2,14 @@
 // helpers, the caller alone (nested, or while another thread holds the
 // helpers) or a mix runs them; exceptions reach the caller; the helpers are
 // started once.
+#include "parallel.h"
+
 #include <gtest/gtest.h>
 
 #include <atomic>
 #include <stdexcept>
 #include <thread>
 #include <vector>
-
-#include "parallel.h"
 
 using scalehp::cpu_threads;
 using scalehp::parallel_for;
@@ -33,7 +33,8 @@ TEST(Parallel, EveryIndexOnceForAwkwardSizes) {
   for (int64_t n : {1, 2, 3, 7, 1000, 1001}) {
     for (double work : {1.0, 1e9}) {
       const std::vector<int> v = visits(n, work);
-      for (int64_t i = 0; i < n; ++i) ASSERT_EQ(v[size_t(i)], 1) << "n " << n << " work " << work << " i " << i;
+      for (int64_t i = 0; i < n; ++i)
+        ASSERT_EQ(v[size_t(i)], 1) << "n " << n << " work " << work << " i " << i;
     }
   }
 }

@@ -2,11 +2,12 @@
 // CPU backend and on Vulkan, and the PyTorch reference on the same image and
 // thread count in the same run (tools/python/ref_timing.py), so that the
 // ratios come from one machine state. First (cold) runs are reported apart.
+#include <sched.h>
+
 #include <algorithm>
 #include <array>
 #include <cstdio>
 #include <nlohmann/json.hpp>
-#include <sched.h>
 #include <thread>
 
 #include "command.h"
@@ -94,8 +95,9 @@ nlohmann::json profile_of(const std::vector<std::vector<Engine::NodeTime>>& runs
     }
   std::vector<std::pair<double, nlohmann::json>> rows;
   for (const auto& [key, v] : per)
-    rows.push_back({median(v), {{"stage", key.first}, {"node", key.second}, {"dispatches", count[key]},
-                                {"ms", median(v)}}});
+    rows.push_back(
+        {median(v),
+         {{"stage", key.first}, {"node", key.second}, {"dispatches", count[key]}, {"ms", median(v)}}});
   std::stable_sort(rows.begin(), rows.end(), [](const auto& a, const auto& b) { return a.first > b.first; });
   nlohmann::json out = nlohmann::json::array();
   for (size_t i = 0; i < rows.size() && int(i) < top; ++i) out.push_back(rows[i].second);
@@ -220,8 +222,9 @@ int bench_model(const std::vector<std::string>& args) {
     std::fputs(kHelp, stdout);
     return 0;
   }
-  const ParsedArgs a =
-      parse_args(args, {"--model", "--image", "--K", "--K-json", "--reps", "--backends", "--box-threshold", "--profile"}, {"--json"}, "bench");
+  const ParsedArgs a = parse_args(
+      args, {"--model", "--image", "--K", "--K-json", "--reps", "--backends", "--box-threshold", "--profile"},
+      {"--json"}, "bench");
   if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp bench --image --help)");
   const int reps = int(parse_count("--reps", a.get("--reps", "5"), 1));
   const int profile = a.has("--profile") ? int(parse_count("--profile", a.get("--profile"), 1)) : 0;
@@ -235,8 +238,10 @@ int bench_model(const std::vector<std::string>& args) {
   for (const char* b : {"cpu", "vulkan", "torch"}) {
     if (which.find(b) == std::string::npos) continue;
     std::fprintf(stderr, "bench: %s ...\n", b);
-    if (std::string(b) == "torch") results.push_back(bench_torch(model_path, a.get("--image"), K, reps, thr));
-    else results.push_back(bench_engine(model, b, img, K, reps, thr, profile));
+    if (std::string(b) == "torch")
+      results.push_back(bench_torch(model_path, a.get("--image"), K, reps, thr));
+    else
+      results.push_back(bench_engine(model, b, img, K, reps, thr, profile));
   }
   nlohmann::json j;
   j["image"] = a.get("--image");
@@ -282,12 +287,13 @@ int bench_model(const std::vector<std::string>& args) {
     if (torch) std::printf("; %.2fx the PyTorch reference's speed", torch->med.at("total") / r.med.at("total"));
     std::printf("\n");
     if (r.extra.contains("profile")) {
-      std::printf(r.extra.contains("weights_bytes")
-                      ? "  costliest nodes (timestamped engine; ms from the previous dispatch's timestamp,\n"
-                        "  summed over a node's dispatches, median of the runs; * = every layer or level):\n"
-                      : "  costliest nodes (ms of each node, summed over a pattern's nodes, median of %d more\n"
-                        "  runs; * = every layer or level):\n",
-                  reps);
+      std::printf(
+          r.extra.contains("weights_bytes")
+              ? "  costliest nodes (timestamped engine; ms from the previous dispatch's timestamp,\n"
+                "  summed over a node's dispatches, median of the runs; * = every layer or level):\n"
+              : "  costliest nodes (ms of each node, summed over a pattern's nodes, median of %d more\n"
+                "  runs; * = every layer or level):\n",
+          reps);
       for (const nlohmann::json& p : r.extra["profile"])
         std::printf("    %8.3f ms  %4d  %-16s %s\n", p["ms"].get<double>(), p["dispatches"].get<int>(),
                     p["stage"].get<std::string>().c_str(), p["node"].get<std::string>().c_str());
@@ -299,10 +305,11 @@ int bench_model(const std::vector<std::string>& args) {
       for (const auto& [stage, n] : x["stage_dispatches"].items())
         per_stage += (per_stage.empty() ? "" : ", ") + stage + " " + std::to_string(n.get<size_t>());
       std::printf("  dispatches (one submit per stage): %s\n", per_stage.c_str());
-      std::printf("  backbone/encoder split from a second engine with a timestamp query after every dispatch\n"
-                  "  (backbone %.0f%% of the encoder graph; that engine's total: %.2f ms)\n",
-                  100 * x["backbone_share_of_encoder_graph"].get<double>(),
-                  x["total_ms_with_timestamps"].get<double>());
+      std::printf(
+          "  backbone/encoder split from a second engine with a timestamp query after every dispatch\n"
+          "  (backbone %.0f%% of the encoder graph; that engine's total: %.2f ms)\n",
+          100 * x["backbone_share_of_encoder_graph"].get<double>(),
+          x["total_ms_with_timestamps"].get<double>());
       std::printf("  device memory (MiB):\n");
       std::printf("    %-34s %8.2f\n", "model weights (float32)", mib(x["model_weight_bytes"]));
       std::printf("    %-34s %8.2f\n", "weight arenas (as uploaded)", mib(x["weights_bytes"]));

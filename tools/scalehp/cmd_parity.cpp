@@ -52,7 +52,9 @@ int run_parity(const std::vector<std::string>& args) {
     std::fputs(kHelp, stdout);
     return 0;
   }
-  const ParsedArgs a = parse_args(args, {"--model", "--image", "--K", "--K-json", "--device", "--bound", "--box-threshold"}, {}, "parity");
+  const ParsedArgs a =
+      parse_args(args, {"--model", "--image", "--K", "--K-json", "--device", "--bound", "--box-threshold"},
+                 {}, "parity");
   if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp parity --help)");
   const double bound = a.has("--bound") ? parse_number("--bound", a.get("--bound")) : 1e-4;
   if (!(bound > 0)) throw InputError("--bound must be a positive number");
