@@ -9,6 +9,7 @@
 #include "error.h"
 #include "graph.h"
 #include "op.h"
+#include "parallel.h"
 #include "vk_context.h"
 #include "vk_kernel.h"
 #include "vk_sequence.h"
@@ -52,7 +53,9 @@ RowMatrix msdeform_attn_reference(const RowMatrix& value, const std::vector<Leve
                                   int points, const RowMatrix& loc, const RowMatrix& weights) {
   const MsDeformShape s = msdeform_shape(value, levels, heads, points, loc, weights);
   RowMatrix out = RowMatrix::Zero(s.Lq, Eigen::Index(s.M) * s.D);
-  for (int q = 0; q < s.Lq; ++q)
+  // Queries on every core: each writes only its own row.
+  parallel_for(s.Lq, 8.0 * s.Lq * s.M * s.L * s.P * s.D, [&](int64_t q0, int64_t q1) {
+  for (int64_t q = q0; q < q1; ++q)
     for (int m = 0; m < s.M; ++m)
       for (int l = 0; l < s.L; ++l) {
         const int H = s.levels[l].H, W = s.levels[l].W;
@@ -75,6 +78,7 @@ RowMatrix msdeform_attn_reference(const RowMatrix& value, const std::vector<Leve
             }
         }
       }
+  });
   return out;
 }
 

@@ -8,6 +8,7 @@
 #include "dispatch_grid.h"
 #include "error.h"
 #include "op.h"
+#include "parallel.h"
 #include "vk_context.h"
 #include "vk_kernel.h"
 #include "vk_sequence.h"
@@ -119,16 +120,21 @@ RowMatrix swin_window_attention_reference(const RowMatrix& qkv, const RowMatrix&
   const Eigen::Index C = qkv.cols() / 3, D = C / heads;
   const float scale = 1.0f / std::sqrt(float(D));
   const RowMatrix bias = swin_relative_bias_reference(table, window);
-  const RowMatrix mask = swin_shift_mask_reference(s.Hp, s.Wp, window, shift);
+  // Unshifted windows have no mask (it would be all zeros: adding it changes nothing).
+  const RowMatrix mask = shift > 0 ? swin_shift_mask_reference(s.Hp, s.Wp, window, shift) : RowMatrix();
   RowMatrix out(qkv.rows(), C);
-  for (int w = 0; w < s.count(); ++w)
-    for (int h = 0; h < heads; ++h) {
-      const auto rows = qkv.middleRows(Eigen::Index(w) * N, N);
-      RowMatrix scores = (rows.middleCols(h * D, D) * scale) * rows.middleCols(C + h * D, D).transpose();
-      scores += bias.middleRows(Eigen::Index(h) * N, N) + mask.middleRows(Eigen::Index(w) * N, N);
-      softmax_rows_inplace(scores);
-      out.block(Eigen::Index(w) * N, h * D, N, D) = scores * rows.middleCols(2 * C + h * D, D);
-    }
+  // Windows on every core: each writes only its own rows.
+  parallel_for(s.count(), 4.0 * s.count() * heads * N * N * D, [&](int64_t w0, int64_t w1) {
+    for (int64_t w = w0; w < w1; ++w)
+      for (int h = 0; h < heads; ++h) {
+        const auto rows = qkv.middleRows(Eigen::Index(w) * N, N);
+        RowMatrix scores = (rows.middleCols(h * D, D) * scale) * rows.middleCols(C + h * D, D).transpose();
+        scores += bias.middleRows(Eigen::Index(h) * N, N);
+        if (shift > 0) scores += mask.middleRows(Eigen::Index(w) * N, N);
+        softmax_rows_inplace(scores);
+        out.block(Eigen::Index(w) * N, h * D, N, D) = scores * rows.middleCols(2 * C + h * D, D);
+      }
+  });
   return out;
 }
 
