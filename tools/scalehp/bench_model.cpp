@@ -81,28 +81,42 @@ std::string label_pattern(const std::string& label) {
   return out;
 }
 
-// The `top` costliest node patterns of the runs (per pattern, the median over
-// the runs of its dispatches' or nodes' summed milliseconds).
-nlohmann::json profile_of(const std::vector<std::vector<Engine::NodeTime>>& runs, int top) {
-  std::map<std::pair<std::string, std::string>, std::vector<double>> per;  // (stage, pattern) -> ms per run
-  std::map<std::pair<std::string, std::string>, int> count;
-  for (size_t r = 0; r < runs.size(); ++r)
-    for (const Engine::NodeTime& d : runs[r]) {
-      auto& v = per[{d.stage, label_pattern(d.label)}];
-      v.resize(runs.size(), 0.0);
-      v[r] += d.ms;
-      if (r == 0) ++count[{d.stage, label_pattern(d.label)}];
+// Per node pattern, its dispatches' or nodes' summed milliseconds in each run.
+// Each run is folded in as it comes: keeping every run's node list would grow
+// the heap between runs, and the CPU backend's next allocations would then
+// land on fresh pages (its first node read 1.8 ms instead of 0.2).
+class Profile {
+ public:
+  void add(const std::vector<Engine::NodeTime>& run) {
+    for (auto& [key, row] : rows_) row.ms.push_back(0.0);
+    for (const Engine::NodeTime& d : run) {
+      Row& row = rows_[{d.stage, label_pattern(d.label)}];
+      if (row.ms.size() < runs_ + 1) row.ms.resize(runs_ + 1, 0.0);
+      row.ms.back() += d.ms;
+      if (runs_ == 0) ++row.count;
     }
-  std::vector<std::pair<double, nlohmann::json>> rows;
-  for (const auto& [key, v] : per)
-    rows.push_back(
-        {median(v),
-         {{"stage", key.first}, {"node", key.second}, {"dispatches", count[key]}, {"ms", median(v)}}});
-  std::stable_sort(rows.begin(), rows.end(), [](const auto& a, const auto& b) { return a.first > b.first; });
-  nlohmann::json out = nlohmann::json::array();
-  for (size_t i = 0; i < rows.size() && int(i) < top; ++i) out.push_back(rows[i].second);
-  return out;
-}
+    ++runs_;
+  }
+  // The `top` costliest patterns by their median over the runs.
+  nlohmann::json top(int top) const {
+    std::vector<std::pair<double, nlohmann::json>> rows;
+    for (const auto& [key, row] : rows_)
+      rows.push_back({median(row.ms),
+                      {{"stage", key.first}, {"node", key.second}, {"dispatches", row.count}, {"ms", median(row.ms)}}});
+    std::stable_sort(rows.begin(), rows.end(), [](const auto& a, const auto& b) { return a.first > b.first; });
+    nlohmann::json out = nlohmann::json::array();
+    for (size_t i = 0; i < rows.size() && int(i) < top; ++i) out.push_back(rows[i].second);
+    return out;
+  }
+
+ private:
+  struct Row {
+    std::vector<double> ms;
+    int count = 0;
+  };
+  std::map<std::pair<std::string, std::string>, Row> rows_;  // (stage, pattern)
+  size_t runs_ = 0;
+};
 
 Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, const RgbImage& img,
                     const Intrinsics<double>& K, int reps, double box_threshold, int profile) {
@@ -128,7 +142,7 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
   if (split) split->run(img, K);
   std::map<std::string, std::vector<double>> all;
   std::vector<double> share, split_total;
-  std::vector<std::vector<Engine::NodeTime>> timed;
+  Profile timed;
   for (int i = 0; i < reps; ++i) {
     e->run(img, K);
     for (const auto& [k, v] : stages(e->times())) all[k].push_back(v);
@@ -137,14 +151,14 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
     const StageTimes& t = split->times();
     share.push_back(t.encoder_graph > 0 ? t.backbone / t.encoder_graph : 0);
     split_total.push_back(t.total());
-    if (profile > 0) timed.push_back(split->node_times());
+    if (profile > 0) timed.add(split->node_times());
   }
   if (!split && profile > 0) {  // the CPU backend times every node as it runs
     for (int i = 0; i < reps; ++i) {
       e->run(img, K);
-      timed.push_back(e->node_times());
+      timed.add(e->node_times());
     }
-    r.extra["profile"] = profile_of(timed, profile);
+    r.extra["profile"] = timed.top(profile);
   }
   for (const auto& [k, v] : all) r.med[k] = median(v);
   if (split) {
@@ -157,7 +171,7 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
     }
     r.extra["backbone_share_of_encoder_graph"] = f;
     r.extra["total_ms_with_timestamps"] = median(split_total);
-    if (profile > 0) r.extra["profile"] = profile_of(timed, profile);
+    if (profile > 0) r.extra["profile"] = timed.top(profile);
   }
   if (e->on_vulkan()) {
     r.extra["device"] = e->context()->info().name;
