@@ -334,22 +334,25 @@ TEST_F(ModelCommands, BenchReportsEveryStage) {
               share * (med["backbone"].get<double>() + med["encoder"].get<double>()), 1e-9);
   for (const char* stage : {"encoder", "decoder"})
     EXPECT_GT(info["stage_dispatches"][stage].get<int>(), 0) << stage;
-  // --profile 5: the five costliest node patterns, costliest first, layer numbers as '*'.
-  const nlohmann::json& profile = info["profile"];
-  ASSERT_EQ(profile.size(), 5u) << info.dump();
-  bool pattern = false;
-  for (size_t i = 0; i < profile.size(); ++i) {
-    EXPECT_GE(profile[i]["dispatches"].get<int>(), 1);
-    if (i) {
-      EXPECT_LE(profile[i]["ms"].get<double>(), profile[i - 1]["ms"].get<double>());
+  // --profile 5, on both backends: the five costliest node patterns, costliest
+  // first, layer numbers as '*'.
+  for (const char* backend : {"cpu", "vulkan"}) {
+    const nlohmann::json& profile = j[backend]["info"]["profile"];
+    ASSERT_EQ(profile.size(), 5u) << backend << " " << j[backend]["info"].dump();
+    bool pattern = false;
+    for (size_t i = 0; i < profile.size(); ++i) {
+      EXPECT_GE(profile[i]["dispatches"].get<int>(), 1);
+      if (i) {
+        EXPECT_LE(profile[i]["ms"].get<double>(), profile[i - 1]["ms"].get<double>());
+      }
+      const std::string node = profile[i]["node"];
+      std::stringstream parts(node);
+      for (std::string part; std::getline(parts, part, '.');)
+        EXPECT_FALSE(!part.empty() && part.find_first_not_of("0123456789") == std::string::npos) << node;
+      pattern = pattern || node.find(".*.") != std::string::npos;
     }
-    const std::string node = profile[i]["node"];
-    std::stringstream parts(node);
-    for (std::string part; std::getline(parts, part, '.');)
-      EXPECT_FALSE(!part.empty() && part.find_first_not_of("0123456789") == std::string::npos) << node;
-    pattern = pattern || node.find(".*.") != std::string::npos;
+    EXPECT_TRUE(pattern) << backend << " " << profile.dump();
   }
-  EXPECT_TRUE(pattern) << profile.dump();
 }
 
 }  // namespace
