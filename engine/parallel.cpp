@@ -1,5 +1,7 @@
 #include "parallel.h"
 
+#include <unistd.h>
+
 #include <atomic>
 #include <condition_variable>
 #include <exception>
@@ -14,10 +16,14 @@ thread_local bool t_in_parallel = false;
 // cpu_threads() - 1 helpers; a call hands them blocks 1..t-1 and runs block 0.
 class Helpers {
  public:
+  // Never destroyed: helpers blocked on the condition variable end with the
+  // process, and no static destructor can find them gone.
   static Helpers& get() {
-    static Helpers h;
-    return h;
+    static Helpers* h = new Helpers;
+    return *h;
   }
+  // The process that started the helpers: a child made by fork() has none.
+  const pid_t owner = getpid();
   std::mutex busy;  // one parallel_for at a time owns the helpers
 
   // Runs block(i) for i in [1, blocks) on the helpers; the caller runs 0 and
@@ -52,23 +58,13 @@ class Helpers {
     return unsigned(threads_.size());
   }
 
-  ~Helpers() {
-    {
-      std::lock_guard<std::mutex> lock(m_);
-      stop_ = true;
-    }
-    wake_.notify_all();
-    for (auto& t : threads_) t.join();
-  }
-
  private:
   void loop() {
     t_in_parallel = true;
     uint64_t seen = 0;
     std::unique_lock<std::mutex> lock(m_);
     for (;;) {
-      wake_.wait(lock, [&] { return stop_ || (generation_ != seen && job_ && next_ < end_); });
-      if (stop_) return;
+      wake_.wait(lock, [&] { return generation_ != seen && job_ && next_ < end_; });
       seen = generation_;
       while (job_ && next_ < end_) {
         const int64_t i = next_++;
@@ -94,7 +90,6 @@ class Helpers {
   int64_t next_ = 0, end_ = 0, pending_ = 0;
   uint64_t generation_ = 0;
   std::exception_ptr error_;
-  bool stop_ = false;
 };
 
 }  // namespace
@@ -110,7 +105,7 @@ void parallel_for(int64_t n, double work, const std::function<void(int64_t, int6
   auto block = [&](int64_t i) { fn(i * step, std::min(n, (i + 1) * step)); };
   Helpers& h = Helpers::get();
   std::unique_lock<std::mutex> owner(h.busy, std::try_to_lock);
-  if (t_in_parallel || !owner.owns_lock()) {
+  if (t_in_parallel || !owner.owns_lock() || getpid() != h.owner) {
     for (int64_t i = 0; i < blocks; ++i) block(i);
     return;
   }

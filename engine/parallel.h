@@ -15,9 +15,10 @@ namespace scalehp {
 inline unsigned cpu_threads() { return std::max(1u, std::thread::hardware_concurrency()); }
 
 // `work` is an estimate of the operations in [0, n); below ~2M it runs inline,
-// as it does when called from inside another parallel_for or while another
-// thread's parallel_for holds the helpers. The blocks, and so the results, do
-// not depend on which of these happens.
+// as it does when called from inside another parallel_for, while another
+// thread's parallel_for holds the helpers, or in a child made by fork() (which
+// has no helpers). The blocks, and so the results, do not depend on which of
+// these happens.
 void parallel_for(int64_t n, double work, const std::function<void(int64_t, int64_t)>& fn);
 
 // Helper threads started so far (they are started at the first parallel call).

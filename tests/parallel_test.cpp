@@ -5,6 +5,8 @@
 #include "parallel.h"
 
 #include <gtest/gtest.h>
+#include <sys/wait.h>
+#include <unistd.h>
 
 #include <atomic>
 #include <stdexcept>
@@ -75,4 +77,22 @@ TEST(Parallel, ConcurrentCallersEachGetEveryIndex) {
     });
   for (auto& t : callers) t.join();
   EXPECT_EQ(bad.load(), 0);
+}
+
+// A child made by fork() after the helpers started has none of them: its
+// parallel_for runs inline instead of waiting for them forever.
+TEST(Parallel, AForkedChildRunsInline) {
+  visits(64, 1e9);  // the helpers are started
+  const pid_t child = fork();
+  ASSERT_GE(child, 0);
+  if (child == 0) {
+    alarm(20);  // a hang ends as a failure, not a stuck test
+    const std::vector<int> v = visits(1000, 1e9);
+    for (int x : v)
+      if (x != 1) _exit(1);
+    _exit(0);
+  }
+  int status = 0;
+  ASSERT_EQ(waitpid(child, &status, 0), child);
+  EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) == 0) << "child status " << status;
 }
