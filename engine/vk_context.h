@@ -91,6 +91,9 @@ std::vector<DeviceInfo> list_devices();
 using ValidationHook = std::function<void(const std::string& message)>;
 void set_validation_hook(ValidationHook hook);
 
+// One Vulkan instance, device and compute queue. Use a Context from one thread
+// at a time: its queue, its one-shot command buffer and its staging arena are
+// not guarded (an Engine owns its own Context; use one Engine per thread).
 class Context {
  public:
   explicit Context(const ContextOptions& options = {});
