@@ -1,7 +1,8 @@
 #version 450
 // Row gather for query selection: out[i, :] = x[idx[i], :]. An index outside
-// [0, S) gives a zero row (the CPU reference refuses it). One invocation per
-// output element.
+// [0, S) gives a row of NaN, never a read outside x: the CPU reference refuses
+// such an index, and a NaN row is what the engine's finite checks name (a zero
+// row would pass as data). One invocation per output element.
 layout(local_size_x_id = 0) in;
 
 layout(set = 0, binding = 0) readonly buffer X { float x[]; };
@@ -17,5 +18,5 @@ void main() {
   if (id >= pc.K * pc.C) return;
   const int r = id / pc.C, c = id % pc.C;
   const int src = idx[r];
-  y[id] = (src >= 0 && src < pc.S) ? x[src * pc.C + c] : 0.0;
+  y[id] = (src >= 0 && src < pc.S) ? x[src * pc.C + c] : uintBitsToFloat(0x7fc00000u);
 }

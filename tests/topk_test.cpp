@@ -65,5 +65,23 @@ TEST(GatherRows, MatchesReference) {
     EXPECT_TRUE(test::parity("gather_rows", c, 0.0, testing::test_seed()));
 }
 
+// A GPU cannot throw: an index outside [0, S) gives a row of NaN on Vulkan,
+// which the finite checks catch, and the other rows are still right.
+TEST(GatherRows, AnIndexOutOfRangeGivesARowOfNaN) {
+  std::mt19937 rng(31);
+  const HostTensor x = test::random_tensor({7, 3}, rng);
+  HostTensor idx({4}, DType::I32);
+  const int32_t rows[4] = {-1, 2, 7, 6};
+  for (int i = 0; i < 4; ++i) idx.i32()[i] = rows[i];
+  const HostTensor y = test::on_vulkan("gather_rows", {x, idx}, {})[0];
+  for (int c = 0; c < 3; ++c) {
+    EXPECT_TRUE(std::isnan(y.f32()[0 * 3 + c])) << c;
+    EXPECT_EQ(y.f32()[1 * 3 + c], x.f32()[2 * 3 + c]) << c;
+    EXPECT_TRUE(std::isnan(y.f32()[2 * 3 + c])) << c;
+    EXPECT_EQ(y.f32()[3 * 3 + c], x.f32()[6 * 3 + c]) << c;
+  }
+  EXPECT_THROW(test::reference("gather_rows", {x, idx}, {}), InputError);
+}
+
 }  // namespace
 }  // namespace scalehp
