@@ -5,6 +5,7 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
+#include <utility>
 
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
@@ -410,6 +411,19 @@ std::vector<std::pair<std::string, const Engine::Stage*>> Engine::stages() const
   return r;
 }
 
+namespace {
+
+// {stage name, f(its backend)} for every stage graph that runs on Vulkan.
+template <class Stages, class F>
+auto per_vulkan_stage(const Stages& stages, F f) {
+  std::vector<std::pair<std::string, decltype(f(std::declval<const VulkanBackend&>()))>> r;
+  for (const auto& [name, s] : stages)
+    if (s->vulkan) r.push_back({name, f(*s->vulkan)});
+  return r;
+}
+
+}  // namespace
+
 uint64_t Engine::device_weight_bytes() const { return weights_ ? weights_->bytes() : 0; }
 
 uint64_t Engine::device_activation_bytes() const {
@@ -427,24 +441,15 @@ uint64_t Engine::device_input_bytes() const {
 }
 
 std::vector<std::pair<std::string, uint64_t>> Engine::stage_activation_bytes() const {
-  std::vector<std::pair<std::string, uint64_t>> r;
-  for (const auto& [name, s] : stages())
-    if (s->vulkan) r.push_back({name, s->vulkan->peak_activation_bytes()});
-  return r;
+  return per_vulkan_stage(stages(), [](const VulkanBackend& v) { return v.peak_activation_bytes(); });
 }
 
 std::vector<std::pair<std::string, uint64_t>> Engine::stage_weight_bytes() const {
-  std::vector<std::pair<std::string, uint64_t>> r;
-  for (const auto& [name, s] : stages())
-    if (s->vulkan) r.push_back({name, s->vulkan->weight_bytes()});
-  return r;
+  return per_vulkan_stage(stages(), [](const VulkanBackend& v) { return v.weight_bytes(); });
 }
 
 std::vector<std::pair<std::string, uint64_t>> Engine::stage_uploaded_weight_bytes() const {
-  std::vector<std::pair<std::string, uint64_t>> r;
-  for (const auto& [name, s] : stages())
-    if (s->vulkan) r.push_back({name, s->vulkan->uploaded_weight_bytes()});
-  return r;
+  return per_vulkan_stage(stages(), [](const VulkanBackend& v) { return v.uploaded_weight_bytes(); });
 }
 
 std::vector<Engine::NodeTime> Engine::node_times() const {
@@ -460,10 +465,7 @@ std::vector<Engine::NodeTime> Engine::node_times() const {
 }
 
 std::vector<std::pair<std::string, size_t>> Engine::stage_dispatches() const {
-  std::vector<std::pair<std::string, size_t>> r;
-  for (const auto& [name, s] : stages())
-    if (s->vulkan) r.push_back({name, s->vulkan->dispatch_count()});
-  return r;
+  return per_vulkan_stage(stages(), [](const VulkanBackend& v) { return v.dispatch_count(); });
 }
 
 uint64_t Engine::largest_stage_activation_bytes() const {
