@@ -37,7 +37,7 @@ const char kHelp[] =
     "has; its backbone/encoder split is the share measured by a second engine with a query\n"
     "after every dispatch, run alternately (its slower total is printed too). --profile N lists\n"
     "the N costliest nodes, each node of every layer as one line: on Vulkan by those timestamps,\n"
-    "on the CPU backend by each node's time in as many more runs as --reps.\n";
+    "on the CPU backend by each node's time in the timed runs.\n";
 
 const std::vector<std::string> kStages = {"preprocess", "backbone", "encoder", "query_selection", "decoder",
                                           "filter", "hand_decoder", "solver", "total"};
@@ -146,21 +146,18 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
   for (int i = 0; i < reps; ++i) {
     e->run(img, K);
     for (const auto& [k, v] : stages(e->times())) all[k].push_back(v);
-    if (!split) continue;
+    if (!split) {  // the CPU backend times every node as it runs
+      if (profile > 0) timed.add(e->node_times());
+      continue;
+    }
     split->run(img, K);
     const StageTimes& t = split->times();
     share.push_back(t.encoder_graph > 0 ? t.backbone / t.encoder_graph : 0);
     split_total.push_back(t.total());
     if (profile > 0) timed.add(split->node_times());
   }
-  if (!split && profile > 0) {  // the CPU backend times every node as it runs
-    for (int i = 0; i < reps; ++i) {
-      e->run(img, K);
-      timed.add(e->node_times());
-    }
-    r.extra["profile"] = timed.top(profile);
-  }
   for (const auto& [k, v] : all) r.med[k] = median(v);
+  if (profile > 0) r.extra["profile"] = timed.top(profile);
   if (split) {
     // Without queries the backbone reads 0 and "encoder" is the whole encoder graph.
     const double f = median(share);
@@ -171,7 +168,6 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
     }
     r.extra["backbone_share_of_encoder_graph"] = f;
     r.extra["total_ms_with_timestamps"] = median(split_total);
-    if (profile > 0) r.extra["profile"] = timed.top(profile);
   }
   if (e->on_vulkan()) {
     r.extra["device"] = e->context()->info().name;
@@ -301,13 +297,12 @@ int bench_model(const std::vector<std::string>& args) {
     if (torch) std::printf("; %.2fx the PyTorch reference's speed", torch->med.at("total") / r.med.at("total"));
     std::printf("\n");
     if (r.extra.contains("profile")) {
-      std::printf(
-          r.extra.contains("weights_bytes")
-              ? "  costliest nodes (timestamped engine; ms from the previous dispatch's timestamp,\n"
-                "  summed over a node's dispatches, median of the runs; * = every layer or level):\n"
-              : "  costliest nodes (ms of each node, summed over a pattern's nodes, median of %d more\n"
-                "  runs; * = every layer or level):\n",
-          reps);
+      std::fputs(r.extra.contains("weights_bytes")
+                     ? "  costliest nodes (timestamped engine; ms from the previous dispatch's timestamp,\n"
+                       "  summed over a node's dispatches, median of the runs; * = every layer or level):\n"
+                     : "  costliest nodes (ms of each node, summed over a pattern's nodes, median of the\n"
+                       "  runs; * = every layer or level):\n",
+                 stdout);
       for (const nlohmann::json& p : r.extra["profile"])
         std::printf("    %8.3f ms  %4d  %-16s %s\n", p["ms"].get<double>(), p["dispatches"].get<int>(),
                     p["stage"].get<std::string>().c_str(), p["node"].get<std::string>().c_str());
