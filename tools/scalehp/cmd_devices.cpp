@@ -33,15 +33,13 @@ std::string subgroup_ops(uint32_t ops) {
 }
 
 int run_devices(const std::vector<std::string>& args) {
-  for (const std::string& a : args)
-    if (a == "--help" || a == "-h") {
-      std::printf(
-          "usage: scalehp devices\n\nLists every Vulkan device; '*' marks the one used by default "
-          "(SCALEHP_DEVICE=index or name substring overrides).\n");
-      return 0;
-    } else {
-      throw scalehp::InputError("unexpected argument '" + a + "'");
-    }
+  if (scalehp::cli::wants_help(args)) {
+    std::printf(
+        "usage: scalehp devices\n\nLists every Vulkan device; '*' marks the one used by default "
+        "(SCALEHP_DEVICE=index or name substring overrides).\n");
+    return 0;
+  }
+  if (!args.empty()) throw scalehp::InputError("unexpected argument '" + args[0] + "'");
   auto devices = scalehp::list_devices();
   if (devices.empty()) throw scalehp::Error("no Vulkan device found");
   std::string want;  // the device a Context would pick
