@@ -100,8 +100,8 @@ void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref4, TensorId& 
     const TensorId ref4s = b.rows(ref4, s.first, s.rows, sp + ".ref4");
     const TensorId r4 =
         b.op("reshape", {ref4s}, {{"shape", std::to_string(s.rows) + ",1,4"}}, sp + ".reference");
-    const TensorId ca = b.msdeform(qs, r4, memory, shapes, p + ".cross_attn_" + s.tag, d, c.num_feature_levels,
-                                   heads, c.hand.n_points);
+    const TensorId ca = b.msdeform(qs, r4, memory, shapes, p + ".cross_attn_" + s.tag, d,
+                                   c.num_feature_levels, heads, c.hand.n_points, s.rows / t.K);
     TensorId y = b.layernorm(ca, p + ".norm_ca_" + s.tag, d, xs);
     const std::string f = p + ".ffn_" + s.tag;
     y = b.ffn(y, f + ".linear1", f + ".linear2", f + ".norm", d, c.hand.dim_feedforward);

@@ -4,6 +4,7 @@
 #include <cstring>
 
 #include "error.h"
+#include "msdeform_attn.h"
 
 namespace scalehp {
 
@@ -117,13 +118,25 @@ TensorId ModelBuilder::mha(TensorId q, TensorId k, TensorId v, const std::string
 }
 
 TensorId ModelBuilder::msdeform(TensorId query, TensorId reference, TensorId input, TensorId shapes,
-                                const std::string& prefix, int d, int levels, int heads, int points) {
+                                const std::string& prefix, int d, int levels, int heads, int points,
+                                int64_t queries) {
   const int samples = heads * levels * points;
-  const TensorId value = linear(input, prefix + ".value_proj", d, d);
   const TensorId offsets = linear(query, prefix + ".sampling_offsets", d, 2 * samples);
   const TensorId logits = linear(query, prefix + ".attention_weights", d, samples);
-  const TensorId core = op("msdeform_sample", {value, shapes, offsets, logits, reference},
-                           {{"heads", std::to_string(heads)}, {"points", std::to_string(points)}}, prefix + ".core");
+  const Attrs attrs{{"heads", std::to_string(heads)}, {"points", std::to_string(points)}};
+  const std::string vp = prefix + ".value_proj";
+  TensorId core;
+  // Few queries on a large memory (the hand decoder, the detector decoder):
+  // sample the input and apply value_proj to the samples (kernels/msdeform_attn.h).
+  if (queries <= 0) queries = g.tensor(query).shape[0];
+  if (msdeform_projects_after(queries, heads, g.tensor(input).shape[0], d, int64_t(levels) * points)) {
+    core = op("msdeform_sample_proj",
+              {input, shapes, offsets, logits, reference, w(vp + ".weight", {d, d}), w(vp + ".bias", {d})},
+              attrs, prefix + ".core");
+  } else {
+    const TensorId value = linear(input, vp, d, d);
+    core = op("msdeform_sample", {value, shapes, offsets, logits, reference}, attrs, prefix + ".core");
+  }
   return linear(core, prefix + ".output_proj", d, d);
 }
 

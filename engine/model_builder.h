@@ -46,9 +46,13 @@ class ModelBuilder {
   TensorId mha(TensorId q, TensorId k, TensorId v, const std::string& prefix, int d, int heads,
                TensorId mask = kNoTensor, int batch = 1);
   // MSDeformAttn `prefix`: query [Lq, d], reference [Lq, 1 or L, 2 or 4],
-  // value input [S, d], level shapes [L, 2] int32.
-  TensorId msdeform(TensorId query, TensorId reference, TensorId input, TensorId shapes, const std::string& prefix,
-                    int d, int levels, int heads, int points);
+  // value input [S, d], level shapes [L, 2] int32. `queries`: the rows of one
+  // sequence of the batch that query stacks (0: all Lq), which decides
+  // whether the input is sampled and value_proj applied after
+  // (msdeform_projects_after); per hand, so that hand decoders built for
+  // different hand counts decide alike and share value_proj's device copy.
+  TensorId msdeform(TensorId query, TensorId reference, TensorId input, TensorId shapes,
+                    const std::string& prefix, int d, int levels, int heads, int points, int64_t queries = 0);
   // Post-norm FFN: norm(x + linear2(relu(linear1(x)))).
   TensorId ffn(TensorId x, const std::string& linear1, const std::string& linear2, const std::string& norm, int d,
                int hidden, const std::string& name = "");

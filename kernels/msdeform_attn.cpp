@@ -1,6 +1,7 @@
 // msdeform_attn: Eigen reference (core and module) and Vulkan dispatch.
 #include "msdeform_attn.h"
 
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <string>
@@ -16,17 +17,20 @@
 
 namespace scalehp {
 
-MsDeformShape msdeform_shape(const RowMatrix& value, const std::vector<LevelShape>& levels, int heads,
-                             int points, const RowMatrix& loc, const RowMatrix& weights) {
+namespace {
+
+// msdeform_shape for S value tokens of `channels` = M·D columns.
+MsDeformShape checked_shape(Eigen::Index S, Eigen::Index channels, const std::vector<LevelShape>& levels,
+                            int heads, int points, const RowMatrix& loc, const RowMatrix& weights) {
   MsDeformShape s;
   if (heads <= 0 || points <= 0) throw InputError("msdeform_attn: heads and points must be positive");
   if (levels.empty()) throw InputError("msdeform_attn: shapes must list at least one level");
-  if (value.cols() % heads != 0)
-    throw InputError("msdeform_attn: value has " + std::to_string(value.cols()) +
+  if (channels % heads != 0)
+    throw InputError("msdeform_attn: value has " + std::to_string(channels) +
                      " columns, not a multiple of heads=" + std::to_string(heads));
-  s.S = int(value.rows());
+  s.S = int(S);
   s.M = heads;
-  s.D = int(value.cols() / heads);
+  s.D = int(channels / heads);
   s.L = int(levels.size());
   s.P = points;
   s.Lq = int(loc.rows());
@@ -49,37 +53,100 @@ MsDeformShape msdeform_shape(const RowMatrix& value, const std::vector<LevelShap
   return s;
 }
 
+// Calls fn(token, weight) for every corner of query q's samples of head m
+// that lies inside its map: weight = attention weight × bilinear weight.
+template <class Fn>
+void for_each_corner(const MsDeformShape& s, const RowMatrix& loc, const RowMatrix& weights, Eigen::Index q,
+                     int m, Fn&& fn) {
+  for (int l = 0; l < s.L; ++l) {
+    const int H = s.levels[l].H, W = s.levels[l].W;
+    for (int p = 0; p < s.P; ++p) {
+      const int sample = (m * s.L + l) * s.P + p;
+      const float x = loc(q, 2 * sample), y = loc(q, 2 * sample + 1);
+      const float a = weights(q, sample);
+      const float h = y * H - 0.5f, w = x * W - 0.5f;
+      if (!(h > -1.f && w > -1.f && h < H && w < W)) continue;
+      const int h0 = int(std::floor(h)), w0 = int(std::floor(w));
+      const float lh = h - h0, lw = w - w0;
+      const int ys[2] = {h0, h0 + 1}, xs[2] = {w0, w0 + 1};
+      const float wy[2] = {1.f - lh, lh}, wx[2] = {1.f - lw, lw};
+      for (int i = 0; i < 2; ++i)
+        for (int j = 0; j < 2; ++j) {
+          if (ys[i] < 0 || ys[i] >= H || xs[j] < 0 || xs[j] >= W) continue;
+          fn(Eigen::Index(s.level_start[l]) + Eigen::Index(ys[i]) * W + xs[j], a * wy[i] * wx[j]);
+        }
+    }
+  }
+}
+
+}  // namespace
+
+MsDeformShape msdeform_shape(const RowMatrix& value, const std::vector<LevelShape>& levels, int heads,
+                             int points, const RowMatrix& loc, const RowMatrix& weights) {
+  return checked_shape(value.rows(), value.cols(), levels, heads, points, loc, weights);
+}
+
 RowMatrix msdeform_attn_reference(const RowMatrix& value, const std::vector<LevelShape>& levels, int heads,
                                   int points, const RowMatrix& loc, const RowMatrix& weights) {
   const MsDeformShape s = msdeform_shape(value, levels, heads, points, loc, weights);
   RowMatrix out = RowMatrix::Zero(s.Lq, Eigen::Index(s.M) * s.D);
   // Queries on every core: each writes only its own row.
   parallel_for(s.Lq, 8.0 * s.Lq * s.M * s.L * s.P * s.D, [&](int64_t q0, int64_t q1) {
-  for (int64_t q = q0; q < q1; ++q)
-    for (int m = 0; m < s.M; ++m)
-      for (int l = 0; l < s.L; ++l) {
-        const int H = s.levels[l].H, W = s.levels[l].W;
-        for (int p = 0; p < s.P; ++p) {
-          const int sample = (m * s.L + l) * s.P + p;
-          const float x = loc(q, 2 * sample), y = loc(q, 2 * sample + 1);
-          const float a = weights(q, sample);
-          const float h = y * H - 0.5f, w = x * W - 0.5f;
-          if (!(h > -1.f && w > -1.f && h < H && w < W)) continue;
-          const int h0 = int(std::floor(h)), w0 = int(std::floor(w));
-          const float lh = h - h0, lw = w - w0;
-          const int ys[2] = {h0, h0 + 1}, xs[2] = {w0, w0 + 1};
-          const float wy[2] = {1.f - lh, lh}, wx[2] = {1.f - lw, lw};
-          for (int i = 0; i < 2; ++i)
-            for (int j = 0; j < 2; ++j) {
-              if (ys[i] < 0 || ys[i] >= H || xs[j] < 0 || xs[j] >= W) continue;
-              const Eigen::Index token = s.level_start[l] + Eigen::Index(ys[i]) * W + xs[j];
-              out.block(q, Eigen::Index(m) * s.D, 1, s.D) +=
-                  (a * wy[i] * wx[j]) * value.block(token, Eigen::Index(m) * s.D, 1, s.D);
-            }
-        }
+    for (int64_t q = q0; q < q1; ++q)
+      for (int m = 0; m < s.M; ++m)
+        for_each_corner(s, loc, weights, q, m, [&](Eigen::Index token, float weight) {
+          out.block(q, Eigen::Index(m) * s.D, 1, s.D) +=
+              weight * value.block(token, Eigen::Index(m) * s.D, 1, s.D);
+        });
+  });
+  return out;
+}
+
+RowMatrix msdeform_sample_proj_reference(const RowMatrix& input, const std::vector<LevelShape>& levels,
+                                         int heads, int points, const RowMatrix& loc,
+                                         const RowMatrix& weights, const RowMatrix& proj_w,
+                                         const Vector& proj_b) {
+  const MsDeformShape s = checked_shape(input.rows(), proj_w.rows(), levels, heads, points, loc, weights);
+  if (proj_w.cols() != input.cols() || proj_b.size() != proj_w.rows())
+    throw InputError("msdeform_sample_proj: value_proj is [" + std::to_string(proj_w.rows()) + ", " +
+                     std::to_string(proj_w.cols()) + "] with a bias of " + std::to_string(proj_b.size()) +
+                     " for an input of " + std::to_string(input.cols()) + " columns");
+  const Eigen::Index C = input.cols();
+  RowMatrix out(s.Lq, Eigen::Index(s.M) * s.D);
+  parallel_for(s.Lq, 8.0 * s.Lq * s.M * (s.L * s.P + s.D) * C, [&](int64_t q0, int64_t q1) {
+    Eigen::RowVectorXf sampled(C);
+    for (int64_t q = q0; q < q1; ++q)
+      for (int m = 0; m < s.M; ++m) {
+        sampled.setZero();
+        float inside = 0.f;  // the corner weights that fell inside a map: they carry the bias
+        for_each_corner(s, loc, weights, q, m, [&](Eigen::Index token, float weight) {
+          sampled += weight * input.row(token);
+          inside += weight;
+        });
+        const Eigen::Index c0 = Eigen::Index(m) * s.D;
+        out.block(q, c0, 1, s.D) =
+            sampled * proj_w.middleRows(c0, s.D).transpose() + inside * proj_b.segment(c0, s.D).transpose();
       }
   });
   return out;
+}
+
+bool msdeform_projects_after(int64_t queries, int heads, int64_t tokens, int64_t channels, int64_t samples) {
+  // What the Vulkan kernel can hold: C/4 vec4 texels and 4 corners of every
+  // sample of a head in the 16 KiB of shared memory every device has.
+  if (channels % 4 != 0 || 16 * (channels / 4) + 32 * samples > 16384) return false;
+  // Cost: value_proj's multiply-adds against the input floats the samples
+  // gather (4 corners of C channels per sample and head). Measured on
+  // lavapipe and on the CPU backend at ScaleHP's 1280-px shapes (`scalehp
+  // bench ops`: msdeform_sample_proj against linear + msdeform_sample), a
+  // gathered float costs as much as ~32 multiply-adds of a large GEMM on
+  // both; on an input that stays in cache (the bundled model's 1020 x 64),
+  // sampling first was as fast on lavapipe at a ratio of 8 and faster on the
+  // CPU backend.
+  const double macs = double(tokens) * double(channels) * double(channels);
+  const double gathered = 4.0 * double(queries) * heads * double(samples) * double(channels);
+  const bool cached = tokens * channels * 4 <= (int64_t(1) << 20);
+  return macs >= (cached ? 4.0 : 32.0) * gathered;
 }
 
 RowMatrix msdeform_locations_reference(const RowMatrix& offsets, const RowMatrix& reference, int ref_dim,
@@ -284,6 +351,52 @@ SampleDims sample_dims(const OpDef& def, const std::vector<Shape>& in, const Att
   return d;
 }
 
+// The level shapes, sampling locations and softmaxed weights of inputs 1-4.
+struct Samples {
+  std::vector<LevelShape> levels;
+  RowMatrix loc, weights;
+};
+
+Samples samples_of(const CpuArgs& a, const SampleDims& x) {
+  Samples smp{levels_of(*a.in[1]), {}, {}};
+  // References per level (broadcast when one is given for all levels).
+  RowMatrix ref(x.Lq, x.L * x.ref_dim);
+  const auto given = as_matrix(*a.in[4], x.Lq, x.R * x.ref_dim);
+  for (int64_t l = 0; l < x.L; ++l)
+    ref.middleCols(l * x.ref_dim, x.ref_dim) = given.middleCols((x.R == 1 ? 0 : l) * x.ref_dim, x.ref_dim);
+  smp.loc = msdeform_locations_reference(as_matrix(*a.in[2], x.Lq, x.M * x.L * x.P * 2), ref, int(x.ref_dim),
+                                         smp.levels, int(x.M), int(x.P));
+  smp.weights = msdeform_softmax_reference(as_matrix(*a.in[3], x.Lq, x.M * x.L * x.P), int(x.L * x.P));
+  return smp;
+}
+
+// Valid levels; offsets of a few pixels / box fractions; random references
+// inside the image, except for encoder self-attention (2-d references, one
+// query per value token), where query q's reference is its own pixel centre
+// on every level as in the encoder, so that timings see its memory locality.
+void randomize_samples(std::vector<HostTensor>& in, const Attrs&, std::mt19937& rng) {
+  random_levels(in[1], in[0].dim(0), rng);
+  std::uniform_real_distribution<float> off(-3.f, 3.f), logit(-3.f, 3.f), pos(0.05f, 0.95f);
+  for (int64_t i = 0; i < in[2].numel(); ++i) in[2].f32()[i] = off(rng);
+  for (int64_t i = 0; i < in[3].numel(); ++i) in[3].f32()[i] = logit(rng);
+  HostTensor& ref = in[4];
+  const int64_t Lq = ref.dim(0), R = ref.dim(1), r = ref.dim(2);
+  if (r == 2 && Lq == in[0].dim(0)) {
+    int64_t q = 0;
+    for (int64_t l = 0; l < in[1].dim(0); ++l) {
+      const int32_t H = in[1].i32()[2 * l], W = in[1].i32()[2 * l + 1];
+      for (int32_t y = 0; y < H; ++y)
+        for (int32_t x = 0; x < W; ++x, ++q)
+          for (int64_t k = 0; k < R; ++k) {
+            ref.f32()[(q * R + k) * 2] = (x + 0.5f) / W;
+            ref.f32()[(q * R + k) * 2 + 1] = (y + 0.5f) / H;
+          }
+    }
+    return;
+  }
+  for (int64_t i = 0; i < ref.numel(); ++i) ref.f32()[i] = pos(rng) * (i % r >= 2 ? 0.5f : 1.f);
+}
+
 OpDef make_msdeform_sample() {
   OpDef d;
   d.name = "msdeform_sample";
@@ -304,18 +417,9 @@ OpDef make_msdeform_sample() {
     std::vector<Shape> shapes;
     for (const HostTensor* t : a.in) shapes.push_back(t->shape);
     const SampleDims x = sample_dims(get_op("msdeform_sample"), shapes, a.attrs);
-    const std::vector<LevelShape> levels = levels_of(*a.in[1]);
-    // References per level (broadcast when one is given for all levels).
-    RowMatrix ref(x.Lq, x.L * x.ref_dim);
-    const auto given = as_matrix(*a.in[4], x.Lq, x.R * x.ref_dim);
-    for (int64_t l = 0; l < x.L; ++l)
-      ref.middleCols(l * x.ref_dim, x.ref_dim) = given.middleCols((x.R == 1 ? 0 : l) * x.ref_dim, x.ref_dim);
-    const RowMatrix loc = msdeform_locations_reference(as_matrix(*a.in[2], x.Lq, x.M * x.L * x.P * 2), ref,
-                                                       int(x.ref_dim), levels, int(x.M), int(x.P));
-    const RowMatrix w =
-        msdeform_softmax_reference(as_matrix(*a.in[3], x.Lq, x.M * x.L * x.P), int(x.L * x.P));
-    store(*a.out[0],
-          msdeform_attn_reference(as_matrix(*a.in[0], x.S, x.M * x.D), levels, int(x.M), int(x.P), loc, w));
+    const Samples smp = samples_of(a, x);
+    store(*a.out[0], msdeform_attn_reference(as_matrix(*a.in[0], x.S, x.M * x.D), smp.levels, int(x.M),
+                                             int(x.P), smp.loc, smp.weights));
   };
   d.vulkan = [](VulkanArgs& a) {
     std::vector<Shape> shapes;
@@ -332,32 +436,7 @@ OpDef make_msdeform_sample() {
     const SampleDims x = sample_dims(get_op("msdeform_sample"), in, attrs);
     return 8.0 * double(x.Lq * x.M * x.L * x.P * x.D);
   };
-  // Valid levels; offsets of a few pixels / box fractions; random references
-  // inside the image, except for encoder self-attention (2-d references, one
-  // query per value token), where query q's reference is its own pixel centre
-  // on every level as in the encoder, so that timings see its memory locality.
-  d.randomize = [](std::vector<HostTensor>& in, const Attrs&, std::mt19937& rng) {
-    random_levels(in[1], in[0].dim(0), rng);
-    std::uniform_real_distribution<float> off(-3.f, 3.f), logit(-3.f, 3.f), pos(0.05f, 0.95f);
-    for (int64_t i = 0; i < in[2].numel(); ++i) in[2].f32()[i] = off(rng);
-    for (int64_t i = 0; i < in[3].numel(); ++i) in[3].f32()[i] = logit(rng);
-    HostTensor& ref = in[4];
-    const int64_t Lq = ref.dim(0), R = ref.dim(1), r = ref.dim(2);
-    if (r == 2 && Lq == in[0].dim(0)) {
-      int64_t q = 0;
-      for (int64_t l = 0; l < in[1].dim(0); ++l) {
-        const int32_t H = in[1].i32()[2 * l], W = in[1].i32()[2 * l + 1];
-        for (int32_t y = 0; y < H; ++y)
-          for (int32_t x = 0; x < W; ++x, ++q)
-            for (int64_t k = 0; k < R; ++k) {
-              ref.f32()[(q * R + k) * 2] = (x + 0.5f) / W;
-              ref.f32()[(q * R + k) * 2 + 1] = (y + 0.5f) / H;
-            }
-      }
-      return;
-    }
-    for (int64_t i = 0; i < ref.numel(); ++i) ref.f32()[i] = pos(rng) * (i % r >= 2 ? 0.5f : 1.f);
-  };
+  d.randomize = randomize_samples;
   // ScaleHP's shapes: d=256, 8 heads, 4 levels, 4 points. 1280×960 image: levels 120×160, 60×80, 30×40,
   // 15×20.
   const Shape s1280 = {19200 + 4800 + 1200 + 300, 256};
@@ -369,23 +448,128 @@ OpDef make_msdeform_sample() {
   return d;
 }
 
+// ---- op msdeform_sample_proj: msdeform_sample on the module's input, value_proj after ----
+// input [S, C], shapes, offsets, logits, reference as for msdeform_sample;
+// weight [M·D, C] and bias [M·D] are value_proj's.
+SampleDims proj_dims(const OpDef& def, const std::vector<Shape>& in, const Attrs& attrs) {
+  const int64_t M = attrs.i("heads");
+  if (in[0].size() != 2 || in[0][0] == 0 || in[0][1] == 0) shape_error(def, 0, in[0], "[S, C]");
+  if (M <= 0) throw InputError("msdeform_sample_proj: heads must be positive");
+  if (in[5].size() != 2 || in[5][1] != in[0][1] || in[5][0] == 0 || in[5][0] % M != 0)
+    shape_error(def, 5, in[5], "[M*D, C] with M=" + std::to_string(M) + ", C=" + std::to_string(in[0][1]));
+  if (in[6] != Shape{in[5][0]}) shape_error(def, 6, in[6], "[M*D] like weight's rows");
+  std::vector<Shape> sample = in;
+  sample[0] = {in[0][0], in[5][0]};  // the projected value msdeform_sample would read
+  sample.resize(5);
+  return sample_dims(def, sample, attrs);
+}
+
+struct ProjPush {
+  int32_t Lq, M, L, P, S, ref_levels, D;
+};
+
+OpDef make_msdeform_sample_proj() {
+  OpDef d;
+  d.name = "msdeform_sample_proj";
+  d.summary =
+      "msdeform_sample on the module's input, each head's rows of value_proj applied after (few queries on a "
+      "large memory)";
+  d.inputs = {{"input", "S,C"},       {"shapes", "L,2 (H,W)", DType::I32}, {"offsets", "Lq,M*L*P*2"},
+              {"logits", "Lq,M*L*P"}, {"reference", "Lq,L|1,2|4"},         {"weight", "M*D,C"},
+              {"bias", "M*D"}};
+  d.attrs = {{"heads", "8", "M"}, {"points", "4", "P"}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
+    const SampleDims x = proj_dims(get_op("msdeform_sample_proj"), in, attrs);
+    return {{x.Lq, x.M * x.D}};
+  };
+  d.cpu = [](CpuArgs& a) {
+    std::vector<Shape> shapes;
+    for (const HostTensor* t : a.in) shapes.push_back(t->shape);
+    const SampleDims x = proj_dims(get_op("msdeform_sample_proj"), shapes, a.attrs);
+    const Samples smp = samples_of(a, x);
+    const int64_t C = a.in[0]->dim(1), N = x.M * x.D;
+    store(*a.out[0],
+          msdeform_sample_proj_reference(as_matrix(*a.in[0], x.S, C), smp.levels, int(x.M), int(x.P), smp.loc,
+                                         smp.weights, as_matrix(*a.in[5], N, C), as_matrix(*a.in[6], N, 1)));
+  };
+  d.vulkan = [](VulkanArgs& a) {
+    std::vector<Shape> shapes;
+    for (const DeviceTensor& t : a.in) shapes.push_back(t.shape);
+    const SampleDims x = proj_dims(get_op("msdeform_sample_proj"), shapes, a.attrs);
+    const int64_t C = a.in[0].dim(1), LP = x.L * x.P;
+    if (!msdeform_projects_after(0, 1, 1, C, LP))
+      throw InputError(
+          "msdeform_sample_proj: the Vulkan kernel needs C a multiple of 4 and C/4 texels plus "
+          "4 corners of L*P samples within 16 KiB of shared memory, got C=" +
+          std::to_string(C) + ", L*P=" + std::to_string(LP));
+    // One workgroup per (query, head): lanes over the C/4 texel columns and
+    // the D outputs. One subgroup (8 lanes on lavapipe, where 8 took 10-20%
+    // less time than 64 at C = 256), at most what the work spans.
+    const int64_t span = std::max(C / 4, x.D);
+    const int64_t sub = std::clamp<int64_t>(a.ctx.info().subgroup_size, 8, 64);
+    const uint32_t wg = uint32_t(std::min<int64_t>(sub, (span + 7) / 8 * 8));
+    Kernel& k = a.ctx.kernel(
+        {"msdeform_sample_proj",
+         {Binding::texel_vec4(), Binding::storage_in(), Binding::storage_in(), Binding::storage_in(),
+          Binding::storage_in(), Binding::texel_vec4(), Binding::storage_in(), Binding::storage_out()},
+         sizeof(ProjPush),
+         {wg, uint32_t(x.ref_dim == 2 ? 1 : 2), uint32_t(LP), uint32_t(C / 4)}});
+    ProjPush p{int32_t(x.Lq), int32_t(x.M), int32_t(x.L), int32_t(x.P),
+               int32_t(x.S),  int32_t(x.R), int32_t(x.D)};
+    const Grid g = flat_grid(x.Lq * x.M, 1);
+    a.seq.dispatch(k,
+                   {a.in[0].range, a.in[1].range, a.in[2].range, a.in[3].range, a.in[4].range, a.in[5].range,
+                    a.in[6].range, a.out[0].range},
+                   p, g.x, g.y, 1, a.label);
+  };
+  d.flops = [](const std::vector<Shape>& in, const Attrs& attrs) {
+    const SampleDims x = proj_dims(get_op("msdeform_sample_proj"), in, attrs);
+    const double C = double(in[0][1]);
+    return 2.0 * double(x.Lq * x.M) * (4.0 * double(x.L * x.P) + double(x.D)) * C;
+  };
+  d.randomize = randomize_samples;
+  // The hand decoder and the detector decoder of a 1280×960 image (ScaleHP's
+  // d=256, 8 heads, 4 levels, 4 points), where the module samples its input.
+  const Shape s1280 = {19200 + 4800 + 1200 + 300, 256};
+  d.bench = {
+      {"hand decoder, 43 tokens x K=4",
+       {s1280, {4, 2}, {172, 256}, {172, 128}, {172, 1, 4}, {256, 256}, {256}},
+       {},
+       {"weight", "bias"}},
+      {"detector decoder, 900 queries",
+       {s1280, {4, 2}, {900, 256}, {900, 128}, {900, 1, 4}, {256, 256}, {256}},
+       {},
+       {"weight", "bias"}},
+  };
+  return d;
+}
+
 }  // namespace
 
 SCALEHP_REGISTER_OP(msdeform_attn, make_msdeform_attn());
 SCALEHP_REGISTER_OP(msdeform_sample, make_msdeform_sample());
+SCALEHP_REGISTER_OP(msdeform_sample_proj, make_msdeform_sample_proj());
 
 TensorId add_msdeform_module(Graph& g, TensorId query, TensorId reference, TensorId input, TensorId shapes,
                              const std::string& prefix, int heads, int points) {
   auto w = [&](const char* name) { return g.find(prefix + "." + name); };
-  const TensorId value =
-      g.add1("linear", {input, w("value_proj.weight"), w("value_proj.bias")}, {}, prefix + ".value");
   const TensorId offsets = g.add1("linear", {query, w("sampling_offsets.weight"), w("sampling_offsets.bias")},
                                   {}, prefix + ".offsets");
   const TensorId logits = g.add1(
       "linear", {query, w("attention_weights.weight"), w("attention_weights.bias")}, {}, prefix + ".logits");
-  const TensorId core =
-      g.add1("msdeform_sample", {value, shapes, offsets, logits, reference},
-             {{"heads", std::to_string(heads)}, {"points", std::to_string(points)}}, prefix + ".core");
+  const Attrs attrs{{"heads", std::to_string(heads)}, {"points", std::to_string(points)}};
+  const Shape& x = g.tensor(input).shape;
+  const int64_t levels = g.tensor(shapes).shape[0];
+  TensorId core;
+  if (msdeform_projects_after(g.tensor(query).shape[0], heads, x[0], x[1], levels * points)) {
+    core = g.add1("msdeform_sample_proj",
+                  {input, shapes, offsets, logits, reference, w("value_proj.weight"), w("value_proj.bias")},
+                  attrs, prefix + ".core");
+  } else {
+    const TensorId value =
+        g.add1("linear", {input, w("value_proj.weight"), w("value_proj.bias")}, {}, prefix + ".value");
+    core = g.add1("msdeform_sample", {value, shapes, offsets, logits, reference}, attrs, prefix + ".core");
+  }
   return g.add1("linear", {core, w("output_proj.weight"), w("output_proj.bias")}, {}, prefix + ".out");
 }
 

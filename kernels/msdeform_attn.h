@@ -12,6 +12,7 @@
 // L·P samples of each head) and output_proj around the core, with 2-d
 // reference points (ref + offset / (W_l, H_l)) or 4-d reference boxes
 // (ref_xy + offset / P · ref_wh · 0.5).
+#include <cstdint>
 #include <string>
 #include <vector>
 
@@ -39,6 +40,24 @@ MsDeformShape msdeform_shape(const RowMatrix& value, const std::vector<LevelShap
 RowMatrix msdeform_attn_reference(const RowMatrix& value, const std::vector<LevelShape>& levels, int heads,
                                   int points, const RowMatrix& loc, const RowMatrix& weights);
 
+// The same sum taken on the module's input [S, C] before value_proj
+// (proj_w [M·D, C], proj_b [M·D]): each head's sampled C channels times its
+// rows of proj_w, plus proj_b times the corner weights that fell inside a map
+// (zero padding pads the projected value, bias included). Equals
+// msdeform_attn_reference(input·proj_wᵀ + proj_b, ...) up to rounding.
+RowMatrix msdeform_sample_proj_reference(const RowMatrix& input, const std::vector<LevelShape>& levels,
+                                         int heads, int points, const RowMatrix& loc,
+                                         const RowMatrix& weights, const RowMatrix& proj_w,
+                                         const Vector& proj_b);
+
+// Whether the module samples its input and projects after
+// (msdeform_sample_proj) instead of projecting all `tokens` first: with
+// `queries` rows, `heads` heads, `channels` input columns and L·P `samples`
+// per head. Few queries on a large memory (the hand decoder; the detector
+// decoder of a small model), by a measured cost rule, within what the
+// Vulkan kernel supports.
+bool msdeform_projects_after(int64_t queries, int heads, int64_t tokens, int64_t channels, int64_t samples);
+
 struct MsDeformWeights {
   RowMatrix value_proj_w, sampling_offsets_w, attention_weights_w, output_proj_w;  // PyTorch [out, in]
   Vector value_proj_b, sampling_offsets_b, attention_weights_b, output_proj_b;
@@ -59,10 +78,11 @@ RowMatrix msdeform_module_reference(const RowMatrix& query, const RowMatrix& ref
                                     int points, const MsDeformWeights& w);
 
 // The module as graph nodes: three linears, the fused msdeform_sample op and
-// output_proj. Weights are found by their checkpoint names under `prefix`
-// (e.g. "transformer.encoder.layers.0.self_attn"): value_proj, sampling_offsets,
-// attention_weights, output_proj (.weight [out, in], .bias). query [Lq, d],
-// reference [Lq, L|1, 2|4], input [S, d], shapes [L, 2] int32. Returns [Lq, d].
+// output_proj (or, where msdeform_projects_after says so, two linears,
+// msdeform_sample_proj on the input and output_proj). Weights are found by their checkpoint names under
+// `prefix` (e.g. "transformer.encoder.layers.0.self_attn"): value_proj, sampling_offsets, attention_weights,
+// output_proj (.weight [out, in], .bias). query [Lq, d], reference [Lq, L|1, 2|4], input [S, d], shapes [L,
+// 2] int32. Returns [Lq, d].
 TensorId add_msdeform_module(Graph& g, TensorId query, TensorId reference, TensorId input, TensorId shapes,
                              const std::string& prefix, int heads = 8, int points = 4);
 

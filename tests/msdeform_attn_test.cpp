@@ -166,6 +166,95 @@ TEST(MsDeformSample, MatchesReference) {
   }
 }
 
+// msdeform_sample_proj shapes: (Lq, M, D, L, P, S, R, ref_dim, C).
+struct ProjDims {
+  int64_t Lq, M, D, L, P, S, R, r, C;
+};
+
+Case proj_case(const ProjDims& d) {
+  return {{{d.S, d.C},
+           {d.L, 2},
+           {d.Lq, d.M * d.L * d.P * 2},
+           {d.Lq, d.M * d.L * d.P},
+           {d.Lq, d.R, d.r},
+           {d.M * d.D, d.C},
+           {d.M * d.D}},
+          {{"heads", std::to_string(d.M)}, {"points", std::to_string(d.P)}},
+          {"weight", "bias"}};
+}
+
+// Single pixel levels; C/4 texels below, at and above the 64 lanes of a
+// workgroup; D not a multiple of 4 and C != M·D; L·P = 64; the bundled
+// model's hand decoder (C = 64, 4 heads) and ScaleHP's (C = 256, 8 heads).
+const ProjDims kProjShapes[] = {
+    {1, 1, 4, 1, 1, 1, 1, 2, 4},       {7, 2, 8, 3, 3, 43, 3, 4, 16},     {3, 3, 5, 2, 5, 77, 2, 2, 12},
+    {2, 2, 8, 4, 16, 300, 1, 4, 16},   {42, 4, 16, 4, 4, 1020, 1, 4, 64}, {172, 8, 32, 4, 4, 500, 1, 4, 256},
+    {9, 8, 64, 4, 4, 2000, 1, 4, 512}, {30, 4, 16, 4, 4, 1020, 4, 2, 64},
+};
+
+TEST(MsDeformSampleProj, MatchesReference) {
+  for (const ProjDims& d : kProjShapes)
+    EXPECT_TRUE(test::parity("msdeform_sample_proj", proj_case(d), kBound, testing::test_seed()));
+}
+
+// The op's premise: sampling the input and projecting after equals projecting
+// first (linear, then msdeform_sample), bias included, on both backends.
+// Level shapes as small as 1×2 and offsets of ±3 px put many samples and
+// corners outside their maps, where the bias must not be added.
+TEST(MsDeformSampleProj, EqualsProjectingTheValueFirst) {
+  std::mt19937 rng(testing::test_seed());
+  for (const ProjDims& d : kProjShapes) {
+    const Case c = proj_case(d);
+    SCOPED_TRACE(test::describe("msdeform_sample_proj", c));
+    const std::vector<HostTensor> in = test::random_inputs(get_op("msdeform_sample_proj"), c, rng);
+    const auto x = Eigen::Map<const RowMatrix>(in[0].f32(), d.S, d.C);
+    const auto w = Eigen::Map<const RowMatrix>(in[5].f32(), d.M * d.D, d.C);
+    const auto b = Eigen::Map<const Eigen::RowVectorXf>(in[6].f32(), d.M * d.D);
+    RowMatrix value = x * w.transpose();
+    value.rowwise() += b;
+    const HostTensor want = test::reference(
+        "msdeform_sample", {tensor({d.S, d.M * d.D}, value), in[1], in[2], in[3], in[4]}, c.attrs)[0];
+    // CPU: the same sums in another order, 1e-5; Vulkan: the op's bound.
+    EXPECT_LT(test::max_rel_error(test::reference("msdeform_sample_proj", in, c.attrs)[0], want), 1e-5);
+    EXPECT_LT(test::max_rel_error(test::on_vulkan("msdeform_sample_proj", in, c.attrs)[0], want), kBound);
+  }
+}
+
+TEST(MsDeformSampleProj, ChosenForFewQueriesOnALargeMemory) {
+  // The bundled model (d = 64, 4 heads, 16 samples, 1020 tokens at 256 px):
+  // the hand decoder's 21 joints of a hand and the detector's 30 queries
+  // sample first, the encoder (a query per token) projects first.
+  EXPECT_TRUE(msdeform_projects_after(21, 4, 1020, 64, 16));
+  EXPECT_TRUE(msdeform_projects_after(30, 4, 1020, 64, 16));
+  EXPECT_FALSE(msdeform_projects_after(1020, 4, 1020, 64, 16));
+  // ScaleHP at 1280 px (d = 256, 8 heads, 25500 tokens): the hand decoder's 43
+  // tokens of a hand sample first; the detector's 900 queries project first.
+  EXPECT_TRUE(msdeform_projects_after(43, 8, 25500, 256, 16));
+  EXPECT_FALSE(msdeform_projects_after(900, 8, 25500, 256, 16));
+  // What the Vulkan kernel cannot hold.
+  EXPECT_FALSE(msdeform_projects_after(1, 4, 100000, 66, 16));   // C not a multiple of 4
+  EXPECT_FALSE(msdeform_projects_after(1, 4, 100000, 64, 600));  // corners past 16 KiB
+}
+
+TEST(MsDeformSampleProj, BadShapesAreInputErrors) {
+  ProjDims d{7, 2, 8, 3, 3, 43, 3, 4, 16};
+  Case c = proj_case(d);
+  c.inputs[5] = {16, 12};  // weight columns are not C
+  EXPECT_THROW(test::parity("msdeform_sample_proj", c, kBound), InputError);
+  c = proj_case(d);
+  c.inputs[6] = {15};  // bias is not [M*D]
+  EXPECT_THROW(test::parity("msdeform_sample_proj", c, kBound), InputError);
+  c = proj_case(d);
+  c.inputs[5] = {15, 16}, c.inputs[6] = {15};  // M*D not a multiple of heads=2
+  EXPECT_THROW(test::parity("msdeform_sample_proj", c, kBound), InputError);
+  // C = 6 is fine for the CPU reference, not for the Vulkan kernel's vec4 texels.
+  d.C = 6;
+  std::mt19937 rng(1);
+  const std::vector<HostTensor> in = test::random_inputs(get_op("msdeform_sample_proj"), proj_case(d), rng);
+  EXPECT_NO_THROW(test::reference("msdeform_sample_proj", in, proj_case(d).attrs));
+  EXPECT_THROW(test::on_vulkan("msdeform_sample_proj", in, proj_case(d).attrs), InputError);
+}
+
 TEST(MsDeformAttn, BadShapesAreInputErrors) {
   EXPECT_THROW(
       test::parity("msdeform_attn", Case{{{10, 2, 4}, {2, 2}, {3, 2, 3, 4, 2}, {3, 2, 3, 4}}}, kBound),
@@ -190,9 +279,10 @@ TEST(MsDeformAttn, BadShapesAreInputErrors) {
 TEST(MsDeformModule, GraphMatchesReference) {
   const int d = 64, M = 4, P = 3;
   const std::vector<LevelShape> levels{{5, 7}, {3, 4}, {1, 2}};
-  const int L = int(levels.size()), S = 35 + 12 + 2, Lq = 19;
-  for (int ref_dim : {2, 4}) {
-    SCOPED_TRACE("ref_dim " + std::to_string(ref_dim));
+  const int L = int(levels.size()), S = 35 + 12 + 2;
+  // 19 queries project the value first; 3 (3·4·2 < 49 tokens) sample the input.
+  for (const auto& [Lq, ref_dim] : {std::pair{19, 2}, std::pair{19, 4}, std::pair{3, 2}, std::pair{3, 4}}) {
+    SCOPED_TRACE("Lq " + std::to_string(Lq) + ", ref_dim " + std::to_string(ref_dim));
     MsDeformWeights w;
     w.value_proj_w = testing::random_matrix(d, d, -0.2f, 0.2f);
     w.sampling_offsets_w = testing::random_matrix(M * L * P * 2, d, -0.2f, 0.2f);
@@ -227,6 +317,7 @@ TEST(MsDeformModule, GraphMatchesReference) {
     const TensorId q = g.input("query", {Lq, d}), r = g.input("reference", {Lq, 1, ref_dim});
     const TensorId x = g.input("input", {S, d}), s = g.input("shapes", {L, 2}, DType::I32);
     g.keep(add_msdeform_module(g, q, r, x, s, pre, M, P));
+    EXPECT_EQ(g.has(pre + ".value"), Lq == 19);  // value_proj's node, where the value is projected first
     HostTensor shapes({L, 2}, DType::I32);
     for (int l = 0; l < L; ++l) shapes.i32()[2 * l] = levels[l].H, shapes.i32()[2 * l + 1] = levels[l].W;
     CpuBackend cpu(g);
