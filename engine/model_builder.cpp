@@ -121,8 +121,24 @@ TensorId ModelBuilder::msdeform(TensorId query, TensorId reference, TensorId inp
                                 const std::string& prefix, int d, int levels, int heads, int points,
                                 int64_t queries) {
   const int samples = heads * levels * points;
-  const TensorId offsets = linear(query, prefix + ".sampling_offsets", d, 2 * samples);
-  const TensorId logits = linear(query, prefix + ".attention_weights", d, samples);
+  // sampling_offsets and attention_weights read the same query: one linear
+  // with their rows stacked gives each row's offsets, then its logits, which
+  // the sampling ops read in place (logits absent).
+  auto stacked = [&](const char* part, const Shape& a, const Shape& b) {
+    const HostTensor x = m.weight(prefix + ".sampling_offsets." + part, a);
+    const HostTensor y = m.weight(prefix + ".attention_weights." + part, b);
+    Shape shape = a;
+    shape[0] += b[0];
+    HostTensor t(shape);
+    std::memcpy(t.f32(), x.f32(), size_t(x.numel()) * sizeof(float));
+    std::memcpy(t.f32() + x.numel(), y.f32(), size_t(y.numel()) * sizeof(float));
+    return constant(prefix + ".sampling_offsets_and_attention_weights." + part, std::move(t));
+  };
+  const TensorId wt = stacked("weight", {2 * samples, d}, {samples, d});
+  const TensorId bias = stacked("bias", {2 * samples}, {samples});
+  const TensorId offsets = op("linear", {query, wt, bias, kNoTensor}, {{"act", "none"}},
+                              prefix + ".sampling_offsets_and_attention_weights.out");
+  const TensorId logits = kNoTensor;
   const Attrs attrs{{"heads", std::to_string(heads)}, {"points", std::to_string(points)}};
   const std::string vp = prefix + ".value_proj";
   TensorId core;

@@ -259,6 +259,7 @@ void random_levels(HostTensor& shapes, int64_t S, std::mt19937& rng) {
 
 struct MsDeformPush {
   int32_t Lq, M, L, P, S, ref_levels;
+  int32_t loc_stride, weight_stride, weight_col;  // row strides; weight's first column
 };
 
 // One invocation per (query, head) covering all D channels. Measured on
@@ -302,7 +303,9 @@ OpDef make_msdeform_attn() {
     const CoreDims x =
         core_dims(get_op("msdeform_attn"), {a.in[0].shape, a.in[1].shape, a.in[2].shape, a.in[3].shape});
     Kernel& k = sampling_kernel(a, x.D, 0);
-    MsDeformPush p{int32_t(x.Lq), int32_t(x.M), int32_t(x.L), int32_t(x.P), int32_t(x.S), 1};
+    const int32_t samples = int32_t(x.M * x.L * x.P);
+    MsDeformPush p{
+        int32_t(x.Lq), int32_t(x.M), int32_t(x.L), int32_t(x.P), int32_t(x.S), 1, 2 * samples, samples, 0};
     const Grid g = flat_grid(x.Lq * x.M, 8);
     a.seq.dispatch(
         k, {a.in[0].range, a.in[1].range, a.in[2].range, a.in[3].range, a.in[2].range, a.out[0].range}, p,
@@ -330,9 +333,16 @@ OpDef make_msdeform_attn() {
 
 // ---- op msdeform_sample: the module's fused softmax + locations + sampling ----
 // value [S, M·D] (value_proj's output), shapes [L, 2], offsets [Lq, M·L·P·2],
-// logits [Lq, M·L·P], reference [Lq, R, 2|4] with R = 1 or L.
+// logits [Lq, M·L·P], reference [Lq, R, 2|4] with R = 1 or L. Without logits,
+// offsets is [Lq, M·L·P·3]: each row's offsets, then its logits (the output
+// of one linear with sampling_offsets' and attention_weights' rows stacked).
 struct SampleDims {
   int64_t S, M, D, L, P, Lq, R, ref_dim;
+  bool packed;  // logits inside offsets
+  // Row strides of offsets and logits, and the column where a logits row starts.
+  int32_t off_stride() const { return int32_t(M * L * P * (packed ? 3 : 2)); }
+  int32_t logit_stride() const { return int32_t(M * L * P * (packed ? 3 : 1)); }
+  int32_t logit_col() const { return int32_t(packed ? M * L * P * 2 : 0); }
 };
 
 SampleDims sample_dims(const OpDef& def, const std::vector<Shape>& in, const Attrs& attrs) {
@@ -345,9 +355,14 @@ SampleDims sample_dims(const OpDef& def, const std::vector<Shape>& in, const Att
   const Shape& ref = in[4];
   if (ref.size() != 3 || (ref[1] != 1 && ref[1] != L) || (ref[2] != 2 && ref[2] != 4) || ref[0] == 0)
     shape_error(def, 4, ref, "[Lq, L or 1, 2 or 4]");
-  SampleDims d{in[0][0], M, in[0][1] / M, L, P, ref[0], ref[1], ref[2]};
-  if (in[2] != Shape{d.Lq, M * L * P * 2}) shape_error(def, 2, in[2], "[Lq, M*L*P*2]");
-  if (in[3] != Shape{d.Lq, M * L * P}) shape_error(def, 3, in[3], "[Lq, M*L*P]");
+  SampleDims d{in[0][0], M, in[0][1] / M, L, P, ref[0], ref[1], ref[2], in[3].empty()};
+  if (d.packed) {
+    if (in[2] != Shape{d.Lq, M * L * P * 3})
+      shape_error(def, 2, in[2], "[Lq, M*L*P*3] (offsets, then logits, where logits is absent)");
+  } else {
+    if (in[2] != Shape{d.Lq, M * L * P * 2}) shape_error(def, 2, in[2], "[Lq, M*L*P*2]");
+    if (in[3] != Shape{d.Lq, M * L * P}) shape_error(def, 3, in[3], "[Lq, M*L*P]");
+  }
   return d;
 }
 
@@ -364,9 +379,12 @@ Samples samples_of(const CpuArgs& a, const SampleDims& x) {
   const auto given = as_matrix(*a.in[4], x.Lq, x.R * x.ref_dim);
   for (int64_t l = 0; l < x.L; ++l)
     ref.middleCols(l * x.ref_dim, x.ref_dim) = given.middleCols((x.R == 1 ? 0 : l) * x.ref_dim, x.ref_dim);
-  smp.loc = msdeform_locations_reference(as_matrix(*a.in[2], x.Lq, x.M * x.L * x.P * 2), ref, int(x.ref_dim),
-                                         smp.levels, int(x.M), int(x.P));
-  smp.weights = msdeform_softmax_reference(as_matrix(*a.in[3], x.Lq, x.M * x.L * x.P), int(x.L * x.P));
+  const int64_t n = x.M * x.L * x.P;
+  const auto offsets = as_matrix(*a.in[2], x.Lq, x.off_stride());
+  const auto logits = x.packed ? offsets : as_matrix(*a.in[3], x.Lq, n);
+  smp.loc = msdeform_locations_reference(offsets.leftCols(2 * n), ref, int(x.ref_dim), smp.levels, int(x.M),
+                                         int(x.P));
+  smp.weights = msdeform_softmax_reference(logits.middleCols(x.logit_col(), n), int(x.L * x.P));
   return smp;
 }
 
@@ -377,8 +395,9 @@ Samples samples_of(const CpuArgs& a, const SampleDims& x) {
 void randomize_samples(std::vector<HostTensor>& in, const Attrs&, std::mt19937& rng) {
   random_levels(in[1], in[0].dim(0), rng);
   std::uniform_real_distribution<float> off(-3.f, 3.f), logit(-3.f, 3.f), pos(0.05f, 0.95f);
-  for (int64_t i = 0; i < in[2].numel(); ++i) in[2].f32()[i] = off(rng);
-  for (int64_t i = 0; i < in[3].numel(); ++i) in[3].f32()[i] = logit(rng);
+  for (int64_t i = 0; i < in[2].numel(); ++i) in[2].f32()[i] = off(rng);  // packed: the logits too
+  if (!in[3].shape.empty())
+    for (int64_t i = 0; i < in[3].numel(); ++i) in[3].f32()[i] = logit(rng);
   HostTensor& ref = in[4];
   const int64_t Lq = ref.dim(0), R = ref.dim(1), r = ref.dim(2);
   if (r == 2 && Lq == in[0].dim(0)) {
@@ -405,8 +424,8 @@ OpDef make_msdeform_sample() {
       "core";
   d.inputs = {{"value", "S,M*D"},
               {"shapes", "L,2 (H,W)", DType::I32},
-              {"offsets", "Lq,M*L*P*2"},
-              {"logits", "Lq,M*L*P"},
+              {"offsets", "Lq,M*L*P*2 (*3 without logits: offsets, then logits)"},
+              {"logits", "Lq,M*L*P", DType::F32, true},
               {"reference", "Lq,L|1,2|4"}};
   d.attrs = {{"heads", "8", "M"}, {"points", "4", "P"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
@@ -415,7 +434,7 @@ OpDef make_msdeform_sample() {
   };
   d.cpu = [](CpuArgs& a) {
     std::vector<Shape> shapes;
-    for (const HostTensor* t : a.in) shapes.push_back(t->shape);
+    for (const HostTensor* t : a.in) shapes.push_back(t ? t->shape : Shape{});  // absent: empty
     const SampleDims x = sample_dims(get_op("msdeform_sample"), shapes, a.attrs);
     const Samples smp = samples_of(a, x);
     store(*a.out[0], msdeform_attn_reference(as_matrix(*a.in[0], x.S, x.M * x.D), smp.levels, int(x.M),
@@ -426,11 +445,12 @@ OpDef make_msdeform_sample() {
     for (const DeviceTensor& t : a.in) shapes.push_back(t.shape);
     const SampleDims x = sample_dims(get_op("msdeform_sample"), shapes, a.attrs);
     Kernel& k = sampling_kernel(a, x.D, x.ref_dim == 2 ? 1 : 2);
-    MsDeformPush p{int32_t(x.Lq), int32_t(x.M), int32_t(x.L), int32_t(x.P), int32_t(x.S), int32_t(x.R)};
+    MsDeformPush p{int32_t(x.Lq), int32_t(x.M),   int32_t(x.L),     int32_t(x.P), int32_t(x.S),
+                   int32_t(x.R),  x.off_stride(), x.logit_stride(), x.logit_col()};
     const Grid g = flat_grid(x.Lq * x.M, 8);
-    a.seq.dispatch(
-        k, {a.in[0].range, a.in[1].range, a.in[2].range, a.in[3].range, a.in[4].range, a.out[0].range}, p,
-        g.x, g.y, 1, a.label);
+    const BufferRange& logits = x.packed ? a.in[2].range : a.in[3].range;
+    a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.in[2].range, logits, a.in[4].range, a.out[0].range}, p,
+                   g.x, g.y, 1, a.label);
   };
   d.flops = [](const std::vector<Shape>& in, const Attrs& attrs) {
     const SampleDims x = sample_dims(get_op("msdeform_sample"), in, attrs);
@@ -466,6 +486,7 @@ SampleDims proj_dims(const OpDef& def, const std::vector<Shape>& in, const Attrs
 
 struct ProjPush {
   int32_t Lq, M, L, P, S, ref_levels, D;
+  int32_t off_stride, logit_stride, logit_col;
 };
 
 OpDef make_msdeform_sample_proj() {
@@ -474,8 +495,12 @@ OpDef make_msdeform_sample_proj() {
   d.summary =
       "msdeform_sample on the module's input, each head's rows of value_proj applied after (few queries on a "
       "large memory)";
-  d.inputs = {{"input", "S,C"},       {"shapes", "L,2 (H,W)", DType::I32}, {"offsets", "Lq,M*L*P*2"},
-              {"logits", "Lq,M*L*P"}, {"reference", "Lq,L|1,2|4"},         {"weight", "M*D,C"},
+  d.inputs = {{"input", "S,C"},
+              {"shapes", "L,2 (H,W)", DType::I32},
+              {"offsets", "Lq,M*L*P*2 (*3 without logits: offsets, then logits)"},
+              {"logits", "Lq,M*L*P", DType::F32, true},
+              {"reference", "Lq,L|1,2|4"},
+              {"weight", "M*D,C"},
               {"bias", "M*D"}};
   d.attrs = {{"heads", "8", "M"}, {"points", "4", "P"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
@@ -484,7 +509,7 @@ OpDef make_msdeform_sample_proj() {
   };
   d.cpu = [](CpuArgs& a) {
     std::vector<Shape> shapes;
-    for (const HostTensor* t : a.in) shapes.push_back(t->shape);
+    for (const HostTensor* t : a.in) shapes.push_back(t ? t->shape : Shape{});  // absent: empty
     const SampleDims x = proj_dims(get_op("msdeform_sample_proj"), shapes, a.attrs);
     const Samples smp = samples_of(a, x);
     const int64_t C = a.in[0]->dim(1), N = x.M * x.D;
@@ -514,11 +539,12 @@ OpDef make_msdeform_sample_proj() {
           Binding::storage_in(), Binding::texel_vec4(), Binding::storage_in(), Binding::storage_out()},
          sizeof(ProjPush),
          {wg, uint32_t(x.ref_dim == 2 ? 1 : 2), uint32_t(LP), uint32_t(C / 4)}});
-    ProjPush p{int32_t(x.Lq), int32_t(x.M), int32_t(x.L), int32_t(x.P),
-               int32_t(x.S),  int32_t(x.R), int32_t(x.D)};
+    ProjPush p{int32_t(x.Lq), int32_t(x.M), int32_t(x.L),   int32_t(x.P),     int32_t(x.S),
+               int32_t(x.R),  int32_t(x.D), x.off_stride(), x.logit_stride(), x.logit_col()};
+    const BufferRange& logits = x.packed ? a.in[2].range : a.in[3].range;
     const Grid g = flat_grid(x.Lq * x.M, 1);
     a.seq.dispatch(k,
-                   {a.in[0].range, a.in[1].range, a.in[2].range, a.in[3].range, a.in[4].range, a.in[5].range,
+                   {a.in[0].range, a.in[1].range, a.in[2].range, logits, a.in[4].range, a.in[5].range,
                     a.in[6].range, a.out[0].range},
                    p, g.x, g.y, 1, a.label);
   };

@@ -32,6 +32,9 @@ layout(set = 0, binding = 5) writeonly buffer Out { vec4 out4[]; };
 layout(push_constant) uniform Params {
   int Lq, M, L, P, S;
   int ref_levels;  // R: 1 or L
+  // Row strides of loc and weight, and the column where weight's row starts:
+  // one [Lq, 3·M·L·P] tensor (offsets, then logits) is bound to both.
+  int loc_stride, weight_stride, weight_col;
 } pc;
 
 void main() {
@@ -39,7 +42,8 @@ void main() {
   if (id >= pc.Lq * pc.M) return;
   const int q = id / pc.M, m = id % pc.M;
   const int LP = pc.L * pc.P;
-  const int base = id * LP;  // first sample of (q, m) in weights; ×2 in loc
+  const int lbase = q * pc.loc_stride + m * LP * 2;              // (x, y) of (q, m)'s first sample
+  const int base = q * pc.weight_stride + pc.weight_col + m * LP;  // its weight
   const int row4 = pc.M * D4;
 
   // Softmax over the head's L·P logits (modes 1, 2).
@@ -74,7 +78,7 @@ void main() {
     }
     for (int p = 0; p < pc.P; ++p) {
       const int k = l * pc.P + p;
-      float x = loc[2 * (base + k)], y = loc[2 * (base + k) + 1];
+      float x = loc[lbase + 2 * k], y = loc[lbase + 2 * k + 1];
       float a = weight[base + k];
       if (MODE == 1) {
         x = rx + x / float(Wl);

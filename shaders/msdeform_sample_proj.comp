@@ -25,7 +25,7 @@ layout(constant_id = 3) const int C4 = 16;   // texels per input row (C / 4)
 
 layout(set = 0, binding = 0) uniform samplerBuffer X;  // [S, C] module input, RGBA32F
 layout(set = 0, binding = 1) readonly buffer Shapes { int shapes[]; };  // [L, 2] as (H, W)
-layout(set = 0, binding = 2) readonly buffer Off { float off[]; };      // [Lq, M·L·P·2]
+layout(set = 0, binding = 2) readonly buffer Off { float off[]; };      // [Lq, M·L·P·2] (see below)
 layout(set = 0, binding = 3) readonly buffer Logit { float logit[]; };  // [Lq, M·L·P]
 layout(set = 0, binding = 4) readonly buffer Ref { float ref_pts[]; };  // [Lq, R, 2|4]
 layout(set = 0, binding = 5) uniform samplerBuffer Wt;                  // [M·D, C] value_proj.weight
@@ -36,6 +36,9 @@ layout(push_constant) uniform Params {
   int Lq, M, L, P, S;
   int ref_levels;  // R: 1 or L
   int D;
+  // Row strides of the offsets and logits, and the column where a logits row
+  // starts: one [Lq, 3·M·L·P] tensor (offsets, then logits) is bound to both.
+  int off_stride, logit_stride, logit_col;
 } pc;
 
 shared int corner_token[4 * LP];
@@ -48,7 +51,8 @@ void main() {
   const int id = int(gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x);
   if (id >= pc.Lq * pc.M) return;  // the same for the whole workgroup
   const int q = id / pc.M, m = id % pc.M;
-  const int base = id * LP;  // first sample of (q, m) in the logits; ×2 in the offsets
+  const int obase = q * pc.off_stride + m * LP * 2;                // (x, y) of (q, m)'s first sample
+  const int base = q * pc.logit_stride + pc.logit_col + m * LP;    // its logit
 
   float wmax = logit[base];
   for (int k = 1; k < LP; ++k) wmax = max(wmax, logit[base + k]);
@@ -63,7 +67,7 @@ void main() {
     const int Hl = shapes[2 * l], Wl = shapes[2 * l + 1];
     const bool level_ok = Hl > 0 && Wl > 0 && start + Hl * Wl <= pc.S;
     const int r = q * pc.ref_levels + (pc.ref_levels == 1 ? 0 : l);
-    float x = off[2 * (base + k)], yv = off[2 * (base + k) + 1];
+    float x = off[obase + 2 * k], yv = off[obase + 2 * k + 1];
     if (MODE == 1) {
       x = ref_pts[r * 2] + x / float(Wl);
       yv = ref_pts[r * 2 + 1] + yv / float(Hl);

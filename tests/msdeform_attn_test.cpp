@@ -163,6 +163,9 @@ TEST(MsDeformSample, MatchesReference) {
         {{d.S, d.M * d.D}, {d.L, 2}, {d.Lq, d.M * d.L * d.P * 2}, {d.Lq, d.M * d.L * d.P}, {d.Lq, d.R, d.r}},
         {{"heads", std::to_string(d.M)}, {"points", std::to_string(d.P)}}};
     EXPECT_TRUE(test::parity("msdeform_sample", c, kBound, testing::test_seed()));
+    Case packed = c;  // the logits inside the offsets
+    packed.inputs[2] = {d.Lq, d.M * d.L * d.P * 3}, packed.inputs[3] = {};
+    EXPECT_TRUE(test::parity("msdeform_sample", packed, kBound, testing::test_seed()));
   }
 }
 
@@ -193,8 +196,44 @@ const ProjDims kProjShapes[] = {
 };
 
 TEST(MsDeformSampleProj, MatchesReference) {
-  for (const ProjDims& d : kProjShapes)
+  for (const ProjDims& d : kProjShapes) {
     EXPECT_TRUE(test::parity("msdeform_sample_proj", proj_case(d), kBound, testing::test_seed()));
+    Case packed = proj_case(d);  // the logits inside the offsets
+    packed.inputs[2] = {d.Lq, d.M * d.L * d.P * 3}, packed.inputs[3] = {};
+    EXPECT_TRUE(test::parity("msdeform_sample_proj", packed, kBound, testing::test_seed()));
+  }
+}
+
+// Logits given inside the offsets ([Lq, M·L·P·3], each row's offsets then its
+// logits, as the module's one stacked linear writes them) give exactly the
+// result of separate tensors, on both backends and for both sampling ops.
+TEST(MsDeformSampleProj, LogitsInsideTheOffsetsAreReadInPlace) {
+  std::mt19937 rng(testing::test_seed());
+  for (const ProjDims& d : {kProjShapes[1], kProjShapes[4], kProjShapes[7]}) {
+    const Case c = proj_case(d);
+    SCOPED_TRACE(test::describe("msdeform_sample_proj", c));
+    std::vector<HostTensor> in = test::random_inputs(get_op("msdeform_sample_proj"), c, rng);
+    const int64_t n = d.M * d.L * d.P;
+    HostTensor both({d.Lq, 3 * n});
+    for (int64_t q = 0; q < d.Lq; ++q) {
+      std::memcpy(both.f32() + q * 3 * n, in[2].f32() + q * 2 * n, size_t(2 * n) * 4);
+      std::memcpy(both.f32() + q * 3 * n + 2 * n, in[3].f32() + q * n, size_t(n) * 4);
+    }
+    std::vector<HostTensor> packed = in;
+    packed[2] = both, packed[3] = HostTensor();
+    // msdeform_sample on the projected value (here: the input itself, C = M·D).
+    const std::vector<HostTensor> value_in = {in[0], in[1], in[2], in[3], in[4]};
+    const std::vector<HostTensor> value_packed = {in[0], in[1], both, HostTensor(), in[4]};
+    for (auto run : {&test::reference, &test::on_vulkan}) {
+      EXPECT_EQ(test::max_rel_error(run("msdeform_sample_proj", packed, c.attrs)[0],
+                                    run("msdeform_sample_proj", in, c.attrs)[0]),
+                0.0);
+      if (d.C == d.M * d.D)
+        EXPECT_EQ(test::max_rel_error(run("msdeform_sample", value_packed, c.attrs)[0],
+                                      run("msdeform_sample", value_in, c.attrs)[0]),
+                  0.0);
+    }
+  }
 }
 
 // The op's premise: sampling the input and projecting after equals projecting
