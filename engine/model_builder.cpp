@@ -111,7 +111,19 @@ TensorId ModelBuilder::mha(TensorId q, TensorId k, TensorId v, const std::string
     const TensorId b = constant(p + ".bias", host_rows(packed_b, int64_t(part) * d, d));
     return op("linear", {x, wt, b, kNoTensor}, {{"act", "none"}}, p + ".out");
   };
-  const TensorId Q = proj(q, 0, "q_proj"), K = proj(k, 1, "k_proj"), V = proj(v, 2, "v_proj");
+  TensorId Q, K = kNoTensor;
+  if (q == k) {
+    // Self-attention: q and k read the same tensor, so one linear with rows
+    // [q; k] gives each row's q, then its k, which attention reads in place.
+    const std::string p = prefix + ".qk_proj";
+    const TensorId wt = constant(p + ".weight", host_rows(packed_w, 0, 2 * int64_t(d)));
+    const TensorId b = constant(p + ".bias", host_rows(packed_b, 0, 2 * int64_t(d)));
+    Q = op("linear", {q, wt, b, kNoTensor}, {{"act", "none"}}, p + ".out");
+  } else {
+    Q = proj(q, 0, "q_proj");
+    K = proj(k, 1, "k_proj");
+  }
+  const TensorId V = proj(v, 2, "v_proj");
   const TensorId o = op("attention", {Q, K, V, mask},
                         {{"heads", std::to_string(heads)}, {"batch", std::to_string(batch)}}, prefix + ".attn");
   return linear(o, prefix + ".out_proj", d, d);

@@ -39,7 +39,8 @@ class ModelBuilder {
   // The MLP of Grounding DINO: `layers` linears `prefix`.layers.N with ReLU between.
   TensorId mlp(TensorId x, const std::string& prefix, int in, int hidden, int out, int layers,
                const std::string& name = "");
-  // nn.MultiheadAttention `prefix` (packed in_proj_weight split into q, k, v).
+  // nn.MultiheadAttention `prefix` (packed in_proj_weight split into q, k, v;
+  // into [q; k] and v where q and k are the same tensor).
   // `mask` [Lq, Lk] is additive (0 or -1e9), or kNoTensor.
   // `batch` independent sequences stacked along the rows of q, k and v share
   // one mask [Lq, Lk].

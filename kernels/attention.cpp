@@ -70,19 +70,31 @@ namespace {
 struct Dims {
   int64_t B, Lq, Lk, H, D;
   int mask_mode;  // 0 none, 1 shared by the heads, 2 per head
+  bool packed;    // k absent: q is [B*L, 2*H*D], each row's q then its k (self-attention)
 };
 
 Dims dims_of(const OpDef& def, const std::vector<Shape>& in, const Attrs& attrs) {
   const int64_t H = attrs.i("heads"), B = attrs.i("batch");
   if (H <= 0) throw InputError("attention: heads must be positive");
   if (B <= 0) throw InputError("attention: batch must be positive");
-  for (size_t i = 0; i < 3; ++i)
-    if (in[i].size() != 2 || in[i][1] != in[0][1] || in[i][0] % B != 0 || in[i][0] == 0)
-      shape_error(def, i, in[i], "[B*L, H*D] with the same H*D for q, k and v (B=" + std::to_string(B) + ")");
-  if (in[0][1] % H != 0)
-    shape_error(def, 0, in[0], "[B*Lq, H*D] with H*D a multiple of heads=" + std::to_string(H));
-  if (in[2][0] != in[1][0]) shape_error(def, 2, in[2], "[B*Lk, H*D] like k " + shape_str(in[1]));
-  Dims d{B, in[0][0] / B, in[1][0] / B, H, in[0][1] / H, 0};
+  const bool packed = in[1].empty();
+  if (packed) {
+    const Shape& v = in[2];
+    if (v.size() != 2 || v[0] % B != 0 || v[0] == 0 || v[1] % H != 0)
+      shape_error(def, 2, v, "[B*L, H*D] with H*D a multiple of heads=" + std::to_string(H));
+    if (in[0] != Shape{v[0], 2 * v[1]})
+      shape_error(def, 0, in[0],
+                  "[B*L, 2*H*D] (each row's q, then its k, where k is absent) with v " + shape_str(v));
+  } else {
+    for (size_t i = 0; i < 3; ++i)
+      if (in[i].size() != 2 || in[i][1] != in[0][1] || in[i][0] % B != 0 || in[i][0] == 0)
+        shape_error(def, i, in[i],
+                    "[B*L, H*D] with the same H*D for q, k and v (B=" + std::to_string(B) + ")");
+    if (in[0][1] % H != 0)
+      shape_error(def, 0, in[0], "[B*Lq, H*D] with H*D a multiple of heads=" + std::to_string(H));
+    if (in[2][0] != in[1][0]) shape_error(def, 2, in[2], "[B*Lk, H*D] like k " + shape_str(in[1]));
+  }
+  Dims d{B, in[0][0] / B, in[2][0] / B, H, in[2][1] / H, 0, packed};
   const Shape& m = in[3];
   if (!m.empty()) {
     if (m == Shape{d.Lq, d.Lk})
@@ -104,9 +116,15 @@ void attention_cpu(CpuArgs& a) {
   const int64_t HD = d.H * d.D;
   RowMatrix mask;
   if (d.mask_mode) mask = as_matrix(*a.in[3], d.mask_mode == 2 ? d.H * d.Lq : d.Lq, d.Lk);
+  // q and k as [rows, HD] views with their row strides (2·HD where k follows q in one row).
+  using Strided = Eigen::Map<const RowMatrix, 0, Eigen::OuterStride<>>;
+  const int64_t stride = d.packed ? 2 * HD : HD;
+  const Strided qs(a.in[0]->f32(), d.B * d.Lq, HD, Eigen::OuterStride<>(stride));
+  const Strided ks(d.packed ? a.in[0]->f32() + HD : a.in[1]->f32(), d.B * d.Lk, HD,
+                   Eigen::OuterStride<>(stride));
   for (int64_t b = 0; b < d.B; ++b) {
-    const RowMatrix q = as_matrix(*a.in[0], d.B * d.Lq, HD).middleRows(b * d.Lq, d.Lq);
-    const RowMatrix k = as_matrix(*a.in[1], d.B * d.Lk, HD).middleRows(b * d.Lk, d.Lk);
+    const RowMatrix q = qs.middleRows(b * d.Lq, d.Lq);
+    const RowMatrix k = ks.middleRows(b * d.Lk, d.Lk);
     const RowMatrix v = as_matrix(*a.in[2], d.B * d.Lk, HD).middleRows(b * d.Lk, d.Lk);
     const RowMatrix o = attention_reference(q, k, v, int(d.H), d.mask_mode ? &mask : nullptr);
     std::memcpy(a.out[0]->f32() + b * d.Lq * HD, o.data(), size_t(o.size()) * sizeof(float));
@@ -116,6 +134,7 @@ void attention_cpu(CpuArgs& a) {
 struct AttentionPush {
   int32_t Lq, Lk, heads;
   float scale;
+  int32_t q_row4, k_row4, k_col4;  // texels per q and k row; k's first texel in its row
 };
 
 // Queries per invocation: 8 amortizes each K/V texel over 8 queries (the
@@ -142,10 +161,17 @@ void attention_vulkan(VulkanArgs& a) {
                             sizeof(AttentionPush),
                             {wg, uint32_t(d.D), uint32_t(kQueriesPerInvocation), uint32_t(d.mask_mode), 4u}});
   // Scores are kept in base 2: scale = log2(e)/√D, the mask is multiplied by log2(e) in the shader.
-  AttentionPush p{int32_t(d.Lq), int32_t(d.Lk), int32_t(d.H),
-                  float(1.4426950408889634 / std::sqrt(double(d.D)))};
+  const int32_t row4 = int32_t(d.H * d.D / 4);
+  AttentionPush p{int32_t(d.Lq),
+                  int32_t(d.Lk),
+                  int32_t(d.H),
+                  float(1.4426950408889634 / std::sqrt(double(d.D))),
+                  d.packed ? 2 * row4 : row4,
+                  d.packed ? 2 * row4 : row4,
+                  d.packed ? row4 : 0};
   const BufferRange mask = d.mask_mode ? a.in[3].range : a.in[0].range;  // bound but unread without a mask
-  a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.in[2].range, mask, a.out[0].range}, p,
+  const BufferRange& keys = d.packed ? a.in[0].range : a.in[1].range;
+  a.seq.dispatch(k, {a.in[0].range, keys, a.in[2].range, mask, a.out[0].range}, p,
                  ceil_div(ceil_div(d.Lq, kQueriesPerInvocation), wg), uint32_t(d.H), uint32_t(d.B), a.label);
 }
 
@@ -153,15 +179,15 @@ OpDef make_attention() {
   OpDef d;
   d.name = "attention";
   d.summary = "fused multi-head attention softmax(q k^T/sqrt(D) + mask) v, per head, batch of sequences";
-  d.inputs = {{"q", "B*Lq,H*D"},
-              {"k", "B*Lk,H*D"},
+  d.inputs = {{"q", "B*Lq,H*D (B*L,2*H*D without k: q, then k)"},
+              {"k", "B*Lk,H*D", DType::F32, true},
               {"v", "B*Lk,H*D"},
               {"mask", "Lq,Lk or H,Lq,Lk", DType::F32, true}};
   d.attrs = {{"heads", "8", "number of heads H"},
              {"batch", "1", "independent sequences B stacked along rows"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
-    dims_of(get_op("attention"), in, attrs);
-    return {in[0]};
+    const Dims x = dims_of(get_op("attention"), in, attrs);
+    return {{x.B * x.Lq, x.H * x.D}};
   };
   d.cpu = attention_cpu;
   d.vulkan = attention_vulkan;

@@ -11,7 +11,9 @@
 //
 // Layouts: Q [B·Lq, H·D], K and V [B·Lk, H·D] (B independent sequences, one
 // per z of the dispatch), head h in columns h·D…h·D+D−1; mask (R32F), shared
-// by the batch, [Lq, Lk] (MASK_MODE 1) or [H, Lq, Lk] (MASK_MODE 2).
+// by the batch, [Lq, Lk] (MASK_MODE 1) or [H, Lq, Lk] (MASK_MODE 2). Q and K
+// may be one [B·L, 2·H·D] tensor bound to both (each row's q, then its k):
+// their row strides and K's first column come as push constants.
 // A query whose every score is −∞ gets zeros.
 layout(local_size_x_id = 0) in;
 layout(constant_id = 1) const int HEAD_DIM = 32;  // multiple of 4
@@ -29,6 +31,7 @@ layout(set = 0, binding = 4) writeonly buffer Out { vec4 out4[]; };
 layout(push_constant) uniform Params {
   int Lq, Lk, heads;
   float scale;  // log2(e)/√D: scores are kept in base 2 (exp2 is cheaper than exp)
+  int q_row4, k_row4, k_col4;  // texels per Q and K row; K's first texel in its row
 } pc;
 
 #define NEG_INF uintBitsToFloat(0xff800000u)
@@ -38,10 +41,12 @@ void main() {
   const int head = int(gl_GlobalInvocationID.y);
   const int q0 = int(gl_GlobalInvocationID.x) * QPI;
   if (q0 >= pc.Lq || head >= pc.heads) return;
-  const int row4 = pc.heads * D4;  // texels per token row
+  const int row4 = pc.heads * D4;  // texels per V and output row
   const int batch = int(gl_GlobalInvocationID.z);
-  const int qbase = batch * pc.Lq * row4 + head * D4;  // texel of (query 0, head) in this sequence
-  const int kbase = batch * pc.Lk * row4 + head * D4;
+  const int qbase = batch * pc.Lq * pc.q_row4 + head * D4;  // texel of (query 0, head) in this sequence
+  const int kbase = batch * pc.Lk * pc.k_row4 + pc.k_col4 + head * D4;
+  const int vbase = batch * pc.Lk * row4 + head * D4;
+  const int obase = batch * pc.Lq * row4 + head * D4;
 
   vec4 q[QPI][D4];
   vec4 acc[QPI][D4];
@@ -49,7 +54,7 @@ void main() {
   for (int i = 0; i < QPI; ++i) {
     const int qi = min(q0 + i, pc.Lq - 1);  // tail rows recompute the last query, never stored
     for (int t = 0; t < D4; ++t) {
-      q[i][t] = texelFetch(Q, qbase + qi * row4 + t) * pc.scale;
+      q[i][t] = texelFetch(Q, qbase + qi * pc.q_row4 + t) * pc.scale;
       acc[i][t] = vec4(0);
     }
     m[i] = NEG_INF;
@@ -58,8 +63,8 @@ void main() {
 
   for (int j0 = 0; j0 < pc.Lk; j0 += KB) {
     const int nk = min(KB, pc.Lk - j0);
-    int krow[KB];  // first texel of each key's head slice (the tail repeats the last key)
-    for (int jj = 0; jj < KB; ++jj) krow[jj] = kbase + min(j0 + jj, pc.Lk - 1) * row4;
+    int krow[KB];  // key index of each of the block (the tail repeats the last key)
+    for (int jj = 0; jj < KB; ++jj) krow[jj] = min(j0 + jj, pc.Lk - 1);
     // Scores, one head texel at a time: the KB key texels stay in registers
     // while every query's partial dot products take them (the q and partial
     // score arrays live on the stack on llvmpipe, so this ordering pays one
@@ -69,7 +74,7 @@ void main() {
       for (int jj = 0; jj < KB; ++jj) s[i][jj] = 0.0;
     for (int t = 0; t < D4; ++t) {
       vec4 k[KB];
-      for (int jj = 0; jj < KB; ++jj) k[jj] = texelFetch(K, krow[jj] + t);
+      for (int jj = 0; jj < KB; ++jj) k[jj] = texelFetch(K, kbase + krow[jj] * pc.k_row4 + t);
       for (int i = 0; i < QPI; ++i)
         for (int jj = 0; jj < KB; ++jj) s[i][jj] += dot(q[i][t], k[jj]);
     }
@@ -99,7 +104,7 @@ void main() {
     // stored once.
     for (int t = 0; t < D4; ++t) {
       vec4 v[KB];
-      for (int jj = 0; jj < KB; ++jj) v[jj] = texelFetch(V, krow[jj] + t);
+      for (int jj = 0; jj < KB; ++jj) v[jj] = texelFetch(V, vbase + krow[jj] * row4 + t);
       for (int i = 0; i < QPI; ++i) {
         vec4 a = acc[i][t] * c[i];
         for (int jj = 0; jj < KB; ++jj) a += s[i][jj] * v[jj];
@@ -111,6 +116,6 @@ void main() {
   for (int i = 0; i < QPI; ++i) {
     if (q0 + i >= pc.Lq) break;
     const float inv = l[i] > 0.0 ? 1.0 / l[i] : 0.0;
-    for (int t = 0; t < D4; ++t) out4[qbase + (q0 + i) * row4 + t] = acc[i][t] * inv;
+    for (int t = 0; t < D4; ++t) out4[obase + (q0 + i) * row4 + t] = acc[i][t] * inv;
   }
 }

@@ -5,6 +5,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <string>
 
@@ -96,6 +97,39 @@ TEST(Attention, MatchesReference) {
       {{{3 * 9, 96}, {3 * 5, 96}, {3 * 5, 96}, {9, 5}}, {{"heads", "3"}, {"batch", "3"}}},
   };
   for (const Case& c : cases) EXPECT_TRUE(test::parity("attention", c, kBound, testing::test_seed()));
+}
+
+// Self-attention with q and k in one [B·L, 2·H·D] tensor (each row's q, then
+// its k; k absent), as the model graphs' stacked q/k linear writes them.
+TEST(Attention, QAndKInOneTensorMatchReference) {
+  const std::vector<Case> cases = {
+      {{{1, 64}, {}, {1, 32}, {}}, {{"heads", "1"}}},
+      {{{43, 512}, {}, {43, 256}, {43, 43}}, {{"heads", "8"}}},
+      {{{4 * 43, 128}, {}, {4 * 43, 64}, {43, 43}}, {{"heads", "4"}, {"batch", "4"}}},  // hands, D 16
+      {{{3 * 9, 192}, {}, {3 * 9, 96}, {3, 9, 9}}, {{"heads", "3"}, {"batch", "3"}}},   // per-head mask
+      {{{300, 64}, {}, {300, 32}, {}}, {{"heads", "4"}}},                               // D 8
+  };
+  for (const Case& c : cases) EXPECT_TRUE(test::parity("attention", c, kBound, testing::test_seed()));
+}
+
+// ... and exactly what separate q and k tensors give, on both backends.
+TEST(Attention, QAndKInOneTensorEqualSeparateOnes) {
+  std::mt19937 rng(testing::test_seed());
+  const int64_t L = 2 * 21, HD = 64;
+  const HostTensor q = test::random_tensor({L, HD}, rng), k = test::random_tensor({L, HD}, rng);
+  const HostTensor v = test::random_tensor({L, HD}, rng);
+  HostTensor qk({L, 2 * HD});
+  for (int64_t r = 0; r < L; ++r) {
+    std::memcpy(qk.f32() + r * 2 * HD, q.f32() + r * HD, size_t(HD) * 4);
+    std::memcpy(qk.f32() + r * 2 * HD + HD, k.f32() + r * HD, size_t(HD) * 4);
+  }
+  const Attrs attrs{{"heads", "4"}, {"batch", "2"}};
+  for (auto run : {&test::reference, &test::on_vulkan})
+    EXPECT_EQ(test::max_rel_error(run("attention", {qk, HostTensor(), v, HostTensor()}, attrs)[0],
+                                  run("attention", {q, k, v, HostTensor()}, attrs)[0]),
+              0.0);
+  // q rows that are not 2·H·D wide with k absent: a shape error naming q.
+  EXPECT_THROW(test::reference("attention", {q, HostTensor(), v, HostTensor()}, attrs), InputError);
 }
 
 TEST(Attention, FullyMaskedRowsAreZeroOnBothBackends) {

@@ -10,7 +10,10 @@ import torch
 import torch.nn.functional as F
 
 CLI = os.environ.get("SCALEHP_CLI", "build/scalehp")
-RNG = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+# Fresh inputs every run, as the C++ tests draw them; a failure names the seed,
+# and SCALEHP_TEST_SEED=N repeats it.
+SEED = int(os.environ.get("SCALEHP_TEST_SEED") or int.from_bytes(os.urandom(4), "little"))
+RNG = np.random.default_rng(SEED)
 ENV = dict(os.environ, XDG_RUNTIME_DIR=os.environ.get("XDG_RUNTIME_DIR", "/tmp"))
 
 
@@ -26,7 +29,7 @@ def run_op(name, inputs, attrs, backend):
         out = os.path.join(d, "out.npy")
         cmd += ["--out", out]
         proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
-        assert proc.returncode == 0, proc.stderr
+        assert proc.returncode == 0, f"{proc.stderr} (SCALEHP_TEST_SEED={SEED})"
         return np.load(out)
 
 
@@ -37,7 +40,8 @@ def check(name, inputs, attrs, want, bound):
         got = run_op(name, inputs, attrs, backend)
         assert got.shape == want.shape, (backend, got.shape, want.shape)
         err = np.abs(got - want).max() / max(np.abs(want).max(), 1e-6)
-        assert err <= bound, f"{name} on {backend}: relative error {err:.3g} > {bound}"
+        assert err <= bound, (f"{name} on {backend}: relative error {err:.3g} > {bound} "
+                              f"(SCALEHP_TEST_SEED={SEED})")
 
 
 def rand(*shape, lo=-1.0, hi=1.0):
