@@ -6,6 +6,7 @@
 
 #include "bench_shapes.h"
 #include "error.h"
+#include "gelu.h"
 #include "op.h"
 #include "vk_context.h"
 #include "vk_kernel.h"
@@ -97,7 +98,7 @@ void reference(CpuArgs& a, Code code) {
       Y = X.max(0.f);
       break;
     case kGelu:
-      for (int64_t i = 0; i < n; ++i) Y[i] = 0.5f * X[i] * std::erfc(-X[i] / std::sqrt(2.f));
+      gelu(x.f32(), y.f32(), n);
       break;
     default:
       Y = X.exp();

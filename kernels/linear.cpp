@@ -6,6 +6,7 @@
 
 #include "bench_shapes.h"
 #include "error.h"
+#include "gelu.h"
 #include "op.h"
 #include "parallel.h"
 #include "vk_context.h"
@@ -50,7 +51,7 @@ void reference(CpuArgs& a) {
     Y.noalias() = X * W.transpose();
     if (a.in[2]) Y.rowwise() += Eigen::Map<const Eigen::RowVectorXf>(a.in[2]->f32(), N);
     if (act == 1) Y = Y.cwiseMax(0.f);
-    if (act == 2) Y = Y.unaryExpr([](float v) { return 0.5f * v * std::erfc(-v / std::sqrt(2.f)); });
+    if (act == 2) gelu(Y.data(), Y.data(), Y.size());  // Y's rows are contiguous
     if (a.in[3]) Y += CMap(a.in[3]->f32() + r0 * N, m, N);
   });
 }

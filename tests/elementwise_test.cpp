@@ -3,6 +3,13 @@
 // only for a different order of nothing; sigmoid, exp, gelu, inverse_sigmoid
 // go through exp/log/erfc, which differ by a few ulp between libm and the
 // driver (and erfc is a 1.2e-7 fit), hence 1e-5.
+#include <cfloat>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#include "gelu.h"
 #include "op_harness.h"
 
 using scalehp::Shape;
@@ -50,6 +57,45 @@ TEST(Elementwise, ReferenceHandValues) {
   EXPECT_NEAR(s.f32()[0], std::log(1e-3f / 1.f), 1e-6);
   EXPECT_NEAR(s.f32()[1], 0.f, 1e-7);
   EXPECT_NEAR(s.f32()[2], std::log(1.f / 1e-3f), 1e-5);  // clamped to 1 first
+}
+
+// The CPU GELU (kernels/gelu.h) against 0.5·x·erfc(−x/√2) in long double on
+// 3.6 million floats spread over [−14, 14], where the result is a normal
+// float: within 2.5 ulp (measured over every float of the range: 2.25). The
+// float formula it replaced, 0.5f·x·erfcf(−x/√2f), is 200 ulp off near −13.
+TEST(Gelu, WithinThreeUlpOfTheExactValue) {
+  // Every 601st bit pattern of the normal floats of [-14, 14], both signs.
+  std::vector<float> sample;
+  uint32_t top;
+  const float fourteen = 14.f;
+  std::memcpy(&top, &fourteen, 4);
+  for (uint32_t bits = 0x00800000u; bits <= top; bits += 601)
+    for (uint32_t sign : {0u, 0x80000000u}) {
+      float v;
+      const uint32_t b = bits | sign;
+      std::memcpy(&v, &b, 4);
+      sample.push_back(v);
+    }
+  std::vector<float> y(sample.size());
+  scalehp::gelu(sample.data(), y.data(), int64_t(sample.size()));
+  double worst = 0;
+  float worst_x = 0;
+  for (size_t i = 0; i < sample.size(); ++i) {
+    const long double v = sample[i];
+    const long double want = 0.5L * v * std::erfc(-v / std::sqrt(2.0L));
+    if (std::fabs(double(want)) < FLT_MIN) continue;
+    const double ulp = std::ldexp(1.0, std::ilogb(double(want)) - 23);
+    const double err = double(std::fabs(y[i] - want)) / ulp;
+    if (err > worst) worst = err, worst_x = sample[i];
+  }
+  EXPECT_LE(worst, 2.5) << "at x = " << worst_x;
+  // Special values: NaN stays NaN, +inf gives +inf, zero gives zero.
+  const float special[3] = {std::nanf(""), INFINITY, 0.f};
+  float out[3];
+  scalehp::gelu(special, out, 3);
+  EXPECT_TRUE(std::isnan(out[0]));
+  EXPECT_EQ(out[1], INFINITY);
+  EXPECT_EQ(out[2], 0.f);
 }
 
 TEST(Elementwise, BadBroadcastIsAnInputError) {
