@@ -92,11 +92,13 @@ void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref4, TensorId& 
   const TensorId xh = b.op("gather_rows", {x, hm.gather}, {}, p + ".tokens_by_hand");
   const TensorId sa = b.mha(qh, qh, xh, p + ".self_attn", d, heads, hm.mask, t.K);
   x = b.layernorm(b.op("gather_rows", {sa, hm.scatter}, {}, p + ".self_attn_by_stream"), p + ".norm_sa", d, x);
+  // The streams' cross-attention queries, x + pos, in one add for all rows.
+  const TensorId cq = b.add(x, pos, p + ".cross_query");
   std::vector<TensorId> tokens, refs;
   for (const Stream& s : streams(t)) {
     const std::string sp = p + "." + s.tag;
     const TensorId xs = b.rows(x, s.first, s.rows, sp + ".tokens");
-    const TensorId qs = b.add(xs, b.rows(pos, s.first, s.rows, sp + ".pos"), sp + ".query");
+    const TensorId qs = b.rows(cq, s.first, s.rows, sp + ".query");
     const TensorId ref4s = b.rows(ref4, s.first, s.rows, sp + ".ref4");
     const TensorId r4 =
         b.op("reshape", {ref4s}, {{"shape", std::to_string(s.rows) + ",1,4"}}, sp + ".reference");
