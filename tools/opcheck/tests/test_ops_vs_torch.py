@@ -66,8 +66,9 @@ def test_groupnorm(C, H, W, G):
     check("groupnorm", {"x": x, "gamma": g, "beta": b}, {"groups": G, "eps": 1e-5}, want, 1e-5)
 
 
-@pytest.mark.parametrize("Lq,Lk,H,D,masked", [(7, 43, 8, 32, 1), (300, 1000, 8, 32, 0), (43, 7, 2, 64, 1)])
-def test_attention(Lq, Lk, H, D, masked):
+@pytest.mark.parametrize("Lq,Lk,H,D,masked,packed", [
+    (7, 43, 8, 32, 1, 0), (300, 1000, 8, 32, 0, 0), (43, 7, 2, 64, 1, 0), (42, 42, 4, 16, 1, 1), (9, 9, 8, 32, 0, 1)])
+def test_attention(Lq, Lk, H, D, masked, packed):
     q, k, v = rand(Lq, H * D, lo=-2, hi=2), rand(Lk, H * D, lo=-2, hi=2), rand(Lk, H * D)
     mask = np.where(RNG.uniform(size=(Lq, Lk)) < 0.2, -100.0, 0.0).astype(np.float32)
     split = lambda a: torch.from_numpy(a).view(a.shape[0], H, D).transpose(0, 1)  # [H, L, D]
@@ -76,6 +77,8 @@ def test_attention(Lq, Lk, H, D, masked):
         scores = scores + torch.from_numpy(mask)
     want = (scores.softmax(-1) @ split(v)).transpose(0, 1).reshape(Lq, H * D)
     inputs = {"q": q, "k": k, "v": v}
+    if packed:  # self-attention: each row's q, then its k, in one tensor
+        inputs = {"q": np.concatenate([q, k], axis=1), "v": v}
     if masked:
         inputs["mask"] = mask
     check("attention", inputs, {"heads": H}, want, 1e-4)
@@ -107,6 +110,30 @@ def test_msdeform_attn(Lq, M, D, P, shapes):
     shp = np.array(shapes, dtype=np.int64)
     want = msdeform_torch(value, shapes, loc, weights)
     check("msdeform_attn", {"value": value, "shapes": shp, "loc": loc, "weights": weights}, {}, want, 1e-4)
+
+
+@pytest.mark.parametrize("packed", [False, True])
+@pytest.mark.parametrize("Lq,M,D,C,P,shapes", [
+    (42, 4, 16, 64, 4, [(32, 24), (16, 12), (8, 6), (4, 3)]), (5, 3, 5, 12, 5, [(1, 2), (9, 7)])])
+def test_msdeform_sample_proj(Lq, M, D, C, P, shapes, packed):
+    # The module's sampling on its input with value_proj after, against projecting first
+    # (x @ W.T + b) and Deformable DETR's core, with 4-d reference boxes and the softmax.
+    S, L = sum(h * w for h, w in shapes), len(shapes)
+    x, w, b = rand(S, C), rand(M * D, C, lo=-0.3, hi=0.3), rand(M * D)
+    off, logits = rand(Lq, M * L * P * 2, lo=-3, hi=3), rand(Lq, M * L * P, lo=-3, hi=3)
+    ref = rand(Lq, 1, 4, lo=0.1, hi=0.9)
+    value = (torch.from_numpy(x) @ torch.from_numpy(w).T + torch.from_numpy(b)).reshape(S, M, D)
+    o = torch.from_numpy(off).reshape(Lq, M, L, P, 2)
+    r = torch.from_numpy(ref)[:, None, :, None, :]  # [Lq, 1, 1, 1, 4]
+    loc = r[..., :2] + o / P * r[..., 2:] * 0.5
+    attn = torch.from_numpy(logits).reshape(Lq, M, L * P).softmax(-1).reshape(Lq, M, L, P)
+    want = msdeform_torch(value.numpy(), shapes, loc.numpy(), attn.numpy())
+    inputs = {"input": x, "shapes": np.array(shapes, dtype=np.int32), "offsets": off, "logits": logits,
+              "reference": ref, "weight": w, "bias": b}
+    if packed:  # each row's offsets, then its logits, in one tensor
+        inputs["offsets"] = np.concatenate([off, logits], axis=1)
+        del inputs["logits"]
+    check("msdeform_sample_proj", inputs, {"heads": M, "points": P}, want, 1e-4)
 
 
 def sine(v, feats, temperature):
