@@ -94,7 +94,7 @@ void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref4, TensorId& 
   x = b.layernorm(b.op("gather_rows", {sa, hm.scatter}, {}, p + ".self_attn_by_stream"), p + ".norm_sa", d, x);
   // The streams' cross-attention queries, x + pos, in one add for all rows.
   const TensorId cq = b.add(x, pos, p + ".cross_query");
-  std::vector<TensorId> tokens, refs;
+  std::vector<TensorId> tokens, steps;
   for (const Stream& s : streams(t)) {
     const std::string sp = p + "." + s.tag;
     const TensorId xs = b.rows(x, s.first, s.rows, sp + ".tokens");
@@ -108,12 +108,13 @@ void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref4, TensorId& 
     const std::string f = p + ".ffn_" + s.tag;
     y = b.ffn(y, f + ".linear1", f + ".linear2", f + ".norm", d, c.hand.dim_feedforward);
     // xy <- sigmoid(inverse_sigmoid(xy) + FFN_R(Q)); w, h stay those of R̃.
-    const TensorId step = b.mlp(y, p + ".ref_" + s.tag, d, d, 2, 2);
-    refs.push_back(b.op("box_refine", {step, ref4s}, {}, sp + ".new_ref"));
+    steps.push_back(b.mlp(y, p + ".ref_" + s.tag, d, d, 2, 2));
     tokens.push_back(y);
   }
   x = b.concat(tokens, 0, out + "_tokens");
-  ref4 = b.concat(refs, 0, out + "_ref4");
+  // One box_refine for every stream's rows (the steps' concat is written in
+  // place where the binding alignment allows).
+  ref4 = b.op("box_refine", {b.concat(steps, 0, p + ".ref_step"), ref4}, {}, out + "_ref4");
   ref_xy = b.op("slice", {ref4}, {{"axis", "1"}, {"start", "0"}, {"length", "2"}}, out + "_ref_xy");
   b.g.keep(x);
   b.g.keep(ref_xy);
