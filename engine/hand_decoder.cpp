@@ -2,6 +2,7 @@
 #include "hand_decoder.h"
 
 #include <cstring>
+#include <functional>
 
 #include "error.h"
 #include "model_builder.h"
@@ -94,27 +95,62 @@ void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref4, TensorId& 
   x = b.layernorm(b.op("gather_rows", {sa, hm.scatter}, {}, p + ".self_attn_by_stream"), p + ".norm_sa", d, x);
   // The streams' cross-attention queries, x + pos, in one add for all rows.
   const TensorId cq = b.add(x, pos, p + ".cross_query");
-  std::vector<TensorId> tokens, steps;
-  for (const Stream& s : streams(t)) {
-    const std::string sp = p + "." + s.tag;
-    const TensorId xs = b.rows(x, s.first, s.rows, sp + ".tokens");
-    const TensorId qs = b.rows(cq, s.first, s.rows, sp + ".query");
-    const TensorId ref4s = b.rows(ref4, s.first, s.rows, sp + ".ref4");
-    const TensorId r4 =
-        b.op("reshape", {ref4s}, {{"shape", std::to_string(s.rows) + ",1,4"}}, sp + ".reference");
-    const TensorId ca = b.msdeform(qs, r4, memory, shapes, p + ".cross_attn_" + s.tag, d,
-                                   c.num_feature_levels, heads, c.hand.n_points, s.rows / t.K);
-    TensorId y = b.layernorm(ca, p + ".norm_ca_" + s.tag, d, xs);
-    const std::string f = p + ".ffn_" + s.tag;
-    y = b.ffn(y, f + ".linear1", f + ".linear2", f + ".norm", d, c.hand.dim_feedforward);
-    // xy <- sigmoid(inverse_sigmoid(xy) + FFN_R(Q)); w, h stay those of R̃.
-    steps.push_back(b.mlp(y, p + ".ref_" + s.tag, d, d, 2, 2));
-    tokens.push_back(y);
+  // Each stream has its own weights; their linears run as one linear_groups
+  // over the streams' row blocks (scale token, 2D, 3D), the layernorms and
+  // the sampling per stream on row views, joined again by in-place concats.
+  const std::vector<Stream> ss = streams(t);
+  std::vector<int64_t> rows;
+  for (const Stream& s : ss) rows.push_back(s.rows);
+  auto grouped = [&](TensorId in, const std::string& name, const std::string& part, int64_t width, int in_dim,
+                     const std::string& act = "none", TensorId residual = kNoTensor) {
+    std::vector<ModelBuilder::LinearPart> parts;
+    for (const Stream& s : ss) {
+      std::string prefix = part;
+      prefix.replace(prefix.find('%'), 1, s.tag);
+      parts.push_back({p + "." + prefix, width});
+    }
+    return b.stacked_linear(in, p + "." + name, parts, in_dim, rows, act, residual);
+  };
+  auto per_stream = [&](const std::string& name, const std::function<TensorId(const Stream&)>& fn) {
+    std::vector<TensorId> parts;
+    for (const Stream& s : ss) parts.push_back(fn(s));
+    return b.concat(parts, 0, name);
+  };
+  auto stream_rows = [&](TensorId t_all, const Stream& s, const std::string& what) {
+    return b.rows(t_all, s.first, s.rows, p + "." + s.tag + "." + what);
+  };
+  const int samples = heads * c.num_feature_levels * c.hand.n_points;
+  // Offsets, then logits, per row: a stream's group of weights is its
+  // sampling_offsets' rows, then its attention_weights'.
+  std::vector<ModelBuilder::LinearPart> ol_parts;
+  for (const Stream& s : ss) {
+    const std::string ca = p + ".cross_attn_" + s.tag;
+    ol_parts.push_back({ca + ".sampling_offsets", 2 * samples});
+    ol_parts.push_back({ca + ".attention_weights", samples});
   }
-  x = b.concat(tokens, 0, out + "_tokens");
-  // One box_refine for every stream's rows (the steps' concat is written in
-  // place where the binding alignment allows).
-  ref4 = b.op("box_refine", {b.concat(steps, 0, p + ".ref_step"), ref4}, {}, out + "_ref4");
+  const TensorId ol =
+      b.stacked_linear(cq, p + ".cross_attn.sampling_offsets_and_attention_weights", ol_parts, d, rows);
+  const TensorId core = per_stream(p + ".cross_attn.core", [&](const Stream& s) {
+    const TensorId r4 = b.op("reshape", {stream_rows(ref4, s, "ref4")},
+                             {{"shape", std::to_string(s.rows) + ",1,4"}}, p + "." + s.tag + ".reference");
+    return b.msdeform_core(stream_rows(ol, s, "offsets_and_logits"), r4, memory, shapes,
+                           p + ".cross_attn_" + s.tag, d, c.num_feature_levels, heads, c.hand.n_points,
+                           s.rows / t.K);
+  });
+  const TensorId ca = grouped(core, "cross_attn.output_proj", "cross_attn_%.output_proj", d, d);
+  const TensorId y = per_stream(p + ".norm_ca", [&](const Stream& s) {
+    return b.layernorm(stream_rows(ca, s, "cross_attn"), p + ".norm_ca_" + s.tag, d,
+                       stream_rows(x, s, "tokens"));
+  });
+  const int ffn = c.hand.dim_feedforward;
+  const TensorId h = grouped(y, "ffn.linear1", "ffn_%.linear1", ffn, d, "relu");
+  const TensorId y2 = grouped(h, "ffn.linear2", "ffn_%.linear2", d, ffn, "none", y);
+  x = per_stream(out + "_tokens", [&](const Stream& s) {
+    return b.layernorm(stream_rows(y2, s, "ffn"), p + ".ffn_" + s.tag + ".norm", d);
+  });
+  // xy <- sigmoid(inverse_sigmoid(xy) + FFN_R(Q)); w, h stay those of R̃; one box_refine for all rows.
+  const TensorId r1 = grouped(x, "ref.layers.0", "ref_%.layers.0", d, d, "relu");
+  ref4 = b.op("box_refine", {grouped(r1, "ref.layers.1", "ref_%.layers.1", 2, d), ref4}, {}, out + "_ref4");
   ref_xy = b.op("slice", {ref4}, {{"axis", "1"}, {"start", "0"}, {"length", "2"}}, out + "_ref_xy");
   b.g.keep(x);
   b.g.keep(ref_xy);

@@ -129,6 +129,29 @@ TensorId ModelBuilder::mha(TensorId q, TensorId k, TensorId v, const std::string
   return linear(o, prefix + ".out_proj", d, d);
 }
 
+TensorId ModelBuilder::stacked_linear(TensorId x, const std::string& name,
+                                      const std::vector<LinearPart>& parts, int in,
+                                      const std::vector<int64_t>& rows, const std::string& act,
+                                      TensorId residual) {
+  int64_t total = 0;
+  for (const LinearPart& part : parts) total += part.out;
+  HostTensor wt({total, in}), bias({total});
+  int64_t r = 0;
+  for (const LinearPart& part : parts) {
+    const HostTensor pw = m.weight(part.prefix + ".weight", {part.out, in});
+    const HostTensor pb = m.weight(part.prefix + ".bias", {part.out});
+    std::memcpy(wt.f32() + r * in, pw.f32(), size_t(pw.numel()) * sizeof(float));
+    std::memcpy(bias.f32() + r, pb.f32(), size_t(pb.numel()) * sizeof(float));
+    r += part.out;
+  }
+  const TensorId w_id = constant(name + ".weight", std::move(wt));
+  const TensorId b_id = constant(name + ".bias", std::move(bias));
+  if (rows.empty()) return op("linear", {x, w_id, b_id, residual}, {{"act", act}}, name + ".out");
+  std::string counts;
+  for (int64_t n : rows) counts += (counts.empty() ? "" : ",") + std::to_string(n);
+  return op("linear_groups", {x, w_id, b_id, residual}, {{"act", act}, {"rows", counts}}, name + ".out");
+}
+
 TensorId ModelBuilder::msdeform(TensorId query, TensorId reference, TensorId input, TensorId shapes,
                                 const std::string& prefix, int d, int levels, int heads, int points,
                                 int64_t queries) {
@@ -136,36 +159,30 @@ TensorId ModelBuilder::msdeform(TensorId query, TensorId reference, TensorId inp
   // sampling_offsets and attention_weights read the same query: one linear
   // with their rows stacked gives each row's offsets, then its logits, which
   // the sampling ops read in place (logits absent).
-  auto stacked = [&](const char* part, const Shape& a, const Shape& b) {
-    const HostTensor x = m.weight(prefix + ".sampling_offsets." + part, a);
-    const HostTensor y = m.weight(prefix + ".attention_weights." + part, b);
-    Shape shape = a;
-    shape[0] += b[0];
-    HostTensor t(shape);
-    std::memcpy(t.f32(), x.f32(), size_t(x.numel()) * sizeof(float));
-    std::memcpy(t.f32() + x.numel(), y.f32(), size_t(y.numel()) * sizeof(float));
-    return constant(prefix + ".sampling_offsets_and_attention_weights." + part, std::move(t));
-  };
-  const TensorId wt = stacked("weight", {2 * samples, d}, {samples, d});
-  const TensorId bias = stacked("bias", {2 * samples}, {samples});
-  const TensorId offsets = op("linear", {query, wt, bias, kNoTensor}, {{"act", "none"}},
-                              prefix + ".sampling_offsets_and_attention_weights.out");
-  const TensorId logits = kNoTensor;
+  const TensorId offsets = stacked_linear(
+      query, prefix + ".sampling_offsets_and_attention_weights",
+      {{prefix + ".sampling_offsets", 2 * samples}, {prefix + ".attention_weights", samples}}, d);
+  const TensorId core =
+      msdeform_core(offsets, reference, input, shapes, prefix, d, levels, heads, points, queries);
+  return linear(core, prefix + ".output_proj", d, d);
+}
+
+TensorId ModelBuilder::msdeform_core(TensorId offsets_logits, TensorId reference, TensorId input,
+                                     TensorId shapes, const std::string& prefix, int d, int levels, int heads,
+                                     int points, int64_t queries) {
   const Attrs attrs{{"heads", std::to_string(heads)}, {"points", std::to_string(points)}};
   const std::string vp = prefix + ".value_proj";
-  TensorId core;
   // Few queries on a large memory (the hand decoder, the detector decoder):
   // sample the input and apply value_proj to the samples (kernels/msdeform_attn.h).
-  if (queries <= 0) queries = g.tensor(query).shape[0];
-  if (msdeform_projects_after(queries, heads, g.tensor(input).shape[0], d, int64_t(levels) * points)) {
-    core = op("msdeform_sample_proj",
-              {input, shapes, offsets, logits, reference, w(vp + ".weight", {d, d}), w(vp + ".bias", {d})},
+  if (queries <= 0) queries = g.tensor(offsets_logits).shape[0];
+  if (msdeform_projects_after(queries, heads, g.tensor(input).shape[0], d, int64_t(levels) * points))
+    return op("msdeform_sample_proj",
+              {input, shapes, offsets_logits, kNoTensor, reference, w(vp + ".weight", {d, d}),
+               w(vp + ".bias", {d})},
               attrs, prefix + ".core");
-  } else {
-    const TensorId value = linear(input, vp, d, d);
-    core = op("msdeform_sample", {value, shapes, offsets, logits, reference}, attrs, prefix + ".core");
-  }
-  return linear(core, prefix + ".output_proj", d, d);
+  const TensorId value = linear(input, vp, d, d);
+  return op("msdeform_sample", {value, shapes, offsets_logits, kNoTensor, reference}, attrs,
+            prefix + ".core");
 }
 
 TensorId ModelBuilder::ffn(TensorId x, const std::string& linear1, const std::string& linear2,

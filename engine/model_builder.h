@@ -54,6 +54,25 @@ class ModelBuilder {
   // different hand counts decide alike and share value_proj's device copy.
   TensorId msdeform(TensorId query, TensorId reference, TensorId input, TensorId shapes,
                     const std::string& prefix, int d, int levels, int heads, int points, int64_t queries = 0);
+  // MSDeformAttn's sampling from one tensor of offsets, then logits, per row
+  // ([Lq, 3·M·L·P]), without output_proj: msdeform_sample on value_proj's
+  // output or msdeform_sample_proj on the input (see msdeform).
+  TensorId msdeform_core(TensorId offsets_logits, TensorId reference, TensorId input, TensorId shapes,
+                         const std::string& prefix, int d, int levels, int heads, int points,
+                         int64_t queries = 0);
+  // Linears whose weights and biases are stacked row-wise into the graph
+  // constants `name`.weight / `name`.bias (part i: `prefix`.weight [out, in]).
+  // Without `rows`: one linear, every part's outputs side by side in each
+  // row. With `rows`, the row counts of G groups: a linear_groups in which
+  // row group i takes the i-th G-th of the stacked weights (the parts, in
+  // order, must split into G equal runs).
+  struct LinearPart {
+    std::string prefix;
+    int64_t out;
+  };
+  TensorId stacked_linear(TensorId x, const std::string& name, const std::vector<LinearPart>& parts, int in,
+                          const std::vector<int64_t>& rows = {}, const std::string& act = "none",
+                          TensorId residual = kNoTensor);
   // Post-norm FFN: norm(x + linear2(relu(linear1(x)))).
   TensorId ffn(TensorId x, const std::string& linear1, const std::string& linear2, const std::string& norm, int d,
                int hidden, const std::string& name = "");

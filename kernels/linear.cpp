@@ -3,6 +3,7 @@
 // activation (the FFN's second linear carries the residual, the first the act).
 #include <Eigen/Core>
 #include <cmath>
+#include <cstdlib>
 
 #include "bench_shapes.h"
 #include "error.h"
@@ -39,26 +40,36 @@ std::vector<Shape> infer(const OpDef& d, const std::vector<Shape>& in, const Att
   return {y};
 }
 
-void reference(CpuArgs& a) {
-  const HostTensor &x = *a.in[0], &w = *a.in[1];
-  const int64_t M = x.dim(0), K = x.dim(1), N = w.dim(0);
-  const int act = act_code(a.attrs.str("act"));
+// Rows [row0, row0 + M) of y = act(x·wᵀ + b) + residual with w [N, K] at `w`
+// and the bias (or nullptr) at `b`.
+void linear_rows(CpuArgs& a, int64_t row0, int64_t M, const float* w, const float* b, int act) {
+  const int64_t K = a.in[0]->dim(1), N = a.out[0]->dim(1);
   // Row blocks on every core; each block is a plain Eigen GEMM.
   parallel_for(M, 2.0 * M * N * K, [&](int64_t r0, int64_t r1) {
+    r0 += row0, r1 += row0;
     const int64_t m = r1 - r0;
-    CMap X(x.f32() + r0 * K, m, K), W(w.f32(), N, K);
+    CMap X(a.in[0]->f32() + r0 * K, m, K), W(w, N, K);
     Map Y(a.out[0]->f32() + r0 * N, m, N);
     Y.noalias() = X * W.transpose();
-    if (a.in[2]) Y.rowwise() += Eigen::Map<const Eigen::RowVectorXf>(a.in[2]->f32(), N);
+    if (b) Y.rowwise() += Eigen::Map<const Eigen::RowVectorXf>(b, N);
     if (act == 1) Y = Y.cwiseMax(0.f);
     if (act == 2) gelu(Y.data(), Y.data(), Y.size());  // Y's rows are contiguous
     if (a.in[3]) Y += CMap(a.in[3]->f32() + r0 * N, m, N);
   });
 }
 
+void reference(CpuArgs& a) {
+  linear_rows(a, 0, a.in[0]->dim(0), a.in[1]->f32(), a.in[2] ? a.in[2]->f32() : nullptr,
+              act_code(a.attrs.str("act")));
+}
+
 struct Push {
   int32_t M, N, K, act, flags;
+  int32_t groups;
+  alignas(16) int32_t tile_end[4];  // ivec4s in the push-constant block (std430): 16-byte aligned
+  int32_t row0[4], rows[4];         // see shaders/linear.comp
 };
+static_assert(sizeof(Push) == 80, "Push must match shaders/linear.comp's push-constant block");
 struct PackedPush {
   int32_t M, N, K, Np4;
 };
@@ -127,7 +138,7 @@ void record(VulkanArgs& a) {
       PackedPush p{int32_t(m), int32_t(N), int32_t(K), int32_t(packed_columns(N) / 4)};
       a.seq.dispatch(k, bind, p, gx, gy, 1, a.label);
     } else {
-      Push p{int32_t(m), int32_t(N), int32_t(K), act, flags};
+      Push p{int32_t(m), int32_t(N), int32_t(K), act, flags, 1, {int32_t(gy)}, {0}, {int32_t(m)}};
       a.seq.dispatch(k, bind, p, gx, gy, 1, a.label);
     }
   }
@@ -158,8 +169,119 @@ OpDef make_linear() {
   return d;
 }
 
+// ---- linear_groups: consecutive row groups, each with its own weight ----
+// x [M, K], w [G·N, K] (group g's weight in rows g·N…), b [G·N], residual
+// [M, N]; attribute rows = the G group sizes (1 to 4), which sum to M. The
+// hand decoder's streams (scale token, 2D, 3D) in one dispatch.
+std::vector<int64_t> group_rows(const Attrs& attrs) {
+  std::vector<int64_t> rows;
+  const std::string& text = attrs.str("rows");
+  size_t i = 0;
+  while (i <= text.size()) {
+    const size_t j = std::min(text.find(',', i), text.size());
+    const std::string part = text.substr(i, j - i);
+    char* end = nullptr;
+    const long long v = std::strtoll(part.c_str(), &end, 10);
+    if (part.empty() || *end != '\0' || v <= 0)
+      throw InputError("linear_groups: rows=" + text + " must list positive row counts, e.g. rows=2,42,42");
+    rows.push_back(v);
+    i = j + 1;
+  }
+  if (rows.size() > 4) throw InputError("linear_groups: rows=" + text + " has more than 4 groups");
+  return rows;
+}
+
+std::vector<Shape> infer_groups(const OpDef& d, const std::vector<Shape>& in, const Attrs& attrs) {
+  act_code(attrs.str("act"));
+  const std::vector<int64_t> rows = group_rows(attrs);
+  const int64_t G = int64_t(rows.size());
+  const Shape &x = in[0], &w = in[1], &b = in[2], &r = in[3];
+  int64_t M = 0;
+  for (int64_t n : rows) M += n;
+  if (x.size() != 2 || x[0] != M)
+    shape_error(d, 0, x, "[M,K] with M=" + std::to_string(M) + " (the rows' sum)");
+  if (w.size() != 2 || w[1] != x[1] || w[0] % G != 0)
+    shape_error(d, 1, w, "[G*N,K] with G=" + std::to_string(G) + ", K=" + std::to_string(x[1]));
+  if (!b.empty() && b != Shape{w[0]}) shape_error(d, 2, b, "[G*N] = [" + std::to_string(w[0]) + "]");
+  Shape y = {M, w[0] / G};
+  if (!r.empty() && r != y) shape_error(d, 3, r, shape_str(y));
+  return {y};
+}
+
+void reference_groups(CpuArgs& a) {
+  const std::vector<int64_t> rows = group_rows(a.attrs);
+  const int64_t K = a.in[0]->dim(1), N = a.out[0]->dim(1);
+  int64_t row0 = 0;
+  for (size_t g = 0; g < rows.size(); ++g) {
+    linear_rows(a, row0, rows[g], a.in[1]->f32() + int64_t(g) * N * K,
+                a.in[2] ? a.in[2]->f32() + int64_t(g) * N : nullptr, act_code(a.attrs.str("act")));
+    row0 += rows[g];
+  }
+}
+
+void record_groups(VulkanArgs& a) {
+  const DeviceTensor &x = a.in[0], &w = a.in[1], &b = a.in[2], &r = a.in[3], &y = a.out[0];
+  const std::vector<int64_t> rows = group_rows(a.attrs);
+  const int64_t M = x.dim(0), K = x.dim(1), N = y.dim(1);
+  if (rows_per_binding(a.ctx, std::max(N, K) * 4, 1) < M)
+    throw InputError("linear_groups: " + std::to_string(M) + " rows do not fit one storage-buffer binding");
+  const uint32_t wg = lanes(a.ctx);
+  const bool vec4 = K % 4 == 0;
+  const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
+  Kernel& k = a.ctx.kernel({"linear",
+                            {t, t, Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},
+                            sizeof(Push),
+                            {wg, uint32_t(kTileM), uint32_t(kTileN), vec4 ? 1u : 0u}});
+  Push p{int32_t(M),
+         int32_t(N),
+         int32_t(K),
+         act_code(a.attrs.str("act")),
+         (b.present() ? 1 : 0) | (r.present() ? 2 : 0),
+         int32_t(rows.size()),
+         {},
+         {},
+         {}};
+  int32_t tiles = 0, row0 = 0;
+  for (size_t g = 0; g < rows.size(); ++g) {
+    tiles += int32_t((rows[g] + kTileM - 1) / kTileM);
+    p.tile_end[g] = tiles, p.row0[g] = row0, p.rows[g] = int32_t(rows[g]);
+    row0 += int32_t(rows[g]);
+  }
+  const int64_t cols = int64_t(wg) * kTileN;
+  a.seq.dispatch(
+      k, {x.range, w.range, b.present() ? b.range : w.range, r.present() ? r.range : x.range, y.range}, p,
+      uint32_t((N + cols - 1) / cols), uint32_t(tiles), 1, a.label);
+}
+
+OpDef make_linear_groups() {
+  OpDef d;
+  d.name = "linear_groups";
+  d.summary = "linear on consecutive row groups, group g with rows g*N.. of w and b (one dispatch)";
+  d.inputs = {
+      {"x", "M,K"}, {"w", "G*N,K"}, {"b", "G*N", DType::F32, true}, {"residual", "M,N", DType::F32, true}};
+  d.attrs = {{"act", "none", "none|relu|gelu (exact erf)"},
+             {"rows", "", "the groups' row counts, e.g. 2,42,42"}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) {
+    return infer_groups(*find_op("linear_groups"), in, attrs);
+  };
+  d.cpu = reference_groups;
+  d.vulkan = record_groups;
+  d.flops = [](const std::vector<Shape>& in, const Attrs& attrs) {
+    return 2.0 * in[0][0] * in[0][1] * (in[1][0] / int64_t(group_rows(attrs).size()));
+  };
+  // The hand decoder of 4 hands, ScaleHP's d = 256: scale tokens, 2D and 3D joints.
+  const int64_t T = 4 + 2 * 4 * 21;
+  d.bench = {{"hand streams d->d", {{T, 256}, {3 * 256, 256}, {3 * 256}}, {{"rows", "4,84,84"}}, {"w", "b"}},
+             {"hand streams ffn->d +res",
+              {{T, 2048}, {3 * 256, 2048}, {3 * 256}, {T, 256}},
+              {{"rows", "4,84,84"}},
+              {"w", "b"}}};
+  return d;
+}
+
 }  // namespace
 
 SCALEHP_REGISTER_OP(linear, make_linear());
+SCALEHP_REGISTER_OP(linear_groups, make_linear_groups());
 
 }  // namespace scalehp

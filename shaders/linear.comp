@@ -9,6 +9,11 @@
 // (x loads are then the same address in every lane). A lane owns columns
 // n0 + j*WG (j < TN), so that its stores interleave with its neighbours'.
 // K % 4 != 0 takes the scalar variant (VEC4 = false, R32F views).
+//
+// Row groups (op linear_groups): rows [row0[g], row0[g] + rows[g]) take
+// w's rows [g·N, (g+1)·N) and the bias's [g·N, (g+1)·N). Workgroup rows
+// (tiles of TM) never straddle a group: group g has the tiles below
+// tile_end[g] (and from tile_end[g-1]). One group is the plain linear.
 #include "gelu.glsl"
 
 layout(local_size_x_id = 0) in;
@@ -26,18 +31,24 @@ layout(push_constant) uniform Push {
   int M, N, K;
   int act;    // 0 none, 1 relu, 2 gelu
   int flags;  // 1: bias, 2: residual
+  int groups;  // 1..4
+  ivec4 tile_end, row0, rows;
 } p;
 
 void main() {
   const int WG = int(gl_WorkGroupSize.x);
   const int lane = int(gl_LocalInvocationID.x);
   const int n0 = int(gl_WorkGroupID.x) * WG * TN + lane;
-  const int m0 = int(gl_WorkGroupID.y) * TM;
+  const int tile = int(gl_WorkGroupID.y);
+  int g = 0;
+  while (g + 1 < p.groups && tile >= p.tile_end[g]) ++g;
+  const int m0 = p.row0[g] + (tile - (g == 0 ? 0 : p.tile_end[g - 1])) * TM;
+  const int m_end = p.row0[g] + p.rows[g];  // this group's rows end here
 
   int xrow[TM];
   int wrow[TN];
-  [[unroll]] for (int i = 0; i < TM; ++i) xrow[i] = min(m0 + i, p.M - 1);
-  [[unroll]] for (int j = 0; j < TN; ++j) wrow[j] = min(n0 + j * WG, p.N - 1);
+  [[unroll]] for (int i = 0; i < TM; ++i) xrow[i] = min(m0 + i, m_end - 1);
+  [[unroll]] for (int j = 0; j < TN; ++j) wrow[j] = g * p.N + min(n0 + j * WG, p.N - 1);
 
   float acc[TM][TN];
   [[unroll]] for (int i = 0; i < TM; ++i)
@@ -78,10 +89,10 @@ void main() {
   [[unroll]] for (int j = 0; j < TN; ++j) {
     const int n = n0 + j * WG;
     if (n >= p.N) break;
-    const float b = (p.flags & 1) != 0 ? texelFetch(Bias, n).x : 0.0;
+    const float b = (p.flags & 1) != 0 ? texelFetch(Bias, g * p.N + n).x : 0.0;
     [[unroll]] for (int i = 0; i < TM; ++i) {
       const int m = m0 + i;
-      if (m >= p.M) break;
+      if (m >= m_end) break;
       float v = acc[i][j] + b;
       if (p.act == 1) v = max(v, 0.0);
       else if (p.act == 2) v = scalehp_gelu(v);

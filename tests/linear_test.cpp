@@ -3,7 +3,11 @@
 // runs k sequentially with fma), so rounding error grows like sqrt(K)·2^-24
 // times the magnitude of the terms; at K = 2048 with inputs in [-1,1] that is
 // ~1e-6 of max|y| typically, and the bound leaves a wide margin.
+#include <cstring>
+#include <random>
+
 #include "op_harness.h"
+#include "ops_random.h"
 
 using scalehp::Shape;
 using scalehp::test::Case;
@@ -58,4 +62,65 @@ TEST(Linear, ShapeErrorsNameTheInput) {
     EXPECT_NE(std::string(e.what()).find("input w has shape [3,6]"), std::string::npos) << e.what();
   }
   EXPECT_THROW(parity("linear", Case{{{4, 5}, {3, 5}}, {{"act", "tanh"}}}, 1e-4), scalehp::InputError);
+}
+
+// linear_groups: groups of rows not multiples of the 8-row tile (1, 2, 42,
+// 17), a group of one row, K = 43 (scalar path), four groups, activations,
+// a residual and no bias; w as a graph weight and as a runtime input.
+TEST(LinearGroups, MatchesReference) {
+  struct G {
+    const char* rows;
+    int64_t M, K, N, groups;
+  };
+  for (std::vector<std::string> weights : {std::vector<std::string>{"w", "b"}, std::vector<std::string>{}})
+    for (const G& c :
+         {G{"1", 1, 4, 1, 1}, G{"2,42,42", 86, 64, 64, 3}, G{"3,5", 8, 43, 19, 2},
+          G{"8,8,8,8", 32, 36, 130, 4}, G{"9,1,17", 27, 128, 192, 3}, G{"100,300", 400, 256, 200, 2}}) {
+      EXPECT_TRUE(parity(
+          "linear_groups",
+          Case{{{c.M, c.K}, {c.groups * c.N, c.K}, {c.groups * c.N}}, {{"rows", c.rows}}, weights}, 1e-4));
+      EXPECT_TRUE(parity("linear_groups",
+                         Case{{{c.M, c.K}, {c.groups * c.N, c.K}, {}, {c.M, c.N}},
+                              {{"rows", c.rows}, {"act", "gelu"}},
+                              weights},
+                         1e-4));
+    }
+}
+
+// Each group equals a plain linear on its rows with its slice of w and b.
+TEST(LinearGroups, EachGroupIsALinearOfItsRows) {
+  std::mt19937 rng(scalehp::testing::test_seed());
+  const int64_t rows[3] = {2, 42, 19}, M = 63, K = 64, N = 48;
+  using scalehp::HostTensor;
+  const HostTensor x = scalehp::test::random_tensor({M, K}, rng),
+                   w = scalehp::test::random_tensor({3 * N, K}, rng);
+  const HostTensor b = scalehp::test::random_tensor({3 * N}, rng),
+                   r = scalehp::test::random_tensor({M, N}, rng);
+  const scalehp::Attrs attrs{{"rows", "2,42,19"}, {"act", "relu"}};
+  for (auto run : {&scalehp::test::reference, &scalehp::test::on_vulkan}) {
+    const HostTensor y = run("linear_groups", {x, w, b, r}, attrs)[0];
+    int64_t row0 = 0;
+    for (int g = 0; g < 3; ++g) {
+      auto part = [](const HostTensor& t, int64_t r0, int64_t n) {  // rows [r0, r0 + n)
+        Shape shape = t.shape;
+        shape[0] = n;
+        HostTensor s(shape);
+        const int64_t cols = t.numel() / t.dim(0);
+        std::memcpy(s.f32(), t.f32() + r0 * cols, size_t(n * cols) * 4);
+        return s;
+      };
+      const HostTensor want = scalehp::test::reference(
+          "linear", {part(x, row0, rows[g]), part(w, g * N, N), part(b, g * N, N), part(r, row0, rows[g])},
+          {{"act", "relu"}})[0];
+      EXPECT_LT(scalehp::test::max_rel_error(part(y, row0, rows[g]), want), 1e-5) << "group " << g;
+      row0 += rows[g];
+    }
+  }
+}
+
+TEST(LinearGroups, BadRowsAreInputErrors) {
+  const Shape x = {10, 8}, w = {2 * 4, 8};
+  for (const char* rows : {"3,8", "a,b", "", "2,,8", "1,1,1,1,6", "0,10", "-2,12"})
+    EXPECT_THROW(parity("linear_groups", Case{{x, w}, {{"rows", rows}}}, 1e-4), scalehp::InputError) << rows;
+  EXPECT_THROW(parity("linear_groups", Case{{x, {9, 8}}, {{"rows", "4,6"}}}, 1e-4), scalehp::InputError);
 }

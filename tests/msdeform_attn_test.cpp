@@ -228,10 +228,11 @@ TEST(MsDeformSampleProj, LogitsInsideTheOffsetsAreReadInPlace) {
       EXPECT_EQ(test::max_rel_error(run("msdeform_sample_proj", packed, c.attrs)[0],
                                     run("msdeform_sample_proj", in, c.attrs)[0]),
                 0.0);
-      if (d.C == d.M * d.D)
+      if (d.C == d.M * d.D) {
         EXPECT_EQ(test::max_rel_error(run("msdeform_sample", value_packed, c.attrs)[0],
                                       run("msdeform_sample", value_in, c.attrs)[0]),
                   0.0);
+      }
     }
   }
 }
