@@ -220,6 +220,23 @@ def test_swin_window_attention(H, W, heads, D, shift):
           {"H": H, "W": W, "window": ws, "shift": shift, "heads": heads}, want, 1e-4)
 
 
+@pytest.mark.parametrize("rows,K,N,act", [((2, 42, 42), 64, 64, "none"), ((3, 5), 43, 19, "relu"),
+                                          ((1, 8, 9, 17), 36, 130, "gelu")])
+def test_linear_groups(rows, K, N, act):
+    # Row group g is F.linear with rows g*N.. of the stacked weight and bias, plus the residual.
+    M, G = sum(rows), len(rows)
+    x, w, b, r = rand(M, K), rand(G * N, K, lo=-0.3, hi=0.3), rand(G * N), rand(M, N)
+    parts, r0 = [], 0
+    for g, n in enumerate(rows):
+        y = F.linear(torch.from_numpy(x[r0:r0 + n]), torch.from_numpy(w[g * N:(g + 1) * N]),
+                     torch.from_numpy(b[g * N:(g + 1) * N]))
+        y = {"none": y, "relu": F.relu(y), "gelu": F.gelu(y)}[act]
+        parts.append(y + torch.from_numpy(r[r0:r0 + n]))
+        r0 += n
+    check("linear_groups", {"x": x, "w": w, "b": b, "residual": r},
+          {"rows": ",".join(map(str, rows)), "act": act}, torch.cat(parts), 1e-4)
+
+
 def test_gather_rows():
     x = rand(1000, 256)
     idx = RNG.integers(0, 1000, size=900).astype(np.int32)
