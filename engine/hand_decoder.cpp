@@ -2,7 +2,6 @@
 #include "hand_decoder.h"
 
 #include <cstring>
-#include <functional>
 
 #include "error.h"
 #include "model_builder.h"
@@ -96,25 +95,23 @@ void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref4, TensorId& 
   // The streams' cross-attention queries, x + pos, in one add for all rows.
   const TensorId cq = b.add(x, pos, p + ".cross_query");
   // Each stream has its own weights; their linears run as one linear_groups
-  // over the streams' row blocks (scale token, 2D, 3D), the layernorms and
-  // the sampling per stream on row views, joined again by in-place concats.
+  // and their layernorms as one layernorm over the streams' row blocks
+  // (scale token, 2D, 3D), the sampling per stream on row views, joined
+  // again by an in-place concat.
   const std::vector<Stream> ss = streams(t);
   std::vector<int64_t> rows;
   for (const Stream& s : ss) rows.push_back(s.rows);
+  // "ffn_%.linear1" -> every stream's checkpoint prefix, in row order.
+  auto prefixes = [&](const std::string& part) {
+    std::vector<std::string> out;
+    for (const Stream& s : ss) out.push_back(p + "." + std::string(part).replace(part.find('%'), 1, s.tag));
+    return out;
+  };
   auto grouped = [&](TensorId in, const std::string& name, const std::string& part, int64_t width, int in_dim,
                      const std::string& act = "none", TensorId residual = kNoTensor) {
     std::vector<ModelBuilder::LinearPart> parts;
-    for (const Stream& s : ss) {
-      std::string prefix = part;
-      prefix.replace(prefix.find('%'), 1, s.tag);
-      parts.push_back({p + "." + prefix, width});
-    }
+    for (const std::string& prefix : prefixes(part)) parts.push_back({prefix, width});
     return b.stacked_linear(in, p + "." + name, parts, in_dim, rows, act, residual);
-  };
-  auto per_stream = [&](const std::string& name, const std::function<TensorId(const Stream&)>& fn) {
-    std::vector<TensorId> parts;
-    for (const Stream& s : ss) parts.push_back(fn(s));
-    return b.concat(parts, 0, name);
   };
   auto stream_rows = [&](TensorId t_all, const Stream& s, const std::string& what) {
     return b.rows(t_all, s.first, s.rows, p + "." + s.tag + "." + what);
@@ -130,24 +127,22 @@ void hand_decoder_layer(ModelBuilder& b, TensorId& x, TensorId& ref4, TensorId& 
   }
   const TensorId ol =
       b.stacked_linear(cq, p + ".cross_attn.sampling_offsets_and_attention_weights", ol_parts, d, rows);
-  const TensorId core = per_stream(p + ".cross_attn.core", [&](const Stream& s) {
+  // The sampling, one op per stream on its row views, joined in place.
+  std::vector<TensorId> cores;
+  for (const Stream& s : ss) {
     const TensorId r4 = b.op("reshape", {stream_rows(ref4, s, "ref4")},
                              {{"shape", std::to_string(s.rows) + ",1,4"}}, p + "." + s.tag + ".reference");
-    return b.msdeform_core(stream_rows(ol, s, "offsets_and_logits"), r4, memory, shapes,
-                           p + ".cross_attn_" + s.tag, d, c.num_feature_levels, heads, c.hand.n_points,
-                           s.rows / t.K);
-  });
+    cores.push_back(b.msdeform_core(stream_rows(ol, s, "offsets_and_logits"), r4, memory, shapes,
+                                    p + ".cross_attn_" + s.tag, d, c.num_feature_levels, heads,
+                                    c.hand.n_points, s.rows / t.K));
+  }
+  const TensorId core = b.concat(cores, 0, p + ".cross_attn.core");
   const TensorId ca = grouped(core, "cross_attn.output_proj", "cross_attn_%.output_proj", d, d);
-  const TensorId y = per_stream(p + ".norm_ca", [&](const Stream& s) {
-    return b.layernorm(stream_rows(ca, s, "cross_attn"), p + ".norm_ca_" + s.tag, d,
-                       stream_rows(x, s, "tokens"));
-  });
+  const TensorId y = b.stacked_layernorm(ca, p + ".norm_ca", prefixes("norm_ca_%"), d, rows, x);
   const int ffn = c.hand.dim_feedforward;
   const TensorId h = grouped(y, "ffn.linear1", "ffn_%.linear1", ffn, d, "relu");
   const TensorId y2 = grouped(h, "ffn.linear2", "ffn_%.linear2", d, ffn, "none", y);
-  x = per_stream(out + "_tokens", [&](const Stream& s) {
-    return b.layernorm(stream_rows(y2, s, "ffn"), p + ".ffn_" + s.tag + ".norm", d);
-  });
+  x = b.stacked_layernorm(y2, p + ".ffn.norm", prefixes("ffn_%.norm"), d, rows, kNoTensor, out + "_tokens");
   // xy <- sigmoid(inverse_sigmoid(xy) + FFN_R(Q)); w, h stay those of R̃; one box_refine for all rows.
   const TensorId r1 = grouped(x, "ref.layers.0", "ref_%.layers.0", d, d, "relu");
   ref4 = b.op("box_refine", {grouped(r1, "ref.layers.1", "ref_%.layers.1", 2, d), ref4}, {}, out + "_ref4");

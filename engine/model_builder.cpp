@@ -152,6 +152,26 @@ TensorId ModelBuilder::stacked_linear(TensorId x, const std::string& name,
   return op("linear_groups", {x, w_id, b_id, residual}, {{"act", act}, {"rows", counts}}, name + ".out");
 }
 
+TensorId ModelBuilder::stacked_layernorm(TensorId x, const std::string& name,
+                                         const std::vector<std::string>& prefixes, int dim,
+                                         const std::vector<int64_t>& rows, TensorId residual,
+                                         const std::string& out) {
+  const int64_t G = int64_t(prefixes.size());
+  HostTensor gamma({G * dim}), beta({G * dim});
+  for (int64_t i = 0; i < G; ++i) {
+    const HostTensor g = m.weight(prefixes[size_t(i)] + ".weight", {dim});
+    const HostTensor b = m.weight(prefixes[size_t(i)] + ".bias", {dim});
+    std::memcpy(gamma.f32() + i * dim, g.f32(), size_t(dim) * sizeof(float));
+    std::memcpy(beta.f32() + i * dim, b.f32(), size_t(dim) * sizeof(float));
+  }
+  std::string counts;
+  for (int64_t n : rows) counts += (counts.empty() ? "" : ",") + std::to_string(n);
+  return op(
+      "layernorm",
+      {x, constant(name + ".weight", std::move(gamma)), constant(name + ".bias", std::move(beta)), residual},
+      {{"rows", counts}}, out.empty() ? name + ".out" : out);
+}
+
 TensorId ModelBuilder::msdeform(TensorId query, TensorId reference, TensorId input, TensorId shapes,
                                 const std::string& prefix, int d, int levels, int heads, int points,
                                 int64_t queries) {

@@ -73,6 +73,12 @@ class ModelBuilder {
   TensorId stacked_linear(TensorId x, const std::string& name, const std::vector<LinearPart>& parts, int in,
                           const std::vector<int64_t>& rows = {}, const std::string& act = "none",
                           TensorId residual = kNoTensor);
+  // One layernorm over consecutive row groups (`rows`), group i with the
+  // nn.LayerNorm `prefixes[i]` (weights stacked into `name`.weight / .bias),
+  // output `out` (default `name`.out).
+  TensorId stacked_layernorm(TensorId x, const std::string& name, const std::vector<std::string>& prefixes,
+                             int dim, const std::vector<int64_t>& rows, TensorId residual = kNoTensor,
+                             const std::string& out = "");
   // Post-norm FFN: norm(x + linear2(relu(linear1(x)))).
   TensorId ffn(TensorId x, const std::string& linear1, const std::string& linear2, const std::string& norm, int d,
                int hidden, const std::string& name = "");

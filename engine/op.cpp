@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cstdio>
+#include <cstdlib>
 #include <memory>
 
 #include "error.h"
@@ -94,6 +95,23 @@ std::vector<const OpDef*> all_ops() {
   std::vector<const OpDef*> r;
   for (const auto& [n, d] : registry()) r.push_back(d.get());
   return r;
+}
+
+std::vector<int64_t> parse_row_groups(const std::string& op, const std::string& text) {
+  std::vector<int64_t> rows;
+  size_t i = 0;
+  while (i <= text.size()) {
+    const size_t j = std::min(text.find(',', i), text.size());
+    const std::string part = text.substr(i, j - i);
+    char* end = nullptr;
+    const long long v = std::strtoll(part.c_str(), &end, 10);
+    if (part.empty() || *end != '\0' || v <= 0)
+      throw InputError(op + ": rows=" + text + " must list positive row counts, e.g. rows=2,42,42");
+    rows.push_back(v);
+    i = j + 1;
+  }
+  if (rows.size() > 4) throw InputError(op + ": rows=" + text + " has more than 4 groups");
+  return rows;
 }
 
 Attrs resolve_attrs(const OpDef& def, const Attrs& given) {

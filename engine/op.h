@@ -137,6 +137,11 @@ const OpDef* find_op(const std::string& name);
 const OpDef& get_op(const std::string& name);
 std::vector<const OpDef*> all_ops();  // sorted by name
 
+// The row groups of ops that run consecutive row blocks with their own
+// weights (linear_groups, layernorm): attribute text "2,42,42" -> {2, 42, 42},
+// 1 to 4 positive counts; InputError naming `op` otherwise.
+std::vector<int64_t> parse_row_groups(const std::string& op, const std::string& text);
+
 // Fills defaults, rejects unknown or missing attributes (InputError).
 Attrs resolve_attrs(const OpDef& def, const Attrs& given);
 // Checks the number of inputs, required inputs and dtypes, then infers.

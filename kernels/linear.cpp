@@ -174,21 +174,7 @@ OpDef make_linear() {
 // [M, N]; attribute rows = the G group sizes (1 to 4), which sum to M. The
 // hand decoder's streams (scale token, 2D, 3D) in one dispatch.
 std::vector<int64_t> group_rows(const Attrs& attrs) {
-  std::vector<int64_t> rows;
-  const std::string& text = attrs.str("rows");
-  size_t i = 0;
-  while (i <= text.size()) {
-    const size_t j = std::min(text.find(',', i), text.size());
-    const std::string part = text.substr(i, j - i);
-    char* end = nullptr;
-    const long long v = std::strtoll(part.c_str(), &end, 10);
-    if (part.empty() || *end != '\0' || v <= 0)
-      throw InputError("linear_groups: rows=" + text + " must list positive row counts, e.g. rows=2,42,42");
-    rows.push_back(v);
-    i = j + 1;
-  }
-  if (rows.size() > 4) throw InputError("linear_groups: rows=" + text + " has more than 4 groups");
-  return rows;
+  return parse_row_groups("linear_groups", attrs.str("rows"));
 }
 
 std::vector<Shape> infer_groups(const OpDef& d, const std::vector<Shape>& in, const Attrs& attrs) {

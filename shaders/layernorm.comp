@@ -5,6 +5,8 @@
 // subgroup (KernelDesc::one_subgroup), ROWS rows per workgroup; two passes
 // (mean, then the variance of the centred values) for fp32 accuracy on rows
 // with a large mean. VEC4 (C % 4 == 0): every binding is read as RGBA32F.
+// Row groups: rows below row_end[0] take gamma/beta [0, C), rows from
+// row_end[g-1] take [g·C, (g+1)·C).
 layout(local_size_x_id = 0) in;
 // Rows per workgroup: lavapipe pays ~1 us per workgroup, so each one loops.
 layout(constant_id = 1) const int ROWS = 8;
@@ -21,6 +23,8 @@ layout(push_constant) uniform Push {
   int M, C;
   int residual;  // 1: add R before normalizing
   float eps;
+  int groups;  // 1..4
+  ivec4 row_end;
 } p;
 
 // Element (VEC4: group of four) i of the flattened input.
@@ -33,6 +37,9 @@ vec4 v(int i) {
 void do_row(const int row) {
   const int lane = int(gl_SubgroupInvocationID), step = int(gl_SubgroupSize);
   const int W = VEC4 ? 4 : 1, n = p.C / W, base = row * n;
+  int g = 0;
+  while (g + 1 < p.groups && row >= p.row_end[g]) ++g;
+  const int gbase = g * n;  // this group's gamma and beta
   vec4 s = vec4(0.0);
   for (int c = lane; c < n; c += step) s += v(base + c);
   const float mean = subgroupAdd(s.x + s.y + s.z + s.w) / float(p.C);
@@ -44,7 +51,7 @@ void do_row(const int row) {
   }
   const float inv = 1.0 / sqrt(subgroupAdd(q.x + q.y + q.z + q.w) / float(p.C) + p.eps);
   for (int c = lane; c < n; c += step) {
-    vec4 o = (v(base + c) - mean) * inv * texelFetch(Gamma, c) + texelFetch(Beta, c);
+    vec4 o = (v(base + c) - mean) * inv * texelFetch(Gamma, gbase + c) + texelFetch(Beta, gbase + c);
     if (VEC4)
       y4[base + c] = o;
     else

@@ -2,7 +2,11 @@
 // variance are sums of C fp32 terms in different orders (8 interleaved lane
 // partials + a subgroup tree vs Eigen's vectorized sum), a few ulp of the
 // normalized output, which has magnitude ~1..4 for unit gamma.
+#include <cstring>
+#include <random>
+
 #include "op_harness.h"
+#include "ops_random.h"
 
 using scalehp::Shape;
 using scalehp::test::Case;
@@ -35,4 +39,48 @@ TEST(Layernorm, ReferenceHandValues) {
 TEST(Layernorm, BadShapesNameTheInput) {
   EXPECT_THROW(parity("layernorm", Case{{{4, 5}, {4}, {5}}}, 1e-5), scalehp::InputError);
   EXPECT_THROW(parity("layernorm", Case{{{4, 5}, {5}, {5}}, {{"eps", "0"}}}, 1e-5), scalehp::InputError);
+}
+
+// Row groups with their own gamma and beta ([G·C]): groups not multiples of
+// the 8 rows a workgroup loops over, a group of one row, the scalar path
+// (C = 43), four groups, with and without the residual; and each group equals
+// a plain layernorm of its rows with its slice of gamma and beta.
+TEST(Layernorm, RowGroupsTakeTheirOwnGammaAndBeta) {
+  struct G {
+    const char* rows;
+    int64_t M, C, groups;
+  };
+  for (const G& c :
+       {G{"2,42,42", 86, 64, 3}, G{"1", 1, 7, 1}, G{"3,5", 8, 43, 2}, G{"9,1,17,3", 30, 256, 4}}) {
+    const int64_t n = c.groups * c.C;
+    EXPECT_TRUE(
+        parity("layernorm", Case{{{c.M, c.C}, {n}, {n}}, {{"rows", c.rows}}, {"gamma", "beta"}}, 1e-5));
+    EXPECT_TRUE(parity("layernorm", Case{{{c.M, c.C}, {n}, {n}, {c.M, c.C}}, {{"rows", c.rows}}}, 1e-5));
+  }
+  std::mt19937 rng(scalehp::testing::test_seed());
+  using scalehp::HostTensor;
+  const HostTensor x = scalehp::test::random_tensor({11, 20}, rng),
+                   g = scalehp::test::random_tensor({40}, rng);
+  const HostTensor b = scalehp::test::random_tensor({40}, rng);
+  auto slice = [](const HostTensor& t, int64_t r0, int64_t n, int64_t cols) {
+    HostTensor s(t.rank() == 1 ? Shape{n * cols} : Shape{n, cols});
+    std::memcpy(s.f32(), t.f32() + r0 * cols, size_t(n * cols) * 4);
+    return s;
+  };
+  for (auto run : {&scalehp::test::reference, &scalehp::test::on_vulkan}) {
+    const HostTensor y = run("layernorm", {x, g, b, HostTensor()}, {{"rows", "4,7"}})[0];
+    for (int k = 0; k < 2; ++k) {
+      const int64_t r0 = k == 0 ? 0 : 4, n = k == 0 ? 4 : 7;
+      const HostTensor want = scalehp::test::reference(
+          "layernorm", {slice(x, r0, n, 20), slice(g, k, 1, 20), slice(b, k, 1, 20)}, {})[0];
+      EXPECT_LT(scalehp::test::max_rel_error(slice(y, r0, n, 20), want), 1e-6) << "group " << k;
+    }
+  }
+  // Rows that do not sum to M, or gamma not [G·C]: shape errors.
+  EXPECT_THROW(parity("layernorm", Case{{{11, 20}, {40}, {40}}, {{"rows", "4,6"}}}, 1e-5),
+               scalehp::InputError);
+  EXPECT_THROW(parity("layernorm", Case{{{11, 20}, {20}, {20}}, {{"rows", "4,7"}}}, 1e-5),
+               scalehp::InputError);
+  EXPECT_THROW(parity("layernorm", Case{{{11, 20}, {40}, {40}}, {{"rows", "4,x"}}}, 1e-5),
+               scalehp::InputError);
 }
