@@ -232,9 +232,7 @@ void VulkanBackend::plan() {
   std::vector<Parent> parent(tensors.size());
   view_node_.assign(nodes.size(), false);
   std::vector<std::vector<Shape>> in_shapes(nodes.size());
-  for (int n = 0; n < end; ++n)
-    for (TensorId t : nodes[size_t(n)].inputs)
-      in_shapes[size_t(n)].push_back(t == kNoTensor ? Shape{} : tensors[size_t(t)].shape);
+  for (int n = 0; n < end; ++n) in_shapes[size_t(n)] = graph_.input_shapes(nodes[size_t(n)]);
   for (int n = 0; options_.views && n < end; ++n) {
     const GraphNode& node = nodes[size_t(n)];
     if (!node.op->joins || node.outputs.size() != 1) continue;
@@ -309,9 +307,7 @@ void VulkanBackend::plan() {
   for (int n = 0; n < end; ++n) {
     const GraphNode& node = nodes[size_t(n)];
     if (!node.op->scratch_bytes) continue;
-    std::vector<Shape> shapes;
-    for (TensorId t : node.inputs) shapes.push_back(t == kNoTensor ? Shape{} : tensors[size_t(t)].shape);
-    uint64_t s = node.op->scratch_bytes(shapes, node.attrs);
+    uint64_t s = node.op->scratch_bytes(in_shapes[size_t(n)], node.attrs);
     if (s) blocks.push_back({-(n + 2), align_up(s, a), n, options_.keep_all ? end : n});
   }
 

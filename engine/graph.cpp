@@ -32,13 +32,16 @@ TensorId Graph::weight(const std::string& name, HostTensor value) {
   return add_tensor(std::move(t));
 }
 
-void Graph::infer_node(GraphNode& n) {
+std::vector<Shape> Graph::input_shapes(const GraphNode& n) const {
   std::vector<Shape> shapes;
+  for (TensorId t : n.inputs) shapes.push_back(t == kNoTensor ? Shape{} : tensor(t).shape);
+  return shapes;
+}
+
+void Graph::infer_node(GraphNode& n) {
+  const std::vector<Shape> shapes = input_shapes(n);
   std::vector<DType> dtypes;
-  for (TensorId t : n.inputs) {
-    shapes.push_back(t == kNoTensor ? Shape{} : tensor(t).shape);
-    dtypes.push_back(t == kNoTensor ? DType::F32 : tensor(t).dtype);
-  }
+  for (TensorId t : n.inputs) dtypes.push_back(t == kNoTensor ? DType::F32 : tensor(t).dtype);
   for (size_t i = 0; i < n.inputs.size() && i < n.op->inputs.size(); ++i)
     if (n.inputs[i] == kNoTensor && !n.op->inputs[i].optional)
       throw InputError(n.name + ": required input " + n.op->inputs[i].name + " is missing");

@@ -58,6 +58,9 @@ class Graph {
   const std::vector<GraphTensor>& tensors() const { return tensors_; }
   const std::vector<GraphNode>& nodes() const { return nodes_; }
   const GraphTensor& tensor(TensorId t) const { return tensors_.at(size_t(t)); }
+  // The shapes of a node's inputs, an empty shape for an absent optional one
+  // (what OpDef::infer, view, joins and scratch_bytes take).
+  std::vector<Shape> input_shapes(const GraphNode& n) const;
   // The tensor of that name, or an Error listing a few names.
   TensorId find(const std::string& name) const;
   bool has(const std::string& name) const { return by_name_.count(name) != 0; }

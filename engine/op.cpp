@@ -97,6 +97,18 @@ std::vector<const OpDef*> all_ops() {
   return r;
 }
 
+std::vector<Shape> input_shapes(const CpuArgs& a) {
+  std::vector<Shape> shapes;
+  for (const HostTensor* t : a.in) shapes.push_back(t ? t->shape : Shape{});
+  return shapes;
+}
+
+std::vector<Shape> input_shapes(const VulkanArgs& a) {
+  std::vector<Shape> shapes;
+  for (const DeviceTensor& t : a.in) shapes.push_back(t.present() ? t.shape : Shape{});
+  return shapes;
+}
+
 std::vector<int64_t> parse_row_groups(const std::string& op, const std::string& text) {
   std::vector<int64_t> rows;
   size_t i = 0;

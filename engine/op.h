@@ -142,6 +142,10 @@ std::vector<const OpDef*> all_ops();  // sorted by name
 // 1 to 4 positive counts; InputError naming `op` otherwise.
 std::vector<int64_t> parse_row_groups(const std::string& op, const std::string& text);
 
+// The shapes of an op's inputs, an empty shape for an absent optional one.
+std::vector<Shape> input_shapes(const CpuArgs& a);
+std::vector<Shape> input_shapes(const VulkanArgs& a);
+
 // Fills defaults, rejects unknown or missing attributes (InputError).
 Attrs resolve_attrs(const OpDef& def, const Attrs& given);
 // Checks the number of inputs, required inputs and dtypes, then infers.

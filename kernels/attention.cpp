@@ -110,8 +110,7 @@ Dims dims_of(const OpDef& def, const std::vector<Shape>& in, const Attrs& attrs)
 
 void attention_cpu(CpuArgs& a) {
   const OpDef& def = get_op("attention");
-  std::vector<Shape> shapes;
-  for (const HostTensor* t : a.in) shapes.push_back(t ? t->shape : Shape{});
+  const std::vector<Shape> shapes = input_shapes(a);
   const Dims d = dims_of(def, shapes, a.attrs);
   const int64_t HD = d.H * d.D;
   RowMatrix mask;
@@ -147,8 +146,7 @@ constexpr int kQueriesPerInvocation = 8;
 
 void attention_vulkan(VulkanArgs& a) {
   const OpDef& def = get_op("attention");
-  std::vector<Shape> shapes;
-  for (const DeviceTensor& t : a.in) shapes.push_back(t.present() ? t.shape : Shape{});
+  const std::vector<Shape> shapes = input_shapes(a);
   const Dims d = dims_of(def, shapes, a.attrs);
   if (d.D % 4 != 0 || d.D > 256)
     throw InputError(

@@ -433,16 +433,14 @@ OpDef make_msdeform_sample() {
     return {{x.Lq, x.M * x.D}};
   };
   d.cpu = [](CpuArgs& a) {
-    std::vector<Shape> shapes;
-    for (const HostTensor* t : a.in) shapes.push_back(t ? t->shape : Shape{});  // absent: empty
+    const std::vector<Shape> shapes = input_shapes(a);
     const SampleDims x = sample_dims(get_op("msdeform_sample"), shapes, a.attrs);
     const Samples smp = samples_of(a, x);
     store(*a.out[0], msdeform_attn_reference(as_matrix(*a.in[0], x.S, x.M * x.D), smp.levels, int(x.M),
                                              int(x.P), smp.loc, smp.weights));
   };
   d.vulkan = [](VulkanArgs& a) {
-    std::vector<Shape> shapes;
-    for (const DeviceTensor& t : a.in) shapes.push_back(t.shape);
+    const std::vector<Shape> shapes = input_shapes(a);
     const SampleDims x = sample_dims(get_op("msdeform_sample"), shapes, a.attrs);
     Kernel& k = sampling_kernel(a, x.D, x.ref_dim == 2 ? 1 : 2);
     MsDeformPush p{int32_t(x.Lq), int32_t(x.M),   int32_t(x.L),     int32_t(x.P), int32_t(x.S),
@@ -508,8 +506,7 @@ OpDef make_msdeform_sample_proj() {
     return {{x.Lq, x.M * x.D}};
   };
   d.cpu = [](CpuArgs& a) {
-    std::vector<Shape> shapes;
-    for (const HostTensor* t : a.in) shapes.push_back(t ? t->shape : Shape{});  // absent: empty
+    const std::vector<Shape> shapes = input_shapes(a);
     const SampleDims x = proj_dims(get_op("msdeform_sample_proj"), shapes, a.attrs);
     const Samples smp = samples_of(a, x);
     const int64_t C = a.in[0]->dim(1), N = x.M * x.D;
@@ -518,8 +515,7 @@ OpDef make_msdeform_sample_proj() {
                                          smp.weights, as_matrix(*a.in[5], N, C), as_matrix(*a.in[6], N, 1)));
   };
   d.vulkan = [](VulkanArgs& a) {
-    std::vector<Shape> shapes;
-    for (const DeviceTensor& t : a.in) shapes.push_back(t.shape);
+    const std::vector<Shape> shapes = input_shapes(a);
     const SampleDims x = proj_dims(get_op("msdeform_sample_proj"), shapes, a.attrs);
     const int64_t C = a.in[0].dim(1), LP = x.L * x.P;
     if (!msdeform_projects_after(0, 1, 1, C, LP))
