@@ -131,10 +131,14 @@ RowMatrix msdeform_sample_proj_reference(const RowMatrix& input, const std::vect
   return out;
 }
 
+bool msdeform_sample_proj_fits(int64_t channels, int64_t samples) {
+  // C/4 vec4 texels and 4 corners (token, weight) of every sample of a head
+  // in the 16 KiB of shared memory every device has.
+  return channels % 4 == 0 && 16 * (channels / 4) + 32 * samples <= 16384;
+}
+
 bool msdeform_projects_after(int64_t queries, int heads, int64_t tokens, int64_t channels, int64_t samples) {
-  // What the Vulkan kernel can hold: C/4 vec4 texels and 4 corners of every
-  // sample of a head in the 16 KiB of shared memory every device has.
-  if (channels % 4 != 0 || 16 * (channels / 4) + 32 * samples > 16384) return false;
+  if (!msdeform_sample_proj_fits(channels, samples)) return false;
   // Cost: value_proj's multiply-adds against the input floats the samples
   // gather (4 corners of C channels per sample and head). Measured on
   // lavapipe and on the CPU backend at ScaleHP's 1280-px shapes (`scalehp
@@ -518,7 +522,7 @@ OpDef make_msdeform_sample_proj() {
     const std::vector<Shape> shapes = input_shapes(a);
     const SampleDims x = proj_dims(get_op("msdeform_sample_proj"), shapes, a.attrs);
     const int64_t C = a.in[0].dim(1), LP = x.L * x.P;
-    if (!msdeform_projects_after(0, 1, 1, C, LP))
+    if (!msdeform_sample_proj_fits(C, LP))
       throw InputError(
           "msdeform_sample_proj: the Vulkan kernel needs C a multiple of 4 and C/4 texels plus "
           "4 corners of L*P samples within 16 KiB of shared memory, got C=" +

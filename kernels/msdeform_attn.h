@@ -50,6 +50,10 @@ RowMatrix msdeform_sample_proj_reference(const RowMatrix& input, const std::vect
                                          const RowMatrix& weights, const RowMatrix& proj_w,
                                          const Vector& proj_b);
 
+// Whether the Vulkan kernel of msdeform_sample_proj holds `channels` input
+// columns (a multiple of 4) and L·P `samples` per head in its shared memory.
+bool msdeform_sample_proj_fits(int64_t channels, int64_t samples);
+
 // Whether the module samples its input and projects after
 // (msdeform_sample_proj) instead of projecting all `tokens` first: with
 // `queries` rows, `heads` heads, `channels` input columns and L·P `samples`
