@@ -3,7 +3,6 @@
 // activation (the FFN's second linear carries the residual, the first the act).
 #include <Eigen/Core>
 #include <cmath>
-#include <cstdlib>
 
 #include "bench_shapes.h"
 #include "error.h"
@@ -105,24 +104,30 @@ HostTensor pack(const Context& ctx, size_t input, const HostTensor& w, const Att
   return p;
 }
 
+// linear.comp for w as it is (a runtime tensor, or the rows of linear_groups).
+Kernel& unpacked_kernel(VulkanArgs& a, int64_t K) {
+  const bool vec4 = K % 4 == 0;
+  const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
+  return a.ctx.kernel({"linear",
+                       {t, t, Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},
+                       sizeof(Push),
+                       {lanes(a.ctx), uint32_t(kTileM), uint32_t(kTileN), vec4 ? 1u : 0u}});
+}
+
 void record(VulkanArgs& a) {
   const DeviceTensor &x = a.in[0], &w = a.in[1], &b = a.in[2], &r = a.in[3], &y = a.out[0];
   const int64_t M = x.dim(0), K = x.dim(1), N = w.dim(0);
   const uint32_t wg = lanes(a.ctx);
   const int act = act_code(a.attrs.str("act"));
   const int flags = (b.present() ? 1 : 0) | (r.present() ? 2 : 0);
-  const bool vec4 = K % 4 == 0;
-  const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
-  const Binding f = Binding::texel_float(), out = Binding::storage_out();
+  // The packed layout exists only for K % 4 == 0 (pack), so its bindings are vec4.
+  const Binding t = Binding::texel_vec4(), f = Binding::texel_float(), out = Binding::storage_out();
   Kernel& k = w.packed
                   ? a.ctx.kernel({"linear_packed",
                                   {t, t, f, f, out},
                                   sizeof(PackedPush),
                                   {wg, uint32_t(kPackM), uint32_t(kPackN4), uint32_t(act), uint32_t(flags)}})
-                  : a.ctx.kernel({"linear",
-                                  {t, t, f, f, out},
-                                  sizeof(Push),
-                                  {wg, uint32_t(kTileM), uint32_t(kTileN), vec4 ? 1u : 0u}});
+                  : unpacked_kernel(a, K);
   const int64_t cols = w.packed ? panel_columns(a.ctx) : int64_t(wg) * kTileN;
   const int64_t rows = w.packed ? kPackM : kTileM;
   const uint32_t gx = uint32_t((N + cols - 1) / cols);
@@ -211,13 +216,7 @@ void record_groups(VulkanArgs& a) {
   const int64_t M = x.dim(0), K = x.dim(1), N = y.dim(1);
   if (rows_per_binding(a.ctx, std::max(N, K) * 4, 1) < M)
     throw InputError("linear_groups: " + std::to_string(M) + " rows do not fit one storage-buffer binding");
-  const uint32_t wg = lanes(a.ctx);
-  const bool vec4 = K % 4 == 0;
-  const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
-  Kernel& k = a.ctx.kernel({"linear",
-                            {t, t, Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},
-                            sizeof(Push),
-                            {wg, uint32_t(kTileM), uint32_t(kTileN), vec4 ? 1u : 0u}});
+  Kernel& k = unpacked_kernel(a, K);
   Push p{int32_t(M),
          int32_t(N),
          int32_t(K),
@@ -233,7 +232,7 @@ void record_groups(VulkanArgs& a) {
     p.tile_end[g] = tiles, p.row0[g] = row0, p.rows[g] = int32_t(rows[g]);
     row0 += int32_t(rows[g]);
   }
-  const int64_t cols = int64_t(wg) * kTileN;
+  const int64_t cols = int64_t(lanes(a.ctx)) * kTileN;
   a.seq.dispatch(
       k, {x.range, w.range, b.present() ? b.range : w.range, r.present() ? r.range : x.range, y.range}, p,
       uint32_t((N + cols - 1) / cols), uint32_t(tiles), 1, a.label);
