@@ -91,8 +91,8 @@ void record(VulkanArgs& a) {
   for (int64_t r0 = 0; r0 < M; r0 += chunk) {
     const int64_t m = std::min(chunk, M - r0);
     Push p{int32_t(m), int32_t(C), r.present() ? 1 : 0, float(a.attrs.f("eps")), int32_t(rows.size()), {}};
-    int64_t end = 0;
-    for (size_t g = 0; g < rows.size(); ++g) p.row_end[g] = int32_t(end += (rows.size() > 1 ? rows[g] : m));
+    int64_t end = 0;  // read by the shader only between groups, so one group's end may pass the chunk's
+    for (size_t g = 0; g < rows.size(); ++g) p.row_end[g] = int32_t(end += rows[g]);
     RowGrid g = row_grid(a.ctx, (m + kRowsPerGroup - 1) / kRowsPerGroup);
     a.seq.dispatch(k,
                    {row_slice(x2, r0, m).range, a.in[1].range, a.in[2].range, row_slice(r2, r0, m).range,
