@@ -105,71 +105,79 @@ TensorId ModelBuilder::mha(TensorId q, TensorId k, TensorId v, const std::string
   // [q; k; v] of in_proj_weight [3d, d]; the engine's linear takes them apart.
   const HostTensor packed_w = m.weight(prefix + ".in_proj_weight", {3 * d, d});
   const HostTensor packed_b = m.weight(prefix + ".in_proj_bias", {3 * d});
-  auto proj = [&](TensorId x, int part, const char* tag) {
+  // The linear with parts [first, first + count) of the three.
+  auto proj = [&](TensorId x, int first, int count, const char* tag) {
     const std::string p = prefix + "." + tag;
-    const TensorId wt = constant(p + ".weight", host_rows(packed_w, int64_t(part) * d, d));
-    const TensorId b = constant(p + ".bias", host_rows(packed_b, int64_t(part) * d, d));
+    const TensorId wt = constant(p + ".weight", host_rows(packed_w, int64_t(first) * d, int64_t(count) * d));
+    const TensorId b = constant(p + ".bias", host_rows(packed_b, int64_t(first) * d, int64_t(count) * d));
     return op("linear", {x, wt, b, kNoTensor}, {{"act", "none"}}, p + ".out");
   };
   TensorId Q, K = kNoTensor;
   if (q == k) {
     // Self-attention: q and k read the same tensor, so one linear with rows
     // [q; k] gives each row's q, then its k, which attention reads in place.
-    const std::string p = prefix + ".qk_proj";
-    const TensorId wt = constant(p + ".weight", host_rows(packed_w, 0, 2 * int64_t(d)));
-    const TensorId b = constant(p + ".bias", host_rows(packed_b, 0, 2 * int64_t(d)));
-    Q = op("linear", {q, wt, b, kNoTensor}, {{"act", "none"}}, p + ".out");
+    Q = proj(q, 0, 2, "qk_proj");
   } else {
-    Q = proj(q, 0, "q_proj");
-    K = proj(k, 1, "k_proj");
+    Q = proj(q, 0, 1, "q_proj");
+    K = proj(k, 1, 1, "k_proj");
   }
-  const TensorId V = proj(v, 2, "v_proj");
+  const TensorId V = proj(v, 2, 1, "v_proj");
   const TensorId o = op("attention", {Q, K, V, mask},
                         {{"heads", std::to_string(heads)}, {"batch", std::to_string(batch)}}, prefix + ".attn");
   return linear(o, prefix + ".out_proj", d, d);
 }
 
+namespace {
+
+// Tensors of one trailing shape laid end to end along their first dimension.
+HostTensor stack_rows(const std::vector<HostTensor>& parts) {
+  Shape shape = parts.at(0).shape;
+  shape[0] = 0;
+  for (const HostTensor& p : parts) shape[0] += p.dim(0);
+  HostTensor t(shape);
+  float* dst = t.f32();
+  for (const HostTensor& p : parts) dst = std::copy(p.f32(), p.f32() + p.numel(), dst);
+  return t;
+}
+
+// The rows attribute of linear_groups and layernorm: "2,42,42".
+std::string row_counts(const std::vector<int64_t>& rows) {
+  std::string counts;
+  for (int64_t n : rows) counts += (counts.empty() ? "" : ",") + std::to_string(n);
+  return counts;
+}
+
+}  // namespace
+
 TensorId ModelBuilder::stacked_linear(TensorId x, const std::string& name,
                                       const std::vector<LinearPart>& parts, int in,
                                       const std::vector<int64_t>& rows, const std::string& act,
                                       TensorId residual) {
-  int64_t total = 0;
-  for (const LinearPart& part : parts) total += part.out;
-  HostTensor wt({total, in}), bias({total});
-  int64_t r = 0;
+  std::vector<HostTensor> ws, bs;
   for (const LinearPart& part : parts) {
-    const HostTensor pw = m.weight(part.prefix + ".weight", {part.out, in});
-    const HostTensor pb = m.weight(part.prefix + ".bias", {part.out});
-    std::memcpy(wt.f32() + r * in, pw.f32(), size_t(pw.numel()) * sizeof(float));
-    std::memcpy(bias.f32() + r, pb.f32(), size_t(pb.numel()) * sizeof(float));
-    r += part.out;
+    ws.push_back(m.weight(part.prefix + ".weight", {part.out, in}));
+    bs.push_back(m.weight(part.prefix + ".bias", {part.out}));
   }
-  const TensorId w_id = constant(name + ".weight", std::move(wt));
-  const TensorId b_id = constant(name + ".bias", std::move(bias));
+  const TensorId w_id = constant(name + ".weight", stack_rows(ws));
+  const TensorId b_id = constant(name + ".bias", stack_rows(bs));
   if (rows.empty()) return op("linear", {x, w_id, b_id, residual}, {{"act", act}}, name + ".out");
-  std::string counts;
-  for (int64_t n : rows) counts += (counts.empty() ? "" : ",") + std::to_string(n);
-  return op("linear_groups", {x, w_id, b_id, residual}, {{"act", act}, {"rows", counts}}, name + ".out");
+  return op("linear_groups", {x, w_id, b_id, residual}, {{"act", act}, {"rows", row_counts(rows)}},
+            name + ".out");
 }
 
 TensorId ModelBuilder::stacked_layernorm(TensorId x, const std::string& name,
                                          const std::vector<std::string>& prefixes, int dim,
                                          const std::vector<int64_t>& rows, TensorId residual,
                                          const std::string& out) {
-  const int64_t G = int64_t(prefixes.size());
-  HostTensor gamma({G * dim}), beta({G * dim});
-  for (int64_t i = 0; i < G; ++i) {
-    const HostTensor g = m.weight(prefixes[size_t(i)] + ".weight", {dim});
-    const HostTensor b = m.weight(prefixes[size_t(i)] + ".bias", {dim});
-    std::memcpy(gamma.f32() + i * dim, g.f32(), size_t(dim) * sizeof(float));
-    std::memcpy(beta.f32() + i * dim, b.f32(), size_t(dim) * sizeof(float));
+  std::vector<HostTensor> gammas, betas;
+  for (const std::string& prefix : prefixes) {
+    gammas.push_back(m.weight(prefix + ".weight", {dim}));
+    betas.push_back(m.weight(prefix + ".bias", {dim}));
   }
-  std::string counts;
-  for (int64_t n : rows) counts += (counts.empty() ? "" : ",") + std::to_string(n);
-  return op(
-      "layernorm",
-      {x, constant(name + ".weight", std::move(gamma)), constant(name + ".bias", std::move(beta)), residual},
-      {{"rows", counts}}, out.empty() ? name + ".out" : out);
+  return op("layernorm",
+            {x, constant(name + ".weight", stack_rows(gammas)), constant(name + ".bias", stack_rows(betas)),
+             residual},
+            {{"rows", row_counts(rows)}}, out.empty() ? name + ".out" : out);
 }
 
 TensorId ModelBuilder::msdeform(TensorId query, TensorId reference, TensorId input, TensorId shapes,
