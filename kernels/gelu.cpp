@@ -9,7 +9,7 @@ namespace scalehp {
 
 void gelu(const float* x, float* y, int64_t n) {
   constexpr int64_t kChunk = 512;  // doubles that stay in L1 between the passes
-  Eigen::ArrayXd z(kChunk), a(kChunk), t(kChunk), r(kChunk);
+  Eigen::Array<double, kChunk, 1> z, a, t, r;  // on the stack: no allocation per call
   for (int64_t i0 = 0; i0 < n; i0 += kChunk) {
     const int64_t m = std::min(kChunk, n - i0);
     const auto xd = Eigen::Map<const Eigen::ArrayXf>(x + i0, m).cast<double>();

@@ -63,7 +63,7 @@ void main() {
 
   for (int j0 = 0; j0 < pc.Lk; j0 += KB) {
     const int nk = min(KB, pc.Lk - j0);
-    int krow[KB];  // key index of each of the block (the tail repeats the last key)
+    int krow[KB];  // the block's keys (the tail repeats the last key)
     for (int jj = 0; jj < KB; ++jj) krow[jj] = min(j0 + jj, pc.Lk - 1);
     // Scores, one head texel at a time: the KB key texels stay in registers
     // while every query's partial dot products take them (the q and partial
