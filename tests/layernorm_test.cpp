@@ -2,9 +2,9 @@
 // variance are sums of C fp32 terms in different orders (8 interleaved lane
 // partials + a subgroup tree vs Eigen's vectorized sum), a few ulp of the
 // normalized output, which has magnitude ~1..4 for unit gamma.
-#include <cstring>
 #include <random>
 
+#include "model_builder.h"
 #include "op_harness.h"
 #include "ops_random.h"
 
@@ -62,18 +62,16 @@ TEST(Layernorm, RowGroupsTakeTheirOwnGammaAndBeta) {
   const HostTensor x = scalehp::test::random_tensor({11, 20}, rng),
                    g = scalehp::test::random_tensor({40}, rng);
   const HostTensor b = scalehp::test::random_tensor({40}, rng);
-  auto slice = [](const HostTensor& t, int64_t r0, int64_t n, int64_t cols) {
-    HostTensor s(t.rank() == 1 ? Shape{n * cols} : Shape{n, cols});
-    std::memcpy(s.f32(), t.f32() + r0 * cols, size_t(n * cols) * 4);
-    return s;
-  };
   for (auto run : {&scalehp::test::reference, &scalehp::test::on_vulkan}) {
     const HostTensor y = run("layernorm", {x, g, b, HostTensor()}, {{"rows", "4,7"}})[0];
     for (int k = 0; k < 2; ++k) {
       const int64_t r0 = k == 0 ? 0 : 4, n = k == 0 ? 4 : 7;
-      const HostTensor want = scalehp::test::reference(
-          "layernorm", {slice(x, r0, n, 20), slice(g, k, 1, 20), slice(b, k, 1, 20)}, {})[0];
-      EXPECT_LT(scalehp::test::max_rel_error(slice(y, r0, n, 20), want), 1e-6) << "group " << k;
+      const HostTensor want =
+          scalehp::test::reference("layernorm",
+                                   {scalehp::host_rows(x, r0, n), scalehp::host_rows(g, 20 * k, 20),
+                                    scalehp::host_rows(b, 20 * k, 20)},
+                                   {})[0];
+      EXPECT_LT(scalehp::test::max_rel_error(scalehp::host_rows(y, r0, n), want), 1e-6) << "group " << k;
     }
   }
   // Rows that do not sum to M, or gamma not [G·C]: shape errors.

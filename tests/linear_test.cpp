@@ -3,9 +3,9 @@
 // runs k sequentially with fma), so rounding error grows like sqrt(K)·2^-24
 // times the magnitude of the terms; at K = 2048 with inputs in [-1,1] that is
 // ~1e-6 of max|y| typically, and the bound leaves a wide margin.
-#include <cstring>
 #include <random>
 
+#include "model_builder.h"
 #include "op_harness.h"
 #include "ops_random.h"
 
@@ -101,14 +101,7 @@ TEST(LinearGroups, EachGroupIsALinearOfItsRows) {
     const HostTensor y = run("linear_groups", {x, w, b, r}, attrs)[0];
     int64_t row0 = 0;
     for (int g = 0; g < 3; ++g) {
-      auto part = [](const HostTensor& t, int64_t r0, int64_t n) {  // rows [r0, r0 + n)
-        Shape shape = t.shape;
-        shape[0] = n;
-        HostTensor s(shape);
-        const int64_t cols = t.numel() / t.dim(0);
-        std::memcpy(s.f32(), t.f32() + r0 * cols, size_t(n * cols) * 4);
-        return s;
-      };
+      const auto part = scalehp::host_rows;  // rows [r0, r0 + n)
       const HostTensor want = scalehp::test::reference(
           "linear", {part(x, row0, rows[g]), part(w, g * N, N), part(b, g * N, N), part(r, row0, rows[g])},
           {{"act", "relu"}})[0];
