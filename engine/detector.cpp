@@ -145,12 +145,10 @@ HostTensor encoder_reference(const DetectorLevels& lv) {
   return ref;
 }
 
-// Proposals (logit space) per token: centre at the pixel centre, w = h =
-// 0.05·2^level; those outside (0.01, 0.99) are invalid: +inf, and their
-// memory is zeroed (`valid` holds 0 there).
-void encoder_proposals(const DetectorLevels& lv, int d, HostTensor* proposals, HostTensor* valid) {
-  *proposals = HostTensor({lv.tokens(), 4});
-  *valid = HostTensor({lv.tokens(), d});
+}  // namespace
+
+HostTensor encoder_proposals(const DetectorLevels& lv) {
+  HostTensor proposals({lv.tokens(), 4});
   int64_t row = 0;
   for (size_t l = 0; l < lv.hw.size(); ++l) {
     const int h = lv.hw[l][0], w = lv.hw[l][1];
@@ -161,11 +159,17 @@ void encoder_proposals(const DetectorLevels& lv, int d, HostTensor* proposals, H
         bool ok = true;
         for (float v : p) ok = ok && v > 0.01f && v < 0.99f;
         for (int j = 0; j < 4; ++j)
-          proposals->f32()[row * 4 + j] = ok ? std::log(p[j] / (1.f - p[j])) : INFINITY;
-        for (int j = 0; j < d; ++j) valid->f32()[row * d + j] = ok ? 1.f : 0.f;
+          proposals.f32()[row * 4 + j] = ok ? std::log(p[j] / (1.f - p[j])) : INFINITY;
       }
   }
+  return proposals;
 }
+
+bool proposal_valid(const HostTensor& proposals, int64_t token) {
+  return std::isfinite(proposals.f32()[token * 4]);
+}
+
+namespace {
 
 // Sine embedding of the text position ids (T = 10000, d features).
 HostTensor text_positions(const std::vector<int64_t>& ids, int d) {
@@ -233,22 +237,37 @@ TensorId encoder_layer(ModelBuilder& b, TensorId src, TensorId pos, TensorId ref
   return b.ffn(x, p + ".linear1", p + ".linear2", p + ".norm2", d, c.dim_feedforward, out);
 }
 
-// The per-token heads of query selection: enc_output + LayerNorm on the
-// memory (invalid proposals zeroed), contrastive logits against the text, and
-// proposal + enc_out_bbox_embed in logit space.
-void query_selection_heads(ModelBuilder& b, TensorId memory, TensorId text, const DetectorLevels& lv,
-                           const ModelConfig& c) {
+// The per-token head of query selection: enc_output + LayerNorm on the memory
+// (invalid proposals zeroed) and the contrastive logits against the text. The
+// box head runs in the decoder graph, on the selected tokens only.
+void query_selection_logits(ModelBuilder& b, TensorId memory, TensorId text, const DetectorLevels& lv,
+                            const ModelConfig& c) {
   const int d = c.hidden_dim;
-  HostTensor proposals, valid;
-  encoder_proposals(lv, d, &proposals, &valid);
+  const HostTensor proposals = encoder_proposals(lv);
+  HostTensor valid({lv.tokens(), d});
+  for (int64_t s = 0; s < lv.tokens(); ++s)
+    std::fill_n(valid.f32() + s * d, d, proposal_valid(proposals, s) ? 1.f : 0.f);
   const TensorId masked = b.op("mul", {memory, b.constant("enc_valid", std::move(valid))}, {}, "enc_masked_memory");
   const TensorId om = b.layernorm(b.linear(masked, "transformer.enc_output", d, d), "transformer.enc_output_norm", d,
                                   kNoTensor, "enc_output_memory");
-  const TensorId logits = b.op("linear", {om, text, kNoTensor, kNoTensor}, {{"act", "none"}}, "enc_logits");
+  b.g.keep(b.op("linear", {om, text, kNoTensor, kNoTensor}, {{"act", "none"}}, "enc_logits"));
+}
+
+// The reference boxes of the selected tokens: the same enc_output + LayerNorm
+// on their (masked) memory rows, enc_out_bbox_embed, plus their proposals, in
+// logit space ("enc_selected_coord_unsig", +inf at an invalid proposal); the
+// sigmoid of that ("dec_reference"). Row for row what the reference computes
+// for every token before it gathers the selected ones.
+TensorId selected_references(ModelBuilder& b, TensorId selected, TensorId proposals, const ModelConfig& c) {
+  const int d = c.hidden_dim;
+  const TensorId om = b.layernorm(b.linear(selected, "transformer.enc_output", d, d),
+                                  "transformer.enc_output_norm", d, kNoTensor, "enc_selected_output_memory");
   const TensorId delta = b.mlp(om, "transformer.enc_out_bbox_embed", d, d, 4, 3);
-  const TensorId coord = b.add(delta, b.constant("enc_proposals", std::move(proposals)), "enc_coord_unsig");
-  b.g.keep(logits);
+  const TensorId coord = b.add(delta, proposals, "enc_selected_coord_unsig");
+  const TensorId ref = b.op("sigmoid", {coord}, {}, "dec_reference");
   b.g.keep(coord);
+  b.g.keep(ref);
+  return ref;
 }
 
 // The decoder layer: self-attention, text cross-attention, deformable
@@ -328,7 +347,7 @@ Graph build_encoder_graph(const Model& m, const DetectorLevels& lv) {
   }
   g.keep(src);
   g.keep(text);
-  query_selection_heads(b, src, text, lv, c);
+  query_selection_logits(b, src, text, lv, c);
   return g;
 }
 
@@ -339,7 +358,8 @@ Graph build_decoder_graph(const Model& m, const DetectorLevels& lv) {
   ModelBuilder b(g, m);
   const TensorId memory = g.input("memory", {lv.tokens(), d});
   const TensorId text = g.input("text", {T, d});
-  TensorId ref = g.input("reference", {Q, 4});
+  TensorId ref =
+      selected_references(b, g.input("selected_memory", {Q, d}), g.input("selected_proposals", {Q, 4}), c);
   const TensorId shapes = b.constant("level_shapes", level_shapes_tensor(lv));
   TensorId tgt = b.constant("tgt", host_rows(m.weight("transformer.tgt_embed.weight", {c.num_queries, d}), 0, Q));
   const std::string feats = std::to_string(d / 2);

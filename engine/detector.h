@@ -2,11 +2,12 @@
 // The detector of SPEC §3 as graphs, in the order of the SPEC:
 //
 //   encoder graph:  image -> swin_stage × 4 -> input_projection -> encoder_layer × N
-//                   -> the query-selection heads (enc_output, contrastive logits,
-//                      proposal boxes) for every image token
+//                   -> the query-selection head (enc_output, contrastive logits)
+//                      for every image token
 //   (CPU)           top-num_queries over the tokens' best text logit
-//   decoder graph:  the selected reference boxes -> decoder_layer × N, each with
-//                   its box refinement and contrastive logits
+//   decoder graph:  the selected tokens' reference boxes (enc_output, box head,
+//                   proposals) -> decoder_layer × N, each with its box refinement
+//                   and contrastive logits
 //   (CPU)           score filter + NMS (engine/detection_filter.h)
 //
 // Top-k and the filter run on the CPU between graph runs: they produce index
@@ -32,17 +33,26 @@ struct DetectorLevels {
 DetectorLevels detector_levels(const ModelConfig& c, int input_h, int input_w);
 
 // Inputs: "input" [3, H, W]. Kept outputs: "memory" [S, d], "text" [T, d],
-// "enc_logits" [S, T], "enc_coord_unsig" [S, 4] (proposal + box head, logit
-// space). Intermediates carry the golden-file names (enc_src, enc_layer0_memory, ...).
+// "enc_logits" [S, T]. Intermediates carry the golden-file names (enc_src,
+// enc_layer0_memory, enc_output_memory, ...).
 Graph build_encoder_graph(const Model& m, const DetectorLevels& levels);
 
 // The number of queries for this input (num_queries, or all tokens if fewer).
 int decoder_queries(const ModelConfig& c, const DetectorLevels& levels);
 
-// Inputs: "memory" [S, d], "text" [T, d], "reference" [Q, 4] (sigmoid of the
-// selected boxes). Kept outputs per layer i: dec_layer{i}_hidden [Q, d],
-// dec_layer{i}_boxes [Q, 4], dec_layer{i}_logits [Q, T].
+// Inputs: "memory" [S, d], "text" [T, d], and of the Q selected tokens
+// "selected_memory" [Q, d] (their memory rows, zero where the proposal is
+// invalid) and "selected_proposals" [Q, 4]. Kept outputs:
+// "enc_selected_coord_unsig" [Q, 4] (proposal + box head, logit space, +inf at
+// invalid proposals), "dec_reference" [Q, 4] (its sigmoid), and per layer i
+// dec_layer{i}_hidden [Q, d], dec_layer{i}_boxes [Q, 4], dec_layer{i}_logits [Q, T].
 Graph build_decoder_graph(const Model& m, const DetectorLevels& levels);
+
+// The proposals of every token in logit space, [S, 4]: centre at the cell's
+// centre, w = h = 0.05·2^level; +inf in all four where any coordinate falls
+// outside (0.01, 0.99): such a proposal is invalid and its memory is zeroed.
+HostTensor encoder_proposals(const DetectorLevels& levels);
+bool proposal_valid(const HostTensor& proposals, int64_t token);
 
 // The level shapes as the int32 [L, 2] tensor msdeform_sample reads.
 HostTensor level_shapes_tensor(const DetectorLevels& levels);

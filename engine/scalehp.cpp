@@ -30,7 +30,7 @@ float sigmoid(float x) { return 1.f / (1.f + std::exp(-x)); }
 // every threshold, so an overflowed stage would end in "0 hands" as if the
 // image held none; a NaN joint would end in a degenerate solve. Refused here,
 // at the first stage output that is not finite, with the tensor that shows it.
-// With inf_marks_invalid, +inf passes: enc_coord_unsig holds it by design at
+// With inf_marks_invalid, +inf passes: enc_selected_coord_unsig holds it by design at
 // the proposals outside the image (as the reference marks them), whose box is
 // sigmoid(+inf) = 1.
 void require_finite(const HostTensor& t, const std::string& name, bool inf_marks_invalid) {
@@ -150,6 +150,7 @@ Engine::Stage& Engine::stage(std::unique_ptr<Stage>& slot, Graph graph) {
 void Engine::prepare(int h, int w) {
   if (encoder_ && levels_.input_h == h && levels_.input_w == w) return;
   levels_ = detector_levels(model_->config(), h, w);
+  proposals_ = encoder_proposals(levels_);
   hands_.clear();
   encoder_.reset();
   decoder_.reset();
@@ -237,7 +238,6 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
   const HostTensor& memory = keep(*encoder_, "enc_layer" + last_enc + "_memory");
   const HostTensor& text = keep(*encoder_, "enc_layer" + last_enc + "_text");
   const HostTensor& logits = keep(*encoder_, "enc_logits");
-  const HostTensor& coord = keep(*encoder_, "enc_coord_unsig", /*inf_marks_invalid=*/true);
   times_.encoder_graph = ms_since(t);
   if (encoder_->cpu) {
     for (size_t i = 0; i < encoder_->graph.nodes().size(); ++i)
@@ -253,21 +253,28 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
   std::vector<float> best(static_cast<size_t>(S));
   for (int s = 0; s < S; ++s) best[size_t(s)] = *std::max_element(logits.f32() + s * T, logits.f32() + (s + 1) * T);
   const std::vector<int> top = topk_indices(best.data(), S, Q);
-  HostTensor reference({Q, 4}), top_t({Q}, DType::I32);
+  // The selected tokens' memory rows (zero at an invalid proposal, as the
+  // encoder masks them) and proposals: the decoder graph's box head reads them.
+  HostTensor top_t({Q}, DType::I32), selected({Q, d}), selected_proposals({Q, 4});
   for (int q = 0; q < Q; ++q) {
-    top_t.i32()[q] = top[size_t(q)];
-    for (int j = 0; j < 4; ++j) reference.f32()[q * 4 + j] = sigmoid(coord.f32()[top[size_t(q)] * 4 + j]);
+    const int s = top[size_t(q)];
+    top_t.i32()[q] = s;
+    const float valid = proposal_valid(proposals_, s) ? 1.f : 0.f;
+    for (int j = 0; j < d; ++j) selected.f32()[int64_t(q) * d + j] = memory.f32()[int64_t(s) * d + j] * valid;
+    std::memcpy(selected_proposals.f32() + q * 4, proposals_.f32() + int64_t(s) * 4, 16);
   }
   host_["topk_indices"] = top_t;
-  host_["dec_reference"] = reference;
   times_.query_selection = ms_since(t);
 
   // Decoder graph.
   t = Clock::now();
   decoder_->backend->set_input("memory", memory);
   decoder_->backend->set_input("text", text);
-  decoder_->backend->set_input("reference", reference);
+  decoder_->backend->set_input("selected_memory", selected);
+  decoder_->backend->set_input("selected_proposals", selected_proposals);
   decoder_->backend->run();
+  keep(*decoder_, "enc_selected_coord_unsig", /*inf_marks_invalid=*/true);
+  keep(*decoder_, "dec_reference");
   const HostTensor& hidden = keep(*decoder_, "dec_layer" + last_dec + "_hidden");
   const HostTensor& boxes = keep(*decoder_, "dec_layer" + last_dec + "_boxes");
   const HostTensor& dec_logits = keep(*decoder_, "dec_layer" + last_dec + "_logits");
@@ -364,7 +371,7 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
 }
 
 bool Engine::has_tensor(const std::string& name) const {
-  if (host_.count(name)) return true;
+  if (host_.count(name) || (name == "enc_proposals" && encoder_)) return true;
   for (const Stage* s : {encoder_.get(), decoder_.get()})
     if (s && s->graph.has(name)) return true;
   auto it = hands_.find(last_K_);
@@ -373,6 +380,7 @@ bool Engine::has_tensor(const std::string& name) const {
 
 HostTensor Engine::tensor(const std::string& name) {
   if (auto it = host_.find(name); it != host_.end()) return it->second;
+  if (name == "enc_proposals" && encoder_) return proposals_;
   for (Stage* s : {encoder_.get(), decoder_.get()})
     if (s && s->graph.has(name)) return s->backend->read(name);
   auto it = hands_.find(last_K_);
@@ -389,7 +397,9 @@ std::vector<std::string> Engine::stage_tensor_names() const {
     n.push_back("enc_layer" + std::to_string(i) + "_text");
     n.push_back("enc_layer" + std::to_string(i) + "_memory");
   }
-  for (const char* s : {"enc_output_memory", "enc_logits", "enc_coord_unsig", "topk_indices"}) n.push_back(s);
+  for (const char* s :
+       {"enc_output_memory", "enc_logits", "topk_indices", "enc_selected_coord_unsig", "dec_reference"})
+    n.push_back(s);
   for (int i = 0; i < c.dec_layers; ++i)
     for (const char* s : {"_hidden", "_boxes", "_logits"}) n.push_back("dec_layer" + std::to_string(i) + s);
   n.push_back("kept_indices");

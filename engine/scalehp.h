@@ -142,6 +142,7 @@ class Engine {
   std::unique_ptr<Stage> encoder_, decoder_;
   std::map<int, std::unique_ptr<Stage>> hands_;
   int last_K_ = 0;
+  HostTensor proposals_;                    // encoder_proposals(levels_)
   std::map<std::string, HostTensor> host_;  // results of the CPU steps
   StageTimes times_;
 };

@@ -255,13 +255,14 @@ class Detector(nn.Module):
         out_mem, props = encoder_proposals(memory, shapes)
         out_mem = tr.enc_output_norm(tr.enc_output(out_mem))
         enc_logits = out_mem @ text.transpose(1, 2)
-        enc_coord_unsig = tr.enc_out_bbox_embed(out_mem) + props
         nq = min(cfg["num_queries"], memory.shape[1])
         topk = enc_logits.max(-1)[0].topk(nq, dim=1)[1]
         gather = lambda t: torch.gather(t, 1, topk[..., None].expand(-1, -1, t.shape[-1]))
-        ref_unsig = gather(enc_coord_unsig).detach()
+        # The box head is row-wise: only the selected tokens need it.
+        enc_sel_coord = tr.enc_out_bbox_embed(gather(out_mem)) + gather(props)
+        ref_unsig = enc_sel_coord.detach()
         enc_sel_logits = gather(enc_logits)
-        enc_sel_boxes = gather(enc_coord_unsig).sigmoid()
+        enc_sel_boxes = enc_sel_coord.sigmoid()
         if capture is not None:
             capture["enc_proposals"] = props
             capture["enc_output_memory"] = out_mem
@@ -287,7 +288,7 @@ class Detector(nn.Module):
             refp = new_ref.detach()
         return {"memory": memory, "shapes": shapes, "text": text, "hs": hs, "boxes": boxes,
                 "logits": logits, "enc_logits": enc_sel_logits, "enc_boxes": enc_sel_boxes,
-                "enc_logits_all": enc_logits, "enc_coord_unsig": enc_coord_unsig}
+                "enc_logits_all": enc_logits, "enc_selected_coord_unsig": enc_sel_coord}
 
 
 def box_cxcywh_to_xyxy(b):

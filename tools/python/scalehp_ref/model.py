@@ -14,7 +14,7 @@ def require_finite(t, name, inf_marks_invalid=False):
     """Refuses a stage output that is not finite, as the engine does, on the same tensors in
     the same order: finite weights can still overflow float32, and a NaN score fails every
     threshold, so an overflowed model would report no hands as if the image held none.
-    With inf_marks_invalid, +inf passes (enc_coord_unsig: the proposals outside the image)."""
+    With inf_marks_invalid, +inf passes (enc_selected_coord_unsig: the proposals outside the image)."""
     v = t.reshape(-1)
     bad = ~torch.isfinite(v)
     if inf_marks_invalid:
@@ -74,7 +74,7 @@ class ScaleHP(nn.Module):
         require_finite(det["memory"], f"enc_layer{enc}_memory")
         require_finite(det["text"], f"enc_layer{enc}_text")
         require_finite(det["enc_logits_all"], "enc_logits")
-        require_finite(det["enc_coord_unsig"], "enc_coord_unsig", inf_marks_invalid=True)
+        require_finite(det["enc_selected_coord_unsig"], "enc_selected_coord_unsig", inf_marks_invalid=True)
         for key, name in (("hs", "hidden"), ("boxes", "boxes"), ("logits", "logits")):
             require_finite(det[key][-1], f"dec_layer{dec}_{name}")
         if oracle_boxes is None:

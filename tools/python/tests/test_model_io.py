@@ -240,10 +240,10 @@ def test_require_finite_names_the_element_and_lets_invalid_proposals_through():
     t = torch.tensor([[0.5, float("inf")], [1.0, -2.0]])
     with pytest.raises(ValueError, match="the model's x holds an infinity at flat index 1"):
         require_finite(t, "x")
-    require_finite(t, "enc_coord_unsig", inf_marks_invalid=True)  # +inf: outside the image
+    require_finite(t, "enc_selected_coord_unsig", inf_marks_invalid=True)  # +inf: outside the image
     t[1, 1] = float("-inf")
     with pytest.raises(ValueError, match="holds an infinity at flat index 3"):
-        require_finite(t, "enc_coord_unsig", inf_marks_invalid=True)
+        require_finite(t, "enc_selected_coord_unsig", inf_marks_invalid=True)
     t[1, 0] = float("nan")
     with pytest.raises(ValueError, match="holds NaN at flat index 2"):
-        require_finite(t, "enc_coord_unsig", inf_marks_invalid=True)
+        require_finite(t, "enc_selected_coord_unsig", inf_marks_invalid=True)
