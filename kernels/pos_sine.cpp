@@ -3,6 +3,7 @@
 
 #include <cmath>
 #include <string>
+#include <vector>
 
 #include "dispatch_grid.h"
 #include "error.h"
@@ -16,13 +17,22 @@ namespace {
 
 constexpr double kTwoPi = 6.283185307179586;
 
-// Writes the `feats` values of one coordinate v (already scaled by 2π).
+// The divisors T^(k/F) of the even k < F, in double: computed once per call
+// instead of once per value (the same pow, so the same bits).
+std::vector<double> divisors(int feats, double temperature) {
+  std::vector<double> t;
+  for (int k = 0; k < feats; k += 2) t.push_back(std::pow(temperature, double(k) / feats));
+  return t;
+}
+
+// Writes the `feats` values of one coordinate v (already scaled by 2π):
+// sin(v / T^(k/F)) at even k, cos of the same angle at k + 1.
 template <typename Row>
-void embed(Row&& out, double v, int feats, double temperature) {
-  for (int k = 0; k < feats; k += 2) {
-    const double a = v / std::pow(temperature, double(k) / feats);
-    out(k) = float(std::sin(a));
-    if (k + 1 < feats) out(k + 1) = float(std::cos(a));
+void embed(Row&& out, double v, const std::vector<double>& dim_t) {
+  for (size_t i = 0; i < dim_t.size(); ++i) {
+    const double a = v / dim_t[i];
+    out(Eigen::Index(2 * i)) = float(std::sin(a));
+    out(Eigen::Index(2 * i + 1)) = float(std::cos(a));
   }
 }
 
@@ -37,11 +47,12 @@ RowMatrix pos_sine2d_reference(int H, int W, int feats, float temperature) {
   if (H <= 0 || W <= 0) throw InputError("pos_sine2d: H and W must be positive");
   RowMatrix out(Eigen::Index(H) * W, 2 * feats);
   const double eps = 1e-6;
+  const std::vector<double> dim_t = divisors(feats, temperature);
   for (int i = 0; i < H; ++i)
     for (int j = 0; j < W; ++j) {
       const Eigen::Index t = Eigen::Index(i) * W + j;
-      embed(out.row(t).segment(0, feats), (i + 1) / (H + eps) * kTwoPi, feats, temperature);
-      embed(out.row(t).segment(feats, feats), (j + 1) / (W + eps) * kTwoPi, feats, temperature);
+      embed(out.row(t).segment(0, feats), (i + 1) / (H + eps) * kTwoPi, dim_t);
+      embed(out.row(t).segment(feats, feats), (j + 1) / (W + eps) * kTwoPi, dim_t);
     }
   return out;
 }
@@ -52,10 +63,10 @@ RowMatrix pos_sine_boxes_reference(const RowMatrix& boxes, int feats, float temp
   if (dims != 2 && dims != 4) throw InputError("pos_sine_boxes: boxes must be [N, 2] or [N, 4]");
   static const int kOrder[4] = {1, 0, 2, 3};  // y, x, w, h
   RowMatrix out(boxes.rows(), Eigen::Index(feats) * dims);
+  const std::vector<double> dim_t = divisors(feats, temperature);
   for (Eigen::Index n = 0; n < boxes.rows(); ++n)
     for (int c = 0; c < dims; ++c)
-      embed(out.row(n).segment(Eigen::Index(c) * feats, feats), double(boxes(n, kOrder[c])) * kTwoPi, feats,
-            temperature);
+      embed(out.row(n).segment(Eigen::Index(c) * feats, feats), double(boxes(n, kOrder[c])) * kTwoPi, dim_t);
   return out;
 }
 

@@ -5,6 +5,9 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <random>
+#include <utility>
+#include <vector>
 
 #include "error.h"
 #include "op_harness.h"
@@ -53,6 +56,40 @@ TEST(PosSineReference, BoxValuesInYXWHOrder) {
   EXPECT_NEAR(pos2(0, 0), std::sin(0.2 * kTwoPi), 1e-6);
   EXPECT_NEAR(pos2(0, 128), std::sin(0.1 * kTwoPi), 1e-6);
   EXPECT_THROW(pos_sine_boxes_reference(RowMatrix::Zero(2, 3)), InputError);
+}
+
+// The references compute each divisor T^(k/F) once per call; every value must
+// still be the float of sin or cos of v / pow(T, k/F), bit for bit.
+TEST(PosSineReference, EveryValueIsTheDirectFormulaBitForBit) {
+  std::mt19937 rng(testing::test_seed());
+  std::uniform_real_distribution<float> u(0.f, 1.f);
+  for (const auto& [feats, temperature] :
+       std::vector<std::pair<int, float>>{{128, 10000.f}, {32, 10000.f}, {6, 20.f}}) {
+    RowMatrix boxes(37, 4);
+    for (Eigen::Index i = 0; i < boxes.size(); ++i) boxes.data()[i] = u(rng);
+    const RowMatrix pos = pos_sine_boxes_reference(boxes, feats, temperature);
+    const int order[4] = {1, 0, 2, 3};
+    for (Eigen::Index n = 0; n < boxes.rows(); ++n)
+      for (int c = 0; c < 4; ++c)
+        for (int k = 0; k < feats; k += 2) {
+          const double a =
+              double(boxes(n, order[c])) * kTwoPi / std::pow(double(temperature), double(k) / feats);
+          ASSERT_EQ(pos(n, c * feats + k), float(std::sin(a)))
+              << "box " << n << " coordinate " << c << " k " << k;
+          ASSERT_EQ(pos(n, c * feats + k + 1), float(std::cos(a)))
+              << "box " << n << " coordinate " << c << " k " << k;
+        }
+    const int H = 7, W = 3;
+    const RowMatrix map = pos_sine2d_reference(H, W, feats, temperature);
+    for (int i = 0; i < H; ++i)
+      for (int j = 0; j < W; ++j)
+        for (int k = 0; k < feats; k += 2) {
+          const double d = std::pow(double(temperature), double(k) / feats);
+          const double y = (i + 1) / (H + 1e-6) * kTwoPi / d, x = (j + 1) / (W + 1e-6) * kTwoPi / d;
+          ASSERT_EQ(map(i * W + j, k), float(std::sin(y)));
+          ASSERT_EQ(map(i * W + j, feats + k + 1), float(std::cos(x)));
+        }
+  }
 }
 
 // ---- Vulkan vs the Eigen reference ----
