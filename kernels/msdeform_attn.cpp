@@ -5,6 +5,7 @@
 #include <cmath>
 #include <cstring>
 #include <string>
+#include <type_traits>
 
 #include "dispatch_grid.h"
 #include "error.h"
@@ -53,30 +54,94 @@ MsDeformShape checked_shape(Eigen::Index S, Eigen::Index channels, const std::ve
   return s;
 }
 
-// Calls fn(token, weight) for every corner of query q's samples of head m
-// that lies inside its map: weight = attention weight × bilinear weight.
+// Calls fn(token, weight) for every corner of the bilinear sample at
+// normalized (x, y) on a level of H×W tokens from `start` that lies inside the
+// map: weight = attention weight a × bilinear weight.
+template <class Fn>
+inline void for_each_corner(float x, float y, float a, int64_t start, int H, int W, Fn&& fn) {
+  const float h = y * H - 0.5f, w = x * W - 0.5f;
+  if (!(h > -1.f && w > -1.f && h < H && w < W)) return;
+  const int h0 = int(std::floor(h)), w0 = int(std::floor(w));
+  const float lh = h - h0, lw = w - w0;
+  const int ys[2] = {h0, h0 + 1}, xs[2] = {w0, w0 + 1};
+  const float wy[2] = {1.f - lh, lh}, wx[2] = {1.f - lw, lw};
+  for (int i = 0; i < 2; ++i)
+    for (int j = 0; j < 2; ++j) {
+      if (ys[i] < 0 || ys[i] >= H || xs[j] < 0 || xs[j] >= W) continue;
+      fn(start + int64_t(ys[i]) * W + xs[j], a * wy[i] * wx[j]);
+    }
+}
+
+// The same for all of query q's samples of head m, from [Lq, M·L·P·2]
+// locations and [Lq, M·L·P] weights.
 template <class Fn>
 void for_each_corner(const MsDeformShape& s, const RowMatrix& loc, const RowMatrix& weights, Eigen::Index q,
                      int m, Fn&& fn) {
-  for (int l = 0; l < s.L; ++l) {
-    const int H = s.levels[l].H, W = s.levels[l].W;
+  for (int l = 0; l < s.L; ++l)
     for (int p = 0; p < s.P; ++p) {
       const int sample = (m * s.L + l) * s.P + p;
-      const float x = loc(q, 2 * sample), y = loc(q, 2 * sample + 1);
-      const float a = weights(q, sample);
-      const float h = y * H - 0.5f, w = x * W - 0.5f;
-      if (!(h > -1.f && w > -1.f && h < H && w < W)) continue;
-      const int h0 = int(std::floor(h)), w0 = int(std::floor(w));
-      const float lh = h - h0, lw = w - w0;
-      const int ys[2] = {h0, h0 + 1}, xs[2] = {w0, w0 + 1};
-      const float wy[2] = {1.f - lh, lh}, wx[2] = {1.f - lw, lw};
-      for (int i = 0; i < 2; ++i)
-        for (int j = 0; j < 2; ++j) {
-          if (ys[i] < 0 || ys[i] >= H || xs[j] < 0 || xs[j] >= W) continue;
-          fn(Eigen::Index(s.level_start[l]) + Eigen::Index(ys[i]) * W + xs[j], a * wy[i] * wx[j]);
-        }
+      for_each_corner(loc(q, 2 * sample), loc(q, 2 * sample + 1), weights(q, sample), s.level_start[l],
+                      s.levels[l].H, s.levels[l].W, fn);
     }
+}
+
+// out[0, D) += weight · v[0, D): one corner of a head's sample. Every path
+// that samples on the CPU adds its corners with this loop, so that they
+// agree to the bit; kD > 0 fixes D at compile time.
+template <int kD>
+inline void add_scaled(float* __restrict out, const float* __restrict v, float weight, int D) {
+  const int n = kD > 0 ? kD : D;
+  for (int c = 0; c < n; ++c) out[c] += weight * v[c];
+}
+
+template <int kD>
+void add_corners(const MsDeformShape& s, const RowMatrix& value, const RowMatrix& loc,
+                 const RowMatrix& weights, Eigen::Index q, int m, float* out) {
+  const Eigen::Index C = value.cols();
+  const float* v = value.data() + int64_t(m) * s.D;
+  for_each_corner(s, loc, weights, q, m,
+                  [&](int64_t token, float weight) { add_scaled<kD>(out, v + token * C, weight, s.D); });
+}
+
+// Calls f.template operator()<kD>() with kD = D for the head sizes models
+// use (8, 16, 32, 64), else kD = 0 (D at run time).
+template <class F>
+void with_head_dim(int D, F&& f) {
+  switch (D) {
+    case 8:
+      return f(std::integral_constant<int, 8>());
+    case 16:
+      return f(std::integral_constant<int, 16>());
+    case 32:
+      return f(std::integral_constant<int, 32>());
+    case 64:
+      return f(std::integral_constant<int, 64>());
+    default:
+      return f(std::integral_constant<int, 0>());
   }
+}
+
+// Sampling location of one offset pair `off` against the reference `ref` of
+// its level: 2-d references move by offsets in pixels of the level, 4-d
+// references by offsets in fractions of half the box, spread over P points.
+inline void sample_location(const float* ref, int ref_dim, const float* off, const LevelShape& level,
+                            int points, float* x, float* y) {
+  if (ref_dim == 2) {
+    *x = ref[0] + off[0] / float(level.W);
+    *y = ref[1] + off[1] / float(level.H);
+  } else {
+    *x = ref[0] + off[0] / float(points) * ref[2] * 0.5f;
+    *y = ref[1] + off[1] / float(points) * ref[3] * 0.5f;
+  }
+}
+
+// Softmax of n logits: exp of each minus their maximum, summed in order.
+inline void softmax_group(const float* in, int n, float* out) {
+  float top = in[0];
+  for (int i = 1; i < n; ++i) top = std::max(top, in[i]);
+  float sum = 0.f;
+  for (int i = 0; i < n; ++i) sum += (out[i] = std::exp(in[i] - top));
+  for (int i = 0; i < n; ++i) out[i] /= sum;
 }
 
 }  // namespace
@@ -91,16 +156,31 @@ RowMatrix msdeform_attn_reference(const RowMatrix& value, const std::vector<Leve
   const MsDeformShape s = msdeform_shape(value, levels, heads, points, loc, weights);
   RowMatrix out = RowMatrix::Zero(s.Lq, Eigen::Index(s.M) * s.D);
   // Queries on every core: each writes only its own row.
-  parallel_for(s.Lq, 8.0 * s.Lq * s.M * s.L * s.P * s.D, [&](int64_t q0, int64_t q1) {
-    for (int64_t q = q0; q < q1; ++q)
-      for (int m = 0; m < s.M; ++m)
-        for_each_corner(s, loc, weights, q, m, [&](Eigen::Index token, float weight) {
-          out.block(q, Eigen::Index(m) * s.D, 1, s.D) +=
-              weight * value.block(token, Eigen::Index(m) * s.D, 1, s.D);
-        });
+  with_head_dim(s.D, [&](auto kD) {
+    parallel_for(s.Lq, 8.0 * s.Lq * s.M * s.L * s.P * s.D, [&](int64_t q0, int64_t q1) {
+      for (int64_t q = q0; q < q1; ++q)
+        for (int m = 0; m < s.M; ++m)
+          add_corners<decltype(kD)::value>(s, value, loc, weights, q, m,
+                                           out.data() + q * out.cols() + m * s.D);
+    });
   });
   return out;
 }
+
+namespace {
+
+// One head's output of msdeform_sample_proj from its sampled input channels
+// and the sum of its corner weights inside a map: the head's D rows of
+// value_proj applied to them, plus the bias times that sum.
+void project_head(const float* sampled, float inside, const RowMatrix& proj_w, const Vector& proj_b,
+                  int64_t m, int64_t D, float* out) {
+  const Eigen::Index C = proj_w.cols(), c0 = Eigen::Index(m * D);
+  Eigen::Map<Eigen::RowVectorXf>(out, D) =
+      Eigen::Map<const Eigen::RowVectorXf>(sampled, C) * proj_w.middleRows(c0, D).transpose() +
+      inside * proj_b.segment(c0, D).transpose();
+}
+
+}  // namespace
 
 RowMatrix msdeform_sample_proj_reference(const RowMatrix& input, const std::vector<LevelShape>& levels,
                                          int heads, int points, const RowMatrix& loc,
@@ -114,18 +194,16 @@ RowMatrix msdeform_sample_proj_reference(const RowMatrix& input, const std::vect
   const Eigen::Index C = input.cols();
   RowMatrix out(s.Lq, Eigen::Index(s.M) * s.D);
   parallel_for(s.Lq, 8.0 * s.Lq * s.M * (s.L * s.P + s.D) * C, [&](int64_t q0, int64_t q1) {
-    Eigen::RowVectorXf sampled(C);
+    std::vector<float> sampled(static_cast<size_t>(C));
     for (int64_t q = q0; q < q1; ++q)
       for (int m = 0; m < s.M; ++m) {
-        sampled.setZero();
+        std::fill(sampled.begin(), sampled.end(), 0.f);
         float inside = 0.f;  // the corner weights that fell inside a map: they carry the bias
-        for_each_corner(s, loc, weights, q, m, [&](Eigen::Index token, float weight) {
-          sampled += weight * input.row(token);
+        for_each_corner(s, loc, weights, q, m, [&](int64_t token, float weight) {
+          add_scaled<0>(sampled.data(), input.data() + token * C, weight, int(C));
           inside += weight;
         });
-        const Eigen::Index c0 = Eigen::Index(m) * s.D;
-        out.block(q, c0, 1, s.D) =
-            sampled * proj_w.middleRows(c0, s.D).transpose() + inside * proj_b.segment(c0, s.D).transpose();
+        project_head(sampled.data(), inside, proj_w, proj_b, m, s.D, out.data() + q * out.cols() + m * s.D);
       }
   });
   return out;
@@ -167,15 +245,8 @@ RowMatrix msdeform_locations_reference(const RowMatrix& offsets, const RowMatrix
       for (int l = 0; l < L; ++l)
         for (int p = 0; p < points; ++p) {
           const Eigen::Index i = 2 * ((Eigen::Index(m) * L + l) * points + p);
-          const float rx = reference(q, l * ref_dim), ry = reference(q, l * ref_dim + 1);
-          if (ref_dim == 2) {  // offsets are in pixels of level l: divide by (W_l, H_l)
-            loc(q, i) = rx + offsets(q, i) / float(levels[l].W);
-            loc(q, i + 1) = ry + offsets(q, i + 1) / float(levels[l].H);
-          } else {  // offsets are fractions of the box's half size, spread over P points
-            const float rw = reference(q, l * ref_dim + 2), rh = reference(q, l * ref_dim + 3);
-            loc(q, i) = rx + offsets(q, i) / float(points) * rw * 0.5f;
-            loc(q, i + 1) = ry + offsets(q, i + 1) / float(points) * rh * 0.5f;
-          }
+          sample_location(&reference(q, l * ref_dim), ref_dim, &offsets(q, i), levels[size_t(l)], points,
+                          &loc(q, i), &loc(q, i + 1));
         }
   return loc;
 }
@@ -185,11 +256,7 @@ RowMatrix msdeform_softmax_reference(const RowMatrix& logits, int group) {
     throw InputError("msdeform_attn: attention logits are not a whole number of L*P groups");
   RowMatrix out(logits.rows(), logits.cols());
   for (Eigen::Index q = 0; q < logits.rows(); ++q)
-    for (Eigen::Index g = 0; g < logits.cols(); g += group) {
-      const auto in = logits.block(q, g, 1, group).array();
-      const auto e = (in - in.maxCoeff()).exp();
-      out.block(q, g, 1, group) = e / e.sum();
-    }
+    for (Eigen::Index g = 0; g < logits.cols(); g += group) softmax_group(&logits(q, g), group, &out(q, g));
   return out;
 }
 
@@ -370,27 +437,96 @@ SampleDims sample_dims(const OpDef& def, const std::vector<Shape>& in, const Att
   return d;
 }
 
-// The level shapes, sampling locations and softmaxed weights of inputs 1-4.
-struct Samples {
-  std::vector<LevelShape> levels;
-  RowMatrix loc, weights;
+// The CPU ops msdeform_sample and msdeform_sample_proj: per query (across
+// the cores) and head, the softmax, the locations and the corners in one
+// pass, without materializing [Lq, M·L·P·2] locations and [Lq, M·L·P] weights.
+// make() gives each core a visitor; for every query q and head m it calls
+// v.begin(q, m), v.corner(token, weight) for each corner inside a map, and
+// v.end(q, m). Each step is the reference's own helper, so the ops equal the
+// references on msdeform_locations_reference and msdeform_softmax_reference
+// to the bit (tested).
+template <class Make>
+void visit_corners(const CpuArgs& a, const SampleDims& x, Make&& make) {
+  const std::vector<LevelShape> levels = levels_of(*a.in[1]);
+  std::vector<int64_t> start;
+  int64_t total = 0;
+  for (const LevelShape& l : levels) {
+    if (l.H <= 0 || l.W <= 0) throw InputError("msdeform_attn: every level shape must be positive");
+    start.push_back(total);
+    total += int64_t(l.H) * l.W;
+  }
+  if (total != x.S)
+    throw InputError("msdeform_attn: the level shapes cover " + std::to_string(total) +
+                     " tokens but value has S=" + std::to_string(x.S));
+  const int64_t LP = x.L * x.P;
+  const float* offsets = a.in[2]->f32();
+  const float* logits = x.packed ? offsets : a.in[3]->f32();
+  const float* ref = a.in[4]->f32();
+  parallel_for(x.Lq, 8.0 * double(x.Lq * x.M * LP * x.D), [&](int64_t q0, int64_t q1) {
+    auto v = make();
+    std::vector<float> w(static_cast<size_t>(LP));
+    for (int64_t q = q0; q < q1; ++q) {
+      const float* off = offsets + q * x.off_stride();
+      const float* lg = logits + q * x.logit_stride() + x.logit_col();
+      for (int64_t m = 0; m < x.M; ++m) {
+        v.begin(q, m);
+        softmax_group(lg + m * LP, int(LP), w.data());
+        for (int64_t l = 0; l < x.L; ++l) {
+          const float* r = ref + (q * x.R + (x.R == 1 ? 0 : l)) * x.ref_dim;
+          const LevelShape& level = levels[size_t(l)];
+          for (int64_t p = 0; p < x.P; ++p) {
+            float sx, sy;
+            sample_location(r, int(x.ref_dim), off + 2 * ((m * x.L + l) * x.P + p), level, int(x.P), &sx,
+                            &sy);
+            for_each_corner(sx, sy, w[size_t(l * x.P + p)], start[size_t(l)], level.H, level.W,
+                            [&](int64_t token, float weight) { v.corner(token, weight); });
+          }
+        }
+        v.end(q, m);
+      }
+    }
+  });
+}
+
+// msdeform_sample: each corner adds its head's D value channels to the row.
+template <int kD>
+struct SampleVisitor {
+  const float* value;
+  float* out;
+  int64_t C, D;
+  float* head = nullptr;
+  const float* column = nullptr;
+  void begin(int64_t q, int64_t m) {
+    head = out + q * C + m * D;
+    std::fill_n(head, D, 0.f);
+    column = value + m * D;
+  }
+  void corner(int64_t token, float weight) { add_scaled<kD>(head, column + token * C, weight, int(D)); }
+  void end(int64_t, int64_t) {}
 };
 
-Samples samples_of(const CpuArgs& a, const SampleDims& x) {
-  Samples smp{levels_of(*a.in[1]), {}, {}};
-  // References per level (broadcast when one is given for all levels).
-  RowMatrix ref(x.Lq, x.L * x.ref_dim);
-  const auto given = as_matrix(*a.in[4], x.Lq, x.R * x.ref_dim);
-  for (int64_t l = 0; l < x.L; ++l)
-    ref.middleCols(l * x.ref_dim, x.ref_dim) = given.middleCols((x.R == 1 ? 0 : l) * x.ref_dim, x.ref_dim);
-  const int64_t n = x.M * x.L * x.P;
-  const auto offsets = as_matrix(*a.in[2], x.Lq, x.off_stride());
-  const auto logits = x.packed ? offsets : as_matrix(*a.in[3], x.Lq, n);
-  smp.loc = msdeform_locations_reference(offsets.leftCols(2 * n), ref, int(x.ref_dim), smp.levels, int(x.M),
-                                         int(x.P));
-  smp.weights = msdeform_softmax_reference(logits.middleCols(x.logit_col(), n), int(x.L * x.P));
-  return smp;
-}
+// msdeform_sample_proj: each corner adds the input's C channels, and the
+// head's rows of value_proj apply to their sum.
+struct SampleProjVisitor {
+  const float* input;
+  float* out;
+  int64_t C, D, N;
+  const RowMatrix& proj_w;
+  const Vector& proj_b;
+  std::vector<float> sampled = std::vector<float>(static_cast<size_t>(C));
+  float inside = 0.f;
+  void begin(int64_t, int64_t) {
+    std::fill(sampled.begin(), sampled.end(), 0.f);
+    inside = 0.f;
+  }
+  void corner(int64_t token, float weight) {
+    add_scaled<0>(sampled.data(), input + token * C, weight, int(C));
+    inside += weight;
+  }
+  void end(int64_t q, int64_t m) {
+    project_head(sampled.data(), inside, proj_w, proj_b, m, D, out + q * N + m * D);
+  }
+};
 
 // Valid levels; offsets of a few pixels / box fractions; random references
 // inside the image, except for encoder self-attention (2-d references, one
@@ -439,9 +575,11 @@ OpDef make_msdeform_sample() {
   d.cpu = [](CpuArgs& a) {
     const std::vector<Shape> shapes = input_shapes(a);
     const SampleDims x = sample_dims(get_op("msdeform_sample"), shapes, a.attrs);
-    const Samples smp = samples_of(a, x);
-    store(*a.out[0], msdeform_attn_reference(as_matrix(*a.in[0], x.S, x.M * x.D), smp.levels, int(x.M),
-                                             int(x.P), smp.loc, smp.weights));
+    with_head_dim(int(x.D), [&](auto kD) {
+      visit_corners(a, x, [&] {
+        return SampleVisitor<decltype(kD)::value>{a.in[0]->f32(), a.out[0]->f32(), x.M * x.D, x.D};
+      });
+    });
   };
   d.vulkan = [](VulkanArgs& a) {
     const std::vector<Shape> shapes = input_shapes(a);
@@ -512,11 +650,11 @@ OpDef make_msdeform_sample_proj() {
   d.cpu = [](CpuArgs& a) {
     const std::vector<Shape> shapes = input_shapes(a);
     const SampleDims x = proj_dims(get_op("msdeform_sample_proj"), shapes, a.attrs);
-    const Samples smp = samples_of(a, x);
     const int64_t C = a.in[0]->dim(1), N = x.M * x.D;
-    store(*a.out[0],
-          msdeform_sample_proj_reference(as_matrix(*a.in[0], x.S, C), smp.levels, int(x.M), int(x.P), smp.loc,
-                                         smp.weights, as_matrix(*a.in[5], N, C), as_matrix(*a.in[6], N, 1)));
+    const RowMatrix proj_w = as_matrix(*a.in[5], N, C);
+    const Vector proj_b = as_matrix(*a.in[6], N, 1);
+    visit_corners(
+        a, x, [&] { return SampleProjVisitor{a.in[0]->f32(), a.out[0]->f32(), C, x.D, N, proj_w, proj_b}; });
   };
   d.vulkan = [](VulkanArgs& a) {
     const std::vector<Shape> shapes = input_shapes(a);

@@ -169,6 +169,65 @@ TEST(MsDeformSample, MatchesReference) {
   }
 }
 
+// The reference's three steps on an op's inputs 1-4 (shapes, offsets,
+// logits or none, reference): level shapes, locations, softmaxed weights.
+struct ComposedSteps {
+  std::vector<LevelShape> levels;
+  RowMatrix loc, weights;
+};
+
+ComposedSteps composed_steps(const std::vector<HostTensor>& in, int64_t M, int64_t P) {
+  ComposedSteps c;
+  const int64_t L = in[1].dim(0), Lq = in[4].dim(0), R = in[4].dim(1), r = in[4].dim(2), n = M * L * P;
+  for (int64_t l = 0; l < L; ++l) c.levels.push_back({in[1].i32()[2 * l], in[1].i32()[2 * l + 1]});
+  const bool packed = in[3].shape.empty();
+  const auto rows = Eigen::Map<const RowMatrix>(in[2].f32(), Lq, n * (packed ? 3 : 2));
+  RowMatrix ref(Lq, L * r);
+  for (int64_t q = 0; q < Lq; ++q)
+    for (int64_t l = 0; l < L; ++l)
+      for (int64_t k = 0; k < r; ++k) ref(q, l * r + k) = in[4].f32()[(q * R + (R == 1 ? 0 : l)) * r + k];
+  c.loc = msdeform_locations_reference(rows.leftCols(2 * n), ref, int(r), c.levels, int(M), int(P));
+  const RowMatrix logits =
+      packed ? RowMatrix(rows.rightCols(n)) : RowMatrix(Eigen::Map<const RowMatrix>(in[3].f32(), Lq, n));
+  c.weights = msdeform_softmax_reference(logits, int(L * P));
+  return c;
+}
+
+void expect_bit_equal(const HostTensor& got, const RowMatrix& want) {
+  ASSERT_EQ(got.numel(), want.size());
+  for (int64_t i = 0; i < got.numel(); ++i) ASSERT_EQ(got.f32()[i], want.data()[i]) << "element " << i;
+}
+
+// The CPU ops fuse the softmax, the locations and the sampling per query;
+// they must equal the references composed of those steps to the bit, for
+// every head size (8, 16, 32 and 64 have loops of their own), both reference
+// kinds, per-level references and logits inside the offsets.
+TEST(MsDeformSample, CpuPathIsTheComposedReferenceBitForBit) {
+  struct Dims {
+    int64_t Lq, M, D, L, P, S, R, r;
+  };
+  std::mt19937 rng(testing::test_seed());
+  for (const Dims& d :
+       {Dims{1, 1, 4, 1, 1, 1, 1, 2}, Dims{43, 8, 32, 4, 4, 1000, 4, 2}, Dims{30, 4, 16, 4, 4, 1112, 1, 4},
+        Dims{7, 2, 8, 3, 3, 43, 3, 4}, Dims{5, 3, 64, 2, 5, 77, 2, 2}, Dims{9, 2, 12, 4, 2, 300, 1, 4}}) {
+    for (bool packed : {false, true}) {
+      const int64_t n = d.M * d.L * d.P;
+      const Case c{{{d.S, d.M * d.D},
+                    {d.L, 2},
+                    {d.Lq, n * (packed ? 3 : 2)},
+                    packed ? Shape{} : Shape{d.Lq, n},
+                    {d.Lq, d.R, d.r}},
+                   {{"heads", std::to_string(d.M)}, {"points", std::to_string(d.P)}}};
+      SCOPED_TRACE(test::describe("msdeform_sample", c));
+      const std::vector<HostTensor> in = test::random_inputs(get_op("msdeform_sample"), c, rng);
+      const ComposedSteps steps = composed_steps(in, d.M, d.P);
+      expect_bit_equal(test::reference("msdeform_sample", in, c.attrs)[0],
+                       msdeform_attn_reference(Eigen::Map<const RowMatrix>(in[0].f32(), d.S, d.M * d.D),
+                                               steps.levels, int(d.M), int(d.P), steps.loc, steps.weights));
+    }
+  }
+}
+
 // msdeform_sample_proj shapes: (Lq, M, D, L, P, S, R, ref_dim, C).
 struct ProjDims {
   int64_t Lq, M, D, L, P, S, R, r, C;
@@ -235,6 +294,25 @@ TEST(MsDeformSampleProj, LogitsInsideTheOffsetsAreReadInPlace) {
       }
     }
   }
+}
+
+TEST(MsDeformSampleProj, CpuPathIsTheComposedReferenceBitForBit) {
+  std::mt19937 rng(testing::test_seed());
+  for (const ProjDims& d : kProjShapes)
+    for (bool packed : {false, true}) {
+      Case c = proj_case(d);
+      if (packed) c.inputs[2] = {d.Lq, d.M * d.L * d.P * 3}, c.inputs[3] = {};
+      SCOPED_TRACE(test::describe("msdeform_sample_proj", c));
+      const std::vector<HostTensor> in = test::random_inputs(get_op("msdeform_sample_proj"), c, rng);
+      const ComposedSteps steps = composed_steps(in, d.M, d.P);
+      const int64_t N = d.M * d.D;
+      expect_bit_equal(
+          test::reference("msdeform_sample_proj", in, c.attrs)[0],
+          msdeform_sample_proj_reference(Eigen::Map<const RowMatrix>(in[0].f32(), d.S, d.C), steps.levels,
+                                         int(d.M), int(d.P), steps.loc, steps.weights,
+                                         Eigen::Map<const RowMatrix>(in[5].f32(), N, d.C),
+                                         Eigen::Map<const Eigen::VectorXf>(in[6].f32(), N)));
+    }
 }
 
 // The op's premise: sampling the input and projecting after equals projecting
