@@ -9,13 +9,14 @@
 #include "dispatch_grid.h"
 #include "error.h"
 #include "op.h"
+#include "parallel.h"
 #include "vk_context.h"
 #include "vk_kernel.h"
 #include "vk_sequence.h"
 
 namespace scalehp {
 
-AttentionShape attention_shape(const RowMatrix& q, const RowMatrix& k, const RowMatrix& v, int heads,
+AttentionShape attention_shape(const ConstRowsRef& q, const ConstRowsRef& k, const ConstRowsRef& v, int heads,
                                const RowMatrix* mask) {
   if (heads <= 0) throw InputError("attention: heads must be positive");
   if (q.cols() % heads != 0)
@@ -48,18 +49,29 @@ void softmax_rows_inplace(RowMatrix& s) {
   }
 }
 
+void attention_reference(const ConstRowsRef& q, const ConstRowsRef& k, const ConstRowsRef& v, int heads,
+                         const RowMatrix* mask, RowsRef out) {
+  const AttentionShape s = attention_shape(q, k, v, heads, mask);
+  if (out.rows() != s.Lq || out.cols() != q.cols())
+    throw InputError("attention: the output must be [Lq, H*D] = [" + std::to_string(s.Lq) + ", " +
+                     std::to_string(q.cols()) + "]");
+  const float scale = 1.0f / std::sqrt(float(s.head_dim));
+  // Heads on every core: each writes only its own columns.
+  parallel_for(heads, 4.0 * double(s.Lq) * s.Lk * q.cols(), [&](int64_t h0, int64_t h1) {
+    for (int64_t h = h0; h < h1; ++h) {
+      const Eigen::Index c0 = Eigen::Index(h) * s.head_dim;
+      RowMatrix scores = (q.middleCols(c0, s.head_dim) * k.middleCols(c0, s.head_dim).transpose()) * scale;
+      if (mask) scores += s.mask_per_head ? RowMatrix(mask->middleRows(Eigen::Index(h) * s.Lq, s.Lq)) : *mask;
+      softmax_rows_inplace(scores);
+      out.middleCols(c0, s.head_dim) = scores * v.middleCols(c0, s.head_dim);
+    }
+  });
+}
+
 RowMatrix attention_reference(const RowMatrix& q, const RowMatrix& k, const RowMatrix& v, int heads,
                               const RowMatrix* mask) {
-  const AttentionShape s = attention_shape(q, k, v, heads, mask);
-  const float scale = 1.0f / std::sqrt(float(s.head_dim));
-  RowMatrix out(s.Lq, q.cols());
-  for (int h = 0; h < heads; ++h) {
-    const Eigen::Index c0 = Eigen::Index(h) * s.head_dim;
-    RowMatrix scores = (q.middleCols(c0, s.head_dim) * k.middleCols(c0, s.head_dim).transpose()) * scale;
-    if (mask) scores += s.mask_per_head ? RowMatrix(mask->middleRows(Eigen::Index(h) * s.Lq, s.Lq)) : *mask;
-    softmax_rows_inplace(scores);
-    out.middleCols(c0, s.head_dim) = scores * v.middleCols(c0, s.head_dim);
-  }
+  RowMatrix out(q.rows(), q.cols());
+  attention_reference(q, k, v, heads, mask, out);
   return out;
 }
 
@@ -115,19 +127,20 @@ void attention_cpu(CpuArgs& a) {
   const int64_t HD = d.H * d.D;
   RowMatrix mask;
   if (d.mask_mode) mask = as_matrix(*a.in[3], d.mask_mode == 2 ? d.H * d.Lq : d.Lq, d.Lk);
-  // q and k as [rows, HD] views with their row strides (2·HD where k follows q in one row).
+  // q, k, v and the output read and written in place, as [rows, HD] views
+  // with their row strides (2·HD where k follows q in one row): copies of
+  // them cost more than the attention itself when Lk is a few text tokens.
   using Strided = Eigen::Map<const RowMatrix, 0, Eigen::OuterStride<>>;
   const int64_t stride = d.packed ? 2 * HD : HD;
   const Strided qs(a.in[0]->f32(), d.B * d.Lq, HD, Eigen::OuterStride<>(stride));
   const Strided ks(d.packed ? a.in[0]->f32() + HD : a.in[1]->f32(), d.B * d.Lk, HD,
                    Eigen::OuterStride<>(stride));
-  for (int64_t b = 0; b < d.B; ++b) {
-    const RowMatrix q = qs.middleRows(b * d.Lq, d.Lq);
-    const RowMatrix k = ks.middleRows(b * d.Lk, d.Lk);
-    const RowMatrix v = as_matrix(*a.in[2], d.B * d.Lk, HD).middleRows(b * d.Lk, d.Lk);
-    const RowMatrix o = attention_reference(q, k, v, int(d.H), d.mask_mode ? &mask : nullptr);
-    std::memcpy(a.out[0]->f32() + b * d.Lq * HD, o.data(), size_t(o.size()) * sizeof(float));
-  }
+  const Strided vs(a.in[2]->f32(), d.B * d.Lk, HD, Eigen::OuterStride<>(HD));
+  Eigen::Map<RowMatrix> out(a.out[0]->f32(), d.B * d.Lq, HD);
+  for (int64_t b = 0; b < d.B; ++b)
+    attention_reference(qs.middleRows(b * d.Lq, d.Lq), ks.middleRows(b * d.Lk, d.Lk),
+                        vs.middleRows(b * d.Lk, d.Lk), int(d.H), d.mask_mode ? &mask : nullptr,
+                        out.middleRows(b * d.Lq, d.Lq));
 }
 
 struct AttentionPush {
@@ -206,6 +219,12 @@ OpDef make_attention() {
        {{172, 256}, {172, 256}, {172, 256}, {}},
        {{"heads", "8"}, {"batch", "4"}}},
       {"900 queries x 4 text tokens", {{900, 256}, {4, 256}, {4, 256}, {900, 4}}, {{"heads", "8"}}},
+      // The encoder's image-text fusion of a 1280×960 image (25500 tokens,
+      // 4 text tokens, 4 heads × 256): image to text, and text to image.
+      {"fusion, 25500 image tokens to 4 text", {{25500, 1024}, {4, 1024}, {4, 1024}, {}}, {{"heads", "4"}}},
+      {"fusion, 4 text tokens to 25500 image",
+       {{4, 1024}, {25500, 1024}, {25500, 1024}, {}},
+       {{"heads", "4"}}},
   };
   return d;
 }

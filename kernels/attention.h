@@ -13,12 +13,20 @@ struct AttentionShape {
   bool mask_per_head;  // meaningful only when a mask is given
 };
 
+// Row-major matrices by reference, with any row stride: a RowMatrix, its
+// columns, or a Map of a tensor's rows, without a copy.
+using ConstRowsRef = Eigen::Ref<const RowMatrix, 0, Eigen::OuterStride<>>;
+using RowsRef = Eigen::Ref<RowMatrix, 0, Eigen::OuterStride<>>;
+
 // Checks q, k, v and the optional mask against `heads`; throws InputError.
-AttentionShape attention_shape(const RowMatrix& q, const RowMatrix& k, const RowMatrix& v, int heads,
+AttentionShape attention_shape(const ConstRowsRef& q, const ConstRowsRef& k, const ConstRowsRef& v, int heads,
                                const RowMatrix* mask);
 
 // Unfused reference: per head, S = Q_h·K_hᵀ·scale + mask, a row softmax, P·V_h.
-// This is also the CPU backend's attention.
+// This is also the CPU backend's attention, which reads its inputs in place
+// and writes `out` [Lq, H·D] (the heads across the cores).
+void attention_reference(const ConstRowsRef& q, const ConstRowsRef& k, const ConstRowsRef& v, int heads,
+                         const RowMatrix* mask, RowsRef out);
 RowMatrix attention_reference(const RowMatrix& q, const RowMatrix& k, const RowMatrix& v, int heads,
                               const RowMatrix* mask = nullptr);
 
