@@ -13,11 +13,6 @@ struct AttentionShape {
   bool mask_per_head;  // meaningful only when a mask is given
 };
 
-// Row-major matrices by reference, with any row stride: a RowMatrix, its
-// columns, or a Map of a tensor's rows, without a copy.
-using ConstRowsRef = Eigen::Ref<const RowMatrix, 0, Eigen::OuterStride<>>;
-using RowsRef = Eigen::Ref<RowMatrix, 0, Eigen::OuterStride<>>;
-
 // Checks q, k, v and the optional mask against `heads`; throws InputError.
 AttentionShape attention_shape(const ConstRowsRef& q, const ConstRowsRef& k, const ConstRowsRef& v, int heads,
                                const RowMatrix* mask);

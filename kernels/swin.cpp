@@ -3,6 +3,7 @@
 
 #include <cmath>
 #include <string>
+#include <vector>
 
 #include "attention.h"
 #include "dispatch_grid.h"
@@ -23,10 +24,16 @@ SwinWindows swin_windows(int H, int W, int window) {
 
 namespace {
 
-void check_map(const RowMatrix& x, int H, int W, const char* what) {
+void check_map(const ConstRowsRef& x, int H, int W, const char* what) {
   if (x.rows() != Eigen::Index(H) * W)
     throw InputError(std::string(what) + ": x has " + std::to_string(x.rows()) +
                      " tokens, expected H*W=" + std::to_string(long(H) * W));
+}
+
+void check_out(const RowsRef& out, int64_t rows, int64_t cols, const char* what) {
+  if (out.rows() != rows || out.cols() != cols)
+    throw InputError(std::string(what) + ": the output must be [" + std::to_string(rows) + ", " +
+                     std::to_string(cols) + "]");
 }
 
 void check_shift(int shift, int window) {
@@ -43,35 +50,50 @@ long padded_source(const SwinWindows& s, int w, int t, int shift) {
 
 }  // namespace
 
-RowMatrix swin_window_partition_reference(const RowMatrix& x, int H, int W, int window, int shift) {
+void swin_window_partition_reference(const ConstRowsRef& x, int H, int W, int window, int shift,
+                                     RowsRef out) {
   check_map(x, H, W, "swin_window_partition");
   check_shift(shift, window);
   const SwinWindows s = swin_windows(H, W, window);
   const int N = window * window;
-  RowMatrix out = RowMatrix::Zero(Eigen::Index(s.count()) * N, x.cols());
+  check_out(out, int64_t(s.count()) * N, x.cols(), "swin_window_partition");
   for (int w = 0; w < s.count(); ++w)
     for (int t = 0; t < N; ++t) {
       const long src = padded_source(s, w, t, shift);
       const int i = int(src / s.Wp), j = int(src % s.Wp);
       if (i < H && j < W) out.row(Eigen::Index(w) * N + t) = x.row(Eigen::Index(i) * W + j);
+      else
+        out.row(Eigen::Index(w) * N + t).setZero();
     }
+}
+
+RowMatrix swin_window_partition_reference(const RowMatrix& x, int H, int W, int window, int shift) {
+  const SwinWindows s = swin_windows(H, W, window);
+  RowMatrix out(Eigen::Index(s.count()) * window * window, x.cols());
+  swin_window_partition_reference(x, H, W, window, shift, out);
   return out;
 }
 
-RowMatrix swin_window_reverse_reference(const RowMatrix& windows, int H, int W, int window, int shift) {
+void swin_window_reverse_reference(const ConstRowsRef& windows, int H, int W, int window, int shift,
+                                   RowsRef out) {
   check_shift(shift, window);
   const SwinWindows s = swin_windows(H, W, window);
   const int N = window * window;
   if (windows.rows() != Eigen::Index(s.count()) * N)
     throw InputError("swin_window_reverse: expected " + std::to_string(long(s.count()) * N) +
                      " window tokens");
-  RowMatrix out(Eigen::Index(H) * W, windows.cols());
+  check_out(out, int64_t(H) * W, windows.cols(), "swin_window_reverse");
   for (int w = 0; w < s.count(); ++w)
     for (int t = 0; t < N; ++t) {
       const long src = padded_source(s, w, t, shift);
       const int i = int(src / s.Wp), j = int(src % s.Wp);
       if (i < H && j < W) out.row(Eigen::Index(i) * W + j) = windows.row(Eigen::Index(w) * N + t);
     }
+}
+
+RowMatrix swin_window_reverse_reference(const RowMatrix& windows, int H, int W, int window, int shift) {
+  RowMatrix out(Eigen::Index(H) * W, windows.cols());
+  swin_window_reverse_reference(windows, H, W, window, shift, out);
   return out;
 }
 
@@ -105,8 +127,8 @@ RowMatrix swin_shift_mask_reference(int Hp, int Wp, int window, int shift) {
   return mask;
 }
 
-RowMatrix swin_window_attention_reference(const RowMatrix& qkv, const RowMatrix& table, int heads, int H,
-                                          int W, int window, int shift) {
+void swin_window_attention_reference(const ConstRowsRef& qkv, const RowMatrix& table, int heads, int H, int W,
+                                     int window, int shift, RowsRef out) {
   check_shift(shift, window);
   const SwinWindows s = swin_windows(H, W, window);
   const int N = window * window;
@@ -118,39 +140,65 @@ RowMatrix swin_window_attention_reference(const RowMatrix& qkv, const RowMatrix&
   if (table.cols() != heads)
     throw InputError("swin_window_attention: the bias table must have one column per head");
   const Eigen::Index C = qkv.cols() / 3, D = C / heads;
+  check_out(out, qkv.rows(), C, "swin_window_attention");
   const float scale = 1.0f / std::sqrt(float(D));
   const RowMatrix bias = swin_relative_bias_reference(table, window);
+  // The shift mask of swin_shift_mask_reference, one window at a time: −100
+  // between tokens of different regions of the padded map, else 0.
   // Unshifted windows have no mask (it would be all zeros: adding it changes nothing).
-  const RowMatrix mask = shift > 0 ? swin_shift_mask_reference(s.Hp, s.Wp, window, shift) : RowMatrix();
-  RowMatrix out(qkv.rows(), C);
+  auto region = [&](int v, int size) { return v < size - window ? 0 : (v < size - shift ? 1 : 2); };
   // Windows on every core: each writes only its own rows.
   parallel_for(s.count(), 4.0 * s.count() * heads * N * N * D, [&](int64_t w0, int64_t w1) {
-    for (int64_t w = w0; w < w1; ++w)
+    RowMatrix mask(N, N);
+    std::vector<int> label(static_cast<size_t>(N));
+    for (int64_t w = w0; w < w1; ++w) {
+      if (shift > 0) {
+        for (int a = 0; a < N; ++a)
+          label[size_t(a)] = region(int(w / s.nWx) * window + a / window, s.Hp) * 3 +
+                             region(int(w % s.nWx) * window + a % window, s.Wp);
+        for (int a = 0; a < N; ++a)
+          for (int b = 0; b < N; ++b) mask(a, b) = label[size_t(a)] != label[size_t(b)] ? -100.f : 0.f;
+      }
+      const auto rows = qkv.middleRows(Eigen::Index(w) * N, N);
       for (int h = 0; h < heads; ++h) {
-        const auto rows = qkv.middleRows(Eigen::Index(w) * N, N);
         RowMatrix scores = (rows.middleCols(h * D, D) * scale) * rows.middleCols(C + h * D, D).transpose();
         scores += bias.middleRows(Eigen::Index(h) * N, N);
-        if (shift > 0) scores += mask.middleRows(Eigen::Index(w) * N, N);
+        if (shift > 0) scores += mask;
         softmax_rows_inplace(scores);
         out.block(Eigen::Index(w) * N, h * D, N, D) = scores * rows.middleCols(2 * C + h * D, D);
       }
+    }
   });
+}
+
+RowMatrix swin_window_attention_reference(const RowMatrix& qkv, const RowMatrix& table, int heads, int H,
+                                          int W, int window, int shift) {
+  RowMatrix out(qkv.rows(), heads > 0 ? qkv.cols() / 3 : 0);
+  swin_window_attention_reference(qkv, table, heads, H, W, window, shift, out);
   return out;
 }
 
-RowMatrix swin_patch_merge_reference(const RowMatrix& x, int H, int W) {
+void swin_patch_merge_reference(const ConstRowsRef& x, int H, int W, RowsRef out) {
   check_map(x, H, W, "swin_patch_merge");
   const int Ho = (H + 1) / 2, Wo = (W + 1) / 2;
   const Eigen::Index C = x.cols();
+  check_out(out, int64_t(Ho) * Wo, 4 * C, "swin_patch_merge");
   static const int kPhase[4][2] = {{0, 0}, {1, 0}, {0, 1}, {1, 1}};  // (row, column) offsets
-  RowMatrix out = RowMatrix::Zero(Eigen::Index(Ho) * Wo, 4 * C);
   for (int i = 0; i < Ho; ++i)
     for (int j = 0; j < Wo; ++j)
       for (int k = 0; k < 4; ++k) {
         const int si = 2 * i + kPhase[k][0], sj = 2 * j + kPhase[k][1];
+        auto part = out.block(Eigen::Index(i) * Wo + j, k * C, 1, C);
         if (si < H && sj < W)
-          out.block(Eigen::Index(i) * Wo + j, k * C, 1, C) = x.row(Eigen::Index(si) * W + sj);
+          part = x.row(Eigen::Index(si) * W + sj);
+        else
+          part.setZero();
       }
+}
+
+RowMatrix swin_patch_merge_reference(const RowMatrix& x, int H, int W) {
+  RowMatrix out(Eigen::Index((H + 1) / 2) * ((W + 1) / 2), 4 * x.cols());
+  swin_patch_merge_reference(x, H, W, out);
   return out;
 }
 
@@ -215,8 +263,8 @@ OpDef make_partition() {
   d.cpu = [](CpuArgs& a) {
     const MapAttrs m = map_attrs(a.attrs);
     const HostTensor& x = *a.in[0];
-    store(*a.out[0],
-          swin_window_partition_reference(as_matrix(x, x.dim(0), x.dim(1)), m.H, m.W, m.window, m.shift));
+    swin_window_partition_reference(as_matrix(x, x.dim(0), x.dim(1)), m.H, m.W, m.window, m.shift,
+                                    as_output(*a.out[0], a.out[0]->dim(0), a.out[0]->dim(1)));
   };
   d.vulkan = [](VulkanArgs& a) { window_gather(a, "swin_window_partition", a.out[0].dim(0)); };
   d.bench = {
@@ -242,8 +290,8 @@ OpDef make_reverse() {
   d.cpu = [](CpuArgs& a) {
     const MapAttrs m = map_attrs(a.attrs);
     const HostTensor& x = *a.in[0];
-    store(*a.out[0],
-          swin_window_reverse_reference(as_matrix(x, x.dim(0), x.dim(1)), m.H, m.W, m.window, m.shift));
+    swin_window_reverse_reference(as_matrix(x, x.dim(0), x.dim(1)), m.H, m.W, m.window, m.shift,
+                                  as_output(*a.out[0], a.out[0]->dim(0), a.out[0]->dim(1)));
   };
   d.vulkan = [](VulkanArgs& a) { window_gather(a, "swin_window_reverse", a.out[0].dim(0)); };
   d.bench = {
@@ -279,9 +327,10 @@ OpDef make_window_attention() {
   d.cpu = [](CpuArgs& a) {
     const MapAttrs m = map_attrs(a.attrs);
     const HostTensor &qkv = *a.in[0], &table = *a.in[1];
-    store(*a.out[0], swin_window_attention_reference(as_matrix(qkv, qkv.dim(0), qkv.dim(1)),
-                                                     as_matrix(table, table.dim(0), table.dim(1)),
-                                                     int(a.attrs.i("heads")), m.H, m.W, m.window, m.shift));
+    swin_window_attention_reference(as_matrix(qkv, qkv.dim(0), qkv.dim(1)),
+                                    as_matrix(table, table.dim(0), table.dim(1)), int(a.attrs.i("heads")),
+                                    m.H, m.W, m.window, m.shift,
+                                    as_output(*a.out[0], a.out[0]->dim(0), a.out[0]->dim(1)));
   };
   d.vulkan = [](VulkanArgs& a) {
     const MapAttrs m = map_attrs(a.attrs);
@@ -331,8 +380,8 @@ OpDef make_patch_merge() {
   };
   d.cpu = [](CpuArgs& a) {
     const HostTensor& x = *a.in[0];
-    store(*a.out[0], swin_patch_merge_reference(as_matrix(x, x.dim(0), x.dim(1)), int(a.attrs.i("H")),
-                                                int(a.attrs.i("W"))));
+    swin_patch_merge_reference(as_matrix(x, x.dim(0), x.dim(1)), int(a.attrs.i("H")), int(a.attrs.i("W")),
+                               as_output(*a.out[0], a.out[0]->dim(0), a.out[0]->dim(1)));
   };
   d.vulkan = [](VulkanArgs& a) {
     const int64_t C = a.in[0].dim(1);

@@ -26,7 +26,12 @@ struct SwinWindows {
 };
 SwinWindows swin_windows(int H, int W, int window);
 
+// The references read their inputs in place and write into `out` (the CPU
+// ops pass their tensors); the forms that return a matrix are for tests.
+void swin_window_partition_reference(const ConstRowsRef& x, int H, int W, int window, int shift, RowsRef out);
 RowMatrix swin_window_partition_reference(const RowMatrix& x, int H, int W, int window, int shift);
+void swin_window_reverse_reference(const ConstRowsRef& windows, int H, int W, int window, int shift,
+                                   RowsRef out);
 RowMatrix swin_window_reverse_reference(const RowMatrix& windows, int H, int W, int window, int shift);
 
 // The bias that window attention adds: [heads·N, N] with N = ws².
@@ -34,10 +39,14 @@ RowMatrix swin_relative_bias_reference(const RowMatrix& table, int window);
 // The shift mask of every window: [nW·N, N], 0 or −100.
 RowMatrix swin_shift_mask_reference(int Hp, int Wp, int window, int shift);
 
-// qkv: [nW·N, 3C]; table: [(2ws−1)², heads]. Returns [nW·N, C].
+// qkv: [nW·N, 3C]; table: [(2ws−1)², heads]. Returns [nW·N, C]. The shift
+// mask is that of swin_shift_mask_reference, made one window at a time.
+void swin_window_attention_reference(const ConstRowsRef& qkv, const RowMatrix& table, int heads, int H, int W,
+                                     int window, int shift, RowsRef out);
 RowMatrix swin_window_attention_reference(const RowMatrix& qkv, const RowMatrix& table, int heads, int H,
                                           int W, int window, int shift);
 
+void swin_patch_merge_reference(const ConstRowsRef& x, int H, int W, RowsRef out);
 RowMatrix swin_patch_merge_reference(const RowMatrix& x, int H, int W);
 
 }  // namespace scalehp
