@@ -29,7 +29,34 @@ void check_input(const GraphTensor& t, const HostTensor& value) {
                      shape_str(t.shape) + " (Graph::reshape_input changes it)");
 }
 
-CpuBackend::CpuBackend(const Graph& graph) : graph_(graph) {}
+CpuBackend::CpuBackend(const Graph& graph, CpuOptions options) : graph_(graph), options_(options) {}
+
+void CpuBackend::plan() {
+  const auto& tensors = graph_.tensors();
+  const auto& nodes = graph_.nodes();
+  release_after_.assign(nodes.size(), {});
+  total_bytes_ = 0;
+  std::vector<int> last(tensors.size(), -1);
+  for (size_t i = 0; i < nodes.size(); ++i) {
+    for (TensorId t : nodes[i].inputs)
+      if (t != kNoTensor) last[size_t(t)] = int(i);
+    for (TensorId t : nodes[i].outputs) total_bytes_ += uint64_t(numel(tensors[size_t(t)].shape)) * 4;
+  }
+  if (!options_.keep_all)
+    for (size_t t = 0; t < tensors.size(); ++t)
+      if (tensors[t].kind == GraphTensor::Intermediate && !tensors[t].kept && tensors[t].producer >= 0)
+        // An output no node reads goes back right after its own node.
+        release_after_[size_t(last[t] >= 0 ? last[t] : tensors[t].producer)].push_back(TensorId(t));
+  planned_version_ = graph_.version();
+}
+
+uint64_t CpuBackend::activation_bytes() const {
+  uint64_t n = 0;
+  for (const auto& [size, free] : pool_) n += size * free.size();
+  for (size_t t = 0; t < values_.size() && t < graph_.tensors().size(); ++t)
+    if (graph_.tensors()[t].kind == GraphTensor::Intermediate) n += values_[t].nbytes();
+  return n;
+}
 
 void CpuBackend::set_input(const std::string& name, const HostTensor& value) {
   TensorId id = graph_.find(name);
@@ -47,8 +74,11 @@ void CpuBackend::run() {
   for (size_t i = 0; i < tensors.size(); ++i)
     if (tensors[i].kind == GraphTensor::Input && (!set_[i] || values_[i].shape != tensors[i].shape))
       throw InputError("input " + tensors[i].name + " " + shape_str(tensors[i].shape) + " is not set");
+  if (planned_version_ != graph_.version()) plan();
+  reused_.assign(tensors.size(), false);
   node_ms_.clear();
-  for (const GraphNode& n : graph_.nodes()) {
+  for (size_t ni = 0; ni < graph_.nodes().size(); ++ni) {
+    const GraphNode& n = graph_.nodes()[ni];
     auto t0 = std::chrono::steady_clock::now();
     std::vector<const HostTensor*> in;
     for (TensorId t : n.inputs) {
@@ -61,14 +91,28 @@ void CpuBackend::run() {
     std::vector<HostTensor*> out;
     for (TensorId t : n.outputs) {
       HostTensor& v = values_[size_t(t)];
-      if (v.shape != tensors[size_t(t)].shape || v.dtype != tensors[size_t(t)].dtype)
-        v = HostTensor(tensors[size_t(t)].shape, tensors[size_t(t)].dtype);
+      const GraphTensor& gt = tensors[size_t(t)];
+      if (v.bytes.empty() && !release_after_.empty()) {  // storage of this size from the pool
+        auto it = pool_.find(size_t(numel(gt.shape)) * dtype_size(gt.dtype));
+        if (it != pool_.end() && !it->second.empty()) {
+          v.bytes = std::move(it->second.back());
+          it->second.pop_back();
+          v.shape = gt.shape, v.dtype = gt.dtype;
+        }
+      }
+      if (v.shape != gt.shape || v.dtype != gt.dtype) v = HostTensor(gt.shape, gt.dtype);
       // Poison: a reference that leaves an output element unwritten shows NaN.
       if (v.dtype == DType::F32) v.fill(std::nanf(""));
       out.push_back(&v);
     }
     CpuArgs args{in, out, n.attrs};
     n.op->cpu(args);
+    for (TensorId t : release_after_[ni]) {
+      HostTensor& v = values_[size_t(t)];
+      pool_[v.nbytes()].push_back(std::move(v.bytes));
+      v = HostTensor();
+      reused_[size_t(t)] = true;
+    }
     node_ms_.push_back(
         std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
   }
@@ -81,6 +125,10 @@ HostTensor CpuBackend::read(const std::string& name) {
   if (t.kind == GraphTensor::Weight) return t.value;
   if (size_t(id) >= values_.size() || (t.kind == GraphTensor::Input ? !set_[size_t(id)] : !ran_))
     throw Error("tensor '" + name + "' has no value yet (run the graph first)");
+  if (size_t(id) < reused_.size() && reused_[size_t(id)])
+    throw Error("tensor '" + name +
+                "' is an intermediate whose memory a later tensor reused; keep_all keeps "
+                "every tensor readable");
   return values_[size_t(id)];
 }
 

@@ -1,26 +1,52 @@
 #pragma once
 // The CPU backend: runs a Graph node by node with each op's Eigen reference.
-// Every tensor is kept, so any of them can be read back by name.
+// Every output is poisoned (NaN) before its node runs, so an element an op
+// leaves unwritten shows.
+//
+// By default every tensor is kept, so any of them can be read back by name.
+// With keep_all off, an intermediate's memory goes back to a pool after its
+// last reader, and a later tensor of the same byte size takes it: the graph
+// holds only the tensors live at once (the bytes stay allocated between runs,
+// so no run faults fresh pages in). Inputs and kept tensors (graph outputs)
+// stay readable; read() of a reused intermediate says so.
+#include <map>
 #include <vector>
 
 #include "graph.h"
 
 namespace scalehp {
 
+struct CpuOptions {
+  bool keep_all = true;
+};
+
 class CpuBackend : public Backend {
  public:
-  explicit CpuBackend(const Graph& graph);
+  explicit CpuBackend(const Graph& graph, CpuOptions options = {});
   void set_input(const std::string& name, const HostTensor& value) override;
   void run() override;
   HostTensor read(const std::string& name) override;
   // Milliseconds each node took in the last run.
   const std::vector<double>& node_ms() const { return node_ms_; }
+  // Bytes of the intermediates' storage, and their sum without reuse (both
+  // after a run; equal with keep_all).
+  uint64_t activation_bytes() const;
+  uint64_t total_activation_bytes() const { return total_bytes_; }
 
  private:
+  void plan();
+
   const Graph& graph_;
+  CpuOptions options_;
   std::vector<HostTensor> values_;  // by TensorId; weights are read from the graph
   std::vector<bool> set_;
   std::vector<double> node_ms_;
+  // Reuse: per node, the intermediates whose last reader it is; per byte
+  // size, the storage not in use.
+  std::vector<std::vector<TensorId>> release_after_;
+  std::map<size_t, std::vector<TensorBytes>> pool_;
+  std::vector<bool> reused_;  // by TensorId: its bytes went to a later tensor
+  uint64_t planned_version_ = ~uint64_t(0), total_bytes_ = 0;
   bool ran_ = false;
 };
 

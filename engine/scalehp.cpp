@@ -140,7 +140,9 @@ Engine::Stage& Engine::stage(std::unique_ptr<Stage>& slot, Graph graph) {
     slot->vulkan = vb.get();
     slot->backend = std::move(vb);
   } else {
-    auto cb = std::make_unique<CpuBackend>(slot->graph);
+    CpuOptions co;
+    co.keep_all = options_.keep_all;  // else each graph's intermediates share memory by lifetime
+    auto cb = std::make_unique<CpuBackend>(slot->graph, co);
     slot->cpu = cb.get();
     slot->backend = std::move(cb);
   }

@@ -36,9 +36,11 @@ struct EngineOptions {
   // llvmpipe, which the CPU backend outruns).
   std::string backend = "auto";
   std::string device;        // Vulkan device index or name substring (default: $SCALEHP_DEVICE, else best)
-  // Vulkan: no activation reuse, so every tensor can be read (parity). Without
-  // it the stages' graphs share one activation arena, and tensor() serves the
-  // earlier stages' outputs from the host copies the pipeline took of them.
+  // No activation reuse, so every tensor can be read (parity). Without it the
+  // stages' graphs share one activation arena on Vulkan, and on the CPU
+  // backend each graph's intermediates share memory by lifetime; tensor()
+  // serves the stage outputs (and the earlier stages' outputs from the host
+  // copies the pipeline took of them), not every intermediate.
   bool keep_all = false;
   bool timestamps = false;   // Vulkan: time every dispatch (bench)
   double box_threshold = -1;  // score threshold of the filter; < 0: the model's box_threshold

@@ -1,13 +1,16 @@
 // keep_freed_memory_for_reuse: blocks freed by one run are reused by the next
-// without page faults.
+// without page faults; the CPU backend's memory reuse by lifetime.
 #include <gtest/gtest.h>
 #include <sys/resource.h>
 
+#include <cmath>
 #include <cstring>
 #include <memory>
+#include <random>
 #include <vector>
 
 #include "backend_cpu.h"
+#include "error.h"
 
 namespace {
 
@@ -41,3 +44,55 @@ TEST(CpuMemory, FreedTemporariesAreReusedWithoutPageFaults) {
   EXPECT_FALSE(scalehp::keep_freed_memory_for_reuse());
 #endif
 }
+
+namespace scalehp {
+namespace {
+
+// A chain of eight same-sized intermediates and a side branch of another size:
+// without keep_all, the chain's tensors take turns in a few buffers.
+Graph chain_graph() {
+  Graph g;
+  TensorId x = g.input("x", {300, 43});
+  TensorId t = x;
+  for (int i = 0; i < 8; ++i)
+    t = g.add1(i % 2 ? "relu" : "exp", {g.add1("mul", {t, x})}, {}, "t" + std::to_string(i));
+  const TensorId side = g.add1("sigmoid", {g.add1("reshape", {t}, {{"shape", "43,300"}}, "r")}, {}, "side");
+  g.keep(g.add1("add", {t, x}, {}, "out"));
+  g.keep(side);
+  return g;
+}
+
+TEST(CpuBackendReuse, SameBitsInLessMemoryAndReusedTensorsAreNotRead) {
+  const Graph g = chain_graph();
+  std::mt19937 rng(11);
+  std::uniform_real_distribution<float> u(-1.f, 1.f);
+  HostTensor x({300, 43});
+  for (int64_t i = 0; i < x.numel(); ++i) x.f32()[i] = u(rng);
+  CpuBackend all(g);
+  CpuBackend reuse(g, CpuOptions{false});
+  for (CpuBackend* b : {&all, &reuse}) b->set_input("x", x);
+  all.run();
+  for (int run = 0; run < 3; ++run) {  // later runs take their buffers from the pool
+    reuse.run();
+    for (const char* name : {"out", "side", "x"}) {
+      const HostTensor a = all.read(name), b = reuse.read(name);
+      ASSERT_EQ(a.nbytes(), b.nbytes()) << name;
+      EXPECT_EQ(std::memcmp(a.bytes.data(), b.bytes.data(), a.nbytes()), 0) << name << " run " << run;
+    }
+  }
+  EXPECT_EQ(all.activation_bytes(), all.total_activation_bytes());
+  // 18 intermediates of 300 x 43 floats (and a kept one of 43 x 300): a
+  // handful live at once.
+  EXPECT_LE(reuse.activation_bytes(), 5u * 300 * 43 * 4);
+  EXPECT_EQ(reuse.total_activation_bytes(), all.total_activation_bytes());
+  EXPECT_NO_THROW(all.read("t3"));
+  try {
+    reuse.read("t3");
+    ADD_FAILURE() << "read a reused intermediate";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("keep_all"), std::string::npos) << e.what();
+  }
+}
+
+}  // namespace
+}  // namespace scalehp

@@ -34,6 +34,13 @@ EngineOptions on_backend(const char* backend) {
   return o;
 }
 
+// Every stage tensor readable, intermediates included (no memory reuse).
+EngineOptions keeping_all(const char* backend) {
+  EngineOptions o = on_backend(backend);
+  o.keep_all = true;
+  return o;
+}
+
 const std::string kDir = std::string(SCALEHP_TEST_DATA) + "/golden/tiny/";
 
 HostTensor golden(const std::string& name) { return read_npy(kDir + name + ".npy", name); }
@@ -83,7 +90,7 @@ class GoldenTiny : public ::testing::Test {
     std::ifstream f(kDir + "golden.json");
     index_ = new nlohmann::json(nlohmann::json::parse(f));
     model_ = Model::load(kDir + "model.safetensors");
-    engine_ = new Engine(model_, on_backend("cpu"));
+    engine_ = new Engine(model_, keeping_all("cpu"));
     const auto& K = (*index_)["K"];
     const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
     image_ = new RgbImage(load_image(kDir + "image.png"));
@@ -278,7 +285,7 @@ TEST(GoldenTinyVulkan, EveryStageMatchesTheCpuBackend) {
   const auto& K = index["K"];
   const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
   const RgbImage image = load_image(kDir + "image.png");
-  Engine cpu(model, on_backend("cpu"));
+  Engine cpu(model, keeping_all("cpu"));
   EngineOptions vo;
   vo.backend = "vulkan";
   vo.keep_all = true;
@@ -315,7 +322,7 @@ TEST(BundledModel, VulkanMatchesCpuOnTheSampleImages) {
   EngineOptions vo;
   vo.backend = "vulkan";
   vo.keep_all = true;
-  Engine cpu(model, on_backend("cpu")), vk(model, vo);
+  Engine cpu(model, keeping_all("cpu")), vk(model, vo);
   for (const char* name : {"one_hand", "two_hands", "three_hands"}) {
     const std::string base = models + "samples/" + name;
     if (!std::ifstream(base + ".jpg")) continue;
