@@ -27,7 +27,7 @@ Conv2dShape conv2d_shape(int C, int H, int W, int O, int kh, int kw, const Conv2
   return {C, H, W, O, kh, kw, (hp - kh) / p.stride_y + 1, (wp - kw) / p.stride_x + 1};
 }
 
-RowMatrix conv2d_reference(const RowMatrix& x, int H, int W, const RowMatrix& w, int kh, int kw,
+RowMatrix conv2d_reference(const ConstRowsRef& x, int H, int W, const ConstRowsRef& w, int kh, int kw,
                            const Vector& b, const Conv2dParams& p) {
   const Conv2dShape s = conv2d_shape(int(x.rows()), H, W, int(w.rows()), kh, kw, p);
   if (x.cols() != Eigen::Index(H) * W) throw InputError("conv2d: x has the wrong number of pixels");
@@ -121,11 +121,40 @@ OpDef make_conv2d() {
     const HostTensor &x = *a.in[0], &w = *a.in[1];
     const Conv2dShape s = shape_of(get_op("conv2d"), {x.shape, w.shape, a.in[2]->shape}, a.attrs);
     const int64_t HW = int64_t(s.H) * s.W;
-    const RowMatrix xm = token_major(x.shape) ? RowMatrix(as_matrix(x, HW, s.C).transpose())
-                                              : RowMatrix(as_matrix(x, s.C, HW));
-    const RowMatrix y = conv2d_reference(xm, s.H, s.W, as_matrix(w, s.O, int64_t(s.C) * s.kh * s.kw), s.kh,
-                                         s.kw, as_vector(*a.in[2]), params_of(a.attrs, s.H, s.W));
-    store(*a.out[0], token_major(x.shape) ? RowMatrix(y.transpose()) : y);
+    const Conv2dParams p = params_of(a.attrs, s.H, s.W);
+    const auto wm = as_matrix(w, s.O, int64_t(s.C) * s.kh * s.kw);
+    if (!token_major(x.shape)) {
+      store(*a.out[0],
+            conv2d_reference(as_matrix(x, s.C, HW), s.H, s.W, wm, s.kh, s.kw, as_vector(*a.in[2]), p));
+      return;
+    }
+    // Token-major map [H·W, C] in, [Ho·Wo, O] out: the same sums as the
+    // reference with the product turned around, cols [Ho·Wo, C·kh·kw] · wᵀ,
+    // so that neither the map nor the result is transposed. A 1×1 kernel of
+    // stride 1 without padding reads the map itself.
+    auto out = as_output(*a.out[0], int64_t(s.Ho) * s.Wo, s.O);
+    const bool pointwise = s.kh == 1 && s.kw == 1 && p.stride_y == 1 && p.stride_x == 1 && p.pad_top == 0 &&
+                           p.pad_left == 0 && p.pad_bottom == 0 && p.pad_right == 0;
+    if (pointwise) {
+      out = as_matrix(x, HW, s.C) * wm.transpose();
+    } else {
+      const auto xm = as_matrix(x, HW, s.C);
+      RowMatrix cols = RowMatrix::Zero(Eigen::Index(s.Ho) * s.Wo, Eigen::Index(s.C) * s.kh * s.kw);
+      for (int oy = 0; oy < s.Ho; ++oy)
+        for (int ox = 0; ox < s.Wo; ++ox)
+          for (int ky = 0; ky < s.kh; ++ky) {
+            const int iy = oy * p.stride_y - p.pad_top + ky;
+            if (iy < 0 || iy >= s.H) continue;
+            for (int kx = 0; kx < s.kw; ++kx) {
+              const int ix = ox * p.stride_x - p.pad_left + kx;
+              if (ix < 0 || ix >= s.W) continue;
+              const Eigen::Index row = Eigen::Index(oy) * s.Wo + ox, src = Eigen::Index(iy) * s.W + ix;
+              for (int c = 0; c < s.C; ++c) cols(row, (Eigen::Index(c) * s.kh + ky) * s.kw + kx) = xm(src, c);
+            }
+          }
+      out = cols * wm.transpose();
+    }
+    out.rowwise() += as_vector(*a.in[2]).transpose();
   };
   d.vulkan = [](VulkanArgs& a) {
     const Conv2dShape s = shape_of(get_op("conv2d"), {a.in[0].shape, a.in[1].shape, a.in[2].shape}, a.attrs);

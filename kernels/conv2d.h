@@ -24,8 +24,8 @@ Conv2dShape conv2d_shape(int C, int H, int W, int O, int kh, int kw, const Conv2
 
 // x: [C, H·W]; w: [O, C·kh·kw]; b: [O]. Returns [O, Ho·Wo].
 // im2col followed by one GEMM: every output is b[o] + Σ_{c,ky,kx} w·x with
-// out-of-map taps reading 0.
-RowMatrix conv2d_reference(const RowMatrix& x, int H, int W, const RowMatrix& w, int kh, int kw,
+// out-of-map taps reading 0. x and w are read in place.
+RowMatrix conv2d_reference(const ConstRowsRef& x, int H, int W, const ConstRowsRef& w, int kh, int kw,
                            const Vector& b, const Conv2dParams& p);
 
 }  // namespace scalehp

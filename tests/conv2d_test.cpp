@@ -4,7 +4,9 @@
 
 #include <gtest/gtest.h>
 
+#include <random>
 #include <string>
+#include <vector>
 
 #include "error.h"
 #include "op_harness.h"
@@ -115,6 +117,44 @@ TEST(Conv2d, MatchesReference) {
        {{"stride", "4"}, {"pad_to_stride", "1"}, {"H", "13"}, {"W", "10"}}},
   };
   for (const Case& c : cases) EXPECT_TRUE(test::parity("conv2d", c, kBound, testing::test_seed()));
+}
+
+// The CPU op computes token-major maps without transposing them: cols
+// [Ho·Wo, C·kh·kw] · wᵀ, or the map itself for a pointwise kernel. It must
+// give the reference's values on the transposed map to the bit.
+TEST(Conv2d, TokenMajorCpuPathIsTheReferenceBitForBit) {
+  std::mt19937 rng(testing::test_seed());
+  struct TokenCase {
+    int C, H, W, O, kh, kw, stride, pad, pad_to_stride;
+  };
+  for (const TokenCase& c : std::vector<TokenCase>{{12, 43, 7, 9, 3, 3, 2, 1, 0},
+                                                   {64, 15, 20, 17, 1, 1, 1, 0, 0},
+                                                   {4, 13, 10, 6, 4, 4, 4, 0, 1},
+                                                   {5, 6, 8, 3, 2, 3, 1, 2, 0},
+                                                   {96, 23, 31, 40, 1, 1, 2, 0, 0}}) {
+    SCOPED_TRACE("C " + std::to_string(c.C) + " kernel " + std::to_string(c.kh) + "x" + std::to_string(c.kw));
+    Attrs attrs;
+    attrs.set("stride", c.stride)
+        .set("pad", c.pad)
+        .set("pad_to_stride", c.pad_to_stride)
+        .set("H", c.H)
+        .set("W", c.W);
+    const HostTensor x = test::random_tensor({int64_t(c.H) * c.W, c.C}, rng),
+                     w = test::random_tensor({c.O, c.C, c.kh, c.kw}, rng),
+                     b = test::random_tensor({c.O}, rng);
+    const HostTensor got = test::reference("conv2d", {x, w, b}, attrs)[0];
+    Conv2dParams p{c.stride, c.stride, c.pad, c.pad, c.pad, c.pad};
+    if (c.pad_to_stride)
+      p.pad_bottom += (c.stride - c.H % c.stride) % c.stride,
+          p.pad_right += (c.stride - c.W % c.stride) % c.stride;
+    const RowMatrix map = Eigen::Map<const RowMatrix>(x.f32(), int64_t(c.H) * c.W, c.C).transpose();
+    const RowMatrix want =
+        conv2d_reference(map, c.H, c.W, Eigen::Map<const RowMatrix>(w.f32(), c.O, c.C * c.kh * c.kw), c.kh,
+                         c.kw, Eigen::Map<const Vector>(b.f32(), c.O), p)
+            .transpose();
+    ASSERT_EQ(got.numel(), want.size());
+    for (int64_t i = 0; i < got.numel(); ++i) ASSERT_EQ(got.f32()[i], want.data()[i]) << "element " << i;
+  }
 }
 
 TEST(Conv2d, BadShapesAreInputErrors) {
