@@ -445,6 +445,13 @@ uint64_t Engine::device_activation_bytes() const {
   return n;
 }
 
+std::vector<std::pair<std::string, std::pair<uint64_t, uint64_t>>> Engine::cpu_activation_bytes() const {
+  std::vector<std::pair<std::string, std::pair<uint64_t, uint64_t>>> r;
+  for (const auto& [name, s] : stages())
+    if (s->cpu) r.push_back({name, {s->cpu->activation_bytes(), s->cpu->total_activation_bytes()}});
+  return r;
+}
+
 uint64_t Engine::device_input_bytes() const {
   uint64_t n = 0;
   for (const auto& [name, s] : stages())

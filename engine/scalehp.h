@@ -119,6 +119,9 @@ class Engine {
   std::vector<std::pair<std::string, uint64_t>> stage_weight_bytes() const;
   std::vector<std::pair<std::string, uint64_t>> stage_uploaded_weight_bytes() const;
   uint64_t largest_stage_activation_bytes() const;
+  // CPU backend, per stage graph: the bytes its intermediates hold after the
+  // last run, and what they would hold without memory reuse.
+  std::vector<std::pair<std::string, std::pair<uint64_t, uint64_t>>> cpu_activation_bytes() const;
   // Per stage graph on Vulkan: the dispatches of its recording (each stage is one
   // submit), the figure a per-dispatch cost multiplies.
   std::vector<std::pair<std::string, size_t>> stage_dispatches() const;

@@ -169,6 +169,13 @@ Result bench_engine(std::shared_ptr<Model> model, const std::string& backend, co
     r.extra["backbone_share_of_encoder_graph"] = f;
     r.extra["total_ms_with_timestamps"] = median(split_total);
   }
+  if (!e->on_vulkan()) {
+    nlohmann::json held = nlohmann::json::object(), without = nlohmann::json::object();
+    for (const auto& [stage, bytes] : e->cpu_activation_bytes())
+      held[stage] = bytes.first, without[stage] = bytes.second;
+    r.extra["cpu_activation_bytes"] = held;
+    r.extra["cpu_activation_bytes_without_reuse"] = without;
+  }
   if (e->on_vulkan()) {
     r.extra["device"] = e->context()->info().name;
     r.extra["weights_bytes"] = e->device_weight_bytes();
@@ -306,6 +313,18 @@ int bench_model(const std::vector<std::string>& args) {
       for (const nlohmann::json& p : r.extra["profile"])
         std::printf("    %8.3f ms  %4d  %-16s %s\n", p["ms"].get<double>(), p["dispatches"].get<int>(),
                     p["stage"].get<std::string>().c_str(), p["node"].get<std::string>().c_str());
+    }
+    if (r.extra.contains("cpu_activation_bytes")) {
+      const nlohmann::json& x = r.extra;
+      auto mib = [](const nlohmann::json& v) { return v.get<double>() / 1048576; };
+      std::printf("  %s activations (MiB, held after the last run; without memory reuse):\n", r.name.c_str());
+      double held = 0, without = 0;
+      for (const auto& [stage, bytes] : x["cpu_activation_bytes"].items()) {
+        const double w = mib(x["cpu_activation_bytes_without_reuse"][stage]);
+        std::printf("    %-34s %10.2f %10.2f\n", stage.c_str(), mib(bytes), w);
+        held += mib(bytes), without += w;
+      }
+      std::printf("    %-34s %10.2f %10.2f\n", "all stages", held, without);
     }
     if (r.extra.contains("weights_bytes")) {
       const nlohmann::json& x = r.extra;
