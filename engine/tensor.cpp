@@ -1,8 +1,30 @@
 #include "tensor.h"
 
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
+
 #include "error.h"
 
 namespace scalehp {
+
+namespace {
+constexpr size_t kHugePage = size_t(2) << 20, kHugeFrom = size_t(4) << 20;
+}
+
+void* alloc_tensor_bytes(size_t bytes) {
+  if (bytes < kHugeFrom) return ::operator new(bytes, std::align_val_t(kTensorAlignment));
+  const size_t rounded = (bytes + kHugePage - 1) / kHugePage * kHugePage;
+  void* p = ::operator new(rounded, std::align_val_t(kHugePage));
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+  madvise(p, rounded, MADV_HUGEPAGE);  // a hint: where THP is off, nothing changes
+#endif
+  return p;
+}
+
+void free_tensor_bytes(void* p, size_t bytes) {
+  ::operator delete(p, std::align_val_t(bytes < kHugeFrom ? kTensorAlignment : kHugePage));
+}
 
 const char* dtype_name(DType t) { return t == DType::F32 ? "float32" : "int32"; }
 

@@ -28,16 +28,22 @@ std::string shape_str(const Shape& s);
 // alignment the CPU backend gave different results from run to run.
 inline constexpr size_t kTensorAlignment = 64;
 
+// Storage of `bytes` with kTensorAlignment. Blocks of 4 MiB and more are
+// 2 MiB-aligned and, on Linux, marked for transparent huge pages before their
+// first touch: a large tensor then faults in 2 MiB at a time instead of 4 KiB
+// (on a VM each fault is dear: a ScaleHP model at 1280 px faults in over a
+// GiB of activations on its first run). free_tensor_bytes takes the same size.
+void* alloc_tensor_bytes(size_t bytes);
+void free_tensor_bytes(void* p, size_t bytes);
+
 template <class T>
 struct TensorAllocator {
   using value_type = T;
   TensorAllocator() = default;
   template <class U>
   TensorAllocator(const TensorAllocator<U>&) {}
-  T* allocate(size_t n) {
-    return static_cast<T*>(::operator new(n * sizeof(T), std::align_val_t(kTensorAlignment)));
-  }
-  void deallocate(T* p, size_t) { ::operator delete(p, std::align_val_t(kTensorAlignment)); }
+  T* allocate(size_t n) { return static_cast<T*>(alloc_tensor_bytes(n * sizeof(T))); }
+  void deallocate(T* p, size_t n) { free_tensor_bytes(p, n * sizeof(T)); }
   friend bool operator==(const TensorAllocator&, const TensorAllocator&) { return true; }
   friend bool operator!=(const TensorAllocator&, const TensorAllocator&) { return false; }
 };

@@ -96,3 +96,22 @@ TEST(CpuBackendReuse, SameBitsInLessMemoryAndReusedTensorsAreNotRead) {
 
 }  // namespace
 }  // namespace scalehp
+
+// Large tensors are 2 MiB-aligned (and marked for transparent huge pages, a
+// hint the kernel may not take, so only the alignment is checked); small ones
+// keep kTensorAlignment. Both round-trip their bytes through copies and moves.
+TEST(CpuMemory, LargeTensorsAreAlignedForHugePages) {
+  for (int64_t floats :
+       {int64_t(1), int64_t(255), int64_t(1) << 20, (int64_t(5) << 20) / 4 + 3, int64_t(1) << 24}) {
+    scalehp::HostTensor t({floats});
+    const uintptr_t at = reinterpret_cast<uintptr_t>(t.bytes.data());
+    EXPECT_EQ(at % scalehp::kTensorAlignment, 0u) << floats;
+    if (floats * 4 >= (int64_t(4) << 20)) {
+      EXPECT_EQ(at % (uintptr_t(2) << 20), 0u) << floats;
+    }
+    t.fill(1.5f);
+    scalehp::HostTensor copy = t, moved = std::move(copy);
+    EXPECT_EQ(moved.f32()[floats - 1], 1.5f);
+    EXPECT_EQ(std::memcmp(moved.bytes.data(), t.bytes.data(), t.nbytes()), 0);
+  }
+}
