@@ -103,8 +103,8 @@ void add_corners(const MsDeformShape& s, const RowMatrix& value, const RowMatrix
                   [&](int64_t token, float weight) { add_scaled<kD>(out, v + token * C, weight, s.D); });
 }
 
-// Calls f.template operator()<kD>() with kD = D for the head sizes models
-// use (8, 16, 32, 64), else kD = 0 (D at run time).
+// Calls f(std::integral_constant<int, kD>()) with kD = D for the head sizes
+// models use (8, 16, 32, 64), else with kD = 0 (D at run time).
 template <class F>
 void with_head_dim(int D, F&& f) {
   switch (D) {
