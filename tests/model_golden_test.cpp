@@ -411,5 +411,38 @@ TEST(BundledModel, CpuBackendIsBitIdenticalRunToRun) {
   }
 }
 
+// The Engine's CPU stages share intermediate memory by lifetime unless
+// keep_all: over four runs of three images, the reusing engine gives every
+// stage output and every hand of the one that keeps everything, to the bit,
+// and serves the kept stage outputs by name.
+TEST(BundledModel, CpuMemoryReuseChangesNoBit) {
+  const std::string models = std::string(SCALEHP_SOURCE_DIR) + "/models/";
+  if (!std::ifstream(models + "scalehp-small.safetensors")) GTEST_SKIP() << "no bundled model yet";
+  std::shared_ptr<Model> model = Model::load(models + "scalehp-small.safetensors");
+  Engine all(model, keeping_all("cpu")), reuse(model, on_backend("cpu"));
+  for (const char* name : {"two_hands", "one_hand", "three_hands", "two_hands"}) {
+    std::ifstream kf(models + "samples/" + name + "_K.json");
+    const nlohmann::json K = nlohmann::json::parse(kf);
+    const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+    const RgbImage image = load_image(models + "samples/" + name + ".jpg");
+    const std::vector<HandResult> a = all.run(image, intr), b = reuse.run(image, intr);
+    ASSERT_FALSE(a.empty()) << name;
+    ASSERT_EQ(a.size(), b.size()) << name;
+    for (size_t k = 0; k < a.size(); ++k) {
+      EXPECT_EQ(a[k].score, b[k].score) << name;
+      for (int j = 0; j < 21; ++j)
+        for (int ax = 0; ax < 3; ++ax)
+          EXPECT_EQ(a[k].joints_cam[size_t(j)][size_t(ax)], b[k].joints_cam[size_t(j)][size_t(ax)]) << name;
+    }
+    for (const char* t :
+         {"enc_layer0_memory", "enc_logits", "dec_reference", "dec_layer1_boxes", "hand_j2d"}) {
+      const HostTensor x = all.tensor(t), y = reuse.tensor(t);
+      ASSERT_EQ(x.bytes.size(), y.bytes.size()) << t;
+      EXPECT_EQ(std::memcmp(x.bytes.data(), y.bytes.data(), x.bytes.size()), 0) << name << " " << t;
+    }
+    EXPECT_THROW(reuse.tensor("enc_output_memory"), Error) << "an intermediate whose memory was reused";
+  }
+}
+
 }  // namespace
 }  // namespace scalehp
