@@ -65,6 +65,14 @@ inline void for_each_corner(float x, float y, float a, int64_t start, int H, int
   const float lh = h - h0, lw = w - w0;
   const int ys[2] = {h0, h0 + 1}, xs[2] = {w0, w0 + 1};
   const float wy[2] = {1.f - lh, lh}, wx[2] = {1.f - lw, lw};
+  if (h0 >= 0 && w0 >= 0 && h0 + 1 < H && w0 + 1 < W) {  // all four inside: the same corners, unchecked
+    const int64_t t = start + int64_t(h0) * W + w0;
+    fn(t, a * wy[0] * wx[0]);
+    fn(t + 1, a * wy[0] * wx[1]);
+    fn(t + W, a * wy[1] * wx[0]);
+    fn(t + W + 1, a * wy[1] * wx[1]);
+    return;
+  }
   for (int i = 0; i < 2; ++i)
     for (int j = 0; j < 2; ++j) {
       if (ys[i] < 0 || ys[i] >= H || xs[j] < 0 || xs[j] >= W) continue;
