@@ -40,13 +40,17 @@ void CpuBackend::plan() {
   for (size_t i = 0; i < nodes.size(); ++i) {
     for (TensorId t : nodes[i].inputs)
       if (t != kNoTensor) last[size_t(t)] = int(i);
-    for (TensorId t : nodes[i].outputs) total_bytes_ += uint64_t(numel(tensors[size_t(t)].shape)) * 4;
+    for (TensorId t : nodes[i].outputs)
+      total_bytes_ += uint64_t(numel(tensors[size_t(t)].shape)) * dtype_size(tensors[size_t(t)].dtype);
   }
+  released_.assign(tensors.size(), false);
   if (!options_.keep_all)
     for (size_t t = 0; t < tensors.size(); ++t)
-      if (tensors[t].kind == GraphTensor::Intermediate && !tensors[t].kept && tensors[t].producer >= 0)
+      if (tensors[t].kind == GraphTensor::Intermediate && !tensors[t].kept && tensors[t].producer >= 0) {
         // An output no node reads goes back right after its own node.
         release_after_[size_t(last[t] >= 0 ? last[t] : tensors[t].producer)].push_back(TensorId(t));
+        released_[t] = true;
+      }
   planned_version_ = graph_.version();
 }
 
@@ -75,7 +79,6 @@ void CpuBackend::run() {
     if (tensors[i].kind == GraphTensor::Input && (!set_[i] || values_[i].shape != tensors[i].shape))
       throw InputError("input " + tensors[i].name + " " + shape_str(tensors[i].shape) + " is not set");
   if (planned_version_ != graph_.version()) plan();
-  reused_.assign(tensors.size(), false);
   node_ms_.clear();
   for (size_t ni = 0; ni < graph_.nodes().size(); ++ni) {
     const GraphNode& n = graph_.nodes()[ni];
@@ -92,7 +95,7 @@ void CpuBackend::run() {
     for (TensorId t : n.outputs) {
       HostTensor& v = values_[size_t(t)];
       const GraphTensor& gt = tensors[size_t(t)];
-      if (v.bytes.empty() && !release_after_.empty()) {  // storage of this size from the pool
+      if (v.bytes.empty()) {  // storage of this size from the pool
         auto it = pool_.find(size_t(numel(gt.shape)) * dtype_size(gt.dtype));
         if (it != pool_.end() && !it->second.empty()) {
           v.bytes = std::move(it->second.back());
@@ -111,7 +114,6 @@ void CpuBackend::run() {
       HostTensor& v = values_[size_t(t)];
       pool_[v.nbytes()].push_back(std::move(v.bytes));
       v = HostTensor();
-      reused_[size_t(t)] = true;
     }
     node_ms_.push_back(
         std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
@@ -125,7 +127,7 @@ HostTensor CpuBackend::read(const std::string& name) {
   if (t.kind == GraphTensor::Weight) return t.value;
   if (size_t(id) >= values_.size() || (t.kind == GraphTensor::Input ? !set_[size_t(id)] : !ran_))
     throw Error("tensor '" + name + "' has no value yet (run the graph first)");
-  if (size_t(id) < reused_.size() && reused_[size_t(id)])
+  if (size_t(id) < released_.size() && released_[size_t(id)])
     throw Error("tensor '" + name +
                 "' is an intermediate whose memory a later tensor reused; keep_all keeps "
                 "every tensor readable");

@@ -45,7 +45,7 @@ class CpuBackend : public Backend {
   // size, the storage not in use.
   std::vector<std::vector<TensorId>> release_after_;
   std::map<size_t, std::vector<TensorBytes>> pool_;
-  std::vector<bool> reused_;  // by TensorId: its bytes went to a later tensor
+  std::vector<bool> released_;  // by TensorId: its bytes go to later tensors in every run
   uint64_t planned_version_ = ~uint64_t(0), total_bytes_ = 0;
   bool ran_ = false;
 };

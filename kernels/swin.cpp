@@ -40,6 +40,22 @@ void check_shift(int shift, int window) {
   if (shift < 0 || shift >= window) throw InputError("swin: shift must be in [0, window)");
 }
 
+// The shift mask of window w of the padded Hp×Wp map into `mask` [N, N]:
+// −100 between two of its tokens in different regions of the rolled map (per
+// axis [0, size−ws), [size−ws, size−shift), [size−shift, size)), else 0; all
+// 0 without a shift.
+void window_shift_mask(int w, int Hp, int Wp, int window, int shift, RowsRef mask) {
+  const int N = window * window, nWx = Wp / window;
+  auto region = [&](int v, int size) { return v < size - window ? 0 : (v < size - shift ? 1 : 2); };
+  std::vector<int> label(static_cast<size_t>(N));
+  for (int a = 0; a < N; ++a)
+    label[size_t(a)] =
+        region((w / nWx) * window + a / window, Hp) * 3 + region((w % nWx) * window + a % window, Wp);
+  for (int a = 0; a < N; ++a)
+    for (int b = 0; b < N; ++b)
+      mask(a, b) = (shift > 0 && label[size_t(a)] != label[size_t(b)]) ? -100.f : 0.f;
+}
+
 // Row of window token (w, t) in the shifted padded map → row in the padded map.
 long padded_source(const SwinWindows& s, int w, int t, int shift) {
   const int wy = w / s.nWx, wx = w % s.nWx;
@@ -112,18 +128,10 @@ RowMatrix swin_relative_bias_reference(const RowMatrix& table, int window) {
 }
 
 RowMatrix swin_shift_mask_reference(int Hp, int Wp, int window, int shift) {
-  const int N = window * window, nWx = Wp / window, nW = (Hp / window) * nWx;
-  // Region of a padded-map row/column: [0, Hp−ws), [Hp−ws, Hp−shift), [Hp−shift, Hp).
-  auto region = [&](int v, int size) { return v < size - window ? 0 : (v < size - shift ? 1 : 2); };
+  const int N = window * window, nW = (Hp / window) * (Wp / window);
   RowMatrix mask(Eigen::Index(nW) * N, N);
   for (int w = 0; w < nW; ++w)
-    for (int a = 0; a < N; ++a)
-      for (int b = 0; b < N; ++b) {
-        const int ia = (w / nWx) * window + a / window, ja = (w % nWx) * window + a % window;
-        const int ib = (w / nWx) * window + b / window, jb = (w % nWx) * window + b % window;
-        const int ra = region(ia, Hp) * 3 + region(ja, Wp), rb = region(ib, Hp) * 3 + region(jb, Wp);
-        mask(Eigen::Index(w) * N + a, b) = (shift > 0 && ra != rb) ? -100.f : 0.f;
-      }
+    window_shift_mask(w, Hp, Wp, window, shift, mask.middleRows(Eigen::Index(w) * N, N));
   return mask;
 }
 
@@ -143,22 +151,13 @@ void swin_window_attention_reference(const ConstRowsRef& qkv, const RowMatrix& t
   check_out(out, qkv.rows(), C, "swin_window_attention");
   const float scale = 1.0f / std::sqrt(float(D));
   const RowMatrix bias = swin_relative_bias_reference(table, window);
-  // The shift mask of swin_shift_mask_reference, one window at a time: −100
-  // between tokens of different regions of the padded map, else 0.
-  // Unshifted windows have no mask (it would be all zeros: adding it changes nothing).
-  auto region = [&](int v, int size) { return v < size - window ? 0 : (v < size - shift ? 1 : 2); };
-  // Windows on every core: each writes only its own rows.
+  // Windows on every core: each writes only its own rows. The shift mask of
+  // swin_shift_mask_reference is made one window at a time; unshifted windows
+  // have none (it would be all zeros: adding it changes nothing).
   parallel_for(s.count(), 4.0 * s.count() * heads * N * N * D, [&](int64_t w0, int64_t w1) {
     RowMatrix mask(N, N);
-    std::vector<int> label(static_cast<size_t>(N));
     for (int64_t w = w0; w < w1; ++w) {
-      if (shift > 0) {
-        for (int a = 0; a < N; ++a)
-          label[size_t(a)] = region(int(w / s.nWx) * window + a / window, s.Hp) * 3 +
-                             region(int(w % s.nWx) * window + a % window, s.Wp);
-        for (int a = 0; a < N; ++a)
-          for (int b = 0; b < N; ++b) mask(a, b) = label[size_t(a)] != label[size_t(b)] ? -100.f : 0.f;
-      }
+      if (shift > 0) window_shift_mask(int(w), s.Hp, s.Wp, window, shift, mask);
       const auto rows = qkv.middleRows(Eigen::Index(w) * N, N);
       for (int h = 0; h < heads; ++h) {
         RowMatrix scores = (rows.middleCols(h * D, D) * scale) * rows.middleCols(C + h * D, D).transpose();
