@@ -20,6 +20,22 @@ namespace scalehp {
 
 namespace {
 
+// The first token of each level in a value of S tokens; InputError unless
+// every level shape is positive and together they cover exactly S tokens.
+std::vector<int64_t> level_starts(const std::vector<LevelShape>& levels, int64_t S) {
+  std::vector<int64_t> start;
+  int64_t total = 0;
+  for (const LevelShape& l : levels) {
+    if (l.H <= 0 || l.W <= 0) throw InputError("msdeform_attn: every level shape must be positive");
+    start.push_back(total);
+    total += int64_t(l.H) * l.W;
+  }
+  if (total != S)
+    throw InputError("msdeform_attn: the level shapes cover " + std::to_string(total) +
+                     " tokens but value has S=" + std::to_string(S));
+  return start;
+}
+
 // msdeform_shape for S value tokens of `channels` = M·D columns.
 MsDeformShape checked_shape(Eigen::Index S, Eigen::Index channels, const std::vector<LevelShape>& levels,
                             int heads, int points, const RowMatrix& loc, const RowMatrix& weights) {
@@ -36,15 +52,7 @@ MsDeformShape checked_shape(Eigen::Index S, Eigen::Index channels, const std::ve
   s.P = points;
   s.Lq = int(loc.rows());
   s.levels = levels;
-  long total = 0;
-  for (const LevelShape& l : levels) {
-    if (l.H <= 0 || l.W <= 0) throw InputError("msdeform_attn: every level shape must be positive");
-    s.level_start.push_back(int(total));
-    total += long(l.H) * l.W;
-  }
-  if (total != s.S)
-    throw InputError("msdeform_attn: the level shapes cover " + std::to_string(total) +
-                     " tokens but value has S=" + std::to_string(s.S));
+  for (int64_t start : level_starts(levels, s.S)) s.level_start.push_back(int(start));
   const long samples = long(s.M) * s.L * s.P;
   if (loc.cols() != samples * 2)
     throw InputError("msdeform_attn: loc must be [Lq, M*L*P*2] = [Lq, " + std::to_string(samples * 2) + "]");
@@ -456,16 +464,7 @@ SampleDims sample_dims(const OpDef& def, const std::vector<Shape>& in, const Att
 template <class Make>
 void visit_corners(const CpuArgs& a, const SampleDims& x, Make&& make) {
   const std::vector<LevelShape> levels = levels_of(*a.in[1]);
-  std::vector<int64_t> start;
-  int64_t total = 0;
-  for (const LevelShape& l : levels) {
-    if (l.H <= 0 || l.W <= 0) throw InputError("msdeform_attn: every level shape must be positive");
-    start.push_back(total);
-    total += int64_t(l.H) * l.W;
-  }
-  if (total != x.S)
-    throw InputError("msdeform_attn: the level shapes cover " + std::to_string(total) +
-                     " tokens but value has S=" + std::to_string(x.S));
+  const std::vector<int64_t> start = level_starts(levels, x.S);
   const int64_t LP = x.L * x.P;
   const float* offsets = a.in[2]->f32();
   const float* logits = x.packed ? offsets : a.in[3]->f32();
