@@ -3,7 +3,8 @@
 // (shaders/copy2d.comp); the CPU reference is the same copy written plainly.
 //
 //   transpose  x[R, ...] seen as [R,C] -> [C,R], or that result in `shape`
-//              (tokens [H·W, C] <-> maps [C, H, W] in one op)
+//              (tokens [H·W, C] <-> maps [C, H, W] in one op); with inner=B,
+//              x seen as [R,C,B] -> [C,R,B] (blocks of B moved whole)
 //   slice      x[R,C], axis 0: rows [start, start+length); axis 1: columns
 //   concat     a, b (, c, d) along axis 0 (rows) or 1 (columns) of 2-D tensors
 //   reshape    x -> shape (same element count), a copy
@@ -24,31 +25,35 @@
 namespace scalehp {
 namespace {
 
-// One strided copy, as both backends execute it.
+// One strided copy, as both backends execute it, repeated over `batches`.
 struct Copy2d {
   int64_t rows, cols;
   int64_t src0, src_rs, src_cs;
   int64_t dst0, dst_rs;
+  int64_t batches = 1, src_bs = 0, dst_bs = 0;
 };
 
 void copy_cpu(const Copy2d& c, const float* x, float* y) {
-  for (int64_t r = 0; r < c.rows; ++r)
-    for (int64_t k = 0; k < c.cols; ++k) y[c.dst0 + r * c.dst_rs + k] = x[c.src0 + r * c.src_rs + k * c.src_cs];
+  for (int64_t b = 0; b < c.batches; ++b)
+    for (int64_t r = 0; r < c.rows; ++r)
+      for (int64_t k = 0; k < c.cols; ++k)
+        y[c.dst0 + b * c.dst_bs + r * c.dst_rs + k] = x[c.src0 + b * c.src_bs + r * c.src_rs + k * c.src_cs];
 }
 
 struct Push {
-  uint32_t rows, cols, src0, src_rs, src_cs, dst0, dst_rs;
+  uint32_t rows, cols, src0, src_rs, src_cs, dst0, dst_rs, batches, src_bs, dst_bs;
 };
 
 void copy_vulkan(VulkanArgs& a, const Copy2d& c, const DeviceTensor& x, const DeviceTensor& y) {
-  if (c.rows == 0 || c.cols == 0) return;
+  if (c.rows == 0 || c.cols == 0 || c.batches == 0) return;
   const uint32_t wg = 64;
   Kernel& k = a.ctx.kernel({"copy2d", {Binding::texel_float(), Binding::storage_out()}, sizeof(Push), {wg}});
-  Push p{uint32_t(c.rows), uint32_t(c.cols), uint32_t(c.src0), uint32_t(c.src_rs),
-         uint32_t(c.src_cs), uint32_t(c.dst0), uint32_t(c.dst_rs)};
+  Push p{uint32_t(c.rows), uint32_t(c.cols),   uint32_t(c.src0),    uint32_t(c.src_rs), uint32_t(c.src_cs),
+         uint32_t(c.dst0), uint32_t(c.dst_rs), uint32_t(c.batches), uint32_t(c.src_bs), uint32_t(c.dst_bs)};
   const uint32_t gx = uint32_t((c.cols + wg - 1) / wg);
   const uint32_t gy = uint32_t(std::min<int64_t>(c.rows, 65535));
-  a.seq.dispatch(k, {x.range, y.range}, p, gx, gy, 1, a.label);
+  const uint32_t gz = uint32_t(std::min<int64_t>(c.batches, 65535));
+  a.seq.dispatch(k, {x.range, y.range}, p, gx, gy, gz, a.label);
 }
 
 // A tensor seen as [rows, cols]: a 1-D tensor is one row.
@@ -78,22 +83,33 @@ Shape parse_shape(const std::string& text) {
   return s;
 }
 
-
-Copy2d transpose_copy(const Shape& x) {
-  const int64_t R = x[0], C = numel(x) / x[0];
-  return {C, R, 0, 1, C, 0, R};  // y[c, r] = x[r, c]
+Copy2d transpose_copy(const Shape& x, const Attrs& at) {
+  const int64_t B = at.i("inner"), R = x[0], C = numel(x) / x[0] / B;
+  if (B == 1) return {C, R, 0, 1, C, 0, R};  // y[c, r] = x[r, c]
+  // y[c, r, :] = x[r, c, :]: one batch per r, rows c, columns the block.
+  Copy2d k{C, B, 0, B, 1, 0, R * B};
+  k.batches = R, k.src_bs = C * B, k.dst_bs = B;
+  return k;
 }
 
 OpDef make_transpose() {
   OpDef d;
   d.name = "transpose";
-  d.summary = "y[c,r] = x[r,c] of x seen as [R, C] (C = the product of the trailing dims)";
+  d.summary =
+      "y[c,r] = x[r,c] of x seen as [R, C] (C = the product of the trailing dims), or "
+      "y[c,r,:] = x[r,c,:] of x seen as [R, C, inner]";
   d.inputs = {{"x", "R,..."}};
-  d.attrs = {{"shape", "auto", "output shape, or auto for [C,R]; same element count"}};
+  d.attrs = {
+      {"shape", "auto", "output shape, or auto for [C,R] ([C,R,inner]); same element count"},
+      {"inner", "1", "elements moved as one block B (x seen as [R, C, B]); divides the trailing dims"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs& at) {
     const OpDef& def = *find_op("transpose");
     if (in[0].size() < 2 || in[0][0] == 0) shape_error(def, 0, in[0], "[R, ...] with R > 0");
-    Shape y = {numel(in[0]) / in[0][0], in[0][0]};
+    const int64_t B = at.i("inner"), rest = numel(in[0]) / in[0][0];
+    if (B < 1 || rest % B != 0)
+      throw InputError("transpose: inner=" + std::to_string(B) + " does not divide the " +
+                       std::to_string(rest) + " trailing elements of " + shape_str(in[0]));
+    Shape y = B == 1 ? Shape{rest, in[0][0]} : Shape{rest / B, in[0][0], B};
     if (at.str("shape") != "auto") {
       Shape want = parse_shape(at.str("shape"));
       if (numel(want) != numel(y)) shape_error(def, 0, in[0], "as many elements as " + shape_str(want));
@@ -101,8 +117,10 @@ OpDef make_transpose() {
     }
     return std::vector<Shape>{y};
   };
-  d.cpu = [](CpuArgs& a) { copy_cpu(transpose_copy(a.in[0]->shape), a.in[0]->f32(), a.out[0]->f32()); };
-  d.vulkan = [](VulkanArgs& a) { copy_vulkan(a, transpose_copy(a.in[0].shape), a.in[0], a.out[0]); };
+  d.cpu = [](CpuArgs& a) {
+    copy_cpu(transpose_copy(a.in[0]->shape, a.attrs), a.in[0]->f32(), a.out[0]->f32());
+  };
+  d.vulkan = [](VulkanArgs& a) { copy_vulkan(a, transpose_copy(a.in[0].shape, a.attrs), a.in[0], a.out[0]); };
   d.bench = {{"encoder memory to channels", {{19200, 256}}, {}}};
   return d;
 }

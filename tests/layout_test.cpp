@@ -27,6 +27,14 @@ TEST(Layout, TransposeMatchesReference) {
   EXPECT_TRUE(parity("transpose", {{{6, 5, 7}}}, 0.0));
   const auto m = reference("transpose", {iota({2, 1, 3})}, {{"shape", "3,2"}});
   EXPECT_EQ(values(m[0]), (std::vector<float>{0, 3, 1, 4, 2, 5}));
+  // Blocks moved whole: [R, C, B] -> [C, R, B] (heads x tokens x columns).
+  for (Shape s : {Shape{4, 4, 256}, Shape{3, 5, 7}, Shape{1, 9, 2}, Shape{9, 1, 2}, Shape{2, 300, 3}})
+    EXPECT_TRUE(parity("transpose", {{s}, {{"inner", std::to_string(s[2])}}}, 0.0)) << shape_str(s);
+  EXPECT_TRUE(parity("transpose", {{{4, 12}}, {{"inner", "3"}, {"shape", "4,12"}}}, 0.0));
+  const auto b = reference("transpose", {iota({2, 3, 2})}, {{"inner", "2"}});
+  EXPECT_EQ(b[0].shape, (Shape{3, 2, 2}));
+  EXPECT_EQ(values(b[0]), (std::vector<float>{0, 1, 6, 7, 2, 3, 8, 9, 4, 5, 10, 11}));
+  EXPECT_THROW(reference("transpose", {iota({2, 3, 2})}, {{"inner", "4"}}), InputError);
 }
 
 TEST(Layout, SliceMatchesReference) {
