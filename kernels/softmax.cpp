@@ -44,15 +44,22 @@ struct Push {
   int32_t M, N, mask;
 };
 
+constexpr int64_t kLaneRowMax = 16;  // rows this short go one per lane
+
 void record(VulkanArgs& a) {
   const DeviceTensor &x = a.in[0], &mask = a.in[1];
   const int64_t N = x.dim(-1), M = x.numel() / N;
   const bool vec4 = N % 4 == 0;
+  // Short rows (the fusion block's 4 text tokens per head): a lane per row,
+  // not a subgroup, else most lanes idle and the workgroups are many.
+  const bool per_lane = N <= kLaneRowMax;
+  const uint32_t width = subgroup_width(a.ctx);
+  const int64_t rows_per_group = kRowsPerGroup * (per_lane ? width : 1);
   const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
   KernelDesc kd{"softmax",
                 {t, t, Binding::storage_out()},
                 sizeof(Push),
-                {subgroup_width(a.ctx), uint32_t(kRowsPerGroup), vec4 ? 1u : 0u}};
+                {width, uint32_t(kRowsPerGroup), vec4 ? 1u : 0u, per_lane ? 1u : 0u}};
   kd.one_subgroup = true;
   Kernel& k = a.ctx.kernel(kd);
   const int mode = !mask.present() ? 0 : mask.numel() == N && M != 1 ? 2 : 1;
@@ -62,7 +69,7 @@ void record(VulkanArgs& a) {
   for (int64_t r0 = 0; r0 < M; r0 += chunk) {
     const int64_t m = std::min(chunk, M - r0);
     Push p{int32_t(m), int32_t(N), mode};
-    RowGrid g = row_grid(a.ctx, (m + kRowsPerGroup - 1) / kRowsPerGroup);
+    RowGrid g = row_grid(a.ctx, (m + rows_per_group - 1) / rows_per_group);
     BufferRange mr = mode == 1 ? row_slice(m2, r0, m).range : mode == 2 ? mask.range : x2.range;
     a.seq.dispatch(k, {row_slice(x2, r0, m).range, mr, row_slice(y2, r0, m).range}, p, g.x, g.y, 1, a.label);
   }
@@ -80,7 +87,8 @@ OpDef make_softmax() {
   using namespace bench;  // kernels/bench_shapes.h
   d.bench = {{"8 heads x 900 x 900 (decoder self-attn)", {{kHeads * kQueries, kQueries}}, {}},
              {"8 heads x 43 x 43 x K=4 (hand self-attn)", {{kHeads * kHandTokens, 43}}, {}},
-             {"8 heads x 1000 x 1000 +mask", {{kHeads * 1000, 1000}, {1000}}, {}}};
+             {"8 heads x 1000 x 1000 +mask", {{kHeads * 1000, 1000}, {1000}}, {}},
+             {"fusion image probs, 4 heads x 4 text tokens (1280 px)", {{4 * 21760, 4}}, {}}};
   return d;
 }
 

@@ -5,10 +5,13 @@
 // subgroupMax, then subgroupAdd of the exponentials, then the normalized
 // write. A row whose every entry is -inf (fully masked) gives zeros, not NaN
 // (docs/DECISIONS.md). VEC4 (N % 4 == 0): reads and writes whole vec4s.
+// PER_LANE (short rows, N <= 16): each lane does a whole row alone, ROWS rows
+// per lane, so that a workgroup covers ROWS·lanes rows instead of ROWS.
 layout(local_size_x_id = 0) in;
 // Rows per workgroup: lavapipe pays ~1 us per workgroup, so each one loops.
 layout(constant_id = 1) const int ROWS = 8;
 layout(constant_id = 2) const bool VEC4 = true;
+layout(constant_id = 3) const bool PER_LANE = false;
 
 layout(binding = 0) uniform samplerBuffer X;     // [M,N]
 layout(binding = 1) uniform samplerBuffer Mask;  // [M,N] or [N]
@@ -52,7 +55,35 @@ void do_row(const int row) {
   }
 }
 
+void lane_row(const int row) {
+  const int n = VEC4 ? p.N / 4 : p.N;
+  vec4 m4 = vec4(NEG_INF);
+  for (int c = 0; c < n; ++c) m4 = max(m4, v(row, c, n));
+  const float m = max(max(m4.x, m4.y), max(m4.z, m4.w));
+  if (isinf(m) && m < 0.0) {
+    for (int c = 0; c < n; ++c)
+      if (VEC4) y4[row * n + c] = vec4(0.0); else y[row * n + c] = 0.0;
+    return;
+  }
+  vec4 s4 = vec4(0.0);
+  for (int c = 0; c < n; ++c) s4 += exp(v(row, c, n) - m);
+  const float inv = 1.0 / (s4.x + s4.y + s4.z + s4.w);
+  for (int c = 0; c < n; ++c) {
+    vec4 e = exp(v(row, c, n) - m) * inv;
+    if (VEC4) y4[row * n + c] = e; else y[row * n + c] = e.x;
+  }
+}
+
 void main() {
+  if (PER_LANE) {
+    const int group = int(gl_WorkGroupID.x + gl_WorkGroupID.y * gl_NumWorkGroups.x);
+    const int lanes = int(gl_WorkGroupSize.x);
+    for (int r = 0; r < ROWS; ++r) {
+      const int row = (group * ROWS + r) * lanes + int(gl_LocalInvocationID.x);
+      if (row < p.M) lane_row(row);
+    }
+    return;
+  }
   const int first = int(gl_WorkGroupID.x + gl_WorkGroupID.y * gl_NumWorkGroups.x) * ROWS;
   for (int row = first; row < min(first + ROWS, p.M); ++row) do_row(row);  // uniform across the workgroup
 }

@@ -13,6 +13,11 @@ TEST(Softmax, MatchesReference) {
   for (Shape s : {Shape{1, 1}, Shape{7, 1}, Shape{1, 43}, Shape{43, 7}, Shape{300, 300}, Shape{8, 1000},
                   Shape{2, 3, 257}})
     EXPECT_TRUE(parity("softmax", Case{{s}}, 1e-5));
+  // Rows of at most 16 go one per lane: row counts around the rows a
+  // workgroup covers (8 per lane x 4..16 lanes), vec4 and scalar.
+  for (Shape s : {Shape{1, 4}, Shape{5440, 4}, Shape{63, 3}, Shape{64, 16}, Shape{65, 16}, Shape{129, 17},
+                  Shape{1000, 1}, Shape{2, 7, 5}, Shape{87041, 4}})
+    EXPECT_TRUE(parity("softmax", Case{{s}}, 1e-5)) << scalehp::shape_str(s);
 }
 
 TEST(Softmax, AdditiveMaskPerRowAndBroadcast) {
@@ -20,10 +25,13 @@ TEST(Softmax, AdditiveMaskPerRowAndBroadcast) {
   EXPECT_TRUE(parity("softmax", Case{{{300, 43}, {43}}}, 1e-5));
   EXPECT_TRUE(parity("softmax", Case{{{1, 7}, {7}}}, 1e-5));
   EXPECT_TRUE(parity("softmax", Case{{{43, 8}, {8}}}, 1e-5));  // vec4 path, broadcast mask
+  EXPECT_TRUE(parity("softmax", Case{{{300, 12}, {300, 12}}}, 1e-5));  // a lane per row
+  EXPECT_TRUE(parity("softmax", Case{{{300, 5}, {5}}}, 1e-5));
+  EXPECT_TRUE(parity("softmax", Case{{{1300, 40}, {40}}}, 1e-5));
 }
 
 TEST(Softmax, FullyMaskedRowsGiveZerosOnBothBackends) {
-  for (int64_t n : {5, 8}) {  // the scalar and the vec4 shader paths
+  for (int64_t n : {5, 8, 17, 20}) {  // scalar and vec4, a lane or a subgroup per row
     scalehp::HostTensor x({3, n}), mask({3, n});
     for (int64_t i = 0; i < 3 * n; ++i) x.f32()[i] = 0.1f * float(i);
     for (int64_t i = 0; i < 3 * n; ++i) mask.f32()[i] = i < n ? -INFINITY : (i % n == 0 ? -100.f : 0.f);
