@@ -4,6 +4,7 @@
 #include "detector.h"
 
 #include <cmath>
+#include <sstream>
 
 #include "error.h"
 #include "model_builder.h"
@@ -197,8 +198,12 @@ struct Streams {
 
 // (1) Image–text bi-attention fusion: both directions share the image-query ×
 // text-key scores (the reference clamps them at ±50000, which finite weights
-// never reach).
-Streams fusion_block(ModelBuilder& b, Streams s, const std::string& p, const ModelConfig& c) {
+// never reach). As written (SPEC §3), with E = fusion_embed_dim, H heads of
+// D = E/H and σ = 1/√D:
+//   q = v_proj(v) [S,E], k = l_proj(l) [T,E], vv = values_v_proj(v) [S,E], vl = values_l_proj(l) [T,E]
+//   image: out_v_proj(softmax_t(σ q_h k_hᵀ) vl_h), text: out_l_proj(softmax_s(σ k_h q_hᵀ) vv_h)
+// That costs three [S,d]×[d,E] products per layer for T = 4 text tokens.
+Streams fusion_block_unfolded(ModelBuilder& b, Streams s, const std::string& p, const ModelConfig& c) {
   const int d = c.hidden_dim, E = c.text.fusion_embed_dim;
   const std::string heads = std::to_string(c.text.fusion_heads);
   const TensorId v = b.layernorm(s.image, p + ".layer_norm_v", d);
@@ -214,6 +219,81 @@ Streams fusion_block(ModelBuilder& b, Streams s, const std::string& p, const Mod
   const TensorId gv = b.op("mul", {dv, b.w(p + ".gamma_v", {d})}, {}, p + ".scaled_v");
   const TensorId gl = b.op("mul", {dl, b.w(p + ".gamma_l", {d})}, {}, p + ".scaled_l");
   return {b.add(s.image, gv, p + ".image"), b.add(s.text, gl, p + ".text")};
+}
+
+// The same block with the text folded into the image-side weights first
+// (head_fold), so that no [S, E] tensor is made. Per head h, with the text's
+// k_h, vl_h [T, D] and the weight blocks of the head:
+//   scores z[s, (h,t)] = v_s · (σ k_h[t] W_q,h) + σ k_h[t] · b_q,h   one [S,d]×[d,H·T] linear
+//   image:  Σ_t softmax_t(z) (vl_h[t] W_o,hᵀ) + b_o                   one [S,H·T]×[H·T,d] linear
+//   text:   softmax_s(z)ᵀ v, then W_vv,h and b_vv,h per head (the softmax sums to 1, and the
+//           bias of z is constant along s), then out_l_proj as written.
+// The image and text outputs are out_v_proj's and out_l_proj's as before, to
+// rounding (the sums are associated differently).
+// A double attribute that reads back to the same value.
+std::string format_double(double v) {
+  std::ostringstream o;
+  o.precision(17);
+  o << v;
+  return o.str();
+}
+
+Streams fusion_block_folded(ModelBuilder& b, Streams s, const std::string& p, const ModelConfig& c) {
+  const int d = c.hidden_dim, E = c.text.fusion_embed_dim, H = c.text.fusion_heads, T = c.text.num_tokens;
+  const int D = E / H, HT = H * T;
+  const std::string heads = std::to_string(H), ht = std::to_string(HT);
+  const double sigma = 1.0 / std::sqrt(double(D));
+  auto fold = [&](TensorId x, TensorId w, double scale, bool transposed, const std::string& name) {
+    return b.op("head_fold", {x, w},
+                {{"heads", heads}, {"scale", format_double(scale)}, {"transposed", transposed ? "1" : "0"}},
+                name);
+  };
+  const TensorId v = b.layernorm(s.image, p + ".layer_norm_v", d);
+  const TensorId l = b.layernorm(s.text, p + ".layer_norm_l", d);
+  const TensorId kl = b.linear(l, p + ".attn.l_proj", d, E);
+  const TensorId vl = b.linear(l, p + ".attn.values_l_proj", d, E);
+  const std::string q = p + ".attn.v_proj", o = p + ".attn.out_v_proj", vv = p + ".attn.values_v_proj";
+  const TensorId keys =
+      fold(kl, b.w(q + ".weight", {E, d}), sigma, false, p + ".attn.text_keys");  // [H·T, d]
+  const TensorId key_bias = fold(kl, b.w(q + ".bias", {E}), sigma, true, p + ".attn.text_key_bias");  // [H·T]
+  const TensorId scores = b.op("linear", {v, keys, key_bias, kNoTensor}, {}, p + ".attn.scores");  // [S, H·T]
+  const int64_t S = b.g.tensor(v).shape[0];
+  const TensorId by_head =
+      b.op("reshape", {scores}, {{"shape", std::to_string(S * H) + "," + std::to_string(T)}},
+           p + ".attn.scores_by_head");
+  const TensorId probs =
+      b.op("reshape", {b.op("softmax", {by_head, kNoTensor}, {}, p + ".attn.image_probs_by_head")},
+           {{"shape", std::to_string(S) + "," + ht}}, p + ".attn.image_probs");
+  const TensorId values =
+      fold(vl, b.w(o + ".weight", {d, E}), 1.0, true, p + ".attn.text_values");  // [d, H·T]
+  const TensorId dv = b.op("linear", {probs, values, b.w(o + ".bias", {d}), kNoTensor}, {}, o + ".out");
+  // The attention op scales by 1/√d (one head of d): the queries carry √d·σ.
+  const TensorId queries =
+      fold(kl, b.w(q + ".weight", {E, d}), std::sqrt(double(d)) * sigma, false, p + ".attn.text_queries");
+  const TensorId pooled =
+      b.op("attention", {queries, v, v, kNoTensor}, {{"heads", "1"}}, p + ".attn.text_pooled");
+  std::string rows = std::to_string(T);
+  for (int h = 1; h < H; ++h) rows += "," + std::to_string(T);
+  const TensorId per_head =
+      b.op("linear_groups", {pooled, b.w(vv + ".weight", {E, d}), b.w(vv + ".bias", {E}), kNoTensor},
+           {{"rows", rows}}, p + ".attn.text_heads");  // [H·T, D], rows (h, t)
+  // [H, T, D] -> [T, H, D]: the heads side by side again, as [T, E].
+  const TensorId heads_rows = b.op("reshape", {per_head}, {{"shape", heads + "," + std::to_string(T * D)}},
+                                   p + ".attn.text_heads_by_head");
+  const TensorId to_text =
+      b.op("transpose", {heads_rows},
+           {{"inner", std::to_string(D)}, {"shape", std::to_string(T) + "," + std::to_string(E)}},
+           p + ".attn.text");
+  const TensorId dl = b.linear(to_text, p + ".attn.out_l_proj", E, d);
+  const TensorId gv = b.op("mul", {dv, b.w(p + ".gamma_v", {d})}, {}, p + ".scaled_v");
+  const TensorId gl = b.op("mul", {dl, b.w(p + ".gamma_l", {d})}, {}, p + ".scaled_l");
+  return {b.add(s.image, gv, p + ".image"), b.add(s.text, gl, p + ".text")};
+}
+
+Streams fusion_block(ModelBuilder& b, Streams s, const std::string& p, const ModelConfig& c,
+                     FusionForm form) {
+  const bool folded = form == FusionForm::Folded || (form == FusionForm::Cheaper && fusion_folds_text(c));
+  return folded ? fusion_block_folded(b, s, p, c) : fusion_block_unfolded(b, s, p, c);
 }
 
 // (2) Text self-attention layer, post-norm.
@@ -323,7 +403,15 @@ HostTensor level_shapes_tensor(const DetectorLevels& lv) {
 
 int decoder_queries(const ModelConfig& c, const DetectorLevels& lv) { return std::min(c.num_queries, lv.tokens()); }
 
-Graph build_encoder_graph(const Model& m, const DetectorLevels& lv) {
+bool fusion_folds_text(const ModelConfig& c) {
+  // Multiply-adds per image token: as written 3·d·E (three projections) plus
+  // 4·E·T (scores and values, both directions); folded 4·d·H·T (the scores,
+  // the image values, and the text direction's attention over d columns).
+  const int64_t d = c.hidden_dim, E = c.text.fusion_embed_dim, H = c.text.fusion_heads, T = c.text.num_tokens;
+  return 4 * d * H * T < 3 * d * E + 4 * E * T;
+}
+
+Graph build_encoder_graph(const Model& m, const DetectorLevels& lv, FusionForm form) {
   const ModelConfig& c = m.config();
   const int d = c.hidden_dim, T = c.text.num_tokens;
   Graph g;
@@ -339,7 +427,7 @@ Graph build_encoder_graph(const Model& m, const DetectorLevels& lv) {
   const TensorId mask = b.constant("text_mask", text_mask(m.ints("text.self_attention_mask", {T, T}), T));
   for (int i = 0; i < c.enc_layers; ++i) {
     const std::string n = std::to_string(i);
-    const Streams fused = fusion_block(b, {src, text}, "transformer.encoder.fusion_layers." + n, c);
+    const Streams fused = fusion_block(b, {src, text}, "transformer.encoder.fusion_layers." + n, c, form);
     text = text_layer(b, fused.text, text_pos, mask, "transformer.encoder.text_layers." + n, c,
                       "enc_layer" + n + "_text");
     src = encoder_layer(b, fused.image, pos, ref, shapes, "transformer.encoder.layers." + n, c,

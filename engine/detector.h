@@ -32,10 +32,18 @@ struct DetectorLevels {
 
 DetectorLevels detector_levels(const ModelConfig& c, int input_h, int input_w);
 
+// How the encoder's image–text fusion blocks are computed: as SPEC §3 writes
+// them, with the text folded into the image-side projections (the same
+// outputs to rounding, without any [S, fusion_embed_dim] tensor), or
+// whichever needs fewer multiply-adds (fusion_folds_text).
+enum class FusionForm { Cheaper, Unfolded, Folded };
+bool fusion_folds_text(const ModelConfig& c);
+
 // Inputs: "input" [3, H, W]. Kept outputs: "memory" [S, d], "text" [T, d],
 // "enc_logits" [S, T]. Intermediates carry the golden-file names (enc_src,
 // enc_layer0_memory, enc_output_memory, ...).
-Graph build_encoder_graph(const Model& m, const DetectorLevels& levels);
+Graph build_encoder_graph(const Model& m, const DetectorLevels& levels,
+                          FusionForm form = FusionForm::Cheaper);
 
 // The number of queries for this input (num_queries, or all tokens if fewer).
 int decoder_queries(const ModelConfig& c, const DetectorLevels& levels);
