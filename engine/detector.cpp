@@ -228,8 +228,9 @@ Streams fusion_block_unfolded(ModelBuilder& b, Streams s, const std::string& p, 
 //   image:  Σ_t softmax_t(z) (vl_h[t] W_o,hᵀ) + b_o                   one [S,H·T]×[H·T,d] linear
 //   text:   softmax_s(z)ᵀ v, then W_vv,h and b_vv,h per head (the softmax sums to 1, and the
 //           bias of z is constant along s), then out_l_proj as written.
-// The image and text outputs are out_v_proj's and out_l_proj's as before, to
-// rounding (the sums are associated differently).
+// gamma_v scales the image values and their bias, so that the residual add is
+// the linear's. The image and text outputs are the same as before to rounding
+// (the sums are associated differently).
 // A double attribute that reads back to the same value.
 std::string format_double(double v) {
   std::ostringstream o;
@@ -264,9 +265,13 @@ Streams fusion_block_folded(ModelBuilder& b, Streams s, const std::string& p, co
   const TensorId probs =
       b.op("reshape", {b.op("softmax", {by_head, kNoTensor}, {}, p + ".attn.image_probs_by_head")},
            {{"shape", std::to_string(S) + "," + ht}}, p + ".attn.image_probs");
-  const TensorId values =
-      fold(vl, b.w(o + ".weight", {d, E}), 1.0, true, p + ".attn.text_values");  // [d, H·T]
-  const TensorId dv = b.op("linear", {probs, values, b.w(o + ".bias", {d}), kNoTensor}, {}, o + ".out");
+  // gamma_v folded in too: image + gamma_v ⊙ out_v_proj(·) is one linear with the residual.
+  const TensorId gamma_v = b.w(p + ".gamma_v", {d});
+  const TensorId values = b.op("head_fold", {vl, b.w(o + ".weight", {d, E}), gamma_v},
+                               {{"heads", heads}, {"transposed", "1"}}, p + ".attn.text_values");  // [d, H·T]
+  const TensorId value_bias =
+      b.op("mul", {b.w(o + ".bias", {d}), gamma_v}, {}, p + ".attn.scaled_value_bias");
+  const TensorId image = b.op("linear", {probs, values, value_bias, s.image}, {}, p + ".image");
   // The attention op scales by 1/√d (one head of d): the queries carry √d·σ.
   const TensorId queries =
       fold(kl, b.w(q + ".weight", {E, d}), std::sqrt(double(d)) * sigma, false, p + ".attn.text_queries");
@@ -285,9 +290,8 @@ Streams fusion_block_folded(ModelBuilder& b, Streams s, const std::string& p, co
            {{"inner", std::to_string(D)}, {"shape", std::to_string(T) + "," + std::to_string(E)}},
            p + ".attn.text");
   const TensorId dl = b.linear(to_text, p + ".attn.out_l_proj", E, d);
-  const TensorId gv = b.op("mul", {dv, b.w(p + ".gamma_v", {d})}, {}, p + ".scaled_v");
   const TensorId gl = b.op("mul", {dl, b.w(p + ".gamma_l", {d})}, {}, p + ".scaled_l");
-  return {b.add(s.image, gv, p + ".image"), b.add(s.text, gl, p + ".text")};
+  return {image, b.add(s.text, gl, p + ".text")};
 }
 
 Streams fusion_block(ModelBuilder& b, Streams s, const std::string& p, const ModelConfig& c,

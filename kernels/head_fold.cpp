@@ -7,6 +7,8 @@
 //   y[h·T + t, n] = scale · Σ_j x[t, h·D + j] · w[h·D + j, n]      w [H·D, N], y [H·T, N]
 //   transposed:   y[n, h·T + t] = scale · Σ_j w[n, h·D + j] · x[t, h·D + j]   w [N, H·D], y [N, H·T]
 //                 (a vector w [H·D] is one row, and y is then the vector [H·T])
+// An optional factor s [N] multiplies every y[·, n] (transposed: y[n, ·]):
+// the fusion block's gamma_v, folded in with the values.
 //
 // The CPU backend is the Eigen product per head; the shader is one dot
 // product per output element (the op is ~T·E·N multiply-adds, a few
@@ -38,16 +40,23 @@ Dims dims_of(const std::vector<Shape>& in, const Attrs& at) {
   if (x.size() != 2 || x[0] == 0 || x[1] == 0 || x[1] % H != 0)
     shape_error(def, 0, x, "[T, H·D] with H·D a multiple of heads=" + std::to_string(H));
   const int64_t E = x[1];
-  if (tr && w == Shape{E}) return {x[0], H, E / H, 1, true, true};
+  if (tr && w == Shape{E}) {
+    if (in.size() > 2 && !in[2].empty() && in[2] != Shape{1}) shape_error(def, 2, in[2], "[1]");
+    return {x[0], H, E / H, 1, true, true};
+  }
   if (w.size() != 2 || w[tr ? 1 : 0] != E || w[tr ? 0 : 1] == 0)
     shape_error(def, 1, w,
                 tr ? "[N, " + std::to_string(E) + "] or [" + std::to_string(E) + "]"
                    : "[" + std::to_string(E) + ", N]");
-  return {x[0], H, E / H, w[tr ? 0 : 1], tr, false};
+  const Dims d{x[0], H, E / H, w[tr ? 0 : 1], tr, false};
+  if (in.size() > 2 && !in[2].empty() && in[2] != Shape{d.N})
+    shape_error(def, 2, in[2], "[" + std::to_string(d.N) + "]");
+  return d;
 }
 
 void reference(CpuArgs& a) {
-  const Dims d = dims_of({a.in[0]->shape, a.in[1]->shape}, a.attrs);
+  const HostTensor* s = a.in[2];
+  const Dims d = dims_of({a.in[0]->shape, a.in[1]->shape, s ? s->shape : Shape{}}, a.attrs);
   const float scale = float(a.attrs.f("scale"));
   const auto x = as_matrix(*a.in[0], d.T, d.H * d.D);
   if (!d.transposed) {
@@ -56,44 +65,55 @@ void reference(CpuArgs& a) {
     for (int64_t h = 0; h < d.H; ++h)
       y.middleRows(h * d.T, d.T).noalias() =
           scale * (x.middleCols(h * d.D, d.D) * w.middleRows(h * d.D, d.D));
+    if (s) y.array().rowwise() *= Eigen::Map<const Eigen::ArrayXf>(s->f32(), d.N).transpose();
   } else {
     const auto w = as_matrix(*a.in[1], d.N, d.H * d.D);
     auto y = as_output(*a.out[0], d.N, d.H * d.T);
     for (int64_t h = 0; h < d.H; ++h)
       y.middleCols(h * d.T, d.T).noalias() =
           scale * (w.middleCols(h * d.D, d.D) * x.middleCols(h * d.D, d.D).transpose());
+    if (s) y.array().colwise() *= Eigen::Map<const Eigen::ArrayXf>(s->f32(), d.N);
   }
 }
 
 struct Push {
-  int32_t T, H, D, N, transposed;
+  int32_t T, H, D, N, transposed, has_s;
   float scale;
 };
 
 void record(VulkanArgs& a) {
-  const Dims d = dims_of({a.in[0].shape, a.in[1].shape}, a.attrs);
-  Push p{int32_t(d.T), int32_t(d.H),         int32_t(d.D),
-         int32_t(d.N), d.transposed ? 1 : 0, float(a.attrs.f("scale"))};
+  const DeviceTensor& s = a.in[2];
+  const Dims d = dims_of({a.in[0].shape, a.in[1].shape, s.present() ? s.shape : Shape{}}, a.attrs);
+  Push p{int32_t(d.T),
+         int32_t(d.H),
+         int32_t(d.D),
+         int32_t(d.N),
+         d.transposed ? 1 : 0,
+         s.present() ? 1 : 0,
+         float(a.attrs.f("scale"))};
   constexpr uint32_t wg = 64;
-  Kernel& k = a.ctx.kernel({"head_fold",
-                            {Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},
-                            sizeof(Push),
-                            {wg}});
+  Kernel& k = a.ctx.kernel(
+      {"head_fold",
+       {Binding::texel_float(), Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},
+       sizeof(Push),
+       {wg}});
   const Grid g = flat_grid(d.H * d.T * d.N, wg);
-  a.seq.dispatch(k, {a.in[0].range, a.in[1].range, a.out[0].range}, p, g.x, g.y, 1, a.label);
+  a.seq.dispatch(k, {a.in[0].range, a.in[1].range, s.present() ? s.range : a.in[0].range, a.out[0].range}, p,
+                 g.x, g.y, 1, a.label);
 }
 
 OpDef make_head_fold() {
   OpDef d;
   d.name = "head_fold";
   d.summary =
-      "per-head x·w: y[h·T+t, n] = scale·Σ_j x[t, h·D+j]·w[h·D+j, n] (transposed: w [N,H·D], y [N,H·T])";
-  d.inputs = {{"x", "T,H*D"}, {"w", "H*D,N (transposed: N,H*D or H*D)"}};
+      "per-head x·w: y[h·T+t, n] = scale·s[n]·Σ_j x[t, h·D+j]·w[h·D+j, n] (transposed: w [N,H·D], y [N,H·T]; "
+      "s optional)";
+  d.inputs = {{"x", "T,H*D"}, {"w", "H*D,N (transposed: N,H*D or H*D)"}, {"s", "N", DType::F32, true}};
   d.attrs = {{"heads", "1", "number of heads H"},
              {"scale", "1", "factor on every product"},
              {"transposed", "0", "1: w is [N, H·D] and y is [N, H·T]"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs& at) -> std::vector<Shape> {
-    const Dims x = dims_of(in, at);
+    const Dims x = dims_of(in, at);  // checks s
     if (x.vector) return {Shape{x.H * x.T}};
     if (x.transposed) return {Shape{x.N, x.H * x.T}};
     return {Shape{x.H * x.T, x.N}};
@@ -105,9 +125,10 @@ OpDef make_head_fold() {
   d.cpu = reference;
   d.vulkan = record;
   // ScaleHP's fusion block (gdino-swint): 4 text tokens, 4 heads of 256, d = 256.
-  d.bench = {
-      {"text into v_proj (4 tokens, 4 heads x 256)", {{4, 1024}, {1024, 256}}, {{"heads", "4"}}},
-      {"text into out_v_proj, transposed", {{4, 1024}, {256, 1024}}, {{"heads", "4"}, {"transposed", "1"}}}};
+  d.bench = {{"text into v_proj (4 tokens, 4 heads x 256)", {{4, 1024}, {1024, 256}}, {{"heads", "4"}}},
+             {"text into out_v_proj and gamma_v, transposed",
+              {{4, 1024}, {256, 1024}, {256}},
+              {{"heads", "4"}, {"transposed", "1"}}}};
   return d;
 }
 

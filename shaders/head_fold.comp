@@ -3,13 +3,15 @@
 // product over the D columns of its head.
 //   y[h·T + t, n] = scale · Σ_j x[t, h·D + j] · w[h·D + j, n]     (w [H·D, N])
 //   transposed: y[n, h·T + t] = scale · Σ_j w[n, h·D + j] · x[t, h·D + j]
+// times s[n] where the factor s is given (has_s).
 layout(local_size_x_id = 0) in;
 layout(binding = 0) uniform samplerBuffer X;  // [T, H·D]
 layout(binding = 1) uniform samplerBuffer W;  // [H·D, N] or [N, H·D]
-layout(binding = 2) writeonly buffer Y { float y[]; };
+layout(binding = 2) uniform samplerBuffer S;  // [N], or a dummy
+layout(binding = 3) writeonly buffer Y { float y[]; };
 
 layout(push_constant) uniform Push {
-  int T, H, D, N, transposed;
+  int T, H, D, N, transposed, has_s;
   float scale;
 } p;
 
@@ -30,5 +32,5 @@ void main() {
     const int w0 = h * p.D * p.N + n;
     for (int j = 0; j < p.D; ++j) s += texelFetch(X, x0 + j).x * texelFetch(W, w0 + j * p.N).x;
   }
-  y[id] = p.scale * s;
+  y[id] = p.scale * s * (p.has_s != 0 ? texelFetch(S, n).x : 1.0);
 }

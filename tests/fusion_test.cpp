@@ -76,8 +76,7 @@ TEST(FusionBlock, FoldedMatchesUnfolded) {
   std::vector<std::string> names;
   for (int i = 0; i < c.enc_layers; ++i) {
     const std::string p = "transformer.encoder.fusion_layers." + std::to_string(i);
-    for (const char* t : {".attn.out_v_proj.out", ".attn.text", ".attn.out_l_proj.out", ".image", ".text"})
-      names.push_back(p + t);
+    for (const char* t : {".attn.text", ".attn.out_l_proj.out", ".image", ".text"}) names.push_back(p + t);
     names.push_back("enc_layer" + std::to_string(i) + "_memory");
   }
   names.push_back("enc_logits");

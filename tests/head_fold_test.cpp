@@ -23,6 +23,9 @@ TEST(HeadFold, MatchesReference) {
     const Attrs at = {
         {"heads", std::to_string(c.heads)}, {"transposed", c.transposed ? "1" : "0"}, {"scale", "0.37"}};
     EXPECT_TRUE(parity("head_fold", {{c.x, c.w}, at}, 1e-5)) << shape_str(c.x) << " " << shape_str(c.w);
+    const int64_t N = c.w.size() == 1 ? 1 : c.w[c.transposed ? 0 : 1];  // with the factor s [N]
+    EXPECT_TRUE(parity("head_fold", {{c.x, c.w, {N}}, at}, 1e-5))
+        << shape_str(c.x) << " " << shape_str(c.w) << " s";
   }
 }
 
@@ -43,6 +46,17 @@ TEST(HeadFold, Definition) {
     EXPECT_EQ(std::vector<float>(y[0].f32(), y[0].f32() + 4), want) << "transposed=" << tr;
   }
   EXPECT_EQ(reference("head_fold", {x, w}, {{"heads", "2"}})[0].shape, (Shape{4, 1}));
+  // The factor s multiplies output column n (transposed: row n).
+  HostTensor x2({1, 2}), w2({2, 2}), s2({2});
+  const float x2v[] = {1, 2}, w2v[] = {1, 2, 3, 4}, s2v[] = {10, 100};
+  std::copy(x2v, x2v + 2, x2.f32());
+  std::copy(w2v, w2v + 4, w2.f32());
+  std::copy(s2v, s2v + 2, s2.f32());
+  const auto ys = reference("head_fold", {x2, w2, s2}, {{"heads", "1"}});  // (1·1 + 2·3, 1·2 + 2·4)
+  EXPECT_EQ(std::vector<float>(ys[0].f32(), ys[0].f32() + 2), (std::vector<float>{70, 1000}));
+  const auto yt = reference("head_fold", {x2, w2, s2}, {{"heads", "1"}, {"transposed", "1"}});  // rows of w
+  EXPECT_EQ(std::vector<float>(yt[0].f32(), yt[0].f32() + 2), (std::vector<float>{50, 1100}));
+  EXPECT_THROW(reference("head_fold", {x2, w2, HostTensor({3})}, {{"heads", "1"}}), InputError);
   EXPECT_EQ(reference("head_fold", {x, wt}, {{"heads", "2"}, {"transposed", "1"}})[0].shape, (Shape{1, 4}));
   HostTensor wv4({4});  // a vector is one row, and gives a vector
   std::copy(wv, wv + 4, wv4.f32());
