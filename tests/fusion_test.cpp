@@ -68,7 +68,9 @@ TEST(FusionBlock, FoldedMatchesUnfolded) {
   EXPECT_FALSE(folded.has("transformer.encoder.fusion_layers.0.attn.v_proj.out"));
   const HostTensor image = random_image(lv.input_h, lv.input_w);
   CpuBackend want(unfolded), cpu(folded);
-  VulkanBackend vk(test::context(), folded, VulkanOptions{.keep_all = true});
+  VulkanOptions keep;
+  keep.keep_all = true;
+  VulkanBackend vk(test::context(), folded, keep);
   for (Backend* b : std::initializer_list<Backend*>{&want, &cpu, &vk}) {
     b->set_input("input", image);
     b->run();
