@@ -3,6 +3,14 @@
 #include <filesystem>
 #include <fstream>
 
+#if defined(__unix__) || defined(__APPLE__)
+#include <fcntl.h>
+#include <sys/mman.h>
+#include <sys/stat.h>
+#include <unistd.h>
+#define SCALEHP_HAVE_MMAP 1
+#endif
+
 #include "error.h"
 
 namespace scalehp {
@@ -20,6 +28,37 @@ std::vector<uint8_t> read_file_bytes(const std::string& path, const std::string&
   if (size > 0 && !in.read(reinterpret_cast<char*>(bytes.data()), size))
     throw InputError(path + ": cannot read the " + what);
   return bytes;
+}
+
+FileView view_of_bytes(std::vector<uint8_t> bytes) {
+  auto holder = std::make_shared<std::vector<uint8_t>>(std::move(bytes));
+  return {std::shared_ptr<const uint8_t>(holder, holder->data()), holder->size()};
+}
+
+FileView map_file_bytes(const std::string& path, const std::string& what) {
+#ifdef SCALEHP_HAVE_MMAP
+  std::error_code ec;
+  if (std::filesystem::is_directory(path, ec)) throw InputError(path + ": is a directory, not a " + what);
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) throw InputError(path + ": cannot open the " + what);
+  struct stat st {};
+  void* p = MAP_FAILED;
+  if (::fstat(fd, &st) == 0 && S_ISREG(st.st_mode) && st.st_size > 0) {
+    int flags = MAP_PRIVATE;
+#ifdef MAP_POPULATE
+    flags |= MAP_POPULATE;
+#endif
+    p = ::mmap(nullptr, size_t(st.st_size), PROT_READ, flags, fd, 0);
+  }
+  ::close(fd);  // the mapping keeps the file
+  if (p != MAP_FAILED) {
+    const size_t n = size_t(st.st_size);
+    return {std::shared_ptr<const uint8_t>(static_cast<const uint8_t*>(p),
+                                           [n](const uint8_t* q) { ::munmap(const_cast<uint8_t*>(q), n); }),
+            n};
+  }
+#endif
+  return view_of_bytes(read_file_bytes(path, what));  // empty, a pipe, or no mmap
 }
 
 }  // namespace scalehp

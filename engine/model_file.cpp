@@ -96,21 +96,25 @@ float bf16_to_float(uint16_t b) {
   return f;
 }
 
-ModelFile ModelFile::open(const std::string& path) {
-  return parse(read_file_bytes(path, "model file"), path);
-}
+ModelFile ModelFile::open(const std::string& path) { return parse(map_file_bytes(path, "model file"), path); }
 
 ModelFile ModelFile::parse(std::vector<uint8_t> bytes, const std::string& label) {
+  return parse(view_of_bytes(std::move(bytes)), label);
+}
+
+ModelFile ModelFile::parse(FileView view, const std::string& label) {
   ModelFile m;
   m.label_ = label;
-  if (bytes.size() < 8)
-    fail(label, "not a model file: " + std::to_string(bytes.size()) +
+  const uint8_t* bytes = view.data.get();
+  const size_t size = view.size;
+  if (size < 8)
+    fail(label, "not a model file: " + std::to_string(size) +
                     " bytes, shorter than the 8-byte header length (truncated or empty?)");
-  const uint64_t header_len = read_u64le(bytes.data());
-  if (header_len < 2 || header_len > kMaxHeaderBytes || header_len > bytes.size() - 8)
+  const uint64_t header_len = read_u64le(bytes);
+  if (header_len < 2 || header_len > kMaxHeaderBytes || header_len > size - 8)
     fail(label, "corrupt or truncated model file: header length " + std::to_string(header_len) +
-                    " does not fit a file of " + std::to_string(bytes.size()) + " bytes");
-  const char* header_begin = reinterpret_cast<const char*>(bytes.data() + 8);
+                    " does not fit a file of " + std::to_string(size) + " bytes");
+  const char* header_begin = reinterpret_cast<const char*>(bytes + 8);
   nlohmann::json header;
   try {
     header = nlohmann::json::parse(header_begin, header_begin + header_len);
@@ -119,7 +123,7 @@ ModelFile ModelFile::parse(std::vector<uint8_t> bytes, const std::string& label)
   }
   if (!header.is_object()) fail(label, "corrupt model file: the header is not a JSON object");
   m.data_start_ = 8 + header_len;
-  const size_t data_size = bytes.size() - m.data_start_;
+  const size_t data_size = size - m.data_start_;
 
   for (auto it = header.begin(); it != header.end(); ++it) {
     const std::string& name = it.key();
@@ -171,7 +175,7 @@ ModelFile ModelFile::parse(std::vector<uint8_t> bytes, const std::string& label)
   for (size_t i = 1; i < by_offset.size(); ++i)
     if (by_offset[i]->begin < by_offset[i - 1]->end)
       fail(label, "tensors " + by_offset[i - 1]->name + " and " + by_offset[i]->name + " overlap");
-  m.bytes_ = std::move(bytes);
+  m.bytes_ = std::move(view);
   return m;
 }
 
@@ -198,14 +202,15 @@ void ModelFile::expect_shape(const TensorInfo& t, const std::vector<int64_t>& sh
     fail(label_, "tensor " + t.name + " has shape " + shape_string(t.shape) + ", expected " + shape_string(shape));
 }
 
-std::vector<float> ModelFile::floats(const std::string& name, const std::vector<int64_t>& shape) const {
+void ModelFile::floats_into(const std::string& name, const std::vector<int64_t>& shape, float* out) const {
   const TensorInfo& t = info(name);
   expect_shape(t, shape);
   const size_t n = static_cast<size_t>(t.numel());
-  std::vector<float> out(n);
   const uint8_t* p = data(t);
   switch (t.dtype) {
-    case StoredDType::F32: std::memcpy(out.data(), p, n * 4); break;
+    case StoredDType::F32:
+      std::memcpy(out, p, n * 4);
+      break;
     case StoredDType::F16:
     case StoredDType::BF16:
       for (size_t i = 0; i < n; ++i) {
@@ -218,6 +223,11 @@ std::vector<float> ModelFile::floats(const std::string& name, const std::vector<
   for (size_t i = 0; i < n; ++i)
     if (!std::isfinite(out[i]))
       fail(label_, "tensor " + name + " holds a non-finite value at flat index " + std::to_string(i));
+}
+
+std::vector<float> ModelFile::floats(const std::string& name, const std::vector<int64_t>& shape) const {
+  std::vector<float> out(static_cast<size_t>(info(name).numel()));
+  floats_into(name, shape, out.data());
   return out;
 }
 

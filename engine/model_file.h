@@ -7,8 +7,11 @@
 // names the file and the tensor.
 #include <cstdint>
 #include <map>
+#include <memory>
 #include <string>
 #include <vector>
+
+#include "file_bytes.h"
 
 namespace scalehp {
 
@@ -30,9 +33,11 @@ std::string shape_string(const std::vector<int64_t>& shape);  // "[256,2048]"
 
 class ModelFile {
  public:
-  // Reads and checks a whole file. `label` names it in errors (usually the path).
+  // Maps (or reads) and checks a whole file. `label` names it in errors
+  // (usually the path).
   static ModelFile open(const std::string& path);
   static ModelFile parse(std::vector<uint8_t> bytes, const std::string& label);
+  static ModelFile parse(FileView bytes, const std::string& label);
 
   const std::string& label() const { return label_; }
   const std::map<std::string, std::string>& metadata() const { return metadata_; }
@@ -46,15 +51,17 @@ class ModelFile {
   // The tensor as float32 (F16 and BF16 are widened), checked to have exactly
   // `shape` and only finite values.
   std::vector<float> floats(const std::string& name, const std::vector<int64_t>& shape) const;
+  // The same into `out`, which holds the shape's element count.
+  void floats_into(const std::string& name, const std::vector<int64_t>& shape, float* out) const;
   // The tensor as int64 (I32, I64 and BOOL accepted), checked to have exactly `shape`.
   std::vector<int64_t> ints(const std::string& name, const std::vector<int64_t>& shape) const;
 
  private:
-  const uint8_t* data(const TensorInfo& t) const { return bytes_.data() + data_start_ + t.begin; }
+  const uint8_t* data(const TensorInfo& t) const { return bytes_.data.get() + data_start_ + t.begin; }
   void expect_shape(const TensorInfo& t, const std::vector<int64_t>& shape) const;
 
   std::string label_;
-  std::vector<uint8_t> bytes_;
+  FileView bytes_;
   size_t data_start_ = 0;
   std::map<std::string, TensorInfo> tensors_;
   std::map<std::string, std::string> metadata_;

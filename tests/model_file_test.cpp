@@ -1,14 +1,16 @@
 // The model-file reader against well-formed and damaged files built in memory.
+#include "model_file.h"
+
 #include <gtest/gtest.h>
 
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <fstream>
 #include <nlohmann/json.hpp>
 #include <random>
 
 #include "error.h"
-#include "model_file.h"
 
 namespace {
 
@@ -162,6 +164,51 @@ TEST(ModelFile, OpenRefusesADirectory) {
     FAIL() << "expected an InputError";
   } catch (const InputError& e) {
     EXPECT_STREQ(e.what(), (dir + ": is a directory, not a model file").c_str());
+  }
+}
+
+void write_file(const std::string& path, const std::vector<uint8_t>& bytes) {
+  std::ofstream(path, std::ios::binary)
+      .write(reinterpret_cast<const char*>(bytes.data()), std::streamsize(bytes.size()));
+}
+
+// ModelFile::open maps the file: the same tensors as parsing its bytes, still
+// there after the file is deleted and the ModelFile moved, and on disk the same
+// errors for an empty or truncated file.
+TEST(ModelFile, OpenMapsTheFileAndReadsWhatParseReads) {
+  const std::vector<float> w = random_floats(1000, 3);
+  const auto bytes =
+      build({{"a.weight", "F32", {40, 25}, floats_bytes(w)}, {"b", "F32", {3}, floats_bytes({1, 2, 3})}});
+  const std::string path = ::testing::TempDir() + "model_file_test.safetensors";
+  write_file(path, bytes);
+  ModelFile opened = ModelFile::open(path);
+  std::remove(path.c_str());
+  const ModelFile moved = std::move(opened);
+  EXPECT_EQ(moved.floats("a.weight", {40, 25}), w);
+  EXPECT_EQ(moved.floats("b", {3}), (std::vector<float>{1, 2, 3}));
+  EXPECT_EQ(moved.metadata("scalehp.format"), "1");
+  std::vector<float> into(1000);
+  moved.floats_into("a.weight", {40, 25}, into.data());
+  EXPECT_EQ(into, w);
+
+  for (size_t keep : {size_t(0), size_t(5), bytes.size() - 1}) {
+    const std::vector<uint8_t> cut(bytes.begin(), bytes.begin() + long(keep));
+    write_file(path, cut);
+    std::string on_disk;
+    try {
+      ModelFile::open(path);
+    } catch (const InputError& e) {
+      on_disk = e.what();
+    }
+    std::remove(path.c_str());
+    std::string in_memory;
+    try {
+      ModelFile::parse(cut, path);
+    } catch (const InputError& e) {
+      in_memory = e.what();
+    }
+    EXPECT_FALSE(on_disk.empty()) << keep << " bytes";
+    EXPECT_EQ(on_disk, in_memory) << keep << " bytes";
   }
 }
 
