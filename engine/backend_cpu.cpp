@@ -103,8 +103,11 @@ void CpuBackend::run() {
           v.shape = gt.shape, v.dtype = gt.dtype;
         }
       }
-      if (v.shape != gt.shape || v.dtype != gt.dtype) v = HostTensor(gt.shape, gt.dtype);
-      // Poison: a reference that leaves an output element unwritten shows NaN.
+      // Poison: a reference that leaves an output element unwritten shows NaN
+      // (an int32 output is zeroed).
+      if (v.shape != gt.shape || v.dtype != gt.dtype)
+        v = gt.dtype == DType::F32 ? HostTensor(gt.shape, gt.dtype, HostTensor::Uninitialized{})
+                                   : HostTensor(gt.shape, gt.dtype);
       if (v.dtype == DType::F32) v.fill(std::nanf(""));
       out.push_back(&v);
     }

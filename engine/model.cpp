@@ -28,9 +28,8 @@ std::shared_ptr<Model> Model::from_file(ModelFile file) {
 }
 
 HostTensor Model::weight(const std::string& name, const Shape& shape) const {
-  std::vector<float> v = file_.floats(name, shape);
-  HostTensor t(shape);
-  std::memcpy(t.f32(), v.data(), v.size() * sizeof(float));
+  HostTensor t(shape, DType::F32, HostTensor::Uninitialized{});
+  file_.floats_into(name, shape, t.f32());  // checks the shape before writing
   std::lock_guard<std::mutex> lock(mutex_);
   used_.insert(name);
   return t;

@@ -40,10 +40,14 @@ std::string shape_str(const Shape& s) {
   return r + "]";
 }
 
-HostTensor::HostTensor(Shape s, DType t) : shape(std::move(s)), dtype(t) {
+HostTensor::HostTensor(Shape s, DType t, Uninitialized) : shape(std::move(s)), dtype(t) {
   for (int64_t d : shape)
     if (d < 0) throw Error("negative dimension in shape " + shape_str(shape));
   bytes.resize(size_t(scalehp::numel(shape)) * dtype_size(t));
+}
+
+HostTensor::HostTensor(Shape s, DType t) : HostTensor(std::move(s), t, Uninitialized{}) {
+  if (!bytes.empty()) std::memset(bytes.data(), 0, bytes.size());
 }
 
 void HostTensor::fill(float v) {

@@ -6,6 +6,7 @@
 #include <cstring>
 #include <new>
 #include <string>
+#include <utility>
 #include <vector>
 
 namespace scalehp {
@@ -44,6 +45,16 @@ struct TensorAllocator {
   TensorAllocator(const TensorAllocator<U>&) {}
   T* allocate(size_t n) { return static_cast<T*>(alloc_tensor_bytes(n * sizeof(T))); }
   void deallocate(T* p, size_t n) { free_tensor_bytes(p, n * sizeof(T)); }
+  // Default-initialized on resize (no zeroing): HostTensor zeroes explicitly
+  // unless its storage is about to be overwritten whole (HostTensor::Uninitialized).
+  template <class U>
+  void construct(U* p) noexcept {
+    ::new (static_cast<void*>(p)) U;
+  }
+  template <class U, class... A>
+  void construct(U* p, A&&... a) {
+    ::new (static_cast<void*>(p)) U(std::forward<A>(a)...);
+  }
   friend bool operator==(const TensorAllocator&, const TensorAllocator&) { return true; }
   friend bool operator!=(const TensorAllocator&, const TensorAllocator&) { return false; }
 };
@@ -56,7 +67,12 @@ struct HostTensor {
   TensorBytes bytes;
 
   HostTensor() = default;
-  HostTensor(Shape s, DType t = DType::F32);
+  HostTensor(Shape s, DType t = DType::F32);  // zero-filled
+  // Storage left as the allocator gives it, for a tensor the caller writes
+  // whole at once (a weight read from the model file, a poisoned output):
+  // one pass over fresh memory instead of two.
+  struct Uninitialized {};
+  HostTensor(Shape s, DType t, Uninitialized);
 
   int64_t numel() const { return scalehp::numel(shape); }
   size_t nbytes() const { return bytes.size(); }
