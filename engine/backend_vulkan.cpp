@@ -317,22 +317,41 @@ void VulkanBackend::plan() {
   for (size_t i = 0; i < order.size(); ++i) order[i] = i;
   std::stable_sort(order.begin(), order.end(),
                    [&](size_t x, size_t y) { return blocks[x].bytes > blocks[y].bytes; });
+  // An arena of its own is one allocation up to maxMemoryAllocationSize; past
+  // that the offsets are cut into segments of that size, each its own arena,
+  // and no block straddles a segment's end (keep_all at 1280 px holds 4.4 GB).
+  segment_ = shared_ ? 0 : ctx_.info().max_memory_allocation / a * a;
   std::vector<size_t> placed;
   peak_ = total_ = 0;
   for (size_t bi : order) {
     Block& b = blocks[bi];
     total_ += b.bytes;
+    if (segment_ && b.bytes > segment_) {
+      const std::string what =
+          b.id >= 0 ? "tensor " + tensors[size_t(b.id)].name + " " + shape_str(tensors[size_t(b.id)].shape)
+                    : "the scratch of node " + nodes[size_t(-b.id - 2)].name;
+      throw Error(what + " needs " + std::to_string(b.bytes) + " bytes in one allocation; " +
+                  ctx_.info().name + " allows at most " + std::to_string(segment_) +
+                  " (maxMemoryAllocationSize)");
+    }
     std::vector<std::pair<uint64_t, uint64_t>> busy;
     for (size_t pi : placed) {
       const Block& p = blocks[pi];
       if (p.first <= b.last && b.first <= p.last) busy.push_back({p.offset, p.offset + p.bytes});
     }
     std::sort(busy.begin(), busy.end());
-    uint64_t off = 0;
-    for (auto& [s, e] : busy) {
-      if (off + b.bytes <= s) break;
-      off = std::max(off, e);
-    }
+    // The lowest offset from `from` on that collides with no busy range.
+    auto first_fit = [&](uint64_t from) {
+      uint64_t off = from;
+      for (auto& [s, e] : busy) {
+        if (off + b.bytes <= s) break;
+        off = std::max(off, e);
+      }
+      return off;
+    };
+    uint64_t off = first_fit(0);
+    while (segment_ && off / segment_ != (off + b.bytes - 1) / segment_)
+      off = first_fit((off / segment_ + 1) * segment_);
     b.offset = off;
     placed.push_back(bi);
     peak_ = std::max(peak_, off + b.bytes);
@@ -352,10 +371,13 @@ void VulkanBackend::plan() {
 
   placement_.clear();
   for (const Block& b : blocks) placement_.push_back({b.id, b.offset, b.bytes});
-  if (shared_) {
-    activations_.reset();
-  } else {
-    activations_ = std::make_unique<Arena>(ctx_, peak_, "activations");
+  activations_.clear();
+  if (!shared_ && (!segment_ || peak_ <= segment_)) {
+    activations_.push_back(std::make_unique<Arena>(ctx_, peak_, "activations"));
+  } else if (!shared_) {
+    for (uint64_t start = 0; start < peak_; start += segment_)
+      activations_.push_back(std::make_unique<Arena>(ctx_, std::min(segment_, peak_ - start),
+                                                     "activations " + std::to_string(activations_.size())));
   }
   act_ = nullptr;
   planned_version_ = graph_.version();
@@ -368,11 +390,18 @@ void VulkanBackend::bind() {
     act_ = &shared_->reserve(peak_);
     bound_generation_ = shared_->generation();
   } else {
-    act_ = activations_.get();
+    act_ = activations_.front().get();
   }
+  // The arena and offset within it of a planned offset.
+  auto at = [&](uint64_t offset, uint64_t bytes) {
+    if (shared_ || !segment_) return act_->at(offset, bytes);
+    return activations_[size_t(offset / segment_)]->at(offset % segment_, bytes);
+  };
   for (const Placed& p : placement_) {
-    if (p.id >= 0) ranges_[size_t(p.id)] = act_->at(p.offset, tensor_bytes(tensors[size_t(p.id)]));
-    else scratch_[size_t(-p.id - 2)] = act_->at(p.offset, p.bytes);
+    if (p.id >= 0)
+      ranges_[size_t(p.id)] = at(p.offset, tensor_bytes(tensors[size_t(p.id)]));
+    else
+      scratch_[size_t(-p.id - 2)] = at(p.offset, p.bytes);
   }
   for (size_t i = 0; i < tensors.size(); ++i)
     if (const ViewOf& v = view_of_[i]; v.root >= 0) {
@@ -475,8 +504,12 @@ HostTensor VulkanBackend::read(const std::string& name) {
 
 void VulkanBackend::poison(uint32_t pattern) {
   prepare();
-  if (shared_) shared_->use(this, peak_);
-  fill_pattern(BufferRange{act_, 0, peak_}, pattern);
+  if (shared_) {
+    shared_->use(this, peak_);
+    fill_pattern(BufferRange{act_, 0, peak_}, pattern);
+    return;
+  }
+  for (const auto& arena : activations_) fill_pattern(BufferRange{arena.get(), 0, arena->size()}, pattern);
 }
 
 std::vector<std::pair<std::string, double>> VulkanBackend::timings() const {

@@ -169,6 +169,9 @@ class VulkanBackend : public Backend {
 
   // Bytes of activation memory this graph needs (its part of a shared arena).
   uint64_t peak_activation_bytes() const { return peak_; }
+  // Arenas the activations take (unless shared): more than one where they
+  // exceed maxMemoryAllocationSize, each at most that.
+  size_t activation_arenas() const { return activations_.size(); }
   // Dispatches in the recording (0 before the first run).
   size_t dispatch_count() const { return seq_ ? seq_->dispatch_count() : 0; }
   // Sum of the intermediates' sizes: what the arena would need without reuse.
@@ -208,7 +211,9 @@ class VulkanBackend : public Backend {
   std::shared_ptr<SharedWeights> weights_;                 // shared, or the graph's own
   std::vector<size_t> weight_chunks_;                      // the chunks of weights_ it holds
   uint64_t weight_bytes_ = 0, uploaded_weight_bytes_ = 0;
-  std::unique_ptr<Arena> inputs_, activations_;            // activations_: unless shared
+  std::unique_ptr<Arena> inputs_;
+  std::vector<std::unique_ptr<Arena>> activations_;  // unless shared: one per segment
+  uint64_t segment_ = 0;                             // their size (0: one arena, any size)
   std::shared_ptr<SharedActivations> shared_;
   Arena* act_ = nullptr;                                     // where the activations are
   uint64_t bound_generation_ = 0;                            // of shared_ when bound

@@ -325,6 +325,8 @@ Context::Context(const ContextOptions& options) : force_staging_(options.force_s
                   "run with --backend cpu");
     if (options.storage_range_limit)
       info_.max_storage_buffer_range = std::min(info_.max_storage_buffer_range, options.storage_range_limit);
+    if (options.allocation_limit)
+      info_.max_memory_allocation = std::min(info_.max_memory_allocation, options.allocation_limit);
     vkGetPhysicalDeviceMemoryProperties(physical_, &memory_);
     alignment_ = std::max<uint64_t>(
         {16, info_.min_storage_offset_alignment, info_.min_texel_offset_alignment, min_alignment});

@@ -72,6 +72,9 @@ struct ContextOptions {
   // Lowers maxStorageBufferRange below the device's (0: the device's), so
   // that tests exercise the row-splitting paths on small tensors.
   uint64_t storage_range_limit = 0;
+  // Lowers maxMemoryAllocationSize likewise (0: the device's), so that tests
+  // see activations split over several arenas without gigabytes of them.
+  uint64_t allocation_limit = 0;
   // Never map device arenas: uploads and readbacks go through staging copies
   // as on a discrete GPU (tests exercise that path on lavapipe).
   bool force_staging = false;

@@ -117,6 +117,51 @@ Graph chain(int64_t M, int64_t K, int64_t N, std::mt19937& rng) {
 
 }  // namespace
 
+// With keep_all, activations above maxMemoryAllocationSize (lowered here to
+// 256 KiB; gdino-swint at 1280 px keeps 4.4 GB) go to several arenas, no tensor
+// split across two: the same bits as one arena, every tensor readable after a
+// poisoned run. A tensor larger than the limit is an error that names it.
+TEST(ActivationSegments, KeepAllAboveTheAllocationLimitTakesSeveralArenas) {
+  ContextOptions o;
+  o.allocation_limit = 256 * 1024;
+  Context small(o);
+  std::mt19937 rng(41);
+  const Graph g = chain(211, 96, 148, rng);  // five intermediates of 80-125 KiB
+  VulkanOptions keep;
+  keep.keep_all = true;
+  VulkanBackend split(small, g, keep), whole(context(), g, keep);
+  const HostTensor xv = random_tensor({211, 96}, rng);
+  for (VulkanBackend* b : {&split, &whole}) {
+    b->set_input("x", xv);
+    b->poison(0x7fc00000u);
+    b->run();
+  }
+  EXPECT_GE(split.activation_arenas(), 3u);
+  EXPECT_EQ(whole.activation_arenas(), 1u);
+  CpuBackend cpu(g);
+  cpu.set_input("x", xv);
+  cpu.run();
+  for (const char* t : {"h", "n", "e", "o", "out"}) {
+    const HostTensor got = split.read(t);
+    EXPECT_EQ(got.bytes, whole.read(t).bytes) << t;
+    EXPECT_LE(max_rel_error(got, cpu.read(t)), 1e-5) << t;
+  }
+  EXPECT_TRUE(small.validation_messages().empty());
+
+  Graph big;
+  const TensorId w = big.weight("w", random_tensor({256, 64}, rng));
+  big.keep(big.add1("linear", {big.input("x", {300, 64}), w}, {}, "y"));  // 300 KiB
+  VulkanBackend too_big(small, big, keep);
+  try {
+    too_big.set_input("x", random_tensor({300, 64}, rng));  // plans the graph
+    too_big.run();
+    ADD_FAILURE() << "a 300-KiB tensor planned under a 256-KiB allocation limit";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("tensor y [300,256]"), std::string::npos) << e.what();
+    EXPECT_NE(std::string(e.what()).find("maxMemoryAllocationSize"), std::string::npos) << e.what();
+  }
+}
+
 // Two graphs on one arena, run A, B, A, B, A, B on fresh random inputs: the
 // same results as each graph on its own arena. B is larger, so planning B
 // reallocates the arena and A re-records once; after that both re-submit
