@@ -191,13 +191,19 @@ std::vector<HandResult> Engine::run_with_boxes(const RgbImage& image, const Intr
   return run_image(image, K, &boxes);
 }
 
+std::vector<HandResult> Engine::run_with_selections(const RgbImage& image, const Intrinsics<double>& K,
+                                                    const Selections& selections) {
+  return run_image(image, K, nullptr, &selections);
+}
+
 std::vector<HandResult> Engine::run_image(const RgbImage& image, const Intrinsics<double>& K,
-                                          const std::vector<std::array<double, 4>>* oracle_boxes) {
+                                          const std::vector<std::array<double, 4>>* oracle_boxes,
+                                          const Selections* selections) {
   check_intrinsics(K, image.width, image.height, "intrinsics");
   const auto t0 = Clock::now();
   const NetworkInput in = preprocess(image, model_->config().long_edge);
   const double pre = ms_since(t0);
-  std::vector<HandResult> hands = run_pipeline(in, image.width, image.height, K, oracle_boxes);
+  std::vector<HandResult> hands = run_pipeline(in, image.width, image.height, K, oracle_boxes, selections);
   times_.preprocess = pre;
   return hands;
 }
@@ -209,7 +215,8 @@ std::vector<HandResult> Engine::run(const NetworkInput& in, int width, int heigh
 
 std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, int height,
                                              const Intrinsics<double>& intrinsics,
-                                             const std::vector<std::array<double, 4>>* oracle_boxes) {
+                                             const std::vector<std::array<double, 4>>* oracle_boxes,
+                                             const Selections* selections) {
   check_intrinsics(intrinsics, width, height, "intrinsics");
   if (in.width < 1 || in.height < 1 || in.chw.size() != size_t(3) * size_t(in.width) * size_t(in.height))
     throw InputError("network input: " + std::to_string(in.chw.size()) + " values for a 3x" +
@@ -254,7 +261,20 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
   const int S = levels_.tokens(), Q = decoder_queries(c, levels_);
   std::vector<float> best(static_cast<size_t>(S));
   for (int s = 0; s < S; ++s) best[size_t(s)] = *std::max_element(logits.f32() + s * T, logits.f32() + (s + 1) * T);
-  const std::vector<int> top = topk_indices(best.data(), S, Q);
+  const std::vector<int> own_top = topk_indices(best.data(), S, Q);
+  if (selections) {
+    if (int(selections->topk.size()) != Q)
+      throw InputError("selections: " + std::to_string(selections->topk.size()) + " top-k indices for " +
+                       std::to_string(Q) + " decoder queries");
+    for (int s : selections->topk)
+      if (s < 0 || s >= S)
+        throw InputError("selections: top-k index " + std::to_string(s) + " is outside the " +
+                         std::to_string(S) + " image tokens");
+    HostTensor own({Q}, DType::I32);
+    std::copy(own_top.begin(), own_top.end(), own.i32());
+    host_["own_topk_indices"] = own;
+  }
+  const std::vector<int>& top = selections ? selections->topk : own_top;
   // The selected tokens' memory rows (zero at an invalid proposal, as the
   // encoder masks them) and proposals: the decoder graph's box head reads them.
   HostTensor top_t({Q}, DType::I32), selected({Q, d}), selected_proposals({Q, 4});
@@ -297,6 +317,16 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
   if (!oracle_boxes) {
     kept = filter_detections(scores, xyxy, float(options_.box_threshold >= 0 ? options_.box_threshold : c.box_threshold),
                              float(c.nms_iou), c.max_hands);
+    if (selections) {
+      HostTensor own({int64_t(kept.size())}, DType::I32);
+      std::copy(kept.begin(), kept.end(), own.i32());
+      host_["own_kept_indices"] = own;
+      for (int q : selections->kept)
+        if (q < 0 || q >= Q)
+          throw InputError("selections: kept index " + std::to_string(q) + " is outside the " +
+                           std::to_string(Q) + " decoder queries");
+      kept = selections->kept;
+    }
   } else {
     // As the reference: the pixel box in normalized coordinates ((x + 0.5) / W,
     // in float), the IoU with every query's final box, the first of equal maxima.

@@ -81,6 +81,18 @@ class Engine {
   std::vector<HandResult> run_with_boxes(const RgbImage& image, const Intrinsics<double>& K,
                                          const std::vector<std::array<double, 4>>& boxes);
 
+  // Parity only (`scalehp parity`): the two CPU steps take these results
+  // instead of computing their own: `topk`, the decoder's Q token indices, and
+  // `kept`, the query indices of the hands, so that every later stage runs on
+  // the same inputs as another engine's run. The engine's own choices are then
+  // the tensors "own_topk_indices" and "own_kept_indices". Throws InputError
+  // for a wrong count or an index out of range.
+  struct Selections {
+    std::vector<int> topk, kept;
+  };
+  std::vector<HandResult> run_with_selections(const RgbImage& image, const Intrinsics<double>& K,
+                                              const Selections& selections);
+
   // Builds the graphs for a network input of `input_h`×`input_w` and a hand
   // decoder batched over K hands now (run() builds them when first needed).
   void build_graphs(int input_h, int input_w, int K);
@@ -132,9 +144,12 @@ class Engine {
   void prepare(int h, int w);
   Stage& hand_stage(int K);
   std::vector<HandResult> run_image(const RgbImage& image, const Intrinsics<double>& K,
-                                    const std::vector<std::array<double, 4>>* oracle_boxes);
-  std::vector<HandResult> run_pipeline(const NetworkInput& input, int width, int height, const Intrinsics<double>& K,
-                                       const std::vector<std::array<double, 4>>* oracle_boxes);
+                                    const std::vector<std::array<double, 4>>* oracle_boxes,
+                                    const Selections* selections = nullptr);
+  std::vector<HandResult> run_pipeline(const NetworkInput& input, int width, int height,
+                                       const Intrinsics<double>& K,
+                                       const std::vector<std::array<double, 4>>* oracle_boxes,
+                                       const Selections* selections = nullptr);
   std::vector<std::pair<std::string, const Stage*>> stages() const;
 
   std::shared_ptr<const Model> model_;

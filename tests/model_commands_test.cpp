@@ -256,6 +256,9 @@ TEST_F(ModelCommands, ParityOfVulkanAndCpuIsWithinBounds) {
   ASSERT_EQ(r.rc, 0) << r.out << r.err;
   EXPECT_NE(r.out.find("hand_j2d"), std::string::npos);
   EXPECT_NE(r.out.find("parity: ok"), std::string::npos);
+  // The Vulkan run took the CPU's selections; its own are compared as well.
+  EXPECT_NE(r.out.find("vulkan own_topk_indices"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("vulkan own_kept_indices"), std::string::npos) << r.out;
   // An impossible bound is reported as exceeded with a non-zero exit.
   const CliRun tight =
       run("parity --model '" + kModel + "' --image '" + kGolden + "image.png' --K 129.8,129.8,58.5,37 --bound 1e-12");

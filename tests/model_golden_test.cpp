@@ -243,6 +243,50 @@ TEST(EngineRun, ModelThatOverflowsIsRefusedNotReportedAsHands) {
   }
 }
 
+// Engine::run_with_selections (scalehp parity): its own selections given
+// back reproduce run() to the bit; another valid top-k and hand set are
+// taken as given while the engine's own choice stays readable; a wrong count
+// or index is an InputError.
+TEST(EngineRun, SelectionsFromAnotherRunAreTakenAsGiven) {
+  Engine engine(Model::load(kDir + "model.safetensors"), keeping_all("cpu"));
+  std::ifstream f(kDir + "golden.json");
+  const auto K = nlohmann::json::parse(f)["K"];
+  const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+  const RgbImage image = load_image(kDir + "image.png");
+  const std::vector<HandResult> want = engine.run(image, intr);
+  ASSERT_FALSE(want.empty());
+  const std::vector<int> top = ints(engine.tensor("topk_indices")),
+                         kept = ints(engine.tensor("kept_indices"));
+  EXPECT_FALSE(engine.has_tensor("own_topk_indices"));
+
+  const std::vector<HandResult> same = engine.run_with_selections(image, intr, {top, kept});
+  ASSERT_EQ(same.size(), want.size());
+  for (size_t k = 0; k < want.size(); ++k) EXPECT_EQ(same[k].joints_cam, want[k].joints_cam) << k;
+  EXPECT_EQ(ints(engine.tensor("own_topk_indices")), top);
+  EXPECT_EQ(ints(engine.tensor("own_kept_indices")), kept);
+
+  std::vector<int> reversed(top.rbegin(), top.rend());
+  const std::vector<HandResult> other = engine.run_with_selections(image, intr, {reversed, {kept[0], 0}});
+  EXPECT_EQ(other.size(), 2u);
+  EXPECT_EQ(ints(engine.tensor("topk_indices")), reversed);
+  EXPECT_EQ(ints(engine.tensor("kept_indices")), (std::vector<int>{kept[0], 0}));
+  EXPECT_EQ(ints(engine.tensor("own_topk_indices")), top);
+
+  auto error_of = [&](const Engine::Selections& s) -> std::string {
+    try {
+      engine.run_with_selections(image, intr, s);
+    } catch (const InputError& e) {
+      return e.what();
+    }
+    return "accepted";
+  };
+  EXPECT_NE(error_of({{top.begin(), top.end() - 1}, kept}).find("top-k indices for"), std::string::npos);
+  std::vector<int> outside = top;
+  outside[0] = 1 << 20;
+  EXPECT_NE(error_of({outside, kept}).find("outside the"), std::string::npos);
+  EXPECT_NE(error_of({top, {int(top.size())}}).find("kept index"), std::string::npos);
+}
+
 // Engine::run on a NetworkInput checks it before copying it to the device.
 TEST(EngineRun, NetworkInputOfTheWrongSizeOrNotFiniteIsRefused) {
   Engine engine(Model::load(kDir + "model.safetensors"), on_backend("cpu"));

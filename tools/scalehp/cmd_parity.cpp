@@ -3,6 +3,9 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <string>
+#include <utility>
+#include <vector>
 
 #include "command.h"
 #include "error.h"
@@ -20,7 +23,11 @@ const char kHelp[] =
     "for the top-k and kept-hand indices, and 0.01 mm for the final camera-space joints. Exits 1\n"
     "when any is exceeded; a NaN on either side exceeds every bound, and the first tensor that\n"
     "holds one is named. Without intrinsics, fx = fy = the image's long edge at its centre. A lower\n"
-    "--box-threshold keeps more hands, so that the hand decoder is compared too.\n";
+    "--box-threshold keeps more hands, so that the hand decoder is compared too.\n\n"
+    "The CPU backend runs first, and the Vulkan run takes its top-k tokens and kept hands, so that\n"
+    "each stage is compared on the same inputs: near-tied scores that select differently would\n"
+    "otherwise make every later tensor differ. What the Vulkan run would have selected itself is\n"
+    "compared too (own_topk_indices, own_kept_indices: equality).\n";
 
 struct Diff {
   double abs = 0, rel = 0;
@@ -71,7 +78,10 @@ int run_parity(const std::vector<std::string>& args) {
   co.backend = "cpu";
   auto vk = make_engine(model, vo);
   auto cpu = make_engine(model, co);
-  const std::vector<HandResult> hv = vk->run(img, K), hc = cpu->run(img, K);
+  const std::vector<HandResult> hc = cpu->run(img, K);
+  auto indices = [](const HostTensor& t) { return std::vector<int>(t.i32(), t.i32() + t.numel()); };
+  Engine::Selections picked{indices(cpu->tensor("topk_indices")), indices(cpu->tensor("kept_indices"))};
+  const std::vector<HandResult> hv = vk->run_with_selections(img, K, picked);
   bool ok = true;
   std::string first_nan;  // the first tensor along the pipeline with a NaN on either side
   std::printf("%-28s %-14s %12s %12s  %s\n", "tensor", "shape", "max abs", "max rel", "bound");
@@ -92,6 +102,23 @@ int run_parity(const std::vector<std::string>& args) {
       std::printf("  NaN: %lld on cpu, %lld on vulkan", (long long)d.nan_a, (long long)d.nan_b);
       if (first_nan.empty()) first_nan = name;
     }
+    std::printf("\n");
+  }
+  // What the Vulkan run would have chosen from its own scores.
+  for (const auto& [own, used] : {std::pair<const char*, const char*>{"own_topk_indices", "topk_indices"},
+                                  {"own_kept_indices", "kept_indices"}}) {
+    const std::vector<int> mine = indices(vk->tensor(own)), theirs = indices(cpu->tensor(used));
+    size_t differ = 0;  // positions that differ; every one when the counts do
+    if (mine.size() != theirs.size())
+      differ = std::max(mine.size(), theirs.size());
+    else
+      for (size_t i = 0; i < mine.size(); ++i) differ += mine[i] != theirs[i];
+    ok = ok && differ == 0;
+    std::printf("%-28s %-14s %12zu %12s  equal %s", (std::string("vulkan ") + own).c_str(),
+                ("[" + std::to_string(mine.size()) + "]").c_str(), differ, "", differ ? "EXCEEDED" : "ok");
+    if (differ)
+      std::printf("  (%zu of %zu differ from the cpu's; later stages compared on the cpu's)", differ,
+                  theirs.size());
     std::printf("\n");
   }
   double worst_mm = 0;
