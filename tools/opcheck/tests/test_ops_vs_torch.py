@@ -62,7 +62,10 @@ def test_conv2d(C, H, W, O, k, stride, pad, to_stride):
 @pytest.mark.parametrize("C,H,W,G", [(12, 7, 43, 4), (256, 15, 20, 32), (6, 1, 1, 3)])
 def test_groupnorm(C, H, W, G):
     x, g, b = rand(C, H, W, lo=-1, hi=3), rand(C), rand(C)
-    want = F.group_norm(torch.from_numpy(x)[None], G, torch.from_numpy(g), torch.from_numpy(b), eps=1e-5)[0]
+    # In float64: with 2 values a group (6,1,1,3), a close pair loses digits to
+    # x - mean, and a float32 reference adds its own rounding to the engine's.
+    d = lambda a: torch.from_numpy(a).double()
+    want = F.group_norm(d(x)[None], G, d(g), d(b), eps=1e-5)[0].float()
     check("groupnorm", {"x": x, "gamma": g, "beta": b}, {"groups": G, "eps": 1e-5}, want, 1e-5)
 
 
