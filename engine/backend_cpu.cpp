@@ -56,9 +56,9 @@ void CpuBackend::plan() {
 
 uint64_t CpuBackend::activation_bytes() const {
   uint64_t n = 0;
-  for (const auto& [size, free] : pool_) n += size * free.size();
+  for (const auto& [capacity, free] : pool_) n += capacity;
   for (size_t t = 0; t < values_.size() && t < graph_.tensors().size(); ++t)
-    if (graph_.tensors()[t].kind == GraphTensor::Intermediate) n += values_[t].nbytes();
+    if (graph_.tensors()[t].kind == GraphTensor::Intermediate) n += values_[t].bytes.capacity();
   return n;
 }
 
@@ -96,10 +96,12 @@ void CpuBackend::run() {
       HostTensor& v = values_[size_t(t)];
       const GraphTensor& gt = tensors[size_t(t)];
       if (v.bytes.empty()) {  // storage of this size from the pool
-        auto it = pool_.find(size_t(numel(gt.shape)) * dtype_size(gt.dtype));
-        if (it != pool_.end() && !it->second.empty()) {
-          v.bytes = std::move(it->second.back());
-          it->second.pop_back();
+        const size_t need = size_t(numel(gt.shape)) * dtype_size(gt.dtype);
+        auto it = pool_.lower_bound(need);
+        if (need > 0 && it != pool_.end() && it->first / 2 <= need) {
+          v.bytes = std::move(it->second);  // its capacity: resizing within it moves nothing
+          pool_.erase(it);
+          v.bytes.resize(need);
           v.shape = gt.shape, v.dtype = gt.dtype;
         }
       }
@@ -115,7 +117,7 @@ void CpuBackend::run() {
     n.op->cpu(args);
     for (TensorId t : release_after_[ni]) {
       HostTensor& v = values_[size_t(t)];
-      pool_[v.nbytes()].push_back(std::move(v.bytes));
+      if (v.bytes.capacity() > 0) pool_.emplace(v.bytes.capacity(), std::move(v.bytes));
       v = HostTensor();
     }
     node_ms_.push_back(

@@ -41,10 +41,11 @@ class CpuBackend : public Backend {
   std::vector<HostTensor> values_;  // by TensorId; weights are read from the graph
   std::vector<bool> set_;
   std::vector<double> node_ms_;
-  // Reuse: per node, the intermediates whose last reader it is; per byte
-  // size, the storage not in use.
+  // Reuse: per node, the intermediates whose last reader it is; by capacity,
+  // the storage not in use (a tensor takes the smallest that holds it, if
+  // that is at most twice its size).
   std::vector<std::vector<TensorId>> release_after_;
-  std::map<size_t, std::vector<TensorBytes>> pool_;
+  std::multimap<size_t, TensorBytes> pool_;
   std::vector<bool> released_;  // by TensorId: its bytes go to later tensors in every run
   uint64_t planned_version_ = ~uint64_t(0), total_bytes_ = 0;
   bool ran_ = false;

@@ -94,6 +94,33 @@ TEST(CpuBackendReuse, SameBitsInLessMemoryAndReusedTensorsAreNotRead) {
   }
 }
 
+// A freed block serves a smaller tensor if it is at most twice its size: c
+// [90,64] takes a's [100,64] block, e [10,64] takes none of the freed ones.
+TEST(CpuBackendReuse, ASmallerTensorTakesAFreedBlockAtMostTwiceItsSize) {
+  Graph g;
+  const TensorId x = g.input("x", {100, 64});
+  const TensorId a = g.add1("exp", {x}, {}, "a");
+  const TensorId b = g.add1("slice", {a}, {{"axis", "0"}, {"start", "0"}, {"length", "90"}}, "b");
+  const TensorId c = g.add1("relu", {b}, {}, "c");
+  const TensorId d = g.add1("slice", {c}, {{"axis", "0"}, {"start", "3"}, {"length", "10"}}, "d");
+  g.keep(g.add1("exp", {d}, {}, "e"));
+  std::mt19937 rng(7);
+  std::uniform_real_distribution<float> u(-1.f, 1.f);
+  HostTensor xv({100, 64});
+  for (int64_t i = 0; i < xv.numel(); ++i) xv.f32()[i] = u(rng);
+  CpuBackend all(g), reuse(g, CpuOptions{false});
+  for (CpuBackend* be : {&all, &reuse}) {
+    be->set_input("x", xv);
+    be->run();
+  }
+  EXPECT_EQ(all.read("e").bytes, reuse.read("e").bytes);
+  // a, b, d and e: c needs no storage of its own (exact sizes would hold 76800).
+  EXPECT_EQ(reuse.activation_bytes(), uint64_t(4) * (6400 + 5760 + 640 + 640));
+  reuse.run();  // a second run allocates nothing more
+  EXPECT_EQ(reuse.activation_bytes(), uint64_t(4) * (6400 + 5760 + 640 + 640));
+  EXPECT_EQ(all.read("e").bytes, reuse.read("e").bytes);
+}
+
 }  // namespace
 }  // namespace scalehp
 
