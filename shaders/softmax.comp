@@ -35,12 +35,17 @@ vec4 v(int row, int c, int n) {
   return x;
 }
 
+// The row's lanes: the whole subgroup, or this lane alone (PER_LANE), and
+// their reductions.
+float row_max(float x) { return PER_LANE ? x : subgroupMax(x); }
+float row_sum(float x) { return PER_LANE ? x : subgroupAdd(x); }
+
 void do_row(const int row) {
-  const int lane = int(gl_SubgroupInvocationID), step = int(gl_SubgroupSize);
+  const int lane = PER_LANE ? 0 : int(gl_SubgroupInvocationID), step = PER_LANE ? 1 : int(gl_SubgroupSize);
   const int n = VEC4 ? p.N / 4 : p.N;
   vec4 m4 = vec4(NEG_INF);
   for (int c = lane; c < n; c += step) m4 = max(m4, v(row, c, n));
-  const float m = subgroupMax(max(max(m4.x, m4.y), max(m4.z, m4.w)));
+  const float m = row_max(max(max(m4.x, m4.y), max(m4.z, m4.w)));
   if (isinf(m) && m < 0.0) {
     for (int c = lane; c < n; c += step)
       if (VEC4) y4[row * n + c] = vec4(0.0); else y[row * n + c] = 0.0;
@@ -48,27 +53,8 @@ void do_row(const int row) {
   }
   vec4 s4 = vec4(0.0);
   for (int c = lane; c < n; c += step) s4 += exp(v(row, c, n) - m);
-  const float inv = 1.0 / subgroupAdd(s4.x + s4.y + s4.z + s4.w);
+  const float inv = 1.0 / row_sum(s4.x + s4.y + s4.z + s4.w);
   for (int c = lane; c < n; c += step) {
-    vec4 e = exp(v(row, c, n) - m) * inv;
-    if (VEC4) y4[row * n + c] = e; else y[row * n + c] = e.x;
-  }
-}
-
-void lane_row(const int row) {
-  const int n = VEC4 ? p.N / 4 : p.N;
-  vec4 m4 = vec4(NEG_INF);
-  for (int c = 0; c < n; ++c) m4 = max(m4, v(row, c, n));
-  const float m = max(max(m4.x, m4.y), max(m4.z, m4.w));
-  if (isinf(m) && m < 0.0) {
-    for (int c = 0; c < n; ++c)
-      if (VEC4) y4[row * n + c] = vec4(0.0); else y[row * n + c] = 0.0;
-    return;
-  }
-  vec4 s4 = vec4(0.0);
-  for (int c = 0; c < n; ++c) s4 += exp(v(row, c, n) - m);
-  const float inv = 1.0 / (s4.x + s4.y + s4.z + s4.w);
-  for (int c = 0; c < n; ++c) {
     vec4 e = exp(v(row, c, n) - m) * inv;
     if (VEC4) y4[row * n + c] = e; else y[row * n + c] = e.x;
   }
@@ -80,7 +66,7 @@ void main() {
     const int lanes = int(gl_WorkGroupSize.x);
     for (int r = 0; r < ROWS; ++r) {
       const int row = (group * ROWS + r) * lanes + int(gl_LocalInvocationID.x);
-      if (row < p.M) lane_row(row);
+      if (row < p.M) do_row(row);
     }
     return;
   }
