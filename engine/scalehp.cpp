@@ -44,6 +44,13 @@ void require_finite(const HostTensor& t, const std::string& name, bool inf_marks
                        " `scalehp parity` shows where on each backend)");
 }
 
+// Indices as the int32 tensor the CPU steps' results are read back as.
+HostTensor index_tensor(const std::vector<int>& v) {
+  HostTensor t({int64_t(v.size())}, DType::I32);
+  std::copy(v.begin(), v.end(), t.i32());
+  return t;
+}
+
 bool is_backbone_node(const std::string& name) {
   return name.rfind("backbone", 0) == 0 || name.rfind("input_proj", 0) == 0 || name.rfind("enc_src", 0) == 0;
 }
@@ -270,22 +277,19 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
       if (s < 0 || s >= S)
         throw InputError("selections: top-k index " + std::to_string(s) + " is outside the " +
                          std::to_string(S) + " image tokens");
-    HostTensor own({Q}, DType::I32);
-    std::copy(own_top.begin(), own_top.end(), own.i32());
-    host_["own_topk_indices"] = own;
+    host_["own_topk_indices"] = index_tensor(own_top);
   }
   const std::vector<int>& top = selections ? selections->topk : own_top;
   // The selected tokens' memory rows (zero at an invalid proposal, as the
   // encoder masks them) and proposals: the decoder graph's box head reads them.
-  HostTensor top_t({Q}, DType::I32), selected({Q, d}), selected_proposals({Q, 4});
+  HostTensor selected({Q, d}), selected_proposals({Q, 4});
   for (int q = 0; q < Q; ++q) {
     const int s = top[size_t(q)];
-    top_t.i32()[q] = s;
     const float valid = proposal_valid(proposals_, s) ? 1.f : 0.f;
     for (int j = 0; j < d; ++j) selected.f32()[int64_t(q) * d + j] = memory.f32()[int64_t(s) * d + j] * valid;
     std::memcpy(selected_proposals.f32() + q * 4, proposals_.f32() + int64_t(s) * 4, 16);
   }
-  host_["topk_indices"] = top_t;
+  host_["topk_indices"] = index_tensor(top);
   times_.query_selection = ms_since(t);
 
   // Decoder graph.
@@ -318,9 +322,7 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
     kept = filter_detections(scores, xyxy, float(options_.box_threshold >= 0 ? options_.box_threshold : c.box_threshold),
                              float(c.nms_iou), c.max_hands);
     if (selections) {
-      HostTensor own({int64_t(kept.size())}, DType::I32);
-      std::copy(kept.begin(), kept.end(), own.i32());
-      host_["own_kept_indices"] = own;
+      host_["own_kept_indices"] = index_tensor(kept);
       for (int q : selections->kept)
         if (q < 0 || q >= Q)
           throw InputError("selections: kept index " + std::to_string(q) + " is outside the " +
@@ -343,9 +345,7 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
       kept.push_back(bi);
     }
   }
-  HostTensor kept_t({int64_t(kept.size())}, DType::I32);
-  for (size_t i = 0; i < kept.size(); ++i) kept_t.i32()[i] = kept[i];
-  host_["kept_indices"] = kept_t;
+  host_["kept_indices"] = index_tensor(kept);
   times_.filter = ms_since(t);
   last_K_ = int(kept.size());
   if (kept.empty()) return {};
