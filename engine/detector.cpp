@@ -221,6 +221,14 @@ Streams fusion_block_unfolded(ModelBuilder& b, Streams s, const std::string& p, 
   return {b.add(s.image, gv, p + ".image"), b.add(s.text, gl, p + ".text")};
 }
 
+// A double attribute that reads back to the same value.
+std::string format_double(double v) {
+  std::ostringstream o;
+  o.precision(17);
+  o << v;
+  return o.str();
+}
+
 // The same block with the text folded into the image-side weights first
 // (head_fold), so that no [S, E] tensor is made. Per head h, with the text's
 // k_h, vl_h [T, D] and the weight blocks of the head:
@@ -231,21 +239,14 @@ Streams fusion_block_unfolded(ModelBuilder& b, Streams s, const std::string& p, 
 // gamma_v scales the image values and their bias, so that the residual add is
 // the linear's. The image and text outputs are the same as before to rounding
 // (the sums are associated differently).
-// A double attribute that reads back to the same value.
-std::string format_double(double v) {
-  std::ostringstream o;
-  o.precision(17);
-  o << v;
-  return o.str();
-}
-
 Streams fusion_block_folded(ModelBuilder& b, Streams s, const std::string& p, const ModelConfig& c) {
   const int d = c.hidden_dim, E = c.text.fusion_embed_dim, H = c.text.fusion_heads, T = c.text.num_tokens;
   const int D = E / H, HT = H * T;
   const std::string heads = std::to_string(H), ht = std::to_string(HT);
   const double sigma = 1.0 / std::sqrt(double(D));
-  auto fold = [&](TensorId x, TensorId w, double scale, bool transposed, const std::string& name) {
-    return b.op("head_fold", {x, w},
+  auto fold = [&](TensorId x, TensorId w, double scale, bool transposed, const std::string& name,
+                  TensorId factor = kNoTensor) {
+    return b.op("head_fold", {x, w, factor},
                 {{"heads", heads}, {"scale", format_double(scale)}, {"transposed", transposed ? "1" : "0"}},
                 name);
   };
@@ -267,8 +268,8 @@ Streams fusion_block_folded(ModelBuilder& b, Streams s, const std::string& p, co
            {{"shape", std::to_string(S) + "," + ht}}, p + ".attn.image_probs");
   // gamma_v folded in too: image + gamma_v ⊙ out_v_proj(·) is one linear with the residual.
   const TensorId gamma_v = b.w(p + ".gamma_v", {d});
-  const TensorId values = b.op("head_fold", {vl, b.w(o + ".weight", {d, E}), gamma_v},
-                               {{"heads", heads}, {"transposed", "1"}}, p + ".attn.text_values");  // [d, H·T]
+  const TensorId values =
+      fold(vl, b.w(o + ".weight", {d, E}), 1.0, true, p + ".attn.text_values", gamma_v);  // [d, H·T]
   const TensorId value_bias =
       b.op("mul", {b.w(o + ".bias", {d}), gamma_v}, {}, p + ".attn.scaled_value_bias");
   const TensorId image = b.op("linear", {probs, values, value_bias, s.image}, {}, p + ".image");
@@ -277,11 +278,10 @@ Streams fusion_block_folded(ModelBuilder& b, Streams s, const std::string& p, co
       fold(kl, b.w(q + ".weight", {E, d}), std::sqrt(double(d)) * sigma, false, p + ".attn.text_queries");
   const TensorId pooled =
       b.op("attention", {queries, v, v, kNoTensor}, {{"heads", "1"}}, p + ".attn.text_pooled");
-  std::string rows = std::to_string(T);
-  for (int h = 1; h < H; ++h) rows += "," + std::to_string(T);
   const TensorId per_head =
       b.op("linear_groups", {pooled, b.w(vv + ".weight", {E, d}), b.w(vv + ".bias", {E}), kNoTensor},
-           {{"rows", rows}}, p + ".attn.text_heads");  // [H·T, D], rows (h, t)
+           {{"rows", row_counts(std::vector<int64_t>(size_t(H), T))}},
+           p + ".attn.text_heads");  // [H·T, D], (h, t)
   // [H, T, D] -> [T, H, D]: the heads side by side again, as [T, E].
   const TensorId heads_rows = b.op("reshape", {per_head}, {{"shape", heads + "," + std::to_string(T * D)}},
                                    p + ".attn.text_heads_by_head");

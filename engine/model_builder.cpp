@@ -140,14 +140,13 @@ HostTensor stack_rows(const std::vector<HostTensor>& parts) {
   return t;
 }
 
-// The rows attribute of linear_groups and layernorm: "2,42,42".
+}  // namespace
+
 std::string row_counts(const std::vector<int64_t>& rows) {
   std::string counts;
   for (int64_t n : rows) counts += (counts.empty() ? "" : ",") + std::to_string(n);
   return counts;
 }
-
-}  // namespace
 
 TensorId ModelBuilder::stacked_linear(TensorId x, const std::string& name,
                                       const std::vector<LinearPart>& parts, int in,

@@ -99,4 +99,7 @@ HostTensor host_rows(const HostTensor& t, int64_t r0, int64_t n);
 // Additive masks hold this for "blocked" (PyTorch uses -inf; exp() of either is 0).
 constexpr float kBlocked = -1e9f;
 
+// The rows attribute of linear_groups and layernorm: "2,42,42".
+std::string row_counts(const std::vector<int64_t>& rows);
+
 }  // namespace scalehp

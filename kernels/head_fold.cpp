@@ -40,15 +40,12 @@ Dims dims_of(const std::vector<Shape>& in, const Attrs& at) {
   if (x.size() != 2 || x[0] == 0 || x[1] == 0 || x[1] % H != 0)
     shape_error(def, 0, x, "[T, H·D] with H·D a multiple of heads=" + std::to_string(H));
   const int64_t E = x[1];
-  if (tr && w == Shape{E}) {
-    if (in.size() > 2 && !in[2].empty() && in[2] != Shape{1}) shape_error(def, 2, in[2], "[1]");
-    return {x[0], H, E / H, 1, true, true};
-  }
-  if (w.size() != 2 || w[tr ? 1 : 0] != E || w[tr ? 0 : 1] == 0)
+  const bool vector = tr && w == Shape{E};  // one row, N = 1
+  if (!vector && (w.size() != 2 || w[tr ? 1 : 0] != E || w[tr ? 0 : 1] == 0))
     shape_error(def, 1, w,
                 tr ? "[N, " + std::to_string(E) + "] or [" + std::to_string(E) + "]"
                    : "[" + std::to_string(E) + ", N]");
-  const Dims d{x[0], H, E / H, w[tr ? 0 : 1], tr, false};
+  const Dims d{x[0], H, E / H, vector ? 1 : w[tr ? 0 : 1], tr, vector};
   if (in.size() > 2 && !in[2].empty() && in[2] != Shape{d.N})
     shape_error(def, 2, in[2], "[" + std::to_string(d.N) + "]");
   return d;
