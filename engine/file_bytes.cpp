@@ -15,12 +15,24 @@
 
 namespace scalehp {
 
-std::vector<uint8_t> read_file_bytes(const std::string& path, const std::string& what) {
+namespace {
+
+// A directory opens on Linux (and tellg() then is garbage): refused by name.
+void refuse_directory(const std::string& path, const std::string& what) {
   std::error_code ec;
-  if (std::filesystem::is_directory(path, ec))  // opens on Linux, and tellg() is then garbage
-    throw InputError(path + ": is a directory, not a " + what);
+  if (std::filesystem::is_directory(path, ec)) throw InputError(path + ": is a directory, not a " + what);
+}
+
+[[noreturn]] void cannot_open(const std::string& path, const std::string& what) {
+  throw InputError(path + ": cannot open the " + what);
+}
+
+}  // namespace
+
+std::vector<uint8_t> read_file_bytes(const std::string& path, const std::string& what) {
+  refuse_directory(path, what);
   std::ifstream in(path, std::ios::binary | std::ios::ate);
-  if (!in) throw InputError(path + ": cannot open the " + what);
+  if (!in) cannot_open(path, what);
   const std::streamoff size = in.tellg();
   if (size < 0) throw InputError(path + ": cannot read the " + what);
   std::vector<uint8_t> bytes(static_cast<size_t>(size));
@@ -37,10 +49,9 @@ FileView view_of_bytes(std::vector<uint8_t> bytes) {
 
 FileView map_file_bytes(const std::string& path, const std::string& what) {
 #ifdef SCALEHP_HAVE_MMAP
-  std::error_code ec;
-  if (std::filesystem::is_directory(path, ec)) throw InputError(path + ": is a directory, not a " + what);
+  refuse_directory(path, what);
   const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
-  if (fd < 0) throw InputError(path + ": cannot open the " + what);
+  if (fd < 0) cannot_open(path, what);
   struct stat st {};
   void* p = MAP_FAILED;
   if (::fstat(fd, &st) == 0 && S_ISREG(st.st_mode) && st.st_size > 0) {
