@@ -7,7 +7,6 @@
 
 #include <algorithm>
 #include <cmath>
-#include <fstream>
 #include <random>
 
 #include "backend_cpu.h"
@@ -23,11 +22,6 @@ namespace {
 
 const std::string kModel = std::string(SCALEHP_TEST_DATA) + "/golden/tiny/model.safetensors";
 
-void write_bytes(const std::string& path, const std::vector<uint8_t>& bytes) {
-  std::ofstream(path, std::ios::binary)
-      .write(reinterpret_cast<const char*>(bytes.data()), std::streamsize(bytes.size()));
-}
-
 float max_abs(const HostTensor& t) {
   float m = 0;
   for (int64_t i = 0; i < t.numel(); ++i) m = std::max(m, std::abs(t.f32()[i]));
@@ -38,14 +32,11 @@ float max_abs(const HostTensor& t) {
 std::shared_ptr<Model> model_with_strong_fusion() {
   const int layers = Model::load(kModel)->config().enc_layers;
   std::vector<uint8_t> bytes = read_file_bytes(kModel, "model file");
-  const std::string path = ::testing::TempDir() + "fusion_test_model.safetensors";
   for (int i = 0; i < layers; ++i)
-    for (const char* g : {"gamma_v", "gamma_l"}) {
-      write_bytes(path, bytes);
-      bytes =
-          testing::model_with_tensor(path, "transformer.encoder.fusion_layers." + std::to_string(i) + "." + g,
-                                     [](size_t k) { return 0.5f + 0.1f * float(k % 7); });
-    }
+    for (const char* g : {"gamma_v", "gamma_l"})
+      bytes = testing::model_with_tensor(std::move(bytes),
+                                         "transformer.encoder.fusion_layers." + std::to_string(i) + "." + g,
+                                         [](size_t k) { return 0.5f + 0.1f * float(k % 7); });
   return Model::from_file(ModelFile::parse(bytes, "tiny, strong fusion"));
 }
 

@@ -14,11 +14,9 @@
 
 namespace scalehp::testing {
 
-// The bytes of the model file at `path` with F32 tensor `tensor`'s element i
-// set to value(i).
-inline std::vector<uint8_t> model_with_tensor(const std::string& path, const std::string& tensor,
+// Model-file bytes with F32 tensor `tensor`'s element i set to value(i).
+inline std::vector<uint8_t> model_with_tensor(std::vector<uint8_t> bytes, const std::string& tensor,
                                               const std::function<float(size_t)>& value) {
-  std::vector<uint8_t> bytes = read_file_bytes(path, "model file");
   uint64_t n = 0;
   for (int i = 0; i < 8; ++i) n |= uint64_t(bytes[size_t(i)]) << (8 * i);
   const nlohmann::json header = nlohmann::json::parse(bytes.begin() + 8, bytes.begin() + 8 + long(n));
@@ -31,6 +29,12 @@ inline std::vector<uint8_t> model_with_tensor(const std::string& path, const std
     std::memcpy(bytes.data() + begin + 4 * i, &v, 4);
   }
   return bytes;
+}
+
+// The same for the model file at `path`.
+inline std::vector<uint8_t> model_with_tensor(const std::string& path, const std::string& tensor,
+                                              const std::function<float(size_t)>& value) {
+  return model_with_tensor(read_file_bytes(path, "model file"), tensor, value);
 }
 
 // Finite weights whose sums overflow float32: the first input projection at
