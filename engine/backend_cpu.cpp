@@ -95,7 +95,7 @@ void CpuBackend::run() {
     for (TensorId t : n.outputs) {
       HostTensor& v = values_[size_t(t)];
       const GraphTensor& gt = tensors[size_t(t)];
-      if (v.bytes.empty()) {  // storage of this size from the pool
+      if (v.bytes.empty()) {  // storage from the pool
         const size_t need = size_t(numel(gt.shape)) * dtype_size(gt.dtype);
         auto it = pool_.lower_bound(need);
         if (need > 0 && it != pool_.end() && it->first / 2 <= need) {
@@ -106,7 +106,7 @@ void CpuBackend::run() {
         }
       }
       // Poison: a reference that leaves an output element unwritten shows NaN
-      // (an int32 output is zeroed).
+      // (a fresh int32 output is zeroed, one from the pool is not).
       if (v.shape != gt.shape || v.dtype != gt.dtype)
         v = gt.dtype == DType::F32 ? HostTensor(gt.shape, gt.dtype, HostTensor::Uninitialized{})
                                    : HostTensor(gt.shape, gt.dtype);

@@ -5,7 +5,7 @@
 //
 // By default every tensor is kept, so any of them can be read back by name.
 // With keep_all off, an intermediate's memory goes back to a pool after its
-// last reader, and a later tensor of the same byte size takes it: the graph
+// last reader, and a later tensor it holds at most twice over takes it: the graph
 // holds only the tensors live at once (the bytes stay allocated between runs,
 // so no run faults fresh pages in). Inputs and kept tensors (graph outputs)
 // stay readable; read() of a reused intermediate says so.
