@@ -147,6 +147,11 @@ struct AttentionPush {
   int32_t Lq, Lk, heads;
   float scale;
   int32_t q_row4, k_row4, k_col4;  // texels per q and k row; k's first texel in its row
+  int32_t splits, k_chunk;         // key splits, keys per split
+};
+
+struct MergePush {
+  int32_t rows, Lq, heads, splits, row4, head4;
 };
 
 // Queries per invocation: 8 amortizes each K/V texel over 8 queries (the
@@ -156,6 +161,51 @@ struct AttentionPush {
 // subgroupAdd merge at the end, 8x fewer K/V fetches) was 1.4-1.8x slower:
 // the kernel is bound by its arithmetic, not by the texel fetches.
 constexpr int kQueriesPerInvocation = 8;
+// ... or fewer where there are fewer queries (4 text tokens): a lane's tile of
+// QPI queries computes every row of it, the tail's too.
+int queries_per_invocation(const Dims& d) {
+  int q = kQueriesPerInvocation;
+  while (q > 1 && q / 2 >= d.Lq) q /= 2;
+  return q;
+}
+constexpr int kKeysPerBlock = 4;  // the shader's KB
+constexpr uint32_t kWorkgroup = 8;
+
+// How the keys are split over invocations (attention.comp, SPLIT).
+struct KeySplit {
+  int64_t splits = 1, chunk = 0;
+};
+
+KeySplit key_split(const Dims& d) {
+  // llvmpipe stops every loop of an invocation after 65535 iterations in all
+  // (LP_MAX_TGSI_LOOP_ITERATIONS, shared by the shader's loops): a block of KB
+  // keys runs the key loop once and, where the head is too long for NIR to
+  // unroll them, two loops over its D/4 texels. A chunk stays within a quarter
+  // of the limit, counting those loops whether unrolled or not.
+  const int64_t per_block = 4 + 2 * (d.D / 4);
+  const int64_t limit_chunk = std::max<int64_t>(kKeysPerBlock, 16384 / per_block * kKeysPerBlock);
+  KeySplit k;
+  k.splits = (d.Lk + limit_chunk - 1) / limit_chunk;
+  // Few query blocks over many keys (the encoder's text tokens reading every
+  // image token) would leave most of the device idle: split the keys until
+  // there are ~512 invocations, in chunks of at least 128 keys.
+  const int64_t invocations = ceil_div(d.Lq, queries_per_invocation(d)) * d.H * d.B;
+  const int64_t wanted = std::min<int64_t>((d.Lk + 127) / 128, (512 + invocations - 1) / invocations);
+  k.splits = std::max(k.splits, wanted);
+  k.chunk = (d.Lk + k.splits - 1) / k.splits;
+  k.chunk = (k.chunk + kKeysPerBlock - 1) / kKeysPerBlock * kKeysPerBlock;  // whole blocks but the last
+  k.splits = (d.Lk + k.chunk - 1) / k.chunk;
+  return k;
+}
+
+// The partial outputs of a split: [B·splits·Lq, H·D] floats, then (m, l)
+// [B·splits·Lq, H] (16-byte aligned offsets).
+uint64_t partial_bytes(const Dims& d, const KeySplit& k) {
+  return uint64_t(d.B * k.splits * d.Lq * d.H * d.D) * 4;
+}
+uint64_t ml_bytes(const Dims& d, const KeySplit& k) {
+  return (uint64_t(d.B * k.splits * d.Lq * d.H) * 8 + 15) / 16 * 16;
+}
 
 void attention_vulkan(VulkanArgs& a) {
   const OpDef& def = get_op("attention");
@@ -165,12 +215,14 @@ void attention_vulkan(VulkanArgs& a) {
     throw InputError(
         "attention: the Vulkan kernel needs a head dim that is a multiple of 4 and at most 256, got " +
         std::to_string(d.D));
-  const uint32_t wg = 8;
+  const KeySplit split = key_split(d);
+  const bool splitting = split.splits > 1;
   Kernel& k = a.ctx.kernel({"attention",
                             {Binding::texel_vec4(), Binding::texel_vec4(), Binding::texel_vec4(),
-                             Binding::texel_float(), Binding::storage_out()},
+                             Binding::texel_float(), Binding::storage_out(), Binding::storage_out()},
                             sizeof(AttentionPush),
-                            {wg, uint32_t(d.D), uint32_t(kQueriesPerInvocation), uint32_t(d.mask_mode), 4u}});
+                            {kWorkgroup, uint32_t(d.D), uint32_t(queries_per_invocation(d)),
+                             uint32_t(d.mask_mode), uint32_t(kKeysPerBlock), splitting ? 1u : 0u}});
   // Scores are kept in base 2: scale = log2(e)/√D, the mask is multiplied by log2(e) in the shader.
   const int32_t row4 = int32_t(d.H * d.D / 4);
   AttentionPush p{int32_t(d.Lq),
@@ -179,11 +231,32 @@ void attention_vulkan(VulkanArgs& a) {
                   float(1.4426950408889634 / std::sqrt(double(d.D))),
                   d.packed ? 2 * row4 : row4,
                   d.packed ? 2 * row4 : row4,
-                  d.packed ? row4 : 0};
+                  d.packed ? row4 : 0,
+                  int32_t(split.splits),
+                  int32_t(splitting ? split.chunk : d.Lk)};
   const BufferRange mask = d.mask_mode ? a.in[3].range : a.in[0].range;  // bound but unread without a mask
   const BufferRange& keys = d.packed ? a.in[0].range : a.in[1].range;
-  a.seq.dispatch(k, {a.in[0].range, keys, a.in[2].range, mask, a.out[0].range}, p,
-                 ceil_div(ceil_div(d.Lq, kQueriesPerInvocation), wg), uint32_t(d.H), uint32_t(d.B), a.label);
+  const uint32_t gx = ceil_div(ceil_div(d.Lq, queries_per_invocation(d)) * split.splits, kWorkgroup);
+  if (!splitting) {  // ML bound to the output too, unwritten without SPLIT
+    a.seq.dispatch(k, {a.in[0].range, keys, a.in[2].range, mask, a.out[0].range, a.out[0].range}, p, gx,
+                   uint32_t(d.H), uint32_t(d.B), a.label);
+    return;
+  }
+  BufferRange part = a.scratch, ml = a.scratch;
+  part.size = partial_bytes(d, split);
+  ml.offset += part.size;
+  ml.size = ml_bytes(d, split);
+  a.seq.dispatch(k, {a.in[0].range, keys, a.in[2].range, mask, part, ml}, p, gx, uint32_t(d.H), uint32_t(d.B),
+                 a.label + " (key splits)");
+  Kernel& merge = a.ctx.kernel({"attention_merge",
+                                {Binding::storage_in(), Binding::storage_in(), Binding::storage_out()},
+                                sizeof(MergePush),
+                                {}});
+  const int64_t rows = d.B * d.Lq;
+  const MergePush mp{int32_t(rows),         int32_t(d.Lq), int32_t(d.H),
+                     int32_t(split.splits), row4,          int32_t(d.D / 4)};
+  a.seq.dispatch(merge, {part, ml, a.out[0].range}, mp, ceil_div(row4, 64),
+                 uint32_t(std::min<int64_t>(rows, 65535)), ceil_div(rows, 65535), a.label + " (merge)");
 }
 
 OpDef make_attention() {
@@ -202,6 +275,11 @@ OpDef make_attention() {
   };
   d.cpu = attention_cpu;
   d.vulkan = attention_vulkan;
+  d.scratch_bytes = [](const std::vector<Shape>& in, const Attrs& attrs) -> uint64_t {
+    const Dims x = dims_of(get_op("attention"), in, attrs);
+    const KeySplit k = key_split(x);
+    return k.splits > 1 ? partial_bytes(x, k) + ml_bytes(x, k) : 0;
+  };
   d.flops = [](const std::vector<Shape>& in, const Attrs& attrs) {
     const Dims x = dims_of(get_op("attention"), in, attrs);
     return 4.0 * double(x.B * x.Lq * x.Lk * x.H * x.D);

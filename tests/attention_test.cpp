@@ -99,6 +99,23 @@ TEST(Attention, MatchesReference) {
   for (const Case& c : cases) EXPECT_TRUE(test::parity("attention", c, kBound, testing::test_seed()));
 }
 
+// Long key sequences, which the kernel splits: few queries over many keys (the
+// encoder's text tokens reading every image token) and heads of 192 or 256,
+// whose two texel loops NIR does not unroll. Unsplit, the 256-wide head of
+// the first case stopped at ~1970 keys on llvmpipe (its 65535-iteration loop
+// limit) and returned garbage; the rest cover masks, batches and the tails.
+TEST(Attention, LongKeySequencesMatchReference) {
+  const std::vector<Case> cases = {
+      {{{32, 256}, {2100, 256}, {2100, 256}, {}}, {{"heads", "1"}}},
+      {{{4, 1024}, {5003, 1024}, {5003, 1024}, {}}, {{"heads", "4"}}},      // fusion, text to image
+      {{{9, 192}, {3001, 192}, {3001, 192}, {9, 3001}}, {{"heads", "1"}}},  // D 192, shared mask
+      {{{6, 128}, {701, 128}, {701, 128}, {2, 6, 701}}, {{"heads", "2"}}},  // per-head mask, 3 splits
+      {{{2 * 5, 64}, {2 * 1501, 64}, {2 * 1501, 64}, {5, 1501}}, {{"heads", "2"}, {"batch", "2"}}},
+      {{{1, 4}, {9000, 4}, {9000, 4}, {}}, {{"heads", "1"}}},  // D 4, many splits of one query
+  };
+  for (const Case& c : cases) EXPECT_TRUE(test::parity("attention", c, kBound, testing::test_seed()));
+}
+
 // Self-attention with q and k in one [B·L, 2·H·D] tensor (each row's q, then
 // its k; k absent), as the model graphs' stacked q/k linear writes them.
 TEST(Attention, QAndKInOneTensorMatchReference) {
@@ -141,6 +158,28 @@ TEST(Attention, FullyMaskedRowsAreZeroOnBothBackends) {
   const HostTensor cpu = test::reference("attention", in, attrs)[0];
   const HostTensor vk = test::on_vulkan("attention", in, attrs)[0];
   for (int c = 0; c < 64; ++c) EXPECT_EQ(vk.f32()[2 * 64 + c], 0.f);
+  EXPECT_LT(test::max_rel_error(vk, cpu), kBound);
+}
+
+// With the keys split, a split whose every key is masked adds nothing and a
+// row masked everywhere is still zeros.
+TEST(Attention, MaskedSplitsOfLongSequences) {
+  std::mt19937 rng(testing::test_seed());
+  const int64_t Lq = 5, Lk = 1200, D = 256;
+  std::vector<HostTensor> in = {test::random_tensor({Lq, D}, rng), test::random_tensor({Lk, D}, rng),
+                                test::random_tensor({Lk, D}, rng), HostTensor({Lq, Lk})};
+  for (int64_t i = 0; i < Lq; ++i)
+    for (int64_t j = 0; j < Lk; ++j) {
+      const bool masked = i == 2 || (i == 3 && j < 900) || (i == 4 && j != Lk - 1);
+      in[3].f32()[i * Lk + j] = masked ? -INFINITY : 0.f;
+    }
+  const Attrs attrs{{"heads", "1"}};
+  const HostTensor cpu = test::reference("attention", in, attrs)[0];
+  const HostTensor vk = test::on_vulkan("attention", in, attrs)[0];
+  for (int64_t c = 0; c < D; ++c) {
+    EXPECT_EQ(vk.f32()[2 * D + c], 0.f);
+    EXPECT_EQ(vk.f32()[4 * D + c], in[2].f32()[(Lk - 1) * D + c]);  // one key left: its value
+  }
   EXPECT_LT(test::max_rel_error(vk, cpu), kBound);
 }
 
