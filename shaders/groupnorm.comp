@@ -1,14 +1,20 @@
 #version 450
 #extension GL_KHR_shader_subgroup_arithmetic : require
+#extension GL_EXT_control_flow_attributes : require
 // GroupNorm of one image, x[C, H·W] (LAYOUT 0) or token-major x[H·W, C]
 // (LAYOUT 1, the layout of the backbone's outputs): one workgroup (one
 // subgroup) per group of C/G consecutive channels.
 // Two passes over the group's (C/G)·H·W values (the mean, then the mean
 // squared deviation, which does not cancel as E[x²] − E[x]² would), each lane
 // summing with Kahan compensation before subgroupAdd; then the affine write.
+// Each pass of a loop takes UNROLL values per lane (lane + k·WG, unrolled):
+// llvmpipe stops an invocation's loops after 65535 iterations in all
+// (docs/ENGINE.md), which one value per pass reached at a 1280-px square
+// image's stride-8 level (8 channels × 25600 tokens per group, 8 lanes).
 layout(local_size_x_id = 0) in;  // one subgroup
 layout(constant_id = 1) const int LAYOUT = 0;
 const uint WG = gl_WorkGroupSize.x;
+const int UNROLL = 16;
 
 layout(set = 0, binding = 0) uniform samplerBuffer X;  // R32F
 layout(set = 0, binding = 1) readonly buffer Gamma { float gamma[]; };
@@ -35,29 +41,46 @@ void main() {
   const int n = per_group * pc.HW;
   const int lane = int(gl_LocalInvocationID.x);
 
+  const int step = int(WG) * UNROLL;
+
   precise float s = 0.0, comp = 0.0;
-  for (int i = lane; i < n; i += int(WG)) {
-    precise float yv = texelFetch(X, addr(g, i)).x - comp;
-    precise float t = s + yv;
-    comp = (t - s) - yv;
-    s = t;
+  for (int i0 = lane; i0 < n; i0 += step) {
+    [[unroll]] for (int k = 0; k < UNROLL; ++k) {
+      const int i = i0 + k * int(WG);
+      if (i < n) {
+        precise float yv = texelFetch(X, addr(g, i)).x - comp;
+        precise float t = s + yv;
+        comp = (t - s) - yv;
+        s = t;
+      }
+    }
   }
   const float mean = subgroupAdd(s) / float(n);
 
   s = 0.0;
   comp = 0.0;
-  for (int i = lane; i < n; i += int(WG)) {
-    const float d = texelFetch(X, addr(g, i)).x - mean;
-    precise float yv = d * d - comp;
-    precise float t = s + yv;
-    comp = (t - s) - yv;
-    s = t;
+  for (int i0 = lane; i0 < n; i0 += step) {
+    [[unroll]] for (int k = 0; k < UNROLL; ++k) {
+      const int i = i0 + k * int(WG);
+      if (i < n) {
+        const float d = texelFetch(X, addr(g, i)).x - mean;
+        precise float yv = d * d - comp;
+        precise float t = s + yv;
+        comp = (t - s) - yv;
+        s = t;
+      }
+    }
   }
   const float var = subgroupAdd(s) / float(n);
   const float inv = inversesqrt(var + pc.eps);
 
-  for (int i = lane; i < n; i += int(WG)) {
-    const int c = channel(g, i);
-    y[addr(g, i)] = (texelFetch(X, addr(g, i)).x - mean) * inv * gamma[c] + beta[c];
+  for (int i0 = lane; i0 < n; i0 += step) {
+    [[unroll]] for (int k = 0; k < UNROLL; ++k) {
+      const int i = i0 + k * int(WG);
+      if (i < n) {
+        const int c = channel(g, i);
+        y[addr(g, i)] = (texelFetch(X, addr(g, i)).x - mean) * inv * gamma[c] + beta[c];
+      }
+    }
   }
 }

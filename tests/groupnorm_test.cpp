@@ -66,6 +66,22 @@ TEST(Groupnorm, MatchesReference) {
   for (const Case& c : cases) EXPECT_TRUE(test::parity("groupnorm", c, kBound, testing::test_seed()));
 }
 
+// Groups of hundreds of thousands of values: the stride-8 level of a 1280-px
+// square image (8 channels × 25600 tokens per group), token- and channel-major,
+// and a group of every channel. One value per lane and loop pass ran past
+// llvmpipe's 65535 loop iterations per invocation here (at 8 lanes from 21845
+// passes, i.e. 174760 values; at 4 lanes from half that) and left most of the
+// outputs wrong.
+TEST(Groupnorm, LargeGroupsMatchReference) {
+  using test::Case;
+  const std::vector<Case> cases = {
+      {{{25600, 256}, {256}, {256}}, {{"groups", "32"}}},
+      {{{64, 160, 161}, {64}, {64}}, {{"groups", "8"}}},
+      {{{3, 300, 301}, {3}, {3}}, {{"groups", "1"}}},
+  };
+  for (const Case& c : cases) EXPECT_TRUE(test::parity("groupnorm", c, kBound, testing::test_seed()));
+}
+
 TEST(Groupnorm, OffsetInputsKeepTheirPrecision) {
   // Values around 50 with spread 1: E[x²] − E[x]² would lose 3 digits here.
   std::mt19937 rng(testing::test_seed());
