@@ -285,7 +285,7 @@ def cmd_golden(a):
     from scalehp_ref.golden import write_golden
     if a.K is not None:
         parse_K(a.K)
-    write_golden(a.out, a.config, a.seed, a.image, a.K, a.model)
+    write_golden(a.out, a.config, a.seed, a.image, a.K, a.model, a.float64)
     print(f"wrote golden files to {a.out}")
 
 
@@ -418,6 +418,9 @@ def main(argv=None):
     g.add_argument("--model", default=None, help="model file (default: random weights)")
     g.add_argument("--image", default=None, help="image (default: a seeded random image)")
     g.add_argument("--K", default=None, help="fx,fy,cx,cy (default from the image size)")
+    g.add_argument("--float64", action="store_true",
+                   help="compute in double precision (files stay float32): the arbiter between "
+                        "two float32 backends, e.g. for scalehp parity --golden")
     g.set_defaults(fn=cmd_golden)
     a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     warning = blas_oversubscription(getattr(a, "threads", None))

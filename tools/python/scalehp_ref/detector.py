@@ -158,8 +158,8 @@ def encoder_proposals(memory, shapes):
     """Proposals per image token (logit space) and the memory with invalid tokens zeroed."""
     props = []
     for lvl, (h, w) in enumerate(shapes):
-        ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=memory.device),
-                                torch.arange(w, dtype=torch.float32, device=memory.device),
+        ys, xs = torch.meshgrid(torch.arange(h, dtype=memory.dtype, device=memory.device),
+                                torch.arange(w, dtype=memory.dtype, device=memory.device),
                                 indexing="ij")
         grid = torch.stack([(xs + 0.5) / w, (ys + 0.5) / h], -1).view(-1, 2)
         wh = torch.full_like(grid, 0.05 * 2.0 ** lvl)
@@ -225,7 +225,7 @@ class Detector(nn.Module):
         src_flat, pos_flat = [], []
         for lvl, s in enumerate(srcs):
             h, w = shapes[lvl]
-            pos = sine_position_2d(h, w, d // 2, 20.0, img.device)
+            pos = sine_position_2d(h, w, d // 2, 20.0, img.device, img.dtype)
             src_flat.append(s.flatten(2).transpose(1, 2))
             pos_flat.append((pos.flatten(1).transpose(0, 1) + tr.level_embed[lvl])[None].expand(b, -1, -1))
         src = torch.cat(src_flat, 1)
@@ -235,13 +235,13 @@ class Detector(nn.Module):
             capture["enc_pos"] = pos
         refs = []
         for h, w in shapes:
-            ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=img.device),
-                                    torch.arange(w, dtype=torch.float32, device=img.device),
+            ys, xs = torch.meshgrid(torch.arange(h, dtype=img.dtype, device=img.device),
+                                    torch.arange(w, dtype=img.dtype, device=img.device),
                                     indexing="ij")
             refs.append(torch.stack([(xs + 0.5) / w, (ys + 0.5) / h], -1).view(-1, 2))
         ref = torch.cat(refs, 0)[None, :, None, :].expand(b, -1, len(shapes), -1)
         text = self.text_tokens[None].expand(b, -1, -1)
-        text_pos = sine_embed_ids(self.text_position_ids, d)[None].expand(b, -1, -1)
+        text_pos = sine_embed_ids(self.text_position_ids, d, dtype=self.text_tokens.dtype)[None].expand(b, -1, -1)
         blocked = ~self.text_self_attention_mask
         enc = tr.encoder
         for i in range(len(enc.layers)):
@@ -256,7 +256,11 @@ class Detector(nn.Module):
         out_mem = tr.enc_output_norm(tr.enc_output(out_mem))
         enc_logits = out_mem @ text.transpose(1, 2)
         nq = min(cfg["num_queries"], memory.shape[1])
-        topk = enc_logits.max(-1)[0].topk(nq, dim=1)[1]
+        # The nq best tokens, equal scores by token index (the engine's order): topk's order
+        # among exact ties is unspecified, and uniform image regions give exact ties. Ranked
+        # on float32 scores, as the engine ranks them, also where the model runs in float64
+        # (golden --float64).
+        topk = enc_logits.max(-1)[0].float().sort(dim=1, descending=True, stable=True)[1][:, :nq]
         gather = lambda t: torch.gather(t, 1, topk[..., None].expand(-1, -1, t.shape[-1]))
         # The box head is row-wise: only the selected tokens need it.
         enc_sel_coord = tr.enc_out_bbox_embed(gather(out_mem)) + gather(props)
@@ -318,9 +322,11 @@ def nms(boxes_xyxy, scores, iou_thr):
 
 
 def filter_detections(det, cfg, batch_index=0):
-    """Score filter + NMS on the last decoder layer. Returns list of query indices and scores."""
-    scores = det["logits"][-1][batch_index].sigmoid().max(-1)[0]
-    boxes = det["boxes"][-1][batch_index]
+    """Score filter + NMS on the last decoder layer. Returns list of query indices and scores.
+    In float32, as the engine filters, also where the model runs in float64: a saturated
+    sigmoid is 1.0 for every such query in float32 (ties by index) but not in float64."""
+    scores = det["logits"][-1][batch_index].float().sigmoid().max(-1)[0]
+    boxes = det["boxes"][-1][batch_index].float()
     cand = [i for i in range(scores.shape[0]) if float(scores[i]) >= cfg["box_threshold"]]
     if not cand:
         return [], scores

@@ -13,7 +13,10 @@ from .model_io import export_model, load_model
 from .preprocess import check_intrinsics, load_rgb
 
 
-def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None):
+def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None, float64=False):
+    """float64: run the forward pass in double precision (the model file's float32 weights,
+    widened exactly), so that the files are the float32 roundings of a near-exact result:
+    the arbiter between two float32 backends. The files stay float32."""
     os.makedirs(out, exist_ok=True)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -32,12 +35,17 @@ def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None
     model_file = os.path.join(out, "model.safetensors")
     export_model(model, model_file)
     model = load_model(model_file)
+    if float64:
+        model = model.double()
     if image:
         rgb = load_rgb(image)
     else:
         h, w = 75, 118  # awkward sizes: padding in patch embed, windows and merging
         base = rng.random((h // 8 + 1, w // 8 + 1, 3))
         rgb = (cv2.resize(base, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1) * 255).astype(np.uint8)
+    # The decoded pixels, losslessly: the directory holds everything a pass needs
+    # (`scalehp parity --golden DIR`), whatever format the given image had.
+    if not image or os.path.abspath(image) != os.path.abspath(os.path.join(out, "image.png")):
         cv2.imwrite(os.path.join(out, "image.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     hh, ww = rgb.shape[:2]
     if K:
@@ -48,7 +56,8 @@ def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None
     check_intrinsics(Kmat, ww, hh)
     cap = {}
     hands = model.predict(rgb, Kmat, capture=cap)
-    index = {"config": model.cfg, "K": Kmat.tolist(), "image_size": [ww, hh], "tensors": {}}
+    index = {"config": model.cfg, "K": Kmat.tolist(), "image_size": [ww, hh],
+             "precision": "float64" if float64 else "float32", "tensors": {}}
     np.save(os.path.join(out, "image_rgb.npy"), rgb)
     for k, v in cap.items():
         arr = v.detach().cpu().numpy()

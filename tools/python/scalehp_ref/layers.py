@@ -33,7 +33,7 @@ def sine_embed_boxes(ref, num_feats=128, temperature=10000.0):
     """Sine embedding of 4-d references (cx, cy, w, h) -> [..., 4*num_feats] ordered y, x, w, h;
     sin on even and cos on odd features, interleaved."""
     scale = 2 * math.pi
-    dim_t = torch.arange(num_feats, dtype=torch.float32, device=ref.device)
+    dim_t = torch.arange(num_feats, dtype=ref.dtype, device=ref.device)
     dim_t = temperature ** (2 * torch.div(dim_t, 2, rounding_mode="floor") / num_feats)
 
     def emb(v):
@@ -45,25 +45,25 @@ def sine_embed_boxes(ref, num_feats=128, temperature=10000.0):
     return torch.cat(parts, dim=-1)
 
 
-def sine_embed_ids(pos_ids, num_feats, temperature=10000.0):
-    """Sine embedding of (unnormalized) text position ids -> [..., num_feats]."""
+def sine_embed_ids(pos_ids, num_feats, temperature=10000.0, dtype=torch.float32):
+    """Sine embedding of (unnormalized) text position ids -> [..., num_feats] of dtype."""
     scale = 2 * math.pi
-    dim_t = torch.arange(num_feats, dtype=torch.float32, device=pos_ids.device)
+    dim_t = torch.arange(num_feats, dtype=dtype, device=pos_ids.device)
     dim_t = temperature ** (2 * torch.div(dim_t, 2, rounding_mode="floor") / num_feats)
-    p = pos_ids.float()[..., None] * scale / dim_t
+    p = pos_ids.to(dtype)[..., None] * scale / dim_t
     return torch.stack((p[..., 0::2].sin(), p[..., 1::2].cos()), dim=-1).flatten(-2)
 
 
-def sine_position_2d(h, w, num_feats, temperature=20.0, device=None):
+def sine_position_2d(h, w, num_feats, temperature=20.0, device=None, dtype=torch.float32):
     """Normalized 2-d sine position embedding of an HxW map -> [num_feats*2, H, W] as
     [pos_y, pos_x] (Grounding DINO's PositionEmbeddingSineHW, unpadded image)."""
     scale = 2 * math.pi
     eps = 1e-6
-    y = torch.arange(1, h + 1, dtype=torch.float32, device=device)[:, None].expand(h, w)
-    x = torch.arange(1, w + 1, dtype=torch.float32, device=device)[None, :].expand(h, w)
+    y = torch.arange(1, h + 1, dtype=dtype, device=device)[:, None].expand(h, w)
+    x = torch.arange(1, w + 1, dtype=dtype, device=device)[None, :].expand(h, w)
     y = y / (h + eps) * scale
     x = x / (w + eps) * scale
-    dim_t = torch.arange(num_feats, dtype=torch.float32, device=device)
+    dim_t = torch.arange(num_feats, dtype=dtype, device=device)
     dim_t = temperature ** (2 * torch.div(dim_t, 2, rounding_mode="floor") / num_feats)
     px = x[..., None] / dim_t
     py = y[..., None] / dim_t

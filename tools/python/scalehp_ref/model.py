@@ -67,6 +67,7 @@ class ScaleHP(nn.Module):
         each takes the query whose final box overlaps it most (one hand per box, same order)."""
         h0, w0 = rgb.shape[:2]
         x, (rx, ry) = preprocess(rgb, self.cfg["input"]["long_edge"])
+        x = x.to(self.detector.text_tokens.dtype)  # float64 for a model made .double()
         if capture is not None:
             capture["input"] = x[None]
         det = self.detector(x[None], capture)
