@@ -9,7 +9,7 @@ import pytest
 HERE = os.path.dirname(os.path.abspath(__file__))
 REF = os.path.join(os.path.dirname(HERE), "ref.py")
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(HERE)))
-GOLDEN = os.path.join(ROOT, "tests", "data", "golden")
+GOLDEN = os.path.join(ROOT, "tests", "data", "golden", "tiny")
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
 
 
@@ -36,6 +36,36 @@ def test_committed_golden_matches_the_reference(tmp_path):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5, err_msg=name)
         else:
             np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def test_float64_golden_refines_the_float32_one(tmp_path):
+    """--float64: the same pass in double precision, written as float32 files: the same
+    selections and hands, every tensor within float32 noise of the committed set but not all
+    bit-equal to it, and the image the directory needs for `scalehp parity --golden`."""
+    with open(os.path.join(GOLDEN, "golden.json")) as f:
+        committed = json.load(f)
+    K = committed["K"]
+    out = tmp_path / "g64"
+    run("golden", "--out", str(out), "--model", os.path.join(GOLDEN, "model.safetensors"),
+        "--image", os.path.join(GOLDEN, "image.png"), "--float64",
+        "--K", f"{K[0][0]},{K[1][1]},{K[0][2]},{K[1][2]}")
+    with open(out / "golden.json") as f:
+        fresh = json.load(f)
+    assert fresh["precision"] == "float64" and committed.get("precision", "float32") == "float32"
+    assert fresh["tensors"] == committed["tensors"]
+    import cv2
+    assert np.array_equal(cv2.imread(str(out / "image.png")), cv2.imread(os.path.join(GOLDEN, "image.png")))
+    differ = 0
+    for name in committed["tensors"]:
+        a = np.load(os.path.join(GOLDEN, f"{name}.npy"))
+        b = np.load(out / f"{name}.npy")
+        assert b.dtype == a.dtype, name
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5, err_msg=name)
+            differ += int(not np.array_equal(a, b))
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=name)
+    assert differ > 10
 
 
 def test_infer_prints_spec_fields_and_rejects_bad_input(tmp_path):
