@@ -16,6 +16,7 @@
 
 #include "cli_fixture.h"
 #include "model_fixtures.h"
+#include "npy.h"
 
 namespace {
 
@@ -24,6 +25,9 @@ namespace fs = std::filesystem;
 const std::string kGolden = std::string(SCALEHP_TEST_DATA) + "/golden/tiny/";
 const std::string kModel = kGolden + "model.safetensors";
 
+using scalehp::HostTensor;
+using scalehp::read_npy;
+using scalehp::write_npy;
 using scalehp::test::CliRun;
 using scalehp::test::slurp;
 
@@ -264,6 +268,64 @@ TEST_F(ModelCommands, ParityOfVulkanAndCpuIsWithinBounds) {
       run("parity --model '" + kModel + "' --image '" + kGolden + "image.png' --K 129.8,129.8,58.5,37 --bound 1e-12");
   EXPECT_EQ(tight.rc, 1) << tight.out;
   EXPECT_NE(tight.out.find("EXCEEDED"), std::string::npos);
+}
+
+// parity --golden: each backend against the Python reference's tensors, the
+// model, image and intrinsics taken from the golden directory. A golden tensor
+// that is off shows as the largest difference of both backends, and a golden
+// selection that differs stops the comparison with the reference there.
+TEST_F(ModelCommands, ParityComparesBothBackendsWithAGoldenDirectory) {
+  const CliRun r = run("parity --golden '" + kGolden + "'");
+  ASSERT_EQ(r.rc, 0) << r.out << r.err;
+  EXPECT_NE(r.out.find("cpu-golden  vulkan-golden"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("parity: ok"), std::string::npos);
+  const auto summary = [](const std::string& out) {
+    const size_t at = out.find("golden (");
+    return at == std::string::npos ? std::string() : out.substr(at, out.find('\n', at) - at);
+  };
+  const auto largest = [](const std::string& line, const std::string& backend) {
+    const size_t at = line.find(": largest relative difference");
+    const size_t b = line.find(" " + backend + " ", at);
+    return b == std::string::npos ? INFINITY : std::atof(line.c_str() + b + backend.size() + 2);
+  };
+  const std::string line = summary(r.out);
+  EXPECT_NE(line.find("float32"), std::string::npos) << line;
+  EXPECT_LT(largest(line, "cpu"), 1e-4) << line;
+  EXPECT_LT(largest(line, "vulkan"), 1e-4) << line;
+  EXPECT_EQ(r.out.find("not compared"), std::string::npos) << r.out;
+
+  const std::filesystem::path g = dir_ / "golden";
+  std::filesystem::copy(kGolden, g);
+  HostTensor text = read_npy((g / "enc_layer0_text.npy").string());
+  for (int64_t i = 0; i < text.numel(); ++i) text.f32()[i] *= 1.01f;
+  write_npy((g / "enc_layer0_text.npy").string(), text);
+  const CliRun off = run("parity --golden '" + g.string() + "'");
+  ASSERT_EQ(off.rc, 0) << off.out << off.err;  // the verdict is Vulkan against the CPU's
+  const std::string off_line = summary(off.out);
+  EXPECT_NE(off_line.find("(enc_layer0_text), vulkan"), std::string::npos) << off_line;
+  EXPECT_GT(largest(off_line, "cpu"), 5e-3) << off_line;
+  EXPECT_GT(largest(off_line, "vulkan"), 5e-3) << off_line;
+
+  HostTensor topk = read_npy((g / "topk_indices.npy").string());
+  ASSERT_GE(topk.numel(), 2);
+  std::swap(topk.i32()[0], topk.i32()[1]);
+  write_npy((g / "topk_indices.npy").string(), topk);
+  const CliRun sel = run("parity --golden '" + g.string() + "'");
+  ASSERT_EQ(sel.rc, 0) << sel.out << sel.err;
+  EXPECT_NE(sel.out.find("2 of " + std::to_string(topk.numel()) + " differ from the cpu's"),
+            std::string::npos)
+      << sel.out;
+  EXPECT_NE(sel.out.find("golden: topk_indices differs from the reference's"), std::string::npos) << sel.out;
+
+  const CliRun missing = run("parity --golden '" + path("none") + "'");
+  EXPECT_EQ(missing.rc, 2);
+  EXPECT_NE(missing.err.find("golden.json: cannot open"), std::string::npos) << missing.err;
+  std::ofstream(path("bad.json")) << "{\"K\": 3}";
+  std::filesystem::create_directories(dir_ / "bad");
+  std::filesystem::rename(path("bad.json"), dir_ / "bad" / "golden.json");
+  const CliRun bad = run("parity --golden '" + (dir_ / "bad").string() + "'");
+  EXPECT_EQ(bad.rc, 2);
+  EXPECT_NE(bad.err.find("not a golden index"), std::string::npos) << bad.err;
 }
 
 // parity and bench take --K-json like infer: the same matrix as a file gives

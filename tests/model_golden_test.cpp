@@ -9,9 +9,9 @@
 // random-weight model amplifies that through ~40 layers by at most ~10×.
 // Index outputs (top-k, kept hands) must match exactly; final camera-space
 // joints within 0.01 mm.
-#include <algorithm>
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -20,6 +20,7 @@
 #include <nlohmann/json.hpp>
 
 #include "error.h"
+#include "golden.h"
 #include "model_file.h"
 #include "model_fixtures.h"
 #include "npy.h"
@@ -55,31 +56,6 @@ double rel_error(const HostTensor& got, const HostTensor& want) {
     den = std::max(den, std::abs(b));
   }
   return den > 0 ? num / den : num;
-}
-
-// [1, C, H, W] map -> [H·W, C] tokens (the engine's layout).
-HostTensor map_to_tokens(const HostTensor& m) {
-  const int64_t C = m.dim(1), HW = m.dim(2) * m.dim(3);
-  HostTensor t({HW, C});
-  for (int64_t c = 0; c < C; ++c)
-    for (int64_t i = 0; i < HW; ++i) t.f32()[i * C + c] = m.f32()[c * HW + i];
-  return t;
-}
-
-// [K, 43, n] hand-major tokens (scale, 21 2D, 21 3D per hand) -> the engine's
-// stream-major rows (all scale tokens, then all 2D, then all 3D).
-HostTensor hand_major_to_streams(const HostTensor& g) {
-  const int64_t K = g.dim(0), T = g.dim(1), n = g.dim(2), J = (T - 1) / 2;
-  HostTensor t({K * T, n});
-  auto row = [&](int64_t k, int64_t tok) {
-    if (tok == 0) return k;
-    if (tok <= J) return K + k * J + (tok - 1);
-    return K + K * J + k * J + (tok - 1 - J);
-  };
-  for (int64_t k = 0; k < K; ++k)
-    for (int64_t tok = 0; tok < T; ++tok)
-      for (int64_t j = 0; j < n; ++j) t.f32()[row(k, tok) * n + j] = g.f32()[(k * T + tok) * n + j];
-  return t;
 }
 
 std::vector<int> ints(const HostTensor& t) { return {t.i32(), t.i32() + t.numel()}; }
@@ -123,46 +99,31 @@ TEST_F(GoldenTiny, PreprocessingIsBitExact) {
 }
 
 TEST_F(GoldenTiny, EveryStageMatchesTheReference) {
+  const GoldenDir dir(kDir);
+  std::vector<std::string> names = engine_->stage_tensor_names();
+  names.push_back("enc_pos");  // not a stage of parity's, but captured by both
+  int compared = 0;
+  for (const std::string& name : names) {
+    // Compared elsewhere (input bit for bit, the selections exactly), or not captured by the reference.
+    if (name == "input" || name == "enc_selected_coord_unsig" || name == "dec_reference" ||
+        name == "topk_indices" || name == "kept_indices")
+      continue;
+    const std::optional<HostTensor> want = dir.stage(name);
+    ASSERT_TRUE(want) << name << " is not in the golden files";
+    // J3D: the reference root-subtracts inside the model, the engine before the solver.
+    const HostTensor got = name == "hand_j3d" ? root_relative(engine_->tensor(name)) : engine_->tensor(name);
+    ASSERT_EQ(got.numel(), want->numel())
+        << name << ": " << shape_str(got.shape) << " vs " << shape_str(want->shape);
+    EXPECT_LE(rel_error(got, *want), 1e-4) << name;
+    ++compared;
+    if (std::getenv("SCALEHP_GOLDEN_PRINT"))
+      std::printf("%-24s %s rel %.2e\n", name.c_str(), shape_str(got.shape).c_str(), rel_error(got, *want));
+  }
   const ModelConfig& c = model_->config();
-  std::vector<std::pair<std::string, HostTensor>> stages;
-  for (size_t k = 0; k < c.backbone.out_indices.size(); ++k) {
-    const std::string n = "backbone_out" + std::to_string(k);
-    stages.push_back({n, map_to_tokens(golden(n))});
-  }
-  stages.push_back({"enc_src", golden("enc_src")});
-  for (int i = 0; i < c.enc_layers; ++i)
-    for (const char* s : {"_text", "_memory"}) {
-      const std::string n = "enc_layer" + std::to_string(i) + s;
-      stages.push_back({n, golden(n)});
-    }
-  stages.push_back({"enc_pos", golden("enc_pos")});
-  stages.push_back({"enc_output_memory", golden("enc_output_memory")});
-  stages.push_back({"enc_logits", golden("enc_logits")});
-  for (int i = 0; i < c.dec_layers; ++i)
-    for (const char* s : {"_hidden", "_boxes", "_logits"}) {
-      const std::string n = "dec_layer" + std::to_string(i) + s;
-      stages.push_back({n, golden(n)});
-    }
-  for (int i = 0; i < c.hand.layers; ++i)
-    for (const char* s : {"_tokens", "_ref_xy"}) {
-      const std::string n = "hand_layer" + std::to_string(i) + s;
-      stages.push_back({n, hand_major_to_streams(golden(n))});
-    }
-  const std::string last = "hand_layer" + std::to_string(c.hand.layers - 1);
-  stages.push_back({"hand_j2d", golden(last + "_j2d")});
-  stages.push_back({"hand_scale", golden(last + "_scale")});
-  for (const auto& [name, want] : stages) {
-    const HostTensor got = engine_->tensor(name);
-    ASSERT_EQ(got.numel(), want.numel()) << name << ": " << shape_str(got.shape) << " vs " << shape_str(want.shape);
-    EXPECT_LE(rel_error(got, want), 1e-4) << name;
-    if (std::getenv("SCALEHP_GOLDEN_PRINT")) std::printf("%-24s %s rel %.2e\n", name.c_str(), shape_str(got.shape).c_str(), rel_error(got, want));
-  }
-  // J3D: the reference root-subtracts inside the model, the engine before the solver.
-  const HostTensor j3d = engine_->tensor("hand_j3d"), want = golden(last + "_j3d");
-  HostTensor rel(j3d.shape);
-  for (int64_t r = 0; r < j3d.dim(0); ++r)
-    for (int a = 0; a < 3; ++a) rel.f32()[r * 3 + a] = j3d.f32()[r * 3 + a] - j3d.f32()[(r - r % 21) * 3 + a];
-  EXPECT_LE(rel_error(rel, want), 1e-4) << "hand_j3d";
+  // The backbone levels, enc_src, enc_pos, enc_output_memory, enc_logits, every layer's tensors,
+  // j2d/j3d/scale.
+  EXPECT_EQ(compared, int(c.backbone.out_indices.size()) + 4 + 2 * c.enc_layers + 3 * c.dec_layers +
+                          2 * c.hand.layers + 3);
 }
 
 TEST_F(GoldenTiny, SelectionsAndProposalsMatchExactly) {

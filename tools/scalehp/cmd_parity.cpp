@@ -3,12 +3,14 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <optional>
 #include <string>
 #include <utility>
 #include <vector>
 
 #include "command.h"
 #include "error.h"
+#include "golden.h"
 #include "model_cli.h"
 
 namespace scalehp::cli {
@@ -16,7 +18,8 @@ namespace {
 
 const char kHelp[] =
     "usage: scalehp parity --image IMG [--model FILE] [--K fx,fy,cx,cy | --K-json FILE] [--device D]\n"
-    "                      [--bound R] [--box-threshold T]\n\n"
+    "                      [--bound R] [--box-threshold T] [--golden DIR]\n"
+    "       scalehp parity --golden DIR [--device D] [--bound R]\n\n"
     "Runs the model on the Vulkan backend (every tensor kept) and on the CPU backend and prints,\n"
     "per named tensor along the pipeline, the max absolute difference and the max-norm relative\n"
     "difference max|vulkan - cpu| / max|cpu|. Bounds: R (default 1e-4) for float tensors, equality\n"
@@ -27,7 +30,13 @@ const char kHelp[] =
     "The CPU backend runs first, and the Vulkan run takes its top-k tokens and kept hands, so that\n"
     "each stage is compared on the same inputs: near-tied scores that select differently would\n"
     "otherwise make every later tensor differ. What the Vulkan run would have selected itself is\n"
-    "compared too (own_topk_indices, own_kept_indices: equality).\n";
+    "compared too (own_topk_indices, own_kept_indices: equality).\n\n"
+    "--golden DIR adds, per tensor, each backend's max-norm relative difference from the Python\n"
+    "reference's tensors in DIR (`ref.py golden --out DIR`; with --float64 they are a double-precision\n"
+    "pass rounded to float32, which tells which backend is farther from the exact result). DIR's\n"
+    "model.safetensors, image.png and intrinsics are the defaults for --model, --image and --K. Stages\n"
+    "after a top-k or kept-hand selection that differs from the reference's are not compared with it\n"
+    "(-). The bounds and the exit status stay those of Vulkan against the CPU.\n";
 
 struct Diff {
   double abs = 0, rel = 0;
@@ -54,20 +63,80 @@ Diff diff(const HostTensor& a, const HostTensor& b) {
   return d;
 }
 
+// The --golden columns: each backend against the reference's tensor, up to the
+// first selection (top-k tokens, kept hands) that differs from the reference's,
+// after which the two pipelines run on different inputs.
+class GoldenColumns {
+ public:
+  explicit GoldenColumns(const GoldenDir* golden) : golden_(golden) {}
+
+  std::string row(const std::string& name, const HostTensor& cpu, const HostTensor& vk) {
+    char buf[96];
+    if (!diverged_at_.empty()) return "  " + std::string(12, ' ') + "-" + std::string(14, ' ') + "-";
+    const std::optional<HostTensor> want = golden_->stage(name);
+    if (!want) return "  (not in the golden files)";
+    if (cpu.dtype == DType::I32) {
+      int64_t differ = std::max(want->numel(), cpu.numel());  // every one when the counts differ
+      if (want->numel() == cpu.numel()) {
+        differ = 0;
+        for (int64_t i = 0; i < cpu.numel(); ++i) differ += want->i32()[i] != cpu.i32()[i];
+      }
+      if (differ == 0) return "  equal";
+      diverged_at_ = name;
+      return "  " + std::to_string(differ) + " of " + std::to_string(want->numel()) +
+             " differ from the cpu's: later stages not compared";
+    }
+    const bool rooted = name == "hand_j3d";  // the reference keeps j3d root-relative
+    const double c = diff(*want, rooted ? root_relative(cpu) : cpu).rel;
+    const double v = diff(*want, rooted ? root_relative(vk) : vk).rel;
+    note(cpu_, c, name);
+    note(vulkan_, v, name);
+    std::snprintf(buf, sizeof buf, "  %10.3e  %13.3e", c, v);
+    return buf;
+  }
+
+  void summary() const {
+    std::printf("golden (%s, %s): largest relative difference cpu %.3e (%s), vulkan %.3e (%s)\n",
+                golden_->dir().c_str(), golden_->precision().c_str(), cpu_.rel, cpu_.name.c_str(),
+                vulkan_.rel, vulkan_.name.c_str());
+    if (!diverged_at_.empty())
+      std::printf(
+          "golden: %s differs from the reference's, so the stages after it were not compared with it\n",
+          diverged_at_.c_str());
+  }
+
+ private:
+  struct Worst {
+    double rel = 0;
+    std::string name = "-";
+  };
+  static void note(Worst& w, double rel, const std::string& name) {
+    if (!(rel <= w.rel)) w = {rel, name};  // a NaN is the worst
+  }
+  const GoldenDir* golden_;
+  std::string diverged_at_;
+  Worst cpu_, vulkan_;
+};
+
 int run_parity(const std::vector<std::string>& args) {
   if (wants_help(args)) {
     std::fputs(kHelp, stdout);
     return 0;
   }
-  const ParsedArgs a =
-      parse_args(args, {"--model", "--image", "--K", "--K-json", "--device", "--bound", "--box-threshold"},
-                 {}, "parity");
-  if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp parity --help)");
+  const ParsedArgs a = parse_args(
+      args, {"--model", "--image", "--K", "--K-json", "--device", "--bound", "--box-threshold", "--golden"},
+      {}, "parity");
+  std::optional<GoldenDir> golden;
+  if (a.has("--golden")) golden.emplace(a.get("--golden"));
+  if (!a.has("--image") && !golden)
+    throw InputError("needs --image IMG or --golden DIR (see scalehp parity --help)");
   const double bound = a.has("--bound") ? parse_number("--bound", a.get("--bound")) : 1e-4;
   if (!(bound > 0)) throw InputError("--bound must be a positive number");
-  const RgbImage img = load_image(a.get("--image"));
-  const Intrinsics<double> K = one_image_K(a, img.width, img.height);
-  std::shared_ptr<Model> model = open_model(a.get("--model"));
+  const RgbImage img = load_image(a.has("--image") ? a.get("--image") : golden->image_path());
+  const bool own_K = a.has("--K") || a.has("--K-json") || !golden;
+  const Intrinsics<double> K = own_K ? one_image_K(a, img.width, img.height) : golden->K();
+  std::shared_ptr<Model> model =
+      open_model(a.has("--model") || !golden ? a.get("--model") : golden->model_path());
   EngineOptions vo;
   vo.backend = "vulkan";
   vo.device = a.get("--device");
@@ -84,7 +153,9 @@ int run_parity(const std::vector<std::string>& args) {
   const std::vector<HandResult> hv = vk->run_with_selections(img, K, picked);
   bool ok = true;
   std::string first_nan;  // the first tensor along the pipeline with a NaN on either side
-  std::printf("%-28s %-14s %12s %12s  %s\n", "tensor", "shape", "max abs", "max rel", "bound");
+  GoldenColumns gold(golden ? &*golden : nullptr);
+  std::printf("%-28s %-14s %12s %12s  %-14s%s\n", "tensor", "shape", "max abs", "max rel", "bound",
+              golden ? "  cpu-golden  vulkan-golden" : "");
   for (const std::string& name : cpu->stage_tensor_names()) {
     if (!vk->has_tensor(name)) {
       std::printf("%-28s missing on vulkan\n", name.c_str());
@@ -96,8 +167,10 @@ int run_parity(const std::vector<std::string>& args) {
     const bool exact = c.dtype == DType::I32;
     const bool pass = exact ? d.abs == 0 : d.rel <= bound;
     ok = ok && pass;
-    std::printf("%-28s %-14s %12.3e %12.3e  %s %s", name.c_str(), shape_str(c.shape).c_str(), d.abs, d.rel,
-                exact ? "equal" : "rel", pass ? "ok" : "EXCEEDED");
+    const std::string verdict = std::string(exact ? "equal " : "rel ") + (pass ? "ok" : "EXCEEDED");
+    std::printf("%-28s %-14s %12.3e %12.3e  %-14s", name.c_str(), shape_str(c.shape).c_str(), d.abs, d.rel,
+                verdict.c_str());
+    if (golden) std::printf("%s", gold.row(name, c, v).c_str());
     if (d.nan_a || d.nan_b) {
       std::printf("  NaN: %lld on cpu, %lld on vulkan", (long long)d.nan_a, (long long)d.nan_b);
       if (first_nan.empty()) first_nan = name;
@@ -141,6 +214,7 @@ int run_parity(const std::vector<std::string>& args) {
   if (!first_nan.empty())
     std::printf("NaN from %s on: the model's arithmetic overflows float32 there, or a backend is wrong\n",
                 first_nan.c_str());
+  if (golden) gold.summary();
   std::printf("%s\n", ok ? "parity: ok" : "parity: bounds exceeded");
   return ok ? 0 : 1;
 }
