@@ -208,6 +208,16 @@ DeviceTensor row_slice(const DeviceTensor& t, int64_t r0, int64_t n) {
   return s;
 }
 
+void check_loop_iterations(const Context& ctx, const std::string& op, double iterations,
+                           const std::string& shape) {
+  if (iterations <= kLlvmpipeLoopLimit || ctx.info().driver.find("llvmpipe") == std::string::npos) return;
+  char n[32];
+  std::snprintf(n, sizeof n, "%.0f", iterations);
+  throw InputError(op + ": at " + shape + " one invocation of its Vulkan kernel would run up to " + n +
+                   " loop iterations, and llvmpipe stops every loop of an invocation after 65535, which "
+                   "would leave the output wrong; run it on the CPU backend or another Vulkan device");
+}
+
 int64_t rows_per_binding(const Context& ctx, int64_t row_bytes, int64_t multiple) {
   int64_t rows = int64_t(ctx.info().max_storage_buffer_range / uint64_t(std::max<int64_t>(row_bytes, 1)));
   // Slices start at multiples of `multiple` rows; that keeps offsets aligned

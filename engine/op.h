@@ -165,6 +165,16 @@ DeviceTensor row_slice(const DeviceTensor& t, int64_t r0, int64_t n);
 // `row_bytes` per row fits in one storage-buffer binding of this device.
 int64_t rows_per_binding(const Context& ctx, int64_t row_bytes, int64_t multiple = 64);
 
+// llvmpipe ends every loop of an invocation, silently, once the invocation has
+// run 65535 loop iterations in all (gallivm's LP_MAX_TGSI_LOOP_ITERATIONS,
+// docs/ENGINE.md). A kernel whose loops grow with a shape passes an upper
+// bound of one invocation's iterations and the shape it comes from ("K=70001");
+// on llvmpipe, past the limit, this throws an InputError naming `op` instead
+// of letting the op return garbage. Elsewhere it does nothing.
+constexpr double kLlvmpipeLoopLimit = 65535;
+void check_loop_iterations(const Context& ctx, const std::string& op, double iterations,
+                           const std::string& shape);
+
 }  // namespace scalehp
 
 #define SCALEHP_REGISTER_OP(ident, ...) \

@@ -163,6 +163,13 @@ OpDef make_conv2d() {
     if (tokens && s.C % 4 != 0)
       throw InputError("conv2d: the Vulkan kernel for token-major maps needs C % 4 == 0, got C=" +
                        std::to_string(s.C));
+    // Loop passes of one invocation: channel-major, C × (ky, kx) with their exits; token-major,
+    // (ky, kx) × C/4 texels.
+    const double loops = tokens ? double(s.kh) * s.kw * (s.C / 4 + 2) + s.kh + 16
+                                : double(s.C) * (3 + 2 * s.kh + s.kh * s.kw) + 16;
+    check_loop_iterations(
+        a.ctx, "conv2d", loops,
+        "C=" + std::to_string(s.C) + ", kernel " + std::to_string(s.kh) + "x" + std::to_string(s.kw));
     Kernel& k = a.ctx.kernel({tokens ? "conv2d_tokens" : "conv2d",
                               {tokens ? Binding::texel_vec4() : Binding::texel_float(),
                                Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},

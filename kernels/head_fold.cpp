@@ -89,6 +89,7 @@ void record(VulkanArgs& a) {
          s.present() ? 1 : 0,
          float(a.attrs.f("scale"))};
   constexpr uint32_t wg = 64;
+  check_loop_iterations(a.ctx, "head_fold", double(d.D) + 8, "D=" + std::to_string(d.D));
   Kernel& k = a.ctx.kernel(
       {"head_fold",
        {Binding::texel_float(), Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},

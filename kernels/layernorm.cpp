@@ -75,6 +75,9 @@ void record(VulkanArgs& a) {
   const uint32_t wg = subgroup_width(a.ctx);
   const bool vec4 = C % 4 == 0;
   const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
+  // Per row of a workgroup's kRowsPerGroup: the group search and three strided passes.
+  const double passes = double((vec4 ? C / 4 : C) + wg - 1) / wg + 1;
+  check_loop_iterations(a.ctx, "layernorm", kRowsPerGroup * (5 + 3 * passes) + 1, "C=" + std::to_string(C));
   KernelDesc kd{"layernorm",
                 {t, t, t, t, Binding::storage_out()},
                 sizeof(Push),

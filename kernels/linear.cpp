@@ -107,6 +107,8 @@ HostTensor pack(const Context& ctx, size_t input, const HostTensor& w, const Att
 // linear.comp for w as it is (a runtime tensor, or the rows of linear_groups).
 Kernel& unpacked_kernel(VulkanArgs& a, int64_t K) {
   const bool vec4 = K % 4 == 0;
+  // One loop pass per texel of K (per float where K % 4 != 0), plus the group search.
+  check_loop_iterations(a.ctx, "linear", double(vec4 ? K / 4 : K) + 8, "K=" + std::to_string(K));
   const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
   return a.ctx.kernel({"linear",
                        {t, t, Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},
@@ -122,6 +124,7 @@ void record(VulkanArgs& a) {
   const int flags = (b.present() ? 1 : 0) | (r.present() ? 2 : 0);
   // The packed layout exists only for K % 4 == 0 (pack), so its bindings are vec4.
   const Binding t = Binding::texel_vec4(), f = Binding::texel_float(), out = Binding::storage_out();
+  if (w.packed) check_loop_iterations(a.ctx, "linear", double(K / 4) + 8, "K=" + std::to_string(K));
   Kernel& k = w.packed
                   ? a.ctx.kernel({"linear_packed",
                                   {t, t, f, f, out},

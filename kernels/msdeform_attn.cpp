@@ -354,10 +354,14 @@ struct MsDeformPush {
 // 4 channels), which makes the corner reads contiguous across lanes, was 2-5x
 // slower, because every lane then repeats the location and weight arithmetic;
 // reading value as a storage buffer instead of RGBA32F texels was 2x slower.
-Kernel& sampling_kernel(VulkanArgs& a, int64_t D, int mode) {
+Kernel& sampling_kernel(VulkanArgs& a, int64_t D, int64_t L, int64_t P, int mode) {
   if (D % 4 != 0)
     throw InputError("msdeform_attn: the Vulkan kernel needs a head dim D that is a multiple of 4, got " +
                      std::to_string(D));
+  // One invocation per (query, head): the softmax over L·P, then per sample 2×2 corners of D/4 texels.
+  check_loop_iterations(a.ctx, "msdeform_attn",
+                        2.0 * L * P + L + double(L) * P * (3 + 4 * (D / 4 + 1)) + D / 2 + 16,
+                        "L=" + std::to_string(L) + ", P=" + std::to_string(P) + ", D=" + std::to_string(D));
   return a.ctx.kernel({"msdeform_attn",
                        {Binding::texel_vec4(), Binding::storage_in(), Binding::storage_in(),
                         Binding::storage_in(), Binding::storage_in(), Binding::storage_out()},
@@ -389,7 +393,7 @@ OpDef make_msdeform_attn() {
   d.vulkan = [](VulkanArgs& a) {
     const CoreDims x =
         core_dims(get_op("msdeform_attn"), {a.in[0].shape, a.in[1].shape, a.in[2].shape, a.in[3].shape});
-    Kernel& k = sampling_kernel(a, x.D, 0);
+    Kernel& k = sampling_kernel(a, x.D, x.L, x.P, 0);
     const int32_t samples = int32_t(x.M * x.L * x.P);
     MsDeformPush p{
         int32_t(x.Lq), int32_t(x.M), int32_t(x.L), int32_t(x.P), int32_t(x.S), 1, 2 * samples, samples, 0};
@@ -591,7 +595,7 @@ OpDef make_msdeform_sample() {
   d.vulkan = [](VulkanArgs& a) {
     const std::vector<Shape> shapes = input_shapes(a);
     const SampleDims x = sample_dims(get_op("msdeform_sample"), shapes, a.attrs);
-    Kernel& k = sampling_kernel(a, x.D, x.ref_dim == 2 ? 1 : 2);
+    Kernel& k = sampling_kernel(a, x.D, x.L, x.P, x.ref_dim == 2 ? 1 : 2);
     MsDeformPush p{int32_t(x.Lq), int32_t(x.M),   int32_t(x.L),     int32_t(x.P), int32_t(x.S),
                    int32_t(x.R),  x.off_stride(), x.logit_stride(), x.logit_col()};
     const Grid g = flat_grid(x.Lq * x.M, 8);
@@ -678,6 +682,14 @@ OpDef make_msdeform_sample_proj() {
     const int64_t span = std::max(C / 4, x.D);
     const int64_t sub = std::clamp<int64_t>(a.ctx.info().subgroup_size, 8, 64);
     const uint32_t wg = uint32_t(std::min<int64_t>(sub, (span + 7) / 8 * 8));
+    // The softmax and level search over L·P, the gather (C/4 texels per lane, 4·L·P corners
+    // each), then D outputs per lane of C/4 texels each.
+    const double C4 = double(C / 4), per_lane_c = std::ceil(C4 / wg),
+                 per_lane_d = std::ceil(double(x.D) / wg);
+    check_loop_iterations(
+        a.ctx, "msdeform_sample_proj",
+        2.0 * LP + double(LP) * x.L + per_lane_c * (4 * LP + 2) + 4 * LP + per_lane_d * (C4 + 2) + 16,
+        "C=" + std::to_string(C) + ", L*P=" + std::to_string(LP) + ", D=" + std::to_string(x.D));
     Kernel& k = a.ctx.kernel(
         {"msdeform_sample_proj",
          {Binding::texel_vec4(), Binding::storage_in(), Binding::storage_in(), Binding::storage_in(),

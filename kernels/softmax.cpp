@@ -56,6 +56,11 @@ void record(VulkanArgs& a) {
   const uint32_t width = subgroup_width(a.ctx);
   const int64_t rows_per_group = kRowsPerGroup * (per_lane ? width : 1);
   const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
+  // Per row of a workgroup's kRowsPerGroup, a subgroup per row: four strided passes.
+  if (!per_lane) {
+    const double passes = double((vec4 ? N / 4 : N) + width - 1) / width + 1;
+    check_loop_iterations(a.ctx, "softmax", kRowsPerGroup * (1 + 4 * passes) + 1, "N=" + std::to_string(N));
+  }
   KernelDesc kd{"softmax",
                 {t, t, Binding::storage_out()},
                 sizeof(Push),

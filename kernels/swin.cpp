@@ -344,6 +344,12 @@ OpDef make_window_attention() {
           std::to_string(D));
     // 7 queries per invocation: a 7×7 window is 7 invocations per (window, head).
     const int qpi = 7, N = m.window * m.window, blocks = (N + qpi - 1) / qpi;
+    // The bias table, the queries' D/4 texels, then per block of 4 keys two loops over D/4.
+    const int64_t side = 2 * m.window - 1, D4 = D / 4;
+    check_loop_iterations(
+        a.ctx, "swin_window_attention",
+        double(side * side) + 2.0 * qpi * (D4 + 1) + double((N + 3) / 4) * (2 + 2 * (D4 + 1)) + 16,
+        "head dim " + std::to_string(D));
     Kernel& k = a.ctx.kernel({"swin_window_attention",
                               {Binding::texel_vec4(), Binding::texel_float(), Binding::storage_out()},
                               sizeof(WindowAttentionPush),
