@@ -2,6 +2,7 @@
 // act = none | relu | gelu (exact erf); the residual is added after the
 // activation (the FFN's second linear carries the residual, the first the act).
 #include <Eigen/Core>
+#include <algorithm>
 #include <cmath>
 
 #include "bench_shapes.h"
@@ -104,8 +105,24 @@ HostTensor pack(const Context& ctx, size_t input, const HostTensor& w, const Att
   return p;
 }
 
+// The unpacked kernel's register tile for N columns: kTileM x kTileN, but
+// where N is narrower than a workgroup's kTileN columns per lane (the folded
+// fusion's 16 scores per token, the encoder's 4 text logits) as few columns
+// per lane as cover N, and rows in their place, up to 64 outputs per lane.
+// Measured on lavapipe (bench ops, 25500 rows, K 256): N = 16 took 20.8-22.3 ms
+// at 8 x 8, 7.9 ms at 8 x 2, 6.8 ms at 32 x 2; N = 4 took 19.8 ms at 8 x 8,
+// 6.1 ms at 8 x 1, 4.7-5.1 ms at 32 x 1.
+struct Tile {
+  int m, n;
+};
+Tile unpacked_tile(const Context& ctx, int64_t N) {
+  const int64_t wg = lanes(ctx);
+  const int n = int(std::clamp<int64_t>((N + wg - 1) / wg, 1, kTileN));
+  return {n == kTileN ? kTileM : std::min(32, kTileM * kTileN / n), n};
+}
+
 // linear.comp for w as it is (a runtime tensor, or the rows of linear_groups).
-Kernel& unpacked_kernel(VulkanArgs& a, int64_t K) {
+Kernel& unpacked_kernel(VulkanArgs& a, int64_t K, Tile tile) {
   const bool vec4 = K % 4 == 0;
   // One loop pass per texel of K (per float where K % 4 != 0), plus the group search.
   check_loop_iterations(a.ctx, "linear", double(vec4 ? K / 4 : K) + 8, "K=" + std::to_string(K));
@@ -113,7 +130,7 @@ Kernel& unpacked_kernel(VulkanArgs& a, int64_t K) {
   return a.ctx.kernel({"linear",
                        {t, t, Binding::texel_float(), Binding::texel_float(), Binding::storage_out()},
                        sizeof(Push),
-                       {lanes(a.ctx), uint32_t(kTileM), uint32_t(kTileN), vec4 ? 1u : 0u}});
+                       {lanes(a.ctx), uint32_t(tile.m), uint32_t(tile.n), vec4 ? 1u : 0u}});
 }
 
 void record(VulkanArgs& a) {
@@ -125,14 +142,15 @@ void record(VulkanArgs& a) {
   // The packed layout exists only for K % 4 == 0 (pack), so its bindings are vec4.
   const Binding t = Binding::texel_vec4(), f = Binding::texel_float(), out = Binding::storage_out();
   if (w.packed) check_loop_iterations(a.ctx, "linear", double(K / 4) + 8, "K=" + std::to_string(K));
+  const Tile tile = unpacked_tile(a.ctx, N);
   Kernel& k = w.packed
                   ? a.ctx.kernel({"linear_packed",
                                   {t, t, f, f, out},
                                   sizeof(PackedPush),
                                   {wg, uint32_t(kPackM), uint32_t(kPackN4), uint32_t(act), uint32_t(flags)}})
-                  : unpacked_kernel(a, K);
-  const int64_t cols = w.packed ? panel_columns(a.ctx) : int64_t(wg) * kTileN;
-  const int64_t rows = w.packed ? kPackM : kTileM;
+                  : unpacked_kernel(a, K, tile);
+  const int64_t cols = w.packed ? panel_columns(a.ctx) : int64_t(wg) * tile.n;
+  const int64_t rows = w.packed ? kPackM : tile.m;
   const uint32_t gx = uint32_t((N + cols - 1) / cols);
   // Row chunks keep the output (and x) bindings within maxStorageBufferRange.
   const int64_t chunk = rows_per_binding(a.ctx, std::max(N, K) * 4, 64);
@@ -174,6 +192,13 @@ OpDef make_linear() {
         {tag + " d->ffn relu", {{m, kDim}, {kFfn, kDim}, {kFfn}}, {{"act", "relu"}}, {"w", "b"}});
     d.bench.push_back({tag + " ffn->d +res", {{m, kFfn}, {kDim, kFfn}, {kDim}, {m, kDim}}, {}, {"w", "b"}});
   }
+  // The folded fusion block's per-image products (engine/detector.cpp): scores
+  // against 4 heads x 4 text tokens, and the values back, w computed per image.
+  const int64_t ht = 16;
+  d.bench.push_back({"fusion scores 25500 x 16", {{kTokens1280, kDim}, {ht, kDim}, {ht}}, {}});
+  d.bench.push_back({"encoder logits 25500 x 4 text", {{kTokens1280, kDim}, {4, kDim}}, {}});
+  d.bench.push_back(
+      {"fusion values 25500 16->d +res", {{kTokens1280, ht}, {kDim, ht}, {kDim}, {kTokens1280, kDim}}, {}});
   return d;
 }
 
@@ -219,7 +244,8 @@ void record_groups(VulkanArgs& a) {
   const int64_t M = x.dim(0), K = x.dim(1), N = y.dim(1);
   if (rows_per_binding(a.ctx, std::max(N, K) * 4, 1) < M)
     throw InputError("linear_groups: " + std::to_string(M) + " rows do not fit one storage-buffer binding");
-  Kernel& k = unpacked_kernel(a, K);
+  const Tile tile = unpacked_tile(a.ctx, N);
+  Kernel& k = unpacked_kernel(a, K, tile);
   Push p{int32_t(M),
          int32_t(N),
          int32_t(K),
@@ -231,11 +257,11 @@ void record_groups(VulkanArgs& a) {
          {}};
   int32_t tiles = 0, row0 = 0;
   for (size_t g = 0; g < rows.size(); ++g) {
-    tiles += int32_t((rows[g] + kTileM - 1) / kTileM);
+    tiles += int32_t((rows[g] + tile.m - 1) / tile.m);
     p.tile_end[g] = tiles, p.row0[g] = row0, p.rows[g] = int32_t(rows[g]);
     row0 += int32_t(rows[g]);
   }
-  const int64_t cols = int64_t(lanes(a.ctx)) * kTileN;
+  const int64_t cols = int64_t(lanes(a.ctx)) * tile.n;
   a.seq.dispatch(
       k, {x.range, w.range, b.present() ? b.range : w.range, r.present() ? r.range : x.range, y.range}, p,
       uint32_t((N + cols - 1) / cols), uint32_t(tiles), 1, a.label);

@@ -4,6 +4,8 @@
 // times the magnitude of the terms; at K = 2048 with inputs in [-1,1] that is
 // ~1e-6 of max|y| typically, and the bound leaves a wide margin.
 #include <random>
+#include <string>
+#include <utility>
 
 #include "model_builder.h"
 #include "op_harness.h"
@@ -24,6 +26,19 @@ TEST(Linear, MatchesReferenceOnAwkwardShapes) {
     const int64_t M = c[0], K = c[1], N = c[2];
     EXPECT_TRUE(parity("linear", Case{{{M, K}, {N, K}, {N}}, {}, {"w", "b"}}, 1e-4));
   }
+}
+
+// w as a runtime input with fewer columns than a workgroup's 8 per lane:
+// narrower register tiles with more rows (1 to 7 columns per lane, up to 32
+// rows), on row counts that are not multiples of any of them, at 4, 8 and 16
+// lanes (ctest) so that each N meets several tile widths.
+TEST(Linear, NarrowOutputsMatchReference) {
+  for (int64_t N : {1, 3, 4, 9, 16, 17, 31, 33, 56, 57, 100})
+    for (const auto& [M, K] : {std::pair<int64_t, int64_t>{45, 256}, {1001, 43}, {33, 12}}) {
+      SCOPED_TRACE("M " + std::to_string(M) + " K " + std::to_string(K) + " N " + std::to_string(N));
+      EXPECT_TRUE(parity("linear", Case{{{M, K}, {N, K}, {N}, {M, N}}}, 1e-4));
+    }
+  EXPECT_TRUE(parity("linear_groups", Case{{{70, 64}, {3 * 4, 64}, {3 * 4}}, {{"rows", "2,33,35"}}}, 1e-4));
 }
 
 // Every case twice: w as a graph weight (packed at load time, linear_packed.comp
