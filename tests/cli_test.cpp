@@ -100,6 +100,18 @@ TEST_F(Cli, OpHelpShowsTheOnesInputs) {
   EXPECT_EQ(out.find("linear:"), std::string::npos) << out;  // only the one op
 }
 
+// bench ops checks every case's Vulkan outputs against the CPU backend's and
+// says so per case and in all; here on two small ops' cases.
+TEST_F(Cli, BenchOpsComparesEachCaseWithTheCpuBackend) {
+  std::string out;
+  ASSERT_EQ(run("bench ops --filter groupnorm --only ops --reps 3", &out), 0) << out;
+  EXPECT_NE(out.find("vk-cpu rel"), std::string::npos) << out;
+  EXPECT_NE(out.find("outputs against the CPU backend: 0 of 3 cases differ by more than 1e-04"),
+            std::string::npos)
+      << out;
+  EXPECT_EQ(out.find("MISMATCH"), std::string::npos) << out;
+}
+
 // The command list names every command and the form each is mostly run in
 // (eval's and bench's model forms were missing from it).
 TEST_F(Cli, HelpListsEveryCommandAndItsMainForm) {

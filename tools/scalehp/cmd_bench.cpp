@@ -6,14 +6,15 @@
 #include <Eigen/Core>
 #include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <cstdio>
 #include <memory>
 
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
 #include "command.h"
-#include "model_cli.h"
 #include "error.h"
+#include "model_cli.h"
 #include "op.h"
 #include "parallel.h"
 
@@ -83,7 +84,32 @@ VulkanTiming time_vulkan(VulkanBackend& vk, const Options& o) {
 
 struct Row {
   double vk_gpu, vk_wall, cpu, gflop;
+  double rel;  // max-norm relative difference of the Vulkan outputs from the CPU backend's
 };
+
+// Every case's Vulkan outputs are checked against the CPU backend's: the same
+// bound as tests/bench_shapes_test.cpp, so that `bench ops` on a user's device
+// is also a check of every kernel there at ScaleHP's shapes.
+constexpr double kCheckBound = 1e-4;
+
+// max|v - c| / max|c| over the elements (exact for int outputs); +inf where
+// either side holds a NaN or an infinity the other lacks, or the sizes differ.
+double rel_difference(const HostTensor& v, const HostTensor& c) {
+  if (v.numel() != c.numel() || v.dtype != c.dtype) return INFINITY;
+  double num = 0, den = 0;
+  for (int64_t i = 0; i < c.numel(); ++i) {
+    const double a = v.dtype == DType::I32 ? v.i32()[i] : v.f32()[i];
+    const double b = c.dtype == DType::I32 ? c.i32()[i] : c.f32()[i];
+    if (a == b) {  // equal infinities (masked scores) included
+      if (std::isfinite(b)) den = std::max(den, std::abs(b));
+      continue;
+    }
+    if (!std::isfinite(a) || !std::isfinite(b)) return INFINITY;
+    num = std::max(num, std::abs(a - b));
+    den = std::max(den, std::abs(b));
+  }
+  return den > 0 ? num / den : num;
+}
 
 Row bench_case(Context& ctx, const OpDef& def, const BenchCase& bc, const Options& o) {
   std::mt19937 rng(42);
@@ -99,13 +125,18 @@ Row bench_case(Context& ctx, const OpDef& def, const BenchCase& bc, const Option
     bool w = std::find(bc.weights.begin(), bc.weights.end(), name) != bc.weights.end();
     ids.push_back(w ? g.weight(name, in[i]) : g.input(name, in[i].shape, in[i].dtype));
   }
-  for (TensorId t : g.add(def.name, ids, bc.attrs, "out")) g.keep(t);
+  std::vector<std::string> outputs;
+  for (TensorId t : g.add(def.name, ids, bc.attrs, "out")) {
+    g.keep(t);
+    outputs.push_back(g.tensor(t).name);
+  }
   auto set = [&](Backend& b) {
     for (size_t i = 0; i < in.size(); ++i)
       if (!in[i].empty() && g.tensor(g.find(def.inputs[i].name)).kind == GraphTensor::Input)
         b.set_input(def.inputs[i].name, in[i]);
   };
   Row r{};
+  std::vector<HostTensor> vk_out;
   {
     VulkanOptions vo;
     vo.timestamps = true;
@@ -115,6 +146,7 @@ Row bench_case(Context& ctx, const OpDef& def, const BenchCase& bc, const Option
     const VulkanTiming t = time_vulkan(vk, o);
     r.vk_wall = t.wall_ms;
     r.vk_gpu = t.gpu_ms;
+    for (const std::string& name : outputs) vk_out.push_back(vk.read(name));
   }
   {
     CpuBackend cpu(g);
@@ -125,6 +157,8 @@ Row bench_case(Context& ctx, const OpDef& def, const BenchCase& bc, const Option
       cpu.run();
       return ms_since(t0);
     }));
+    for (size_t i = 0; i < outputs.size(); ++i)
+      r.rel = std::max(r.rel, rel_difference(vk_out[i], cpu.read(outputs[i])));
   }
   std::vector<Shape> shapes;
   for (const HostTensor& t : in) shapes.push_back(t.empty() ? Shape{} : t.shape);
@@ -132,15 +166,17 @@ Row bench_case(Context& ctx, const OpDef& def, const BenchCase& bc, const Option
   return r;
 }
 
-void bench_ops(Context& ctx, const Options& o) {
+// Returns the number of cases whose Vulkan outputs differ from the CPU's past kCheckBound.
+int bench_ops(Context& ctx, const Options& o) {
   std::vector<std::pair<const OpDef*, const BenchCase*>> todo;
   for (const OpDef* d : all_ops())
     if (o.filter.empty() || d->name.find(o.filter) != std::string::npos)
       for (const BenchCase& c : d->bench) todo.push_back({d, &c});
   std::printf("## ops (median; Vulkan GPU time from timestamps, wall time includes submit and wait)\n");
-  std::printf("%-16s %-42s %10s %10s %10s %9s %9s %8s\n", "op", "case", "vk gpu ms", "vk wall ms", "cpu ms",
-              "vk GF/s", "cpu GF/s", "cpu/vk");
+  std::printf("%-16s %-42s %10s %10s %10s %9s %9s %8s %10s\n", "op", "case", "vk gpu ms", "vk wall ms",
+              "cpu ms", "vk GF/s", "cpu GF/s", "cpu/vk", "vk-cpu rel");
   std::fflush(stdout);
+  int mismatches = 0;
   for (size_t i = 0; i < todo.size(); ++i) {
     const OpDef& d = *todo[i].first;
     const BenchCase& c = *todo[i].second;
@@ -152,19 +188,26 @@ void bench_ops(Context& ctx, const Options& o) {
       std::snprintf(vg, sizeof vg, "%.1f", r.gflop / (r.vk_gpu * 1e-3));
       std::snprintf(cg, sizeof cg, "%.1f", r.gflop / (r.cpu * 1e-3));
     }
-    std::printf("%-16s %-42s %10.3f %10.3f %10.3f %9s %9s %8.2f\n", d.name.c_str(), c.label.c_str(), r.vk_gpu,
-                r.vk_wall, r.cpu, vg, cg, r.cpu / r.vk_wall);
+    const bool off = !(r.rel <= kCheckBound);
+    mismatches += off;
+    std::printf("%-16s %-42s %10.3f %10.3f %10.3f %9s %9s %8.2f %10.1e%s\n", d.name.c_str(), c.label.c_str(),
+                r.vk_gpu, r.vk_wall, r.cpu, vg, cg, r.cpu / r.vk_wall, r.rel, off ? "  MISMATCH" : "");
     std::fflush(stdout);
   }
+  std::printf("outputs against the CPU backend: %d of %zu cases differ by more than %.0e%s\n", mismatches,
+              todo.size(), kCheckBound, mismatches ? " (MISMATCH above)" : "");
+  return mismatches;
 }
 
 // linear without bias against a bare Eigen GEMM (row-major X · Wᵀ), as in the
-// CPU backend, at the shapes of the performance target.
-void bench_gemm(Context& ctx, const Options& o) {
+// CPU backend, at the shapes of the performance target. Returns the number of
+// shapes whose Vulkan output differs from the CPU's past kCheckBound.
+int bench_gemm(Context& ctx, const Options& o) {
   const OpDef& lin = get_op("linear");
   std::printf("\n## GEMM: linear on Vulkan vs Eigen GEMM (%u threads), GFLOP/s\n", cpu_threads());
-  std::printf("%-22s %10s %10s %10s %10s %8s\n", "M x K x N", "vk ms", "vk GF/s", "eigen ms", "eigen GF/s",
-              "vk/eigen");
+  std::printf("%-22s %10s %10s %10s %10s %8s %10s\n", "M x K x N", "vk ms", "vk GF/s", "eigen ms",
+              "eigen GF/s", "vk/eigen", "vk-cpu rel");
+  int mismatches = 0;
   const int64_t shapes[][3] = {{1000, 256, 256},  {5000, 256, 256},  {20000, 256, 256},
                                {1000, 256, 2048}, {5000, 256, 2048}, {20000, 256, 2048}};
   int i = 0;
@@ -191,10 +234,13 @@ void bench_gemm(Context& ctx, const Options& o) {
     double gf = 2.0 * M * N * K * 1e-9;
     char label[64];
     std::snprintf(label, sizeof label, "%lld x %lld x %lld", (long long)M, (long long)K, (long long)N);
-    std::printf("%-22s %10.3f %10.1f %10.3f %10.1f %8.2f\n", label, r.vk_gpu, gf / (r.vk_gpu * 1e-3), eig,
-                gf / (eig * 1e-3), eig / r.vk_gpu);
+    const bool off = !(r.rel <= kCheckBound);
+    mismatches += off;
+    std::printf("%-22s %10.3f %10.1f %10.3f %10.1f %8.2f %10.1e%s\n", label, r.vk_gpu, gf / (r.vk_gpu * 1e-3),
+                eig, gf / (eig * 1e-3), eig / r.vk_gpu, r.rel, off ? "  MISMATCH" : "");
     std::fflush(stdout);
   }
+  return mismatches;
 }
 
 // Median wall time of one submit of n tiny dispatches: a chain (each reads
@@ -272,7 +318,9 @@ int run_bench(const std::vector<std::string>& args) {
         "[--validation]\n"
         "       scalehp bench --image IMG [--model FILE] ... (the whole pipeline; --image --help)\n\n"
         "Times every registered op at ScaleHP's shapes on Vulkan and on the CPU backend, linear\n"
-        "against Eigen's GEMM, and the per-dispatch overhead of a 200-dispatch submit.\n");
+        "against Eigen's GEMM, and the per-dispatch overhead of a 200-dispatch submit. Each case's\n"
+        "Vulkan outputs are compared with the CPU backend's (max-norm relative difference, column\n"
+        "vk-cpu rel); a case past 1e-4 is marked MISMATCH and the command exits 1.\n");
     if (args.empty()) throw InputError("missing what to benchmark: scalehp bench ops");
     return 0;
   }
@@ -303,13 +351,19 @@ int run_bench(const std::vector<std::string>& args) {
   Context ctx(co);
   std::printf("# scalehp bench ops on %s (%s)\n", ctx.info().name.c_str(), ctx.info().driver.c_str());
   auto t0 = Clock::now();
-  if (o.only.empty() || o.only == "ops") bench_ops(ctx, o);
+  int mismatches = 0;
+  if (o.only.empty() || o.only == "ops") mismatches += bench_ops(ctx, o);
   if ((o.only.empty() && (o.filter.empty() || std::string("linear").find(o.filter) != std::string::npos)) ||
       o.only == "gemm")
-    bench_gemm(ctx, o);
+    mismatches += bench_gemm(ctx, o);
   if (o.only.empty() || o.only == "overhead") bench_overhead(ctx, o);
   std::printf("\ntotal %.1f s\n", ms_since(t0) * 1e-3);
-  return 0;  // main fails a run whose validation layer printed anything
+  if (mismatches)
+    std::fprintf(stderr,
+                 "bench: %d case(s) where this device's output differs from the CPU backend's by more than "
+                 "%.0e (MISMATCH in the tables)\n",
+                 mismatches, kCheckBound);
+  return mismatches ? 1 : 0;  // main also fails a run whose validation layer printed anything
 }
 
 }  // namespace
