@@ -205,24 +205,29 @@ void ModelFile::expect_shape(const TensorInfo& t, const std::vector<int64_t>& sh
 void ModelFile::floats_into(const std::string& name, const std::vector<int64_t>& shape, float* out) const {
   const TensorInfo& t = info(name);
   expect_shape(t, shape);
+  if (t.dtype != StoredDType::F32 && t.dtype != StoredDType::F16 && t.dtype != StoredDType::BF16)
+    fail(label_, "tensor " + name + " has dtype " + stored_dtype_name(t.dtype) + ", expected a float type");
   const size_t n = static_cast<size_t>(t.numel());
   const uint8_t* p = data(t);
-  switch (t.dtype) {
-    case StoredDType::F32:
-      std::memcpy(out, p, n * 4);
-      break;
-    case StoredDType::F16:
-    case StoredDType::BF16:
-      for (size_t i = 0; i < n; ++i) {
-        const uint16_t v = uint16_t(p[2 * i] | (p[2 * i + 1] << 8));
-        out[i] = t.dtype == StoredDType::F16 ? half_to_float(v) : bf16_to_float(v);
+  // Blocks of 4096 values, each checked while it is in cache (not a second
+  // pass over the whole tensor).
+  constexpr size_t kBlock = 4096;
+  for (size_t b0 = 0; b0 < n; b0 += kBlock) {
+    const size_t m = std::min(kBlock, n - b0);
+    float* dst = out + b0;
+    if (t.dtype == StoredDType::F32) {
+      std::memcpy(dst, p + 4 * b0, m * 4);
+    } else {
+      for (size_t i = 0; i < m; ++i) {
+        const size_t k = b0 + i;
+        const uint16_t v = uint16_t(p[2 * k] | (p[2 * k + 1] << 8));
+        dst[i] = t.dtype == StoredDType::F16 ? half_to_float(v) : bf16_to_float(v);
       }
-      break;
-    default: fail(label_, "tensor " + name + " has dtype " + stored_dtype_name(t.dtype) + ", expected a float type");
+    }
+    for (size_t i = 0; i < m; ++i)
+      if (!std::isfinite(dst[i]))
+        fail(label_, "tensor " + name + " holds a non-finite value at flat index " + std::to_string(b0 + i));
   }
-  for (size_t i = 0; i < n; ++i)
-    if (!std::isfinite(out[i]))
-      fail(label_, "tensor " + name + " holds a non-finite value at flat index " + std::to_string(i));
 }
 
 std::vector<float> ModelFile::floats(const std::string& name, const std::vector<int64_t>& shape) const {
