@@ -45,14 +45,20 @@ void check_feats(int feats) {
 RowMatrix pos_sine2d_reference(int H, int W, int feats, float temperature) {
   check_feats(feats);
   if (H <= 0 || W <= 0) throw InputError("pos_sine2d: H and W must be positive");
-  RowMatrix out(Eigen::Index(H) * W, 2 * feats);
   const double eps = 1e-6;
   const std::vector<double> dim_t = divisors(feats, temperature);
+  // Separable: the y half of a token depends on its row only, the x half on
+  // its column only. One table of each, then copies: the same values as one
+  // embed per token (5.5 M sin/cos at a 1280-px stride-8 level, now 36 k).
+  RowMatrix ys(H, feats), xs(W, feats);
+  for (int i = 0; i < H; ++i) embed(ys.row(i), (i + 1) / (H + eps) * kTwoPi, dim_t);
+  for (int j = 0; j < W; ++j) embed(xs.row(j), (j + 1) / (W + eps) * kTwoPi, dim_t);
+  RowMatrix out(Eigen::Index(H) * W, 2 * feats);
   for (int i = 0; i < H; ++i)
     for (int j = 0; j < W; ++j) {
       const Eigen::Index t = Eigen::Index(i) * W + j;
-      embed(out.row(t).segment(0, feats), (i + 1) / (H + eps) * kTwoPi, dim_t);
-      embed(out.row(t).segment(feats, feats), (j + 1) / (W + eps) * kTwoPi, dim_t);
+      out.row(t).segment(0, feats) = ys.row(i);
+      out.row(t).segment(feats, feats) = xs.row(j);
     }
   return out;
 }
