@@ -273,6 +273,48 @@ def log_step(stage, step, budget, loss, terms, opt, rate, unit, eta):
         + f" lr {opt.param_groups[0]['lr']:.2e} {rate:.1f} {unit}/s ETA {eta / 60:.1f} min")
 
 
+class StageRun:
+    """The bookkeeping both training stages share around their own forward pass and loss: the
+    guarded update, progress lines, and checkpoints (one every `ckpt_every` steps, written once
+    the next step's forward pass has shown the weights finite, and one at the end)."""
+
+    def __init__(self, stage, unit, model, opt, budget, ckpt, ckpt_every, log_every):
+        self.stage, self.unit, self.model, self.opt, self.budget = stage, unit, model, opt, budget
+        self.ckpt, self.ckpt_every, self.log_every = ckpt, ckpt_every, log_every
+        self.guard, self.save_due = UpdateGuard(stage, ckpt), False
+        self.t0, self.seen, self.hist = time.time(), 0, []
+
+    def save(self, step):
+        save_ckpt(self.ckpt, self.model, self.opt, self.stage, step,
+                  {"elapsed": self.budget.elapsed()})
+
+    def save_if_due(self, step):
+        if self.save_due:
+            self.save(step)
+
+    def update(self, step, loss, params, max_norm, count, terms):
+        """Backward and the guarded optimizer step for step `step` (`count` images or hands),
+        then its progress line and checkpoints. Returns the next step."""
+        self.opt.zero_grad()
+        loss.backward()
+        if self.guard.ok(step, loss, torch.nn.utils.clip_grad_norm_(params, max_norm)):
+            self.opt.step()
+            self.hist.append(float(loss))
+        self.seen += count
+        step += 1
+        done = self.budget.progress(step) >= 1.0
+        if step % self.log_every == 0 or done:
+            ips = self.seen / (time.time() - self.t0)
+            recent = self.hist[-self.log_every:]
+            mean = np.mean(recent) if recent else float("nan")  # all skipped: nan
+            log_step(self.stage, step, self.budget, mean, terms, self.opt, ips, self.unit,
+                     self.budget.eta(step))
+        if self.ckpt and done:
+            self.save(step)
+        self.save_due = bool(self.ckpt) and step % self.ckpt_every == 0 and not done
+        return step
+
+
 def loss_3d_from(cfg):
     return min(2, cfg["hand"]["layers"] - 1)
 
@@ -341,11 +383,10 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
         opt.load_state_dict(opt_state)
     if aug is not None and aug.active():
         log(f"augmentation: flip {aug.flip:g}, zoom {aug.zoom[0]:g}-{aug.zoom[1]:g}")
-    t0, seen, hist = time.time(), 0, []
     budget = Budget(steps, minutes, elapsed)
     budget.progress0 = budget.progress(start)
     step = start
-    guard, save_due = UpdateGuard("det", ckpt), False
+    run = StageRun("det", "img", model, opt, budget, ckpt, ckpt_every, log_every)
     while budget.progress(step) < 1.0:
         for g in opt.param_groups:
             g["lr"] = cosine_lr(lr, step, budget.progress(step))
@@ -354,8 +395,7 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
         out = det(x)
         require_finite_outputs("det", step, {"decoder logits": out["logits"][-1],
                                              "decoder boxes": out["boxes"][-1]}, ckpt)
-        if save_due:  # saved once the weights have passed a forward pass
-            save_ckpt(ckpt, model, opt, "det", step, {"elapsed": budget.elapsed()})
+        run.save_if_due(step)
         matches = [] if joint > 0 else None
         loss, terms = detection_loss(out, boxes_of(items), matches)
         if joint > 0:
@@ -367,23 +407,8 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
             hm = heatmap_term(model, out, items)
             loss = loss + heatmap * hm
             terms["heatmap"] = float(hm)
-        opt.zero_grad()
-        loss.backward()
-        if guard.ok(step, loss, torch.nn.utils.clip_grad_norm_(params, 0.1)):
-            opt.step()
-            hist.append(float(loss))
-        seen += bs
-        step += 1
-        done = budget.progress(step) >= 1.0
-        if step % log_every == 0 or done:
-            ips = seen / (time.time() - t0)
-            eta = budget.eta(step)
-            mean = np.mean(hist[-log_every:]) if hist else float("nan")  # all skipped: nan
-            log_step("det", step, budget, mean, terms, opt, ips, "img", eta)
-        if ckpt and done:
-            save_ckpt(ckpt, model, opt, "det", step, {"elapsed": budget.elapsed()})
-        save_due = bool(ckpt) and step % ckpt_every == 0 and not done
-    return hist
+        step = run.update(step, loss, params, 0.1, bs, terms)
+    return run.hist
 
 
 def best_iou_queries(boxes, gt, min_iou):
@@ -495,14 +520,13 @@ def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, l
     opt = torch.optim.AdamW(hd.parameters(), lr=lr, weight_decay=1e-4)
     if opt_state:
         opt.load_state_dict(opt_state)
-    t0, seen, hist = time.time(), 0, []
     l3 = loss_3d_from(model.cfg)
     prior = model.cfg["hand"]["scale_prior_m"]
     budget = Budget(steps, minutes, elapsed)
     budget.progress0 = budget.progress(start)
     step = start
     draw = HandSampler(mem, inst, sampler)
-    guard, save_due = UpdateGuard("hand", ckpt), False
+    run = StageRun("hand", "hands", model, opt, budget, ckpt, ckpt_every, log_every)
     while budget.progress(step) < 1.0:
         for g in opt.param_groups:
             g["lr"] = cosine_lr(lr, step, budget.progress(step))
@@ -510,27 +534,11 @@ def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, l
         outs = hd(b["q"], b["ref"], b["mem"], b["shapes"])
         require_finite_outputs("hand", step, {"2D joints": outs[-1]["j2d"],
                                               "3D joints": outs[-1]["j3d"]}, ckpt)
-        if save_due:  # saved once the weights have passed a forward pass
-            save_ckpt(ckpt, model, opt, "hand", step, {"elapsed": budget.elapsed()})
+        run.save_if_due(step)
         loss, terms = hand_loss(outs, b["uv_n"], b["xyz"], b["K"], b["size"], b["area"], prior, l3,
                                 cam, pa)
-        opt.zero_grad()
-        loss.backward()
-        if guard.ok(step, loss, torch.nn.utils.clip_grad_norm_(hd.parameters(), 1.0)):
-            opt.step()
-            hist.append(float(loss))
-        seen += b["q"].shape[0]
-        step += 1
-        done = budget.progress(step) >= 1.0
-        if step % log_every == 0 or done:
-            ips = seen / (time.time() - t0)
-            eta = budget.eta(step)
-            mean = np.mean(hist[-log_every:]) if hist else float("nan")  # all skipped: nan
-            log_step("hand", step, budget, mean, terms, opt, ips, "hands", eta)
-        if ckpt and done:
-            save_ckpt(ckpt, model, opt, "hand", step, {"elapsed": budget.elapsed()})
-        save_due = bool(ckpt) and step % ckpt_every == 0 and not done
-    return hist
+        step = run.update(step, loss, list(hd.parameters()), 1.0, b["q"].shape[0], terms)
+    return run.hist
 
 
 def config_from_args(cfg, args):
