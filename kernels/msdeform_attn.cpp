@@ -325,12 +325,53 @@ std::vector<LevelShape> levels_of(const HostTensor& shapes) {
   return levels;
 }
 
-// Valid level shapes whose H·W sum to S, with awkward sizes: level l takes
-// about half of what is left, the last one the rest; H is the largest divisor
-// of the level's count not above its square root (1 for a prime count).
+// Tokens in an L-level pyramid on an H×W first level, each next level half
+// the one before, rounded up (the backbone's stride-2 merges and the extra
+// level's stride-2 convolution), and its levels when `hw` is given.
+int64_t pyramid_tokens(int64_t H, int64_t W, int64_t L, int32_t* hw = nullptr) {
+  int64_t n = 0;
+  for (int64_t l = 0; l < L; ++l, H = (H + 1) / 2, W = (W + 1) / 2) {
+    n += H * W;
+    if (hw) hw[2 * l] = int32_t(H), hw[2 * l + 1] = int32_t(W);
+  }
+  return n;
+}
+
+// The levels of an image with exactly S tokens in L levels, if there is one
+// whose first level has no side over 4 times the other: the nearest to a 4:3
+// landscape image. Sampling locations are precise to an ulp of the map's side, so a
+// 1×12751 level the split below can give (12751 is prime) puts samples of
+// the two backends 1e-3 px apart, which no real image's levels do.
+bool image_pyramid(HostTensor& shapes, int64_t S) {
+  const int64_t L = shapes.dim(0);
+  double best = INFINITY;
+  int64_t bh = 0, bw = 0;
+  for (int64_t H = 1; H * H <= 4 * S; ++H) {
+    int64_t lo = 1, hi = std::max<int64_t>(1, 4 * H);  // W ≤ 4H
+    while (lo < hi) {                                  // the least W whose pyramid holds S tokens or more
+      const int64_t mid = (lo + hi) / 2;
+      if (pyramid_tokens(H, mid, L) >= S)
+        hi = mid;
+      else
+        lo = mid + 1;
+    }
+    if (lo * 4 < H || pyramid_tokens(H, lo, L) != S) continue;
+    const double off = std::abs(std::log(double(lo) / double(H) * 0.75));
+    if (off < best) best = off, bh = H, bw = lo;
+  }
+  if (!bh) return false;
+  pyramid_tokens(bh, bw, L, shapes.i32());
+  return true;
+}
+
+// Valid level shapes whose H·W sum to S: an image's (image_pyramid) if S is
+// one, else awkward sizes: level l takes about half of what is left, the last
+// one the rest; H is the largest divisor of the level's count not above its
+// square root (1 for a prime count).
 void random_levels(HostTensor& shapes, int64_t S, std::mt19937& rng) {
   const int64_t L = shapes.dim(0);
   if (S < L) throw InputError("msdeform_attn: S must be at least L to split into levels");
+  if (image_pyramid(shapes, S)) return;
   int64_t left = S;
   for (int64_t l = 0; l < L; ++l) {
     int64_t n =

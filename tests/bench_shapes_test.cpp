@@ -6,8 +6,9 @@
 // keys while its timing looked plausible), a binding or dispatch limit.
 //
 // Bound 1e-4 for every op, the loosest per-op bound of the op tests: at these
-// sizes the largest error measured was 2.8e-5 (msdeform_sample, 25500 tokens);
-// a broken kernel is off by O(1).
+// sizes the largest error measured is 1.0e-5 (msdeform_sample on 25500 tokens
+// in a 1280×960 image's levels; seeds 1-4 at 4, 8 and 16 lanes); a broken
+// kernel is off by O(1).
 #include <gtest/gtest.h>
 
 #include <string>
@@ -23,7 +24,8 @@ TEST(BenchShapes, EveryOpMatchesTheReferenceAtScaleHPsShapes) {
   int cases = 0;
   for (const OpDef* d : all_ops())
     for (const BenchCase& b : d->bench) {
-      SCOPED_TRACE(d->name + " \"" + b.label + "\"");
+      SCOPED_TRACE(d->name + " \"" + b.label +
+                   "\", SCALEHP_TEST_SEED=" + std::to_string(testing::test_seed()));
       EXPECT_TRUE(
           test::parity(d->name, test::Case{b.inputs, b.attrs, b.weights}, 1e-4, testing::test_seed()));
       ++cases;

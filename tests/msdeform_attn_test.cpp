@@ -150,6 +150,32 @@ TEST(MsDeformAttn, MatchesReference) {
   }
 }
 
+// The level shapes the op tests and `bench ops` draw: an image's levels where
+// S is an image's token count (ScaleHP's 1280×960 and 256×192 inputs), else a
+// split into awkward sizes that still sums to S.
+TEST(MsDeformSample, RandomLevelsAreAnImagesWhereThereIsOne) {
+  const OpDef& d = get_op("msdeform_sample");
+  auto levels = [&](int64_t S, int64_t L) {
+    const Case c{{{S, 8}, {L, 2}, {1, 4 * L}, {1, 2 * L}, {1, 1, 4}}, {{"heads", "2"}, {"points", "1"}}};
+    const HostTensor shapes = test::random_inputs(d, c, testing::rng())[1];
+    return std::vector<int32_t>(shapes.i32(), shapes.i32() + 2 * L);
+  };
+  EXPECT_EQ(levels(19200 + 4800 + 1200 + 300, 4), (std::vector<int32_t>{120, 160, 60, 80, 30, 40, 15, 20}));
+  EXPECT_EQ(levels(768 + 192 + 48 + 12, 4), (std::vector<int32_t>{24, 32, 12, 16, 6, 8, 3, 4}));
+  EXPECT_EQ(levels(8 * 11 + 4 * 6 + 2 * 3, 3),
+            (std::vector<int32_t>{8, 11, 4, 6, 2, 3}));  // odd sides round up
+  for (const auto& [S, L] : {std::pair<int64_t, int64_t>{7, 2}, {43, 3}, {12751, 1}}) {
+    const std::vector<int32_t> hw = levels(S, L);
+    int64_t sum = 0;
+    for (int64_t l = 0; l < L; ++l) {
+      EXPECT_GE(hw[2 * l], 1);
+      EXPECT_GE(hw[2 * l + 1], 1);
+      sum += int64_t(hw[2 * l]) * hw[2 * l + 1];
+    }
+    EXPECT_EQ(sum, S) << "S " << S << ", L " << L;
+  }
+}
+
 TEST(MsDeformSample, MatchesReference) {
   // (Lq, M, D, L, P, S, R, ref_dim)
   struct Dims {
