@@ -24,8 +24,7 @@ TEST(BenchShapes, EveryOpMatchesTheReferenceAtScaleHPsShapes) {
   int cases = 0;
   for (const OpDef* d : all_ops())
     for (const BenchCase& b : d->bench) {
-      SCOPED_TRACE(d->name + " \"" + b.label +
-                   "\", SCALEHP_TEST_SEED=" + std::to_string(testing::test_seed()));
+      SCOPED_TRACE(d->name + " \"" + b.label + "\"");
       EXPECT_TRUE(
           test::parity(d->name, test::Case{b.inputs, b.attrs, b.weights}, 1e-4, testing::test_seed()));
       ++cases;

@@ -265,9 +265,10 @@ TEST(Arena, MemoryTypesByKindOfDevice) {
 }
 
 TEST(Harness, CatchesAnOutputElementLeftUnwritten) {
-  auto r = scalehp::test::parity("test_relu_skipping_last", {{{43}}}, 1e-6);
+  auto r = scalehp::test::parity("test_relu_skipping_last", {{{43}}}, 1e-6, 77);
   EXPECT_FALSE(r);
   EXPECT_NE(std::string(r.message()).find("[43]"), std::string::npos) << r.message();
+  EXPECT_NE(std::string(r.message()).find("seed 77"), std::string::npos) << r.message();  // to repeat it
 }
 
 // A chain a -> relu -> exp -> sigmoid -> ... : each intermediate dies after

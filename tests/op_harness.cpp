@@ -115,9 +115,9 @@ static void set_inputs(Backend& b, const Graph& g, const OpDef& def, const std::
                     err, rel_bound,
                     std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
       if (!(err <= rel_bound)) {
-        fail << describe(op, c) << ": output " << name << " " << shape_str(want.shape) << " differs on "
-             << (pass ? "re-submit" : "first submit") << ": max-norm relative error " << err << " > bound "
-             << rel_bound;
+        fail << describe(op, c) << " (inputs of seed " << seed << "): output " << name << " "
+             << shape_str(want.shape) << " differs on " << (pass ? "re-submit" : "first submit")
+             << ": max-norm relative error " << err << " > bound " << rel_bound;
         if (worst >= 0 && want.dtype == DType::F32)
           fail << "; worst element " << worst << ": vulkan " << got.f32()[worst] << ", reference "
                << want.f32()[worst];

@@ -45,7 +45,8 @@ double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* wor
 
 // Runs `op` on both backends (Vulkan twice: first submit and re-submit) and
 // checks every output within `rel_bound`. Failure messages name the op,
-// shapes, attributes, output, worst element and error.
+// shapes, attributes, the inputs' seed (a test that passes testing::test_seed()
+// repeats with SCALEHP_TEST_SEED set to it), output, worst element and error.
 ::testing::AssertionResult parity(const std::string& op, const Case& c, double rel_bound,
                                   uint32_t seed = 1234);
 
