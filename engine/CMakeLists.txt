@@ -12,7 +12,7 @@ add_library(scalehp_engine OBJECT ${ENGINE_SOURCES})
 target_include_directories(scalehp_engine PUBLIC ${CMAKE_SOURCE_DIR}/engine ${CMAKE_SOURCE_DIR}/kernels
                            ${CMAKE_SOURCE_DIR} ${STB_INCLUDE_DIR})
 target_link_libraries(scalehp_engine
-  PUBLIC Vulkan::Vulkan Eigen3::Eigen nlohmann_json::nlohmann_json ${OpenCV_LIBS} Threads::Threads
+  PUBLIC Vulkan::Vulkan Eigen3::Eigen nlohmann_json::nlohmann_json opencv_core opencv_imgproc opencv_imgcodecs Threads::Threads
   PRIVATE scalehp_shaders)
 target_include_directories(scalehp_engine SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 target_compile_definitions(scalehp_engine PUBLIC SCALEHP_VERSION="${PROJECT_VERSION}"

@@ -3,7 +3,7 @@
 include(GoogleTest)
 file(GLOB TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cpp)
 add_executable(scalehp_tests ${TEST_SOURCES})
-target_link_libraries(scalehp_tests PRIVATE scalehp_engine GTest::gtest GTest::gtest_main)
+target_link_libraries(scalehp_tests PRIVATE scalehp_engine GTest::gtest GTest::gtest_main opencv_videoio)  # VideoWriter: infer_cli_test.cpp
 target_compile_definitions(scalehp_tests PRIVATE SCALEHP_TEST_DATA="${CMAKE_CURRENT_SOURCE_DIR}/data"
                            SCALEHP_CLI="$<TARGET_FILE:scalehp>")
 add_dependencies(scalehp_tests scalehp)

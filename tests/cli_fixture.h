@@ -40,10 +40,11 @@ class CliTest : public ::testing::Test {
 
   std::string path(const std::string& name) const { return (dir_ / name).string(); }
 
-  // build/scalehp with `args`; `env` (VAR=value …) goes before the command.
-  CliRun run(const std::string& args, const std::string& env = "") const {
+  // build/scalehp (or `binary`) with `args`; `env` (VAR=value …) goes before the command.
+  CliRun run(const std::string& args, const std::string& env = "",
+             const std::string& binary = SCALEHP_CLI) const {
     const std::string out = path("stdout"), err = path("stderr");
-    const std::string cmd = env + " " + std::string(SCALEHP_CLI) + " " + args + " > " + out + " 2> " + err;
+    const std::string cmd = env + " '" + binary + "' " + args + " > " + out + " 2> " + err;
     const int status = std::system(cmd.c_str());
     return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, slurp(out), slurp(err)};
   }

@@ -139,6 +139,28 @@ TEST_F(InferCli, VideoFilesGiveOneResultPerFrame) {
   for (const auto& im : j["images"]) EXPECT_EQ(im["hands"].size(), 3u);
 }
 
+// Video decoding is a module loaded for videos only: a copy of the binary
+// without it still runs images, and refuses a video in one line, exit 1.
+TEST_F(InferCli, VideoModuleIsLoadedForVideosOnly) {
+  const fs::path bin = dir_ / "bin" / "scalehp";
+  fs::create_directories(bin.parent_path());
+  fs::copy_file(SCALEHP_CLI, bin);
+  const std::string args = "--model '" + kModel + "' " + kK + " --backend cpu --json";
+  const CliRun image = run("infer '" + kImage + "' " + args, "", bin.string());
+  EXPECT_EQ(image.rc, 0) << image.err;
+  const cv::Mat frame = cv::imread(kImage);
+  cv::VideoWriter w(path("clip.avi"), cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10, frame.size());
+  ASSERT_TRUE(w.isOpened());
+  w.write(frame);
+  w.release();
+  const CliRun video = run("infer '" + path("clip.avi") + "' " + args, "", bin.string());
+  EXPECT_EQ(video.rc, 1) << video.err;
+  EXPECT_NE(video.err.find("needs the video module libscalehp_video.so"), std::string::npos) << video.err;
+  EXPECT_NE(video.err.find((bin.parent_path() / "libscalehp_video.so").string()), std::string::npos)
+      << video.err;
+  EXPECT_EQ(std::count(video.err.begin(), video.err.end(), '\n'), 1) << video.err;
+}
+
 // A corrupt video is one line of ours on stderr, not FFmpeg's and GStreamer's messages.
 TEST_F(InferCli, CorruptVideoIsOneLineOfError) {
   std::mt19937 rng(5);

@@ -3,10 +3,10 @@
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
+#include <memory>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
-#include <opencv2/videoio.hpp>
 
 #include "command.h"
 #include "error.h"
@@ -14,6 +14,7 @@
 #include "model_cli.h"
 #include "progress.h"
 #include "render.h"
+#include "video.h"
 
 namespace scalehp::cli {
 namespace {
@@ -49,14 +50,6 @@ struct Item {
   int frame = -1;    // video frame index
 };
 
-// Opens a video through FFmpeg only, with FFmpeg's own log off unless the user set
-// OPENCV_FFMPEG_LOGLEVEL: a file that does not open is then one line of ours, not
-// FFmpeg's messages plus GStreamer's warnings from OpenCV trying its other back ends.
-bool open_video(cv::VideoCapture& cap, const std::string& path) {
-  setenv("OPENCV_FFMPEG_LOGLEVEL", "-8", 0);  // AV_LOG_QUIET
-  return cap.open(path, cv::CAP_FFMPEG);
-}
-
 std::vector<Item> expand(const std::vector<std::string>& inputs) {
   std::vector<Item> items;
   for (const std::string& in : inputs) {
@@ -69,9 +62,7 @@ std::vector<Item> expand(const std::vector<std::string>& inputs) {
       if (files.empty()) throw InputError(in + ": directory holds no images");
       for (auto& f : files) items.push_back({f, -1});
     } else if (is_video(in)) {
-      cv::VideoCapture cap;
-      if (!open_video(cap, in)) throw InputError(in + ": cannot open the video");
-      const long n = long(cap.get(cv::CAP_PROP_FRAME_COUNT));
+      const long n = VideoFile(in).frame_count();
       for (long f = 0; f < std::max(n, 0L); ++f) items.push_back({in, int(f)});
       if (n <= 0) throw InputError(in + ": the video has no frames");
     } else {
@@ -95,27 +86,23 @@ std::string stem_of(const Item& it) {
 class VideoReader {
  public:
   RgbImage frame(const Item& it) {
-    if (it.path != path_ || it.frame != next_) {
+    if (!video_ || it.path != path_ || it.frame != next_) {
+      video_.reset();  // one decoder open at a time
       path_ = it.path;
       next_ = 0;
-      if (!open_video(cap_, it.path)) throw InputError(it.path + ": cannot open the video");
-    }
-    cv::Mat bgr;
-    while (next_ <= it.frame) {
-      if (!cap_.read(bgr)) throw InputError(it.path + ": frame " + std::to_string(it.frame) + " cannot be decoded");
-      ++next_;
+      video_ = std::make_unique<VideoFile>(it.path);
     }
     RgbImage img;
-    img.width = bgr.cols;
-    img.height = bgr.rows;
-    cv::Mat rgb;
-    cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
-    img.rgb.assign(rgb.data, rgb.data + size_t(rgb.total()) * 3);
+    while (next_ <= it.frame) {
+      if (!video_->next(&img))
+        throw InputError(it.path + ": frame " + std::to_string(it.frame) + " cannot be decoded");
+      ++next_;
+    }
     return img;
   }
 
  private:
-  cv::VideoCapture cap_;
+  std::unique_ptr<VideoFile> video_;
   std::string path_;
   int next_ = 0;
 };

@@ -1,0 +1,79 @@
+#include "video.h"
+
+#include <dlfcn.h>
+#include <unistd.h>
+
+#include <filesystem>
+
+#include "error.h"
+#include "video/scalehp_video.h"
+
+namespace scalehp::cli {
+namespace {
+
+namespace fs = std::filesystem;
+
+struct Module {
+  decltype(&scalehp_video_open) open = nullptr;
+  decltype(&scalehp_video_frame_count) frame_count = nullptr;
+  decltype(&scalehp_video_next) next = nullptr;
+  decltype(&scalehp_video_close) close = nullptr;
+};
+
+// The scalehp binary's folder, from /proc/self/exe.
+fs::path binary_dir() {
+  std::error_code ec;
+  const fs::path exe = fs::read_symlink("/proc/self/exe", ec);
+  return ec ? fs::path() : exe.parent_path();
+}
+
+const Module& module() {
+  static const Module m = [] {
+    const char* kName = "libscalehp_video.so";
+    const fs::path dir = binary_dir();
+    std::string tried, why;
+    for (const fs::path& p : {dir / kName, dir / ".." / "lib" / "scalehp" / kName}) {
+      tried += (tried.empty() ? "" : ", ") + p.string();
+      if (void* h = dlopen(p.c_str(), RTLD_NOW | RTLD_LOCAL)) {
+        Module mod;
+        mod.open = reinterpret_cast<decltype(mod.open)>(dlsym(h, "scalehp_video_open"));
+        mod.frame_count = reinterpret_cast<decltype(mod.frame_count)>(dlsym(h, "scalehp_video_frame_count"));
+        mod.next = reinterpret_cast<decltype(mod.next)>(dlsym(h, "scalehp_video_next"));
+        mod.close = reinterpret_cast<decltype(mod.close)>(dlsym(h, "scalehp_video_close"));
+        if (mod.open && mod.frame_count && mod.next && mod.close) return mod;
+        why = p.string() + " lacks the module's functions";
+        dlclose(h);
+      } else if (fs::exists(p)) {
+        why = dlerror();
+      }
+    }
+    throw Error("video input needs the video module " + std::string(kName) +
+                ", which does not load (looked for " + tried + ")" + (why.empty() ? "" : ": " + why));
+  }();
+  return m;
+}
+
+}  // namespace
+
+VideoFile::VideoFile(const std::string& path) {
+  video_ = module().open(path.c_str());
+  if (!video_) throw InputError(path + ": cannot open the video");
+}
+
+VideoFile::~VideoFile() {
+  if (video_) module().close(video_);
+}
+
+long VideoFile::frame_count() const { return module().frame_count(video_); }
+
+bool VideoFile::next(RgbImage* frame) {
+  int w = 0, h = 0;
+  const unsigned char* rgb = module().next(video_, &w, &h);
+  if (!rgb) return false;
+  frame->width = w;
+  frame->height = h;
+  frame->rgb.assign(rgb, rgb + size_t(w) * size_t(h) * 3);
+  return true;
+}
+
+}  // namespace scalehp::cli

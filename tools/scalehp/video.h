@@ -1,0 +1,30 @@
+#pragma once
+// Video files for `scalehp infer`, decoded by the video module
+// (video/scalehp_video.h), which is loaded on the first video opened.
+#include <string>
+
+#include "image.h"
+
+struct scalehp_video;
+
+namespace scalehp::cli {
+
+class VideoFile {
+ public:
+  // Throws InputError if `path` does not open, Error if the module cannot be
+  // loaded (it lives next to the scalehp binary, or in ../lib/scalehp when installed).
+  explicit VideoFile(const std::string& path);
+  ~VideoFile();
+  VideoFile(const VideoFile&) = delete;
+  VideoFile& operator=(const VideoFile&) = delete;
+
+  // The frame count the container declares (0 or less: unknown or none).
+  long frame_count() const;
+  // The next frame; false past the end or on a frame that does not decode.
+  bool next(RgbImage* frame);
+
+ private:
+  scalehp_video* video_ = nullptr;
+};
+
+}  // namespace scalehp::cli

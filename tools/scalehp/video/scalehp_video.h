@@ -1,0 +1,26 @@
+#pragma once
+// The C interface of the video module (libscalehp_video.so): OpenCV's video
+// decoding through FFmpeg. libopencv_videoio and the hundred libraries it
+// brings (FFmpeg, GStreamer, ...) are loaded only when `scalehp infer` is
+// given a video file (video.cpp): linked into the tool, resolving them took
+// ~60 ms of CPU at every start of every command.
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+typedef struct scalehp_video scalehp_video;
+
+// Opens `path` through FFmpeg, with FFmpeg's log off unless the user set
+// OPENCV_FFMPEG_LOGLEVEL. Null if it does not open.
+scalehp_video* scalehp_video_open(const char* path);
+// The frame count the container declares (0 or less: unknown or none).
+long scalehp_video_frame_count(scalehp_video* v);
+// Decodes the next frame as RGB: returns width·height·3 bytes, valid until
+// the next call on `v`, and sets *width, *height; null past the end or on a
+// frame that does not decode.
+const unsigned char* scalehp_video_next(scalehp_video* v, int* width, int* height);
+void scalehp_video_close(scalehp_video* v);
+
+#ifdef __cplusplus
+}
+#endif
