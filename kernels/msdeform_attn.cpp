@@ -347,8 +347,8 @@ bool image_pyramid(HostTensor& shapes, int64_t S) {
   double best = INFINITY;
   int64_t bh = 0, bw = 0;
   for (int64_t H = 1; H * H <= 4 * S; ++H) {
-    int64_t lo = 1, hi = std::max<int64_t>(1, 4 * H);  // W ≤ 4H
-    while (lo < hi) {                                  // the least W whose pyramid holds S tokens or more
+    int64_t lo = 1, hi = 4 * H;  // W ≤ 4H
+    while (lo < hi) {            // the least W whose pyramid holds S tokens or more
       const int64_t mid = (lo + hi) / 2;
       if (pyramid_tokens(H, mid, L) >= S)
         hi = mid;

@@ -1,7 +1,6 @@
 #include "video.h"
 
 #include <dlfcn.h>
-#include <unistd.h>
 
 #include <filesystem>
 

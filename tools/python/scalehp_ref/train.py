@@ -526,6 +526,7 @@ def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, l
     budget.progress0 = budget.progress(start)
     step = start
     draw = HandSampler(mem, inst, sampler)
+    params = list(hd.parameters())
     run = StageRun("hand", "hands", model, opt, budget, ckpt, ckpt_every, log_every)
     while budget.progress(step) < 1.0:
         for g in opt.param_groups:
@@ -537,7 +538,7 @@ def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, l
         run.save_if_due(step)
         loss, terms = hand_loss(outs, b["uv_n"], b["xyz"], b["K"], b["size"], b["area"], prior, l3,
                                 cam, pa)
-        step = run.update(step, loss, list(hd.parameters()), 1.0, b["q"].shape[0], terms)
+        step = run.update(step, loss, params, 1.0, b["q"].shape[0], terms)
     return run.hist
 
 
