@@ -181,11 +181,14 @@ def cosine_lr(base, step, progress, warmup=50, floor=0.05):
 
 
 class Budget:
-    """Training progress by steps or by wall time (whichever ends first); resumable."""
+    """Training progress by steps or by wall time (whichever ends first); resumable: a run
+    resumed at step `start` after `elapsed` seconds goes on where it stopped, and its ETA
+    counts from there."""
 
-    def __init__(self, steps, minutes, elapsed=0.0):
+    def __init__(self, steps, minutes, elapsed=0.0, start=0):
         self.steps, self.seconds = steps, (minutes * 60 if minutes else None)
         self.elapsed0, self.t0 = elapsed, time.time()
+        self.progress0 = self.progress(start)
 
     def elapsed(self):
         return self.elapsed0 + time.time() - self.t0
@@ -203,7 +206,7 @@ class Budget:
         if step <= 0 or el <= 0:
             return float("nan")
         p = self.progress(step)
-        rate = (p - self.progress0) / el if hasattr(self, "progress0") else None
+        rate = (p - self.progress0) / el
         return (1 - p) / rate if rate else float("nan")
 
 
@@ -275,14 +278,25 @@ def log_step(stage, step, budget, loss, terms, opt, rate, unit, eta):
 
 class StageRun:
     """The bookkeeping both training stages share around their own forward pass and loss: the
-    guarded update, progress lines, and checkpoints (one every `ckpt_every` steps, written once
-    the next step's forward pass has shown the weights finite, and one at the end)."""
+    budget and its learning-rate schedule (base `lr`), the guarded update, progress lines, and
+    checkpoints (one every `ckpt_every` steps, written once the next step's forward pass has
+    shown the weights finite, and one at the end)."""
 
-    def __init__(self, stage, unit, model, opt, budget, ckpt, ckpt_every, log_every):
+    def __init__(self, stage, unit, model, opt, lr, budget, ckpt, ckpt_every, log_every):
         self.stage, self.unit, self.model, self.opt, self.budget = stage, unit, model, opt, budget
-        self.ckpt, self.ckpt_every, self.log_every = ckpt, ckpt_every, log_every
+        self.lr, self.ckpt, self.ckpt_every, self.log_every = lr, ckpt, ckpt_every, log_every
         self.guard, self.save_due = UpdateGuard(stage, ckpt), False
         self.t0, self.seen, self.hist = time.time(), 0, []
+
+    def going(self, step):
+        """Whether step `step` is within the budget; if it is, the optimizer gets the step's
+        learning rate."""
+        progress = self.budget.progress(step)
+        if progress >= 1.0:
+            return False
+        for g in self.opt.param_groups:
+            g["lr"] = cosine_lr(self.lr, step, progress)
+        return True
 
     def save(self, step):
         save_ckpt(self.ckpt, self.model, self.opt, self.stage, step,
@@ -383,13 +397,10 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
         opt.load_state_dict(opt_state)
     if aug is not None and aug.active():
         log(f"augmentation: flip {aug.flip:g}, zoom {aug.zoom[0]:g}-{aug.zoom[1]:g}")
-    budget = Budget(steps, minutes, elapsed)
-    budget.progress0 = budget.progress(start)
     step = start
-    run = StageRun("det", "img", model, opt, budget, ckpt, ckpt_every, log_every)
-    while budget.progress(step) < 1.0:
-        for g in opt.param_groups:
-            g["lr"] = cosine_lr(lr, step, budget.progress(step))
+    run = StageRun("det", "img", model, opt, lr, Budget(steps, minutes, elapsed, start), ckpt,
+                   ckpt_every, log_every)
+    while run.going(step):
         idx = data.batch_indices(bs, rng)
         x, items = data.batch(idx, aug, rng)
         out = det(x)
@@ -522,15 +533,12 @@ def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, l
         opt.load_state_dict(opt_state)
     l3 = loss_3d_from(model.cfg)
     prior = model.cfg["hand"]["scale_prior_m"]
-    budget = Budget(steps, minutes, elapsed)
-    budget.progress0 = budget.progress(start)
+    budget = Budget(steps, minutes, elapsed, start)
     step = start
     draw = HandSampler(mem, inst, sampler)
     params = list(hd.parameters())
-    run = StageRun("hand", "hands", model, opt, budget, ckpt, ckpt_every, log_every)
-    while budget.progress(step) < 1.0:
-        for g in opt.param_groups:
-            g["lr"] = cosine_lr(lr, step, budget.progress(step))
+    run = StageRun("hand", "hands", model, opt, lr, budget, ckpt, ckpt_every, log_every)
+    while run.going(step):
         b = hand_batch(mem, inst, draw(bs, rng))
         outs = hd(b["q"], b["ref"], b["mem"], b["shapes"])
         require_finite_outputs("hand", step, {"2D joints": outs[-1]["j2d"],
