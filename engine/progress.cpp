@@ -19,6 +19,8 @@ void Progress::step(long n) {
   if (tty_ ? now - last_draw_ >= std::chrono::milliseconds(100) : true) draw(false);
 }
 
+void Progress::set_total(long total) { total_ = std::max(0L, total); }
+
 void Progress::finish() {
   if (finished_) return;
   finished_ = true;
@@ -39,7 +41,7 @@ void Progress::draw(bool final) {
   constexpr int kWidth = 28;
   std::string bar(size_t(frac * kWidth + 0.5), '#');
   bar.resize(kWidth, '.');
-  const double eta = rate > 0 ? (total_ - done_) / rate : 0;
+  const double eta = rate > 0 ? std::max(0L, total_ - done_) / rate : 0;
   std::fprintf(stderr, "%s%s  [%s]  %ld/%ld  %.1f %s/s  %s %.0fs%s", tty_ ? "\r" : "", label_.c_str(), bar.c_str(),
                done_, total_, rate, unit_.c_str(), final ? "took" : "ETA", final ? secs : eta,
                tty_ && !final ? "   " : "\n");

@@ -13,6 +13,8 @@ class Progress {
   Progress(std::string label, long total, std::string unit = "it");
   ~Progress();
   void step(long n = 1);
+  // Corrects the total where it was an estimate (a video's declared frames).
+  void set_total(long total);
   void finish();
 
  private:

@@ -139,6 +139,81 @@ TEST_F(InferCli, VideoFilesGiveOneResultPerFrame) {
   for (const auto& im : j["images"]) EXPECT_EQ(im["hands"].size(), 3u);
 }
 
+// A 5-frame MJPG AVI of the test image, its header's frame counts set to
+// `declared` (0: as written), cut to `keep` of its bytes before the index.
+std::vector<uint8_t> avi_of_five(const std::string& tmp, uint32_t declared = 0, double keep = 1.0) {
+  const cv::Mat frame = cv::imread(kImage);
+  {
+    cv::VideoWriter w(tmp, cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10, frame.size());
+    EXPECT_TRUE(w.isOpened());
+    for (int i = 0; i < 5; ++i) w.write(frame);
+  }
+  std::vector<uint8_t> b = bytes_of(tmp);
+  const auto at = [&](const char* tag) {
+    return size_t(std::search(b.begin(), b.end(), tag, tag + 4) - b.begin());
+  };
+  if (declared) {  // avih's dwTotalFrames and strh's dwLength
+    std::memcpy(b.data() + at("avih") + 8 + 16, &declared, 4);
+    std::memcpy(b.data() + at("strh") + 8 + 32, &declared, 4);
+  }
+  if (keep < 1.0) b.resize(size_t(double(at("idx1")) * keep));
+  return b;
+}
+
+// The frames decoded by OpenCV, read to the end.
+int frames_decoded(const std::string& video) {
+  cv::VideoCapture cap(video, cv::CAP_FFMPEG);
+  cv::Mat m;
+  int n = 0;
+  while (cap.read(m)) ++n;
+  return n;
+}
+
+// A file's declared frame count is often off (a truncated recording, an
+// edited stream): infer reads every frame that decodes, and notes the
+// difference; per-frame intrinsics are matched to the frames counted.
+TEST_F(InferCli, VideosAreReadToTheirLastFrameWhateverTheHeaderDeclares) {
+  setenv("OPENCV_FFMPEG_LOGLEVEL", "-8", 0);  // the cut file's last frame: FFmpeg's "overread"
+  struct Case {
+    const char* name;
+    uint32_t declared;
+    double keep;
+  };
+  for (const Case& c : {Case{"over.avi", 8, 1.0}, Case{"under.avi", 3, 1.0}, Case{"cut.avi", 0, 0.75}}) {
+    const std::string v = write(c.name, avi_of_five(path("tmp.avi"), c.declared, c.keep));
+    const int n = frames_decoded(v);
+    cv::VideoCapture cap(v, cv::CAP_FFMPEG);
+    const int declared = int(cap.get(cv::CAP_PROP_FRAME_COUNT));
+    ASSERT_GT(n, 0) << c.name;
+    ASSERT_NE(n, declared) << c.name << ": the case does not test what it says";
+    const CliRun r = infer(v);
+    ASSERT_EQ(r.rc, 0) << c.name << ": " << r.err;
+    const nlohmann::json j = nlohmann::json::parse(r.out);
+    ASSERT_EQ(int(j["images"].size()), n) << c.name;
+    EXPECT_NE(j["images"][size_t(n - 1)]["image"].get<std::string>().find("#" + std::to_string(n - 1)),
+              std::string::npos);
+    EXPECT_NE(r.err.find(std::to_string(n) + (n == 1 ? " frame" : " frames") +
+                         " decoded; the file declares " + std::to_string(declared)),
+              std::string::npos)
+        << r.err;
+  }
+  // One K per frame: the frames are counted, and the header's 8 are refused.
+  const std::string v = path("over.avi");
+  const int n = frames_decoded(v);
+  const std::string K = "[[129.8, 0, 58.5], [0, 129.8, 37], [0, 0, 1]]";
+  auto with_Ks = [&](int count) {
+    std::string list = "[" + K;
+    for (int i = 1; i < count; ++i) list += ", " + K;
+    std::ofstream(path("K.json")) << list << "]";
+    return run("infer '" + v + "' --model '" + kModel + "' --K-json '" + path("K.json") +
+               "' --backend cpu --json");
+  };
+  const CliRun good = with_Ks(n);
+  ASSERT_EQ(good.rc, 0) << good.err;
+  EXPECT_EQ(int(nlohmann::json::parse(good.out)["images"].size()), n);
+  expect_refused(with_Ks(8), "holds 8 intrinsics for " + std::to_string(n) + " images");
+}
+
 // Video decoding is a module loaded for videos only: a copy of the binary
 // without it still runs images, and refuses a video in one line, exit 1.
 TEST_F(InferCli, VideoModuleIsLoadedForVideosOnly) {

@@ -27,9 +27,10 @@ const char kHelp[] =
     "Detects every hand and prints its SPEC §1 result: score, box, joints_2d (pixels), joints_rel\n"
     "(unit scale), scale (m), root_cam and joints_cam (m, camera frame), degenerate. K is the\n"
     "camera's intrinsics in the image's pixels; --K-json takes a 3x3 matrix or a list of them (one\n"
-    "per image). Directories are read in name order; video files (OpenCV) frame by frame, with K\n"
-    "for every frame. --out DIR also writes per image NAME_overlay.png (boxes, skeletons, scale\n"
-    "and depth), NAME_metric.png (front, side and top views in millimetres) and NAME.json.\n"
+    "per image). Directories are read in name order; video files (OpenCV) frame by frame, every\n"
+    "frame that decodes, whatever count the file declares (a list of K goes by the frames\n"
+    "counted). --out DIR also writes per image NAME_overlay.png (boxes, skeletons, scale and\n"
+    "depth), NAME_metric.png (front, side and top views in millimetres) and NAME.json.\n"
     "Without --model the bundled model is used. --backend auto (default) takes a GPU when there\n"
     "is one, else the CPU backend. Bad inputs are reported and skipped; the exit code is then 2.\n";
 
@@ -45,13 +46,20 @@ bool is_image(const fs::path& p) {
 }
 bool is_video(const fs::path& p) { return has_ext(p, {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg"}); }
 
-struct Item {
-  std::string path;  // image file, or the video
-  int frame = -1;    // video frame index
+// One input: an image file, or a video whose frames are read in order to the
+// decoder's end. Containers' declared frame counts are often off (a truncated
+// recording, an edited stream), so a video's `frames` is only the progress
+// bar's estimate, unless per-frame intrinsics need it exact and it was
+// counted by decoding.
+struct Input {
+  std::string path;
+  bool video = false;
+  long frames = 1;
+  bool counted = false;
 };
 
-std::vector<Item> expand(const std::vector<std::string>& inputs) {
-  std::vector<Item> items;
+std::vector<Input> expand(const std::vector<std::string>& inputs) {
+  std::vector<Input> out;
   for (const std::string& in : inputs) {
     std::error_code ec;
     if (fs::is_directory(in, ec)) {
@@ -60,52 +68,21 @@ std::vector<Item> expand(const std::vector<std::string>& inputs) {
         if (e.is_regular_file() && is_image(e.path())) files.push_back(e.path().string());
       std::sort(files.begin(), files.end());
       if (files.empty()) throw InputError(in + ": directory holds no images");
-      for (auto& f : files) items.push_back({f, -1});
+      for (auto& f : files) out.push_back({f});
     } else if (is_video(in)) {
-      const long n = VideoFile(in).frame_count();
-      for (long f = 0; f < std::max(n, 0L); ++f) items.push_back({in, int(f)});
-      if (n <= 0) throw InputError(in + ": the video has no frames");
+      out.push_back({in, true, std::max(0L, VideoFile(in).frame_count())});
     } else {
-      items.push_back({in, -1});
+      out.push_back({in});
     }
   }
-  return items;
+  return out;
 }
 
-std::string stem_of(const Item& it) {
-  std::string s = fs::path(it.path).stem().string();
-  if (it.frame >= 0) {
-    char b[16];
-    std::snprintf(b, sizeof b, "_%06d", it.frame);
-    s += b;
-  }
-  return s;
+std::string frame_suffix(long frame) {
+  char b[24];
+  std::snprintf(b, sizeof b, "_%06ld", frame);
+  return b;
 }
-
-// Frames of one video, read in order (seeking is slow and inexact).
-class VideoReader {
- public:
-  RgbImage frame(const Item& it) {
-    if (!video_ || it.path != path_ || it.frame != next_) {
-      video_.reset();  // one decoder open at a time
-      path_ = it.path;
-      next_ = 0;
-      video_ = std::make_unique<VideoFile>(it.path);
-    }
-    RgbImage img;
-    while (next_ <= it.frame) {
-      if (!video_->next(&img))
-        throw InputError(it.path + ": frame " + std::to_string(it.frame) + " cannot be decoded");
-      ++next_;
-    }
-    return img;
-  }
-
- private:
-  std::unique_ptr<VideoFile> video_;
-  std::string path_;
-  int next_ = 0;
-};
 
 void print_table(const std::string& name, const RgbImage& img, const std::vector<HandResult>& hands) {
   std::printf("%s (%dx%d): %zu hand%s\n", name.c_str(), img.width, img.height, hands.size(),
@@ -135,12 +112,21 @@ int run_infer(const std::vector<std::string>& args) {
       parse_args(args, {"--model", "--K", "--K-json", "--out", "--backend", "--device"}, {"--json"}, "infer");
   if (a.positional.empty()) throw InputError("needs at least one IMAGE, DIR or VIDEO (see scalehp infer --help)");
   if (a.has("--K") == a.has("--K-json")) throw InputError("needs exactly one of --K fx,fy,cx,cy and --K-json FILE");
-  const std::vector<Item> items = expand(a.positional);
+  std::vector<Input> inputs = expand(a.positional);
   std::vector<Intrinsics<double>> Ks =
       a.has("--K") ? std::vector<Intrinsics<double>>{parse_K(a.get("--K"))} : read_K_json(a.get("--K-json"));
-  if (Ks.size() != 1 && Ks.size() != items.size())
+  if (Ks.size() != 1)  // one K per image and frame: the frames are counted, not taken from the header
+    for (Input& in : inputs)
+      if (in.video) {
+        std::fprintf(stderr, "note: %s: counting its frames for the per-frame intrinsics\n", in.path.c_str());
+        in.frames = VideoFile(in.path).count_frames();
+        in.counted = true;
+      }
+  long expected = 0;  // images and frames
+  for (const Input& in : inputs) expected += in.frames;
+  if (Ks.size() != 1 && long(Ks.size()) != expected)
     throw InputError(a.get("--K-json") + ": holds " + std::to_string(Ks.size()) + " intrinsics for " +
-                     std::to_string(items.size()) + " images (give one, or one per image)");
+                     std::to_string(expected) + " images (give one, or one per image)");
   const std::string out = a.get("--out");
   if (!out.empty()) {
     std::error_code ec;
@@ -154,18 +140,21 @@ int run_infer(const std::vector<std::string>& args) {
 
   const bool json = a.on("--json");
   nlohmann::json results = nlohmann::json::array();
+  long units = 0;  // images and frames read (or tried): the index of the next K
   int failures = 0;
-  VideoReader video;
   std::unique_ptr<Progress> bar;
-  if (items.size() > 1) bar = std::make_unique<Progress>("infer", long(items.size()), "img");
-  for (size_t i = 0; i < items.size(); ++i) {
-    const Item& it = items[i];
-    const std::string name = it.frame >= 0 ? it.path + "#" + std::to_string(it.frame) : it.path;
+  if (inputs.size() > 1 || inputs[0].video) bar = std::make_unique<Progress>("infer", expected, "img");
+  auto fail = [&](const InputError& e) {
+    ++failures;
+    std::fprintf(stderr, "error: %s\n", e.what());
+  };
+  // One image or frame: `name` in messages and JSON, `stem` for --out's files.
+  auto process = [&](const std::string& name, const std::string& stem, const RgbImage& img) {
+    const long i = units++;
     try {
-      DecodeNotes notes;
-      const RgbImage img = it.frame >= 0 ? video.frame(it) : load_image(it.path, &notes);
-      for (const std::string& n : notes.conversions) std::fprintf(stderr, "note: %s: %s\n", name.c_str(), n.c_str());
-      const Intrinsics<double>& K = Ks.size() == 1 ? Ks[0] : Ks[i];
+      if (Ks.size() != 1 && i >= long(Ks.size()))
+        throw InputError(name + ": " + a.get("--K-json") + " holds no intrinsics for it");
+      const Intrinsics<double>& K = Ks.size() == 1 ? Ks[0] : Ks[size_t(i)];
       // Checked here as well as in the engine, to name the image and where its K came from.
       const std::string k_from = a.has("--K")   ? std::string("--K")
                                  : Ks.size() == 1 ? a.get("--K-json")
@@ -181,7 +170,7 @@ int run_infer(const std::vector<std::string>& args) {
       r["hands"] = nlohmann::json::array();
       for (const HandResult& h : hands) r["hands"].push_back(to_json(h));
       if (!out.empty()) {
-        const std::string base = (fs::path(out) / stem_of(it)).string();
+        const std::string base = (fs::path(out) / stem).string();
         if (!cv::imwrite(base + "_overlay.png", draw_overlay(img, hands)) ||
             !cv::imwrite(base + "_metric.png", draw_metric_views(hands)))
           throw Error("cannot write " + base + "_*.png");
@@ -190,21 +179,66 @@ int run_infer(const std::vector<std::string>& args) {
         std::fprintf(f, "%s\n", r.dump(1).c_str());
         std::fclose(f);
       }
-      if (json) results.push_back(r);
+      if (json)
+        results.push_back(r);
       else {
         if (bar) std::fflush(stderr);
         print_table(name, img, hands);
       }
     } catch (const InputError& e) {
-      ++failures;
-      std::fprintf(stderr, "error: %s\n", e.what());
+      fail(e);
     }
     if (bar) bar->step();
+  };
+  for (const Input& in : inputs) {
+    const std::string stem = fs::path(in.path).stem().string();
+    if (!in.video) {
+      RgbImage img;
+      DecodeNotes notes;
+      try {
+        img = load_image(in.path, &notes);
+      } catch (const InputError& e) {
+        ++units;
+        fail(e);
+        if (bar) bar->step();
+        continue;
+      }
+      for (const std::string& n : notes.conversions)
+        std::fprintf(stderr, "note: %s: %s\n", in.path.c_str(), n.c_str());
+      process(in.path, stem, img);
+      continue;
+    }
+    long frames = 0;
+    try {
+      VideoFile video(in.path);
+      RgbImage img;
+      while (video.next(&img)) {  // process() reports its own errors
+        process(in.path + "#" + std::to_string(frames), stem + frame_suffix(frames), img);
+        ++frames;
+      }
+      if (frames == 0) throw InputError(in.path + ": no frame of the video decodes");
+    } catch (const InputError& e) {  // before any frame: the video counts as one input
+      ++units;
+      fail(e);
+      if (bar) bar->step();
+    }
+    if (frames != in.frames) {
+      if (bar) bar->set_total(expected += std::max(frames, 1L) - in.frames);
+      if (in.counted)  // the per-frame intrinsics were given for the counted frames
+        fail(InputError(in.path + ": " + std::to_string(frames) + " frames decoded, " +
+                        std::to_string(in.frames) + " counted before"));
+      else if (frames > 0)
+        std::fprintf(stderr, "note: %s: %ld frame%s decoded; the file declares %ld\n", in.path.c_str(),
+                     frames, frames == 1 ? "" : "s", in.frames);
+    }
   }
   if (bar) bar->finish();
-  if (json && !(failures && items.size() == 1)) std::printf("%s\n", (results.size() == 1 && items.size() == 1 ? results[0] : nlohmann::json{{"images", results}}).dump(1).c_str());
-  if (failures && items.size() == 1) return 2;
-  if (failures) std::fprintf(stderr, "%d of %zu inputs failed\n", failures, items.size());
+  if (json && !(failures && units == 1))
+    std::printf("%s\n", (results.size() == 1 && units == 1 ? results[0] : nlohmann::json{{"images", results}})
+                            .dump(1)
+                            .c_str());
+  if (failures && units == 1) return 2;
+  if (failures) std::fprintf(stderr, "%d of %zu inputs failed\n", failures, size_t(units));
   return failures ? 2 : 0;
 }
 

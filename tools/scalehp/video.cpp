@@ -15,6 +15,7 @@ namespace fs = std::filesystem;
 struct Module {
   decltype(&scalehp_video_open) open = nullptr;
   decltype(&scalehp_video_frame_count) frame_count = nullptr;
+  decltype(&scalehp_video_count_frames) count_frames = nullptr;
   decltype(&scalehp_video_next) next = nullptr;
   decltype(&scalehp_video_close) close = nullptr;
 };
@@ -37,9 +38,11 @@ const Module& module() {
         Module mod;
         mod.open = reinterpret_cast<decltype(mod.open)>(dlsym(h, "scalehp_video_open"));
         mod.frame_count = reinterpret_cast<decltype(mod.frame_count)>(dlsym(h, "scalehp_video_frame_count"));
+        mod.count_frames =
+            reinterpret_cast<decltype(mod.count_frames)>(dlsym(h, "scalehp_video_count_frames"));
         mod.next = reinterpret_cast<decltype(mod.next)>(dlsym(h, "scalehp_video_next"));
         mod.close = reinterpret_cast<decltype(mod.close)>(dlsym(h, "scalehp_video_close"));
-        if (mod.open && mod.frame_count && mod.next && mod.close) return mod;
+        if (mod.open && mod.frame_count && mod.count_frames && mod.next && mod.close) return mod;
         why = p.string() + " lacks the module's functions";
         dlclose(h);
       } else if (fs::exists(p)) {
@@ -64,6 +67,8 @@ VideoFile::~VideoFile() {
 }
 
 long VideoFile::frame_count() const { return module().frame_count(video_); }
+
+long VideoFile::count_frames() { return module().count_frames(video_); }
 
 bool VideoFile::next(RgbImage* frame) {
   int w = 0, h = 0;

@@ -18,8 +18,12 @@ class VideoFile {
   VideoFile(const VideoFile&) = delete;
   VideoFile& operator=(const VideoFile&) = delete;
 
-  // The frame count the container declares (0 or less: unknown or none).
+  // The frame count the container declares (0 or less: unknown or none): an
+  // estimate, which is off for many files in either direction.
   long frame_count() const;
+  // The frames that decode, counted by decoding them all; the video is then
+  // at its end.
+  long count_frames();
   // The next frame; false past the end or on a frame that does not decode.
   bool next(RgbImage* frame);
 

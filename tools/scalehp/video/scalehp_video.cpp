@@ -28,6 +28,15 @@ scalehp_video* scalehp_video_open(const char* path) {
 
 long scalehp_video_frame_count(scalehp_video* v) { return long(v->cap.get(cv::CAP_PROP_FRAME_COUNT)); }
 
+long scalehp_video_count_frames(scalehp_video* v) {
+  long n = 0;
+  try {
+    while (v->cap.grab()) ++n;
+  } catch (const cv::Exception&) {
+  }
+  return n;
+}
+
 const unsigned char* scalehp_video_next(scalehp_video* v, int* width, int* height) {
   try {
     if (!v->cap.read(v->bgr) || v->bgr.empty() || v->bgr.type() != CV_8UC3) return nullptr;

@@ -13,8 +13,13 @@ typedef struct scalehp_video scalehp_video;
 // Opens `path` through FFmpeg, with FFmpeg's log off unless the user set
 // OPENCV_FFMPEG_LOGLEVEL. Null if it does not open.
 scalehp_video* scalehp_video_open(const char* path);
-// The frame count the container declares (0 or less: unknown or none).
+// The frame count the container declares (0 or less: unknown or none). It is
+// read from the header, and is off for many files (a truncated recording, an
+// edited stream), in either direction.
 long scalehp_video_frame_count(scalehp_video* v);
+// Decodes every frame left without converting it, and returns how many there
+// were: the count scalehp_video_next would give. `v` is then at its end.
+long scalehp_video_count_frames(scalehp_video* v);
 // Decodes the next frame as RGB: returns width·height·3 bytes, valid until
 // the next call on `v`, and sets *width, *height; null past the end or on a
 // frame that does not decode.
