@@ -52,6 +52,107 @@ bool peek_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
   return false;
 }
 
+// The orientation tag (0x0112) of the first image directory of a TIFF-format
+// EXIF block b[at, at + n): 1-8, or 1 where it is absent or not one of those.
+int tiff_orientation(const std::vector<uint8_t>& b, size_t at, size_t n) {
+  if (n < 8 || at + n > b.size()) return 1;
+  const uint8_t* t = b.data() + at;
+  const bool little = t[0] == 'I' && t[1] == 'I';
+  if (!little && !(t[0] == 'M' && t[1] == 'M')) return 1;
+  auto u16 = [&](size_t i) { return little ? t[i] | t[i + 1] << 8 : t[i] << 8 | t[i + 1]; };
+  auto u32 = [&](size_t i) {
+    return little ? uint32_t(u16(i)) | uint32_t(u16(i + 2)) << 16
+                  : uint32_t(u16(i)) << 16 | uint32_t(u16(i + 2));
+  };
+  if (u16(2) != 42) return 1;
+  const size_t ifd = u32(4);
+  if (ifd > n - 2) return 1;
+  const size_t entries = u16(ifd);
+  for (size_t e = 0; e < entries && ifd + 2 + 12 * (e + 1) <= n; ++e) {
+    const size_t i = ifd + 2 + 12 * e;  // tag, type, count, value
+    if (u16(i) != 0x0112) continue;
+    const int v = u16(i + 2) == 3 && u32(i + 4) == 1 ? u16(i + 8) : 1;  // one SHORT
+    return v >= 1 && v <= 8 ? v : 1;
+  }
+  return 1;
+}
+
+// The EXIF orientation of a JPEG (its first APP1 segment that starts "Exif")
+// or a PNG (its eXIf chunk before the image data); 1 for other files.
+int exif_orientation(const std::vector<uint8_t>& b) {
+  static const uint8_t png[8] = {0x89, 'P', 'N', 'G', 0x0d, 0x0a, 0x1a, 0x0a};
+  auto be = [&](size_t i, int bytes) {
+    uint32_t v = 0;
+    for (int k = 0; k < bytes; ++k) v = v << 8 | b[i + size_t(k)];
+    return v;
+  };
+  if (is_jpeg(b)) {
+    for (size_t i = 2; i + 4 <= b.size();) {
+      if (b[i] != 0xff) return 1;
+      const uint8_t m = b[i + 1];
+      if (m == 0xff) {
+        ++i;
+        continue;
+      }
+      if (m == 0xda || m == 0xd9) return 1;  // the scan or the end: no EXIF before it
+      const size_t len = be(i + 2, 2);
+      if (len < 2 || i + 2 + len > b.size()) return 1;
+      static const char kExif[6] = {'E', 'x', 'i', 'f', 0, 0};
+      if (m == 0xe1 && len >= 8 && std::equal(kExif, kExif + 6, b.begin() + long(i) + 4))
+        return tiff_orientation(b, i + 10, len - 8);
+      i += 2 + len;
+    }
+    return 1;
+  }
+  if (b.size() >= 8 && std::equal(png, png + 8, b.begin())) {
+    for (size_t i = 8; i + 12 <= b.size();) {
+      const size_t len = be(i, 4);
+      if (len > b.size() - i - 12) return 1;
+      const uint32_t type = be(i + 4, 4);
+      if (type == 0x49444154 || type == 0x49454e44) return 1;          // IDAT, IEND
+      if (type == 0x65584966) return tiff_orientation(b, i + 8, len);  // eXIf
+      i += 12 + len;
+    }
+  }
+  return 1;
+}
+
+// Turns decoded pixels the way EXIF orientation `o` says the image is shown
+// (row 0 / column 0 at: 1 top/left, 2 top/right, 3 bottom/right, 4 bottom/left,
+// 5 left/top, 6 right/top, 7 right/bottom, 8 left/bottom).
+void apply_orientation(cv::Mat& img, int o) {
+  if (o >= 5) cv::transpose(img, img);
+  switch (o) {
+    case 2:
+    case 6:
+      cv::flip(img, img, 1);
+      break;
+    case 3:
+    case 7:
+      cv::flip(img, img, -1);
+      break;
+    case 4:
+    case 8:
+      cv::flip(img, img, 0);
+      break;
+    default:
+      break;
+  }
+}
+
+const char* orientation_note(int o) {
+  static const char* kNotes[9] = {"",
+                                  "",
+                                  "EXIF orientation 2 applied (mirrored)",
+                                  "EXIF orientation 3 applied (rotated 180 degrees)",
+                                  "EXIF orientation 4 applied (flipped upside down)",
+                                  "EXIF orientation 5 applied (transposed)",
+                                  "EXIF orientation 6 applied (rotated 90 degrees clockwise)",
+                                  "EXIF orientation 7 applied (transposed the other way)",
+                                  "EXIF orientation 8 applied (rotated 90 degrees counter-clockwise)"};
+  return kNotes[o];
+}
+
 void refuse_huge(int64_t w, int64_t h, const std::string& label) {
   if (w * h > kMaxImagePixels)
     throw InputError(label + ": " + std::to_string(w) + "x" + std::to_string(h) + " pixels is more than the " +
@@ -80,14 +181,39 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   auto note = [&](const std::string& s) {
     if (notes) notes->conversions.push_back(s);
   };
+  // Written out rather than cv::Mat::convertTo, so that tools/python's
+  // preprocess.load_rgb can do exactly the same: 16 bits to 8 by rounding
+  // v / 257 (no ties: 257 is odd), floats by rounding 255·v (in float, ties to
+  // even) clamped to [0, 255], NaN to 0.
   if (img.depth() == CV_16U) {
-    img.convertTo(img, CV_8U, 1.0 / 257.0);
+    cv::Mat to(img.size(), CV_MAKETYPE(CV_8U, img.channels()));
+    for (int y = 0; y < img.rows; ++y) {
+      const uint16_t* src = img.ptr<uint16_t>(y);
+      uint8_t* dst = to.ptr<uint8_t>(y);
+      for (int x = 0; x < img.cols * img.channels(); ++x) dst[x] = uint8_t((uint32_t(src[x]) + 128) / 257);
+    }
+    img = to;
     note("16-bit samples scaled to 8 bits");
   } else if (img.depth() == CV_32F) {
-    img.convertTo(img, CV_8U, 255.0);
+    cv::Mat to(img.size(), CV_MAKETYPE(CV_8U, img.channels()));
+    for (int y = 0; y < img.rows; ++y) {
+      const float* src = img.ptr<float>(y);
+      uint8_t* dst = to.ptr<uint8_t>(y);
+      for (int x = 0; x < img.cols * img.channels(); ++x) {
+        const float v = src[x] * 255.0f;
+        dst[x] = std::isnan(v) ? 0 : uint8_t(std::nearbyint(std::clamp(v, 0.0f, 255.0f)));
+      }
+    }
+    img = to;
     note("floating-point samples scaled to 8 bits");
   } else if (img.depth() != CV_8U) {
     throw InputError(label + ": unsupported sample type (only 8-bit, 16-bit and float images)");
+  }
+  // As viewers show it, and as OpenCV decodes to 8-bit colour; IMREAD_UNCHANGED,
+  // which keeps the depth and the alpha that the notes speak of, does not turn it.
+  if (const int o = exif_orientation(bytes); o != 1) {
+    apply_orientation(img, o);
+    note(orientation_note(o));
   }
   cv::Mat rgb;
   switch (img.channels()) {

@@ -1,13 +1,16 @@
 // Decoding (every kind of bad file refused), the long-edge resize against
 // OpenCV's float bilinear resize, and the intrinsics under resizing.
+#include "image.h"
+
 #include <gtest/gtest.h>
 
+#include <array>
+#include <cmath>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <random>
 
 #include "error.h"
-#include "image.h"
 
 namespace {
 
@@ -56,6 +59,154 @@ TEST(Image, DecodesRgbGrayRgbaAnd16Bit) {
   im = scalehp::decode_image(encode(deep, ".png"), "d.png", &notes);
   EXPECT_EQ(notes.conversions, std::vector<std::string>({"16-bit samples scaled to 8 bits"}));
   EXPECT_EQ(im.rgb[0], cv::saturate_cast<uint8_t>(deep.at<cv::Vec3w>(0, 0)[2] / 257.0));
+}
+
+// A TIFF-format EXIF block whose first directory holds `entries` (tag, type,
+// count, value) after a first unrelated entry, in either byte order.
+std::vector<uint8_t> exif_tiff(bool big, std::vector<std::array<uint32_t, 4>> entries) {
+  std::vector<uint8_t> t;
+  auto put = [&](uint32_t v, int bytes) {
+    for (int k = 0; k < bytes; ++k) t.push_back(uint8_t(v >> (8 * (big ? bytes - 1 - k : k))));
+  };
+  t = {uint8_t(big ? 'M' : 'I'), uint8_t(big ? 'M' : 'I')};
+  put(42, 2), put(8, 4);
+  entries.insert(entries.begin(), {0x010f, 2, 4, 0});  // Make, not the orientation
+  put(uint32_t(entries.size()), 2);
+  for (const auto& e : entries) {
+    put(e[0], 2), put(e[1], 2), put(e[2], 4);
+    if (e[1] == 3 && e[2] == 1)
+      put(e[3], 2), put(0, 2);  // a SHORT sits at the start of the field
+    else
+      put(e[3], 4);
+  }
+  put(0, 4);
+  return t;
+}
+std::vector<uint8_t> exif_tiff(bool big, uint32_t orientation) {
+  return exif_tiff(big, {{0x0112, 3, 1, orientation}});
+}
+
+// `jpeg` with an APP1 "Exif" segment holding `tiff` right after its SOI.
+std::vector<uint8_t> with_app1(const std::vector<uint8_t>& jpeg, const std::vector<uint8_t>& tiff) {
+  std::vector<uint8_t> seg = {
+      0xff, 0xe1, uint8_t((tiff.size() + 8) >> 8), uint8_t(tiff.size() + 8), 'E', 'x', 'i', 'f', 0, 0};
+  seg.insert(seg.end(), tiff.begin(), tiff.end());
+  std::vector<uint8_t> out(jpeg.begin(), jpeg.begin() + 2);
+  out.insert(out.end(), seg.begin(), seg.end());
+  out.insert(out.end(), jpeg.begin() + 2, jpeg.end());
+  return out;
+}
+
+// `png` with an eXIf chunk holding `tiff` after its IHDR.
+std::vector<uint8_t> with_exif_chunk(const std::vector<uint8_t>& png, const std::vector<uint8_t>& tiff) {
+  std::vector<uint8_t> c = {uint8_t(tiff.size() >> 24),
+                            uint8_t(tiff.size() >> 16),
+                            uint8_t(tiff.size() >> 8),
+                            uint8_t(tiff.size()),
+                            'e',
+                            'X',
+                            'I',
+                            'f'};
+  c.insert(c.end(), tiff.begin(), tiff.end());
+  uint32_t crc = 0xffffffffu;  // over type and data
+  for (size_t i = 4; i < c.size(); ++i) {
+    crc ^= c[i];
+    for (int k = 0; k < 8; ++k) crc = crc >> 1 ^ (0xedb88320u & (0u - (crc & 1)));
+  }
+  crc ^= 0xffffffffu;
+  for (int k = 3; k >= 0; --k) c.push_back(uint8_t(crc >> (8 * k)));
+  std::vector<uint8_t> out(png.begin(), png.begin() + 33);  // signature, IHDR
+  out.insert(out.end(), c.begin(), c.end());
+  out.insert(out.end(), png.begin() + 33, png.end());
+  return out;
+}
+
+// What OpenCV makes of a file when it decodes to 8-bit colour, as RGB.
+std::vector<uint8_t> opencv_color(const std::vector<uint8_t>& bytes, int* w, int* h) {
+  cv::Mat bgr = cv::imdecode(bytes, cv::IMREAD_COLOR), rgb;
+  cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+  *w = rgb.cols, *h = rgb.rows;
+  return {rgb.data, rgb.data + rgb.total() * 3};
+}
+
+// Phones store the sensor's rows and say in EXIF how to show them: the engine
+// turns the pixels as OpenCV's 8-bit colour decoding (and any viewer) does,
+// for all eight orientations, in JPEG and PNG, in both byte orders.
+TEST(Image, AppliesTheExifOrientationAsOpenCvDoes) {
+  const cv::Mat bgr = random_bgr(37, 23, CV_8UC3, 7);
+  const auto jpg = encode(bgr, ".jpg"), png = encode(bgr, ".png");
+  for (uint32_t o = 1; o <= 8; ++o)
+    for (bool big : {false, true})
+      for (const auto& bytes : {with_app1(jpg, exif_tiff(big, o)), with_exif_chunk(png, exif_tiff(big, o))}) {
+        int w = 0, h = 0;
+        const std::vector<uint8_t> want = opencv_color(bytes, &w, &h);
+        scalehp::DecodeNotes notes;
+        const scalehp::RgbImage im = scalehp::decode_image(bytes, "o.img", &notes);
+        const std::string at = "orientation " + std::to_string(o) + (big ? " MM" : " II");
+        ASSERT_EQ(im.width, o >= 5 ? 23 : 37) << at;
+        ASSERT_EQ(im.width, w) << at;
+        ASSERT_EQ(im.height, h) << at;
+        EXPECT_EQ(im.rgb, want) << at;
+        if (o == 1)
+          EXPECT_TRUE(notes.conversions.empty()) << at;
+        else {
+          ASSERT_EQ(notes.conversions.size(), 1u) << at;
+          EXPECT_EQ(notes.conversions[0].rfind("EXIF orientation " + std::to_string(o) + " applied", 0), 0u)
+              << at;
+        }
+      }
+}
+
+// An orientation that is not one SHORT of 1-8, or an EXIF block cut short or
+// garbled, leaves the pixels as stored; no byte of it is read out of bounds.
+TEST(Image, IgnoresMalformedExif) {
+  const cv::Mat bgr = random_bgr(37, 23, CV_8UC3, 8);
+  const auto jpg = encode(bgr, ".jpg");
+  int w = 0, h = 0;
+  const std::vector<uint8_t> stored = opencv_color(jpg, &w, &h);
+  std::vector<std::vector<uint8_t>> bad = {exif_tiff(false, 0),
+                                           exif_tiff(false, 9),
+                                           exif_tiff(true, 65535),
+                                           exif_tiff(false, {{0x0112, 4, 1, 6}}),  // a LONG
+                                           exif_tiff(false, {{0x0112, 3, 2, 6}}),  // two SHORTs
+                                           {'I', 'I', 42, 0, 0xff, 0xff, 0xff, 0x7f},
+                                           {'I', 'I'},
+                                           {}};
+  const auto good = exif_tiff(true, 6);
+  std::mt19937 rng(9);
+  for (int i = 0; i < 200; ++i) {  // garbled and cut short
+    std::vector<uint8_t> t = good;
+    for (int k = 0; k < 3; ++k) t[rng() % t.size()] = uint8_t(rng());
+    t.resize(rng() % (t.size() + 1));
+    bad.push_back(t);
+  }
+  for (size_t i = 0; i < bad.size(); ++i) {
+    const scalehp::RgbImage im = scalehp::decode_image(with_app1(jpg, bad[i]), "bad.jpg");
+    if (i < 8)
+      EXPECT_EQ(im.rgb, stored) << "case " << i;
+    else
+      EXPECT_EQ(size_t(im.width) * size_t(im.height), size_t(37 * 23)) << "case " << i;
+  }
+}
+
+// 16 bits to 8 round v / 257, exactly; floats round 255·v, clamped, NaN to 0.
+TEST(Image, DeepSamplesAreScaledByTheStatedRule) {
+  cv::Mat deep(256, 256, CV_16UC1);
+  for (int v = 0; v < 65536; ++v) deep.at<uint16_t>(v / 256, v % 256) = uint16_t(v);
+  scalehp::RgbImage im = scalehp::decode_image(encode(deep, ".png"), "d.png");
+  for (int v = 0; v < 65536; ++v) {
+    ASSERT_EQ(im.rgb[size_t(v) * 3], uint8_t((v + 128) / 257)) << v;
+    ASSERT_EQ(im.rgb[size_t(v) * 3], uint8_t(std::lround(v / 257.0))) << v;
+  }
+  const std::vector<float> values = {NAN,        INFINITY, -INFINITY, -1.f, 0.f,      0.3f / 255,
+                                     0.7f / 255, 0.5f,     1.f,       2.f,  0.123456f};
+  cv::Mat f(1, int(values.size()), CV_32FC1, const_cast<float*>(values.data()));
+  scalehp::DecodeNotes notes;
+  im = scalehp::decode_image(encode(f, ".tiff"), "f.tiff", &notes);
+  EXPECT_EQ(notes.conversions, std::vector<std::string>({"floating-point samples scaled to 8 bits",
+                                                         "grayscale replicated to RGB"}));
+  const std::vector<int> want = {0, 255, 0, 0, 0, 0, 1, 128, 255, 255, 31};
+  for (size_t i = 0; i < values.size(); ++i) EXPECT_EQ(int(im.rgb[i * 3]), want[i]) << values[i];
 }
 
 TEST(Image, RefusesEmptyCorruptTruncatedAndMissing) {

@@ -26,11 +26,12 @@ const char kHelp[] =
     "                     [--out DIR] [--backend vulkan|cpu|auto] [--device D] [--json]\n\n"
     "Detects every hand and prints its SPEC §1 result: score, box, joints_2d (pixels), joints_rel\n"
     "(unit scale), scale (m), root_cam and joints_cam (m, camera frame), degenerate. K is the\n"
-    "camera's intrinsics in the image's pixels; --K-json takes a 3x3 matrix or a list of them (one\n"
-    "per image). Directories are read in name order; video files (OpenCV) frame by frame, every\n"
-    "frame that decodes, whatever count the file declares (a list of K goes by the frames\n"
-    "counted). --out DIR also writes per image NAME_overlay.png (boxes, skeletons, scale and\n"
-    "depth), NAME_metric.png (front, side and top views in millimetres) and NAME.json.\n"
+    "camera's intrinsics in the pixels of the image as shown (its EXIF orientation applied);\n"
+    "--K-json takes a 3x3 matrix or a list of them (one per image). Directories are read in\n"
+    "name order; video files (OpenCV) frame by frame, every frame that decodes, whatever count\n"
+    "the file declares (a list of K goes by the frames counted). --out DIR also writes per image\n"
+    "NAME_overlay.png (boxes, skeletons, scale and depth), NAME_metric.png (front, side and top\n"
+    "views in millimetres) and NAME.json.\n"
     "Without --model the bundled model is used. --backend auto (default) takes a GPU when there\n"
     "is one, else the CPU backend. Bad inputs are reported and skipped; the exit code is then 2.\n";
 

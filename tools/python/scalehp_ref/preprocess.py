@@ -1,5 +1,6 @@
 """Preprocessing of SPEC section 2."""
 import math
+import struct
 
 import cv2
 import numpy as np
@@ -9,22 +10,108 @@ MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
 
+def _tiff_orientation(t):
+    """The orientation tag (0x0112) of a TIFF-format EXIF block's first directory: 1-8, or 1."""
+    if len(t) < 8 or t[:2] not in (b"II", b"MM"):
+        return 1
+    e = "<" if t[:2] == b"II" else ">"
+    u16 = lambda i: struct.unpack_from(e + "H", t, i)[0]  # noqa: E731
+    u32 = lambda i: struct.unpack_from(e + "I", t, i)[0]  # noqa: E731
+    if u16(2) != 42:
+        return 1
+    ifd = u32(4)
+    if ifd > len(t) - 2:
+        return 1
+    for k in range(u16(ifd)):
+        i = ifd + 2 + 12 * k  # tag, type, count, value
+        if i + 12 > len(t):
+            break
+        if u16(i) == 0x0112:
+            v = u16(i + 8) if u16(i + 2) == 3 and u32(i + 4) == 1 else 1  # one SHORT
+            return v if 1 <= v <= 8 else 1
+    return 1
+
+
+def exif_orientation(data):
+    """The EXIF orientation of a JPEG (its first APP1 segment that starts "Exif") or a PNG (its
+    eXIf chunk before the image data); 1 for other files. The engine's rule (engine/image.cpp)."""
+    if data[:3] == b"\xff\xd8\xff":
+        i = 2
+        while i + 4 <= len(data):
+            if data[i] != 0xFF:
+                return 1
+            m = data[i + 1]
+            if m == 0xFF:
+                i += 1
+                continue
+            if m in (0xDA, 0xD9):
+                return 1
+            n = (data[i + 2] << 8) | data[i + 3]
+            if n < 2 or i + 2 + n > len(data):
+                return 1
+            if m == 0xE1 and n >= 8 and data[i + 4:i + 10] == b"Exif\x00\x00":
+                return _tiff_orientation(data[i + 10:i + 2 + n])
+            i += 2 + n
+        return 1
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        i = 8
+        while i + 12 <= len(data):
+            n = struct.unpack_from(">I", data, i)[0]
+            if n > len(data) - i - 12:
+                return 1
+            kind = data[i + 4:i + 8]
+            if kind in (b"IDAT", b"IEND"):
+                return 1
+            if kind == b"eXIf":
+                return _tiff_orientation(data[i + 8:i + 8 + n])
+            i += 12 + n
+    return 1
+
+
+def orient(img, o):
+    """Pixels turned the way EXIF orientation `o` says the image is shown."""
+    if o >= 5:
+        img = cv2.transpose(img)
+    flip = {2: 1, 6: 1, 3: -1, 7: -1, 4: 0, 8: 0}.get(o)
+    return img if flip is None else cv2.flip(img, flip)
+
+
+def decode_rgb(data, label="image"):
+    """RGB uint8 [H,W,3] from an image file's bytes, decoded as the engine decodes them
+    (engine/image.cpp, docs/DECISIONS.md): OpenCV's IMREAD_UNCHANGED; 16-bit samples to 8 by
+    rounding v / 257, floats by rounding 255·v in float32 (clamped, NaN to 0); grayscale
+    replicated, alpha dropped; then the EXIF orientation of a JPEG or PNG, so that K is in the
+    pixels of the image as viewers show it. Refuses what the engine refuses: an empty file and a
+    JPEG without its end-of-image marker, which OpenCV would fill with grey and only warn."""
+    if not data:
+        raise ValueError(f"{label}: the image file is empty")
+    if data[:3] == b"\xff\xd8\xff" and b"\xff\xd9" not in data[-4096:]:
+        raise ValueError(f"{label}: truncated JPEG (no end-of-image marker)")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise ValueError(f"{label}: not an image OpenCV can decode, or a corrupt/truncated one")
+    if img.dtype == np.uint16:
+        img = ((img.astype(np.uint32) + 128) // 257).astype(np.uint8)
+    elif img.dtype == np.float32:
+        v = np.clip(img * np.float32(255.0), 0, 255)
+        img = np.rint(np.where(np.isnan(v), np.float32(0), v)).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise ValueError(f"{label}: unsupported sample type (only 8-bit, 16-bit and float images)")
+    channels = 1 if img.ndim == 2 else img.shape[2]
+    if channels not in (1, 3, 4):
+        raise ValueError(f"{label}: {channels}-channel images are not supported")
+    code = {1: cv2.COLOR_GRAY2RGB, 3: cv2.COLOR_BGR2RGB, 4: cv2.COLOR_BGRA2RGB}[channels]
+    return np.ascontiguousarray(cv2.cvtColor(orient(img, exif_orientation(data)), code))
+
+
 def load_rgb(path):
-    """RGB uint8 [H,W,3]. Refuses what the engine refuses (docs/DECISIONS.md): an empty file and
-    a JPEG without its end-of-image marker, which OpenCV would fill with grey and only warn."""
+    """decode_rgb of the file at `path`."""
     try:
         with open(path, "rb") as f:
             data = f.read()
     except OSError as e:
         raise ValueError(f"cannot read image '{path}': {e.strerror}") from None
-    if not data:
-        raise ValueError(f"{path}: the image file is empty")
-    if data[:3] == b"\xff\xd8\xff" and b"\xff\xd9" not in data[-4096:]:
-        raise ValueError(f"{path}: truncated JPEG (no end-of-image marker)")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ValueError(f"{path}: not an image OpenCV can decode, or a corrupt/truncated one")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return decode_rgb(data, path)
 
 
 MIN_FOCAL_PER_LONG_EDGE, MAX_FOCAL_PER_LONG_EDGE, MAX_PIXEL_ASPECT = 0.05, 100.0, 4.0

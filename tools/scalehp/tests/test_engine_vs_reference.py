@@ -3,8 +3,10 @@ scale-token variant of SPEC section 5 and for images of other sizes and aspects:
 random-weight models written to a temporary directory, the same image, the same K."""
 import json
 import os
+import struct
 import subprocess
 import sys
+import zlib
 
 import cv2
 import numpy as np
@@ -17,7 +19,7 @@ sys.path.insert(0, os.path.join(ROOT, "tools", "python"))
 from scalehp_ref.config import SCALE_TOKEN_VARIANTS, get_config  # noqa: E402
 from scalehp_ref.model import ScaleHP  # noqa: E402
 from scalehp_ref.model_io import export_model, load_model  # noqa: E402
-from scalehp_ref.preprocess import load_rgb  # noqa: E402
+from scalehp_ref.preprocess import decode_rgb, load_rgb  # noqa: E402
 
 CLI = os.environ.get("SCALEHP_CLI", os.path.join(ROOT, "build", "scalehp"))
 
@@ -45,10 +47,16 @@ def image(path, w, h, seed):
     return load_rgb(path)
 
 
-def compare(tmp_path, variant, w, h, seed):
-    mpath, ipath = str(tmp_path / "m.safetensors"), str(tmp_path / "i.png")
+def compare(tmp_path, variant, w, h, seed, ipath=None):
+    """The two on one image: a random one of w x h, or the file at `ipath` as each decodes it."""
+    mpath = str(tmp_path / "m.safetensors")
     model = random_model(mpath, variant, seed)
-    rgb = image(ipath, w, h, seed)
+    if ipath is None:
+        ipath = str(tmp_path / "i.png")
+        rgb = image(ipath, w, h, seed)
+    else:
+        rgb = load_rgb(ipath)
+    h, w = rgb.shape[:2]
     fx, fy, cx, cy = 1.1 * w, 1.1 * w, w / 2 - 0.5, h / 2 - 0.5
     ref = model.predict(rgb, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
     out = subprocess.run([CLI, "infer", ipath, "--model", mpath, "--K", f"{fx},{fy},{cx},{cy}",
@@ -76,6 +84,94 @@ def test_every_scale_token_variant_matches_the_reference(tmp_path, variant):
 @pytest.mark.parametrize("w,h", [(53, 140), (200, 31)])
 def test_other_sizes_and_aspects_match_the_reference(tmp_path, w, h):
     compare(tmp_path, "bidirectional", w, h, seed=12)
+
+
+def exif_tiff(orientation, big=False):
+    """A TIFF-format EXIF block whose first directory holds one orientation SHORT."""
+    e = ">" if big else "<"
+    return ((b"MM" if big else b"II") + struct.pack(e + "HIH", 42, 8, 1)
+            + struct.pack(e + "HHIHH", 0x0112, 3, 1, orientation, 0) + struct.pack(e + "I", 0))
+
+
+def jpeg_with_exif(bgr, tiff):
+    jpg = cv2.imencode(".jpg", bgr)[1].tobytes()
+    app1 = b"Exif\x00\x00" + tiff
+    return jpg[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + jpg[2:]
+
+
+def png_with_exif(img, tiff):
+    png = cv2.imencode(".png", img)[1].tobytes()
+    chunk = struct.pack(">I", len(tiff)) + b"eXIf" + tiff + struct.pack(">I", zlib.crc32(b"eXIf" + tiff))
+    return png[:33] + chunk + png[33:]  # after the signature and IHDR
+
+
+def smooth(w, h, seed, scale=255, dtype=np.uint8, channels=3):
+    rng = np.random.default_rng(seed)
+    base = rng.random((h // 8 + 1, w // 8 + 1, channels))
+    img = cv2.resize(base, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1) * scale
+    return (img if dtype == np.float32 else np.rint(img)).astype(dtype).reshape(h, w, channels).squeeze()
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+@pytest.mark.parametrize("big", [False, True])
+def test_exif_orientation_is_applied_as_opencv_applies_it(orientation, big):
+    """decode_rgb (the engine's rule) against OpenCV's 8-bit colour decoding, which turns JPEG
+    and PNG images by their EXIF orientation, for all eight and both byte orders."""
+    bgr = smooth(37, 23, 5)
+    for data in (jpeg_with_exif(bgr, exif_tiff(orientation, big)), png_with_exif(bgr, exif_tiff(orientation, big))):
+        want = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        got = decode_rgb(data)
+        assert got.shape == want.shape == ((37, 23, 3) if orientation >= 5 else (23, 37, 3))
+        np.testing.assert_array_equal(got, want)
+
+
+def test_malformed_exif_leaves_the_pixels_as_stored():
+    bgr = smooth(37, 23, 6)
+    stored = decode_rgb(cv2.imencode(".jpg", bgr)[1].tobytes())
+    bad = [exif_tiff(0), exif_tiff(9), exif_tiff(65535, big=True), b"II*\x00\xff\xff\xff\x7f", b"II", b"",
+           exif_tiff(6)[:-10]]
+    for t in bad:
+        np.testing.assert_array_equal(decode_rgb(jpeg_with_exif(bgr, t)), stored)
+    rng = np.random.default_rng(7)
+    for _ in range(200):  # garbled and cut short: decodes, never reads out of bounds
+        t = bytearray(exif_tiff(6, big=True))
+        for i in rng.integers(0, len(t), 3):
+            t[i] = int(rng.integers(0, 256))
+        got = decode_rgb(jpeg_with_exif(bgr, bytes(t[:int(rng.integers(0, len(t) + 1))])))
+        assert got.shape[0] * got.shape[1] == 37 * 23
+
+
+def test_deep_samples_are_scaled_by_the_engines_rule():
+    """16 bits to 8 round v / 257; floats round 255·v in float32, clamped, NaN to 0 (the values
+    of tests/image_test.cpp's DeepSamplesAreScaledByTheStatedRule)."""
+    v = np.arange(65536, dtype=np.uint16).reshape(256, 256)
+    got = decode_rgb(cv2.imencode(".png", v)[1].tobytes())
+    np.testing.assert_array_equal(got[..., 0].ravel(), np.rint(np.arange(65536) / 257).astype(np.uint8))
+    f = np.array([[np.nan, np.inf, -np.inf, -1, 0, 0.3 / 255, 0.7 / 255, 0.5, 1, 2, 0.123456]], np.float32)
+    got = decode_rgb(cv2.imencode(".tiff", f)[1].tobytes())
+    assert got[0, :, 0].tolist() == [0, 255, 0, 0, 0, 0, 1, 128, 255, 255, 31]
+
+
+@pytest.mark.parametrize("kind", ["jpeg_exif_6", "png_exif_5", "png16_rgb", "png16_gray", "png_rgba",
+                                  "tiff_float"])
+def test_image_files_decode_alike_in_the_engine_and_the_reference(tmp_path, kind):
+    """`scalehp infer` against the reference on files whose decoding needs a rule: EXIF
+    orientation, 16-bit and float samples, alpha. With different pixels (a turned image, or
+    16-bit samples truncated instead of rounded, as OpenCV's 8-bit decoding does) the two
+    would disagree."""
+    w, h = 61, 47
+    data = {
+        "jpeg_exif_6": lambda: jpeg_with_exif(smooth(w, h, 1), exif_tiff(6)),
+        "png_exif_5": lambda: png_with_exif(smooth(w, h, 2), exif_tiff(5, big=True)),
+        "png16_rgb": lambda: cv2.imencode(".png", smooth(w, h, 3, 65535, np.uint16))[1].tobytes(),
+        "png16_gray": lambda: cv2.imencode(".png", smooth(w, h, 4, 65535, np.uint16, 1))[1].tobytes(),
+        "png_rgba": lambda: cv2.imencode(".png", smooth(w, h, 5, channels=4))[1].tobytes(),
+        "tiff_float": lambda: cv2.imencode(".tiff", smooth(w, h, 6, 1.0, np.float32))[1].tobytes(),
+    }[kind]()
+    ipath = str(tmp_path / ("i." + kind.split("_")[0].replace("16", "")))
+    with open(ipath, "wb") as f:
+        f.write(data)
+    compare(tmp_path, "bidirectional", w, h, seed=13, ipath=ipath)
 
 
 @pytest.mark.parametrize("mode", [[], ["--oracle-boxes"], ["--oracle-boxes", "--gt-parts", "2d"],
