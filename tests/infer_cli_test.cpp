@@ -124,6 +124,35 @@ TEST_F(InferCli, DirectoriesAreReadInOrderWithOneResultPerImage) {
   EXPECT_EQ(j["images"][0]["hands"], j["images"][1]["hands"]);
 }
 
+// Inputs that share a name (the same file name in two directories, x.png
+// beside x.jpg) get --out files of their own, never each other's.
+TEST_F(InferCli, OutputsOfInputsWithOneNameDoNotOverwriteEachOther) {
+  fs::create_directories(path("a"));
+  fs::create_directories(path("b"));
+  fs::copy_file(kImage, path("a/x.png"));
+  cv::Mat flipped;
+  cv::flip(cv::imread(kImage), flipped, 1);
+  write_image("b/x.png", flipped);
+  write_image("x.jpg", flipped);
+  const CliRun r =
+      infer(path("a"), "'" + path("b") + "' '" + path("x.jpg") + "' --out '" + path("out") + "'");
+  ASSERT_EQ(r.rc, 0) << r.err;
+  const std::vector<std::pair<std::string, std::string>> want = {
+      {"x", "a/x.png"}, {"x-2", "b/x.png"}, {"x-3", "x.jpg"}};
+  const nlohmann::json all = nlohmann::json::parse(r.out)["images"];
+  ASSERT_EQ(all.size(), want.size());
+  for (size_t i = 0; i < want.size(); ++i) {
+    const auto& [stem, input] = want[i];
+    EXPECT_TRUE(fs::exists(path("out/" + stem + "_overlay.png"))) << stem;
+    EXPECT_TRUE(fs::exists(path("out/" + stem + "_metric.png"))) << stem;
+    const nlohmann::json j = nlohmann::json::parse(slurp(path("out/" + stem + ".json")));
+    EXPECT_EQ(j["image"], path(input)) << stem;
+    EXPECT_EQ(j, all[i]) << stem;
+  }
+  EXPECT_NE(r.err.find(path("b/x.png") + ": written as x-2_*"), std::string::npos) << r.err;
+  EXPECT_NE(all[0]["hands"], all[1]["hands"]);  // the two x.png differ
+}
+
 TEST_F(InferCli, VideoFilesGiveOneResultPerFrame) {
   const cv::Mat frame = cv::imread(kImage);
   cv::VideoWriter w(path("clip.avi"), cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10, frame.size());

@@ -7,6 +7,7 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <set>
 
 #include "command.h"
 #include "error.h"
@@ -31,7 +32,7 @@ const char kHelp[] =
     "name order; video files (OpenCV) frame by frame, every frame that decodes, whatever count\n"
     "the file declares (a list of K goes by the frames counted). --out DIR also writes per image\n"
     "NAME_overlay.png (boxes, skeletons, scale and depth), NAME_metric.png (front, side and top\n"
-    "views in millimetres) and NAME.json.\n"
+    "views in millimetres) and NAME.json; inputs that share a NAME take NAME-2, NAME-3, ...\n"
     "Without --model the bundled model is used. --backend auto (default) takes a GPU when there\n"
     "is one, else the CPU backend. Bad inputs are reported and skipped; the exit code is then 2.\n";
 
@@ -57,6 +58,7 @@ struct Input {
   bool video = false;
   long frames = 1;
   bool counted = false;
+  std::string stem;  // of --out's files (name_outputs)
 };
 
 std::vector<Input> expand(const std::vector<std::string>& inputs) {
@@ -77,6 +79,21 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
     }
   }
   return out;
+}
+
+// Each input's stem for --out's files. Where inputs share one (a/x.jpg and
+// b/x.jpg, x.jpg and x.png), the later ones take -2, -3, ... so that no
+// result overwrites another; with `say`, stderr tells which.
+void name_outputs(std::vector<Input>& inputs, bool say) {
+  std::set<std::string> taken;
+  for (Input& in : inputs) {
+    const std::string stem = fs::path(in.path).stem().string();
+    in.stem = stem;
+    for (int k = 2; !taken.insert(in.stem).second; ++k) in.stem = stem + "-" + std::to_string(k);
+    if (say && in.stem != stem)
+      std::fprintf(stderr, "note: %s: written as %s_* (another input has the name %s)\n", in.path.c_str(),
+                   in.stem.c_str(), stem.c_str());
+  }
 }
 
 std::string frame_suffix(long frame) {
@@ -129,6 +146,7 @@ int run_infer(const std::vector<std::string>& args) {
     throw InputError(a.get("--K-json") + ": holds " + std::to_string(Ks.size()) + " intrinsics for " +
                      std::to_string(expected) + " images (give one, or one per image)");
   const std::string out = a.get("--out");
+  name_outputs(inputs, !out.empty());
   if (!out.empty()) {
     std::error_code ec;
     fs::create_directories(out, ec);
@@ -192,7 +210,7 @@ int run_infer(const std::vector<std::string>& args) {
     if (bar) bar->step();
   };
   for (const Input& in : inputs) {
-    const std::string stem = fs::path(in.path).stem().string();
+    const std::string& stem = in.stem;
     if (!in.video) {
       RgbImage img;
       DecodeNotes notes;
