@@ -149,4 +149,8 @@ std::vector<std::vector<Box>> load_box_lists(const std::string& path) {
   return out;
 }
 
+std::string text(const nlohmann::json& j, int indent) {
+  return j.dump(indent, ' ', false, nlohmann::json::error_handler_t::replace);
+}
+
 }  // namespace scalehp::json_io

@@ -39,4 +39,9 @@ std::vector<Intrinsics<double>> load_K_list(const std::string& path);
 // Per image a list of boxes [x0, y0, x1, y1] (a lone box is a list of one).
 std::vector<std::vector<Box>> load_box_lists(const std::string& path);
 
+// The JSON text of `j` (indented by `indent`, or on one line), with any invalid
+// UTF-8 in its strings replaced by U+FFFD instead of thrown: file names are
+// bytes on Linux, and one in Latin-1 must not end a run.
+std::string text(const nlohmann::json& j, int indent = -1);
+
 }  // namespace scalehp::json_io

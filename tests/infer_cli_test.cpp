@@ -153,6 +153,19 @@ TEST_F(InferCli, OutputsOfInputsWithOneNameDoNotOverwriteEachOther) {
   EXPECT_NE(all[0]["hands"], all[1]["hands"]);  // the two x.png differ
 }
 
+// File names are bytes: one that is not UTF-8 (Latin-1 "h\xff.png") is run,
+// and the JSON, which must be UTF-8, says U+FFFD for the byte.
+TEST_F(InferCli, FileNamesThatAreNotUtf8AreRunAndWrittenAsUtf8) {
+  const std::string name = "h\xffx.png";
+  fs::copy_file(kImage, path(name));
+  const CliRun r = infer(path(name), "--out '" + path("out") + "'");
+  ASSERT_EQ(r.rc, 0) << r.err;
+  const std::string shown = path("h\xef\xbf\xbdx.png");
+  EXPECT_EQ(nlohmann::json::parse(r.out)["image"], shown);
+  EXPECT_EQ(nlohmann::json::parse(slurp(path("out/h\xffx.json")))["image"], shown);
+  EXPECT_TRUE(fs::exists(path("out/h\xffx_overlay.png")));
+}
+
 TEST_F(InferCli, VideoFilesGiveOneResultPerFrame) {
   const cv::Mat frame = cv::imread(kImage);
   cv::VideoWriter w(path("clip.avi"), cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10, frame.size());

@@ -12,6 +12,7 @@
 
 #include "command.h"
 #include "error.h"
+#include "hand_json.h"
 #include "model_cli.h"
 #include "vk_context.h"
 
@@ -268,7 +269,7 @@ int bench_model(const std::vector<std::string>& args) {
   for (const Result& r : results) j[r.name] = {{"first_ms", r.first}, {"median_ms", r.med}, {"hands", r.hands},
                                               {"info", r.extra}};
   if (a.on("--json")) {
-    std::printf("%s\n", j.dump(1).c_str());
+    std::printf("%s\n", json_io::text(j, 1).c_str());
     return 0;
   }
   std::printf("%s (%dx%d), median of %d runs after a first (cold) run, ms; %u usable CPUs (the reference runs that "

@@ -104,7 +104,8 @@ void eval_prediction_files(const EvalOptions& o, MetricAccumulator& acc) {
 }
 
 void report(const MetricSummary& s, bool json) {
-  if (json) std::printf("%s\n", summary_json(s).dump().c_str());
+  if (json)
+    std::printf("%s\n", json_io::text(summary_json(s)).c_str());
   else std::fputs(summary_table(s).c_str(), stdout);
 }
 
@@ -132,7 +133,8 @@ int run_model_eval(const std::vector<std::string>& args) {
   o.quiet = json;
   MetricAccumulator acc;
   const nlohmann::json j = eval_model(o, acc);
-  if (json) std::printf("%s\n", j.dump(1).c_str());
+  if (json)
+    std::printf("%s\n", json_io::text(j, 1).c_str());
   else {
     std::fputs(summary_table(acc.summary()).c_str(), stdout);
     auto fixed = [&](const char* key, int digits) {

@@ -11,6 +11,7 @@
 
 #include "command.h"
 #include "error.h"
+#include "hand_json.h"
 #include "image.h"
 #include "model_cli.h"
 #include "progress.h"
@@ -193,10 +194,11 @@ int run_infer(const std::vector<std::string>& args) {
         if (!cv::imwrite(base + "_overlay.png", draw_overlay(img, hands)) ||
             !cv::imwrite(base + "_metric.png", draw_metric_views(hands)))
           throw Error("cannot write " + base + "_*.png");
+        const std::string text = json_io::text(r, 1) + "\n";
         std::FILE* f = std::fopen((base + ".json").c_str(), "w");
-        if (!f) throw Error("cannot write " + base + ".json");
-        std::fprintf(f, "%s\n", r.dump(1).c_str());
-        std::fclose(f);
+        bool written = f && std::fwrite(text.data(), 1, text.size(), f) == text.size();
+        if (f && std::fclose(f) != 0) written = false;  // a full disk shows here
+        if (!written) throw Error("cannot write " + base + ".json");
       }
       if (json)
         results.push_back(r);
@@ -253,9 +255,10 @@ int run_infer(const std::vector<std::string>& args) {
   }
   if (bar) bar->finish();
   if (json && !(failures && units == 1))
-    std::printf("%s\n", (results.size() == 1 && units == 1 ? results[0] : nlohmann::json{{"images", results}})
-                            .dump(1)
-                            .c_str());
+    std::printf(
+        "%s\n",
+        json_io::text(results.size() == 1 && units == 1 ? results[0] : nlohmann::json{{"images", results}}, 1)
+            .c_str());
   if (failures && units == 1) return 2;
   if (failures) std::fprintf(stderr, "%d of %zu inputs failed\n", failures, size_t(units));
   return failures ? 2 : 0;

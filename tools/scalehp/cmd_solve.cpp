@@ -76,7 +76,7 @@ int run_solve(const std::vector<std::string>& args) {
     if (s.degenerate) h["degenerate_reason"] = degeneracy_name(s.reason);
     out_hands.push_back(h);
   }
-  std::printf("%s\n", nlohmann::json{{"hands", out_hands}}.dump().c_str());
+  std::printf("%s\n", json_io::text({{"hands", out_hands}}).c_str());
   return 0;
 }
 
