@@ -153,6 +153,24 @@ const char* orientation_note(int o) {
   return kNotes[o];
 }
 
+// The name of a common format that OpenCV's decoders do not read, from its
+// signature (phones save HEIC; GIF and AVIF come from the web); null if none.
+const char* undecodable_format(const std::vector<uint8_t>& b) {
+  auto at = [&](size_t i, const char* s) {
+    const size_t n = std::char_traits<char>::length(s);
+    return b.size() >= i + n && std::equal(s, s + n, b.begin() + long(i));
+  };
+  if (at(0, "GIF87a") || at(0, "GIF89a")) return "a GIF image";
+  if (at(4, "ftyp")) {  // ISO base media: the brand says which
+    for (const char* brand : {"heic", "heix", "hevc", "heim", "heis", "mif1", "msf1"})
+      if (at(8, brand)) return "a HEIF/HEIC image";
+    if (at(8, "avif") || at(8, "avis")) return "an AVIF image";
+  }
+  if (at(0, "\xff\x0a") || at(4, "JXL ")) return "a JPEG XL image";
+  if (at(0, "8BPS")) return "a Photoshop document";
+  return nullptr;
+}
+
 void refuse_huge(int64_t w, int64_t h, const std::string& label) {
   if (w * h > kMaxImagePixels)
     throw InputError(label + ": " + std::to_string(w) + "x" + std::to_string(h) + " pixels is more than the " +
@@ -175,7 +193,11 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   } catch (const cv::Exception& e) {
     throw InputError(label + ": cannot decode the image (" + e.msg + ")");
   }
-  if (img.empty()) throw InputError(label + ": not an image OpenCV can decode, or a corrupt/truncated one");
+  if (img.empty()) {
+    if (const char* format = undecodable_format(bytes))
+      throw InputError(label + ": " + format + ", which OpenCV cannot decode (convert it to JPEG or PNG)");
+    throw InputError(label + ": not an image OpenCV can decode, or a corrupt/truncated one");
+  }
   refuse_huge(img.cols, img.rows, label);
   if (img.dims != 2 || img.cols < 1 || img.rows < 1) throw InputError(label + ": the image has no pixels");
   auto note = [&](const std::string& s) {

@@ -221,6 +221,25 @@ TEST(Image, RefusesEmptyCorruptTruncatedAndMissing) {
   EXPECT_THROW(scalehp::load_image("/nonexistent.jpg"), InputError);
 }
 
+// Formats OpenCV does not read (a phone's HEIC, a GIF from the web) are named,
+// with what to do, rather than called corrupt.
+TEST(Image, NamesTheFormatsOpenCvCannotDecode) {
+  auto file = [](const std::string& head) {
+    std::vector<uint8_t> b(head.begin(), head.end());
+    b.resize(64, 0x5a);
+    return b;
+  };
+  const std::string tail = ", which OpenCV cannot decode (convert it to JPEG or PNG)";
+  EXPECT_EQ(error_of(file("GIF89a")), "img: a GIF image" + tail);
+  EXPECT_EQ(error_of(file(std::string("\0\0\0\x18", 4) + "ftypheic")), "img: a HEIF/HEIC image" + tail);
+  EXPECT_EQ(error_of(file(std::string("\0\0\0\x18", 4) + "ftypmif1")), "img: a HEIF/HEIC image" + tail);
+  EXPECT_EQ(error_of(file(std::string("\0\0\0\x1c", 4) + "ftypavif")), "img: an AVIF image" + tail);
+  EXPECT_EQ(error_of(file(std::string("\0\0\0\x0cJXL \r\n", 10))), "img: a JPEG XL image" + tail);
+  EXPECT_EQ(error_of(file("8BPS")), "img: a Photoshop document" + tail);
+  EXPECT_EQ(error_of(file(std::string("\0\0\0\x18", 4) + "ftypisom")),  // an MP4, not an image
+            "img: not an image OpenCV can decode, or a corrupt/truncated one");
+}
+
 TEST(Image, ResizeMatchesTheReferencesOpenCvResize) {
   // The Python reference resizes the 8-bit RGB image with cv2.resize(INTER_LINEAR)
   // and normalizes in float32; the engine must produce the same input exactly.

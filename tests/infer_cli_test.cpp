@@ -122,6 +122,13 @@ TEST_F(InferCli, DirectoriesAreReadInOrderWithOneResultPerImage) {
   ASSERT_EQ(j["images"].size(), 2u);
   EXPECT_NE(j["images"][0]["image"].get<std::string>().find("a.png"), std::string::npos);
   EXPECT_EQ(j["images"][0]["hands"], j["images"][1]["hands"]);
+  // A photo OpenCV cannot read is reported, not skipped; the others still run.
+  write("dir/c.HEIC", {0, 0, 0, 0x18, 'f', 't', 'y', 'p', 'h', 'e', 'i', 'c', 0, 0, 0, 0});
+  const CliRun heic = infer(path("dir"));
+  EXPECT_EQ(heic.rc, 2) << heic.err;
+  EXPECT_EQ(nlohmann::json::parse(heic.out)["images"].size(), 2u);
+  EXPECT_NE(heic.err.find("c.HEIC: a HEIF/HEIC image, which OpenCV cannot decode"), std::string::npos)
+      << heic.err;
 }
 
 // Inputs that share a name (the same file name in two directories, x.png

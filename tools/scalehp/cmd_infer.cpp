@@ -45,7 +45,9 @@ bool has_ext(const fs::path& p, std::initializer_list<const char*> exts) {
   return false;
 }
 bool is_image(const fs::path& p) {
-  return has_ext(p, {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"});
+  // Also the photos OpenCV cannot read, so that they are reported rather than passed over.
+  return has_ext(p, {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".heic",
+                     ".heif", ".avif", ".gif", ".jxl"});
 }
 bool is_video(const fs::path& p) { return has_ext(p, {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg"}); }
 

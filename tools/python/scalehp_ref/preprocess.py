@@ -76,6 +76,22 @@ def orient(img, o):
     return img if flip is None else cv2.flip(img, flip)
 
 
+def undecodable_format(data):
+    """The name of a common format OpenCV's decoders do not read (the engine's list), or None."""
+    if data[:6] in (b"GIF87a", b"GIF89a"):
+        return "a GIF image"
+    if data[4:8] == b"ftyp":  # ISO base media: the brand says which
+        if data[8:12] in (b"heic", b"heix", b"hevc", b"heim", b"heis", b"mif1", b"msf1"):
+            return "a HEIF/HEIC image"
+        if data[8:12] in (b"avif", b"avis"):
+            return "an AVIF image"
+    if data[:2] == b"\xff\x0a" or data[4:8] == b"JXL ":
+        return "a JPEG XL image"
+    if data[:4] == b"8BPS":
+        return "a Photoshop document"
+    return None
+
+
 def decode_rgb(data, label="image"):
     """RGB uint8 [H,W,3] from an image file's bytes, decoded as the engine decodes them
     (engine/image.cpp, docs/DECISIONS.md): OpenCV's IMREAD_UNCHANGED; 16-bit samples to 8 by
@@ -89,6 +105,9 @@ def decode_rgb(data, label="image"):
         raise ValueError(f"{label}: truncated JPEG (no end-of-image marker)")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
+        format = undecodable_format(data)
+        if format:
+            raise ValueError(f"{label}: {format}, which OpenCV cannot decode (convert it to JPEG or PNG)")
         raise ValueError(f"{label}: not an image OpenCV can decode, or a corrupt/truncated one")
     if img.dtype == np.uint16:
         img = ((img.astype(np.uint32) + 128) // 257).astype(np.uint8)

@@ -152,6 +152,20 @@ def test_deep_samples_are_scaled_by_the_engines_rule():
     assert got[0, :, 0].tolist() == [0, 255, 0, 0, 0, 0, 1, 128, 255, 255, 31]
 
 
+def test_formats_opencv_cannot_decode_are_named_as_the_engine_names_them():
+    """The messages of tests/image_test.cpp's NamesTheFormatsOpenCvCannotDecode."""
+    tail = ", which OpenCV cannot decode (convert it to JPEG or PNG)"
+    cases = {b"GIF89a": "a GIF image", b"\0\0\0\x18ftypheic": "a HEIF/HEIC image",
+             b"\0\0\0\x18ftypmif1": "a HEIF/HEIC image", b"\0\0\0\x1cftypavif": "an AVIF image",
+             b"\0\0\0\x0cJXL \r\n": "a JPEG XL image", b"8BPS": "a Photoshop document"}
+    for head, name in cases.items():
+        with pytest.raises(ValueError) as e:
+            decode_rgb(head.ljust(64, b"Z"), "img")
+        assert str(e.value) == "img: " + name + tail
+    with pytest.raises(ValueError, match="^img: not an image OpenCV can decode"):
+        decode_rgb(b"\0\0\0\x18ftypisom".ljust(64, b"Z"), "img")
+
+
 @pytest.mark.parametrize("kind", ["jpeg_exif_6", "png_exif_5", "png16_rgb", "png16_gray", "png_rgba",
                                   "tiff_float"])
 def test_image_files_decode_alike_in_the_engine_and_the_reference(tmp_path, kind):
