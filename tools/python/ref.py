@@ -400,7 +400,8 @@ def main(argv=None):
     v.set_defaults(fn=cmd_eval)
     c = sub.add_parser("calibrate", help="detection recall/precision over score thresholds")
     c.add_argument("--model", required=True, help="model file")
-    c.add_argument("--data", required=True, help="dataset directory (K.json, hands.json, rgb/)")
+    c.add_argument("--data", required=True, help="dataset directory (K.json, hands.json or xyz.json, rgb/), or a "
+                   "FreiHAND download's split folder (FreiHAND_pub_v2/evaluation)")
     c.add_argument("--limit", type=int_at_least(1), default=200,
                    help="the first N images (default 200)")
     c.add_argument("--threads", type=int_at_least(1), default=1)

@@ -35,10 +35,34 @@ struct GtHand {
   Box box;
 };
 
-std::string find_file(const std::string& dir, std::initializer_list<const char*> names) {
-  for (const char* n : names)
+// The dataset's `what` file ("K" or "xyz"): in dir, what.json, training_what.json
+// or evaluation_what.json; else, for a split folder of a FreiHAND download
+// (FreiHAND_pub_v2/evaluation), the parent's evaluation_what.json. Empty if none
+// (the reference's rule, tools/python/scalehp_ref/data.py).
+std::string annotation_file(const std::string& dir, const std::string& what) {
+  for (const std::string& n : {what + ".json", "training_" + what + ".json", "evaluation_" + what + ".json"})
     if (fs::exists(fs::path(dir) / n)) return (fs::path(dir) / n).string();
-  return "";
+  const fs::path d = fs::path(dir).lexically_normal();
+  const fs::path split = d.has_filename() ? d.filename() : d.parent_path().filename();
+  const fs::path up = (d.has_filename() ? d : d.parent_path()).parent_path();
+  const fs::path p = up / (split.string() + "_" + what + ".json");
+  return !split.empty() && fs::exists(p) ? p.string() : "";
+}
+
+// A FreiHAND download's root holds its splits' annotations but their images in
+// training/rgb and evaluation/rgb: say which folder to pass instead of failing on rgb/.
+void refuse_freihand_root(const std::string& dir) {
+  if (fs::is_directory(fs::path(dir) / "rgb")) return;
+  std::vector<std::string> splits;
+  for (const char* s : {"evaluation", "training"})
+    if (fs::is_directory(fs::path(dir) / s / "rgb")) splits.push_back(s);
+  if (splits.empty()) return;
+  std::string where, pass;
+  for (size_t i = 0; i < splits.size(); ++i) {
+    where += (i ? " and " : "") + splits[i] + "/rgb";
+    pass += (i ? " or " : "") + (fs::path(dir) / splits[i]).string();
+  }
+  throw InputError(dir + ": a FreiHAND download, whose images are in " + where + ": pass " + pass);
 }
 
 // A ground-truth joint at z <= 0 cannot have been seen by the camera: the file is not in metres
@@ -84,7 +108,7 @@ std::vector<std::vector<GtHand>> load_hands(const std::string& dir, const std::v
     }
     return out;
   }
-  const std::string xp = find_file(dir, {"xyz.json", "training_xyz.json", "evaluation_xyz.json"});
+  const std::string xp = annotation_file(dir, "xyz");
   if (xp.empty()) throw InputError(dir + ": neither hands.json nor xyz.json");
   const std::vector<Joints3d> xyz = json_io::load_xyz_list(xp, false);
   for (size_t i = 0; i < xyz.size() && i < Ks.size(); ++i) {
@@ -159,7 +183,8 @@ void parse_gt_parts(const std::string& parts, ModelEvalOptions& o) {
 }
 
 nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
-  const std::string kp = find_file(o.data, {"K.json", "training_K.json", "evaluation_K.json"});
+  refuse_freihand_root(o.data);
+  const std::string kp = annotation_file(o.data, "K");
   if (kp.empty()) throw InputError(o.data + ": no K.json");
   const std::vector<Intrinsics<double>> Ks = json_io::load_K_list(kp);
   const std::vector<std::vector<GtHand>> gt = load_hands(o.data, Ks);

@@ -16,12 +16,30 @@ def _load_json(path):
             raise ValueError(f"{path}: malformed JSON ({e})") from None
 
 
-def _find(d, names):
-    for n in names:
+def annotation_file(d, what):
+    """The dataset's `what` file ("K" or "xyz"): in d, what.json, training_what.json or
+    evaluation_what.json; else, for a split folder of a FreiHAND download (FreiHAND_pub_v2/
+    evaluation), the parent's evaluation_what.json. None if there is none (the engine's rule,
+    tools/scalehp/eval_model.cpp)."""
+    for n in (f"{what}.json", f"training_{what}.json", f"evaluation_{what}.json"):
         p = os.path.join(d, n)
         if os.path.exists(p):
             return p
-    return None
+    split = os.path.basename(os.path.normpath(d))
+    p = os.path.join(os.path.dirname(os.path.normpath(d)), f"{split}_{what}.json")
+    return p if split and os.path.exists(p) else None
+
+
+def refuse_freihand_root(d):
+    """A FreiHAND download's root holds its splits' annotations but their images in
+    training/rgb and evaluation/rgb: say which folder to pass instead of failing on rgb/."""
+    if os.path.isdir(os.path.join(d, "rgb")):
+        return
+    splits = [s for s in ("evaluation", "training") if os.path.isdir(os.path.join(d, s, "rgb"))]
+    if splits:
+        raise ValueError(f"{d}: a FreiHAND download, whose images are in "
+                         f"{' and '.join(s + '/rgb' for s in splits)}: pass "
+                         f"{' or '.join(os.path.join(d, s) for s in splits)}")
 
 
 def _array(v, shape, at):
@@ -77,7 +95,8 @@ class HandDataset:
         """The first limit images of the dataset at root (all without a limit); a dataset
         without images is refused, the message naming what they were for (purpose)."""
         self.root = root
-        kp = _find(root, ["K.json", "training_K.json", "evaluation_K.json"])
+        refuse_freihand_root(root)
+        kp = annotation_file(root, "K")
         if kp is None:
             raise ValueError(f"{root}: no K.json")
         self.K = _load_json(kp)
@@ -94,7 +113,7 @@ class HandDataset:
                 for k, h in enumerate(hands):
                     _check_hand(h, f"{hp}: [{i}][{k}]")
         else:
-            xp = _find(root, ["xyz.json", "training_xyz.json", "evaluation_xyz.json"])
+            xp = annotation_file(root, "xyz")
             if xp is None:
                 raise ValueError(f"{root}: neither hands.json nor xyz.json")
             xyz = _load_json(xp)

@@ -216,3 +216,43 @@ def test_eval_of_the_bundled_model_matches_the_reference(tmp_path, mode):
     assert abs(r["j2d_px"] - g["j2d_px"]) < 1e-3
     for k in ("degenerate_hands", "implausible_hands"):
         assert r[k] == g[k], (k, r[k], g[k])
+
+
+def test_a_freihand_download_is_evaluated_from_its_split_folder(tmp_path):
+    """FreiHAND_pub_v2 keeps evaluation_K.json and evaluation_xyz.json beside evaluation/rgb:
+    `--data ROOT/evaluation` finds them in both tools, with the same metrics as the same
+    images and annotations in one folder; `--data ROOT` is refused naming the folders."""
+    sys.path.insert(0, os.path.join(ROOT, "tools"))
+    from synth.dataset import write_dataset
+    flat = tmp_path / "flat"
+    write_dataset(str(flat), 6, 4343, long_edge=256, progress=False)
+    os.remove(flat / "hands.json")  # FreiHAND has K and xyz only
+    root = tmp_path / "FreiHAND_pub_v2"
+    for split in ("training", "evaluation"):
+        os.makedirs(root / split)
+        os.symlink(flat / "rgb", root / split / "rgb")
+        for what in ("K", "xyz"):
+            os.symlink(flat / f"{what}.json", root / f"{split}_{what}.json")
+    model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
+
+    def both(data):
+        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval",
+                              "--model", model, "--data", str(data), "--json"],
+                             capture_output=True, text=True, timeout=300)
+        got = subprocess.run([CLI, "eval", "--model", model, "--data", str(data), "--backend", "cpu", "--json"],
+                             capture_output=True, text=True, timeout=300)
+        return ref, got
+
+    ref, got = both(root / "evaluation")
+    assert ref.returncode == 0, ref.stderr
+    assert got.returncode == 0, got.stderr
+    r, g = json.loads(ref.stdout), json.loads(got.stdout)
+    assert r["count"] == g["count"] and g["gt_hands"] == 6
+    assert abs(r["cs_mpjpe_mm"] - g["cs_mpjpe_mm"]) < 1e-3
+    _, flat_got = both(flat)
+    assert json.loads(flat_got.stdout) == g
+    ref, got = both(root)
+    want = (f"{root}: a FreiHAND download, whose images are in evaluation/rgb and training/rgb: pass "
+            f"{root / 'evaluation'} or {root / 'training'}")
+    assert ref.returncode == 1 and want in ref.stderr, ref.stderr
+    assert got.returncode == 2 and want in got.stderr, got.stderr
