@@ -341,6 +341,45 @@ TEST_F(InferCli, HugeImagesAreRefusedBeforeDecoding) {
   expect_refused(infer(write("huge.png", png)), "20000x20000");
 }
 
+// --K-size: K given for a calibration at another resolution is scaled to each
+// image of the same aspect (pixel-centre convention), and refused for another.
+// On the bundled model and sample, whose solves are not degenerate, so that K
+// shows in the joints.
+TEST_F(InferCli, KSizeScalesKToImagesOfTheSameAspect) {
+  const std::string models = std::string(SCALEHP_SOURCE_DIR) + "/models/";
+  const std::string image = models + "samples/two_hands.jpg";  // 512x410
+  const std::string args = "--model '" + models + "scalehp-small.safetensors' --backend cpu --json";
+  const CliRun direct = run("infer '" + image + "' --K 408.0603,416.1958,269.9066,205.2437 " + args);
+  ASSERT_EQ(direct.rc, 0) << direct.err;
+  // The same K at 2x (1024x820): f doubled, c = (c + 0.5)·2 − 0.5.
+  const std::string K2 = "--K 816.1206,832.3916,540.3132,410.9874";
+  const CliRun scaled = run("infer '" + image + "' " + K2 + " --K-size 1024,820 " + args);
+  ASSERT_EQ(scaled.rc, 0) << scaled.err;
+  EXPECT_NE(scaled.err.find("note: K scaled from 1024x820 to 512x410"), std::string::npos) << scaled.err;
+  const nlohmann::json a = nlohmann::json::parse(direct.out)["hands"],
+                       b = nlohmann::json::parse(scaled.out)["hands"];
+  ASSERT_EQ(a.size(), 2u);
+  ASSERT_EQ(b.size(), 2u);
+  for (size_t h = 0; h < 2; ++h) {
+    ASSERT_TRUE(a[h]["joints_cam"].is_array());
+    for (size_t j = 0; j < 21; ++j)
+      for (size_t k = 0; k < 3; ++k)
+        EXPECT_NEAR(a[h]["joints_cam"][j][k].get<double>(), b[h]["joints_cam"][j][k].get<double>(), 1e-9);
+  }
+  // Unscaled, the 2x K puts the hands elsewhere: the test sees the scaling.
+  const CliRun unscaled = run("infer '" + image + "' " + K2 + " " + args);
+  ASSERT_EQ(unscaled.rc, 0) << unscaled.err;
+  EXPECT_GT(std::abs(nlohmann::json::parse(unscaled.out)["hands"][0]["root_cam"][2].get<double>() -
+                     a[0]["root_cam"][2].get<double>()),
+            0.1);
+  expect_refused(
+      run("infer '" + image + "' " + K2 + " --K-size 1024,768 " + args),
+      "K is for 1024x768 (aspect 1.333) and the image is 512x410 (aspect 1.249): not a scaled copy");
+  for (const char* bad : {"354", "354,0", "a,b", "354,225,1", "-354,225"})
+    expect_refused(run("infer '" + kImage + "' " + kK + " --K-size '" + bad + "' " + args),
+                   "--K-size must be W,H");
+}
+
 TEST_F(InferCli, AbsurdIntrinsicsAreRefused) {
   for (const char* K : {"0,129.8,58.5,37", "-5,129.8,58.5,37", "nan,129.8,58.5,37", "129.8,129.8,inf,37",
                         "129.8,129.8,58.5", "a,b,c,d", "129.8,129.8,1e9,37"}) {

@@ -1,5 +1,6 @@
 // `scalehp infer`: SPEC §1 on images, directories of images and video files.
 #include <algorithm>
+#include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
@@ -24,18 +25,59 @@ namespace {
 namespace fs = std::filesystem;
 
 const char kHelp[] =
-    "usage: scalehp infer IMAGE|DIR|VIDEO... (--K fx,fy,cx,cy | --K-json FILE) [--model FILE]\n"
-    "                     [--out DIR] [--backend vulkan|cpu|auto] [--device D] [--json]\n\n"
+    "usage: scalehp infer IMAGE|DIR|VIDEO... (--K fx,fy,cx,cy | --K-json FILE) [--K-size W,H]\n"
+    "                     [--model FILE] [--out DIR] [--backend vulkan|cpu|auto] [--device D]\n"
+    "                     [--json]\n\n"
     "Detects every hand and prints its SPEC §1 result: score, box, joints_2d (pixels), joints_rel\n"
     "(unit scale), scale (m), root_cam and joints_cam (m, camera frame), degenerate. K is the\n"
     "camera's intrinsics in the pixels of the image as shown (its EXIF orientation applied);\n"
-    "--K-json takes a 3x3 matrix or a list of them (one per image). Directories are read in\n"
+    "--K-json takes a 3x3 matrix or a list of them (one per image). --K-size W,H says K is for\n"
+    "W x H pixels (a calibration at full resolution): it is scaled to each image of the same\n"
+    "aspect, and an image of another aspect is refused. Directories are read in\n"
     "name order; video files (OpenCV) frame by frame, every frame that decodes, whatever count\n"
     "the file declares (a list of K goes by the frames counted). --out DIR also writes per image\n"
     "NAME_overlay.png (boxes, skeletons, scale and depth), NAME_metric.png (front, side and top\n"
     "views in millimetres) and NAME.json; inputs that share a NAME take NAME-2, NAME-3, ...\n"
     "Without --model the bundled model is used. --backend auto (default) takes a GPU when there\n"
     "is one, else the CPU backend. Bad inputs are reported and skipped; the exit code is then 2.\n";
+
+// --K-size "W,H" (or "WxH"): the image size the intrinsics were given for.
+std::pair<int, int> parse_K_size(const std::string& text) {
+  const size_t sep = text.find_first_of(",x");
+  const auto bad = [&] {
+    return InputError("--K-size must be W,H (two whole numbers of pixels), got '" + text + "'");
+  };
+  if (sep == std::string::npos) throw bad();
+  long wh[2];
+  const std::string parts[2] = {text.substr(0, sep), text.substr(sep + 1)};
+  for (int i = 0; i < 2; ++i) {
+    char* end = nullptr;
+    wh[i] = std::strtol(parts[i].c_str(), &end, 10);
+    if (parts[i].empty() || end != parts[i].c_str() + parts[i].size() || wh[i] < 1 || wh[i] > 1000000)
+      throw bad();
+  }
+  return {int(wh[0]), int(wh[1])};
+}
+
+// K, given for a calibration of size `at`, for a width x height image: scaled
+// under the pixel-centre convention where the aspects agree (to 1%, the
+// rounding of a downscale), refused where they do not (a crop, or a portrait
+// image of a landscape calibration: its K is another K).
+Intrinsics<double> K_for_size(const Intrinsics<double>& K, std::pair<int, int> at, int width, int height,
+                              const std::string& label) {
+  if (at.first == width && at.second == height) return K;
+  const double want = double(at.first) / at.second, got = double(width) / height;
+  if (std::abs(got / want - 1) > 0.01) {
+    char msg[320];
+    std::snprintf(
+        msg, sizeof msg,
+        "K is for %dx%d (aspect %.3f) and the image is %dx%d (aspect %.3f): not a scaled copy (cropped, "
+        "or turned by its EXIF orientation?), so K cannot be scaled to it; give its own K",
+        at.first, at.second, want, width, height, got);
+    throw InputError(label + ": " + msg);
+  }
+  return resize_intrinsics(K, double(width) / at.first, double(height) / at.second);
+}
 
 bool has_ext(const fs::path& p, std::initializer_list<const char*> exts) {
   std::string e = p.extension().string();
@@ -130,9 +172,12 @@ int run_infer(const std::vector<std::string>& args) {
     return 0;
   }
   const ParsedArgs a =
-      parse_args(args, {"--model", "--K", "--K-json", "--out", "--backend", "--device"}, {"--json"}, "infer");
+      parse_args(args, {"--model", "--K", "--K-json", "--K-size", "--out", "--backend", "--device"},
+                 {"--json"}, "infer");
   if (a.positional.empty()) throw InputError("needs at least one IMAGE, DIR or VIDEO (see scalehp infer --help)");
   if (a.has("--K") == a.has("--K-json")) throw InputError("needs exactly one of --K fx,fy,cx,cy and --K-json FILE");
+  const bool sized = a.has("--K-size");
+  const std::pair<int, int> K_size = sized ? parse_K_size(a.get("--K-size")) : std::pair<int, int>{0, 0};
   std::vector<Input> inputs = expand(a.positional);
   std::vector<Intrinsics<double>> Ks =
       a.has("--K") ? std::vector<Intrinsics<double>>{parse_K(a.get("--K"))} : read_K_json(a.get("--K-json"));
@@ -163,6 +208,7 @@ int run_infer(const std::vector<std::string>& args) {
   const bool json = a.on("--json");
   nlohmann::json results = nlohmann::json::array();
   long units = 0;  // images and frames read (or tried): the index of the next K
+  std::set<std::pair<int, int>> scaled_sizes;  // --K-size: the image sizes K was scaled to, said once each
   int failures = 0;
   std::unique_ptr<Progress> bar;
   if (inputs.size() > 1 || inputs[0].video) bar = std::make_unique<Progress>("infer", expected, "img");
@@ -176,11 +222,19 @@ int run_infer(const std::vector<std::string>& args) {
     try {
       if (Ks.size() != 1 && i >= long(Ks.size()))
         throw InputError(name + ": " + a.get("--K-json") + " holds no intrinsics for it");
-      const Intrinsics<double>& K = Ks.size() == 1 ? Ks[0] : Ks[size_t(i)];
       // Checked here as well as in the engine, to name the image and where its K came from.
       const std::string k_from = a.has("--K")   ? std::string("--K")
                                  : Ks.size() == 1 ? a.get("--K-json")
                                                   : a.get("--K-json") + " [" + std::to_string(i) + "]";
+      const Intrinsics<double> K = sized
+                                       ? K_for_size(Ks.size() == 1 ? Ks[0] : Ks[size_t(i)], K_size, img.width,
+                                                    img.height, name + ": " + k_from + " with --K-size")
+                                   : Ks.size() == 1 ? Ks[0]
+                                                    : Ks[size_t(i)];
+      if (sized && (img.width != K_size.first || img.height != K_size.second) &&
+          scaled_sizes.insert({img.width, img.height}).second)
+        std::fprintf(stderr, "note: K scaled from %dx%d to %dx%d (%s first)\n", K_size.first, K_size.second,
+                     img.width, img.height, name.c_str());
       check_intrinsics(K, img.width, img.height, name + ": " + k_from);
       std::vector<HandResult> hands;
       try {  // a model that overflows on this image: say which image
