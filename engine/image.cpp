@@ -18,6 +18,38 @@ const float kStd[3] = {0.229f, 0.224f, 0.225f};
 
 bool is_jpeg(const std::vector<uint8_t>& b) { return b.size() >= 3 && b[0] == 0xff && b[1] == 0xd8 && b[2] == 0xff; }
 
+bool is_png(const std::vector<uint8_t>& b) {
+  static const uint8_t sig[8] = {0x89, 'P', 'N', 'G', 0x0d, 0x0a, 0x1a, 0x0a};
+  return b.size() >= 8 && std::equal(sig, sig + 8, b.begin());
+}
+
+// The big-endian number in b[i, i + bytes).
+uint32_t be(const std::vector<uint8_t>& b, size_t i, int bytes) {
+  uint32_t v = 0;
+  for (int k = 0; k < bytes; ++k) v = v << 8 | b[i + size_t(k)];
+  return v;
+}
+
+// Calls visit(marker, at, length) for each segment of a JPEG's header, after
+// its SOI and up to its scan (`at`: the segment's 0xff; `length`: its length
+// field, which counts itself and lies within the file), until visit returns
+// true or the header is cut short or malformed.
+template <typename Visit>
+void for_each_jpeg_segment(const std::vector<uint8_t>& b, Visit visit) {
+  for (size_t i = 2; i + 4 <= b.size();) {
+    if (b[i] != 0xff) return;
+    const uint8_t m = b[i + 1];
+    if (m == 0xff) {  // fill byte
+      ++i;
+      continue;
+    }
+    if (m == 0xda || m == 0xd9) return;  // the scan or the end
+    const size_t len = be(b, i + 2, 2);
+    if (len < 2 || i + 2 + len > b.size() || visit(m, i, len)) return;
+    i += 2 + len;
+  }
+}
+
 // libjpeg decodes a truncated file into a grey-filled image with only a warning;
 // a JPEG must end with its EOI marker (trailing padding after it is tolerated).
 bool jpeg_has_end_marker(const std::vector<uint8_t>& b) {
@@ -30,26 +62,18 @@ bool jpeg_has_end_marker(const std::vector<uint8_t>& b) {
 // Width and height from a PNG's IHDR or a JPEG's SOF marker without decoding
 // (false when the header is not one of those or is cut short).
 bool peek_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
-  static const uint8_t png[8] = {0x89, 'P', 'N', 'G', 0x0d, 0x0a, 0x1a, 0x0a};
-  auto be32 = [&](size_t i) { return (int64_t(b[i]) << 24) | (int64_t(b[i + 1]) << 16) | (b[i + 2] << 8) | b[i + 3]; };
-  if (b.size() >= 24 && std::equal(png, png + 8, b.begin())) {
-    *w = be32(16), *h = be32(20);
+  if (is_png(b) && b.size() >= 24) {
+    *w = be(b, 16, 4), *h = be(b, 20, 4);
     return true;
   }
   if (!is_jpeg(b)) return false;
-  for (size_t i = 2; i + 9 < b.size();) {
-    if (b[i] != 0xff) return false;
-    const uint8_t m = b[i + 1];
-    if (m == 0xff) { ++i; continue; }
-    const size_t len = (size_t(b[i + 2]) << 8) | b[i + 3];
-    if (m >= 0xc0 && m <= 0xcf && m != 0xc4 && m != 0xc8 && m != 0xcc) {
-      *h = (int64_t(b[i + 5]) << 8) | b[i + 6];
-      *w = (int64_t(b[i + 7]) << 8) | b[i + 8];
-      return true;
-    }
-    i += 2 + len;
-  }
-  return false;
+  bool found = false;
+  for_each_jpeg_segment(b, [&](uint8_t m, size_t i, size_t len) {
+    if (m < 0xc0 || m > 0xcf || m == 0xc4 || m == 0xc8 || m == 0xcc || len < 7) return false;  // not a SOF
+    *h = be(b, i + 5, 2), *w = be(b, i + 7, 2);
+    return found = true;
+  });
+  return found;
 }
 
 // The orientation tag (0x0112) of the first image directory of a TIFF-format
@@ -80,35 +104,21 @@ int tiff_orientation(const std::vector<uint8_t>& b, size_t at, size_t n) {
 // The EXIF orientation of a JPEG (its first APP1 segment that starts "Exif")
 // or a PNG (its eXIf chunk before the image data); 1 for other files.
 int exif_orientation(const std::vector<uint8_t>& b) {
-  static const uint8_t png[8] = {0x89, 'P', 'N', 'G', 0x0d, 0x0a, 0x1a, 0x0a};
-  auto be = [&](size_t i, int bytes) {
-    uint32_t v = 0;
-    for (int k = 0; k < bytes; ++k) v = v << 8 | b[i + size_t(k)];
-    return v;
-  };
   if (is_jpeg(b)) {
-    for (size_t i = 2; i + 4 <= b.size();) {
-      if (b[i] != 0xff) return 1;
-      const uint8_t m = b[i + 1];
-      if (m == 0xff) {
-        ++i;
-        continue;
-      }
-      if (m == 0xda || m == 0xd9) return 1;  // the scan or the end: no EXIF before it
-      const size_t len = be(i + 2, 2);
-      if (len < 2 || i + 2 + len > b.size()) return 1;
-      static const char kExif[6] = {'E', 'x', 'i', 'f', 0, 0};
-      if (m == 0xe1 && len >= 8 && std::equal(kExif, kExif + 6, b.begin() + long(i) + 4))
-        return tiff_orientation(b, i + 10, len - 8);
-      i += 2 + len;
-    }
-    return 1;
+    static const char kExif[6] = {'E', 'x', 'i', 'f', 0, 0};
+    int o = 1;
+    for_each_jpeg_segment(b, [&](uint8_t m, size_t i, size_t len) {
+      if (m != 0xe1 || len < 8 || !std::equal(kExif, kExif + 6, b.begin() + long(i) + 4)) return false;
+      o = tiff_orientation(b, i + 10, len - 8);
+      return true;
+    });
+    return o;
   }
-  if (b.size() >= 8 && std::equal(png, png + 8, b.begin())) {
+  if (is_png(b)) {
     for (size_t i = 8; i + 12 <= b.size();) {
-      const size_t len = be(i, 4);
+      const size_t len = be(b, i, 4);
       if (len > b.size() - i - 12) return 1;
-      const uint32_t type = be(i + 4, 4);
+      const uint32_t type = be(b, i + 4, 4);
       if (type == 0x49444154 || type == 0x49454e44) return 1;          // IDAT, IEND
       if (type == 0x65584966) return tiff_orientation(b, i + 8, len);  // eXIf
       i += 12 + len;
@@ -171,6 +181,18 @@ const char* undecodable_format(const std::vector<uint8_t>& b) {
   return nullptr;
 }
 
+// `img` (samples of type T) with every sample mapped to 8 bits by `f`.
+template <typename T, typename F>
+cv::Mat to_8_bits(const cv::Mat& img, F f) {
+  cv::Mat to(img.size(), CV_MAKETYPE(CV_8U, img.channels()));
+  for (int y = 0; y < img.rows; ++y) {
+    const T* src = img.ptr<T>(y);
+    uint8_t* dst = to.ptr<uint8_t>(y);
+    for (int x = 0; x < img.cols * img.channels(); ++x) dst[x] = f(src[x]);
+  }
+  return to;
+}
+
 void refuse_huge(int64_t w, int64_t h, const std::string& label) {
   if (w * h > kMaxImagePixels)
     throw InputError(label + ": " + std::to_string(w) + "x" + std::to_string(h) + " pixels is more than the " +
@@ -204,29 +226,17 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
     if (notes) notes->conversions.push_back(s);
   };
   // Written out rather than cv::Mat::convertTo, so that tools/python's
-  // preprocess.load_rgb can do exactly the same: 16 bits to 8 by rounding
+  // preprocess.decode_rgb can do exactly the same: 16 bits to 8 by rounding
   // v / 257 (no ties: 257 is odd), floats by rounding 255·v (in float, ties to
   // even) clamped to [0, 255], NaN to 0.
   if (img.depth() == CV_16U) {
-    cv::Mat to(img.size(), CV_MAKETYPE(CV_8U, img.channels()));
-    for (int y = 0; y < img.rows; ++y) {
-      const uint16_t* src = img.ptr<uint16_t>(y);
-      uint8_t* dst = to.ptr<uint8_t>(y);
-      for (int x = 0; x < img.cols * img.channels(); ++x) dst[x] = uint8_t((uint32_t(src[x]) + 128) / 257);
-    }
-    img = to;
+    img = to_8_bits<uint16_t>(img, [](uint16_t v) { return uint8_t((uint32_t(v) + 128) / 257); });
     note("16-bit samples scaled to 8 bits");
   } else if (img.depth() == CV_32F) {
-    cv::Mat to(img.size(), CV_MAKETYPE(CV_8U, img.channels()));
-    for (int y = 0; y < img.rows; ++y) {
-      const float* src = img.ptr<float>(y);
-      uint8_t* dst = to.ptr<uint8_t>(y);
-      for (int x = 0; x < img.cols * img.channels(); ++x) {
-        const float v = src[x] * 255.0f;
-        dst[x] = std::isnan(v) ? 0 : uint8_t(std::nearbyint(std::clamp(v, 0.0f, 255.0f)));
-      }
-    }
-    img = to;
+    img = to_8_bits<float>(img, [](float v) {
+      v *= 255.0f;
+      return std::isnan(v) ? uint8_t(0) : uint8_t(std::nearbyint(std::clamp(v, 0.0f, 255.0f)));
+    });
     note("floating-point samples scaled to 8 bits");
   } else if (img.depth() != CV_8U) {
     throw InputError(label + ": unsupported sample type (only 8-bit, 16-bit and float images)");

@@ -29,8 +29,9 @@ struct DecodeNotes {
 // Decodes JPEG, PNG, BMP, ... with OpenCV. Grayscale is replicated to RGB, an
 // alpha channel is dropped, 16-bit and float samples are scaled to 8 bits, and
 // the EXIF orientation of a JPEG or PNG is applied (each said in `notes`), so
-// that K is in the pixels of the image as viewers show it. Missing, empty, corrupt or truncated files and
-// images over kMaxImagePixels throw InputError naming `label`.
+// that K is in the pixels of the image as viewers show it. Missing, empty,
+// corrupt or truncated files and images over kMaxImagePixels throw InputError
+// naming `label`.
 RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& label, DecodeNotes* notes = nullptr);
 RgbImage load_image(const std::string& path, DecodeNotes* notes = nullptr);
 
