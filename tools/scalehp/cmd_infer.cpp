@@ -102,8 +102,7 @@ struct Input {
   std::string path;
   bool video = false;
   long frames = 1;
-  bool counted = false;
-  std::string stem;  // of --out's files (name_outputs)
+  std::string stem = {};  // of --out's files (name_outputs)
 };
 
 std::vector<Input> expand(const std::vector<std::string>& inputs) {
@@ -186,7 +185,6 @@ int run_infer(const std::vector<std::string>& args) {
       if (in.video) {
         std::fprintf(stderr, "note: %s: counting its frames for the per-frame intrinsics\n", in.path.c_str());
         in.frames = VideoFile(in.path).count_frames();
-        in.counted = true;
       }
   long expected = 0;  // images and frames
   for (const Input& in : inputs) expected += in.frames;
@@ -216,6 +214,11 @@ int run_infer(const std::vector<std::string>& args) {
     ++failures;
     std::fprintf(stderr, "error: %s\n", e.what());
   };
+  auto skip = [&](const InputError& e) {  // an input that gave no image: one failed unit
+    ++units;
+    fail(e);
+    if (bar) bar->step();
+  };
   // One image or frame: `name` in messages and JSON, `stem` for --out's files.
   auto process = [&](const std::string& name, const std::string& stem, const RgbImage& img) {
     const long i = units++;
@@ -226,11 +229,10 @@ int run_infer(const std::vector<std::string>& args) {
       const std::string k_from = a.has("--K")   ? std::string("--K")
                                  : Ks.size() == 1 ? a.get("--K-json")
                                                   : a.get("--K-json") + " [" + std::to_string(i) + "]";
-      const Intrinsics<double> K = sized
-                                       ? K_for_size(Ks.size() == 1 ? Ks[0] : Ks[size_t(i)], K_size, img.width,
-                                                    img.height, name + ": " + k_from + " with --K-size")
-                                   : Ks.size() == 1 ? Ks[0]
-                                                    : Ks[size_t(i)];
+      const Intrinsics<double>& given = Ks.size() == 1 ? Ks[0] : Ks[size_t(i)];
+      const Intrinsics<double> K =
+          sized ? K_for_size(given, K_size, img.width, img.height, name + ": " + k_from + " with --K-size")
+                : given;
       if (sized && (img.width != K_size.first || img.height != K_size.second) &&
           scaled_sizes.insert({img.width, img.height}).second)
         std::fprintf(stderr, "note: K scaled from %dx%d to %dx%d (%s first)\n", K_size.first, K_size.second,
@@ -275,9 +277,7 @@ int run_infer(const std::vector<std::string>& args) {
       try {
         img = load_image(in.path, &notes);
       } catch (const InputError& e) {
-        ++units;
-        fail(e);
-        if (bar) bar->step();
+        skip(e);
         continue;
       }
       for (const std::string& n : notes.conversions)
@@ -295,13 +295,11 @@ int run_infer(const std::vector<std::string>& args) {
       }
       if (frames == 0) throw InputError(in.path + ": no frame of the video decodes");
     } catch (const InputError& e) {  // before any frame: the video counts as one input
-      ++units;
-      fail(e);
-      if (bar) bar->step();
+      skip(e);
     }
     if (frames != in.frames) {
       if (bar) bar->set_total(expected += std::max(frames, 1L) - in.frames);
-      if (in.counted)  // the per-frame intrinsics were given for the counted frames
+      if (Ks.size() != 1)  // the per-frame intrinsics were given for the frames counted before
         fail(InputError(in.path + ": " + std::to_string(frames) + " frames decoded, " +
                         std::to_string(in.frames) + " counted before"));
       else if (frames > 0)
