@@ -173,12 +173,16 @@ TEST_F(InferCli, FileNamesThatAreNotUtf8AreRunAndWrittenAsUtf8) {
   EXPECT_TRUE(fs::exists(path("out/h\xffx_overlay.png")));
 }
 
-TEST_F(InferCli, VideoFilesGiveOneResultPerFrame) {
+// An MJPG AVI at `file` of `frames` frames of the test image; false if OpenCV cannot write one.
+bool write_clip(const std::string& file, int frames) {
   const cv::Mat frame = cv::imread(kImage);
-  cv::VideoWriter w(path("clip.avi"), cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10, frame.size());
-  ASSERT_TRUE(w.isOpened());
-  for (int i = 0; i < 3; ++i) w.write(frame);
-  w.release();
+  cv::VideoWriter w(file, cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10, frame.size());
+  for (int i = 0; i < frames; ++i) w.write(frame);
+  return w.isOpened();
+}
+
+TEST_F(InferCli, VideoFilesGiveOneResultPerFrame) {
+  ASSERT_TRUE(write_clip(path("clip.avi"), 3));
   const CliRun r = infer(path("clip.avi"), "--out '" + path("frames") + "'");
   ASSERT_EQ(r.rc, 0) << r.err;
   const nlohmann::json j = nlohmann::json::parse(r.out);
@@ -191,12 +195,7 @@ TEST_F(InferCli, VideoFilesGiveOneResultPerFrame) {
 // A 5-frame MJPG AVI of the test image, its header's frame counts set to
 // `declared` (0: as written), cut to `keep` of its bytes before the index.
 std::vector<uint8_t> avi_of_five(const std::string& tmp, uint32_t declared = 0, double keep = 1.0) {
-  const cv::Mat frame = cv::imread(kImage);
-  {
-    cv::VideoWriter w(tmp, cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10, frame.size());
-    EXPECT_TRUE(w.isOpened());
-    for (int i = 0; i < 5; ++i) w.write(frame);
-  }
+  EXPECT_TRUE(write_clip(tmp, 5));
   std::vector<uint8_t> b = bytes_of(tmp);
   const auto at = [&](const char* tag) {
     return size_t(std::search(b.begin(), b.end(), tag, tag + 4) - b.begin());
@@ -272,11 +271,7 @@ TEST_F(InferCli, VideoModuleIsLoadedForVideosOnly) {
   const std::string args = "--model '" + kModel + "' " + kK + " --backend cpu --json";
   const CliRun image = run("infer '" + kImage + "' " + args, "", bin.string());
   EXPECT_EQ(image.rc, 0) << image.err;
-  const cv::Mat frame = cv::imread(kImage);
-  cv::VideoWriter w(path("clip.avi"), cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10, frame.size());
-  ASSERT_TRUE(w.isOpened());
-  w.write(frame);
-  w.release();
+  ASSERT_TRUE(write_clip(path("clip.avi"), 1));
   const CliRun video = run("infer '" + path("clip.avi") + "' " + args, "", bin.string());
   EXPECT_EQ(video.rc, 1) << video.err;
   EXPECT_NE(video.err.find("needs the video module libscalehp_video.so"), std::string::npos) << video.err;
