@@ -39,11 +39,16 @@ def random_model(path, variant, seed):
     return load_model(path)
 
 
-def image(path, w, h, seed):
+def smooth(w, h, seed, scale=255, dtype=np.uint8, channels=3):
+    """A smooth random h x w image of `channels` samples in [0, scale], of type `dtype`."""
     rng = np.random.default_rng(seed)
-    base = rng.random((h // 8 + 1, w // 8 + 1, 3))
-    rgb = (cv2.resize(base, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1) * 255).astype(np.uint8)
-    cv2.imwrite(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    base = rng.random((h // 8 + 1, w // 8 + 1, channels))
+    img = cv2.resize(base, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1) * scale
+    return img.astype(dtype).reshape(h, w, channels).squeeze()
+
+
+def image(path, w, h, seed):
+    cv2.imwrite(path, cv2.cvtColor(smooth(w, h, seed), cv2.COLOR_RGB2BGR))
     return load_rgb(path)
 
 
@@ -103,13 +108,6 @@ def png_with_exif(img, tiff):
     png = cv2.imencode(".png", img)[1].tobytes()
     chunk = struct.pack(">I", len(tiff)) + b"eXIf" + tiff + struct.pack(">I", zlib.crc32(b"eXIf" + tiff))
     return png[:33] + chunk + png[33:]  # after the signature and IHDR
-
-
-def smooth(w, h, seed, scale=255, dtype=np.uint8, channels=3):
-    rng = np.random.default_rng(seed)
-    base = rng.random((h // 8 + 1, w // 8 + 1, channels))
-    img = cv2.resize(base, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1) * scale
-    return (img if dtype == np.float32 else np.rint(img)).astype(dtype).reshape(h, w, channels).squeeze()
 
 
 @pytest.mark.parametrize("orientation", range(1, 9))
