@@ -215,3 +215,23 @@ TEST_F(Cli, DevicesListsTheLimits) {
     EXPECT_EQ(out.find("cannot run the engine"), std::string::npos) << out;
   }
 }
+
+// Standard output to a file or a pipe is buffered, so a write that fails (a full disk) shows
+// only when the buffer is flushed: the run must then fail and say so, not exit 0 with its
+// output cut short. /dev/full fails every write with ENOSPC; `--version` is one short line
+// (the failure shows at the final flush), `op --list` is longer than the buffer (it shows
+// mid-run).
+TEST_F(Cli, OutputThatCannotBeWrittenFailsTheRun) {
+  if (!std::filesystem::exists("/dev/full")) GTEST_SKIP() << "no /dev/full";
+  for (const char* args : {"--version", "op --list", "help"}) {
+    const std::string err = path("stderr");
+    const std::string cmd = "'" + std::string(SCALEHP_CLI) + "' " + args + " > /dev/full 2> " + err;
+    const int status = std::system(cmd.c_str());
+    ASSERT_TRUE(WIFEXITED(status)) << args;
+    EXPECT_EQ(WEXITSTATUS(status), 1) << args;
+    EXPECT_NE(scalehp::test::slurp(err).find("error: could not write standard output"), std::string::npos)
+        << args << ": " << scalehp::test::slurp(err);
+    std::string out;
+    EXPECT_EQ(run(args, &out), 0) << args << ": " << out;  // the same run to a file succeeds
+  }
+}

@@ -2,6 +2,7 @@
 // cmd_*.cpp and register themselves (command.h).
 #include <algorithm>
 #include <atomic>
+#include <cerrno>
 #include <cstdio>
 #include <cstring>
 #include <exception>
@@ -41,10 +42,19 @@ static void print_usage(std::FILE* to) {
   std::fprintf(to, "\n`scalehp COMMAND --help` tells more about one command.\n");
 }
 
-}  // namespace scalehp::cli
+// Standard output is buffered when it is a file or a pipe, so a full disk or a closed reader
+// shows only when the buffer is flushed: flush it here, and fail a run whose output was lost
+// (a `scalehp infer --json > out.json` on a full disk must not exit 0 with the file cut short).
+static int finish_output(const char* name, int rc) {
+  const bool flush_failed = std::fflush(stdout) != 0;
+  const int err = errno;
+  if (!flush_failed && !std::ferror(stdout)) return rc;
+  std::fprintf(stderr, "%s: error: could not write standard output: %s\n", name,
+               flush_failed ? std::strerror(err) : "a write to it failed");
+  return rc == 0 ? 1 : rc;
+}
 
-int main(int argc, char** argv) {
-  using namespace scalehp::cli;
+static int run(int argc, char** argv) {
   scalehp::keep_freed_memory_for_reuse();  // the CPU backend's temporaries (backend_cpu.h)
   if (argc < 2 || !std::strcmp(argv[1], "--help") || !std::strcmp(argv[1], "-h") ||
       !std::strcmp(argv[1], "help")) {
@@ -86,4 +96,14 @@ int main(int argc, char** argv) {
   std::fprintf(stderr, "scalehp: unknown command '%s'\n\n", argv[1]);
   print_usage(stderr);
   return 2;
+}
+
+}  // namespace scalehp::cli
+
+int main(int argc, char** argv) {
+  using namespace scalehp::cli;
+  std::string name = "scalehp";
+  for (const Command& c : commands())
+    if (argc >= 2 && !std::strcmp(c.name, argv[1])) name += std::string(" ") + c.name;
+  return finish_output(name.c_str(), run(argc, argv));
 }
