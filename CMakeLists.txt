@@ -8,13 +8,15 @@ project(scalehp VERSION 0.1.0 LANGUAGES C CXX)
 set(CMAKE_CXX_STANDARD 17)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
 set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
-if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+# As a subproject (add_subdirectory), the parent project's build type and test choice stand.
+if(PROJECT_IS_TOP_LEVEL AND NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
 endif()
 
-option(SCALEHP_BUILD_TESTS "Build the GoogleTest suite" ON)
+option(SCALEHP_BUILD_TESTS "Build the GoogleTest suite" ${PROJECT_IS_TOP_LEVEL})
 option(SCALEHP_NATIVE "Compile the CPU backend for this machine's instruction set (-march=native)" ON)
 
+include(GNUInstallDirs)
 include(cmake/Dependencies.cmake)
 include(cmake/EmbedShaders.cmake)
 
@@ -27,7 +29,7 @@ endif()
 
 # Shaders: every shaders/*.comp becomes an embedded SPIR-V blob, looked up by the
 # op's name at run time (nothing is read from disk).
-file(GLOB SCALEHP_SHADERS CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/shaders/*.comp)
+file(GLOB SCALEHP_SHADERS CONFIGURE_DEPENDS ${PROJECT_SOURCE_DIR}/shaders/*.comp)
 scalehp_embed_shaders(scalehp_shaders "${SCALEHP_SHADERS}")
 
 add_subdirectory(engine)

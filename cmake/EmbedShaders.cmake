@@ -8,8 +8,8 @@
 
 function(scalehp_embed_shaders target shaders)
   # Shared GLSL snippets (#include "x.glsl") are dependencies of every shader.
-  file(GLOB includes_glsl CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/shaders/*.glsl)
-  set(gen_dir ${CMAKE_BINARY_DIR}/generated/shaders)
+  file(GLOB includes_glsl CONFIGURE_DEPENDS ${PROJECT_SOURCE_DIR}/shaders/*.glsl)
+  set(gen_dir ${PROJECT_BINARY_DIR}/generated/shaders)
   file(MAKE_DIRECTORY ${gen_dir})
   set(headers "")
   set(includes "")
@@ -20,7 +20,7 @@ function(scalehp_embed_shaders target shaders)
     add_custom_command(
       OUTPUT ${hdr}
       COMMAND ${GLSLANG_VALIDATOR} -V --target-env vulkan1.1
-              -I${CMAKE_SOURCE_DIR}/shaders --vn spv_${stem} -o ${hdr} ${src}
+              -I${PROJECT_SOURCE_DIR}/shaders --vn spv_${stem} -o ${hdr} ${src}
       DEPENDS ${src} ${includes_glsl}
       COMMENT "glslangValidator ${stem}.comp"
       VERBATIM)
@@ -53,5 +53,6 @@ const SpirvBlob* all_spirv() { return kShaders; }
 ")
   configure_file(${registry}.in ${registry} COPYONLY)
   add_library(${target} STATIC ${registry} ${headers})
-  target_include_directories(${target} PUBLIC ${CMAKE_SOURCE_DIR}/engine PRIVATE ${gen_dir})
+  set_target_properties(${target} PROPERTIES POSITION_INDEPENDENT_CODE ON)  # linked into libscalehp.so
+  target_include_directories(${target} PUBLIC ${PROJECT_SOURCE_DIR}/engine PRIVATE ${gen_dir})
 endfunction()

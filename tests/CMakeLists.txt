@@ -19,7 +19,7 @@ set(VULKAN_TESTS_FILTER "-InferCli.*:CliSolveEval.*:Cli.*:Version.*")
 foreach(bits 128 512)
   add_test(NAME vulkan.lavapipe_${bits}_bits
            COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/at_lavapipe_width.sh ${bits} $<TARGET_FILE:scalehp>
-                   $<TARGET_FILE:scalehp_tests> ${CMAKE_BINARY_DIR}/cache-lavapipe-${bits}
+                   $<TARGET_FILE:scalehp_tests> ${PROJECT_BINARY_DIR}/cache-lavapipe-${bits}
                    ${VULKAN_TESTS_FILTER})
   set_tests_properties(vulkan.lavapipe_${bits}_bits PROPERTIES
     ENVIRONMENT "SCALEHP_VALIDATION=1;XDG_RUNTIME_DIR=/tmp" SKIP_RETURN_CODE 77 TIMEOUT 1200)
@@ -33,7 +33,7 @@ set_tests_properties(vulkan.staging_align256 PROPERTIES ENVIRONMENT
   "SCALEHP_VALIDATION=1;XDG_RUNTIME_DIR=/tmp;SCALEHP_FORCE_STAGING=1;SCALEHP_MIN_ALIGNMENT=256" TIMEOUT 1200)
 
 # Python tests: tools/python and tools/synth carry their own tests/ folders.
-file(GLOB_RECURSE PY_TESTS CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/tools/*/tests/test_*.py)
+file(GLOB_RECURSE PY_TESTS CONFIGURE_DEPENDS ${PROJECT_SOURCE_DIR}/tools/*/tests/test_*.py)
 if(PY_TESTS)
   find_program(SYSTEM_PYTHON /usr/bin/python3 NO_DEFAULT_PATH)
   foreach(t IN LISTS PY_TESTS)
@@ -43,8 +43,16 @@ if(PY_TESTS)
     get_filename_component(pkgname ${pkg} NAME)
     add_test(NAME py.${pkgname}.${stem}
              COMMAND /usr/bin/python3 -m pytest -q -p no:cacheprovider ${t}
-             WORKING_DIRECTORY ${CMAKE_SOURCE_DIR})
+             WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
     set_tests_properties(py.${pkgname}.${stem} PROPERTIES
       ENVIRONMENT "SCALEHP_CLI=$<TARGET_FILE:scalehp>;PYTHONDONTWRITEBYTECODE=1;OMP_NUM_THREADS=2")
   endforeach()
 endif()
+
+# The engine as an application embeds it: installed and found with find_package, or added
+# with add_subdirectory (tests/embed).
+add_test(NAME embed.install_and_subproject
+         COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/embed.sh ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR}
+                 ${PROJECT_BINARY_DIR}/embed-test)
+set_tests_properties(embed.install_and_subproject PROPERTIES
+  ENVIRONMENT "SCALEHP_VALIDATION=1;XDG_RUNTIME_DIR=/tmp" TIMEOUT 900)

@@ -11,9 +11,22 @@
 
 namespace scalehp::cli {
 
+std::filesystem::path binary_dir() {
+  std::error_code ec;
+  const std::filesystem::path exe = std::filesystem::read_symlink("/proc/self/exe", ec);
+  return ec ? std::filesystem::path() : exe.parent_path();
+}
+
 std::string default_model_path() {
   if (const char* env = std::getenv("SCALEHP_MODEL"); env && *env) return env;
-  return std::string(SCALEHP_MODELS_DIR) + "/scalehp-small.safetensors";
+  const char* kName = "scalehp-small.safetensors";
+  if (const std::filesystem::path dir = binary_dir(); !dir.empty()) {
+    const std::filesystem::path installed =
+        (dir / ".." / "share" / "scalehp" / "models" / kName).lexically_normal();
+    std::error_code ec;
+    if (std::filesystem::exists(installed, ec)) return installed.string();
+  }
+  return std::string(SCALEHP_MODELS_DIR) + "/" + kName;
 }
 
 std::shared_ptr<Model> open_model(const std::string& path) {

@@ -2,6 +2,7 @@
 // What the commands that run the model share: the default model, intrinsics
 // from the command line, the backend choice (said on stderr), and the options
 // parser they all use.
+#include <filesystem>
 #include <map>
 #include <memory>
 #include <string>
@@ -11,7 +12,10 @@
 
 namespace scalehp::cli {
 
-// $SCALEHP_MODEL, else the bundled models/scalehp-small.safetensors.
+// The scalehp binary's folder, from /proc/self/exe (empty when it cannot be read).
+std::filesystem::path binary_dir();
+// $SCALEHP_MODEL, else the bundled scalehp-small.safetensors: under ../share/scalehp/models
+// beside an installed binary, else in the source tree's models/ (a binary of the build tree).
 std::string default_model_path();
 // Loads `path` (or the default when empty); a missing default says how to pass one.
 std::shared_ptr<Model> open_model(const std::string& path);

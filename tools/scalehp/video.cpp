@@ -5,6 +5,7 @@
 #include <filesystem>
 
 #include "error.h"
+#include "model_cli.h"
 #include "video/scalehp_video.h"
 
 namespace scalehp::cli {
@@ -19,13 +20,6 @@ struct Module {
   decltype(&scalehp_video_next) next = nullptr;
   decltype(&scalehp_video_close) close = nullptr;
 };
-
-// The scalehp binary's folder, from /proc/self/exe.
-fs::path binary_dir() {
-  std::error_code ec;
-  const fs::path exe = fs::read_symlink("/proc/self/exe", ec);
-  return ec ? fs::path() : exe.parent_path();
-}
 
 const Module& module() {
   static const Module m = [] {

@@ -1,0 +1,60 @@
+#!/bin/bash
+# The engine as a library, the way an application gets it (README, "Embedding the engine"):
+#   1. `cmake --install` the build into a fresh prefix;
+#   2. build tests/embed (the README's example) against it with find_package(scalehp) and run
+#      it on the bundled sample on both backends: the hands must be the CLI's;
+#   3. the installed `scalehp` must read the installed model (share/scalehp/models);
+#   4. configure tests/embed again with the engine as a subproject (add_subdirectory).
+# usage: embed.sh BUILD_DIR SOURCE_DIR WORK_DIR
+set -euo pipefail
+build=$1 src=$2 work=$3
+rm -rf "$work" && mkdir -p "$work"
+fail() { echo "FAIL: $*" >&2; exit 1; }
+quiet() { "$@" > "$work/log" 2>&1 || { cat "$work/log"; fail "$*"; }; }
+
+prefix=$work/prefix
+quiet cmake --install "$build" --prefix "$prefix"
+for f in include/scalehp/scalehp.h lib/cmake/scalehp/scalehpConfig.cmake share/scalehp/models/scalehp-small.safetensors bin/scalehp; do
+  [ -e "$prefix/$f" ] || fail "cmake --install left out $f"
+done
+
+quiet cmake -S "$src/tests/embed" -B "$work/app" -DCMAKE_PREFIX_PATH="$prefix" -DCMAKE_BUILD_TYPE=Release
+quiet cmake --build "$work/app"
+ldd "$work/app/hands" | grep -q "$prefix/lib.*/libscalehp.so" || { ldd "$work/app/hands"; fail "hands does not load the installed libscalehp.so"; }
+
+model=$prefix/share/scalehp/models/scalehp-small.safetensors
+image=$src/models/samples/two_hands.jpg K=$src/models/samples/two_hands_K.json
+"$build/scalehp" infer "$image" --K-json "$K" --backend cpu --model "$model" --json 2> /dev/null > "$work/cli.json"
+want=$(/usr/bin/python3 -c 'import json,sys
+for h in json.load(open(sys.argv[1]))["hands"]: print("%.1f %.1f %.1f" % tuple(v * 1e3 for v in h["root_cam"]))' "$work/cli.json")
+[ -n "$want" ] || fail "scalehp infer found no hand on the sample"
+for backend in cpu vulkan; do
+  "$work/app/hands" "$model" "$image" "$K" $backend > "$work/$backend.txt" || { cat "$work/$backend.txt"; fail "hands $backend"; }
+  grep -q "^solve_hands agrees$" "$work/$backend.txt" || fail "hands $backend: no solve_hands check"
+  got=$(awk '/^hand /{print $4, $5, $6}' "$work/$backend.txt")
+  echo "hands on $backend: $(head -1 "$work/$backend.txt")"
+  # The same engine on the same input: equal to the print's 0.1 mm on the CPU, within 1 mm on Vulkan.
+  /usr/bin/python3 - "$backend" "$want" "$got" <<'PY' || fail "hands on $backend differ from scalehp infer's"
+import sys
+backend, want, got = sys.argv[1], sys.argv[2].split("\n"), sys.argv[3].split("\n")
+tol = 0.051 if backend == "cpu" else 1.0
+ok = len(want) == len(got) and all(abs(float(a) - float(b)) <= tol
+                                   for w, g in zip(want, got) for a, b in zip(w.split(), g.split()))
+print(("" if ok else "MISMATCH ") + f"roots (mm) want {want} got {got}")
+sys.exit(0 if ok else 1)
+PY
+done
+
+# The installed binary's default model is the installed one: damage it and the run must say so.
+printf 'not a model' > "$model"
+if SCALEHP_MODEL= "$prefix/bin/scalehp" infer "$image" --K-json "$K" --backend cpu > /dev/null 2> "$work/err"; then
+  fail "the installed scalehp ran without its (damaged) installed model"
+fi
+grep -q "$prefix/share/scalehp/models/scalehp-small.safetensors" "$work/err" || { cat "$work/err"; fail "the installed scalehp did not read the installed model"; }
+
+quiet cmake -S "$src/tests/embed" -B "$work/sub" -DSCALEHP_SOURCE="$src"
+cmake --build "$work/sub" --target help > "$work/targets"
+grep -q scalehp_tests "$work/targets" && fail "a subproject build configures the engine's tests"
+grep -q "\.\.\. hands$" "$work/targets" || fail "the subproject build has no target hands"
+grep -q "\.\.\. scalehp_shared$" "$work/targets" || fail "the subproject build has no engine library"
+echo "embedding: installed package, both backends and add_subdirectory configure: ok"
