@@ -220,14 +220,45 @@ def cmd_eval(a):
             print(f"{k:16s} {res[k]:.4f}" if isinstance(res[k], float) else f"{k:16s} {res[k]}")
 
 
+def parse_K_size(s):
+    """--K-size "W,H" (or "WxH"): the image size the intrinsics were given for."""
+    parts = s.replace("x", ",", 1).split(",") if "," in s or "x" in s else []
+    if len(parts) != 2 or not all(p.isdigit() and 1 <= int(p) <= 1000000 for p in parts):
+        raise SystemExit(f"error: --K-size must be W,H (two whole numbers of pixels), got '{s}'")
+    return int(parts[0]), int(parts[1])
+
+
+def K_for_size(K, at, width, height):
+    """K, given for a calibration of `at` = (W, H), for a width x height image: scaled by the
+    pixel-centre convention where the aspects agree to 1% (the rounding of a downscale), refused
+    where they do not (a crop, or a portrait image of a landscape calibration). The rule and the
+    message are `scalehp infer --K-size`'s."""
+    from scalehp_ref.preprocess import resize_K
+    if at == (width, height):
+        return K
+    want, got = at[0] / at[1], width / height
+    if abs(got / want - 1) > 0.01:
+        raise ValueError(f"K is for {at[0]}x{at[1]} (aspect {want:.3f}) and the image is {width}x{height} "
+                         f"(aspect {got:.3f}): not a scaled copy (cropped, or turned by its EXIF "
+                         "orientation?), so K cannot be scaled to it; give its own K")
+    print(f"note: K scaled from {at[0]}x{at[1]} to {width}x{height}", file=sys.stderr)
+    return resize_K(K, width / at[0], height / at[1]).tolist()
+
+
 def cmd_infer(a):
     import torch
     from scalehp_ref.model_io import load_model
     from scalehp_ref.preprocess import check_intrinsics, load_rgb
     torch.set_num_threads(a.threads)
-    m = load_model(a.model)
     K = parse_K(a.K)
+    at = parse_K_size(a.K_size) if a.K_size is not None else None
+    m = load_model(a.model)
     rgb = load_rgb(a.image)
+    if at is not None:
+        try:
+            K = K_for_size(K, at, rgb.shape[1], rgb.shape[0])
+        except ValueError as e:
+            raise SystemExit(f"error: {a.image}: --K with --K-size: {e}") from None
     check_intrinsics(K, rgb.shape[1], rgb.shape[0])
     print(json.dumps({"hands": m.predict(rgb, K)}, indent=1))
 
@@ -409,7 +440,11 @@ def main(argv=None):
     i = sub.add_parser("infer", help="hands of one image as JSON")
     i.add_argument("--model", required=True)
     i.add_argument("--image", required=True)
-    i.add_argument("--K", required=True, help="fx,fy,cx,cy")
+    i.add_argument("--K", required=True, help="fx,fy,cx,cy, in the pixels of the image as shown "
+                                             "(its EXIF orientation applied)")
+    i.add_argument("--K-size", default=None, metavar="W,H",
+                   help="K is for a W x H image (a full-resolution calibration): scaled to the "
+                        "image when their aspects agree to 1%%, else refused (as scalehp infer)")
     i.add_argument("--threads", type=int_at_least(1), default=1)
     i.set_defaults(fn=cmd_infer)
     g = sub.add_parser("golden", help="inputs, intermediates and outputs (.npy) of one forward")
