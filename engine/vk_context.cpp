@@ -4,6 +4,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cctype>
 #include <cstdio>
 #include <cstdlib>
@@ -400,8 +401,11 @@ void Context::save_pipeline_cache() {
   std::string parent = dir.substr(0, dir.rfind('/'));
   mkdir(parent.c_str(), 0755);
   mkdir(dir.c_str(), 0755);
-  // Write then rename, so that concurrent processes never read half a file.
-  std::string tmp = cache_path_ + ".tmp" + std::to_string(::getpid());
+  // Write then rename, so that concurrent processes never read half a file; the
+  // temporary's name is the process's and this save's, as contexts of one process
+  // (an engine per thread) may save at once.
+  static std::atomic<unsigned> saves{0};
+  std::string tmp = cache_path_ + ".tmp" + std::to_string(::getpid()) + "-" + std::to_string(saves++);
   {
     std::ofstream f(tmp, std::ios::binary);
     if (!f) return;  // an unwritable cache directory only costs compile time
