@@ -1,5 +1,9 @@
 #include "file_bytes.h"
 
+#include <atomic>
+#include <cerrno>
+#include <cstdio>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 
@@ -9,6 +13,7 @@
 #include <sys/stat.h>
 #include <unistd.h>
 #define SCALEHP_HAVE_MMAP 1
+#define SCALEHP_POSIX 1
 #endif
 
 #include "error.h"
@@ -70,6 +75,31 @@ FileView map_file_bytes(const std::string& path, const std::string& what) {
   }
 #endif
   return view_of_bytes(read_file_bytes(path, what));  // empty, a pipe, or no mmap
+}
+
+void write_file_bytes(const std::string& path, const void* data, size_t size) {
+  // One name per process and write: engines in several threads may write at once.
+  static std::atomic<unsigned> writes{0};
+#ifdef SCALEHP_POSIX
+  const long pid = long(::getpid());
+#else
+  const long pid = 0;
+#endif
+  const std::string tmp = path + ".tmp-" + std::to_string(pid) + "-" + std::to_string(writes++);
+  const auto fail = [&](int err) {
+    std::remove(tmp.c_str());
+    throw Error("cannot write " + path + ": " + std::strerror(err));
+  };
+  std::FILE* f = std::fopen(tmp.c_str(), "wb");
+  if (!f) fail(errno);
+  bool ok = size == 0 || std::fwrite(data, 1, size, f) == size;
+  int err = ok ? 0 : errno;
+  if (std::fclose(f) != 0 && ok) {  // a full disk often shows only here
+    ok = false;
+    err = errno;
+  }
+  if (!ok) fail(err ? err : EIO);
+  if (std::rename(tmp.c_str(), path.c_str()) != 0) fail(errno);
 }
 
 }  // namespace scalehp

@@ -1,6 +1,7 @@
 #pragma once
 // Reading a whole file that a user named. `what` says what it is in the error
-// ("image file", "model file"): "PATH: cannot open the model file".
+// ("image file", "model file"): "PATH: cannot open the model file". Writing one
+// whole, so that no reader ever sees it half written.
 #include <cstddef>
 #include <cstdint>
 #include <memory>
@@ -28,5 +29,11 @@ FileView map_file_bytes(const std::string& path, const std::string& what);
 
 // An in-memory buffer as a FileView (it is moved, not copied).
 FileView view_of_bytes(std::vector<uint8_t> bytes);
+
+// Writes `size` bytes to `path` through a temporary file beside it, renamed over `path` once
+// every byte is written and the file closed: a run stopped midway, or a full disk, leaves the
+// previous file (or none), never a truncated one. Throws Error "cannot write PATH: reason"
+// (the system's, e.g. "No space left on device"), with the temporary removed.
+void write_file_bytes(const std::string& path, const void* data, size_t size);
 
 }  // namespace scalehp

@@ -6,6 +6,7 @@
 #include <vector>
 
 #include "error.h"
+#include "file_bytes.h"
 
 namespace scalehp {
 
@@ -130,15 +131,10 @@ void write_npy(const std::string& path, const HostTensor& t) {
   size_t total = 10 + header.size() + 1;
   header.append((64 - total % 64) % 64, ' ');
   header += '\n';
-  std::ofstream f(path, std::ios::binary);
-  if (!f) throw InputError(path + ": cannot write the file");
-  f.write("\x93NUMPY\x01\x00", 8);
   const uint16_t hlen = uint16_t(header.size());
-  const char len[2] = {char(hlen & 0xff), char(hlen >> 8)};
-  f.write(len, 2);
-  f.write(header.data(), std::streamsize(header.size()));
-  f.write(reinterpret_cast<const char*>(t.bytes.data()), std::streamsize(t.bytes.size()));
-  if (!f) throw InputError(path + ": writing failed");
+  std::string bytes = std::string("\x93NUMPY\x01\x00", 8) + char(hlen & 0xff) + char(hlen >> 8) + header;
+  bytes.append(reinterpret_cast<const char*>(t.bytes.data()), t.bytes.size());
+  write_file_bytes(path, bytes.data(), bytes.size());
 }
 
 }  // namespace scalehp

@@ -4,7 +4,6 @@
 #include <unistd.h>
 
 #include <algorithm>
-#include <atomic>
 #include <cctype>
 #include <cstdio>
 #include <cstdlib>
@@ -12,6 +11,7 @@
 #include <fstream>
 
 #include "error.h"
+#include "file_bytes.h"
 #include "vk_kernel.h"
 #include "vk_memory.h"
 
@@ -401,17 +401,12 @@ void Context::save_pipeline_cache() {
   std::string parent = dir.substr(0, dir.rfind('/'));
   mkdir(parent.c_str(), 0755);
   mkdir(dir.c_str(), 0755);
-  // Write then rename, so that concurrent processes never read half a file; the
-  // temporary's name is the process's and this save's, as contexts of one process
-  // (an engine per thread) may save at once.
-  static std::atomic<unsigned> saves{0};
-  std::string tmp = cache_path_ + ".tmp" + std::to_string(::getpid()) + "-" + std::to_string(saves++);
-  {
-    std::ofstream f(tmp, std::ios::binary);
-    if (!f) return;  // an unwritable cache directory only costs compile time
-    f.write(data.data(), std::streamsize(n));
+  // Whole or not at all (write_file_bytes), so that concurrent processes never read half a
+  // file; an unwritable cache directory only costs compile time.
+  try {
+    write_file_bytes(cache_path_, data.data(), n);
+  } catch (const Error&) {
   }
-  std::rename(tmp.c_str(), cache_path_.c_str());
 }
 
 Context::~Context() { release(); }

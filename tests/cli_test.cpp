@@ -5,6 +5,7 @@
 #include <cctype>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <fstream>
 #include <random>
 #include <sstream>
@@ -80,6 +81,29 @@ TEST_F(Npy, BadFilesAreInputErrorsNamingTheInput) {
   std::ofstream(path("trunc.npy"), std::ios::binary) << s.substr(0, s.size() - 8);
   EXPECT_THROW(scalehp::read_npy(path("trunc.npy")), scalehp::InputError);
   EXPECT_THROW(scalehp::read_npy(path("does_not_exist.npy")), scalehp::InputError);
+}
+
+// write_npy writes through write_file_bytes: a file replaced whole, no temporary left, and a
+// failure that names the file and the system's reason.
+TEST_F(Npy, WritesReplaceTheFileWholeAndFailuresSayWhy) {
+  std::mt19937 rng(3);
+  std::ofstream(path("x.npy")) << "an older, longer file than the array it is replaced with";
+  const HostTensor t = scalehp::test::random_tensor({2, 3}, rng);
+  scalehp::write_npy(path("x.npy"), t);
+  const HostTensor back = scalehp::read_npy(path("x.npy"));
+  EXPECT_EQ(back.shape, t.shape);
+  EXPECT_EQ(std::memcmp(back.bytes.data(), t.bytes.data(), t.bytes.size()), 0);
+  int files = 0;
+  for (const auto& e : std::filesystem::directory_iterator(dir_))
+    files += e.path().filename() != "stdout" && e.path().filename() != "stderr";
+  EXPECT_EQ(files, 1) << "a temporary was left beside x.npy";
+  try {
+    scalehp::write_npy(path("no/such/dir/y.npy"), t);
+    ADD_FAILURE() << "no error";
+  } catch (const scalehp::Error& e) {
+    EXPECT_EQ(std::string(e.what()),
+              "cannot write " + path("no/such/dir/y.npy") + ": No such file or directory");
+  }
 }
 
 TEST_F(Cli, OpListShowsEveryOpWithInputsAndAttributes) {

@@ -2,15 +2,17 @@
 // tiny golden model: good inputs give SPEC §1 JSON; every kind of bad input
 // gives a message and exit code 2 — never a crash, a hang or a NaN.
 #include <gtest/gtest.h>
+#include <sys/resource.h>
 #include <unistd.h>
 
 #include <algorithm>
 #include <cmath>
-#include <cstring>
-#include <functional>
+#include <csignal>
 #include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -462,6 +464,36 @@ TEST_F(InferCli, ValidationMessagesArePrintedAndFailTheRun) {
   EXPECT_NE(r.err.find("scalehp infer: Vulkan validation warning: "), std::string::npos) << r.err;
   EXPECT_NE(r.err.find("scalehp infer: error: the validation layer printed "), std::string::npos) << r.err;
   EXPECT_FALSE(nlohmann::json::parse(r.out)["hands"].empty()) << "the run itself is done";
+}
+
+// --out files are written whole or not at all: a write that fails midway (here the file-size
+// limit, as a full disk would) is an error naming the file and the system's reason, and leaves
+// the previous file of that name as it was, with no temporary beside it.
+TEST_F(InferCli, AnOutputFileThatCannotBeWrittenWholeLeavesThePreviousOne) {
+  fs::create_directories(path("out"));
+  std::ofstream(path("out/image_metric.png")) << "the previous run's file";
+  // The overlay (about 15 KB) and stdout's table fit under 20000 bytes, the metric views
+  // (about 45 KB) do not. The limit and the ignored SIGXFSZ pass to the child processes.
+  struct rlimit before {};
+  ASSERT_EQ(getrlimit(RLIMIT_FSIZE, &before), 0);
+  struct rlimit limited = before;
+  limited.rlim_cur = 20000;
+  auto* previous_handler = std::signal(SIGXFSZ, SIG_IGN);
+  ASSERT_EQ(setrlimit(RLIMIT_FSIZE, &limited), 0);
+  const CliRun r = run("infer '" + kImage + "' --model '" + kModel + "' " + kK + " --backend cpu --out '" +
+                       path("out") + "'");
+  setrlimit(RLIMIT_FSIZE, &before);
+  std::signal(SIGXFSZ, previous_handler);
+  EXPECT_EQ(r.rc, 1) << r.err;
+  EXPECT_NE(r.err.find("cannot write " + path("out") + "/image_metric.png: File too large"),
+            std::string::npos)
+      << r.err;
+  EXPECT_EQ(slurp(path("out/image_metric.png")), "the previous run's file");
+  std::vector<std::string> left;
+  for (const auto& e : fs::directory_iterator(path("out"))) left.push_back(e.path().filename().string());
+  std::sort(left.begin(), left.end());
+  EXPECT_EQ(left, (std::vector<std::string>{"image_metric.png", "image_overlay.png"}));
+  EXPECT_TRUE(cv::imread(path("out/image_overlay.png")).cols > 0) << "the overlay, written before, is whole";
 }
 
 }  // namespace

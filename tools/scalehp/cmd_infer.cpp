@@ -12,6 +12,7 @@
 
 #include "command.h"
 #include "error.h"
+#include "file_bytes.h"
 #include "hand_json.h"
 #include "image.h"
 #include "model_cli.h"
@@ -248,15 +249,18 @@ int run_infer(const std::vector<std::string>& args) {
       r["hands"] = nlohmann::json::array();
       for (const HandResult& h : hands) r["hands"].push_back(to_json(h));
       if (!out.empty()) {
+        // Each file whole or not at all (write_file_bytes): a stopped run or a full disk
+        // leaves no truncated image behind.
         const std::string base = (fs::path(out) / stem).string();
-        if (!cv::imwrite(base + "_overlay.png", draw_overlay(img, hands)) ||
-            !cv::imwrite(base + "_metric.png", draw_metric_views(hands)))
-          throw Error("cannot write " + base + "_*.png");
+        for (const auto& [suffix, picture] :
+             {std::pair<const char*, cv::Mat>{"_overlay.png", draw_overlay(img, hands)},
+              {"_metric.png", draw_metric_views(hands)}}) {
+          std::vector<uint8_t> png;
+          if (!cv::imencode(".png", picture, png)) throw Error("cannot encode " + base + suffix);
+          write_file_bytes(base + suffix, png.data(), png.size());
+        }
         const std::string text = json_io::text(r, 1) + "\n";
-        std::FILE* f = std::fopen((base + ".json").c_str(), "w");
-        bool written = f && std::fwrite(text.data(), 1, text.size(), f) == text.size();
-        if (f && std::fclose(f) != 0) written = false;  // a full disk shows here
-        if (!written) throw Error("cannot write " + base + ".json");
+        write_file_bytes(base + ".json", text.data(), text.size());
       }
       if (json)
         results.push_back(r);
