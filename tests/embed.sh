@@ -20,7 +20,8 @@ done
 
 quiet cmake -S "$src/tests/embed" -B "$work/app" -DCMAKE_PREFIX_PATH="$prefix" -DCMAKE_BUILD_TYPE=Release
 quiet cmake --build "$work/app"
-ldd "$work/app/hands" | grep -q "$prefix/lib.*/libscalehp.so" || { ldd "$work/app/hands"; fail "hands does not load the installed libscalehp.so"; }
+ldd "$work/app/hands" > "$work/ldd"  # (grep -q on a pipe would end ldd early: a pipefail)
+grep -q "$prefix/lib.*/libscalehp.so" "$work/ldd" || { cat "$work/ldd"; fail "hands does not load the installed libscalehp.so"; }
 
 model=$prefix/share/scalehp/models/scalehp-small.safetensors
 image=$src/models/samples/two_hands.jpg K=$src/models/samples/two_hands_K.json
