@@ -63,3 +63,8 @@ write_basic_package_version_file(${PROJECT_BINARY_DIR}/scalehpConfigVersion.cmak
                                  COMPATIBILITY SameMinorVersion)
 install(FILES ${PROJECT_BINARY_DIR}/scalehpConfig.cmake ${PROJECT_BINARY_DIR}/scalehpConfigVersion.cmake
         DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/scalehp)
+# pkg-config's scalehp.pc, relocatable: its prefix is found from the file's own folder
+# (lib/pkgconfig, or lib/<arch>/pkgconfig under /usr).
+string(REGEX REPLACE "[^/]+" ".." SCALEHP_PC_UP "${CMAKE_INSTALL_LIBDIR}/pkgconfig")
+configure_file(${PROJECT_SOURCE_DIR}/cmake/scalehp.pc.in ${PROJECT_BINARY_DIR}/scalehp.pc @ONLY)
+install(FILES ${PROJECT_BINARY_DIR}/scalehp.pc DESTINATION ${CMAKE_INSTALL_LIBDIR}/pkgconfig)

@@ -3,8 +3,9 @@
 #   1. `cmake --install` the build into a fresh prefix;
 #   2. build tests/embed (the README's example) against it with find_package(scalehp) and run
 #      it on the bundled sample on both backends: the hands must be the CLI's;
-#   3. the installed `scalehp` must read the installed model (share/scalehp/models);
-#   4. configure tests/embed again with the engine as a subproject (add_subdirectory).
+#   3. build it again with pkg-config's flags alone: the same hands;
+#   4. the installed `scalehp` must read the installed model (share/scalehp/models);
+#   5. configure tests/embed again with the engine as a subproject (add_subdirectory).
 # usage: embed.sh BUILD_DIR SOURCE_DIR WORK_DIR
 set -euo pipefail
 build=$1 src=$2 work=$3
@@ -45,6 +46,16 @@ print(("" if ok else "MISMATCH ") + f"roots (mm) want {want} got {got}")
 sys.exit(0 if ok else 1)
 PY
 done
+
+# The same program built with pkg-config's flags alone (a Makefile's way).
+export PKG_CONFIG_PATH=$(dirname "$(find "$prefix" -name scalehp.pc)")
+libdir=$(pkg-config --variable=libdir scalehp)
+quiet c++ -std=c++17 -O1 "$src/tests/embed/hands.cpp" -o "$work/hands-pc" $(pkg-config --cflags --libs scalehp) \
+  -Wl,-rpath,"$libdir"
+"$work/hands-pc" "$model" "$image" "$K" cpu > "$work/pc.txt" || { cat "$work/pc.txt"; fail "hands built with pkg-config"; }
+cmp -s <(grep -v "^cpu" "$work/pc.txt") <(grep -v "^cpu" "$work/cpu.txt") ||
+  { diff "$work/pc.txt" "$work/cpu.txt"; fail "hands built with pkg-config differs"; }
+echo "hands built with pkg-config: the same hands"
 
 # The installed binary's default model is the installed one: damage it and the run must say so.
 printf 'not a model' > "$model"
