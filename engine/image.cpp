@@ -314,7 +314,21 @@ void resized_size(int width, int height, int long_edge, int* out_width, int* out
   *out_height = h;
 }
 
+void check_image(const RgbImage& image, const std::string& label) {
+  const std::string size = std::to_string(image.width) + "x" + std::to_string(image.height);
+  if (image.width == 0 || image.height == 0) throw InputError(label + ": an empty image (" + size + ")");
+  if (image.width < 0 || image.height < 0) throw InputError(label + ": image size " + size + " is negative");
+  const int64_t pixels = int64_t(image.width) * image.height;
+  if (pixels > kMaxImagePixels)
+    throw InputError(label + ": " + size + " is over the limit of " + std::to_string(kMaxImagePixels) +
+                     " pixels");
+  if (image.rgb.size() != size_t(pixels) * 3)
+    throw InputError(label + ": a " + size + " RGB image needs " + std::to_string(pixels * 3) +
+                     " bytes, its buffer holds " + std::to_string(image.rgb.size()));
+}
+
 NetworkInput preprocess(const RgbImage& image, int long_edge) {
+  check_image(image, "image");
   NetworkInput out;
   resized_size(image.width, image.height, long_edge, &out.width, &out.height);
   out.scale_x = double(out.width) / image.width;

@@ -26,6 +26,11 @@ struct DecodeNotes {
   std::vector<std::string> conversions;  // e.g. "16-bit samples scaled to 8 bits"
 };
 
+// Refuses an image that is empty, has a size that is not positive or is over kMaxImagePixels, or
+// whose buffer does not hold exactly width * height * 3 bytes (InputError naming `label`).
+// preprocess(), Engine::run and draw_overlay check every image they are given so.
+void check_image(const RgbImage& image, const std::string& label);
+
 // Decodes JPEG, PNG, BMP, ... with OpenCV. Grayscale is replicated to RGB, an
 // alpha channel is dropped, 16-bit and float samples are scaled to 8 bits, and
 // the EXIF orientation of a JPEG or PNG is applied (each said in `notes`), so

@@ -25,6 +25,7 @@ void put_label(cv::Mat& img, const std::string& text, cv::Point at, double size)
 }  // namespace
 
 cv::Mat draw_overlay(const RgbImage& image, const std::vector<HandResult>& hands) {
+  check_image(image, "overlay image");
   cv::Mat rgb(image.height, image.width, CV_8UC3, const_cast<uint8_t*>(image.rgb.data()));
   cv::Mat out;
   cv::cvtColor(rgb, out, cv::COLOR_RGB2BGR);

@@ -19,6 +19,7 @@
 #include <vector>
 
 #include "detector.h"
+#include "error.h"  // InputError (bad input) and Error, which the engine throws
 #include "hand_result.h"
 #include "image.h"
 #include "model.h"

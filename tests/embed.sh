@@ -47,6 +47,10 @@ sys.exit(0 if ok else 1)
 PY
 done
 
+# Bad input through the library: InputError (exit 2 here) naming the file.
+rc=0; "$work/app/hands" "$model" "$work/none.jpg" "$K" cpu > /dev/null 2> "$work/err" || rc=$?
+[ $rc = 2 ] && grep -q "none.jpg: cannot open the image file" "$work/err" || { cat "$work/err"; fail "a missing image gave exit $rc"; }
+
 # The same program built with pkg-config's flags alone (a Makefile's way).
 export PKG_CONFIG_PATH=$(dirname "$(find "$prefix" -name scalehp.pc)")
 libdir=$(pkg-config --variable=libdir scalehp)

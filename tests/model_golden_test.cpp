@@ -24,6 +24,7 @@
 #include "model_file.h"
 #include "model_fixtures.h"
 #include "npy.h"
+#include "render.h"
 #include "scalehp.h"
 
 namespace scalehp {
@@ -272,6 +273,44 @@ TEST(EngineRun, NetworkInputOfTheWrongSizeOrNotFiniteIsRefused) {
   EXPECT_EQ(error_of(in), "network input: 9216 values for a 3x48x0 image");
   in.width = 64;
   EXPECT_EQ(error_of(in), "accepted");
+}
+
+// An RgbImage an application filled in itself: empty, of a negative size, or with a buffer that
+// does not hold width * height * 3 bytes is refused by name, on both backends, before anything
+// reads it (a short buffer was read past its end), and so are preprocess() and draw_overlay.
+TEST(EngineRun, ImagesOfNoSizeOrTheWrongBufferAreRefused) {
+  std::shared_ptr<Model> model = Model::load(kDir + "model.safetensors");
+  const Intrinsics<double> intr{100, 100, 32, 24};
+  auto image = [](int w, int h, size_t bytes) {
+    RgbImage im;
+    im.width = w;
+    im.height = h;
+    im.rgb.assign(bytes, 100);
+    return im;
+  };
+  const std::vector<std::pair<RgbImage, std::string>> cases = {
+      {image(0, 0, 0), "image: an empty image (0x0)"},
+      {image(64, 0, 0), "image: an empty image (64x0)"},
+      {image(-5, 10, 0), "image: image size -5x10 is negative"},
+      {image(64, 48, 10), "image: a 64x48 RGB image needs 9216 bytes, its buffer holds 10"},
+      {image(64, 48, 9217), "image: a 64x48 RGB image needs 9216 bytes, its buffer holds 9217"},
+      {image(20000, 20000, 0), "image: 20000x20000 is over the limit of 100000000 pixels"},
+  };
+  for (const char* backend : {"cpu", "vulkan"}) {
+    Engine engine(model, on_backend(backend));
+    for (const auto& [im, want] : cases) {
+      std::string got = "accepted";
+      try {
+        engine.run(im, intr);
+      } catch (const InputError& e) {
+        got = e.what();
+      }
+      EXPECT_EQ(got, want) << backend;
+    }
+    EXPECT_NO_THROW(engine.run(image(64, 48, 9216), intr)) << backend;
+  }
+  EXPECT_THROW(preprocess(image(64, 48, 10), 64), InputError);
+  EXPECT_THROW(draw_overlay(image(64, 48, 10), {}), InputError);
 }
 
 }  // namespace

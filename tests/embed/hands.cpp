@@ -48,6 +48,9 @@ int main(int argc, char** argv) {
           return 1;
         }
     std::printf("solve_hands agrees\n");
+  } catch (const scalehp::InputError& e) {  // bad input: a file, the intrinsics (scalehp.h declares it)
+    std::fprintf(stderr, "hands: %s\n", e.what());
+    return 2;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "hands: %s\n", e.what());
     return 1;
