@@ -25,7 +25,9 @@ namespace {
 // A directory opens on Linux (and tellg() then is garbage): refused by name.
 void refuse_directory(const std::string& path, const std::string& what) {
   std::error_code ec;
-  if (std::filesystem::is_directory(path, ec)) throw InputError(path + ": is a directory, not a " + what);
+  if (std::filesystem::is_directory(path, ec))
+    throw InputError(path + ": is a directory, not " + (what.find_first_of("aeiou") == 0 ? "an " : "a ") +
+                     what);
 }
 
 [[noreturn]] void cannot_open(const std::string& path, const std::string& what) {

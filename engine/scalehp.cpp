@@ -63,7 +63,7 @@ std::string choose_backend(const std::string& backend, const std::string& device
     return "";
   }
   if (backend != "vulkan" && backend != "auto")
-    throw InputError("--backend must be vulkan, cpu or auto, got '" + backend + "'");
+    throw InputError("the backend must be vulkan, cpu or auto, got '" + backend + "'");
   std::vector<DeviceInfo> devices;
   std::string failure;
   try {
@@ -110,6 +110,7 @@ struct Engine::Stage {
 
 Engine::Engine(std::shared_ptr<const Model> model, const EngineOptions& options)
     : model_(std::move(model)), options_(options) {
+  if (!model_) throw InputError("Engine: no model (Model::load gives one)");
   // < 0 selects the model's own threshold; a score is a sigmoid, so 1 or more keeps nothing.
   if (std::isnan(options.box_threshold) || options.box_threshold >= 1) {
     char got[32];

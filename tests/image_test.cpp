@@ -219,6 +219,13 @@ TEST(Image, RefusesEmptyCorruptTruncatedAndMissing) {
   const auto png = encode(random_bgr(64, 48, CV_8UC3, 6), ".png");
   EXPECT_NE(error_of(std::vector<uint8_t>(png.begin(), png.begin() + png.size() / 2)), "");
   EXPECT_THROW(scalehp::load_image("/nonexistent.jpg"), InputError);
+  const std::string dir = ::testing::TempDir();
+  try {
+    scalehp::load_image(dir);
+    ADD_FAILURE() << "a directory was decoded";
+  } catch (const InputError& e) {
+    EXPECT_EQ(std::string(e.what()), dir + ": is a directory, not an image file");
+  }
 }
 
 // Formats OpenCV does not read (a phone's HEIC, a GIF from the web) are named,

@@ -183,6 +183,23 @@ TEST(EngineOptionsCheck, BoxThresholdMustBeAScoreBelowOne) {
   }
 }
 
+// What an application can get wrong when it makes an Engine: no model, a backend that does not
+// exist. Each is an InputError that says what to give.
+TEST(EngineOptionsCheck, NoModelAndAnUnknownBackendAreRefusedByName) {
+  try {
+    Engine e(nullptr, on_backend("cpu"));
+    ADD_FAILURE() << "an engine without a model was made";
+  } catch (const InputError& err) {
+    EXPECT_STREQ(err.what(), "Engine: no model (Model::load gives one)");
+  }
+  try {
+    Engine e(Model::load(kDir + "model.safetensors"), on_backend("gpu"));
+    ADD_FAILURE() << "backend 'gpu' was accepted";
+  } catch (const InputError& err) {
+    EXPECT_STREQ(err.what(), "the backend must be vulkan, cpu or auto, got 'gpu'");
+  }
+}
+
 // Finite weights whose sums overflow float32 (model_fixtures.h): the run is
 // refused, naming the first stage output that shows it, on both backends.
 // Before the check the run returned hands with NaN scores and boxes.
