@@ -195,8 +195,9 @@ cv::Mat to_8_bits(const cv::Mat& img, F f) {
 
 void refuse_huge(int64_t w, int64_t h, const std::string& label) {
   if (w * h > kMaxImagePixels)
-    throw InputError(label + ": " + std::to_string(w) + "x" + std::to_string(h) + " pixels is more than the " +
-                     std::to_string(kMaxImagePixels) + " this tool accepts (downscale it first)");
+    throw InputError(label + ": " + std::to_string(w) + "x" + std::to_string(h) +
+                     " pixels is more than the " + std::to_string(kMaxImagePixels) +
+                     " the engine accepts (downscale it first)");
 }
 
 }  // namespace
@@ -319,9 +320,7 @@ void check_image(const RgbImage& image, const std::string& label) {
   if (image.width == 0 || image.height == 0) throw InputError(label + ": an empty image (" + size + ")");
   if (image.width < 0 || image.height < 0) throw InputError(label + ": image size " + size + " is negative");
   const int64_t pixels = int64_t(image.width) * image.height;
-  if (pixels > kMaxImagePixels)
-    throw InputError(label + ": " + size + " is over the limit of " + std::to_string(kMaxImagePixels) +
-                     " pixels");
+  refuse_huge(image.width, image.height, label);
   if (image.rgb.size() != size_t(pixels) * 3)
     throw InputError(label + ": a " + size + " RGB image needs " + std::to_string(pixels * 3) +
                      " bytes, its buffer holds " + std::to_string(image.rgb.size()));

@@ -311,7 +311,8 @@ TEST(EngineRun, ImagesOfNoSizeOrTheWrongBufferAreRefused) {
       {image(-5, 10, 0), "image: image size -5x10 is negative"},
       {image(64, 48, 10), "image: a 64x48 RGB image needs 9216 bytes, its buffer holds 10"},
       {image(64, 48, 9217), "image: a 64x48 RGB image needs 9216 bytes, its buffer holds 9217"},
-      {image(20000, 20000, 0), "image: 20000x20000 is over the limit of 100000000 pixels"},
+      {image(20000, 20000, 0),
+       "image: 20000x20000 pixels is more than the 100000000 the engine accepts (downscale it first)"},
   };
   for (const char* backend : {"cpu", "vulkan"}) {
     Engine engine(model, on_backend(backend));

@@ -109,6 +109,7 @@ def decode_rgb(data, label="image"):
         if format:
             raise ValueError(f"{label}: {format}, which OpenCV cannot decode (convert it to JPEG or PNG)")
         raise ValueError(f"{label}: not an image OpenCV can decode, or a corrupt/truncated one")
+    refuse_huge(img.shape[1], img.shape[0], label)
     if img.dtype == np.uint16:
         img = ((img.astype(np.uint32) + 128) // 257).astype(np.uint8)
     elif img.dtype == np.float32:
@@ -161,12 +162,39 @@ def check_intrinsics(K, width, height):
         raise ValueError(f"principal point ({cx:g}, {cy:g}) lies far outside the {width}x{height} image")
 
 
+MAX_IMAGE_PIXELS = 100_000_000  # engine/image.h kMaxImagePixels
+
+
+def refuse_huge(w, h, label):
+    if w * h > MAX_IMAGE_PIXELS:
+        raise ValueError(f"{label}: {w}x{h} pixels is more than the {MAX_IMAGE_PIXELS} the engine accepts "
+                         "(downscale it first)")
+
+
+def check_rgb(rgb, label="image"):
+    """Refuses what engine/image.cpp check_image refuses, with its messages, and what only an
+    array can get wrong: anything but a uint8 numpy array [H, W, 3] (a float or 16-bit array
+    would be read as if it were 8-bit), an empty one, one over MAX_IMAGE_PIXELS."""
+    if not isinstance(rgb, np.ndarray):
+        raise ValueError(f"{label}: an RGB image is a numpy array [H, W, 3], got {type(rgb).__name__}")
+    if rgb.dtype != np.uint8:
+        raise ValueError(f"{label}: an RGB image holds uint8 samples, got {rgb.dtype} (decode_rgb scales "
+                         "16-bit and float images to 8 bits)")
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"{label}: an RGB image is [H, W, 3], got shape {list(rgb.shape)}")
+    h, w = rgb.shape[:2]
+    if h == 0 or w == 0:
+        raise ValueError(f"{label}: an empty image ({w}x{h})")
+    refuse_huge(w, h, label)
+
+
 def resize_ratio(h, w, long_edge):
     return long_edge / float(max(h, w))
 
 
 def preprocess(rgb, long_edge):
     """rgb uint8 [H,W,3] -> (tensor [3,h,w], ratio). The resized size is round(W*r), round(H*r)."""
+    check_rgb(rgb)
     h, w = rgb.shape[:2]
     r = resize_ratio(h, w, long_edge)
     nw, nh = max(1, int(round(w * r))), max(1, int(round(h * r)))

@@ -297,3 +297,30 @@ def test_K_size_scales_K_alike_in_the_engine_and_the_reference(tmp_path):
                               mpath, "--image", ipath, "--K", K_arg, "--K-size", bad],
                              capture_output=True, text=True, timeout=120)
         assert ref.returncode != 0 and "--K-size must be W,H" in ref.stderr, (bad, ref.stderr)
+
+
+def test_arrays_the_engine_would_refuse_are_refused_by_the_reference(tmp_path):
+    """ScaleHP.predict takes an array: one that is not uint8 [H, W, 3] was read as if it were
+    (a float image as near black, a 16-bit one wrapped), or failed deep inside with numpy's
+    broadcasting error. Each is refused by name first, as the engine refuses an RgbImage that
+    is empty or too large, with the engine's messages where both have the case."""
+    from scalehp_ref.preprocess import check_rgb
+    model = random_model(str(tmp_path / "m.safetensors"), "bidirectional", 5)
+    K = [[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]]
+    cases = [
+        (np.zeros((48, 64), np.uint8), "image: an RGB image is [H, W, 3], got shape [48, 64]"),
+        (np.zeros((48, 64, 4), np.uint8), "image: an RGB image is [H, W, 3], got shape [48, 64, 4]"),
+        (np.full((48, 64, 3), 0.5, np.float32), "image: an RGB image holds uint8 samples, got float32"),
+        (np.full((48, 64, 3), 30000, np.uint16), "image: an RGB image holds uint8 samples, got uint16"),
+        ([[1, 2, 3]], "image: an RGB image is a numpy array [H, W, 3], got list"),
+        (np.zeros((0, 0, 3), np.uint8), "image: an empty image (0x0)"),
+        (np.zeros((48, 0, 3), np.uint8), "image: an empty image (0x48)"),
+        (np.broadcast_to(np.uint8(7), (10001, 10000, 3)),  # no memory behind it
+         "image: 10000x10001 pixels is more than the 100000000 the engine accepts (downscale it first)"),
+    ]
+    for rgb, want in cases:
+        for call in (lambda: check_rgb(rgb), lambda: model.predict(rgb, K)):
+            with pytest.raises(ValueError) as e:
+                call()
+            assert str(e.value).startswith(want), (str(e.value), want)
+    assert len(model.predict(np.full((48, 64, 3), 100, np.uint8), K)) == 3  # and a good one runs
