@@ -4,7 +4,8 @@
 #   2. build tests/embed (the README's example) against it with find_package(scalehp) and run
 #      it on the bundled sample on both backends: the hands must be the CLI's;
 #   3. build it again with pkg-config's flags alone: the same hands;
-#   4. the installed `scalehp` must read the installed model (share/scalehp/models);
+#   4. the installed `scalehp` must read videos through its installed module and the installed
+#      model (share/scalehp/models);
 #   5. configure tests/embed again with the engine as a subproject (add_subdirectory).
 # usage: embed.sh BUILD_DIR SOURCE_DIR WORK_DIR
 set -euo pipefail
@@ -60,6 +61,21 @@ quiet c++ -std=c++17 -O1 "$src/tests/embed/hands.cpp" -o "$work/hands-pc" $(pkg-
 cmp -s <(grep -v "^cpu" "$work/pc.txt") <(grep -v "^cpu" "$work/cpu.txt") ||
   { diff "$work/pc.txt" "$work/cpu.txt"; fail "hands built with pkg-config differs"; }
 echo "hands built with pkg-config: the same hands"
+
+# The installed binary reads video through its installed module (lib/scalehp).
+/usr/bin/python3 - "$work/clip.avi" "$image" <<'PY'
+import sys, cv2
+frame = cv2.imread(sys.argv[2])
+w = cv2.VideoWriter(sys.argv[1], cv2.VideoWriter_fourcc(*"MJPG"), 10, (frame.shape[1], frame.shape[0]))
+for _ in range(3):
+    w.write(frame)
+w.release()
+PY
+"$prefix/bin/scalehp" infer "$work/clip.avi" --K-json "$K" --backend cpu --json > "$work/clip.json" 2> "$work/err" ||
+  { cat "$work/err"; fail "the installed scalehp could not read a video"; }
+/usr/bin/python3 -c 'import json,sys; r=json.load(open(sys.argv[1]))["images"]; assert len(r) == 3 and all("hands" in f for f in r), r' \
+  "$work/clip.json" || fail "the installed scalehp did not give the video's 3 frames"
+echo "installed scalehp: a video's 3 frames through lib/scalehp/libscalehp_video.so"
 
 # The installed binary's default model is the installed one: damage it and the run must say so.
 printf 'not a model' > "$model"
