@@ -3,7 +3,8 @@
 #   1. `cmake --install` the build into a fresh prefix;
 #   2. build tests/embed (the README's example) against it with find_package(scalehp) and run
 #      it on the bundled sample on both backends: the hands must be the CLI's;
-#   3. build it again with pkg-config's flags alone: the same hands;
+#   3. build it again with pkg-config's flags alone: the same hands; every installed header
+#      compiles on its own with those flags;
 #   4. the installed `scalehp` must read videos through its installed module and the installed
 #      model (share/scalehp/models);
 #   5. configure tests/embed again with the engine as a subproject (add_subdirectory).
@@ -61,6 +62,11 @@ quiet c++ -std=c++17 -O1 "$src/tests/embed/hands.cpp" -o "$work/hands-pc" $(pkg-
 cmp -s <(grep -v "^cpu" "$work/pc.txt") <(grep -v "^cpu" "$work/cpu.txt") ||
   { diff "$work/pc.txt" "$work/cpu.txt"; fail "hands built with pkg-config differs"; }
 echo "hands built with pkg-config: the same hands"
+# Every installed header compiles on its own with those flags (an application includes any).
+for h in "$prefix"/include/scalehp/*.h; do
+  echo "#include <scalehp/$(basename "$h")>" | c++ -std=c++17 -x c++ -fsyntax-only $(pkg-config --cflags scalehp) - \
+    2> "$work/err" || { cat "$work/err"; fail "the installed $(basename "$h") does not compile on its own"; }
+done
 
 # The installed binary reads video through its installed module (lib/scalehp).
 /usr/bin/python3 - "$work/clip.avi" "$image" <<'PY'
