@@ -300,9 +300,12 @@ void check_intrinsics(const Intrinsics<double>& K, int width, int height, const 
                   K.fx / K.fy, kMaxPixelAspect, kMaxPixelAspect);
     bad(msg);
   }
-  if (K.cx < -width || K.cx > 2.0 * width || K.cy < -height || K.cy > 2.0 * height)
-    bad("principal point (" + std::to_string(K.cx) + ", " + std::to_string(K.cy) + ") lies far outside the " +
-        std::to_string(width) + "x" + std::to_string(height) + " image");
+  if (K.cx < -width || K.cx > 2.0 * width || K.cy < -height || K.cy > 2.0 * height) {
+    char msg[160];
+    std::snprintf(msg, sizeof msg, "principal point (%g, %g) lies far outside the %dx%d image", K.cx, K.cy,
+                  width, height);
+    bad(msg);
+  }
 }
 
 void resized_size(int width, int height, int long_edge, int* out_width, int* out_height) {

@@ -6,7 +6,7 @@ import torch.nn as nn
 from .config import validate_config
 from .detector import Detector, box_cxcywh_to_xyxy, box_iou, filter_detections
 from .hand_decoder import HandDecoder
-from .preprocess import check_rgb, preprocess
+from .preprocess import check_K, check_rgb, preprocess
 from .solver import joints_behind_camera, solve
 
 
@@ -67,6 +67,7 @@ class ScaleHP(nn.Module):
         each takes the query whose final box overlaps it most (one hand per box, same order)."""
         check_rgb(rgb)
         h0, w0 = rgb.shape[:2]
+        check_K(K, w0, h0)
         x, (rx, ry) = preprocess(rgb, self.cfg["input"]["long_edge"])
         x = x.to(self.detector.text_tokens.dtype)  # float64 for a model made .double()
         if capture is not None:

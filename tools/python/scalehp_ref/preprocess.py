@@ -162,6 +162,23 @@ def check_intrinsics(K, width, height):
         raise ValueError(f"principal point ({cx:g}, {cy:g}) lies far outside the {width}x{height} image")
 
 
+def check_K(K, width, height):
+    """K as a 3x3 matrix of numbers, checked as Engine::run checks it (ValueError "intrinsics: ...",
+    the engine's messages)."""
+    try:
+        M = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError):
+        M = None
+    if M is None or M.shape != (3, 3):
+        got = "a " + type(K).__name__ if M is None or M.ndim == 0 else f"shape {list(M.shape)}"
+        raise ValueError(f"intrinsics: K must be a 3x3 matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {got}")
+    try:
+        check_intrinsics(M, width, height)
+    except ValueError as e:
+        raise ValueError(f"intrinsics: {e}") from None
+    return M
+
+
 MAX_IMAGE_PIXELS = 100_000_000  # engine/image.h kMaxImagePixels
 
 

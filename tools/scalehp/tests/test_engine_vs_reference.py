@@ -324,3 +324,32 @@ def test_arrays_the_engine_would_refuse_are_refused_by_the_reference(tmp_path):
                 call()
             assert str(e.value).startswith(want), (str(e.value), want)
     assert len(model.predict(np.full((48, 64, 3), 100, np.uint8), K)) == 3  # and a good one runs
+
+
+def test_intrinsics_are_checked_by_predict_as_the_engine_checks_them(tmp_path):
+    """ScaleHP.predict took any K: a NaN or negative focal length, a 2x2 or flat list, None.
+    It now checks K as Engine::run does, with the engine's messages, and `scalehp infer` says
+    the same of the same K."""
+    model = random_model(str(tmp_path / "m.safetensors"), "bidirectional", 6)
+    ipath = str(tmp_path / "i.png")
+    rgb = image(ipath, 64, 48, 6)
+    good = [[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]]
+    shaped = "intrinsics: K must be a 3x3 matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got "
+    for K, want in [([100.0, 100.0, 31.5, 23.5], shaped + "shape [4]"), ([[1, 2], [3, 4]], shaped + "shape [2, 2]"),
+                    (None, shaped + "a NoneType"), ("100,100,31.5,23.5", shaped + "a str")]:
+        with pytest.raises(ValueError) as e:
+            model.predict(rgb, K)
+        assert str(e.value) == want
+    for fx, fy, cx, cy in [(-100, 100, 31.5, 23.5), (100, 100, 500, 23.5), (100, 900, 31.5, 23.5)]:
+        K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
+        with pytest.raises(ValueError) as e:
+            model.predict(rgb, K)
+        out = subprocess.run([CLI, "infer", ipath, "--model", str(tmp_path / "m.safetensors"), "--K",
+                              f"{fx},{fy},{cx},{cy}", "--backend", "cpu"], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 2
+        assert str(e.value).startswith("intrinsics: ")
+        assert str(e.value)[len("intrinsics: "):] in out.stderr, (str(e.value), out.stderr)
+    with pytest.raises(ValueError, match="intrinsics: intrinsics must be finite numbers"):
+        model.predict(rgb, [[float("nan"), 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
+    assert len(model.predict(rgb, good)) == 3
+    assert len(model.predict(rgb, np.array(good))) == 3
