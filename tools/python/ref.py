@@ -458,7 +458,11 @@ def main(argv=None):
                    help="compute in double precision (files stay float32): the arbiter between "
                         "two float32 backends, e.g. for scalehp parity --golden")
     g.set_defaults(fn=cmd_golden)
-    a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    try:
+        a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    except OSError as e:  # --help to a standard output that cannot be written (a full disk)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing left to flush at exit
+        raise SystemExit(f"error: writing standard output: {e}") from None
     warning = blas_oversubscription(getattr(a, "threads", None))
     if warning:
         print(f"warning: {warning}", file=sys.stderr)

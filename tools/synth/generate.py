@@ -95,6 +95,10 @@ def main(argv=None):
     except ArgError as e:
         sys.stderr.write(f"generate.py: error: {e}\n")
         return 2
+    except OSError as e:  # --help to a standard output that cannot be written (a full disk)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing left to flush at exit
+        sys.stderr.write(f"generate.py: error: writing standard output: {e}\n")
+        return 1
     cv2.setNumThreads(1)
     try:
         dataset.write_dataset(a.out, a.count, a.seed, a.size, a.square, a.hands, a.jobs,

@@ -425,3 +425,18 @@ def test_a_diverging_train_run_is_one_line_of_error(tmp_path):
     assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
     assert ("error: stage det, step 1: the model's decoder logits are not finite: its weights have "
             "diverged (a lower learning rate?). No checkpoint was written yet") in p.stderr, p.stderr
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="no /dev/full")
+def test_output_that_cannot_be_written_is_one_error_line(tmp_path):
+    """A full disk under stdout: `--help` ended in argparse's traceback; a command's output is
+    one error line too. Both exit 1."""
+    for args in (["--help"], ["eval", "--help"], ["infer", "--model", os.path.join(GOLDEN, "model.safetensors"),
+                                                  "--image", os.path.join(GOLDEN, "image.png"),
+                                                  "--K", "129.8,129.8,58.5,37"]):
+        with open("/dev/full", "w") as full:
+            p = subprocess.run(["/usr/bin/python3", REF, *args], stdout=full, stderr=subprocess.PIPE, text=True,
+                               env=ENV, timeout=240)
+        assert p.returncode == 1, (args, p.stderr)
+        assert p.stderr.strip().splitlines()[-1].endswith("[Errno 28] No space left on device"), (args, p.stderr)
+        assert "Traceback" not in p.stderr and "Exception ignored" not in p.stderr, (args, p.stderr)

@@ -3,12 +3,14 @@ import hashlib
 import io
 import json
 import os
+import subprocess
+import sys
 
 import cv2
 import numpy as np
 import pytest
 
-from conftest import run_generate
+from conftest import GENERATE, run_generate
 from synth import camera
 
 
@@ -115,6 +117,16 @@ def test_bad_arguments_give_a_clear_error(tmp_path, args, needle):
     assert r.returncode == 2
     assert "error" in r.stderr and needle in r.stderr and "Traceback" not in r.stderr
     assert not os.path.exists(tmp_path / "o")
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="no /dev/full")
+def test_help_to_a_standard_output_that_cannot_be_written_is_one_error_line():
+    """`--help > /dev/full` ended in argparse's traceback (and Python's second one at exit)."""
+    with open("/dev/full", "w") as full:
+        r = subprocess.run([sys.executable, GENERATE, "--help"], stdout=full, stderr=subprocess.PIPE,
+                           text=True, timeout=60)
+    assert r.returncode == 1
+    assert r.stderr == "generate.py: error: writing standard output: [Errno 28] No space left on device\n"
 
 
 def test_output_path_that_is_a_file_is_an_error(tmp_path):
