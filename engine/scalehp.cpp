@@ -207,8 +207,7 @@ std::vector<HandResult> Engine::run_with_selections(const RgbImage& image, const
 std::vector<HandResult> Engine::run_image(const RgbImage& image, const Intrinsics<double>& K,
                                           const std::vector<std::array<double, 4>>* oracle_boxes,
                                           const Selections* selections) {
-  check_image(image, "image");
-  check_intrinsics(K, image.width, image.height, "intrinsics");
+  // preprocess() checks the image, run_pipeline() the intrinsics, in that order.
   const auto t0 = Clock::now();
   const NetworkInput in = preprocess(image, model_->config().long_edge);
   const double pre = ms_since(t0);

@@ -54,6 +54,13 @@ static int finish_output(const char* name, int rc) {
   return rc == 0 ? 1 : rc;
 }
 
+// The command argv[1] names, or null.
+static const Command* find_command(int argc, char** argv) {
+  for (const Command& c : commands())
+    if (argc >= 2 && !std::strcmp(c.name, argv[1])) return &c;
+  return nullptr;
+}
+
 static int run(int argc, char** argv) {
   scalehp::keep_freed_memory_for_reuse();  // the CPU backend's temporaries (backend_cpu.h)
   if (argc < 2 || !std::strcmp(argv[1], "--help") || !std::strcmp(argv[1], "-h") ||
@@ -65,8 +72,8 @@ static int run(int argc, char** argv) {
     std::printf("scalehp %s\n", scalehp::version());
     return 0;
   }
-  for (const Command& c : commands()) {
-    if (std::strcmp(c.name, argv[1]) != 0) continue;
+  if (const Command* command = find_command(argc, argv)) {
+    const Command& c = *command;
     std::vector<std::string> args(argv + 2, argv + argc);
     // With the validation layer on (SCALEHP_VALIDATION=1 or a command's --validation), every
     // message is printed as it comes, and a run that printed any fails.
@@ -102,8 +109,7 @@ static int run(int argc, char** argv) {
 
 int main(int argc, char** argv) {
   using namespace scalehp::cli;
-  std::string name = "scalehp";
-  for (const Command& c : commands())
-    if (argc >= 2 && !std::strcmp(c.name, argv[1])) name += std::string(" ") + c.name;
+  const Command* command = find_command(argc, argv);
+  const std::string name = command ? std::string("scalehp ") + command->name : "scalehp";
   return finish_output(name.c_str(), run(argc, argv));
 }
