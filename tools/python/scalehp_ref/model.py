@@ -6,7 +6,7 @@ import torch.nn as nn
 from .config import validate_config
 from .detector import Detector, box_cxcywh_to_xyxy, box_iou, filter_detections
 from .hand_decoder import HandDecoder
-from .preprocess import check_K, check_rgb, preprocess
+from .preprocess import check_K, preprocess
 from .solver import joints_behind_camera, solve
 
 
@@ -65,10 +65,9 @@ class ScaleHP(nn.Module):
         """rgb uint8 [H,W,3]; K 3x3 of the original image -> list of hand dicts (SPEC 1).
         oracle_boxes (evaluation only): [x0,y0,x1,y1] pixel boxes; instead of filter + NMS,
         each takes the query whose final box overlaps it most (one hand per box, same order)."""
-        check_rgb(rgb)
+        x, (rx, ry) = preprocess(rgb, self.cfg["input"]["long_edge"])  # checks rgb (check_rgb)
         h0, w0 = rgb.shape[:2]
         check_K(K, w0, h0)
-        x, (rx, ry) = preprocess(rgb, self.cfg["input"]["long_edge"])
         x = x.to(self.detector.text_tokens.dtype)  # float64 for a model made .double()
         if capture is not None:
             capture["input"] = x[None]

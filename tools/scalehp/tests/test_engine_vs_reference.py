@@ -268,11 +268,17 @@ def test_K_size_scales_K_alike_in_the_engine_and_the_reference(tmp_path):
     K_full = [[660.0, 0, 299.5], [0, 655.0, 201.0], [0, 0, 1]]
     want = model.predict(rgb, resize_K(K_full, 0.5, 0.5).tolist())
     K_arg = "660,655,299.5,201"
-    ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
-                          mpath, "--image", ipath, "--K", K_arg, "--K-size", "600,400"],
-                         capture_output=True, text=True, timeout=120)
-    eng = subprocess.run([CLI, "infer", ipath, "--model", mpath, "--K", K_arg, "--K-size", "600x400",
-                          "--backend", "cpu", "--json"], capture_output=True, text=True, timeout=120)
+
+    def ref_infer(size):
+        return subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
+                               mpath, "--image", ipath, "--K", K_arg, "--K-size", size],
+                              capture_output=True, text=True, timeout=120)
+
+    def engine_infer(size, *extra):
+        return subprocess.run([CLI, "infer", ipath, "--model", mpath, "--K", K_arg, "--K-size", size,
+                               "--backend", "cpu", *extra], capture_output=True, text=True, timeout=120)
+
+    ref, eng = ref_infer("600,400"), engine_infer("600x400", "--json")
     assert ref.returncode == 0, ref.stderr
     assert eng.returncode == 0, eng.stderr
     assert "K scaled from 600x400 to 300x200" in ref.stderr and "K scaled from 600x400 to 300x200" in eng.stderr
@@ -283,19 +289,13 @@ def test_K_size_scales_K_alike_in_the_engine_and_the_reference(tmp_path):
             if not w["degenerate"]:
                 np.testing.assert_allclose(g["root_cam"], w["root_cam"], atol=1e-5)
     for size in ("600,300", "400,600"):
-        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
-                              mpath, "--image", ipath, "--K", K_arg, "--K-size", size],
-                             capture_output=True, text=True, timeout=120)
-        eng = subprocess.run([CLI, "infer", ipath, "--model", mpath, "--K", K_arg, "--K-size", size,
-                              "--backend", "cpu"], capture_output=True, text=True, timeout=120)
+        ref, eng = ref_infer(size), engine_infer(size)
         assert ref.returncode != 0 and eng.returncode == 2, (ref.stderr, eng.stderr)
         msg = "not a scaled copy (cropped, or turned by its EXIF orientation?), so K cannot be scaled to it"
         assert msg in ref.stderr and msg in eng.stderr, (ref.stderr, eng.stderr)
         assert "Traceback" not in ref.stderr
     for bad in ("600", "0,400", "600,-4", "a,b", "600,400,3"):
-        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
-                              mpath, "--image", ipath, "--K", K_arg, "--K-size", bad],
-                             capture_output=True, text=True, timeout=120)
+        ref = ref_infer(bad)
         assert ref.returncode != 0 and "--K-size must be W,H" in ref.stderr, (bad, ref.stderr)
 
 
