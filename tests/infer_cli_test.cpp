@@ -282,6 +282,23 @@ TEST_F(InferCli, VideoModuleIsLoadedForVideosOnly) {
   EXPECT_EQ(std::count(video.err.begin(), video.err.end(), '\n'), 1) << video.err;
 }
 
+// The AVI of avi_of_five cut after its headers: it opens, and no frame decodes.
+std::vector<uint8_t> avi_of_no_frame(const std::string& tmp) {
+  std::vector<uint8_t> b = avi_of_five(tmp);
+  const std::string movi = "movi";
+  b.resize(size_t(std::search(b.begin(), b.end(), movi.begin(), movi.end()) - b.begin()) + movi.size());
+  return b;
+}
+
+// Each line of `err` that is not the backend's or the progress bar's.
+std::vector<std::string> message_lines(const std::string& err) {
+  std::vector<std::string> lines;
+  std::istringstream in(err);
+  for (std::string l; std::getline(in, l);)
+    if (l.rfind("backend: ", 0) != 0 && l.rfind("infer  [", 0) != 0) lines.push_back(l);
+  return lines;
+}
+
 // A corrupt video is one line of ours on stderr, not FFmpeg's and GStreamer's messages.
 TEST_F(InferCli, CorruptVideoIsOneLineOfError) {
   std::mt19937 rng(5);
@@ -289,7 +306,53 @@ TEST_F(InferCli, CorruptVideoIsOneLineOfError) {
   for (auto& v : noise) v = uint8_t(rng());
   const CliRun r = infer(write("noise.mp4", noise));
   expect_refused(r, "noise.mp4: cannot open the video");
-  EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 1) << r.err;
+  EXPECT_EQ(message_lines(r.err),
+            std::vector<std::string>{"error: " + path("noise.mp4") + ": cannot open the video"})
+      << r.err;
+}
+
+// A video that does not open, or opens with no frame that decodes, is one
+// failed input, as an image that does not open is: the others are run.
+TEST_F(InferCli, AVideoThatGivesNoFrameIsOneFailedInputAmongOthers) {
+  std::vector<uint8_t> noise(5000);
+  std::mt19937 rng(6);
+  for (auto& v : noise) v = uint8_t(rng());
+  const std::string none = write("none.avi", avi_of_no_frame(path("tmp.avi")));
+  ASSERT_EQ(frames_decoded(none), 0) << "the case does not test what it says";
+  const CliRun r = infer(kImage + "' '" + write("noise.mp4", noise) + "' '" + none + "' '" + kImage);
+  EXPECT_EQ(r.rc, 2) << r.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  ASSERT_EQ(j["images"].size(), 2u);
+  for (const auto& im : j["images"]) {
+    EXPECT_EQ(im["image"], kImage);
+    EXPECT_EQ(im["hands"].size(), 3u);
+  }
+  EXPECT_EQ(message_lines(r.err),
+            (std::vector<std::string>{"error: " + path("noise.mp4") + ": cannot open the video",
+                                      "error: " + none + ": no frame of the video decodes",
+                                      "2 of 4 inputs failed"}))
+      << r.err;
+}
+
+// With one K per image and frame, a video takes one K for each frame that
+// decodes, and none if it has none: the images after it keep their own.
+TEST_F(InferCli, AVideoWithNoFrameTakesNoneOfThePerFrameIntrinsics) {
+  const std::string none = write("none.avi", avi_of_no_frame(path("tmp.avi")));
+  ASSERT_EQ(frames_decoded(none), 0) << "the case does not test what it says";
+  std::ofstream(path("K.json")) << "[[[129.8, 0, 58.5], [0, 129.8, 37], [0, 0, 1]],"
+                                   " [[150, 0, 50], [0, 150, 40], [0, 0, 1]]]";
+  const std::string args = "--model '" + kModel + "' --backend cpu --json --K-json '" + path("K.json") + "'";
+  const CliRun r = run("infer '" + none + "' '" + kImage + "' '" + kImage + "' " + args);
+  EXPECT_EQ(r.rc, 2) << r.err;
+  EXPECT_NE(r.err.find("1 of 3 inputs failed"), std::string::npos) << r.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  ASSERT_EQ(j["images"].size(), 2u);
+  for (const auto& [i, K] :
+       {std::pair<size_t, const char*>{0, "129.8,129.8,58.5,37"}, {1, "150,150,50,40"}}) {
+    const CliRun alone = run("infer '" + kImage + "' --model '" + kModel + "' --backend cpu --json --K " + K);
+    ASSERT_EQ(alone.rc, 0) << alone.err;
+    EXPECT_EQ(j["images"][i]["hands"], nlohmann::json::parse(alone.out)["hands"]) << K;
+  }
 }
 
 TEST_F(InferCli, MissingEmptyCorruptAndTruncatedImagesAreRefused) {

@@ -8,6 +8,7 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <optional>
 #include <set>
 
 #include "command.h"
@@ -106,6 +107,27 @@ struct Input {
   std::string stem = {};  // of --out's files (name_outputs)
 };
 
+// The frame count a video's header declares, for the progress bar: 0 where it
+// is unknown, or the video does not open (it is then one failed input, as an
+// image that does not open is).
+long declared_frames(const std::string& video) {
+  try {
+    return std::max(0L, VideoFile(video).frame_count());
+  } catch (const InputError&) {
+    return 0;
+  }
+}
+
+// The frames of a video that decode, counted by decoding them: those that
+// per-frame intrinsics are matched to. A video that does not open has none.
+long decoded_frames(const std::string& video) {
+  try {
+    return VideoFile(video).count_frames();
+  } catch (const InputError&) {
+    return 0;
+  }
+}
+
 std::vector<Input> expand(const std::vector<std::string>& inputs) {
   std::vector<Input> out;
   for (const std::string& in : inputs) {
@@ -118,7 +140,7 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
       if (files.empty()) throw InputError(in + ": directory holds no images");
       for (auto& f : files) out.push_back({f});
     } else if (is_video(in)) {
-      out.push_back({in, true, std::max(0L, VideoFile(in).frame_count())});
+      out.push_back({in, true, declared_frames(in)});
     } else {
       out.push_back({in});
     }
@@ -185,7 +207,7 @@ int run_infer(const std::vector<std::string>& args) {
     for (Input& in : inputs)
       if (in.video) {
         std::fprintf(stderr, "note: %s: counting its frames for the per-frame intrinsics\n", in.path.c_str());
-        in.frames = VideoFile(in.path).count_frames();
+        in.frames = decoded_frames(in.path);
       }
   long expected = 0;  // images and frames
   for (const Input& in : inputs) expected += in.frames;
@@ -206,7 +228,7 @@ int run_infer(const std::vector<std::string>& args) {
 
   const bool json = a.on("--json");
   nlohmann::json results = nlohmann::json::array();
-  long units = 0;  // images and frames read (or tried): the index of the next K
+  long units = 0;                              // images and frames read, and inputs that gave none
   std::set<std::pair<int, int>> scaled_sizes;  // --K-size: the image sizes K was scaled to, said once each
   int failures = 0;
   std::unique_ptr<Progress> bar;
@@ -220,11 +242,13 @@ int run_infer(const std::vector<std::string>& args) {
     fail(e);
     if (bar) bar->step();
   };
-  // One image or frame: `name` in messages and JSON, `stem` for --out's files.
-  auto process = [&](const std::string& name, const std::string& stem, const RgbImage& img) {
-    const long i = units++;
+  // One image or frame: `name` in messages and JSON, `stem` for --out's files,
+  // `i` its place among the images and frames counted (that of its K where
+  // there is one per image; -1 for a frame beyond its video's count).
+  auto process = [&](const std::string& name, const std::string& stem, const RgbImage& img, long i) {
+    ++units;
     try {
-      if (Ks.size() != 1 && i >= long(Ks.size()))
+      if (Ks.size() != 1 && (i < 0 || i >= long(Ks.size())))
         throw InputError(name + ": " + a.get("--K-json") + " holds no intrinsics for it");
       // Checked here as well as in the engine, to name the image and where its K came from.
       const std::string k_from = a.has("--K")   ? std::string("--K")
@@ -273,8 +297,11 @@ int run_infer(const std::vector<std::string>& args) {
     }
     if (bar) bar->step();
   };
+  long first = 0;  // the place of the input's first image or frame among those counted
   for (const Input& in : inputs) {
     const std::string& stem = in.stem;
+    const long here = first;
+    first += in.frames;
     if (!in.video) {
       RgbImage img;
       DecodeNotes notes;
@@ -286,27 +313,31 @@ int run_infer(const std::vector<std::string>& args) {
       }
       for (const std::string& n : notes.conversions)
         std::fprintf(stderr, "note: %s: %s\n", in.path.c_str(), n.c_str());
-      process(in.path, stem, img);
+      process(in.path, stem, img, here);
       continue;
     }
     long frames = 0;
+    std::optional<InputError> none;  // why the video gave no frame: it counts as one input
     try {
       VideoFile video(in.path);
       RgbImage img;
       while (video.next(&img)) {  // process() reports its own errors
-        process(in.path + "#" + std::to_string(frames), stem + frame_suffix(frames), img);
+        process(in.path + "#" + std::to_string(frames), stem + frame_suffix(frames), img,
+                frames < in.frames ? here + frames : -1);
         ++frames;
       }
       if (frames == 0) throw InputError(in.path + ": no frame of the video decodes");
-    } catch (const InputError& e) {  // before any frame: the video counts as one input
-      skip(e);
+    } catch (const InputError& e) {
+      none = e;
     }
-    if (frames != in.frames) {
-      if (bar) bar->set_total(expected += std::max(frames, 1L) - in.frames);
+    if (const long steps = std::max(frames, 1L); steps != in.frames && bar)
+      bar->set_total(expected += steps - in.frames);
+    if (none) skip(*none);
+    if (frames != in.frames && frames > 0) {
       if (Ks.size() != 1)  // the per-frame intrinsics were given for the frames counted before
         fail(InputError(in.path + ": " + std::to_string(frames) + " frames decoded, " +
                         std::to_string(in.frames) + " counted before"));
-      else if (frames > 0)
+      else
         std::fprintf(stderr, "note: %s: %ld frame%s decoded; the file declares %ld\n", in.path.c_str(),
                      frames, frames == 1 ? "" : "s", in.frames);
     }
