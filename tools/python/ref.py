@@ -99,15 +99,10 @@ def cmd_train(a):
 
 
 def cmd_export(a):
-    import torch
+    from scalehp_ref.train import load_checkpoint
     from scalehp_ref.model import ScaleHP
     from scalehp_ref.model_io import export_model
-    try:
-        state = torch.load(a.checkpoint)
-    except Exception as e:  # noqa: BLE001 - pickle, zip and I/O errors alike
-        raise SystemExit(f"error: {a.checkpoint}: not a training checkpoint ({e})") from None
-    if not isinstance(state, dict) or "cfg" not in state or "model" not in state:
-        raise SystemExit(f"error: {a.checkpoint}: not a training checkpoint (no cfg/model)")
+    state = load_checkpoint(a.checkpoint)
     cfg = state["cfg"]
     if a.box_threshold is not None:
         cfg["box_threshold"] = a.box_threshold

@@ -255,6 +255,9 @@ def require_finite_outputs(stage, step, tensors, ckpt=None):
                 f"diverged (a lower learning rate?). {kept_checkpoint(ckpt)}")
 
 
+CHECKPOINT_KEYS = ("model", "opt", "stage", "step", "cfg", "extra")  # save_ckpt's
+
+
 def save_ckpt(path, model, opt, stage, step, extra=None):
     """Atomic checkpoint (written next to the target, then renamed). Weights that are not
     finite are refused, so that the checkpoint on disk stays one a run can resume from."""
@@ -267,6 +270,19 @@ def save_ckpt(path, model, opt, stage, step, extra=None):
     torch.save({"model": weights, "opt": opt.state_dict() if opt else None,
                 "stage": stage, "step": step, "cfg": model.cfg, "extra": extra or {}}, tmp)
     os.replace(tmp, path)
+
+
+def load_checkpoint(path, keys=("cfg", "model"), advice=""):
+    """A training checkpoint (save_ckpt's dict) holding at least `keys`; SystemExit naming the
+    file, with `advice` after the reason, if it is none (a damaged or foreign file)."""
+    try:
+        state = torch.load(path)
+    except Exception as e:  # noqa: BLE001 - pickle, zip and I/O errors alike
+        raise SystemExit(f"error: {path}: not a training checkpoint ({e}){advice}") from None
+    missing = [k for k in keys if k not in state] if isinstance(state, dict) else list(keys)
+    if missing:
+        raise SystemExit(f"error: {path}: not a training checkpoint (no {'/'.join(missing)}){advice}")
+    return state
 
 
 def log_step(stage, step, budget, loss, terms, opt, rate, unit, eta):
@@ -601,13 +617,7 @@ def load_source(path):
             raise SystemExit(f"error: {e}")
         # load_model has cast an F16 file's tensors to the parameters' own dtypes
         return {"cfg": copy.deepcopy(model.cfg), "model": dict(model.state_dict())}
-    try:
-        src = torch.load(path)
-    except Exception as e:  # noqa: BLE001 - pickle, zip and I/O errors alike
-        raise SystemExit(f"error: {path}: not a training checkpoint or model file ({e})")
-    if not isinstance(src, dict) or "cfg" not in src or "model" not in src:
-        raise SystemExit(f"error: {path}: not a training checkpoint (no cfg/model)")
-    return src
+    return load_checkpoint(path)
 
 
 def run(args):
@@ -617,7 +627,10 @@ def run(args):
     aug = augment_from_args(args)  # before the data load, so a bad value fails at once
     rng = random.Random(args.seed)
     ckpt = os.path.join(args.out, "last.pt")
-    state = torch.load(ckpt) if os.path.exists(ckpt) else None
+    # where the run resumes from: save_ckpt writes it whole, but it may have been damaged or
+    # copied in since
+    afresh = "; it is where this run would resume from: remove it, or give another --out"
+    state = load_checkpoint(ckpt, CHECKPOINT_KEYS, afresh) if os.path.exists(ckpt) else None
     if args.init_detector and args.init_from:
         raise SystemExit("error: --init-detector and --init-from are exclusive")
     if args.init_stage is not None and not (args.init_detector or args.init_from):
@@ -644,7 +657,12 @@ def run(args):
         attach_heatmap_head(model)
     stage, step = "det", 0
     if state:
-        model.load_state_dict(state["model"])
+        try:
+            model.load_state_dict(state["model"])
+        except RuntimeError as e:  # the run was started with other options (--heatmap)
+            first = str(e).strip().splitlines()
+            raise SystemExit(f"error: {ckpt} does not fit this run's model ({' '.join(first[:2])}){afresh}; "
+                             f"or resume with the options the run was started with") from None
         stage, step = state["stage"], state["step"]
         log(f"resuming from {ckpt}: stage {stage} step {step}")
     if src and args.init_from:

@@ -143,6 +143,39 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
     assert "best_f1_threshold" in cal and sum(ln.startswith("threshold ") for ln in cal.splitlines()) == 12
 
 
+def test_a_run_directory_with_a_damaged_checkpoint_is_refused_by_name(tmp_path):
+    """OUT/last.pt is where train resumes: one that is cut, foreign or of a run with other
+    options is one line naming it and what to do, not a traceback, and is left in place."""
+    import torch
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 3, seed=8, size=(96, 72))
+    common = ["train", "--data", str(tmp_path / "d"), "--config", "tiny", "--batch", "2",
+              "--hand-batch", "2", "--det-steps", "1", "--hand-steps", "0"]
+    run(*common, "--out", str(tmp_path / "heat"), "--heatmap", "0.5")
+    whole = (tmp_path / "heat" / "last.pt").read_bytes()
+    cases = (("cut", whole[:len(whole) // 2], "not a training checkpoint"),
+             ("empty", b"", "not a training checkpoint"),
+             ("noise", bytes(range(256)) * 8, "not a training checkpoint"),
+             ("foreign", None, "not a training checkpoint (no opt/stage/step/extra)"))
+    for name, data, msg in cases:
+        (tmp_path / name).mkdir()
+        ckpt = tmp_path / name / "last.pt"
+        if data is None:
+            torch.save({"model": {}, "cfg": {}}, str(ckpt))
+        else:
+            ckpt.write_bytes(data)
+        before = ckpt.read_bytes()
+        bad = run(*common, "--out", str(tmp_path / name), check=False)
+        assert bad.returncode != 0 and f"{ckpt}: {msg}" in bad.stderr and "remove it, or give another --out" \
+            in bad.stderr and "Traceback" not in bad.stderr, (name, bad.stderr)
+        assert ckpt.read_bytes() == before, name
+    # the checkpoint of a --heatmap run carries the training-only head: resumed without it
+    bad = run(*common, "--out", str(tmp_path / "heat"), "--det-steps", "2", check=False)
+    assert bad.returncode != 0 and "does not fit this run's model" in bad.stderr \
+        and "Traceback" not in bad.stderr, bad.stderr
+    assert "resuming" in run(*common, "--out", str(tmp_path / "heat"), "--heatmap", "0.5").stdout
+
+
 def test_eval_names_the_bad_file_of_a_broken_dataset(tmp_path):
     import shutil
     from scalehp_ref.stickdata import write_dataset
