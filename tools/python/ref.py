@@ -331,36 +331,63 @@ def join_negative_values(argv):
     return out
 
 
-def main(argv=None):
+DATA_HELP = ("dataset directory in generate.py's layout (K.json, hands.json or xyz.json, rgb/), "
+             "or a FreiHAND download's split folder (FreiHAND_pub_v2/evaluation)")
+THREADS_HELP = "torch's CPU threads (default %(default)s)"
+
+
+def parser():
+    """ref.py's command line: a subcommand per task, every option with its help."""
+    from scalehp_ref.config import CONFIGS, SCALE_TOKEN_VARIANTS
     p = argparse.ArgumentParser(prog="ref.py", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
-    t = sub.add_parser("train", help="train (resumable) the detector, then the hand decoder")
-    t.add_argument("--data", required=True)
+    t = sub.add_parser("train", help="train (resumable) the detector, then the hand decoder",
+                       description="Train stage 1 (the detector) then stage 2 (the hand decoder on "
+                                   "the frozen detector's memory), checkpointing OUT/last.pt; run "
+                                   "again with the same --out to resume. models/TRAINING.md logs "
+                                   "the bundled model's runs.")
+    t.add_argument("--data", required=True, help=DATA_HELP)
     t.add_argument("--out", required=True, help="run directory (checkpoint last.pt)")
-    t.add_argument("--config", default="small")
-    t.add_argument("--scale-token", default=None)
-    t.add_argument("--scale-prior", type=float, default=None)
-    t.add_argument("--long-edge", type=int, default=None)
+    t.add_argument("--config", default="small", choices=tuple(CONFIGS),
+                   help="architecture (default %(default)s, the bundled model's)")
+    t.add_argument("--scale-token", default=None, choices=SCALE_TOKEN_VARIANTS,
+                   help="how the hand decoder's scale token and joint queries attend to each other "
+                        "(Table 7's variants; default: the configuration's, bidirectional)")
+    t.add_argument("--scale-prior", type=positive_number, default=None, metavar="METRES",
+                   help="the scale head's prior in metres, the hand scale it predicts at zero output "
+                        "(default: the configuration's)")
+    t.add_argument("--long-edge", type=int_at_least(1), default=None, metavar="PX",
+                   help="the model input's long edge in pixels (default: the configuration's)")
     t.add_argument("--out-indices", default=None,
                    help="backbone stages that feed the encoder, e.g. 0,1,2 for a stride-4 level "
                         "(the extra level is added on top)")
-    t.add_argument("--det-steps", type=int_at_least(0), default=2000)
-    t.add_argument("--hand-steps", type=int_at_least(0), default=2000)
+    t.add_argument("--det-steps", type=int_at_least(0), default=2000,
+                   help="optimizer steps of the detector stage (default %(default)s)")
+    t.add_argument("--hand-steps", type=int_at_least(0), default=2000,
+                   help="optimizer steps of the hand decoder stage (default %(default)s)")
     t.add_argument("--det-minutes", type=positive_number, default=None,
                    help="wall-time budget of the detector stage (ends at steps or minutes)")
-    t.add_argument("--hand-minutes", type=positive_number, default=None)
+    t.add_argument("--hand-minutes", type=positive_number, default=None,
+                   help="wall-time budget of the hand decoder stage (ends at steps or minutes)")
     t.add_argument("--hand-cache-images", type=int_at_least(1), default=None,
                    help="images whose frozen-detector outputs feed the hand stage (default all)")
-    t.add_argument("--batch", type=int_at_least(1), default=8)
-    t.add_argument("--hand-batch", type=int_at_least(1), default=32)
+    t.add_argument("--batch", type=int_at_least(1), default=8,
+                   help="images per detector step (default %(default)s)")
+    t.add_argument("--hand-batch", type=int_at_least(1), default=32,
+                   help="hands per hand decoder step (default %(default)s)")
     t.add_argument("--hand-sampler", choices=("bucket", "draw"), default="bucket",
                    help="stage-2 batches: bs hands of one memory shape (bucket), or bs drawn "
-                        "hands of which those of the commonest shape are kept (draw, runs 1-12)")
-    t.add_argument("--lr", type=positive_number, default=2e-4)
-    t.add_argument("--hand-lr", type=positive_number, default=3e-4)
-    t.add_argument("--limit", type=int_at_least(1), default=None)
-    t.add_argument("--threads", type=int_at_least(1), default=1)
-    t.add_argument("--seed", type=int, default=21)
+                        "hands of which those of the commonest shape are kept (draw, runs 1-12; default "
+                        "%(default)s)")
+    t.add_argument("--lr", type=positive_number, default=2e-4,
+                   help="the detector stage's peak AdamW learning rate (default %(default)s)")
+    t.add_argument("--hand-lr", type=positive_number, default=3e-4,
+                   help="the hand decoder stage's peak AdamW learning rate (default %(default)s)")
+    t.add_argument("--limit", type=int_at_least(1), default=None, metavar="N",
+                   help="train on the first N images only (default all)")
+    t.add_argument("--threads", type=int_at_least(1), default=1, help=THREADS_HELP)
+    t.add_argument("--seed", type=int, default=21,
+                   help="seed of the initial weights and the batches (default %(default)s)")
     t.add_argument("--joint", type=loss_weight, default=0.0,
                    help="weight of the hand loss trained jointly in the detector stage (0: off)")
     t.add_argument("--heatmap", type=loss_weight, default=0.0,
@@ -379,7 +406,8 @@ def main(argv=None):
     t.add_argument("--zoom", default=None, metavar="LO,HI",
                    help="detector stage: zoom every training image by a factor drawn log-uniformly "
                         "from [LO, HI] (above 1 a crop, below 1 a mean-colour border; K follows)")
-    t.add_argument("--init-detector", default=None, help="checkpoint or model file whose detector (and configuration) to reuse")
+    t.add_argument("--init-detector", default=None,
+                   help="checkpoint or model file whose detector (and configuration) to reuse")
     t.add_argument("--init-stage", type=int, choices=(1, 2), default=None,
                    help="the stage to start from. With --init-detector (default 2): 1 trains the "
                         "reused detector further, with a fresh hand decoder when --joint is set. "
@@ -392,29 +420,31 @@ def main(argv=None):
     t.add_argument("--box-threshold", type=score_threshold, default=None,
                    help="score threshold kept in the run's configuration, and so in --export's file "
                         "(the configuration's own otherwise; it does not change training)")
-    t.add_argument("--export", default=None, help="write the model file at the end")
-    t.add_argument("--fp16", action="store_true")
+    t.add_argument("--export", default=None, metavar="FILE", help="write the model file at the end")
+    t.add_argument("--fp16", action="store_true", help="--export's weights in float16")
     t.set_defaults(fn=cmd_train)
     e = sub.add_parser("export", help="checkpoint -> model file")
-    e.add_argument("--checkpoint", required=True)
-    e.add_argument("--out", required=True)
-    e.add_argument("--fp16", action="store_true")
-    e.add_argument("--box-threshold", type=score_threshold, default=None, help="override the score threshold")
+    e.add_argument("--checkpoint", required=True, help="a training checkpoint (a run's last.pt)")
+    e.add_argument("--out", required=True, help="the model file to write (SPEC's safetensors layout)")
+    e.add_argument("--fp16", action="store_true", help="weights in float16 (half the file)")
+    e.add_argument("--box-threshold", type=score_threshold, default=None,
+                   help="the file's score threshold (default: the checkpoint's)")
     e.set_defaults(fn=cmd_export)
     s = sub.add_parser("average", help="uniform average of model files of one configuration "
                                        "(runs trained further from one model file)")
     s.add_argument("models", nargs="+", metavar="MODEL", help="model files (at least two)")
-    s.add_argument("--out", required=True)
-    s.add_argument("--fp16", action="store_true")
+    s.add_argument("--out", required=True, help="the model file to write")
+    s.add_argument("--fp16", action="store_true", help="weights in float16 (half the file)")
     s.add_argument("--box-threshold", type=score_threshold, default=None,
                    help="score threshold of the output (default: the inputs' own)")
     s.set_defaults(fn=cmd_average)
     v = sub.add_parser("eval", help="metrics on a dataset")
-    v.add_argument("--model", required=True)
-    v.add_argument("--data", required=True)
-    v.add_argument("--json", action="store_true")
+    v.add_argument("--model", required=True, help="model file")
+    v.add_argument("--data", required=True, help=DATA_HELP)
+    v.add_argument("--json", action="store_true", help="the metrics as one JSON object, as scalehp eval --json")
     v.add_argument("--limit", type=int_at_least(1), default=None, help="the first N images only")
-    v.add_argument("--box-threshold", type=score_threshold, default=None)
+    v.add_argument("--box-threshold", type=score_threshold, default=None,
+                   help="score threshold of the detections (default: the model file's)")
     v.add_argument("--oracle-boxes", action="store_true",
                    help="decode every ground-truth hand from the query overlapping its box most "
                         "(isolates the hand decoder; det_recall is then 1 by construction)")
@@ -422,30 +452,32 @@ def main(argv=None):
                    help="diagnosis: comma-separated parts of 2d,3d,scale of every matched hand "
                         "replaced by the ground truth's before the solve (which stream limits "
                         "CS-MPJPE)")
-    v.add_argument("--threads", type=int_at_least(1), default=1)
+    v.add_argument("--threads", type=int_at_least(1), default=1, help=THREADS_HELP)
     v.set_defaults(fn=cmd_eval)
     c = sub.add_parser("calibrate", help="detection recall/precision over score thresholds")
     c.add_argument("--model", required=True, help="model file")
-    c.add_argument("--data", required=True, help="dataset directory (K.json, hands.json or xyz.json, rgb/), or a "
-                   "FreiHAND download's split folder (FreiHAND_pub_v2/evaluation)")
+    c.add_argument("--data", required=True, help=DATA_HELP)
     c.add_argument("--limit", type=int_at_least(1), default=200,
-                   help="the first N images (default 200)")
-    c.add_argument("--threads", type=int_at_least(1), default=1)
+                   help="the first N images (default %(default)s)")
+    c.add_argument("--threads", type=int_at_least(1), default=1, help=THREADS_HELP)
     c.set_defaults(fn=cmd_calibrate)
     i = sub.add_parser("infer", help="hands of one image as JSON")
-    i.add_argument("--model", required=True)
-    i.add_argument("--image", required=True)
+    i.add_argument("--model", required=True, help="model file")
+    i.add_argument("--image", required=True, help="image file (JPEG, PNG, ...; EXIF orientation applied)")
     i.add_argument("--K", required=True, help="fx,fy,cx,cy, in the pixels of the image as shown "
                                              "(its EXIF orientation applied)")
     i.add_argument("--K-size", default=None, metavar="W,H",
                    help="K is for a W x H image (a full-resolution calibration): scaled to the "
                         "image when their aspects agree to 1%%, else refused (as scalehp infer)")
-    i.add_argument("--threads", type=int_at_least(1), default=1)
+    i.add_argument("--threads", type=int_at_least(1), default=1, help=THREADS_HELP)
     i.set_defaults(fn=cmd_infer)
     g = sub.add_parser("golden", help="inputs, intermediates and outputs (.npy) of one forward")
-    g.add_argument("--out", required=True)
-    g.add_argument("--config", default="tiny")
-    g.add_argument("--seed", type=int, default=5)
+    g.add_argument("--out", required=True, help="directory for the .npy files and their index, golden.json")
+    g.add_argument("--config", default="tiny", choices=tuple(CONFIGS),
+                   help="architecture of the random weights (default %(default)s; a --model file "
+                        "brings its own)")
+    g.add_argument("--seed", type=int, default=5,
+                   help="seed of the random weights and image (default %(default)s)")
     g.add_argument("--model", default=None, help="model file (default: random weights)")
     g.add_argument("--image", default=None, help="image (default: a seeded random image)")
     g.add_argument("--K", default=None, help="fx,fy,cx,cy (default from the image size)")
@@ -453,6 +485,11 @@ def main(argv=None):
                    help="compute in double precision (files stay float32): the arbiter between "
                         "two float32 backends, e.g. for scalehp parity --golden")
     g.set_defaults(fn=cmd_golden)
+    return p
+
+
+def main(argv=None):
+    p = parser()
     try:
         a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     except OSError as e:  # --help to a standard output that cannot be written (a full disk)

@@ -176,6 +176,24 @@ def test_a_run_directory_with_a_damaged_checkpoint_is_refused_by_name(tmp_path):
     assert "resuming" in run(*common, "--out", str(tmp_path / "heat"), "--heatmap", "0.5").stdout
 
 
+def test_every_option_of_every_subcommand_says_what_it_does():
+    import argparse
+    import sys
+    sys.path.insert(0, os.path.dirname(REF))
+    import ref
+    subs = [a for a in ref.parser()._actions if isinstance(a, argparse._SubParsersAction)][0]
+    assert set(subs.choices) == {"train", "export", "average", "eval", "calibrate", "infer", "golden"}
+    for name, sub in subs.choices.items():
+        for action in sub._actions:
+            assert action.help and action.help.strip(), (name, action.option_strings or action.dest)
+            if action.default not in (None, False, 0.0, argparse.SUPPRESS) and action.required is False:
+                # a default that is not "off" is said, so that --help shows what a run does
+                assert "default" in action.help, (name, action.option_strings, action.default)
+    # the text itself: argparse renders every help string (a stray % would fail here)
+    for name in subs.choices:
+        assert run(name, "--help").stdout.count("default") >= 1, name
+
+
 def test_eval_names_the_bad_file_of_a_broken_dataset(tmp_path):
     import shutil
     from scalehp_ref.stickdata import write_dataset
