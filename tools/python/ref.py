@@ -254,7 +254,10 @@ def cmd_infer(a):
             K = K_for_size(K, at, rgb.shape[1], rgb.shape[0])
         except ValueError as e:
             raise SystemExit(f"error: {a.image}: --K with --K-size: {e}") from None
-    check_intrinsics(K, rgb.shape[1], rgb.shape[0])
+    try:  # named as scalehp infer names it: the image, then where K came from
+        check_intrinsics(K, rgb.shape[1], rgb.shape[0])
+    except ValueError as e:
+        raise SystemExit(f"error: {a.image}: --K: {e}") from None
     print(json.dumps({"hands": m.predict(rgb, K)}, indent=1))
 
 

@@ -349,6 +349,12 @@ def test_intrinsics_are_checked_by_predict_as_the_engine_checks_them(tmp_path):
         assert out.returncode == 2
         assert str(e.value).startswith("intrinsics: ")
         assert str(e.value)[len("intrinsics: "):] in out.stderr, (str(e.value), out.stderr)
+        # and ref.py infer's line is the engine's, image and option named alike
+        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
+                              str(tmp_path / "m.safetensors"), "--image", ipath, "--K", f"{fx},{fy},{cx},{cy}"],
+                             capture_output=True, text=True, timeout=120)
+        said = [ln for ln in out.stderr.splitlines() if ln.startswith("error: ")]
+        assert ref.returncode != 0 and ref.stderr.splitlines() == said, (ref.stderr, out.stderr)
     with pytest.raises(ValueError, match="intrinsics: intrinsics must be finite numbers"):
         model.predict(rgb, [[float("nan"), 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
     assert len(model.predict(rgb, good)) == 3
