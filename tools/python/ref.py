@@ -491,23 +491,55 @@ def parser():
     return p
 
 
+class StdoutError(Exception):
+    """A write to standard output failed (a full disk, /dev/full): not an input's fault."""
+
+
+class CheckedStdout:
+    """sys.stdout, its write and flush failures raised as StdoutError, so that they are told
+    apart from a file that cannot be written. A closed pipe stays a BrokenPipeError."""
+
+    def __init__(self, f):
+        self._f = f
+
+    def _checked(self, fn, *args):
+        try:
+            return fn(*args)
+        except BrokenPipeError:
+            raise
+        except OSError as e:
+            raise StdoutError(e.strerror or str(e)) from None
+
+    def write(self, text):
+        return self._checked(self._f.write, text)
+
+    def flush(self):
+        return self._checked(self._f.flush)
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+
 def main(argv=None):
     p = parser()
+    stdout, sys.stdout = sys.stdout, CheckedStdout(sys.stdout)
     try:
         a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
-    except OSError as e:  # --help to a standard output that cannot be written (a full disk)
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing left to flush at exit
-        raise SystemExit(f"error: writing standard output: {e}") from None
-    warning = blas_oversubscription(getattr(a, "threads", None))
-    if warning:
-        print(f"warning: {warning}", file=sys.stderr)
-    try:
+        warning = blas_oversubscription(getattr(a, "threads", None))
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
         a.fn(a)
+        sys.stdout.flush()  # what is still buffered fails here, not unseen at exit
     except BrokenPipeError:  # stdout closed early (`| head`): stop quietly, as a filter does
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        os.dup2(os.open(os.devnull, os.O_WRONLY), stdout.fileno())
         sys.exit(1)
+    except StdoutError as e:  # as scalehp says it
+        os.dup2(os.open(os.devnull, os.O_WRONLY), stdout.fileno())  # nothing left to flush at exit
+        raise SystemExit(f"error: could not write standard output: {e}") from None
     except (ValueError, OSError) as e:  # bad input: a missing or malformed file, ModelFileError too
         raise SystemExit(f"error: {e}") from None
+    finally:
+        sys.stdout = stdout
 
 
 if __name__ == "__main__":

@@ -97,7 +97,7 @@ def main(argv=None):
         return 2
     except OSError as e:  # --help to a standard output that cannot be written (a full disk)
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing left to flush at exit
-        sys.stderr.write(f"generate.py: error: writing standard output: {e}\n")
+        sys.stderr.write(f"generate.py: error: could not write standard output: {e.strerror or e}\n")
         return 1
     cv2.setNumThreads(1)
     try:

@@ -481,13 +481,17 @@ def test_a_diverging_train_run_is_one_line_of_error(tmp_path):
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="no /dev/full")
 def test_output_that_cannot_be_written_is_one_error_line(tmp_path):
     """A full disk under stdout: `--help` ended in argparse's traceback; a command's output is
-    one error line too. Both exit 1."""
-    for args in (["--help"], ["eval", "--help"], ["infer", "--model", os.path.join(GOLDEN, "model.safetensors"),
-                                                  "--image", os.path.join(GOLDEN, "image.png"),
-                                                  "--K", "129.8,129.8,58.5,37"]):
+    one error line too, scalehp's. Both exit 1."""
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 2, seed=3, size=(96, 72))
+    model = os.path.join(GOLDEN, "model.safetensors")
+    for args in (["--help"], ["eval", "--help"],
+                 ["infer", "--model", model, "--image", os.path.join(GOLDEN, "image.png"), "--K", "129.8,129.8,58.5,37"],
+                 ["eval", "--model", model, "--data", str(tmp_path / "d"), "--json"]):
         with open("/dev/full", "w") as full:
             p = subprocess.run(["/usr/bin/python3", REF, *args], stdout=full, stderr=subprocess.PIPE, text=True,
                                env=ENV, timeout=240)
         assert p.returncode == 1, (args, p.stderr)
-        assert p.stderr.strip().splitlines()[-1].endswith("[Errno 28] No space left on device"), (args, p.stderr)
+        assert p.stderr.strip().splitlines()[-1] == "error: could not write standard output: No space left on device", \
+            (args, p.stderr)
         assert "Traceback" not in p.stderr and "Exception ignored" not in p.stderr, (args, p.stderr)

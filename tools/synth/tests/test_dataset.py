@@ -126,7 +126,7 @@ def test_help_to_a_standard_output_that_cannot_be_written_is_one_error_line():
         r = subprocess.run([sys.executable, GENERATE, "--help"], stdout=full, stderr=subprocess.PIPE,
                            text=True, timeout=60)
     assert r.returncode == 1
-    assert r.stderr == "generate.py: error: writing standard output: [Errno 28] No space left on device\n"
+    assert r.stderr == "generate.py: error: could not write standard output: No space left on device\n"
 
 
 def test_output_path_that_is_a_file_is_an_error(tmp_path):
