@@ -135,6 +135,24 @@ TEST_F(InferCli, DirectoriesAreReadInOrderWithOneResultPerImage) {
 
 // Inputs that share a name (the same file name in two directories, x.png
 // beside x.jpg) get --out files of their own, never each other's.
+// A directory that cannot be listed is said to be so, not to hold no images.
+TEST_F(InferCli, ADirectoryThatCannotBeReadIsSaidToBeUnreadable) {
+  fs::create_directories(path("locked"));
+  fs::copy_file(kImage, path("locked/a.png"));
+  fs::permissions(path("locked"), fs::perms::none);
+  // root reads any directory: run the tool as nobody, who may read the binary and the model
+  std::string as;
+  if (::geteuid() == 0) {
+    if (std::system("setpriv --version > /dev/null 2>&1") != 0) GTEST_SKIP() << "root, and no setpriv";
+    as = "setpriv --reuid=65534 --regid=65534 --clear-groups";
+  }
+  const CliRun r =
+      run("infer '" + path("locked") + "' --model '" + kModel + "' " + kK + " --backend cpu", as);
+  fs::permissions(path("locked"), fs::perms::owner_all);
+  expect_refused(r, path("locked") + ": cannot read the directory: Permission denied");
+  EXPECT_EQ(r.err.find("holds no images"), std::string::npos) << r.err;
+}
+
 TEST_F(InferCli, OutputsOfInputsWithOneNameDoNotOverwriteEachOther) {
   fs::create_directories(path("a"));
   fs::create_directories(path("b"));

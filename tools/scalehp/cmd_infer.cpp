@@ -134,8 +134,11 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
     std::error_code ec;
     if (fs::is_directory(in, ec)) {
       std::vector<std::string> files;
-      for (const auto& e : fs::directory_iterator(in, ec))
-        if (e.is_regular_file() && is_image(e.path())) files.push_back(e.path().string());
+      fs::directory_iterator it(in, ec);
+      for (; !ec && it != fs::directory_iterator(); it.increment(ec))
+        if (std::error_code type; it->is_regular_file(type) && is_image(it->path()))
+          files.push_back(it->path().string());
+      if (ec) throw InputError(in + ": cannot read the directory: " + ec.message());
       std::sort(files.begin(), files.end());
       if (files.empty()) throw InputError(in + ": directory holds no images");
       for (auto& f : files) out.push_back({f});
