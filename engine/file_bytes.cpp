@@ -30,14 +30,18 @@ void refuse_directory(const std::string& path, const std::string& what) {
                      what);
 }
 
+// With the system's reason (errno of the failed open): "No such file or directory",
+// "Permission denied".
 [[noreturn]] void cannot_open(const std::string& path, const std::string& what) {
-  throw InputError(path + ": cannot open the " + what);
+  const int err = errno;
+  throw InputError(path + ": cannot open the " + what + (err ? std::string(": ") + std::strerror(err) : ""));
 }
 
 }  // namespace
 
 std::vector<uint8_t> read_file_bytes(const std::string& path, const std::string& what) {
   refuse_directory(path, what);
+  errno = 0;
   std::ifstream in(path, std::ios::binary | std::ios::ate);
   if (!in) cannot_open(path, what);
   const std::streamoff size = in.tellg();

@@ -2,7 +2,9 @@
 #include "hand_json.h"
 
 #include <algorithm>
+#include <cerrno>
 #include <cmath>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <sstream>
@@ -53,8 +55,10 @@ Eigen::VectorXd vector(const nlohmann::json& j, int n, const std::string& file, 
 nlohmann::json load_file(const std::string& path) {
   std::error_code ec;
   if (std::filesystem::is_directory(path, ec)) throw InputError(path + ": is a directory, expected a JSON file");
+  errno = 0;
   std::ifstream in(path, std::ios::binary);
-  if (!in) throw InputError(path + ": cannot open file");
+  if (!in)
+    throw InputError(path + ": cannot open file" + (errno ? std::string(": ") + std::strerror(errno) : ""));
   std::stringstream text;
   text << in.rdbuf();
   try {

@@ -1,5 +1,6 @@
 #include "npy.h"
 
+#include <cerrno>
 #include <cstring>
 #include <fstream>
 #include <limits>
@@ -58,8 +59,11 @@ Shape parse_shape(const std::string& s, const std::string& where) {
 
 HostTensor read_npy(const std::string& path, const std::string& what) {
   const std::string where = what.empty() ? path : what + " (" + path + ")";
+  errno = 0;
   std::ifstream f(path, std::ios::binary);
-  if (!f) throw InputError(where + ": cannot open the file");
+  if (!f)
+    throw InputError(where + ": cannot open the file" +
+                     (errno ? std::string(": ") + std::strerror(errno) : ""));
   char magic[8];
   if (!f.read(magic, 8) || std::memcmp(magic, "\x93NUMPY", 6) != 0)
     throw InputError(where + ": not a .npy file (bad magic)");

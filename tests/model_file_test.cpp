@@ -217,7 +217,8 @@ TEST(ModelFile, OpenReportsMissingFile) {
     ModelFile::open("/nonexistent/model.safetensors");
     FAIL() << "expected an InputError";
   } catch (const InputError& e) {
-    EXPECT_STREQ(e.what(), "/nonexistent/model.safetensors: cannot open the model file");
+    EXPECT_STREQ(e.what(),
+                 "/nonexistent/model.safetensors: cannot open the model file: No such file or directory");
   }
 }
 

@@ -130,7 +130,7 @@ def load_rgb(path):
         with open(path, "rb") as f:
             data = f.read()
     except OSError as e:
-        raise ValueError(f"cannot read image '{path}': {e.strerror}") from None
+        raise ValueError(f"{path}: cannot open the image file: {e.strerror}") from None  # the engine's words
     return decode_rgb(data, path)
 
 
