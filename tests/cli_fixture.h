@@ -11,6 +11,7 @@
 #include <fstream>
 #include <sstream>
 #include <string>
+#include <vector>
 
 namespace scalehp::test {
 
@@ -47,6 +48,19 @@ class CliTest : public ::testing::Test {
     const std::string cmd = env + " '" + binary + "' " + args + " > " + out + " 2> " + err;
     const int status = std::system(cmd.c_str());
     return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, slurp(out), slurp(err)};
+  }
+
+  // The `env` prefix that runs a command as a user without privileges, who cannot read what
+  // permissions forbid (root reads everything): "" when the tests do not run as root, and
+  // setpriv to nobody when they do; false when neither works, or nobody cannot run the
+  // binary or read one of `needs` (a checkout in root's home).
+  bool unprivileged(std::string* prefix, const std::vector<std::string>& needs) const {
+    *prefix = "";
+    if (::geteuid() != 0) return true;
+    *prefix = "setpriv --reuid=65534 --regid=65534 --clear-groups";
+    std::string check = *prefix + " '" + std::string(SCALEHP_CLI) + "' --version > /dev/null 2>&1";
+    for (const std::string& p : needs) check += " && " + *prefix + " test -r '" + p + "'";
+    return std::system(check.c_str()) == 0;
   }
 
   std::filesystem::path dir_;

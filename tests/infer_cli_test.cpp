@@ -140,12 +140,8 @@ TEST_F(InferCli, ADirectoryThatCannotBeReadIsSaidToBeUnreadable) {
   fs::create_directories(path("locked"));
   fs::copy_file(kImage, path("locked/a.png"));
   fs::permissions(path("locked"), fs::perms::none);
-  // root reads any directory: run the tool as nobody, who may read the binary and the model
-  std::string as;
-  if (::geteuid() == 0) {
-    if (std::system("setpriv --version > /dev/null 2>&1") != 0) GTEST_SKIP() << "root, and no setpriv";
-    as = "setpriv --reuid=65534 --regid=65534 --clear-groups";
-  }
+  std::string as;  // nobody may read the binary and the model, not the directory
+  if (!unprivileged(&as, {kModel})) GTEST_SKIP() << "root, and nobody cannot run the tool";
   const CliRun r =
       run("infer '" + path("locked") + "' --model '" + kModel + "' " + kK + " --backend cpu", as);
   fs::permissions(path("locked"), fs::perms::owner_all);

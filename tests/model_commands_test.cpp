@@ -103,6 +103,33 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
   EXPECT_NE(no_data.err.find("needs --data DIR"), std::string::npos) << no_data.err;
 }
 
+// A --data that is no directory, or one that cannot be read, is said to be so
+// (it was "no K.json", or a filesystem error with exit 1), and so is an image
+// that cannot be read, with the system's reason.
+TEST_F(ModelCommands, EvalSaysWhatIsWrongWithTheDataDirectory) {
+  const auto refused = [&](const fs::path& data, const std::string& what, const std::string& as = "") {
+    const CliRun r = run("eval --model '" + kModel + "' --data '" + data.string() + "' --backend cpu", as);
+    EXPECT_EQ(r.rc, 2) << r.err;
+    EXPECT_NE(r.err.find(what), std::string::npos) << "'" << what << "' not in: " << r.err;
+  };
+  refused(dir_ / "nothing", (dir_ / "nothing").string() + ": no such directory");
+  std::ofstream(dir_ / "file") << "{}";
+  refused(dir_ / "file", (dir_ / "file").string() + ": not a directory (a dataset is a folder)");
+  std::string as;
+  if (!unprivileged(&as, {kModel})) GTEST_SKIP() << "root, and nobody cannot run the tool";
+  const fs::path data = dir_ / "d";  // one image, no hands
+  fs::create_directories(data / "rgb");
+  ASSERT_TRUE(cv::imwrite((data / "rgb" / "00000000.jpg").string(), cv::imread(kGolden + "image.png")));
+  std::ofstream(data / "K.json") << "[[[129.8, 0, 58.5], [0, 129.8, 37], [0, 0, 1]]]";
+  std::ofstream(data / "hands.json") << "[[]]";
+  fs::permissions(data, fs::perms::none);
+  refused(data, data.string() + ": cannot read the directory: Permission denied", as);
+  fs::permissions(data, fs::perms::owner_all | fs::perms::group_read | fs::perms::group_exec |
+                            fs::perms::others_read | fs::perms::others_exec);
+  fs::permissions(data / "rgb" / "00000000.jpg", fs::perms::none);
+  refused(data, "00000000.jpg: cannot open the image file: Permission denied", as);
+}
+
 // Images without ground-truth hands: recall, the errors, their AUCs and PCK
 // curves are undefined, null in the JSON and n/a in the table (recall was 0
 // and the AUCs 0); a dataset without images is an input error.

@@ -49,6 +49,17 @@ std::string annotation_file(const std::string& dir, const std::string& what) {
   return !split.empty() && fs::exists(p) ? p.string() : "";
 }
 
+// A dataset directory that is not one, or cannot be listed: said so first, rather
+// than as "no K.json" or a filesystem error from the lookups below.
+void check_data_dir(const std::string& dir) {
+  std::error_code ec;
+  if (!fs::exists(dir, ec) && !ec) throw InputError(dir + ": no such directory");
+  if (!ec && !fs::is_directory(dir, ec) && !ec)
+    throw InputError(dir + ": not a directory (a dataset is a folder)");
+  if (!ec) fs::directory_iterator(dir, ec);
+  if (ec) throw InputError(dir + ": cannot read the directory: " + ec.message());
+}
+
 // A FreiHAND download's root holds its splits' annotations but their images in
 // training/rgb and evaluation/rgb: say which folder to pass instead of failing on rgb/.
 void refuse_freihand_root(const std::string& dir) {
@@ -183,6 +194,7 @@ void parse_gt_parts(const std::string& parts, ModelEvalOptions& o) {
 }
 
 nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
+  check_data_dir(o.data);
   refuse_freihand_root(o.data);
   const std::string kp = annotation_file(o.data, "K");
   if (kp.empty()) throw InputError(o.data + ": no K.json");

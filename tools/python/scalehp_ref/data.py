@@ -16,6 +16,19 @@ def _load_json(path):
             raise ValueError(f"{path}: malformed JSON ({e})") from None
 
 
+def check_data_dir(d):
+    """A dataset directory that is not one, or cannot be listed, said so first (as scalehp
+    eval says it), rather than as "no K.json"."""
+    if not os.path.exists(d):
+        raise ValueError(f"{d}: no such directory")
+    if not os.path.isdir(d):
+        raise ValueError(f"{d}: not a directory (a dataset is a folder)")
+    try:
+        os.listdir(d)
+    except OSError as e:
+        raise ValueError(f"{d}: cannot read the directory: {e.strerror}") from None
+
+
 def annotation_file(d, what):
     """The dataset's `what` file ("K" or "xyz"): in d, what.json, training_what.json or
     evaluation_what.json; else, for a split folder of a FreiHAND download (FreiHAND_pub_v2/
@@ -95,6 +108,7 @@ class HandDataset:
         """The first limit images of the dataset at root (all without a limit); a dataset
         without images is refused, the message naming what they were for (purpose)."""
         self.root = root
+        check_data_dir(root)
         refuse_freihand_root(root)
         kp = annotation_file(root, "K")
         if kp is None:

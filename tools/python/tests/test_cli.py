@@ -245,7 +245,7 @@ def test_every_subcommand_words_its_bad_input(tmp_path):
             (("golden", "--out", str(tmp_path / "g"), "--model", model, "--image", image, "--K", "1,1,1,1"),
              "focal length fx"),
             (("golden", "--out", str(tmp_path / "g"), "--model", str(tmp_path / "junk.pt")), "junk.pt"),
-            (("calibrate", "--model", model, "--data", str(tmp_path / "none")), "no K.json"),
+            (("calibrate", "--model", model, "--data", str(tmp_path / "none")), "none: no such directory"),
             (("infer", "--model", model, "--image", image, "--K", "130,130,58,37", "--threads", "0"),
              "--threads: must be >= 1"),
             (("eval", "--model", model, "--data", str(tmp_path), "--limit", "0"), "--limit: must be >= 1"),

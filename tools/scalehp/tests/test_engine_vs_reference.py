@@ -216,6 +216,57 @@ def test_eval_of_the_bundled_model_matches_the_reference(tmp_path, mode):
         assert r[k] == g[k], (k, r[k], g[k])
 
 
+def test_bad_data_directories_are_refused_alike_by_the_engine_and_the_reference():
+    """--data that does not exist, is a file, or cannot be read (nor an image in it): both
+    tools say the same line, rather than "no K.json" (or a filesystem error) for the first three.
+    The unreadable cases run as nobody where the tests run as root, who reads everything."""
+    import shutil
+    import stat
+    import tempfile
+    model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
+    root = tempfile.mkdtemp(prefix="scalehp_baddata_")  # not under pytest's root-only tmp_path
+    data = os.path.join(root, "d")
+    as_user = []
+    if os.geteuid() == 0:
+        as_user = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"]
+        try:  # nobody must reach the tools and the model (not so in a checkout in root's home)
+            for check in ([CLI, "--version"], ["test", "-r", model], [sys.executable, "-c", "import torch"]):
+                subprocess.run(as_user + check, capture_output=True, timeout=60, check=True)
+        except (OSError, subprocess.CalledProcessError):
+            pytest.skip("root, and nobody cannot run the tools")
+    try:
+        os.chmod(root, 0o755)
+        os.makedirs(os.path.join(data, "rgb"))
+        cv2.imwrite(os.path.join(data, "rgb", "00000000.jpg"), smooth(64, 48, 3))
+        with open(os.path.join(data, "K.json"), "w") as f:
+            json.dump([[[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]]], f)
+        with open(os.path.join(data, "hands.json"), "w") as f:
+            json.dump([[]], f)
+        env = dict(os.environ, HOME=root)
+
+        def said(d):
+            lines = []
+            for cmd in ([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval", "--model",
+                         model, "--data", d], [CLI, "eval", "--model", model, "--data", d, "--backend", "cpu"]):
+                r = subprocess.run(as_user + cmd, capture_output=True, text=True, timeout=120, env=env)
+                assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr
+                lines.append(r.stderr.strip().splitlines()[-1].split(": ", 1)[1])  # after "error: "/"scalehp eval: "
+            assert lines[0] == lines[1], lines
+            return lines[0]
+
+        assert said(os.path.join(root, "none")) == os.path.join(root, "none") + ": no such directory"
+        assert said(os.path.join(data, "K.json")).endswith("K.json: not a directory (a dataset is a folder)")
+        os.chmod(data, 0)
+        assert said(data) == data + ": cannot read the directory: Permission denied"
+        os.chmod(data, 0o755)
+        os.chmod(os.path.join(data, "rgb", "00000000.jpg"), 0)
+        assert said(data).endswith("00000000.jpg: cannot open the image file: Permission denied")
+    finally:
+        if os.path.isdir(data):
+            os.chmod(data, stat.S_IRWXU)
+        shutil.rmtree(root)
+
+
 def test_a_freihand_download_is_evaluated_from_its_split_folder(tmp_path):
     """FreiHAND_pub_v2 keeps evaluation_K.json and evaluation_xyz.json beside evaluation/rgb:
     `--data ROOT/evaluation` finds them in both tools, with the same metrics as the same
