@@ -149,6 +149,25 @@ TEST_F(InferCli, ADirectoryThatCannotBeReadIsSaidToBeUnreadable) {
   EXPECT_EQ(r.err.find("holds no images"), std::string::npos) << r.err;
 }
 
+// An --out that cannot be made says why, before the model runs.
+TEST_F(InferCli, AnOutDirectoryThatCannotBeMadeSaysWhy) {
+  std::ofstream(path("file")) << "x";
+  const CliRun file = infer(kImage, "--out '" + path("file") + "'");
+  expect_refused(file, "--out " + path("file") + ": cannot create the directory: Not a directory");
+  const CliRun under = infer(kImage, "--out '" + path("file/sub") + "'");
+  expect_refused(under, "--out " + path("file/sub") + ": cannot create the directory: Not a directory");
+  std::string as;
+  if (!unprivileged(&as, {kModel, kImage})) GTEST_SKIP() << "root, and nobody cannot run the tool";
+  fs::create_directories(path("ro"));
+  fs::permissions(path("ro"), fs::perms::owner_read | fs::perms::owner_exec | fs::perms::others_read |
+                                  fs::perms::others_exec);
+  const CliRun ro = run("infer '" + kImage + "' --model '" + kModel + "' " + kK + " --backend cpu --out '" +
+                            path("ro/new") + "'",
+                        as);
+  expect_refused(ro, "--out " + path("ro/new") + ": cannot create the directory: Permission denied");
+  EXPECT_EQ(ro.err.find("backend:"), std::string::npos) << "the model ran first: " << ro.err;
+}
+
 TEST_F(InferCli, OutputsOfInputsWithOneNameDoNotOverwriteEachOther) {
   fs::create_directories(path("a"));
   fs::create_directories(path("b"));

@@ -222,7 +222,8 @@ int run_infer(const std::vector<std::string>& args) {
   if (!out.empty()) {
     std::error_code ec;
     fs::create_directories(out, ec);
-    if (ec || !fs::is_directory(out)) throw InputError("--out " + out + ": cannot create the directory");
+    if (!ec && !fs::is_directory(out, ec) && !ec) ec = std::make_error_code(std::errc::not_a_directory);
+    if (ec) throw InputError("--out " + out + ": cannot create the directory: " + ec.message());
   }
   EngineOptions eo;
   eo.backend = a.get("--backend", "auto");
