@@ -108,12 +108,20 @@ def parameters():
     }
 
 
+ANNOTATION_FILES = ("meta.json", "K.json", "xyz.json", "hands.json")
+
+
 def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), jobs=1,
                   preview=None, progress=True):
     """Generate `count` images into directory `out`; returns the measured images per second."""
     cv2.setNumThreads(1)      # OpenCV's own threads could reorder float sums between runs
     rgb = os.path.join(out, "rgb")
     os.makedirs(rgb, exist_ok=True)
+    # An earlier dataset's lists go first: a replacement stopped midway (Ctrl-C, a full disk)
+    # must not leave them beside images they do not describe. Its K.json is written last.
+    for name in ANNOTATION_FILES:
+        if os.path.isfile(os.path.join(out, name)):
+            os.remove(os.path.join(out, name))
     # Images of an earlier, longer run into the same directory would not match the new lists.
     for f in os.listdir(rgb):
         stem, ext = os.path.splitext(f)
@@ -145,9 +153,11 @@ def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), 
             pool.close()
             pool.join()
     rate = count / max(time.monotonic() - t0, 1e-9)
-    _dump(os.path.join(out, "K.json"), Ks)
-    _dump(os.path.join(out, "xyz.json"), xyz)
+    # K.json last: a dataset without it is refused by every reader, so one cut short by a
+    # full disk here is never read with another run's lists
     _dump(os.path.join(out, "hands.json"), anns)
+    _dump(os.path.join(out, "xyz.json"), xyz)
+    _dump(os.path.join(out, "K.json"), Ks)
     meta = {"generator": GENERATOR, "version": VERSION, "seed": seed, "count": count,
             "long_edge": long_edge, "square": square, "hands_per_image": list(hands),
             "image_sizes": sizes, "parameters": parameters()}

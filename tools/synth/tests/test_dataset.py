@@ -181,6 +181,35 @@ def test_rerun_into_the_same_directory_replaces_the_dataset(tmp_path):
     assert len(_load(out, "K.json")) == 3
 
 
+def test_a_replacement_stopped_midway_leaves_no_lists_beside_the_new_images(tmp_path, monkeypatch):
+    """Replacing a dataset wrote its images over the old ones and its lists at the end: stopped
+    midway (Ctrl-C, a full disk), the directory held the old K.json and hands.json beside new
+    images, which the engine and the reference read without a word. The lists now go first."""
+    from synth import dataset
+    sys.path.insert(0, os.path.join(os.path.dirname(GENERATE), "..", "python"))
+    from scalehp_ref.data import HandDataset
+    out = tmp_path / "d"
+    dataset.write_dataset(str(out), 4, seed=1, long_edge=96, progress=False)
+    assert len(HandDataset(str(out))) == 4
+    work = dataset._work
+
+    def stop_at_two(task):
+        if task[1] == 2:
+            raise KeyboardInterrupt
+        return work(task)
+
+    monkeypatch.setattr(dataset, "_work", stop_at_two)
+    with pytest.raises(KeyboardInterrupt):
+        dataset.write_dataset(str(out), 4, seed=2, long_edge=96, progress=False)
+    assert sorted(os.listdir(out)) == ["rgb"]  # two new images and two old ones, no lists
+    with pytest.raises(ValueError, match="no K.json"):
+        HandDataset(str(out))
+    monkeypatch.setattr(dataset, "_work", work)
+    # and the directory is still one the tool replaces
+    assert run_generate("--out", out, "--count", 2, "--seed", 3, "--size", 96, "--quiet").returncode == 0
+    assert len(_load(out, "K.json")) == 2
+
+
 def test_progress_writes_lines_to_a_log_and_redraws_on_a_terminal():
     from synth.dataset import Progress
 
