@@ -227,6 +227,26 @@ TEST_F(InferCli, VideoFilesGiveOneResultPerFrame) {
   for (const auto& im : j["images"]) EXPECT_EQ(im["hands"].size(), 3u);
 }
 
+// A directory's videos are read too, in name order among its images.
+TEST_F(InferCli, DirectoriesOfImagesAndVideosAreReadInNameOrder) {
+  fs::create_directories(path("dir"));
+  fs::copy_file(kImage, path("dir/a.png"));
+  ASSERT_TRUE(write_clip(path("dir/b.avi"), 2));
+  fs::copy_file(kImage, path("dir/c.png"));
+  std::ofstream(path("dir/notes.txt")) << "not an input";
+  const CliRun r = infer(path("dir"), "--out '" + path("out") + "'");
+  ASSERT_EQ(r.rc, 0) << r.err;
+  std::vector<std::string> names;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  for (const auto& im : j["images"]) names.push_back(im["image"]);
+  EXPECT_EQ(names, (std::vector<std::string>{path("dir/a.png"), path("dir/b.avi#0"), path("dir/b.avi#1"),
+                                             path("dir/c.png")}));
+  EXPECT_TRUE(fs::exists(path("out/b_000001_overlay.png")));
+  fs::create_directories(path("empty"));
+  std::ofstream(path("empty/notes.txt")) << "not an input";
+  expect_refused(infer(path("empty")), path("empty") + ": directory holds no images or videos");
+}
+
 // A 5-frame MJPG AVI of the test image, its header's frame counts set to
 // `declared` (0: as written), cut to `keep` of its bytes before the index.
 std::vector<uint8_t> avi_of_five(const std::string& tmp, uint32_t declared = 0, double keep = 1.0) {

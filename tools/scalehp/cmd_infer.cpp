@@ -35,8 +35,8 @@ const char kHelp[] =
     "camera's intrinsics in the pixels of the image as shown (its EXIF orientation applied);\n"
     "--K-json takes a 3x3 matrix or a list of them (one per image). --K-size W,H says K is for\n"
     "W x H pixels (a calibration at full resolution): it is scaled to each image of the same\n"
-    "aspect, and an image of another aspect is refused. Directories are read in\n"
-    "name order; video files (OpenCV) frame by frame, every frame that decodes, whatever count\n"
+    "aspect, and an image of another aspect is refused. Directories' images and videos are\n"
+    "read in name order; video files (OpenCV) frame by frame, every frame that decodes, whatever count\n"
     "the file declares (a list of K goes by the frames counted). --out DIR also writes per image\n"
     "NAME_overlay.png (boxes, skeletons, scale and depth), NAME_metric.png (front, side and top\n"
     "views in millimetres) and NAME.json; inputs that share a NAME take NAME-2, NAME-3, ...\n"
@@ -128,25 +128,28 @@ long decoded_frames(const std::string& video) {
   }
 }
 
+// The inputs named on the command line, a directory's images and videos in
+// name order.
 std::vector<Input> expand(const std::vector<std::string>& inputs) {
   std::vector<Input> out;
+  const auto add = [&](const std::string& file) {
+    out.push_back(is_video(file) ? Input{file, true, declared_frames(file)} : Input{file});
+  };
   for (const std::string& in : inputs) {
     std::error_code ec;
-    if (fs::is_directory(in, ec)) {
-      std::vector<std::string> files;
-      fs::directory_iterator it(in, ec);
-      for (; !ec && it != fs::directory_iterator(); it.increment(ec))
-        if (std::error_code type; it->is_regular_file(type) && is_image(it->path()))
-          files.push_back(it->path().string());
-      if (ec) throw InputError(in + ": cannot read the directory: " + ec.message());
-      std::sort(files.begin(), files.end());
-      if (files.empty()) throw InputError(in + ": directory holds no images");
-      for (auto& f : files) out.push_back({f});
-    } else if (is_video(in)) {
-      out.push_back({in, true, declared_frames(in)});
-    } else {
-      out.push_back({in});
+    if (!fs::is_directory(in, ec)) {
+      add(in);
+      continue;
     }
+    std::vector<std::string> files;
+    fs::directory_iterator it(in, ec);
+    for (; !ec && it != fs::directory_iterator(); it.increment(ec))
+      if (std::error_code type; it->is_regular_file(type) && (is_image(it->path()) || is_video(it->path())))
+        files.push_back(it->path().string());
+    if (ec) throw InputError(in + ": cannot read the directory: " + ec.message());
+    std::sort(files.begin(), files.end());
+    if (files.empty()) throw InputError(in + ": directory holds no images or videos");
+    for (const std::string& f : files) add(f);
   }
   return out;
 }
