@@ -4,6 +4,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <utility>
 
@@ -81,9 +82,13 @@ std::string choose_backend(const std::string& backend, const std::string& device
     *reason = "asked for";
     return device;
   }
-  if (!device.empty()) {
-    *reason = "device '" + device + "' asked for";
-    return device;
+  // A device picked by name or index, through the option or the environment, is the one used,
+  // a CPU implementation too: auto chooses only among devices nobody asked for.
+  const char* env = std::getenv("SCALEHP_DEVICE");
+  if (!device.empty() || (env && *env)) {
+    *reason = device.empty() ? "SCALEHP_DEVICE='" + std::string(env) + "' asked for"
+                             : "device '" + device + "' asked for";
+    return device.empty() ? std::string(env) : device;
   }
   for (const DeviceInfo& d : devices)
     if (d.type != "cpu" && d.unusable.empty()) {

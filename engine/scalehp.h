@@ -34,7 +34,8 @@ class SharedWeights;
 struct EngineOptions {
   // "vulkan", "cpu", or "auto": a Vulkan GPU when there is one, else the CPU
   // backend (also when the only Vulkan device is a CPU implementation such as
-  // llvmpipe, which the CPU backend outruns).
+  // llvmpipe, which the CPU backend outruns). Under auto, a device asked for
+  // (`device`, else $SCALEHP_DEVICE) is taken, whatever its kind.
   std::string backend = "auto";
   std::string device;        // Vulkan device index or name substring (default: $SCALEHP_DEVICE, else best)
   // No activation reuse, so every tensor can be read (parity). Without it the

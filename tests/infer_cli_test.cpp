@@ -564,6 +564,26 @@ TEST_F(InferCli, AutoTakesTheCpuBackendOverLlvmpipe) {
   EXPECT_NE(r.err.find(gpu ? "backend: vulkan" : "backend: cpu"), std::string::npos) << r.err;
 }
 
+// A device asked for, by --device or by SCALEHP_DEVICE, is taken under auto as
+// well, a CPU implementation too, and one that does not exist is refused
+// (SCALEHP_DEVICE was passed over under auto, whatever it named).
+TEST_F(InferCli, AutoTakesTheDeviceAskedForByOptionOrEnvironment) {
+  const std::vector<DeviceInfo> devices = list_devices();
+  if (devices.empty()) GTEST_SKIP() << "no Vulkan device";
+  const std::string name = devices[0].name.substr(0, 4);
+  const std::string args = "infer '" + kImage + "' --model '" + kModel + "' " + kK + " --json --backend auto";
+  const CliRun by_option = run(args + " --device '" + name + "'");
+  const CliRun by_env = run(args, "SCALEHP_DEVICE='" + name + "'");
+  for (const CliRun& r : {by_option, by_env}) {
+    ASSERT_EQ(r.rc, 0) << r.err;
+    EXPECT_NE(r.err.find("backend: vulkan (" + devices[0].name), std::string::npos) << r.err;
+  }
+  EXPECT_NE(by_env.err.find("SCALEHP_DEVICE='" + name + "' asked for"), std::string::npos) << by_env.err;
+  EXPECT_EQ(nlohmann::json::parse(by_option.out), nlohmann::json::parse(by_env.out));
+  expect_refused(run(args, "SCALEHP_DEVICE=no-such-device"),
+                 "no Vulkan device's name contains 'no-such-device'");
+}
+
 // With the validation layer on, every message is printed as it comes and fails
 // the run. Best-practices checks, turned on through the layer's environment,
 // warn about this program's deliberate choices (one allocation per arena, a
