@@ -42,14 +42,33 @@ void refuse_directory(const std::string& path, const std::string& what) {
 std::vector<uint8_t> read_file_bytes(const std::string& path, const std::string& what) {
   refuse_directory(path, what);
   errno = 0;
-  std::ifstream in(path, std::ios::binary | std::ios::ate);
+  std::ifstream in(path, std::ios::binary);
   if (!in) cannot_open(path, what);
-  const std::streamoff size = in.tellg();
-  if (size < 0) throw InputError(path + ": cannot read the " + what);
-  std::vector<uint8_t> bytes(static_cast<size_t>(size));
-  in.seekg(0);
-  if (size > 0 && !in.read(reinterpret_cast<char*>(bytes.data()), size))
-    throw InputError(path + ": cannot read the " + what);
+  std::vector<uint8_t> bytes;
+  const auto cannot_read = [&] {
+    return InputError(path + ": cannot read the " + what +
+                      (errno ? std::string(": ") + std::strerror(errno) : ""));
+  };
+  in.seekg(0, std::ios::end);
+  const std::streamoff size = in ? std::streamoff(in.tellg()) : -1;
+  if (size >= 0) {
+    bytes.resize(static_cast<size_t>(size));
+    in.seekg(0);
+    if (size > 0 && !in.read(reinterpret_cast<char*>(bytes.data()), size)) throw cannot_read();
+    return bytes;
+  }
+  // Not seekable (a pipe: `cat hand.jpg | scalehp infer /dev/stdin`): read to its end, up to a
+  // bound, so that an endless stream is refused rather than read until memory runs out.
+  in.clear();
+  errno = 0;
+  constexpr size_t kMaxStreamBytes = size_t(2) << 30;
+  std::vector<char> chunk(size_t(1) << 20);
+  while (in.read(chunk.data(), std::streamsize(chunk.size())) || in.gcount() > 0) {
+    bytes.insert(bytes.end(), chunk.data(), chunk.data() + in.gcount());
+    if (bytes.size() > kMaxStreamBytes)
+      throw InputError(path + ": more than 2 GiB read from a stream, too much for the " + what);
+  }
+  if (in.bad()) throw cannot_read();
   return bytes;
 }
 

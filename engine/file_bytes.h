@@ -10,7 +10,8 @@
 
 namespace scalehp {
 
-// Throws InputError when the file cannot be opened or read.
+// Throws InputError when the file cannot be opened or read. A stream that
+// cannot seek (a pipe, /dev/stdin) is read to its end, up to 2 GiB.
 std::vector<uint8_t> read_file_bytes(const std::string& path, const std::string& what);
 
 // A whole file's bytes, read-only, shared by whoever holds a copy.

@@ -149,6 +149,24 @@ TEST_F(InferCli, ADirectoryThatCannotBeReadIsSaidToBeUnreadable) {
   EXPECT_EQ(r.err.find("holds no images"), std::string::npos) << r.err;
 }
 
+// An image and a model can come through a pipe (`cat hand.jpg | scalehp infer
+// /dev/stdin`), which cannot seek: they were refused with "cannot read".
+TEST_F(InferCli, ImagesAndModelsAreReadFromPipes) {
+  const CliRun file = infer(kImage);
+  ASSERT_EQ(file.rc, 0) << file.err;
+  const CliRun image = run("infer /dev/stdin --model '" + kModel + "' " + kK + " --backend cpu --json",
+                           "cat '" + kImage + "' |");
+  ASSERT_EQ(image.rc, 0) << image.err;
+  EXPECT_EQ(nlohmann::json::parse(image.out)["hands"], nlohmann::json::parse(file.out)["hands"]);
+  const CliRun model = run("infer '" + kImage + "' --model /dev/stdin " + kK + " --backend cpu --json",
+                           "cat '" + kModel + "' |");
+  ASSERT_EQ(model.rc, 0) << model.err;
+  EXPECT_EQ(nlohmann::json::parse(model.out)["hands"], nlohmann::json::parse(file.out)["hands"]);
+  const CliRun cut = run("infer /dev/stdin --model '" + kModel + "' " + kK + " --backend cpu --json",
+                         "head -c 300 '" + kImage + "' |");
+  expect_refused(cut, "/dev/stdin: not an image OpenCV can decode, or a corrupt/truncated one");
+}
+
 // An --out that cannot be made says why, before the model runs.
 TEST_F(InferCli, AnOutDirectoryThatCannotBeMadeSaysWhy) {
   std::ofstream(path("file")) << "x";
