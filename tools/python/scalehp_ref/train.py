@@ -695,11 +695,14 @@ def run(args):
         t_c = time.time()
         mem, inst = build_hand_cache(model, data, limit=args.hand_cache_images,
                                      progress_every=500, release=True)
+        gt = sum(len(data.items[i]["targets"]) for i in range(len(mem)))
         log(f"hand cache: {len(inst)} hands from {len(mem)} images in {time.time() - t_c:.0f} s")
         if not inst:
+            why = ("none of their images lists a ground-truth hand (does hands.json list any?)" if gt == 0 else
+                   f"no detector query overlaps any of the {gt} ground-truth hand{'s' * (gt != 1)} in them by IoU 0.1: the "
+                   f"detector is not trained enough (more --det-steps, or --init-detector a trained one)")
             raise SystemExit(f"error: {args.data}: the detector's memory of {len(mem)} images holds no "
-                             f"training hand for stage 2 (does hands.json list any?); --hand-steps 0 "
-                             f"skips stage 2")
+                             f"training hand for stage 2: {why}; --hand-steps 0 skips stage 2")
         train_hand(model, mem, inst, args.hand_steps, args.hand_batch, args.hand_lr, ckpt, step,
                    opt_state, rng=rng, minutes=args.hand_minutes, elapsed=elapsed, cam=args.cam_loss,
                    sampler=args.hand_sampler, pa=args.pa_loss)

@@ -229,7 +229,7 @@ def test_eval_names_the_bad_file_of_a_broken_dataset(tmp_path):
     (nohands / "hands.json").write_text(json.dumps([[] for _ in range(3)]))
     bad = run(*train, "--hand-steps", "1", "--data", str(nohands), "--out", str(tmp_path / "r2"), check=False)
     assert bad.returncode != 0 and "[det] step 1" in bad.stdout and "no training hand" in bad.stderr \
-        and "Traceback" not in bad.stderr, bad.stderr
+        and "(does hands.json list any?)" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
 
 
 def test_every_subcommand_words_its_bad_input(tmp_path):

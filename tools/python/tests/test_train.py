@@ -435,3 +435,16 @@ def test_a_diverging_run_stops_and_leaves_the_last_good_checkpoint(tmp_path):
     with pytest.raises(T.TrainingDiverged, match="holds values that are not finite, so it is not saved"):
         T.save_ckpt(ckpt, model, None, "det", 11)
     assert torch.load(ckpt)["step"] == 10
+
+
+def test_a_hand_stage_without_hands_says_whether_the_data_or_the_detector_lacks_them(tmp_path, monkeypatch):
+    """Stage 2 trains on the ground-truth hands a detector query overlaps. With none it stopped
+    asking whether hands.json lists any, also when it did and the detector had matched none."""
+    import ref
+    write_dataset(str(tmp_path / "d"), 3, seed=9, size=(96, 72))  # one hand per image
+    args = ref.parser().parse_args(["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"),
+                                    "--config", "tiny", "--det-steps", "0", "--hand-steps", "1"])
+    monkeypatch.setattr(T, "best_iou_queries", lambda boxes, gt, min_iou: ([], []))
+    with pytest.raises(SystemExit, match="no detector query overlaps any of the 3 ground-truth hands in them "
+                                         "by IoU 0.1: the detector is not trained enough"):
+        T.run(args)
