@@ -625,6 +625,8 @@ def run(args):
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     aug = augment_from_args(args)  # before the data load, so a bad value fails at once
+    if args.export:
+        check_export_path(args.export)
     rng = random.Random(args.seed)
     ckpt = os.path.join(args.out, "last.pt")
     # where the run resumes from: save_ckpt writes it whole, but it may have been damaged or
@@ -709,6 +711,22 @@ def run(args):
     if args.export:
         from .model_io import export_model
         model.eval()
-        export_model(model, args.export, fp16=args.fp16)
+        try:
+            export_model(model, args.export, fp16=args.fp16)
+        except OSError as e:  # the run is not lost: its checkpoint holds the model
+            raise SystemExit(f"error: --export {args.export}: {e.strerror or e}; the trained model is in "
+                             f"{ckpt}: `ref.py export --checkpoint {ckpt} --out FILE` writes it") from None
         log(f"exported {args.export}")
     return model
+
+
+def check_export_path(path):
+    """--export's file must be writable where it is named: checked before a run of hours rather
+    than after it."""
+    d = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise SystemExit(f"error: --export {path}: is a directory (name the model file)")
+    if not os.path.isdir(d):
+        raise SystemExit(f"error: --export {path}: no directory {d}")
+    if not os.access(d, os.W_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
+        raise SystemExit(f"error: --export {path}: cannot be written (permission denied)")

@@ -176,6 +176,22 @@ def test_a_run_directory_with_a_damaged_checkpoint_is_refused_by_name(tmp_path):
     assert "resuming" in run(*common, "--out", str(tmp_path / "heat"), "--heatmap", "0.5").stdout
 
 
+def test_an_export_that_cannot_be_written_fails_before_training(tmp_path):
+    """`train --export FILE` wrote FILE after the last step: a typo in its directory cost the
+    whole run's time before the error. It is checked first; a failure at the end still says
+    where the trained model is."""
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 2, seed=4, size=(96, 72))
+    train = ["train", "--data", str(tmp_path / "d"), "--config", "tiny", "--batch", "2", "--det-steps", "1",
+             "--hand-steps", "0"]
+    (tmp_path / "dir").mkdir()
+    for export, msg in ((tmp_path / "none" / "m.safetensors", "no directory " + str(tmp_path / "none")),
+                        (tmp_path / "dir", "is a directory (name the model file)")):
+        bad = run(*train, "--out", str(tmp_path / "r"), "--export", str(export), check=False)
+        assert bad.returncode != 0 and f"--export {export}: {msg}" in bad.stderr, bad.stderr
+        assert "[det]" not in bad.stdout and not (tmp_path / "r" / "last.pt").exists(), bad.stdout
+
+
 def test_every_option_of_every_subcommand_says_what_it_does():
     import argparse
     import sys
