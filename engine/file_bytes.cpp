@@ -102,7 +102,44 @@ FileView map_file_bytes(const std::string& path, const std::string& what) {
   return view_of_bytes(read_file_bytes(path, what));  // empty, a pipe, or no mmap
 }
 
+namespace {
+
+// Writes the bytes to `file` opened as given; false with errno on failure.
+bool write_to(const std::string& file, const void* data, size_t size, int* err) {
+  std::FILE* f = std::fopen(file.c_str(), "wb");
+  if (!f) {
+    *err = errno;
+    return false;
+  }
+  bool ok = size == 0 || std::fwrite(data, 1, size, f) == size;
+  *err = ok ? 0 : errno;
+  if (std::fclose(f) != 0 && ok) {  // a full disk often shows only here
+    ok = false;
+    *err = errno;
+  }
+  if (!ok && !*err) *err = EIO;
+  return ok;
+}
+
+}  // namespace
+
 void write_file_bytes(const std::string& path, const void* data, size_t size) {
+  namespace fs = std::filesystem;
+  int err = 0;
+  std::error_code ec;
+  // Something that is not a file (a pipe, /dev/stdout, a device) cannot be replaced by a rename,
+  // and must not be: it is written as it is.
+  const fs::file_status st = fs::status(path, ec);
+  if (!ec && fs::exists(st) && !fs::is_regular_file(st)) {
+    if (!write_to(path, data, size, &err)) throw Error("cannot write " + path + ": " + std::strerror(err));
+    return;
+  }
+  // A link is written through, as opening it would: the file it names is replaced, not the link.
+  std::string dest = path;
+  if (fs::is_symlink(fs::symlink_status(path, ec))) {
+    const fs::path real = fs::weakly_canonical(path, ec);
+    if (!ec) dest = real.string();
+  }
   // One name per process and write: engines in several threads may write at once.
   static std::atomic<unsigned> writes{0};
 #ifdef SCALEHP_POSIX
@@ -110,21 +147,11 @@ void write_file_bytes(const std::string& path, const void* data, size_t size) {
 #else
   const long pid = 0;
 #endif
-  const std::string tmp = path + ".tmp-" + std::to_string(pid) + "-" + std::to_string(writes++);
-  const auto fail = [&](int err) {
+  const std::string tmp = dest + ".tmp-" + std::to_string(pid) + "-" + std::to_string(writes++);
+  if (!write_to(tmp, data, size, &err) || (std::rename(tmp.c_str(), dest.c_str()) != 0 && (err = errno))) {
     std::remove(tmp.c_str());
     throw Error("cannot write " + path + ": " + std::strerror(err));
-  };
-  std::FILE* f = std::fopen(tmp.c_str(), "wb");
-  if (!f) fail(errno);
-  bool ok = size == 0 || std::fwrite(data, 1, size, f) == size;
-  int err = ok ? 0 : errno;
-  if (std::fclose(f) != 0 && ok) {  // a full disk often shows only here
-    ok = false;
-    err = errno;
   }
-  if (!ok) fail(err ? err : EIO);
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) fail(errno);
 }
 
 }  // namespace scalehp

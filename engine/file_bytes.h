@@ -35,6 +35,8 @@ FileView view_of_bytes(std::vector<uint8_t> bytes);
 // every byte is written and the file closed: a run stopped midway, or a full disk, leaves the
 // previous file (or none), never a truncated one. Throws Error "cannot write PATH: reason"
 // (the system's, e.g. "No space left on device"), with the temporary removed.
+// A symbolic link is written through (the file it names is replaced); a path
+// that is not a regular file (a pipe, /dev/stdout) is written as it is.
 void write_file_bytes(const std::string& path, const void* data, size_t size);
 
 }  // namespace scalehp

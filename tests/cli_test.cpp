@@ -1,15 +1,18 @@
 // The `scalehp` tool's op, devices subcommands and the .npy reader/writer.
 #include <gtest/gtest.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <cctype>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <random>
 #include <sstream>
 #include <string>
+#include <thread>
 
 #include "cli_fixture.h"
 #include "error.h"
@@ -104,6 +107,39 @@ TEST_F(Npy, WritesReplaceTheFileWholeAndFailuresSayWhy) {
     EXPECT_EQ(std::string(e.what()),
               "cannot write " + path("no/such/dir/y.npy") + ": No such file or directory");
   }
+}
+
+// A link is written through, and a path that is not a file (a pipe, as /dev/stdout
+// may be) is written as it is: the rename that makes a write whole had replaced
+// the link, and as root `scalehp op ... --out /dev/stdout` would have replaced
+// /dev/stdout itself.
+TEST_F(Npy, WritesGoThroughLinksAndIntoPipes) {
+  std::mt19937 rng(4);
+  const HostTensor t = scalehp::test::random_tensor({3, 5}, rng);
+  scalehp::write_npy(path("plain.npy"), t);
+  const std::string want = scalehp::test::slurp(path("plain.npy"));
+  std::ofstream(path("target.npy")) << "the file the link names";
+  std::filesystem::create_symlink(path("target.npy"), path("link.npy"));
+  scalehp::write_npy(path("link.npy"), t);
+  EXPECT_TRUE(std::filesystem::is_symlink(path("link.npy")));
+  EXPECT_EQ(scalehp::test::slurp(path("target.npy")), want);
+  ASSERT_EQ(::mkfifo(path("fifo").c_str(), 0600), 0);
+  std::string got;
+  std::thread reader([&] { got = scalehp::test::slurp(path("fifo")); });
+  try {
+    scalehp::write_npy(path("fifo"), t);
+  } catch (...) {
+    std::ofstream{path("fifo")};  // the reader waits for a writer
+    reader.join();
+    throw;
+  }
+  reader.join();
+  EXPECT_EQ(got, want);
+  EXPECT_EQ(std::filesystem::status(path("fifo")).type(), std::filesystem::file_type::fifo);
+  int files = 0;
+  for (const auto& e : std::filesystem::directory_iterator(dir_))
+    files += e.path().string().find(".tmp-") != std::string::npos;
+  EXPECT_EQ(files, 0) << "a temporary was left";
 }
 
 TEST_F(Cli, OpListShowsEveryOpWithInputsAndAttributes) {
