@@ -1,6 +1,8 @@
 """Model file I/O (SPEC section 8): safetensors layout, strict reader."""
 import json
+import os
 import struct
+import tempfile
 
 import numpy as np
 import torch
@@ -38,11 +40,35 @@ def write_model(path, tensors, config, fp16=False):
                               "scalehp.config": json.dumps(config, sort_keys=True)}
     hj = json.dumps(header, separators=(",", ":")).encode("utf-8")
     hj += b" " * ((8 - len(hj) % 8) % 8)
-    with open(path, "wb") as f:
+    def dump(f):
         f.write(struct.pack("<Q", len(hj)))
         f.write(hj)
         for b in blobs:
             f.write(b)
+
+    if os.path.exists(path) and not os.path.isfile(path):  # a pipe, /dev/stdout: as it is
+        with open(path, "wb") as f:
+            dump(f)
+        return
+    # Whole or not at all (as the engine's write_file_bytes): a temporary beside the file (the
+    # one a link names), renamed over it once written and closed, so that a full disk never
+    # leaves a cut model file in place of the previous one.
+    real = os.path.realpath(path)
+    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(real) + ".", suffix=".tmp", dir=os.path.dirname(real))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            dump(f)
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, real)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def _umask():
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def read_model(path):

@@ -247,3 +247,40 @@ def test_require_finite_names_the_element_and_lets_invalid_proposals_through():
     t[1, 0] = float("nan")
     with pytest.raises(ValueError, match="holds NaN at flat index 2"):
         require_finite(t, "enc_selected_coord_unsig", inf_marks_invalid=True)
+
+
+def test_model_files_are_written_whole_through_links_and_into_pipes(tmp_path):
+    """write_model wrote straight to the path: a full disk midway left a cut file in place of
+    the previous model. It now renames a whole temporary over the file (the one a link names),
+    and writes a pipe as it is."""
+    import os
+    import subprocess
+    import sys
+    import threading
+    tensors, cfg = {"w": torch.arange(6, dtype=torch.float32).reshape(2, 3)}, get_config("tiny")
+    write_model(str(tmp_path / "plain.safetensors"), tensors, cfg)
+    want = (tmp_path / "plain.safetensors").read_bytes()
+    (tmp_path / "target.safetensors").write_bytes(b"the file the link names")
+    os.symlink(tmp_path / "target.safetensors", tmp_path / "link.safetensors")
+    write_model(str(tmp_path / "link.safetensors"), tensors, cfg)
+    assert os.path.islink(tmp_path / "link.safetensors")
+    assert (tmp_path / "target.safetensors").read_bytes() == want
+    os.mkfifo(tmp_path / "fifo")
+    got = []
+    reader = threading.Thread(target=lambda: got.append((tmp_path / "fifo").read_bytes()))
+    reader.start()
+    write_model(str(tmp_path / "fifo"), tensors, cfg)
+    reader.join(timeout=60)
+    assert got == [want]
+    # a file-size limit below the new file's size: the write fails, the old file stays whole
+    script = ("import resource, signal, sys, torch\n"
+              f"sys.path.insert(0, {os.path.dirname(os.path.dirname(os.path.abspath(__file__)))!r})\n"
+              "from scalehp_ref.config import get_config\n"
+              "from scalehp_ref.model_io import write_model\n"
+              "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+              "resource.setrlimit(resource.RLIMIT_FSIZE, (100000, 100000))\n"
+              f"write_model({str(tmp_path / 'plain.safetensors')!r}, {{'w': torch.zeros(100000)}}, get_config('tiny'))\n")
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert p.returncode != 0 and "File too large" in p.stderr, p.stderr
+    assert (tmp_path / "plain.safetensors").read_bytes() == want
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")], os.listdir(tmp_path)
