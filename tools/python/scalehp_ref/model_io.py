@@ -7,6 +7,8 @@ import tempfile
 import numpy as np
 import torch
 
+from .files import read_file_bytes
+
 FORMAT_VERSION = "1"
 DTYPES = {"F32": (np.float32, 4), "F16": (np.float16, 2), "I64": (np.int64, 8),
           "BOOL": (np.bool_, 1)}
@@ -74,8 +76,7 @@ def _umask():
 def read_model(path):
     """Returns (tensors name -> float32/int64/bool torch tensor, config dict).
     Every field is checked; errors name the file and the bad tensor."""
-    with open(path, "rb") as f:
-        data = f.read()
+    data = read_file_bytes(path, "model file", ModelFileError)
     if len(data) < 8:
         raise ModelFileError(f"{path}: file too short for a header ({len(data)} bytes)")
     (hlen,) = struct.unpack("<Q", data[:8])

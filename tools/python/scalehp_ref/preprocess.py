@@ -6,6 +6,8 @@ import cv2
 import numpy as np
 import torch
 
+from .files import read_file_bytes
+
 MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
@@ -126,12 +128,7 @@ def decode_rgb(data, label="image"):
 
 def load_rgb(path):
     """decode_rgb of the file at `path`."""
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except OSError as e:
-        raise ValueError(f"{path}: cannot open the image file: {e.strerror}") from None  # the engine's words
-    return decode_rgb(data, path)
+    return decode_rgb(read_file_bytes(path, "image file"), path)
 
 
 MIN_FOCAL_PER_LONG_EDGE, MAX_FOCAL_PER_LONG_EDGE, MAX_PIXEL_ASPECT = 0.05, 100.0, 4.0

@@ -267,6 +267,28 @@ def test_bad_data_directories_are_refused_alike_by_the_engine_and_the_reference(
         shutil.rmtree(root)
 
 
+def test_files_that_cannot_be_opened_are_named_alike_by_the_engine_and_the_reference(tmp_path):
+    """A missing image or model, or a directory given as the model: `ref.py infer` said "[Errno
+    2] No such file or directory: 'm.safetensors'" where `scalehp infer` says "m.safetensors:
+    cannot open the model file: No such file or directory". Both now say the engine's line (a
+    directory as the image is a set of images to scalehp, so it is not compared)."""
+    model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
+    img = os.path.join(ROOT, "models", "samples", "one_hand.jpg")
+    none = str(tmp_path / "none")
+    for image, mdl, want in ((none + ".jpg", model, none + ".jpg: cannot open the image file: No such file or directory"),
+                             (img, none + ".safetensors",
+                              none + ".safetensors: cannot open the model file: No such file or directory"),
+                             (img, str(tmp_path), str(tmp_path) + ": is a directory, not a model file")):
+        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
+                              mdl, "--image", image, "--K", "500,500,191.5,255.5"],
+                             capture_output=True, text=True, timeout=120)
+        eng = subprocess.run([CLI, "infer", image, "--model", mdl, "--K", "500,500,191.5,255.5", "--backend", "cpu"],
+                             capture_output=True, text=True, timeout=120)
+        assert ref.returncode != 0 and eng.returncode == 2, (ref.stderr, eng.stderr)
+        said = [p.stderr.strip().splitlines()[-1].split(": ", 1)[1] for p in (ref, eng)]
+        assert said == [want, want], said
+
+
 def test_a_freihand_download_is_evaluated_from_its_split_folder(tmp_path):
     """FreiHAND_pub_v2 keeps evaluation_K.json and evaluation_xyz.json beside evaluation/rgb:
     `--data ROOT/evaluation` finds them in both tools, with the same metrics as the same
