@@ -110,6 +110,12 @@ ModelFile ModelFile::parse(FileView view, const std::string& label) {
   if (size < 8)
     fail(label, "not a model file: " + std::to_string(size) +
                     " bytes, shorter than the 8-byte header length (truncated or empty?)");
+  // A zip archive: what torch.save writes, so most likely a training checkpoint given for
+  // the model file it is exported to.
+  if (std::memcmp(bytes, "PK\x03\x04", 4) == 0)
+    fail(label,
+         "a zip archive (a training checkpoint such as ref.py train's last.pt?), not a model file: "
+         "`ref.py export --checkpoint FILE --out MODEL.safetensors` makes one from a checkpoint");
   const uint64_t header_len = read_u64le(bytes);
   if (header_len < 2 || header_len > kMaxHeaderBytes || header_len > size - 8)
     fail(label, "corrupt or truncated model file: header length " + std::to_string(header_len) +

@@ -119,6 +119,14 @@ TEST(ModelFile, RefusesEveryKindOfDamage) {
   auto bad_len = good;
   bad_len[5] = 0x7f;
   EXPECT_NE(error_of(bad_len).find("header length"), std::string::npos);
+  // A zip archive, as torch.save writes a training checkpoint: named for what it likely is.
+  std::vector<uint8_t> zip = {'P', 'K', 3, 4};
+  zip.resize(200, 0);
+  EXPECT_NE(
+      error_of(zip).find("a zip archive (a training checkpoint such as ref.py train's last.pt?), not a model "
+                         "file: `ref.py export --checkpoint FILE"),
+      std::string::npos)
+      << error_of(zip);
   // A header that is not JSON.
   auto not_json = good;
   not_json[8] = '#';

@@ -79,6 +79,10 @@ def read_model(path):
     data = read_file_bytes(path, "model file", ModelFileError)
     if len(data) < 8:
         raise ModelFileError(f"{path}: file too short for a header ({len(data)} bytes)")
+    if data[:4] == b"PK\x03\x04":  # as engine/model_file.cpp says it
+        raise ModelFileError(f"{path}: a zip archive (a training checkpoint such as ref.py train's last.pt?), "
+                             "not a model file: `ref.py export --checkpoint FILE --out MODEL.safetensors` "
+                             "makes one from a checkpoint")
     (hlen,) = struct.unpack("<Q", data[:8])
     if hlen > MAX_HEADER or 8 + hlen > len(data):
         raise ModelFileError(f"{path}: header length {hlen} exceeds the file size {len(data)}")

@@ -268,17 +268,24 @@ def test_bad_data_directories_are_refused_alike_by_the_engine_and_the_reference(
 
 
 def test_files_that_cannot_be_opened_are_named_alike_by_the_engine_and_the_reference(tmp_path):
-    """A missing image or model, or a directory given as the model: `ref.py infer` said "[Errno
-    2] No such file or directory: 'm.safetensors'" where `scalehp infer` says "m.safetensors:
-    cannot open the model file: No such file or directory". Both now say the engine's line (a
-    directory as the image is a set of images to scalehp, so it is not compared)."""
+    """A missing image or model, or a directory or a training checkpoint given as the model:
+    `ref.py infer` said "[Errno 2] No such file or directory: 'm.safetensors'" where `scalehp
+    infer` says "m.safetensors: cannot open the model file: No such file or directory". Both
+    now say the engine's line (a directory as the image is a set of images to scalehp, so it
+    is not compared), and both name a checkpoint as one.
+    """
     model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
     img = os.path.join(ROOT, "models", "samples", "one_hand.jpg")
     none = str(tmp_path / "none")
+    ckpt = str(tmp_path / "last.pt")
+    torch.save({"model": {}, "cfg": {}}, ckpt)  # what ref.py train checkpoints as, a zip
     for image, mdl, want in ((none + ".jpg", model, none + ".jpg: cannot open the image file: No such file or directory"),
                              (img, none + ".safetensors",
                               none + ".safetensors: cannot open the model file: No such file or directory"),
-                             (img, str(tmp_path), str(tmp_path) + ": is a directory, not a model file")):
+                             (img, str(tmp_path), str(tmp_path) + ": is a directory, not a model file"),
+                             (img, ckpt, ckpt + ": a zip archive (a training checkpoint such as ref.py train's "
+                              "last.pt?), not a model file: `ref.py export --checkpoint FILE --out "
+                              "MODEL.safetensors` makes one from a checkpoint")):
         ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
                               mdl, "--image", image, "--K", "500,500,191.5,255.5"],
                              capture_output=True, text=True, timeout=120)
