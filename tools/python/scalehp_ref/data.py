@@ -55,6 +55,17 @@ def refuse_freihand_root(d):
                          f"{' or '.join(os.path.join(d, s) for s in splits)}")
 
 
+def _check_pinhole(M, at):
+    """A dataset's K as the engine reads it (engine/hand_json.cpp intrinsics), with its words,
+    so that both tools refuse a bad entry on reading the file, not at its image."""
+    fx, fy = M[0, 0], M[1, 1]
+    if not (fx > 0 and fy > 0):
+        raise ValueError(f"{at}: focal lengths must be positive (fx = {fx:.6f}, fy = {fy:.6f})")
+    tol = 1e-9 * max(fx, fy)
+    if abs(M[0, 1]) > tol or abs(M[1, 0]) > tol or M[2, 0] != 0 or M[2, 1] != 0 or M[2, 2] != 1:
+        raise ValueError(f"{at}: expected a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] (no skew, last row 0 0 1)")
+
+
 def _array(v, shape, at):
     """v as a float64 array of the given shape and finite values, or a ValueError naming at."""
     what = f"{shape[0]} rows of {shape[1]} numbers" if len(shape) > 1 else f"{shape[0]} numbers"
@@ -117,7 +128,7 @@ class HandDataset:
         if not isinstance(self.K, list):
             raise ValueError(f"{kp}: expected a list of 3x3 matrices (one per image)")
         for i, K in enumerate(self.K):
-            _array(K, (3, 3), f"{kp}: [{i}]")
+            _check_pinhole(_array(K, (3, 3), f"{kp}: [{i}]"), f"{kp}: [{i}]")
         hp = os.path.join(root, "hands.json")
         if os.path.exists(hp):
             self.hands = _load_json(hp)

@@ -296,6 +296,32 @@ def test_files_that_cannot_be_opened_are_named_alike_by_the_engine_and_the_refer
         assert said == [want, want], said
 
 
+def test_a_bad_K_in_a_dataset_is_refused_alike_on_reading_it(tmp_path):
+    """A dataset's K.json with a negative focal length or a skewed matrix at [1]: scalehp eval
+    refused it as it read the file, ref.py eval only on reaching that image (after running the
+    images before it), in other words, and it took the skewed one."""
+    data = tmp_path / "d"
+    os.makedirs(data / "rgb")
+    good = [[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]]
+    for i in range(2):
+        cv2.imwrite(str(data / "rgb" / f"{i:08d}.jpg"), smooth(64, 48, i))
+    (data / "hands.json").write_text("[[], []]")
+    model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
+    for bad, want in (([[-5.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]],
+                       "[1]: focal lengths must be positive (fx = -5.000000, fy = 100.000000)"),
+                      ([[100.0, 3, 31.5], [0, 100.0, 23.5], [0, 0, 1]],
+                       "[1]: expected a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] (no skew, last row 0 0 1)")):
+        (data / "K.json").write_text(json.dumps([good, bad]))
+        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval", "--model",
+                              model, "--data", str(data)], capture_output=True, text=True, timeout=120)
+        eng = subprocess.run([CLI, "eval", "--model", model, "--data", str(data), "--backend", "cpu"],
+                             capture_output=True, text=True, timeout=120)
+        assert ref.returncode != 0 and eng.returncode == 2, (ref.stderr, eng.stderr)
+        said = [p.stderr.strip().splitlines()[-1].split(": ", 1)[1] for p in (ref, eng)]
+        assert said == [str(data / "K.json") + ": " + want] * 2, said
+        assert "eval  [" not in ref.stderr, ref.stderr  # refused before the first image
+
+
 def test_a_freihand_download_is_evaluated_from_its_split_folder(tmp_path):
     """FreiHAND_pub_v2 keeps evaluation_K.json and evaluation_xyz.json beside evaluation/rgb:
     `--data ROOT/evaluation` finds them in both tools, with the same metrics as the same
