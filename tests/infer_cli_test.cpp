@@ -184,6 +184,12 @@ TEST_F(InferCli, AnOutDirectoryThatCannotBeMadeSaysWhy) {
                         as);
   expect_refused(ro, "--out " + path("ro/new") + ": cannot create the directory: Permission denied");
   EXPECT_EQ(ro.err.find("backend:"), std::string::npos) << "the model ran first: " << ro.err;
+  // an existing directory that cannot be written into: said before the model loads as well
+  const CliRun into = run(
+      "infer '" + kImage + "' --model '" + kModel + "' " + kK + " --backend cpu --out '" + path("ro") + "'",
+      as);
+  expect_refused(into, "--out " + path("ro") + ": cannot write into the directory: Permission denied");
+  EXPECT_EQ(into.err.find("backend:"), std::string::npos) << "the model ran first: " << into.err;
 }
 
 TEST_F(InferCli, OutputsOfInputsWithOneNameDoNotOverwriteEachOther) {

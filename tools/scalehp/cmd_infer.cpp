@@ -1,8 +1,12 @@
 // `scalehp infer`: SPEC §1 on images, directories of images and video files.
+#include <unistd.h>
+
 #include <algorithm>
+#include <cerrno>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <memory>
 #include <nlohmann/json.hpp>
@@ -227,6 +231,9 @@ int run_infer(const std::vector<std::string>& args) {
     fs::create_directories(out, ec);
     if (!ec && !fs::is_directory(out, ec) && !ec) ec = std::make_error_code(std::errc::not_a_directory);
     if (ec) throw InputError("--out " + out + ": cannot create the directory: " + ec.message());
+    // Said now, not at the first image's files after the model has loaded.
+    if (::access(out.c_str(), W_OK | X_OK) != 0)
+      throw InputError("--out " + out + ": cannot write into the directory: " + std::strerror(errno));
   }
   EngineOptions eo;
   eo.backend = a.get("--backend", "auto");
