@@ -350,7 +350,8 @@ def parser():
                                    "again with the same --out to resume. models/TRAINING.md logs "
                                    "the bundled model's runs.")
     t.add_argument("--data", required=True, help=DATA_HELP)
-    t.add_argument("--out", required=True, help="run directory (checkpoint last.pt)")
+    t.add_argument("--out", required=True,
+                   help="run directory (checkpoint last.pt; one run at a time, by OUT/.lock)")
     t.add_argument("--config", default="small", choices=tuple(CONFIGS),
                    help="architecture (default %(default)s, the bundled model's)")
     t.add_argument("--scale-token", default=None, choices=SCALE_TOKEN_VARIANTS,

@@ -620,6 +620,28 @@ def load_source(path):
     return load_checkpoint(path)
 
 
+def lock_run_dir(out):
+    """An exclusive lock on OUT/.lock for as long as the returned file is open: a second run
+    given the same --out (a resume typed in another terminal) would overwrite the first's
+    last.pt step by step, each resuming from the other's checkpoints. It is refused by name."""
+    import fcntl
+    os.makedirs(out, exist_ok=True)
+    fh = open(os.path.join(out, ".lock"), "a+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        who = fh.read().strip() or "another process"
+        fh.close()
+        raise SystemExit(f"error: {out} is in use by another ref.py train ({who}): two runs in one --out "
+                         f"would overwrite each other's last.pt; wait for it, or give another --out") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"pid {os.getpid()}\n")
+    fh.flush()
+    return fh
+
+
 def run(args):
     from .model import ScaleHP
     torch.set_num_threads(args.threads)
@@ -628,6 +650,7 @@ def run(args):
     if args.export:
         check_export_path(args.export)
     rng = random.Random(args.seed)
+    lock = lock_run_dir(args.out)  # noqa: F841 - held until the run returns
     ckpt = os.path.join(args.out, "last.pt")
     # where the run resumes from: save_ckpt writes it whole, but it may have been damaged or
     # copied in since

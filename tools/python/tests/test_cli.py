@@ -176,6 +176,26 @@ def test_a_run_directory_with_a_damaged_checkpoint_is_refused_by_name(tmp_path):
     assert "resuming" in run(*common, "--out", str(tmp_path / "heat"), "--heatmap", "0.5").stdout
 
 
+def test_a_run_directory_in_use_by_another_run_is_refused(tmp_path):
+    """Two `train` runs given one --out took turns overwriting last.pt. The second is refused
+    while the first holds OUT/.lock, and runs once it is free."""
+    import fcntl
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 2, seed=4, size=(96, 72))
+    train = ["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--config", "tiny", "--batch", "2",
+             "--det-steps", "1", "--hand-steps", "0"]
+    (tmp_path / "r").mkdir()
+    with open(tmp_path / "r" / ".lock", "a+") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        held.write("pid 4242\n")
+        held.flush()
+        bad = run(*train, check=False)
+        assert bad.returncode != 0 and f"{tmp_path / 'r'} is in use by another ref.py train (pid 4242)" in bad.stderr, \
+            bad.stderr
+        assert "[det]" not in bad.stdout and not (tmp_path / "r" / "last.pt").exists()
+    assert "[det] step 1" in run(*train).stdout
+
+
 def test_an_export_that_cannot_be_written_fails_before_training(tmp_path):
     """`train --export FILE` wrote FILE after the last step: a typo in its directory cost the
     whole run's time before the error. It is checked first; a failure at the end still says
