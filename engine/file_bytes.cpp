@@ -34,7 +34,7 @@ void refuse_directory(const std::string& path, const std::string& what) {
 // "Permission denied".
 [[noreturn]] void cannot_open(const std::string& path, const std::string& what) {
   const int err = errno;
-  throw InputError(path + ": cannot open the " + what + (err ? std::string(": ") + std::strerror(err) : ""));
+  throw InputError(path + ": cannot open the " + what + system_reason(err));
 }
 
 }  // namespace
@@ -46,8 +46,8 @@ std::vector<uint8_t> read_file_bytes(const std::string& path, const std::string&
   if (!in) cannot_open(path, what);
   std::vector<uint8_t> bytes;
   const auto cannot_read = [&] {
-    return InputError(path + ": cannot read the " + what +
-                      (errno ? std::string(": ") + std::strerror(errno) : ""));
+    const int err = errno;
+    return InputError(path + ": cannot read the " + what + system_reason(err));
   };
   in.seekg(0, std::ios::end);
   const std::streamoff size = in ? std::streamoff(in.tellg()) : -1;

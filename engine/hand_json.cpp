@@ -4,7 +4,6 @@
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
-#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <sstream>
@@ -57,8 +56,7 @@ nlohmann::json load_file(const std::string& path) {
   if (std::filesystem::is_directory(path, ec)) throw InputError(path + ": is a directory, expected a JSON file");
   errno = 0;
   std::ifstream in(path, std::ios::binary);
-  if (!in)
-    throw InputError(path + ": cannot open file" + (errno ? std::string(": ") + std::strerror(errno) : ""));
+  if (const int err = errno; !in) throw InputError(path + ": cannot open file" + system_reason(err));
   std::stringstream text;
   text << in.rdbuf();
   try {

@@ -61,9 +61,7 @@ HostTensor read_npy(const std::string& path, const std::string& what) {
   const std::string where = what.empty() ? path : what + " (" + path + ")";
   errno = 0;
   std::ifstream f(path, std::ios::binary);
-  if (!f)
-    throw InputError(where + ": cannot open the file" +
-                     (errno ? std::string(": ") + std::strerror(errno) : ""));
+  if (const int err = errno; !f) throw InputError(where + ": cannot open the file" + system_reason(err));
   char magic[8];
   if (!f.read(magic, 8) || std::memcmp(magic, "\x93NUMPY", 6) != 0)
     throw InputError(where + ": not a .npy file (bad magic)");

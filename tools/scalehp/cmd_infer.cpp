@@ -6,7 +6,6 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
-#include <cstring>
 #include <filesystem>
 #include <memory>
 #include <nlohmann/json.hpp>
@@ -232,8 +231,10 @@ int run_infer(const std::vector<std::string>& args) {
     if (!ec && !fs::is_directory(out, ec) && !ec) ec = std::make_error_code(std::errc::not_a_directory);
     if (ec) throw InputError("--out " + out + ": cannot create the directory: " + ec.message());
     // Said now, not at the first image's files after the model has loaded.
-    if (::access(out.c_str(), W_OK | X_OK) != 0)
-      throw InputError("--out " + out + ": cannot write into the directory: " + std::strerror(errno));
+    if (::access(out.c_str(), W_OK | X_OK) != 0) {
+      const int err = errno;
+      throw InputError("--out " + out + ": cannot write into the directory" + system_reason(err));
+    }
   }
   EngineOptions eo;
   eo.backend = a.get("--backend", "auto");
