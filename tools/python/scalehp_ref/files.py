@@ -1,5 +1,7 @@
-"""Reading a whole file a user named, with the engine's messages (engine/file_bytes.cpp)."""
+"""Reading a whole file a user named, with the engine's messages, and writing one whole
+(engine/file_bytes.cpp)."""
 import os
+import tempfile
 
 
 def read_file_bytes(path, what, error=ValueError):
@@ -12,3 +14,31 @@ def read_file_bytes(path, what, error=ValueError):
             return f.read()
     except OSError as e:
         raise error(f"{path}: cannot open the {what}: {e.strerror}") from None
+
+
+def write_file_whole(path, dump):
+    """dump(f) writes the file's bytes to the binary file f. Whole or not at all: into a
+    temporary beside the file (the one a link names), renamed over it once written and closed,
+    so that a full disk never leaves a cut file in place of the previous one; the temporary is
+    removed on failure. A path that is not a regular file (a pipe, /dev/stdout) is written as
+    it is."""
+    if os.path.exists(path) and not os.path.isfile(path):
+        with open(path, "wb") as f:
+            dump(f)
+        return
+    real = os.path.realpath(path)
+    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(real) + ".", suffix=".tmp", dir=os.path.dirname(real))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            dump(f)
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, real)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def _umask():
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

@@ -1,13 +1,11 @@
 """Model file I/O (SPEC section 8): safetensors layout, strict reader."""
 import json
-import os
 import struct
-import tempfile
 
 import numpy as np
 import torch
 
-from .files import read_file_bytes
+from .files import read_file_bytes, write_file_whole
 
 FORMAT_VERSION = "1"
 DTYPES = {"F32": (np.float32, 4), "F16": (np.float16, 2), "I64": (np.int64, 8),
@@ -48,29 +46,7 @@ def write_model(path, tensors, config, fp16=False):
         for b in blobs:
             f.write(b)
 
-    if os.path.exists(path) and not os.path.isfile(path):  # a pipe, /dev/stdout: as it is
-        with open(path, "wb") as f:
-            dump(f)
-        return
-    # Whole or not at all (as the engine's write_file_bytes): a temporary beside the file (the
-    # one a link names), renamed over it once written and closed, so that a full disk never
-    # leaves a cut model file in place of the previous one.
-    real = os.path.realpath(path)
-    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(real) + ".", suffix=".tmp", dir=os.path.dirname(real))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            dump(f)
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, real)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
-def _umask():
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+    write_file_whole(path, dump)
 
 
 def read_model(path):

@@ -13,6 +13,7 @@ import torch
 from .config import get_config, validate_config
 from .data import HandDataset, prepare_sample
 from .detector import box_cxcywh_to_xyxy, box_iou
+from .files import write_file_whole
 from .losses import detection_loss, hand_loss, joint_heatmap_loss
 from .layers import MLP
 from .preprocess import MEAN, STD
@@ -259,17 +260,16 @@ CHECKPOINT_KEYS = ("model", "opt", "stage", "step", "cfg", "extra")  # save_ckpt
 
 
 def save_ckpt(path, model, opt, stage, step, extra=None):
-    """Atomic checkpoint (written next to the target, then renamed). Weights that are not
-    finite are refused, so that the checkpoint on disk stays one a run can resume from."""
+    """Atomic checkpoint (files.write_file_whole). Weights that are not finite are refused, so
+    that the checkpoint on disk stays one a run can resume from."""
     weights = model.state_dict()
     for name, t in weights.items():
         if t.is_floating_point() and not bool(torch.isfinite(t).all()):
             raise TrainingDiverged(f"stage {stage}, step {step}: {name} holds values that are not "
                                    f"finite, so it is not saved. {kept_checkpoint(path)}")
-    tmp = path + ".tmp"
-    torch.save({"model": weights, "opt": opt.state_dict() if opt else None,
-                "stage": stage, "step": step, "cfg": model.cfg, "extra": extra or {}}, tmp)
-    os.replace(tmp, path)
+    state = {"model": weights, "opt": opt.state_dict() if opt else None,
+             "stage": stage, "step": step, "cfg": model.cfg, "extra": extra or {}}
+    write_file_whole(path, lambda f: torch.save(state, f))
 
 
 def load_checkpoint(path, keys=("cfg", "model"), advice=""):
