@@ -1,11 +1,12 @@
 #include "image.h"
 
 #include <algorithm>
+#include <cctype>
 #include <cmath>
 #include <cstdio>
-#include <utility>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <utility>
 
 #include "error.h"
 #include "file_bytes.h"
@@ -59,47 +60,145 @@ bool jpeg_has_end_marker(const std::vector<uint8_t>& b) {
   return false;
 }
 
-// Width and height from a PNG's IHDR or a JPEG's SOF marker without decoding
-// (false when the header is not one of those or is cut short).
-bool peek_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
-  if (is_png(b) && b.size() >= 24) {
-    *w = be(b, 16, 4), *h = be(b, 20, 4);
-    return true;
+// The entry for `tag` in the first image directory of the TIFF-format block
+// b[at, at + n) (a TIFF file, or the EXIF block of a JPEG or PNG): its
+// offset from `at`, or 0 where the block is malformed or has no such entry.
+// u16/u32 read the block's numbers in its byte order.
+struct TiffBlock {
+  const uint8_t* t;
+  size_t n;
+  bool little;
+
+  uint32_t u16(size_t i) const { return little ? t[i] | t[i + 1] << 8 : t[i] << 8 | t[i + 1]; }
+  uint32_t u32(size_t i) const { return little ? u16(i) | u16(i + 2) << 16 : u16(i) << 16 | u16(i + 2); }
+
+  size_t entry(uint32_t tag) const {
+    if (u16(2) != 42) return 0;
+    const size_t ifd = u32(4);
+    if (ifd > n - 2) return 0;
+    const size_t entries = u16(ifd);
+    for (size_t e = 0; e < entries && ifd + 2 + 12 * (e + 1) <= n; ++e) {
+      const size_t i = ifd + 2 + 12 * e;  // tag, type, count, value
+      if (u16(i) == tag) return i;
+    }
+    return 0;
   }
-  if (!is_jpeg(b)) return false;
-  bool found = false;
-  for_each_jpeg_segment(b, [&](uint8_t m, size_t i, size_t len) {
-    if (m < 0xc0 || m > 0xcf || m == 0xc4 || m == 0xc8 || m == 0xcc || len < 7) return false;  // not a SOF
-    *h = be(b, i + 5, 2), *w = be(b, i + 7, 2);
-    return found = true;
-  });
-  return found;
+};
+
+// The TIFF-format block b[at, at + n), or false where it does not start as one.
+bool tiff_block(const std::vector<uint8_t>& b, size_t at, size_t n, TiffBlock* block) {
+  if (n < 8 || at + n > b.size()) return false;
+  const uint8_t* t = b.data() + at;
+  const bool little = t[0] == 'I' && t[1] == 'I';
+  if (!little && !(t[0] == 'M' && t[1] == 'M')) return false;
+  *block = TiffBlock{t, n, little};
+  return true;
 }
 
 // The orientation tag (0x0112) of the first image directory of a TIFF-format
 // EXIF block b[at, at + n): 1-8, or 1 where it is absent or not one of those.
 int tiff_orientation(const std::vector<uint8_t>& b, size_t at, size_t n) {
-  if (n < 8 || at + n > b.size()) return 1;
-  const uint8_t* t = b.data() + at;
-  const bool little = t[0] == 'I' && t[1] == 'I';
-  if (!little && !(t[0] == 'M' && t[1] == 'M')) return 1;
-  auto u16 = [&](size_t i) { return little ? t[i] | t[i + 1] << 8 : t[i] << 8 | t[i + 1]; };
-  auto u32 = [&](size_t i) {
-    return little ? uint32_t(u16(i)) | uint32_t(u16(i + 2)) << 16
-                  : uint32_t(u16(i)) << 16 | uint32_t(u16(i + 2));
-  };
-  if (u16(2) != 42) return 1;
-  const size_t ifd = u32(4);
-  if (ifd > n - 2) return 1;
-  const size_t entries = u16(ifd);
-  for (size_t e = 0; e < entries && ifd + 2 + 12 * (e + 1) <= n; ++e) {
-    const size_t i = ifd + 2 + 12 * e;  // tag, type, count, value
-    if (u16(i) != 0x0112) continue;
-    const int v = u16(i + 2) == 3 && u32(i + 4) == 1 ? u16(i + 8) : 1;  // one SHORT
-    return v >= 1 && v <= 8 ? v : 1;
-  }
-  return 1;
+  TiffBlock t;
+  if (!tiff_block(b, at, n, &t)) return 1;
+  const size_t i = t.entry(0x0112);
+  if (i == 0) return 1;
+  const uint32_t v = t.u16(i + 2) == 3 && t.u32(i + 4) == 1 ? t.u16(i + 8) : 1;  // one SHORT
+  return v >= 1 && v <= 8 ? int(v) : 1;
 }
+
+// The little-endian number in b[i, i + bytes).
+uint32_t le(const std::vector<uint8_t>& b, size_t i, int bytes) {
+  uint32_t v = 0;
+  for (int k = bytes - 1; k >= 0; --k) v = v << 8 | b[i + size_t(k)];
+  return v;
+}
+
+bool starts_with(const std::vector<uint8_t>& b, size_t i, const char* s) {
+  const size_t n = std::char_traits<char>::length(s);
+  return b.size() >= i + n && std::equal(s, s + n, b.begin() + long(i));
+}
+
+}  // namespace
+
+bool peek_image_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
+  if (is_png(b)) {
+    if (b.size() < 24) return false;
+    *w = be(b, 16, 4), *h = be(b, 20, 4);
+    return true;
+  }
+  if (is_jpeg(b)) {
+    bool found = false;
+    for_each_jpeg_segment(b, [&](uint8_t m, size_t i, size_t len) {
+      if (m < 0xc0 || m > 0xcf || m == 0xc4 || m == 0xc8 || m == 0xcc || len < 7) return false;  // not a SOF
+      *h = be(b, i + 5, 2), *w = be(b, i + 7, 2);
+      return found = true;
+    });
+    return found;
+  }
+  if (starts_with(b, 0, "BM") && b.size() >= 26) {
+    const uint32_t header = le(b, 14, 4);
+    if (header == 12) {  // OS/2 BITMAPCOREHEADER: 16-bit sizes
+      *w = le(b, 18, 2), *h = le(b, 20, 2);
+    } else {  // BITMAPINFOHEADER and its successors: signed 32-bit sizes, height < 0 top-down
+      *w = std::abs(int64_t(int32_t(le(b, 18, 4)))), *h = std::abs(int64_t(int32_t(le(b, 22, 4))));
+    }
+    return true;
+  }
+  if (starts_with(b, 0, "RIFF") && starts_with(b, 8, "WEBP") && b.size() >= 30) {
+    if (starts_with(b, 12, "VP8X")) {  // extended: canvas size minus one, 24 bits each
+      *w = int64_t(le(b, 24, 3)) + 1, *h = int64_t(le(b, 27, 3)) + 1;
+      return true;
+    }
+    if (starts_with(b, 12, "VP8L") && b[20] == 0x2f) {  // lossless: 14 bits each, minus one
+      const uint32_t bits = le(b, 21, 4);
+      *w = (bits & 0x3fff) + 1, *h = (bits >> 14 & 0x3fff) + 1;
+      return true;
+    }
+    if (starts_with(b, 12, "VP8 ") && b[23] == 0x9d && b[24] == 0x01 && b[25] == 0x2a) {  // lossy key frame
+      *w = le(b, 26, 2) & 0x3fff, *h = le(b, 28, 2) & 0x3fff;
+      return true;
+    }
+    return false;
+  }
+  if (starts_with(b, 0, "II*") || (starts_with(b, 0, "MM") && b.size() >= 4 && b[2] == 0 && b[3] == '*')) {
+    TiffBlock t;
+    if (!tiff_block(b, 0, b.size(), &t)) return false;
+    uint32_t size[2];
+    for (int k = 0; k < 2; ++k) {  // ImageWidth, ImageLength: one SHORT or LONG
+      const size_t i = t.entry(256 + uint32_t(k));
+      if (i == 0 || t.u32(i + 4) != 1) return false;
+      const uint32_t type = t.u16(i + 2);
+      if (type != 3 && type != 4) return false;
+      size[k] = type == 3 ? t.u16(i + 8) : t.u32(i + 8);
+    }
+    *w = size[0], *h = size[1];
+    return true;
+  }
+  if (b.size() >= 12 && be(b, 0, 4) == 0x59a66a95) {  // Sun raster
+    *w = be(b, 4, 4), *h = be(b, 8, 4);
+    return true;
+  }
+  if (b.size() >= 2 && b[0] == 'P' && ((b[1] >= '1' && b[1] <= '6') || b[1] == 'F' || b[1] == 'f')) {
+    // PNM or PFM: width and height in decimal after the magic, with blanks and # comments between
+    size_t i = 2;
+    int64_t size[2];
+    for (int64_t& v : size) {
+      for (;;) {
+        while (i < b.size() && std::isspace(b[i])) ++i;
+        if (i >= b.size() || b[i] != '#') break;
+        while (i < b.size() && b[i] != '\n' && b[i] != '\r') ++i;
+      }
+      size_t digits = 0;
+      for (v = 0; i < b.size() && std::isdigit(b[i]) && digits < 10; ++i, ++digits) v = v * 10 + (b[i] - '0');
+      if (digits == 0 || i >= b.size() || !std::isspace(b[i])) return false;
+    }
+    *w = size[0], *h = size[1];
+    return true;
+  }
+  return false;
+}
+
+namespace {
 
 // The EXIF orientation of a JPEG (its first APP1 segment that starts "Exif")
 // or a PNG (its eXIf chunk before the image data); 1 for other files.
@@ -166,10 +265,7 @@ const char* orientation_note(int o) {
 // The name of a common format that OpenCV's decoders do not read, from its
 // signature (phones save HEIC; GIF and AVIF come from the web); null if none.
 const char* undecodable_format(const std::vector<uint8_t>& b) {
-  auto at = [&](size_t i, const char* s) {
-    const size_t n = std::char_traits<char>::length(s);
-    return b.size() >= i + n && std::equal(s, s + n, b.begin() + long(i));
-  };
+  auto at = [&](size_t i, const char* s) { return starts_with(b, i, s); };
   if (at(0, "GIF87a") || at(0, "GIF89a")) return "a GIF image";
   if (at(4, "ftyp")) {  // ISO base media: the brand says which
     for (const char* brand : {"heic", "heix", "hevc", "heim", "heis", "mif1", "msf1"})
@@ -208,13 +304,17 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
     throw InputError(label + ": truncated JPEG (no end-of-image marker)");
   // Read the size first so that a huge image is refused before it is decoded.
   int64_t pw = 0, ph = 0;
-  if (peek_size(bytes, &pw, &ph)) refuse_huge(pw, ph, label);
+  if (peek_image_size(bytes, &pw, &ph)) refuse_huge(pw, ph, label);
   cv::Mat raw(1, static_cast<int>(bytes.size()), CV_8UC1, const_cast<uint8_t*>(bytes.data()));
   cv::Mat img;
   try {
     img = cv::imdecode(raw, cv::IMREAD_UNCHANGED);
   } catch (const cv::Exception& e) {
-    throw InputError(label + ": cannot decode the image (" + e.msg + ")");
+    // OpenCV's own limit, in a format whose size peek_size does not read.
+    if (e.err.find("CV_IO_MAX_IMAGE_PIXELS") != std::string::npos)
+      throw InputError(label + ": its header declares more pixels than OpenCV decodes, far more than the " +
+                       std::to_string(kMaxImagePixels) + " the engine accepts (downscale it first)");
+    throw InputError(label + ": cannot decode the image (OpenCV: " + e.err + ")");
   }
   if (img.empty()) {
     if (const char* format = undecodable_format(bytes))

@@ -40,6 +40,12 @@ void check_image(const RgbImage& image, const std::string& label);
 RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& label, DecodeNotes* notes = nullptr);
 RgbImage load_image(const std::string& path, DecodeNotes* notes = nullptr);
 
+// The width and height an image file's header declares, read without decoding
+// it, for PNG, JPEG, BMP, WebP, TIFF (its first image), PNM, PFM and Sun raster
+// (decode_image reads them first, to refuse a huge image before decoding it);
+// false for other formats and for a header that is cut short or malformed. The
+// file may still fail to decode.
+bool peek_image_size(const std::vector<uint8_t>& bytes, int64_t* width, int64_t* height);
 
 // Focal lengths a run accepts, in long edges of its image (a view of 169° to 0.57°
 // across it), and the largest pixel aspect fx/fy either way.

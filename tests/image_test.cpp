@@ -6,6 +6,7 @@
 
 #include <array>
 #include <cmath>
+#include <cstring>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <random>
@@ -23,9 +24,9 @@ cv::Mat random_bgr(int w, int h, int type, unsigned seed) {
   return m;
 }
 
-std::vector<uint8_t> encode(const cv::Mat& m, const std::string& ext) {
+std::vector<uint8_t> encode(const cv::Mat& m, const std::string& ext, const std::vector<int>& params = {}) {
   std::vector<uint8_t> buf;
-  cv::imencode(ext, m, buf);
+  cv::imencode(ext, m, buf, params);
   return buf;
 }
 
@@ -226,6 +227,91 @@ TEST(Image, RefusesEmptyCorruptTruncatedAndMissing) {
   } catch (const InputError& e) {
     EXPECT_EQ(std::string(e.what()), dir + ": is a directory, not an image file");
   }
+}
+
+// The size read from the header equals the decoded size, for every format
+// peek_image_size reads, at sizes of one pixel, odd sizes and a long strip.
+TEST(Image, PeekedSizesAreTheDecodedSizes) {
+  struct Format {
+    const char* ext;
+    int type;
+    std::vector<int> params;
+  };
+  const std::vector<Format> formats = {
+      {".png", CV_8UC3, {}},
+      {".png", CV_16UC1, {}},
+      {".jpg", CV_8UC3, {}},
+      {".jpg", CV_8UC1, {cv::IMWRITE_JPEG_PROGRESSIVE, 1}},
+      {".bmp", CV_8UC3, {}},
+      {".bmp", CV_8UC4, {}},
+      {".webp", CV_8UC3, {cv::IMWRITE_WEBP_QUALITY, 90}},   // lossy: a VP8 chunk
+      {".webp", CV_8UC3, {cv::IMWRITE_WEBP_QUALITY, 101}},  // lossless: VP8L
+      {".webp", CV_8UC4, {cv::IMWRITE_WEBP_QUALITY, 90}},   // lossy with alpha: VP8X
+      {".tiff", CV_8UC3, {}},
+      {".tiff", CV_16UC1, {}},
+      {".pgm", CV_8UC1, {}},
+      {".ppm", CV_8UC3, {}},
+      {".pfm", CV_32FC3, {}},
+      {".ras", CV_8UC3, {}},
+  };
+  const std::vector<std::pair<int, int>> sizes = {{1, 1}, {37, 23}, {23, 37}, {1001, 3}, {2, 700}};
+  for (const Format& f : formats)
+    for (const auto& [w, h] : sizes) {
+      const std::vector<uint8_t> file = encode(random_bgr(w, h, f.type, unsigned(w * h)), f.ext, f.params);
+      const cv::Mat decoded = cv::imdecode(file, cv::IMREAD_UNCHANGED);
+      ASSERT_EQ(decoded.cols * decoded.rows, w * h) << f.ext;
+      int64_t pw = -1, ph = -1;
+      ASSERT_TRUE(scalehp::peek_image_size(file, &pw, &ph)) << f.ext << " " << w << "x" << h;
+      EXPECT_EQ(pw, decoded.cols) << f.ext;
+      EXPECT_EQ(ph, decoded.rows) << f.ext;
+      // A file cut short within its header gives no size, or the right one.
+      for (size_t cut = 0; cut < std::min(file.size(), size_t(40)); ++cut) {
+        pw = ph = -1;
+        if (scalehp::peek_image_size(std::vector<uint8_t>(file.begin(), file.begin() + long(cut)), &pw,
+                                     &ph) &&
+            (pw != w || ph != h))
+          ADD_FAILURE() << f.ext << " cut to " << cut << " bytes gave " << pw << "x" << ph;
+      }
+    }
+  // A top-down BMP stores its height negated.
+  std::vector<uint8_t> bmp = encode(random_bgr(37, 23, CV_8UC3, 9), ".bmp");
+  const int32_t negated = -23;
+  std::memcpy(&bmp[22], &negated, 4);
+  int64_t pw = 0, ph = 0;
+  ASSERT_TRUE(scalehp::peek_image_size(bmp, &pw, &ph));
+  EXPECT_EQ(pw, 37);
+  EXPECT_EQ(ph, 23);
+  const cv::Mat top_down = cv::imdecode(bmp, cv::IMREAD_UNCHANGED);
+  EXPECT_EQ(top_down.rows, 23);
+  // Formats it does not read.
+  EXPECT_FALSE(scalehp::peek_image_size(encode(random_bgr(37, 23, CV_32FC3, 9), ".hdr"), &pw, &ph));
+  EXPECT_FALSE(
+      scalehp::peek_image_size({'n', 'o', 't', ' ', 'a', 'n', ' ', 'i', 'm', 'a', 'g', 'e'}, &pw, &ph));
+}
+
+// A header that claims more than kMaxImagePixels is refused with the size it
+// claims before anything is decoded, in each format read; in one it is not read
+// (Radiance HDR), OpenCV's own limit is reported in the same terms.
+TEST(Image, HugeImagesAreRefusedByTheirHeaderInEveryFormat) {
+  const std::string too_many = " pixels is more than the 100000000 the engine accepts (downscale it first)";
+  std::vector<uint8_t> png = encode(random_bgr(37, 23, CV_8UC3, 1), ".png");
+  png[16] = 0, png[17] = 0, png[18] = 0x30, png[19] = 0x39;  // 12345 wide
+  png[20] = 0, png[21] = 0, png[22] = 0x1f, png[23] = 0xa5;  // 8101 high
+  EXPECT_EQ(error_of(png), "img: 12345x8101" + too_many);
+  std::vector<uint8_t> bmp = encode(random_bgr(37, 23, CV_8UC3, 2), ".bmp");
+  const int32_t size[2] = {12345, -8101};
+  std::memcpy(&bmp[18], size, 8);
+  EXPECT_EQ(error_of(bmp), "img: 12345x8101" + too_many);
+  std::vector<uint8_t> webp = encode(random_bgr(37, 23, CV_8UC3, 3), ".webp", {cv::IMWRITE_WEBP_QUALITY, 90});
+  webp[26] = 12345 & 0xff, webp[27] = 12345 >> 8, webp[28] = 8101 & 0xff, webp[29] = 8101 >> 8;
+  EXPECT_EQ(error_of(webp), "img: 12345x8101" + too_many);
+  const std::string pnm = "P6\n# a comment\n12345 8101\n255\n";
+  EXPECT_EQ(error_of(std::vector<uint8_t>(pnm.begin(), pnm.end())), "img: 12345x8101" + too_many);
+  const std::string hdr = "#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 40000 +X 40000\n";
+  EXPECT_EQ(
+      error_of(std::vector<uint8_t>(hdr.begin(), hdr.end())),
+      "img: its header declares more pixels than OpenCV decodes, far more than the 100000000 the engine "
+      "accepts (downscale it first)");
 }
 
 // Formats OpenCV does not read (a phone's HEIC, a GIF from the web) are named,

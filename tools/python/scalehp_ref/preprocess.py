@@ -12,48 +12,129 @@ MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
 
-def _tiff_orientation(t):
-    """The orientation tag (0x0112) of a TIFF-format EXIF block's first directory: 1-8, or 1."""
+def _tiff_entry(t, tag):
+    """(u16, u32, offset) of the entry for `tag` in the first image directory of the TIFF-format
+    block `t` (a TIFF file, or a JPEG's or PNG's EXIF block), u16/u32 reading the block's byte
+    order; None where the block is malformed or has no such entry. engine/image.cpp's TiffBlock."""
     if len(t) < 8 or t[:2] not in (b"II", b"MM"):
-        return 1
+        return None
     e = "<" if t[:2] == b"II" else ">"
     u16 = lambda i: struct.unpack_from(e + "H", t, i)[0]  # noqa: E731
     u32 = lambda i: struct.unpack_from(e + "I", t, i)[0]  # noqa: E731
     if u16(2) != 42:
-        return 1
+        return None
     ifd = u32(4)
     if ifd > len(t) - 2:
-        return 1
+        return None
     for k in range(u16(ifd)):
         i = ifd + 2 + 12 * k  # tag, type, count, value
         if i + 12 > len(t):
             break
-        if u16(i) == 0x0112:
-            v = u16(i + 8) if u16(i + 2) == 3 and u32(i + 4) == 1 else 1  # one SHORT
-            return v if 1 <= v <= 8 else 1
-    return 1
+        if u16(i) == tag:
+            return u16, u32, i
+    return None
+
+
+def _tiff_orientation(t):
+    """The orientation tag (0x0112) of a TIFF-format EXIF block's first directory: 1-8, or 1."""
+    found = _tiff_entry(t, 0x0112)
+    if found is None:
+        return 1
+    u16, u32, i = found
+    v = u16(i + 8) if u16(i + 2) == 3 and u32(i + 4) == 1 else 1  # one SHORT
+    return v if 1 <= v <= 8 else 1
+
+
+def _jpeg_segments(data):
+    """(marker, at, length) of each segment of a JPEG's header, after its SOI and up to its scan,
+    while the header is well formed: engine/image.cpp's for_each_jpeg_segment."""
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return
+        m = data[i + 1]
+        if m == 0xFF:  # fill byte
+            i += 1
+            continue
+        if m in (0xDA, 0xD9):  # the scan or the end
+            return
+        n = (data[i + 2] << 8) | data[i + 3]
+        if n < 2 or i + 2 + n > len(data):
+            return
+        yield m, i, n
+        i += 2 + n
+
+
+def peek_size(data):
+    """(width, height) that an image file's header declares, read without decoding it, for PNG,
+    JPEG, BMP, WebP, TIFF (its first image), PNM, PFM and Sun raster; None for other formats and
+    for a header cut short or malformed. engine/image.cpp's peek_image_size, rule for rule."""
+    data = bytes(data)
+    le = lambda i, n: int.from_bytes(data[i:i + n], "little")  # noqa: E731
+    be = lambda i, n: int.from_bytes(data[i:i + n], "big")  # noqa: E731
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return (be(16, 4), be(20, 4)) if len(data) >= 24 else None
+    if data[:3] == b"\xff\xd8\xff":
+        for m, i, n in _jpeg_segments(data):
+            if 0xC0 <= m <= 0xCF and m not in (0xC4, 0xC8, 0xCC) and n >= 7:  # a SOF
+                return be(i + 7, 2), be(i + 5, 2)
+        return None
+    if data[:2] == b"BM" and len(data) >= 26:
+        if le(14, 4) == 12:  # OS/2 BITMAPCOREHEADER: 16-bit sizes
+            return le(18, 2), le(20, 2)
+        w, h = struct.unpack_from("<ii", data, 18)  # signed, height < 0 top-down
+        return abs(w), abs(h)
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP" and len(data) >= 30:
+        chunk = data[12:16]
+        if chunk == b"VP8X":  # extended: canvas size minus one, 24 bits each
+            return le(24, 3) + 1, le(27, 3) + 1
+        if chunk == b"VP8L" and data[20] == 0x2F:  # lossless: 14 bits each, minus one
+            bits = le(21, 4)
+            return (bits & 0x3FFF) + 1, (bits >> 14 & 0x3FFF) + 1
+        if chunk == b"VP8 " and data[23:26] == b"\x9d\x01\x2a":  # lossy key frame
+            return le(26, 2) & 0x3FFF, le(28, 2) & 0x3FFF
+        return None
+    if data[:3] == b"II*" or data[:4] == b"MM\x00*":
+        size = []
+        for tag in (256, 257):  # ImageWidth, ImageLength: one SHORT or LONG
+            found = _tiff_entry(data, tag)
+            if found is None:
+                return None
+            u16, u32, i = found
+            if u32(i + 4) != 1 or u16(i + 2) not in (3, 4):
+                return None
+            size.append(u16(i + 8) if u16(i + 2) == 3 else u32(i + 8))
+        return tuple(size)
+    if len(data) >= 12 and data[:4] == b"\x59\xa6\x6a\x95":  # Sun raster
+        return be(4, 4), be(8, 4)
+    if len(data) >= 2 and data[0:1] == b"P" and data[1:2] in b"123456Ff":
+        # PNM or PFM: width and height in decimal after the magic, with blanks and # comments between
+        i, size, blank = 2, [], b" \t\n\v\f\r"
+        for _ in range(2):
+            while True:
+                while i < len(data) and data[i] in blank:
+                    i += 1
+                if i >= len(data) or data[i] != ord("#"):
+                    break
+                while i < len(data) and data[i] not in b"\n\r":
+                    i += 1
+            start = i
+            while i < len(data) and 48 <= data[i] <= 57 and i - start < 10:
+                i += 1
+            if i == start or i >= len(data) or data[i] not in blank:
+                return None
+            size.append(int(data[start:i]))
+        return tuple(size)
+    return None
 
 
 def exif_orientation(data):
     """The EXIF orientation of a JPEG (its first APP1 segment that starts "Exif") or a PNG (its
     eXIf chunk before the image data); 1 for other files. The engine's rule (engine/image.cpp)."""
     if data[:3] == b"\xff\xd8\xff":
-        i = 2
-        while i + 4 <= len(data):
-            if data[i] != 0xFF:
-                return 1
-            m = data[i + 1]
-            if m == 0xFF:
-                i += 1
-                continue
-            if m in (0xDA, 0xD9):
-                return 1
-            n = (data[i + 2] << 8) | data[i + 3]
-            if n < 2 or i + 2 + n > len(data):
-                return 1
+        for m, i, n in _jpeg_segments(data):
             if m == 0xE1 and n >= 8 and data[i + 4:i + 10] == b"Exif\x00\x00":
                 return _tiff_orientation(data[i + 10:i + 2 + n])
-            i += 2 + n
         return 1
     if data[:8] == b"\x89PNG\r\n\x1a\n":
         i = 8
@@ -105,7 +186,16 @@ def decode_rgb(data, label="image"):
         raise ValueError(f"{label}: the image file is empty")
     if data[:3] == b"\xff\xd8\xff" and b"\xff\xd9" not in data[-4096:]:
         raise ValueError(f"{label}: truncated JPEG (no end-of-image marker)")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    size = peek_size(data)  # a huge image is refused before it is decoded
+    if size is not None:
+        refuse_huge(size[0], size[1], label)
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:
+        if "CV_IO_MAX_IMAGE_PIXELS" in e.err:  # OpenCV's own limit, in a format peek_size does not read
+            raise ValueError(f"{label}: its header declares more pixels than OpenCV decodes, far more than the "
+                             f"{MAX_IMAGE_PIXELS} the engine accepts (downscale it first)") from None
+        raise ValueError(f"{label}: cannot decode the image (OpenCV: {e.err})") from None
     if img is None or img.size == 0:
         format = undecodable_format(data)
         if format:

@@ -164,6 +164,78 @@ def test_formats_opencv_cannot_decode_are_named_as_the_engine_names_them():
         decode_rgb(b"\0\0\0\x18ftypisom".ljust(64, b"Z"), "img")
 
 
+def test_peeked_sizes_are_the_decoded_sizes():
+    """peek_size (engine/image.cpp's peek_image_size) reads the size each format's header
+    declares: the decoded size, at one pixel, odd sizes and long strips, and for a file cut short
+    within its header no size or the right one. tests/image_test.cpp's PeekedSizesAreTheDecodedSizes."""
+    from scalehp_ref.preprocess import peek_size
+    formats = [(".png", np.uint8, 3, []), (".png", np.uint16, 1, []), (".jpg", np.uint8, 3, []),
+               (".jpg", np.uint8, 1, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]), (".bmp", np.uint8, 3, []),
+               (".bmp", np.uint8, 4, []), (".webp", np.uint8, 3, [cv2.IMWRITE_WEBP_QUALITY, 90]),
+               (".webp", np.uint8, 3, [cv2.IMWRITE_WEBP_QUALITY, 101]),
+               (".webp", np.uint8, 4, [cv2.IMWRITE_WEBP_QUALITY, 90]), (".tiff", np.uint8, 3, []),
+               (".tiff", np.uint16, 1, []), (".pgm", np.uint8, 1, []), (".ppm", np.uint8, 3, []),
+               (".pfm", np.float32, 3, []), (".ras", np.uint8, 3, [])]
+    rng = np.random.default_rng(5)
+    for ext, dtype, channels, params in formats:
+        for w, h in [(1, 1), (37, 23), (23, 37), (1001, 3), (2, 700)]:
+            top = 1.0 if dtype == np.float32 else np.iinfo(dtype).max
+            img = (rng.random((h, w, channels)) * top).astype(dtype)
+            img = img[:, :, 0] if channels == 1 else img
+            data = cv2.imencode(ext, img, params)[1].tobytes()
+            decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+            assert peek_size(data) == (decoded.shape[1], decoded.shape[0]) == (w, h), (ext, w, h)
+            for cut in range(min(len(data), 40)):
+                assert peek_size(data[:cut]) in (None, (w, h)), (ext, w, h, cut)
+    bmp = bytearray(cv2.imencode(".bmp", smooth(37, 23, 9))[1].tobytes())
+    bmp[22:26] = struct.pack("<i", -23)  # top-down
+    assert peek_size(bytes(bmp)) == (37, 23)
+    assert peek_size(cv2.imencode(".hdr", smooth(37, 23, 9, 1.0, np.float32))[1].tobytes()) is None
+    assert peek_size(b"not an image") is None
+
+
+def huge_headers():
+    """Files whose header claims 12345 x 8101 pixels, one per way of reading it, and a Radiance
+    HDR (a format peek_size does not read) that claims more than OpenCV decodes."""
+    png = bytearray(cv2.imencode(".png", smooth(37, 23, 1))[1].tobytes())
+    png[16:24] = struct.pack(">II", 12345, 8101)
+    bmp = bytearray(cv2.imencode(".bmp", smooth(37, 23, 2))[1].tobytes())
+    bmp[18:26] = struct.pack("<ii", 12345, -8101)
+    webp = bytearray(cv2.imencode(".webp", smooth(37, 23, 3), [cv2.IMWRITE_WEBP_QUALITY, 90])[1].tobytes())
+    webp[26:30] = struct.pack("<HH", 12345, 8101)
+    return {"h.png": bytes(png), "h.bmp": bytes(bmp), "h.webp": bytes(webp),
+            "h.ppm": b"P6\n# a comment\n12345 8101\n255\n",
+            "h.hdr": b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 40000 +X 40000\n"}
+
+
+def test_huge_images_are_refused_by_their_header_as_the_engine_refuses_them(tmp_path):
+    """A header claiming more pixels than the engine accepts is refused before decoding, by
+    decode_rgb, `ref.py infer` and `scalehp infer` in the same line. Before, the reference
+    decoded what OpenCV would (a 12000 x 12000 BMP header: 432 MB asked for, then "not an image
+    OpenCV can decode"), and beyond OpenCV's own limit ended in a cv2.error traceback."""
+    too_many = " pixels is more than the 100000000 the engine accepts (downscale it first)"
+    beyond = ("its header declares more pixels than OpenCV decodes, far more than the 100000000 the engine "
+              "accepts (downscale it first)")
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 3)
+    for name, data in huge_headers().items():
+        want = beyond if name.endswith(".hdr") else "12345x8101" + too_many
+        with pytest.raises(ValueError) as e:
+            decode_rgb(data, "img")
+        assert str(e.value) == "img: " + want
+        path = str(tmp_path / name)
+        with open(path, "wb") as f:
+            f.write(data)
+        eng = subprocess.run([CLI, "infer", path, "--model", model, "--K", "100,100,18,11", "--backend", "cpu"],
+                             capture_output=True, text=True, timeout=120)
+        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
+                              model, "--image", path, "--K", "100,100,18,11"], capture_output=True, text=True,
+                             timeout=120)
+        line = f"error: {path}: {want}"
+        assert eng.returncode == 2 and line in eng.stderr.splitlines(), (name, eng.stderr)
+        assert ref.returncode != 0 and ref.stderr.splitlines() == [line], (name, ref.stderr)
+
+
 @pytest.mark.parametrize("kind", ["jpeg_exif_6", "png_exif_5", "png16_rgb", "png16_gray", "png_rgba",
                                   "tiff_float"])
 def test_image_files_decode_alike_in_the_engine_and_the_reference(tmp_path, kind):
