@@ -26,6 +26,10 @@ constexpr std::array<std::array<int, 2>, 12> kImrBones = {{{0, 5}, {5, 6}, {6, 7
 // s* = mean length of the 12 IMR bones.
 double imr_scale(const Joints3d& joints);
 
+// No hand's IMR bones average more than this many metres (a person's, about 0.03): joints beyond
+// it are in another unit, most often millimetres.
+constexpr double kMaxHandScale = 1.0;
+
 // u = fx*x/z + cx, v = fy*y/z + cy. Joints with z <= 0 have no image; the caller checks.
 Joints2d project(const Intrinsics<double>& K, const Joints3d& joints_cam);
 

@@ -4,13 +4,15 @@
 #include <gtest/gtest.h>
 #include <unistd.h>
 
+#include <algorithm>
+#include <cstdio>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <nlohmann/json.hpp>
 #include <random>
 #include <sstream>
-
-#include <nlohmann/json.hpp>
+#include <tuple>
 
 #include "cli_fixture.h"
 #include "hand_fixtures.h"
@@ -267,6 +269,42 @@ TEST_F(CliSolveEval, EvalRejectsBadFiles) {
   expect_rejected("eval --gt-xyz " + gt + " --pred-xyz " + pred + " --gt-boxes " + gt + " --pred-boxes " + gt,
                   {"gt_xyz.json", "[0][0]", "expected 4 numbers"});
   expect_rejected("eval --gt-xyz " + dir_.string() + " --pred-xyz " + pred, {"is a directory"});
+}
+
+// Poses in millimetres where the files hold metres gave every metric a thousand times too large
+// (or, for the ground truth, the predictions' error against hands a metre long), without a word.
+// A file whose median hand is larger than any hand is refused; a few wild predictions are not.
+TEST_F(CliSolveEval, EvalRefusesPosesThatAreNotInMetres) {
+  std::mt19937 rng(45);
+  const EvalFiles f = eval_files(rng, 5);
+  auto times = [](std::vector<Joints3d> poses, double k, size_t count) {
+    for (size_t i = 0; i < count; ++i) poses[i] *= k;
+    return poses;
+  };
+  const std::string gt = write("gt_xyz.json", list_of(f.gt)), pred = write("pred_xyz.json", list_of(f.pred));
+  const std::string gt_mm = write("gt_mm.json", list_of(times(f.gt, 1000, 5)));
+  const std::string pred_mm = write("pred_mm.json", list_of(times(f.pred, 1000, 5)));
+  const std::string median = "its median hand's IMR bones average ";
+  const std::string tail = " m, where a person's average about 0.03 m: joints are metres (millimetres?)";
+  for (const auto& [g, p, named] : {std::tuple{gt, pred_mm, pred_mm}, {gt_mm, pred, gt_mm}}) {
+    const CliRun r = run("eval --gt-xyz " + g + " --pred-xyz " + p);
+    EXPECT_EQ(r.rc, 2) << r.err;
+    EXPECT_NE(r.err.find(named + ": " + median), std::string::npos) << r.err;
+    EXPECT_NE(r.err.find(tail), std::string::npos) << r.err;
+    EXPECT_EQ(r.out, "");
+  }
+  // The message gives the median, in metres.
+  std::vector<double> s;
+  for (const Joints3d& p : f.pred) s.push_back(imr_scale(p) * 1000);
+  std::sort(s.begin(), s.end());
+  char m[32];
+  std::snprintf(m, sizeof m, "%.3g", s[2]);
+  EXPECT_NE(run("eval --gt-xyz " + gt + " --pred-xyz " + pred_mm).err.find(median + m + tail),
+            std::string::npos);
+  // Two of five predictions a thousand times too large are wild predictions, measured as such.
+  const CliRun wild =
+      run("eval --gt-xyz " + gt + " --pred-xyz " + write("wild.json", list_of(times(f.pred, 1000, 2))));
+  EXPECT_EQ(wild.rc, 0) << wild.err;
 }
 
 }  // namespace

@@ -159,8 +159,8 @@ TEST_F(ModelCommands, EvalWithoutHandsIsUndefinedNotZero) {
   EXPECT_NE(none.err.find("no images to evaluate"), std::string::npos) << none.err;
 }
 
-// A dataset whose ground truth cannot be in the camera frame, or whose intrinsics do not fit its
-// image, is refused, naming the file, the entry and the image, not measured.
+// A dataset whose ground truth cannot be in metres in the camera frame, or whose intrinsics do not
+// fit its image, is refused, naming the file, the entry and the image, not measured.
 TEST_F(ModelCommands, EvalRefusesGroundTruthBehindTheCameraAndAbsurdIntrinsics) {
   const fs::path data = dir_ / "bad_gt";
   fs::create_directories(data / "rgb");
@@ -181,7 +181,20 @@ TEST_F(ModelCommands, EvalRefusesGroundTruthBehindTheCameraAndAbsurdIntrinsics) 
             std::string::npos)
       << behind.err;
 
-  hand["xyz"][7][2] = 0.4;
+  // A hand in millimetres: every metric would be a thousand times too large.
+  for (auto& joint : hand["xyz"])
+    for (auto& v : joint) v = v.get<double>() * 1000;
+  hand["xyz"][7][2] = 400.0;
+  std::ofstream(data / "hands.json") << nlohmann::json::array({nlohmann::json::array({hand})}).dump();
+  const CliRun mm = run(eval);
+  EXPECT_EQ(mm.rc, 2);
+  EXPECT_NE(mm.err.find("hands.json: [0][0].xyz: a hand whose IMR bones average 30 m is no hand: joints are "
+                        "metres in the camera frame (millimetres?)"),
+            std::string::npos)
+      << mm.err;
+
+  for (auto& joint : hand["xyz"])
+    for (auto& v : joint) v = v.get<double>() / 1000;
   std::ofstream(data / "hands.json") << nlohmann::json::array({nlohmann::json::array({hand})}).dump();
   const nlohmann::json far = {{1e6, 0, 58.5}, {0, 1e6, 37}, {0, 0, 1}};  // a focal length for another image
   std::ofstream(data / "K.json") << nlohmann::json::array({far}).dump();

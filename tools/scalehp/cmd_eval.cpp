@@ -6,6 +6,8 @@
 // compares prediction files with ground-truth files. Every mode of this command
 // (this one, or one that runs a model over a dataset) only feeds samples to a
 // MetricAccumulator (engine/metrics.h) and prints its summary with report().
+#include <algorithm>
+#include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <string>
@@ -13,8 +15,8 @@
 
 #include "command.h"
 #include "error.h"
-#include "hand_json.h"
 #include "eval_model.h"
+#include "hand_json.h"
 #include "metrics.h"
 #include "model_cli.h"
 
@@ -81,11 +83,31 @@ void require_count(std::size_t got, std::size_t want, const std::string& file, c
                      std::to_string(want));
 }
 
+// A file of poses whose median hand is larger than any hand is in another unit (most often
+// millimetres): every metric of it would be off by that factor, without a word. The median, so
+// that a few wild predictions do not count.
+void check_metres(const std::vector<Joints3d>& poses, const std::string& file) {
+  std::vector<double> s;
+  for (const Joints3d& p : poses)
+    if (const double v = imr_scale(p); std::isfinite(v)) s.push_back(v);
+  if (s.empty()) return;
+  std::sort(s.begin(), s.end());
+  const size_t n = s.size();
+  const double median = n % 2 ? s[n / 2] : (s[n / 2 - 1] + s[n / 2]) / 2;
+  if (median <= kMaxHandScale) return;
+  char m[32];
+  std::snprintf(m, sizeof m, "%.3g", median);
+  throw InputError(file + ": its median hand's IMR bones average " + m +
+                   " m, where a person's average about 0.03 m: joints are metres (millimetres?)");
+}
+
 // Prediction files against ground-truth files.
 void eval_prediction_files(const EvalOptions& o, MetricAccumulator& acc) {
   const std::vector<Joints3d> gt = json_io::load_xyz_list(o.gt_xyz, /*allow_submission=*/false);
   const std::vector<Joints3d> pred = json_io::load_xyz_list(o.pred_xyz, /*allow_submission=*/true);
   require_count(pred.size(), gt.size(), o.pred_xyz, o.gt_xyz);
+  check_metres(gt, o.gt_xyz);
+  check_metres(pred, o.pred_xyz);
   std::vector<Intrinsics<double>> Ks;
   if (!o.gt_K.empty()) {
     Ks = json_io::load_K_list(o.gt_K);

@@ -76,9 +76,9 @@ void refuse_freihand_root(const std::string& dir) {
   throw InputError(dir + ": a FreiHAND download, whose images are in " + where + ": pass " + pass);
 }
 
-// A ground-truth joint at z <= 0 cannot have been seen by the camera: the file is not in metres
-// in the camera frame (another frame, or the axes flipped), and its metrics would be meaningless.
-void check_in_front(const Joints3d& xyz, const std::string& file, const std::string& at) {
+}  // namespace
+
+void check_gt_joints(const Joints3d& xyz, const std::string& file, const std::string& at) {
   for (int j = 0; j < kNumJoints; ++j)
     if (!(xyz(j, 2) > 0)) {
       char z[32];
@@ -86,7 +86,16 @@ void check_in_front(const Joints3d& xyz, const std::string& file, const std::str
       throw InputError(file + ": " + at + "[" + std::to_string(j) + "]: z = " + z +
                        " m puts a ground-truth joint behind the camera (joints are metres in the camera frame)");
     }
+  const double s = imr_scale(xyz);
+  if (s > kMaxHandScale) {
+    char m[32];
+    std::snprintf(m, sizeof m, "%.3g", s);
+    throw InputError(file + ": " + at + ": a hand whose IMR bones average " + m +
+                     " m is no hand: joints are metres in the camera frame (millimetres?)");
+  }
 }
+
+namespace {
 
 // Per image the visible ground-truth hands: hands.json (the project's
 // datasets), or FreiHAND's xyz.json with the box of the projected joints
@@ -109,7 +118,7 @@ std::vector<std::vector<GtHand>> load_hands(const std::string& dir, const std::v
           if (!h.contains(key)) throw InputError(hp + ": " + at + ": missing '" + key + "'");
         GtHand g;
         g.xyz = json_io::joints3(h["xyz"], hp, at + ".xyz");
-        check_in_front(g.xyz, hp, at + ".xyz");
+        check_gt_joints(g.xyz, hp, at + ".xyz");
         g.uv = json_io::joints2(h["uv"], hp, at + ".uv");
         const Eigen::VectorXd b = json_io::vector(h["box"], 4, hp, at + ".box");
         g.box = {b[0], b[1], b[2], b[3]};
@@ -125,7 +134,7 @@ std::vector<std::vector<GtHand>> load_hands(const std::string& dir, const std::v
   for (size_t i = 0; i < xyz.size() && i < Ks.size(); ++i) {
     GtHand g;
     g.xyz = xyz[i];
-    check_in_front(g.xyz, xp, "[" + std::to_string(i) + "]");
+    check_gt_joints(g.xyz, xp, "[" + std::to_string(i) + "]");
     g.uv = project(Ks[i], xyz[i]);
     const Eigen::Vector2d lo = g.uv.colwise().minCoeff(), hi = g.uv.colwise().maxCoeff();
     const double m = 0.15 * (hi - lo).maxCoeff();

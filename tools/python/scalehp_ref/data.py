@@ -6,6 +6,7 @@ import os
 import numpy as np
 
 from .preprocess import load_rgb, preprocess
+from .solver import IMR_BONES
 
 
 def _load_json(path):
@@ -83,14 +84,25 @@ def _array(v, shape, at):
     return a
 
 
+# No hand's IMR bones average more than this many metres (a person's, about 0.03): joints beyond it
+# are in another unit, most often millimetres. engine/metrics.h kMaxHandScale.
+MAX_HAND_SCALE = 1.0
+
+
 def _check_xyz(v, at):
     """A ground-truth hand's 21 joints; one at z <= 0 cannot be in the camera frame (a file in
-    another frame, or with flipped axes), and metrics against it would mean nothing."""
+    another frame, or with flipped axes), and one whose IMR bones average more than
+    MAX_HAND_SCALE is in another unit: metrics against either would mean nothing. The engine's
+    check_gt_joints (tools/scalehp/eval_model.h)."""
     xyz = _array(v, (21, 3), at)
     if (xyz[:, 2] <= 0).any():
         j = int(np.argmax(xyz[:, 2] <= 0))
         raise ValueError(f"{at}[{j}]: z = {xyz[j, 2]:g} m puts a ground-truth joint behind the "
                          "camera (joints are metres in the camera frame)")
+    s = np.mean([np.linalg.norm(xyz[b] - xyz[a]) for a, b in IMR_BONES])
+    if s > MAX_HAND_SCALE:
+        raise ValueError(f"{at}: a hand whose IMR bones average {s:.3g} m is no hand: joints are metres in the "
+                         "camera frame (millimetres?)")
 
 
 def _check_hand(h, at):

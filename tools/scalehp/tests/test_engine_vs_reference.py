@@ -258,6 +258,33 @@ def test_image_files_decode_alike_in_the_engine_and_the_reference(tmp_path, kind
     compare(tmp_path, "bidirectional", w, h, seed=13, ipath=ipath)
 
 
+def test_a_dataset_in_millimetres_is_refused_by_both_tools_alike(tmp_path):
+    """Ground truth in millimetres gave every metric a thousand times too large in both tools,
+    without a word. Both now refuse the first hand larger than any hand, in the same words."""
+    from scalehp_ref.stickdata import write_dataset
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 4)
+    d = tmp_path / "d"
+    write_dataset(str(d), 3, seed=5, size=(96, 72))
+    hands = json.loads((d / "hands.json").read_text())
+    for image_hands in hands:
+        for h in image_hands:
+            h["xyz"] = (np.asarray(h["xyz"]) * 1000).tolist()
+    (d / "hands.json").write_text(json.dumps(hands))
+    i = next(i for i, h in enumerate(hands) if h)
+    s = np.mean([np.linalg.norm(np.subtract(hands[i][0]["xyz"][b], hands[i][0]["xyz"][a]))
+                 for a, b in [(0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10), (10, 11), (11, 12), (0, 13),
+                              (13, 14), (14, 15), (15, 16)]])
+    want = (f"{d}/hands.json: [{i}][0].xyz: a hand whose IMR bones average {s:.3g} m is no hand: joints are "
+            "metres in the camera frame (millimetres?)")
+    eng = subprocess.run([CLI, "eval", "--model", model, "--data", str(d), "--backend", "cpu"],
+                         capture_output=True, text=True, timeout=120)
+    ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval", "--model", model,
+                          "--data", str(d)], capture_output=True, text=True, timeout=120)
+    assert eng.returncode == 2 and eng.stderr.splitlines()[-1] == "scalehp eval: " + want, eng.stderr
+    assert ref.returncode != 0 and ref.stderr.splitlines()[-1] == "error: " + want, ref.stderr
+
+
 @pytest.mark.parametrize("mode", [[], ["--oracle-boxes"], ["--oracle-boxes", "--gt-parts", "2d"],
                                   ["--gt-parts", "3d,scale"]])
 def test_eval_of_the_bundled_model_matches_the_reference(tmp_path, mode):
