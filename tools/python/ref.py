@@ -14,6 +14,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+from scalehp_ref.files import RefusedInput  # noqa: E402 - torch-free, as the rest is imported late
+
 
 def blas_oversubscription(threads, env=None, cores=None):
     """The warning for torch's --threads pool beside a multi-threaded OpenBLAS pool that
@@ -36,9 +38,9 @@ def parse_K(s):
     try:
         fx, fy, cx, cy = (float(v) for v in s.split(","))
     except ValueError:
-        raise SystemExit(f"error: --K must be fx,fy,cx,cy (got '{s}')")
+        raise RefusedInput(f"--K must be fx,fy,cx,cy (got '{s}')")
     if not all(math.isfinite(v) for v in (fx, fy, cx, cy)):
-        raise SystemExit(f"error: --K must hold finite numbers (got '{s}')")
+        raise RefusedInput(f"--K must hold finite numbers (got '{s}')")
     return [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
 
 
@@ -120,7 +122,7 @@ def parse_gt_parts(s):
     parts = [v for v in (s or "").split(",") if v]
     bad = [v for v in parts if v not in GT_PARTS]
     if bad:
-        raise SystemExit(f"error: --gt-parts: unknown part {bad[0]!r} (choose from {', '.join(GT_PARTS)})")
+        raise RefusedInput(f"--gt-parts: unknown part {bad[0]!r} (choose from {', '.join(GT_PARTS)})")
     return set(parts)
 
 
@@ -219,7 +221,7 @@ def parse_K_size(s):
     """--K-size "W,H" (or "WxH"): the image size the intrinsics were given for."""
     parts = s.replace("x", ",", 1).split(",") if "," in s or "x" in s else []
     if len(parts) != 2 or not all(p.isdigit() and 1 <= int(p) <= 1000000 for p in parts):
-        raise SystemExit(f"error: --K-size must be W,H (two whole numbers of pixels), got '{s}'")
+        raise RefusedInput(f"--K-size must be W,H (two whole numbers of pixels), got '{s}'")
     return int(parts[0]), int(parts[1])
 
 
@@ -253,11 +255,11 @@ def cmd_infer(a):
         try:
             K = K_for_size(K, at, rgb.shape[1], rgb.shape[0])
         except ValueError as e:
-            raise SystemExit(f"error: {a.image}: --K with --K-size: {e}") from None
+            raise RefusedInput(f"{a.image}: --K with --K-size: {e}") from None
     try:  # named as scalehp infer names it: the image, then where K came from
         check_intrinsics(K, rgb.shape[1], rgb.shape[0])
     except ValueError as e:
-        raise SystemExit(f"error: {a.image}: --K: {e}") from None
+        raise RefusedInput(f"{a.image}: --K: {e}") from None
     print(json.dumps({"hands": m.predict(rgb, K)}, indent=1))
 
 
@@ -537,7 +539,13 @@ def main(argv=None):
     except StdoutError as e:  # as scalehp says it
         os.dup2(os.open(os.devnull, os.O_WRONLY), stdout.fileno())  # nothing left to flush at exit
         raise SystemExit(f"error: could not write standard output: {e}") from None
-    except (ValueError, OSError) as e:  # bad input: a missing or malformed file, ModelFileError too
+    except RefusedInput as e:  # bad input, refused by name: exit status 2, as scalehp's
+        print(e.code, file=sys.stderr)
+        raise SystemExit(2) from None
+    except ValueError as e:  # bad input: a missing or malformed file, ModelFileError too
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except OSError as e:  # a file that cannot be written, a device that fails
         raise SystemExit(f"error: {e}") from None
     finally:
         sys.stdout = stdout

@@ -4,6 +4,14 @@ import os
 import tempfile
 
 
+class RefusedInput(SystemExit):
+    """A command's input refused: "error: MESSAGE" and, through ref.py's main, exit status 2, as
+    `scalehp` exits on bad input (a command run some other way exits 1 with the same line)."""
+
+    def __init__(self, message):
+        super().__init__(f"error: {message}")
+
+
 def read_file_bytes(path, what, error=ValueError):
     """The file's bytes, or `error` (a ValueError) in the engine's words: "PATH: is a directory,
     not a model file", "PATH: cannot open the image file: No such file or directory"."""

@@ -13,7 +13,7 @@ import torch
 from .config import get_config, validate_config
 from .data import HandDataset, prepare_sample
 from .detector import box_cxcywh_to_xyxy, box_iou
-from .files import write_file_whole
+from .files import RefusedInput, write_file_whole
 from .losses import detection_loss, hand_loss, joint_heatmap_loss
 from .layers import MLP
 from .preprocess import MEAN, STD
@@ -273,15 +273,15 @@ def save_ckpt(path, model, opt, stage, step, extra=None):
 
 
 def load_checkpoint(path, keys=("cfg", "model"), advice=""):
-    """A training checkpoint (save_ckpt's dict) holding at least `keys`; SystemExit naming the
+    """A training checkpoint (save_ckpt's dict) holding at least `keys`; RefusedInput naming the
     file, with `advice` after the reason, if it is none (a damaged or foreign file)."""
     try:
         state = torch.load(path)
     except Exception as e:  # noqa: BLE001 - pickle, zip and I/O errors alike
-        raise SystemExit(f"error: {path}: not a training checkpoint ({e}){advice}") from None
+        raise RefusedInput(f"{path}: not a training checkpoint ({e}){advice}") from None
     missing = [k for k in keys if k not in state] if isinstance(state, dict) else list(keys)
     if missing:
-        raise SystemExit(f"error: {path}: not a training checkpoint (no {'/'.join(missing)}){advice}")
+        raise RefusedInput(f"{path}: not a training checkpoint (no {'/'.join(missing)}){advice}")
     return state
 
 
@@ -592,11 +592,11 @@ def augment_from_args(args):
     try:
         lo, hi = (float(v) for v in zoom.split(","))
     except ValueError:
-        raise SystemExit(f"error: --zoom: expected LO,HI (e.g. 1,2), got {zoom!r}") from None
+        raise RefusedInput(f"--zoom: expected LO,HI (e.g. 1,2), got {zoom!r}") from None
     try:
         aug = Augment(args.flip, (lo, hi))
     except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
+        raise RefusedInput(str(e)) from None
     return aug if aug.active() else None
 
 
@@ -606,7 +606,7 @@ def load_source(path):
     file holds what the engine runs (F32 or F16 tensors, no optimizer), so a shipped model can be
     trained further."""
     if not os.path.isfile(path):
-        raise SystemExit(f"error: {path}: no such file")
+        raise RefusedInput(f"{path}: no such file")
     with open(path, "rb") as fh:
         head = fh.read(8)
     if path.endswith(".safetensors") or (len(head) == 8 and head[:2] != b"PK"):
@@ -614,7 +614,7 @@ def load_source(path):
         try:
             model = load_model(path)
         except ModelFileError as e:
-            raise SystemExit(f"error: {e}")
+            raise RefusedInput(str(e)) from None
         # load_model has cast an F16 file's tensors to the parameters' own dtypes
         return {"cfg": copy.deepcopy(model.cfg), "model": dict(model.state_dict())}
     return load_checkpoint(path)
@@ -657,9 +657,9 @@ def run(args):
     afresh = "; it is where this run would resume from: remove it, or give another --out"
     state = load_checkpoint(ckpt, CHECKPOINT_KEYS, afresh) if os.path.exists(ckpt) else None
     if args.init_detector and args.init_from:
-        raise SystemExit("error: --init-detector and --init-from are exclusive")
+        raise RefusedInput("--init-detector and --init-from are exclusive")
     if args.init_stage is not None and not (args.init_detector or args.init_from):
-        raise SystemExit("error: --init-stage goes with --init-detector or --init-from")
+        raise RefusedInput("--init-stage goes with --init-detector or --init-from")
     init_stage = args.init_stage or (1 if args.init_from else 2)
     init = args.init_detector or args.init_from
     src = load_source(init) if init and not state else None
@@ -672,7 +672,7 @@ def run(args):
             cfg = config_from_args(copy.deepcopy(src["cfg"]) if src else get_config(args.config),
                                    args)
         except ValueError as e:
-            raise SystemExit(f"error: {e}")
+            raise RefusedInput(str(e)) from None
     if args.box_threshold is not None:
         # inference only, so it may change on a resumed run too
         cfg["box_threshold"] = args.box_threshold
@@ -686,8 +686,8 @@ def run(args):
             model.load_state_dict(state["model"])
         except RuntimeError as e:  # the run was started with other options (--heatmap)
             first = str(e).strip().splitlines()
-            raise SystemExit(f"error: {ckpt} does not fit this run's model ({' '.join(first[:2])}){afresh}; "
-                             f"or resume with the options the run was started with") from None
+            raise RefusedInput(f"{ckpt} does not fit this run's model ({' '.join(first[:2])}){afresh}; "
+                               f"or resume with the options the run was started with") from None
         stage, step = state["stage"], state["step"]
         log(f"resuming from {ckpt}: stage {stage} step {step}")
     if src and args.init_from:
@@ -726,8 +726,8 @@ def run(args):
             why = ("none of their images lists a ground-truth hand (does hands.json list any?)" if gt == 0 else
                    f"no detector query overlaps any of the {gt} ground-truth hand{'s' * (gt != 1)} in them by IoU 0.1: the "
                    f"detector is not trained enough (more --det-steps, or --init-detector a trained one)")
-            raise SystemExit(f"error: {args.data}: the detector's memory of {len(mem)} images holds no "
-                             f"training hand for stage 2: {why}; --hand-steps 0 skips stage 2")
+            raise RefusedInput(f"{args.data}: the detector's memory of {len(mem)} images holds no "
+                               f"training hand for stage 2: {why}; --hand-steps 0 skips stage 2")
         train_hand(model, mem, inst, args.hand_steps, args.hand_batch, args.hand_lr, ckpt, step,
                    opt_state, rng=rng, minutes=args.hand_minutes, elapsed=elapsed, cam=args.cam_loss,
                    sampler=args.hand_sampler, pa=args.pa_loss)
@@ -748,8 +748,8 @@ def check_export_path(path):
     than after it."""
     d = os.path.dirname(os.path.abspath(path))
     if os.path.isdir(path):
-        raise SystemExit(f"error: --export {path}: is a directory (name the model file)")
+        raise RefusedInput(f"--export {path}: is a directory (name the model file)")
     if not os.path.isdir(d):
-        raise SystemExit(f"error: --export {path}: no directory {d}")
+        raise RefusedInput(f"--export {path}: no directory {d}")
     if not os.access(d, os.W_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
-        raise SystemExit(f"error: --export {path}: cannot be written (permission denied)")
+        raise RefusedInput(f"--export {path}: cannot be written (permission denied)")

@@ -81,18 +81,18 @@ def test_infer_prints_spec_fields_and_rejects_bad_input(tmp_path):
         own = 0 if h["degenerate"] else sum(1 for q in h["joints_cam"] if q[2] <= 0)
         assert h["joints_behind_camera"] == own
     bad = run("infer", "--model", model, "--image", img, "--K", "1,2,3", check=False)
-    assert bad.returncode != 0 and "fx,fy,cx,cy" in bad.stderr
+    assert bad.returncode == 2 and "fx,fy,cx,cy" in bad.stderr
     (tmp_path / "x.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{}")
     bad = run("infer", "--model", str(tmp_path / "x.safetensors"), "--image", img, "--K", "1,1,1,1",
               check=False)
-    assert bad.returncode != 0 and "error:" in bad.stderr and "Traceback" not in bad.stderr
+    assert bad.returncode == 2 and "error:" in bad.stderr and "Traceback" not in bad.stderr
     # what the engine refuses, the reference refuses too: absurd intrinsics, bad images
     for K, msg in (("130,130,nan,37", "--K must hold finite"), ("0,130,58.5,37", "positive"),
                    ("130,130,5000,37", "principal point"), ("1e30,130,58.5,37", "focal length fx"),
                    ("130,5,58.5,37", "focal length fy"), ("130,30,58.5,37", "pixel aspect"),
                    ("-130,130,58.5,37", "positive"), ("130,130,-500,37", "principal point")):
         bad = run("infer", "--model", model, "--image", img, "--K", K, check=False)
-        assert bad.returncode != 0 and msg in bad.stderr and "Traceback" not in bad.stderr, K
+        assert bad.returncode == 2 and msg in bad.stderr and "Traceback" not in bad.stderr, K
     import cv2
     jpg = cv2.imencode(".jpg", cv2.imread(img))[1].tobytes()
     for name, data, msg in (("cut.jpg", jpg[:len(jpg) // 2], "truncated JPEG"), ("empty.png", b"", "empty"),
@@ -100,7 +100,7 @@ def test_infer_prints_spec_fields_and_rejects_bad_input(tmp_path):
         (tmp_path / name).write_bytes(data)
         bad = run("infer", "--model", model, "--image", str(tmp_path / name), "--K", "130,130,58.5,37",
                   check=False)
-        assert bad.returncode != 0 and msg in bad.stderr and "Traceback" not in bad.stderr, name
+        assert bad.returncode == 2 and msg in bad.stderr and "Traceback" not in bad.stderr, name
 
 
 def test_train_resumes_exports_and_evaluates(tmp_path):
@@ -137,7 +137,7 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
     assert abs(layout["scale_l1_mm"] - orc["scale_l1_mm"]) < 1e-6
     assert orc["cs_mpjpe_mm"] > 1.0  # the untrained model's own parts are far off
     bad = run(*ev, "2d,pose", check=False)
-    assert bad.returncode != 0 and "unknown part 'pose'" in bad.stderr
+    assert bad.returncode == 2 and "unknown part 'pose'" in bad.stderr
     cal = run("calibrate", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
               "--limit", "3").stdout
     assert "best_f1_threshold" in cal and sum(ln.startswith("threshold ") for ln in cal.splitlines()) == 12
@@ -166,12 +166,12 @@ def test_a_run_directory_with_a_damaged_checkpoint_is_refused_by_name(tmp_path):
             ckpt.write_bytes(data)
         before = ckpt.read_bytes()
         bad = run(*common, "--out", str(tmp_path / name), check=False)
-        assert bad.returncode != 0 and f"{ckpt}: {msg}" in bad.stderr and "remove it, or give another --out" \
+        assert bad.returncode == 2 and f"{ckpt}: {msg}" in bad.stderr and "remove it, or give another --out" \
             in bad.stderr and "Traceback" not in bad.stderr, (name, bad.stderr)
         assert ckpt.read_bytes() == before, name
     # the checkpoint of a --heatmap run carries the training-only head: resumed without it
     bad = run(*common, "--out", str(tmp_path / "heat"), "--det-steps", "2", check=False)
-    assert bad.returncode != 0 and "does not fit this run's model" in bad.stderr \
+    assert bad.returncode == 2 and "does not fit this run's model" in bad.stderr \
         and "Traceback" not in bad.stderr, bad.stderr
     assert "resuming" in run(*common, "--out", str(tmp_path / "heat"), "--heatmap", "0.5").stdout
 
@@ -208,7 +208,7 @@ def test_an_export_that_cannot_be_written_fails_before_training(tmp_path):
     for export, msg in ((tmp_path / "none" / "m.safetensors", "no directory " + str(tmp_path / "none")),
                         (tmp_path / "dir", "is a directory (name the model file)")):
         bad = run(*train, "--out", str(tmp_path / "r"), "--export", str(export), check=False)
-        assert bad.returncode != 0 and f"--export {export}: {msg}" in bad.stderr, bad.stderr
+        assert bad.returncode == 2 and f"--export {export}: {msg}" in bad.stderr, bad.stderr
         assert "[det]" not in bad.stdout and not (tmp_path / "r" / "last.pt").exists(), bad.stdout
 
 
@@ -254,17 +254,17 @@ def test_eval_names_the_bad_file_of_a_broken_dataset(tmp_path):
             ("cut_image", lambda d: (d / "rgb" / "00000002.jpg").write_bytes(
                 (d / "rgb" / "00000002.jpg").read_bytes()[:300]), "00000002.jpg")):
         bad = broken(name, edit)
-        assert bad.returncode != 0 and msg in bad.stderr and "Traceback" not in bad.stderr, (name, bad.stderr)
+        assert bad.returncode == 2 and msg in bad.stderr and "Traceback" not in bad.stderr, (name, bad.stderr)
     # train reads the same files: one line, not a traceback
     train = ("train", "--config", "tiny", "--det-steps", "1", "--batch", "2", "--hand-batch", "2")
     bad = run(*train, "--data", str(tmp_path / "cut_image"), "--out", str(tmp_path / "r1"), check=False)
-    assert bad.returncode != 0 and "00000002.jpg" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+    assert bad.returncode == 2 and "00000002.jpg" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
     # a dataset without a hand trains the detector, and stops with a reason before stage 2
     nohands = tmp_path / "nohands"
     shutil.copytree(tmp_path / "d", nohands)
     (nohands / "hands.json").write_text(json.dumps([[] for _ in range(3)]))
     bad = run(*train, "--hand-steps", "1", "--data", str(nohands), "--out", str(tmp_path / "r2"), check=False)
-    assert bad.returncode != 0 and "[det] step 1" in bad.stdout and "no training hand" in bad.stderr \
+    assert bad.returncode == 2 and "[det] step 1" in bad.stdout and "no training hand" in bad.stderr \
         and "(does hands.json list any?)" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
 
 
@@ -287,7 +287,7 @@ def test_every_subcommand_words_its_bad_input(tmp_path):
             (("eval", "--model", model, "--data", str(tmp_path), "--limit", "0"), "--limit: must be >= 1"),
             (("calibrate", "--model", model, "--data", str(tmp_path), "--limit", "0"), "--limit: must be >= 1")):
         bad = run(*args, check=False)
-        assert bad.returncode != 0 and msg in bad.stderr and "Traceback" not in bad.stderr, (args, bad.stderr)
+        assert bad.returncode == 2 and msg in bad.stderr and "Traceback" not in bad.stderr, (args, bad.stderr)
 
 
 def test_init_detector_brings_its_configuration(tmp_path):
@@ -305,14 +305,14 @@ def test_init_detector_brings_its_configuration(tmp_path):
     assert cfg["backbone"]["out_indices"] == [0, 1, 2] and cfg["input"]["long_edge"] == 80
     assert cfg["hand"]["scale_token"] == "none"
     bad = run("train", *common, "--out", str(tmp_path / "bad"), "--out-indices", "3,1", check=False)
-    assert bad.returncode != 0 and "out_indices" in bad.stderr
+    assert bad.returncode == 2 and "out_indices" in bad.stderr
     # --init-stage 1: the reused detector trains further in stage 1 first
     p = run("train", *common, "--out", str(tmp_path / "s1"), "--init-detector",
             str(tmp_path / "det" / "last.pt"), "--init-stage", "1", "--det-steps", "1",
             "--hand-steps", "1", "--joint", "0.5")
     assert "training from stage 1" in p.stdout and "[det] step 1 " in p.stdout
     bad = run("train", *common, "--out", str(tmp_path / "bad2"), "--init-stage", "1", check=False)
-    assert bad.returncode != 0 and "--init-stage" in bad.stderr
+    assert bad.returncode == 2 and "--init-stage" in bad.stderr
 
 
 def test_init_from_trains_the_whole_model_further(tmp_path):
@@ -334,7 +334,7 @@ def test_init_from_trains_the_whole_model_further(tmp_path):
     bad = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "c"), "--init-from",
               str(tmp_path / "a" / "last.pt"), "--init-detector", str(tmp_path / "a" / "last.pt"),
               check=False)
-    assert bad.returncode != 0 and "exclusive" in bad.stderr
+    assert bad.returncode == 2 and "exclusive" in bad.stderr
     # a model file (a shipped model) starts a run as well: same weights, same configuration
     run("export", "--checkpoint", str(tmp_path / "a" / "last.pt"), "--out", str(tmp_path / "a.safetensors"))
     p = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "f"), "--init-from",
@@ -348,7 +348,7 @@ def test_init_from_trains_the_whole_model_further(tmp_path):
     for junk in ("junk.safetensors", "junk.pt", "missing.pt"):
         bad = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "j"), "--init-from",
                   str(tmp_path / junk), check=False)
-        assert bad.returncode != 0 and junk in bad.stderr and "Traceback" not in bad.stderr
+        assert bad.returncode == 2 and junk in bad.stderr and "Traceback" not in bad.stderr
     # --init-stage 2: the detector stays as it was, the reused hand decoder trains further
     p = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "h"), "--init-from",
             str(tmp_path / "a" / "last.pt"), "--init-stage", "2", "--det-steps", "5",
@@ -365,7 +365,7 @@ def test_init_from_trains_the_whole_model_further(tmp_path):
     assert load_model(str(tmp_path / "h.safetensors")).cfg["box_threshold"] == 0.2
     bad = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "h"), "--box-threshold", "1.5",
               check=False)
-    assert bad.returncode != 0 and "--box-threshold" in bad.stderr
+    assert bad.returncode == 2 and "--box-threshold" in bad.stderr
 
 
 def test_train_rejects_bad_weights_rates_and_budgets(tmp_path):
@@ -402,13 +402,13 @@ def test_eval_of_no_hands_is_undefined_not_zero(tmp_path):
     text = run("eval", "--model", model, "--data", str(d)).stdout
     assert "det_recall       nan" in text and "auc_0_50mm       nan" in text, text
     bad = run("calibrate", "--model", model, "--data", str(d), check=False)
-    assert bad.returncode == 1 and "recall is undefined" in bad.stderr, bad.stderr
+    assert bad.returncode == 2 and "recall is undefined" in bad.stderr, bad.stderr
     (d / "K.json").write_text("[]")
     (d / "hands.json").write_text("[]")
     for args in (("eval", "--model", model), ("calibrate", "--model", model),
                  ("train", "--config", "tiny", "--out", str(tmp_path / "r"))):
         bad = run(*args, "--data", str(d), check=False)
-        assert bad.returncode == 1 and "no images to" in bad.stderr and "Traceback" not in bad.stderr, \
+        assert bad.returncode == 2 and "no images to" in bad.stderr and "Traceback" not in bad.stderr, \
             (args, bad.stderr)
 
 
@@ -455,10 +455,10 @@ def test_average_writes_a_model_file_and_rejects_bad_input(tmp_path):
     m = load_model(out)
     assert m.cfg["box_threshold"] == 0.25
     p = run("average", paths[0], "--out", str(tmp_path / "x.safetensors"), check=False)
-    assert p.returncode != 0 and "at least two" in p.stderr
+    assert p.returncode == 2 and "at least two" in p.stderr
     p = run("average", paths[0], str(tmp_path / "missing.safetensors"), "--out",
             str(tmp_path / "x.safetensors"), check=False)
-    assert p.returncode != 0 and "missing.safetensors" in p.stderr and "Traceback" not in p.stderr
+    assert p.returncode == 2 and "missing.safetensors" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "x.safetensors").exists()
 
 
@@ -475,7 +475,7 @@ def test_eval_refuses_ground_truth_behind_the_camera(tmp_path):
     hands[i][0]["xyz"][5][2] = -0.2
     (d / "hands.json").write_text(json.dumps(hands))
     bad = run("eval", "--model", model, "--data", str(d), check=False)
-    assert bad.returncode == 1 and "Traceback" not in bad.stderr, bad.stderr
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr
     assert f"hands.json: [{i}][0].xyz[5]: z = -0.2 m puts a ground-truth joint behind the camera" \
         in bad.stderr, bad.stderr
     # and a malformed entry is named, not a KeyError, IndexError or AttributeError traceback
@@ -486,7 +486,7 @@ def test_eval_refuses_ground_truth_behind_the_camera(tmp_path):
         edit(hands[i][0])
         (d / "hands.json").write_text(json.dumps(hands))
         bad = run("eval", "--model", model, "--data", str(d), check=False)
-        assert bad.returncode == 1 and "Traceback" not in bad.stderr, bad.stderr
+        assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr
         assert f"hands.json: [{i}][0]" in bad.stderr and said in bad.stderr, (said, bad.stderr)
 
 

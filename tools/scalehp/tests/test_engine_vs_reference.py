@@ -233,7 +233,7 @@ def test_huge_images_are_refused_by_their_header_as_the_engine_refuses_them(tmp_
                              timeout=120)
         line = f"error: {path}: {want}"
         assert eng.returncode == 2 and line in eng.stderr.splitlines(), (name, eng.stderr)
-        assert ref.returncode != 0 and ref.stderr.splitlines() == [line], (name, ref.stderr)
+        assert ref.returncode == 2 and ref.stderr.splitlines() == [line], (name, ref.stderr)
 
 
 @pytest.mark.parametrize("kind", ["jpeg_exif_6", "png_exif_5", "png16_rgb", "png16_gray", "png_rgba",
@@ -282,7 +282,7 @@ def test_a_dataset_in_millimetres_is_refused_by_both_tools_alike(tmp_path):
     ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval", "--model", model,
                           "--data", str(d)], capture_output=True, text=True, timeout=120)
     assert eng.returncode == 2 and eng.stderr.splitlines()[-1] == "scalehp eval: " + want, eng.stderr
-    assert ref.returncode != 0 and ref.stderr.splitlines()[-1] == "error: " + want, ref.stderr
+    assert ref.returncode == 2 and ref.stderr.splitlines()[-1] == "error: " + want, ref.stderr
 
 
 @pytest.mark.parametrize("mode", [[], ["--oracle-boxes"], ["--oracle-boxes", "--gt-parts", "2d"],
@@ -390,7 +390,7 @@ def test_files_that_cannot_be_opened_are_named_alike_by_the_engine_and_the_refer
                              capture_output=True, text=True, timeout=120)
         eng = subprocess.run([CLI, "infer", image, "--model", mdl, "--K", "500,500,191.5,255.5", "--backend", "cpu"],
                              capture_output=True, text=True, timeout=120)
-        assert ref.returncode != 0 and eng.returncode == 2, (ref.stderr, eng.stderr)
+        assert ref.returncode == 2 and eng.returncode == 2, (ref.stderr, eng.stderr)
         said = [p.stderr.strip().splitlines()[-1].split(": ", 1)[1] for p in (ref, eng)]
         assert said == [want, want], said
 
@@ -415,7 +415,7 @@ def test_a_bad_K_in_a_dataset_is_refused_alike_on_reading_it(tmp_path):
                               model, "--data", str(data)], capture_output=True, text=True, timeout=120)
         eng = subprocess.run([CLI, "eval", "--model", model, "--data", str(data), "--backend", "cpu"],
                              capture_output=True, text=True, timeout=120)
-        assert ref.returncode != 0 and eng.returncode == 2, (ref.stderr, eng.stderr)
+        assert ref.returncode == 2 and eng.returncode == 2, (ref.stderr, eng.stderr)
         said = [p.stderr.strip().splitlines()[-1].split(": ", 1)[1] for p in (ref, eng)]
         assert said == [str(data / "K.json") + ": " + want] * 2, said
         assert "eval  [" not in ref.stderr, ref.stderr  # refused before the first image
@@ -457,7 +457,7 @@ def test_a_freihand_download_is_evaluated_from_its_split_folder(tmp_path):
     ref, got = both(root)
     want = (f"{root}: a FreiHAND download, whose images are in evaluation/rgb and training/rgb: pass "
             f"{root / 'evaluation'} or {root / 'training'}")
-    assert ref.returncode == 1 and want in ref.stderr, ref.stderr
+    assert ref.returncode == 2 and want in ref.stderr, ref.stderr
     assert got.returncode == 2 and want in got.stderr, got.stderr
 
 
@@ -495,13 +495,13 @@ def test_K_size_scales_K_alike_in_the_engine_and_the_reference(tmp_path):
                 np.testing.assert_allclose(g["root_cam"], w["root_cam"], atol=1e-5)
     for size in ("600,300", "400,600"):
         ref, eng = ref_infer(size), engine_infer(size)
-        assert ref.returncode != 0 and eng.returncode == 2, (ref.stderr, eng.stderr)
+        assert ref.returncode == 2 and eng.returncode == 2, (ref.stderr, eng.stderr)
         msg = "not a scaled copy (cropped, or turned by its EXIF orientation?), so K cannot be scaled to it"
         assert msg in ref.stderr and msg in eng.stderr, (ref.stderr, eng.stderr)
         assert "Traceback" not in ref.stderr
     for bad in ("600", "0,400", "600,-4", "a,b", "600,400,3"):
         ref = ref_infer(bad)
-        assert ref.returncode != 0 and "--K-size must be W,H" in ref.stderr, (bad, ref.stderr)
+        assert ref.returncode == 2 and "--K-size must be W,H" in ref.stderr, (bad, ref.stderr)
 
 
 def test_arrays_the_engine_would_refuse_are_refused_by_the_reference(tmp_path):
@@ -559,7 +559,7 @@ def test_intrinsics_are_checked_by_predict_as_the_engine_checks_them(tmp_path):
                               str(tmp_path / "m.safetensors"), "--image", ipath, "--K", f"{fx},{fy},{cx},{cy}"],
                              capture_output=True, text=True, timeout=120)
         said = [ln for ln in out.stderr.splitlines() if ln.startswith("error: ")]
-        assert ref.returncode != 0 and ref.stderr.splitlines() == said, (ref.stderr, out.stderr)
+        assert ref.returncode == 2 and ref.stderr.splitlines() == said, (ref.stderr, out.stderr)
     with pytest.raises(ValueError, match="intrinsics: intrinsics must be finite numbers"):
         model.predict(rgb, [[float("nan"), 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
     assert len(model.predict(rgb, good)) == 3
