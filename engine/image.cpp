@@ -296,6 +296,30 @@ void refuse_huge(int64_t w, int64_t h, const std::string& label) {
                      " the engine accepts (downscale it first)");
 }
 
+// A file cut short (a partial download, a full disk) in the formats whose decoders
+// would only print their complaint: its description, or empty. A PNG must hold its
+// IEND chunk (anywhere: bytes appended after it are tolerated), and an uncompressed
+// BMP all its rows. Called after refuse_huge, so the sizes
+// are small enough to multiply.
+std::string cut_short(const std::vector<uint8_t>& b, int64_t w, int64_t h) {
+  if (is_png(b)) {
+    static const uint8_t kIend[8] = {'I', 'E', 'N', 'D', 0xae, 0x42, 0x60, 0x82};  // type and CRC
+    if (std::search(b.begin() + 8, b.end(), kIend, kIend + 8) == b.end())
+      return "truncated PNG (no IEND chunk)";
+    return "";
+  }
+  if (starts_with(b, 0, "BM") && b.size() >= 34 && le(b, 14, 4) >= 40) {
+    const uint32_t compression = le(b, 30, 4);
+    if (compression != 0 && compression != 3) return "";  // BI_RGB, BI_BITFIELDS: rows as they are
+    const int64_t stride = (w * int64_t(le(b, 28, 2)) + 31) / 32 * 4;
+    const int64_t need = int64_t(le(b, 10, 4)) + stride * h;
+    if (int64_t(b.size()) < need)
+      return "truncated BMP (its rows end at byte " + std::to_string(need) + ", the file at " +
+             std::to_string(b.size()) + ")";
+  }
+  return "";
+}
+
 }  // namespace
 
 RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& label, DecodeNotes* notes) {
@@ -304,7 +328,10 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
     throw InputError(label + ": truncated JPEG (no end-of-image marker)");
   // Read the size first so that a huge image is refused before it is decoded.
   int64_t pw = 0, ph = 0;
-  if (peek_image_size(bytes, &pw, &ph)) refuse_huge(pw, ph, label);
+  if (peek_image_size(bytes, &pw, &ph)) {
+    refuse_huge(pw, ph, label);
+    if (const std::string cut = cut_short(bytes, pw, ph); !cut.empty()) throw InputError(label + ": " + cut);
+  }
   cv::Mat raw(1, static_cast<int>(bytes.size()), CV_8UC1, const_cast<uint8_t*>(bytes.data()));
   cv::Mat img;
   try {

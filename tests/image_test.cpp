@@ -260,6 +260,7 @@ TEST(Image, PeekedSizesAreTheDecodedSizes) {
       const std::vector<uint8_t> file = encode(random_bgr(w, h, f.type, unsigned(w * h)), f.ext, f.params);
       const cv::Mat decoded = cv::imdecode(file, cv::IMREAD_UNCHANGED);
       ASSERT_EQ(decoded.cols * decoded.rows, w * h) << f.ext;
+      EXPECT_EQ(error_of(file), "") << f.ext << " " << w << "x" << h;  // a whole file is not "truncated"
       int64_t pw = -1, ph = -1;
       ASSERT_TRUE(scalehp::peek_image_size(file, &pw, &ph)) << f.ext << " " << w << "x" << h;
       EXPECT_EQ(pw, decoded.cols) << f.ext;
@@ -312,6 +313,27 @@ TEST(Image, HugeImagesAreRefusedByTheirHeaderInEveryFormat) {
       error_of(std::vector<uint8_t>(hdr.begin(), hdr.end())),
       "img: its header declares more pixels than OpenCV decodes, far more than the 100000000 the engine "
       "accepts (downscale it first)");
+}
+
+// A PNG or BMP cut short is refused as truncated, before OpenCV's decoders print
+// their own complaint; bytes appended after a PNG's IEND chunk are not a cut.
+TEST(Image, TruncatedPngAndBmpAreRefusedByName) {
+  const std::vector<uint8_t> png = encode(random_bgr(61, 47, CV_8UC3, 7), ".png");
+  for (size_t keep : {size_t(40), png.size() / 2, png.size() - 1})
+    EXPECT_EQ(error_of(std::vector<uint8_t>(png.begin(), png.begin() + long(keep))),
+              "img: truncated PNG (no IEND chunk)")
+        << keep;
+  std::vector<uint8_t> appended = png;
+  appended.resize(png.size() + 10000, 0x5a);
+  EXPECT_EQ(error_of(appended), "");
+  for (int type : {CV_8UC3, CV_8UC4, CV_8UC1}) {
+    const std::vector<uint8_t> bmp = encode(random_bgr(61, 47, type, 8), ".bmp");  // rows padded to 4 bytes
+    EXPECT_EQ(error_of(bmp), "");
+    const size_t keep = bmp.size() - 3;
+    EXPECT_EQ(error_of(std::vector<uint8_t>(bmp.begin(), bmp.begin() + long(keep))),
+              "img: truncated BMP (its rows end at byte " + std::to_string(bmp.size()) + ", the file at " +
+                  std::to_string(keep) + ")");
+  }
 }
 
 // Formats OpenCV does not read (a phone's HEIC, a GIF from the web) are named,

@@ -164,7 +164,7 @@ TEST_F(InferCli, ImagesAndModelsAreReadFromPipes) {
   EXPECT_EQ(nlohmann::json::parse(model.out)["hands"], nlohmann::json::parse(file.out)["hands"]);
   const CliRun cut = run("infer /dev/stdin --model '" + kModel + "' " + kK + " --backend cpu --json",
                          "head -c 300 '" + kImage + "' |");
-  expect_refused(cut, "/dev/stdin: not an image OpenCV can decode, or a corrupt/truncated one");
+  expect_refused(cut, "/dev/stdin: truncated PNG (no IEND chunk)");
 }
 
 // An --out that cannot be made says why, before the model runs.

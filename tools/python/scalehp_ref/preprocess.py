@@ -175,6 +175,21 @@ def undecodable_format(data):
     return None
 
 
+def cut_short(data, w, h):
+    """What shows a file cut short in the formats whose decoders would only print their
+    complaint, or None: a PNG without its IEND chunk (anywhere: bytes appended after it are
+    tolerated), an uncompressed BMP without all its rows. engine/image.cpp's cut_short."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return None if b"IEND\xaeB`\x82" in data[8:] else "truncated PNG (no IEND chunk)"
+    if data[:2] == b"BM" and len(data) >= 34 and struct.unpack_from("<I", data, 14)[0] >= 40:
+        if struct.unpack_from("<I", data, 30)[0] not in (0, 3):  # BI_RGB, BI_BITFIELDS: rows as they are
+            return None
+        need = struct.unpack_from("<I", data, 10)[0] + (w * struct.unpack_from("<H", data, 28)[0] + 31) // 32 * 4 * h
+        if len(data) < need:
+            return f"truncated BMP (its rows end at byte {need}, the file at {len(data)})"
+    return None
+
+
 def decode_rgb(data, label="image"):
     """RGB uint8 [H,W,3] from an image file's bytes, decoded as the engine decodes them
     (engine/image.cpp, docs/DECISIONS.md): OpenCV's IMREAD_UNCHANGED; 16-bit samples to 8 by
@@ -189,6 +204,9 @@ def decode_rgb(data, label="image"):
     size = peek_size(data)  # a huge image is refused before it is decoded
     if size is not None:
         refuse_huge(size[0], size[1], label)
+        cut = cut_short(data, *size)
+        if cut:
+            raise ValueError(f"{label}: {cut}")
     try:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     except cv2.error as e:

@@ -185,6 +185,7 @@ def test_peeked_sizes_are_the_decoded_sizes():
             data = cv2.imencode(ext, img, params)[1].tobytes()
             decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
             assert peek_size(data) == (decoded.shape[1], decoded.shape[0]) == (w, h), (ext, w, h)
+            assert decode_rgb(data).shape[:2] == (h, w)  # a whole file is not "truncated"
             for cut in range(min(len(data), 40)):
                 assert peek_size(data[:cut]) in (None, (w, h)), (ext, w, h, cut)
     bmp = bytearray(cv2.imencode(".bmp", smooth(37, 23, 9))[1].tobytes())
@@ -233,6 +234,39 @@ def test_huge_images_are_refused_by_their_header_as_the_engine_refuses_them(tmp_
                              timeout=120)
         line = f"error: {path}: {want}"
         assert eng.returncode == 2 and line in eng.stderr.splitlines(), (name, eng.stderr)
+        assert ref.returncode == 2 and ref.stderr.splitlines() == [line], (name, ref.stderr)
+
+
+def test_truncated_png_and_bmp_are_refused_by_name_as_the_engine_refuses_them(tmp_path):
+    """A PNG or BMP cut short said "not an image OpenCV can decode" after a line from libpng or
+    OpenCV's BMP reader on stderr. Both tools now say it is truncated, in one line, and bytes
+    appended after a PNG's IEND chunk are not a cut. tests/image_test.cpp's
+    TruncatedPngAndBmpAreRefusedByName."""
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 6)
+    png = cv2.imencode(".png", smooth(61, 47, 7))[1].tobytes()
+    cases = {f"p{keep}.png": (png[:keep], "truncated PNG (no IEND chunk)") for keep in (40, len(png) // 2, len(png) - 1)}
+    for channels in (3, 4, 1):
+        bmp = cv2.imencode(".bmp", smooth(61, 47, 8, channels=channels))[1].tobytes()
+        assert decode_rgb(bmp).shape == (47, 61, 3)
+        cases[f"b{channels}.bmp"] = (bmp[:-3], f"truncated BMP (its rows end at byte {len(bmp)}, the file at "
+                                               f"{len(bmp) - 3})")
+    assert decode_rgb(png + b"Z" * 10000).shape == (47, 61, 3)
+    for name, (data, want) in cases.items():
+        with pytest.raises(ValueError) as e:
+            decode_rgb(data, "img")
+        assert str(e.value) == "img: " + want
+        path = str(tmp_path / name)
+        with open(path, "wb") as f:
+            f.write(data)
+        eng = subprocess.run([CLI, "infer", path, "--model", model, "--K", "100,100,30,23", "--backend", "cpu"],
+                             capture_output=True, text=True, timeout=120)
+        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
+                              model, "--image", path, "--K", "100,100,30,23"], capture_output=True, text=True,
+                             timeout=120)
+        line = f"error: {path}: {want}"
+        said = [ln for ln in eng.stderr.splitlines() if not ln.startswith("backend: ")]
+        assert eng.returncode == 2 and said == [line], (name, eng.stderr)
         assert ref.returncode == 2 and ref.stderr.splitlines() == [line], (name, ref.stderr)
 
 
