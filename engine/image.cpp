@@ -289,8 +289,9 @@ cv::Mat to_8_bits(const cv::Mat& img, F f) {
   return to;
 }
 
+// w * h > kMaxImagePixels, without the product: a header's sizes may each be up to 2^32.
 void refuse_huge(int64_t w, int64_t h, const std::string& label) {
-  if (w * h > kMaxImagePixels)
+  if (w > 0 && h > kMaxImagePixels / w)
     throw InputError(label + ": " + std::to_string(w) + "x" + std::to_string(h) +
                      " pixels is more than the " + std::to_string(kMaxImagePixels) +
                      " the engine accepts (downscale it first)");

@@ -299,6 +299,8 @@ TEST(Image, HugeImagesAreRefusedByTheirHeaderInEveryFormat) {
   png[16] = 0, png[17] = 0, png[18] = 0x30, png[19] = 0x39;  // 12345 wide
   png[20] = 0, png[21] = 0, png[22] = 0x1f, png[23] = 0xa5;  // 8101 high
   EXPECT_EQ(error_of(png), "img: 12345x8101" + too_many);
+  for (int i = 16; i < 24; ++i) png[size_t(i)] = 0xff;  // whose product overflows 64 bits
+  EXPECT_EQ(error_of(png), "img: 4294967295x4294967295" + too_many);
   std::vector<uint8_t> bmp = encode(random_bgr(37, 23, CV_8UC3, 2), ".bmp");
   const int32_t size[2] = {12345, -8101};
   std::memcpy(&bmp[18], size, 8);

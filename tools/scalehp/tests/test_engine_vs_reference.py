@@ -204,7 +204,8 @@ def huge_headers():
     bmp[18:26] = struct.pack("<ii", 12345, -8101)
     webp = bytearray(cv2.imencode(".webp", smooth(37, 23, 3), [cv2.IMWRITE_WEBP_QUALITY, 90])[1].tobytes())
     webp[26:30] = struct.pack("<HH", 12345, 8101)
-    return {"h.png": bytes(png), "h.bmp": bytes(bmp), "h.webp": bytes(webp),
+    widest = bytes(png[:16]) + b"\xff" * 8 + bytes(png[24:])  # 2^32 - 1 both ways
+    return {"h.png": bytes(png), "h.bmp": bytes(bmp), "h.webp": bytes(webp), "w.png": widest,
             "h.ppm": b"P6\n# a comment\n12345 8101\n255\n",
             "h.hdr": b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 40000 +X 40000\n"}
 
@@ -220,7 +221,8 @@ def test_huge_images_are_refused_by_their_header_as_the_engine_refuses_them(tmp_
     model = str(tmp_path / "m.safetensors")
     random_model(model, "bidirectional", 3)
     for name, data in huge_headers().items():
-        want = beyond if name.endswith(".hdr") else "12345x8101" + too_many
+        want = (beyond if name.endswith(".hdr") else
+                "4294967295x4294967295" + too_many if name == "w.png" else "12345x8101" + too_many)
         with pytest.raises(ValueError) as e:
             decode_rgb(data, "img")
         assert str(e.value) == "img: " + want
