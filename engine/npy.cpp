@@ -109,7 +109,7 @@ HostTensor read_npy(const std::string& path, const std::string& what) {
     throw InputError(where + ": file is shorter than its shape " + shape_str(shape) + " needs");
   HostTensor t(shape, dtype);
   if (elem == 4) {
-    std::memcpy(t.bytes.data(), raw.data(), raw.size());
+    if (!raw.empty()) std::memcpy(t.bytes.data(), raw.data(), raw.size());  // no null pointers to memcpy
   } else {
     for (int64_t i = 0; i < n; ++i) {
       int64_t v;

@@ -15,6 +15,36 @@ gtest_discover_tests(scalehp_tests
 # check: what the runs below repeat as other devices would.
 set(VULKAN_TESTS_FILTER "-InferCli.*:CliSolveEval.*:Cli.*:Version.*")
 
+# The parsers of files users hand the engine (images, model files, .npy), compiled again with
+# AddressSanitizer and UndefinedBehaviorSanitizer and fed mutated files (tests/sanitized).
+# Where the toolchain cannot link sanitized code, the test is left out with a note.
+include(CheckCXXSourceCompiles)
+set(SANITIZE_FLAGS -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer)
+string(REPLACE ";" " " CMAKE_REQUIRED_FLAGS "${SANITIZE_FLAGS}")
+set(CMAKE_REQUIRED_LINK_OPTIONS ${SANITIZE_FLAGS})
+check_cxx_source_compiles("int main() { return 0; }" SCALEHP_HAVE_SANITIZERS)
+unset(CMAKE_REQUIRED_FLAGS)
+unset(CMAKE_REQUIRED_LINK_OPTIONS)
+if(SCALEHP_HAVE_SANITIZERS)
+  add_executable(scalehp_sanitized_parsers sanitized/parsers_fuzz_test.cpp
+                 ${PROJECT_SOURCE_DIR}/engine/image.cpp ${PROJECT_SOURCE_DIR}/engine/model_file.cpp
+                 ${PROJECT_SOURCE_DIR}/engine/npy.cpp ${PROJECT_SOURCE_DIR}/engine/file_bytes.cpp
+                 ${PROJECT_SOURCE_DIR}/engine/tensor.cpp)
+  target_include_directories(scalehp_sanitized_parsers PRIVATE ${PROJECT_SOURCE_DIR}/engine)
+  target_include_directories(scalehp_sanitized_parsers SYSTEM PRIVATE ${OpenCV_INCLUDE_DIRS})
+  target_compile_options(scalehp_sanitized_parsers PRIVATE ${SANITIZE_FLAGS} -O1)
+  target_link_options(scalehp_sanitized_parsers PRIVATE ${SANITIZE_FLAGS})
+  target_link_libraries(scalehp_sanitized_parsers PRIVATE GTest::gtest GTest::gtest_main nlohmann_json::nlohmann_json
+                        Eigen3::Eigen opencv_core opencv_imgcodecs opencv_imgproc)
+  target_compile_definitions(scalehp_sanitized_parsers PRIVATE SCALEHP_TEST_DATA="${CMAKE_CURRENT_SOURCE_DIR}/data")
+  add_test(NAME sanitized.parsers COMMAND scalehp_sanitized_parsers --gtest_brief=1)
+  # Leak checking stops threads with ptrace, which containers often forbid; leaks are not
+  # what this test is for.
+  set_tests_properties(sanitized.parsers PROPERTIES ENVIRONMENT "ASAN_OPTIONS=detect_leaks=0" TIMEOUT 600)
+else()
+  message(STATUS "sanitizers cannot be linked here: sanitized.parsers is left out")
+endif()
+
 # The Vulkan tests again at lavapipe's other subgroup sizes (4 and 16 lanes).
 foreach(bits 128 512)
   add_test(NAME vulkan.lavapipe_${bits}_bits
