@@ -195,6 +195,42 @@ def test_peeked_sizes_are_the_decoded_sizes():
     assert peek_size(b"not an image") is None
 
 
+def test_mutated_image_files_decode_or_are_refused_by_name():
+    """decode_rgb (with peek_size and cut_short) on 4000 mutations of fifteen encodings: each
+    decodes or raises ValueError, never IndexError, struct.error or cv2.error from a header
+    cut short or garbled. The twin of tests/sanitized's MutatedImageHeaders."""
+    rng = np.random.default_rng(11)
+    seeds = []
+    for ext, img, params in [(".png", smooth(37, 23, 1), []), (".png", smooth(9, 5, 2, 65535, np.uint16), []),
+                             (".jpg", smooth(37, 23, 3), []), (".jpg", smooth(3, 61, 4, channels=1), []),
+                             (".bmp", smooth(37, 23, 5), []), (".bmp", smooth(37, 23, 6, channels=4), []),
+                             (".bmp", smooth(3, 61, 7, channels=1), []),
+                             (".webp", smooth(37, 23, 8), [cv2.IMWRITE_WEBP_QUALITY, 90]),
+                             (".webp", smooth(37, 23, 9), [cv2.IMWRITE_WEBP_QUALITY, 101]),
+                             (".webp", smooth(37, 23, 10, channels=4), [cv2.IMWRITE_WEBP_QUALITY, 90]),
+                             (".tiff", smooth(37, 23, 11), []), (".tiff", smooth(9, 5, 12, 65535, np.uint16), []),
+                             (".ppm", smooth(37, 23, 13), []), (".pgm", smooth(3, 61, 14, channels=1), []),
+                             (".ras", smooth(37, 23, 15), [])]:
+        ok, buf = cv2.imencode(ext, img, params)
+        assert ok, ext
+        seeds.append(buf.tobytes())
+    refused = 0
+    for case in range(4000):
+        b = bytearray(seeds[rng.integers(len(seeds))])
+        for _ in range(rng.integers(1, 7)):
+            span = min(len(b), 64) if rng.integers(4) else len(b)
+            b[rng.integers(span)] = int(rng.integers(256))
+        if rng.integers(3) == 0:
+            del b[rng.integers(len(b) + 1):]
+        try:
+            rgb = decode_rgb(bytes(b), "img")
+            assert rgb.dtype == np.uint8 and rgb.ndim == 3 and rgb.shape[2] == 3, case
+        except ValueError as e:
+            assert str(e).startswith("img: "), (case, str(e))
+            refused += 1
+    assert 1000 < refused < 4000
+
+
 def huge_headers():
     """Files whose header claims 12345 x 8101 pixels, one per way of reading it, and a Radiance
     HDR (a format peek_size does not read) that claims more than OpenCV decodes."""
