@@ -15,8 +15,9 @@ gtest_discover_tests(scalehp_tests
 # check: what the runs below repeat as other devices would.
 set(VULKAN_TESTS_FILTER "-InferCli.*:CliSolveEval.*:Cli.*:Version.*")
 
-# The parsers of files users hand the engine (images, model files, .npy), compiled again with
-# AddressSanitizer and UndefinedBehaviorSanitizer and fed mutated files (tests/sanitized).
+# The parsers of files users hand the engine (images, model files, .npy, eval's JSON lists),
+# compiled again with AddressSanitizer and UndefinedBehaviorSanitizer and fed mutated files
+# (tests/sanitized).
 # Where the toolchain cannot link sanitized code, the test is left out with a note.
 include(CheckCXXSourceCompiles)
 set(SANITIZE_FLAGS -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer)
@@ -29,7 +30,8 @@ if(SCALEHP_HAVE_SANITIZERS)
   add_executable(scalehp_sanitized_parsers sanitized/parsers_fuzz_test.cpp
                  ${PROJECT_SOURCE_DIR}/engine/image.cpp ${PROJECT_SOURCE_DIR}/engine/model_file.cpp
                  ${PROJECT_SOURCE_DIR}/engine/npy.cpp ${PROJECT_SOURCE_DIR}/engine/file_bytes.cpp
-                 ${PROJECT_SOURCE_DIR}/engine/tensor.cpp)
+                 ${PROJECT_SOURCE_DIR}/engine/tensor.cpp ${PROJECT_SOURCE_DIR}/engine/hand_json.cpp
+                 ${PROJECT_SOURCE_DIR}/engine/metrics.cpp ${PROJECT_SOURCE_DIR}/engine/solver.cpp)
   target_include_directories(scalehp_sanitized_parsers PRIVATE ${PROJECT_SOURCE_DIR}/engine)
   target_include_directories(scalehp_sanitized_parsers SYSTEM PRIVATE ${OpenCV_INCLUDE_DIRS})
   target_compile_options(scalehp_sanitized_parsers PRIVATE ${SANITIZE_FLAGS} -O1)

@@ -1,4 +1,5 @@
-// The parsers of files a user hands the engine (images, model files, .npy),
+// The parsers of files a user hands the engine (images, model files, .npy, and
+// the JSON lists of intrinsics, poses and boxes that eval reads),
 // built with AddressSanitizer and UndefinedBehaviorSanitizer and fed
 // deterministic mutations of valid files: each must decode or throw
 // InputError. An out-of-bounds read, an overflow or any other undefined
@@ -19,6 +20,7 @@
 #include <vector>
 
 #include "error.h"
+#include "hand_json.h"
 #include "image.h"
 #include "model_file.h"
 #include "npy.h"
@@ -193,6 +195,97 @@ TEST(SanitizedParsers, MutatedNpyHeaders) {
     std::ofstream(path, std::ios::binary) << file;
     expect_decoded_or_refused([&] { scalehp::read_npy(path); }, "case " + std::to_string(it) + ": " + h,
                               &refused);
+  }
+  EXPECT_GT(refused, cases / 2);
+  EXPECT_LT(refused, cases);
+}
+
+// A value of another type or at a limit, for a mutated JSON document.
+nlohmann::json odd_value(std::mt19937_64& rng) {
+  switch (rng() % 10) {
+    case 0:
+      return nullptr;
+    case 1:
+      return "x";
+    case 2:
+      return nlohmann::json::array();
+    case 3:
+      return nlohmann::json::object();
+    case 4:
+      return std::numeric_limits<double>::max();
+    case 5:
+      return -0.0;
+    case 6:
+      return std::numeric_limits<int64_t>::min();
+    case 7:
+      return nlohmann::json::array({1, 2});
+    case 8:
+      return std::numeric_limits<uint64_t>::max();
+    default:
+      return double(rng() % 1000) / 7;
+  }
+}
+
+// One edit somewhere in `j`: a value replaced, an element removed or added.
+void mutate(nlohmann::json& j, std::mt19937_64& rng) {
+  if (j.is_array() && !j.empty()) {
+    const size_t i = rng() % j.size();
+    switch (rng() % 5) {
+      case 0:
+        j[i] = odd_value(rng);
+        break;
+      case 1:
+        j.erase(i);
+        break;
+      case 2:
+        j.push_back(odd_value(rng));
+        break;
+      default:
+        mutate(j[i], rng);
+    }
+  } else if (j.is_object() && !j.empty()) {
+    auto it = j.begin();
+    std::advance(it, long(rng() % j.size()));
+    if (rng() % 3)
+      mutate(*it, rng);
+    else
+      *it = odd_value(rng);
+  } else {
+    j = odd_value(rng);
+  }
+}
+
+TEST(SanitizedParsers, MutatedJsonLists) {
+  using nlohmann::json;
+  json K = json::array(), xyz = json::array(), boxes = json::array(), verts = json::array();
+  for (int i = 0; i < 3; ++i) {
+    K.push_back({{500.0, 0, 320}, {0, 500.0, 240}, {0, 0, 1}});
+    json pose = json::array();
+    for (int j = 0; j < 21; ++j) pose.push_back({0.01 * j, 0.02, 0.5});
+    xyz.push_back(pose);
+    boxes.push_back(json::array({{1, 2, 30, 40}, {5, 5, 9, 9}}));
+    verts.push_back(json::array({{0, 0, 0.5}}));
+  }
+  const json documents[] = {K, xyz, boxes, json::array({xyz, verts})};  // the last: a submission
+  const std::string path = ::testing::TempDir() + "sanitized_parsers.json";
+  std::mt19937_64 rng(9);
+  long refused = 0;
+  const int cases = 8000;
+  for (int it = 0; it < cases; ++it) {
+    const int which = int(rng() % 4);
+    json d = documents[which];
+    for (int k = 1 + int(rng() % 3); k > 0; --k) mutate(d, rng);
+    std::ofstream(path) << d.dump();
+    expect_decoded_or_refused(
+        [&] {
+          if (which == 0)
+            scalehp::json_io::load_K_list(path);
+          else if (which == 2)
+            scalehp::json_io::load_box_lists(path);
+          else
+            scalehp::json_io::load_xyz_list(path, /*allow_submission=*/true);
+        },
+        "case " + std::to_string(it) + ": " + d.dump(), &refused);
   }
   EXPECT_GT(refused, cases / 2);
   EXPECT_LT(refused, cases);
