@@ -246,6 +246,25 @@ def huge_headers():
             "h.hdr": b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 40000 +X 40000\n"}
 
 
+def refused_alike(path, data, model, want):
+    """The image file `data`, written to `path`, is refused with `want` by decode_rgb, and with
+    "error: PATH: WANT" (that line alone, beside scalehp's backend line) and exit status 2 by
+    `scalehp infer` and `ref.py infer`."""
+    with pytest.raises(ValueError) as e:
+        decode_rgb(data, "img")
+    assert str(e.value) == "img: " + want
+    with open(path, "wb") as f:
+        f.write(data)
+    eng = subprocess.run([CLI, "infer", path, "--model", model, "--K", "100,100,18,11", "--backend", "cpu"],
+                         capture_output=True, text=True, timeout=120)
+    ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", model,
+                          "--image", path, "--K", "100,100,18,11"], capture_output=True, text=True, timeout=120)
+    line = f"error: {path}: {want}"
+    said = [ln for ln in eng.stderr.splitlines() if not ln.startswith("backend: ")]
+    assert eng.returncode == 2 and said == [line], (path, eng.stderr)
+    assert ref.returncode == 2 and ref.stderr.splitlines() == [line], (path, ref.stderr)
+
+
 def test_huge_images_are_refused_by_their_header_as_the_engine_refuses_them(tmp_path):
     """A header claiming more pixels than the engine accepts is refused before decoding, by
     decode_rgb, `ref.py infer` and `scalehp infer` in the same line. Before, the reference
@@ -259,20 +278,7 @@ def test_huge_images_are_refused_by_their_header_as_the_engine_refuses_them(tmp_
     for name, data in huge_headers().items():
         want = (beyond if name.endswith(".hdr") else
                 "4294967295x4294967295" + too_many if name == "w.png" else "12345x8101" + too_many)
-        with pytest.raises(ValueError) as e:
-            decode_rgb(data, "img")
-        assert str(e.value) == "img: " + want
-        path = str(tmp_path / name)
-        with open(path, "wb") as f:
-            f.write(data)
-        eng = subprocess.run([CLI, "infer", path, "--model", model, "--K", "100,100,18,11", "--backend", "cpu"],
-                             capture_output=True, text=True, timeout=120)
-        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
-                              model, "--image", path, "--K", "100,100,18,11"], capture_output=True, text=True,
-                             timeout=120)
-        line = f"error: {path}: {want}"
-        assert eng.returncode == 2 and line in eng.stderr.splitlines(), (name, eng.stderr)
-        assert ref.returncode == 2 and ref.stderr.splitlines() == [line], (name, ref.stderr)
+        refused_alike(str(tmp_path / name), data, model, want)
 
 
 def test_truncated_png_and_bmp_are_refused_by_name_as_the_engine_refuses_them(tmp_path):
@@ -291,21 +297,7 @@ def test_truncated_png_and_bmp_are_refused_by_name_as_the_engine_refuses_them(tm
                                                f"{len(bmp) - 3})")
     assert decode_rgb(png + b"Z" * 10000).shape == (47, 61, 3)
     for name, (data, want) in cases.items():
-        with pytest.raises(ValueError) as e:
-            decode_rgb(data, "img")
-        assert str(e.value) == "img: " + want
-        path = str(tmp_path / name)
-        with open(path, "wb") as f:
-            f.write(data)
-        eng = subprocess.run([CLI, "infer", path, "--model", model, "--K", "100,100,30,23", "--backend", "cpu"],
-                             capture_output=True, text=True, timeout=120)
-        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
-                              model, "--image", path, "--K", "100,100,30,23"], capture_output=True, text=True,
-                             timeout=120)
-        line = f"error: {path}: {want}"
-        said = [ln for ln in eng.stderr.splitlines() if not ln.startswith("backend: ")]
-        assert eng.returncode == 2 and said == [line], (name, eng.stderr)
-        assert ref.returncode == 2 and ref.stderr.splitlines() == [line], (name, ref.stderr)
+        refused_alike(str(tmp_path / name), data, model, want)
 
 
 @pytest.mark.parametrize("kind", ["jpeg_exif_6", "png_exif_5", "png16_rgb", "png16_gray", "png_rgba",
