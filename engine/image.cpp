@@ -118,6 +118,48 @@ bool starts_with(const std::vector<uint8_t>& b, size_t i, const char* s) {
   return b.size() >= i + n && std::equal(s, s + n, b.begin() + long(i));
 }
 
+// The header of a PNM (P1-P6) or PFM (PF, Pf) file. Its numbers are decimal,
+// with blanks and # comments between them: width, height, then the maximum
+// sample value (none in P1 and P4; PFM has a scale there), and one blank ends it.
+struct PnmHeader {
+  char kind = 0;  // the digit or letter after the P
+  int64_t width = 0, height = 0, maxval = 1;
+  size_t pixels = 0;  // where the samples start
+};
+
+// False where `b` is not one, or its header is cut short or malformed.
+bool pnm_header(const std::vector<uint8_t>& b, PnmHeader* p) {
+  if (b.size() < 2 || b[0] != 'P') return false;
+  p->kind = char(b[1]);
+  if (!((p->kind >= '1' && p->kind <= '6') || p->kind == 'F' || p->kind == 'f')) return false;
+  size_t i = 2;
+  auto blanks = [&] {
+    for (;;) {
+      while (i < b.size() && std::isspace(b[i])) ++i;
+      if (i >= b.size() || b[i] != '#') return;
+      while (i < b.size() && b[i] != '\n' && b[i] != '\r') ++i;
+    }
+  };
+  auto number = [&](int64_t* v) {  // at most 10 digits, then a blank
+    blanks();
+    size_t digits = 0;
+    for (*v = 0; i < b.size() && std::isdigit(b[i]) && digits < 10; ++i, ++digits)
+      *v = *v * 10 + (b[i] - '0');
+    return digits > 0 && i < b.size() && std::isspace(b[i]);
+  };
+  if (!number(&p->width) || !number(&p->height)) return false;
+  if (p->kind == 'F' || p->kind == 'f') {  // the scale: any token
+    blanks();
+    const size_t start = i;
+    while (i < b.size() && !std::isspace(b[i])) ++i;
+    if (i == start || i >= b.size()) return false;
+  } else if (p->kind != '1' && p->kind != '4' && !number(&p->maxval)) {
+    return false;
+  }
+  p->pixels = i + 1;
+  return true;
+}
+
 }  // namespace
 
 bool peek_image_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
@@ -178,21 +220,8 @@ bool peek_image_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
     *w = be(b, 4, 4), *h = be(b, 8, 4);
     return true;
   }
-  if (b.size() >= 2 && b[0] == 'P' && ((b[1] >= '1' && b[1] <= '6') || b[1] == 'F' || b[1] == 'f')) {
-    // PNM or PFM: width and height in decimal after the magic, with blanks and # comments between
-    size_t i = 2;
-    int64_t size[2];
-    for (int64_t& v : size) {
-      for (;;) {
-        while (i < b.size() && std::isspace(b[i])) ++i;
-        if (i >= b.size() || b[i] != '#') break;
-        while (i < b.size() && b[i] != '\n' && b[i] != '\r') ++i;
-      }
-      size_t digits = 0;
-      for (v = 0; i < b.size() && std::isdigit(b[i]) && digits < 10; ++i, ++digits) v = v * 10 + (b[i] - '0');
-      if (digits == 0 || i >= b.size() || !std::isspace(b[i])) return false;
-    }
-    *w = size[0], *h = size[1];
+  if (PnmHeader p; pnm_header(b, &p)) {
+    *w = p.width, *h = p.height;
     return true;
   }
   return false;
@@ -300,7 +329,7 @@ void refuse_huge(int64_t w, int64_t h, const std::string& label) {
 // A file cut short (a partial download, a full disk) in the formats whose decoders
 // would only print their complaint: its description, or empty. A PNG must hold its
 // IEND chunk (anywhere: bytes appended after it are tolerated), and an uncompressed
-// BMP all its rows. Called after refuse_huge, so the sizes
+// BMP and a binary PNM or PFM all their rows. Called after refuse_huge, so the sizes
 // are small enough to multiply.
 std::string cut_short(const std::vector<uint8_t>& b, int64_t w, int64_t h) {
   if (is_png(b)) {
@@ -317,6 +346,16 @@ std::string cut_short(const std::vector<uint8_t>& b, int64_t w, int64_t h) {
     if (int64_t(b.size()) < need)
       return "truncated BMP (its rows end at byte " + std::to_string(need) + ", the file at " +
              std::to_string(b.size()) + ")";
+  }
+  if (PnmHeader p; pnm_header(b, &p) && std::string("456Ff").find(p.kind) != std::string::npos) {  // binary
+    const int64_t sample = p.kind == 'F' || p.kind == 'f' ? 4 : p.maxval > 255 ? 2 : 1;
+    const int64_t row = p.kind == '4'                    ? (w + 7) / 8
+                        : p.kind == '5' || p.kind == 'f' ? w * sample
+                                                         : 3 * w * sample;
+    const int64_t need = int64_t(p.pixels) + row * h;
+    if (int64_t(b.size()) < need)
+      return std::string("truncated ") + (sample == 4 ? "PFM" : "PNM") + " (its rows end at byte " +
+             std::to_string(need) + ", the file at " + std::to_string(b.size()) + ")";
   }
   return "";
 }

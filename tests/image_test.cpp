@@ -249,6 +249,7 @@ TEST(Image, PeekedSizesAreTheDecodedSizes) {
       {".webp", CV_8UC4, {cv::IMWRITE_WEBP_QUALITY, 90}},   // lossy with alpha: VP8X
       {".tiff", CV_8UC3, {}},
       {".tiff", CV_16UC1, {}},
+      {".pbm", CV_8UC1, {}},
       {".pgm", CV_8UC1, {}},
       {".ppm", CV_8UC3, {}},
       {".pfm", CV_32FC3, {}},
@@ -317,9 +318,10 @@ TEST(Image, HugeImagesAreRefusedByTheirHeaderInEveryFormat) {
       "accepts (downscale it first)");
 }
 
-// A PNG or BMP cut short is refused as truncated, before OpenCV's decoders print
-// their own complaint; bytes appended after a PNG's IEND chunk are not a cut.
-TEST(Image, TruncatedPngAndBmpAreRefusedByName) {
+// A PNG, BMP, binary PNM or PFM cut short is refused as truncated, before
+// OpenCV's decoders print their own complaint; bytes appended after a PNG's IEND
+// chunk are not a cut.
+TEST(Image, TruncatedPngBmpAndPnmAreRefusedByName) {
   const std::vector<uint8_t> png = encode(random_bgr(61, 47, CV_8UC3, 7), ".png");
   for (size_t keep : {size_t(40), png.size() / 2, png.size() - 1})
     EXPECT_EQ(error_of(std::vector<uint8_t>(png.begin(), png.begin() + long(keep))),
@@ -335,6 +337,20 @@ TEST(Image, TruncatedPngAndBmpAreRefusedByName) {
     EXPECT_EQ(error_of(std::vector<uint8_t>(bmp.begin(), bmp.begin() + long(keep))),
               "img: truncated BMP (its rows end at byte " + std::to_string(bmp.size()) + ", the file at " +
                   std::to_string(keep) + ")");
+  }
+  for (const auto& [ext, type, name] : {std::tuple{".pbm", CV_8UC1, "PNM"},
+                                        {".pgm", CV_8UC1, "PNM"},
+                                        {".pgm", CV_16UC1, "PNM"},
+                                        {".ppm", CV_8UC3, "PNM"},
+                                        {".pfm", CV_32FC3, "PFM"},
+                                        {".pfm", CV_32FC1, "PFM"}}) {
+    const std::vector<uint8_t> pnm = encode(random_bgr(61, 47, type, 9), ext);
+    EXPECT_EQ(error_of(pnm), "") << ext;
+    const size_t keep = pnm.size() - 3;
+    EXPECT_EQ(error_of(std::vector<uint8_t>(pnm.begin(), pnm.begin() + long(keep))),
+              std::string("img: truncated ") + name + " (its rows end at byte " + std::to_string(pnm.size()) +
+                  ", the file at " + std::to_string(keep) + ")")
+        << ext << " " << type;
   }
 }
 

@@ -42,8 +42,10 @@ void expect_decoded_or_refused(F parse, const std::string& what, long* refused) 
 }
 
 TEST(SanitizedParsers, MutatedImageHeaders) {
-  cv::Mat rgb(23, 37, CV_8UC3), rgba(23, 37, CV_8UC4), gray(61, 3, CV_8UC1), deep(5, 9, CV_16UC3);
+  cv::Mat rgb(23, 37, CV_8UC3), rgba(23, 37, CV_8UC4), gray(61, 3, CV_8UC1), deep(5, 9, CV_16UC3),
+      fp(5, 9, CV_32FC3);
   cv::randu(rgb, 0, 255), cv::randu(rgba, 0, 255), cv::randu(gray, 0, 255), cv::randu(deep, 0, 65535);
+  cv::randu(fp, 0, 1);
   std::vector<std::vector<uint8_t>> seeds;
   for (const auto& [ext, img, quality] : {std::tuple{".png", rgb, 0},
                                           {".png", deep, 0},
@@ -59,6 +61,8 @@ TEST(SanitizedParsers, MutatedImageHeaders) {
                                           {".tiff", deep, 0},
                                           {".ppm", rgb, 0},
                                           {".pgm", gray, 0},
+                                          {".pbm", gray, 0},
+                                          {".pfm", fp, 0},
                                           {".ras", rgb, 0}}) {
     std::vector<uint8_t> b;
     std::vector<int> params;

@@ -65,6 +65,52 @@ def _jpeg_segments(data):
         i += 2 + n
 
 
+def _pnm_header(data):
+    """(kind, width, height, maxval, pixels) of a PNM (P1-P6) or PFM (PF, Pf) file, or None where
+    it is none or its header is cut short or malformed: decimal numbers with blanks and # comments
+    between them, width, height, then the maximum sample value (none in P1 and P4; PFM has a
+    scale there), and one blank ends the header. engine/image.cpp's pnm_header."""
+    if len(data) < 2 or data[0:1] != b"P" or data[1:2] not in (b"1", b"2", b"3", b"4", b"5", b"6", b"F", b"f"):
+        return None
+    kind, blank, i = chr(data[1]), b" \t\n\v\f\r", 2
+
+    def blanks(i):
+        while True:
+            while i < len(data) and data[i] in blank:
+                i += 1
+            if i >= len(data) or data[i] != ord("#"):
+                return i
+            while i < len(data) and data[i] not in b"\n\r":
+                i += 1
+
+    def number(i):  # at most 10 digits, then a blank
+        i = start = blanks(i)
+        while i < len(data) and 48 <= data[i] <= 57 and i - start < 10:
+            i += 1
+        if i == start or i >= len(data) or data[i] not in blank:
+            return None, i
+        return int(data[start:i]), i
+
+    width, i = number(i)
+    if width is None:
+        return None
+    height, i = number(i)
+    if height is None:
+        return None
+    maxval = 1
+    if kind in "Ff":  # the scale: any token
+        i = start = blanks(i)
+        while i < len(data) and data[i] not in blank:
+            i += 1
+        if i == start or i >= len(data):
+            return None
+    elif kind not in "14":
+        maxval, i = number(i)
+        if maxval is None:
+            return None
+    return kind, width, height, maxval, i + 1
+
+
 def peek_size(data):
     """(width, height) that an image file's header declares, read without decoding it, for PNG,
     JPEG, BMP, WebP, TIFF (its first image), PNM, PFM and Sun raster; None for other formats and
@@ -107,24 +153,9 @@ def peek_size(data):
         return tuple(size)
     if len(data) >= 12 and data[:4] == b"\x59\xa6\x6a\x95":  # Sun raster
         return be(4, 4), be(8, 4)
-    if len(data) >= 2 and data[0:1] == b"P" and data[1:2] in b"123456Ff":
-        # PNM or PFM: width and height in decimal after the magic, with blanks and # comments between
-        i, size, blank = 2, [], b" \t\n\v\f\r"
-        for _ in range(2):
-            while True:
-                while i < len(data) and data[i] in blank:
-                    i += 1
-                if i >= len(data) or data[i] != ord("#"):
-                    break
-                while i < len(data) and data[i] not in b"\n\r":
-                    i += 1
-            start = i
-            while i < len(data) and 48 <= data[i] <= 57 and i - start < 10:
-                i += 1
-            if i == start or i >= len(data) or data[i] not in blank:
-                return None
-            size.append(int(data[start:i]))
-        return tuple(size)
+    pnm = _pnm_header(data)
+    if pnm is not None:
+        return pnm[1], pnm[2]
     return None
 
 
@@ -178,7 +209,7 @@ def undecodable_format(data):
 def cut_short(data, w, h):
     """What shows a file cut short in the formats whose decoders would only print their
     complaint, or None: a PNG without its IEND chunk (anywhere: bytes appended after it are
-    tolerated), an uncompressed BMP without all its rows. engine/image.cpp's cut_short."""
+    tolerated), an uncompressed BMP or a binary PNM or PFM without all its rows. engine/image.cpp's cut_short."""
     if data[:8] == b"\x89PNG\r\n\x1a\n":
         return None if b"IEND\xaeB`\x82" in data[8:] else "truncated PNG (no IEND chunk)"
     if data[:2] == b"BM" and len(data) >= 34 and struct.unpack_from("<I", data, 14)[0] >= 40:
@@ -187,6 +218,14 @@ def cut_short(data, w, h):
         need = struct.unpack_from("<I", data, 10)[0] + (w * struct.unpack_from("<H", data, 28)[0] + 31) // 32 * 4 * h
         if len(data) < need:
             return f"truncated BMP (its rows end at byte {need}, the file at {len(data)})"
+    pnm = _pnm_header(data)
+    if pnm is not None and pnm[0] in "456Ff":  # binary
+        kind, _, _, maxval, pixels = pnm
+        sample = 4 if kind in "Ff" else 2 if maxval > 255 else 1
+        row = (w + 7) // 8 if kind == "4" else w * sample if kind in "5f" else 3 * w * sample
+        need = pixels + row * h
+        if len(data) < need:
+            return f"truncated {'PFM' if sample == 4 else 'PNM'} (its rows end at byte {need}, the file at {len(data)})"
     return None
 
 
@@ -223,7 +262,8 @@ def decode_rgb(data, label="image"):
     if img.dtype == np.uint16:
         img = ((img.astype(np.uint32) + 128) // 257).astype(np.uint8)
     elif img.dtype == np.float32:
-        v = np.clip(img * np.float32(255.0), 0, 255)
+        with np.errstate(over="ignore", invalid="ignore"):  # 255·v past float's range is inf, then 255
+            v = np.clip(img * np.float32(255.0), 0, 255)
         img = np.rint(np.where(np.isnan(v), np.float32(0), v)).astype(np.uint8)
     elif img.dtype != np.uint8:
         raise ValueError(f"{label}: unsupported sample type (only 8-bit, 16-bit and float images)")

@@ -174,7 +174,7 @@ def test_peeked_sizes_are_the_decoded_sizes():
                (".bmp", np.uint8, 4, []), (".webp", np.uint8, 3, [cv2.IMWRITE_WEBP_QUALITY, 90]),
                (".webp", np.uint8, 3, [cv2.IMWRITE_WEBP_QUALITY, 101]),
                (".webp", np.uint8, 4, [cv2.IMWRITE_WEBP_QUALITY, 90]), (".tiff", np.uint8, 3, []),
-               (".tiff", np.uint16, 1, []), (".pgm", np.uint8, 1, []), (".ppm", np.uint8, 3, []),
+               (".tiff", np.uint16, 1, []), (".pbm", np.uint8, 1, []), (".pgm", np.uint8, 1, []), (".ppm", np.uint8, 3, []),
                (".pfm", np.float32, 3, []), (".ras", np.uint8, 3, [])]
     rng = np.random.default_rng(5)
     for ext, dtype, channels, params in formats:
@@ -196,7 +196,7 @@ def test_peeked_sizes_are_the_decoded_sizes():
 
 
 def test_mutated_image_files_decode_or_are_refused_by_name():
-    """decode_rgb (with peek_size and cut_short) on 4000 mutations of fifteen encodings: each
+    """decode_rgb (with peek_size and cut_short) on 4000 mutations of seventeen encodings: each
     decodes or raises ValueError, never IndexError, struct.error or cv2.error from a header
     cut short or garbled. The twin of tests/sanitized's MutatedImageHeaders."""
     rng = np.random.default_rng(11)
@@ -210,6 +210,8 @@ def test_mutated_image_files_decode_or_are_refused_by_name():
                              (".webp", smooth(37, 23, 10, channels=4), [cv2.IMWRITE_WEBP_QUALITY, 90]),
                              (".tiff", smooth(37, 23, 11), []), (".tiff", smooth(9, 5, 12, 65535, np.uint16), []),
                              (".ppm", smooth(37, 23, 13), []), (".pgm", smooth(3, 61, 14, channels=1), []),
+                             (".pbm", smooth(37, 23, 16, channels=1), []),
+                             (".pfm", smooth(9, 5, 17, 1.0, np.float32), []),
                              (".ras", smooth(37, 23, 15), [])]:
         ok, buf = cv2.imencode(ext, img, params)
         assert ok, ext
@@ -281,11 +283,11 @@ def test_huge_images_are_refused_by_their_header_as_the_engine_refuses_them(tmp_
         refused_alike(str(tmp_path / name), data, model, want)
 
 
-def test_truncated_png_and_bmp_are_refused_by_name_as_the_engine_refuses_them(tmp_path):
-    """A PNG or BMP cut short said "not an image OpenCV can decode" after a line from libpng or
-    OpenCV's BMP reader on stderr. Both tools now say it is truncated, in one line, and bytes
-    appended after a PNG's IEND chunk are not a cut. tests/image_test.cpp's
-    TruncatedPngAndBmpAreRefusedByName."""
+def test_truncated_png_bmp_and_pnm_are_refused_by_name_as_the_engine_refuses_them(tmp_path):
+    """A PNG, BMP, binary PNM or PFM cut short said "not an image OpenCV can decode" after a line
+    from libpng or OpenCV's readers on stderr. Both tools now say it is truncated, in one line,
+    and bytes appended after a PNG's IEND chunk are not a cut. tests/image_test.cpp's
+    TruncatedPngBmpAndPnmAreRefusedByName."""
     model = str(tmp_path / "m.safetensors")
     random_model(model, "bidirectional", 6)
     png = cv2.imencode(".png", smooth(61, 47, 7))[1].tobytes()
@@ -295,6 +297,15 @@ def test_truncated_png_and_bmp_are_refused_by_name_as_the_engine_refuses_them(tm
         assert decode_rgb(bmp).shape == (47, 61, 3)
         cases[f"b{channels}.bmp"] = (bmp[:-3], f"truncated BMP (its rows end at byte {len(bmp)}, the file at "
                                                f"{len(bmp) - 3})")
+    rng = np.random.default_rng(9)
+    for ext, img, kind in [(".pbm", smooth(61, 47, 9, channels=1), "PNM"), (".pgm", smooth(61, 47, 10, channels=1), "PNM"),
+                           (".pgm", smooth(61, 47, 11, 65535, np.uint16, 1), "PNM"), (".ppm", smooth(61, 47, 12), "PNM"),
+                           (".pfm", rng.random((47, 61, 3), np.float32), "PFM"),
+                           (".pfm", rng.random((47, 61), np.float32), "PFM")]:
+        pnm = cv2.imencode(ext, img)[1].tobytes()
+        assert decode_rgb(pnm).shape == (47, 61, 3), ext
+        cases[f"n{len(cases)}{ext}"] = (pnm[:-3], f"truncated {kind} (its rows end at byte {len(pnm)}, the file at "
+                                                  f"{len(pnm) - 3})")
     assert decode_rgb(png + b"Z" * 10000).shape == (47, 61, 3)
     for name, (data, want) in cases.items():
         refused_alike(str(tmp_path / name), data, model, want)
