@@ -334,7 +334,8 @@ void refuse_huge(int64_t w, int64_t h, const std::string& label) {
 std::string cut_short(const std::vector<uint8_t>& b, int64_t w, int64_t h) {
   if (is_png(b)) {
     static const uint8_t kIend[8] = {'I', 'E', 'N', 'D', 0xae, 0x42, 0x60, 0x82};  // type and CRC
-    if (std::search(b.begin() + 8, b.end(), kIend, kIend + 8) == b.end())
+    // Searched from the end, where the chunk is: not a scan of every image's whole file.
+    if (std::find_end(b.begin() + 8, b.end(), kIend, kIend + 8) == b.end())
       return "truncated PNG (no IEND chunk)";
     return "";
   }
@@ -377,7 +378,7 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   try {
     img = cv::imdecode(raw, cv::IMREAD_UNCHANGED);
   } catch (const cv::Exception& e) {
-    // OpenCV's own limit, in a format whose size peek_size does not read.
+    // OpenCV's own limit, in a format whose size peek_image_size does not read.
     if (e.err.find("CV_IO_MAX_IMAGE_PIXELS") != std::string::npos)
       throw InputError(label + ": its header declares more pixels than OpenCV decodes, far more than the " +
                        std::to_string(kMaxImagePixels) + " the engine accepts (downscale it first)");

@@ -76,8 +76,10 @@ void refuse_freihand_root(const std::string& dir) {
   throw InputError(dir + ": a FreiHAND download, whose images are in " + where + ": pass " + pass);
 }
 
-}  // namespace
-
+// Refuses (InputError naming `file` and `at`) a ground-truth hand that cannot be one in metres in
+// the camera frame: a joint at z <= 0 (another frame, or flipped axes), or IMR bones that average
+// more than kMaxHandScale (another unit, most often millimetres). Metrics against it would mean
+// nothing. The reference's data._check_xyz.
 void check_gt_joints(const Joints3d& xyz, const std::string& file, const std::string& at) {
   for (int j = 0; j < kNumJoints; ++j)
     if (!(xyz(j, 2) > 0)) {
@@ -94,8 +96,6 @@ void check_gt_joints(const Joints3d& xyz, const std::string& file, const std::st
                      " m is no hand: joints are metres in the camera frame (millimetres?)");
   }
 }
-
-namespace {
 
 // Per image the visible ground-truth hands: hands.json (the project's
 // datasets), or FreiHAND's xyz.json with the box of the projected joints

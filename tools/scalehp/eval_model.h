@@ -24,12 +24,6 @@ struct ModelEvalOptions {
 // part is an InputError naming it.
 void parse_gt_parts(const std::string& parts, ModelEvalOptions& o);
 
-// Refuses (InputError naming `file` and `at`) a ground-truth hand that cannot be one in metres in
-// the camera frame: a joint at z <= 0 (another frame, or flipped axes), or IMR bones that average
-// more than kMaxHandScale (another unit, most often millimetres). Metrics against it would mean
-// nothing. The reference's data._check_xyz.
-void check_gt_joints(const Joints3d& xyz, const std::string& file, const std::string& at);
-
 // Feeds every matched hand to `acc` and returns its summary plus det_recall,
 // j2d_px and the counts.
 nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc);

@@ -4,9 +4,10 @@ import json
 import os
 
 import numpy as np
+import torch
 
 from .preprocess import load_rgb, preprocess
-from .solver import IMR_BONES
+from .solver import imr_scale
 
 
 def _load_json(path):
@@ -93,13 +94,13 @@ def _check_xyz(v, at):
     """A ground-truth hand's 21 joints; one at z <= 0 cannot be in the camera frame (a file in
     another frame, or with flipped axes), and one whose IMR bones average more than
     MAX_HAND_SCALE is in another unit: metrics against either would mean nothing. The engine's
-    check_gt_joints (tools/scalehp/eval_model.h)."""
+    check_gt_joints (tools/scalehp/eval_model.cpp)."""
     xyz = _array(v, (21, 3), at)
     if (xyz[:, 2] <= 0).any():
         j = int(np.argmax(xyz[:, 2] <= 0))
         raise ValueError(f"{at}[{j}]: z = {xyz[j, 2]:g} m puts a ground-truth joint behind the "
                          "camera (joints are metres in the camera frame)")
-    s = np.mean([np.linalg.norm(xyz[b] - xyz[a]) for a, b in IMR_BONES])
+    s = float(imr_scale(torch.from_numpy(xyz)))
     if s > MAX_HAND_SCALE:
         raise ValueError(f"{at}: a hand whose IMR bones average {s:.3g} m is no hand: joints are metres in the "
                          "camera frame (millimetres?)")

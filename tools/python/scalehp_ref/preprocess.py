@@ -211,7 +211,8 @@ def cut_short(data, w, h):
     complaint, or None: a PNG without its IEND chunk (anywhere: bytes appended after it are
     tolerated), an uncompressed BMP or a binary PNM or PFM without all its rows. engine/image.cpp's cut_short."""
     if data[:8] == b"\x89PNG\r\n\x1a\n":
-        return None if b"IEND\xaeB`\x82" in data[8:] else "truncated PNG (no IEND chunk)"
+        # from the end, where the chunk is, and without a copy of the file
+        return None if data.rfind(b"IEND\xaeB`\x82", 8) != -1 else "truncated PNG (no IEND chunk)"
     if data[:2] == b"BM" and len(data) >= 34 and struct.unpack_from("<I", data, 14)[0] >= 40:
         if struct.unpack_from("<I", data, 30)[0] not in (0, 3):  # BI_RGB, BI_BITFIELDS: rows as they are
             return None
