@@ -1,9 +1,13 @@
 #include "image.h"
 
+#include <unistd.h>
+
 #include <algorithm>
 #include <cctype>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
+#include <cstring>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <utility>
@@ -224,6 +228,21 @@ bool peek_image_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
     *w = p.width, *h = p.height;
     return true;
   }
+  if (starts_with(b, 0, "#?")) {  // Radiance HDR: lines, a blank one, then "-Y height +X width"
+    static const char kBlank[] = "\n\n";
+    size_t i = size_t(std::search(b.begin(), b.end(), kBlank, kBlank + 2) - b.begin()) + 2;
+    auto number = [&](const char* before, int64_t* v) {  // at most 10 digits
+      if (!starts_with(b, i, before)) return false;
+      size_t digits = 0;
+      for (i += std::strlen(before), *v = 0; i < b.size() && std::isdigit(b[i]) && digits < 10; ++i, ++digits)
+        *v = *v * 10 + (b[i] - '0');
+      return digits > 0;
+    };
+    int64_t y = 0, x = 0;
+    if (i > b.size() || !number("-Y ", &y) || !number(" +X ", &x) || !starts_with(b, i, "\n")) return false;
+    *w = x, *h = y;
+    return true;
+  }
   return false;
 }
 
@@ -320,11 +339,67 @@ cv::Mat to_8_bits(const cv::Mat& img, F f) {
 
 // w * h > kMaxImagePixels, without the product: a header's sizes may each be up to 2^32.
 void refuse_huge(int64_t w, int64_t h, const std::string& label) {
+  const std::string size = label + ": " + std::to_string(w) + "x" + std::to_string(h) + " pixels";
   if (w > 0 && h > kMaxImagePixels / w)
-    throw InputError(label + ": " + std::to_string(w) + "x" + std::to_string(h) +
-                     " pixels is more than the " + std::to_string(kMaxImagePixels) +
+    throw InputError(size + " is more than the " + std::to_string(kMaxImagePixels) +
                      " the engine accepts (downscale it first)");
+  if (w > kMaxImageSide || h > kMaxImageSide)
+    throw InputError(size + " has a side longer than the " + std::to_string(kMaxImageSide) +
+                     " the engine accepts");
 }
+
+// Whether OpenCV decodes the format from memory: JPEG, PNG, BMP, WebP, TIFF, PNM
+// and PAM, JPEG 2000. For any other, cv::imdecode writes the bytes to a file of
+// its own in /tmp, and leaves it there when the header's size fails its checks.
+bool decodes_from_memory(const std::vector<uint8_t>& b) {
+  static const uint8_t kJp2[12] = {0,   0,   0,    0x0c, 'j',  'P',
+                                   ' ', ' ', '\r', '\n', 0x87, '\n'};  // its signature box
+  return is_jpeg(b) || is_png(b) || starts_with(b, 0, "BM") ||
+         (starts_with(b, 0, "RIFF") && starts_with(b, 8, "WEBP")) || starts_with(b, 0, "II*") ||
+         (starts_with(b, 0, "MM") && b.size() >= 4 && b[2] == 0 && b[3] == '*') ||
+         (b.size() >= 2 && b[0] == 'P' && b[1] >= '1' && b[1] <= '7') ||
+         (b.size() >= 12 && std::equal(kJp2, kJp2 + 12, b.begin())) || starts_with(b, 0, "\xff\x4f\xff\x51");
+}
+
+// A copy of an image file's bytes in a file of its own, for cv::imread; removed
+// when it goes.
+class TempCopy {
+ public:
+  TempCopy(const std::vector<uint8_t>& bytes, const std::string& label) {
+    const char* tmpdir = std::getenv("TMPDIR");
+    const std::string dir = tmpdir && *tmpdir ? tmpdir : "/tmp";
+    path_ = dir + "/scalehp-image-XXXXXX";
+    const int fd = mkstemp(path_.data());
+    if (fd < 0) fail(errno, label, dir);
+    for (size_t done = 0; done < bytes.size();) {
+      const ssize_t n = ::write(fd, bytes.data() + done, bytes.size() - done);
+      if (n < 0 && errno == EINTR) continue;
+      if (n <= 0) {
+        const int err = n < 0 ? errno : ENOSPC;
+        ::close(fd);
+        ::unlink(path_.c_str());
+        fail(err, label, dir);
+      }
+      done += size_t(n);
+    }
+    if (::close(fd) != 0) {
+      const int err = errno;
+      ::unlink(path_.c_str());
+      fail(err, label, dir);
+    }
+  }
+  ~TempCopy() { ::unlink(path_.c_str()); }
+  TempCopy(const TempCopy&) = delete;
+  TempCopy& operator=(const TempCopy&) = delete;
+  const std::string& path() const { return path_; }
+
+ private:
+  [[noreturn]] static void fail(int err, const std::string& label, const std::string& dir) {
+    throw Error(label + ": cannot write the temporary copy that OpenCV decodes this format from, in " + dir +
+                " (set TMPDIR to a writable directory)" + system_reason(err));
+  }
+  std::string path_;
+};
 
 // A file cut short (a partial download, a full disk) in the formats whose decoders
 // would only print their complaint: its description, or empty. A PNG must hold its
@@ -370,13 +445,21 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   // Read the size first so that a huge image is refused before it is decoded.
   int64_t pw = 0, ph = 0;
   if (peek_image_size(bytes, &pw, &ph)) {
+    if (pw == 0 || ph == 0)
+      throw InputError(label + ": its header declares a " + std::to_string(pw) + "x" + std::to_string(ph) +
+                       " image, which has no pixels");
     refuse_huge(pw, ph, label);
     if (const std::string cut = cut_short(bytes, pw, ph); !cut.empty()) throw InputError(label + ": " + cut);
   }
   cv::Mat raw(1, static_cast<int>(bytes.size()), CV_8UC1, const_cast<uint8_t*>(bytes.data()));
   cv::Mat img;
   try {
-    img = cv::imdecode(raw, cv::IMREAD_UNCHANGED);
+    if (decodes_from_memory(bytes)) {
+      img = cv::imdecode(raw, cv::IMREAD_UNCHANGED);
+    } else {
+      const TempCopy copy(bytes, label);
+      img = cv::imread(copy.path(), cv::IMREAD_UNCHANGED);
+    }
   } catch (const cv::Exception& e) {
     // OpenCV's own limit, in a format whose size peek_image_size does not read.
     if (e.err.find("CV_IO_MAX_IMAGE_PIXELS") != std::string::npos)

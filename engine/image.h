@@ -21,6 +21,9 @@ struct RgbImage {
 // (it resizes to a long edge of at most a few thousand pixels) and decoding one
 // would take gigabytes.
 constexpr int64_t kMaxImagePixels = 100'000'000;
+// Nor a side longer than this, OpenCV's own limit on one (its default; the
+// pixel limit leaves the other side under 96 pixels then).
+constexpr int64_t kMaxImageSide = int64_t(1) << 20;
 
 struct DecodeNotes {
   std::vector<std::string> conversions;  // e.g. "16-bit samples scaled to 8 bits"
@@ -35,14 +38,18 @@ void check_image(const RgbImage& image, const std::string& label);
 // alpha channel is dropped, 16-bit and float samples are scaled to 8 bits, and
 // the EXIF orientation of a JPEG or PNG is applied (each said in `notes`), so
 // that K is in the pixels of the image as viewers show it. Missing, empty,
-// corrupt or truncated files and images over kMaxImagePixels throw InputError
-// naming `label`.
+// corrupt or truncated files, images with no pixels and images over
+// kMaxImagePixels or kMaxImageSide throw InputError naming `label`. Formats
+// that OpenCV reads only from a file (PFM, Radiance HDR, Sun raster, OpenEXR)
+// are decoded from a copy in $TMPDIR (or /tmp), removed however the decoding
+// ends; where no copy can be written, Error.
 RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& label, DecodeNotes* notes = nullptr);
 RgbImage load_image(const std::string& path, DecodeNotes* notes = nullptr);
 
 // The width and height an image file's header declares, read without decoding
-// it, for PNG, JPEG, BMP, WebP, TIFF (its first image), PNM, PFM and Sun raster
-// (decode_image reads them first, to refuse a huge image before decoding it);
+// it, for PNG, JPEG, BMP, WebP, TIFF (its first image), PNM, PFM, Sun raster and
+// Radiance HDR (decode_image reads them first, to refuse a huge image or one
+// with no pixels before decoding it);
 // false for other formats and for a header that is cut short or malformed. The
 // file may still fail to decode.
 bool peek_image_size(const std::vector<uint8_t>& bytes, int64_t* width, int64_t* height);

@@ -2,10 +2,14 @@
 // OpenCV's float bilinear resize, and the intrinsics under resizing.
 #include "image.h"
 
+#include <dirent.h>
 #include <gtest/gtest.h>
+#include <unistd.h>
 
+#include <algorithm>
 #include <array>
 #include <cmath>
+#include <cstdlib>
 #include <cstring>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -254,6 +258,7 @@ TEST(Image, PeekedSizesAreTheDecodedSizes) {
       {".ppm", CV_8UC3, {}},
       {".pfm", CV_32FC3, {}},
       {".ras", CV_8UC3, {}},
+      {".hdr", CV_32FC3, {}},
   };
   const std::vector<std::pair<int, int>> sizes = {{1, 1}, {37, 23}, {23, 37}, {1001, 3}, {2, 700}};
   for (const Format& f : formats)
@@ -286,7 +291,8 @@ TEST(Image, PeekedSizesAreTheDecodedSizes) {
   const cv::Mat top_down = cv::imdecode(bmp, cv::IMREAD_UNCHANGED);
   EXPECT_EQ(top_down.rows, 23);
   // Formats it does not read.
-  EXPECT_FALSE(scalehp::peek_image_size(encode(random_bgr(37, 23, CV_32FC3, 9), ".hdr"), &pw, &ph));
+  EXPECT_FALSE(scalehp::peek_image_size(encode(random_bgr(50, 40, CV_8UC3, 9), ".jp2"), &pw, &ph));
+  EXPECT_FALSE(scalehp::peek_image_size(encode(random_bgr(50, 40, CV_32FC3, 9), ".exr"), &pw, &ph));
   EXPECT_FALSE(
       scalehp::peek_image_size({'n', 'o', 't', ' ', 'a', 'n', ' ', 'i', 'm', 'a', 'g', 'e'}, &pw, &ph));
 }
@@ -311,11 +317,129 @@ TEST(Image, HugeImagesAreRefusedByTheirHeaderInEveryFormat) {
   EXPECT_EQ(error_of(webp), "img: 12345x8101" + too_many);
   const std::string pnm = "P6\n# a comment\n12345 8101\n255\n";
   EXPECT_EQ(error_of(std::vector<uint8_t>(pnm.begin(), pnm.end())), "img: 12345x8101" + too_many);
-  const std::string hdr = "#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 40000 +X 40000\n";
+  const std::string hdr = "#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 40000 +X 50000\n";
+  EXPECT_EQ(error_of(std::vector<uint8_t>(hdr.begin(), hdr.end())), "img: 50000x40000" + too_many);
+  // A side past OpenCV's limit on one, within the limit on pixels.
+  const std::string side = " pixels has a side longer than the 1048576 the engine accepts";
+  png[16] = 0, png[17] = 0x1e, png[18] = 0x84, png[19] = 0x80;  // 2000000 wide
+  png[20] = 0, png[21] = 0, png[22] = 0, png[23] = 3;           // 3 high
+  EXPECT_EQ(error_of(png), "img: 2000000x3" + side);
+  const std::string wide = "#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 1 +X 2000000\n";
+  EXPECT_EQ(error_of(std::vector<uint8_t>(wide.begin(), wide.end())), "img: 2000000x1" + side);
+  // JPEG 2000, whose size peek_image_size does not read: OpenCV's own limit is named.
+  std::vector<uint8_t> jp2 = encode(random_bgr(50, 40, CV_8UC3, 4), ".jp2");  // 32 px at least
+  const uint8_t siz[2] = {0xff, 0x51};
+  const size_t at = size_t(std::search(jp2.begin(), jp2.end(), siz, siz + 2) - jp2.begin());
+  ASSERT_LT(at + 30, jp2.size());
+  const uint8_t big[8] = {0, 0, 0xc3, 0x50, 0, 0, 0x9c, 0x40};  // 50000, 40000
+  for (size_t i : {at + 6, at + 22})
+    std::copy(big, big + 8, jp2.begin() + long(i));  // the image's size, its tile's
+  const uint8_t ihdr[4] = {'i', 'h', 'd', 'r'};      // and the JP2 header's, height first
+  const auto header = std::search(jp2.begin(), jp2.end(), ihdr, ihdr + 4) + 4;
+  ASSERT_LT(header + 8, jp2.end());
+  std::copy(big + 4, big + 8, header), std::copy(big, big + 4, header + 4);
   EXPECT_EQ(
-      error_of(std::vector<uint8_t>(hdr.begin(), hdr.end())),
+      error_of(jp2),
       "img: its header declares more pixels than OpenCV decodes, far more than the 100000000 the engine "
       "accepts (downscale it first)");
+}
+
+// A header that declares no pixels is refused by name, in every format whose
+// size peek_image_size reads (OpenCV would say only that it cannot decode it,
+// or, for a PFM, fail an assertion).
+TEST(Image, HeadersDeclaringNoPixelsAreRefusedByName) {
+  const std::string none = " image, which has no pixels";
+  std::vector<uint8_t> png = encode(random_bgr(37, 23, CV_8UC3, 1), ".png");
+  png[16] = png[17] = png[18] = png[19] = 0;
+  EXPECT_EQ(error_of(png), "img: its header declares a 0x23" + none);
+  std::vector<uint8_t> bmp = encode(random_bgr(37, 23, CV_8UC3, 2), ".bmp");
+  bmp[22] = bmp[23] = bmp[24] = bmp[25] = 0;
+  EXPECT_EQ(error_of(bmp), "img: its header declares a 37x0" + none);
+  std::vector<uint8_t> ras = encode(random_bgr(37, 23, CV_8UC3, 3), ".ras");
+  ras[4] = ras[5] = ras[6] = ras[7] = 0;
+  EXPECT_EQ(error_of(ras), "img: its header declares a 0x23" + none);
+  for (const std::string& head : {std::string("P6\n0 5\n255\n"), std::string("PF\n5 0\n-1\n"),
+                                  std::string("#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 0 +X 5\n")}) {
+    std::vector<uint8_t> file(head.begin(), head.end());
+    file.resize(head.size() + 300, 0x40);
+    const bool wide = head[0] == 'P' && head[1] == '6';
+    EXPECT_EQ(error_of(file), std::string("img: its header declares a ") + (wide ? "0x5" : "5x0") + none)
+        << head;
+  }
+}
+
+// Formats that OpenCV decodes only from a file go through a copy in $TMPDIR,
+// removed however the decoding ends. cv::imdecode made a file of its own there
+// (in $OPENCV_TEMP_PATH, or /tmp), and left it behind when the header failed
+// its size checks: one file per bad image, for as long as a service runs.
+TEST(Image, DecodingLeavesNoTemporaryFilesBehind) {
+  char dir_template[] = "/tmp/scalehp-image-test-XXXXXX";
+  ASSERT_NE(mkdtemp(dir_template), nullptr);
+  const std::string dir = dir_template;
+  struct Env {  // TMPDIR and OPENCV_TEMP_PATH set for the test, restored after
+    std::string name, old;
+    bool had;
+    Env(const char* n, const std::string& v) : name(n), had(std::getenv(n) != nullptr) {
+      if (had) old = std::getenv(n);
+      setenv(n, v.c_str(), 1);
+    }
+    ~Env() { had ? setenv(name.c_str(), old.c_str(), 1) : unsetenv(name.c_str()); }
+  };
+  auto files_in = [&] {
+    std::vector<std::string> names;
+    if (DIR* d = opendir(dir.c_str())) {
+      while (const dirent* e = readdir(d))
+        if (e->d_name[0] != '.') names.push_back(e->d_name);
+      closedir(d);
+    }
+    return names;
+  };
+  const cv::Mat floats = [] {
+    cv::Mat m(40, 50, CV_32FC3);  // an OpenEXR of fewer rows fails differently below
+    cv::RNG(5).fill(m, cv::RNG::UNIFORM, 0.0, 1.0);
+    return m;
+  }();
+  std::vector<uint8_t> exr = encode(floats, ".exr");
+  const std::vector<uint8_t> good[] = {encode(floats, ".pfm"), encode(floats, ".hdr"), exr,
+                                       encode(random_bgr(50, 40, CV_8UC3, 6), ".ras")};
+  // An OpenEXR whose data window, of a size peek_image_size does not read, claims 50000 x 40000.
+  static const char kWindow[] = "dataWindow\0box2i\0";
+  const auto window = std::search(exr.begin(), exr.end(), kWindow, kWindow + sizeof kWindow - 1);
+  ASSERT_NE(window, exr.end());
+  const int32_t box[4] = {0, 0, 49999, 39999};
+  std::memcpy(&*(window + sizeof kWindow - 1 + 4), box, sizeof box);
+  {
+    const Env tmpdir("TMPDIR", dir), opencv("OPENCV_TEMP_PATH", dir);
+    for (const auto& file : good) {
+      EXPECT_EQ(scalehp::decode_image(file, "img").width, 50);
+      EXPECT_EQ(files_in(), std::vector<std::string>());
+    }
+    EXPECT_EQ(
+        error_of(exr),
+        "img: its header declares more pixels than OpenCV decodes, far more than the 100000000 the engine "
+        "accepts (downscale it first)");
+    EXPECT_EQ(files_in(), std::vector<std::string>()) << "the huge OpenEXR";
+    for (const auto& file : good) {
+      EXPECT_NE(error_of(std::vector<uint8_t>(file.begin(), file.begin() + long(file.size() / 2))), "");
+      EXPECT_EQ(files_in(), std::vector<std::string>()) << "a file cut short";
+    }
+  }
+  // Where no copy can be written, the error says where, and what to do; formats
+  // decoded from memory do not need one.
+  const Env tmpdir("TMPDIR", dir + "/missing");
+  try {
+    scalehp::decode_image(good[0], "img");
+    ADD_FAILURE() << "decoded a PFM without a temporary copy";
+  } catch (const InputError& e) {
+    ADD_FAILURE() << "not bad input: " << e.what();
+  } catch (const scalehp::Error& e) {
+    EXPECT_EQ(std::string(e.what()),
+              "img: cannot write the temporary copy that OpenCV decodes this format from, in " + dir +
+                  "/missing (set TMPDIR to a writable directory): No such file or directory");
+  }
+  for (const char* ext : {".png", ".jpg", ".bmp", ".tiff", ".webp", ".ppm", ".jp2"})
+    EXPECT_EQ(scalehp::decode_image(encode(random_bgr(50, 40, CV_8UC3, 7), ext), "img").width, 50) << ext;
+  EXPECT_EQ(rmdir(dir.c_str()), 0);
 }
 
 // A PNG, BMP, binary PNM or PFM cut short is refused as truncated, before

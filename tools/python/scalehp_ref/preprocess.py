@@ -1,6 +1,9 @@
 """Preprocessing of SPEC section 2."""
 import math
+import os
+import re
 import struct
+import tempfile
 
 import cv2
 import numpy as np
@@ -113,8 +116,9 @@ def _pnm_header(data):
 
 def peek_size(data):
     """(width, height) that an image file's header declares, read without decoding it, for PNG,
-    JPEG, BMP, WebP, TIFF (its first image), PNM, PFM and Sun raster; None for other formats and
-    for a header cut short or malformed. engine/image.cpp's peek_image_size, rule for rule."""
+    JPEG, BMP, WebP, TIFF (its first image), PNM, PFM, Sun raster and Radiance HDR; None for other
+    formats and for a header cut short or malformed. engine/image.cpp's peek_image_size, rule for
+    rule."""
     data = bytes(data)
     le = lambda i, n: int.from_bytes(data[i:i + n], "little")  # noqa: E731
     be = lambda i, n: int.from_bytes(data[i:i + n], "big")  # noqa: E731
@@ -156,7 +160,21 @@ def peek_size(data):
     pnm = _pnm_header(data)
     if pnm is not None:
         return pnm[1], pnm[2]
+    if data[:2] == b"#?":  # Radiance HDR: lines, a blank one, then "-Y height +X width"
+        blank = data.find(b"\n\n")
+        size = re.match(rb"-Y ([0-9]{1,10}) \+X ([0-9]{1,10})\n", data[blank + 2:]) if blank >= 0 else None
+        return (int(size[2]), int(size[1])) if size else None
     return None
+
+
+def decodes_from_memory(data):
+    """Whether OpenCV decodes the format from memory: JPEG, PNG, BMP, WebP, TIFF, PNM and PAM,
+    JPEG 2000. For any other, cv2.imdecode writes the bytes to a file of its own in /tmp, and leaves
+    it there when the header's size fails its checks. engine/image.cpp's rule."""
+    return (data[:3] == b"\xff\xd8\xff" or data[:8] == b"\x89PNG\r\n\x1a\n" or data[:2] == b"BM"
+            or (data[:4] == b"RIFF" and data[8:12] == b"WEBP") or data[:3] == b"II*" or data[:4] == b"MM\x00*"
+            or (data[:1] == b"P" and data[1:2] in [b"%d" % k for k in range(1, 8)])
+            or data[:12] == b"\0\0\0\x0cjP  \r\n\x87\n" or data[:4] == b"\xff\x4f\xff\x51")
 
 
 def exif_orientation(data):
@@ -241,14 +259,19 @@ def decode_rgb(data, label="image"):
         raise ValueError(f"{label}: the image file is empty")
     if data[:3] == b"\xff\xd8\xff" and b"\xff\xd9" not in data[-4096:]:
         raise ValueError(f"{label}: truncated JPEG (no end-of-image marker)")
-    size = peek_size(data)  # a huge image is refused before it is decoded
+    size = peek_size(data)  # a huge image, or one with no pixels, is refused before it is decoded
     if size is not None:
+        if 0 in size:
+            raise ValueError(f"{label}: its header declares a {size[0]}x{size[1]} image, which has no pixels")
         refuse_huge(size[0], size[1], label)
         cut = cut_short(data, *size)
         if cut:
             raise ValueError(f"{label}: {cut}")
     try:
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if decodes_from_memory(data):
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        else:
+            img = _imread_copy(data, label)
     except cv2.error as e:
         if "CV_IO_MAX_IMAGE_PIXELS" in e.err:  # OpenCV's own limit, in a format peek_size does not read
             raise ValueError(f"{label}: its header declares more pixels than OpenCV decodes, far more than the "
@@ -273,6 +296,20 @@ def decode_rgb(data, label="image"):
         raise ValueError(f"{label}: {channels}-channel images are not supported")
     code = {1: cv2.COLOR_GRAY2RGB, 3: cv2.COLOR_BGR2RGB, 4: cv2.COLOR_BGRA2RGB}[channels]
     return np.ascontiguousarray(cv2.cvtColor(orient(img, exif_orientation(data)), code))
+
+
+def _imread_copy(data, label):
+    """cv2.imread of a copy of `data` in a file of its own in $TMPDIR (or /tmp), removed however
+    the decoding ends; OSError where no copy can be written."""
+    directory = os.environ.get("TMPDIR") or "/tmp"
+    try:
+        with tempfile.NamedTemporaryFile(prefix="scalehp-image-", dir=directory) as copy:
+            copy.write(data)
+            copy.flush()
+            return cv2.imread(copy.name, cv2.IMREAD_UNCHANGED)
+    except OSError as e:
+        raise OSError(f"{label}: cannot write the temporary copy that OpenCV decodes this format from, in "
+                      f"{directory} (set TMPDIR to a writable directory): {e.strerror}") from None
 
 
 def load_rgb(path):
@@ -326,12 +363,15 @@ def check_K(K, width, height):
 
 
 MAX_IMAGE_PIXELS = 100_000_000  # engine/image.h kMaxImagePixels
+MAX_IMAGE_SIDE = 1 << 20  # and kMaxImageSide
 
 
 def refuse_huge(w, h, label):
     if w * h > MAX_IMAGE_PIXELS:
         raise ValueError(f"{label}: {w}x{h} pixels is more than the {MAX_IMAGE_PIXELS} the engine accepts "
                          "(downscale it first)")
+    if max(w, h) > MAX_IMAGE_SIDE:
+        raise ValueError(f"{label}: {w}x{h} pixels has a side longer than the {MAX_IMAGE_SIDE} the engine accepts")
 
 
 def check_rgb(rgb, label="image"):

@@ -175,7 +175,7 @@ def test_peeked_sizes_are_the_decoded_sizes():
                (".webp", np.uint8, 3, [cv2.IMWRITE_WEBP_QUALITY, 101]),
                (".webp", np.uint8, 4, [cv2.IMWRITE_WEBP_QUALITY, 90]), (".tiff", np.uint8, 3, []),
                (".tiff", np.uint16, 1, []), (".pbm", np.uint8, 1, []), (".pgm", np.uint8, 1, []), (".ppm", np.uint8, 3, []),
-               (".pfm", np.float32, 3, []), (".ras", np.uint8, 3, [])]
+               (".pfm", np.float32, 3, []), (".ras", np.uint8, 3, []), (".hdr", np.float32, 3, [])]
     rng = np.random.default_rng(5)
     for ext, dtype, channels, params in formats:
         for w, h in [(1, 1), (37, 23), (23, 37), (1001, 3), (2, 700)]:
@@ -191,7 +191,8 @@ def test_peeked_sizes_are_the_decoded_sizes():
     bmp = bytearray(cv2.imencode(".bmp", smooth(37, 23, 9))[1].tobytes())
     bmp[22:26] = struct.pack("<i", -23)  # top-down
     assert peek_size(bytes(bmp)) == (37, 23)
-    assert peek_size(cv2.imencode(".hdr", smooth(37, 23, 9, 1.0, np.float32))[1].tobytes()) is None
+    assert peek_size(cv2.imencode(".jp2", smooth(50, 40, 9))[1].tobytes()) is None
+    assert peek_size(cv2.imencode(".exr", smooth(50, 40, 9, 1.0, np.float32))[1].tobytes()) is None
     assert peek_size(b"not an image") is None
 
 
@@ -233,9 +234,20 @@ def test_mutated_image_files_decode_or_are_refused_by_name():
     assert 1000 < refused < 4000
 
 
+def huge_jp2():
+    """A JPEG 2000 (a format peek_size does not read) that claims 50000 x 40000 pixels."""
+    jp2 = bytearray(cv2.imencode(".jp2", smooth(50, 40, 4))[1].tobytes())
+    siz = jp2.index(b"\xff\x51")
+    struct.pack_into(">II", jp2, siz + 6, 50000, 40000)  # the image
+    struct.pack_into(">II", jp2, siz + 22, 50000, 40000)  # its one tile
+    struct.pack_into(">II", jp2, jp2.index(b"ihdr") + 4, 40000, 50000)  # the JP2 header, height first
+    return bytes(jp2)
+
+
 def huge_headers():
-    """Files whose header claims 12345 x 8101 pixels, one per way of reading it, and a Radiance
-    HDR (a format peek_size does not read) that claims more than OpenCV decodes."""
+    """Files whose header claims 12345 x 8101 pixels, one per way of reading it, a Radiance HDR
+    that claims 40000 x 40000, a PNG 2000000 pixels wide, and a JPEG 2000 (a format peek_size
+    does not read) that claims more than OpenCV decodes."""
     png = bytearray(cv2.imencode(".png", smooth(37, 23, 1))[1].tobytes())
     png[16:24] = struct.pack(">II", 12345, 8101)
     bmp = bytearray(cv2.imencode(".bmp", smooth(37, 23, 2))[1].tobytes())
@@ -245,7 +257,8 @@ def huge_headers():
     widest = bytes(png[:16]) + b"\xff" * 8 + bytes(png[24:])  # 2^32 - 1 both ways
     return {"h.png": bytes(png), "h.bmp": bytes(bmp), "h.webp": bytes(webp), "w.png": widest,
             "h.ppm": b"P6\n# a comment\n12345 8101\n255\n",
-            "h.hdr": b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 40000 +X 40000\n"}
+            "h.hdr": b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 40000 +X 40000\n",
+            "s.png": bytes(png[:16]) + struct.pack(">II", 2000000, 3) + bytes(png[24:]), "h.jp2": huge_jp2()}
 
 
 def refused_alike(path, data, model, want):
@@ -278,9 +291,81 @@ def test_huge_images_are_refused_by_their_header_as_the_engine_refuses_them(tmp_
     model = str(tmp_path / "m.safetensors")
     random_model(model, "bidirectional", 3)
     for name, data in huge_headers().items():
-        want = (beyond if name.endswith(".hdr") else
-                "4294967295x4294967295" + too_many if name == "w.png" else "12345x8101" + too_many)
-        refused_alike(str(tmp_path / name), data, model, want)
+        want = {"h.jp2": beyond, "w.png": "4294967295x4294967295" + too_many, "h.hdr": "40000x40000" + too_many,
+                "s.png": "2000000x3 pixels has a side longer than the 1048576 the engine accepts"}
+        refused_alike(str(tmp_path / name), data, model, want.get(name, "12345x8101" + too_many))
+
+
+def test_headers_declaring_no_pixels_are_refused_alike(tmp_path):
+    """A header that declares no pixels is refused by name, by decode_rgb, `ref.py infer` and
+    `scalehp infer` alike. Before, both said only that OpenCV cannot decode it, or, for a PFM,
+    quoted OpenCV's failed assertion. tests/image_test.cpp's HeadersDeclaringNoPixelsAreRefusedByName."""
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 4)
+    png = bytearray(cv2.imencode(".png", smooth(37, 23, 1))[1].tobytes())
+    png[16:20] = bytes(4)
+    bmp = bytearray(cv2.imencode(".bmp", smooth(37, 23, 2))[1].tobytes())
+    bmp[22:26] = bytes(4)
+    ras = bytearray(cv2.imencode(".ras", smooth(37, 23, 3))[1].tobytes())
+    ras[4:8] = bytes(4)
+    cases = {"z.png": (bytes(png), "0x23"), "z.bmp": (bytes(bmp), "37x0"), "z.ras": (bytes(ras), "0x23"),
+             "z.ppm": (b"P6\n0 5\n255\n".ljust(300, b"@"), "0x5"), "z.pfm": (b"PF\n5 0\n-1\n".ljust(300, b"@"), "5x0"),
+             "z.hdr": (b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 0 +X 5\n".ljust(300, b"@"), "5x0")}
+    for name, (data, size) in cases.items():
+        refused_alike(str(tmp_path / name), data, model, f"its header declares a {size} image, which has no pixels")
+
+
+def test_decoding_leaves_no_temporary_files_behind(tmp_path, monkeypatch):
+    """OpenCV decodes PFM, Radiance HDR, Sun raster and OpenEXR only from a file: cv2.imdecode and
+    cv::imdecode wrote one of their own to /tmp (or $OPENCV_TEMP_PATH) and left it there when the
+    header failed their size checks, once per bad image. Both tools now decode those formats from a
+    copy in $TMPDIR, removed however the decoding ends, and say where no copy can be written.
+    tests/image_test.cpp's DecodingLeavesNoTemporaryFilesBehind."""
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 5)
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    floats = smooth(50, 40, 6, 1.0, np.float32)  # an OpenEXR of fewer rows fails differently below
+    exr = bytearray(cv2.imencode(".exr", floats)[1].tobytes())
+    window = exr.index(b"dataWindow\0box2i\0") + len(b"dataWindow\0box2i\0") + 4
+    good = {f"g{ext}": cv2.imencode(ext, floats)[1].tobytes() for ext in (".pfm", ".hdr", ".exr")}
+    good["g.ras"] = cv2.imencode(".ras", smooth(50, 40, 7))[1].tobytes()
+    struct.pack_into("<iiii", exr, window, 0, 0, 49999, 39999)  # its data window, 50000 x 40000
+    env = dict(os.environ, TMPDIR=str(scratch), OPENCV_TEMP_PATH=str(scratch))
+    monkeypatch.setenv("TMPDIR", str(scratch))
+    monkeypatch.setenv("OPENCV_TEMP_PATH", str(scratch))
+    for name, data in good.items():
+        assert decode_rgb(data).shape == (40, 50, 3), name
+        assert decode_rgb_refused(data[:len(data) // 2]), name
+        assert os.listdir(scratch) == [], name
+    with pytest.raises(ValueError, match="^img: its header declares more pixels than OpenCV decodes"):
+        decode_rgb(bytes(exr), "img")
+    assert os.listdir(scratch) == []
+    monkeypatch.setenv("TMPDIR", str(scratch / "missing"))
+    with pytest.raises(OSError) as e:
+        decode_rgb(good["g.pfm"], "img")
+    assert str(e.value) == ("img: cannot write the temporary copy that OpenCV decodes this format from, in "
+                            f"{scratch / 'missing'} (set TMPDIR to a writable directory): No such file or directory")
+    for ext in (".png", ".jpg", ".bmp", ".tiff", ".webp", ".ppm", ".jp2"):  # decoded from memory
+        assert decode_rgb(cv2.imencode(ext, smooth(50, 40, 8))[1].tobytes()).shape == (40, 50, 3), ext
+    path = str(tmp_path / "huge.exr")
+    with open(path, "wb") as f:
+        f.write(exr)
+    for cmd in ([CLI, "infer", path, "--model", model, "--K", "100,100,25,20", "--backend", "cpu"],
+                [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", model,
+                 "--image", path, "--K", "100,100,25,20"]):
+        run = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
+        assert run.returncode == 2 and "its header declares more pixels than OpenCV decodes" in run.stderr, run.stderr
+        assert os.listdir(scratch) == [], cmd[0]
+
+
+def decode_rgb_refused(data):
+    """Whether decode_rgb refuses `data` (ValueError)."""
+    try:
+        decode_rgb(data, "img")
+    except ValueError:
+        return True
+    return False
 
 
 def test_truncated_png_bmp_and_pnm_are_refused_by_name_as_the_engine_refuses_them(tmp_path):
