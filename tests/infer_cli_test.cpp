@@ -2,10 +2,13 @@
 // tiny golden model: good inputs give SPEC §1 JSON; every kind of bad input
 // gives a message and exit code 2 — never a crash, a hang or a NaN.
 #include <gtest/gtest.h>
+#include <poll.h>
 #include <sys/resource.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <csignal>
 #include <cstdlib>
@@ -22,6 +25,7 @@
 
 #include "cli_fixture.h"
 #include "error.h"
+#include "hand_json.h"
 #include "model.h"
 #include "scalehp.h"
 #include "vk_context.h"
@@ -469,6 +473,48 @@ TEST_F(InferCli, SixteenBitGrayAndRgbaImagesAreConvertedAndSaid) {
     EXPECT_NE(r.err.find("note:"), std::string::npos) << r.err;
     EXPECT_EQ(nlohmann::json::parse(r.out)["hands"].size(), 3u) << name;
   }
+}
+
+// With several inputs, --json prints each image's result as soon as it is done:
+// here the first one while the run waits for the second image, which a pipe
+// delivers only afterwards. Before, every result was held (~50 KB a frame) and
+// printed at the end: a long video's run grew without bound. The document is
+// the bytes json_io::text gives it, as before.
+TEST_F(InferCli, JsonOfManyImagesIsPrintedAsEachIsDone) {
+  const std::string fifo = path("later.png");
+  ASSERT_EQ(mkfifo(fifo.c_str(), 0600), 0) << std::strerror(errno);
+  const std::string cmd = std::string("'") + SCALEHP_CLI + "' infer '" + kImage + "' '" + fifo +
+                          "' --model '" + kModel + "' " + kK + " --backend cpu --json 2>/dev/null";
+  FILE* p = popen(cmd.c_str(), "r");
+  ASSERT_NE(p, nullptr);
+  std::string out;
+  auto read_some = [&](int timeout_ms) {  // false at the end or on timeout
+    pollfd pfd{fileno(p), POLLIN, 0};
+    if (poll(&pfd, 1, timeout_ms) <= 0) return false;
+    char buf[4096];
+    const ssize_t n = ::read(fileno(p), buf, sizeof buf);
+    if (n <= 0) return false;
+    out.append(buf, size_t(n));
+    return true;
+  };
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(60);
+  while (out.find("\n  }") == std::string::npos && std::chrono::steady_clock::now() < deadline)
+    read_some(1000);
+  EXPECT_NE(out.find("\n  }"), std::string::npos)
+      << "the first image's result was not printed before the second "
+         "image came: "
+      << out;
+  {
+    const std::string image = slurp(kImage);
+    std::ofstream(fifo, std::ios::binary).write(image.data(), long(image.size()));  // now the second image
+  }
+  while (read_some(60000)) {
+  }
+  EXPECT_EQ(pclose(p), 0);
+  const nlohmann::json j = nlohmann::json::parse(out);
+  ASSERT_EQ(j["images"].size(), 2u);
+  EXPECT_EQ(j["images"][0]["hands"], j["images"][1]["hands"]);
+  EXPECT_EQ(out, json_io::text(j, 1) + "\n");
 }
 
 TEST_F(InferCli, HugeImagesAreRefusedBeforeDecoding) {

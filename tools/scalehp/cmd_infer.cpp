@@ -44,7 +44,32 @@ const char kHelp[] =
     "NAME_overlay.png (boxes, skeletons, scale and depth), NAME_metric.png (front, side and top\n"
     "views in millimetres) and NAME.json; inputs that share a NAME take NAME-2, NAME-3, ...\n"
     "Without --model the bundled model is used. --backend auto (default) takes a GPU when there\n"
-    "is one, else the CPU backend. Bad inputs are reported and skipped; the exit code is then 2.\n";
+    "is one, else the CPU backend. Bad inputs are reported and skipped; the exit code is then 2.\n"
+    "--json prints one image's result as an object; more images, or a video, as {\"images\": [...]},\n"
+    "each image's result printed as soon as it is done.\n";
+
+// {"images": [...]}, in the bytes json_io::text gives it, printed (and flushed) an image at
+// a time as each is done: a long video's results are not all held until the end (nlohmann's
+// objects take ~50 KB a frame), and a reader has each image as soon as it is done.
+class ImagesJson {
+ public:
+  void add(const nlohmann::json& image) {
+    std::string text = "  ";  // the array's elements: indented two under the document's one
+    for (const char c : json_io::text(image, 1)) {
+      text += c;
+      if (c == '\n') text += "  ";
+    }
+    std::fputs(started_ ? ",\n" : "{\n \"images\": [\n", stdout);
+    std::fputs(text.c_str(), stdout);
+    std::fflush(stdout);
+    started_ = true;
+  }
+  void finish() { std::fputs(started_ ? "\n ]\n}\n" : "{\n \"images\": []\n}\n", stdout); }
+  bool started() const { return started_; }
+
+ private:
+  bool started_ = false;
+};
 
 // --K-size "W,H" (or "WxH"): the image size the intrinsics were given for.
 std::pair<int, int> parse_K_size(const std::string& text) {
@@ -242,7 +267,9 @@ int run_infer(const std::vector<std::string>& args) {
   auto engine = make_engine(open_model(a.get("--model")), eo);
 
   const bool json = a.on("--json");
-  nlohmann::json results = nlohmann::json::array();
+  const bool single = inputs.size() == 1 && !inputs[0].video;  // its result alone, not {"images": [...]}
+  std::optional<nlohmann::json> result;                        // when single
+  ImagesJson images;                                           // when not
   long units = 0;                              // images and frames read, and inputs that gave none
   std::set<std::pair<int, int>> scaled_sizes;  // --K-size: the image sizes K was scaled to, said once each
   int failures = 0;
@@ -301,8 +328,10 @@ int run_infer(const std::vector<std::string>& args) {
         const std::string text = json_io::text(r, 1) + "\n";
         write_file_bytes(base + ".json", text.data(), text.size());
       }
-      if (json)
-        results.push_back(r);
+      if (json && single)
+        result = std::move(r);
+      else if (json)
+        images.add(r);
       else {
         if (bar) std::fflush(stderr);
         print_table(name, img, hands);
@@ -358,11 +387,11 @@ int run_infer(const std::vector<std::string>& args) {
     }
   }
   if (bar) bar->finish();
-  if (json && !(failures && units == 1))
-    std::printf(
-        "%s\n",
-        json_io::text(results.size() == 1 && units == 1 ? results[0] : nlohmann::json{{"images", results}}, 1)
-            .c_str());
+  if (json && single && result)
+    std::printf("%s\n", json_io::text(*result, 1).c_str());
+  else if (json && !single &&
+           (images.started() || !(failures && units == 1)))  // not for a video's lone failure
+    images.finish();
   if (failures && units == 1) return 2;
   if (failures) std::fprintf(stderr, "%d of %zu inputs failed\n", failures, size_t(units));
   return failures ? 2 : 0;
