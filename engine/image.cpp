@@ -28,6 +28,12 @@ bool is_png(const std::vector<uint8_t>& b) {
   return b.size() >= 8 && std::equal(sig, sig + 8, b.begin());
 }
 
+// A JP2 file's signature box.
+bool is_jp2(const std::vector<uint8_t>& b) {
+  static const uint8_t sig[12] = {0, 0, 0, 0x0c, 'j', 'P', ' ', ' ', '\r', '\n', 0x87, '\n'};
+  return b.size() >= 12 && std::equal(sig, sig + 12, b.begin());
+}
+
 // The big-endian number in b[i, i + bytes).
 uint32_t be(const std::vector<uint8_t>& b, size_t i, int bytes) {
   uint32_t v = 0;
@@ -117,9 +123,11 @@ uint32_t le(const std::vector<uint8_t>& b, size_t i, int bytes) {
   return v;
 }
 
+// Whether b[i, ...) holds the bytes of `s` (compared as unsigned: "\xff" is 255).
 bool starts_with(const std::vector<uint8_t>& b, size_t i, const char* s) {
   const size_t n = std::char_traits<char>::length(s);
-  return b.size() >= i + n && std::equal(s, s + n, b.begin() + long(i));
+  return b.size() >= i + n &&
+         std::equal(s, s + n, b.begin() + long(i), [](char c, uint8_t x) { return uint8_t(c) == x; });
 }
 
 // The header of a PNM (P1-P6) or PFM (PF, Pf) file. Its numbers are decimal,
@@ -162,6 +170,34 @@ bool pnm_header(const std::vector<uint8_t>& b, PnmHeader* p) {
   }
   p->pixels = i + 1;
   return true;
+}
+
+// Where a JPEG 2000 file's SIZ marker segment starts (at its 0xff), whole: right
+// after the codestream's SOC, in a raw codestream or in a JP2 file's contiguous
+// codestream box (found among its top-level boxes); 0 where there is none.
+size_t jpeg2000_siz(const std::vector<uint8_t>& b) {
+  size_t at = 0;  // the codestream
+  if (is_jp2(b)) {
+    at = b.size();
+    for (size_t i = 0;
+         i + 8 <= b.size();) {  // boxes: length (with its header; 1: 64 bits follow, 0: to the end), type
+      uint64_t length = be(b, i, 4), header = 8;
+      if (length == 1) {
+        if (i + 16 > b.size()) break;
+        length = uint64_t(be(b, i + 8, 4)) << 32 | be(b, i + 12, 4), header = 16;
+      } else if (length == 0) {
+        length = b.size() - i;
+      }
+      if (length < header || length > b.size() - i) break;
+      if (starts_with(b, i + 4, "jp2c")) {
+        at = i + size_t(header);
+        break;
+      }
+      i += size_t(length);
+    }
+  }
+  if (!starts_with(b, at, "\xff\x4f\xff\x51") || b.size() - at < 2 + 2 + 38) return 0;
+  return at + 2;
 }
 
 }  // namespace
@@ -219,6 +255,28 @@ bool peek_image_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
     }
     *w = size[0], *h = size[1];
     return true;
+  }
+  if (const size_t siz = jpeg2000_siz(b)) {  // the codestream's image area, less its offset
+    *w = int64_t(be(b, siz + 6, 4)) - be(b, siz + 14, 4),
+    *h = int64_t(be(b, siz + 10, 4)) - be(b, siz + 18, 4);
+    return true;
+  }
+  if (starts_with(b, 0, "\x76\x2f\x31\x01") && b.size() >= 8) {  // OpenEXR: its (first part's) data window
+    for (size_t i = 8; i < b.size() && b[i] != 0;) {             // attributes: name, type, size, value
+      const auto name_end = std::find(b.begin() + long(i), b.end(), 0);
+      const auto type_end = name_end == b.end() ? b.end() : std::find(name_end + 1, b.end(), 0);
+      if (type_end == b.end() || b.end() - type_end < 5) return false;
+      const size_t value = size_t(type_end - b.begin()) + 5, size = le(b, value - 4, 4);
+      if (size > b.size() - value) return false;
+      if (std::string(b.begin() + long(i), name_end) == "dataWindow") {
+        if (std::string(name_end + 1, type_end) != "box2i" || size != 16) return false;
+        const auto at = [&](size_t k) { return int64_t(int32_t(le(b, value + 4 * k, 4))); };
+        *w = at(2) - at(0) + 1, *h = at(3) - at(1) + 1;
+        return true;
+      }
+      i = value + size;
+    }
+    return false;
   }
   if (b.size() >= 12 && be(b, 0, 4) == 0x59a66a95) {  // Sun raster
     *w = be(b, 4, 4), *h = be(b, 8, 4);
@@ -352,13 +410,11 @@ void refuse_huge(int64_t w, int64_t h, const std::string& label) {
 // and PAM, JPEG 2000. For any other, cv::imdecode writes the bytes to a file of
 // its own in /tmp, and leaves it there when the header's size fails its checks.
 bool decodes_from_memory(const std::vector<uint8_t>& b) {
-  static const uint8_t kJp2[12] = {0,   0,   0,    0x0c, 'j',  'P',
-                                   ' ', ' ', '\r', '\n', 0x87, '\n'};  // its signature box
   return is_jpeg(b) || is_png(b) || starts_with(b, 0, "BM") ||
          (starts_with(b, 0, "RIFF") && starts_with(b, 8, "WEBP")) || starts_with(b, 0, "II*") ||
          (starts_with(b, 0, "MM") && b.size() >= 4 && b[2] == 0 && b[3] == '*') ||
-         (b.size() >= 2 && b[0] == 'P' && b[1] >= '1' && b[1] <= '7') ||
-         (b.size() >= 12 && std::equal(kJp2, kJp2 + 12, b.begin())) || starts_with(b, 0, "\xff\x4f\xff\x51");
+         (b.size() >= 2 && b[0] == 'P' && b[1] >= '1' && b[1] <= '7') || is_jp2(b) ||
+         starts_with(b, 0, "\xff\x4f\xff\x51");
 }
 
 // A copy of an image file's bytes in a file of its own, for cv::imread; removed
@@ -445,7 +501,7 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   // Read the size first so that a huge image is refused before it is decoded.
   int64_t pw = 0, ph = 0;
   if (peek_image_size(bytes, &pw, &ph)) {
-    if (pw == 0 || ph == 0)
+    if (pw <= 0 || ph <= 0)
       throw InputError(label + ": its header declares a " + std::to_string(pw) + "x" + std::to_string(ph) +
                        " image, which has no pixels");
     refuse_huge(pw, ph, label);

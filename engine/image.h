@@ -47,9 +47,9 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
 RgbImage load_image(const std::string& path, DecodeNotes* notes = nullptr);
 
 // The width and height an image file's header declares, read without decoding
-// it, for PNG, JPEG, BMP, WebP, TIFF (its first image), PNM, PFM, Sun raster and
-// Radiance HDR (decode_image reads them first, to refuse a huge image or one
-// with no pixels before decoding it);
+// it, for PNG, JPEG, BMP, WebP, TIFF (its first image), PNM, PFM, Sun raster,
+// Radiance HDR, JPEG 2000 and OpenEXR (decode_image reads them first, to refuse
+// a huge image or one with no pixels before decoding it);
 // false for other formats and for a header that is cut short or malformed. The
 // file may still fail to decode.
 bool peek_image_size(const std::vector<uint8_t>& bytes, int64_t* width, int64_t* height);

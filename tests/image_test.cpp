@@ -259,10 +259,14 @@ TEST(Image, PeekedSizesAreTheDecodedSizes) {
       {".pfm", CV_32FC3, {}},
       {".ras", CV_8UC3, {}},
       {".hdr", CV_32FC3, {}},
+      {".exr", CV_32FC3, {}},
+      {".jp2", CV_8UC3, {}},
   };
-  const std::vector<std::pair<int, int>> sizes = {{1, 1}, {37, 23}, {23, 37}, {1001, 3}, {2, 700}};
+  const std::vector<std::pair<int, int>> sizes = {{1, 1},   {37, 23}, {23, 37}, {1001, 3},
+                                                  {2, 700}, {50, 40}, {33, 701}};
   for (const Format& f : formats)
     for (const auto& [w, h] : sizes) {
+      if (f.ext == std::string(".jp2") && std::min(w, h) < 32) continue;  // OpenCV's encoder needs 32
       const std::vector<uint8_t> file = encode(random_bgr(w, h, f.type, unsigned(w * h)), f.ext, f.params);
       const cv::Mat decoded = cv::imdecode(file, cv::IMREAD_UNCHANGED);
       ASSERT_EQ(decoded.cols * decoded.rows, w * h) << f.ext;
@@ -272,7 +276,7 @@ TEST(Image, PeekedSizesAreTheDecodedSizes) {
       EXPECT_EQ(pw, decoded.cols) << f.ext;
       EXPECT_EQ(ph, decoded.rows) << f.ext;
       // A file cut short within its header gives no size, or the right one.
-      for (size_t cut = 0; cut < std::min(file.size(), size_t(40)); ++cut) {
+      for (size_t cut = 0; cut < std::min(file.size(), size_t(400)); ++cut) {
         pw = ph = -1;
         if (scalehp::peek_image_size(std::vector<uint8_t>(file.begin(), file.begin() + long(cut)), &pw,
                                      &ph) &&
@@ -290,16 +294,23 @@ TEST(Image, PeekedSizesAreTheDecodedSizes) {
   EXPECT_EQ(ph, 23);
   const cv::Mat top_down = cv::imdecode(bmp, cv::IMREAD_UNCHANGED);
   EXPECT_EQ(top_down.rows, 23);
-  // Formats it does not read.
-  EXPECT_FALSE(scalehp::peek_image_size(encode(random_bgr(50, 40, CV_8UC3, 9), ".jp2"), &pw, &ph));
-  EXPECT_FALSE(scalehp::peek_image_size(encode(random_bgr(50, 40, CV_32FC3, 9), ".exr"), &pw, &ph));
+  // A bare JPEG 2000 codestream: a JP2 file's, out of its box.
+  const std::vector<uint8_t> jp2 = encode(random_bgr(50, 40, CV_8UC3, 9), ".jp2");
+  const uint8_t soc[4] = {0xff, 0x4f, 0xff, 0x51};
+  const std::vector<uint8_t> j2k(std::search(jp2.begin(), jp2.end(), soc, soc + 4), jp2.end());
+  ASSERT_EQ(cv::imdecode(j2k, cv::IMREAD_UNCHANGED).cols, 50);
+  ASSERT_TRUE(scalehp::peek_image_size(j2k, &pw, &ph));
+  EXPECT_EQ(pw, 50);
+  EXPECT_EQ(ph, 40);
+  // Files it does not read.
+  EXPECT_FALSE(scalehp::peek_image_size({'G', 'I', 'F', '8', '9', 'a', 1, 0, 1, 0, 0, 0}, &pw, &ph));
   EXPECT_FALSE(
       scalehp::peek_image_size({'n', 'o', 't', ' ', 'a', 'n', ' ', 'i', 'm', 'a', 'g', 'e'}, &pw, &ph));
 }
 
-// A header that claims more than kMaxImagePixels is refused with the size it
-// claims before anything is decoded, in each format read; in one it is not read
-// (Radiance HDR), OpenCV's own limit is reported in the same terms.
+// A header that claims more than kMaxImagePixels, or a side longer than
+// kMaxImageSide, is refused with the size it claims before anything is decoded,
+// in each format read.
 TEST(Image, HugeImagesAreRefusedByTheirHeaderInEveryFormat) {
   const std::string too_many = " pixels is more than the 100000000 the engine accepts (downscale it first)";
   std::vector<uint8_t> png = encode(random_bgr(37, 23, CV_8UC3, 1), ".png");
@@ -326,7 +337,7 @@ TEST(Image, HugeImagesAreRefusedByTheirHeaderInEveryFormat) {
   EXPECT_EQ(error_of(png), "img: 2000000x3" + side);
   const std::string wide = "#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 1 +X 2000000\n";
   EXPECT_EQ(error_of(std::vector<uint8_t>(wide.begin(), wide.end())), "img: 2000000x1" + side);
-  // JPEG 2000, whose size peek_image_size does not read: OpenCV's own limit is named.
+  // JPEG 2000 (its codestream's size, and the JP2 header's) and OpenEXR (its data window).
   std::vector<uint8_t> jp2 = encode(random_bgr(50, 40, CV_8UC3, 4), ".jp2");  // 32 px at least
   const uint8_t siz[2] = {0xff, 0x51};
   const size_t at = size_t(std::search(jp2.begin(), jp2.end(), siz, siz + 2) - jp2.begin());
@@ -338,10 +349,14 @@ TEST(Image, HugeImagesAreRefusedByTheirHeaderInEveryFormat) {
   const auto header = std::search(jp2.begin(), jp2.end(), ihdr, ihdr + 4) + 4;
   ASSERT_LT(header + 8, jp2.end());
   std::copy(big + 4, big + 8, header), std::copy(big, big + 4, header + 4);
-  EXPECT_EQ(
-      error_of(jp2),
-      "img: its header declares more pixels than OpenCV decodes, far more than the 100000000 the engine "
-      "accepts (downscale it first)");
+  EXPECT_EQ(error_of(jp2), "img: 50000x40000" + too_many);
+  std::vector<uint8_t> exr = encode(random_bgr(50, 40, CV_32FC3, 5), ".exr");
+  static const char kWindow[] = "dataWindow\0box2i\0";
+  const auto window = std::search(exr.begin(), exr.end(), kWindow, kWindow + sizeof kWindow - 1);
+  ASSERT_NE(window, exr.end());
+  const int32_t box[4] = {-5, 7, 29994, 30006};  // 30000 x 30000, not at the origin
+  std::memcpy(&*(window + sizeof kWindow - 1 + 4), box, sizeof box);
+  EXPECT_EQ(error_of(exr), "img: 30000x30000" + too_many);
 }
 
 // A header that declares no pixels is refused by name, in every format whose
@@ -395,30 +410,25 @@ TEST(Image, DecodingLeavesNoTemporaryFilesBehind) {
     return names;
   };
   const cv::Mat floats = [] {
-    cv::Mat m(40, 50, CV_32FC3);  // an OpenEXR of fewer rows fails differently below
+    cv::Mat m(40, 50, CV_32FC3);
     cv::RNG(5).fill(m, cv::RNG::UNIFORM, 0.0, 1.0);
     return m;
   }();
-  std::vector<uint8_t> exr = encode(floats, ".exr");
-  const std::vector<uint8_t> good[] = {encode(floats, ".pfm"), encode(floats, ".hdr"), exr,
+  const std::vector<uint8_t> good[] = {encode(floats, ".pfm"), encode(floats, ".hdr"), encode(floats, ".exr"),
                                        encode(random_bgr(50, 40, CV_8UC3, 6), ".ras")};
-  // An OpenEXR whose data window, of a size peek_image_size does not read, claims 50000 x 40000.
-  static const char kWindow[] = "dataWindow\0box2i\0";
-  const auto window = std::search(exr.begin(), exr.end(), kWindow, kWindow + sizeof kWindow - 1);
-  ASSERT_NE(window, exr.end());
-  const int32_t box[4] = {0, 0, 49999, 39999};
-  std::memcpy(&*(window + sizeof kWindow - 1 + 4), box, sizeof box);
+  // A PFM 0 pixels wide, in 12 digits: more than peek_image_size reads, so that OpenCV's
+  // own size check (outside its error handling) refuses it.
+  std::string zero_wide = "PF\n000000000000 40\n-1\n";
+  zero_wide.resize(zero_wide.size() + 50 * 40 * 12, '\0');
+  const std::vector<uint8_t> pfm(zero_wide.begin(), zero_wide.end());
   {
     const Env tmpdir("TMPDIR", dir), opencv("OPENCV_TEMP_PATH", dir);
     for (const auto& file : good) {
       EXPECT_EQ(scalehp::decode_image(file, "img").width, 50);
       EXPECT_EQ(files_in(), std::vector<std::string>());
     }
-    EXPECT_EQ(
-        error_of(exr),
-        "img: its header declares more pixels than OpenCV decodes, far more than the 100000000 the engine "
-        "accepts (downscale it first)");
-    EXPECT_EQ(files_in(), std::vector<std::string>()) << "the huge OpenEXR";
+    EXPECT_EQ(error_of(pfm), "img: cannot decode the image (OpenCV: size.width > 0)");
+    EXPECT_EQ(files_in(), std::vector<std::string>()) << "the PFM 0 pixels wide";
     for (const auto& file : good) {
       EXPECT_NE(error_of(std::vector<uint8_t>(file.begin(), file.begin() + long(file.size() / 2))), "");
       EXPECT_EQ(files_in(), std::vector<std::string>()) << "a file cut short";
@@ -492,6 +502,7 @@ TEST(Image, NamesTheFormatsOpenCvCannotDecode) {
   EXPECT_EQ(error_of(file(std::string("\0\0\0\x18", 4) + "ftypmif1")), "img: a HEIF/HEIC image" + tail);
   EXPECT_EQ(error_of(file(std::string("\0\0\0\x1c", 4) + "ftypavif")), "img: an AVIF image" + tail);
   EXPECT_EQ(error_of(file(std::string("\0\0\0\x0cJXL \r\n", 10))), "img: a JPEG XL image" + tail);
+  EXPECT_EQ(error_of(file("\xff\x0a")), "img: a JPEG XL image" + tail);  // a bare codestream
   EXPECT_EQ(error_of(file("8BPS")), "img: a Photoshop document" + tail);
   EXPECT_EQ(error_of(file(std::string("\0\0\0\x18", 4) + "ftypisom")),  // an MP4, not an image
             "img: not an image OpenCV can decode, or a corrupt/truncated one");

@@ -114,10 +114,39 @@ def _pnm_header(data):
     return kind, width, height, maxval, i + 1
 
 
+JP2_SIGNATURE = b"\0\0\0\x0cjP  \r\n\x87\n"
+
+
+def _jpeg2000_siz(data):
+    """Where a JPEG 2000 file's SIZ marker segment starts, whole: right after the codestream's
+    SOC, in a raw codestream or in a JP2 file's contiguous codestream box; 0 where there is none.
+    engine/image.cpp's jpeg2000_siz."""
+    at = 0
+    if data[:12] == JP2_SIGNATURE:
+        at, i = len(data), 0
+        while i + 8 <= len(data):  # boxes: length (with its header; 1: 64 bits follow, 0: to the end), type
+            length, header = int.from_bytes(data[i:i + 4], "big"), 8
+            if length == 1:
+                if i + 16 > len(data):
+                    break
+                length, header = int.from_bytes(data[i + 8:i + 16], "big"), 16
+            elif length == 0:
+                length = len(data) - i
+            if length < header or length > len(data) - i:
+                break
+            if data[i + 4:i + 8] == b"jp2c":
+                at = i + header
+                break
+            i += length
+    if data[at:at + 4] != b"\xff\x4f\xff\x51" or len(data) - at < 2 + 2 + 38:
+        return 0
+    return at + 2
+
+
 def peek_size(data):
     """(width, height) that an image file's header declares, read without decoding it, for PNG,
-    JPEG, BMP, WebP, TIFF (its first image), PNM, PFM, Sun raster and Radiance HDR; None for other
-    formats and for a header cut short or malformed. engine/image.cpp's peek_image_size, rule for
+    JPEG, BMP, WebP, TIFF (its first image), PNM, PFM, Sun raster, Radiance HDR, JPEG 2000 and
+    OpenEXR; None for other formats and for a header cut short or malformed. engine/image.cpp's peek_image_size, rule for
     rule."""
     data = bytes(data)
     le = lambda i, n: int.from_bytes(data[i:i + n], "little")  # noqa: E731
@@ -155,6 +184,27 @@ def peek_size(data):
                 return None
             size.append(u16(i + 8) if u16(i + 2) == 3 else u32(i + 8))
         return tuple(size)
+    siz = _jpeg2000_siz(data)
+    if siz:  # the codestream's image area, less its offset
+        return be(siz + 6, 4) - be(siz + 14, 4), be(siz + 10, 4) - be(siz + 18, 4)
+    if data[:4] == b"\x76\x2f\x31\x01" and len(data) >= 8:  # OpenEXR: its (first part's) data window
+        i = 8
+        while i < len(data) and data[i] != 0:  # attributes: name, type, size, value
+            name_end = data.find(b"\0", i)
+            type_end = data.find(b"\0", name_end + 1) if name_end >= 0 else -1
+            if type_end < 0 or len(data) - type_end < 5:
+                return None
+            value = type_end + 5
+            size = le(value - 4, 4)
+            if size > len(data) - value:
+                return None
+            if data[i:name_end] == b"dataWindow":
+                if data[name_end + 1:type_end] != b"box2i" or size != 16:
+                    return None
+                x0, y0, x1, y1 = struct.unpack_from("<4i", data, value)
+                return x1 - x0 + 1, y1 - y0 + 1
+            i = value + size
+        return None
     if len(data) >= 12 and data[:4] == b"\x59\xa6\x6a\x95":  # Sun raster
         return be(4, 4), be(8, 4)
     pnm = _pnm_header(data)
@@ -174,7 +224,7 @@ def decodes_from_memory(data):
     return (data[:3] == b"\xff\xd8\xff" or data[:8] == b"\x89PNG\r\n\x1a\n" or data[:2] == b"BM"
             or (data[:4] == b"RIFF" and data[8:12] == b"WEBP") or data[:3] == b"II*" or data[:4] == b"MM\x00*"
             or (data[:1] == b"P" and data[1:2] in [b"%d" % k for k in range(1, 8)])
-            or data[:12] == b"\0\0\0\x0cjP  \r\n\x87\n" or data[:4] == b"\xff\x4f\xff\x51")
+            or data[:12] == JP2_SIGNATURE or data[:4] == b"\xff\x4f\xff\x51")
 
 
 def exif_orientation(data):
@@ -261,7 +311,7 @@ def decode_rgb(data, label="image"):
         raise ValueError(f"{label}: truncated JPEG (no end-of-image marker)")
     size = peek_size(data)  # a huge image, or one with no pixels, is refused before it is decoded
     if size is not None:
-        if 0 in size:
+        if min(size) <= 0:
             raise ValueError(f"{label}: its header declares a {size[0]}x{size[1]} image, which has no pixels")
         refuse_huge(size[0], size[1], label)
         cut = cut_short(data, *size)

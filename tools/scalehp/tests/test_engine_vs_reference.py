@@ -155,7 +155,8 @@ def test_formats_opencv_cannot_decode_are_named_as_the_engine_names_them():
     tail = ", which OpenCV cannot decode (convert it to JPEG or PNG)"
     cases = {b"GIF89a": "a GIF image", b"\0\0\0\x18ftypheic": "a HEIF/HEIC image",
              b"\0\0\0\x18ftypmif1": "a HEIF/HEIC image", b"\0\0\0\x1cftypavif": "an AVIF image",
-             b"\0\0\0\x0cJXL \r\n": "a JPEG XL image", b"8BPS": "a Photoshop document"}
+             b"\0\0\0\x0cJXL \r\n": "a JPEG XL image", b"\xff\x0a": "a JPEG XL image",
+             b"8BPS": "a Photoshop document"}
     for head, name in cases.items():
         with pytest.raises(ValueError) as e:
             decode_rgb(head.ljust(64, b"Z"), "img")
@@ -175,10 +176,13 @@ def test_peeked_sizes_are_the_decoded_sizes():
                (".webp", np.uint8, 3, [cv2.IMWRITE_WEBP_QUALITY, 101]),
                (".webp", np.uint8, 4, [cv2.IMWRITE_WEBP_QUALITY, 90]), (".tiff", np.uint8, 3, []),
                (".tiff", np.uint16, 1, []), (".pbm", np.uint8, 1, []), (".pgm", np.uint8, 1, []), (".ppm", np.uint8, 3, []),
-               (".pfm", np.float32, 3, []), (".ras", np.uint8, 3, []), (".hdr", np.float32, 3, [])]
+               (".pfm", np.float32, 3, []), (".ras", np.uint8, 3, []), (".hdr", np.float32, 3, []),
+               (".exr", np.float32, 3, []), (".jp2", np.uint8, 3, [])]
     rng = np.random.default_rng(5)
     for ext, dtype, channels, params in formats:
-        for w, h in [(1, 1), (37, 23), (23, 37), (1001, 3), (2, 700)]:
+        for w, h in [(1, 1), (37, 23), (23, 37), (1001, 3), (2, 700), (50, 40), (33, 701)]:
+            if ext == ".jp2" and min(w, h) < 32:  # OpenCV's encoder needs 32
+                continue
             top = 1.0 if dtype == np.float32 else np.iinfo(dtype).max
             img = (rng.random((h, w, channels)) * top).astype(dtype)
             img = img[:, :, 0] if channels == 1 else img
@@ -186,13 +190,16 @@ def test_peeked_sizes_are_the_decoded_sizes():
             decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
             assert peek_size(data) == (decoded.shape[1], decoded.shape[0]) == (w, h), (ext, w, h)
             assert decode_rgb(data).shape[:2] == (h, w)  # a whole file is not "truncated"
-            for cut in range(min(len(data), 40)):
+            for cut in range(min(len(data), 400)):
                 assert peek_size(data[:cut]) in (None, (w, h)), (ext, w, h, cut)
     bmp = bytearray(cv2.imencode(".bmp", smooth(37, 23, 9))[1].tobytes())
     bmp[22:26] = struct.pack("<i", -23)  # top-down
     assert peek_size(bytes(bmp)) == (37, 23)
-    assert peek_size(cv2.imencode(".jp2", smooth(50, 40, 9))[1].tobytes()) is None
-    assert peek_size(cv2.imencode(".exr", smooth(50, 40, 9, 1.0, np.float32))[1].tobytes()) is None
+    jp2 = cv2.imencode(".jp2", smooth(50, 40, 9))[1].tobytes()
+    j2k = jp2[jp2.index(b"\xff\x4f\xff\x51"):]  # a bare codestream: the JP2 file's, out of its box
+    assert cv2.imdecode(np.frombuffer(j2k, np.uint8), cv2.IMREAD_UNCHANGED).shape[:2] == (40, 50)
+    assert peek_size(j2k) == (50, 40)
+    assert peek_size(b"GIF89a\1\0\1\0\0\0") is None
     assert peek_size(b"not an image") is None
 
 
@@ -235,7 +242,7 @@ def test_mutated_image_files_decode_or_are_refused_by_name():
 
 
 def huge_jp2():
-    """A JPEG 2000 (a format peek_size does not read) that claims 50000 x 40000 pixels."""
+    """A JPEG 2000 that claims 50000 x 40000 pixels (its codestream and its JP2 header)."""
     jp2 = bytearray(cv2.imencode(".jp2", smooth(50, 40, 4))[1].tobytes())
     siz = jp2.index(b"\xff\x51")
     struct.pack_into(">II", jp2, siz + 6, 50000, 40000)  # the image
@@ -246,8 +253,11 @@ def huge_jp2():
 
 def huge_headers():
     """Files whose header claims 12345 x 8101 pixels, one per way of reading it, a Radiance HDR
-    that claims 40000 x 40000, a PNG 2000000 pixels wide, and a JPEG 2000 (a format peek_size
-    does not read) that claims more than OpenCV decodes."""
+    that claims 40000 x 40000, a PNG 2000000 pixels wide, a JPEG 2000 that claims 50000 x 40000
+    and an OpenEXR whose data window is 30000 x 30000."""
+    exr = bytearray(cv2.imencode(".exr", smooth(50, 40, 5, 1.0, np.float32))[1].tobytes())
+    window = exr.index(b"dataWindow\0box2i\0") + len(b"dataWindow\0box2i\0") + 4
+    struct.pack_into("<4i", exr, window, -5, 7, 29994, 30006)  # not at the origin
     png = bytearray(cv2.imencode(".png", smooth(37, 23, 1))[1].tobytes())
     png[16:24] = struct.pack(">II", 12345, 8101)
     bmp = bytearray(cv2.imencode(".bmp", smooth(37, 23, 2))[1].tobytes())
@@ -258,7 +268,8 @@ def huge_headers():
     return {"h.png": bytes(png), "h.bmp": bytes(bmp), "h.webp": bytes(webp), "w.png": widest,
             "h.ppm": b"P6\n# a comment\n12345 8101\n255\n",
             "h.hdr": b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 40000 +X 40000\n",
-            "s.png": bytes(png[:16]) + struct.pack(">II", 2000000, 3) + bytes(png[24:]), "h.jp2": huge_jp2()}
+            "s.png": bytes(png[:16]) + struct.pack(">II", 2000000, 3) + bytes(png[24:]), "h.jp2": huge_jp2(),
+            "h.exr": bytes(exr)}
 
 
 def refused_alike(path, data, model, want):
@@ -286,12 +297,11 @@ def test_huge_images_are_refused_by_their_header_as_the_engine_refuses_them(tmp_
     decoded what OpenCV would (a 12000 x 12000 BMP header: 432 MB asked for, then "not an image
     OpenCV can decode"), and beyond OpenCV's own limit ended in a cv2.error traceback."""
     too_many = " pixels is more than the 100000000 the engine accepts (downscale it first)"
-    beyond = ("its header declares more pixels than OpenCV decodes, far more than the 100000000 the engine "
-              "accepts (downscale it first)")
     model = str(tmp_path / "m.safetensors")
     random_model(model, "bidirectional", 3)
     for name, data in huge_headers().items():
-        want = {"h.jp2": beyond, "w.png": "4294967295x4294967295" + too_many, "h.hdr": "40000x40000" + too_many,
+        want = {"h.jp2": "50000x40000" + too_many, "h.exr": "30000x30000" + too_many,
+                "w.png": "4294967295x4294967295" + too_many, "h.hdr": "40000x40000" + too_many,
                 "s.png": "2000000x3 pixels has a side longer than the 1048576 the engine accepts"}
         refused_alike(str(tmp_path / name), data, model, want.get(name, "12345x8101" + too_many))
 
@@ -325,12 +335,12 @@ def test_decoding_leaves_no_temporary_files_behind(tmp_path, monkeypatch):
     random_model(model, "bidirectional", 5)
     scratch = tmp_path / "tmp"
     scratch.mkdir()
-    floats = smooth(50, 40, 6, 1.0, np.float32)  # an OpenEXR of fewer rows fails differently below
-    exr = bytearray(cv2.imencode(".exr", floats)[1].tobytes())
-    window = exr.index(b"dataWindow\0box2i\0") + len(b"dataWindow\0box2i\0") + 4
+    floats = smooth(50, 40, 6, 1.0, np.float32)
     good = {f"g{ext}": cv2.imencode(ext, floats)[1].tobytes() for ext in (".pfm", ".hdr", ".exr")}
     good["g.ras"] = cv2.imencode(".ras", smooth(50, 40, 7))[1].tobytes()
-    struct.pack_into("<iiii", exr, window, 0, 0, 49999, 39999)  # its data window, 50000 x 40000
+    # A PFM 0 pixels wide, in 12 digits: more than peek_size reads, so that OpenCV's own size
+    # check (outside its error handling) refuses it.
+    pfm = b"PF\n000000000000 40\n-1\n" + bytes(50 * 40 * 12)
     env = dict(os.environ, TMPDIR=str(scratch), OPENCV_TEMP_PATH=str(scratch))
     monkeypatch.setenv("TMPDIR", str(scratch))
     monkeypatch.setenv("OPENCV_TEMP_PATH", str(scratch))
@@ -338,8 +348,9 @@ def test_decoding_leaves_no_temporary_files_behind(tmp_path, monkeypatch):
         assert decode_rgb(data).shape == (40, 50, 3), name
         assert decode_rgb_refused(data[:len(data) // 2]), name
         assert os.listdir(scratch) == [], name
-    with pytest.raises(ValueError, match="^img: its header declares more pixels than OpenCV decodes"):
-        decode_rgb(bytes(exr), "img")
+    with pytest.raises(ValueError) as e:
+        decode_rgb(pfm, "img")
+    assert str(e.value) == "img: cannot decode the image (OpenCV: size.width > 0)"
     assert os.listdir(scratch) == []
     monkeypatch.setenv("TMPDIR", str(scratch / "missing"))
     with pytest.raises(OSError) as e:
@@ -348,14 +359,15 @@ def test_decoding_leaves_no_temporary_files_behind(tmp_path, monkeypatch):
                             f"{scratch / 'missing'} (set TMPDIR to a writable directory): No such file or directory")
     for ext in (".png", ".jpg", ".bmp", ".tiff", ".webp", ".ppm", ".jp2"):  # decoded from memory
         assert decode_rgb(cv2.imencode(ext, smooth(50, 40, 8))[1].tobytes()).shape == (40, 50, 3), ext
-    path = str(tmp_path / "huge.exr")
+    path = str(tmp_path / "zero.pfm")
     with open(path, "wb") as f:
-        f.write(exr)
+        f.write(pfm)
     for cmd in ([CLI, "infer", path, "--model", model, "--K", "100,100,25,20", "--backend", "cpu"],
                 [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", model,
                  "--image", path, "--K", "100,100,25,20"]):
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
-        assert run.returncode == 2 and "its header declares more pixels than OpenCV decodes" in run.stderr, run.stderr
+        assert run.returncode == 2 and "error: " + path + ": cannot decode the image (OpenCV: size.width > 0)" in \
+            run.stderr.splitlines(), run.stderr
         assert os.listdir(scratch) == [], cmd[0]
 
 
