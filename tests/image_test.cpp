@@ -11,6 +11,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
+#include <filesystem>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <random>
@@ -391,6 +392,10 @@ TEST(Image, DecodingLeavesNoTemporaryFilesBehind) {
   char dir_template[] = "/tmp/scalehp-image-test-XXXXXX";
   ASSERT_NE(mkdtemp(dir_template), nullptr);
   const std::string dir = dir_template;
+  struct Removed {  // however the test ends
+    std::string dir;
+    ~Removed() { std::filesystem::remove_all(dir); }
+  } removed{dir};
   struct Env {  // TMPDIR and OPENCV_TEMP_PATH set for the test, restored after
     std::string name, old;
     bool had;
@@ -449,7 +454,7 @@ TEST(Image, DecodingLeavesNoTemporaryFilesBehind) {
   }
   for (const char* ext : {".png", ".jpg", ".bmp", ".tiff", ".webp", ".ppm", ".jp2"})
     EXPECT_EQ(scalehp::decode_image(encode(random_bgr(50, 40, CV_8UC3, 7), ext), "img").width, 50) << ext;
-  EXPECT_EQ(rmdir(dir.c_str()), 0);
+  EXPECT_EQ(files_in(), std::vector<std::string>());
 }
 
 // A PNG, BMP, binary PNM or PFM cut short is refused as truncated, before

@@ -43,27 +43,17 @@ void expect_decoded_or_refused(F parse, const std::string& what, long* refused) 
 
 TEST(SanitizedParsers, MutatedImageHeaders) {
   cv::Mat rgb(23, 37, CV_8UC3), rgba(23, 37, CV_8UC4), gray(61, 3, CV_8UC1), deep(5, 9, CV_16UC3),
-      fp(5, 9, CV_32FC3);
+      fp(5, 9, CV_32FC3), wide(40, 50, CV_8UC3);  // JPEG 2000: 32 pixels a side at least
   cv::randu(rgb, 0, 255), cv::randu(rgba, 0, 255), cv::randu(gray, 0, 255), cv::randu(deep, 0, 65535);
+  cv::randu(wide, 0, 255);
   cv::randu(fp, 0, 1);
   std::vector<std::vector<uint8_t>> seeds;
-  for (const auto& [ext, img, quality] : {std::tuple{".png", rgb, 0},
-                                          {".png", deep, 0},
-                                          {".jpg", rgb, 0},
-                                          {".jpg", gray, 0},
-                                          {".bmp", rgb, 0},
-                                          {".bmp", rgba, 0},
-                                          {".bmp", gray, 0},
-                                          {".webp", rgb, 90},
-                                          {".webp", rgb, 101},
-                                          {".webp", rgba, 90},
-                                          {".tiff", rgb, 0},
-                                          {".tiff", deep, 0},
-                                          {".ppm", rgb, 0},
-                                          {".pgm", gray, 0},
-                                          {".pbm", gray, 0},
-                                          {".pfm", fp, 0},
-                                          {".ras", rgb, 0}}) {
+  for (const auto& [ext, img, quality] :
+       {std::tuple{".png", rgb, 0}, {".png", deep, 0},   {".jpg", rgb, 0},  {".jpg", gray, 0},
+        {".bmp", rgb, 0},           {".bmp", rgba, 0},   {".bmp", gray, 0}, {".webp", rgb, 90},
+        {".webp", rgb, 101},        {".webp", rgba, 90}, {".tiff", rgb, 0}, {".tiff", deep, 0},
+        {".ppm", rgb, 0},           {".pgm", gray, 0},   {".pbm", gray, 0}, {".pfm", fp, 0},
+        {".ras", rgb, 0},           {".hdr", fp, 0},     {".exr", fp, 0},   {".jp2", wide, 0}}) {
     std::vector<uint8_t> b;
     std::vector<int> params;
     if (quality) params = {cv::IMWRITE_WEBP_QUALITY, quality};

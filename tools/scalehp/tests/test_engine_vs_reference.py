@@ -204,7 +204,7 @@ def test_peeked_sizes_are_the_decoded_sizes():
 
 
 def test_mutated_image_files_decode_or_are_refused_by_name():
-    """decode_rgb (with peek_size and cut_short) on 4000 mutations of seventeen encodings: each
+    """decode_rgb (with peek_size and cut_short) on 4000 mutations of twenty encodings: each
     decodes or raises ValueError, never IndexError, struct.error or cv2.error from a header
     cut short or garbled. The twin of tests/sanitized's MutatedImageHeaders."""
     rng = np.random.default_rng(11)
@@ -220,7 +220,9 @@ def test_mutated_image_files_decode_or_are_refused_by_name():
                              (".ppm", smooth(37, 23, 13), []), (".pgm", smooth(3, 61, 14, channels=1), []),
                              (".pbm", smooth(37, 23, 16, channels=1), []),
                              (".pfm", smooth(9, 5, 17, 1.0, np.float32), []),
-                             (".ras", smooth(37, 23, 15), [])]:
+                             (".ras", smooth(37, 23, 15), []), (".hdr", smooth(9, 5, 18, 1.0, np.float32), []),
+                             (".exr", smooth(9, 5, 19, 1.0, np.float32), []),
+                             (".jp2", smooth(50, 40, 20), [])]:  # JPEG 2000: 32 pixels a side at least
         ok, buf = cv2.imencode(ext, img, params)
         assert ok, ext
         seeds.append(buf.tobytes())
