@@ -1,4 +1,5 @@
 // `scalehp infer`: SPEC §1 on images, directories of images and video files.
+#include <stdio_ext.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -6,6 +7,7 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <memory>
 #include <nlohmann/json.hpp>
@@ -61,8 +63,15 @@ class ImagesJson {
     }
     std::fputs(started_ ? ",\n" : "{\n \"images\": [\n", stdout);
     std::fputs(text.c_str(), stdout);
-    std::fflush(stdout);
     started_ = true;
+    if (std::fflush(stdout) != 0 || std::ferror(stdout)) {
+      // A full disk or a closed reader: stop now rather than after the rest of a long video,
+      // said once (what is still buffered is dropped, so that the exit's flush is quiet).
+      const int err = errno;
+      __fpurge(stdout);
+      std::clearerr(stdout);
+      throw Error("could not write standard output" + system_reason(err));
+    }
   }
   void finish() { std::fputs(started_ ? "\n ]\n}\n" : "{\n \"images\": []\n}\n", stdout); }
   bool started() const { return started_; }
