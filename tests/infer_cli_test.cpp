@@ -517,23 +517,27 @@ TEST_F(InferCli, JsonOfManyImagesIsPrintedAsEachIsDone) {
   EXPECT_EQ(out, json_io::text(j, 1) + "\n");
 }
 
-// --json over several images to a full disk (/dev/full) stops at the first
-// image's result, with one line that says why, exit 1. Before, the run went on
-// to its last image (for a long video, its last frame) and only then failed.
-TEST_F(InferCli, JsonToAFullDiskStopsAtTheFirstImage) {
+// Several images to a full disk (/dev/full), as JSON or as the table, stop at
+// the first image's result, with one line that says why, exit 1. Before, the
+// run went on to its last image (for a long video, its last frame) and only
+// then failed.
+TEST_F(InferCli, OutputToAFullDiskStopsAtTheFirstImage) {
   if (!fs::exists("/dev/full")) GTEST_SKIP() << "no /dev/full";
-  const std::string err = path("stderr");
-  const std::string cmd = std::string("'") + SCALEHP_CLI + "' infer '" + kImage + "' '" + kImage + "' '" +
-                          kImage + "' --model '" + kModel + "' " + kK +
-                          " --backend cpu --json > /dev/full 2> '" + err + "'";
-  const int status = std::system(cmd.c_str());
-  ASSERT_TRUE(WIFEXITED(status));
-  EXPECT_EQ(WEXITSTATUS(status), 1);
-  const std::string said = slurp(err);
-  const std::string line = "scalehp infer: error: could not write standard output: No space left on device\n";
-  EXPECT_NE(said.find(line), std::string::npos) << said;
-  EXPECT_EQ(said.find(line), said.rfind(line)) << "said twice: " << said;
-  EXPECT_EQ(said.find("3/3"), std::string::npos) << "went on to the last image: " << said;
+  for (const char* json : {"--json", ""}) {
+    const std::string err = path("stderr");
+    const std::string cmd = std::string("'") + SCALEHP_CLI + "' infer '" + kImage + "' '" + kImage + "' '" +
+                            kImage + "' --model '" + kModel + "' " + kK + " --backend cpu " + json +
+                            " > /dev/full 2> '" + err + "'";
+    const int status = std::system(cmd.c_str());
+    ASSERT_TRUE(WIFEXITED(status));
+    EXPECT_EQ(WEXITSTATUS(status), 1) << json;
+    const std::string said = slurp(err);
+    const std::string line =
+        "scalehp infer: error: could not write standard output: No space left on device\n";
+    EXPECT_NE(said.find(line), std::string::npos) << json << ": " << said;
+    EXPECT_EQ(said.find(line), said.rfind(line)) << json << ": said twice: " << said;
+    EXPECT_EQ(said.find("3/3"), std::string::npos) << json << ": went on to the last image: " << said;
+  }
 }
 
 TEST_F(InferCli, HugeImagesAreRefusedBeforeDecoding) {

@@ -50,6 +50,17 @@ const char kHelp[] =
     "--json prints one image's result as an object; more images, or a video, as {\"images\": [...]},\n"
     "each image's result printed as soon as it is done.\n";
 
+// Flushes standard output; where that fails (a full disk, a closed reader), stops the run
+// now rather than after the rest of its inputs (a long video: every frame), said once: what
+// is still buffered is dropped, so that the exit's own check of standard output is quiet.
+void flush_or_stop() {
+  if (std::fflush(stdout) == 0 && !std::ferror(stdout)) return;
+  const int err = errno;
+  __fpurge(stdout);
+  std::clearerr(stdout);
+  throw Error("could not write standard output" + system_reason(err));
+}
+
 // {"images": [...]}, in the bytes json_io::text gives it, printed (and flushed) an image at
 // a time as each is done: a long video's results are not all held until the end (nlohmann's
 // objects take ~50 KB a frame), and a reader has each image as soon as it is done.
@@ -64,14 +75,7 @@ class ImagesJson {
     std::fputs(started_ ? ",\n" : "{\n \"images\": [\n", stdout);
     std::fputs(text.c_str(), stdout);
     started_ = true;
-    if (std::fflush(stdout) != 0 || std::ferror(stdout)) {
-      // A full disk or a closed reader: stop now rather than after the rest of a long video,
-      // said once (what is still buffered is dropped, so that the exit's flush is quiet).
-      const int err = errno;
-      __fpurge(stdout);
-      std::clearerr(stdout);
-      throw Error("could not write standard output" + system_reason(err));
-    }
+    flush_or_stop();
   }
   void finish() { std::fputs(started_ ? "\n ]\n}\n" : "{\n \"images\": []\n}\n", stdout); }
   bool started() const { return started_; }
@@ -344,6 +348,7 @@ int run_infer(const std::vector<std::string>& args) {
       else {
         if (bar) std::fflush(stderr);
         print_table(name, img, hands);
+        flush_or_stop();
       }
     } catch (const InputError& e) {
       fail(e);
