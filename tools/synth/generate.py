@@ -85,7 +85,7 @@ def _may_replace(d):
     try:
         with open(os.path.join(d, "meta.json")) as f:
             return json.load(f).get("generator") == dataset.GENERATOR
-    except (OSError, ValueError, AttributeError):
+    except (OSError, ValueError, AttributeError, RecursionError):
         return False
 
 

@@ -16,6 +16,8 @@ def _load_json(path):
             return json.load(f)
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise ValueError(f"{path}: malformed JSON ({e})") from None
+        except RecursionError:  # Python's parser recurses; the engine's does not
+            raise ValueError(f"{path}: malformed JSON (nested too deeply to read)") from None
 
 
 def check_data_dir(d):

@@ -66,6 +66,8 @@ def read_model(path):
         header = json.loads(data[8:8 + hlen].decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ModelFileError(f"{path}: header is not valid JSON ({e})") from None
+    except RecursionError:  # Python's parser recurses
+        raise ModelFileError(f"{path}: header is not valid JSON (nested too deeply to read)") from None
     if not isinstance(header, dict):
         raise ModelFileError(f"{path}: header is not a JSON object")
     meta = header.pop("__metadata__", None)
@@ -78,6 +80,8 @@ def read_model(path):
         config = json.loads(meta.get("scalehp.config", ""))
     except json.JSONDecodeError as e:
         raise ModelFileError(f"{path}: scalehp.config is not valid JSON ({e})") from None
+    except RecursionError:
+        raise ModelFileError(f"{path}: scalehp.config is not valid JSON (nested too deeply to read)") from None
     body = data[8 + hlen:]
     tensors, spans = {}, []
     for name, info in header.items():

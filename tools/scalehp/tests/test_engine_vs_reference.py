@@ -540,6 +540,38 @@ def test_bad_data_directories_are_refused_alike_by_the_engine_and_the_reference(
         shutil.rmtree(root)
 
 
+def test_json_nested_too_deeply_is_refused_by_both_tools_not_a_traceback(tmp_path):
+    """A dataset's K.json or hands.json, or a model file's header, nested a million levels deep:
+    Python's JSON parser recurses, and `ref.py eval` and `ref.py infer` ended in a RecursionError
+    traceback (exit 1). Both tools now refuse each file by name, exit 2 (the engine's parser does
+    not recurse: it finds the wrong shape)."""
+    deep = "[" * 1000000 + "]" * 1000000
+    model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
+    ref = [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py")]
+    for name in ("K.json", "hands.json"):
+        data = tmp_path / name.split(".")[0]
+        (data / "rgb").mkdir(parents=True)
+        cv2.imwrite(str(data / "rgb" / "00000000.jpg"), smooth(64, 48, 3))
+        (data / "K.json").write_text(json.dumps([[[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]]]))
+        (data / "hands.json").write_text("[[]]")
+        (data / name).write_text(deep)
+        for cmd in (ref + ["eval", "--model", model, "--data", str(data)],
+                    [CLI, "eval", "--model", model, "--data", str(data), "--backend", "cpu"]):
+            r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+            assert r.returncode == 2 and "Traceback" not in r.stderr, (cmd[1], r.stderr[-2000:])
+            assert str(data / name) + ": " in r.stderr.strip().splitlines()[-1], (cmd[1], r.stderr[-2000:])
+    header = ('{"__metadata__": ' * 200000 + "{}" + "}" * 200000).encode()
+    header += b" " * (-len(header) % 8)
+    bad_model = tmp_path / "deep.safetensors"
+    bad_model.write_bytes(struct.pack("<Q", len(header)) + header)
+    img = os.path.join(ROOT, "models", "samples", "one_hand.jpg")
+    for cmd in (ref + ["infer", "--model", str(bad_model), "--image", img, "--K", "500,500,191.5,255.5"],
+                [CLI, "infer", img, "--model", str(bad_model), "--K", "500,500,191.5,255.5", "--backend", "cpu"]):
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, (cmd[1], r.stderr[-2000:])
+        assert str(bad_model) + ": " in r.stderr.strip().splitlines()[-1], (cmd[1], r.stderr[-2000:])
+
+
 def test_files_that_cannot_be_opened_are_named_alike_by_the_engine_and_the_reference(tmp_path):
     """A missing image or model, or a directory or a training checkpoint given as the model:
     `ref.py infer` said "[Errno 2] No such file or directory: 'm.safetensors'" where `scalehp
