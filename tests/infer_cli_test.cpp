@@ -540,6 +540,24 @@ TEST_F(InferCli, OutputToAFullDiskStopsAtTheFirstImage) {
   }
 }
 
+// Names from a directory are printed terminal-safe (terminal_text): a newline
+// or an escape sequence in a file name neither splits a line of the table or of
+// an error nor reaches the terminal as a command; UTF-8 names stay as they are.
+TEST_F(InferCli, NamesArePrintedWithTheirControlCharactersEscaped) {
+  const std::string dir = path("names");
+  fs::create_directories(dir);
+  fs::copy_file(kImage, dir + "/a\x1b[2J\nM\xc3\xbcller.png");
+  std::ofstream(dir + "/b\x1b]0;title\x07.png") << "not an image";
+  const CliRun r = run("infer '" + dir + "' --model '" + kModel + "' " + kK + " --backend cpu");
+  EXPECT_EQ(r.rc, 2) << r.err;
+  EXPECT_NE(r.out.find(dir + "/a\\x1b[2J\\x0aM\xc3\xbcller.png (118x75): 3 hands\n"), std::string::npos)
+      << r.out;
+  EXPECT_NE(r.err.find("error: " + dir + "/b\\x1b]0;title\\x07.png: not an image OpenCV can decode"),
+            std::string::npos)
+      << r.err;
+  for (const std::string& text : {r.out, r.err}) EXPECT_EQ(text.find('\x1b'), std::string::npos) << text;
+}
+
 TEST_F(InferCli, HugeImagesAreRefusedBeforeDecoding) {
   // A PNG header that claims 20000 x 20000 pixels (a real one would be 1.2 GB decoded).
   std::vector<uint8_t> png = bytes_of(kImage);

@@ -14,7 +14,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from scalehp_ref.files import RefusedInput  # noqa: E402 - torch-free, as the rest is imported late
+from scalehp_ref.files import RefusedInput, terminal_text  # noqa: E402 - torch-free, as the rest is imported late
 
 
 def blas_oversubscription(threads, env=None, cores=None):
@@ -538,15 +538,15 @@ def main(argv=None):
         sys.exit(1)
     except StdoutError as e:  # as scalehp says it
         os.dup2(os.open(os.devnull, os.O_WRONLY), stdout.fileno())  # nothing left to flush at exit
-        raise SystemExit(f"error: could not write standard output: {e}") from None
+        raise SystemExit(terminal_text(f"error: could not write standard output: {e}")) from None
     except RefusedInput as e:  # bad input, refused by name: exit status 2, as scalehp's
-        print(e.code, file=sys.stderr)
+        print(terminal_text(str(e.code)), file=sys.stderr)
         raise SystemExit(2) from None
     except ValueError as e:  # bad input: a missing or malformed file, ModelFileError too
-        print(f"error: {e}", file=sys.stderr)
+        print(terminal_text(f"error: {e}"), file=sys.stderr)
         raise SystemExit(2) from None
     except OSError as e:  # a file that cannot be written, a device that fails
-        raise SystemExit(f"error: {e}") from None
+        raise SystemExit(terminal_text(f"error: {e}")) from None
     finally:
         sys.stdout = stdout
 

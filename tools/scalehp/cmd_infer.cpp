@@ -205,8 +205,9 @@ void name_outputs(std::vector<Input>& inputs, bool say) {
     in.stem = stem;
     for (int k = 2; !taken.insert(in.stem).second; ++k) in.stem = stem + "-" + std::to_string(k);
     if (say && in.stem != stem)
-      std::fprintf(stderr, "note: %s: written as %s_* (another input has the name %s)\n", in.path.c_str(),
-                   in.stem.c_str(), stem.c_str());
+      std::fprintf(stderr, "note: %s: written as %s_* (another input has the name %s)\n",
+                   terminal_text(in.path).c_str(), terminal_text(in.stem).c_str(),
+                   terminal_text(stem).c_str());
   }
 }
 
@@ -217,7 +218,7 @@ std::string frame_suffix(long frame) {
 }
 
 void print_table(const std::string& name, const RgbImage& img, const std::vector<HandResult>& hands) {
-  std::printf("%s (%dx%d): %zu hand%s\n", name.c_str(), img.width, img.height, hands.size(),
+  std::printf("%s (%dx%d): %zu hand%s\n", terminal_text(name).c_str(), img.width, img.height, hands.size(),
               hands.size() == 1 ? "" : "s");
   for (size_t k = 0; k < hands.size(); ++k) {
     const HandResult& h = hands[k];
@@ -253,7 +254,8 @@ int run_infer(const std::vector<std::string>& args) {
   if (Ks.size() != 1)  // one K per image and frame: the frames are counted, not taken from the header
     for (Input& in : inputs)
       if (in.video) {
-        std::fprintf(stderr, "note: %s: counting its frames for the per-frame intrinsics\n", in.path.c_str());
+        std::fprintf(stderr, "note: %s: counting its frames for the per-frame intrinsics\n",
+                     terminal_text(in.path).c_str());
         in.frames = decoded_frames(in.path);
       }
   long expected = 0;  // images and frames
@@ -290,7 +292,7 @@ int run_infer(const std::vector<std::string>& args) {
   if (inputs.size() > 1 || inputs[0].video) bar = std::make_unique<Progress>("infer", expected, "img");
   auto fail = [&](const InputError& e) {
     ++failures;
-    std::fprintf(stderr, "error: %s\n", e.what());
+    std::fprintf(stderr, "error: %s\n", terminal_text(e.what()).c_str());
   };
   auto skip = [&](const InputError& e) {  // an input that gave no image: one failed unit
     ++units;
@@ -316,7 +318,7 @@ int run_infer(const std::vector<std::string>& args) {
       if (sized && (img.width != K_size.first || img.height != K_size.second) &&
           scaled_sizes.insert({img.width, img.height}).second)
         std::fprintf(stderr, "note: K scaled from %dx%d to %dx%d (%s first)\n", K_size.first, K_size.second,
-                     img.width, img.height, name.c_str());
+                     img.width, img.height, terminal_text(name).c_str());
       check_intrinsics(K, img.width, img.height, name + ": " + k_from);
       std::vector<HandResult> hands;
       try {  // a model that overflows on this image: say which image
@@ -370,7 +372,7 @@ int run_infer(const std::vector<std::string>& args) {
         continue;
       }
       for (const std::string& n : notes.conversions)
-        std::fprintf(stderr, "note: %s: %s\n", in.path.c_str(), n.c_str());
+        std::fprintf(stderr, "note: %s: %s\n", terminal_text(in.path).c_str(), n.c_str());
       process(in.path, stem, img, here);
       continue;
     }
@@ -396,8 +398,8 @@ int run_infer(const std::vector<std::string>& args) {
         fail(InputError(in.path + ": " + std::to_string(frames) + " frames decoded, " +
                         std::to_string(in.frames) + " counted before"));
       else
-        std::fprintf(stderr, "note: %s: %ld frame%s decoded; the file declares %ld\n", in.path.c_str(),
-                     frames, frames == 1 ? "" : "s", in.frames);
+        std::fprintf(stderr, "note: %s: %ld frame%s decoded; the file declares %ld\n",
+                     terminal_text(in.path).c_str(), frames, frames == 1 ? "" : "s", in.frames);
     }
   }
   if (bar) bar->finish();

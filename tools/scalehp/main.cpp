@@ -93,14 +93,14 @@ static int run(int argc, char** argv) {
       }
       return rc;
     } catch (const scalehp::InputError& e) {
-      std::fprintf(stderr, "scalehp %s: %s\n", c.name, e.what());
+      std::fprintf(stderr, "scalehp %s: %s\n", c.name, scalehp::terminal_text(e.what()).c_str());
       return 2;
     } catch (const std::exception& e) {
-      std::fprintf(stderr, "scalehp %s: error: %s\n", c.name, e.what());
+      std::fprintf(stderr, "scalehp %s: error: %s\n", c.name, scalehp::terminal_text(e.what()).c_str());
       return 1;
     }
   }
-  std::fprintf(stderr, "scalehp: unknown command '%s'\n\n", argv[1]);
+  std::fprintf(stderr, "scalehp: unknown command '%s'\n\n", scalehp::terminal_text(argv[1]).c_str());
   print_usage(stderr);
   return 2;
 }

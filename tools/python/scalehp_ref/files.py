@@ -12,6 +12,35 @@ class RefusedInput(SystemExit):
         super().__init__(f"error: {message}")
 
 
+def terminal_text(text):
+    """`text` as a terminal may show it: valid UTF-8 kept, control characters (C0, DEL, C1) and
+    bytes that are not UTF-8 (a name's undecodable bytes, as surrogateescape keeps them) written
+    as \\xNN. engine/error.h's terminal_text, rule for rule."""
+    try:
+        b = text.encode("utf-8", "surrogateescape")
+    except UnicodeEncodeError:  # a lone surrogate of another kind: its bytes, which are not UTF-8
+        b = text.encode("utf-8", "surrogatepass")
+    out, i = [], 0
+    while i < len(b):
+        c = b[i]
+        if c < 0x80:
+            out.append(f"\\x{c:02x}" if c < 0x20 or c == 0x7F else chr(c))
+            i += 1
+            continue
+        n = 2 if 0xC2 <= c <= 0xDF else 3 if 0xE0 <= c <= 0xEF else 4 if 0xF0 <= c <= 0xF4 else 0
+        try:  # the strict decoder refuses overlong forms, surrogates and code points past U+10FFFF
+            ch = b[i:i + n].decode("utf-8") if n and i + n <= len(b) else ""
+        except UnicodeDecodeError:
+            ch = ""
+        if len(ch) != 1:
+            out.append(f"\\x{c:02x}")
+            i += 1
+            continue
+        out.append("".join(f"\\x{x:02x}" for x in b[i:i + n]) if ord(ch) <= 0x9F else ch)
+        i += n
+    return "".join(out)
+
+
 def read_file_bytes(path, what, error=ValueError):
     """The file's bytes, or `error` (a ValueError) in the engine's words: "PATH: is a directory,
     not a model file", "PATH: cannot open the image file: No such file or directory"."""

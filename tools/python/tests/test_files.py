@@ -1,0 +1,55 @@
+"""files.terminal_text: what ref.py prints of a name from the file system or of a file's own
+bytes, against the table of tests/terminal_text_test.cpp; and both tools print a dataset's
+names so."""
+import os
+import subprocess
+import sys
+
+from scalehp_ref.files import terminal_text
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
+
+CASES = [  # tests/terminal_text_test.cpp's table: bytes in, text out
+    (b"plain/name.jpg", "plain/name.jpg"),
+    ("Müller 日本 🖐.png".encode(), "Müller 日本 🖐.png"),
+    (b"a\nb\tc\rd", "a\\x0ab\\x09c\\x0dd"),
+    (b"\x1b[31mred\x1b]0;title\x07", "\\x1b[31mred\\x1b]0;title\\x07"),
+    (b"del\x7f", "del\\x7f"),
+    (b"csi\xc2\x9b2J \xc2\x80 \xc2\xa0", "csi\\xc2\\x9b2J \\xc2\\x80 \xa0"),
+    (b"bad\xff\xfe", "bad\\xff\\xfe"),
+    (b"cut\xc3", "cut\\xc3"),
+    (b"\xe6\x97x", "\\xe6\\x97x"),
+    (b"over\xc0\xaf\xe0\x80\xaf", "over\\xc0\\xaf\\xe0\\x80\\xaf"),
+    (b"sur\xed\xa0\x80", "sur\\xed\\xa0\\x80"),
+    (b"big\xf4\x90\x80\x80", "big\\xf4\\x90\\x80\\x80"),
+    (b"max\xf4\x8f\xbf\xbf", "max\U0010ffff"),
+    (b"back\\slash", "back\\slash"),
+    (b"", ""),
+]
+
+
+def test_terminal_text_keeps_utf8_and_escapes_controls_and_invalid_bytes():
+    for raw, want in CASES:
+        assert terminal_text(raw.decode("utf-8", "surrogateescape")) == want, raw
+    assert terminal_text("lone \ud800 surrogate") == "lone \\xed\\xa0\\x80 surrogate"
+
+
+def test_both_tools_print_a_bad_name_on_one_safe_line(tmp_path):
+    """A file whose name holds a newline, an escape sequence, C1 and non-UTF-8 bytes: `scalehp
+    infer` and `ref.py infer` print its error on one line, those bytes escaped, the same line.
+    Before, the name went to the terminal as it was: the message split in two, and the escape
+    sequences were the terminal's to obey."""
+    cli = os.environ.get("SCALEHP_CLI", os.path.join(ROOT, "build", "scalehp"))
+    name = os.fsdecode(b"a\nb\x1b[2J\xc2\x9b\xff M\xc3\xbcller.jpg")
+    path = str(tmp_path / name)
+    with open(path, "wb") as f:
+        f.write(b"not an image at all")
+    model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
+    want = f"error: {terminal_text(path)}: not an image OpenCV can decode, or a corrupt/truncated one"
+    assert "\\x0ab\\x1b[2J\\xc2\\x9b\\xff Müller.jpg" in want
+    for cmd in ([cli, "infer", path, "--model", model, "--K", "500,500,191.5,255.5", "--backend", "cpu"],
+                [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", model,
+                 "--image", path, "--K", "500,500,191.5,255.5"]):
+        r = subprocess.run(cmd, capture_output=True, timeout=120)
+        lines = [ln for ln in r.stderr.decode("utf-8", "surrogateescape").splitlines() if not ln.startswith("backend: ")]
+        assert r.returncode == 2 and lines == [want], (cmd[0], r.stderr)
