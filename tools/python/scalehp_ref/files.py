@@ -47,10 +47,30 @@ def read_file_bytes(path, what, error=ValueError):
     if os.path.isdir(path):
         raise error(f"{path}: is a directory, not {'an' if what[0] in 'aeiou' else 'a'} {what}")
     try:
-        with open(path, "rb") as f:
-            return f.read()
+        f = open(path, "rb")
     except OSError as e:
         raise error(f"{path}: cannot open the {what}: {e.strerror}") from None
+    with f:
+        try:
+            if f.seekable():  # as much as its end says: a device such as /dev/zero ends at 0
+                size = f.seek(0, os.SEEK_END)
+                f.seek(0)
+                return f.read(size)
+            # Not seekable (a pipe: `cat hand.jpg | ref.py infer --image /dev/stdin`): read to its
+            # end, up to the engine's bound, so that an endless stream is refused, not read until
+            # memory runs out.
+            chunks, total = [], 0
+            while chunk := f.read(1 << 20):
+                chunks.append(chunk)
+                total += len(chunk)
+                if total > MAX_STREAM_BYTES:
+                    raise error(f"{path}: more than 2 GiB read from a stream, too much for the {what}")
+            return b"".join(chunks)
+        except OSError as e:
+            raise error(f"{path}: cannot read the {what}: {e.strerror}") from None
+
+
+MAX_STREAM_BYTES = 2 << 30  # engine/file_bytes.cpp's kMaxStreamBytes
 
 
 def write_file_whole(path, dump):

@@ -1,6 +1,7 @@
-"""files.terminal_text: what ref.py prints of a name from the file system or of a file's own
-bytes, against the table of tests/terminal_text_test.cpp; and both tools print a dataset's
-names so."""
+"""files.py: terminal_text, what ref.py prints of a name from the file system or of a file's
+own bytes (against the table of tests/terminal_text_test.cpp, and both tools print names so);
+read_file_bytes on devices and pipes, as engine/file_bytes.cpp reads them."""
+import json
 import os
 import subprocess
 import sys
@@ -53,3 +54,25 @@ def test_both_tools_print_a_bad_name_on_one_safe_line(tmp_path):
         r = subprocess.run(cmd, capture_output=True, timeout=120)
         lines = [ln for ln in r.stderr.decode("utf-8", "surrogateescape").splitlines() if not ln.startswith("backend: ")]
         assert r.returncode == 2 and lines == [want], (cmd[0], r.stderr)
+
+
+def test_an_endless_device_is_refused_not_read_forever():
+    """/dev/zero as the image: ref.py read it until memory ran out (f.read() of a device that
+    never ends). Both tools now read a seekable file as far as its end says, as the engine did,
+    and a pipe to its end up to 2 GiB: /dev/zero reads as empty, refused at once, the same line."""
+    if not os.path.exists("/dev/zero"):
+        return
+    cli = os.environ.get("SCALEHP_CLI", os.path.join(ROOT, "build", "scalehp"))
+    model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
+    for cmd in ([cli, "infer", "/dev/zero", "--model", model, "--K", "100,100,50,50", "--backend", "cpu"],
+                [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", model,
+                 "--image", "/dev/zero", "--K", "100,100,50,50"]):
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+        lines = [ln for ln in r.stderr.splitlines() if not ln.startswith("backend: ")]
+        assert r.returncode == 2 and lines == ["error: /dev/zero: the image file is empty"], (cmd[0], r.stderr)
+    with open(os.path.join(ROOT, "models", "samples", "one_hand.jpg"), "rb") as f:
+        image = f.read()
+    ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", model,
+                          "--image", "/dev/stdin", "--K", "500,500,191.5,255.5"], input=image, capture_output=True,
+                         timeout=120)  # a pipe: read to its end
+    assert ref.returncode == 0 and len(json.loads(ref.stdout)["hands"]) == 2, ref.stderr
