@@ -10,7 +10,8 @@ from .files import read_file_bytes, write_file_whole
 FORMAT_VERSION = "1"
 DTYPES = {"F32": (np.float32, 4), "F16": (np.float16, 2), "I64": (np.int64, 8),
           "BOOL": (np.bool_, 1)}
-MAX_HEADER = 100 * 1024 * 1024
+ENGINE_DTYPES = ("F32", "F16", "BF16", "I32", "I64", "BOOL")  # what engine/model_file.cpp reads
+MAX_HEADER = 64 << 20  # engine/model_file.cpp's kMaxHeaderBytes
 
 
 class ModelFileError(ValueError):
@@ -51,82 +52,109 @@ def write_model(path, tensors, config, fp16=False):
 
 def read_model(path):
     """Returns (tensors name -> float32/int64/bool torch tensor, config dict).
-    Every field is checked; errors name the file and the bad tensor."""
+    Every field is checked; errors name the file and the bad tensor, in engine/model_file.cpp's
+    and engine/model.cpp's words."""
     data = read_file_bytes(path, "model file", ModelFileError)
+
+    def fail(what):
+        raise ModelFileError(f"{path}: {what}")
+
     if len(data) < 8:
-        raise ModelFileError(f"{path}: file too short for a header ({len(data)} bytes)")
-    if data[:4] == b"PK\x03\x04":  # as engine/model_file.cpp says it
-        raise ModelFileError(f"{path}: a zip archive (a training checkpoint such as ref.py train's last.pt?), "
-                             "not a model file: `ref.py export --checkpoint FILE --out MODEL.safetensors` "
-                             "makes one from a checkpoint")
+        fail(f"not a model file: {len(data)} bytes, shorter than the 8-byte header length (truncated or empty?)")
+    if data[:4] == b"PK\x03\x04":
+        fail("a zip archive (a training checkpoint such as ref.py train's last.pt?), not a model file: "
+             "`ref.py export --checkpoint FILE --out MODEL.safetensors` makes one from a checkpoint")
     (hlen,) = struct.unpack("<Q", data[:8])
-    if hlen > MAX_HEADER or 8 + hlen > len(data):
-        raise ModelFileError(f"{path}: header length {hlen} exceeds the file size {len(data)}")
+    if hlen < 2 or hlen > MAX_HEADER or hlen > len(data) - 8:
+        fail(f"corrupt or truncated model file: header length {hlen} does not fit a file of {len(data)} bytes")
     try:
         header = json.loads(data[8:8 + hlen].decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ModelFileError(f"{path}: header is not valid JSON ({e})") from None
+        fail(f"corrupt model file: the header is not valid JSON ({e})")
     except RecursionError:  # Python's parser recurses
-        raise ModelFileError(f"{path}: header is not valid JSON (nested too deeply to read)") from None
+        fail("corrupt model file: the header is not valid JSON (nested too deeply to read)")
     if not isinstance(header, dict):
-        raise ModelFileError(f"{path}: header is not a JSON object")
-    meta = header.pop("__metadata__", None)
-    if not isinstance(meta, dict):
-        raise ModelFileError(f"{path}: missing __metadata__")
-    if meta.get("scalehp.format") != FORMAT_VERSION:
-        raise ModelFileError(f"{path}: scalehp.format is {meta.get('scalehp.format')!r}, "
-                             f"expected {FORMAT_VERSION!r}")
-    try:
-        config = json.loads(meta.get("scalehp.config", ""))
-    except json.JSONDecodeError as e:
-        raise ModelFileError(f"{path}: scalehp.config is not valid JSON ({e})") from None
-    except RecursionError:
-        raise ModelFileError(f"{path}: scalehp.config is not valid JSON (nested too deeply to read)") from None
+        fail("corrupt model file: the header is not a JSON object")
     body = data[8 + hlen:]
     tensors, spans = {}, []
     for name, info in header.items():
-        if not isinstance(info, dict) or set(info) != {"dtype", "shape", "data_offsets"}:
-            raise ModelFileError(f"{path}: tensor '{name}': malformed entry")
+        if name == "__metadata__":
+            if not isinstance(info, dict):
+                fail("__metadata__ is not a JSON object")
+            for k, v in info.items():
+                if not isinstance(v, str):
+                    fail(f"metadata {k} is not a string")
+            continue
+        if (not isinstance(info, dict) or not {"dtype", "shape", "data_offsets"} <= set(info)
+                or not isinstance(info["dtype"], str) or not isinstance(info["shape"], list)
+                or not isinstance(info["data_offsets"], list) or len(info["data_offsets"]) != 2):
+            fail(f"tensor {name}: header entry needs dtype, shape and data_offsets [begin, end]")
         dt, shape, offs = info["dtype"], info["shape"], info["data_offsets"]
+        if dt not in ENGINE_DTYPES:
+            fail(f"tensor {name} has dtype {dt}, expected one of {', '.join(ENGINE_DTYPES)}")
         if dt not in DTYPES:
-            raise ModelFileError(f"{path}: tensor '{name}': unsupported dtype {dt!r}")
-        if (not isinstance(shape, list) or
-                not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
-            raise ModelFileError(f"{path}: tensor '{name}': bad shape {shape!r}")
-        if (not isinstance(offs, list) or len(offs) != 2 or
-                not all(isinstance(o, int) and not isinstance(o, bool) for o in offs)):
-            raise ModelFileError(f"{path}: tensor '{name}': bad data_offsets {offs!r}")
+            fail(f"tensor {name} has dtype {dt}, which the reference does not read (only {', '.join(DTYPES)})")
+        n = 1
+        for d in shape:
+            if not isinstance(d, int) or isinstance(d, bool) or d < 0:
+                fail(f"tensor {name}: shape holds a non-integer or negative size")
+            if d and n > (1 << 40) // d:
+                fail(f"tensor {name}: shape is absurdly large")
+            n *= d
+        if not all(isinstance(o, int) and not isinstance(o, bool) and o >= 0 for o in offs):
+            fail(f"tensor {name}: data_offsets are not non-negative integers")
         b, e = offs
-        n = int(np.prod(shape)) if shape else 1
-        if b < 0 or e < b or e - b != n * DTYPES[dt][1]:
-            raise ModelFileError(f"{path}: tensor '{name}': data_offsets {offs} do not match "
-                                 f"shape {shape} of {dt}")
-        if e > len(body):
-            raise ModelFileError(f"{path}: tensor '{name}': data ends at {e} but the file holds "
-                                 f"only {len(body)} data bytes (truncated?)")
+        if b > e or e > len(body):
+            fail(f"tensor {name}: data_offsets [{b}, {e}] lie outside the {len(body)}-byte data section "
+                 "(truncated file?)")
+        if e - b != n * DTYPES[dt][1]:
+            fail(f"tensor {name}: {e - b} bytes for shape {_shape(shape)} of {dt}, expected {n * DTYPES[dt][1]}")
         spans.append((b, e, name))
-        arr = np.frombuffer(body[b:e], dtype=np.dtype(DTYPES[dt][0]).newbyteorder("<"))
+        arr = np.frombuffer(body[b:e], dtype=np.dtype(DTYPES[dt][0]).newbyteorder("<") if dt != "BOOL" else np.uint8)
+        if dt == "BOOL":
+            if (arr > 1).any():
+                fail(f"tensor {name} holds a BOOL byte other than 0 or 1 at flat index {int(np.argmax(arr > 1))}")
+            arr = arr.astype(np.bool_)
         arr = arr.reshape(shape)
         if dt in ("F32", "F16"):
             arr = arr.astype(np.float32)
-            if not np.isfinite(arr).all():
-                raise ModelFileError(f"{path}: tensor '{name}': contains NaN or Inf")
+            bad = np.flatnonzero(~np.isfinite(arr))
+            if bad.size:
+                fail(f"tensor {name} holds a non-finite value at flat index {int(bad[0])}")
         tensors[name] = torch.from_numpy(arr.copy())
     spans.sort()
     for (b0, e0, n0), (b1, _, n1) in zip(spans, spans[1:]):
         if b1 < e0:
-            raise ModelFileError(f"{path}: tensors '{n0}' and '{n1}' overlap")
+            fail(f"tensors {n0} and {n1} overlap")
+    meta = header.get("__metadata__", {})
+    if "scalehp.format" not in meta:
+        fail("metadata scalehp.format is missing")
+    if meta["scalehp.format"] != FORMAT_VERSION:
+        fail(f"scalehp.format is '{meta['scalehp.format']}', this engine reads format {FORMAT_VERSION}")
+    if "scalehp.config" not in meta:
+        fail("metadata scalehp.config is missing")
+    try:
+        config = json.loads(meta["scalehp.config"])
+    except json.JSONDecodeError as e:
+        fail(f"scalehp.config is not valid JSON ({e})")
+    except RecursionError:
+        fail("scalehp.config is not valid JSON (nested too deeply to read)")
     return tensors, config
+
+
+def _shape(shape):
+    """A shape as the engine writes one: [2,3]."""
+    return "[" + ",".join(str(d) for d in shape) + "]"
 
 
 def check_against_model(tensors, model_tensors, path="model"):
     """Strict check: same names, shapes; names the first bad tensor."""
     for name, ref in model_tensors.items():
         if name not in tensors:
-            raise ModelFileError(f"{path}: missing tensor '{name}'")
+            raise ModelFileError(f"{path}: tensor {name} is missing")
         if tuple(tensors[name].shape) != tuple(ref.shape):
-            raise ModelFileError(f"{path}: tensor '{name}' has shape {list(tensors[name].shape)}, "
-                                 f"expected {list(ref.shape)}")
+            raise ModelFileError(f"{path}: tensor {name} has shape {_shape(tensors[name].shape)}, "
+                                 f"expected {_shape(ref.shape)}")
     extra = sorted(set(tensors) - set(model_tensors))
     if extra:
         raise ModelFileError(f"{path}: unexpected tensor '{extra[0]}'")

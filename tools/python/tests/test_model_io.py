@@ -87,7 +87,7 @@ def test_truncated_file_is_a_clear_error(tmp_path):
     with pytest.raises(ModelFileError, match="truncated"):
         read_model(tmp_path / "t.safetensors")
     (tmp_path / "s.safetensors").write_bytes(data[:5])
-    with pytest.raises(ModelFileError, match="too short"):
+    with pytest.raises(ModelFileError, match="shorter than the 8-byte header length"):
         read_model(tmp_path / "s.safetensors")
 
 
@@ -106,7 +106,7 @@ def test_missing_tensor_and_bad_offsets_are_named(tmp_path):
     sd = m.state_dict_for_export()
     del sd["hand_decoder.embed_3d"]
     write_model(tmp_path / "a.safetensors", sd, m.cfg)
-    with pytest.raises(ModelFileError, match="missing tensor 'hand_decoder.embed_3d'"):
+    with pytest.raises(ModelFileError, match="tensor hand_decoder.embed_3d is missing"):
         load_model(tmp_path / "a.safetensors")
     export_model(m, tmp_path / "b.safetensors")
     data = (tmp_path / "b.safetensors").read_bytes()

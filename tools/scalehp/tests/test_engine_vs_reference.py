@@ -572,6 +572,77 @@ def test_json_nested_too_deeply_is_refused_by_both_tools_not_a_traceback(tmp_pat
         assert str(bad_model) + ": " in r.stderr.strip().splitlines()[-1], (cmd[1], r.stderr[-2000:])
 
 
+def test_broken_model_files_are_refused_alike_by_the_engine_and_the_reference(tmp_path):
+    """Every way a model file can be broken that engine/model_file.cpp names: both tools exit 2
+    with the same line (a JSON parser's own detail aside). Before, ref.py worded each its own
+    way ("file too short for a header", "missing tensor 'X'", "data ends at ..."), so that a
+    script or a reader comparing the two saw two faults where there was one."""
+    src = open(os.path.join(ROOT, "tests", "data", "golden", "tiny", "model.safetensors"), "rb").read()
+    (n,) = struct.unpack("<Q", src[:8])
+    head, body = json.loads(src[8:8 + n]), src[8 + n:]
+    first = sorted(k for k in head if k != "__metadata__")[0]
+    floats = [k for k in sorted(head) if head[k].get("dtype") in ("F32", "F16")][0]
+
+    def file(edit=None, data=body):
+        h = json.loads(json.dumps(head))
+        if edit:
+            edit(h)
+        t = json.dumps(h).encode()
+        t += b" " * (-len(t) % 8)
+        return struct.pack("<Q", len(t)) + t + data
+
+    def nan_body():
+        b = bytearray(body)
+        at = head[floats]["data_offsets"][0] + (4 if head[floats]["dtype"] == "F32" else 2)
+        b[at:at + 4 if head[floats]["dtype"] == "F32" else at + 2] = (
+            struct.pack("<f", float("nan")) if head[floats]["dtype"] == "F32" else b"\x00\x7e")
+        return bytes(b)
+
+    def put(key, value):
+        return lambda h: h[first].__setitem__(key, value)
+
+    cases = {
+        "empty": (b"", "not a model file: 0 bytes, shorter than the 8-byte header length (truncated or empty?)"),
+        "long": (struct.pack("<Q", 1 << 40) + b"{}",
+                 "corrupt or truncated model file: header length 1099511627776 does not fit a file of 10 bytes"),
+        "array": (struct.pack("<Q", 8) + b"[1, 2]  " + body, "corrupt model file: the header is not a JSON object"),
+        "meta": (file(lambda h: h.__setitem__("__metadata__", [1])), "__metadata__ is not a JSON object"),
+        "metaval": (file(lambda h: h["__metadata__"].__setitem__("x", 3)), "metadata x is not a string"),
+        "noformat": (file(lambda h: h["__metadata__"].pop("scalehp.format")), "metadata scalehp.format is missing"),
+        "format": (file(lambda h: h["__metadata__"].__setitem__("scalehp.format", "2")),
+                   "scalehp.format is '2', this engine reads format 1"),
+        "noconfig": (file(lambda h: h["__metadata__"].pop("scalehp.config")), "metadata scalehp.config is missing"),
+        "entry": (file(lambda h: h[first].pop("shape")),
+                  f"tensor {first}: header entry needs dtype, shape and data_offsets [begin, end]"),
+        "dtype": (file(put("dtype", "F8")), f"tensor {first} has dtype F8, expected one of F32, F16, BF16, I32, I64, BOOL"),
+        "negative": (file(put("shape", [-1])), f"tensor {first}: shape holds a non-integer or negative size"),
+        "absurd": (file(put("shape", [1 << 30, 1 << 30])), f"tensor {first}: shape is absurdly large"),
+        "offsets": (file(put("data_offsets", [0, 1.5])), f"tensor {first}: data_offsets are not non-negative integers"),
+        "outside": (file(put("data_offsets", [0, len(body) + 8])),
+                    f"tensor {first}: data_offsets [0, {len(body) + 8}] lie outside the {len(body)}-byte data section "
+                    "(truncated file?)"),
+        "missing": (file(lambda h: h.pop(first)), f"tensor {first} is missing"),
+        "nan": (file(data=nan_body()), f"tensor {floats} holds a non-finite value at flat index 1"),
+    }
+    model_dtype = head[first]["dtype"]
+    size = head[first]["data_offsets"][1] - head[first]["data_offsets"][0]
+    cases["size"] = (file(put("shape", [3, 5, 7])), f"tensor {first}: {size} bytes for shape [3,5,7] of {model_dtype}, "
+                     f"expected {3 * 5 * 7 * {'F32': 4, 'F16': 2, 'I64': 8, 'BOOL': 1}[model_dtype]}")
+    img = os.path.join(ROOT, "tests", "data", "golden", "tiny", "image.png")
+    for name, (data, want) in cases.items():
+        path = str(tmp_path / f"{name}.safetensors")
+        with open(path, "wb") as f:
+            f.write(data)
+        said = []
+        for cmd in ([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", path,
+                     "--image", img, "--K", "129.8,129.8,58.5,37"],
+                    [CLI, "infer", img, "--model", path, "--K", "129.8,129.8,58.5,37", "--backend", "cpu"]):
+            r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+            assert r.returncode == 2, (name, cmd[1], r.stderr)
+            said.append(r.stderr.strip().splitlines()[-1].split(": ", 1)[1])  # after "error: " or "scalehp infer: "
+        assert said == [f"{path}: {want}"] * 2, (name, said)
+
+
 def test_files_that_cannot_be_opened_are_named_alike_by_the_engine_and_the_reference(tmp_path):
     """A missing image or model, or a directory or a training checkpoint given as the model:
     `ref.py infer` said "[Errno 2] No such file or directory: 'm.safetensors'" where `scalehp
