@@ -154,7 +154,7 @@ TEST_F(InferCli, ADirectoryThatCannotBeReadIsSaidToBeUnreadable) {
 }
 
 // An image and a model can come through a pipe (`cat hand.jpg | scalehp infer
-// /dev/stdin`), which cannot seek: they were refused with "cannot read".
+// /dev/stdin`, or `-`), which cannot seek: they were refused with "cannot read".
 TEST_F(InferCli, ImagesAndModelsAreReadFromPipes) {
   const CliRun file = infer(kImage);
   ASSERT_EQ(file.rc, 0) << file.err;
@@ -169,6 +169,11 @@ TEST_F(InferCli, ImagesAndModelsAreReadFromPipes) {
   const CliRun cut = run("infer /dev/stdin --model '" + kModel + "' " + kK + " --backend cpu --json",
                          "head -c 300 '" + kImage + "' |");
   expect_refused(cut, "/dev/stdin: truncated PNG (no IEND chunk)");
+  // "-" is standard input, as for most tools that read files.
+  const CliRun dash =
+      run("infer - --model '" + kModel + "' " + kK + " --backend cpu --json", "cat '" + kImage + "' |");
+  ASSERT_EQ(dash.rc, 0) << dash.err;
+  EXPECT_EQ(nlohmann::json::parse(dash.out)["hands"], nlohmann::json::parse(file.out)["hands"]);
 }
 
 // An --out that cannot be made says why, before the model runs.

@@ -250,6 +250,8 @@ def cmd_infer(a):
     K = parse_K(a.K)
     at = parse_K_size(a.K_size) if a.K_size is not None else None
     m = load_model(a.model)
+    if a.image == "-":  # standard input, as for most tools that read files
+        a.image = "/dev/stdin"
     rgb = load_rgb(a.image)
     if at is not None:
         try:
@@ -469,7 +471,8 @@ def parser():
     c.set_defaults(fn=cmd_calibrate)
     i = sub.add_parser("infer", help="hands of one image as JSON")
     i.add_argument("--model", required=True, help="model file")
-    i.add_argument("--image", required=True, help="image file (JPEG, PNG, ...; EXIF orientation applied)")
+    i.add_argument("--image", required=True,
+                   help="image file (JPEG, PNG, ...; EXIF orientation applied); - for standard input")
     i.add_argument("--K", required=True, help="fx,fy,cx,cy, in the pixels of the image as shown "
                                              "(its EXIF orientation applied)")
     i.add_argument("--K-size", default=None, metavar="W,H",

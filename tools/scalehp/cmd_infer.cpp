@@ -42,9 +42,10 @@ const char kHelp[] =
     "W x H pixels (a calibration at full resolution): it is scaled to each image of the same\n"
     "aspect, and an image of another aspect is refused. Directories' images and videos are\n"
     "read in name order; video files (OpenCV) frame by frame, every frame that decodes, whatever count\n"
-    "the file declares (a list of K goes by the frames counted). --out DIR also writes per image\n"
-    "NAME_overlay.png (boxes, skeletons, scale and depth), NAME_metric.png (front, side and top\n"
-    "views in millimetres) and NAME.json; inputs that share a NAME take NAME-2, NAME-3, ...\n"
+    "the file declares (a list of K goes by the frames counted). IMAGE - is standard input.\n"
+    "--out DIR also writes per image NAME_overlay.png (boxes, skeletons, scale and depth),\n"
+    "NAME_metric.png (front, side and top views in millimetres) and NAME.json; inputs that share\n"
+    "a NAME take NAME-2, NAME-3, ...\n"
     "Without --model the bundled model is used. --backend auto (default) takes a GPU when there\n"
     "is one, else the CPU backend. Bad inputs are reported and skipped; the exit code is then 2.\n"
     "--json prints one image's result as an object; more images, or a video, as {\"images\": [...]},\n"
@@ -178,6 +179,10 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
   };
   for (const std::string& in : inputs) {
     std::error_code ec;
+    if (in == "-") {  // standard input, as for most tools that read files
+      add("/dev/stdin");
+      continue;
+    }
     if (!fs::is_directory(in, ec)) {
       add(in);
       continue;

@@ -146,8 +146,8 @@ def _jpeg2000_siz(data):
 def peek_size(data):
     """(width, height) that an image file's header declares, read without decoding it, for PNG,
     JPEG, BMP, WebP, TIFF (its first image), PNM, PFM, Sun raster, Radiance HDR, JPEG 2000 and
-    OpenEXR; None for other formats and for a header cut short or malformed. engine/image.cpp's peek_image_size, rule for
-    rule."""
+    OpenEXR; None for other formats and for a header cut short or malformed. engine/image.cpp's
+    peek_image_size, rule for rule."""
     data = bytes(data)
     le = lambda i, n: int.from_bytes(data[i:i + n], "little")  # noqa: E731
     be = lambda i, n: int.from_bytes(data[i:i + n], "big")  # noqa: E731

@@ -72,7 +72,8 @@ def test_an_endless_device_is_refused_not_read_forever():
         assert r.returncode == 2 and lines == ["error: /dev/zero: the image file is empty"], (cmd[0], r.stderr)
     with open(os.path.join(ROOT, "models", "samples", "one_hand.jpg"), "rb") as f:
         image = f.read()
-    ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", model,
-                          "--image", "/dev/stdin", "--K", "500,500,191.5,255.5"], input=image, capture_output=True,
-                         timeout=120)  # a pipe: read to its end
-    assert ref.returncode == 0 and len(json.loads(ref.stdout)["hands"]) == 2, ref.stderr
+    for stdin in ("/dev/stdin", "-"):  # a pipe, read to its end; "-" is standard input too
+        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
+                              model, "--image", stdin, "--K", "500,500,191.5,255.5"], input=image, capture_output=True,
+                             timeout=120)
+        assert ref.returncode == 0 and len(json.loads(ref.stdout)["hands"]) == 2, (stdin, ref.stderr)
