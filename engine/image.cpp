@@ -130,6 +130,24 @@ bool starts_with(const std::vector<uint8_t>& b, size_t i, const char* s) {
          std::equal(s, s + n, b.begin() + long(i), [](char c, uint8_t x) { return uint8_t(c) == x; });
 }
 
+bool is_webp(const std::vector<uint8_t>& b) { return starts_with(b, 0, "RIFF") && starts_with(b, 8, "WEBP"); }
+
+// Either byte order: "II*\0" or "MM\0*".
+bool is_tiff(const std::vector<uint8_t>& b) {
+  return starts_with(b, 0, "II*") || (starts_with(b, 0, "MM") && b.size() >= 4 && b[2] == 0 && b[3] == '*');
+}
+
+// A JPEG 2000 codestream at b[i]: its SOC marker, then the SIZ marker.
+bool is_j2k(const std::vector<uint8_t>& b, size_t i = 0) { return starts_with(b, i, "\xff\x4f\xff\x51"); }
+
+// Up to 10 decimal digits at b[*i] into *v, *i moved past them; how many there were.
+size_t read_digits(const std::vector<uint8_t>& b, size_t* i, int64_t* v) {
+  size_t digits = 0;
+  for (*v = 0; *i < b.size() && std::isdigit(b[*i]) && digits < 10; ++*i, ++digits)
+    *v = *v * 10 + (b[*i] - '0');
+  return digits;
+}
+
 // The header of a PNM (P1-P6) or PFM (PF, Pf) file. Its numbers are decimal,
 // with blanks and # comments between them: width, height, then the maximum
 // sample value (none in P1 and P4; PFM has a scale there), and one blank ends it.
@@ -154,10 +172,7 @@ bool pnm_header(const std::vector<uint8_t>& b, PnmHeader* p) {
   };
   auto number = [&](int64_t* v) {  // at most 10 digits, then a blank
     blanks();
-    size_t digits = 0;
-    for (*v = 0; i < b.size() && std::isdigit(b[i]) && digits < 10; ++i, ++digits)
-      *v = *v * 10 + (b[i] - '0');
-    return digits > 0 && i < b.size() && std::isspace(b[i]);
+    return read_digits(b, &i, v) > 0 && i < b.size() && std::isspace(b[i]);
   };
   if (!number(&p->width) || !number(&p->height)) return false;
   if (p->kind == 'F' || p->kind == 'f') {  // the scale: any token
@@ -196,7 +211,7 @@ size_t jpeg2000_siz(const std::vector<uint8_t>& b) {
       i += size_t(length);
     }
   }
-  if (!starts_with(b, at, "\xff\x4f\xff\x51") || b.size() - at < 2 + 2 + 38) return 0;
+  if (!is_j2k(b, at) || b.size() - at < 2 + 2 + 38) return 0;
   return at + 2;
 }
 
@@ -226,7 +241,7 @@ bool peek_image_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
     }
     return true;
   }
-  if (starts_with(b, 0, "RIFF") && starts_with(b, 8, "WEBP") && b.size() >= 30) {
+  if (is_webp(b) && b.size() >= 30) {
     if (starts_with(b, 12, "VP8X")) {  // extended: canvas size minus one, 24 bits each
       *w = int64_t(le(b, 24, 3)) + 1, *h = int64_t(le(b, 27, 3)) + 1;
       return true;
@@ -242,7 +257,7 @@ bool peek_image_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
     }
     return false;
   }
-  if (starts_with(b, 0, "II*") || (starts_with(b, 0, "MM") && b.size() >= 4 && b[2] == 0 && b[3] == '*')) {
+  if (is_tiff(b)) {
     TiffBlock t;
     if (!tiff_block(b, 0, b.size(), &t)) return false;
     uint32_t size[2];
@@ -291,10 +306,8 @@ bool peek_image_size(const std::vector<uint8_t>& b, int64_t* w, int64_t* h) {
     size_t i = size_t(std::search(b.begin(), b.end(), kBlank, kBlank + 2) - b.begin()) + 2;
     auto number = [&](const char* before, int64_t* v) {  // at most 10 digits
       if (!starts_with(b, i, before)) return false;
-      size_t digits = 0;
-      for (i += std::strlen(before), *v = 0; i < b.size() && std::isdigit(b[i]) && digits < 10; ++i, ++digits)
-        *v = *v * 10 + (b[i] - '0');
-      return digits > 0;
+      i += std::strlen(before);
+      return read_digits(b, &i, v) > 0;
     };
     int64_t y = 0, x = 0;
     if (i > b.size() || !number("-Y ", &y) || !number(" +X ", &x) || !starts_with(b, i, "\n")) return false;
@@ -397,12 +410,12 @@ cv::Mat to_8_bits(const cv::Mat& img, F f) {
 
 // w * h > kMaxImagePixels, without the product: a header's sizes may each be up to 2^32.
 void refuse_huge(int64_t w, int64_t h, const std::string& label) {
-  const std::string size = label + ": " + std::to_string(w) + "x" + std::to_string(h) + " pixels";
+  const auto size = [&] { return label + ": " + std::to_string(w) + "x" + std::to_string(h) + " pixels"; };
   if (w > 0 && h > kMaxImagePixels / w)
-    throw InputError(size + " is more than the " + std::to_string(kMaxImagePixels) +
+    throw InputError(size() + " is more than the " + std::to_string(kMaxImagePixels) +
                      " the engine accepts (downscale it first)");
   if (w > kMaxImageSide || h > kMaxImageSide)
-    throw InputError(size + " has a side longer than the " + std::to_string(kMaxImageSide) +
+    throw InputError(size() + " has a side longer than the " + std::to_string(kMaxImageSide) +
                      " the engine accepts");
 }
 
@@ -410,11 +423,8 @@ void refuse_huge(int64_t w, int64_t h, const std::string& label) {
 // and PAM, JPEG 2000. For any other, cv::imdecode writes the bytes to a file of
 // its own in /tmp, and leaves it there when the header's size fails its checks.
 bool decodes_from_memory(const std::vector<uint8_t>& b) {
-  return is_jpeg(b) || is_png(b) || starts_with(b, 0, "BM") ||
-         (starts_with(b, 0, "RIFF") && starts_with(b, 8, "WEBP")) || starts_with(b, 0, "II*") ||
-         (starts_with(b, 0, "MM") && b.size() >= 4 && b[2] == 0 && b[3] == '*') ||
-         (b.size() >= 2 && b[0] == 'P' && b[1] >= '1' && b[1] <= '7') || is_jp2(b) ||
-         starts_with(b, 0, "\xff\x4f\xff\x51");
+  return is_jpeg(b) || is_png(b) || starts_with(b, 0, "BM") || is_webp(b) || is_tiff(b) ||
+         (b.size() >= 2 && b[0] == 'P' && b[1] >= '1' && b[1] <= '7') || is_jp2(b) || is_j2k(b);
 }
 
 // A copy of an image file's bytes in a file of its own, for cv::imread; removed

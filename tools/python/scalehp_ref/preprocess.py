@@ -115,6 +115,15 @@ def _pnm_header(data):
 
 
 JP2_SIGNATURE = b"\0\0\0\x0cjP  \r\n\x87\n"
+J2K_SIGNATURE = b"\xff\x4f\xff\x51"  # a JPEG 2000 codestream: its SOC marker, then the SIZ marker
+
+
+def _is_webp(data):
+    return data[:4] == b"RIFF" and data[8:12] == b"WEBP"
+
+
+def _is_tiff(data):
+    return data[:3] == b"II*" or data[:4] == b"MM\x00*"
 
 
 def _jpeg2000_siz(data):
@@ -138,7 +147,7 @@ def _jpeg2000_siz(data):
                 at = i + header
                 break
             i += length
-    if data[at:at + 4] != b"\xff\x4f\xff\x51" or len(data) - at < 2 + 2 + 38:
+    if data[at:at + 4] != J2K_SIGNATURE or len(data) - at < 2 + 2 + 38:
         return 0
     return at + 2
 
@@ -163,7 +172,7 @@ def peek_size(data):
             return le(18, 2), le(20, 2)
         w, h = struct.unpack_from("<ii", data, 18)  # signed, height < 0 top-down
         return abs(w), abs(h)
-    if data[:4] == b"RIFF" and data[8:12] == b"WEBP" and len(data) >= 30:
+    if _is_webp(data) and len(data) >= 30:
         chunk = data[12:16]
         if chunk == b"VP8X":  # extended: canvas size minus one, 24 bits each
             return le(24, 3) + 1, le(27, 3) + 1
@@ -173,7 +182,7 @@ def peek_size(data):
         if chunk == b"VP8 " and data[23:26] == b"\x9d\x01\x2a":  # lossy key frame
             return le(26, 2) & 0x3FFF, le(28, 2) & 0x3FFF
         return None
-    if data[:3] == b"II*" or data[:4] == b"MM\x00*":
+    if _is_tiff(data):
         size = []
         for tag in (256, 257):  # ImageWidth, ImageLength: one SHORT or LONG
             found = _tiff_entry(data, tag)
@@ -222,9 +231,8 @@ def decodes_from_memory(data):
     JPEG 2000. For any other, cv2.imdecode writes the bytes to a file of its own in /tmp, and leaves
     it there when the header's size fails its checks. engine/image.cpp's rule."""
     return (data[:3] == b"\xff\xd8\xff" or data[:8] == b"\x89PNG\r\n\x1a\n" or data[:2] == b"BM"
-            or (data[:4] == b"RIFF" and data[8:12] == b"WEBP") or data[:3] == b"II*" or data[:4] == b"MM\x00*"
-            or (data[:1] == b"P" and data[1:2] in [b"%d" % k for k in range(1, 8)])
-            or data[:12] == JP2_SIGNATURE or data[:4] == b"\xff\x4f\xff\x51")
+            or _is_webp(data) or _is_tiff(data) or (data[:1] == b"P" and data[1:2] in [b"%d" % k for k in range(1, 8)])
+            or data[:12] == JP2_SIGNATURE or data[:4] == J2K_SIGNATURE)
 
 
 def exif_orientation(data):
