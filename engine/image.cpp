@@ -1,5 +1,6 @@
 #include "image.h"
 
+#include <fcntl.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -427,43 +428,60 @@ bool decodes_from_memory(const std::vector<uint8_t>& b) {
          (b.size() >= 2 && b[0] == 'P' && b[1] >= '1' && b[1] <= '7') || is_jp2(b) || is_j2k(b);
 }
 
-// A copy of an image file's bytes in a file of its own, for cv::imread; removed
-// when it goes.
+// A copy of an image file's bytes for cv::imread, in a file with no name where the
+// directory's file system allows (O_TMPFILE), read through /proc/self/fd: nothing is
+// left behind even if the process is killed while OpenCV decodes. Elsewhere a named
+// file from mkstemp, unlinked as soon as it is open where /proc lets it be read by
+// its descriptor, and when the copy goes otherwise.
 class TempCopy {
  public:
   TempCopy(const std::vector<uint8_t>& bytes, const std::string& label) {
     const char* tmpdir = std::getenv("TMPDIR");
     const std::string dir = tmpdir && *tmpdir ? tmpdir : "/tmp";
-    path_ = dir + "/scalehp-image-XXXXXX";
-    const int fd = mkstemp(path_.data());
-    if (fd < 0) fail(errno, label, dir);
+    const bool proc = ::access("/proc/self/fd", X_OK) == 0;
+#ifdef O_TMPFILE
+    if (proc) fd_ = ::open(dir.c_str(), O_TMPFILE | O_RDWR | O_CLOEXEC, 0600);
+#endif
+    if (fd_ < 0) {
+      std::string name = dir + "/scalehp-image-XXXXXX";
+      fd_ = mkostemp(name.data(), O_CLOEXEC);
+      if (fd_ < 0) fail(errno, label, dir);
+      if (proc)
+        ::unlink(name.c_str());
+      else
+        name_ = name;
+    }
     for (size_t done = 0; done < bytes.size();) {
-      const ssize_t n = ::write(fd, bytes.data() + done, bytes.size() - done);
+      const ssize_t n = ::write(fd_, bytes.data() + done, bytes.size() - done);
       if (n < 0 && errno == EINTR) continue;
       if (n <= 0) {
         const int err = n < 0 ? errno : ENOSPC;
-        ::close(fd);
-        ::unlink(path_.c_str());
+        release();
         fail(err, label, dir);
       }
       done += size_t(n);
     }
-    if (::close(fd) != 0) {
-      const int err = errno;
-      ::unlink(path_.c_str());
-      fail(err, label, dir);
-    }
+    path_ = name_.empty() ? "/proc/self/fd/" + std::to_string(fd_) : name_;
   }
-  ~TempCopy() { ::unlink(path_.c_str()); }
+  ~TempCopy() { release(); }
   TempCopy(const TempCopy&) = delete;
   TempCopy& operator=(const TempCopy&) = delete;
+  // Where cv::imread reads the copy.
   const std::string& path() const { return path_; }
 
  private:
+  void release() {
+    if (fd_ >= 0) ::close(fd_);
+    if (!name_.empty()) ::unlink(name_.c_str());
+    fd_ = -1;
+    name_.clear();
+  }
   [[noreturn]] static void fail(int err, const std::string& label, const std::string& dir) {
     throw Error(label + ": cannot write the temporary copy that OpenCV decodes this format from, in " + dir +
                 " (set TMPDIR to a writable directory)" + system_reason(err));
   }
+  int fd_ = -1;
+  std::string name_;  // the named file, where it cannot be unlinked before decoding
   std::string path_;
 };
 

@@ -41,8 +41,9 @@ void check_image(const RgbImage& image, const std::string& label);
 // corrupt or truncated files, images with no pixels and images over
 // kMaxImagePixels or kMaxImageSide throw InputError naming `label`. Formats
 // that OpenCV reads only from a file (PFM, Radiance HDR, Sun raster, OpenEXR)
-// are decoded from a copy in $TMPDIR (or /tmp), removed however the decoding
-// ends; where no copy can be written, Error.
+// are decoded from a copy in $TMPDIR (or /tmp), with no name where its file
+// system allows and removed however the decoding ends otherwise; where no copy
+// can be written, Error.
 RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& label, DecodeNotes* notes = nullptr);
 RgbImage load_image(const std::string& path, DecodeNotes* notes = nullptr);
 

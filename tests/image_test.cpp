@@ -3,7 +3,9 @@
 #include "image.h"
 
 #include <dirent.h>
+#include <fcntl.h>
 #include <gtest/gtest.h>
+#include <sys/inotify.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -426,11 +428,33 @@ TEST(Image, DecodingLeavesNoTemporaryFilesBehind) {
   std::string zero_wide = "PF\n000000000000 40\n-1\n";
   zero_wide.resize(zero_wide.size() + 50 * 40 * 12, '\0');
   const std::vector<uint8_t> pfm(zero_wide.begin(), zero_wide.end());
+  // Where the file system makes files with no name, the copy never has one, so a
+  // process killed while OpenCV decodes leaves nothing either: no file is ever
+  // created in the directory.
+  const bool unnamed = [&] {
+    const int fd = ::open(dir.c_str(), O_TMPFILE | O_RDWR | O_CLOEXEC, 0600);
+    return fd >= 0 && ::close(fd) == 0;
+  }();
+  const int watch = inotify_init1(IN_NONBLOCK | IN_CLOEXEC);
+  ASSERT_GE(watch, 0);
+  ASSERT_GE(inotify_add_watch(watch, dir.c_str(), IN_CREATE | IN_MOVED_TO), 0);
+  auto created = [&] {  // the names created since the last call
+    std::vector<std::string> names;
+    alignas(inotify_event) char buffer[4096];
+    for (ssize_t n; (n = ::read(watch, buffer, sizeof buffer)) > 0;)
+      for (char* p = buffer; p < buffer + n;
+           p += sizeof(inotify_event) + reinterpret_cast<inotify_event*>(p)->len)
+        names.push_back(reinterpret_cast<inotify_event*>(p)->name);
+    return names;
+  };
   {
     const Env tmpdir("TMPDIR", dir), opencv("OPENCV_TEMP_PATH", dir);
     for (const auto& file : good) {
       EXPECT_EQ(scalehp::decode_image(file, "img").width, 50);
       EXPECT_EQ(files_in(), std::vector<std::string>());
+      if (unnamed) {
+        EXPECT_EQ(created(), std::vector<std::string>()) << "a named copy";
+      }
     }
     EXPECT_EQ(error_of(pfm), "img: cannot decode the image (OpenCV: size.width > 0)");
     EXPECT_EQ(files_in(), std::vector<std::string>()) << "the PFM 0 pixels wide";
@@ -455,6 +479,7 @@ TEST(Image, DecodingLeavesNoTemporaryFilesBehind) {
   for (const char* ext : {".png", ".jpg", ".bmp", ".tiff", ".webp", ".ppm", ".jp2"})
     EXPECT_EQ(scalehp::decode_image(encode(random_bgr(50, 40, CV_8UC3, 7), ext), "img").width, 50) << ext;
   EXPECT_EQ(files_in(), std::vector<std::string>());
+  ::close(watch);
 }
 
 // A PNG, BMP, binary PNM or PFM cut short is refused as truncated, before

@@ -357,17 +357,43 @@ def decode_rgb(data, label="image"):
 
 
 def _imread_copy(data, label):
-    """cv2.imread of a copy of `data` in a file of its own in $TMPDIR (or /tmp), removed however
-    the decoding ends; OSError where no copy can be written."""
+    """cv2.imread of a copy of `data` in $TMPDIR (or /tmp), as the engine makes it: a file with no
+    name where the file system allows (O_TMPFILE), read through /proc/self/fd, so that nothing is
+    left even if the process is killed while OpenCV decodes; elsewhere a named file, unlinked as
+    soon as /proc lets it be read by its descriptor, and when decoding ends otherwise. OSError
+    where no copy can be written."""
     directory = os.environ.get("TMPDIR") or "/tmp"
+    proc = os.access("/proc/self/fd", os.X_OK)
+    fd, name = -1, None
     try:
-        with tempfile.NamedTemporaryFile(prefix="scalehp-image-", dir=directory) as copy:
-            copy.write(data)
-            copy.flush()
-            return cv2.imread(copy.name, cv2.IMREAD_UNCHANGED)
+        if proc and hasattr(os, "O_TMPFILE"):
+            try:
+                fd = os.open(directory, os.O_TMPFILE | os.O_RDWR | os.O_CLOEXEC, 0o600)
+            except OSError:
+                fd = -1
+        if fd < 0:
+            fd, name = tempfile.mkstemp(prefix="scalehp-image-", dir=directory)
+            if proc:
+                os.unlink(name)
+                name = None
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
     except OSError as e:
+        _close_copy(fd, name)
         raise OSError(f"{label}: cannot write the temporary copy that OpenCV decodes this format from, in "
                       f"{directory} (set TMPDIR to a writable directory): {e.strerror}") from None
+    try:
+        return cv2.imread(name or f"/proc/self/fd/{fd}", cv2.IMREAD_UNCHANGED)
+    finally:
+        _close_copy(fd, name)
+
+
+def _close_copy(fd, name):
+    if fd >= 0:
+        os.close(fd)
+    if name:
+        os.unlink(name)
 
 
 def load_rgb(path):

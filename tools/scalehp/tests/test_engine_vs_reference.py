@@ -331,7 +331,8 @@ def test_decoding_leaves_no_temporary_files_behind(tmp_path, monkeypatch):
     """OpenCV decodes PFM, Radiance HDR, Sun raster and OpenEXR only from a file: cv2.imdecode and
     cv::imdecode wrote one of their own to /tmp (or $OPENCV_TEMP_PATH) and left it there when the
     header failed their size checks, once per bad image. Both tools now decode those formats from a
-    copy in $TMPDIR, removed however the decoding ends, and say where no copy can be written.
+    copy in $TMPDIR, with no name where the file system allows and removed however the decoding
+    ends otherwise, and say where no copy can be written.
     tests/image_test.cpp's DecodingLeavesNoTemporaryFilesBehind."""
     model = str(tmp_path / "m.safetensors")
     random_model(model, "bidirectional", 5)
@@ -346,10 +347,27 @@ def test_decoding_leaves_no_temporary_files_behind(tmp_path, monkeypatch):
     env = dict(os.environ, TMPDIR=str(scratch), OPENCV_TEMP_PATH=str(scratch))
     monkeypatch.setenv("TMPDIR", str(scratch))
     monkeypatch.setenv("OPENCV_TEMP_PATH", str(scratch))
+    # Where the file system makes files with no name, the copy never has one, so a process killed
+    # while OpenCV decodes leaves nothing either: the directory is empty while imread reads.
+    try:
+        os.close(os.open(scratch, os.O_TMPFILE | os.O_RDWR, 0o600))
+        unnamed = True
+    except OSError:
+        unnamed = False
+    seen = []
+    imread = cv2.imread
+
+    def watched_imread(*args):
+        seen.append(os.listdir(scratch))
+        return imread(*args)
+
+    monkeypatch.setattr(cv2, "imread", watched_imread)
     for name, data in good.items():
         assert decode_rgb(data).shape == (40, 50, 3), name
         assert decode_rgb_refused(data[:len(data) // 2]), name
         assert os.listdir(scratch) == [], name
+        assert seen and (not unnamed or seen == [[]] * len(seen)), (name, seen)
+    monkeypatch.setattr(cv2, "imread", imread)
     with pytest.raises(ValueError) as e:
         decode_rgb(pfm, "img")
     assert str(e.value) == "img: cannot decode the image (OpenCV: size.width > 0)"
