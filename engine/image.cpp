@@ -6,9 +6,13 @@
 #include <algorithm>
 #include <cctype>
 #include <cmath>
+#include <csetjmp>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+// jpeglib.h needs FILE and size_t declared before it.
+#include <jpeglib.h>
+
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <utility>
@@ -428,6 +432,106 @@ bool decodes_from_memory(const std::vector<uint8_t>& b) {
          (b.size() >= 2 && b[0] == 'P' && b[1] >= '1' && b[1] <= '7') || is_jp2(b) || is_j2k(b);
 }
 
+// A JPEG decoded with libjpeg, as cv::imdecode(IMREAD_UNCHANGED) decodes it (the
+// same library, and the same output for every file it accepts: grey as one
+// channel, YCbCr and RGB as BGR, CMYK and YCCK through OpenCV's CMYK to BGR), but
+// with an error manager of the engine's own. OpenCV's prints libjpeg's warnings to
+// stderr and returns the image: a file whose entropy-coded data is damaged came
+// back with grey or garbled blocks and only a stray "Corrupt JPEG data" line.
+// Here a warning refuses the file, with the first warning's words (the one
+// OpenCV's printed), and a fatal error names libjpeg's reason. As in OpenCV, a
+// fatal error after the last row (in markers after the image's data) does not
+// undo the image.
+struct JpegErrors {
+  jpeg_error_mgr mgr;
+  std::jmp_buf fatal;
+  char warning[JMSG_LENGTH_MAX];  // the first warning, where `warned`
+  char error[JMSG_LENGTH_MAX];    // the fatal error
+  bool warned;
+  bool all_rows;  // every row is decoded
+};
+
+void jpeg_fatal(j_common_ptr info) {
+  auto* errors = reinterpret_cast<JpegErrors*>(info->err);
+  info->err->format_message(info, errors->error);
+  std::longjmp(errors->fatal, 1);
+}
+
+void jpeg_emit(j_common_ptr info, int level) {
+  auto* errors = reinterpret_cast<JpegErrors*>(info->err);
+  if (level >= 0 || errors->warned) return;  // trace messages; later warnings
+  info->err->format_message(info, errors->warning);
+  errors->warned = true;
+}
+
+enum class JpegRead { kFatal, kDecoded, kTooLarge };
+
+// Decodes into *img, allocated by the caller's objects (nothing with a destructor
+// is made here, where libjpeg may jump back to setjmp); kFatal with
+// errors->error set on a fatal error, kTooLarge where the header declares more
+// than the engine accepts. `cmyk` holds a CMYK row.
+JpegRead jpeg_decode_into(const std::vector<uint8_t>& bytes, jpeg_decompress_struct* info, JpegErrors* errors,
+                          cv::Mat* img, std::vector<uint8_t>* cmyk) {
+  if (setjmp(errors->fatal)) return errors->all_rows ? JpegRead::kDecoded : JpegRead::kFatal;
+  jpeg_create_decompress(info);
+  jpeg_mem_src(info, bytes.data(), static_cast<unsigned long>(bytes.size()));
+  if (jpeg_read_header(info, TRUE) != JPEG_HEADER_OK) {
+    std::snprintf(errors->error, sizeof errors->error, "it holds tables only, no image");
+    return JpegRead::kFatal;
+  }
+  if (info->image_width > kMaxImageSide || info->image_height > kMaxImageSide ||
+      int64_t(info->image_width) * info->image_height > kMaxImagePixels)
+    return JpegRead::kTooLarge;
+  const int components = info->num_components;
+  if (components == 4) {
+    info->out_color_space = JCS_CMYK;
+  } else if (components > 1) {
+    info->out_color_space = JCS_EXT_BGR;
+  } else {
+    info->out_color_space = JCS_GRAYSCALE;
+  }
+  jpeg_start_decompress(info);
+  img->create(static_cast<int>(info->output_height), static_cast<int>(info->output_width),
+              components > 1 ? CV_8UC3 : CV_8UC1);
+  if (components == 4) cmyk->resize(size_t(info->output_width) * 4);
+  while (info->output_scanline < info->output_height) {
+    uint8_t* row = img->ptr<uint8_t>(static_cast<int>(info->output_scanline));
+    JSAMPROW into = components == 4 ? cmyk->data() : row;
+    jpeg_read_scanlines(info, &into, 1);
+    if (components == 4) {
+      // OpenCV's CMYK to BGR, to its bit: each of C, M, Y as k - (255 - v)·k / 256.
+      const uint8_t* v = cmyk->data();
+      for (uint32_t x = 0; x < info->output_width; ++x, v += 4, row += 3) {
+        const int k = v[3];
+        row[0] = uint8_t(k - ((255 - v[2]) * k >> 8));
+        row[1] = uint8_t(k - ((255 - v[1]) * k >> 8));
+        row[2] = uint8_t(k - ((255 - v[0]) * k >> 8));
+      }
+    }
+  }
+  errors->all_rows = true;
+  jpeg_finish_decompress(info);  // reads the markers up to EOI
+  return JpegRead::kDecoded;
+}
+
+cv::Mat decode_jpeg(const std::vector<uint8_t>& bytes, const std::string& label) {
+  jpeg_decompress_struct info{};
+  JpegErrors errors{};
+  info.err = jpeg_std_error(&errors.mgr);
+  errors.mgr.error_exit = jpeg_fatal;
+  errors.mgr.emit_message = jpeg_emit;
+  cv::Mat img;
+  std::vector<uint8_t> cmyk;
+  const JpegRead read = jpeg_decode_into(bytes, &info, &errors, &img, &cmyk);
+  const int64_t width = info.image_width, height = info.image_height;
+  jpeg_destroy_decompress(&info);
+  if (read == JpegRead::kTooLarge) refuse_huge(width, height, label);
+  if (errors.warned) throw InputError(label + ": corrupt JPEG data (libjpeg: " + errors.warning + ")");
+  if (read == JpegRead::kFatal)
+    throw InputError(label + ": a JPEG libjpeg cannot decode (" + errors.error + ")");
+  return img;
+}
+
 // A copy of an image file's bytes for cv::imread, in a file with no name where the
 // directory's file system allows (O_TMPFILE), read through /proc/self/fd: nothing is
 // left behind even if the process is killed while OpenCV decodes. Elsewhere a named
@@ -538,7 +642,9 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   cv::Mat raw(1, static_cast<int>(bytes.size()), CV_8UC1, const_cast<uint8_t*>(bytes.data()));
   cv::Mat img;
   try {
-    if (decodes_from_memory(bytes)) {
+    if (is_jpeg(bytes)) {
+      img = decode_jpeg(bytes, label);
+    } else if (decodes_from_memory(bytes)) {
       img = cv::imdecode(raw, cv::IMREAD_UNCHANGED);
     } else {
       const TempCopy copy(bytes, label);

@@ -13,10 +13,14 @@
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
+// jpeglib.h needs FILE and size_t declared before it.
+#include <jpeglib.h>
+
 #include <filesystem>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <random>
+#include <tuple>
 
 #include "error.h"
 
@@ -596,6 +600,160 @@ TEST(Image, IntrinsicsFollowThePixelCentreConvention) {
           << what;
     }
   }
+}
+
+// A JPEG written with libjpeg itself, for the kinds cv::imencode does not write:
+// `in` samples of `components` channels in `space`, stored as `stored`, the
+// first component sampled `luma_h` x `luma_v` times as densely as the others.
+std::vector<uint8_t> libjpeg_encode(const std::vector<uint8_t>& in, int w, int h, int components,
+                                    J_COLOR_SPACE space, J_COLOR_SPACE stored, bool arithmetic,
+                                    int restart_rows, int luma_h = 2, int luma_v = 2) {
+  jpeg_compress_struct info{};
+  jpeg_error_mgr errors{};
+  info.err = jpeg_std_error(&errors);
+  jpeg_create_compress(&info);
+  unsigned char* out = nullptr;
+  unsigned long size = 0;
+  jpeg_mem_dest(&info, &out, &size);
+  info.image_width = JDIMENSION(w);
+  info.image_height = JDIMENSION(h);
+  info.input_components = components;
+  info.in_color_space = space;
+  jpeg_set_defaults(&info);
+  jpeg_set_colorspace(&info, stored);
+  jpeg_set_quality(&info, 80, TRUE);
+  info.arith_code = arithmetic ? TRUE : FALSE;
+  info.restart_in_rows = restart_rows;
+  if (stored == JCS_YCbCr || stored == JCS_YCCK) {
+    info.comp_info[0].h_samp_factor = luma_h;
+    info.comp_info[0].v_samp_factor = luma_v;
+  }
+  jpeg_start_compress(&info, TRUE);
+  while (info.next_scanline < info.image_height) {
+    JSAMPROW row = const_cast<uint8_t*>(in.data()) + size_t(info.next_scanline) * size_t(w * components);
+    jpeg_write_scanlines(&info, &row, 1);
+  }
+  jpeg_finish_compress(&info);
+  jpeg_destroy_compress(&info);
+  std::vector<uint8_t> bytes(out, out + size);
+  free(out);
+  return bytes;
+}
+
+// What cv::imdecode(IMREAD_UNCHANGED) makes of `bytes`, as RGB: the engine's JPEG
+// decoding is meant to match it to the bit. Empty where OpenCV decodes nothing;
+// `printed` receives what OpenCV's libjpeg printed.
+std::vector<uint8_t> opencv_rgb(const std::vector<uint8_t>& bytes, std::string* printed = nullptr) {
+  testing::internal::CaptureStderr();
+  const cv::Mat img = cv::imdecode(bytes, cv::IMREAD_UNCHANGED);
+  const std::string err = testing::internal::GetCapturedStderr();
+  if (printed) *printed = err;
+  if (img.empty()) return {};
+  cv::Mat rgb;
+  cv::cvtColor(img, rgb, img.channels() == 1 ? cv::COLOR_GRAY2RGB : cv::COLOR_BGR2RGB);
+  return std::vector<uint8_t>(rgb.data, rgb.data + rgb.total() * 3);
+}
+
+// The engine decodes JPEG with libjpeg itself, and gets OpenCV's pixels to the
+// bit: every kind of JPEG, at awkward sizes.
+TEST(Image, JpegDecodesAsOpenCvDecodesIt) {
+  int checked = 0;
+  for (const cv::Size size : {cv::Size(1, 1), cv::Size(17, 9), cv::Size(64, 64), cv::Size(643, 481)}) {
+    const cv::Mat bgr = random_bgr(size.width, size.height, CV_8UC3, unsigned(size.area()));
+    cv::Mat smooth;
+    cv::GaussianBlur(bgr, smooth, cv::Size(0, 0), 2.0);
+    const cv::Mat gray = random_bgr(size.width, size.height, CV_8UC1, unsigned(size.area() + 1));
+    std::vector<std::pair<std::string, std::vector<uint8_t>>> files = {
+        {"baseline", encode(bgr, ".jpg")},
+        {"smooth, quality 30", encode(smooth, ".jpg", {cv::IMWRITE_JPEG_QUALITY, 30})},
+        {"progressive", encode(smooth, ".jpg", {cv::IMWRITE_JPEG_PROGRESSIVE, 1})},
+        {"optimized", encode(bgr, ".jpg", {cv::IMWRITE_JPEG_OPTIMIZE, 1})},
+        {"restart markers", encode(bgr, ".jpg", {cv::IMWRITE_JPEG_RST_INTERVAL, 3})},
+        {"grey", encode(gray, ".jpg")},
+        {"grey, progressive", encode(gray, ".jpg", {cv::IMWRITE_JPEG_PROGRESSIVE, 1})},
+    };
+    std::vector<uint8_t> rgb(size_t(size.area()) * 3), cmyk(size_t(size.area()) * 4);
+    cv::RNG(9).fill(cv::Mat(1, int(rgb.size()), CV_8UC1, rgb.data()), cv::RNG::UNIFORM, 0, 255);
+    cv::RNG(10).fill(cv::Mat(1, int(cmyk.size()), CV_8UC1, cmyk.data()), cv::RNG::UNIFORM, 0, 255);
+    const int w = size.width, h = size.height;
+    files.emplace_back("RGB, not YCbCr", libjpeg_encode(rgb, w, h, 3, JCS_RGB, JCS_RGB, false, 0));
+    files.emplace_back("arithmetic coding", libjpeg_encode(rgb, w, h, 3, JCS_RGB, JCS_YCbCr, true, 0));
+    files.emplace_back("restart every row", libjpeg_encode(rgb, w, h, 3, JCS_RGB, JCS_YCbCr, false, 1));
+    for (const auto& [name, luma_h, luma_v] : {std::tuple("4:4:4", 1, 1), std::tuple("4:2:2", 2, 1),
+                                               std::tuple("4:1:1", 4, 1), std::tuple("4:4:0", 1, 2)})
+      files.emplace_back(name, libjpeg_encode(rgb, w, h, 3, JCS_RGB, JCS_YCbCr, false, 0, luma_h, luma_v));
+    files.emplace_back("CMYK", libjpeg_encode(cmyk, w, h, 4, JCS_CMYK, JCS_CMYK, false, 0));
+    files.emplace_back("YCCK", libjpeg_encode(cmyk, w, h, 4, JCS_CMYK, JCS_YCCK, false, 0));
+    for (const auto& [kind, bytes] : files) {
+      std::string printed;
+      const std::vector<uint8_t> want = opencv_rgb(bytes, &printed);
+      ASSERT_FALSE(want.empty()) << kind;
+      ASSERT_EQ(printed, "") << kind;
+      const scalehp::RgbImage got = scalehp::decode_image(bytes, "img");
+      ASSERT_EQ(got.width, w) << kind;
+      ASSERT_EQ(got.height, h) << kind;
+      EXPECT_EQ(got.rgb, want) << kind << ", " << w << "x" << h;
+      ++checked;
+    }
+  }
+  EXPECT_EQ(checked, 4 * 16);
+}
+
+// A JPEG whose entropy-coded data is damaged decoded, with grey or garbled blocks,
+// and only a "Corrupt JPEG data" line on stderr: it is refused with libjpeg's
+// first warning, the line OpenCV printed. Where libjpeg finds nothing wrong, the
+// engine decodes what OpenCV decodes, to the bit.
+TEST(Image, CorruptJpegDataIsRefusedWithLibjpegsWarning) {
+  cv::Mat smooth;
+  cv::GaussianBlur(random_bgr(160, 120, CV_8UC3, 11), smooth, cv::Size(0, 0), 3.0);
+  for (const bool progressive : {false, true}) {
+    const std::vector<uint8_t> good =
+        encode(smooth, ".jpg", {cv::IMWRITE_JPEG_PROGRESSIVE, progressive ? 1 : 0});
+    // Where the entropy-coded data starts: after the first SOS segment.
+    size_t scan = 2;
+    while (!(good[scan] == 0xff && good[scan + 1] == 0xda))
+      scan += 2 + size_t(good[scan + 2] << 8 | good[scan + 3]);
+    scan += 2 + size_t(good[scan + 2] << 8 | good[scan + 3]);
+    std::vector<uint8_t> cut = good;  // a run of the scan replaced by an RST marker
+    cut[scan + 40] = 0xff;
+    cut[scan + 41] = 0xd3;
+    std::string printed;
+    opencv_rgb(cut, &printed);
+    EXPECT_EQ(printed, "Corrupt JPEG data: premature end of data segment\n") << progressive;
+    EXPECT_EQ(error_of(cut),
+              "img: corrupt JPEG data (libjpeg: Corrupt JPEG data: premature end of data segment)")
+        << progressive;
+    std::mt19937 rng(progressive ? 12 : 13);
+    int refused = 0, decoded = 0;
+    for (int trial = 0; trial < 300; ++trial) {
+      std::vector<uint8_t> bad = good;
+      for (int flips = 1 + int(rng() % 4); flips > 0; --flips)
+        bad[scan + rng() % (bad.size() - scan - 2)] ^= uint8_t(1u << (rng() % 8));
+      const std::vector<uint8_t> want = opencv_rgb(bad, &printed);
+      const std::string error = error_of(bad);
+      if (!printed.empty()) {  // libjpeg warned: refused with that warning
+        ++refused;
+        EXPECT_EQ(error, "img: corrupt JPEG data (libjpeg: " + printed.substr(0, printed.find('\n')) + ")")
+            << trial;
+      } else if (want.empty()) {  // a fatal error, which OpenCV does not print
+        ++refused;
+        EXPECT_EQ(error.rfind("img: a JPEG libjpeg cannot decode (", 0), 0u) << error;
+      } else {
+        ++decoded;
+        ASSERT_EQ(error, "") << trial;
+        EXPECT_EQ(scalehp::decode_image(bad, "img").rgb, want) << trial;
+      }
+    }
+    EXPECT_GT(refused, 50) << progressive;
+    EXPECT_GT(decoded, 0) << progressive;
+  }
+  // A fatal error in the markers after the last row (here a bogus segment length
+  // before EOI) does not undo the image, in OpenCV or in the engine.
+  std::vector<uint8_t> tail = encode(smooth, ".jpg");
+  tail.insert(tail.end() - 2, {0xff, 0xfe, 0x00, 0x01});
+  const std::vector<uint8_t> want = opencv_rgb(tail);
+  ASSERT_FALSE(want.empty());
+  EXPECT_EQ(scalehp::decode_image(tail, "img").rgb, want);
 }
 
 }  // namespace

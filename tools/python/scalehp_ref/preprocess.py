@@ -3,6 +3,7 @@ import math
 import os
 import re
 import struct
+import sys
 import tempfile
 
 import cv2
@@ -326,7 +327,9 @@ def decode_rgb(data, label="image"):
         if cut:
             raise ValueError(f"{label}: {cut}")
     try:
-        if decodes_from_memory(data):
+        if data[:3] == b"\xff\xd8\xff":
+            img = _imdecode_jpeg(data, label)
+        elif decodes_from_memory(data):
             img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         else:
             img = _imread_copy(data, label)
@@ -354,6 +357,36 @@ def decode_rgb(data, label="image"):
         raise ValueError(f"{label}: {channels}-channel images are not supported")
     code = {1: cv2.COLOR_GRAY2RGB, 3: cv2.COLOR_BGR2RGB, 4: cv2.COLOR_BGRA2RGB}[channels]
     return np.ascontiguousarray(cv2.cvtColor(orient(img, exif_orientation(data)), code))
+
+
+def _imdecode_jpeg(data, label):
+    """cv2.imdecode of a JPEG, refused where the engine refuses it (engine/image.cpp's
+    decode_jpeg, which calls libjpeg itself). OpenCV's libjpeg prints its first warning to stderr
+    and returns the damaged image; here that warning, read from stderr, refuses the file. A fatal
+    error, which OpenCV does not print, leaves no image."""
+    sys.stderr.flush()
+    printed, saved = os.memfd_create("scalehp-jpeg-warnings", os.MFD_CLOEXEC), os.dup(2)
+    try:
+        os.dup2(printed, 2)
+        try:
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        finally:
+            os.dup2(saved, 2)
+        os.lseek(printed, 0, os.SEEK_SET)
+        text = os.read(printed, 1 << 16).decode("utf-8", "replace")
+    finally:
+        os.close(printed)
+        os.close(saved)
+    lines = text.splitlines()
+    warnings = [line for line in lines if not line.startswith("[")]  # not OpenCV's own log lines
+    others = [line for line in lines if line.startswith("[")]
+    if others:
+        print("\n".join(others), file=sys.stderr)
+    if warnings:
+        raise ValueError(f"{label}: corrupt JPEG data (libjpeg: {warnings[0]})")
+    if img is None:
+        raise ValueError(f"{label}: a JPEG libjpeg cannot decode (OpenCV does not say why)")
+    return img
 
 
 def _imread_copy(data, label):

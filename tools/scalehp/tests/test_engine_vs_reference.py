@@ -391,6 +391,59 @@ def test_decoding_leaves_no_temporary_files_behind(tmp_path, monkeypatch):
         assert os.listdir(scratch) == [], cmd[0]
 
 
+def test_corrupt_jpeg_data_is_refused_with_libjpegs_warning_by_both_tools(tmp_path):
+    """A JPEG whose entropy-coded data is damaged decoded, with grey or garbled blocks, after a
+    "Corrupt JPEG data" line from libjpeg on stderr. Both tools now refuse it with that warning,
+    in one line; where libjpeg finds nothing wrong, both decode it. tests/image_test.cpp's
+    CorruptJpegDataIsRefusedWithLibjpegsWarning."""
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 7)
+    rng = np.random.default_rng(14)
+    paths, mine = [], {}
+    for progressive in (0, 1):
+        good = cv2.imencode(".jpg", smooth(120, 90, 9), [cv2.IMWRITE_JPEG_PROGRESSIVE, progressive])[1].tobytes()
+        scan = good.index(b"\xff\xda")
+        scan += 2 + int.from_bytes(good[scan + 2:scan + 4], "big")  # the entropy-coded data
+        cut = bytearray(good)
+        cut[scan + 40:scan + 42] = b"\xff\xd3"  # a run of the scan replaced by an RST marker
+        refused_alike(str(tmp_path / f"cut{progressive}.jpg"), bytes(cut), model,
+                      "corrupt JPEG data (libjpeg: Corrupt JPEG data: premature end of data segment)")
+        for trial in range(40):
+            bad = bytearray(good)
+            for at in rng.integers(scan, len(bad) - 2, size=rng.integers(1, 5)):
+                bad[at] ^= 1 << int(rng.integers(0, 8))
+            path = str(tmp_path / f"flip{progressive}-{trial}.jpg")
+            with open(path, "wb") as f:
+                f.write(bad)
+            paths.append(path)
+            try:
+                decode_rgb(bytes(bad), path)
+                mine[path] = None
+            except ValueError as e:
+                mine[path] = str(e)[len(path) + 2:]
+    eng = subprocess.run([CLI, "infer", *paths, "--model", model, "--K", "100,100,60,45", "--backend", "cpu"],
+                         capture_output=True, text=True, timeout=300)
+    said = {}
+    for line in eng.stderr.splitlines():
+        for path in paths:
+            if line.startswith(f"error: {path}: "):
+                said[path] = line[len(path) + 9:]
+    kinds = {"warning": 0, "fatal": 0, "decoded": 0}
+    for path in paths:
+        if mine[path] is None:
+            kinds["decoded"] += 1
+            assert path not in said, (path, said.get(path))
+        elif mine[path].startswith("corrupt JPEG data (libjpeg: "):
+            kinds["warning"] += 1
+            assert said.get(path) == mine[path], path
+        else:
+            kinds["fatal"] += 1
+            assert mine[path] == "a JPEG libjpeg cannot decode (OpenCV does not say why)", (path, mine[path])
+            assert said.get(path, "").startswith("a JPEG libjpeg cannot decode ("), (path, said.get(path))
+    assert min(kinds["warning"], kinds["decoded"]) > 0, kinds
+    assert eng.returncode == 2
+
+
 def decode_rgb_refused(data):
     """Whether decode_rgb refuses `data` (ValueError)."""
     try:
