@@ -25,10 +25,12 @@ scalehp_require(nlohmann_json_FOUND "nlohmann-json" "nlohmann-json3-dev")
 find_package(OpenCV QUIET COMPONENTS core imgproc imgcodecs videoio)
 scalehp_require(OpenCV_FOUND "OpenCV" "libopencv-dev")
 
-# The library OpenCV decodes JPEG with; the engine decodes JPEG with it itself, to
-# see its warnings (engine/image.cpp).
+# The libraries OpenCV decodes JPEG and PNG with; the engine decodes those with
+# them itself, to hear their warnings and errors (engine/image.cpp).
 find_package(JPEG QUIET)
 scalehp_require(JPEG_FOUND "libjpeg" "libjpeg-dev")
+find_package(PNG QUIET)
+scalehp_require(PNG_FOUND "libpng" "libpng-dev")
 
 find_path(STB_INCLUDE_DIR stb_image.h PATH_SUFFIXES stb)
 scalehp_require(STB_INCLUDE_DIR "stb_image.h" "libstb-dev")

@@ -13,7 +13,7 @@ target_include_directories(scalehp_engine PUBLIC ${PROJECT_SOURCE_DIR}/engine ${
                            ${PROJECT_SOURCE_DIR} ${STB_INCLUDE_DIR})
 target_link_libraries(scalehp_engine
   PUBLIC Vulkan::Vulkan Eigen3::Eigen nlohmann_json::nlohmann_json opencv_core opencv_imgproc opencv_imgcodecs
-         JPEG::JPEG Threads::Threads
+         JPEG::JPEG PNG::PNG Threads::Threads
   PRIVATE scalehp_shaders)
 target_include_directories(scalehp_engine SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 target_compile_definitions(scalehp_engine PUBLIC SCALEHP_VERSION="${PROJECT_VERSION}"
@@ -50,7 +50,7 @@ target_include_directories(scalehp_shared PUBLIC $<BUILD_INTERFACE:${SCALEHP_BUI
 # The public headers include Vulkan, Eigen, nlohmann-json and (render.h) OpenCV's core.
 target_link_libraries(scalehp_shared
   PUBLIC Vulkan::Vulkan Eigen3::Eigen nlohmann_json::nlohmann_json opencv_core
-  PRIVATE opencv_imgproc opencv_imgcodecs JPEG::JPEG Threads::Threads scalehp_shaders)
+  PRIVATE opencv_imgproc opencv_imgcodecs JPEG::JPEG PNG::PNG Threads::Threads scalehp_shaders)
 
 include(CMakePackageConfigHelpers)
 file(GLOB SCALEHP_PUBLIC_HEADERS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.h)

@@ -12,6 +12,7 @@
 #include <cstring>
 // jpeglib.h needs FILE and size_t declared before it.
 #include <jpeglib.h>
+#include <png.h>
 
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -532,6 +533,106 @@ cv::Mat decode_jpeg(const std::vector<uint8_t>& bytes, const std::string& label)
   return img;
 }
 
+// A PNG decoded with libpng, as cv::imdecode(IMREAD_UNCHANGED) decodes it (the
+// same library and the same transforms: 8 or 16 bits, one channel for grey,
+// three for colour as BGR, four where there is alpha or, for colour, a tRNS
+// chunk), but with handlers of the engine's own. OpenCV's print libpng's warnings
+// (benign, by libpng's rule: an sRGB profile it knows to be wrong, a bad CRC in an
+// ancillary chunk) and errors to stderr, then return the image or nothing. Here
+// warnings are not printed and an error names libpng's reason.
+struct PngErrors {
+  std::jmp_buf fatal;
+  char error[256];
+  png_uint_32 width, height;
+};
+
+struct PngSource {
+  const uint8_t* data;
+  size_t size, at;
+};
+
+void png_fatal(png_structp png, png_const_charp message) {
+  auto* errors = static_cast<PngErrors*>(png_get_error_ptr(png));
+  std::snprintf(errors->error, sizeof errors->error, "%s", message);
+  std::longjmp(errors->fatal, 1);
+}
+
+void png_benign(png_structp, png_const_charp) {}
+
+void png_read_bytes(png_structp png, png_bytep into, size_t n) {
+  auto* source = static_cast<PngSource*>(png_get_io_ptr(png));
+  if (n > source->size - source->at) png_error(png, "PNG input buffer is incomplete");  // OpenCV's words
+  std::memcpy(into, source->data + source->at, n);
+  source->at += n;
+}
+
+enum class PngRead { kFatal, kDecoded, kTooLarge };
+
+// Decodes into *img and its row pointers *rows, both the caller's objects
+// (nothing with a destructor is made here, where libpng may jump back to setjmp).
+PngRead png_decode_into(png_structp png, png_infop info, PngErrors* errors, cv::Mat* img,
+                        std::vector<png_bytep>* rows) {
+  if (setjmp(errors->fatal)) return PngRead::kFatal;
+  png_read_info(png, info);
+  int depth = 0, type = 0;
+  png_get_IHDR(png, info, &errors->width, &errors->height, &depth, &type, nullptr, nullptr, nullptr);
+  if (errors->width > kMaxImageSide || errors->height > kMaxImageSide ||
+      int64_t(errors->width) * errors->height > kMaxImagePixels)
+    return PngRead::kTooLarge;
+  int channels = 1;
+  if (type == PNG_COLOR_TYPE_RGB || type == PNG_COLOR_TYPE_PALETTE) {
+    png_bytep trans = nullptr;
+    int transparent = 0;
+    png_color_16p trans_colour = nullptr;
+    png_get_tRNS(png, info, &trans, &transparent, &trans_colour);
+    channels = transparent > 0 ? 4 : 3;
+  } else if (type == PNG_COLOR_TYPE_GRAY_ALPHA || type == PNG_COLOR_TYPE_RGB_ALPHA) {
+    channels = 4;
+  }
+  if (depth == 16) png_set_swap(png);  // to the machine's order (little-endian)
+  if (channels < 4)
+    png_set_strip_alpha(png);
+  else
+    png_set_tRNS_to_alpha(png);
+  if (type == PNG_COLOR_TYPE_PALETTE) png_set_palette_to_rgb(png);
+  if ((type & PNG_COLOR_MASK_COLOR) == 0 && depth < 8) png_set_expand_gray_1_2_4_to_8(png);
+  if ((type & PNG_COLOR_MASK_COLOR) && channels > 1)
+    png_set_bgr(png);
+  else if (channels > 1)
+    png_set_gray_to_rgb(png);
+  else
+    png_set_rgb_to_gray(png, 1, 0.299, 0.587);  // as OpenCV asks; grey stays grey
+  png_set_interlace_handling(png);
+  png_read_update_info(png, info);
+  img->create(static_cast<int>(errors->height), static_cast<int>(errors->width),
+              CV_MAKETYPE(depth == 16 ? CV_16U : CV_8U, channels));
+  rows->resize(errors->height);
+  for (int y = 0; y < img->rows; ++y) (*rows)[size_t(y)] = img->ptr<uint8_t>(y);
+  png_read_image(png, rows->data());
+  png_read_end(png, nullptr);
+  return PngRead::kDecoded;
+}
+
+cv::Mat decode_png(const std::vector<uint8_t>& bytes, const std::string& label) {
+  PngErrors errors{};
+  png_structp png = png_create_read_struct(PNG_LIBPNG_VER_STRING, &errors, png_fatal, png_benign);
+  png_infop info = png ? png_create_info_struct(png) : nullptr;
+  if (!info) {
+    png_destroy_read_struct(&png, nullptr, nullptr);
+    throw Error(label + ": libpng cannot start (out of memory)");
+  }
+  PngSource source{bytes.data(), bytes.size(), 0};
+  png_set_read_fn(png, &source, png_read_bytes);
+  cv::Mat img;
+  std::vector<png_bytep> rows;
+  const PngRead read = png_decode_into(png, info, &errors, &img, &rows);
+  png_destroy_read_struct(&png, &info, nullptr);
+  if (read == PngRead::kTooLarge) refuse_huge(errors.width, errors.height, label);
+  if (read != PngRead::kDecoded)
+    throw InputError(label + ": a PNG libpng cannot decode (" + errors.error + ")");
+  return img;
+}
+
 // A copy of an image file's bytes for cv::imread, in a file with no name where the
 // directory's file system allows (O_TMPFILE), read through /proc/self/fd: nothing is
 // left behind even if the process is killed while OpenCV decodes. Elsewhere a named
@@ -644,6 +745,8 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   try {
     if (is_jpeg(bytes)) {
       img = decode_jpeg(bytes, label);
+    } else if (is_png(bytes)) {
+      img = decode_png(bytes, label);
     } else if (decodes_from_memory(bytes)) {
       img = cv::imdecode(raw, cv::IMREAD_UNCHANGED);
     } else {

@@ -34,10 +34,11 @@ struct DecodeNotes {
 // preprocess(), Engine::run and draw_overlay check every image they are given so.
 void check_image(const RgbImage& image, const std::string& label);
 
-// Decodes JPEG with libjpeg (OpenCV's pixels, to the bit), and PNG, BMP, ...
-// with OpenCV. A JPEG whose data libjpeg warns about (damaged entropy-coded
-// data, which decodes to grey or garbled blocks) is refused with libjpeg's first
-// warning. Grayscale is replicated to RGB, an
+// Decodes JPEG with libjpeg and PNG with libpng (OpenCV's pixels, to the bit,
+// and nothing printed), and BMP, WebP, TIFF, ... with OpenCV. A JPEG whose data
+// libjpeg warns about (damaged entropy-coded data, which decodes to grey or
+// garbled blocks) is refused with libjpeg's first warning, and a PNG libpng
+// cannot decode with libpng's reason. Grayscale is replicated to RGB, an
 // alpha channel is dropped, 16-bit and float samples are scaled to 8 bits, and
 // the EXIF orientation of a JPEG or PNG is applied (each said in `notes`), so
 // that K is in the pixels of the image as viewers show it. Missing, empty,

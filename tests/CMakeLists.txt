@@ -37,7 +37,7 @@ if(SCALEHP_HAVE_SANITIZERS)
   target_compile_options(scalehp_sanitized_parsers PRIVATE ${SANITIZE_FLAGS} -O1)
   target_link_options(scalehp_sanitized_parsers PRIVATE ${SANITIZE_FLAGS})
   target_link_libraries(scalehp_sanitized_parsers PRIVATE GTest::gtest GTest::gtest_main nlohmann_json::nlohmann_json
-                        Eigen3::Eigen opencv_core opencv_imgcodecs opencv_imgproc JPEG::JPEG)
+                        Eigen3::Eigen opencv_core opencv_imgcodecs opencv_imgproc JPEG::JPEG PNG::PNG)
   target_compile_definitions(scalehp_sanitized_parsers PRIVATE SCALEHP_TEST_DATA="${CMAKE_CURRENT_SOURCE_DIR}/data")
   add_test(NAME sanitized.parsers COMMAND scalehp_sanitized_parsers --gtest_brief=1)
   # Leak checking stops threads with ptrace, which containers often forbid; leaks are not

@@ -15,6 +15,7 @@
 #include <cstring>
 // jpeglib.h needs FILE and size_t declared before it.
 #include <jpeglib.h>
+#include <png.h>
 
 #include <filesystem>
 #include <opencv2/imgcodecs.hpp>
@@ -754,6 +755,191 @@ TEST(Image, CorruptJpegDataIsRefusedWithLibjpegsWarning) {
   const std::vector<uint8_t> want = opencv_rgb(tail);
   ASSERT_FALSE(want.empty());
   EXPECT_EQ(scalehp::decode_image(tail, "img").rgb, want);
+}
+
+// A PNG written with libpng itself, for the kinds cv::imencode does not write:
+// `rows` already packed as the PNG stores them (MSB first, 16-bit big-endian).
+struct PngKind {
+  int type, depth;
+  bool interlaced;
+  int palette = 0;      // entries, for PNG_COLOR_TYPE_PALETTE
+  int transparent = 0;  // tRNS: alpha of the first `transparent` palette entries, or one colour key
+};
+
+std::vector<uint8_t> libpng_encode(const PngKind& k, int w, int h, const std::vector<uint8_t>& rows) {
+  std::vector<uint8_t> out;
+  png_structp png = png_create_write_struct(PNG_LIBPNG_VER_STRING, nullptr, nullptr, nullptr);
+  png_infop info = png_create_info_struct(png);
+  png_set_write_fn(
+      png, &out,
+      [](png_structp p, png_bytep data, size_t n) {
+        auto* o = static_cast<std::vector<uint8_t>*>(png_get_io_ptr(p));
+        o->insert(o->end(), data, data + n);
+      },
+      nullptr);
+  png_set_IHDR(png, info, png_uint_32(w), png_uint_32(h), k.depth, k.type,
+               k.interlaced ? PNG_INTERLACE_ADAM7 : PNG_INTERLACE_NONE, PNG_COMPRESSION_TYPE_DEFAULT,
+               PNG_FILTER_TYPE_DEFAULT);
+  std::vector<png_color> palette(size_t(k.palette));
+  std::vector<png_byte> alpha(size_t(k.transparent));
+  for (size_t i = 0; i < palette.size(); ++i)
+    palette[i] = {png_byte(i * 37 + 5), png_byte(i * 91 + 17), png_byte(255 - i * 13)};
+  for (size_t i = 0; i < alpha.size(); ++i) alpha[i] = png_byte(i * 53 + 9);
+  if (k.palette) png_set_PLTE(png, info, palette.data(), k.palette);
+  png_color_16 key{0, 7, 9, 11, 7};
+  if (k.transparent)
+    png_set_tRNS(png, info, alpha.data(), k.type == PNG_COLOR_TYPE_PALETTE ? k.transparent : 0, &key);
+  png_write_info(png, info);
+  const size_t stride = png_get_rowbytes(png, info);
+  std::vector<png_bytep> pointers(static_cast<size_t>(h));
+  for (int y = 0; y < h; ++y) pointers[size_t(y)] = const_cast<uint8_t*>(rows.data()) + size_t(y) * stride;
+  png_write_image(png, pointers.data());
+  png_write_end(png, info);
+  png_destroy_write_struct(&png, &info);
+  return out;
+}
+
+// The rows of a w x h image of kind `k`, random, as PNG stores them.
+std::vector<uint8_t> png_rows(const PngKind& k, int w, int h, unsigned seed) {
+  const int channels = k.type == PNG_COLOR_TYPE_RGB          ? 3
+                       : k.type == PNG_COLOR_TYPE_RGB_ALPHA  ? 4
+                       : k.type == PNG_COLOR_TYPE_GRAY_ALPHA ? 2
+                                                             : 1;
+  const size_t stride = (size_t(w) * channels * k.depth + 7) / 8;
+  std::vector<uint8_t> rows(stride * size_t(h));
+  std::mt19937 rng(seed);
+  for (auto& b : rows) b = uint8_t(rng());
+  if (k.type == PNG_COLOR_TYPE_PALETTE)  // indices within the palette
+    for (int y = 0; y < h; ++y)
+      for (int x = 0; x < w; ++x) {
+        const size_t bit = size_t(x) * k.depth, at = size_t(y) * stride + bit / 8;
+        const int shift = 8 - k.depth - int(bit % 8);
+        const int index = int(rng() % unsigned(k.palette));
+        rows[at] = uint8_t((rows[at] & ~(((1 << k.depth) - 1) << shift)) | (index << shift));
+      }
+  return rows;
+}
+
+// What cv::imdecode(IMREAD_UNCHANGED) makes of `bytes`, as it comes (BGR, BGRA or
+// grey, 8 or 16 bits): empty where it decodes nothing. `printed`: what it printed.
+cv::Mat opencv_raw(const std::vector<uint8_t>& bytes, std::string* printed) {
+  testing::internal::CaptureStderr();
+  cv::Mat img = cv::imdecode(bytes, cv::IMREAD_UNCHANGED);
+  *printed = testing::internal::GetCapturedStderr();
+  return img;
+}
+
+// OpenCV's Mat as the engine turns it into 8-bit RGB: 16 bits to 8 by rounding
+// v / 257, grey replicated, BGR(A) to RGB with alpha dropped (engine/image.h).
+std::vector<uint8_t> as_engine_rgb(const cv::Mat& img) {
+  std::vector<uint8_t> rgb;
+  const int n = img.channels();
+  for (int y = 0; y < img.rows; ++y)
+    for (int x = 0; x < img.cols; ++x)
+      for (const int c : {2, 1, 0}) {
+        const int from = n == 1 ? 0 : c;
+        const uint32_t v =
+            img.depth() == CV_16U ? img.ptr<uint16_t>(y)[x * n + from] : img.ptr<uint8_t>(y)[x * n + from];
+        rgb.push_back(uint8_t(img.depth() == CV_16U ? (v + 128) / 257 : v));
+      }
+  return rgb;
+}
+
+// decode_image of `bytes` gives what cv::imdecode does, to the bit, and prints nothing.
+void expect_decoded_as_opencv(const std::vector<uint8_t>& bytes, const std::string& what) {
+  std::string printed;
+  const cv::Mat want = opencv_raw(bytes, &printed);
+  ASSERT_FALSE(want.empty()) << what;
+  testing::internal::CaptureStderr();
+  const scalehp::RgbImage got = scalehp::decode_image(bytes, "img");
+  EXPECT_EQ(testing::internal::GetCapturedStderr(), "") << what << ": decoding printed";
+  EXPECT_EQ(got.width, want.cols) << what;
+  EXPECT_EQ(got.height, want.rows) << what;
+  EXPECT_EQ(got.rgb, as_engine_rgb(want)) << what;
+}
+
+uint32_t be32(const std::vector<uint8_t>& b, size_t at) {
+  return uint32_t(b[at]) << 24 | uint32_t(b[at + 1]) << 16 | uint32_t(b[at + 2]) << 8 | b[at + 3];
+}
+
+// The engine decodes PNG with libpng itself, and gets OpenCV's pixels to the bit:
+// every colour type and bit depth, palettes with and without transparency,
+// colour keys, interlacing, at awkward sizes.
+TEST(Image, PngDecodesAsOpenCvDecodesIt) {
+  const std::vector<PngKind> kinds = {
+      {PNG_COLOR_TYPE_GRAY, 1, false},          {PNG_COLOR_TYPE_GRAY, 2, false},
+      {PNG_COLOR_TYPE_GRAY, 4, true},           {PNG_COLOR_TYPE_GRAY, 8, false},
+      {PNG_COLOR_TYPE_GRAY, 16, true},          {PNG_COLOR_TYPE_GRAY, 8, false, 0, 1},
+      {PNG_COLOR_TYPE_GRAY_ALPHA, 8, false},    {PNG_COLOR_TYPE_GRAY_ALPHA, 16, false},
+      {PNG_COLOR_TYPE_RGB, 8, false},           {PNG_COLOR_TYPE_RGB, 8, true},
+      {PNG_COLOR_TYPE_RGB, 16, false},          {PNG_COLOR_TYPE_RGB, 8, false, 0, 1},
+      {PNG_COLOR_TYPE_RGB, 16, true, 0, 1},     {PNG_COLOR_TYPE_RGB_ALPHA, 8, false},
+      {PNG_COLOR_TYPE_RGB_ALPHA, 16, true},     {PNG_COLOR_TYPE_PALETTE, 1, false, 2},
+      {PNG_COLOR_TYPE_PALETTE, 2, false, 4, 3}, {PNG_COLOR_TYPE_PALETTE, 4, true, 13},
+      {PNG_COLOR_TYPE_PALETTE, 8, false, 200},  {PNG_COLOR_TYPE_PALETTE, 8, true, 256, 100},
+  };
+  int checked = 0;
+  for (const cv::Size size : {cv::Size(1, 1), cv::Size(17, 9), cv::Size(301, 203)}) {
+    for (size_t i = 0; i < kinds.size(); ++i) {
+      const PngKind& k = kinds[i];
+      const std::string what =
+          "kind " + std::to_string(i) + ", " + std::to_string(size.width) + "x" + std::to_string(size.height);
+      expect_decoded_as_opencv(
+          libpng_encode(k, size.width, size.height, png_rows(k, size.width, size.height, unsigned(i + 1))),
+          what);
+      ++checked;
+    }
+    for (const int type : {CV_8UC1, CV_8UC3, CV_8UC4, CV_16UC1, CV_16UC3, CV_16UC4}) {
+      expect_decoded_as_opencv(encode(random_bgr(size.width, size.height, type, 3), ".png"), "cv::imencode");
+      ++checked;
+    }
+    expect_decoded_as_opencv(
+        encode(random_bgr(size.width, size.height, CV_8UC1, 4), ".png", {cv::IMWRITE_PNG_BILEVEL, 1}),
+        "bilevel");
+    ++checked;
+  }
+  EXPECT_EQ(checked, 3 * 27);
+}
+
+// A damaged PNG is refused with libpng's reason, which OpenCV printed before its
+// own vaguer line; libpng's warnings (benign by its rule: here a bad CRC in an
+// ancillary chunk) are not printed, and the image decodes as OpenCV decodes it.
+TEST(Image, DamagedPngIsRefusedWithLibpngsReason) {
+  cv::Mat smooth;
+  cv::GaussianBlur(random_bgr(160, 120, CV_8UC3, 15), smooth, cv::Size(0, 0), 3.0);
+  const std::vector<uint8_t> good = encode(smooth, ".png");
+  // The first IDAT chunk's data.
+  size_t idat = 8;
+  while (std::memcmp(&good[idat + 4], "IDAT", 4) != 0) idat += 12 + be32(good, idat);
+  const size_t begin = idat + 8, end = begin + be32(good, idat);
+  std::mt19937 rng(16);
+  int refused = 0;
+  for (int trial = 0; trial < 200; ++trial) {
+    std::vector<uint8_t> bad = good;
+    bad[begin + rng() % (end - begin)] ^= uint8_t(1u << (rng() % 8));
+    std::string printed;
+    const cv::Mat want = opencv_raw(bad, &printed);
+    const std::string error = error_of(bad);
+    if (want.empty()) {
+      ++refused;
+      const size_t at = printed.find("libpng error: ");
+      ASSERT_NE(at, std::string::npos) << printed;
+      const std::string reason = printed.substr(at + 14, printed.find('\n', at) - at - 14);
+      EXPECT_EQ(error, "img: a PNG libpng cannot decode (" + reason + ")") << trial;
+    } else {
+      EXPECT_EQ(error, "") << trial;
+      expect_decoded_as_opencv(bad, "trial " + std::to_string(trial));
+    }
+  }
+  EXPECT_GT(refused, 100);
+  // A tEXt chunk with a bad CRC, before IEND: OpenCV prints libpng's warning.
+  std::vector<uint8_t> text = good;
+  const uint8_t chunk[] = {0, 0, 0, 5, 't', 'E', 'X', 't', 'a', 0, 'b', 'c', 'd', 1, 2, 3, 4};
+  text.insert(text.end() - 12, chunk, chunk + sizeof chunk);
+  std::string printed;
+  ASSERT_FALSE(opencv_raw(text, &printed).empty());
+  EXPECT_NE(printed.find("libpng warning: tEXt: CRC error"), std::string::npos) << printed;
+  expect_decoded_as_opencv(text, "tEXt with a bad CRC");
 }
 
 }  // namespace

@@ -329,6 +329,8 @@ def decode_rgb(data, label="image"):
     try:
         if data[:3] == b"\xff\xd8\xff":
             img = _imdecode_jpeg(data, label)
+        elif data[:8] == b"\x89PNG\r\n\x1a\n":
+            img = _imdecode_png(data, label)
         elif decodes_from_memory(data):
             img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         else:
@@ -359,13 +361,11 @@ def decode_rgb(data, label="image"):
     return np.ascontiguousarray(cv2.cvtColor(orient(img, exif_orientation(data)), code))
 
 
-def _imdecode_jpeg(data, label):
-    """cv2.imdecode of a JPEG, refused where the engine refuses it (engine/image.cpp's
-    decode_jpeg, which calls libjpeg itself). OpenCV's libjpeg prints its first warning to stderr
-    and returns the damaged image; here that warning, read from stderr, refuses the file. A fatal
-    error, which OpenCV does not print, leaves no image."""
+def _imdecode_printed(data):
+    """cv2.imdecode(IMREAD_UNCHANGED) of `data`, and the lines OpenCV and its libraries printed to
+    stderr meanwhile (read from a memfd put in its place). Lines of OpenCV's own log are passed on."""
     sys.stderr.flush()
-    printed, saved = os.memfd_create("scalehp-jpeg-warnings", os.MFD_CLOEXEC), os.dup(2)
+    printed, saved = os.memfd_create("scalehp-decoder-messages", os.MFD_CLOEXEC), os.dup(2)
     try:
         os.dup2(printed, 2)
         try:
@@ -378,14 +378,37 @@ def _imdecode_jpeg(data, label):
         os.close(printed)
         os.close(saved)
     lines = text.splitlines()
-    warnings = [line for line in lines if not line.startswith("[")]  # not OpenCV's own log lines
-    others = [line for line in lines if line.startswith("[")]
-    if others:
-        print("\n".join(others), file=sys.stderr)
-    if warnings:
-        raise ValueError(f"{label}: corrupt JPEG data (libjpeg: {warnings[0]})")
+    log = [line for line in lines if line.startswith("[")]
+    if log:
+        print("\n".join(log), file=sys.stderr)
+    return img, [line for line in lines if not line.startswith("[")]
+
+
+def _imdecode_jpeg(data, label):
+    """cv2.imdecode of a JPEG, refused where the engine refuses it (engine/image.cpp's
+    decode_jpeg, which calls libjpeg itself). OpenCV's libjpeg prints its first warning to stderr
+    and returns the damaged image; here that warning refuses the file. A fatal error, which OpenCV
+    does not print, leaves no image."""
+    img, printed = _imdecode_printed(data)
+    if printed:
+        raise ValueError(f"{label}: corrupt JPEG data (libjpeg: {printed[0]})")
     if img is None:
         raise ValueError(f"{label}: a JPEG libjpeg cannot decode (OpenCV does not say why)")
+    return img
+
+
+def _imdecode_png(data, label):
+    """cv2.imdecode of a PNG, refused as the engine refuses it (engine/image.cpp's decode_png,
+    which calls libpng itself): OpenCV's libpng prints "libpng error: WHY" before OpenCV returns
+    nothing; that reason names the refusal. libpng's warnings, benign by its rule, are dropped."""
+    img, printed = _imdecode_printed(data)
+    errors = [line[len("libpng error: "):] for line in printed if line.startswith("libpng error: ")]
+    others = [line for line in printed if not line.startswith(("libpng error: ", "libpng warning: "))]
+    if others:
+        print("\n".join(others), file=sys.stderr)
+    if img is None:
+        why = errors[0] if errors else "OpenCV does not say why"
+        raise ValueError(f"{label}: a PNG libpng cannot decode ({why})")
     return img
 
 

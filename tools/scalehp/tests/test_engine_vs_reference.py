@@ -444,6 +444,32 @@ def test_corrupt_jpeg_data_is_refused_with_libjpegs_warning_by_both_tools(tmp_pa
     assert eng.returncode == 2
 
 
+def test_damaged_png_is_refused_with_libpngs_reason_by_both_tools(tmp_path):
+    """A damaged PNG was refused as "not an image OpenCV can decode" after a "libpng error: WHY"
+    line, and libpng's benign warnings (a bad CRC in an ancillary chunk) were printed beside a
+    decoded image. Both tools now refuse it with libpng's reason in one line, and print no
+    warning. tests/image_test.cpp's DamagedPngIsRefusedWithLibpngsReason."""
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 8)
+    good = cv2.imencode(".png", smooth(120, 90, 10))[1].tobytes()
+    idat = good.index(b"IDAT") + 4  # the first IDAT chunk's data
+    bad = bytearray(good)
+    bad[idat + int.from_bytes(good[idat - 8:idat - 4], "big") - 1] ^= 0x10  # its last byte, which its CRC covers
+    refused_alike(str(tmp_path / "bad.png"), bytes(bad), model, "a PNG libpng cannot decode (IDAT: CRC error)")
+    text = good[:-12] + b"\x00\x00\x00\x05tEXta\x00bcd\x01\x02\x03\x04" + good[-12:]  # a tEXt chunk, bad CRC
+    path = str(tmp_path / "text.png")
+    with open(path, "wb") as f:
+        f.write(text)
+    assert np.array_equal(decode_rgb(text), decode_rgb(good))
+    eng = subprocess.run([CLI, "infer", path, "--model", model, "--K", "100,100,60,45", "--backend", "cpu"],
+                         capture_output=True, text=True, timeout=120)
+    ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", model,
+                          "--image", path, "--K", "100,100,60,45"], capture_output=True, text=True, timeout=120)
+    assert eng.returncode == 0 and [ln for ln in eng.stderr.splitlines() if not ln.startswith("backend: ")] == [], \
+        eng.stderr
+    assert ref.returncode == 0 and ref.stderr == "", ref.stderr
+
+
 def decode_rgb_refused(data):
     """Whether decode_rgb refuses `data` (ValueError)."""
     try:
