@@ -434,10 +434,10 @@ bool decodes_from_memory(const std::vector<uint8_t>& b) {
 }
 
 // A JPEG decoded with libjpeg, as cv::imdecode(IMREAD_UNCHANGED) decodes it (the
-// same library, and the same output for every file it accepts: grey as one
-// channel, YCbCr and RGB as BGR, CMYK and YCCK through OpenCV's CMYK to BGR), but
-// with an error manager of the engine's own. OpenCV's prints libjpeg's warnings to
-// stderr and returns the image: a file whose entropy-coded data is damaged came
+// same library, and the same output for every file it accepts, only with colour
+// in RGB order, which saves a conversion: grey as one channel, YCbCr and RGB as
+// RGB, CMYK and YCCK through OpenCV's CMYK to BGR), but with an error manager of the engine's own. OpenCV's
+// prints libjpeg's warnings to stderr and returns the image: a file whose entropy-coded data is damaged came
 // back with grey or garbled blocks and only a stray "Corrupt JPEG data" line.
 // Here a warning refuses the file, with the first warning's words (the one
 // OpenCV's printed), and a fatal error names libjpeg's reason. As in OpenCV, a
@@ -465,6 +465,13 @@ void jpeg_emit(j_common_ptr info, int level) {
   errors->warned = true;
 }
 
+// *img as a rows x cols image of `type` over *storage, resized for it: an
+// 8-bit RGB image can then become the RgbImage's buffer without a copy.
+void allocate_over(cv::Mat* img, std::vector<uint8_t>* storage, int rows, int cols, int type) {
+  storage->resize(size_t(rows) * size_t(cols) * CV_ELEM_SIZE(type));
+  *img = cv::Mat(rows, cols, type, storage->data());
+}
+
 enum class JpegRead { kFatal, kDecoded, kTooLarge };
 
 // Decodes into *img, allocated by the caller's objects (nothing with a destructor
@@ -472,7 +479,7 @@ enum class JpegRead { kFatal, kDecoded, kTooLarge };
 // errors->error set on a fatal error, kTooLarge where the header declares more
 // than the engine accepts. `cmyk` holds a CMYK row.
 JpegRead jpeg_decode_into(const std::vector<uint8_t>& bytes, jpeg_decompress_struct* info, JpegErrors* errors,
-                          cv::Mat* img, std::vector<uint8_t>* cmyk) {
+                          cv::Mat* img, std::vector<uint8_t>* storage, std::vector<uint8_t>* cmyk) {
   if (setjmp(errors->fatal)) return errors->all_rows ? JpegRead::kDecoded : JpegRead::kFatal;
   jpeg_create_decompress(info);
   jpeg_mem_src(info, bytes.data(), static_cast<unsigned long>(bytes.size()));
@@ -487,27 +494,24 @@ JpegRead jpeg_decode_into(const std::vector<uint8_t>& bytes, jpeg_decompress_str
   if (components == 4) {
     info->out_color_space = JCS_CMYK;
   } else if (components > 1) {
-    info->out_color_space = JCS_EXT_BGR;
+    info->out_color_space = JCS_EXT_RGB;
   } else {
     info->out_color_space = JCS_GRAYSCALE;
   }
   jpeg_start_decompress(info);
-  img->create(static_cast<int>(info->output_height), static_cast<int>(info->output_width),
-              components > 1 ? CV_8UC3 : CV_8UC1);
+  allocate_over(img, storage, static_cast<int>(info->output_height), static_cast<int>(info->output_width),
+                components > 1 ? CV_8UC3 : CV_8UC1);
   if (components == 4) cmyk->resize(size_t(info->output_width) * 4);
   while (info->output_scanline < info->output_height) {
     uint8_t* row = img->ptr<uint8_t>(static_cast<int>(info->output_scanline));
     JSAMPROW into = components == 4 ? cmyk->data() : row;
     jpeg_read_scanlines(info, &into, 1);
     if (components == 4) {
-      // OpenCV's CMYK to BGR, to its bit: each of C, M, Y as k - (255 - v)·k / 256.
+      // OpenCV's CMYK to BGR, to its bit, in RGB order: each of C, M, Y as
+      // k - (255 - v)·k / 256.
       const uint8_t* v = cmyk->data();
-      for (uint32_t x = 0; x < info->output_width; ++x, v += 4, row += 3) {
-        const int k = v[3];
-        row[0] = uint8_t(k - ((255 - v[2]) * k >> 8));
-        row[1] = uint8_t(k - ((255 - v[1]) * k >> 8));
-        row[2] = uint8_t(k - ((255 - v[0]) * k >> 8));
-      }
+      for (uint32_t x = 0; x < info->output_width; ++x, v += 4, row += 3)
+        for (int c = 0; c < 3; ++c) row[c] = uint8_t(v[3] - ((255 - v[c]) * v[3] >> 8));
     }
   }
   errors->all_rows = true;
@@ -515,7 +519,9 @@ JpegRead jpeg_decode_into(const std::vector<uint8_t>& bytes, jpeg_decompress_str
   return JpegRead::kDecoded;
 }
 
-cv::Mat decode_jpeg(const std::vector<uint8_t>& bytes, const std::string& label) {
+// The image, over *storage.
+cv::Mat decode_jpeg(const std::vector<uint8_t>& bytes, const std::string& label,
+                    std::vector<uint8_t>* storage) {
   jpeg_decompress_struct info{};
   JpegErrors errors{};
   info.err = jpeg_std_error(&errors.mgr);
@@ -523,7 +529,7 @@ cv::Mat decode_jpeg(const std::vector<uint8_t>& bytes, const std::string& label)
   errors.mgr.emit_message = jpeg_emit;
   cv::Mat img;
   std::vector<uint8_t> cmyk;
-  const JpegRead read = jpeg_decode_into(bytes, &info, &errors, &img, &cmyk);
+  const JpegRead read = jpeg_decode_into(bytes, &info, &errors, &img, storage, &cmyk);
   const int64_t width = info.image_width, height = info.image_height;
   jpeg_destroy_decompress(&info);
   if (read == JpegRead::kTooLarge) refuse_huge(width, height, label);
@@ -535,9 +541,9 @@ cv::Mat decode_jpeg(const std::vector<uint8_t>& bytes, const std::string& label)
 
 // A PNG decoded with libpng, as cv::imdecode(IMREAD_UNCHANGED) decodes it (the
 // same library and the same transforms: 8 or 16 bits, one channel for grey,
-// three for colour as BGR, four where there is alpha or, for colour, a tRNS
-// chunk), but with handlers of the engine's own. OpenCV's print libpng's warnings
-// (benign, by libpng's rule: an sRGB profile it knows to be wrong, a bad CRC in an
+// three for colour, four where there is alpha or, for colour, a tRNS chunk;
+// colour in RGB order, where OpenCV asks for BGR), but with handlers of the engine's own. OpenCV's print
+// libpng's warnings (benign, by libpng's rule: an sRGB profile it knows to be wrong, a bad CRC in an
 // ancillary chunk) and errors to stderr, then return the image or nothing. Here
 // warnings are not printed and an error names libpng's reason.
 struct PngErrors {
@@ -571,7 +577,7 @@ enum class PngRead { kFatal, kDecoded, kTooLarge };
 // Decodes into *img and its row pointers *rows, both the caller's objects
 // (nothing with a destructor is made here, where libpng may jump back to setjmp).
 PngRead png_decode_into(png_structp png, png_infop info, PngErrors* errors, cv::Mat* img,
-                        std::vector<png_bytep>* rows) {
+                        std::vector<uint8_t>* storage, std::vector<png_bytep>* rows) {
   if (setjmp(errors->fatal)) return PngRead::kFatal;
   png_read_info(png, info);
   int depth = 0, type = 0;
@@ -596,16 +602,14 @@ PngRead png_decode_into(png_structp png, png_infop info, PngErrors* errors, cv::
     png_set_tRNS_to_alpha(png);
   if (type == PNG_COLOR_TYPE_PALETTE) png_set_palette_to_rgb(png);
   if ((type & PNG_COLOR_MASK_COLOR) == 0 && depth < 8) png_set_expand_gray_1_2_4_to_8(png);
-  if ((type & PNG_COLOR_MASK_COLOR) && channels > 1)
-    png_set_bgr(png);
-  else if (channels > 1)
+  if ((type & PNG_COLOR_MASK_COLOR) == 0 && channels > 1)  // colour stays in RGB order
     png_set_gray_to_rgb(png);
-  else
+  else if (channels == 1)
     png_set_rgb_to_gray(png, 1, 0.299, 0.587);  // as OpenCV asks; grey stays grey
   png_set_interlace_handling(png);
   png_read_update_info(png, info);
-  img->create(static_cast<int>(errors->height), static_cast<int>(errors->width),
-              CV_MAKETYPE(depth == 16 ? CV_16U : CV_8U, channels));
+  allocate_over(img, storage, static_cast<int>(errors->height), static_cast<int>(errors->width),
+                CV_MAKETYPE(depth == 16 ? CV_16U : CV_8U, channels));
   rows->resize(errors->height);
   for (int y = 0; y < img->rows; ++y) (*rows)[size_t(y)] = img->ptr<uint8_t>(y);
   png_read_image(png, rows->data());
@@ -613,7 +617,9 @@ PngRead png_decode_into(png_structp png, png_infop info, PngErrors* errors, cv::
   return PngRead::kDecoded;
 }
 
-cv::Mat decode_png(const std::vector<uint8_t>& bytes, const std::string& label) {
+// The image, over *storage.
+cv::Mat decode_png(const std::vector<uint8_t>& bytes, const std::string& label,
+                   std::vector<uint8_t>* storage) {
   PngErrors errors{};
   png_structp png = png_create_read_struct(PNG_LIBPNG_VER_STRING, &errors, png_fatal, png_benign);
   png_infop info = png ? png_create_info_struct(png) : nullptr;
@@ -625,7 +631,7 @@ cv::Mat decode_png(const std::vector<uint8_t>& bytes, const std::string& label) 
   png_set_read_fn(png, &source, png_read_bytes);
   cv::Mat img;
   std::vector<png_bytep> rows;
-  const PngRead read = png_decode_into(png, info, &errors, &img, &rows);
+  const PngRead read = png_decode_into(png, info, &errors, &img, storage, &rows);
   png_destroy_read_struct(&png, &info, nullptr);
   if (read == PngRead::kTooLarge) refuse_huge(errors.width, errors.height, label);
   if (read != PngRead::kDecoded)
@@ -742,11 +748,15 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   }
   cv::Mat raw(1, static_cast<int>(bytes.size()), CV_8UC1, const_cast<uint8_t*>(bytes.data()));
   cv::Mat img;
+  bool rgb_order = false;        // libjpeg and libpng give colour in RGB order, OpenCV in BGR
+  std::vector<uint8_t> storage;  // libjpeg's and libpng's output
   try {
     if (is_jpeg(bytes)) {
-      img = decode_jpeg(bytes, label);
+      img = decode_jpeg(bytes, label, &storage);
+      rgb_order = true;
     } else if (is_png(bytes)) {
-      img = decode_png(bytes, label);
+      img = decode_png(bytes, label, &storage);
+      rgb_order = true;
     } else if (decodes_from_memory(bytes)) {
       img = cv::imdecode(raw, cv::IMREAD_UNCHANGED);
     } else {
@@ -798,9 +808,14 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
       cv::cvtColor(img, rgb, cv::COLOR_GRAY2RGB);
       note("grayscale replicated to RGB");
       break;
-    case 3: cv::cvtColor(img, rgb, cv::COLOR_BGR2RGB); break;
+    case 3:
+      if (rgb_order)
+        rgb = img;
+      else
+        cv::cvtColor(img, rgb, cv::COLOR_BGR2RGB);
+      break;
     case 4:
-      cv::cvtColor(img, rgb, cv::COLOR_BGRA2RGB);
+      cv::cvtColor(img, rgb, rgb_order ? cv::COLOR_RGBA2RGB : cv::COLOR_BGRA2RGB);
       note("alpha channel dropped");
       break;
     default: throw InputError(label + ": " + std::to_string(img.channels()) + "-channel images are not supported");
@@ -808,9 +823,13 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   RgbImage out;
   out.width = rgb.cols;
   out.height = rgb.rows;
-  out.rgb.resize(size_t(out.width) * out.height * 3);
+  if (rgb.data == storage.data() && rgb.isContinuous() && rgb.type() == CV_8UC3) {  // as decoded
+    out.rgb = std::move(storage);
+    return out;
+  }
+  out.rgb.reserve(size_t(out.width) * out.height * 3);
   for (int y = 0; y < rgb.rows; ++y)
-    std::copy(rgb.ptr<uint8_t>(y), rgb.ptr<uint8_t>(y) + size_t(rgb.cols) * 3, out.rgb.data() + size_t(y) * rgb.cols * 3);
+    out.rgb.insert(out.rgb.end(), rgb.ptr<uint8_t>(y), rgb.ptr<uint8_t>(y) + size_t(rgb.cols) * 3);
   return out;
 }
 

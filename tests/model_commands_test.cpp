@@ -427,6 +427,9 @@ TEST_F(ModelCommands, BenchReportsEveryStage) {
       EXPECT_GE(j[b]["median_ms"][s].get<double>(), 0) << b << " " << s;
     }
   EXPECT_GT(j["vulkan"]["info"]["weights_bytes"].get<double>(), 0);
+  // Decoding the file, timed apart and the same for both backends.
+  EXPECT_GT(j["cpu"]["decode_ms"].get<double>(), 0);
+  EXPECT_EQ(j["cpu"]["decode_ms"], j["vulkan"]["decode_ms"]);
   // The timed engine runs without timestamp queries; a second one with them
   // splits the encoder graph, so the two parts still add up to it.
   const nlohmann::json& info = j["vulkan"]["info"];

@@ -69,12 +69,20 @@ def main():
     fx, fy, cx, cy = (float(v) for v in a.K.split(","))
     K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
     rgb = load_rgb(a.image)
+    from scalehp_ref.files import read_file_bytes
+    from scalehp_ref.preprocess import decode_rgb
+    data = read_file_bytes(a.image, "image file")  # decoding timed apart: the file to RGB, not in the total
+    decode = []
+    for _ in range(max(1, a.reps)):
+        t0 = time.perf_counter()
+        decode_rgb(data, a.image)
+        decode.append((time.perf_counter() - t0) * 1e3)
     with torch.no_grad():
         first, hands = timed_predict(model, rgb, K)
         runs = [timed_predict(model, rgb, K)[0] for _ in range(max(1, a.reps))]
     median = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
     print(json.dumps({"threads": a.threads, "torch": torch.__version__, "hands": hands, "first_ms": first,
-                      "median_ms": median, "reps": len(runs)}))
+                      "median_ms": median, "reps": len(runs), "decode_ms": statistics.median(decode)}))
 
 
 if __name__ == "__main__":

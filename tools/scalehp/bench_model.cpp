@@ -6,13 +6,16 @@
 
 #include <algorithm>
 #include <array>
+#include <chrono>
 #include <cstdio>
 #include <nlohmann/json.hpp>
 #include <thread>
 
 #include "command.h"
 #include "error.h"
+#include "file_bytes.h"
 #include "hand_json.h"
+#include "image.h"
 #include "model_cli.h"
 #include "vk_context.h"
 
@@ -34,6 +37,8 @@ const char kHelp[] =
     "hand decoder, solver) of the whole pipeline on the CPU backend, on Vulkan and for the\n"
     "PyTorch reference (same image, same thread count), first runs apart; peak device memory\n"
     "against the weights plus 1.5x the largest stage's activations, and each stage's dispatches.\n"
+    "Decoding the image file to RGB is timed apart (the pipeline starts from RGB), against the\n"
+    "reference's decode_rgb.\n"
     "The Vulkan times are those of an engine without timestamp queries, the latency `infer`\n"
     "has; its backbone/encoder split is the share measured by a second engine with a query\n"
     "after every dispatch, run alternately (its slower total is printed too). --profile N lists\n"
@@ -58,6 +63,7 @@ struct Result {
   std::string name;
   std::map<std::string, double> first, med;
   size_t hands = 0;
+  double decode_ms = -1;  // the image file to RGB, median; apart from the stages
   nlohmann::json extra;
 };
 
@@ -228,6 +234,7 @@ Result bench_torch(const std::string& model, const std::string& image, const Int
   };
   r.first = conv(j["first_ms"]);
   r.med = conv(j["median_ms"]);
+  r.decode_ms = j.value("decode_ms", -1.0);
   r.extra["torch"] = j["torch"];
   r.extra["threads"] = j["threads"];
   return r;
@@ -247,7 +254,18 @@ int bench_model(const std::vector<std::string>& args) {
   const int reps = int(parse_count("--reps", a.get("--reps", "5"), 1));
   const int profile = a.has("--profile") ? int(parse_count("--profile", a.get("--profile"), 1)) : 0;
   const double thr = a.has("--box-threshold") ? parse_score("--box-threshold", a.get("--box-threshold")) : -1;
-  const RgbImage img = load_image(a.get("--image"));
+  const std::vector<uint8_t> file = read_file_bytes(a.get("--image"), "image file");
+  const RgbImage img = decode_image(file, a.get("--image"));
+  // Decoding, timed apart from the pipeline (which starts from RGB), the same for
+  // every backend: the file's bytes, already read, to RGB.
+  std::vector<double> decode;
+  for (int i = 0; i < reps; ++i) {
+    const auto t0 = std::chrono::steady_clock::now();
+    decode_image(file, a.get("--image"));
+    decode.push_back(
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+  }
+  const double decode_ms = median(decode);
   const Intrinsics<double> K = one_image_K(a, img.width, img.height);
   const std::string model_path = a.get("--model").empty() ? default_model_path() : a.get("--model");
   std::shared_ptr<Model> model = open_model(a.get("--model"));
@@ -256,18 +274,24 @@ int bench_model(const std::vector<std::string>& args) {
   for (const char* b : {"cpu", "vulkan", "torch"}) {
     if (which.find(b) == std::string::npos) continue;
     std::fprintf(stderr, "bench: %s ...\n", b);
-    if (std::string(b) == "torch")
+    if (std::string(b) == "torch") {
       results.push_back(bench_torch(model_path, a.get("--image"), K, reps, thr));
-    else
+    } else {
       results.push_back(bench_engine(model, b, img, K, reps, thr, profile));
+      results.back().decode_ms = decode_ms;
+    }
   }
   nlohmann::json j;
   j["image"] = a.get("--image");
   j["size"] = {img.width, img.height};
   j["reps"] = reps;
   j["threads"] = usable_cpus();
-  for (const Result& r : results) j[r.name] = {{"first_ms", r.first}, {"median_ms", r.med}, {"hands", r.hands},
-                                              {"info", r.extra}};
+  for (const Result& r : results)
+    j[r.name] = {{"first_ms", r.first},
+                 {"median_ms", r.med},
+                 {"hands", r.hands},
+                 {"decode_ms", r.decode_ms},
+                 {"info", r.extra}};
   if (a.on("--json")) {
     std::printf("%s\n", json_io::text(j, 1).c_str());
     return 0;
@@ -290,6 +314,8 @@ int bench_model(const std::vector<std::string>& args) {
   for (const Result& r : results) std::printf(" %12.2f", r.first.at("total"));
   std::printf("\n%-16s", "hands");
   for (const Result& r : results) std::printf(" %12zu", r.hands);
+  std::printf("\n%-16s", "decode (apart)");
+  for (const Result& r : results) std::printf(" %12.2f", r.decode_ms);
   std::printf("\n");
   const Result* torch = nullptr;
   for (const Result& r : results)
@@ -304,6 +330,9 @@ int bench_model(const std::vector<std::string>& args) {
                 100 * most / std::max(1e-9, r.med.at("total")));
     if (torch) std::printf("; %.2fx the PyTorch reference's speed", torch->med.at("total") / r.med.at("total"));
     std::printf("\n");
+    if (torch && torch->decode_ms > 0 && r.name == results.front().name)
+      std::printf("decode: the file to RGB in %.2f ms, %.2fx the reference's decode_rgb (not in the total)\n",
+                  r.decode_ms, torch->decode_ms / std::max(1e-9, r.decode_ms));
     if (r.extra.contains("profile")) {
       std::fputs(r.extra.contains("weights_bytes")
                      ? "  costliest nodes (timestamped engine; ms from the previous dispatch's timestamp,\n"
