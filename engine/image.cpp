@@ -802,7 +802,19 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
     apply_orientation(img, o);
     note(orientation_note(o));
   }
-  cv::Mat rgb;
+  if (img.channels() != 1 && img.channels() != 3 && img.channels() != 4)
+    throw InputError(label + ": " + std::to_string(img.channels()) + "-channel images are not supported");
+  RgbImage out;
+  out.width = img.cols;
+  out.height = img.rows;
+  if (rgb_order && img.type() == CV_8UC3 && img.data == storage.data() && img.isContinuous()) {  // as decoded
+    out.rgb = std::move(storage);
+    return out;
+  }
+  // Converted straight into the returned buffer: cvtColor keeps a destination of
+  // the right size and type.
+  out.rgb.resize(size_t(out.width) * out.height * 3);
+  cv::Mat rgb(img.rows, img.cols, CV_8UC3, out.rgb.data());
   switch (img.channels()) {
     case 1:
       cv::cvtColor(img, rgb, cv::COLOR_GRAY2RGB);
@@ -810,26 +822,14 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
       break;
     case 3:
       if (rgb_order)
-        rgb = img;
+        img.copyTo(rgb);
       else
         cv::cvtColor(img, rgb, cv::COLOR_BGR2RGB);
       break;
-    case 4:
+    default:
       cv::cvtColor(img, rgb, rgb_order ? cv::COLOR_RGBA2RGB : cv::COLOR_BGRA2RGB);
       note("alpha channel dropped");
-      break;
-    default: throw InputError(label + ": " + std::to_string(img.channels()) + "-channel images are not supported");
   }
-  RgbImage out;
-  out.width = rgb.cols;
-  out.height = rgb.rows;
-  if (rgb.data == storage.data() && rgb.isContinuous() && rgb.type() == CV_8UC3) {  // as decoded
-    out.rgb = std::move(storage);
-    return out;
-  }
-  out.rgb.reserve(size_t(out.width) * out.height * 3);
-  for (int y = 0; y < rgb.rows; ++y)
-    out.rgb.insert(out.rgb.end(), rgb.ptr<uint8_t>(y), rgb.ptr<uint8_t>(y) + size_t(rgb.cols) * 3);
   return out;
 }
 
