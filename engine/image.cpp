@@ -433,16 +433,16 @@ bool decodes_from_memory(const std::vector<uint8_t>& b) {
          (b.size() >= 2 && b[0] == 'P' && b[1] >= '1' && b[1] <= '7') || is_jp2(b) || is_j2k(b);
 }
 
-// A JPEG decoded with libjpeg, as cv::imdecode(IMREAD_UNCHANGED) decodes it (the
-// same library, and the same output for every file it accepts, only with colour
-// in RGB order, which saves a conversion: grey as one channel, YCbCr and RGB as
-// RGB, CMYK and YCCK through OpenCV's CMYK to BGR), but with an error manager of the engine's own. OpenCV's
-// prints libjpeg's warnings to stderr and returns the image: a file whose entropy-coded data is damaged came
-// back with grey or garbled blocks and only a stray "Corrupt JPEG data" line.
-// Here a warning refuses the file, with the first warning's words (the one
-// OpenCV's printed), and a fatal error names libjpeg's reason. As in OpenCV, a
-// fatal error after the last row (in markers after the image's data) does not
-// undo the image.
+// A JPEG decoded with libjpeg, as cv::imdecode(IMREAD_UNCHANGED) decodes it:
+// the same library, and the same pixels for every file it accepts (grey as one
+// channel, YCbCr and RGB as colour, CMYK and YCCK through OpenCV's CMYK to BGR),
+// only with colour in RGB order, which saves a conversion. The error manager is
+// the engine's own. OpenCV's prints libjpeg's warnings to stderr and returns the
+// image: a file whose entropy-coded data is damaged came back with grey or
+// garbled blocks and only a stray "Corrupt JPEG data" line. Here a warning
+// refuses the file, with the first warning's words (the one OpenCV's printed),
+// and a fatal error names libjpeg's reason. As in OpenCV, a fatal error after
+// the last row (in markers after the image's data) does not undo the image.
 struct JpegErrors {
   jpeg_error_mgr mgr;
   std::jmp_buf fatal;
@@ -539,13 +539,14 @@ cv::Mat decode_jpeg(const std::vector<uint8_t>& bytes, const std::string& label,
   return img;
 }
 
-// A PNG decoded with libpng, as cv::imdecode(IMREAD_UNCHANGED) decodes it (the
-// same library and the same transforms: 8 or 16 bits, one channel for grey,
-// three for colour, four where there is alpha or, for colour, a tRNS chunk;
-// colour in RGB order, where OpenCV asks for BGR), but with handlers of the engine's own. OpenCV's print
-// libpng's warnings (benign, by libpng's rule: an sRGB profile it knows to be wrong, a bad CRC in an
-// ancillary chunk) and errors to stderr, then return the image or nothing. Here
-// warnings are not printed and an error names libpng's reason.
+// A PNG decoded with libpng, as cv::imdecode(IMREAD_UNCHANGED) decodes it: the
+// same library and the same transforms (8 or 16 bits; one channel for grey,
+// three for colour, four where there is alpha or, for colour, a tRNS chunk),
+// only with colour in RGB order where OpenCV asks for BGR. The handlers are the
+// engine's own. OpenCV's print libpng's warnings (benign, by libpng's rule: an
+// sRGB profile it knows to be wrong, a bad CRC in an ancillary chunk) and errors
+// to stderr, then return the image or nothing. Here warnings are not printed and
+// an error names libpng's reason.
 struct PngErrors {
   std::jmp_buf fatal;
   char error[256];
@@ -595,7 +596,9 @@ PngRead png_decode_into(png_structp png, png_infop info, PngErrors* errors, cv::
   } else if (type == PNG_COLOR_TYPE_GRAY_ALPHA || type == PNG_COLOR_TYPE_RGB_ALPHA) {
     channels = 4;
   }
-  if (depth == 16) png_set_swap(png);  // to the machine's order (little-endian)
+#if __BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__
+  if (depth == 16) png_set_swap(png);  // PNG's samples are big-endian
+#endif
   if (channels < 4)
     png_set_strip_alpha(png);
   else
