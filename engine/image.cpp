@@ -67,12 +67,49 @@ void for_each_jpeg_segment(const std::vector<uint8_t>& b, Visit visit) {
   }
 }
 
-// libjpeg decodes a truncated file into a grey-filled image with only a warning;
-// a JPEG must end with its EOI marker (trailing padding after it is tolerated).
+// Whether a JPEG has its EOI marker: a file cut short does not, and libjpeg
+// would decode it into a grey-filled image with only a warning. Most files end
+// with it (or with padding after it); where the last 4 KiB do not hold it, the
+// file is walked as libjpeg reads it: segment by segment, each scan's
+// entropy-coded data skipped to the next marker (not a stuffed 0xff00 or an
+// RSTn), stray bytes skipped to the next 0xff. Bytes after the EOI are not the
+// image's: phones append a video to a "motion photo" there, megabytes of it.
+// (Walked always, a scan damaged into a fake marker would read as a cut; it is
+// libjpeg's to name.)
 bool jpeg_has_end_marker(const std::vector<uint8_t>& b) {
   const size_t from = b.size() > 4096 ? b.size() - 4096 : 2;
   for (size_t i = b.size() - 1; i > from; --i)
     if (b[i - 1] == 0xff && b[i] == 0xd9) return true;
+  auto next_ff = [&](size_t from) {
+    const void* p = from < b.size() ? std::memchr(b.data() + from, 0xff, b.size() - from) : nullptr;
+    return p ? size_t(static_cast<const uint8_t*>(p) - b.data()) : b.size();
+  };
+  for (size_t i = 2; i + 2 <= b.size();) {
+    if (b[i] != 0xff) {
+      i = next_ff(i);
+      continue;
+    }
+    const uint8_t m = b[i + 1];
+    if (m == 0xd9) return true;
+    if (m == 0xff || m == 0x00) {  // a fill byte; a stuffed zero out of place
+      ++i;
+      continue;
+    }
+    if (m == 0x01 || (m >= 0xd0 && m <= 0xd8)) {  // TEM, RSTn, SOI: no length
+      i += 2;
+      continue;
+    }
+    if (i + 4 > b.size()) return false;
+    const size_t len = be(b, i + 2, 2);
+    if (len < 2 || i + 2 + len > b.size()) return false;
+    i += 2 + len;
+    if (m != 0xda) continue;
+    while ((i = next_ff(i)) + 1 < b.size()) {  // the scan's data, to the next marker
+      const uint8_t c = b[i + 1];
+      if (c != 0x00 && c != 0xff && !(c >= 0xd0 && c <= 0xd7)) break;
+      i += c == 0xff ? 1 : 2;
+    }
+  }
   return false;
 }
 

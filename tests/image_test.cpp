@@ -942,4 +942,57 @@ TEST(Image, DamagedPngIsRefusedWithLibpngsReason) {
   expect_decoded_as_opencv(text, "tEXt with a bad CRC");
 }
 
+// The byte strings one after another.
+std::vector<uint8_t> joined(std::initializer_list<const std::vector<uint8_t>*> parts) {
+  size_t size = 0;
+  for (const auto* p : parts) size += p->size();
+  std::vector<uint8_t> out(size);
+  size_t at = 0;
+  for (const auto* p : parts) {
+    if (!p->empty()) std::memcpy(out.data() + at, p->data(), p->size());
+    at += p->size();
+  }
+  return out;
+}
+
+// A JPEG with data after its EOI (a phone's "motion photo" appends its video
+// there, megabytes of it) decodes as the JPEG alone does: it was refused as
+// truncated, since its last 4 KiB held no EOI. A JPEG cut short is still refused,
+// even where an EXIF thumbnail early in the file holds an EOI of its own.
+TEST(Image, JpegWithDataAfterItsEndDecodesAndACutOneIsRefused) {
+  cv::Mat smooth;
+  cv::GaussianBlur(random_bgr(400, 300, CV_8UC3, 17), smooth, cv::Size(0, 0), 1.0);
+  std::mt19937 rng(18);
+  const uint8_t box[16] = {0, 0, 0, 0x18, 'f', 't', 'y', 'p', 'm', 'p', '4', '2', 0xff, 0xd8, 0xff, 0xd9};
+  std::vector<uint8_t> video(300016);
+  std::memcpy(video.data(), box, sizeof box);
+  for (size_t i = sizeof box; i < video.size(); ++i)
+    video[i] = uint8_t(rng() % 255);  // no 0xff: no EOI at its end
+  const std::vector<uint8_t> thumbnail = encode(random_bgr(40, 30, CV_8UC3, 19), ".jpg");
+  for (const bool progressive : {false, true}) {
+    const std::vector<uint8_t> jpeg =
+        encode(smooth, ".jpg", {cv::IMWRITE_JPEG_PROGRESSIVE, progressive ? 1 : 0});
+    const std::vector<uint8_t> motion = joined({&jpeg, &video});
+    const scalehp::RgbImage alone = scalehp::decode_image(jpeg, "img");
+    EXPECT_EQ(scalehp::decode_image(motion, "img").rgb, alone.rgb) << progressive;
+    // The thumbnail's bytes in an APP1 segment after SOI, the way EXIF carries one.
+    const size_t len = thumbnail.size() + 2;
+    const std::vector<uint8_t> app1 = {0xff, 0xd8, 0xff, 0xe1, uint8_t(len >> 8), uint8_t(len)};
+    const std::vector<uint8_t> rest(jpeg.begin() + 2, jpeg.end());
+    const std::vector<uint8_t> with_thumbnail = joined({&app1, &thumbnail, &rest});
+    EXPECT_EQ(scalehp::decode_image(with_thumbnail, "img").rgb, alone.rgb) << progressive;
+    for (const std::vector<uint8_t>* file :
+         {&jpeg, static_cast<const std::vector<uint8_t>*>(&with_thumbnail)})
+      for (const size_t keep : {file->size() - 2, file->size() - 100, file->size() / 2}) {
+        ASSERT_GT(keep, thumbnail.size() + 4096 + 6);  // its EOI is not in the last 4 KiB
+        const std::vector<uint8_t> cut(file->begin(), file->begin() + long(keep));
+        EXPECT_EQ(error_of(cut), "img: truncated JPEG (no end-of-image marker)")
+            << progressive << " " << keep;
+        const std::vector<uint8_t> more(video.begin() + 16, video.end());
+        const std::vector<uint8_t> cut_then_more = joined({&cut, &more});  // still cut
+        EXPECT_NE(error_of(cut_then_more), "") << progressive << " " << keep;
+      }
+  }
+}
+
 }  // namespace

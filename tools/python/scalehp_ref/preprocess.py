@@ -69,6 +69,52 @@ def _jpeg_segments(data):
         i += 2 + n
 
 
+def _jpeg_has_end_marker(data):
+    """Whether a JPEG has its EOI marker: in its last 4 KiB, or else where a walk as libjpeg reads
+    it finds one (segment by segment, each scan's entropy-coded data skipped to the next marker
+    that is not a stuffed 0xff00 or an RSTn, stray bytes skipped to the next 0xff); bytes after
+    the EOI (a motion photo's video) are not the image's. engine/image.cpp's jpeg_has_end_marker."""
+    if b"\xff\xd9" in data[-4096:]:
+        return True
+    size = len(data)
+
+    def next_ff(start):
+        found = data.find(b"\xff", start)
+        return size if found < 0 else found
+
+    i = 2
+    while i + 2 <= size:
+        if data[i] != 0xFF:
+            i = next_ff(i)
+            continue
+        m = data[i + 1]
+        if m == 0xD9:
+            return True
+        if m in (0xFF, 0x00):  # a fill byte; a stuffed zero out of place
+            i += 1
+            continue
+        if m == 0x01 or 0xD0 <= m <= 0xD8:  # TEM, RSTn, SOI: no length
+            i += 2
+            continue
+        if i + 4 > size:
+            return False
+        n = (data[i + 2] << 8) | data[i + 3]
+        if n < 2 or i + 2 + n > size:
+            return False
+        i += 2 + n
+        if m != 0xDA:
+            continue
+        while True:  # the scan's data, to the next marker
+            i = next_ff(i)
+            if i + 1 >= size:
+                break
+            c = data[i + 1]
+            if c not in (0x00, 0xFF) and not 0xD0 <= c <= 0xD7:
+                break
+            i += 1 if c == 0xFF else 2
+    return False
+
+
 def _pnm_header(data):
     """(kind, width, height, maxval, pixels) of a PNM (P1-P6) or PFM (PF, Pf) file, or None where
     it is none or its header is cut short or malformed: decimal numbers with blanks and # comments
@@ -316,7 +362,7 @@ def decode_rgb(data, label="image"):
     JPEG without its end-of-image marker, which OpenCV would fill with grey and only warn."""
     if not data:
         raise ValueError(f"{label}: the image file is empty")
-    if data[:3] == b"\xff\xd8\xff" and b"\xff\xd9" not in data[-4096:]:
+    if data[:3] == b"\xff\xd8\xff" and not _jpeg_has_end_marker(data):
         raise ValueError(f"{label}: truncated JPEG (no end-of-image marker)")
     size = peek_size(data)  # a huge image, or one with no pixels, is refused before it is decoded
     if size is not None:

@@ -470,6 +470,25 @@ def test_damaged_png_is_refused_with_libpngs_reason_by_both_tools(tmp_path):
     assert ref.returncode == 0 and ref.stderr == "", ref.stderr
 
 
+def test_a_jpeg_with_data_after_its_end_decodes_alike_and_a_cut_one_is_refused(tmp_path):
+    """A phone's "motion photo" is a JPEG with its video after the EOI, megabytes of it: both tools
+    refused it as truncated (no EOI in its last 4 KiB). Both now find the EOI where libjpeg reads
+    it, and decode the file as the JPEG alone, alike; a cut JPEG is still refused alike.
+    tests/image_test.cpp's JpegWithDataAfterItsEndDecodesAndACutOneIsRefused."""
+    jpeg = cv2.imencode(".jpg", cv2.cvtColor(smooth(118, 75, 11), cv2.COLOR_RGB2BGR))[1].tobytes()
+    video = b"\x00\x00\x00\x18ftypmp42\xff\xd8\xff\xd9" + np.random.default_rng(15).integers(
+        0, 255, 300000, dtype=np.uint8).tobytes()  # no 0xff after its box: no EOI at its end
+    path = str(tmp_path / "motion.jpg")
+    with open(path, "wb") as f:
+        f.write(jpeg + video)
+    assert np.array_equal(decode_rgb(jpeg + video), decode_rgb(jpeg))
+    compare(tmp_path, "bidirectional", 0, 0, seed=16, ipath=path)
+    big = cv2.imencode(".jpg", cv2.cvtColor(smooth(400, 300, 12), cv2.COLOR_RGB2BGR))[1].tobytes()
+    assert len(big) > 3 * 4096
+    refused_alike(str(tmp_path / "cut.jpg"), big[:len(big) // 2] + video[16:], str(tmp_path / "m.safetensors"),
+                  "truncated JPEG (no end-of-image marker)")
+
+
 def decode_rgb_refused(data):
     """Whether decode_rgb refuses `data` (ValueError)."""
     try:
