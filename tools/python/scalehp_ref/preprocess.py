@@ -358,8 +358,10 @@ def decode_rgb(data, label="image"):
     (engine/image.cpp, docs/DECISIONS.md): OpenCV's IMREAD_UNCHANGED; 16-bit samples to 8 by
     rounding v / 257, floats by rounding 255·v in float32 (clamped, NaN to 0); grayscale
     replicated, alpha dropped; then the EXIF orientation of a JPEG or PNG, so that K is in the
-    pixels of the image as viewers show it. Refuses what the engine refuses: an empty file and a
-    JPEG without its end-of-image marker, which OpenCV would fill with grey and only warn."""
+    pixels of the image as viewers show it. Refuses what the engine refuses, in its words: an empty
+    file, a JPEG without its end-of-image marker, which OpenCV would fill with grey and only warn,
+    a JPEG libjpeg warns about (damaged data, which OpenCV decodes to grey or garbled blocks), and
+    a PNG libpng cannot decode, with libpng's reason."""
     if not data:
         raise ValueError(f"{label}: the image file is empty")
     if data[:3] == b"\xff\xd8\xff" and not _jpeg_has_end_marker(data):
@@ -492,6 +494,7 @@ def _imread_copy(data, label):
 
 
 def _close_copy(fd, name):
+    """Closes the copy's descriptor and removes its name, where it still has one."""
     if fd >= 0:
         os.close(fd)
     if name:
