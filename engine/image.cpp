@@ -452,14 +452,22 @@ cv::Mat to_8_bits(const cv::Mat& img, F f) {
 }
 
 // w * h > kMaxImagePixels, without the product: a header's sizes may each be up to 2^32.
+bool too_many_pixels(int64_t w, int64_t h) { return w > 0 && h > kMaxImagePixels / w; }
+
+// Whether a w x h image is more than the engine accepts: refuse_huge's test, for the
+// decoders, which must let libjpeg and libpng clean up before refusing.
+bool too_large(int64_t w, int64_t h) {
+  return too_many_pixels(w, h) || w > kMaxImageSide || h > kMaxImageSide;
+}
+
 void refuse_huge(int64_t w, int64_t h, const std::string& label) {
-  const auto size = [&] { return label + ": " + std::to_string(w) + "x" + std::to_string(h) + " pixels"; };
-  if (w > 0 && h > kMaxImagePixels / w)
-    throw InputError(size() + " is more than the " + std::to_string(kMaxImagePixels) +
+  if (!too_large(w, h)) return;
+  const std::string size = label + ": " + std::to_string(w) + "x" + std::to_string(h) + " pixels";
+  if (too_many_pixels(w, h))
+    throw InputError(size + " is more than the " + std::to_string(kMaxImagePixels) +
                      " the engine accepts (downscale it first)");
-  if (w > kMaxImageSide || h > kMaxImageSide)
-    throw InputError(size() + " has a side longer than the " + std::to_string(kMaxImageSide) +
-                     " the engine accepts");
+  throw InputError(size + " has a side longer than the " + std::to_string(kMaxImageSide) +
+                   " the engine accepts");
 }
 
 // Whether OpenCV decodes the format from memory: JPEG, PNG, BMP, WebP, TIFF, PNM
@@ -524,9 +532,7 @@ JpegRead jpeg_decode_into(const std::vector<uint8_t>& bytes, jpeg_decompress_str
     std::snprintf(errors->error, sizeof errors->error, "it holds tables only, no image");
     return JpegRead::kFatal;
   }
-  if (info->image_width > kMaxImageSide || info->image_height > kMaxImageSide ||
-      int64_t(info->image_width) * info->image_height > kMaxImagePixels)
-    return JpegRead::kTooLarge;
+  if (too_large(info->image_width, info->image_height)) return JpegRead::kTooLarge;
   const int components = info->num_components;
   if (components == 4) {
     info->out_color_space = JCS_CMYK;
@@ -620,9 +626,7 @@ PngRead png_decode_into(png_structp png, png_infop info, PngErrors* errors, cv::
   png_read_info(png, info);
   int depth = 0, type = 0;
   png_get_IHDR(png, info, &errors->width, &errors->height, &depth, &type, nullptr, nullptr, nullptr);
-  if (errors->width > kMaxImageSide || errors->height > kMaxImageSide ||
-      int64_t(errors->width) * errors->height > kMaxImagePixels)
-    return PngRead::kTooLarge;
+  if (too_large(errors->width, errors->height)) return PngRead::kTooLarge;
   int channels = 1;
   if (type == PNG_COLOR_TYPE_RGB || type == PNG_COLOR_TYPE_PALETTE) {
     png_bytep trans = nullptr;

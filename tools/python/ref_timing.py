@@ -61,18 +61,17 @@ def main():
     a = p.parse_args()
     import torch
     from scalehp_ref.model_io import load_model
-    from scalehp_ref.preprocess import load_rgb
+    from scalehp_ref.files import read_file_bytes
+    from scalehp_ref.preprocess import decode_rgb
     torch.set_num_threads(a.threads)
     model = load_model(a.model)
     if a.box_threshold is not None:
         model.cfg["box_threshold"] = a.box_threshold
     fx, fy, cx, cy = (float(v) for v in a.K.split(","))
     K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
-    rgb = load_rgb(a.image)
-    from scalehp_ref.files import read_file_bytes
-    from scalehp_ref.preprocess import decode_rgb
-    data = read_file_bytes(a.image, "image file")  # decoding timed apart: the file to RGB, not in the total
-    decode = []
+    data = read_file_bytes(a.image, "image file")
+    rgb = decode_rgb(data, a.image)
+    decode = []  # decoding timed apart: the file's bytes to RGB, not in the total
     for _ in range(max(1, a.reps)):
         t0 = time.perf_counter()
         decode_rgb(data, a.image)
