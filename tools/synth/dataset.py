@@ -1,8 +1,10 @@
 """Writing a dataset: per-image generation from (seed, index), files, contact sheet."""
 import json
 import os
+import signal
 import sys
 import time
+import zlib
 
 import cv2
 import numpy as np
@@ -43,14 +45,15 @@ class Progress:
     line per tenth of the work otherwise, so a log file stays readable (as the engine's
     engine/progress.cpp does)."""
 
-    def __init__(self, total, stream=sys.stderr, cpu=True, label=""):
+    def __init__(self, total, stream=sys.stderr, cpu=True, label="", start=0):
         self.total, self.stream = total, stream
+        self.start = start  # done before this process began (a resumed run): not in the rate
         self.lead = f"{label}  " if label else ""  # names the work when several tools share a log
         self.t0 = time.monotonic()
         self.c0 = time.process_time() if cpu else None
         self.last = -1.0
         self.tty = hasattr(stream, "isatty") and stream.isatty()
-        self.last_tenth = 0
+        self.last_tenth = 10 * start // max(total, 1)
 
     def update(self, done, force=False):
         now = time.monotonic()
@@ -64,7 +67,7 @@ class Progress:
             self.last_tenth = tenth
         self.last = now
         el = max(now - self.t0, 1e-9)
-        rate = done / el
+        rate = (done - self.start) / el
         width = 30
         fill = int(width * done / max(self.total, 1))
         eta = (self.total - done) / rate if rate > 0 else 0.0
@@ -75,15 +78,23 @@ class Progress:
         if done >= self.total:
             cpu = ""
             if self.c0 is not None:  # this process's own CPU time: the rate on one free core
-                cpu = f", {done / max(time.process_time() - self.c0, 1e-9):.1f} img/s of CPU time"
+                cpu_s = max(time.process_time() - self.c0, 1e-9)
+                cpu = f", {(done - self.start) / cpu_s:.1f} img/s of CPU time"
             lead = "\n" if self.tty else ""  # ends the bar's line on a terminal
-            self.stream.write(f"{lead}{self.lead}{done} images in {el:.2f}s ({rate:.1f} img/s{cpu})\n")
+            before = f", {self.start} written before" if self.start else ""
+            self.stream.write(f"{lead}{self.lead}{done - self.start} images in {el:.2f}s "
+                              f"({rate:.1f} img/s{cpu}){before}\n")
         self.stream.flush()
         return rate
 
 
 def _work(args):
     return generate_one(*args)
+
+
+def _worker_init():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    cv2.setNumThreads(1)
 
 
 def parameters():
@@ -109,11 +120,57 @@ def parameters():
 
 
 ANNOTATION_FILES = ("meta.json", "K.json", "xyz.json", "hands.json")
+JOURNAL = "partial.jsonl"  # a run not yet finished: its arguments, then a line per image written
+
+
+def _image_name(out, i):
+    return os.path.join(out, "rgb", f"{i:08d}.jpg")
+
+
+def _journal_header(seed, long_edge, square, hands):
+    """What an image depends on besides its index: a run with these may go on from another's."""
+    return {"generator": GENERATOR, "version": VERSION, "seed": seed, "long_edge": long_edge,
+            "square": square, "hands_per_image": list(hands)}
+
+
+def _written_before(out, header):
+    """The images an interrupted run with the same header left in `out`, as journal entries
+    in index order: the longest prefix whose files are there whole (size and CRC-32 as the
+    journal has them). None when there is no journal, or one of a run with other arguments."""
+    try:
+        with open(os.path.join(out, JOURNAL), "rb") as f:
+            lines = f.read().split(b"\n")
+    except FileNotFoundError:
+        return None
+    try:
+        if json.loads(lines[0]) != header:
+            return None
+    except ValueError:  # cut short before its first line was whole
+        return None
+    entries = []
+    for line in lines[1:]:
+        try:
+            e = json.loads(line)
+            if e["index"] != len(entries):
+                break
+            with open(_image_name(out, e["index"]), "rb") as f:
+                data = f.read()
+        except (ValueError, KeyError, TypeError, OSError):  # the last line cut short by a kill
+            break
+        if len(data) != e["bytes"] or zlib.crc32(data) != e["crc32"]:
+            break
+        entries.append(e)
+    return entries
 
 
 def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), jobs=1,
                   preview=None, progress=True):
-    """Generate `count` images into directory `out`; returns the measured images per second."""
+    """Generate `count` images into directory `out`; returns the measured images per second.
+
+    A run stopped midway (Ctrl-C, a kill, a full disk) leaves partial.jsonl, a line per image
+    it wrote; a run with the same seed, size, square and hands into the same directory goes on
+    from the first image that line does not cover, whatever its count and jobs, and writes
+    the same files an uninterrupted run would have."""
     cv2.setNumThreads(1)      # OpenCV's own threads could reorder float sums between runs
     rgb = os.path.join(out, "rgb")
     os.makedirs(rgb, exist_ok=True)
@@ -127,41 +184,69 @@ def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), 
         stem, ext = os.path.splitext(f)
         if ext == ".jpg" and len(stem) == 8 and stem.isdigit() and int(stem) >= count:
             os.remove(os.path.join(rgb, f))
-    Ks, xyz, anns, sizes = [], [], [], []
-    bar = Progress(count, cpu=jobs == 1) if progress else None
-    tasks = [(seed, i, long_edge, square, hands) for i in range(count)]
+    header = _journal_header(seed, long_edge, square, hands)
+    before = (_written_before(out, header) or [])[:count]
+    if before and progress:
+        sys.stderr.write(f"resuming an interrupted run: {len(before)} of {count} images are "
+                         "already written\n")
+    # The journal is rewritten with the entries kept, so that a line cut short by a kill is not
+    # followed by the new ones.
+    journal = open(os.path.join(out, JOURNAL), "w")
+    journal.write(json.dumps(header, separators=(",", ":")) + "\n")
+    for e in before:
+        journal.write(json.dumps(e, separators=(",", ":")) + "\n")
+    journal.flush()
+    Ks = [e["K"] for e in before]
+    anns = [e["hands"] for e in before]
+    sizes = [e["size"] for e in before]
+    bar = Progress(count, cpu=jobs == 1, start=len(before)) if progress else None
+    tasks = [(seed, i, long_edge, square, hands) for i in range(len(before), count)]
     t0 = time.monotonic()
     pool = None
-    if jobs > 1:
+    if jobs > 1 and len(tasks) > 1:
         import multiprocessing as mp
-        pool = mp.get_context("fork").Pool(jobs, initializer=cv2.setNumThreads, initargs=(1,))
+        # The workers ignore Ctrl-C: this process stops them, with one message, not one each.
+        pool = mp.get_context("fork").Pool(jobs, initializer=_worker_init)
         results = pool.imap(_work, tasks, chunksize=4)
     else:
         results = map(_work, tasks)
+    finished = False
     try:
-        for i, (jpg, K, ann, size) in enumerate(results):
-            with open(os.path.join(out, "rgb", f"{i:08d}.jpg"), "wb") as f:
+        for i, (jpg, K, ann, size) in enumerate(results, start=len(before)):
+            with open(_image_name(out, i), "wb") as f:
                 f.write(jpg)
+            # The image is whole on disk before its line is: a line always describes its file.
+            journal.write(json.dumps({"index": i, "bytes": len(jpg), "crc32": zlib.crc32(jpg),
+                                      "K": K, "hands": ann, "size": list(size)},
+                                     separators=(",", ":")) + "\n")
+            journal.flush()
             Ks.append(K)
             anns.append(ann)
-            xyz.append(ann[0]["xyz"] if ann else None)
             sizes.append(list(size))
             if bar:
                 bar.update(i + 1)
+        finished = True
     finally:
+        journal.close()
         if pool is not None:
-            pool.close()
+            if finished:
+                pool.close()
+            else:
+                pool.terminate()  # close() would let the workers draw every image still queued
             pool.join()
-    rate = count / max(time.monotonic() - t0, 1e-9)
+    if bar and not tasks:
+        bar.update(count, force=True)
+    rate = len(tasks) / max(time.monotonic() - t0, 1e-9)
     # K.json last: a dataset without it is refused by every reader, so one cut short by a
     # full disk here is never read with another run's lists
     _dump(os.path.join(out, "hands.json"), anns)
-    _dump(os.path.join(out, "xyz.json"), xyz)
+    _dump(os.path.join(out, "xyz.json"), [a[0]["xyz"] if a else None for a in anns])
     _dump(os.path.join(out, "K.json"), Ks)
     meta = {"generator": GENERATOR, "version": VERSION, "seed": seed, "count": count,
             "long_edge": long_edge, "square": square, "hands_per_image": list(hands),
             "image_sizes": sizes, "parameters": parameters()}
     _dump(os.path.join(out, "meta.json"), meta)
+    os.remove(os.path.join(out, JOURNAL))
     if preview:
         contact_sheet(out, preview)
     return rate

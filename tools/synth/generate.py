@@ -5,7 +5,9 @@
       [--hands MIN-MAX] [--jobs J] [--preview FILE.png]
 
 Writes DIR/rgb/%08d.jpg, DIR/K.json, DIR/xyz.json, DIR/hands.json and DIR/meta.json
-(docs/SYNTH.md describes them). The same arguments give byte-identical files.
+(docs/SYNTH.md describes them). The same arguments give byte-identical files. A run stopped
+midway goes on from its last image when run again with the same --out, --seed, --size,
+--square and --hands.
 """
 import argparse
 import json
@@ -41,8 +43,9 @@ def _hands(text):
 def parse(argv):
     p = Parser(prog="generate.py", description=__doc__.split("\n")[1])
     p.add_argument("--out", required=True,
-                   help="output directory (created; an earlier dataset there is replaced, a directory "
-                        "of other files refused)")
+                   help="output directory (created; an earlier dataset there is replaced, an "
+                        "interrupted run with the same arguments resumed, a directory of other "
+                        "files refused)")
     p.add_argument("--count", required=True, type=int, help="number of images")
     p.add_argument("--seed", required=True, type=int, help="random seed (non-negative)")
     p.add_argument("--size", type=int, default=None,
@@ -74,12 +77,12 @@ def parse(argv):
     return a
 
 
-OWN_NAMES = {"rgb", "K.json", "xyz.json", "hands.json", "meta.json"}
+OWN_NAMES = {"rgb", "K.json", "xyz.json", "hands.json", "meta.json", dataset.JOURNAL}
 
 
 def _may_replace(d):
     """Whether directory d may receive a dataset: it holds only what this tool writes (an
-    interrupted run leaves rgb/ alone), or an earlier dataset's meta.json."""
+    interrupted run leaves rgb/ and partial.jsonl), or an earlier dataset's meta.json."""
     if set(os.listdir(d)) <= OWN_NAMES and not os.path.isfile(os.path.join(d, "rgb")):
         return True
     try:
@@ -106,6 +109,10 @@ def main(argv=None):
     except (OSError, ValueError) as e:
         sys.stderr.write(f"generate.py: error: {e}\n")
         return 1
+    except KeyboardInterrupt:
+        sys.stderr.write(f"\ngenerate.py: stopped; the same command goes on from the last image "
+                         f"written ({os.path.join(a.out, dataset.JOURNAL)} lists them)\n")
+        return 130
     return 0
 
 

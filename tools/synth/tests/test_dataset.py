@@ -3,8 +3,10 @@ import hashlib
 import io
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import cv2
 import numpy as np
@@ -201,13 +203,107 @@ def test_a_replacement_stopped_midway_leaves_no_lists_beside_the_new_images(tmp_
     monkeypatch.setattr(dataset, "_work", stop_at_two)
     with pytest.raises(KeyboardInterrupt):
         dataset.write_dataset(str(out), 4, seed=2, long_edge=96, progress=False)
-    assert sorted(os.listdir(out)) == ["rgb"]  # two new images and two old ones, no lists
+    assert sorted(os.listdir(out)) == ["partial.jsonl", "rgb"]  # new images and old, no lists
     with pytest.raises(ValueError, match="no K.json"):
         HandDataset(str(out))
     monkeypatch.setattr(dataset, "_work", work)
     # and the directory is still one the tool replaces
     assert run_generate("--out", out, "--count", 2, "--seed", 3, "--size", 96, "--quiet").returncode == 0
     assert len(_load(out, "K.json")) == 2
+
+
+def test_a_run_stopped_midway_goes_on_from_its_last_whole_image(tmp_path, monkeypatch):
+    """A run stopped midway used to leave nothing it could go on from: the same command drew
+    every image again (12000 images at the default sizes are ~16 min on one core). It now
+    goes on from the journal, and the files are those of a run never stopped."""
+    from synth import dataset
+    args = ["--seed", 6, "--size", 96, "--quiet"]
+    assert run_generate("--out", tmp_path / "whole", "--count", 9, *args).returncode == 0
+    out = tmp_path / "d"
+    work, drawn = dataset._work, []
+
+    def stop_at(n):
+        def draw(task):
+            if task[1] == n:
+                raise KeyboardInterrupt
+            drawn.append(task[1])
+            return work(task)
+        return draw
+
+    monkeypatch.setattr(dataset, "_work", stop_at(6))
+    with pytest.raises(KeyboardInterrupt):
+        dataset.write_dataset(str(out), 9, seed=6, long_edge=96, progress=False)
+    journal = out / "partial.jsonl"
+    assert sorted(os.listdir(out)) == ["partial.jsonl", "rgb"]
+    assert len(journal.read_text().splitlines()) == 1 + 6
+    # A kill cuts the last line short, and a damaged image is drawn again with all after it.
+    with open(journal, "r+b") as f:
+        f.truncate(os.path.getsize(journal) - 9)
+    with open(out / "rgb" / "00000004.jpg", "r+b") as f:
+        f.seek(300)
+        byte = f.read(1)
+        f.seek(300)
+        f.write(bytes([byte[0] ^ 1]))
+    # Going on in-process draws only the images not yet whole on disk.
+    drawn.clear()
+    monkeypatch.setattr(dataset, "_work", stop_at(7))
+    with pytest.raises(KeyboardInterrupt):
+        dataset.write_dataset(str(out), 9, seed=6, long_edge=96, progress=False)
+    assert drawn == [4, 5, 6]
+    monkeypatch.setattr(dataset, "_work", work)
+    # The command, with other jobs and a progress bar, finishes it.
+    r = run_generate("--out", out, "--count", 9, "--seed", 6, "--size", 96, "--jobs", 2)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.startswith("resuming an interrupted run: 7 of 9 images are already written\n")
+    assert r.stderr.splitlines()[-1].startswith("2 images in") and "7 written before" in r.stderr
+    assert _digest(out) == _digest(tmp_path / "whole")  # partial.jsonl is gone, too
+
+    # A journal of other arguments is not gone on from: a fresh run replaces its images.
+    monkeypatch.setattr(dataset, "_work", stop_at(5))
+    with pytest.raises(KeyboardInterrupt):
+        dataset.write_dataset(str(out), 9, seed=6, long_edge=64, progress=False)
+    drawn.clear()
+    monkeypatch.setattr(dataset, "_work", stop_at(99))
+    dataset.write_dataset(str(out), 9, seed=6, long_edge=96, progress=False)
+    assert drawn == list(range(9)) and _digest(out) == _digest(tmp_path / "whole")
+    # Nor is one that is not JSON.
+    monkeypatch.setattr(dataset, "_work", stop_at(3))
+    with pytest.raises(KeyboardInterrupt):
+        dataset.write_dataset(str(out), 4, seed=6, long_edge=96, progress=False)
+    journal.write_bytes(b"\x00garbage\n" + journal.read_bytes())
+    drawn.clear()
+    monkeypatch.setattr(dataset, "_work", stop_at(99))
+    dataset.write_dataset(str(out), 4, seed=6, long_edge=96, progress=False)
+    assert drawn == list(range(4))
+
+
+def test_ctrl_c_stops_every_worker_with_one_line(tmp_path):
+    """A terminal's Ctrl-C reaches every process of its group, the workers of --jobs too: they
+    died with a traceback each, and the pool then waited for their images forever (a run of
+    20000 images had not exited 300 s after it)."""
+    out = tmp_path / "d"
+    p = subprocess.Popen([sys.executable, GENERATE, "--out", str(out), "--count", "5000", "--seed",
+                          "1", "--size", "64", "--jobs", "2", "--quiet"],
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    journal = out / "partial.jsonl"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not journal.exists() or
+                                           len(journal.read_text().splitlines()) < 20):
+        time.sleep(0.05)
+    t0 = time.monotonic()
+    os.killpg(p.pid, signal.SIGINT)  # as a terminal sends it: to the whole process group
+    try:
+        err = p.communicate(timeout=30)[1]
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        raise
+    assert time.monotonic() - t0 < 10
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and err.count("generate.py: stopped") == 1, err
+    done = len(journal.read_text().splitlines()) - 1
+    assert 20 <= done < 5000
+    assert run_generate("--out", out, "--count", done + 3, "--seed", 1, "--size", 64).stderr \
+        .startswith(f"resuming an interrupted run: {done} of {done + 3} images are already written")
 
 
 def test_progress_writes_lines_to_a_log_and_redraws_on_a_terminal():
