@@ -93,11 +93,18 @@ def score_threshold(s):
 
 
 def cmd_train(a):
-    from scalehp_ref.train import TrainingDiverged, run
+    from scalehp_ref.train import TrainingDiverged, TrainingStopped, kept_checkpoint, run
     try:
         run(a)
     except TrainingDiverged as e:
         raise SystemExit(f"error: {e}") from None
+    except TrainingStopped as e:  # exit status 128 + the signal's number, as the shell's
+        print(terminal_text(str(e)), file=sys.stderr)
+        raise SystemExit(128 + e.signum) from None
+    except KeyboardInterrupt:  # outside the steps, or a second signal: no checkpoint of its own
+        ckpt = os.path.join(a.out, "last.pt")
+        print(terminal_text(f"stopped; {kept_checkpoint(ckpt)}"), file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 def cmd_export(a):
@@ -351,7 +358,9 @@ def parser():
     t = sub.add_parser("train", help="train (resumable) the detector, then the hand decoder",
                        description="Train stage 1 (the detector) then stage 2 (the hand decoder on "
                                    "the frozen detector's memory), checkpointing OUT/last.pt; run "
-                                   "again with the same --out to resume. models/TRAINING.md logs "
+                                   "again with the same --out to resume. Ctrl-C or SIGTERM stops "
+                                   "it at the end of a step, with a checkpoint there. "
+                                   "models/TRAINING.md logs "
                                    "the bundled model's runs.")
     t.add_argument("--data", required=True, help=DATA_HELP)
     t.add_argument("--out", required=True,
@@ -550,6 +559,9 @@ def main(argv=None):
         raise SystemExit(2) from None
     except OSError as e:  # a file that cannot be written, a device that fails
         raise SystemExit(terminal_text(f"error: {e}")) from None
+    except KeyboardInterrupt:  # Ctrl-C: one line, not a traceback
+        print("stopped (Ctrl-C)", file=sys.stderr)
+        raise SystemExit(130) from None
     finally:
         sys.stdout = stdout
 

@@ -4,6 +4,8 @@ import copy
 import math
 import os
 import random
+import signal
+import threading
 import time
 
 import cv2
@@ -215,6 +217,38 @@ class TrainingDiverged(RuntimeError):
     """The weights or the loss stopped being finite; the checkpoint on disk is from before."""
 
 
+class TrainingStopped(RuntimeError):
+    """Ctrl-C or SIGTERM stopped the run between two steps; the checkpoint holds that step."""
+
+    def __init__(self, message, signum):
+        super().__init__(message)
+        self.signum = signum
+
+
+class StopRequest:
+    """The SIGINT and SIGTERM handler of a run. During a stage's steps the first signal lets the
+    step end, and the stage saves a checkpoint there and stops (StageRun.going); anywhere else
+    (loading the data, caching the detector's memory), or a second time, it stops at once, and
+    the checkpoint on disk is the last one saved."""
+
+    def __init__(self):
+        self.in_steps = False
+        self.requested = None  # the name of the signal that asked
+        self.signum = 0
+
+    def __call__(self, signum, frame):
+        name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        if self.in_steps and not self.requested:
+            self.requested, self.signum = name, signum
+            log(f"{name}: stopping at the end of this step, with a checkpoint ({name} again "
+                "stops at once)")
+            return
+        raise KeyboardInterrupt
+
+
+STOP = StopRequest()
+
+
 def kept_checkpoint(ckpt):
     """What a diverged run leaves to resume from, for its error message."""
     if not ckpt or not os.path.exists(ckpt):
@@ -307,9 +341,20 @@ class StageRun:
     def going(self, step):
         """Whether step `step` is within the budget; if it is, the optimizer gets the step's
         learning rate."""
+        if STOP.requested:
+            STOP.in_steps = False
+            if self.ckpt:
+                self.save(step)
+                where = f"{self.ckpt} holds it: the same command goes on from there"
+            else:
+                where = "no checkpoint is kept (no --out)"
+            raise TrainingStopped(f"{STOP.requested}: stopped at stage {self.stage} step {step}; "
+                                  f"{where}", STOP.signum)
         progress = self.budget.progress(step)
         if progress >= 1.0:
+            STOP.in_steps = False
             return False
+        STOP.in_steps = True
         for g in self.opt.param_groups:
             g["lr"] = cosine_lr(self.lr, step, progress)
         return True
@@ -643,6 +688,21 @@ def lock_run_dir(out):
 
 
 def run(args):
+    """One `ref.py train` run. Ctrl-C or SIGTERM stops it at the end of a step, with a
+    checkpoint there (StopRequest)."""
+    if threading.current_thread() is not threading.main_thread():  # signals reach only it
+        return _run(args)
+    STOP.in_steps, STOP.requested, STOP.signum = False, None, 0
+    previous = {s: signal.signal(s, STOP) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return _run(args)
+    finally:
+        STOP.in_steps = False
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def _run(args):
     from .model import ScaleHP
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)

@@ -143,6 +143,58 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
     assert "best_f1_threshold" in cal and sum(ln.startswith("threshold ") for ln in cal.splitlines()) == 12
 
 
+def test_ctrl_c_and_sigterm_stop_training_at_a_step_with_a_checkpoint_there(tmp_path):
+    """Ctrl-C stopped `train` with a traceback from wherever it was, and the run kept only its
+    last periodic checkpoint (every 50 detector steps). A first Ctrl-C or SIGTERM now lets the
+    step end, saves the checkpoint there and exits 128 + the signal's number; the same command
+    goes on from that step."""
+    import signal
+    import time
+    import torch
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 4, seed=3, size=(96, 72))
+    out = tmp_path / "run"
+    args = ["/usr/bin/python3", REF, "train", "--data", str(tmp_path / "d"), "--out", str(out),
+            "--config", "tiny", "--batch", "2", "--hand-batch", "2", "--hand-steps", "0"]
+    for sig, rc, name in ((signal.SIGINT, 130, "Ctrl-C"), (signal.SIGTERM, 143, "SIGTERM")):
+        log = tmp_path / f"{name}.log"
+        with open(log, "w") as fh:
+            p = subprocess.Popen([*args, "--det-steps", "100000"], stdout=fh,
+                                 stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True)
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and log.read_text().count("[det] step ") < 2:
+                time.sleep(0.05)
+            os.killpg(p.pid, sig)  # as a terminal sends Ctrl-C: to the whole group
+            try:
+                err = p.communicate(timeout=60)[1]
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                raise
+        assert p.returncode == rc and "Traceback" not in err, err
+        step = torch.load(str(out / "last.pt"))["step"]
+        logged = [int(ln.split()[2]) for ln in log.read_text().splitlines() if ln.startswith("[det] step ")]
+        assert step >= logged[-1] >= 20  # the step it stopped at, not the last periodic one
+        assert err.strip() == (f"{name}: stopped at stage det step {step}; {out / 'last.pt'} holds it: "
+                               "the same command goes on from there"), err
+        assert f"{name}: stopping at the end of this step" in log.read_text()
+    # the same command goes on from the step it stopped at
+    p = run(*args[2:], "--det-steps", str(step + 2))
+    assert f"resuming from {out / 'last.pt'}: stage det step {step}" in p.stdout
+    assert f"[det] step {step + 2} " in p.stdout
+
+
+def test_a_signal_outside_the_steps_stops_at_once_and_a_second_one_too():
+    from scalehp_ref.train import StopRequest
+    stop = StopRequest()
+    with pytest.raises(KeyboardInterrupt):  # loading the data, caching the detector's memory
+        stop(2, None)
+    stop.in_steps = True
+    stop(15, None)
+    assert stop.requested == "SIGTERM" and stop.signum == 15
+    with pytest.raises(KeyboardInterrupt):
+        stop(2, None)
+
+
 def test_a_run_directory_with_a_damaged_checkpoint_is_refused_by_name(tmp_path):
     """OUT/last.pt is where train resumes: one that is cut, foreign or of a run with other
     options is one line naming it and what to do, not a traceback, and is left in place."""
