@@ -277,10 +277,9 @@ TEST_F(Cli, DevicesListsTheLimits) {
 }
 
 // Standard output to a file or a pipe is buffered, so a write that fails (a full disk) shows
-// only when the buffer is flushed: the run must then fail and say so, not exit 0 with its
-// output cut short. /dev/full fails every write with ENOSPC; `--version` is one short line
-// (the failure shows at the final flush), `op --list` is longer than the buffer (it shows
-// mid-run).
+// only when the buffer is flushed: the run must then fail and say why, not exit 0 with its
+// output cut short. /dev/full fails every write with ENOSPC; `--version` is one short line,
+// `op --list` is longer than stdio's default buffer of 4 KiB.
 TEST_F(Cli, OutputThatCannotBeWrittenFailsTheRun) {
   if (!std::filesystem::exists("/dev/full")) GTEST_SKIP() << "no /dev/full";
   for (const char* args : {"--version", "op --list", "help"}) {
@@ -289,7 +288,9 @@ TEST_F(Cli, OutputThatCannotBeWrittenFailsTheRun) {
     const int status = std::system(cmd.c_str());
     ASSERT_TRUE(WIFEXITED(status)) << args;
     EXPECT_EQ(WEXITSTATUS(status), 1) << args;
-    EXPECT_NE(scalehp::test::slurp(err).find("error: could not write standard output"), std::string::npos)
+    EXPECT_NE(
+        scalehp::test::slurp(err).find("error: could not write standard output: No space left on device\n"),
+        std::string::npos)
         << args << ": " << scalehp::test::slurp(err);
     std::string out;
     EXPECT_EQ(run(args, &out), 0) << args << ": " << out;  // the same run to a file succeeds

@@ -543,6 +543,18 @@ TEST_F(InferCli, OutputToAFullDiskStopsAtTheFirstImage) {
     EXPECT_EQ(said.find(line), said.rfind(line)) << json << ": said twice: " << said;
     EXPECT_EQ(said.find("3/3"), std::string::npos) << json << ": went on to the last image: " << said;
   }
+  // One image's JSON (~10 KB) is printed in one printf at the end: it filled stdio's 4-KiB
+  // buffer inside printf, so the failure showed only as "a write to it failed".
+  const std::string err = path("stderr");
+  const std::string cmd = std::string("'") + SCALEHP_CLI + "' infer '" + kImage + "' --model '" + kModel +
+                          "' " + kK + " --backend cpu --json > /dev/full 2> '" + err + "'";
+  const int status = std::system(cmd.c_str());
+  ASSERT_TRUE(WIFEXITED(status));
+  EXPECT_EQ(WEXITSTATUS(status), 1);
+  EXPECT_NE(
+      slurp(err).find("scalehp infer: error: could not write standard output: No space left on device\n"),
+      std::string::npos)
+      << slurp(err);
 }
 
 // Names from a directory are printed terminal-safe (terminal_text): a newline

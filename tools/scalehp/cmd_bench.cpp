@@ -175,7 +175,7 @@ int bench_ops(Context& ctx, const Options& o) {
   std::printf("## ops (median; Vulkan GPU time from timestamps, wall time includes submit and wait)\n");
   std::printf("%-16s %-42s %10s %10s %10s %9s %9s %8s %10s\n", "op", "case", "vk gpu ms", "vk wall ms",
               "cpu ms", "vk GF/s", "cpu GF/s", "cpu/vk", "vk-cpu rel");
-  std::fflush(stdout);
+  cli::flush_stdout();
   int mismatches = 0;
   for (size_t i = 0; i < todo.size(); ++i) {
     const OpDef& d = *todo[i].first;
@@ -192,7 +192,7 @@ int bench_ops(Context& ctx, const Options& o) {
     mismatches += off;
     std::printf("%-16s %-42s %10.3f %10.3f %10.3f %9s %9s %8.2f %10.1e%s\n", d.name.c_str(), c.label.c_str(),
                 r.vk_gpu, r.vk_wall, r.cpu, vg, cg, r.cpu / r.vk_wall, r.rel, off ? "  MISMATCH" : "");
-    std::fflush(stdout);
+    cli::flush_stdout();
   }
   std::printf("outputs against the CPU backend: %d of %zu cases differ by more than %.0e%s\n", mismatches,
               todo.size(), kCheckBound, mismatches ? " (MISMATCH above)" : "");
@@ -238,7 +238,7 @@ int bench_gemm(Context& ctx, const Options& o) {
     mismatches += off;
     std::printf("%-22s %10.3f %10.1f %10.3f %10.1f %8.2f %10.1e%s\n", label, r.vk_gpu, gf / (r.vk_gpu * 1e-3),
                 eig, gf / (eig * 1e-3), eig / r.vk_gpu, r.rel, off ? "  MISMATCH" : "");
-    std::fflush(stdout);
+    cli::flush_stdout();
   }
   return mismatches;
 }
@@ -302,7 +302,7 @@ void bench_overhead(Context& ctx, const Options& o) {
     if (tty()) std::fprintf(stderr, "\r\033[K");
     std::printf("%-34s %10.3f %10.3f %9d %13.1f\n", v.name, many.wall_ms, one.wall_ms, many.barriers,
                 1e3 * (many.wall_ms - one.wall_ms) / (n - 1));
-    std::fflush(stdout);
+    cli::flush_stdout();
     if (!v.independent && v.timestamps) last = many;
   }
   std::printf("GPU span of the timed chain: %.3f ms (%.1f us per dispatch)\n", last.gpu_ms, 1e3 * last.gpu_ms / n);

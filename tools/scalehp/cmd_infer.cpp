@@ -1,5 +1,4 @@
 // `scalehp infer`: SPEC §1 on images, directories of images and video files.
-#include <stdio_ext.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -50,17 +49,6 @@ const char kHelp[] =
     "--json prints one image's result as an object; more images, or a video, as {\"images\": [...]},\n"
     "each image's result printed as soon as it is done.\n";
 
-// Flushes standard output; where that fails (a full disk, a closed reader), stops the run
-// now rather than after the rest of its inputs (a long video: every frame), said once: what
-// is still buffered is dropped, so that the exit's own check of standard output is quiet.
-void flush_or_stop() {
-  if (std::fflush(stdout) == 0 && !std::ferror(stdout)) return;
-  const int err = errno;
-  __fpurge(stdout);
-  std::clearerr(stdout);
-  throw Error("could not write standard output" + system_reason(err));
-}
-
 // {"images": [...]}, in the bytes json_io::text gives it, printed (and flushed) an image at
 // a time as each is done: a long video's results are not all held until the end (nlohmann's
 // objects take ~50 KB a frame), and a reader has each image as soon as it is done.
@@ -75,7 +63,7 @@ class ImagesJson {
     std::fputs(started_ ? ",\n" : "{\n \"images\": [\n", stdout);
     std::fputs(text.c_str(), stdout);
     started_ = true;
-    flush_or_stop();
+    flush_stdout();
   }
   void finish() { std::fputs(started_ ? "\n ]\n}\n" : "{\n \"images\": []\n}\n", stdout); }
   bool started() const { return started_; }
@@ -354,7 +342,7 @@ int run_infer(const std::vector<std::string>& args) {
       else {
         if (bar) std::fflush(stderr);
         print_table(name, img, hands);
-        flush_or_stop();
+        flush_stdout();
       }
     } catch (const InputError& e) {
       fail(e);

@@ -28,6 +28,12 @@ const std::vector<Command>& commands();
 // command's help as `scalehp infer --help` does.
 bool wants_help(const std::vector<std::string>& args);
 
+// Flushes standard output; where that fails (a full disk, a closed reader), throws
+// "could not write standard output: REASON", so that a run stops now rather than after the
+// rest of its inputs (a long video: every frame). What is still buffered is dropped, so that
+// the exit's own check of standard output is quiet: the failure is said once.
+void flush_stdout();
+
 }  // namespace scalehp::cli
 
 #define SCALEHP_COMMAND(name, usage, summary, fn)              \

@@ -1,11 +1,15 @@
 // `scalehp`: the command-line front of the engine. Subcommands live in
 // cmd_*.cpp and register themselves (command.h).
+#include <stdio_ext.h>
+#include <unistd.h>
+
 #include <algorithm>
 #include <atomic>
 #include <cerrno>
 #include <cstdio>
 #include <cstring>
 #include <exception>
+#include <string>
 
 #include "backend_cpu.h"
 #include "command.h"
@@ -43,14 +47,39 @@ static void print_usage(std::FILE* to) {
 }
 
 // Standard output is buffered when it is a file or a pipe, so a full disk or a closed reader
-// shows only when the buffer is flushed: flush it here, and fail a run whose output was lost
-// (a `scalehp infer --json > out.json` on a full disk must not exit 0 with the file cut short).
-static int finish_output(const char* name, int rc) {
+// shows only when the buffer is flushed. A flush that fails says why (errno); a write that
+// fails inside printf, when a buffer fills, leaves only the stream's error flag. So the buffer
+// holds what the commands print between their flushes (stdout_buffered), and the reason is
+// lost only past a megabyte.
+static void stdout_buffered() {
+  static char buffer[1 << 20];  // glibc's setvbuf ignores the size it is given without one
+  if (!isatty(STDOUT_FILENO)) std::setvbuf(stdout, buffer, _IOFBF, sizeof buffer);
+}
+
+// The failure of a flush of standard output, or "" when it was written.
+static std::string stdout_failure() {
+  errno = 0;
   const bool flush_failed = std::fflush(stdout) != 0;
-  const int err = errno;
-  if (!flush_failed && !std::ferror(stdout)) return rc;
-  std::fprintf(stderr, "%s: error: could not write standard output: %s\n", name,
-               flush_failed ? std::strerror(err) : "a write to it failed");
+  const int err = flush_failed ? errno : 0;  // after an earlier failure, errno is another call's
+  if (!flush_failed && !std::ferror(stdout)) return "";
+  return std::string("could not write standard output: ") +
+         (err ? std::strerror(err) : "a write to it failed");
+}
+
+void flush_stdout() {
+  const std::string failure = stdout_failure();
+  if (failure.empty()) return;
+  __fpurge(stdout);
+  std::clearerr(stdout);
+  throw Error(failure);
+}
+
+// Fails a run whose output was lost (a `scalehp infer --json > out.json` on a full disk must
+// not exit 0 with the file cut short).
+static int finish_output(const char* name, int rc) {
+  const std::string failure = stdout_failure();
+  if (failure.empty()) return rc;
+  std::fprintf(stderr, "%s: error: %s\n", name, failure.c_str());
   return rc == 0 ? 1 : rc;
 }
 
@@ -109,6 +138,7 @@ static int run(int argc, char** argv) {
 
 int main(int argc, char** argv) {
   using namespace scalehp::cli;
+  stdout_buffered();
   const Command* command = find_command(argc, argv);
   const std::string name = command ? std::string("scalehp ") + command->name : "scalehp";
   return finish_output(name.c_str(), run(argc, argv));
