@@ -148,6 +148,43 @@ void write_file_bytes(const std::string& path, const void* data, size_t size) {
   const long pid = 0;
 #endif
   const std::string tmp = dest + ".tmp-" + std::to_string(pid) + "-" + std::to_string(writes++);
+#ifdef O_TMPFILE
+  // The bytes go to a file without a name in the destination's directory, which is named
+  // only once it is whole: a run killed mid-write (a big --out file, a full disk that is
+  // slow to fail) leaves nothing behind, where a named temporary would stay.
+  const std::string dir = fs::path(dest).has_parent_path() ? fs::path(dest).parent_path().string() : ".";
+  const int fd = ::open(dir.c_str(), O_TMPFILE | O_WRONLY | O_CLOEXEC, 0666);  // umask applies
+  if (fd >= 0) {
+    bool ok = true;
+    for (size_t done = 0; ok && done < size;) {
+      const ssize_t n = ::write(fd, static_cast<const char*>(data) + done, size - done);
+      if (n < 0 && errno == EINTR) continue;
+      ok = n > 0;
+      err = n < 0 ? errno : EIO;
+      done += ok ? size_t(n) : 0;
+    }
+    if (ok) {
+      // Named through /proc (linkat's AT_EMPTY_PATH needs a capability): at once as the
+      // destination when there is none, else as the temporary name, renamed over it.
+      const std::string self = "/proc/self/fd/" + std::to_string(fd);
+      const bool fresh = !fs::exists(fs::symlink_status(dest, ec));
+      const std::string& name = fresh ? dest : tmp;
+      if (::linkat(AT_FDCWD, self.c_str(), AT_FDCWD, name.c_str(), AT_SYMLINK_FOLLOW) == 0) {
+        ::close(fd);
+        if (fresh) return;
+        if (std::rename(tmp.c_str(), dest.c_str()) == 0) return;
+        err = errno;
+        std::remove(tmp.c_str());
+        throw Error("cannot write " + path + ": " + std::strerror(err));
+      }
+      // No /proc, or the destination appeared meanwhile: write it again the named way.
+    }
+    ::close(fd);
+    if (!ok) throw Error("cannot write " + path + ": " + std::strerror(err));
+  }
+  // Otherwise the file system has no unnamed files (O_TMPFILE is Linux's, and not every file
+  // system's): a named temporary, renamed over the destination.
+#endif
   if (!write_to(tmp, data, size, &err) || (std::rename(tmp.c_str(), dest.c_str()) != 0 && (err = errno))) {
     std::remove(tmp.c_str());
     throw Error("cannot write " + path + ": " + std::strerror(err));

@@ -1,9 +1,11 @@
 // The `scalehp` tool's op, devices subcommands and the .npy reader/writer.
 #include <gtest/gtest.h>
 #include <sys/stat.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include <cctype>
+#include <csignal>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -16,6 +18,7 @@
 
 #include "cli_fixture.h"
 #include "error.h"
+#include "file_bytes.h"
 #include "npy.h"
 #include "op_harness.h"
 
@@ -107,6 +110,50 @@ TEST_F(Npy, WritesReplaceTheFileWholeAndFailuresSayWhy) {
     EXPECT_EQ(std::string(e.what()),
               "cannot write " + path("no/such/dir/y.npy") + ": No such file or directory");
   }
+}
+
+// A write killed midway left its named temporary (DEST.tmp-PID-N) beside the destination,
+// as big as what it had written: a `scalehp op ... --out` or a pipeline cache stopped by
+// Ctrl-C or a kill. The bytes now go to a file with no name until they are whole.
+TEST_F(Npy, AWriteKilledMidwayLeavesNothingBehind) {
+  namespace fs = std::filesystem;
+  const std::string dir = path("killed");
+  const std::string dest = dir + "/big.bin";
+  fs::create_directories(dir);
+  std::ofstream(dest) << "the file a finished write would replace";
+  for (size_t mb = 256; mb <= 1024; mb *= 2) {
+    const std::vector<char> bytes(mb << 20, 'x');
+    const pid_t child = ::fork();
+    ASSERT_GE(child, 0);
+    if (child == 0) {
+      try {
+        scalehp::write_file_bytes(dest, bytes.data(), bytes.size());
+      } catch (...) {
+        ::_exit(3);
+      }
+      ::_exit(0);
+    }
+    // Killed once it has a file open in the directory: the write has begun.
+    const std::string fds = "/proc/" + std::to_string(child) + "/fd";
+    bool writing = false;
+    for (int tries = 0; tries < 20000 && !writing; ++tries) {
+      std::error_code ec;
+      for (const auto& e : fs::directory_iterator(fds, ec))
+        writing |= fs::read_symlink(e.path(), ec).string().rfind(dir + "/", 0) == 0;
+      if (!writing) ::usleep(100);
+    }
+    ::kill(child, SIGKILL);
+    int status = 0;
+    ASSERT_EQ(::waitpid(child, &status, 0), child);
+    if (!WIFSIGNALED(status)) continue;  // it finished first: again, with more to write
+    std::vector<std::string> left;
+    for (const auto& e : fs::directory_iterator(dir)) left.push_back(e.path().filename().string());
+    EXPECT_EQ(left, std::vector<std::string>{"big.bin"})
+        << "a write killed after it began left a file behind";
+    EXPECT_EQ(scalehp::test::slurp(dest), "the file a finished write would replace");
+    return;
+  }
+  GTEST_SKIP() << "every write finished before it could be killed";
 }
 
 // A link is written through, and a path that is not a file (a pipe, as /dev/stdout
