@@ -1,5 +1,6 @@
 """Reading a whole file a user named, with the engine's messages, and writing one whole
 (engine/file_bytes.cpp)."""
+import itertools
 import os
 import tempfile
 
@@ -74,17 +75,21 @@ MAX_STREAM_BYTES = 2 << 30  # engine/file_bytes.cpp's kMaxStreamBytes
 
 
 def write_file_whole(path, dump):
-    """dump(f) writes the file's bytes to the binary file f. Whole or not at all: into a
-    temporary beside the file (the one a link names), renamed over it once written and closed,
-    so that a full disk never leaves a cut file in place of the previous one; the temporary is
-    removed on failure. A path that is not a regular file (a pipe, /dev/stdout) is written as
-    it is."""
+    """dump(f) writes the file's bytes to the binary file f. Whole or not at all: into a file
+    beside it (beside the one a link names) that has a name only once written (O_TMPFILE), then
+    renamed over it, so that a full disk never leaves a cut file in place of the previous one
+    and a run killed midway leaves nothing; where the file system has no unnamed files, into a
+    named temporary, removed on failure. A path that is not a regular file (a pipe,
+    /dev/stdout) is written as it is. The engine's write_file_bytes does the same."""
     if os.path.exists(path) and not os.path.isfile(path):
         with open(path, "wb") as f:
             dump(f)
         return
     real = os.path.realpath(path)
-    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(real) + ".", suffix=".tmp", dir=os.path.dirname(real))
+    folder = os.path.dirname(real)
+    if _write_unnamed(folder, real, dump):
+        return
+    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(real) + ".", suffix=".tmp", dir=folder)
     try:
         with os.fdopen(fd, "wb") as f:
             dump(f)
@@ -93,6 +98,43 @@ def write_file_whole(path, dump):
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+def _write_unnamed(folder, real, dump):
+    """write_file_whole through an O_TMPFILE file; False where that is not to be had (no
+    O_TMPFILE, a file system without unnamed files, no /proc), nothing written then."""
+    if not hasattr(os, "O_TMPFILE") or not os.path.isdir("/proc/self/fd"):
+        return False
+    try:
+        fd = os.open(folder, os.O_TMPFILE | os.O_WRONLY | os.O_CLOEXEC, 0o666)  # umask applies
+    except OSError:
+        return False  # the named way says why, where it fails too
+    with os.fdopen(fd, "wb") as f:
+        dump(f)
+        f.flush()
+        # linkat(/proc/self/fd, "N", ..., AT_SYMLINK_FOLLOW): os.link makes it linkat only when
+        # given a directory descriptor, and link() would link the /proc entry itself
+        proc = os.open("/proc/self/fd", os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        try:
+            if not os.path.lexists(real):
+                try:
+                    os.link(str(fd), real, src_dir_fd=proc, follow_symlinks=True)
+                    return True
+                except FileExistsError:  # made meanwhile: renamed over, as below
+                    pass
+            tmp = f"{real}.{os.getpid()}.{next(_unnamed_writes)}.tmp"
+            os.link(str(fd), tmp, src_dir_fd=proc, follow_symlinks=True)
+        finally:
+            os.close(proc)
+    try:
+        os.replace(tmp, real)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+    return True
+
+
+_unnamed_writes = itertools.count()
 
 
 def _umask():

@@ -284,3 +284,31 @@ def test_model_files_are_written_whole_through_links_and_into_pipes(tmp_path):
     assert p.returncode != 0 and "File too large" in p.stderr, p.stderr
     assert (tmp_path / "plain.safetensors").read_bytes() == want
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")], os.listdir(tmp_path)
+
+
+def test_a_write_killed_midway_leaves_nothing_behind(tmp_path):
+    """write_file_whole's temporary had a name while it was written: a run killed mid-save (a
+    checkpoint, a model file) left NAME.XXXX.tmp beside the file. It has a name only once
+    written now, as the engine's write_file_bytes does."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    (tmp_path / "last.pt").write_bytes(b"the checkpoint before")
+    script = ("import sys, time\n"
+              f"sys.path.insert(0, {os.path.dirname(os.path.dirname(os.path.abspath(__file__)))!r})\n"
+              "from scalehp_ref.files import write_file_whole\n"
+              "def dump(f):\n"
+              "    f.write(b'x' * (1 << 20))\n"
+              "    f.flush()\n"
+              "    print('half written', flush=True)\n"
+              "    time.sleep(60)\n"
+              f"write_file_whole({str(tmp_path / 'last.pt')!r}, dump)\n")
+    p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline() == "half written\n"
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait(timeout=60)
+    assert os.listdir(tmp_path) == ["last.pt"]
+    assert (tmp_path / "last.pt").read_bytes() == b"the checkpoint before"
