@@ -206,7 +206,15 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
   check_data_dir(o.data);
   refuse_freihand_root(o.data);
   const std::string kp = annotation_file(o.data, "K");
-  if (kp.empty()) throw InputError(o.data + ": no K.json");
+  if (kp.empty()) {
+    // generate.py writes K.json last, and keeps partial.jsonl until it has (docs/SYNTH.md)
+    std::error_code ec;
+    if (std::filesystem::is_regular_file(std::filesystem::path(o.data) / "partial.jsonl", ec))
+      throw InputError(o.data +
+                       ": no K.json: generate.py was stopped while it wrote this dataset (its "
+                       "partial.jsonl is there); the same generate.py command finishes it");
+    throw InputError(o.data + ": no K.json");
+  }
   const std::vector<Intrinsics<double>> Ks = json_io::load_K_list(kp);
   const std::vector<std::vector<GtHand>> gt = load_hands(o.data, Ks);
   if (gt.size() != Ks.size())

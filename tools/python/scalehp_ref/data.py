@@ -138,6 +138,11 @@ class HandDataset:
         refuse_freihand_root(root)
         kp = annotation_file(root, "K")
         if kp is None:
+            # generate.py writes K.json last, and keeps partial.jsonl until it has (docs/SYNTH.md)
+            if os.path.isfile(os.path.join(root, "partial.jsonl")):
+                raise ValueError(f"{root}: no K.json: generate.py was stopped while it wrote this "
+                                 "dataset (its partial.jsonl is there); the same generate.py "
+                                 "command finishes it")
             raise ValueError(f"{root}: no K.json")
         self.K = _load_json(kp)
         if not isinstance(self.K, list):

@@ -656,6 +656,35 @@ def test_bad_data_directories_are_refused_alike_by_the_engine_and_the_reference(
         shutil.rmtree(root)
 
 
+def test_a_dataset_generate_py_was_stopped_writing_is_named_so_by_both_tools(tmp_path, monkeypatch):
+    """A generate.py run stopped midway leaves images and partial.jsonl, and no K.json: both
+    tools said only "no K.json". They now say the generator was stopped, and how to finish."""
+    sys.path.insert(0, os.path.join(ROOT, "tools"))
+    from synth import dataset
+    work = dataset._work
+
+    def stop_at_two(task):
+        if task[1] == 2:
+            raise KeyboardInterrupt
+        return work(task)
+
+    monkeypatch.setattr(dataset, "_work", stop_at_two)
+    data = tmp_path / "d"
+    with pytest.raises(KeyboardInterrupt):
+        dataset.write_dataset(str(data), 4, seed=1, long_edge=96, progress=False)
+    model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
+    line = (f"{data}: no K.json: generate.py was stopped while it wrote this dataset (its partial.jsonl "
+            "is there); the same generate.py command finishes it")
+    for cmd in ([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval", "--model", model,
+                 "--data", str(data)], [CLI, "eval", "--model", model, "--data", str(data), "--backend", "cpu"]):
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(": " + line), r.stderr
+    os.remove(data / "partial.jsonl")  # images alone: no K.json, and nothing more to say
+    r = subprocess.run([CLI, "eval", "--model", model, "--data", str(data), "--backend", "cpu"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().endswith(f"{data}: no K.json"), r.stderr
+
+
 def test_json_nested_too_deeply_is_refused_by_both_tools_not_a_traceback(tmp_path):
     """A dataset's K.json or hands.json, or a model file's header, nested a million levels deep:
     Python's JSON parser recurses, and `ref.py eval` and `ref.py infer` ended in a RecursionError
