@@ -12,9 +12,25 @@ add_library(scalehp_engine OBJECT ${ENGINE_SOURCES})
 target_include_directories(scalehp_engine PUBLIC ${PROJECT_SOURCE_DIR}/engine ${PROJECT_SOURCE_DIR}/kernels
                            ${PROJECT_SOURCE_DIR} ${STB_INCLUDE_DIR})
 target_link_libraries(scalehp_engine
-  PUBLIC Vulkan::Vulkan Eigen3::Eigen nlohmann_json::nlohmann_json opencv_core opencv_imgproc opencv_imgcodecs
-         JPEG::JPEG PNG::PNG Threads::Threads
+  PUBLIC Vulkan::Vulkan Eigen3::Eigen nlohmann_json::nlohmann_json opencv_core opencv_imgproc
+         JPEG::JPEG PNG::PNG Threads::Threads ${CMAKE_DL_LIBS}
   PRIVATE scalehp_shaders)
+
+# OpenCV's imgcodecs is a module the engine loads on the first image that needs it (every
+# format but JPEG and PNG; engine/codecs/scalehp_imgcodecs.h): linked in, resolving GDAL and
+# the hundred libraries it brings took ~90 ms at every start of every command.
+add_library(scalehp_imgcodecs MODULE ${CMAKE_CURRENT_SOURCE_DIR}/codecs/scalehp_imgcodecs.cpp)
+set_target_properties(scalehp_imgcodecs PROPERTIES LIBRARY_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR} PREFIX "lib")
+target_include_directories(scalehp_imgcodecs SYSTEM PRIVATE ${OpenCV_INCLUDE_DIRS})
+target_link_libraries(scalehp_imgcodecs PRIVATE opencv_imgcodecs opencv_core)
+install(TARGETS scalehp_imgcodecs LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR}/scalehp)
+add_dependencies(scalehp_engine scalehp_imgcodecs)
+# Where the module is installed, and the build tree's (the tests' binaries), for an engine
+# that does not find it beside itself.
+set(SCALEHP_IMGCODECS_BUILD_PATH "$<TARGET_FILE:scalehp_imgcodecs>" CACHE INTERNAL "")
+target_compile_definitions(scalehp_engine PRIVATE SCALEHP_IMGCODECS_BUILD_PATH="${SCALEHP_IMGCODECS_BUILD_PATH}"
+  SCALEHP_INSTALL_LIBDIR="${CMAKE_INSTALL_LIBDIR}"
+  SCALEHP_IMGCODECS_INSTALL_PATH="${CMAKE_INSTALL_FULL_LIBDIR}/scalehp/libscalehp_imgcodecs.so")
 target_include_directories(scalehp_engine SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 target_compile_definitions(scalehp_engine PUBLIC SCALEHP_VERSION="${PROJECT_VERSION}"
                            SCALEHP_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
@@ -50,7 +66,7 @@ target_include_directories(scalehp_shared PUBLIC $<BUILD_INTERFACE:${SCALEHP_BUI
 # The public headers include Vulkan, Eigen, nlohmann-json and (render.h) OpenCV's core.
 target_link_libraries(scalehp_shared
   PUBLIC Vulkan::Vulkan Eigen3::Eigen nlohmann_json::nlohmann_json opencv_core
-  PRIVATE opencv_imgproc opencv_imgcodecs JPEG::JPEG PNG::PNG Threads::Threads scalehp_shaders)
+  PRIVATE opencv_imgproc JPEG::JPEG PNG::PNG Threads::Threads ${CMAKE_DL_LIBS} scalehp_shaders)
 
 include(CMakePackageConfigHelpers)
 file(GLOB SCALEHP_PUBLIC_HEADERS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.h)

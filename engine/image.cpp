@@ -1,5 +1,6 @@
 #include "image.h"
 
+#include <dlfcn.h>
 #include <fcntl.h>
 #include <unistd.h>
 
@@ -14,10 +15,11 @@
 #include <jpeglib.h>
 #include <png.h>
 
-#include <opencv2/imgcodecs.hpp>
+#include <filesystem>
 #include <opencv2/imgproc.hpp>
 #include <utility>
 
+#include "codecs/scalehp_imgcodecs.h"
 #include "error.h"
 #include "file_bytes.h"
 
@@ -683,6 +685,67 @@ cv::Mat decode_png(const std::vector<uint8_t>& bytes, const std::string& label,
   return img;
 }
 
+// OpenCV's imgcodecs, loaded from the module libscalehp_imgcodecs.so on the first
+// image that needs it (codecs/scalehp_imgcodecs.h): beside the engine's own file (the
+// library, or the executable built with it), in its scalehp/ or ../lib/scalehp/ (an
+// installed library or tool moved elsewhere), where it was installed, or in the build
+// tree it was built in.
+struct ImgCodecs {
+  decltype(&scalehp_imgcodecs_decode) decode = nullptr;
+  decltype(&scalehp_imgcodecs_read) read = nullptr;
+};
+
+const ImgCodecs& imgcodecs(const std::string& label) {
+  static std::string why;  // why it did not load, for every image that needs it
+  static const ImgCodecs* loaded = []() -> const ImgCodecs* {
+    namespace fs = std::filesystem;
+    const char* kName = "libscalehp_imgcodecs.so";
+    std::vector<fs::path> paths;
+    Dl_info self{};
+    std::error_code ec;
+    if (dladdr(reinterpret_cast<void*>(&imgcodecs), &self) && self.dli_fname && *self.dli_fname) {
+      const fs::path dir = fs::canonical(self.dli_fname, ec).parent_path();
+      if (!ec) paths = {dir / kName, dir / "scalehp" / kName, dir / ".." / "lib" / "scalehp" / kName};
+#ifdef SCALEHP_INSTALL_LIBDIR
+      if (!ec) paths.push_back(dir / ".." / SCALEHP_INSTALL_LIBDIR / "scalehp" / kName);  // from bin/
+#endif
+    }
+    const size_t beside = paths.size();
+#ifdef SCALEHP_IMGCODECS_INSTALL_PATH
+    paths.push_back(SCALEHP_IMGCODECS_INSTALL_PATH);
+#endif
+#ifdef SCALEHP_IMGCODECS_BUILD_PATH
+    paths.push_back(SCALEHP_IMGCODECS_BUILD_PATH);
+#endif
+    for (const fs::path& p : paths) {
+      if (!fs::exists(p, ec)) continue;
+      void* h = dlopen(p.c_str(), RTLD_NOW | RTLD_LOCAL);
+      if (!h) {
+        const char* e = dlerror();
+        why = e ? e : p.string() + " does not load";
+        continue;
+      }
+      auto* m = new ImgCodecs;  // for the process's life, as the module is
+      m->decode = reinterpret_cast<decltype(m->decode)>(dlsym(h, "scalehp_imgcodecs_decode"));
+      m->read = reinterpret_cast<decltype(m->read)>(dlsym(h, "scalehp_imgcodecs_read"));
+      if (m->decode && m->read) return m;
+      why = p.string() + " lacks the module's functions";
+      delete m;
+      dlclose(h);
+    }
+    if (why.empty()) {
+      why = "not found beside the engine";
+      for (size_t i = beside; i < paths.size(); ++i)
+        why += (i == beside ? ", nor at " : " or ") + paths[i].string();
+    }
+    return nullptr;
+  }();
+  if (!loaded)
+    throw Error(label + ": this format is decoded by OpenCV's imgcodecs, through the module " +
+                "libscalehp_imgcodecs.so (JPEG and PNG are decoded without it), which does not load: " + why);
+  return *loaded;
+}
+
 // A copy of an image file's bytes for cv::imread, in a file with no name where the
 // directory's file system allows (O_TMPFILE), read through /proc/self/fd: nothing is
 // left behind even if the process is killed while OpenCV decodes. Elsewhere a named
@@ -790,7 +853,6 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
     refuse_huge(pw, ph, label);
     if (const std::string cut = cut_short(bytes, pw, ph); !cut.empty()) throw InputError(label + ": " + cut);
   }
-  cv::Mat raw(1, static_cast<int>(bytes.size()), CV_8UC1, const_cast<uint8_t*>(bytes.data()));
   cv::Mat img;
   bool rgb_order = false;        // libjpeg and libpng give colour in RGB order, OpenCV in BGR
   std::vector<uint8_t> storage;  // libjpeg's and libpng's output
@@ -801,17 +863,26 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
     } else if (is_png(bytes)) {
       img = decode_png(bytes, label, &storage);
       rgb_order = true;
-    } else if (decodes_from_memory(bytes)) {
-      img = cv::imdecode(raw, cv::IMREAD_UNCHANGED);
     } else {
-      const TempCopy copy(bytes, label);
-      img = cv::imread(copy.path(), cv::IMREAD_UNCHANGED);
+      char err[1024] = "";
+      const ImgCodecs& codecs = imgcodecs(label);
+      bool decoded;
+      if (decodes_from_memory(bytes)) {
+        decoded = codecs.decode(bytes.data(), bytes.size(), &img, err, sizeof err);
+      } else {
+        const TempCopy copy(bytes, label);
+        decoded = codecs.read(copy.path().c_str(), &img, err, sizeof err);
+      }
+      if (!decoded) {
+        // OpenCV's own limit, in a format whose size peek_image_size does not read.
+        if (std::strstr(err, "CV_IO_MAX_IMAGE_PIXELS"))
+          throw InputError(label +
+                           ": its header declares more pixels than OpenCV decodes, far more than the " +
+                           std::to_string(kMaxImagePixels) + " the engine accepts (downscale it first)");
+        throw InputError(label + ": cannot decode the image (OpenCV: " + err + ")");
+      }
     }
-  } catch (const cv::Exception& e) {
-    // OpenCV's own limit, in a format whose size peek_image_size does not read.
-    if (e.err.find("CV_IO_MAX_IMAGE_PIXELS") != std::string::npos)
-      throw InputError(label + ": its header declares more pixels than OpenCV decodes, far more than the " +
-                       std::to_string(kMaxImagePixels) + " the engine accepts (downscale it first)");
+  } catch (const cv::Exception& e) {  // OpenCV's core, in the conversions of decode_jpeg/decode_png
     throw InputError(label + ": cannot decode the image (OpenCV: " + e.err + ")");
   }
   if (img.empty()) {

@@ -1,9 +1,16 @@
 #include "render.h"
 
+#include <png.h>
+#include <zlib.h>
+
 #include <algorithm>
 #include <cmath>
+#include <csetjmp>
 #include <cstdio>
 #include <opencv2/imgproc.hpp>
+#include <string>
+
+#include "error.h"
 
 namespace scalehp {
 namespace {
@@ -116,6 +123,51 @@ cv::Mat draw_metric_views(const std::vector<HandResult>& hands) {
   }
   cv::putText(out, "camera frame, millimetres", {kMargin, out.rows - 8}, cv::FONT_HERSHEY_SIMPLEX, 0.4, {90, 90, 90}, 1,
               cv::LINE_AA);
+  return out;
+}
+
+namespace {
+
+void png_append(png_structp png, png_bytep data, png_size_t size) {
+  auto* out = static_cast<std::vector<uint8_t>*>(png_get_io_ptr(png));
+  out->insert(out->end(), data, data + size);
+}
+
+void png_failed(png_structp png, png_const_charp message) {
+  *static_cast<std::string*>(png_get_error_ptr(png)) = message;
+  png_longjmp(png, 1);
+}
+
+void png_warned(png_structp, png_const_charp) {}
+
+}  // namespace
+
+std::vector<uint8_t> encode_png(const cv::Mat& bgr) {
+  if (bgr.type() != CV_8UC3 || bgr.empty()) throw Error("encode_png: the picture is not 8-bit BGR");
+  std::vector<uint8_t> out;
+  std::string error;
+  png_structp png = png_create_write_struct(PNG_LIBPNG_VER_STRING, &error, png_failed, png_warned);
+  png_infop info = png ? png_create_info_struct(png) : nullptr;
+  if (!info) {
+    png_destroy_write_struct(&png, nullptr);
+    throw Error("encode_png: libpng could not start (out of memory)");
+  }
+  // Nothing with a destructor is made between here and the end: a longjmp skips them.
+  if (setjmp(png_jmpbuf(png))) {
+    png_destroy_write_struct(&png, &info);
+    throw Error("encode_png: libpng failed (" + error + ")");
+  }
+  png_set_write_fn(png, &out, png_append, nullptr);
+  png_set_filter(png, PNG_FILTER_TYPE_BASE, PNG_FILTER_SUB);
+  png_set_compression_level(png, Z_BEST_SPEED);
+  png_set_compression_strategy(png, Z_RLE);
+  png_set_IHDR(png, info, png_uint_32(bgr.cols), png_uint_32(bgr.rows), 8, PNG_COLOR_TYPE_RGB,
+               PNG_INTERLACE_NONE, PNG_COMPRESSION_TYPE_BASE, PNG_FILTER_TYPE_BASE);
+  png_write_info(png, info);
+  png_set_bgr(png);
+  for (int y = 0; y < bgr.rows; ++y) png_write_row(png, bgr.ptr<png_byte>(y));
+  png_write_end(png, info);
+  png_destroy_write_struct(&png, &info);
   return out;
 }
 

@@ -2,6 +2,7 @@
 // Pictures of a result for a person to check: the image with boxes and 2D
 // skeletons, and the hands in metric camera space seen from the front, the side
 // and the top, in millimetres.
+#include <cstdint>
 #include <opencv2/core.hpp>
 #include <vector>
 
@@ -18,5 +19,10 @@ cv::Mat draw_overlay(const RgbImage& image, const std::vector<HandResult>& hands
 // down, z forward): front (x-y), side (z-y) and top (x-z), with millimetre
 // grids. Degenerate hands are left out (their metric pose is unknown).
 cv::Mat draw_metric_views(const std::vector<HandResult>& hands);
+
+// A BGR picture (CV_8UC3) as a PNG file's bytes, written with libpng as OpenCV's
+// writer does by default (the Sub filter, zlib's fastest level, run-length
+// strategy). Throws Error where libpng fails (out of memory).
+std::vector<uint8_t> encode_png(const cv::Mat& bgr);
 
 }  // namespace scalehp

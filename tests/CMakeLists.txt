@@ -3,7 +3,9 @@
 include(GoogleTest)
 file(GLOB TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cpp)
 add_executable(scalehp_tests ${TEST_SOURCES})
-target_link_libraries(scalehp_tests PRIVATE scalehp_engine GTest::gtest GTest::gtest_main opencv_videoio)  # VideoWriter: infer_cli_test.cpp
+# imgcodecs: the decoders' tests compare with cv::imdecode; videoio: VideoWriter (infer_cli_test.cpp)
+target_link_libraries(scalehp_tests PRIVATE scalehp_engine GTest::gtest GTest::gtest_main opencv_imgcodecs
+                      opencv_videoio)
 target_compile_definitions(scalehp_tests PRIVATE SCALEHP_TEST_DATA="${CMAKE_CURRENT_SOURCE_DIR}/data"
                            SCALEHP_CLI="$<TARGET_FILE:scalehp>")
 add_dependencies(scalehp_tests scalehp)
@@ -37,7 +39,11 @@ if(SCALEHP_HAVE_SANITIZERS)
   target_compile_options(scalehp_sanitized_parsers PRIVATE ${SANITIZE_FLAGS} -O1)
   target_link_options(scalehp_sanitized_parsers PRIVATE ${SANITIZE_FLAGS})
   target_link_libraries(scalehp_sanitized_parsers PRIVATE GTest::gtest GTest::gtest_main nlohmann_json::nlohmann_json
-                        Eigen3::Eigen opencv_core opencv_imgcodecs opencv_imgproc JPEG::JPEG PNG::PNG)
+                        Eigen3::Eigen opencv_core opencv_imgcodecs opencv_imgproc JPEG::JPEG PNG::PNG
+                        ${CMAKE_DL_LIBS})
+  target_compile_definitions(scalehp_sanitized_parsers PRIVATE
+                             SCALEHP_IMGCODECS_BUILD_PATH="${SCALEHP_IMGCODECS_BUILD_PATH}")
+  add_dependencies(scalehp_sanitized_parsers scalehp_imgcodecs)
   target_compile_definitions(scalehp_sanitized_parsers PRIVATE SCALEHP_TEST_DATA="${CMAKE_CURRENT_SOURCE_DIR}/data")
   add_test(NAME sanitized.parsers COMMAND scalehp_sanitized_parsers --gtest_brief=1)
   # Leak checking stops threads with ptrace, which containers often forbid; leaks are not

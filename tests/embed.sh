@@ -83,6 +83,21 @@ PY
   "$work/clip.json" || fail "the installed scalehp did not give the video's 3 frames"
 echo "installed scalehp: a video's 3 frames through lib/scalehp/libscalehp_video.so"
 
+# A BMP is decoded through the installed image-codec module (lib/scalehp), by the installed
+# binary and by the application alike: the same hands as from the JPEG.
+/usr/bin/python3 -c 'import sys, cv2; cv2.imwrite(sys.argv[2], cv2.imread(sys.argv[1]))' "$image" "$work/sample.bmp"
+LD_DEBUG=files "$prefix/bin/scalehp" infer "$work/sample.bmp" --K-json "$K" --backend cpu --json \
+  > "$work/bmp.json" 2> "$work/err" || { cat "$work/err"; fail "the installed scalehp could not read a BMP"; }
+grep -q "file=$prefix/.*/scalehp/libscalehp_imgcodecs.so" "$work/err" ||
+  { grep imgcodecs "$work/err"; fail "the installed scalehp did not load its installed libscalehp_imgcodecs.so"; }
+LD_DEBUG=files "$work/app/hands" "$model" "$work/sample.bmp" "$K" cpu > "$work/bmp.txt" 2> "$work/err" ||
+  { cat "$work/err"; fail "hands could not read a BMP"; }
+grep -q "file=$prefix/.*/scalehp/libscalehp_imgcodecs.so" "$work/err" ||
+  { grep imgcodecs "$work/err"; fail "hands did not load the installed libscalehp_imgcodecs.so"; }
+cmp -s <(grep -v "^cpu" "$work/bmp.txt") <(grep -v "^cpu" "$work/cpu.txt") ||
+  { diff "$work/bmp.txt" "$work/cpu.txt"; fail "hands on the BMP differ from hands on the JPEG"; }
+echo "installed scalehp and hands: a BMP through lib/scalehp/libscalehp_imgcodecs.so"
+
 # The installed binary's default model is the installed one: damage it and the run must say so.
 printf 'not a model' > "$model"
 if SCALEHP_MODEL= "$prefix/bin/scalehp" infer "$image" --K-json "$K" --backend cpu > /dev/null 2> "$work/err"; then

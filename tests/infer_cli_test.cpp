@@ -557,6 +557,29 @@ TEST_F(InferCli, OutputToAFullDiskStopsAtTheFirstImage) {
       << slurp(err);
 }
 
+// OpenCV's imgcodecs brings GDAL and ~110 libraries more: linked into the engine, resolving
+// them was ~90 ms of every start of every command (`scalehp --version`: 0.11 s). It is a
+// module now, loaded for the formats only it decodes: not for --version, nor for a PNG or
+// JPEG run that writes its --out pictures, and for a BMP, which then decodes as before.
+TEST_F(InferCli, OpenCvsImageCodecsLoadOnlyForTheFormatsThatNeedThem) {
+  const auto loads_imgcodecs = [&](const std::string& args, const std::string& say) {
+    const CliRun r = run(args, "LD_DEBUG=files");
+    EXPECT_EQ(r.rc, 0) << args << ": " << r.err;
+    EXPECT_NE(r.out.find(say), std::string::npos) << args << ": " << r.out;
+    return r.err.find("file=libopencv_imgcodecs") != std::string::npos;
+  };
+  EXPECT_FALSE(loads_imgcodecs("--version", "scalehp "));
+  const std::string common = " --model '" + kModel + "' " + kK + " --backend cpu";
+  EXPECT_FALSE(
+      loads_imgcodecs("infer '" + kImage + "'" + common + " --out '" + path("out") + "'", "3 hands"));
+  EXPECT_TRUE(fs::exists(path("out/image_overlay.png")));
+  cv::Mat bgr = cv::imread(kImage, cv::IMREAD_COLOR);
+  ASSERT_TRUE(cv::imwrite(path("image.jpg"), bgr, {cv::IMWRITE_JPEG_QUALITY, 95}));
+  ASSERT_TRUE(cv::imwrite(path("image.bmp"), bgr));
+  EXPECT_FALSE(loads_imgcodecs("infer '" + path("image.jpg") + "'" + common, "hand"));
+  EXPECT_TRUE(loads_imgcodecs("infer '" + path("image.bmp") + "'" + common, "3 hands"));
+}
+
 // Names from a directory are printed terminal-safe (terminal_text): a newline
 // or an escape sequence in a file name neither splits a line of the table or of
 // an error nor reaches the terminal as a command; UTF-8 names stay as they are.

@@ -1,8 +1,13 @@
 // The pictures draw the hands where they are: skeleton pixels appear at the
 // joints in the overlay, and the metric views are drawn even with no hands.
+#include "render.h"
+
 #include <gtest/gtest.h>
 
-#include "render.h"
+#include <opencv2/imgcodecs.hpp>
+#include <random>
+
+#include "error.h"
 
 namespace {
 
@@ -45,3 +50,31 @@ TEST(Render, MetricViewsWithAndWithoutHands) {
 }
 
 }  // namespace
+
+// infer's --out pictures are written with libpng itself (cv::imencode would load OpenCV's
+// imgcodecs, and GDAL with it, into every run): the same bytes as OpenCV's default PNG
+// writer, whose settings encode_png copies, and the same pixels back, at awkward sizes.
+TEST(Render, PngIsWhatOpenCvWritesAndDecodesToThePicture) {
+  std::mt19937 rng(11);
+  for (const cv::Size size : {cv::Size(1, 1), cv::Size(3, 257), cv::Size(641, 2), cv::Size(333, 187)}) {
+    cv::Mat bgr(size, CV_8UC3);
+    std::uniform_int_distribution<int> byte(0, 255);
+    for (int y = 0; y < bgr.rows; ++y)
+      for (int x = 0; x < bgr.cols * 3; ++x)
+        bgr.ptr<uint8_t>(y)[x] = uint8_t(y < bgr.rows / 2 ? byte(rng) : x / 7);
+    const std::vector<uint8_t> png = scalehp::encode_png(bgr);
+    std::vector<uint8_t> opencv;
+    ASSERT_TRUE(cv::imencode(".png", bgr, opencv));
+    EXPECT_EQ(png, opencv) << size;
+    const cv::Mat back = cv::imdecode(png, cv::IMREAD_UNCHANGED);
+    ASSERT_EQ(back.type(), CV_8UC3) << size;
+    EXPECT_EQ(cv::norm(back, bgr, cv::NORM_INF), 0) << size;
+  }
+  // A view into a larger picture (rows not contiguous) is written as the view.
+  cv::Mat big(40, 50, CV_8UC3, cv::Scalar(1, 2, 3));
+  big(cv::Rect(10, 5, 7, 9)).setTo(cv::Scalar(200, 100, 50));
+  const cv::Mat back = cv::imdecode(scalehp::encode_png(big(cv::Rect(10, 5, 7, 9))), cv::IMREAD_UNCHANGED);
+  EXPECT_EQ(back.size(), cv::Size(7, 9));
+  EXPECT_EQ(cv::norm(back, cv::Mat(9, 7, CV_8UC3, cv::Scalar(200, 100, 50)), cv::NORM_INF), 0);
+  EXPECT_THROW(scalehp::encode_png(cv::Mat(2, 2, CV_8UC1)), scalehp::Error);
+}

@@ -9,7 +9,6 @@
 #include <filesystem>
 #include <memory>
 #include <nlohmann/json.hpp>
-#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <optional>
 #include <set>
@@ -328,8 +327,7 @@ int run_infer(const std::vector<std::string>& args) {
         for (const auto& [suffix, picture] :
              {std::pair<const char*, cv::Mat>{"_overlay.png", draw_overlay(img, hands)},
               {"_metric.png", draw_metric_views(hands)}}) {
-          std::vector<uint8_t> png;
-          if (!cv::imencode(".png", picture, png)) throw Error("cannot encode " + base + suffix);
+          const std::vector<uint8_t> png = encode_png(picture);
           write_file_bytes(base + suffix, png.data(), png.size());
         }
         const std::string text = json_io::text(r, 1) + "\n";
