@@ -656,22 +656,20 @@ def test_bad_data_directories_are_refused_alike_by_the_engine_and_the_reference(
         shutil.rmtree(root)
 
 
-def test_a_dataset_generate_py_was_stopped_writing_is_named_so_by_both_tools(tmp_path, monkeypatch):
+def test_a_dataset_generate_py_was_stopped_writing_is_named_so_by_both_tools(tmp_path):
     """A generate.py run stopped midway leaves images and partial.jsonl, and no K.json: both
-    tools said only "no K.json". They now say the generator was stopped, and how to finish."""
-    sys.path.insert(0, os.path.join(ROOT, "tools"))
-    from synth import dataset
-    work = dataset._work
-
-    def stop_at_two(task):
-        if task[1] == 2:
-            raise KeyboardInterrupt
-        return work(task)
-
-    monkeypatch.setattr(dataset, "_work", stop_at_two)
+    tools said only "no K.json". They now say the generator was stopped, and how to finish.
+    Here a file-size limit stops it, as a full disk would."""
+    import resource
     data = tmp_path / "d"
-    with pytest.raises(KeyboardInterrupt):
-        dataset.write_dataset(str(data), 4, seed=1, long_edge=96, progress=False)
+
+    def small_files():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))
+
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "synth", "generate.py"), "--out", str(data),
+                        "--count", "50", "--seed", "1", "--size", "96", "--quiet"], capture_output=True, text=True,
+                       timeout=120, preexec_fn=small_files)
+    assert r.returncode != 0 and sorted(os.listdir(data)) == ["partial.jsonl", "rgb"], (r.returncode, r.stderr)
     model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
     line = (f"{data}: no K.json: generate.py was stopped while it wrote this dataset (its partial.jsonl "
             "is there); the same generate.py command finishes it")
