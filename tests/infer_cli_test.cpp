@@ -5,6 +5,7 @@
 #include <poll.h>
 #include <sys/resource.h>
 #include <sys/stat.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -555,6 +556,56 @@ TEST_F(InferCli, OutputToAFullDiskStopsAtTheFirstImage) {
       slurp(err).find("scalehp infer: error: could not write standard output: No space left on device\n"),
       std::string::npos)
       << slurp(err);
+}
+
+// Ctrl-C or SIGTERM during a long run (a directory, a video) killed it mid-write: its
+// {"images": [...]} was cut, not JSON, and whatever read it lost every image. The run now
+// finishes the image in hand, closes the JSON and exits 128 + the signal, saying how far it
+// got; a signal ignored by whoever started it stays ignored.
+TEST_F(InferCli, ASignalStopsALongRunWithItsJsonClosed) {
+  const std::string dir = path("many");
+  fs::create_directories(dir);
+  for (int i = 0; i < 400; ++i) fs::copy_file(kImage, dir + "/" + std::to_string(1000 + i) + ".png");
+  for (const int sig : {SIGINT, SIGTERM}) {
+    const std::string out = path("out.json"), err = path("err.txt");
+    fs::remove(out);
+    const pid_t child = ::fork();
+    ASSERT_GE(child, 0);
+    if (child == 0) {
+      ::signal(SIGINT, SIG_DFL);  // as a terminal's foreground job has it
+      ::freopen(out.c_str(), "w", stdout);
+      ::freopen(err.c_str(), "w", stderr);
+      ::execl(SCALEHP_CLI, SCALEHP_CLI, "infer", dir.c_str(), "--model", kModel.c_str(), "--K",
+              "129.8,129.8,58.5,37", "--backend", "cpu", "--json", static_cast<char*>(nullptr));
+      ::_exit(127);
+    }
+    // Signalled once its first images are out.
+    for (int tries = 0; tries < 6000 && slurp(out).find("\"image\"") == std::string::npos; ++tries)
+      ::usleep(10000);
+    ::kill(child, sig);
+    int status = 0;
+    ASSERT_EQ(::waitpid(child, &status, 0), child);
+    ASSERT_TRUE(WIFEXITED(status)) << "killed by signal " << (WIFSIGNALED(status) ? WTERMSIG(status) : 0);
+    EXPECT_EQ(WEXITSTATUS(status), 128 + sig);
+    const nlohmann::json j = nlohmann::json::parse(slurp(out));  // whole JSON
+    const size_t done = j.at("images").size();
+    EXPECT_GE(done, 1u);
+    EXPECT_LT(done, 400u) << "it did not stop";
+    const std::string said = slurp(err);
+    EXPECT_NE(said.find(std::string("scalehp infer: ") + (sig == SIGINT ? "Ctrl-C" : "SIGTERM") +
+                        ": stopped after " + std::to_string(done) +
+                        " of 400 images and frames; the JSON printed holds them, closed\n"),
+              std::string::npos)
+        << said;
+  }
+  // Ignored by whoever started it (a shell's background job): the run goes on to its end.
+  const std::string cmd = "'" + std::string(SCALEHP_CLI) + "' infer '" + dir + "' --model '" + kModel + "' " +
+                          kK + " --backend cpu --json > '" + path("bg.json") +
+                          "' 2> /dev/null & pid=$!; sleep 0.3; " + "kill -INT $pid 2> /dev/null; wait $pid";
+  const int status = std::system(cmd.c_str());
+  ASSERT_TRUE(WIFEXITED(status));
+  EXPECT_EQ(WEXITSTATUS(status), 0);
+  EXPECT_EQ(nlohmann::json::parse(slurp(path("bg.json"))).at("images").size(), 400u);
 }
 
 // OpenCV's imgcodecs brings GDAL and ~110 libraries more: linked into the engine, resolving

@@ -1,9 +1,11 @@
 // `scalehp infer`: SPEC §1 on images, directories of images and video files.
+#include <signal.h>
 #include <unistd.h>
 
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
+#include <csignal>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
@@ -46,7 +48,8 @@ const char kHelp[] =
     "Without --model the bundled model is used. --backend auto (default) takes a GPU when there\n"
     "is one, else the CPU backend. Bad inputs are reported and skipped; the exit code is then 2.\n"
     "--json prints one image's result as an object; more images, or a video, as {\"images\": [...]},\n"
-    "each image's result printed as soon as it is done.\n";
+    "each image's result printed as soon as it is done. Ctrl-C or SIGTERM stops the run after the\n"
+    "image in hand, with that JSON closed (exit 130 or 143).\n";
 
 // {"images": [...]}, in the bytes json_io::text gives it, printed (and flushed) an image at
 // a time as each is done: a long video's results are not all held until the end (nlohmann's
@@ -227,6 +230,39 @@ void print_table(const std::string& name, const RgbImage& img, const std::vector
   }
 }
 
+// Ctrl-C or SIGTERM while images are read: the image in hand is finished, and the run stops
+// with what it has printed well-formed (a video's {"images": [...]} closed), instead of a JSON
+// file cut mid-object. The handler is installed once the engine is built (a Ctrl-C while the
+// model loads stops at once) and resets itself: a second signal stops at once as well.
+volatile std::sig_atomic_t stop_signal = 0;
+
+void on_stop_signal(int sig) { stop_signal = sig; }
+
+class StopOnSignal {
+ public:
+  StopOnSignal() {
+    stop_signal = 0;
+    struct sigaction sa {};
+    sa.sa_handler = on_stop_signal;
+    sa.sa_flags = SA_RESETHAND | SA_RESTART;
+    sigemptyset(&sa.sa_mask);
+    for (int i = 0; i < 2; ++i) {
+      ::sigaction(kSignals[i], &sa, &previous_[i]);
+      // A signal ignored by whoever started the run (a shell's background job, nohup) stays so.
+      if (previous_[i].sa_handler == SIG_IGN) ::sigaction(kSignals[i], &previous_[i], nullptr);
+    }
+  }
+  ~StopOnSignal() {
+    for (int i = 0; i < 2; ++i) ::sigaction(kSignals[i], &previous_[i], nullptr);
+  }
+  StopOnSignal(const StopOnSignal&) = delete;
+  StopOnSignal& operator=(const StopOnSignal&) = delete;
+
+ private:
+  static constexpr int kSignals[2] = {SIGINT, SIGTERM};
+  struct sigaction previous_[2];
+};
+
 int run_infer(const std::vector<std::string>& args) {
   if (wants_help(args)) {
     std::fputs(kHelp, stdout);
@@ -348,7 +384,10 @@ int run_infer(const std::vector<std::string>& args) {
     if (bar) bar->step();
   };
   long first = 0;  // the place of the input's first image or frame among those counted
+  const StopOnSignal stop_on_signal;
+  bool stopped = false;  // by a signal, with images or frames left unread
   for (const Input& in : inputs) {
+    if ((stopped = stop_signal != 0)) break;
     const std::string& stem = in.stem;
     const long here = first;
     first += in.frames;
@@ -371,7 +410,7 @@ int run_infer(const std::vector<std::string>& args) {
     try {
       VideoFile video(in.path);
       RgbImage img;
-      while (video.next(&img)) {  // process() reports its own errors
+      while (!(stopped = stop_signal != 0) && video.next(&img)) {  // process() reports its own errors
         process(in.path + "#" + std::to_string(frames), stem + frame_suffix(frames), img,
                 frames < in.frames ? here + frames : -1);
         ++frames;
@@ -380,6 +419,7 @@ int run_infer(const std::vector<std::string>& args) {
     } catch (const InputError& e) {
       none = e;
     }
+    if (stopped) break;  // the video's frames are not all read: nothing to say of their count
     if (const long steps = std::max(frames, 1L); steps != in.frames && bar)
       bar->set_total(expected += steps - in.frames);
     if (none) skip(*none);
@@ -393,6 +433,14 @@ int run_infer(const std::vector<std::string>& args) {
     }
   }
   if (bar) bar->finish();
+  if (stopped) {
+    const int sig = stop_signal;
+    if (json && !single && images.started()) images.finish();
+    std::fprintf(stderr, "scalehp infer: %s: stopped after %ld of %ld images and frames%s\n",
+                 sig == SIGINT ? "Ctrl-C" : "SIGTERM", units, expected,
+                 json && images.started() ? "; the JSON printed holds them, closed" : "");
+    return 128 + sig;
+  }
   if (json && single && result)
     std::printf("%s\n", json_io::text(*result, 1).c_str());
   else if (json && !single &&
