@@ -332,15 +332,19 @@ class StageRun:
     checkpoints (one every `ckpt_every` steps, written once the next step's forward pass has
     shown the weights finite, and one at the end)."""
 
-    def __init__(self, stage, unit, model, opt, lr, budget, ckpt, ckpt_every, log_every):
+    def __init__(self, stage, unit, model, opt, lr, budget, ckpt, ckpt_every, log_every, rng=None):
         self.stage, self.unit, self.model, self.opt, self.budget = stage, unit, model, opt, budget
         self.lr, self.ckpt, self.ckpt_every, self.log_every = lr, ckpt, ckpt_every, log_every
         self.guard, self.save_due = UpdateGuard(stage, ckpt), False
         self.t0, self.seen, self.hist = time.time(), 0, []
+        self.rng, self.rng_before_step = rng, None
 
     def going(self, step):
         """Whether step `step` is within the budget; if it is, the optimizer gets the step's
         learning rate."""
+        # A checkpoint of step `step` is written after its batch is drawn (save_if_due): it
+        # keeps the random state from before, so that a resumed run draws that batch again.
+        self.rng_before_step = random_state(self.rng)
         if STOP.requested:
             STOP.in_steps = False
             if self.ckpt:
@@ -359,9 +363,9 @@ class StageRun:
             g["lr"] = cosine_lr(self.lr, step, progress)
         return True
 
-    def save(self, step):
+    def save(self, step, rng_state=None):
         save_ckpt(self.ckpt, self.model, self.opt, self.stage, step,
-                  {"elapsed": self.budget.elapsed()})
+                  {"elapsed": self.budget.elapsed(), "random": rng_state or self.rng_before_step})
 
     def save_if_due(self, step):
         if self.save_due:
@@ -385,9 +389,23 @@ class StageRun:
             log_step(self.stage, step, self.budget, mean, terms, self.opt, ips, self.unit,
                      self.budget.eta(step))
         if self.ckpt and done:
-            self.save(step)
+            self.save(step, random_state(self.rng))
         self.save_due = bool(self.ckpt) and step % self.ckpt_every == 0 and not done
         return step
+
+
+def random_state(rng):
+    """The batch sampler's and torch's random states, for a checkpoint: a run resumed from it
+    draws what the unbroken run would have (restore_random_state)."""
+    return {"python": rng.getstate() if rng is not None else None, "torch": torch.get_rng_state()}
+
+
+def restore_random_state(rng, state):
+    if state is None:  # a checkpoint from before they were kept: the streams start afresh
+        return
+    if rng is not None and state["python"] is not None:
+        rng.setstate(state["python"])
+    torch.set_rng_state(state["torch"])
 
 
 def loss_3d_from(cfg):
@@ -460,7 +478,7 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
         log(f"augmentation: flip {aug.flip:g}, zoom {aug.zoom[0]:g}-{aug.zoom[1]:g}")
     step = start
     run = StageRun("det", "img", model, opt, lr, Budget(steps, minutes, elapsed, start), ckpt,
-                   ckpt_every, log_every)
+                   ckpt_every, log_every, rng)
     while run.going(step):
         idx = data.batch_indices(bs, rng)
         x, items = data.batch(idx, aug, rng)
@@ -598,7 +616,7 @@ def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, l
     step = start
     draw = HandSampler(mem, inst, sampler)
     params = list(hd.parameters())
-    run = StageRun("hand", "hands", model, opt, lr, budget, ckpt, ckpt_every, log_every)
+    run = StageRun("hand", "hands", model, opt, lr, budget, ckpt, ckpt_every, log_every, rng)
     while run.going(step):
         b = hand_batch(mem, inst, draw(bs, rng))
         outs = hd(b["q"], b["ref"], b["mem"], b["shapes"])
@@ -767,6 +785,8 @@ def _run(args):
     log(f"loaded {len(data.items)} images from {args.data} in {time.time() - t_load:.0f} s")
     opt_state = state["opt"] if state else None
     elapsed = state["extra"].get("elapsed", 0.0) if state else 0.0
+    if state:
+        restore_random_state(rng, state["extra"].get("random"))
     det_done = stage != "det" or Budget(args.det_steps, args.det_minutes, elapsed).progress(step) >= 1
     if not det_done:
         train_detector(model, data, args.det_steps, args.batch, args.lr, ckpt, step, opt_state,
@@ -775,7 +795,7 @@ def _run(args):
     if stage == "det":
         stage, step, opt_state, elapsed = "hand", 0, None, 0.0
         if ckpt:
-            save_ckpt(ckpt, model, None, "hand", 0, {"elapsed": 0.0})
+            save_ckpt(ckpt, model, None, "hand", 0, {"elapsed": 0.0, "random": random_state(rng)})
     if Budget(args.hand_steps, args.hand_minutes, elapsed).progress(step) < 1:
         t_c = time.time()
         mem, inst = build_hand_cache(model, data, limit=args.hand_cache_images,

@@ -183,6 +183,39 @@ def test_ctrl_c_and_sigterm_stop_training_at_a_step_with_a_checkpoint_there(tmp_
     assert f"[det] step {step + 2} " in p.stdout
 
 
+def test_a_resumed_run_trains_the_model_an_unbroken_run_trains(tmp_path):
+    """A resumed run restarted the batch sampler's random stream (and torch's): it drew other
+    batches than the unbroken run from there on, so stopping a run changed the model it made.
+    Checkpoints now keep both streams' states from before the step they hold. Killed after a
+    periodic checkpoint of stage 1, or stopped by Ctrl-C in stage 2, then resumed: the weights
+    are the unbroken run's, bit for bit."""
+    import signal
+    import time
+    import torch
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 4, seed=3, size=(96, 72))
+    args = ["train", "--data", str(tmp_path / "d"), "--config", "tiny", "--batch", "2", "--hand-batch", "2",
+            "--det-steps", "70", "--hand-steps", "20", "--threads", "1"]
+    run(*args, "--out", str(tmp_path / "whole"))
+    whole = torch.load(str(tmp_path / "whole" / "last.pt"))["model"]
+    for sig, after, stage, name in ((signal.SIGKILL, "[det] step 60 ", "det", "killed"),
+                                    (signal.SIGINT, "[hand] step 10 ", "hand", "stopped")):
+        out, log = tmp_path / name, tmp_path / f"{name}.log"
+        with open(log, "w") as fh:
+            p = subprocess.Popen(["/usr/bin/python3", REF, *args, "--out", str(out)], stdout=fh,
+                                 stderr=subprocess.STDOUT, env=ENV, start_new_session=True)
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and after not in log.read_text():
+                time.sleep(0.01)
+            os.killpg(p.pid, sig)
+            p.wait(timeout=60)
+        ckpt = torch.load(str(out / "last.pt"))
+        assert ckpt["stage"] == stage and 0 < ckpt["step"], (name, ckpt["stage"], ckpt["step"])
+        assert "resuming" in run(*args, "--out", str(out)).stdout
+        resumed = torch.load(str(out / "last.pt"))["model"]
+        assert all(torch.equal(whole[k], resumed[k]) for k in whole), name
+
+
 def test_a_signal_outside_the_steps_stops_at_once_and_a_second_one_too():
     from scalehp_ref.train import StopRequest
     stop = StopRequest()
