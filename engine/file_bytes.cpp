@@ -123,6 +123,21 @@ bool write_to(const std::string& file, const void* data, size_t size, int* err) 
 
 }  // namespace
 
+#ifdef SCALEHP_POSIX
+bool write_to_fd(int fd, const void* data, size_t size, int* err) {
+  for (size_t done = 0; done < size;) {
+    const ssize_t n = ::write(fd, static_cast<const char*>(data) + done, size - done);
+    if (n < 0 && errno == EINTR) continue;
+    if (n <= 0) {
+      *err = n < 0 ? errno : ENOSPC;
+      return false;
+    }
+    done += size_t(n);
+  }
+  return true;
+}
+#endif
+
 void write_file_bytes(const std::string& path, const void* data, size_t size) {
   namespace fs = std::filesystem;
   int err = 0;
@@ -155,14 +170,7 @@ void write_file_bytes(const std::string& path, const void* data, size_t size) {
   const std::string dir = fs::path(dest).has_parent_path() ? fs::path(dest).parent_path().string() : ".";
   const int fd = ::open(dir.c_str(), O_TMPFILE | O_WRONLY | O_CLOEXEC, 0666);  // umask applies
   if (fd >= 0) {
-    bool ok = true;
-    for (size_t done = 0; ok && done < size;) {
-      const ssize_t n = ::write(fd, static_cast<const char*>(data) + done, size - done);
-      if (n < 0 && errno == EINTR) continue;
-      ok = n > 0;
-      err = n < 0 ? errno : EIO;
-      done += ok ? size_t(n) : 0;
-    }
+    const bool ok = write_to_fd(fd, data, size, &err);
     if (ok) {
       // Named through /proc (linkat's AT_EMPTY_PATH needs a capability): at once as the
       // destination when there is none, else as the temporary name, renamed over it.

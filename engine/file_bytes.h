@@ -31,12 +31,17 @@ FileView map_file_bytes(const std::string& path, const std::string& what);
 // An in-memory buffer as a FileView (it is moved, not copied).
 FileView view_of_bytes(std::vector<uint8_t> bytes);
 
-// Writes `size` bytes to `path` through a temporary file beside it, renamed over `path` once
-// every byte is written and the file closed: a run stopped midway, or a full disk, leaves the
-// previous file (or none), never a truncated one. Throws Error "cannot write PATH: reason"
+// Writes `size` bytes to `path` through a file beside it that has no name until every byte
+// is written (Linux's O_TMPFILE; elsewhere a named temporary), then takes `path`'s name: a
+// run stopped midway, or a full disk, leaves the previous file (or none), never a truncated
+// one, and a run killed midway leaves no temporary. Throws Error "cannot write PATH: reason"
 // (the system's, e.g. "No space left on device"), with the temporary removed.
 // A symbolic link is written through (the file it names is replaced); a path
 // that is not a regular file (a pipe, /dev/stdout) is written as it is.
 void write_file_bytes(const std::string& path, const void* data, size_t size);
+
+// Writes all `size` bytes to the POSIX file descriptor `fd`, again after a signal interrupts
+// a write; false with the reason in *err (ENOSPC where a write writes nothing).
+bool write_to_fd(int fd, const void* data, size_t size, int* err);
 
 }  // namespace scalehp

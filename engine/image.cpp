@@ -769,15 +769,9 @@ class TempCopy {
       else
         name_ = name;
     }
-    for (size_t done = 0; done < bytes.size();) {
-      const ssize_t n = ::write(fd_, bytes.data() + done, bytes.size() - done);
-      if (n < 0 && errno == EINTR) continue;
-      if (n <= 0) {
-        const int err = n < 0 ? errno : ENOSPC;
-        release();
-        fail(err, label, dir);
-      }
-      done += size_t(n);
+    if (int err = 0; !write_to_fd(fd_, bytes.data(), bytes.size(), &err)) {
+      release();
+      fail(err, label, dir);
     }
     path_ = name_.empty() ? "/proc/self/fd/" + std::to_string(fd_) : name_;
   }
