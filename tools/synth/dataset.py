@@ -34,10 +34,13 @@ def generate_one(seed, index, long_edge=None, square=False, hands=(0, 3)):
     return jpg, K.tolist(), ann, (w, h)
 
 
+def _json_line(obj):
+    return json.dumps(obj, separators=(",", ":")) + "\n"
+
+
 def _dump(path, obj):
     with open(path, "w") as f:
-        json.dump(obj, f, separators=(",", ":"))
-        f.write("\n")
+        f.write(_json_line(obj))
 
 
 class Progress:
@@ -192,9 +195,9 @@ def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), 
     # The journal is rewritten with the entries kept, so that a line cut short by a kill is not
     # followed by the new ones.
     journal = open(os.path.join(out, JOURNAL), "w")
-    journal.write(json.dumps(header, separators=(",", ":")) + "\n")
+    journal.write(_json_line(header))
     for e in before:
-        journal.write(json.dumps(e, separators=(",", ":")) + "\n")
+        journal.write(_json_line(e))
     journal.flush()
     Ks = [e["K"] for e in before]
     anns = [e["hands"] for e in before]
@@ -216,9 +219,8 @@ def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), 
             with open(_image_name(out, i), "wb") as f:
                 f.write(jpg)
             # The image is whole on disk before its line is: a line always describes its file.
-            journal.write(json.dumps({"index": i, "bytes": len(jpg), "crc32": zlib.crc32(jpg),
-                                      "K": K, "hands": ann, "size": list(size)},
-                                     separators=(",", ":")) + "\n")
+            journal.write(_json_line({"index": i, "bytes": len(jpg), "crc32": zlib.crc32(jpg),
+                                      "K": K, "hands": ann, "size": list(size)}))
             journal.flush()
             Ks.append(K)
             anns.append(ann)
