@@ -14,7 +14,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from scalehp_ref.files import RefusedInput, terminal_text  # noqa: E402 - torch-free, as the rest is imported late
+from scalehp_ref.files import RefusedInput, os_error_text, terminal_text  # noqa: E402 - torch-free, as the rest is imported late
 
 
 def blas_oversubscription(threads, env=None, cores=None):
@@ -558,7 +558,7 @@ def main(argv=None):
         print(terminal_text(f"error: {e}"), file=sys.stderr)
         raise SystemExit(2) from None
     except OSError as e:  # a file that cannot be written, a device that fails
-        raise SystemExit(terminal_text(f"error: {e}")) from None
+        raise SystemExit(terminal_text(f"error: {os_error_text(e)}")) from None
     except KeyboardInterrupt:  # Ctrl-C: one line, not a traceback
         print("stopped (Ctrl-C)", file=sys.stderr)
         raise SystemExit(130) from None

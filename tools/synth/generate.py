@@ -104,9 +104,18 @@ def main(argv=None):
         return 1
     cv2.setNumThreads(1)
     try:
+        os.makedirs(a.out, exist_ok=True)
+    except OSError as e:
+        sys.stderr.write(f"generate.py: error: --out '{a.out}': cannot create the directory: {e.strerror}\n")
+        return 2
+    try:
         dataset.write_dataset(a.out, a.count, a.seed, a.size, a.square, a.hands, a.jobs,
                               a.preview, progress=not a.quiet)
-    except (OSError, ValueError) as e:
+    except OSError as e:  # "PATH: REASON", not "[Errno 28] REASON: 'PATH'"
+        where = f"{os.fsdecode(e.filename)}: " if isinstance(e.filename, (str, bytes)) else ""
+        sys.stderr.write(f"generate.py: error: {where}{e.strerror or e}\n")
+        return 1
+    except ValueError as e:
         sys.stderr.write(f"generate.py: error: {e}\n")
         return 1
     except KeyboardInterrupt:

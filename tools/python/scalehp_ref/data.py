@@ -127,6 +127,22 @@ def project_np(K, xyz):
                      K[1, 1] * xyz[:, 1] / xyz[:, 2] + K[1, 2]], -1)
 
 
+def check_dataset(root):
+    """The K file of the dataset directory root; ValueError where root is not a dataset's
+    directory (not one, a FreiHAND download's root, no K file), before anything is read."""
+    check_data_dir(root)
+    refuse_freihand_root(root)
+    kp = annotation_file(root, "K")
+    if kp is None:
+        # generate.py writes K.json last, and keeps partial.jsonl until it has (docs/SYNTH.md)
+        if os.path.isfile(os.path.join(root, "partial.jsonl")):
+            raise ValueError(f"{root}: no K.json: generate.py was stopped while it wrote this "
+                             "dataset (its partial.jsonl is there); the same generate.py "
+                             "command finishes it")
+        raise ValueError(f"{root}: no K.json")
+    return kp
+
+
 class HandDataset:
     """Lists samples: image path, K (3x3), hands (list of dict xyz [21,3], uv [21,2], box)."""
 
@@ -134,16 +150,7 @@ class HandDataset:
         """The first limit images of the dataset at root (all without a limit); a dataset
         without images is refused, the message naming what they were for (purpose)."""
         self.root = root
-        check_data_dir(root)
-        refuse_freihand_root(root)
-        kp = annotation_file(root, "K")
-        if kp is None:
-            # generate.py writes K.json last, and keeps partial.jsonl until it has (docs/SYNTH.md)
-            if os.path.isfile(os.path.join(root, "partial.jsonl")):
-                raise ValueError(f"{root}: no K.json: generate.py was stopped while it wrote this "
-                                 "dataset (its partial.jsonl is there); the same generate.py "
-                                 "command finishes it")
-            raise ValueError(f"{root}: no K.json")
+        kp = check_dataset(root)
         self.K = _load_json(kp)
         if not isinstance(self.K, list):
             raise ValueError(f"{kp}: expected a list of 3x3 matrices (one per image)")

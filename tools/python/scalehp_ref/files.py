@@ -1,5 +1,6 @@
 """Reading a whole file a user named, with the engine's messages, and writing one whole
 (engine/file_bytes.cpp)."""
+import errno
 import itertools
 import os
 import tempfile
@@ -42,6 +43,26 @@ def terminal_text(text):
     return "".join(out)
 
 
+def os_error_text(e):
+    """An OSError in the engine's words, "PATH: REASON" ("out/a.npy: No space left on device"),
+    not Python's "[Errno 28] No space left on device: 'out/a.npy'"."""
+    reason = e.strerror or str(e)
+    names = [n for n in (e.filename, e.filename2) if n is not None]
+    names = [os.fsdecode(n) if isinstance(n, bytes) else str(n) for n in names]
+    return f"{' -> '.join(names)}: {reason}" if names else reason
+
+
+def make_out_dir(path, flag="--out"):
+    """Creates the output directory `path` (and its parents) unless it is there: RefusedInput
+    "--out PATH: cannot create the directory: REASON" where it cannot be (scalehp infer's words),
+    a file of that name among the reasons ("Not a directory")."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        reason = os.strerror(errno.ENOTDIR) if isinstance(e, FileExistsError) else e.strerror or str(e)
+        raise RefusedInput(f"{flag} {path}: cannot create the directory: {reason}") from None
+
+
 def read_file_bytes(path, what, error=ValueError):
     """The file's bytes, or `error` (a ValueError) in the engine's words: "PATH: is a directory,
     not a model file", "PATH: cannot open the image file: No such file or directory"."""
@@ -80,7 +101,15 @@ def write_file_whole(path, dump):
     renamed over it, so that a full disk never leaves a cut file in place of the previous one
     and a run killed midway leaves nothing; where the file system has no unnamed files, into a
     named temporary, removed on failure. A path that is not a regular file (a pipe,
-    /dev/stdout) is written as it is. The engine's write_file_bytes does the same."""
+    /dev/stdout) is written as it is. The engine's write_file_bytes does the same, and so is a
+    failure worded: an OSError "cannot write PATH: REASON", naming `path`, not the temporary."""
+    try:
+        _write_file_whole(path, dump)
+    except OSError as e:
+        raise OSError(e.errno, f"cannot write {path}: {e.strerror or e}") from None
+
+
+def _write_file_whole(path, dump):
     if os.path.exists(path) and not os.path.isfile(path):
         with open(path, "wb") as f:
             dump(f)

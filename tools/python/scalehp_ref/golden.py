@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from .config import get_config
+from .files import make_out_dir
 from .model import ScaleHP
 from .model_io import export_model, load_model
 from .preprocess import check_intrinsics, load_rgb
@@ -17,7 +18,7 @@ def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None
     """float64: run the forward pass in double precision (the model file's float32 weights,
     widened exactly), so that the files are the float32 roundings of a near-exact result:
     the arbiter between two float32 backends. The files stay float32."""
-    os.makedirs(out, exist_ok=True)
+    make_out_dir(out)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     if model_path:

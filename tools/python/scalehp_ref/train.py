@@ -13,9 +13,9 @@ import numpy as np
 import torch
 
 from .config import get_config, validate_config
-from .data import HandDataset, prepare_sample
+from .data import HandDataset, check_dataset, prepare_sample
 from .detector import box_cxcywh_to_xyxy, box_iou
-from .files import RefusedInput, write_file_whole
+from .files import RefusedInput, make_out_dir, os_error_text, write_file_whole
 from .losses import detection_loss, hand_loss, joint_heatmap_loss
 from .layers import MLP
 from .preprocess import MEAN, STD
@@ -309,9 +309,13 @@ def save_ckpt(path, model, opt, stage, step, extra=None):
 def load_checkpoint(path, keys=("cfg", "model"), advice=""):
     """A training checkpoint (save_ckpt's dict) holding at least `keys`; RefusedInput naming the
     file, with `advice` after the reason, if it is none (a damaged or foreign file)."""
+    if os.path.isdir(path):
+        raise RefusedInput(f"{path}: is a directory, not a training checkpoint{advice}")
     try:
         state = torch.load(path)
-    except Exception as e:  # noqa: BLE001 - pickle, zip and I/O errors alike
+    except OSError as e:  # one that is not there, or cannot be read
+        raise RefusedInput(f"{path}: cannot read the training checkpoint: {e.strerror or e}{advice}") from None
+    except Exception as e:  # noqa: BLE001 - pickle and zip errors alike
         raise RefusedInput(f"{path}: not a training checkpoint ({e}){advice}") from None
     missing = [k for k in keys if k not in state] if isinstance(state, dict) else list(keys)
     if missing:
@@ -688,7 +692,7 @@ def lock_run_dir(out):
     given the same --out (a resume typed in another terminal) would overwrite the first's
     last.pt step by step, each resuming from the other's checkpoints. It is refused by name."""
     import fcntl
-    os.makedirs(out, exist_ok=True)
+    make_out_dir(out)
     fh = open(os.path.join(out, ".lock"), "a+")
     try:
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -728,6 +732,7 @@ def _run(args):
     if args.export:
         check_export_path(args.export)
     rng = random.Random(args.seed)
+    check_dataset(args.data)  # before --out is made: a mistyped --data leaves no empty run folder
     lock = lock_run_dir(args.out)  # noqa: F841 - held until the run returns
     ckpt = os.path.join(args.out, "last.pt")
     # where the run resumes from: save_ckpt writes it whole, but it may have been damaged or
@@ -754,7 +759,6 @@ def _run(args):
     if args.box_threshold is not None:
         # inference only, so it may change on a resumed run too
         cfg["box_threshold"] = args.box_threshold
-    os.makedirs(args.out, exist_ok=True)
     model = ScaleHP(cfg)
     if args.heatmap > 0:
         attach_heatmap_head(model)
@@ -817,7 +821,7 @@ def _run(args):
         try:
             export_model(model, args.export, fp16=args.fp16)
         except OSError as e:  # the run is not lost: its checkpoint holds the model
-            raise SystemExit(f"error: --export {args.export}: {e.strerror or e}; the trained model is in "
+            raise SystemExit(f"error: --export: {os_error_text(e)}; the trained model is in "
                              f"{ckpt}: `ref.py export --checkpoint {ckpt} --out FILE` writes it") from None
         log(f"exported {args.export}")
     return model

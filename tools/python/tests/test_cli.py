@@ -375,6 +375,36 @@ def test_every_subcommand_words_its_bad_input(tmp_path):
         assert bad.returncode == 2 and msg in bad.stderr and "Traceback" not in bad.stderr, (args, bad.stderr)
 
 
+def test_folders_and_files_that_cannot_be_made_are_named(tmp_path):
+    """An --out that cannot be made, a checkpoint that is not a file and a model file that cannot
+    be written, each in one line of scalehp's words: Python's "[Errno 17] File exists: 'x'" said
+    neither what was wanted nor why, and a write's failure named its temporary file. A --data
+    that is no dataset leaves no empty run folder behind."""
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 2, seed=3, size=(96, 72))
+    model = os.path.join(GOLDEN, "model.safetensors")
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    not_a_dir = "cannot create the directory: Not a directory"
+    for args, code, line in (
+            (("golden", "--out", str(blocker)), 2, f"error: --out {blocker}: {not_a_dir}"),
+            (("golden", "--out", str(blocker / "g")), 2, f"error: --out {blocker / 'g'}: {not_a_dir}"),
+            (("train", "--data", str(tmp_path / "d"), "--out", str(blocker)), 2, f"error: --out {blocker}: {not_a_dir}"),
+            (("train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "run")), 2,
+             f"error: {tmp_path / 'none'}: no such directory"),
+            (("export", "--checkpoint", str(tmp_path), "--out", str(tmp_path / "e")), 2,
+             f"error: {tmp_path}: is a directory, not a training checkpoint"),
+            (("export", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "e")), 2,
+             f"error: {tmp_path / 'none.pt'}: cannot read the training checkpoint: No such file or directory"),
+            (("average", "--out", str(tmp_path / "no" / "m.safetensors"), model, model), 1,
+             f"error: cannot write {tmp_path / 'no' / 'm.safetensors'}: No such file or directory")):
+        p = run(*args, check=False)
+        assert p.returncode == code and p.stderr.strip().splitlines()[-1] == line, (args, p.stderr)
+        assert "Traceback" not in p.stderr and "Errno" not in p.stderr, (args, p.stderr)
+    assert not (tmp_path / "run").exists()
+    assert sorted(os.listdir(tmp_path)) == ["d", "file"]  # no temporary left by the failed write
+
+
 def test_init_detector_brings_its_configuration(tmp_path):
     from scalehp_ref.model_io import load_model
     from scalehp_ref.stickdata import write_dataset

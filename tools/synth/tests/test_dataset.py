@@ -136,6 +136,10 @@ def test_output_path_that_is_a_file_is_an_error(tmp_path):
     f.write_text("x")
     r = run_generate("--out", f, "--count", 1, "--seed", 1)
     assert r.returncode == 2 and "not a directory" in r.stderr
+    # below a file: said as scalehp infer says it, not as Python's "[Errno 20] ...: 'PATH'"
+    r = run_generate("--out", f / "d", "--count", 1, "--seed", 1)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr == f"generate.py: error: --out '{f / 'd'}': cannot create the directory: Not a directory\n"
 
 
 def test_output_directory_of_other_files_is_refused(tmp_path):
