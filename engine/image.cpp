@@ -850,6 +850,7 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   cv::Mat img;
   bool rgb_order = false;        // libjpeg and libpng give colour in RGB order, OpenCV in BGR
   std::vector<uint8_t> storage;  // libjpeg's and libpng's output
+  char err[1024] = "";           // the module's reason, where OpenCV gives one
   try {
     if (is_jpeg(bytes)) {
       img = decode_jpeg(bytes, label, &storage);
@@ -858,7 +859,6 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
       img = decode_png(bytes, label, &storage);
       rgb_order = true;
     } else {
-      char err[1024] = "";
       const ImgCodecs& codecs = imgcodecs(label);
       bool decoded;
       if (decodes_from_memory(bytes)) {
@@ -882,7 +882,8 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   if (img.empty()) {
     if (const char* format = undecodable_format(bytes))
       throw InputError(label + ": " + format + ", which OpenCV cannot decode (convert it to JPEG or PNG)");
-    throw InputError(label + ": not an image OpenCV can decode, or a corrupt/truncated one");
+    throw InputError(label + ": not an image OpenCV can decode, or a corrupt/truncated one" +
+                     (err[0] ? std::string(" (OpenCV: ") + err + ")" : ""));
   }
   refuse_huge(img.cols, img.rows, label);
   if (img.dims != 2 || img.cols < 1 || img.rows < 1) throw InputError(label + ": the image has no pixels");

@@ -543,6 +543,32 @@ TEST(Image, NamesTheFormatsOpenCvCannotDecode) {
             "img: not an image OpenCV can decode, or a corrupt/truncated one");
 }
 
+TEST(Image, DamagedFilesOfOpenCvsOwnDecodersAreRefusedWithItsReason) {
+  // OpenCV's imread catches what its decoders throw and prints it to std::cerr,
+  // naming the engine's temporary copy ("imread_('/proc/self/fd/3'): can't read
+  // header: unknown exception"), and OpenJPEG's errors go to its log there too:
+  // a stray line, then an error that did not say why. The reason is now the
+  // error's, and nothing reaches stderr. tools/scalehp/tests' twin checks the
+  // reference's words.
+  cv::Mat floats(40, 50, CV_32FC3);
+  cv::RNG(5).fill(floats, cv::RNG::UNIFORM, 0.0, 1.0);
+  const std::vector<uint8_t> exr = encode(floats, ".exr"), hdr = encode(floats, ".hdr");
+  const std::vector<uint8_t> jp2 = encode(random_bgr(50, 40, CV_8UC3, 7), ".jp2");
+  const std::string opencv = "img: not an image OpenCV can decode, or a corrupt/truncated one (OpenCV: ";
+  const auto cut = [](const std::vector<uint8_t>& b, size_t n) {
+    return std::vector<uint8_t>(b.begin(), b.begin() + n);
+  };
+  testing::internal::CaptureStderr();
+  EXPECT_EQ(error_of(cut(exr, 300)), opencv + "can't read header)");
+  EXPECT_EQ(error_of(cut(hdr, hdr.size() / 2)), opencv + "can't read data: RGBE read error)");
+  EXPECT_EQ(error_of(cut(jp2, 20)),
+            opencv + "OpenJPEG2000: Invalid box size 20 for box 'ftyp'. Need 12 bytes, 0 bytes remaining)");
+  EXPECT_EQ(scalehp::decode_image(exr, "img").width, 50);  // the whole files decode
+  EXPECT_EQ(scalehp::decode_image(hdr, "img").width, 50);
+  EXPECT_EQ(scalehp::decode_image(jp2, "img").width, 50);
+  EXPECT_EQ(testing::internal::GetCapturedStderr(), "");
+}
+
 TEST(Image, ResizeMatchesTheReferencesOpenCvResize) {
   // The Python reference resizes the 8-bit RGB image with cv2.resize(INTER_LINEAR)
   // and normalizes in float32; the engine must produce the same input exactly.

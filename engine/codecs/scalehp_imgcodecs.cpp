@@ -2,38 +2,105 @@
 
 #include <algorithm>
 #include <cstring>
+#include <iostream>
+#include <mutex>
 #include <opencv2/imgcodecs.hpp>
+#include <regex>
+#include <sstream>
 #include <string>
 
 namespace {
 
-int failed(const cv::Exception& e, char* err, size_t err_size) {
-  if (err_size > 0) {
-    const size_t n = std::min(e.err.size(), err_size - 1);
-    std::memcpy(err, e.err.data(), n);
-    err[n] = '\0';
+void copy_to(const std::string& s, char* err, size_t err_size) {
+  if (err_size == 0) return;
+  const size_t n = std::min(s.size(), err_size - 1);
+  std::memcpy(err, s.data(), n);
+  err[n] = '\0';
+}
+
+// What OpenCV's imread/imdecode write to std::cerr while they run. Where a
+// decoder throws, they catch it and print "imread_('PATH'): can't read
+// header: WHAT" there rather than raise it, PATH being the /proc/self/fd name
+// of the engine's temporary copy: a stray line before the engine's own error.
+// Held here, it becomes that error's reason. std::cerr is the process's, so
+// one decode at a time holds it.
+class CerrCapture {
+ public:
+  CerrCapture() : lock_(mutex()), old_(std::cerr.rdbuf(text_.rdbuf())) {}
+  ~CerrCapture() { std::cerr.rdbuf(old_); }
+  CerrCapture(const CerrCapture&) = delete;
+  CerrCapture& operator=(const CerrCapture&) = delete;
+
+  // The decoder's complaint where `img` came out empty (reason()); else the
+  // text goes on to std::cerr, where OpenCV meant it to go.
+  void finish(const cv::Mat& img, char* err, size_t err_size) {
+    std::cerr.rdbuf(old_);
+    const std::string s = text_.str();
+    if (s.empty()) return;
+    if (img.empty())
+      copy_to(reason(s.substr(0, s.find('\n'))), err, err_size);  // the first complaint
+    else
+      std::cerr << s << std::flush;
   }
-  return 0;
+
+ private:
+  // One of OpenCV's lines, shorn of what names OpenCV's code rather than the
+  // file: "imread_('/proc/self/fd/3'): can't read data: OpenCV(4.6.0)
+  // .../rgbe.cpp:88: error: (-2:Unspecified error) RGBE read error in function
+  // 'rgbe_error'" is "can't read data: RGBE read error"; "[ERROR:0@0.125]
+  // global .../grfmt_jpeg2000_openjpeg.cpp (299) errorLogCallback
+  // OpenJPEG2000: Invalid box size" is "OpenJPEG2000: Invalid box size"; a
+  // final "unknown exception" goes.
+  static std::string reason(std::string s) {
+    static const std::regex call(R"(^im(read|decode)_\('.*'\): )");
+    static const std::regex log(R"(^\[[A-Z]+:[^\]]*\] \S+ \S+ \(\d+\) \S+ )");
+    static const std::regex exception(R"(OpenCV\([^)]*\) \S+: error: \([^)]*\) (.*) in function '[^']*'$)");
+    static const std::regex unknown(R"(: unknown exception$)");
+    s = std::regex_replace(s, call, "");
+    s = std::regex_replace(s, log, "");
+    s = std::regex_replace(s, exception, "$1");
+    s = std::regex_replace(s, unknown, "");
+    while (!s.empty() && s.back() == ' ') s.pop_back();
+    return s;
+  }
+
+  static std::mutex& mutex() {
+    static std::mutex m;
+    return m;
+  }
+  std::lock_guard<std::mutex> lock_;
+  std::ostringstream text_;
+  std::streambuf* old_;
+};
+
+template <class Decode>
+int run(Decode decode, void* out, char* err, size_t err_size) {
+  if (err_size > 0) err[0] = '\0';
+  cv::Mat& img = *static_cast<cv::Mat*>(out);
+  CerrCapture cerr;
+  try {
+    img = decode();
+  } catch (const cv::Exception& e) {
+    cerr.finish(cv::Mat(), nullptr, 0);
+    copy_to(e.err, err, err_size);
+    return 0;
+  }
+  cerr.finish(img, err, err_size);
+  return 1;
 }
 
 }  // namespace
 
 extern "C" int scalehp_imgcodecs_decode(const unsigned char* bytes, size_t size, void* out, char* err,
                                         size_t err_size) {
-  try {
-    const cv::Mat raw(1, static_cast<int>(size), CV_8UC1, const_cast<unsigned char*>(bytes));
-    *static_cast<cv::Mat*>(out) = cv::imdecode(raw, cv::IMREAD_UNCHANGED);
-    return 1;
-  } catch (const cv::Exception& e) {
-    return failed(e, err, err_size);
-  }
+  return run(
+      [&] {
+        const cv::Mat raw(1, static_cast<int>(size), CV_8UC1, const_cast<unsigned char*>(bytes));
+        return cv::imdecode(raw, cv::IMREAD_UNCHANGED);
+      },
+      out, err, err_size);
 }
 
 extern "C" int scalehp_imgcodecs_read(const char* path, void* out, char* err, size_t err_size) {
-  try {
-    *static_cast<cv::Mat*>(out) = cv::imread(path, cv::IMREAD_UNCHANGED);
-    return 1;
-  } catch (const cv::Exception& e) {
-    return failed(e, err, err_size);
-  }
+  return run([&] { return cv::imread(path, cv::IMREAD_UNCHANGED); }, out, err, err_size);
 }

@@ -8,7 +8,9 @@
 //
 // `out` is a cv::Mat*; it is left empty where OpenCV does not decode the
 // image. A cv::Exception is caught here: 0 is returned then, with its message
-// in err (err_size bytes, NUL-terminated). 1 otherwise.
+// in err (err_size bytes, NUL-terminated). 1 otherwise, err then holding what
+// OpenCV printed to std::cerr about an image it left empty ("can't read
+// header"), or "". Nothing of OpenCV's reaches std::cerr unless it decoded.
 #include <stddef.h>
 
 #ifdef __cplusplus

@@ -374,15 +374,19 @@ def decode_rgb(data, label="image"):
         cut = cut_short(data, *size)
         if cut:
             raise ValueError(f"{label}: {cut}")
+    why = ""  # OpenCV's reason for an image it leaves empty, where it prints one
     try:
         if data[:3] == b"\xff\xd8\xff":
             img = _imdecode_jpeg(data, label)
         elif data[:8] == b"\x89PNG\r\n\x1a\n":
             img = _imdecode_png(data, label)
-        elif decodes_from_memory(data):
-            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         else:
-            img = _imread_copy(data, label)
+            img, printed = _decode_printed(
+                (lambda: cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED))
+                if decodes_from_memory(data) else lambda: _imread_copy(data, label))
+            if img is not None and img.size and printed:
+                print("\n".join(printed), file=sys.stderr)
+            why = opencv_reason(printed[0]) if printed else ""
     except cv2.error as e:
         if "CV_IO_MAX_IMAGE_PIXELS" in e.err:  # OpenCV's own limit, in a format peek_size does not read
             raise ValueError(f"{label}: its header declares more pixels than OpenCV decodes, far more than the "
@@ -392,7 +396,8 @@ def decode_rgb(data, label="image"):
         format = undecodable_format(data)
         if format:
             raise ValueError(f"{label}: {format}, which OpenCV cannot decode (convert it to JPEG or PNG)")
-        raise ValueError(f"{label}: not an image OpenCV can decode, or a corrupt/truncated one")
+        raise ValueError(f"{label}: not an image OpenCV can decode, or a corrupt/truncated one"
+                         + (f" (OpenCV: {why})" if why else ""))
     refuse_huge(img.shape[1], img.shape[0], label)
     if img.dtype == np.uint16:
         img = ((img.astype(np.uint32) + 128) // 257).astype(np.uint8)
@@ -409,15 +414,15 @@ def decode_rgb(data, label="image"):
     return np.ascontiguousarray(cv2.cvtColor(orient(img, exif_orientation(data)), code))
 
 
-def _imdecode_printed(data):
-    """cv2.imdecode(IMREAD_UNCHANGED) of `data`, and the lines OpenCV and its libraries printed to
-    stderr meanwhile (read from a memfd put in its place). Lines of OpenCV's own log are passed on."""
+def _decode_printed(decode):
+    """decode()'s image, and the lines OpenCV and its libraries printed to stderr meanwhile (read
+    from a memfd put in its place)."""
     sys.stderr.flush()
     printed, saved = os.memfd_create("scalehp-decoder-messages", os.MFD_CLOEXEC), os.dup(2)
     try:
         os.dup2(printed, 2)
         try:
-            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+            img = decode()
         finally:
             os.dup2(saved, 2)
         os.lseek(printed, 0, os.SEEK_SET)
@@ -425,7 +430,24 @@ def _imdecode_printed(data):
     finally:
         os.close(printed)
         os.close(saved)
-    lines = text.splitlines()
+    return img, [line for line in text.splitlines() if line.strip()]
+
+
+def opencv_reason(line):
+    """One of OpenCV's lines, shorn of what names OpenCV's code rather than the file, as the
+    engine's image-codec module words it (engine/codecs/scalehp_imgcodecs.cpp): "imread_('/proc/
+    self/fd/3'): can't read data: OpenCV(4.6.0) .../rgbe.cpp:88: error: (-2:Unspecified error)
+    RGBE read error in function 'rgbe_error'" is "can't read data: RGBE read error"."""
+    line = re.sub(r"^im(read|decode)_\('.*'\): ", "", line)
+    line = re.sub(r"^\[[A-Z]+:[^\]]*\] \S+ \S+ \(\d+\) \S+ ", "", line)
+    line = re.sub(r"OpenCV\([^)]*\) \S+: error: \([^)]*\) (.*) in function '[^']*'$", r"\1", line)
+    return re.sub(r": unknown exception$", "", line).rstrip(" ")
+
+
+def _imdecode_printed(data):
+    """cv2.imdecode(IMREAD_UNCHANGED) of `data`, and the lines OpenCV and its libraries printed to
+    stderr meanwhile. Lines of OpenCV's own log are passed on."""
+    img, lines = _decode_printed(lambda: cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED))
     log = [line for line in lines if line.startswith("[")]
     if log:
         print("\n".join(log), file=sys.stderr)

@@ -526,6 +526,27 @@ def test_truncated_png_bmp_and_pnm_are_refused_by_name_as_the_engine_refuses_the
         refused_alike(str(tmp_path / name), data, model, want)
 
 
+def test_damaged_files_of_opencvs_own_decoders_are_refused_with_its_reason_in_one_line(tmp_path):
+    """An OpenEXR, Radiance HDR or JPEG 2000 that OpenCV's decoders give up on: OpenCV printed
+    "imread_('/proc/self/fd/3'): can't read header: unknown exception" (naming the engine's
+    temporary copy) or a line of its log, and then both tools said only that it cannot be
+    decoded. Both now say why, in one line, the same. tests/image_test.cpp's
+    DamagedFilesOfOpenCvsOwnDecodersAreRefusedWithItsReason."""
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 7)
+    exr = cv2.imencode(".exr", smooth(50, 40, 5, 1.0, np.float32))[1].tobytes()
+    hdr = cv2.imencode(".hdr", smooth(50, 40, 6, 1.0, np.float32))[1].tobytes()
+    jp2 = cv2.imencode(".jp2", smooth(50, 40, 7))[1].tobytes()
+    opencv = "not an image OpenCV can decode, or a corrupt/truncated one (OpenCV: "
+    for name, data, why in (("c.exr", exr[:300], "can't read header"),
+                            ("c.hdr", hdr[:len(hdr) // 2], "can't read data: RGBE read error"),
+                            ("c.jp2", jp2[:20], "OpenJPEG2000: Invalid box size 20 for box 'ftyp'. Need 12 bytes, "
+                                                "0 bytes remaining"),
+                            ("h.jp2", jp2[:len(jp2) // 2],
+                             "OpenJPEG2000: Tile part length size inconsistent with stream length")):
+        refused_alike(str(tmp_path / name), data, model, opencv + why + ")")
+
+
 @pytest.mark.parametrize("kind", ["jpeg_exif_6", "png_exif_5", "png16_rgb", "png16_gray", "png_rgba",
                                   "tiff_float"])
 def test_image_files_decode_alike_in_the_engine_and_the_reference(tmp_path, kind):
