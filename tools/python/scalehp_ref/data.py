@@ -11,7 +11,9 @@ from .solver import imr_scale
 
 
 def _load_json(path):
-    with open(path) as f:
+    """A dataset's JSON file, UTF-8 with or without the byte-order mark an editor on Windows
+    writes (nlohmann::json, the engine's reader, skips it too)."""
+    with open(path, encoding="utf-8-sig") as f:
         try:
             return json.load(f)
         except (json.JSONDecodeError, UnicodeDecodeError) as e:

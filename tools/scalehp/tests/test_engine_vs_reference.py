@@ -596,6 +596,26 @@ def test_a_dataset_in_millimetres_is_refused_by_both_tools_alike(tmp_path):
     assert ref.returncode == 2 and ref.stderr.splitlines()[-1] == "error: " + want, ref.stderr
 
 
+def test_a_dataset_whose_json_begins_with_a_byte_order_mark_is_read_by_both_tools(tmp_path):
+    """K.json and hands.json saved by an editor that writes a UTF-8 byte-order mark (Notepad):
+    the engine's reader skips it, and ref.py eval refused the file ("malformed JSON (Unexpected
+    UTF-8 BOM ...)"). Both now give the metrics of the same files without it."""
+    from scalehp_ref.stickdata import write_dataset
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 4)
+    plain, marked = tmp_path / "plain", tmp_path / "marked"
+    write_dataset(str(plain), 3, seed=5, size=(96, 72))
+    write_dataset(str(marked), 3, seed=5, size=(96, 72))
+    for name in ("K.json", "hands.json"):
+        (marked / name).write_bytes(b"\xef\xbb\xbf" + (plain / name).read_bytes())
+    for cmd in ([CLI, "eval", "--model", model, "--backend", "cpu", "--json", "--data"],
+                [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval", "--model", model, "--json",
+                 "--data"]):
+        runs = [subprocess.run(cmd + [str(d)], capture_output=True, text=True, timeout=120) for d in (plain, marked)]
+        assert all(r.returncode == 0 for r in runs), (cmd[0], runs[1].stderr)
+        assert json.loads(runs[0].stdout) == json.loads(runs[1].stdout), cmd[0]
+
+
 @pytest.mark.parametrize("mode", [[], ["--oracle-boxes"], ["--oracle-boxes", "--gt-parts", "2d"],
                                   ["--gt-parts", "3d,scale"]])
 def test_eval_of_the_bundled_model_matches_the_reference(tmp_path, mode):
