@@ -274,6 +274,17 @@ static std::vector<char> read_file(const std::string& path) {
   return std::vector<char>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
 }
 
+// $NAME as a switch: off when unset or empty, "0" or "1" else. Any other value
+// ("yes", "true") is refused rather than taken as off: a user who asked for
+// validation must not get a run without it.
+static bool flag_from_environment(const char* name) {
+  const char* v = std::getenv(name);
+  if (!v || !*v) return false;
+  const std::string s = v;
+  if (s != "0" && s != "1") throw InputError(std::string(name) + "='" + s + "' must be 1 (on) or 0 (off)");
+  return s == "1";
+}
+
 // $SCALEHP_MIN_ALIGNMENT: 0 when unset, else a power of two from 16 to 65536.
 static uint64_t alignment_from_environment() {
   const char* v = std::getenv("SCALEHP_MIN_ALIGNMENT");
@@ -287,14 +298,13 @@ static uint64_t alignment_from_environment() {
 }
 
 Context::Context(const ContextOptions& options) : force_staging_(options.force_staging) {
-  const char* staging = std::getenv("SCALEHP_FORCE_STAGING");
-  if (staging && std::string(staging) == "1") force_staging_ = true;
+  if (flag_from_environment("SCALEHP_FORCE_STAGING")) force_staging_ = true;
   if (options.min_alignment && (options.min_alignment & (options.min_alignment - 1)))
     throw Error("ContextOptions::min_alignment " + std::to_string(options.min_alignment) +
                 " is not a power of two");
   const uint64_t min_alignment = std::max<uint64_t>(options.min_alignment, alignment_from_environment());
-  const char* env_val = std::getenv("SCALEHP_VALIDATION");
-  validation_ = options.validation >= 0 ? options.validation == 1 : (env_val && std::string(env_val) == "1");
+  const bool env_validation = flag_from_environment("SCALEHP_VALIDATION");
+  validation_ = options.validation >= 0 ? options.validation == 1 : env_validation;
   VkDebugUtilsMessengerCreateInfoEXT mci{VK_STRUCTURE_TYPE_DEBUG_UTILS_MESSENGER_CREATE_INFO_EXT};
   mci.messageSeverity =
       VK_DEBUG_UTILS_MESSAGE_SEVERITY_WARNING_BIT_EXT | VK_DEBUG_UTILS_MESSAGE_SEVERITY_ERROR_BIT_EXT;

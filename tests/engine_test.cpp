@@ -168,6 +168,25 @@ TEST(Context, StagingAndAlignmentKnobsFromTheEnvironment) {
       EXPECT_NE(std::string(e.what()).find("SCALEHP_MIN_ALIGNMENT"), std::string::npos) << e.what();
     }
   }
+  // The switches are 0 or 1: "yes" or "true" was taken as off, so that asking
+  // for validation that way ran without it, silently.
+  for (const char* name : {"SCALEHP_VALIDATION", "SCALEHP_FORCE_STAGING"}) {
+    for (const char* bad : {"yes", "true", "on", "2", " 1"}) {
+      ScopedEnv env(name, bad);
+      try {
+        Context ctx(ContextOptions{});
+        ADD_FAILURE() << name << "=" << bad << " was taken";
+      } catch (const InputError& e) {
+        EXPECT_EQ(std::string(e.what()), std::string(name) + "='" + bad + "' must be 1 (on) or 0 (off)");
+      }
+    }
+    ScopedEnv off(name, "0");
+    EXPECT_NO_THROW(Context{ContextOptions{}});
+  }
+  {
+    ScopedEnv staging("SCALEHP_FORCE_STAGING", "0");
+    EXPECT_FALSE(Context(ContextOptions{}).force_staging());
+  }
 }
 
 TEST(Context, DeviceChoiceByIndexAndName) {

@@ -96,6 +96,16 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
   const CliRun env = run("eval --data '" + data.string() + "' --backend cpu --json", "SCALEHP_MODEL='" + kModel + "'");
   ASSERT_EQ(env.rc, 0) << env.err;
   EXPECT_EQ(nlohmann::json::parse(env.out), m);
+  // A $SCALEHP_MODEL that is not there is the user's file, not "the bundled model".
+  const std::string gone = (dir_ / "gone.safetensors").string();
+  const CliRun missing =
+      run("eval --data '" + data.string() + "' --backend cpu", "SCALEHP_MODEL='" + gone + "'");
+  EXPECT_EQ(missing.rc, 2);
+  EXPECT_NE(
+      missing.err.find("SCALEHP_MODEL=" + gone + ": cannot open the model file: No such file or directory"),
+      std::string::npos)
+      << missing.err;
+  EXPECT_EQ(missing.err.find("bundled model " + gone), std::string::npos) << missing.err;
   // Bad datasets are input errors.
   EXPECT_EQ(run("eval --model '" + kModel + "' --data '" + (dir_ / "nothing").string() + "'").rc, 2);
   const CliRun no_data = run("eval --model '" + kModel + "'");

@@ -1,8 +1,10 @@
 #include "model_cli.h"
 
+#include <cerrno>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <fstream>
 #include <nlohmann/json.hpp>
 
@@ -31,8 +33,13 @@ std::string default_model_path() {
 
 std::shared_ptr<Model> open_model(const std::string& path) {
   const std::string p = path.empty() ? default_model_path() : path;
-  if (path.empty() && !std::ifstream(p))
+  if (path.empty() && !std::ifstream(p)) {
+    const int err = errno;
+    if (const char* env = std::getenv("SCALEHP_MODEL"); env && *env)  // the user's file, not the bundled one
+      throw InputError("SCALEHP_MODEL=" + p + ": cannot open the model file: " + std::strerror(err) +
+                       " (pass --model FILE, or unset SCALEHP_MODEL for the bundled model)");
     throw InputError("the bundled model " + p + " is missing; pass --model FILE (or set SCALEHP_MODEL)");
+  }
   return Model::load(p);
 }
 
