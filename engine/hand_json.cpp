@@ -35,6 +35,38 @@ const nlohmann::json& list(const nlohmann::json& j, const std::string& file, con
 
 std::string at(const std::string& where, std::size_t i) { return where + "[" + std::to_string(i) + "]"; }
 
+// The first NaN, Infinity or -Infinity outside a string, with its line and
+// column (of bytes, from 1), or "". JSON has no such numbers, but Python's
+// json.dump writes them for floats that are not finite, and nlohmann's parser
+// says only "invalid literal". tools/python's data.non_json_number, rule for rule.
+std::string non_json_number(const std::string& text) {
+  bool in_string = false;
+  for (std::size_t i = 0; i < text.size(); ++i) {
+    const char c = text[i];
+    if (in_string) {
+      if (c == '\\')
+        ++i;
+      else if (c == '"')
+        in_string = false;
+      continue;
+    }
+    if (c == '"') {
+      in_string = true;
+      continue;
+    }
+    for (const std::string word : {"-Infinity", "Infinity", "NaN"}) {
+      if (text.compare(i, word.size(), word) != 0) continue;
+      const std::size_t line =
+          1 + std::size_t(std::count(text.begin(), text.begin() + std::ptrdiff_t(i), '\n'));
+      const std::size_t newline = i == 0 ? std::string::npos : text.rfind('\n', i - 1);
+      const std::size_t column = i - (newline == std::string::npos ? 0 : newline + 1) + 1;
+      return word + " at line " + std::to_string(line) + ", column " + std::to_string(column) +
+             " is not a JSON number (json.dump writes it for a float that is not finite)";
+    }
+  }
+  return "";
+}
+
 }  // namespace
 
 double number(const nlohmann::json& j, const std::string& file, const std::string& where) {
@@ -64,6 +96,8 @@ nlohmann::json load_file(const std::string& path) {
   } catch (const nlohmann::json::exception& e) {
     // Parse errors and number overflow ("1e999"); nlohmann's message starts
     // with "[json.exception.parse_error.101] ".
+    if (const std::string nan = non_json_number(text.str()); !nan.empty())
+      throw InputError(path + ": malformed JSON: " + nan);
     std::string msg = e.what();
     const auto pos = msg.find("] ");
     if (pos != std::string::npos) msg = msg.substr(pos + 2);

@@ -138,6 +138,15 @@ TEST_F(CliSolveEval, SolveRejectsBadFiles) {
   // 1e999 does not fit a double.
   expect_rejected("solve " + write("finf.json", std::string("{\"K\": [[1e999,0,1],[0,1,1],[0,0,1]], \"hands\": []}")),
                   {"finf.json", "malformed JSON", "overflow"});
+  // NaN and Infinity, which Python's json.dump writes for floats that are not
+  // finite: named, with where they are (nlohmann says "invalid literal").
+  const std::string tail = " is not a JSON number (json.dump writes it for a float that is not finite)";
+  const std::string nan_doc =
+      "{\"K\": [[1,0,1],[0,1,1],[0,0,1]],\n \"hands\": [{\"side\": \"NaN\\\"NaN\", \"x\": NaN}]}";
+  expect_rejected("solve " + write("nan.json", nan_doc),
+                  {"nan.json: malformed JSON: NaN at line 2, column 38" + tail});
+  expect_rejected("solve " + write("ninf.json", std::string("[\n\n  -Infinity]")),
+                  {"ninf.json: malformed JSON: -Infinity at line 3, column 3" + tail});
   j = good;
   j["K"][0][1] = 0.5;
   expect_rejected("solve " + write("skew.json", j), {"skew.json", "no skew"});

@@ -1,6 +1,7 @@
 """Dataset reading: the FreiHAND layout (rgb/%08d.jpg, K.json, xyz.json) plus the project's
 hands.json (per image a list of hands with xyz, uv, box, scale, side, visible)."""
 import json
+import math
 import os
 
 import numpy as np
@@ -12,14 +13,52 @@ from .solver import imr_scale
 
 def _load_json(path):
     """A dataset's JSON file, UTF-8 with or without the byte-order mark an editor on Windows
-    writes (nlohmann::json, the engine's reader, skips it too)."""
-    with open(path, encoding="utf-8-sig") as f:
-        try:
-            return json.load(f)
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise ValueError(f"{path}: malformed JSON ({e})") from None
-        except RecursionError:  # Python's parser recurses; the engine's does not
-            raise ValueError(f"{path}: malformed JSON (nested too deeply to read)") from None
+    writes (nlohmann::json, the engine's reader, skips it too). NaN and Infinity, which
+    Python's json reads, are refused as the engine refuses them (non_json_number), and so is
+    a number too large for a double (1e999), which it reads as inf."""
+    with open(path, "rb") as f:
+        raw = f.read()
+
+    def refuse_constant(_):
+        raise ValueError(f"{path}: malformed JSON: {non_json_number(raw)}")
+
+    def finite(text):  # 1e999, which Python's json reads as inf; nlohmann's words
+        v = float(text)
+        if math.isinf(v):
+            raise ValueError(f"{path}: malformed JSON: number overflow parsing '{text}'")
+        return v
+
+    try:
+        return json.loads(raw.decode("utf-8-sig"), parse_constant=refuse_constant, parse_float=finite)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: malformed JSON ({e})") from None
+    except RecursionError:  # Python's parser recurses; the engine's does not
+        raise ValueError(f"{path}: malformed JSON (nested too deeply to read)") from None
+
+
+def non_json_number(raw):
+    """The first NaN, Infinity or -Infinity outside a string of the bytes raw, with its line and
+    column (of bytes, from 1), or "": JSON has no such numbers, but json.dump writes them for
+    floats that are not finite. engine/hand_json.cpp's non_json_number, rule for rule."""
+    in_string, i = False, 0
+    while i < len(raw):
+        c = raw[i:i + 1]
+        if in_string:
+            if c == b"\\":
+                i += 1
+            elif c == b'"':
+                in_string = False
+        elif c == b'"':
+            in_string = True
+        else:
+            for word in (b"-Infinity", b"Infinity", b"NaN"):
+                if raw.startswith(word, i):
+                    line = raw.count(b"\n", 0, i) + 1
+                    column = i - (raw.rfind(b"\n", 0, i) + 1) + 1
+                    return (f"{word.decode()} at line {line}, column {column} is not a JSON number "
+                            "(json.dump writes it for a float that is not finite)")
+        i += 1
+    return ""
 
 
 def check_data_dir(d):

@@ -616,6 +616,43 @@ def test_a_dataset_whose_json_begins_with_a_byte_order_mark_is_read_by_both_tool
         assert json.loads(runs[0].stdout) == json.loads(runs[1].stdout), cmd[0]
 
 
+def test_nan_infinity_and_overflow_in_a_datasets_json_are_refused_alike(tmp_path):
+    """json.dump writes NaN and Infinity for floats that are not finite, which JSON has not:
+    the engine said "invalid literal" and ref.py, whose json reads them, "holds a non-finite
+    value"; 1e999, which Python reads as inf, likewise. Both tools now say the same line, with
+    where the value is."""
+    from scalehp_ref.stickdata import write_dataset
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 4)
+    d = tmp_path / "d"
+    write_dataset(str(d), 3, seed=5, size=(96, 72))
+    K, hands = (d / "K.json").read_text(), (d / "hands.json").read_text()
+    tail = " is not a JSON number (json.dump writes it for a float that is not finite)"
+    i = next(i for i, h in enumerate(json.loads(hands)) if h)
+    nan_hands = json.loads(hands)
+    nan_hands[i][0]["xyz"][3][2] = float("nan")
+    text = json.dumps(nan_hands, indent=1)
+    at = text.index("NaN")
+    where = f"line {text.count(chr(10), 0, at) + 1}, column {at - text.rfind(chr(10), 0, at)}"
+    for name, content, want in (
+            ("hands.json", text, f"hands.json: malformed JSON: NaN at {where}{tail}"),
+            ("K.json", K.replace("1.0", "-Infinity", 1), None),
+            ("K.json", K.replace("1.0", "1e999", 1), "K.json: malformed JSON: number overflow parsing '1e999'")):
+        (d / "K.json").write_text(K)
+        (d / "hands.json").write_text(hands)
+        (d / name).write_text(content)
+        if want is None:
+            at = content.index("-Infinity")
+            want = (f"K.json: malformed JSON: -Infinity at line {content.count(chr(10), 0, at) + 1}, column "
+                    f"{at - content.rfind(chr(10), 0, at)}{tail}")
+        eng = subprocess.run([CLI, "eval", "--model", model, "--data", str(d), "--backend", "cpu"],
+                             capture_output=True, text=True, timeout=120)
+        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval", "--model",
+                              model, "--data", str(d)], capture_output=True, text=True, timeout=120)
+        assert eng.returncode == 2 and eng.stderr.splitlines()[-1] == f"scalehp eval: {d}/{want}", eng.stderr
+        assert ref.returncode == 2 and ref.stderr.splitlines()[-1] == f"error: {d}/{want}", ref.stderr
+
+
 @pytest.mark.parametrize("mode", [[], ["--oracle-boxes"], ["--oracle-boxes", "--gt-parts", "2d"],
                                   ["--gt-parts", "3d,scale"]])
 def test_eval_of_the_bundled_model_matches_the_reference(tmp_path, mode):
