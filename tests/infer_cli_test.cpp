@@ -281,6 +281,34 @@ TEST_F(InferCli, DirectoriesOfImagesAndVideosAreReadInNameOrder) {
   expect_refused(infer(path("empty")), path("empty") + ": directory holds no images or videos");
 }
 
+// Hidden files are left out, as a shell's * leaves them: a folder copied from
+// a Mac holds ._NAME.jpg (AppleDouble metadata, no image) beside each image,
+// and each was a failed input (exit 2). Named, one is read as any file.
+TEST_F(InferCli, HiddenFilesOfADirectoryAreLeftOutAndSaidSo) {
+  fs::create_directories(path("mac"));
+  fs::copy_file(kImage, path("mac/IMG_0001.png"));
+  std::ofstream(path("mac/._IMG_0001.png")) << std::string("\0\x05\x16\x07\0\x02\0\0Mac OS X        ", 24);
+  fs::copy_file(kImage, path("mac/.hidden.png"));
+  std::ofstream(path("mac/.DS_Store")) << "Bud1";
+  const CliRun r = infer(path("mac"));
+  ASSERT_EQ(r.rc, 0) << r.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  EXPECT_EQ(j["image"], path("mac/IMG_0001.png"));
+  EXPECT_NE(r.err.find("note: " + path("mac") +
+                       ": 2 hidden files (a name starting with '.', such as ._IMG_0001.png) left out: name "
+                       "one to read it"),
+            std::string::npos)
+      << r.err;
+  const CliRun named = infer(path("mac/.hidden.png"));
+  ASSERT_EQ(named.rc, 0) << named.err;
+  EXPECT_EQ(nlohmann::json::parse(named.out)["image"], path("mac/.hidden.png"));
+  fs::remove(path("mac/IMG_0001.png"));
+  expect_refused(infer(path("mac")),
+                 path("mac") +
+                     ": directory holds no images or videos; 2 hidden files (a name starting "
+                     "with '.', such as ._IMG_0001.png) left out: name one to read it");
+}
+
 // A 5-frame MJPG AVI of the test image, its header's frame counts set to
 // `declared` (0: as written), cut to `keep` of its bytes before the index.
 std::vector<uint8_t> avi_of_five(const std::string& tmp, uint32_t declared = 0, double keep = 1.0) {

@@ -40,8 +40,9 @@ const char kHelp[] =
     "--K-json takes a 3x3 matrix or a list of them (one per image). --K-size W,H says K is for\n"
     "W x H pixels (a calibration at full resolution): it is scaled to each image of the same\n"
     "aspect, and an image of another aspect is refused. Directories' images and videos are\n"
-    "read in name order; video files (OpenCV) frame by frame, every frame that decodes, whatever count\n"
-    "the file declares (a list of K goes by the frames counted). IMAGE - is standard input.\n"
+    "read in name order, hidden files (.NAME) left out; video files (OpenCV) frame by frame,\n"
+    "every frame that decodes, whatever count the file declares (a list of K goes by the frames\n"
+    "counted). IMAGE - is standard input.\n"
     "--out DIR also writes per image NAME_overlay.png (boxes, skeletons, scale and depth),\n"
     "NAME_metric.png (front, side and top views in millimetres) and NAME.json; inputs that share\n"
     "a NAME take NAME-2, NAME-3, ...\n"
@@ -176,14 +177,26 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
       add(in);
       continue;
     }
-    std::vector<std::string> files;
+    std::vector<std::string> files, hidden;
     fs::directory_iterator it(in, ec);
     for (; !ec && it != fs::directory_iterator(); it.increment(ec))
       if (std::error_code type; it->is_regular_file(type) && (is_image(it->path()) || is_video(it->path())))
-        files.push_back(it->path().string());
+        // Hidden files, as a shell's * leaves them out: a folder from a Mac holds
+        // ._NAME.jpg beside each NAME.jpg, its AppleDouble metadata, no image.
+        (it->path().filename().string()[0] == '.' ? hidden : files).push_back(it->path().string());
     if (ec) throw InputError(in + ": cannot read the directory: " + ec.message());
     std::sort(files.begin(), files.end());
-    if (files.empty()) throw InputError(in + ": directory holds no images or videos");
+    std::sort(hidden.begin(), hidden.end());
+    const std::string skipped =
+        hidden.empty() ? ""
+                       : std::to_string(hidden.size()) + " hidden file" + (hidden.size() > 1 ? "s" : "") +
+                             " (a name starting with '.', such as " +
+                             fs::path(hidden[0]).filename().string() + ") left out: name one to read it";
+    if (files.empty())
+      throw InputError(in + ": directory holds no images or videos" +
+                       (skipped.empty() ? "" : "; " + skipped));
+    if (!skipped.empty())
+      std::fprintf(stderr, "note: %s: %s\n", terminal_text(in).c_str(), terminal_text(skipped).c_str());
     for (const std::string& f : files) add(f);
   }
   return out;
