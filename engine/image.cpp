@@ -426,6 +426,38 @@ const char* orientation_note(int o) {
   return kNotes[o];
 }
 
+}  // namespace
+
+const char* video_format(const std::vector<uint8_t>& b) {
+  const auto at = [&](size_t i, std::string_view s) {
+    return b.size() >= i + s.size() && std::equal(s.begin(), s.end(), b.begin() + long(i),
+                                                  [](char c, uint8_t x) { return uint8_t(c) == x; });
+  };
+  if (at(4, "ftyp")) {  // ISO base media: the video brands (HEIF, AVIF and CR3 are images)
+    for (const char* brand :
+         {"isom", "iso2", "iso4", "iso5", "iso6", "mp41", "mp42", "avc1", "qt  ", "M4V ", "M4VH",
+          "M4VP", "3gp4", "3gp5", "3gp6", "3g2a", "MSNV", "dash", "f4v ", "mmp4", "XAVC"})
+      if (at(8, brand)) return "an MP4/QuickTime video";
+    return nullptr;
+  }
+  if (at(4, "moov") || at(4, "mdat") || at(4, "wide"))
+    return "an MP4/QuickTime video";  // QuickTime without ftyp
+  if (at(0, "RIFF") && at(8, "AVI ")) return "an AVI video";
+  if (at(0, "\x1a\x45\xdf\xa3")) return "a Matroska/WebM video";
+  for (size_t lead : {0, 4})  // 188-byte packets (Blu-ray's M2TS prefixes each with 4 bytes); not a GIF's "G"
+    if (!at(0, "GIF8") && b.size() > lead + 2 * (188 + lead) && b[lead] == 0x47 &&
+        b[lead + 188 + lead] == 0x47 && b[lead + 2 * (188 + lead)] == 0x47)
+      return "an MPEG transport stream (a video)";
+  if (at(0, std::string_view("\0\0\x01\xba", 4))) return "an MPEG program stream (a video)";
+  if (at(0, std::string_view("\0\0\x01\xb3", 4))) return "an MPEG video stream";
+  if (at(0, "FLV\x01")) return "a Flash video";
+  if (at(0, "\x30\x26\xb2\x75\x8e\x66\xcf\x11")) return "an ASF/WMV video";
+  if (at(0, "OggS")) return "an Ogg file (a video or audio)";
+  return nullptr;
+}
+
+namespace {
+
 // The name of a common format that OpenCV's decoders do not read, from its
 // signature (phones save HEIC; GIF and AVIF come from the web); null if none.
 const char* undecodable_format(const std::vector<uint8_t>& b) {
@@ -836,6 +868,9 @@ std::string cut_short(const std::vector<uint8_t>& b, int64_t w, int64_t h) {
 
 RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& label, DecodeNotes* notes) {
   if (bytes.empty()) throw InputError(label + ": the image file is empty");
+  if (const char* video = video_format(bytes))
+    throw InputError(label + ": " + video +
+                     ", not an image (`scalehp infer` reads a video from its file, by name)");
   if (is_jpeg(bytes) && !jpeg_has_end_marker(bytes))
     throw InputError(label + ": truncated JPEG (no end-of-image marker)");
   // Read the size first so that a huge image is refused before it is decoded.

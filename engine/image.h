@@ -59,6 +59,12 @@ RgbImage load_image(const std::string& path, DecodeNotes* notes = nullptr);
 // file may still fail to decode.
 bool peek_image_size(const std::vector<uint8_t>& bytes, int64_t* width, int64_t* height);
 
+// The kind of video container `bytes` (a file's start: 400 bytes are enough)
+// hold, by its signature ("an MP4/QuickTime video", "an AVI video", "an MPEG
+// transport stream", ...), or null. decode_image refuses such bytes by that
+// name; `scalehp infer` reads a file so named as a video whatever its extension.
+const char* video_format(const std::vector<uint8_t>& bytes);
+
 // Focal lengths a run accepts, in long edges of its image (a view of 169° to 0.57°
 // across it), and the largest pixel aspect fx/fy either way.
 constexpr double kMinFocalPerLongEdge = 0.05;

@@ -539,8 +539,50 @@ TEST(Image, NamesTheFormatsOpenCvCannotDecode) {
   EXPECT_EQ(error_of(file(std::string("\0\0\0\x0cJXL \r\n", 10))), "img: a JPEG XL image" + tail);
   EXPECT_EQ(error_of(file("\xff\x0a")), "img: a JPEG XL image" + tail);  // a bare codestream
   EXPECT_EQ(error_of(file("8BPS")), "img: a Photoshop document" + tail);
-  EXPECT_EQ(error_of(file(std::string("\0\0\0\x18", 4) + "ftypisom")),  // an MP4, not an image
+  EXPECT_EQ(error_of(file("\x0a\x0b\x0c\x0d")),
             "img: not an image OpenCV can decode, or a corrupt/truncated one");
+}
+
+TEST(Image, VideosAreNamedByTheirContainerNotDecoded) {
+  // Each container's signature, padded with bytes of no format; HEIF, AVIF and
+  // a Canon raw share MP4's ftyp box but are images, and a GIF starts as a
+  // transport stream does ("G").
+  const auto file = [](const std::string& head, char fill = 'Z') {
+    std::vector<uint8_t> b(head.begin(), head.end());
+    b.resize(400, uint8_t(fill));
+    return b;
+  };
+  std::vector<uint8_t> ts = file("G", 'Z'), m2ts = file("\x01\x02\x03\x04G");
+  ts[188] = ts[376] = 'G';
+  m2ts[196] = m2ts[388] = 'G';
+  const std::vector<std::pair<std::vector<uint8_t>, std::string>> videos = {
+      {file(std::string("\0\0\0\x18", 4) + "ftypisom"), "an MP4/QuickTime video"},
+      {file(std::string("\0\0\0\x14", 4) + "ftypqt  "), "an MP4/QuickTime video"},
+      {file(std::string("\0\0\0\x14", 4) + "ftyp3gp4"), "an MP4/QuickTime video"},
+      {file(std::string("\0\0\0\x08", 4) + "wide"), "an MP4/QuickTime video"},
+      {file(std::string("RIFF\x10\0\0\0AVI LIST", 16)), "an AVI video"},
+      {file("\x1a\x45\xdf\xa3"), "a Matroska/WebM video"},
+      {ts, "an MPEG transport stream (a video)"},
+      {m2ts, "an MPEG transport stream (a video)"},
+      {file(std::string("\0\0\x01\xba", 4)), "an MPEG program stream (a video)"},
+      {file(std::string("\0\0\x01\xb3", 4)), "an MPEG video stream"},
+      {file("FLV\x01"), "a Flash video"},
+      {file("\x30\x26\xb2\x75\x8e\x66\xcf\x11"), "an ASF/WMV video"},
+      {file("OggS"), "an Ogg file (a video or audio)"}};
+  for (const auto& [bytes, name] : videos) {
+    ASSERT_NE(scalehp::video_format(bytes), nullptr) << name;
+    EXPECT_EQ(scalehp::video_format(bytes), name);
+    EXPECT_EQ(error_of(bytes),
+              "img: " + name + ", not an image (`scalehp infer` reads a video from its file, by name)");
+  }
+  std::vector<uint8_t> gif = file("GIF89a");
+  gif[188] = gif[376] = 'G';
+  for (const std::vector<uint8_t>& image :
+       {file(std::string("\0\0\0\x18", 4) + "ftypheic"), file(std::string("\0\0\0\x1c", 4) + "ftypavif"),
+        file(std::string("\0\0\0\x18", 4) + "ftypcrx "), gif, file(std::string("RIFF\x10\0\0\0WEBPVP8 ", 16)),
+        encode(random_bgr(37, 23, CV_8UC3, 1), ".png"), encode(random_bgr(37, 23, CV_8UC3, 1), ".jpg")})
+    EXPECT_EQ(scalehp::video_format(image), nullptr);
+  EXPECT_EQ(scalehp::video_format({}), nullptr);
 }
 
 TEST(Image, DamagedFilesOfOpenCvsOwnDecodersAreRefusedWithItsReason) {

@@ -309,6 +309,39 @@ TEST_F(InferCli, HiddenFilesOfADirectoryAreLeftOutAndSaidSo) {
                      "with '.', such as ._IMG_0001.png) left out: name one to read it");
 }
 
+// A video is known by its bytes where its name does not say it: a clip saved
+// as .bin was decoded as an image ("not an image OpenCV can decode"), and one
+// through standard input likewise. In a directory, a file of another extension
+// is read as a video only if it holds one (a TypeScript .ts does not).
+TEST_F(InferCli, AVideoIsKnownByItsBytesWhateverItsName) {
+  ASSERT_TRUE(write_clip(path("clip.avi"), 2));
+  fs::copy_file(path("clip.avi"), path("clip.bin"));
+  const CliRun r = infer(path("clip.bin"));
+  ASSERT_EQ(r.rc, 0) << r.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  ASSERT_EQ(j["images"].size(), 2u);
+  EXPECT_EQ(j["images"][1]["image"], path("clip.bin") + "#1");
+  fs::create_directories(path("dir"));
+  fs::copy_file(path("clip.avi"), path("dir/b.dat"));
+  fs::copy_file(kImage, path("dir/a.png"));
+  std::ofstream(path("dir/app.ts")) << "export const x = 1;\n";
+  const CliRun dir = infer(path("dir"));
+  ASSERT_EQ(dir.rc, 0) << dir.err;
+  std::vector<std::string> names;
+  const nlohmann::json listed = nlohmann::json::parse(dir.out);
+  for (const auto& im : listed["images"]) names.push_back(im["image"]);
+  EXPECT_EQ(names, (std::vector<std::string>{path("dir/a.png"), path("dir/b.dat#0"), path("dir/b.dat#1")}));
+  // Standard input: a file behind it is read as a video; a pipe cannot be read
+  // ahead, so a video through one is refused by its name.
+  const std::string stdin_args = "infer - --model '" + kModel + "' " + kK + " --backend cpu --json";
+  const CliRun file = run(stdin_args + " < '" + path("clip.avi") + "'");
+  ASSERT_EQ(file.rc, 0) << file.err;
+  EXPECT_EQ(nlohmann::json::parse(file.out)["images"].size(), 2u);
+  expect_refused(
+      run(stdin_args, "cat '" + path("clip.avi") + "' |"),
+      "error: /dev/stdin: an AVI video, not an image (`scalehp infer` reads a video from its file, by name)");
+}
+
 // A 5-frame MJPG AVI of the test image, its header's frame counts set to
 // `declared` (0: as written), cut to `keep` of its bytes before the index.
 std::vector<uint8_t> avi_of_five(const std::string& tmp, uint32_t declared = 0, double keep = 1.0) {

@@ -9,6 +9,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
+#include <fstream>
 #include <memory>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgproc.hpp>
@@ -40,9 +41,9 @@ const char kHelp[] =
     "--K-json takes a 3x3 matrix or a list of them (one per image). --K-size W,H says K is for\n"
     "W x H pixels (a calibration at full resolution): it is scaled to each image of the same\n"
     "aspect, and an image of another aspect is refused. Directories' images and videos are\n"
-    "read in name order, hidden files (.NAME) left out; video files (OpenCV) frame by frame,\n"
-    "every frame that decodes, whatever count the file declares (a list of K goes by the frames\n"
-    "counted). IMAGE - is standard input.\n"
+    "read in name order, hidden files (.NAME) left out; video files (OpenCV: known by their\n"
+    "extension, else by their bytes) frame by frame, every frame that decodes, whatever count\n"
+    "the file declares (a list of K goes by the frames counted). IMAGE - is standard input.\n"
     "--out DIR also writes per image NAME_overlay.png (boxes, skeletons, scale and depth),\n"
     "NAME_metric.png (front, side and top views in millimetres) and NAME.json; inputs that share\n"
     "a NAME take NAME-2, NAME-3, ...\n"
@@ -125,7 +126,23 @@ bool is_image(const fs::path& p) {
   return has_ext(p, {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".heic",
                      ".heif", ".avif", ".gif", ".jxl"});
 }
-bool is_video(const fs::path& p) { return has_ext(p, {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg"}); }
+bool is_video(const fs::path& p) {
+  return has_ext(p, {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".mts", ".m2ts",
+                     ".3gp", ".wmv", ".flv", ".ogv"});
+}
+
+// Whether a regular file of neither an image's nor a video's extension holds a
+// video container (video_format of its first bytes): a camcorder's .ts, a
+// clip saved as .bin. Pipes are not read ahead: their bytes would be lost.
+bool holds_video(const fs::path& p) {
+  std::error_code ec;
+  if (is_image(p) || !fs::is_regular_file(p, ec)) return false;
+  std::ifstream in(p, std::ios::binary);
+  std::vector<uint8_t> head(400);
+  in.read(reinterpret_cast<char*>(head.data()), std::streamsize(head.size()));
+  head.resize(size_t(in.gcount()));
+  return video_format(head) != nullptr;
+}
 
 // One input: an image file, or a video whose frames are read in order to the
 // decoder's end. Containers' declared frame counts are often off (a truncated
@@ -165,7 +182,8 @@ long decoded_frames(const std::string& video) {
 std::vector<Input> expand(const std::vector<std::string>& inputs) {
   std::vector<Input> out;
   const auto add = [&](const std::string& file) {
-    out.push_back(is_video(file) ? Input{file, true, declared_frames(file)} : Input{file});
+    out.push_back(is_video(file) || holds_video(file) ? Input{file, true, declared_frames(file)}
+                                                      : Input{file});
   };
   for (const std::string& in : inputs) {
     std::error_code ec;
@@ -180,7 +198,8 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
     std::vector<std::string> files, hidden;
     fs::directory_iterator it(in, ec);
     for (; !ec && it != fs::directory_iterator(); it.increment(ec))
-      if (std::error_code type; it->is_regular_file(type) && (is_image(it->path()) || is_video(it->path())))
+      if (std::error_code type; it->is_regular_file(type) &&
+                                (is_image(it->path()) || is_video(it->path()) || holds_video(it->path())))
         // Hidden files, as a shell's * leaves them out: a folder from a Mac holds
         // ._NAME.jpg beside each NAME.jpg, its AppleDouble metadata, no image.
         (it->path().filename().string()[0] == '.' ? hidden : files).push_back(it->path().string());

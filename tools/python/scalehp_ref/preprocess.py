@@ -313,6 +313,38 @@ def orient(img, o):
     return img if flip is None else cv2.flip(img, flip)
 
 
+VIDEO_BRANDS = (b"isom", b"iso2", b"iso4", b"iso5", b"iso6", b"mp41", b"mp42", b"avc1", b"qt  ", b"M4V ", b"M4VH",
+                b"M4VP", b"3gp4", b"3gp5", b"3gp6", b"3g2a", b"MSNV", b"dash", b"f4v ", b"mmp4", b"XAVC")
+
+
+def video_format(data):
+    """The kind of video container `data` (a file's start) holds, by its signature, or None.
+    engine/image.cpp's video_format, rule for rule."""
+    if data[4:8] == b"ftyp":  # ISO base media: the video brands (HEIF, AVIF and CR3 are images)
+        return "an MP4/QuickTime video" if data[8:12] in VIDEO_BRANDS else None
+    if data[4:8] in (b"moov", b"mdat", b"wide"):  # QuickTime without ftyp
+        return "an MP4/QuickTime video"
+    if data[:4] == b"RIFF" and data[8:12] == b"AVI ":
+        return "an AVI video"
+    if data[:4] == b"\x1a\x45\xdf\xa3":
+        return "a Matroska/WebM video"
+    for lead in (0, 4):  # 188-byte packets (Blu-ray's M2TS prefixes each with 4 bytes); not a GIF's "G"
+        if (data[:4] != b"GIF8" and len(data) > lead + 2 * (188 + lead)
+                and data[lead] == data[lead + 188 + lead] == data[lead + 2 * (188 + lead)] == 0x47):
+            return "an MPEG transport stream (a video)"
+    if data[:4] == b"\0\0\x01\xba":
+        return "an MPEG program stream (a video)"
+    if data[:4] == b"\0\0\x01\xb3":
+        return "an MPEG video stream"
+    if data[:4] == b"FLV\x01":
+        return "a Flash video"
+    if data[:8] == b"\x30\x26\xb2\x75\x8e\x66\xcf\x11":
+        return "an ASF/WMV video"
+    if data[:4] == b"OggS":
+        return "an Ogg file (a video or audio)"
+    return None
+
+
 def undecodable_format(data):
     """The name of a common format OpenCV's decoders do not read (the engine's list), or None."""
     if data[:6] in (b"GIF87a", b"GIF89a"):
@@ -364,6 +396,9 @@ def decode_rgb(data, label="image"):
     a PNG libpng cannot decode, with libpng's reason."""
     if not data:
         raise ValueError(f"{label}: the image file is empty")
+    video = video_format(data)
+    if video:
+        raise ValueError(f"{label}: {video}, not an image (`scalehp infer` reads a video from its file, by name)")
     if data[:3] == b"\xff\xd8\xff" and not _jpeg_has_end_marker(data):
         raise ValueError(f"{label}: truncated JPEG (no end-of-image marker)")
     size = peek_size(data)  # a huge image, or one with no pixels, is refused before it is decoded

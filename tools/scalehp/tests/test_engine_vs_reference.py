@@ -19,7 +19,7 @@ sys.path.insert(0, os.path.join(ROOT, "tools", "python"))
 from scalehp_ref.config import SCALE_TOKEN_VARIANTS, get_config  # noqa: E402
 from scalehp_ref.model import ScaleHP  # noqa: E402
 from scalehp_ref.model_io import export_model, load_model  # noqa: E402
-from scalehp_ref.preprocess import decode_rgb, load_rgb  # noqa: E402
+from scalehp_ref.preprocess import decode_rgb, load_rgb, video_format  # noqa: E402
 
 CLI = os.environ.get("SCALEHP_CLI", os.path.join(ROOT, "build", "scalehp"))
 
@@ -162,7 +162,34 @@ def test_formats_opencv_cannot_decode_are_named_as_the_engine_names_them():
             decode_rgb(head.ljust(64, b"Z"), "img")
         assert str(e.value) == "img: " + name + tail
     with pytest.raises(ValueError, match="^img: not an image OpenCV can decode"):
-        decode_rgb(b"\0\0\0\x18ftypisom".ljust(64, b"Z"), "img")
+        decode_rgb(b"\x0a\x0b\x0c\x0d".ljust(64, b"Z"), "img")
+
+
+def test_videos_are_named_by_their_container_as_the_engine_names_them():
+    """The messages of tests/image_test.cpp's VideosAreNamedByTheirContainerNotDecoded: a video
+    handed over as an image is refused by its container's name, by decode_rgb and `ref.py
+    infer` as by the engine (it was "not an image OpenCV can decode")."""
+    ts, m2ts = bytearray(b"G".ljust(400, b"Z")), bytearray(b"\x01\x02\x03\x04G".ljust(400, b"Z"))
+    ts[188] = ts[376] = m2ts[196] = m2ts[388] = ord("G")
+    cases = [(b"\0\0\0\x18ftypisom", "an MP4/QuickTime video"), (b"\0\0\0\x14ftypqt  ", "an MP4/QuickTime video"),
+             (b"\0\0\0\x14ftyp3gp4", "an MP4/QuickTime video"), (b"\0\0\0\x08wide", "an MP4/QuickTime video"),
+             (b"RIFF\x10\0\0\0AVI LIST", "an AVI video"), (b"\x1a\x45\xdf\xa3", "a Matroska/WebM video"),
+             (bytes(ts), "an MPEG transport stream (a video)"), (bytes(m2ts), "an MPEG transport stream (a video)"),
+             (b"\0\0\x01\xba", "an MPEG program stream (a video)"), (b"\0\0\x01\xb3", "an MPEG video stream"),
+             (b"FLV\x01", "a Flash video"), (b"\x30\x26\xb2\x75\x8e\x66\xcf\x11", "an ASF/WMV video"),
+             (b"OggS", "an Ogg file (a video or audio)")]
+    tail = ", not an image (`scalehp infer` reads a video from its file, by name)"
+    for head, name in cases:
+        assert video_format(head.ljust(400, b"Z")) == name, name
+        with pytest.raises(ValueError) as e:
+            decode_rgb(head.ljust(400, b"Z"), "img")
+        assert str(e.value) == "img: " + name + tail
+    gif = bytearray(b"GIF89a".ljust(400, b"Z"))
+    gif[188] = gif[376] = ord("G")
+    for image in (b"\0\0\0\x18ftypheic", b"\0\0\0\x1cftypavif", b"\0\0\0\x18ftypcrx ", bytes(gif),
+                  b"RIFF\x10\0\0\0WEBPVP8 ", cv2.imencode(".png", smooth(37, 23, 1))[1].tobytes()):
+        assert video_format(bytes(image).ljust(400, b"Z")) is None
+    assert video_format(b"") is None
 
 
 def test_peeked_sizes_are_the_decoded_sizes():
