@@ -342,6 +342,74 @@ TEST_F(InferCli, AVideoIsKnownByItsBytesWhateverItsName) {
       "error: /dev/stdin: an AVI video, not an image (`scalehp infer` reads a video from its file, by name)");
 }
 
+// A phone's portrait clip is stored landscape with a rotation in its track
+// header; its frames are read as shown, turned (OpenCV applies the display
+// matrix), as an image's EXIF orientation is applied: K is for that view.
+TEST_F(InferCli, AVideosRotationIsAppliedAsAnImagesExifOrientationIs) {
+  const cv::Mat frame = cv::imread(kImage);
+  {
+    cv::VideoWriter w(path("clip.mp4"), cv::VideoWriter::fourcc('m', 'p', '4', 'v'), 10, frame.size());
+    if (!w.isOpened()) GTEST_SKIP() << "OpenCV writes no MP4 here";
+    for (int i = 0; i < 2; ++i) w.write(frame);
+  }
+  std::vector<uint8_t> b = bytes_of(path("clip.mp4"));
+  const char kTkhd[] = "tkhd";
+  const auto tkhd = std::search(b.begin(), b.end(), kTkhd, kTkhd + 4);
+  ASSERT_NE(tkhd, b.end());
+  ASSERT_EQ(tkhd[4], 0);  // version 0: the matrix 44 bytes after the box's type
+  const int32_t turned[9] = {0, -65536, 0, 65536,  0,
+                             0, 0,      0, 1 << 30};  // 90 degrees, as ffmpeg's rotate=90 writes
+  for (int k = 0; k < 9; ++k)
+    for (int byte = 0; byte < 4; ++byte)
+      tkhd[44 + 4 * k + byte] = uint8_t(uint32_t(turned[k]) >> (24 - 8 * byte));
+  std::ofstream(path("portrait.mp4"), std::ios::binary)
+      .write(reinterpret_cast<const char*>(b.data()), long(b.size()));
+  // The encoder keeps even sizes: the stored frame's size is what clip.mp4 gives.
+  const auto frame_size = [&](const std::string& file) {
+    const CliRun r =
+        run("infer '" + file + "' --model '" + kModel + "' --K 129.8,129.8,37,37 --backend cpu --json");
+    EXPECT_EQ(r.rc, 0) << r.err;
+    const nlohmann::json j = nlohmann::json::parse(r.out);
+    EXPECT_EQ(j["images"].size(), 2u) << file;
+    return std::pair<int, int>(j["images"][0]["width"], j["images"][0]["height"]);
+  };
+  const auto [width, height] = frame_size(path("clip.mp4"));
+  EXPECT_NE(width, height);
+  EXPECT_EQ(frame_size(path("portrait.mp4")), std::pair(height, width));
+}
+
+// A K the frames' size refuses: the first frame says why and the rest of the
+// video is left unread. Each frame was refused alike, a line apiece, and all
+// were decoded for nothing (9000 lines for five minutes at 30 fps).
+TEST_F(InferCli, AKTheVideosFramesRefuseIsSaidOnceNotPerFrame) {
+  ASSERT_TRUE(write_clip(path("clip.avi"), 5));
+  const CliRun r = run("infer '" + path("clip.avi") + "' '" + kImage + "' --model '" + kModel +
+                       "' --K 1,1,1,1 --backend cpu --json");
+  EXPECT_EQ(r.rc, 2) << r.err;
+  std::vector<std::string> said;
+  std::istringstream lines(r.err);
+  for (std::string line; std::getline(lines, line);)
+    if (line.rfind("error: ", 0) == 0 || line.rfind("note: ", 0) == 0) said.push_back(line);
+  ASSERT_EQ(said.size(), 3u) << r.err;
+  EXPECT_EQ(said[0].rfind("error: " + path("clip.avi") + "#0: --K: focal length fx = 1 px is absurd", 0), 0u)
+      << said[0];
+  EXPECT_EQ(
+      said[1],
+      "note: " + path("clip.avi") +
+          ": its other frames left unread: of the same size, with the same K, they would be refused alike");
+  EXPECT_EQ(said[2].rfind("error: " + kImage + ": --K: focal length", 0), 0u) << said[2];
+  EXPECT_NE(r.err.find("2 of 2 inputs failed"), std::string::npos) << r.err;
+  // Per-frame intrinsics differ frame by frame: each is checked.
+  std::ofstream(path("K.json")) << "[[[1,0,1],[0,1,1],[0,0,1]], [[130,0,58],[0,130,37],[0,0,1]], "
+                                   "[[1,0,1],[0,1,1],[0,0,1]], [[130,0,58],[0,130,37],[0,0,1]], "
+                                   "[[130,0,58],[0,130,37],[0,0,1]]]";
+  const CliRun each = run("infer '" + path("clip.avi") + "' --model '" + kModel + "' --K-json '" +
+                          path("K.json") + "' --backend cpu --json");
+  EXPECT_EQ(each.rc, 2) << each.err;
+  EXPECT_EQ(nlohmann::json::parse(each.out)["images"].size(), 3u) << each.out;
+  EXPECT_NE(each.err.find("2 of 5 inputs failed"), std::string::npos) << each.err;
+}
+
 // A 5-frame MJPG AVI of the test image, its header's frame counts set to
 // `declared` (0: as written), cut to `keep` of its bytes before the index.
 std::vector<uint8_t> avi_of_five(const std::string& tmp, uint32_t declared = 0, double keep = 1.0) {

@@ -37,7 +37,8 @@ const char kHelp[] =
     "                     [--json]\n\n"
     "Detects every hand and prints its SPEC §1 result: score, box, joints_2d (pixels), joints_rel\n"
     "(unit scale), scale (m), root_cam and joints_cam (m, camera frame), degenerate. K is the\n"
-    "camera's intrinsics in the pixels of the image as shown (its EXIF orientation applied);\n"
+    "camera's intrinsics in the pixels of the image as shown (its EXIF orientation applied, and\n"
+    "a video's rotation: a phone's portrait clip is read upright);\n"
     "--K-json takes a 3x3 matrix or a list of them (one per image). --K-size W,H says K is for\n"
     "W x H pixels (a calibration at full resolution): it is scaled to each image of the same\n"
     "aspect, and an image of another aspect is refused. Directories' images and videos are\n"
@@ -361,8 +362,10 @@ int run_infer(const std::vector<std::string>& args) {
   // One image or frame: `name` in messages and JSON, `stem` for --out's files,
   // `i` its place among the images and frames counted (that of its K where
   // there is one per image; -1 for a frame beyond its video's count).
+  bool k_refused = false;  // by the last process(): its image's K, the size's check of it
   auto process = [&](const std::string& name, const std::string& stem, const RgbImage& img, long i) {
     ++units;
+    k_refused = true;
     try {
       if (Ks.size() != 1 && (i < 0 || i >= long(Ks.size())))
         throw InputError(name + ": " + a.get("--K-json") + " holds no intrinsics for it");
@@ -379,6 +382,7 @@ int run_infer(const std::vector<std::string>& args) {
         std::fprintf(stderr, "note: K scaled from %dx%d to %dx%d (%s first)\n", K_size.first, K_size.second,
                      img.width, img.height, terminal_text(name).c_str());
       check_intrinsics(K, img.width, img.height, name + ": " + k_from);
+      k_refused = false;
       std::vector<HandResult> hands;
       try {  // a model that overflows on this image: say which image
         hands = engine->run(img, K);
@@ -438,6 +442,7 @@ int run_infer(const std::vector<std::string>& args) {
       continue;
     }
     long frames = 0;
+    bool left = false;               // the frames after one whose K was refused, left unread
     std::optional<InputError> none;  // why the video gave no frame: it counts as one input
     try {
       VideoFile video(in.path);
@@ -446,6 +451,15 @@ int run_infer(const std::vector<std::string>& args) {
         process(in.path + "#" + std::to_string(frames), stem + frame_suffix(frames), img,
                 frames < in.frames ? here + frames : -1);
         ++frames;
+        // One K for every frame: the next frames of this size would each be refused
+        // alike, a line apiece (9000 for five minutes at 30 fps).
+        if ((left = k_refused && Ks.size() == 1)) {
+          std::fprintf(stderr,
+                       "note: %s: its other frames left unread: of the same size, with the same K, they "
+                       "would be refused alike\n",
+                       terminal_text(in.path).c_str());
+          break;
+        }
       }
       if (frames == 0) throw InputError(in.path + ": no frame of the video decodes");
     } catch (const InputError& e) {
@@ -455,7 +469,7 @@ int run_infer(const std::vector<std::string>& args) {
     if (const long steps = std::max(frames, 1L); steps != in.frames && bar)
       bar->set_total(expected += steps - in.frames);
     if (none) skip(*none);
-    if (frames != in.frames && frames > 0) {
+    if (frames != in.frames && frames > 0 && !left) {
       if (Ks.size() != 1)  // the per-frame intrinsics were given for the frames counted before
         fail(InputError(in.path + ": " + std::to_string(frames) + " frames decoded, " +
                         std::to_string(in.frames) + " counted before"));
