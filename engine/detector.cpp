@@ -3,8 +3,8 @@
 // the names of the reference model's golden files.
 #include "detector.h"
 
+#include <charconv>
 #include <cmath>
-#include <sstream>
 
 #include "error.h"
 #include "model_builder.h"
@@ -221,12 +221,11 @@ Streams fusion_block_unfolded(ModelBuilder& b, Streams s, const std::string& p, 
   return {b.add(s.image, gv, p + ".image"), b.add(s.text, gl, p + ".text")};
 }
 
-// A double attribute that reads back to the same value.
+// A double attribute that reads back to the same value (Attrs::f), whatever
+// the application's locale: the shortest decimal form, with a '.' always.
 std::string format_double(double v) {
-  std::ostringstream o;
-  o.precision(17);
-  o << v;
-  return o.str();
+  char b[32];  // the longest double, "-2.2250738585072014e-308", takes 24
+  return std::string(b, std::to_chars(b, b + sizeof b, v).ptr);
 }
 
 // The same block with the text folded into the image-side weights first

@@ -1,6 +1,7 @@
 #include "op.h"
 
 #include <algorithm>
+#include <charconv>
 #include <cstdio>
 #include <cstdlib>
 #include <memory>
@@ -42,15 +43,14 @@ int64_t Attrs::i(const std::string& key) const {
 }
 
 double Attrs::f(const std::string& key) const {
+  // std::from_chars, not std::stod: strtod reads the C locale's decimal point,
+  // so in an application that set a German or French locale (Qt does at
+  // start) "0.25" read as 0 and no model could be built.
   const std::string& s = str(key);
-  size_t used = 0;
   double v = 0;
-  try {
-    v = std::stod(s, &used);
-  } catch (...) {
-    used = 0;
-  }
-  if (used == 0 || used != s.size()) throw InputError("attribute " + key + "=" + s + " is not a number");
+  const auto [end, err] = std::from_chars(s.data(), s.data() + s.size(), v);
+  if (s.empty() || err != std::errc() || end != s.data() + s.size())
+    throw InputError("attribute " + key + "=" + s + " is not a number");
   return v;
 }
 

@@ -10,6 +10,7 @@ PACKAGES=(
   libvulkan-dev mesa-vulkan-drivers vulkan-validationlayers vulkan-tools glslang-tools
   libeigen3-dev libopencv-dev libjpeg-dev libpng-dev libstb-dev nlohmann-json3-dev libgtest-dev
   python3 python3-torch python3-numpy python3-opencv python3-scipy python3-pytest
+  locales  # the definitions a test compiles a decimal-comma locale from (tests/locale_test.cpp)
   libopenblas0-pthread  # Debian's torch uses libblas.so.3: OpenBLAS trains ~4x faster than the reference BLAS
 )
 
