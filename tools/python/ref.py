@@ -4,6 +4,7 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 
 # Debian's torch does its matrix products through libblas.so.3; with OpenBLAS behind it
@@ -34,13 +35,26 @@ def blas_oversubscription(threads, env=None, cores=None):
             f"Unset it or set it to 1: --threads alone sets the threads")
 
 
+DECIMAL = re.compile(r"[ \t]*[+-]?((\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|inf|infinity|nan)[ \t]*",
+                     re.IGNORECASE | re.ASCII)
+
+
+def decimal(s):
+    """A number as both tools read one from the command line (tools/scalehp's parse_decimal):
+    [+-] digits [. digits] [e [+-] digits], or inf, infinity, nan, with spaces or tabs around
+    it. Python's float also takes "1_000" and other scripts' digits, which scalehp refuses."""
+    if not DECIMAL.fullmatch(s):
+        raise ValueError(s)
+    return float(s)
+
+
 def parse_K(s):
     try:
-        fx, fy, cx, cy = (float(v) for v in s.split(","))
+        fx, fy, cx, cy = (decimal(v) for v in s.split(","))
     except ValueError:
-        raise RefusedInput(f"--K must be fx,fy,cx,cy (got '{s}')")
+        raise RefusedInput(f"--K must be fx,fy,cx,cy (four numbers), got '{s}'")
     if not all(math.isfinite(v) for v in (fx, fy, cx, cy)):
-        raise RefusedInput(f"--K must hold finite numbers (got '{s}')")
+        raise RefusedInput(f"--K must hold finite numbers, got '{s}'")
     return [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
 
 
@@ -60,7 +74,7 @@ def int_at_least(lo):
 def finite_number(s):
     """argparse type of a real-valued option: a finite number."""
     try:
-        v = float(s)
+        v = decimal(s)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
     if not math.isfinite(v):

@@ -1,5 +1,6 @@
 #include "model_cli.h"
 
+#include <algorithm>
 #include <cerrno>
 #include <cmath>
 #include <cstdio>
@@ -43,15 +44,47 @@ std::shared_ptr<Model> open_model(const std::string& path) {
   return Model::load(p);
 }
 
+bool parse_decimal(const std::string& text, double* x) {
+  const size_t first = text.find_first_not_of(" \t"), last = text.find_last_not_of(" \t");
+  if (first == std::string::npos) return false;
+  const std::string t = text.substr(first, last - first + 1);
+  size_t i = t[0] == '+' || t[0] == '-' ? 1 : 0;
+  std::string word = t.substr(i);
+  std::transform(word.begin(), word.end(), word.begin(),
+                 [](unsigned char c) { return char(std::tolower(c)); });
+  if (word != "inf" && word != "infinity" && word != "nan") {  // else [digits][.digits][e[+-]digits]
+    const auto digits = [&] {
+      const size_t from = i;
+      while (i < t.size() && t[i] >= '0' && t[i] <= '9') ++i;
+      return i - from;
+    };
+    size_t n = digits();
+    if (i < t.size() && t[i] == '.') {
+      ++i;
+      n += digits();
+    }
+    if (n == 0) return false;
+    if (i < t.size() && (t[i] == 'e' || t[i] == 'E')) {
+      ++i;
+      if (i < t.size() && (t[i] == '+' || t[i] == '-')) ++i;
+      if (digits() == 0) return false;
+    }
+    if (i != t.size()) return false;
+  }
+  // strtod, as Python's float does: 1e999 is inf, 1e-999 is 0. The tool never
+  // sets a locale, so its decimal point is the "C" locale's.
+  *x = std::strtod(t.c_str(), nullptr);
+  return true;
+}
+
 Intrinsics<double> parse_K(const std::string& text) {
   std::vector<double> v;
   size_t pos = 0;
   while (pos <= text.size()) {
     const size_t comma = text.find(',', pos);
     const std::string part = text.substr(pos, comma == std::string::npos ? std::string::npos : comma - pos);
-    char* end = nullptr;
-    const double x = std::strtod(part.c_str(), &end);
-    if (part.empty() || end != part.c_str() + part.size())
+    double x = 0;
+    if (!parse_decimal(part, &x))
       throw InputError("--K must be fx,fy,cx,cy (four numbers), got '" + text + "'");
     v.push_back(x);
     if (comma == std::string::npos) break;
@@ -64,9 +97,8 @@ Intrinsics<double> parse_K(const std::string& text) {
 }
 
 double parse_number(const std::string& flag, const std::string& text) {
-  char* end = nullptr;
-  const double x = std::strtod(text.c_str(), &end);
-  if (text.empty() || end != text.c_str() + text.size() || !std::isfinite(x))
+  double x = 0;
+  if (!parse_decimal(text, &x) || !std::isfinite(x))
     throw InputError(flag + " needs a finite number, got '" + text + "'");
   return x;
 }

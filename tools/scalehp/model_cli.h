@@ -20,6 +20,12 @@ std::string default_model_path();
 // Loads `path` (or the default when empty); a missing default says how to pass one.
 std::shared_ptr<Model> open_model(const std::string& path);
 
+// A number as both tools read one from the command line (ref.py's `decimal`):
+// [+-] digits [. digits] [e [+-] digits], or inf, infinity, nan (any case), with
+// spaces or tabs around it allowed, in the "C" locale's terms whatever the
+// process's. Hex, digit separators and other scripts' digits are refused.
+bool parse_decimal(const std::string& text, double* x);
+
 // "fx,fy,cx,cy" (four finite numbers).
 Intrinsics<double> parse_K(const std::string& text);
 // The value of option `flag`: a finite number; a whole number >= `least`; a

@@ -1056,6 +1056,34 @@ def test_arrays_the_engine_would_refuse_are_refused_by_the_reference(tmp_path):
     assert len(model.predict(np.full((48, 64, 3), 100, np.uint8), K)) == 3  # and a good one runs
 
 
+def test_K_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
+    """--K's numbers, one grammar in both tools (decimals, spaces around them, inf/nan refused
+    as not finite): Python's float took "1_000", full-width digits and trailing spaces, which
+    scalehp refused, and scalehp's strtod took hex ("0x258"), which ref.py refused; their
+    messages were worded apart too. Each string is now taken by both or refused by both in
+    the same words."""
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 8)
+    image = os.path.join(ROOT, "models", "samples", "two_hands.jpg")
+    taken = ["600,600,256,205", "600, 600, 256, 205", "600 ,600 ,256\t,205 ", "+600,6e2,256.,.205e3"]
+    refused = {"1_000,600,256,205": "fx,fy,cx,cy (four numbers)", "0x258,600,256,205": "fx,fy,cx,cy (four numbers)",
+               "\uff16\uff10\uff10,600,256,205": "fx,fy,cx,cy (four numbers)", "600,600,256,205,": "fx,fy,cx,cy (four numbers)",
+               "600,600,256": "fx,fy,cx,cy (four numbers)", "600,,256,205": "fx,fy,cx,cy (four numbers)",
+               "1e999,600,256,205": "finite numbers", "nan,600,256,205": "finite numbers"}
+    for K in taken + list(refused):
+        eng = subprocess.run([CLI, "infer", image, "--model", model, "--K", K, "--backend", "cpu", "--json"],
+                             capture_output=True, text=True, timeout=120)
+        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
+                              model, "--image", image, "--K", K], capture_output=True, text=True, timeout=120)
+        if K in taken:
+            assert eng.returncode == 0 and ref.returncode == 0, (K, eng.stderr, ref.stderr)
+            continue
+        want = ("--K must be fx,fy,cx,cy (four numbers), got '" if "four" in refused[K] else
+                "--K must hold finite numbers, got '") + K + "'"
+        assert eng.returncode == 2 and eng.stderr.splitlines()[-1] == "scalehp infer: " + want, (K, eng.stderr)
+        assert ref.returncode == 2 and ref.stderr.splitlines()[-1] == "error: " + want, (K, ref.stderr)
+
+
 def test_intrinsics_are_checked_by_predict_as_the_engine_checks_them(tmp_path):
     """ScaleHP.predict took any K: a NaN or negative focal length, a 2x2 or flat list, None.
     It now checks K as Engine::run does, with the engine's messages, and `scalehp infer` says
