@@ -61,10 +61,9 @@ def parse_K(s):
 def int_at_least(lo):
     """argparse type of a count or size option: an integer >= lo."""
     def parse(s):
-        try:
-            v = int(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
+        if not re.fullmatch(r"[ \t]*[+-]?[0-9]+[ \t]*", s):  # int() takes "1_000" and "５" too
+            raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}")
+        v = int(s)
         if v < lo:
             raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
         return v
@@ -241,7 +240,10 @@ def cmd_eval(a):
 def parse_K_size(s):
     """--K-size "W,H" (or "WxH"): the image size the intrinsics were given for."""
     parts = s.replace("x", ",", 1).split(",") if "," in s or "x" in s else []
-    if len(parts) != 2 or not all(p.isdigit() and 1 <= int(p) <= 1000000 for p in parts):
+    # ASCII digits, spaces or tabs around them (scalehp's parse_K_size): str.isdigit also takes
+    # "²" and other scripts' digits, some of which int() then refuses
+    if len(parts) != 2 or not all(re.fullmatch(r"[ \t]*[0-9]{1,7}[ \t]*", p) and 1 <= int(p) <= 1000000
+                                  for p in parts):
         raise RefusedInput(f"--K-size must be W,H (two whole numbers of pixels), got '{s}'")
     return int(parts[0]), int(parts[1])
 

@@ -86,11 +86,15 @@ std::pair<int, int> parse_K_size(const std::string& text) {
   if (sep == std::string::npos) throw bad();
   long wh[2];
   const std::string parts[2] = {text.substr(0, sep), text.substr(sep + 1)};
-  for (int i = 0; i < 2; ++i) {
-    char* end = nullptr;
-    wh[i] = std::strtol(parts[i].c_str(), &end, 10);
-    if (parts[i].empty() || end != parts[i].c_str() + parts[i].size() || wh[i] < 1 || wh[i] > 1000000)
+  for (int i = 0; i < 2; ++i) {  // ASCII digits, spaces or tabs around them (ref.py's parse_K_size)
+    const std::string& p = parts[i];
+    const size_t first = p.find_first_not_of(" \t"), last = p.find_last_not_of(" \t");
+    if (first == std::string::npos || last - first + 1 > 7 ||
+        !std::all_of(p.begin() + long(first), p.begin() + long(last) + 1,
+                     [](char c) { return c >= '0' && c <= '9'; }))
       throw bad();
+    wh[i] = std::stol(p.substr(first, last - first + 1));
+    if (wh[i] < 1 || wh[i] > 1000000) throw bad();
   }
   return {int(wh[0]), int(wh[1])};
 }

@@ -1057,7 +1057,7 @@ def test_arrays_the_engine_would_refuse_are_refused_by_the_reference(tmp_path):
 
 
 def test_K_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
-    """--K's numbers, one grammar in both tools (decimals, spaces around them, inf/nan refused
+    """--K's numbers (and --K-size's), one grammar in both tools (decimals, spaces around them, inf/nan refused
     as not finite): Python's float took "1_000", full-width digits and trailing spaces, which
     scalehp refused, and scalehp's strtod took hex ("0x258"), which ref.py refused; their
     messages were worded apart too. Each string is now taken by both or refused by both in
@@ -1082,6 +1082,21 @@ def test_K_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
                 "--K must hold finite numbers, got '") + K + "'"
         assert eng.returncode == 2 and eng.stderr.splitlines()[-1] == "scalehp infer: " + want, (K, eng.stderr)
         assert ref.returncode == 2 and ref.stderr.splitlines()[-1] == "error: " + want, (K, ref.stderr)
+    # --K-size's whole numbers likewise: scalehp's strtol took "+1024", ref.py's isdigit "²"
+    # (then int() failed on it) and other scripts' digits
+    for size in ["1024,820", " 1024 , 820 ", "1024x820", "+1024,820", "1_024,820", "\u0661\u0660\u0662\u0664,820",
+                 "1024,820\u00b2", "1024,", "0,820", "1024.0,820"]:
+        args = ["--K", "1200,1200,511.5,409.5", "--K-size", size]
+        eng = subprocess.run([CLI, "infer", image, "--model", model, *args, "--backend", "cpu", "--json"],
+                             capture_output=True, text=True, timeout=120)
+        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
+                              model, "--image", image, *args], capture_output=True, text=True, timeout=120)
+        if size in ("1024,820", " 1024 , 820 ", "1024x820"):
+            assert eng.returncode == 0 and ref.returncode == 0, (size, eng.stderr, ref.stderr)
+            continue
+        want = f"--K-size must be W,H (two whole numbers of pixels), got '{size}'"
+        assert eng.returncode == 2 and eng.stderr.splitlines()[-1] == "scalehp infer: " + want, (size, eng.stderr)
+        assert ref.returncode == 2 and ref.stderr.splitlines()[-1] == "error: " + want, (size, ref.stderr)
 
 
 def test_intrinsics_are_checked_by_predict_as_the_engine_checks_them(tmp_path):
