@@ -46,11 +46,15 @@ TEST(LoopLimit, ShapesPastItAreRefusedOnLlvmpipe) {
 }
 
 // Just under the limit the kernels run, and right: the guard's bounds are
-// upper bounds of the loops' iterations, not far above them.
+// upper bounds of the loops' iterations, not far above them. Each output is a
+// sum of 65000 products of uniform noise, ~85 in size, whose float32 rounding
+// differs by ~1e-4 absolute between the backends; 16 outputs, so that the
+// max-norm the bound is relative to is never one that cancelled to ~1 (with 2
+// or 3 outputs it was, for one seed in a few dozen: 1.3e-4 relative).
 TEST(LoopLimit, ShapesJustUnderItRun) {
-  EXPECT_TRUE(test::parity("linear", {{{1, 65001}, {3, 65001}, {}, {}}}, 1e-4, testing::test_seed()));
+  EXPECT_TRUE(test::parity("linear", {{{1, 65001}, {16, 65001}, {}, {}}}, 1e-4, testing::test_seed()));
   EXPECT_TRUE(test::parity("conv2d", {{{3600, 3, 3}, {2, 3600, 3, 3}, {2}}}, 1e-4, testing::test_seed()));
-  EXPECT_TRUE(test::parity("head_fold", {{{1, 65000}, {65000, 2}, {}}, {{"heads", "1"}}}, 1e-4,
+  EXPECT_TRUE(test::parity("head_fold", {{{1, 65000}, {65000, 16}, {}}, {{"heads", "1"}}}, 1e-4,
                            testing::test_seed()));
 }
 
