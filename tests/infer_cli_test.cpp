@@ -376,6 +376,17 @@ TEST_F(InferCli, AVideosRotationIsAppliedAsAnImagesExifOrientationIs) {
   const auto [width, height] = frame_size(path("clip.mp4"));
   EXPECT_NE(width, height);
   EXPECT_EQ(frame_size(path("portrait.mp4")), std::pair(height, width));
+  // K of the stored (landscape) size for the upright frames: refused, saying why.
+  const CliRun refused =
+      run("infer '" + path("portrait.mp4") + "' --model '" + kModel + "' --K 129.8,129.8,37,37 --K-size " +
+          std::to_string(width) + "," + std::to_string(height) + " --backend cpu");
+  EXPECT_EQ(refused.rc, 2) << refused.err;
+  EXPECT_NE(refused.err.find("the frame is " + std::to_string(height) + "x" + std::to_string(width)),
+            std::string::npos)
+      << refused.err;
+  EXPECT_NE(refused.err.find("turned by the video's rotation: a portrait clip of a landscape calibration?"),
+            std::string::npos)
+      << refused.err;
 }
 
 // A K the frames' size refuses: the first frame says why and the rest of the

@@ -103,17 +103,20 @@ std::pair<int, int> parse_K_size(const std::string& text) {
 // under the pixel-centre convention where the aspects agree (to 1%, the
 // rounding of a downscale), refused where they do not (a crop, or a portrait
 // image of a landscape calibration: its K is another K).
+// A video's frame (`frame`) is turned by the video's rotation, not by EXIF; the
+// words for an image are ref.py's too.
 Intrinsics<double> K_for_size(const Intrinsics<double>& K, std::pair<int, int> at, int width, int height,
-                              const std::string& label) {
+                              const std::string& label, bool frame) {
   if (at.first == width && at.second == height) return K;
   const double want = double(at.first) / at.second, got = double(width) / height;
   if (std::abs(got / want - 1) > 0.01) {
-    char msg[320];
+    char msg[360];
     std::snprintf(
         msg, sizeof msg,
-        "K is for %dx%d (aspect %.3f) and the image is %dx%d (aspect %.3f): not a scaled copy (cropped, "
-        "or turned by its EXIF orientation?), so K cannot be scaled to it; give its own K",
-        at.first, at.second, want, width, height, got);
+        "K is for %dx%d (aspect %.3f) and the %s is %dx%d (aspect %.3f): not a scaled copy (cropped, "
+        "or turned by %s?), so K cannot be scaled to it; give its own K",
+        at.first, at.second, want, frame ? "frame" : "image", width, height, got,
+        frame ? "the video's rotation: a portrait clip of a landscape calibration" : "its EXIF orientation");
     throw InputError(label + ": " + msg);
   }
   return resize_intrinsics(K, double(width) / at.first, double(height) / at.second);
@@ -367,7 +370,8 @@ int run_infer(const std::vector<std::string>& args) {
   // `i` its place among the images and frames counted (that of its K where
   // there is one per image; -1 for a frame beyond its video's count).
   bool k_refused = false;  // by the last process(): its image's K, the size's check of it
-  auto process = [&](const std::string& name, const std::string& stem, const RgbImage& img, long i) {
+  auto process = [&](const std::string& name, const std::string& stem, const RgbImage& img, long i,
+                     bool frame) {
     ++units;
     k_refused = true;
     try {
@@ -378,9 +382,9 @@ int run_infer(const std::vector<std::string>& args) {
                                  : Ks.size() == 1 ? a.get("--K-json")
                                                   : a.get("--K-json") + " [" + std::to_string(i) + "]";
       const Intrinsics<double>& given = Ks.size() == 1 ? Ks[0] : Ks[size_t(i)];
-      const Intrinsics<double> K =
-          sized ? K_for_size(given, K_size, img.width, img.height, name + ": " + k_from + " with --K-size")
-                : given;
+      const Intrinsics<double> K = sized ? K_for_size(given, K_size, img.width, img.height,
+                                                      name + ": " + k_from + " with --K-size", frame)
+                                         : given;
       if (sized && (img.width != K_size.first || img.height != K_size.second) &&
           scaled_sizes.insert({img.width, img.height}).second)
         std::fprintf(stderr, "note: K scaled from %dx%d to %dx%d (%s first)\n", K_size.first, K_size.second,
@@ -442,7 +446,7 @@ int run_infer(const std::vector<std::string>& args) {
       }
       for (const std::string& n : notes.conversions)
         std::fprintf(stderr, "note: %s: %s\n", terminal_text(in.path).c_str(), n.c_str());
-      process(in.path, stem, img, here);
+      process(in.path, stem, img, here, false);
       continue;
     }
     long frames = 0;
@@ -453,7 +457,7 @@ int run_infer(const std::vector<std::string>& args) {
       RgbImage img;
       while (!(stopped = stop_signal != 0) && video.next(&img)) {  // process() reports its own errors
         process(in.path + "#" + std::to_string(frames), stem + frame_suffix(frames), img,
-                frames < in.frames ? here + frames : -1);
+                frames < in.frames ? here + frames : -1, true);
         ++frames;
         // One K for every frame: the next frames of this size would each be refused
         // alike, a line apiece (9000 for five minutes at 30 fps).
