@@ -17,6 +17,7 @@
 
 #include <filesystem>
 #include <opencv2/imgproc.hpp>
+#include <string_view>
 #include <utility>
 
 #include "codecs/scalehp_imgcodecs.h"
@@ -168,11 +169,11 @@ uint32_t le(const std::vector<uint8_t>& b, size_t i, int bytes) {
   return v;
 }
 
-// Whether b[i, ...) holds the bytes of `s` (compared as unsigned: "\xff" is 255).
-bool starts_with(const std::vector<uint8_t>& b, size_t i, const char* s) {
-  const size_t n = std::char_traits<char>::length(s);
-  return b.size() >= i + n &&
-         std::equal(s, s + n, b.begin() + long(i), [](char c, uint8_t x) { return uint8_t(c) == x; });
+// Whether b[i, ...) holds the bytes of `s` (compared as unsigned: "\xff" is 255; a
+// signature with a NUL byte is given as a std::string_view of its length).
+bool starts_with(const std::vector<uint8_t>& b, size_t i, std::string_view s) {
+  return b.size() >= i + s.size() && std::equal(s.begin(), s.end(), b.begin() + long(i),
+                                                [](char c, uint8_t x) { return uint8_t(c) == x; });
 }
 
 bool is_webp(const std::vector<uint8_t>& b) { return starts_with(b, 0, "RIFF") && starts_with(b, 8, "WEBP"); }
@@ -429,10 +430,7 @@ const char* orientation_note(int o) {
 }  // namespace
 
 const char* video_format(const std::vector<uint8_t>& b) {
-  const auto at = [&](size_t i, std::string_view s) {
-    return b.size() >= i + s.size() && std::equal(s.begin(), s.end(), b.begin() + long(i),
-                                                  [](char c, uint8_t x) { return uint8_t(c) == x; });
-  };
+  const auto at = [&](size_t i, std::string_view s) { return starts_with(b, i, s); };
   if (at(4, "ftyp")) {  // ISO base media: the video brands (HEIF, AVIF and CR3 are images)
     for (const char* brand :
          {"isom", "iso2", "iso4", "iso5", "iso6", "mp41", "mp42", "avc1", "qt  ", "M4V ", "M4VH",
