@@ -189,28 +189,36 @@ long decoded_frames(const std::string& video) {
 // name order.
 std::vector<Input> expand(const std::vector<std::string>& inputs) {
   std::vector<Input> out;
-  const auto add = [&](const std::string& file) {
-    out.push_back(is_video(file) || holds_video(file) ? Input{file, true, declared_frames(file)}
-                                                      : Input{file});
+  const auto add = [&](const std::string& file, bool video) {
+    out.push_back(video ? Input{file, true, declared_frames(file)} : Input{file});
   };
+  const auto holds_a_video = [](const fs::path& p) { return is_video(p) || holds_video(p); };
   for (const std::string& in : inputs) {
     std::error_code ec;
     if (in == "-") {  // standard input, as for most tools that read files
-      add("/dev/stdin");
+      add("/dev/stdin", holds_a_video("/dev/stdin"));
       continue;
     }
     if (!fs::is_directory(in, ec)) {
-      add(in);
+      add(in, holds_a_video(in));
       continue;
     }
-    std::vector<std::string> files, hidden;
+    std::vector<std::pair<std::string, bool>> files;  // each with whether it is a video
+    std::vector<std::string> hidden;
     fs::directory_iterator it(in, ec);
-    for (; !ec && it != fs::directory_iterator(); it.increment(ec))
-      if (std::error_code type; it->is_regular_file(type) &&
-                                (is_image(it->path()) || is_video(it->path()) || holds_video(it->path())))
-        // Hidden files, as a shell's * leaves them out: a folder from a Mac holds
-        // ._NAME.jpg beside each NAME.jpg, its AppleDouble metadata, no image.
-        (it->path().filename().string()[0] == '.' ? hidden : files).push_back(it->path().string());
+    for (; !ec && it != fs::directory_iterator(); it.increment(ec)) {
+      std::error_code type;
+      if (!it->is_regular_file(type)) continue;
+      const fs::path& p = it->path();
+      // Hidden files, as a shell's * leaves them out: a folder from a Mac holds
+      // ._NAME.jpg beside each NAME.jpg, its AppleDouble metadata, no image.
+      const bool image = is_image(p), video = !image && holds_a_video(p);
+      if (!image && !video) continue;
+      if (p.filename().string()[0] == '.')
+        hidden.push_back(p.string());
+      else
+        files.emplace_back(p.string(), video);
+    }
     if (ec) throw InputError(in + ": cannot read the directory: " + ec.message());
     std::sort(files.begin(), files.end());
     std::sort(hidden.begin(), hidden.end());
@@ -224,7 +232,7 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
                        (skipped.empty() ? "" : "; " + skipped));
     if (!skipped.empty())
       std::fprintf(stderr, "note: %s: %s\n", terminal_text(in).c_str(), terminal_text(skipped).c_str());
-    for (const std::string& f : files) add(f);
+    for (const auto& [f, video] : files) add(f, video);
   }
   return out;
 }
