@@ -8,6 +8,7 @@
 
 #include "error.h"
 #include "model_builder.h"
+#include "number_text.h"
 #include "pos_sine.h"
 
 namespace scalehp {
@@ -221,13 +222,6 @@ Streams fusion_block_unfolded(ModelBuilder& b, Streams s, const std::string& p, 
   return {b.add(s.image, gv, p + ".image"), b.add(s.text, gl, p + ".text")};
 }
 
-// A double attribute that reads back to the same value (Attrs::f), whatever
-// the application's locale: the shortest decimal form, with a '.' always.
-std::string format_double(double v) {
-  char b[32];  // the longest double, "-2.2250738585072014e-308", takes 24
-  return std::string(b, std::to_chars(b, b + sizeof b, v).ptr);
-}
-
 // The same block with the text folded into the image-side weights first
 // (head_fold), so that no [S, E] tensor is made. Per head h, with the text's
 // k_h, vl_h [T, D] and the weight blocks of the head:
@@ -246,7 +240,7 @@ Streams fusion_block_folded(ModelBuilder& b, Streams s, const std::string& p, co
   auto fold = [&](TensorId x, TensorId w, double scale, bool transposed, const std::string& name,
                   TensorId factor = kNoTensor) {
     return b.op("head_fold", {x, w, factor},
-                {{"heads", heads}, {"scale", format_double(scale)}, {"transposed", transposed ? "1" : "0"}},
+                {{"heads", heads}, {"scale", format_shortest(scale)}, {"transposed", transposed ? "1" : "0"}},
                 name);
   };
   const TensorId v = b.layernorm(s.image, p + ".layer_norm_v", d);

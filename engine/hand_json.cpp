@@ -9,6 +9,7 @@
 #include <sstream>
 
 #include "error.h"
+#include "number_text.h"
 
 namespace scalehp::json_io {
 
@@ -125,8 +126,9 @@ Intrinsics<double> intrinsics(const nlohmann::json& j, const std::string& file, 
   const Eigen::MatrixXd k = matrix(j, 3, 3, file, where);
   Intrinsics<double> K{k(0, 0), k(1, 1), k(0, 2), k(1, 2)};
   if (!(K.fx > 0) || !(K.fy > 0))
-    fail(file, where, "focal lengths must be positive (fx = " + std::to_string(K.fx) +
-                          ", fy = " + std::to_string(K.fy) + ")");
+    fail(file, where,
+         "focal lengths must be positive (fx = " + format_fixed(K.fx, 6) + ", fy = " + format_fixed(K.fy, 6) +
+             ")");
   const double tol = 1e-9 * std::max(K.fx, K.fy);
   if (std::abs(k(0, 1)) > tol || std::abs(k(1, 0)) > tol || k(2, 0) != 0 || k(2, 1) != 0 || k(2, 2) != 1)
     fail(file, where, "expected a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] (no skew, last row 0 0 1)");

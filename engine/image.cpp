@@ -23,6 +23,7 @@
 #include "codecs/scalehp_imgcodecs.h"
 #include "error.h"
 #include "file_bytes.h"
+#include "number_text.h"
 
 namespace scalehp {
 namespace {
@@ -982,6 +983,7 @@ RgbImage load_image(const std::string& path, DecodeNotes* notes) {
 
 void check_intrinsics(const Intrinsics<double>& K, int width, int height, const std::string& label) {
   auto bad = [&](const std::string& what) { throw InputError(label + ": " + what); };
+  const std::string size = std::to_string(width) + "x" + std::to_string(height);
   if (!std::isfinite(K.fx) || !std::isfinite(K.fy) || !std::isfinite(K.cx) || !std::isfinite(K.cy))
     bad("intrinsics must be finite numbers");
   if (K.fx <= 0 || K.fy <= 0) bad("focal lengths fx, fy must be positive");
@@ -992,25 +994,19 @@ void check_intrinsics(const Intrinsics<double>& K, int width, int height, const 
   auto view_deg = [](double focal_per_long_edge) { return 2 * std::atan(0.5 / focal_per_long_edge) * 180 / M_PI; };
   for (const auto& [name, f] : {std::pair{"fx", K.fx}, std::pair{"fy", K.fy}})
     if (f < kMinFocalPerLongEdge * long_edge || f > kMaxFocalPerLongEdge * long_edge) {
-      char msg[256];
-      std::snprintf(msg, sizeof msg,
-                    "focal length %s = %g px is absurd for a %dx%d image: it must lie between %g and %g "
-                    "times the long edge (a field of view of %.0f to %.2f degrees)",
-                    name, f, width, height, kMinFocalPerLongEdge, kMaxFocalPerLongEdge,
-                    view_deg(kMinFocalPerLongEdge), view_deg(kMaxFocalPerLongEdge));
-      bad(msg);
+      bad(std::string("focal length ") + name + " = " + format_general(f) + " px is absurd for a " + size +
+          " image: it must lie between " + format_general(kMinFocalPerLongEdge) + " and " +
+          format_general(kMaxFocalPerLongEdge) + " times the long edge (a field of view of " +
+          format_fixed(view_deg(kMinFocalPerLongEdge), 0) + " to " +
+          format_fixed(view_deg(kMaxFocalPerLongEdge), 2) + " degrees)");
     }
   if (K.fx > kMaxPixelAspect * K.fy || K.fy > kMaxPixelAspect * K.fx) {
-    char msg[160];
-    std::snprintf(msg, sizeof msg, "pixel aspect fx/fy = %g is absurd (it must lie between 1/%g and %g)",
-                  K.fx / K.fy, kMaxPixelAspect, kMaxPixelAspect);
-    bad(msg);
+    bad("pixel aspect fx/fy = " + format_general(K.fx / K.fy) + " is absurd (it must lie between 1/" +
+        format_general(kMaxPixelAspect) + " and " + format_general(kMaxPixelAspect) + ")");
   }
   if (K.cx < -width || K.cx > 2.0 * width || K.cy < -height || K.cy > 2.0 * height) {
-    char msg[160];
-    std::snprintf(msg, sizeof msg, "principal point (%g, %g) lies far outside the %dx%d image", K.cx, K.cy,
-                  width, height);
-    bad(msg);
+    bad("principal point (" + format_general(K.cx) + ", " + format_general(K.cy) + ") lies far outside the " +
+        size + " image");
   }
 }
 

@@ -1,14 +1,14 @@
 // FreiHAND-protocol metrics (see metrics.h and docs/SOLVER.md).
 #include "metrics.h"
 
+#include <Eigen/SVD>
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <tuple>
 
-#include <Eigen/SVD>
-
 #include "error.h"
+#include "number_text.h"
 
 namespace scalehp {
 
@@ -242,16 +242,17 @@ nlohmann::json summary_json(const MetricSummary& s) {
 }
 
 std::string summary_table(const MetricSummary& s) {
-  std::string out;
-  char line[160];
+  std::string out = "FreiHAND-protocol evaluation, " + std::to_string(s.count) + " samples\n";
+  // "  NAME (left-aligned in 26) VALUE (right-aligned in 10, 3 decimals)"
+  auto start = [&](const std::string& name, const std::string& value) {
+    out +=
+        "  " + name + std::string(name.size() < 26 ? 26 - name.size() : 0, ' ') + " " + pad_left(value, 10);
+  };
   // A pose row without a sample is undefined: n/a, not 0.
   auto row = [&](const char* name, double value, const char* unit, bool defined) {
-    if (!defined) std::snprintf(line, sizeof line, "  %-26s %10s\n", name, "n/a");
-    else std::snprintf(line, sizeof line, *unit ? "  %-26s %10.3f %s\n" : "  %-26s %10.3f%s\n", name, value, unit);
-    out += line;
+    start(name, defined ? format_fixed(value, 3) : "n/a");
+    out += defined && *unit ? std::string(" ") + unit + "\n" : "\n";
   };
-  std::snprintf(line, sizeof line, "FreiHAND-protocol evaluation, %zu samples\n", s.count);
-  out += line;
   const bool any = s.count > 0;
   row("CS-MPJPE", s.cs_mpjpe * 1e3, "mm", any);
   row("R-MPJPE", s.r_mpjpe * 1e3, "mm", any);
@@ -265,14 +266,13 @@ std::string summary_table(const MetricSummary& s) {
   row("AUC 0-50 mm (PA)", s.auc_pa, "", any);
   if (s.scale_count) row("scale L1", s.scale_l1 * 1e3, "mm", true);
   if (s.count_2d) {
-    std::snprintf(line, sizeof line, "  %-26s %10.3f px (%zu samples, %zu skipped: z <= 0)\n", "2D error",
-                  s.err_2d_px, s.count_2d, s.skipped_2d);
-    out += line;
+    start("2D error", format_fixed(s.err_2d_px, 3));
+    out += " px (" + std::to_string(s.count_2d) + " samples, " + std::to_string(s.skipped_2d) +
+           " skipped: z <= 0)\n";
   }
   if (s.gt_boxes) {
-    std::snprintf(line, sizeof line, "  %-26s %10.3f (%zu of %zu boxes)\n", "detection recall @IoU0.5",
-                  s.detection_recall, s.matched_boxes, s.gt_boxes);
-    out += line;
+    start("detection recall @IoU0.5", format_fixed(s.detection_recall, 3));
+    out += " (" + std::to_string(s.matched_boxes) + " of " + std::to_string(s.gt_boxes) + " boxes)\n";
   }
   return out;
 }

@@ -4,6 +4,7 @@
 #include <nlohmann/json.hpp>
 
 #include "error.h"
+#include "number_text.h"
 
 namespace scalehp {
 namespace {
@@ -55,11 +56,7 @@ class Reader {
   }
 
  private:
-  static std::string num(double v) {
-    char b[32];
-    std::snprintf(b, sizeof b, "%g", v);
-    return b;
-  }
+  static std::string num(double v) { return format_general(v); }
   std::string label_;
 };
 

@@ -7,6 +7,7 @@
 #include <memory>
 
 #include "error.h"
+#include "number_text.h"
 #include "vk_context.h"
 #include "vk_memory.h"
 
@@ -16,11 +17,7 @@ Attrs& Attrs::set(const std::string& key, const std::string& value) {
   kv_[key] = value;
   return *this;
 }
-Attrs& Attrs::set(const std::string& key, double value) {
-  char buf[32];
-  std::snprintf(buf, sizeof buf, "%.9g", value);
-  return set(key, std::string(buf));
-}
+Attrs& Attrs::set(const std::string& key, double value) { return set(key, format_shortest(value)); }
 Attrs& Attrs::set(const std::string& key, int64_t value) { return set(key, std::to_string(value)); }
 
 const std::string& Attrs::str(const std::string& key) const {
@@ -211,9 +208,8 @@ DeviceTensor row_slice(const DeviceTensor& t, int64_t r0, int64_t n) {
 void check_loop_iterations(const Context& ctx, const std::string& op, double iterations,
                            const std::string& shape) {
   if (iterations <= kLlvmpipeLoopLimit || ctx.info().driver.find("llvmpipe") == std::string::npos) return;
-  char n[32];
-  std::snprintf(n, sizeof n, "%.0f", iterations);
-  throw InputError(op + ": at " + shape + " one invocation of its Vulkan kernel would run up to " + n +
+  throw InputError(op + ": at " + shape + " one invocation of its Vulkan kernel would run up to " +
+                   format_fixed(iterations, 0) +
                    " loop iterations, and llvmpipe stops every loop of an invocation after 65535, which "
                    "would leave the output wrong; run it on the CPU backend or another Vulkan device");
 }

@@ -4,6 +4,8 @@
 
 #include <algorithm>
 
+#include "number_text.h"
+
 namespace scalehp {
 
 Progress::Progress(std::string label, long total, std::string unit)
@@ -42,9 +44,11 @@ void Progress::draw(bool final) {
   std::string bar(size_t(frac * kWidth + 0.5), '#');
   bar.resize(kWidth, '.');
   const double eta = rate > 0 ? std::max(0L, total_ - done_) / rate : 0;
-  std::fprintf(stderr, "%s%s  [%s]  %ld/%ld  %.1f %s/s  %s %.0fs%s", tty_ ? "\r" : "", label_.c_str(), bar.c_str(),
-               done_, total_, rate, unit_.c_str(), final ? "took" : "ETA", final ? secs : eta,
-               tty_ && !final ? "   " : "\n");
+  const std::string line = std::string(tty_ ? "\r" : "") + label_ + "  [" + bar + "]  " +
+                           std::to_string(done_) + "/" + std::to_string(total_) + "  " +
+                           format_fixed(rate, 1) + " " + unit_ + "/s  " + (final ? "took " : "ETA ") +
+                           format_fixed(final ? secs : eta, 0) + "s" + (tty_ && !final ? "   " : "\n");
+  std::fputs(line.c_str(), stderr);
   std::fflush(stderr);
 }
 

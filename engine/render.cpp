@@ -11,6 +11,7 @@
 #include <string>
 
 #include "error.h"
+#include "number_text.h"
 
 namespace scalehp {
 namespace {
@@ -48,11 +49,9 @@ cv::Mat draw_overlay(const RgbImage& image, const std::vector<HandResult>& hands
     }
     for (const auto& j : h.joints_2d)
       cv::circle(out, cv::Point2d(j[0], j[1]), thick + 1, {255, 255, 255}, cv::FILLED, cv::LINE_AA);
-    char text[160];
-    if (h.degenerate)
-      std::snprintf(text, sizeof text, "%.2f  s=%.1fmm  depth unknown", h.score, h.scale * 1e3);
-    else
-      std::snprintf(text, sizeof text, "%.2f  s=%.1fmm  z=%.0fmm", h.score, h.scale * 1e3, h.root_cam[2] * 1e3);
+    const std::string text =
+        format_fixed(h.score, 2) + "  s=" + format_fixed(h.scale * 1e3, 1) + "mm  " +
+        (h.degenerate ? "depth unknown" : "z=" + format_fixed(h.root_cam[2] * 1e3, 0) + "mm");
     put_label(out, text, cv::Point(int(h.box[0]), int(h.box[1]) - 3), 0.4 * unit);
   }
   return out;

@@ -13,6 +13,7 @@
 #include "detection_filter.h"
 #include "error.h"
 #include "hand_decoder.h"
+#include "number_text.h"
 #include "solver.h"
 #include "topk.h"
 #include "vk_context.h"
@@ -118,10 +119,8 @@ Engine::Engine(std::shared_ptr<const Model> model, const EngineOptions& options)
   if (!model_) throw InputError("Engine: no model (Model::load gives one)");
   // < 0 selects the model's own threshold; a score is a sigmoid, so 1 or more keeps nothing.
   if (std::isnan(options.box_threshold) || options.box_threshold >= 1) {
-    char got[32];
-    std::snprintf(got, sizeof got, "%g", options.box_threshold);
-    throw InputError(std::string("box threshold must be a score below 1 (or negative for the model's own), got ") +
-                     got);
+    throw InputError("box threshold must be a score below 1 (or negative for the model's own), got " +
+                     format_general(options.box_threshold));
   }
   std::string reason;
   // "" selects the CPU backend under auto; under vulkan it means the default device.

@@ -6,6 +6,7 @@
 #include <string>
 
 #include "error.h"
+#include "number_text.h"
 
 namespace scalehp {
 
@@ -25,11 +26,11 @@ const char* degeneracy_name(Degeneracy reason) {
 template <typename T>
 void check_intrinsics(const Intrinsics<T>& K) {
   if (!(std::isfinite(K.fx) && K.fx > 0) || !(std::isfinite(K.fy) && K.fy > 0))
-    throw InputError("focal lengths must be positive and finite (fx = " + std::to_string(K.fx) +
-                     ", fy = " + std::to_string(K.fy) + ")");
+    throw InputError("focal lengths must be positive and finite (fx = " + format_fixed(K.fx, 6) +
+                     ", fy = " + format_fixed(K.fy, 6) + ")");
   if (!std::isfinite(K.cx) || !std::isfinite(K.cy))
-    throw InputError("principal point must be finite (cx = " + std::to_string(K.cx) +
-                     ", cy = " + std::to_string(K.cy) + ")");
+    throw InputError("principal point must be finite (cx = " + format_fixed(K.cx, 6) +
+                     ", cy = " + format_fixed(K.cy, 6) + ")");
 }
 
 namespace {
