@@ -59,14 +59,16 @@ def parse_K(s):
 
 
 def int_at_least(lo):
-    """argparse type of a count or size option: an integer >= lo."""
+    """argparse type of a count or size option: an integer >= lo, read and refused as
+    tools/scalehp's parse_count reads a count: [+-] ASCII digits with spaces or tabs around
+    them (int() takes "1_000" and "５" too; "5.0" is not a count), at most 10^15."""
     def parse(s):
-        if not re.fullmatch(r"[ \t]*[+-]?[0-9]+[ \t]*", s):  # int() takes "1_000" and "５" too
-            raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}")
-        v = int(s)
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
-        return v
+        digits = re.fullmatch(r"[ \t]*[+-]?[0-9]+[ \t]*", s)
+        if digits and int(s) > 10**15:
+            raise argparse.ArgumentTypeError(f"needs a whole number <= 1000000000000000, got '{s}'")
+        if not digits or int(s) < lo:
+            raise argparse.ArgumentTypeError(f"needs a whole number >= {lo}, got '{s}'")
+        return int(s)
     return parse
 
 

@@ -104,10 +104,22 @@ double parse_number(const std::string& flag, const std::string& text) {
 }
 
 long parse_count(const std::string& flag, const std::string& text, long least) {
-  const double x = parse_number(flag, text);
-  if (x != std::floor(x) || x < double(least) || x > 1e15)
+  // [+-] ASCII digits, spaces or tabs around them, as ref.py's int_at_least reads a count:
+  // "5.0" and "1e1" are not counts in either tool.
+  const size_t first = text.find_first_not_of(" \t"), last = text.find_last_not_of(" \t");
+  const std::string t = first == std::string::npos ? "" : text.substr(first, last - first + 1);
+  const size_t sign = !t.empty() && (t[0] == '+' || t[0] == '-') ? 1 : 0;
+  const bool digits = t.size() > sign && std::all_of(t.begin() + long(sign), t.end(),
+                                                     [](char c) { return c >= '0' && c <= '9'; });
+  // Past 10^15 a count is refused, in ref.py as here; 16 digits still fit a long.
+  constexpr long kMost = 1000000000000000;
+  const std::string body = digits ? t.substr(std::min(t.find_first_not_of('0', sign), t.size())) : "";
+  if (digits && t[0] != '-' && (body.size() > 16 || std::strtol(body.c_str(), nullptr, 10) > kMost))
+    throw InputError(flag + " needs a whole number <= " + std::to_string(kMost) + ", got '" + text + "'");
+  const long v = digits ? std::strtol(t.c_str(), nullptr, 10) : 0;
+  if (!digits || v < least)
     throw InputError(flag + " needs a whole number >= " + std::to_string(least) + ", got '" + text + "'");
-  return long(x);
+  return v;
 }
 
 double parse_score(const std::string& flag, const std::string& text) {

@@ -28,8 +28,9 @@ bool parse_decimal(const std::string& text, double* x);
 
 // "fx,fy,cx,cy" (four finite numbers).
 Intrinsics<double> parse_K(const std::string& text);
-// The value of option `flag`: a finite number; a whole number >= `least`; a
-// score threshold in [0, 1). Anything else is an InputError naming the flag.
+// The value of option `flag`: a finite number; a whole number >= `least` (ASCII
+// digits, at most 10^15); a score threshold in [0, 1). Anything else is an
+// InputError naming the flag.
 double parse_number(const std::string& flag, const std::string& text);
 long parse_count(const std::string& flag, const std::string& text, long least);
 double parse_score(const std::string& flag, const std::string& text);

@@ -368,9 +368,9 @@ def test_every_subcommand_words_its_bad_input(tmp_path):
             (("golden", "--out", str(tmp_path / "g"), "--model", str(tmp_path / "junk.pt")), "junk.pt"),
             (("calibrate", "--model", model, "--data", str(tmp_path / "none")), "none: no such directory"),
             (("infer", "--model", model, "--image", image, "--K", "130,130,58,37", "--threads", "0"),
-             "--threads: must be >= 1"),
-            (("eval", "--model", model, "--data", str(tmp_path), "--limit", "0"), "--limit: must be >= 1"),
-            (("calibrate", "--model", model, "--data", str(tmp_path), "--limit", "0"), "--limit: must be >= 1")):
+             "--threads: needs a whole number >= 1"),
+            (("eval", "--model", model, "--data", str(tmp_path), "--limit", "0"), "--limit: needs a whole number >= 1"),
+            (("calibrate", "--model", model, "--data", str(tmp_path), "--limit", "0"), "--limit: needs a whole number >= 1")):
         bad = run(*args, check=False)
         assert bad.returncode == 2 and msg in bad.stderr and "Traceback" not in bad.stderr, (args, bad.stderr)
 
@@ -494,8 +494,8 @@ def test_train_rejects_bad_weights_rates_and_budgets(tmp_path):
                              ("--hand-lr", "-1e-4", "must be > 0"),
                              ("--det-minutes", "-5", "must be > 0"),
                              ("--hand-minutes", "inf", "expected a finite number"),
-                             ("--hand-cache-images", "0", "must be >= 1"),
-                             ("--limit", "0", "must be >= 1")):
+                             ("--hand-cache-images", "0", "needs a whole number >= 1"),
+                             ("--limit", "0", "needs a whole number >= 1")):
         bad = run("train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r"), flag, value,
                   check=False)
         assert bad.returncode == 2 and f"argument {flag}: {msg}" in bad.stderr \

@@ -1099,6 +1099,32 @@ def test_K_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
         assert ref.returncode == 2 and ref.stderr.splitlines()[-1] == "error: " + want, (size, ref.stderr)
 
 
+def test_a_count_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
+    """eval's --limit, one grammar in both tools: [+-] ASCII digits with spaces or tabs
+    around them, at most 10^15. scalehp read a count as a number, so it took "5.0" and
+    "1e1", which ref.py refused, and the two worded a bad count apart ("expected an
+    integer" against "needs a whole number"). A taken count reaches the --data check."""
+    data = str(tmp_path / "none")
+    taken = ["5", " 5\t", "+5", "007", "1000000000000000"]
+    refused = {s: ">= 1" for s in ["5.0", "1e1", "0", "-1", "1_000", "\uff15", "x", "", "5 5",
+                                   "-99999999999999999999"]}
+    refused.update({s: "<= 1000000000000000" for s in ["1000000000000001", "99999999999999999999"]})
+    model = os.path.join(ROOT, "tests", "data", "golden", "tiny", "model.safetensors")
+    for count in taken + list(refused):
+        eng = subprocess.run([CLI, "eval", "--data", data, "--model", model, "--limit", count],
+                             capture_output=True, text=True, timeout=120)
+        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval", "--model",
+                              model, "--data", data, "--limit", count], capture_output=True, text=True, timeout=120)
+        assert eng.returncode == 2 and ref.returncode == 2, (count, eng.stderr, ref.stderr)
+        if count in taken:
+            assert eng.stderr.splitlines()[-1] == f"scalehp eval: {data}: no such directory", (count, eng.stderr)
+            assert ref.stderr.splitlines()[-1].endswith(f"{data}: no such directory"), (count, ref.stderr)
+            continue
+        want = f"--limit needs a whole number {refused[count]}, got '{count}'"
+        assert eng.stderr.splitlines()[-1] == "scalehp eval: " + want, (count, eng.stderr)
+        assert ref.stderr.splitlines()[-1] == "ref.py eval: error: argument " + want.replace(" needs", ": needs"), \
+            (count, ref.stderr)
+
 def test_intrinsics_are_checked_by_predict_as_the_engine_checks_them(tmp_path):
     """ScaleHP.predict took any K: a NaN or negative focal length, a 2x2 or flat list, None.
     It now checks K as Engine::run does, with the engine's messages, and `scalehp infer` says
