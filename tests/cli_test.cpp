@@ -219,6 +219,33 @@ TEST_F(Cli, BenchOpsComparesEachCaseWithTheCpuBackend) {
   EXPECT_EQ(out.find("MISMATCH"), std::string::npos) << out;
 }
 
+// Options that select nothing are refused by name: `--only frob`, a --filter that is in no
+// op's name and `--backends gpu` each ran no case, printed an empty table and exited 0.
+TEST_F(Cli, BenchRefusesOptionsThatSelectNothing) {
+  const std::string img =
+      std::string(SCALEHP_SOURCE_DIR) + "/models/samples/two_hands.jpg --K 600,600,255.5,204.5";
+  const std::string backends =
+      "--backends must list some of cpu, vulkan and torch, each once (comma-separated), got '";
+  const std::pair<std::string, std::string> cases[] = {
+      {"bench ops --only frob", "scalehp bench: --only must be ops, gemm or overhead, got 'frob'"},
+      {"bench ops --filter lineer",
+       "scalehp bench: --filter 'lineer' is in no op's name (scalehp op --list names them)"},
+      {"bench --image " + img + " --backends gpu", "scalehp bench: " + backends + "gpu'"},
+      {"bench --image " + img + " --backends cpu,gpu", "scalehp bench: " + backends + "cpu,gpu'"},
+      {"bench --image " + img + " --backends cpu,", "scalehp bench: " + backends + "cpu,'"},
+      {"bench --image " + img + " --backends cpu,cpu", "scalehp bench: " + backends + "cpu,cpu'"},
+      {"bench --image " + img + " --backends cpux", "scalehp bench: " + backends + "cpux'"},
+  };
+  for (const auto& [args, want] : cases) {
+    std::string out;
+    EXPECT_EQ(run(args, &out), 2) << args << "\n" << out;
+    EXPECT_EQ(out, want + "\n") << args;
+  }
+  std::string out;  // a filter that is part of a name still selects
+  ASSERT_EQ(run("bench ops --filter groupn --only ops --reps 3", &out), 0) << out;
+  EXPECT_NE(out.find("0 of 3 cases"), std::string::npos) << out;
+}
+
 // The command list names every command and the form each is mostly run in
 // (eval's and bench's model forms were missing from it).
 TEST_F(Cli, HelpListsEveryCommandAndItsMainForm) {

@@ -251,6 +251,21 @@ int bench_model(const std::vector<std::string>& args) {
       args, {"--model", "--image", "--K", "--K-json", "--reps", "--backends", "--box-threshold", "--profile"},
       {"--json"}, "bench");
   if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp bench --image --help)");
+  // A comma list of backends, each named once: a name outside it ran nothing and printed an
+  // empty table.
+  const std::string which = a.get("--backends", "cpu,vulkan,torch");
+  std::vector<std::string> backends;
+  for (size_t pos = 0; pos <= which.size();) {
+    const size_t comma = std::min(which.find(',', pos), which.size());
+    const std::string name = which.substr(pos, comma - pos);
+    if ((name != "cpu" && name != "vulkan" && name != "torch") ||
+        std::find(backends.begin(), backends.end(), name) != backends.end())
+      throw InputError(
+          "--backends must list some of cpu, vulkan and torch, each once (comma-separated), got '" + which +
+          "'");
+    backends.push_back(name);
+    pos = comma + 1;
+  }
   const int reps = int(parse_count("--reps", a.get("--reps", "5"), 1));
   const int profile = a.has("--profile") ? int(parse_count("--profile", a.get("--profile"), 1)) : 0;
   const double thr = a.has("--box-threshold") ? parse_score("--box-threshold", a.get("--box-threshold")) : -1;
@@ -269,10 +284,9 @@ int bench_model(const std::vector<std::string>& args) {
   const Intrinsics<double> K = one_image_K(a, img.width, img.height);
   const std::string model_path = a.get("--model").empty() ? default_model_path() : a.get("--model");
   std::shared_ptr<Model> model = open_model(a.get("--model"));
-  std::string which = a.get("--backends", "cpu,vulkan,torch");
   std::vector<Result> results;
   for (const char* b : {"cpu", "vulkan", "torch"}) {
-    if (which.find(b) == std::string::npos) continue;
+    if (std::find(backends.begin(), backends.end(), b) == backends.end()) continue;
     std::fprintf(stderr, "bench: %s ...\n", b);
     if (std::string(b) == "torch") {
       results.push_back(bench_torch(model_path, a.get("--image"), K, reps, thr));

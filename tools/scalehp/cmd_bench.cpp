@@ -345,6 +345,14 @@ int run_bench(const std::vector<std::string>& args) {
     else
       throw InputError("unexpected argument '" + args[i] + "'");
   }
+  // Options that select nothing are refused: each ran no case and exited 0.
+  if (!o.only.empty() && o.only != "ops" && o.only != "gemm" && o.only != "overhead")
+    throw InputError("--only must be ops, gemm or overhead, got '" + o.only + "'");
+  const std::vector<const OpDef*> ops = all_ops();
+  if (!o.filter.empty() && std::none_of(ops.begin(), ops.end(), [&](const OpDef* d) {
+        return d->name.find(o.filter) != std::string::npos;
+      }))
+    throw InputError("--filter '" + o.filter + "' is in no op's name (scalehp op --list names them)");
   ContextOptions co;
   co.device = o.device;
   if (o.validation) co.validation = 1;
