@@ -331,6 +331,37 @@ TEST_F(Cli, BadInputsExitWithCode2AndNameTheInput) {
   EXPECT_EQ(run("op linear --in q=" + path("x.npy") + " --out " + path("o.npy"), &out), 2);
 }
 
+// An input, attribute or output given twice is refused: the later one was taken (and
+// `--out o.npy --out p.npy` wrote only p.npy). A one-output op takes --out NAME=FILE as a
+// several-output op does: it wrote a file named "y=o.npy".
+TEST_F(Cli, OpRefusesAKeyGivenTwiceAndTakesTheOutputsName) {
+  std::mt19937 rng(11);
+  scalehp::write_npy(path("x.npy"), scalehp::test::random_tensor({7, 12}, rng));
+  scalehp::write_npy(path("w.npy"), scalehp::test::random_tensor({5, 12}, rng));
+  const std::string op = "op linear --backend cpu --in x=" + path("x.npy") + " --in w=" + path("w.npy");
+  const std::pair<std::string, std::string> cases[] = {
+      {op + " --in x=" + path("w.npy") + " --out " + path("o.npy"), "scalehp op: --in x is given twice\n"},
+      {op + " --attr act=relu --attr act=gelu --out " + path("o.npy"),
+       "scalehp op: --attr act is given twice\n"},
+      {op + " --out " + path("o.npy") + " --out " + path("p.npy"),
+       "scalehp op: --out y is given twice (linear has one output)\n"},
+      {op + " --out y=" + path("o.npy") + " --out " + path("p.npy"),
+       "scalehp op: --out y is given twice (linear has one output)\n"},
+  };
+  for (const auto& [args, want] : cases) {
+    std::string out;
+    EXPECT_EQ(run(args, &out), 2) << args;
+    EXPECT_EQ(out, want) << args;
+  }
+  EXPECT_FALSE(std::filesystem::exists(path("o.npy")));
+  EXPECT_FALSE(std::filesystem::exists(path("p.npy")));
+  std::string out;
+  ASSERT_EQ(run(op + " --out y=" + path("named.npy"), &out), 0) << out;
+  EXPECT_EQ(scalehp::read_npy(path("named.npy")).shape, (scalehp::Shape{7, 5}));
+  ASSERT_EQ(run(op + " --out " + path("a=b.npy"), &out), 0) << out;  // a file whose name holds '='
+  EXPECT_EQ(scalehp::read_npy(path("a=b.npy")).shape, (scalehp::Shape{7, 5}));
+}
+
 TEST_F(Cli, DevicesListsTheLimits) {
   std::string out;
   ASSERT_EQ(run("devices", &out), 0) << out;

@@ -42,9 +42,10 @@ const char* kUsage =
     "FILE.npy\n"
     "       scalehp op --list\n\n"
     "Runs one op on .npy inputs (float32; int32/int64 where an input is an index or shape) and writes\n"
-    "its output. Ops with several outputs take --out NAME=FILE.npy per output. --device picks the\n"
-    "Vulkan device (index or name substring); --validation turns the Khronos validation layer on\n"
-    "(as SCALEHP_VALIDATION=1 does) and fails on any message.\n";
+    "its output: --out FILE.npy or --out NAME=FILE.npy, one per output for ops with several. Each\n"
+    "input, attribute and output is given once. --device picks the Vulkan device (index or name\n"
+    "substring); --validation turns the Khronos validation layer on (as SCALEHP_VALIDATION=1 does)\n"
+    "and fails on any message.\n";
 
 int run_op(const std::vector<std::string>& args) {
   if (args.empty()) throw InputError("missing op name (scalehp op --list shows them)");
@@ -80,17 +81,22 @@ int run_op(const std::vector<std::string>& args) {
       validation = true;
     } else if (a == "--in") {
       auto [k, v] = key_value(value(), "--in");
-      ins[k] = v;
+      if (!ins.emplace(k, v).second) throw InputError("--in " + k + " is given twice");
     } else if (a == "--attr") {
       auto [k, v] = key_value(value(), "--attr");
+      if (attrs.has(k)) throw InputError("--attr " + k + " is given twice");
       attrs.set(k, v);
     } else if (a == "--out") {
+      // NAME=FILE, or FILE for the first output: a one-output op's NAME= is taken as
+      // well (its file was named "y=o.npy"), and a FILE whose name holds '=' still is one.
       const std::string& v = value();
-      size_t eq = v.find('=');
-      if (eq != std::string::npos && def.outputs.size() > 1)
-        outs[v.substr(0, eq)] = v.substr(eq + 1);
-      else
-        outs[def.outputs[0]] = v;
+      const size_t eq = v.find('=');
+      const bool named =
+          eq != std::string::npos && (def.outputs.size() > 1 || v.compare(0, eq, def.outputs[0]) == 0);
+      const std::string k = named ? v.substr(0, eq) : def.outputs[0];
+      if (!outs.emplace(k, named ? v.substr(eq + 1) : v).second)
+        throw InputError("--out " + k + " is given twice" +
+                         (def.outputs.size() > 1 ? "" : " (" + def.name + " has one output)"));
     } else {
       throw InputError("unexpected argument '" + a + "'\n" + kUsage);
     }
