@@ -896,6 +896,14 @@ TEST_F(InferCli, NoVulkanDeviceFallsBackOrSaysSo) {
   EXPECT_NE(a.err.find("no Vulkan device"), std::string::npos) << a.err;
   EXPECT_NE(a.err.find("cpu"), std::string::npos) << a.err;
   expect_refused(run(args + " --backend vulkan", env), "no Vulkan device");
+  // parity has no CPU-only run to point to (it said "run with --backend cpu", which it refuses)
+  const CliRun parity = run("parity --image '" + kImage + "' --model '" + kModel + "' " + kK, env);
+  EXPECT_EQ(parity.rc, 2) << parity.err;
+  EXPECT_EQ(
+      parity.err,
+      "scalehp parity: no Vulkan device (no Vulkan driver found: install 'mesa-vulkan-drivers' (lavapipe) or "
+      "your GPU's driver): parity compares the Vulkan backend's tensors with the CPU backend's, and needs "
+      "one\n");
 }
 
 TEST_F(InferCli, AutoTakesTheCpuBackendOverLlvmpipe) {

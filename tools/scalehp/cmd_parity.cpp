@@ -12,6 +12,7 @@
 #include "error.h"
 #include "golden.h"
 #include "model_cli.h"
+#include "vk_context.h"
 
 namespace scalehp::cli {
 namespace {
@@ -137,6 +138,18 @@ int run_parity(const std::vector<std::string>& args) {
   const Intrinsics<double> K = own_K ? one_image_K(a, img.width, img.height) : golden->K();
   std::shared_ptr<Model> model =
       open_model(a.has("--model") || !golden ? a.get("--model") : golden->model_path());
+  // The engine's advice where there is no device, to run on the CPU backend, is not
+  // parity's: it compares the two backends.
+  std::vector<DeviceInfo> devices;
+  std::string failure;
+  try {
+    devices = list_devices();
+  } catch (const std::exception& e) {
+    failure = std::string(" (") + e.what() + ")";
+  }
+  if (devices.empty())
+    throw InputError("no Vulkan device" + failure +
+                     ": parity compares the Vulkan backend's tensors with the CPU backend's, and needs one");
   EngineOptions vo;
   vo.backend = "vulkan";
   vo.device = a.get("--device");
