@@ -292,5 +292,8 @@ def contact_sheet(out, path, max_images=36, tile=192):
             draw_skeleton(img, a, s)
         r, c = divmod(i, cols)
         sheet[r * tile:r * tile + img.shape[0], c * tile:c * tile + img.shape[1]] = img
-    if not cv2.imwrite(path, sheet):
-        raise ValueError(f"cannot write preview {path}")
+    ok, png = cv2.imencode(".png", sheet)
+    if not ok:
+        raise ValueError(f"cannot encode the preview {path}")
+    with open(path, "wb") as f:  # an OSError names the path and the reason, as cv2.imwrite does not
+        f.write(png.tobytes())

@@ -12,6 +12,7 @@ midway goes on from its last image when run again with the same --out, --seed, -
 import argparse
 import json
 import os
+import re
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -30,11 +31,22 @@ class Parser(argparse.ArgumentParser):
         raise ArgError(message)
 
 
+def _whole(least):
+    """argparse type of a count: [+-] ASCII digits with spaces or tabs around them, >= least,
+    refused in the words of ref.py's int_at_least and scalehp's parse_count. int() took
+    "1_0" (ten) and other scripts' digits."""
+    def parse(text):
+        if not re.fullmatch(r"[ \t]*[+-]?[0-9]+[ \t]*", text) or int(text) < least:
+            raise argparse.ArgumentTypeError(f"needs a whole number >= {least}, got '{text}'")
+        return int(text)
+    return parse
+
+
 def _hands(text):
-    try:
-        lo, hi = (int(t) for t in text.split("-")) if "-" in text else (int(text), int(text))
-    except ValueError:
+    m = re.fullmatch(r"([0-9]+)(?:-([0-9]+))?", text.strip(" \t"))
+    if not m:
         raise argparse.ArgumentTypeError(f"--hands wants MIN-MAX (e.g. 1-3), got '{text}'")
+    lo, hi = int(m[1]), int(m[2] if m[2] is not None else m[1])
     if not 0 <= lo <= hi <= 3:
         raise argparse.ArgumentTypeError(f"--hands range must satisfy 0 <= MIN <= MAX <= 3, got '{text}'")
     return lo, hi
@@ -46,28 +58,32 @@ def parse(argv):
                    help="output directory (created; an earlier dataset there is replaced, an "
                         "interrupted run with the same arguments resumed, a directory of other "
                         "files refused)")
-    p.add_argument("--count", required=True, type=int, help="number of images")
-    p.add_argument("--seed", required=True, type=int, help="random seed (non-negative)")
-    p.add_argument("--size", type=int, default=None,
+    p.add_argument("--count", required=True, type=_whole(1), help="number of images")
+    p.add_argument("--seed", required=True, type=_whole(0), help="random seed (non-negative)")
+    p.add_argument("--size", type=_whole(1), default=None,
                    help="fix the long image edge to PX pixels (default: random in 224-640); "
                         "the aspect ratio still varies unless --square")
     p.add_argument("--square", action="store_true", help="square images (PX x PX with --size)")
     p.add_argument("--hands", type=_hands, default=(0, 3),
                    help="hands per image, MIN-MAX within 0-3 (default 0-3)")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--jobs", type=_whole(1), default=1, help="worker processes (default 1)")
     p.add_argument("--preview", default=None, help="write a contact sheet PNG with the skeletons")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
-    if a.count < 1:
-        raise ArgError(f"--count must be at least 1, got {a.count}")
-    if a.seed < 0:
-        raise ArgError(f"--seed must be non-negative, got {a.seed}")
     if a.size is not None and not 32 <= a.size <= 4096:
         raise ArgError(f"--size must be within 32-4096 pixels, got {a.size}")
-    if a.jobs < 1:
-        raise ArgError(f"--jobs must be at least 1, got {a.jobs}")
     if a.preview is not None and not a.preview.lower().endswith(".png"):
         raise ArgError(f"--preview must name a .png file, got '{a.preview}'")
+    if a.preview is not None:
+        # Before the images, not after them: a preview that cannot be written failed a run
+        # at its end, the dataset written.
+        folder = os.path.dirname(a.preview) or "."
+        reason = ("No such file or directory" if not os.path.exists(folder) else
+                  "Not a directory" if not os.path.isdir(folder) else
+                  "Permission denied" if not os.access(folder, os.W_OK | os.X_OK) else
+                  "Is a directory" if os.path.isdir(a.preview) else None)
+        if reason:
+            raise ArgError(f"--preview '{a.preview}': cannot write the file: {reason}")
     if os.path.exists(a.out) and not os.path.isdir(a.out):
         raise ArgError(f"--out '{a.out}' exists and is not a directory")
     if os.path.isdir(a.out) and not _may_replace(a.out):

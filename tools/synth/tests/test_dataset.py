@@ -111,10 +111,21 @@ def test_size_square_hands_progress_and_preview(tmp_path):
     (["--out", "X", "--count", "2", "--seed", "1", "--hands", "3-1"], "--hands"),
     (["--out", "X", "--count", "2", "--seed", "1", "--hands", "1-5"], "--hands"),
     (["--out", "X", "--count", "2", "--seed", "1", "--preview", "p.jpg"], "--preview"),
+    # counts in ASCII digits, in the words of ref.py and scalehp: int() took "1_0" as ten
+    (["--out", "X", "--count", "1_0", "--seed", "1"], "argument --count: needs a whole number >= 1, got '1_0'"),
+    (["--out", "X", "--count", "5.0", "--seed", "1"], "argument --count: needs a whole number >= 1, got '5.0'"),
+    (["--out", "X", "--count", "2", "--seed", "\uff11"], "argument --seed: needs a whole number >= 0"),
+    (["--out", "X", "--count", "2", "--seed", "1", "--jobs", "0"], "argument --jobs: needs a whole number >= 1"),
+    # a preview that cannot be written is refused before the images, not after them
+    (["--out", "X", "--count", "2", "--seed", "1", "--preview", "NOWHERE/p.png"],
+     "none/p.png': cannot write the file: No such file or directory"),
+    (["--out", "X", "--count", "2", "--seed", "1", "--preview", "DIR.png"], "cannot write the file: Is a directory"),
     (["--out", "X", "--count", "2", "--seed", "1", "--bogus"], "--bogus"),
 ])
 def test_bad_arguments_give_a_clear_error(tmp_path, args, needle):
-    args = [str(tmp_path / "o") if a == "X" else a for a in args]
+    (tmp_path / "DIR.png").mkdir()
+    args = [str(tmp_path / "o") if a == "X" else a.replace("NOWHERE", str(tmp_path / "none"))
+            .replace("DIR.png", str(tmp_path / "DIR.png")) for a in args]
     r = run_generate(*args)
     assert r.returncode == 2
     assert "error" in r.stderr and needle in r.stderr and "Traceback" not in r.stderr
