@@ -58,18 +58,23 @@ def parse_K(s):
     return [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
 
 
-def int_at_least(lo):
+def int_at_least(lo, most=10**15):
     """argparse type of a count or size option: an integer >= lo, read and refused as
     tools/scalehp's parse_count reads a count: [+-] ASCII digits with spaces or tabs around
-    them (int() takes "1_000" and "５" too; "5.0" is not a count), at most 10^15."""
+    them (int() takes "1_000" and "５" too; "5.0" is not a count), at most `most`."""
     def parse(s):
         digits = re.fullmatch(r"[ \t]*[+-]?[0-9]+[ \t]*", s)
-        if digits and int(s) > 10**15:
-            raise argparse.ArgumentTypeError(f"needs a whole number <= 1000000000000000, got '{s}'")
+        if digits and int(s) > most:
+            raise argparse.ArgumentTypeError(f"needs a whole number <= {most}, got '{s}'")
         if not digits or int(s) < lo:
             raise argparse.ArgumentTypeError(f"needs a whole number >= {lo}, got '{s}'")
         return int(s)
     return parse
+
+
+# A seed seeds torch, Python's random and NumPy, whose generators take 0 to 2^32 - 1: -1 was
+# NumPy's "expected non-negative integer", 10^23 torch's "Overflow when unpacking long".
+seed_number = int_at_least(0, 2**32 - 1)
 
 
 def finite_number(s):
@@ -421,7 +426,7 @@ def parser():
     t.add_argument("--limit", type=int_at_least(1), default=None, metavar="N",
                    help="train on the first N images only (default all)")
     t.add_argument("--threads", type=int_at_least(1), default=1, help=THREADS_HELP)
-    t.add_argument("--seed", type=int, default=21,
+    t.add_argument("--seed", type=seed_number, default=21,
                    help="seed of the initial weights and the batches (default %(default)s)")
     t.add_argument("--joint", type=loss_weight, default=0.0,
                    help="weight of the hand loss trained jointly in the detector stage (0: off)")
@@ -512,7 +517,7 @@ def parser():
     g.add_argument("--config", default="tiny", choices=tuple(CONFIGS),
                    help="architecture of the random weights (default %(default)s; a --model file "
                         "brings its own)")
-    g.add_argument("--seed", type=int, default=5,
+    g.add_argument("--seed", type=seed_number, default=5,
                    help="seed of the random weights and image (default %(default)s)")
     g.add_argument("--model", default=None, help="model file (default: random weights)")
     g.add_argument("--image", default=None, help="image (default: a seeded random image)")

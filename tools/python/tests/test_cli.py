@@ -370,6 +370,12 @@ def test_every_subcommand_words_its_bad_input(tmp_path):
             (("infer", "--model", model, "--image", image, "--K", "130,130,58,37", "--threads", "0"),
              "--threads: needs a whole number >= 1"),
             (("eval", "--model", model, "--data", str(tmp_path), "--limit", "0"), "--limit: needs a whole number >= 1"),
+            # seeds NumPy can take: -1 was its "expected non-negative integer", 10^23 a traceback
+            (("golden", "--out", str(tmp_path / "g"), "--seed", "-1"), "--seed: needs a whole number >= 0, got '-1'"),
+            (("golden", "--out", str(tmp_path / "g"), "--seed", "1" + "0" * 23),
+             "--seed: needs a whole number <= 4294967295"),
+            (("train", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--seed", "4294967296"),
+             "--seed: needs a whole number <= 4294967295, got '4294967296'"),
             (("calibrate", "--model", model, "--data", str(tmp_path), "--limit", "0"), "--limit: needs a whole number >= 1")):
         bad = run(*args, check=False)
         assert bad.returncode == 2 and msg in bad.stderr and "Traceback" not in bad.stderr, (args, bad.stderr)
