@@ -1,5 +1,5 @@
 #!/usr/bin/python3
-"""ScaleHP PyTorch reference: train, export, average, eval, infer, golden."""
+"""ScaleHP PyTorch reference: train, export, average, eval, calibrate, infer, golden."""
 import argparse
 import json
 import math
