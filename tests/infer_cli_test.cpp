@@ -748,6 +748,68 @@ TEST_F(InferCli, ASignalStopsALongRunWithItsJsonClosed) {
   EXPECT_EQ(nlohmann::json::parse(slurp(path("bg.json"))).at("images").size(), 400u);
 }
 
+// A signal while the run waits for an input that does not come (a FIFO nobody writes, a pipe
+// on standard input, a stalled network mount) was only noted, to be acted on after an image
+// that never came: `timeout` and systemd send SIGTERM once, and the run went on waiting. It
+// now ends the run at once, with the JSON printed so far closed and the usual line.
+TEST_F(InferCli, ASignalStopsARunWaitingForAnInputThatNeverComes) {
+  const std::string fifo = path("wait.png");
+  ASSERT_EQ(::mkfifo(fifo.c_str(), 0600), 0);
+  struct Case {
+    std::vector<std::string> inputs;
+    int sig;
+    size_t done;
+  };
+  for (const Case& c :
+       {Case{{kImage, fifo}, SIGTERM, 1}, Case{{kImage, fifo}, SIGINT, 1}, Case{{fifo}, SIGTERM, 0}}) {
+    const std::string out = path("out.json"), err = path("err.txt");
+    const pid_t child = ::fork();
+    ASSERT_GE(child, 0);
+    if (child == 0) {
+      ::signal(SIGINT, SIG_DFL);
+      ::freopen(out.c_str(), "w", stdout);
+      ::freopen(err.c_str(), "w", stderr);
+      std::vector<const char*> argv = {SCALEHP_CLI, "infer"};
+      for (const std::string& in : c.inputs) argv.push_back(in.c_str());
+      for (const char* a :
+           {"--model", kModel.c_str(), "--K", "129.8,129.8,58.5,37", "--backend", "cpu", "--json"})
+        argv.push_back(a);
+      argv.push_back(nullptr);
+      ::execv(SCALEHP_CLI, const_cast<char* const*>(argv.data()));
+      ::_exit(127);
+    }
+    // Signalled once its first image is out, or, with none, once it is well into the wait.
+    for (int tries = 0; tries < 6000 && (c.done ? slurp(out).find("\"image\"") == std::string::npos
+                                                : slurp(err).find("backend:") == std::string::npos);
+         ++tries)
+      ::usleep(10000);
+    ::usleep(200000);
+    ::kill(child, c.sig);
+    int status = 0;
+    pid_t got = 0;
+    for (int tries = 0; tries < 1000 && (got = ::waitpid(child, &status, WNOHANG)) == 0; ++tries)
+      ::usleep(10000);
+    if (got == 0) {
+      ::kill(child, SIGKILL);
+      ::waitpid(child, &status, 0);
+      FAIL() << "still waiting for " << c.inputs.back() << " 10 s after the signal";
+    }
+    ASSERT_TRUE(WIFEXITED(status)) << "killed by signal " << (WIFSIGNALED(status) ? WTERMSIG(status) : 0);
+    EXPECT_EQ(WEXITSTATUS(status), 128 + c.sig);
+    const std::string said = slurp(err);
+    const std::string line = std::string("scalehp infer: ") + (c.sig == SIGINT ? "Ctrl-C" : "SIGTERM") +
+                             ": stopped after " + std::to_string(c.done) + " of " +
+                             std::to_string(c.inputs.size()) + " images and frames";
+    if (c.done) {
+      EXPECT_EQ(nlohmann::json::parse(slurp(out)).at("images").size(), c.done);  // whole JSON
+      EXPECT_NE(said.find(line + "; the JSON printed holds them, closed\n"), std::string::npos) << said;
+    } else {
+      EXPECT_EQ(slurp(out), "");  // one image's object is printed at its end: none begun
+      EXPECT_NE(said.find(line + "\n"), std::string::npos) << said;
+    }
+  }
+}
+
 // OpenCV's imgcodecs brings GDAL and ~110 libraries more: linked into the engine, resolving
 // them was ~90 ms of every start of every command (`scalehp --version`: 0.11 s). It is a
 // module now, loaded for the formats only it decodes: not for --version, nor for a PNG or

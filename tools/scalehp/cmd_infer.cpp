@@ -8,6 +8,7 @@
 #include <csignal>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <memory>
@@ -52,7 +53,8 @@ const char kHelp[] =
     "is one, else the CPU backend. Bad inputs are reported and skipped; the exit code is then 2.\n"
     "--json prints one image's result as an object; more images, or a video, as {\"images\": [...]},\n"
     "each image's result printed as soon as it is done. Ctrl-C or SIGTERM stops the run after the\n"
-    "image in hand, with that JSON closed (exit 130 or 143).\n";
+    "image in hand (at once while an input is read: a pipe may never send it), with that JSON\n"
+    "closed (exit 130 or 143).\n";
 
 // {"images": [...]}, in the bytes json_io::text gives it, printed (and flushed) an image at
 // a time as each is done: a long video's results are not all held until the end (nlohmann's
@@ -70,7 +72,8 @@ class ImagesJson {
     started_ = true;
     flush_stdout();
   }
-  void finish() { std::fputs(started_ ? "\n ]\n}\n" : "{\n \"images\": []\n}\n", stdout); }
+  void finish() { std::fputs(started_ ? kClose : "{\n \"images\": []\n}\n", stdout); }
+  static constexpr const char* kClose = "\n ]\n}\n";
   bool started() const { return started_; }
 
  private:
@@ -284,7 +287,50 @@ void print_table(const std::string& name, const RgbImage& img, const std::vector
 // model loads stops at once) and resets itself: a second signal stops at once as well.
 volatile std::sig_atomic_t stop_signal = 0;
 
-void on_stop_signal(int sig) { stop_signal = sig; }
+// While an input is read and decoded nothing is half-printed, and the read may wait as long
+// as its writer likes (a FIFO, a pipe on standard input, a stalled network mount): a signal
+// then ends the run at once, with the text it would end with, made beforehand (StopText::arm),
+// rather than after an image that may never come. SIGTERM (`timeout`, systemd) is sent once.
+volatile std::sig_atomic_t reading_input = 0;
+struct StopText {
+  char out[16] = "";            // what closes the JSON printed so far
+  char err[2][320] = {"", ""};  // the stop's line, for SIGINT and SIGTERM
+};
+StopText stop_text;
+
+void on_stop_signal(int sig) {
+  stop_signal = sig;
+  if (!reading_input) return;
+  const char* err = stop_text.err[sig == SIGINT ? 0 : 1];
+  if (::write(STDOUT_FILENO, stop_text.out, std::strlen(stop_text.out)) < 0 ||
+      ::write(STDERR_FILENO, err, std::strlen(err)) < 0) {
+  }
+  ::_exit(128 + sig);
+}
+
+// The line a stopped run ends with.
+std::string stop_line(int sig, long units, long expected, bool json_closed) {
+  return std::string("scalehp infer: ") + (sig == SIGINT ? "Ctrl-C" : "SIGTERM") + ": stopped after " +
+         std::to_string(units) + " of " + std::to_string(expected) + " images and frames" +
+         (json_closed ? "; the JSON printed holds them, closed" : "") + "\n";
+}
+
+// Marks the reading of one input: a signal during it ends the run with the text that the
+// run would stop with now, stdout flushed first so that nothing is held back.
+class ReadingInput {
+ public:
+  ReadingInput(const char* close_json, long units, long expected, bool bar_on_tty) {
+    flush_stdout();
+    std::snprintf(stop_text.out, sizeof stop_text.out, "%s", close_json);
+    for (int i = 0; i < 2; ++i)
+      std::snprintf(stop_text.err[i], sizeof stop_text.err[i], "%s%s", bar_on_tty ? "\n" : "",
+                    stop_line(i == 0 ? SIGINT : SIGTERM, units, expected, *close_json).c_str());
+    reading_input = 1;
+  }
+  ~ReadingInput() { reading_input = 0; }
+  ReadingInput(const ReadingInput&) = delete;
+  ReadingInput& operator=(const ReadingInput&) = delete;
+};
 
 class StopOnSignal {
  public:
@@ -436,6 +482,12 @@ int run_infer(const std::vector<std::string>& args) {
     if (bar) bar->step();
   };
   long first = 0;  // the place of the input's first image or frame among those counted
+  const bool bar_on_tty = bar && isatty(STDERR_FILENO);
+  // A ReadingInput for the next read: what a signal during it prints and how it ends.
+  auto reading = [&] {
+    return ReadingInput(json && !single && images.started() ? ImagesJson::kClose : "", units, expected,
+                        bar_on_tty);
+  };
   const StopOnSignal stop_on_signal;
   bool stopped = false;  // by a signal, with images or frames left unread
   for (const Input& in : inputs) {
@@ -447,6 +499,7 @@ int run_infer(const std::vector<std::string>& args) {
       RgbImage img;
       DecodeNotes notes;
       try {
+        const ReadingInput now = reading();
         img = load_image(in.path, &notes);
       } catch (const InputError& e) {
         skip(e);
@@ -461,9 +514,18 @@ int run_infer(const std::vector<std::string>& args) {
     bool left = false;               // the frames after one whose K was refused, left unread
     std::optional<InputError> none;  // why the video gave no frame: it counts as one input
     try {
-      VideoFile video(in.path);
+      std::optional<VideoFile> opened;
+      {
+        const ReadingInput now = reading();
+        opened.emplace(in.path);
+      }
+      VideoFile& video = *opened;
       RgbImage img;
-      while (!(stopped = stop_signal != 0) && video.next(&img)) {  // process() reports its own errors
+      auto next = [&] {
+        const ReadingInput now = reading();
+        return video.next(&img);
+      };
+      while (!(stopped = stop_signal != 0) && next()) {  // process() reports its own errors
         process(in.path + "#" + std::to_string(frames), stem + frame_suffix(frames), img,
                 frames < in.frames ? here + frames : -1, true);
         ++frames;
@@ -497,10 +559,9 @@ int run_infer(const std::vector<std::string>& args) {
   if (bar) bar->finish();
   if (stopped) {
     const int sig = stop_signal;
-    if (json && !single && images.started()) images.finish();
-    std::fprintf(stderr, "scalehp infer: %s: stopped after %ld of %ld images and frames%s\n",
-                 sig == SIGINT ? "Ctrl-C" : "SIGTERM", units, expected,
-                 json && images.started() ? "; the JSON printed holds them, closed" : "");
+    const bool close = json && !single && images.started();
+    if (close) images.finish();
+    std::fputs(stop_line(sig, units, expected, close).c_str(), stderr);
     return 128 + sig;
   }
   if (json && single && result)
