@@ -309,6 +309,39 @@ TEST_F(InferCli, HiddenFilesOfADirectoryAreLeftOutAndSaidSo) {
                      "with '.', such as ._IMG_0001.png) left out: name one to read it");
 }
 
+// Entries of a directory that bear an image's or a video's name but are no file to read (a
+// broken link, a FIFO, which would wait for a writer, a folder) were passed over without a
+// word: a folder of links to an unmounted drive was "no images or videos", and a few broken
+// links among good ones a shorter run that said nothing.
+TEST_F(InferCli, EntriesNamedAsImagesThatAreNotFilesAreLeftOutAndSaidSo) {
+  fs::create_directories(path("links/sub.png"));
+  fs::create_symlink(path("gone/IMG_0002.png"), path("links/IMG_0002.png"));
+  ASSERT_EQ(::mkfifo(path("links/cam.mp4").c_str(), 0600), 0);
+  std::ofstream(path("links/notes.txt")) << "not an input, not counted";
+  const std::string none = path("links") +
+                           ": directory holds no images or videos; 3 entries with an image's or video's name "
+                           "left out: not files (IMG_0002.png: a broken link, ...)";
+  expect_refused(infer(path("links")), none);
+  fs::remove(path("links/cam.mp4"));
+  fs::remove(path("links/sub.png"));
+  expect_refused(
+      infer(path("links")),
+      path("links") +
+          ": directory holds no images or videos; 1 entry with an image's or video's name left out: "
+          "not files (IMG_0002.png: a broken link)");
+  fs::copy_file(kImage, path("links/IMG_0001.png"));
+  ASSERT_EQ(::mkfifo(path("links/cam.mp4").c_str(), 0600), 0);
+  const CliRun r = infer(path("links"));  // the FIFO is not opened: the run does not wait for it
+  ASSERT_EQ(r.rc, 0) << r.err;
+  EXPECT_EQ(nlohmann::json::parse(r.out)["image"], path("links/IMG_0001.png"));
+  EXPECT_NE(
+      r.err.find("note: " + path("links") +
+                 ": 2 entries with an image's or video's name left out: not files (IMG_0002.png: a broken "
+                 "link, ...)\n"),
+      std::string::npos)
+      << r.err;
+}
+
 // A video is known by its bytes where its name does not say it: a clip saved
 // as .bin was decoded as an image ("not an image OpenCV can decode"), and one
 // through standard input likewise. In a directory, a file of another extension

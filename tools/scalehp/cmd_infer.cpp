@@ -43,9 +43,10 @@ const char kHelp[] =
     "--K-json takes a 3x3 matrix or a list of them (one per image). --K-size W,H says K is for\n"
     "W x H pixels (a calibration at full resolution): it is scaled to each image of the same\n"
     "aspect, and an image of another aspect is refused. Directories' images and videos are\n"
-    "read in name order, hidden files (.NAME) left out; video files (OpenCV: known by their\n"
-    "extension, else by their bytes) frame by frame, every frame that decodes, whatever count\n"
-    "the file declares (a list of K goes by the frames counted). IMAGE - is standard input.\n"
+    "read in name order, hidden files (.NAME) and what is no file (a broken link, a FIFO) left\n"
+    "out and counted; video files (OpenCV: known by their extension, else by their bytes) frame\n"
+    "by frame, every frame that decodes, whatever count the file declares (a list of K goes by\n"
+    "the frames counted). IMAGE - is standard input.\n"
     "--out DIR also writes per image NAME_overlay.png (boxes, skeletons, scale and depth),\n"
     "NAME_metric.png (front, side and top views in millimetres) and NAME.json; inputs that share\n"
     "a NAME take NAME-2, NAME-3, ...\n"
@@ -208,11 +209,26 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
     }
     std::vector<std::pair<std::string, bool>> files;  // each with whether it is a video
     std::vector<std::string> hidden;
+    std::vector<std::pair<std::string, std::string>> unreadable;  // named as an image or video, no file
     fs::directory_iterator it(in, ec);
     for (; !ec && it != fs::directory_iterator(); it.increment(ec)) {
       std::error_code type;
-      if (!it->is_regular_file(type)) continue;
       const fs::path& p = it->path();
+      if (!it->is_regular_file(type)) {
+        // A broken link, a FIFO (which would wait for a writer), a socket, a device or a folder
+        // that bears an image's or a video's name: left out, and said, not passed over.
+        const std::string name = p.filename().string();
+        if (name[0] != '.' && (is_image(p) || is_video(p))) {
+          const fs::file_status st = it->status(type);
+          unreadable.emplace_back(name, it->is_symlink(type) && !fs::exists(st)              ? "a broken link"
+                                        : fs::is_fifo(st)                                    ? "a FIFO"
+                                        : fs::is_socket(st)                                  ? "a socket"
+                                        : fs::is_directory(st)                               ? "a directory"
+                                        : fs::is_block_file(st) || fs::is_character_file(st) ? "a device"
+                                                                                             : "not a file");
+        }
+        continue;
+      }
       // Hidden files, as a shell's * leaves them out: a folder from a Mac holds
       // ._NAME.jpg beside each NAME.jpg, its AppleDouble metadata, no image.
       const bool image = is_image(p), video = !image && holds_a_video(p);
@@ -225,11 +241,17 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
     if (ec) throw InputError(in + ": cannot read the directory: " + ec.message());
     std::sort(files.begin(), files.end());
     std::sort(hidden.begin(), hidden.end());
-    const std::string skipped =
+    std::sort(unreadable.begin(), unreadable.end());
+    std::string skipped =
         hidden.empty() ? ""
                        : std::to_string(hidden.size()) + " hidden file" + (hidden.size() > 1 ? "s" : "") +
                              " (a name starting with '.', such as " +
                              fs::path(hidden[0]).filename().string() + ") left out: name one to read it";
+    if (!unreadable.empty())
+      skipped += (skipped.empty() ? "" : "; ") + std::to_string(unreadable.size()) + " entr" +
+                 (unreadable.size() > 1 ? "ies" : "y") +
+                 " with an image's or video's name left out: not files (" + unreadable[0].first + ": " +
+                 unreadable[0].second + (unreadable.size() > 1 ? ", ..." : "") + ")";
     if (files.empty())
       throw InputError(in + ": directory holds no images or videos" +
                        (skipped.empty() ? "" : "; " + skipped));
