@@ -3,6 +3,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cerrno>
 #include <cmath>
 #include <csignal>
@@ -311,7 +312,7 @@ volatile std::sig_atomic_t stop_signal = 0;
 
 // While an input is read and decoded nothing is half-printed, and the read may wait as long
 // as its writer likes (a FIFO, a pipe on standard input, a stalled network mount): a signal
-// then ends the run at once, with the text it would end with, made beforehand (StopText::arm),
+// then ends the run at once, with the text it would end with, made beforehand (ReadingInput),
 // rather than after an image that may never come. SIGTERM (`timeout`, systemd) is sent once.
 volatile std::sig_atomic_t reading_input = 0;
 struct StopText {
@@ -347,6 +348,7 @@ class ReadingInput {
     for (int i = 0; i < 2; ++i)
       std::snprintf(stop_text.err[i], sizeof stop_text.err[i], "%s%s", bar_on_tty ? "\n" : "",
                     stop_line(i == 0 ? SIGINT : SIGTERM, units, expected, *close_json).c_str());
+    std::atomic_signal_fence(std::memory_order_seq_cst);  // the text is whole before the handler may read it
     reading_input = 1;
   }
   ~ReadingInput() { reading_input = 0; }
