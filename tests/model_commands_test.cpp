@@ -106,6 +106,13 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
       std::string::npos)
       << missing.err;
   EXPECT_EQ(missing.err.find("bundled model " + gone), std::string::npos) << missing.err;
+  // One that is there but no model says where it came from as well ("/tmp: is a directory").
+  for (const auto& [bad, why] : {std::pair{dir_.string(), ": is a directory, not a model file"},
+                                 std::pair{data.string() + "/K.json", ": corrupt or truncated model file"}}) {
+    const CliRun r = run("eval --data '" + data.string() + "' --backend cpu", "SCALEHP_MODEL='" + bad + "'");
+    EXPECT_EQ(r.rc, 2) << r.err;
+    EXPECT_EQ(r.err.rfind("scalehp eval: SCALEHP_MODEL=" + bad + why, 0), 0u) << r.err;
+  }
   // Bad datasets are input errors.
   EXPECT_EQ(run("eval --model '" + kModel + "' --data '" + (dir_ / "nothing").string() + "'").rc, 2);
   const CliRun no_data = run("eval --model '" + kModel + "'");

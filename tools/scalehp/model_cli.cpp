@@ -34,14 +34,21 @@ std::string default_model_path() {
 
 std::shared_ptr<Model> open_model(const std::string& path) {
   const std::string p = path.empty() ? default_model_path() : path;
+  const char* env = std::getenv("SCALEHP_MODEL");
+  const bool from_env = path.empty() && env && *env;  // the user's file, not the bundled one
   if (path.empty() && !std::ifstream(p)) {
     const int err = errno;
-    if (const char* env = std::getenv("SCALEHP_MODEL"); env && *env)  // the user's file, not the bundled one
+    if (from_env)
       throw InputError("SCALEHP_MODEL=" + p + ": cannot open the model file: " + std::strerror(err) +
                        " (pass --model FILE, or unset SCALEHP_MODEL for the bundled model)");
     throw InputError("the bundled model " + p + " is missing; pass --model FILE (or set SCALEHP_MODEL)");
   }
-  return Model::load(p);
+  if (!from_env) return Model::load(p);
+  try {  // what is wrong with the file, said of where it came from ("/tmp: is a directory")
+    return Model::load(p);
+  } catch (const InputError& e) {
+    throw InputError("SCALEHP_MODEL=" + std::string(e.what()));
+  }
 }
 
 bool parse_decimal(const std::string& text, double* x) {
