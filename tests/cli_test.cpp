@@ -329,6 +329,17 @@ TEST_F(Cli, BadInputsExitWithCode2AndNameTheInput) {
   EXPECT_NE(out.find("input w"), std::string::npos) << out;
   EXPECT_EQ(run("op no_such_op", &out), 2);
   EXPECT_EQ(run("op linear --in q=" + path("x.npy") + " --out " + path("o.npy"), &out), 2);
+  // The op's own words, without the name the command gives its one graph node ("node out: ")
+  EXPECT_EQ(run("op linear --in x=" + path("x.npy") + " --in w=" + path("w.npy") + " --attr act=frob --out " +
+                    path("o.npy"),
+                &out),
+            2);
+  EXPECT_EQ(out, "scalehp op: linear: act=frob is not one of none|relu|gelu\n");
+  scalehp::write_npy(path("s.npy"), scalehp::HostTensor(scalehp::Shape{}));
+  EXPECT_EQ(
+      run("op linear --in x=" + path("s.npy") + " --in w=" + path("w.npy") + " --out " + path("o.npy"), &out),
+      2);
+  EXPECT_EQ(out.rfind("scalehp op: linear: input x has shape [], expected [M,K]", 0), 0u) << out;
 }
 
 // An input, attribute or output given twice is refused: the later one was taken (and

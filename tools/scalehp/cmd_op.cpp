@@ -131,7 +131,15 @@ int run_op(const std::vector<std::string>& args) {
     ids.push_back(g.input(s.name, t.shape, t.dtype));
     values[s.name] = std::move(t);
   }
-  std::vector<TensorId> out_ids = g.add(def.name, ids, attrs, "out");
+  std::vector<TensorId> out_ids;
+  try {
+    out_ids = g.add(def.name, ids, attrs, "out");
+  } catch (const InputError& e) {
+    // The graph names the node its error is in ("node out: linear: act=frob is not one of
+    // none|relu|gelu"); here the graph is the one op the user named, whose name leads the rest.
+    const std::string what = e.what(), node = "node out: ";
+    throw InputError(what.compare(0, node.size(), node) == 0 ? what.substr(node.size()) : what);
+  }
   for (TensorId t : out_ids) g.keep(t);
 
   std::unique_ptr<Context> ctx;
