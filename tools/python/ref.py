@@ -281,6 +281,8 @@ def cmd_infer(a):
     at = parse_K_size(a.K_size) if a.K_size is not None else None
     m = load_model(a.model)
     if a.image == "-":  # standard input, as for most tools that read files
+        if os.isatty(0):  # a terminal is no image: the run would wait for one to be typed
+            raise RefusedInput("-: standard input is a terminal: pipe the image into it, or name its file")
         a.image = "/dev/stdin"
     rgb = load_rgb(a.image)
     if at is not None:

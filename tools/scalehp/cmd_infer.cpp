@@ -201,6 +201,9 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
   for (const std::string& in : inputs) {
     std::error_code ec;
     if (in == "-") {  // standard input, as for most tools that read files
+      // A terminal is no image: the run would wait for one to be typed (ref.py's words too).
+      if (isatty(STDIN_FILENO))
+        throw InputError("-: standard input is a terminal: pipe the image into it, or name its file");
       add("/dev/stdin", holds_a_video("/dev/stdin"));
       continue;
     }

@@ -1125,6 +1125,31 @@ def test_a_count_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
         assert ref.stderr.splitlines()[-1] == "ref.py eval: error: argument " + want.replace(" needs", ": needs"), \
             (count, ref.stderr)
 
+def test_standard_input_that_is_a_terminal_is_refused_by_both_tools(tmp_path):
+    """`infer -` typed without a pipe waited for an image to be typed into the terminal, in both
+    tools (and scalehp first read its first bytes to tell a video). Both now refuse it in the
+    same words at once; a pipe is read as before."""
+    import pty
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 8)
+    image = os.path.join(ROOT, "models", "samples", "two_hands.jpg")
+    want = "-: standard input is a terminal: pipe the image into it, or name its file"
+    commands = {"scalehp infer: ": [CLI, "infer", "-", "--model", model, "--K", "600,600,256,205",
+                                    "--backend", "cpu", "--json"],
+                "error: ": [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer",
+                            "--model", model, "--image", "-", "--K", "600,600,256,205"]}
+    for prefix, args in commands.items():
+        leader, follower = pty.openpty()
+        try:
+            r = subprocess.run(args, stdin=follower, capture_output=True, text=True, timeout=30)
+        finally:
+            os.close(leader)
+            os.close(follower)
+        assert r.returncode == 2 and r.stderr.splitlines()[-1] == prefix + want, (args[0], r.stderr)
+        with open(image, "rb") as f:
+            piped = subprocess.run(args, stdin=f, capture_output=True, text=True, timeout=120)
+        assert piped.returncode == 0 and "hands" in piped.stdout, (args[0], piped.stderr)
+
 def test_intrinsics_are_checked_by_predict_as_the_engine_checks_them(tmp_path):
     """ScaleHP.predict took any K: a NaN or negative focal length, a 2x2 or flat list, None.
     It now checks K as Engine::run does, with the engine's messages, and `scalehp infer` says
