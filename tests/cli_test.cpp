@@ -241,7 +241,13 @@ TEST_F(Cli, BenchRefusesOptionsThatSelectNothing) {
     EXPECT_EQ(run(args, &out), 2) << args << "\n" << out;
     EXPECT_EQ(out, want + "\n") << args;
   }
-  std::string out;  // a filter that is part of a name still selects
+  std::string out;
+  // The PyTorch reference reads the model file again, which standard input cannot give twice.
+  EXPECT_EQ(run("bench --image " + img + " --model - --backends cpu,torch < /dev/null", &out), 2);
+  EXPECT_EQ(out,
+            "scalehp bench: --model -: the PyTorch reference reads the model again, which a pipe cannot give "
+            "twice: name its file, or leave torch out of --backends\n");
+  // a filter that is part of a name still selects
   ASSERT_EQ(run("bench ops --filter groupn --only ops --reps 3", &out), 0) << out;
   EXPECT_NE(out.find("0 of 3 cases"), std::string::npos) << out;
 }

@@ -279,6 +279,8 @@ def cmd_infer(a):
     torch.set_num_threads(a.threads)
     K = parse_K(a.K)
     at = parse_K_size(a.K_size) if a.K_size is not None else None
+    if a.image == "-" and a.model == "/dev/stdin":  # --model -, made so in main
+        raise RefusedInput("--image - and --model - would both read standard input: name one's file")
     m = load_model(a.model)
     if a.image == "-":  # standard input, as for most tools that read files
         if os.isatty(0):  # a terminal is no image: the run would wait for one to be typed
@@ -568,6 +570,11 @@ def main(argv=None):
         warning = blas_oversubscription(getattr(a, "threads", None))
         if warning:
             print(f"warning: {warning}", file=sys.stderr)
+        if getattr(a, "model", None) == "-":  # standard input, as for an image (scalehp's words too)
+            if os.isatty(0):
+                raise RefusedInput("--model -: standard input is a terminal: pipe the model into it, "
+                                   "or name its file")
+            a.model = "/dev/stdin"
         a.fn(a)
         sys.stdout.flush()  # what is still buffered fails here, not unseen at exit
     except BrokenPipeError:  # stdout closed early (`| head`): stop quietly, as a filter does

@@ -266,6 +266,10 @@ int bench_model(const std::vector<std::string>& args) {
     backends.push_back(name);
     pos = comma + 1;
   }
+  if (a.get("--model") == "-" && std::find(backends.begin(), backends.end(), "torch") != backends.end())
+    throw InputError(
+        "--model -: the PyTorch reference reads the model again, which a pipe cannot give twice: name its "
+        "file, or leave torch out of --backends");
   const int reps = int(parse_count("--reps", a.get("--reps", "5"), 1));
   const int profile = a.has("--profile") ? int(parse_count("--profile", a.get("--profile"), 1)) : 0;
   const double thr = a.has("--box-threshold") ? parse_score("--box-threshold", a.get("--box-threshold")) : -1;

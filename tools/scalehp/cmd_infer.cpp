@@ -47,7 +47,7 @@ const char kHelp[] =
     "read in name order, hidden files (.NAME) and what is no file (a broken link, a FIFO) left\n"
     "out and counted; video files (OpenCV: known by their extension, else by their bytes) frame\n"
     "by frame, every frame that decodes, whatever count the file declares (a list of K goes by\n"
-    "the frames counted). IMAGE - is standard input.\n"
+    "the frames counted). IMAGE - is standard input, and so is --model -.\n"
     "--out DIR also writes per image NAME_overlay.png (boxes, skeletons, scale and depth),\n"
     "NAME_metric.png (front, side and top views in millimetres) and NAME.json; inputs that share\n"
     "a NAME take NAME-2, NAME-3, ...\n"
@@ -396,6 +396,9 @@ int run_infer(const std::vector<std::string>& args) {
   if (a.has("--K") == a.has("--K-json")) throw InputError("needs exactly one of --K fx,fy,cx,cy and --K-json FILE");
   const bool sized = a.has("--K-size");
   const std::pair<int, int> K_size = sized ? parse_K_size(a.get("--K-size")) : std::pair<int, int>{0, 0};
+  if (a.get("--model") == "-" &&
+      std::find(a.positional.begin(), a.positional.end(), "-") != a.positional.end())
+    throw InputError("IMAGE - and --model - would both read standard input: name one's file");
   std::vector<Input> inputs = expand(a.positional);
   std::vector<Intrinsics<double>> Ks =
       a.has("--K") ? std::vector<Intrinsics<double>>{parse_K(a.get("--K"))} : read_K_json(a.get("--K-json"));

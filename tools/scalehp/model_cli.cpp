@@ -1,5 +1,7 @@
 #include "model_cli.h"
 
+#include <unistd.h>
+
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
@@ -33,6 +35,11 @@ std::string default_model_path() {
 }
 
 std::shared_ptr<Model> open_model(const std::string& path) {
+  if (path == "-") {  // standard input, as for an image (ref.py's words too)
+    if (isatty(STDIN_FILENO))
+      throw InputError("--model -: standard input is a terminal: pipe the model into it, or name its file");
+    return Model::load("/dev/stdin");
+  }
   const std::string p = path.empty() ? default_model_path() : path;
   const char* env = std::getenv("SCALEHP_MODEL");
   const bool from_env = path.empty() && env && *env;  // the user's file, not the bundled one

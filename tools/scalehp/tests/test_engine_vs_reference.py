@@ -1150,6 +1150,37 @@ def test_standard_input_that_is_a_terminal_is_refused_by_both_tools(tmp_path):
             piped = subprocess.run(args, stdin=f, capture_output=True, text=True, timeout=120)
         assert piped.returncode == 0 and "hands" in piped.stdout, (args[0], piped.stderr)
 
+def test_a_model_comes_through_standard_input_in_both_tools(tmp_path):
+    """`--model -` was "-: cannot open the model file" in both tools, where the README said a
+    model could come through a pipe. It now reads standard input, is refused on a terminal,
+    and cannot share it with the image."""
+    import pty
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 8)
+    image = os.path.join(ROOT, "models", "samples", "two_hands.jpg")
+    K = ["--K", "600,600,256,205"]
+    eng = lambda m, img: [CLI, "infer", img, "--model", m, *K, "--backend", "cpu", "--json"]
+    ref = lambda m, img: [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", m,
+                          "--image", img, *K]
+    for tool, prefix, both in ((eng, "scalehp infer: ", "IMAGE -"), (ref, "error: ", "--image -")):
+        named = subprocess.run(tool(model, image), capture_output=True, text=True, timeout=120)
+        with open(model, "rb") as f:
+            piped = subprocess.run(tool("-", image), stdin=f, capture_output=True, text=True, timeout=120)
+        assert named.returncode == 0 and piped.returncode == 0, (named.stderr, piped.stderr)
+        assert json.loads(piped.stdout) == json.loads(named.stdout)
+        leader, follower = pty.openpty()
+        try:
+            tty = subprocess.run(tool("-", image), stdin=follower, capture_output=True, text=True, timeout=30)
+        finally:
+            os.close(leader)
+            os.close(follower)
+        assert tty.returncode == 2 and tty.stderr.splitlines()[-1] == prefix + (
+            "--model -: standard input is a terminal: pipe the model into it, or name its file"), tty.stderr
+        with open(image, "rb") as f:
+            twice = subprocess.run(tool("-", "-"), stdin=f, capture_output=True, text=True, timeout=120)
+        assert twice.returncode == 2 and twice.stderr.splitlines()[-1] == prefix + both + (
+            " and --model - would both read standard input: name one's file"), twice.stderr
+
 def test_intrinsics_are_checked_by_predict_as_the_engine_checks_them(tmp_path):
     """ScaleHP.predict took any K: a NaN or negative focal length, a 2x2 or flat list, None.
     It now checks K as Engine::run does, with the engine's messages, and `scalehp infer` says
