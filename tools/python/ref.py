@@ -279,13 +279,7 @@ def cmd_infer(a):
     torch.set_num_threads(a.threads)
     K = parse_K(a.K)
     at = parse_K_size(a.K_size) if a.K_size is not None else None
-    if a.image == "-" and a.model == "/dev/stdin":  # --model -, made so in main
-        raise RefusedInput("--image - and --model - would both read standard input: name one's file")
     m = load_model(a.model)
-    if a.image == "-":  # standard input, as for most tools that read files
-        if os.isatty(0):  # a terminal is no image: the run would wait for one to be typed
-            raise RefusedInput("-: standard input is a terminal: pipe the image into it, or name its file")
-        a.image = "/dev/stdin"
     rgb = load_rgb(a.image)
     if at is not None:
         try:
@@ -562,6 +556,27 @@ class CheckedStdout:
         return getattr(self._f, name)
 
 
+def stdin_path(path, flag, what):
+    """path, or /dev/stdin for "-": standard input, refused where it is a terminal (the run would
+    wait for a file to be typed), in tools/scalehp's stdin_path's words."""
+    if path != "-":
+        return path
+    if os.isatty(0):
+        raise RefusedInput(f"{flag}: standard input is a terminal: pipe the {what} into it, or name its file")
+    return "/dev/stdin"
+
+
+def stdin_inputs(a):
+    """--model - and --image - as standard input, in the subcommands that take them; not both."""
+    model, image = getattr(a, "model", None), getattr(a, "image", None)
+    if model == "-" and image == "-":
+        raise RefusedInput("--image - and --model - would both read standard input: name one's file")
+    if model is not None:
+        a.model = stdin_path(model, "--model -", "model")
+    if image is not None:  # infer's words are scalehp infer's for its IMAGE -
+        a.image = stdin_path(image, "-" if a.fn is cmd_infer else "--image -", "image")
+
+
 def main(argv=None):
     p = parser()
     stdout, sys.stdout = sys.stdout, CheckedStdout(sys.stdout)
@@ -570,11 +585,7 @@ def main(argv=None):
         warning = blas_oversubscription(getattr(a, "threads", None))
         if warning:
             print(f"warning: {warning}", file=sys.stderr)
-        if getattr(a, "model", None) == "-":  # standard input, as for an image (scalehp's words too)
-            if os.isatty(0):
-                raise RefusedInput("--model -: standard input is a terminal: pipe the model into it, "
-                                   "or name its file")
-            a.model = "/dev/stdin"
+        stdin_inputs(a)
         a.fn(a)
         sys.stdout.flush()  # what is still buffered fails here, not unseen at exit
     except BrokenPipeError:  # stdout closed early (`| head`): stop quietly, as a filter does

@@ -266,21 +266,26 @@ int bench_model(const std::vector<std::string>& args) {
     backends.push_back(name);
     pos = comma + 1;
   }
-  if (a.get("--model") == "-" && std::find(backends.begin(), backends.end(), "torch") != backends.end())
-    throw InputError(
-        "--model -: the PyTorch reference reads the model again, which a pipe cannot give twice: name its "
-        "file, or leave torch out of --backends");
+  // The PyTorch reference reads the model and the image again, which a pipe cannot give twice.
+  const bool with_torch = std::find(backends.begin(), backends.end(), "torch") != backends.end();
+  for (const char* what : {"model", "image"})
+    if (with_torch && a.get(std::string("--") + what) == "-")
+      throw InputError(
+          std::string("--") + what + " -: the PyTorch reference reads the " + what +
+          " again, which a pipe cannot give twice: name its file, or leave torch out of --backends");
+  check_one_stdin(a.get("--image") == "-", "--image -", a.get("--model") == "-", "--model -");
   const int reps = int(parse_count("--reps", a.get("--reps", "5"), 1));
   const int profile = a.has("--profile") ? int(parse_count("--profile", a.get("--profile"), 1)) : 0;
   const double thr = a.has("--box-threshold") ? parse_score("--box-threshold", a.get("--box-threshold")) : -1;
-  const std::vector<uint8_t> file = read_file_bytes(a.get("--image"), "image file");
-  const RgbImage img = decode_image(file, a.get("--image"));
+  const std::string image = stdin_path(a.get("--image"), "--image -", "image");
+  const std::vector<uint8_t> file = read_file_bytes(image, "image file");
+  const RgbImage img = decode_image(file, image);
   // Decoding, timed apart from the pipeline (which starts from RGB), the same for
   // every backend: the file's bytes, already read, to RGB.
   std::vector<double> decode;
   for (int i = 0; i < reps; ++i) {
     const auto t0 = std::chrono::steady_clock::now();
-    decode_image(file, a.get("--image"));
+    decode_image(file, image);
     decode.push_back(
         std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
   }
@@ -293,14 +298,14 @@ int bench_model(const std::vector<std::string>& args) {
     if (std::find(backends.begin(), backends.end(), b) == backends.end()) continue;
     std::fprintf(stderr, "bench: %s ...\n", b);
     if (std::string(b) == "torch") {
-      results.push_back(bench_torch(model_path, a.get("--image"), K, reps, thr));
+      results.push_back(bench_torch(model_path, image, K, reps, thr));
     } else {
       results.push_back(bench_engine(model, b, img, K, reps, thr, profile));
       results.back().decode_ms = decode_ms;
     }
   }
   nlohmann::json j;
-  j["image"] = a.get("--image");
+  j["image"] = image;
   j["size"] = {img.width, img.height};
   j["reps"] = reps;
   j["threads"] = usable_cpus();
@@ -314,8 +319,10 @@ int bench_model(const std::vector<std::string>& args) {
     std::printf("%s\n", json_io::text(j, 1).c_str());
     return 0;
   }
-  std::printf("%s (%dx%d), median of %d runs after a first (cold) run, ms; %u usable CPUs (the reference runs that "
-              "many threads)\n", a.get("--image").c_str(), img.width, img.height, reps, usable_cpus());
+  std::printf(
+      "%s (%dx%d), median of %d runs after a first (cold) run, ms; %u usable CPUs (the reference runs that "
+      "many threads)\n",
+      image.c_str(), img.width, img.height, reps, usable_cpus());
   std::printf("%-16s", "stage");
   for (const Result& r : results) std::printf(" %12s", r.name.c_str());
   std::printf("\n");

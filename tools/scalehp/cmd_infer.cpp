@@ -201,10 +201,8 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
   for (const std::string& in : inputs) {
     std::error_code ec;
     if (in == "-") {  // standard input, as for most tools that read files
-      // A terminal is no image: the run would wait for one to be typed (ref.py's words too).
-      if (isatty(STDIN_FILENO))
-        throw InputError("-: standard input is a terminal: pipe the image into it, or name its file");
-      add("/dev/stdin", holds_a_video("/dev/stdin"));
+      const std::string stdin_file = stdin_path(in, "-", "image");
+      add(stdin_file, holds_a_video(stdin_file));
       continue;
     }
     if (!fs::is_directory(in, ec)) {
@@ -396,9 +394,8 @@ int run_infer(const std::vector<std::string>& args) {
   if (a.has("--K") == a.has("--K-json")) throw InputError("needs exactly one of --K fx,fy,cx,cy and --K-json FILE");
   const bool sized = a.has("--K-size");
   const std::pair<int, int> K_size = sized ? parse_K_size(a.get("--K-size")) : std::pair<int, int>{0, 0};
-  if (a.get("--model") == "-" &&
-      std::find(a.positional.begin(), a.positional.end(), "-") != a.positional.end())
-    throw InputError("IMAGE - and --model - would both read standard input: name one's file");
+  check_one_stdin(std::find(a.positional.begin(), a.positional.end(), "-") != a.positional.end(), "IMAGE -",
+                  a.get("--model") == "-", "--model -");
   std::vector<Input> inputs = expand(a.positional);
   std::vector<Intrinsics<double>> Ks =
       a.has("--K") ? std::vector<Intrinsics<double>>{parse_K(a.get("--K"))} : read_K_json(a.get("--K-json"));

@@ -133,7 +133,9 @@ int run_parity(const std::vector<std::string>& args) {
     throw InputError("needs --image IMG or --golden DIR (see scalehp parity --help)");
   const double bound = a.has("--bound") ? parse_number("--bound", a.get("--bound")) : 1e-4;
   if (!(bound > 0)) throw InputError("--bound must be a positive number");
-  const RgbImage img = load_image(a.has("--image") ? a.get("--image") : golden->image_path());
+  check_one_stdin(a.get("--image") == "-", "--image -", a.get("--model") == "-", "--model -");
+  const RgbImage img = load_image(a.has("--image") ? stdin_path(a.get("--image"), "--image -", "image")
+                                                   : golden->image_path());
   const bool own_K = a.has("--K") || a.has("--K-json") || !golden;
   const Intrinsics<double> K = own_K ? one_image_K(a, img.width, img.height) : golden->K();
   std::shared_ptr<Model> model =

@@ -34,12 +34,21 @@ std::string default_model_path() {
   return std::string(SCALEHP_MODELS_DIR) + "/" + kName;
 }
 
+std::string stdin_path(const std::string& path, const std::string& flag, const char* what) {
+  if (path != "-") return path;
+  if (isatty(STDIN_FILENO))
+    throw InputError(flag + ": standard input is a terminal: pipe the " + what +
+                     " into it, or name its file");
+  return "/dev/stdin";
+}
+
+void check_one_stdin(bool first, const std::string& first_flag, bool second, const std::string& second_flag) {
+  if (first && second)
+    throw InputError(first_flag + " and " + second_flag + " would both read standard input: name one's file");
+}
+
 std::shared_ptr<Model> open_model(const std::string& path) {
-  if (path == "-") {  // standard input, as for an image (ref.py's words too)
-    if (isatty(STDIN_FILENO))
-      throw InputError("--model -: standard input is a terminal: pipe the model into it, or name its file");
-    return Model::load("/dev/stdin");
-  }
+  if (path == "-") return Model::load(stdin_path(path, "--model -", "model"));
   const std::string p = path.empty() ? default_model_path() : path;
   const char* env = std::getenv("SCALEHP_MODEL");
   const bool from_env = path.empty() && env && *env;  // the user's file, not the bundled one

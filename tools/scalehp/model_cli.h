@@ -18,7 +18,16 @@ std::filesystem::path binary_dir();
 // beside an installed binary, else in the source tree's models/ (a binary of the build tree).
 std::string default_model_path();
 // Loads `path` (or the default when empty); a missing default says how to pass one.
+// "-" is standard input, as stdin_path takes it.
 std::shared_ptr<Model> open_model(const std::string& path);
+
+// `path`, or /dev/stdin for "-": standard input, refused where it is a terminal (the run would
+// wait for a file to be typed) in ref.py's words: "FLAG: standard input is a terminal: pipe
+// the WHAT into it, or name its file". `flag` names where the "-" was given ("--image -").
+std::string stdin_path(const std::string& path, const std::string& flag, const char* what);
+
+// Refuses two inputs that would both read standard input ("IMAGE -", "--model -").
+void check_one_stdin(bool first, const std::string& first_flag, bool second, const std::string& second_flag);
 
 // A number as both tools read one from the command line (ref.py's `decimal`):
 // [+-] digits [. digits] [e [+-] digits], or inf, infinity, nan (any case), with

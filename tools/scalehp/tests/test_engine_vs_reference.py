@@ -1181,6 +1181,42 @@ def test_a_model_comes_through_standard_input_in_both_tools(tmp_path):
         assert twice.returncode == 2 and twice.stderr.splitlines()[-1] == prefix + both + (
             " and --model - would both read standard input: name one's file"), twice.stderr
 
+def test_an_image_comes_through_standard_input_in_every_command_that_takes_one(tmp_path):
+    """`--image -` was a file named "-" to scalehp parity and bench and to ref.py golden, where
+    infer read standard input. Each now reads it, refuses a terminal in the same words, and
+    does not share it with --model -."""
+    import pty
+    model = os.path.join(ROOT, "tests", "data", "golden", "tiny", "model.safetensors")
+    image = os.path.join(ROOT, "models", "samples", "two_hands.jpg")
+    ref = [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py")]
+    commands = {"scalehp parity: ": [CLI, "parity", "--model", model, "--image", "-"],
+                "scalehp bench: ": [CLI, "bench", "--model", model, "--image", "-", "--backends", "cpu", "--reps", "1"],
+                "error: ": ref + ["golden", "--model", model, "--image", "-", "--out", str(tmp_path / "piped")]}
+    for prefix, args in commands.items():
+        with open(image, "rb") as f:
+            piped = subprocess.run(args, stdin=f, capture_output=True, text=True, timeout=300)
+        assert piped.returncode == 0, (args[:2], piped.stderr)
+        leader, follower = pty.openpty()
+        try:
+            tty = subprocess.run(args, stdin=follower, capture_output=True, text=True, timeout=30)
+        finally:
+            os.close(leader)
+            os.close(follower)
+        assert tty.returncode == 2 and tty.stderr.splitlines()[-1] == prefix + (
+            "--image -: standard input is a terminal: pipe the image into it, or name its file"), tty.stderr
+        both = [a if a != model else "-" for a in args]
+        with open(image, "rb") as f:
+            twice = subprocess.run(both, stdin=f, capture_output=True, text=True, timeout=120)
+        assert twice.returncode == 2 and twice.stderr.splitlines()[-1] == prefix + (
+            "--image - and --model - would both read standard input: name one's file"), twice.stderr
+    # the golden files of the piped image are those of the named one
+    named = subprocess.run(ref + ["golden", "--model", model, "--image", image, "--out", str(tmp_path / "named")],
+                           capture_output=True, text=True, timeout=300)
+    assert named.returncode == 0, named.stderr
+    for name in sorted(os.listdir(tmp_path / "named")):
+        if name.endswith(".npy"):
+            assert np.array_equal(np.load(tmp_path / "named" / name), np.load(tmp_path / "piped" / name)), name
+
 def test_intrinsics_are_checked_by_predict_as_the_engine_checks_them(tmp_path):
     """ScaleHP.predict took any K: a NaN or negative focal length, a 2x2 or flat list, None.
     It now checks K as Engine::run does, with the engine's messages, and `scalehp infer` says
