@@ -1125,11 +1125,21 @@ def test_a_count_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
         assert ref.stderr.splitlines()[-1] == "ref.py eval: error: argument " + want.replace(" needs", ": needs"), \
             (count, ref.stderr)
 
+def run_on_a_terminal(args):
+    """`args` run with a pseudo-terminal as standard input: what a command typed without a pipe
+    reads. A command that waits on it is stopped after 30 s (TimeoutExpired)."""
+    import pty
+    leader, follower = pty.openpty()
+    try:
+        return subprocess.run(args, stdin=follower, capture_output=True, text=True, timeout=30)
+    finally:
+        os.close(leader)
+        os.close(follower)
+
 def test_standard_input_that_is_a_terminal_is_refused_by_both_tools(tmp_path):
     """`infer -` typed without a pipe waited for an image to be typed into the terminal, in both
     tools (and scalehp first read its first bytes to tell a video). Both now refuse it in the
     same words at once; a pipe is read as before."""
-    import pty
     model = str(tmp_path / "m.safetensors")
     random_model(model, "bidirectional", 8)
     image = os.path.join(ROOT, "models", "samples", "two_hands.jpg")
@@ -1139,12 +1149,7 @@ def test_standard_input_that_is_a_terminal_is_refused_by_both_tools(tmp_path):
                 "error: ": [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer",
                             "--model", model, "--image", "-", "--K", "600,600,256,205"]}
     for prefix, args in commands.items():
-        leader, follower = pty.openpty()
-        try:
-            r = subprocess.run(args, stdin=follower, capture_output=True, text=True, timeout=30)
-        finally:
-            os.close(leader)
-            os.close(follower)
+        r = run_on_a_terminal(args)
         assert r.returncode == 2 and r.stderr.splitlines()[-1] == prefix + want, (args[0], r.stderr)
         with open(image, "rb") as f:
             piped = subprocess.run(args, stdin=f, capture_output=True, text=True, timeout=120)
@@ -1154,7 +1159,6 @@ def test_a_model_comes_through_standard_input_in_both_tools(tmp_path):
     """`--model -` was "-: cannot open the model file" in both tools, where the README said a
     model could come through a pipe. It now reads standard input, is refused on a terminal,
     and cannot share it with the image."""
-    import pty
     model = str(tmp_path / "m.safetensors")
     random_model(model, "bidirectional", 8)
     image = os.path.join(ROOT, "models", "samples", "two_hands.jpg")
@@ -1168,12 +1172,7 @@ def test_a_model_comes_through_standard_input_in_both_tools(tmp_path):
             piped = subprocess.run(tool("-", image), stdin=f, capture_output=True, text=True, timeout=120)
         assert named.returncode == 0 and piped.returncode == 0, (named.stderr, piped.stderr)
         assert json.loads(piped.stdout) == json.loads(named.stdout)
-        leader, follower = pty.openpty()
-        try:
-            tty = subprocess.run(tool("-", image), stdin=follower, capture_output=True, text=True, timeout=30)
-        finally:
-            os.close(leader)
-            os.close(follower)
+        tty = run_on_a_terminal(tool("-", image))
         assert tty.returncode == 2 and tty.stderr.splitlines()[-1] == prefix + (
             "--model -: standard input is a terminal: pipe the model into it, or name its file"), tty.stderr
         with open(image, "rb") as f:
@@ -1185,7 +1184,6 @@ def test_an_image_comes_through_standard_input_in_every_command_that_takes_one(t
     """`--image -` was a file named "-" to scalehp parity and bench and to ref.py golden, where
     infer read standard input. Each now reads it, refuses a terminal in the same words, and
     does not share it with --model -."""
-    import pty
     model = os.path.join(ROOT, "tests", "data", "golden", "tiny", "model.safetensors")
     image = os.path.join(ROOT, "models", "samples", "two_hands.jpg")
     ref = [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py")]
@@ -1196,12 +1194,7 @@ def test_an_image_comes_through_standard_input_in_every_command_that_takes_one(t
         with open(image, "rb") as f:
             piped = subprocess.run(args, stdin=f, capture_output=True, text=True, timeout=300)
         assert piped.returncode == 0, (args[:2], piped.stderr)
-        leader, follower = pty.openpty()
-        try:
-            tty = subprocess.run(args, stdin=follower, capture_output=True, text=True, timeout=30)
-        finally:
-            os.close(leader)
-            os.close(follower)
+        tty = run_on_a_terminal(args)
         assert tty.returncode == 2 and tty.stderr.splitlines()[-1] == prefix + (
             "--image -: standard input is a terminal: pipe the image into it, or name its file"), tty.stderr
         both = [a if a != model else "-" for a in args]
