@@ -3,7 +3,6 @@
 // the names of the reference model's golden files.
 #include "detector.h"
 
-#include <charconv>
 #include <cmath>
 
 #include "error.h"

@@ -245,8 +245,7 @@ std::string summary_table(const MetricSummary& s) {
   std::string out = "FreiHAND-protocol evaluation, " + std::to_string(s.count) + " samples\n";
   // "  NAME (left-aligned in 26) VALUE (right-aligned in 10, 3 decimals)"
   auto start = [&](const std::string& name, const std::string& value) {
-    out +=
-        "  " + name + std::string(name.size() < 26 ? 26 - name.size() : 0, ' ') + " " + pad_left(value, 10);
+    out += "  " + pad_right(name, 26) + " " + pad_left(value, 10);
   };
   // A pose row without a sample is undefined: n/a, not 0.
   auto row = [&](const char* name, double value, const char* unit, bool defined) {

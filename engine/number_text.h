@@ -43,4 +43,9 @@ inline std::string pad_left(const std::string& text, size_t width) {
   return text.size() >= width ? text : std::string(width - text.size(), ' ') + text;
 }
 
+// `text` left-aligned in `width` characters, as printf's "%-{width}s" aligns it.
+inline std::string pad_right(const std::string& text, size_t width) {
+  return text.size() >= width ? text : text + std::string(width - text.size(), ' ');
+}
+
 }  // namespace scalehp

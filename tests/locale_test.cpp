@@ -11,6 +11,7 @@
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <locale>
 #include <string>
 #include <vector>
@@ -48,37 +49,60 @@ std::string comma_locale(const fs::path& dir) {
   return "de_DE.UTF-8";
 }
 
-TEST(Locale, AnEngineUnderADecimalCommaLocaleGivesTheResultsOfTheCLocale) {
-  const std::string models = std::string(SCALEHP_SOURCE_DIR) + "/models/";
-  if (!std::ifstream(models + "scalehp-small.safetensors")) GTEST_SKIP() << "no bundled model";
-  const std::vector<HandResult> cpu = run_sample("cpu"), vulkan = run_sample("vulkan");
+// Runs `f` under de_DE.UTF-8, set for C and C++ as some applications set both, and the
+// "C" locale again after it, whatever it throws. False where the locale cannot be had;
+// `shown` is what printf makes of 0.25 under it.
+bool in_comma_locale(const std::function<void()>& f, std::string* shown) {
   const fs::path dir = fs::temp_directory_path() / ("scalehp_locale_" + std::to_string(::getpid()));
   const std::string name = comma_locale(dir);
   if (name.empty() || !std::setlocale(LC_ALL, name.c_str())) {
     fs::remove_all(dir);
-    GTEST_SKIP() << "no de_DE locale to be had (the locales package and localedef)";
+    return false;
   }
-  std::locale::global(std::locale(name));  // C++ streams too, as some applications set both
-  char shown[16];
-  std::snprintf(shown, sizeof shown, "%.2f", 0.25);
-  const bool comma = std::string(shown) == "0,25";
-  // Attributes are read in the "C" locale's terms whatever the application's.
-  Attrs a{{"scale", "0.25"}, {"eps", "1e-05"}, {"comma", "0,25"}};
-  EXPECT_EQ(a.f("scale"), 0.25);
-  EXPECT_EQ(a.f("eps"), 1e-05);
-  EXPECT_THROW(a.f("comma"), InputError);
-  std::vector<HandResult> cpu_here, vulkan_here;
-  std::string error;
+  std::locale::global(std::locale(name));
+  char b[16];
+  std::snprintf(b, sizeof b, "%.2f", 0.25);
+  *shown = b;
+  const auto restore = [&] {
+    std::locale::global(std::locale::classic());
+    std::setlocale(LC_ALL, "C");
+    fs::remove_all(dir);
+  };
   try {
-    cpu_here = run_sample("cpu");
-    vulkan_here = run_sample("vulkan");
-  } catch (const std::exception& e) {
-    error = e.what();
+    f();
+  } catch (...) {
+    restore();
+    throw;
   }
-  std::locale::global(std::locale::classic());
-  std::setlocale(LC_ALL, "C");
-  fs::remove_all(dir);
-  ASSERT_TRUE(comma) << "the locale prints 0.25 as " << shown;
+  restore();
+  return true;
+}
+
+constexpr const char* kNoLocale = "no de_DE locale to be had (the locales package and localedef)";
+
+TEST(Locale, AnEngineUnderADecimalCommaLocaleGivesTheResultsOfTheCLocale) {
+  const std::string models = std::string(SCALEHP_SOURCE_DIR) + "/models/";
+  if (!std::ifstream(models + "scalehp-small.safetensors")) GTEST_SKIP() << "no bundled model";
+  const std::vector<HandResult> cpu = run_sample("cpu"), vulkan = run_sample("vulkan");
+  std::vector<HandResult> cpu_here, vulkan_here;
+  std::string error, shown;
+  const bool had = in_comma_locale(
+      [&] {
+        // Attributes are read in the "C" locale's terms whatever the application's.
+        Attrs a{{"scale", "0.25"}, {"eps", "1e-05"}, {"comma", "0,25"}};
+        EXPECT_EQ(a.f("scale"), 0.25);
+        EXPECT_EQ(a.f("eps"), 1e-05);
+        EXPECT_THROW(a.f("comma"), InputError);
+        try {
+          cpu_here = run_sample("cpu");
+          vulkan_here = run_sample("vulkan");
+        } catch (const std::exception& e) {
+          error = e.what();
+        }
+      },
+      &shown);
+  if (!had) GTEST_SKIP() << kNoLocale;
+  ASSERT_EQ(shown, "0,25") << "the locale prints 0.25 as " << shown;
   ASSERT_EQ(error, "");
   ASSERT_EQ(cpu_here.size(), cpu.size());
   ASSERT_EQ(vulkan_here.size(), vulkan.size());
@@ -159,21 +183,17 @@ TEST(Locale, TheEnginesTextIsTheCLocalesUnderADecimalCommaLocale) {
   };
   const std::vector<std::string> c_texts = texts();
   const std::vector<std::vector<uint8_t>> c_pictures = pictures();
-  const fs::path dir = fs::temp_directory_path() / ("scalehp_locale_" + std::to_string(::getpid()));
-  const std::string name = comma_locale(dir);
-  if (name.empty() || !std::setlocale(LC_ALL, name.c_str())) {
-    fs::remove_all(dir);
-    GTEST_SKIP() << "no de_DE locale to be had (the locales package and localedef)";
-  }
-  std::locale::global(std::locale(name));
-  char shown[16];
-  std::snprintf(shown, sizeof shown, "%.2f", 0.25);
-  const std::vector<std::string> here_texts = texts();
-  const std::vector<std::vector<uint8_t>> here_pictures = pictures();
-  std::locale::global(std::locale::classic());
-  std::setlocale(LC_ALL, "C");
-  fs::remove_all(dir);
-  ASSERT_EQ(std::string(shown), "0,25") << "the locale does not print a decimal comma";
+  std::vector<std::string> here_texts;
+  std::vector<std::vector<uint8_t>> here_pictures;
+  std::string shown;
+  if (!in_comma_locale(
+          [&] {
+            here_texts = texts();
+            here_pictures = pictures();
+          },
+          &shown))
+    GTEST_SKIP() << kNoLocale;
+  ASSERT_EQ(shown, "0,25") << "the locale does not print a decimal comma";
   ASSERT_EQ(here_texts.size(), c_texts.size());
   for (size_t i = 0; i < c_texts.size(); ++i) EXPECT_EQ(here_texts[i], c_texts[i]) << i;
   // What they say, in the "C" locale's printf terms (std::to_string for the solver's K).
