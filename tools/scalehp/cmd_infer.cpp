@@ -92,13 +92,11 @@ std::pair<int, int> parse_K_size(const std::string& text) {
   long wh[2];
   const std::string parts[2] = {text.substr(0, sep), text.substr(sep + 1)};
   for (int i = 0; i < 2; ++i) {  // ASCII digits, spaces or tabs around them (ref.py's parse_K_size)
-    const std::string& p = parts[i];
-    const size_t first = p.find_first_not_of(" \t"), last = p.find_last_not_of(" \t");
-    if (first == std::string::npos || last - first + 1 > 7 ||
-        !std::all_of(p.begin() + long(first), p.begin() + long(last) + 1,
-                     [](char c) { return c >= '0' && c <= '9'; }))
+    const std::string p = trim_blanks(parts[i]);
+    if (p.empty() || p.size() > 7 ||
+        !std::all_of(p.begin(), p.end(), [](char c) { return c >= '0' && c <= '9'; }))
       throw bad();
-    wh[i] = std::stol(p.substr(first, last - first + 1));
+    wh[i] = std::stol(p);
     if (wh[i] < 1 || wh[i] > 1000000) throw bad();
   }
   return {int(wh[0]), int(wh[1])};
@@ -541,12 +539,10 @@ int run_infer(const std::vector<std::string>& args) {
     bool left = false;               // the frames after one whose K was refused, left unread
     std::optional<InputError> none;  // why the video gave no frame: it counts as one input
     try {
-      std::optional<VideoFile> opened;
-      {
+      VideoFile video = [&] {
         const ReadingInput now = reading();
-        opened.emplace(in.path);
-      }
-      VideoFile& video = *opened;
+        return VideoFile(in.path);
+      }();
       RgbImage img;
       auto next = [&] {
         const ReadingInput now = reading();

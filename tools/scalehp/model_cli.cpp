@@ -67,10 +67,14 @@ std::shared_ptr<Model> open_model(const std::string& path) {
   }
 }
 
-bool parse_decimal(const std::string& text, double* x) {
+std::string trim_blanks(const std::string& text) {
   const size_t first = text.find_first_not_of(" \t"), last = text.find_last_not_of(" \t");
-  if (first == std::string::npos) return false;
-  const std::string t = text.substr(first, last - first + 1);
+  return first == std::string::npos ? "" : text.substr(first, last - first + 1);
+}
+
+bool parse_decimal(const std::string& text, double* x) {
+  const std::string t = trim_blanks(text);
+  if (t.empty()) return false;
   size_t i = t[0] == '+' || t[0] == '-' ? 1 : 0;
   std::string word = t.substr(i);
   std::transform(word.begin(), word.end(), word.begin(),
@@ -129,8 +133,7 @@ double parse_number(const std::string& flag, const std::string& text) {
 long parse_count(const std::string& flag, const std::string& text, long least) {
   // [+-] ASCII digits, spaces or tabs around them, as ref.py's int_at_least reads a count:
   // "5.0" and "1e1" are not counts in either tool.
-  const size_t first = text.find_first_not_of(" \t"), last = text.find_last_not_of(" \t");
-  const std::string t = first == std::string::npos ? "" : text.substr(first, last - first + 1);
+  const std::string t = trim_blanks(text);
   const size_t sign = !t.empty() && (t[0] == '+' || t[0] == '-') ? 1 : 0;
   const bool digits = t.size() > sign && std::all_of(t.begin() + long(sign), t.end(),
                                                      [](char c) { return c >= '0' && c <= '9'; });

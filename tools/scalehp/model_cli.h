@@ -29,6 +29,10 @@ std::string stdin_path(const std::string& path, const std::string& flag, const c
 // Refuses two inputs that would both read standard input ("IMAGE -", "--model -").
 void check_one_stdin(bool first, const std::string& first_flag, bool second, const std::string& second_flag);
 
+// `text` without the spaces and tabs around it, which every number on the command line
+// may have (in both tools).
+std::string trim_blanks(const std::string& text);
+
 // A number as both tools read one from the command line (ref.py's `decimal`):
 // [+-] digits [. digits] [e [+-] digits], or inf, infinity, nan (any case), with
 // spaces or tabs around it allowed, in the "C" locale's terms whatever the
