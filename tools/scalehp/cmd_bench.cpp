@@ -40,6 +40,11 @@ struct Options {
   double budget_ms = 400;  // per measurement, after the warm-up run
 };
 
+// Whether --filter selects the op `name`: it is part of the name (no filter selects every op).
+bool selected(const Options& o, const std::string& name) {
+  return o.filter.empty() || name.find(o.filter) != std::string::npos;
+}
+
 // Runs f until it has max_reps samples or spent the budget (at least 3
 // samples, or 2 when they took more than 1.5 s together).
 template <class F>
@@ -170,7 +175,7 @@ Row bench_case(Context& ctx, const OpDef& def, const BenchCase& bc, const Option
 int bench_ops(Context& ctx, const Options& o) {
   std::vector<std::pair<const OpDef*, const BenchCase*>> todo;
   for (const OpDef* d : all_ops())
-    if (o.filter.empty() || d->name.find(o.filter) != std::string::npos)
+    if (selected(o, d->name))
       for (const BenchCase& c : d->bench) todo.push_back({d, &c});
   std::printf("## ops (median; Vulkan GPU time from timestamps, wall time includes submit and wait)\n");
   std::printf("%-16s %-42s %10s %10s %10s %9s %9s %8s %10s\n", "op", "case", "vk gpu ms", "vk wall ms",
@@ -349,9 +354,7 @@ int run_bench(const std::vector<std::string>& args) {
   if (!o.only.empty() && o.only != "ops" && o.only != "gemm" && o.only != "overhead")
     throw InputError("--only must be ops, gemm or overhead, got '" + o.only + "'");
   const std::vector<const OpDef*> ops = all_ops();
-  if (!o.filter.empty() && std::none_of(ops.begin(), ops.end(), [&](const OpDef* d) {
-        return d->name.find(o.filter) != std::string::npos;
-      }))
+  if (std::none_of(ops.begin(), ops.end(), [&](const OpDef* d) { return selected(o, d->name); }))
     throw InputError("--filter '" + o.filter + "' is in no op's name (scalehp op --list names them)");
   ContextOptions co;
   co.device = o.device;
@@ -361,9 +364,7 @@ int run_bench(const std::vector<std::string>& args) {
   auto t0 = Clock::now();
   int mismatches = 0;
   if (o.only.empty() || o.only == "ops") mismatches += bench_ops(ctx, o);
-  if ((o.only.empty() && (o.filter.empty() || std::string("linear").find(o.filter) != std::string::npos)) ||
-      o.only == "gemm")
-    mismatches += bench_gemm(ctx, o);
+  if ((o.only.empty() && selected(o, "linear")) || o.only == "gemm") mismatches += bench_gemm(ctx, o);
   if (o.only.empty() || o.only == "overhead") bench_overhead(ctx, o);
   std::printf("\ntotal %.1f s\n", ms_since(t0) * 1e-3);
   if (mismatches)
