@@ -160,6 +160,17 @@ TEST_F(CliSolveEval, SolveRejectsBadFiles) {
   j["hands"][0]["weights"] = std::vector<double>(20, 1.0);
   expect_rejected("solve " + write("w20.json", j), {"w20.json", "hands[0].weights", "expected 21 numbers"});
   expect_rejected("solve " + write("list.json", std::string("[1, 2]")), {"list.json", "expected an object"});
+  // A misspelt optional key was passed over, the hand solved unweighted.
+  j = good;
+  j["hands"][1]["weight"] = std::vector<double>(21, 1.0);
+  expect_rejected(
+      "solve " + write("weight.json", j),
+      {"weight.json: hands[1]: unknown key \"weight\" (solve reads \"joints_2d\", \"joints_rel\", "
+       "\"scale\" and \"weights\" there, and ignores the other keys scalehp infer --json writes)"});
+  j = good;
+  j["intrinsics"] = j["K"];
+  expect_rejected("solve " + write("top.json", j),
+                  {"top.json: unknown key \"intrinsics\" (solve reads \"K\" and \"hands\""});
 }
 
 // Ground truth and predictions of n samples, with the library's metrics.

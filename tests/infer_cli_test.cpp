@@ -119,6 +119,33 @@ TEST_F(InferCli, GoodImageGivesSpecJson) {
   EXPECT_TRUE(fs::exists(path("out/image.json")));
 }
 
+// An image's JSON with "K" added is `scalehp solve`'s input (its help says so): solve passes
+// over the keys infer writes and solves each hand to the joints infer printed.
+TEST_F(InferCli, ItsJsonWithKAddedIsSolvesInput) {
+  const CliRun r = infer(kImage);
+  ASSERT_EQ(r.rc, 0) << r.err;
+  nlohmann::json j = nlohmann::json::parse(r.out);
+  ASSERT_EQ(j["hands"].size(), 3u);
+  j["K"] = {{129.8, 0.0, 58.5}, {0.0, 129.8, 37.0}, {0.0, 0.0, 1.0}};
+  std::ofstream(path("hands.json")) << j.dump();
+  const CliRun s = run("solve '" + path("hands.json") + "'");
+  ASSERT_EQ(s.rc, 0) << s.err;
+  const nlohmann::json solved = nlohmann::json::parse(s.out);
+  ASSERT_EQ(solved["hands"].size(), 3u);
+  int solved_hands = 0;
+  for (std::size_t k = 0; k < 3; ++k) {
+    EXPECT_EQ(solved["hands"][k]["degenerate"], j["hands"][k]["degenerate"]) << "hand " << k;
+    if (j["hands"][k]["degenerate"].get<bool>()) continue;
+    ++solved_hands;
+    for (int q = 0; q < 21; ++q)
+      for (int c = 0; c < 3; ++c)
+        EXPECT_NEAR(solved["hands"][k]["joints_cam"][q][c].get<double>(),
+                    j["hands"][k]["joints_cam"][q][c].get<double>(), 1e-9)
+            << "hand " << k << " joint " << q;
+  }
+  EXPECT_GT(solved_hands, 0);
+}
+
 TEST_F(InferCli, DirectoriesAreReadInOrderWithOneResultPerImage) {
   fs::create_directories(path("dir"));
   fs::copy_file(kImage, path("dir/b.png"));

@@ -2,9 +2,13 @@
 //
 // In:  {"K": [[fx,0,cx],[0,fy,cy],[0,0,1]],
 //       "hands": [{"joints_2d": 21x2, "joints_rel": 21x3, "scale": s, "weights": 21 (optional)}, ...]}
+// A key the file holds that is neither solve's nor one `scalehp infer --json` writes is refused:
+// a misspelt optional key ("weight") would otherwise be passed over, the hand solved unweighted.
 // Out: {"hands": [{"t_norm": [3], "root_cam": [3], "joints_cam": 21x3, "degenerate": bool,
 //                  "degenerate_reason": "..." (only when degenerate)}, ...]}
+#include <algorithm>
 #include <cstdio>
+#include <initializer_list>
 #include <string>
 #include <vector>
 
@@ -22,10 +26,36 @@ const char kSolveHelp[] =
     "  {\"K\": [[fx,0,cx],[0,fy,cy],[0,0,1]],\n"
     "   \"hands\": [{\"joints_2d\": 21x2 px, \"joints_rel\": 21x3 unit scale, \"scale\": metres,\n"
     "              \"weights\": 21 numbers >= 0 (optional)}, ...]}\n"
+    "The JSON of one image from scalehp infer --json, with \"K\" added, is such a file: the\n"
+    "other keys infer writes are ignored, and any key neither writes is refused.\n"
     "Prints {\"hands\": [{\"t_norm\", \"root_cam\", \"joints_cam\", \"degenerate\"}, ...]} on stdout.\n";
+
+// Refuses a key of `object` that is not in `read` (what solve reads) or `ignored` (what infer
+// writes there besides).
+void check_keys(const nlohmann::json& object, std::initializer_list<const char*> read,
+                std::initializer_list<const char*> ignored, const std::string& file,
+                const std::string& where) {
+  const auto in = [](std::initializer_list<const char*> keys, const std::string& key) {
+    return std::find(keys.begin(), keys.end(), key) != keys.end();
+  };
+  for (const auto& item : object.items()) {
+    if (in(read, item.key()) || in(ignored, item.key())) continue;
+    std::string names;
+    for (std::size_t i = 0; i < read.size(); ++i)
+      names += std::string(i == 0                 ? ""
+                           : i + 1 == read.size() ? " and "
+                                                  : ", ") +
+               "\"" + read.begin()[i] + "\"";
+    throw InputError(file + ": " + where + "unknown key \"" + item.key() + "\" (solve reads " + names +
+                     " there, and ignores the other keys scalehp infer --json writes)");
+  }
+}
 
 SolverInput<double> read_hand(const nlohmann::json& h, const std::string& file, const std::string& where) {
   if (!h.is_object()) throw InputError(file + ": " + where + ": expected an object, got " + h.type_name());
+  check_keys(h, {"joints_2d", "joints_rel", "scale", "weights"},
+             {"score", "box", "degenerate", "joints_behind_camera", "root_cam", "joints_cam"}, file,
+             where + ": ");
   for (const char* key : {"joints_2d", "joints_rel", "scale"})
     if (!h.contains(key)) throw InputError(file + ": " + where + ": missing \"" + key + "\"");
   SolverInput<double> in;
@@ -60,6 +90,7 @@ int run_solve(const std::vector<std::string>& args) {
   if (!doc.contains("K")) throw InputError(file + ": missing \"K\"");
   if (!doc.contains("hands") || !doc["hands"].is_array())
     throw InputError(file + ": missing \"hands\" (a list)");
+  check_keys(doc, {"K", "hands"}, {"image", "width", "height"}, file, "");
   const Intrinsics<double> K = json_io::intrinsics(doc["K"], file, "K");
 
   std::vector<SolverInput<double>> hands;
