@@ -29,6 +29,9 @@ double imr_scale(const Joints3d& joints);
 // No hand's IMR bones average more than this many metres (a person's, about 0.03): joints beyond
 // it are in another unit, most often millimetres.
 constexpr double kMaxHandScale = 1.0;
+// Nor less than this (a millimetre): such joints all but coincide, and the ground truth's
+// unit-scale joints, and Procrustes against them, divide by it.
+constexpr double kMinHandScale = 1e-3;
 
 // u = fx*x/z + cx, v = fy*y/z + cy. Joints with z <= 0 have no image; the caller checks.
 Joints2d project(const Intrinsics<double>& K, const Joints3d& joints_cam);

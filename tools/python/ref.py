@@ -197,8 +197,11 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
     for i in range(len(ds)):
         s = ds.sample(i)
         oracle_boxes = [g["box"] for g in s["hands"]] if oracle else None
-        try:  # absurd intrinsics, or a model that overflows on this image: say which image
+        try:  # absurd intrinsics: say which entry of the K file, and its image, as scalehp eval says
             check_intrinsics(s["K"], s["rgb"].shape[1], s["rgb"].shape[0])
+        except ValueError as e:
+            raise ValueError(f"{ds.K_path} [{i}] (rgb/{i:08d}.jpg): {e}") from None
+        try:  # a model that overflows on this image: say which image
             hands = (model.predict(s["rgb"], s["K"], oracle_boxes=oracle_boxes)
                      if s["hands"] or not oracle else [])
         except ValueError as e:
@@ -219,7 +222,8 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
             e = pose_errors(gt["xyz"], pred)
             je = np.linalg.norm(gt["xyz"] - pred, axis=-1)
             s_gt = float(imr_scale(torch.tensor(gt["xyz"])[None])[0])
-            e2d = np.linalg.norm(np.array(h["joints_2d"]) - gt["uv"], axis=-1).mean()
+            with np.errstate(over="ignore"):  # ground truth of 1e300 px: inf, as in the engine, unsaid
+                e2d = np.linalg.norm(np.array(h["joints_2d"]) - gt["uv"], axis=-1).mean()
             records.append((e, je, abs(h["scale"] - s_gt), e2d, h["degenerate"],
                             h["joints_behind_camera"] > 0))
         if bar:

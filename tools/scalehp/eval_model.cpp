@@ -21,6 +21,7 @@
 #include "hand_result.h"
 #include "image.h"
 #include "model_cli.h"
+#include "number_text.h"
 #include "progress.h"
 #include "solver.h"
 
@@ -77,9 +78,10 @@ void refuse_freihand_root(const std::string& dir) {
 }
 
 // Refuses (InputError naming `file` and `at`) a ground-truth hand that cannot be one in metres in
-// the camera frame: a joint at z <= 0 (another frame, or flipped axes), or IMR bones that average
-// more than kMaxHandScale (another unit, most often millimetres). Metrics against it would mean
-// nothing. The reference's data._check_xyz.
+// the camera frame: a joint at z <= 0 (another frame, or flipped axes), IMR bones that average
+// more than kMaxHandScale (another unit, most often millimetres), or less than kMinHandScale
+// (joints that all but coincide). Metrics against it would mean nothing. The reference's
+// data._check_xyz.
 void check_gt_joints(const Joints3d& xyz, const std::string& file, const std::string& at) {
   for (int j = 0; j < kNumJoints; ++j)
     if (!(xyz(j, 2) > 0)) {
@@ -89,12 +91,12 @@ void check_gt_joints(const Joints3d& xyz, const std::string& file, const std::st
                        " m puts a ground-truth joint behind the camera (joints are metres in the camera frame)");
     }
   const double s = imr_scale(xyz);
-  if (s > kMaxHandScale) {
-    char m[32];
-    std::snprintf(m, sizeof m, "%.3g", s);
-    throw InputError(file + ": " + at + ": a hand whose IMR bones average " + m +
+  if (s > kMaxHandScale)
+    throw InputError(file + ": " + at + ": a hand whose IMR bones average " + format_general(s, 3) +
                      " m is no hand: joints are metres in the camera frame (millimetres?)");
-  }
+  if (!(s >= kMinHandScale))
+    throw InputError(file + ": " + at + ": a hand whose IMR bones average " + format_general(s, 3) +
+                     " m is no hand: its joints all but coincide");
 }
 
 // Per image the visible ground-truth hands: hands.json (the project's

@@ -16,8 +16,13 @@ def _load_json(path):
     writes (nlohmann::json, the engine's reader, skips it too). NaN and Infinity, which
     Python's json reads, are refused as the engine refuses them (non_json_number), and so is
     a number too large for a double (1e999), which it reads as inf."""
-    with open(path, "rb") as f:
-        raw = f.read()
+    if os.path.isdir(path):
+        raise ValueError(f"{path}: is a directory, expected a JSON file")
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except OSError as e:
+        raise ValueError(f"{path}: cannot open file: {e.strerror or e}") from None
 
     def refuse_constant(_):
         raise ValueError(f"{path}: malformed JSON: {non_json_number(raw)}")
@@ -28,8 +33,13 @@ def _load_json(path):
             raise ValueError(f"{path}: malformed JSON: number overflow parsing '{text}'")
         return v
 
+    def number(text):  # an integer as nlohmann reads one: beyond 64 bits a double, or overflow
+        v = int(text) if len(text) <= 20 else finite(text)
+        return v if -2**63 <= v < 2**64 else finite(text)
+
     try:
-        return json.loads(raw.decode("utf-8-sig"), parse_constant=refuse_constant, parse_float=finite)
+        return json.loads(raw.decode("utf-8-sig"), parse_constant=refuse_constant, parse_float=finite,
+                          parse_int=number)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: malformed JSON ({e})") from None
     except RecursionError:  # Python's parser recurses; the engine's does not
@@ -111,32 +121,56 @@ def _check_pinhole(M, at):
         raise ValueError(f"{at}: expected a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] (no skew, last row 0 0 1)")
 
 
-def _array(v, shape, at):
-    """v as a float64 array of the given shape and finite values, or a ValueError naming at."""
-    what = f"{shape[0]} rows of {shape[1]} numbers" if len(shape) > 1 else f"{shape[0]} numbers"
+def _kind(v):
+    """The name nlohmann::json's type_name() gives a JSON value, for messages worded as the
+    engine's (engine/hand_json.cpp)."""
     if v is None:
-        raise ValueError(f"{at}: expected {what}, got null")
-    try:
-        a = np.asarray(v, dtype=np.float64)
-    except (TypeError, ValueError):  # ragged, or holding null or strings
-        raise ValueError(f"{at}: expected {what}, got a ragged list or non-numbers") from None
-    if a.shape != shape:
-        got = " x ".join(map(str, a.shape)) if a.ndim else "a single number"
-        raise ValueError(f"{at}: expected {what}, got {got}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{at}: holds a non-finite value")
+        return "null"
+    if isinstance(v, bool):
+        return "boolean"
+    return {dict: "object", list: "array", str: "string"}.get(type(v), "number")
+
+
+def _list(v, at):
+    """v if it is a JSON list, else the engine's "expected a list, got KIND"."""
+    if not isinstance(v, list):
+        raise ValueError(f"{at}: expected a list, got {_kind(v)}")
+    return v
+
+
+def _array(v, shape, at):
+    """v as a float64 array of the given shape ((n,) or (rows, columns)) of JSON numbers, or a
+    ValueError naming at and the element, element by element as the engine reads it
+    (engine/hand_json.cpp vector and matrix, in their words): a number written as a string,
+    or true, is refused, not converted."""
+    what = f"rows of {shape[1]} numbers" if len(shape) > 1 else "numbers"
+    if not isinstance(v, list):
+        raise ValueError(f"{at}: expected {shape[0]} {what}, got {_kind(v)}")
+    if len(v) != shape[0]:
+        raise ValueError(f"{at}: expected {shape[0]} {what}, got {len(v)}")
+    if len(shape) > 1:
+        return np.stack([_array(row, shape[1:], f"{at}[{r}]") for r, row in enumerate(v)])
+    for c, x in enumerate(v):
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise ValueError(f"{at}[{c}]: expected a number, got {_kind(x)}")
+    a = np.asarray(v, dtype=np.float64)
+    if not np.isfinite(a).all():  # JSON's numbers are finite once read (_load_json)
+        raise ValueError(f"{at}[{int(np.argmin(np.isfinite(a)))}]: number is not finite")
     return a
 
 
 # No hand's IMR bones average more than this many metres (a person's, about 0.03): joints beyond it
-# are in another unit, most often millimetres. engine/metrics.h kMaxHandScale.
+# are in another unit, most often millimetres. engine/metrics.h kMaxHandScale. Nor less than
+# MIN_HAND_SCALE (kMinHandScale): such joints all but coincide, and the unit-scale joints divide by it.
 MAX_HAND_SCALE = 1.0
+MIN_HAND_SCALE = 1e-3
 
 
 def _check_xyz(v, at):
     """A ground-truth hand's 21 joints; one at z <= 0 cannot be in the camera frame (a file in
-    another frame, or with flipped axes), and one whose IMR bones average more than
-    MAX_HAND_SCALE is in another unit: metrics against either would mean nothing. The engine's
+    another frame, or with flipped axes), one whose IMR bones average more than MAX_HAND_SCALE
+    is in another unit, and one below MIN_HAND_SCALE has joints that all but coincide: metrics
+    against any of them would mean nothing. The engine's
     check_gt_joints (tools/scalehp/eval_model.cpp)."""
     xyz = _array(v, (21, 3), at)
     if (xyz[:, 2] <= 0).any():
@@ -147,12 +181,16 @@ def _check_xyz(v, at):
     if s > MAX_HAND_SCALE:
         raise ValueError(f"{at}: a hand whose IMR bones average {s:.3g} m is no hand: joints are metres in the "
                          "camera frame (millimetres?)")
+    if not s >= MIN_HAND_SCALE:
+        raise ValueError(f"{at}: a hand whose IMR bones average {s:.3g} m is no hand: its joints all but coincide")
 
 
 def _check_hand(h, at):
     """One hands.json entry: an object with xyz [21, 3], uv [21, 2] and box [4]."""
     if not isinstance(h, dict):
         raise ValueError(f"{at}: expected an object")
+    if h.get("visible", True) is False:  # not read (sample() leaves it out), as in scalehp eval
+        return
     for key in ("xyz", "uv", "box"):
         if key not in h:
             raise ValueError(f"{at}: missing '{key}'")
@@ -191,29 +229,32 @@ class HandDataset:
         """The first limit images of the dataset at root (all without a limit); a dataset
         without images is refused, the message naming what they were for (purpose)."""
         self.root = root
-        kp = check_dataset(root)
-        self.K = _load_json(kp)
-        if not isinstance(self.K, list):
-            raise ValueError(f"{kp}: expected a list of 3x3 matrices (one per image)")
+        kp = self.K_path = check_dataset(root)
+        # Every entry is read and checked, whatever the limit, as scalehp eval reads them.
+        self.K = _list(_load_json(kp), kp)
         for i, K in enumerate(self.K):
             _check_pinhole(_array(K, (3, 3), f"{kp}: [{i}]"), f"{kp}: [{i}]")
         hp = os.path.join(root, "hands.json")
         if os.path.exists(hp):
             self.hands = _load_json(hp)
-            if not isinstance(self.hands, list) or not all(isinstance(h, list) for h in self.hands):
-                raise ValueError(f"{hp}: expected a list (one list of hands per image)")
-            for i, hands in enumerate(self.hands[:len(self.K) if limit is None else limit]):
+            if not isinstance(self.hands, list):
+                raise ValueError(f"{hp}: expected a list (one entry per image)")
+            for i, hands in enumerate(self.hands):
+                if not isinstance(hands, list):
+                    raise ValueError(f"{hp}: [{i}]: expected a list of hands")
                 for k, h in enumerate(hands):
                     _check_hand(h, f"{hp}: [{i}][{k}]")
         else:
             xp = annotation_file(root, "xyz")
             if xp is None:
                 raise ValueError(f"{root}: neither hands.json nor xyz.json")
-            xyz = _load_json(xp)
-            if not isinstance(xyz, list):
-                raise ValueError(f"{xp}: expected a list (one 21x3 pose per image)")
+            xyz = _list(_load_json(xp), xp)
             for i, x in enumerate(xyz):
+                _array(x, (21, 3), f"{xp}: [{i}]")
+            for i, x in enumerate(xyz[:len(self.K)]):
                 _check_xyz(x, f"{xp}: [{i}]")
+            if len(xyz) != len(self.K):
+                raise ValueError(f"{xp}: {len(xyz)} poses but {len(self.K)} intrinsics")
             self.hands = []
             for K, x in zip(self.K, xyz):
                 uv = project_np(K, x)

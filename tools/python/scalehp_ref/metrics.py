@@ -36,6 +36,9 @@ def auc(errors_m, lo=0.0, hi=0.05, steps=100):
 
 
 def iou_xyxy(a, b):
+    # As Python floats, which overflow to inf (a ground-truth box of 1e300 px) as the engine's
+    # doubles do, without NumPy's RuntimeWarning lines on stderr.
+    a, b = [float(v) for v in a], [float(v) for v in b]
     x0, y0 = max(a[0], b[0]), max(a[1], b[1])
     x1, y1 = min(a[2], b[2]), min(a[3], b[3])
     inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
@@ -68,6 +71,7 @@ SIZE_CLASSES = ("small", "medium", "large")
 def size_class(box):
     """COCO's object sizes by the ground-truth box's area in image pixels: small below 32^2,
     large from 96^2."""
+    box = [float(v) for v in box]  # overflow to inf without a RuntimeWarning, as in iou_xyxy
     area = max(0.0, box[2] - box[0]) * max(0.0, box[3] - box[1])
     return "small" if area < 32 ** 2 else "medium" if area < 96 ** 2 else "large"
 

@@ -602,7 +602,7 @@ def test_eval_refuses_ground_truth_behind_the_camera(tmp_path):
     # and a malformed entry is named, not a KeyError, IndexError or AttributeError traceback
     for edit, said in ((lambda h: h.pop("uv"), "missing 'uv'"),
                        (lambda h: h.update(box=[1, 2, 3]), ".box: expected 4 numbers"),
-                       (lambda h: h.update(uv=h["uv"][:20]), ".uv: expected 21 rows of 2 numbers, got 20 x 2")):
+                       (lambda h: h.update(uv=h["uv"][:20]), ".uv: expected 21 rows of 2 numbers, got 20")):
         hands = json.loads(json.dumps(good))
         edit(hands[i][0])
         (d / "hands.json").write_text(json.dumps(hands))

@@ -920,6 +920,84 @@ def test_files_that_cannot_be_opened_are_named_alike_by_the_engine_and_the_refer
         assert said == [want, want], said
 
 
+def test_a_datasets_json_of_the_wrong_structure_is_refused_alike(tmp_path):
+    """Valid JSON of the wrong structure in a dataset's files. ref.py converted what NumPy
+    would ("330" and true as numbers), evaluated the poses of an xyz.json longer than its
+    K.json, checked only the --limit first hands, ended in a traceback for an integer too
+    large for a double (OverflowError) and for a hand whose joints coincide (SVD did not
+    converge, where scalehp eval gave metrics), exited 1 for a K.json that is a directory,
+    and worded many refusals its own way. Both tools now refuse each alike, in the engine's
+    words, exit 2; and a ground-truth box of 1e300 px is measured by both without NumPy's
+    overflow warnings."""
+    from scalehp_ref.stickdata import write_dataset
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 4)
+    d = tmp_path / "d"
+    write_dataset(str(d), 4, seed=5, size=(96, 72))
+    files = {n: (d / n).read_text() for n in ("K.json", "hands.json", "xyz.json")}
+
+    def edited(name, edit):
+        doc = json.loads(files[name])
+        edit(doc)
+        return name, json.dumps(doc)
+
+    def same_point(doc):
+        doc[1][0]["xyz"] = [[0.0, 0.0, 0.5]] * 21
+
+    big = "1" + "0" * 400
+    cases = [  # (files changed, what both say after the dataset's path; None: both evaluate it)
+        ([edited("K.json", lambda k: k[0][0].__setitem__(0, str(k[0][0][0])))],
+         "K.json: [0][0][0]: expected a number, got string"),
+        ([edited("K.json", lambda k: k[2][2].__setitem__(2, True))], "K.json: [2][2][2]: expected a number, got boolean"),
+        ([edited("K.json", lambda k: k.__setitem__(1, [k[1]]))], "K.json: [1]: expected 3 rows of 3 numbers, got 1"),
+        ([("K.json", "{\"K\": " + files["K.json"] + "}")], "K.json: expected a list, got object"),
+        ([("K.json", files["K.json"].replace("1.0]]", big + "]]", 1))],
+         f"K.json: malformed JSON: number overflow parsing '{big}'"),
+        ([edited("hands.json", lambda h: h.__setitem__(2, None))], "hands.json: [2]: expected a list of hands"),
+        ([edited("hands.json", lambda h: h[1][0]["xyz"].pop())],
+         "hands.json: [1][0].xyz: expected 21 rows of 3 numbers, got 20"),
+        ([edited("hands.json", lambda h: h[0][0]["box"].__setitem__(3, "9"))],
+         "hands.json: [0][0].box[3]: expected a number, got string"),
+        ([edited("hands.json", same_point)],
+         "hands.json: [1][0].xyz: a hand whose IMR bones average 0 m is no hand: its joints all but coincide"),
+        ([edited("hands.json", lambda h: h[0][0]["box"].__init__([-1e300, -1e300, 1e300, 1e300]))], None),
+        ([("hands.json", None), edited("xyz.json", lambda x: x.append(x[0]))], "xyz.json: 5 poses but 4 intrinsics"),
+        ([("hands.json", None), edited("xyz.json", lambda x: x[3][7].__setitem__(1, "0.1"))],
+         "xyz.json: [3][7][1]: expected a number, got string"),
+    ]
+    ref_py = [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval", "--model", model]
+    for changes, want in cases:
+        for name, text in files.items():
+            (d / name).write_text(text)
+        for name, text in changes:
+            if text is None:
+                (d / name).unlink()
+            else:
+                (d / name).write_text(text)
+        eng = subprocess.run([CLI, "eval", "--model", model, "--backend", "cpu", "--data", str(d)],
+                             capture_output=True, text=True, timeout=120)
+        ref = subprocess.run(ref_py + ["--data", str(d)], capture_output=True, text=True, timeout=120)
+        if want is None:
+            assert eng.returncode == 0 and ref.returncode == 0, (eng.stderr, ref.stderr)
+            assert "Warning" not in ref.stderr, ref.stderr
+            continue
+        assert eng.returncode == 2 and eng.stderr.splitlines()[-1] == f"scalehp eval: {d}/{want}", (want, eng.stderr)
+        assert ref.returncode == 2 and ref.stderr.splitlines()[-1] == f"error: {d}/{want}", (want, ref.stderr)
+    # Every entry is checked, not only the first --limit ones; a K.json that is a folder is bad input.
+    for name, text in files.items():
+        (d / name).write_text(text)
+    (d / "hands.json").write_text(json.dumps(json.loads(files["hands.json"])[:3] + [[{"xyz": 1}]]))
+    want = "hands.json: [3][0]: missing 'uv'"
+    for cmd, prefix in (([CLI, "eval", "--model", model, "--backend", "cpu"], "scalehp eval: "), (ref_py, "error: ")):
+        r = subprocess.run(cmd + ["--data", str(d), "--limit", "2"], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and r.stderr.splitlines()[-1] == f"{prefix}{d}/{want}", r.stderr
+    (d / "K.json").unlink()
+    (d / "K.json").mkdir()
+    for cmd, prefix in (([CLI, "eval", "--model", model, "--backend", "cpu"], "scalehp eval: "), (ref_py, "error: ")):
+        r = subprocess.run(cmd + ["--data", str(d)], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and r.stderr.splitlines()[-1] == f"{prefix}{d}/K.json: is a directory, expected a JSON file", r.stderr
+
+
 def test_a_bad_K_in_a_dataset_is_refused_alike_on_reading_it(tmp_path):
     """A dataset's K.json with a negative focal length or a skewed matrix at [1]: scalehp eval
     refused it as it read the file, ref.py eval only on reaching that image (after running the
