@@ -68,8 +68,12 @@ cv::Mat draw_metric_views(const std::vector<HandResult>& hands) {
   const View views[3] = {{0, 1, "front (x right, y down)"}, {2, 1, "side (z right, y down)"}, {0, 2, "top (x right, z down)"}};
 
   std::vector<const HandResult*> shown;
-  for (const HandResult& h : hands)
-    if (!h.degenerate) shown.push_back(&h);
+  for (const HandResult& h : hands) {  // beyond 1e15 m a double's millimetres lose their digits
+    bool drawable = true;
+    for (const auto& j : h.joints_cam)
+      for (double c : j) drawable = drawable && std::abs(c) <= 1e15;
+    if (!h.degenerate && drawable) shown.push_back(&h);
+  }
   for (int v = 0; v < 3; ++v) {
     const cv::Rect panel(kMargin + v * (kPanel + kMargin), kMargin, kPanel, kPanel);
     cv::rectangle(out, panel, {180, 180, 180}, 1);
@@ -89,26 +93,38 @@ cv::Mat draw_metric_views(const std::vector<HandResult>& hands) {
           hi[a] = std::max(hi[a], mm);
         }
     const double span = std::max({hi[0] - lo[0], hi[1] - lo[1], 100.0}) * 1.15;
-    const double grid = span > 600 ? 200 : span > 300 ? 100 : 50;
+    // 50, 100 or 200 mm; past 2.4 m of window the 1-2-5 steps on from 500 mm, so that a hand
+    // solved kilometres away draws a dozen lines, not millions (a 200-mm step over 1e9 mm).
+    double grid = span > 600 ? 200 : span > 300 ? 100 : 50;
+    for (int k = 0; span / grid > 12; ++k)
+      grid = std::pow(10.0, 2 + k / 3) * (k % 3 == 0 ? 5 : k % 3 == 1 ? 10 : 20);
     const double c0 = 0.5 * (lo[0] + hi[0]), c1 = 0.5 * (lo[1] + hi[1]);
     const double px_per_mm = kPanel / span;
     auto to_px = [&](double a, double b) {
       return cv::Point2d(panel.x + (a - c0) * px_per_mm + kPanel / 2.0, panel.y + (b - c1) * px_per_mm + kPanel / 2.0);
     };
-    for (double g = std::floor((c0 - span / 2) / grid) * grid; g <= c0 + span / 2; g += grid) {
+    // The grid's lines at g0 + k grid, counted: far from the origin, g += grid may not move g.
+    const auto lines = [&](double centre, const auto& draw) {
+      const double g0 = std::floor((centre - span / 2) / grid) * grid;
+      for (int k = 0; k <= int(span / grid) + 1; ++k) {
+        const double g = g0 + k * grid;
+        if (g <= centre + span / 2) draw(g, format_fixed(g == 0 ? 0.0 : g, 0));
+      }
+    };
+    lines(c0, [&](double g, const std::string& label) {
       const int x = int(to_px(g, c1).x);
-      if (x < panel.x || x > panel.x + kPanel) continue;
+      if (x < panel.x || x > panel.x + kPanel) return;
       cv::line(out, {x, panel.y}, {x, panel.y + kPanel}, {225, 225, 225}, 1);
-      cv::putText(out, std::to_string(int(g)), {x - 12, panel.y + kPanel + 14}, cv::FONT_HERSHEY_SIMPLEX, 0.33,
-                  {90, 90, 90}, 1, cv::LINE_AA);
-    }
-    for (double g = std::floor((c1 - span / 2) / grid) * grid; g <= c1 + span / 2; g += grid) {
+      cv::putText(out, label, {x - 12, panel.y + kPanel + 14}, cv::FONT_HERSHEY_SIMPLEX, 0.33, {90, 90, 90},
+                  1, cv::LINE_AA);
+    });
+    lines(c1, [&](double g, const std::string& label) {
       const int y = int(to_px(c0, g).y);
-      if (y < panel.y || y > panel.y + kPanel) continue;
+      if (y < panel.y || y > panel.y + kPanel) return;
       cv::line(out, {panel.x, y}, {panel.x + kPanel, y}, {225, 225, 225}, 1);
-      cv::putText(out, std::to_string(int(g)), {panel.x - 36, y + 4}, cv::FONT_HERSHEY_SIMPLEX, 0.33, {90, 90, 90}, 1,
+      cv::putText(out, label, {panel.x - 36, y + 4}, cv::FONT_HERSHEY_SIMPLEX, 0.33, {90, 90, 90}, 1,
                   cv::LINE_AA);
-    }
+    });
     for (const HandResult* h : shown) {
       for (int b = 0; b < int(kBones.size()); ++b) {
         const auto& p = h->joints_cam[kBones[b][0]];

@@ -17,7 +17,8 @@ cv::Mat draw_overlay(const RgbImage& image, const std::vector<HandResult>& hands
 
 // BGR figure with three orthographic views of the camera frame (x right, y
 // down, z forward): front (x-y), side (z-y) and top (x-z), with millimetre
-// grids. Degenerate hands are left out (their metric pose is unknown).
+// grids. Degenerate hands, and hands with a joint that is not finite or lies beyond 1e15 m,
+// are left out (their metric pose is unknown).
 cv::Mat draw_metric_views(const std::vector<HandResult>& hands);
 
 // A BGR picture (CV_8UC3) as a PNG file's bytes, written with libpng as OpenCV's

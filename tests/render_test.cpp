@@ -4,6 +4,7 @@
 
 #include <gtest/gtest.h>
 
+#include <limits>
 #include <opencv2/imgcodecs.hpp>
 #include <random>
 
@@ -47,6 +48,33 @@ TEST(Render, MetricViewsWithAndWithoutHands) {
   d.degenerate = true;
   const cv::Mat skipped = scalehp::draw_metric_views({d});
   EXPECT_EQ(cv::norm(empty, skipped, cv::NORM_L1), 0.0);
+}
+
+// A hand solved far away, or with joints far apart, drew a 200-mm grid over its whole window:
+// 5 million lines and labels for one joint 1000 km off (minutes), and no end where g += 200
+// no longer moves g (joints past ~1e15 m) or a joint is infinite. The grid now has a dozen
+// lines whatever the window, and a joint that cannot be drawn leaves its hand out.
+TEST(Render, MetricViewsOfHandsFarAwayOrNotFiniteAreDrawnWithABoundedGrid) {
+  const cv::Mat empty = scalehp::draw_metric_views({});
+  for (double x : {1e3, 1e6, 1e12, 9e14}) {  // metres: one joint off, a window of as many
+    scalehp::HandResult far = straight_hand(0, 0);
+    far.joints_cam[20][0] = x;
+    EXPECT_GT(cv::norm(empty, scalehp::draw_metric_views({far}), cv::NORM_L1), 0.0) << x;
+    scalehp::HandResult there = straight_hand(0, 0);  // every joint there: a hand-sized window
+    for (auto& j : there.joints_cam) j = {j[0] + x, j[1], j[2] + x};
+    EXPECT_GT(cv::norm(empty, scalehp::draw_metric_views({there}), cv::NORM_L1), 0.0) << x;
+  }
+  for (double bad : {1e16, 1e300, std::numeric_limits<double>::infinity(),
+                     -std::numeric_limits<double>::infinity(), std::numeric_limits<double>::quiet_NaN()}) {
+    scalehp::HandResult h = straight_hand(0, 0);
+    h.joints_cam[7][2] = bad;
+    EXPECT_EQ(cv::norm(empty, scalehp::draw_metric_views({h}), cv::NORM_L1), 0.0) << bad;
+    // and beside a hand that can be drawn, the picture is that hand's alone
+    EXPECT_EQ(cv::norm(scalehp::draw_metric_views({straight_hand(0, 0)}),
+                       scalehp::draw_metric_views({h, straight_hand(0, 0)}), cv::NORM_L1),
+              0.0)
+        << bad;
+  }
 }
 
 }  // namespace
