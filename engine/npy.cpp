@@ -123,6 +123,11 @@ HostTensor read_npy(const std::string& path, const std::string& what) {
 }
 
 void write_npy(const std::string& path, const HostTensor& t) {
+  // A file read_npy would refuse ("shorter than its shape needs") is not written.
+  if (uint64_t(t.numel()) * dtype_size(t.dtype) != t.bytes.size())
+    throw Error(path + ": a tensor of shape " + shape_str(t.shape) + " needs " +
+                std::to_string(uint64_t(t.numel()) * dtype_size(t.dtype)) + " bytes, and this one holds " +
+                std::to_string(t.bytes.size()));
   std::string shape = "(";
   for (size_t i = 0; i < t.shape.size(); ++i)
     shape += std::to_string(t.shape[i]) + (t.shape.size() == 1 ? "," : i + 1 < t.shape.size() ? ", " : "");

@@ -4,6 +4,9 @@
 #include <sys/mman.h>
 #endif
 
+#include <cstring>
+#include <limits>
+
 #include "error.h"
 
 namespace scalehp {
@@ -30,7 +33,9 @@ const char* dtype_name(DType t) { return t == DType::F32 ? "float32" : "int32"; 
 
 int64_t numel(const Shape& s) {
   int64_t n = 1;
-  for (int64_t d : s) n *= d;
+  for (int64_t d : s)
+    if (__builtin_mul_overflow(n, d, &n))
+      throw Error("shape " + shape_str(s) + " has more elements than a 64-bit count holds");
   return n;
 }
 
@@ -43,7 +48,10 @@ std::string shape_str(const Shape& s) {
 HostTensor::HostTensor(Shape s, DType t, Uninitialized) : shape(std::move(s)), dtype(t) {
   for (int64_t d : shape)
     if (d < 0) throw Error("negative dimension in shape " + shape_str(shape));
-  bytes.resize(size_t(scalehp::numel(shape)) * dtype_size(t));
+  const int64_t n = scalehp::numel(shape);
+  if (uint64_t(n) > std::numeric_limits<size_t>::max() / dtype_size(t))
+    throw Error("shape " + shape_str(shape) + " has more bytes than memory can be addressed");
+  bytes.resize(size_t(n) * dtype_size(t));
 }
 
 HostTensor::HostTensor(Shape s, DType t) : HostTensor(std::move(s), t, Uninitialized{}) {

@@ -18,6 +18,7 @@ inline size_t dtype_size(DType) { return 4; }
 
 using Shape = std::vector<int64_t>;
 
+// The product of the dimensions; Error where it overflows int64_t.
 int64_t numel(const Shape& s);
 // "[300,256]"
 std::string shape_str(const Shape& s);

@@ -69,6 +69,30 @@ TEST_F(Npy, RoundTripsFloatAndIntAndReadsInt64) {
   EXPECT_EQ(l.i32()[2], 2147483647);
 }
 
+// write_npy wrote whatever bytes a tensor held under its shape: a default HostTensor (shape [],
+// no bytes) or one whose shape was changed after it was made gave a file read_npy refuses.
+TEST_F(Npy, ATensorWhoseBytesDoNotFillItsShapeIsNotWritten) {
+  HostTensor t({4});
+  t.shape = {1000};
+  EXPECT_THROW(scalehp::write_npy(path("m.npy"), t), scalehp::Error);
+  try {
+    scalehp::write_npy(path("e.npy"), HostTensor());
+    ADD_FAILURE() << "an empty tensor was written";
+  } catch (const scalehp::Error& e) {
+    EXPECT_EQ(std::string(e.what()),
+              path("e.npy") + ": a tensor of shape [] needs 4 bytes, and this one holds 0");
+  }
+  EXPECT_FALSE(std::filesystem::exists(path("m.npy")) || std::filesystem::exists(path("e.npy")));
+}
+
+// A shape whose element count overflows int64 made a tensor of 0 elements (signed overflow).
+TEST(Tensor, AShapeTooLargeToCountIsAnError) {
+  EXPECT_THROW(scalehp::numel({int64_t(1) << 40, int64_t(1) << 40}), scalehp::Error);
+  EXPECT_THROW(HostTensor({int64_t(1) << 62, 4}), scalehp::Error);
+  EXPECT_EQ(scalehp::numel({int64_t(1) << 31, int64_t(1) << 31}), int64_t(1) << 62);
+  EXPECT_EQ(scalehp::numel({}), 1);
+}
+
 TEST_F(Npy, BadFilesAreInputErrorsNamingTheInput) {
   std::ofstream(path("junk.npy")) << "not numpy";
   try {
