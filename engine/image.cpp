@@ -1011,7 +1011,10 @@ void check_intrinsics(const Intrinsics<double>& K, int width, int height, const 
 }
 
 void resized_size(int width, int height, int long_edge, int* out_width, int* out_height) {
-  if (long_edge < 1) throw InputError("input long edge must be positive");
+  if (long_edge < 1 || long_edge > kMaxLongEdge)
+    throw InputError("input long edge must lie between 1 and " + std::to_string(kMaxLongEdge) + ", got " +
+                     std::to_string(long_edge));
+  check_image_size(width, height, "image");
   const int long_side = std::max(width, height);
   const double r = double(long_edge) / long_side;
   const int w = width >= height ? long_edge : std::max(1, int(std::nearbyint(width * r)));
@@ -1020,12 +1023,17 @@ void resized_size(int width, int height, int long_edge, int* out_width, int* out
   *out_height = h;
 }
 
+void check_image_size(int width, int height, const std::string& label) {
+  const std::string size = std::to_string(width) + "x" + std::to_string(height);
+  if (width == 0 || height == 0) throw InputError(label + ": an empty image (" + size + ")");
+  if (width < 0 || height < 0) throw InputError(label + ": image size " + size + " is negative");
+  refuse_huge(width, height, label);
+}
+
 void check_image(const RgbImage& image, const std::string& label) {
+  check_image_size(image.width, image.height, label);
   const std::string size = std::to_string(image.width) + "x" + std::to_string(image.height);
-  if (image.width == 0 || image.height == 0) throw InputError(label + ": an empty image (" + size + ")");
-  if (image.width < 0 || image.height < 0) throw InputError(label + ": image size " + size + " is negative");
   const int64_t pixels = int64_t(image.width) * image.height;
-  refuse_huge(image.width, image.height, label);
   if (image.rgb.size() != size_t(pixels) * 3)
     throw InputError(label + ": a " + size + " RGB image needs " + std::to_string(pixels * 3) +
                      " bytes, its buffer holds " + std::to_string(image.rgb.size()));

@@ -29,9 +29,12 @@ struct DecodeNotes {
   std::vector<std::string> conversions;  // e.g. "16-bit samples scaled to 8 bits"
 };
 
-// Refuses an image that is empty, has a size that is not positive or is over kMaxImagePixels, or
-// whose buffer does not hold exactly width * height * 3 bytes (InputError naming `label`).
-// preprocess(), Engine::run and draw_overlay check every image they are given so.
+// Refuses an image size that is not positive, or is over kMaxImagePixels or kMaxImageSide
+// (InputError naming `label`).
+void check_image_size(int width, int height, const std::string& label);
+// Refuses an image of a size check_image_size refuses, or whose buffer does not hold exactly
+// width * height * 3 bytes (InputError naming `label`). preprocess(), Engine::run and
+// draw_overlay check every image they are given so.
 void check_image(const RgbImage& image, const std::string& label);
 
 // Decodes JPEG with libjpeg and PNG with libpng (OpenCV's pixels, to the bit,
@@ -86,8 +89,12 @@ struct NetworkInput {
   double scale_x = 1, scale_y = 1;  // resized / original size per axis
 };
 
+// No model's input is larger than this (model_config refuses a longer input.long_edge).
+constexpr int kMaxLongEdge = 8192;
+
 // Size of the resized image: the long edge becomes `long_edge`, the short edge
-// keeps the aspect ratio (rounded to the nearest pixel, at least 1).
+// keeps the aspect ratio (rounded to the nearest pixel, at least 1). InputError for
+// a size check_image_size refuses or a long edge outside 1..kMaxLongEdge.
 void resized_size(int width, int height, int long_edge, int* out_width, int* out_height);
 NetworkInput preprocess(const RgbImage& image, int long_edge);
 

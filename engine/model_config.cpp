@@ -4,6 +4,7 @@
 #include <nlohmann/json.hpp>
 
 #include "error.h"
+#include "image.h"  // kMaxLongEdge
 #include "number_text.h"
 
 namespace scalehp {
@@ -158,7 +159,7 @@ ModelConfig parse_model_config(const std::string& json_text, const std::string& 
     r.fail("hand.scale_token",
            "must be one of none|independent|scale_sees_joints|joints_see_scale|bidirectional, got " + st.dump());
 
-  c.long_edge = r.positive(r.object(j, "input", ""), "long_edge", "input.", 8192);
+  c.long_edge = r.positive(r.object(j, "input", ""), "long_edge", "input.", kMaxLongEdge);
   // Below one cell of the coarsest stage the image is all padding there: no model runs on it.
   const int coarsest = c.backbone.patch_size << (stages - 1);
   if (c.long_edge < coarsest)

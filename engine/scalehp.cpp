@@ -59,11 +59,8 @@ bool is_backbone_node(const std::string& name) {
 
 }  // namespace
 
-std::string choose_backend(const std::string& backend, const std::string& device, std::string* reason) {
-  if (backend == "cpu") {
-    *reason = "asked for";
-    return "";
-  }
+BackendChoice choose_backend(const std::string& backend, const std::string& device) {
+  if (backend == "cpu") return {false, "", "asked for"};
   if (backend != "vulkan" && backend != "auto")
     throw InputError("the backend must be vulkan, cpu or auto, got '" + backend + "'");
   std::vector<DeviceInfo> devices;
@@ -76,35 +73,27 @@ std::string choose_backend(const std::string& backend, const std::string& device
   if (devices.empty()) {
     const std::string why = "no Vulkan device" + (failure.empty() ? std::string() : " (" + failure + ")");
     if (backend == "vulkan") throw InputError(why + "; run with --backend cpu");
-    *reason = why + ", using the CPU backend";
-    return "";
+    return {false, "", why + ", using the CPU backend"};
   }
-  if (backend == "vulkan") {
-    *reason = "asked for";
-    return device;
-  }
+  if (backend == "vulkan") return {true, device, "asked for"};
   // A device picked by name or index, through the option or the environment, is the one used,
   // a CPU implementation too: auto chooses only among devices nobody asked for.
   const char* env = std::getenv("SCALEHP_DEVICE");
-  if (!device.empty() || (env && *env)) {
-    *reason = device.empty() ? "SCALEHP_DEVICE='" + std::string(env) + "' asked for"
-                             : "device '" + device + "' asked for";
-    return device.empty() ? std::string(env) : device;
-  }
+  if (!device.empty() || (env && *env))
+    return {true, device.empty() ? std::string(env) : device,
+            device.empty() ? "SCALEHP_DEVICE='" + std::string(env) + "' asked for"
+                           : "device '" + device + "' asked for"};
   for (const DeviceInfo& d : devices)
-    if (d.type != "cpu" && d.unusable.empty()) {
-      *reason = "auto: a " + d.type + " GPU";
-      return std::to_string(d.index);
-    }
+    if (d.type != "cpu" && d.unusable.empty())
+      return {true, std::to_string(d.index), "auto: a " + d.type + " GPU"};
   for (const DeviceInfo& d : devices)
-    if (d.type != "cpu") {
-      *reason = "auto: the " + d.type + " GPU " + d.name + " cannot run the engine (" + d.unusable +
-                "), using the CPU backend";
-      return "";
-    }
-  *reason = "auto: the only Vulkan device (" + devices[0].name +
-            ") is a CPU implementation, and the CPU backend is faster there";
-  return "";
+    if (d.type != "cpu")
+      return {false, "",
+              "auto: the " + d.type + " GPU " + d.name + " cannot run the engine (" + d.unusable +
+                  "), using the CPU backend"};
+  return {false, "",
+          "auto: the only Vulkan device (" + devices[0].name +
+              ") is a CPU implementation, and the CPU backend is faster there"};
 }
 
 struct Engine::Stage {
@@ -122,12 +111,11 @@ Engine::Engine(std::shared_ptr<const Model> model, const EngineOptions& options)
     throw InputError("box threshold must be a score below 1 (or negative for the model's own), got " +
                      format_general(options.box_threshold));
   }
-  std::string reason;
-  // "" selects the CPU backend under auto; under vulkan it means the default device.
-  const std::string device = choose_backend(options.backend, options.device, &reason);
-  if (options.backend == "vulkan" || !device.empty()) {
+  const BackendChoice choice = choose_backend(options.backend, options.device);
+  const std::string& reason = choice.reason;
+  if (choice.vulkan) {
     ContextOptions co;
-    co.device = device;
+    co.device = choice.device;
     ctx_ = std::make_unique<Context>(co);
     if (!options.keep_all) shared_ = std::make_shared<SharedActivations>(*ctx_);
     weights_ = std::make_shared<SharedWeights>(*ctx_);
@@ -187,6 +175,10 @@ void Engine::build_graphs(int input_h, int input_w, int K) {
   if (input_h < 1 || input_w < 1 || K < 1)
     throw InputError("build_graphs: input " + std::to_string(input_h) + "x" + std::to_string(input_w) + " and K " +
                      std::to_string(K) + " must all be positive");
+  if (input_h > kMaxLongEdge || input_w > kMaxLongEdge)
+    throw InputError("build_graphs: input " + std::to_string(input_h) + "x" + std::to_string(input_w) +
+                     " has a side longer than any model's long edge (at most " +
+                     std::to_string(kMaxLongEdge) + ")");
   prepare(input_h, input_w);
   hand_stage(K);
 }
@@ -222,6 +214,16 @@ std::vector<HandResult> Engine::run_image(const RgbImage& image, const Intrinsic
 
 std::vector<HandResult> Engine::run(const NetworkInput& in, int width, int height,
                                     const Intrinsics<double>& intrinsics) {
+  // The input must be the one preprocess() makes of such an image: one of another size
+  // (transposed, or of another long edge) would map the hands back to the wrong pixels.
+  check_image_size(width, height, "image size");
+  int w = 0, h = 0;
+  resized_size(width, height, model_->config().long_edge, &w, &h);
+  if (in.width != w || in.height != h)
+    throw InputError("network input: a " + std::to_string(in.width) + "x" + std::to_string(in.height) +
+                     " input for a " + std::to_string(width) + "x" + std::to_string(height) +
+                     " image, which preprocess() resizes to " + std::to_string(w) + "x" + std::to_string(h) +
+                     " at the model's long edge of " + std::to_string(model_->config().long_edge));
   return run_pipeline(in, width, height, intrinsics, nullptr);
 }
 

@@ -73,7 +73,8 @@ class Engine {
   // SPEC §1 for one image: every detected hand, best score first (empty when
   // there is none). Throws InputError for bad intrinsics.
   std::vector<HandResult> run(const RgbImage& image, const Intrinsics<double>& K);
-  // The same from an already preprocessed input of an image of `width`×`height`.
+  // The same from preprocess(image, model().config().long_edge) of an image of
+  // `width`×`height`; InputError for an input of another size.
   std::vector<HandResult> run(const NetworkInput& input, int width, int height, const Intrinsics<double>& K);
   // Evaluation only (`scalehp eval --oracle-boxes`, the reference's oracle_boxes):
   // in place of the score filter and NMS, each box (x0, y0, x1, y1 in the
@@ -169,9 +170,15 @@ class Engine {
   StageTimes times_;
 };
 
-// Resolves "auto" (and checks "vulkan") without building anything: the device
-// to use, or "" for the CPU backend, with a one-line reason. Throws InputError
-// when "vulkan" is asked for and no Vulkan device exists.
-std::string choose_backend(const std::string& backend, const std::string& device, std::string* reason);
+// What an Engine of EngineOptions{backend, device} runs on, resolved without building
+// anything: the backend ("auto" resolved), the Vulkan device to ask for ("" for the
+// default one, or SCALEHP_DEVICE's), and a one-line reason. Throws InputError for a backend
+// other than vulkan, cpu or auto, and when "vulkan" is asked for and no Vulkan device exists.
+struct BackendChoice {
+  bool vulkan = false;
+  std::string device;  // with vulkan: "" for the default device
+  std::string reason;
+};
+BackendChoice choose_backend(const std::string& backend, const std::string& device);
 
 }  // namespace scalehp

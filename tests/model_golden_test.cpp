@@ -26,6 +26,7 @@
 #include "npy.h"
 #include "render.h"
 #include "scalehp.h"
+#include "vk_context.h"
 
 namespace scalehp {
 namespace {
@@ -266,30 +267,94 @@ TEST(EngineRun, SelectionsFromAnotherRunAreTakenAsGiven) {
   EXPECT_NE(error_of({top, {int(top.size())}}).find("kept index"), std::string::npos);
 }
 
+// choose_backend said what it chose through a std::string* (null crashed it) and a returned
+// device in which "" meant the CPU backend under auto and the default device under vulkan.
+// It now returns the choice whole.
+TEST(EngineRun, ChooseBackendSaysWhichBackendAndDevice) {
+  const BackendChoice cpu = choose_backend("cpu", "");
+  EXPECT_FALSE(cpu.vulkan);
+  EXPECT_EQ(cpu.reason, "asked for");
+  EXPECT_THROW(choose_backend("gpu", ""), InputError);
+  const std::vector<DeviceInfo> devices = list_devices();
+  if (devices.empty()) GTEST_SKIP() << "no Vulkan device";
+  const BackendChoice vulkan = choose_backend("vulkan", "");
+  EXPECT_TRUE(vulkan.vulkan);
+  EXPECT_EQ(vulkan.device, "");  // the default device
+  bool gpu = false;
+  for (const DeviceInfo& d : devices) gpu = gpu || (d.type != "cpu" && d.unusable.empty());
+  if (!std::getenv("SCALEHP_DEVICE")) {
+    EXPECT_EQ(choose_backend("auto", "").vulkan, gpu);
+  }
+  const BackendChoice named = choose_backend("auto", "0");
+  EXPECT_TRUE(named.vulkan);
+  EXPECT_EQ(named.device, "0");
+  EXPECT_EQ(named.reason, "device '0' asked for");
+}
+
 // Engine::run on a NetworkInput checks it before copying it to the device.
 TEST(EngineRun, NetworkInputOfTheWrongSizeOrNotFiniteIsRefused) {
   Engine engine(Model::load(kDir + "model.safetensors"), on_backend("cpu"));
-  const Intrinsics<double> intr{100, 100, 32, 24};
+  ASSERT_EQ(engine.model().config().long_edge, 96);
+  const Intrinsics<double> intr{100, 100, 48, 36};
   auto error_of = [&](const NetworkInput& in) -> std::string {
     try {
-      engine.run(in, 64, 48, intr);
+      engine.run(in, 96, 72, intr);
     } catch (const InputError& e) {
       return e.what();
     }
     return "accepted";
   };
   NetworkInput in;
-  in.width = 64;
-  in.height = 48;
-  in.chw.assign(3 * 48 * 64 - 1, 0.25f);
-  EXPECT_EQ(error_of(in), "network input: 9215 values for a 3x48x64 image");
+  in.width = 96;
+  in.height = 72;
+  in.chw.assign(3 * 72 * 96 - 1, 0.25f);
+  EXPECT_EQ(error_of(in), "network input: 20735 values for a 3x72x96 image");
   in.chw.push_back(NAN);
-  EXPECT_EQ(error_of(in), "network input holds a non-finite value at flat index 9215");
+  EXPECT_EQ(error_of(in), "network input holds a non-finite value at flat index 20735");
   in.chw.back() = 0.25f;
   in.width = 0;
-  EXPECT_EQ(error_of(in), "network input: 9216 values for a 3x48x0 image");
-  in.width = 64;
+  EXPECT_EQ(error_of(in),
+            "network input: a 0x72 input for a 96x72 image, which preprocess() resizes to 96x72 at the "
+            "model's long "
+            "edge of 96");
+  in.width = 96;
   EXPECT_EQ(error_of(in), "accepted");
+  // An input of another image's size was taken, its hands mapped back to the wrong pixels:
+  // the image transposed, not resized to the model's long edge, or far larger than any image
+  // the engine reads.
+  auto error_for = [&](int width, int height) -> std::string {
+    try {
+      engine.run(in, width, height, Intrinsics<double>{2.0 * width, 2.0 * width, width / 2.0, height / 2.0});
+    } catch (const InputError& e) {
+      return e.what();
+    }
+    return "accepted";
+  };
+  EXPECT_EQ(error_for(72, 96),
+            "network input: a 96x72 input for a 72x96 image, which preprocess() resizes to 72x96 at the "
+            "model's long "
+            "edge of 96");
+  EXPECT_EQ(error_for(100, 72),
+            "network input: a 96x72 input for a 100x72 image, which preprocess() resizes to 96x69 at the "
+            "model's long "
+            "edge of 96");
+  EXPECT_EQ(error_for(192, 144), "accepted");  // preprocess() of a 192x144 image is 96x72 too
+  EXPECT_EQ(error_for(0, 72), "image size: an empty image (0x72)");
+  EXPECT_NE(error_for(2147483647, 2147483647).find("is more than the 100000000 the engine accepts"),
+            std::string::npos);
+  // build_graphs, and preprocess, had no bound on the input's size (bad_alloc after gigabytes).
+  EXPECT_THROW(engine.build_graphs(100000, 100000, 1), InputError);
+  RgbImage small;
+  small.width = 64;
+  small.height = 48;
+  small.rgb.assign(64 * 48 * 3, 10);
+  EXPECT_THROW(preprocess(small, 100000), InputError);
+  try {
+    preprocess(small, 2147483647);
+    ADD_FAILURE() << "a long edge of INT_MAX was taken";
+  } catch (const InputError& e) {
+    EXPECT_EQ(std::string(e.what()), "input long edge must lie between 1 and 8192, got 2147483647");
+  }
 }
 
 // An RgbImage an application filled in itself: empty, of a negative size, or with a buffer that
