@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from .config import get_config
-from .files import make_out_dir
+from .files import make_out_dir, write_file_whole
 from .model import ScaleHP
 from .model_io import export_model, load_model
 from .preprocess import check_intrinsics, load_rgb
@@ -47,7 +47,10 @@ def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None
     # The decoded pixels, losslessly: the directory holds everything a pass needs
     # (`scalehp parity --golden DIR`), whatever format the given image had.
     if not image or os.path.abspath(image) != os.path.abspath(os.path.join(out, "image.png")):
-        cv2.imwrite(os.path.join(out, "image.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        if not ok:  # cv2.imwrite's False went unchecked: "wrote golden files" without the image
+            raise OSError(f"cannot encode {os.path.join(out, 'image.png')}")
+        write_file_whole(os.path.join(out, "image.png"), lambda f: f.write(png.tobytes()))
     hh, ww = rgb.shape[:2]
     if K:
         fx, fy, cx, cy = (float(v) for v in K.split(","))
@@ -59,13 +62,18 @@ def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None
     hands = model.predict(rgb, Kmat, capture=cap)
     index = {"config": model.cfg, "K": Kmat.tolist(), "image_size": [ww, hh],
              "precision": "float64" if float64 else "float32", "tensors": {}}
-    np.save(os.path.join(out, "image_rgb.npy"), rgb)
+    # Each file whole or not at all, a failure naming it (np.save on a full disk said only
+    # "26550 requested and 12160 written").
+    def save(name, arr):
+        write_file_whole(os.path.join(out, name), lambda f: np.save(f, arr))
+
+    save("image_rgb.npy", rgb)
     for k, v in cap.items():
         arr = v.detach().cpu().numpy()
         arr = arr.astype(np.float32) if arr.dtype.kind == "f" else arr
-        np.save(os.path.join(out, f"{k}.npy"), arr)
+        save(f"{k}.npy", arr)
         index["tensors"][k] = list(arr.shape)
     index["hands"] = hands
-    with open(os.path.join(out, "golden.json"), "w") as f:
-        json.dump(index, f, indent=1)
+    text = json.dumps(index, indent=1).encode()
+    write_file_whole(os.path.join(out, "golden.json"), lambda f: f.write(text))
     return cap, hands

@@ -323,6 +323,20 @@ def load_checkpoint(path, keys=("cfg", "model"), advice=""):
     return state
 
 
+def load_weights(module, weights, path, what, advice="", strict=True):
+    """module.load_state_dict(weights, strict), or RefusedInput naming path where the weights are
+    not tensors by name or do not fit `what` (other names or shapes: another configuration, a
+    damaged or foreign file), with `advice` after the reason."""
+    if not isinstance(weights, dict):
+        raise RefusedInput(f"{path}: not a training checkpoint (its model is a {type(weights).__name__}, not "
+                           f"tensors by name){advice}")
+    try:
+        module.load_state_dict(weights, strict=strict)
+    except (RuntimeError, TypeError, ValueError, AttributeError) as e:
+        first = [line.strip() for line in str(e).strip().splitlines()]
+        raise RefusedInput(f"{path} does not fit {what} ({' '.join(first[:2])[:300]}){advice}") from None
+
+
 def log_step(stage, step, budget, loss, terms, opt, rate, unit, eta):
     """One progress line of a training stage: loss terms, learning rate, rate and ETA."""
     log(f"[{stage}] step {step} ({100 * min(1, budget.progress(step)):.1f}%) loss {loss:.4f} "
@@ -764,24 +778,25 @@ def _run(args):
         attach_heatmap_head(model)
     stage, step = "det", 0
     if state:
-        try:
-            model.load_state_dict(state["model"])
-        except RuntimeError as e:  # the run was started with other options (--heatmap)
-            first = str(e).strip().splitlines()
-            raise RefusedInput(f"{ckpt} does not fit this run's model ({' '.join(first[:2])}){afresh}; "
-                               f"or resume with the options the run was started with") from None
+        # not fitting: the run was started with other options (--heatmap), or the file was changed
+        load_weights(model, state["model"], ckpt, "this run's model",
+                     f"{afresh}; or resume with the options the run was started with")
         stage, step = state["stage"], state["step"]
+        if stage not in ("det", "hand") or not isinstance(step, int) or isinstance(step, bool) or step < 0:
+            raise RefusedInput(f"{ckpt}: not a training checkpoint (stage {stage!r}, step {step!r}){afresh}")
         log(f"resuming from {ckpt}: stage {stage} step {step}")
     if src and args.init_from:
         # the whole model, trained further from the chosen stage with a fresh optimizer and
         # schedule
-        model.load_state_dict(src["model"], strict=args.heatmap <= 0)
+        load_weights(model, src["model"], args.init_from, "the model of its own configuration",
+                     strict=args.heatmap <= 0)
         stage = "det" if init_stage == 1 else "hand"
         log(f"model initialised from {args.init_from} (training from stage {init_stage})")
     elif src:
-        det_only = {k[len("detector."):]: v for k, v in src["model"].items()
-                    if k.startswith("detector.")}
-        model.detector.load_state_dict(det_only)
+        weights = src["model"]
+        det_only = ({k[len("detector."):]: v for k, v in weights.items() if k.startswith("detector.")}
+                    if isinstance(weights, dict) else weights)
+        load_weights(model.detector, det_only, args.init_detector, "the detector of its own configuration")
         stage, step = ("det" if init_stage == 1 else "hand"), 0
         log(f"detector initialised from {args.init_detector} (training from stage {init_stage})")
     t_load = time.time()

@@ -261,6 +261,66 @@ def test_a_run_directory_with_a_damaged_checkpoint_is_refused_by_name(tmp_path):
     assert "resuming" in run(*common, "--out", str(tmp_path / "heat"), "--heatmap", "0.5").stdout
 
 
+def test_a_checkpoint_whose_weights_do_not_fit_is_refused_by_export_and_init(tmp_path):
+    """export, train --init-from and --init-detector ended in load_state_dict's traceback for a
+    checkpoint whose weights do not fit its configuration (a tensor of another shape, one
+    missing, a list for the model) and a resumed run in a TypeError for a step that is not a
+    number; export wrote a model with NaN weights, which both tools then refuse. Each is now one
+    line naming the file, exit 2, and no model file is written."""
+    import torch
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 2, seed=8, size=(96, 72))
+    common = ["train", "--data", str(tmp_path / "d"), "--config", "tiny", "--batch", "2", "--det-steps", "1",
+              "--hand-steps", "0"]
+    run(*common, "--out", str(tmp_path / "run"))
+    good = torch.load(str(tmp_path / "run" / "last.pt"))
+    name = next(iter(good["model"]))
+
+    def variant(label, edit):
+        state = torch.load(str(tmp_path / "run" / "last.pt"))
+        edit(state)
+        path = tmp_path / f"{label}.pt"
+        torch.save(state, str(path))
+        return path
+
+    shape = variant("shape", lambda s: s["model"].__setitem__(name, s["model"][name].flatten()[:1].clone()))
+    missing = variant("missing", lambda s: s["model"].pop(name))
+    listed = variant("listed", lambda s: s.__setitem__("model", list(s["model"].values())))
+    nan = variant("nan", lambda s: next(v for v in s["model"].values() if v.is_floating_point()).fill_(float("nan")))
+    for ckpt, said in ((shape, "does not fit the model of its own configuration (Error(s) in loading state_dict"),
+                       (missing, "does not fit the model of its own configuration"),
+                       (listed, ": not a training checkpoint (its model is a list, not tensors by name)")):
+        out = tmp_path / "x.safetensors"
+        for args in (["export", "--checkpoint", str(ckpt), "--out", str(out)],
+                     [*common, "--out", str(tmp_path / f"init_{ckpt.stem}"), "--init-from", str(ckpt)],
+                     [*common, "--out", str(tmp_path / f"det_{ckpt.stem}"), "--init-detector", str(ckpt)]):
+            bad = run(*args, check=False)
+            assert bad.returncode == 2 and "Traceback" not in bad.stderr, (args, bad.stderr)
+            assert bad.stderr.startswith(f"error: {ckpt}") and said.replace("model of", "detector of"
+                                                                             if "--init-detector" in args else
+                                                                             "model of") in bad.stderr, bad.stderr
+        assert not out.exists()
+    bad = run("export", "--checkpoint", str(nan), "--out", str(tmp_path / "x.safetensors"), check=False)
+    assert bad.returncode == 2 and "not written: tensor" in bad.stderr and "holds a non-finite value" in bad.stderr, \
+        bad.stderr
+    assert not (tmp_path / "x.safetensors").exists()
+    (tmp_path / "step").mkdir()
+    torch.save(dict(good, step="x"), str(tmp_path / "step" / "last.pt"))
+    bad = run(*common, "--out", str(tmp_path / "step"), check=False)
+    assert bad.returncode == 2 and "last.pt: not a training checkpoint (stage 'hand', step 'x')" in bad.stderr, \
+        bad.stderr
+
+
+def test_golden_files_are_written_whole_or_the_run_fails_naming_the_file(tmp_path):
+    """golden said "wrote golden files" and exit 0 where image.png could not be written
+    (cv2.imwrite's False was not looked at)."""
+    (tmp_path / "g" / "image.png").mkdir(parents=True)
+    bad = run("golden", "--out", str(tmp_path / "g"), check=False)
+    assert bad.returncode == 1 and bad.stderr == f"error: cannot write {tmp_path / 'g' / 'image.png'}: Is a directory\n", \
+        bad.stderr
+    assert "wrote golden files" not in bad.stdout
+
+
 def test_a_run_directory_in_use_by_another_run_is_refused(tmp_path):
     """Two `train` runs given one --out took turns overwriting last.pt. The second is refused
     while the first holds OUT/.lock, and runs once it is free."""
