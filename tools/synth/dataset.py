@@ -209,7 +209,8 @@ def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), 
     if jobs > 1 and len(tasks) > 1:
         import multiprocessing as mp
         # The workers ignore Ctrl-C: this process stops them, with one message, not one each.
-        pool = mp.get_context("fork").Pool(jobs, initializer=_worker_init)
+        # no more workers than images left (--jobs 64 for two images forked 64)
+        pool = mp.get_context("fork").Pool(min(jobs, len(tasks)), initializer=_worker_init)
         results = pool.imap(_work, tasks, chunksize=4)
     else:
         results = map(_work, tasks)

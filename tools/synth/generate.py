@@ -31,12 +31,15 @@ class Parser(argparse.ArgumentParser):
         raise ArgError(message)
 
 
-def _whole(least):
-    """argparse type of a count: [+-] ASCII digits with spaces or tabs around them, >= least,
-    refused in the words of ref.py's int_at_least and scalehp's parse_count. int() took
-    "1_0" (ten) and other scripts' digits."""
+def _whole(least, most=10**15):
+    """argparse type of a count: [+-] ASCII digits with spaces or tabs around them, within
+    least..most, read and refused as ref.py's int_at_least and scalehp's parse_count do, in
+    their words. int() took "1_0" (ten) and other scripts' digits."""
     def parse(text):
-        if not re.fullmatch(r"[ \t]*[+-]?[0-9]+[ \t]*", text) or int(text) < least:
+        digits = re.fullmatch(r"[ \t]*[+-]?[0-9]+[ \t]*", text)
+        if digits and int(text) > most:
+            raise argparse.ArgumentTypeError(f"needs a whole number <= {most}, got '{text}'")
+        if not digits or int(text) < least:
             raise argparse.ArgumentTypeError(f"needs a whole number >= {least}, got '{text}'")
         return int(text)
     return parse
@@ -60,18 +63,17 @@ def parse(argv):
                         "files refused)")
     p.add_argument("--count", required=True, type=_whole(1), help="number of images")
     p.add_argument("--seed", required=True, type=_whole(0), help="random seed (non-negative)")
-    p.add_argument("--size", type=_whole(1), default=None,
+    p.add_argument("--size", type=_whole(32, 4096), default=None,
                    help="fix the long image edge to PX pixels (default: random in 224-640); "
                         "the aspect ratio still varies unless --square")
     p.add_argument("--square", action="store_true", help="square images (PX x PX with --size)")
     p.add_argument("--hands", type=_hands, default=(0, 3),
                    help="hands per image, MIN-MAX within 0-3 (default 0-3)")
-    p.add_argument("--jobs", type=_whole(1), default=1, help="worker processes (default 1)")
+    p.add_argument("--jobs", type=_whole(1, 1024), default=1,
+                   help="worker processes (default 1; at most one per image)")
     p.add_argument("--preview", default=None, help="write a contact sheet PNG with the skeletons")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
-    if a.size is not None and not 32 <= a.size <= 4096:
-        raise ArgError(f"--size must be within 32-4096 pixels, got {a.size}")
     if a.preview is not None and not a.preview.lower().endswith(".png"):
         raise ArgError(f"--preview must name a .png file, got '{a.preview}'")
     if a.preview is not None:

@@ -88,6 +88,22 @@ def test_parallel_jobs_give_the_same_files(tmp_path):
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
 
 
+def test_no_more_workers_than_images_are_started(tmp_path, monkeypatch):
+    """--jobs 64 for two images forked 64 processes (58 still alive after 1.5 s)."""
+    import multiprocessing.context
+    from synth import dataset
+    started = []
+    real = multiprocessing.context.ForkContext.Pool
+
+    def pool(self, processes=None, *args, **kwargs):
+        started.append(processes)
+        return real(self, processes, *args, **kwargs)
+
+    monkeypatch.setattr(multiprocessing.context.ForkContext, "Pool", pool)
+    dataset.write_dataset(str(tmp_path / "d"), 2, seed=1, long_edge=64, jobs=64, progress=False)
+    assert started == [2]
+
+
 def test_size_square_hands_progress_and_preview(tmp_path):
     out, prev = tmp_path / "d", tmp_path / "sheet.png"
     r = run_generate("--out", out, "--seed", 1, "--count", 5, "--size", 300, "--square",
@@ -116,6 +132,12 @@ def test_size_square_hands_progress_and_preview(tmp_path):
     (["--out", "X", "--count", "5.0", "--seed", "1"], "argument --count: needs a whole number >= 1, got '5.0'"),
     (["--out", "X", "--count", "2", "--seed", "\uff11"], "argument --seed: needs a whole number >= 0"),
     (["--out", "X", "--count", "2", "--seed", "1", "--jobs", "0"], "argument --jobs: needs a whole number >= 1"),
+    # the pixel range in the same words (64.0 was "needs a whole number >= 1"), a count's bound
+    (["--out", "X", "--count", "2", "--seed", "1", "--size", "64.0"], "argument --size: needs a whole number >= 32"),
+    (["--out", "X", "--count", "2", "--seed", "1", "--size", "5000"], "argument --size: needs a whole number <= 4096"),
+    (["--out", "X", "--count", "2", "--seed", "1", "--jobs", "5000"], "argument --jobs: needs a whole number <= 1024"),
+    (["--out", "X", "--count", "10000000000000000", "--seed", "1"],
+     "argument --count: needs a whole number <= 1000000000000000"),
     # a preview that cannot be written is refused before the images, not after them
     (["--out", "X", "--count", "2", "--seed", "1", "--preview", "NOWHERE/p.png"],
      "none/p.png': cannot write the file: No such file or directory"),
