@@ -148,6 +148,19 @@ std::vector<std::vector<GtHand>> load_hands(const std::string& dir, const std::v
   return out;
 }
 
+// A dataset's image that is a FIFO, a socket or a device: reading it would wait for a writer
+// that may never come (a FIFO), or read forever (/dev/zero). infer reads one a user names;
+// a dataset's images are files. The reference's data._refuse_special_file.
+void refuse_special_file(const std::string& path) {
+  std::error_code ec;
+  const fs::file_status st = fs::status(path, ec);
+  const char* kind = fs::is_fifo(st)                                      ? "a FIFO"
+                     : fs::is_socket(st)                                  ? "a socket"
+                     : fs::is_block_file(st) || fs::is_character_file(st) ? "a device"
+                                                                          : nullptr;
+  if (kind) throw InputError(path + ": " + kind + ", not an image file (a dataset's images are files)");
+}
+
 // IoU as the reference's iou_xyxy (no clamping of the areas).
 double iou_xyxy(const Box& a, const Box& b) {
   const double x0 = std::max(a[0], b[0]), y0 = std::max(a[1], b[1]);
@@ -237,7 +250,9 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
   for (size_t i = 0; i < n; ++i) {
     char name[32];
     std::snprintf(name, sizeof name, "rgb/%08zu.jpg", i);
-    const RgbImage img = load_image((fs::path(o.data) / name).string());
+    const std::string image_path = (fs::path(o.data) / name).string();
+    refuse_special_file(image_path);
+    const RgbImage img = load_image(image_path);
     check_intrinsics(Ks[i], img.width, img.height, kp + " [" + std::to_string(i) + "] (" + name + ")");
     std::vector<HandResult> hands;
     try {  // a model that overflows on this image: say which image

@@ -3,6 +3,7 @@ hands.json (per image a list of hands with xyz, uv, box, scale, side, visible)."
 import json
 import math
 import os
+import stat
 
 import numpy as np
 import torch
@@ -199,6 +200,20 @@ def _check_hand(h, at):
     _array(h["box"], (4,), f"{at}.box")
 
 
+def _refuse_special_file(path):
+    """A dataset's image that is a FIFO, a socket or a device is refused: reading it would wait
+    for a writer that may never come (a FIFO), or read forever (/dev/zero). infer reads one a
+    user names; a dataset's images are files. tools/scalehp/eval_model.cpp's refuse_special_file."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return  # the reader says why
+    kind = ("a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else
+            "a device" if stat.S_ISBLK(mode) or stat.S_ISCHR(mode) else None)
+    if kind:
+        raise ValueError(f"{path}: {kind}, not an image file (a dataset's images are files)")
+
+
 def project_np(K, xyz):
     K = np.asarray(K, dtype=np.float64)
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -275,6 +290,7 @@ class HandDataset:
         return os.path.join(self.root, "rgb", f"{i:08d}.jpg")
 
     def sample(self, i):
+        _refuse_special_file(self.image_path(i))
         hands = []
         for h in self.hands[i]:
             if h.get("visible", True) is False:

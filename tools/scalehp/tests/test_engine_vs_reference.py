@@ -711,8 +711,9 @@ def test_eval_of_the_bundled_model_matches_the_reference(tmp_path, mode):
 
 
 def test_bad_data_directories_are_refused_alike_by_the_engine_and_the_reference():
-    """--data that does not exist, is a file, or cannot be read (nor an image in it): both
-    tools say the same line, rather than "no K.json" (or a filesystem error) for the first three.
+    """--data that does not exist, is a file, or cannot be read (nor an image in it, nor one that
+    is a FIFO): both tools say the same line, rather than "no K.json" (or a filesystem error) for
+    the first three, or waiting for the FIFO's writer.
     The unreadable cases run as nobody where the tests run as root, who reads everything."""
     import shutil
     import stat
@@ -755,6 +756,10 @@ def test_bad_data_directories_are_refused_alike_by_the_engine_and_the_reference(
         os.chmod(data, 0o755)
         os.chmod(os.path.join(data, "rgb", "00000000.jpg"), 0)
         assert said(data).endswith("00000000.jpg: cannot open the image file: Permission denied")
+        # an image that is a FIFO: both tools waited for a writer that never came
+        os.remove(os.path.join(data, "rgb", "00000000.jpg"))
+        os.mkfifo(os.path.join(data, "rgb", "00000000.jpg"))
+        assert said(data).endswith("00000000.jpg: a FIFO, not an image file (a dataset's images are files)")
     finally:
         if os.path.isdir(data):
             os.chmod(data, stat.S_IRWXU)
