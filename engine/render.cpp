@@ -93,11 +93,10 @@ cv::Mat draw_metric_views(const std::vector<HandResult>& hands) {
           hi[a] = std::max(hi[a], mm);
         }
     const double span = std::max({hi[0] - lo[0], hi[1] - lo[1], 100.0}) * 1.15;
-    // 50, 100 or 200 mm; past 2.4 m of window the 1-2-5 steps on from 500 mm, so that a hand
-    // solved kilometres away draws a dozen lines, not millions (a 200-mm step over 1e9 mm).
+    // 50, 100 or 200 mm; past 2.4 m of window on in 1-2-5 steps (500, 1000, 2000, 5000 mm, ...),
+    // so that a hand solved kilometres away draws a dozen lines, not millions.
     double grid = span > 600 ? 200 : span > 300 ? 100 : 50;
-    for (int k = 0; span / grid > 12; ++k)
-      grid = std::pow(10.0, 2 + k / 3) * (k % 3 == 0 ? 5 : k % 3 == 1 ? 10 : 20);
+    for (int k = 0; span / grid > 12; ++k) grid *= k % 3 == 0 ? 2.5 : 2;
     const double c0 = 0.5 * (lo[0] + hi[0]), c1 = 0.5 * (lo[1] + hi[1]);
     const double px_per_mm = kPanel / span;
     auto to_px = [&](double a, double b) {
