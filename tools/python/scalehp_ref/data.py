@@ -35,8 +35,8 @@ def _load_json(path):
         return v
 
     def number(text):  # an integer as nlohmann reads one: beyond 64 bits a double, or overflow
-        v = int(text) if len(text) <= 20 else finite(text)
-        return v if -2**63 <= v < 2**64 else finite(text)
+        v = int(text) if len(text) <= 20 else None  # int() refuses 4300 digits and more
+        return v if v is not None and -2**63 <= v < 2**64 else finite(text)
 
     try:
         return json.loads(raw.decode("utf-8-sig"), parse_constant=refuse_constant, parse_float=finite,
