@@ -133,8 +133,6 @@ def cmd_export(a):
     from scalehp_ref.model_io import export_model
     state = load_checkpoint(a.checkpoint)
     cfg = state["cfg"]
-    if not isinstance(cfg, dict):
-        raise RefusedInput(f"{a.checkpoint}: not a training checkpoint (its cfg is a {type(cfg).__name__})")
     if a.box_threshold is not None:
         cfg["box_threshold"] = a.box_threshold
     try:
@@ -142,10 +140,8 @@ def cmd_export(a):
     except (ValueError, KeyError, TypeError) as e:
         raise RefusedInput(f"{a.checkpoint}: {e}") from None
     # Training-only heads (the auxiliary joint heatmap) are not part of the model file.
-    weights = state["model"]
-    if isinstance(weights, dict):
-        weights = {k: v for k, v in weights.items() if not k.startswith("aux_")}
-    load_weights(m, weights, a.checkpoint, "the model of its own configuration")
+    load_weights(m, {k: v for k, v in state["model"].items() if not k.startswith("aux_")}, a.checkpoint,
+                 "the model of its own configuration")
     export_model(m, a.out, fp16=a.fp16)
     print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes)")
 

@@ -33,12 +33,12 @@ def write_model(path, tensors, config, fp16=False):
         t = tensors[name].detach().cpu()
         dt = _dtype_name(t, fp16)
         arr = np.ascontiguousarray(t.numpy().astype(np.dtype(DTYPES[dt][0]).newbyteorder("<")))
-        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
-            # read_model and the engine refuse such a file; a weight past F16's range is inf in it
-            at = int(np.flatnonzero(~np.isfinite(arr.reshape(-1)))[0])
-            raise ModelFileError(f"{path}: not written: tensor {name} holds a non-finite value at flat index {at}"
-                                 + (" in F16 (beyond its range)" if dt == "F16" and np.isfinite(t.numpy()).all()
-                                    else ""))
+        # read_model and the engine refuse such a file; a weight past F16's range is inf in it
+        bad = np.flatnonzero(~np.isfinite(arr)) if arr.dtype.kind == "f" else []
+        if len(bad):
+            beyond_f16 = dt == "F16" and bool(torch.isfinite(t).all())
+            raise ModelFileError(f"{path}: not written: tensor {name} holds a non-finite value at flat index "
+                                 f"{int(bad[0])}" + (" in F16 (beyond its range)" if beyond_f16 else ""))
         raw = arr.tobytes()
         header[name] = {"dtype": dt, "shape": list(t.shape), "data_offsets": [off, off + len(raw)]}
         blobs.append(raw)

@@ -320,16 +320,23 @@ def load_checkpoint(path, keys=("cfg", "model"), advice=""):
     missing = [k for k in keys if k not in state] if isinstance(state, dict) else list(keys)
     if missing:
         raise RefusedInput(f"{path}: not a training checkpoint (no {'/'.join(missing)}){advice}")
+    # what the callers read of it: a configuration and tensors by name, a stage and a step count
+    if "cfg" in keys and not isinstance(state["cfg"], dict):
+        raise RefusedInput(f"{path}: not a training checkpoint (its cfg is a {type(state['cfg']).__name__}){advice}")
+    if "model" in keys and not isinstance(state["model"], dict):
+        raise RefusedInput(f"{path}: not a training checkpoint (its model is a {type(state['model']).__name__}, "
+                           f"not tensors by name){advice}")
+    if "step" in keys:
+        stage, step = state.get("stage"), state["step"]
+        if stage not in ("det", "hand") or not isinstance(step, int) or isinstance(step, bool) or step < 0:
+            raise RefusedInput(f"{path}: not a training checkpoint (stage {stage!r}, step {step!r}){advice}")
     return state
 
 
 def load_weights(module, weights, path, what, advice="", strict=True):
-    """module.load_state_dict(weights, strict), or RefusedInput naming path where the weights are
-    not tensors by name or do not fit `what` (other names or shapes: another configuration, a
-    damaged or foreign file), with `advice` after the reason."""
-    if not isinstance(weights, dict):
-        raise RefusedInput(f"{path}: not a training checkpoint (its model is a {type(weights).__name__}, not "
-                           f"tensors by name){advice}")
+    """module.load_state_dict(weights, strict) of weights by name (load_checkpoint's or
+    load_source's), or RefusedInput naming path where they do not fit `what` (other names or
+    shapes: another configuration, a damaged or foreign file), with `advice` after the reason."""
     try:
         module.load_state_dict(weights, strict=strict)
     except (RuntimeError, TypeError, ValueError, AttributeError) as e:
@@ -782,8 +789,6 @@ def _run(args):
         load_weights(model, state["model"], ckpt, "this run's model",
                      f"{afresh}; or resume with the options the run was started with")
         stage, step = state["stage"], state["step"]
-        if stage not in ("det", "hand") or not isinstance(step, int) or isinstance(step, bool) or step < 0:
-            raise RefusedInput(f"{ckpt}: not a training checkpoint (stage {stage!r}, step {step!r}){afresh}")
         log(f"resuming from {ckpt}: stage {stage} step {step}")
     if src and args.init_from:
         # the whole model, trained further from the chosen stage with a fresh optimizer and
@@ -793,9 +798,7 @@ def _run(args):
         stage = "det" if init_stage == 1 else "hand"
         log(f"model initialised from {args.init_from} (training from stage {init_stage})")
     elif src:
-        weights = src["model"]
-        det_only = ({k[len("detector."):]: v for k, v in weights.items() if k.startswith("detector.")}
-                    if isinstance(weights, dict) else weights)
+        det_only = {k[len("detector."):]: v for k, v in src["model"].items() if k.startswith("detector.")}
         load_weights(model.detector, det_only, args.init_detector, "the detector of its own configuration")
         stage, step = ("det" if init_stage == 1 else "hand"), 0
         log(f"detector initialised from {args.init_detector} (training from stage {init_stage})")
