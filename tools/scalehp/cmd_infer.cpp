@@ -220,12 +220,11 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
         const std::string name = p.filename().string();
         if (name[0] != '.' && (is_image(p) || is_video(p))) {
           const fs::file_status st = it->status(type);
-          unreadable.emplace_back(name, it->is_symlink(type) && !fs::exists(st)              ? "a broken link"
-                                        : fs::is_fifo(st)                                    ? "a FIFO"
-                                        : fs::is_socket(st)                                  ? "a socket"
-                                        : fs::is_directory(st)                               ? "a directory"
-                                        : fs::is_block_file(st) || fs::is_character_file(st) ? "a device"
-                                                                                             : "not a file");
+          const char* stream = stream_file_kind(st);
+          unreadable.emplace_back(name, it->is_symlink(type) && !fs::exists(st) ? "a broken link"
+                                        : stream                                ? stream
+                                        : fs::is_directory(st)                  ? "a directory"
+                                                                                : "not a file");
         }
         continue;
       }

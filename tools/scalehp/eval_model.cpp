@@ -153,12 +153,8 @@ std::vector<std::vector<GtHand>> load_hands(const std::string& dir, const std::v
 // a dataset's images are files. The reference's data._refuse_special_file.
 void refuse_special_file(const std::string& path) {
   std::error_code ec;
-  const fs::file_status st = fs::status(path, ec);
-  const char* kind = fs::is_fifo(st)                                      ? "a FIFO"
-                     : fs::is_socket(st)                                  ? "a socket"
-                     : fs::is_block_file(st) || fs::is_character_file(st) ? "a device"
-                                                                          : nullptr;
-  if (kind) throw InputError(path + ": " + kind + ", not an image file (a dataset's images are files)");
+  if (const char* kind = stream_file_kind(fs::status(path, ec)))
+    throw InputError(path + ": " + kind + ", not an image file (a dataset's images are files)");
 }
 
 // IoU as the reference's iou_xyxy (no clamping of the areas).

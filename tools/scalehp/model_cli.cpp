@@ -42,6 +42,14 @@ std::string stdin_path(const std::string& path, const std::string& flag, const c
   return "/dev/stdin";
 }
 
+const char* stream_file_kind(const std::filesystem::file_status& st) {
+  namespace fs = std::filesystem;
+  return fs::is_fifo(st)                                      ? "a FIFO"
+         : fs::is_socket(st)                                  ? "a socket"
+         : fs::is_block_file(st) || fs::is_character_file(st) ? "a device"
+                                                              : nullptr;
+}
+
 void check_one_stdin(bool first, const std::string& first_flag, bool second, const std::string& second_flag) {
   if (first && second)
     throw InputError(first_flag + " and " + second_flag + " would both read standard input: name one's file");

@@ -26,6 +26,10 @@ std::shared_ptr<Model> open_model(const std::string& path);
 // the WHAT into it, or name its file". `flag` names where the "-" was given ("--image -").
 std::string stdin_path(const std::string& path, const std::string& flag, const char* what);
 
+// "a FIFO", "a socket" or "a device" for a file of such a status, whose reading may wait for a
+// writer that never comes or never end; nullptr for any other (a file, a folder, none).
+const char* stream_file_kind(const std::filesystem::file_status& st);
+
 // Refuses two inputs that would both read standard input ("IMAGE -", "--model -").
 void check_one_stdin(bool first, const std::string& first_flag, bool second, const std::string& second_flag);
 
