@@ -751,7 +751,7 @@ def _run(args):
     torch.manual_seed(args.seed)
     aug = augment_from_args(args)  # before the data load, so a bad value fails at once
     if args.export:
-        check_export_path(args.export)
+        check_export_path(args.export, args.out)
     rng = random.Random(args.seed)
     check_dataset(args.data)  # before --out is made: a mistyped --data leaves no empty run folder
     lock = lock_run_dir(args.out)  # noqa: F841 - held until the run returns
@@ -845,12 +845,14 @@ def _run(args):
     return model
 
 
-def check_export_path(path):
+def check_export_path(path, out):
     """--export's file must be writable where it is named: checked before a run of hours rather
-    than after it."""
+    than after it. Its folder may be the run's --out, which the run makes."""
     d = os.path.dirname(os.path.abspath(path))
     if os.path.isdir(path):
         raise RefusedInput(f"--export {path}: is a directory (name the model file)")
+    if d == os.path.abspath(out) and not os.path.exists(d):
+        return  # made with the run folder; a folder that cannot be made is refused as --out
     if not os.path.isdir(d):
         raise RefusedInput(f"--export {path}: no directory {d}")
     if not os.access(d, os.W_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):

@@ -355,6 +355,9 @@ def test_an_export_that_cannot_be_written_fails_before_training(tmp_path):
         bad = run(*train, "--out", str(tmp_path / "r"), "--export", str(export), check=False)
         assert bad.returncode == 2 and f"--export {export}: {msg}" in bad.stderr, bad.stderr
         assert "[det]" not in bad.stdout and not (tmp_path / "r" / "last.pt").exists(), bad.stdout
+    # The README's command: the model file in the run folder, which the run makes.
+    good = run(*train, "--out", str(tmp_path / "new"), "--export", str(tmp_path / "new" / "m.safetensors"))
+    assert (tmp_path / "new" / "m.safetensors").stat().st_size > 0, good.stdout
 
 
 def test_every_option_of_every_subcommand_says_what_it_does():
