@@ -308,6 +308,112 @@ TEST_F(InferCli, DirectoriesOfImagesAndVideosAreReadInNameOrder) {
   expect_refused(infer(path("empty")), path("empty") + ": directory holds no images or videos");
 }
 
+// A directory's images are known by every extension OpenCV's imread knows: a .jpe, a .pfm or
+// an .exr, each read when named, was passed over in a directory without a word. What a
+// directory holds and infer does not read (its subdirectories, files of other names) is said.
+// Its images give {"images": [...]}, however many there are: a folder of one image gave a
+// lone result, another document for the same command.
+TEST_F(InferCli, ADirectoryReadsEveryImageKindAndSaysWhatItLeavesOut) {
+  fs::create_directories(path("dir/sub"));
+  const cv::Mat img = cv::imread(kImage);
+  ASSERT_TRUE(cv::imwrite(path("photo.jpg"), img));
+  fs::copy_file(path("photo.jpg"), path("dir/b.jpe"));
+  cv::Mat f;
+  img.convertTo(f, CV_32FC3, 1.0 / 255);
+  ASSERT_TRUE(cv::imwrite(path("dir/c.pfm"), f));
+  fs::copy_file(kImage, path("dir/a.png"));
+  std::ofstream(path("dir/notes.txt")) << "not an input";
+  fs::copy_file(kImage, path("dir/sub/d.png"));
+  const CliRun r = infer(path("dir"));
+  ASSERT_EQ(r.rc, 0) << r.err;
+  std::vector<std::string> names;
+  const nlohmann::json listed = nlohmann::json::parse(r.out);
+  for (const auto& im : listed["images"]) names.push_back(im["image"]);
+  EXPECT_EQ(names, (std::vector<std::string>{path("dir/a.png"), path("dir/b.jpe"), path("dir/c.pfm")}));
+  EXPECT_NE(r.err.find("note: " + path("dir") +
+                       ": 1 subdirectory (such as sub) not read: a directory's own files only; name one to "
+                       "read it; 1 other file (such as notes.txt) left out: neither an image's name nor a "
+                       "video\n"),
+            std::string::npos)
+      << r.err;
+  for (const char* name : {"dir/b.jpe", "dir/c.pfm"}) {
+    const CliRun one = infer(path(name));
+    ASSERT_EQ(one.rc, 0) << one.err;
+    EXPECT_EQ(nlohmann::json::parse(one.out)["image"], path(name));  // named: its result alone
+  }
+  const CliRun sub = infer(path("dir/sub"));
+  ASSERT_EQ(sub.rc, 0) << sub.err;
+  const nlohmann::json j = nlohmann::json::parse(sub.out);
+  ASSERT_EQ(j["images"].size(), 1u) << sub.out;
+  EXPECT_EQ(j["images"][0]["image"], path("dir/sub/d.png"));
+}
+
+// A video's frames are written as VIDEO_000000_*, ...: an image of that name (a frame saved
+// beside its clip) overwrote the frame's files, or they its, whichever came later. The image
+// now takes another name, whether it comes before the video or after it.
+TEST_F(InferCli, AnImageNamedAsAVideosFrameIsWrittenUnderAnotherName) {
+  fs::create_directories(path("a"));
+  fs::create_directories(path("b"));
+  ASSERT_TRUE(write_clip(path("b/v.avi"), 2));
+  fs::copy_file(kImage, path("a/v_000001.png"));
+  const CliRun r = run("infer '" + path("a") + "' '" + path("b") + "' --model '" + kModel + "' " + kK +
+                       " --backend cpu --json --out '" + path("out") + "'");
+  ASSERT_EQ(r.rc, 0) << r.err;
+  EXPECT_EQ(nlohmann::json::parse(r.out)["images"].size(), 3u);
+  EXPECT_EQ(nlohmann::json::parse(slurp(path("out/v_000001.json")))["image"], path("b/v.avi") + "#1");
+  EXPECT_EQ(nlohmann::json::parse(slurp(path("out/v_000001-2.json")))["image"], path("a/v_000001.png"));
+  EXPECT_NE(r.err.find("note: " + path("a/v_000001.png") +
+                       ": written as v_000001-2_* (a frame of the video named v.* is written as v_000001)"),
+            std::string::npos)
+      << r.err;
+}
+
+// A video through a FIFO (a camera's pipe) gives its bytes once: its header was read ahead for
+// the progress bar's frame count, and the run then waited forever for the frames that read
+// had taken. Per-frame intrinsics, which need the frames counted first, are refused for one.
+TEST_F(InferCli, AVideoThroughAFifoIsReadOnce) {
+  ASSERT_TRUE(write_clip(path("clip.avi"), 3));
+  ASSERT_EQ(::mkfifo(path("cam.avi").c_str(), 0600), 0);
+  const CliRun r =
+      run("infer '" + path("cam.avi") + "' --model '" + kModel + "' " + kK + " --backend cpu --json",
+          "(cat '" + path("clip.avi") + "' > '" + path("cam.avi") + "' &); timeout 120");
+  ASSERT_EQ(r.rc, 0) << r.err;
+  EXPECT_EQ(nlohmann::json::parse(r.out)["images"].size(), 3u);
+  EXPECT_EQ(r.err.find("declares"), std::string::npos) << r.err;  // no header was read to declare a count
+  std::ofstream(path("K.json"))
+      << "[[[129.8,0,58.5],[0,129.8,37],[0,0,1]],[[129.8,0,58.5],[0,129.8,37],[0,0,1]]]";
+  expect_refused(run("infer '" + path("cam.avi") + "' --model '" + kModel + "' --K-json '" + path("K.json") +
+                     "' --backend cpu --json"),
+                 path("cam.avi") +
+                     ": is a FIFO, whose frames are read once: they cannot be counted beforehand for a K "
+                     "apiece; give one K for them all");
+}
+
+// A run that cannot go on (a file under --out that cannot be written: a full disk, here a
+// folder in the way) ends with exit 1 and the images printed so far one closed JSON
+// document; it was left open mid-array.
+TEST_F(InferCli, ARunEndedByAnErrorLeavesItsJsonClosed) {
+  fs::create_directories(path("dir"));
+  fs::copy_file(kImage, path("dir/a.png"));
+  fs::copy_file(kImage, path("dir/b.png"));
+  fs::create_directories(path("out/b_overlay.png"));
+  const CliRun r = infer(path("dir"), "--out '" + path("out") + "'");
+  EXPECT_EQ(r.rc, 1) << r.err;
+  EXPECT_NE(r.err.find("cannot write " + path("out/b_overlay.png")), std::string::npos) << r.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  ASSERT_EQ(j["images"].size(), 1u);
+  EXPECT_EQ(j["images"][0]["image"], path("dir/a.png"));
+}
+
+// An option given an empty value read as the option left out: --out "" wrote nothing with
+// exit 0, --model "" ran the bundled model. A video that is not there says so, as an image does.
+TEST_F(InferCli, AnEmptyValueAndAMissingVideoAreRefusedByName) {
+  expect_refused(infer(kImage, "--out ''"), "--out needs a value, got an empty one");
+  expect_refused(infer(kImage, "", ""), "--model needs a value, got an empty one");
+  expect_refused(infer(path("gone.mp4")),
+                 path("gone.mp4") + ": cannot open the video: No such file or directory");
+}
+
 // Hidden files are left out, as a shell's * leaves them: a folder copied from
 // a Mac holds ._NAME.jpg (AppleDouble metadata, no image) beside each image,
 // and each was a failed input (exit 2). Named, one is read as any file.
@@ -320,7 +426,7 @@ TEST_F(InferCli, HiddenFilesOfADirectoryAreLeftOutAndSaidSo) {
   const CliRun r = infer(path("mac"));
   ASSERT_EQ(r.rc, 0) << r.err;
   const nlohmann::json j = nlohmann::json::parse(r.out);
-  EXPECT_EQ(j["image"], path("mac/IMG_0001.png"));
+  EXPECT_EQ(j["images"][0]["image"], path("mac/IMG_0001.png"));
   EXPECT_NE(r.err.find("note: " + path("mac") +
                        ": 2 hidden files (a name starting with '.', such as ._IMG_0001.png) left out: name "
                        "one to read it"),
@@ -344,7 +450,7 @@ TEST_F(InferCli, EntriesNamedAsImagesThatAreNotFilesAreLeftOutAndSaidSo) {
   fs::create_directories(path("links/sub.png"));
   fs::create_symlink(path("gone/IMG_0002.png"), path("links/IMG_0002.png"));
   ASSERT_EQ(::mkfifo(path("links/cam.mp4").c_str(), 0600), 0);
-  std::ofstream(path("links/notes.txt")) << "not an input, not counted";
+  std::ofstream(path("links/notes.txt")) << "not an input: counted apart";
   const std::string none = path("links") +
                            ": directory holds no images or videos; 3 entries with an image's or video's name "
                            "left out: not files (IMG_0002.png: a broken link, ...)";
@@ -360,11 +466,12 @@ TEST_F(InferCli, EntriesNamedAsImagesThatAreNotFilesAreLeftOutAndSaidSo) {
   ASSERT_EQ(::mkfifo(path("links/cam.mp4").c_str(), 0600), 0);
   const CliRun r = infer(path("links"));  // the FIFO is not opened: the run does not wait for it
   ASSERT_EQ(r.rc, 0) << r.err;
-  EXPECT_EQ(nlohmann::json::parse(r.out)["image"], path("links/IMG_0001.png"));
+  EXPECT_EQ(nlohmann::json::parse(r.out)["images"][0]["image"], path("links/IMG_0001.png"));
   EXPECT_NE(
       r.err.find("note: " + path("links") +
                  ": 2 entries with an image's or video's name left out: not files (IMG_0002.png: a broken "
-                 "link, ...)\n"),
+                 "link, ...); 1 other file (such as notes.txt) left out: neither an image's name nor a "
+                 "video\n"),
       std::string::npos)
       << r.err;
 }

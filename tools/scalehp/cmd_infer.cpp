@@ -43,20 +43,22 @@ const char kHelp[] =
     "a video's rotation: a phone's portrait clip is read upright);\n"
     "--K-json takes a 3x3 matrix or a list of them (one per image). --K-size W,H says K is for\n"
     "W x H pixels (a calibration at full resolution): it is scaled to each image of the same\n"
-    "aspect, and an image of another aspect is refused. Directories' images and videos are\n"
-    "read in name order, hidden files (.NAME) and what is no file (a broken link, a FIFO) left\n"
-    "out and counted; video files (OpenCV: known by their extension, else by their bytes) frame\n"
-    "by frame, every frame that decodes, whatever count the file declares (a list of K goes by\n"
-    "the frames counted). IMAGE - is standard input, and so is --model -.\n"
+    "aspect, and an image of another aspect is refused. Directories' images (every extension\n"
+    "OpenCV reads) and videos are read in name order; hidden files (.NAME), what is no file (a\n"
+    "broken link, a FIFO), subdirectories and files of other kinds are left out and counted.\n"
+    "Video files (OpenCV: known by their extension, else by their bytes) are read frame by frame,\n"
+    "every frame that decodes, whatever count the file declares (a list of K goes by the frames\n"
+    "counted; a FIFO's cannot be). IMAGE - is standard input, and so is --model -.\n"
     "--out DIR also writes per image NAME_overlay.png (boxes, skeletons, scale and depth),\n"
     "NAME_metric.png (front, side and top views in millimetres) and NAME.json; inputs that share\n"
-    "a NAME take NAME-2, NAME-3, ...\n"
-    "Without --model the bundled model is used. --backend auto (default) takes a GPU when there\n"
-    "is one, else the CPU backend. Bad inputs are reported and skipped; the exit code is then 2.\n"
-    "--json prints one image's result as an object; more images, or a video, as {\"images\": [...]},\n"
-    "each image's result printed as soon as it is done. Ctrl-C or SIGTERM stops the run after the\n"
-    "image in hand (at once while an input is read: a pipe may never send it), with that JSON\n"
-    "closed (exit 130 or 143).\n";
+    "a NAME take NAME-2, NAME-3, ..., as does an image named as a video's frame (VIDEO_000000).\n"
+    "Without --model, the file SCALEHP_MODEL names is used, else the bundled model. --backend\n"
+    "auto (default) takes a GPU when there is one, else the CPU backend. Bad inputs are\n"
+    "reported and skipped; the exit code is then 2.\n"
+    "--json prints one image file's result as an object; more images, a directory or a video as\n"
+    "{\"images\": [...]}, each image's result printed as soon as it is done, and closed if an error\n"
+    "ends the run. Ctrl-C or SIGTERM stops the run after the image in hand (at once while an\n"
+    "input is read: a pipe may never send it), with that JSON closed (exit 130 or 143).\n";
 
 // {"images": [...]}, in the bytes json_io::text gives it, printed (and flushed) an image at
 // a time as each is done: a long video's results are not all held until the end (nlohmann's
@@ -133,9 +135,11 @@ bool has_ext(const fs::path& p, std::initializer_list<const char*> exts) {
   return false;
 }
 bool is_image(const fs::path& p) {
-  // Also the photos OpenCV cannot read, so that they are reported rather than passed over.
-  return has_ext(p, {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".heic",
-                     ".heif", ".avif", ".gif", ".jxl"});
+  // Every name OpenCV's imread knows, and the photos it cannot read, so that those are
+  // reported rather than passed over.
+  return has_ext(p, {".jpg", ".jpeg", ".jpe", ".png",  ".bmp",  ".dib",  ".tif", ".tiff", ".webp",
+                     ".ppm", ".pgm",  ".pbm", ".pnm",  ".pxm",  ".pfm",  ".sr",  ".ras",  ".jp2",
+                     ".exr", ".hdr",  ".pic", ".heic", ".heif", ".avif", ".gif", ".jxl"});
 }
 bool is_video(const fs::path& p) {
   return has_ext(p, {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".mts", ".m2ts",
@@ -164,7 +168,9 @@ struct Input {
   std::string path;
   bool video = false;
   long frames = 1;
-  std::string stem = {};  // of --out's files (name_outputs)
+  std::string stem = {};         // of --out's files (name_outputs)
+  bool listed = false;           // found in a directory named on the command line
+  const char* stream = nullptr;  // "a FIFO", ... (stream_file_kind): its frames are read once
 };
 
 // The frame count a video's header declares, for the progress bar: 0 where it
@@ -192,8 +198,17 @@ long decoded_frames(const std::string& video) {
 // name order.
 std::vector<Input> expand(const std::vector<std::string>& inputs) {
   std::vector<Input> out;
-  const auto add = [&](const std::string& file, bool video) {
-    out.push_back(video ? Input{file, true, declared_frames(file)} : Input{file});
+  const auto add = [&](const std::string& file, bool video, bool listed = false) {
+    Input in{file, video};
+    in.listed = listed;
+    if (video) {
+      // A FIFO (a camera's pipe) or a device gives its bytes once: its header is not read
+      // ahead for the frame count, which would leave the frames to nobody.
+      std::error_code ec;
+      in.stream = stream_file_kind(fs::status(file, ec));
+      in.frames = in.stream ? 0 : declared_frames(file);
+    }
+    out.push_back(in);
   };
   const auto holds_a_video = [](const fs::path& p) { return is_video(p) || holds_video(p); };
   for (const std::string& in : inputs) {
@@ -210,6 +225,7 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
     std::vector<std::pair<std::string, bool>> files;  // each with whether it is a video
     std::vector<std::string> hidden;
     std::vector<std::pair<std::string, std::string>> unreadable;  // named as an image or video, no file
+    std::vector<std::string> folders, others;                     // subdirectories; files of neither kind
     fs::directory_iterator it(in, ec);
     for (; !ec && it != fs::directory_iterator(); it.increment(ec)) {
       std::error_code type;
@@ -218,20 +234,25 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
         // A broken link, a FIFO (which would wait for a writer), a socket, a device or a folder
         // that bears an image's or a video's name: left out, and said, not passed over.
         const std::string name = p.filename().string();
+        const fs::file_status st = it->status(type);
         if (name[0] != '.' && (is_image(p) || is_video(p))) {
-          const fs::file_status st = it->status(type);
           const char* stream = stream_file_kind(st);
           unreadable.emplace_back(name, it->is_symlink(type) && !fs::exists(st) ? "a broken link"
                                         : stream                                ? stream
                                         : fs::is_directory(st)                  ? "a directory"
                                                                                 : "not a file");
+        } else if (name[0] != '.' && fs::is_directory(st)) {
+          folders.push_back(name);
         }
         continue;
       }
       // Hidden files, as a shell's * leaves them out: a folder from a Mac holds
       // ._NAME.jpg beside each NAME.jpg, its AppleDouble metadata, no image.
       const bool image = is_image(p), video = !image && holds_a_video(p);
-      if (!image && !video) continue;
+      if (!image && !video) {
+        if (p.filename().string()[0] != '.') others.push_back(p.filename().string());
+        continue;
+      }
       if (p.filename().string()[0] == '.')
         hidden.push_back(p.string());
       else
@@ -241,6 +262,8 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
     std::sort(files.begin(), files.end());
     std::sort(hidden.begin(), hidden.end());
     std::sort(unreadable.begin(), unreadable.end());
+    std::sort(folders.begin(), folders.end());
+    std::sort(others.begin(), others.end());
     std::string skipped =
         hidden.empty() ? ""
                        : std::to_string(hidden.size()) + " hidden file" + (hidden.size() > 1 ? "s" : "") +
@@ -251,36 +274,63 @@ std::vector<Input> expand(const std::vector<std::string>& inputs) {
                  (unreadable.size() > 1 ? "ies" : "y") +
                  " with an image's or video's name left out: not files (" + unreadable[0].first + ": " +
                  unreadable[0].second + (unreadable.size() > 1 ? ", ..." : "") + ")";
+    if (!folders.empty())
+      skipped += (skipped.empty() ? "" : "; ") + std::to_string(folders.size()) + " subdirector" +
+                 (folders.size() > 1 ? "ies" : "y") + " (such as " + folders[0] +
+                 ") not read: a directory's own files only; name one to read it";
+    if (!others.empty())
+      skipped += (skipped.empty() ? "" : "; ") + std::to_string(others.size()) + " other file" +
+                 (others.size() > 1 ? "s" : "") + " (such as " + others[0] +
+                 ") left out: neither an image's name nor a video";
     if (files.empty())
       throw InputError(in + ": directory holds no images or videos" +
                        (skipped.empty() ? "" : "; " + skipped));
     if (!skipped.empty())
       std::fprintf(stderr, "note: %s: %s\n", terminal_text(in).c_str(), terminal_text(skipped).c_str());
-    for (const auto& [f, video] : files) add(f, video);
+    for (const auto& [f, video] : files) add(f, video, true);
   }
   return out;
-}
-
-// Each input's stem for --out's files. Where inputs share one (a/x.jpg and
-// b/x.jpg, x.jpg and x.png), the later ones take -2, -3, ... so that no
-// result overwrites another; with `say`, stderr tells which.
-void name_outputs(std::vector<Input>& inputs, bool say) {
-  std::set<std::string> taken;
-  for (Input& in : inputs) {
-    const std::string stem = fs::path(in.path).stem().string();
-    in.stem = stem;
-    for (int k = 2; !taken.insert(in.stem).second; ++k) in.stem = stem + "-" + std::to_string(k);
-    if (say && in.stem != stem)
-      std::fprintf(stderr, "note: %s: written as %s_* (another input has the name %s)\n",
-                   terminal_text(in.path).c_str(), terminal_text(in.stem).c_str(),
-                   terminal_text(stem).c_str());
-  }
 }
 
 std::string frame_suffix(long frame) {
   char b[24];
   std::snprintf(b, sizeof b, "_%06ld", frame);
   return b;
+}
+
+// The stem of the video whose frames' files `stem` would be named as (VIDEO_ and six or more
+// digits, frame_suffix), among `videos`; empty if none.
+std::string video_of_frame_name(const std::string& stem, const std::set<std::string>& videos) {
+  const size_t u = stem.rfind('_');
+  if (u == std::string::npos || stem.size() - u - 1 < 6 ||
+      !std::all_of(stem.begin() + long(u) + 1, stem.end(), [](char c) { return c >= '0' && c <= '9'; }))
+    return "";
+  return videos.count(stem.substr(0, u)) ? stem.substr(0, u) : "";
+}
+
+// Each input's stem for --out's files. Where inputs share one (a/x.jpg and
+// b/x.jpg, x.jpg and x.png), the later ones take -2, -3, ... so that no
+// result overwrites another; so does an image named as a video's frame
+// (clip_000000.png beside clip.mp4), wherever it comes. With `say`, stderr
+// tells which.
+void name_outputs(std::vector<Input>& inputs, bool say) {
+  std::set<std::string> taken, videos;
+  for (const Input& in : inputs)
+    if (in.video) videos.insert(fs::path(in.path).stem().string());
+  for (Input& in : inputs) {
+    const std::string stem = fs::path(in.path).stem().string();
+    const std::string video = in.video ? "" : video_of_frame_name(stem, videos);
+    in.stem = stem;
+    for (int k = 2; (!video.empty() && in.stem == stem) || taken.count(in.stem); ++k)
+      in.stem = stem + "-" + std::to_string(k);
+    taken.insert(in.stem);
+    if (in.video) videos.insert(in.stem);
+    if (say && in.stem != stem)
+      std::fprintf(stderr, "note: %s: written as %s_* (%s %s)\n", terminal_text(in.path).c_str(),
+                   terminal_text(in.stem).c_str(),
+                   video.empty() ? "another input has the name" : "a frame of the video named",
+                   terminal_text(video.empty() ? stem : video + ".* is written as " + stem).c_str());
+  }
 }
 
 void print_table(const std::string& name, const RgbImage& img, const std::vector<HandResult>& hands) {
@@ -399,6 +449,10 @@ int run_infer(const std::vector<std::string>& args) {
   if (Ks.size() != 1)  // one K per image and frame: the frames are counted, not taken from the header
     for (Input& in : inputs)
       if (in.video) {
+        if (in.stream)
+          throw InputError(in.path + ": is " + in.stream +
+                           ", whose frames are read once: they cannot be counted beforehand for a K "
+                           "apiece; give one K for them all");
         std::fprintf(stderr, "note: %s: counting its frames for the per-frame intrinsics\n",
                      terminal_text(in.path).c_str());
         in.frames = decoded_frames(in.path);
@@ -427,7 +481,9 @@ int run_infer(const std::vector<std::string>& args) {
   auto engine = make_engine(open_model(a.get("--model")), eo);
 
   const bool json = a.on("--json");
-  const bool single = inputs.size() == 1 && !inputs[0].video;  // its result alone, not {"images": [...]}
+  // One image named as a file: its result alone, not {"images": [...]}, which a directory's
+  // images give however many it holds.
+  const bool single = inputs.size() == 1 && !inputs[0].video && !inputs[0].listed;
   std::optional<nlohmann::json> result;                        // when single
   ImagesJson images;                                           // when not
   long units = 0;                              // images and frames read, and inputs that gave none
@@ -514,69 +570,82 @@ int run_infer(const std::vector<std::string>& args) {
   };
   const StopOnSignal stop_on_signal;
   bool stopped = false;  // by a signal, with images or frames left unread
-  for (const Input& in : inputs) {
-    if ((stopped = stop_signal != 0)) break;
-    const std::string& stem = in.stem;
-    const long here = first;
-    first += in.frames;
-    if (!in.video) {
-      RgbImage img;
-      DecodeNotes notes;
-      try {
-        const ReadingInput now = reading();
-        img = load_image(in.path, &notes);
-      } catch (const InputError& e) {
-        skip(e);
+  // A run that cannot go on (a full disk under --out) ends with the images printed so far
+  // still one well-formed JSON document.
+  try {
+    for (const Input& in : inputs) {
+      if ((stopped = stop_signal != 0)) break;
+      const std::string& stem = in.stem;
+      const long here = first;
+      first += in.frames;
+      if (!in.video) {
+        RgbImage img;
+        DecodeNotes notes;
+        try {
+          const ReadingInput now = reading();
+          img = load_image(in.path, &notes);
+        } catch (const InputError& e) {
+          skip(e);
+          continue;
+        }
+        for (const std::string& n : notes.conversions)
+          std::fprintf(stderr, "note: %s: %s\n", terminal_text(in.path).c_str(), n.c_str());
+        process(in.path, stem, img, here, false);
         continue;
       }
-      for (const std::string& n : notes.conversions)
-        std::fprintf(stderr, "note: %s: %s\n", terminal_text(in.path).c_str(), n.c_str());
-      process(in.path, stem, img, here, false);
-      continue;
-    }
-    long frames = 0;
-    bool left = false;               // the frames after one whose K was refused, left unread
-    std::optional<InputError> none;  // why the video gave no frame: it counts as one input
-    try {
-      VideoFile video = [&] {
-        const ReadingInput now = reading();
-        return VideoFile(in.path);
-      }();
-      RgbImage img;
-      auto next = [&] {
-        const ReadingInput now = reading();
-        return video.next(&img);
-      };
-      while (!(stopped = stop_signal != 0) && next()) {  // process() reports its own errors
-        process(in.path + "#" + std::to_string(frames), stem + frame_suffix(frames), img,
-                frames < in.frames ? here + frames : -1, true);
-        ++frames;
-        // One K for every frame: the next frames of this size would each be refused
-        // alike, a line apiece (9000 for five minutes at 30 fps).
-        if ((left = k_refused && Ks.size() == 1)) {
-          std::fprintf(stderr,
-                       "note: %s: its other frames left unread: of the same size, with the same K, they "
-                       "would be refused alike\n",
-                       terminal_text(in.path).c_str());
-          break;
+      long frames = 0;
+      bool left = false;               // the frames after one whose K was refused, left unread
+      std::optional<InputError> none;  // why the video gave no frame: it counts as one input
+      try {
+        VideoFile video = [&] {
+          const ReadingInput now = reading();
+          return VideoFile(in.path);
+        }();
+        RgbImage img;
+        auto next = [&] {
+          const ReadingInput now = reading();
+          return video.next(&img);
+        };
+        while (!(stopped = stop_signal != 0) && next()) {  // process() reports its own errors
+          process(in.path + "#" + std::to_string(frames), stem + frame_suffix(frames), img,
+                  frames < in.frames ? here + frames : -1, true);
+          ++frames;
+          // One K for every frame: the next frames of this size would each be refused
+          // alike, a line apiece (9000 for five minutes at 30 fps).
+          if ((left = k_refused && Ks.size() == 1)) {
+            std::fprintf(stderr,
+                         "note: %s: its other frames left unread: of the same size, with the same K, they "
+                         "would be refused alike\n",
+                         terminal_text(in.path).c_str());
+            break;
+          }
         }
+        if (frames == 0) throw InputError(in.path + ": no frame of the video decodes");
+      } catch (const InputError& e) {
+        none = e;
       }
-      if (frames == 0) throw InputError(in.path + ": no frame of the video decodes");
-    } catch (const InputError& e) {
-      none = e;
+      if (stopped) break;  // the video's frames are not all read: nothing to say of their count
+      if (const long steps = std::max(frames, 1L); steps != in.frames && bar)
+        bar->set_total(expected += steps - in.frames);
+      if (none) skip(*none);
+      if (frames != in.frames && frames > 0 && !left && !in.stream) {  // a stream's header was not read
+        if (Ks.size() != 1)  // the per-frame intrinsics were given for the frames counted before
+          fail(InputError(in.path + ": " + std::to_string(frames) + " frames decoded, " +
+                          std::to_string(in.frames) + " counted before"));
+        else
+          std::fprintf(stderr, "note: %s: %ld frame%s decoded; the file declares %ld\n",
+                       terminal_text(in.path).c_str(), frames, frames == 1 ? "" : "s", in.frames);
+      }
     }
-    if (stopped) break;  // the video's frames are not all read: nothing to say of their count
-    if (const long steps = std::max(frames, 1L); steps != in.frames && bar)
-      bar->set_total(expected += steps - in.frames);
-    if (none) skip(*none);
-    if (frames != in.frames && frames > 0 && !left) {
-      if (Ks.size() != 1)  // the per-frame intrinsics were given for the frames counted before
-        fail(InputError(in.path + ": " + std::to_string(frames) + " frames decoded, " +
-                        std::to_string(in.frames) + " counted before"));
-      else
-        std::fprintf(stderr, "note: %s: %ld frame%s decoded; the file declares %ld\n",
-                     terminal_text(in.path).c_str(), frames, frames == 1 ? "" : "s", in.frames);
+  } catch (const std::exception&) {
+    if (json && !single && images.started()) {
+      images.finish();
+      try {  // where standard output itself failed, the error in hand says so, once
+        flush_stdout();
+      } catch (const Error&) {
+      }
     }
+    throw;
   }
   if (bar) bar->finish();
   if (stopped) {

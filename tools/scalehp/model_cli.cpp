@@ -201,6 +201,8 @@ ParsedArgs parse_args(const std::vector<std::string>& args, const std::vector<st
     const std::string& a = args[i];
     if (is(value_flags, a)) {
       if (i + 1 >= args.size()) throw InputError(a + " needs a value");
+      // An empty value would read as the option's absence (the bundled model, no --out).
+      if (args[i + 1].empty()) throw InputError(a + " needs a value, got an empty one");
       p.values[a] = args[++i];
     } else if (is(switches, a)) {
       p.switches[a] = true;

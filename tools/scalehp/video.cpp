@@ -1,7 +1,9 @@
 #include "video.h"
 
 #include <dlfcn.h>
+#include <sys/stat.h>
 
+#include <cerrno>
 #include <filesystem>
 
 #include "error.h"
@@ -52,6 +54,11 @@ const Module& module() {
 }  // namespace
 
 VideoFile::VideoFile(const std::string& path) {
+  struct stat st;
+  if (::stat(path.c_str(), &st) != 0) {  // FFmpeg would say only that it does not open
+    const int err = errno;
+    throw InputError(path + ": cannot open the video" + system_reason(err));
+  }
   video_ = module().open(path.c_str());
   if (!video_) throw InputError(path + ": cannot open the video");
 }
