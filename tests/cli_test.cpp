@@ -372,6 +372,30 @@ TEST_F(Cli, BadInputsExitWithCode2AndNameTheInput) {
   EXPECT_EQ(out.rfind("scalehp op: linear: input x has shape [], expected [M,K]", 0), 0u) << out;
 }
 
+// An option's empty value read as the option left out (`--model ""` the bundled model, `--out ""`
+// no output, `eval --data ""` "needs --data"), and an empty argument as a file named "": every
+// command refuses both by name, before anything is run.
+TEST_F(Cli, AnEmptyValueOrArgumentIsRefusedByEveryCommand) {
+  for (const auto& [args, said] : std::vector<std::pair<std::string, std::string>>{
+           {"infer x.png --K 1,1,1,1 --out ''", "scalehp infer: --out needs a value, got an empty one\n"},
+           {"infer '' --K 1,1,1,1",
+            "scalehp infer: an empty argument where a file was expected (see scalehp "
+            "infer --help)\n"},
+           {"eval --data x --model ''", "scalehp eval: --model needs a value, got an empty one\n"},
+           {"eval --gt-xyz '' --pred-xyz p.json", "scalehp eval: --gt-xyz needs a value, got an empty one\n"},
+           {"parity --image x.png --model ''", "scalehp parity: --model needs a value, got an empty one\n"},
+           {"bench ops --filter ''", "scalehp bench: --filter needs a value, got an empty one\n"},
+           {"op linear --out ''", "scalehp op: --out needs a value, got an empty one\n"},
+           {"solve ''",
+            "scalehp solve: an empty argument where FILE.json was expected (see scalehp solve "
+            "--help)\n"},
+       }) {
+    std::string out;
+    EXPECT_EQ(run(args, &out), 2) << args;
+    EXPECT_EQ(out, said) << args;
+  }
+}
+
 // An input, attribute or output given twice is refused: the later one was taken (and
 // `--out o.npy --out p.npy` wrote only p.npy). A one-output op takes --out NAME=FILE as a
 // several-output op does: it wrote a file named "y=o.npy".

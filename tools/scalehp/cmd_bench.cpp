@@ -333,10 +333,7 @@ int run_bench(const std::vector<std::string>& args) {
   if (args[0] != "ops") throw InputError("unknown benchmark '" + args[0] + "' (known: ops, --image IMG)");
   Options o;
   for (size_t i = 1; i < args.size(); ++i) {
-    auto value = [&]() -> const std::string& {
-      if (i + 1 >= args.size()) throw InputError(args[i] + " needs a value");
-      return args[++i];
-    };
+    auto value = [&]() -> const std::string& { return cli::option_value(args, &i); };
     if (args[i] == "--filter")
       o.filter = value();
     else if (args[i] == "--reps")

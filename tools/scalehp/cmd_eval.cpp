@@ -60,10 +60,7 @@ EvalOptions parse_options(const std::vector<std::string>& args) {
   EvalOptions o;
   for (std::size_t i = 0; i < args.size(); ++i) {
     const std::string& a = args[i];
-    auto value = [&](std::string& into) {
-      if (i + 1 >= args.size()) throw InputError(a + " needs a file argument");
-      into = args[++i];
-    };
+    auto value = [&](std::string& into) { into = option_value(args, &i); };
     if (a == "--json") o.json = true;
     else if (a == "--gt-xyz") value(o.gt_xyz);
     else if (a == "--pred-xyz") value(o.pred_xyz);
@@ -137,10 +134,7 @@ int run_model_eval(const std::vector<std::string>& args) {
   bool json = false;
   for (std::size_t i = 0; i < args.size(); ++i) {
     const std::string& a = args[i];
-    auto value = [&]() -> const std::string& {
-      if (i + 1 >= args.size()) throw InputError(a + " needs a value");
-      return args[++i];
-    };
+    auto value = [&]() -> const std::string& { return option_value(args, &i); };
     if (a == "--json") json = true;
     else if (a == "--model") o.model = value();
     else if (a == "--data") o.data = value();

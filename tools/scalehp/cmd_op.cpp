@@ -8,6 +8,7 @@
 #include "backend_vulkan.h"
 #include "command.h"
 #include "error.h"
+#include "model_cli.h"
 #include "npy.h"
 #include "op.h"
 
@@ -69,10 +70,7 @@ int run_op(const std::vector<std::string>& args) {
   Attrs attrs;
   for (size_t i = 1; i < args.size(); ++i) {
     const std::string& a = args[i];
-    auto value = [&]() -> const std::string& {
-      if (i + 1 >= args.size()) throw InputError(a + " needs a value");
-      return args[++i];
-    };
+    auto value = [&]() -> const std::string& { return cli::option_value(args, &i); };
     if (a == "--backend") {
       backend = value();
     } else if (a == "--device") {

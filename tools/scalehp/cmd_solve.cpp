@@ -85,6 +85,8 @@ int run_solve(const std::vector<std::string>& args) {
   }
   if (args.size() != 1) throw InputError("expected one argument FILE.json (see scalehp solve --help)");
   const std::string& file = args[0];
+  if (file.empty())
+    throw InputError("an empty argument where FILE.json was expected (see scalehp solve --help)");
   const nlohmann::json doc = json_io::load_file(file);
   if (!doc.is_object()) throw InputError(file + ": expected an object with \"K\" and \"hands\"");
   if (!doc.contains("K")) throw InputError(file + ": missing \"K\"");

@@ -189,6 +189,13 @@ std::unique_ptr<Engine> make_engine(std::shared_ptr<Model> model, const EngineOp
   return e;
 }
 
+const std::string& option_value(const std::vector<std::string>& args, size_t* i) {
+  const std::string& option = args[*i];
+  if (*i + 1 >= args.size()) throw InputError(option + " needs a value");
+  if (args[*i + 1].empty()) throw InputError(option + " needs a value, got an empty one");
+  return args[++*i];
+}
+
 ParsedArgs parse_args(const std::vector<std::string>& args, const std::vector<std::string>& value_flags,
                       const std::vector<std::string>& switches, const std::string& command) {
   ParsedArgs p;
@@ -200,15 +207,14 @@ ParsedArgs parse_args(const std::vector<std::string>& args, const std::vector<st
   for (size_t i = 0; i < args.size(); ++i) {
     const std::string& a = args[i];
     if (is(value_flags, a)) {
-      if (i + 1 >= args.size()) throw InputError(a + " needs a value");
-      // An empty value would read as the option's absence (the bundled model, no --out).
-      if (args[i + 1].empty()) throw InputError(a + " needs a value, got an empty one");
-      p.values[a] = args[++i];
+      p.values[a] = option_value(args, &i);
     } else if (is(switches, a)) {
       p.switches[a] = true;
     } else if (a.size() > 1 && a[0] == '-' && !(a.size() > 1 && (std::isdigit(a[1]) || a[1] == '.'))) {
       throw InputError("unknown option '" + a + "' (see scalehp " + command + " --help)");
     } else {
+      if (a.empty())
+        throw InputError("an empty argument where a file was expected (see scalehp " + command + " --help)");
       p.positional.push_back(a);
     }
   }

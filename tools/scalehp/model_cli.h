@@ -76,6 +76,11 @@ struct ParsedArgs {
   }
   bool on(const std::string& s) const { return switches.count(s) != 0; }
 };
+// args[*i + 1], the value of the option args[*i], with *i moved onto it. InputError "OPTION needs a
+// value" where there is none, and where it is empty: it would read as the option left out (the
+// bundled model, no --out).
+const std::string& option_value(const std::vector<std::string>& args, size_t* i);
+
 ParsedArgs parse_args(const std::vector<std::string>& args, const std::vector<std::string>& value_flags,
                       const std::vector<std::string>& switches, const std::string& command);
 
