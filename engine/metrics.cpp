@@ -232,7 +232,7 @@ nlohmann::json summary_json(const MetricSummary& s) {
   j["pck_r"] = pose(s.pck_r);
   j["pck_pa"] = pose(s.pck_pa);
   j["scale_count"] = s.scale_count;
-  if (s.scale_count) j["scale_l1_mm"] = s.scale_l1 * 1e3;
+  j["scale_l1_mm"] = s.scale_count ? nlohmann::json(s.scale_l1 * 1e3) : nlohmann::json(nullptr);
   j["count_2d"] = s.count_2d;
   j["skipped_2d"] = s.skipped_2d;
   if (s.count_2d) j["err_2d_px"] = s.err_2d_px;
@@ -263,7 +263,7 @@ std::string summary_table(const MetricSummary& s) {
   row("AUC 0-50 mm (CS)", s.auc_cs, "", any);
   row("AUC 0-50 mm (R)", s.auc_r, "", any);
   row("AUC 0-50 mm (PA)", s.auc_pa, "", any);
-  if (s.scale_count) row("scale L1", s.scale_l1 * 1e3, "mm", true);
+  row("scale L1", s.scale_l1 * 1e3, "mm", s.scale_count > 0);
   if (s.count_2d) {
     start("2D error", format_fixed(s.err_2d_px, 3));
     out += " px (" + std::to_string(s.count_2d) + " samples, " + std::to_string(s.skipped_2d) +

@@ -249,12 +249,14 @@ TEST(Metrics, SummaryJsonHasTheDocumentedKeys) {
   // Without a sample the errors, AUCs and curves are undefined: null and n/a, not 0.
   const MetricSummary none = MetricAccumulator().summary();
   const nlohmann::json e = summary_json(none);
-  for (const char* key : {"cs_mpjpe_mm", "r_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm", "root_abs_z_mm", "auc_0_50mm",
-                          "r_auc_0_50mm", "pa_auc_0_50mm", "pck_cs", "pck_r", "pck_pa"})
-    EXPECT_TRUE(e[key].is_null()) << key;
+  for (const char* key :
+       {"cs_mpjpe_mm", "r_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm", "root_abs_z_mm", "auc_0_50mm",
+        "r_auc_0_50mm", "pa_auc_0_50mm", "pck_cs", "pck_r", "pck_pa", "scale_l1_mm"})
+    EXPECT_TRUE(e.contains(key) && e[key].is_null()) << key;
   EXPECT_EQ(e["count"], 0);
   const std::string table = summary_table(none);
   EXPECT_NE(table.find("CS-MPJPE                          n/a"), std::string::npos) << table;
+  EXPECT_NE(table.find("scale L1                          n/a"), std::string::npos) << table;  // was left out
   EXPECT_EQ(table.find("0.000"), std::string::npos) << table;
 }
 

@@ -165,9 +165,14 @@ TEST_F(ModelCommands, EvalWithoutHandsIsUndefinedNotZero) {
   for (const char* k : {"det_recall", "cs_mpjpe_mm", "pa_mpjpe_mm", "root_l2_mm", "auc_0_50mm", "pa_auc_0_50mm",
                         "pck_cs", "scale_l1_mm", "j2d_px"})
     EXPECT_TRUE(j[k].is_null()) << k << " = " << j[k];
+  // The prediction files' form's counts of 2D samples and boxes, which this form does not
+  // fill (it gives j2d_px and det_recall): they read 0 beside real figures.
+  for (const char* k : {"count_2d", "skipped_2d", "gt_boxes", "err_2d_px", "detection_recall_iou50"})
+    EXPECT_FALSE(j.contains(k)) << k;
   const CliRun text = run(eval);
   ASSERT_EQ(text.rc, 0) << text.err;
   EXPECT_NE(text.out.find("det_recall n/a (0 of 0 hands"), std::string::npos) << text.out;
+  EXPECT_NE(text.out.find("scale L1                          n/a"), std::string::npos) << text.out;
   EXPECT_EQ(text.out.find(" 0.000"), std::string::npos) << text.out;
   std::ofstream(data / "K.json") << "[]";
   std::ofstream(data / "hands.json") << "[]";

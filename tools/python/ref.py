@@ -248,8 +248,9 @@ def cmd_eval(a):
         res = {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in res.items()}
         print(json.dumps(res, indent=1, sort_keys=True, allow_nan=False))
     else:
-        for k in sorted(res):
-            print(f"{k:16s} {res[k]:.4f}" if isinstance(res[k], float) else f"{k:16s} {res[k]}")
+        for k in sorted(res):  # a metric with nothing to measure is n/a, as in scalehp eval's table
+            v = res[k]
+            print(f"{k:16s} {'n/a' if math.isnan(v) else f'{v:.4f}'}" if isinstance(v, float) else f"{k:16s} {v}")
 
 
 def parse_K_size(s):
@@ -338,8 +339,9 @@ def cmd_calibrate(a):
     rec = tp / ngt
     prec = tp / np.maximum(npred, 1)
     f1 = 2 * prec * rec / np.maximum(prec + rec, 1e-9)
-    for k, t in enumerate(ths):
-        print(f"threshold {t:.2f} recall {rec[k]:.3f} precision {prec[k]:.3f} f1 {f1[k]:.3f}")
+    for k, t in enumerate(ths):  # no box kept at t: its precision is undefined
+        p = f"{prec[k]:.3f}" if npred[k] else "n/a"
+        print(f"threshold {t:.2f} recall {rec[k]:.3f} precision {p} f1 {f1[k]:.3f}")
     print(f"best_f1_threshold {ths[int(np.argmax(f1))]:.2f}")
 
 

@@ -300,8 +300,9 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
   bar.finish();
   const MetricSummary s = acc.summary();
   nlohmann::json j = summary_json(s);
-  // No hand found: the scale error is undefined too (the reference prints NaN), not absent.
-  if (s.count == 0) j["scale_l1_mm"] = nullptr;
+  // The prediction files' 2D error and box recall, which this form measures itself (j2d_px,
+  // det_recall): their counts would read 0 beside the figures.
+  for (const char* unused : {"count_2d", "skipped_2d", "gt_boxes"}) j.erase(unused);
   // The reference's keys beside the metrics' own.
   const size_t n_gt = std::accumulate(std::begin(gt_by_size), std::end(gt_by_size), size_t(0));
   const size_t n_found = std::accumulate(std::begin(found_by_size), std::end(found_by_size), size_t(0));

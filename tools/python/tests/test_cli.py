@@ -1,6 +1,7 @@
 """ref.py subcommands end to end: golden, infer, eval, train (resume), export and average."""
 import json
 import os
+import re
 import subprocess
 
 import numpy as np
@@ -141,6 +142,8 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
     cal = run("calibrate", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
               "--limit", "3").stdout
     assert "best_f1_threshold" in cal and sum(ln.startswith("threshold ") for ln in cal.splitlines()) == 12
+    for ln in cal.splitlines()[:-1]:  # no box kept at a threshold: precision n/a
+        assert re.fullmatch(r"threshold \d\.\d\d recall \d\.\d{3} precision (\d\.\d{3}|n/a) f1 \d\.\d{3}", ln), ln
 
 
 def test_ctrl_c_and_sigterm_stop_training_at_a_step_with_a_checkpoint_there(tmp_path):
@@ -584,7 +587,8 @@ def test_eval_of_no_hands_is_undefined_not_zero(tmp_path):
     for k in ("det_recall", "auc_0_50mm", "cs_mpjpe_mm", "pa_mpjpe_mm", "scale_l1_mm", "j2d_px"):
         assert res[k] is None, (k, res[k])
     text = run("eval", "--model", model, "--data", str(d)).stdout
-    assert "det_recall       nan" in text and "auc_0_50mm       nan" in text, text
+    # n/a, as in scalehp eval's table; it said "nan"
+    assert "det_recall       n/a" in text and "auc_0_50mm       n/a" in text and "nan" not in text, text
     bad = run("calibrate", "--model", model, "--data", str(d), check=False)
     assert bad.returncode == 2 and "recall is undefined" in bad.stderr, bad.stderr
     (d / "K.json").write_text("[]")
