@@ -12,6 +12,7 @@ const std::array<std::array<int, 2>, 20> kBones = {{{0, 1}, {1, 2}, {2, 3}, {3, 
 
 void set_solution(HandResult& h, const SolverOutput<double>& o) {
   h.degenerate = o.degenerate;
+  h.degenerate_reason = o.reason;
   for (int a = 0; a < 3; ++a) h.root_cam[size_t(a)] = o.root_cam[a];
   for (int j = 0; j < kNumJoints; ++j)
     for (int a = 0; a < 3; ++a) h.joints_cam[size_t(j)][size_t(a)] = o.joints_cam(j, a);

@@ -20,7 +20,8 @@ struct HandResult {
   double scale = 0;                                 // metres (mean IMR bone length)
   std::array<double, 3> root_cam{};                 // metres, camera frame
   std::array<std::array<double, 3>, kNumJoints> joints_cam{};  // metres, camera frame
-  bool degenerate = false;                          // the metric solve had no unique answer
+  bool degenerate = false;                                     // the metric solve gave no pose (SPEC §6)
+  Degeneracy degenerate_reason = Degeneracy::none;             // why, when degenerate
 };
 
 // The metric solve's answer (degenerate, root_cam, joints_cam) into the hand.

@@ -260,7 +260,7 @@ def parse_K_size(s):
     # "²" and other scripts' digits, some of which int() then refuses
     if len(parts) != 2 or not all(re.fullmatch(r"[ \t]*[0-9]{1,7}[ \t]*", p) and 1 <= int(p) <= 1000000
                                   for p in parts):
-        raise RefusedInput(f"--K-size must be W,H (two whole numbers of pixels), got '{s}'")
+        raise RefusedInput(f"--K-size must be W,H (two whole numbers of pixels, 1 to 1000000), got '{s}'")
     return int(parts[0]), int(parts[1])
 
 
@@ -299,7 +299,11 @@ def cmd_infer(a):
         check_intrinsics(K, rgb.shape[1], rgb.shape[0])
     except ValueError as e:
         raise RefusedInput(f"{a.image}: --K: {e}") from None
-    print(json.dumps({"hands": m.predict(rgb, K)}, indent=1))
+    hands = m.predict(rgb, K)
+    for h in hands:  # a degenerate hand has no metric pose: null, as scalehp infer writes it
+        if h["degenerate"]:
+            h["root_cam"] = h["joints_cam"] = None
+    print(json.dumps({"hands": hands}, indent=1))
 
 
 def cmd_calibrate(a):

@@ -88,7 +88,7 @@ class ImagesJson {
 std::pair<int, int> parse_K_size(const std::string& text) {
   const size_t sep = text.find_first_of(",x");
   const auto bad = [&] {
-    return InputError("--K-size must be W,H (two whole numbers of pixels), got '" + text + "'");
+    return InputError("--K-size must be W,H (two whole numbers of pixels, 1 to 1000000), got '" + text + "'");
   };
   if (sep == std::string::npos) throw bad();
   long wh[2];
@@ -333,6 +333,27 @@ void name_outputs(std::vector<Input>& inputs, bool say) {
   }
 }
 
+// Why a hand has no metric pose (SPEC §6), in a user's words.
+const char* degeneracy_said(Degeneracy reason) {
+  switch (reason) {
+    case Degeneracy::flat_2d:
+      return "its 2D joints all sit on the root: no depth to solve for";
+    case Degeneracy::behind_camera:
+      return "the solve puts it behind the camera, t_z <= 0";
+    case Degeneracy::non_positive_scale:
+      return "its predicted scale is not positive";
+    case Degeneracy::non_finite_input:
+      return "the model gave a joint or scale that is not finite";
+    case Degeneracy::bad_weights:
+      return "a joint weight is negative or not finite";
+    case Degeneracy::non_finite_result:
+      return "the solve overflowed";
+    case Degeneracy::none:
+      break;
+  }
+  return "no metric solve";
+}
+
 void print_table(const std::string& name, const RgbImage& img, const std::vector<HandResult>& hands) {
   std::printf("%s (%dx%d): %zu hand%s\n", terminal_text(name).c_str(), img.width, img.height, hands.size(),
               hands.size() == 1 ? "" : "s");
@@ -340,7 +361,8 @@ void print_table(const std::string& name, const RgbImage& img, const std::vector
     const HandResult& h = hands[k];
     std::printf("  hand %zu  score %.3f  box [%.1f %.1f %.1f %.1f]  scale %.1f mm", k, h.score, h.box[0], h.box[1],
                 h.box[2], h.box[3], h.scale * 1e3);
-    if (h.degenerate) std::printf("  metric pose: degenerate (no unique solve)\n");
+    if (h.degenerate)
+      std::printf("  metric pose: degenerate (%s)\n", degeneracy_said(h.degenerate_reason));
     else {
       std::printf("  root (%.1f, %.1f, %.1f) mm", h.root_cam[0] * 1e3, h.root_cam[1] * 1e3, h.root_cam[2] * 1e3);
       // A solve with t_z > 0 is not degenerate (SPEC §6), but a joint at z <= 0 cannot be in the image:

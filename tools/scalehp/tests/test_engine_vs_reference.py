@@ -1168,7 +1168,7 @@ def test_K_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
     # --K-size's whole numbers likewise: scalehp's strtol took "+1024", ref.py's isdigit "²"
     # (then int() failed on it) and other scripts' digits
     for size in ["1024,820", " 1024 , 820 ", "1024x820", "+1024,820", "1_024,820", "\u0661\u0660\u0662\u0664,820",
-                 "1024,820\u00b2", "1024,", "0,820", "1024.0,820"]:
+                 "1024,820\u00b2", "1024,", "0,820", "1024.0,820", "1048576,819200"]:
         args = ["--K", "1200,1200,511.5,409.5", "--K-size", size]
         eng = subprocess.run([CLI, "infer", image, "--model", model, *args, "--backend", "cpu", "--json"],
                              capture_output=True, text=True, timeout=120)
@@ -1177,9 +1177,36 @@ def test_K_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
         if size in ("1024,820", " 1024 , 820 ", "1024x820"):
             assert eng.returncode == 0 and ref.returncode == 0, (size, eng.stderr, ref.stderr)
             continue
-        want = f"--K-size must be W,H (two whole numbers of pixels), got '{size}'"
+        want = f"--K-size must be W,H (two whole numbers of pixels, 1 to 1000000), got '{size}'"
         assert eng.returncode == 2 and eng.stderr.splitlines()[-1] == "scalehp infer: " + want, (size, eng.stderr)
         assert ref.returncode == 2 and ref.stderr.splitlines()[-1] == "error: " + want, (size, ref.stderr)
+
+
+def test_a_degenerate_hand_is_written_alike_by_both_tools():
+    """The bundled model on a sample at the widest view K allows (fx = 0.05 long edges) solves one
+    hand behind the camera (SPEC 6: degenerate). scalehp infer wrote its root_cam and joints_cam
+    null, ref.py infer zeros (some -0.0); both write null now. The table said "no unique
+    solve", which the solve had: it says why there is no pose."""
+    image = os.path.join(ROOT, "models", "samples", "two_hands.jpg")
+    K = "25.6,25.6,256,205"
+    eng = subprocess.run([CLI, "infer", image, "--K", K, "--backend", "cpu", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
+                          os.path.join(ROOT, "models", "scalehp-small.safetensors"), "--image", image, "--K", K],
+                         capture_output=True, text=True, timeout=300)
+    assert eng.returncode == 0 and ref.returncode == 0, (eng.stderr, ref.stderr)
+    got, want = json.loads(eng.stdout)["hands"], json.loads(ref.stdout)["hands"]
+    assert [h["degenerate"] for h in got] == [h["degenerate"] for h in want] and any(h["degenerate"] for h in got)
+    for g, r in zip(got, want):
+        assert set(g) == set(r), (sorted(g), sorted(r))
+        if g["degenerate"]:
+            assert g["root_cam"] is None and g["joints_cam"] is None and r["root_cam"] is None \
+                and r["joints_cam"] is None, (g["root_cam"], r["root_cam"])
+        else:
+            np.testing.assert_allclose(g["joints_cam"], r["joints_cam"], atol=1e-5)
+    table = subprocess.run([CLI, "infer", image, "--K", K, "--backend", "cpu"], capture_output=True, text=True,
+                           timeout=120)
+    assert "metric pose: degenerate (the solve puts it behind the camera, t_z <= 0)" in table.stdout, table.stdout
 
 
 def test_a_count_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
