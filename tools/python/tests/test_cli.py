@@ -74,10 +74,13 @@ def test_infer_prints_spec_fields_and_rejects_bad_input(tmp_path):
     img = os.path.join(GOLDEN, "image.png")
     out = json.loads(run("infer", "--model", model, "--image", img, "--K", "130,130,58.5,37").stdout)
     assert out["hands"]
-    h = out["hands"][0]
-    for k, n in (("box", 4), ("joints_2d", 21), ("joints_rel", 21), ("root_cam", 3), ("joints_cam", 21)):
-        assert len(h[k]) == n
-    assert 0 <= h["score"] <= 1 and isinstance(h["degenerate"], bool)
+    for h in out["hands"]:  # a degenerate hand's metric pose is null, as scalehp infer writes it
+        metric = h["degenerate"] and (h["root_cam"], h["joints_cam"]) == (None, None) or \
+            not h["degenerate"] and len(h["root_cam"]) == 3 and len(h["joints_cam"]) == 21
+        assert metric, h
+        for k, n in (("box", 4), ("joints_2d", 21), ("joints_rel", 21)):
+            assert len(h[k]) == n
+        assert 0 <= h["score"] <= 1 and isinstance(h["degenerate"], bool)
     for h in out["hands"]:  # the engine's extra field, from the hand's own joints
         own = 0 if h["degenerate"] else sum(1 for q in h["joints_cam"] if q[2] <= 0)
         assert h["joints_behind_camera"] == own
