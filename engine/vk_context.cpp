@@ -246,8 +246,8 @@ uint32_t choose_device(const std::vector<DeviceInfo>& infos, const std::string& 
     if (digits) {
       unsigned long i = std::stoul(want);
       if (i >= infos.size())
-        throw InputError("device " + want + " does not exist (" + std::to_string(infos.size()) +
-                         " devices; see `scalehp devices`)");
+        throw InputError("device " + want + " does not exist (" + std::to_string(infos.size()) + " device" +
+                         (infos.size() == 1 ? "" : "s") + "; see `scalehp devices`)");
       return uint32_t(i);
     }
     for (const auto& d : infos)
@@ -295,6 +295,12 @@ static uint64_t alignment_from_environment() {
     throw InputError(std::string("SCALEHP_MIN_ALIGNMENT='") + v +
                      "' is not a power of two from 16 to 65536 (bytes)");
   return a;
+}
+
+void check_environment() {
+  flag_from_environment("SCALEHP_VALIDATION");
+  flag_from_environment("SCALEHP_FORCE_STAGING");
+  alignment_from_environment();
 }
 
 Context::Context(const ContextOptions& options) : force_staging_(options.force_staging) {

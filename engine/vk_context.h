@@ -89,6 +89,11 @@ struct ContextOptions {
 // Every device the loader reports (an instance without validation).
 std::vector<DeviceInfo> list_devices();
 
+// Refuses (InputError) a value of SCALEHP_VALIDATION, SCALEHP_FORCE_STAGING or
+// SCALEHP_MIN_ALIGNMENT that a Context would refuse, for a program that checks its
+// environment before it knows whether it will make one (`scalehp` at every command).
+void check_environment();
+
 // Validation messages are reported here as well as recorded in the Context, so
 // that a test harness can turn each one into a failure of the running test.
 using ValidationHook = std::function<void(const std::string& message)>;

@@ -259,6 +259,10 @@ TEST_F(Cli, BenchRefusesOptionsThatSelectNothing) {
       {"bench --image " + img + " --backends cpu,", "scalehp bench: " + backends + "cpu,'"},
       {"bench --image " + img + " --backends cpu,cpu", "scalehp bench: " + backends + "cpu,cpu'"},
       {"bench --image " + img + " --backends cpux", "scalehp bench: " + backends + "cpux'"},
+      // a median of at least 3 runs: --reps 1 was taken as 3, unsaid
+      {"bench ops --reps 1", "scalehp bench: --reps needs a whole number >= 3, got '1'"},
+      {"bench ops --reps 100000000000",
+       "scalehp bench: --reps: at most 100000 runs a case, got 100000000000"},
   };
   for (const auto& [args, want] : cases) {
     std::string out;
@@ -425,6 +429,52 @@ TEST_F(Cli, OpRefusesAKeyGivenTwiceAndTakesTheOutputsName) {
   EXPECT_EQ(scalehp::read_npy(path("named.npy")).shape, (scalehp::Shape{7, 5}));
   ASSERT_EQ(run(op + " --out " + path("a=b.npy"), &out), 0) << out;  // a file whose name holds '='
   EXPECT_EQ(scalehp::read_npy(path("a=b.npy")).shape, (scalehp::Shape{7, 5}));
+}
+
+// The environment's switches are checked by every command: SCALEHP_VALIDATION=yes was refused
+// only where a Vulkan context was made, and `devices`, `solve` or infer on the CPU backend ran
+// without the validation that was asked for.
+TEST_F(Cli, EveryCommandRefusesASwitchOfTheEnvironmentThatIsNeitherOnNorOff) {
+  const std::string img = std::string(SCALEHP_SOURCE_DIR) + "/models/samples/two_hands.jpg";
+  for (const std::string& args :
+       {std::string("devices"), std::string("solve none.json"),
+        "infer " + img + " --K 600,600,255.5,204.5 --backend cpu", std::string("op --list")}) {
+    for (const auto& [env, said] : std::vector<std::pair<std::string, std::string>>{
+             {"SCALEHP_VALIDATION=yes", "SCALEHP_VALIDATION='yes' must be 1 (on) or 0 (off)"},
+             {"SCALEHP_FORCE_STAGING=true", "SCALEHP_FORCE_STAGING='true' must be 1 (on) or 0 (off)"},
+             {"SCALEHP_MIN_ALIGNMENT=48",
+              "SCALEHP_MIN_ALIGNMENT='48' is not a power of two from 16 to 65536 (bytes)"},
+         }) {
+      const scalehp::test::CliRun r = CliTest::run(args, env);
+      EXPECT_EQ(r.rc, 2) << env << " " << args;
+      const std::string command = args.substr(0, args.find(' '));
+      EXPECT_EQ(r.err, "scalehp " + command + ": " + said + "\n") << env << " " << args;
+      EXPECT_EQ(r.out, "") << env << " " << args;
+    }
+  }
+}
+
+// `devices` is where a user looks for the SCALEHP_DEVICE to give: with one that picks no
+// device, it refused with "see `scalehp devices`", the command that refused. It lists the
+// devices, none marked, and then says what is wrong (exit 2).
+TEST_F(Cli, DevicesListsThemWhenScalehpDeviceNamesNone) {
+  const scalehp::test::CliRun all = CliTest::run("devices");
+  ASSERT_EQ(all.rc, 0) << all.err;
+  for (const auto& [env, why] : std::vector<std::pair<std::string, std::string>>{
+           {"SCALEHP_DEVICE=99", "device 99 does not exist ("},
+           {"SCALEHP_DEVICE=nosuchgpu", "no Vulkan device's name contains 'nosuchgpu'"}}) {
+    const scalehp::test::CliRun r = CliTest::run("devices", env);
+    EXPECT_EQ(r.rc, 2) << env;
+    std::string unmarked = all.out;
+    for (size_t at = 0; (at = unmarked.find("\n*", at)) != std::string::npos;) unmarked[++at] = ' ';
+    if (!unmarked.empty() && unmarked[0] == '*') unmarked[0] = ' ';
+    EXPECT_EQ(r.out, unmarked) << env;
+    const std::string head =
+        "scalehp devices: " + env.substr(0, env.find('=')) + "='" + env.substr(env.find('=') + 1) +
+        "' picks none of these devices, so every command that runs on Vulkan refuses it: " + why;
+    EXPECT_EQ(r.err.rfind(head, 0), 0u) << r.err;
+    EXPECT_EQ(r.err.find("see `scalehp devices`"), std::string::npos) << r.err;
+  }
 }
 
 TEST_F(Cli, DevicesListsTheLimits) {

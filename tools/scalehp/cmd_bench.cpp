@@ -325,7 +325,8 @@ int run_bench(const std::vector<std::string>& args) {
         "Times every registered op at ScaleHP's shapes on Vulkan and on the CPU backend, linear\n"
         "against Eigen's GEMM, and the per-dispatch overhead of a 200-dispatch submit. Each case's\n"
         "Vulkan outputs are compared with the CPU backend's (max-norm relative difference, column\n"
-        "vk-cpu rel); a case past 1e-4 is marked MISMATCH and the command exits 1.\n");
+        "vk-cpu rel); a case past 1e-4 is marked MISMATCH and the command exits 1. --reps N: at\n"
+        "most N timed runs a case (3 to 100000, default 10), fewer past the case's time budget.\n");
     if (args.empty()) throw InputError("missing what to benchmark: scalehp bench ops");
     return 0;
   }
@@ -336,9 +337,11 @@ int run_bench(const std::vector<std::string>& args) {
     auto value = [&]() -> const std::string& { return cli::option_value(args, &i); };
     if (args[i] == "--filter")
       o.filter = value();
-    else if (args[i] == "--reps")
-      o.max_reps = int(std::max(3L, cli::parse_count("--reps", value(), 1)));
-    else if (args[i] == "--only")
+    else if (args[i] == "--reps") {  // the median of at least 3 runs (it took --reps 1 as 3, unsaid)
+      const long reps = cli::parse_count("--reps", value(), 3);
+      if (reps > 100000) throw InputError("--reps: at most 100000 runs a case, got " + std::to_string(reps));
+      o.max_reps = int(reps);
+    } else if (args[i] == "--only")
       o.only = value();
     else if (args[i] == "--device")
       o.device = value();

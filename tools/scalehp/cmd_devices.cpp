@@ -1,6 +1,8 @@
 // `scalehp devices`: every Vulkan device and the limits the engine cares about.
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
+#include <string>
 #include <utility>
 
 #include "command.h"
@@ -44,7 +46,15 @@ int run_devices(const std::vector<std::string>& args) {
   if (devices.empty()) throw scalehp::Error("no Vulkan device found");
   std::string want;  // the device a Context would pick
   if (const char* env = std::getenv("SCALEHP_DEVICE")) want = env;
-  const uint32_t pick = scalehp::choose_device(devices, want);
+  // A SCALEHP_DEVICE that picks none is said after the list, which is what its user needs.
+  std::string refused;
+  uint32_t pick = 0;
+  try {
+    pick = scalehp::choose_device(devices, want);
+  } catch (const scalehp::InputError& e) {
+    refused = e.what();
+    pick = uint32_t(devices.size());
+  }
   for (const auto& d : devices) {
     const bool chosen = d.index == pick && d.unusable.empty();
     std::printf("%s%u: %s\n", chosen ? "*" : " ", d.index, d.name.c_str());
@@ -70,6 +80,14 @@ int run_devices(const std::vector<std::string>& args) {
                 (unsigned long long)d.min_texel_offset_alignment);
     std::printf("    push constants            %u bytes\n", d.max_push_constants);
     std::printf("    timestamps                %s\n", d.timestamps ? "yes" : "no");
+  }
+  if (!refused.empty()) {
+    scalehp::cli::flush_stdout();
+    for (const char* pointer : {" (see `scalehp devices`)", "; see `scalehp devices`"})  // this is it
+      if (const size_t at = refused.find(pointer); at != std::string::npos)
+        refused.erase(at, std::strlen(pointer));
+    throw scalehp::InputError("SCALEHP_DEVICE='" + want + "' picks none of these devices, so every command " +
+                              "that runs on Vulkan refuses it: " + refused);
   }
   return 0;
 }

@@ -114,6 +114,9 @@ static int run(int argc, char** argv) {
       std::fprintf(stderr, "scalehp %s: Vulkan validation %s\n", name, m.c_str());
     });
     try {
+      // A switch's bad value (SCALEHP_VALIDATION=yes) is refused by every command, not only by
+      // one that makes a Vulkan context: devices, or infer on the CPU backend, ran without it.
+      scalehp::check_environment();
       int rc = c.run(args);
       if (rc == 0 && messages > 0) {
         std::fprintf(stderr, "scalehp %s: error: the validation layer printed %d message%s (above)\n", c.name,
