@@ -614,8 +614,9 @@ int frames_decoded(const std::string& video) {
 }
 
 // A file's declared frame count is often off (a truncated recording, an
-// edited stream): infer reads every frame that decodes, and notes the
-// difference; per-frame intrinsics are matched to the frames counted.
+// edited stream): infer reads every frame, and notes the difference; per-frame
+// intrinsics are matched to the frames counted. The cut file's last frame is a
+// JPEG cut short, refused as such a file is.
 TEST_F(InferCli, VideosAreReadToTheirLastFrameWhateverTheHeaderDeclares) {
   setenv("OPENCV_FFMPEG_LOGLEVEL", "-8", 0);  // the cut file's last frame: FFmpeg's "overread"
   struct Case {
@@ -631,15 +632,23 @@ TEST_F(InferCli, VideosAreReadToTheirLastFrameWhateverTheHeaderDeclares) {
     ASSERT_GT(n, 0) << c.name;
     ASSERT_NE(n, declared) << c.name << ": the case does not test what it says";
     const CliRun r = infer(v);
-    ASSERT_EQ(r.rc, 0) << c.name << ": " << r.err;
+    const bool cut = c.keep < 1;
+    ASSERT_EQ(r.rc, cut ? 2 : 0) << c.name << ": " << r.err;
     const nlohmann::json j = nlohmann::json::parse(r.out);
-    ASSERT_EQ(int(j["images"].size()), n) << c.name;
-    EXPECT_NE(j["images"][size_t(n - 1)]["image"].get<std::string>().find("#" + std::to_string(n - 1)),
+    const int good = cut ? n - 1 : n;
+    ASSERT_EQ(int(j["images"].size()), good) << c.name;
+    EXPECT_NE(j["images"][size_t(good - 1)]["image"].get<std::string>().find("#" + std::to_string(good - 1)),
               std::string::npos);
-    EXPECT_NE(r.err.find(std::to_string(n) + (n == 1 ? " frame" : " frames") +
-                         " decoded; the file declares " + std::to_string(declared)),
+    EXPECT_NE(r.err.find(std::to_string(n) + (n == 1 ? " frame" : " frames") + " read; the file declares " +
+                         std::to_string(declared)),
               std::string::npos)
         << r.err;
+    if (cut) {
+      EXPECT_NE(r.err.find("error: " + v + "#" + std::to_string(n - 1) +
+                           ": truncated JPEG (no end-of-image marker)"),
+                std::string::npos)
+          << r.err;
+    }
   }
   // One K per frame: the frames are counted, and the header's 8 are refused.
   const std::string v = path("over.avi");
@@ -703,6 +712,157 @@ TEST_F(InferCli, CorruptVideoIsOneLineOfError) {
   EXPECT_EQ(message_lines(r.err),
             std::vector<std::string>{"error: " + path("noise.mp4") + ": cannot open the video"})
       << r.err;
+}
+
+// A Motion JPEG AVI of these JPEG frames, its headers saying width x height, written as the
+// RIFF layout is (a main header, one video stream of fourcc MJPG, the frames as 00dc chunks,
+// an idx1 index); OpenCV's writer gives every frame one size and whole JPEGs.
+std::vector<uint8_t> mjpeg_avi(const std::vector<std::vector<uint8_t>>& jpegs, uint32_t width,
+                               uint32_t height) {
+  const auto u32 = [](std::vector<uint8_t>& b, uint32_t v) {
+    for (int i = 0; i < 4; ++i) b.push_back(uint8_t(v >> (8 * i)));
+  };
+  const auto tag = [](std::vector<uint8_t>& b, const char* t) { b.insert(b.end(), t, t + 4); };
+  const auto chunk = [&](const char* id, const std::vector<uint8_t>& data) {
+    std::vector<uint8_t> c;
+    tag(c, id);
+    u32(c, uint32_t(data.size()));
+    c.insert(c.end(), data.begin(), data.end());
+    if (data.size() % 2) c.push_back(0);
+    return c;
+  };
+  const auto list = [&](const char* kind, const std::vector<uint8_t>& data) {
+    std::vector<uint8_t> l;
+    tag(l, kind);
+    l.insert(l.end(), data.begin(), data.end());
+    return chunk("LIST", l);
+  };
+  const uint32_t n = uint32_t(jpegs.size());
+  std::vector<uint8_t> avih, strh, strf, movi, idx;
+  for (uint32_t v : {100000u, 0u, 0u, 0x10u, n, 0u, 1u, 0u, width, height, 0u, 0u, 0u, 0u}) u32(avih, v);
+  tag(strh, "vids");
+  tag(strh, "MJPG");
+  for (uint32_t v : {0u, 0u, 0u, 1u, 10u, 0u, n, 0u, 0xffffffffu, 0u, 0u, (height << 16) | width})
+    u32(strh, v);
+  for (uint32_t v : {40u, width, height}) u32(strf, v);
+  u32(strf, 1u | (24u << 16));  // planes, bit count
+  tag(strf, "MJPG");
+  for (uint32_t v : {width * height * 3, 0u, 0u, 0u, 0u}) u32(strf, v);
+  uint32_t offset = 4;
+  for (const auto& j : jpegs) {
+    const std::vector<uint8_t> c = chunk("00dc", j);
+    movi.insert(movi.end(), c.begin(), c.end());
+    tag(idx, "00dc");
+    for (uint32_t v : {0x10u, offset, uint32_t(j.size())}) u32(idx, v);
+    offset += uint32_t(c.size());
+  }
+  std::vector<uint8_t> strl = chunk("strh", strh), f = chunk("strf", strf);
+  strl.insert(strl.end(), f.begin(), f.end());
+  std::vector<uint8_t> hdrl = chunk("avih", avih), sl = list("strl", strl);
+  hdrl.insert(hdrl.end(), sl.begin(), sl.end());
+  std::vector<uint8_t> body;
+  tag(body, "AVI ");
+  for (const auto& part : {list("hdrl", hdrl), list("movi", movi), chunk("idx1", idx)})
+    body.insert(body.end(), part.begin(), part.end());
+  return chunk("RIFF", body);
+}
+
+std::vector<uint8_t> jpeg_of(const cv::Mat& bgr) {
+  std::vector<uint8_t> b;
+  EXPECT_TRUE(cv::imencode(".jpg", bgr, b));
+  return b;
+}
+
+// A Motion JPEG stream whose frame size changes (a camera switching modes): OpenCV gave every
+// frame the header's size, the smaller ones garbled into stripes, and one it could not scale a
+// copy of the frame before, with exit 0. Each frame is now decoded as the JPEG it is, at its
+// own size: a frame gives what the same JPEG as an image file gives.
+TEST_F(InferCli, AMotionJpegVideoWhoseFrameSizeChangesGivesEachFrameAtItsSize) {
+  cv::Mat big, small;
+  cv::resize(cv::imread(kImage), big, {120, 76});
+  cv::resize(big, small, {60, 38});
+  const std::vector<uint8_t> b = jpeg_of(big), s = jpeg_of(small);
+  write("clip.avi", mjpeg_avi({b, s, b}, 120, 76));
+  write("small.jpg", s);
+  const std::string args =
+      " --model '" + kModel + "' --K 132,132,59.5,37.5 --K-size 120,76 --backend cpu --json";
+  const CliRun r = run("infer '" + path("clip.avi") + "'" + args);
+  ASSERT_EQ(r.rc, 0) << r.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  ASSERT_EQ(j["images"].size(), 3u);
+  for (int i = 0; i < 3; ++i) {
+    EXPECT_EQ(j["images"][i]["width"], i == 1 ? 60 : 120) << i;
+    EXPECT_EQ(j["images"][i]["height"], i == 1 ? 38 : 76) << i;
+  }
+  const CliRun image = run("infer '" + path("small.jpg") + "'" + args);
+  ASSERT_EQ(image.rc, 0) << image.err;
+  EXPECT_EQ(j["images"][1]["hands"], nlohmann::json::parse(image.out)["hands"]);
+  EXPECT_EQ(j["images"][0]["hands"], j["images"][2]["hands"]);
+}
+
+// A Motion JPEG clip with a rotation in its track header (QuickTime's jpeg): its frames,
+// decoded by the engine, are turned as OpenCV turns those it decodes, clockwise by the angle:
+// a frame gives what its JPEG, turned so and saved as an image, gives.
+TEST_F(InferCli, AMotionJpegVideosRotationIsApplied) {
+  const cv::Mat frame = cv::imread(kImage);
+  {
+    cv::VideoWriter w(path("clip.mov"), cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10, frame.size());
+    if (!w.isOpened()) GTEST_SKIP() << "OpenCV writes no Motion JPEG QuickTime file here";
+    for (int i = 0; i < 2; ++i) w.write(frame);
+  }
+  std::vector<uint8_t> b = bytes_of(path("clip.mov"));
+  const char kTkhd[] = "tkhd";
+  const auto tkhd = std::search(b.begin(), b.end(), kTkhd, kTkhd + 4);
+  ASSERT_NE(tkhd, b.end());
+  ASSERT_EQ(tkhd[4], 0);  // version 0: the matrix 44 bytes after the box's type
+  const int32_t turned[9] = {0, -65536, 0, 65536, 0, 0, 0, 0, 1 << 30};  // 90 degrees
+  for (int k = 0; k < 9; ++k)
+    for (int byte = 0; byte < 4; ++byte)
+      tkhd[44 + 4 * k + byte] = uint8_t(uint32_t(turned[k]) >> (24 - 8 * byte));
+  write("portrait.mov", b);
+  cv::VideoCapture raw(path("portrait.mov"), cv::CAP_FFMPEG);
+  ASSERT_TRUE(raw.set(cv::CAP_PROP_FORMAT, -1));
+  ASSERT_EQ(raw.get(cv::CAP_PROP_ORIENTATION_META), 90.0);
+  cv::Mat packet, upright;
+  ASSERT_TRUE(raw.read(packet));
+  cv::rotate(cv::imdecode(packet, cv::IMREAD_COLOR), upright, cv::ROTATE_90_CLOCKWISE);
+  const std::string png = write_image("upright.png", upright);
+  const std::string args = " --model '" + kModel + "' --K 129.8,129.8,37,58.5 --backend cpu --json";
+  const CliRun r = run("infer '" + path("portrait.mov") + "'" + args),
+               image = run("infer '" + png + "'" + args);
+  ASSERT_EQ(r.rc, 0) << r.err;
+  ASSERT_EQ(image.rc, 0) << image.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  ASSERT_EQ(j["images"].size(), 2u);
+  ASSERT_GT(upright.rows, upright.cols);  // the landscape frame, stored as written, turned
+  EXPECT_EQ(j["images"][0]["width"], upright.cols);
+  EXPECT_EQ(j["images"][0]["height"], upright.rows);
+  EXPECT_EQ(j["images"][0]["hands"], nlohmann::json::parse(image.out)["hands"]);
+}
+
+// A damaged Motion JPEG frame (a dropped USB packet) was concealed by FFmpeg, grey or smeared
+// blocks run through the model with exit 0 and nothing said. It is refused as a damaged JPEG
+// file is, with libjpeg's words and the frame's number, and the frames after it are read.
+TEST_F(InferCli, ADamagedMotionJpegFrameIsRefusedAndTheNextFramesRead) {
+  const std::vector<uint8_t> good = jpeg_of(cv::imread(kImage));
+  std::vector<uint8_t> damaged = good;  // a stray restart marker mid-scan: the data after it lost
+  damaged[good.size() / 2] = 0xff;
+  damaged[good.size() / 2 + 1] = 0xd3;
+  const std::vector<uint8_t> cut(good.begin(), good.begin() + long(good.size() * 2 / 3));
+  write("clip.avi", mjpeg_avi({good, damaged, good, cut}, 118, 75));
+  const CliRun r = infer(path("clip.avi"));
+  EXPECT_EQ(r.rc, 2) << r.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  ASSERT_EQ(j["images"].size(), 2u);
+  EXPECT_EQ(j["images"][0]["image"], path("clip.avi") + "#0");
+  EXPECT_EQ(j["images"][1]["image"], path("clip.avi") + "#2");
+  EXPECT_EQ(j["images"][0]["hands"], j["images"][1]["hands"]);
+  EXPECT_NE(r.err.find("error: " + path("clip.avi") + "#1: corrupt JPEG data (libjpeg: "), std::string::npos)
+      << r.err;
+  EXPECT_NE(r.err.find("error: " + path("clip.avi") + "#3: truncated JPEG (no end-of-image marker)"),
+            std::string::npos)
+      << r.err;
+  EXPECT_NE(r.err.find("2 of 4 inputs failed"), std::string::npos) << r.err;
 }
 
 // A video that does not open, or opens with no frame that decodes, is one

@@ -48,7 +48,8 @@ const char kHelp[] =
     "broken link, a FIFO), subdirectories and files of other kinds are left out and counted.\n"
     "Video files (OpenCV: known by their extension, else by their bytes) are read frame by frame,\n"
     "every frame that decodes, whatever count the file declares (a list of K goes by the frames\n"
-    "counted; a FIFO's cannot be). IMAGE - is standard input, and so is --model -.\n"
+    "counted; a FIFO's cannot be). A Motion JPEG frame is decoded as a JPEG file is: a damaged\n"
+    "one is reported and the next read. IMAGE - is standard input, and so is --model -.\n"
     "--out DIR also writes per image NAME_overlay.png (boxes, skeletons, scale and depth),\n"
     "NAME_metric.png (front, side and top views in millimetres) and NAME.json; inputs that share\n"
     "a NAME take NAME-2, NAME-3, ..., as does an image named as a video's frame (VIDEO_000000).\n"
@@ -628,7 +629,14 @@ int run_infer(const std::vector<std::string>& args) {
           const ReadingInput now = reading();
           return video.next(&img);
         };
-        while (!(stopped = stop_signal != 0) && next()) {  // process() reports its own errors
+        while (!(stopped = stop_signal != 0)) {  // process() reports its own errors
+          try {
+            if (!next()) break;
+          } catch (const InputError& e) {  // a Motion JPEG frame that does not decode: the next may
+            skip(e);
+            ++frames;
+            continue;
+          }
           process(in.path + "#" + std::to_string(frames), stem + frame_suffix(frames), img,
                   frames < in.frames ? here + frames : -1, true);
           ++frames;
@@ -652,10 +660,10 @@ int run_infer(const std::vector<std::string>& args) {
       if (none) skip(*none);
       if (frames != in.frames && frames > 0 && !left && !in.stream) {  // a stream's header was not read
         if (Ks.size() != 1)  // the per-frame intrinsics were given for the frames counted before
-          fail(InputError(in.path + ": " + std::to_string(frames) + " frames decoded, " +
+          fail(InputError(in.path + ": " + std::to_string(frames) + " frames read, " +
                           std::to_string(in.frames) + " counted before"));
         else
-          std::fprintf(stderr, "note: %s: %ld frame%s decoded; the file declares %ld\n",
+          std::fprintf(stderr, "note: %s: %ld frame%s read; the file declares %ld\n",
                        terminal_text(in.path).c_str(), frames, frames == 1 ? "" : "s", in.frames);
       }
     }

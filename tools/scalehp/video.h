@@ -24,11 +24,15 @@ class VideoFile {
   // The frames that decode, counted by decoding them all; the video is then
   // at its end.
   long count_frames();
-  // The next frame; false past the end or on a frame that does not decode.
+  // The next frame; false past the end or on a frame that does not decode. A Motion JPEG
+  // frame is decoded as a JPEG file is (decode_image): one that does not decode throws
+  // InputError naming it (PATH#N), and the next call reads the frame after it.
   bool next(RgbImage* frame);
 
  private:
   scalehp_video* video_ = nullptr;
+  std::string path_;
+  long read_ = 0;  // frames read so far
 };
 
 }  // namespace scalehp::cli

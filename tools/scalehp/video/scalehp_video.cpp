@@ -4,11 +4,28 @@
 #include <cstdlib>
 #include <opencv2/imgproc.hpp>
 #include <opencv2/videoio.hpp>
+#include <string>
 
 struct scalehp_video {
   cv::VideoCapture cap;
-  cv::Mat bgr, rgb;
+  cv::Mat bgr, rgb, packet;
+  bool mjpeg = false;
 };
+
+namespace {
+
+// Whether the stream is Motion JPEG whose frames are whole JPEG files: AVI's MJPG, QuickTime's
+// jpeg and mjpa (not mjpb, whose frames lack the JPEG markers).
+bool jpeg_frames(double fourcc) {
+  const int f = int(fourcc);
+  const char tag[5] = {char(f & 0xff), char((f >> 8) & 0xff), char((f >> 16) & 0xff), char((f >> 24) & 0xff),
+                       0};
+  for (const char* known : {"MJPG", "mjpg", "jpeg", "JPEG", "mjpa", "AVRn", "dmb1"})
+    if (std::string(tag) == known) return true;
+  return false;
+}
+
+}  // namespace
 
 extern "C" {
 
@@ -19,7 +36,11 @@ scalehp_video* scalehp_video_open(const char* path) {
   setenv("OPENCV_FFMPEG_LOGLEVEL", "-8", 0);  // AV_LOG_QUIET
   auto* v = new scalehp_video;
   try {
-    if (v->cap.open(path, cv::CAP_FFMPEG)) return v;
+    if (v->cap.open(path, cv::CAP_FFMPEG)) {
+      // Packets as they are stored (CAP_PROP_FORMAT -1): each is a frame's JPEG.
+      v->mjpeg = jpeg_frames(v->cap.get(cv::CAP_PROP_FOURCC)) && v->cap.set(cv::CAP_PROP_FORMAT, -1);
+      return v;
+    }
   } catch (const cv::Exception&) {
   }
   delete v;
@@ -47,6 +68,24 @@ const unsigned char* scalehp_video_next(scalehp_video* v, int* width, int* heigh
   *width = v->rgb.cols;
   *height = v->rgb.rows;
   return v->rgb.isContinuous() ? v->rgb.data : nullptr;
+}
+
+int scalehp_video_is_mjpeg(scalehp_video* v) { return v->mjpeg ? 1 : 0; }
+
+const unsigned char* scalehp_video_next_jpeg(scalehp_video* v, long* size) {
+  try {
+    if (!v->mjpeg || !v->cap.read(v->packet) || v->packet.empty() || !v->packet.isContinuous())
+      return nullptr;
+  } catch (const cv::Exception&) {
+    return nullptr;
+  }
+  *size = long(v->packet.total() * v->packet.elemSize());
+  return v->packet.data;
+}
+
+int scalehp_video_rotation(scalehp_video* v) {
+  const int r = int(v->cap.get(cv::CAP_PROP_ORIENTATION_META)) % 360;
+  return r < 0 ? r + 360 : r;
 }
 
 void scalehp_video_close(scalehp_video* v) { delete v; }

@@ -24,6 +24,18 @@ long scalehp_video_count_frames(scalehp_video* v);
 // the next call on `v`, and sets *width, *height; null past the end or on a
 // frame that does not decode.
 const unsigned char* scalehp_video_next(scalehp_video* v, int* width, int* height);
+
+// Motion JPEG: each frame is one JPEG, which the tool decodes itself (with the engine's
+// libjpeg reader: a damaged frame is refused, not concealed, and a frame of another size than
+// the stream's first is its own size; OpenCV gave every frame the header's size, garbled).
+// 1 if `v` is such a stream, opened to give its frames' bytes (scalehp_video_next_jpeg).
+int scalehp_video_is_mjpeg(scalehp_video* v);
+// The next frame's JPEG bytes, valid until the next call on `v`, their count in *size; null
+// past the end.
+const unsigned char* scalehp_video_next_jpeg(scalehp_video* v, long* size);
+// The clockwise rotation, 0, 90, 180 or 270 degrees, that shows the frames upright (the
+// container's display matrix), which scalehp_video_next applies and the JPEG bytes do not.
+int scalehp_video_rotation(scalehp_video* v);
 void scalehp_video_close(scalehp_video* v);
 
 #ifdef __cplusplus
