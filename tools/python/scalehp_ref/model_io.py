@@ -201,11 +201,14 @@ def average_models(paths, box_threshold=None):
     acc = {k: v.double() if v.is_floating_point() else v.clone() for k, v in ref.items()}
     for path in paths[1:]:
         m = load_model(path)
-        if m.cfg != first.cfg:
-            diff = sorted(k for k in set(m.cfg) | set(first.cfg) if m.cfg.get(k) != first.cfg.get(k))
+        # the score threshold is inference's alone: a given box_threshold replaces the files'
+        diff = sorted(k for k in set(m.cfg) | set(first.cfg) if m.cfg.get(k) != first.cfg.get(k)
+                      and not (k == "box_threshold" and box_threshold is not None))
+        if diff:
+            hint = "; --box-threshold T gives the average one" if diff[0] == "box_threshold" else ""
             raise ModelFileError(f"{path}: configuration differs from {paths[0]}'s in "
                                  f"'{diff[0]}' ({m.cfg.get(diff[0])!r} against "
-                                 f"{first.cfg.get(diff[0])!r})")
+                                 f"{first.cfg.get(diff[0])!r}){hint}")
         for k, v in m.state_dict_for_export().items():
             if v.is_floating_point():
                 acc[k] += v.double()

@@ -167,6 +167,15 @@ def test_average_rejects_one_file_another_configuration_and_a_bad_file(tmp_path)
     write_model(tmp_path / "b.safetensors", m.state_dict_for_export(), cfg)
     with pytest.raises(ModelFileError, match="b.safetensors: configuration differs .* 'nms_iou'"):
         average_models([tmp_path / "a.safetensors", tmp_path / "b.safetensors"])
+    # The score threshold is inference's alone: files that differ in it alone average under a
+    # given --box-threshold (refused whatever it was), and without one the refusal says so.
+    write_model(tmp_path / "t2.safetensors", m.state_dict_for_export(), dict(m.cfg, box_threshold=0.31))
+    pair = [tmp_path / "a.safetensors", tmp_path / "t2.safetensors"]
+    with pytest.raises(ModelFileError, match="'box_threshold' .*; --box-threshold T gives the average one"):
+        average_models(pair)
+    assert average_models(pair, box_threshold=0.25).cfg["box_threshold"] == 0.25
+    with pytest.raises(ModelFileError, match="'nms_iou'"):
+        average_models([tmp_path / "a.safetensors", tmp_path / "b.safetensors"], box_threshold=0.25)
     sd = m.state_dict_for_export()
     ints = [k for k, v in sd.items() if not v.is_floating_point()]
     assert ints
