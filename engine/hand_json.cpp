@@ -154,7 +154,13 @@ std::vector<Joints3d> load_xyz_list(const std::string& path, bool allow_submissi
   }
   std::vector<Joints3d> out;
   out.reserve(xyz->size());
-  for (std::size_t i = 0; i < xyz->size(); ++i) out.push_back(joints3((*xyz)[i], path, at(prefix, i)));
+  for (std::size_t i = 0; i < xyz->size(); ++i) {
+    if ((*xyz)[i].is_null())  // ref.py's data.py says it in the same words
+      fail(path, at(prefix, i),
+           "null, an image without a hand: this list holds one hand per sample (a synthetic dataset's "
+           "xyz.json has null where its hands.json has no hand, and eval --data DIR reads hands.json)");
+    out.push_back(joints3((*xyz)[i], path, at(prefix, i)));
+  }
   return out;
 }
 

@@ -266,6 +266,15 @@ TEST_F(CliSolveEval, EvalRejectsBadFiles) {
   p = list_of(f.pred);
   p[1].erase(0);
   expect_rejected("eval --gt-xyz " + gt + " --pred-xyz " + write("rows.json", p), {"rows.json", "[1]", "expected 21 rows"});
+  // A synthetic dataset's xyz.json says null for an image without hands: said as such, with
+  // what evaluates that dataset (it was "expected 21 rows of 3 numbers, got null").
+  nlohmann::json with_null = list_of(f.gt);
+  with_null[1] = nullptr;
+  expect_rejected(
+      "eval --gt-xyz " + write("xyz.json", with_null) + " --pred-xyz " + pred,
+      {"xyz.json: [1]: null, an image without a hand: this list holds one hand per sample (a synthetic "
+       "dataset's xyz.json has null where its hands.json has no hand, and eval --data DIR reads "
+       "hands.json)"});
   // The submission form is for predictions only, and needs matching lists.
   const nlohmann::json sub = nlohmann::json::array({list_of(f.pred), nlohmann::json::array({1, 2})});
   expect_rejected("eval --gt-xyz " + gt + " --pred-xyz " + write("sub.json", sub), {"sub.json", "verts_list has 2"});

@@ -265,6 +265,10 @@ class HandDataset:
                 raise ValueError(f"{root}: neither hands.json nor xyz.json")
             xyz = _list(_load_json(xp), xp)
             for i, x in enumerate(xyz):
+                if x is None:  # engine/hand_json.cpp load_xyz_list, in its words
+                    raise ValueError(f"{xp}: [{i}]: null, an image without a hand: this list holds one hand per "
+                                     "sample (a synthetic dataset's xyz.json has null where its hands.json has no "
+                                     "hand, and eval --data DIR reads hands.json)")
                 _array(x, (21, 3), f"{xp}: [{i}]")
             for i, x in enumerate(xyz[:len(self.K)]):
                 _check_xyz(x, f"{xp}: [{i}]")

@@ -969,6 +969,9 @@ def test_a_datasets_json_of_the_wrong_structure_is_refused_alike(tmp_path):
         ([("hands.json", None), edited("xyz.json", lambda x: x.append(x[0]))], "xyz.json: 5 poses but 4 intrinsics"),
         ([("hands.json", None), edited("xyz.json", lambda x: x[3][7].__setitem__(1, "0.1"))],
          "xyz.json: [3][7][1]: expected a number, got string"),
+        ([("hands.json", None), edited("xyz.json", lambda x: x.__setitem__(2, None))],
+         "xyz.json: [2]: null, an image without a hand: this list holds one hand per sample (a synthetic "
+         "dataset's xyz.json has null where its hands.json has no hand, and eval --data DIR reads hands.json)"),
     ]
     ref_py = [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval", "--model", model]
     for changes, want in cases:
