@@ -591,11 +591,26 @@ def stdin_inputs(a):
         a.image = stdin_path(image, "-" if a.fn is cmd_infer else "--image -", "image")
 
 
+def refuse_empty_values(p, args):
+    """An option's empty value would read as the option left out, or as a file named "": refused
+    as scalehp refuses it (tools/scalehp/model_cli.cpp option_value), in argparse's form."""
+    subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
+    if not args or not subs or args[0] not in subs[0].choices:
+        return
+    sub = subs[0].choices[args[0]]
+    for option, value in zip(args[1:], args[2:]):
+        action = sub._option_string_actions.get(option)
+        if action is not None and action.nargs != 0 and value == "":
+            sub.error(f"argument {option}: needs a value, got an empty one")
+
+
 def main(argv=None):
     p = parser()
     stdout, sys.stdout = sys.stdout, CheckedStdout(sys.stdout)
     try:
-        a = p.parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+        args = join_negative_values(sys.argv[1:] if argv is None else list(argv))
+        refuse_empty_values(p, args)
+        a = p.parse_args(args)
         warning = blas_oversubscription(getattr(a, "threads", None))
         if warning:
             print(f"warning: {warning}", file=sys.stderr)

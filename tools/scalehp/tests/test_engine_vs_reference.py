@@ -1233,7 +1233,8 @@ def test_a_count_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
             assert eng.stderr.splitlines()[-1] == f"scalehp eval: {data}: no such directory", (count, eng.stderr)
             assert ref.stderr.splitlines()[-1].endswith(f"{data}: no such directory"), (count, ref.stderr)
             continue
-        want = f"--limit needs a whole number {refused[count]}, got '{count}'"
+        want = (f"--limit needs a whole number {refused[count]}, got '{count}'" if count else
+                "--limit needs a value, got an empty one")  # every option's, in both tools
         assert eng.stderr.splitlines()[-1] == "scalehp eval: " + want, (count, eng.stderr)
         assert ref.stderr.splitlines()[-1] == "ref.py eval: error: argument " + want.replace(" needs", ": needs"), \
             (count, ref.stderr)
