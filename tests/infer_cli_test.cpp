@@ -91,6 +91,29 @@ class InferCli : public test::CliTest {
   CliRun infer(const std::string& image, const std::string& extra = "", const std::string& model = kModel) {
     return run("infer '" + image + "' --model '" + model + "' " + kK + " --backend cpu --json " + extra);
   }
+  // A 2-frame clip of the test image at `name` (MP4 or QuickTime, in `fourcc`), and at `turned`
+  // a copy whose track header says to show it turned by 90 degrees, as ffmpeg's rotate=90
+  // writes it; false if OpenCV writes no such clip.
+  bool write_turned_clip(const std::string& name, int fourcc, const std::string& turned) {
+    const cv::Mat frame = cv::imread(kImage);
+    {
+      cv::VideoWriter w(path(name), fourcc, 10, frame.size());
+      if (!w.isOpened()) return false;
+      for (int i = 0; i < 2; ++i) w.write(frame);
+    }
+    std::vector<uint8_t> b = bytes_of(path(name));
+    const char kTkhd[] = "tkhd";
+    const auto tkhd = std::search(b.begin(), b.end(), kTkhd, kTkhd + 4);
+    EXPECT_NE(tkhd, b.end());
+    EXPECT_EQ(tkhd[4], 0);  // version 0: the matrix 44 bytes after the box's type
+    if (tkhd == b.end() || tkhd[4] != 0) return false;
+    const int32_t matrix[9] = {0, -65536, 0, 65536, 0, 0, 0, 0, 1 << 30};
+    for (int k = 0; k < 9; ++k)
+      for (int byte = 0; byte < 4; ++byte)
+        tkhd[44 + 4 * k + byte] = uint8_t(uint32_t(matrix[k]) >> (24 - 8 * byte));
+    write(turned, b);
+    return true;
+  }
   // A bad-input run: exit 2, one "error"/"scalehp" line that mentions `what`.
   void expect_refused(const CliRun& r, const std::string& what) {
     EXPECT_EQ(r.rc, 2) << r.err;
@@ -513,24 +536,8 @@ TEST_F(InferCli, AVideoIsKnownByItsBytesWhateverItsName) {
 // header; its frames are read as shown, turned (OpenCV applies the display
 // matrix), as an image's EXIF orientation is applied: K is for that view.
 TEST_F(InferCli, AVideosRotationIsAppliedAsAnImagesExifOrientationIs) {
-  const cv::Mat frame = cv::imread(kImage);
-  {
-    cv::VideoWriter w(path("clip.mp4"), cv::VideoWriter::fourcc('m', 'p', '4', 'v'), 10, frame.size());
-    if (!w.isOpened()) GTEST_SKIP() << "OpenCV writes no MP4 here";
-    for (int i = 0; i < 2; ++i) w.write(frame);
-  }
-  std::vector<uint8_t> b = bytes_of(path("clip.mp4"));
-  const char kTkhd[] = "tkhd";
-  const auto tkhd = std::search(b.begin(), b.end(), kTkhd, kTkhd + 4);
-  ASSERT_NE(tkhd, b.end());
-  ASSERT_EQ(tkhd[4], 0);  // version 0: the matrix 44 bytes after the box's type
-  const int32_t turned[9] = {0, -65536, 0, 65536,  0,
-                             0, 0,      0, 1 << 30};  // 90 degrees, as ffmpeg's rotate=90 writes
-  for (int k = 0; k < 9; ++k)
-    for (int byte = 0; byte < 4; ++byte)
-      tkhd[44 + 4 * k + byte] = uint8_t(uint32_t(turned[k]) >> (24 - 8 * byte));
-  std::ofstream(path("portrait.mp4"), std::ios::binary)
-      .write(reinterpret_cast<const char*>(b.data()), long(b.size()));
+  if (!write_turned_clip("clip.mp4", cv::VideoWriter::fourcc('m', 'p', '4', 'v'), "portrait.mp4"))
+    GTEST_SKIP() << "OpenCV writes no MP4 here";
   // The encoder keeps even sizes: the stored frame's size is what clip.mp4 gives.
   const auto frame_size = [&](const std::string& file) {
     const CliRun r =
@@ -804,22 +811,8 @@ TEST_F(InferCli, AMotionJpegVideoWhoseFrameSizeChangesGivesEachFrameAtItsSize) {
 // decoded by the engine, are turned as OpenCV turns those it decodes, clockwise by the angle:
 // a frame gives what its JPEG, turned so and saved as an image, gives.
 TEST_F(InferCli, AMotionJpegVideosRotationIsApplied) {
-  const cv::Mat frame = cv::imread(kImage);
-  {
-    cv::VideoWriter w(path("clip.mov"), cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10, frame.size());
-    if (!w.isOpened()) GTEST_SKIP() << "OpenCV writes no Motion JPEG QuickTime file here";
-    for (int i = 0; i < 2; ++i) w.write(frame);
-  }
-  std::vector<uint8_t> b = bytes_of(path("clip.mov"));
-  const char kTkhd[] = "tkhd";
-  const auto tkhd = std::search(b.begin(), b.end(), kTkhd, kTkhd + 4);
-  ASSERT_NE(tkhd, b.end());
-  ASSERT_EQ(tkhd[4], 0);  // version 0: the matrix 44 bytes after the box's type
-  const int32_t turned[9] = {0, -65536, 0, 65536, 0, 0, 0, 0, 1 << 30};  // 90 degrees
-  for (int k = 0; k < 9; ++k)
-    for (int byte = 0; byte < 4; ++byte)
-      tkhd[44 + 4 * k + byte] = uint8_t(uint32_t(turned[k]) >> (24 - 8 * byte));
-  write("portrait.mov", b);
+  if (!write_turned_clip("clip.mov", cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), "portrait.mov"))
+    GTEST_SKIP() << "OpenCV writes no Motion JPEG QuickTime file here";
   cv::VideoCapture raw(path("portrait.mov"), cv::CAP_FFMPEG);
   ASSERT_TRUE(raw.set(cv::CAP_PROP_FORMAT, -1));
   ASSERT_EQ(raw.get(cv::CAP_PROP_ORIENTATION_META), 90.0);
