@@ -43,10 +43,10 @@ const char* kUsage =
     "FILE.npy\n"
     "       scalehp op --list\n\n"
     "Runs one op on .npy inputs (float32; int32/int64 where an input is an index or shape) and writes\n"
-    "its output: --out FILE.npy or --out NAME=FILE.npy, one per output for ops with several. Each\n"
-    "input, attribute and output is given once. --device picks the Vulkan device (index or name\n"
-    "substring); --validation turns the Khronos validation layer on (as SCALEHP_VALIDATION=1 does)\n"
-    "and fails on any message.\n";
+    "its output: --out FILE.npy or --out NAME=FILE.npy, one per output for ops with several, on\n"
+    "--backend vulkan (the default) or cpu, its Eigen reference. Each input, attribute and output\n"
+    "is given once. --device picks the Vulkan device (index or name substring); --validation\n"
+    "turns the Khronos validation layer on (as SCALEHP_VALIDATION=1 does) and fails on any message.\n";
 
 int run_op(const std::vector<std::string>& args) {
   if (args.empty()) throw InputError("missing op name (scalehp op --list shows them)");
@@ -165,5 +165,5 @@ int run_op(const std::vector<std::string>& args) {
 
 }  // namespace
 
-SCALEHP_COMMAND(op, "op NAME --backend vulkan|cpu --in KEY=FILE.npy ... --out FILE.npy",
+SCALEHP_COMMAND(op, "op NAME [--backend vulkan|cpu] --in KEY=FILE.npy ... --out FILE.npy",
                 "run one op on .npy inputs (op --list: every op)", run_op);
