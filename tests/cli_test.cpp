@@ -262,7 +262,12 @@ TEST_F(Cli, BenchRefusesOptionsThatSelectNothing) {
       // a median of at least 3 runs: --reps 1 was taken as 3, unsaid
       {"bench ops --reps 1", "scalehp bench: --reps needs a whole number >= 3, got '1'"},
       {"bench ops --reps 100000000000",
-       "scalehp bench: --reps: at most 100000 runs a case, got 100000000000"},
+       "scalehp bench: --reps needs a whole number <= 100000, got '100000000000'"},
+      // past an int: "a median of -1294967296 runs", then map::at
+      {"bench --image " + img + " --backends cpu --reps 3000000000",
+       "scalehp bench: --reps needs a whole number <= 100000, got '3000000000'"},
+      {"bench --image " + img + " --backends cpu --profile 3000000000",
+       "scalehp bench: --profile needs a whole number <= 100000, got '3000000000'"},
   };
   for (const auto& [args, want] : cases) {
     std::string out;

@@ -274,8 +274,9 @@ int bench_model(const std::vector<std::string>& args) {
           std::string("--") + what + " -: the PyTorch reference reads the " + what +
           " again, which a pipe cannot give twice: name its file, or leave torch out of --backends");
   check_one_stdin(a.get("--image") == "-", "--image -", a.get("--model") == "-", "--model -");
-  const int reps = int(parse_count("--reps", a.get("--reps", "5"), 1));
-  const int profile = a.has("--profile") ? int(parse_count("--profile", a.get("--profile"), 1)) : 0;
+  // Bounded to fit an int: --reps 3000000000 ran "a median of -1294967296 runs" and failed in map::at.
+  const int reps = int(parse_count("--reps", a.get("--reps", "5"), 1, 100000));
+  const int profile = a.has("--profile") ? int(parse_count("--profile", a.get("--profile"), 1, 100000)) : 0;
   const double thr = a.has("--box-threshold") ? parse_score("--box-threshold", a.get("--box-threshold")) : -1;
   const std::string image = stdin_path(a.get("--image"), "--image -", "image");
   const std::vector<uint8_t> file = read_file_bytes(image, "image file");

@@ -337,11 +337,9 @@ int run_bench(const std::vector<std::string>& args) {
     auto value = [&]() -> const std::string& { return cli::option_value(args, &i); };
     if (args[i] == "--filter")
       o.filter = value();
-    else if (args[i] == "--reps") {  // the median of at least 3 runs (it took --reps 1 as 3, unsaid)
-      const long reps = cli::parse_count("--reps", value(), 3);
-      if (reps > 100000) throw InputError("--reps: at most 100000 runs a case, got " + std::to_string(reps));
-      o.max_reps = int(reps);
-    } else if (args[i] == "--only")
+    else if (args[i] == "--reps")  // the median of at least 3 runs (it took --reps 1 as 3, unsaid)
+      o.max_reps = int(cli::parse_count("--reps", value(), 3, 100000));
+    else if (args[i] == "--only")
       o.only = value();
     else if (args[i] == "--device")
       o.device = value();

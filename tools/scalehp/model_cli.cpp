@@ -138,7 +138,7 @@ double parse_number(const std::string& flag, const std::string& text) {
   return x;
 }
 
-long parse_count(const std::string& flag, const std::string& text, long least) {
+long parse_count(const std::string& flag, const std::string& text, long least, long most) {
   // [+-] ASCII digits, spaces or tabs around them, as ref.py's int_at_least reads a count:
   // "5.0" and "1e1" are not counts in either tool.
   const std::string t = trim_blanks(text);
@@ -153,6 +153,8 @@ long parse_count(const std::string& flag, const std::string& text, long least) {
   const long v = digits ? std::strtol(t.c_str(), nullptr, 10) : 0;
   if (!digits || v < least)
     throw InputError(flag + " needs a whole number >= " + std::to_string(least) + ", got '" + text + "'");
+  if (v > most)
+    throw InputError(flag + " needs a whole number <= " + std::to_string(most) + ", got '" + text + "'");
   return v;
 }
 
