@@ -43,7 +43,8 @@ const char kHelp[] =
     "has; its backbone/encoder split is the share measured by a second engine with a query\n"
     "after every dispatch, run alternately (its slower total is printed too). --profile N lists\n"
     "the N costliest nodes, each node of every layer as one line: on Vulkan by those timestamps,\n"
-    "on the CPU backend by each node's time in the timed runs.\n";
+    "on the CPU backend by each node's time in the timed runs. --reps N: the timed runs after the\n"
+    "first (1 to 100000, default 5).\n";
 
 const std::vector<std::string> kStages = {"preprocess", "backbone", "encoder", "query_selection", "decoder",
                                           "filter", "hand_decoder", "solver", "total"};
