@@ -44,6 +44,14 @@ const std::string kK = "--K 129.8,129.8,58.5,37";
 using test::CliRun;
 using test::slurp;
 
+// The "image" of each result of {"images": [...]}, in order.
+std::vector<std::string> image_names(const std::string& json) {
+  std::vector<std::string> names;
+  const nlohmann::json doc = nlohmann::json::parse(json);  // alive through the loop
+  for (const auto& im : doc.at("images")) names.push_back(im.at("image"));
+  return names;
+}
+
 std::vector<uint8_t> bytes_of(const std::string& p) {
   const std::string s = slurp(p);
   return {s.begin(), s.end()};
@@ -320,11 +328,8 @@ TEST_F(InferCli, DirectoriesOfImagesAndVideosAreReadInNameOrder) {
   std::ofstream(path("dir/notes.txt")) << "not an input";
   const CliRun r = infer(path("dir"), "--out '" + path("out") + "'");
   ASSERT_EQ(r.rc, 0) << r.err;
-  std::vector<std::string> names;
-  const nlohmann::json j = nlohmann::json::parse(r.out);
-  for (const auto& im : j["images"]) names.push_back(im["image"]);
-  EXPECT_EQ(names, (std::vector<std::string>{path("dir/a.png"), path("dir/b.avi#0"), path("dir/b.avi#1"),
-                                             path("dir/c.png")}));
+  EXPECT_EQ(image_names(r.out), (std::vector<std::string>{path("dir/a.png"), path("dir/b.avi#0"),
+                                                          path("dir/b.avi#1"), path("dir/c.png")}));
   EXPECT_TRUE(fs::exists(path("out/b_000001_overlay.png")));
   fs::create_directories(path("empty"));
   std::ofstream(path("empty/notes.txt")) << "not an input";
@@ -349,10 +354,8 @@ TEST_F(InferCli, ADirectoryReadsEveryImageKindAndSaysWhatItLeavesOut) {
   fs::copy_file(kImage, path("dir/sub/d.png"));
   const CliRun r = infer(path("dir"));
   ASSERT_EQ(r.rc, 0) << r.err;
-  std::vector<std::string> names;
-  const nlohmann::json listed = nlohmann::json::parse(r.out);
-  for (const auto& im : listed["images"]) names.push_back(im["image"]);
-  EXPECT_EQ(names, (std::vector<std::string>{path("dir/a.png"), path("dir/b.jpe"), path("dir/c.pfm")}));
+  EXPECT_EQ(image_names(r.out),
+            (std::vector<std::string>{path("dir/a.png"), path("dir/b.jpe"), path("dir/c.pfm")}));
   EXPECT_NE(r.err.find("note: " + path("dir") +
                        ": 1 subdirectory (such as sub) not read: a directory's own files only; name one to "
                        "read it; 1 other file (such as notes.txt) left out: neither an image's name nor a "
@@ -517,10 +520,8 @@ TEST_F(InferCli, AVideoIsKnownByItsBytesWhateverItsName) {
   std::ofstream(path("dir/app.ts")) << "export const x = 1;\n";
   const CliRun dir = infer(path("dir"));
   ASSERT_EQ(dir.rc, 0) << dir.err;
-  std::vector<std::string> names;
-  const nlohmann::json listed = nlohmann::json::parse(dir.out);
-  for (const auto& im : listed["images"]) names.push_back(im["image"]);
-  EXPECT_EQ(names, (std::vector<std::string>{path("dir/a.png"), path("dir/b.dat#0"), path("dir/b.dat#1")}));
+  EXPECT_EQ(image_names(dir.out),
+            (std::vector<std::string>{path("dir/a.png"), path("dir/b.dat#0"), path("dir/b.dat#1")}));
   // Standard input: a file behind it is read as a video; a pipe cannot be read
   // ahead, so a video through one is refused by its name.
   const std::string stdin_args = "infer - --model '" + kModel + "' " + kK + " --backend cpu --json";
