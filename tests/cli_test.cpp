@@ -263,6 +263,9 @@ TEST_F(Cli, BenchRefusesOptionsThatSelectNothing) {
       {"bench ops --reps 1", "scalehp bench: --reps needs a whole number >= 3, got '1'"},
       {"bench ops --reps 100000000000",
        "scalehp bench: --reps needs a whole number <= 100000, got '100000000000'"},
+      // past the grammar's 10^15 too: the option's own bound, not the grammar's
+      {"bench ops --reps 99999999999999999999",
+       "scalehp bench: --reps needs a whole number <= 100000, got '99999999999999999999'"},
       // past an int: "a median of -1294967296 runs", then map::at
       {"bench --image " + img + " --backends cpu --reps 3000000000",
        "scalehp bench: --reps needs a whole number <= 100000, got '3000000000'"},

@@ -146,15 +146,14 @@ long parse_count(const std::string& flag, const std::string& text, long least, l
   const bool digits = t.size() > sign && std::all_of(t.begin() + long(sign), t.end(),
                                                      [](char c) { return c >= '0' && c <= '9'; });
   // Past 10^15 a count is refused, in ref.py as here; 16 digits still fit a long.
-  constexpr long kMost = 1000000000000000;
   const std::string body = digits ? t.substr(std::min(t.find_first_not_of('0', sign), t.size())) : "";
-  if (digits && t[0] != '-' && (body.size() > 16 || std::strtol(body.c_str(), nullptr, 10) > kMost))
-    throw InputError(flag + " needs a whole number <= " + std::to_string(kMost) + ", got '" + text + "'");
-  const long v = digits ? std::strtol(t.c_str(), nullptr, 10) : 0;
+  const bool huge =
+      digits && t[0] != '-' && (body.size() > 16 || std::strtol(body.c_str(), nullptr, 10) > kMostCount);
+  const long v = digits && !huge ? std::strtol(t.c_str(), nullptr, 10) : 0;
+  if (huge || v > most)
+    throw InputError(flag + " needs a whole number <= " + std::to_string(most) + ", got '" + text + "'");
   if (!digits || v < least)
     throw InputError(flag + " needs a whole number >= " + std::to_string(least) + ", got '" + text + "'");
-  if (v > most)
-    throw InputError(flag + " needs a whole number <= " + std::to_string(most) + ", got '" + text + "'");
   return v;
 }
 

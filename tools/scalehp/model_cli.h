@@ -49,8 +49,10 @@ Intrinsics<double> parse_K(const std::string& text);
 // digits, at most 10^15); a score threshold in [0, 1). Anything else is an
 // InputError naming the flag.
 double parse_number(const std::string& flag, const std::string& text);
-// `most` bounds a count that sizes work (a run's repetitions), below the grammar's 10^15.
-long parse_count(const std::string& flag, const std::string& text, long least, long most = 1000000000000000);
+// The largest count the grammar takes, in ref.py as here. `most` bounds a count that sizes work
+// (a run's repetitions) below it.
+constexpr long kMostCount = 1000000000000000;
+long parse_count(const std::string& flag, const std::string& text, long least, long most = kMostCount);
 double parse_score(const std::string& flag, const std::string& text);
 // A 3×3 matrix, or a list of them (one per image, in input order).
 std::vector<Intrinsics<double>> read_K_json(const std::string& path);
