@@ -85,6 +85,28 @@ class ImagesJson {
   bool started_ = false;
 };
 
+// Closes what `images` printed where an error ends the run before dismiss() (a full disk under
+// --out), so that standard output still holds one well-formed JSON document.
+class CloseOnError {
+ public:
+  CloseOnError(ImagesJson& images, bool armed) : images_(images), armed_(armed) {}
+  ~CloseOnError() {
+    if (!armed_ || !images_.started()) return;
+    images_.finish();
+    try {  // where standard output itself failed, the error in hand says so, once
+      flush_stdout();
+    } catch (const Error&) {
+    }
+  }
+  CloseOnError(const CloseOnError&) = delete;
+  CloseOnError& operator=(const CloseOnError&) = delete;
+  void dismiss() { armed_ = false; }
+
+ private:
+  ImagesJson& images_;
+  bool armed_;
+};
+
 // --K-size "W,H" (or "WxH"): the image size the intrinsics were given for.
 std::pair<int, int> parse_K_size(const std::string& text) {
   const size_t sep = text.find_first_of(",x");
@@ -593,90 +615,79 @@ int run_infer(const std::vector<std::string>& args) {
   };
   const StopOnSignal stop_on_signal;
   bool stopped = false;  // by a signal, with images or frames left unread
-  // A run that cannot go on (a full disk under --out) ends with the images printed so far
-  // still one well-formed JSON document.
-  try {
-    for (const Input& in : inputs) {
-      if ((stopped = stop_signal != 0)) break;
-      const std::string& stem = in.stem;
-      const long here = first;
-      first += in.frames;
-      if (!in.video) {
-        RgbImage img;
-        DecodeNotes notes;
-        try {
-          const ReadingInput now = reading();
-          img = load_image(in.path, &notes);
-        } catch (const InputError& e) {
-          skip(e);
-          continue;
-        }
-        for (const std::string& n : notes.conversions)
-          std::fprintf(stderr, "note: %s: %s\n", terminal_text(in.path).c_str(), n.c_str());
-        process(in.path, stem, img, here, false);
+  CloseOnError close_on_error(images, json && !single);
+  for (const Input& in : inputs) {
+    if ((stopped = stop_signal != 0)) break;
+    const std::string& stem = in.stem;
+    const long here = first;
+    first += in.frames;
+    if (!in.video) {
+      RgbImage img;
+      DecodeNotes notes;
+      try {
+        const ReadingInput now = reading();
+        img = load_image(in.path, &notes);
+      } catch (const InputError& e) {
+        skip(e);
         continue;
       }
-      long frames = 0;
-      bool left = false;               // the frames after one whose K was refused, left unread
-      std::optional<InputError> none;  // why the video gave no frame: it counts as one input
-      try {
-        VideoFile video = [&] {
-          const ReadingInput now = reading();
-          return VideoFile(in.path);
-        }();
-        RgbImage img;
-        auto next = [&] {
-          const ReadingInput now = reading();
-          return video.next(&img);
-        };
-        while (!(stopped = stop_signal != 0)) {  // process() reports its own errors
-          try {
-            if (!next()) break;
-          } catch (const InputError& e) {  // a Motion JPEG frame that does not decode: the next may
-            skip(e);
-            ++frames;
-            continue;
-          }
-          process(in.path + "#" + std::to_string(frames), stem + frame_suffix(frames), img,
-                  frames < in.frames ? here + frames : -1, true);
+      for (const std::string& n : notes.conversions)
+        std::fprintf(stderr, "note: %s: %s\n", terminal_text(in.path).c_str(), n.c_str());
+      process(in.path, stem, img, here, false);
+      continue;
+    }
+    long frames = 0;
+    bool left = false;               // the frames after one whose K was refused, left unread
+    std::optional<InputError> none;  // why the video gave no frame: it counts as one input
+    try {
+      VideoFile video = [&] {
+        const ReadingInput now = reading();
+        return VideoFile(in.path);
+      }();
+      RgbImage img;
+      auto next = [&] {
+        const ReadingInput now = reading();
+        return video.next(&img);
+      };
+      while (!(stopped = stop_signal != 0)) {  // process() reports its own errors
+        try {
+          if (!next()) break;
+        } catch (const InputError& e) {  // a Motion JPEG frame that does not decode: the next may
+          skip(e);
           ++frames;
-          // One K for every frame: the next frames of this size would each be refused
-          // alike, a line apiece (9000 for five minutes at 30 fps).
-          if ((left = k_refused && Ks.size() == 1)) {
-            std::fprintf(stderr,
-                         "note: %s: its other frames left unread: of the same size, with the same K, they "
-                         "would be refused alike\n",
-                         terminal_text(in.path).c_str());
-            break;
-          }
+          continue;
         }
-        if (frames == 0) throw InputError(in.path + ": no frame of the video decodes");
-      } catch (const InputError& e) {
-        none = e;
+        process(in.path + "#" + std::to_string(frames), stem + frame_suffix(frames), img,
+                frames < in.frames ? here + frames : -1, true);
+        ++frames;
+        // One K for every frame: the next frames of this size would each be refused
+        // alike, a line apiece (9000 for five minutes at 30 fps).
+        if ((left = k_refused && Ks.size() == 1)) {
+          std::fprintf(stderr,
+                       "note: %s: its other frames left unread: of the same size, with the same K, they "
+                       "would be refused alike\n",
+                       terminal_text(in.path).c_str());
+          break;
+        }
       }
-      if (stopped) break;  // the video's frames are not all read: nothing to say of their count
-      if (const long steps = std::max(frames, 1L); steps != in.frames && bar)
-        bar->set_total(expected += steps - in.frames);
-      if (none) skip(*none);
-      if (frames != in.frames && frames > 0 && !left && !in.stream) {  // a stream's header was not read
-        if (Ks.size() != 1)  // the per-frame intrinsics were given for the frames counted before
-          fail(InputError(in.path + ": " + std::to_string(frames) + " frames read, " +
-                          std::to_string(in.frames) + " counted before"));
-        else
-          std::fprintf(stderr, "note: %s: %ld frame%s read; the file declares %ld\n",
-                       terminal_text(in.path).c_str(), frames, frames == 1 ? "" : "s", in.frames);
-      }
+      if (frames == 0) throw InputError(in.path + ": no frame of the video decodes");
+    } catch (const InputError& e) {
+      none = e;
     }
-  } catch (const std::exception&) {
-    if (json && !single && images.started()) {
-      images.finish();
-      try {  // where standard output itself failed, the error in hand says so, once
-        flush_stdout();
-      } catch (const Error&) {
-      }
+    if (stopped) break;  // the video's frames are not all read: nothing to say of their count
+    if (const long steps = std::max(frames, 1L); steps != in.frames && bar)
+      bar->set_total(expected += steps - in.frames);
+    if (none) skip(*none);
+    if (frames != in.frames && frames > 0 && !left && !in.stream) {  // a stream's header was not read
+      if (Ks.size() != 1)  // the per-frame intrinsics were given for the frames counted before
+        fail(InputError(in.path + ": " + std::to_string(frames) + " frames read, " +
+                        std::to_string(in.frames) + " counted before"));
+      else
+        std::fprintf(stderr, "note: %s: %ld frame%s read; the file declares %ld\n",
+                     terminal_text(in.path).c_str(), frames, frames == 1 ? "" : "s", in.frames);
     }
-    throw;
   }
+  close_on_error.dismiss();
   if (bar) bar->finish();
   if (stopped) {
     const int sig = stop_signal;
