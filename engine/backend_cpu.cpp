@@ -107,7 +107,9 @@ void CpuBackend::run() {
       }
       // Poison: a reference that leaves an output element unwritten shows NaN
       // (a fresh int32 output is zeroed, one from the pool is not).
-      if (v.shape != gt.shape || v.dtype != gt.dtype)
+      // A default HostTensor has the 0-d shape and no bytes: compare the size too.
+      if (v.shape != gt.shape || v.dtype != gt.dtype ||
+          v.nbytes() != size_t(numel(gt.shape)) * dtype_size(gt.dtype))
         v = gt.dtype == DType::F32 ? HostTensor(gt.shape, gt.dtype, HostTensor::Uninitialized{})
                                    : HostTensor(gt.shape, gt.dtype);
       if (v.dtype == DType::F32) v.fill(std::nanf(""));

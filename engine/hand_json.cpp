@@ -92,12 +92,17 @@ nlohmann::json load_file(const std::string& path) {
   if (const int err = errno; !in) throw InputError(path + ": cannot open file" + system_reason(err));
   std::stringstream text;
   text << in.rdbuf();
+  const std::string body = text.str();
+  // nlohmann's parser ends its input at a NUL byte: "[]\0[[...]]" read as [].
+  if (const std::size_t nul = body.find('\0'); nul != std::string::npos)
+    throw InputError(path + ": malformed JSON: a NUL byte at byte " + std::to_string(nul + 1) +
+                     " (not JSON text)");
   try {
-    return nlohmann::json::parse(text.str());
+    return nlohmann::json::parse(body);
   } catch (const nlohmann::json::exception& e) {
     // Parse errors and number overflow ("1e999"); nlohmann's message starts
     // with "[json.exception.parse_error.101] ".
-    if (const std::string nan = non_json_number(text.str()); !nan.empty())
+    if (const std::string nan = non_json_number(body); !nan.empty())
       throw InputError(path + ": malformed JSON: " + nan);
     std::string msg = e.what();
     const auto pos = msg.find("] ");

@@ -84,8 +84,10 @@ HostTensor read_npy(const std::string& path, const std::string& what) {
   const std::string descr = field(header, "descr", where);
   const std::string order = field(header, "fortran_order", where);
   const Shape shape = parse_shape(field(header, "shape", where), where);
-  if (order.find("True") != std::string::npos)
+  if (order == "True")
     throw InputError(where + ": Fortran-order arrays are not supported (save with np.ascontiguousarray)");
+  if (order != "False")
+    throw InputError(where + ": .npy header's fortran_order is '" + order + "', expected True or False");
   int64_t n = 1;
   for (int64_t d : shape) {
     if (d > 0 && n > std::numeric_limits<int32_t>::max() / d)
@@ -104,6 +106,17 @@ HostTensor read_npy(const std::string& path, const std::string& what) {
     throw InputError(where + ": dtype '" + descr +
                      "' is not supported; expected float32 (<f4) or int32/int64");
   }
+  // The file's length before its data: a header that claims 2e9 elements is
+  // refused on the spot, not after 8 GB were allocated (a pipe cannot seek:
+  // its read below says it).
+  const std::streamoff start = f.tellg();
+  if (start >= 0 && f.seekg(0, std::ios::end)) {
+    const std::streamoff end = f.tellg();
+    if (end >= start && uint64_t(end - start) < uint64_t(n) * uint64_t(elem))
+      throw InputError(where + ": file is shorter than its shape " + shape_str(shape) + " needs");
+    f.seekg(start);
+  }
+  f.clear();
   std::vector<uint8_t> raw(size_t(n) * elem);
   if (!f.read(reinterpret_cast<char*>(raw.data()), std::streamsize(raw.size())))
     throw InputError(where + ": file is shorter than its shape " + shape_str(shape) + " needs");

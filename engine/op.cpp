@@ -2,8 +2,10 @@
 
 #include <algorithm>
 #include <charconv>
+#include <cstdint>
 #include <cstdio>
 #include <cstdlib>
+#include <limits>
 #include <memory>
 
 #include "error.h"
@@ -36,6 +38,10 @@ int64_t Attrs::i(const std::string& key) const {
     used = 0;
   }
   if (used == 0 || used != s.size()) throw InputError("attribute " + key + "=" + s + " is not an integer");
+  // Kernels take sizes, strides and counts as int: 4294967297 would have run as 1.
+  if (v < -int64_t(std::numeric_limits<int32_t>::max()) || v > std::numeric_limits<int32_t>::max())
+    throw InputError("attribute " + key + "=" + s + " is out of range (an integer attribute is at most " +
+                     std::to_string(std::numeric_limits<int32_t>::max()) + " in magnitude)");
   return v;
 }
 

@@ -8,6 +8,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
 
 #include "error.h"
@@ -268,10 +269,19 @@ static std::string cache_dir() {
   return "";
 }
 
-static std::vector<char> read_file(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  if (!f) return {};
-  return std::vector<char>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+// The pipeline cache's bytes, or none: a cache that cannot be read only costs
+// compile time. Only a regular file is read: at a directory the read threw
+// ("basic_filebuf::underflow"), at a FIFO it waited forever.
+static std::vector<char> read_cache_file(const std::string& path) {
+  std::error_code ec;
+  if (!std::filesystem::is_regular_file(path, ec)) return {};
+  try {
+    std::ifstream f(path, std::ios::binary);
+    if (!f) return {};
+    return std::vector<char>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  } catch (const std::exception&) {
+    return {};
+  }
 }
 
 // $NAME as a switch: off when unset or empty, "0" or "1" else. Any other value
@@ -391,7 +401,7 @@ Context::Context(const ContextOptions& options) : force_staging_(options.force_s
       char uuid[2 * VK_UUID_SIZE + 1];
       for (unsigned i = 0; i < VK_UUID_SIZE; ++i) std::snprintf(uuid + 2 * i, 3, "%02x", info_.uuid[i]);
       cache_path_ = dir + "/pipelines-" + uuid + ".bin";
-      blob = read_file(cache_path_);
+      blob = read_cache_file(cache_path_);
     }
     VkPipelineCacheCreateInfo cci{VK_STRUCTURE_TYPE_PIPELINE_CACHE_CREATE_INFO};
     cci.initialDataSize = blob.size();
@@ -413,6 +423,11 @@ void Context::save_pipeline_cache() {
   if (vkGetPipelineCacheData(device_, pipeline_cache_, &n, nullptr) != VK_SUCCESS || n == 0) return;
   std::vector<char> data(n);
   if (vkGetPipelineCacheData(device_, pipeline_cache_, &n, data.data()) != VK_SUCCESS) return;
+  // Never into a FIFO or a device (write_file_bytes writes through them): a FIFO
+  // there would block the exit until something read it.
+  std::error_code ec;
+  const auto status = std::filesystem::status(cache_path_, ec);
+  if (std::filesystem::exists(status) && !std::filesystem::is_regular_file(status)) return;
   std::string dir = cache_path_.substr(0, cache_path_.rfind('/'));
   std::string parent = dir.substr(0, dir.rfind('/'));
   mkdir(parent.c_str(), 0755);

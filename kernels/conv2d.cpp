@@ -1,6 +1,8 @@
 // conv2d: Eigen reference (im2col + GEMM) and Vulkan dispatch.
 #include "conv2d.h"
 
+#include <cstdint>
+#include <limits>
 #include <string>
 
 #include "dispatch_grid.h"
@@ -20,11 +22,17 @@ Conv2dShape conv2d_shape(int C, int H, int W, int O, int kh, int kw, const Conv2
   if (p.stride_y <= 0 || p.stride_x <= 0) throw InputError("conv2d: stride must be positive");
   if (p.pad_top < 0 || p.pad_left < 0 || p.pad_bottom < 0 || p.pad_right < 0)
     throw InputError("conv2d: padding must not be negative");
-  const int hp = H + p.pad_top + p.pad_bottom, wp = W + p.pad_left + p.pad_right;
+  // In 64 bits: two paddings of 2e9 each fit an int, their sum does not.
+  const int64_t hp = int64_t(H) + p.pad_top + p.pad_bottom, wp = int64_t(W) + p.pad_left + p.pad_right;
   if (hp < kh || wp < kw)
     throw InputError("conv2d: kernel " + std::to_string(kh) + "x" + std::to_string(kw) +
                      " is larger than the padded input " + std::to_string(hp) + "x" + std::to_string(wp));
-  return {C, H, W, O, kh, kw, (hp - kh) / p.stride_y + 1, (wp - kw) / p.stride_x + 1};
+  const int64_t ho = (hp - kh) / p.stride_y + 1, wo = (wp - kw) / p.stride_x + 1;
+  const int64_t most = std::numeric_limits<int32_t>::max();
+  if (ho > most / O || wo > most / (O * ho))
+    throw InputError("conv2d: the output " + std::to_string(O) + "x" + std::to_string(ho) + "x" +
+                     std::to_string(wo) + " has more than 2^31 elements");
+  return {C, H, W, O, kh, kw, int(ho), int(wo)};
 }
 
 RowMatrix conv2d_reference(const ConstRowsRef& x, int H, int W, const ConstRowsRef& w, int kh, int kw,

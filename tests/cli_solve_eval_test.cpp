@@ -119,6 +119,10 @@ TEST_F(CliSolveEval, SolveRejectsBadFiles) {
   // A byte that is not UTF-8 inside a string: the parser quotes it, the message shows \xfe.
   expect_rejected("solve " + write("utf8.json", std::string("{\"K\xfe\": 1}")), {"utf8.json", "malformed JSON", "K\\xfe"});
   expect_rejected("solve " + (dir_ / "absent.json").string(), {"absent.json", "cannot open"});
+  // The parser ended its input at a NUL byte: a whole document before one ran
+  // as if nothing followed it.
+  expect_rejected("solve " + write("nul.json", good.dump() + std::string("\0[]", 3)),
+                  {"nul.json: malformed JSON: a NUL byte at byte " + std::to_string(good.dump().size() + 1)});
   expect_rejected("solve", {"expected one argument"});
   nlohmann::json j = good;
   j["hands"][1]["joints_2d"].erase(20);
@@ -256,7 +260,7 @@ TEST_F(CliSolveEval, EvalRejectsBadFiles) {
   const std::string gt = write("gt_xyz.json", list_of(f.gt)), pred = write("pred_xyz.json", list_of(f.pred));
   const std::string two = write("pred_two.json", list_of({f.pred[0], f.pred[1]}));
   expect_rejected("eval --gt-xyz " + gt + " --pred-xyz " + two, {"pred_two.json", "has 2 samples", "gt_xyz.json", "has 3"});
-  expect_rejected("eval --gt-xyz " + gt, {"needs --gt-xyz"});
+  expect_rejected("eval --gt-xyz " + gt, {"--gt-xyz GT.json and --pred-xyz"});
   expect_rejected("eval --gt-xyz " + gt + " --pred-xyz " + pred + " --frobnicate", {"unknown argument '--frobnicate'"});
   expect_rejected("eval --gt-xyz " + gt + " --pred-xyz " + write("bad.json", std::string("[[[0,0,")),
                   {"bad.json", "malformed JSON"});

@@ -1,5 +1,6 @@
 // The `scalehp` tool's op, devices subcommands and the .npy reader/writer.
 #include <gtest/gtest.h>
+#include <sys/resource.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -111,6 +112,51 @@ TEST_F(Npy, BadFilesAreInputErrorsNamingTheInput) {
   std::ofstream(path("trunc.npy"), std::ios::binary) << s.substr(0, s.size() - 8);
   EXPECT_THROW(scalehp::read_npy(path("trunc.npy")), scalehp::InputError);
   EXPECT_THROW(scalehp::read_npy(path("does_not_exist.npy")), scalehp::InputError);
+}
+
+// A header alone, as a hostile or damaged file is: the data ends where the header does.
+void write_npy_header(const std::string& path, const std::string& dict) {
+  std::string header = dict;
+  header.append(128 - 10 - header.size() - 1, ' ');
+  header += '\n';
+  std::ofstream f(path, std::ios::binary);
+  f.write("\x93NUMPY\x01\x00", 8);
+  const char len[2] = {char(header.size()), 0};
+  f.write(len, 2);
+  f << header;
+}
+
+long max_rss_kib() {
+  rusage u{};
+  getrusage(RUSAGE_SELF, &u);
+  return u.ru_maxrss;
+}
+
+// A 128-byte file whose header claims 2e9 float32 elements allocated and zeroed 8 GB (16 GB
+// as int64) before the short read refused it; the file's length is checked first. A
+// fortran_order that is neither True nor False (1) was read as C order.
+TEST_F(Npy, AHeaderIsCheckedAgainstTheFileBeforeAnyAllocation) {
+  for (const char* descr : {"<f4", "<i8"}) {
+    write_npy_header(path("huge.npy"), std::string("{'descr': '") + descr +
+                                           "', 'fortran_order': False, 'shape': (2000000000,), }");
+    const long before = max_rss_kib();
+    try {
+      scalehp::read_npy(path("huge.npy"), "input x");
+      ADD_FAILURE() << descr;
+    } catch (const scalehp::InputError& e) {
+      EXPECT_EQ(std::string(e.what()),
+                "input x (" + path("huge.npy") + "): file is shorter than its shape [2000000000] needs");
+    }
+    EXPECT_LT(max_rss_kib() - before, 256L * 1024) << descr << ": the peak grew by more than 256 MiB";
+  }
+  write_npy_header(path("order.npy"), "{'descr': '<f4', 'fortran_order': 1, 'shape': (0,), }");
+  try {
+    scalehp::read_npy(path("order.npy"));
+    ADD_FAILURE();
+  } catch (const scalehp::InputError& e) {
+    EXPECT_EQ(std::string(e.what()),
+              path("order.npy") + ": .npy header's fortran_order is '1', expected True or False");
+  }
 }
 
 // write_npy writes through write_file_bytes: a file replaced whole, no temporary left, and a
@@ -382,6 +428,95 @@ TEST_F(Cli, BadInputsExitWithCode2AndNameTheInput) {
       run("op linear --in x=" + path("s.npy") + " --in w=" + path("w.npy") + " --out " + path("o.npy"), &out),
       2);
   EXPECT_EQ(out.rfind("scalehp op: linear: input x has shape [], expected [M,K]", 0), 0u) << out;
+}
+
+// Integer attributes past an int were cast to one: conv2d pad=4294967296 ran as pad 0 with
+// exit 0, and pad=2000000000 (which fits) was said as a padded input of -294967287 rows. A
+// 0-d tensor crashed the CPU backend, whose poison wrote through a null pointer.
+TEST_F(Cli, OpRefusesAttributesPastAnIntAndRunsAScalar) {
+  std::mt19937 rng(12);
+  scalehp::write_npy(path("x.npy"), scalehp::test::random_tensor({3, 9, 9}, rng));
+  scalehp::write_npy(path("w.npy"), scalehp::test::random_tensor({4, 3, 3, 3}, rng));
+  scalehp::write_npy(path("b.npy"), scalehp::test::random_tensor({4}, rng));
+  const std::string conv = "op conv2d --backend cpu --in x=" + path("x.npy") + " --in w=" + path("w.npy") +
+                           " --in b=" + path("b.npy");
+  for (const auto& [attr, said] : std::vector<std::pair<std::string, std::string>>{
+           {"pad=4294967296",
+            "scalehp op: attribute pad=4294967296 is out of range (an integer attribute is at most "
+            "2147483647 in magnitude)\n"},
+           {"stride=-4294967295",
+            "scalehp op: attribute stride=-4294967295 is out of range (an integer attribute is at "
+            "most 2147483647 in magnitude)\n"},
+           {"pad=2000000000",
+            "scalehp op: conv2d: the output 4x4000000007x4000000007 has more than 2^31 elements\n"},
+       }) {
+    std::string out;
+    EXPECT_EQ(run(conv + " --attr " + attr + " --out " + path("o.npy"), &out), 2) << attr;
+    EXPECT_EQ(out, said) << attr;
+  }
+  EXPECT_FALSE(std::filesystem::exists(path("o.npy")));
+
+  HostTensor scalar(scalehp::Shape{});
+  scalar.f32()[0] = -1.5f;
+  scalehp::write_npy(path("s.npy"), scalar);
+  for (const char* backend : {"cpu", "vulkan"}) {
+    std::string out;
+    ASSERT_EQ(run(std::string("op exp --backend ") + backend + " --in x=" + path("s.npy") + " --out " +
+                      path("e.npy"),
+                  &out),
+              0)
+        << backend << ": " << out;
+    const HostTensor e = scalehp::read_npy(path("e.npy"));
+    EXPECT_EQ(e.shape, scalehp::Shape{}) << backend;
+    EXPECT_NEAR(e.f32()[0], std::exp(-1.5f), 1e-6) << backend;
+  }
+}
+
+// `--model --json` took "--json" as the model file ("--json: cannot open the model file"), and
+// `eval --gt-xyz --pred-xyz P` took "--pred-xyz". An op's stray argument printed its whole
+// usage on one line, each newline as \x0a; eval without a form named only one of its two.
+TEST_F(Cli, AnOptionWhereAValueBelongsIsRefusedByName) {
+  for (const auto& [args, said] : std::vector<std::pair<std::string, std::string>>{
+           {"eval --data x --model --json", "scalehp eval: --model needs a value, got the option --json\n"},
+           {"eval --gt-xyz --pred-xyz p.json",
+            "scalehp eval: --gt-xyz needs a value, got the option --pred-xyz\n"},
+           {"infer x.png --K --json", "scalehp infer: --K needs a value, got the option --json\n"},
+           {"op relu --in --out o.npy", "scalehp op: --in needs a value, got the option --out\n"},
+           {"op relu --in x=x.npy --out o.npy extra",
+            "scalehp op: unexpected argument 'extra' (see scalehp op --help)\n"},
+           {"eval",
+            "scalehp eval: needs --data DIR, or --gt-xyz GT.json and --pred-xyz PRED.json (see scalehp eval "
+            "--help)\n"},
+       }) {
+    std::string out;
+    EXPECT_EQ(run(args, &out), 2) << args;
+    EXPECT_EQ(out, said) << args;
+  }
+}
+
+// A directory at the pipeline cache's path failed every Vulkan command ("basic_filebuf::
+// underflow error reading the file: Is a directory"), and a FIFO there hung it: a cache that
+// cannot be read only costs compile time.
+TEST_F(Cli, APipelineCacheThatIsNotAFileIsPassedOver) {
+  std::mt19937 rng(13);
+  scalehp::write_npy(path("x.npy"), scalehp::test::random_tensor({2, 4}, rng));
+  const std::string op = "op relu --in x=" + path("x.npy") + " --out " + path("o.npy");
+  const std::string env = "XDG_CACHE_HOME='" + path("cache") + "'";
+  ASSERT_EQ(CliTest::run(op, env).rc, 0);
+  std::string cache;
+  for (const auto& e : std::filesystem::directory_iterator(path("cache") + "/scalehp"))
+    if (e.path().filename().string().rfind("pipelines-", 0) == 0) cache = e.path().string();
+  ASSERT_FALSE(cache.empty()) << "no pipelines-*.bin written";
+  std::filesystem::remove(cache);
+  std::filesystem::create_directory(cache);
+  scalehp::test::CliRun r = CliTest::run(op, env);
+  EXPECT_EQ(r.rc, 0) << r.err;
+  EXPECT_EQ(r.err, "");
+  std::filesystem::remove(cache);
+  ASSERT_EQ(mkfifo(cache.c_str(), 0600), 0);
+  r = CliTest::run(op, "timeout 60 env " + env);
+  EXPECT_EQ(r.rc, 0) << "124: the FIFO blocked the start; " << r.err;
+  EXPECT_EQ(r.err, "");
 }
 
 // An option's empty value read as the option left out (`--model ""` the bundled model, `--out ""`

@@ -17,7 +17,8 @@ using scalehp::test::Case;
 using scalehp::test::parity;
 
 namespace {
-const std::vector<Shape> kShapes = {{1}, {7}, {43}, {300, 256}, {1000, 3}, {5, 43, 7}};
+// {} is a 0-d tensor: one element.
+const std::vector<Shape> kShapes = {{}, {1}, {7}, {43}, {300, 256}, {1000, 3}, {5, 43, 7}};
 }
 
 TEST(Elementwise, UnaryMatchReference) {
@@ -34,6 +35,7 @@ TEST(Elementwise, InverseSigmoidEpsAttribute) {
 
 TEST(Elementwise, BinaryMatchReferenceWithBroadcast) {
   for (const char* op : {"add", "mul"}) {
+    EXPECT_TRUE(parity(op, Case{{{}, {}}}, 1e-6));
     EXPECT_TRUE(parity(op, Case{{{1}, {1}}}, 1e-6));
     EXPECT_TRUE(parity(op, Case{{{43, 7}, {43, 7}}}, 1e-6));
     EXPECT_TRUE(parity(op, Case{{{300, 256}, {256}}}, 1e-6));  // bias-like broadcast

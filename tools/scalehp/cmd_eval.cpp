@@ -70,7 +70,9 @@ EvalOptions parse_options(const std::vector<std::string>& args) {
     else if (a == "--pred-boxes") value(o.pred_boxes);
     else throw InputError("unknown argument '" + a + "' (see scalehp eval --help)");
   }
-  if (o.gt_xyz.empty() || o.pred_xyz.empty()) throw InputError("needs --gt-xyz GT.json and --pred-xyz PRED.json");
+  if (o.gt_xyz.empty() || o.pred_xyz.empty())
+    throw InputError(
+        "needs --data DIR, or --gt-xyz GT.json and --pred-xyz PRED.json (see scalehp eval --help)");
   if (o.gt_boxes.empty() != o.pred_boxes.empty()) throw InputError("--gt-boxes and --pred-boxes go together");
   return o;
 }

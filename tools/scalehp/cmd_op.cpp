@@ -96,7 +96,7 @@ int run_op(const std::vector<std::string>& args) {
         throw InputError("--out " + k + " is given twice" +
                          (def.outputs.size() > 1 ? "" : " (" + def.name + " has one output)"));
     } else {
-      throw InputError("unexpected argument '" + a + "'\n" + kUsage);
+      throw InputError("unexpected argument '" + a + "' (see scalehp op --help)");
     }
   }
   if (backend != "vulkan" && backend != "cpu")

@@ -194,6 +194,10 @@ const std::string& option_value(const std::vector<std::string>& args, size_t* i)
   const std::string& option = args[*i];
   if (*i + 1 >= args.size()) throw InputError(option + " needs a value");
   if (args[*i + 1].empty()) throw InputError(option + " needs a value, got an empty one");
+  // `--model --json` read "--json" as the model file; no value of ours starts so
+  // (a file that does is ./--json).
+  if (args[*i + 1].size() > 2 && args[*i + 1].compare(0, 2, "--") == 0)
+    throw InputError(option + " needs a value, got the option " + args[*i + 1]);
   return args[++*i];
 }
 
