@@ -1,4 +1,7 @@
 """Writing a dataset: per-image generation from (seed, index), files, contact sheet."""
+import collections
+import fcntl
+import itertools
 import json
 import os
 import signal
@@ -11,7 +14,8 @@ import numpy as np
 
 from . import appearance, camera, scene
 
-VERSION = "1.3"
+VERSION = "1.4"  # 1.4: --hands MIN is always met (docs/SYNTH.md, "Versions")
+MOST_DRAWS = 1000  # of one image's scene, before --hands MIN is said to be out of reach
 GENERATOR = "scalehp-synth"  # meta.json "generator": marks a directory this tool may replace
 
 
@@ -26,10 +30,15 @@ def generate_one(seed, index, long_edge=None, square=False, hands=(0, 3)):
     w, h = camera.sample_size(rng, long_edge, square)
     K = camera.sample_intrinsics(rng, w, h)
     n = scene.sample_hand_count(rng, *hands)
-    for _ in range(20):  # redraw when a requested hand ended up hidden or outside the view
+    # Redrawn while a hand asked for by --hands MIN ended up hidden or outside the view. The
+    # draws after the 20th are of version 1.4: 1.3 kept the 20th, short of MIN.
+    for _ in range(MOST_DRAWS):
         img, ann, _, _ = scene.make_sample(rng, w, h, K, n)
         if len(ann) >= hands[0]:
             break
+    else:
+        raise ValueError(f"image {index}: {MOST_DRAWS} draws of {n} hands at {w}x{h} px left fewer "
+                         f"than {hands[0]} in view; ask for fewer with --hands, or a larger --size")
     jpg, _ = appearance.encode_jpeg(rng, img)
     return jpg, K.tolist(), ann, (w, h)
 
@@ -39,8 +48,7 @@ def _json_line(obj):
 
 
 def _dump(path, obj):
-    with open(path, "w") as f:
-        f.write(_json_line(obj))
+    write_file(path, _json_line(obj).encode())
 
 
 class Progress:
@@ -136,34 +144,160 @@ def _journal_header(seed, long_edge, square, hands):
             "square": square, "hands_per_image": list(hands)}
 
 
+def journal_header_in(out):
+    """The arguments line of the journal in `out`, or None when there is none (or its first
+    line was cut short before it was whole)."""
+    try:
+        with open(os.path.join(out, JOURNAL), "rb") as f:
+            header = json.loads(f.readline())
+    except (OSError, ValueError):
+        return None
+    return header if isinstance(header, dict) else None
+
+
+def _entry_ok(e, index):
+    """Whether a journal line is one this tool wrote for image `index`: a line that parses but
+    lacks K (an edited or damaged journal) ended the resumed run in a KeyError."""
+    return (isinstance(e, dict) and e.get("index") == index and isinstance(e.get("bytes"), int)
+            and isinstance(e.get("crc32"), int) and isinstance(e.get("K"), list)
+            and len(e["K"]) == 3 and isinstance(e.get("hands"), list)
+            and isinstance(e.get("size"), list) and len(e["size"]) == 2)
+
+
 def _written_before(out, header):
     """The images an interrupted run with the same header left in `out`, as journal entries
     in index order: the longest prefix whose files are there whole (size and CRC-32 as the
     journal has them). None when there is no journal, or one of a run with other arguments."""
-    try:
-        with open(os.path.join(out, JOURNAL), "rb") as f:
-            lines = f.read().split(b"\n")
-    except FileNotFoundError:
+    if journal_header_in(out) != header:
         return None
-    try:
-        if json.loads(lines[0]) != header:
-            return None
-    except ValueError:  # cut short before its first line was whole
-        return None
+    with open(os.path.join(out, JOURNAL), "rb") as f:
+        lines = f.read().split(b"\n")
     entries = []
     for line in lines[1:]:
         try:
             e = json.loads(line)
-            if e["index"] != len(entries):
+            if not _entry_ok(e, len(entries)):
                 break
             with open(_image_name(out, e["index"]), "rb") as f:
                 data = f.read()
-        except (ValueError, KeyError, TypeError, OSError):  # the last line cut short by a kill
+        except (ValueError, OSError):  # the last line cut short by a kill, an image gone
             break
         if len(data) != e["bytes"] or zlib.crc32(data) != e["crc32"]:
             break
         entries.append(e)
     return entries
+
+
+OPTION_OF = {"seed": "--seed", "long_edge": "--size", "square": "--square",
+             "hands_per_image": "--hands", "version": "generator version"}
+
+
+def _arguments_apart(old, new):
+    """What differs between two journal headers, in the command's words: "--size 256, not 257"."""
+    said = []
+    for key, option in OPTION_OF.items():
+        if old.get(key) != new.get(key):
+            value = lambda v: "-".join(map(str, v)) if isinstance(v, list) else "none" if v is None else v
+            said.append(f"{option} {value(old.get(key))}, not {value(new.get(key))}")
+    return "; ".join(said) or "another generator"
+
+
+def write_file(path, data):
+    """Write `data` to `path`; an OSError names the path (a full disk's did not)."""
+    try:
+        with open(path, "wb") as f:
+            f.write(data)
+    except OSError as e:
+        raise OSError(e.errno, e.strerror, path) from None
+
+
+class _Journal:
+    """partial.jsonl: the arguments, then a line per image written. An OSError names it."""
+
+    def __init__(self, out, header, entries):
+        # Rewritten with the entries kept, so that a line cut short by a kill is not followed by
+        # the new ones; whole, through a rename, so that the directory always holds the old
+        # journal or the new one (either marks it as this tool's).
+        self.path = os.path.join(out, JOURNAL)
+        try:
+            self.file = open(self.path + ".tmp", "w")
+            self.file.write("".join(_json_line(x) for x in [header, *entries]))
+            self.file.flush()
+            os.replace(self.path + ".tmp", self.path)
+        except OSError as e:
+            raise OSError(e.errno, e.strerror, self.path) from None
+
+    def add(self, entry):
+        try:
+            self.file.write(_json_line(entry))
+            self.file.flush()
+        except OSError as e:
+            raise OSError(e.errno, e.strerror, self.path) from None
+
+    def close(self):
+        self.file.close()
+
+
+class WorkerDied(ValueError):
+    pass
+
+
+class _Workers:
+    """_work over `tasks` in `jobs` processes, the results in task order, at most 4 per worker
+    drawn ahead (a list of every task was 100 GB for --count 10^9). A worker that is killed
+    (the out-of-memory killer) ends the run with an error: multiprocessing.Pool waited forever
+    for its image."""
+
+    def __init__(self, tasks, jobs):
+        import concurrent.futures
+        import multiprocessing as mp
+        self.tasks, self.ahead = iter(tasks), 4 * jobs
+        # The workers ignore Ctrl-C: this process stops them, with one message, not one each.
+        self.pool = concurrent.futures.ProcessPoolExecutor(
+            jobs, mp_context=mp.get_context("fork"), initializer=_worker_init)
+        self.queue = collections.deque()
+
+    def __iter__(self):
+        from concurrent.futures.process import BrokenProcessPool
+        for task in itertools.islice(self.tasks, self.ahead):
+            self.queue.append((task, self.pool.submit(_work, task)))
+        while self.queue:
+            task, future = self.queue.popleft()
+            try:
+                result = future.result()
+            except BrokenProcessPool:
+                raise WorkerDied(f"a worker process was killed before it finished image {task[1]} "
+                                 "(out of memory? try fewer --jobs); the same command goes on from "
+                                 "the last image written") from None
+            following = next(self.tasks, None)
+            if following is not None:
+                self.queue.append((following, self.pool.submit(_work, following)))
+            yield result
+
+    def close(self, finished):
+        if not finished:
+            # shutdown() lets the workers finish the images they hold; a run stopped by Ctrl-C,
+            # a full disk or a dead worker stops them now. The executor names its processes
+            # only in this attribute.
+            for process in list((getattr(self.pool, "_processes", None) or {}).values()):
+                process.terminate()
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class Busy(ValueError):
+    pass
+
+
+def _lock(out):
+    """An exclusive lock on directory `out` for this run: two runs into one directory left one
+    run's lists beside the other's images, the run whose data was lost with exit status 0."""
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise Busy(f"--out '{out}' is being written by another run of this tool") from None
+    return fd
 
 
 def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), jobs=1,
@@ -175,9 +309,32 @@ def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), 
     from the first image that line does not cover, whatever its count and jobs, and writes
     the same files an uninterrupted run would have."""
     cv2.setNumThreads(1)      # OpenCV's own threads could reorder float sums between runs
+    os.makedirs(out, exist_ok=True)
+    lock = _lock(out)
+    try:
+        return _write_locked(out, count, seed, long_edge, square, hands, jobs, preview, progress)
+    finally:
+        os.close(lock)
+
+
+def _write_locked(out, count, seed, long_edge, square, hands, jobs, preview, progress):
     rgb = os.path.join(out, "rgb")
     os.makedirs(rgb, exist_ok=True)
-    # An earlier dataset's lists go first: a replacement stopped midway (Ctrl-C, a full disk)
+    header = _journal_header(seed, long_edge, square, hands)
+    old = journal_header_in(out)
+    before = (_written_before(out, header) or [])[:count]
+    if before:
+        sys.stderr.write(f"resuming an interrupted run: {len(before)} of {count} images are "
+                         "already written\n")
+    elif old is not None and old != header:
+        # A forgotten --size lost hours of a resumable run without a word.
+        sys.stderr.write(f"{os.path.join(out, JOURNAL)} is of an interrupted run with other "
+                         f"arguments ({_arguments_apart(old, header)}): its images are drawn "
+                         "again\n")
+    # The new journal first: the directory is marked as this tool's before an earlier
+    # dataset's meta.json goes.
+    journal = _Journal(out, header, before)
+    # An earlier dataset's lists go next: a replacement stopped midway (Ctrl-C, a full disk)
     # must not leave them beside images they do not describe. Its K.json is written last.
     for name in ANNOTATION_FILES:
         if os.path.isfile(os.path.join(out, name)):
@@ -187,42 +344,22 @@ def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), 
         stem, ext = os.path.splitext(f)
         if ext == ".jpg" and len(stem) == 8 and stem.isdigit() and int(stem) >= count:
             os.remove(os.path.join(rgb, f))
-    header = _journal_header(seed, long_edge, square, hands)
-    before = (_written_before(out, header) or [])[:count]
-    if before and progress:
-        sys.stderr.write(f"resuming an interrupted run: {len(before)} of {count} images are "
-                         "already written\n")
-    # The journal is rewritten with the entries kept, so that a line cut short by a kill is not
-    # followed by the new ones.
-    journal = open(os.path.join(out, JOURNAL), "w")
-    journal.write(_json_line(header))
-    for e in before:
-        journal.write(_json_line(e))
-    journal.flush()
     Ks = [e["K"] for e in before]
     anns = [e["hands"] for e in before]
     sizes = [e["size"] for e in before]
     bar = Progress(count, cpu=jobs == 1, start=len(before)) if progress else None
-    tasks = [(seed, i, long_edge, square, hands) for i in range(len(before), count)]
+    left = count - len(before)
+    tasks = ((seed, i, long_edge, square, hands) for i in range(len(before), count))
     t0 = time.monotonic()
-    pool = None
-    if jobs > 1 and len(tasks) > 1:
-        import multiprocessing as mp
-        # The workers ignore Ctrl-C: this process stops them, with one message, not one each.
-        # no more workers than images left (--jobs 64 for two images forked 64)
-        pool = mp.get_context("fork").Pool(min(jobs, len(tasks)), initializer=_worker_init)
-        results = pool.imap(_work, tasks, chunksize=4)
-    else:
-        results = map(_work, tasks)
+    # no more workers than images left (--jobs 64 for two images forked 64)
+    workers = _Workers(tasks, min(jobs, left)) if jobs > 1 and left > 1 else None
     finished = False
     try:
-        for i, (jpg, K, ann, size) in enumerate(results, start=len(before)):
-            with open(_image_name(out, i), "wb") as f:
-                f.write(jpg)
+        for i, (jpg, K, ann, size) in enumerate(workers or map(_work, tasks), start=len(before)):
+            write_file(_image_name(out, i), jpg)
             # The image is whole on disk before its line is: a line always describes its file.
-            journal.write(_json_line({"index": i, "bytes": len(jpg), "crc32": zlib.crc32(jpg),
-                                      "K": K, "hands": ann, "size": list(size)}))
-            journal.flush()
+            journal.add({"index": i, "bytes": len(jpg), "crc32": zlib.crc32(jpg),
+                         "K": K, "hands": ann, "size": list(size)})
             Ks.append(K)
             anns.append(ann)
             sizes.append(list(size))
@@ -231,15 +368,11 @@ def write_dataset(out, count, seed, long_edge=None, square=False, hands=(0, 3), 
         finished = True
     finally:
         journal.close()
-        if pool is not None:
-            if finished:
-                pool.close()
-            else:
-                pool.terminate()  # close() would let the workers draw every image still queued
-            pool.join()
-    if bar and not tasks:
+        if workers is not None:
+            workers.close(finished)
+    if bar and not left:
         bar.update(count, force=True)
-    rate = len(tasks) / max(time.monotonic() - t0, 1e-9)
+    rate = left / max(time.monotonic() - t0, 1e-9)
     # K.json last: a dataset without it is refused by every reader, so one cut short by a
     # full disk here is never read with another run's lists
     _dump(os.path.join(out, "hands.json"), anns)
@@ -296,5 +429,4 @@ def contact_sheet(out, path, max_images=36, tile=192):
     ok, png = cv2.imencode(".png", sheet)
     if not ok:
         raise ValueError(f"cannot encode the preview {path}")
-    with open(path, "wb") as f:  # an OSError names the path and the reason, as cv2.imwrite does not
-        f.write(png.tobytes())
+    write_file(path, png.tobytes())  # an OSError names the path and the reason, as cv2.imwrite does not

@@ -48,23 +48,23 @@ def _whole(least, most=10**15):
 def _hands(text):
     m = re.fullmatch(r"([0-9]+)(?:-([0-9]+))?", text.strip(" \t"))
     if not m:
-        raise argparse.ArgumentTypeError(f"--hands wants MIN-MAX (e.g. 1-3), got '{text}'")
+        raise argparse.ArgumentTypeError(f"wants MIN-MAX (e.g. 1-3), got '{text}'")
     lo, hi = int(m[1]), int(m[2] if m[2] is not None else m[1])
     if not 0 <= lo <= hi <= 3:
-        raise argparse.ArgumentTypeError(f"--hands range must satisfy 0 <= MIN <= MAX <= 3, got '{text}'")
+        raise argparse.ArgumentTypeError(f"needs 0 <= MIN <= MAX <= 3, got '{text}'")
     return lo, hi
 
 
 def parse(argv):
-    p = Parser(prog="generate.py", description=__doc__.split("\n")[1])
+    p = Parser(prog="generate.py", description=__doc__.split("\n")[0])
     p.add_argument("--out", required=True,
-                   help="output directory (created; an earlier dataset there is replaced, an "
-                        "interrupted run with the same arguments resumed, a directory of other "
-                        "files refused)")
+                   help="output directory (created; an earlier dataset of this tool there is "
+                        "replaced, an interrupted run with the same arguments resumed, any other "
+                        "directory that is not empty refused)")
     p.add_argument("--count", required=True, type=_whole(1), help="number of images")
     p.add_argument("--seed", required=True, type=_whole(0), help="random seed (non-negative)")
     p.add_argument("--size", type=_whole(32, 4096), default=None,
-                   help="fix the long image edge to PX pixels (default: random in 224-640); "
+                   help="fix the long image edge to PX pixels, 32-4096 (default: random in 224-640); "
                         "the aspect ratio still varies unless --square")
     p.add_argument("--square", action="store_true", help="square images (PX x PX with --size)")
     p.add_argument("--hands", type=_hands, default=(0, 3),
@@ -73,6 +73,13 @@ def parse(argv):
                    help="worker processes (default 1; at most one per image)")
     p.add_argument("--preview", default=None, help="write a contact sheet PNG with the skeletons")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    # "--hands -1-2" read "-1-2" as an option ("expected one argument"): the value is joined
+    # to its option, so that the range is refused in the range's words.
+    argv = list(argv)
+    for i in range(len(argv) - 1):
+        if argv[i] == "--hands":
+            argv[i:i + 2] = [f"--hands={argv[i + 1]}"]
+            break
     a = p.parse_args(argv)
     if a.preview is not None and not a.preview.lower().endswith(".png"):
         raise ArgError(f"--preview must name a .png file, got '{a.preview}'")
@@ -80,7 +87,9 @@ def parse(argv):
         # Before the images, not after them: a preview that cannot be written failed a run
         # at its end, the dataset written.
         folder = os.path.dirname(a.preview) or "."
-        reason = ("No such file or directory" if not os.path.exists(folder) else
+        made = os.path.abspath(folder) == os.path.abspath(a.out)  # --out, made before the images
+        reason = (None if made and not os.path.exists(folder) else
+                  "No such file or directory" if not os.path.exists(folder) else
                   "Not a directory" if not os.path.isdir(folder) else
                   "Permission denied" if not os.access(folder, os.W_OK | os.X_OK) else
                   "Is a directory" if os.path.isdir(a.preview) else None)
@@ -90,18 +99,22 @@ def parse(argv):
         raise ArgError(f"--out '{a.out}' exists and is not a directory")
     if os.path.isdir(a.out) and not _may_replace(a.out):
         # Writing K.json, hands.json, ... among someone else's files would overwrite theirs.
-        raise ArgError(f"--out '{a.out}' holds files this tool did not write (and no meta.json of "
-                       "an earlier dataset): give a new or empty directory, or one it wrote")
+        raise ArgError(f"--out '{a.out}' is not empty and holds neither a dataset of this tool "
+                       f"(meta.json) nor an interrupted run ({dataset.JOURNAL}): give a new or "
+                       "empty directory, or one it wrote")
     return a
 
 
-OWN_NAMES = {"rgb", "K.json", "xyz.json", "hands.json", "meta.json", dataset.JOURNAL}
-
-
 def _may_replace(d):
-    """Whether directory d may receive a dataset: it holds only what this tool writes (an
-    interrupted run leaves rgb/ and partial.jsonl), or an earlier dataset's meta.json."""
-    if set(os.listdir(d)) <= OWN_NAMES and not os.path.isfile(os.path.join(d, "rgb")):
+    """Whether directory d may receive a dataset: it is empty (an empty rgb/ aside), or it holds
+    this tool's mark: the meta.json of a dataset it wrote, or the journal of a run it did not
+    finish. Names alone are no mark: a FreiHAND export in the same layout (rgb/, K.json,
+    xyz.json) was overwritten, its images beyond --count deleted."""
+    entries = os.listdir(d)
+    if not entries or (entries == ["rgb"] and os.path.isdir(os.path.join(d, "rgb"))
+                       and not os.listdir(os.path.join(d, "rgb"))):
+        return True
+    if (dataset.journal_header_in(d) or {}).get("generator") == dataset.GENERATOR:
         return True
     try:
         with open(os.path.join(d, "meta.json")) as f:

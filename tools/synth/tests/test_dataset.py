@@ -3,6 +3,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -90,16 +91,16 @@ def test_parallel_jobs_give_the_same_files(tmp_path):
 
 def test_no_more_workers_than_images_are_started(tmp_path, monkeypatch):
     """--jobs 64 for two images forked 64 processes (58 still alive after 1.5 s)."""
-    import multiprocessing.context
+    import concurrent.futures
     from synth import dataset
     started = []
-    real = multiprocessing.context.ForkContext.Pool
+    real = concurrent.futures.ProcessPoolExecutor
 
-    def pool(self, processes=None, *args, **kwargs):
-        started.append(processes)
-        return real(self, processes, *args, **kwargs)
+    def pool(max_workers=None, *args, **kwargs):
+        started.append(max_workers)
+        return real(max_workers, *args, **kwargs)
 
-    monkeypatch.setattr(multiprocessing.context.ForkContext, "Pool", pool)
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", pool)
     dataset.write_dataset(str(tmp_path / "d"), 2, seed=1, long_edge=64, jobs=64, progress=False)
     assert started == [2]
 
@@ -125,7 +126,11 @@ def test_size_square_hands_progress_and_preview(tmp_path):
     (["--out", "X", "--count", "2", "--seed", "-4"], "--seed"),
     (["--out", "X", "--count", "2", "--seed", "1", "--size", "8"], "--size"),
     (["--out", "X", "--count", "2", "--seed", "1", "--hands", "3-1"], "--hands"),
-    (["--out", "X", "--count", "2", "--seed", "1", "--hands", "1-5"], "--hands"),
+    (["--out", "X", "--count", "2", "--seed", "1", "--hands", "1-5"],
+     "argument --hands: needs 0 <= MIN <= MAX <= 3, got '1-5'"),
+    # "-1-2" was taken for an option: argparse's "expected one argument"
+    (["--out", "X", "--count", "2", "--seed", "1", "--hands", "-1-2"],
+     "argument --hands: wants MIN-MAX (e.g. 1-3), got '-1-2'"),
     (["--out", "X", "--count", "2", "--seed", "1", "--preview", "p.jpg"], "--preview"),
     # counts in ASCII digits, in the words of ref.py and scalehp: int() took "1_0" as ten
     (["--out", "X", "--count", "1_0", "--seed", "1"], "argument --count: needs a whole number >= 1, got '1_0'"),
@@ -182,7 +187,7 @@ def test_output_directory_of_other_files_is_refused(tmp_path):
     (d / "notes.txt").write_text("mine")
     (d / "hands.json").write_text("mine too")
     r = run_generate("--out", d, "--count", 1, "--seed", 1)
-    assert r.returncode == 2 and "did not write" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert r.returncode == 2 and "is not empty" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert (d / "hands.json").read_text() == "mine too" and not (d / "rgb").exists()
     # an interrupted run (rgb/ alone) and an earlier dataset, with a file beside it, are replaced
     (d / "notes.txt").unlink()
@@ -325,7 +330,7 @@ def test_ctrl_c_stops_every_worker_with_one_line(tmp_path):
     journal = out / "partial.jsonl"
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and (not journal.exists() or
-                                           len(journal.read_text().splitlines()) < 20):
+                                           len(journal.read_text().splitlines()) < 1 + 20):
         time.sleep(0.05)
     t0 = time.monotonic()
     os.killpg(p.pid, signal.SIGINT)  # as a terminal sends it: to the whole process group
@@ -368,3 +373,169 @@ def test_progress_writes_lines_to_a_log_and_redraws_on_a_terminal():
     text = term.getvalue()
     assert text.count("\r") == 3 and text.endswith("img/s of CPU time)\n")
     assert text.splitlines()[-1].startswith("3 images in")
+
+
+def test_help_says_what_the_tool_does_and_the_size_range():
+    r = run_generate("--help")
+    assert r.returncode == 0
+    assert "Generate a synthetic metric-hand dataset in FreiHAND's layout." in r.stdout
+    assert "32-4096" in r.stdout
+
+
+def test_a_directory_in_the_datasets_layout_that_it_did_not_write_is_refused(tmp_path):
+    """The check read names only: a FreiHAND export in the same layout (rgb/, K.json, xyz.json)
+    was overwritten with exit 0, its images beyond --count deleted; so were a user's photos in
+    rgb/."""
+    d = tmp_path / "export"
+    (d / "rgb").mkdir(parents=True)
+    for i in range(5):
+        (d / "rgb" / f"{i:08d}.jpg").write_bytes(b"theirs %d" % i)
+    (d / "K.json").write_text("[]")
+    (d / "xyz.json").write_text("[]")
+    before = _digest(d)
+    r = run_generate("--out", d, "--count", 2, "--seed", 1, "--size", 64, "--quiet")
+    assert r.returncode == 2, r.stderr
+    assert r.stderr == (f"generate.py: error: --out '{d}' is not empty and holds neither a dataset "
+                        "of this tool (meta.json) nor an interrupted run (partial.jsonl): give a "
+                        "new or empty directory, or one it wrote\n")
+    assert _digest(d) == before
+    (d / "K.json").unlink()  # the user's photos alone
+    (d / "xyz.json").unlink()
+    before = _digest(d)
+    assert run_generate("--out", d, "--count", 2, "--seed", 1, "--size", 64).returncode == 2
+    assert _digest(d) == before
+
+
+def test_an_interrupted_run_beside_other_files_goes_on(tmp_path, monkeypatch):
+    """A replacement deleted meta.json before it wrote its journal: stopped midway, a directory
+    that also held its own --preview sheet was then refused as one of other files."""
+    from synth import dataset
+    d = tmp_path / "d"
+    # the preview in the --out that the run makes (it was refused: "No such file or directory")
+    r = run_generate("--out", d, "--count", 3, "--seed", 1, "--size", 64, "--quiet",
+                     "--preview", d / "sheet.png")
+    assert r.returncode == 0, r.stderr
+    assert cv2.imread(str(d / "sheet.png")) is not None
+    work = dataset._work
+
+    def stop_at_four(task):
+        if task[1] == 4:
+            raise KeyboardInterrupt
+        return work(task)
+
+    monkeypatch.setattr(dataset, "_work", stop_at_four)
+    with pytest.raises(KeyboardInterrupt):
+        dataset.write_dataset(str(d), 6, seed=2, long_edge=64, progress=False)
+    assert sorted(os.listdir(d)) == ["partial.jsonl", "rgb", "sheet.png"]
+    r = run_generate("--out", d, "--count", 6, "--seed", 2, "--size", 64, "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == "resuming an interrupted run: 4 of 6 images are already written\n"
+    whole = tmp_path / "whole"
+    assert run_generate("--out", whole, "--count", 6, "--seed", 2, "--size", 64).returncode == 0
+    os.remove(d / "sheet.png")
+    assert _digest(d) == _digest(whole)
+
+
+def test_a_journal_of_other_arguments_is_said_and_a_damaged_one_drawn_again(tmp_path, monkeypatch):
+    """A forgotten --size threw the work of an interrupted run away without a word, and a
+    journal line that parsed but lacked its K ended the next run in a KeyError."""
+    from synth import dataset
+    d = tmp_path / "d"
+    work = dataset._work
+
+    def stop_at_five(task):
+        if task[1] == 5:
+            raise KeyboardInterrupt
+        return work(task)
+
+    monkeypatch.setattr(dataset, "_work", stop_at_five)
+    with pytest.raises(KeyboardInterrupt):
+        dataset.write_dataset(str(d), 8, seed=9, long_edge=64, progress=False)
+    monkeypatch.setattr(dataset, "_work", work)
+    r = run_generate("--out", d, "--count", 3, "--seed", 10, "--size", 65, "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == (f"{d / 'partial.jsonl'} is of an interrupted run with other arguments "
+                        "(--seed 9, not 10; --size 64, not 65): its images are drawn again\n")
+    monkeypatch.setattr(dataset, "_work", stop_at_five)
+    with pytest.raises(KeyboardInterrupt):
+        dataset.write_dataset(str(d), 8, seed=9, long_edge=64, progress=False)
+    monkeypatch.setattr(dataset, "_work", work)
+    journal = d / "partial.jsonl"
+    lines = journal.read_text().splitlines()
+    entry = json.loads(lines[3])  # image 2
+    del entry["K"]
+    lines[3] = json.dumps(entry)
+    journal.write_text("\n".join(lines) + "\n")
+    r = run_generate("--out", d, "--count", 8, "--seed", 9, "--size", 64, "--quiet")
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr == "resuming an interrupted run: 2 of 8 images are already written\n"
+    whole = tmp_path / "whole"
+    assert run_generate("--out", whole, "--count", 8, "--seed", 9, "--size", 64).returncode == 0
+    assert _digest(d) == _digest(whole)
+
+
+def test_a_second_run_into_the_same_directory_is_refused_while_one_writes(tmp_path):
+    """Two runs into one --out left one's lists beside the other's images, and the run whose
+    data was lost exited 0."""
+    import fcntl
+    d = tmp_path / "d"
+    d.mkdir()
+    fd = os.open(d, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # as a run of the tool holds it
+        r = run_generate("--out", d, "--count", 2, "--seed", 1, "--size", 64, "--quiet")
+    finally:
+        os.close(fd)
+    assert r.returncode == 1
+    assert r.stderr == f"generate.py: error: --out '{d}' is being written by another run of this tool\n"
+    assert os.listdir(d) == []
+    assert run_generate("--out", d, "--count", 2, "--seed", 1, "--size", 64).returncode == 0
+
+
+def test_a_killed_worker_ends_the_run_with_an_error_it_goes_on_from(tmp_path):
+    """One worker of --jobs 2 killed (as the out-of-memory killer does) left the run waiting
+    forever for its image, at 1% CPU."""
+    d = tmp_path / "d"
+    p = subprocess.Popen([sys.executable, GENERATE, "--out", str(d), "--count", "3000", "--seed",
+                          "1", "--size", "64", "--jobs", "2", "--quiet"],
+                         stderr=subprocess.PIPE, text=True)
+    journal = d / "partial.jsonl"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not journal.exists() or
+                                           len(journal.read_text().splitlines()) < 10):
+        time.sleep(0.05)
+    children = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
+    assert children, "no worker processes"
+    os.kill(int(children[0]), signal.SIGKILL)
+    try:
+        err = p.communicate(timeout=60)[1]
+    except subprocess.TimeoutExpired:
+        p.kill()
+        raise
+    assert p.returncode == 1, err
+    assert re.fullmatch(r"generate\.py: error: a worker process was killed before it finished image "
+                        r"[0-9]+ \(out of memory\? try fewer --jobs\); the same command goes on "
+                        r"from the last image written\n", err), err
+    done = len(journal.read_text().splitlines()) - 1
+    assert 10 <= done < 3000
+    r = run_generate("--out", d, "--count", done + 2, "--seed", 1, "--size", 64, "--jobs", 2)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.startswith(f"resuming an interrupted run: {done} of {done + 2} images")
+
+
+def test_hands_min_is_met_or_the_run_says_it_cannot_be(tmp_path):
+    """--hands 3-3 at 32 px kept the 20th draw of an image even when it held fewer than 3 hands
+    (7 of 300 images, meta.json still saying [3, 3])."""
+    d = tmp_path / "d"
+    r = run_generate("--out", d, "--count", 70, "--seed", 4, "--size", 32, "--hands", "3-3", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert [len(h) for h in _load(d, "hands.json")] == [3] * 70
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="no /dev/full")
+def test_a_write_that_fails_names_its_file():
+    """A full disk said "generate.py: error: No space left on device", naming no file."""
+    from synth import dataset
+    with pytest.raises(OSError) as e:
+        dataset.write_file("/dev/full", b"x")
+    assert e.value.filename == "/dev/full" and e.value.strerror == "No space left on device"
