@@ -346,6 +346,11 @@ def cmd_calibrate(a):
     for k, t in enumerate(ths):  # no box kept at t: its precision is undefined
         p = f"{prec[k]:.3f}" if npred[k] else "n/a"
         print(f"threshold {t:.2f} recall {rec[k]:.3f} precision {p} f1 {f1[k]:.3f}")
+    if not f1.any():  # argmax of zeros recommended the lowest threshold
+        print("best_f1_threshold n/a")
+        sys.stderr.write("calibrate: no threshold keeps a box that matches a ground-truth hand "
+                         "(F1 0 at every one), so none is recommended\n")
+        return
     print(f"best_f1_threshold {ths[int(np.argmax(f1))]:.2f}")
 
 
@@ -360,6 +365,15 @@ def cmd_golden(a):
     from scalehp_ref.golden import write_golden
     if a.K is not None:
         parse_K(a.K)
+    # golden writes model.safetensors, image.png, golden.json and a .npy per tensor: into a
+    # directory of other files it replaced a model of the same name with random weights.
+    if os.path.isdir(a.out) and os.listdir(a.out) and not os.path.isfile(os.path.join(a.out, "golden.json")):
+        raise RefusedInput(f"--out {a.out}: not empty and holds no golden.json of an earlier golden "
+                           "run: give a new or empty directory, or one golden wrote")
+    written = os.path.join(a.out, "model.safetensors")
+    if a.model and os.path.isfile(written) and os.path.isfile(a.model) and os.path.samefile(a.model, written):
+        raise RefusedInput(f"--model {a.model}: is the file golden writes its model to (re-exported "
+                           "as float32): copy it out of --out first")
     write_golden(a.out, a.config, a.seed, a.image, a.K, a.model, a.float64)
     print(f"wrote golden files to {a.out}")
 

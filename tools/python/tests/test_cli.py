@@ -2,6 +2,7 @@
 import json
 import os
 import re
+import shutil
 import subprocess
 
 import numpy as np
@@ -321,10 +322,35 @@ def test_golden_files_are_written_whole_or_the_run_fails_naming_the_file(tmp_pat
     """golden said "wrote golden files" and exit 0 where image.png could not be written
     (cv2.imwrite's False was not looked at)."""
     (tmp_path / "g" / "image.png").mkdir(parents=True)
+    (tmp_path / "g" / "golden.json").write_text("{}")  # an earlier golden run's directory
     bad = run("golden", "--out", str(tmp_path / "g"), check=False)
     assert bad.returncode == 1 and bad.stderr == f"error: cannot write {tmp_path / 'g' / 'image.png'}: Is a directory\n", \
         bad.stderr
     assert "wrote golden files" not in bad.stdout
+
+
+def test_golden_writes_only_into_a_directory_of_its_own(tmp_path):
+    """`golden --out DIR` replaced DIR/model.safetensors, a trained model there, with random
+    weights (the README's layout: train --export RUN/model.safetensors, then golden --out RUN),
+    and `--model DIR/model.safetensors` re-exported an fp16 file over itself as float32."""
+    import hashlib
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    shutil.copy(os.path.join(GOLDEN, "model.safetensors"), run_dir / "model.safetensors")
+    digest = hashlib.sha256((run_dir / "model.safetensors").read_bytes()).hexdigest()
+    bad = run("golden", "--out", str(run_dir), check=False)
+    assert bad.returncode == 2 and bad.stderr == (
+        f"error: --out {run_dir}: not empty and holds no golden.json of an earlier golden run: give "
+        "a new or empty directory, or one golden wrote\n"), bad.stderr
+    assert os.listdir(run_dir) == ["model.safetensors"]
+    g = tmp_path / "g"
+    run("golden", "--out", str(g))
+    run("golden", "--out", str(g), "--seed", "6")  # its own directory: written again
+    bad = run("golden", "--out", str(g), "--model", str(g / "model.safetensors"), check=False)
+    assert bad.returncode == 2 and bad.stderr == (
+        f"error: --model {g / 'model.safetensors'}: is the file golden writes its model to "
+        "(re-exported as float32): copy it out of --out first\n"), bad.stderr
+    assert hashlib.sha256((run_dir / "model.safetensors").read_bytes()).hexdigest() == digest
 
 
 def test_a_run_directory_in_use_by_another_run_is_refused(tmp_path):
@@ -693,6 +719,24 @@ def test_eval_and_calibrate_report_progress_on_stderr(tmp_path):
     assert "eval  3 images in" in r.stderr and "img/s" in r.stderr, r.stderr
     r = run("calibrate", "--model", model, "--data", str(d))
     assert "calibrate  3 images in" in r.stderr and "best_f1_threshold" in r.stdout, r.stderr
+
+
+def test_calibrate_recommends_no_threshold_where_none_finds_a_hand(tmp_path):
+    """With F1 0 at every threshold, argmax recommended the lowest, 0.05."""
+    from scalehp_ref.stickdata import write_dataset
+    model = os.path.join(GOLDEN, "model.safetensors")
+    d = tmp_path / "d"
+    write_dataset(str(d), 2, seed=4, size=(96, 72))
+    hands = json.loads((d / "hands.json").read_text())
+    for image in hands:
+        for h in image:
+            h["box"] = [-0.5, -0.5, 0.5, 0.5]  # one pixel in a corner: no box overlaps it by half
+    (d / "hands.json").write_text(json.dumps(hands))
+    r = run("calibrate", "--model", model, "--data", str(d))
+    assert all(" f1 0.000" in line for line in r.stdout.splitlines()[:-1]), r.stdout
+    assert r.stdout.splitlines()[-1] == "best_f1_threshold n/a"
+    assert r.stderr.endswith("calibrate: no threshold keeps a box that matches a ground-truth hand "
+                             "(F1 0 at every one), so none is recommended\n"), r.stderr
 
 
 def test_a_diverging_train_run_is_one_line_of_error(tmp_path):
