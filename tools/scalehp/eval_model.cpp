@@ -34,6 +34,7 @@ struct GtHand {
   Joints3d xyz;
   Joints2d uv;
   Box box;
+  std::string where;  // "PATH: [i][k].box" for a box hands.json gives; empty for one derived from xyz
 };
 
 // The dataset's `what` file ("K" or "xyz"): in dir, what.json, training_what.json
@@ -124,6 +125,11 @@ std::vector<std::vector<GtHand>> load_hands(const std::string& dir, const std::v
         g.uv = json_io::joints2(h["uv"], hp, at + ".uv");
         const Eigen::VectorXd b = json_io::vector(h["box"], 4, hp, at + ".box");
         g.box = {b[0], b[1], b[2], b[3]};
+        g.where = hp + ": " + at + ".box";
+        // An inverted or empty box made its hand a miss without a word (IoU 0 with any box).
+        if (!(g.box[2] > g.box[0] && g.box[3] > g.box[1]))
+          throw InputError(g.where +
+                           ": must be [x0, y0, x1, y1] with x1 > x0 and y1 > y0 (a hand covers pixels)");
         hands.push_back(g);
       }
       out.push_back(hands);
@@ -250,6 +256,13 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
     refuse_special_file(image_path);
     const RgbImage img = load_image(image_path);
     check_intrinsics(Ks[i], img.width, img.height, kp + " [" + std::to_string(i) + "] (" + name + ")");
+    // A given box wholly off its image is a hand no detector can find (and --oracle-boxes
+    // decoded some query for it, counted as found).
+    for (const GtHand& g : gt[i])
+      if (!g.where.empty() &&
+          !(g.box[0] < img.width - 0.5 && g.box[2] > -0.5 && g.box[1] < img.height - 0.5 && g.box[3] > -0.5))
+        throw InputError(g.where + ": lies wholly outside its " + std::to_string(img.width) + "x" +
+                         std::to_string(img.height) + " image");
     std::vector<HandResult> hands;
     try {  // a model that overflows on this image: say which image
       if (!o.oracle_boxes) {

@@ -197,7 +197,9 @@ def _check_hand(h, at):
             raise ValueError(f"{at}: missing '{key}'")
     _check_xyz(h["xyz"], f"{at}.xyz")
     _array(h["uv"], (21, 2), f"{at}.uv")
-    _array(h["box"], (4,), f"{at}.box")
+    x0, y0, x1, y1 = _array(h["box"], (4,), f"{at}.box")
+    if not (x1 > x0 and y1 > y0):  # scalehp eval's words: IoU 0 made such a hand a miss
+        raise ValueError(f"{at}.box: must be [x0, y0, x1, y1] with x1 > x0 and y1 > y0 (a hand covers pixels)")
 
 
 def _refuse_special_file(path):
@@ -250,7 +252,9 @@ class HandDataset:
         for i, K in enumerate(self.K):
             _check_pinhole(_array(K, (3, 3), f"{kp}: [{i}]"), f"{kp}: [{i}]")
         hp = os.path.join(root, "hands.json")
+        self.hands_path = None  # where the boxes come from, when a file gives them
         if os.path.exists(hp):
+            self.hands_path = hp
             self.hands = _load_json(hp)
             if not isinstance(self.hands, list):
                 raise ValueError(f"{hp}: expected a list (one entry per image)")
@@ -295,15 +299,20 @@ class HandDataset:
 
     def sample(self, i):
         _refuse_special_file(self.image_path(i))
+        rgb = load_rgb(self.image_path(i))
+        h_img, w_img = rgb.shape[:2]
         hands = []
-        for h in self.hands[i]:
+        for k, h in enumerate(self.hands[i]):
             if h.get("visible", True) is False:
                 continue
+            x0, y0, x1, y1 = box = np.asarray(h["box"], dtype=np.float64)
+            if self.hands_path and not (x0 < w_img - 0.5 and x1 > -0.5 and y0 < h_img - 0.5 and y1 > -0.5):
+                # scalehp eval's words: no detector finds such a hand
+                raise ValueError(f"{self.hands_path}: [{i}][{k}].box: lies wholly outside its "
+                                 f"{w_img}x{h_img} image")
             hands.append({"xyz": np.asarray(h["xyz"], dtype=np.float64),
-                          "uv": np.asarray(h["uv"], dtype=np.float64),
-                          "box": np.asarray(h["box"], dtype=np.float64)})
-        return {"rgb": load_rgb(self.image_path(i)), "K": np.asarray(self.K[i], dtype=np.float64),
-                "hands": hands}
+                          "uv": np.asarray(h["uv"], dtype=np.float64), "box": box})
+        return {"rgb": rgb, "K": np.asarray(self.K[i], dtype=np.float64), "hands": hands}
 
 
 def prepare_sample(s, long_edge):

@@ -966,6 +966,13 @@ def test_a_datasets_json_of_the_wrong_structure_is_refused_alike(tmp_path):
         ([edited("hands.json", same_point)],
          "hands.json: [1][0].xyz: a hand whose IMR bones average 0 m is no hand: its joints all but coincide"),
         ([edited("hands.json", lambda h: h[0][0]["box"].__init__([-1e300, -1e300, 1e300, 1e300]))], None),
+        # an inverted, an empty and an off-image box: each made its hand a miss without a word
+        ([edited("hands.json", lambda h: h[2][0]["box"].__init__([50, 10, 40, 20]))],
+         "hands.json: [2][0].box: must be [x0, y0, x1, y1] with x1 > x0 and y1 > y0 (a hand covers pixels)"),
+        ([edited("hands.json", lambda h: h[1][0]["box"].__init__([10, 10, 30, 10]))],
+         "hands.json: [1][0].box: must be [x0, y0, x1, y1] with x1 > x0 and y1 > y0 (a hand covers pixels)"),
+        ([edited("hands.json", lambda h: h[3][0]["box"].__init__([95.5, 10, 120, 20]))],
+         "hands.json: [3][0].box: lies wholly outside its 96x72 image"),
         ([("hands.json", None), edited("xyz.json", lambda x: x.append(x[0]))], "xyz.json: 5 poses but 4 intrinsics"),
         ([("hands.json", None), edited("xyz.json", lambda x: x[3][7].__setitem__(1, "0.1"))],
          "xyz.json: [3][7][1]: expected a number, got string"),
