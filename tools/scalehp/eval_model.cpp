@@ -9,6 +9,9 @@
 // behind the camera (joints_behind_camera).
 #include "eval_model.h"
 
+#include <fcntl.h>
+#include <unistd.h>
+
 #include <algorithm>
 #include <cstdio>
 #include <filesystem>
@@ -163,6 +166,28 @@ void refuse_special_file(const std::string& path) {
     throw InputError(path + ": " + kind + ", not an image file (a dataset's images are files)");
 }
 
+// Image i of a dataset, in its directory: rgb/%08d.jpg.
+std::string image_name(size_t i) {
+  char name[32];
+  std::snprintf(name, sizeof name, "rgb/%08zu.jpg", i);
+  return name;
+}
+
+// Each of the first n images can be opened, before the first is evaluated: one missing near
+// the end of FreiHAND's 32560 was found after all those before it (an hour on the CPU
+// backend), and their metrics were lost. The reference's HandDataset._check_images.
+void check_images_open(const std::string& dir, size_t n) {
+  for (size_t i = 0; i < n; ++i) {
+    const std::string path = (fs::path(dir) / image_name(i)).string();
+    refuse_special_file(path);  // first: opening a FIFO waits for a writer
+    std::error_code ec;
+    if (fs::is_directory(path, ec)) throw InputError(path + ": is a directory, not an image file");
+    const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+    if (fd < 0) throw InputError(path + ": cannot open the image file" + system_reason(errno));
+    ::close(fd);
+  }
+}
+
 // IoU as the reference's iou_xyxy (no clamping of the areas).
 double iou_xyxy(const Box& a, const Box& b) {
   const double x0 = std::max(a[0], b[0]), y0 = std::max(a[1], b[1]);
@@ -244,14 +269,14 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
   eo.backend = o.backend;
   eo.device = o.device;
   eo.box_threshold = o.box_threshold;
+  check_images_open(o.data, n);
   auto engine = make_engine(open_model(o.model), eo, o.quiet);
   size_t gt_by_size[3] = {0, 0, 0}, found_by_size[3] = {0, 0, 0};  // per kSizeClasses
   double e2d_sum = 0;
   size_t n_degenerate = 0, n_implausible = 0;  // found hands (SPEC 6; a joint at z <= 0)
   Progress bar("eval", long(n), "img");
   for (size_t i = 0; i < n; ++i) {
-    char name[32];
-    std::snprintf(name, sizeof name, "rgb/%08zu.jpg", i);
+    const std::string name = image_name(i);
     const std::string image_path = (fs::path(o.data) / name).string();
     refuse_special_file(image_path);
     const RgbImage img = load_image(image_path);

@@ -290,6 +290,21 @@ class HandDataset:
         self.n = len(self.K) if limit is None else min(limit, len(self.K))
         if self.n == 0:
             raise ValueError(f"{root}: no images to {purpose} (its K.json lists none)")
+        self._check_images()
+
+    def _check_images(self):
+        """Each image can be opened, before the first is read: one missing near the end of
+        FreiHAND's 32560 was found after all those before it. scalehp eval's check_images_open,
+        in its words."""
+        for i in range(self.n):
+            path = self.image_path(i)
+            _refuse_special_file(path)  # first: opening a FIFO waits for a writer
+            if os.path.isdir(path):
+                raise ValueError(f"{path}: is a directory, not an image file")
+            try:
+                os.close(os.open(path, os.O_RDONLY))
+            except OSError as e:
+                raise ValueError(f"{path}: cannot open the image file: {e.strerror}") from None
 
     def __len__(self):
         return self.n

@@ -766,6 +766,27 @@ def test_bad_data_directories_are_refused_alike_by_the_engine_and_the_reference(
         shutil.rmtree(root)
 
 
+def test_a_missing_image_is_found_before_the_first_is_evaluated_by_both_tools(tmp_path):
+    """An image missing at the end of a dataset was found when eval reached it: on FreiHAND's
+    32560 images, after all those before it, their metrics lost. Both tools open every image
+    first, and evaluate none."""
+    from scalehp_ref.stickdata import write_dataset
+    model = str(tmp_path / "m.safetensors")
+    random_model(model, "bidirectional", 4)
+    d = tmp_path / "d"
+    write_dataset(str(d), 4, seed=5, size=(96, 72))
+    os.remove(d / "rgb" / "00000003.jpg")
+    want = f"{d}/rgb/00000003.jpg: cannot open the image file: No such file or directory"
+    for cmd, prefix in (([CLI, "eval", "--model", model, "--backend", "cpu"], "scalehp eval: "),
+                        ([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval", "--model",
+                          model], "error: ")):
+        for limit in ([], ["--limit", "4"]):
+            r = subprocess.run(cmd + ["--data", str(d)] + limit, capture_output=True, text=True, timeout=120)
+            assert r.returncode == 2 and r.stderr == prefix + want + "\n", r.stderr  # no progress: none read
+        r = subprocess.run(cmd + ["--data", str(d), "--limit", "3"], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr  # an image past --limit is not read
+
+
 def test_a_dataset_generate_py_was_stopped_writing_is_named_so_by_both_tools(tmp_path):
     """A generate.py run stopped midway leaves images and partial.jsonl, and no K.json: both
     tools said only "no K.json". They now say the generator was stopped, and how to finish.
