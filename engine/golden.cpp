@@ -70,7 +70,11 @@ GoldenDir::GoldenDir(std::string dir) : dir_(std::move(dir)) {
     hand_layers_ = j.at("config").at("hand").at("layers").get<int>();
     precision_ = j.value("precision", std::string("float32"));
   } catch (const nlohmann::json::exception& e) {
-    throw InputError(path + ": not a golden index: " + printable(e.what()));
+    // nlohmann's words without its "[json.exception.out_of_range.403] ".
+    std::string msg = e.what();
+    if (const auto pos = msg.find("] "); msg.rfind("[json.exception.", 0) == 0 && pos != std::string::npos)
+      msg = msg.substr(pos + 2);
+    throw InputError(path + ": not a golden index: " + printable(msg));
   }
   if (hand_layers_ < 1) throw InputError(path + ": config.hand.layers must be at least 1");
 }

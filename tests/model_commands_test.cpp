@@ -390,6 +390,52 @@ TEST_F(ModelCommands, ParityComparesBothBackendsWithAGoldenDirectory) {
   EXPECT_NE(bad.err.find("not a golden index"), std::string::npos) << bad.err;
 }
 
+// The golden tensors are of the directory's image, K and model: another --image compared both
+// backends with another input's tensors (every row a large difference, no word why), a golden
+// tensor of another shape showed as inf, and a golden.json without K said nlohmann's
+// "[json.exception.out_of_range.403] key 'K' not found".
+TEST_F(ModelCommands, ParityRefusesAGoldenDirectorysTensorsForAnotherInput) {
+  const std::filesystem::path g = dir_ / "golden";
+  std::filesystem::copy(kGolden, g);
+  const std::string golden = "parity --golden '" + g.string() + "'";
+  // The same inputs named again are taken.
+  const CliRun same = run(golden + " --image '" + (g / "image.png").string() + "' --model '" + kModel + "'");
+  EXPECT_EQ(same.rc, 0) << same.err;
+  cv::Mat other = cv::imread((g / "image.png").string());
+  other.at<cv::Vec3b>(0, 0)[0] ^= 1;
+  ASSERT_TRUE(cv::imwrite(path("other.png"), other));
+  std::string weights = slurp(kModel);
+  weights.back() ^= 1;  // the last byte of the last tensor: another model that loads
+  std::ofstream(path("other.safetensors"), std::ios::binary) << weights;
+  const std::string tail = " that --golden " + g.string() + " holds: its tensors are of that one (leave ";
+  for (const auto& [args, said] : std::vector<std::pair<std::string, std::string>>{
+           {" --image '" + path("other.png") + "'", "--image " + path("other.png") +
+                                                        " is another image than the " + g.string() +
+                                                        "/image.png" + tail + "--image out)"},
+           {" --K 130,130,58.5,37", "--K gives other intrinsics than the K" + tail + "--K out)"},
+           {" --model '" + path("other.safetensors") + "'", "--model " + path("other.safetensors") +
+                                                                " is another model than the " + g.string() +
+                                                                "/model.safetensors" + tail + "--model out)"},
+       }) {
+    const CliRun r = run(golden + args);
+    EXPECT_EQ(r.rc, 2) << args;
+    EXPECT_EQ(r.err, "scalehp parity: " + said + "\n") << args;
+  }
+  HostTensor text = read_npy((g / "enc_layer0_text.npy").string());
+  text.shape = {text.numel() / 2};
+  text.bytes.resize(text.bytes.size() / 2);
+  write_npy((g / "enc_layer0_text.npy").string(), text);
+  const CliRun shape = run(golden);
+  ASSERT_EQ(text.shape, scalehp::Shape{64});  // of [4, 32]; read back as one row of 64
+  EXPECT_NE(shape.out.find("the reference's is [1,64], the backends' [4,32]"), std::string::npos)
+      << shape.out;
+  std::ofstream((g / "golden.json").string()) << "{\"config\": {}}";
+  const CliRun bad = run(golden);
+  EXPECT_EQ(bad.rc, 2);
+  EXPECT_EQ(bad.err,
+            "scalehp parity: " + g.string() + "/golden.json: not a golden index: key 'K' not found\n");
+}
+
 // parity and bench take --K-json like infer: the same matrix as a file gives
 // the same table as --K; two matrices, or both options, are refused.
 TEST_F(ModelCommands, ParityAndBenchTakeTheIntrinsicsAsJson) {

@@ -1,5 +1,6 @@
 // `scalehp parity`: the whole pipeline on the Vulkan and the CPU backend, every
 // stage tensor compared.
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -10,6 +11,7 @@
 
 #include "command.h"
 #include "error.h"
+#include "file_bytes.h"
 #include "golden.h"
 #include "model_cli.h"
 #include "vk_context.h"
@@ -35,9 +37,11 @@ const char kHelp[] =
     "--golden DIR adds, per tensor, each backend's max-norm relative difference from the Python\n"
     "reference's tensors in DIR (`ref.py golden --out DIR`; with --float64 they are a double-precision\n"
     "pass rounded to float32, which tells which backend is farther from the exact result). DIR's\n"
-    "model.safetensors, image.png and intrinsics are the defaults for --model, --image and --K. Stages\n"
-    "after a top-k or kept-hand selection that differs from the reference's are not compared with it\n"
-    "(-). The bounds and the exit status stay those of Vulkan against the CPU.\n";
+    "model.safetensors, image.png and intrinsics are the inputs, as its tensors are theirs: an\n"
+    "--image, --K or --model that gives another is refused. Stages after a top-k or kept-hand\n"
+    "selection that differs from the reference's are not compared with it (-); a tensor whose\n"
+    "shape is not the reference's shows both shapes. The bounds and the exit status stay those of\n"
+    "Vulkan against the CPU.\n";
 
 struct Diff {
   double abs = 0, rel = 0;
@@ -87,6 +91,11 @@ class GoldenColumns {
       return "  " + std::to_string(differ) + " of " + std::to_string(want->numel()) +
              " differ from the cpu's: later stages not compared";
     }
+    if (want->numel() != cpu.numel()) {  // an inf of the relative difference said nothing of why
+      note(cpu_, INFINITY, name);
+      note(vulkan_, INFINITY, name);
+      return "  the reference's is " + shape_str(want->shape) + ", the backends' " + shape_str(cpu.shape);
+    }
     const bool rooted = name == "hand_j3d";  // the reference keeps j3d root-relative
     const double c = diff(*want, rooted ? root_relative(cpu) : cpu).rel;
     const double v = diff(*want, rooted ? root_relative(vk) : vk).rel;
@@ -119,6 +128,34 @@ class GoldenColumns {
   Worst cpu_, vulkan_;
 };
 
+// The golden tensors are of DIR's image, K and model: another --image, --K or --model
+// compared both backends with the tensors of another input, every row a large difference
+// (or inf where a shape differed) and no word of why. The same input, named again, is
+// taken.
+void check_golden_inputs(const ParsedArgs& a, const GoldenDir& golden, const RgbImage& img,
+                         const Intrinsics<double>& K) {
+  const std::string tail = " that --golden " + golden.dir() + " holds: its tensors are of that one (leave ";
+  if (a.has("--image")) {
+    const RgbImage own = load_image(golden.image_path());
+    if (img.width != own.width || img.height != own.height || img.rgb != own.rgb)
+      throw InputError("--image " + a.get("--image") + " is another image than the " + golden.image_path() +
+                       tail + "--image out)");
+  }
+  const Intrinsics<double>& g = golden.K();
+  auto near = [](double x, double y) { return std::abs(x - y) <= 1e-9 * std::max(std::abs(x), std::abs(y)); };
+  if (!(near(K.fx, g.fx) && near(K.fy, g.fy) && near(K.cx, g.cx) && near(K.cy, g.cy)))
+    throw InputError(std::string(a.has("--K") ? "--K" : "--K-json") + " gives other intrinsics than the K" +
+                     tail + (a.has("--K") ? "--K" : "--K-json") + " out)");
+  if (a.has("--model")) {
+    if (a.get("--model") == "-")
+      throw InputError("--model - with --golden: the golden tensors are of " + golden.model_path() +
+                       " (leave --model out)");
+    if (read_file_bytes(a.get("--model"), "model file") != read_file_bytes(golden.model_path(), "model file"))
+      throw InputError("--model " + a.get("--model") + " is another model than the " + golden.model_path() +
+                       tail + "--model out)");
+  }
+}
+
 int run_parity(const std::vector<std::string>& args) {
   if (wants_help(args)) {
     std::fputs(kHelp, stdout);
@@ -140,6 +177,7 @@ int run_parity(const std::vector<std::string>& args) {
   const Intrinsics<double> K = own_K ? one_image_K(a, img.width, img.height) : golden->K();
   std::shared_ptr<Model> model =
       open_model(a.has("--model") || !golden ? a.get("--model") : golden->model_path());
+  if (golden) check_golden_inputs(a, *golden, img, K);
   // The engine's advice where there is no device, to run on the CPU backend, is not
   // parity's: it compares the two backends.
   std::vector<DeviceInfo> devices;
