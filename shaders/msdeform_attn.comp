@@ -15,8 +15,11 @@
 //   [Lq, R, 4] (MODE 2: ref_xy + offset/P · ref_wh · 0.5), R = L (one per
 //   level) or 1 (the same for every level).
 // The level shapes (H, W) are read from the device ([L, 2] int32), level l
-// starting at token Σ_{k<l} H_k·W_k; a level that would end past S is skipped
-// (the host checks the shapes where it can, the shader never reads outside).
+// starting at token Σ_{k<l} H_k·W_k. The CPU backend refuses shapes that do
+// not cover S; here the first level whose size is not positive or that would
+// end past S adds nothing, nor does any after it (their starts are unknown),
+// so that the shader never reads outside value. H·W is not formed before it
+// is known to fit: 65536·65536 wraps to 0 in an int.
 layout(local_size_x_id = 0) in;
 layout(constant_id = 1) const int HEAD_DIM = 32;  // multiple of 4
 layout(constant_id = 2) const int MODE = 0;
@@ -36,6 +39,14 @@ layout(push_constant) uniform Params {
   // one [Lq, 3·M·L·P] tensor (offsets, then logits) is bound to both.
   int loc_stride, weight_stride, weight_col;
 } pc;
+
+// Whether an H×W level fits in `rest` tokens, with no H·W that overflows and
+// no division (this runs per invocation and level): once H and W are at most
+// rest and their float product is, the true H·W is within a few ulp of rest,
+// far below 2^31, so the int product that decides is exact.
+bool level_fits(int h, int w, int rest) {
+  return h > 0 && w > 0 && h <= rest && w <= rest && float(h) * float(w) <= float(rest) && h * w <= rest;
+}
 
 void main() {
   const int id = int(gl_GlobalInvocationID.y * gl_NumWorkGroups.x * gl_WorkGroupSize.x + gl_GlobalInvocationID.x);
@@ -62,9 +73,9 @@ void main() {
   int start = 0;
   for (int l = 0; l < pc.L; ++l) {
     const int Hl = shapes[2 * l], Wl = shapes[2 * l + 1];
+    if (!level_fits(Hl, Wl, pc.S - start)) break;
     const int level_start = start;
     start += Hl * Wl;
-    if (Hl <= 0 || Wl <= 0 || start > pc.S) continue;
     float rx = 0.0, ry = 0.0, rw = 0.0, rh = 0.0;
     const int r = q * pc.ref_levels + (pc.ref_levels == 1 ? 0 : l);
     if (MODE == 1) {

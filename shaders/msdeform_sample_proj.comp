@@ -45,6 +45,12 @@ shared int corner_token[4 * LP];
 shared float corner_weight[4 * LP];
 shared vec4 sampled[C4];
 
+// As in msdeform_attn.comp: an H×W level fits in `rest` tokens, with no H·W
+// that overflows and no division.
+bool level_fits(int h, int w, int rest) {
+  return h > 0 && w > 0 && h <= rest && w <= rest && float(h) * float(w) <= float(rest) && h * w <= rest;
+}
+
 void main() {
   const int WG = int(gl_WorkGroupSize.x);
   const int lane = int(gl_LocalInvocationID.x);
@@ -62,10 +68,17 @@ void main() {
 
   for (int k = lane; k < LP; k += WG) {
     const int l = k / pc.P;
+    // Level l adds nothing when it or a level before it has a size that is not positive or
+    // that ends past S (msdeform_attn.comp: never a read outside the input, never an H·W
+    // that wraps).
     int start = 0;
-    for (int i = 0; i < l; ++i) start += shapes[2 * i] * shapes[2 * i + 1];
+    bool level_ok = true;
+    for (int i = 0; i <= l && level_ok; ++i) {
+      const int h = shapes[2 * i], w = shapes[2 * i + 1];
+      level_ok = level_fits(h, w, pc.S - start);
+      if (level_ok && i < l) start += h * w;
+    }
     const int Hl = shapes[2 * l], Wl = shapes[2 * l + 1];
-    const bool level_ok = Hl > 0 && Wl > 0 && start + Hl * Wl <= pc.S;
     const int r = q * pc.ref_levels + (pc.ref_levels == 1 ? 0 : l);
     float x = off[obase + 2 * k], yv = off[obase + 2 * k + 1];
     if (MODE == 1) {

@@ -483,5 +483,66 @@ TEST(MsDeformModule, GraphMatchesReference) {
   }
 }
 
+// Level shapes that do not cover S are refused by the CPU backend; the shaders, which read
+// them from the device, must never read outside the value. A level of -2 rows moved every
+// later level's start back by 2·W (a negative texel index for the first level), and one of
+// 65536×65536 wrapped its H·W to 0 and was sampled as a level 65536 pixels wide. Now the
+// first level that does not fit, and every level after it, adds nothing: the result is the
+// CPU's on valid shapes with those levels' samples moved outside the map.
+TEST(MsDeformAttn, LevelShapesThatDoNotFitAddNothingOnVulkan) {
+  const int64_t Lq = 5, M = 2, D = 8, L = 3, P = 2, C = M * D;
+  const int32_t good[6] = {4, 5, 2, 3, 1, 2};  // S = 20 + 6 + 2
+  const int64_t S = 28;
+  struct Bad {
+    int32_t hw[6];
+    int first_out;  // the first level that adds nothing
+  };
+  const Bad bad[] = {{{-1, 6, 4, 5, 2, 3}, 0},
+                     {{4, 5, -2, 3, 1, 2}, 1},
+                     {{4, 5, 65536, 65536, 1, 2}, 1},
+                     {{4, 5, 2, 3, 3, 3}, 2}};  // ends past S: skipped before too
+  std::mt19937 rng(testing::test_seed());
+  const Attrs attrs{{"heads", std::to_string(M)}, {"points", std::to_string(P)}};
+  // (op, its inputs from a valid case, index of loc/offsets, the value that moves a sample out)
+  struct OpCase {
+    const char* op;
+    Case c;
+    float outside;
+  };
+  const OpCase ops[] = {
+      {"msdeform_attn", {{{S, M, D}, {L, 2}, {Lq, M, L, P, 2}, {Lq, M, L, P}}, {}}, 5.f},
+      {"msdeform_sample", {{{S, C}, {L, 2}, {Lq, M * L * P * 2}, {Lq, M * L * P}, {Lq, L, 2}}, attrs}, 1e6f},
+      {"msdeform_sample", {{{S, C}, {L, 2}, {Lq, M * L * P * 2}, {Lq, M * L * P}, {Lq, 1, 4}}, attrs}, 1e7f},
+      {"msdeform_sample_proj",
+       {{{S, C}, {L, 2}, {Lq, M * L * P * 2}, {Lq, M * L * P}, {Lq, L, 2}, {C, C}, {C}},
+        attrs,
+        {"weight", "bias"}},
+       1e6f},
+  };
+  for (const OpCase& o : ops) {
+    SCOPED_TRACE(test::describe(o.op, o.c));
+    std::vector<HostTensor> in = test::random_inputs(get_op(o.op), o.c, rng);
+    std::memcpy(in[1].i32(), good, sizeof good);
+    for (const Bad& b : bad) {
+      SCOPED_TRACE("shapes " + std::to_string(b.hw[0]) + "," + std::to_string(b.hw[1]) + " " +
+                   std::to_string(b.hw[2]) + "," + std::to_string(b.hw[3]) + " " + std::to_string(b.hw[4]) +
+                   "," + std::to_string(b.hw[5]));
+      std::vector<HostTensor> moved = in;  // valid shapes, the levels from first_out on sampled outside
+      float* loc = moved[2].f32();
+      for (int64_t q = 0; q < Lq; ++q)
+        for (int64_t m = 0; m < M; ++m)
+          for (int64_t l = b.first_out; l < L; ++l)
+            for (int64_t p = 0; p < P; ++p)
+              for (int a = 0; a < 2; ++a) loc[(((q * M + m) * L + l) * P + p) * 2 + a] = o.outside;
+      const HostTensor want = test::reference(o.op, moved, o.c.attrs)[0];
+      std::vector<HostTensor> given = in;
+      std::memcpy(given[1].i32(), b.hw, sizeof b.hw);
+      EXPECT_THROW(test::reference(o.op, given, o.c.attrs), InputError);
+      const HostTensor got = test::on_vulkan(o.op, given, o.c.attrs)[0];
+      EXPECT_LE(test::max_rel_error(got, want), kBound);
+    }
+  }
+}
+
 }  // namespace
 }  // namespace scalehp
