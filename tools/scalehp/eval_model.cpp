@@ -47,7 +47,8 @@ struct GtHand {
 std::string annotation_file(const std::string& dir, const std::string& what) {
   for (const std::string& n : {what + ".json", "training_" + what + ".json", "evaluation_" + what + ".json"})
     if (fs::exists(fs::path(dir) / n)) return (fs::path(dir) / n).string();
-  const fs::path d = fs::path(dir).lexically_normal();
+  // Absolute: `--data .` inside the split folder had no name to look for.
+  const fs::path d = fs::absolute(dir).lexically_normal();
   const fs::path split = d.has_filename() ? d.filename() : d.parent_path().filename();
   const fs::path up = (d.has_filename() ? d : d.parent_path()).parent_path();
   const fs::path p = up / (split.string() + "_" + what + ".json");

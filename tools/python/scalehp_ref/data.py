@@ -94,8 +94,9 @@ def annotation_file(d, what):
         p = os.path.join(d, n)
         if os.path.exists(p):
             return p
-    split = os.path.basename(os.path.normpath(d))
-    p = os.path.join(os.path.dirname(os.path.normpath(d)), f"{split}_{what}.json")
+    full = os.path.abspath(d)  # `--data .` inside the split folder had no name to look for
+    split = os.path.basename(full)
+    p = os.path.join(os.path.dirname(full), f"{split}_{what}.json")
     return p if split and os.path.exists(p) else None
 
 

@@ -1077,12 +1077,12 @@ def test_a_freihand_download_is_evaluated_from_its_split_folder(tmp_path):
             os.symlink(flat / f"{what}.json", root / f"{split}_{what}.json")
     model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
 
-    def both(data):
+    def both(data, cwd=None):
         ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "eval",
                               "--model", model, "--data", str(data), "--json"],
-                             capture_output=True, text=True, timeout=300)
+                             capture_output=True, text=True, timeout=300, cwd=cwd)
         got = subprocess.run([CLI, "eval", "--model", model, "--data", str(data), "--backend", "cpu", "--json"],
-                             capture_output=True, text=True, timeout=300)
+                             capture_output=True, text=True, timeout=300, cwd=cwd)
         return ref, got
 
     ref, got = both(root / "evaluation")
@@ -1093,6 +1093,11 @@ def test_a_freihand_download_is_evaluated_from_its_split_folder(tmp_path):
     assert abs(r["cs_mpjpe_mm"] - g["cs_mpjpe_mm"]) < 1e-3
     _, flat_got = both(flat)
     assert json.loads(flat_got.stdout) == g
+    # from inside the split folder: "--data ." had no folder name to find its files by
+    for data in (".", "./", "../evaluation/."):
+        ref, got = both(data, cwd=root / "evaluation")
+        assert ref.returncode == 0 and got.returncode == 0, (data, ref.stderr, got.stderr)
+        assert json.loads(got.stdout) == g and json.loads(ref.stdout) == r, data
     ref, got = both(root)
     want = (f"{root}: a FreiHAND download, whose images are in evaluation/rgb and training/rgb: pass "
             f"{root / 'evaluation'} or {root / 'training'}")
