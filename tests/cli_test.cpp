@@ -300,6 +300,12 @@ TEST_F(Cli, BenchRefusesOptionsThatSelectNothing) {
       {"bench ops --only frob", "scalehp bench: --only must be ops, gemm or overhead, got 'frob'"},
       {"bench ops --filter lineer",
        "scalehp bench: --filter 'lineer' is in no op's name (scalehp op --list names them)"},
+      // --only gemm timed linear under any filter; a second --filter replaced the first
+      {"bench ops --filter gelu --only gemm",
+       "scalehp bench: --only gemm times linear, which --filter 'gelu' does not select"},
+      {"bench ops --only overhead --filter relu",
+       "scalehp bench: --only overhead times dispatches of no op, so --filter selects nothing there"},
+      {"bench ops --filter gelu --filter relu", "scalehp bench: --filter is given twice"},
       {"bench --image " + img + " --backends gpu", "scalehp bench: " + backends + "gpu'"},
       {"bench --image " + img + " --backends cpu,gpu", "scalehp bench: " + backends + "cpu,gpu'"},
       {"bench --image " + img + " --backends cpu,", "scalehp bench: " + backends + "cpu,'"},
@@ -492,6 +498,23 @@ TEST_F(Cli, AnOptionWhereAValueBelongsIsRefusedByName) {
     EXPECT_EQ(run(args, &out), 2) << args;
     EXPECT_EQ(out, said) << args;
   }
+}
+
+// --device with --backend cpu was taken without a word, as if a device had been chosen.
+TEST_F(Cli, ADeviceForTheCpuBackendIsRefused) {
+  const std::string sample = std::string(SCALEHP_SOURCE_DIR) + "/models/samples/one_hand.jpg";
+  std::mt19937 rng(14);
+  scalehp::write_npy(path("x.npy"), scalehp::test::random_tensor({2, 4}, rng));
+  const std::string said = "--device picks a Vulkan device, and --backend cpu runs on none\n";
+  for (const auto& [args, command] : std::vector<std::pair<std::string, std::string>>{
+           {"infer " + sample + " --K 500,500,255.5,191.5 --backend cpu --device 0", "infer"},
+           {"op relu --backend cpu --device 0 --in x=" + path("x.npy") + " --out " + path("o.npy"), "op"},
+       }) {
+    std::string out;
+    EXPECT_EQ(run(args, &out), 2) << args;
+    EXPECT_EQ(out, "scalehp " + command + ": " + said) << args;
+  }
+  EXPECT_FALSE(std::filesystem::exists(path("o.npy")));
 }
 
 // A directory at the pipeline cache's path failed every Vulkan command ("basic_filebuf::

@@ -9,6 +9,8 @@
 #include <cmath>
 #include <cstdio>
 #include <memory>
+#include <set>
+#include <string>
 
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
@@ -333,7 +335,9 @@ int run_bench(const std::vector<std::string>& args) {
   if (pipeline) return scalehp::cli::bench_model(args);
   if (args[0] != "ops") throw InputError("unknown benchmark '" + args[0] + "' (known: ops, --image IMG)");
   Options o;
+  std::set<std::string> given;  // a second --filter replaced the first without a word
   for (size_t i = 1; i < args.size(); ++i) {
+    if (!given.insert(args[i]).second) throw InputError(args[i] + " is given twice");
     auto value = [&]() -> const std::string& { return cli::option_value(args, &i); };
     if (args[i] == "--filter")
       o.filter = value();
@@ -354,6 +358,11 @@ int run_bench(const std::vector<std::string>& args) {
   const std::vector<const OpDef*> ops = all_ops();
   if (std::none_of(ops.begin(), ops.end(), [&](const OpDef* d) { return selected(o, d->name); }))
     throw InputError("--filter '" + o.filter + "' is in no op's name (scalehp op --list names them)");
+  // --only gemm timed linear whatever the filter, and the overhead has no op to filter.
+  if (o.only == "gemm" && !selected(o, "linear"))
+    throw InputError("--only gemm times linear, which --filter '" + o.filter + "' does not select");
+  if (o.only == "overhead" && !o.filter.empty())
+    throw InputError("--only overhead times dispatches of no op, so --filter selects nothing there");
   ContextOptions co;
   co.device = o.device;
   if (o.validation) co.validation = 1;

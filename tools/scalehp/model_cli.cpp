@@ -185,6 +185,9 @@ Intrinsics<double> one_image_K(const ParsedArgs& a, int width, int height) {
 }
 
 std::unique_ptr<Engine> make_engine(std::shared_ptr<Model> model, const EngineOptions& options, bool quiet) {
+  // Taken without a word, as if a device had been chosen.
+  if (options.backend == "cpu" && !options.device.empty())
+    throw InputError("--device picks a Vulkan device, and --backend cpu runs on none");
   auto e = std::make_unique<Engine>(std::move(model), options);
   if (!quiet) std::fprintf(stderr, "backend: %s\n", e->description().c_str());
   return e;
