@@ -160,6 +160,10 @@ std::vector<Joints3d> load_xyz_list(const std::string& path, bool allow_submissi
   std::vector<Joints3d> out;
   out.reserve(xyz->size());
   for (std::size_t i = 0; i < xyz->size(); ++i) {
+    if ((*xyz)[i].is_null() && allow_submission)  // a prediction file: the synthetic data's words are not its
+      fail(path, at(prefix, i),
+           "null: a prediction file holds 21x3 joints for every sample, as FreiHAND's protocol has it (a "
+           "missed hand's too)");
     if ((*xyz)[i].is_null())  // ref.py's data.py says it in the same words
       fail(path, at(prefix, i),
            "null, an image without a hand: this list holds one hand per sample (a synthetic dataset's "

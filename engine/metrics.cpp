@@ -158,7 +158,8 @@ void MetricAccumulator::add_2d(const Intrinsics<double>& K, const Joints3d& gt, 
     return;
   }
   const double err = (pred_2d - project(K, gt)).rowwise().norm().mean();
-  if (!std::isfinite(err)) throw InputError("2D error overflows (joints too large or too close to z = 0)");
+  if (!std::isfinite(err))
+    throw InputError("2D error overflows (joints too large or too close to z = 0, or K too large)");
   ++count_2d_;
   err_2d_ += err;
 }

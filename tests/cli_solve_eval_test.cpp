@@ -279,6 +279,28 @@ TEST_F(CliSolveEval, EvalRejectsBadFiles) {
       {"xyz.json: [1]: null, an image without a hand: this list holds one hand per sample (a synthetic "
        "dataset's xyz.json has null where its hands.json has no hand, and eval --data DIR reads "
        "hands.json)"});
+  // A prediction file's null is a missed hand, not the synthetic data's image without hands.
+  nlohmann::json pred_null = list_of(f.pred);
+  pred_null[2] = nullptr;
+  expect_rejected(
+      "eval --gt-xyz " + gt + " --pred-xyz " + write("pnull.json", pred_null),
+      {"pnull.json: [2]: null: a prediction file holds 21x3 joints for every sample, as FreiHAND's "
+       "protocol has it (a missed hand's too)"});
+  // No sample gave every metric as null, exit 0; a ground-truth hand of one point made
+  // PA-MPJPE divide by its size; an overflow named neither file nor sample.
+  const std::string empty = write("empty.json", std::string("[]"));
+  expect_rejected("eval --gt-xyz " + empty + " --pred-xyz " + empty,
+                  {"empty.json: lists no sample to evaluate"});
+  nlohmann::json point = list_of(f.gt);
+  for (auto& joint : point[1]) joint = point[1][0];
+  expect_rejected(
+      "eval --gt-xyz " + write("point.json", point) + " --pred-xyz " + pred,
+      {"point.json: [1]: a hand whose IMR bones average 0 m is no hand: its joints all but coincide"});
+  nlohmann::json huge = list_of(f.pred);
+  for (auto& joint : huge[1]) joint[0] = 1e300;
+  expect_rejected(
+      "eval --gt-xyz " + gt + " --pred-xyz " + write("huge.json", huge),
+      {"huge.json: [1] against " + gt + ": joint coordinates too large to evaluate (errors overflow)"});
   // The submission form is for predictions only, and needs matching lists.
   const nlohmann::json sub = nlohmann::json::array({list_of(f.pred), nlohmann::json::array({1, 2})});
   expect_rejected("eval --gt-xyz " + gt + " --pred-xyz " + write("sub.json", sub), {"sub.json", "verts_list has 2"});

@@ -19,6 +19,7 @@
 #include "hand_json.h"
 #include "metrics.h"
 #include "model_cli.h"
+#include "number_text.h"
 
 namespace scalehp::cli {
 namespace {
@@ -105,18 +106,35 @@ void check_metres(const std::vector<Joints3d>& poses, const std::string& file) {
 void eval_prediction_files(const EvalOptions& o, MetricAccumulator& acc) {
   const std::vector<Joints3d> gt = json_io::load_xyz_list(o.gt_xyz, /*allow_submission=*/false);
   const std::vector<Joints3d> pred = json_io::load_xyz_list(o.pred_xyz, /*allow_submission=*/true);
+  // No sample gave every metric as null with exit 0, where --data refuses an empty dataset.
+  if (gt.empty()) throw InputError(o.gt_xyz + ": lists no sample to evaluate");
   require_count(pred.size(), gt.size(), o.pred_xyz, o.gt_xyz);
   check_metres(gt, o.gt_xyz);
   check_metres(pred, o.pred_xyz);
+  // A ground-truth hand whose joints all but coincide: the Procrustes alignment divides by its
+  // size (--data refuses it alike, eval_model.cpp's check_gt_joints).
+  for (std::size_t i = 0; i < gt.size(); ++i)
+    if (const double s = imr_scale(gt[i]); !(s >= kMinHandScale))
+      throw InputError(o.gt_xyz + ": [" + std::to_string(i) + "]: a hand whose IMR bones average " +
+                       format_general(s, 3) + " m is no hand: its joints all but coincide");
   std::vector<Intrinsics<double>> Ks;
   if (!o.gt_K.empty()) {
     Ks = json_io::load_K_list(o.gt_K);
     require_count(Ks.size(), gt.size(), o.gt_K, o.gt_xyz);
   }
   for (std::size_t i = 0; i < gt.size(); ++i) {
-    acc.add_pose(gt[i], pred[i]);
+    const std::string sample = "[" + std::to_string(i) + "]";
+    try {  // an error that overflows: say which sample, and of which files
+      acc.add_pose(gt[i], pred[i]);
+    } catch (const InputError& e) {
+      throw InputError(o.pred_xyz + ": " + sample + " against " + o.gt_xyz + ": " + e.what());
+    }
     acc.add_scale(imr_scale(gt[i]), imr_scale(pred[i]));
-    if (!Ks.empty()) acc.add_projection(Ks[i], gt[i], pred[i]);
+    try {
+      if (!Ks.empty()) acc.add_projection(Ks[i], gt[i], pred[i]);
+    } catch (const InputError& e) {
+      throw InputError(o.pred_xyz + ": " + sample + " projected with " + o.gt_K + ": " + e.what());
+    }
   }
   if (!o.gt_boxes.empty()) {
     const auto gt_boxes = json_io::load_box_lists(o.gt_boxes);
