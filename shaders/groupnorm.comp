@@ -7,6 +7,10 @@
 // Two passes over the group's (C/G)·H·W values (the mean, then the mean
 // squared deviation, which does not cancel as E[x²] − E[x]² would), each lane
 // summing with Kahan compensation before subgroupAdd; then the affine write.
+// The second pass also sums the deviations from the float mean m: their mean
+// c is what m's rounding left out (m of values near 1e4 is off by up to 5e-4,
+// 1e-3 of a spread of 1, where the CPU's double mean is exact), so the
+// deviations are x − m − c and the variance E[(x − m)²] − c².
 // Each pass of a loop takes UNROLL values per lane (lane + k·WG, unrolled):
 // llvmpipe stops an invocation's loops after 65535 iterations in all
 // (docs/ENGINE.md), which one value per pass reached at a 1280-px square
@@ -59,6 +63,7 @@ void main() {
 
   s = 0.0;
   comp = 0.0;
+  precise float sd = 0.0, comp_d = 0.0;
   for (int i0 = lane; i0 < n; i0 += step) {
     [[unroll]] for (int k = 0; k < UNROLL; ++k) {
       const int i = i0 + k * int(WG);
@@ -68,10 +73,15 @@ void main() {
         precise float t = s + yv;
         comp = (t - s) - yv;
         s = t;
+        precise float dv = d - comp_d;
+        precise float td = sd + dv;
+        comp_d = (td - sd) - dv;
+        sd = td;
       }
     }
   }
-  const float var = subgroupAdd(s) / float(n);
+  const float shift = subgroupAdd(sd) / float(n);  // c: the mean's rounding
+  const float var = max(subgroupAdd(s) / float(n) - shift * shift, 0.0);
   const float inv = inversesqrt(var + pc.eps);
 
   for (int i0 = lane; i0 < n; i0 += step) {
@@ -79,7 +89,7 @@ void main() {
       const int i = i0 + k * int(WG);
       if (i < n) {
         const int c = channel(g, i);
-        y[addr(g, i)] = (texelFetch(X, addr(g, i)).x - mean) * inv * gamma[c] + beta[c];
+        y[addr(g, i)] = ((texelFetch(X, addr(g, i)).x - mean) - shift) * inv * gamma[c] + beta[c];
       }
     }
   }

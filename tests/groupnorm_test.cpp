@@ -83,14 +83,20 @@ TEST(Groupnorm, LargeGroupsMatchReference) {
 }
 
 TEST(Groupnorm, OffsetInputsKeepTheirPrecision) {
-  // Values around 50 with spread 1: E[x²] − E[x]² would lose 3 digits here.
+  // Values around 50 with spread 1: E[x²] − E[x]² would lose 3 digits here. Around 1e4 and
+  // 1e5 the float mean itself is off by up to 5e-4 and 4e-3, which the deviations carried
+  // (7.7e-4 and 4.8e-3 from the reference before they were corrected by its residual).
   std::mt19937 rng(testing::test_seed());
-  HostTensor x = test::random_tensor({32, 9, 11}, rng, 49.f, 51.f);
-  const std::vector<HostTensor> in = {x, test::random_tensor({32}, rng), test::random_tensor({32}, rng)};
-  const Attrs attrs{{"groups", "8"}};
-  EXPECT_LT(test::max_rel_error(test::on_vulkan("groupnorm", in, attrs)[0],
-                                test::reference("groupnorm", in, attrs)[0]),
-            kBound);
+  for (const float offset : {50.f, 1e4f, 1e5f})
+    for (const Shape& shape : {Shape{32, 9, 11}, Shape{99, 32}}) {
+      SCOPED_TRACE("offset " + std::to_string(offset) + ", " + shape_str(shape));
+      HostTensor x = test::random_tensor(shape, rng, offset - 1.f, offset + 1.f);
+      const std::vector<HostTensor> in = {x, test::random_tensor({32}, rng), test::random_tensor({32}, rng)};
+      const Attrs attrs{{"groups", "8"}};
+      EXPECT_LT(test::max_rel_error(test::on_vulkan("groupnorm", in, attrs)[0],
+                                    test::reference("groupnorm", in, attrs)[0]),
+                kBound);
+    }
 }
 
 TEST(Groupnorm, TokenMajorEqualsChannelMajor) {
