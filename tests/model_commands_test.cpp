@@ -83,8 +83,9 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
     if (present.count(c)) EXPECT_DOUBLE_EQ(r.get<double>(), 1.0) << c;
     else EXPECT_TRUE(r.is_null()) << c;
   }
-  // A large hand outside the image that nothing can match: missed, in its class.
-  hands.push_back({{"xyz", hands[0]["xyz"]}, {"uv", hands[0]["uv"]}, {"box", {200, 200, 320, 300}}});
+  // A large hand mostly outside the image that nothing can match: missed, in its class (one
+  // wholly outside is refused: no detector can find it).
+  hands.push_back({{"xyz", hands[0]["xyz"]}, {"uv", hands[0]["uv"]}, {"box", {100, 60, 220, 160}}});
   std::ofstream(data / "hands.json") << nlohmann::json::array({hands}).dump();
   const CliRun miss = run("eval --model '" + kModel + "' --data '" + data.string() + "' --backend cpu --json");
   ASSERT_EQ(miss.rc, 0) << miss.err;
