@@ -33,17 +33,26 @@ def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None
             for name, p in model.named_parameters():
                 if p.dim() >= 1 and float(p.abs().max()) == 0.0:
                     p.copy_(torch.randn_like(p) * 0.05)
-    model_file = os.path.join(out, "model.safetensors")
-    export_model(model, model_file)
-    model = load_model(model_file)
-    if float64:
-        model = model.double()
     if image:
         rgb = load_rgb(image)
     else:
         h, w = 75, 118  # awkward sizes: padding in patch embed, windows and merging
         base = rng.random((h // 8 + 1, w // 8 + 1, 3))
         rgb = (cv2.resize(base, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1) * 255).astype(np.uint8)
+    hh, ww = rgb.shape[:2]
+    if K:
+        fx, fy, cx, cy = (float(v) for v in K.split(","))
+    else:
+        fx, fy, cx, cy = 1.1 * ww, 1.1 * ww, ww / 2 - 0.5, hh / 2 - 0.5
+    Kmat = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    # Before the first file: a refused K left DIR with a model file and no golden.json, which
+    # the next golden run into DIR then refused as a directory it did not write.
+    check_intrinsics(Kmat, ww, hh)
+    model_file = os.path.join(out, "model.safetensors")
+    export_model(model, model_file)
+    model = load_model(model_file)
+    if float64:
+        model = model.double()
     # The decoded pixels, losslessly: the directory holds everything a pass needs
     # (`scalehp parity --golden DIR`), whatever format the given image had.
     if not image or os.path.abspath(image) != os.path.abspath(os.path.join(out, "image.png")):
@@ -51,13 +60,6 @@ def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None
         if not ok:  # cv2.imwrite's False went unchecked: "wrote golden files" without the image
             raise OSError(f"cannot encode {os.path.join(out, 'image.png')}")
         write_file_whole(os.path.join(out, "image.png"), lambda f: f.write(png.tobytes()))
-    hh, ww = rgb.shape[:2]
-    if K:
-        fx, fy, cx, cy = (float(v) for v in K.split(","))
-    else:
-        fx, fy, cx, cy = 1.1 * ww, 1.1 * ww, ww / 2 - 0.5, hh / 2 - 0.5
-    Kmat = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
-    check_intrinsics(Kmat, ww, hh)
     cap = {}
     hands = model.predict(rgb, Kmat, capture=cap)
     index = {"config": model.cfg, "K": Kmat.tolist(), "image_size": [ww, hh],
