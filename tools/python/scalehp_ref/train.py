@@ -312,11 +312,19 @@ def load_checkpoint(path, keys=("cfg", "model"), advice=""):
     if os.path.isdir(path):
         raise RefusedInput(f"{path}: is a directory, not a training checkpoint{advice}")
     try:
-        state = torch.load(path)
+        with open(path, "rb") as f:
+            head = f.read(9)
     except OSError as e:  # one that is not there, or cannot be read
         raise RefusedInput(f"{path}: cannot read the training checkpoint: {e.strerror or e}{advice}") from None
-    except Exception as e:  # noqa: BLE001 - pickle and zip errors alike
-        raise RefusedInput(f"{path}: not a training checkpoint ({e}){advice}") from None
+    # A model file (8-byte header length, then its JSON header) said pickle's "invalid load key".
+    if len(head) == 9 and head[8:9] == b"{":
+        raise RefusedInput(f"{path}: a model file, not a training checkpoint (export writes model files "
+                           f"from the checkpoints train writes){advice}")
+    try:
+        state = torch.load(path)
+    except Exception as e:  # noqa: BLE001 - pickle and zip errors, and a cut file's "Invalid argument"
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        raise RefusedInput(f"{path}: not a training checkpoint ({reason}){advice}") from None
     missing = [k for k in keys if k not in state] if isinstance(state, dict) else list(keys)
     if missing:
         raise RefusedInput(f"{path}: not a training checkpoint (no {'/'.join(missing)}){advice}")

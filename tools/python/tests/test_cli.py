@@ -248,7 +248,11 @@ def test_a_run_directory_with_a_damaged_checkpoint_is_refused_by_name(tmp_path):
     cases = (("cut", whole[:len(whole) // 2], "not a training checkpoint"),
              ("empty", b"", "not a training checkpoint"),
              ("noise", bytes(range(256)) * 8, "not a training checkpoint"),
-             ("foreign", None, "not a training checkpoint (no opt/stage/step/extra)"))
+             ("foreign", None, "not a training checkpoint (no opt/stage/step/extra)"),
+             # pickle's "invalid load key '\xe8'" for a model file given where a checkpoint goes
+             ("model", open(os.path.join(GOLDEN, "model.safetensors"), "rb").read(),
+              "a model file, not a training checkpoint (export writes model files from the checkpoints "
+              "train writes)"))
     for name, data, msg in cases:
         (tmp_path / name).mkdir()
         ckpt = tmp_path / name / "last.pt"
