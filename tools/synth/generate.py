@@ -110,7 +110,8 @@ def _may_replace(d):
     this tool's mark: the meta.json of a dataset it wrote, or the journal of a run it did not
     finish. Names alone are no mark: a FreiHAND export in the same layout (rgb/, K.json,
     xyz.json) was overwritten, its images beyond --count deleted."""
-    entries = os.listdir(d)
+    # A run killed while it wrote its first journal leaves that journal's temporary file.
+    entries = [e for e in os.listdir(d) if e != dataset.JOURNAL + ".tmp"]
     if not entries or (entries == ["rgb"] and os.path.isdir(os.path.join(d, "rgb"))
                        and not os.listdir(os.path.join(d, "rgb"))):
         return True
