@@ -399,6 +399,11 @@ def test_a_directory_in_the_datasets_layout_that_it_did_not_write_is_refused(tmp
                         "of this tool (meta.json) nor an interrupted run (partial.jsonl): give a "
                         "new or empty directory, or one it wrote\n")
     assert _digest(d) == before
+    # a run killed as it wrote its first journal: an empty rgb/ and the journal's temporary file
+    fresh = tmp_path / "fresh"
+    (fresh / "rgb").mkdir(parents=True)
+    (fresh / "partial.jsonl.tmp").write_text('{"generator": "scalehp-sy')
+    assert run_generate("--out", fresh, "--count", 1, "--seed", 1, "--size", 64).returncode == 0
     (d / "K.json").unlink()  # the user's photos alone
     (d / "xyz.json").unlink()
     before = _digest(d)
