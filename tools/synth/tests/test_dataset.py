@@ -217,6 +217,22 @@ def test_bundled_samples_are_consistent(name, count):
         assert sum(a["visible"]) >= 8
 
 
+def _stopped_at(monkeypatch, out, count, index, **kwargs):
+    """write_dataset into out, stopped as Ctrl-C stops it when image `index` is drawn."""
+    from synth import dataset
+    work = dataset._work
+
+    def draw(task):
+        if task[1] == index:
+            raise KeyboardInterrupt
+        return work(task)
+
+    monkeypatch.setattr(dataset, "_work", draw)
+    with pytest.raises(KeyboardInterrupt):
+        dataset.write_dataset(str(out), count, progress=False, **kwargs)
+    monkeypatch.setattr(dataset, "_work", work)
+
+
 def test_rerun_into_the_same_directory_replaces_the_dataset(tmp_path):
     out = tmp_path / "d"
     assert run_generate("--out", out, "--seed", 2, "--count", 5, "--size", 224, "--quiet").returncode == 0
@@ -235,20 +251,10 @@ def test_a_replacement_stopped_midway_leaves_no_lists_beside_the_new_images(tmp_
     out = tmp_path / "d"
     dataset.write_dataset(str(out), 4, seed=1, long_edge=96, progress=False)
     assert len(HandDataset(str(out))) == 4
-    work = dataset._work
-
-    def stop_at_two(task):
-        if task[1] == 2:
-            raise KeyboardInterrupt
-        return work(task)
-
-    monkeypatch.setattr(dataset, "_work", stop_at_two)
-    with pytest.raises(KeyboardInterrupt):
-        dataset.write_dataset(str(out), 4, seed=2, long_edge=96, progress=False)
+    _stopped_at(monkeypatch, out, 4, 2, seed=2, long_edge=96)
     assert sorted(os.listdir(out)) == ["partial.jsonl", "rgb"]  # new images and old, no lists
     with pytest.raises(ValueError, match="no K.json"):
         HandDataset(str(out))
-    monkeypatch.setattr(dataset, "_work", work)
     # and the directory is still one the tool replaces
     assert run_generate("--out", out, "--count", 2, "--seed", 3, "--size", 96, "--quiet").returncode == 0
     assert len(_load(out, "K.json")) == 2
@@ -414,23 +420,13 @@ def test_a_directory_in_the_datasets_layout_that_it_did_not_write_is_refused(tmp
 def test_an_interrupted_run_beside_other_files_goes_on(tmp_path, monkeypatch):
     """A replacement deleted meta.json before it wrote its journal: stopped midway, a directory
     that also held its own --preview sheet was then refused as one of other files."""
-    from synth import dataset
     d = tmp_path / "d"
     # the preview in the --out that the run makes (it was refused: "No such file or directory")
     r = run_generate("--out", d, "--count", 3, "--seed", 1, "--size", 64, "--quiet",
                      "--preview", d / "sheet.png")
     assert r.returncode == 0, r.stderr
     assert cv2.imread(str(d / "sheet.png")) is not None
-    work = dataset._work
-
-    def stop_at_four(task):
-        if task[1] == 4:
-            raise KeyboardInterrupt
-        return work(task)
-
-    monkeypatch.setattr(dataset, "_work", stop_at_four)
-    with pytest.raises(KeyboardInterrupt):
-        dataset.write_dataset(str(d), 6, seed=2, long_edge=64, progress=False)
+    _stopped_at(monkeypatch, d, 6, 4, seed=2, long_edge=64)
     assert sorted(os.listdir(d)) == ["partial.jsonl", "rgb", "sheet.png"]
     r = run_generate("--out", d, "--count", 6, "--seed", 2, "--size", 64, "--quiet")
     assert r.returncode == 0, r.stderr
@@ -444,27 +440,13 @@ def test_an_interrupted_run_beside_other_files_goes_on(tmp_path, monkeypatch):
 def test_a_journal_of_other_arguments_is_said_and_a_damaged_one_drawn_again(tmp_path, monkeypatch):
     """A forgotten --size threw the work of an interrupted run away without a word, and a
     journal line that parsed but lacked its K ended the next run in a KeyError."""
-    from synth import dataset
     d = tmp_path / "d"
-    work = dataset._work
-
-    def stop_at_five(task):
-        if task[1] == 5:
-            raise KeyboardInterrupt
-        return work(task)
-
-    monkeypatch.setattr(dataset, "_work", stop_at_five)
-    with pytest.raises(KeyboardInterrupt):
-        dataset.write_dataset(str(d), 8, seed=9, long_edge=64, progress=False)
-    monkeypatch.setattr(dataset, "_work", work)
+    _stopped_at(monkeypatch, d, 8, 5, seed=9, long_edge=64)
     r = run_generate("--out", d, "--count", 3, "--seed", 10, "--size", 65, "--quiet")
     assert r.returncode == 0, r.stderr
     assert r.stderr == (f"{d / 'partial.jsonl'} is of an interrupted run with other arguments "
                         "(--seed 9, not 10; --size 64, not 65): its images are drawn again\n")
-    monkeypatch.setattr(dataset, "_work", stop_at_five)
-    with pytest.raises(KeyboardInterrupt):
-        dataset.write_dataset(str(d), 8, seed=9, long_edge=64, progress=False)
-    monkeypatch.setattr(dataset, "_work", work)
+    _stopped_at(monkeypatch, d, 8, 5, seed=9, long_edge=64)
     journal = d / "partial.jsonl"
     lines = journal.read_text().splitlines()
     entry = json.loads(lines[3])  # image 2
