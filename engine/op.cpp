@@ -52,6 +52,8 @@ double Attrs::f(const std::string& key) const {
   const std::string& s = str(key);
   double v = 0;
   const auto [end, err] = std::from_chars(s.data(), s.data() + s.size(), v);
+  if (!s.empty() && err == std::errc::result_out_of_range && end == s.data() + s.size())
+    throw InputError("attribute " + key + "=" + s + " is out of the range of a double");
   if (s.empty() || err != std::errc() || end != s.data() + s.size())
     throw InputError("attribute " + key + "=" + s + " is not a number");
   return v;

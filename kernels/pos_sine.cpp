@@ -99,6 +99,14 @@ struct BoxPush {
   float lo[8], hi[8];
 };
 
+// T^(k/F) divides the positions: a temperature of 0 or less gave NaN on both backends.
+void check_temperature(const char* op, const Attrs& attrs) {
+  const double t = attrs.f("temperature");
+  if (!(t > 0 && std::isfinite(t)))
+    throw InputError(std::string(op) + ": temperature must be a positive number, got " +
+                     attrs.str("temperature"));
+}
+
 OpDef make_pos_sine2d() {
   OpDef d;
   d.name = "pos_sine2d";
@@ -110,6 +118,7 @@ OpDef make_pos_sine2d() {
     if (in[0].size() != 3 || numel(in[0]) == 0) shape_error(get_op("pos_sine2d"), 0, in[0], "[C, H, W]");
     const int64_t F = attrs.i("feats");
     if (F <= 0 || F % 2) throw InputError("pos_sine2d: feats must be a positive even number");
+    check_temperature("pos_sine2d", attrs);
     return {{in[0][1] * in[0][2], 2 * F}};
   };
   d.cpu = [](CpuArgs& a) {
@@ -145,6 +154,7 @@ OpDef make_pos_sine_boxes() {
       shape_error(get_op("pos_sine_boxes"), 0, in[0], "[N, 2] or [N, 4]");
     const int64_t F = attrs.i("feats");
     if (F <= 0 || F % 2) throw InputError("pos_sine_boxes: feats must be a positive even number");
+    check_temperature("pos_sine_boxes", attrs);
     return {{in[0][0], in[0][1] * F}};
   };
   d.cpu = [](CpuArgs& a) {

@@ -478,6 +478,37 @@ TEST_F(Cli, OpRefusesAttributesPastAnIntAndRunsAScalar) {
   }
 }
 
+// pos_sine2d and pos_sine_boxes with temperature=0 gave NaN on both backends with exit 0; an
+// attribute that underflows a double was "not a number"; --out y= said "cannot write :", and
+// --out - made a file named "-".
+TEST_F(Cli, OpRefusesValuesThatGaveNaNOrNoFile) {
+  std::mt19937 rng(15);
+  scalehp::write_npy(path("map.npy"), scalehp::test::random_tensor({4, 3, 5}, rng));
+  scalehp::write_npy(path("boxes.npy"), scalehp::test::random_tensor({6, 4}, rng, 0.f, 1.f));
+  scalehp::write_npy(path("x.npy"), scalehp::test::random_tensor({3, 8}, rng));
+  const std::string o = " --out " + path("o.npy");
+  for (const auto& [args, said] : std::vector<std::pair<std::string, std::string>>{
+           {"op pos_sine2d --in x=" + path("map.npy") + " --attr feats=8 --attr temperature=0" + o,
+            "pos_sine2d: temperature must be a positive number, got 0"},
+           {"op pos_sine_boxes --backend cpu --in boxes=" + path("boxes.npy") +
+                " --attr feats=8 --attr temperature=-3" + o,
+            "pos_sine_boxes: temperature must be a positive number, got -3"},
+           {"op pos_sine2d --in x=" + path("map.npy") + " --attr feats=8 --attr temperature=inf" + o,
+            "pos_sine2d: temperature must be a positive number, got inf"},
+           {"op inverse_sigmoid --in x=" + path("x.npy") + " --attr eps=1e-400" + o,
+            "attribute eps=1e-400 is out of the range of a double"},
+           {"op relu --in x=" + path("x.npy") + " --out y=", "--out y= names no file"},
+           {"op relu --in x=" + path("x.npy") + " --out -",
+            "--out -: op writes .npy files, not standard output"},
+       }) {
+    std::string out;
+    EXPECT_EQ(run(args, &out), 2) << args;
+    EXPECT_EQ(out, "scalehp op: " + said + "\n") << args;
+  }
+  EXPECT_FALSE(std::filesystem::exists(path("o.npy")));
+  EXPECT_FALSE(std::filesystem::exists("-"));
+}
+
 // `--model --json` took "--json" as the model file ("--json: cannot open the model file"), and
 // `eval --gt-xyz --pred-xyz P` took "--pred-xyz". An op's stray argument printed its whole
 // usage on one line, each newline as \x0a; eval without a form named only one of its two.

@@ -92,7 +92,11 @@ int run_op(const std::vector<std::string>& args) {
       const bool named =
           eq != std::string::npos && (def.outputs.size() > 1 || v.compare(0, eq, def.outputs[0]) == 0);
       const std::string k = named ? v.substr(0, eq) : def.outputs[0];
-      if (!outs.emplace(k, named ? v.substr(eq + 1) : v).second)
+      const std::string file = named ? v.substr(eq + 1) : v;
+      // "--out y=" said "cannot write :", and "--out -" made a file named "-".
+      if (file.empty()) throw InputError("--out " + v + " names no file");
+      if (file == "-") throw InputError("--out " + v + ": op writes .npy files, not standard output");
+      if (!outs.emplace(k, file).second)
         throw InputError("--out " + k + " is given twice" +
                          (def.outputs.size() > 1 ? "" : " (" + def.name + " has one output)"));
     } else {
@@ -129,14 +133,20 @@ int run_op(const std::vector<std::string>& args) {
     ids.push_back(g.input(s.name, t.shape, t.dtype));
     values[s.name] = std::move(t);
   }
+  // The graph and the Vulkan backend name the node an error is in ("node out: linear: act=frob
+  // is not one of none|relu|gelu", "node out (inverse_sigmoid): ..."); here the graph is the
+  // one op the user named.
+  auto unnamed = [&](const InputError& e) {
+    std::string what = e.what();
+    for (const std::string& node : {std::string("node out: "), "node out (" + def.name + "): "})
+      if (what.compare(0, node.size(), node) == 0) what = what.substr(node.size());
+    return InputError(what);
+  };
   std::vector<TensorId> out_ids;
   try {
     out_ids = g.add(def.name, ids, attrs, "out");
   } catch (const InputError& e) {
-    // The graph names the node its error is in ("node out: linear: act=frob is not one of
-    // none|relu|gelu"); here the graph is the one op the user named, whose name leads the rest.
-    const std::string what = e.what(), node = "node out: ";
-    throw InputError(what.compare(0, node.size(), node) == 0 ? what.substr(node.size()) : what);
+    throw unnamed(e);
   }
   for (TensorId t : out_ids) g.keep(t);
 
@@ -155,7 +165,11 @@ int run_op(const std::vector<std::string>& args) {
     b = std::make_unique<VulkanBackend>(*ctx, g, vo);
   }
   for (auto& [k, v] : values) b->set_input(k, v);
-  b->run();
+  try {
+    b->run();
+  } catch (const InputError& e) {
+    throw unnamed(e);
+  }
   for (size_t i = 0; i < def.outputs.size(); ++i) {
     auto it = outs.find(def.outputs[i]);
     if (it == outs.end()) continue;
