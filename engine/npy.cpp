@@ -88,6 +88,9 @@ HostTensor read_npy(const std::string& path, const std::string& what) {
     throw InputError(where + ": Fortran-order arrays are not supported (save with np.ascontiguousarray)");
   if (order != "False")
     throw InputError(where + ": .npy header's fortran_order is '" + order + "', expected True or False");
+  // NumPy's own limit: an array of more could be read, and its output not loaded by NumPy.
+  if (shape.size() > 32)
+    throw InputError(where + ": has " + std::to_string(shape.size()) + " dimensions, more than NumPy's 32");
   int64_t n = 1;
   for (int64_t d : shape) {
     if (d > 0 && n > std::numeric_limits<int32_t>::max() / d)

@@ -117,7 +117,8 @@ TEST_F(Npy, BadFilesAreInputErrorsNamingTheInput) {
 // A header alone, as a hostile or damaged file is: the data ends where the header does.
 void write_npy_header(const std::string& path, const std::string& dict) {
   std::string header = dict;
-  header.append(128 - 10 - header.size() - 1, ' ');
+  const size_t whole = (10 + header.size() + 1 + 63) / 64 * 64;  // as NumPy pads: to 64 bytes
+  header.append(whole - 10 - header.size() - 1, ' ');
   header += '\n';
   std::ofstream f(path, std::ios::binary);
   f.write("\x93NUMPY\x01\x00", 8);
@@ -134,7 +135,8 @@ long max_rss_kib() {
 
 // A 128-byte file whose header claims 2e9 float32 elements allocated and zeroed 8 GB (16 GB
 // as int64) before the short read refused it; the file's length is checked first. A
-// fortran_order that is neither True nor False (1) was read as C order.
+// fortran_order that is neither True nor False (1) was read as C order, and an array of 33
+// dimensions was read (its output then not loadable by NumPy).
 TEST_F(Npy, AHeaderIsCheckedAgainstTheFileBeforeAnyAllocation) {
   for (const char* descr : {"<f4", "<i8"}) {
     write_npy_header(path("huge.npy"), std::string("{'descr': '") + descr +
@@ -148,6 +150,15 @@ TEST_F(Npy, AHeaderIsCheckedAgainstTheFileBeforeAnyAllocation) {
                 "input x (" + path("huge.npy") + "): file is shorter than its shape [2000000000] needs");
     }
     EXPECT_LT(max_rss_kib() - before, 256L * 1024) << descr << ": the peak grew by more than 256 MiB";
+  }
+  std::string dims = "(";
+  for (int d = 0; d < 33; ++d) dims += "1,";
+  write_npy_header(path("dims.npy"), "{'descr': '<f4', 'fortran_order': False, 'shape': " + dims + "), }");
+  try {
+    scalehp::read_npy(path("dims.npy"));
+    ADD_FAILURE();
+  } catch (const scalehp::InputError& e) {
+    EXPECT_EQ(std::string(e.what()), path("dims.npy") + ": has 33 dimensions, more than NumPy's 32");
   }
   write_npy_header(path("order.npy"), "{'descr': '<f4', 'fortran_order': 1, 'shape': (0,), }");
   try {
