@@ -479,6 +479,21 @@ def test_a_second_run_into_the_same_directory_is_refused_while_one_writes(tmp_pa
     assert run_generate("--out", d, "--count", 2, "--seed", 1, "--size", 64).returncode == 0
 
 
+def _children(pid):
+    """The processes whose parent is pid, from /proc (pgrep is procps', which a bare Debian lacks)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    after_name = f.read().rsplit(")", 1)[1].split()  # state, ppid, ...
+            except OSError:  # gone meanwhile
+                continue
+            if int(after_name[1]) == pid:
+                found.append(int(entry))
+    return found
+
+
 def test_a_killed_worker_ends_the_run_with_an_error_it_goes_on_from(tmp_path):
     """One worker of --jobs 2 killed (as the out-of-memory killer does) left the run waiting
     forever for its image, at 1% CPU."""
@@ -491,9 +506,9 @@ def test_a_killed_worker_ends_the_run_with_an_error_it_goes_on_from(tmp_path):
     while time.monotonic() < deadline and (not journal.exists() or
                                            len(journal.read_text().splitlines()) < 10):
         time.sleep(0.05)
-    children = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
+    children = _children(p.pid)
     assert children, "no worker processes"
-    os.kill(int(children[0]), signal.SIGKILL)
+    os.kill(children[0], signal.SIGKILL)
     try:
         err = p.communicate(timeout=60)[1]
     except subprocess.TimeoutExpired:
