@@ -316,6 +316,14 @@ TEST_F(ModelCommands, OracleBoxesAndGroundTruthParts) {
   const CliRun bad = run("eval --model '" + kModel + "' --data '" + data.string() + "' --gt-parts 2d,pose");
   EXPECT_EQ(bad.rc, 2);
   EXPECT_NE(bad.err.find("unknown part 'pose'"), std::string::npos) << bad.err;
+  for (const char* parts : {",", "2d,", "2d,,3d"}) {  // was taken as no part, or as 2d, 3d
+    const CliRun empty =
+        run("eval --model '" + kModel + "' --data '" + data.string() + "' --gt-parts " + parts);
+    EXPECT_EQ(empty.rc, 2) << parts;
+    EXPECT_EQ(empty.err, "scalehp eval: --gt-parts: an empty part in '" + std::string(parts) +
+                             "' (choose from 2d, 3d, scale)\n")
+        << parts;
+  }
 }
 
 TEST_F(ModelCommands, ParityOfVulkanAndCpuIsWithinBounds) {

@@ -150,7 +150,11 @@ GT_PARTS = ("2d", "3d", "scale")
 
 
 def parse_gt_parts(s):
-    parts = [v for v in (s or "").split(",") if v]
+    if s is None:
+        return set()
+    parts = s.split(",")
+    if "" in parts:  # "," was taken as no part, the diagnosis silently off (scalehp eval's words)
+        raise RefusedInput(f"--gt-parts: an empty part in '{s}' (choose from {', '.join(GT_PARTS)})")
     bad = [v for v in parts if v not in GT_PARTS]
     if bad:
         raise RefusedInput(f"--gt-parts: unknown part {bad[0]!r} (choose from {', '.join(GT_PARTS)})")

@@ -240,7 +240,10 @@ void parse_gt_parts(const std::string& parts, ModelEvalOptions& o) {
     if (p == "2d") o.gt_2d = true;
     else if (p == "3d") o.gt_3d = true;
     else if (p == "scale") o.gt_scale = true;
-    else if (!p.empty()) throw InputError("--gt-parts: unknown part '" + p + "' (choose from 2d, 3d, scale)");
+    else if (p.empty())  // "," was taken as no part, the diagnosis silently off
+      throw InputError("--gt-parts: an empty part in '" + parts + "' (choose from 2d, 3d, scale)");
+    else
+      throw InputError("--gt-parts: unknown part '" + p + "' (choose from 2d, 3d, scale)");
     at = end + 1;
   }
 }

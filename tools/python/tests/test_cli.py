@@ -143,6 +143,10 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
     assert orc["cs_mpjpe_mm"] > 1.0  # the untrained model's own parts are far off
     bad = run(*ev, "2d,pose", check=False)
     assert bad.returncode == 2 and "unknown part 'pose'" in bad.stderr
+    for parts in (",", "2d,", "2d,,3d"):  # was taken as no part, or as 2d, 3d
+        bad = run(*ev, parts, check=False)
+        assert bad.returncode == 2 and bad.stderr == (f"error: --gt-parts: an empty part in '{parts}' "
+                                                      "(choose from 2d, 3d, scale)\n"), bad.stderr
     cal = run("calibrate", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "d"),
               "--limit", "3").stdout
     assert "best_f1_threshold" in cal and sum(ln.startswith("threshold ") for ln in cal.splitlines()) == 12
