@@ -1,4 +1,5 @@
 #version 450
+#extension GL_GOOGLE_include_directive : require
 // Multi-scale deformable attention (SPEC §4), the portable buffer-gather path.
 //
 // One invocation per (query, head) accumulates the head's D channels over the
@@ -18,8 +19,7 @@
 // starting at token Σ_{k<l} H_k·W_k. The CPU backend refuses shapes that do
 // not cover S; here the first level whose size is not positive or that would
 // end past S adds nothing, nor does any after it (their starts are unknown),
-// so that the shader never reads outside value. H·W is not formed before it
-// is known to fit: 65536·65536 wraps to 0 in an int.
+// so that the shader never reads outside value (level_fits).
 layout(local_size_x_id = 0) in;
 layout(constant_id = 1) const int HEAD_DIM = 32;  // multiple of 4
 layout(constant_id = 2) const int MODE = 0;
@@ -40,13 +40,7 @@ layout(push_constant) uniform Params {
   int loc_stride, weight_stride, weight_col;
 } pc;
 
-// Whether an H×W level fits in `rest` tokens, with no H·W that overflows and
-// no division (this runs per invocation and level): once H and W are at most
-// rest and their float product is, the true H·W is within a few ulp of rest,
-// far below 2^31, so the int product that decides is exact.
-bool level_fits(int h, int w, int rest) {
-  return h > 0 && w > 0 && h <= rest && w <= rest && float(h) * float(w) <= float(rest) && h * w <= rest;
-}
+#include "msdeform_levels.glsl"
 
 void main() {
   const int id = int(gl_GlobalInvocationID.y * gl_NumWorkGroups.x * gl_WorkGroupSize.x + gl_GlobalInvocationID.x);

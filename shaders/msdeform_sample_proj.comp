@@ -1,4 +1,5 @@
 #version 450
+#extension GL_GOOGLE_include_directive : require
 // Deformable attention that samples the module's input and projects after
 // (op msdeform_sample_proj, kernels/msdeform_attn.cpp). Bilinear sampling and
 // the attention-weighted sum are linear, so for head m
@@ -45,11 +46,7 @@ shared int corner_token[4 * LP];
 shared float corner_weight[4 * LP];
 shared vec4 sampled[C4];
 
-// As in msdeform_attn.comp: an H×W level fits in `rest` tokens, with no H·W
-// that overflows and no division.
-bool level_fits(int h, int w, int rest) {
-  return h > 0 && w > 0 && h <= rest && w <= rest && float(h) * float(w) <= float(rest) && h * w <= rest;
-}
+#include "msdeform_levels.glsl"
 
 void main() {
   const int WG = int(gl_WorkGroupSize.x);
@@ -69,8 +66,7 @@ void main() {
   for (int k = lane; k < LP; k += WG) {
     const int l = k / pc.P;
     // Level l adds nothing when it or a level before it has a size that is not positive or
-    // that ends past S (msdeform_attn.comp: never a read outside the input, never an H·W
-    // that wraps).
+    // that ends past S (as in msdeform_attn.comp: never a read outside the input).
     int start = 0;
     bool level_ok = true;
     for (int i = 0; i <= l && level_ok; ++i) {
