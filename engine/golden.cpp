@@ -7,6 +7,7 @@
 #include <utility>
 
 #include "error.h"
+#include "hand_json.h"
 #include "npy.h"
 
 namespace scalehp {
@@ -70,11 +71,7 @@ GoldenDir::GoldenDir(std::string dir) : dir_(std::move(dir)) {
     hand_layers_ = j.at("config").at("hand").at("layers").get<int>();
     precision_ = j.value("precision", std::string("float32"));
   } catch (const nlohmann::json::exception& e) {
-    // nlohmann's words without its "[json.exception.out_of_range.403] ".
-    std::string msg = e.what();
-    if (const auto pos = msg.find("] "); msg.rfind("[json.exception.", 0) == 0 && pos != std::string::npos)
-      msg = msg.substr(pos + 2);
-    throw InputError(path + ": not a golden index: " + printable(msg));
+    throw InputError(path + ": not a golden index: " + json_io::parser_words(e));
   }
   if (hand_layers_ < 1) throw InputError(path + ": config.hand.layers must be at least 1");
 }

@@ -100,15 +100,18 @@ nlohmann::json load_file(const std::string& path) {
   try {
     return nlohmann::json::parse(body);
   } catch (const nlohmann::json::exception& e) {
-    // Parse errors and number overflow ("1e999"); nlohmann's message starts
-    // with "[json.exception.parse_error.101] ".
+    // Parse errors and number overflow ("1e999").
     if (const std::string nan = non_json_number(body); !nan.empty())
       throw InputError(path + ": malformed JSON: " + nan);
-    std::string msg = e.what();
-    const auto pos = msg.find("] ");
-    if (pos != std::string::npos) msg = msg.substr(pos + 2);
-    throw InputError(path + ": malformed JSON: " + printable(msg));
+    throw InputError(path + ": malformed JSON: " + parser_words(e));
   }
+}
+
+std::string parser_words(const nlohmann::json::exception& e) {
+  std::string msg = e.what();
+  if (const auto pos = msg.find("] "); msg.rfind("[json.exception.", 0) == 0 && pos != std::string::npos)
+    msg = msg.substr(pos + 2);
+  return printable(msg);
 }
 
 Eigen::MatrixXd matrix(const nlohmann::json& j, int rows, int cols, const std::string& file,

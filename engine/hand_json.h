@@ -17,6 +17,9 @@ namespace scalehp::json_io {
 // Parses a whole file; a missing file or malformed JSON names the file.
 nlohmann::json load_file(const std::string& path);
 
+// nlohmann's message without its "[json.exception.parse_error.101] ", printable.
+std::string parser_words(const nlohmann::json::exception& e);
+
 // A finite number, and a list of n finite numbers, at `where`.
 double number(const nlohmann::json& j, const std::string& file, const std::string& where);
 Eigen::VectorXd vector(const nlohmann::json& j, int n, const std::string& file, const std::string& where);
