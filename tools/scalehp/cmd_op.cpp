@@ -153,7 +153,7 @@ int run_op(const std::vector<std::string>& args) {
   std::unique_ptr<Context> ctx;
   std::unique_ptr<Backend> b;
   if (backend == "cpu") {
-    if (!device.empty()) throw InputError("--device picks a Vulkan device, and --backend cpu runs on none");
+    cli::refuse_device_on_cpu(backend, device);
     b = std::make_unique<CpuBackend>(g);
   } else {
     ContextOptions o;

@@ -184,10 +184,13 @@ Intrinsics<double> one_image_K(const ParsedArgs& a, int width, int height) {
   return {L, L, (width - 1) / 2.0, (height - 1) / 2.0};
 }
 
-std::unique_ptr<Engine> make_engine(std::shared_ptr<Model> model, const EngineOptions& options, bool quiet) {
-  // Taken without a word, as if a device had been chosen.
-  if (options.backend == "cpu" && !options.device.empty())
+void refuse_device_on_cpu(const std::string& backend, const std::string& device) {
+  if (backend == "cpu" && !device.empty())
     throw InputError("--device picks a Vulkan device, and --backend cpu runs on none");
+}
+
+std::unique_ptr<Engine> make_engine(std::shared_ptr<Model> model, const EngineOptions& options, bool quiet) {
+  refuse_device_on_cpu(options.backend, options.device);
   auto e = std::make_unique<Engine>(std::move(model), options);
   if (!quiet) std::fprintf(stderr, "backend: %s\n", e->description().c_str());
   return e;

@@ -63,6 +63,10 @@ struct ParsedArgs;
 // principal point at the centre. Both options at once is an InputError.
 Intrinsics<double> one_image_K(const ParsedArgs& a, int width, int height);
 
+// --device with --backend cpu is refused: it was taken without a word, as if a
+// device had been chosen.
+void refuse_device_on_cpu(const std::string& backend, const std::string& device);
+
 // Builds the engine and says on stderr which backend runs (and why).
 std::unique_ptr<Engine> make_engine(std::shared_ptr<Model> model, const EngineOptions& options, bool quiet = false);
 
