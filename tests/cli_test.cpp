@@ -40,6 +40,26 @@ class Cli : public scalehp::test::CliTest {
   }
 };
 
+// A .npy header alone, as NumPy writes one; a test appends the data, or leaves it out as a
+// hostile or damaged file does.
+void write_npy_header(const std::string& path, const std::string& dict) {
+  std::string header = dict;
+  const size_t whole = (10 + header.size() + 1 + 63) / 64 * 64;  // as NumPy pads: to 64 bytes
+  header.append(whole - 10 - header.size() - 1, ' ');
+  header += '\n';
+  std::ofstream f(path, std::ios::binary);
+  f.write("\x93NUMPY\x01\x00", 8);
+  const char len[2] = {char(header.size()), 0};
+  f.write(len, 2);
+  f << header;
+}
+
+long max_rss_kib() {
+  rusage u{};
+  getrusage(RUSAGE_SELF, &u);
+  return u.ru_maxrss;
+}
+
 }  // namespace
 
 TEST_F(Npy, RoundTripsFloatAndIntAndReadsInt64) {
@@ -54,17 +74,9 @@ TEST_F(Npy, RoundTripsFloatAndIntAndReadsInt64) {
   scalehp::write_npy(path("i.npy"), i);
   EXPECT_EQ(scalehp::read_npy(path("i.npy")).bytes, i.bytes);
   // An int64 file as NumPy writes it (np.arange(3) on Linux).
-  std::string header = "{'descr': '<i8', 'fortran_order': False, 'shape': (3,), }";
-  header.append(128 - 10 - header.size() - 1, ' ');
-  header += '\n';
-  std::ofstream f(path("l.npy"), std::ios::binary);
-  f.write("\x93NUMPY\x01\x00", 8);
-  char len[2] = {char(header.size()), 0};
-  f.write(len, 2);
-  f << header;
+  write_npy_header(path("l.npy"), "{'descr': '<i8', 'fortran_order': False, 'shape': (3,), }");
   int64_t v[3] = {0, 1, 2147483647};
-  f.write(reinterpret_cast<char*>(v), sizeof v);
-  f.close();
+  std::ofstream(path("l.npy"), std::ios::binary | std::ios::app).write(reinterpret_cast<char*>(v), sizeof v);
   HostTensor l = scalehp::read_npy(path("l.npy"));
   EXPECT_EQ(l.dtype, scalehp::DType::I32);
   EXPECT_EQ(l.i32()[2], 2147483647);
@@ -112,25 +124,6 @@ TEST_F(Npy, BadFilesAreInputErrorsNamingTheInput) {
   std::ofstream(path("trunc.npy"), std::ios::binary) << s.substr(0, s.size() - 8);
   EXPECT_THROW(scalehp::read_npy(path("trunc.npy")), scalehp::InputError);
   EXPECT_THROW(scalehp::read_npy(path("does_not_exist.npy")), scalehp::InputError);
-}
-
-// A header alone, as a hostile or damaged file is: the data ends where the header does.
-void write_npy_header(const std::string& path, const std::string& dict) {
-  std::string header = dict;
-  const size_t whole = (10 + header.size() + 1 + 63) / 64 * 64;  // as NumPy pads: to 64 bytes
-  header.append(whole - 10 - header.size() - 1, ' ');
-  header += '\n';
-  std::ofstream f(path, std::ios::binary);
-  f.write("\x93NUMPY\x01\x00", 8);
-  const char len[2] = {char(header.size()), 0};
-  f.write(len, 2);
-  f << header;
-}
-
-long max_rss_kib() {
-  rusage u{};
-  getrusage(RUSAGE_SELF, &u);
-  return u.ru_maxrss;
 }
 
 // A 128-byte file whose header claims 2e9 float32 elements allocated and zeroed 8 GB (16 GB
