@@ -164,12 +164,10 @@ def _entry_ok(e, index):
             and isinstance(e.get("size"), list) and len(e["size"]) == 2)
 
 
-def _written_before(out, header):
-    """The images an interrupted run with the same header left in `out`, as journal entries
-    in index order: the longest prefix whose files are there whole (size and CRC-32 as the
-    journal has them). None when there is no journal, or one of a run with other arguments."""
-    if journal_header_in(out) != header:
-        return None
+def _written_before(out):
+    """The images the interrupted run whose journal is in `out` left there (the caller has
+    checked its arguments line), as journal entries in index order: the longest prefix whose
+    files are there whole (size and CRC-32 as the journal has them)."""
     with open(os.path.join(out, JOURNAL), "rb") as f:
         lines = f.read().split(b"\n")
     entries = []
@@ -322,7 +320,7 @@ def _write_locked(out, count, seed, long_edge, square, hands, jobs, preview, pro
     os.makedirs(rgb, exist_ok=True)
     header = _journal_header(seed, long_edge, square, hands)
     old = journal_header_in(out)
-    before = (_written_before(out, header) or [])[:count]
+    before = _written_before(out)[:count] if old == header else []
     if before:
         sys.stderr.write(f"resuming an interrupted run: {len(before)} of {count} images are "
                          "already written\n")
