@@ -2,6 +2,8 @@
 #include "swin.h"
 
 #include <cmath>
+#include <cstdint>
+#include <limits>
 #include <string>
 #include <vector>
 
@@ -18,8 +20,15 @@ namespace scalehp {
 
 SwinWindows swin_windows(int H, int W, int window) {
   if (H <= 0 || W <= 0 || window <= 0) throw InputError("swin: H, W and window must be positive");
-  const int Hp = (H + window - 1) / window * window, Wp = (W + window - 1) / window * window;
-  return {Hp, Wp, Hp / window, Wp / window, window};
+  // In 64 bits: the padded map's sides and token count must fit an int, as
+  // every index the references and shaders compute is one.
+  const int64_t Hp = (int64_t(H) + window - 1) / window * window,
+                Wp = (int64_t(W) + window - 1) / window * window;
+  if (Hp * Wp > std::numeric_limits<int>::max())
+    throw InputError("swin: H=" + std::to_string(H) + ", W=" + std::to_string(W) +
+                     " padded to whole windows of " + std::to_string(window) + " is " + std::to_string(Hp) +
+                     "x" + std::to_string(Wp) + " tokens, more than 2^31-1");
+  return {int(Hp), int(Wp), int(Hp / window), int(Wp / window), window};
 }
 
 namespace {
@@ -147,6 +156,14 @@ void swin_window_attention_reference(const ConstRowsRef& qkv, const RowMatrix& t
                      " rows");
   if (table.cols() != heads)
     throw InputError("swin_window_attention: the bias table must have one column per head");
+  // The reference expands the table into a [heads*N, N] bias and scores one
+  // N x N window at a time; past 2^28 floats (1 GiB) that is refused here
+  // rather than left to fail as an allocation.
+  constexpr int64_t kMaxBias = int64_t(1) << 28;
+  if (int64_t(heads) * N * N > kMaxBias)
+    throw InputError("swin_window_attention: window " + std::to_string(window) + " with " +
+                     std::to_string(heads) + " heads needs a " + std::to_string(int64_t(heads) * N) + "x" +
+                     std::to_string(N) + " bias, more than the CPU reference's 2^28 floats");
   const Eigen::Index C = qkv.cols() / 3, D = C / heads;
   check_out(out, qkv.rows(), C, "swin_window_attention");
   const float scale = 1.0f / std::sqrt(float(D));

@@ -196,5 +196,28 @@ TEST(Swin, BadShapesAreInputErrors) {
                InputError);  // C % 4 on Vulkan
 }
 
+// Maps and windows whose padded token count overflows an int were computed in
+// int: a segfault, a wrapped shape, or a run with exit 0. Windows the CPU
+// reference cannot hold a bias for failed as a bare bad_alloc.
+TEST(Swin, MapsPastAnIntAndHugeWindowsAreInputErrors) {
+  EXPECT_THROW(swin_windows(2147483647, 1, 7), InputError);
+  EXPECT_THROW(swin_windows(3, 4, 2147483647), InputError);
+  EXPECT_THROW(swin_windows(65536, 65536, 7), InputError);
+  EXPECT_THROW(swin_windows(46341, 46340, 7), InputError);  // padded to 46347x46340 > 2^31-1
+  const SwinWindows edge = swin_windows(46340, 46340, 7);   // 46340^2 = 2147395600 fits
+  EXPECT_EQ(edge.Hp, 46340);
+  EXPECT_EQ(edge.count(), 6620 * 6620);
+  const int ws = 300;
+  const RowMatrix qkv = random_matrix(ws * ws, 3);
+  const RowMatrix table = random_matrix((2 * ws - 1) * (2 * ws - 1), 1);
+  RowMatrix out(ws * ws, 1);
+  try {
+    swin_window_attention_reference(qkv, table, 1, ws, ws, ws, 0, out);
+    ADD_FAILURE() << "a 300x300 window ran";
+  } catch (const InputError& e) {
+    EXPECT_NE(std::string(e.what()).find("window 300"), std::string::npos) << e.what();
+  }
+}
+
 }  // namespace
 }  // namespace scalehp
