@@ -859,6 +859,19 @@ TEST_F(InferCli, ADamagedMotionJpegFrameIsRefusedAndTheNextFramesRead) {
   EXPECT_NE(r.err.find("2 of 4 inputs failed"), std::string::npos) << r.err;
 }
 
+// Where the container has no codec tag (Matroska's V_MJPEG, or bare JPEG data), OpenCV reports
+// the fourcc "mjpe"; such frames went to FFmpeg's decoder, which conceals damage: a damaged
+// frame gave hands with exit 0. They are read as JPEG files, as an AVI's MJPG frames are.
+TEST_F(InferCli, MotionJpegWithoutACodecTagIsReadAsJpegFrames) {
+  std::vector<uint8_t> damaged = jpeg_of(cv::imread(kImage));
+  damaged[damaged.size() / 2] = 0xff;  // a stray restart marker mid-scan
+  damaged[damaged.size() / 2 + 1] = 0xd3;
+  const CliRun r = infer(write("clip.mkv", damaged));
+  EXPECT_EQ(r.rc, 2) << r.err;
+  EXPECT_NE(r.err.find("error: " + path("clip.mkv") + "#0: corrupt JPEG data (libjpeg: "), std::string::npos)
+      << r.err;
+}
+
 // A video that does not open, or opens with no frame that decodes, is one
 // failed input, as an image that does not open is: the others are run.
 TEST_F(InferCli, AVideoThatGivesNoFrameIsOneFailedInputAmongOthers) {

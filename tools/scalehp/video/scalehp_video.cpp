@@ -20,7 +20,8 @@ bool jpeg_frames(double fourcc) {
   const int f = int(fourcc);
   const char tag[5] = {char(f & 0xff), char((f >> 8) & 0xff), char((f >> 16) & 0xff), char((f >> 24) & 0xff),
                        0};
-  for (const char* known : {"MJPG", "mjpg", "jpeg", "JPEG", "mjpa", "AVRn", "dmb1"})
+  // "mjpe": what OpenCV reports where the container has no tag (Matroska V_MJPEG, a bare JPEG).
+  for (const char* known : {"MJPG", "mjpg", "jpeg", "JPEG", "mjpa", "mjpe", "AVRn", "dmb1"})
     if (std::string(tag) == known) return true;
   return false;
 }
