@@ -96,6 +96,11 @@ ModelConfig parse_model_config(const std::string& json_text, const std::string& 
   c.backbone.mlp_ratio = r.number(bb, "mlp_ratio", "backbone.", 0.25, 16);
   c.backbone.patch_size = r.positive(bb, "patch_size", "backbone.", 64);
   c.backbone.out_indices = r.int_list(bb, "out_indices", "backbone.", true, 16);
+  // Stage widths are embed_dim << stage and the coarsest cell patch_size << (stages - 1): a
+  // bound on the stage count keeps both in an int (Swin has 4).
+  if (c.backbone.depths.size() > size_t(kMaxStages))
+    r.fail("backbone.depths", "must have at most " + std::to_string(kMaxStages) + " stages, got " +
+                                  std::to_string(c.backbone.depths.size()));
   const int stages = int(c.backbone.depths.size());
   if (int(c.backbone.num_heads.size()) != stages)
     r.fail("backbone.num_heads", "must have one entry per stage (" + std::to_string(stages) + ")");

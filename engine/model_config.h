@@ -8,6 +8,9 @@
 
 namespace scalehp {
 
+// The most backbone stages a configuration may have (SwinConfig::depths).
+constexpr int kMaxStages = 8;
+
 struct SwinConfig {
   int embed_dim = 96;
   std::vector<int> depths = {2, 2, 6, 2};

@@ -60,6 +60,9 @@ TEST(ModelConfig, ErrorsNameTheField) {
       {[](auto& j) { j["backbone"]["kind"] = "resnet"; }, "'backbone.kind'"},
       {[](auto& j) { j["backbone"]["depths"] = {1, 1}; }, "'backbone.num_heads'"},
       {[](auto& j) { j["backbone"]["out_indices"] = {3, 1}; }, "'backbone.out_indices'"},
+      // 33 stages shifted patch_size and embed_dim past an int (the coarsest cell read 512 at 40)
+      {[](auto& j) { j["backbone"]["depths"] = j["backbone"]["num_heads"] = std::vector<int>(33, 1); },
+       "'backbone.depths' must have at most 8 stages, got 33"},
       {[](auto& j) { j["num_feature_levels"] = 5; }, "'num_feature_levels'"},
       {[](auto& j) { j["box_threshold"] = 1.5; }, "'box_threshold'"},
       {[](auto& j) { j["nms_iou"] = nullptr; }, "'nms_iou'"},

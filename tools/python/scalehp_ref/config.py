@@ -61,6 +61,7 @@ TINY["hand"].update({"layers": 3, "num_heads": 2, "dim_feedforward": 40})
 TINY["input"] = {"long_edge": 96}
 
 CONFIGS = {"gdino-swint": GDINO_SWINT, "small": SMALL, "tiny": TINY}
+MAX_STAGES = 8  # backbone stages at most (engine/model_config.h kMaxStages)
 SCALE_TOKEN_VARIANTS = ("none", "independent", "scale_sees_joints", "joints_see_scale",
                         "bidirectional")
 
@@ -112,6 +113,9 @@ def validate_config(cfg):
             raise ValueError(f"config: backbone.{k} must be a non-empty list of integers in "
                              f"[1, {hi}], got {v!r}")
     need(bb, "out_indices", list, "backbone.")
+    if len(bb["depths"]) > MAX_STAGES:  # engine/model_config.h's kMaxStages
+        raise ValueError(f"config: backbone.depths must have at most {MAX_STAGES} stages, "
+                         f"got {len(bb['depths'])}")
     if len(bb["depths"]) != len(bb["num_heads"]):
         raise ValueError("config: backbone.depths and backbone.num_heads differ in length")
     for i, h in enumerate(bb["num_heads"]):
