@@ -3,6 +3,7 @@
 // the names of the reference model's golden files.
 #include "detector.h"
 
+#include <algorithm>
 #include <cmath>
 
 #include "error.h"
@@ -185,8 +186,15 @@ HostTensor text_positions(const std::vector<int64_t>& ids, int d) {
   return pos;
 }
 
-// The text self-attention mask as an additive mask: 0 inside a phrase block.
-HostTensor text_mask(const std::vector<int64_t>& allowed, int T) {
+// The text self-attention mask as an additive mask: 0 inside a phrase block. A row that
+// allows no token is refused: softmax over only blocked scores is NaN in the reference,
+// and here it would be attention spread evenly over tokens the mask forbids.
+HostTensor text_mask(const std::vector<int64_t>& allowed, int T, const std::string& label) {
+  for (int i = 0; i < T; ++i)
+    if (std::none_of(allowed.begin() + int64_t(i) * T, allowed.begin() + int64_t(i + 1) * T,
+                     [](int64_t a) { return a != 0; }))
+      throw InputError(label + ": tensor text.self_attention_mask: row " + std::to_string(i) +
+                       " allows no token (text token " + std::to_string(i) + " would attend to nothing)");
   HostTensor m({T, T});
   for (int i = 0; i < T * T; ++i) m.f32()[i] = allowed[size_t(i)] ? 0.f : kBlocked;
   return m;
@@ -420,7 +428,8 @@ Graph build_encoder_graph(const Model& m, const DetectorLevels& lv, FusionForm f
   const TensorId shapes = b.constant("level_shapes", level_shapes_tensor(lv));
   TensorId text = b.w("text.tokens", {T, d});
   const TensorId text_pos = b.constant("text_pos", text_positions(m.ints("text.position_ids", {T}), d));
-  const TensorId mask = b.constant("text_mask", text_mask(m.ints("text.self_attention_mask", {T, T}), T));
+  const TensorId mask =
+      b.constant("text_mask", text_mask(m.bools("text.self_attention_mask", {T, T}), T, m.label()));
   for (int i = 0; i < c.enc_layers; ++i) {
     const std::string n = std::to_string(i);
     const Streams fused = fusion_block(b, {src, text}, "transformer.encoder.fusion_layers." + n, c, form);

@@ -52,23 +52,40 @@ std::vector<uint8_t> read_file_bytes(const std::string& path, const std::string&
   in.seekg(0, std::ios::end);
   const std::streamoff size = in ? std::streamoff(in.tellg()) : -1;
   if (size >= 0) {
+    // Refused by its size, before a byte is read: a 30 GB file named as an image was read
+    // whole (and ran memory out) before the decoder could say it was none.
+    if (uint64_t(size) > kMaxFileBytes)
+      throw InputError(path + ": " + std::to_string(size) + " bytes, more than the 2 GiB read for the " +
+                       what);
     bytes.resize(static_cast<size_t>(size));
     in.seekg(0);
     if (size > 0 && !in.read(reinterpret_cast<char*>(bytes.data()), size)) throw cannot_read();
     return bytes;
   }
-  // Not seekable (a pipe: `cat hand.jpg | scalehp infer /dev/stdin`): read to its end, up to a
-  // bound, so that an endless stream is refused rather than read until memory runs out.
+  // Not seekable (a pipe: `cat hand.jpg | scalehp infer /dev/stdin`): read to its end, up to
+  // the same bound, so that an endless stream is refused rather than read until memory runs
+  // out. In chunks joined at the end, so that the bound is what it costs: one growing vector
+  // doubled its capacity to 4 GiB on the way to 2.
   in.clear();
   errno = 0;
-  constexpr size_t kMaxStreamBytes = size_t(2) << 30;
-  std::vector<char> chunk(size_t(1) << 20);
-  while (in.read(chunk.data(), std::streamsize(chunk.size())) || in.gcount() > 0) {
-    bytes.insert(bytes.end(), chunk.data(), chunk.data() + in.gcount());
-    if (bytes.size() > kMaxStreamBytes)
+  constexpr size_t kChunk = size_t(1) << 20;
+  std::vector<std::vector<uint8_t>> chunks;
+  size_t total = 0;
+  for (;;) {
+    std::vector<uint8_t> chunk(kChunk);
+    in.read(reinterpret_cast<char*>(chunk.data()), std::streamsize(kChunk));
+    const size_t n = size_t(in.gcount());
+    if (n == 0) break;
+    total += n;
+    if (total > kMaxFileBytes)
       throw InputError(path + ": more than 2 GiB read from a stream, too much for the " + what);
+    chunk.resize(n);
+    chunks.push_back(std::move(chunk));
+    if (!in) break;
   }
   if (in.bad()) throw cannot_read();
+  bytes.reserve(total);
+  for (const auto& c : chunks) bytes.insert(bytes.end(), c.begin(), c.end());
   return bytes;
 }
 
@@ -85,11 +102,9 @@ FileView map_file_bytes(const std::string& path, const std::string& what) {
   struct stat st {};
   void* p = MAP_FAILED;
   if (::fstat(fd, &st) == 0 && S_ISREG(st.st_mode) && st.st_size > 0) {
-    int flags = MAP_PRIVATE;
-#ifdef MAP_POPULATE
-    flags |= MAP_POPULATE;
-#endif
-    p = ::mmap(nullptr, size_t(st.st_size), PROT_READ, flags, fd, 0);
+    // Not MAP_POPULATE: that read the whole file before its header was checked (a model
+    // file with 12 GB after its tensors took 21 s and 12 GB before it was refused).
+    p = ::mmap(nullptr, size_t(st.st_size), PROT_READ, MAP_PRIVATE, fd, 0);
   }
   ::close(fd);  // the mapping keeps the file
   if (p != MAP_FAILED) {

@@ -10,8 +10,12 @@
 
 namespace scalehp {
 
-// Throws InputError when the file cannot be opened or read. A stream that
-// cannot seek (a pipe, /dev/stdin) is read to its end, up to 2 GiB.
+// The most bytes read_file_bytes reads: 2 GiB.
+constexpr uint64_t kMaxFileBytes = uint64_t(2) << 30;
+
+// Throws InputError when the file cannot be opened or read, or holds more than
+// kMaxFileBytes (a file is refused by its size before it is read). A stream
+// that cannot seek (a pipe, /dev/stdin) is read to its end, up to that bound.
 std::vector<uint8_t> read_file_bytes(const std::string& path, const std::string& what);
 
 // A whole file's bytes, read-only, shared by whoever holds a copy.
@@ -20,8 +24,8 @@ struct FileView {
   size_t size = 0;
 };
 
-// The file mapped into memory (read-only, private, populated at once) where
-// the system allows, else read whole: a large model file is then neither
+// The file mapped into memory (read-only, private, its pages read as they are
+// touched) where the system allows, else read whole: a large model file is then neither
 // zero-filled nor copied before use. The mapping lives as long as a copy of
 // `data`; a file truncated while mapped is outside what is checked (replacing
 // it with a new file, e.g. by a rename, is safe). Throws InputError as

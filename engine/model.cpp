@@ -42,6 +42,13 @@ std::vector<int64_t> Model::ints(const std::string& name, const Shape& shape) co
   return v;
 }
 
+std::vector<int64_t> Model::bools(const std::string& name, const Shape& shape) const {
+  std::vector<int64_t> v = file_.bools(name, shape);
+  std::lock_guard<std::mutex> lock(mutex_);
+  used_.insert(name);
+  return v;
+}
+
 uint64_t Model::weight_bytes() const {
   uint64_t n = 0;
   for (const std::string& name : file_.names()) {

@@ -28,8 +28,10 @@ class Model {
 
   // The float tensor `name`, checked to have exactly `shape` (F16/BF16 widened).
   HostTensor weight(const std::string& name, const Shape& shape) const;
-  // An integer (or BOOL) tensor, checked to have exactly `shape`.
+  // An integer tensor (I32 or I64), checked to have exactly `shape`.
   std::vector<int64_t> ints(const std::string& name, const Shape& shape) const;
+  // A BOOL tensor as 0/1, checked to have exactly `shape`.
+  std::vector<int64_t> bools(const std::string& name, const Shape& shape) const;
   // Bytes of all float weights as float32 (what a backend uploads).
   uint64_t weight_bytes() const;
 

@@ -5,6 +5,7 @@
 #include <cstring>
 #include <limits>
 #include <nlohmann/json.hpp>
+#include <tuple>
 
 #include "error.h"
 #include "file_bytes.h"
@@ -121,11 +122,19 @@ ModelFile ModelFile::parse(FileView view, const std::string& label) {
     fail(label, "corrupt or truncated model file: header length " + std::to_string(header_len) +
                     " does not fit a file of " + std::to_string(size) + " bytes");
   const char* header_begin = reinterpret_cast<const char*>(bytes + 8);
+  // The parser stops at a NUL byte and would take what comes before it for the header.
+  if (const void* nul = std::memchr(header_begin, 0, header_len))
+    fail(label, "corrupt model file: the header holds a NUL byte at offset " +
+                    std::to_string(static_cast<const char*>(nul) - header_begin + 8) +
+                    " (it is JSON, padded with spaces)");
   nlohmann::json header;
   try {
     header = nlohmann::json::parse(header_begin, header_begin + header_len);
   } catch (const nlohmann::json::exception& e) {
-    fail(label, std::string("corrupt model file: the header is not valid JSON (") + printable(e.what()) + ")");
+    // The parser quotes what it last read, which for a long string is most of the header.
+    std::string what = printable(e.what());
+    if (what.size() > 240) what = what.substr(0, 240) + "...";
+    fail(label, "corrupt model file: the header is not valid JSON (" + what + ")");
   }
   if (!header.is_object()) fail(label, "corrupt model file: the header is not a JSON object");
   m.data_start_ = 8 + header_len;
@@ -173,14 +182,27 @@ ModelFile ModelFile::parse(FileView view, const std::string& label) {
     m.tensors_.emplace(name, std::move(t));
   }
 
-  // Tensors must not overlap (two names aliasing the same bytes is a corrupt file).
+  // The data section is the tensors' bytes end to end: no two overlap (two names aliasing the
+  // same bytes is a corrupt file), and no byte is outside every tensor (a file that goes on
+  // after its tensors was taken whole, however large).
   std::vector<const TensorInfo*> by_offset;
   for (const auto& kv : m.tensors_) by_offset.push_back(&kv.second);
-  std::sort(by_offset.begin(), by_offset.end(),
-            [](const TensorInfo* a, const TensorInfo* b) { return a->begin < b->begin; });
-  for (size_t i = 1; i < by_offset.size(); ++i)
-    if (by_offset[i]->begin < by_offset[i - 1]->end)
-      fail(label, "tensors " + by_offset[i - 1]->name + " and " + by_offset[i]->name + " overlap");
+  std::sort(by_offset.begin(), by_offset.end(), [](const TensorInfo* a, const TensorInfo* b) {
+    return std::tie(a->begin, a->end, a->name) < std::tie(b->begin, b->end, b->name);
+  });
+  uint64_t covered = 0;
+  for (size_t i = 0; i < by_offset.size(); ++i) {
+    const TensorInfo* t = by_offset[i];
+    if (t->begin < covered) fail(label, "tensors " + by_offset[i - 1]->name + " and " + t->name + " overlap");
+    if (t->begin > covered)
+      fail(label, "corrupt model file: bytes " + std::to_string(covered) + " to " + std::to_string(t->begin) +
+                      " of the data section, before tensor " + t->name + ", belong to no tensor");
+    covered = t->end;
+  }
+  if (covered != data_size)
+    fail(label, "corrupt model file: " + std::to_string(data_size - covered) +
+                    " bytes after the last tensor's data (" + std::to_string(covered) + " of the " +
+                    std::to_string(data_size) + "-byte data section) belong to no tensor");
   m.bytes_ = std::move(view);
   return m;
 }
@@ -245,24 +267,36 @@ std::vector<float> ModelFile::floats(const std::string& name, const std::vector<
 std::vector<int64_t> ModelFile::ints(const std::string& name, const std::vector<int64_t>& shape) const {
   const TensorInfo& t = info(name);
   expect_shape(t, shape);
+  if (t.dtype != StoredDType::I64 && t.dtype != StoredDType::I32)
+    fail(label_, "tensor " + name + " has dtype " + stored_dtype_name(t.dtype) + ", expected I64 or I32");
   const size_t n = static_cast<size_t>(t.numel());
   std::vector<int64_t> out(n);
   const uint8_t* p = data(t);
   if (t.dtype == StoredDType::I64) {
     std::memcpy(out.data(), p, n * 8);
-  } else if (t.dtype == StoredDType::I32) {
+  } else {
     for (size_t i = 0; i < n; ++i) {
       int32_t v;
       std::memcpy(&v, p + 4 * i, 4);
       out[i] = v;
     }
-  } else if (t.dtype == StoredDType::BOOL) {
-    for (size_t i = 0; i < n; ++i) {
-      if (p[i] > 1) fail(label_, "tensor " + name + " holds a BOOL byte other than 0 or 1 at flat index " + std::to_string(i));
-      out[i] = p[i];
-    }
-  } else {
-    fail(label_, "tensor " + name + " has dtype " + stored_dtype_name(t.dtype) + ", expected I32, I64 or BOOL");
+  }
+  return out;
+}
+
+std::vector<int64_t> ModelFile::bools(const std::string& name, const std::vector<int64_t>& shape) const {
+  const TensorInfo& t = info(name);
+  expect_shape(t, shape);
+  if (t.dtype != StoredDType::BOOL)
+    fail(label_, "tensor " + name + " has dtype " + stored_dtype_name(t.dtype) + ", expected BOOL");
+  const size_t n = static_cast<size_t>(t.numel());
+  std::vector<int64_t> out(n);
+  const uint8_t* p = data(t);
+  for (size_t i = 0; i < n; ++i) {
+    if (p[i] > 1)
+      fail(label_,
+           "tensor " + name + " holds a BOOL byte other than 0 or 1 at flat index " + std::to_string(i));
+    out[i] = p[i];
   }
   return out;
 }

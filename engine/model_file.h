@@ -53,8 +53,10 @@ class ModelFile {
   std::vector<float> floats(const std::string& name, const std::vector<int64_t>& shape) const;
   // The same into `out`, which holds the shape's element count.
   void floats_into(const std::string& name, const std::vector<int64_t>& shape, float* out) const;
-  // The tensor as int64 (I32, I64 and BOOL accepted), checked to have exactly `shape`.
+  // The tensor as int64 (I32 or I64), checked to have exactly `shape`.
   std::vector<int64_t> ints(const std::string& name, const std::vector<int64_t>& shape) const;
+  // A BOOL tensor as int64 0/1, checked to have exactly `shape` and only bytes 0 and 1.
+  std::vector<int64_t> bools(const std::string& name, const std::vector<int64_t>& shape) const;
 
  private:
   const uint8_t* data(const TensorInfo& t) const { return bytes_.data.get() + data_start_ + t.begin; }

@@ -7,11 +7,13 @@
 
 #include <algorithm>
 #include <cmath>
+#include <nlohmann/json.hpp>
 #include <random>
 
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
 #include "detector.h"
+#include "error.h"
 #include "model.h"
 #include "model_file.h"
 #include "model_fixtures.h"
@@ -100,6 +102,29 @@ TEST(FusionBlock, FoldsWhereCheaper) {
   EXPECT_TRUE(fusion_folds_text(c));
   c.text.num_tokens = 256;  // a long prompt: the folded scores would outnumber E
   EXPECT_FALSE(fusion_folds_text(c));
+}
+
+// A text mask row that allows no token: the reference's softmax is NaN there, and the engine
+// spread the row's attention over the tokens it forbids (3 hands on the sample, not 2).
+TEST(TextMask, ARowThatAllowsNoTokenIsRefusedNamingTheTensor) {
+  std::vector<uint8_t> bytes = read_file_bytes(kModel, "model file");
+  uint64_t n = 0;
+  for (int i = 0; i < 8; ++i) n |= uint64_t(bytes[size_t(i)]) << (8 * i);
+  const nlohmann::json header = nlohmann::json::parse(bytes.begin() + 8, bytes.begin() + 8 + long(n));
+  const nlohmann::json& e = header.at("text.self_attention_mask");
+  ASSERT_EQ(e.at("dtype"), "BOOL");
+  const int64_t T = e.at("shape")[0].get<int64_t>();
+  const size_t begin = 8 + n + e.at("data_offsets")[0].get<size_t>();
+  std::fill(bytes.begin() + long(begin + size_t(T)), bytes.begin() + long(begin + 2 * size_t(T)), uint8_t(0));
+  try {
+    Model::from_file(ModelFile::parse(bytes, "tiny, row 1 masked"));
+    ADD_FAILURE() << "a mask row that allows nothing was loaded";
+  } catch (const InputError& err) {
+    EXPECT_EQ(
+        std::string(err.what()),
+        "tiny, row 1 masked: tensor text.self_attention_mask: row 1 allows no token (text token 1 would "
+        "attend to nothing)");
+  }
 }
 
 }  // namespace

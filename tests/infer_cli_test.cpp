@@ -70,6 +70,18 @@ void rewrite_model(const std::string& src, const std::string& dst, const std::fu
     std::fill(data.begin() + off[0].get<long>(), data.begin() + off[1].get<long>(), 0);
   }
   edit(header);
+  // Entries the edit removed take their bytes with them: the data section stays the
+  // tensors end to end.
+  const nlohmann::json before = nlohmann::json::parse(b.begin() + 8, b.begin() + 8 + long(n));
+  for (auto it = before.rbegin(); it != before.rend(); ++it) {
+    if (it.key() == "__metadata__" || header.contains(it.key())) continue;
+    const int64_t begin = it.value().at("data_offsets")[0], end = it.value().at("data_offsets")[1];
+    data.erase(data.begin() + begin, data.begin() + end);
+    for (auto& [name, e] : header.items())
+      if (name != "__metadata__" && e.at("data_offsets")[0].get<int64_t>() >= end)
+        e["data_offsets"] = {e["data_offsets"][0].get<int64_t>() - (end - begin),
+                             e["data_offsets"][1].get<int64_t>() - (end - begin)};
+  }
   std::string h = header.dump();
   while (h.size() % 8) h += ' ';
   const uint64_t len = h.size();

@@ -165,6 +165,83 @@ TEST(ModelFile, RefusesEveryKindOfDamage) {
   }
 }
 
+// A header and data section as given, with the header length in front.
+std::vector<uint8_t> raw_file(const std::string& header, size_t data_bytes) {
+  std::vector<uint8_t> bytes(8 + header.size() + data_bytes, 1);
+  for (int i = 0; i < 8; ++i) bytes[size_t(i)] = uint8_t((uint64_t(header.size()) >> (8 * i)) & 0xff);
+  std::memcpy(bytes.data() + 8, header.data(), header.size());
+  return bytes;
+}
+
+// The data section is the tensors end to end. Bytes past the last tensor were taken (a
+// 12 GB tail read whole), a gap passed unnoticed, and a zero-size tensor sorted after one at
+// the same offset was called an overlap.
+TEST(ModelFile, TheDataSectionIsTheTensorsEndToEnd) {
+  const auto w = floats_bytes(random_floats(8, 4));
+  auto tail = build({{"a", "F32", {2, 4}, w}, {"b", "F32", {8}, w}});
+  ASSERT_EQ(error_of(tail), "");
+  tail.insert(tail.end(), 5, 0);
+  EXPECT_EQ(error_of(tail),
+            "m.safetensors: corrupt model file: 5 bytes after the last tensor's data (64 of the 69-byte data "
+            "section) belong to no tensor");
+  const nlohmann::json gap = {{"a", {{"dtype", "F32"}, {"shape", {4}}, {"data_offsets", {0, 16}}}},
+                              {"b", {{"dtype", "F32"}, {"shape", {4}}, {"data_offsets", {20, 36}}}}};
+  EXPECT_EQ(
+      error_of(raw_file(gap.dump(), 36)),
+      "m.safetensors: corrupt model file: bytes 16 to 20 of the data section, before tensor b, belong to no "
+      "tensor");
+  const nlohmann::json late = {{"a", {{"dtype", "F32"}, {"shape", {4}}, {"data_offsets", {4, 20}}}}};
+  EXPECT_NE(error_of(raw_file(late.dump(), 20)).find("bytes 0 to 4 of the data section, before tensor a"),
+            std::string::npos);
+  // Zero-size tensors at the offset of another, in either name order.
+  for (const char* empty : {"0.empty", "z.empty"}) {
+    const nlohmann::json h = {{"a", {{"dtype", "F32"}, {"shape", {4}}, {"data_offsets", {0, 16}}}},
+                              {empty, {{"dtype", "F32"}, {"shape", {0}}, {"data_offsets", {0, 0}}}}};
+    EXPECT_EQ(error_of(raw_file(h.dump(), 16)), "") << empty;
+  }
+  // A header padded with NUL bytes: the parser stopped at the first and read the rest as JSON.
+  std::string padded =
+      nlohmann::json{{"a", {{"dtype", "F32"}, {"shape", {4}}, {"data_offsets", {0, 16}}}}}.dump();
+  const size_t nul_at = 8 + padded.size();
+  padded.append(6, '\0');
+  EXPECT_EQ(error_of(raw_file(padded, 16)),
+            "m.safetensors: corrupt model file: the header holds a NUL byte at offset " +
+                std::to_string(nul_at) + " (it is JSON, padded with spaces)");
+}
+
+// Integers are I64 or I32, a mask BOOL: the reference reads exactly these, and a BOOL read
+// as indices or an I64 read as a mask gave one tool a result the other refused.
+TEST(ModelFile, IntegerAndMaskTensorsHaveTheirOwnDtypes) {
+  std::vector<uint8_t> i32(3 * 4), i64(3 * 8);
+  const int32_t a[] = {5, -1, 70000};
+  const int64_t b[] = {5, -1, 70000};
+  std::memcpy(i32.data(), a, sizeof(a));
+  std::memcpy(i64.data(), b, sizeof(b));
+  const std::vector<uint8_t> mask = {1, 0, 1};
+  const auto bytes = build({{"i32", "I32", {3}, i32},
+                            {"i64", "I64", {3}, i64},
+                            {"mask", "BOOL", {3}, mask},
+                            {"w", "F32", {3}, floats_bytes(random_floats(3, 5))}});
+  ModelFile m = ModelFile::parse(bytes, "m.safetensors");
+  EXPECT_EQ(m.ints("i32", {3}), std::vector<int64_t>({5, -1, 70000}));
+  EXPECT_EQ(m.ints("i64", {3}), std::vector<int64_t>({5, -1, 70000}));
+  EXPECT_EQ(m.bools("mask", {3}), std::vector<int64_t>({1, 0, 1}));
+  auto message = [&](auto read) {
+    try {
+      read();
+    } catch (const InputError& e) {
+      return std::string(e.what());
+    }
+    return std::string();
+  };
+  EXPECT_EQ(message([&] { m.ints("mask", {3}); }),
+            "m.safetensors: tensor mask has dtype BOOL, expected I64 or I32");
+  EXPECT_EQ(message([&] { m.ints("w", {3}); }), "m.safetensors: tensor w has dtype F32, expected I64 or I32");
+  EXPECT_EQ(message([&] { m.bools("i64", {3}); }), "m.safetensors: tensor i64 has dtype I64, expected BOOL");
+  EXPECT_EQ(message([&] { m.floats("mask", {3}); }),
+            "m.safetensors: tensor mask has dtype BOOL, expected a float type");
+}
+
 TEST(ModelFile, OpenRefusesADirectory) {
   const std::string dir = ::testing::TempDir();
   try {

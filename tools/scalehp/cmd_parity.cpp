@@ -4,6 +4,7 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <optional>
 #include <string>
 #include <utility>
@@ -150,7 +151,10 @@ void check_golden_inputs(const ParsedArgs& a, const GoldenDir& golden, const Rgb
     if (a.get("--model") == "-")
       throw InputError("--model - with --golden: the golden tensors are of " + golden.model_path() +
                        " (leave --model out)");
-    if (read_file_bytes(a.get("--model"), "model file") != read_file_bytes(golden.model_path(), "model file"))
+    const FileView given = map_file_bytes(a.get("--model"), "model file");
+    const FileView own = map_file_bytes(golden.model_path(), "model file");
+    if (given.size != own.size ||
+        (given.size && std::memcmp(given.data.get(), own.data.get(), given.size) != 0))
       throw InputError("--model " + a.get("--model") + " is another model than the " + golden.model_path() +
                        tail + "--model out)");
   }

@@ -2,7 +2,9 @@
 (engine/file_bytes.cpp)."""
 import errno
 import itertools
+import mmap
 import os
+import stat
 import tempfile
 
 
@@ -65,34 +67,58 @@ def make_out_dir(path, flag="--out"):
 
 def read_file_bytes(path, what, error=ValueError):
     """The file's bytes, or `error` (a ValueError) in the engine's words: "PATH: is a directory,
-    not a model file", "PATH: cannot open the image file: No such file or directory"."""
+    not a model file", "PATH: cannot open the image file: No such file or directory". A file
+    over 2 GiB is refused by its size before it is read, and a stream after 2 GiB."""
+    with _open_for_reading(path, what, error) as f:
+        return _read_open_file(f, path, what, error)
+
+
+def map_file_bytes(path, what, error=ValueError):
+    """The file's bytes as a read-only buffer: a regular file mapped into memory (its pages
+    read as they are touched, none copied), anything else (a pipe, a device) read as
+    read_file_bytes reads it. engine/file_bytes.cpp's map_file_bytes."""
+    with _open_for_reading(path, what, error) as f:
+        try:
+            st = os.fstat(f.fileno())
+            if stat.S_ISREG(st.st_mode) and st.st_size > 0:
+                return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except (OSError, ValueError):
+            pass  # no mapping to be had: read as a stream is
+        return _read_open_file(f, path, what, error)
+
+
+def _open_for_reading(path, what, error):
     if os.path.isdir(path):
         raise error(f"{path}: is a directory, not {'an' if what[0] in 'aeiou' else 'a'} {what}")
     try:
-        f = open(path, "rb")
+        return open(path, "rb")
     except OSError as e:
         raise error(f"{path}: cannot open the {what}: {e.strerror}") from None
-    with f:
-        try:
-            if f.seekable():  # as much as its end says: a device such as /dev/zero ends at 0
-                size = f.seek(0, os.SEEK_END)
-                f.seek(0)
-                return f.read(size)
-            # Not seekable (a pipe: `cat hand.jpg | ref.py infer --image /dev/stdin`): read to its
-            # end, up to the engine's bound, so that an endless stream is refused, not read until
-            # memory runs out.
-            chunks, total = [], 0
-            while chunk := f.read(1 << 20):
-                chunks.append(chunk)
-                total += len(chunk)
-                if total > MAX_STREAM_BYTES:
-                    raise error(f"{path}: more than 2 GiB read from a stream, too much for the {what}")
-            return b"".join(chunks)
-        except OSError as e:
-            raise error(f"{path}: cannot read the {what}: {e.strerror}") from None
 
 
-MAX_STREAM_BYTES = 2 << 30  # engine/file_bytes.cpp's kMaxStreamBytes
+def _read_open_file(f, path, what, error):
+    try:
+        if f.seekable():  # as much as its end says: a device such as /dev/zero ends at 0
+            size = f.seek(0, os.SEEK_END)
+            if size > MAX_STREAM_BYTES:
+                raise error(f"{path}: {size} bytes, more than the 2 GiB read for the {what}")
+            f.seek(0)
+            return f.read(size)
+        # Not seekable (a pipe: `cat hand.jpg | ref.py infer --image /dev/stdin`): read to its
+        # end, up to the engine's bound, so that an endless stream is refused, not read until
+        # memory runs out.
+        chunks, total = [], 0
+        while chunk := f.read(1 << 20):
+            chunks.append(chunk)
+            total += len(chunk)
+            if total > MAX_STREAM_BYTES:
+                raise error(f"{path}: more than 2 GiB read from a stream, too much for the {what}")
+        return b"".join(chunks)
+    except OSError as e:
+        raise error(f"{path}: cannot read the {what}: {e.strerror}") from None
+
+
+MAX_STREAM_BYTES = 2 << 30  # engine/file_bytes.h's kMaxFileBytes
 
 
 def write_file_whole(path, dump):

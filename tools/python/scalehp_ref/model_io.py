@@ -4,13 +4,17 @@ import struct
 
 import numpy as np
 import torch
+from torch.overrides import TorchFunctionMode
 
-from .files import read_file_bytes, write_file_whole
+from .files import map_file_bytes, write_file_whole
 
 FORMAT_VERSION = "1"
-DTYPES = {"F32": (np.float32, 4), "F16": (np.float16, 2), "I64": (np.int64, 8),
-          "BOOL": (np.bool_, 1)}
-ENGINE_DTYPES = ("F32", "F16", "BF16", "I32", "I64", "BOOL")  # what engine/model_file.cpp reads
+# What is read, as engine/model_file.cpp reads it (stored as numpy's dtype of that width); a
+# float tensor may be F32, F16 or BF16, an integer one I64 or I32, a mask BOOL. write_model
+# writes F32 (or F16), I64 and BOOL.
+DTYPES = {"F32": (np.float32, 4), "F16": (np.float16, 2), "BF16": (np.uint16, 2), "I32": (np.int32, 4),
+          "I64": (np.int64, 8), "BOOL": (np.uint8, 1)}
+ROLE_DTYPES = {"float": ("F32", "F16", "BF16"), "int": ("I64", "I32"), "bool": ("BOOL",)}
 MAX_HEADER = 64 << 20  # engine/model_file.cpp's kMaxHeaderBytes
 
 
@@ -56,11 +60,28 @@ def write_model(path, tensors, config, fp16=False):
     write_file_whole(path, dump)
 
 
-def read_model(path):
-    """Returns (tensors name -> float32/int64/bool torch tensor, config dict).
-    Every field is checked; errors name the file and the bad tensor, in engine/model_file.cpp's
-    and engine/model.cpp's words."""
-    data = read_file_bytes(path, "model file", ModelFileError)
+def _no_constant(name):
+    raise ValueError(f"{name} is not JSON")
+
+
+def _json(text):
+    """json.loads as the engine's parser reads: NaN and Infinity, which Python's json takes,
+    are not JSON."""
+    return json.loads(text, parse_constant=_no_constant)
+
+
+class _Stored:
+    """One tensor's header entry, checked: dtype, shape and its bytes in the data section."""
+    __slots__ = ("dtype", "shape", "begin", "end")
+
+    def __init__(self, dtype, shape, begin, end):
+        self.dtype, self.shape, self.begin, self.end = dtype, shape, begin, end
+
+
+def _read_header(path):
+    """(the file's bytes, the offset of its data section, name -> _Stored, metadata), every
+    field of the header checked as engine/model_file.cpp checks it, in its words."""
+    data = map_file_bytes(path, "model file", ModelFileError)
 
     def fail(what):
         raise ModelFileError(f"{path}: {what}")
@@ -73,16 +94,19 @@ def read_model(path):
     (hlen,) = struct.unpack("<Q", data[:8])
     if hlen < 2 or hlen > MAX_HEADER or hlen > len(data) - 8:
         fail(f"corrupt or truncated model file: header length {hlen} does not fit a file of {len(data)} bytes")
+    text = data[8:8 + hlen]
+    if (nul := text.find(b"\0")) >= 0:
+        fail(f"corrupt model file: the header holds a NUL byte at offset {8 + nul} (it is JSON, padded with spaces)")
     try:
-        header = json.loads(data[8:8 + hlen].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        header = _json(text.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as e:
         fail(f"corrupt model file: the header is not valid JSON ({e})")
     except RecursionError:  # Python's parser recurses
         fail("corrupt model file: the header is not valid JSON (nested too deeply to read)")
     if not isinstance(header, dict):
         fail("corrupt model file: the header is not a JSON object")
-    body = data[8 + hlen:]
-    tensors, spans = {}, []
+    data_size = len(data) - 8 - hlen
+    stored, meta = {}, {}
     for name, info in header.items():
         if name == "__metadata__":
             if not isinstance(info, dict):
@@ -90,16 +114,15 @@ def read_model(path):
             for k, v in info.items():
                 if not isinstance(v, str):
                     fail(f"metadata {k} is not a string")
+            meta = info
             continue
         if (not isinstance(info, dict) or not {"dtype", "shape", "data_offsets"} <= set(info)
                 or not isinstance(info["dtype"], str) or not isinstance(info["shape"], list)
                 or not isinstance(info["data_offsets"], list) or len(info["data_offsets"]) != 2):
             fail(f"tensor {name}: header entry needs dtype, shape and data_offsets [begin, end]")
         dt, shape, offs = info["dtype"], info["shape"], info["data_offsets"]
-        if dt not in ENGINE_DTYPES:
-            fail(f"tensor {name} has dtype {dt}, expected one of {', '.join(ENGINE_DTYPES)}")
         if dt not in DTYPES:
-            fail(f"tensor {name} has dtype {dt}, which the reference does not read (only {', '.join(DTYPES)})")
+            fail(f"tensor {name} has dtype {dt}, expected one of {', '.join(DTYPES)}")
         n = 1
         for d in shape:
             if not isinstance(d, int) or isinstance(d, bool) or d < 0:
@@ -110,29 +133,32 @@ def read_model(path):
         if not all(isinstance(o, int) and not isinstance(o, bool) and o >= 0 for o in offs):
             fail(f"tensor {name}: data_offsets are not non-negative integers")
         b, e = offs
-        if b > e or e > len(body):
-            fail(f"tensor {name}: data_offsets [{b}, {e}] lie outside the {len(body)}-byte data section "
+        if b > e or e > data_size:
+            fail(f"tensor {name}: data_offsets [{b}, {e}] lie outside the {data_size}-byte data section "
                  "(truncated file?)")
         if e - b != n * DTYPES[dt][1]:
             fail(f"tensor {name}: {e - b} bytes for shape {_shape(shape)} of {dt}, expected {n * DTYPES[dt][1]}")
-        spans.append((b, e, name))
-        arr = np.frombuffer(body[b:e], dtype=np.dtype(DTYPES[dt][0]).newbyteorder("<") if dt != "BOOL" else np.uint8)
-        if dt == "BOOL":
-            if (arr > 1).any():
-                fail(f"tensor {name} holds a BOOL byte other than 0 or 1 at flat index {int(np.argmax(arr > 1))}")
-            arr = arr.astype(np.bool_)
-        arr = arr.reshape(shape)
-        if dt in ("F32", "F16"):
-            arr = arr.astype(np.float32)
-            bad = np.flatnonzero(~np.isfinite(arr))
-            if bad.size:
-                fail(f"tensor {name} holds a non-finite value at flat index {int(bad[0])}")
-        tensors[name] = torch.from_numpy(arr.copy())
-    spans.sort()
-    for (b0, e0, n0), (b1, _, n1) in zip(spans, spans[1:]):
-        if b1 < e0:
-            fail(f"tensors {n0} and {n1} overlap")
-    meta = header.get("__metadata__", {})
+        stored[name] = _Stored(dt, shape, b, e)
+    # The data section is the tensors' bytes end to end: none overlap, and no byte is outside
+    # every tensor (a file that went on after its tensors was read whole, however large).
+    covered, prev = 0, None
+    for b, e, name in sorted((t.begin, t.end, n) for n, t in stored.items()):
+        if b < covered:
+            fail(f"tensors {prev} and {name} overlap")
+        if b > covered:
+            fail(f"corrupt model file: bytes {covered} to {b} of the data section, before tensor {name}, "
+                 "belong to no tensor")
+        covered, prev = e, name
+    if covered != data_size:
+        fail(f"corrupt model file: {data_size - covered} bytes after the last tensor's data ({covered} of the "
+             f"{data_size}-byte data section) belong to no tensor")
+    return data, 8 + hlen, stored, meta
+
+
+def _config_of(path, meta):
+    def fail(what):
+        raise ModelFileError(f"{path}: {what}")
+
     if "scalehp.format" not in meta:
         fail("metadata scalehp.format is missing")
     if meta["scalehp.format"] != FORMAT_VERSION:
@@ -140,12 +166,44 @@ def read_model(path):
     if "scalehp.config" not in meta:
         fail("metadata scalehp.config is missing")
     try:
-        config = json.loads(meta["scalehp.config"])
-    except json.JSONDecodeError as e:
+        return _json(meta["scalehp.config"])
+    except ValueError as e:
         fail(f"scalehp.config is not valid JSON ({e})")
     except RecursionError:
         fail("scalehp.config is not valid JSON (nested too deeply to read)")
-    return tensors, config
+
+
+def _decode(path, data, start, name, t):
+    """Tensor `name` as a torch tensor (floats widened to float32, integers int64), its BOOL
+    bytes and finite values checked."""
+    dt = t.dtype
+    kind, size = DTYPES[dt]
+    raw = np.frombuffer(data, dtype=np.dtype(kind).newbyteorder("<"), count=(t.end - t.begin) // size,
+                        offset=start + t.begin)
+    if dt == "BOOL":
+        if (raw > 1).any():
+            raise ModelFileError(f"{path}: tensor {name} holds a BOOL byte other than 0 or 1 at flat index "
+                                 f"{int(np.argmax(raw > 1))}")
+        arr = raw.astype(np.bool_)
+    elif dt == "BF16":  # the upper half of a float32
+        arr = (raw.astype(np.uint32) << 16).view(np.float32)
+    else:
+        arr = raw.astype(np.float32 if dt in ("F32", "F16") else np.int64)  # a copy, off the file's pages
+    arr = arr.reshape(t.shape)
+    if arr.dtype == np.float32:
+        bad = np.flatnonzero(~np.isfinite(arr))
+        if bad.size:
+            raise ModelFileError(f"{path}: tensor {name} holds a non-finite value at flat index {int(bad[0])}")
+    return torch.from_numpy(arr)
+
+
+def read_model(path):
+    """Returns (tensors name -> float32/int64/bool torch tensor, config dict).
+    Every field is checked; errors name the file and the bad tensor, in engine/model_file.cpp's
+    and engine/model.cpp's words."""
+    data, start, stored, meta = _read_header(path)
+    tensors = {name: _decode(path, data, start, name, t) for name, t in stored.items()}
+    return tensors, _config_of(path, meta)
 
 
 def _shape(shape):
@@ -154,7 +212,8 @@ def _shape(shape):
 
 
 def check_against_model(tensors, model_tensors, path="model"):
-    """Strict check: same names, shapes; names the first bad tensor."""
+    """Strict check: same names, shapes; names the first bad tensor. `tensors` maps names to
+    anything with a shape (torch tensors, or the header's entries)."""
     for name, ref in model_tensors.items():
         if name not in tensors:
             raise ModelFileError(f"{path}: tensor {name} is missing")
@@ -166,21 +225,73 @@ def check_against_model(tensors, model_tensors, path="model"):
         raise ModelFileError(f"{path}: unexpected tensor '{extra[0]}'")
 
 
+def _check_roles(stored, model_tensors, path):
+    """Each tensor stored in a dtype of its kind: a float one F32, F16 or BF16, an integer one
+    I64 or I32, a mask BOOL (engine/model_file.cpp's floats, ints and bools)."""
+    for name, ref in model_tensors.items():
+        role = "bool" if ref.dtype == torch.bool else "float" if ref.dtype.is_floating_point else "int"
+        dt = stored[name].dtype
+        if dt not in ROLE_DTYPES[role]:
+            expected = {"float": "a float type", "int": "I64 or I32", "bool": "BOOL"}[role]
+            raise ModelFileError(f"{path}: tensor {name} has dtype {dt}, expected {expected}")
+
+
+class _OnMeta(TorchFunctionMode):
+    """Tensors made inside it are made on the meta device: shapes and dtypes, no memory. A
+    model built so tells the tensors its configuration implies without allocating them (a
+    configuration within every limit can still ask for tens of GB)."""
+    FACTORIES = {torch.empty, torch.zeros, torch.ones, torch.full, torch.rand, torch.randn, torch.randint,
+                 torch.arange, torch.linspace, torch.eye, torch.tensor, torch.empty_strided, torch.empty_like,
+                 torch.zeros_like, torch.ones_like, torch.full_like, torch.rand_like, torch.randn_like}
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = dict(kwargs or {})
+        if func in self.FACTORIES:
+            kwargs["device"] = "meta"
+        return func(*args, **kwargs)
+
+
+def _build(config, path, on_meta=False):
+    from .model import ScaleHP
+    try:
+        if on_meta:
+            with _OnMeta():
+                return ScaleHP(config)
+        return ScaleHP(config)
+    except (ValueError, KeyError, TypeError) as e:
+        raise ModelFileError(f"{path}: bad scalehp.config: {e}") from None
+
+
 def export_model(model, path, fp16=False):
     write_model(path, model.state_dict_for_export(), model.cfg, fp16=fp16)
 
 
 def load_model(path):
-    from .model import ScaleHP
-    tensors, config = read_model(path)
+    data, start, stored, meta = _read_header(path)
+    config = _config_of(path, meta)
+    # Names, shapes and dtypes against a model built without memory, before a byte is read
+    # or a weight allocated; then the tensors, then the model itself.
+    ref = _build(config, path, on_meta=True).state_dict_for_export()
+    check_against_model(stored, ref, path)
+    _check_roles(stored, ref, path)
+    tensors = {name: _decode(path, data, start, name, stored[name]) for name in ref}
+    del data
+    mask = tensors.get("text.self_attention_mask")
+    if mask is not None:
+        for i, row in enumerate(mask):
+            if not bool(row.any()):
+                raise ModelFileError(f"{path}: tensor text.self_attention_mask: row {i} allows no token "
+                                     f"(text token {i} would attend to nothing)")
     try:
-        model = ScaleHP(config)
-    except (ValueError, KeyError, TypeError) as e:
-        raise ModelFileError(f"{path}: bad scalehp.config: {e}") from None
-    ref = model.state_dict_for_export()
-    check_against_model(tensors, ref, path)
-    conv = {k: tensors[k].to(ref[k].dtype) for k in ref}
-    model.load_exported(conv)
+        model = _build(config, path)
+    except (MemoryError, RuntimeError) as e:
+        if not isinstance(e, MemoryError) and "alloc" not in str(e):
+            raise
+        # the allocator's ("DefaultCPUAllocator: can't allocate memory: ..."), past what the
+        # machine has: one line, not a traceback
+        raise ModelFileError(f"{path}: not enough memory for the model of its scalehp.config "
+                             f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    model.load_exported({k: tensors[k].to(ref[k].dtype) for k in ref})
     model.eval()
     return model
 

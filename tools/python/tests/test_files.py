@@ -77,3 +77,21 @@ def test_an_endless_device_is_refused_not_read_forever():
                               model, "--image", stdin, "--K", "500,500,191.5,255.5"], input=image, capture_output=True,
                              timeout=120)
         assert ref.returncode == 0 and len(json.loads(ref.stdout)["hands"]) == 2, (stdin, ref.stderr)
+
+
+def test_a_file_over_2_gib_is_refused_by_its_size_by_both_tools(tmp_path):
+    """A 3 GB file named as the image was read whole (22 s and 3.2 GB in the engine, 3.4 GB in
+    ref.py) before the decoder said it was none; a larger one ran memory out. Both tools now
+    refuse it by its size, the bound a pipe had, before a byte is read. The file is sparse."""
+    big = tmp_path / "big.jpg"
+    with open(big, "wb") as f:
+        f.truncate(3 << 30)
+    cli = os.environ.get("SCALEHP_CLI", os.path.join(ROOT, "build", "scalehp"))
+    model = os.path.join(ROOT, "models", "scalehp-small.safetensors")
+    want = f"error: {big}: {3 << 30} bytes, more than the 2 GiB read for the image file"
+    for cmd in ([cli, "infer", str(big), "--model", model, "--K", "100,100,50,50", "--backend", "cpu"],
+                [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", model,
+                 "--image", str(big), "--K", "100,100,50,50"]):
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+        lines = [ln for ln in r.stderr.splitlines() if not ln.startswith("backend: ")]
+        assert r.returncode == 2 and lines == [want], (cmd[0], r.stderr)

@@ -212,6 +212,7 @@ def test_bundled_model_loads_and_runs():
     (lambda c: c["backbone"].update(depths=[1, 0, 1, 1]), "depths"),
     (lambda c: c["backbone"].update(num_heads=[1, 2, 5, 8]), "num_heads"),
     (lambda c: c["backbone"].update(mlp_ratio=0.1), "mlp_ratio"),
+    (lambda c: c["backbone"].update(depths=[1] * 33, num_heads=[1] * 33), "at most 8 stages"),
     (lambda c: c["text"].update(num_tokens=5000), "num_tokens"),
     (lambda c: c["hand"].update(num_joints=20), "num_joints"),
     (lambda c: c["hand"].update(scale_prior_m=0.0), "scale_prior_m"),
@@ -321,3 +322,137 @@ def test_a_write_killed_midway_leaves_nothing_behind(tmp_path):
         p.wait(timeout=60)
     assert os.listdir(tmp_path) == ["last.pt"]
     assert (tmp_path / "last.pt").read_bytes() == b"the checkpoint before"
+
+
+def _parts(path):
+    """(header dict, data section bytes) of the model file at `path`."""
+    data = path.read_bytes()
+    (hlen,) = struct.unpack("<Q", data[:8])
+    return json.loads(data[8:8 + hlen]), data[8 + hlen:]
+
+
+def _file(path, header, body, raw_header=None):
+    hj = raw_header if raw_header is not None else json.dumps(header).encode()
+    path.write_bytes(struct.pack("<Q", len(hj)) + hj + body)
+    return path
+
+
+def _restored(header, body, name, dtype, raw):
+    """header and body with tensor `name` stored as `raw` bytes of `dtype`, every offset after
+    it moved to keep the data section end to end."""
+    b, e = header[name]["data_offsets"]
+    shift = len(raw) - (e - b)
+    h = json.loads(json.dumps(header))
+    h[name].update(dtype=dtype, data_offsets=[b, b + len(raw)])
+    for k, v in h.items():
+        if k != "__metadata__" and k != name and v["data_offsets"][0] >= e:
+            v["data_offsets"] = [v["data_offsets"][0] + shift, v["data_offsets"][1] + shift]
+    return h, body[:b] + raw + body[e:]
+
+
+def test_the_data_section_is_the_tensors_end_to_end_in_the_engines_words(tmp_path):
+    # Bytes after the last tensor were read (a 12 GB tail whole, twice over) and taken; a gap
+    # passed. The engine's words, tests/model_file_test.cpp's TheDataSectionIsTheTensorsEndToEnd.
+    export_model(random_model(), tmp_path / "m.safetensors")
+    header, body = _parts(tmp_path / "m.safetensors")
+    with pytest.raises(ModelFileError) as e:
+        load_model(_file(tmp_path / "tail.safetensors", header, body + b"\0" * 5))
+    assert str(e.value).endswith(f"corrupt model file: 5 bytes after the last tensor's data ({len(body)} of the "
+                                 f"{len(body) + 5}-byte data section) belong to no tensor")
+    first = min((v["data_offsets"][0], k) for k, v in header.items() if k != "__metadata__")[1]
+    h = json.loads(json.dumps(header))
+    for k, v in h.items():
+        if k != "__metadata__":
+            v["data_offsets"] = [v["data_offsets"][0] + 4, v["data_offsets"][1] + 4]
+    with pytest.raises(ModelFileError) as e:
+        load_model(_file(tmp_path / "gap.safetensors", h, b"\0" * 4 + body))
+    assert str(e.value).endswith(f"corrupt model file: bytes 0 to 4 of the data section, before tensor {first}, "
+                                 "belong to no tensor")
+
+
+def test_a_header_with_nul_bytes_or_nan_literals_is_not_json(tmp_path):
+    # The engine's parser stopped at a NUL (and took the rest for padding); Python's json took
+    # NaN and Infinity, which the engine refuses.
+    export_model(random_model(), tmp_path / "m.safetensors")
+    header, body = _parts(tmp_path / "m.safetensors")
+    hj = json.dumps(header).encode()
+    with pytest.raises(ModelFileError) as e:
+        load_model(_file(tmp_path / "nul.safetensors", None, body, raw_header=hj + b"\0" * 6))
+    assert str(e.value).endswith(f"the header holds a NUL byte at offset {8 + len(hj)} "
+                                 "(it is JSON, padded with spaces)")
+    nan = hj.replace(b'"__metadata__": {', b'"__metadata__": {"x": NaN, ', 1)
+    assert nan != hj
+    with pytest.raises(ModelFileError, match=r"the header is not valid JSON \(NaN is not JSON\)"):
+        load_model(_file(tmp_path / "nan.safetensors", None, body, raw_header=nan))
+    meta = dict(header["__metadata__"])
+    meta["scalehp.config"] = meta["scalehp.config"].replace('"box_threshold": 0.0', '"box_threshold": Infinity')
+    assert meta["scalehp.config"] != header["__metadata__"]["scalehp.config"]
+    with pytest.raises(ModelFileError, match=r"scalehp.config is not valid JSON \(Infinity is not JSON\)"):
+        load_model(_file(tmp_path / "inf.safetensors", dict(header, __metadata__=meta), body))
+
+
+def test_dtypes_are_the_engines_per_kind_of_tensor(tmp_path):
+    # The engine read BF16 weights and I32 position ids, which the reference refused; the
+    # reference read I64 or BOOL weights and float position ids or masks (0.7 truncated to 0),
+    # which the engine refused. Both now read exactly: floats F32/F16/BF16, ids I64/I32, the
+    # mask BOOL.
+    m = random_model()
+    export_model(m, tmp_path / "m.safetensors")
+    header, body = _parts(tmp_path / "m.safetensors")
+    sd = m.state_dict_for_export()
+    w = "hand_decoder.embed_2d"
+    bf16 = (sd[w].numpy().astype("<f4").view("<u4") >> 16).astype("<u2")
+    loaded = load_model(_file(tmp_path / "bf16.safetensors", *_restored(header, body, w, "BF16", bf16.tobytes())))
+    expect = torch.from_numpy((bf16.astype(np.uint32) << 16).view(np.float32))
+    assert torch.equal(loaded.state_dict_for_export()[w], expect)
+    ids = sd["text.position_ids"].numpy().astype("<i4")
+    loaded = load_model(_file(tmp_path / "i32.safetensors",
+                              *_restored(header, body, "text.position_ids", "I32", ids.tobytes())))
+    assert torch.equal(loaded.state_dict_for_export()["text.position_ids"], sd["text.position_ids"])
+    for name, dtype, raw, expected in [
+            (w, "I64", sd[w].numpy().astype("<i8").tobytes(), "a float type"),
+            ("text.position_ids", "F32", ids.astype("<f4").tobytes(), "I64 or I32"),
+            ("text.self_attention_mask", "F32", sd["text.self_attention_mask"].numpy().astype("<f4").tobytes(),
+             "BOOL"),
+            ("text.self_attention_mask", "I64", sd["text.self_attention_mask"].numpy().astype("<i8").tobytes(),
+             "BOOL")]:
+        with pytest.raises(ModelFileError) as e:
+            load_model(_file(tmp_path / "x.safetensors", *_restored(header, body, name, dtype, raw)))
+        assert str(e.value).endswith(f"tensor {name} has dtype {dtype}, expected {expected}"), (name, dtype)
+
+
+def test_a_text_mask_row_that_allows_no_token_is_refused(tmp_path):
+    # softmax over blocked scores only: NaN here, and attention over forbidden tokens in the
+    # engine. Both refuse it, in the same words (tests/fusion_test.cpp).
+    m = random_model()
+    export_model(m, tmp_path / "m.safetensors")
+    header, body = _parts(tmp_path / "m.safetensors")
+    mask = m.state_dict_for_export()["text.self_attention_mask"].numpy().astype(np.uint8)
+    mask[1] = 0
+    with pytest.raises(ModelFileError) as e:
+        load_model(_file(tmp_path / "mask.safetensors",
+                         *_restored(header, body, "text.self_attention_mask", "BOOL", mask.tobytes())))
+    assert str(e.value).endswith("tensor text.self_attention_mask: row 1 allows no token "
+                                 "(text token 1 would attend to nothing)")
+
+
+def test_a_configuration_is_checked_against_the_tensors_before_it_is_built(tmp_path):
+    # A configuration within every limit (backbone width 4096) asked for 6.8 GB, and ended in an
+    # allocator's traceback, before its tensors were compared with the file's. Under a 3 GB
+    # address-space limit the file's first wrong tensor is named instead.
+    import subprocess
+    import sys
+    m = random_model()
+    cfg = json.loads(json.dumps(m.cfg))
+    cfg["backbone"]["embed_dim"] = 4096
+    cfg["backbone"]["num_heads"] = [1, 2, 4, 8]
+    write_model(tmp_path / "wide.safetensors", m.state_dict_for_export(), cfg)
+    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30)); "
+            "from scalehp_ref.model_io import load_model, ModelFileError\n"
+            "try:\n load_model(sys.argv[1])\nexcept ModelFileError as e:\n print(e)")
+    import os
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "wide.safetensors")], capture_output=True,
+                       text=True, cwd=here, env=dict(os.environ, PYTHONPATH=here, OMP_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "tensor backbone.0.patch_embed.proj.weight has shape" in r.stdout, r.stdout

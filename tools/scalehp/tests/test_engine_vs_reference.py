@@ -865,6 +865,23 @@ def test_broken_model_files_are_refused_alike_by_the_engine_and_the_reference(tm
         t += b" " * (-len(t) % 8)
         return struct.pack("<Q", len(t)) + t + data
 
+    def restored(name, dtype=None, raw=None):
+        """The file with tensor `name` stored as `raw` bytes of `dtype`, or without it (its
+        bytes too), every later offset moved to keep the data section end to end."""
+        b, e = head[name]["data_offsets"]
+        raw = raw if raw is not None else b""
+        h = json.loads(json.dumps(head))
+        if dtype is None:
+            del h[name]
+        else:
+            h[name].update(dtype=dtype, data_offsets=[b, b + len(raw)])
+        for k, v in h.items():
+            if k not in ("__metadata__", name) and v["data_offsets"][0] >= e:
+                v["data_offsets"] = [o + len(raw) - (e - b) for o in v["data_offsets"]]
+        t = json.dumps(h).encode()
+        t += b" " * (-len(t) % 8)
+        return struct.pack("<Q", len(t)) + t + body[:b] + raw + body[e:]
+
     def nan_body():
         b = bytearray(body)
         at = head[floats]["data_offsets"][0] + (4 if head[floats]["dtype"] == "F32" else 2)
@@ -895,7 +912,16 @@ def test_broken_model_files_are_refused_alike_by_the_engine_and_the_reference(tm
         "outside": (file(put("data_offsets", [0, len(body) + 8])),
                     f"tensor {first}: data_offsets [0, {len(body) + 8}] lie outside the {len(body)}-byte data section "
                     "(truncated file?)"),
-        "missing": (file(lambda h: h.pop(first)), f"tensor {first} is missing"),
+        "missing": (restored(first), f"tensor {first} is missing"),
+        "tail": (file(data=body + bytes(5)), f"corrupt model file: 5 bytes after the last tensor's data "
+                 f"({len(body)} of the {len(body) + 5}-byte data section) belong to no tensor"),
+        "gap": (file(lambda h: [v.__setitem__("data_offsets", [o + 8 for o in v["data_offsets"]])
+                                for k, v in h.items() if k != "__metadata__"], data=bytes(8) + body),
+                f"corrupt model file: bytes 0 to 8 of the data section, before tensor {first}, belong to no tensor"),
+        "ids": (restored("text.position_ids", "F32", bytes(16)),
+                "tensor text.position_ids has dtype F32, expected I64 or I32"),
+        "mask": (restored("text.self_attention_mask", "BOOL", bytes(4) + bytes([1] * 12)),
+                 "tensor text.self_attention_mask: row 0 allows no token (text token 0 would attend to nothing)"),
         "nan": (file(data=nan_body()), f"tensor {floats} holds a non-finite value at flat index 1"),
     }
     model_dtype = head[first]["dtype"]
