@@ -85,4 +85,7 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except ValueError as e:  # a model file, image or K refused (ModelFileError is one): its line, not a traceback
+        sys.exit(f"ref_timing.py: {e if str(e).startswith('error: ') else f'error: {e}'}")

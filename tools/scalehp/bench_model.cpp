@@ -212,9 +212,16 @@ Result bench_torch(const std::string& model, const std::string& image, const Int
                    double box_threshold) {
   char k[160];
   std::snprintf(k, sizeof k, "%.17g,%.17g,%.17g,%.17g", K.fx, K.fy, K.cx, K.cy);
-  std::string cmd = "/usr/bin/python3 '" + std::string(SCALEHP_SOURCE_DIR) + "/tools/python/ref_timing.py' --model '" +
-                    model + "' --image '" + image + "' --K " + k + " --reps " + std::to_string(reps) +
-                    " --threads " + std::to_string(usable_cpus());
+  // Single-quoted for the shell, a quote inside as '\'' (a path with one broke the command).
+  auto quoted = [](const std::string& s) {
+    std::string q = "'";
+    for (char c : s) q += c == '\'' ? std::string("'\\''") : std::string(1, c);
+    return q + "'";
+  };
+  std::string cmd = "/usr/bin/python3 " +
+                    quoted(std::string(SCALEHP_SOURCE_DIR) + "/tools/python/ref_timing.py") + " --model " +
+                    quoted(model) + " --image " + quoted(image) + " --K " + k + " --reps " +
+                    std::to_string(reps) + " --threads " + std::to_string(usable_cpus());
   if (box_threshold >= 0) cmd += " --box-threshold " + std::to_string(box_threshold);
   std::FILE* p = popen(cmd.c_str(), "r");
   if (!p) throw Error("cannot run the PyTorch reference: " + cmd);

@@ -9,6 +9,7 @@
 #include <cstdio>
 #include <cstring>
 #include <exception>
+#include <new>
 #include <string>
 
 #include "backend_cpu.h"
@@ -127,6 +128,14 @@ static int run(int argc, char** argv) {
     } catch (const scalehp::InputError& e) {
       std::fprintf(stderr, "scalehp %s: %s\n", c.name, scalehp::terminal_text(e.what()).c_str());
       return 2;
+    } catch (const std::bad_alloc&) {
+      // What a model or image past the machine's memory ends in: said in words, not as
+      // "std::bad_alloc".
+      std::fprintf(stderr,
+                   "scalehp %s: error: out of memory (an allocation failed; a smaller input or model, "
+                   "or more memory, is needed)\n",
+                   c.name);
+      return 1;
     } catch (const std::exception& e) {
       std::fprintf(stderr, "scalehp %s: error: %s\n", c.name, scalehp::terminal_text(e.what()).c_str());
       return 1;
