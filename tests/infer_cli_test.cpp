@@ -1259,6 +1259,12 @@ TEST_F(InferCli, AbsurdIntrinsicsAreRefused) {
   EXPECT_EQ(far.rc, 2);
   EXPECT_NE(far.err.find(kImage + ": " + path("far.json") + ": focal length fx = 1e+06 px is absurd"), std::string::npos)
       << far.err;
+  // A matrix of the wrong size is one K of the wrong size, not a list of Ks whose first is
+  // a number ("[0][0]: expected 3 numbers, got number").
+  std::ofstream(path("K23.json")) << "[[129.8,0,58.5],[0,129.8,37]]";
+  expect_refused(run("infer '" + kImage + "' --model '" + kModel + "' --K-json '" + path("K23.json") +
+                     "' --backend cpu"),
+                 path("K23.json") + ": expected 3 rows of 3 numbers, got 2");
 }
 
 TEST_F(InferCli, CorruptTruncatedAndMismatchedModelsAreRefusedByName) {
