@@ -104,6 +104,26 @@ def positive_number(s):
     return v
 
 
+def probability(s):
+    """argparse type of --flip: a probability in [0, 1]."""
+    v = finite_number(s)
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a probability in [0, 1], got {s}")
+    return v
+
+
+def zoom_range(s):
+    """argparse type of --zoom LO,HI: two numbers (read as decimal reads one) with
+    0.1 <= LO <= HI <= 10, as (LO, HI)."""
+    try:
+        lo, hi = (decimal(v) for v in s.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO,HI (e.g. 1,2), got {s!r}") from None
+    if not 0.1 <= lo <= hi <= 10.0:  # NaN fails it too
+        raise argparse.ArgumentTypeError(f"needs 0.1 <= LO <= HI <= 10, got {s}")
+    return lo, hi
+
+
 def score_threshold(s):
     """argparse type of every --box-threshold: a score in [0, 1)."""
     v = finite_number(s)
@@ -470,10 +490,10 @@ def parser():
                    help="weight of a Procrustes term in the hand loss, beyond SPEC 9: the unit-scale "
                         "3D joints' mean distance from the true ones after similarity alignment "
                         "(0: off)")
-    t.add_argument("--flip", type=float, default=0.0,
+    t.add_argument("--flip", type=probability, default=0.0,
                    help="detector stage: probability of mirroring a training image (the hand, its "
                         "3D joints and K with it; 0: off)")
-    t.add_argument("--zoom", default=None, metavar="LO,HI",
+    t.add_argument("--zoom", type=zoom_range, default=None, metavar="LO,HI",
                    help="detector stage: zoom every training image by a factor drawn log-uniformly "
                         "from [LO, HI] (above 1 a crop, below 1 a mean-colour border; K follows)")
     t.add_argument("--init-detector", default=None,

@@ -683,16 +683,12 @@ def config_from_args(cfg, args):
 
 
 def augment_from_args(args):
-    """The detector stage's Augment from --flip and --zoom LO,HI (None when both are off)."""
-    zoom = args.zoom or "1,1"
+    """The detector stage's Augment from --flip and --zoom (None when both are off). ref.py's
+    argparse types have read and range-checked them: --zoom is a (LO, HI) pair or None."""
     try:
-        lo, hi = (float(v) for v in zoom.split(","))
-    except ValueError:
-        raise RefusedInput(f"--zoom: expected LO,HI (e.g. 1,2), got {zoom!r}") from None
-    try:
-        aug = Augment(args.flip, (lo, hi))
+        aug = Augment(args.flip, args.zoom or (1.0, 1.0))
     except ValueError as e:
-        raise RefusedInput(str(e)) from None
+        raise RefusedInput(f"--flip/--zoom: {e}") from None
     return aug if aug.active() else None
 
 

@@ -293,11 +293,44 @@ def test_augment_rejects_bad_settings_and_trains():
     for flip, zoom in ((1.5, (1, 1)), (0.5, (2, 1)), (0.5, (0.0, 1))):
         with pytest.raises(ValueError):
             T.Augment(flip, zoom)
-    for zoom in ("a,b", "2", "1,2,3", "2,1"):
-        with pytest.raises(SystemExit):
-            T.augment_from_args(argparse.Namespace(flip=0.5, zoom=zoom))
+    for flip, zoom in ((0.5, (2.0, 1.0)), (1.5, None)):
+        with pytest.raises(SystemExit, match="--flip/--zoom"):
+            T.augment_from_args(argparse.Namespace(flip=flip, zoom=zoom))
     assert T.augment_from_args(argparse.Namespace(flip=0.0, zoom=None)) is None
-    assert T.augment_from_args(argparse.Namespace(flip=0.0, zoom="0.8,1.5")).zoom == (0.8, 1.5)
+    assert T.augment_from_args(argparse.Namespace(flip=0.0, zoom=(0.8, 1.5))).zoom == (0.8, 1.5)
+
+
+def parse_train(*options):
+    """ref.py train's arguments, parsed; a refusal as argparse's message (exit status 2)."""
+    import contextlib
+    import io
+    import ref
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        try:
+            return ref.parser().parse_args(["train", "--data", "d", "--out", "r", *options])
+        except SystemExit as e:
+            assert e.code == 2
+            return err.getvalue().strip().splitlines()[-1]
+
+
+def test_flip_and_zoom_are_read_as_the_other_numbers_and_refused_by_name():
+    """--flip was float(): "1_0" read 10 (then refused without the option's name) and "１" 1;
+    --zoom's numbers too, and its range error named neither option."""
+    args = parse_train("--flip", " 0.25", "--zoom", "0.8, 1.5e0")
+    assert (args.flip, args.zoom) == (0.25, (0.8, 1.5))
+    for flag, value, said in (("--flip", "1_0", "expected a number, got '1_0'"),
+                              ("--flip", "\uff11", "expected a number"),
+                              ("--flip", "1.5", "must be a probability in [0, 1], got 1.5"),
+                              ("--flip", "nan", "expected a finite number"),
+                              ("--zoom", "1_0,2", "expected LO,HI (e.g. 1,2), got '1_0,2'"),
+                              ("--zoom", "2", "expected LO,HI"),
+                              ("--zoom", "1,2,3", "expected LO,HI"),
+                              ("--zoom", "2,1", "needs 0.1 <= LO <= HI <= 10, got 2,1"),
+                              ("--zoom", "nan,1", "needs 0.1 <= LO <= HI <= 10")):
+        msg = parse_train(flag, value)
+        assert isinstance(msg, str) and msg.startswith(f"ref.py train: error: argument {flag}: {said}"), \
+            (flag, value, msg)
 
 
 def test_detector_stage_trains_with_augmentation(tmp_path):
