@@ -378,8 +378,30 @@ def cmd_calibrate(a):
     print(f"best_f1_threshold {ths[int(np.argmax(f1))]:.2f}")
 
 
+def same_file(a, b):
+    """Whether paths a and b name one file (a link, ./a, a hard link): both must exist."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_average_paths(models, out):
+    """A file given twice would count twice in the mean, and an --out that is one of the inputs
+    is overwritten: both are refused before any file is read."""
+    for i, path in enumerate(models):
+        first = next((m for m in models[:i] if same_file(m, path)), None)
+        if first is not None:
+            said = "given twice" if first == path else f"the same file as {first}"
+            raise RefusedInput(f"{path}: {said} (it would count twice in the mean): give each model file once")
+    hit = next((m for m in models if same_file(m, out)), None)
+    if hit is not None:
+        raise RefusedInput(f"--out {out}: is the input {hit}, which the mean would replace: give another file")
+
+
 def cmd_average(a):
     from scalehp_ref.model_io import average_models, export_model
+    check_average_paths(a.models, a.out)
     model = average_models(a.models, box_threshold=a.box_threshold)
     export_model(model, a.out, fp16=a.fp16)
     print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes), the mean of {len(a.models)} model files")

@@ -685,6 +685,19 @@ def test_average_writes_a_model_file_and_rejects_bad_input(tmp_path):
             str(tmp_path / "x.safetensors"), check=False)
     assert p.returncode == 2 and "missing.safetensors" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "x.safetensors").exists()
+    # the same file twice was "the mean of 2 model files"; an --out among the inputs replaced it
+    twice = tmp_path / "twice.safetensors"
+    for a, b, said in ((paths[0], paths[0], f"{paths[0]}: given twice"),
+                       (paths[0], os.path.join(os.path.dirname(paths[0]), ".", os.path.basename(paths[0])),
+                        f": the same file as {paths[0]}")):
+        p = run("average", a, b, "--out", str(twice), check=False)
+        assert p.returncode == 2 and said in p.stderr and "give each model file once" in p.stderr, p.stderr
+        assert not twice.exists()
+    before = open(paths[1], "rb").read()
+    p = run("average", paths[0], paths[1], "--out", paths[1], check=False)
+    assert p.returncode == 2 and p.stderr == (f"error: --out {paths[1]}: is the input {paths[1]}, which the "
+                                              "mean would replace: give another file\n"), p.stderr
+    assert open(paths[1], "rb").read() == before
 
 
 def test_eval_refuses_ground_truth_behind_the_camera(tmp_path):
