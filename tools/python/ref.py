@@ -72,6 +72,15 @@ def int_at_least(lo, most=10**15):
     return parse
 
 
+# torch.set_num_threads takes a C int: 2^31 was a RuntimeError and 2^32 + 1 wrapped to 1 thread.
+MAX_THREADS = 1024
+thread_count = int_at_least(1, MAX_THREADS)
+
+# A batch past these ends in the allocator: the small configuration needs about 35 MiB an image
+# in stage 1 (with --joint) and 8 MiB a hand in stage 2, so either bound is ~35 or 64 GiB; a
+# larger configuration runs out of memory sooner, and says which option to lower.
+MAX_BATCH, MAX_HAND_BATCH = 1024, 8192
+
 # A seed seeds torch, Python's random and NumPy, whose generators take 0 to 2^32 - 1: -1 was
 # NumPy's "expected non-negative integer", 10^23 torch's "Overflow when unpacking long".
 seed_number = int_at_least(0, 2**32 - 1)
@@ -133,10 +142,10 @@ def score_threshold(s):
 
 
 def cmd_train(a):
-    from scalehp_ref.train import TrainingDiverged, TrainingStopped, kept_checkpoint, run
+    from scalehp_ref.train import TrainingDiverged, TrainingOutOfMemory, TrainingStopped, kept_checkpoint, run
     try:
         run(a)
-    except TrainingDiverged as e:
+    except (TrainingDiverged, TrainingOutOfMemory) as e:
         raise SystemExit(f"error: {e}") from None
     except TrainingStopped as e:  # exit status 128 + the signal's number, as the shell's
         print(terminal_text(str(e)), file=sys.stderr)
@@ -442,7 +451,7 @@ def join_negative_values(argv):
 
 DATA_HELP = ("dataset directory in generate.py's layout (K.json, hands.json or xyz.json, rgb/), "
              "or a FreiHAND download's split folder (FreiHAND_pub_v2/evaluation)")
-THREADS_HELP = "torch's CPU threads (default %(default)s)"
+THREADS_HELP = f"torch's CPU threads (default %(default)s, at most {MAX_THREADS})"
 
 
 def parser():
@@ -483,10 +492,10 @@ def parser():
                    help="wall-time budget of the hand decoder stage (ends at steps or minutes)")
     t.add_argument("--hand-cache-images", type=int_at_least(1), default=None,
                    help="images whose frozen-detector outputs feed the hand stage (default all)")
-    t.add_argument("--batch", type=int_at_least(1), default=8,
-                   help="images per detector step (default %(default)s)")
-    t.add_argument("--hand-batch", type=int_at_least(1), default=32,
-                   help="hands per hand decoder step (default %(default)s)")
+    t.add_argument("--batch", type=int_at_least(1, MAX_BATCH), default=8,
+                   help=f"images per detector step (default %(default)s, at most {MAX_BATCH})")
+    t.add_argument("--hand-batch", type=int_at_least(1, MAX_HAND_BATCH), default=32,
+                   help=f"hands per hand decoder step (default %(default)s, at most {MAX_HAND_BATCH})")
     t.add_argument("--hand-sampler", choices=("bucket", "draw"), default="bucket",
                    help="stage-2 batches: bs hands of one memory shape (bucket), or bs drawn "
                         "hands of which those of the commonest shape are kept (draw, runs 1-12; default "
@@ -497,7 +506,7 @@ def parser():
                    help="the hand decoder stage's peak AdamW learning rate (default %(default)s)")
     t.add_argument("--limit", type=int_at_least(1), default=None, metavar="N",
                    help="train on the first N images only (default all)")
-    t.add_argument("--threads", type=int_at_least(1), default=1, help=THREADS_HELP)
+    t.add_argument("--threads", type=thread_count, default=1, help=THREADS_HELP)
     t.add_argument("--seed", type=seed_number, default=21,
                    help="seed of the initial weights and the batches (default %(default)s)")
     t.add_argument("--joint", type=loss_weight, default=0.0,
@@ -564,14 +573,14 @@ def parser():
                    help="diagnosis: comma-separated parts of 2d,3d,scale of every matched hand "
                         "replaced by the ground truth's before the solve (which stream limits "
                         "CS-MPJPE)")
-    v.add_argument("--threads", type=int_at_least(1), default=1, help=THREADS_HELP)
+    v.add_argument("--threads", type=thread_count, default=1, help=THREADS_HELP)
     v.set_defaults(fn=cmd_eval)
     c = sub.add_parser("calibrate", help="detection recall/precision over score thresholds")
     c.add_argument("--model", required=True, help="model file")
     c.add_argument("--data", required=True, help=DATA_HELP)
     c.add_argument("--limit", type=int_at_least(1), default=200,
                    help="the first N images (default %(default)s)")
-    c.add_argument("--threads", type=int_at_least(1), default=1, help=THREADS_HELP)
+    c.add_argument("--threads", type=thread_count, default=1, help=THREADS_HELP)
     c.set_defaults(fn=cmd_calibrate)
     i = sub.add_parser("infer", help="hands of one image as JSON")
     i.add_argument("--model", required=True, help="model file")
@@ -582,7 +591,7 @@ def parser():
     i.add_argument("--K-size", default=None, metavar="W,H",
                    help="K is for a W x H image (a full-resolution calibration): scaled to the "
                         "image when their aspects agree to 1%%, else refused (as scalehp infer)")
-    i.add_argument("--threads", type=int_at_least(1), default=1, help=THREADS_HELP)
+    i.add_argument("--threads", type=thread_count, default=1, help=THREADS_HELP)
     i.set_defaults(fn=cmd_infer)
     g = sub.add_parser("golden", help="inputs, intermediates and outputs (.npy) of one forward")
     g.add_argument("--out", required=True, help="directory for the .npy files and their index, golden.json")

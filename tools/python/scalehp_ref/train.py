@@ -1,5 +1,6 @@
 """Two-stage trainer: stage 'det' trains the detector, stage 'hand' trains the hand decoder on
 a frozen detector (its outputs are computed once per image and cached). Resumable."""
+import contextlib
 import copy
 import math
 import os
@@ -215,6 +216,33 @@ class Budget:
 
 class TrainingDiverged(RuntimeError):
     """The weights or the loss stopped being finite; the checkpoint on disk is from before."""
+
+
+class TrainingOutOfMemory(RuntimeError):
+    """A step, the data or the hand cache did not fit in memory; the message names the option
+    that lowers it."""
+
+
+def is_out_of_memory(e):
+    """Whether e is an allocation failure: Python's MemoryError, torch's OutOfMemoryError, or
+    the RuntimeError of torch's CPU allocator ("DefaultCPUAllocator: can't allocate memory")."""
+    oom = getattr(torch, "OutOfMemoryError", MemoryError)
+    return isinstance(e, (MemoryError, oom)) or (
+        isinstance(e, RuntimeError) and ("can't allocate memory" in str(e) or "out of memory" in str(e)))
+
+
+@contextlib.contextmanager
+def out_of_memory_names(what, option, ckpt=None):
+    """An allocation failure inside as TrainingOutOfMemory: "WHAT: out of memory (torch's
+    reason): lower OPTION", and what the checkpoint on disk holds."""
+    try:
+        yield
+    except (MemoryError, RuntimeError) as e:
+        if not is_out_of_memory(e):
+            raise
+        reason = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+        raise TrainingOutOfMemory(f"{what}: out of memory ({reason}): lower {option}. "
+                                  f"{kept_checkpoint(ckpt)}") from None
 
 
 class TrainingStopped(RuntimeError):
@@ -807,7 +835,8 @@ def _run(args):
         stage, step = ("det" if init_stage == 1 else "hand"), 0
         log(f"detector initialised from {args.init_detector} (training from stage {init_stage})")
     t_load = time.time()
-    data = Prepared(args.data, cfg["input"]["long_edge"], args.limit)
+    with out_of_memory_names(f"loading {args.data}", "--limit (images held in memory)", ckpt):
+        data = Prepared(args.data, cfg["input"]["long_edge"], args.limit)
     log(f"loaded {len(data.items)} images from {args.data} in {time.time() - t_load:.0f} s")
     opt_state = state["opt"] if state else None
     elapsed = state["extra"].get("elapsed", 0.0) if state else 0.0
@@ -815,17 +844,19 @@ def _run(args):
         restore_random_state(rng, state["extra"].get("random"))
     det_done = stage != "det" or Budget(args.det_steps, args.det_minutes, elapsed).progress(step) >= 1
     if not det_done:
-        train_detector(model, data, args.det_steps, args.batch, args.lr, ckpt, step, opt_state,
-                       rng=rng, minutes=args.det_minutes, elapsed=elapsed, joint=args.joint,
-                       heatmap=args.heatmap, aug=aug, cam=args.cam_loss, pa=args.pa_loss)
+        with out_of_memory_names(f"stage det with --batch {args.batch}", "--batch", ckpt):
+            train_detector(model, data, args.det_steps, args.batch, args.lr, ckpt, step, opt_state,
+                           rng=rng, minutes=args.det_minutes, elapsed=elapsed, joint=args.joint,
+                           heatmap=args.heatmap, aug=aug, cam=args.cam_loss, pa=args.pa_loss)
     if stage == "det":
         stage, step, opt_state, elapsed = "hand", 0, None, 0.0
         if ckpt:
             save_ckpt(ckpt, model, None, "hand", 0, {"elapsed": 0.0, "random": random_state(rng)})
     if Budget(args.hand_steps, args.hand_minutes, elapsed).progress(step) < 1:
         t_c = time.time()
-        mem, inst = build_hand_cache(model, data, limit=args.hand_cache_images,
-                                     progress_every=500, release=True)
+        with out_of_memory_names("the hand cache", "--hand-cache-images (images cached for stage 2)", ckpt):
+            mem, inst = build_hand_cache(model, data, limit=args.hand_cache_images,
+                                         progress_every=500, release=True)
         gt = sum(len(data.items[i]["targets"]) for i in range(len(mem)))
         log(f"hand cache: {len(inst)} hands from {len(mem)} images in {time.time() - t_c:.0f} s")
         if not inst:
@@ -834,9 +865,10 @@ def _run(args):
                    f"detector is not trained enough (more --det-steps, or --init-detector a trained one)")
             raise RefusedInput(f"{args.data}: the detector's memory of {len(mem)} images holds no "
                                f"training hand for stage 2: {why}; --hand-steps 0 skips stage 2")
-        train_hand(model, mem, inst, args.hand_steps, args.hand_batch, args.hand_lr, ckpt, step,
-                   opt_state, rng=rng, minutes=args.hand_minutes, elapsed=elapsed, cam=args.cam_loss,
-                   sampler=args.hand_sampler, pa=args.pa_loss)
+        with out_of_memory_names(f"stage hand with --hand-batch {args.hand_batch}", "--hand-batch", ckpt):
+            train_hand(model, mem, inst, args.hand_steps, args.hand_batch, args.hand_lr, ckpt, step,
+                       opt_state, rng=rng, minutes=args.hand_minutes, elapsed=elapsed, cam=args.cam_loss,
+                       sampler=args.hand_sampler, pa=args.pa_loss)
     if args.export:
         from .model_io import export_model
         model.eval()

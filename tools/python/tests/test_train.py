@@ -481,3 +481,43 @@ def test_a_hand_stage_without_hands_says_whether_the_data_or_the_detector_lacks_
     with pytest.raises(SystemExit, match="no detector query overlaps any of the 3 ground-truth hands in them "
                                          "by IoU 0.1: the detector is not trained enough"):
         T.run(args)
+
+
+def test_threads_and_batches_past_their_bounds_are_refused_by_name():
+    """--threads 2^31 was torch's RuntimeError and 2^32 + 1 wrapped to one thread; --batch and
+    --hand-batch 10^6 ended in the allocator's traceback."""
+    for flag, value, most in (("--threads", "2147483648", 1024), ("--threads", "4294967297", 1024),
+                              ("--batch", "1000000", 1024), ("--hand-batch", "1000000", 8192)):
+        assert parse_train(flag, value) == \
+            f"ref.py train: error: argument {flag}: needs a whole number <= {most}, got '{value}'"
+    args = parse_train("--threads", "1024", "--batch", "1024", "--hand-batch", "8192")
+    assert (args.threads, args.batch, args.hand_batch) == (1024, 1024, 8192)
+
+
+def test_a_run_out_of_memory_is_one_line_naming_the_option_to_lower(tmp_path, monkeypatch):
+    import ref
+    write_dataset(str(tmp_path / "d"), 3, seed=9, size=(96, 72))
+    reason = ("DefaultCPUAllocator: can't allocate memory: you tried to allocate 99 bytes. Error code 12 "
+              "(Cannot allocate memory)")
+
+    def oom(*args, **kwargs):
+        raise RuntimeError(reason + "\nException raised from allocate_cpu at ...")
+    train = ["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--config", "tiny",
+             "--batch", "2", "--hand-batch", "4"]
+    monkeypatch.setattr(T, "detection_loss", oom)
+    with pytest.raises(SystemExit) as e:
+        ref.cmd_train(ref.parser().parse_args([*train, "--det-steps", "2", "--hand-steps", "0"]))
+    assert e.value.code == (f"error: stage det with --batch 2: out of memory ({reason}): lower --batch. "
+                            "No checkpoint was written yet")
+    monkeypatch.setattr(T, "best_iou_queries", lambda boxes, gt, min_iou: (list(range(len(gt))),
+                                                                           list(range(len(gt)))))
+    monkeypatch.setattr(T, "hand_loss", oom)
+    with pytest.raises(SystemExit) as e:
+        ref.cmd_train(ref.parser().parse_args([*train, "--det-steps", "0", "--hand-steps", "2"]))
+    assert e.value.code.startswith(f"error: stage hand with --hand-batch 4: out of memory ({reason}): lower "
+                                   f"--hand-batch. {tmp_path / 'r' / 'last.pt'} (stage hand, step 0)"), e.value.code
+    # any other RuntimeError is not taken for one
+    monkeypatch.setattr(T, "hand_loss", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("shape mismatch")))
+    with pytest.raises(RuntimeError, match="shape mismatch"):
+        ref.cmd_train(ref.parser().parse_args([*train, "--det-steps", "0", "--hand-steps", "2",
+                                               "--out", str(tmp_path / "r2")]))
