@@ -720,6 +720,17 @@ def augment_from_args(args):
     return aug if aug.active() else None
 
 
+def init_weights(model, weights):
+    """--init-from's weights for `model`: the source's training-only heads (aux_*, kept in a
+    --heatmap run's checkpoint, never exported) are dropped, and those `model` has (this run's
+    --heatmap) taken from the source where it has them, else left as initialised."""
+    own = {k: v for k, v in weights.items() if not k.startswith("aux_")}
+    for k, v in model.state_dict().items():
+        if k.startswith("aux_"):
+            own[k] = weights.get(k, v)
+    return own
+
+
 def load_source(path):
     """The model a run starts from (--init-from, --init-detector): a training checkpoint or a
     model file (SPEC 8), as {"cfg", "model"} with the training module's parameter names. A model
@@ -825,8 +836,8 @@ def _run(args):
     if src and args.init_from:
         # the whole model, trained further from the chosen stage with a fresh optimizer and
         # schedule
-        load_weights(model, src["model"], args.init_from, "the model of its own configuration",
-                     strict=args.heatmap <= 0)
+        load_weights(model, init_weights(model, src["model"]), args.init_from,
+                     "the model of its own configuration")
         stage = "det" if init_stage == 1 else "hand"
         log(f"model initialised from {args.init_from} (training from stage {init_stage})")
     elif src:

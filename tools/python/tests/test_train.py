@@ -521,3 +521,29 @@ def test_a_run_out_of_memory_is_one_line_naming_the_option_to_lower(tmp_path, mo
     with pytest.raises(RuntimeError, match="shape mismatch"):
         ref.cmd_train(ref.parser().parse_args([*train, "--det-steps", "0", "--hand-steps", "2",
                                                "--out", str(tmp_path / "r2")]))
+
+
+def test_init_from_a_heatmap_run_drops_or_keeps_its_training_only_head(tmp_path):
+    """--init-from a --heatmap run's checkpoint refused it ("Unexpected key(s) ...
+    aux_heatmap"), though export drops the head: a run without --heatmap now drops it, one
+    with --heatmap keeps it, and one with --heatmap from a source without a head starts a
+    fresh one."""
+    import ref
+    write_dataset(str(tmp_path / "d"), 2, seed=9, size=(96, 72))
+
+    def train(out, *options):
+        return T.run(ref.parser().parse_args(["train", "--data", str(tmp_path / "d"), "--out",
+                                              str(tmp_path / out), "--config", "tiny", "--batch", "2",
+                                              "--det-steps", "1", "--hand-steps", "0", *options])).state_dict()
+    heat = train("heat", "--heatmap", "0.5")
+    plain = train("plain")
+    src = str(tmp_path / "heat" / "last.pt")
+    for out, options in (("s2", ("--init-stage", "2")), ("s1", ("--det-steps", "0"))):
+        got = train(out, "--init-from", src, *options)
+        assert not any(k.startswith("aux_") for k in got)
+        assert all(torch.equal(got[k], heat[k]) for k in got)
+    kept = train("kept", "--init-from", src, "--det-steps", "0", "--heatmap", "0.5")
+    assert set(kept) == set(heat) and all(torch.equal(kept[k], heat[k]) for k in heat)
+    fresh = train("fresh", "--init-from", str(tmp_path / "plain" / "last.pt"), "--det-steps", "0",
+                  "--heatmap", "0.5")
+    assert any(k.startswith("aux_") for k in fresh) and all(torch.equal(fresh[k], plain[k]) for k in plain)
