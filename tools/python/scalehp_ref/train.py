@@ -854,6 +854,13 @@ def _run(args):
     if state:
         restore_random_state(rng, state["extra"].get("random"))
     det_done = stage != "det" or Budget(args.det_steps, args.det_minutes, elapsed).progress(step) >= 1
+    hand_runs = (Budget(args.hand_steps, args.hand_minutes, elapsed).progress(step) < 1 if stage == "hand"
+                 else Budget(args.hand_steps, args.hand_minutes).progress(0) < 1)
+    cached = len(data.items) if args.hand_cache_images is None else min(args.hand_cache_images, len(data.items))
+    if hand_runs and not any(data.items[i]["targets"] for i in range(cached)):
+        # said after stage 1 it cost the whole stage: the ground truth alone tells
+        raise RefusedInput(no_stage2_hands(args.data, f"its {cached} image{'s' * (cached != 1)}",
+                                           NO_HANDS_LISTED))
     if not det_done:
         with out_of_memory_names(f"stage det with --batch {args.batch}", "--batch", ckpt):
             train_detector(model, data, args.det_steps, args.batch, args.lr, ckpt, step, opt_state,
@@ -871,11 +878,10 @@ def _run(args):
         gt = sum(len(data.items[i]["targets"]) for i in range(len(mem)))
         log(f"hand cache: {len(inst)} hands from {len(mem)} images in {time.time() - t_c:.0f} s")
         if not inst:
-            why = ("none of their images lists a ground-truth hand (does hands.json list any?)" if gt == 0 else
+            why = (NO_HANDS_LISTED if gt == 0 else
                    f"no detector query overlaps any of the {gt} ground-truth hand{'s' * (gt != 1)} in them by IoU 0.1: the "
                    f"detector is not trained enough (more --det-steps, or --init-detector a trained one)")
-            raise RefusedInput(f"{args.data}: the detector's memory of {len(mem)} images holds no "
-                               f"training hand for stage 2: {why}; --hand-steps 0 skips stage 2")
+            raise RefusedInput(no_stage2_hands(args.data, f"the detector's memory of {len(mem)} images", why))
         with out_of_memory_names(f"stage hand with --hand-batch {args.hand_batch}", "--hand-batch", ckpt):
             train_hand(model, mem, inst, args.hand_steps, args.hand_batch, args.hand_lr, ckpt, step,
                        opt_state, rng=rng, minutes=args.hand_minutes, elapsed=elapsed, cam=args.cam_loss,
@@ -890,6 +896,14 @@ def _run(args):
                              f"{ckpt}: `ref.py export --checkpoint {ckpt} --out FILE` writes it") from None
         log(f"exported {args.export}")
     return model
+
+
+NO_HANDS_LISTED = "none of their images lists a ground-truth hand (does hands.json list any?)"
+
+
+def no_stage2_hands(data, where, why):
+    """The refusal of a stage 2 without a hand to train on: where, and why there is none."""
+    return f"{data}: {where} hold{'s' * where.startswith('the ')} no training hand for stage 2: {why}; --hand-steps 0 skips stage 2"
 
 
 def check_export_path(path, out):

@@ -547,3 +547,23 @@ def test_init_from_a_heatmap_run_drops_or_keeps_its_training_only_head(tmp_path)
     fresh = train("fresh", "--init-from", str(tmp_path / "plain" / "last.pt"), "--det-steps", "0",
                   "--heatmap", "0.5")
     assert any(k.startswith("aux_") for k in fresh) and all(torch.equal(fresh[k], plain[k]) for k in plain)
+
+
+def test_a_dataset_without_hands_is_refused_before_stage_1_when_stage_2_will_run(tmp_path, monkeypatch):
+    """It was refused only after all of stage 1 ("holds no training hand for stage 2")."""
+    import json
+    import ref
+    write_dataset(str(tmp_path / "d"), 3, seed=9, size=(96, 72))
+    (tmp_path / "d" / "hands.json").write_text(json.dumps([[], [], []]))
+    train = ["train", "--data", str(tmp_path / "d"), "--config", "tiny", "--batch", "2", "--det-steps", "1"]
+    called = []
+    real = T.train_detector
+    monkeypatch.setattr(T, "train_detector", lambda *a, **k: called.append(1) or real(*a, **k))
+    with pytest.raises(SystemExit) as e:
+        T.run(ref.parser().parse_args([*train, "--out", str(tmp_path / "r"), "--hand-steps", "1"]))
+    assert e.value.code == (f"error: {tmp_path / 'd'}: its 3 images hold no training hand for stage 2: none of "
+                            "their images lists a ground-truth hand (does hands.json list any?); --hand-steps 0 "
+                            "skips stage 2")
+    assert not called and not (tmp_path / "r" / "last.pt").exists()
+    T.run(ref.parser().parse_args([*train, "--out", str(tmp_path / "r1"), "--hand-steps", "0"]))  # stage 1 alone
+    assert called
