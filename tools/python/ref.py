@@ -157,9 +157,10 @@ def cmd_train(a):
 
 
 def cmd_export(a):
-    from scalehp_ref.train import load_checkpoint, load_weights
+    from scalehp_ref.train import load_checkpoint, load_weights, refuse_replacing_checkpoint
     from scalehp_ref.model import ScaleHP
     from scalehp_ref.model_io import export_model
+    refuse_replacing_checkpoint(a.out, "--out", a.checkpoint)
     state = load_checkpoint(a.checkpoint)
     cfg = state["cfg"]
     if a.box_threshold is not None:

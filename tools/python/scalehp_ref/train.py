@@ -906,9 +906,37 @@ def no_stage2_hands(data, where, why):
     return f"{data}: {where} hold{'s' * where.startswith('the ')} no training hand for stage 2: {why}; --hand-steps 0 skips stage 2"
 
 
+def same_path(a, b):
+    """Whether a and b name one file, or would once made: os.path.samefile where both exist (a
+    hard link, another spelling), their resolved paths otherwise."""
+    if os.path.exists(a) and os.path.exists(b):
+        return os.path.samefile(a, b)
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def refuse_replacing_checkpoint(path, flag, ckpt=None):
+    """A model file written to `path` must not replace a training checkpoint: `ckpt` (the one
+    exported, or the run's own), or any other the file already is (torch.save's zip)."""
+    if ckpt is not None and same_path(path, ckpt):
+        raise RefusedInput(f"{flag} {path}: is the training checkpoint {ckpt}, which the model file "
+                           "would replace: give another file")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError:  # not there (or not readable: said where it is written)
+        return
+    if head == b"PK\x03\x04":
+        raise RefusedInput(f"{flag} {path}: is a training checkpoint, which the model file would "
+                           "replace: give another file")
+
+
 def check_export_path(path, out):
     """--export's file must be writable where it is named: checked before a run of hours rather
-    than after it. Its folder may be the run's --out, which the run makes."""
+    than after it. Its folder may be the run's --out, which the run makes. It must not be a
+    file the run keeps there (its checkpoint, its lock) or another training checkpoint."""
+    if same_path(path, os.path.join(out, ".lock")):
+        raise RefusedInput(f"--export {path}: is the run's lock file: give another file")
+    refuse_replacing_checkpoint(path, "--export", os.path.join(out, "last.pt"))
     d = os.path.dirname(os.path.abspath(path))
     if os.path.isdir(path):
         raise RefusedInput(f"--export {path}: is a directory (name the model file)")

@@ -1,4 +1,5 @@
 """A few training steps reduce the losses on a tiny set (detector, then the hand decoder)."""
+import os
 import random
 
 import numpy as np
@@ -567,3 +568,43 @@ def test_a_dataset_without_hands_is_refused_before_stage_1_when_stage_2_will_run
     assert not called and not (tmp_path / "r" / "last.pt").exists()
     T.run(ref.parser().parse_args([*train, "--out", str(tmp_path / "r1"), "--hand-steps", "0"]))  # stage 1 alone
     assert called
+
+
+def test_a_model_file_never_replaces_a_training_checkpoint(tmp_path, monkeypatch):
+    """export --checkpoint RUN/last.pt --out RUN/last.pt and train --export RUN/last.pt wrote
+    the model file over the run's checkpoint (exit 0). Both are refused before any work, by
+    another spelling of the path or a hard link too, and so is any other training checkpoint
+    or the run's lock as the file to write."""
+    import ref
+    write_dataset(str(tmp_path / "d"), 2, seed=9, size=(96, 72))
+    run_dir = tmp_path / "run"
+    train = ["train", "--data", str(tmp_path / "d"), "--out", str(run_dir), "--config", "tiny",
+             "--batch", "2", "--det-steps", "1", "--hand-steps", "0"]
+    T.run(ref.parser().parse_args(train))
+    ckpt = run_dir / "last.pt"
+    os.link(ckpt, tmp_path / "linked.pt")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "last.pt").write_bytes(ckpt.read_bytes())
+    before = ckpt.read_bytes()
+    for out in (ckpt, run_dir / "." / "last.pt", tmp_path / "linked.pt"):
+        with pytest.raises(SystemExit) as e:
+            ref.cmd_export(ref.parser().parse_args(["export", "--checkpoint", str(ckpt), "--out", str(out)]))
+        assert e.value.code == (f"error: --out {out}: is the training checkpoint {ckpt}, which the model file "
+                                "would replace: give another file")
+    with pytest.raises(SystemExit, match=r"other/last.pt: is a training checkpoint, which the model file would"):
+        ref.cmd_export(ref.parser().parse_args(["export", "--checkpoint", str(ckpt), "--out",
+                                                str(tmp_path / "other" / "last.pt")]))
+    monkeypatch.setattr(T, "Prepared", lambda *a, **k: pytest.fail("the data was loaded"))
+    for export, said in ((ckpt, f"is the training checkpoint {run_dir / 'last.pt'}"),
+                         (run_dir / "." / "last.pt", "is the training checkpoint"),
+                         (run_dir / ".lock", "is the run's lock file"),
+                         (tmp_path / "other" / "last.pt", "is a training checkpoint")):
+        with pytest.raises(SystemExit) as e:
+            T.run(ref.parser().parse_args([*train, "--export", str(export)]))
+        assert e.value.code.startswith(f"error: --export {export}: {said}"), e.value.code
+    # a fresh run, whose checkpoint is not written yet, is refused the same
+    with pytest.raises(SystemExit, match="is the training checkpoint"):
+        T.run(ref.parser().parse_args([*train, "--out", str(tmp_path / "new"), "--export",
+                                       str(tmp_path / "new" / "last.pt")]))
+    assert ckpt.read_bytes() == before and (tmp_path / "other" / "last.pt").read_bytes() == before
+    assert not (tmp_path / "new").exists()
