@@ -6,6 +6,7 @@ import math
 import os
 import random
 import signal
+import sys
 import threading
 import time
 
@@ -318,12 +319,13 @@ def require_finite_outputs(stage, step, tensors, ckpt=None):
                 f"diverged (a lower learning rate?). {kept_checkpoint(ckpt)}")
 
 
-CHECKPOINT_KEYS = ("model", "opt", "stage", "step", "cfg", "extra")  # save_ckpt's
+CHECKPOINT_KEYS = ("model", "opt", "stage", "step", "cfg", "extra")  # save_ckpt's ("options" is newer)
 
 
-def save_ckpt(path, model, opt, stage, step, extra=None):
+def save_ckpt(path, model, opt, stage, step, extra=None, options=None):
     """Atomic checkpoint (files.write_file_whole). Weights that are not finite are refused, so
-    that the checkpoint on disk stays one a run can resume from."""
+    that the checkpoint on disk stays one a run can resume from. `options`: the run's
+    (run_options), which a resumed run must repeat."""
     weights = model.state_dict()
     for name, t in weights.items():
         if t.is_floating_point() and not bool(torch.isfinite(t).all()):
@@ -331,6 +333,8 @@ def save_ckpt(path, model, opt, stage, step, extra=None):
                                    f"finite, so it is not saved. {kept_checkpoint(path)}")
     state = {"model": weights, "opt": opt.state_dict() if opt else None,
              "stage": stage, "step": step, "cfg": model.cfg, "extra": extra or {}}
+    if options is not None:
+        state["options"] = options
     write_file_whole(path, lambda f: torch.save(state, f))
 
 
@@ -393,12 +397,13 @@ class StageRun:
     checkpoints (one every `ckpt_every` steps, written once the next step's forward pass has
     shown the weights finite, and one at the end)."""
 
-    def __init__(self, stage, unit, model, opt, lr, budget, ckpt, ckpt_every, log_every, rng=None):
+    def __init__(self, stage, unit, model, opt, lr, budget, ckpt, ckpt_every, log_every, rng=None,
+                 options=None):
         self.stage, self.unit, self.model, self.opt, self.budget = stage, unit, model, opt, budget
         self.lr, self.ckpt, self.ckpt_every, self.log_every = lr, ckpt, ckpt_every, log_every
         self.guard, self.save_due = UpdateGuard(stage, ckpt), False
         self.t0, self.seen, self.hist = time.time(), 0, []
-        self.rng, self.rng_before_step = rng, None
+        self.rng, self.rng_before_step, self.options = rng, None, options
 
     def going(self, step):
         """Whether step `step` is within the budget; if it is, the optimizer gets the step's
@@ -426,7 +431,8 @@ class StageRun:
 
     def save(self, step, rng_state=None):
         save_ckpt(self.ckpt, self.model, self.opt, self.stage, step,
-                  {"elapsed": self.budget.elapsed(), "random": rng_state or self.rng_before_step})
+                  {"elapsed": self.budget.elapsed(), "random": rng_state or self.rng_before_step},
+                  self.options)
 
     def save_if_due(self, step):
         if self.save_due:
@@ -467,6 +473,18 @@ def restore_random_state(rng, state):
     if rng is not None and state["python"] is not None:
         rng.setstate(state["python"])
     torch.set_rng_state(state["torch"])
+
+
+def load_optimizer(opt, state, ckpt, stage):
+    """The checkpoint's optimizer state, or RefusedInput where its parameter groups do not fit
+    the stage's (a checkpoint from before options were kept, resumed with another --joint or
+    --heatmap: torch's "parameter group that doesn't match the size")."""
+    try:
+        opt.load_state_dict(state)
+    except ValueError as e:
+        raise RefusedInput(f"{ckpt}: its optimizer state does not fit this command's stage {stage} ({e}): "
+                           "resume with the options the run was started with (--joint, --heatmap), or "
+                           "use a new --out") from None
 
 
 def loss_3d_from(cfg):
@@ -519,11 +537,12 @@ def heatmap_term(model, out, items):
 
 def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, log_every=10,
                    ckpt_every=50, rng=None, minutes=None, elapsed=0.0, joint=0.0, heatmap=0.0,
-                   aug=None, cam=0.0, pa=0.0):
+                   aug=None, cam=0.0, pa=0.0, options=None):
     """Stage 'det'. With joint > 0 the hand decoder trains with it on the matched queries, its
     loss weighted by `joint`, so the backbone and encoder also learn what the joints need.
     `aug` (an Augment) changes every batch's geometry; `cam` weights the hand loss's
-    camera-space term and `pa` its Procrustes term (losses.hand_loss)."""
+    camera-space term and `pa` its Procrustes term (losses.hand_loss); `options` go into its
+    checkpoints (save_ckpt)."""
     det = model.detector
     det.train()
     params = list(det.parameters())
@@ -534,12 +553,12 @@ def train_detector(model, data, steps, bs, lr, ckpt, start=0, opt_state=None, lo
         params += list(model.aux_heatmap.parameters())
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     if opt_state:
-        opt.load_state_dict(opt_state)
+        load_optimizer(opt, opt_state, ckpt, "det")
     if aug is not None and aug.active():
         log(f"augmentation: flip {aug.flip:g}, zoom {aug.zoom[0]:g}-{aug.zoom[1]:g}")
     step = start
     run = StageRun("det", "img", model, opt, lr, Budget(steps, minutes, elapsed, start), ckpt,
-                   ckpt_every, log_every, rng)
+                   ckpt_every, log_every, rng, options)
     while run.going(step):
         idx = data.batch_indices(bs, rng)
         x, items = data.batch(idx, aug, rng)
@@ -663,21 +682,21 @@ class HandSampler:
 
 def train_hand(model, mem, inst, steps, bs, lr, ckpt, start=0, opt_state=None, log_every=10,
                ckpt_every=100, rng=None, minutes=None, elapsed=0.0, cam=0.0, sampler="bucket",
-               pa=0.0):
+               pa=0.0, options=None):
     hd = model.hand_decoder
     hd.train()
     for p in model.detector.parameters():
         p.requires_grad_(False)
     opt = torch.optim.AdamW(hd.parameters(), lr=lr, weight_decay=1e-4)
     if opt_state:
-        opt.load_state_dict(opt_state)
+        load_optimizer(opt, opt_state, ckpt, "hand")
     l3 = loss_3d_from(model.cfg)
     prior = model.cfg["hand"]["scale_prior_m"]
     budget = Budget(steps, minutes, elapsed, start)
     step = start
     draw = HandSampler(mem, inst, sampler)
     params = list(hd.parameters())
-    run = StageRun("hand", "hands", model, opt, lr, budget, ckpt, ckpt_every, log_every, rng)
+    run = StageRun("hand", "hands", model, opt, lr, budget, ckpt, ckpt_every, log_every, rng, options)
     while run.going(step):
         b = hand_batch(mem, inst, draw(bs, rng))
         outs = hd(b["q"], b["ref"], b["mem"], b["shapes"])
@@ -751,6 +770,74 @@ def load_source(path):
     return load_checkpoint(path)
 
 
+# ref.py train's options as a checkpoint keeps them (run_options) and a resumed run must repeat
+# them: those of the model, the data and stage 1's schedule always; stage 2's (HAND_OPTIONS)
+# once stage 2 has taken a step, as they take effect only then. FREE_OPTIONS may differ: they
+# change neither the weights nor the schedule (--box-threshold is inference's alone), and
+# --data is a path, which a moved dataset changes (a note says so).
+RUN_OPTIONS = ("config", "scale_token", "scale_prior", "long_edge", "out_indices", "init_detector",
+               "init_from", "init_stage", "seed", "limit", "det_steps", "det_minutes", "batch", "lr",
+               "joint", "heatmap", "cam_loss", "pa_loss", "flip", "zoom")
+HAND_OPTIONS = ("hand_steps", "hand_minutes", "hand_batch", "hand_lr", "hand_sampler",
+                "hand_cache_images")
+FREE_OPTIONS = ("data", "out", "threads", "box_threshold", "export", "fp16")
+PATH_OPTIONS = ("data", "init_detector", "init_from")
+
+
+def run_options(args):
+    """The options a checkpoint keeps of its run: RUN_OPTIONS, HAND_OPTIONS and --data, paths
+    made absolute (a resume from another folder gives the same run)."""
+    opts = {}
+    for name in (*RUN_OPTIONS, *HAND_OPTIONS, "data"):
+        v = getattr(args, name)
+        if name in PATH_OPTIONS and v is not None:
+            v = os.path.abspath(v)
+        elif name == "zoom" and v is not None:
+            v = tuple(v)
+        opts[name] = v
+    return opts
+
+
+def option_text(name, value):
+    """An option as the command line gives it: "--lr 0.0001", "no --init-from"."""
+    flag = "--" + name.replace("_", "-")
+    if value is None:
+        return f"no {flag}"
+    num = lambda v: (f"{v:g}" if float(f"{v:g}") == v else repr(v)) if isinstance(v, float) else str(v)
+    return f"{flag} {','.join(num(v) for v in value) if isinstance(value, (tuple, list)) else num(value)}"
+
+
+def check_resumed_options(ckpt, state, args):
+    """A resumed run goes on with the options it was started with: each that this command
+    gives otherwise is refused, all of them named with both values (they changed the model,
+    or the schedule mid-way, or ended in torch's optimizer error after the data had loaded).
+    A checkpoint of an older ref.py keeps none: only its heatmap head tells an option."""
+    stored = state.get("options")
+    if stored is None:
+        heat = any(k.startswith("aux_") for k in state["model"])
+        if heat != (args.heatmap > 0):
+            was = ("--heatmap (its checkpoint holds the heatmap head)" if heat else
+                   "no --heatmap (its checkpoint holds no heatmap head)")
+            raise RefusedInput(f"{ckpt} was started with {was}; this command gives "
+                               f"{option_text('heatmap', args.heatmap)}: resume with the options the run "
+                               "was started with, or use a new --out")
+        print(f"note: {ckpt} keeps no record of its run's options (an older ref.py wrote it): "
+              "this command's are taken for them", file=sys.stderr)
+        return
+    given = run_options(args)
+    names = list(RUN_OPTIONS)
+    if state["stage"] == "hand" and state["step"] > 0:
+        names += HAND_OPTIONS
+    differ = [n for n in names if n in stored and stored[n] != given[n]]
+    if differ:
+        raise RefusedInput(f"{ckpt} was started with {', '.join(option_text(n, stored[n]) for n in differ)}; "
+                           f"this command gives {', '.join(option_text(n, given[n]) for n in differ)}: "
+                           "resume with the options the run was started with, or use a new --out")
+    if stored.get("data") not in (None, given["data"]):
+        print(f"note: {ckpt} was started with --data {stored['data']}; this command gives --data "
+              f"{args.data}, taken for the same dataset (moved)", file=sys.stderr)
+
+
 def lock_run_dir(out):
     """An exclusive lock on OUT/.lock for as long as the returned file is open: a second run
     given the same --out (a resume typed in another terminal) would overwrite the first's
@@ -803,6 +890,9 @@ def _run(args):
     # copied in since
     afresh = "; it is where this run would resume from: remove it, or give another --out"
     state = load_checkpoint(ckpt, CHECKPOINT_KEYS, afresh) if os.path.exists(ckpt) else None
+    if state:  # before the sources and the data load: a run of other options is said at once
+        check_resumed_options(ckpt, state, args)
+    options = run_options(args)
     if args.init_detector and args.init_from:
         raise RefusedInput("--init-detector and --init-from are exclusive")
     if args.init_stage is not None and not (args.init_detector or args.init_from):
@@ -865,11 +955,12 @@ def _run(args):
         with out_of_memory_names(f"stage det with --batch {args.batch}", "--batch", ckpt):
             train_detector(model, data, args.det_steps, args.batch, args.lr, ckpt, step, opt_state,
                            rng=rng, minutes=args.det_minutes, elapsed=elapsed, joint=args.joint,
-                           heatmap=args.heatmap, aug=aug, cam=args.cam_loss, pa=args.pa_loss)
+                           heatmap=args.heatmap, aug=aug, cam=args.cam_loss, pa=args.pa_loss,
+                           options=options)
     if stage == "det":
         stage, step, opt_state, elapsed = "hand", 0, None, 0.0
         if ckpt:
-            save_ckpt(ckpt, model, None, "hand", 0, {"elapsed": 0.0, "random": random_state(rng)})
+            save_ckpt(ckpt, model, None, "hand", 0, {"elapsed": 0.0, "random": random_state(rng)}, options)
     if Budget(args.hand_steps, args.hand_minutes, elapsed).progress(step) < 1:
         t_c = time.time()
         with out_of_memory_names("the hand cache", "--hand-cache-images (images cached for stage 2)", ckpt):
@@ -885,7 +976,7 @@ def _run(args):
         with out_of_memory_names(f"stage hand with --hand-batch {args.hand_batch}", "--hand-batch", ckpt):
             train_hand(model, mem, inst, args.hand_steps, args.hand_batch, args.hand_lr, ckpt, step,
                        opt_state, rng=rng, minutes=args.hand_minutes, elapsed=elapsed, cam=args.cam_loss,
-                       sampler=args.hand_sampler, pa=args.pa_loss)
+                       sampler=args.hand_sampler, pa=args.pa_loss, options=options)
     if args.export:
         from .model_io import export_model
         model.eval()

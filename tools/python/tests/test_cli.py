@@ -114,7 +114,8 @@ def test_train_resumes_exports_and_evaluates(tmp_path):
     args = ["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "run"), "--config", "tiny",
             "--batch", "2", "--hand-batch", "4"]
     run(*args, "--det-steps", "2", "--hand-steps", "0")
-    p = run(*args, "--det-steps", "3", "--hand-steps", "2", "--export", str(tmp_path / "m.safetensors"))
+    # stage 2's budget may change on a resume until stage 2 has begun
+    p = run(*args, "--det-steps", "2", "--hand-steps", "2", "--export", str(tmp_path / "m.safetensors"))
     assert "resuming" in p.stdout and "[hand] step 2" in p.stdout
     p = run("export", "--checkpoint", str(tmp_path / "run" / "last.pt"), "--out", str(tmp_path / "e.safetensors"),
             "--fp16")
@@ -188,10 +189,19 @@ def test_ctrl_c_and_sigterm_stop_training_at_a_step_with_a_checkpoint_there(tmp_
         assert err.strip() == (f"{name}: stopped at stage det step {step}; {out / 'last.pt'} holds it: "
                                "the same command goes on from there"), err
         assert f"{name}: stopping at the end of this step" in log.read_text()
-    # the same command goes on from the step it stopped at
-    p = run(*args[2:], "--det-steps", str(step + 2))
-    assert f"resuming from {out / 'last.pt'}: stage det step {step}" in p.stdout
-    assert f"[det] step {step + 2} " in p.stdout
+    # the same command goes on from the step it stopped at (stopped again once it has logged)
+    log = tmp_path / "resumed.log"
+    with open(log, "w") as fh:
+        p = subprocess.Popen([*args, "--det-steps", "100000"], stdout=fh, stderr=subprocess.PIPE, text=True,
+                             env=ENV, start_new_session=True)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and "[det] step " not in log.read_text():
+            time.sleep(0.05)
+        os.killpg(p.pid, signal.SIGINT)
+        p.communicate(timeout=60)
+    text = log.read_text()
+    assert f"resuming from {out / 'last.pt'}: stage det step {step}" in text
+    assert int(text.split("[det] step ")[1].split()[0]) > step, text
 
 
 def test_a_resumed_run_trains_the_model_an_unbroken_run_trains(tmp_path):
@@ -269,10 +279,11 @@ def test_a_run_directory_with_a_damaged_checkpoint_is_refused_by_name(tmp_path):
         assert bad.returncode == 2 and f"{ckpt}: {msg}" in bad.stderr and "remove it, or give another --out" \
             in bad.stderr and "Traceback" not in bad.stderr, (name, bad.stderr)
         assert ckpt.read_bytes() == before, name
-    # the checkpoint of a --heatmap run carries the training-only head: resumed without it
-    bad = run(*common, "--out", str(tmp_path / "heat"), "--det-steps", "2", check=False)
-    assert bad.returncode == 2 and "does not fit this run's model" in bad.stderr \
-        and "Traceback" not in bad.stderr, bad.stderr
+    # a --heatmap run resumed without it (its checkpoint carries the training-only head)
+    bad = run(*common, "--out", str(tmp_path / "heat"), check=False)
+    assert bad.returncode == 2 and bad.stderr == (
+        f"error: {tmp_path / 'heat' / 'last.pt'} was started with --heatmap 0.5; this command gives --heatmap 0: "
+        "resume with the options the run was started with, or use a new --out\n"), bad.stderr
     assert "resuming" in run(*common, "--out", str(tmp_path / "heat"), "--heatmap", "0.5").stdout
 
 
@@ -584,11 +595,12 @@ def test_init_from_trains_the_whole_model_further(tmp_path):
     assert any(not torch.equal(got["model"][k], src["model"][k]) for k in hand)
     # --box-threshold goes into the exported file, also when the run resumes finished
     from scalehp_ref.model_io import load_model
-    run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "h"), "--hand-steps", "2",
-        "--box-threshold", "0.2", "--export", str(tmp_path / "h.safetensors"))
+    resume = ["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "h"), "--init-from",
+              str(tmp_path / "a" / "last.pt"), "--init-stage", "2", "--det-steps", "5", "--hand-steps", "2",
+              "--hand-batch", "4"]
+    run(*resume, "--box-threshold", "0.2", "--export", str(tmp_path / "h.safetensors"))
     assert load_model(str(tmp_path / "h.safetensors")).cfg["box_threshold"] == 0.2
-    bad = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "h"), "--box-threshold", "1.5",
-              check=False)
+    bad = run(*resume, "--box-threshold", "1.5", check=False)
     assert bad.returncode == 2 and "--box-threshold" in bad.stderr
 
 

@@ -608,3 +608,68 @@ def test_a_model_file_never_replaces_a_training_checkpoint(tmp_path, monkeypatch
                                        str(tmp_path / "new" / "last.pt")]))
     assert ckpt.read_bytes() == before and (tmp_path / "other" / "last.pt").read_bytes() == before
     assert not (tmp_path / "new").exists()
+
+
+def refused(args):
+    """T.run's refusal of args (its "error: ..." line), or None where it ran. The exception is
+    dropped here, and with it the run's frame and its lock on --out."""
+    try:
+        T.run(args)
+    except SystemExit as e:
+        return e.code
+    return None
+
+
+def test_a_resumed_run_refuses_options_other_than_those_it_was_started_with(tmp_path, monkeypatch, capsys):
+    """The checkpoint kept no options: a resume dropped --config, --scale-token and --init-from,
+    applied another --lr, --batch or --det-steps mid-schedule, and another --joint ended in
+    torch's "parameter group that doesn't match" once the data had loaded. The options are kept
+    and each that differs is named, with both values, before the data loads; --threads,
+    --box-threshold, --export, --fp16 and stage 2's options before stage 2 has begun may differ."""
+    import ref
+    write_dataset(str(tmp_path / "d"), 3, seed=9, size=(96, 72))
+    out = tmp_path / "r"
+    ckpt = out / "last.pt"
+    base = ["train", "--data", str(tmp_path / "d"), "--out", str(out), "--config", "tiny", "--batch", "2",
+            "--det-steps", "2", "--lr", "1e-4"]
+    parse = lambda *options: ref.parser().parse_args([*base, *options])
+    T.run(parse("--hand-steps", "0"))
+    loaded = T.Prepared
+    monkeypatch.setattr(T, "Prepared", lambda *a, **k: pytest.fail("the data was loaded"))
+    tail = ": resume with the options the run was started with, or use a new --out"
+    assert refused(parse("--hand-steps", "0", "--lr", "0.001")) == \
+        f"error: {ckpt} was started with --lr 0.0001; this command gives --lr 0.001{tail}"
+    assert refused(parse("--hand-steps", "0", "--lr", "0.001", "--batch", "4")) == \
+        f"error: {ckpt} was started with --batch 2, --lr 0.0001; this command gives --batch 4, --lr 0.001{tail}"
+    src = tmp_path / "src.pt"
+    src.write_bytes(ckpt.read_bytes())
+    for options, was, now in ((("--config", "small"), "--config tiny", "--config small"),
+                              (("--scale-token", "none"), "no --scale-token", "--scale-token none"),
+                              (("--init-from", str(src)), "no --init-from", f"--init-from {src}"),
+                              (("--det-steps", "3"), "--det-steps 2", "--det-steps 3"),
+                              (("--joint", "0.5"), "--joint 0", "--joint 0.5"),
+                              (("--zoom", "1,2"), "no --zoom", "--zoom 1,2"),
+                              (("--heatmap", "0.5"), "--heatmap 0", "--heatmap 0.5")):
+        assert refused(parse("--hand-steps", "0", *options)) == \
+            f"error: {ckpt} was started with {was}; this command gives {now}{tail}", options
+    # what changes neither the weights nor the schedule, and stage 2's options before it begins
+    monkeypatch.setattr(T, "Prepared", loaded)
+    monkeypatch.setattr(T, "best_iou_queries", lambda boxes, gt, min_iou: (list(range(len(gt))),
+                                                                           list(range(len(gt)))))
+    assert refused(parse("--threads", "2", "--box-threshold", "0.2", "--fp16", "--export",
+                         str(tmp_path / "m.safetensors"), "--hand-steps", "2", "--hand-lr", "1e-3")) is None
+    assert torch.load(str(ckpt))["options"]["hand_lr"] == 1e-3
+    assert refused(parse("--hand-steps", "3", "--hand-lr", "3e-4")) == (
+        f"error: {ckpt} was started with --hand-steps 2, --hand-lr 0.001; this command gives --hand-steps 3, "
+        f"--hand-lr 0.0003{tail}")
+    # a checkpoint of an older ref.py keeps no options: resumed with a note, its heatmap head
+    # (or none) the one option it tells
+    state = torch.load(str(ckpt))
+    del state["options"]
+    torch.save(state, str(ckpt))
+    capsys.readouterr()
+    assert refused(parse("--hand-steps", "2", "--heatmap", "0.5")) == (
+        f"error: {ckpt} was started with no --heatmap (its checkpoint holds no heatmap head); this command "
+        f"gives --heatmap 0.5{tail}")
+    assert refused(parse("--hand-steps", "2", "--hand-lr", "1e-3", "--batch", "4")) is None
+    assert f"note: {ckpt} keeps no record of its run's options (an older ref.py wrote it)" in capsys.readouterr().err
