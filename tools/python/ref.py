@@ -156,12 +156,35 @@ def cmd_train(a):
         raise SystemExit(130) from None
 
 
+def untrained_stage_note(state, ckpt, out):
+    """The note of an export whose checkpoint's run has not begun stage 2 (stopped in stage det,
+    or at its end with --hand-steps 0): a detector-only model file is legitimate, but its hand
+    decoder is not what stage 2 trains. None for a checkpoint in stage 2's steps."""
+    stage, step = state.get("stage"), state.get("step")
+    if stage not in ("det", "hand") or (stage == "hand" and step != 0):
+        return None
+    opts = state.get("options") or {}
+    if stage == "det":
+        of = f" of {opts['det_steps']}" if opts.get("det_steps") else ""
+        reached = f"stopped in stage det at step {step}{of}"
+    else:
+        reached = "is at the end of stage det (stage hand, step 0)"
+    hand = ("trained only jointly with the detector (--joint), not by stage 2" if opts.get("joint")
+            else "--init-from's, not trained further by stage 2" if opts.get("init_from")
+            else "untrained (random weights)")
+    return (f"note: {ckpt} {reached}: stage 2 has not run, so {out} is a detector-only model file "
+            f"whose hand decoder is {hand}")
+
+
 def cmd_export(a):
     from scalehp_ref.train import load_checkpoint, load_weights, refuse_replacing_checkpoint
     from scalehp_ref.model import ScaleHP
     from scalehp_ref.model_io import export_model
     refuse_replacing_checkpoint(a.out, "--out", a.checkpoint)
     state = load_checkpoint(a.checkpoint)
+    note = untrained_stage_note(state, a.checkpoint, a.out)
+    if note:
+        print(terminal_text(note), file=sys.stderr)
     cfg = state["cfg"]
     if a.box_threshold is not None:
         cfg["box_threshold"] = a.box_threshold

@@ -673,3 +673,35 @@ def test_a_resumed_run_refuses_options_other_than_those_it_was_started_with(tmp_
         f"gives --heatmap 0.5{tail}")
     assert refused(parse("--hand-steps", "2", "--hand-lr", "1e-3", "--batch", "4")) is None
     assert f"note: {ckpt} keeps no record of its run's options (an older ref.py wrote it)" in capsys.readouterr().err
+
+
+def test_export_of_a_run_before_stage_2_says_so(tmp_path, capsys, monkeypatch):
+    """A checkpoint of a run stopped in stage det (its hand decoder never trained) was exported
+    without a word. The model file is still written (a detector-only one is legitimate), with
+    a note on stderr naming the stage and step; a checkpoint in stage 2's steps has none."""
+    import ref
+    write_dataset(str(tmp_path / "d"), 2, seed=9, size=(96, 72))
+    train = ["train", "--data", str(tmp_path / "d"), "--config", "tiny", "--batch", "2", "--hand-batch", "2",
+             "--det-steps", "1"]
+    T.run(ref.parser().parse_args([*train, "--out", str(tmp_path / "det"), "--hand-steps", "0"]))
+    ckpt = tmp_path / "det" / "last.pt"
+    stopped = torch.load(str(ckpt))
+    stopped.update(stage="det", step=1, options={**stopped["options"], "det_steps": 2000})
+    torch.save(stopped, str(tmp_path / "stopped.pt"))
+    monkeypatch.setattr(T, "best_iou_queries", lambda boxes, gt, min_iou: (list(range(len(gt))),
+                                                                           list(range(len(gt)))))
+    T.run(ref.parser().parse_args([*train, "--out", str(tmp_path / "whole"), "--hand-steps", "1"]))
+    out = tmp_path / "m.safetensors"
+    capsys.readouterr()
+    for source, note in ((tmp_path / "stopped.pt", "stopped in stage det at step 1 of 2000"),
+                         (ckpt, "is at the end of stage det (stage hand, step 0)"),
+                         (tmp_path / "whole" / "last.pt", None)):
+        ref.cmd_export(ref.parser().parse_args(["export", "--checkpoint", str(source), "--out", str(out)]))
+        got = capsys.readouterr()
+        assert got.out.startswith(f"wrote {out}") and out.stat().st_size > 0
+        if note is None:
+            assert got.err == "", got.err
+        else:
+            assert got.err == (f"note: {source} {note}: stage 2 has not run, so {out} is a detector-only model "
+                               "file whose hand decoder is untrained (random weights)\n"), got.err
+        out.unlink()
