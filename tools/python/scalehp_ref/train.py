@@ -994,14 +994,18 @@ NO_HANDS_LISTED = "none of their images lists a ground-truth hand (does hands.js
 
 def no_stage2_hands(data, where, why):
     """The refusal of a stage 2 without a hand to train on: where, and why there is none."""
-    return f"{data}: {where} hold{'s' * where.startswith('the ')} no training hand for stage 2: {why}; --hand-steps 0 skips stage 2"
+    holds = "holds" if where.startswith("the ") else "hold"
+    return f"{data}: {where} {holds} no training hand for stage 2: {why}; --hand-steps 0 skips stage 2"
 
 
 def same_path(a, b):
     """Whether a and b name one file, or would once made: os.path.samefile where both exist (a
     hard link, another spelling), their resolved paths otherwise."""
-    if os.path.exists(a) and os.path.exists(b):
-        return os.path.samefile(a, b)
+    try:
+        if os.path.exists(a) and os.path.exists(b):
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
     return os.path.realpath(a) == os.path.realpath(b)
 
 
@@ -1011,10 +1015,12 @@ def refuse_replacing_checkpoint(path, flag, ckpt=None):
     if ckpt is not None and same_path(path, ckpt):
         raise RefusedInput(f"{flag} {path}: is the training checkpoint {ckpt}, which the model file "
                            "would replace: give another file")
+    if not os.path.isfile(path):  # not there, or a pipe or device, which holds no checkpoint
+        return
     try:
         with open(path, "rb") as f:
             head = f.read(4)
-    except OSError:  # not there (or not readable: said where it is written)
+    except OSError:  # not readable: said where it is written
         return
     if head == b"PK\x03\x04":
         raise RefusedInput(f"{flag} {path}: is a training checkpoint, which the model file would "
