@@ -182,9 +182,6 @@ def cmd_export(a):
     from scalehp_ref.model_io import export_model
     refuse_replacing_checkpoint(a.out, "--out", a.checkpoint)
     state = load_checkpoint(a.checkpoint)
-    note = untrained_stage_note(state, a.checkpoint, a.out)
-    if note:
-        print(terminal_text(note), file=sys.stderr)
     cfg = state["cfg"]
     if a.box_threshold is not None:
         cfg["box_threshold"] = a.box_threshold
@@ -195,6 +192,9 @@ def cmd_export(a):
     # Training-only heads (the auxiliary joint heatmap) are not part of the model file.
     load_weights(m, {k: v for k, v in state["model"].items() if not k.startswith("aux_")}, a.checkpoint,
                  "the model of its own configuration")
+    note = untrained_stage_note(state, a.checkpoint, a.out)  # once the checkpoint is one to export
+    if note:
+        print(terminal_text(note), file=sys.stderr)
     export_model(m, a.out, fp16=a.fp16)
     print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes)")
 
