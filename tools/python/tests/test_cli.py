@@ -458,12 +458,12 @@ def test_eval_names_the_bad_file_of_a_broken_dataset(tmp_path):
     train = ("train", "--config", "tiny", "--det-steps", "1", "--batch", "2", "--hand-batch", "2")
     bad = run(*train, "--data", str(tmp_path / "cut_image"), "--out", str(tmp_path / "r1"), check=False)
     assert bad.returncode == 2 and "00000002.jpg" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
-    # a dataset without a hand trains the detector, and stops with a reason before stage 2
+    # a dataset without a hand is refused with a reason before stage 1 when stage 2 will run
     nohands = tmp_path / "nohands"
     shutil.copytree(tmp_path / "d", nohands)
     (nohands / "hands.json").write_text(json.dumps([[] for _ in range(3)]))
     bad = run(*train, "--hand-steps", "1", "--data", str(nohands), "--out", str(tmp_path / "r2"), check=False)
-    assert bad.returncode == 2 and "[det] step 1" in bad.stdout and "no training hand" in bad.stderr \
+    assert bad.returncode == 2 and "[det]" not in bad.stdout and "no training hand" in bad.stderr \
         and "(does hands.json list any?)" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
 
 
@@ -503,6 +503,7 @@ def test_folders_and_files_that_cannot_be_made_are_named(tmp_path):
     from scalehp_ref.stickdata import write_dataset
     write_dataset(str(tmp_path / "d"), 2, seed=3, size=(96, 72))
     model = os.path.join(GOLDEN, "model.safetensors")
+    copy = shutil.copy(model, tmp_path / "d" / "copy.safetensors")  # average refuses one file twice
     blocker = tmp_path / "file"
     blocker.write_text("x")
     not_a_dir = "cannot create the directory: Not a directory"
@@ -516,7 +517,7 @@ def test_folders_and_files_that_cannot_be_made_are_named(tmp_path):
              f"error: {tmp_path}: is a directory, not a training checkpoint"),
             (("export", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "e")), 2,
              f"error: {tmp_path / 'none.pt'}: cannot read the training checkpoint: No such file or directory"),
-            (("average", "--out", str(tmp_path / "no" / "m.safetensors"), model, model), 1,
+            (("average", "--out", str(tmp_path / "no" / "m.safetensors"), model, str(copy)), 1,
              f"error: cannot write {tmp_path / 'no' / 'm.safetensors'}: No such file or directory")):
         p = run(*args, check=False)
         assert p.returncode == code and p.stderr.strip().splitlines()[-1] == line, (args, p.stderr)
