@@ -156,21 +156,25 @@ void swin_window_attention_reference(const ConstRowsRef& qkv, const RowMatrix& t
                      " rows");
   if (table.cols() != heads)
     throw InputError("swin_window_attention: the bias table must have one column per head");
-  // The reference expands the table into a [heads*N, N] bias and scores one
-  // N x N window at a time; past 2^28 floats (1 GiB) that is refused here
-  // rather than left to fail as an allocation.
-  constexpr int64_t kMaxBias = int64_t(1) << 28;
-  if (int64_t(heads) * N * N > kMaxBias)
-    throw InputError("swin_window_attention: window " + std::to_string(window) + " with " +
-                     std::to_string(heads) + " heads needs a " + std::to_string(int64_t(heads) * N) + "x" +
-                     std::to_string(N) + " bias, more than the CPU reference's 2^28 floats");
+  const int side = 2 * window - 1;
+  if (table.rows() != Eigen::Index(side) * side)
+    throw InputError("swin: the relative position bias table must have (2*window-1)^2 rows");
+  // Each core scores one N x N window at a time (and holds its shift mask): past 2^26 floats
+  // (256 MiB) each, that is refused here rather than left to fail as an allocation.
+  constexpr int64_t kMaxScores = int64_t(1) << 26;
+  if (int64_t(N) * N > kMaxScores)
+    throw InputError("swin_window_attention: window " + std::to_string(window) + " scores " +
+                     std::to_string(N) + "x" + std::to_string(N) +
+                     " tokens at once, more than the CPU reference's 2^26");
   const Eigen::Index C = qkv.cols() / 3, D = C / heads;
   check_out(out, qkv.rows(), C, "swin_window_attention");
   const float scale = 1.0f / std::sqrt(float(D));
-  const RowMatrix bias = swin_relative_bias_reference(table, window);
   // Windows on every core: each writes only its own rows. The shift mask of
   // swin_shift_mask_reference is made one window at a time; unshifted windows
-  // have none (it would be all zeros: adding it changes nothing).
+  // have none (it would be all zeros: adding it changes nothing). The bias is
+  // read from the table as each head's scores are made: the [heads*N, N] of
+  // swin_relative_bias_reference, made once, was 17 GB at window 64 with 256
+  // heads, which a configuration may have. The sums are the same floats.
   parallel_for(s.count(), 4.0 * s.count() * heads * N * N * D, [&](int64_t w0, int64_t w1) {
     RowMatrix mask(N, N);
     for (int64_t w = w0; w < w1; ++w) {
@@ -178,7 +182,12 @@ void swin_window_attention_reference(const ConstRowsRef& qkv, const RowMatrix& t
       const auto rows = qkv.middleRows(Eigen::Index(w) * N, N);
       for (int h = 0; h < heads; ++h) {
         RowMatrix scores = (rows.middleCols(h * D, D) * scale) * rows.middleCols(C + h * D, D).transpose();
-        scores += bias.middleRows(Eigen::Index(h) * N, N);
+        for (int a = 0; a < N; ++a) {
+          const int ya = a / window + window - 1, xa = a % window + window - 1;
+          float* row = scores.data() + Eigen::Index(a) * N;
+          for (int b = 0; b < N; ++b)
+            row[b] += table(Eigen::Index(ya - b / window) * side + (xa - b % window), h);
+        }
         if (shift > 0) scores += mask;
         softmax_rows_inplace(scores);
         out.block(Eigen::Index(w) * N, h * D, N, D) = scores * rows.middleCols(2 * C + h * D, D);

@@ -219,5 +219,23 @@ TEST(Swin, MapsPastAnIntAndHugeWindowsAreInputErrors) {
   }
 }
 
+// The bias is read from the table per head, not made once as [heads*N, N]: a window and head
+// count a configuration allows (33 and 256: 3e8 bias floats) runs, with the values of the
+// bias made whole (WindowAttentionIsAttentionWithBiasAndMask checks them at small sizes).
+TEST(Swin, ManyHeadsOfALargeWindowNeedNoWholeBias) {
+  const int ws = 33, heads = 256, N = ws * ws;
+  const RowMatrix qkv = random_matrix(N, 3 * heads);
+  const RowMatrix table = random_matrix((2 * ws - 1) * (2 * ws - 1), heads);
+  const RowMatrix out = swin_window_attention_reference(qkv, table, heads, ws, ws, ws, 0);
+  ASSERT_TRUE(out.allFinite());
+  // Head 7 alone (D = 1): softmax(q k^T + bias) v with its bias made whole.
+  const RowMatrix bias = swin_relative_bias_reference(table.middleCols(7, 1), ws);
+  RowMatrix scores = qkv.col(7) * qkv.col(heads + 7).transpose();
+  scores += bias;
+  softmax_rows_inplace(scores);
+  const RowMatrix head = scores * qkv.col(2 * heads + 7);
+  EXPECT_LE((head - out.col(7)).cwiseAbs().maxCoeff(), 1e-6f);
+}
+
 }  // namespace
 }  // namespace scalehp
