@@ -192,10 +192,10 @@ def cmd_export(a):
     # Training-only heads (the auxiliary joint heatmap) are not part of the model file.
     load_weights(m, {k: v for k, v in state["model"].items() if not k.startswith("aux_")}, a.checkpoint,
                  "the model of its own configuration")
-    note = untrained_stage_note(state, a.checkpoint, a.out)  # once the checkpoint is one to export
+    export_model(m, a.out, fp16=a.fp16)
+    note = untrained_stage_note(state, a.checkpoint, a.out)  # once the file is written, not above an error
     if note:
         print(terminal_text(note), file=sys.stderr)
-    export_model(m, a.out, fp16=a.fp16)
     print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes)")
 
 

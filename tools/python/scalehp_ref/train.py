@@ -1015,16 +1015,25 @@ def refuse_replacing_checkpoint(path, flag, ckpt=None):
     if ckpt is not None and same_path(path, ckpt):
         raise RefusedInput(f"{flag} {path}: is the training checkpoint {ckpt}, which the model file "
                            "would replace: give another file")
+    if os.path.basename(path) == ".lock" and os.path.isfile(os.path.join(os.path.dirname(path), "last.pt")):
+        # replaced by a rename, the lock a running run holds would be on a file no other run sees
+        raise RefusedInput(f"{flag} {path}: is a training run's lock file: give another file")
     if not os.path.isfile(path):  # not there, or a pipe or device, which holds no checkpoint
         return
-    try:
-        with open(path, "rb") as f:
-            head = f.read(4)
-    except OSError:  # not readable: said where it is written
-        return
-    if head == b"PK\x03\x04":
+    if is_training_checkpoint(path):
         raise RefusedInput(f"{flag} {path}: is a training checkpoint, which the model file would "
                            "replace: give another file")
+
+
+def is_training_checkpoint(path):
+    """Whether the file is what torch.save writes: a zip archive holding a data.pkl (any other
+    zip, an .npz or an archive, is not one)."""
+    import zipfile
+    try:
+        with zipfile.ZipFile(path) as z:
+            return any(n == "data.pkl" or n.endswith("/data.pkl") for n in z.namelist())
+    except (OSError, zipfile.BadZipFile, ValueError):  # not readable, or not a zip
+        return False
 
 
 def check_export_path(path, out):

@@ -594,6 +594,16 @@ def test_a_model_file_never_replaces_a_training_checkpoint(tmp_path, monkeypatch
     with pytest.raises(SystemExit, match=r"other/last.pt: is a training checkpoint, which the model file would"):
         ref.cmd_export(ref.parser().parse_args(["export", "--checkpoint", str(ckpt), "--out",
                                                 str(tmp_path / "other" / "last.pt")]))
+    # export --out RUN/.lock: replaced by a rename, the running run's lock would be on a file no
+    # other run sees
+    with pytest.raises(SystemExit, match=r"--out .*/run/.lock: is a training run's lock file"):
+        ref.cmd_export(ref.parser().parse_args(["export", "--checkpoint", str(ckpt), "--out",
+                                                str(run_dir / ".lock")]))
+    # a zip that torch.save did not write (an .npz) is not taken for a checkpoint
+    np.savez(tmp_path / "arrays.npz", a=np.zeros(3))
+    ref.cmd_export(ref.parser().parse_args(["export", "--checkpoint", str(ckpt), "--out",
+                                            str(tmp_path / "arrays.npz")]))
+    assert (tmp_path / "arrays.npz").read_bytes()[:4] != b"PK\x03\x04"
     monkeypatch.setattr(T, "Prepared", lambda *a, **k: pytest.fail("the data was loaded"))
     for export, said in ((ckpt, f"is the training checkpoint {run_dir / 'last.pt'}"),
                          (run_dir / "." / "last.pt", "is the training checkpoint"),
