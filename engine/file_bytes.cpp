@@ -85,7 +85,10 @@ std::vector<uint8_t> read_file_bytes(const std::string& path, const std::string&
   }
   if (in.bad()) throw cannot_read();
   bytes.reserve(total);
-  for (const auto& c : chunks) bytes.insert(bytes.end(), c.begin(), c.end());
+  for (auto& c : chunks) {  // each freed once copied: a stream near the bound costs 2 GiB, not 4
+    bytes.insert(bytes.end(), c.begin(), c.end());
+    std::vector<uint8_t>().swap(c);
+  }
   return bytes;
 }
 
