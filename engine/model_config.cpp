@@ -5,6 +5,7 @@
 
 #include "error.h"
 #include "image.h"  // kMaxLongEdge
+#include "model_file.h"  // model_json_error
 #include "number_text.h"
 
 namespace scalehp {
@@ -79,7 +80,8 @@ ModelConfig parse_model_config(const std::string& json_text, const std::string& 
   try {
     j = json::parse(json_text);
   } catch (const json::exception& e) {
-    throw InputError(label + ": scalehp.config is not valid JSON (" + printable(e.what()) + ")");
+    throw InputError(label + ": scalehp.config is not valid JSON (" +
+                     model_json_error(e, json_text.data(), json_text.size()) + ")");
   }
   if (!j.is_object()) throw InputError(label + ": scalehp.config is not a JSON object");
   const Reader r(label);

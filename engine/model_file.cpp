@@ -5,6 +5,7 @@
 #include <cstring>
 #include <limits>
 #include <nlohmann/json.hpp>
+#include <string_view>
 #include <tuple>
 
 #include "error.h"
@@ -97,6 +98,21 @@ float bf16_to_float(uint16_t b) {
   return f;
 }
 
+std::string model_json_error(const std::exception& e, const char* text, size_t size) {
+  if (const auto* p = dynamic_cast<const nlohmann::json::parse_error*>(&e);
+      p && p->byte >= 1 && p->byte <= size) {
+    const std::string_view rest(text + p->byte - 1, size - (p->byte - 1));  // from the last character read
+    for (const char* constant : {"NaN", "Infinity"})
+      if (rest.substr(0, std::strlen(constant)) == constant) {
+        const bool minus = constant[0] == 'I' && p->byte >= 2 && text[p->byte - 2] == '-';
+        return std::string(minus ? "-" : "") + constant + " is not JSON";
+      }
+  }
+  std::string what = printable(e.what());
+  if (what.size() > 240) what = what.substr(0, 240) + "...";
+  return what;
+}
+
 ModelFile ModelFile::open(const std::string& path) { return parse(map_file_bytes(path, "model file"), path); }
 
 ModelFile ModelFile::parse(std::vector<uint8_t> bytes, const std::string& label) {
@@ -131,10 +147,8 @@ ModelFile ModelFile::parse(FileView view, const std::string& label) {
   try {
     header = nlohmann::json::parse(header_begin, header_begin + header_len);
   } catch (const nlohmann::json::exception& e) {
-    // The parser quotes what it last read, which for a long string is most of the header.
-    std::string what = printable(e.what());
-    if (what.size() > 240) what = what.substr(0, 240) + "...";
-    fail(label, "corrupt model file: the header is not valid JSON (" + what + ")");
+    fail(label, "corrupt model file: the header is not valid JSON (" +
+                    model_json_error(e, header_begin, header_len) + ")");
   }
   if (!header.is_object()) fail(label, "corrupt model file: the header is not a JSON object");
   m.data_start_ = 8 + header_len;

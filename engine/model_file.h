@@ -6,6 +6,7 @@
 // missing, has another shape, or holds a NaN or infinity is an InputError that
 // names the file and the tensor.
 #include <cstdint>
+#include <exception>
 #include <map>
 #include <memory>
 #include <string>
@@ -68,6 +69,12 @@ class ModelFile {
   std::map<std::string, TensorInfo> tensors_;
   std::map<std::string, std::string> metadata_;
 };
+
+// What a failed parse of a model file's JSON (its header, or scalehp.config) says: "NaN is
+// not JSON" where the parser stopped at NaN, Infinity or -Infinity (ref.py's words: Python's
+// json reads them, and ref.py refuses them by name), else the parser's own message, printable
+// and cut to 240 characters (it quotes what it last read, for a long string most of the text).
+std::string model_json_error(const std::exception& e, const char* text, size_t size);
 
 // IEEE half and bfloat16 to float.
 float half_to_float(uint16_t h);

@@ -199,6 +199,10 @@ TEST(ModelFile, TheDataSectionIsTheTensorsEndToEnd) {
                               {empty, {{"dtype", "F32"}, {"shape", {0}}, {"data_offsets", {0, 0}}}}};
     EXPECT_EQ(error_of(raw_file(h.dump(), 16)), "") << empty;
   }
+  // NaN, Infinity and -Infinity are named, in ref.py's words (Python's json reads them).
+  for (const std::string c : {"NaN", "Infinity", "-Infinity"})
+    EXPECT_EQ(error_of(raw_file("{\"__metadata__\": {\"x\": " + c + "}}", 0)),
+              "m.safetensors: corrupt model file: the header is not valid JSON (" + c + " is not JSON)");
   // A header padded with NUL bytes: the parser stopped at the first and read the rest as JSON.
   std::string padded =
       nlohmann::json{{"a", {{"dtype", "F32"}, {"shape", {4}}, {"data_offsets", {0, 16}}}}}.dump();

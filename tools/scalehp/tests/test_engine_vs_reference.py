@@ -918,6 +918,12 @@ def test_broken_model_files_are_refused_alike_by_the_engine_and_the_reference(tm
         "gap": (file(lambda h: [v.__setitem__("data_offsets", [o + 8 for o in v["data_offsets"]])
                                 for k, v in h.items() if k != "__metadata__"], data=bytes(8) + body),
                 f"corrupt model file: bytes 0 to 8 of the data section, before tensor {first}, belong to no tensor"),
+        # Python's json reads NaN and Infinity: refused by name, in the engine's words too
+        "nanjson": (file(lambda h: h[first].__setitem__("x", float("nan"))),
+                    "corrupt model file: the header is not valid JSON (NaN is not JSON)"),
+        "infconfig": (file(lambda h: h["__metadata__"].__setitem__("scalehp.config", json.dumps(
+            dict(json.loads(h["__metadata__"]["scalehp.config"]), box_threshold=float("-inf"))))),
+                      "scalehp.config is not valid JSON (-Infinity is not JSON)"),
         "ids": (restored("text.position_ids", "F32", bytes(16)),
                 "tensor text.position_ids has dtype F32, expected I64 or I32"),
         "mask": (restored("text.self_attention_mask", "BOOL", bytes(4) + bytes([1] * 12)),
