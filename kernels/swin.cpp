@@ -1,6 +1,7 @@
 // Swin helpers: Eigen references and Vulkan dispatch.
 #include "swin.h"
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <limits>
@@ -156,9 +157,6 @@ void swin_window_attention_reference(const ConstRowsRef& qkv, const RowMatrix& t
                      " rows");
   if (table.cols() != heads)
     throw InputError("swin_window_attention: the bias table must have one column per head");
-  const int side = 2 * window - 1;
-  if (table.rows() != Eigen::Index(side) * side)
-    throw InputError("swin: the relative position bias table must have (2*window-1)^2 rows");
   // Each core scores one N x N window at a time (and holds its shift mask): past 2^26 floats
   // (256 MiB) each, that is refused here rather than left to fail as an allocation.
   constexpr int64_t kMaxScores = int64_t(1) << 26;
@@ -171,29 +169,31 @@ void swin_window_attention_reference(const ConstRowsRef& qkv, const RowMatrix& t
   const float scale = 1.0f / std::sqrt(float(D));
   // Windows on every core: each writes only its own rows. The shift mask of
   // swin_shift_mask_reference is made one window at a time; unshifted windows
-  // have none (it would be all zeros: adding it changes nothing). The bias is
-  // read from the table as each head's scores are made: the [heads*N, N] of
-  // swin_relative_bias_reference, made once, was 17 GB at window 64 with 256
-  // heads, which a configuration may have. The sums are the same floats.
-  parallel_for(s.count(), 4.0 * s.count() * heads * N * N * D, [&](int64_t w0, int64_t w1) {
-    RowMatrix mask(N, N);
-    for (int64_t w = w0; w < w1; ++w) {
-      if (shift > 0) window_shift_mask(int(w), s.Hp, s.Wp, window, shift, mask);
-      const auto rows = qkv.middleRows(Eigen::Index(w) * N, N);
-      for (int h = 0; h < heads; ++h) {
-        RowMatrix scores = (rows.middleCols(h * D, D) * scale) * rows.middleCols(C + h * D, D).transpose();
-        for (int a = 0; a < N; ++a) {
-          const int ya = a / window + window - 1, xa = a % window + window - 1;
-          float* row = scores.data() + Eigen::Index(a) * N;
-          for (int b = 0; b < N; ++b)
-            row[b] += table(Eigen::Index(ya - b / window) * side + (xa - b % window), h);
+  // have none (it would be all zeros: adding it changes nothing). The bias of
+  // swin_relative_bias_reference is made for a group of heads at a time, at
+  // most 2^24 floats (64 MiB) of it: made for all heads at once it was 17 GB
+  // at window 64 with 256 heads, which a configuration may have. The model's
+  // windows (7, up to 24 heads) are one group: the loop as it was.
+  constexpr int64_t kMaxBias = int64_t(1) << 24;
+  const int group = int(std::clamp<int64_t>(kMaxBias / (int64_t(N) * N), 1, heads));
+  for (int h0 = 0; h0 < heads; h0 += group) {
+    const int h1 = std::min(heads, h0 + group);
+    const RowMatrix bias = swin_relative_bias_reference(table.middleCols(h0, h1 - h0), window);
+    parallel_for(s.count(), 4.0 * s.count() * (h1 - h0) * N * N * D, [&](int64_t w0, int64_t w1) {
+      RowMatrix mask(N, N);
+      for (int64_t w = w0; w < w1; ++w) {
+        if (shift > 0) window_shift_mask(int(w), s.Hp, s.Wp, window, shift, mask);
+        const auto rows = qkv.middleRows(Eigen::Index(w) * N, N);
+        for (int h = h0; h < h1; ++h) {
+          RowMatrix scores = (rows.middleCols(h * D, D) * scale) * rows.middleCols(C + h * D, D).transpose();
+          scores += bias.middleRows(Eigen::Index(h - h0) * N, N);
+          if (shift > 0) scores += mask;
+          softmax_rows_inplace(scores);
+          out.block(Eigen::Index(w) * N, h * D, N, D) = scores * rows.middleCols(2 * C + h * D, D);
         }
-        if (shift > 0) scores += mask;
-        softmax_rows_inplace(scores);
-        out.block(Eigen::Index(w) * N, h * D, N, D) = scores * rows.middleCols(2 * C + h * D, D);
       }
-    }
-  });
+    });
+  }
 }
 
 RowMatrix swin_window_attention_reference(const RowMatrix& qkv, const RowMatrix& table, int heads, int H,
