@@ -30,23 +30,25 @@ std::shared_ptr<Model> Model::from_file(ModelFile file) {
 HostTensor Model::weight(const std::string& name, const Shape& shape) const {
   HostTensor t(shape, DType::F32, HostTensor::Uninitialized{});
   file_.floats_into(name, shape, t.f32());  // checks the shape before writing
-  std::lock_guard<std::mutex> lock(mutex_);
-  used_.insert(name);
+  mark_used(name);
   return t;
 }
 
 std::vector<int64_t> Model::ints(const std::string& name, const Shape& shape) const {
   std::vector<int64_t> v = file_.ints(name, shape);
-  std::lock_guard<std::mutex> lock(mutex_);
-  used_.insert(name);
+  mark_used(name);
   return v;
 }
 
 std::vector<int64_t> Model::bools(const std::string& name, const Shape& shape) const {
   std::vector<int64_t> v = file_.bools(name, shape);
+  mark_used(name);
+  return v;
+}
+
+void Model::mark_used(const std::string& name) const {
   std::lock_guard<std::mutex> lock(mutex_);
   used_.insert(name);
-  return v;
 }
 
 uint64_t Model::weight_bytes() const {

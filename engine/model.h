@@ -37,6 +37,8 @@ class Model {
 
  private:
   Model(ModelFile file, ModelConfig config) : file_(std::move(file)), config_(std::move(config)) {}
+  // Notes that a graph asked for tensor `name` (check_all_used).
+  void mark_used(const std::string& name) const;
   // Throws for the first tensor of the file that no graph asked for.
   void check_all_used() const;
 

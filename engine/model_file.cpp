@@ -244,11 +244,16 @@ void ModelFile::expect_shape(const TensorInfo& t, const std::vector<int64_t>& sh
     fail(label_, "tensor " + t.name + " has shape " + shape_string(t.shape) + ", expected " + shape_string(shape));
 }
 
+void ModelFile::expect_dtype(const TensorInfo& t, std::initializer_list<StoredDType> kinds,
+                             const char* expected) const {
+  if (std::find(kinds.begin(), kinds.end(), t.dtype) == kinds.end())
+    fail(label_, "tensor " + t.name + " has dtype " + stored_dtype_name(t.dtype) + ", expected " + expected);
+}
+
 void ModelFile::floats_into(const std::string& name, const std::vector<int64_t>& shape, float* out) const {
   const TensorInfo& t = info(name);
   expect_shape(t, shape);
-  if (t.dtype != StoredDType::F32 && t.dtype != StoredDType::F16 && t.dtype != StoredDType::BF16)
-    fail(label_, "tensor " + name + " has dtype " + stored_dtype_name(t.dtype) + ", expected a float type");
+  expect_dtype(t, {StoredDType::F32, StoredDType::F16, StoredDType::BF16}, "a float type");
   const size_t n = static_cast<size_t>(t.numel());
   const uint8_t* p = data(t);
   // Blocks of 4096 values, each checked while it is in cache (not a second
@@ -281,8 +286,7 @@ std::vector<float> ModelFile::floats(const std::string& name, const std::vector<
 std::vector<int64_t> ModelFile::ints(const std::string& name, const std::vector<int64_t>& shape) const {
   const TensorInfo& t = info(name);
   expect_shape(t, shape);
-  if (t.dtype != StoredDType::I64 && t.dtype != StoredDType::I32)
-    fail(label_, "tensor " + name + " has dtype " + stored_dtype_name(t.dtype) + ", expected I64 or I32");
+  expect_dtype(t, {StoredDType::I64, StoredDType::I32}, "I64 or I32");
   const size_t n = static_cast<size_t>(t.numel());
   std::vector<int64_t> out(n);
   const uint8_t* p = data(t);
@@ -301,8 +305,7 @@ std::vector<int64_t> ModelFile::ints(const std::string& name, const std::vector<
 std::vector<int64_t> ModelFile::bools(const std::string& name, const std::vector<int64_t>& shape) const {
   const TensorInfo& t = info(name);
   expect_shape(t, shape);
-  if (t.dtype != StoredDType::BOOL)
-    fail(label_, "tensor " + name + " has dtype " + stored_dtype_name(t.dtype) + ", expected BOOL");
+  expect_dtype(t, {StoredDType::BOOL}, "BOOL");
   const size_t n = static_cast<size_t>(t.numel());
   std::vector<int64_t> out(n);
   const uint8_t* p = data(t);

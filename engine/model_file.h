@@ -7,6 +7,7 @@
 // names the file and the tensor.
 #include <cstdint>
 #include <exception>
+#include <initializer_list>
 #include <map>
 #include <memory>
 #include <string>
@@ -62,6 +63,9 @@ class ModelFile {
  private:
   const uint8_t* data(const TensorInfo& t) const { return bytes_.data.get() + data_start_ + t.begin; }
   void expect_shape(const TensorInfo& t, const std::vector<int64_t>& shape) const;
+  // The tensor's dtype is one of `kinds`; else "tensor NAME has dtype D, expected <expected>".
+  void expect_dtype(const TensorInfo& t, std::initializer_list<StoredDType> kinds,
+                    const char* expected) const;
 
   std::string label_;
   FileView bytes_;
