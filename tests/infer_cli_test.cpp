@@ -358,6 +358,7 @@ TEST_F(InferCli, ADirectoryReadsEveryImageKindAndSaysWhatItLeavesOut) {
   const cv::Mat img = cv::imread(kImage);
   ASSERT_TRUE(cv::imwrite(path("photo.jpg"), img));
   fs::copy_file(path("photo.jpg"), path("dir/b.jpe"));
+  fs::copy_file(path("photo.jpg"), path("dir/bb.JFIF"));  // a browser's name for a JPEG
   cv::Mat f;
   img.convertTo(f, CV_32FC3, 1.0 / 255);
   ASSERT_TRUE(cv::imwrite(path("dir/c.pfm"), f));
@@ -366,15 +367,15 @@ TEST_F(InferCli, ADirectoryReadsEveryImageKindAndSaysWhatItLeavesOut) {
   fs::copy_file(kImage, path("dir/sub/d.png"));
   const CliRun r = infer(path("dir"));
   ASSERT_EQ(r.rc, 0) << r.err;
-  EXPECT_EQ(image_names(r.out),
-            (std::vector<std::string>{path("dir/a.png"), path("dir/b.jpe"), path("dir/c.pfm")}));
+  EXPECT_EQ(image_names(r.out), (std::vector<std::string>{path("dir/a.png"), path("dir/b.jpe"),
+                                                          path("dir/bb.JFIF"), path("dir/c.pfm")}));
   EXPECT_NE(r.err.find("note: " + path("dir") +
                        ": 1 subdirectory (such as sub) not read: a directory's own files only; name one to "
                        "read it; 1 other file (such as notes.txt) left out: neither an image's name nor a "
                        "video\n"),
             std::string::npos)
       << r.err;
-  for (const char* name : {"dir/b.jpe", "dir/c.pfm"}) {
+  for (const char* name : {"dir/b.jpe", "dir/bb.JFIF", "dir/c.pfm"}) {
     const CliRun one = infer(path(name));
     ASSERT_EQ(one.rc, 0) << one.err;
     EXPECT_EQ(nlohmann::json::parse(one.out)["image"], path(name));  // named: its result alone

@@ -158,11 +158,12 @@ bool has_ext(const fs::path& p, std::initializer_list<const char*> exts) {
   return false;
 }
 bool is_image(const fs::path& p) {
-  // Every name OpenCV's imread knows, and the photos it cannot read, so that those are
-  // reported rather than passed over.
-  return has_ext(p, {".jpg", ".jpeg", ".jpe", ".png",  ".bmp",  ".dib",  ".tif", ".tiff", ".webp",
-                     ".ppm", ".pgm",  ".pbm", ".pnm",  ".pxm",  ".pfm",  ".sr",  ".ras",  ".jp2",
-                     ".exr", ".hdr",  ".pic", ".heic", ".heif", ".avif", ".gif", ".jxl"});
+  // Every name OpenCV's imread knows, the other names browsers save JPEG under (imread goes
+  // by the bytes), and the photos it cannot read, so that those are reported rather than
+  // passed over.
+  return has_ext(p, {".jpg",  ".jpeg", ".jpe", ".jfif", ".pjpeg", ".pjp",  ".png",  ".bmp", ".dib", ".tif",
+                     ".tiff", ".webp", ".ppm", ".pgm",  ".pbm",   ".pnm",  ".pxm",  ".pfm", ".sr",  ".ras",
+                     ".jp2",  ".exr",  ".hdr", ".pic",  ".heic",  ".heif", ".avif", ".gif", ".jxl"});
 }
 bool is_video(const fs::path& p) {
   return has_ext(p, {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".mts", ".m2ts",
