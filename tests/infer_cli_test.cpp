@@ -419,6 +419,10 @@ TEST_F(InferCli, AVideoThroughAFifoIsReadOnce) {
   ASSERT_EQ(r.rc, 0) << r.err;
   EXPECT_EQ(nlohmann::json::parse(r.out)["images"].size(), 3u);
   EXPECT_EQ(r.err.find("declares"), std::string::npos) << r.err;  // no header was read to declare a count
+  // Its count is not known until it is read: "1/?", not "1/0", and then the count read.
+  EXPECT_NE(r.err.find("infer  [............................]  1/?  "), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("]  3/3  "), std::string::npos) << r.err;
+  EXPECT_EQ(r.err.find("/0  "), std::string::npos) << r.err;
   std::ofstream(path("K.json"))
       << "[[[129.8,0,58.5],[0,129.8,37],[0,0,1]],[[129.8,0,58.5],[0,129.8,37],[0,0,1]]]";
   expect_refused(run("infer '" + path("cam.avi") + "' --model '" + kModel + "' --K-json '" + path("K.json") +
@@ -883,6 +887,21 @@ TEST_F(InferCli, MotionJpegWithoutACodecTagIsReadAsJpegFrames) {
   EXPECT_EQ(r.rc, 2) << r.err;
   EXPECT_NE(r.err.find("error: " + path("clip.mkv") + "#0: corrupt JPEG data (libjpeg: "), std::string::npos)
       << r.err;
+}
+
+// A video whose header gives no frame count (a JPEG named .mp4 is a one-frame Motion
+// JPEG to FFmpeg) showed "1/0" as its progress, and the note "1 frame read; the file
+// declares 0". Its count is not known until it is read, and it declared none.
+TEST_F(InferCli, AVideoThatDeclaresNoFrameCountIsCountedAsItIsRead) {
+  const std::string clip = write("clip.mp4", jpeg_of(cv::imread(kImage)));
+  const CliRun r = infer(clip + "' '" + kImage);
+  ASSERT_EQ(r.rc, 0) << r.err;
+  EXPECT_EQ(nlohmann::json::parse(r.out)["images"].size(), 2u) << r.out;
+  EXPECT_NE(r.err.find("infer  [............................]  1/?  "), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("ETA ?\n"), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("]  2/2  "), std::string::npos) << r.err;
+  EXPECT_EQ(r.err.find("/0  "), std::string::npos) << r.err;
+  EXPECT_EQ(r.err.find("declares"), std::string::npos) << r.err;
 }
 
 // A video that does not open, or opens with no frame that decodes, is one

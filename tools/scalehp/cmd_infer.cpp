@@ -425,11 +425,12 @@ void on_stop_signal(int sig) {
   ::_exit(128 + sig);
 }
 
-// The line a stopped run ends with.
+// The line a stopped run ends with; `expected` is Progress::kUnknown while a video
+// is uncounted.
 std::string stop_line(int sig, long units, long expected, bool json_closed) {
   return std::string("scalehp infer: ") + (sig == SIGINT ? "Ctrl-C" : "SIGTERM") + ": stopped after " +
-         std::to_string(units) + " of " + std::to_string(expected) + " images and frames" +
-         (json_closed ? "; the JSON printed holds them, closed" : "") + "\n";
+         std::to_string(units) + (expected == Progress::kUnknown ? "" : " of " + std::to_string(expected)) +
+         " images and frames" + (json_closed ? "; the JSON printed holds them, closed" : "") + "\n";
 }
 
 // Marks the reading of one input: a signal during it ends the run with the text that the
@@ -503,8 +504,14 @@ int run_infer(const std::vector<std::string>& args) {
                      terminal_text(in.path).c_str());
         in.frames = decoded_frames(in.path);
       }
-  long expected = 0;  // images and frames
-  for (const Input& in : inputs) expected += in.frames;
+  long expected = 0;   // images and frames, of the inputs whose count is known
+  long uncounted = 0;  // videos whose count is not known until they are read: no header count, a stream
+  for (const Input& in : inputs) {
+    expected += in.frames;
+    uncounted += in.video && in.frames == 0;
+  }
+  // The total the progress and a stop line give: not known while a video is uncounted.
+  const auto total = [&] { return uncounted > 0 ? Progress::kUnknown : expected; };
   if (Ks.size() != 1 && long(Ks.size()) != expected)
     throw InputError(a.get("--K-json") + ": holds " + std::to_string(Ks.size()) + " intrinsics for " +
                      std::to_string(expected) + " images (give one, or one per image)");
@@ -536,7 +543,7 @@ int run_infer(const std::vector<std::string>& args) {
   std::set<std::pair<int, int>> scaled_sizes;  // --K-size: the image sizes K was scaled to, said once each
   int failures = 0;
   std::unique_ptr<Progress> bar;
-  if (inputs.size() > 1 || inputs[0].video) bar = std::make_unique<Progress>("infer", expected, "img");
+  if (inputs.size() > 1 || inputs[0].video) bar = std::make_unique<Progress>("infer", total(), "img");
   auto fail = [&](const InputError& e) {
     ++failures;
     std::fprintf(stderr, "error: %s\n", terminal_text(e.what()).c_str());
@@ -611,7 +618,7 @@ int run_infer(const std::vector<std::string>& args) {
   const bool bar_on_tty = bar && isatty(STDERR_FILENO);
   // A ReadingInput for the next read: what a signal during it prints and how it ends.
   auto reading = [&] {
-    return ReadingInput(json && !single && images.started() ? ImagesJson::kClose : "", units, expected,
+    return ReadingInput(json && !single && images.started() ? ImagesJson::kClose : "", units, total(),
                         bar_on_tty);
   };
   const StopOnSignal stop_on_signal;
@@ -676,10 +683,14 @@ int run_infer(const std::vector<std::string>& args) {
       none = e;
     }
     if (stopped) break;  // the video's frames are not all read: nothing to say of their count
-    if (const long steps = std::max(frames, 1L); steps != in.frames && bar)
-      bar->set_total(expected += steps - in.frames);
+    if (const long steps = std::max(frames, 1L); steps != in.frames) {
+      expected += steps - in.frames;
+      uncounted -= in.frames == 0;
+      if (bar) bar->set_total(total());
+    }
     if (none) skip(*none);
-    if (frames != in.frames && frames > 0 && !left && !in.stream) {  // a stream's header was not read
+    // A stream's header was not read; a header that gives no count (0) declares nothing.
+    if (frames != in.frames && frames > 0 && !left && !in.stream && (in.frames > 0 || Ks.size() != 1)) {
       if (Ks.size() != 1)  // the per-frame intrinsics were given for the frames counted before
         fail(InputError(in.path + ": " + std::to_string(frames) + " frames read, " +
                         std::to_string(in.frames) + " counted before"));
@@ -694,7 +705,7 @@ int run_infer(const std::vector<std::string>& args) {
     const int sig = stop_signal;
     const bool close = json && !single && images.started();
     if (close) images.finish();
-    std::fputs(stop_line(sig, units, expected, close).c_str(), stderr);
+    std::fputs(stop_line(sig, units, total(), close).c_str(), stderr);
     return 128 + sig;
   }
   if (json && single && result)
