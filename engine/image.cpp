@@ -932,11 +932,14 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
     img = to_8_bits<uint16_t>(img, [](uint16_t v) { return uint8_t((uint32_t(v) + 128) / 257); });
     note("16-bit samples scaled to 8 bits");
   } else if (img.depth() == CV_32F) {
-    img = to_8_bits<float>(img, [](float v) {
+    size_t nans = 0;  // said: a NaN is no colour, and 0 is a guess
+    img = to_8_bits<float>(img, [&nans](float v) {
       v *= 255.0f;
+      nans += std::isnan(v);
       return std::isnan(v) ? uint8_t(0) : uint8_t(std::nearbyint(std::clamp(v, 0.0f, 255.0f)));
     });
-    note("floating-point samples scaled to 8 bits");
+    note("floating-point samples scaled to 8 bits" +
+         (nans ? "; " + std::to_string(nans) + " NaN sample" + (nans > 1 ? "s" : "") + " read as 0" : ""));
   } else if (img.depth() != CV_8U) {
     throw InputError(label + ": unsupported sample type (only 8-bit, 16-bit and float images)");
   }

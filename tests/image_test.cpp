@@ -216,10 +216,21 @@ TEST(Image, DeepSamplesAreScaledByTheStatedRule) {
   cv::Mat f(1, int(values.size()), CV_32FC1, const_cast<float*>(values.data()));
   scalehp::DecodeNotes notes;
   im = scalehp::decode_image(encode(f, ".tiff"), "f.tiff", &notes);
-  EXPECT_EQ(notes.conversions, std::vector<std::string>({"floating-point samples scaled to 8 bits",
-                                                         "grayscale replicated to RGB"}));
+  EXPECT_EQ(notes.conversions,
+            std::vector<std::string>({"floating-point samples scaled to 8 bits; 1 NaN sample read as 0",
+                                      "grayscale replicated to RGB"}));
   const std::vector<int> want = {0, 255, 0, 0, 0, 0, 1, 128, 255, 255, 31};
   for (size_t i = 0; i < values.size(); ++i) EXPECT_EQ(int(im.rgb[i * 3]), want[i]) << values[i];
+  // The count is of samples, not pixels (PFM: a 3-channel TIFF from OpenCV is LogLuv).
+  cv::Mat g(3, 2, CV_32FC3, cv::Scalar(0.25f, NAN, 0.5f));
+  notes = {};
+  scalehp::decode_image(encode(g, ".pfm"), "g.pfm", &notes);
+  EXPECT_EQ(notes.conversions,
+            std::vector<std::string>({"floating-point samples scaled to 8 bits; 6 NaN samples read as 0"}));
+  notes = {};
+  scalehp::decode_image(encode(cv::Mat(2, 2, CV_32FC3, cv::Scalar(0.25f, 0.5f, 1.f)), ".pfm"), "h.pfm",
+                        &notes);
+  EXPECT_EQ(notes.conversions, std::vector<std::string>({"floating-point samples scaled to 8 bits"}));
 }
 
 TEST(Image, RefusesEmptyCorruptTruncatedAndMissing) {
