@@ -982,8 +982,11 @@ def _run(args):
         model.eval()
         try:
             export_model(model, args.export, fp16=args.fp16)
-        except OSError as e:  # the run is not lost: its checkpoint holds the model
-            raise SystemExit(f"error: --export: {os_error_text(e)}; the trained model is in "
+        except (OSError, MemoryError, RuntimeError) as e:  # the run is not lost: its checkpoint holds the model
+            if not isinstance(e, OSError) and not is_out_of_memory(e):
+                raise
+            why = os_error_text(e) if isinstance(e, OSError) else "out of memory"
+            raise SystemExit(f"error: --export: {why}; the trained model is in "
                              f"{ckpt}: `ref.py export --checkpoint {ckpt} --out FILE` writes it") from None
         log(f"exported {args.export}")
     return model

@@ -505,6 +505,7 @@ def test_a_run_out_of_memory_is_one_line_naming_the_option_to_lower(tmp_path, mo
         raise RuntimeError(reason + "\nException raised from allocate_cpu at ...")
     train = ["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--config", "tiny",
              "--batch", "2", "--hand-batch", "4"]
+    real_hand_loss = T.hand_loss
     monkeypatch.setattr(T, "detection_loss", oom)
     with pytest.raises(SystemExit) as e:
         ref.cmd_train(ref.parser().parse_args([*train, "--det-steps", "2", "--hand-steps", "0"]))
@@ -517,6 +518,17 @@ def test_a_run_out_of_memory_is_one_line_naming_the_option_to_lower(tmp_path, mo
         ref.cmd_train(ref.parser().parse_args([*train, "--det-steps", "0", "--hand-steps", "2"]))
     assert e.value.code.startswith(f"error: stage hand with --hand-batch 4: out of memory ({reason}): lower "
                                    f"--hand-batch. {tmp_path / 'r' / 'last.pt'} (stage hand, step 0)"), e.value.code
+    # the final --export, after the checkpoint holds the model, points to it
+    import scalehp_ref.model_io as M
+    monkeypatch.setattr(T, "hand_loss", real_hand_loss)
+    monkeypatch.setattr(M, "export_model", oom)
+    with pytest.raises(SystemExit) as e:
+        ref.cmd_train(ref.parser().parse_args([*train, "--det-steps", "0", "--hand-steps", "1", "--out",
+                                               str(tmp_path / "r3"), "--export", str(tmp_path / "m.safetensors")]))
+    ckpt = tmp_path / "r3" / "last.pt"
+    assert e.value.code == (f"error: --export: out of memory; the trained model is in {ckpt}: "
+                            f"`ref.py export --checkpoint {ckpt} --out FILE` writes it"), e.value.code
+    assert ckpt.exists() and not (tmp_path / "m.safetensors").exists()
     # any other RuntimeError is not taken for one
     monkeypatch.setattr(T, "hand_loss", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("shape mismatch")))
     with pytest.raises(RuntimeError, match="shape mismatch"):
