@@ -226,7 +226,8 @@ Streams fusion_block_unfolded(ModelBuilder& b, Streams s, const std::string& p, 
   const TensorId dl = b.linear(to_text, p + ".attn.out_l_proj", E, d);
   const TensorId gv = b.op("mul", {dv, b.w(p + ".gamma_v", {d})}, {}, p + ".scaled_v");
   const TensorId gl = b.op("mul", {dl, b.w(p + ".gamma_l", {d})}, {}, p + ".scaled_l");
-  return {b.add(s.image, gv, p + ".image"), b.add(s.text, gl, p + ".text")};
+  // The residual is on the normalised streams, as in Grounding DINO's own block.
+  return {b.add(v, gv, p + ".image"), b.add(l, gl, p + ".text")};
 }
 
 // The same block with the text folded into the image-side weights first
@@ -272,7 +273,7 @@ Streams fusion_block_folded(ModelBuilder& b, Streams s, const std::string& p, co
       fold(vl, b.w(o + ".weight", {d, E}), 1.0, true, p + ".attn.text_values", gamma_v);  // [d, H·T]
   const TensorId value_bias =
       b.op("mul", {b.w(o + ".bias", {d}), gamma_v}, {}, p + ".attn.scaled_value_bias");
-  const TensorId image = b.op("linear", {probs, values, value_bias, s.image}, {}, p + ".image");
+  const TensorId image = b.op("linear", {probs, values, value_bias, v}, {}, p + ".image");
   // The attention op scales by 1/√d (one head of d): the queries carry √d·σ.
   const TensorId queries =
       fold(kl, b.w(q + ".weight", {E, d}), std::sqrt(double(d)) * sigma, false, p + ".attn.text_queries");
@@ -291,7 +292,7 @@ Streams fusion_block_folded(ModelBuilder& b, Streams s, const std::string& p, co
            p + ".attn.text");
   const TensorId dl = b.linear(to_text, p + ".attn.out_l_proj", E, d);
   const TensorId gl = b.op("mul", {dl, b.w(p + ".gamma_l", {d})}, {}, p + ".scaled_l");
-  return {image, b.add(s.text, gl, p + ".text")};
+  return {image, b.add(l, gl, p + ".text")};
 }
 
 Streams fusion_block(ModelBuilder& b, Streams s, const std::string& p, const ModelConfig& c,

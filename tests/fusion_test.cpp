@@ -7,6 +7,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <functional>
 #include <nlohmann/json.hpp>
 #include <random>
 
@@ -30,16 +31,20 @@ float max_abs(const HostTensor& t) {
   return m;
 }
 
-// The tiny model with every fusion gamma in [0.5, 1.1].
-std::shared_ptr<Model> model_with_strong_fusion() {
+// The tiny model with every fusion gamma set by `gamma` (of the element's index).
+std::shared_ptr<Model> model_with_fusion_gammas(const std::function<float(size_t)>& gamma) {
   const int layers = Model::load(kModel)->config().enc_layers;
   std::vector<uint8_t> bytes = read_file_bytes(kModel, "model file");
   for (int i = 0; i < layers; ++i)
     for (const char* g : {"gamma_v", "gamma_l"})
-      bytes = testing::model_with_tensor(std::move(bytes),
-                                         "transformer.encoder.fusion_layers." + std::to_string(i) + "." + g,
-                                         [](size_t k) { return 0.5f + 0.1f * float(k % 7); });
-  return Model::from_file(ModelFile::parse(bytes, "tiny, strong fusion"));
+      bytes = testing::model_with_tensor(
+          std::move(bytes), "transformer.encoder.fusion_layers." + std::to_string(i) + "." + g, gamma);
+  return Model::from_file(ModelFile::parse(bytes, "tiny, fusion gammas set"));
+}
+
+// The tiny model with every fusion gamma in [0.5, 1.1].
+std::shared_ptr<Model> model_with_strong_fusion() {
+  return model_with_fusion_gammas([](size_t k) { return 0.5f + 0.1f * float(k % 7); });
 }
 
 HostTensor random_image(int h, int w) {
@@ -88,6 +93,35 @@ TEST(FusionBlock, FoldedMatchesUnfolded) {
     const std::string p = "transformer.encoder.fusion_layers." + std::to_string(i);
     EXPECT_GT(max_abs(want.read(p + ".scaled_v")), 0.05f * max_abs(want.read(p + ".image"))) << p;
     EXPECT_GT(max_abs(want.read(p + ".scaled_l")), 0.05f * max_abs(want.read(p + ".text"))) << p;
+  }
+}
+
+// Grounding DINO's fusion block is pre-norm with the residual on the normalised streams:
+// LN(v) + gamma_v * dv and LN(l) + gamma_l * dl, which with the gammas 0 are the layer norms
+// themselves. Both forms added the residual to the un-normalised v and l, which a converted
+// public checkpoint would not expect.
+TEST(FusionBlock, ItsResidualIsOnTheNormalisedStreams) {
+  const std::shared_ptr<Model> m = model_with_fusion_gammas([](size_t) { return 0.f; });
+  const ModelConfig& c = m->config();
+  const DetectorLevels lv = detector_levels(c, 75, 118);
+  const HostTensor image = random_image(lv.input_h, lv.input_w);
+  for (const FusionForm form : {FusionForm::Unfolded, FusionForm::Folded}) {
+    const Graph g = build_encoder_graph(*m, lv, form);  // the backend keeps a reference
+    CpuBackend b(g);
+    b.set_input("input", image);
+    b.run();
+    for (int i = 0; i < c.enc_layers; ++i) {
+      const std::string p = "transformer.encoder.fusion_layers." + std::to_string(i);
+      for (const auto& [out, norm] : {std::pair<std::string, std::string>{".image", ".layer_norm_v.out"},
+                                      {".text", ".layer_norm_l.out"}}) {
+        const HostTensor got = b.read(p + out), want = b.read(p + norm);
+        ASSERT_EQ(got.shape, want.shape) << p + out;
+        int64_t differ = 0;  // x + 0 is x: the same floats
+        for (int64_t k = 0; k < got.numel(); ++k) differ += got.f32()[k] != want.f32()[k];
+        EXPECT_EQ(differ, 0) << p + out << (form == FusionForm::Folded ? " (folded)" : "") << " of "
+                             << got.numel();
+      }
+    }
   }
 }
 

@@ -58,7 +58,10 @@ class BiAttentionBlock(nn.Module):
         self.gamma_l = nn.Parameter(init_values * torch.ones(d))
 
     def forward(self, v, l):
-        dv, dl = self.attn(self.layer_norm_v(v), self.layer_norm_l(l))
+        # Pre-norm, with the residual on the normalised streams, as Grounding DINO's own
+        # block has it: its output is LN(v) + gamma_v * dv, not v + gamma_v * dv.
+        v, l = self.layer_norm_v(v), self.layer_norm_l(l)
+        dv, dl = self.attn(v, l)
         return v + self.gamma_v * dv, l + self.gamma_l * dl
 
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from scalehp_ref.config import SCALE_TOKEN_VARIANTS, get_config
-from scalehp_ref.detector import nms
+from scalehp_ref.detector import BiAttentionBlock, nms
 from scalehp_ref.hand_decoder import HandDecoder, scale_attention_mask
 from scalehp_ref.layers import inverse_sigmoid, sine_embed_boxes, sine_position_2d
 from scalehp_ref.metrics import pose_errors, procrustes_freihand
@@ -64,6 +64,26 @@ def test_box_sine_embedding_order_y_x_w_h():
     assert abs(float(e[0, 0]) - math.sin(0.7 * 2 * math.pi)) < 1e-6  # y first
     assert abs(float(e[0, 4]) - math.sin(0.1 * 2 * math.pi)) < 1e-6
     assert abs(float(e[0, 13]) - math.cos(0.9 * 2 * math.pi / 10000 ** 0.0)) < 1e-6
+
+
+def test_fusion_block_adds_its_residual_to_the_normalised_streams():
+    """Grounding DINO's BiAttentionBlock is LN(v) + gamma_v * dv and LN(l) + gamma_l * dl: at
+    gamma 0 it is the two layer norms. It was v + gamma_v * dv, which a converted public
+    checkpoint does not expect."""
+    torch.manual_seed(3)
+    block = BiAttentionBlock(16, 32, 4, init_values=0.0)
+    with torch.no_grad():
+        block.layer_norm_v.weight.uniform_(0.5, 2.0), block.layer_norm_v.bias.uniform_(-1, 1)
+        block.layer_norm_l.weight.uniform_(0.5, 2.0), block.layer_norm_l.bias.uniform_(-1, 1)
+    v, l = 3 * torch.randn(1, 7, 16) + 1, 2 * torch.randn(1, 4, 16) - 1
+    out_v, out_l = block(v, l)
+    assert torch.equal(out_v, block.layer_norm_v(v)) and torch.equal(out_l, block.layer_norm_l(l))
+    with torch.no_grad():
+        block.gamma_v.fill_(0.5), block.gamma_l.fill_(2.0)
+    dv, dl = block.attn(block.layer_norm_v(v), block.layer_norm_l(l))
+    out_v, out_l = block(v, l)
+    assert torch.allclose(out_v, block.layer_norm_v(v) + 0.5 * dv, atol=1e-6)
+    assert torch.allclose(out_l, block.layer_norm_l(l) + 2.0 * dl, atol=1e-6)
 
 
 def test_inverse_sigmoid_clamps():
