@@ -22,7 +22,9 @@ struct CpuOptions {
 
 class CpuBackend : public Backend {
  public:
+  // The graph is kept by reference and must outlive the backend: a temporary is refused.
   explicit CpuBackend(const Graph& graph, CpuOptions options = {});
+  CpuBackend(Graph&&, CpuOptions = {}) = delete;
   void set_input(const std::string& name, const HostTensor& value) override;
   void run() override;
   HostTensor read(const std::string& name) override;

@@ -150,7 +150,9 @@ struct VulkanOptions {
 
 class VulkanBackend : public Backend {
  public:
+  // The graph is kept by reference and must outlive the backend: a temporary is refused.
   VulkanBackend(Context& ctx, const Graph& graph, VulkanOptions options = {});
+  VulkanBackend(Context&, Graph&&, VulkanOptions = {}) = delete;
   ~VulkanBackend() override;
 
   void set_input(const std::string& name, const HostTensor& value) override;
