@@ -29,6 +29,7 @@ add_dependencies(scalehp_engine scalehp_imgcodecs)
 # that does not find it beside itself.
 set(SCALEHP_IMGCODECS_BUILD_PATH "$<TARGET_FILE:scalehp_imgcodecs>" CACHE INTERNAL "")
 target_compile_definitions(scalehp_engine PRIVATE SCALEHP_IMGCODECS_BUILD_PATH="${SCALEHP_IMGCODECS_BUILD_PATH}"
+  SCALEHP_BUILD_DIR="${PROJECT_BINARY_DIR}"
   SCALEHP_INSTALL_LIBDIR="${CMAKE_INSTALL_LIBDIR}"
   SCALEHP_IMGCODECS_INSTALL_PATH="${CMAKE_INSTALL_FULL_LIBDIR}/scalehp/libscalehp_imgcodecs.so")
 target_include_directories(scalehp_engine SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
@@ -63,6 +64,8 @@ set_target_properties(scalehp_shared PROPERTIES OUTPUT_NAME scalehp EXPORT_NAME 
                       VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}.${PROJECT_VERSION_MINOR})
 target_include_directories(scalehp_shared PUBLIC $<BUILD_INTERFACE:${SCALEHP_BUILD_INCLUDE}>
                            $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
+# The public headers are C++17 (std::optional, std::to_chars): an application gets at least that.
+target_compile_features(scalehp_shared PUBLIC cxx_std_17)
 # The public headers include Vulkan, Eigen, nlohmann-json and (render.h) OpenCV's core.
 target_link_libraries(scalehp_shared
   PUBLIC Vulkan::Vulkan Eigen3::Eigen nlohmann_json::nlohmann_json opencv_core

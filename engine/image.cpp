@@ -719,8 +719,8 @@ cv::Mat decode_png(const std::vector<uint8_t>& bytes, const std::string& label,
 // OpenCV's imgcodecs, loaded from the module libscalehp_imgcodecs.so on the first
 // image that needs it (codecs/scalehp_imgcodecs.h): beside the engine's own file (the
 // library, or the executable built with it), in its scalehp/ or ../lib/scalehp/ (an
-// installed library or tool moved elsewhere), where it was installed, or in the build
-// tree it was built in.
+// installed library or tool moved elsewhere), where it was installed, or, for an engine
+// in the build tree, where it was built.
 struct ImgCodecs {
   decltype(&scalehp_imgcodecs_decode) decode = nullptr;
   decltype(&scalehp_imgcodecs_read) read = nullptr;
@@ -734,8 +734,9 @@ const ImgCodecs& imgcodecs(const std::string& label) {
     std::vector<fs::path> paths;
     Dl_info self{};
     std::error_code ec;
+    fs::path dir;  // the engine's own file's
     if (dladdr(reinterpret_cast<void*>(&imgcodecs), &self) && self.dli_fname && *self.dli_fname) {
-      const fs::path dir = fs::canonical(self.dli_fname, ec).parent_path();
+      dir = fs::canonical(self.dli_fname, ec).parent_path();
       if (!ec) paths = {dir / kName, dir / "scalehp" / kName, dir / ".." / "lib" / "scalehp" / kName};
 #ifdef SCALEHP_INSTALL_LIBDIR
       if (!ec) paths.push_back(dir / ".." / SCALEHP_INSTALL_LIBDIR / "scalehp" / kName);  // from bin/
@@ -746,7 +747,12 @@ const ImgCodecs& imgcodecs(const std::string& label) {
     paths.push_back(SCALEHP_IMGCODECS_INSTALL_PATH);
 #endif
 #ifdef SCALEHP_IMGCODECS_BUILD_PATH
-    paths.push_back(SCALEHP_IMGCODECS_BUILD_PATH);
+    // Only for an engine that is itself in the build tree (the tests' binaries): an
+    // installed library never loads code from where it was built.
+    if (const fs::path tree = fs::canonical(SCALEHP_BUILD_DIR, ec); !ec && !dir.empty()) {
+      const auto rel = dir.lexically_relative(tree);
+      if (!rel.empty() && *rel.begin() != "..") paths.push_back(SCALEHP_IMGCODECS_BUILD_PATH);
+    }
 #endif
     for (const fs::path& p : paths) {
       if (!fs::exists(p, ec)) continue;

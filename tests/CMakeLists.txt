@@ -42,7 +42,8 @@ if(SCALEHP_HAVE_SANITIZERS)
                         Eigen3::Eigen opencv_core opencv_imgcodecs opencv_imgproc JPEG::JPEG PNG::PNG
                         ${CMAKE_DL_LIBS})
   target_compile_definitions(scalehp_sanitized_parsers PRIVATE
-                             SCALEHP_IMGCODECS_BUILD_PATH="${SCALEHP_IMGCODECS_BUILD_PATH}")
+                             SCALEHP_IMGCODECS_BUILD_PATH="${SCALEHP_IMGCODECS_BUILD_PATH}"
+                             SCALEHP_BUILD_DIR="${PROJECT_BINARY_DIR}")
   add_dependencies(scalehp_sanitized_parsers scalehp_imgcodecs)
   target_compile_definitions(scalehp_sanitized_parsers PRIVATE SCALEHP_TEST_DATA="${CMAKE_CURRENT_SOURCE_DIR}/data")
   add_test(NAME sanitized.parsers COMMAND scalehp_sanitized_parsers --gtest_brief=1)

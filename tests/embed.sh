@@ -21,7 +21,10 @@ for f in include/scalehp/scalehp.h lib/cmake/scalehp/scalehpConfig.cmake share/s
   [ -e "$prefix/$f" ] || fail "cmake --install left out $f"
 done
 
-quiet cmake -S "$src/tests/embed" -B "$work/app" -DCMAKE_PREFIX_PATH="$prefix" -DCMAKE_BUILD_TYPE=Release
+# C++14 asked for (a compiler's default, as clang 14's is): the package raises it to the
+# C++17 its headers need.
+quiet cmake -S "$src/tests/embed" -B "$work/app" -DCMAKE_PREFIX_PATH="$prefix" -DCMAKE_BUILD_TYPE=Release \
+  -DCMAKE_CXX_STANDARD=14
 quiet cmake --build "$work/app"
 ldd "$work/app/hands" > "$work/ldd"  # (grep -q on a pipe would end ldd early: a pipefail)
 grep -q "$prefix/lib.*/libscalehp.so" "$work/ldd" || { cat "$work/ldd"; fail "hands does not load the installed libscalehp.so"; }
@@ -97,6 +100,21 @@ grep -q "file=$prefix/.*/scalehp/libscalehp_imgcodecs.so" "$work/err" ||
 cmp -s <(grep -v "^cpu" "$work/bmp.txt") <(grep -v "^cpu" "$work/cpu.txt") ||
   { diff "$work/bmp.txt" "$work/cpu.txt"; fail "hands on the BMP differ from hands on the JPEG"; }
 echo "installed scalehp and hands: a BMP through lib/scalehp/libscalehp_imgcodecs.so"
+
+# An installed library never loads a module from the build tree it was built in: a copy of
+# the prefix without its module, outside the build tree, says the module does not load.
+moved=$(mktemp -d)/moved
+trap 'rm -rf "$(dirname "$moved")"' EXIT
+cp -a "$prefix" "$moved"
+rm "$moved"/lib*/scalehp/libscalehp_imgcodecs.so
+rc=0; LD_DEBUG=files LD_LIBRARY_PATH="$(dirname "$(find "$moved" -name 'libscalehp.so*' | head -1)")" \
+  "$work/app/hands" "$moved/share/scalehp/models/scalehp-small.safetensors" "$work/sample.bmp" "$K" cpu \
+  > /dev/null 2> "$work/err" || rc=$?
+grep -q "$moved/lib.*/libscalehp.so" "$work/err" || { grep libscalehp "$work/err"; fail "hands did not load the moved libscalehp.so"; }
+grep -q "file=$build/libscalehp_imgcodecs.so" "$work/err" && fail "the moved library loaded the build tree's libscalehp_imgcodecs.so"
+[ $rc != 0 ] && grep -q "libscalehp_imgcodecs.so.*does not load" "$work/err" ||
+  { grep -v "^ *[0-9]*:" "$work/err"; fail "a BMP without the module gave exit $rc"; }
+echo "moved library without its module: the BMP refused, nothing loaded from the build tree"
 
 # The installed binary's default model is the installed one: damage it and the run must say so.
 printf 'not a model' > "$model"

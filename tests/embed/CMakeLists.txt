@@ -3,7 +3,7 @@
 # added as a subproject. tests/embed.sh builds and runs it.
 cmake_minimum_required(VERSION 3.22)
 project(scalehp_embed_example CXX)
-set(CMAKE_CXX_STANDARD 17)
+# No CMAKE_CXX_STANDARD: scalehp::scalehp brings the C++17 its headers need.
 if(SCALEHP_SOURCE)
   add_subdirectory(${SCALEHP_SOURCE} scalehp)
 else()
