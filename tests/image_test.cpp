@@ -10,6 +10,7 @@
 
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
@@ -18,9 +19,11 @@
 #include <png.h>
 
 #include <filesystem>
+#include <iostream>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <random>
+#include <thread>
 #include <tuple>
 
 #include "error.h"
@@ -620,6 +623,40 @@ TEST(Image, DamagedFilesOfOpenCvsOwnDecodersAreRefusedWithItsReason) {
   EXPECT_EQ(scalehp::decode_image(hdr, "img").width, 50);
   EXPECT_EQ(scalehp::decode_image(jp2, "img").width, 50);
   EXPECT_EQ(testing::internal::GetCapturedStderr(), "");
+}
+
+// The capture of OpenCV's lines swapped std::cerr's buffer for the decode's while it
+// ran: another thread's writes to std::cerr then were lost, or became an image's reason
+// ("(OpenCV: APP LINE 54994)"). Only the decoding thread's text is held now.
+TEST(Image, OpenCvsLinesAreHeldWithoutTakingOtherThreadsStderr) {
+  cv::Mat floats(40, 50, CV_32FC3);
+  cv::RNG(5).fill(floats, cv::RNG::UNIFORM, 0.0, 1.0);
+  const std::vector<uint8_t> exr = encode(floats, ".exr");
+  const std::vector<uint8_t> cut(exr.begin(), exr.begin() + 300);
+  const std::string want =
+      "img: not an image OpenCV can decode, or a corrupt/truncated one (OpenCV: can't read header)";
+  testing::internal::CaptureStderr();
+  std::atomic<bool> done{false};
+  std::atomic<int> written{0};
+  std::thread app([&] {
+    for (int n = 0; !done || n < 2000; ++n) {
+      std::cerr << "APP LINE " << n << "\n";
+      written = n + 1;
+    }
+  });
+  while (written < 100) std::this_thread::yield();  // the decodes run while it writes
+  std::vector<std::string> errors;
+  for (int i = 0; i < 200; ++i) errors.push_back(error_of(cut));
+  done = true;
+  app.join();
+  const std::string printed = testing::internal::GetCapturedStderr();
+  for (const std::string& e : errors) EXPECT_EQ(e, want);
+  size_t lines = 0;
+  for (size_t at = printed.find("APP LINE "); at != std::string::npos; at = printed.find("APP LINE ", at + 1))
+    ++lines;
+  EXPECT_EQ(lines, size_t(written.load()));
+  EXPECT_EQ(printed.find("imread"), std::string::npos);
+  EXPECT_EQ(printed.find("can't read"), std::string::npos);
 }
 
 TEST(Image, ResizeMatchesTheReferencesOpenCvResize) {

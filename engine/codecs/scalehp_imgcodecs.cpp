@@ -3,10 +3,8 @@
 #include <algorithm>
 #include <cstring>
 #include <iostream>
-#include <mutex>
 #include <opencv2/imgcodecs.hpp>
 #include <regex>
-#include <sstream>
 #include <string>
 
 namespace {
@@ -18,29 +16,74 @@ void copy_to(const std::string& s, char* err, size_t err_size) {
   err[n] = '\0';
 }
 
+// std::cerr's buffer, put in front of the one it had the first time a decode ran,
+// and left there: text that a thread writes while it decodes (held_ set) is held
+// for that decode, and every other thread's goes straight on. Swapping std::cerr's
+// buffer for each decode, as this did, took every thread's writes to std::cerr
+// while it lasted: an application's log lines became an image's "reason" or were
+// lost.
+class ThreadHeldCerr : public std::streambuf {
+ public:
+  // The buffer, installed on first use. An application that later gives std::cerr a
+  // buffer of its own gets OpenCV's lines there, and the errors no reason.
+  static ThreadHeldCerr* get() {
+    static ThreadHeldCerr* const buf = [] {
+      auto* b = new ThreadHeldCerr(std::cerr.rdbuf());  // for the process's life, as std::cerr
+      std::cerr.rdbuf(b);
+      return b;
+    }();
+    return std::cerr.rdbuf() == buf ? buf : nullptr;
+  }
+  static thread_local std::string* held;  // this thread's decode's text, or null
+
+ protected:
+  int_type overflow(int_type c) override {
+    if (traits_type::eq_int_type(c, traits_type::eof())) return traits_type::not_eof(c);
+    if (held) {
+      held->push_back(traits_type::to_char_type(c));
+      return c;
+    }
+    return next_ ? next_->sputc(traits_type::to_char_type(c)) : traits_type::eof();
+  }
+  std::streamsize xsputn(const char* s, std::streamsize n) override {
+    if (held) {
+      held->append(s, size_t(n));
+      return n;
+    }
+    return next_ ? next_->sputn(s, n) : 0;
+  }
+  int sync() override { return held || !next_ ? 0 : next_->pubsync(); }
+
+ private:
+  explicit ThreadHeldCerr(std::streambuf* next) : next_(next) {}
+  std::streambuf* const next_;
+};
+thread_local std::string* ThreadHeldCerr::held = nullptr;
+
 // What OpenCV's imread/imdecode write to std::cerr while they run. Where a
 // decoder throws, they catch it and print "imread_('PATH'): can't read
 // header: WHAT" there rather than raise it, PATH being the /proc/self/fd name
 // of the engine's temporary copy: a stray line before the engine's own error.
-// Held here, it becomes that error's reason. std::cerr is the process's, so
-// one decode at a time holds it.
+// Held here, it becomes that error's reason; only the decoding thread's text is.
 class CerrCapture {
  public:
-  CerrCapture() : lock_(mutex()), old_(std::cerr.rdbuf(text_.rdbuf())) {}
-  ~CerrCapture() { std::cerr.rdbuf(old_); }
+  CerrCapture() : on_(ThreadHeldCerr::get() != nullptr) {
+    if (on_) ThreadHeldCerr::held = &text_;
+  }
+  ~CerrCapture() { ThreadHeldCerr::held = nullptr; }
   CerrCapture(const CerrCapture&) = delete;
   CerrCapture& operator=(const CerrCapture&) = delete;
 
   // The decoder's complaint where `img` came out empty (reason()); else the
   // text goes on to std::cerr, where OpenCV meant it to go.
   void finish(const cv::Mat& img, char* err, size_t err_size) {
-    std::cerr.rdbuf(old_);
-    const std::string s = text_.str();
-    if (s.empty()) return;
+    ThreadHeldCerr::held = nullptr;
+    if (text_.empty()) return;
     if (img.empty())
-      copy_to(reason(s.substr(0, s.find('\n'))), err, err_size);  // the first complaint
+      copy_to(reason(text_.substr(0, text_.find('\n'))), err, err_size);  // the first complaint
     else
-      std::cerr << s << std::flush;
+      std::cerr << text_ << std::flush;
+    text_.clear();
   }
 
  private:
@@ -64,13 +107,8 @@ class CerrCapture {
     return s;
   }
 
-  static std::mutex& mutex() {
-    static std::mutex m;
-    return m;
-  }
-  std::lock_guard<std::mutex> lock_;
-  std::ostringstream text_;
-  std::streambuf* old_;
+  const bool on_;
+  std::string text_;
 };
 
 template <class Decode>
