@@ -412,7 +412,11 @@ void VulkanBackend::bind() {
 
 void VulkanBackend::record() {
   const auto& tensors = graph_.tensors();
-  seq_ = std::make_unique<Sequence>(ctx_, options_.timestamps);
+  // Recorded aside and kept only whole: a node that throws (a window the kernel does not
+  // take, a binding over a device limit) left the sequence half-recorded in seq_, and the
+  // next run() submitted it, giving wrong results with no error.
+  seq_.reset();
+  auto seq = std::make_unique<Sequence>(ctx_, options_.timestamps);
   for (size_t n = 0; n < graph_.nodes().size(); ++n) {
     const GraphNode& node = graph_.nodes()[n];
     if (view_node_[n]) continue;  // its output names its input's bytes
@@ -431,7 +435,7 @@ void VulkanBackend::record() {
       if (p != packed_.end()) in[i].range = p->second, in[i].packed = true;
     }
     for (TensorId t : node.outputs) out.push_back(dev(t));
-    VulkanArgs args{ctx_, *seq_, in, out, scratch_[n], node.attrs, node.name};
+    VulkanArgs args{ctx_, *seq, in, out, scratch_[n], node.attrs, node.name};
     try {
       node.op->vulkan(args);
     } catch (const InputError& e) {
@@ -440,6 +444,7 @@ void VulkanBackend::record() {
       throw Error("node " + node.name + " (" + node.op->name + "): " + e.what());
     }
   }
+  seq_ = std::move(seq);
   ++recordings_;
 }
 

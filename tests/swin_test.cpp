@@ -8,7 +8,9 @@
 #include <tuple>
 
 #include "attention.h"
+#include "backend_vulkan.h"
 #include "error.h"
+#include "graph.h"
 #include "op_harness.h"
 #include "ops_random.h"
 
@@ -194,6 +196,33 @@ TEST(Swin, BadShapesAreInputErrors) {
                            testing::test_seed()));
   EXPECT_THROW(test::parity("swin_window_partition", Case{{{49, 6}}, map(7, 7, 0)}, 0.0),
                InputError);  // C % 4 on Vulkan
+}
+
+// A node that throws while the Vulkan backend records (here a window the kernel does not
+// take) left the sequence half-recorded, and the next run() submitted it: no error, and the
+// outputs as the nodes before it left them (the probe's model gave 10 hands of score 0.5
+// on every image after the first). Every run now throws alike.
+TEST(Swin, AVulkanRecordingThatFailsIsNotRunNextTime) {
+  Attrs big = map(8, 8, 0, 8);
+  big.set("heads", 3);
+  Graph g;
+  const TensorId qkv = g.input("qkv", {64, 36});
+  const TensorId table = g.input("table", {225, 3});
+  const TensorId before = g.add("relu", {qkv}, {}, "before")[0];  // recorded before the refusal
+  g.keep(g.add("swin_window_attention", {before, table}, big, "out")[0]);
+  std::mt19937 rng(3);
+  VulkanBackend vk(test::context(), g);
+  vk.set_input("qkv", test::random_tensor({64, 36}, rng));
+  vk.set_input("table", test::random_tensor({225, 3}, rng));
+  for (int run = 0; run < 3; ++run) {
+    try {
+      vk.run();
+      ADD_FAILURE() << "run " << run << " of a graph whose recording fails did not throw";
+    } catch (const InputError& e) {
+      EXPECT_NE(std::string(e.what()).find("supports windows up to 7, got 8"), std::string::npos) << e.what();
+    }
+  }
+  EXPECT_EQ(vk.recordings(), 0);
 }
 
 // Maps and windows whose padded token count overflows an int were computed in
