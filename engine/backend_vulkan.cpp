@@ -330,9 +330,9 @@ void VulkanBackend::plan() {
       const std::string what =
           b.id >= 0 ? "tensor " + tensors[size_t(b.id)].name + " " + shape_str(tensors[size_t(b.id)].shape)
                     : "the scratch of node " + nodes[size_t(-b.id - 2)].name;
-      throw Error(what + " needs " + std::to_string(b.bytes) + " bytes in one allocation; " +
-                  ctx_.info().name + " allows at most " + std::to_string(segment_) +
-                  " (maxMemoryAllocationSize)");
+      throw InputError(what + " needs " + std::to_string(b.bytes) + " bytes in one allocation; " +
+                       ctx_.info().name + " allows at most " + std::to_string(segment_) +
+                       " (maxMemoryAllocationSize)" + kTooLargeForTheDevice);
     }
     std::vector<std::pair<uint64_t, uint64_t>> busy;
     for (size_t pi : placed) {

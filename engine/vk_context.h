@@ -17,6 +17,12 @@
 
 namespace scalehp {
 
+// The end of the message for a device limit that a tensor exceeds (maxStorageBufferRange,
+// maxMemoryAllocationSize, ...), thrown as InputError: the tensors grow with the image and
+// the model's input size, and the CPU backend has none of these limits.
+inline constexpr const char* kTooLargeForTheDevice =
+    "; too large for this Vulkan device (the CPU backend has no such limit)";
+
 class Arena;
 class Kernel;
 struct KernelDesc;

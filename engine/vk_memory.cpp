@@ -24,8 +24,9 @@ Arena::Arena(Context& ctx, uint64_t bytes, std::string name, bool host_access)
   size_ = align_up(std::max<uint64_t>(bytes, 16), ctx.alignment());
   const DeviceInfo& info = ctx.info();
   if (info.max_memory_allocation && size_ > info.max_memory_allocation)
-    throw Error("arena '" + name_ + "' needs " + mib(size_) + " in one allocation; " + info.name +
-                " allows at most " + mib(info.max_memory_allocation) + " (maxMemoryAllocationSize)");
+    throw InputError("arena '" + name_ + "' needs " + mib(size_) + " in one allocation; " + info.name +
+                     " allows at most " + mib(info.max_memory_allocation) + " (maxMemoryAllocationSize)" +
+                     kTooLargeForTheDevice);
   VkBufferCreateInfo bci{VK_STRUCTURE_TYPE_BUFFER_CREATE_INFO};
   bci.size = size_;
   bci.usage = VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | VK_BUFFER_USAGE_UNIFORM_TEXEL_BUFFER_BIT |

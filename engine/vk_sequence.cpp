@@ -6,6 +6,17 @@
 
 namespace scalehp {
 
+namespace {
+
+// "143 MiB", or "300 KiB" below a MiB, rounded up: a limit is not printed as 0.
+std::string size_text(uint64_t bytes) {
+  const bool mib = bytes >= (uint64_t(1) << 20);
+  const uint64_t unit = mib ? uint64_t(1) << 20 : 1024;
+  return std::to_string((bytes + unit - 1) / unit) + (mib ? " MiB" : " KiB");
+}
+
+}  // namespace
+
 static constexpr uint32_t kQueriesPerPool = 256;
 static constexpr uint32_t kSetsPerPool = 64;
 static constexpr uint32_t kDescriptorsPerPool = kSetsPerPool * 8;  // of each type
@@ -104,9 +115,9 @@ void Sequence::dispatch(const Kernel& kernel, const std::vector<BufferRange>& ar
   const uint32_t groups[3] = {gx, gy, gz};
   for (int d = 0; d < 3; ++d)
     if (groups[d] > info.max_workgroup_count[d])
-      throw Error(who + ": " + std::to_string(groups[d]) + " workgroups along axis " + std::to_string(d) +
-                  " exceed the device's maxComputeWorkGroupCount (" +
-                  std::to_string(info.max_workgroup_count[d]) + ")");
+      throw InputError(who + ": " + std::to_string(groups[d]) + " workgroups along axis " +
+                       std::to_string(d) + " exceed the device's maxComputeWorkGroupCount (" +
+                       std::to_string(info.max_workgroup_count[d]) + ")" + kTooLargeForTheDevice);
   if (gx == 0 || gy == 0 || gz == 0) return;  // nothing to do: record nothing
 
   VkDescriptorSet set = allocate_set(kernel.set_layout(), kd.bindings);
@@ -129,9 +140,9 @@ void Sequence::dispatch(const Kernel& kernel, const std::vector<BufferRange>& ar
       range = align_up(range, texel_size(b.texel_format));
       if (a.offset + range > a.arena->size()) range -= texel_size(b.texel_format);
       if (range / texel_size(b.texel_format) > info.max_texel_buffer_elements)
-        throw Error(who + ": binding " + std::to_string(i) + " reads " + std::to_string(range) +
-                    " bytes as texels, more than the device's maxTexelBufferElements (" +
-                    std::to_string(info.max_texel_buffer_elements) + ")");
+        throw InputError(who + ": binding " + std::to_string(i) + " reads " + std::to_string(range) +
+                         " bytes as texels, more than the device's maxTexelBufferElements (" +
+                         std::to_string(info.max_texel_buffer_elements) + ")" + kTooLargeForTheDevice);
       VkBufferViewCreateInfo vci{VK_STRUCTURE_TYPE_BUFFER_VIEW_CREATE_INFO};
       vci.buffer = a.buffer();
       vci.format = b.texel_format;
@@ -142,9 +153,9 @@ void Sequence::dispatch(const Kernel& kernel, const std::vector<BufferRange>& ar
       w.pTexelBufferView = &views[i];
     } else {
       if (range > info.max_storage_buffer_range)
-        throw Error(who + ": binding " + std::to_string(i) + " is " + std::to_string(range >> 20) +
-                    " MiB, more than the device's maxStorageBufferRange (" +
-                    std::to_string(info.max_storage_buffer_range >> 20) + " MiB); split the tensor");
+        throw InputError(who + ": binding " + std::to_string(i) + " is " + size_text(range) +
+                         ", more than the device's maxStorageBufferRange (" +
+                         size_text(info.max_storage_buffer_range) + ")" + kTooLargeForTheDevice);
       infos[i] = {a.buffer(), a.offset, range};
       w.pBufferInfo = &infos[i];
     }

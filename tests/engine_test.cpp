@@ -568,6 +568,36 @@ TEST(Scheduler, OpsSplitBindingsAboveMaxStorageBufferRange) {
   EXPECT_TRUE(ctx.validation_messages().empty());
 }
 
+// An op that does not split its bindings, on a tensor over the limit: the input is too large
+// for the device, an InputError that says so (one image failed, the run goes on), and not
+// an Error that asked the user to "split the tensor".
+TEST(Scheduler, ABindingOverADeviceLimitIsAnInputTooLargeForTheDevice) {
+  ContextOptions o;
+  o.storage_range_limit = 64 * 1024;
+  Context ctx(o);
+  Graph g;
+  std::mt19937 rng(12);
+  const TensorId a = g.input("a", {300, 128}), b = g.input("b", {300, 128});
+  g.keep(g.add1("concat", {a, b}, {{"axis", "1"}}, "ab"));  // [300, 256]: 300 KiB
+  VulkanBackend vk(ctx, g, options(true, false));
+  vk.set_input("a", scalehp::test::random_tensor({300, 128}, rng));
+  vk.set_input("b", scalehp::test::random_tensor({300, 128}, rng));
+  try {
+    vk.run();
+    ADD_FAILURE() << "a 300 KiB binding ran under a 64 KiB limit";
+  } catch (const InputError& e) {
+    const std::string said = e.what();
+    EXPECT_NE(said.find("node ab (concat): "), std::string::npos) << said;
+    EXPECT_NE(
+        said.find(
+            "is 300 KiB, more than the device's maxStorageBufferRange (64 KiB); too large for this Vulkan "
+            "device (the CPU backend has no such limit)"),
+        std::string::npos)
+        << said;
+  }
+  EXPECT_TRUE(ctx.validation_messages().empty());
+}
+
 TEST(Context, PipelineCacheIsWrittenPerUser) {
   std::string dir = "/tmp/scalehp_cache_test_" + std::to_string(::getpid());
   std::string path;
