@@ -18,9 +18,50 @@
 
 namespace scalehp {
 
+// The name of a VkResult, for the errors a driver or loader gives most.
+static const char* result_name(VkResult r) {
+  switch (r) {
+    case VK_ERROR_OUT_OF_HOST_MEMORY:
+      return "VK_ERROR_OUT_OF_HOST_MEMORY";
+    case VK_ERROR_OUT_OF_DEVICE_MEMORY:
+      return "VK_ERROR_OUT_OF_DEVICE_MEMORY";
+    case VK_ERROR_INITIALIZATION_FAILED:
+      return "VK_ERROR_INITIALIZATION_FAILED";
+    case VK_ERROR_DEVICE_LOST:
+      return "VK_ERROR_DEVICE_LOST";
+    case VK_ERROR_MEMORY_MAP_FAILED:
+      return "VK_ERROR_MEMORY_MAP_FAILED";
+    case VK_ERROR_LAYER_NOT_PRESENT:
+      return "VK_ERROR_LAYER_NOT_PRESENT";
+    case VK_ERROR_EXTENSION_NOT_PRESENT:
+      return "VK_ERROR_EXTENSION_NOT_PRESENT";
+    case VK_ERROR_FEATURE_NOT_PRESENT:
+      return "VK_ERROR_FEATURE_NOT_PRESENT";
+    case VK_ERROR_INCOMPATIBLE_DRIVER:
+      return "VK_ERROR_INCOMPATIBLE_DRIVER";
+    case VK_ERROR_TOO_MANY_OBJECTS:
+      return "VK_ERROR_TOO_MANY_OBJECTS";
+    case VK_ERROR_FORMAT_NOT_SUPPORTED:
+      return "VK_ERROR_FORMAT_NOT_SUPPORTED";
+    case VK_ERROR_FRAGMENTED_POOL:
+      return "VK_ERROR_FRAGMENTED_POOL";
+    case VK_ERROR_OUT_OF_POOL_MEMORY:
+      return "VK_ERROR_OUT_OF_POOL_MEMORY";
+    default:
+      return nullptr;
+  }
+}
+
 void vk_check(VkResult r, const char* what) {
   if (r >= 0) return;
-  throw Error(std::string("Vulkan: ") + what + " failed with VkResult " + std::to_string(int(r)));
+  const char* name = result_name(r);
+  // The loader's own reasons (a driver manifest that does not parse, a library that does not
+  // load) come back as any of these, and are printed only when it is asked to.
+  const bool loader =
+      !std::strcmp(what, "vkCreateInstance") || !std::strcmp(what, "vkEnumeratePhysicalDevices");
+  throw Error(std::string("Vulkan: ") + what + " failed with VkResult " + std::to_string(int(r)) +
+              (name ? std::string(" (") + name + ")" : "") +
+              (loader ? "; VK_LOADER_DEBUG=error,warn shows what the Vulkan loader found" : ""));
 }
 
 std::string api_version_str(uint32_t v) {
@@ -245,7 +286,9 @@ uint32_t choose_device(const std::vector<DeviceInfo>& infos, const std::string& 
     bool digits =
         std::all_of(want.begin(), want.end(), [](char c) { return std::isdigit((unsigned char)c); });
     if (digits) {
-      unsigned long i = std::stoul(want);
+      // Compared as text past 9 digits: std::stoul threw std::out_of_range ("error: stoul")
+      // for a number beyond an unsigned long.
+      const unsigned long i = want.size() <= 9 ? std::stoul(want) : ~0ul;
       if (i >= infos.size())
         throw InputError("device " + want + " does not exist (" + std::to_string(infos.size()) + " device" +
                          (infos.size() == 1 ? "" : "s") + "; see `scalehp devices`)");
@@ -262,8 +305,10 @@ uint32_t choose_device(const std::vector<DeviceInfo>& infos, const std::string& 
 }
 
 static std::string cache_dir() {
+  // A relative XDG_CACHE_HOME is to be ignored (the XDG base directory specification): it
+  // made ./NAME/scalehp in whatever directory the run started in.
   const char* xdg = std::getenv("XDG_CACHE_HOME");
-  if (xdg && *xdg) return std::string(xdg) + "/scalehp";
+  if (xdg && *xdg == '/') return std::string(xdg) + "/scalehp";
   const char* home = std::getenv("HOME");
   if (home && *home) return std::string(home) + "/.cache/scalehp";
   return "";

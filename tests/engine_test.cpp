@@ -227,6 +227,17 @@ TEST(Context, DevicesTheShadersCannotRunOnAreSaidAndSkipped) {
   EXPECT_EQ(choose_device(three, "old"), 1u);  // asked for by name: the Context then says why not
   EXPECT_EQ(choose_device({three[0], three[1]}, ""), 0u);
   EXPECT_EQ(choose_device({device(0, "cpu", "llvmpipe", true), device(1, "discrete", "GPU", true)}, ""), 1u);
+  // An index past an unsigned long threw std::out_of_range ("error: stoul", exit 1).
+  for (const std::string big : {"99999999999999999999999", "4294967296", "0000000000003", "3"}) {
+    try {
+      choose_device(three, big);
+      ADD_FAILURE() << big;
+    } catch (const InputError& e) {
+      EXPECT_EQ(std::string(e.what()),
+                "device " + big + " does not exist (3 devices; see `scalehp devices`)");
+    }
+  }
+  EXPECT_EQ(choose_device(three, "000000002"), 2u);
 }
 
 TEST(Arena, AlignsRangesAndRefusesOverflow) {
@@ -611,6 +622,16 @@ TEST(Context, PipelineCacheIsWrittenPerUser) {
     vk.warm();
   }
   EXPECT_EQ(path.rfind(dir + "/scalehp/pipelines-", 0), 0u) << path;
+  {
+    // A relative XDG_CACHE_HOME is ignored, as the XDG specification asks: it made
+    // ./relative/scalehp in the run's working directory.
+    ScopedEnv cache("XDG_CACHE_HOME", "relative");
+    ScopedEnv home("HOME", dir + "/home");
+    EXPECT_EQ(Context(ContextOptions{"", 0})
+                  .pipeline_cache_path()
+                  .rfind(dir + "/home/.cache/scalehp/pipelines-", 0),
+              0u);
+  }
   FILE* f = std::fopen(path.c_str(), "rb");
   ASSERT_NE(f, nullptr) << path;
   std::fseek(f, 0, SEEK_END);

@@ -704,7 +704,10 @@ int run_infer(const std::vector<std::string>& args) {
   if (stopped) {
     const int sig = stop_signal;
     const bool close = json && !single && images.started();
-    if (close) images.finish();
+    if (close) {
+      images.finish();
+      flush_stdout();  // out before the line says so: a second signal stops at once
+    }
     std::fputs(stop_line(sig, units, total(), close).c_str(), stderr);
     return 128 + sig;
   }
