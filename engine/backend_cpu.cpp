@@ -128,6 +128,16 @@ void CpuBackend::run() {
   ran_ = true;
 }
 
+bool CpuBackend::readable(const std::string& name) const {
+  if (!graph_.has(name)) return false;
+  const TensorId id = graph_.find(name);
+  const GraphTensor& t = graph_.tensor(id);
+  if (t.kind == GraphTensor::Weight) return true;
+  if (size_t(id) >= values_.size() || (t.kind == GraphTensor::Input ? !set_[size_t(id)] : !ran_))
+    return false;
+  return !(size_t(id) < released_.size() && released_[size_t(id)]);
+}
+
 HostTensor CpuBackend::read(const std::string& name) {
   TensorId id = graph_.find(name);
   const GraphTensor& t = graph_.tensor(id);

@@ -28,6 +28,8 @@ class CpuBackend : public Backend {
   void set_input(const std::string& name, const HostTensor& value) override;
   void run() override;
   HostTensor read(const std::string& name) override;
+  // Whether read(name) gives a value now, rather than an Error.
+  bool readable(const std::string& name) const;
   // Milliseconds each node took in the last run.
   const std::vector<double>& node_ms() const { return node_ms_; }
   // Bytes of the intermediates' storage, and their sum without reuse (both

@@ -485,6 +485,18 @@ void VulkanBackend::run() {
   submit();
 }
 
+bool VulkanBackend::readable(const std::string& name) const {
+  if (!graph_.has(name)) return false;
+  const TensorId id = graph_.find(name);
+  const GraphTensor& t = graph_.tensor(id);
+  if (t.kind == GraphTensor::Weight) return true;
+  if (!act_ || planned_version_ != graph_.version()) return false;
+  if (t.kind == GraphTensor::Input && !input_set_[size_t(id)]) return false;
+  if (!readable_[size_t(id)]) return false;
+  return !(shared_ && t.kind == GraphTensor::Intermediate && ranges_[size_t(id)].arena == act_ &&
+           ranges_[size_t(id)].offset < shared_->overwritten_below(const_cast<VulkanBackend*>(this)));
+}
+
 HostTensor VulkanBackend::read(const std::string& name) {
   TensorId id = graph_.find(name);
   const GraphTensor& t = graph_.tensor(id);

@@ -160,6 +160,8 @@ class VulkanBackend : public Backend {
   // Intermediates can be read when their bytes were not reused after them
   // (graph outputs, keep_all, or luck); otherwise an Error says so.
   HostTensor read(const std::string& name) override;
+  // Whether read(name) gives a value now, rather than an Error.
+  bool readable(const std::string& name) const;
 
   // Plans and records now (run() does it when needed).
   void prepare();

@@ -180,7 +180,12 @@ void Engine::build_graphs(int input_h, int input_w, int K) {
                      " has a side longer than any model's long edge (at most " +
                      std::to_string(kMaxLongEdge) + ")");
   prepare(input_h, input_w);
-  hand_stage(K);
+  Stage& hands = hand_stage(K);
+  // On Vulkan, plan the memory and record the sequences now too, which compiles the
+  // pipelines: the first run() is then no slower than the next (bar a driver that
+  // compiles at its first dispatch).
+  for (Stage* s : {encoder_.get(), decoder_.get(), &hands})
+    if (s->vulkan) s->vulkan->prepare();
 }
 
 std::vector<HandResult> Engine::run(const RgbImage& image, const Intrinsics<double>& K) {
@@ -411,10 +416,15 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
 
 bool Engine::has_tensor(const std::string& name) const {
   if (host_.count(name) || (name == "enc_proposals" && encoder_)) return true;
+  // Held by a graph and still readable: without keep_all an intermediate's memory may have
+  // been reused, and tensor() would refuse it.
+  auto readable = [&](const Stage* s) {
+    return s->cpu ? s->cpu->readable(name) : s->vulkan && s->vulkan->readable(name);
+  };
   for (const Stage* s : {encoder_.get(), decoder_.get()})
-    if (s && s->graph.has(name)) return true;
+    if (s && s->graph.has(name)) return readable(s);
   auto it = hands_.find(last_K_);
-  return it != hands_.end() && it->second->graph.has(name);
+  return it != hands_.end() && it->second->graph.has(name) && readable(it->second.get());
 }
 
 HostTensor Engine::tensor(const std::string& name) {
@@ -424,7 +434,7 @@ HostTensor Engine::tensor(const std::string& name) {
     if (s && s->graph.has(name)) return s->backend->read(name);
   auto it = hands_.find(last_K_);
   if (it != hands_.end() && it->second->graph.has(name)) return it->second->backend->read(name);
-  throw Error("no tensor '" + name + "' in the last run");
+  throw InputError("no tensor '" + name + "' in the last run");
 }
 
 std::vector<std::string> Engine::stage_tensor_names() const {

@@ -97,12 +97,15 @@ class Engine {
                                               const Selections& selections);
 
   // Builds the graphs for a network input of `input_h`×`input_w` and a hand
-  // decoder batched over K hands now (run() builds them when first needed).
+  // decoder batched over K hands now (run() builds them when first needed), and
+  // on Vulkan allocates their memory and records them, compiling the pipelines,
+  // so that the first run() of that size is as fast as the next.
   void build_graphs(int input_h, int input_w, int K);
 
   const Model& model() const { return *model_; }
   bool on_vulkan() const { return ctx_ != nullptr; }
-  // "cpu (Eigen, N threads)" or "vulkan (device name, driver)", with the reason auto chose it.
+  // "cpu (Eigen; asked for)" or "vulkan (device name, driver; asked for)": the backend, and
+  // why it was taken ("asked for", or under auto the reason auto chose it).
   const std::string& description() const { return description_; }
   Context* context() { return ctx_.get(); }
 
@@ -117,7 +120,10 @@ class Engine {
   std::vector<NodeTime> node_times() const;
   // Every tensor of the last run by name (golden-file names for the stage
   // outputs); "topk_indices" and "kept_indices" are the CPU steps' results.
+  // InputError for a name the run has not; Error for an intermediate whose memory
+  // was reused (without keep_all).
   HostTensor tensor(const std::string& name);
+  // Whether tensor(name) gives a value now.
   bool has_tensor(const std::string& name) const;
   // The names of the last run's stage outputs along the pipeline, in order.
   std::vector<std::string> stage_tensor_names() const;

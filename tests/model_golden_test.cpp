@@ -270,6 +270,37 @@ TEST(EngineRun, SelectionsFromAnotherRunAreTakenAsGiven) {
 // choose_backend said what it chose through a std::string* (null crashed it) and a returned
 // device in which "" meant the CPU backend under auto and the default device under vulkan.
 // It now returns the choice whole.
+// has_tensor said true for intermediates that tensor() then refused (memory reused without
+// keep_all), and tensor() of a name the run lacks threw Error, not the InputError of a bad
+// name. On both backends, has_tensor(n) is now whether tensor(n) gives a value.
+TEST(EngineRun, HasTensorIsWhetherTensorGivesAValue) {
+  std::ifstream f(kDir + "golden.json");
+  const auto K = nlohmann::json::parse(f)["K"];
+  const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+  const RgbImage image = load_image(kDir + "image.png");
+  for (const char* backend : {"cpu", "vulkan"}) {
+    EngineOptions o;
+    o.backend = backend;  // keep_all off: intermediates share memory
+    Engine engine(Model::load(kDir + "model.safetensors"), o);
+    engine.run(image, intr);
+    int readable = 0, refused = 0;
+    for (const std::string& n : engine.stage_tensor_names()) {
+      bool gave = true;
+      try {
+        engine.tensor(n);
+      } catch (const Error&) {
+        gave = false;
+      }
+      EXPECT_EQ(engine.has_tensor(n), gave) << backend << " " << n;
+      (gave ? readable : refused) += 1;
+    }
+    EXPECT_GT(readable, 0) << backend;
+    EXPECT_GT(refused, 0) << backend << ": every stage tensor stayed readable, the test shows nothing";
+    EXPECT_FALSE(engine.has_tensor("no_such_tensor"));
+    EXPECT_THROW(engine.tensor("no_such_tensor"), InputError);
+  }
+}
+
 TEST(EngineRun, ChooseBackendSaysWhichBackendAndDevice) {
   const BackendChoice cpu = choose_backend("cpu", "");
   EXPECT_FALSE(cpu.vulkan);

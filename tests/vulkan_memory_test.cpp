@@ -361,6 +361,10 @@ TEST(SharedWeights, EngineHandDecodersShareWeights) {
   o.backend = "vulkan";
   Engine engine(model, o);
   engine.build_graphs(in.height, in.width, 1);
+  // Built is planned and recorded: the memory is there before the first run (it was 0,
+  // and the first run paid the allocation and the pipelines).
+  EXPECT_GT(engine.device_activation_bytes(), 0u);
+  EXPECT_GT(engine.device_input_bytes(), 0u);
   const uint64_t with_k1 = engine.device_weight_bytes();
   engine.build_graphs(in.height, in.width, 3);
   auto per_k_bytes = [&](int k) {
