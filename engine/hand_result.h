@@ -1,7 +1,7 @@
 #pragma once
 // What the engine returns for every hand in an image (SPEC §1).
 #include <array>
-#include <nlohmann/json_fwd.hpp>
+#include <nlohmann/json.hpp>  // to_json returns one: callers need the whole type
 #include <vector>
 
 #include "solver.h"  // kNumJoints

@@ -14,7 +14,7 @@ namespace scalehp {
 
 class ModelBuilder {
  public:
-  ModelBuilder(Graph& g, const Model& m) : g(g), m(m) {}
+  ModelBuilder(Graph& graph, const Model& model) : g(graph), m(model) {}
 
   Graph& g;
   const Model& m;

@@ -194,9 +194,20 @@ std::vector<HandResult> Engine::run(const RgbImage& image, const Intrinsics<doub
 
 std::vector<HandResult> Engine::run_with_boxes(const RgbImage& image, const Intrinsics<double>& K,
                                                const std::vector<std::array<double, 4>>& boxes) {
-  for (const auto& b : boxes)
+  for (size_t i = 0; i < boxes.size(); ++i) {
+    const auto& b = boxes[i];
     for (double v : b)
       if (!std::isfinite(v)) throw InputError("run_with_boxes: a box holds a non-finite coordinate");
+    // Such a box overlaps no query, and took query 0's hand without a word.
+    const std::string box = "run_with_boxes: box " + std::to_string(i) + " [" + format_shortest(b[0]) + ", " +
+                            format_shortest(b[1]) + ", " + format_shortest(b[2]) + ", " +
+                            format_shortest(b[3]) + "]";
+    if (!(b[2] > b[0] && b[3] > b[1]))
+      throw InputError(box + " is empty or inverted (needs x1 > x0, y1 > y0)");
+    if (!(b[0] < image.width - 0.5 && b[2] > -0.5 && b[1] < image.height - 0.5 && b[3] > -0.5))
+      throw InputError(box + " lies wholly outside the " + std::to_string(image.width) + "x" +
+                       std::to_string(image.height) + " image");
+  }
   return run_image(image, K, &boxes);
 }
 

@@ -70,6 +70,10 @@ for h in "$prefix"/include/scalehp/*.h; do
   echo "#include <scalehp/$(basename "$h")>" | c++ -std=c++17 -x c++ -fsyntax-only $(pkg-config --cflags scalehp) - \
     2> "$work/err" || { cat "$work/err"; fail "the installed $(basename "$h") does not compile on its own"; }
 done
+# What a header declares is usable with it alone: to_json's nlohmann::json was an incomplete type.
+printf '#include <scalehp/scalehp.h>\nint main() { return int(scalehp::to_json(scalehp::HandResult{}).dump().size()); }\n' |
+  c++ -std=c++17 -x c++ -fsyntax-only $(pkg-config --cflags scalehp) - 2> "$work/err" ||
+  { cat "$work/err"; fail "to_json(HandResult) cannot be used with <scalehp/scalehp.h> alone"; }
 
 # The installed binary reads video through its installed module (lib/scalehp).
 /usr/bin/python3 - "$work/clip.avi" "$image" <<'PY'

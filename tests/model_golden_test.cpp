@@ -301,6 +301,29 @@ TEST(EngineRun, HasTensorIsWhetherTensorGivesAValue) {
   }
 }
 
+// An inverted, empty or off-image box overlaps no query: it took query 0's hand silently.
+TEST(EngineRun, OracleBoxesThatOverlapNothingAreRefused) {
+  std::ifstream f(kDir + "golden.json");
+  const auto K = nlohmann::json::parse(f)["K"];
+  const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+  const RgbImage image = load_image(kDir + "image.png");  // 118x75
+  Engine engine(Model::load(kDir + "model.safetensors"), keeping_all("cpu"));
+  EXPECT_EQ(engine.run_with_boxes(image, intr, {{10, 10, 40, 30}, {-20, 60, 1, 90}}).size(), 2u);
+  for (const auto& [box, said] : std::vector<std::pair<std::array<double, 4>, std::string>>{
+           {{100, 60, 0, 0}, "[100, 60, 0, 0] is empty or inverted (needs x1 > x0, y1 > y0)"},
+           {{10, 10, 10, 30}, "[10, 10, 10, 30] is empty or inverted (needs x1 > x0, y1 > y0)"},
+           {{200, 10, 240, 30}, "[200, 10, 240, 30] lies wholly outside the 118x75 image"},
+           {{10, -40, 40, -0.5}, "[10, -40, 40, -0.5] lies wholly outside the 118x75 image"},
+       }) {
+    try {
+      engine.run_with_boxes(image, intr, {{10, 10, 40, 30}, box});
+      ADD_FAILURE() << said;
+    } catch (const InputError& e) {
+      EXPECT_EQ(std::string(e.what()), "run_with_boxes: box 1 " + said);
+    }
+  }
+}
+
 TEST(EngineRun, ChooseBackendSaysWhichBackendAndDevice) {
   const BackendChoice cpu = choose_backend("cpu", "");
   EXPECT_FALSE(cpu.vulkan);
