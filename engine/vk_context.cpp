@@ -286,9 +286,10 @@ uint32_t choose_device(const std::vector<DeviceInfo>& infos, const std::string& 
     bool digits =
         std::all_of(want.begin(), want.end(), [](char c) { return std::isdigit((unsigned char)c); });
     if (digits) {
-      // Compared as text past 9 digits: std::stoul threw std::out_of_range ("error: stoul")
-      // for a number beyond an unsigned long.
-      const unsigned long i = want.size() <= 9 ? std::stoul(want) : ~0ul;
+      // Past 9 significant digits no device has the index: std::stoul threw std::out_of_range
+      // ("error: stoul") for a number beyond an unsigned long.
+      const size_t lead = std::min(want.find_first_not_of('0'), want.size() - 1);
+      const unsigned long i = want.size() - lead <= 9 ? std::stoul(want.substr(lead)) : ~0ul;
       if (i >= infos.size())
         throw InputError("device " + want + " does not exist (" + std::to_string(infos.size()) + " device" +
                          (infos.size() == 1 ? "" : "s") + "; see `scalehp devices`)");

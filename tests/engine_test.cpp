@@ -238,6 +238,8 @@ TEST(Context, DevicesTheShadersCannotRunOnAreSaidAndSkipped) {
     }
   }
   EXPECT_EQ(choose_device(three, "000000002"), 2u);
+  EXPECT_EQ(choose_device(three, "00000000000000000001"), 1u);
+  EXPECT_EQ(choose_device(three, "0"), 0u);
 }
 
 TEST(Arena, AlignsRangesAndRefusesOverflow) {
