@@ -17,7 +17,7 @@ void copy_to(const std::string& s, char* err, size_t err_size) {
 }
 
 // std::cerr's buffer, put in front of the one it had the first time a decode ran,
-// and left there: text that a thread writes while it decodes (held_ set) is held
+// and left there: text that a thread writes while it decodes (`held` set) is held
 // for that decode, and every other thread's goes straight on. Swapping std::cerr's
 // buffer for each decode, as this did, took every thread's writes to std::cerr
 // while it lasted: an application's log lines became an image's "reason" or were
