@@ -5,6 +5,7 @@
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
+#include <filesystem>
 #include <map>
 #include <memory>
 #include <optional>
@@ -629,11 +630,13 @@ TEST(Context, PipelineCacheIsWrittenPerUser) {
     // ./relative/scalehp in the run's working directory.
     ScopedEnv cache("XDG_CACHE_HOME", "relative");
     ScopedEnv home("HOME", dir + "/home");
+    ScopedEnv mesa("MESA_SHADER_CACHE_DISABLE", "true");  // Mesa's own cache would take the relative one
     EXPECT_EQ(Context(ContextOptions{"", 0})
                   .pipeline_cache_path()
                   .rfind(dir + "/home/.cache/scalehp/pipelines-", 0),
               0u);
   }
+  EXPECT_FALSE(std::filesystem::exists("relative"));
   FILE* f = std::fopen(path.c_str(), "rb");
   ASSERT_NE(f, nullptr) << path;
   std::fseek(f, 0, SEEK_END);
