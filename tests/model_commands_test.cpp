@@ -24,6 +24,9 @@ namespace fs = std::filesystem;
 
 const std::string kGolden = std::string(SCALEHP_TEST_DATA) + "/golden/tiny/";
 const std::string kModel = kGolden + "model.safetensors";
+// For the tests that need plausible solves, which the tiny random-weight model does not give.
+const std::string kBundled = std::string(SCALEHP_SOURCE_DIR) + "/models/scalehp-small.safetensors";
+const std::string kSample = std::string(SCALEHP_SOURCE_DIR) + "/models/samples/two_hands.jpg";
 
 using scalehp::HostTensor;
 using scalehp::read_npy;
@@ -39,12 +42,14 @@ class ModelCommands : public scalehp::test::CliTest {};
 TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
   const fs::path data = dir_ / "set";
   fs::create_directories(data / "rgb");
+  // The bundled model on its sample: the tiny random model's solves on its image are
+  // degenerate or no hand at all, which a ground truth may not hold.
   const std::string img = (data / "rgb" / "00000000.jpg").string();
-  ASSERT_TRUE(cv::imwrite(img, cv::imread(kGolden + "image.png")));
-  const nlohmann::json K = {{129.8, 0, 58.5}, {0, 129.8, 37}, {0, 0, 1}};
+  fs::copy_file(kSample, img);
+  const nlohmann::json K = {{408.0603, 0, 269.9066}, {0, 416.1958, 205.2437}, {0, 0, 1}};
   std::ofstream(data / "K.json") << nlohmann::json::array({K}).dump();
-  const CliRun inf = run("infer '" + img + "' --model '" + kModel + "' --K-json '" + (data / "K.json").string() +
-                         "' --backend cpu --json");
+  const CliRun inf = run("infer '" + img + "' --model '" + kBundled + "' --K-json '" +
+                         (data / "K.json").string() + "' --backend cpu --json");
   ASSERT_EQ(inf.rc, 0) << inf.err;
   nlohmann::json hands = nlohmann::json::array();
   size_t implausible = 0;
@@ -56,7 +61,8 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
     }
   ASSERT_GE(hands.size(), 1u);
   std::ofstream(data / "hands.json") << nlohmann::json::array({hands}).dump();
-  const CliRun ev = run("eval --model '" + kModel + "' --data '" + data.string() + "' --backend cpu --json");
+  const CliRun ev =
+      run("eval --model '" + kBundled + "' --data '" + data.string() + "' --backend cpu --json");
   ASSERT_EQ(ev.rc, 0) << ev.err;
   const nlohmann::json j = nlohmann::json::parse(ev.out);
   EXPECT_EQ(j["count"].get<size_t>(), hands.size());
@@ -68,7 +74,7 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
   // Each hand is matched to its own answer: none degenerate, and the implausible ones counted.
   EXPECT_EQ(j["degenerate_hands"].get<size_t>(), 0u);
   EXPECT_EQ(j["implausible_hands"].get<size_t>(), implausible);
-  // The scale error is |s - s*(joints_cam)|: the untrained model's J_rel is not
+  // The scale error is |s - s*(joints_cam)|: the model's J_rel is not exactly
   // IMR-normalized, so it is not 0, but it must be a finite number of millimetres.
   EXPECT_TRUE(std::isfinite(j["scale_l1_mm"].get<double>()));
   // Recall by COCO box-area class: 1 for every class that has hands, null for the others.
@@ -85,16 +91,18 @@ TEST_F(ModelCommands, EvalOfTheModelsOwnAnswersIsExact) {
   }
   // A large hand mostly outside the image that nothing can match: missed, in its class (one
   // wholly outside is refused: no detector can find it).
-  hands.push_back({{"xyz", hands[0]["xyz"]}, {"uv", hands[0]["uv"]}, {"box", {100, 60, 220, 160}}});
+  hands.push_back({{"xyz", hands[0]["xyz"]}, {"uv", hands[0]["uv"]}, {"box", {480, 380, 760, 660}}});
   std::ofstream(data / "hands.json") << nlohmann::json::array({hands}).dump();
-  const CliRun miss = run("eval --model '" + kModel + "' --data '" + data.string() + "' --backend cpu --json");
+  const CliRun miss =
+      run("eval --model '" + kBundled + "' --data '" + data.string() + "' --backend cpu --json");
   ASSERT_EQ(miss.rc, 0) << miss.err;
   const nlohmann::json m = nlohmann::json::parse(miss.out);
   EXPECT_DOUBLE_EQ(m["det_recall"].get<double>(), double(hands.size() - 1) / double(hands.size()));
   const double large = double(present.count("large"));
   EXPECT_DOUBLE_EQ(m["det_recall_large"].get<double>(), large / (large + 1));
   // Without --model, eval takes $SCALEHP_MODEL (else the bundled model), as infer does.
-  const CliRun env = run("eval --data '" + data.string() + "' --backend cpu --json", "SCALEHP_MODEL='" + kModel + "'");
+  const CliRun env =
+      run("eval --data '" + data.string() + "' --backend cpu --json", "SCALEHP_MODEL='" + kBundled + "'");
   ASSERT_EQ(env.rc, 0) << env.err;
   EXPECT_EQ(nlohmann::json::parse(env.out), m);
   // A $SCALEHP_MODEL that is not there is the user's file, not "the bundled model".
@@ -264,12 +272,12 @@ TEST_F(ModelCommands, OracleBoxesAndGroundTruthParts) {
   const fs::path data = dir_ / "shifted";
   fs::create_directories(data / "rgb");
   const std::string img = (data / "rgb" / "00000000.jpg").string();
-  ASSERT_TRUE(cv::imwrite(img, cv::imread(kGolden + "image.png")));
-  const double fx = 129.8, cx = 58.5, cy = 37;
+  fs::copy_file(kSample, img);  // the bundled model's sample, as in EvalOfTheModelsOwnAnswersIsExact
+  const double fx = 408.0603, cx = 269.9066, cy = 205.2437;
   const nlohmann::json K = {{fx, 0, cx}, {0, fx, cy}, {0, 0, 1}};
   std::ofstream(data / "K.json") << nlohmann::json::array({K}).dump();
-  const CliRun inf = run("infer '" + img + "' --model '" + kModel + "' --K-json '" + (data / "K.json").string() +
-                         "' --backend cpu --json");
+  const CliRun inf = run("infer '" + img + "' --model '" + kBundled + "' --K-json '" +
+                         (data / "K.json").string() + "' --backend cpu --json");
   ASSERT_EQ(inf.rc, 0) << inf.err;
   const double shift[3] = {0.02, -0.01, 0.25};
   nlohmann::json hands = nlohmann::json::array();
@@ -287,7 +295,8 @@ TEST_F(ModelCommands, OracleBoxesAndGroundTruthParts) {
   ASSERT_GE(hands.size(), 1u);
   std::ofstream(data / "hands.json") << nlohmann::json::array({hands}).dump();
   auto eval = [&](const std::string& extra) {
-    const CliRun ev = run("eval --model '" + kModel + "' --data '" + data.string() + "' --backend cpu --json " + extra);
+    const CliRun ev =
+        run("eval --model '" + kBundled + "' --data '" + data.string() + "' --backend cpu --json " + extra);
     EXPECT_EQ(ev.rc, 0) << extra << ": " << ev.err;
     return ev.rc == 0 ? nlohmann::json::parse(ev.out) : nlohmann::json::object();
   };

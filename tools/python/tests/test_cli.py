@@ -111,8 +111,10 @@ def test_infer_prints_spec_fields_and_rejects_bad_input(tmp_path):
 def test_train_resumes_exports_and_evaluates(tmp_path):
     from scalehp_ref.stickdata import write_dataset
     write_dataset(str(tmp_path / "d"), 6, seed=2, size=(96, 72))
+    # Seed 1: after 2 detector steps some query must overlap a hand by IoU 0.1 for stage 2 to
+    # have hands; at the default seed none does since the fusion block's fix (seeds 1-5 do).
     args = ["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "run"), "--config", "tiny",
-            "--batch", "2", "--hand-batch", "4"]
+            "--batch", "2", "--hand-batch", "4", "--seed", "1"]
     run(*args, "--det-steps", "2", "--hand-steps", "0")
     # stage 2's budget may change on a resume until stage 2 has begun
     p = run(*args, "--det-steps", "2", "--hand-steps", "2", "--export", str(tmp_path / "m.safetensors"))

@@ -70,13 +70,18 @@ def test_an_endless_device_is_refused_not_read_forever():
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
         lines = [ln for ln in r.stderr.splitlines() if not ln.startswith("backend: ")]
         assert r.returncode == 2 and lines == ["error: /dev/zero: the image file is empty"], (cmd[0], r.stderr)
-    with open(os.path.join(ROOT, "models", "samples", "one_hand.jpg"), "rb") as f:
+    sample = os.path.join(ROOT, "models", "samples", "one_hand.jpg")
+    with open(sample, "rb") as f:
         image = f.read()
+    infer = [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", model,
+             "--K", "500,500,191.5,255.5", "--image"]
+    as_file = subprocess.run(infer + [sample], capture_output=True, timeout=120)
+    assert as_file.returncode == 0, as_file.stderr
     for stdin in ("/dev/stdin", "-"):  # a pipe, read to its end; "-" is standard input too
-        ref = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model",
-                              model, "--image", stdin, "--K", "500,500,191.5,255.5"], input=image, capture_output=True,
-                             timeout=120)
-        assert ref.returncode == 0 and len(json.loads(ref.stdout)["hands"]) == 2, (stdin, ref.stderr)
+        ref = subprocess.run(infer + [stdin], input=image, capture_output=True, timeout=120)
+        # the same answer as from the file itself, whatever the model finds
+        assert ref.returncode == 0 and json.loads(ref.stdout)["hands"] == json.loads(as_file.stdout)["hands"], \
+            (stdin, ref.stderr)
 
 
 def test_a_file_over_2_gib_is_refused_by_its_size_by_both_tools(tmp_path):
