@@ -128,26 +128,26 @@ void CpuBackend::run() {
   ran_ = true;
 }
 
-bool CpuBackend::readable(const std::string& name) const {
-  if (!graph_.has(name)) return false;
-  const TensorId id = graph_.find(name);
+std::string CpuBackend::unreadable(TensorId id) const {
   const GraphTensor& t = graph_.tensor(id);
-  if (t.kind == GraphTensor::Weight) return true;
+  if (t.kind == GraphTensor::Weight) return "";
   if (size_t(id) >= values_.size() || (t.kind == GraphTensor::Input ? !set_[size_t(id)] : !ran_))
-    return false;
-  return !(size_t(id) < released_.size() && released_[size_t(id)]);
+    return "tensor '" + t.name + "' has no value yet (run the graph first)";
+  if (size_t(id) < released_.size() && released_[size_t(id)])
+    return "tensor '" + t.name +
+           "' is an intermediate whose memory a later tensor reused; keep_all keeps every tensor readable";
+  return "";
+}
+
+bool CpuBackend::readable(const std::string& name) const {
+  return graph_.has(name) && unreadable(graph_.find(name)).empty();
 }
 
 HostTensor CpuBackend::read(const std::string& name) {
-  TensorId id = graph_.find(name);
+  const TensorId id = graph_.find(name);
   const GraphTensor& t = graph_.tensor(id);
   if (t.kind == GraphTensor::Weight) return t.value;
-  if (size_t(id) >= values_.size() || (t.kind == GraphTensor::Input ? !set_[size_t(id)] : !ran_))
-    throw Error("tensor '" + name + "' has no value yet (run the graph first)");
-  if (size_t(id) < released_.size() && released_[size_t(id)])
-    throw Error("tensor '" + name +
-                "' is an intermediate whose memory a later tensor reused; keep_all keeps "
-                "every tensor readable");
+  if (const std::string why = unreadable(id); !why.empty()) throw Error(why);
   return values_[size_t(id)];
 }
 

@@ -39,6 +39,8 @@ class CpuBackend : public Backend {
 
  private:
   void plan();
+  // Why read() of the tensor fails now, or "" when it gives a value.
+  std::string unreadable(TensorId id) const;
 
   const Graph& graph_;
   CpuOptions options_;

@@ -485,35 +485,34 @@ void VulkanBackend::run() {
   submit();
 }
 
-bool VulkanBackend::readable(const std::string& name) const {
-  if (!graph_.has(name)) return false;
-  const TensorId id = graph_.find(name);
+std::string VulkanBackend::unreadable(TensorId id) const {
   const GraphTensor& t = graph_.tensor(id);
-  if (t.kind == GraphTensor::Weight) return true;
-  if (!act_ || planned_version_ != graph_.version()) return false;
-  if (t.kind == GraphTensor::Input && !input_set_[size_t(id)]) return false;
-  if (!readable_[size_t(id)]) return false;
-  return !(shared_ && t.kind == GraphTensor::Intermediate && ranges_[size_t(id)].arena == act_ &&
-           ranges_[size_t(id)].offset < shared_->overwritten_below(const_cast<VulkanBackend*>(this)));
+  const std::string& name = t.name;
+  if (t.kind == GraphTensor::Weight) return "";
+  if (!act_ || planned_version_ != graph_.version())
+    return "tensor '" + name + "' has no value yet (run the graph first)";
+  if (t.kind == GraphTensor::Input && !input_set_[size_t(id)]) return "input '" + name + "' has not been set";
+  if (!readable_[size_t(id)])
+    return "tensor '" + name +
+           "' was overwritten: its memory is reused later in the graph (mark it with "
+           "Graph::keep or run with VulkanOptions::keep_all)";
+  if (shared_ && t.kind == GraphTensor::Intermediate && ranges_[size_t(id)].arena == act_ &&
+      ranges_[size_t(id)].offset < shared_->overwritten_below(const_cast<VulkanBackend*>(this)))
+    return "tensor '" + name +
+           "' was overwritten: another graph that shares the activation arena ran after this one (read "
+           "it before running the other graph, or run with VulkanOptions::keep_all)";
+  return "";
+}
+
+bool VulkanBackend::readable(const std::string& name) const {
+  return graph_.has(name) && unreadable(graph_.find(name)).empty();
 }
 
 HostTensor VulkanBackend::read(const std::string& name) {
-  TensorId id = graph_.find(name);
+  const TensorId id = graph_.find(name);
   const GraphTensor& t = graph_.tensor(id);
   if (t.kind == GraphTensor::Weight) return t.value;
-  if (!act_ || planned_version_ != graph_.version())
-    throw Error("tensor '" + name + "' has no value yet (run the graph first)");
-  if (t.kind == GraphTensor::Input && !input_set_[size_t(id)])
-    throw Error("input '" + name + "' has not been set");
-  if (!readable_[size_t(id)])
-    throw Error("tensor '" + name +
-                "' was overwritten: its memory is reused later in the graph (mark it with "
-                "Graph::keep or run with VulkanOptions::keep_all)");
-  if (shared_ && t.kind == GraphTensor::Intermediate && ranges_[size_t(id)].arena == act_ &&
-      ranges_[size_t(id)].offset < shared_->overwritten_below(this))
-    throw Error("tensor '" + name +
-                "' was overwritten: another graph that shares the activation arena ran after this one (read "
-                "it before running the other graph, or run with VulkanOptions::keep_all)");
+  if (const std::string why = unreadable(id); !why.empty()) throw Error(why);
   HostTensor h(t.shape, t.dtype);
   download(ranges_[size_t(id)], h.bytes.data(), h.nbytes());
   return h;

@@ -201,6 +201,8 @@ class VulkanBackend : public Backend {
 
  private:
   void plan();
+  // Why read() of the tensor fails now, or "" when it gives a value.
+  std::string unreadable(TensorId id) const;
   // Points the activation ranges at the arena they live in now.
   void bind();
   void record();

@@ -74,6 +74,10 @@ double box_iou(const Box& a, const Box& b) {
   return uni > 0 ? inter / uni : 0.0;
 }
 
+bool box_outside_image(const Box& b, int width, int height) {
+  return !(b[0] < width - 0.5 && b[2] > -0.5 && b[1] < height - 0.5 && b[3] > -0.5);
+}
+
 std::vector<double> pck_thresholds() {
   // numpy.linspace: start + k * (range / (n - 1)), last value exactly the end.
   std::vector<double> t(kPckSteps);

@@ -54,6 +54,9 @@ PoseErrors pose_errors(const Joints3d& gt, const Joints3d& pred);
 // Axis-aligned box x0, y0, x1, y1 (pixels).
 using Box = std::array<double, 4>;
 double box_iou(const Box& a, const Box& b);
+// Whether the box lies wholly outside a width×height image, whose pixels' edges run from
+// -0.5 to width - 0.5 (SPEC §2): no detector can find such a hand, and no query overlaps it.
+bool box_outside_image(const Box& b, int width, int height);
 
 // PCK thresholds as FreiHAND's get_measures(0.0, 0.05, 100): numpy's
 // linspace(0, 0.05, 100) in metres; a joint is correct when its error <= t.

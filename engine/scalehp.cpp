@@ -13,6 +13,7 @@
 #include "detection_filter.h"
 #include "error.h"
 #include "hand_decoder.h"
+#include "metrics.h"
 #include "number_text.h"
 #include "solver.h"
 #include "topk.h"
@@ -204,7 +205,7 @@ std::vector<HandResult> Engine::run_with_boxes(const RgbImage& image, const Intr
                             format_shortest(b[3]) + "]";
     if (!(b[2] > b[0] && b[3] > b[1]))
       throw InputError(box + " is empty or inverted (needs x1 > x0, y1 > y0)");
-    if (!(b[0] < image.width - 0.5 && b[2] > -0.5 && b[1] < image.height - 0.5 && b[3] > -0.5))
+    if (box_outside_image(b, image.width, image.height))
       throw InputError(box + " lies wholly outside the " + std::to_string(image.width) + "x" +
                        std::to_string(image.height) + " image");
   }

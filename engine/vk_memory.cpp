@@ -19,6 +19,10 @@ void* BufferRange::mapped() const {
 
 static std::string mib(uint64_t b) { return std::to_string((b + (1 << 20) - 1) >> 20) + " MiB"; }
 
+std::string size_text(uint64_t bytes) {
+  return bytes >= (uint64_t(1) << 20) ? mib(bytes) : std::to_string((bytes + 1023) / 1024) + " KiB";
+}
+
 Arena::Arena(Context& ctx, uint64_t bytes, std::string name, bool host_access)
     : ctx_(ctx), name_(std::move(name)) {
   size_ = align_up(std::max<uint64_t>(bytes, 16), ctx.alignment());

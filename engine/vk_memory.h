@@ -16,6 +16,10 @@ namespace scalehp {
 class Context;
 class Arena;
 
+// "143 MiB": bytes in MiB, rounded up, for messages; below a MiB "300 KiB" (rounded up), so
+// that a small limit is not printed as "1 MiB".
+std::string size_text(uint64_t bytes);
+
 struct BufferRange {
   Arena* arena = nullptr;
   uint64_t offset = 0;

@@ -6,17 +6,6 @@
 
 namespace scalehp {
 
-namespace {
-
-// "143 MiB", or "300 KiB" below a MiB, rounded up: a limit is not printed as 0.
-std::string size_text(uint64_t bytes) {
-  const bool mib = bytes >= (uint64_t(1) << 20);
-  const uint64_t unit = mib ? uint64_t(1) << 20 : 1024;
-  return std::to_string((bytes + unit - 1) / unit) + (mib ? " MiB" : " KiB");
-}
-
-}  // namespace
-
 static constexpr uint32_t kQueriesPerPool = 256;
 static constexpr uint32_t kSetsPerPool = 64;
 static constexpr uint32_t kDescriptorsPerPool = kSetsPerPool * 8;  // of each type

@@ -67,8 +67,8 @@ thread_local std::string* ThreadHeldCerr::held = nullptr;
 // Held here, it becomes that error's reason; only the decoding thread's text is.
 class CerrCapture {
  public:
-  CerrCapture() : on_(ThreadHeldCerr::get() != nullptr) {
-    if (on_) ThreadHeldCerr::held = &text_;
+  CerrCapture() {
+    if (ThreadHeldCerr::get()) ThreadHeldCerr::held = &text_;
   }
   ~CerrCapture() { ThreadHeldCerr::held = nullptr; }
   CerrCapture(const CerrCapture&) = delete;
@@ -107,7 +107,6 @@ class CerrCapture {
     return s;
   }
 
-  const bool on_;
   std::string text_;
 };
 

@@ -288,8 +288,7 @@ nlohmann::json eval_model(const ModelEvalOptions& o, MetricAccumulator& acc) {
     // A given box wholly off its image is a hand no detector can find (and --oracle-boxes
     // decoded some query for it, counted as found).
     for (const GtHand& g : gt[i])
-      if (!g.where.empty() &&
-          !(g.box[0] < img.width - 0.5 && g.box[2] > -0.5 && g.box[1] < img.height - 0.5 && g.box[3] > -0.5))
+      if (!g.where.empty() && box_outside_image(g.box, img.width, img.height))
         throw InputError(g.where + ": lies wholly outside its " + std::to_string(img.width) + "x" +
                          std::to_string(img.height) + " image");
     std::vector<HandResult> hands;
