@@ -463,15 +463,22 @@ Graph build_decoder_graph(const Model& m, const DetectorLevels& lv) {
                                "dec_layer" + n + "_sine");
     const TensorId qpos = b.mlp(sine, "transformer.decoder.ref_point_head", 2 * d, d, d, 2);
     tgt = decoder_layer(b, tgt, qpos, ref, memory, text, shapes, "transformer.decoder.layers." + n, c, Q);
-    // Box refinement with the box head of this layer (shared weights in the
-    // public checkpoint, stored once per layer name).
-    const TensorId delta = b.mlp(tgt, "bbox_embed." + n, d, d, 4, 3);
-    const TensorId inv = b.op("inverse_sigmoid", {ref}, {}, "dec_layer" + n + "_ref_logit");
-    ref = b.op("sigmoid", {b.add(delta, inv, "dec_layer" + n + "_box_logit")}, {}, "dec_layer" + n + "_boxes");
     const TensorId hidden = b.layernorm(tgt, "transformer.decoder.norm", d, kNoTensor, "dec_layer" + n + "_hidden");
+    // The box head of this layer (shared weights in the public checkpoint,
+    // stored once per layer name), from the layer's input reference, twice as
+    // in Grounding DINO: on the raw output it refines the reference the next
+    // layer and a kept hand start from; on the normalized output it gives the
+    // box that is scored, suppressed and reported.
+    const std::string bbox = "bbox_embed." + n;
+    const TensorId inv = b.op("inverse_sigmoid", {ref}, {}, "dec_layer" + n + "_ref_logit");
+    const TensorId refined = b.add(b.mlp(tgt, bbox, d, d, 4, 3), inv, "dec_layer" + n + "_reference_logit");
+    const TensorId box = b.add(b.mlp(hidden, bbox, d, d, 4, 3), inv, "dec_layer" + n + "_box_logit");
+    ref = b.op("sigmoid", {refined}, {}, "dec_layer" + n + "_references");
+    const TensorId boxes = b.op("sigmoid", {box}, {}, "dec_layer" + n + "_boxes");
     const TensorId logits = b.op("linear", {hidden, text, kNoTensor, kNoTensor}, {{"act", "none"}},
                                  "dec_layer" + n + "_logits");
     g.keep(ref);
+    g.keep(boxes);
     g.keep(hidden);
     g.keep(logits);
   }

@@ -6,8 +6,8 @@
 //                      for every image token
 //   (CPU)           top-num_queries over the tokens' best text logit
 //   decoder graph:  the selected tokens' reference boxes (enc_output, box head,
-//                   proposals) -> decoder_layer × N, each with its box refinement
-//                   and contrastive logits
+//                   proposals) -> decoder_layer × N, each with its box head
+//                   (the refined reference and the box) and contrastive logits
 //   (CPU)           score filter + NMS (engine/detection_filter.h)
 //
 // Top-k and the filter run on the CPU between graph runs: they produce index
@@ -53,7 +53,8 @@ int decoder_queries(const ModelConfig& c, const DetectorLevels& levels);
 // invalid) and "selected_proposals" [Q, 4]. Kept outputs:
 // "enc_selected_coord_unsig" [Q, 4] (proposal + box head, logit space, +inf at
 // invalid proposals), "dec_reference" [Q, 4] (its sigmoid), and per layer i
-// dec_layer{i}_hidden [Q, d], dec_layer{i}_boxes [Q, 4], dec_layer{i}_logits [Q, T].
+// dec_layer{i}_hidden [Q, d], dec_layer{i}_references [Q, 4] (the refined
+// reference boxes), dec_layer{i}_boxes [Q, 4] (the boxes), dec_layer{i}_logits [Q, T].
 Graph build_decoder_graph(const Model& m, const DetectorLevels& levels);
 
 // The proposals of every token in logit space, [S, 4]: centre at the cell's

@@ -213,7 +213,8 @@ Graph build_hand_decoder_graph(const Model& m, const DetectorLevels& lv, int K) 
   return g;
 }
 
-HandDecoderInputs hand_decoder_inputs(const Model& m, const HostTensor& instances, const HostTensor& boxes) {
+HandDecoderInputs hand_decoder_inputs(const Model& m, const HostTensor& instances,
+                                      const HostTensor& references) {
   const ModelConfig& c = m.config();
   const int d = c.hidden_dim, K = int(instances.dim(0));
   const HandTokenLayout t = hand_token_layout(c, K);
@@ -228,8 +229,8 @@ HandDecoderInputs hand_decoder_inputs(const Model& m, const HostTensor& instance
     for (int j = 0; j < d; ++j)
       in.tokens.f32()[int64_t(row) * d + j] = instances.f32()[int64_t(k) * d + j] + (embed ? embed[j] : 0.f);
     for (int j = 0; j < 2; ++j) {
-      in.ref_xy.f32()[row * 2 + j] = boxes.f32()[k * 4 + j];
-      in.ref_wh.f32()[row * 2 + j] = boxes.f32()[k * 4 + 2 + j];
+      in.ref_xy.f32()[row * 2 + j] = references.f32()[k * 4 + j];
+      in.ref_wh.f32()[row * 2 + j] = references.f32()[k * 4 + 2 + j];
     }
   };
   for (int k = 0; k < K; ++k) {

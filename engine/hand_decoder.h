@@ -45,6 +45,7 @@ struct HandDecoderInputs {
 // The initial tokens of SPEC §5 for K hands, from each hand's final decoder
 // hidden state Q̃ [K, d] and reference box R̃ [K, 4] (cx, cy, w, h):
 // q_s = Q̃, Q2D = Q̃ + E2D, Q3D = Q̃ + E3D, every token starting at R̃.
-HandDecoderInputs hand_decoder_inputs(const Model& m, const HostTensor& instances, const HostTensor& boxes);
+HandDecoderInputs hand_decoder_inputs(const Model& m, const HostTensor& instances,
+                                      const HostTensor& references);
 
 }  // namespace scalehp

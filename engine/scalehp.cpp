@@ -327,6 +327,7 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
   keep(*decoder_, "dec_reference");
   const HostTensor& hidden = keep(*decoder_, "dec_layer" + last_dec + "_hidden");
   const HostTensor& boxes = keep(*decoder_, "dec_layer" + last_dec + "_boxes");
+  const HostTensor& references = keep(*decoder_, "dec_layer" + last_dec + "_references");
   const HostTensor& dec_logits = keep(*decoder_, "dec_layer" + last_dec + "_logits");
   times_.decoder = ms_since(t);
 
@@ -377,12 +378,12 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
   // Hand decoder graph, batched over the K kept hands.
   t = Clock::now();
   const int K = int(kept.size()), J = c.hand.num_joints;
-  HostTensor instances({K, d}), kept_boxes({K, 4});
+  HostTensor instances({K, d}), kept_references({K, 4});
   for (int k = 0; k < K; ++k) {
     std::memcpy(instances.f32() + k * d, hidden.f32() + int64_t(kept[size_t(k)]) * d, size_t(d) * 4);
-    std::memcpy(kept_boxes.f32() + k * 4, boxes.f32() + kept[size_t(k)] * 4, 16);
+    std::memcpy(kept_references.f32() + k * 4, references.f32() + kept[size_t(k)] * 4, 16);
   }
-  const HandDecoderInputs hin = hand_decoder_inputs(*model_, instances, kept_boxes);
+  const HandDecoderInputs hin = hand_decoder_inputs(*model_, instances, kept_references);
   Stage& hs = hand_stage(K);
   hs.backend->set_input("memory", memory);
   hs.backend->set_input("tokens", hin.tokens);
@@ -462,7 +463,8 @@ std::vector<std::string> Engine::stage_tensor_names() const {
        {"enc_output_memory", "enc_logits", "topk_indices", "enc_selected_coord_unsig", "dec_reference"})
     n.push_back(s);
   for (int i = 0; i < c.dec_layers; ++i)
-    for (const char* s : {"_hidden", "_boxes", "_logits"}) n.push_back("dec_layer" + std::to_string(i) + s);
+    for (const char* s : {"_hidden", "_references", "_boxes", "_logits"})
+      n.push_back("dec_layer" + std::to_string(i) + s);
   n.push_back("kept_indices");
   if (last_K_ > 0) {
     for (int i = 0; i < c.hand.layers; ++i)

@@ -124,7 +124,7 @@ TEST_F(GoldenTiny, EveryStageMatchesTheReference) {
   const ModelConfig& c = model_->config();
   // The backbone levels, enc_src, enc_pos, enc_output_memory, enc_logits, every layer's tensors,
   // j2d/j3d/scale.
-  EXPECT_EQ(compared, int(c.backbone.out_indices.size()) + 4 + 2 * c.enc_layers + 3 * c.dec_layers +
+  EXPECT_EQ(compared, int(c.backbone.out_indices.size()) + 4 + 2 * c.enc_layers + 4 * c.dec_layers +
                           2 * c.hand.layers + 3);
 }
 
@@ -156,6 +156,61 @@ TEST_F(GoldenTiny, FinalHandsMatchWithinAHundredthOfAMillimetre) {
         EXPECT_NEAR(h.joints_cam[size_t(j)][size_t(a)], ref[k]["joints_cam"][j][a].get<double>(), 1e-5)
             << "hand " << k << " joint " << j << " axis " << a << " (metres)";
     }
+  }
+}
+
+// Grounding DINO's box head, applied twice per decoder layer from the layer's
+// input reference: on the normalized output (dec_layer{i}_hidden) it gives the
+// box that is scored and reported; on the raw output, the reference the next
+// layer starts from. Recomputed here in double from the weights.
+TEST_F(GoldenTiny, BoxesAreTheBoxHeadOnTheNormalizedOutputFromTheLayersInputReference) {
+  const ModelConfig& c = model_->config();
+  const int d = c.hidden_dim;
+  auto logit = [](double p) { return std::log(std::max(p, 1e-5) / std::max(1 - p, 1e-5)); };
+  HostTensor ref_in = engine_->tensor("dec_reference");
+  for (int i = 0; i < c.dec_layers; ++i) {
+    const std::string n = std::to_string(i), p = "bbox_embed." + n + ".layers.";
+    const HostTensor hidden = engine_->tensor("dec_layer" + n + "_hidden");
+    const HostTensor boxes = engine_->tensor("dec_layer" + n + "_boxes");
+    const HostTensor refs = engine_->tensor("dec_layer" + n + "_references");
+    const int Q = int(hidden.dim(0));
+    ASSERT_EQ(boxes.numel(), int64_t(Q) * 4);
+    double worst = 0, apart = 0;
+    for (int q = 0; q < Q; ++q) {
+      std::vector<double> x(hidden.f32() + int64_t(q) * d, hidden.f32() + int64_t(q + 1) * d);
+      for (int l = 0; l < 3; ++l) {
+        const int out = l == 2 ? 4 : d;
+        const HostTensor w = model_->weight(p + std::to_string(l) + ".weight", {out, d});
+        const HostTensor b = model_->weight(p + std::to_string(l) + ".bias", {out});
+        std::vector<double> y(static_cast<size_t>(out));
+        for (int o = 0; o < out; ++o) {
+          double s = b.f32()[o];
+          for (int k = 0; k < d; ++k) s += double(w.f32()[int64_t(o) * d + k]) * x[size_t(k)];
+          y[size_t(o)] = l == 2 ? s : std::max(s, 0.0);
+        }
+        x = y;
+      }
+      for (int a = 0; a < 4; ++a) {
+        const double want = 1 / (1 + std::exp(-(x[size_t(a)] + logit(ref_in.f32()[q * 4 + a]))));
+        worst = std::max(worst, std::abs(boxes.f32()[q * 4 + a] - want));
+        apart = std::max(apart, double(std::abs(boxes.f32()[q * 4 + a] - refs.f32()[q * 4 + a])));
+      }
+    }
+    EXPECT_LE(worst, 1e-5) << "layer " << i;
+    // The two differ by the decoder norm's effect (about 1e-3 here), far above
+    // the fp32 noise the first bound allows: the check tells them apart.
+    EXPECT_GT(apart, 1e-4) << "layer " << i;
+    ref_in = refs;
+  }
+  // A hand reports its query's box, in pixels.
+  const HostTensor boxes = engine_->tensor("dec_layer" + std::to_string(c.dec_layers - 1) + "_boxes");
+  const std::vector<int> kept = ints(engine_->tensor("kept_indices"));
+  ASSERT_EQ(kept.size(), hands_->size());
+  const double W = image_->width, H = image_->height;
+  for (size_t k = 0; k < kept.size(); ++k) {
+    const float* b = boxes.f32() + kept[k] * 4;
+    EXPECT_NEAR((*hands_)[k].box[0], (b[0] - b[2] / 2) * W - 0.5, 1e-3);
+    EXPECT_NEAR((*hands_)[k].box[3], (b[1] + b[3] / 2) * H - 0.5, 1e-3);
   }
 }
 
@@ -615,8 +670,8 @@ TEST(BundledModel, CpuMemoryReuseChangesNoBit) {
         for (int ax = 0; ax < 3; ++ax)
           EXPECT_EQ(a[k].joints_cam[size_t(j)][size_t(ax)], b[k].joints_cam[size_t(j)][size_t(ax)]) << name;
     }
-    for (const char* t :
-         {"enc_layer0_memory", "enc_logits", "dec_reference", "dec_layer1_boxes", "hand_j2d"}) {
+    for (const char* t : {"enc_layer0_memory", "enc_logits", "dec_reference", "dec_layer1_references",
+                          "dec_layer1_boxes", "hand_j2d"}) {
       const HostTensor x = all.tensor(t), y = reuse.tensor(t);
       ASSERT_EQ(x.bytes.size(), y.bytes.size()) << t;
       EXPECT_EQ(std::memcmp(x.bytes.data(), y.bytes.data(), x.bytes.size()), 0) << name << " " << t;

@@ -278,22 +278,30 @@ class Detector(nn.Module):
         tgt = tr.tgt_embed.weight[None, :nq].expand(b, -1, -1)
         refp = ref_unsig.sigmoid()
         dec = tr.decoder
-        hs, boxes, logits = [], [], []
+        hs, boxes, refs, logits = [], [], [], []
         for i, layer in enumerate(dec.layers):
             qpos = dec.ref_point_head(sine_embed_boxes(refp, d // 2))
             tgt = layer(tgt, qpos, refp[:, :, None, :].expand(-1, -1, len(shapes), -1),
                         memory, shapes, text)
-            new_ref = (self.bbox_embed[i](tgt) + inverse_sigmoid(refp)).sigmoid()
             h = dec.norm(tgt)
+            # As Grounding DINO: the box head on the layer's raw output refines the
+            # reference the next layer (and a kept hand's decoder) starts from; on its
+            # normalized output, from the same input reference, it gives the box that is
+            # scored, matched, suppressed and reported.
+            ref_logit = inverse_sigmoid(refp)
+            new_ref = (self.bbox_embed[i](tgt) + ref_logit).sigmoid()
+            box = (self.bbox_embed[i](h) + ref_logit).sigmoid()
             hs.append(h)
-            boxes.append(new_ref)
+            boxes.append(box)
+            refs.append(new_ref)
             logits.append(h @ text.transpose(1, 2))
             if capture is not None:
                 capture[f"dec_layer{i}_hidden"] = h
-                capture[f"dec_layer{i}_boxes"] = new_ref
+                capture[f"dec_layer{i}_references"] = new_ref
+                capture[f"dec_layer{i}_boxes"] = box
                 capture[f"dec_layer{i}_logits"] = logits[-1]
             refp = new_ref.detach()
-        return {"memory": memory, "shapes": shapes, "text": text, "hs": hs, "boxes": boxes,
+        return {"memory": memory, "shapes": shapes, "text": text, "hs": hs, "boxes": boxes, "refs": refs,
                 "logits": logits, "enc_logits": enc_sel_logits, "enc_boxes": enc_sel_boxes,
                 "enc_logits_all": enc_logits, "enc_selected_coord_unsig": enc_sel_coord}
 

@@ -77,7 +77,7 @@ class ScaleHP(nn.Module):
         require_finite(det["text"], f"enc_layer{enc}_text")
         require_finite(det["enc_logits_all"], "enc_logits")
         require_finite(det["enc_selected_coord_unsig"], "enc_selected_coord_unsig", inf_marks_invalid=True)
-        for key, name in (("hs", "hidden"), ("boxes", "boxes"), ("logits", "logits")):
+        for key, name in (("hs", "hidden"), ("boxes", "boxes"), ("refs", "references"), ("logits", "logits")):
             require_finite(det[key][-1], f"dec_layer{dec}_{name}")
         if oracle_boxes is None:
             kept, scores = filter_detections(det, self.cfg)
@@ -93,7 +93,7 @@ class ScaleHP(nn.Module):
             return []
         idx = torch.tensor(kept)
         q = det["hs"][-1][0, idx]
-        ref = det["boxes"][-1][0, idx]
+        ref = det["refs"][-1][0, idx]
         mem = det["memory"].expand(len(kept), -1, -1)
         outs = self.hand_decoder(q, ref, mem, det["shapes"], capture)
         last = outs[-1]
@@ -108,7 +108,7 @@ class ScaleHP(nn.Module):
             capture["joints_2d_px"] = j2d
             capture["t_norm"] = sol["t_norm"]
             capture["joints_cam"] = sol["joints_cam"]
-        boxes = box_cxcywh_to_xyxy(ref)
+        boxes = box_cxcywh_to_xyxy(det["boxes"][-1][0, idx])
         behind = joints_behind_camera(sol["joints_cam"], sol["degenerate"])
         hands = []
         for n, qi in enumerate(kept):

@@ -510,7 +510,7 @@ def joint_hand_loss(model, out, items, matches, cam=0.0, pa=0.0):
         return None, {}
     rows_t, qs_t = torch.tensor(rows), torch.tensor(qs)
     q = out["hs"][-1][rows_t, qs_t]
-    ref = out["boxes"][-1][rows_t, qs_t].detach()
+    ref = out["refs"][-1][rows_t, qs_t].detach()
     t = hand_target_tensors(hands)
     outs = model.hand_decoder(q, ref, out["memory"][rows_t], out["shapes"])
     return hand_loss(outs, t["uv_n"], t["xyz"], t["K"], t["size"], t["area"],
@@ -623,7 +623,7 @@ def build_hand_cache(model, data, bs=8, limit=None, min_iou=0.1, progress_every=
                 for q, gidx in zip(qi, gi):
                     t = data.items[i]["targets"][gidx]
                     inst.append({"mem": len(mem) - 1, "q": out["hs"][-1][b, q].clone(),
-                                 "ref": out["boxes"][-1][b, q].clone(),
+                                 "ref": out["refs"][-1][b, q].clone(),
                                  **hand_record(data.items[i], t)})
             if release:
                 for i in g:

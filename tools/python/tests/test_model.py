@@ -184,3 +184,27 @@ def test_gdino_swint_config_builds_public_sizes():
     assert sd["transformer.encoder.text_layers.0.linear1.weight"].shape == (1024, 256)
     assert sd["transformer.decoder.ref_point_head.layers.0.weight"].shape == (256, 512)
     assert sd["backbone.0.layers.0.blocks.0.attn.relative_position_bias_table"].shape == (169, 3)
+
+
+def test_decoder_boxes_are_the_box_head_on_the_normalised_output():
+    """As Grounding DINO: from each layer's input reference, the box head on the normalised
+    output gives the box (scored, matched, reported); on the raw output, the reference the next
+    layer and a kept hand start from. The box was the refined reference, which a converted
+    public checkpoint does not give."""
+    torch.manual_seed(7)
+    det = ScaleHP(get_config("tiny")).detector.eval()
+    with torch.no_grad():
+        det.transformer.decoder.norm.weight.uniform_(0.5, 2.0)
+        det.transformer.decoder.norm.bias.uniform_(-1, 1)
+        for head in det.bbox_embed:  # its last layer starts at zero
+            head.layers[-1].weight.normal_(0, 0.1)
+    rgb = torch.randn(3, 75, 118)
+    with torch.no_grad():
+        out = det(rgb[None])
+    ref_in = out["enc_selected_coord_unsig"].sigmoid()
+    for i, (h, box, ref) in enumerate(zip(out["hs"], out["boxes"], out["refs"])):
+        with torch.no_grad():
+            want = (det.bbox_embed[i](h) + inverse_sigmoid(ref_in)).sigmoid()
+        torch.testing.assert_close(box, want, rtol=0, atol=1e-6)
+        assert (box - ref).abs().max() > 1e-3, f"layer {i}: box and reference coincide"
+        ref_in = ref
