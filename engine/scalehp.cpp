@@ -22,6 +22,10 @@
 namespace scalehp {
 namespace {
 
+const char* const kBusy =
+    "this Engine is running an image on another thread; an Engine serves one call at a time "
+    "(use one Engine per thread: they can share a Model)";
+
 using Clock = std::chrono::steady_clock;
 double ms_since(Clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
@@ -248,6 +252,12 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
                                              const Intrinsics<double>& intrinsics,
                                              const std::vector<std::array<double, 4>>* oracle_boxes,
                                              const Selections* selections) {
+  // Two threads in one Engine would share its graphs, buffers and results: refuse the second.
+  if (running_.exchange(true)) throw Error(kBusy);
+  struct Done {
+    std::atomic<bool>& running;
+    ~Done() { running = false; }
+  } done{running_};
   check_intrinsics(intrinsics, width, height, "intrinsics");
   if (in.width < 1 || in.height < 1 || in.chw.size() != size_t(3) * size_t(in.width) * size_t(in.height))
     throw InputError("network input: " + std::to_string(in.chw.size()) + " values for a 3x" +
@@ -428,6 +438,7 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
 }
 
 bool Engine::has_tensor(const std::string& name) const {
+  if (running_) throw Error(kBusy);
   if (host_.count(name) || (name == "enc_proposals" && encoder_)) return true;
   // Held by a graph and still readable: without keep_all an intermediate's memory may have
   // been reused, and tensor() would refuse it.
@@ -441,6 +452,7 @@ bool Engine::has_tensor(const std::string& name) const {
 }
 
 HostTensor Engine::tensor(const std::string& name) {
+  if (running_) throw Error(kBusy);
   if (auto it = host_.find(name); it != host_.end()) return it->second;
   if (name == "enc_proposals" && encoder_) return proposals_;
   for (Stage* s : {encoder_.get(), decoder_.get()})

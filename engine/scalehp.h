@@ -11,8 +11,11 @@
 // decoder graph → score filter + NMS (CPU) → hand-decoder graph batched over
 // the K kept hands → the analytic metric solver (CPU, Eigen, double).
 // Graphs are built per input size and per K and reused while those repeat.
-// An Engine is not thread-safe; use one per thread (they can share a Model).
+// An Engine serves one call at a time; use one per thread (they can share a
+// Model). A run, or a tensor read, begun while another thread's run is under
+// way on the same Engine throws Error instead of racing it.
 #include <array>
+#include <atomic>
 #include <map>
 #include <memory>
 #include <string>
@@ -174,6 +177,7 @@ class Engine {
   HostTensor proposals_;                    // encoder_proposals(levels_)
   std::map<std::string, HostTensor> host_;  // results of the CPU steps
   StageTimes times_;
+  std::atomic<bool> running_{false};  // a run is under way (the guard of the one-call-at-a-time rule)
 };
 
 // What an Engine of EngineOptions{backend, device} runs on, resolved without building

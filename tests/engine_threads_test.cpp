@@ -3,6 +3,7 @@
 // concurrently give, on every sample image, the bits one engine gives alone.
 #include <gtest/gtest.h>
 
+#include <atomic>
 #include <cstring>
 #include <fstream>
 #include <nlohmann/json.hpp>
@@ -10,6 +11,7 @@
 #include <thread>
 #include <vector>
 
+#include "error.h"
 #include "scalehp.h"
 
 namespace scalehp {
@@ -95,6 +97,55 @@ TEST(EngineThreads, EnginesInThreadsSharingOneModelGiveTheResultsOfOneAlone) {
       });
   for (std::thread& t : threads) t.join();
   for (const std::string& f : failures) EXPECT_TRUE(f.empty()) << f;
+}
+
+// One Engine shared by two threads, against the rule: the call that finds it busy is
+// refused with an Error that says why, and every run that goes ahead gives the bits of
+// the engine alone. Thread A runs without a pause, so that B's calls nearly all find it
+// busy; before the guard the two raced on the engine's graphs and results.
+TEST(EngineThreads, AnEngineBusyInAnotherThreadRefusesTheCall) {
+  const std::string dir = std::string(SCALEHP_TEST_DATA) + "/golden/tiny/";
+  std::ifstream f(dir + "golden.json");
+  const nlohmann::json golden = nlohmann::json::parse(f);
+  const auto& K = golden["K"];
+  const Sample s{load_image(dir + "image.png"), {K[0][0], K[1][1], K[0][2], K[1][2]}};
+  Engine engine(Model::load(dir + "model.safetensors"), on("cpu"));
+  const std::vector<HandResult> alone = engine.run(s.image, s.K);
+  ASSERT_FALSE(alone.empty());
+
+  std::atomic<bool> stop{false};
+  struct Tally {
+    int ran = 0, refused = 0;
+    std::string failure;
+  };
+  auto calls = [&](Tally& t, bool until_stopped) {
+    for (int i = 0; until_stopped ? !stop.load() : i < 200; ++i) {
+      try {
+        std::string why;
+        const std::vector<HandResult> got = engine.run(s.image, s.K);
+        ++t.ran;
+        if (!same_bits(got, alone, &why) && t.failure.empty()) t.failure = "a run gave other results: " + why;
+      } catch (const InputError& x) {
+        if (t.failure.empty()) t.failure = std::string("InputError: ") + x.what();
+      } catch (const Error& x) {
+        ++t.refused;
+        if (std::string(x.what()).find("one call at a time") == std::string::npos && t.failure.empty())
+          t.failure = std::string("unexpected Error: ") + x.what();
+      }
+    }
+  };
+  Tally a, b;
+  std::thread ta([&] { calls(a, true); });
+  calls(b, false);
+  stop = true;
+  ta.join();
+  EXPECT_TRUE(a.failure.empty()) << a.failure;
+  EXPECT_TRUE(b.failure.empty()) << b.failure;
+  EXPECT_GT(a.refused + b.refused, 0) << "no call found the engine busy: the test proved nothing";
+  EXPECT_GT(a.ran + b.ran, 0);
+  // Once both are done the engine serves calls again, and its tensors are readable.
+  EXPECT_NO_THROW(engine.run(s.image, s.K));
+  EXPECT_NO_THROW(engine.tensor("kept_indices"));
 }
 
 }  // namespace
