@@ -25,6 +25,24 @@ TEST(Layernorm, FusedResidualAndEps) {
   EXPECT_TRUE(parity("layernorm", Case{{{7, 20}, {20}, {20}, {7, 20}}, {{"eps", "1e-3"}}}, 1e-5));
 }
 
+// Rows around 50 and 1000 with a spread of 1: the one-pass variance E[x²] − E[x]²
+// would be off by ~1e-3 and ~20% there; the shader subtracts the mean first. With
+// and without the residual (whose sum is what is normalized), scalar and vec4 rows.
+// The bounds: each side's float mean is off by a few ulp of the row sum, which every
+// normalized deviation carries (measured up to 1.2e-5 at 50 and 2e-4 at 1000).
+TEST(Layernorm, OffsetRowsKeepTheirPrecision) {
+  for (const auto& [offset, kOffsetBound] : {std::pair{50.f, 3e-5}, std::pair{1000.f, 1e-3}})
+    for (Shape s : {Shape{1, 7}, Shape{43, 256}, Shape{300, 43}, Shape{9, 384}}) {
+      SCOPED_TRACE("offset " + std::to_string(offset));
+      const int64_t C = s.back();
+      auto shift = [offset = offset](std::vector<scalehp::HostTensor>& in) {
+        for (int64_t i = 0; i < in[0].numel(); ++i) in[0].f32()[i] += offset;
+      };
+      EXPECT_TRUE(parity("layernorm", Case{{s, {C}, {C}}, {}, {"gamma", "beta"}, shift}, kOffsetBound));
+      EXPECT_TRUE(parity("layernorm", Case{{s, {C}, {C}, s}, {}, {}, shift}, kOffsetBound));
+    }
+}
+
 TEST(Layernorm, ReferenceHandValues) {
   scalehp::HostTensor x({1, 4}), g({4}), b({4});
   float xv[] = {1, 2, 3, 4};

@@ -29,6 +29,7 @@ std::string describe(const std::string& op, const Case& c) {
   for (size_t i = 0; i < c.inputs.size(); ++i) s << (i ? ", " : "") << shape_str(c.inputs[i]);
   s << ")";
   if (!c.attrs.all().empty()) s << " " << c.attrs.to_string();
+  if (c.adjust) s << " (adjusted inputs)";
   return s.str();
 }
 
@@ -89,13 +90,19 @@ static void set_inputs(Backend& b, const Graph& g, const OpDef& def, const std::
 ::testing::AssertionResult parity(const std::string& op, const Case& c, double rel_bound, uint32_t seed) {
   const OpDef& def = get_op(op);
   const auto t0 = std::chrono::steady_clock::now();
+  Context& ctx = context();
+  if (!ctx.validation())
+    return ::testing::AssertionFailure()
+           << describe(op, c)
+           << ": the Vulkan validation layer is off; run with SCALEHP_VALIDATION=1 "
+              "(ctest sets it), so that a parity check also checks the API use";
   std::mt19937 rng(seed);
   std::vector<HostTensor> in = random_inputs(def, c, rng);
+  if (c.adjust) c.adjust(in);
   Graph g = build(def, c, in);
   CpuBackend cpu(g);
   set_inputs(cpu, g, def, in);
   cpu.run();
-  Context& ctx = context();
   size_t messages = ctx.validation_messages().size();
   // Views off: a view op's own kernel runs (views are tested on graphs, engine_test.cpp).
   VulkanOptions no_views;
@@ -103,8 +110,10 @@ static void set_inputs(Backend& b, const Graph& g, const OpDef& def, const std::
   VulkanBackend vk(ctx, g, no_views);
   set_inputs(vk, g, def, in);
   std::ostringstream fail;
+  // Two poisons: NaN, then a huge finite value (-6.3e18), which no comparison with
+  // a NaN reference can excuse.
   for (int pass = 0; pass < 2; ++pass) {
-    vk.poison();
+    vk.poison(pass == 0 ? 0x7fc00000u : 0xdeadbeefu);
     vk.run();
     for (const std::string& name : output_names(def)) {
       HostTensor want = cpu.read(name), got = vk.read(name);
@@ -155,6 +164,11 @@ std::vector<HostTensor> reference(const std::string& op, const std::vector<HostT
 
 std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostTensor>& inputs,
                                   const Attrs& attrs) {
+  return on_vulkan_poisoned_with(0x7fc00000u, op, inputs, attrs);
+}
+
+std::vector<HostTensor> on_vulkan_poisoned_with(uint32_t poison, const std::string& op,
+                                                const std::vector<HostTensor>& inputs, const Attrs& attrs) {
   const OpDef& def = get_op(op);
   Case c{{}, attrs, {}};
   for (const HostTensor& t : inputs) c.inputs.push_back(t.shape);
@@ -162,7 +176,7 @@ std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostT
   VulkanOptions no_views;
   no_views.views = false;
   VulkanBackend vk(context(), g, no_views);
-  vk.poison();
+  vk.poison(poison);
   return run_on(vk, def, g, inputs);
 }
 

@@ -1,7 +1,8 @@
 #pragma once
 // The parity harness every op test uses: run one op on the Vulkan backend and
-// on the CPU backend (the Eigen reference) on fresh random inputs, with the
-// Vulkan outputs poisoned (NaN) before each run, and compare.
+// on the CPU backend (the Eigen reference) on fresh random inputs (a new seed
+// each run of the binary, SCALEHP_TEST_SEED to repeat one), with the Vulkan
+// activations poisoned before each run (NaN, then a huge finite value), and compare.
 //
 //   TEST(Softmax, MatchesReference) {
 //     for (auto& c : std::vector<scalehp::test::Case>{{{{7, 43}}}, {{{300, 1000}}}})
@@ -11,9 +12,11 @@
 // The error measure is the max-norm relative error max|v - c| / max|c| over
 // each output; NaN or Inf where the reference is finite is always a failure.
 // Any Vulkan validation message during a test fails that test (the hook is
-// installed by op_harness.cpp for the whole test binary).
+// installed by op_harness.cpp for the whole test binary), and parity() refuses
+// to run without the layer (SCALEHP_VALIDATION=1; ctest sets it).
 #include <gtest/gtest.h>
 
+#include <functional>
 #include <random>
 #include <string>
 #include <vector>
@@ -21,6 +24,7 @@
 #include "error.h"
 #include "graph.h"
 #include "op.h"
+#include "ops_random.h"
 #include "vk_context.h"
 
 namespace scalehp::test {
@@ -32,6 +36,9 @@ struct Case {
   std::vector<Shape> inputs;  // empty shape: leave an optional input out
   Attrs attrs = {};
   std::vector<std::string> weights = {};  // inputs placed as graph weights (constants)
+  // Applied to the random inputs before the run: values far from [-1, 1] (a large
+  // offset, a wide range) where the op must stay exact, e.g. softmax's max subtraction.
+  std::function<void(std::vector<HostTensor>&)> adjust = {};
 };
 
 std::string describe(const std::string& op, const Case& c);
@@ -48,13 +55,17 @@ double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* wor
 // shapes, attributes, the inputs' seed (a test that passes testing::test_seed()
 // repeats with SCALEHP_TEST_SEED set to it), output, worst element and error.
 ::testing::AssertionResult parity(const std::string& op, const Case& c, double rel_bound,
-                                  uint32_t seed = 1234);
+                                  uint32_t seed = testing::test_seed());
 
 // Runs the CPU reference alone on given inputs (hand-computed cases).
 std::vector<HostTensor> reference(const std::string& op, const std::vector<HostTensor>& inputs,
                                   const Attrs& attrs);
-// Runs the Vulkan implementation alone on given inputs.
+// Runs the Vulkan implementation alone on given inputs, its activations
+// poisoned with NaN first; the second with another pattern (a float's bits),
+// for an op that writes NaN on purpose.
 std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostTensor>& inputs,
                                   const Attrs& attrs);
+std::vector<HostTensor> on_vulkan_poisoned_with(uint32_t poison, const std::string& op,
+                                                const std::vector<HostTensor>& inputs, const Attrs& attrs);
 
 }  // namespace scalehp::test

@@ -49,3 +49,27 @@ TEST(Softmax, FullyMaskedRowsGiveZerosOnBothBackends) {
 TEST(Softmax, BadMaskShapeIsAnInputError) {
   EXPECT_THROW(parity("softmax", Case{{{4, 5}, {4}}}, 1e-5), scalehp::InputError);
 }
+
+// Logits far from zero, where only the row max subtracted keeps exp finite (e^88 is
+// float's limit; these reach 130, or all sit near -200, where every e^x is 0), and masks
+// with some (never all) of a row's entries at -inf, per row and broadcast. The shapes
+// take the scalar and vec4 paths, a lane and a subgroup per row.
+TEST(Softmax, LogitsFarFromZeroAndPartlyInfiniteMasksKeepTheirPrecision) {
+  auto logits = [](float scale, float offset) {
+    return [=](std::vector<scalehp::HostTensor>& in) {
+      for (int64_t i = 0; i < in[0].numel(); ++i) in[0].f32()[i] = in[0].f32()[i] * scale + offset;
+      if (in.size() > 1 && in[1].numel() > 0) {
+        const int64_t n = in[0].shape.back();
+        for (int64_t i = 0; i < in[1].numel(); ++i)
+          if ((i % n) % 3 == 1) in[1].f32()[i] = -INFINITY;  // column 0 stays finite in every row
+      }
+    };
+  };
+  for (Shape s : {Shape{1, 1}, Shape{7, 43}, Shape{300, 5}, Shape{43, 8}, Shape{64, 16}, Shape{8, 1000}})
+    for (float offset : {100.f, -200.f}) {
+      SCOPED_TRACE("offset " + std::to_string(offset));
+      EXPECT_TRUE(parity("softmax", Case{{s}, {}, {}, logits(30.f, offset)}, 1e-5));
+      EXPECT_TRUE(parity("softmax", Case{{s, s}, {}, {}, logits(30.f, offset)}, 1e-5));
+      EXPECT_TRUE(parity("softmax", Case{{s, {s.back()}}, {}, {}, logits(30.f, offset)}, 1e-5));
+    }
+}

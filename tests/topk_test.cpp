@@ -73,7 +73,8 @@ TEST(GatherRows, AnIndexOutOfRangeGivesARowOfNaN) {
   HostTensor idx({4}, DType::I32);
   const int32_t rows[4] = {-1, 2, 7, 6};
   for (int i = 0; i < 4; ++i) idx.i32()[i] = rows[i];
-  const HostTensor y = test::on_vulkan("gather_rows", {x, idx}, {})[0];
+  // Poisoned with another value than the NaN it writes, so that a row left unwritten shows.
+  const HostTensor y = test::on_vulkan_poisoned_with(0xdeadbeefu, "gather_rows", {x, idx}, {})[0];
   for (int c = 0; c < 3; ++c) {
     EXPECT_TRUE(std::isnan(y.f32()[0 * 3 + c])) << c;
     EXPECT_EQ(y.f32()[1 * 3 + c], x.f32()[2 * 3 + c]) << c;
