@@ -99,6 +99,18 @@ TEST(Attention, MatchesReference) {
   for (const Case& c : cases) EXPECT_TRUE(test::parity("attention", c, kBound, testing::test_seed()));
 }
 
+// A lane computes a tile of 8 queries, or 4, 2, 1 where a head has fewer: every tile
+// size, with a tail (3, 5, 9 and 17 queries), alone, in batches, split over long keys.
+TEST(Attention, EveryQueryTileAndItsTailMatchReference) {
+  std::vector<Case> cases;
+  for (int64_t lq : {1, 2, 3, 4, 5, 8, 9, 17}) {
+    cases.push_back({{{lq, 64}, {43, 64}, {43, 64}, {2, lq, 43}}, {{"heads", "2"}}});
+    cases.push_back({{{3 * lq, 32}, {3 * 7, 32}, {3 * 7, 32}, {}}, {{"heads", "1"}, {"batch", "3"}}});
+    cases.push_back({{{lq, 256}, {2100, 256}, {2100, 256}, {lq, 2100}}, {{"heads", "1"}}});
+  }
+  for (const Case& c : cases) EXPECT_TRUE(test::parity("attention", c, kBound));
+}
+
 // Long key sequences, which the kernel splits: few queries over many keys (the
 // encoder's text tokens reading every image token) and heads of 192 or 256,
 // whose two texel loops NIR does not unroll. Unsplit, the 256-wide head of

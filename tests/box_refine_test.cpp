@@ -35,6 +35,7 @@ TEST(BoxRefine, MatchesReference) {
   for (const Case& c : std::vector<Case>{{{{1, 4}, {1, 4}}},
                                          {{{900, 4}, {900, 4}}},
                                          {{{43, 2}, {43, 4}}},
+                                         {{{21, 3}, {21, 4}}},
                                          {{{7, 1}, {7, 4}}, {{"eps", "1e-5"}}}})
     EXPECT_TRUE(test::parity("box_refine", c, 1e-5, testing::test_seed()));
   EXPECT_THROW(test::parity("box_refine", Case{{{7, 4}, {8, 4}}}, 1e-5), InputError);

@@ -55,6 +55,21 @@ TEST(Layout, ConcatMatchesReference) {
   EXPECT_THROW(reference("concat", {iota({2, 1}), iota({3, 2})}, {{"axis", "1"}}), InputError);
 }
 
+// A dispatch grid holds at most 65535 workgroups in y (rows) and z (batches); past
+// that the shader loops over the rest. Copies of 66000 to 140000 rows or batches,
+// for each op, with sizes of 1 and non-multiples of the 64 lanes.
+TEST(Layout, MoreRowsOrBatchesThanADispatchGridHolds) {
+  EXPECT_TRUE(parity("transpose", {{{2, 70001}}}, 0.0));                       // 70001 rows of 2
+  EXPECT_TRUE(parity("transpose", {{{1, 140000}}}, 0.0));                      // two passes of the grid
+  EXPECT_TRUE(parity("transpose", {{{70001, 1, 3}}, {{"inner", "3"}}}, 0.0));  // 70001 batches
+  EXPECT_TRUE(parity("transpose", {{{66000, 2, 1}}, {{"inner", "1"}, {"shape", "2,66000"}}}, 0.0));
+  EXPECT_TRUE(parity("slice", {{{70001, 3}}, {{"axis", "0"}, {"start", "1"}, {"length", "69999"}}}, 0.0));
+  EXPECT_TRUE(parity("slice", {{{70001, 5}}, {{"axis", "1"}, {"start", "2"}, {"length", "1"}}}, 0.0));
+  EXPECT_TRUE(parity("concat", {{{70001, 2}, {70001, 1}}, {{"axis", "1"}}}, 0.0));
+  EXPECT_TRUE(parity("concat", {{{66000, 1}, {5, 1}}, {{"axis", "0"}}}, 0.0));
+  EXPECT_TRUE(parity("reshape", {{{70001, 2}}, {{"shape", "2,70001"}}}, 0.0));
+}
+
 TEST(Layout, ReshapeMatchesReference) {
   EXPECT_TRUE(parity("reshape", {{{12, 35}}, {{"shape", "420,1"}}}, 0.0));
   EXPECT_TRUE(parity("reshape", {{{5000, 3}}, {{"shape", "3,5000"}}}, 0.0));

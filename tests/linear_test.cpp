@@ -55,6 +55,22 @@ TEST(Linear, FusedActivationsAndResidualPackedAndUnpacked) {
   }
 }
 
+// The whole grid of the fused epilogue: no activation, relu and gelu, each with and
+// without bias and residual, w packed (a graph weight, K % 4 == 0) and a runtime input,
+// on shapes off every tile (45 rows, 36 or 1 inputs, 19 outputs).
+TEST(Linear, EveryActivationBiasAndResidualCombination) {
+  for (std::vector<std::string> weights : {std::vector<std::string>{"w", "b"}, std::vector<std::string>{}})
+    for (const char* act : {"none", "relu", "gelu"})
+      for (bool bias : {false, true})
+        for (bool residual : {false, true})
+          for (int64_t K : {36, 1}) {
+            SCOPED_TRACE(std::string(act) + (bias ? " bias" : "") + (residual ? " residual" : "") + " K " +
+                         std::to_string(K) + (weights.empty() ? " runtime w" : " graph w"));
+            const Shape b = bias ? Shape{19} : Shape{}, r = residual ? Shape{45, 19} : Shape{};
+            EXPECT_TRUE(parity("linear", Case{{{45, K}, {19, K}, b, r}, {{"act", act}}, weights}, 1e-4));
+          }
+}
+
 TEST(Linear, ReferenceHandValues) {
   scalehp::HostTensor x({1, 2}), w({2, 2}), b({2});
   float xv[] = {1, 2}, wv[] = {1, -1, 0.5f, 0.25f}, bv[] = {0.5f, -3};

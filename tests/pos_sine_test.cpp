@@ -109,6 +109,18 @@ TEST(PosSine2d, MatchesReference) {
     EXPECT_TRUE(test::parity("pos_sine2d", c, kBound, testing::test_seed()));
 }
 
+// Feature counts that are not multiples of 8 (the shaders' table rows): 2, 6, 20, 36.
+TEST(PosSine, FeatureCountsOffTheTableRows) {
+  using test::Case;
+  for (const char* f : {"2", "6", "20", "36"}) {
+    SCOPED_TRACE(std::string("feats ") + f);
+    EXPECT_TRUE(test::parity("pos_sine2d", Case{{{5, 3, 7}}, {{"feats", f}}}, kBound));
+    EXPECT_TRUE(test::parity("pos_sine_boxes", Case{{{43, 4}}, {{"feats", f}}}, kBound));
+    EXPECT_TRUE(
+        test::parity("pos_sine_boxes", Case{{{9, 2}}, {{"feats", f}, {"temperature", "20"}}}, kBound));
+  }
+}
+
 TEST(PosSineBoxes, MatchesReference) {
   using test::Case;
   for (const Case& c : std::vector<Case>{{{{1, 2}}, {}},

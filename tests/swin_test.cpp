@@ -180,6 +180,27 @@ TEST(SwinWindowAttention, MatchesReference) {
   }
 }
 
+// Every window size the kernel takes (1 to 7), each shifted by up to ws − 1, on
+// maps that are not multiples of it, and maps smaller than one window (padded).
+TEST(SwinWindowAttention, EveryWindowSizeAndMapsSmallerThanAWindow) {
+  for (int ws = 1; ws <= 7; ++ws)
+    for (auto [H, W, shift] : {std::tuple{2 * ws + 1, ws + 2, ws / 2},
+                               {ws, 3 * ws - 1, ws - 1},
+                               {1, 2, 0},
+                               {ws > 1 ? ws - 1 : 1, 1, 0}}) {
+      SCOPED_TRACE("window " + std::to_string(ws) + ", " + std::to_string(H) + "x" + std::to_string(W) +
+                   " shift " + std::to_string(shift));
+      Attrs a = map(H, W, shift, ws);
+      a.set("heads", 2);
+      const int64_t table = int64_t(2 * ws - 1) * (2 * ws - 1);
+      EXPECT_TRUE(test::parity("swin_window_attention",
+                               Case{{{window_rows(H, W, ws), 3 * 2 * 8}, {table, 2}}, a}, 1e-4));
+      EXPECT_TRUE(test::parity("swin_window_partition", Case{{{H * W, 8}}, map(H, W, shift, ws)}, 0.0));
+      EXPECT_TRUE(
+          test::parity("swin_window_reverse", Case{{{window_rows(H, W, ws), 8}}, map(H, W, shift, ws)}, 0.0));
+    }
+}
+
 TEST(Swin, BadShapesAreInputErrors) {
   EXPECT_THROW(test::parity("swin_window_partition", Case{{{50, 4}}, map(7, 7, 0)}, 0.0), InputError);
   EXPECT_THROW(test::parity("swin_window_partition", Case{{{49, 4}}, map(7, 7, 7)}, 0.0), InputError);
