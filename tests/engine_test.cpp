@@ -2,6 +2,7 @@
 #include <gtest/gtest.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
@@ -579,6 +580,64 @@ TEST(Scheduler, OpsSplitBindingsAboveMaxStorageBufferRange) {
   EXPECT_GT(vk.sequence().dispatch_count(), 4u * 4u);
   for (const char* t : {"h", "n", "s", "e"})
     EXPECT_LE(scalehp::test::max_rel_error(vk.read(t), cpu.read(t)), 1e-4) << t;
+  EXPECT_TRUE(ctx.validation_messages().empty());
+}
+
+// Every form of the splitting ops, one op a graph, under the lowered limit: linear with w a
+// runtime input (linear.comp) and a graph weight (packed), with bias and residual; softmax
+// with a per-row and a broadcast mask; layernorm with its residual; unary and binary
+// elementwise ops (a row-broadcast operand too). Fresh inputs, poisoned outputs, row
+// counts that leave a short last chunk.
+TEST(Scheduler, EveryFormOfTheSplittingOpsSplitsItsBindings) {
+  ContextOptions o;
+  o.storage_range_limit = 64 * 1024;
+  Context ctx(o);
+  std::mt19937 rng(scalehp::testing::test_seed());
+  struct Form {
+    const char* op;
+    std::vector<Shape> inputs;
+    Attrs attrs;
+    std::vector<std::string> weights;
+  };
+  const std::vector<Form> forms = {
+      {"linear", {{301, 256}, {200, 256}, {200}, {301, 200}}, {{"act", "gelu"}}, {}},
+      {"linear", {{301, 256}, {200, 256}, {200}, {301, 200}}, {{"act", "relu"}}, {"w", "b"}},
+      {"linear", {{301, 43}, {70, 43}, {}, {}}, {}, {}},
+      {"softmax", {{301, 100}, {301, 100}}, {}, {}},
+      {"softmax", {{301, 100}, {100}}, {}, {}},
+      {"layernorm", {{301, 100}, {100}, {100}, {301, 100}}, {}, {"gamma", "beta"}},
+      {"relu", {{301, 100}}, {}, {}},
+      {"gelu", {{301, 100}}, {}, {}},
+      {"add", {{301, 100}, {301, 100}}, {}, {}},
+      {"mul", {{301, 100}, {100}}, {}, {}},
+  };
+  for (const Form& f : forms) {
+    const OpDef& def = get_op(f.op);
+    const std::vector<HostTensor> in = random_inputs(def, f.inputs, f.attrs, rng);
+    Graph g;
+    std::vector<TensorId> ids;
+    for (size_t i = 0; i < in.size(); ++i) {
+      const std::string& name = def.inputs[i].name;
+      const bool weight = std::find(f.weights.begin(), f.weights.end(), name) != f.weights.end();
+      ids.push_back(in[i].shape.empty() ? kNoTensor
+                    : weight            ? g.weight(name, in[i])
+                                        : g.input(name, in[i].shape));
+    }
+    g.keep(g.add1(f.op, ids, f.attrs, "y"));
+    CpuBackend cpu(g);
+    VulkanBackend vk(ctx, g, options(true, false));
+    for (Backend* b : {(Backend*)&cpu, (Backend*)&vk}) {
+      for (size_t i = 0; i < in.size(); ++i)
+        if (g.has(def.inputs[i].name) && g.tensor(g.find(def.inputs[i].name)).kind == GraphTensor::Input)
+          b->set_input(def.inputs[i].name, in[i]);
+    }
+    cpu.run();
+    vk.poison(0xdeadbeefu);
+    vk.run();
+    const std::string what = scalehp::test::describe(f.op, {f.inputs, f.attrs, f.weights});
+    EXPECT_GT(vk.sequence().dispatch_count(), 1u) << what << ": not split";
+    EXPECT_LE(scalehp::test::max_rel_error(vk.read("y"), cpu.read("y")), 1e-4) << what;
+  }
   EXPECT_TRUE(ctx.validation_messages().empty());
 }
 
