@@ -228,9 +228,7 @@ std::vector<HandResult> Engine::run_image(const RgbImage& image, const Intrinsic
   const auto t0 = Clock::now();
   const NetworkInput in = preprocess(image, model_->config().long_edge);
   const double pre = ms_since(t0);
-  std::vector<HandResult> hands = run_pipeline(in, image.width, image.height, K, oracle_boxes, selections);
-  times_.preprocess = pre;
-  return hands;
+  return run_pipeline(in, image.width, image.height, K, oracle_boxes, selections, pre);
 }
 
 std::vector<HandResult> Engine::run(const NetworkInput& in, int width, int height,
@@ -251,7 +249,7 @@ std::vector<HandResult> Engine::run(const NetworkInput& in, int width, int heigh
 std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, int height,
                                              const Intrinsics<double>& intrinsics,
                                              const std::vector<std::array<double, 4>>* oracle_boxes,
-                                             const Selections* selections) {
+                                             const Selections* selections, double preprocess_ms) {
   // Two threads in one Engine would share its graphs, buffers and results: refuse the second.
   if (running_.exchange(true)) throw Error(kBusy);
   struct Done {
@@ -268,6 +266,7 @@ std::vector<HandResult> Engine::run_pipeline(const NetworkInput& in, int width, 
   const ModelConfig& c = model_->config();
   const int d = c.hidden_dim, T = c.text.num_tokens;
   times_ = {};
+  times_.preprocess = preprocess_ms;  // set here, inside the one-call-at-a-time guard
   host_.clear();
   prepare(in.height, in.width);
   const std::string last_enc = std::to_string(c.enc_layers - 1), last_dec = std::to_string(c.dec_layers - 1);

@@ -161,7 +161,7 @@ class Engine {
   std::vector<HandResult> run_pipeline(const NetworkInput& input, int width, int height,
                                        const Intrinsics<double>& K,
                                        const std::vector<std::array<double, 4>>* oracle_boxes,
-                                       const Selections* selections = nullptr);
+                                       const Selections* selections = nullptr, double preprocess_ms = 0);
   std::vector<std::pair<std::string, const Stage*>> stages() const;
 
   std::shared_ptr<const Model> model_;
