@@ -23,5 +23,24 @@ TEST(DispatchGrid, FlatOpsPastOneGridDimension) {
   EXPECT_TRUE(parity("pos_sine2d", {{{1, 300, 301}}, {{"feats", "64"}}}, 2e-6));  // H·W·64
 }
 
+TEST(DispatchGrid, HeadFoldMsDeformAndSwinPastOneGridDimension) {
+  // head_fold: H·T·N invocations of 64 a workgroup (4 · 1025 · 1025).
+  EXPECT_TRUE(parity("head_fold", {{{1025, 32}, {32, 1025}}, {{"heads", "4"}, {"scale", "0.37"}}}, 1e-5));
+  // The samplers: Lq·M invocations, 8 a workgroup (65600 · 8), and 1 for the projecting one (8200 · 8).
+  EXPECT_TRUE(parity("msdeform_attn", {{{35, 8, 4}, {1, 2}, {65600, 8, 1, 1, 2}, {65600, 8, 1, 1}}}, 1e-4));
+  const Attrs sampler{{"heads", "8"}, {"points", "1"}};
+  EXPECT_TRUE(
+      parity("msdeform_sample", {{{35, 32}, {1, 2}, {65600, 16}, {65600, 8}, {65600, 1, 2}}, sampler}, 1e-4));
+  EXPECT_TRUE(parity(
+      "msdeform_sample_proj",
+      {{{35, 32}, {1, 2}, {8200, 16}, {8200, 8}, {8200, 1, 4}, {32, 32}, {32}}, sampler, {"weight", "bias"}},
+      1e-4));
+  // Swin's gathers: one vec4 an invocation, 64 a workgroup; 67081 window rows of 256 channels.
+  const Attrs map{{"H", "259"}, {"W", "259"}, {"shift", "3"}, {"window", "7"}};
+  EXPECT_TRUE(parity("swin_window_partition", {{{259 * 259, 256}}, map}, 0.0));
+  EXPECT_TRUE(parity("swin_window_reverse", {{{67081, 256}}, map}, 0.0));
+  EXPECT_TRUE(parity("swin_patch_merge", {{{260 * 260, 256}}, {{"H", "260"}, {"W", "260"}}}, 0.0));
+}
+
 }  // namespace
 }  // namespace scalehp::test
