@@ -119,7 +119,9 @@ TEST(EngineThreads, AnEngineBusyInAnotherThreadRefusesTheCall) {
     std::string failure;
   };
   auto calls = [&](Tally& t, bool until_stopped) {
-    for (int i = 0; until_stopped ? !stop.load() : i < 200; ++i) {
+    // B: 200 calls, and on until one was refused (at most 20000), so that a late start of A
+    // on a loaded machine cannot leave the refusal untested.
+    for (int i = 0; until_stopped ? !stop.load() : i < 200 || (t.refused == 0 && i < 20000); ++i) {
       try {
         std::string why;
         const std::vector<HandResult> got = engine.run(s.image, s.K);
