@@ -2,7 +2,6 @@
 #include <gtest/gtest.h>
 #include <unistd.h>
 
-#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
@@ -593,50 +592,32 @@ TEST(Scheduler, EveryFormOfTheSplittingOpsSplitsItsBindings) {
   o.storage_range_limit = 64 * 1024;
   Context ctx(o);
   std::mt19937 rng(scalehp::testing::test_seed());
-  struct Form {
-    const char* op;
-    std::vector<Shape> inputs;
-    Attrs attrs;
-    std::vector<std::string> weights;
+  using scalehp::test::Case;
+  const std::vector<std::pair<const char*, Case>> forms = {
+      {"linear", {{{301, 256}, {200, 256}, {200}, {301, 200}}, {{"act", "gelu"}}}},
+      {"linear", {{{301, 256}, {200, 256}, {200}, {301, 200}}, {{"act", "relu"}}, {"w", "b"}}},
+      {"linear", {{{301, 43}, {70, 43}, {}, {}}}},
+      {"softmax", {{{301, 100}, {301, 100}}}},
+      {"softmax", {{{301, 100}, {100}}}},
+      {"layernorm", {{{301, 100}, {100}, {100}, {301, 100}}, {}, {"gamma", "beta"}}},
+      {"relu", {{{301, 100}}}},
+      {"gelu", {{{301, 100}}}},
+      {"add", {{{301, 100}, {301, 100}}}},
+      {"mul", {{{301, 100}, {100}}}},
   };
-  const std::vector<Form> forms = {
-      {"linear", {{301, 256}, {200, 256}, {200}, {301, 200}}, {{"act", "gelu"}}, {}},
-      {"linear", {{301, 256}, {200, 256}, {200}, {301, 200}}, {{"act", "relu"}}, {"w", "b"}},
-      {"linear", {{301, 43}, {70, 43}, {}, {}}, {}, {}},
-      {"softmax", {{301, 100}, {301, 100}}, {}, {}},
-      {"softmax", {{301, 100}, {100}}, {}, {}},
-      {"layernorm", {{301, 100}, {100}, {100}, {301, 100}}, {}, {"gamma", "beta"}},
-      {"relu", {{301, 100}}, {}, {}},
-      {"gelu", {{301, 100}}, {}, {}},
-      {"add", {{301, 100}, {301, 100}}, {}, {}},
-      {"mul", {{301, 100}, {100}}, {}, {}},
-  };
-  for (const Form& f : forms) {
-    const OpDef& def = get_op(f.op);
-    const std::vector<HostTensor> in = random_inputs(def, f.inputs, f.attrs, rng);
-    Graph g;
-    std::vector<TensorId> ids;
-    for (size_t i = 0; i < in.size(); ++i) {
-      const std::string& name = def.inputs[i].name;
-      const bool weight = std::find(f.weights.begin(), f.weights.end(), name) != f.weights.end();
-      ids.push_back(in[i].shape.empty() ? kNoTensor
-                    : weight            ? g.weight(name, in[i])
-                                        : g.input(name, in[i].shape));
-    }
-    g.keep(g.add1(f.op, ids, f.attrs, "y"));
+  for (const auto& [op, c] : forms) {
+    const OpDef& def = get_op(op);
+    const std::vector<HostTensor> in = scalehp::test::random_inputs(def, c, rng);
+    const Graph g = scalehp::test::op_graph(def, c, in);
     CpuBackend cpu(g);
     VulkanBackend vk(ctx, g, options(true, false));
-    for (Backend* b : {(Backend*)&cpu, (Backend*)&vk}) {
-      for (size_t i = 0; i < in.size(); ++i)
-        if (g.has(def.inputs[i].name) && g.tensor(g.find(def.inputs[i].name)).kind == GraphTensor::Input)
-          b->set_input(def.inputs[i].name, in[i]);
-    }
+    for (Backend* b : {(Backend*)&cpu, (Backend*)&vk}) scalehp::test::set_op_inputs(*b, g, def, in);
     cpu.run();
     vk.poison(0xdeadbeefu);
     vk.run();
-    const std::string what = scalehp::test::describe(f.op, {f.inputs, f.attrs, f.weights});
+    const std::string what = scalehp::test::describe(op, c);
     EXPECT_GT(vk.sequence().dispatch_count(), 1u) << what << ": not split";
-    EXPECT_LE(scalehp::test::max_rel_error(vk.read("y"), cpu.read("y")), 1e-4) << what;
+    EXPECT_LE(scalehp::test::max_rel_error(vk.read("out"), cpu.read("out")), 1e-4) << what;
   }
   EXPECT_TRUE(ctx.validation_messages().empty());
 }

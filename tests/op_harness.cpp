@@ -58,7 +58,7 @@ double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* wor
   return max_ref > 0 ? max_err / max_ref : max_err;
 }
 
-static Graph build(const OpDef& def, const Case& c, const std::vector<HostTensor>& in) {
+Graph op_graph(const OpDef& def, const Case& c, const std::vector<HostTensor>& in) {
   Graph g;
   std::vector<TensorId> ids;
   for (size_t i = 0; i < in.size(); ++i) {
@@ -80,7 +80,7 @@ static std::vector<std::string> output_names(const OpDef& def) {
   return names;
 }
 
-static void set_inputs(Backend& b, const Graph& g, const OpDef& def, const std::vector<HostTensor>& in) {
+void set_op_inputs(Backend& b, const Graph& g, const OpDef& def, const std::vector<HostTensor>& in) {
   for (size_t i = 0; i < in.size(); ++i) {
     const std::string& name = def.inputs[i].name;
     if (g.has(name) && g.tensor(g.find(name)).kind == GraphTensor::Input) b.set_input(name, in[i]);
@@ -99,16 +99,16 @@ static void set_inputs(Backend& b, const Graph& g, const OpDef& def, const std::
   std::mt19937 rng(seed);
   std::vector<HostTensor> in = random_inputs(def, c, rng);
   if (c.adjust) c.adjust(in);
-  Graph g = build(def, c, in);
+  Graph g = op_graph(def, c, in);
   CpuBackend cpu(g);
-  set_inputs(cpu, g, def, in);
+  set_op_inputs(cpu, g, def, in);
   cpu.run();
   size_t messages = ctx.validation_messages().size();
   // Views off: a view op's own kernel runs (views are tested on graphs, engine_test.cpp).
   VulkanOptions no_views;
   no_views.views = false;
   VulkanBackend vk(ctx, g, no_views);
-  set_inputs(vk, g, def, in);
+  set_op_inputs(vk, g, def, in);
   std::ostringstream fail;
   // Two poisons: NaN, then a huge finite value (-6.3e18), which no comparison with
   // a NaN reference can excuse.
@@ -145,7 +145,7 @@ static void set_inputs(Backend& b, const Graph& g, const OpDef& def, const std::
 
 static std::vector<HostTensor> run_on(Backend& b, const OpDef& def, const Graph& g,
                                       const std::vector<HostTensor>& in) {
-  set_inputs(b, g, def, in);
+  set_op_inputs(b, g, def, in);
   b.run();
   std::vector<HostTensor> out;
   for (const std::string& name : output_names(def)) out.push_back(b.read(name));
@@ -157,7 +157,7 @@ std::vector<HostTensor> reference(const std::string& op, const std::vector<HostT
   const OpDef& def = get_op(op);
   Case c{{}, attrs, {}};
   for (const HostTensor& t : inputs) c.inputs.push_back(t.shape);
-  Graph g = build(def, c, inputs);
+  Graph g = op_graph(def, c, inputs);
   CpuBackend cpu(g);
   return run_on(cpu, def, g, inputs);
 }
@@ -172,7 +172,7 @@ std::vector<HostTensor> on_vulkan_poisoned_with(uint32_t poison, const std::stri
   const OpDef& def = get_op(op);
   Case c{{}, attrs, {}};
   for (const HostTensor& t : inputs) c.inputs.push_back(t.shape);
-  Graph g = build(def, c, inputs);
+  Graph g = op_graph(def, c, inputs);
   VulkanOptions no_views;
   no_views.views = false;
   VulkanBackend vk(context(), g, no_views);

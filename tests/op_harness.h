@@ -57,6 +57,12 @@ double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* wor
 ::testing::AssertionResult parity(const std::string& op, const Case& c, double rel_bound,
                                   uint32_t seed = testing::test_seed());
 
+// The one-op graph parity() runs: `def`'s inputs by name (Case::weights as graph
+// weights, an empty optional one left out), its outputs kept as "out" (one) or
+// "out.<name>"; and the setting of those inputs that are graph inputs.
+Graph op_graph(const OpDef& def, const Case& c, const std::vector<HostTensor>& in);
+void set_op_inputs(Backend& b, const Graph& g, const OpDef& def, const std::vector<HostTensor>& in);
+
 // Runs the CPU reference alone on given inputs (hand-computed cases).
 std::vector<HostTensor> reference(const std::string& op, const std::vector<HostTensor>& inputs,
                                   const Attrs& attrs);
