@@ -12,6 +12,7 @@
 #include <vector>
 
 #include "error.h"
+#include "golden.h"
 #include "scalehp.h"
 
 namespace scalehp {
@@ -104,12 +105,9 @@ TEST(EngineThreads, EnginesInThreadsSharingOneModelGiveTheResultsOfOneAlone) {
 // the engine alone. Thread A runs without a pause, so that B's calls nearly all find it
 // busy; before the guard the two raced on the engine's graphs and results.
 TEST(EngineThreads, AnEngineBusyInAnotherThreadRefusesTheCall) {
-  const std::string dir = std::string(SCALEHP_TEST_DATA) + "/golden/tiny/";
-  std::ifstream f(dir + "golden.json");
-  const nlohmann::json golden = nlohmann::json::parse(f);
-  const auto& K = golden["K"];
-  const Sample s{load_image(dir + "image.png"), {K[0][0], K[1][1], K[0][2], K[1][2]}};
-  Engine engine(Model::load(dir + "model.safetensors"), on("cpu"));
+  const GoldenDir golden(std::string(SCALEHP_TEST_DATA) + "/golden/tiny");
+  const Sample s{load_image(golden.image_path()), golden.K()};
+  Engine engine(Model::load(golden.model_path()), on("cpu"));
   const std::vector<HandResult> alone = engine.run(s.image, s.K);
   ASSERT_FALSE(alone.empty());
 

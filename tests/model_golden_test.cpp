@@ -175,17 +175,21 @@ TEST_F(GoldenTiny, BoxesAreTheBoxHeadOnTheNormalizedOutputFromTheLayersInputRefe
     const HostTensor refs = engine_->tensor("dec_layer" + n + "_references");
     const int Q = int(hidden.dim(0));
     ASSERT_EQ(boxes.numel(), int64_t(Q) * 4);
+    std::vector<HostTensor> w, b;  // the head's three layers
+    for (int l = 0; l < 3; ++l) {
+      const int out = l == 2 ? 4 : d;
+      w.push_back(model_->weight(p + std::to_string(l) + ".weight", {out, d}));
+      b.push_back(model_->weight(p + std::to_string(l) + ".bias", {out}));
+    }
     double worst = 0, apart = 0;
     for (int q = 0; q < Q; ++q) {
       std::vector<double> x(hidden.f32() + int64_t(q) * d, hidden.f32() + int64_t(q + 1) * d);
       for (int l = 0; l < 3; ++l) {
         const int out = l == 2 ? 4 : d;
-        const HostTensor w = model_->weight(p + std::to_string(l) + ".weight", {out, d});
-        const HostTensor b = model_->weight(p + std::to_string(l) + ".bias", {out});
         std::vector<double> y(static_cast<size_t>(out));
         for (int o = 0; o < out; ++o) {
-          double s = b.f32()[o];
-          for (int k = 0; k < d; ++k) s += double(w.f32()[int64_t(o) * d + k]) * x[size_t(k)];
+          double s = b[size_t(l)].f32()[o];
+          for (int k = 0; k < d; ++k) s += double(w[size_t(l)].f32()[int64_t(o) * d + k]) * x[size_t(k)];
           y[size_t(o)] = l == 2 ? s : std::max(s, 0.0);
         }
         x = y;
@@ -262,9 +266,7 @@ TEST(EngineOptionsCheck, NoModelAndAnUnknownBackendAreRefusedByName) {
 TEST(EngineRun, ModelThatOverflowsIsRefusedNotReportedAsHands) {
   const std::shared_ptr<Model> model = Model::from_file(
       ModelFile::parse(testing::model_that_overflows(kDir + "model.safetensors"), "tiny, overflowing"));
-  std::ifstream f(kDir + "golden.json");
-  const auto K = nlohmann::json::parse(f)["K"];
-  const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+  const Intrinsics<double> intr = GoldenDir(kDir).K();
   const RgbImage image = load_image(kDir + "image.png");
   for (const char* backend : {"cpu", "vulkan"}) {
     Engine engine(model, on_backend(backend));
@@ -284,9 +286,7 @@ TEST(EngineRun, ModelThatOverflowsIsRefusedNotReportedAsHands) {
 // or index is an InputError.
 TEST(EngineRun, SelectionsFromAnotherRunAreTakenAsGiven) {
   Engine engine(Model::load(kDir + "model.safetensors"), keeping_all("cpu"));
-  std::ifstream f(kDir + "golden.json");
-  const auto K = nlohmann::json::parse(f)["K"];
-  const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+  const Intrinsics<double> intr = GoldenDir(kDir).K();
   const RgbImage image = load_image(kDir + "image.png");
   const std::vector<HandResult> want = engine.run(image, intr);
   ASSERT_FALSE(want.empty());
@@ -329,9 +329,7 @@ TEST(EngineRun, SelectionsFromAnotherRunAreTakenAsGiven) {
 // keep_all), and tensor() of a name the run lacks threw Error, not the InputError of a bad
 // name. On both backends, has_tensor(n) is now whether tensor(n) gives a value.
 TEST(EngineRun, HasTensorIsWhetherTensorGivesAValue) {
-  std::ifstream f(kDir + "golden.json");
-  const auto K = nlohmann::json::parse(f)["K"];
-  const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+  const Intrinsics<double> intr = GoldenDir(kDir).K();
   const RgbImage image = load_image(kDir + "image.png");
   for (const char* backend : {"cpu", "vulkan"}) {
     EngineOptions o;
@@ -358,9 +356,7 @@ TEST(EngineRun, HasTensorIsWhetherTensorGivesAValue) {
 
 // An inverted, empty or off-image box overlaps no query: it took query 0's hand silently.
 TEST(EngineRun, OracleBoxesThatOverlapNothingAreRefused) {
-  std::ifstream f(kDir + "golden.json");
-  const auto K = nlohmann::json::parse(f)["K"];
-  const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+  const Intrinsics<double> intr = GoldenDir(kDir).K();
   const RgbImage image = load_image(kDir + "image.png");  // 118x75
   Engine engine(Model::load(kDir + "model.safetensors"), keeping_all("cpu"));
   EXPECT_EQ(engine.run_with_boxes(image, intr, {{10, 10, 40, 30}, {-20, 60, 1, 90}}).size(), 2u);
@@ -516,10 +512,7 @@ namespace {
 // another order (fused attention with online softmax, register-tiled GEMMs).
 TEST(GoldenTinyVulkan, EveryStageMatchesTheCpuBackend) {
   std::shared_ptr<Model> model = Model::load(kDir + "model.safetensors");
-  std::ifstream f(kDir + "golden.json");
-  const nlohmann::json index = nlohmann::json::parse(f);
-  const auto& K = index["K"];
-  const Intrinsics<double> intr{K[0][0], K[1][1], K[0][2], K[1][2]};
+  const Intrinsics<double> intr = GoldenDir(kDir).K();
   const RgbImage image = load_image(kDir + "image.png");
   Engine cpu(model, keeping_all("cpu"));
   EngineOptions vo;
