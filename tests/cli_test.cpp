@@ -535,6 +535,36 @@ TEST_F(Cli, AnOptionWhereAValueBelongsIsRefusedByName) {
   }
 }
 
+// `--K=500,500,320,240` was refused as an unknown option, where ref.py (argparse) takes it:
+// every command now reads an option's value after '=' as well as in the next word.
+TEST_F(Cli, AnOptionsValueMayFollowAnEqualsSign) {
+  std::mt19937 rng(15);
+  HostTensor x = scalehp::test::random_tensor({3, 8}, rng), w = scalehp::test::random_tensor({5, 8}, rng);
+  scalehp::write_npy(path("x.npy"), x);
+  scalehp::write_npy(path("w.npy"), w);
+  const HostTensor want = scalehp::test::reference("linear", {x, w}, {{"act", "relu"}})[0];
+  std::string out;
+  ASSERT_EQ(run("op linear --backend=cpu --in=x=" + path("x.npy") + " --in w=" + path("w.npy") +
+                    " --attr=act=relu --out=" + path("y.npy"),
+                &out),
+            0)
+      << out;
+  const HostTensor y = scalehp::read_npy(path("y.npy"));
+  EXPECT_EQ(y.shape, want.shape);
+  EXPECT_EQ(scalehp::test::max_rel_error(y, want), 0.0);
+  for (const auto& [args, said] : std::vector<std::pair<std::string, std::string>>{
+           {"infer x.png --K=1,1,1,1 --json=1", "scalehp infer: --json takes no value, got '--json=1'\n"},
+           {"infer x.png --K=", "scalehp infer: --K needs a value, got an empty one\n"},
+           {"eval --data=x --model=--json", "scalehp eval: --model needs a value, got the option --json\n"},
+           {"infer x.png --K=1,1,1,1 --weird=1",
+            "scalehp infer: unknown option '--weird' (see scalehp infer --help)\n"},
+           {"bench ops --filter=relu --filter=gelu", "scalehp bench: --filter is given twice\n"},
+       }) {
+    EXPECT_EQ(run(args, &out), 2) << args;
+    EXPECT_EQ(out, said) << args;
+  }
+}
+
 // --device with --backend cpu was taken without a word, as if a device had been chosen.
 TEST_F(Cli, ADeviceForTheCpuBackendIsRefused) {
   const std::string sample = std::string(SCALEHP_SOURCE_DIR) + "/models/samples/one_hand.jpg";

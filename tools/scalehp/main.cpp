@@ -40,11 +40,41 @@ bool wants_help(const std::vector<std::string>& args) {
   return false;
 }
 
+// The options of every command that take no value. `--json=1` is refused by name rather
+// than read as `--json` and an input named "1".
+static bool is_switch(const std::string& option) {
+  for (const char* s : {"--json", "--validation", "--oracle-boxes", "--list", "--help", "--version"})
+    if (option == s) return true;
+  return false;
+}
+
+// `--name=value` as the two words `--name value`, the form ref.py (argparse) and most
+// command-line tools take as well; the value may be empty ("needs a value") or hold '='
+// itself (`op --in=x=a.npy`). Only a word that starts with "--" is split: `op --in x=a.npy`
+// keeps its value whole.
+static std::vector<std::string> split_attached_values(const std::vector<std::string>& args) {
+  std::vector<std::string> out;
+  for (const std::string& a : args) {
+    const size_t eq = a.find('=');
+    if (a.size() < 3 || a.compare(0, 2, "--") != 0 || eq == std::string::npos || eq == 2) {
+      out.push_back(a);
+      continue;
+    }
+    const std::string option = a.substr(0, eq);
+    if (is_switch(option)) throw InputError(option + " takes no value, got '" + a + "'");
+    out.push_back(option);
+    out.push_back(a.substr(eq + 1));
+  }
+  return out;
+}
+
 static void print_usage(std::FILE* to) {
   std::fprintf(to, "scalehp %s: metric hand pose (ScaleHP) on Vulkan\n\nusage: scalehp COMMAND ...\n\n",
                version());
   for (const Command& c : commands()) std::fprintf(to, "  %s\n      %s\n", c.usage, c.summary);
-  std::fprintf(to, "\n`scalehp COMMAND --help` tells more about one command.\n");
+  std::fprintf(to,
+               "\nAn option's value is the next word or follows '=' (--K 500,500,320,240 or "
+               "--K=500,500,320,240).\n`scalehp COMMAND --help` tells more about one command.\n");
 }
 
 // Standard output is buffered when it is a file or a pipe, so a full disk or a closed reader
@@ -118,7 +148,7 @@ static int run(int argc, char** argv) {
       // A switch's bad value (SCALEHP_VALIDATION=yes) is refused by every command, not only by
       // one that makes a Vulkan context: devices, or infer on the CPU backend, ran without it.
       scalehp::check_environment();
-      int rc = c.run(args);
+      int rc = c.run(split_attached_values(args));
       if (rc == 0 && messages > 0) {
         std::fprintf(stderr, "scalehp %s: error: the validation layer printed %d message%s (above)\n", c.name,
                      messages.load(), messages == 1 ? "" : "s");
