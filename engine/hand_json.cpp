@@ -2,13 +2,11 @@
 #include "hand_json.h"
 
 #include <algorithm>
-#include <cerrno>
 #include <cmath>
 #include <filesystem>
-#include <fstream>
-#include <sstream>
 
 #include "error.h"
+#include "file_bytes.h"
 #include "number_text.h"
 
 namespace scalehp::json_io {
@@ -87,12 +85,11 @@ Eigen::VectorXd vector(const nlohmann::json& j, int n, const std::string& file, 
 nlohmann::json load_file(const std::string& path) {
   std::error_code ec;
   if (std::filesystem::is_directory(path, ec)) throw InputError(path + ": is a directory, expected a JSON file");
-  errno = 0;
-  std::ifstream in(path, std::ios::binary);
-  if (const int err = errno; !in) throw InputError(path + ": cannot open file" + system_reason(err));
-  std::stringstream text;
-  text << in.rdbuf();
-  const std::string body = text.str();
+  // Bounded as every file a user names is (read_file_bytes): `--K-json /dev/zero` or an endless
+  // pipe was read until memory ran out.
+  const std::vector<uint8_t> bytes = read_file_bytes(path, "JSON file");
+  const std::string body(bytes.begin(), bytes.end());
+  if (body.empty()) throw InputError(path + ": the JSON file is empty");
   // nlohmann's parser ends its input at a NUL byte: "[]\0[[...]]" read as [].
   if (const std::size_t nul = body.find('\0'); nul != std::string::npos)
     throw InputError(path + ": malformed JSON: a NUL byte at byte " + std::to_string(nul + 1) +

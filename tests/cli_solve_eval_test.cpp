@@ -119,6 +119,17 @@ TEST_F(CliSolveEval, SolveRejectsBadFiles) {
   // A byte that is not UTF-8 inside a string: the parser quotes it, the message shows \xfe.
   expect_rejected("solve " + write("utf8.json", std::string("{\"K\xfe\": 1}")), {"utf8.json", "malformed JSON", "K\\xfe"});
   expect_rejected("solve " + (dir_ / "absent.json").string(), {"absent.json", "cannot open"});
+  expect_rejected("solve " + write("empty.json", std::string()), {"empty.json: the JSON file is empty"});
+  // A device that never ends was read until memory ran out (every JSON reader: solve's file,
+  // infer's --K-json, eval's files); the bound of every file a user names holds for JSON too.
+  for (const std::string& args :
+       {std::string("solve /dev/zero"),
+        "infer " + write("x.png", std::string("x")) + " --K-json /dev/zero --backend cpu",
+        std::string("eval --gt-xyz /dev/zero --pred-xyz /dev/zero")}) {
+    const CliRun r = run(args, "timeout 60");
+    EXPECT_EQ(r.rc, 2) << args << " (124: still reading)\n" << r.err;
+    EXPECT_NE(r.err.find("/dev/zero: the JSON file is empty"), std::string::npos) << args << ": " << r.err;
+  }
   // The parser ended its input at a NUL byte: a whole document before one ran
   // as if nothing followed it.
   expect_rejected("solve " + write("nul.json", good.dump() + std::string("\0[]", 3)),

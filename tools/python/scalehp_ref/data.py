@@ -8,6 +8,7 @@ import stat
 import numpy as np
 import torch
 
+from .files import read_file_bytes
 from .preprocess import load_rgb, preprocess
 from .solver import imr_scale
 
@@ -19,11 +20,9 @@ def _load_json(path):
     a number too large for a double (1e999), which it reads as inf."""
     if os.path.isdir(path):
         raise ValueError(f"{path}: is a directory, expected a JSON file")
-    try:
-        with open(path, "rb") as f:
-            raw = f.read()
-    except OSError as e:
-        raise ValueError(f"{path}: cannot open file: {e.strerror or e}") from None
+    raw = read_file_bytes(path, "JSON file")  # bounded: an endless stream was read until memory ran out
+    if not raw:
+        raise ValueError(f"{path}: the JSON file is empty")
 
     def refuse_constant(_):
         raise ValueError(f"{path}: malformed JSON: {non_json_number(raw)}")

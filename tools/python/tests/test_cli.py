@@ -449,6 +449,10 @@ def test_eval_names_the_bad_file_of_a_broken_dataset(tmp_path):
     for name, edit, msg in (
             ("cut_hands", lambda d: cut(d / "hands.json"), "hands.json: malformed JSON"),
             ("cut_K", lambda d: cut(d / "K.json"), "K.json: malformed JSON"),
+            ("empty_hands", lambda d: (d / "hands.json").write_text(""), "hands.json: the JSON file is empty"),
+            # a device that never ends was read until memory ran out; it reads as empty, as in the engine
+            ("zero_K", lambda d: (os.remove(d / "K.json"), os.symlink("/dev/zero", d / "K.json")),
+             "K.json: the JSON file is empty"),
             ("few_K", lambda d: (d / "K.json").write_text(json.dumps(json.loads((d / "K.json").read_text())[:2])),
              "2 intrinsics but 3 annotations"),
             ("no_image", lambda d: os.remove(d / "rgb" / "00000001.jpg"), "00000001.jpg"),
