@@ -1233,6 +1233,19 @@ def test_K_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
                 "--K must hold finite numbers, got '") + K + "'"
         assert eng.returncode == 2 and eng.stderr.splitlines()[-1] == "scalehp infer: " + want, (K, eng.stderr)
         assert ref.returncode == 2 and ref.stderr.splitlines()[-1] == "error: " + want, (K, ref.stderr)
+    # The value after '=' (argparse's form, which scalehp refused as an unknown option): the
+    # same answer as the value in the next word, or the same words.
+    for K in (taken[0], "1e999,600,256,205"):
+        runs = [subprocess.run(cmd, capture_output=True, text=True, timeout=120) for cmd in (
+            [CLI, "infer", image, "--model", model, "--K", K, "--backend", "cpu", "--json"],
+            [CLI, "infer", image, "--model", model, f"--K={K}", "--backend=cpu", "--json"],
+            [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", model,
+             "--image", image, f"--K={K}"])]
+        assert [r.returncode for r in runs] == [0, 0, 0] if K in taken else [2, 2, 2], (K, [r.stderr for r in runs])
+        assert runs[0].stdout == runs[1].stdout and runs[0].stderr == runs[1].stderr, K
+        if K not in taken:
+            assert runs[1].stderr.splitlines()[-1][len("scalehp infer: "):] == \
+                runs[2].stderr.splitlines()[-1][len("error: "):], K
     # --K-size's whole numbers likewise: scalehp's strtol took "+1024", ref.py's isdigit "²"
     # (then int() failed on it) and other scripts' digits
     for size in ["1024,820", " 1024 , 820 ", "1024x820", "+1024,820", "1_024,820", "\u0661\u0660\u0662\u0664,820",
