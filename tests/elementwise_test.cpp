@@ -29,6 +29,22 @@ TEST(Elementwise, UnaryMatchReference) {
     }
 }
 
+// Inputs over [-80, 80], where sigmoid and exp span 70 orders of magnitude (e^-80 is
+// 1.8e-35): every element within 1e-5 of its own value, not only of the largest one. The
+// driver's exp scales its argument by log2(e) in fp32, a relative error of up to ~3e-6 at
+// |x| = 80.
+TEST(Elementwise, SigmoidAndExpKeepEachValuesPrecisionOverAWideRange) {
+  const auto wide = [](std::vector<scalehp::HostTensor>& in) {
+    for (int64_t i = 0; i < in[0].numel(); ++i) in[0].f32()[i] *= 80.f;
+  };
+  for (const char* op : {"sigmoid", "exp"})
+    for (const Shape& s : kShapes) {
+      Case c{{s}, {}, {}, wide};
+      c.elementwise = 1e-5;
+      EXPECT_TRUE(parity(op, c, 1e-5)) << op;
+    }
+}
+
 TEST(Elementwise, InverseSigmoidEpsAttribute) {
   EXPECT_TRUE(parity("inverse_sigmoid", Case{{{43, 7}}, {{"eps", "1e-5"}}}, 1e-5));
 }

@@ -1,5 +1,6 @@
 #include "op_harness.h"
 
+#include <cfloat>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -56,6 +57,21 @@ double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* wor
   }
   if (worst) *worst = at;
   return max_ref > 0 ? max_err / max_ref : max_err;
+}
+
+double max_elementwise_error(const HostTensor& got, const HostTensor& want, int64_t* worst) {
+  double max_err = 0;
+  int64_t at = -1;
+  for (int64_t i = 0; i < want.numel(); ++i) {
+    const double w = want.dtype == DType::F32 ? want.f32()[i] : want.i32()[i];
+    const double g = got.dtype == DType::F32 ? got.f32()[i] : got.i32()[i];
+    const double e = std::isfinite(w)
+                         ? (std::isfinite(g) ? std::abs(g - w) / (std::abs(w) + FLT_MIN) : INFINITY)
+                         : (g == w ? 0 : INFINITY);
+    if (e > max_err || at < 0) max_err = e, at = i;
+  }
+  if (worst) *worst = at;
+  return max_err;
 }
 
 Graph op_graph(const OpDef& def, const Case& c, const std::vector<HostTensor>& in) {
@@ -131,6 +147,18 @@ void set_op_inputs(Backend& b, const Graph& g, const OpDef& def, const std::vect
           fail << "; worst element " << worst << ": vulkan " << got.f32()[worst] << ", reference "
                << want.f32()[worst];
         return ::testing::AssertionFailure() << fail.str();
+      }
+      if (c.elementwise > 0) {
+        const double own = max_elementwise_error(got, want, &worst);
+        if (!(own <= c.elementwise)) {
+          fail << describe(op, c) << " (inputs of seed " << seed << "): output " << name << " "
+               << shape_str(want.shape) << " differs on " << (pass ? "re-submit" : "first submit")
+               << ": an element's own relative error " << own << " > bound " << c.elementwise;
+          if (worst >= 0 && want.dtype == DType::F32)
+            fail << "; element " << worst << ": vulkan " << got.f32()[worst] << ", reference "
+                 << want.f32()[worst];
+          return ::testing::AssertionFailure() << fail.str();
+        }
       }
     }
   }

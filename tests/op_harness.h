@@ -10,7 +10,8 @@
 //   }
 //
 // The error measure is the max-norm relative error max|v - c| / max|c| over
-// each output; NaN or Inf where the reference is finite is always a failure.
+// each output (and, where a case asks, each element's own, Case::elementwise); NaN
+// or Inf where the reference is finite is always a failure.
 // Any Vulkan validation message during a test fails that test (the hook is
 // installed by op_harness.cpp for the whole test binary), and parity() refuses
 // to run without the layer (SCALEHP_VALIDATION=1; ctest sets it).
@@ -39,6 +40,11 @@ struct Case {
   // Applied to the random inputs before the run: values far from [-1, 1] (a large
   // offset, a wide range) where the op must stay exact, e.g. softmax's max subtraction.
   std::function<void(std::vector<HostTensor>&)> adjust = {};
+  // Also bounds each element by itself: |v - c| <= elementwise * (|c| + FLT_MIN) (0: off), for
+  // outputs whose values span many orders of magnitude (softmax, sigmoid or exp of a wide
+  // input), where an error confined to the small values hides under the max-norm. FLT_MIN
+  // lets a device flush a subnormal result to zero.
+  double elementwise = 0;
 };
 
 std::string describe(const std::string& op, const Case& c);
@@ -49,6 +55,8 @@ std::vector<HostTensor> random_inputs(const OpDef& def, const Case& c, std::mt19
 
 // max|got - want| / max|want|; +inf when got has a NaN/Inf where want is finite.
 double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* worst = nullptr);
+// max |got - want| / (|want| + FLT_MIN) over the elements (Case::elementwise); +inf likewise.
+double max_elementwise_error(const HostTensor& got, const HostTensor& want, int64_t* worst = nullptr);
 
 // Runs `op` on both backends (Vulkan twice: first submit and re-submit) and
 // checks every output within `rel_bound`. Failure messages name the op,

@@ -9,25 +9,34 @@ using scalehp::Shape;
 using scalehp::test::Case;
 using scalehp::test::parity;
 
+namespace {
+// Every probability within 1e-5 of its own value, not only of the row's largest: the
+// small ones (e^-60 of the largest, in the far-from-zero logits) are outputs as well.
+Case own(Case c) {
+  c.elementwise = 1e-5;
+  return c;
+}
+}  // namespace
+
 TEST(Softmax, MatchesReference) {
   for (Shape s : {Shape{1, 1}, Shape{7, 1}, Shape{1, 43}, Shape{43, 7}, Shape{300, 300}, Shape{8, 1000},
                   Shape{2, 3, 257}})
-    EXPECT_TRUE(parity("softmax", Case{{s}}, 1e-5));
+    EXPECT_TRUE(parity("softmax", own(Case{{s}}), 1e-5));
   // Rows of at most 16 go one per lane: row counts around the rows a
   // workgroup covers (8 per lane x 4..16 lanes), vec4 and scalar.
   for (Shape s : {Shape{1, 4}, Shape{5440, 4}, Shape{63, 3}, Shape{64, 16}, Shape{65, 16}, Shape{129, 17},
                   Shape{1000, 1}, Shape{2, 7, 5}, Shape{87041, 4}})
-    EXPECT_TRUE(parity("softmax", Case{{s}}, 1e-5)) << scalehp::shape_str(s);
+    EXPECT_TRUE(parity("softmax", own(Case{{s}}), 1e-5)) << scalehp::shape_str(s);
 }
 
 TEST(Softmax, AdditiveMaskPerRowAndBroadcast) {
-  EXPECT_TRUE(parity("softmax", Case{{{43, 300}, {43, 300}}}, 1e-5));
-  EXPECT_TRUE(parity("softmax", Case{{{300, 43}, {43}}}, 1e-5));
-  EXPECT_TRUE(parity("softmax", Case{{{1, 7}, {7}}}, 1e-5));
-  EXPECT_TRUE(parity("softmax", Case{{{43, 8}, {8}}}, 1e-5));  // vec4 path, broadcast mask
-  EXPECT_TRUE(parity("softmax", Case{{{300, 12}, {300, 12}}}, 1e-5));  // a lane per row
-  EXPECT_TRUE(parity("softmax", Case{{{300, 5}, {5}}}, 1e-5));
-  EXPECT_TRUE(parity("softmax", Case{{{1300, 40}, {40}}}, 1e-5));
+  EXPECT_TRUE(parity("softmax", own(Case{{{43, 300}, {43, 300}}}), 1e-5));
+  EXPECT_TRUE(parity("softmax", own(Case{{{300, 43}, {43}}}), 1e-5));
+  EXPECT_TRUE(parity("softmax", own(Case{{{1, 7}, {7}}}), 1e-5));
+  EXPECT_TRUE(parity("softmax", own(Case{{{43, 8}, {8}}}), 1e-5));          // vec4 path, broadcast mask
+  EXPECT_TRUE(parity("softmax", own(Case{{{300, 12}, {300, 12}}}), 1e-5));  // a lane per row
+  EXPECT_TRUE(parity("softmax", own(Case{{{300, 5}, {5}}}), 1e-5));
+  EXPECT_TRUE(parity("softmax", own(Case{{{1300, 40}, {40}}}), 1e-5));
 }
 
 TEST(Softmax, FullyMaskedRowsGiveZerosOnBothBackends) {
@@ -68,8 +77,8 @@ TEST(Softmax, LogitsFarFromZeroAndPartlyInfiniteMasksKeepTheirPrecision) {
   for (Shape s : {Shape{1, 1}, Shape{7, 43}, Shape{300, 5}, Shape{43, 8}, Shape{64, 16}, Shape{8, 1000}})
     for (float offset : {100.f, -200.f}) {
       SCOPED_TRACE("offset " + std::to_string(offset));
-      EXPECT_TRUE(parity("softmax", Case{{s}, {}, {}, logits(30.f, offset)}, 1e-5));
-      EXPECT_TRUE(parity("softmax", Case{{s, s}, {}, {}, logits(30.f, offset)}, 1e-5));
-      EXPECT_TRUE(parity("softmax", Case{{s, {s.back()}}, {}, {}, logits(30.f, offset)}, 1e-5));
+      EXPECT_TRUE(parity("softmax", own(Case{{s}, {}, {}, logits(30.f, offset)}), 1e-5));
+      EXPECT_TRUE(parity("softmax", own(Case{{s, s}, {}, {}, logits(30.f, offset)}), 1e-5));
+      EXPECT_TRUE(parity("softmax", own(Case{{s, {s.back()}}, {}, {}, logits(30.f, offset)}), 1e-5));
     }
 }
