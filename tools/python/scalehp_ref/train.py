@@ -755,8 +755,15 @@ def load_source(path):
     model file (SPEC 8), as {"cfg", "model"} with the training module's parameter names. A model
     file holds what the engine runs (F32 or F16 tensors, no optimizer), so a shipped model can be
     trained further."""
-    if not os.path.isfile(path):
-        raise RefusedInput(f"{path}: no such file")
+    if not os.path.isfile(path):  # said apart: /dev/zero or a directory read "no such file"
+        if not os.path.lexists(path):
+            raise RefusedInput(f"{path}: no such file")
+        if os.path.isdir(path):
+            raise RefusedInput(f"{path}: is a directory, not a training checkpoint or model file")
+        if not os.path.exists(path):
+            raise RefusedInput(f"{path}: a broken symbolic link")
+        raise RefusedInput(f"{path}: not a regular file (a device or a pipe), not a training checkpoint or "
+                           "model file")
     with open(path, "rb") as fh:
         head = fh.read(8)
     if path.endswith(".safetensors") or (len(head) == 8 and head[:2] != b"PK"):

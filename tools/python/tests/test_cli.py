@@ -557,6 +557,24 @@ def test_init_detector_brings_its_configuration(tmp_path):
     assert bad.returncode == 2 and "--init-stage" in bad.stderr
 
 
+def test_init_from_names_what_it_is_given_when_that_is_no_file(tmp_path):
+    """--init-from /dev/zero, a directory or a broken link all said "no such file"."""
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 2, seed=8, size=(96, 72))
+    (tmp_path / "dir").mkdir()
+    os.symlink(str(tmp_path / "gone"), str(tmp_path / "link"))
+    for src, said in ((tmp_path / "none.pt", "no such file"),
+                      (tmp_path / "dir", "is a directory, not a training checkpoint or model file"),
+                      (tmp_path / "link", "a broken symbolic link"),
+                      ("/dev/zero", "not a regular file (a device or a pipe), not a training checkpoint or model file")):
+        for option in ("--init-from", "--init-detector"):
+            bad = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--config", "tiny",
+                      option, str(src), check=False)
+            assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1] == f"error: {src}: {said}", \
+                (option, src, bad.stderr)
+            assert not (tmp_path / "r" / "last.pt").exists()
+
+
 def test_init_from_trains_the_whole_model_further(tmp_path):
     import torch
     from scalehp_ref.stickdata import write_dataset
