@@ -2,6 +2,7 @@
 
 #include <cerrno>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <limits>
 #include <vector>
@@ -59,6 +60,9 @@ Shape parse_shape(const std::string& s, const std::string& where) {
 
 HostTensor read_npy(const std::string& path, const std::string& what) {
   const std::string where = what.empty() ? path : what + " (" + path + ")";
+  // A directory opens on Linux and read as "bad magic".
+  std::error_code ec;
+  if (std::filesystem::is_directory(path, ec)) throw InputError(where + ": is a directory, not a .npy file");
   errno = 0;
   std::ifstream f(path, std::ios::binary);
   if (const int err = errno; !f) throw InputError(where + ": cannot open the file" + system_reason(err));

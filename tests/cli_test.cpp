@@ -124,6 +124,14 @@ TEST_F(Npy, BadFilesAreInputErrorsNamingTheInput) {
   std::ofstream(path("trunc.npy"), std::ios::binary) << s.substr(0, s.size() - 8);
   EXPECT_THROW(scalehp::read_npy(path("trunc.npy")), scalehp::InputError);
   EXPECT_THROW(scalehp::read_npy(path("does_not_exist.npy")), scalehp::InputError);
+  // A directory read as "not a .npy file (bad magic)".
+  std::filesystem::create_directory(path("dir.npy"));
+  try {
+    scalehp::read_npy(path("dir.npy"), "input x");
+    FAIL();
+  } catch (const scalehp::InputError& e) {
+    EXPECT_EQ(std::string(e.what()), "input x (" + path("dir.npy") + "): is a directory, not a .npy file");
+  }
 }
 
 // A 128-byte file whose header claims 2e9 float32 elements allocated and zeroed 8 GB (16 GB
