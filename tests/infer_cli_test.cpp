@@ -254,6 +254,11 @@ TEST_F(InferCli, AnOutDirectoryThatCannotBeMadeSaysWhy) {
   expect_refused(file, "--out " + path("file") + ": cannot create the directory: Not a directory");
   const CliRun under = infer(kImage, "--out '" + path("file/sub") + "'");
   expect_refused(under, "--out " + path("file/sub") + ": cannot create the directory: Not a directory");
+  // a link to nothing said "File exists"
+  fs::create_symlink(path("gone"), path("link"));
+  expect_refused(infer(kImage, "--out '" + path("link") + "'"),
+                 "--out " + path("link") + ": cannot create the directory: a broken symbolic link (to " +
+                     path("gone") + ")");
   std::string as;
   if (!unprivileged(&as, {kModel, kImage})) GTEST_SKIP() << "root, and nobody cannot run the tool";
   fs::create_directories(path("ro"));

@@ -519,6 +519,11 @@ int run_infer(const std::vector<std::string>& args) {
   name_outputs(inputs, !out.empty());
   if (!out.empty()) {
     std::error_code ec;
+    // A link to nothing said "File exists": the link is there, and the directory is not.
+    if (fs::is_symlink(out, ec) && !fs::exists(out, ec))
+      throw InputError("--out " + out + ": cannot create the directory: a broken symbolic link (to " +
+                       fs::read_symlink(out, ec).string() + ")");
+    ec.clear();
     fs::create_directories(out, ec);
     if (!ec && !fs::is_directory(out, ec) && !ec) ec = std::make_error_code(std::errc::not_a_directory);
     if (ec) throw InputError("--out " + out + ": cannot create the directory: " + ec.message());

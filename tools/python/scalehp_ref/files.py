@@ -58,6 +58,9 @@ def make_out_dir(path, flag="--out"):
     """Creates the output directory `path` (and its parents) unless it is there: RefusedInput
     "--out PATH: cannot create the directory: REASON" where it cannot be (scalehp infer's words),
     a file of that name among the reasons ("Not a directory")."""
+    if os.path.islink(path) and not os.path.exists(path):  # "Not a directory" was no reason
+        raise RefusedInput(f"{flag} {path}: cannot create the directory: a broken symbolic link "
+                           f"(to {os.readlink(path)})")
     try:
         os.makedirs(path, exist_ok=True)
     except OSError as e:

@@ -513,9 +513,13 @@ def test_folders_and_files_that_cannot_be_made_are_named(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     not_a_dir = "cannot create the directory: Not a directory"
+    link = tmp_path / "link"
+    os.symlink(str(tmp_path / "gone"), str(link))
     for args, code, line in (
             (("golden", "--out", str(blocker)), 2, f"error: --out {blocker}: {not_a_dir}"),
             (("golden", "--out", str(blocker / "g")), 2, f"error: --out {blocker / 'g'}: {not_a_dir}"),
+            (("golden", "--out", str(link)), 2,
+             f"error: --out {link}: cannot create the directory: a broken symbolic link (to {tmp_path / 'gone'})"),
             (("train", "--data", str(tmp_path / "d"), "--out", str(blocker)), 2, f"error: --out {blocker}: {not_a_dir}"),
             (("train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "run")), 2,
              f"error: {tmp_path / 'none'}: no such directory"),
@@ -529,7 +533,7 @@ def test_folders_and_files_that_cannot_be_made_are_named(tmp_path):
         assert p.returncode == code and p.stderr.strip().splitlines()[-1] == line, (args, p.stderr)
         assert "Traceback" not in p.stderr and "Errno" not in p.stderr, (args, p.stderr)
     assert not (tmp_path / "run").exists()
-    assert sorted(os.listdir(tmp_path)) == ["d", "file"]  # no temporary left by the failed write
+    assert sorted(os.listdir(tmp_path)) == ["d", "file", "link"]  # no temporary left by the failed write
 
 
 def test_init_detector_brings_its_configuration(tmp_path):
