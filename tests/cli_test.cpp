@@ -335,6 +335,12 @@ TEST_F(Cli, BenchRefusesOptionsThatSelectNothing) {
        "scalehp bench: --reps needs a whole number <= 100000, got '3000000000'"},
       {"bench --image " + img + " --backends cpu --profile 3000000000",
        "scalehp bench: --profile needs a whole number <= 100000, got '3000000000'"},
+      // the pipeline's options before --image (was "unknown benchmark '--reps'"), and an option
+      // it lacks pointed to the help of `bench ops`, which has it
+      {"bench --reps 3000000000 --backends cpu --image " + img,
+       "scalehp bench: --reps needs a whole number <= 100000, got '3000000000'"},
+      {"bench --image " + img + " --device 0",
+       "scalehp bench: unknown option '--device' (see scalehp bench --image --help)"},
   };
   for (const auto& [args, want] : cases) {
     std::string out;
@@ -378,6 +384,7 @@ TEST_F(Cli, HelpAfterOtherArgumentsShowsTheCommandsHelp) {
       {"bench ops --reps 3 --help", "usage: scalehp bench ops"},
       {"bench --image --help", "usage: scalehp bench --image IMG"},
       {"bench --image a.jpg --reps 2 -h", "usage: scalehp bench --image IMG"},
+      {"bench --reps 2 --image a.jpg -h", "usage: scalehp bench --image IMG"},
   };
   for (const auto& [args, usage] : cases) {
     std::string out;

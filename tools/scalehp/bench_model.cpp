@@ -257,7 +257,7 @@ int bench_model(const std::vector<std::string>& args) {
   }
   const ParsedArgs a = parse_args(
       args, {"--model", "--image", "--K", "--K-json", "--reps", "--backends", "--box-threshold", "--profile"},
-      {"--json"}, "bench");
+      {"--json"}, "bench --image");
   if (!a.has("--image")) throw InputError("needs --image IMG (see scalehp bench --image --help)");
   // A comma list of backends, each named once: a name outside it ran nothing and printed an
   // empty table.

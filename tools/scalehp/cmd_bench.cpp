@@ -318,7 +318,11 @@ void bench_overhead(Context& ctx, const Options& o) {
 }
 
 int run_bench(const std::vector<std::string>& args) {
-  const bool pipeline = !args.empty() && (args[0] == "--model" || args[0] == "--image");
+  // The pipeline's options in any order (`bench --reps 2 --image IMG` was "unknown benchmark
+  // '--reps'"): any word --image or --model outside `bench ops` picks it.
+  const bool pipeline = !args.empty() && args[0] != "ops" &&
+                        std::any_of(args.begin(), args.end(),
+                                    [](const std::string& a) { return a == "--image" || a == "--model"; });
   if (args.empty() || (!pipeline && cli::wants_help(args))) {
     std::printf(
         "usage: scalehp bench ops [--filter OP] [--only ops|gemm|overhead] [--reps N] [--device D] "
