@@ -289,7 +289,7 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
                             h["joints_behind_camera"] > 0))
         if bar:
             bar.update(i + 1)
-    return summarize(records, by_size)
+    return summarize(records, by_size, images=len(ds))
 
 
 def cmd_eval(a):
@@ -307,6 +307,9 @@ def cmd_eval(a):
     else:
         for k in sorted(res):  # a metric with nothing to measure is n/a, as in scalehp eval's table
             v = res[k]
+            if isinstance(v, list) or v is None and k.startswith("pck_"):  # curves: --json has them
+                print(f"{k:16s} {'n/a' if v is None else f'{len(v)} values (--json)'}")
+                continue
             print(f"{k:16s} {'n/a' if math.isnan(v) else f'{v:.4f}'}" if isinstance(v, float) else f"{k:16s} {v}")
 
 

@@ -15,13 +15,23 @@ def procrustes_freihand(gt, pred):
 
 
 def pose_errors(gt, pred):
-    """gt, pred [21,3] metres -> dict of per-sample errors (metres)."""
-    cs = np.linalg.norm(gt - pred, axis=-1).mean()
-    r = np.linalg.norm((gt - gt[0]) - (pred - pred[0]), axis=-1).mean()
-    pa = np.linalg.norm(gt - procrustes_freihand(gt, pred), axis=-1).mean()
+    """gt, pred [21,3] metres -> dict of per-sample errors (metres), and each joint's
+    (dist_cs, dist_r, dist_pa [21]) for the PCK curves."""
+    dist_cs = np.linalg.norm(gt - pred, axis=-1)
+    dist_r = np.linalg.norm((gt - gt[0]) - (pred - pred[0]), axis=-1)
+    dist_pa = np.linalg.norm(gt - procrustes_freihand(gt, pred), axis=-1)
     d = np.abs(gt[0] - pred[0])
-    return {"cs": cs, "r": r, "pa": pa, "root": np.linalg.norm(gt[0] - pred[0]),
-            "ax": d[0], "ay": d[1], "az": d[2]}
+    return {"cs": dist_cs.mean(), "r": dist_r.mean(), "pa": dist_pa.mean(), "root": np.linalg.norm(gt[0] - pred[0]),
+            "ax": d[0], "ay": d[1], "az": d[2], "dist_cs": dist_cs, "dist_r": dist_r, "dist_pa": dist_pa}
+
+
+PCK_THRESHOLDS_M = np.linspace(0.0, 0.05, 100)  # engine/metrics.cpp's pck_thresholds()
+
+
+def pck(errors_m):
+    """The share of the joint errors (metres) at or below each of PCK_THRESHOLDS_M."""
+    e = np.asarray(errors_m)
+    return np.array([(e <= t).mean() for t in PCK_THRESHOLDS_M])
 
 
 def auc(errors_m, lo=0.0, hi=0.05, steps=100):
@@ -76,15 +86,20 @@ def size_class(box):
     return "small" if area < 32 ** 2 else "medium" if area < 96 ** 2 else "large"
 
 
-def summarize(records, by_size):
-    """records: list of (errors dict, joint errors [21], scale abs err, 2D error px, degenerate,
-    implausible: a joint behind the camera) per found hand. by_size: size class ->
-    (ground-truth hands, found hands); det_recall over all of them (NaN without ground-truth
-    hands), det_recall_<class> per class (NaN for a class without hands). degenerate_hands and implausible_hands count the
-    found hands whose solve is degenerate (SPEC 6) or puts a joint at z <= 0."""
+def summarize(records, by_size, images=None):
+    """records: list of (errors dict of pose_errors, joint errors [21], scale abs err, 2D error
+    px, degenerate, implausible: a joint behind the camera) per found hand. by_size: size class
+    -> (ground-truth hands, found hands); det_recall over all of them (NaN without ground-truth
+    hands), det_recall_<class> per class (NaN for a class without hands). degenerate_hands and
+    implausible_hands count the found hands whose solve is degenerate (SPEC 6) or puts a joint
+    at z <= 0. The keys are `scalehp eval --data`'s, the PCK curves (None without a hand) and
+    the counts among them; `images` where it is given."""
     n_gt = sum(g for g, _ in by_size.values())
     n_found = sum(f for _, f in by_size.values())
-    out = {"count": len(records), "det_recall": n_found / n_gt if n_gt else float("nan")}
+    out = {"count": len(records), "det_recall": n_found / n_gt if n_gt else float("nan"),
+           "gt_hands": n_gt, "found_hands": n_found, "scale_count": len(records)}
+    if images is not None:
+        out["images"] = images
     for c, (g, f) in by_size.items():
         out[f"det_recall_{c}"] = f / g if g else float("nan")
     keys = {"cs_mpjpe_mm": "cs", "r_mpjpe_mm": "r", "pa_mpjpe_mm": "pa", "root_l2_mm": "root",
@@ -93,6 +108,12 @@ def summarize(records, by_size):
         out[k] = float(np.mean([r[0][v] for r in records]) * 1000) if records else float("nan")
     joint_err = np.concatenate([r[1] for r in records]) if records else np.zeros(0)
     out["auc_0_50mm"] = auc(joint_err)
+    out["pck_thresholds_mm"] = [float(t) * 1e3 for t in PCK_THRESHOLDS_M]
+    for kind in ("cs", "r", "pa"):
+        dist = np.concatenate([r[0][f"dist_{kind}"] for r in records]) if records else np.zeros(0)
+        if kind != "cs":
+            out[f"{kind}_auc_0_50mm"] = auc(dist)
+        out[f"pck_{kind}"] = [float(v) for v in pck(dist)] if records else None
     out["scale_l1_mm"] = float(np.mean([r[2] for r in records]) * 1000) if records else float("nan")
     out["j2d_px"] = float(np.mean([r[3] for r in records])) if records else float("nan")
     out["degenerate_hands"] = sum(1 for r in records if r[4])

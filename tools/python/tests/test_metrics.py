@@ -23,6 +23,15 @@ def test_shared_metric_vectors():
                                exp["root_abs"], rtol=1e-9)
     cs_joint = np.concatenate([np.linalg.norm(g - p, axis=-1) for g, p in zip(gt, pred)])
     np.testing.assert_allclose(auc(cs_joint), exp["auc_cs"], rtol=1e-9)
+    # summarize's curves and AUCs of the three errors, as scalehp eval writes them
+    out = summarize([(e, e["dist_cs"], 0.0, 0.0, False, False) for e in errs], {"small": (len(errs), len(errs))})
+    np.testing.assert_allclose(out["auc_0_50mm"], exp["auc_cs"], rtol=1e-9)
+    np.testing.assert_allclose(out["r_auc_0_50mm"], exp["auc_r"], rtol=1e-9)
+    np.testing.assert_allclose(out["pa_auc_0_50mm"], exp["auc_pa"], rtol=1e-6)
+    np.testing.assert_allclose(out["pck_cs"], exp["pck_cs"], rtol=1e-12)
+    np.testing.assert_allclose(out["pck_pa"], exp["pck_pa"], rtol=1e-12)
+    assert out["pck_thresholds_mm"][0] == 0.0 and out["pck_thresholds_mm"][-1] == 50.0
+    assert len(out["pck_r"]) == 100 and out["scale_count"] == out["found_hands"] == len(errs)
 
 
 def test_size_classes_and_recall_by_size():
@@ -35,7 +44,9 @@ def test_size_classes_and_recall_by_size():
     assert out["det_recall_medium"] == 1.0 and np.isnan(out["det_recall_large"])
     assert out["degenerate_hands"] == out["implausible_hands"] == 0
     # nothing to measure: undefined, not 0 (a found hand's errors, no ground-truth hand's recall)
-    assert all(np.isnan(out[k]) for k in ("cs_mpjpe_mm", "auc_0_50mm", "scale_l1_mm", "j2d_px"))
+    assert all(np.isnan(out[k]) for k in ("cs_mpjpe_mm", "auc_0_50mm", "r_auc_0_50mm", "pa_auc_0_50mm",
+                                          "scale_l1_mm", "j2d_px"))
+    assert out["pck_cs"] is out["pck_r"] is out["pck_pa"] is None and len(out["pck_thresholds_mm"]) == 100
     assert np.isnan(summarize([], {"small": (0, 0)})["det_recall"]) and np.isnan(auc([]))
 
 

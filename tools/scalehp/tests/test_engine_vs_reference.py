@@ -698,7 +698,17 @@ def test_eval_of_the_bundled_model_matches_the_reference(tmp_path, mode):
                           *mode], capture_output=True, text=True, timeout=300)
     assert got.returncode == 0, got.stderr
     r, g = json.loads(ref.stdout), json.loads(got.stdout)
+    assert set(r) == set(g), set(r) ^ set(g)  # the same JSON keys (ref.py lacked the PCK curves and counts)
     assert g["gt_hands"] > 5 and r["count"] == g["count"] == g["found_hands"] > 0
+    for k in ("images", "gt_hands", "found_hands", "scale_count", "pck_thresholds_mm"):
+        assert r[k] == g[k], (k, r[k], g[k])
+    for k in ("auc_0_50mm", "r_auc_0_50mm", "pa_auc_0_50mm"):  # a joint may cross a threshold
+        assert abs(r[k] - g[k]) < 2 / (21 * g["count"]), (k, r[k], g[k])
+    # from the second threshold on: the first, 0 mm, counts the errors of exactly 0, which rounding
+    # decides where a part is the ground truth's (--gt-parts 3d,scale: R errors of 0 or 1e-17 m)
+    for k in ("pck_cs", "pck_r", "pck_pa"):
+        assert len(r[k]) == len(g[k]) == 100, k
+        assert max(abs(a - b) for a, b in zip(r[k][1:], g[k][1:])) < 2 / (21 * g["count"]), k
     for k in ("det_recall", "det_recall_small", "det_recall_medium", "det_recall_large"):
         assert r[k] == g[k], (k, r[k], g[k])  # a size class without hands: null in both
     # fp32 network outputs a few ulps apart, amplified by the solve's depth (a ratio of the 3D
