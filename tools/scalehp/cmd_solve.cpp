@@ -28,7 +28,8 @@ const char kSolveHelp[] =
     "              \"weights\": 21 numbers >= 0 (optional)}, ...]}\n"
     "The JSON of one image from scalehp infer --json, with \"K\" added, is such a file: the\n"
     "other keys infer writes are ignored, and any key neither writes is refused.\n"
-    "Prints {\"hands\": [{\"t_norm\", \"root_cam\", \"joints_cam\", \"degenerate\"}, ...]} on stdout.\n";
+    "Prints {\"hands\": [{\"t_norm\", \"root_cam\", \"joints_cam\", \"degenerate\"}, ...]} on stdout;\n"
+    "a degenerate hand's outputs are zeros and \"degenerate_reason\" names why (docs/SOLVER.md).\n";
 
 // Refuses a key of `object` that is not in `read` (what solve reads) or `ignored` (what infer
 // writes there besides).
