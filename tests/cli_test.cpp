@@ -363,9 +363,10 @@ TEST_F(Cli, BenchRefusesOptionsThatSelectNothing) {
 TEST_F(Cli, HelpListsEveryCommandAndItsMainForm) {
   std::string out;
   ASSERT_EQ(run("--help", &out), 0);
-  for (const char* s : {"\n  infer IMAGE", "\n  eval --data DIR [--model FILE]", "--gt-xyz GT --pred-xyz PRED",
-                        "\n  bench ops", "bench --image IMG", "\n  parity --image IMG", "\n  devices\n",
-                        "\n  solve FILE.json", "\n  op NAME"})
+  for (const char* s :
+       {"\n  infer IMAGE", "\n  eval --data DIR [--model FILE]", "--gt-xyz GT --pred-xyz PRED",
+        "\n  bench ops", "bench --image IMG", "\n  parity --image IMG", "parity --golden DIR",
+        "\n  devices\n", "scalehp --version", "\n  solve FILE.json", "\n  op NAME"})
     EXPECT_NE(out.find(s), std::string::npos) << s << "\n" << out;
 }
 

@@ -279,5 +279,6 @@ int run_parity(const std::vector<std::string>& args) {
 }  // namespace
 }  // namespace scalehp::cli
 
-SCALEHP_COMMAND(parity, "parity --image IMG [--model FILE]",
-                "every pipeline tensor on Vulkan against the CPU backend", scalehp::cli::run_parity);
+SCALEHP_COMMAND(parity, "parity --image IMG [--model FILE] | parity --golden DIR",
+                "every pipeline tensor on Vulkan against the CPU backend (and the Python reference's)",
+                scalehp::cli::run_parity);

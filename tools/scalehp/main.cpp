@@ -74,7 +74,8 @@ static void print_usage(std::FILE* to) {
   for (const Command& c : commands()) std::fprintf(to, "  %s\n      %s\n", c.usage, c.summary);
   std::fprintf(to,
                "\nAn option's value is the next word or follows '=' (--K 500,500,320,240 or "
-               "--K=500,500,320,240).\n`scalehp COMMAND --help` tells more about one command.\n");
+               "--K=500,500,320,240).\n`scalehp COMMAND --help` tells more about one command; "
+               "`scalehp --version` prints the version.\n");
 }
 
 // Standard output is buffered when it is a file or a pipe, so a full disk or a closed reader
