@@ -21,11 +21,17 @@ namespace {
 const std::vector<Shape> kShapes = {{}, {1}, {7}, {43}, {300, 256}, {1000, 3}, {5, 43, 7}};
 }
 
+// inverse_sigmoid's logits are measured against a floor of 1: near x = 0.5, x / (1 - x) rounds
+// by up to 6e-8 relative, so log of it is off by up to 6e-8 absolute on either backend, and a
+// lone logit within 1e-2 of 0 (the 0-d and 1-element shapes) had a relative error past 1e-5
+// (7.3e-5 for a logit of -1.8e-4, seed 1858210655).
 TEST(Elementwise, UnaryMatchReference) {
   for (const char* op : {"sigmoid", "relu", "gelu", "exp", "inverse_sigmoid"})
     for (const Shape& s : kShapes) {
       double bound = std::string(op) == "relu" ? 1e-6 : 1e-5;
-      EXPECT_TRUE(parity(op, Case{{s}}, bound));
+      Case c{{s}};
+      if (std::string(op) == "inverse_sigmoid") c.floor = 1;
+      EXPECT_TRUE(parity(op, c, bound));
     }
 }
 
@@ -46,7 +52,9 @@ TEST(Elementwise, SigmoidAndExpKeepEachValuesPrecisionOverAWideRange) {
 }
 
 TEST(Elementwise, InverseSigmoidEpsAttribute) {
-  EXPECT_TRUE(parity("inverse_sigmoid", Case{{{43, 7}}, {{"eps", "1e-5"}}}, 1e-5));
+  Case c{{{43, 7}}, {{"eps", "1e-5"}}};
+  c.floor = 1;  // as in UnaryMatchReference
+  EXPECT_TRUE(parity("inverse_sigmoid", c, 1e-5));
 }
 
 TEST(Elementwise, BinaryMatchReferenceWithBroadcast) {

@@ -45,7 +45,7 @@ std::vector<HostTensor> random_inputs(const OpDef& def, const Case& c, std::mt19
   return scalehp::random_inputs(def, c.inputs, c.attrs, rng);
 }
 
-double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* worst) {
+double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* worst, double floor) {
   double max_err = 0, max_ref = 0;
   int64_t at = -1;
   for (int64_t i = 0; i < want.numel(); ++i) {
@@ -56,6 +56,7 @@ double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* wor
     if (e > max_err || at < 0) max_err = e, at = i;
   }
   if (worst) *worst = at;
+  max_ref = std::max(max_ref, floor);
   return max_ref > 0 ? max_err / max_ref : max_err;
 }
 
@@ -134,7 +135,7 @@ void set_op_inputs(Backend& b, const Graph& g, const OpDef& def, const std::vect
     for (const std::string& name : output_names(def)) {
       HostTensor want = cpu.read(name), got = vk.read(name);
       int64_t worst = -1;
-      double err = max_rel_error(got, want, &worst);
+      double err = max_rel_error(got, want, &worst, c.floor);
       if (pass == 0 && std::getenv("SCALEHP_PARITY_LOG"))
         std::printf("parity %s: %s error %.3g (bound %.3g), %.0f ms\n", describe(op, c).c_str(), name.c_str(),
                     err, rel_bound,

@@ -45,6 +45,10 @@ struct Case {
   // input), where an error confined to the small values hides under the max-norm. FLT_MIN
   // lets a device flush a subnormal result to zero.
   double elementwise = 0;
+  // The max-norm's denominator is at least this (0: max|c| alone), for an op whose output
+  // crosses zero with an error that does not shrink there: a lone logit near 0 of
+  // inverse_sigmoid carries the input's rounding as an absolute error, any size relative.
+  double floor = 0;
 };
 
 std::string describe(const std::string& op, const Case& c);
@@ -53,8 +57,9 @@ HostTensor random_tensor(const Shape& shape, std::mt19937& rng, float lo = -1.f,
 // Uniform [-1,1] noise (ints in [0,10) for int inputs), then OpDef::randomize.
 std::vector<HostTensor> random_inputs(const OpDef& def, const Case& c, std::mt19937& rng);
 
-// max|got - want| / max|want|; +inf when got has a NaN/Inf where want is finite.
-double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* worst = nullptr);
+// max|got - want| / max(max|want|, floor); +inf when got has a NaN/Inf where want is finite.
+double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* worst = nullptr,
+                     double floor = 0);
 // max |got - want| / (|want| + FLT_MIN) over the elements (Case::elementwise); +inf likewise.
 double max_elementwise_error(const HostTensor& got, const HostTensor& want, int64_t* worst = nullptr);
 
