@@ -1251,7 +1251,8 @@ def test_K_on_the_command_line_is_read_alike_by_both_tools(tmp_path):
             [CLI, "infer", image, "--model", model, f"--K={K}", "--backend=cpu", "--json"],
             [sys.executable, os.path.join(ROOT, "tools", "python", "ref.py"), "infer", "--model", model,
              "--image", image, f"--K={K}"])]
-        assert [r.returncode for r in runs] == [0, 0, 0] if K in taken else [2, 2, 2], (K, [r.stderr for r in runs])
+        want = [0, 0, 0] if K in taken else [2, 2, 2]  # parenthesised: `== a if c else b` asserted b
+        assert [r.returncode for r in runs] == want, (K, [r.stderr for r in runs])
         assert runs[0].stdout == runs[1].stdout and runs[0].stderr == runs[1].stderr, K
         if K not in taken:
             assert runs[1].stderr.splitlines()[-1][len("scalehp infer: "):] == \
