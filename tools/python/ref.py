@@ -281,11 +281,10 @@ def evaluate(model, data_dir, limit=None, progress=False, oracle=False, gt_parts
                 h = substitute_gt(h, gt, s["K"], gt_parts)
             pred = np.array(h["joints_cam"])
             e = pose_errors(gt["xyz"], pred)
-            je = np.linalg.norm(gt["xyz"] - pred, axis=-1)
             s_gt = float(imr_scale(torch.tensor(gt["xyz"])[None])[0])
             with np.errstate(over="ignore"):  # ground truth of 1e300 px: inf, as in the engine, unsaid
                 e2d = np.linalg.norm(np.array(h["joints_2d"]) - gt["uv"], axis=-1).mean()
-            records.append((e, je, abs(h["scale"] - s_gt), e2d, h["degenerate"],
+            records.append((e, abs(h["scale"] - s_gt), e2d, h["degenerate"],
                             h["joints_behind_camera"] > 0))
         if bar:
             bar.update(i + 1)

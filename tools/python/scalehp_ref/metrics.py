@@ -34,15 +34,12 @@ def pck(errors_m):
     return np.array([(e <= t).mean() for t in PCK_THRESHOLDS_M])
 
 
-def auc(errors_m, lo=0.0, hi=0.05, steps=100):
-    """Area under the PCK curve (error <= t) over linspace(lo, hi, steps) metres, / (hi - lo);
-    NaN without errors to measure."""
+def auc(errors_m):
+    """Area under the PCK curve over PCK_THRESHOLDS_M, / 50 mm; NaN without errors to measure."""
     if len(errors_m) == 0:
         return float("nan")
-    e = np.asarray(errors_m)
-    th = np.linspace(lo, hi, steps)
-    pck = np.array([(e <= t).mean() for t in th])
-    return float(np.trapz(pck, th) / (hi - lo))
+    th = PCK_THRESHOLDS_M
+    return float(np.trapz(pck(errors_m), th) / (th[-1] - th[0]))
 
 
 def iou_xyxy(a, b):
@@ -87,8 +84,8 @@ def size_class(box):
 
 
 def summarize(records, by_size, images=None):
-    """records: list of (errors dict of pose_errors, joint errors [21], scale abs err, 2D error
-    px, degenerate, implausible: a joint behind the camera) per found hand. by_size: size class
+    """records: list of (errors dict of pose_errors, scale abs err, 2D error px, degenerate,
+    implausible: a joint behind the camera) per found hand. by_size: size class
     -> (ground-truth hands, found hands); det_recall over all of them (NaN without ground-truth
     hands), det_recall_<class> per class (NaN for a class without hands). degenerate_hands and
     implausible_hands count the found hands whose solve is degenerate (SPEC 6) or puts a joint
@@ -106,16 +103,13 @@ def summarize(records, by_size, images=None):
             "root_abs_x_mm": "ax", "root_abs_y_mm": "ay", "root_abs_z_mm": "az"}
     for k, v in keys.items():
         out[k] = float(np.mean([r[0][v] for r in records]) * 1000) if records else float("nan")
-    joint_err = np.concatenate([r[1] for r in records]) if records else np.zeros(0)
-    out["auc_0_50mm"] = auc(joint_err)
     out["pck_thresholds_mm"] = [float(t) * 1e3 for t in PCK_THRESHOLDS_M]
-    for kind in ("cs", "r", "pa"):
+    for kind, auc_key in (("cs", "auc_0_50mm"), ("r", "r_auc_0_50mm"), ("pa", "pa_auc_0_50mm")):
         dist = np.concatenate([r[0][f"dist_{kind}"] for r in records]) if records else np.zeros(0)
-        if kind != "cs":
-            out[f"{kind}_auc_0_50mm"] = auc(dist)
+        out[auc_key] = auc(dist)
         out[f"pck_{kind}"] = [float(v) for v in pck(dist)] if records else None
-    out["scale_l1_mm"] = float(np.mean([r[2] for r in records]) * 1000) if records else float("nan")
-    out["j2d_px"] = float(np.mean([r[3] for r in records])) if records else float("nan")
-    out["degenerate_hands"] = sum(1 for r in records if r[4])
-    out["implausible_hands"] = sum(1 for r in records if r[5])
+    out["scale_l1_mm"] = float(np.mean([r[1] for r in records]) * 1000) if records else float("nan")
+    out["j2d_px"] = float(np.mean([r[2] for r in records])) if records else float("nan")
+    out["degenerate_hands"] = sum(1 for r in records if r[3])
+    out["implausible_hands"] = sum(1 for r in records if r[4])
     return out

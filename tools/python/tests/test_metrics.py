@@ -24,7 +24,7 @@ def test_shared_metric_vectors():
     cs_joint = np.concatenate([np.linalg.norm(g - p, axis=-1) for g, p in zip(gt, pred)])
     np.testing.assert_allclose(auc(cs_joint), exp["auc_cs"], rtol=1e-9)
     # summarize's curves and AUCs of the three errors, as scalehp eval writes them
-    out = summarize([(e, e["dist_cs"], 0.0, 0.0, False, False) for e in errs], {"small": (len(errs), len(errs))})
+    out = summarize([(e, 0.0, 0.0, False, False) for e in errs], {"small": (len(errs), len(errs))})
     np.testing.assert_allclose(out["auc_0_50mm"], exp["auc_cs"], rtol=1e-9)
     np.testing.assert_allclose(out["r_auc_0_50mm"], exp["auc_r"], rtol=1e-9)
     np.testing.assert_allclose(out["pa_auc_0_50mm"], exp["auc_pa"], rtol=1e-6)
@@ -54,9 +54,8 @@ def test_degenerate_and_implausible_hands_are_counted():
     rng = np.random.default_rng(6)
     gt = rng.normal(0, 0.03, (21, 3)) + [0, 0, 0.5]
     e = pose_errors(gt, gt + 0.01)
-    je = np.full(21, 0.01)
     flags = [(False, False), (True, False), (False, True), (False, True), (False, False)]
-    out = summarize([(e, je, 0.001, 2.0, d, i) for d, i in flags], {"small": (6, 5)})
+    out = summarize([(e, 0.001, 2.0, d, i) for d, i in flags], {"small": (6, 5)})
     assert out["count"] == 5 and out["degenerate_hands"] == 1 and out["implausible_hands"] == 2
 
 
