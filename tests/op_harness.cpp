@@ -45,12 +45,15 @@ std::vector<HostTensor> random_inputs(const OpDef& def, const Case& c, std::mt19
   return scalehp::random_inputs(def, c.inputs, c.attrs, rng);
 }
 
+static double element(const HostTensor& t, int64_t i) {
+  return t.dtype == DType::F32 ? t.f32()[i] : t.i32()[i];
+}
+
 double max_rel_error(const HostTensor& got, const HostTensor& want, int64_t* worst, double floor) {
   double max_err = 0, max_ref = 0;
   int64_t at = -1;
   for (int64_t i = 0; i < want.numel(); ++i) {
-    double w = want.dtype == DType::F32 ? want.f32()[i] : want.i32()[i];
-    double g = got.dtype == DType::F32 ? got.f32()[i] : got.i32()[i];
+    const double w = element(want, i), g = element(got, i);
     if (std::isfinite(w)) max_ref = std::max(max_ref, std::abs(w));
     double e = std::isfinite(w) ? (std::isfinite(g) ? std::abs(g - w) : INFINITY) : (g == w ? 0 : INFINITY);
     if (e > max_err || at < 0) max_err = e, at = i;
@@ -64,8 +67,7 @@ double max_elementwise_error(const HostTensor& got, const HostTensor& want, int6
   double max_err = 0;
   int64_t at = -1;
   for (int64_t i = 0; i < want.numel(); ++i) {
-    const double w = want.dtype == DType::F32 ? want.f32()[i] : want.i32()[i];
-    const double g = got.dtype == DType::F32 ? got.f32()[i] : got.i32()[i];
+    const double w = element(want, i), g = element(got, i);
     const double e = std::isfinite(w)
                          ? (std::isfinite(g) ? std::abs(g - w) / (std::abs(w) + FLT_MIN) : INFINITY)
                          : (g == w ? 0 : INFINITY);
@@ -126,7 +128,6 @@ void set_op_inputs(Backend& b, const Graph& g, const OpDef& def, const std::vect
   no_views.views = false;
   VulkanBackend vk(ctx, g, no_views);
   set_op_inputs(vk, g, def, in);
-  std::ostringstream fail;
   // Two poisons: NaN, then a huge finite value (-6.3e18), which no comparison with
   // a NaN reference can excuse.
   for (int pass = 0; pass < 2; ++pass) {
@@ -134,32 +135,28 @@ void set_op_inputs(Backend& b, const Graph& g, const OpDef& def, const std::vect
     vk.run();
     for (const std::string& name : output_names(def)) {
       HostTensor want = cpu.read(name), got = vk.read(name);
+      // The failure of one measure past its bound, naming the case, the output and the element.
+      auto failed = [&](const char* measure, double err, double bound, int64_t worst) {
+        std::ostringstream fail;
+        fail << describe(op, c) << " (inputs of seed " << seed << "): output " << name << " "
+             << shape_str(want.shape) << " differs on " << (pass ? "re-submit" : "first submit") << ": "
+             << measure << " " << err << " > bound " << bound;
+        if (worst >= 0 && want.dtype == DType::F32)
+          fail << "; worst element " << worst << ": vulkan " << got.f32()[worst] << ", reference "
+               << want.f32()[worst];
+        return ::testing::AssertionFailure() << fail.str();
+      };
       int64_t worst = -1;
       double err = max_rel_error(got, want, &worst, c.floor);
       if (pass == 0 && std::getenv("SCALEHP_PARITY_LOG"))
         std::printf("parity %s: %s error %.3g (bound %.3g), %.0f ms\n", describe(op, c).c_str(), name.c_str(),
                     err, rel_bound,
                     std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
-      if (!(err <= rel_bound)) {
-        fail << describe(op, c) << " (inputs of seed " << seed << "): output " << name << " "
-             << shape_str(want.shape) << " differs on " << (pass ? "re-submit" : "first submit")
-             << ": max-norm relative error " << err << " > bound " << rel_bound;
-        if (worst >= 0 && want.dtype == DType::F32)
-          fail << "; worst element " << worst << ": vulkan " << got.f32()[worst] << ", reference "
-               << want.f32()[worst];
-        return ::testing::AssertionFailure() << fail.str();
-      }
+      if (!(err <= rel_bound)) return failed("max-norm relative error", err, rel_bound, worst);
       if (c.elementwise > 0) {
         const double own = max_elementwise_error(got, want, &worst);
-        if (!(own <= c.elementwise)) {
-          fail << describe(op, c) << " (inputs of seed " << seed << "): output " << name << " "
-               << shape_str(want.shape) << " differs on " << (pass ? "re-submit" : "first submit")
-               << ": an element's own relative error " << own << " > bound " << c.elementwise;
-          if (worst >= 0 && want.dtype == DType::F32)
-            fail << "; element " << worst << ": vulkan " << got.f32()[worst] << ", reference "
-                 << want.f32()[worst];
-          return ::testing::AssertionFailure() << fail.str();
-        }
+        if (!(own <= c.elementwise))
+          return failed("an element's own relative error", own, c.elementwise, worst);
       }
     }
   }
