@@ -362,7 +362,10 @@ def cmd_infer(a):
     for h in hands:  # a degenerate hand has no metric pose: null, as scalehp infer writes it
         if h["degenerate"]:
             h["root_cam"] = h["joints_cam"] = None
-    print(json.dumps({"hands": hands}, indent=1))
+    # scalehp infer's object for one image: its name as given (/dev/stdin for -), its size as
+    # shown, then the hands
+    print(json.dumps({"image": a.image, "width": int(rgb.shape[1]), "height": int(rgb.shape[0]), "hands": hands},
+                     indent=1))
 
 
 def cmd_calibrate(a):

@@ -71,10 +71,15 @@ def test_float64_golden_refines_the_float32_one(tmp_path):
 
 
 def test_infer_prints_spec_fields_and_rejects_bad_input(tmp_path):
+    import cv2
     model = os.path.join(GOLDEN, "model.safetensors")
     img = os.path.join(GOLDEN, "image.png")
     out = json.loads(run("infer", "--model", model, "--image", img, "--K", "130,130,58.5,37").stdout)
     assert out["hands"]
+    # scalehp infer --json's object for one image (ref.py wrote "hands" alone)
+    h, w = cv2.imread(img).shape[:2]
+    assert list(out) == ["image", "width", "height", "hands"] and (out["image"], out["width"], out["height"]) == \
+        (img, w, h), {k: v for k, v in out.items() if k != "hands"}
     for h in out["hands"]:  # a degenerate hand's metric pose is null, as scalehp infer writes it
         metric = h["degenerate"] and (h["root_cam"], h["joints_cam"]) == (None, None) or \
             not h["degenerate"] and len(h["root_cam"]) == 3 and len(h["joints_cam"]) == 21
@@ -98,7 +103,6 @@ def test_infer_prints_spec_fields_and_rejects_bad_input(tmp_path):
                    ("-130,130,58.5,37", "positive"), ("130,130,-500,37", "principal point")):
         bad = run("infer", "--model", model, "--image", img, "--K", K, check=False)
         assert bad.returncode == 2 and msg in bad.stderr and "Traceback" not in bad.stderr, K
-    import cv2
     jpg = cv2.imencode(".jpg", cv2.imread(img))[1].tobytes()
     for name, data, msg in (("cut.jpg", jpg[:len(jpg) // 2], "truncated JPEG"), ("empty.png", b"", "empty"),
                             ("noise.png", bytes(range(256)) * 4, "OpenCV can decode")):

@@ -1287,7 +1287,11 @@ def test_a_degenerate_hand_is_written_alike_by_both_tools():
                           os.path.join(ROOT, "models", "scalehp-small.safetensors"), "--image", image, "--K", K],
                          capture_output=True, text=True, timeout=300)
     assert eng.returncode == 0 and ref.returncode == 0, (eng.stderr, ref.stderr)
-    got, want = json.loads(eng.stdout)["hands"], json.loads(ref.stdout)["hands"]
+    got, want = json.loads(eng.stdout), json.loads(ref.stdout)
+    # the image's own keys: ref.py infer wrote "hands" alone
+    assert {k: v for k, v in got.items() if k != "hands"} == {k: v for k, v in want.items() if k != "hands"} == \
+        {"image": image, "width": 512, "height": 410}, (sorted(got), sorted(want))
+    got, want = got["hands"], want["hands"]
     assert [h["degenerate"] for h in got] == [h["degenerate"] for h in want] and any(h["degenerate"] for h in got)
     for g, r in zip(got, want):
         assert set(g) == set(r), (sorted(g), sorted(r))
