@@ -845,6 +845,15 @@ def check_resumed_options(ckpt, state, args):
               f"{args.data}, taken for the same dataset (moved)", file=sys.stderr)
 
 
+def fresh_config(args, src):
+    """A fresh run's configuration: a reused detector brings its own (input size, levels), and
+    the command line's overrides apply on top of it."""
+    try:
+        return config_from_args(copy.deepcopy(src["cfg"]) if src else get_config(args.config), args)
+    except ValueError as e:
+        raise RefusedInput(str(e)) from None
+
+
 def lock_run_dir(out):
     """An exclusive lock on OUT/.lock for as long as the returned file is open: a second run
     given the same --out (a resume typed in another terminal) would overwrite the first's
@@ -890,33 +899,33 @@ def _run(args):
     if args.export:
         check_export_path(args.export, args.out)
     rng = random.Random(args.seed)
-    check_dataset(args.data)  # before --out is made: a mistyped --data leaves no empty run folder
-    lock = lock_run_dir(args.out)  # noqa: F841 - held until the run returns
-    ckpt = os.path.join(args.out, "last.pt")
-    # where the run resumes from: save_ckpt writes it whole, but it may have been damaged or
-    # copied in since
-    afresh = "; it is where this run would resume from: remove it, or give another --out"
-    state = load_checkpoint(ckpt, CHECKPOINT_KEYS, afresh) if os.path.exists(ckpt) else None
-    if state:  # before the sources and the data load: a run of other options is said at once
-        check_resumed_options(ckpt, state, args)
-    options = run_options(args)
+    # What a fresh run can be refused for is checked before --out is made: a mistyped --data,
+    # --init-from or --out-indices leaves no empty run folder behind.
+    check_dataset(args.data)
     if args.init_detector and args.init_from:
         raise RefusedInput("--init-detector and --init-from are exclusive")
     if args.init_stage is not None and not (args.init_detector or args.init_from):
         raise RefusedInput("--init-stage goes with --init-detector or --init-from")
     init_stage = args.init_stage or (1 if args.init_from else 2)
     init = args.init_detector or args.init_from
-    src = load_source(init) if init and not state else None
+    ckpt = os.path.join(args.out, "last.pt")
+    src = cfg = None
+    if not os.path.lexists(ckpt):
+        src = load_source(init) if init else None
+        cfg = fresh_config(args, src)
+    lock = lock_run_dir(args.out)  # noqa: F841 - held until the run returns
+    # where the run resumes from: save_ckpt writes it whole, but it may have been damaged or
+    # copied in since (or written by another run between the check above and the lock)
+    afresh = "; it is where this run would resume from: remove it, or give another --out"
+    state = load_checkpoint(ckpt, CHECKPOINT_KEYS, afresh) if os.path.exists(ckpt) else None
+    if state:  # before the data load: a run of other options is said at once
+        check_resumed_options(ckpt, state, args)
+    options = run_options(args)
     if state:
-        cfg = state["cfg"]
-    else:
-        # a reused detector brings its own configuration (input size, levels); the command
-        # line's overrides still apply on top of it
-        try:
-            cfg = config_from_args(copy.deepcopy(src["cfg"]) if src else get_config(args.config),
-                                   args)
-        except ValueError as e:
-            raise RefusedInput(str(e)) from None
+        src, cfg = None, state["cfg"]
+    elif cfg is None:  # a broken link in place of last.pt, removed since
+        src = load_source(init) if init else None
+        cfg = fresh_config(args, src)
     if args.box_threshold is not None:
         # inference only, so it may change on a resumed run too
         cfg["box_threshold"] = args.box_threshold

@@ -563,6 +563,11 @@ def test_init_detector_brings_its_configuration(tmp_path):
     assert "training from stage 1" in p.stdout and "[det] step 1 " in p.stdout
     bad = run("train", *common, "--out", str(tmp_path / "bad2"), "--init-stage", "1", check=False)
     assert bad.returncode == 2 and "--init-stage" in bad.stderr
+    bad = run("train", *common, "--out", str(tmp_path / "bad3"), "--init-detector", str(tmp_path / "det" / "last.pt"),
+              "--init-from", str(tmp_path / "det" / "last.pt"), check=False)
+    assert bad.returncode == 2 and "exclusive" in bad.stderr
+    # each refused before its run folder was made
+    assert not any((tmp_path / d).exists() for d in ("bad", "bad2", "bad3"))
 
 
 def test_init_from_names_what_it_is_given_when_that_is_no_file(tmp_path):
@@ -580,7 +585,7 @@ def test_init_from_names_what_it_is_given_when_that_is_no_file(tmp_path):
                       option, str(src), check=False)
             assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1] == f"error: {src}: {said}", \
                 (option, src, bad.stderr)
-            assert not (tmp_path / "r" / "last.pt").exists()
+            assert not (tmp_path / "r").exists()  # made before the source was read
 
 
 def test_init_from_trains_the_whole_model_further(tmp_path):
