@@ -65,6 +65,7 @@ uint64_t CpuBackend::activation_bytes() const {
 void CpuBackend::set_input(const std::string& name, const HostTensor& value) {
   TensorId id = graph_.find(name);
   check_input(graph_.tensor(id), value);
+  graph_.check_values(id, value);  // as the Vulkan backend does, before any node runs
   if (values_.size() < graph_.tensors().size())
     values_.resize(graph_.tensors().size()), set_.resize(values_.size());
   values_[size_t(id)] = value;

@@ -471,6 +471,7 @@ void VulkanBackend::warm() {
 void VulkanBackend::set_input(const std::string& name, const HostTensor& value) {
   TensorId id = graph_.find(name);
   check_input(graph_.tensor(id), value);
+  if (options_.check_values) graph_.check_values(id, value);  // what the kernels read as given
   if (planned_version_ != graph_.version() || !inputs_) plan();
   upload(ranges_[size_t(id)], value.bytes.data(), value.nbytes());
   input_set_[size_t(id)] = true;

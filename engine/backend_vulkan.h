@@ -140,6 +140,10 @@ struct VulkanOptions {
   // is an intermediate at an aligned offset, so that it copies nothing. Off:
   // every op dispatches its own kernel (the op tests check those kernels).
   bool views = true;
+  // Check each input as it is set with the OpDef::check_value of the nodes that read it
+  // (indices in range, level shapes that fit). Off: the kernels' own guards alone, which
+  // their tests check.
+  bool check_values = true;
   // Place the activations in this arena instead of one of the graph's own
   // (ignored with keep_all, whose point is that everything stays readable).
   std::shared_ptr<SharedActivations> shared;

@@ -38,6 +38,20 @@ std::vector<Shape> Graph::input_shapes(const GraphNode& n) const {
   return shapes;
 }
 
+void Graph::check_values(TensorId t, const HostTensor& value) const {
+  for (const GraphNode& n : nodes_) {
+    if (!n.op->check_value) continue;
+    for (size_t i = 0; i < n.inputs.size(); ++i) {
+      if (n.inputs[i] != t) continue;
+      try {
+        n.op->check_value(i, value, input_shapes(n), n.attrs);
+      } catch (const InputError& e) {
+        throw InputError("node " + n.name + " (" + n.op->name + "): " + e.what());
+      }
+    }
+  }
+}
+
 void Graph::infer_node(GraphNode& n) {
   const std::vector<Shape> shapes = input_shapes(n);
   std::vector<DType> dtypes;
@@ -64,6 +78,15 @@ void Graph::infer_node(GraphNode& n) {
     }
   }
   for (size_t i = 0; i < out.size(); ++i) tensors_[size_t(n.outputs[i])].shape = out[i];
+  if (n.op->check_value)  // a weight's value is known now; an input's when it is set
+    for (size_t i = 0; i < n.inputs.size(); ++i) {
+      if (n.inputs[i] == kNoTensor || tensor(n.inputs[i]).kind != GraphTensor::Weight) continue;
+      try {
+        n.op->check_value(i, tensor(n.inputs[i]).value, shapes, n.attrs);
+      } catch (const InputError& e) {
+        throw InputError("node " + n.name + " (" + n.op->name + "): " + e.what());
+      }
+    }
 }
 
 std::vector<TensorId> Graph::add(const std::string& op, const std::vector<TensorId>& inputs,

@@ -61,6 +61,9 @@ class Graph {
   // The shapes of a node's inputs, an empty shape for an absent optional one
   // (what OpDef::infer, view, joins and scratch_bytes take).
   std::vector<Shape> input_shapes(const GraphNode& n) const;
+  // OpDef::check_value of every node that reads tensor t, on its value: an InputError
+  // "node NAME (OP): ..." for indices or level shapes the node's op would read out of range.
+  void check_values(TensorId t, const HostTensor& value) const;
   // The tensor of that name, or an Error listing a few names.
   TensorId find(const std::string& name) const;
   bool has(const std::string& name) const { return by_name_.count(name) != 0; }

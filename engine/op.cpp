@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <charconv>
+#include <cmath>
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
@@ -56,6 +57,23 @@ double Attrs::f(const std::string& key) const {
     throw InputError("attribute " + key + "=" + s + " is out of the range of a double");
   if (s.empty() || err != std::errc() || end != s.data() + s.size())
     throw InputError("attribute " + key + "=" + s + " is not a number");
+  return v;
+}
+
+float Attrs::f32(const std::string& key) const {
+  const double v = f(key);
+  if (!std::isfinite(v)) throw InputError("attribute " + key + "=" + str(key) + " is not a finite number");
+  if (!std::isfinite(float(v)))
+    throw InputError("attribute " + key + "=" + str(key) +
+                     " is beyond the range of a float32 (the kernels' type)");
+  return float(v);
+}
+
+float Attrs::positive_f32(const std::string& op, const std::string& key) const {
+  const float v = f32(key);
+  if (!(v > 0))
+    throw InputError(op + ": " + key + " must be positive" + (f(key) > 0 ? " as a float32" : "") + ", got " +
+                     str(key));
   return v;
 }
 

@@ -38,6 +38,11 @@ class Attrs {
   const std::string& str(const std::string& key) const;
   int64_t i(const std::string& key) const;
   double f(const std::string& key) const;
+  // As the float32 a kernel takes: an InputError unless it is finite there ("eps=nan",
+  // "scale=1e300" gave NaN or inf outputs on both backends).
+  float f32(const std::string& key) const;
+  // A float32 > 0, such as an eps: an InputError naming `op` otherwise (1e-50 is 0 there).
+  float positive_f32(const std::string& op, const std::string& key) const;
   const std::map<std::string, std::string>& all() const { return kv_; }
   std::string to_string() const;  // "act=gelu eps=1e-05"
 
@@ -112,6 +117,12 @@ struct OpDef {
   // probabilities, level shapes, ...). Inputs arrive filled with that noise.
   std::function<void(std::vector<HostTensor>& in, const Attrs& attrs, std::mt19937& rng)> randomize;
   std::vector<BenchCase> bench;
+  // Checks the values of input `input` (indices, level shapes) where the Vulkan implementation
+  // reads them as given and the CPU reference checks them as it runs: called with every value
+  // the host holds (a graph input as it is set, a weight as its node is added), with all the
+  // node's input shapes. Throws InputError in the reference's words.
+  std::function<void(size_t input, const HostTensor& value, const std::vector<Shape>& in, const Attrs& attrs)>
+      check_value;
   // Rewrites a weight input once, at load time, into a layout that is faster
   // for the Vulkan implementation (e.g. transposed column panels), which then
   // sees DeviceTensor::packed for it. An empty result keeps the weight as is.

@@ -36,8 +36,9 @@ OpDef make_box_refine() {
   d.summary = "ref' = sigmoid(delta + inverse_sigmoid(ref)) on the first r coordinates of [N,4] boxes";
   d.inputs = {{"delta", "N,r (r<=4)"}, {"ref", "N,4"}};
   d.attrs = {{"eps", "1e-3", "clamp of inverse_sigmoid (SPEC 2)"}};
-  d.infer = [](const std::vector<Shape>& in, const Attrs&) -> std::vector<Shape> {
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
     const OpDef& def = get_op("box_refine");
+    attrs.positive_f32("box_refine", "eps");
     if (in[1].size() != 2 || in[1][1] != 4 || in[1][0] == 0) shape_error(def, 1, in[1], "[N, 4]");
     if (in[0].size() != 2 || in[0][0] != in[1][0] || in[0][1] < 1 || in[0][1] > 4)
       shape_error(def, 0, in[0], "[N, r] with N=" + std::to_string(in[1][0]) + " and 1 <= r <= 4");
@@ -45,14 +46,15 @@ OpDef make_box_refine() {
   };
   d.cpu = [](CpuArgs& a) {
     const HostTensor &delta = *a.in[0], &ref = *a.in[1];
-    store(*a.out[0], box_refine_reference(as_matrix(delta, delta.dim(0), delta.dim(1)),
-                                          as_matrix(ref, ref.dim(0), 4), float(a.attrs.f("eps"))));
+    store(*a.out[0],
+          box_refine_reference(as_matrix(delta, delta.dim(0), delta.dim(1)), as_matrix(ref, ref.dim(0), 4),
+                               a.attrs.positive_f32("box_refine", "eps")));
   };
   d.vulkan = [](VulkanArgs& a) {
     struct Push {
       int32_t N, r;
       float eps;
-    } p{int32_t(a.in[1].dim(0)), int32_t(a.in[0].dim(1)), float(a.attrs.f("eps"))};
+    } p{int32_t(a.in[1].dim(0)), int32_t(a.in[0].dim(1)), a.attrs.positive_f32("box_refine", "eps")};
     Kernel& k = a.ctx.kernel({"box_refine",
                               {Binding::storage_in(), Binding::storage_in(), Binding::storage_out()},
                               sizeof(Push),

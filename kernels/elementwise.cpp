@@ -41,7 +41,7 @@ void record(VulkanArgs& a, Code code) {
   const Binding t = vec4 ? Binding::texel_vec4() : Binding::texel_float();
   Kernel& k = a.ctx.kernel(
       {"elementwise", {t, t, Binding::storage_out()}, sizeof(Push), {kGroup, vec4 ? 1u : 0u, kRows}});
-  const float eps = code == kInverseSigmoid ? float(a.attrs.f("eps")) : 0.f;
+  const float eps = code == kInverseSigmoid ? a.attrs.positive_f32("inverse_sigmoid", "eps") : 0.f;
   const uint32_t gx = uint32_t((cols + kGroup * (vec4 ? 4 : 1) - 1) / (kGroup * (vec4 ? 4 : 1)));
   // Row chunks: within maxStorageBufferRange and the grid's y limit.
   const int64_t chunk = std::min<int64_t>(rows_per_binding(a.ctx, cols * 4, 64),
@@ -89,7 +89,7 @@ void reference(CpuArgs& a, Code code) {
       Y = 1.f / (1.f + (-X).exp());
       break;
     case kInverseSigmoid: {
-      const float eps = float(a.attrs.f("eps"));
+      const float eps = a.attrs.positive_f32("inverse_sigmoid", "eps");
       Eigen::ArrayXf c = X.max(0.f).min(1.f);
       Y = (c.max(eps) / (1.f - c).max(eps)).log();
       break;
@@ -148,6 +148,10 @@ OpDef inverse_sigmoid() {
   OpDef d = unary("inverse_sigmoid", kInverseSigmoid,
                   "log(clamp(x,eps)/clamp(1-x,eps)) after clamping x to [0,1] (SPEC §2)");
   d.attrs = {{"eps", "1e-3", "clamp of x and 1-x"}};
+  d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
+    attrs.positive_f32("inverse_sigmoid", "eps");  // log(0) otherwise
+    return {in[0]};
+  };
   // Probabilities, and a few exactly 0 or 1 and outside [0,1] to hit the clamps.
   d.randomize = [](std::vector<HostTensor>& in, const Attrs&, std::mt19937& rng) {
     std::uniform_real_distribution<float> u(-0.05f, 1.05f);

@@ -66,6 +66,7 @@ OpDef make_groupnorm() {
   d.attrs = {{"groups", "32", "number of groups G (C % G == 0)"}, {"eps", "1e-5", "added to the variance"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs& attrs) -> std::vector<Shape> {
     check_shapes(get_op("groupnorm"), in, attrs.i("groups"));
+    attrs.positive_f32("groupnorm", "eps");
     return {in[0]};
   };
   d.cpu = [](CpuArgs& a) {
@@ -73,7 +74,7 @@ OpDef make_groupnorm() {
     const auto [C, HW] =
         check_shapes(get_op("groupnorm"), {x.shape, a.in[1]->shape, a.in[2]->shape}, a.attrs.i("groups"));
     const int groups = int(a.attrs.i("groups"));
-    const float eps = float(a.attrs.f("eps"));
+    const float eps = a.attrs.positive_f32("groupnorm", "eps");
     if (x.rank() == 3) {
       store(*a.out[0],
             groupnorm_reference(as_matrix(x, C, HW), as_vector(*a.in[1]), as_vector(*a.in[2]), groups, eps));
@@ -93,7 +94,7 @@ OpDef make_groupnorm() {
          sizeof(GroupnormPush),
          {a.ctx.info().subgroup_size, x.shape.size() == 2 ? 1u : 0u},
          /*one_subgroup=*/true});
-    GroupnormPush p{int32_t(C), int32_t(HW), int32_t(groups), float(a.attrs.f("eps"))};
+    GroupnormPush p{int32_t(C), int32_t(HW), int32_t(groups), a.attrs.positive_f32("groupnorm", "eps")};
     a.seq.dispatch(k, {x.range, a.in[1].range, a.in[2].range, a.out[0].range}, p, uint32_t(groups), 1, 1,
                    a.label);
   };

@@ -54,7 +54,7 @@ Dims dims_of(const std::vector<Shape>& in, const Attrs& at) {
 void reference(CpuArgs& a) {
   const HostTensor* s = a.in[2];
   const Dims d = dims_of({a.in[0]->shape, a.in[1]->shape, s ? s->shape : Shape{}}, a.attrs);
-  const float scale = float(a.attrs.f("scale"));
+  const float scale = a.attrs.f32("scale");
   const auto x = as_matrix(*a.in[0], d.T, d.H * d.D);
   if (!d.transposed) {
     const auto w = as_matrix(*a.in[1], d.H * d.D, d.N);
@@ -81,13 +81,8 @@ struct Push {
 void record(VulkanArgs& a) {
   const DeviceTensor& s = a.in[2];
   const Dims d = dims_of({a.in[0].shape, a.in[1].shape, s.present() ? s.shape : Shape{}}, a.attrs);
-  Push p{int32_t(d.T),
-         int32_t(d.H),
-         int32_t(d.D),
-         int32_t(d.N),
-         d.transposed ? 1 : 0,
-         s.present() ? 1 : 0,
-         float(a.attrs.f("scale"))};
+  Push p{int32_t(d.T),         int32_t(d.H),        int32_t(d.D),        int32_t(d.N),
+         d.transposed ? 1 : 0, s.present() ? 1 : 0, a.attrs.f32("scale")};
   constexpr uint32_t wg = 64;
   check_loop_iterations(a.ctx, "head_fold", double(d.D) + 8, "D=" + std::to_string(d.D));
   Kernel& k = a.ctx.kernel(
@@ -112,6 +107,7 @@ OpDef make_head_fold() {
              {"transposed", "0", "1: w is [N, H·D] and y is [N, H·T]"}};
   d.infer = [](const std::vector<Shape>& in, const Attrs& at) -> std::vector<Shape> {
     const Dims x = dims_of(in, at);  // checks s
+    at.f32("scale");
     if (x.vector) return {Shape{x.H * x.T}};
     if (x.transposed) return {Shape{x.N, x.H * x.T}};
     return {Shape{x.H * x.T, x.N}};

@@ -36,7 +36,7 @@ std::vector<Shape> infer(const std::vector<Shape>& in, const Attrs& attrs) {
   if (g != c) shape_error(d, 1, g, shape_str(c));
   if (b != c) shape_error(d, 2, b, shape_str(c));
   if (!r.empty() && r != x) shape_error(d, 3, r, shape_str(x));
-  if (!(attrs.f("eps") > 0)) throw InputError("layernorm: eps must be positive");
+  attrs.positive_f32("layernorm", "eps");
   return {x};
 }
 
@@ -45,7 +45,7 @@ void reference(CpuArgs& a) {
   const int64_t C = x.dim(-1), M = x.numel() / C;
   RowMat v = Eigen::Map<const RowMat>(x.f32(), M, C);
   if (a.in[3]) v += Eigen::Map<const RowMat>(a.in[3]->f32(), M, C);
-  const float eps = float(a.attrs.f("eps"));
+  const float eps = a.attrs.positive_f32("layernorm", "eps");
   Eigen::Map<RowMat> y(a.out[0]->f32(), M, C);
   const std::vector<int64_t> rows = groups_of(a.attrs, M);
   int64_t m = 0;
@@ -93,7 +93,8 @@ void record(VulkanArgs& a) {
                      " rows in groups do not fit one storage-buffer binding");
   for (int64_t r0 = 0; r0 < M; r0 += chunk) {
     const int64_t m = std::min(chunk, M - r0);
-    Push p{int32_t(m), int32_t(C), r.present() ? 1 : 0, float(a.attrs.f("eps")), int32_t(rows.size()), {}};
+    Push p{int32_t(m),           int32_t(C), r.present() ? 1 : 0, a.attrs.positive_f32("layernorm", "eps"),
+           int32_t(rows.size()), {}};
     int64_t end = 0;  // read by the shader only between groups, so one group's end may pass the chunk's
     for (size_t g = 0; g < rows.size(); ++g) p.row_end[g] = int32_t(end += rows[g]);
     RowGrid g = row_grid(a.ctx, (m + kRowsPerGroup - 1) / kRowsPerGroup);

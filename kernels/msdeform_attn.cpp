@@ -325,6 +325,13 @@ std::vector<LevelShape> levels_of(const HostTensor& shapes) {
   return levels;
 }
 
+// OpDef::check_value of the three ops, whose input 1 is the level shapes and input 0 has
+// S rows: the kernels index value by the level shapes as given (shapes covering more tokens
+// than S sampled past it; none positive gave zeros).
+void check_level_shapes(size_t input, const HostTensor& v, const std::vector<Shape>& in, const Attrs&) {
+  if (input == 1) level_starts(levels_of(v), in[0][0]);
+}
+
 // Tokens in an L-level pyramid on an H×W first level, each next level half
 // the one before, rounded up (the backbone's stride-2 merges and the extra
 // level's stride-2 convolution), and its levels when `hw` is given.
@@ -413,6 +420,7 @@ Kernel& sampling_kernel(VulkanArgs& a, int64_t D, int64_t L, int64_t P, int mode
 OpDef make_msdeform_attn() {
   OpDef d;
   d.name = "msdeform_attn";
+  d.check_value = check_level_shapes;
   d.summary =
       "multi-scale deformable attention core (SPEC 4): bilinear samples of value, weighted, head-major";
   d.inputs = {{"value", "S,M,D"},
@@ -611,6 +619,7 @@ void randomize_samples(std::vector<HostTensor>& in, const Attrs&, std::mt19937& 
 OpDef make_msdeform_sample() {
   OpDef d;
   d.name = "msdeform_sample";
+  d.check_value = check_level_shapes;
   d.summary =
       "deformable attention inside the module: softmax over L*P, sampling locations from 2-d/4-d references, "
       "core";
@@ -684,6 +693,7 @@ struct ProjPush {
 OpDef make_msdeform_sample_proj() {
   OpDef d;
   d.name = "msdeform_sample_proj";
+  d.check_value = check_level_shapes;
   d.summary =
       "msdeform_sample on the module's input, each head's rows of value_proj applied after (few queries on a "
       "large memory)";

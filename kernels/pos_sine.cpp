@@ -102,6 +102,7 @@ struct BoxPush {
 // T^(k/F) divides the positions: a temperature of 0 or less gave NaN on both backends.
 void check_temperature(const char* op, const Attrs& attrs) {
   const double t = attrs.f("temperature");
+  if (std::isfinite(t)) attrs.f32("temperature");  // the CPU reference's is a float32
   if (!(t > 0 && std::isfinite(t)))
     throw InputError(std::string(op) + ": temperature must be a positive number, got " +
                      attrs.str("temperature"));
@@ -123,7 +124,7 @@ OpDef make_pos_sine2d() {
   };
   d.cpu = [](CpuArgs& a) {
     store(*a.out[0], pos_sine2d_reference(int(a.in[0]->dim(1)), int(a.in[0]->dim(2)), int(a.attrs.i("feats")),
-                                          float(a.attrs.f("temperature"))));
+                                          a.attrs.f32("temperature")));
   };
   d.vulkan = [](VulkanArgs& a) {
     const int64_t H = a.in[0].dim(1), W = a.in[0].dim(2), F = a.attrs.i("feats");
@@ -160,7 +161,7 @@ OpDef make_pos_sine_boxes() {
   d.cpu = [](CpuArgs& a) {
     const HostTensor& b = *a.in[0];
     store(*a.out[0], pos_sine_boxes_reference(as_matrix(b, b.dim(0), b.dim(1)), int(a.attrs.i("feats")),
-                                              float(a.attrs.f("temperature"))));
+                                              a.attrs.f32("temperature")));
   };
   d.vulkan = [](VulkanArgs& a) {
     const int64_t N = a.in[0].dim(0), dims = a.in[0].dim(1), F = a.attrs.i("feats");

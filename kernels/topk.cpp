@@ -66,6 +66,14 @@ OpDef make_gather_rows() {
     if (in[1].size() != 1 || in[1][0] == 0) shape_error(get_op("gather_rows"), 1, in[1], "[K]");
     return {{in[1][0], in[0][1]}};
   };
+  // The kernel reads x[idx[i]] unchecked (an index past S read another tensor's bytes).
+  d.check_value = [](size_t input, const HostTensor& v, const std::vector<Shape>& in, const Attrs&) {
+    if (input != 1) return;
+    for (int64_t i = 0; i < v.numel(); ++i)
+      if (v.i32()[i] < 0 || v.i32()[i] >= in[0][0])
+        throw InputError("gather_rows: index " + std::to_string(v.i32()[i]) + " is outside [0, " +
+                         std::to_string(in[0][0]) + ")");
+  };
   d.cpu = [](CpuArgs& a) {
     const HostTensor &x = *a.in[0], &idx = *a.in[1];
     std::vector<int> rows(idx.i32(), idx.i32() + idx.numel());

@@ -529,6 +529,66 @@ TEST_F(Cli, OpRefusesValuesThatGaveNaNOrNoFile) {
   EXPECT_FALSE(std::filesystem::exists("-"));
 }
 
+// On the Vulkan backend, indices past x's rows gave rows of NaN and level shapes that do not
+// cover value gave zeros, with exit 0, where the CPU backend refused them; an eps of NaN, 0 or
+// below, or one that is 0 as a float32, gave NaN or inf on both, as did a scale or a
+// temperature beyond a float32. Each is refused now, on both backends, in the same words.
+TEST_F(Cli, OpRefusesValuesTheKernelsWouldReadOutOfRangeOnBothBackends) {
+  std::mt19937 rng(16);
+  // " --in KEY=FILE" for a new file of random floats in [lo, hi], or of given int32 values
+  auto npy = [&](const std::string& key, const std::string& file, const scalehp::Shape& shape,
+                 float lo = -1.f, float hi = 1.f) {
+    scalehp::write_npy(path(file), scalehp::test::random_tensor(shape, rng, lo, hi));
+    return " --in " + key + "=" + path(file);
+  };
+  auto ints = [&](const std::string& key, const scalehp::Shape& shape, const std::vector<int32_t>& v) {
+    scalehp::HostTensor t(shape, scalehp::DType::I32);
+    std::copy(v.begin(), v.end(), t.i32());
+    scalehp::write_npy(path(key + ".npy"), t);
+    return " --in " + key + "=" + path(key + ".npy");
+  };
+  const std::string gather = npy("x", "x.npy", {3, 4}) + ints("idx", {3}, {0, 5, 1});
+  const std::string deform = npy("value", "value.npy", {20, 2, 4}) + ints("shapes", {1, 2}, {40, 50}) +
+                             npy("loc", "loc.npy", {3, 2, 1, 2, 2}, 0.f, 1.f) +
+                             npy("weights", "weights.npy", {3, 2, 1, 2});
+  const std::string map = npy("x", "map.npy", {4, 3, 5});
+  const std::string norm = map + npy("gamma", "gamma.npy", {4}) + npy("beta", "beta.npy", {4});
+  const std::string x8 = npy("x", "x8.npy", {3, 8});
+  const std::string rows = x8 + npy("gamma", "g8.npy", {8}) + npy("beta", "b8.npy", {8});
+  const std::string boxes = npy("delta", "delta.npy", {5, 4}) + npy("ref", "ref.npy", {5, 4}, 0.f, 1.f);
+  const std::string fold = x8 + npy("w", "w.npy", {8, 5});
+  const std::string o = " --out " + path("o.npy");
+  for (const char* backend : {"vulkan", "cpu"}) {
+    const std::string b = std::string(" --backend ") + backend;
+    for (const auto& [args, said] : std::vector<std::pair<std::string, std::string>>{
+             {"op gather_rows" + b + gather + o, "gather_rows: index 5 is outside [0, 3)"},
+             {"op msdeform_attn" + b + deform + o,
+              "msdeform_attn: the level shapes cover 2000 tokens but value has S=20"},
+             {"op groupnorm" + b + norm + " --attr groups=2 --attr eps=nan" + o,
+              "attribute eps=nan is not a finite number"},
+             {"op groupnorm" + b + norm + " --attr groups=2 --attr eps=-1" + o,
+              "groupnorm: eps must be positive, got -1"},
+             {"op groupnorm" + b + norm + " --attr groups=2 --attr eps=inf" + o,
+              "attribute eps=inf is not a finite number"},
+             {"op layernorm" + b + rows + " --attr eps=1e-50" + o,
+              "layernorm: eps must be positive as a float32, got 1e-50"},
+             {"op inverse_sigmoid" + b + x8 + " --attr eps=0" + o,
+              "inverse_sigmoid: eps must be positive, got 0"},
+             {"op box_refine" + b + boxes + " --attr eps=-0.5" + o,
+              "box_refine: eps must be positive, got -0.5"},
+             {"op head_fold" + b + fold + " --attr scale=1e300" + o,
+              "attribute scale=1e300 is beyond the range of a float32 (the kernels' type)"},
+             {"op pos_sine2d" + b + map + " --attr feats=8 --attr temperature=1e300" + o,
+              "attribute temperature=1e300 is beyond the range of a float32 (the kernels' type)"},
+         }) {
+      std::string out;
+      EXPECT_EQ(run(args, &out), 2) << args;
+      EXPECT_EQ(out, "scalehp op: " + said + "\n") << args;
+    }
+  }
+  EXPECT_FALSE(std::filesystem::exists(path("o.npy")));
+}
+
 // `--model --json` took "--json" as the model file ("--json: cannot open the model file"), and
 // `eval --gt-xyz --pred-xyz P` took "--pred-xyz". An op's stray argument printed its whole
 // usage on one line, each newline as \x0a; eval without a form named only one of its two.

@@ -483,12 +483,12 @@ TEST(MsDeformModule, GraphMatchesReference) {
   }
 }
 
-// Level shapes that do not cover S are refused by the CPU backend; the shaders, which read
-// them from the device, must never read outside the value. A level of -2 rows moved every
-// later level's start back by 2·W (a negative texel index for the first level), and one of
-// 65536×65536 wrapped its H·W to 0 and was sampled as a level 65536 pixels wide. Now the
-// first level that does not fit, and every level after it, adds nothing: the result is the
-// CPU's on valid shapes with those levels' samples moved outside the map.
+// Level shapes that do not cover S are refused by both backends (the test below); the
+// shaders, which read them from the device, must still never read outside the value. A level of -2 rows moved
+// every later level's start back by 2·W (a negative texel index for the first level), and one of 65536×65536
+// wrapped its H·W to 0 and was sampled as a level 65536 pixels wide. Now the first level that does not fit,
+// and every level after it, adds nothing: the result is the CPU's on valid shapes with those levels' samples
+// moved outside the map.
 TEST(MsDeformAttn, LevelShapesThatDoNotFitAddNothingOnVulkan) {
   const int64_t Lq = 5, M = 2, D = 8, L = 3, P = 2, C = M * D;
   const int32_t good[6] = {4, 5, 2, 3, 1, 2};  // S = 20 + 6 + 2
@@ -538,8 +538,47 @@ TEST(MsDeformAttn, LevelShapesThatDoNotFitAddNothingOnVulkan) {
       std::vector<HostTensor> given = in;
       std::memcpy(given[1].i32(), b.hw, sizeof b.hw);
       EXPECT_THROW(test::reference(o.op, given, o.c.attrs), InputError);
-      const HostTensor got = test::on_vulkan(o.op, given, o.c.attrs)[0];
+      const HostTensor got = test::on_vulkan_unchecked(o.op, given, o.c.attrs)[0];
       EXPECT_LE(test::max_rel_error(got, want), kBound);
+    }
+  }
+}
+
+// Level shapes that do not cover value's S tokens, or a level that is not positive, are
+// refused by both backends in the reference's words as the input is set (the Vulkan kernels
+// sampled past value or returned zeros, exit 0 from `scalehp op`), and as the node is added
+// where the shapes are a weight, as in the model.
+TEST(MsDeformAttn, LevelShapesThatDoNotFitValueAreRefusedOnBothBackends) {
+  const Attrs sample_attrs{{"heads", "2"}, {"points", "3"}};
+  const std::vector<std::pair<std::string, Case>> cases = {
+      {"msdeform_attn", Case{{{43, 2, 4}, {3, 2}, {7, 2, 3, 3, 2}, {7, 2, 3, 3}}}},
+      {"msdeform_sample", Case{{{43, 8}, {3, 2}, {7, 36}, {7, 18}, {7, 3, 4}}, sample_attrs}},
+      {"msdeform_sample_proj", proj_case({7, 2, 8, 3, 3, 43, 3, 4, 16})}};
+  const std::vector<std::pair<std::vector<int32_t>, std::string>> bad = {
+      {{5, 8, 1, 1, 1, 1}, "msdeform_attn: the level shapes cover 42 tokens but value has S=43"},
+      {{40, 50, 1, 1, 1, 1}, "msdeform_attn: the level shapes cover 2002 tokens but value has S=43"},
+      {{0, 20, 5, 4, 3, 1}, "msdeform_attn: every level shape must be positive"},
+      {{-5, -8, 1, 1, 1, 1}, "msdeform_attn: every level shape must be positive"}};
+  auto refused = [](const std::function<void()>& f, const std::string& want) {
+    try {
+      f();
+    } catch (const InputError& e) {
+      return std::string(e.what()).find(want) != std::string::npos
+                 ? ::testing::AssertionSuccess()
+                 : ::testing::AssertionFailure() << e.what();
+    }
+    return ::testing::AssertionFailure() << "not refused";
+  };
+  for (const auto& [op, c] : cases) {
+    std::mt19937 rng(7);
+    std::vector<HostTensor> in = test::random_inputs(get_op(op), c, rng);
+    for (const auto& [hw, want] : bad) {
+      std::memcpy(in[1].i32(), hw.data(), hw.size() * sizeof(int32_t));
+      EXPECT_TRUE(refused([&, &op = op, &c = c] { test::on_vulkan(op, in, c.attrs); }, want)) << op;
+      EXPECT_TRUE(refused([&, &op = op, &c = c] { test::reference(op, in, c.attrs); }, want)) << op;
+      Case as_weight = c;
+      as_weight.weights.push_back("shapes");
+      EXPECT_TRUE(refused([&, &op = op] { test::op_graph(get_op(op), as_weight, in); }, want)) << op;
     }
   }
 }

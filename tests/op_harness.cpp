@@ -193,17 +193,28 @@ std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostT
   return on_vulkan_poisoned_with(0x7fc00000u, op, inputs, attrs);
 }
 
-std::vector<HostTensor> on_vulkan_poisoned_with(uint32_t poison, const std::string& op,
-                                                const std::vector<HostTensor>& inputs, const Attrs& attrs) {
+static std::vector<HostTensor> on_vulkan_with(uint32_t poison, bool check_values, const std::string& op,
+                                              const std::vector<HostTensor>& inputs, const Attrs& attrs) {
   const OpDef& def = get_op(op);
   Case c{{}, attrs, {}};
   for (const HostTensor& t : inputs) c.inputs.push_back(t.shape);
   Graph g = op_graph(def, c, inputs);
   VulkanOptions no_views;
   no_views.views = false;
+  no_views.check_values = check_values;
   VulkanBackend vk(context(), g, no_views);
   vk.poison(poison);
   return run_on(vk, def, g, inputs);
+}
+
+std::vector<HostTensor> on_vulkan_poisoned_with(uint32_t poison, const std::string& op,
+                                                const std::vector<HostTensor>& inputs, const Attrs& attrs) {
+  return on_vulkan_with(poison, true, op, inputs, attrs);
+}
+
+std::vector<HostTensor> on_vulkan_unchecked(const std::string& op, const std::vector<HostTensor>& inputs,
+                                            const Attrs& attrs) {
+  return on_vulkan_with(0x7fc00000u, false, op, inputs, attrs);
 }
 
 }  // namespace scalehp::test

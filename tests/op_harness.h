@@ -86,5 +86,9 @@ std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostT
                                   const Attrs& attrs);
 std::vector<HostTensor> on_vulkan_poisoned_with(uint32_t poison, const std::string& op,
                                                 const std::vector<HostTensor>& inputs, const Attrs& attrs);
+// on_vulkan without OpDef::check_value on the inputs (VulkanOptions::check_values): the
+// kernel's own guards on values the backend would refuse.
+std::vector<HostTensor> on_vulkan_unchecked(const std::string& op, const std::vector<HostTensor>& inputs,
+                                            const Attrs& attrs);
 
 }  // namespace scalehp::test

@@ -65,23 +65,33 @@ TEST(GatherRows, MatchesReference) {
     EXPECT_TRUE(test::parity("gather_rows", c, 0.0, testing::test_seed()));
 }
 
-// A GPU cannot throw: an index outside [0, S) gives a row of NaN on Vulkan,
-// which the finite checks catch, and the other rows are still right.
-TEST(GatherRows, AnIndexOutOfRangeGivesARowOfNaN) {
+// An index outside [0, S) is refused by both backends in the reference's words, as the
+// input is set (`scalehp op gather_rows --backend vulkan` gave rows of NaN and exit 0),
+// and as the node is added where the indices are a weight.
+TEST(GatherRows, AnIndexOutOfRangeIsRefusedOnBothBackends) {
   std::mt19937 rng(31);
   const HostTensor x = test::random_tensor({7, 3}, rng);
-  HostTensor idx({4}, DType::I32);
-  const int32_t rows[4] = {-1, 2, 7, 6};
-  for (int i = 0; i < 4; ++i) idx.i32()[i] = rows[i];
-  // Poisoned with another value than the NaN it writes, so that a row left unwritten shows.
-  const HostTensor y = test::on_vulkan_poisoned_with(0xdeadbeefu, "gather_rows", {x, idx}, {})[0];
-  for (int c = 0; c < 3; ++c) {
-    EXPECT_TRUE(std::isnan(y.f32()[0 * 3 + c])) << c;
-    EXPECT_EQ(y.f32()[1 * 3 + c], x.f32()[2 * 3 + c]) << c;
-    EXPECT_TRUE(std::isnan(y.f32()[2 * 3 + c])) << c;
-    EXPECT_EQ(y.f32()[3 * 3 + c], x.f32()[6 * 3 + c]) << c;
+  for (int32_t bad : {-1, 7, 100000}) {
+    HostTensor idx({4}, DType::I32);
+    const int32_t rows[4] = {2, bad, 0, 6};
+    for (int i = 0; i < 4; ++i) idx.i32()[i] = rows[i];
+    const std::string want = "gather_rows: index " + std::to_string(bad) + " is outside [0, 7)";
+    auto refused = [&](const std::function<void()>& f) {
+      try {
+        f();
+      } catch (const InputError& e) {
+        return std::string(e.what()).find(want) != std::string::npos
+                   ? ::testing::AssertionSuccess()
+                   : ::testing::AssertionFailure() << e.what();
+      }
+      return ::testing::AssertionFailure() << "not refused";
+    };
+    EXPECT_TRUE(refused([&] { test::on_vulkan("gather_rows", {x, idx}, {}); })) << bad;
+    EXPECT_TRUE(refused([&] { test::reference("gather_rows", {x, idx}, {}); })) << bad;
+    const OpDef& def = get_op("gather_rows");
+    test::Case as_weight{{{7, 3}, {4}}, {}, {"idx"}};
+    EXPECT_TRUE(refused([&] { test::op_graph(def, as_weight, {x, idx}); })) << bad;
   }
-  EXPECT_THROW(test::reference("gather_rows", {x, idx}, {}), InputError);
 }
 
 }  // namespace

@@ -164,8 +164,8 @@ int run_op(const std::vector<std::string>& args) {
     vo.views = false;  // run the op's kernel, also for a view op (reshape, slice)
     b = std::make_unique<VulkanBackend>(*ctx, g, vo);
   }
-  for (auto& [k, v] : values) b->set_input(k, v);
   try {
+    for (auto& [k, v] : values) b->set_input(k, v);  // checks indices and level shapes
     b->run();
   } catch (const InputError& e) {
     throw unnamed(e);
