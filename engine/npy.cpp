@@ -14,46 +14,108 @@ namespace scalehp {
 
 namespace {
 
-std::string field(const std::string& header, const std::string& key, const std::string& where) {
-  size_t k = header.find("'" + key + "'");
-  if (k == std::string::npos) throw InputError(where + ": .npy header has no '" + key + "'");
-  size_t colon = header.find(':', k);
-  if (colon == std::string::npos) throw InputError(where + ": malformed .npy header");
-  size_t b = header.find_first_not_of(' ', colon + 1);
-  if (b == std::string::npos) throw InputError(where + ": malformed .npy header");
-  size_t e;
-  if (header[b] == '(') {
-    e = header.find(')', b);
-    if (e == std::string::npos) throw InputError(where + ": malformed shape in .npy header");
-    return header.substr(b, e - b + 1);
-  }
-  if (header[b] == '\'') {
-    e = header.find('\'', b + 1);
-    if (e == std::string::npos) throw InputError(where + ": malformed .npy header");
-    return header.substr(b + 1, e - b - 1);
-  }
-  e = header.find_first_of(",}", b);
-  return header.substr(b, e - b);
-}
-
-Shape parse_shape(const std::string& s, const std::string& where) {
+// The header's dictionary, a Python literal as NumPy writes it:
+//   {'descr': '<f4', 'fortran_order': False, 'shape': (2, 3), }
+// then spaces and a newline. Its three keys each once and no other, as NumPy's reader asks:
+// a header with no closing brace, an extra key, 'shape': (12) (an int, not a tuple) or a key
+// given twice (NumPy takes the last) was read.
+struct NpyHeader {
+  std::string descr, order;  // order as written: True, False or what else the file holds
   Shape shape;
-  size_t i = 1;
-  while (i < s.size()) {
-    while (i < s.size() && (s[i] == ' ' || s[i] == ',')) ++i;
-    if (i >= s.size() || s[i] == ')') break;
-    size_t used = 0;
-    long long d = -1;
-    try {
-      d = std::stoll(s.substr(i), &used);
-    } catch (...) {
-      used = 0;
+};
+
+NpyHeader parse_header(const std::string& h, const std::string& where) {
+  const std::string malformed = where + ": malformed .npy header";
+  size_t i = 0;
+  auto skip = [&] {
+    while (i < h.size() && (h[i] == ' ' || h[i] == '\t' || h[i] == '\n' || h[i] == '\r')) ++i;
+  };
+  auto quoted = [&]() -> std::string {
+    if (i >= h.size() || (h[i] != '\'' && h[i] != '"')) throw InputError(malformed);
+    const size_t e = h.find(h[i], i + 1);
+    if (e == std::string::npos) throw InputError(malformed);
+    std::string v = h.substr(i + 1, e - i - 1);
+    i = e + 1;
+    return v;
+  };
+  auto shape = [&]() -> Shape {
+    const size_t b = i;
+    if (i >= h.size() || h[i] != '(') throw InputError(where + ": malformed shape in .npy header");
+    const size_t e = h.find(')', i);
+    if (e == std::string::npos) throw InputError(where + ": malformed shape in .npy header");
+    const std::string text = h.substr(b, e - b + 1);
+    Shape out;
+    size_t commas = 0;
+    for (i = b + 1; i < e;) {
+      skip();
+      if (i >= e) break;
+      size_t used = 0;
+      long long d = -1;
+      if (h[i] >= '0' && h[i] <= '9') {
+        try {
+          d = std::stoll(h.substr(i, e - i), &used);
+        } catch (...) {
+          used = 0;
+        }
+      }
+      if (!used) throw InputError(where + ": bad shape " + text + " in .npy header");
+      out.push_back(d);
+      i += used;
+      skip();
+      if (i < e && h[i] != ',') throw InputError(where + ": bad shape " + text + " in .npy header");
+      if (i < e) ++i, ++commas;
     }
-    if (!used || d < 0) throw InputError(where + ": bad shape " + s + " in .npy header");
-    shape.push_back(d);
-    i += used;
+    if (out.size() == 1 && commas == 0)  // (12) is the number 12
+      throw InputError(where + ": bad shape " + text + " in .npy header (a tuple of one size is (12,))");
+    i = e + 1;
+    return out;
+  };
+  NpyHeader r;
+  bool seen_descr = false, seen_order = false, seen_shape = false;
+  skip();
+  if (i >= h.size() || h[i] != '{') throw InputError(malformed);
+  ++i;
+  for (;;) {
+    skip();
+    if (i < h.size() && h[i] == '}') break;
+    const std::string key = quoted();
+    skip();
+    if (i >= h.size() || h[i] != ':') throw InputError(malformed);
+    ++i;
+    skip();
+    bool* seen = key == "descr"           ? &seen_descr
+                 : key == "fortran_order" ? &seen_order
+                 : key == "shape"         ? &seen_shape
+                                          : nullptr;
+    if (!seen) throw InputError(where + ": .npy header has a key '" + key + "' NumPy does not write");
+    if (*seen) throw InputError(where + ": .npy header gives '" + key + "' twice");
+    *seen = true;
+    if (key == "descr") {
+      r.descr = quoted();
+    } else if (key == "shape") {
+      r.shape = shape();
+    } else {
+      const size_t e = h.find_first_of(",}", i);
+      if (e == std::string::npos) throw InputError(malformed);
+      r.order = h.substr(i, e - i);
+      while (!r.order.empty() && r.order.back() == ' ') r.order.pop_back();
+      i = e;
+    }
+    skip();
+    if (i < h.size() && h[i] == ',') {
+      ++i;
+      continue;
+    }
+    if (i < h.size() && h[i] == '}') break;
+    throw InputError(malformed);
   }
-  return shape;
+  ++i;
+  skip();
+  if (i != h.size()) throw InputError(malformed + " (text after its closing brace)");
+  for (const auto& [seen, key] :
+       {std::pair{seen_descr, "descr"}, {seen_order, "fortran_order"}, {seen_shape, "shape"}})
+    if (!seen) throw InputError(where + ": .npy header has no '" + key + "'");
+  return r;
 }
 
 }  // namespace
@@ -85,9 +147,10 @@ HostTensor read_npy(const std::string& path, const std::string& what) {
   if (hlen > (1u << 20)) throw InputError(where + ": .npy header is implausibly long");
   std::string header(hlen, '\0');
   if (!f.read(header.data(), hlen)) throw InputError(where + ": truncated .npy header");
-  const std::string descr = field(header, "descr", where);
-  const std::string order = field(header, "fortran_order", where);
-  const Shape shape = parse_shape(field(header, "shape", where), where);
+  const NpyHeader parsed = parse_header(header, where);
+  const std::string& descr = parsed.descr;
+  const std::string& order = parsed.order;
+  const Shape& shape = parsed.shape;
   if (order == "True")
     throw InputError(where + ": Fortran-order arrays are not supported (save with np.ascontiguousarray)");
   if (order != "False")

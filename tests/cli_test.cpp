@@ -171,6 +171,47 @@ TEST_F(Npy, AHeaderIsCheckedAgainstTheFileBeforeAnyAllocation) {
   }
 }
 
+// The header is read as NumPy reads it: a header with no closing brace, a key NumPy does not
+// write, 'shape': (12) (the number 12, not a tuple) and a key given twice (where NumPy takes
+// the last, and this reader took the first) were all read. Headers NumPy writes still are.
+TEST_F(Npy, AHeaderIsReadAsNumPyReadsIt) {
+  const std::string f = path("h.npy");
+  for (const auto& [dict, said] : std::vector<std::pair<std::string, std::string>>{
+           {"{'descr': '<f4', 'fortran_order': False, 'shape': (3, 4), ", ": malformed .npy header"},
+           {"{'descr': '<f4', 'fortran_order': False, 'shape': (12,), 'x': 1, }",
+            ": .npy header has a key 'x' NumPy does not write"},
+           {"{'descr': '<f4', 'fortran_order': False, 'shape': (12), }",
+            ": bad shape (12) in .npy header (a tuple of one size is (12,))"},
+           {"{'descr': '<f4', 'fortran_order': False, 'shape': (3, 4), 'shape': (12,), }",
+            ": .npy header gives 'shape' twice"},
+           {"{'descr': '<f4', 'fortran_order': False, 'shape': 12, }", ": malformed shape in .npy header"},
+           {"{'descr': '<f4', 'fortran_order': False, 'shape': (3 4), }", ": bad shape (3 4) in .npy header"},
+           {"{'descr': '<f4', 'fortran_order': False, 'shape': (-3,), }", ": bad shape (-3,) in .npy header"},
+           {"{'descr': '<f4', 'shape': (12,), }", ": .npy header has no 'fortran_order'"},
+           {"{'descr': '<f4', 'fortran_order': False, 'shape': (12,), } x",
+            ": malformed .npy header (text after its closing brace)"},
+       }) {
+    write_npy_header(f, dict);
+    std::ofstream(f, std::ios::app).write(std::string(48, '\0').data(), 48);
+    try {
+      scalehp::read_npy(f);
+      ADD_FAILURE() << dict;
+    } catch (const scalehp::InputError& e) {
+      EXPECT_EQ(std::string(e.what()), f + said) << dict;
+    }
+  }
+  for (const auto& [dict, shape] : std::vector<std::pair<std::string, scalehp::Shape>>{
+           {"{'descr': '<f4', 'fortran_order': False, 'shape': (3, 4), }", {3, 4}},
+           {"{'descr': '<f4', 'fortran_order': False, 'shape': (12,), }", {12}},
+           {"{'descr': '<f4', 'fortran_order': False, 'shape': (), }", {}},
+           {"{'shape': (2, 6), 'fortran_order': False, 'descr': '<f4'}", {2, 6}},  // any order, no last comma
+           {"{\"descr\": \"<f4\", \"fortran_order\": False, \"shape\": (4, 3)}", {4, 3}}}) {
+    write_npy_header(f, dict);
+    std::ofstream(f, std::ios::app).write(std::string(48, '\0').data(), 48);
+    EXPECT_EQ(scalehp::read_npy(f).shape, shape) << dict;
+  }
+}
+
 // write_npy writes through write_file_bytes: a file replaced whole, no temporary left, and a
 // failure that names the file and the system's reason.
 TEST_F(Npy, WritesReplaceTheFileWholeAndFailuresSayWhy) {
