@@ -182,6 +182,15 @@ std::vector<Intrinsics<double>> load_K_list(const std::string& path) {
   return out;
 }
 
+void check_pixels(const double* v, int rows, int cols, const std::string& file, const std::string& where) {
+  for (int r = 0; r < rows; ++r)
+    for (int c = 0; c < cols; ++c)
+      if (std::abs(v[r * cols + c]) > kMaxPixelCoordinate)
+        fail(file, (rows == 1 ? where : at(where, std::size_t(r))) + "[" + std::to_string(c) + "]",
+             format_general(v[r * cols + c]) +
+                 " px is beyond any image (a pixel coordinate is within 1e+07 of 0)");
+}
+
 std::vector<std::vector<Box>> load_box_lists(const std::string& path) {
   const nlohmann::json doc = load_file(path);
   list(doc, path, "");
@@ -195,6 +204,7 @@ std::vector<std::vector<Box>> load_box_lists(const std::string& path) {
       const std::string wb = lone ? wi : at(wi, b);
       const Eigen::VectorXd v = vector(boxes[b], 4, path, wb);
       const Box box{v(0), v(1), v(2), v(3)};
+      check_pixels(box.data(), 1, 4, path, wb);
       if (box[2] < box[0] || box[3] < box[1]) fail(path, wb, "box must be [x0, y0, x1, y1] with x1 >= x0, y1 >= y0");
       out[i].push_back(box);
     }

@@ -31,6 +31,14 @@ Eigen::MatrixXd matrix(const nlohmann::json& j, int rows, int cols, const std::s
 Joints3d joints3(const nlohmann::json& j, const std::string& file, const std::string& where);
 Joints2d joints2(const nlohmann::json& j, const std::string& file, const std::string& where);
 
+// No image is this many pixels wide: a pixel coordinate (a box corner, a 2D joint) beyond
+// it is refused, where 1e300 made a box's area inf and its IoU NaN (a miss), and a 2D
+// error inf. tools/python's data.MAX_PIXEL_COORDINATE.
+constexpr double kMaxPixelCoordinate = 1e7;
+// InputError "<file>: <where>[r][c]: V px is beyond any image ..." for the first element of
+// the rows x cols values (row-major) beyond kMaxPixelCoordinate; [c] alone where rows is 1.
+void check_pixels(const double* v, int rows, int cols, const std::string& file, const std::string& where);
+
 // [[fx,0,cx],[0,fy,cy],[0,0,1]]: finite, positive focal lengths, no skew.
 Intrinsics<double> intrinsics(const nlohmann::json& j, const std::string& file, const std::string& where);
 

@@ -334,6 +334,12 @@ TEST_F(CliSolveEval, EvalRejectsBadFiles) {
   expect_rejected("eval --gt-xyz " + gt + " --pred-xyz " + pred + " --gt-boxes " + gt, {"go together"});
   expect_rejected("eval --gt-xyz " + gt + " --pred-xyz " + pred + " --gt-boxes " + gt + " --pred-boxes " + gt,
                   {"gt_xyz.json", "[0][0]", "expected 4 numbers"});
+  // A box of 1e300 px had an area of inf and an IoU of NaN with itself: a miss, exit 0.
+  const std::string boxes =
+      write("boxes.json", std::string("[[10, 10, 40, 50], [[0, 0, 1e300, 1e300]], []]"));
+  expect_rejected(
+      "eval --gt-xyz " + gt + " --pred-xyz " + pred + " --gt-boxes " + boxes + " --pred-boxes " + boxes,
+      {"boxes.json: [1][0][2]: 1e+300 px is beyond any image (a pixel coordinate is within 1e+07 of 0)"});
   expect_rejected("eval --gt-xyz " + dir_.string() + " --pred-xyz " + pred, {"is a directory"});
 }
 

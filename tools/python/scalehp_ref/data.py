@@ -160,6 +160,22 @@ def _array(v, shape, at):
     return a
 
 
+# No image is this many pixels wide: a pixel coordinate (a box corner, a 2D joint) beyond it is
+# refused, where 1e300 made a box's area inf and its IoU NaN (a miss), and a 2D error inf.
+# engine/hand_json.h kMaxPixelCoordinate.
+MAX_PIXEL_COORDINATE = 1e7
+
+
+def _check_pixels(a, at):
+    """The first element of a (a [21, 2] or [4] array) beyond MAX_PIXEL_COORDINATE, refused in
+    the engine's json_io::check_pixels words."""
+    far = np.abs(a) > MAX_PIXEL_COORDINATE
+    if far.any():
+        idx = np.unravel_index(int(np.argmax(far.ravel())), a.shape)
+        raise ValueError(f"{at}{''.join(f'[{i}]' for i in idx)}: {a[idx]:g} px is beyond any image "
+                         "(a pixel coordinate is within 1e+07 of 0)")
+
+
 # No hand's IMR bones average more than this many metres (a person's, about 0.03): joints beyond it
 # are in another unit, most often millimetres. engine/metrics.h kMaxHandScale. Nor less than
 # MIN_HAND_SCALE (kMinHandScale): such joints all but coincide, and the unit-scale joints divide by it.
@@ -196,8 +212,9 @@ def _check_hand(h, at):
         if key not in h:
             raise ValueError(f"{at}: missing '{key}'")
     _check_xyz(h["xyz"], f"{at}.xyz")
-    _array(h["uv"], (21, 2), f"{at}.uv")
-    x0, y0, x1, y1 = _array(h["box"], (4,), f"{at}.box")
+    _check_pixels(_array(h["uv"], (21, 2), f"{at}.uv"), f"{at}.uv")
+    x0, y0, x1, y1 = box = _array(h["box"], (4,), f"{at}.box")
+    _check_pixels(box, f"{at}.box")
     if not (x1 > x0 and y1 > y0):  # scalehp eval's words: IoU 0 made such a hand a miss
         raise ValueError(f"{at}.box: must be [x0, y0, x1, y1] with x1 > x0 and y1 > y0 (a hand covers pixels)")
 

@@ -995,8 +995,8 @@ def test_a_datasets_json_of_the_wrong_structure_is_refused_alike(tmp_path):
     large for a double (OverflowError) and for a hand whose joints coincide (SVD did not
     converge, where scalehp eval gave metrics), exited 1 for a K.json that is a directory,
     and worded many refusals its own way. Both tools now refuse each alike, in the engine's
-    words, exit 2; and a ground-truth box of 1e300 px is measured by both without NumPy's
-    overflow warnings."""
+    words, exit 2. A ground-truth box of 1e300 px, measured by both (its IoU NaN in the engine:
+    a miss), and a 2D joint of 1e30 px (a 2D error of 1e27 px) are refused by both now."""
     from scalehp_ref.stickdata import write_dataset
     model = str(tmp_path / "m.safetensors")
     random_model(model, "bidirectional", 4)
@@ -1028,7 +1028,10 @@ def test_a_datasets_json_of_the_wrong_structure_is_refused_alike(tmp_path):
          "hands.json: [0][0].box[3]: expected a number, got string"),
         ([edited("hands.json", same_point)],
          "hands.json: [1][0].xyz: a hand whose IMR bones average 0 m is no hand: its joints all but coincide"),
-        ([edited("hands.json", lambda h: h[0][0]["box"].__init__([-1e300, -1e300, 1e300, 1e300]))], None),
+        ([edited("hands.json", lambda h: h[0][0]["box"].__init__([-1e300, -1e300, 1e300, 1e300]))],
+         "hands.json: [0][0].box[0]: -1e+300 px is beyond any image (a pixel coordinate is within 1e+07 of 0)"),
+        ([edited("hands.json", lambda h: h[1][0]["uv"][3].__setitem__(1, 1e30))],
+         "hands.json: [1][0].uv[3][1]: 1e+30 px is beyond any image (a pixel coordinate is within 1e+07 of 0)"),
         # an inverted, an empty and an off-image box: each made its hand a miss without a word
         ([edited("hands.json", lambda h: h[2][0]["box"].__init__([50, 10, 40, 20]))],
          "hands.json: [2][0].box: must be [x0, y0, x1, y1] with x1 > x0 and y1 > y0 (a hand covers pixels)"),
