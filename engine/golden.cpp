@@ -3,11 +3,13 @@
 #include <sys/stat.h>
 
 #include <fstream>
+#include <iterator>
 #include <nlohmann/json.hpp>
 #include <utility>
 
 #include "error.h"
 #include "hand_json.h"
+#include "json_parse.h"
 #include "npy.h"
 
 namespace scalehp {
@@ -64,12 +66,15 @@ GoldenDir::GoldenDir(std::string dir) : dir_(std::move(dir)) {
   std::ifstream f(path);
   if (!f) throw InputError(path + ": cannot open (a directory written by `ref.py golden --out DIR`?)");
   try {
-    const nlohmann::json j = nlohmann::json::parse(f);
+    const std::string text((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+    const nlohmann::json j = parse_json(text);
     const auto& K = j.at("K");
     K_ = {K.at(0).at(0).get<double>(), K.at(1).at(1).get<double>(), K.at(0).at(2).get<double>(),
           K.at(1).at(2).get<double>()};
     hand_layers_ = j.at("config").at("hand").at("layers").get<int>();
     precision_ = j.value("precision", std::string("float32"));
+  } catch (const InputError& e) {  // a key given twice
+    throw InputError(path + ": not a golden index: " + e.what());
   } catch (const nlohmann::json::exception& e) {
     throw InputError(path + ": not a golden index: " + json_io::parser_words(e));
   }

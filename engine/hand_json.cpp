@@ -7,6 +7,7 @@
 
 #include "error.h"
 #include "file_bytes.h"
+#include "json_parse.h"
 #include "number_text.h"
 
 namespace scalehp::json_io {
@@ -95,7 +96,9 @@ nlohmann::json load_file(const std::string& path) {
     throw InputError(path + ": malformed JSON: a NUL byte at byte " + std::to_string(nul + 1) +
                      " (not JSON text)");
   try {
-    return nlohmann::json::parse(body);
+    return parse_json(body);
+  } catch (const InputError& e) {  // a key given twice
+    throw InputError(path + ": " + e.what());
   } catch (const nlohmann::json::exception& e) {
     // Parse errors and number overflow ("1e999").
     if (const std::string nan = non_json_number(body); !nan.empty())

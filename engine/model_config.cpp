@@ -5,6 +5,7 @@
 
 #include "error.h"
 #include "image.h"  // kMaxLongEdge
+#include "json_parse.h"
 #include "model_file.h"  // model_json_error
 #include "number_text.h"
 
@@ -78,7 +79,9 @@ const char* scale_token_name(ScaleToken t) {
 ModelConfig parse_model_config(const std::string& json_text, const std::string& label) {
   json j;
   try {
-    j = json::parse(json_text);
+    j = parse_json(json_text);
+  } catch (const InputError& e) {
+    throw InputError(label + ": scalehp.config: " + e.what());
   } catch (const json::exception& e) {
     throw InputError(label + ": scalehp.config is not valid JSON (" +
                      model_json_error(e, json_text.data(), json_text.size()) + ")");

@@ -10,6 +10,7 @@
 
 #include "error.h"
 #include "file_bytes.h"
+#include "json_parse.h"
 
 namespace scalehp {
 namespace {
@@ -145,7 +146,9 @@ ModelFile ModelFile::parse(FileView view, const std::string& label) {
                     " (it is JSON, padded with spaces)");
   nlohmann::json header;
   try {
-    header = nlohmann::json::parse(header_begin, header_begin + header_len);
+    header = parse_json(header_begin, header_begin + header_len);
+  } catch (const InputError& e) {  // a tensor listed twice
+    fail(label, std::string("corrupt model file: the header's ") + e.what());
   } catch (const nlohmann::json::exception& e) {
     fail(label, "corrupt model file: the header is not valid JSON (" +
                     model_json_error(e, header_begin, header_len) + ")");

@@ -33,7 +33,8 @@ if(SCALEHP_HAVE_SANITIZERS)
                  ${PROJECT_SOURCE_DIR}/engine/image.cpp ${PROJECT_SOURCE_DIR}/engine/model_file.cpp
                  ${PROJECT_SOURCE_DIR}/engine/npy.cpp ${PROJECT_SOURCE_DIR}/engine/file_bytes.cpp
                  ${PROJECT_SOURCE_DIR}/engine/tensor.cpp ${PROJECT_SOURCE_DIR}/engine/hand_json.cpp
-                 ${PROJECT_SOURCE_DIR}/engine/metrics.cpp ${PROJECT_SOURCE_DIR}/engine/solver.cpp)
+                 ${PROJECT_SOURCE_DIR}/engine/metrics.cpp ${PROJECT_SOURCE_DIR}/engine/solver.cpp
+                 ${PROJECT_SOURCE_DIR}/engine/json_parse.cpp)
   target_include_directories(scalehp_sanitized_parsers PRIVATE ${PROJECT_SOURCE_DIR}/engine)
   target_include_directories(scalehp_sanitized_parsers SYSTEM PRIVATE ${OpenCV_INCLUDE_DIRS})
   target_compile_options(scalehp_sanitized_parsers PRIVATE ${SANITIZE_FLAGS} -O1)

@@ -119,6 +119,14 @@ TEST_F(CliSolveEval, SolveRejectsBadFiles) {
   // A byte that is not UTF-8 inside a string: the parser quotes it, the message shows \xfe.
   expect_rejected("solve " + write("utf8.json", std::string("{\"K\xfe\": 1}")), {"utf8.json", "malformed JSON", "K\\xfe"});
   expect_rejected("solve " + (dir_ / "absent.json").string(), {"absent.json", "cannot open"});
+  // A key given twice was read as its last value: two "K", or two "scale" in a hand.
+  std::string twice = good.dump();
+  twice.insert(1, R"("K": [[300, 0, 10], [0, 300, 10], [0, 0, 1]], )");
+  expect_rejected("solve " + write("twice.json", twice), {"twice.json: 'K' is given twice in one object"});
+  twice = good.dump();
+  twice.insert(twice.find("\"scale\""), R"("scale": 0.5, )");
+  expect_rejected("solve " + write("twice2.json", twice),
+                  {"twice2.json: 'scale' is given twice in one object"});
   expect_rejected("solve " + write("empty.json", std::string()), {"empty.json: the JSON file is empty"});
   // A device that never ends was read until memory ran out (every JSON reader: solve's file,
   // infer's --K-json, eval's files); the bound of every file a user names holds for JSON too.

@@ -199,6 +199,13 @@ TEST(ModelFile, TheDataSectionIsTheTensorsEndToEnd) {
                               {empty, {{"dtype", "F32"}, {"shape", {0}}, {"data_offsets", {0, 0}}}}};
     EXPECT_EQ(error_of(raw_file(h.dump(), 16)), "") << empty;
   }
+  // A tensor listed twice was read as its last entry, without a word (nlohmann and Python's
+  // json keep the last key); so was a metadata key.
+  const std::string entry = R"({"dtype": "F32", "shape": [4], "data_offsets": )";
+  EXPECT_EQ(error_of(raw_file("{\"a\": " + entry + "[0, 16]}, \"a\": " + entry + "[16, 32]}}", 32)),
+            "m.safetensors: corrupt model file: the header's 'a' is given twice in one object");
+  EXPECT_EQ(error_of(raw_file(R"({"__metadata__": {"x": "1", "x": "2"}})", 0)),
+            "m.safetensors: corrupt model file: the header's 'x' is given twice in one object");
   // NaN, Infinity and -Infinity are named, in ref.py's words (Python's json reads them).
   for (const std::string c : {"NaN", "Infinity", "-Infinity"})
     EXPECT_EQ(error_of(raw_file("{\"__metadata__\": {\"x\": " + c + "}}", 0)),

@@ -17,7 +17,8 @@ def _load_json(path):
     """A dataset's JSON file, UTF-8 with or without the byte-order mark an editor on Windows
     writes (nlohmann::json, the engine's reader, skips it too). NaN and Infinity, which
     Python's json reads, are refused as the engine refuses them (non_json_number), and so is
-    a number too large for a double (1e999), which it reads as inf."""
+    a number too large for a double (1e999), which it reads as inf, and an object that gives a
+    key twice, whose last value both parsers keep without a word (engine/json_parse.h)."""
     if os.path.isdir(path):
         raise ValueError(f"{path}: is a directory, expected a JSON file")
     raw = read_file_bytes(path, "JSON file")  # bounded: an endless stream was read until memory ran out
@@ -37,9 +38,17 @@ def _load_json(path):
         v = int(text) if len(text) <= 20 else None  # int() refuses 4300 digits and more
         return v if v is not None and -2**63 <= v < 2**64 else finite(text)
 
+    def unique(pairs):
+        obj = {}
+        for k, v in pairs:
+            if k in obj:
+                raise ValueError(f"{path}: '{k}' is given twice in one object")
+            obj[k] = v
+        return obj
+
     try:
         return json.loads(raw.decode("utf-8-sig"), parse_constant=refuse_constant, parse_float=finite,
-                          parse_int=number)
+                          parse_int=number, object_pairs_hook=unique)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: malformed JSON ({e})") from None
     except RecursionError:  # Python's parser recurses; the engine's does not

@@ -996,7 +996,8 @@ def test_a_datasets_json_of_the_wrong_structure_is_refused_alike(tmp_path):
     converge, where scalehp eval gave metrics), exited 1 for a K.json that is a directory,
     and worded many refusals its own way. Both tools now refuse each alike, in the engine's
     words, exit 2. A ground-truth box of 1e300 px, measured by both (its IoU NaN in the engine:
-    a miss), and a 2D joint of 1e30 px (a 2D error of 1e27 px) are refused by both now."""
+    a miss), and a 2D joint of 1e30 px (a 2D error of 1e27 px) are refused by both now, as
+    is an object that gives a key twice."""
     from scalehp_ref.stickdata import write_dataset
     model = str(tmp_path / "m.safetensors")
     random_model(model, "bidirectional", 4)
@@ -1026,6 +1027,9 @@ def test_a_datasets_json_of_the_wrong_structure_is_refused_alike(tmp_path):
          "hands.json: [1][0].xyz: expected 21 rows of 3 numbers, got 20"),
         ([edited("hands.json", lambda h: h[0][0]["box"].__setitem__(3, "9"))],
          "hands.json: [0][0].box[3]: expected a number, got string"),
+        # a key given twice: both parsers kept the last value without a word
+        ([("hands.json", files["hands.json"].replace('"uv": ', '"uv": [], "uv": ', 1))],
+         "hands.json: 'uv' is given twice in one object"),
         ([edited("hands.json", same_point)],
          "hands.json: [1][0].xyz: a hand whose IMR bones average 0 m is no hand: its joints all but coincide"),
         ([edited("hands.json", lambda h: h[0][0]["box"].__init__([-1e300, -1e300, 1e300, 1e300]))],
