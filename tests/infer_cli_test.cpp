@@ -1290,6 +1290,11 @@ TEST_F(InferCli, AbsurdIntrinsicsAreRefused) {
   expect_refused(run("infer '" + kImage + "' --model '" + kModel + "' --K-json '" + path("K23.json") +
                      "' --backend cpu"),
                  path("K23.json") + ": expected 3 rows of 3 numbers, got 2");
+  // A matrix with a number written as a string is one K with a bad entry, named as such.
+  std::ofstream(path("Kstr.json")) << "[[\"129.8\",0,58.5],[0,129.8,37],[0,0,1]]";
+  expect_refused(run("infer '" + kImage + "' --model '" + kModel + "' --K-json '" + path("Kstr.json") +
+                     "' --backend cpu"),
+                 path("Kstr.json") + ": [0][0]: expected a number, got string");
 }
 
 TEST_F(InferCli, CorruptTruncatedAndMismatchedModelsAreRefusedByName) {

@@ -165,10 +165,11 @@ double parse_score(const std::string& flag, const std::string& text) {
 
 std::vector<Intrinsics<double>> read_K_json(const std::string& path) {
   const nlohmann::json doc = json_io::load_file(path);
-  // A matrix (rows of numbers) of any size is one K, its size then checked: a 2x3 one was read
-  // as a list of Ks, "[0][0]: expected 3 numbers, got number".
+  // A matrix (rows of anything but lists) of any size is one K, its size and entries then
+  // checked: a 2x3 one was read as a list of Ks, "[0][0]: expected 3 numbers, got number",
+  // and one with "200" for fx as "[0][0]: expected 3 numbers, got string".
   const bool single =
-      doc.is_array() && !doc.empty() && doc[0].is_array() && !doc[0].empty() && doc[0][0].is_number();
+      doc.is_array() && !doc.empty() && doc[0].is_array() && !doc[0].empty() && !doc[0][0].is_array();
   if (single) return {json_io::intrinsics(doc, path, "")};
   return json_io::load_K_list(path);
 }
