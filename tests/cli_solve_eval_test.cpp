@@ -281,6 +281,15 @@ TEST_F(CliSolveEval, EvalRejectsBadFiles) {
   expect_rejected("eval --gt-xyz " + gt + " --pred-xyz " + two, {"pred_two.json", "has 2 samples", "gt_xyz.json", "has 3"});
   expect_rejected("eval --gt-xyz " + gt, {"--gt-xyz GT.json and --pred-xyz"});
   expect_rejected("eval --gt-xyz " + gt + " --pred-xyz " + pred + " --frobnicate", {"unknown argument '--frobnicate'"});
+  // An option of the other form is named as such (it was "unknown argument").
+  expect_rejected(
+      "eval --gt-xyz " + gt + " --pred-xyz " + pred + " --limit 3",
+      {"--limit is an option of eval --data DIR, not of eval --gt-xyz GT --pred-xyz PRED (see scalehp "
+       "eval --help)"});
+  expect_rejected(
+      "eval --data " + dir_.string() + " --gt-xyz " + gt,
+      {"--gt-xyz is an option of eval --gt-xyz GT --pred-xyz PRED, not of eval --data DIR (see scalehp "
+       "eval --help)"});
   expect_rejected("eval --gt-xyz " + gt + " --pred-xyz " + write("bad.json", std::string("[[[0,0,")),
                   {"bad.json", "malformed JSON"});
   nlohmann::json p = list_of(f.pred);

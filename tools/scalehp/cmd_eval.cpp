@@ -53,6 +53,22 @@ const char kEvalHelp[] =
     "found hand, no ground-truth hand, a size class without hands) is n/a in the table and\n"
     "null in the JSON, never 0.\n";
 
+// An option of eval's other form, named as such: `eval --data D --gt-xyz G` and `eval --gt-xyz G
+// --pred-xyz P --limit 3` said "unknown argument", of options eval's help lists.
+[[noreturn]] void unknown_option(const std::string& a, bool model_form) {
+  const std::vector<std::string> model_options = {"--model",        "--data",    "--backend",
+                                                  "--device",       "--limit",   "--box-threshold",
+                                                  "--oracle-boxes", "--gt-parts"};
+  const std::vector<std::string> file_options = {"--gt-xyz", "--pred-xyz", "--gt-K", "--gt-boxes",
+                                                 "--pred-boxes"};
+  const std::string model_form_name = "eval --data DIR", file_form_name = "eval --gt-xyz GT --pred-xyz PRED";
+  const std::vector<std::string>& other = model_form ? file_options : model_options;
+  if (std::find(other.begin(), other.end(), a) != other.end())
+    throw InputError(a + " is an option of " + (model_form ? file_form_name : model_form_name) + ", not of " +
+                     (model_form ? model_form_name : file_form_name) + " (see scalehp eval --help)");
+  throw InputError("unknown argument '" + a + "' (see scalehp eval --help)");
+}
+
 struct EvalOptions {
   std::string gt_xyz, pred_xyz, gt_K, gt_boxes, pred_boxes;
   bool json = false;
@@ -69,7 +85,8 @@ EvalOptions parse_options(const std::vector<std::string>& args) {
     else if (a == "--gt-K") value(o.gt_K);
     else if (a == "--gt-boxes") value(o.gt_boxes);
     else if (a == "--pred-boxes") value(o.pred_boxes);
-    else throw InputError("unknown argument '" + a + "' (see scalehp eval --help)");
+    else
+      unknown_option(a, /*model_form=*/false);
   }
   if (o.gt_xyz.empty() || o.pred_xyz.empty())
     throw InputError(
@@ -165,7 +182,8 @@ int run_model_eval(const std::vector<std::string>& args) {
     else if (a == "--box-threshold") o.box_threshold = parse_score(a, value());
     else if (a == "--oracle-boxes") o.oracle_boxes = true;
     else if (a == "--gt-parts") parse_gt_parts(value(), o);
-    else throw InputError("unknown argument '" + a + "' (see scalehp eval --help)");
+    else
+      unknown_option(a, /*model_form=*/true);
   }
   if (o.data.empty()) throw InputError("needs --data DIR (and --model FILE, else the bundled model)");
   o.quiet = json;
