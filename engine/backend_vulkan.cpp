@@ -1,6 +1,7 @@
 #include "backend_vulkan.h"
 
 #include <algorithm>
+#include <cstdio>
 #include <cstring>
 #include <set>
 #include <tuple>
@@ -527,6 +528,48 @@ void VulkanBackend::poison(uint32_t pattern) {
     return;
   }
   for (const auto& arena : activations_) fill_pattern(BufferRange{arena.get(), 0, arena->size()}, pattern);
+}
+
+std::string VulkanBackend::stray_writes(uint32_t pattern) const {
+  if (shared_) return "";
+  struct Span {
+    uint64_t begin, end;
+    std::string name;
+  };
+  for (size_t a = 0; a < activations_.size(); ++a) {
+    Arena* arena = activations_[a].get();
+    std::vector<Span> spans;
+    // A tensor's allocation is rounded up to 16 bytes, which a kernel's last vec4 may write.
+    for (size_t t = 0; t < ranges_.size(); ++t)
+      if (ranges_[t].arena == arena)
+        spans.push_back(
+            {ranges_[t].offset, ranges_[t].offset + align_up(ranges_[t].size, 16),
+             "tensor '" + graph_.tensors()[t].name + "' " + shape_str(graph_.tensors()[t].shape)});
+    for (size_t n = 0; n < scratch_.size(); ++n)
+      if (scratch_[n].arena == arena)
+        spans.push_back({scratch_[n].offset, scratch_[n].offset + scratch_[n].size,
+                         "the scratch of node " + graph_.nodes()[n].name});
+    std::sort(spans.begin(), spans.end(), [](const Span& x, const Span& y) { return x.begin < y.begin; });
+    std::vector<uint32_t> words(size_t(arena->size() / 4));
+    download(BufferRange{arena, 0, words.size() * 4}, words.data(), words.size() * 4);
+    size_t s = 0;                  // the first span that may cover or follow the word
+    const Span* before = nullptr;  // the last span that ends at or before it
+    for (size_t w = 0; w < words.size(); ++w) {
+      const uint64_t byte = uint64_t(w) * 4;
+      while (s < spans.size() && spans[s].end <= byte) before = &spans[s++];
+      bool covered = false;
+      for (size_t k = s; k < spans.size() && spans[k].begin <= byte; ++k)
+        covered = covered || byte < spans[k].end;
+      if (covered || words[w] == pattern) continue;
+      char value[16];
+      std::snprintf(value, sizeof value, "0x%08x", words[w]);
+      return "byte " + std::to_string(byte) + " of activation arena " + std::to_string(a) + " holds " +
+             value +
+             (before ? ", " + std::to_string(byte - before->end) + " bytes past the end of " + before->name
+                     : std::string(", before every tensor"));
+    }
+  }
+  return "";
 }
 
 std::vector<std::pair<std::string, double>> VulkanBackend::timings() const {

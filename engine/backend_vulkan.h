@@ -174,6 +174,12 @@ class VulkanBackend : public Backend {
   void warm();
   // Fills this graph's activations with a 32-bit pattern (default: quiet NaN).
   void poison(uint32_t pattern = 0x7fc00000u);
+  // Where a run wrote outside every tensor (with its padding to 16 bytes, which a last vec4
+  // store may fill) and scratch of this graph's own activation arenas since poison(pattern): the first such
+  // word, with the tensor it lies past ("byte 4096 of activation arena 0 holds 0x3f800000, 0 bytes past the
+  // end of tensor 'out' [3,4]"), or "" where each still holds the pattern (and always with a shared arena,
+  // which other graphs write). The op tests check it after every run: a kernel writing past its output.
+  std::string stray_writes(uint32_t pattern) const;
 
   // Bytes of activation memory this graph needs (its part of a shared arena).
   uint64_t peak_activation_bytes() const { return peak_; }

@@ -1,5 +1,7 @@
 #include "vk_sequence.h"
 
+#include <algorithm>
+
 #include "error.h"
 #include "vk_context.h"
 #include "vk_kernel.h"
@@ -141,6 +143,13 @@ void Sequence::dispatch(const Kernel& kernel, const std::vector<BufferRange>& ar
       views_.push_back(views[i]);
       w.pTexelBufferView = &views[i];
     } else {
+      // An output's binding covers its allocation's padding to 16 bytes, which a kernel's last
+      // vec4 store writes (every allocation is rounded up to 16, every offset aligned to 16):
+      // past the bound range that store is undefined, and a device with robustBufferAccess
+      // may drop all of it, the tensor's last elements with the padding.
+      if (const uint64_t padded = std::min(align_up(range, 16), a.arena->size() - a.offset);
+          b.writes() && padded <= info.max_storage_buffer_range)
+        range = std::max(range, padded);
       if (range > info.max_storage_buffer_range)
         throw InputError(who + ": binding " + std::to_string(i) + " is " + size_text(range) +
                          ", more than the device's maxStorageBufferRange (" +

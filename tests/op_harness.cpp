@@ -131,8 +131,24 @@ void set_op_inputs(Backend& b, const Graph& g, const OpDef& def, const std::vect
   // Two poisons: NaN, then a huge finite value (-6.3e18), which no comparison with
   // a NaN reference can excuse.
   for (int pass = 0; pass < 2; ++pass) {
-    vk.poison(pass == 0 ? 0x7fc00000u : 0xdeadbeefu);
+    const uint32_t poison = pass == 0 ? 0x7fc00000u : 0xdeadbeefu;
+    vk.poison(poison);
     vk.run();
+    // Outside the outputs, the arena holds the poison still: a kernel that writes past its
+    // output (a bounds check off by a row) shows here, not only under GPU-assisted validation.
+    if (const std::string stray = vk.stray_writes(poison); !stray.empty())
+      return ::testing::AssertionFailure()
+             << describe(op, c) << " (inputs of seed " << seed << "): a write outside "
+             << "every output, on " << (pass ? "re-submit" : "first submit") << ": " << stray;
+    // Nor does it write into its inputs.
+    for (size_t i = 0; i < in.size(); ++i) {
+      const std::string& name = def.inputs[i].name;
+      if (!g.has(name) || g.tensor(g.find(name)).kind != GraphTensor::Input) continue;
+      const HostTensor now = vk.read(name);
+      if (now.bytes != in[i].bytes)
+        return ::testing::AssertionFailure()
+               << describe(op, c) << ": input " << name << " changed in the run";
+    }
     for (const std::string& name : output_names(def)) {
       HostTensor want = cpu.read(name), got = vk.read(name);
       // The failure of one measure past its bound, naming the case, the output and the element.

@@ -5,6 +5,7 @@
 
 #include <fstream>
 #include <memory>
+#include <random>
 
 #include "backend_cpu.h"
 #include "backend_vulkan.h"
@@ -396,4 +397,34 @@ TEST(SharedWeights, EngineHandDecodersShareWeights) {
   EXPECT_EQ(engine.stage_weight_bytes().size(), 4u) << "no graph was built again";
   EXPECT_LE(max_rel_error(engine.tensor("hand_j3d"), cpu.tensor("hand_j3d")), 1e-4);
   EXPECT_LE(max_rel_error(engine.tensor("hand_j2d"), cpu.tensor("hand_j2d")), 1e-4);
+}
+
+// stray_writes, which the op tests call after every run, finds a word written outside every
+// tensor's allocation: here one put in the padding a 256-byte alignment leaves after a
+// tensor of 28 bytes. A last vec4 store into the tensor's own 16 bytes is not one.
+TEST(ActivationArena, AWriteOutsideEveryTensorIsFound) {
+  ContextOptions o;
+  o.min_alignment = 256;
+  Context ctx(o);
+  Graph g;
+  const TensorId x = g.input("x", {7});
+  g.keep(g.add1("relu", {x}, {}, "out"));
+  VulkanOptions no_views;
+  no_views.views = false;
+  VulkanBackend vk(ctx, g, no_views);
+  std::mt19937 rng(5);
+  vk.set_input("x", random_tensor({7}, rng));
+  const uint32_t poison = 0xdeadbeefu;
+  vk.poison(poison);
+  vk.run();
+  EXPECT_EQ(vk.stray_writes(poison), "");
+  const BufferRange out = vk.range(g.find("out"));
+  ASSERT_EQ(out.size, 28u);
+  const float one = 1.f;
+  upload(BufferRange{out.arena, out.offset + 28, 4}, &one, 4);  // the tensor's own padding
+  EXPECT_EQ(vk.stray_writes(poison), "");
+  upload(BufferRange{out.arena, out.offset + 64, 4}, &one, 4);
+  EXPECT_EQ(vk.stray_writes(poison),
+            "byte " + std::to_string(out.offset + 64) +
+                " of activation arena 0 holds 0x3f800000, 32 bytes past the end of tensor 'out' [7]");
 }
