@@ -388,6 +388,10 @@ def cmd_calibrate(a):
         x, _ = preprocess(s["rgb"], m.cfg["input"]["long_edge"])
         with torch.no_grad():
             det = m.detector(x[None])
+        try:  # a model that overflows on this image: said, as eval says it (its NaN scores kept no box)
+            m.require_finite_detections(det)
+        except ValueError as e:
+            raise ValueError(f"{ds.image_path(i)}: {e}") from None
         sc = det["logits"][-1][0].sigmoid().max(-1)[0]
         bx = box_cxcywh_to_xyxy(det["boxes"][-1][0])
         ngt += len(s["hands"])
@@ -485,10 +489,12 @@ THREADS_HELP = f"torch's CPU threads (default %(default)s, at most {MAX_THREADS}
 
 def parser():
     """ref.py's command line: a subcommand per task, every option with its help."""
-    from scalehp_ref.config import CONFIGS, SCALE_TOKEN_VARIANTS
-    p = argparse.ArgumentParser(prog="ref.py", description=__doc__)
+    from scalehp_ref.config import CONFIGS, DEFAULT_CONFIG, SCALE_TOKEN_VARIANTS
+    # No abbreviated options (--mod for --model), here or in a subcommand: scalehp refuses an
+    # option it does not know, and a prefix can come to name another option as options are added
+    p = argparse.ArgumentParser(prog="ref.py", description=__doc__, allow_abbrev=False)
     sub = p.add_subparsers(dest="cmd", required=True)
-    t = sub.add_parser("train", help="train (resumable) the detector, then the hand decoder",
+    t = sub.add_parser("train", allow_abbrev=False, help="train (resumable) the detector, then the hand decoder",
                        description="Train stage 1 (the detector) then stage 2 (the hand decoder on "
                                    "the frozen detector's memory), checkpointing OUT/last.pt; run "
                                    "again with the same --out to resume. Ctrl-C or SIGTERM stops "
@@ -498,8 +504,10 @@ def parser():
     t.add_argument("--data", required=True, help=DATA_HELP)
     t.add_argument("--out", required=True,
                    help="run directory (checkpoint last.pt; one run at a time, by OUT/.lock)")
-    t.add_argument("--config", default="small", choices=tuple(CONFIGS),
-                   help="architecture (default %(default)s, the bundled model's)")
+    # None where not given: beside --init-from or --init-detector, which bring SRC's, it is refused
+    t.add_argument("--config", default=None, choices=tuple(CONFIGS),
+                   help=f"architecture (default {DEFAULT_CONFIG}, the bundled model's; --init-from and "
+                        "--init-detector take SRC's)")
     t.add_argument("--scale-token", default=None, choices=SCALE_TOKEN_VARIANTS,
                    help="how the hand decoder's scale token and joint queries attend to each other "
                         "(Table 7's variants; default: the configuration's, bidirectional)")
@@ -573,14 +581,14 @@ def parser():
     t.add_argument("--export", default=None, metavar="FILE", help="write the model file at the end")
     t.add_argument("--fp16", action="store_true", help="--export's weights in float16")
     t.set_defaults(fn=cmd_train)
-    e = sub.add_parser("export", help="checkpoint -> model file")
+    e = sub.add_parser("export", allow_abbrev=False, help="checkpoint -> model file")
     e.add_argument("--checkpoint", required=True, help="a training checkpoint (a run's last.pt)")
     e.add_argument("--out", required=True, help="the model file to write (SPEC's safetensors layout)")
     e.add_argument("--fp16", action="store_true", help="weights in float16 (half the file)")
     e.add_argument("--box-threshold", type=score_threshold, default=None,
                    help="the file's score threshold (default: the checkpoint's)")
     e.set_defaults(fn=cmd_export)
-    s = sub.add_parser("average", help="uniform average of model files of one configuration "
+    s = sub.add_parser("average", allow_abbrev=False, help="uniform average of model files of one configuration "
                                        "(runs trained further from one model file)")
     s.add_argument("models", nargs="+", metavar="MODEL", help="model files (at least two)")
     s.add_argument("--out", required=True, help="the model file to write")
@@ -588,7 +596,7 @@ def parser():
     s.add_argument("--box-threshold", type=score_threshold, default=None,
                    help="score threshold of the output (default: the inputs' own)")
     s.set_defaults(fn=cmd_average)
-    v = sub.add_parser("eval", help="metrics on a dataset")
+    v = sub.add_parser("eval", allow_abbrev=False, help="metrics on a dataset")
     v.add_argument("--model", required=True, help="model file")
     v.add_argument("--data", required=True, help=DATA_HELP)
     v.add_argument("--json", action="store_true", help="the metrics as one JSON object, as scalehp eval --json")
@@ -604,14 +612,14 @@ def parser():
                         "CS-MPJPE)")
     v.add_argument("--threads", type=thread_count, default=1, help=THREADS_HELP)
     v.set_defaults(fn=cmd_eval)
-    c = sub.add_parser("calibrate", help="detection recall/precision over score thresholds")
+    c = sub.add_parser("calibrate", allow_abbrev=False, help="detection recall/precision over score thresholds")
     c.add_argument("--model", required=True, help="model file")
     c.add_argument("--data", required=True, help=DATA_HELP)
     c.add_argument("--limit", type=int_at_least(1), default=200,
                    help="the first N images (default %(default)s)")
     c.add_argument("--threads", type=thread_count, default=1, help=THREADS_HELP)
     c.set_defaults(fn=cmd_calibrate)
-    i = sub.add_parser("infer", help="hands of one image as JSON")
+    i = sub.add_parser("infer", allow_abbrev=False, help="hands of one image as JSON")
     i.add_argument("--model", required=True, help="model file")
     i.add_argument("--image", required=True,
                    help="image file (JPEG, PNG, ...; EXIF orientation applied); - for standard input")
@@ -622,7 +630,7 @@ def parser():
                         "image when their aspects agree to 1%%, else refused (as scalehp infer)")
     i.add_argument("--threads", type=thread_count, default=1, help=THREADS_HELP)
     i.set_defaults(fn=cmd_infer)
-    g = sub.add_parser("golden", help="inputs, intermediates and outputs (.npy) of one forward")
+    g = sub.add_parser("golden", allow_abbrev=False, help="inputs, intermediates and outputs (.npy) of one forward")
     g.add_argument("--out", required=True, help="directory for the .npy files and their index, golden.json")
     g.add_argument("--config", default="tiny", choices=tuple(CONFIGS),
                    help="architecture of the random weights (default %(default)s; a --model file "

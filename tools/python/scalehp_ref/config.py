@@ -61,6 +61,7 @@ TINY["hand"].update({"layers": 3, "num_heads": 2, "dim_feedforward": 40})
 TINY["input"] = {"long_edge": 96}
 
 CONFIGS = {"gdino-swint": GDINO_SWINT, "small": SMALL, "tiny": TINY}
+DEFAULT_CONFIG = "small"  # ref.py train's without --config (and without a source): the bundled model's
 MAX_STAGES = 8  # backbone stages at most (engine/model_config.h kMaxStages)
 SCALE_TOKEN_VARIANTS = ("none", "independent", "scale_sees_joints", "joints_see_scale",
                         "bidirectional")
@@ -136,6 +137,8 @@ def validate_config(cfg):
     for k, hi in (("num_tokens", 256), ("max_text_len", 4096), ("text_heads", 256),
                   ("text_ffn", 65536), ("fusion_embed_dim", 65536), ("fusion_heads", 256)):
         need(tx, k, int, "text.", hi)
+    if "fusion_init" in tx:  # the fusion gains' initial value (the detector's, 1e-4 when absent)
+        need(tx, "fusion_init", float, "text.", math.inf, -math.inf)
     if tx["num_tokens"] > tx["max_text_len"]:
         raise ValueError("config: text.num_tokens must not exceed text.max_text_len")
     if cfg["hidden_dim"] % tx["text_heads"] or tx["fusion_embed_dim"] % tx["fusion_heads"]:

@@ -43,7 +43,9 @@ def write_golden(out, config="tiny", seed=5, image=None, K=None, model_path=None
     if K:
         fx, fy, cx, cy = (float(v) for v in K.split(","))
     else:
-        fx, fy, cx, cy = 1.1 * ww, 1.1 * ww, ww / 2 - 0.5, hh / 2 - 0.5
+        # the long edge's: the width's (1.1 px for a 1x500 image) is absurd for a tall image
+        f = 1.1 * max(ww, hh)
+        fx, fy, cx, cy = f, f, ww / 2 - 0.5, hh / 2 - 0.5
     Kmat = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
     # Before the first file: a refused K left DIR with a model file and no golden.json, which
     # the next golden run into DIR then refused as a directory it did not write.

@@ -60,6 +60,17 @@ class ScaleHP(nn.Module):
         self.detector.load_state_dict(det, strict=True)
         self.hand_decoder.load_state_dict(hand, strict=True)
 
+    def require_finite_detections(self, det):
+        """The detector's outputs (self.detector's dict) refused where not finite, as predict
+        refuses them: also where they are read without predict (calibrate's scores)."""
+        enc, dec = self.cfg["enc_layers"] - 1, self.cfg["dec_layers"] - 1
+        require_finite(det["memory"], f"enc_layer{enc}_memory")
+        require_finite(det["text"], f"enc_layer{enc}_text")
+        require_finite(det["enc_logits_all"], "enc_logits")
+        require_finite(det["enc_selected_coord_unsig"], "enc_selected_coord_unsig", inf_marks_invalid=True)
+        for key, name in (("hs", "hidden"), ("boxes", "boxes"), ("refs", "references"), ("logits", "logits")):
+            require_finite(det[key][-1], f"dec_layer{dec}_{name}")
+
     @torch.no_grad()
     def predict(self, rgb, K, capture=None, oracle_boxes=None):
         """rgb uint8 [H,W,3]; K 3x3 of the original image -> list of hand dicts (SPEC 1).
@@ -72,13 +83,7 @@ class ScaleHP(nn.Module):
         if capture is not None:
             capture["input"] = x[None]
         det = self.detector(x[None], capture)
-        enc, dec = self.cfg["enc_layers"] - 1, self.cfg["dec_layers"] - 1
-        require_finite(det["memory"], f"enc_layer{enc}_memory")
-        require_finite(det["text"], f"enc_layer{enc}_text")
-        require_finite(det["enc_logits_all"], "enc_logits")
-        require_finite(det["enc_selected_coord_unsig"], "enc_selected_coord_unsig", inf_marks_invalid=True)
-        for key, name in (("hs", "hidden"), ("boxes", "boxes"), ("refs", "references"), ("logits", "logits")):
-            require_finite(det[key][-1], f"dec_layer{dec}_{name}")
+        self.require_finite_detections(det)
         if oracle_boxes is None:
             kept, scores = filter_detections(det, self.cfg)
         else:

@@ -166,11 +166,14 @@ def _config_of(path, meta):
     if "scalehp.config" not in meta:
         fail("metadata scalehp.config is missing")
     try:
-        return _json(meta["scalehp.config"])
+        config = _json(meta["scalehp.config"])
     except ValueError as e:
         fail(f"scalehp.config is not valid JSON ({e})")
     except RecursionError:
         fail("scalehp.config is not valid JSON (nested too deeply to read)")
+    if not isinstance(config, dict):  # a string said "string indices must be integers"
+        fail("scalehp.config is not a JSON object")
+    return config
 
 
 def _decode(path, data, start, name, t):
@@ -191,10 +194,20 @@ def _decode(path, data, start, name, t):
         arr = raw.astype(np.float32 if dt in ("F32", "F16") else np.int64)  # a copy, off the file's pages
     arr = arr.reshape(t.shape)
     if arr.dtype == np.float32:
-        bad = np.flatnonzero(~np.isfinite(arr))
-        if bad.size:
-            raise ModelFileError(f"{path}: tensor {name} holds a non-finite value at flat index {int(bad[0])}")
+        check_finite(path, name, arr)
     return torch.from_numpy(arr)
+
+
+def check_finite(path, name, values):
+    """Refuses tensor `name` of file `path` where one of its float values (a NumPy array or a
+    torch tensor) is not finite, naming the first, in engine/model_file.cpp's words: a model
+    file's tensors as read, and a training checkpoint's as a run starts from them."""
+    if isinstance(values, torch.Tensor):
+        bad = (~torch.isfinite(values)).reshape(-1).nonzero()[:, 0]
+    else:
+        bad = np.flatnonzero(~np.isfinite(values))
+    if len(bad):
+        raise ModelFileError(f"{path}: tensor {name} holds a non-finite value at flat index {int(bad[0])}")
 
 
 def read_model(path):

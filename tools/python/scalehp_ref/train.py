@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import torch
 
-from .config import get_config, validate_config
+from .config import DEFAULT_CONFIG, get_config, validate_config
 from .data import HandDataset, check_dataset, prepare_sample
 from .detector import box_cxcywh_to_xyxy, box_iou
 from .files import RefusedInput, make_out_dir, os_error_text, write_file_whole
@@ -764,17 +764,27 @@ def load_source(path):
             raise RefusedInput(f"{path}: a broken symbolic link")
         raise RefusedInput(f"{path}: not a regular file (a device or a pipe), not a training checkpoint or "
                            "model file")
+    from .model_io import ModelFileError, check_finite, load_model
     with open(path, "rb") as fh:
         head = fh.read(8)
     if path.endswith(".safetensors") or (len(head) == 8 and head[:2] != b"PK"):
-        from .model_io import ModelFileError, load_model
         try:
             model = load_model(path)
         except ModelFileError as e:
             raise RefusedInput(str(e)) from None
         # load_model has cast an F16 file's tensors to the parameters' own dtypes
         return {"cfg": copy.deepcopy(model.cfg), "model": dict(model.state_dict())}
-    return load_checkpoint(path)
+    state = load_checkpoint(path)
+    # A weight that is not finite is refused by name, as a model file's is (and export refuses
+    # to write it): a run from it stopped once the data had loaded, blaming diverged weights or
+    # an untrained detector.
+    for name, t in state["model"].items():
+        if isinstance(t, torch.Tensor) and t.is_floating_point():
+            try:
+                check_finite(path, name, t)
+            except ModelFileError as e:
+                raise RefusedInput(str(e)) from None
+    return state
 
 
 # ref.py train's options as a checkpoint keeps them (run_options) and a resumed run must repeat
@@ -797,7 +807,9 @@ def run_options(args):
     opts = {}
     for name in (*RUN_OPTIONS, *HAND_OPTIONS, "data"):
         v = getattr(args, name)
-        if name in PATH_OPTIONS and v is not None:
+        if name == "config" and v is None and not (args.init_from or args.init_detector):
+            v = DEFAULT_CONFIG  # the one used: a run given --config small is the same run
+        elif name in PATH_OPTIONS and v is not None:
             v = os.path.abspath(v)
         elif name == "zoom" and v is not None:
             v = tuple(v)
@@ -835,6 +847,11 @@ def check_resumed_options(ckpt, state, args):
     names = list(RUN_OPTIONS)
     if state["stage"] == "hand" and state["step"] > 0:
         names += HAND_OPTIONS
+    if any(stored.get(n) or given[n] for n in ("init_from", "init_detector")):
+        # a run from a source takes its configuration, not --config's: an older ref.py recorded
+        # --config's default there (or the one given, unused); a source given or left out is
+        # named itself
+        names.remove("config")
     differ = [n for n in names if n in stored and stored[n] != given[n]]
     if differ:
         raise RefusedInput(f"{ckpt} was started with {', '.join(option_text(n, stored[n]) for n in differ)}; "
@@ -849,7 +866,8 @@ def fresh_config(args, src):
     """A fresh run's configuration: a reused detector brings its own (input size, levels), and
     the command line's overrides apply on top of it."""
     try:
-        return config_from_args(copy.deepcopy(src["cfg"]) if src else get_config(args.config), args)
+        return config_from_args(copy.deepcopy(src["cfg"]) if src else get_config(args.config or DEFAULT_CONFIG),
+                                args)
     except ValueError as e:
         raise RefusedInput(str(e)) from None
 
@@ -908,6 +926,10 @@ def _run(args):
         raise RefusedInput("--init-stage goes with --init-detector or --init-from")
     init_stage = args.init_stage or (1 if args.init_from else 2)
     init = args.init_detector or args.init_from
+    if args.config is not None and init:  # it was ignored, and recorded as the run's
+        flag = "--init-from" if args.init_from else "--init-detector"
+        raise RefusedInput(f"--config {args.config} does not apply with {flag}: the run takes the configuration "
+                           f"of {init}; leave --config out")
     ckpt = os.path.join(args.out, "last.pt")
     src = cfg = None
     if not os.path.lexists(ckpt):

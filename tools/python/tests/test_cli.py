@@ -297,14 +297,14 @@ def test_a_checkpoint_whose_weights_do_not_fit_is_refused_by_export_and_init(tmp
     """export, train --init-from and --init-detector ended in load_state_dict's traceback for a
     checkpoint whose weights do not fit its configuration (a tensor of another shape, one
     missing, a list for the model) and a resumed run in a TypeError for a step that is not a
-    number; export wrote a model with NaN weights, which both tools then refuse. Each is now one
-    line naming the file, exit 2, and no model file is written."""
+    number; export wrote a model with NaN weights, which both tools then refuse, and --init-from
+    and --init-detector trained from them, blaming diverged weights or an untrained detector.
+    Each is now one line naming the file, exit 2, and no model file or run folder is written."""
     import torch
     from scalehp_ref.stickdata import write_dataset
     write_dataset(str(tmp_path / "d"), 2, seed=8, size=(96, 72))
-    common = ["train", "--data", str(tmp_path / "d"), "--config", "tiny", "--batch", "2", "--det-steps", "1",
-              "--hand-steps", "0"]
-    run(*common, "--out", str(tmp_path / "run"))
+    common = ["train", "--data", str(tmp_path / "d"), "--batch", "2", "--det-steps", "1", "--hand-steps", "0"]
+    run(*common, "--config", "tiny", "--out", str(tmp_path / "run"))
     good = torch.load(str(tmp_path / "run" / "last.pt"))
     name = next(iter(good["model"]))
 
@@ -318,7 +318,10 @@ def test_a_checkpoint_whose_weights_do_not_fit_is_refused_by_export_and_init(tmp
     shape = variant("shape", lambda s: s["model"].__setitem__(name, s["model"][name].flatten()[:1].clone()))
     missing = variant("missing", lambda s: s["model"].pop(name))
     listed = variant("listed", lambda s: s.__setitem__("model", list(s["model"].values())))
-    nan = variant("nan", lambda s: next(v for v in s["model"].values() if v.is_floating_point()).fill_(float("nan")))
+    floats = [k for k, v in good["model"].items() if v.is_floating_point()]
+    nan = variant("nan", lambda s: s["model"][floats[0]].fill_(float("nan")))
+    hand = [k for k in floats if k.startswith("hand_decoder.") and good["model"][k].numel() > 1][-1]
+    inf = variant("inf", lambda s: s["model"][hand].view(-1)[1:].fill_(float("-inf")))
     for ckpt, said in ((shape, "does not fit the model of its own configuration (Error(s) in loading state_dict"),
                        (missing, "does not fit the model of its own configuration"),
                        (listed, ": not a training checkpoint (its model is a list, not tensors by name)")):
@@ -336,6 +339,12 @@ def test_a_checkpoint_whose_weights_do_not_fit_is_refused_by_export_and_init(tmp
     assert bad.returncode == 2 and "not written: tensor" in bad.stderr and "holds a non-finite value" in bad.stderr, \
         bad.stderr
     assert not (tmp_path / "x.safetensors").exists()
+    for ckpt, name, at in ((nan, floats[0], 0), (inf, hand, 1)):
+        for option in ("--init-from", "--init-detector"):
+            bad = run(*common, "--out", str(tmp_path / "from"), option, str(ckpt), check=False)
+            assert bad.returncode == 2 and bad.stderr == \
+                f"error: {ckpt}: tensor {name} holds a non-finite value at flat index {at}\n", bad.stderr
+            assert not (tmp_path / "from").exists()
     (tmp_path / "step").mkdir()
     torch.save(dict(good, step="x"), str(tmp_path / "step" / "last.pt"))
     bad = run(*common, "--out", str(tmp_path / "step"), check=False)
@@ -376,6 +385,17 @@ def test_golden_writes_only_into_a_directory_of_its_own(tmp_path):
         f"error: --model {g / 'model.safetensors'}: is the file golden writes its model to "
         "(re-exported as float32): copy it out of --out first\n"), bad.stderr
     assert hashlib.sha256((run_dir / "model.safetensors").read_bytes()).hexdigest() == digest
+
+
+def test_golden_without_K_takes_its_focal_length_from_the_long_edge(tmp_path):
+    """The default K's focal length was 1.1 times the width, which check_intrinsics refused for
+    a tall image ("focal length fx = 1.1 px is absurd" for a 1x500 one)."""
+    import cv2
+    cv2.imwrite(str(tmp_path / "tall.png"), np.full((500, 1, 3), 128, np.uint8))
+    run("golden", "--out", str(tmp_path / "g"), "--image", str(tmp_path / "tall.png"))
+    with open(tmp_path / "g" / "golden.json") as f:
+        fresh = json.load(f)
+    assert fresh["image_size"] == [1, 500] and fresh["K"] == [[550.0, 0.0, 0.0], [0.0, 550.0, 249.5], [0.0, 0.0, 1.0]]
 
 
 def test_a_run_directory_in_use_by_another_run_is_refused(tmp_path):
@@ -433,6 +453,26 @@ def test_every_option_of_every_subcommand_says_what_it_does():
     # the text itself: argparse renders every help string (a stray % would fail here)
     for name in subs.choices:
         assert run(name, "--help").stdout.count("default") >= 1, name
+
+
+def test_an_abbreviated_option_is_refused_as_scalehp_refuses_it(tmp_path):
+    """argparse took a prefix of an option for the option (--mod for --model, --js for --json,
+    --thread for --threads), where scalehp refuses an option it does not know."""
+    import argparse
+    import sys
+    sys.path.insert(0, os.path.dirname(REF))
+    import ref
+    p = ref.parser()
+    subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)][0]
+    assert not p.allow_abbrev and not any(sub.allow_abbrev for sub in subs.choices.values())
+    model, img = os.path.join(GOLDEN, "model.safetensors"), os.path.join(GOLDEN, "image.png")
+    infer = ["infer", "--image", img, "--K", "130,130,58.5,37"]
+    for args, said in (([*infer, "--mod", model], "the following arguments are required: --model"),
+                       ([*infer, "--model", model, "--thread", "1"], "unrecognized arguments: --thread 1"),
+                       (["eval", "--model", model, "--data", str(tmp_path), "--js"], "unrecognized arguments: --js")):
+        bad = run(*args, check=False)
+        assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].endswith(f"error: {said}") \
+            and not bad.stdout, (args, bad.stderr)
 
 
 def test_eval_names_the_bad_file_of_a_broken_dataset(tmp_path):
@@ -544,8 +584,8 @@ def test_init_detector_brings_its_configuration(tmp_path):
     from scalehp_ref.model_io import load_model
     from scalehp_ref.stickdata import write_dataset
     write_dataset(str(tmp_path / "d"), 4, seed=5, size=(96, 72))
-    common = ["--data", str(tmp_path / "d"), "--config", "tiny", "--batch", "2", "--hand-batch", "4"]
-    run("train", *common, "--out", str(tmp_path / "det"), "--det-steps", "1", "--hand-steps", "0",
+    common = ["--data", str(tmp_path / "d"), "--batch", "2", "--hand-batch", "4"]
+    run("train", *common, "--config", "tiny", "--out", str(tmp_path / "det"), "--det-steps", "1", "--hand-steps", "0",
         "--out-indices", "0,1,2", "--long-edge", "80")
     p = run("train", *common, "--out", str(tmp_path / "abl"), "--init-detector",
             str(tmp_path / "det" / "last.pt"), "--scale-token", "none", "--hand-steps", "1",
@@ -566,8 +606,15 @@ def test_init_detector_brings_its_configuration(tmp_path):
     bad = run("train", *common, "--out", str(tmp_path / "bad3"), "--init-detector", str(tmp_path / "det" / "last.pt"),
               "--init-from", str(tmp_path / "det" / "last.pt"), check=False)
     assert bad.returncode == 2 and "exclusive" in bad.stderr
+    # --config beside a source was ignored (the run took SRC's) and recorded as the run's
+    for option in ("--init-detector", "--init-from"):
+        bad = run("train", *common, "--out", str(tmp_path / "bad4"), "--config", "tiny", option,
+                  str(tmp_path / "det" / "last.pt"), check=False)
+        assert bad.returncode == 2 and bad.stderr == (
+            f"error: --config tiny does not apply with {option}: the run takes the configuration of "
+            f"{tmp_path / 'det' / 'last.pt'}; leave --config out\n"), bad.stderr
     # each refused before its run folder was made
-    assert not any((tmp_path / d).exists() for d in ("bad", "bad2", "bad3"))
+    assert not any((tmp_path / d).exists() for d in ("bad", "bad2", "bad3", "bad4"))
 
 
 def test_init_from_names_what_it_is_given_when_that_is_no_file(tmp_path):
@@ -581,8 +628,8 @@ def test_init_from_names_what_it_is_given_when_that_is_no_file(tmp_path):
                       (tmp_path / "link", "a broken symbolic link"),
                       ("/dev/zero", "not a regular file (a device or a pipe), not a training checkpoint or model file")):
         for option in ("--init-from", "--init-detector"):
-            bad = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--config", "tiny",
-                      option, str(src), check=False)
+            bad = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), option, str(src),
+                      check=False)
             assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1] == f"error: {src}: {said}", \
                 (option, src, bad.stderr)
             assert not (tmp_path / "r").exists()  # made before the source was read
@@ -808,6 +855,24 @@ def test_calibrate_recommends_no_threshold_where_none_finds_a_hand(tmp_path):
     assert r.stdout.splitlines()[-1] == "best_f1_threshold n/a"
     assert r.stderr.endswith("calibrate: no threshold keeps a box that matches a ground-truth hand "
                              "(F1 0 at every one), so none is recommended\n"), r.stderr
+
+
+def test_calibrate_refuses_a_model_that_overflows_as_eval_does(tmp_path):
+    """calibrate ran the detector without predict's finite-output check: a model whose float32
+    arithmetic overflows (NaN scores) printed recall 0 at every threshold, exit 0."""
+    from scalehp_ref.model_io import read_model, write_model
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 2, seed=4, size=(96, 72))
+    tensors, cfg = read_model(os.path.join(GOLDEN, "model.safetensors"))
+    tensors["backbone.0.layers.0.blocks.0.attn.proj.weight"].view(-1)[0] = 3e38
+    write_model(str(tmp_path / "over.safetensors"), tensors, cfg)
+    said = []
+    for cmd in ("eval", "calibrate"):
+        bad = run(cmd, "--model", str(tmp_path / "over.safetensors"), "--data", str(tmp_path / "d"), check=False)
+        assert bad.returncode == 2 and "Traceback" not in bad.stderr and "threshold" not in bad.stdout, bad.stderr
+        said.append(bad.stderr.strip().splitlines()[-1])
+    assert said[0] == said[1] and said[0].startswith(f"error: {tmp_path / 'd' / 'rgb' / '00000000.jpg'}: the model's ") \
+        and said[0].endswith("its arithmetic overflows float32 on this input (a corrupt or diverged model file?)"), said
 
 
 def test_a_diverging_train_run_is_one_line_of_error(tmp_path):

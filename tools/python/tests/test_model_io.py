@@ -391,6 +391,30 @@ def test_a_header_with_nul_bytes_or_nan_literals_is_not_json(tmp_path):
         load_model(_file(tmp_path / "inf.safetensors", dict(header, __metadata__=meta), body))
 
 
+def test_a_configuration_is_a_json_object_and_its_fusion_init_a_finite_number(tmp_path):
+    # text.fusion_init null or "abc" ended in Python's words ("unsupported operand type(s) for *:
+    # 'NoneType' and 'Tensor'"), 1e400 (inf to Python's json) was taken, and a configuration
+    # that is a JSON string said "string indices must be integers".
+    export_model(random_model(), tmp_path / "m.safetensors")
+    header, body = _parts(tmp_path / "m.safetensors")
+    config = header["__metadata__"]["scalehp.config"]
+    assert '"fusion_init": 0.0001' in config
+
+    def loaded(text):
+        meta = dict(header["__metadata__"], **{"scalehp.config": text})
+        return load_model(_file(tmp_path / "x.safetensors", dict(header, __metadata__=meta), body))
+
+    for value, got in (("null", "None"), ('"abc"', "'abc'"), ("1e400", "inf")):
+        with pytest.raises(ModelFileError) as e:
+            loaded(config.replace('"fusion_init": 0.0001', f'"fusion_init": {value}'))
+        assert str(e.value).endswith(f"bad scalehp.config: config: 'text.fusion_init' must be a number, got {got}"), \
+            str(e.value)
+    assert loaded(config.replace('"fusion_init": 0.0001', '"fusion_init": 0.001')).cfg["text"]["fusion_init"] == 0.001
+    with pytest.raises(ModelFileError) as e:
+        loaded(json.dumps(config))
+    assert str(e.value) == f"{tmp_path / 'x.safetensors'}: scalehp.config is not a JSON object"
+
+
 def test_dtypes_are_the_engines_per_kind_of_tensor(tmp_path):
     # The engine read BF16 weights and I32 position ids, which the reference refused; the
     # reference read I64 or BOOL weights and float position ids or masks (0.7 truncated to 0),

@@ -544,9 +544,10 @@ def test_init_from_a_heatmap_run_drops_or_keeps_its_training_only_head(tmp_path)
     import ref
     write_dataset(str(tmp_path / "d"), 2, seed=9, size=(96, 72))
 
-    def train(out, *options):
+    def train(out, *options):  # a run from a source takes its configuration
+        config = () if "--init-from" in options else ("--config", "tiny")
         return T.run(ref.parser().parse_args(["train", "--data", str(tmp_path / "d"), "--out",
-                                              str(tmp_path / out), "--config", "tiny", "--batch", "2",
+                                              str(tmp_path / out), *config, "--batch", "2",
                                               "--det-steps", "1", "--hand-steps", "0", *options])).state_dict()
     heat = train("heat", "--heatmap", "0.5")
     plain = train("plain")
@@ -672,8 +673,10 @@ def test_a_resumed_run_refuses_options_other_than_those_it_was_started_with(tmp_
                               (("--joint", "0.5"), "--joint 0", "--joint 0.5"),
                               (("--zoom", "1,2"), "no --zoom", "--zoom 1,2"),
                               (("--heatmap", "0.5"), "--heatmap 0", "--heatmap 0.5")):
-        assert refused(parse("--hand-steps", "0", *options)) == \
-            f"error: {ckpt} was started with {was}; this command gives {now}{tail}", options
+        args = parse("--hand-steps", "0", *options)
+        if "--init-from" in options:
+            args.config = None  # refused beside a source, whose configuration the run takes
+        assert refused(args) == f"error: {ckpt} was started with {was}; this command gives {now}{tail}", options
     # what changes neither the weights nor the schedule, and stage 2's options before it begins
     monkeypatch.setattr(T, "Prepared", loaded)
     monkeypatch.setattr(T, "best_iou_queries", lambda boxes, gt, min_iou: (list(range(len(gt))),
@@ -695,6 +698,31 @@ def test_a_resumed_run_refuses_options_other_than_those_it_was_started_with(tmp_
         f"gives --heatmap 0.5{tail}")
     assert refused(parse("--hand-steps", "2", "--hand-lr", "1e-3", "--batch", "4")) is None
     assert f"note: {ckpt} keeps no record of its run's options (an older ref.py wrote it)" in capsys.readouterr().err
+
+
+def test_a_run_records_the_configuration_it_used_and_one_from_a_source_none(tmp_path):
+    """--init-from SRC --config tiny trained SRC's configuration and recorded --config tiny (now
+    refused, test_cli), and without --config recorded its default, small. A run from a source
+    records no --config; one without, the configuration it used, --config left out or not; and
+    a checkpoint of a run from a source that recorded --config's default (an older ref.py)
+    resumes without it."""
+    import ref
+    write_dataset(str(tmp_path / "d"), 2, seed=9, size=(96, 72))
+    parse = lambda *options: ref.parser().parse_args(["train", "--data", str(tmp_path / "d"), "--batch", "2",
+                                                       "--det-steps", "1", "--hand-steps", "0", *options])
+    left_out, given = (T.run_options(parse("--out", "r", *c))["config"] for c in ((), ("--config", "small")))
+    assert left_out == given == "small"
+    T.run(parse("--out", str(tmp_path / "src"), "--config", "tiny"))
+    src = str(tmp_path / "src" / "last.pt")
+    assert torch.load(src)["options"]["config"] == "tiny"
+    from_src = ("--out", str(tmp_path / "r"), "--init-from", src)
+    T.run(parse(*from_src))
+    ckpt = str(tmp_path / "r" / "last.pt")
+    state = torch.load(ckpt)
+    assert state["options"]["config"] is None and state["cfg"]["name"] == "tiny"
+    state["options"]["config"] = "small"
+    torch.save(state, ckpt)
+    assert refused(parse(*from_src)) is None
 
 
 def test_export_of_a_run_before_stage_2_says_so(tmp_path, capsys, monkeypatch):
