@@ -77,6 +77,8 @@ const char* scale_token_name(ScaleToken t) {
 }
 
 ModelConfig parse_model_config(const std::string& json_text, const std::string& label) {
+  if (json_text.compare(0, 3, "\xef\xbb\xbf") == 0)
+    throw InputError(label + ": scalehp.config is not valid JSON (it begins with a UTF-8 byte-order mark)");
   json j;
   try {
     j = parse_json(json_text);

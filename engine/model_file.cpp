@@ -144,6 +144,9 @@ ModelFile ModelFile::parse(FileView view, const std::string& label) {
     fail(label, "corrupt model file: the header holds a NUL byte at offset " +
                     std::to_string(static_cast<const char*>(nul) - header_begin + 8) +
                     " (it is JSON, padded with spaces)");
+  // nlohmann's parser skips a byte-order mark, Python's json refuses one: neither writer puts it.
+  if (header_len >= 3 && std::memcmp(header_begin, "\xef\xbb\xbf", 3) == 0)
+    fail(label, "corrupt model file: the header is not valid JSON (it begins with a UTF-8 byte-order mark)");
   nlohmann::json header;
   try {
     header = parse_json(header_begin, header_begin + header_len);

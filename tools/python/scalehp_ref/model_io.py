@@ -64,10 +64,24 @@ def _no_constant(name):
     raise ValueError(f"{name} is not JSON")
 
 
+class _KeyTwice(ValueError):
+    """An object of the header or the configuration gives a key twice."""
+
+
+def _unique(pairs):
+    obj = {}
+    for k, v in pairs:
+        if k in obj:
+            raise _KeyTwice(f"'{k}' is given twice in one object")
+        obj[k] = v
+    return obj
+
+
 def _json(text):
-    """json.loads as the engine's parser reads: NaN and Infinity, which Python's json takes,
-    are not JSON."""
-    return json.loads(text, parse_constant=_no_constant)
+    """json.loads as the engine's parser reads (engine/json_parse.h): NaN and Infinity, which
+    Python's json takes, are not JSON, and a key given twice, whose last value both parsers
+    kept (a tensor listed twice read as its last entry), is refused (_KeyTwice)."""
+    return json.loads(text, parse_constant=_no_constant, object_pairs_hook=_unique)
 
 
 class _Stored:
@@ -97,8 +111,12 @@ def _read_header(path):
     text = data[8:8 + hlen]
     if (nul := text.find(b"\0")) >= 0:
         fail(f"corrupt model file: the header holds a NUL byte at offset {8 + nul} (it is JSON, padded with spaces)")
+    if text.startswith(b"\xef\xbb\xbf"):  # nlohmann's parser skipped it, Python's refused it
+        fail("corrupt model file: the header is not valid JSON (it begins with a UTF-8 byte-order mark)")
     try:
         header = _json(text.decode("utf-8"))
+    except _KeyTwice as e:
+        fail(f"corrupt model file: the header's {e}")
     except (UnicodeDecodeError, ValueError) as e:
         fail(f"corrupt model file: the header is not valid JSON ({e})")
     except RecursionError:  # Python's parser recurses
@@ -165,8 +183,12 @@ def _config_of(path, meta):
         fail(f"scalehp.format is '{meta['scalehp.format']}', this engine reads format {FORMAT_VERSION}")
     if "scalehp.config" not in meta:
         fail("metadata scalehp.config is missing")
+    if meta["scalehp.config"].startswith("\ufeff"):
+        fail("scalehp.config is not valid JSON (it begins with a UTF-8 byte-order mark)")
     try:
         config = _json(meta["scalehp.config"])
+    except _KeyTwice as e:
+        fail(f"scalehp.config: {e}")
     except ValueError as e:
         fail(f"scalehp.config is not valid JSON ({e})")
     except RecursionError:

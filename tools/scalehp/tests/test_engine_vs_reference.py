@@ -867,11 +867,14 @@ def test_broken_model_files_are_refused_alike_by_the_engine_and_the_reference(tm
     first = sorted(k for k in head if k != "__metadata__")[0]
     floats = [k for k in sorted(head) if head[k].get("dtype") in ("F32", "F16")][0]
 
-    def file(edit=None, data=body):
+    def file(edit=None, data=body, text=None):
+        """The header edited as JSON (edit), then as its text (text: old, new), and data."""
         h = json.loads(json.dumps(head))
         if edit:
             edit(h)
         t = json.dumps(h).encode()
+        if text:
+            t = t.replace(text[0].encode(), text[1].encode(), 1)
         t += b" " * (-len(t) % 8)
         return struct.pack("<Q", len(t)) + t + data
 
@@ -934,6 +937,16 @@ def test_broken_model_files_are_refused_alike_by_the_engine_and_the_reference(tm
         "infconfig": (file(lambda h: h["__metadata__"].__setitem__("scalehp.config", json.dumps(
             dict(json.loads(h["__metadata__"]["scalehp.config"]), box_threshold=float("-inf"))))),
                       "scalehp.config is not valid JSON (-Infinity is not JSON)"),
+        # a key given twice: both parsers kept the last; a byte-order mark: skipped by one
+        "twice": (file(text=(f'"{first}": ', f'"{first}": {{}}, "{first}": ')),
+                  f"corrupt model file: the header's '{first}' is given twice in one object"),
+        "configtwice": (file(lambda h: h["__metadata__"].__setitem__("scalehp.config", h["__metadata__"][
+            "scalehp.config"].replace('"hidden_dim": ', '"hidden_dim": 7, "hidden_dim": ', 1))),
+                        "scalehp.config: 'hidden_dim' is given twice in one object"),
+        "bom": (file(text=("{", "\ufeff{")),
+                "corrupt model file: the header is not valid JSON (it begins with a UTF-8 byte-order mark)"),
+        "configbom": (file(lambda h: h["__metadata__"].__setitem__("scalehp.config", "\ufeff" + h["__metadata__"][
+            "scalehp.config"])), "scalehp.config is not valid JSON (it begins with a UTF-8 byte-order mark)"),
         "ids": (restored("text.position_ids", "F32", bytes(16)),
                 "tensor text.position_ids has dtype F32, expected I64 or I32"),
         "mask": (restored("text.self_attention_mask", "BOOL", bytes(4) + bytes([1] * 12)),
