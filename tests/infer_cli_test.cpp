@@ -390,6 +390,12 @@ TEST_F(InferCli, ADirectoryReadsEveryImageKindAndSaysWhatItLeavesOut) {
   const nlohmann::json j = nlohmann::json::parse(sub.out);
   ASSERT_EQ(j["images"].size(), 1u) << sub.out;
   EXPECT_EQ(j["images"][0]["image"], path("dir/sub/d.png"));
+  // A directory whose one image fails still gives its document, empty (it printed nothing).
+  fs::create_directories(path("bad"));
+  std::ofstream(path("bad/x.jpg")) << "not a JPEG";
+  const CliRun bad = infer(path("bad"));
+  EXPECT_EQ(bad.rc, 2) << bad.err;
+  EXPECT_EQ(nlohmann::json::parse(bad.out), nlohmann::json::parse(R"({"images": []})")) << bad.out;
 }
 
 // A video's frames are written as VIDEO_000000_*, ...: an image of that name (a frame saved

@@ -718,8 +718,7 @@ int run_infer(const std::vector<std::string>& args) {
   }
   if (json && single && result)
     std::printf("%s\n", json_io::text(*result, 1).c_str());
-  else if (json && !single &&
-           (images.started() || !(failures && units == 1)))  // not for a video's lone failure
+  else if (json && !single)  // a directory or a video that gave nothing: {"images": []}, as --help says
     images.finish();
   if (failures && units == 1) return 2;
   if (failures) std::fprintf(stderr, "%d of %zu inputs failed\n", failures, size_t(units));
