@@ -103,8 +103,21 @@ def _work(args):
     return generate_one(*args)
 
 
-def _worker_init():
+def _worker_init(parent):
+    # The workers ignore Ctrl-C and SIGTERM (a group's, from a terminal or `timeout`): the run
+    # stops them, with one message, not one each.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # And die with it: a `kill` of the run (SIGKILL too) left them drawing images for no one,
+    # holding --out's lock, so that the same command was refused as "being written by another
+    # run". Linux's PR_SET_PDEATHSIG, then a check for a run that died before it was set.
+    try:
+        import ctypes
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: only the check below
+        pass
+    if os.getppid() != parent:
+        os._exit(1)
     cv2.setNumThreads(1)
 
 
@@ -250,9 +263,8 @@ class _Workers:
         import concurrent.futures
         import multiprocessing as mp
         self.tasks, self.ahead = iter(tasks), 4 * jobs
-        # The workers ignore Ctrl-C: this process stops them, with one message, not one each.
         self.pool = concurrent.futures.ProcessPoolExecutor(
-            jobs, mp_context=mp.get_context("fork"), initializer=_worker_init)
+            jobs, mp_context=mp.get_context("fork"), initializer=_worker_init, initargs=(os.getpid(),))
         self.queue = collections.deque()
 
     def __iter__(self):
@@ -278,7 +290,7 @@ class _Workers:
             # a full disk or a dead worker stops them now. The executor names its processes
             # only in this attribute.
             for process in list((getattr(self.pool, "_processes", None) or {}).values()):
-                process.terminate()
+                process.kill()  # they ignore SIGTERM
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 

@@ -13,7 +13,9 @@ import argparse
 import json
 import os
 import re
+import signal
 import sys
+import threading
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -138,8 +140,25 @@ def main(argv=None):
     try:
         os.makedirs(a.out, exist_ok=True)
     except OSError as e:
-        sys.stderr.write(f"generate.py: error: --out '{a.out}': cannot create the directory: {e.strerror}\n")
+        why = e.strerror
+        if os.path.islink(a.out) and not os.path.exists(a.out):  # it said "File exists"
+            why = f"a broken symbolic link (to {os.readlink(a.out)})"
+        sys.stderr.write(f"generate.py: error: --out '{a.out}': cannot create the directory: {why}\n")
         return 2
+    if not os.access(a.out, os.W_OK | os.X_OK):  # said as "OUT/rgb: Permission denied", exit 1
+        sys.stderr.write(f"generate.py: error: --out '{a.out}': cannot write into the directory: "
+                         "Permission denied\n")
+        return 2
+    # SIGTERM (a plain `kill`) stops the run as Ctrl-C does: the workers too, the journal whole,
+    # exit 143. It ended the process at once, and with --jobs its workers went on.
+    stopped_by = [signal.SIGINT]
+
+    def terminate(signum, _frame):
+        stopped_by[0] = signum
+        raise KeyboardInterrupt
+
+    in_main = threading.current_thread() is threading.main_thread()  # where signals can be caught
+    previous = signal.signal(signal.SIGTERM, terminate) if in_main else None
     try:
         dataset.write_dataset(a.out, a.count, a.seed, a.size, a.square, a.hands, a.jobs,
                               a.preview, progress=not a.quiet)
@@ -153,7 +172,10 @@ def main(argv=None):
     except KeyboardInterrupt:
         sys.stderr.write(f"\ngenerate.py: stopped; the same command goes on from the last image "
                          f"written ({os.path.join(a.out, dataset.JOURNAL)} lists them)\n")
-        return 130
+        return 128 + stopped_by[0]
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
     return 0
 
 

@@ -4,9 +4,11 @@ import io
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 
 import cv2
@@ -352,6 +354,90 @@ def test_ctrl_c_stops_every_worker_with_one_line(tmp_path):
     assert 20 <= done < 5000
     assert run_generate("--out", out, "--count", done + 3, "--seed", 1, "--size", 64).stderr \
         .startswith(f"resuming an interrupted run: {done} of {done + 3} images are already written")
+
+
+def _workers_of(pid):
+    """The child processes of pid (its --jobs workers), from /proc."""
+    kids = set()
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as f:
+            kids.update(int(k) for k in f.read().split())
+    return kids
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[1][0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="needs Linux's /proc")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_a_kill_of_the_run_stops_its_workers_and_the_same_command_goes_on(tmp_path, sig):
+    """A `kill` of a --jobs 2 run (to it alone, not its group) left both workers drawing images
+    for no one, holding --out's lock: the same command was then refused as "being written by
+    another run" until they were found and killed by hand. SIGTERM now stops the run as Ctrl-C
+    does (exit 143, one line), and the workers die with the run whatever ends it."""
+    out = tmp_path / "d"
+    args = ["--out", str(out), "--count", "5000", "--seed", "1", "--size", "64", "--jobs", "2", "--quiet"]
+    p = subprocess.Popen([sys.executable, GENERATE, *args], stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    journal = out / "partial.jsonl"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not journal.exists() or
+                                           len(journal.read_text().splitlines()) < 1 + 20):
+        time.sleep(0.05)
+    workers = _workers_of(p.pid)
+    assert len(workers) == 2, workers
+    os.kill(p.pid, sig)
+    try:
+        err = p.communicate(timeout=30)[1]
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        raise
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_alive(w) for w in workers):
+        time.sleep(0.05)
+    left = [w for w in workers if _alive(w)]
+    for w in left:
+        os.kill(w, signal.SIGKILL)
+    assert not left, "workers outlived the run"
+    assert p.returncode == 128 + sig if sig == signal.SIGTERM else p.returncode == -sig, (p.returncode, err)
+    if sig == signal.SIGTERM:
+        assert "Traceback" not in err and err.count("generate.py: stopped") == 1, err
+    done = len(journal.read_text().splitlines()) - 1
+    r = run_generate("--out", out, "--count", done + 3, "--seed", 1, "--size", 64, "--jobs", 2)
+    assert r.returncode == 0 and r.stderr.startswith(
+        f"resuming an interrupted run: {done} of {done + 3} images are already written"), r.stderr
+
+
+def test_an_out_that_cannot_be_made_or_written_is_named(tmp_path):
+    """A broken link as --out said "cannot create the directory: File exists"; a directory the
+    run may not write into said "OUT/rgb: Permission denied", exit 1."""
+    link = tmp_path / "link"
+    os.symlink(str(tmp_path / "gone"), str(link))
+    r = run_generate("--out", link, "--count", 1, "--seed", 1, "--size", 32)
+    assert r.returncode == 2 and r.stderr == (f"generate.py: error: --out '{link}': cannot create the directory: "
+                                              f"a broken symbolic link (to {tmp_path / 'gone'})\n"), r.stderr
+    # where another user can reach it (pytest's folders are its owner's alone)
+    top = tempfile.mkdtemp(prefix="synth-ro-")
+    try:
+        os.chmod(top, 0o755)
+        ro = os.path.join(top, "ro")
+        os.mkdir(ro, 0o555)
+        os.chmod(ro, 0o555)
+        cmd = [sys.executable, GENERATE, "--out", ro, "--count", "1", "--seed", "1", "--size", "32"]
+        if os.geteuid() == 0:  # root writes anywhere: run as nobody
+            if not shutil.which("setpriv"):
+                pytest.skip("root, and no setpriv to run as another user")
+            cmd = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"] + cmd
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and r.stderr == (f"generate.py: error: --out '{ro}': cannot write into the "
+                                                  "directory: Permission denied\n"), r.stderr
+    finally:
+        shutil.rmtree(top)
 
 
 def test_progress_writes_lines_to_a_log_and_redraws_on_a_terminal():
