@@ -875,7 +875,8 @@ RgbImage decode_image(const std::vector<uint8_t>& bytes, const std::string& labe
   if (bytes.empty()) throw InputError(label + ": the image file is empty");
   if (const char* video = video_format(bytes))
     throw InputError(label + ": " + video +
-                     ", not an image (`scalehp infer` reads a video from its file, by name)");
+                     ", not an image (`scalehp infer` reads a video from its file, named with a video's "
+                     "extension or none)");
   if (is_jpeg(bytes) && !jpeg_has_end_marker(bytes))
     throw InputError(label + ": truncated JPEG (no end-of-image marker)");
   // Read the size first so that a huge image is refused before it is decoded.

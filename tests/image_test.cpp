@@ -586,8 +586,9 @@ TEST(Image, VideosAreNamedByTheirContainerNotDecoded) {
   for (const auto& [bytes, name] : videos) {
     ASSERT_NE(scalehp::video_format(bytes), nullptr) << name;
     EXPECT_EQ(scalehp::video_format(bytes), name);
-    EXPECT_EQ(error_of(bytes),
-              "img: " + name + ", not an image (`scalehp infer` reads a video from its file, by name)");
+    EXPECT_EQ(error_of(bytes), "img: " + name +
+                                   ", not an image (`scalehp infer` reads a video from its file, named with "
+                                   "a video's extension or none)");
   }
   std::vector<uint8_t> gif = file("GIF89a");
   gif[188] = gif[376] = 'G';

@@ -556,9 +556,9 @@ TEST_F(InferCli, AVideoIsKnownByItsBytesWhateverItsName) {
   const CliRun file = run(stdin_args + " < '" + path("clip.avi") + "'");
   ASSERT_EQ(file.rc, 0) << file.err;
   EXPECT_EQ(nlohmann::json::parse(file.out)["images"].size(), 2u);
-  expect_refused(
-      run(stdin_args, "cat '" + path("clip.avi") + "' |"),
-      "error: /dev/stdin: an AVI video, not an image (`scalehp infer` reads a video from its file, by name)");
+  expect_refused(run(stdin_args, "cat '" + path("clip.avi") + "' |"),
+                 "error: /dev/stdin: an AVI video, not an image (`scalehp infer` reads a video from its "
+                 "file, named with a video's extension or none)");
 }
 
 // A phone's portrait clip is stored landscape with a rotation in its track

@@ -398,7 +398,7 @@ def decode_rgb(data, label="image"):
         raise ValueError(f"{label}: the image file is empty")
     video = video_format(data)
     if video:
-        raise ValueError(f"{label}: {video}, not an image (`scalehp infer` reads a video from its file, by name)")
+        raise ValueError(f"{label}: {video}, not an image (`scalehp infer` reads a video from its file, named with a video's extension or none)")
     if data[:3] == b"\xff\xd8\xff" and not _jpeg_has_end_marker(data):
         raise ValueError(f"{label}: truncated JPEG (no end-of-image marker)")
     size = peek_size(data)  # a huge image, or one with no pixels, is refused before it is decoded

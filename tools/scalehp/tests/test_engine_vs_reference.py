@@ -178,7 +178,7 @@ def test_videos_are_named_by_their_container_as_the_engine_names_them():
              (b"\0\0\x01\xba", "an MPEG program stream (a video)"), (b"\0\0\x01\xb3", "an MPEG video stream"),
              (b"FLV\x01", "a Flash video"), (b"\x30\x26\xb2\x75\x8e\x66\xcf\x11", "an ASF/WMV video"),
              (b"OggS", "an Ogg file (a video or audio)")]
-    tail = ", not an image (`scalehp infer` reads a video from its file, by name)"
+    tail = ", not an image (`scalehp infer` reads a video from its file, named with a video's extension or none)"
     for head, name in cases:
         assert video_format(head.ljust(400, b"Z")) == name, name
         with pytest.raises(ValueError) as e:
