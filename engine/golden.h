@@ -23,6 +23,9 @@ class GoldenDir {
   // "float32", or "float64" for `golden --float64`: the float32 rounding of a
   // double-precision pass, the arbiter between two float32 backends.
   const std::string& precision() const { return precision_; }
+  // golden.json's "config": the architecture its tensors are of, as text (that of the
+  // scalehp.config of the model they came from).
+  const std::string& config_text() const { return config_text_; }
 
   // The reference's counterpart of the engine stage tensor `name`, in the
   // engine's layout: backbone maps as [H·W, C] tokens, hand tokens stream-major,
@@ -32,7 +35,7 @@ class GoldenDir {
   std::optional<HostTensor> stage(const std::string& name) const;
 
  private:
-  std::string dir_, precision_;
+  std::string dir_, precision_, config_text_;
   Intrinsics<double> K_{};
   int hand_layers_ = 0;
 };

@@ -25,6 +25,8 @@ class Model {
 
   const ModelConfig& config() const { return config_; }
   const std::string& label() const { return file_.label(); }
+  // The file's scalehp.config as written.
+  const std::string& config_text() const { return file_.metadata("scalehp.config"); }
 
   // The float tensor `name`, checked to have exactly `shape` (F16/BF16 widened).
   HostTensor weight(const std::string& name, const Shape& shape) const;

@@ -392,7 +392,7 @@ TEST_F(ModelCommands, ParityComparesBothBackendsWithAGoldenDirectory) {
   write_npy((g / "topk_indices.npy").string(), topk);
   const CliRun sel = run("parity --golden '" + g.string() + "'");
   ASSERT_EQ(sel.rc, 0) << sel.out << sel.err;
-  EXPECT_NE(sel.out.find("2 of " + std::to_string(topk.numel()) + " differ from the cpu's"),
+  EXPECT_NE(sel.out.find("2 of the reference's " + std::to_string(topk.numel()) + " differ from the cpu's"),
             std::string::npos)
       << sel.out;
   EXPECT_NE(sel.out.find("golden: topk_indices differs from the reference's"), std::string::npos) << sel.out;
@@ -447,6 +447,24 @@ TEST_F(ModelCommands, ParityRefusesAGoldenDirectorysTensorsForAnotherInput) {
   ASSERT_EQ(text.shape, scalehp::Shape{64});  // of [4, 32]; read back as one row of 64
   EXPECT_NE(shape.out.find("the reference's is [1,64], the backends' [4,32]"), std::string::npos)
       << shape.out;
+  // said in the summary too, where it gave the largest difference as inf
+  EXPECT_NE(shape.out.find("golden: 1 tensor of another shape than the reference's, not compared "
+                           "(enc_layer0_text first)\n"),
+            std::string::npos)
+      << shape.out;
+  EXPECT_EQ(shape.out.find(" inf "), std::string::npos) << shape.out;
+  // DIR's own model file replaced by another architecture's (the bundled model): every row
+  // compared two models' tensors, with a summary of inf and exit 0.
+  std::filesystem::copy_file(kBundled, g / "model.safetensors",
+                             std::filesystem::copy_options::overwrite_existing);
+  const CliRun swapped = run(golden);
+  EXPECT_EQ(swapped.rc, 2) << swapped.out;
+  EXPECT_EQ(swapped.err,
+            "scalehp parity: " + g.string() + "/model.safetensors: its configuration is not the one " +
+                g.string() +
+                "/golden.json records (backbone.depths [1,1,1,1], not [1,1,2,1]): the "
+                "golden tensors are another model's (`ref.py golden --model FILE --out DIR` writes "
+                "them for this one)\n");
   std::ofstream((g / "golden.json").string()) << "{\"config\": {}}";
   const CliRun bad = run(golden);
   EXPECT_EQ(bad.rc, 2);

@@ -5,6 +5,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <nlohmann/json.hpp>
 #include <optional>
 #include <string>
 #include <utility>
@@ -82,19 +83,22 @@ class GoldenColumns {
     const std::optional<HostTensor> want = golden_->stage(name);
     if (!want) return "  (not in the golden files)";
     if (cpu.dtype == DType::I32) {
-      int64_t differ = std::max(want->numel(), cpu.numel());  // every one when the counts differ
-      if (want->numel() == cpu.numel()) {
-        differ = 0;
-        for (int64_t i = 0; i < cpu.numel(); ++i) differ += want->i32()[i] != cpu.i32()[i];
+      diverged_at_ = name;               // unless equal, below
+      if (want->numel() != cpu.numel())  // "30 of 12 differ"
+        return "  the reference's " + std::to_string(want->numel()) + ", the cpu's " +
+               std::to_string(cpu.numel()) + ": later stages not compared";
+      int64_t differ = 0;
+      for (int64_t i = 0; i < cpu.numel(); ++i) differ += want->i32()[i] != cpu.i32()[i];
+      if (differ == 0) {
+        diverged_at_.clear();
+        return "  equal";
       }
-      if (differ == 0) return "  equal";
-      diverged_at_ = name;
-      return "  " + std::to_string(differ) + " of " + std::to_string(want->numel()) +
+      return "  " + std::to_string(differ) + " of the reference's " + std::to_string(want->numel()) +
              " differ from the cpu's: later stages not compared";
     }
-    if (want->numel() != cpu.numel()) {  // an inf of the relative difference said nothing of why
-      note(cpu_, INFINITY, name);
-      note(vulkan_, INFINITY, name);
+    if (want->numel() != cpu.numel()) {  // the summary's inf of the difference said nothing of why
+      if (other_shape_.empty()) other_shape_ = name;
+      ++other_shapes_;
       return "  the reference's is " + shape_str(want->shape) + ", the backends' " + shape_str(cpu.shape);
     }
     const bool rooted = name == "hand_j3d";  // the reference keeps j3d root-relative
@@ -110,6 +114,9 @@ class GoldenColumns {
     std::printf("golden (%s, %s): largest relative difference cpu %.3e (%s), vulkan %.3e (%s)\n",
                 golden_->dir().c_str(), golden_->precision().c_str(), cpu_.rel, cpu_.name.c_str(),
                 vulkan_.rel, vulkan_.name.c_str());
+    if (other_shapes_)
+      std::printf("golden: %d tensor%s of another shape than the reference's, not compared (%s first)\n",
+                  other_shapes_, other_shapes_ == 1 ? "" : "s", other_shape_.c_str());
     if (!diverged_at_.empty())
       std::printf(
           "golden: %s differs from the reference's, so the stages after it were not compared with it\n",
@@ -125,7 +132,8 @@ class GoldenColumns {
     if (!(rel <= w.rel)) w = {rel, name};  // a NaN is the worst
   }
   const GoldenDir* golden_;
-  std::string diverged_at_;
+  std::string diverged_at_, other_shape_;
+  int other_shapes_ = 0;
   Worst cpu_, vulkan_;
 };
 
@@ -133,8 +141,26 @@ class GoldenColumns {
 // compared both backends with the tensors of another input, every row a large difference
 // (or inf where a shape differed) and no word of why. The same input, named again, is
 // taken.
+// The first field of `want` that `got` does not have alike, as "backbone.depths [1,1,1,1], not
+// [1,1,2,1]" (objects entered, other values compared whole), or "" where every field agrees.
+std::string first_difference(const nlohmann::json& got, const nlohmann::json& want,
+                             const std::string& at = "") {
+  if (want.is_object() && got.is_object()) {
+    for (const auto& [key, value] : want.items()) {
+      const std::string where = at.empty() ? key : at + "." + key;
+      if (!got.contains(key)) return where + " absent, not " + value.dump();
+      if (std::string d = first_difference(got[key], value, where); !d.empty()) return d;
+    }
+    for (const auto& [key, value] : got.items())
+      if (!want.contains(key))
+        return (at.empty() ? key : at + "." + key) + " " + value.dump() + ", not absent";
+    return "";
+  }
+  return got == want ? "" : at + " " + got.dump() + ", not " + want.dump();
+}
+
 void check_golden_inputs(const ParsedArgs& a, const GoldenDir& golden, const RgbImage& img,
-                         const Intrinsics<double>& K) {
+                         const Intrinsics<double>& K, const Model& model) {
   const std::string tail = " that --golden " + golden.dir() + " holds: its tensors are of that one (leave ";
   if (a.has("--image")) {
     const RgbImage own = load_image(golden.image_path());
@@ -157,6 +183,21 @@ void check_golden_inputs(const ParsedArgs& a, const GoldenDir& golden, const Rgb
         (given.size && std::memcmp(given.data.get(), own.data.get(), given.size) != 0))
       throw InputError("--model " + a.get("--model") + " is another model than the " + golden.model_path() +
                        tail + "--model out)");
+  }
+  // DIR's own model file replaced by another (a copy of the bundled model): every row compared
+  // tensors of two architectures, "the reference's is [183,96]", a summary of inf and exit 0.
+  const nlohmann::json want = nlohmann::json::parse(golden.config_text());
+  nlohmann::json got;
+  try {
+    got = nlohmann::json::parse(model.config_text());
+  } catch (const nlohmann::json::exception&) {  // parsed once already, by the model
+  }
+  if (const std::string first = first_difference(got, want); !first.empty()) {
+    throw InputError(
+        model.label() + ": its configuration is not the one " + golden.dir() + "/golden.json records (" +
+        terminal_text(first.substr(0, 200)) +
+        "): the golden tensors are another model's (`ref.py golden --model FILE --out DIR` writes them "
+        "for this one)");
   }
 }
 
@@ -181,7 +222,7 @@ int run_parity(const std::vector<std::string>& args) {
   const Intrinsics<double> K = own_K ? one_image_K(a, img.width, img.height) : golden->K();
   std::shared_ptr<Model> model =
       open_model(a.has("--model") || !golden ? a.get("--model") : golden->model_path());
-  if (golden) check_golden_inputs(a, *golden, img, K);
+  if (golden) check_golden_inputs(a, *golden, img, K, *model);
   // The engine's advice where there is no device, to run on the CPU backend, is not
   // parity's: it compares the two backends.
   std::vector<DeviceInfo> devices;
