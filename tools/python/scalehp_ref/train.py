@@ -866,10 +866,21 @@ def fresh_config(args, src):
     """A fresh run's configuration: a reused detector brings its own (input size, levels), and
     the command line's overrides apply on top of it."""
     try:
-        return config_from_args(copy.deepcopy(src["cfg"]) if src else get_config(args.config or DEFAULT_CONFIG),
-                                args)
+        cfg = config_from_args(copy.deepcopy(src["cfg"]) if src else get_config(args.config or DEFAULT_CONFIG),
+                               args)
     except ValueError as e:
         raise RefusedInput(str(e)) from None
+    # The extra level (a stride-2 convolution of the coarsest one) is one pixel at this size and
+    # below: a batch of one image then gives its GroupNorm one value per group, which torch
+    # refuses in training ("Expected more than 1 value per channel when training"), a step into
+    # the run. The engine and inference take it.
+    bb, long_edge = cfg["backbone"], cfg["input"]["long_edge"]
+    one_pixel = 2 * (bb["patch_size"] << max(bb["out_indices"]))
+    if long_edge <= one_pixel:
+        raise RefusedInput(f"an input of {long_edge} px (--long-edge) is too small to train this configuration: its extra level "
+                           f"is one pixel at {one_pixel} px and below, where GroupNorm has one value; train at "
+                           f"{one_pixel + 1} px or more")
+    return cfg
 
 
 def lock_run_dir(out):

@@ -580,6 +580,24 @@ def test_folders_and_files_that_cannot_be_made_are_named(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["d", "file", "link"]  # no temporary left by the failed write
 
 
+def test_an_input_too_small_to_train_is_refused_before_the_run(tmp_path):
+    """--long-edge 64 passed the configuration's check (one cell of the coarsest stage, 32 px)
+    and failed a step into the run in torch's words ("Expected more than 1 value per channel
+    when training"), where a batch held one image: the extra level is one pixel up to 64 px."""
+    from scalehp_ref.stickdata import write_dataset
+    write_dataset(str(tmp_path / "d"), 2, seed=3, size=(96, 72))
+    for edge in ("48", "64"):
+        bad = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--config", "tiny",
+                  "--long-edge", edge, "--det-steps", "1", "--hand-steps", "0", "--batch", "1", check=False)
+        assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1] == (
+            f"error: an input of {edge} px (--long-edge) is too small to train this configuration: its extra "
+            "level is one pixel at 64 px and below, where GroupNorm has one value; train at 65 px or more"), bad.stderr
+        assert not (tmp_path / "r").exists()
+    ok = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--config", "tiny",
+             "--long-edge", "65", "--det-steps", "1", "--hand-steps", "0", "--batch", "1")
+    assert "[det] step 1 " in ok.stdout
+
+
 def test_init_detector_brings_its_configuration(tmp_path):
     from scalehp_ref.model_io import load_model
     from scalehp_ref.stickdata import write_dataset
