@@ -559,26 +559,17 @@ TEST(MsDeformAttn, LevelShapesThatDoNotFitValueAreRefusedOnBothBackends) {
       {{40, 50, 1, 1, 1, 1}, "msdeform_attn: the level shapes cover 2002 tokens but value has S=43"},
       {{0, 20, 5, 4, 3, 1}, "msdeform_attn: every level shape must be positive"},
       {{-5, -8, 1, 1, 1, 1}, "msdeform_attn: every level shape must be positive"}};
-  auto refused = [](const std::function<void()>& f, const std::string& want) {
-    try {
-      f();
-    } catch (const InputError& e) {
-      return std::string(e.what()).find(want) != std::string::npos
-                 ? ::testing::AssertionSuccess()
-                 : ::testing::AssertionFailure() << e.what();
-    }
-    return ::testing::AssertionFailure() << "not refused";
-  };
+  using test::refused_with;
   for (const auto& [op, c] : cases) {
     std::mt19937 rng(7);
     std::vector<HostTensor> in = test::random_inputs(get_op(op), c, rng);
     for (const auto& [hw, want] : bad) {
       std::memcpy(in[1].i32(), hw.data(), hw.size() * sizeof(int32_t));
-      EXPECT_TRUE(refused([&, &op = op, &c = c] { test::on_vulkan(op, in, c.attrs); }, want)) << op;
-      EXPECT_TRUE(refused([&, &op = op, &c = c] { test::reference(op, in, c.attrs); }, want)) << op;
+      EXPECT_TRUE(refused_with([&, &op = op, &c = c] { test::on_vulkan(op, in, c.attrs); }, want)) << op;
+      EXPECT_TRUE(refused_with([&, &op = op, &c = c] { test::reference(op, in, c.attrs); }, want)) << op;
       Case as_weight = c;
       as_weight.weights.push_back("shapes");
-      EXPECT_TRUE(refused([&, &op = op] { test::op_graph(get_op(op), as_weight, in); }, want)) << op;
+      EXPECT_TRUE(refused_with([&, &op = op] { test::op_graph(get_op(op), as_weight, in); }, want)) << op;
     }
   }
 }

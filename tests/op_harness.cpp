@@ -223,6 +223,16 @@ static std::vector<HostTensor> on_vulkan_with(uint32_t poison, bool check_values
   return run_on(vk, def, g, inputs);
 }
 
+::testing::AssertionResult refused_with(const std::function<void()>& f, const std::string& want) {
+  try {
+    f();
+  } catch (const InputError& e) {
+    if (std::string(e.what()).find(want) != std::string::npos) return ::testing::AssertionSuccess();
+    return ::testing::AssertionFailure() << e.what();
+  }
+  return ::testing::AssertionFailure() << "not refused";
+}
+
 std::vector<HostTensor> on_vulkan_poisoned_with(uint32_t poison, const std::string& op,
                                                 const std::vector<HostTensor>& inputs, const Attrs& attrs) {
   return on_vulkan_with(poison, true, op, inputs, attrs);

@@ -86,6 +86,9 @@ std::vector<HostTensor> on_vulkan(const std::string& op, const std::vector<HostT
                                   const Attrs& attrs);
 std::vector<HostTensor> on_vulkan_poisoned_with(uint32_t poison, const std::string& op,
                                                 const std::vector<HostTensor>& inputs, const Attrs& attrs);
+// Whether f throws an InputError whose message holds `want` (the message, where it does not).
+::testing::AssertionResult refused_with(const std::function<void()>& f, const std::string& want);
+
 // on_vulkan without OpDef::check_value on the inputs (VulkanOptions::check_values): the
 // kernel's own guards on values the backend would refuse.
 std::vector<HostTensor> on_vulkan_unchecked(const std::string& op, const std::vector<HostTensor>& inputs,

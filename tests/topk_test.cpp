@@ -76,21 +76,11 @@ TEST(GatherRows, AnIndexOutOfRangeIsRefusedOnBothBackends) {
     const int32_t rows[4] = {2, bad, 0, 6};
     for (int i = 0; i < 4; ++i) idx.i32()[i] = rows[i];
     const std::string want = "gather_rows: index " + std::to_string(bad) + " is outside [0, 7)";
-    auto refused = [&](const std::function<void()>& f) {
-      try {
-        f();
-      } catch (const InputError& e) {
-        return std::string(e.what()).find(want) != std::string::npos
-                   ? ::testing::AssertionSuccess()
-                   : ::testing::AssertionFailure() << e.what();
-      }
-      return ::testing::AssertionFailure() << "not refused";
-    };
-    EXPECT_TRUE(refused([&] { test::on_vulkan("gather_rows", {x, idx}, {}); })) << bad;
-    EXPECT_TRUE(refused([&] { test::reference("gather_rows", {x, idx}, {}); })) << bad;
+    EXPECT_TRUE(test::refused_with([&] { test::on_vulkan("gather_rows", {x, idx}, {}); }, want)) << bad;
+    EXPECT_TRUE(test::refused_with([&] { test::reference("gather_rows", {x, idx}, {}); }, want)) << bad;
     const OpDef& def = get_op("gather_rows");
     test::Case as_weight{{{7, 3}, {4}}, {}, {"idx"}};
-    EXPECT_TRUE(refused([&] { test::op_graph(def, as_weight, {x, idx}); })) << bad;
+    EXPECT_TRUE(test::refused_with([&] { test::op_graph(def, as_weight, {x, idx}); }, want)) << bad;
   }
 }
 

@@ -8,7 +8,7 @@ import stat
 import numpy as np
 import torch
 
-from .files import read_file_bytes
+from .files import KeyTwice, read_file_bytes, unique_keys
 from .preprocess import load_rgb, preprocess
 from .solver import imr_scale
 
@@ -38,17 +38,11 @@ def _load_json(path):
         v = int(text) if len(text) <= 20 else None  # int() refuses 4300 digits and more
         return v if v is not None and -2**63 <= v < 2**64 else finite(text)
 
-    def unique(pairs):
-        obj = {}
-        for k, v in pairs:
-            if k in obj:
-                raise ValueError(f"{path}: '{k}' is given twice in one object")
-            obj[k] = v
-        return obj
-
     try:
         return json.loads(raw.decode("utf-8-sig"), parse_constant=refuse_constant, parse_float=finite,
-                          parse_int=number, object_pairs_hook=unique)
+                          parse_int=number, object_pairs_hook=unique_keys)
+    except KeyTwice as e:
+        raise ValueError(f"{path}: {e}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: malformed JSON ({e})") from None
     except RecursionError:  # Python's parser recurses; the engine's does not

@@ -16,6 +16,22 @@ class RefusedInput(SystemExit):
         super().__init__(f"error: {message}")
 
 
+class KeyTwice(ValueError):
+    """A JSON object that gives a key twice (json.loads' object_pairs_hook unique_keys)."""
+
+
+def unique_keys(pairs):
+    """An object_pairs_hook for json.loads: the object, or KeyTwice("'K' is given twice in one
+    object") for a key given twice, whose last value json.loads (like nlohmann::json) keeps
+    without a word. engine/json_parse.h's parse_json, in its words."""
+    obj = {}
+    for k, v in pairs:
+        if k in obj:
+            raise KeyTwice(f"'{terminal_text(k)}' is given twice in one object")
+        obj[k] = v
+    return obj
+
+
 def terminal_text(text):
     """`text` as a terminal may show it: valid UTF-8 kept, control characters (C0, DEL, C1) and
     bytes that are not UTF-8 (a name's undecodable bytes, as surrogateescape keeps them) written

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torch.overrides import TorchFunctionMode
 
-from .files import map_file_bytes, write_file_whole
+from .files import KeyTwice, map_file_bytes, unique_keys, write_file_whole
 
 FORMAT_VERSION = "1"
 # What is read, as engine/model_file.cpp reads it (stored as numpy's dtype of that width); a
@@ -64,24 +64,11 @@ def _no_constant(name):
     raise ValueError(f"{name} is not JSON")
 
 
-class _KeyTwice(ValueError):
-    """An object of the header or the configuration gives a key twice."""
-
-
-def _unique(pairs):
-    obj = {}
-    for k, v in pairs:
-        if k in obj:
-            raise _KeyTwice(f"'{k}' is given twice in one object")
-        obj[k] = v
-    return obj
-
-
 def _json(text):
     """json.loads as the engine's parser reads (engine/json_parse.h): NaN and Infinity, which
     Python's json takes, are not JSON, and a key given twice, whose last value both parsers
-    kept (a tensor listed twice read as its last entry), is refused (_KeyTwice)."""
-    return json.loads(text, parse_constant=_no_constant, object_pairs_hook=_unique)
+    kept (a tensor listed twice read as its last entry), is refused (KeyTwice)."""
+    return json.loads(text, parse_constant=_no_constant, object_pairs_hook=unique_keys)
 
 
 class _Stored:
@@ -115,7 +102,7 @@ def _read_header(path):
         fail("corrupt model file: the header is not valid JSON (it begins with a UTF-8 byte-order mark)")
     try:
         header = _json(text.decode("utf-8"))
-    except _KeyTwice as e:
+    except KeyTwice as e:
         fail(f"corrupt model file: the header's {e}")
     except (UnicodeDecodeError, ValueError) as e:
         fail(f"corrupt model file: the header is not valid JSON ({e})")
@@ -187,7 +174,7 @@ def _config_of(path, meta):
         fail("scalehp.config is not valid JSON (it begins with a UTF-8 byte-order mark)")
     try:
         config = _json(meta["scalehp.config"])
-    except _KeyTwice as e:
+    except KeyTwice as e:
         fail(f"scalehp.config: {e}")
     except ValueError as e:
         fail(f"scalehp.config is not valid JSON ({e})")
