@@ -866,21 +866,23 @@ def fresh_config(args, src):
     """A fresh run's configuration: a reused detector brings its own (input size, levels), and
     the command line's overrides apply on top of it."""
     try:
-        cfg = config_from_args(copy.deepcopy(src["cfg"]) if src else get_config(args.config or DEFAULT_CONFIG),
-                               args)
+        return config_from_args(copy.deepcopy(src["cfg"]) if src else get_config(args.config or DEFAULT_CONFIG),
+                                args)
     except ValueError as e:
         raise RefusedInput(str(e)) from None
-    # The extra level (a stride-2 convolution of the coarsest one) is one pixel at this size and
-    # below: a batch of one image then gives its GroupNorm one value per group, which torch
-    # refuses in training ("Expected more than 1 value per channel when training"), a step into
-    # the run. The engine and inference take it.
+
+
+def check_detector_trains_at(cfg):
+    """The extra level (a stride-2 convolution of the coarsest one) is one pixel up to twice the
+    coarsest stride: a batch of one image then gives its GroupNorm one value per group, which
+    torch refuses in training ("Expected more than 1 value per channel when training"), a step
+    into stage 1. Stage 2 runs the detector frozen, and the engine and inference take it."""
     bb, long_edge = cfg["backbone"], cfg["input"]["long_edge"]
     one_pixel = 2 * (bb["patch_size"] << max(bb["out_indices"]))
     if long_edge <= one_pixel:
-        raise RefusedInput(f"an input of {long_edge} px (--long-edge) is too small to train this configuration: its extra level "
-                           f"is one pixel at {one_pixel} px and below, where GroupNorm has one value; train at "
-                           f"{one_pixel + 1} px or more")
-    return cfg
+        raise RefusedInput(f"an input of {long_edge} px (--long-edge) is too small to train this configuration's "
+                           f"detector: its extra level is one pixel at {one_pixel} px and below, where GroupNorm "
+                           f"has one value; train at {one_pixel + 1} px or more")
 
 
 def lock_run_dir(out):
@@ -946,6 +948,8 @@ def _run(args):
     if not os.path.lexists(ckpt):
         src = load_source(init) if init else None
         cfg = fresh_config(args, src)
+        if (not init or init_stage == 1) and args.det_steps > 0:  # stage 1 trains
+            check_detector_trains_at(cfg)
     lock = lock_run_dir(args.out)  # noqa: F841 - held until the run returns
     # where the run resumes from: save_ckpt writes it whole, but it may have been damaged or
     # copied in since (or written by another run between the check above and the lock)

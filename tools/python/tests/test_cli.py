@@ -590,12 +590,16 @@ def test_an_input_too_small_to_train_is_refused_before_the_run(tmp_path):
         bad = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--config", "tiny",
                   "--long-edge", edge, "--det-steps", "1", "--hand-steps", "0", "--batch", "1", check=False)
         assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1] == (
-            f"error: an input of {edge} px (--long-edge) is too small to train this configuration: its extra "
-            "level is one pixel at 64 px and below, where GroupNorm has one value; train at 65 px or more"), bad.stderr
+            f"error: an input of {edge} px (--long-edge) is too small to train this configuration's detector: its "
+            "extra level is one pixel at 64 px and below, where GroupNorm has one value; train at 65 px or more"), \
+            bad.stderr
         assert not (tmp_path / "r").exists()
     ok = run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--config", "tiny",
              "--long-edge", "65", "--det-steps", "1", "--hand-steps", "0", "--batch", "1")
     assert "[det] step 1 " in ok.stdout
+    # without stage 1 (the detector frozen, in inference) 64 px is taken
+    run("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r64"), "--config", "tiny",
+        "--long-edge", "64", "--det-steps", "0", "--hand-steps", "0")
 
 
 def test_init_detector_brings_its_configuration(tmp_path):
