@@ -120,7 +120,7 @@ NpyHeader parse_header(const std::string& h, const std::string& where) {
 
 }  // namespace
 
-HostTensor read_npy(const std::string& path, const std::string& what) {
+HostTensor read_npy(const std::string& path, const std::string& what, std::string* stored) {
   const std::string where = what.empty() ? path : what + " (" + path + ")";
   // A directory opens on Linux and read as "bad magic".
   std::error_code ec;
@@ -168,10 +168,13 @@ HostTensor read_npy(const std::string& path, const std::string& what) {
   DType dtype = DType::F32;
   if (descr == "<f4" || descr == "=f4") {
     elem = 4;
+    if (stored) *stored = "float32";
   } else if (descr == "<i4" || descr == "=i4") {
     elem = 4, dtype = DType::I32;
+    if (stored) *stored = "int32";
   } else if (descr == "<i8" || descr == "=i8") {
     elem = 8, dtype = DType::I32;
+    if (stored) *stored = "int64";
   } else {
     throw InputError(where + ": dtype '" + descr +
                      "' is not supported; expected float32 (<f4) or int32/int64");

@@ -8,8 +8,9 @@
 
 namespace scalehp {
 
-// `what` names the input in messages ("input x").
-HostTensor read_npy(const std::string& path, const std::string& what = "");
+// `what` names the input in messages ("input x"); `stored`, where given, is set to the file's
+// own dtype ("float32", "int32" or "int64": an int64 file gives an int32 tensor).
+HostTensor read_npy(const std::string& path, const std::string& what = "", std::string* stored = nullptr);
 void write_npy(const std::string& path, const HostTensor& t);
 
 }  // namespace scalehp

@@ -574,6 +574,18 @@ TEST_F(Cli, OpRefusesValuesThatGaveNaNOrNoFile) {
 // cover value gave zeros, with exit 0, where the CPU backend refused them; an eps of NaN, 0 or
 // below, or one that is 0 as a float32, gave NaN or inf on both, as did a scale or a
 // temperature beyond a float32. Each is refused now, on both backends, in the same words.
+// An int64 file given for a float32 input was said to be int32 (read_npy reads int64 as int32).
+TEST_F(Cli, OpNamesAnInputsDtypeAsItsFileHoldsIt) {
+  for (const auto& [descr, said] :
+       std::vector<std::pair<std::string, std::string>>{{"<i8", "int64"}, {"<i4", "int32"}}) {
+    write_npy_header(path("i.npy"), "{'descr': '" + descr + "', 'fortran_order': False, 'shape': (3,), }");
+    std::ofstream(path("i.npy"), std::ios::app).write(std::string(24, '\0').data(), descr == "<i8" ? 24 : 12);
+    std::string out;
+    EXPECT_EQ(run("op relu --backend cpu --in x=" + path("i.npy") + " --out " + path("o.npy"), &out), 2);
+    EXPECT_EQ(out, "scalehp op: relu: input x is " + said + ", expected float32\n");
+  }
+}
+
 TEST_F(Cli, OpRefusesValuesTheKernelsWouldReadOutOfRangeOnBothBackends) {
   std::mt19937 rng(16);
   // " --in KEY=FILE" for a new file of random floats in [lo, hi], or of given int32 values

@@ -129,7 +129,12 @@ int run_op(const std::vector<std::string>& args) {
       ids.push_back(kNoTensor);
       continue;
     }
-    HostTensor t = read_npy(it->second, "input " + s.name);
+    std::string stored;
+    HostTensor t = read_npy(it->second, "input " + s.name, &stored);
+    // Said of the file's own dtype: an int64 file is read as int32, and was called so.
+    if (t.dtype != s.dtype)
+      throw InputError(def.name + ": input " + s.name + " is " + stored + ", expected " +
+                       dtype_name(s.dtype));
     ids.push_back(g.input(s.name, t.shape, t.dtype));
     values[s.name] = std::move(t);
   }
