@@ -568,6 +568,15 @@ TEST_F(Cli, OpRefusesValuesThatGaveNaNOrNoFile) {
   }
   EXPECT_FALSE(std::filesystem::exists(path("o.npy")));
   EXPECT_FALSE(std::filesystem::exists("-"));
+  // A folder that is not there: exit 2 before the op runs (it was exit 1 after it).
+  std::ofstream(path("file")) << "x";
+  for (const auto& [folder, said] : std::vector<std::pair<std::string, std::string>>{
+           {path("none"), path("none") + ": no such directory"},
+           {path("file"), path("file") + " is not a directory"}}) {
+    std::string out;
+    EXPECT_EQ(run("op relu --in x=" + path("x.npy") + " --out " + folder + "/y.npy", &out), 2) << folder;
+    EXPECT_EQ(out, "scalehp op: --out " + folder + "/y.npy: " + said + "\n") << folder;
+  }
 }
 
 // On the Vulkan backend, indices past x's rows gave rows of NaN and level shapes that do not

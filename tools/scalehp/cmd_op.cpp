@@ -1,6 +1,7 @@
 // `scalehp op`: runs one registered op on .npy inputs, on Vulkan or the CPU
 // reference, and writes the output(s) as .npy.
 #include <cstdio>
+#include <filesystem>
 #include <map>
 #include <memory>
 
@@ -96,6 +97,14 @@ int run_op(const std::vector<std::string>& args) {
       // "--out y=" said "cannot write :", and "--out -" made a file named "-".
       if (file.empty()) throw InputError("--out " + v + " names no file");
       if (file == "-") throw InputError("--out " + v + ": op writes .npy files, not standard output");
+      // A folder that is not there is the command's mistake (exit 2), found before the op runs;
+      // it was "cannot write" after it, exit 1, as a full disk is.
+      const std::filesystem::path folder = std::filesystem::path(file).parent_path();
+      std::error_code ec;
+      if (!folder.empty() && !std::filesystem::is_directory(folder, ec))
+        throw InputError(
+            "--out " + v + ": " + folder.string() +
+            (std::filesystem::exists(folder, ec) ? " is not a directory" : ": no such directory"));
       if (!outs.emplace(k, file).second)
         throw InputError("--out " + k + " is given twice" +
                          (def.outputs.size() > 1 ? "" : " (" + def.name + " has one output)"));
