@@ -128,7 +128,9 @@ class Engine {
   HostTensor tensor(const std::string& name);
   // Whether tensor(name) gives a value now.
   bool has_tensor(const std::string& name) const;
-  // The names of the last run's stage outputs along the pipeline, in order.
+  // The names of the pipeline's stage outputs, in order (the hand decoder's once a run found a
+  // hand). Without keep_all a later stage reuses the memory of some (the backbone maps, the
+  // encoder's input and output): has_tensor() says which the last run's tensor() gives.
   std::vector<std::string> stage_tensor_names() const;
   // Device memory of the built graphs (Vulkan only): the weights on the device
   // (each once, however many graphs read it; packed copies included), the activation arenas (one shared arena, or one
