@@ -72,7 +72,7 @@ GoldenDir::GoldenDir(std::string dir) : dir_(std::move(dir)) {
     K_ = {K.at(0).at(0).get<double>(), K.at(1).at(1).get<double>(), K.at(0).at(2).get<double>(),
           K.at(1).at(2).get<double>()};
     hand_layers_ = j.at("config").at("hand").at("layers").get<int>();
-    config_text_ = j.at("config").dump();
+    config_ = j.at("config");
     precision_ = j.value("precision", std::string("float32"));
   } catch (const InputError& e) {  // a key given twice
     throw InputError(path + ": not a golden index: " + e.what());

@@ -3,6 +3,7 @@
 // file, image and intrinsics of one forward pass of the Python reference and
 // its stage tensors, read in the engine's layouts so that they compare with
 // Engine::tensor() element for element.
+#include <nlohmann/json.hpp>
 #include <optional>
 #include <string>
 
@@ -23,9 +24,9 @@ class GoldenDir {
   // "float32", or "float64" for `golden --float64`: the float32 rounding of a
   // double-precision pass, the arbiter between two float32 backends.
   const std::string& precision() const { return precision_; }
-  // golden.json's "config": the architecture its tensors are of, as text (that of the
-  // scalehp.config of the model they came from).
-  const std::string& config_text() const { return config_text_; }
+  // golden.json's "config": the architecture its tensors are of (the scalehp.config of the
+  // model they came from).
+  const nlohmann::json& config() const { return config_; }
 
   // The reference's counterpart of the engine stage tensor `name`, in the
   // engine's layout: backbone maps as [H·W, C] tokens, hand tokens stream-major,
@@ -35,7 +36,8 @@ class GoldenDir {
   std::optional<HostTensor> stage(const std::string& name) const;
 
  private:
-  std::string dir_, precision_, config_text_;
+  std::string dir_, precision_;
+  nlohmann::json config_;
   Intrinsics<double> K_{};
   int hand_layers_ = 0;
 };

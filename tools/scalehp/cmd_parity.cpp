@@ -137,10 +137,6 @@ class GoldenColumns {
   Worst cpu_, vulkan_;
 };
 
-// The golden tensors are of DIR's image, K and model: another --image, --K or --model
-// compared both backends with the tensors of another input, every row a large difference
-// (or inf where a shape differed) and no word of why. The same input, named again, is
-// taken.
 // The first field of `want` that `got` does not have alike, as "backbone.depths [1,1,1,1], not
 // [1,1,2,1]" (objects entered, other values compared whole), or "" where every field agrees.
 std::string first_difference(const nlohmann::json& got, const nlohmann::json& want,
@@ -159,6 +155,10 @@ std::string first_difference(const nlohmann::json& got, const nlohmann::json& wa
   return got == want ? "" : at + " " + got.dump() + ", not " + want.dump();
 }
 
+// The golden tensors are of DIR's image, K and model: another --image, --K or --model
+// compared both backends with the tensors of another input, every row a large difference
+// (or inf where a shape differed) and no word of why. The same input, named again, is
+// taken.
 void check_golden_inputs(const ParsedArgs& a, const GoldenDir& golden, const RgbImage& img,
                          const Intrinsics<double>& K, const Model& model) {
   const std::string tail = " that --golden " + golden.dir() + " holds: its tensors are of that one (leave ";
@@ -186,13 +186,9 @@ void check_golden_inputs(const ParsedArgs& a, const GoldenDir& golden, const Rgb
   }
   // DIR's own model file replaced by another (a copy of the bundled model): every row compared
   // tensors of two architectures, "the reference's is [183,96]", a summary of inf and exit 0.
-  const nlohmann::json want = nlohmann::json::parse(golden.config_text());
-  nlohmann::json got;
-  try {
-    got = nlohmann::json::parse(model.config_text());
-  } catch (const nlohmann::json::exception&) {  // parsed once already, by the model
-  }
-  if (const std::string first = first_difference(got, want); !first.empty()) {
+  // (The model's text parses: the model was built from it.)
+  if (const std::string first = first_difference(nlohmann::json::parse(model.config_text()), golden.config());
+      !first.empty()) {
     throw InputError(
         model.label() + ": its configuration is not the one " + golden.dir() + "/golden.json records (" +
         terminal_text(first.substr(0, 200)) +

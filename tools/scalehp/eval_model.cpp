@@ -127,8 +127,7 @@ std::vector<std::vector<GtHand>> load_hands(const std::string& dir, const std::v
         g.xyz = json_io::joints3(h["xyz"], hp, at + ".xyz");
         check_gt_joints(g.xyz, hp, at + ".xyz");
         g.uv = json_io::joints2(h["uv"], hp, at + ".uv");
-        const Eigen::Matrix<double, 21, 2, Eigen::RowMajor> uv = g.uv;
-        json_io::check_pixels(uv.data(), 21, 2, hp, at + ".uv");
+        json_io::check_pixels(g.uv.data(), kNumJoints, 2, hp, at + ".uv");  // Joints2 is row-major
         const Eigen::VectorXd b = json_io::vector(h["box"], 4, hp, at + ".box");
         g.box = {b[0], b[1], b[2], b[3]};
         json_io::check_pixels(g.box.data(), 1, 4, hp, at + ".box");
