@@ -43,14 +43,23 @@ std::vector<int> topk_indices(const float* scores, int n, int k) {
   return idx;
 }
 
-RowMatrix gather_rows_reference(const RowMatrix& x, const std::vector<int>& idx) {
-  RowMatrix out(Eigen::Index(idx.size()), x.cols());
-  for (size_t i = 0; i < idx.size(); ++i) {
-    if (idx[i] < 0 || idx[i] >= x.rows())
+namespace {
+
+// InputError for the first of the n indices outside [0, rows): the reference's check, and
+// OpDef::check_value's for the kernel, which reads x[idx[i]] unchecked.
+void check_gather_indices(const int32_t* idx, int64_t n, int64_t rows) {
+  for (int64_t i = 0; i < n; ++i)
+    if (idx[i] < 0 || idx[i] >= rows)
       throw InputError("gather_rows: index " + std::to_string(idx[i]) + " is outside [0, " +
-                       std::to_string(x.rows()) + ")");
-    out.row(Eigen::Index(i)) = x.row(idx[i]);
-  }
+                       std::to_string(rows) + ")");
+}
+
+}  // namespace
+
+RowMatrix gather_rows_reference(const RowMatrix& x, const std::vector<int>& idx) {
+  check_gather_indices(idx.data(), int64_t(idx.size()), x.rows());
+  RowMatrix out(Eigen::Index(idx.size()), x.cols());
+  for (size_t i = 0; i < idx.size(); ++i) out.row(Eigen::Index(i)) = x.row(idx[i]);
   return out;
 }
 
@@ -68,11 +77,7 @@ OpDef make_gather_rows() {
   };
   // The kernel reads x[idx[i]] unchecked (an index past S read another tensor's bytes).
   d.check_value = [](size_t input, const HostTensor& v, const std::vector<Shape>& in, const Attrs&) {
-    if (input != 1) return;
-    for (int64_t i = 0; i < v.numel(); ++i)
-      if (v.i32()[i] < 0 || v.i32()[i] >= in[0][0])
-        throw InputError("gather_rows: index " + std::to_string(v.i32()[i]) + " is outside [0, " +
-                         std::to_string(in[0][0]) + ")");
+    if (input == 1) check_gather_indices(v.i32(), v.numel(), in[0][0]);
   };
   d.cpu = [](CpuArgs& a) {
     const HostTensor &x = *a.in[0], &idx = *a.in[1];
